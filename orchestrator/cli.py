@@ -59,6 +59,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "walls and distance add to it)")
     r.add_argument("--radio-range", type=positive(float), default=15.0, metavar="M",
                    help="radio range in metres (default 15)")
+    r.add_argument("--sight-range", type=positive(float), default=10.0, metavar="M",
+                   help="range at which robots see each other in line of sight (default 10, the laser's)")
     r.add_argument("--cut", type=link_cut, action="append", default=[], metavar="A:B:FROM:UNTIL",
                    help="chaos: no radio between robots A and B from FROM to UNTIL sim seconds (repeatable)")
     r.add_argument("--max-sim-time", type=positive(float), default=1800.0, metavar="SEC",
@@ -137,7 +139,7 @@ def _run(args, parser) -> int:
                     lockstep=args.speed is None, speed=args.speed or 1.0,
                     max_sim_time=args.max_sim_time, until_coverage=args.until_coverage, out=out,
                     mode=args.mode, radio_loss=args.radio_loss, radio_range=args.radio_range,
-                    cuts=tuple(args.cut))
+                    sight_range=args.sight_range, cuts=tuple(args.cut))
     return run_fleet(cfg)
 
 

@@ -34,6 +34,7 @@ class RunConfig:
     alpha: float = 7.0         # clustered: gate std k = alpha * grid cell size (thesis Table 5.1)
     radio_loss: float = 0.02   # packet loss of every radio link at short range in line of sight
     radio_range: float = 15.0  # m
+    sight_range: float = 10.0  # m, range of the peer detector in line of sight
     cuts: tuple = ()           # chaos: (a, b, from s, until s) radio cuts between robot pairs
     map_every_s: float = 2.0   # sim s between map snapshots (coverage sampling)
     ready_timeout_s: float = 60.0
@@ -64,7 +65,8 @@ def run_fleet(cfg: RunConfig, progress=sys.stderr, summary_out=sys.stdout) -> in
     world_args = ["--world", cfg.world, "--robots", str(cfg.robots), "--seed", str(cfg.seed),
                   "--max-sim-time", str(cfg.max_sim_time), "--await-observer",
                   "--ready-timeout", str(cfg.ready_timeout_s), "--radio-loss", str(cfg.radio_loss),
-                  "--radio-range", str(cfg.radio_range)]
+                  "--radio-range", str(cfg.radio_range),
+                  "--sight-range", str(cfg.sight_range)]
     for a, b, t0, t1 in cfg.cuts:
         world_args += ["--cut", f"{a}:{b}:{t0:g}:{t1:g}"]
     world_args += ["--lockstep"] if cfg.lockstep else ["--speed", str(cfg.speed)]

@@ -32,6 +32,7 @@ from protocol.keys import Keys
 from protocol.messages import MAX_ROBOTS, Stop, VelocityCommand
 from protocol.net import liveliness_change, locators, open_session
 from worldsim.floorplan import FloorPlanError, load_world
+from worldsim.sensors import PeerParams
 from worldsim.world import World, WorldParams
 
 REPUBLISH_PERIOD_S = 1.0   # lockstep: re-publish the current tick this often while waiting
@@ -61,6 +62,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    f"(default {LinkParams.base_loss}; walls and distance add to it)")
     p.add_argument("--radio-range", type=positive(float), default=LinkParams.radio_range, metavar="M",
                    help=f"radio range in metres (default {LinkParams.radio_range:g})")
+    p.add_argument("--sight-range", type=positive(float), default=PeerParams.max_range, metavar="M",
+                   help=f"range of the peer detector in line of sight (default {PeerParams.max_range:g} m)")
     p.add_argument("--cut", type=link_cut, action="append", default=[], metavar="A:B:FROM:UNTIL",
                    help="chaos: no radio between robots A and B from FROM to UNTIL sim seconds (repeatable)")
     p.add_argument("--max-sim-time", type=positive(float), default=3600.0, metavar="SEC",
@@ -271,7 +274,8 @@ def run(args) -> int:
         keys = Keys(args.run)
         plan = load_world(args.world)
         link = LinkParams(radio_range=args.radio_range, base_loss=args.radio_loss)
-        world = World(plan, robot_ids, WorldParams(link=link, cuts=tuple(args.cut)),
+        world = World(plan, robot_ids, WorldParams(link=link, cuts=tuple(args.cut),
+                                                        peers=PeerParams(max_range=args.sight_range)),
                       np.random.default_rng(args.seed))
         session = open_session(listen=args.listen or ["tcp/127.0.0.1:0"], connect=args.connect)
     except (FloorPlanError, ValueError) as e:

@@ -68,7 +68,8 @@ class OdometryParams:
 
 @dataclass(frozen=True)
 class PeerParams:
-    max_range: float = 5.0          # m, robots farther away are not detected
+    max_range: float = 10.0         # m, robots farther away are not detected; the laser's range,
+                                    # as the thesis's robots are 'visible' within sensor range (4.1)
     range_noise_std: float = 0.05   # m, std of the range noise
     bearing_noise_std: float = 0.02  # rad, std of the bearing noise
 

@@ -99,7 +99,7 @@ def test_peer_detection_respects_range_and_walls():
                       [3.0, 5.0, math.pi / 2],  # 1: 2 m east of 0
                       [8.0, 5.0, 0.0],          # 2: 7 m east of 0, 5 m from 1
                       [1.0, 8.0, 0.0]])         # 3: behind the wall from 0
-    exact = PeerParams(range_noise_std=0.0, bearing_noise_std=0.0)
+    exact = PeerParams(max_range=5.0, range_noise_std=0.0, bearing_noise_std=0.0)
     seen = detect_peers(poses, walls, exact, np.random.default_rng(0))
     assert [j for j, _, _ in seen[0]] == [1]
     assert [j for j, _, _ in seen[1]] == [0, 2, 3]    # 5 m is still in range
