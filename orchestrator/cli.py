@@ -14,6 +14,7 @@ robot, talking over Eclipse Zenoh on loopback.
 
   clusterslam run                      # area1, 2 robots, lockstep, until 95 % coverage
   clusterslam run --world area2 --robots 4 --speed 2 --out runs/a2
+  clusterslam replay mit-csail.clf --reference csail-corrected.log.gz --lockstep
   clusterslam world --robots 2 --listen tcp/127.0.0.1:7447 --run demo
   clusterslam agent --id r1 --run demo --connect tcp/127.0.0.1:7447
   clusterslam bench slam --out runs/bench
@@ -42,34 +43,29 @@ def build_parser() -> argparse.ArgumentParser:
                        "trajectories/ in TUM format).")
     r.add_argument("--world", default="area1", metavar="NAME|FILE",
                    help="built-in world (area1, area2), a floor-plan .json, or a ROS map .yaml (default area1)")
-    r.add_argument("--robots", type=positive(int), default=2, metavar="N", help="number of robots (default 2)")
-    r.add_argument("--seed", type=int, default=1, metavar="S", help="seed of every random draw (default 1)")
-    r.add_argument("--mode", choices=["single", "basic", "clustered"], default="clustered",
-                   help="map merging: single (none), basic (Birk and Carpin: search the whole transform "
-                   "space at every exchange), clustered (the thesis: localize the peer first, search near "
-                   "the meeting point; the default)")
-    mode = r.add_mutually_exclusive_group()
-    mode.add_argument("--speed", type=positive(float), metavar="X",
-                      help="run X times real time; agents that fall behind drop scans")
-    mode.add_argument("--lockstep", action="store_true",
-                      help="advance a tick only when every agent has acted on the previous one: "
-                      "deterministic for a seed, as fast as the slowest agent (the default)")
-    r.add_argument("--radio-loss", type=probability, default=0.02, metavar="P",
-                   help="packet loss of every radio link at short range in line of sight (default 0.02; "
-                   "walls and distance add to it)")
-    r.add_argument("--radio-range", type=positive(float), default=15.0, metavar="M",
-                   help="radio range in metres (default 15)")
-    r.add_argument("--sight-range", type=positive(float), default=10.0, metavar="M",
-                   help="range at which robots see each other in line of sight (default 10, the laser's)")
-    r.add_argument("--cut", type=link_cut, action="append", default=[], metavar="A:B:FROM:UNTIL",
-                   help="chaos: no radio between robots A and B from FROM to UNTIL sim seconds (repeatable)")
+    _fleet_arguments(r, "runs/<world>-<N>r-seed<S>-<time>")
     r.add_argument("--max-sim-time", type=positive(float), default=1800.0, metavar="SEC",
                    help="stop after this much sim time (default 1800 s)")
     r.add_argument("--until-coverage", type=fraction, default=0.95, metavar="F",
                    help="stop when the best map covers this fraction of the reachable free space (default 0.95)")
-    r.add_argument("--out", type=Path, metavar="DIR",
-                   help="report folder (default runs/<world>-<N>r-seed<S>-<time>)")
-    r.add_argument("--overwrite", action="store_true", help="allow writing into a folder holding a report")
+
+    rp = sub.add_parser("replay", help="play a CARMEN laser log as K robots, then write a report",
+                        description="Play a CARMEN log (FLASER, ROBOTLASER1, ODOM; plain or gzip) over "
+                        "the world's protocol to unchanged agents: K robots play K contiguous segments "
+                        "at once, each in its own unknown frame. The report scores each trajectory by the "
+                        "relation-based error (Kuemmerle et al. 2009) against the reference, and "
+                        "trajectories/ holds TUM files with the log's timestamps.")
+    rp.add_argument("log", metavar="LOG", help="the CARMEN log file")
+    rp.add_argument("--reference", metavar="FILE",
+                    help="a SLAM-corrected log of the same run (e.g. csail-corrected.log.gz for mit-csail.clf): "
+                    "its poses are the reference, matched to LOG's scans by their ranges")
+    rp.add_argument("--poses-are-reference", action="store_true",
+                    help="LOG is itself corrected (intel, fr-campus): its poses are the reference and the "
+                    "odometry is SYNTHESIZED from them plus seeded noise")
+    rp.add_argument("--on-error", choices=("fail", "skip"), default="fail",
+                    help="a malformed or truncated line stops with its line number (fail, the default) "
+                    "or is skipped and counted (skip)")
+    _fleet_arguments(rp, "runs/replay-<log>-<K>r-seed<S>-<time>", robots=1, mode="single")
 
     w = sub.add_parser("world", help="run the world simulator alone (agents connect to it)",
                        description="The world simulator process: pymunk physics, sensors and the radio "
@@ -100,14 +96,42 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _fleet_arguments(r, default_out: str, robots: int = 2, mode: str = "clustered") -> None:
+    """The flags `run` and `replay` share: fleet size, seed, merging, pacing, radio, output."""
+    r.add_argument("--robots", type=positive(int), default=robots, metavar="N",
+                   help=f"number of robots (default {robots})")
+    r.add_argument("--seed", type=int, default=1, metavar="S", help="seed of every random draw (default 1)")
+    r.add_argument("--mode", choices=["single", "basic", "clustered"], default=mode,
+                   help="map merging: single (none), basic (Birk and Carpin: search the whole transform "
+                   "space at every exchange), clustered (the thesis: localize the peer first, search near "
+                   f"the meeting point); default {mode}")
+    pacing = r.add_mutually_exclusive_group()
+    pacing.add_argument("--speed", type=positive(float), metavar="X",
+                        help="run X times real time; agents that fall behind drop scans")
+    pacing.add_argument("--lockstep", action="store_true",
+                        help="advance a tick only when every agent has acted on the previous one: "
+                        "deterministic for a seed, as fast as the slowest agent (the default)")
+    r.add_argument("--radio-loss", type=probability, default=0.02, metavar="P",
+                   help="packet loss of every radio link at short range in line of sight (default 0.02; "
+                   "walls and distance add to it)")
+    r.add_argument("--radio-range", type=positive(float), default=15.0, metavar="M",
+                   help="radio range in metres (default 15)")
+    r.add_argument("--sight-range", type=positive(float), default=10.0, metavar="M",
+                   help="range at which robots see each other in line of sight (default 10, the laser's)")
+    r.add_argument("--cut", type=link_cut, action="append", default=[], metavar="A:B:FROM:UNTIL",
+                   help="chaos: no radio between robots A and B from FROM to UNTIL sim seconds (repeatable)")
+    r.add_argument("--out", type=Path, metavar="DIR", help=f"report folder (default {default_out})")
+    r.add_argument("--overwrite", action="store_true", help="allow writing into a folder holding a report")
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
         return 2
-    if args.command == "run":
-        return _run(args, parser)
+    if args.command in ("run", "replay"):
+        return _run(args)
     if args.command == "world":
         from worldsim import process
         return process.run(args)
@@ -121,27 +145,45 @@ def main(argv=None) -> int:
     return bench_thesis.main_thesis(args) if args.what == "thesis" else bench_thesis.main_alpha(args)
 
 
-def _run(args, parser) -> int:
+def _run(args) -> int:
     from orchestrator.run import RunConfig, run_fleet
+    from worldsim.carmen import CarmenError
     from worldsim.floorplan import FloorPlanError, load_world
 
+    stamp = time.strftime('%Y%m%d-%H%M%S')
+    replay = args.command == "replay"
     try:
-        plan = load_world(args.world)
-    except FloorPlanError as e:
-        print(f"clusterslam run: error: {e}", file=sys.stderr)
+        if replay:
+            if args.reference and args.poses_are_reference:
+                raise FileNotFoundError("give --reference or --poses-are-reference, not both")
+            if not Path(args.log).is_file():
+                raise FileNotFoundError(f"{args.log}: no such log file")
+            default_out = Path("runs") / f"replay-{Path(args.log).name.split('.')[0]}-{args.robots}r-seed{args.seed}-{stamp}"
+        else:
+            default_out = Path("runs") / f"{load_world(args.world).name}-{args.robots}r-seed{args.seed}-{stamp}"
+    except (FloorPlanError, FileNotFoundError) as e:  # one line, exit 2
+        print(f"clusterslam {args.command}: error: {e}", file=sys.stderr)
         return 2
-    out = args.out or Path("runs") / f"{plan.name}-{args.robots}r-seed{args.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+    out = args.out or default_out
     if (out / "report.json").exists() and not args.overwrite:
-        print(f"clusterslam run: error: {out} already holds a report (pass --overwrite or another --out)",
+        print(f"clusterslam {args.command}: error: {out} already holds a report (pass --overwrite or another --out)",
               file=sys.stderr)
         return 2
-    cfg = RunConfig(world=args.world, robots=args.robots, seed=args.seed,
-                    lockstep=args.speed is None, speed=args.speed or 1.0,
-                    max_sim_time=args.max_sim_time, until_coverage=args.until_coverage, out=out,
-                    mode=args.mode, radio_loss=args.radio_loss, radio_range=args.radio_range,
-                    sight_range=args.sight_range, cuts=tuple(args.cut))
-    return run_fleet(cfg)
-
+    common = dict(robots=args.robots, seed=args.seed, lockstep=args.speed is None, speed=args.speed or 1.0,
+                  out=out, mode=args.mode, radio_loss=args.radio_loss, radio_range=args.radio_range,
+                  sight_range=args.sight_range, cuts=tuple(args.cut))
+    if replay:
+        cfg = RunConfig(world="", max_sim_time=1e9, until_coverage=None, log=args.log,
+                        reference=args.reference, poses_are_reference=args.poses_are_reference,
+                        on_error=args.on_error, **common)
+    else:
+        cfg = RunConfig(world=args.world, max_sim_time=args.max_sim_time, until_coverage=args.until_coverage,
+                        **common)
+    try:
+        return run_fleet(cfg)
+    except CarmenError as e:
+        print(f"clusterslam {args.command}: error: {e}", file=sys.stderr)
+        return 2
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -116,12 +116,13 @@ def odom_origin(observer, robot: str):
 
 
 def trajectories(observer, robot: str):
-    """Matched (t, estimated map-frame, odometry, true world-frame) poses by tick."""
+    """Matched (t, estimated map-frame, odometry, true world-frame) poses by tick; t (s) is
+    the source's time: the sim time, or a replay's log timestamps."""
     with observer.lock:
         status = dict(observer.status.get(robot, {}))
         truth = dict(observer.truth)
     seqs = sorted(s for s in status if s in truth)
-    t = np.array([status[s].stamp for s in seqs])
+    t = np.array([truth[s].source_stamps[truth[s].robots.index(robot)] for s in seqs])
     est = np.array([status[s].pose for s in seqs]).reshape(-1, 3)
     odo = np.array([status[s].odom_pose for s in seqs]).reshape(-1, 3)
     tru = np.array([truth[s].poses[truth[s].robots.index(robot)] for s in seqs]).reshape(-1, 3)
@@ -133,7 +134,9 @@ def finite_or_none(x):
 
 
 def build_report(*, cfg, plan_name, ids, observer, scorer, final_maps, coverage, wall_time_s,
-                 exit_codes, pids, stop_reason) -> dict:
+                 exit_codes, pids, stop_reason, replay=None) -> dict:
+    """The report of a run; ``scorer`` (a floor plan's truth) is None for a log replay, whose
+    ``replay`` (ReplayTruth) scores trajectories by the relation-based error instead."""
     t_s, frac = coverage
     per_robot = {}
     for rid in ids:
@@ -157,8 +160,11 @@ def build_report(*, cfg, plan_name, ids, observer, scorer, final_maps, coverage,
             "max_rss_mb": s.max_rss_mb if s else None,
             "pid": pids.get(rid),
             "final_state": s.state if s else None,
-            "coverage": finite_or_none(scorer.coverage(final_maps[rid], observer)) if rid in final_maps else None,
+            "coverage": (finite_or_none(scorer.coverage(final_maps[rid], observer))
+                         if rid in final_maps and scorer is not None else None),
         }
+        if replay is not None:
+            per_robot[rid]["relations"] = replay.errors(rid, t, est)
     with observer.lock:
         sim_time = max((m.stamp for m in observer.truth.values()), default=0.0)
         reports = list(observer.merges)
@@ -167,7 +173,7 @@ def build_report(*, cfg, plan_name, ids, observer, scorer, final_maps, coverage,
     origins = {rid: T for rid, T in origins.items() if T is not None}
     sent = {rid: (observer.latest_status[rid].radio_bytes_sent if rid in observer.latest_status else 0)
             for rid in ids}
-    return {
+    rep = {
         "world": plan_name,
         "robots": ids,
         "seed": cfg.seed,
@@ -186,9 +192,13 @@ def build_report(*, cfg, plan_name, ids, observer, scorer, final_maps, coverage,
         "observer_bad_messages": observer.bad_messages,
         "frames": "trajectories/*.tum are in the world frame (estimated ones through the known start pose)",
     }
+    if replay is not None:
+        rep["replay"] = {"log": cfg.log, "scans": replay.scans, "source": replay.note,
+                         "time": "trajectories/*.tum carry the log's timestamps"}
+    return rep
 
 
-def write_run_folder(out: Path, rep: dict, observer, scorer: Scorer, final_maps) -> None:
+def write_run_folder(out: Path, rep: dict, observer, scorer: Scorer | None, final_maps, replay=None) -> None:
     (out / "maps").mkdir(parents=True, exist_ok=True)
     (out / "trajectories").mkdir(parents=True, exist_ok=True)
     for rid, snap in final_maps.items():
@@ -203,10 +213,15 @@ def write_run_folder(out: Path, rep: dict, observer, scorer: Scorer, final_maps)
             continue
         est_world = se2.compose(np.asarray(T_world_map)[None, :], est)
         outputs.write_tum(out / "trajectories" / f"{rid}.tum", t, est_world)
-        outputs.write_tum(out / "trajectories" / f"{rid}.truth.tum", t, tru)
+        if replay is None:
+            outputs.write_tum(out / "trajectories" / f"{rid}.truth.tum", t, tru)
         drawn[rid] = (tru[:, :2], est_world[:, :2])
-    r = scorer.raster
-    outputs.write_truth_png(out / "truth.png", r.occupied, r.reachable_free, r.geometry, drawn)
+    if replay is not None:
+        for rid, ref in replay.references.items():
+            outputs.write_tum(out / "trajectories" / f"{rid}.reference.tum", ref.t_s, ref.poses)
+    if scorer is not None:
+        r = scorer.raster
+        outputs.write_truth_png(out / "truth.png", r.occupied, r.reachable_free, r.geometry, drawn)
     outputs.write_json(out / "report.json", rep)
 
 
@@ -215,15 +230,21 @@ def summary(rep: dict, out: Path) -> str:
              f"{rep['sim_time_s'] / 60:.2f} min, wall {rep['wall_time_s']:.1f} s"]
     frac = rep["coverage"]["fraction"]
     ttc = rep["time_to_coverage_s"]
-    lines.append(f"coverage {100 * frac[-1]:.1f}%" if frac else "coverage: no map received")
-    lines[-1] += "; time to " + ", ".join(
-        f"{float(k):.0%}: {'-' if v is None else f'{v / 60:.2f} min'}" for k, v in ttc.items())
+    if "replay" not in rep:
+        lines.append(f"coverage {100 * frac[-1]:.1f}%" if frac else "coverage: no map received")
+        lines[-1] += "; time to " + ", ".join(
+            f"{float(k):.0%}: {'-' if v is None else f'{v / 60:.2f} min'}" for k, v in ttc.items())
     for rid, p in rep["per_robot"].items():
         ate = "-" if p["ate_rmse_m"] is None else f"{p['ate_rmse_m']:.3f} m"
         odo = "-" if p["odometry_ate_rmse_m"] is None else f"{p['odometry_ate_rmse_m']:.3f} m"
         lines.append(f"  {rid}: ATE {ate} (odometry alone {odo}), {p['scans_processed']} scans, "
                      f"{p['scans_dropped']} dropped, cpu {p['cpu_s'] or 0:.1f} s, "
                      f"rss {p['max_rss_mb'] or 0:.0f} MB, exit {rep['exit_codes'].get(rid)}")
+        rel = p.get("relations")
+        if rel:
+            lines.append(f"      relation error {rel['trans_error_mean_m']:.3f} +- {rel['trans_error_std_m']:.3f} m, "
+                         f"{rel['rot_error_mean_deg']:.2f} +- {rel['rot_error_std_deg']:.2f} deg "
+                         f"({rel['count']} relations, {rel['missing']} not covered)")
     m = rep["merges"]
     if m["data_exchanges"] or m["successful_transformations"]:
         clusters = ", ".join("+".join(c["members"]) for c in rep["clusters"]["final"])
@@ -231,5 +252,6 @@ def summary(rep: dict, out: Path) -> str:
         lines.append(f"merges: {m['successful_transformations']} of {m['data_exchanges']} exchanges, "
                      f"{m['false_merges']} false; clusters {clusters}"
                      + (f" (one cluster at {t1 / 60:.2f} min)" if t1 else ""))
-    lines.append(f"report: {out / 'report.json'}  maps: {out / 'maps'}  truth: {out / 'truth.png'}")
+    truth = f"  truth: {out / 'truth.png'}" if "replay" not in rep else f"  trajectories: {out / 'trajectories'}"
+    lines.append(f"report: {out / 'report.json'}  maps: {out / 'maps'}{truth}")
     return "\n".join(lines)

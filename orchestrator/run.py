@@ -15,6 +15,7 @@ from protocol import codec
 from protocol.keys import Keys
 from protocol.messages import MapSnapshot
 from protocol.schema import ProtocolError
+from orchestrator.replay_truth import ReplayTruth
 from worldsim.floorplan import load_world
 
 
@@ -36,6 +37,10 @@ class RunConfig:
     radio_range: float = 15.0  # m
     sight_range: float = 10.0  # m, range of the peer detector in line of sight
     cuts: tuple = ()           # chaos: (a, b, from s, until s) radio cuts between robot pairs
+    log: str | None = None     # replay this CARMEN log instead of simulating ``world``
+    reference: str | None = None       # replay: a corrected log of the same run (the reference)
+    poses_are_reference: bool = False  # replay: the log is corrected; synthesize its odometry
+    on_error: str = "fail"     # replay: malformed log lines stop the run (fail) or are skipped
     map_every_s: float = 2.0   # sim s between map snapshots (coverage sampling)
     ready_timeout_s: float = 60.0
     stall_timeout_s: float = 60.0  # wall s without sim progress before giving up
@@ -55,14 +60,23 @@ class _Interrupted:
 
 
 def run_fleet(cfg: RunConfig, progress=sys.stderr, summary_out=sys.stdout) -> int:
-    plan = load_world(cfg.world)  # raises FloorPlanError before anything starts
+    # A bad floor plan or log raises (FloorPlanError, CarmenError) before anything starts.
+    plan = None if cfg.log else load_world(cfg.world)
+    replay = ReplayTruth.load(cfg) if cfg.log else None
+    source_name = plan.name if plan else Path(cfg.log).name
     ids = robot_ids(cfg.robots)
     keys = Keys(uuid.uuid4().hex[:12])
     cfg.out.mkdir(parents=True, exist_ok=True)
-    scorer = report_mod.Scorer(plan)
+    scorer = report_mod.Scorer(plan) if plan else None
     observer = Observer(keys)
     common = ["--run", keys.run, "--connect", observer.endpoint]
-    world_args = ["--world", cfg.world, "--robots", str(cfg.robots), "--seed", str(cfg.seed),
+    if cfg.log:
+        world_args = ["--log", cfg.log, "--on-error", cfg.on_error]
+        world_args += ["--reference", cfg.reference] if cfg.reference else []
+        world_args += ["--poses-are-reference"] if cfg.poses_are_reference else []
+    else:
+        world_args = ["--world", cfg.world]
+    world_args += ["--robots", str(cfg.robots), "--seed", str(cfg.seed),
                   "--max-sim-time", str(cfg.max_sim_time), "--await-observer",
                   "--ready-timeout", str(cfg.ready_timeout_s), "--radio-loss", str(cfg.radio_loss),
                   "--radio-range", str(cfg.radio_range),
@@ -75,7 +89,8 @@ def run_fleet(cfg: RunConfig, progress=sys.stderr, summary_out=sys.stdout) -> in
     for rid in ids:
         children.append(Child(rid, python_module(
             "agent.shell.node", "--id", rid, "--map-every", str(cfg.map_every_s), "--mode", cfg.mode,
-            "--alpha", str(cfg.alpha), "--seed", str(cfg.seed * 1000 + int(rid[1:])), *common), cfg.out / "logs" / f"{rid}.log"))
+            "--alpha", str(cfg.alpha), "--seed", str(cfg.seed * 1000 + int(rid[1:])),
+            *(["--no-explore"] if cfg.log else []), *common), cfg.out / "logs" / f"{rid}.log"))
 
     interrupted = _Interrupted()
     old_int = signal.signal(signal.SIGINT, interrupted)
@@ -83,10 +98,16 @@ def run_fleet(cfg: RunConfig, progress=sys.stderr, summary_out=sys.stdout) -> in
     t0 = time.monotonic()
     stop_reason, failure = "", None
     curve = report_mod.CoverageCurve(ids, cfg.map_every_s)
+
+    def score(rid, snap):
+        if scorer is not None:
+            curve.add(rid, snap.stamp, scorer.covered(snap, observer), snap.cluster_members)
     try:
         for c in children:
             c.start()
-        print(f"clusterslam run: {plan.name}, robots {', '.join(ids)}, mode {cfg.mode}, seed {cfg.seed}, "
+        if replay:
+            print(f"replay of {cfg.log}: {replay.scans} scans; {replay.note}", file=progress)
+        print(f"clusterslam run: {source_name}, robots {', '.join(ids)}, mode {cfg.mode}, seed {cfg.seed}, "
               f"{'lockstep' if cfg.lockstep else f'speed x{cfg.speed:g}'}; logs in {cfg.out / 'logs'}",
               file=progress)
         failure = _wait_ready(observer, children, ["world", *ids], cfg.ready_timeout_s, interrupted)
@@ -99,7 +120,7 @@ def run_fleet(cfg: RunConfig, progress=sys.stderr, summary_out=sys.stdout) -> in
             for rid, payload in observer.take_maps():
                 snap = _decode_map(payload)
                 if snap is not None and snap.robot == rid:
-                    curve.add(rid, snap.stamp, scorer.covered(snap, observer), snap.cluster_members)
+                    score(rid, snap)
             curve.score()
             coverage_f = curve.fraction
             sim_t = _sim_time(observer)
@@ -114,6 +135,9 @@ def run_fleet(cfg: RunConfig, progress=sys.stderr, summary_out=sys.stdout) -> in
                 break
             world = children[0]
             if world.poll() is not None:
+                if world.exit_code == 0 and cfg.log:
+                    stop_reason = "end of the log"
+                    break
                 if world.exit_code == 0 and sim_t >= cfg.max_sim_time - 0.5:
                     stop_reason = f"sim time limit {cfg.max_sim_time:g} s"
                     break
@@ -148,17 +172,17 @@ def run_fleet(cfg: RunConfig, progress=sys.stderr, summary_out=sys.stdout) -> in
     for rid, payload in observer.take_maps():
         snap = _decode_map(payload)
         if snap is not None and snap.robot == rid:
-            curve.add(rid, snap.stamp, scorer.covered(snap, observer), snap.cluster_members)
+            score(rid, snap)
     for rid, snap in final_maps.items():
-        curve.add(rid, snap.stamp, scorer.covered(snap, observer), snap.cluster_members)
+        score(rid, snap)
     curve.score(final=True)
     rep = report_mod.build_report(
-        cfg=cfg, plan_name=plan.name, ids=ids, observer=observer, scorer=scorer,
+        cfg=cfg, plan_name=source_name, ids=ids, observer=observer, scorer=scorer, replay=replay,
         final_maps=final_maps, coverage=(curve.t_s, curve.fraction), wall_time_s=wall,
         exit_codes={c.name: c.exit_code for c in children},
         pids={c.name: c.pid for c in children},
         stop_reason=failure or stop_reason)
-    report_mod.write_run_folder(cfg.out, rep, observer, scorer, final_maps)
+    report_mod.write_run_folder(cfg.out, rep, observer, scorer, final_maps, replay)
     observer.close()
     print(report_mod.summary(rep, cfg.out), file=summary_out)
     if failure:

@@ -191,14 +191,17 @@ class MapSnapshot:
 
 @dataclass(frozen=True)
 class TruthFrame:
-    """World -> orchestrator only: true poses (x, y, theta) in the world frame, float64 [n, 3],
-    and each robot's odometry origin T_world_odom (its true pose at tick 0), float64 [n, 3]."""
+    """World or log replay -> orchestrator only: true (or reference) poses (x, y, theta) in the
+    world frame, float64 [n, 3], each robot's odometry origin T_world_odom (its true pose at
+    its first scan), float64 [n, 3], and each robot's time in its source (s): the sim time, or
+    the log timestamp of the scan a replay plays this tick, float64 [n]."""
 
     seq: int = spec(Int())
     stamp: float = spec(Float(lo=0.0))
     robots: tuple = spec(StrList(RobotId(), MAX_ROBOTS))
     poses: np.ndarray = spec(Array("float64", (None, 3), max_dim=MAX_ROBOTS))
     odom_origins: np.ndarray = spec(Array("float64", (None, 3), max_dim=MAX_ROBOTS))
+    source_stamps: np.ndarray = spec(Array("float64", (None,), max_dim=MAX_ROBOTS))
 
 
 @dataclass(frozen=True)

@@ -32,6 +32,7 @@ from protocol.keys import Keys
 from protocol.messages import MAX_ROBOTS, Stop, VelocityCommand
 from protocol.net import liveliness_change, locators, open_session
 from worldsim.floorplan import FloorPlanError, load_world
+from worldsim.replay import LogReplay, ReplayParams, load_replay_log
 from worldsim.sensors import PeerParams
 from worldsim.world import World, WorldParams
 
@@ -44,6 +45,14 @@ LOGGED_BAD_MESSAGES = 5    # log the first few bad messages, then every 100th
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--world", default="area1", metavar="NAME|FILE",
                    help="built-in world (area1, area2), a floor-plan .json or a ROS map .yaml (default area1)")
+    p.add_argument("--log", metavar="FILE",
+                   help="replay this CARMEN log (plain or gzip) instead of simulating a world")
+    p.add_argument("--reference", metavar="FILE",
+                   help="with --log: a SLAM-corrected log of the same run, its poses the reference")
+    p.add_argument("--poses-are-reference", action="store_true",
+                   help="with --log: the log's poses are corrected; synthesize odometry from them plus seeded noise")
+    p.add_argument("--on-error", choices=("fail", "skip"), default="fail",
+                   help="with --log: a malformed line stops the replay (fail, the default) or is skipped and counted")
     p.add_argument("--robots", type=positive(int), default=2, metavar="N",
                    help="number of robots, ids r1..rN (default 2)")
     p.add_argument("--seed", type=int, default=1, metavar="S", help="seed of starts and sensor noise (default 1)")
@@ -231,22 +240,27 @@ def in_flight(commands: list[VelocityCommand], tick: int, robot_ids) -> dict[str
 
 
 def _tick_loop(world: World, inputs: Inputs, outlets: Outlets, args) -> None:
-    period = world.params.tick / args.speed
     next_tick = time.monotonic()
     commands: dict = {}
     while not inputs.stop.is_set():
         with inputs.lock:
             sent = list(inputs.sent.values())
+        before = world.sim_time
         out = world.step(commands, in_flight(sent, world.seq, world.robot_ids))
         payloads = outlets.encode(out)
         outlets.publish(payloads)
+        if out.last:
+            if args.lockstep:  # the agents act on the last scan before the replay stops
+                _lockstep_wait(inputs, outlets, payloads, out.seq)
+            inputs.request_stop("end of the log")
+            break
         if out.stamp >= args.max_sim_time - 1e-9:
             inputs.request_stop(f"sim time limit {args.max_sim_time:g} s")
             break
         if args.lockstep:
             _lockstep_wait(inputs, outlets, payloads, out.seq)
         else:
-            next_tick += period
+            next_tick += (out.stamp - before) / args.speed
             while not inputs.stop.is_set():
                 left = next_tick - time.monotonic()
                 if left <= 0:
@@ -272,11 +286,19 @@ def run(args) -> int:
         if args.robots > MAX_ROBOTS:
             raise ValueError(f"--robots {args.robots}: at most {MAX_ROBOTS}")
         keys = Keys(args.run)
-        plan = load_world(args.world)
         link = LinkParams(radio_range=args.radio_range, base_loss=args.radio_loss)
-        world = World(plan, robot_ids, WorldParams(link=link, cuts=tuple(args.cut),
-                                                        peers=PeerParams(max_range=args.sight_range)),
-                      np.random.default_rng(args.seed))
+        peers = PeerParams(max_range=args.sight_range)
+        rng = np.random.default_rng(args.seed)
+        if args.log:
+            log, note = load_replay_log(args.log, reference=args.reference, on_error=args.on_error,
+                                        poses_are_reference=args.poses_are_reference, rng=rng)
+            world = LogReplay(log, robot_ids, ReplayParams(peers=peers, link=link, cuts=tuple(args.cut)), rng)
+            name = f"replay of {args.log} ({world.ticks} ticks; {note}"
+            name += f"; {log.skipped_lines} bad lines skipped: {'; '.join(log.errors)})" if log.skipped_lines else ")"
+        else:
+            plan = load_world(args.world)
+            world = World(plan, robot_ids, WorldParams(link=link, cuts=tuple(args.cut), peers=peers), rng)
+            name = plan.name
         session = open_session(listen=args.listen or ["tcp/127.0.0.1:0"], connect=args.connect)
     except (FloorPlanError, ValueError) as e:
         print(f"clusterslam world: error: {e}", file=sys.stderr)
@@ -291,7 +313,7 @@ def run(args) -> int:
                      session.declare_subscriber(keys.stop, inputs.on_stop),
                      session.liveliness().declare_subscriber(keys.all_alive, inputs.on_alive, history=True)]
         declared.append(session.liveliness().declare_token(keys.alive("world")))
-        _log(f"{plan.name}, robots {robot_ids[0]}..{robot_ids[-1]}, seed {args.seed}, "
+        _log(f"{name}, robots {robot_ids[0]}..{robot_ids[-1]}, seed {args.seed}, "
              f"{'lockstep' if args.lockstep else f'speed x{args.speed:g}'}, "
              f"listening on {', '.join(locators(session))}")
         needed = robot_ids + (["observer"] if args.await_observer else [])

@@ -127,13 +127,19 @@ def detect_peers(poses: np.ndarray, walls: np.ndarray, params: PeerParams,
     """For each robot i, ``[(j, range m, bearing rad in i's frame), ...]`` of the robots j
     within ``max_range`` with no wall on the straight line between them (true poses [n, 3])."""
     poses = np.asarray(poses, float).reshape(-1, 3)
+    return detections(poses, pairwise_walls_crossed(poses[:, :2], walls) == 0, params, rng)
+
+
+def detections(poses: np.ndarray, line_of_sight: np.ndarray, params: PeerParams,
+               rng: np.random.Generator) -> list[list[tuple[int, float, float]]]:
+    """``detect_peers`` with line of sight given: ``line_of_sight[i, j]`` bool [n, n] says
+    whether i could see j were it in range (poses [n, 3], world frame)."""
     n = len(poses)
     delta = poses[None, :, :2] - poses[:, None, :2]                  # [i, j, 2]: j seen from i
     distance = np.hypot(delta[..., 0], delta[..., 1])
     bearing = np.arctan2(delta[..., 1], delta[..., 0]) - poses[:, None, 2]
     noise = rng.standard_normal((n, n, 2))
-    visible = (distance <= params.max_range) & ~np.eye(n, dtype=bool)
-    visible &= pairwise_walls_crossed(poses[:, :2], walls) == 0
+    visible = (distance <= params.max_range) & ~np.eye(n, dtype=bool) & line_of_sight
     ranges = np.maximum(distance + params.range_noise_std * noise[..., 0], 0.0)
     bearings = _wrap(bearing + params.bearing_noise_std * noise[..., 1])
     return [[(int(j), float(ranges[i, j]), float(bearings[i, j])) for j in np.nonzero(visible[i])[0]]

@@ -52,6 +52,35 @@ class TickOutput:
     peers: dict
     links: dict
     truth: TruthFrame
+    last: bool = False     # a log replay's last tick: the source stops after publishing it
+
+
+def forced_loss(cuts, robot_ids, stamp: float) -> np.ndarray | None:
+    """Loss 1 both ways for every pair whose cut (a, b, from s, until s) is active at ``stamp``
+    (float [n, n], NaN elsewhere), or None when no cut is."""
+    active = [(a, b) for a, b, t0, t1 in cuts if t0 <= stamp < t1]
+    if not active:
+        return None
+    index = {rid: i for i, rid in enumerate(robot_ids)}
+    forced = np.full((len(robot_ids),) * 2, np.nan)
+    for a, b in active:
+        if a in index and b in index:
+            forced[index[a], index[b]] = forced[index[b], index[a]] = 1.0
+    return forced
+
+
+def link_rows(ids, seq: int, stamp: float, table, in_flight: dict) -> dict:
+    """{robot: LinkRow} from ``link_table``'s (distance, walls crossed, loss) and the radio
+    frames in flight {receiver: {sender: frames}}."""
+    distance, crossed, loss = table
+    rows = {}
+    for i, rid in enumerate(ids):
+        entries = tuple(LinkEntry(peer=ids[j], distance_m=float(distance[i, j]),
+                                  walls=int(crossed[i, j]), loss=float(loss[i, j]))
+                        for j in range(len(ids)) if j != i)
+        flying = tuple(InFlight(peer=s, frames=n) for s, n in sorted(in_flight.get(rid, {}).items()))
+        rows[rid] = LinkRow(robot=rid, seq=seq, stamp=stamp, links=entries, in_flight=flying)
+    return rows
 
 
 class World:
@@ -95,21 +124,10 @@ class World:
         self.sim_time = self.seq * p.tick
         return self._sense(twist, in_flight or {})
 
-    def _forced_loss(self, stamp: float) -> np.ndarray | None:
-        """Loss 1 both ways for every pair whose cut is active at sim time ``stamp``."""
-        active = [(a, b) for a, b, t0, t1 in self.params.cuts if t0 <= stamp < t1]
-        if not active:
-            return None
-        forced = np.full((len(self.robot_ids),) * 2, np.nan)
-        for a, b in active:
-            if a in self._index and b in self._index:
-                forced[self._index[a], self._index[b]] = forced[self._index[b], self._index[a]] = 1.0
-        return forced
-
     def _sense(self, twist: np.ndarray, in_flight: dict) -> TickOutput:
         p, seq, stamp, ids = self.params, self.seq, self.sim_time, self.robot_ids
         xy = self._true[:, :2]
-        scans, odometry, peers, links = {}, {}, {}, {}
+        scans, odometry, peers = {}, {}, {}
         for i, rid in enumerate(ids):
             others = np.delete(xy, i, axis=0)
             ranges = laser_ranges(self._true[i], others, self._walls, p.laser,
@@ -123,14 +141,10 @@ class World:
         for i, seen in enumerate(detect_peers(self._true, self._walls, p.peers, self.rng)):
             sightings = tuple(PeerSighting(peer=ids[j], range_m=r, bearing=b) for j, r, b in seen)
             peers[ids[i]] = PeerDetections(robot=ids[i], seq=seq, stamp=stamp, sightings=sightings)
-        distance, crossed, loss = link_table(xy, self._walls, p.link, self._forced_loss(stamp))
-        for i, rid in enumerate(ids):
-            entries = tuple(LinkEntry(peer=ids[j], distance_m=float(distance[i, j]),
-                                      walls=int(crossed[i, j]), loss=float(loss[i, j]))
-                            for j in range(len(ids)) if j != i)
-            flying = tuple(InFlight(peer=s, frames=n) for s, n in sorted(in_flight.get(rid, {}).items()))
-            links[rid] = LinkRow(robot=rid, seq=seq, stamp=stamp, links=entries, in_flight=flying)
+        links = link_rows(ids, seq, stamp, link_table(xy, self._walls, p.link, forced_loss(self.params.cuts, self.robot_ids, stamp)),
+                          in_flight)
         truth = TruthFrame(seq=seq, stamp=stamp, robots=ids, poses=self._true.copy(),
-                           odom_origins=self._odom_origins.copy())
+                           odom_origins=self._odom_origins.copy(),
+                           source_stamps=np.full(len(ids), stamp))
         return TickOutput(seq=seq, stamp=stamp, scans=scans, odometry=odometry, peers=peers,
                           links=links, truth=truth)

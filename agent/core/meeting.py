@@ -494,7 +494,8 @@ class _Step:
         seen = {r.peer for r in self.s_sightings if self.t - r.stamp <= self.p.sighting_max_age_s}
         for peer in sorted(self.heard_at, key=robot_order_key):
             if (self.in_contact(peer) and peer not in members and not self.exchange_open(peer)
-                    and (peer in seen or not self.p.meet_on_sighting)):
+                    and (peer in seen or not self.p.meet_on_sighting)
+                    and peer in self.beacons and self.beacons[peer].map_version >= self.p.min_inserted_scans):
                 self.open_exchange(peer)
         mine = state_digest(self.cluster)
         for peer in self.fresh_beacons:

@@ -20,12 +20,14 @@ class RobotParams:
     slam: SlamParams = field(default_factory=SlamParams)
     explore: ExploreParams = field(default_factory=ExploreParams)
     peer_mask_radius_m: float = 0.45  # beams ending this close to a sighted peer's centre are kept out of SLAM, m
+    drive: bool = True                # False: SLAM and merging only, the robot is driven from outside
+                                      # (a log replay, teleoperation) and commands are zero
 
 
 @dataclass(frozen=True)
 class RobotState:
     """``slam`` is None until the first scan; ``explorer_status`` is 'starting' until then,
-    later 'exploring', 'recovering' or 'done'; ``last_stamp`` sim time (s) of the last scan."""
+    later 'exploring', 'recovering' or 'done' ('driven' when it does not drive itself); ``last_stamp`` sim time (s) of the last scan."""
 
     slam: SlamState | None = None
     explorer: ExplorerState = field(default_factory=ExplorerState)
@@ -67,6 +69,9 @@ def robot_step(state: RobotState, scan: LaserScan, params: RobotParams, sighting
     keep = beams_off_peers(scan.ranges, angles, sightings, params.peer_mask_radius_m)
     slam = slam_step(state.slam, scan.ranges[keep], angles[keep], scan.range_max, scan.odom,
                      params.slam)
+    if not params.drive:
+        return (replace(state, slam=slam, explorer_status="driven", scans_processed=state.scans_processed + 1,
+                        last_stamp=scan.stamp), 0.0, 0.0)
     logodds, geometry = (slam.grid.logodds, slam.grid.geometry) if explore_map is None else explore_map
     explorer, v, w, status = explore_step(
         state.explorer, logodds, geometry, slam.pose, scan.ranges, angles,

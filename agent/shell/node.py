@@ -274,6 +274,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="clustered mode: the merge gate's std is A grid cells around the meeting point (default 7)")
     p.add_argument("--seed", type=int, default=0, metavar="S",
                    help="seed of this agent's random draws (radio losses, merge search)")
+    p.add_argument("--no-explore", action="store_true",
+                   help="do not drive: SLAM and merging only, the robot is moved from outside (log replay)")
     p.add_argument("--no-peer-detector", action="store_true",
                    help="this robot has no peer detector: do not wait for a tick's peer detections")
 
@@ -290,7 +292,7 @@ def run(args) -> int:
         return 2
     node = None
     try:
-        node = AgentNode(args.id, keys, session, RobotParams(), args.map_every,
+        node = AgentNode(args.id, keys, session, RobotParams(drive=not args.no_explore), args.map_every,
                          peer_detector=not args.no_peer_detector, mode=args.mode, alpha=args.alpha,
                          seed=args.seed)
 

@@ -149,7 +149,7 @@ def test_the_fleet_is_deterministic_for_a_seed():
     runs = []
     for _ in range(2):
         sim = sim_of(NEAR, seed=5, extra_loss=0.1)
-        sim.run(80)
+        sim.run(300, until=lambda s: events(s, "committed"))
         runs.append((sim.events, sim.radio_bytes, sim.delivered, sim.dropped,
                      {r: sim.view(r) for r in sim.ids}, sim.world.true_poses().tolist()))
     assert runs[0] == runs[1]

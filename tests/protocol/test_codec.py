@@ -27,7 +27,8 @@ EXAMPLES = {
     "MergeReport": MergeReport("r1", 12.0, "committed", "r2", (1.0, 2.0, -0.5), 0.97, "ok", 41.5),
     "MapSnapshot": MapSnapshot("r1", 20, 2.0, 0.05, (-3.0, -2.5),
                                rng.integers(-1, 101, (60, 80)).astype(np.int8)),
-    "TruthFrame": TruthFrame(3, 0.3, ("r1", "r2"), rng.normal(size=(2, 3)), rng.normal(size=(2, 3))),
+    "TruthFrame": TruthFrame(3, 0.3, ("r1", "r2"), rng.normal(size=(2, 3)), rng.normal(size=(2, 3)),
+                             np.array([0.3, 0.3])),
     "Stop": Stop("coverage reached", True),
 }
 

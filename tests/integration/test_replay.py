@@ -1,0 +1,58 @@
+"""`clusterslam replay`: a CARMEN log played to real agent processes over zenoh on loopback."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from tests.worldsim.simlog import T0, record_log
+
+pytestmark = pytest.mark.integration
+
+
+def _replay(*args, timeout=600):
+    return subprocess.run([sys.executable, "-m", "orchestrator.cli", "replay", *args],
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def test_two_robots_replay_a_log_and_are_scored_against_its_reference(tmp_path):
+    log = tmp_path / "sim.log"
+    truth = record_log(log, 160)
+    out = tmp_path / "run"
+    proc = _replay(str(log), "--poses-are-reference", "--robots", "2", "--lockstep", "--mode", "single",
+                   "--out", str(out))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["stop_reason"] == "end of the log"
+    assert "SYNTHESIZED" in rep["replay"]["source"]
+    for rid in ("r1", "r2"):
+        p = rep["per_robot"][rid]
+        assert p["scans_processed"] == 80 and p["final_state"] == "driven"
+        rel = p["relations"]
+        assert rel["count"] >= 70 and rel["missing"] == 0
+        assert rel["trans_error_mean_m"] < 0.05, rel           # SLAM on the log's real scans
+        assert p["ate_rmse_m"] < 0.15, p
+    est = np.loadtxt(out / "trajectories" / "r2.tum")
+    ref = np.loadtxt(out / "trajectories" / "r2.reference.tum")
+    np.testing.assert_allclose(est[:, 0], T0 + 0.1 * np.arange(81, 161), atol=1e-4)  # the log's clock
+    np.testing.assert_allclose(ref[:, 1:3], truth[80:, :2], atol=1e-4)
+    assert (out / "maps" / "r1.pgm").stat().st_size > 0
+
+
+def test_a_malformed_log_is_one_line_naming_the_line(tmp_path):
+    log = tmp_path / "bad.log"
+    record_log(log, 5)
+    lines = log.read_text().splitlines()
+    lines[4] = lines[4].replace("FLASER 181 ", "FLASER 181 nan ", 1)
+    log.write_text("\n".join(lines) + "\n")
+    proc = _replay(str(log), "--poses-are-reference", "--out", str(tmp_path / "run"), timeout=60)
+    assert proc.returncode == 2
+    err = proc.stderr.strip().splitlines()
+    assert len(err) == 1 and "bad.log:5:" in err[0], proc.stderr
+    assert not (tmp_path / "run" / "report.json").exists()
+
+
+def test_a_missing_log_is_one_line(tmp_path):
+    proc = _replay(str(tmp_path / "nope.log"), timeout=60)
+    assert proc.returncode == 2 and "nope.log" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
