@@ -81,8 +81,14 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Benchmarks. `slam`: one agent's SLAM step in scans per CPU second "
                        "on recorded scans, and the world's sim seconds per wall second for 2, 8 and 16 robots. "
                        "`thesis`: area1 and area2 x {single, basic, clustered} x K seeds (thesis Tables 5.2-5.7, "
-                       "Figures 5.9, 5.10). `alpha`: the gate's alpha = 1..10 (thesis Table 5.1).")
-    b.add_argument("what", choices=["slam", "thesis", "alpha"], help="which benchmark")
+                       "Figures 5.9, 5.10). `alpha`: the gate's alpha = 1..10 (thesis Table 5.1). "
+                       "`slam-accuracy`: the agent on the real laser logs (mit-csail, intel, fr-campus), relation-based "
+                       "error against their references. `merge-pairs`: every merge strategy on the Halmstad map pairs "
+                       "from no prior, scored against the annotated key points.")
+    b.add_argument("what", choices=["slam", "thesis", "alpha", "slam-accuracy", "merge-pairs"], help="which benchmark")
+    b.add_argument("--data", type=Path, metavar="DIR",
+                   help="slam-accuracy: the datasets folder (default ../shared/datasets); merge-pairs: a folder "
+                   "of maps in the Halmstad layout (default its copy there)")
     b.add_argument("--out", type=Path, metavar="DIR", help="also write the figures to DIR/report.json")
     b.add_argument("--scans", type=positive(int), default=600, metavar="N",
                    help="recorded scans to time the SLAM on (default 600)")
@@ -141,6 +147,12 @@ def main(argv=None) -> int:
     if args.what == "slam":
         from orchestrator import bench
         return bench.main(args)
+    if args.what == "slam-accuracy":
+        from orchestrator import bench_accuracy
+        return bench_accuracy.main(args)
+    if args.what == "merge-pairs":
+        from orchestrator import merge_pairs
+        return merge_pairs.main(args)
     from orchestrator import bench_thesis
     return bench_thesis.main_thesis(args) if args.what == "thesis" else bench_thesis.main_alpha(args)
 

@@ -45,6 +45,8 @@ class RunConfig:
     ready_timeout_s: float = 60.0
     stall_timeout_s: float = 60.0  # wall s without sim progress before giving up
     grace_s: float = 5.0       # SIGTERM -> SIGKILL
+    settle_s: float = 10.0     # sim s the world runs on once every robot is done, so map shares
+                               # and cluster states in flight arrive before the stop
 
 
 def robot_ids(n: int) -> list[str]:
@@ -115,6 +117,7 @@ def run_fleet(cfg: RunConfig, progress=sys.stderr, summary_out=sys.stdout) -> in
             print(f"ready: world and {len(ids)} agents up after {time.monotonic() - t0:.1f} s",
                   file=progress)
         last_print, last_progress, last_sim = 0.0, time.monotonic(), -1.0
+        done_at = None             # sim s at which every robot was first seen done
         while failure is None and not interrupted.flag:
             time.sleep(0.1)
             for rid, payload in observer.take_maps():
@@ -149,8 +152,12 @@ def run_fleet(cfg: RunConfig, progress=sys.stderr, summary_out=sys.stdout) -> in
                 break
             states = {s.state for s in observer.latest_status.values()}
             if len(observer.latest_status) == len(ids) and states == {"done"}:
-                stop_reason = "every robot finished exploring"
-                break
+                done_at = sim_t if done_at is None else done_at
+                if sim_t >= done_at + cfg.settle_s:
+                    stop_reason = "every robot finished exploring"
+                    break
+            else:
+                done_at = None
             if now - last_progress > cfg.stall_timeout_s:
                 failure = f"no sim progress for {cfg.stall_timeout_s:g} s (wall)"
                 break

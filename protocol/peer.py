@@ -304,6 +304,30 @@ class BundleScan:
                "must be 0 when the addressee was not sighted")
 
 
+def _check_scans(msg) -> None:
+    _check(len(msg.scans) > 0, "scans", "at least one scan is needed")
+    stamps = [s.stamp for s in msg.scans]
+    _check(all(a < b for a, b in zip(stamps, stamps[1:])), "scans", "stamps must increase")
+    _check(stamps[-1] <= msg.stamp, "scans", f"scan at {stamps[-1]} s after the message's stamp")
+
+
+@dataclass(frozen=True)
+class ScanProbe:
+    """The first step of a meeting in 'clustered' mode (a chunked transfer of kind "probe"):
+    the sender's recent ``scans`` (as in ``ExchangeBundle``, no map) so the pair's proposer can
+    localize it before any map travels, and its map version."""
+
+    sender: str = spec(RobotId())
+    addressee: str = spec(RobotId())
+    stamp: float = spec(Float(lo=0.0))
+    map_version: int = spec(Int())
+    scans: tuple = spec(Nested(BundleScan, MAX_BUNDLE_SCANS))
+
+    def __post_init__(self):
+        _addressed(self)
+        _check_scans(self)
+
+
 @dataclass(frozen=True)
 class ExchangeBundle:
     """A data exchange at a meeting (sent as a chunked transfer of kind "exchange"): the
@@ -327,10 +351,7 @@ class ExchangeBundle:
     def __post_init__(self):
         _addressed(self)
         _check_occupancy(self.occupancy)
-        _check(len(self.scans) > 0, "scans", "a bundle needs at least one scan")
-        stamps = [s.stamp for s in self.scans]
-        _check(all(a < b for a, b in zip(stamps, stamps[1:])), "scans", "stamps must increase")
-        _check(stamps[-1] <= self.stamp, "scans", f"scan at {stamps[-1]} s after the bundle's stamp")
+        _check_scans(self)
         _check_state(self)
 
 
@@ -373,5 +394,5 @@ class MemberGoal:
 PEER_MESSAGE_TYPES: dict[str, type] = {
     cls.__name__: cls
     for cls in (Beacon, TransferOffer, Chunk, ChunkAck, TransferAbort, MergePropose, MergeVerdict,
-                MergeCommit, ClusterSync, ExchangeBundle, SharedMap, MemberGoal)
+                MergeCommit, ClusterSync, ScanProbe, ExchangeBundle, SharedMap, MemberGoal)
 }

@@ -77,7 +77,7 @@ from agent.core.cluster import (ClusterState, MapVersion, MergeEdge, add_edge, c
                                 cluster_of, digest, merge_states, note_map_version, robot_order_key,
                                 state_digest, transforms)
 from agent.core.grid import GridGeometry, occupancy_int8
-from agent.core.meeting_jobs import (PROPOSE, VERIFY, JobResult, Localization, MergeJob,
+from agent.core.meeting_jobs import (LOCALIZE, PROPOSE, VERIFY, JobResult, Localization, MergeJob,
                                      edge_evidence, run_merge_job)
 from agent.core.meeting_maps import FusedLayer, MemberMap, fused_layer, fused_logodds, map_digest
 from agent.core.meeting_params import MeetingParams
@@ -93,14 +93,14 @@ from protocol import codec
 from protocol.messages import LaserScan
 from protocol.peer import (Beacon, BundleScan, Chunk, ChunkAck, ClusterSync, ExchangeBundle,
                            MapVersionEntry, MemberGoal, MergeCommit, MergePropose, MergeVerdict,
-                           SharedMap, TransferAbort, TransferOffer)
+                           ScanProbe, SharedMap, TransferAbort, TransferOffer)
 from protocol.schema import ProtocolError
 
 __all__ = ["MeetingParams", "MeetingState", "MergeEvent", "MergeJob", "JobResult", "meeting_init",
            "meeting_step", "exchange_bundle", "run_merge_job", "meeting_job_done", "fused_map",
            "cluster_view", "avoid_goals", "set_goal"]
 
-EXCHANGE_KIND, MAP_KIND = "exchange", "map"
+EXCHANGE_KIND, MAP_KIND, PROBE_KIND = "exchange", "map", "probe"
 EVENT_KINDS = ("exchange", "attempt", "accepted", "rejected", "committed", "verified")
 
 
@@ -150,10 +150,12 @@ class SightingRecord:
 
 @dataclass(frozen=True)
 class Exchange:
-    """My side of the data exchange with a peer opened at ``started_at`` (s); ``attempted``:
-    a merge attempt (the proposer's) was made for it."""
+    """My side of the meeting with a peer opened at ``started_at`` (s); ``bundle_sent``: my
+    data (map) went out (not yet after a mere probe); ``attempted``: a merge attempt (the
+    proposer's) was made for it."""
 
     started_at: float
+    bundle_sent: bool = False
     attempted: bool = False
 
 
@@ -195,6 +197,7 @@ class MeetingState:
     beacons: dict = field(default_factory=dict)       # peer -> its latest Beacon
     exchanges: dict = field(default_factory=dict)     # peer -> Exchange
     bundles: dict = field(default_factory=dict)       # peer -> HeldBundle
+    localized: tuple = ()                 # peers my localize jobs fixed, their data exchange not yet open
     member_maps: dict = field(default_factory=dict)   # member -> MemberMap
     shares: dict = field(default_factory=dict)        # member -> Share
     goals: dict = field(default_factory=dict)         # member -> ((x, y) in its map frame, s heard)
@@ -263,6 +266,7 @@ class _Step:
         self.goals, self.synced_at = dict(state.goals), dict(state.synced_at)
         self.jobs_in_flight = dict(state.jobs_in_flight)
         self.awaiting = list(state.awaiting)
+        self.localized = list(state.localized)
         self.next_job_id, self.data_exchanges = state.next_job_id, state.data_exchanges
         self.bad_messages = state.bad_messages
         self.next_share_at = state.next_share_at
@@ -278,7 +282,8 @@ class _Step:
                        heard_at=self.heard_at, beacons=self.beacons, exchanges=self.exchanges,
                        bundles=self.bundles, member_maps=self.member_maps, shares=self.shares,
                        goals=self.goals, synced_at=self.synced_at, jobs_in_flight=self.jobs_in_flight,
-                       awaiting=tuple(self.awaiting), next_job_id=self.next_job_id,
+                       awaiting=tuple(self.awaiting), localized=tuple(self.localized),
+                       next_job_id=self.next_job_id,
                        data_exchanges=self.data_exchanges, bad_messages=self.bad_messages,
                        next_share_at=self.next_share_at, **changes)
 
@@ -300,12 +305,17 @@ class _Step:
     def strategy(self) -> str:
         return self.p.mode
 
-    def new_job(self, kind: str, peer: str, bundle: ExchangeBundle, **inputs) -> None:
+    def new_job(self, kind: str, peer: str, bundle: ExchangeBundle | None, **inputs) -> None:
+        """A job on ``bundle``'s map; a localize job has none (one unknown cell stands in)."""
         my_map, my_geometry = self.my_map()
-        peer_geometry = GridGeometry(bundle.resolution, bundle.origin[0], bundle.origin[1],
-                                     *bundle.occupancy.shape)
+        if bundle is None:
+            peer_map, peer_geometry = np.full((1, 1), -1, np.int8), GridGeometry(my_geometry.resolution, 0.0, 0.0, 1, 1)
+        else:
+            peer_map = bundle.occupancy
+            peer_geometry = GridGeometry(bundle.resolution, bundle.origin[0], bundle.origin[1],
+                                         *bundle.occupancy.shape)
         job = MergeJob(self.next_job_id, kind, self.me, peer, self.strategy(), my_map, my_geometry,
-                       bundle.occupancy, peer_geometry, **inputs)
+                       peer_map, peer_geometry, **inputs)
         self.jobs_in_flight[job.job_id] = (kind, peer)
         self.next_job_id += 1
         self.jobs.append(job)
@@ -360,6 +370,10 @@ class _Step:
             self.cluster = merge_states(self.cluster, _state_from_wire(bundle.edges, bundle.versions))
             self.bundles[d.sender] = HeldBundle(bundle, self.t)
             self.on_bundle(d.sender)
+        elif d.kind == PROBE_KIND:
+            probe = codec.decode(d.payload, expect=ScanProbe)
+            self.check_origin(probe, d.sender)
+            self.on_probe(d.sender, probe)
         elif d.kind == MAP_KIND:
             shared = codec.decode(d.payload, expect=SharedMap)
             self.check_origin(shared, d.sender)
@@ -389,13 +403,45 @@ class _Step:
         ex = self.exchanges.get(peer)
         return ex is not None and self.t - ex.started_at < self.p.exchange_cooldown_s
 
+    def probes_first(self) -> bool:
+        """'clustered': the proposer localizes the peer on a ScanProbe before maps travel."""
+        return self.strategy() == "clustered"
+
     def on_bundle(self, peer: str) -> None:
         if peer in self.members():
             return
-        if not self.exchange_open(peer):
+        if not self.exchange_open(peer) or not self.exchanges[peer].bundle_sent:
             self.open_exchange(peer)
         elif _is_proposer(self.me, peer) and not self.exchanges[peer].attempted:
             self.attempt(peer)
+
+    def send_probe(self, peer: str) -> None:
+        if any(s.peer == peer and s.kind == PROBE_KIND for s in self.outbound.transfers):
+            return
+        probe = ScanProbe(self.me, peer, self.t, self.slam.inserted, bundle_scans(self.s_scans, peer, self.p))
+        self.outbound, _ = outbound_start(self.outbound, peer, PROBE_KIND, codec.encode(probe), self.t,
+                                          self.p.transfer)
+        self.exchanges[peer] = Exchange(self.t)
+
+    def on_probe(self, peer: str, probe: ScanProbe) -> None:
+        """The proposer localizes the peer on its probe (a localize job); the data exchange
+        opens only if that succeeds (``open_localized``)."""
+        if (peer in self.members() or not _is_proposer(self.me, peer) or not self.probes_first()
+                or self.exchange_open(peer)):
+            return
+        self.exchanges[peer] = Exchange(self.t)
+        localization = self.localization(peer, probe)
+        if localization is None:
+            self.event("rejected", peer, reason=f"not localized: no sighting of {peer} during its scans")
+            return
+        self.new_job(LOCALIZE, peer, None, grid=self.slam.grid, field=self.slam.field,
+                     localization=localization)
+
+    def open_localized(self) -> None:
+        for peer in self.localized:
+            if peer not in self.members():
+                self.open_exchange(peer)
+        self.localized = []
 
     def open_exchange(self, peer: str) -> None:
         if any(s.peer == peer and s.kind == EXCHANGE_KIND for s in self.outbound.transfers):
@@ -404,7 +450,7 @@ class _Step:
         payload = codec.encode(exchange_bundle(now, self.slam, peer, self.t, self.p))
         self.outbound, _ = outbound_start(self.outbound, peer, EXCHANGE_KIND, payload, self.t,
                                           self.p.transfer)
-        self.exchanges[peer] = Exchange(self.t)
+        self.exchanges[peer] = Exchange(self.t, bundle_sent=True)
         if not _is_proposer(self.me, peer):
             return
         self.data_exchanges += 1
@@ -428,9 +474,9 @@ class _Step:
         self.new_job(PROPOSE, peer, held.bundle, grid=self.slam.grid, field=self.slam.field,
                      localization=localization)
 
-    def localization(self, peer: str, bundle: ExchangeBundle) -> Localization | None:
-        """My latest sighting of ``peer`` at the time of one of its bundle scans, as the
-        localization inputs; None without one."""
+    def localization(self, peer: str, bundle: ExchangeBundle | ScanProbe) -> Localization | None:
+        """My latest sighting of ``peer`` at the time of one of its bundle's (or probe's)
+        scans, as the localization inputs; None without one."""
         stamps = np.array([s.stamp for s in bundle.scans])
         for rec in reversed(self.s_sightings):
             if rec.peer != peer:
@@ -496,7 +542,10 @@ class _Step:
             if (self.in_contact(peer) and peer not in members and not self.exchange_open(peer)
                     and (peer in seen or not self.p.meet_on_sighting)
                     and peer in self.beacons and self.beacons[peer].map_version >= self.p.min_inserted_scans):
-                self.open_exchange(peer)
+                if not self.probes_first():
+                    self.open_exchange(peer)
+                elif not _is_proposer(self.me, peer):
+                    self.send_probe(peer)
         mine = state_digest(self.cluster)
         for peer in self.fresh_beacons:
             if (self.beacons[peer].cluster_digest != mine
@@ -582,13 +631,18 @@ def exchange_bundle(state: MeetingState, slam: SlamState, peer: str, t: float,
     scans ending with the latest (each with my SLAM pose and whether I saw ``peer`` then) and
     my cluster state."""
     occupancy, g = occupancy_int8(slam.grid.logodds), slam.grid.geometry
-    kept = state.scans[::-1][::params.scan_stride][::-1]
-    scans = tuple(BundleScan(k.stamp, k.angle_min, k.angle_increment, k.range_max, k.ranges, k.pose,
-                             any(p == peer for p, _ in k.seen),
-                             next((b for p, b in k.seen if p == peer), 0.0)) for k in kept)
     edges, versions = _state_to_wire(state.cluster)
     return ExchangeBundle(state.me, peer, t, slam.inserted, g.resolution, (g.origin_x, g.origin_y),
-                          occupancy, scans, edges, versions)
+                          occupancy, bundle_scans(state.scans, peer, params), edges, versions)
+
+
+def bundle_scans(kept_scans: tuple, peer: str, params: MeetingParams) -> tuple:
+    """Every ``scan_stride``-th of my kept scans ending with the latest, as BundleScans (with
+    my SLAM pose and whether I saw ``peer`` at each)."""
+    kept = kept_scans[::-1][::params.scan_stride][::-1]
+    return tuple(BundleScan(k.stamp, k.angle_min, k.angle_increment, k.range_max, k.ranges, k.pose,
+                            any(p == peer for p, _ in k.seen),
+                            next((b for p, b in k.seen if p == peer), 0.0)) for k in kept)
 
 
 def meeting_step(state: MeetingState, *, t: float, slam: SlamState, scan: LaserScan, sightings=(),
@@ -615,6 +669,7 @@ def meeting_step(state: MeetingState, *, t: float, slam: SlamState, scan: LaserS
     w.s_scans, w.s_sightings = scans, records
     for msg in heard:
         w.receive(msg)
+    w.open_localized()
     w.meet()
     w.share_maps()
     next_beacon_at = w.beacon()
@@ -636,6 +691,12 @@ def meeting_job_done(state: MeetingState, job: MergeJob, result: JobResult, t: f
     peer = job.peer
     if job.kind == VERIFY:
         _verdict(w, job, result)
+        return w.freeze(), tuple(w.out), tuple(w.events)
+    if job.kind == LOCALIZE:
+        if result.accepted:
+            w.localized.append(peer)
+        else:
+            w.event("rejected", peer, reason=result.reason)
         return w.freeze(), tuple(w.out), tuple(w.events)
     if result.decision is None:
         w.event("rejected", peer, reason=result.reason)

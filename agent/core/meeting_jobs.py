@@ -8,6 +8,9 @@ of it, the params and a seeded generator (safe to run in another thread or proce
   and the peer's scans); an unusable fix ends the job, no merge is tried (thesis Table 4.1,
   line 6); a usable one gives the ``meeting_prior`` and the gated search. In 'basic' mode,
   the search over the whole transform space, no prior.
+- ``localize`` (the pair's proposer in 'clustered' mode, on the peer's ``ScanProbe``, before
+  any map travels): the same partial localization alone; only a usable fix leads on to the
+  data exchange (thesis 4.1: a robot that cannot localize its peer ignores the meeting).
 - ``verify`` (the addressee of a proposal): the strategy's verdict on the proposed
   transform, from my current map and the proposer's map of its bundle, no search.
 
@@ -29,7 +32,7 @@ from agent.core.peerloc import PeerFix, localize_peer, meeting_prior
 from agent.core.scanmatch import LikelihoodField
 from protocol.peer import MergePropose
 
-PROPOSE, VERIFY = "propose", "verify"
+PROPOSE, LOCALIZE, VERIFY = "propose", "localize", "verify"
 
 
 @dataclass(frozen=True)
@@ -56,7 +59,7 @@ class MergeJob:
     inputs; ``verify`` jobs carry the ``proposal`` and ``T_a_b`` it proposes (as T_me_peer)."""
 
     job_id: int
-    kind: str                              # PROPOSE or VERIFY
+    kind: str                              # PROPOSE, LOCALIZE or VERIFY
     me: str
     peer: str
     strategy: str                          # 'basic' or 'clustered'
@@ -105,18 +108,22 @@ def _strategy_params(strategy: str, params: MeetingParams):
     return params.clustered if strategy == "clustered" else params.basic
 
 
+def _localize(job: MergeJob, params: MeetingParams, rng: np.random.Generator) -> PeerFix:
+    loc = job.localization
+    return localize_peer(job.grid, job.field, loc.T_a_A, loc.range_m, loc.bearing_rad,
+                         loc.peer_scans, params.peerloc, rng,
+                         observer_bearing_rad=loc.observer_bearing_rad,
+                         sighting_index=loc.sighting_index)
+
+
 def _propose(job: MergeJob, params: MeetingParams, rng: np.random.Generator) -> JobResult:
     strategy = STRATEGIES[job.strategy]
     fix, prior = None, None
     if job.strategy == "clustered":
-        loc = job.localization
-        fix = localize_peer(job.grid, job.field, loc.T_a_A, loc.range_m, loc.bearing_rad,
-                            loc.peer_scans, params.peerloc, rng,
-                            observer_bearing_rad=loc.observer_bearing_rad,
-                            sighting_index=loc.sighting_index)
+        fix = _localize(job, params, rng)
         if not fix.usable:
             return JobResult(job.job_id, fix, None, False, f"peer not localized: {fix.reason}")
-        prior = meeting_prior(fix, loc.T_b_B, params.peerloc)
+        prior = meeting_prior(fix, job.localization.T_b_B, params.peerloc)
     try:
         decision = strategy.propose(job.my_map, job.my_geometry, job.peer_map, job.peer_geometry,
                                     prior, _strategy_params(job.strategy, params), rng)
@@ -138,6 +145,10 @@ def run_merge_job(job: MergeJob, params: MeetingParams, rng: np.random.Generator
     try:
         if job.kind == PROPOSE:
             return _propose(job, params, rng)
+        if job.kind == LOCALIZE:
+            fix = _localize(job, params, rng)
+            return JobResult(job.job_id, fix, None, fix.usable,
+                             "peer localized" if fix.usable else f"peer not localized: {fix.reason}")
         if job.kind == VERIFY:
             return _verify(job, params)
     except ValueError as err:

@@ -151,8 +151,22 @@ def test_two_robots_meet_localize_merge_and_agree(recordings):
     assert error_m < 0.25 and error_deg < 3.0
     assert pair.states["r1"].data_exchanges == 1 and pair.states["r2"].data_exchanges == 0
     assert all(s.bad_messages == 0 for s in pair.states.values())
-    # only the proposer (lower id) searched; the other side verified on its own maps
-    assert {(j.me, j.kind) for j in pair.jobs} == {("r1", "propose"), ("r2", "verify")}
+    # only the proposer (lower id) localized (on r2's probe) and searched; r2 verified on its own maps
+    assert [(j.me, j.kind) for j in pair.jobs] == [("r1", "localize"), ("r1", "propose"), ("r2", "verify")]
+    kinds = [(r, m.kind) for r, m in pair.sent if isinstance(m, TransferOffer)]
+    assert kinds.index(("r2", "probe")) < kinds.index(("r1", "exchange")) < kinds.index(("r2", "exchange"))
+
+
+def test_no_map_travels_when_the_proposer_cannot_localize_its_peer(recordings):
+    blind = {"r1": [(scan, slam, ()) for scan, slam, _ in recordings["r1"]], "r2": recordings["r2"]}
+    pair = Pair(blind)
+    pair.run()
+    offers = [(r, m.kind) for r, m in pair.sent if isinstance(m, TransferOffer)]
+    assert ("r2", "probe") in offers                          # r2 saw r1 and probed ...
+    assert not any(kind == "exchange" for _, kind in offers)   # ... but no map went anywhere
+    assert pair.states["r1"].data_exchanges == 0 and "exchange" not in pair.kinds("r1")
+    assert any(e.kind == "rejected" and "not localized" in e.reason for r, e in pair.events if r == "r1")
+    assert cluster_view(pair.states["r1"], "r1")[0] == ("r1",)
 
 
 def test_after_the_merge_maps_are_shared_and_fused_and_goals_avoided(recordings):
@@ -224,10 +238,12 @@ def test_no_exchange_without_a_sighting_when_meetings_need_one(recordings):
     assert pair.events == [] and not any(isinstance(m, TransferOffer) for _, m in pair.sent)
     radio_only = Pair(rec, params=replace(PARAMS, meet_on_sighting=False))
     radio_only.run()
-    # a radio meeting exchanges, but in 'clustered' mode no sighting means no merge attempt
-    assert radio_only.kinds("r1")[:2] == ["exchange", "rejected"]
+    # a radio meeting probes, but in 'clustered' mode no sighting means no localization, so
+    # no data exchange and no merge attempt
+    assert radio_only.kinds("r1")[:1] == ["rejected"] and "exchange" not in radio_only.kinds("r1")
     assert "not localized" in next(e.reason for r, e in radio_only.events if e.kind == "rejected")
     assert not radio_only.jobs
+    assert {m.kind for _, m in radio_only.sent if isinstance(m, TransferOffer)} == {"probe"}
 
 
 def test_params_validate_and_alpha_drives_the_gate():

@@ -136,6 +136,7 @@ def test_a_cut_after_the_verdict_is_healed_by_anti_entropy():
     sim = sim_of(NEAR)
     sim.run(600, until=lambda s: events(s, "verified", "r2"))
     cut_until = sim.t + 25.0
+    sim.hold = True                                  # both stay within radio range of each other
     sim.cut("r1", "r2", cut_until)                   # r2 hears nothing from r1
     sim.run(200)
     e1, e2 = sim.meetings["r1"].cluster.edges, sim.meetings["r2"].cluster.edges

@@ -60,15 +60,15 @@ def test_single_mode_sends_nothing(tmp_path):
 
 
 # With seed 1 in area1 and a 5 m sight range the merge runs (lockstep, deterministic): the
-# proposal leaves r1 at 41.9 s and reaches r2 at 42.0 s, r2's verdict reaches r1 at 42.1 s,
-# r1's commit reaches r2 at 42.2 s. A frame is gated with the receiver's link row of the
+# proposal leaves r1 at 42.2 s and reaches r2 at 42.3 s, r2's verdict reaches r1 at 42.4 s,
+# r1's commit reaches r2 at 42.5 s. A frame is gated with the receiver's link row of the
 # tick it is heard in.
 def _events(rep, kind):
     return [e for e in rep["merges"]["events"] if e["kind"] == kind]
 
 
 def test_a_cut_before_the_verdict_arrives_leaves_both_unmerged(tmp_path):
-    rep, _ = _run(tmp_path, 2, 1, 70, "--sight-range", "5", "--cut", "r1:r2:42.05:1000")
+    rep, _ = _run(tmp_path, 2, 1, 70, "--sight-range", "5", "--cut", "r1:r2:42.35:1000")
     assert [e["robot"] for e in _events(rep, "verified")] == ["r2"]   # r2 did verify ...
     assert _events(rep, "committed") == []                            # ... but nobody committed
     final = rep["clusters"]["final"]
@@ -76,6 +76,6 @@ def test_a_cut_before_the_verdict_arrives_leaves_both_unmerged(tmp_path):
 
 
 def test_a_cut_after_the_commit_heals_when_contact_returns(tmp_path):
-    rep, _ = _run(tmp_path, 2, 1, 90, "--sight-range", "5", "--cut", "r1:r2:42.15:60")
+    rep, _ = _run(tmp_path, 2, 1, 90, "--sight-range", "5", "--cut", "r1:r2:42.45:60")
     assert [e["robot"] for e in _events(rep, "committed")] == ["r1"]
     _one_cluster(rep, ["r1", "r2"])

@@ -9,7 +9,7 @@ from protocol import codec
 import numpy as np
 
 from protocol.peer import (MAX_CHUNK_BYTES, MAX_SACK_BYTES, PEER_MESSAGE_TYPES, Beacon, BundleScan, Chunk,
-                           ChunkAck, ClusterSync, Edge, Evidence, ExchangeBundle, MapVersionEntry,
+                           ChunkAck, ClusterSync, Edge, Evidence, ExchangeBundle, MapVersionEntry, ScanProbe,
                            MemberGoal, MergeCommit, MergePropose, MergeVerdict, SharedMap, TransferAbort,
                            TransferOffer)
 from tests.protocol.test_codec import _equal
@@ -34,6 +34,9 @@ EXAMPLES = {
         (BundleScan(19.8, -1.57, 0.0175, 10.0, np.full(181, 3.0, np.float32), (0.1, 0.2, 0.3), True, 0.4),
          BundleScan(20.0, -1.57, 0.0175, 10.0, np.full(181, 2.0, np.float32), (0.2, 0.2, 0.3), False, 0.0)),
         (EDGE,), (MapVersionEntry("r1", 12, "ab12"),)),
+    "ScanProbe": ScanProbe(
+        "r2", "r1", 20.0, 12,
+        (BundleScan(20.0, -1.57, 0.0175, 10.0, np.full(181, 2.0, np.float32), (0.2, 0.2, 0.3), True, 0.1),)),
     "SharedMap": SharedMap("r1", "r2", 25.0, 13, 0.05, (-2.0, -3.0), np.array([[-1, 0], [100, 0]], np.int8)),
     "MemberGoal": MemberGoal("r1", "r2", 26.0, True, (4.0, -1.5)),
 }

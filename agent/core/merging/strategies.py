@@ -188,12 +188,12 @@ class ClusteredParams:
             raise ValueError("ClusteredParams: alpha, min_sigma_theta_rad and gate_radius_sigmas must be > 0")
 
 
-def _check_maps(geom_a: GridGeometry, geom_b: GridGeometry) -> None:
+def check_maps(geom_a: GridGeometry, geom_b: GridGeometry) -> None:
     if not math.isclose(geom_a.resolution, geom_b.resolution, rel_tol=1e-9):
         raise ValueError(f"maps have different cell sizes: {geom_a.resolution} m and {geom_b.resolution} m")
 
 
-def _levels(occupancy, geometry: GridGeometry, specs, which: str) -> tuple[MapLevel, ...]:
+def named_levels(occupancy, geometry: GridGeometry, specs, which: str) -> tuple[MapLevel, ...]:
     try:
         return map_levels(occupancy, geometry, specs)
     except ValueError as error:
@@ -223,9 +223,9 @@ def _without_walls(levels_a, levels_b, T_a_b, verdict: VerdictParams) -> MergeDe
 
 
 def _verify(map_a, geom_a, map_b, geom_b, T_a_b, levels, verdict) -> MergeDecision:
-    _check_maps(geom_a, geom_b)
+    check_maps(geom_a, geom_b)
     last = levels[-1:]
-    levels_a, levels_b = _levels(map_a, geom_a, last, "a"), _levels(map_b, geom_b, last, "b")
+    levels_a, levels_b = named_levels(map_a, geom_a, last, "a"), named_levels(map_b, geom_b, last, "b")
     return _without_walls(levels_a, levels_b, T_a_b, verdict) or _decision(levels_a, levels_b, T_a_b, verdict)
 
 
@@ -253,9 +253,9 @@ class BasicStrategy:
     def propose(self, map_a, geom_a: GridGeometry, map_b, geom_b: GridGeometry,
                 prior: MeetingPrior | None, params: BasicParams, rng: np.random.Generator) -> MergeDecision:
         """The best T_a_b over the whole space (``prior`` is not used) and its verdict."""
-        _check_maps(geom_a, geom_b)
-        levels_a = _levels(map_a, geom_a, params.levels, "a")
-        levels_b = _levels(map_b, geom_b, params.levels, "b")
+        check_maps(geom_a, geom_b)
+        levels_a = named_levels(map_a, geom_a, params.levels, "a")
+        levels_b = named_levels(map_b, geom_b, params.levels, "b")
         rejected = _without_walls(levels_a, levels_b, np.zeros(3), params.verdict)
         if rejected is not None:
             return rejected
@@ -295,9 +295,9 @@ class ClusteredStrategy:
         """The best T_a_b inside the gate of ``prior`` and its verdict."""
         if prior is None:
             raise ValueError("clustered: needs a MeetingPrior from partial localization, got None")
-        _check_maps(geom_a, geom_b)
-        levels_a = _levels(map_a, geom_a, params.levels, "a")
-        levels_b = _levels(map_b, geom_b, params.levels, "b")
+        check_maps(geom_a, geom_b)
+        levels_a = named_levels(map_a, geom_a, params.levels, "a")
+        levels_b = named_levels(map_b, geom_b, params.levels, "b")
         rejected = _without_walls(levels_a, levels_b, prior.T_a_b_guess, params.verdict)
         if rejected is not None:
             return rejected
@@ -311,4 +311,8 @@ class ClusteredStrategy:
         return _verify(map_a, geom_a, map_b, geom_b, T_a_b, params.levels, params.verdict)
 
 
-STRATEGIES: dict[str, MergeStrategy] = {"basic": BasicStrategy(), "clustered": ClusteredStrategy()}
+# ``global`` builds on the definitions above (verdict, decision), so it is imported after them.
+from agent.core.merging.global_search import GlobalSearchStrategy  # noqa: E402
+
+STRATEGIES: dict[str, MergeStrategy] = {"basic": BasicStrategy(), "clustered": ClusteredStrategy(),
+                                        "global": GlobalSearchStrategy()}

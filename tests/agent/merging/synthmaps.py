@@ -79,3 +79,13 @@ def resampled_copy(occupancy: np.ndarray, geometry: GridGeometry, T_a_b, center_
     noisy = rng.choice(known, int(noise_fraction * len(known)), replace=False)
     values[noisy] = np.where(rng.random(len(noisy)) < 0.5, 0, 100).astype(np.int8)
     return values.reshape(n, n), geom_b
+
+
+def robot_map(plan, centre, radius, n, seed):
+    """A map in the robot's own frame (its first view, at a random heading): (occupancy,
+    geometry, T_map_world, the views in the world frame)."""
+    rng = np.random.default_rng(seed)
+    views = viewpoints(plan, centre, radius, n, rng)
+    T_map_world = inverse(views[0])
+    occ, geom = map_from_views(plan, views, T_map_world, rng, pose_noise=(0.01, 0.003))
+    return occ, geom, T_map_world, views

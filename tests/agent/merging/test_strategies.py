@@ -7,37 +7,16 @@ import pytest
 from agent.core.grid import GridGeometry
 from agent.core.merging import (STRATEGIES, BasicParams, ClusteredParams, MeetingPrior,
                                 MergeDecision)
+from agent.core.merging.global_search import GlobalSearchParams
 from agent.core.merging.strategies import VerdictParams, judge
 from agent.core.se2 import compose, inverse, transform_points, wrap
-from tests.agent.merging.synthmaps import map_from_views, relative, viewpoints
+from tests.agent.merging.synthmaps import relative, robot_map
 from worldsim.floorplan import load_world
 
 
 def _error(T, T_true):
     e = compose(inverse(T_true), np.asarray(T))
     return math.hypot(e[0], e[1]), abs(math.degrees(float(wrap(e[2]))))
-
-
-def _robot_map(plan, centre, radius, n, seed):
-    """A map in the robot's own frame (its first view), its T_map_world and its views."""
-    rng = np.random.default_rng(seed)
-    views = viewpoints(plan, centre, radius, n, rng)
-    T_map_world = inverse(views[0])
-    occ, geom = map_from_views(plan, views, T_map_world, rng, pose_noise=(0.01, 0.003))
-    return occ, geom, T_map_world, views
-
-
-@pytest.fixture(scope="module")
-def area2():
-    return load_world("area2")
-
-
-@pytest.fixture(scope="module")
-def pair(area2):
-    """Two overlapping maps of area2 in their own frames and the true T_a_b."""
-    a = _robot_map(area2, (10.0, 12.0), 5.0, 40, 1)
-    b = _robot_map(area2, (12.5, 9.5), 5.0, 40, 2)
-    return a, b, relative(a[2], b[2])
 
 
 def _prior(T_a_b, meeting_world, T_a_world, offset, sigma_xy=0.1, sigma_theta=0.02):
@@ -49,11 +28,11 @@ def _prior(T_a_b, meeting_world, T_a_world, offset, sigma_xy=0.1, sigma_theta=0.
     return MeetingPrior(compose(shift, T_a_b), sigma_xy, sigma_theta, meeting_a)
 
 
-def test_registry_names_both_strategies():
-    assert set(STRATEGIES) == {"basic", "clustered"}
+def test_registry_names_every_strategy():
+    assert set(STRATEGIES) == {"basic", "clustered", "global"}
     for name, strategy in STRATEGIES.items():
         assert strategy.name == name
-        assert isinstance(strategy.params_type(), (BasicParams, ClusteredParams))
+        assert isinstance(strategy.params_type(), (BasicParams, ClusteredParams, GlobalSearchParams))
 
 
 @pytest.mark.parametrize("name", ["basic", "clustered"])
@@ -104,8 +83,8 @@ def test_clustered_rejects_when_the_truth_lies_outside_its_gate(pair):
 
 
 def test_clustered_rejects_two_different_rooms(area2):
-    room_a = _robot_map(area2, (3.0, 2.5), 1.2, 15, 3)
-    room_b = _robot_map(area2, (26.0, 2.5), 1.2, 15, 4)
+    room_a = robot_map(area2, (3.0, 2.5), 1.2, 15, 3)
+    room_b = robot_map(area2, (26.0, 2.5), 1.2, 15, 4)
     (map_a, geom_a, T_a_world, _), (map_b, geom_b, T_b_world, views_b) = room_a, room_b
     # the observer believes the peer stands where it stands itself: b's room laid on a's
     pretend = compose(T_a_world, compose(np.array([3.0, 2.5, 0.0]), np.array([-26.0, -2.5, 0.0])))
@@ -127,7 +106,7 @@ def test_basic_merges_a_large_overlap_from_no_prior(pair):
 
 def test_basic_rejects_unrelated_maps(pair):
     (map_a, geom_a, *_), _, _ = pair
-    other, other_geom, *_ = _robot_map(load_world("area1"), (12.0, 9.0), 4.0, 40, 5)
+    other, other_geom, *_ = robot_map(load_world("area1"), (12.0, 9.0), 4.0, 40, 5)
     for seed in range(2):
         decision = STRATEGIES["basic"].propose(map_a, geom_a, other, other_geom, None, BasicParams(),
                                                np.random.default_rng(seed))

@@ -1,0 +1,111 @@
+"""`clusterslam bench slam-accuracy`: the unchanged agent on real laser logs, scored by the
+relation-based error of Kuemmerle et al. 2009 (``orchestrator.relations``).
+
+Each log is replayed as one robot in lockstep through the real processes (``clusterslam
+replay``); its run folder (report.json, maps, TUM trajectories with the log's timestamps and
+the reference) lands in ``DIR/runs/<log>``. Relations: built from the reference trajectory,
+neighbouring reference poses and loop-like revisits (see ``relations_from_reference``).
+``realtime_factor`` = the log's duration / the replay's wall time (above 1: faster than
+real time; the agent runs on one core, the replay process on another).
+
+Published, against the authors' own relations (so indicative only): Cartographer MIT-CSAIL
+0.0319 +- 0.0363 m, 0.369 +- 0.365 deg; Intel: Cartographer 0.0229 m, GMapping 0.070 m,
+scan matching only 0.220 m.
+"""
+from __future__ import annotations
+
+import io
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from orchestrator.outputs import write_json
+from orchestrator.run import RunConfig, run_fleet
+
+DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "datasets"
+PUBLISHED_M = {"mit-csail": 0.0319, "intel": 0.0229}   # Cartographer, Hess et al. 2016
+
+
+@dataclass(frozen=True)
+class LogSpec:
+    name: str
+    log: str                    # path inside the data folder
+    reference: str | None       # a corrected log of the same run, or None
+    poses_are_reference: bool   # the log is corrected: odometry is synthesized
+    goal_m: float               # the issue's goal for the mean translational error, m
+
+
+LOGS = (
+    LogSpec("mit-csail", "mit-csail/mit-csail.clf", "mit-csail/csail-corrected.log.gz", False, 0.03),
+    LogSpec("intel", "intel/intel-corrected.log.gz", None, True, 0.05),
+    LogSpec("fr-campus", "fr-campus/freiburg-campus-corrected.log.gz", None, True, 0.05),
+)
+
+
+def run_log(spec: LogSpec, data: Path, out: Path, seed: int) -> dict:
+    """Replay one log as one robot (lockstep) and read its figures from the run's report."""
+    cfg = RunConfig(world="", robots=1, seed=seed, lockstep=True, speed=1.0, max_sim_time=1e9,
+                    until_coverage=None, out=out, mode="single", log=str(data / spec.log),
+                    reference=str(data / spec.reference) if spec.reference else None,
+                    poses_are_reference=spec.poses_are_reference)
+    code = run_fleet(cfg, progress=io.StringIO(), summary_out=io.StringIO())
+    rep = json.loads((out / "report.json").read_text())
+    robot = rep["per_robot"]["r1"]
+    rel = robot.get("relations") or {}
+    duration = rep["sim_time_s"]
+    return {
+        "exit": code,
+        "odometry": rep["replay"]["source"],
+        "scans": robot["scans_processed"],
+        "log_duration_s": duration,
+        "wall_time_s": rep["wall_time_s"],
+        "agent_cpu_s": robot["cpu_s"],
+        "realtime_factor": duration / rep["wall_time_s"] if rep["wall_time_s"] else None,
+        "relations": rel.get("count"),
+        "relations_missing": rel.get("missing"),
+        "trans_error_mean_m": rel.get("trans_error_mean_m"),
+        "trans_error_std_m": rel.get("trans_error_std_m"),
+        "rot_error_mean_deg": rel.get("rot_error_mean_deg"),
+        "rot_error_std_deg": rel.get("rot_error_std_deg"),
+        "goal_m": spec.goal_m,
+        "run": str(out),
+    }
+
+
+def _fmt(x, digits=3):
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
+def main(args) -> int:
+    data = Path(args.data) if args.data is not None else DEFAULT_DATA
+    missing = [str(data / s.log) for s in LOGS if not (data / s.log).is_file()]
+    if missing:
+        print(f"clusterslam bench: error: no such log: {missing[0]} (point --data at a folder laid out "
+              f"like ../shared/datasets)", file=sys.stderr)
+        return 2
+    out = args.out or Path("runs") / f"bench-slam-accuracy-{time.strftime('%Y%m%d-%H%M%S')}"
+    logs = {}
+    for spec in LOGS:
+        r = run_log(spec, data, out / "runs" / spec.name, args.seed)
+        logs[spec.name] = r
+        print(f"{spec.name}: {_fmt(r['trans_error_mean_m'])} +- {_fmt(r['trans_error_std_m'])} m, "
+              f"{_fmt(r['rot_error_mean_deg'], 2)} +- {_fmt(r['rot_error_std_deg'], 2)} deg over "
+              f"{r['relations']} relations; {r['scans']} scans, realtime x{_fmt(r['realtime_factor'], 2)}",
+              file=sys.stderr)
+    lines = ["| log | odometry | relations | trans. error (m) | rot. error (deg) | goal (m) | realtime factor |",
+             "|---|---|---|---|---|---|---|"]
+    for name, r in logs.items():
+        odo = "synthetic" if "SYNTHESIZED" in r["odometry"] else "raw"
+        lines.append(f"| {name} | {odo} | {r['relations']} | {_fmt(r['trans_error_mean_m'])} +- "
+                     f"{_fmt(r['trans_error_std_m'])} | {_fmt(r['rot_error_mean_deg'], 2)} +- "
+                     f"{_fmt(r['rot_error_std_deg'], 2)} | {r['goal_m']} | {_fmt(r['realtime_factor'], 2)} |")
+    table = "\n".join(lines) + "\n"
+    print(table, end="")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table.md").write_text(table)
+    write_json(out / "report.json", {"bench": "slam-accuracy", "seed": args.seed, "logs": logs,
+                                     "published_cartographer_m": PUBLISHED_M})
+    print(f"figures written to {out / 'report.json'}", file=sys.stderr)
+    return 0 if all(r["exit"] == 0 for r in logs.values()) else 1
