@@ -41,6 +41,7 @@ from agent.core.grid import GridGeometry
 from agent.core.merging import STRATEGIES
 from agent.core.merging.global_search import PSEUDO_OCCUPANCY_VERDICT, GlobalSearchParams
 from agent.core.se2 import transform_points, wrap
+from orchestrator import bench_accuracy, merge_replays
 from orchestrator.outputs import write_json
 
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "map-merging" / "halmstad-robot-maps"
@@ -346,6 +347,14 @@ def main(args) -> int:
         print(f"clusterslam bench merge-pairs: error: {e}", file=sys.stderr)
         return 2
     table = markdown(report)
+    logs = bench_accuracy.DEFAULT_DATA
+    if all((logs / s.log).is_file() for s in bench_accuracy.LOGS if s.name in merge_replays.REPLAYED):
+        out = getattr(args, "out", None) or Path("runs") / f"bench-merge-pairs-{time.strftime('%Y%m%d-%H%M%S')}"
+        names = [n for n in report["strategies"] if report["strategies"][n]["applicable"]]
+        report["replays"] = merge_replays.run_merge_replays(logs, out, names, getattr(args, "seed", 1), sys.stderr)
+        table += "\n" + merge_replays.markdown(report["replays"])
+    else:
+        print(f"(no replayed pairs: the logs are not in {logs})", file=sys.stderr)
     print(table, end="")
     if getattr(args, "out", None) is not None:
         args.out.mkdir(parents=True, exist_ok=True)

@@ -160,6 +160,7 @@ def build_report(*, cfg, plan_name, ids, observer, scorer, final_maps, coverage,
             "max_rss_mb": s.max_rss_mb if s else None,
             "pid": pids.get(rid),
             "final_state": s.state if s else None,
+            "T_world_map": None if T_world_map is None else [float(v) for v in T_world_map],
             "coverage": (finite_or_none(scorer.coverage(final_maps[rid], observer))
                          if rid in final_maps and scorer is not None else None),
         }
