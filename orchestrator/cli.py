@@ -107,10 +107,11 @@ def _fleet_arguments(r, default_out: str, robots: int = 2, mode: str = "clustere
     r.add_argument("--robots", type=positive(int), default=robots, metavar="N",
                    help=f"number of robots (default {robots})")
     r.add_argument("--seed", type=int, default=1, metavar="S", help="seed of every random draw (default 1)")
-    r.add_argument("--mode", choices=["single", "basic", "clustered"], default=mode,
+    r.add_argument("--mode", choices=["single", "basic", "clustered", "global"], default=mode,
                    help="map merging: single (none), basic (Birk and Carpin: search the whole transform "
                    "space at every exchange), clustered (the thesis: localize the peer first, search near "
-                   f"the meeting point); default {mode}")
+                   f"the meeting point), global (radio contact, whole space by rotation hypotheses and "
+                   f"correlation, judged on evidence); default {mode}")
     pacing = r.add_mutually_exclusive_group()
     pacing.add_argument("--speed", type=positive(float), metavar="X",
                         help="run X times real time; agents that fall behind drop scans")

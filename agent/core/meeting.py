@@ -30,7 +30,7 @@ Behaviour, per peer P (frames: mine ``a``, P's ``b``; transforms T_a_b map b int
   exchange (``data_exchanges``, event 'exchange') and, holding P's bundle from this
   exchange, issues a ``propose`` job: 'clustered' needs one of my sightings of P at the time
   of one of P's bundle scans (else: no attempt), localizes P and searches the gate;
-  'basic' searches the whole space. The other side only verifies.
+  'basic' and 'global' search the whole space. The other side only verifies.
 - An accepted result becomes a proposal (``negotiation.propose``, a = me, b = P); a
   ``VerifyRequest`` becomes a ``verify`` job on my map and the proposer's bundle map (held
   until that bundle arrives; the negotiation's deadline bounds the wait); an accepting
@@ -464,7 +464,7 @@ class _Step:
         held = self.bundles[peer]
         self.bundles[peer] = replace(held, used=True)
         self.exchanges[peer] = replace(self.exchanges[peer], attempted=True)
-        if self.strategy() == "basic":
+        if self.strategy() != "clustered":          # a search from no prior
             self.new_job(PROPOSE, peer, held.bundle)
             return
         localization = self.localization(peer, held.bundle)

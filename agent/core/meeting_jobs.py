@@ -6,7 +6,8 @@ of it, the params and a seeded generator (safe to run in another thread or proce
 - ``propose`` (the pair's proposer, on the peer's exchange bundle): in 'clustered' mode,
   partial localization of the peer in my map (``peerloc.localize_peer`` from my sighting
   and the peer's scans); an unusable fix ends the job, no merge is tried (thesis Table 4.1,
-  line 6); a usable one gives the ``meeting_prior`` and the gated search. In 'basic' mode,
+  line 6); a usable one gives the ``meeting_prior`` and the gated search. In 'basic' and
+  'global' mode,
   the search over the whole transform space, no prior.
 - ``localize`` (the pair's proposer in 'clustered' mode, on the peer's ``ScanProbe``, before
   any map travels): the same partial localization alone; only a usable fix leads on to the
@@ -105,7 +106,7 @@ def edge_evidence(decision: MergeDecision | None, strategy: str, resolution_m: f
 
 
 def _strategy_params(strategy: str, params: MeetingParams):
-    return params.clustered if strategy == "clustered" else params.basic
+    return {"basic": params.basic, "clustered": params.clustered, "global": params.global_search}[strategy]
 
 
 def _localize(job: MergeJob, params: MeetingParams, rng: np.random.Generator) -> PeerFix:

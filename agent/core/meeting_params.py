@@ -8,12 +8,13 @@ import math
 from dataclasses import dataclass, field, replace
 
 from agent.core.cluster import ConsistencyParams
+from agent.core.merging.global_search import GlobalSearchParams
 from agent.core.merging.strategies import BasicParams, ClusteredParams
 from agent.core.negotiation import NegotiationParams
 from agent.core.peerloc import PeerLocParams
 from agent.core.transfer import TransferParams
 
-MODES = ("single", "basic", "clustered")
+MODES = ("single", "basic", "clustered", "global")
 
 
 @dataclass(frozen=True)
@@ -49,6 +50,7 @@ class MeetingParams:
     peerloc: PeerLocParams = field(default_factory=PeerLocParams)            # partial localization
     basic: BasicParams = field(default_factory=BasicParams)                  # 'basic' strategy
     clustered: ClusteredParams = field(default_factory=ClusteredParams)      # 'clustered' strategy
+    global_search: GlobalSearchParams = field(default_factory=GlobalSearchParams)  # 'global' strategy
     consistency: ConsistencyParams = field(default_factory=ConsistencyParams)  # cycle-closure limits
 
     def __post_init__(self):
@@ -81,6 +83,7 @@ class MeetingParams:
 
 def params_for_mode(mode: str, alpha: float = 7.0) -> MeetingParams:
     """The parameters a mode runs with: 'clustered' meets on sight (the thesis's partial
-    localization needs the peer's range and bearing); 'basic' meets on radio contact alone,
-    searching at every data exchange as Birk and Carpin do."""
-    return MeetingParams(mode=mode, alpha=alpha, meet_on_sighting=(mode != "basic"))
+    localization needs the peer's range and bearing); 'basic' and 'global' meet on radio
+    contact alone and search the whole transform space at every data exchange ('basic' as
+    Birk and Carpin do; 'global' by rotation hypotheses and correlation, judged on evidence)."""
+    return MeetingParams(mode=mode, alpha=alpha, meet_on_sighting=(mode not in ("basic", "global")))

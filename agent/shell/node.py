@@ -268,8 +268,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="zenoh endpoint to listen on (default tcp/127.0.0.1:0, OS-chosen port)")
     p.add_argument("--map-every", type=float, default=2.0, metavar="SEC",
                    help="sim seconds between published map snapshots (default 2)")
-    p.add_argument("--mode", choices=["single", "basic", "clustered"], default="clustered",
-                   help="map merging with peers: single (none), basic (Birk and Carpin), clustered (the thesis; default)")
+    p.add_argument("--mode", choices=["single", "basic", "clustered", "global"], default="clustered",
+                   help="map merging with peers: single (none), basic (Birk and Carpin), clustered (the thesis; default), "
+                   "global (radio contact, whole-space search judged on evidence)")
     p.add_argument("--alpha", type=positive(float), default=7.0, metavar="A",
                    help="clustered mode: the merge gate's std is A grid cells around the meeting point (default 7)")
     p.add_argument("--seed", type=int, default=0, metavar="S",

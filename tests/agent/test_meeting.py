@@ -211,12 +211,14 @@ def test_single_mode_sends_nothing_and_never_merges(recordings):
     assert cluster_view(pair.states["r1"], "r1")[0] == ("r1",)
 
 
-def test_basic_mode_searches_without_localization(recordings):
-    pair = Pair(recordings, params=MeetingParams(mode="basic", min_inserted_scans=5))
+@pytest.mark.parametrize("mode", ["basic", "global"])
+def test_whole_space_modes_search_without_localization(recordings, mode):
+    pair = Pair(recordings, params=MeetingParams(mode=mode, min_inserted_scans=5))
     pair.run()
     propose_jobs = [j for j in pair.jobs if j.kind == "propose"]
-    assert propose_jobs and all(j.localization is None and j.strategy == "basic" for j in propose_jobs)
+    assert propose_jobs and all(j.localization is None and j.strategy == mode for j in propose_jobs)
     assert pair.kinds("r1")[:2] == ["exchange", "attempt"]
+    assert not any(isinstance(m, TransferOffer) and m.kind == "probe" for _, m in pair.sent)
 
 
 def test_beacons_carry_the_state_digest_once_a_period(recordings):
