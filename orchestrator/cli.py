@@ -62,6 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--poses-are-reference", action="store_true",
                     help="LOG is itself corrected (intel, fr-campus): its poses are the reference and the "
                     "odometry is SYNTHESIZED from them plus seeded noise")
+    rp.add_argument("--relations", metavar="FILE",
+                    help="score on this Kuemmerle relations file (t1 t2 x y z roll pitch yaw per line, log "
+                    "timestamps) instead of relations built from the reference")
     rp.add_argument("--on-error", choices=("fail", "skip"), default="fail",
                     help="a malformed or truncated line stops with its line number (fail, the default) "
                     "or is skipped and counted (skip)")
@@ -160,6 +163,7 @@ def main(argv=None) -> int:
 
 def _run(args) -> int:
     from orchestrator.run import RunConfig, run_fleet
+    from orchestrator.relations import RelationsError
     from worldsim.carmen import CarmenError
     from worldsim.floorplan import FloorPlanError, load_world
 
@@ -188,13 +192,13 @@ def _run(args) -> int:
     if replay:
         cfg = RunConfig(world="", max_sim_time=1e9, until_coverage=None, log=args.log,
                         reference=args.reference, poses_are_reference=args.poses_are_reference,
-                        on_error=args.on_error, **common)
+                        on_error=args.on_error, relations=args.relations, **common)
     else:
         cfg = RunConfig(world=args.world, max_sim_time=args.max_sim_time, until_coverage=args.until_coverage,
                         **common)
     try:
         return run_fleet(cfg)
-    except CarmenError as e:
+    except (CarmenError, RelationsError) as e:
         print(f"clusterslam {args.command}: error: {e}", file=sys.stderr)
         return 2
 

@@ -1,12 +1,14 @@
 """Ground truth of a log replay: each robot's reference trajectory and the relation-based
-error (Kuemmerle et al. 2009) of its estimate against it."""
+error (Kuemmerle et al. 2009) of its estimate against it, over relations built from the
+reference or, when given, read from a Kuemmerle relations file (each robot scored on the
+relations inside its segment's time span)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
 
-from orchestrator.relations import relation_errors, relations_from_reference
+from orchestrator.relations import Relations, read_relations, relation_errors, relations_from_reference
 from worldsim.carmen import ReferenceTrajectory, split_log
 from worldsim.replay import load_replay_log
 
@@ -19,6 +21,7 @@ class ReplayTruth:
     references: dict
     note: str
     scans: int
+    relations: Relations | None = None   # from a relations file, or None: built from the reference
 
     @classmethod
     def load(cls, cfg) -> "ReplayTruth":
@@ -28,8 +31,9 @@ class ReplayTruth:
                                     rng=np.random.default_rng(cfg.seed))
         segments = split_log(log, cfg.robots)
         ids = [f"r{i}" for i in range(1, cfg.robots + 1)]
+        relations = read_relations(cfg.relations) if cfg.relations else None
         return cls(references={rid: s.reference for rid, s in zip(ids, segments)}, note=note,
-                   scans=log.n_scans)
+                   scans=log.n_scans, relations=relations)
 
     def errors(self, robot: str, t_s: np.ndarray, poses: np.ndarray) -> dict | None:
         """Relation errors of ``robot``'s estimate (log times ``t_s`` s, poses [n, 3] in any
@@ -37,7 +41,18 @@ class ReplayTruth:
         ref: ReferenceTrajectory = self.references[robot]
         if len(t_s) < 2 or len(ref.t_s) < 2:
             return None
+        relations = self.relations_of(robot)
         try:
-            return relation_errors(relations_from_reference(ref.t_s, ref.poses), t_s, poses).as_dict()
+            return {**relation_errors(relations, t_s, poses).as_dict(), "relations": relations.source}
         except ValueError:  # fewer than two relations covered by the estimate
             return None
+
+    def relations_of(self, robot: str) -> Relations:
+        """The relations ``robot`` is scored on: the file's within its segment, else built
+        from its reference."""
+        ref = self.references[robot]
+        if self.relations is None:
+            return relations_from_reference(ref.t_s, ref.poses, source=f"built from {ref.source}")
+        r = self.relations
+        inside = (np.minimum(r.t1_s, r.t2_s) >= ref.t_s[0]) & (np.maximum(r.t1_s, r.t2_s) <= ref.t_s[-1])
+        return Relations(r.t1_s[inside], r.t2_s[inside], r.T_1_2[inside], r.kind[inside], r.source)

@@ -41,6 +41,7 @@ class RunConfig:
     reference: str | None = None       # replay: a corrected log of the same run (the reference)
     poses_are_reference: bool = False  # replay: the log is corrected; synthesize its odometry
     on_error: str = "fail"     # replay: malformed log lines stop the run (fail) or are skipped
+    relations: str | None = None  # replay: a Kuemmerle relations file to score on (else built)
     map_every_s: float = 2.0   # sim s between map snapshots (coverage sampling)
     ready_timeout_s: float = 60.0
     stall_timeout_s: float = 60.0  # wall s without sim progress before giving up

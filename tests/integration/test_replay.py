@@ -56,3 +56,32 @@ def test_a_malformed_log_is_one_line_naming_the_line(tmp_path):
 def test_a_missing_log_is_one_line(tmp_path):
     proc = _replay(str(tmp_path / "nope.log"), timeout=60)
     assert proc.returncode == 2 and "nope.log" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
+def _relations_file(path, truth, step=10):
+    """Kuemmerle relations (t1 t2 x y z roll pitch yaw) between every step-th true pose."""
+    from agent.core.se2 import between
+    lines = []
+    for i in range(0, len(truth) - step, step):
+        d = between(truth[i], truth[i + step])
+        lines.append(f"{T0 + 0.1 * (i + 1):.6f} {T0 + 0.1 * (i + 1 + step):.6f} {d[0]:.6f} {d[1]:.6f} 0 0 0 {d[2]:.6f}")
+    path.write_text("# relations\n" + "\n".join(lines) + "\n")
+    return len(lines)
+
+
+def test_a_relations_file_is_what_the_replay_is_scored_on(tmp_path):
+    log = tmp_path / "sim.log"
+    truth = record_log(log, 100)
+    count = _relations_file(tmp_path / "sim.relations", truth)
+    out = tmp_path / "run"
+    proc = _replay(str(log), "--poses-are-reference", "--relations", str(tmp_path / "sim.relations"),
+                   "--out", str(out))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rel = json.loads((out / "report.json").read_text())["per_robot"]["r1"]["relations"]
+    assert rel["count"] == count and rel["missing"] == 0 and rel["relations"].endswith("sim.relations")
+    assert rel["trans_error_mean_m"] < 0.05
+    (tmp_path / "bad.relations").write_text("1.0 2.0 0.5 0 0 0 0\n")
+    proc = _replay(str(log), "--poses-are-reference", "--relations", str(tmp_path / "bad.relations"),
+                   "--out", str(tmp_path / "run2"), timeout=60)
+    assert proc.returncode == 2 and "bad.relations:1:" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
