@@ -59,23 +59,33 @@ def test_single_mode_sends_nothing(tmp_path):
     assert len(rep["clusters"]["final"]) == 2
 
 
-# With seed 1 in area1 and a 5 m sight range the merge runs (lockstep, deterministic): the
-# proposal leaves r1 at 42.2 s and reaches r2 at 42.3 s, r2's verdict reaches r1 at 42.4 s,
-# r1's commit reaches r2 at 42.5 s. A frame is gated with the receiver's link row of the
-# tick it is heard in.
+# With seed 1 in area1 the merge runs the same way every time (lockstep, deterministic). An uncut run gives its timeline: r2 verifies and sends its verdict at
+# `verified`, which reaches r1 one tick (0.1 s) later; r1 commits at `committed`, which
+# reaches r2 one tick later. A frame is gated with the receiver's link row of the tick it is
+# heard in, so a cut starting half a tick after a send stops that frame.
 def _events(rep, kind):
     return [e for e in rep["merges"]["events"] if e["kind"] == kind]
 
 
-def test_a_cut_before_the_verdict_arrives_leaves_both_unmerged(tmp_path):
-    rep, _ = _run(tmp_path, 2, 1, 70, "--sight-range", "5", "--cut", "r1:r2:42.35:1000")
+@pytest.fixture(scope="module")
+def timeline(tmp_path_factory):
+    rep, _ = _run(tmp_path_factory.mktemp("uncut"), 2, 1, 60)
+    verified, committed = _events(rep, "verified"), _events(rep, "committed")
+    assert [e["robot"] for e in verified] == ["r2"] and [e["robot"] for e in committed] == ["r1"]
+    return verified[0]["stamp"], committed[0]["stamp"]
+
+
+def test_a_cut_before_the_verdict_arrives_leaves_both_unmerged(tmp_path, timeline):
+    verified, _ = timeline
+    rep, _ = _run(tmp_path, 2, 1, verified + 28.0, "--cut", f"r1:r2:{verified + 0.05:.2f}:1000")
     assert [e["robot"] for e in _events(rep, "verified")] == ["r2"]   # r2 did verify ...
     assert _events(rep, "committed") == []                            # ... but nobody committed
     final = rep["clusters"]["final"]
     assert sorted(c["members"] for c in final) == [["r1"], ["r2"]], final
 
 
-def test_a_cut_after_the_commit_heals_when_contact_returns(tmp_path):
-    rep, _ = _run(tmp_path, 2, 1, 90, "--sight-range", "5", "--cut", "r1:r2:42.45:60")
+def test_a_cut_after_the_commit_heals_when_contact_returns(tmp_path, timeline):
+    _, committed = timeline
+    rep, _ = _run(tmp_path, 2, 1, committed + 48.0, "--cut", f"r1:r2:{committed + 0.05:.2f}:{committed + 18:.2f}")
     assert [e["robot"] for e in _events(rep, "committed")] == ["r1"]
     _one_cluster(rep, ["r1", "r2"])
