@@ -5,8 +5,11 @@ Each log is replayed as one robot in lockstep through the real processes (``clus
 replay``); its run folder (report.json, maps, TUM trajectories with the log's timestamps and
 the reference) lands in ``DIR/runs/<log>``. Relations: built from the reference trajectory,
 neighbouring reference poses and loop-like revisits (see ``relations_from_reference``).
-``realtime_factor`` = the log's duration / the replay's wall time (above 1: faster than
-real time; the agent runs on one core, the replay process on another).
+``realtime_factor`` = the log's duration / the replay's wall time, the final solve included
+(above 1: faster than real time; the agent runs on one core, the replay process on another).
+The error figures score the robot's final trajectory (its pose graph's last solution, as
+Cartographer's evaluator scores its optimized trajectory); ``online_*`` its belief at each
+scan's time.
 
 Published, against the authors' own relations (so indicative only): Cartographer MIT-CSAIL
 0.0319 +- 0.0363 m, 0.369 +- 0.365 deg; Intel: Cartographer 0.0229 m, GMapping 0.070 m,
@@ -54,6 +57,7 @@ def run_log(spec: LogSpec, data: Path, out: Path, seed: int) -> dict:
     rep = json.loads((out / "report.json").read_text())
     robot = rep["per_robot"]["r1"]
     rel = robot.get("relations") or {}
+    online = robot.get("relations_online") or {}
     duration = rep["sim_time_s"]
     return {
         "exit": code,
@@ -69,6 +73,10 @@ def run_log(spec: LogSpec, data: Path, out: Path, seed: int) -> dict:
         "trans_error_std_m": rel.get("trans_error_std_m"),
         "rot_error_mean_deg": rel.get("rot_error_mean_deg"),
         "rot_error_std_deg": rel.get("rot_error_std_deg"),
+        "estimate": robot.get("estimate"),
+        "online_trans_error_mean_m": online.get("trans_error_mean_m"),
+        "online_trans_error_std_m": online.get("trans_error_std_m"),
+        "online_rot_error_mean_deg": online.get("rot_error_mean_deg"),
         "goal_m": spec.goal_m,
         "run": str(out),
     }
@@ -94,13 +102,15 @@ def main(args) -> int:
               f"{_fmt(r['rot_error_mean_deg'], 2)} +- {_fmt(r['rot_error_std_deg'], 2)} deg over "
               f"{r['relations']} relations; {r['scans']} scans, realtime x{_fmt(r['realtime_factor'], 2)}",
               file=sys.stderr)
-    lines = ["| log | odometry | relations | trans. error (m) | rot. error (deg) | goal (m) | realtime factor |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| log | odometry | relations | trans. error (m) | rot. error (deg) | online trans. error (m) "
+             "| goal (m) | realtime factor |",
+             "|---|---|---|---|---|---|---|---|"]
     for name, r in logs.items():
         odo = "synthetic" if "SYNTHESIZED" in r["odometry"] else "raw"
         lines.append(f"| {name} | {odo} | {r['relations']} | {_fmt(r['trans_error_mean_m'])} +- "
                      f"{_fmt(r['trans_error_std_m'])} | {_fmt(r['rot_error_mean_deg'], 2)} +- "
-                     f"{_fmt(r['rot_error_std_deg'], 2)} | {r['goal_m']} | {_fmt(r['realtime_factor'], 2)} |")
+                     f"{_fmt(r['rot_error_std_deg'], 2)} | {_fmt(r['online_trans_error_mean_m'])} +- "
+                     f"{_fmt(r['online_trans_error_std_m'])} | {r['goal_m']} | {_fmt(r['realtime_factor'], 2)} |")
     table = "\n".join(lines) + "\n"
     print(table, end="")
     out.mkdir(parents=True, exist_ok=True)

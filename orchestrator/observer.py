@@ -10,7 +10,7 @@ import threading
 
 from protocol import codec
 from protocol.keys import Keys
-from protocol.messages import AgentStatus, MapSnapshot, MergeReport, TruthFrame
+from protocol.messages import AgentStatus, MapSnapshot, MergeReport, Trajectory, TruthFrame
 from protocol.net import liveliness_change, locators, open_session
 from protocol.schema import ProtocolError
 
@@ -88,12 +88,23 @@ class Observer:
 
     def query_map(self, robot: str, timeout: float = 5.0) -> MapSnapshot | None:
         """Ask an agent for its current map (its loop answers the query)."""
-        for reply in self.session.get(self.keys.map(robot), timeout=timeout):
+        return self._query(self.keys.map(robot), MapSnapshot, robot, timeout)
+
+    def query_trajectory(self, robot: str, timeout: float = 30.0) -> Trajectory | None:
+        """Ask an agent for its whole trajectory at its pose graph's final solution (it solves
+        the loops still waiting first, which on a long log takes a few seconds)."""
+        return self._query(self.keys.trajectory(robot), Trajectory, robot, timeout)
+
+    def _query(self, key: str, cls, robot: str, timeout: float):
+        for reply in self.session.get(key, timeout=timeout):
             if reply.ok is not None:
                 try:
-                    return codec.decode(reply.ok.payload.to_bytes(), MapSnapshot)
+                    m = codec.decode(reply.ok.payload.to_bytes(), cls)
                 except ProtocolError as e:
-                    print(f"observer: bad map from {robot}: {e}", file=sys.stderr)
+                    print(f"observer: bad {cls.__name__} from {robot}: {e}", file=sys.stderr)
+                    continue
+                if m.robot == robot:
+                    return m
         return None
 
     def close(self) -> None:

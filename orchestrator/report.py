@@ -115,15 +115,22 @@ def odom_origin(observer, robot: str):
     return frame.odom_origins[frame.robots.index(robot)]
 
 
-def trajectories(observer, robot: str):
+def trajectories(observer, robot: str, final=None):
     """Matched (t, estimated map-frame, odometry, true world-frame) poses by tick; t (s) is
-    the source's time: the sim time, or a replay's log timestamps."""
+    the source's time: the sim time, or a replay's log timestamps. The estimate is the
+    robot's ``final`` Trajectory (its pose graph's last solution) where given, else its
+    online belief at each scan's time (its status)."""
     with observer.lock:
         status = dict(observer.status.get(robot, {}))
         truth = dict(observer.truth)
     seqs = sorted(s for s in status if s in truth)
+    if final is not None:
+        row = {int(q): i for i, q in enumerate(final.seqs)}
+        seqs = [s for s in seqs if s in row]
+        est = final.poses[[row[s] for s in seqs]].reshape(-1, 3)
+    else:
+        est = np.array([status[s].pose for s in seqs]).reshape(-1, 3)
     t = np.array([truth[s].source_stamps[truth[s].robots.index(robot)] for s in seqs])
-    est = np.array([status[s].pose for s in seqs]).reshape(-1, 3)
     odo = np.array([status[s].odom_pose for s in seqs]).reshape(-1, 3)
     tru = np.array([truth[s].poses[truth[s].robots.index(robot)] for s in seqs]).reshape(-1, 3)
     return t, est, odo, tru
@@ -133,24 +140,31 @@ def finite_or_none(x):
     return None if x is None or (isinstance(x, float) and not math.isfinite(x)) else x
 
 
-def build_report(*, cfg, plan_name, ids, observer, scorer, final_maps, coverage, wall_time_s,
-                 exit_codes, pids, stop_reason, replay=None) -> dict:
+def build_report(*, cfg, plan_name, ids, observer, scorer, final_maps, final_trajectories, coverage,
+                 wall_time_s, exit_codes, pids, stop_reason, replay=None) -> dict:
     """The report of a run; ``scorer`` (a floor plan's truth) is None for a log replay, whose
-    ``replay`` (ReplayTruth) scores trajectories by the relation-based error instead."""
+    ``replay`` (ReplayTruth) scores trajectories by the relation-based error instead. A
+    robot's trajectory figures score its final trajectory (``final_trajectories``, the pose
+    graph's last solution) when it answered, the ``*_online`` ones its belief at each scan."""
     t_s, frac = coverage
     per_robot = {}
     for rid in ids:
         s = observer.latest_status.get(rid)
         T_world_map = odom_origin(observer, rid)
-        t, est, odo, tru = trajectories(observer, rid)
-        ate = odo_ate = ate_aligned = None
+        final = final_trajectories.get(rid)
+        t, est, odo, tru = trajectories(observer, rid, final)
+        t_on, est_on, _, tru_on = trajectories(observer, rid)
+        ate = odo_ate = ate_aligned = ate_online = None
         if T_world_map is not None and len(t):
             e = scoring.trajectory_errors(T_world_map, est, tru)
             ate, ate_aligned = e["known_start"], e["aligned"]
             odo_ate = scoring.trajectory_errors(T_world_map, odo, tru)["known_start"]
+            ate_online = scoring.trajectory_errors(T_world_map, est_on, tru_on)["known_start"]
         per_robot[rid] = {
+            "estimate": "final" if final is not None else "online",
             "ate_rmse_m": finite_or_none(ate),
             "ate_rmse_aligned_m": finite_or_none(ate_aligned),
+            "ate_rmse_online_m": finite_or_none(ate_online),
             "odometry_ate_rmse_m": finite_or_none(odo_ate),
             "scans_processed": s.scans_processed if s else 0,
             "scans_dropped": s.scans_dropped if s else 0,
@@ -166,6 +180,7 @@ def build_report(*, cfg, plan_name, ids, observer, scorer, final_maps, coverage,
         }
         if replay is not None:
             per_robot[rid]["relations"] = replay.errors(rid, t, est)
+            per_robot[rid]["relations_online"] = replay.errors(rid, t_on, est_on)
     with observer.lock:
         sim_time = max((m.stamp for m in observer.truth.values()), default=0.0)
         reports = list(observer.merges)
@@ -191,7 +206,9 @@ def build_report(*, cfg, plan_name, ids, observer, scorer, final_maps, coverage,
         "exit_codes": exit_codes,
         "pids": pids,
         "observer_bad_messages": observer.bad_messages,
-        "frames": "trajectories/*.tum are in the world frame (estimated ones through the known start pose)",
+        "frames": "trajectories/*.tum are in the world frame (estimated ones through the known start pose); "
+                  "<robot>.tum is the final trajectory (the pose graph's last solution), <robot>.online.tum "
+                  "the belief at each scan's time",
     }
     if replay is not None:
         rep["replay"] = {"log": cfg.log, "scans": replay.scans, "source": replay.note,
@@ -199,7 +216,8 @@ def build_report(*, cfg, plan_name, ids, observer, scorer, final_maps, coverage,
     return rep
 
 
-def write_run_folder(out: Path, rep: dict, observer, scorer: Scorer | None, final_maps, replay=None) -> None:
+def write_run_folder(out: Path, rep: dict, observer, scorer: Scorer | None, final_maps, final_trajectories,
+                     replay=None) -> None:
     (out / "maps").mkdir(parents=True, exist_ok=True)
     (out / "trajectories").mkdir(parents=True, exist_ok=True)
     for rid, snap in final_maps.items():
@@ -209,11 +227,14 @@ def write_run_folder(out: Path, rep: dict, observer, scorer: Scorer | None, fina
     drawn = {}
     for rid in rep["robots"]:
         T_world_map = odom_origin(observer, rid)
-        t, est, _, tru = trajectories(observer, rid)
+        t, est, _, tru = trajectories(observer, rid, final_trajectories.get(rid))
         if T_world_map is None or not len(t):
             continue
         est_world = se2.compose(np.asarray(T_world_map)[None, :], est)
         outputs.write_tum(out / "trajectories" / f"{rid}.tum", t, est_world)
+        t_on, est_on, _, _ = trajectories(observer, rid)
+        outputs.write_tum(out / "trajectories" / f"{rid}.online.tum", t_on,
+                          se2.compose(np.asarray(T_world_map)[None, :], est_on))
         if replay is None:
             outputs.write_tum(out / "trajectories" / f"{rid}.truth.tum", t, tru)
         drawn[rid] = (tru[:, :2], est_world[:, :2])
@@ -238,14 +259,16 @@ def summary(rep: dict, out: Path) -> str:
     for rid, p in rep["per_robot"].items():
         ate = "-" if p["ate_rmse_m"] is None else f"{p['ate_rmse_m']:.3f} m"
         odo = "-" if p["odometry_ate_rmse_m"] is None else f"{p['odometry_ate_rmse_m']:.3f} m"
-        lines.append(f"  {rid}: ATE {ate} (odometry alone {odo}), {p['scans_processed']} scans, "
+        lines.append(f"  {rid}: ATE {ate} ({p['estimate']}; odometry alone {odo}), {p['scans_processed']} scans, "
                      f"{p['scans_dropped']} dropped, cpu {p['cpu_s'] or 0:.1f} s, "
                      f"rss {p['max_rss_mb'] or 0:.0f} MB, exit {rep['exit_codes'].get(rid)}")
-        rel = p.get("relations")
-        if rel:
-            lines.append(f"      relation error {rel['trans_error_mean_m']:.3f} +- {rel['trans_error_std_m']:.3f} m, "
-                         f"{rel['rot_error_mean_deg']:.2f} +- {rel['rot_error_std_deg']:.2f} deg "
-                         f"({rel['count']} relations, {rel['missing']} not covered)")
+        for key, label in (("relations", p["estimate"]), ("relations_online", "online")):
+            rel = p.get(key)
+            if rel and (key == "relations" or p["estimate"] != "online"):
+                lines.append(f"      relation error ({label}) {rel['trans_error_mean_m']:.3f} +- "
+                             f"{rel['trans_error_std_m']:.3f} m, {rel['rot_error_mean_deg']:.2f} +- "
+                             f"{rel['rot_error_std_deg']:.2f} deg ({rel['count']} relations, "
+                             f"{rel['missing']} not covered)")
     m = rep["merges"]
     if m["data_exchanges"] or m["successful_transformations"]:
         clusters = ", ".join("+".join(c["members"]) for c in rep["clusters"]["final"])

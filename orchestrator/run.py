@@ -164,11 +164,15 @@ def run_fleet(cfg: RunConfig, progress=sys.stderr, summary_out=sys.stdout) -> in
                 break
         if interrupted.flag:
             stop_reason = "interrupted"
-        # Stop the world first so the maps are final, then ask every agent for its map.
+        # Stop the world first so the maps are final, then ask every agent for its trajectory
+        # (it solves its waiting loops) and then its map (drawn at that solution).
         stop_children(children[:1], cfg.grace_s)
-        final_maps = {}
+        final_maps, final_trajectories = {}, {}
         for rid, c in zip(ids, children[1:]):
             if c.poll() is None:
+                traj = observer.query_trajectory(rid)
+                if traj is not None:
+                    final_trajectories[rid] = traj
                 snap = observer.query_map(rid)
                 if snap is not None:
                     final_maps[rid] = snap
@@ -186,11 +190,12 @@ def run_fleet(cfg: RunConfig, progress=sys.stderr, summary_out=sys.stdout) -> in
     curve.score(final=True)
     rep = report_mod.build_report(
         cfg=cfg, plan_name=source_name, ids=ids, observer=observer, scorer=scorer, replay=replay,
-        final_maps=final_maps, coverage=(curve.t_s, curve.fraction), wall_time_s=wall,
+        final_maps=final_maps, final_trajectories=final_trajectories,
+        coverage=(curve.t_s, curve.fraction), wall_time_s=wall,
         exit_codes={c.name: c.exit_code for c in children},
         pids={c.name: c.pid for c in children},
         stop_reason=failure or stop_reason)
-    report_mod.write_run_folder(cfg.out, rep, observer, scorer, final_maps, replay)
+    report_mod.write_run_folder(cfg.out, rep, observer, scorer, final_maps, final_trajectories, replay)
     observer.close()
     print(report_mod.summary(rep, cfg.out), file=summary_out)
     if failure:

@@ -38,6 +38,7 @@ class Keys:
     # agent -> observers
     def status(self, robot): return self._robot(robot, "status")
     def map(self, robot): return self._robot(robot, "map")
+    def trajectory(self, robot): return self._robot(robot, "trajectory")
     def merges(self, robot): return self._robot(robot, "merges")
 
     # robot -> robot, over the radio (the receiver's radio gate drops what it could not hear)

@@ -13,11 +13,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol.schema import Array, Blob, Bool, Float, Int, Nested, RobotId, Str, StrList, Vec, spec
+from protocol.schema import (Array, Blob, Bool, Float, Int, Nested, ProtocolError, RobotId, Str, StrList, Vec,
+                             spec)
 
 MAX_BEAMS = 4096
 MAX_ROBOTS = 256
 MAX_MAP_DIM = 8192  # cells per side: 409.6 m at 5 cm
+MAX_TRAJECTORY = 300_000  # scans in a trajectory reply (12 MB): 2 h at 40 Hz
 
 
 @dataclass(frozen=True)
@@ -190,6 +192,28 @@ class MapSnapshot:
 
 
 @dataclass(frozen=True)
+class Trajectory:
+    """A robot's whole trajectory as it believes it now (answer to a trajectory query): one
+    row per scan its SLAM processed, oldest first; ``seqs`` int64 [n] the scans' ticks,
+    ``stamps`` float64 [n] their times (s, the source's clock), ``poses`` float64 [n, 3]
+    T_map_robot (x m, y m, theta rad) at the pose graph's current solution, so loop closures
+    found after a scan also correct it (``AgentStatus.pose`` is the belief at the scan's time).
+    A robot with more scans answers with its newest ``MAX_TRAJECTORY``."""
+
+    robot: str = spec(RobotId())
+    seqs: np.ndarray = spec(Array("int64", (None,), max_dim=MAX_TRAJECTORY, compress=True))
+    stamps: np.ndarray = spec(Array("float64", (None,), max_dim=MAX_TRAJECTORY, compress=True))
+    poses: np.ndarray = spec(Array("float64", (None, 3), max_dim=MAX_TRAJECTORY, compress=True))
+
+    def __post_init__(self):
+        n = len(self.seqs)
+        if len(self.stamps) != n or len(self.poses) != n:
+            raise ProtocolError("poses", f"{n} seqs, {len(self.stamps)} stamps and {len(self.poses)} poses differ")
+        if n > 1 and not (np.diff(self.seqs) > 0).all():
+            raise ProtocolError("seqs", "must increase")
+
+
+@dataclass(frozen=True)
 class TruthFrame:
     """World or log replay -> orchestrator only: true (or reference) poses (x, y, theta) in the
     world frame, float64 [n, 3], each robot's odometry origin T_world_odom (its true pose at
@@ -215,5 +239,5 @@ class Stop:
 MESSAGE_TYPES: dict[str, type] = {
     cls.__name__: cls
     for cls in (LaserScan, Odometry, VelocityCommand, PeerDetections, LinkRow, RadioFrame,
-                AgentStatus, MergeReport, MapSnapshot, TruthFrame, Stop)
+                AgentStatus, MergeReport, MapSnapshot, Trajectory, TruthFrame, Stop)
 }

@@ -146,21 +146,22 @@ def _dilated(mask: np.ndarray, cells: int) -> np.ndarray:
     return out
 
 
-def insert_scan(grid: LogOddsGrid, T_map_robot, ranges, angles, range_max: float,
-                params: MappingParams) -> tuple[LogOddsGrid, CellWindow]:
-    """Integrate one scan taken at pose ``T_map_robot`` (x, y, theta; sensor at the robot
-    origin). ``ranges`` [k] m and ``angles`` [k] rad (robot frame) of the beams to use, in
-    scan order; a beam reading ``range_max`` or more had no return and only clears free
-    space (up to ``min(range_max, params.no_return_free_range_m)``).
+@dataclass(frozen=True)
+class ScanFootprint:
+    """One scan's update of any grid on one cell lattice: ``delta`` (float32 [h, w]) is added
+    to the cells (``row0`` + i, ``col0`` + j) of ``lattice`` (a geometry whose origin and
+    resolution fix the cell edges; its shape plays no part). Grids whose origins lie whole
+    cells away from the lattice's take the same footprint."""
 
-    Per scan each cell gets at most one update of each kind: ``occupied_logodds`` if a beam
-    ends in it, or on the straight line joining the endpoints of consecutive beams less than
-    ``connect_hits_within_m`` apart (one surface: the line fills the gaps between beams that
-    would otherwise alias in scan matching); ``free_logodds`` if a beam passes through it,
-    unless it lies within ``hit_guard_cells`` of a cell hit in this scan (so beams grazing a
-    wall do not erode it). Log-odds are then clamped. Returns the new grid (grown if the
-    scan reached past the border) and the window of cells that may have changed.
-    """
+    lattice: GridGeometry
+    row0: int
+    col0: int
+    delta: np.ndarray
+
+
+def scan_footprint(lattice: GridGeometry, T_map_robot, ranges, angles, range_max: float,
+                   params: MappingParams) -> ScanFootprint:
+    """The update ``insert_scan`` makes for one scan, on the cells of ``lattice`` (see there)."""
     T = np.asarray(T_map_robot, float)
     ranges = np.asarray(ranges, float)
     angles = np.asarray(angles, float)
@@ -172,10 +173,7 @@ def insert_scan(grid: LogOddsGrid, T_map_robot, ranges, angles, range_max: float
     phi = T[2] + angles
     dirs = np.stack([np.cos(phi), np.sin(phi)], axis=-1)
     ends = T[:2] + free_len[:, None] * dirs
-    grid = grown_to_cover(grid, np.minimum(ends.min(axis=0, initial=np.inf), T[:2]),
-                          np.maximum(ends.max(axis=0, initial=-np.inf), T[:2]), params.growth_chunk_m)
-    g = grid.geometry
-
+    g = lattice
     step = params.ray_step_cells * g.resolution
     sensor = np.broadcast_to(T[:2], ends.shape)
     free_rows, free_cols = (a.reshape(-1) for a in _segment_cells(g, sensor, ends, step))
@@ -192,19 +190,57 @@ def insert_scan(grid: LogOddsGrid, T_map_robot, ranges, angles, range_max: float
 
     all_rows = np.concatenate([free_rows, hit_rows])
     all_cols = np.concatenate([free_cols, hit_cols])
-    window = CellWindow(int(all_rows.min()), int(all_rows.max()) + 1,
-                        int(all_cols.min()), int(all_cols.max()) + 1)
-    width = window.col1 - window.col0
-    size = (window.row1 - window.row0) * width
+    row0, col0 = int(all_rows.min()), int(all_cols.min())
+    height, width = int(all_rows.max()) + 1 - row0, int(all_cols.max()) + 1 - col0
+    size = height * width
     is_hit = np.zeros(size, bool)
-    is_hit[(hit_rows - window.row0) * width + (hit_cols - window.col0)] = True
+    is_hit[(hit_rows - row0) * width + (hit_cols - col0)] = True
     is_free = np.zeros(size, bool)
-    is_free[(free_rows - window.row0) * width + (free_cols - window.col0)] = True
+    is_free[(free_rows - row0) * width + (free_cols - col0)] = True
     is_free &= ~_dilated(is_hit.reshape(-1, width), params.hit_guard_cells).reshape(-1)
     delta = (is_free * np.float32(params.free_logodds) + is_hit * np.float32(params.occupied_logodds))
+    return ScanFootprint(lattice, row0, col0, delta.reshape(height, width))
+
+
+def apply_footprint(grid: LogOddsGrid, footprint: ScanFootprint,
+                    params: MappingParams) -> tuple[LogOddsGrid, CellWindow]:
+    """``grid`` grown to hold ``footprint`` (in whole chunks), updated by it and clamped, and
+    the window of cells that may have changed. The grid's origin must lie whole cells away
+    from the footprint's lattice origin."""
+    lat, g = footprint.lattice, grid.geometry
+    shift = np.array([(lat.origin_y - g.origin_y) / g.resolution, (lat.origin_x - g.origin_x) / g.resolution])
+    if not math.isclose(lat.resolution, g.resolution) or np.any(np.abs(shift - np.rint(shift)) > 1e-6):
+        raise ValueError("apply_footprint: the grid is not on the footprint's cell lattice")
+    height, width = footprint.delta.shape
+    corner = lat.center_of(np.array([footprint.row0, footprint.row0 + height - 1]),
+                           np.array([footprint.col0, footprint.col0 + width - 1]))
+    grid = grown_to_cover(grid, corner[0], corner[1], params.growth_chunk_m)
+    g = grid.geometry
+    row0 = footprint.row0 + int(round((lat.origin_y - g.origin_y) / g.resolution))
+    col0 = footprint.col0 + int(round((lat.origin_x - g.origin_x) / g.resolution))
+    window = CellWindow(row0, row0 + height, col0, col0 + width)
     logodds = grid.logodds.copy()
     rows, cols = window.slices
-    patch = logodds[rows, cols] + delta.reshape(-1, width)
+    patch = logodds[rows, cols] + footprint.delta
     np.clip(patch, -params.clamp_logodds, params.clamp_logodds, out=patch)
     logodds[rows, cols] = patch
     return LogOddsGrid(g, logodds), window
+
+
+def insert_scan(grid: LogOddsGrid, T_map_robot, ranges, angles, range_max: float,
+                params: MappingParams) -> tuple[LogOddsGrid, CellWindow]:
+    """Integrate one scan taken at pose ``T_map_robot`` (x, y, theta; sensor at the robot
+    origin). ``ranges`` [k] m and ``angles`` [k] rad (robot frame) of the beams to use, in
+    scan order; a beam reading ``range_max`` or more had no return and only clears free
+    space (up to ``min(range_max, params.no_return_free_range_m)``).
+
+    Per scan each cell gets at most one update of each kind: ``occupied_logodds`` if a beam
+    ends in it, or on the straight line joining the endpoints of consecutive beams less than
+    ``connect_hits_within_m`` apart (one surface: the line fills the gaps between beams that
+    would otherwise alias in scan matching); ``free_logodds`` if a beam passes through it,
+    unless it lies within ``hit_guard_cells`` of a cell hit in this scan (so beams grazing a
+    wall do not erode it). Log-odds are then clamped. Returns the new grid (grown if the
+    scan reached past the border) and the window of cells that may have changed.
+    """
+    return apply_footprint(grid, scan_footprint(grid.geometry, T_map_robot, ranges, angles, range_max,
+                                                params), params)

@@ -9,9 +9,10 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from agent.core.appendlog import AppendLog
 from agent.core.explore import ExploreParams, ExplorerState, explore_step
 from agent.core.grid import GridGeometry, occupancy_int8
-from agent.core.slam import SlamParams, SlamState, slam_step
+from agent.core.slam import SlamParams, SlamState, finished, slam_step
 from protocol.messages import LaserScan
 
 
@@ -27,13 +28,15 @@ class RobotParams:
 @dataclass(frozen=True)
 class RobotState:
     """``slam`` is None until the first scan; ``explorer_status`` is 'starting' until then,
-    later 'exploring', 'recovering' or 'done' ('driven' when it does not drive itself); ``last_stamp`` sim time (s) of the last scan."""
+    later 'exploring', 'recovering' or 'done' ('driven' when it does not drive itself);
+    ``last_stamp`` sim time (s) of the last scan."""
 
     slam: SlamState | None = None
     explorer: ExplorerState = field(default_factory=ExplorerState)
     explorer_status: str = "starting"
     scans_processed: int = 0
     last_stamp: float = 0.0
+    scan_ticks: AppendLog = AppendLog(2)   # (seq, stamp s) of every scan SLAM processed, in order
 
 
 def robot_init() -> RobotState:
@@ -69,15 +72,31 @@ def robot_step(state: RobotState, scan: LaserScan, params: RobotParams, sighting
     keep = beams_off_peers(scan.ranges, angles, sightings, params.peer_mask_radius_m)
     slam = slam_step(state.slam, scan.ranges[keep], angles[keep], scan.range_max, scan.odom,
                      params.slam)
+    state = replace(state, slam=slam, scans_processed=state.scans_processed + 1, last_stamp=scan.stamp,
+                    scan_ticks=state.scan_ticks.appended((scan.seq, scan.stamp)))
     if not params.drive:
-        return (replace(state, slam=slam, explorer_status="driven", scans_processed=state.scans_processed + 1,
-                        last_stamp=scan.stamp), 0.0, 0.0)
+        return replace(state, explorer_status="driven"), 0.0, 0.0
     logodds, geometry = (slam.grid.logodds, slam.grid.geometry) if explore_map is None else explore_map
     explorer, v, w, status = explore_step(
         state.explorer, logodds, geometry, slam.pose, scan.ranges, angles,
         scan.range_max, scan.stamp, params.explore, avoid_goals)
-    return (replace(state, slam=slam, explorer=explorer, explorer_status=status,
-                    scans_processed=state.scans_processed + 1, last_stamp=scan.stamp), v, w)
+    return replace(state, explorer=explorer, explorer_status=status), v, w
+
+
+def robot_finished(state: RobotState, params: RobotParams) -> RobotState:
+    """``state`` with its SLAM's waiting loop constraints solved in (``slam.finished``): what
+    a robot does before it reports its final map and trajectory."""
+    slam = None if state.slam is None else finished(state.slam, params.slam)
+    return state if slam is state.slam else replace(state, slam=slam)
+
+
+def robot_trajectory(state: RobotState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(seqs int64 [n], stamps s [n], T_map_robot [n, 3]) of every scan SLAM processed, at the
+    pose graph's current solution."""
+    if state.slam is None:
+        return np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 3))
+    ticks = state.scan_ticks.array()
+    return ticks[:, 0].astype(np.int64), ticks[:, 1], state.slam.trajectory()
 
 
 def robot_map(state: RobotState) -> tuple[np.ndarray, GridGeometry]:

@@ -1,63 +1,84 @@
-"""One robot's scan-to-map SLAM step (pure: no clock, no RNG, no I/O).
+"""One robot's SLAM step: scan-to-submap tracking, loop closure and a pose graph (pure: no
+clock, no RNG, no I/O; after Hess et al. 2016, "Real-time loop closure in 2D LIDAR SLAM").
 
 ``slam_step(state, ranges, angles, range_max, odom_pose, params)`` returns a new
 ``SlamState``; the previous state stays valid and unchanged (its arrays are read-only and
 never written, the new state shares the ones that did not change).
 
-Frames: the map frame is the odometry frame at the first scan (``T_map_odom`` starts at the
-identity); ``pose`` is T_map_robot, the laser sits at the robot origin.
-Per step: predict the pose from the odometry increment, always match the scan to the map
-(falling back to the prediction when the match is poor), and insert the scan only when the
-robot has moved or turned enough since the last insertion. The first scan is inserted at
-the first odometry pose.
+Frames: the map frame is the odometry frame at the first scan; ``pose`` is T_map_robot,
+the laser sits at the robot origin. Tracking runs in a *local* frame that starts equal to
+the map frame and is never corrected (it drifts smoothly); the pose graph supplies
+``T_map_local``.
+
+Per scan:
+1. Tracking (``tracking``): predict from odometry, match the scan to the older active
+   submap, fall back to the prediction when nothing matches.
+2. When the robot has moved or turned enough since the last node, and the match was good
+   (or the scan sees only unmapped ground), the scan becomes a *node*: it goes into the
+   active submaps (``submaps``) and into the map-frame grid, and joins the pose graph
+   (``slamgraph``) with what tracking measured.
+3. Loop closure (``loopclosure``): the node is searched for in older finished submaps
+   nearby; verified matches become robust constraints.
+4. When new loop constraints wait and the graph's schedule allows (``GraphParams``), the
+   graph is solved, ``T_map_local`` follows the newest node, and the map-frame grid is
+   re-rendered from the submaps at their new poses if any node moved more than the redraw
+   tolerance (else the grid keeps the scans where they were drawn, ``drawn``).
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from functools import cached_property
 
 import numpy as np
 
-from agent.core.mapping import LogOddsGrid, MappingParams, empty_grid, insert_scan
-from agent.core.scanmatch import (LikelihoodField, MatchParams, field_from_grid, match_scan,
-                                  refreshed_field, scan_points)
+from agent.core.appendlog import AppendLog
+from agent.core.grid import GridGeometry
+from agent.core.loopclosure import LoopParams, closed_loops
+from agent.core.mapping import LogOddsGrid, ScanFootprint, apply_footprint, insert_scan, scan_footprint
+from agent.core.scanmatch import (LikelihoodField, MatchParams, field_from_grid, refreshed_field,
+                                  scan_points)
 from agent.core.se2 import between, compose, inverse
+from agent.core.slamgraph import (GraphParams, SlamGraph, due, first_graph, solved, with_loops,
+                                  with_node, with_submap)
+from agent.core.submaps import Submap, SubmapParams, active, new_submap, rendered, submap_correction
+from agent.core.submaps import with_node as submaps_with_node
+from agent.core.tracking import Prediction, TrackingParams, predict, track, voxel_filtered
 
 
 @dataclass(frozen=True)
 class SlamParams:
-    """SLAM settings; ``mapping`` and ``matching`` hold the components' own."""
+    """SLAM settings; the components hold their own."""
 
-    resolution_m: float = 0.05             # grid cell size, m
-    initial_half_size_m: float = 6.0       # the first grid: a square of side ~2x this, m
     min_range_m: float = 0.1               # beams shorter than this are ignored (self-hits), m
-    insert_min_distance_m: float = 0.1     # insert once moved this far since the last insertion, m
+    max_range_m: float = 50.0              # readings beyond this count as no return (real lasers
+                                           # see far; far endpoints cost time and add little), m
+    insert_min_distance_m: float = 0.1     # a new node once moved this far since the last node, m
     insert_min_rotation_rad: float = 0.1   # ... or turned this much, rad
-    prior_sigma_xy_m: float = 0.01         # std. dev. of the predicted position at zero motion, m
-    prior_sigma_theta_rad: float = 0.005   # ... of the predicted heading at zero motion, rad
-    odom_error_fraction: float = 0.1       # the prediction's std. devs. grow by this fraction of
-                                           # the odometry increment (m per m, rad per rad)
-    min_match_quality: float = 0.4         # below this inlier fraction the match is rejected and
-                                           # the pose follows odometry
-    min_match_points: int = 20             # with fewer returns than this the pose follows odometry
-    mapping: MappingParams = field(default_factory=MappingParams)
-    matching: MatchParams = field(default_factory=MatchParams)
+    node_voxel_m: float = 0.1              # a node keeps one endpoint per voxel for loop search, m
+    redraw_tolerance_m: float = 0.025      # after a solve the map is re-rendered only if some node
+                                           # moved a point ``redraw_reach_m`` from it more than this, m
+    redraw_reach_m: float = 10.0           # ... m
+    tracking: TrackingParams = field(default_factory=TrackingParams)
+    submaps: SubmapParams = field(default_factory=SubmapParams)
+    loop: LoopParams = field(default_factory=LoopParams)
+    graph: GraphParams = field(default_factory=GraphParams)
 
     def __post_init__(self):
-        for name in ("resolution_m", "initial_half_size_m", "prior_sigma_xy_m",
-                     "prior_sigma_theta_rad"):
-            if not getattr(self, name) > 0.0:
-                raise ValueError(f"SlamParams: {name} must be > 0")
+        if not (self.max_range_m > 0.0 and self.node_voxel_m > 0.0):
+            raise ValueError("SlamParams: max_range_m and node_voxel_m must be > 0")
         for name in ("min_range_m", "insert_min_distance_m", "insert_min_rotation_rad",
-                     "odom_error_fraction"):
+                     "redraw_tolerance_m", "redraw_reach_m"):
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f"SlamParams: {name} must be >= 0")
-        if not 0.0 <= self.min_match_quality <= 1.0:
-            raise ValueError("SlamParams: min_match_quality must be in [0, 1]")
+
+    @property
+    def matching(self) -> MatchParams:
+        return self.tracking.matching
 
 
-def _frozen(pose) -> np.ndarray:
-    out = np.array(pose, float)
+def _frozen(a) -> np.ndarray:
+    out = np.array(a, float)
     out.setflags(write=False)
     return out
 
@@ -65,17 +86,31 @@ def _frozen(pose) -> np.ndarray:
 @dataclass(frozen=True)
 class SlamState:
     """After a step: ``pose`` T_map_robot; ``odom_pose`` the odometry pose of that scan;
-    ``grid`` the map; ``field`` its likelihood field; ``last_insert_pose`` where the last
-    inserted scan was taken (map frame); ``match_quality`` of this step's match (nan on the
-    first scan); counters of scans seen, inserted, rejected matches (odometry used instead)
+    ``grid`` the map (map frame); ``field`` its likelihood field (computed when first read);
+    ``drawn`` [N, 3] the map poses at which the nodes' scans are in ``grid``;
+    ``local_pose`` T_local_robot; ``T_map_local``; ``odom_anchor`` the odometry and local
+    poses [2, 3] at the last scan whose odometry moved; ``submaps`` every submap (the last
+    one or two are active); ``tracking_field`` the likelihood field of the submap tracking
+    matches against; ``graph`` the pose graph; ``trajectory_log`` per scan (node, T_node_scan);
+    ``matching`` the matcher settings (for ``field``); ``match_quality`` of this step's
+    match (nan on the first scan); ``lost_travel_m`` odometry distance since the last good
+    match; counters of scans seen, nodes inserted, rejected matches (odometry used instead)
     and correlative searches run."""
 
     pose: np.ndarray
     odom_pose: np.ndarray
     grid: LogOddsGrid
-    field: LikelihoodField
-    last_insert_pose: np.ndarray
+    drawn: np.ndarray
+    local_pose: np.ndarray
+    T_map_local: np.ndarray
+    odom_anchor: np.ndarray
+    submaps: tuple[Submap, ...]
+    tracking_field: LikelihoodField
+    graph: SlamGraph
+    trajectory_log: AppendLog
+    matching: MatchParams
     match_quality: float
+    lost_travel_m: float
     scans: int
     inserted: int
     rejected: int
@@ -84,6 +119,26 @@ class SlamState:
     @property
     def T_map_odom(self) -> np.ndarray:
         return compose(self.pose, inverse(self.odom_pose))
+
+    @property
+    def last_insert_pose(self) -> np.ndarray:
+        """T_local_robot of the newest node."""
+        return self.graph.node_local[-1]
+
+    @property
+    def loops(self) -> int:
+        """Loop-closure constraints accepted so far."""
+        return self.graph.loops
+
+    @cached_property
+    def field(self) -> LikelihoodField:
+        return field_from_grid(self.grid, self.matching)
+
+    def trajectory(self) -> np.ndarray:
+        """[scans, 3] T_map_robot of every scan so far, at the graph's current node poses
+        (what the robot now believes; ``pose`` was its belief at each scan's time)."""
+        log = self.trajectory_log.array()
+        return compose(self.graph.node_map[log[:, 0].astype(np.int64)], log[:, 1:])
 
 
 def _checked(ranges, angles, range_max, odom_pose):
@@ -105,41 +160,133 @@ def _checked(ranges, angles, range_max, odom_pose):
     return np.minimum(ranges, range_max), angles, odom
 
 
+def _first_state(ranges, angles, range_max, odom, points, params: SlamParams) -> SlamState:
+    blank = new_submap(odom, 0, params.submaps)
+    footprint = scan_footprint(blank.grid.geometry, odom, ranges, angles, range_max, params.submaps.mapping)
+    submaps, _ = submaps_with_node((blank,), footprint, 0, odom, params.submaps)
+    graph = with_submap(first_graph(odom, voxel_filtered(points, params.node_voxel_m)), odom)
+    pose = _frozen(odom)
+    return SlamState(pose, pose, submaps[0].grid, _frozen([odom]), pose, _frozen(np.zeros(3)),
+                     _frozen([odom, odom]), submaps, field_from_grid(submaps[0].grid, params.matching), graph,
+                     AppendLog(4).appended([0.0, 0.0, 0.0, 0.0]), params.matching, math.nan, 0.0, 1, 1, 0, 0)
+
+
+def _rendered_map(submaps: tuple[Submap, ...], graph: SlamGraph, params: SlamParams) -> LogOddsGrid:
+    """The map-frame grid from the even submaps (they hold every node once)."""
+    parts = [(s.grid, submap_correction(graph.submap_map[i], s.anchor)) for i, s in enumerate(submaps)
+             if i % 2 == 0]
+    return rendered(parts, params.submaps.mapping.clamp_logodds)
+
+
+def _drawn(grid: LogOddsGrid, footprint: ScanFootprint, T_map_local, local, ranges, angles, range_max,
+           params: SlamParams) -> tuple[LogOddsGrid, np.ndarray]:
+    """The map grid with the node's scan drawn in, and the map pose it was drawn at. When
+    ``T_map_local`` is within the redraw tolerance of a whole-cell shift, the local
+    footprint is reused, shifted; else the scan is inserted at T_map_local * local."""
+    res = footprint.lattice.resolution
+    cells = np.rint(np.asarray(T_map_local[:2]) / res)
+    off = (np.hypot(*(np.asarray(T_map_local[:2]) - cells * res))
+           + abs(float(T_map_local[2])) * params.redraw_reach_m)
+    if off <= params.redraw_tolerance_m:
+        lat = footprint.lattice
+        shifted = replace(footprint, lattice=GridGeometry(res, lat.origin_x + cells[0] * res,
+                                                          lat.origin_y + cells[1] * res, 1, 1))
+        grid, _ = apply_footprint(grid, shifted, params.submaps.mapping)
+        return grid, compose([cells[0] * res, cells[1] * res, 0.0], local)
+    T_map_robot = compose(T_map_local, local)
+    grid, _ = insert_scan(grid, T_map_robot, ranges, angles, range_max, params.submaps.mapping)
+    return grid, T_map_robot
+
+
+def _node_added(state: SlamState, local: np.ndarray, ranges, angles, range_max, points,
+                params: SlamParams):
+    """(submaps, tracking field, map grid, drawn poses, graph, T_map_local) once the scan at
+    ``local`` became a node."""
+    node = state.graph.nodes
+    T_map_local = state.T_map_local
+    T_map_robot = compose(T_map_local, local)
+    tracked = active(state.submaps, params.submaps)[0]
+    footprint = scan_footprint(state.submaps[tracked].grid.geometry, local, ranges, angles, range_max,
+                               params.submaps.mapping)
+    submaps, changed = submaps_with_node(state.submaps, footprint, node, local, params.submaps)
+    now_tracked = active(submaps, params.submaps)[0]
+    if now_tracked == tracked:
+        tracking_field = refreshed_field(state.tracking_field, submaps[tracked].grid, changed, params.matching)
+    else:
+        tracking_field = field_from_grid(submaps[now_tracked].grid, params.matching)
+    grid, drawn_pose = _drawn(state.grid, footprint, T_map_local, local, ranges, angles, range_max, params)
+    graph = state.graph
+    for _ in range(len(submaps) - len(state.submaps)):
+        graph = with_submap(graph, T_map_robot)
+    own = [i for i, s in enumerate(submaps) if s.first_node <= node < s.first_node + s.nodes]
+    graph = with_node(graph, local, T_map_robot, voxel_filtered(points, params.node_voxel_m),
+                      [(i, submaps[i].anchor) for i in own], params.graph)
+    graph = with_loops(graph, closed_loops(graph, submaps, node, own, params.submaps.nodes_per_submap,
+                                           params.loop, params.matching), params.graph)
+    drawn = _frozen(np.vstack([state.drawn, drawn_pose]))
+    if due(graph, params.graph):
+        graph = solved(graph, params.graph)
+        T_map_local = _frozen(compose(graph.node_map[-1], inverse(local)))
+        moved = between(drawn, graph.node_map)
+        if np.max(np.hypot(moved[:, 0], moved[:, 1]) + np.abs(moved[:, 2]) * params.redraw_reach_m) \
+                > params.redraw_tolerance_m:
+            grid, drawn = _rendered_map(submaps, graph, params), graph.node_map
+    return submaps, tracking_field, grid, drawn, graph, T_map_local
+
+
 def slam_step(state: SlamState | None, ranges, angles, range_max: float, odom_pose,
               params: SlamParams) -> SlamState:
     """Process one scan. ``state`` is None for the first scan. ``ranges`` [k] m (a beam
     reading ``range_max`` or +inf had no return), ``angles`` [k] rad in the robot frame,
     ``odom_pose`` (x, y, theta) the odometry pose at capture time."""
     ranges, angles, odom = _checked(ranges, angles, range_max, odom_pose)
+    range_max = min(range_max, params.max_range_m)
+    ranges = np.minimum(ranges, range_max)
     usable = ranges >= params.min_range_m
     ranges, angles = ranges[usable], angles[usable]
-    if state is None:
-        grid = empty_grid(params.resolution_m, odom[:2], params.initial_half_size_m)
-        grid, _ = insert_scan(grid, odom, ranges, angles, range_max, params.mapping)
-        return SlamState(_frozen(odom), _frozen(odom), grid,
-                         field_from_grid(grid, params.matching), _frozen(odom), math.nan, 1, 1, 0, 0)
-
-    increment = between(state.odom_pose, odom)
-    prior = compose(state.pose, increment)
-    grow = params.odom_error_fraction
-    prior_sigma = (params.prior_sigma_xy_m + grow * math.hypot(increment[0], increment[1]),
-                   params.prior_sigma_theta_rad + grow * abs(increment[2]))
     points = scan_points(ranges, angles, range_max)
-    if len(points) >= params.min_match_points:
-        match = match_scan(state.field, points, prior, prior_sigma, params.matching)
-        quality, searched = match.quality, int(match.searched)
-    else:
-        match, quality, searched = None, 0.0, 0
-    accepted = match is not None and quality >= params.min_match_quality
-    pose = match.pose if accepted else prior
+    if state is None:
+        return _first_state(ranges, angles, range_max, odom, points, params)
 
-    moved = between(state.last_insert_pose, pose)
-    grid, fld, last_insert, inserted = state.grid, state.field, state.last_insert_pose, state.inserted
-    if (math.hypot(moved[0], moved[1]) >= params.insert_min_distance_m
-            or abs(moved[2]) >= params.insert_min_rotation_rad):
-        grid, changed = insert_scan(grid, pose, ranges, angles, range_max, params.mapping)
-        fld = refreshed_field(fld, grid, changed, params.matching)
-        last_insert, inserted = _frozen(pose), inserted + 1
-    return SlamState(_frozen(pose), _frozen(odom), grid, fld, last_insert, quality,
-                     state.scans + 1, inserted, state.rejected + int(not accepted),
-                     state.searched + searched)
+    prediction: Prediction = predict(state.odom_anchor[0], state.odom_anchor[1], state.odom_pose,
+                                     state.local_pose, odom, params.tracking)
+    tracked_submap = state.submaps[active(state.submaps, params.submaps)[0]]
+    tracked = track(tracked_submap.grid, state.tracking_field, points, prediction, state.lost_travel_m,
+                    params.tracking)
+    local = _frozen(tracked.pose if tracked.pose is not None else prediction.pose)
+    good = tracked.pose is not None and tracked.quality >= params.tracking.good_match_quality
+    lost_travel = 0.0 if good else state.lost_travel_m + prediction.driven_m
+
+    moved = between(state.last_insert_pose, local)
+    far_enough = (math.hypot(moved[0], moved[1]) >= params.insert_min_distance_m
+                  or abs(moved[2]) >= params.insert_min_rotation_rad)
+    # A scan that contradicts the map stays out of it; one that sees only new ground goes in.
+    if far_enough and (good or tracked.mapped < params.tracking.min_match_points):
+        submaps, tracking_field, grid, drawn, graph, T_map_local = _node_added(
+            state, local, ranges, angles, range_max, points, params)
+        inserted = state.inserted + 1
+        log = state.trajectory_log.appended([graph.nodes - 1, 0.0, 0.0, 0.0])
+    else:
+        submaps, tracking_field, grid, graph = state.submaps, state.tracking_field, state.grid, state.graph
+        drawn = state.drawn
+        T_map_local, inserted = state.T_map_local, state.inserted
+        log = state.trajectory_log.appended([graph.nodes - 1, *between(graph.node_local[-1], local)])
+    anchor = _frozen([odom, local]) if prediction.live else state.odom_anchor
+    return SlamState(_frozen(compose(T_map_local, local)), _frozen(odom), grid, drawn, local, T_map_local,
+                     anchor, submaps, tracking_field, graph, log, params.matching, tracked.quality,
+                     lost_travel, state.scans + 1, inserted, state.rejected + int(tracked.pose is None),
+                     state.searched + tracked.searched)
+
+
+def finished(state: SlamState, params: SlamParams) -> SlamState:
+    """``state`` with the loop constraints still waiting for a solve taken in (the final
+    optimisation at the end of a run): the graph solved, the map re-rendered, the pose on
+    the newest node. ``state`` itself when nothing waits."""
+    if state.graph.pending_loops == 0:
+        return state
+    graph = solved(state.graph, params.graph)
+    last_node = graph.node_local[-1]
+    T_map_local = _frozen(compose(graph.node_map[-1], inverse(last_node)))
+    grid = _rendered_map(state.submaps, graph, params)
+    return replace(state, pose=_frozen(compose(T_map_local, state.local_pose)), grid=grid,
+                   drawn=graph.node_map, T_map_local=T_map_local, graph=graph)

@@ -2,8 +2,8 @@
 
 It subscribes only to its own robot's sensor keys, answers each scan with a velocity
 command tagged with the scan's tick (this is what ``--lockstep`` waits for), publishes its
-status per scan and a map snapshot every ``--map-every`` sim seconds, answers map queries,
-and exits 0 on SIGTERM, SIGINT or a Stop message. Callbacks only store bytes; the loop does
+status per scan and a map snapshot every ``--map-every`` sim seconds, answers map and
+trajectory queries, and exits 0 on SIGTERM, SIGINT or a Stop message. Callbacks only store bytes; the loop does
 the work. A peer's bad message is counted and logged, never fatal.
 """
 from __future__ import annotations
@@ -24,14 +24,14 @@ import zenoh
 from agent.core.meeting import cluster_view, meeting_init, run_merge_job
 from agent.core.meeting_params import params_for_mode
 from agent.core.radio import RadioGate
-from agent.core.robot import RobotParams, robot_init, robot_map
+from agent.core.robot import RobotParams, robot_finished, robot_init, robot_map, robot_trajectory
 from agent.core.tick import agent_tick, finish_jobs
 from agent.shell.radio import PeerRadio
 from protocol import codec
 from protocol.argtypes import positive
 from protocol.keys import Keys
-from protocol.messages import (AgentStatus, LaserScan, LinkRow, MapSnapshot, MergeReport, PeerDetections,
-                               Stop, VelocityCommand)
+from protocol.messages import (MAX_TRAJECTORY, AgentStatus, LaserScan, LinkRow, MapSnapshot, MergeReport,
+                               PeerDetections, Stop, Trajectory, VelocityCommand)
 from protocol.net import open_session
 from protocol.schema import ProtocolError
 
@@ -110,7 +110,8 @@ class AgentNode:
                       s.declare_subscriber(keys.peers(robot), self.inbox.callback("peers")),
                       s.declare_subscriber(keys.links(robot), self.inbox.callback("links")),
                       s.declare_subscriber(keys.stop, self.inbox.callback("stop"))]
-        self._queries = s.declare_queryable(keys.map(robot), zenoh.handlers.FifoChannel(16))
+        self._queries = [s.declare_queryable(keys.map(robot), zenoh.handlers.FifoChannel(16)),
+                         s.declare_queryable(keys.trajectory(robot), zenoh.handlers.FifoChannel(16))]
         self._cmd_pub = s.declare_publisher(keys.cmd(robot), congestion_control=zenoh.CongestionControl.BLOCK)
         self._status_pub = s.declare_publisher(keys.status(robot))
         self._map_pub = s.declare_publisher(keys.map(robot), congestion_control=zenoh.CongestionControl.BLOCK)
@@ -240,21 +241,27 @@ class AgentNode:
         return MapSnapshot(self.robot, seq, stamp, g.resolution, (g.origin_x, g.origin_y), occupancy,
                            tuple(members))
 
+    def _trajectory(self) -> Trajectory:
+        """Solves the loops still waiting first (the end of a run asks for this before the
+        final map, so the map is drawn at the same solution)."""
+        self.state = robot_finished(self.state, self.params)
+        seqs, stamps, poses = (a[-MAX_TRAJECTORY:] for a in robot_trajectory(self.state))
+        return Trajectory(self.robot, seqs, stamps, poses)
+
     def _answer_queries(self) -> None:
-        while True:
-            q = self._queries.try_recv()
-            if q is None:
-                return
-            with q:
-                stamp = self.state.last_stamp
-                q.reply(self.keys.map(self.robot),
-                        codec.encode(self._snapshot(self.last_seq or 0, stamp)))
+        answers = ((self.keys.map(self.robot), lambda: self._snapshot(self.last_seq or 0, self.state.last_stamp)),
+                   (self.keys.trajectory(self.robot), self._trajectory))
+        for queries, (key, answer) in zip(self._queries, answers):
+            while (q := queries.try_recv()) is not None:
+                with q:
+                    q.reply(key, codec.encode(answer()))
 
     def close(self) -> None:
         self._token.undeclare()
         for s in self._subs:
             s.undeclare()
-        self._queries.undeclare()
+        for q in self._queries:
+            q.undeclare()
         if self.radio is not None:
             self.radio.close()
 

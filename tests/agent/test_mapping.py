@@ -137,3 +137,28 @@ def test_bad_input_is_named():
         MappingParams(free_logodds=0.1)
     with pytest.raises(ValueError, match="float32"):
         LogOddsGrid(GridGeometry(1.0, 0.0, 0.0, 2, 2), np.zeros((2, 2)))
+
+
+def test_one_footprint_updates_grids_on_the_same_lattice_as_insert_scan_would():
+    from agent.core.mapping import apply_footprint, scan_footprint
+    a = empty_grid(0.05, (0.0, 0.0), 2.0)
+    b = empty_grid(0.05, (1.3, -0.4), 1.0)               # another origin, whole cells away
+    pose, ranges, angles = [0.1, 0.2, 0.3], np.array([1.5, 2.5, 10.0, 0.8]), np.array([-1.0, 0.0, 0.5, 1.2])
+    fp = scan_footprint(a.geometry, pose, ranges, angles, 10.0, MappingParams())
+    via_a, _ = apply_footprint(a, fp, MappingParams())
+    np.testing.assert_array_equal(via_a.logodds, insert_scan(a, pose, ranges, angles, 10.0, MappingParams())[0].logodds)
+    # On b the cell edges are the same lines computed from another origin: floating point may
+    # put a sample lying exactly on an edge in the other cell, nothing more.
+    via_b, _ = apply_footprint(b, fp, MappingParams())
+    direct_b, _ = insert_scan(b, pose, ranges, angles, 10.0, MappingParams())
+    assert via_b.geometry == direct_b.geometry
+    differ = via_b.logodds != direct_b.logodds
+    assert differ.sum() <= 2 and np.count_nonzero(direct_b.logodds) > 100
+
+
+def test_a_footprint_does_not_fit_a_grid_off_its_lattice():
+    from agent.core.mapping import apply_footprint, scan_footprint
+    fp = scan_footprint(empty_grid(0.05, (0.0, 0.0), 1.0).geometry, [0, 0, 0], [1.0], [0.0], 5.0, MappingParams())
+    off = LogOddsGrid(GridGeometry(0.05, 0.012, 0.0, 10, 10), np.zeros((10, 10), np.float32))
+    with pytest.raises(ValueError, match="lattice"):
+        apply_footprint(off, fp, MappingParams())

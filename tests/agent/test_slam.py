@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 
 from agent.core.se2 import between, compose, wrap
-from agent.core.slam import SlamParams, slam_step
+from agent.core.loopclosure import LoopParams
+from agent.core.slam import SlamParams, finished, slam_step
+from agent.core.slamgraph import GraphParams
 from worldsim.lidar import cast_rays
 
 BEAMS = np.linspace(-math.pi / 2, math.pi / 2, 181)
@@ -114,6 +116,40 @@ def test_loop_through_rooms_stays_within_a_cell_while_odometry_drifts(loop_run):
     assert state.rejected == 0
 
 
+def test_the_loop_is_closed_and_closing_it_halves_the_error(loop_run):
+    truth, estimated, _, state = loop_run
+    assert state.loops >= 5                                # the revisits were recognised
+    final = compose(truth[0], state.trajectory())         # every scan at the graph's poses
+    assert final.shape == truth.shape
+    np.testing.assert_allclose(final[-1], estimated[-1], atol=1e-9)   # the newest pose is the online one
+    assert math.sqrt(np.mean(position_errors(final, truth) ** 2)) <= 0.05
+    # The same run with loop closure off drifts: tracking alone is no match for it.
+    rng = np.random.default_rng(7)
+    odom = noisy_odometry(truth, rng)
+    no_loops = SlamParams(loop=LoopParams(searches_per_node=0))
+    open_loop, state_open = run(truth, odom, rooms_walls(), rng, no_loops)
+    assert state_open.loops == 0
+    rmse = lambda e: math.sqrt(np.mean(position_errors(e, truth) ** 2))
+    assert rmse(estimated) < 0.6 * rmse(open_loop)
+
+
+def test_finishing_solves_the_loops_still_waiting():
+    # Solving is put off for the whole run; finishing takes the waiting loops in.
+    rng = np.random.default_rng(11)
+    truth = drive(WAYPOINTS, (2.0, 2.0, 0.3))
+    odom = noisy_odometry(truth, rng)
+    never = SlamParams(graph=GraphParams(optimize_every_m=1e9))
+    online, state = run(truth, odom, rooms_walls(), rng, never)
+    assert state.graph.pending_loops == state.loops >= 5
+    done = finished(state, never)
+    assert done.graph.pending_loops == 0 and finished(done, never) is done
+    rmse = lambda e: math.sqrt(np.mean(position_errors(e, truth) ** 2))
+    before, after = rmse(compose(truth[0], state.trajectory())), rmse(compose(truth[0], done.trajectory()))
+    assert after < 0.5 * before and after <= 0.05
+    np.testing.assert_allclose(done.pose, compose(done.T_map_local, done.local_pose), atol=1e-12)
+    assert done.grid.geometry.resolution == state.grid.geometry.resolution
+
+
 def test_an_odometry_jump_is_caught_by_the_search_and_leaves_no_trace():
     rng = np.random.default_rng(8)
     truth = drive(WAYPOINTS[:4], (2.0, 2.0, 0.3))
@@ -184,9 +220,25 @@ def test_poor_match_falls_back_to_odometry():
                       [0.0, 0.0, 0.0], SlamParams())
     # A scan of a different place entirely: nothing in it matches the map.
     elsewhere = cast_rays([17.0, 11.0, 2.0], BEAMS, RANGE_MAX, walls)
-    after = slam_step(state, elsewhere, BEAMS, RANGE_MAX, [0.05, 0.0, 0.0], SlamParams())
+    after = slam_step(state, elsewhere, BEAMS, RANGE_MAX, [0.15, 0.0, 0.0], SlamParams())
     assert after.rejected == 1
-    np.testing.assert_allclose(after.pose, [0.05, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(after.pose, [0.15, 0.0, 0.0], atol=1e-12)
+    assert after.inserted == state.inserted                 # a contradicting scan stays out of the map
+    np.testing.assert_array_equal(after.grid.logodds, state.grid.logodds)
+
+
+def test_odometry_that_stalls_while_the_robot_turns_is_not_counted_twice():
+    # The odometry freezes for 6 scans of a turn in place (0.9 rad), then catches up at once:
+    # counted again from the last tracked pose, that turn would put the robot 0.9 rad off.
+    rng = np.random.default_rng(9)
+    truth = drive(WAYPOINTS[:2], (2.0, 2.0, 0.3), spin_ticks=30)
+    odom = noisy_odometry(truth, rng)
+    odom[11:17] = odom[10]
+    estimated, state = run(truth, odom, rooms_walls(), rng)
+    after = slice(17, None)
+    assert np.max(position_errors(estimated, truth)[after]) < 0.05
+    assert np.max(np.abs(wrap(estimated[after, 2] - truth[after, 2]))) < math.radians(1.5)
+    assert state.rejected == 0
 
 
 def test_previous_state_is_not_changed_by_a_step():

@@ -33,9 +33,13 @@ def test_two_robots_replay_a_log_and_are_scored_against_its_reference(tmp_path):
         assert rel["count"] >= 70 and rel["missing"] == 0
         assert rel["trans_error_mean_m"] < 0.05, rel           # SLAM on the log's real scans
         assert p["ate_rmse_m"] < 0.15, p
-    est = np.loadtxt(out / "trajectories" / "r2.tum")
+        assert p["estimate"] == "final" and p["relations_online"]["count"] == rel["count"]
+    est = np.loadtxt(out / "trajectories" / "r2.tum")          # the final trajectory the robot sent
+    online = np.loadtxt(out / "trajectories" / "r2.online.tum")
     ref = np.loadtxt(out / "trajectories" / "r2.reference.tum")
     np.testing.assert_allclose(est[:, 0], T0 + 0.1 * np.arange(81, 161), atol=1e-4)  # the log's clock
+    np.testing.assert_allclose(online[:, 0], est[:, 0])
+    np.testing.assert_allclose(online[-1, 1:3], est[-1, 1:3], atol=1e-6)  # now is believed the same
     np.testing.assert_allclose(ref[:, 1:3], truth[80:, :2], atol=1e-4)
     assert (out / "maps" / "r1.pgm").stat().st_size > 0
 

@@ -8,7 +8,7 @@ import pytest
 from protocol import codec
 from protocol.messages import (MESSAGE_TYPES, AgentStatus, InFlight, LaserScan, LinkEntry, LinkRow,
                                MapSnapshot, MergeReport, Odometry, PeerDetections, PeerSighting, RadioFrame,
-                               SentCount, Stop, TruthFrame, VelocityCommand)
+                               SentCount, Stop, Trajectory, TruthFrame, VelocityCommand)
 from protocol.schema import ProtocolError
 
 rng = np.random.default_rng(0)
@@ -27,6 +27,7 @@ EXAMPLES = {
     "MergeReport": MergeReport("r1", 12.0, "committed", "r2", (1.0, 2.0, -0.5), 0.97, "ok", 41.5),
     "MapSnapshot": MapSnapshot("r1", 20, 2.0, 0.05, (-3.0, -2.5),
                                rng.integers(-1, 101, (60, 80)).astype(np.int8)),
+    "Trajectory": Trajectory("r1", np.array([3, 4, 7]), np.array([0.3, 0.4, 0.7]), rng.normal(size=(3, 3))),
     "TruthFrame": TruthFrame(3, 0.3, ("r1", "r2"), rng.normal(size=(2, 3)), rng.normal(size=(2, 3)),
                              np.array([0.3, 0.3])),
     "Stop": Stop("coverage reached", True),
@@ -164,3 +165,17 @@ def test_rejects_bad_robot_id_and_out_of_range():
     env["d"]["seq"] = True
     with pytest.raises(ProtocolError, match="'seq'"):
         codec.decode(_pack(env))
+
+
+def test_a_trajectory_must_be_one_row_per_scan_in_tick_order():
+    ok = EXAMPLES["Trajectory"]
+    with pytest.raises(ProtocolError, match="poses"):
+        Trajectory("r1", ok.seqs[:2], ok.stamps, ok.poses)
+    with pytest.raises(ProtocolError, match="seqs"):
+        Trajectory("r1", ok.seqs[::-1], ok.stamps, ok.poses)
+    # The same checks guard what arrives: a payload whose stamps are one row short.
+    short = msgpack.unpackb(codec.encode(Trajectory("r1", ok.seqs[:2], ok.stamps[:2], ok.poses[:2])), raw=False)
+    env = msgpack.unpackb(codec.encode(ok), raw=False)
+    env["d"]["stamps"] = short["d"]["stamps"]
+    with pytest.raises(ProtocolError, match="poses"):
+        codec.decode(msgpack.packb(env, use_bin_type=True), Trajectory)

@@ -130,11 +130,13 @@ def rotated_values(raster: SignedRaster, theta_rad: float) -> tuple[np.ndarray, 
     turned = corners @ rotation.T
     lo = turned.min(axis=0)
     size = np.ceil((turned.max(axis=0) - lo) / cell).astype(int)
-    yy, xx = np.mgrid[0:size[1], 0:size[0]]
-    centres = np.column_stack([lo[0] + (xx.ravel() + 0.5) * cell, lo[1] + (yy.ravel() + 0.5) * cell])
-    source = centres @ rotation - raster.origin_xy            # R^T y: back into the raster's frame
-    values = ndimage.map_coordinates(raster.values, [source[:, 1] / cell - 0.5, source[:, 0] / cell - 0.5],
-                                     order=1, cval=0.0).reshape(size[1], size[0])
+    # Output cell (row i, col j) has its centre y = lo + (j + 1/2, i + 1/2) cell; its source
+    # is R^T y - origin in the raster's frame, at raster index (row, col) = that / cell - 1/2.
+    # In (row, col) index space: source = M (i, j) + offset.
+    M = np.array([[c, -s], [s, c]]).T[::-1, ::-1]          # (x, y) -> (row, col) order
+    offset = (rotation.T @ (lo + 0.5 * cell) - raster.origin_xy)[::-1] / cell - 0.5
+    values = ndimage.affine_transform(raster.values, M, offset, output_shape=(int(size[1]), int(size[0])),
+                                      order=1, cval=0.0)
     return values.astype(np.float32), lo
 
 

@@ -1,0 +1,183 @@
+"""Submaps: small log-odds grids of consecutive scans, and the global map rendered from them
+(pure numpy).
+
+Two submaps are active at a time: a new one starts every ``nodes_per_submap / 2`` scan
+nodes and is finished after ``nodes_per_submap``, so each node lands in one or two submaps
+and tracking always has a submap of at least half a submap's scans to match against (the
+older active one). A finished submap is cropped to its known cells.
+
+Every submap lives in the robot's *local* frame (the frame of its scan-to-submap tracking,
+which is never corrected), on the lattice of whole multiples of the resolution that every
+``empty_grid`` of that frame shares. Its ``anchor`` is T_local_submap, the local pose of its
+first scan: the pose graph moves the submap as a rigid body through the anchor, and
+``T_map_local`` of a submap (the correction placing its grid in the map frame) is
+T_map_submap * anchor^-1.
+
+The map frame grid is the sum of the log-odds of a set of submaps that holds every scan
+once, each resampled (nearest cell) into the map frame by its correction, then clamped.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agent.core.grid import GridGeometry
+from agent.core.mapping import (CellWindow, LogOddsGrid, MappingParams, ScanFootprint, apply_footprint,
+                                empty_grid)
+from agent.core.se2 import compose, inverse
+
+
+@dataclass(frozen=True)
+class SubmapParams:
+    """Submap settings; ``mapping`` says how a scan updates a grid."""
+
+    resolution_m: float = 0.05          # cell size, m
+    initial_half_size_m: float = 6.0    # a new submap: a square of side ~2x this, m (it grows)
+    nodes_per_submap: int = 40          # scan nodes per submap (a new one starts every half), >= 2
+    mapping: MappingParams = field(default_factory=lambda: MappingParams(no_return_free_range_m=10.0))
+                                        # no-return beams clear at most 10 m: a real laser's
+                                        # max-range reading is no proof of free space far off
+
+    def __post_init__(self):
+        if not (self.resolution_m > 0.0 and self.initial_half_size_m > 0.0):
+            raise ValueError("SubmapParams: resolution_m and initial_half_size_m must be > 0")
+        if self.nodes_per_submap < 2:
+            raise ValueError("SubmapParams: nodes_per_submap must be >= 2")
+
+
+@dataclass(frozen=True)
+class Submap:
+    """``grid`` in the local frame; ``anchor`` T_local_submap; ``first_node`` the index of
+    its first scan node; ``nodes`` how many scan nodes it holds."""
+
+    grid: LogOddsGrid
+    anchor: np.ndarray
+    first_node: int
+    nodes: int
+
+
+def _is_identity_on_lattice(T, resolution: float) -> bool:
+    shift = np.asarray(T[:2], float) / resolution
+    return abs(float(T[2])) < 1e-12 and bool(np.all(np.abs(shift - np.rint(shift)) < 1e-9))
+
+
+def _corners(g: GridGeometry) -> np.ndarray:
+    x0, y0 = g.origin_x, g.origin_y
+    x1, y1 = x0 + g.cols * g.resolution, y0 + g.rows * g.resolution
+    return np.array([[x0, y0], [x1, y0], [x0, y1], [x1, y1]])
+
+
+def rendered(parts: Sequence[tuple[LogOddsGrid, np.ndarray]], clamp_logodds: float) -> LogOddsGrid:
+    """The map-frame grid of ``parts`` = (grid in its own frame, T_map_grid) pairs of one
+    resolution: their log-odds resampled at the map cells' centres (nearest cell; every
+    occupied cell of a part also reaches the map cell its centre falls in, at least with its
+    value), summed and clamped to +-``clamp_logodds``. The map grid covers every part and
+    its cell edges fall on whole multiples of the resolution."""
+    if not parts:
+        raise ValueError("rendered: need at least one part")
+    res = parts[0][0].geometry.resolution
+    if any(not math.isclose(p.geometry.resolution, res) for p, _ in parts):
+        raise ValueError("rendered: all parts must share one resolution")
+    boxes = []
+    for grid, T in parts:
+        c = _corners(grid.geometry)
+        cos, sin = math.cos(T[2]), math.sin(T[2])
+        boxes.append(np.column_stack([T[0] + cos * c[:, 0] - sin * c[:, 1],
+                                      T[1] + sin * c[:, 0] + cos * c[:, 1]]))
+    pts = np.concatenate(boxes)
+    col0, row0 = (int(v) for v in np.floor(pts.min(axis=0) / res))
+    col1, row1 = (int(v) for v in np.ceil(pts.max(axis=0) / res))
+    geometry = GridGeometry(res, col0 * res, row0 * res, row1 - row0, col1 - col0)
+    total = np.zeros(geometry.shape, np.float32)
+    for (grid, T), box in zip(parts, boxes):
+        g = grid.geometry
+        if _is_identity_on_lattice(T, res):
+            r = int(round((g.origin_y + T[1]) / res)) - row0
+            c = int(round((g.origin_x + T[0]) / res)) - col0
+            total[r:r + g.rows, c:c + g.cols] += grid.logodds
+            continue
+        (bc0, br0), (bc1, br1) = (np.floor(box.min(axis=0) / res).astype(int) - [col0, row0],
+                                  np.ceil(box.max(axis=0) / res).astype(int) - [col0, row0])
+        rows = np.arange(max(br0, 0), min(br1, geometry.rows))
+        cols = np.arange(max(bc0, 0), min(bc1, geometry.cols))
+        xs = geometry.origin_x + (cols + 0.5) * res
+        ys = geometry.origin_y + (rows + 0.5) * res
+        T_grid_map = inverse(T)
+        cos, sin = math.cos(T_grid_map[2]), math.sin(T_grid_map[2])
+        # Source cell of each map cell centre, separably: u = a + cos x - sin y, v = b + sin x + cos y.
+        u = ((T_grid_map[0] - g.origin_x) / res + (cos / res) * xs[None, :] - (sin / res) * ys[:, None])
+        v = ((T_grid_map[1] - g.origin_y) / res + (sin / res) * xs[None, :] + (cos / res) * ys[:, None])
+        sc, sr = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
+        ok = (sc >= 0) & (sc < g.cols) & (sr >= 0) & (sr < g.rows)
+        values = np.where(ok, grid.logodds[np.clip(sr, 0, g.rows - 1), np.clip(sc, 0, g.cols - 1)],
+                          np.float32(0.0)).astype(np.float32)
+        # Nearest-cell sampling of a rotated grid skips some cells: make sure every occupied
+        # cell lands where its centre goes, so thin walls keep no gaps.
+        occ_r, occ_c = np.nonzero(grid.logodds > 0.0)
+        centres = g.center_of(occ_r, occ_c)
+        cos, sin = math.cos(T[2]), math.sin(T[2])
+        tr, tc = geometry.cell_of(np.column_stack([T[0] + cos * centres[:, 0] - sin * centres[:, 1],
+                                                   T[1] + sin * centres[:, 0] + cos * centres[:, 1]]))
+        np.maximum.at(values, (tr - rows[0], tc - cols[0]), grid.logodds[occ_r, occ_c])
+        total[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1] += values
+    np.clip(total, -clamp_logodds, clamp_logodds, out=total)
+    return LogOddsGrid(geometry, total)
+
+
+def cropped(grid: LogOddsGrid) -> LogOddsGrid:
+    """``grid`` cut to the bounding box of its known (nonzero) cells; cells keep their metric
+    place. A grid with no known cell keeps one cell."""
+    rows = np.flatnonzero(np.any(grid.logodds != 0.0, axis=1))
+    cols = np.flatnonzero(np.any(grid.logodds != 0.0, axis=0))
+    g = grid.geometry
+    if len(rows) == 0:
+        return LogOddsGrid(GridGeometry(g.resolution, g.origin_x, g.origin_y, 1, 1), np.zeros((1, 1), np.float32))
+    r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+    geometry = GridGeometry(g.resolution, g.origin_x + c0 * g.resolution, g.origin_y + r0 * g.resolution,
+                            int(r1 - r0), int(c1 - c0))
+    return LogOddsGrid(geometry, grid.logodds[r0:r1, c0:c1].copy())
+
+
+def submap_correction(T_map_submap, anchor) -> np.ndarray:
+    """T_map_local of a submap whose anchor (T_local_submap) the pose graph put at
+    ``T_map_submap``."""
+    return compose(T_map_submap, inverse(anchor))
+
+
+def new_submap(T_local_robot, first_node: int, params: SubmapParams) -> Submap:
+    """An empty submap anchored at ``T_local_robot`` whose first node will be ``first_node``."""
+    anchor = np.array(T_local_robot, float)
+    anchor.setflags(write=False)
+    return Submap(empty_grid(params.resolution_m, anchor[:2], params.initial_half_size_m), anchor, first_node, 0)
+
+
+def active(submaps: Sequence[Submap], params: SubmapParams) -> list[int]:
+    """Indices of the submaps still taking scans (the last one or two), oldest first; the
+    first is the one tracking matches against."""
+    return [i for i in range(max(0, len(submaps) - 2), len(submaps))
+            if submaps[i].nodes < params.nodes_per_submap]
+
+
+def with_node(submaps: tuple[Submap, ...], footprint: ScanFootprint, node: int, T_local_robot,
+              params: SubmapParams) -> tuple[tuple[Submap, ...], CellWindow]:
+    """The submaps after node ``node`` (taken at ``T_local_robot``, its scan's update
+    ``footprint`` on the local lattice) joined them: a new submap starts when the newest
+    holds half a submap; the node goes into every active submap; a submap that is full is
+    finished (cropped). Returns the submaps and the window of cells that may have changed
+    in the submap tracking matched against before this node."""
+    submaps = list(submaps)
+    if submaps[-1].nodes >= params.nodes_per_submap // 2:
+        submaps.append(new_submap(T_local_robot, node, params))
+    current = active(submaps, params)
+    for i in current:
+        s = submaps[i]
+        grid, changed = apply_footprint(s.grid, footprint, params.mapping)
+        if i == current[0]:
+            tracked_changed = changed
+        if s.nodes + 1 == params.nodes_per_submap:
+            grid = cropped(grid)
+        submaps[i] = Submap(grid, s.anchor, s.first_node, s.nodes + 1)
+    return tuple(submaps), tracked_changed
