@@ -2,9 +2,11 @@
 contiguous halves, each in its own frame, ``clusterslam replay --robots 2 --mode single``),
 then every strategy on the two final maps from no prior.
 
-Truth: T_r1_r2 from the reference trajectory (each half's odometry frame placed in the
-reference frame at its first referenced scan, ``worldsim.carmen.T_world_odom``; reported as
-``per_robot.<id>.T_world_map``). Right: within the fleet's false-merge bound (0.25 m and
+Truth: T_r1_r2 from the reference trajectory: each half's map frame placed in the
+reference frame by the best rigid fit of its final trajectory to its reference poses
+(``ReplayTruth.map_placement``, reported as ``per_robot.<id>.T_world_map``), the placement
+its map's content has; the start pose alone carries the odometry's and the early SLAM's
+heading drift (11.5 deg on mit-csail's first half). Right: within the fleet's false-merge bound (0.25 m and
 3 degrees, ``orchestrator.merges``) of the truth; the error is measured at the centre of
 map b's known cells, where an alignment matters.
 """

@@ -8,9 +8,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agent.core.se2 import transform_points
+from orchestrator.scoring import align_se2
 from orchestrator.relations import Relations, read_relations, relation_errors, relations_from_reference
 from worldsim.carmen import ReferenceTrajectory, split_log
 from worldsim.replay import load_replay_log
+
+TIME_MATCH_S = 1e-4        # a log time and a reference time this close are the same scan, s
+MIN_PLACEMENT_POSES = 10   # reference poses a map placement is fitted to, at least
 
 
 @dataclass(frozen=True)
@@ -46,6 +51,27 @@ class ReplayTruth:
             return {**relation_errors(relations, t_s, poses).as_dict(), "relations": relations.source}
         except ValueError:  # fewer than two relations covered by the estimate
             return None
+
+    def map_placement(self, robot: str, t_s: np.ndarray, poses: np.ndarray, T_world_odom) -> tuple[np.ndarray, str]:
+        """(T_world_map, how it was found) for ``robot``, whose estimate is ``poses`` [n, 3]
+        (map frame) at log times ``t_s``: the best rigid fit of the estimate's positions to
+        the reference poses at the same scans (``scoring.align_se2``), the placement the
+        robot's map content has, and so the truth its merges are scored on. Its map frame
+        is its odometry frame at its first scan, but ``T_world_odom`` (placed at the first
+        scan with a reference pose) carries the odometry's drift until then (mit-csail's first
+        half: 13 s of turning on the spot, 11.5 deg), and the SLAM's heading drift before its
+        first loop closure turns the whole map (2 deg on intel's second half). With fewer
+        than ``MIN_PLACEMENT_POSES`` matched scans, ``T_world_odom``."""
+        ref = self.references[robot]
+        t_s = np.asarray(t_s, float)
+        k = np.clip(np.searchsorted(t_s, ref.t_s - TIME_MATCH_S), 0, max(len(t_s) - 1, 0))
+        matched = (np.abs(t_s[k] - ref.t_s) <= TIME_MATCH_S) if len(t_s) else np.zeros(len(ref.t_s), bool)
+        if matched.sum() < MIN_PLACEMENT_POSES:
+            return np.asarray(T_world_odom, float), "the odometry frame (too few referenced scans to fit)"
+        est_xy, ref_xy = np.asarray(poses, float)[k[matched], :2], ref.poses[matched, :2]
+        T = align_se2(est_xy, ref_xy)
+        rmse = float(np.sqrt(np.mean(np.sum((transform_points(T, est_xy) - ref_xy) ** 2, axis=1))))
+        return T, f"best rigid fit of the estimate to {int(matched.sum())} reference poses (rmse {rmse:.3f} m)"
 
     def relations_of(self, robot: str) -> Relations:
         """The relations ``robot`` is scored on: the file's within its segment, else built

@@ -150,15 +150,18 @@ def build_report(*, cfg, plan_name, ids, observer, scorer, final_maps, final_tra
     per_robot = {}
     for rid in ids:
         s = observer.latest_status.get(rid)
-        T_world_map = odom_origin(observer, rid)
+        T_world_odom = T_world_map = odom_origin(observer, rid)
         final = final_trajectories.get(rid)
         t, est, odo, tru = trajectories(observer, rid, final)
         t_on, est_on, _, tru_on = trajectories(observer, rid)
+        placed = "odometry frame at the first scan"
+        if replay is not None and T_world_odom is not None:
+            T_world_map, placed = replay.map_placement(rid, t, est, T_world_odom)
         ate = odo_ate = ate_aligned = ate_online = None
         if T_world_map is not None and len(t):
             e = scoring.trajectory_errors(T_world_map, est, tru)
             ate, ate_aligned = e["known_start"], e["aligned"]
-            odo_ate = scoring.trajectory_errors(T_world_map, odo, tru)["known_start"]
+            odo_ate = scoring.trajectory_errors(T_world_odom, odo, tru)["known_start"]
             ate_online = scoring.trajectory_errors(T_world_map, est_on, tru_on)["known_start"]
         per_robot[rid] = {
             "estimate": "final" if final is not None else "online",
@@ -175,6 +178,7 @@ def build_report(*, cfg, plan_name, ids, observer, scorer, final_maps, final_tra
             "pid": pids.get(rid),
             "final_state": s.state if s else None,
             "T_world_map": None if T_world_map is None else [float(v) for v in T_world_map],
+            "T_world_map_from": placed,
             "coverage": (finite_or_none(scorer.coverage(final_maps[rid], observer))
                          if rid in final_maps and scorer is not None else None),
         }
@@ -185,8 +189,7 @@ def build_report(*, cfg, plan_name, ids, observer, scorer, final_maps, final_tra
         sim_time = max((m.stamp for m in observer.truth.values()), default=0.0)
         reports = list(observer.merges)
         history = {rid: dict(observer.status.get(rid, {})) for rid in ids}
-    origins = {rid: odom_origin(observer, rid) for rid in ids}
-    origins = {rid: T for rid, T in origins.items() if T is not None}
+    origins = {rid: np.asarray(p["T_world_map"]) for rid, p in per_robot.items() if p["T_world_map"] is not None}
     sent = {rid: (observer.latest_status[rid].radio_bytes_sent if rid in observer.latest_status else 0)
             for rid in ids}
     rep = {
@@ -206,7 +209,8 @@ def build_report(*, cfg, plan_name, ids, observer, scorer, final_maps, final_tra
         "exit_codes": exit_codes,
         "pids": pids,
         "observer_bad_messages": observer.bad_messages,
-        "frames": "trajectories/*.tum are in the world frame (estimated ones through the known start pose); "
+        "frames": "trajectories/*.tum are in the world frame (estimated ones through per_robot.<id>.T_world_map, "
+                  "found as T_world_map_from says); "
                   "<robot>.tum is the final trajectory (the pose graph's last solution), <robot>.online.tum "
                   "the belief at each scan's time",
     }
@@ -226,7 +230,7 @@ def write_run_folder(out: Path, rep: dict, observer, scorer: Scorer | None, fina
         outputs.write_ros_map(out / "maps" / f"cluster-{frame}", occ, geometry)
     drawn = {}
     for rid in rep["robots"]:
-        T_world_map = odom_origin(observer, rid)
+        T_world_map = rep["per_robot"][rid]["T_world_map"]
         t, est, _, tru = trajectories(observer, rid, final_trajectories.get(rid))
         if T_world_map is None or not len(t):
             continue

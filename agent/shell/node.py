@@ -3,8 +3,8 @@
 It subscribes only to its own robot's sensor keys, answers each scan with a velocity
 command tagged with the scan's tick (this is what ``--lockstep`` waits for), publishes its
 status per scan and a map snapshot every ``--map-every`` sim seconds, answers map and
-trajectory queries, and exits 0 on SIGTERM, SIGINT or a Stop message. Callbacks only store bytes; the loop does
-the work. A peer's bad message is counted and logged, never fatal.
+trajectory queries, and exits 0 on SIGTERM, SIGINT or a Stop message. Callbacks only store
+bytes; the loop does the work. A peer's bad message is counted and logged, never fatal.
 """
 from __future__ import annotations
 
@@ -37,6 +37,8 @@ from protocol.schema import ProtocolError
 
 PEER_WAIT_S = 0.5      # longest wait for a tick's peer detections once its scan is here, wall s
 KEPT_TICKS = 32        # peer detections kept per tick, for the most recent ticks
+SNAPSHOT_CELLS = 4_000_000  # a map this large is published every --map-every s; a larger one
+                            # proportionally less often (a snapshot costs ~25 ns per cell)
 
 
 class Inbox:
@@ -97,7 +99,7 @@ class AgentNode:
         self.stopping = False
         self.last_seq: int | None = None
         self.last_cmd: bytes | None = None
-        self.last_map_slot = -1
+        self.last_map_stamp: float | None = None
         self.dropped = 0
         self.bad = 0
         self.detections: dict[int, PeerDetections] = {}   # by tick, the most recent ticks
@@ -208,10 +210,19 @@ class AgentNode:
         self.last_cmd = codec.encode(VelocityCommand(self.robot, scan.seq, v, w, sent, broadcasts))
         self._cmd_pub.put(self.last_cmd)
         self._status_pub.put(codec.encode(self._status(scan)))
-        slot = int(scan.stamp // self.map_every_s)
-        if slot > self.last_map_slot:
-            self.last_map_slot = slot
+        if self._snapshot_due(scan.stamp):
+            self.last_map_stamp = scan.stamp
             self._map_pub.put(codec.encode(self._snapshot(scan.seq, scan.stamp)))
+
+    def _snapshot_due(self, stamp: float) -> bool:
+        """A snapshot at the first scan of every interval of ``map_every_s`` s of the source's
+        clock, the interval stretched for maps above SNAPSHOT_CELLS (a campus-sized grid
+        would otherwise cost more than its SLAM)."""
+        if self.last_map_stamp is None:
+            return True
+        rows, cols = self.state.slam.grid.geometry.shape
+        interval = self.map_every_s * max(1.0, rows * cols / SNAPSHOT_CELLS)
+        return stamp // interval > self.last_map_stamp // interval
 
     def _report(self, e, cpu_ms: float) -> None:
         T = tuple(float(x) for x in e.T_a_b) if e.T_a_b is not None else (0.0, 0.0, 0.0)
@@ -274,7 +285,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
                    help="zenoh endpoint to listen on (default tcp/127.0.0.1:0, OS-chosen port)")
     p.add_argument("--map-every", type=float, default=2.0, metavar="SEC",
-                   help="sim seconds between published map snapshots (default 2)")
+                   help="sim seconds between published map snapshots (default 2; maps above 4 M cells "
+                   "proportionally less often)")
     p.add_argument("--mode", choices=["single", "basic", "clustered", "global"], default="clustered",
                    help="map merging with peers: single (none), basic (Birk and Carpin), clustered (the thesis; default), "
                    "global (radio contact, whole-space search judged on evidence)")

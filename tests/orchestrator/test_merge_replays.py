@@ -43,7 +43,11 @@ def test_error_is_measured_at_the_pivot():
 def test_a_log_replayed_as_two_robots_gives_two_maps_and_the_true_transform(tmp_path):
     truth = record_log(tmp_path / "sim.log", 160)
     pair = replay_pair(LogSpec("sim", "sim.log", None, True, 0.05), tmp_path, tmp_path / "run", seed=1)
-    np.testing.assert_allclose(pair["T_true"], between(truth[0], truth[80]), atol=1e-4)
+    # Each map frame is placed by the best fit of its robot's trajectory to the reference,
+    # so the truth is the true start-to-start transform up to the SLAM's own error.
+    T_start = between(truth[0], truth[80])
+    np.testing.assert_allclose(pair["T_true"][:2], T_start[:2], atol=0.03)
+    assert abs(pair["T_true"][2] - T_start[2]) < math.radians(1.0)
     for occupancy, geometry in pair["maps"]:
         assert (occupancy == 100).sum() > 100 and (occupancy == 0).sum() > 1000
         assert geometry.resolution == pytest.approx(0.05)
