@@ -117,19 +117,19 @@ def grown_to_cover(grid: LogOddsGrid, lo_xy, hi_xy, chunk_m: float) -> LogOddsGr
 
 def _segment_cells(geometry: GridGeometry, starts: np.ndarray, stops: np.ndarray,
                    step: float) -> tuple[np.ndarray, np.ndarray]:
-    """(rows, cols) [n, m] of the points at distances 0, step, 2 step, ... short of each
-    stop from its start, for segments [n, 2] at once; a segment with fewer than m points
-    repeats its start cell."""
+    """(rows, cols) [k] of the points at distances 0, step, 2 step, ... short of each stop
+    from its start (at least the start itself), for segments [n, 2] at once: only the
+    points there are, segment after segment (a scan's beams differ in length)."""
     delta = stops - starts
     length = np.hypot(delta[:, 0], delta[:, 1])
-    counts = np.ceil(length / step).astype(np.int64)
-    j = np.arange(max(int(counts.max(initial=0)), 1))
-    per_step = np.where(length > 0.0, step / np.maximum(length, 1e-300), 0.0) / geometry.resolution
-    j = np.where(j < counts[:, None], j, 0)                                   # [n, m]
-    cols = np.floor((starts[:, 0, None] - geometry.origin_x) / geometry.resolution
-                    + j * (delta[:, 0] * per_step)[:, None]).astype(np.int64)
-    rows = np.floor((starts[:, 1, None] - geometry.origin_y) / geometry.resolution
-                    + j * (delta[:, 1] * per_step)[:, None]).astype(np.int64)
+    counts = np.maximum(np.ceil(length / step).astype(np.int64), 1)
+    segment = np.repeat(np.arange(len(starts)), counts)
+    j = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
+    per_step = (np.where(length > 0.0, step / np.maximum(length, 1e-300), 0.0) / geometry.resolution)[segment]
+    cols = np.floor((starts[segment, 0] - geometry.origin_x) / geometry.resolution
+                    + j * (delta[segment, 0] * per_step)).astype(np.int64)
+    rows = np.floor((starts[segment, 1] - geometry.origin_y) / geometry.resolution
+                    + j * (delta[segment, 1] * per_step)).astype(np.int64)
     return rows, cols
 
 
@@ -176,7 +176,7 @@ def scan_footprint(lattice: GridGeometry, T_map_robot, ranges, angles, range_max
     g = lattice
     step = params.ray_step_cells * g.resolution
     sensor = np.broadcast_to(T[:2], ends.shape)
-    free_rows, free_cols = (a.reshape(-1) for a in _segment_cells(g, sensor, ends, step))
+    free_rows, free_cols = _segment_cells(g, sensor, ends, step)
     sensor_row, sensor_col = g.cell_of(T[:2])
     free_rows = np.append(free_rows, sensor_row)           # the sensor's own cell is free
     free_cols = np.append(free_cols, sensor_col)
@@ -185,8 +185,8 @@ def scan_footprint(lattice: GridGeometry, T_map_robot, ranges, angles, range_max
     if params.connect_hits_within_m > 0.0 and len(hits) > 1:
         near = np.linalg.norm(hits[1:] - hits[:-1], axis=1) <= params.connect_hits_within_m
         line_rows, line_cols = _segment_cells(g, hits[:-1][near], hits[1:][near], step)
-        hit_rows = np.concatenate([hit_rows, line_rows.reshape(-1)])
-        hit_cols = np.concatenate([hit_cols, line_cols.reshape(-1)])
+        hit_rows = np.concatenate([hit_rows, line_rows])
+        hit_cols = np.concatenate([hit_cols, line_cols])
 
     all_rows = np.concatenate([free_rows, hit_rows])
     all_cols = np.concatenate([free_cols, hit_cols])

@@ -81,6 +81,7 @@ from agent.core.meeting_jobs import (LOCALIZE, PROPOSE, VERIFY, JobResult, Local
                                      edge_evidence, run_merge_job)
 from agent.core.meeting_maps import FusedLayer, MemberMap, fused_layer, fused_logodds, map_digest
 from agent.core.meeting_params import MeetingParams
+from agent.core.merging.strategies import MeetingPrior
 from agent.core.negotiation import (COMMITTED, CommitEdge, Negotiator, ProposalEnded, VerifyRequest,
                                     busy_with, edge_from_wire, edge_to_wire, evidence_from_wire,
                                     negotiator_poll, negotiator_receive, negotiator_verdict, propose)
@@ -152,11 +153,13 @@ class SightingRecord:
 class Exchange:
     """My side of the meeting with a peer opened at ``started_at`` (s); ``bundle_sent``: my
     data (map) went out (not yet after a mere probe); ``attempted``: a merge attempt (the
-    proposer's) was made for it."""
+    proposer's) was made for it; ``prior``: what the proposer's localization on the peer's
+    probe found (the merge search's gate once the maps are here)."""
 
     started_at: float
     bundle_sent: bool = False
     attempted: bool = False
+    prior: MeetingPrior | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -450,7 +453,8 @@ class _Step:
         payload = codec.encode(exchange_bundle(now, self.slam, peer, self.t, self.p))
         self.outbound, _ = outbound_start(self.outbound, peer, EXCHANGE_KIND, payload, self.t,
                                           self.p.transfer)
-        self.exchanges[peer] = Exchange(self.t, bundle_sent=True)
+        probed = self.exchanges.get(peer)
+        self.exchanges[peer] = Exchange(self.t, bundle_sent=True, prior=probed.prior if probed else None)
         if not _is_proposer(self.me, peer):
             return
         self.data_exchanges += 1
@@ -466,6 +470,10 @@ class _Step:
         self.exchanges[peer] = replace(self.exchanges[peer], attempted=True)
         if self.strategy() != "clustered":          # a search from no prior
             self.new_job(PROPOSE, peer, held.bundle)
+            return
+        prior = self.exchanges[peer].prior
+        if prior is not None:                       # localized on its probe: search around that
+            self.new_job(PROPOSE, peer, held.bundle, prior=prior)
             return
         localization = self.localization(peer, held.bundle)
         if localization is None:
@@ -695,6 +703,8 @@ def meeting_job_done(state: MeetingState, job: MergeJob, result: JobResult, t: f
     if job.kind == LOCALIZE:
         if result.accepted:
             w.localized.append(peer)
+            if peer in w.exchanges:
+                w.exchanges[peer] = replace(w.exchanges[peer], prior=result.prior)
         else:
             w.event("rejected", peer, reason=result.reason)
         return w.freeze(), tuple(w.out), tuple(w.events)

@@ -4,14 +4,15 @@ A ``MergeJob`` holds everything one decision needs, so ``run_merge_job`` is a pu
 of it, the params and a seeded generator (safe to run in another thread or process):
 
 - ``propose`` (the pair's proposer, on the peer's exchange bundle): in 'clustered' mode,
-  partial localization of the peer in my map (``peerloc.localize_peer`` from my sighting
-  and the peer's scans); an unusable fix ends the job, no merge is tried (thesis Table 4.1,
-  line 6); a usable one gives the ``meeting_prior`` and the gated search. In 'basic' and
-  'global' mode,
-  the search over the whole transform space, no prior.
+  the gated search around the ``prior`` its probe's localization gave (the thesis localizes
+  once per meeting, Algorithm 1 lines 4-6); without one, partial localization of the peer
+  in my map (``peerloc.localize_peer`` from my sighting and the bundle's scans) first, and
+  an unusable fix ends the job, no merge is tried (thesis Table 4.1, line 6). In 'basic'
+  and 'global' mode, the search over the whole transform space, no prior.
 - ``localize`` (the pair's proposer in 'clustered' mode, on the peer's ``ScanProbe``, before
-  any map travels): the same partial localization alone; only a usable fix leads on to the
-  data exchange (thesis 4.1: a robot that cannot localize its peer ignores the meeting).
+  any map travels): the same partial localization alone; only a usable fix (its
+  ``meeting_prior`` in the result) leads on to the data exchange (thesis 4.1: a robot that
+  cannot localize its peer ignores the meeting).
 - ``verify`` (the addressee of a proposal): the strategy's verdict on the proposed
   transform, from my current map and the proposer's map of its bundle, no search.
 
@@ -28,7 +29,7 @@ from agent.core.cluster import MergeEvidence as EdgeEvidence
 from agent.core.grid import GridGeometry
 from agent.core.mapping import LogOddsGrid
 from agent.core.meeting_params import MeetingParams
-from agent.core.merging.strategies import STRATEGIES, MergeDecision
+from agent.core.merging.strategies import STRATEGIES, MeetingPrior, MergeDecision
 from agent.core.peerloc import PeerFix, localize_peer, meeting_prior
 from agent.core.scanmatch import LikelihoodField
 from protocol.peer import MergePropose
@@ -73,19 +74,21 @@ class MergeJob:
     localization: Localization | None = None
     proposal: MergePropose | None = None
     T_a_b: tuple | None = None
+    prior: MeetingPrior | None = None      # clustered proposals: the probe's localization
 
 
 @dataclass(frozen=True, eq=False)
 class JobResult:
     """What a job found: the localization ``fix`` (clustered proposals), the strategy's
     ``decision`` (None when no search or verification ran), whether the merge is
-    ``accepted`` and a one-line ``reason``."""
+    ``accepted`` and a one-line ``reason``; a usable localization's ``prior``."""
 
     job_id: int
     fix: PeerFix | None
     decision: MergeDecision | None
     accepted: bool
     reason: str
+    prior: MeetingPrior | None = None
 
     @property
     def localized(self) -> bool:
@@ -119,8 +122,8 @@ def _localize(job: MergeJob, params: MeetingParams, rng: np.random.Generator) ->
 
 def _propose(job: MergeJob, params: MeetingParams, rng: np.random.Generator) -> JobResult:
     strategy = STRATEGIES[job.strategy]
-    fix, prior = None, None
-    if job.strategy == "clustered":
+    fix, prior = None, job.prior
+    if job.strategy == "clustered" and prior is None:
         fix = _localize(job, params, rng)
         if not fix.usable:
             return JobResult(job.job_id, fix, None, False, f"peer not localized: {fix.reason}")
@@ -148,8 +151,10 @@ def run_merge_job(job: MergeJob, params: MeetingParams, rng: np.random.Generator
             return _propose(job, params, rng)
         if job.kind == LOCALIZE:
             fix = _localize(job, params, rng)
-            return JobResult(job.job_id, fix, None, fix.usable,
-                             "peer localized" if fix.usable else f"peer not localized: {fix.reason}")
+            if not fix.usable:
+                return JobResult(job.job_id, fix, None, False, f"peer not localized: {fix.reason}")
+            return JobResult(job.job_id, fix, None, True, "peer localized",
+                             meeting_prior(fix, job.localization.T_b_B, params.peerloc))
         if job.kind == VERIFY:
             return _verify(job, params)
     except ValueError as err:

@@ -202,8 +202,10 @@ def _normal_equations(field: LikelihoodField, points: np.ndarray, pose: np.ndarr
     rx, ry = _rotated(points, pose[2])
     d, gx, gy = _sample(field, pose[0] + rx, pose[1] + ry)
     w = params.point_sigma_m ** -2 / (1.0 + (d / scale) ** 2)
-    J = np.stack([gx, gy, gy * rx - gx * ry], axis=-1)
-    return (J * w[:, None]).T @ J, J.T @ (w * d)
+    J = np.empty((3, len(d)))                     # rows: d/dx, d/dy, d/dtheta of each distance
+    J[0], J[1], J[2] = gx, gy, gy * rx - gx * ry
+    Jw = J * w
+    return Jw @ J.T, Jw @ d
 
 
 def _information(sigma) -> np.ndarray:

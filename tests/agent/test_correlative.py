@@ -7,34 +7,18 @@ import math
 import numpy as np
 import pytest
 
-from agent.core.correlative import (CorrelativeParams, score_map_from_distance, score_pyramid,
-                                    search, window_cells)
+from agent.core.correlative import (CorrelativeParams, score_map_from_distance, score_pyramid, search,
+                                    window_cells)
 from agent.core.grid import GridGeometry
-from agent.core.mapping import MappingParams, empty_grid, insert_scan
 from agent.core.scanmatch import MatchParams, field_from_grid, scan_points
 from agent.core.se2 import compose
-from worldsim.lidar import cast_rays
-
-BEAMS = np.linspace(-math.pi / 2, math.pi / 2, 181)
-RANGE_MAX = 10.0
-ROOM = np.array([(0, 0, 8, 0), (8, 0, 8, 6), (8, 6, 0, 6), (0, 6, 0, 0), (5, 0, 5, 2.5),
-                 (1.5, 4, 2.5, 4), (2.5, 4, 2.5, 4.6), (2.5, 4.6, 1.5, 4.6), (1.5, 4.6, 1.5, 4),
-                 (6, 6, 8, 4.5)], float)
-
-
-def scan(pose, rng):
-    r = cast_rays(pose, BEAMS, RANGE_MAX, ROOM)
-    hit = r < RANGE_MAX
-    r[hit] += rng.normal(0.0, 0.02, hit.sum())
-    return np.minimum(r, RANGE_MAX)
+from tests.agent.room import BEAMS, RANGE_MAX, noisy_scan, room_grid
 
 
 @pytest.fixture(scope="module")
 def room():
-    rng = np.random.default_rng(3)
-    grid = empty_grid(0.05, (4.0, 3.0), 5.0)
-    for pose in [(1.0, 1.0, 0.3), (3.0, 2.0, 1.2), (6.5, 3.0, 2.8), (4.0, 4.5, -1.0)]:
-        grid, _ = insert_scan(grid, pose, scan(pose, rng), BEAMS, RANGE_MAX, MappingParams())
+    grid = room_grid([(1.0, 1.0, 0.3), (3.0, 2.0, 1.2), (6.5, 3.0, 2.8), (4.0, 4.5, -1.0)],
+                     np.random.default_rng(3))
     lf = field_from_grid(grid, MatchParams())
     return lf, score_map_from_distance(lf.distance, 0.1)
 
@@ -80,7 +64,7 @@ def test_the_search_returns_the_brute_force_best(room, offset, levels):
     lf, score = room
     rng = np.random.default_rng(7)
     truth = np.array([3.5, 2.2, 0.7])
-    points = scan_points(scan(truth, rng), BEAMS, RANGE_MAX)[::3]
+    points = scan_points(noisy_scan(truth, rng), BEAMS, RANGE_MAX)[::3]
     params = CorrelativeParams(window_xy_m=0.5, window_theta_rad=0.3, theta_step_rad=0.02, levels=levels)
     center = compose(truth, offset)
     found = search(score_pyramid(score, lf.geometry, params), points, center, params)
@@ -93,7 +77,7 @@ def test_branch_and_bound_evaluates_far_fewer_poses_than_the_lattice(room):
     lf, score = room
     rng = np.random.default_rng(8)
     truth = np.array([2.0, 3.0, -0.4])
-    points = scan_points(scan(truth, rng), BEAMS, RANGE_MAX)
+    points = scan_points(noisy_scan(truth, rng), BEAMS, RANGE_MAX)
     params = CorrelativeParams(window_xy_m=1.5, window_theta_rad=0.4, theta_step_rad=0.0087, levels=6)
     found = search(score_pyramid(score, lf.geometry, params), points, compose(truth, [1.0, -0.8, 0.3]), params)
     lattice = (2 * window_cells(lf.geometry, params) + 1) ** 2 * (2 * round(0.4 / 0.0087) + 1)

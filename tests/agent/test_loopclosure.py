@@ -3,47 +3,30 @@ place is not, the window grows with travel, and the candidate rules (own and rec
 submaps, cooldown, radius)."""
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 
 from agent.core.loopclosure import LoopParams, find_in_submap, loop_candidates, search_window
-from agent.core.mapping import MappingParams, empty_grid, insert_scan
+from agent.core.mapping import empty_grid
 from agent.core.scanmatch import MatchParams, scan_points
 from agent.core.se2 import compose
 from agent.core.slamgraph import GraphParams, SlamGraph, first_graph, with_loops, with_submap
 from agent.core.submaps import Submap
-from worldsim.lidar import cast_rays
+from tests.agent.room import BEAMS, RANGE_MAX, noisy_scan, room_grid
 
-BEAMS = np.linspace(-math.pi / 2, math.pi / 2, 181)
-RANGE_MAX = 10.0
-ROOM = np.array([(0, 0, 8, 0), (8, 0, 8, 6), (8, 6, 0, 6), (0, 6, 0, 0), (5, 0, 5, 2.5),
-                 (1.5, 4, 2.5, 4), (2.5, 4, 2.5, 4.6), (2.5, 4.6, 1.5, 4.6), (1.5, 4.6, 1.5, 4),
-                 (6, 6, 8, 4.5)], float)
 PARAMS = LoopParams()
-
-
-def scan(pose, rng, walls=ROOM):
-    r = cast_rays(pose, BEAMS, RANGE_MAX, walls)
-    hit = r < RANGE_MAX
-    r[hit] += rng.normal(0.0, 0.02, hit.sum())
-    return np.minimum(r, RANGE_MAX)
 
 
 @pytest.fixture(scope="module")
 def submap_grid():
-    rng = np.random.default_rng(6)
-    grid = empty_grid(0.05, (4.0, 3.0), 5.0)
-    for pose in [(1.5, 1.5, 0.2), (3.0, 1.8, 0.9), (4.0, 3.5, 2.4), (6.5, 3.0, -2.8), (2.0, 3.0, -0.6)]:
-        grid, _ = insert_scan(grid, pose, scan(pose, rng), BEAMS, RANGE_MAX, MappingParams())
-    return grid
+    return room_grid([(1.5, 1.5, 0.2), (3.0, 1.8, 0.9), (4.0, 3.5, 2.4), (6.5, 3.0, -2.8), (2.0, 3.0, -0.6)],
+                     np.random.default_rng(6))
 
 
 def test_a_revisit_is_found_from_a_drifted_guess(submap_grid):
     rng = np.random.default_rng(7)
     truth = np.array([3.6, 2.7, 1.7])
-    points = scan_points(scan(truth, rng), BEAMS, RANGE_MAX)
+    points = scan_points(noisy_scan(truth, rng), BEAMS, RANGE_MAX)
     guess = compose(truth, [0.6, -0.5, 0.12])                     # drift after ~20 m of travel
     match = find_in_submap(submap_grid, points, guess, 20.0, PARAMS, MatchParams())
     assert match is not None
@@ -54,7 +37,7 @@ def test_a_revisit_is_found_from_a_drifted_guess(submap_grid):
 def test_a_scan_of_another_place_is_not_accepted(submap_grid):
     rng = np.random.default_rng(8)
     corridor = np.array([(0, 0, 20, 0), (0, 1.6, 20, 1.6), (6, 0, 6, 0.4), (11, 1.2, 11, 1.6)], float)
-    points = scan_points(scan([3.0, 0.8, 0.1], rng, corridor), BEAMS, RANGE_MAX)
+    points = scan_points(noisy_scan([3.0, 0.8, 0.1], rng, corridor), BEAMS, RANGE_MAX)
     assert find_in_submap(submap_grid, points, [3.0, 3.0, 0.1], 30.0, PARAMS, MatchParams()) is None
 
 

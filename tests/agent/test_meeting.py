@@ -155,6 +155,13 @@ def test_two_robots_meet_localize_merge_and_agree(recordings):
     assert [(j.me, j.kind) for j in pair.jobs] == [("r1", "localize"), ("r1", "propose"), ("r2", "verify")]
     kinds = [(r, m.kind) for r, m in pair.sent if isinstance(m, TransferOffer)]
     assert kinds.index(("r2", "probe")) < kinds.index(("r1", "exchange")) < kinds.index(("r2", "exchange"))
+    # the search is gated by the probe's localization (one per meeting), not a second one
+    localize, propose = pair.jobs[0], pair.jobs[1]
+    probed = run_merge_job(localize, PARAMS, np.random.default_rng([0, localize.job_id]))
+    assert propose.localization is None and propose.prior is not None
+    np.testing.assert_allclose(propose.prior.T_a_b_guess, probed.prior.T_a_b_guess)
+    error_m, error_deg = pose_error(true_T("r1", "r2"), propose.prior.T_a_b_guess)
+    assert error_m < 0.5 and error_deg < 5.0, (error_m, error_deg)
 
 
 def test_no_map_travels_when_the_proposer_cannot_localize_its_peer(recordings):

@@ -14,34 +14,17 @@ from agent.core.scanmatch import (MatchParams, correlative_search, field_from_gr
                                   match_quality, match_scan, refreshed_field, scan_points,
                                   truncated_distance_cells)
 from agent.core.se2 import compose, transform_points, wrap
-from worldsim.lidar import cast_rays
+from tests.agent.room import BEAMS, RANGE_MAX, noisy_scan, room_grid
 
-BEAMS = np.linspace(-math.pi / 2, math.pi / 2, 181)
-RANGE_MAX = 10.0
 PARAMS = MatchParams()
 TIGHT = (0.01, 0.005)            # prior std. devs. (m, rad) of a normal step
-
-# An 8 x 6 m room with a half wall, a box and a slanted wall (x1, y1, x2, y2 in m).
-ROOM = np.array([(0, 0, 8, 0), (8, 0, 8, 6), (8, 6, 0, 6), (0, 6, 0, 0),
-                 (5, 0, 5, 2.5), (1.5, 4, 2.5, 4), (2.5, 4, 2.5, 4.6), (2.5, 4.6, 1.5, 4.6),
-                 (1.5, 4.6, 1.5, 4), (6, 6, 8, 4.5)], float)
 MAP_POSES = [(1.0, 1.0, 0.3), (3.0, 2.0, 1.2), (6.5, 3.0, 2.8), (4.0, 4.5, -1.0),
              (2.0, 2.5, -0.5), (7.0, 1.5, 1.9)]
 
 
-def noisy_scan(pose, rng):
-    ranges = cast_rays(pose, BEAMS, RANGE_MAX, ROOM)
-    hit = ranges < RANGE_MAX
-    ranges[hit] += rng.normal(0.0, 0.02, hit.sum())
-    return np.minimum(ranges, RANGE_MAX)
-
-
 @pytest.fixture(scope="module")
 def room_map():
-    rng = np.random.default_rng(5)
-    grid = empty_grid(0.05, (4.0, 3.0), 5.0)
-    for pose in MAP_POSES:
-        grid, _ = insert_scan(grid, pose, noisy_scan(pose, rng), BEAMS, RANGE_MAX, MappingParams())
+    grid = room_grid(MAP_POSES, np.random.default_rng(5))
     return grid, field_from_grid(grid, PARAMS)
 
 

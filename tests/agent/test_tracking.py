@@ -8,34 +8,21 @@ import numpy as np
 import pytest
 
 from agent.core.grid import GridGeometry
-from agent.core.mapping import LogOddsGrid, MappingParams, empty_grid, insert_scan
+from agent.core.mapping import LogOddsGrid
 from agent.core.scanmatch import MatchParams, field_from_grid, scan_points
 from agent.core.se2 import between, compose
-from agent.core.tracking import (Prediction, TrackingParams, overlap_quality, predict, track, voxel_filtered,
-                                 wide_window)
+from agent.core.tracking import (Prediction, TrackingParams, overlap_quality, predict, track,
+                                 voxel_filtered, wide_window)
+from tests.agent.room import BEAMS, RANGE_MAX, noisy_scan, room_grid
 from worldsim.lidar import cast_rays
 
 PARAMS = TrackingParams()
-BEAMS = np.linspace(-math.pi / 2, math.pi / 2, 181)
-RANGE_MAX = 10.0
-ROOM = np.array([(0, 0, 8, 0), (8, 0, 8, 6), (8, 6, 0, 6), (0, 6, 0, 0), (5, 0, 5, 2.5),
-                 (1.5, 4, 2.5, 4), (2.5, 4, 2.5, 4.6), (2.5, 4.6, 1.5, 4.6), (1.5, 4.6, 1.5, 4),
-                 (6, 6, 8, 4.5)], float)
-
-
-def scan(pose, rng):
-    r = cast_rays(pose, BEAMS, RANGE_MAX, ROOM)
-    hit = r < RANGE_MAX
-    r[hit] += rng.normal(0.0, 0.02, hit.sum())
-    return np.minimum(r, RANGE_MAX)
 
 
 @pytest.fixture(scope="module")
 def room():
-    rng = np.random.default_rng(4)
-    grid = empty_grid(0.05, (4.0, 3.0), 5.0)
-    for pose in [(2.0, 2.0, 0.0), (2.5, 2.2, 0.8), (3.0, 2.5, 1.6), (4.0, 3.5, 2.5), (6.5, 2.0, -2.5)]:
-        grid, _ = insert_scan(grid, pose, scan(pose, rng), BEAMS, RANGE_MAX, MappingParams())
+    grid = room_grid([(2.0, 2.0, 0.0), (2.5, 2.2, 0.8), (3.0, 2.5, 1.6), (4.0, 3.5, 2.5), (6.5, 2.0, -2.5)],
+                     np.random.default_rng(4))
     return grid, field_from_grid(grid, PARAMS.matching)
 
 
@@ -88,7 +75,7 @@ def test_a_turn_the_odometry_missed_is_recovered_by_the_wide_search(room):
     grid, fld = room
     rng = np.random.default_rng(5)
     truth = np.array([3.2, 2.6, 0.9])
-    points = scan_points(scan(truth, rng), BEAMS, RANGE_MAX)
+    points = scan_points(noisy_scan(truth, rng), BEAMS, RANGE_MAX)
     wrong = compose(truth, [0.25, -0.15, -0.3])          # 17 degrees off, a tight prior around it
     result = track(grid, fld, points, Prediction(wrong, (0.02, 0.01), 0.2, True), 0.0, PARAMS)
     assert result.pose is not None and result.searched >= 1
