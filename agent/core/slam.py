@@ -39,7 +39,7 @@ from agent.core.mapping import LogOddsGrid, ScanFootprint, apply_footprint, inse
 from agent.core.scanmatch import (LikelihoodField, MatchParams, field_from_grid, refreshed_field,
                                   scan_points)
 from agent.core.se2 import between, compose, inverse
-from agent.core.slamgraph import (GraphParams, SlamGraph, due, first_graph, solved, with_loops,
+from agent.core.slamgraph import (GraphParams, SlamGraph, due, first_graph, frozen, solved, with_loops,
                                   with_node, with_submap)
 from agent.core.submaps import Submap, SubmapParams, active, new_submap, rendered, submap_correction
 from agent.core.submaps import with_node as submaps_with_node
@@ -75,12 +75,6 @@ class SlamParams:
     @property
     def matching(self) -> MatchParams:
         return self.tracking.matching
-
-
-def _frozen(a) -> np.ndarray:
-    out = np.array(a, float)
-    out.setflags(write=False)
-    return out
 
 
 @dataclass(frozen=True)
@@ -165,9 +159,9 @@ def _first_state(ranges, angles, range_max, odom, points, params: SlamParams) ->
     footprint = scan_footprint(blank.grid.geometry, odom, ranges, angles, range_max, params.submaps.mapping)
     submaps, _ = submaps_with_node((blank,), footprint, 0, odom, params.submaps)
     graph = with_submap(first_graph(odom, voxel_filtered(points, params.node_voxel_m)), odom)
-    pose = _frozen(odom)
-    return SlamState(pose, pose, submaps[0].grid, _frozen([odom]), pose, _frozen(np.zeros(3)),
-                     _frozen([odom, odom]), submaps, field_from_grid(submaps[0].grid, params.matching), graph,
+    pose = frozen(odom)
+    return SlamState(pose, pose, submaps[0].grid, frozen([odom]), pose, frozen(np.zeros(3)),
+                     frozen([odom, odom]), submaps, field_from_grid(submaps[0].grid, params.matching), graph,
                      AppendLog(4).appended([0.0, 0.0, 0.0, 0.0]), params.matching, math.nan, 0.0, 1, 1, 0, 0)
 
 
@@ -223,10 +217,10 @@ def _node_added(state: SlamState, local: np.ndarray, ranges, angles, range_max, 
                       [(i, submaps[i].anchor) for i in own], params.graph)
     graph = with_loops(graph, closed_loops(graph, submaps, node, own, params.submaps.nodes_per_submap,
                                            params.loop, params.matching), params.graph)
-    drawn = _frozen(np.vstack([state.drawn, drawn_pose]))
+    drawn = frozen(np.vstack([state.drawn, drawn_pose]))
     if due(graph, params.graph):
         graph = solved(graph, params.graph)
-        T_map_local = _frozen(compose(graph.node_map[-1], inverse(local)))
+        T_map_local = frozen(compose(graph.node_map[-1], inverse(local)))
         moved = between(drawn, graph.node_map)
         if np.max(np.hypot(moved[:, 0], moved[:, 1]) + np.abs(moved[:, 2]) * params.redraw_reach_m) \
                 > params.redraw_tolerance_m:
@@ -253,7 +247,7 @@ def slam_step(state: SlamState | None, ranges, angles, range_max: float, odom_po
     tracked_submap = state.submaps[active(state.submaps, params.submaps)[0]]
     tracked = track(tracked_submap.grid, state.tracking_field, points, prediction, state.lost_travel_m,
                     params.tracking)
-    local = _frozen(tracked.pose if tracked.pose is not None else prediction.pose)
+    local = frozen(tracked.pose if tracked.pose is not None else prediction.pose)
     good = tracked.pose is not None and tracked.quality >= params.tracking.good_match_quality
     lost_travel = 0.0 if good else state.lost_travel_m + prediction.driven_m
 
@@ -271,8 +265,8 @@ def slam_step(state: SlamState | None, ranges, angles, range_max: float, odom_po
         drawn = state.drawn
         T_map_local, inserted = state.T_map_local, state.inserted
         log = state.trajectory_log.appended([graph.nodes - 1, *between(graph.node_local[-1], local)])
-    anchor = _frozen([odom, local]) if prediction.live else state.odom_anchor
-    return SlamState(_frozen(compose(T_map_local, local)), _frozen(odom), grid, drawn, local, T_map_local,
+    anchor = frozen([odom, local]) if prediction.live else state.odom_anchor
+    return SlamState(frozen(compose(T_map_local, local)), frozen(odom), grid, drawn, local, T_map_local,
                      anchor, submaps, tracking_field, graph, log, params.matching, tracked.quality,
                      lost_travel, state.scans + 1, inserted, state.rejected + int(tracked.pose is None),
                      state.searched + tracked.searched)
@@ -286,7 +280,7 @@ def finished(state: SlamState, params: SlamParams) -> SlamState:
         return state
     graph = solved(state.graph, params.graph)
     last_node = graph.node_local[-1]
-    T_map_local = _frozen(compose(graph.node_map[-1], inverse(last_node)))
+    T_map_local = frozen(compose(graph.node_map[-1], inverse(last_node)))
     grid = _rendered_map(state.submaps, graph, params)
-    return replace(state, pose=_frozen(compose(T_map_local, state.local_pose)), grid=grid,
+    return replace(state, pose=frozen(compose(T_map_local, state.local_pose)), grid=grid,
                    drawn=graph.node_map, T_map_local=T_map_local, graph=graph)

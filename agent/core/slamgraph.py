@@ -46,7 +46,8 @@ class GraphParams:
             raise ValueError("GraphParams: optimize_every_fraction and optimize_every_m must be >= 0")
 
 
-def _frozen(a) -> np.ndarray:
+def frozen(a) -> np.ndarray:
+    """A read-only float64 copy of ``a`` (states share arrays, so none may be written)."""
     out = np.array(a, float)
     out.setflags(write=False)
     return out
@@ -86,15 +87,15 @@ def first_graph(T_local_robot, points: np.ndarray) -> SlamGraph:
     """A graph of one node at ``T_local_robot`` (= T_map_robot: the frames start equal)."""
     none = Constraints(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)),
                        np.zeros((0, 3, 3)), np.zeros(0, bool))
-    pose = _frozen([T_local_robot])
-    return SlamGraph(pose, pose, _frozen([0.0]), (points,), _frozen(np.zeros((0, 3))),
+    pose = frozen([T_local_robot])
+    return SlamGraph(pose, pose, frozen([0.0]), (points,), frozen(np.zeros((0, 3))),
                      np.zeros(0, np.int64), none)
 
 
 def with_submap(graph: SlamGraph, T_map_submap) -> SlamGraph:
     """``graph`` with one more submap, anchored at ``T_map_submap``."""
     return SlamGraph(graph.node_local, graph.node_map, graph.node_travel, graph.node_points,
-                     _frozen(np.vstack([graph.submap_map.reshape(-1, 3), T_map_submap])),
+                     frozen(np.vstack([graph.submap_map.reshape(-1, 3), T_map_submap])),
                      np.append(graph.submap_last_loop, -1), graph.constraints, graph.loops,
                      graph.pending_loops, graph.solved_at)
 
@@ -110,9 +111,9 @@ def with_node(graph: SlamGraph, T_local_robot, T_map_robot, points: np.ndarray,
     new += [_one(-1 - i, node, between(anchor, T_local_robot), params.node_sigma_xy_m,
                  params.node_sigma_theta_rad, False) for i, anchor in in_submaps]
     travel = graph.node_travel[-1] + float(np.hypot(*between(previous, T_local_robot)[:2]))
-    return SlamGraph(_frozen(np.vstack([graph.node_local, T_local_robot])),
-                     _frozen(np.vstack([graph.node_map, T_map_robot])),
-                     _frozen(np.append(graph.node_travel, travel)), graph.node_points + (points,),
+    return SlamGraph(frozen(np.vstack([graph.node_local, T_local_robot])),
+                     frozen(np.vstack([graph.node_map, T_map_robot])),
+                     frozen(np.append(graph.node_travel, travel)), graph.node_points + (points,),
                      graph.submap_map, graph.submap_last_loop,
                      concatenated(graph.constraints, *new), graph.loops, graph.pending_loops, graph.solved_at)
 
@@ -149,5 +150,5 @@ def solved(graph: SlamGraph, params: GraphParams) -> SlamGraph:
 
     poses = np.vstack([graph.node_map, graph.submap_map.reshape(-1, 3)])
     out = optimize(poses, Constraints(index(c.a), index(c.b), c.z, c.sqrt_info, c.robust), 0, params.solver)
-    return SlamGraph(graph.node_local, _frozen(out[:n]), graph.node_travel, graph.node_points,
-                     _frozen(out[n:]), graph.submap_last_loop, c, graph.loops, 0, n - 1)
+    return SlamGraph(graph.node_local, frozen(out[:n]), graph.node_travel, graph.node_points,
+                     frozen(out[n:]), graph.submap_last_loop, c, graph.loops, 0, n - 1)
