@@ -266,9 +266,11 @@ def summary(rep: dict, out: Path) -> str:
         lines.append(f"  {rid}: ATE {ate} ({p['estimate']}; odometry alone {odo}), {p['scans_processed']} scans, "
                      f"{p['scans_dropped']} dropped, cpu {p['cpu_s'] or 0:.1f} s, "
                      f"rss {p['max_rss_mb'] or 0:.0f} MB, exit {rep['exit_codes'].get(rid)}")
-        for key, label in (("relations", p["estimate"]), ("relations_online", "online")):
-            rel = p.get(key)
-            if rel and (key == "relations" or p["estimate"] != "online"):
+        scored = [(p["estimate"], p.get("relations"))]
+        if p["estimate"] != "online":
+            scored.append(("online", p.get("relations_online")))
+        for label, rel in scored:
+            if rel:
                 lines.append(f"      relation error ({label}) {rel['trans_error_mean_m']:.3f} +- "
                              f"{rel['trans_error_std_m']:.3f} m, {rel['rot_error_mean_deg']:.2f} +- "
                              f"{rel['rot_error_std_deg']:.2f} deg ({rel['count']} relations, "

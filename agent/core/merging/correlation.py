@@ -132,11 +132,10 @@ def rotated_values(raster: SignedRaster, theta_rad: float) -> tuple[np.ndarray, 
     size = np.ceil((turned.max(axis=0) - lo) / cell).astype(int)
     # Output cell (row i, col j) has its centre y = lo + (j + 1/2, i + 1/2) cell; its source
     # is R^T y - origin in the raster's frame, at raster index (row, col) = that / cell - 1/2.
-    # In (row, col) index space: source = M (i, j) + offset.
-    M = np.array([[c, -s], [s, c]]).T[::-1, ::-1]          # (x, y) -> (row, col) order
+    # With (x, y) swapped to (row, col) order R^T becomes R, so source = R (i, j) + offset.
     offset = (rotation.T @ (lo + 0.5 * cell) - raster.origin_xy)[::-1] / cell - 0.5
-    values = ndimage.affine_transform(raster.values, M, offset, output_shape=(int(size[1]), int(size[0])),
-                                      order=1, cval=0.0)
+    values = ndimage.affine_transform(raster.values, rotation, offset,
+                                      output_shape=(int(size[1]), int(size[0])), order=1, cval=0.0)
     return values.astype(np.float32), lo
 
 
