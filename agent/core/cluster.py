@@ -24,6 +24,7 @@ exact to the grid, so the reverse statement of a stored edge is the same edge, b
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -301,15 +302,21 @@ def state_digest(state: ClusterState) -> str:
 
 # ----------------------------------------------------------------------------- derived views
 
-def _adjacency(state: ClusterState) -> dict[str, list[tuple[str, MergeEdge]]]:
-    """robot -> [(neighbour, edge)], neighbours in robot order and parallel edges by edge_id."""
+def _adjacency(state: ClusterState) -> dict[str, tuple[tuple[str, MergeEdge], ...]]:
+    """robot -> ((neighbour, edge), ...), neighbours in robot order and parallel edges by
+    edge_id. Read-only: it is shared by every state with the same edges."""
+    return _adjacency_of(state.edges)
+
+
+@functools.lru_cache(maxsize=16)
+def _adjacency_of(edges: frozenset) -> dict[str, tuple[tuple[str, MergeEdge], ...]]:
+    # A robot's every step derives its cluster views, and edges change only at a merge.
     adjacency: dict[str, list[tuple[str, MergeEdge]]] = {}
-    for e in state.edges:
+    for e in edges:
         adjacency.setdefault(e.a, []).append((e.b, e))
         adjacency.setdefault(e.b, []).append((e.a, e))
-    for links in adjacency.values():
-        links.sort(key=lambda ne: (robot_order_key(ne[0]), ne[1].edge_id))
-    return adjacency
+    return {robot: tuple(sorted(links, key=lambda ne: (robot_order_key(ne[0]), ne[1].edge_id)))
+            for robot, links in adjacency.items()}
 
 
 @dataclass(frozen=True)
@@ -380,7 +387,25 @@ def clusters(state: ClusterState) -> tuple:
 def transforms(state: ClusterState, robot: str) -> dict[str, tuple]:
     """T_frame_member (x, y m, theta rad) for each member of ``robot``'s cluster, where frame is
     the cluster frame, composed along the deterministic spanning tree."""
-    return _tree_transforms(_spanning_tree(_adjacency(state), _check_robot(robot, "transforms")))
+    return dict(_transforms_of(state.edges, _check_robot(robot, "transforms")))
+
+
+@functools.lru_cache(maxsize=64)
+def _transforms_of(edges: frozenset, robot: str) -> tuple[tuple[str, tuple], ...]:
+    return tuple(_tree_transforms(_spanning_tree(_adjacency_of(edges), robot)).items())
+
+
+def transforms_from(state: ClusterState, robot: str) -> dict[str, tuple]:
+    """T_robot_member (x, y m, theta rad) for each member of ``robot``'s cluster: the members'
+    map frames in ``robot``'s own (``transforms`` composed with T_frame_robot^-1)."""
+    return dict(_transforms_from(state.edges, _check_robot(robot, "transforms_from")))
+
+
+@functools.lru_cache(maxsize=64)
+def _transforms_from(edges: frozenset, robot: str) -> tuple[tuple[str, tuple], ...]:
+    T_frame = dict(_transforms_of(edges, robot))
+    T_robot_frame = inverse(T_frame[robot])
+    return tuple((m, tuple(float(v) for v in compose(T_robot_frame, T))) for m, T in T_frame.items())
 
 
 def _residual(T_frame_a, T_a_b, T_frame_b) -> tuple[float, float]:

@@ -59,12 +59,23 @@ def occupancy_int8(logodds: np.ndarray) -> np.ndarray:
     return out
 
 
+def _logodds_of_int8_table() -> np.ndarray:
+    """float32 [256]: the log-odds of each int8 occupancy value, indexed by its uint8 view."""
+    occ = np.arange(-128, 128, dtype=np.int16).astype(np.int8)
+    p = np.clip(occ.astype(np.float32) / 100.0, 0.005, 0.995)
+    values = np.log(p / (1.0 - p)).astype(np.float32)
+    values[occ < 0] = 0.0
+    table = np.zeros(256, np.float32)
+    table[occ.view(np.uint8)] = values
+    return table
+
+
+_LOGODDS_OF_INT8 = _logodds_of_int8_table()
+
+
 def logodds_from_int8(occ: np.ndarray) -> np.ndarray:
     """Inverse of ``occupancy_int8`` (unknown -> 0), float32."""
-    p = np.clip(occ.astype(np.float32) / 100.0, 0.005, 0.995)
-    out = np.log(p / (1.0 - p)).astype(np.float32)
-    out[occ < 0] = 0.0
-    return out
+    return _LOGODDS_OF_INT8[np.ascontiguousarray(occ, np.int8).view(np.uint8)]
 
 
 def free_mask(occ: np.ndarray) -> np.ndarray:

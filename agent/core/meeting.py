@@ -75,7 +75,7 @@ import numpy as np
 
 from agent.core.cluster import (ClusterState, MapVersion, MergeEdge, add_edge, closure_error,
                                 cluster_of, digest, merge_states, note_map_version, robot_order_key,
-                                state_digest, transforms)
+                                state_digest, transforms, transforms_from)
 from agent.core.grid import GridGeometry, occupancy_int8
 from agent.core.meeting_jobs import (LOCALIZE, PROPOSE, VERIFY, JobResult, Localization, MergeJob,
                                      edge_evidence, run_merge_job)
@@ -86,7 +86,7 @@ from agent.core.negotiation import (COMMITTED, CommitEdge, Negotiator, ProposalE
                                     busy_with, edge_from_wire, edge_to_wire, evidence_from_wire,
                                     negotiator_poll, negotiator_receive, negotiator_verdict, propose)
 from agent.core.peerloc import PeerScan
-from agent.core.se2 import compose, inverse, transform_points
+from agent.core.se2 import inverse, transform_points
 from agent.core.slam import SlamState
 from agent.core.transfer import (Inbound, Outbound, inbound_poll, inbound_receive, outbound_contact,
                                  outbound_poll, outbound_receive, outbound_start)
@@ -298,6 +298,11 @@ class _Step:
 
     def members(self) -> tuple:
         return cluster_of(self.cluster, self.me).members
+
+    def stretch(self) -> float:
+        """How many times the base period map shares and cluster syncs wait in my cluster: 1
+        up to ``full_rate_members`` others, then proportionally more."""
+        return max(1.0, (len(self.members()) - 1) / self.p.full_rate_members)
 
     def in_contact(self, peer: str) -> bool:
         return self.t - self.heard_at.get(peer, -math.inf) <= self.p.contact_timeout_s
@@ -557,7 +562,7 @@ class _Step:
         mine = state_digest(self.cluster)
         for peer in self.fresh_beacons:
             if (self.beacons[peer].cluster_digest != mine
-                    and self.t - self.synced_at.get(peer, -math.inf) >= self.p.sync_interval_s):
+                    and self.t - self.synced_at.get(peer, -math.inf) >= self.p.sync_interval_s * self.stretch()):
                 edges, versions = _state_to_wire(self.cluster)
                 self.out.append(ClusterSync(self.me, peer, self.t, edges, versions))
                 self.synced_at[peer] = self.t
@@ -565,9 +570,10 @@ class _Step:
     def share_maps(self) -> None:
         if self.t < self.next_share_at:
             return
-        self.next_share_at = self.t + self.p.map_share_period_s
+        members = self.members()
+        self.next_share_at = self.t + self.p.map_share_period_s * self.stretch()
         version = self.slam.inserted
-        due = [m for m in self.members() if m != self.me and self.in_contact(m)
+        due = [m for m in members if m != self.me and self.in_contact(m)
                and self.shares.get(m, Share()).in_flight_id is None
                and self.shares.get(m, Share()).delivered_version < version]
         if not due:
@@ -619,18 +625,17 @@ class _Step:
         members = self.members()
         if len(members) < 2:
             return None
-        T_frame = transforms(self.cluster, self.me)
-        T_me_frame = inverse(T_frame[self.me])
+        T_me = transforms_from(self.cluster, self.me)
         pairs, key = [], []
         for m in members:
             if m != self.me and m in self.member_maps:
-                T = tuple(float(v) for v in compose(T_me_frame, T_frame[m]))
+                T = T_me[m]
                 pairs.append((self.member_maps[m], T))
                 key.append((m, self.member_maps[m].version, T))
         key = tuple(key)
         if self.s.layer is not None and self.s.layer.key == key:
             return self.s.layer
-        return fused_layer(self.slam.grid.geometry, pairs, key) if pairs else None
+        return fused_layer(self.slam.grid.geometry, pairs, key, previous=self.s.layer) if pairs else None
 
 
 def exchange_bundle(state: MeetingState, slam: SlamState, peer: str, t: float,
@@ -768,13 +773,12 @@ def avoid_goals(state: MeetingState) -> tuple:
     members = cluster_of(state.cluster, state.me).members
     if len(members) < 2:
         return ()
-    T_frame = transforms(state.cluster, state.me)
-    T_me_frame = inverse(T_frame[state.me])
+    T_me = transforms_from(state.cluster, state.me)
     out = []
     for member in sorted(state.goals, key=robot_order_key):
         goal, _ = state.goals[member]
-        if goal is not None and member in T_frame:
-            xy = transform_points(compose(T_me_frame, T_frame[member]), np.array([goal], float))[0]
+        if goal is not None and member in T_me:
+            xy = transform_points(np.array(T_me[member]), np.array([goal], float))[0]
             out.append((float(xy[0]), float(xy[1])))
     return tuple(out)
 

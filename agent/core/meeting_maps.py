@@ -17,7 +17,7 @@ import numpy as np
 
 from agent.core.grid import CLAMP_LOGODDS, GridGeometry, logodds_from_int8
 from agent.core.mapping import LogOddsGrid
-from agent.core.se2 import inverse, transform_points
+from agent.core.se2 import transform_points
 
 
 @dataclass(frozen=True, eq=False)
@@ -32,13 +32,25 @@ class MemberMap:
 
 
 @dataclass(frozen=True, eq=False)
-class FusedLayer:
-    """Members' log-odds summed on ``geometry`` (my map frame, my grid's lattice); ``key``
-    names the member maps and transforms it was built from."""
+class MemberLayer:
+    """One member's map resampled on my grid's lattice: log-odds on ``geometry`` (my map
+    frame); ``key`` is (member, version, T_me_member) it was made from."""
 
     key: tuple
     geometry: GridGeometry
     logodds: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class FusedLayer:
+    """Members' log-odds summed on ``geometry`` (my map frame, my grid's lattice); ``key``
+    names the member maps and transforms it was built from, ``parts`` are their
+    resampled layers (kept, so a rebuild resamples only the members that changed)."""
+
+    key: tuple
+    geometry: GridGeometry
+    logodds: np.ndarray
+    parts: tuple[MemberLayer, ...] = ()
 
 
 def map_digest(occupancy: np.ndarray) -> str:
@@ -60,44 +72,78 @@ def _known_box(m: MemberMap):
             g.origin_x + (cols[-1] + 1) * g.resolution, g.origin_y + (rows[-1] + 1) * g.resolution)
 
 
-def _lattice_window(lattice: GridGeometry, corners: np.ndarray) -> tuple[int, int, int, int]:
-    """Cell bounds (row0, row1, col0, col1) on the lattice covering points [n, 2]."""
+def _on_lattice(lattice: GridGeometry, g: GridGeometry) -> bool:
+    """Whether ``g``'s cells are cells of ``lattice`` (same size, origin a whole number of cells off)."""
+    if g.resolution != lattice.resolution:
+        return False
+    offsets = ((g.origin_x - lattice.origin_x) / g.resolution, (g.origin_y - lattice.origin_y) / g.resolution)
+    return all(abs(o - round(o)) < 1e-6 for o in offsets)
+
+
+def member_layer(lattice: GridGeometry, m: MemberMap, T_me_member, key: tuple) -> MemberLayer | None:
+    """Member map ``m`` on the cell lattice of ``lattice`` (my map frame): each cell takes the
+    log-odds of the member cell under its centre (nearest cell; 0 off the member's map);
+    None if ``m`` has no known cell."""
+    box = _known_box(m)
+    if box is None:
+        return None
+    T = np.asarray(T_me_member, float)
+    x0, y0, x1, y1 = box
+    corners = transform_points(T, np.array([[x0, y0], [x1, y0], [x0, y1], [x1, y1]]))
     res = lattice.resolution
     c = (corners[:, 0] - lattice.origin_x) / res
     r = (corners[:, 1] - lattice.origin_y) / res
-    return (math.floor(r.min()), math.ceil(r.max()), math.floor(c.min()), math.ceil(c.max()))
+    r0, r1, c0, c1 = math.floor(r.min()), math.ceil(r.max()), math.floor(c.min()), math.ceil(c.max())
+    geometry = GridGeometry(res, lattice.origin_x + c0 * res, lattice.origin_y + r0 * res, r1 - r0, c1 - c0)
+    # My cell (i, j) has its centre p = a + (j, i) res (a: the window's first centre); the
+    # member cell under it is floor((T^-1 p - member origin) / member res), affine in (i, j).
+    cos, sin = math.cos(T[2]), math.sin(T[2])
+    mg = m.geometry
+    k = res / mg.resolution
+    ax, ay = geometry.origin_x + 0.5 * res - T[0], geometry.origin_y + 0.5 * res - T[1]
+    i = np.arange(geometry.rows, dtype=np.float64)[:, None]
+    j = np.arange(geometry.cols, dtype=np.float64)[None, :]
+    row = np.floor(cos * k * i - sin * k * j + (-sin * ax + cos * ay - mg.origin_y) / mg.resolution)
+    col = np.floor(sin * k * i + cos * k * j + (cos * ax + sin * ay - mg.origin_x) / mg.resolution)
+    # Off-map cells land on a zero border around the member's log-odds.
+    np.clip(row, -1, mg.rows, out=row)
+    np.clip(col, -1, mg.cols, out=col)
+    padded = np.zeros((mg.rows + 2, mg.cols + 2), np.float32)
+    padded[1:-1, 1:-1] = logodds_from_int8(m.occupancy)
+    values = padded.ravel()[(row.astype(np.int64) + 1) * (mg.cols + 2) + (col.astype(np.int64) + 1)]
+    values.setflags(write=False)
+    return MemberLayer(key, geometry, values)
 
 
-def fused_layer(lattice: GridGeometry, members: list[tuple[MemberMap, tuple]],
-                key: tuple) -> FusedLayer | None:
+def fused_layer(lattice: GridGeometry, members: list[tuple[MemberMap, tuple]], key: tuple,
+                previous: FusedLayer | None = None) -> FusedLayer | None:
     """The layer of ``members`` ((MemberMap, T_me_member) pairs) on the cell lattice of
-    ``lattice`` (my grid's geometry; my map frame); None if no member map has a known cell."""
-    windows = []
+    ``lattice`` (my grid's geometry; my map frame); None if no member map has a known cell.
+    Parts of ``previous`` made from the same member map version and transform, on the same
+    lattice, are reused instead of resampled."""
+    kept = {p.key: p for p in (previous.parts if previous is not None else ())
+            if _on_lattice(lattice, p.geometry)}
+    parts = []
     for m, T in members:
-        box = _known_box(m)
-        if box is None:
-            continue
-        x0, y0, x1, y1 = box
-        corners = transform_points(np.asarray(T, float), np.array([[x0, y0], [x1, y0], [x0, y1], [x1, y1]]))
-        windows.append((m, T, _lattice_window(lattice, corners)))
-    if not windows:
+        part_key = (m.digest, m.version, tuple(float(v) for v in T))
+        part = kept.get(part_key) or member_layer(lattice, m, T, part_key)
+        if part is not None:
+            parts.append(part)
+    if not parts:
         return None
-    r0 = min(w[2][0] for w in windows)
-    r1 = max(w[2][1] for w in windows)
-    c0 = min(w[2][2] for w in windows)
-    c1 = max(w[2][3] for w in windows)
     res = lattice.resolution
+    offsets = [(round((p.geometry.origin_y - lattice.origin_y) / res),
+                round((p.geometry.origin_x - lattice.origin_x) / res)) for p in parts]
+    r0 = min(r for r, _ in offsets)
+    c0 = min(c for _, c in offsets)
+    r1 = max(r + p.geometry.rows for (r, _), p in zip(offsets, parts))
+    c1 = max(c + p.geometry.cols for (_, c), p in zip(offsets, parts))
     geometry = GridGeometry(res, lattice.origin_x + c0 * res, lattice.origin_y + r0 * res, r1 - r0, c1 - c0)
     layer = np.zeros(geometry.shape, np.float32)
-    for m, T, (wr0, wr1, wc0, wc1) in windows:
-        rows, cols = np.mgrid[wr0 - r0:wr1 - r0, wc0 - c0:wc1 - c0]
-        centres = geometry.center_of(rows.ravel(), cols.ravel())
-        mr, mc = m.geometry.cell_of(transform_points(inverse(np.asarray(T, float)), centres))
-        inside = m.geometry.inside(mr, mc)
-        values = logodds_from_int8(m.occupancy)[mr[inside], mc[inside]]
-        layer[rows.ravel()[inside], cols.ravel()[inside]] += values
+    for (r, c), p in zip(offsets, parts):
+        layer[r - r0:r - r0 + p.geometry.rows, c - c0:c - c0 + p.geometry.cols] += p.logodds
     layer.setflags(write=False)
-    return FusedLayer(key, geometry, layer)
+    return FusedLayer(key, geometry, layer, tuple(parts))
 
 
 def fused_logodds(grid: LogOddsGrid, layer: FusedLayer | None) -> tuple[np.ndarray, GridGeometry]:

@@ -44,6 +44,10 @@ class MeetingParams:
                                              # the same tick (the laser period is 0.1 s)
     sync_interval_s: float = 1.0             # s; least time between two cluster states sent to a peer
     map_share_period_s: float = 5.0          # s between map updates sent to each member in contact
+    full_rate_members: int = 4               # in a cluster with more members than this besides me,
+                                             # map shares and cluster syncs come proportionally less
+                                             # often: what each robot takes in (and fuses) per second
+                                             # stays bounded as the cluster grows
     goal_max_age_s: float = 5.0              # s; a member's goal older than this is forgotten
     transfer: TransferParams = field(default_factory=TransferParams)         # chunked transfers
     negotiation: NegotiationParams = field(default_factory=NegotiationParams)  # propose/verify/commit
@@ -70,6 +74,9 @@ class MeetingParams:
         if not (isinstance(self.min_inserted_scans, int) and self.min_inserted_scans >= 0):
             raise ValueError(f"MeetingParams.min_inserted_scans must be an integer >= 0, "
                              f"got {self.min_inserted_scans!r}")
+        if not (isinstance(self.full_rate_members, int) and self.full_rate_members >= 1):
+            raise ValueError(f"MeetingParams.full_rate_members must be an integer >= 1, "
+                             f"got {self.full_rate_members!r}")
         if not (isinstance(self.scans_kept, int) and isinstance(self.scan_stride, int)
                 and 1 <= self.scan_stride <= self.scans_kept):
             raise ValueError(f"MeetingParams: need integers 1 <= scan_stride <= scans_kept, got "

@@ -33,6 +33,7 @@ from something unique per process start (e.g. the wall-clock ms).
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, replace
 
@@ -153,8 +154,10 @@ def edge_to_wire(edge: MergeEdge) -> Edge:
                 tuple(sorted(edge.verified_by, key=robot_order_key)))
 
 
+@functools.lru_cache(maxsize=1024)
 def edge_from_wire(e: Edge) -> MergeEdge:
-    """A cluster edge from its wire form; ProtocolError if cluster rules reject it."""
+    """A cluster edge from its wire form; ProtocolError if cluster rules reject it. Cached:
+    cluster syncs repeat the same edges, and building one (canonical form, id hash) is not free."""
     try:
         return MergeEdge(e.a, e.b, e.T_a_b, evidence_from_wire(e.evidence), e.stamp, e.verified_by)
     except ValueError as err:

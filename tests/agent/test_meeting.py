@@ -293,6 +293,24 @@ def test_a_differing_beacon_gets_my_state_and_joining_it_converges(recordings):
     assert cluster_of(s2.cluster, "r3").members == ("r1", "r3")
 
 
+def test_a_big_cluster_shares_maps_and_syncs_proportionally_less_often(recordings):
+    scan, slam, _ = recordings["r1"][10]
+    others = [f"r{k}" for k in range(2, 2 + 2 * PARAMS.full_rate_members)]   # twice the full rate
+    s = meeting_init("r1", PARAMS, 0)
+    for k, other in enumerate(others):
+        s = replace(s, cluster=add_edge(s.cluster, edge("r1", other, (float(k), 1.0, 0.1))))
+    stranger = Beacon("r99", 0.0, state_digest(ClusterState()), 3)   # another state: syncs are due
+    synced, share_due = [], []
+    for j in range(60):
+        t = 1.0 + 0.1 * j
+        heard = tuple(Beacon(o, t, state_digest(s.cluster), 3) for o in others) + (replace(stranger, stamp=t),)
+        s, out, _, _ = meeting_step(s, t=t, slam=slam, scan=replace(scan, stamp=t), heard=heard, params=PARAMS)
+        synced += [t for m in out if isinstance(m, ClusterSync) and m.addressee == "r99"]
+        share_due.append(s.next_share_at)
+    assert len(synced) >= 2 and min(np.diff(synced)) >= 2 * PARAMS.sync_interval_s - 1e-9
+    assert share_due[0] == pytest.approx(1.0 + 2 * PARAMS.map_share_period_s)
+
+
 def test_the_cycle_check_refuses_a_verdict_that_breaks_a_cycle(recordings):
     """r3 knows r1-r2 and r2-r3; r1 proposes an r1-r3 transform 1 m off the cycle: even a
     verification that accepts on the maps becomes a rejection."""
@@ -408,6 +426,26 @@ def test_fused_layer_puts_a_member_cell_where_the_transform_says():
     for o, lo in ((layer.geometry.origin_x, lattice.origin_x), (layer.geometry.origin_y, lattice.origin_y)):
         assert abs((o - lo) / 0.05 - round((o - lo) / 0.05)) < 1e-9
     assert fused_layer(lattice, [(replace(member, occupancy=np.full((20, 20), -1, np.int8)), T)], ()) is None
+
+
+def test_fused_layer_resamples_only_the_members_that_changed():
+    lattice = GridGeometry(0.05, -1.0, -1.0, 40, 40)
+    rng = np.random.default_rng(3)
+
+    def member(version, seed):
+        occupancy = np.random.default_rng(seed).choice(np.array([-1, 0, 100], np.int8), size=(30, 25))
+        return MemberMap(version, occupancy, GridGeometry(0.05, 0.2, -0.3, 30, 25), map_digest(occupancy))
+
+    T2, T3 = (0.4, -0.2, 0.7), tuple(float(v) for v in rng.uniform(-1, 1, 3))
+    first = fused_layer(lattice, [(member(1, 1), T2), (member(1, 2), T3)], ("a",))
+    grown = GridGeometry(0.05, -1.5, -1.1, 60, 50)            # my grid grew by whole cells
+    again = fused_layer(grown, [(member(1, 1), T2), (member(2, 5), T3)], ("b",), previous=first)
+    fresh = fused_layer(grown, [(member(1, 1), T2), (member(2, 5), T3)], ("b",))
+    assert again.parts[0] is first.parts[0] and again.parts[1] is not first.parts[1]
+    assert again.geometry == fresh.geometry and np.array_equal(again.logodds, fresh.logodds)
+    shifted = GridGeometry(0.05, -1.01, -1.0, 40, 40)          # another lattice: nothing is reused
+    other = fused_layer(shifted, [(member(1, 1), T2)], ("c",), previous=first)
+    assert other.parts[0] is not first.parts[0]
 
 
 def test_set_goal_validates():
