@@ -93,7 +93,8 @@ def run_fleet(cfg: RunConfig, progress=sys.stderr, summary_out=sys.stdout) -> in
         children.append(Child(rid, python_module(
             "agent.shell.node", "--id", rid, "--map-every", str(cfg.map_every_s), "--mode", cfg.mode,
             "--alpha", str(cfg.alpha), "--seed", str(cfg.seed * 1000 + int(rid[1:])),
-            *(["--no-explore"] if cfg.log else []), *common), cfg.out / "logs" / f"{rid}.log"))
+            *(["--no-explore"] if cfg.log else []), *(["--lockstep"] if cfg.lockstep else []), *common),
+            cfg.out / "logs" / f"{rid}.log"))
 
     interrupted = _Interrupted()
     old_int = signal.signal(signal.SIGINT, interrupted)

@@ -210,6 +210,8 @@ class MeetingState:
     next_job_id: int = 0
     my_goal: tuple | None = None          # (x, y) m, my map frame
     layer: FusedLayer | None = None       # members' maps in my frame
+    fused: tuple | None = None            # (grid, layer, fused map) of the last fused_map, reused
+                                          # while the grid and the layer are the same objects
     data_exchanges: int = 0               # exchanges I counted (as the pair's proposer)
     bad_messages: int = 0                 # peer messages and deliveries dropped as malformed
 
@@ -755,10 +757,17 @@ def _verdict(w: _Step, job: MergeJob, result: JobResult) -> None:
 
 # ----------------------------------------------------------------------------- views
 
-def fused_map(state: MeetingState, slam: SlamState) -> tuple[np.ndarray, GridGeometry]:
-    """My map with the cluster members' latest maps blended in: float32 log-odds [rows,
-    cols] and its geometry, in MY map frame (just my SLAM grid while I am alone)."""
-    return fused_logodds(slam.grid, state.layer)
+def fused_map(state: MeetingState, slam: SlamState) -> tuple[MeetingState, tuple[np.ndarray, GridGeometry]]:
+    """(state, fused map): my map with the cluster members' latest maps blended in, float32
+    log-odds [rows, cols] (read-only) and its geometry, in MY map frame (just my SLAM grid
+    while I am alone). The state keeps it for the next call: my grid changes only when SLAM
+    adds a node, the layer only when a member map or transform does."""
+    if state.fused is not None and state.fused[0] is slam.grid and state.fused[1] is state.layer:
+        return state, state.fused[2]
+    logodds, geometry = fused_logodds(slam.grid, state.layer)
+    logodds.setflags(write=False)
+    fused = (logodds, geometry)
+    return replace(state, fused=(slam.grid, state.layer, fused)), fused
 
 
 def cluster_view(state: MeetingState, me: str) -> tuple[tuple, str, tuple, str]:

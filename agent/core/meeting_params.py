@@ -33,8 +33,9 @@ class MeetingParams:
     sighting_max_age_s: float = 1.0          # s; a sighting this recent makes a heard peer "met"
     contact_timeout_s: float = 3.0           # s; a peer heard within this is in radio contact
     exchange_cooldown_s: float = 30.0        # s after a data exchange with a peer before the next one
-    min_inserted_scans: int = 60             # no exchange before my map and the peer's (its beacon
-                                             # tells) hold this many scans: too little to merge yet
+    min_inserted_scans: int = 30             # no exchange before my map and the peer's (its beacon
+                                             # tells) hold this many scan nodes (one per 0.2 m or
+                                             # 0.2 rad, so about 6 m of travel): too little to merge yet
     bundle_max_age_s: float = 10.0           # s; an older bundle of a peer starts no merge attempt
     scans_kept: int = 20                     # my latest scans kept for bundles (2 s at 10 Hz)
     scan_stride: int = 2                     # a bundle carries every scan_stride-th of them, ending

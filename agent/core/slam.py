@@ -53,8 +53,8 @@ class SlamParams:
     min_range_m: float = 0.1               # beams shorter than this are ignored (self-hits), m
     max_range_m: float = 50.0              # readings beyond this count as no return (real lasers
                                            # see far; far endpoints cost time and add little), m
-    insert_min_distance_m: float = 0.1     # a new node once moved this far since the last node, m
-    insert_min_rotation_rad: float = 0.1   # ... or turned this much, rad
+    insert_min_distance_m: float = 0.2     # a new node once moved this far since the last node, m
+    insert_min_rotation_rad: float = 0.2   # ... or turned this much, rad
     node_voxel_m: float = 0.1              # a node keeps one endpoint per voxel for loop search, m
     redraw_tolerance_m: float = 0.025      # after a solve the map is re-rendered only if some node
                                            # moved a point ``redraw_reach_m`` from it more than this, m

@@ -16,7 +16,7 @@ def agent_tick(robot: RobotState, meeting: MeetingState, scan: LaserScan, detect
     merge jobs, merge events)."""
     explore_map = None
     if robot.slam is not None and meeting.layer is not None:
-        explore_map = fused_map(meeting, robot.slam)
+        meeting, explore_map = fused_map(meeting, robot.slam)
     robot, v, w = robot_step(robot, scan, robot_params,
                              tuple((s.range_m, s.bearing) for s in detections),
                              avoid_goals(meeting), explore_map=explore_map)

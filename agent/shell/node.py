@@ -36,6 +36,8 @@ from protocol.net import open_session
 from protocol.schema import ProtocolError
 
 PEER_WAIT_S = 0.5      # longest wait for a tick's peer detections once its scan is here, wall s
+LOCKSTEP_WAIT_S = 60.0  # the same in lockstep, where the world waits for us anyway: long enough
+                        # for any load, so a seed gives the same run; bounded, and said when it expires
 KEPT_TICKS = 32        # peer detections kept per tick, for the most recent ticks
 SNAPSHOT_CELLS = 4_000_000  # a map this large is published every --map-every s; a larger one
                             # proportionally less often (a snapshot costs ~25 ns per cell)
@@ -89,12 +91,13 @@ class Inbox:
 class AgentNode:
     def __init__(self, robot: str, keys: Keys, session, params: RobotParams, map_every_s: float,
                  peer_detector: bool = True, mode: str = "single", alpha: float = 7.0, seed: int = 0,
-                 log=sys.stderr):
+                 lockstep: bool = False, log=sys.stderr):
         self.robot, self.keys, self.session, self.log = robot, keys, session, log
         self.params = params
         self.state = robot_init()
         self.map_every_s = map_every_s
         self.peer_detector = peer_detector
+        self.tick_wait_s = LOCKSTEP_WAIT_S if lockstep else PEER_WAIT_S
         self.inbox = Inbox()
         self.stopping = False
         self.last_seq: int | None = None
@@ -166,13 +169,16 @@ class AgentNode:
         return True
 
     def _await_tick(self, seq: int) -> None:
-        """Wait (at most PEER_WAIT_S) for the rest of tick ``seq``: its peer detections, its
-        link row and the radio frames that row says were sent to us; the world sends them
+        """Wait (at most ``tick_wait_s``) for the rest of tick ``seq``: its peer detections,
+        its link row and the radio frames that row says were sent to us; the world sends them
         before the scan, but callback threads may still be delivering them."""
-        deadline = time.monotonic() + PEER_WAIT_S
+        deadline = time.monotonic() + self.tick_wait_s
         while not self._tick_ready(seq) and not self.stopping:
             left = deadline - time.monotonic()
             if left <= 0:
+                if self.tick_wait_s > PEER_WAIT_S:
+                    print(f"agent {self.robot}: tick {seq} still incomplete after {self.tick_wait_s:g} s; "
+                          "going on without the rest (this run may not repeat)", file=self.log)
                 return
             self._file(self.inbox.wait_queued(left))
 
@@ -296,6 +302,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="seed of this agent's random draws (radio losses, merge search)")
     p.add_argument("--no-explore", action="store_true",
                    help="do not drive: SLAM and merging only, the robot is moved from outside (log replay)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="the world runs in lockstep: wait for each tick's peer detections, link row and radio "
+                   f"frames as long as it takes (up to {LOCKSTEP_WAIT_S:g} s), so a seed gives the same run "
+                   f"under any load (default: at most {PEER_WAIT_S:g} s, to keep real time)")
     p.add_argument("--no-peer-detector", action="store_true",
                    help="this robot has no peer detector: do not wait for a tick's peer detections")
 
@@ -314,7 +324,7 @@ def run(args) -> int:
     try:
         node = AgentNode(args.id, keys, session, RobotParams(drive=not args.no_explore), args.map_every,
                          peer_detector=not args.no_peer_detector, mode=args.mode, alpha=args.alpha,
-                         seed=args.seed)
+                         seed=args.seed, lockstep=args.lockstep)
 
         def on_signal(signum, frame):
             node.stopping = True

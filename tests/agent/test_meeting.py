@@ -182,7 +182,8 @@ def test_after_the_merge_maps_are_shared_and_fused_and_goals_avoided(recordings)
     s1, s2 = pair.states["r1"], pair.states["r2"]
     assert set(s1.member_maps) == {"r2"} and set(s2.member_maps) == {"r1"}
     _, slam1, _ = recordings["r1"][-1]
-    fused, g = fused_map(s1, slam1)
+    kept, (fused, g) = fused_map(s1, slam1)
+    assert fused_map(kept, slam1)[1][0] is fused                        # reused while nothing changed
     own = slam1.grid
     assert fused.dtype == np.float32 and g.resolution == own.geometry.resolution
     assert np.count_nonzero(fused) > np.count_nonzero(own.logodds)     # r2's map adds cells

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -123,22 +124,26 @@ def test_the_loop_is_closed_and_closing_it_halves_the_error(loop_run):
     assert final.shape == truth.shape
     np.testing.assert_allclose(final[-1], estimated[-1], atol=1e-9)   # the newest pose is the online one
     assert math.sqrt(np.mean(position_errors(final, truth) ** 2)) <= 0.05
-    # The same run with loop closure off drifts: tracking alone is no match for it.
-    rng = np.random.default_rng(7)
-    odom = noisy_odometry(truth, rng)
-    no_loops = SlamParams(loop=LoopParams(searches_per_node=0))
-    open_loop, state_open = run(truth, odom, rooms_walls(), rng, no_loops)
-    assert state_open.loops == 0
+    # With loop closure off, tracking alone drifts. Nodes every 0.1 m / 0.1 rad (twice the
+    # default rate) make tracking drift more on this short loop, so closing it shows more.
     rmse = lambda e: math.sqrt(np.mean(position_errors(e, truth) ** 2))
-    assert rmse(estimated) < 0.6 * rmse(open_loop)
+    dense = SlamParams(insert_min_distance_m=0.1, insert_min_rotation_rad=0.1)
+    runs = {}
+    for name, params in (("loops", dense), ("open", replace(dense, loop=LoopParams(searches_per_node=0)))):
+        rng = np.random.default_rng(7)
+        runs[name] = run(truth, noisy_odometry(truth, rng), rooms_walls(), rng, params)
+    assert runs["open"][1].loops == 0 and runs["loops"][1].loops >= 5
+    assert rmse(runs["loops"][0]) < 0.6 * rmse(runs["open"][0])
 
 
 def test_finishing_solves_the_loops_still_waiting():
-    # Solving is put off for the whole run; finishing takes the waiting loops in.
+    # Solving is put off for the whole run; finishing takes the waiting loops in (nodes at
+    # twice the default rate, as above, so that tracking alone drifts on this short loop).
     rng = np.random.default_rng(11)
     truth = drive(WAYPOINTS, (2.0, 2.0, 0.3))
     odom = noisy_odometry(truth, rng)
-    never = SlamParams(graph=GraphParams(optimize_every_m=1e9))
+    never = SlamParams(graph=GraphParams(optimize_every_m=1e9), insert_min_distance_m=0.1,
+                       insert_min_rotation_rad=0.1)
     online, state = run(truth, odom, rooms_walls(), rng, never)
     assert state.graph.pending_loops == state.loops >= 5
     done = finished(state, never)
@@ -155,7 +160,7 @@ def test_an_odometry_jump_is_caught_by_the_search_and_leaves_no_trace():
     truth = drive(WAYPOINTS[:4], (2.0, 2.0, 0.3))
     odom = noisy_odometry(truth, rng)
     jump_at = 150
-    odom[jump_at:] = compose(odom[jump_at - 1], compose([0.15, -0.05, math.radians(3)],
+    odom[jump_at:] = compose(odom[jump_at - 1], compose([0.3, -0.1, math.radians(5)],
                                                          between(odom[jump_at - 1], odom[jump_at:])))
     estimated, state = run(truth, odom, rooms_walls(), rng)
     err = position_errors(estimated, truth)
@@ -169,7 +174,7 @@ def test_state_counts_and_motion_filter(loop_run):
     assert state.scans == len(truth)
     path = np.sum(np.hypot(*np.diff(truth[:, :2], axis=0).T))
     assert 1 < state.inserted < state.scans
-    assert state.inserted >= path / 0.1 * 0.5           # roughly one insertion per 10 cm travelled
+    assert state.inserted >= path / SlamParams().insert_min_distance_m * 0.5   # about one node per 20 cm
     assert state.grid.logodds.shape == state.field.distance.shape
 
 
