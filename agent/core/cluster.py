@@ -48,6 +48,7 @@ _STRATEGY_RE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
 _DIGITS = re.compile(r"(\d+)")
 
 
+@functools.lru_cache(maxsize=4096)
 def robot_order_key(robot: str) -> tuple:
     """Total order of robot ids: natural sort (digit runs compare as integers, so ``r2 < r10``),
     ties (``r01`` vs ``r1``) broken by the plain string."""
@@ -370,7 +371,12 @@ def _cluster(adjacency, robot: str) -> Cluster:
 
 def cluster_of(state: ClusterState, robot: str) -> Cluster:
     """The cluster containing ``robot`` (a robot without edges is a cluster of one)."""
-    return _cluster(_adjacency(state), _check_robot(robot, "cluster_of"))
+    return _cluster_of(state.edges, _check_robot(robot, "cluster_of"))
+
+
+@functools.lru_cache(maxsize=64)
+def _cluster_of(edges: frozenset, robot: str) -> Cluster:
+    return _cluster(_adjacency_of(edges), robot)
 
 
 def clusters(state: ClusterState) -> tuple:

@@ -552,7 +552,11 @@ class _Step:
         if self.slam.inserted < self.p.min_inserted_scans:
             return
         members = self.members()
-        seen = {r.peer for r in self.s_sightings if self.t - r.stamp <= self.p.sighting_max_age_s}
+        seen = set()
+        for r in reversed(self.s_sightings):     # newest last: the recent ones are a suffix
+            if self.t - r.stamp > self.p.sighting_max_age_s:
+                break
+            seen.add(r.peer)
         for peer in sorted(self.heard_at, key=robot_order_key):
             if (self.in_contact(peer) and peer not in members and not self.exchange_open(peer)
                     and (peer in seen or not self.p.meet_on_sighting)
@@ -678,7 +682,10 @@ def meeting_step(state: MeetingState, *, t: float, slam: SlamState, scan: LaserS
         kept = KeptScan(scan.stamp, scan.angle_min, scan.angle_increment, scan.range_max,
                         np.asarray(scan.ranges, np.float32), pose, seen)
         scans = (scans + (kept,))[-params.scans_kept:]
-    records = tuple(r for r in state.sightings if t - r.stamp <= params.sighting_history_s)
+    records, first = state.sightings, 0      # oldest first: what expired is a prefix
+    while first < len(records) and t - records[first].stamp > params.sighting_history_s:
+        first += 1
+    records = records[first:]
     records += tuple(SightingRecord(scan.stamp, s.peer, float(s.range_m), float(s.bearing), pose)
                      for s in sightings if s.peer != state.me and s.range_m > 0.0)
     w.s_scans, w.s_sightings = scans, records
