@@ -34,7 +34,8 @@ class MemberMap:
 @dataclass(frozen=True, eq=False)
 class MemberLayer:
     """One member's map resampled on my grid's lattice: log-odds on ``geometry`` (my map
-    frame); ``key`` is (member, version, T_me_member) it was made from."""
+    frame); ``key`` names the member map (digest, version, geometry) and T_me_member it was
+    made from."""
 
     key: tuple
     geometry: GridGeometry
@@ -125,7 +126,7 @@ def fused_layer(lattice: GridGeometry, members: list[tuple[MemberMap, tuple]], k
             if _on_lattice(lattice, p.geometry)}
     parts = []
     for m, T in members:
-        part_key = (m.digest, m.version, tuple(float(v) for v in T))
+        part_key = (m.digest, m.version, m.geometry, tuple(float(v) for v in T))
         part = kept.get(part_key) or member_layer(lattice, m, T, part_key)
         if part is not None:
             parts.append(part)
