@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -136,24 +137,41 @@ def trajectories(observer, robot: str, final=None):
     return t, est, odo, tru
 
 
+class Tracks(NamedTuple):
+    """A robot's matched poses (``trajectories``): ``scored`` is its final trajectory where it
+    answered (``estimate`` 'final'), else its online belief; ``online`` always the latter."""
+
+    estimate: str
+    scored: tuple
+    online: tuple
+
+
+def robot_tracks(observer, ids, final_trajectories) -> dict[str, Tracks]:
+    """``Tracks`` per robot, read once from the observer for the report and the run folder."""
+    out = {}
+    for rid in ids:
+        final = final_trajectories.get(rid)
+        out[rid] = Tracks("final" if final is not None else "online", trajectories(observer, rid, final),
+                          trajectories(observer, rid))
+    return out
+
+
 def finite_or_none(x):
     return None if x is None or (isinstance(x, float) and not math.isfinite(x)) else x
 
 
-def build_report(*, cfg, plan_name, ids, observer, scorer, final_maps, final_trajectories, coverage,
+def build_report(*, cfg, plan_name, ids, observer, scorer, final_maps, tracks, coverage,
                  wall_time_s, exit_codes, pids, stop_reason, replay=None) -> dict:
     """The report of a run; ``scorer`` (a floor plan's truth) is None for a log replay, whose
     ``replay`` (ReplayTruth) scores trajectories by the relation-based error instead. A
-    robot's trajectory figures score its final trajectory (``final_trajectories``, the pose
-    graph's last solution) when it answered, the ``*_online`` ones its belief at each scan."""
+    robot's trajectory figures score ``tracks[rid].scored`` (its final trajectory, the pose
+    graph's last solution, when it answered), the ``*_online`` ones its belief at each scan."""
     t_s, frac = coverage
     per_robot = {}
     for rid in ids:
         s = observer.latest_status.get(rid)
         T_world_odom = T_world_map = odom_origin(observer, rid)
-        final = final_trajectories.get(rid)
-        t, est, odo, tru = trajectories(observer, rid, final)
-        t_on, est_on, _, tru_on = trajectories(observer, rid)
+        (t, est, odo, tru), (t_on, est_on, _, tru_on) = tracks[rid].scored, tracks[rid].online
         placed = "odometry frame at the first scan"
         if replay is not None and T_world_odom is not None:
             T_world_map, placed = replay.map_placement(rid, t, est, T_world_odom)
@@ -164,7 +182,7 @@ def build_report(*, cfg, plan_name, ids, observer, scorer, final_maps, final_tra
             odo_ate = scoring.trajectory_errors(T_world_odom, odo, tru)["known_start"]
             ate_online = scoring.trajectory_errors(T_world_map, est_on, tru_on)["known_start"]
         per_robot[rid] = {
-            "estimate": "final" if final is not None else "online",
+            "estimate": tracks[rid].estimate,
             "ate_rmse_m": finite_or_none(ate),
             "ate_rmse_aligned_m": finite_or_none(ate_aligned),
             "ate_rmse_online_m": finite_or_none(ate_online),
@@ -220,7 +238,7 @@ def build_report(*, cfg, plan_name, ids, observer, scorer, final_maps, final_tra
     return rep
 
 
-def write_run_folder(out: Path, rep: dict, observer, scorer: Scorer | None, final_maps, final_trajectories,
+def write_run_folder(out: Path, rep: dict, observer, scorer: Scorer | None, final_maps, tracks,
                      replay=None) -> None:
     (out / "maps").mkdir(parents=True, exist_ok=True)
     (out / "trajectories").mkdir(parents=True, exist_ok=True)
@@ -231,12 +249,11 @@ def write_run_folder(out: Path, rep: dict, observer, scorer: Scorer | None, fina
     drawn = {}
     for rid in rep["robots"]:
         T_world_map = rep["per_robot"][rid]["T_world_map"]
-        t, est, _, tru = trajectories(observer, rid, final_trajectories.get(rid))
+        (t, est, _, tru), (t_on, est_on, _, _) = tracks[rid].scored, tracks[rid].online
         if T_world_map is None or not len(t):
             continue
         est_world = se2.compose(np.asarray(T_world_map)[None, :], est)
         outputs.write_tum(out / "trajectories" / f"{rid}.tum", t, est_world)
-        t_on, est_on, _, _ = trajectories(observer, rid)
         outputs.write_tum(out / "trajectories" / f"{rid}.online.tum", t_on,
                           se2.compose(np.asarray(T_world_map)[None, :], est_on))
         if replay is None:

@@ -189,14 +189,15 @@ def run_fleet(cfg: RunConfig, progress=sys.stderr, summary_out=sys.stdout) -> in
     for rid, snap in final_maps.items():
         score(rid, snap)
     curve.score(final=True)
+    tracks = report_mod.robot_tracks(observer, ids, final_trajectories)
     rep = report_mod.build_report(
         cfg=cfg, plan_name=source_name, ids=ids, observer=observer, scorer=scorer, replay=replay,
-        final_maps=final_maps, final_trajectories=final_trajectories,
+        final_maps=final_maps, tracks=tracks,
         coverage=(curve.t_s, curve.fraction), wall_time_s=wall,
         exit_codes={c.name: c.exit_code for c in children},
         pids={c.name: c.pid for c in children},
         stop_reason=failure or stop_reason)
-    report_mod.write_run_folder(cfg.out, rep, observer, scorer, final_maps, final_trajectories, replay)
+    report_mod.write_run_folder(cfg.out, rep, observer, scorer, final_maps, tracks, replay)
     observer.close()
     print(report_mod.summary(rep, cfg.out), file=summary_out)
     if failure:

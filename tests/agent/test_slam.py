@@ -93,6 +93,11 @@ def position_errors(estimated, true_poses):
     return np.hypot(*(estimated[:, :2] - true_poses[:, :2]).T)
 
 
+# Nodes at twice the default rate: on the short test loops below, tracking alone then drifts
+# enough for closing the loop to show.
+DENSE_NODES = dict(insert_min_distance_m=0.1, insert_min_rotation_rad=0.1)
+
+
 @pytest.fixture(scope="module")
 def loop_run():
     rng = np.random.default_rng(7)
@@ -124,10 +129,9 @@ def test_the_loop_is_closed_and_closing_it_halves_the_error(loop_run):
     assert final.shape == truth.shape
     np.testing.assert_allclose(final[-1], estimated[-1], atol=1e-9)   # the newest pose is the online one
     assert math.sqrt(np.mean(position_errors(final, truth) ** 2)) <= 0.05
-    # With loop closure off, tracking alone drifts. Nodes every 0.1 m / 0.1 rad (twice the
-    # default rate) make tracking drift more on this short loop, so closing it shows more.
+    # With loop closure off, tracking alone drifts (on DENSE_NODES).
     rmse = lambda e: math.sqrt(np.mean(position_errors(e, truth) ** 2))
-    dense = SlamParams(insert_min_distance_m=0.1, insert_min_rotation_rad=0.1)
+    dense = SlamParams(**DENSE_NODES)
     runs = {}
     for name, params in (("loops", dense), ("open", replace(dense, loop=LoopParams(searches_per_node=0)))):
         rng = np.random.default_rng(7)
@@ -137,13 +141,11 @@ def test_the_loop_is_closed_and_closing_it_halves_the_error(loop_run):
 
 
 def test_finishing_solves_the_loops_still_waiting():
-    # Solving is put off for the whole run; finishing takes the waiting loops in (nodes at
-    # twice the default rate, as above, so that tracking alone drifts on this short loop).
+    # Solving is put off for the whole run; finishing takes the waiting loops in (DENSE_NODES).
     rng = np.random.default_rng(11)
     truth = drive(WAYPOINTS, (2.0, 2.0, 0.3))
     odom = noisy_odometry(truth, rng)
-    never = SlamParams(graph=GraphParams(optimize_every_m=1e9), insert_min_distance_m=0.1,
-                       insert_min_rotation_rad=0.1)
+    never = SlamParams(graph=GraphParams(optimize_every_m=1e9), **DENSE_NODES)
     online, state = run(truth, odom, rooms_walls(), rng, never)
     assert state.graph.pending_loops == state.loops >= 5
     done = finished(state, never)
