@@ -11,6 +11,10 @@ The error figures score the robot's final trajectory (its pose graph's last solu
 Cartographer's evaluator scores its optimized trajectory); ``online_*`` its belief at each
 scan's time.
 
+``reference_inconsistency_*``: how far each reference pose moves when its scan is matched to
+its neighbours' scans at their reference poses (``reference_check``), an indicative floor of
+what relations built from that reference can resolve.
+
 Published, against the authors' own relations (so indicative only): Cartographer MIT-CSAIL
 0.0319 +- 0.0363 m, 0.369 +- 0.365 deg; Intel: Cartographer 0.0229 m, GMapping 0.070 m,
 scan matching only 0.220 m.
@@ -24,8 +28,12 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from orchestrator.outputs import write_json
+from orchestrator.reference_check import reference_corrections
 from orchestrator.run import RunConfig, run_fleet
+from worldsim.replay import load_replay_log
 
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "datasets"
 PUBLISHED_M = {"mit-csail": 0.0319, "intel": 0.0229}   # Cartographer, Hess et al. 2016
@@ -82,6 +90,17 @@ def run_log(spec: LogSpec, data: Path, out: Path, seed: int) -> dict:
     }
 
 
+def reference_inconsistency(spec: LogSpec, data: Path, seed: int) -> dict:
+    """Mean and median (m, deg) of ``reference_corrections`` over the log's reference poses."""
+    log, _ = load_replay_log(str(data / spec.log), reference=str(data / spec.reference) if spec.reference else None,
+                             poses_are_reference=spec.poses_are_reference, rng=np.random.default_rng(seed))
+    ref = log.reference
+    step = reference_corrections(np.minimum(log.ranges[ref.scan_index], log.range_max), log.beam_angles(), ref.poses)
+    return {"reference_inconsistency_mean_m": float(np.nanmean(step[:, 0])),
+            "reference_inconsistency_median_m": float(np.nanmedian(step[:, 0])),
+            "reference_inconsistency_mean_deg": float(np.degrees(np.nanmean(step[:, 1])))}
+
+
 def _fmt(x, digits=3):
     return "-" if x is None else f"{x:.{digits}f}"
 
@@ -96,21 +115,23 @@ def main(args) -> int:
     out = args.out or Path("runs") / f"bench-slam-accuracy-{time.strftime('%Y%m%d-%H%M%S')}"
     logs = {}
     for spec in LOGS:
-        r = run_log(spec, data, out / "runs" / spec.name, args.seed)
+        r = {**run_log(spec, data, out / "runs" / spec.name, args.seed),
+             **reference_inconsistency(spec, data, args.seed)}
         logs[spec.name] = r
         print(f"{spec.name}: {_fmt(r['trans_error_mean_m'])} +- {_fmt(r['trans_error_std_m'])} m, "
               f"{_fmt(r['rot_error_mean_deg'], 2)} +- {_fmt(r['rot_error_std_deg'], 2)} deg over "
               f"{r['relations']} relations; {r['scans']} scans, realtime x{_fmt(r['realtime_factor'], 2)}",
               file=sys.stderr)
     lines = ["| log | odometry | relations | trans. error (m) | rot. error (deg) | online trans. error (m) "
-             "| goal (m) | realtime factor |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| goal (m) | realtime factor | reference self-inconsistency (m) |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for name, r in logs.items():
         odo = "synthetic" if "SYNTHESIZED" in r["odometry"] else "raw"
         lines.append(f"| {name} | {odo} | {r['relations']} | {_fmt(r['trans_error_mean_m'])} +- "
                      f"{_fmt(r['trans_error_std_m'])} | {_fmt(r['rot_error_mean_deg'], 2)} +- "
                      f"{_fmt(r['rot_error_std_deg'], 2)} | {_fmt(r['online_trans_error_mean_m'])} +- "
-                     f"{_fmt(r['online_trans_error_std_m'])} | {r['goal_m']} | {_fmt(r['realtime_factor'], 2)} |")
+                     f"{_fmt(r['online_trans_error_std_m'])} | {r['goal_m']} | {_fmt(r['realtime_factor'], 2)} | "
+                     f"{_fmt(r['reference_inconsistency_mean_m'])} |")
     table = "\n".join(lines) + "\n"
     print(table, end="")
     out.mkdir(parents=True, exist_ok=True)

@@ -17,6 +17,13 @@ closure is 7 px median, 16 px at the 90th percentile); wrong otherwise. Success:
 and right. ``wrong_accepted``: accepted and not right (the issue's count);
 ``gross_wrong_accepted``: accepted and not even near.
 
+Wall agreement (``wall_agreement``), a check on the key-point fit itself: of b's wall pixels
+that a transform puts on a's mapped ground, the fraction within ``wall_agreement_px`` of a
+wall of a. It is reported for the fit and for every proposal, and the summary counts the
+accepted near misses whose walls agree better than the fit's (on E5 the key points fit a
+rigid transform only to 7-27 px, as its maps bend, so a proposal that lines up the walls can
+sit more than 10 px from the fit).
+
 Pixels. The PNGs are flipped upside down on loading (the key points' origin is the
 lower-left corner), so pixel (col, row) is grid cell (row, col) and a key point (x, y) in
 pixels is the metric point ((x + 1/2) r, (y + 1/2) r) of a grid with origin (0, 0) and cell
@@ -36,6 +43,7 @@ from typing import TextIO
 
 import numpy as np
 from PIL import Image
+from scipy.ndimage import distance_transform_edt
 
 from agent.core.grid import GridGeometry
 from agent.core.merging import STRATEGIES
@@ -64,6 +72,7 @@ class MergePairsParams:
     near_deg: float = 5.0           # ... and this, degrees
     outlier_factor: float = 5.0     # a key-point pair is an outlier above this x the median residual
     outlier_floor_px: float = 30.0  # ... and above this, px
+    wall_agreement_px: float = 2.0  # a wall pixel of b agrees when this close to a wall of a, px
     seed: int = 0                   # the strategies' generators are seeded (seed, pair index)
 
     def __post_init__(self):
@@ -71,6 +80,8 @@ class MergePairsParams:
             raise ValueError(f"MergePairsParams: resolution_m must be > 0, got {self.resolution_m}")
         if not (0.0 < self.tolerance_px <= self.near_px and 0.0 < self.tolerance_deg <= self.near_deg):
             raise ValueError("MergePairsParams: need 0 < tolerance <= near, in px and in degrees")
+        if not self.wall_agreement_px >= 0.0:
+            raise ValueError(f"MergePairsParams: wall_agreement_px must be >= 0, got {self.wall_agreement_px}")
         if not (self.outlier_factor > 1.0 and self.outlier_floor_px >= 0.0):
             raise ValueError("MergePairsParams: need outlier_factor > 1 and outlier_floor_px >= 0")
 
@@ -132,6 +143,28 @@ def transform_error(T_est, T_true, pivot_b) -> tuple[float, float]:
     pivot = np.asarray(pivot_b, float).reshape(1, 2)
     d = transform_points(np.asarray(T_est, float), pivot)[0] - transform_points(np.asarray(T_true, float), pivot)[0]
     return float(math.hypot(d[0], d[1])), abs(float(wrap(float(T_est[2]) - float(T_true[2]))))
+
+
+def wall_distance_px(occupancy: np.ndarray) -> np.ndarray:
+    """Per cell of an int8 occupancy grid, the distance (px) to the nearest wall (100) cell."""
+    return distance_transform_edt(occupancy != 100)
+
+
+def wall_agreement(occupancy_a: np.ndarray, wall_distance_a: np.ndarray, occupancy_b: np.ndarray,
+                   T_a_b, resolution_m: float, tolerance_px: float) -> float:
+    """Of b's wall cells that ``T_a_b`` (m, rad; both grids with origin 0, 0 and cells of
+    ``resolution_m``) puts on a's known cells, the fraction within ``tolerance_px`` of a wall
+    of a (``wall_distance_a`` from ``wall_distance_px``); nan when none lands there."""
+    rows, cols = np.nonzero(occupancy_b == 100)
+    centres_b = np.column_stack([(cols + 0.5) * resolution_m, (rows + 0.5) * resolution_m])
+    cells = np.floor(transform_points(np.asarray(T_a_b, float), centres_b) / resolution_m).astype(np.int64)
+    height, width = occupancy_a.shape
+    inside = (cells[:, 0] >= 0) & (cells[:, 0] < width) & (cells[:, 1] >= 0) & (cells[:, 1] < height)
+    c, r = cells[inside, 0], cells[inside, 1]
+    known = occupancy_a[r, c] >= 0
+    if not np.any(known):
+        return math.nan
+    return float(np.mean(wall_distance_a[r[known], c[known]] <= tolerance_px))
 
 
 def occupancy_from_png(path: Path, resolution_m: float) -> tuple[np.ndarray, GridGeometry]:
@@ -236,15 +269,23 @@ def _number(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
 
-def _summary(rows: list[dict]) -> dict:
+def _better_aligned(row: dict, truth_agreement: float | None) -> bool:
+    return None not in (row["wall_agreement"], truth_agreement) and row["wall_agreement"] > truth_agreement
+
+
+def _summary(rows: list[dict], truth_agreements: list[float | None]) -> dict:
+    """A strategy's figures over its ``rows``, one per pair; ``truth_agreements`` the key-point
+    fits' wall agreements, pair by pair."""
     n = len(rows)
     accepted = [r for r in rows if r["accepted"]]
+    near_accepted = [(r, t) for r, t in zip(rows, truth_agreements) if r["accepted"] and r["class"] == "near"]
     times, cpu = [r["time_s"] for r in rows], [r["cpu_s"] for r in rows]
     return {"applicable": True, "pairs": n,
             "success_rate": sum(r["class"] == "right" for r in accepted) / n,
             "successes": sum(r["class"] == "right" for r in accepted),
             "wrong_accepted": sum(r["class"] != "right" for r in accepted),
-            "near_accepted": sum(r["class"] == "near" for r in accepted),
+            "near_accepted": len(near_accepted),
+            "near_accepted_better_aligned": sum(_better_aligned(r, t) for r, t in near_accepted),
             "gross_wrong_accepted": sum(r["class"] == "wrong" for r in accepted),
             "accepted": len(accepted),
             "found_rate": sum(r["class"] == "right" for r in rows) / n,
@@ -271,21 +312,28 @@ def run_merge_pairs(data_dir: Path, strategies: list[str] | None, log: TextIO = 
         raise ValueError(f"{data_dir}: no pair of sensor maps has an association file")
     res = params.resolution_m
     maps: dict[str, tuple[np.ndarray, GridGeometry]] = {}
+    walls: dict[str, np.ndarray] = {}   # per map name, its wall_distance_px
     rows: dict[str, list[dict]] = {n: [] for n in names if n not in NO_PRIOR}
-    report_pairs = []
+    report_pairs, truth_agreements = [], []
     for index, pair in enumerate(pairs):
         for name, path in ((pair.name_a, pair.path_a), (pair.name_b, pair.path_b)):
             if name not in maps:
                 maps[name] = occupancy_from_png(path, res)
+                walls[name] = wall_distance_px(maps[name][0])
         truth = robust_rigid_fit(pair.keypoints_b, pair.keypoints_a, params)
+        (map_a, geom_a), (map_b, geom_b) = maps[pair.name_a], maps[pair.name_b]
+
+        def agreement(T_a_b) -> float | None:
+            return _number(wall_agreement(map_a, walls[pair.name_a], map_b, T_a_b, res, params.wall_agreement_px))
+
         entry = {"a": pair.name_a, "b": pair.name_b, "keypoint_pairs": truth.inliers + truth.dropped,
                  "keypoints_dropped": truth.dropped,
                  "truth": {"x_px": truth.T_a_b[0] / res, "y_px": truth.T_a_b[1] / res,
                            "theta_deg": math.degrees(truth.T_a_b[2]),
                            "mean_residual_px": truth.mean_residual_m / res,
-                           "max_residual_px": truth.max_residual_m / res},
+                           "max_residual_px": truth.max_residual_m / res,
+                           "wall_agreement": agreement(truth.T_a_b)},
                  "proposals": {}}
-        (map_a, geom_a), (map_b, geom_b) = maps[pair.name_a], maps[pair.name_b]
         for name in rows:
             strategy = STRATEGIES[name]
             rng = np.random.default_rng([params.seed, index])
@@ -299,6 +347,7 @@ def run_merge_pairs(data_dir: Path, strategies: list[str] | None, log: TextIO = 
                    "theta_deg": math.degrees(float(decision.T_a_b[2])),
                    "error_px": metres / res, "error_deg": math.degrees(radians),
                    "class": _verdict_class(metres / res, math.degrees(radians), params),
+                   "wall_agreement": agreement(decision.T_a_b),
                    "accepted": bool(decision.accepted), "reason": decision.reason, "time_s": elapsed, "cpu_s": cpu,
                    "acceptance_index": _number(e.acceptance_index), "ambiguity_margin": _number(e.ambiguity_margin),
                    "overlap_m2": _number(e.overlap_m2), "wall_contradiction_rate": _number(e.wall_contradiction_rate)}
@@ -308,13 +357,14 @@ def run_merge_pairs(data_dir: Path, strategies: list[str] | None, log: TextIO = 
                   f"{row['class']}, {'accepted' if row['accepted'] else 'rejected'} ({decision.reason}), "
                   f"{elapsed:.2f} s", file=log)
         report_pairs.append(entry)
+        truth_agreements.append(entry["truth"]["wall_agreement"])
     summaries = {name: {"applicable": False, "reason": NO_PRIOR[name], "success_rate": None, "wrong_accepted": None,
                         "median_time_s": None} for name in names if name in NO_PRIOR}
-    summaries.update({name: {**_summary(r), "params": "bench" if name in chosen else "defaults"}
+    summaries.update({name: {**_summary(r, truth_agreements), "params": "bench" if name in chosen else "defaults"}
                       for name, r in rows.items()})
     return {"bench": "merge-pairs", "data": str(data_dir), "resolution_m": res,
             "tolerance": {"px": params.tolerance_px, "deg": params.tolerance_deg},
-            "near": {"px": params.near_px, "deg": params.near_deg},
+            "near": {"px": params.near_px, "deg": params.near_deg}, "wall_agreement_px": params.wall_agreement_px,
             "strategies": {n: summaries[n] for n in names}, "pairs": report_pairs}
 
 
@@ -334,6 +384,11 @@ def markdown(report: dict) -> str:
                      f"{100 * s['found_rate']:.0f} % | {100 * s['found_or_near_rate']:.0f} % | "
                      f"{s['median_time_s']:.2f} ({s['median_cpu_s']:.2f}) | "
                      f"{s['max_time_s']:.2f} ({s['max_cpu_s']:.2f}) |")
+    aligned = [f"{name} {s['near_accepted_better_aligned']} of {s['near_accepted']}"
+               for name, s in report["strategies"].items() if s["applicable"] and s["near_accepted"]]
+    if aligned:
+        lines += ["", f"Accepted near misses whose walls agree better than the key-point fit's (within "
+                      f"{report['wall_agreement_px']:g} px): " + ", ".join(aligned)]
     return "\n".join(lines) + "\n"
 
 

@@ -11,7 +11,8 @@ from PIL import Image, ImageDraw
 
 from agent.core.se2 import compose, inverse, transform_points
 from orchestrator.merge_pairs import (MergePairsParams, find_pairs, main, markdown, occupancy_from_png,
-                                      rigid_fit, robust_rigid_fit, run_merge_pairs, transform_error)
+                                      rigid_fit, robust_rigid_fit, run_merge_pairs, transform_error,
+                                      wall_agreement, wall_distance_px)
 
 RES = 0.025          # m per px, the bench's nominal resolution
 # An office floor (m): a corridor, three rooms of different sizes with doors, one alcove.
@@ -132,6 +133,20 @@ def test_transform_error_is_measured_at_the_pivot():
     assert transform_error(turned, np.zeros(3), [10.0, 0.0])[0] == pytest.approx(2 * 10.0 * math.sin(math.radians(1.5)))
 
 
+def test_wall_agreement_is_highest_at_the_true_transform(data_dir):
+    root, frames = data_dir
+    maps = root / "maps" / "ENV" / "pseudo_occupancy"
+    a, _ = occupancy_from_png(maps / "ENV_01.png", RES)
+    b, _ = occupancy_from_png(maps / "ENV_02.png", RES)
+    walls_a = wall_distance_px(a)
+    T_true = _true_T(frames, "ENV_01", "ENV_02")
+    right = wall_agreement(a, walls_a, b, T_true, RES, 2.0)
+    assert right > 0.95
+    for nudge in ([10 * RES, 0.0, 0.0], [0.0, -10 * RES, 0.0], [0.0, 0.0, math.radians(2.0)]):
+        assert wall_agreement(a, walls_a, b, compose(np.asarray(nudge), T_true), RES, 2.0) < right - 0.2
+    assert math.isnan(wall_agreement(a, walls_a, b, [100.0, 100.0, 0.0], RES, 2.0))     # no overlap
+
+
 def test_png_convention_flips_rows(tmp_path):
     pixels = np.full((4, 5), 127, np.uint8)
     pixels[0, 1] = 0          # top row of the image: the highest y
@@ -197,6 +212,7 @@ def test_a_whole_run_scores_the_strategies(data_dir):
         assert row["class"] in {"right", "near", "wrong"} and isinstance(row["accepted"], bool)
         if row["accepted"]:
             assert row["error_px"] <= 10.0 and row["error_deg"] <= 2.0
+        assert entry["truth"]["wall_agreement"] > 0.9 and 0.0 <= row["wall_agreement"] <= 1.0
     assert "| global |" in markdown(report) and "not applicable" in markdown(report)
     assert log.getvalue().count("\n") == 3
 

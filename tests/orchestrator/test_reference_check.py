@@ -1,0 +1,38 @@
+"""The reference self-consistency check: a consistent reference barely moves, a displaced
+pose moves back by about its displacement."""
+import math
+
+import numpy as np
+import pytest
+
+from orchestrator.reference_check import ReferenceCheckParams, reference_corrections
+from tests.agent.room import BEAMS, noisy_scan
+
+POSES = np.array([(2.0, 1.5, 0.3), (2.8, 1.8, 0.5), (3.5, 2.3, 0.8), (3.9, 3.0, 1.2), (4.0, 3.8, 1.6),
+                  (3.6, 4.5, 2.2)])
+
+
+def _scans(seed):
+    rng = np.random.default_rng(seed)
+    return np.array([noisy_scan(p, rng) for p in POSES])
+
+
+def test_a_consistent_reference_barely_moves():
+    step = reference_corrections(_scans(1), BEAMS, POSES)
+    assert step.shape == (len(POSES), 2)
+    assert np.all(step[:, 0] < 0.02) and np.all(step[:, 1] < math.radians(0.5))
+
+
+def test_a_displaced_reference_pose_moves_back():
+    displaced = POSES.copy()
+    displaced[2] += (0.1, -0.05, 0.0)
+    step = reference_corrections(_scans(2), BEAMS, displaced)
+    assert step[2, 0] == pytest.approx(math.hypot(0.1, 0.05), abs=0.02)
+    assert step[5, 0] < 0.02            # pose 5's map (poses 3 and 4) does not hold the displaced one
+
+
+def test_bad_input_is_named():
+    with pytest.raises(ValueError, match="ranges"):
+        reference_corrections(np.zeros((3, 5)), BEAMS, POSES[:3])
+    with pytest.raises(ValueError, match="neighbours"):
+        ReferenceCheckParams(neighbours=0)
