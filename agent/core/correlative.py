@@ -13,6 +13,12 @@ then every block whose bound beats the best exact score so far is split, level b
 down to single cells. The answer is the exact best lattice pose (when ``max_candidates``
 does not cap a level) with its score.
 
+With a ``prior`` (std. devs. of the centre pose), every score is multiplied by the Gaussian
+factor exp(-(d^2 / sigma_xy^2 + dtheta^2 / sigma_theta^2) / 2) of its offset from the centre,
+so that a scan which leaves a direction unconstrained (a corridor, an open field) stays near
+the prediction instead of sliding to an equally good pose at the window's edge. A block's
+bound takes the factor of the block's point nearest the centre, so it stays an upper bound.
+
 Score maps are uint8 (score x 255) to keep the pyramid small.
 """
 from __future__ import annotations
@@ -105,15 +111,19 @@ def score_pyramid(score: np.ndarray, geometry: GridGeometry, params: Correlative
 
 
 def search(pyramid: ScorePyramid, points: np.ndarray, T_center, params: CorrelativeParams,
-           min_score: float = 0.0) -> CorrelativeMatch:
+           min_score: float = 0.0, prior: tuple[float, float] | None = None) -> CorrelativeMatch:
     """Best lattice pose around ``T_center`` (x, y, theta in the score map's frame) for the
     endpoints ``points`` [n, 2] (robot frame, m). Poses scoring below ``min_score`` are
-    pruned; if none reaches it, the result has score 0 and ``pose`` = ``T_center``."""
+    pruned; if none reaches it, the result has score 0 and ``pose`` = ``T_center``.
+    ``prior`` (sigma_xy m, sigma_theta rad), if given, weighs each score by the Gaussian
+    factor of the pose's offset from ``T_center``; the score returned includes that factor."""
     center = np.asarray(T_center, float)
     points = np.asarray(points, float)
     if center.shape != (3,) or points.ndim != 2 or points.shape[1:] != (2,):
         raise ValueError(f"search: need a centre pose of 3 and points [n, 2], got "
                          f"{center.shape}, {points.shape}")
+    if prior is not None and not (prior[0] > 0.0 and prior[1] > 0.0):
+        raise ValueError(f"search: prior std. devs. must be > 0, got {prior}")
     if len(points) == 0:
         return CorrelativeMatch(center.copy(), 0.0, 0)
     g = pyramid.geometry
@@ -140,9 +150,18 @@ def search(pyramid: ScorePyramid, points: np.ndarray, T_center, params: Correlat
     cand_dy, cand_dx = np.tile(dy, len(thetas)), np.tile(dx, len(thetas))
     evaluated = 0
 
+    if prior is not None:
+        cells_sq = (g.resolution / prior[0]) ** 2
+        theta_factor = np.exp(-0.5 * ((thetas - center[2]) / prior[1]) ** 2)
+
     def bounds(level, a, yy, xx):
         flat = pyramid.maps[level].reshape(-1)
-        return flat[base[a] + (yy * width + xx)[:, None]].sum(axis=1, dtype=np.int64)
+        total = flat[base[a] + (yy * width + xx)[:, None]].sum(axis=1, dtype=np.int64)
+        if prior is None:
+            return total
+        last = (1 << level) - 1      # the block covers offsets yy..yy+last, xx..xx+last
+        ny, nx = np.clip(0, yy, yy + last), np.clip(0, xx, xx + last)
+        return total * (theta_factor[a] * np.exp(-0.5 * cells_sq * (ny * ny + nx * nx)))
 
     def children(a, yy, xx, level):
         h = 1 << (level - 1)
@@ -165,9 +184,9 @@ def search(pyramid: ScorePyramid, points: np.ndarray, T_center, params: Correlat
         j = int(np.argmax(gb))
         ga, gy, gx = ga[j:j + 1], gy[j:j + 1], gx[j:j + 1]
         if level == 1:
-            best_total, best = int(gb[j]), (int(ga[0]), int(gy[0]), int(gx[0]))
+            best_total, best = gb[j], (int(ga[0]), int(gy[0]), int(gx[0]))
     if params.levels == 1:
-        best_total, best = int(b[k]), (int(cand_a[k]), int(cand_dy[k]), int(cand_dx[k]))
+        best_total, best = b[k], (int(cand_a[k]), int(cand_dy[k]), int(cand_dx[k]))
 
     # Branch and bound, level by level.
     for level in range(params.levels - 1, 0, -1):
@@ -184,11 +203,11 @@ def search(pyramid: ScorePyramid, points: np.ndarray, T_center, params: Correlat
         if level == 1 and len(b):
             j = int(np.argmax(b))
             if b[j] > best_total:
-                best_total, best = int(b[j]), (int(cand_a[j]), int(cand_dy[j]), int(cand_dx[j]))
+                best_total, best = b[j], (int(cand_a[j]), int(cand_dy[j]), int(cand_dx[j]))
 
     if best_total < threshold:
         return CorrelativeMatch(center.copy(), 0.0, evaluated)
     a, yy, xx = best
     pose = np.array([center[0] + xx * g.resolution, center[1] + yy * g.resolution,
                      (thetas[a] + math.pi) % (2.0 * math.pi) - math.pi])
-    return CorrelativeMatch(pose, best_total / (255.0 * n), evaluated)
+    return CorrelativeMatch(pose, float(best_total) / (255.0 * n), evaluated)

@@ -12,7 +12,9 @@ Matching (``track``): Gauss-Newton on the submap's likelihood field with the sma
 correlative search of ``scanmatch.match_scan``; when that search had to run or the result
 still scores below ``wide_search_below_quality``, a wide branch-and-bound search (``correlative``) around the
 prediction, whose window grows with the distance driven since the last good match (a robot
-that lost track searches wider). Quality is the inlier fraction of the endpoints that fall
+that lost track searches wider). The wide search weighs positions by a Gaussian prior at the
+prediction (``wide_prior``): where the scan leaves a direction open (a corridor, an open
+field), the pose stays where odometry put it instead of sliding to the window's edge. Quality is the inlier fraction of the endpoints that fall
 in *mapped* space: endpoints in unknown space say nothing for or against a pose, and a robot
 entering new ground sees many.
 """
@@ -52,6 +54,11 @@ class TrackingParams:
     wide_search: CorrelativeParams = field(default_factory=lambda: CorrelativeParams(
         window_xy_m=0.5, window_theta_rad=0.4, theta_step_rad=0.0087, levels=4))
                                             # the wide search at no lost travel
+    wide_search_prior_factor: float = 3.0   # the wide search weighs positions by a Gaussian prior
+                                            # at the prediction, this many times the prediction's
+                                            # std. dev. (plus the lost window's growth); 0: none
+    wide_search_prior_min_m: float = 0.25   # ... and never tighter than this, m: the wide search
+                                            # runs when the prediction looked wrong
     wide_search_sigma_m: float = 0.1        # its score falls as exp(-d^2 / 2 sigma^2) with the
                                             # distance d to the nearest obstacle, m
     lost_window_xy_per_m: float = 0.5       # its half-width grows by this per m driven since the
@@ -63,11 +70,12 @@ class TrackingParams:
     matching: MatchParams = field(default_factory=MatchParams)
 
     def __post_init__(self):
-        for name in ("prior_sigma_xy_m", "prior_sigma_theta_rad", "wide_search_sigma_m", "search_voxel_m"):
+        for name in ("prior_sigma_xy_m", "prior_sigma_theta_rad", "wide_search_sigma_m", "search_voxel_m",
+                     "wide_search_prior_min_m"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"TrackingParams: {name} must be > 0")
-        for name in ("odom_error_fraction", "odom_heading_error_per_m", "lost_window_xy_per_m",
-                     "lost_window_xy_max_m", "lost_window_theta_per_m", "lost_window_theta_max_rad"):
+        for name in ("odom_error_fraction", "odom_heading_error_per_m", "wide_search_prior_factor",
+                     "lost_window_xy_per_m", "lost_window_xy_max_m", "lost_window_theta_per_m", "lost_window_theta_max_rad"):
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f"TrackingParams: {name} must be >= 0")
         for name in ("min_match_quality", "good_match_quality", "wide_search_below_quality"):
@@ -154,6 +162,22 @@ def wide_window(lost_travel_m: float, params: TrackingParams) -> CorrelativePara
                                         max(params.lost_window_theta_max_rad, base.window_theta_rad)))
 
 
+def wide_prior(prediction: Prediction, lost_travel_m: float,
+               params: TrackingParams) -> tuple[float, float] | None:
+    """The wide search's prior (sigma_xy m, sigma_theta rad) around ``prediction``: the
+    prediction's position std. dev. times ``wide_search_prior_factor`` (at least
+    ``wide_search_prior_min_m``), widened as the window is after ``lost_travel_m`` m without a
+    good match; None when the factor is 0. The heading is left free (sigma_theta infinite):
+    odometry's heading errors are heavy-tailed (a turn in place, a wheel slipping), and a scan
+    pins its heading far better than its position along a corridor, which is what the prior
+    is for."""
+    k = params.wide_search_prior_factor
+    if k == 0.0:
+        return None
+    sigma_xy = max(k * prediction.sigma[0], params.wide_search_prior_min_m)
+    return (sigma_xy + params.lost_window_xy_per_m * lost_travel_m, math.inf)
+
+
 def track(grid: LogOddsGrid, fld: LikelihoodField, points: np.ndarray, prediction: Prediction,
           lost_travel_m: float, params: TrackingParams) -> Tracked:
     """Match endpoints ``points`` [n, 2] (robot frame, m) to the submap ``grid`` (whose field
@@ -167,7 +191,8 @@ def track(grid: LogOddsGrid, fld: LikelihoodField, points: np.ndarray, predictio
         window = wide_window(lost_travel_m, params)
         pyramid = score_pyramid(score_map_from_distance(fld.distance, params.wide_search_sigma_m),
                                 fld.geometry, window)
-        found = search(pyramid, voxel_filtered(points, params.search_voxel_m), prediction.pose, window)
+        found = search(pyramid, voxel_filtered(points, params.search_voxel_m), prediction.pose, window,
+                       prior=wide_prior(prediction, lost_travel_m, params))
         if found.score > 0.0:
             # A weak prior at the prediction settles what the scan leaves ambiguous.
             refined = refine_pose(fld, points, found.pose, prediction.pose,

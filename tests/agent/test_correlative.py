@@ -23,8 +23,8 @@ def room():
     return lf, score_map_from_distance(lf.distance, 0.1)
 
 
-def brute_force(score, g: GridGeometry, points, center, params):
-    """Every lattice pose's exact score, the slow way."""
+def brute_force(score, g: GridGeometry, points, center, params, prior=None):
+    """Every lattice pose's exact score (times the prior's Gaussian factor), the slow way."""
     n_xy = window_cells(g, params)
     n_th = int(round(params.window_theta_rad / params.theta_step_rad))
     best = (-1, None)
@@ -40,6 +40,9 @@ def brute_force(score, g: GridGeometry, points, center, params):
                 r, q = row + dy, col + dx
                 ok = (r >= 0) & (r < g.rows) & (q >= 0) & (q < g.cols)
                 total = int(np.where(ok, score[np.clip(r, 0, g.rows - 1), np.clip(q, 0, g.cols - 1)], 0).sum())
+                if prior is not None:
+                    d2 = (dx * dx + dy * dy) * g.resolution ** 2
+                    total *= math.exp(-0.5 * (d2 / prior[0] ** 2 + (a * params.theta_step_rad / prior[1]) ** 2))
                 if total > best[0]:
                     best = (total, (a, dy, dx))
     return best[0] / (255.0 * len(points))
@@ -59,18 +62,42 @@ def test_each_pyramid_level_bounds_the_blocks_below_it():
             assert level[r, c] == block.max()
 
 
-@pytest.mark.parametrize("offset, levels", [((0.3, -0.2, 0.1), 4), ((-0.45, 0.35, -0.25), 5), ((0.1, 0.1, 0.0), 1)])
-def test_the_search_returns_the_brute_force_best(room, offset, levels):
+@pytest.mark.parametrize("offset, levels, prior", [((0.3, -0.2, 0.1), 4, None), ((-0.45, 0.35, -0.25), 5, None),
+                                                  ((0.1, 0.1, 0.0), 1, None), ((0.3, -0.2, 0.1), 4, (0.2, 0.1)),
+                                                  ((-0.45, 0.35, -0.25), 5, (0.3, math.inf)),
+                                                  ((0.1, 0.1, 0.0), 1, (0.05, 0.05))])
+def test_the_search_returns_the_brute_force_best(room, offset, levels, prior):
     lf, score = room
     rng = np.random.default_rng(7)
     truth = np.array([3.5, 2.2, 0.7])
     points = scan_points(noisy_scan(truth, rng), BEAMS, RANGE_MAX)[::3]
     params = CorrelativeParams(window_xy_m=0.5, window_theta_rad=0.3, theta_step_rad=0.02, levels=levels)
     center = compose(truth, offset)
-    found = search(score_pyramid(score, lf.geometry, params), points, center, params)
-    assert found.score == pytest.approx(brute_force(score, lf.geometry, points, center, params), abs=1e-12)
-    assert np.hypot(*(found.pose[:2] - truth[:2])) < 0.1
-    assert abs(found.pose[2] - truth[2]) < 0.03
+    found = search(score_pyramid(score, lf.geometry, params), points, center, params, prior=prior)
+    assert found.score == pytest.approx(brute_force(score, lf.geometry, points, center, params, prior), abs=1e-9)
+    if prior is None:
+        assert np.hypot(*(found.pose[:2] - truth[:2])) < 0.1
+        assert abs(found.pose[2] - truth[2]) < 0.03
+
+
+def test_a_prior_keeps_a_corridor_scan_at_the_prediction():
+    """Two long parallel walls: a scan of them fixes y and the heading but not x. Without a
+    prior the search may return any x in its window; with one, the prediction's."""
+    g = GridGeometry(0.05, 0.0, 0.0, 80, 200)                  # 10 m x 4 m
+    walls = np.ones(g.shape, bool)
+    walls[[20, 60], :] = False                                 # walls at y = 1.0 m and 3.0 m
+    from scipy.ndimage import distance_transform_edt
+    score = score_map_from_distance(distance_transform_edt(walls) * g.resolution, 0.1)
+    xs = np.arange(-2.0, 2.0, 0.05)
+    points = np.concatenate([np.column_stack([xs, np.full_like(xs, -0.975)]),
+                             np.column_stack([xs, np.full_like(xs, 1.025)])])     # robot at y = 2 m
+    params = CorrelativeParams(window_xy_m=0.6, window_theta_rad=0.1, theta_step_rad=0.01, levels=4)
+    pyramid = score_pyramid(score, g, params)
+    center = np.array([5.0, 2.1, 0.02])                        # off in y and heading, right in x
+    found = search(pyramid, points, center, params, prior=(0.2, math.inf))
+    assert abs(found.pose[0] - 5.0) < 1e-9 and abs(found.pose[1] - 2.0) < 0.03 and abs(found.pose[2]) < 0.011
+    unweighted = search(pyramid, points, center, params)
+    assert abs(unweighted.pose[1] - 2.0) < 0.03 and unweighted.score >= found.score
 
 
 def test_branch_and_bound_evaluates_far_fewer_poses_than_the_lattice(room):
@@ -104,5 +131,7 @@ def test_bad_input_is_named(room):
         search(score_pyramid(score, lf.geometry, params), np.zeros((4, 3)), [0, 0, 0], params)
     with pytest.raises(ValueError, match="levels"):
         CorrelativeParams(levels=0)
+    with pytest.raises(ValueError, match="prior"):
+        search(score_pyramid(score, lf.geometry, params), np.zeros((4, 2)), [0, 0, 0], params, prior=(0.0, 1.0))
     with pytest.raises(ValueError, match="sigma"):
         score_map_from_distance(lf.distance, 0.0)

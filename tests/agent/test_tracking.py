@@ -12,7 +12,7 @@ from agent.core.mapping import LogOddsGrid
 from agent.core.scanmatch import MatchParams, field_from_grid, scan_points
 from agent.core.se2 import between, compose
 from agent.core.tracking import (Prediction, TrackingParams, overlap_quality, predict, track,
-                                 voxel_filtered, wide_window)
+                                 voxel_filtered, wide_prior, wide_window)
 from tests.agent.room import BEAMS, RANGE_MAX, noisy_scan, room_grid
 from worldsim.lidar import cast_rays
 
@@ -103,8 +103,20 @@ def test_the_wide_window_grows_with_lost_travel_up_to_its_caps():
                                                             PARAMS.lost_window_theta_max_rad)
 
 
+def test_the_wide_search_prior_follows_the_prediction_and_lost_travel():
+    confident = Prediction(np.zeros(3), (0.01, 0.005), 0.0, True)
+    uncertain = Prediction(np.zeros(3), (0.15, 0.05), 1.4, True)
+    assert wide_prior(confident, 0.0, PARAMS) == (PARAMS.wide_search_prior_min_m, math.inf)   # the floor
+    sigma_xy, sigma_theta = wide_prior(uncertain, 0.0, PARAMS)
+    assert sigma_xy == pytest.approx(PARAMS.wide_search_prior_factor * 0.15) and sigma_theta == math.inf
+    assert wide_prior(uncertain, 2.0, PARAMS)[0] == pytest.approx(sigma_xy + 2.0 * PARAMS.lost_window_xy_per_m)
+    assert wide_prior(uncertain, 0.0, TrackingParams(wide_search_prior_factor=0.0)) is None
+
+
 def test_bad_params_are_named():
     with pytest.raises(ValueError, match="min_match_quality"):
         TrackingParams(min_match_quality=1.5)
     with pytest.raises(ValueError, match="prior_sigma_xy_m"):
         TrackingParams(prior_sigma_xy_m=0.0)
+    with pytest.raises(ValueError, match="wide_search_prior_factor"):
+        TrackingParams(wide_search_prior_factor=-1.0)
