@@ -107,14 +107,21 @@ def _fmt(x, digits=3):
 
 def main(args) -> int:
     data = Path(args.data) if args.data is not None else DEFAULT_DATA
-    missing = [str(data / s.log) for s in LOGS if not (data / s.log).is_file()]
+    names = [s.name for s in LOGS]
+    wanted = getattr(args, "logs", None) or names
+    unknown = [n for n in wanted if n not in names]
+    if unknown:
+        print(f"clusterslam bench: error: no log named {unknown[0]!r}; known: {', '.join(names)}", file=sys.stderr)
+        return 2
+    specs = [s for s in LOGS if s.name in wanted]
+    missing = [str(data / s.log) for s in specs if not (data / s.log).is_file()]
     if missing:
         print(f"clusterslam bench: error: no such log: {missing[0]} (point --data at a folder laid out "
               f"like ../shared/datasets)", file=sys.stderr)
         return 2
     out = args.out or Path("runs") / f"bench-slam-accuracy-{time.strftime('%Y%m%d-%H%M%S')}"
     logs = {}
-    for spec in LOGS:
+    for spec in specs:
         r = {**run_log(spec, data, out / "runs" / spec.name, args.seed),
              **reference_inconsistency(spec, data, args.seed)}
         logs[spec.name] = r

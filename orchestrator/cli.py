@@ -98,6 +98,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--world-sim-s", type=positive(float), default=20.0, metavar="SEC",
                    help="sim seconds the world benchmark runs per fleet size (default 20)")
     b.add_argument("--seed", type=int, default=1, metavar="S")
+    b.add_argument("--logs", nargs="+", metavar="NAME",
+                   help="slam-accuracy: only these logs (mit-csail, intel, fr-campus; default all three)")
     b.add_argument("--runs", type=positive(int), default=5, metavar="K",
                    help="thesis / alpha: seeds per configuration (default 5 for thesis, use 3 for alpha as the thesis)")
     b.add_argument("--max-sim-time", type=positive(float), default=1800.0, metavar="SEC",

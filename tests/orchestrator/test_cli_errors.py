@@ -27,10 +27,16 @@ def _one_line_error(proc, *needles):
     (["run", "--speed", "2", "--lockstep"], ["not allowed"]),
     (["run", "--frobnicate"], ["--frobnicate"]),
     (["bench", "nothing"], ["nothing"]),
+    (["bench", "slam-accuracy", "--logs", "atlantis"], ["atlantis", "mit-csail"]),
     (["fly"], ["fly"]),
 ])
 def test_bad_flags(args, needles):
     _one_line_error(_cli(*args), *needles)
+
+
+def test_slam_accuracy_names_a_missing_log(tmp_path):
+    _one_line_error(_cli("bench", "slam-accuracy", "--data", str(tmp_path), "--logs", "intel"),
+                    "intel-corrected.log.gz")
 
 
 def test_unknown_world():
