@@ -1,10 +1,12 @@
 """The reference self-consistency check: a consistent reference barely moves, a displaced
 pose moves back by about its displacement."""
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from orchestrator.bench_accuracy import LogSpec, reference_inconsistency
 from orchestrator.reference_check import ReferenceCheckParams, reference_corrections
 from tests.agent.room import BEAMS, noisy_scan
 
@@ -36,3 +38,13 @@ def test_bad_input_is_named():
         reference_corrections(np.zeros((3, 5)), BEAMS, POSES[:3])
     with pytest.raises(ValueError, match="neighbours"):
         ReferenceCheckParams(neighbours=0)
+
+
+def test_the_bench_reads_a_real_log_excerpt_and_its_corrected_reference():
+    data = Path(__file__).resolve().parents[1] / "data" / "carmen"
+    spec = LogSpec("mit-csail", "mit_csail_raw_excerpt.clf", "csail_corrected_excerpt.log.gz", False, 0.03)
+    figures = reference_inconsistency(spec, data, seed=1)
+    assert set(figures) == {"reference_inconsistency_mean_m", "reference_inconsistency_median_m",
+                            "reference_inconsistency_mean_deg"}
+    assert 0.0 < figures["reference_inconsistency_mean_m"] < 0.2          # real corrected poses agree to cm
+    assert 0.0 < figures["reference_inconsistency_mean_deg"] < 2.0
