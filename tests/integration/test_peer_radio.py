@@ -80,7 +80,8 @@ def test_a_spoofed_or_broken_frame_is_counted_and_dropped(pair):
     bad.put(b"\x00not a frame")
     bad.put(codec.encode(RadioFrame("r1", 1, 1, b"\x01garbage")))
     deadline = time.monotonic() + 10
-    while r2.bad_frames < 2 and time.monotonic() < deadline:
+    # Two publishers: the three puts may arrive in any order, so wait for all of them.
+    while (r2.bad_frames < 2 or not r2.pending) and time.monotonic() < deadline:
         r2.file(inbox2.wait_queued(0.1).get("radio", ()))
     assert r2.bad_frames == 2          # the spoofed key and the non-frame
     r2.begin_tick(2)
