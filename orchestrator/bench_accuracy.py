@@ -47,6 +47,10 @@ class LogSpec:
     poses_are_reference: bool   # the log is corrected: odometry is synthesized
     goal_m: float               # the issue's goal for the mean translational error, m
 
+    def reference_path(self, data: Path) -> str | None:
+        """The corrected log's path in the data folder ``data``, or None."""
+        return str(data / self.reference) if self.reference else None
+
 
 LOGS = (
     LogSpec("mit-csail", "mit-csail/mit-csail.clf", "mit-csail/csail-corrected.log.gz", False, 0.03),
@@ -59,7 +63,7 @@ def run_log(spec: LogSpec, data: Path, out: Path, seed: int) -> dict:
     """Replay one log as one robot (lockstep) and read its figures from the run's report."""
     cfg = RunConfig(world="", robots=1, seed=seed, lockstep=True, speed=1.0, max_sim_time=1e9,
                     until_coverage=None, out=out, mode="single", log=str(data / spec.log),
-                    reference=str(data / spec.reference) if spec.reference else None,
+                    reference=spec.reference_path(data),
                     poses_are_reference=spec.poses_are_reference)
     code = run_fleet(cfg, progress=io.StringIO(), summary_out=io.StringIO())
     rep = json.loads((out / "report.json").read_text())
@@ -92,7 +96,7 @@ def run_log(spec: LogSpec, data: Path, out: Path, seed: int) -> dict:
 
 def reference_inconsistency(spec: LogSpec, data: Path, seed: int) -> dict:
     """Mean and median (m, deg) of ``reference_corrections`` over the log's reference poses."""
-    log, _ = load_replay_log(str(data / spec.log), reference=str(data / spec.reference) if spec.reference else None,
+    log, _ = load_replay_log(str(data / spec.log), reference=spec.reference_path(data),
                              poses_are_reference=spec.poses_are_reference, rng=np.random.default_rng(seed))
     ref = log.reference
     step = reference_corrections(np.minimum(log.ranges[ref.scan_index], log.range_max), log.beam_angles(), ref.poses)

@@ -56,7 +56,7 @@ def replay_pair(spec: LogSpec, data: Path, out: Path, seed: int) -> dict:
     """Replay ``spec`` as two robots; their final maps and the true T_r1_r2."""
     cfg = RunConfig(world="", robots=2, seed=seed, lockstep=True, speed=1.0, max_sim_time=1e9,
                     until_coverage=None, out=out, mode="single", log=str(data / spec.log),
-                    reference=str(data / spec.reference) if spec.reference else None,
+                    reference=spec.reference_path(data),
                     poses_are_reference=spec.poses_are_reference)
     run_fleet(cfg, progress=io.StringIO(), summary_out=io.StringIO())
     rep = json.loads((out / "report.json").read_text())

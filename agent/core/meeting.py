@@ -566,9 +566,10 @@ class _Step:
                 elif not _is_proposer(self.me, peer):
                     self.send_probe(peer)
         mine = state_digest(self.cluster)
+        interval = self.p.sync_interval_s * self.stretch()
         for peer in self.fresh_beacons:
             if (self.beacons[peer].cluster_digest != mine
-                    and self.t - self.synced_at.get(peer, -math.inf) >= self.p.sync_interval_s * self.stretch()):
+                    and self.t - self.synced_at.get(peer, -math.inf) >= interval):
                 edges, versions = _state_to_wire(self.cluster)
                 self.out.append(ClusterSync(self.me, peer, self.t, edges, versions))
                 self.synced_at[peer] = self.t

@@ -14,9 +14,9 @@ still scores below ``wide_search_below_quality``, a wide branch-and-bound search
 prediction, whose window grows with the distance driven since the last good match (a robot
 that lost track searches wider). The wide search weighs positions by a Gaussian prior at the
 prediction (``wide_prior``): where the scan leaves a direction open (a corridor, an open
-field), the pose stays where odometry put it instead of sliding to the window's edge. Quality is the inlier fraction of the endpoints that fall
-in *mapped* space: endpoints in unknown space say nothing for or against a pose, and a robot
-entering new ground sees many.
+field), the pose stays where odometry put it instead of sliding to the window's edge.
+Quality is the inlier fraction of the endpoints that fall in *mapped* space: endpoints in
+unknown space say nothing for or against a pose, and a robot entering new ground sees many.
 """
 from __future__ import annotations
 
@@ -75,7 +75,8 @@ class TrackingParams:
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"TrackingParams: {name} must be > 0")
         for name in ("odom_error_fraction", "odom_heading_error_per_m", "wide_search_prior_factor",
-                     "lost_window_xy_per_m", "lost_window_xy_max_m", "lost_window_theta_per_m", "lost_window_theta_max_rad"):
+                     "lost_window_xy_per_m", "lost_window_xy_max_m", "lost_window_theta_per_m",
+                     "lost_window_theta_max_rad"):
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f"TrackingParams: {name} must be >= 0")
         for name in ("min_match_quality", "good_match_quality", "wide_search_below_quality"):
