@@ -7,7 +7,9 @@ Constraints (``posegraph.Constraints``, a node is its index, submap s is ``-1 - 
 - node in submap: the node's pose in each submap it was inserted into, as tracking put it;
 - loop closure: a node found in an older submap by the search (robust: Huber loss).
 
-Solving holds node 0 fixed (the map frame is the odometry frame at the first scan).
+Solving holds node 0 fixed (the map frame is the odometry frame at the first scan). After a
+solve, a group of violated loops that agree with one another across separate passes
+(``loopconsensus``) loses the robust loss for good, and the graph is solved again.
 """
 from __future__ import annotations
 
@@ -15,6 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from agent.core.loopconsensus import ConsensusParams, trusted_loops
 from agent.core.posegraph import Constraints, PoseGraphParams, concatenated, diagonal_sqrt_info, optimize
 from agent.core.se2 import between
 
@@ -35,6 +38,7 @@ class GraphParams:
                                            # about linear time in the graph: this bounds its
                                            # amortised cost per node)
     solver: PoseGraphParams = field(default_factory=PoseGraphParams)
+    consensus: ConsensusParams = field(default_factory=ConsensusParams)  # when violated loops are trusted
 
     def __post_init__(self):
         for name in ("node_sigma_xy_m", "node_sigma_theta_rad", "loop_sigma_xy_m", "loop_sigma_theta_rad"):
@@ -141,14 +145,24 @@ def due(graph: SlamGraph, params: GraphParams) -> bool:
 
 
 def solved(graph: SlamGraph, params: GraphParams) -> SlamGraph:
-    """``graph`` with every pose optimised (node 0 fixed)."""
+    """``graph`` with every pose optimised (node 0 fixed), the loops ``trusted_loops`` picks
+    at that solution made non-robust and the graph solved again."""
     n = graph.nodes
     c = graph.constraints
 
     def index(k):
         return np.where(k >= 0, k, n - 1 - k)          # submap s (k = -1 - s) -> n + s
 
-    poses = np.vstack([graph.node_map, graph.submap_map.reshape(-1, 3)])
-    out = optimize(poses, Constraints(index(c.a), index(c.b), c.z, c.sqrt_info, c.robust), 0, params.solver)
+    def optimized(poses, constraints: Constraints) -> np.ndarray:
+        return optimize(poses, Constraints(index(constraints.a), index(constraints.b), constraints.z,
+                                           constraints.sqrt_info, constraints.robust), 0, params.solver)
+
+    out = optimized(np.vstack([graph.node_map, graph.submap_map.reshape(-1, 3)]), c)
+    trusted = trusted_loops(out[:n], out[n:], graph.node_travel, c, params.consensus)
+    if len(trusted):
+        robust = c.robust.copy()
+        robust[trusted] = False
+        c = Constraints(c.a, c.b, c.z, c.sqrt_info, robust)
+        out = optimized(out, c)
     return SlamGraph(graph.node_local, frozen(out[:n]), graph.node_travel, graph.node_points,
                      frozen(out[n:]), graph.submap_last_loop, c, graph.loops, 0, n - 1)
