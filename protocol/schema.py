@@ -6,6 +6,7 @@ naming the field; ``encode`` does the reverse. Specs are pure and stateless.
 """
 from __future__ import annotations
 
+import functools
 import math
 import re
 import zlib
@@ -37,8 +38,16 @@ def spec(s: "Spec", default=_REQUIRED):
     return field(default=default, metadata={"spec": s})
 
 
-def specs_of(cls) -> list[tuple[str, "Spec"]]:
-    return [(f.name, f.metadata["spec"]) for f in fields(cls)]
+@functools.cache
+def specs_of(cls) -> tuple[tuple[str, "Spec"], ...]:
+    """The (name, spec) of every field of message class ``cls``, in order (computed once per
+    class: every message decoded asks)."""
+    return tuple((f.name, f.metadata["spec"]) for f in fields(cls))
+
+
+@functools.cache
+def _field_names(cls) -> frozenset[str]:
+    return frozenset(name for name, _ in specs_of(cls))
 
 
 class Spec:
@@ -257,7 +266,7 @@ def decode_fields(cls, raw, path: str):
     if not isinstance(raw, dict):
         raise ProtocolError(path or cls.__name__, "expected a map of fields")
     want = specs_of(cls)
-    names = {n for n, _ in want}
+    names = _field_names(cls)
     for k in raw:
         if k not in names:
             raise ProtocolError(f"{path}.{k}" if path else str(k), "unknown field")

@@ -113,8 +113,9 @@ class AgentNode:
         s = session
         self._subs = [s.declare_subscriber(keys.scan(robot), self.inbox.callback("scan")),
                       s.declare_subscriber(keys.peers(robot), self.inbox.callback("peers")),
-                      s.declare_subscriber(keys.links(robot), self.inbox.callback("links")),
                       s.declare_subscriber(keys.stop, self.inbox.callback("stop"))]
+        if mode != "single":     # link rows serve the radio only (a robot alone has none)
+            self._subs.append(s.declare_subscriber(keys.links(robot), self.inbox.callback("links")))
         self._queries = [s.declare_queryable(keys.map(robot), zenoh.handlers.FifoChannel(16)),
                          s.declare_queryable(keys.trajectory(robot), zenoh.handlers.FifoChannel(16))]
         self._cmd_pub = s.declare_publisher(keys.cmd(robot), congestion_control=zenoh.CongestionControl.BLOCK)
