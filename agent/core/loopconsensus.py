@@ -17,8 +17,8 @@ largest consistent group (a greedy clique) is trusted when it holds ``min_loops`
 its submaps come from ``min_passes`` separate passes (indices at least ``pass_gap`` apart:
 submaps i and i + 1 share nodes). One pass of a corridor can alias consistently: on
 mit-csail five loops to three adjacent submaps all put their nodes 2.3 m along a corridor,
-and trusting them doubled the error. Matches against maps built on separate visits that
-agree are independent evidence.
+and trusting them raised its error from 0.034 to 0.045 m. Matches against maps built on
+separate visits that agree are independent evidence.
 """
 from __future__ import annotations
 
