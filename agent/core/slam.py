@@ -20,9 +20,10 @@ Per scan:
 3. Loop closure (``loopclosure``): the node is searched for in older finished submaps
    nearby; verified matches become robust constraints.
 4. When new loop constraints wait and the graph's schedule allows (``GraphParams``), the
-   graph is solved, ``T_map_local`` follows the newest node, and the map-frame grid is
-   re-rendered from the submaps at their new poses if any node moved more than the redraw
-   tolerance (else the grid keeps the scans where they were drawn, ``drawn``).
+   graph is solved, ``T_map_local`` follows the newest node, and if any node moved more
+   than the redraw tolerance from where its scan was drawn (``drawn``), the map-frame grid
+   is repainted (``render``): the submaps holding such a node, and those that took scans
+   since, at their new poses; the others stay where they were drawn.
 """
 from __future__ import annotations
 
@@ -41,7 +42,8 @@ from agent.core.scanmatch import (LikelihoodField, MatchParams, field_from_grid,
 from agent.core.se2 import between, compose, inverse
 from agent.core.slamgraph import (GraphParams, SlamGraph, due, first_graph, frozen, solved, with_loops,
                                   with_node, with_submap)
-from agent.core.submaps import Submap, SubmapParams, active, new_submap, rendered, submap_correction
+from agent.core.render import Canvas, Part, painted, repainted
+from agent.core.submaps import Submap, SubmapParams, active, new_submap, submap_correction
 from agent.core.submaps import with_node as submaps_with_node
 from agent.core.tracking import Prediction, TrackingParams, predict, track, voxel_filtered
 
@@ -56,7 +58,7 @@ class SlamParams:
     insert_min_distance_m: float = 0.2     # a new node once moved this far since the last node, m
     insert_min_rotation_rad: float = 0.2   # ... or turned this much, rad
     node_voxel_m: float = 0.1              # a node keeps one endpoint per voxel for loop search, m
-    redraw_tolerance_m: float = 0.025      # after a solve the map is re-rendered only if some node
+    redraw_tolerance_m: float = 0.025      # after a solve a submap is repainted only if one of its nodes
                                            # moved a point ``redraw_reach_m`` from it more than this, m
     redraw_reach_m: float = 10.0           # ... m
     tracking: TrackingParams = field(default_factory=TrackingParams)
@@ -81,7 +83,8 @@ class SlamParams:
 class SlamState:
     """After a step: ``pose`` T_map_robot; ``odom_pose`` the odometry pose of that scan;
     ``grid`` the map (map frame); ``field`` its likelihood field (computed when first read);
-    ``drawn`` [N, 3] the map poses at which the nodes' scans are in ``grid``;
+    ``drawn`` [N, 3] the map poses at which the nodes' scans are in ``grid``; ``canvas`` the
+    unclamped sum of the submaps as last rendered (None before the first render);
     ``local_pose`` T_local_robot; ``T_map_local``; ``odom_anchor`` the odometry and local
     poses [2, 3] at the last scan whose odometry moved; ``submaps`` every submap (the last
     one or two are active); ``tracking_field`` the likelihood field of the submap tracking
@@ -109,6 +112,7 @@ class SlamState:
     inserted: int
     rejected: int
     searched: int
+    canvas: Canvas | None
 
     @property
     def T_map_odom(self) -> np.ndarray:
@@ -162,14 +166,38 @@ def _first_state(ranges, angles, range_max, odom, points, params: SlamParams) ->
     pose = frozen(odom)
     return SlamState(pose, pose, submaps[0].grid, frozen([odom]), pose, frozen(np.zeros(3)),
                      frozen([odom, odom]), submaps, field_from_grid(submaps[0].grid, params.matching), graph,
-                     AppendLog(4).appended([0.0, 0.0, 0.0, 0.0]), params.matching, math.nan, 0.0, 1, 1, 0, 0)
+                     AppendLog(4).appended([0.0, 0.0, 0.0, 0.0]), params.matching, math.nan, 0.0, 1, 1, 0, 0,
+                     None)
 
 
-def _rendered_map(submaps: tuple[Submap, ...], graph: SlamGraph, params: SlamParams) -> LogOddsGrid:
-    """The map-frame grid from the even submaps (they hold every node once)."""
-    parts = [(s.grid, submap_correction(graph.submap_map[i], s.anchor)) for i, s in enumerate(submaps)
-             if i % 2 == 0]
-    return rendered(parts, params.submaps.mapping.clamp_logodds)
+def _part(submaps: tuple[Submap, ...], graph: SlamGraph, i: int) -> Part:
+    return submaps[i].grid, submap_correction(graph.submap_map[i], submaps[i].anchor)
+
+
+def _painted_map(submaps: tuple[Submap, ...], graph: SlamGraph) -> Canvas:
+    """The canvas of the even submaps (they hold every node once) at the graph's poses."""
+    return painted([_part(submaps, graph, i) for i in range(0, len(submaps), 2)])
+
+
+def _repainted_map(canvas: Canvas | None, submaps: tuple[Submap, ...], graph: SlamGraph, drawn: np.ndarray,
+                   moved: np.ndarray) -> tuple[Canvas, np.ndarray]:
+    """(canvas, drawn poses) after a solve that ``moved`` [N] some nodes beyond the redraw
+    tolerance: an even submap holding such a node, or whose grid changed since it was drawn,
+    is drawn at the graph's pose (and its nodes' drawn poses become theirs); the others stay
+    as they were drawn."""
+    if canvas is None:
+        return _painted_map(submaps, graph), graph.node_map
+    drawn = drawn.copy()
+    parts = []
+    for k, i in enumerate(range(0, len(submaps), 2)):
+        s = submaps[i]
+        nodes = slice(s.first_node, s.first_node + s.nodes)
+        if k < len(canvas.parts) and canvas.parts[k][0] is s.grid and not moved[nodes].any():
+            parts.append(canvas.parts[k])
+        else:
+            parts.append(_part(submaps, graph, i))
+            drawn[nodes] = graph.node_map[nodes]
+    return repainted(canvas, parts), frozen(drawn)
 
 
 def _drawn(grid: LogOddsGrid, footprint: ScanFootprint, T_map_local, local, ranges, angles, range_max,
@@ -194,8 +222,8 @@ def _drawn(grid: LogOddsGrid, footprint: ScanFootprint, T_map_local, local, rang
 
 def _node_added(state: SlamState, local: np.ndarray, ranges, angles, range_max, points,
                 params: SlamParams):
-    """(submaps, tracking field, map grid, drawn poses, graph, T_map_local) once the scan at
-    ``local`` became a node."""
+    """(submaps, tracking field, map grid, drawn poses, graph, T_map_local, canvas) once the
+    scan at ``local`` became a node."""
     node = state.graph.nodes
     T_map_local = state.T_map_local
     T_map_robot = compose(T_map_local, local)
@@ -218,14 +246,17 @@ def _node_added(state: SlamState, local: np.ndarray, ranges, angles, range_max, 
     graph = with_loops(graph, closed_loops(graph, submaps, node, own, params.submaps.nodes_per_submap,
                                            params.loop, params.matching), params.graph)
     drawn = frozen(np.vstack([state.drawn, drawn_pose]))
+    canvas = state.canvas
     if due(graph, params.graph):
         graph = solved(graph, params.graph)
         T_map_local = frozen(compose(graph.node_map[-1], inverse(local)))
-        moved = between(drawn, graph.node_map)
-        if np.max(np.hypot(moved[:, 0], moved[:, 1]) + np.abs(moved[:, 2]) * params.redraw_reach_m) \
-                > params.redraw_tolerance_m:
-            grid, drawn = _rendered_map(submaps, graph, params), graph.node_map
-    return submaps, tracking_field, grid, drawn, graph, T_map_local
+        shift = between(drawn, graph.node_map)
+        moved = np.hypot(shift[:, 0], shift[:, 1]) + np.abs(shift[:, 2]) * params.redraw_reach_m \
+            > params.redraw_tolerance_m
+        if moved.any():
+            canvas, drawn = _repainted_map(canvas, submaps, graph, drawn, moved)
+            grid = canvas.clamped(params.submaps.mapping.clamp_logodds)
+    return submaps, tracking_field, grid, drawn, graph, T_map_local, canvas
 
 
 def slam_step(state: SlamState | None, ranges, angles, range_max: float, odom_pose,
@@ -256,20 +287,20 @@ def slam_step(state: SlamState | None, ranges, angles, range_max: float, odom_po
                   or abs(moved[2]) >= params.insert_min_rotation_rad)
     # A scan that contradicts the map stays out of it; one that sees only new ground goes in.
     if far_enough and (good or tracked.mapped < params.tracking.min_match_points):
-        submaps, tracking_field, grid, drawn, graph, T_map_local = _node_added(
+        submaps, tracking_field, grid, drawn, graph, T_map_local, canvas = _node_added(
             state, local, ranges, angles, range_max, points, params)
         inserted = state.inserted + 1
         log = state.trajectory_log.appended([graph.nodes - 1, 0.0, 0.0, 0.0])
     else:
         submaps, tracking_field, grid, graph = state.submaps, state.tracking_field, state.grid, state.graph
-        drawn = state.drawn
+        drawn, canvas = state.drawn, state.canvas
         T_map_local, inserted = state.T_map_local, state.inserted
         log = state.trajectory_log.appended([graph.nodes - 1, *between(graph.node_local[-1], local)])
     anchor = frozen([odom, local]) if prediction.live else state.odom_anchor
     return SlamState(frozen(compose(T_map_local, local)), frozen(odom), grid, drawn, local, T_map_local,
                      anchor, submaps, tracking_field, graph, log, params.matching, tracked.quality,
                      lost_travel, state.scans + 1, inserted, state.rejected + int(tracked.pose is None),
-                     state.searched + tracked.searched)
+                     state.searched + tracked.searched, canvas)
 
 
 def finished(state: SlamState, params: SlamParams) -> SlamState:
@@ -281,6 +312,7 @@ def finished(state: SlamState, params: SlamParams) -> SlamState:
     graph = solved(state.graph, params.graph)
     last_node = graph.node_local[-1]
     T_map_local = frozen(compose(graph.node_map[-1], inverse(last_node)))
-    grid = _rendered_map(state.submaps, graph, params)
-    return replace(state, pose=frozen(compose(T_map_local, state.local_pose)), grid=grid,
-                   drawn=graph.node_map, T_map_local=T_map_local, graph=graph)
+    canvas = _painted_map(state.submaps, graph)
+    return replace(state, pose=frozen(compose(T_map_local, state.local_pose)),
+                   grid=canvas.clamped(params.submaps.mapping.clamp_logodds), drawn=graph.node_map,
+                   T_map_local=T_map_local, graph=graph, canvas=canvas)

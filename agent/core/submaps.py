@@ -1,5 +1,5 @@
-"""Submaps: small log-odds grids of consecutive scans, and the global map rendered from them
-(pure numpy).
+"""Submaps: small log-odds grids of consecutive scans (pure numpy); the global map is
+rendered from them (``render``).
 
 Two submaps are active at a time: a new one starts every ``nodes_per_submap / 2`` scan
 nodes and is finished after ``nodes_per_submap``, so each node lands in one or two submaps
@@ -14,11 +14,11 @@ first scan: the pose graph moves the submap as a rigid body through the anchor, 
 T_map_submap * anchor^-1.
 
 The map frame grid is the sum of the log-odds of a set of submaps that holds every scan
-once, each resampled (nearest cell) into the map frame by its correction, then clamped.
+once, each resampled (nearest cell) into the map frame by its correction, then clamped
+(``render``).
 """
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -57,78 +57,6 @@ class Submap:
     anchor: np.ndarray
     first_node: int
     nodes: int
-
-
-def _is_identity_on_lattice(T, resolution: float) -> bool:
-    shift = np.asarray(T[:2], float) / resolution
-    return abs(float(T[2])) < 1e-12 and bool(np.all(np.abs(shift - np.rint(shift)) < 1e-9))
-
-
-def _corners(g: GridGeometry) -> np.ndarray:
-    x0, y0 = g.origin_x, g.origin_y
-    x1, y1 = x0 + g.cols * g.resolution, y0 + g.rows * g.resolution
-    return np.array([[x0, y0], [x1, y0], [x0, y1], [x1, y1]])
-
-
-def rendered(parts: Sequence[tuple[LogOddsGrid, np.ndarray]], clamp_logodds: float) -> LogOddsGrid:
-    """The map-frame grid of ``parts`` = (grid in its own frame, T_map_grid) pairs of one
-    resolution: their log-odds resampled at the map cells' centres (nearest cell; every
-    occupied cell of a part also reaches the map cell its centre falls in, at least with its
-    value), summed and clamped to +-``clamp_logodds``. The map grid covers every part and
-    its cell edges fall on whole multiples of the resolution."""
-    if not parts:
-        raise ValueError("rendered: need at least one part")
-    res = parts[0][0].geometry.resolution
-    if any(not math.isclose(p.geometry.resolution, res) for p, _ in parts):
-        raise ValueError("rendered: all parts must share one resolution")
-    boxes = []
-    for grid, T in parts:
-        c = _corners(grid.geometry)
-        cos, sin = math.cos(T[2]), math.sin(T[2])
-        boxes.append(np.column_stack([T[0] + cos * c[:, 0] - sin * c[:, 1],
-                                      T[1] + sin * c[:, 0] + cos * c[:, 1]]))
-    pts = np.concatenate(boxes)
-    col0, row0 = (int(v) for v in np.floor(pts.min(axis=0) / res))
-    col1, row1 = (int(v) for v in np.ceil(pts.max(axis=0) / res))
-    geometry = GridGeometry(res, col0 * res, row0 * res, row1 - row0, col1 - col0)
-    total = np.zeros(geometry.shape, np.float32)
-    for (grid, T), box in zip(parts, boxes):
-        g = grid.geometry
-        if _is_identity_on_lattice(T, res):
-            r = int(round((g.origin_y + T[1]) / res)) - row0
-            c = int(round((g.origin_x + T[0]) / res)) - col0
-            total[r:r + g.rows, c:c + g.cols] += grid.logodds
-            continue
-        (bc0, br0), (bc1, br1) = (np.floor(box.min(axis=0) / res).astype(int) - [col0, row0],
-                                  np.ceil(box.max(axis=0) / res).astype(int) - [col0, row0])
-        rows = np.arange(max(br0, 0), min(br1, geometry.rows))
-        cols = np.arange(max(bc0, 0), min(bc1, geometry.cols))
-        xs = geometry.origin_x + (cols + 0.5) * res
-        ys = geometry.origin_y + (rows + 0.5) * res
-        T_grid_map = inverse(T)
-        cos, sin = math.cos(T_grid_map[2]), math.sin(T_grid_map[2])
-        # Source cell of each map cell centre, separably: u = a + cos x - sin y, v = b + sin x + cos y.
-        u = ((T_grid_map[0] - g.origin_x) / res + (cos / res) * xs[None, :] - (sin / res) * ys[:, None])
-        v = ((T_grid_map[1] - g.origin_y) / res + (sin / res) * xs[None, :] + (cos / res) * ys[:, None])
-        # floor(u) lies in [0, cols) exactly when u does, and equals int(u) there; a centre
-        # outside the part reads the unknown cell appended after its last one.
-        outside = (u < 0.0) | (u >= g.cols) | (v < 0.0) | (v >= g.rows)
-        source = v.astype(np.int64)
-        source *= g.cols
-        source += u.astype(np.int64)
-        source[outside] = g.rows * g.cols
-        values = np.append(grid.logodds.reshape(-1), np.float32(0.0))[source]
-        # Nearest-cell sampling of a rotated grid skips some cells: make sure every occupied
-        # cell lands where its centre goes, so thin walls keep no gaps.
-        occ_r, occ_c = np.nonzero(grid.logodds > 0.0)
-        centres = g.center_of(occ_r, occ_c)
-        cos, sin = math.cos(T[2]), math.sin(T[2])
-        tr, tc = geometry.cell_of(np.column_stack([T[0] + cos * centres[:, 0] - sin * centres[:, 1],
-                                                   T[1] + sin * centres[:, 0] + cos * centres[:, 1]]))
-        np.maximum.at(values, (tr - rows[0], tc - cols[0]), grid.logodds[occ_r, occ_c])
-        total[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1] += values
-    np.clip(total, -clamp_logodds, clamp_logodds, out=total)
-    return LogOddsGrid(geometry, total)
 
 
 def cropped(grid: LogOddsGrid) -> LogOddsGrid:

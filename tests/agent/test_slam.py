@@ -9,6 +9,8 @@ import pytest
 
 from agent.core.se2 import between, compose, wrap
 from agent.core.loopclosure import LoopParams
+from agent.core.render import painted
+from agent.core.submaps import submap_correction
 from agent.core.slam import SlamParams, finished, slam_step
 from agent.core.slamgraph import GraphParams
 from worldsim.lidar import cast_rays
@@ -195,6 +197,22 @@ def test_map_walls_land_on_the_true_walls(loop_run):
     assert len(dist) > 1000
     assert np.median(dist) < 0.04
     assert np.quantile(dist, 0.95) < 0.1
+
+
+def test_the_map_is_repainted_where_submaps_moved_and_kept_where_they_did_not(loop_run):
+    _, _, _, state = loop_run
+    params = SlamParams()
+    canvas = state.canvas
+    assert canvas is not None and 1 < len(canvas.parts) <= (len(state.submaps) + 1) // 2   # as last rendered
+    np.testing.assert_array_equal(canvas.total, painted(canvas.parts).total)
+    # Every node's scan is drawn within the redraw tolerance of where the graph now puts it.
+    shift = between(state.drawn, state.graph.node_map)
+    assert np.max(np.hypot(shift[:, 0], shift[:, 1]) + np.abs(shift[:, 2]) * params.redraw_reach_m) \
+        <= params.redraw_tolerance_m
+    # Some finished submap was kept where an earlier render put it, within that tolerance.
+    kept = [k for k, (grid, T) in enumerate(canvas.parts)
+            if not np.array_equal(T, submap_correction(state.graph.submap_map[2 * k], state.submaps[2 * k].anchor))]
+    assert kept
 
 
 def test_first_scan_sets_the_map_frame_to_the_odom_frame():

@@ -1,8 +1,7 @@
-"""Submaps: rendering into the map frame (identity, rotation), cropping, and the two-active
-life cycle (every node in one or two submaps, the even ones hold each node once)."""
+"""Submaps: cropping, the correction, and the two-active life cycle (every node in one or
+two submaps, the even ones hold each node once)."""
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import pytest
@@ -10,8 +9,7 @@ import pytest
 from agent.core.grid import GridGeometry
 from agent.core.mapping import LogOddsGrid, MappingParams, scan_footprint
 from agent.core.se2 import compose
-from agent.core.submaps import (SubmapParams, active, cropped, new_submap, rendered, submap_correction,
-                                with_node)
+from agent.core.submaps import SubmapParams, active, cropped, new_submap, submap_correction, with_node
 
 
 def grid_with(cells, value=2.0, geometry=GridGeometry(0.1, -1.0, 2.0, 40, 50)) -> LogOddsGrid:
@@ -19,40 +17,6 @@ def grid_with(cells, value=2.0, geometry=GridGeometry(0.1, -1.0, 2.0, 40, 50)) -
     for r, c in cells:
         logodds[r, c] = value
     return LogOddsGrid(geometry, logodds)
-
-
-def test_parts_on_the_lattice_are_summed_in_place_and_clamped():
-    a = grid_with([(3, 4), (10, 10)], 3.0)
-    b = grid_with([(3, 4), (20, 30)], 3.0, GridGeometry(0.1, 0.5, 2.0, 40, 50))
-    out = rendered([(a, np.zeros(3)), (b, np.array([0.2, -0.3, 0.0]))], 5.0)
-    def value_at(xy):
-        r, c = out.geometry.cell_of(np.array(xy))
-        return out.logodds[r, c]
-    centre = a.geometry.center_of(3, 4)
-    assert value_at(centre) == pytest.approx(3.0)
-    assert value_at(a.geometry.center_of(10, 10)) == pytest.approx(3.0)
-    assert value_at(b.geometry.center_of(3, 4) + [0.2, -0.3]) == pytest.approx(3.0)
-    assert value_at(b.geometry.center_of(20, 30) + [0.2, -0.3]) == pytest.approx(3.0)
-    assert np.count_nonzero(out.logodds) == 4
-    # Two parts on one cell add up, then clamp.
-    twice = rendered([(a, np.zeros(3)), (a, np.zeros(3))], 5.0)
-    assert twice.logodds.max() == pytest.approx(5.0)
-
-
-def test_a_rotated_part_lands_where_its_transform_puts_it():
-    cells = [(5, 5), (5, 30), (25, 12), (33, 44)]
-    g = GridGeometry(0.05, 0.0, 0.0, 40, 50)
-    part = grid_with(cells, 2.0, g)
-    T = np.array([1.3, -0.7, 0.6])
-    out = rendered([(part, T)], 5.0)
-    for r, c in cells:
-        centre = g.center_of(r, c)
-        x = T[0] + math.cos(T[2]) * centre[0] - math.sin(T[2]) * centre[1]
-        y = T[1] + math.sin(T[2]) * centre[0] + math.cos(T[2]) * centre[1]
-        rr, cc = out.geometry.cell_of(np.array([x, y]))
-        assert out.logodds[rr, cc] == pytest.approx(2.0)
-    assert out.geometry.origin_x / 0.05 == pytest.approx(round(out.geometry.origin_x / 0.05))
-    assert 3 <= np.count_nonzero(out.logodds) <= 2 * len(cells)       # nearest cell: a cell may split
 
 
 def test_cropping_keeps_every_known_cell_in_its_metric_place():
@@ -97,9 +61,5 @@ def test_every_node_is_in_one_or_two_submaps_and_the_even_ones_hold_it_once():
 
 
 def test_bad_input_is_named():
-    with pytest.raises(ValueError, match="at least one"):
-        rendered([], 5.0)
-    with pytest.raises(ValueError, match="resolution"):
-        rendered([(grid_with([]), np.zeros(3)), (grid_with([], 1.0, GridGeometry(0.05, 0, 0, 3, 3)), np.zeros(3))], 5.0)
     with pytest.raises(ValueError, match="nodes_per_submap"):
         SubmapParams(nodes_per_submap=1)
