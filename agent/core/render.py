@@ -8,6 +8,7 @@ rounded to that before adding: 1.2e-4 at most, where one percent of occupancy ne
 0.04), so that taking a part out and putting it back is exact: a repainted canvas equals
 the canvas of the same parts drawn from scratch, cell for cell. It holds the sum of 100 000
 parts clamped at 5 on one cell.
+
 Cells are addressed on the map frame's lattice of whole multiples of the resolution (map
 cell (i, j) of lattice row i and column j has its centre at ((j + 1/2) r, (i + 1/2) r)), so
 a part's samples do not depend on how far the map happens to extend.
@@ -175,11 +176,6 @@ def painted(parts: Sequence[Part]) -> Canvas:
     for part, box in zip(parts, boxes):
         _add(total, at, part, box, 1)
     return _canvas(total, at, res, parts)
-
-
-def rendered(parts: Sequence[Part], clamp_logodds: float) -> LogOddsGrid:
-    """The map of ``parts``: their canvas (``painted``) clamped to +-``clamp_logodds``."""
-    return painted(parts).clamped(clamp_logodds)
 
 
 def repainted(canvas: Canvas, parts: Sequence[Part]) -> Canvas:

@@ -10,7 +10,7 @@ import pytest
 
 from agent.core.grid import GridGeometry
 from agent.core.mapping import LogOddsGrid
-from agent.core.render import FIXED_POINT, Canvas, painted, repainted, rendered
+from agent.core.render import FIXED_POINT, Canvas, painted, repainted
 from agent.core.se2 import compose
 from tests.agent.test_submaps import grid_with
 
@@ -18,7 +18,7 @@ from tests.agent.test_submaps import grid_with
 def test_parts_on_the_lattice_are_summed_in_place_and_clamped():
     a = grid_with([(3, 4), (10, 10)], 3.0)
     b = grid_with([(3, 4), (20, 30)], 3.0, GridGeometry(0.1, 0.5, 2.0, 40, 50))
-    out = rendered([(a, np.zeros(3)), (b, np.array([0.2, -0.3, 0.0]))], 5.0)
+    out = painted([(a, np.zeros(3)), (b, np.array([0.2, -0.3, 0.0]))]).clamped(5.0)
     def value_at(xy):
         r, c = out.geometry.cell_of(np.array(xy))
         return out.logodds[r, c]
@@ -29,7 +29,7 @@ def test_parts_on_the_lattice_are_summed_in_place_and_clamped():
     assert value_at(b.geometry.center_of(20, 30) + [0.2, -0.3]) == pytest.approx(3.0)
     assert np.count_nonzero(out.logodds) == 4
     # Two parts on one cell add up, then clamp.
-    twice = rendered([(a, np.zeros(3)), (a, np.zeros(3))], 5.0)
+    twice = painted([(a, np.zeros(3)), (a, np.zeros(3))]).clamped(5.0)
     assert twice.logodds.max() == pytest.approx(5.0)
 
 
@@ -38,7 +38,7 @@ def test_a_rotated_part_lands_where_its_transform_puts_it():
     g = GridGeometry(0.05, 0.0, 0.0, 40, 50)
     part = grid_with(cells, 2.0, g)
     T = np.array([1.3, -0.7, 0.6])
-    out = rendered([(part, T)], 5.0)
+    out = painted([(part, T)]).clamped(5.0)
     for r, c in cells:
         centre = g.center_of(r, c)
         x = T[0] + math.cos(T[2]) * centre[0] - math.sin(T[2]) * centre[1]
@@ -116,9 +116,9 @@ def test_the_canvas_grows_and_shrinks_with_its_parts():
 
 def test_bad_input_is_named():
     with pytest.raises(ValueError, match="at least one"):
-        rendered([], 5.0)
+        painted([])
     with pytest.raises(ValueError, match="resolution"):
-        rendered([(grid_with([]), np.zeros(3)), (grid_with([], 1.0, GridGeometry(0.05, 0, 0, 3, 3)), np.zeros(3))], 5.0)
+        painted([(grid_with([]), np.zeros(3)), (grid_with([], 1.0, GridGeometry(0.05, 0, 0, 3, 3)), np.zeros(3))])
     canvas = painted([(grid_with([(1, 1)]), np.zeros(3)), (grid_with([(2, 2)]), np.zeros(3))])
     with pytest.raises(ValueError, match="extend"):
         repainted(canvas, [(grid_with([(1, 1)]), np.zeros(3))])
