@@ -111,12 +111,15 @@ def score_pyramid(score: np.ndarray, geometry: GridGeometry, params: Correlative
 
 
 def search(pyramid: ScorePyramid, points: np.ndarray, T_center, params: CorrelativeParams,
-           min_score: float = 0.0, prior: tuple[float, float] | None = None) -> CorrelativeMatch:
+           min_score: float = 0.0, prior: tuple[float, float] | None = None,
+           exclude: tuple[np.ndarray, float] | None = None) -> CorrelativeMatch:
     """Best lattice pose around ``T_center`` (x, y, theta in the score map's frame) for the
     endpoints ``points`` [n, 2] (robot frame, m). Poses scoring below ``min_score`` are
     pruned; if none reaches it, the result has score 0 and ``pose`` = ``T_center``.
     ``prior`` (sigma_xy m, sigma_theta rad), if given, weighs each score by the Gaussian
-    factor of the pose's offset from ``T_center``; the score returned includes that factor."""
+    factor of the pose's offset from ``T_center``; the score returned includes that factor.
+    ``exclude`` (xy [2] m, radius m), if given: no pose whose position lies within the
+    radius of xy is returned (the best one elsewhere: the runner-up of an earlier search)."""
     center = np.asarray(T_center, float)
     points = np.asarray(points, float)
     if center.shape != (3,) or points.ndim != 2 or points.shape[1:] != (2,):
@@ -163,6 +166,18 @@ def search(pyramid: ScorePyramid, points: np.ndarray, T_center, params: Correlat
         ny, nx = np.clip(0, yy, yy + last), np.clip(0, xx, xx + last)
         return total * (theta_factor[a] * np.exp(-0.5 * cells_sq * (ny * ny + nx * nx)))
 
+    if exclude is not None:
+        ex_y = (float(exclude[0][1]) - center[1]) / g.resolution
+        ex_x = (float(exclude[0][0]) - center[0]) / g.resolution
+        ex_r2 = (float(exclude[1]) / g.resolution) ** 2
+
+    def leaves(a, yy, xx):
+        """Exact scores of single-cell candidates, excluded ones at -1."""
+        total = bounds(0, a, yy, xx)
+        if exclude is not None:
+            total = np.where((yy - ex_y) ** 2 + (xx - ex_x) ** 2 <= ex_r2, -1, total)
+        return total
+
     def children(a, yy, xx, level):
         h = 1 << (level - 1)
         ca = np.repeat(a, 4)
@@ -179,13 +194,15 @@ def search(pyramid: ScorePyramid, points: np.ndarray, T_center, params: Correlat
     ga, gy, gx = cand_a[k:k + 1], cand_dy[k:k + 1], cand_dx[k:k + 1]
     for level in range(params.levels - 1, 0, -1):
         ga, gy, gx = children(ga, gy, gx, level)
-        gb = bounds(level - 1, ga, gy, gx)
+        gb = bounds(level - 1, ga, gy, gx) if level > 1 else leaves(ga, gy, gx)
         evaluated += len(gb)
         j = int(np.argmax(gb))
         ga, gy, gx = ga[j:j + 1], gy[j:j + 1], gx[j:j + 1]
         if level == 1:
             best_total, best = gb[j], (int(ga[0]), int(gy[0]), int(gx[0]))
     if params.levels == 1:
+        b = leaves(cand_a, cand_dy, cand_dx)
+        k = int(np.argmax(b))
         best_total, best = b[k], (int(cand_a[k]), int(cand_dy[k]), int(cand_dx[k]))
 
     # Branch and bound, level by level.
@@ -198,7 +215,7 @@ def search(pyramid: ScorePyramid, points: np.ndarray, T_center, params: Correlat
         if len(cand_a) == 0:
             break
         cand_a, cand_dy, cand_dx = children(cand_a, cand_dy, cand_dx, level)
-        b = bounds(level - 1, cand_a, cand_dy, cand_dx)
+        b = bounds(level - 1, cand_a, cand_dy, cand_dx) if level > 1 else leaves(cand_a, cand_dy, cand_dx)
         evaluated += len(b)
         if level == 1 and len(b):
             j = int(np.argmax(b))

@@ -9,9 +9,12 @@ links those already), and not given a loop constraint in the last ``cooldown_nod
 How (``find_in_submap``): a branch-and-bound search (``correlative``) of the node's
 endpoints in the submap, around the pose the graph predicts, in a window that grows with
 the distance travelled between the submap and the node (the drift the graph could not have
-corrected yet), up to a cap. A match is accepted only if its score reaches ``min_score``
-and, after Gauss-Newton refinement on the submap's likelihood field, at least
-``min_quality`` of the endpoints lie on the submap's obstacles.
+corrected yet), up to a cap. A match is accepted only if its score reaches ``min_score``,
+no match farther than ``distinct_m`` from it in the window scores ``max_runner_up_ratio``
+of it (a scan that fits about as well elsewhere, as along a corridor of evenly spaced
+doors, says nothing about which place it is), and, after Gauss-Newton refinement on the
+submap's likelihood field, at least ``min_quality`` of the endpoints lie on the submap's
+obstacles.
 """
 from __future__ import annotations
 
@@ -51,6 +54,9 @@ class LoopParams:
                                               # distance to the nearest obstacle, m
     min_score: float = 0.55                   # least branch-and-bound score (0..1)
     min_quality: float = 0.6                  # least inlier fraction after refinement (0..1)
+    distinct_m: float = 0.5                   # a runner-up match lies farther than this from the best, m
+    max_runner_up_ratio: float = 0.9          # ambiguous (rejected) when the runner-up scores at least
+                                              # this fraction of the best (0..1; 1: no test)
     refine_sigma_xy_m: float = 0.1            # prior std of the refinement around the match, m
     refine_sigma_theta_rad: float = 0.05      # ... rad
 
@@ -61,14 +67,14 @@ class LoopParams:
             if getattr(self, name) < 0:
                 raise ValueError(f"LoopParams: {name} must be >= 0")
         for name in ("radius_m", "window_xy_base_m", "window_xy_per_m", "window_theta_base_rad",
-                     "window_theta_per_m"):
+                     "window_theta_per_m", "distinct_m"):
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f"LoopParams: {name} must be >= 0")
         for name in ("score_sigma_m", "refine_sigma_xy_m", "refine_sigma_theta_rad"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"LoopParams: {name} must be > 0")
-        if not (0.0 <= self.min_score <= 1.0 and 0.0 <= self.min_quality <= 1.0):
-            raise ValueError("LoopParams: min_score and min_quality must be in [0, 1]")
+        if not all(0.0 <= getattr(self, name) <= 1.0 for name in ("min_score", "min_quality", "max_runner_up_ratio")):
+            raise ValueError("LoopParams: min_score, min_quality and max_runner_up_ratio must be in [0, 1]")
 
 
 @dataclass(frozen=True)
@@ -102,6 +108,11 @@ def find_in_submap(grid: LogOddsGrid, points: np.ndarray, T_guess, travelled_m: 
     found = search(pyramid, points, T_guess, window, params.min_score)
     if found.score < params.min_score:
         return None
+    if params.max_runner_up_ratio < 1.0:
+        bar = params.max_runner_up_ratio * found.score
+        runner_up = search(pyramid, points, T_guess, window, bar, exclude=(found.pose[:2], params.distinct_m))
+        if runner_up.score >= bar:
+            return None
     pose = refine_pose(lf, points, found.pose, found.pose,
                        (params.refine_sigma_xy_m, params.refine_sigma_theta_rad), matching)
     quality = match_quality(lf, points, pose, matching)

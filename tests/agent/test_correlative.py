@@ -23,8 +23,9 @@ def room():
     return lf, score_map_from_distance(lf.distance, 0.1)
 
 
-def brute_force(score, g: GridGeometry, points, center, params, prior=None):
-    """Every lattice pose's exact score (times the prior's Gaussian factor), the slow way."""
+def brute_force(score, g: GridGeometry, points, center, params, prior=None, exclude=None):
+    """Every lattice pose's exact score (times the prior's Gaussian factor), the slow way;
+    positions within ``exclude`` (xy, radius m) skipped."""
     n_xy = window_cells(g, params)
     n_th = int(round(params.window_theta_rad / params.theta_step_rad))
     best = (-1, None)
@@ -37,6 +38,9 @@ def brute_force(score, g: GridGeometry, points, center, params, prior=None):
         row = np.floor((py - g.origin_y) / g.resolution).astype(int)
         for dy in range(-n_xy, n_xy + 1):
             for dx in range(-n_xy, n_xy + 1):
+                if exclude is not None and math.hypot(center[0] + dx * g.resolution - exclude[0][0],
+                                                      center[1] + dy * g.resolution - exclude[0][1]) <= exclude[1]:
+                    continue
                 r, q = row + dy, col + dx
                 ok = (r >= 0) & (r < g.rows) & (q >= 0) & (q < g.cols)
                 total = int(np.where(ok, score[np.clip(r, 0, g.rows - 1), np.clip(q, 0, g.cols - 1)], 0).sum())
@@ -78,6 +82,24 @@ def test_the_search_returns_the_brute_force_best(room, offset, levels, prior):
     if prior is None:
         assert np.hypot(*(found.pose[:2] - truth[:2])) < 0.1
         assert abs(found.pose[2] - truth[2]) < 0.03
+
+
+@pytest.mark.parametrize("levels", [1, 4])
+def test_excluding_the_best_returns_the_runner_up_elsewhere(room, levels):
+    lf, score = room
+    rng = np.random.default_rng(9)
+    truth = np.array([3.5, 2.2, 0.7])
+    points = scan_points(noisy_scan(truth, rng), BEAMS, RANGE_MAX)[::3]
+    params = CorrelativeParams(window_xy_m=0.5, window_theta_rad=0.2, theta_step_rad=0.02, levels=levels)
+    center = compose(truth, (0.1, -0.1, 0.05))
+    pyramid = score_pyramid(score, lf.geometry, params)
+    best = search(pyramid, points, center, params)
+    exclude = (best.pose[:2], 0.22)          # 4.4 cells: no lattice position on its edge
+    runner_up = search(pyramid, points, center, params, exclude=exclude)
+    assert np.hypot(*(runner_up.pose[:2] - best.pose[:2])) > 0.22
+    assert runner_up.score < best.score
+    assert runner_up.score == pytest.approx(brute_force(score, lf.geometry, points, center, params,
+                                                        exclude=exclude), abs=1e-9)
 
 
 def test_a_prior_keeps_a_corridor_scan_at_the_prediction():

@@ -1,13 +1,15 @@
 """Loop closure: a scan is found in an older submap from a drifted guess, a scan of another
-place is not, the window grows with travel, and the candidate rules (own and recent
-submaps, cooldown, radius)."""
+place is not, nor one that fits as well a door period along a corridor, the window grows
+with travel, and the candidate rules (own and recent submaps, cooldown, radius)."""
 from __future__ import annotations
+
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from agent.core.loopclosure import LoopParams, find_in_submap, loop_candidates, search_window
-from agent.core.mapping import empty_grid
+from agent.core.mapping import MappingParams, empty_grid, insert_scan
 from agent.core.scanmatch import MatchParams, scan_points
 from agent.core.se2 import compose
 from agent.core.slamgraph import GraphParams, SlamGraph, first_graph, with_loops, with_submap
@@ -39,6 +41,24 @@ def test_a_scan_of_another_place_is_not_accepted(submap_grid):
     corridor = np.array([(0, 0, 20, 0), (0, 1.6, 20, 1.6), (6, 0, 6, 0.4), (11, 1.2, 11, 1.6)], float)
     points = scan_points(noisy_scan([3.0, 0.8, 0.1], rng, corridor), BEAMS, RANGE_MAX)
     assert find_in_submap(submap_grid, points, [3.0, 3.0, 0.1], 30.0, PARAMS, MatchParams()) is None
+
+
+def test_a_match_that_fits_as_well_elsewhere_is_ambiguous_and_not_accepted():
+    # A corridor beyond the laser's reach at both ends, a door every 1.5 m on one side: a scan
+    # fits its true place and the places a door period along about as well.
+    rng = np.random.default_rng(10)
+    doors = [(x, 0.0, x + 0.9, 0.0) for x in np.arange(0.0, 40.0, 1.5)]
+    corridor = np.array([(0, 2.0, 40, 2.0)] + doors, float)
+    grid = empty_grid(0.05, (20.0, 1.0), 12.0)
+    for x in (14.0, 17.0, 20.0, 23.0, 26.0):
+        pose = np.array([x, 1.0, 0.0])
+        grid, _ = insert_scan(grid, pose, noisy_scan(pose, rng, corridor), BEAMS, RANGE_MAX, MappingParams())
+    truth = np.array([20.4, 1.0, 0.0])
+    points = scan_points(noisy_scan(truth, rng, corridor), BEAMS, RANGE_MAX)
+    guess = compose(truth, [0.5, 0.05, 0.02])
+    assert find_in_submap(grid, points, guess, 40.0, PARAMS, MatchParams()) is None
+    alone = find_in_submap(grid, points, guess, 40.0, replace(PARAMS, max_runner_up_ratio=1.0), MatchParams())
+    assert alone is not None                           # it is the runner-up test that refuses it
 
 
 def test_the_window_grows_with_travel_up_to_the_caps():
