@@ -108,9 +108,11 @@ def find_in_submap(grid: LogOddsGrid, points: np.ndarray, T_guess, travelled_m: 
     found = search(pyramid, points, T_guess, window, params.min_score)
     if found.score < params.min_score:
         return None
+    evaluated = found.evaluated
     if params.max_runner_up_ratio < 1.0:
         bar = params.max_runner_up_ratio * found.score
         runner_up = search(pyramid, points, T_guess, window, bar, exclude=(found.pose[:2], params.distinct_m))
+        evaluated += runner_up.evaluated
         if runner_up.score >= bar:
             return None
     pose = refine_pose(lf, points, found.pose, found.pose,
@@ -118,7 +120,7 @@ def find_in_submap(grid: LogOddsGrid, points: np.ndarray, T_guess, travelled_m: 
     quality = match_quality(lf, points, pose, matching)
     if quality < params.min_quality:
         return None
-    return LoopMatch(pose, found.score, quality, found.evaluated)
+    return LoopMatch(pose, found.score, quality, evaluated)
 
 
 def loop_candidates(graph: SlamGraph, submaps: Sequence[Submap], node: int, own: Sequence[int],
