@@ -171,10 +171,10 @@ def search(pyramid: ScorePyramid, points: np.ndarray, T_center, params: Correlat
         ex_x = (float(exclude[0][0]) - center[0]) / g.resolution
         ex_r2 = (float(exclude[1]) / g.resolution) ** 2
 
-    def leaves(a, yy, xx):
-        """Exact scores of single-cell candidates, excluded ones at -1."""
-        total = bounds(0, a, yy, xx)
-        if exclude is not None:
+    def scored(level, a, yy, xx):
+        """``bounds``; at level 0 (single cells, exact scores) excluded candidates at -1."""
+        total = bounds(level, a, yy, xx)
+        if level == 0 and exclude is not None:
             total = np.where((yy - ex_y) ** 2 + (xx - ex_x) ** 2 <= ex_r2, -1, total)
         return total
 
@@ -186,7 +186,7 @@ def search(pyramid: ScorePyramid, points: np.ndarray, T_center, params: Correlat
         keep = (cy <= n_xy) & (cx <= n_xy)
         return ca[keep], cy[keep], cx[keep]
 
-    b = bounds(params.levels - 1, cand_a, cand_dy, cand_dx)
+    b = scored(params.levels - 1, cand_a, cand_dy, cand_dx)
     evaluated += len(b)
     # Greedy descent from the best top block: a first exact score to prune with.
     best_total, best = -1, None
@@ -194,15 +194,13 @@ def search(pyramid: ScorePyramid, points: np.ndarray, T_center, params: Correlat
     ga, gy, gx = cand_a[k:k + 1], cand_dy[k:k + 1], cand_dx[k:k + 1]
     for level in range(params.levels - 1, 0, -1):
         ga, gy, gx = children(ga, gy, gx, level)
-        gb = bounds(level - 1, ga, gy, gx) if level > 1 else leaves(ga, gy, gx)
+        gb = scored(level - 1, ga, gy, gx)
         evaluated += len(gb)
         j = int(np.argmax(gb))
         ga, gy, gx = ga[j:j + 1], gy[j:j + 1], gx[j:j + 1]
         if level == 1:
             best_total, best = gb[j], (int(ga[0]), int(gy[0]), int(gx[0]))
     if params.levels == 1:
-        b = leaves(cand_a, cand_dy, cand_dx)
-        k = int(np.argmax(b))
         best_total, best = b[k], (int(cand_a[k]), int(cand_dy[k]), int(cand_dx[k]))
 
     # Branch and bound, level by level.
@@ -215,7 +213,7 @@ def search(pyramid: ScorePyramid, points: np.ndarray, T_center, params: Correlat
         if len(cand_a) == 0:
             break
         cand_a, cand_dy, cand_dx = children(cand_a, cand_dy, cand_dx, level)
-        b = bounds(level - 1, cand_a, cand_dy, cand_dx) if level > 1 else leaves(cand_a, cand_dy, cand_dx)
+        b = scored(level - 1, cand_a, cand_dy, cand_dx)
         evaluated += len(b)
         if level == 1 and len(b):
             j = int(np.argmax(b))
