@@ -15,7 +15,13 @@ scan's time.
 its neighbours' scans at their reference poses; ``reference_floor_*``: the relation error of
 those re-matched poses against the same relations (``reference_check``): what a trajectory
 whose every scan agrees with its neighbours' scans scores, an indicative floor of what
-relations built from that reference can resolve.
+relations built from that reference can resolve. ``scan_check_*`` and
+``reference_scan_check_*`` (``scan_check``): the estimate's and the reference's relation
+errors against the neighbour relations re-measured from the scans alone by an ICP that
+shares nothing with the SLAM, seeded by the reference and the odometry (never the
+estimate); ``*_disagreeing``: relations missed by more than 0.1 m or 3 deg. Where the
+reference is further from its scans than the estimate is, the relation error against it
+measures the reference as much as the estimate.
 
 Published, against the authors' own relations (so indicative only): Cartographer MIT-CSAIL
 0.0319 +- 0.0363 m, 0.369 +- 0.365 deg; Intel: Cartographer 0.0229 m, GMapping 0.070 m,
@@ -32,9 +38,10 @@ from pathlib import Path
 
 import numpy as np
 
-from orchestrator.outputs import write_json
+from orchestrator.outputs import read_tum, write_json
 from orchestrator.reference_check import reference_corrections, rematched_poses
 from orchestrator.relations import relation_errors, relations_from_reference
+from orchestrator.scan_check import SCAN_FIGURES, scan_check
 from orchestrator.run import RunConfig, run_fleet
 from worldsim.replay import load_replay_log
 
@@ -97,26 +104,35 @@ def run_log(spec: LogSpec, data: Path, out: Path, seed: int) -> dict:
     }
 
 
-def reference_figures(spec: LogSpec, data: Path, seed: int) -> dict:
+def reference_figures(spec: LogSpec, data: Path, seed: int, estimate: tuple[np.ndarray, np.ndarray] | None) -> dict:
     """Mean and median (m, deg) of ``reference_corrections`` over the log's reference poses,
     and the relation error of the re-matched poses (a pose that cannot be matched keeps its
-    reference pose) against the relations built from the reference (None below 3 poses)."""
+    reference pose) against the relations built from the reference (None below 3 poses);
+    and the ``scan_check`` of the reference and of ``estimate`` (times [n] s, poses [n, 3];
+    None: a run that left no trajectory, no check)."""
     log, _ = load_replay_log(str(data / spec.log), reference=spec.reference_path(data),
                              poses_are_reference=spec.poses_are_reference, rng=np.random.default_rng(seed))
     ref = log.reference
-    rematched = rematched_poses(np.minimum(log.ranges[ref.scan_index], log.range_max), log.beam_angles(), ref.poses)
+    ranges = np.minimum(log.ranges[ref.scan_index], log.range_max)
+    rematched = rematched_poses(ranges, log.beam_angles(), ref.poses)
     step = reference_corrections(ref.poses, rematched)
     figures = {"reference_inconsistency_mean_m": float(np.nanmean(step[:, 0])),
                "reference_inconsistency_median_m": float(np.nanmedian(step[:, 0])),
                "reference_inconsistency_mean_deg": float(np.degrees(np.nanmean(step[:, 1]))),
                "reference_floor_trans_error_mean_m": None, "reference_floor_trans_error_std_m": None,
-               "reference_floor_rot_error_mean_deg": None}
+               "reference_floor_rot_error_mean_deg": None, "scan_relations": None,
+               **{f"{prefix}_{key}": None for prefix in ("scan_check", "reference_scan_check") for key in SCAN_FIGURES}}
     if len(ref.poses) >= 3:
         floor = relation_errors(relations_from_reference(ref.t_s, ref.poses), ref.t_s,
                                 np.where(np.isnan(rematched), ref.poses, rematched))
         figures.update(reference_floor_trans_error_mean_m=floor.trans_error_mean_m,
                        reference_floor_trans_error_std_m=floor.trans_error_std_m,
                        reference_floor_rot_error_mean_deg=floor.rot_error_mean_deg)
+    if len(ref.poses) >= 3 and estimate is not None:
+        checked = scan_check(ranges, log.beam_angles(), ref.t_s, ref.poses, log.odom_poses[ref.scan_index], *estimate)
+        figures["scan_relations"] = checked["relations"]
+        for who, prefix in (("estimate", "scan_check"), ("reference", "reference_scan_check")):
+            figures.update({f"{prefix}_{key}": checked[who][key] for key in SCAN_FIGURES})
     return figures
 
 
@@ -141,23 +157,29 @@ def main(args) -> int:
     out = args.out or Path("runs") / f"bench-slam-accuracy-{time.strftime('%Y%m%d-%H%M%S')}"
     logs = {}
     for spec in specs:
-        r = {**run_log(spec, data, out / "runs" / spec.name, args.seed),
-             **reference_figures(spec, data, args.seed)}
+        run = run_log(spec, data, out / "runs" / spec.name, args.seed)
+        tum = out / "runs" / spec.name / "trajectories" / "r1.tum"
+        estimate = read_tum(tum) if tum.is_file() else None
+        r = {**run, **reference_figures(spec, data, args.seed, estimate)}
         logs[spec.name] = r
         print(f"{spec.name}: {_fmt(r['trans_error_mean_m'])} +- {_fmt(r['trans_error_std_m'])} m, "
               f"{_fmt(r['rot_error_mean_deg'], 2)} +- {_fmt(r['rot_error_std_deg'], 2)} deg over "
               f"{r['relations']} relations; {r['scans']} scans, realtime x{_fmt(r['realtime_factor'], 2)}",
               file=sys.stderr)
     lines = ["| log | odometry | relations | trans. error (m) | rot. error (deg) | online trans. error (m) "
-             "| goal (m) | realtime factor | reference self-inconsistency (m) | reference floor (m) |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| goal (m) | realtime factor | reference self-inconsistency (m) | reference floor (m) "
+             "| vs scan relations, estimate / reference: mean (median) m |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in logs.items():
         odo = "synthetic" if "SYNTHESIZED" in r["odometry"] else "raw"
         lines.append(f"| {name} | {odo} | {r['relations']} | {_fmt(r['trans_error_mean_m'])} +- "
                      f"{_fmt(r['trans_error_std_m'])} | {_fmt(r['rot_error_mean_deg'], 2)} +- "
                      f"{_fmt(r['rot_error_std_deg'], 2)} | {_fmt(r['online_trans_error_mean_m'])} +- "
                      f"{_fmt(r['online_trans_error_std_m'])} | {r['goal_m']} | {_fmt(r['realtime_factor'], 2)} | "
-                     f"{_fmt(r['reference_inconsistency_mean_m'])} | {_fmt(r['reference_floor_trans_error_mean_m'])} |")
+                     f"{_fmt(r['reference_inconsistency_mean_m'])} | {_fmt(r['reference_floor_trans_error_mean_m'])} | "
+                     f"{_fmt(r['scan_check_trans_error_mean_m'])} ({_fmt(r['scan_check_trans_error_median_m'])}) / "
+                     f"{_fmt(r['reference_scan_check_trans_error_mean_m'])} "
+                     f"({_fmt(r['reference_scan_check_trans_error_median_m'])}) |")
     table = "\n".join(lines) + "\n"
     print(table, end="")
     out.mkdir(parents=True, exist_ok=True)

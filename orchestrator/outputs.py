@@ -12,6 +12,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from agent.core.grid import GridGeometry, free_mask, occupied_mask
+from agent.core.se2 import wrap
 
 # ROS map_server trinary values
 PGM_OCCUPIED, PGM_FREE, PGM_UNKNOWN = 0, 254, 205
@@ -45,6 +46,25 @@ def write_tum(path: Path, t_s, poses) -> None:
     for t, (x, y, th) in zip(t_s, poses):
         lines.append(f"{t:.6f} {x:.6f} {y:.6f} 0 0 0 {math.sin(th / 2):.9f} {math.cos(th / 2):.9f}")
     path.write_text("\n".join(lines) + ("\n" if lines else ""))
+
+
+def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """A planar TUM trajectory (``write_tum``'s format; ``#`` comments and blank lines
+    allowed): times [n] s and poses [n, 3] (x m, y m, theta rad about z). A line that is not
+    8 numbers raises ValueError naming the file and line."""
+    times, poses = [], []
+    for number, line in enumerate(Path(path).read_text().splitlines(), 1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        try:
+            t, x, y, _z, _qx, _qy, qz, qw = (float(v) for v in line.split())
+        except ValueError:
+            raise ValueError(f"{path}:{number}: a TUM line is 8 numbers 't x y z qx qy qz qw', got {line.strip()[:60]!r}") from None
+        times.append(t)
+        poses.append((x, y, 2.0 * math.atan2(qz, qw)))
+    poses = np.array(poses, float).reshape(-1, 3)
+    poses[:, 2] = wrap(poses[:, 2])
+    return np.array(times, float), poses
 
 
 def write_truth_png(path: Path, occupied: np.ndarray, reachable_free: np.ndarray,

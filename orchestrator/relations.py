@@ -220,19 +220,26 @@ def lookup_poses(t_query, t_s, poses, params: LookupParams = LookupParams()) -> 
     return out, exact | interpolate
 
 
-def relation_errors(relations: Relations, t_s, poses, params: LookupParams = LookupParams()) -> RelationErrors:
-    """The relation-based error of an estimated trajectory (``t_s`` [n] s, ``poses`` [n, 3]
-    in any fixed frame) against ``relations``. Needs at least two covered relations."""
+def relation_residuals(relations: Relations, t_s, poses,
+                       params: LookupParams = LookupParams()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per relation covered by an estimated trajectory (``t_s`` [n] s, ``poses`` [n, 3] in
+    any fixed frame): its translational error (m) and rotational error (deg), and which
+    relations were covered (bool [m])."""
     pose1, covered1 = lookup_poses(relations.t1_s, t_s, poses, params)
     pose2, covered2 = lookup_poses(relations.t2_s, t_s, poses, params)
     covered = covered1 & covered2
+    error = compose(between(pose1[covered], pose2[covered]), inverse(relations.T_1_2[covered])).reshape(-1, 3)
+    return np.hypot(error[:, 0], error[:, 1]), np.degrees(np.abs(wrap(error[:, 2]))), covered
+
+
+def relation_errors(relations: Relations, t_s, poses, params: LookupParams = LookupParams()) -> RelationErrors:
+    """The relation-based error of an estimated trajectory (``t_s`` [n] s, ``poses`` [n, 3]
+    in any fixed frame) against ``relations``. Needs at least two covered relations."""
+    trans, rot_deg, covered = relation_residuals(relations, t_s, poses, params)
     count = int(covered.sum())
     if count < 2:
         raise ValueError(f"{relations.source}: need at least 2 relations covered by the estimated trajectory, "
                          f"got {count} of {len(relations)}")
-    error = compose(between(pose1[covered], pose2[covered]), inverse(relations.T_1_2[covered]))
-    trans = np.hypot(error[:, 0], error[:, 1])
-    rot_deg = np.degrees(np.abs(wrap(error[:, 2])))
     return RelationErrors(
         count=count, missing=len(relations) - count,
         trans_error_mean_m=float(trans.mean()), trans_error_std_m=float(trans.std(ddof=1)),

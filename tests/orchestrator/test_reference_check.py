@@ -10,6 +10,7 @@ import pytest
 from orchestrator.bench_accuracy import LogSpec, reference_figures
 from orchestrator.reference_check import ReferenceCheckParams, reference_corrections, rematched_poses
 from orchestrator.relations import relation_errors, relations_from_reference
+from orchestrator.scan_check import SCAN_FIGURES
 from tests.agent.room import BEAMS, noisy_scan
 
 POSES = np.array([(2.0, 1.5, 0.3), (2.8, 1.8, 0.5), (3.5, 2.3, 0.8), (3.9, 3.0, 1.2), (4.0, 3.8, 1.6),
@@ -60,10 +61,13 @@ def test_bad_input_is_named():
 def test_the_bench_reads_a_real_log_excerpt_and_its_corrected_reference():
     data = Path(__file__).resolve().parents[1] / "data" / "carmen"
     spec = LogSpec("mit-csail", "mit_csail_raw_excerpt.clf", "csail_corrected_excerpt.log.gz", False, 0.03)
-    figures = reference_figures(spec, data, seed=1)
+    figures = reference_figures(spec, data, seed=1, estimate=None)
+    scan_keys = {f"{prefix}_{key}" for prefix in ("scan_check", "reference_scan_check") for key in SCAN_FIGURES}
     assert set(figures) == {"reference_inconsistency_mean_m", "reference_inconsistency_median_m",
                             "reference_inconsistency_mean_deg", "reference_floor_trans_error_mean_m",
-                            "reference_floor_trans_error_std_m", "reference_floor_rot_error_mean_deg"}
+                            "reference_floor_trans_error_std_m", "reference_floor_rot_error_mean_deg",
+                            "scan_relations"} | scan_keys
+    assert figures["scan_relations"] is None and all(figures[k] is None for k in scan_keys)   # no estimate
     assert 0.0 < figures["reference_inconsistency_mean_m"] < 0.2          # real corrected poses agree to cm
     assert 0.0 < figures["reference_inconsistency_mean_deg"] < 2.0
     assert figures["reference_floor_trans_error_mean_m"] is None          # the excerpt's 2 poses: 1 relation
