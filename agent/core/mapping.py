@@ -11,6 +11,7 @@ into the peer frame, add, clamp.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -202,29 +203,51 @@ def scan_footprint(lattice: GridGeometry, T_map_robot, ranges, angles, range_max
     return ScanFootprint(lattice, row0, col0, delta.reshape(height, width))
 
 
-def apply_footprint(grid: LogOddsGrid, footprint: ScanFootprint,
-                    params: MappingParams) -> tuple[LogOddsGrid, CellWindow]:
-    """``grid`` grown to hold ``footprint`` (in whole chunks), updated by it and clamped, and
-    the window of cells that may have changed. The grid's origin must lie whole cells away
-    from the footprint's lattice origin."""
+def _placed(grid: LogOddsGrid, footprint: ScanFootprint) -> CellWindow:
+    """The window of ``grid`` (which covers it) that ``footprint`` updates."""
     lat, g = footprint.lattice, grid.geometry
     shift = np.array([(lat.origin_y - g.origin_y) / g.resolution, (lat.origin_x - g.origin_x) / g.resolution])
     if not math.isclose(lat.resolution, g.resolution) or np.any(np.abs(shift - np.rint(shift)) > 1e-6):
         raise ValueError("apply_footprint: the grid is not on the footprint's cell lattice")
     height, width = footprint.delta.shape
-    corner = lat.center_of(np.array([footprint.row0, footprint.row0 + height - 1]),
-                           np.array([footprint.col0, footprint.col0 + width - 1]))
-    grid = grown_to_cover(grid, corner[0], corner[1], params.growth_chunk_m)
-    g = grid.geometry
-    row0 = footprint.row0 + int(round((lat.origin_y - g.origin_y) / g.resolution))
-    col0 = footprint.col0 + int(round((lat.origin_x - g.origin_x) / g.resolution))
-    window = CellWindow(row0, row0 + height, col0, col0 + width)
+    row0, col0 = footprint.row0 + int(round(shift[0])), footprint.col0 + int(round(shift[1]))
+    return CellWindow(row0, row0 + height, col0, col0 + width)
+
+
+def _corners(footprint: ScanFootprint) -> np.ndarray:
+    """Metric centres [2, 2] of the footprint's first and last cells."""
+    height, width = footprint.delta.shape
+    return footprint.lattice.center_of(np.array([footprint.row0, footprint.row0 + height - 1]),
+                                       np.array([footprint.col0, footprint.col0 + width - 1]))
+
+
+def apply_footprints(grid: LogOddsGrid, footprints: Sequence[ScanFootprint],
+                     params: MappingParams) -> tuple[LogOddsGrid, list[CellWindow]]:
+    """``grid`` grown to hold the ``footprints`` (in whole chunks), updated by each in turn and
+    clamped after each, with one copy of the grid; and the window of cells each may have
+    changed. ``grid`` itself when there are none. The same as applying them one at a time
+    (``apply_footprint``), cell for cell and in extent."""
+    if not footprints:
+        return grid, []
+    corners = np.vstack([_corners(f) for f in footprints])
+    grid = grown_to_cover(grid, corners.min(axis=0), corners.max(axis=0), params.growth_chunk_m)
+    windows = [_placed(grid, f) for f in footprints]
     logodds = grid.logodds.copy()
-    rows, cols = window.slices
-    patch = logodds[rows, cols] + footprint.delta
-    np.clip(patch, -params.clamp_logodds, params.clamp_logodds, out=patch)
-    logodds[rows, cols] = patch
-    return LogOddsGrid(g, logodds), window
+    for footprint, window in zip(footprints, windows):
+        rows, cols = window.slices
+        patch = logodds[rows, cols] + footprint.delta
+        np.clip(patch, -params.clamp_logodds, params.clamp_logodds, out=patch)
+        logodds[rows, cols] = patch
+    return LogOddsGrid(grid.geometry, logodds), windows
+
+
+def apply_footprint(grid: LogOddsGrid, footprint: ScanFootprint,
+                    params: MappingParams) -> tuple[LogOddsGrid, CellWindow]:
+    """``grid`` grown to hold ``footprint`` (in whole chunks), updated by it and clamped, and
+    the window of cells that may have changed. The grid's origin must lie whole cells away
+    from the footprint's lattice origin."""
+    grid, (window,) = apply_footprints(grid, (footprint,), params)
+    return grid, window
 
 
 def insert_scan(grid: LogOddsGrid, T_map_robot, ranges, angles, range_max: float,

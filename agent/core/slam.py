@@ -15,7 +15,7 @@ Per scan:
    submap, fall back to the prediction when nothing matches.
 2. When the robot has moved or turned enough since the last node, and the match was good
    (or the scan sees only unmapped ground), the scan becomes a *node*: it goes into the
-   active submaps (``submaps``) and into the map-frame grid, and joins the pose graph
+   active submaps (``submaps``) and into the map-frame grid (see below), and joins the pose graph
    (``slamgraph``) with what tracking measured.
 3. Loop closure (``loopclosure``): the node is searched for in older finished submaps
    nearby; verified matches become robust constraints.
@@ -24,6 +24,12 @@ Per scan:
    than the redraw tolerance from where its scan was drawn (``drawn``), the map-frame grid
    is repainted (``render``): the submaps holding such a node, and those that took scans
    since, at their new poses; the others stay where they were drawn.
+
+The map-frame grid is built when read (``SlamState.grid``): the new nodes' scans drawn in,
+or, after a solve that moved the map or when more than ``MAX_PENDING_DRAWS`` scans wait, the
+repaint of step 4. A robot that reads it at every scan gets what eager drawing gives; one
+that reads it now and then (a log replay: maps for snapshots and merges) skips the copies
+and renders in between (on fr-campus half of the SLAM's CPU).
 """
 from __future__ import annotations
 
@@ -36,7 +42,7 @@ import numpy as np
 from agent.core.appendlog import AppendLog
 from agent.core.grid import GridGeometry
 from agent.core.loopclosure import LoopParams, closed_loops
-from agent.core.mapping import LogOddsGrid, ScanFootprint, apply_footprint, insert_scan, scan_footprint
+from agent.core.mapping import LogOddsGrid, ScanFootprint, apply_footprints, scan_footprint
 from agent.core.scanmatch import (LikelihoodField, MatchParams, field_from_grid, refreshed_field,
                                   scan_points)
 from agent.core.se2 import between, compose, inverse
@@ -79,25 +85,38 @@ class SlamParams:
         return self.tracking.matching
 
 
+MAX_PENDING_DRAWS = 4     # scans drawn into a map nobody read; one more and the next read repaints
+
+
 @dataclass(frozen=True)
 class SlamState:
     """After a step: ``pose`` T_map_robot; ``odom_pose`` the odometry pose of that scan;
-    ``grid`` the map (map frame); ``field`` its likelihood field (computed when first read);
-    ``drawn`` [N, 3] the map poses at which the nodes' scans are in ``grid``; ``canvas`` the
-    unclamped sum of the submaps as last rendered (None before the first render);
-    ``local_pose`` T_local_robot; ``T_map_local``; ``odom_anchor`` the odometry and local
-    poses [2, 3] at the last scan whose odometry moved; ``submaps`` every submap (the last
-    one or two are active); ``tracking_field`` the likelihood field of the submap tracking
-    matches against; ``graph`` the pose graph; ``trajectory_log`` per scan (node, T_node_scan);
-    ``matching`` the matcher settings (for ``field``); ``match_quality`` of this step's
-    match (nan on the first scan); ``lost_travel_m`` odometry distance since the last good
-    match; counters of scans seen, nodes inserted, rejected matches (odometry used instead)
-    and correlative searches run."""
+    the map-frame map as last materialized (``map_base``) and the new nodes' scans still to
+    be drawn into it (``map_pending``: their footprints on its lattice, or None when the next
+    read repaints it from the submaps instead); ``map_drawn`` [N, 3] the map poses at which
+    the nodes' scans are, or will be, drawn; ``map_canvas`` the unclamped sum of the submaps
+    as last rendered (None before the first render); ``local_pose`` T_local_robot;
+    ``T_map_local``; ``odom_anchor`` the odometry and local poses [2, 3] at the last scan
+    whose odometry moved; ``submaps`` every submap (the last one or two are active);
+    ``tracking_field`` the likelihood field of the submap tracking matches against;
+    ``graph`` the pose graph; ``trajectory_log`` per scan (node, T_node_scan); ``params``
+    the settings it was made with; ``match_quality`` of this step's match (nan on the first
+    scan); ``lost_travel_m`` odometry distance since the last good match; counters of scans
+    seen, nodes inserted, rejected matches (odometry used instead) and correlative searches
+    run.
+
+    The map is materialized when first read (``grid``, ``canvas``, ``drawn``; ``field`` its
+    likelihood field), so a robot that reads it now and then (a log replay) neither copies
+    the map for every node nor renders it after every solve; one that reads it at every scan
+    (exploration) gets the same map as if it were drawn eagerly. ``map_geometry`` is the
+    geometry as last materialized, without materializing."""
 
     pose: np.ndarray
     odom_pose: np.ndarray
-    grid: LogOddsGrid
-    drawn: np.ndarray
+    map_base: LogOddsGrid
+    map_drawn: np.ndarray
+    map_pending: tuple[ScanFootprint, ...] | None
+    map_canvas: Canvas | None
     local_pose: np.ndarray
     T_map_local: np.ndarray
     odom_anchor: np.ndarray
@@ -105,14 +124,42 @@ class SlamState:
     tracking_field: LikelihoodField
     graph: SlamGraph
     trajectory_log: AppendLog
-    matching: MatchParams
+    params: SlamParams
     match_quality: float
     lost_travel_m: float
     scans: int
     inserted: int
     rejected: int
     searched: int
-    canvas: Canvas | None
+
+    @cached_property
+    def _map(self) -> tuple[LogOddsGrid, Canvas | None, np.ndarray]:
+        return _materialized(self.map_base, self.map_pending, self.map_canvas, self.map_drawn, self.submaps,
+                             self.graph, self.params)
+
+    @property
+    def grid(self) -> LogOddsGrid:
+        """The map (map frame)."""
+        return self._map[0]
+
+    @property
+    def canvas(self) -> Canvas | None:
+        """The unclamped sum of the submaps the map was last rendered from."""
+        return self._map[1]
+
+    @property
+    def drawn(self) -> np.ndarray:
+        """[N, 3] the map poses at which the nodes' scans are in ``grid``."""
+        return self._map[2]
+
+    @property
+    def map_geometry(self) -> GridGeometry:
+        """The map's geometry as last materialized (a read of ``grid`` may grow it)."""
+        return self._map[0].geometry if "_map" in self.__dict__ else self.map_base.geometry
+
+    @property
+    def matching(self) -> MatchParams:
+        return self.params.matching
 
     @property
     def T_map_odom(self) -> np.ndarray:
@@ -164,10 +211,9 @@ def _first_state(ranges, angles, range_max, odom, points, params: SlamParams) ->
     submaps, _ = submaps_with_node((blank,), footprint, 0, odom, params.submaps)
     graph = with_submap(first_graph(odom, voxel_filtered(points, params.node_voxel_m)), odom)
     pose = frozen(odom)
-    return SlamState(pose, pose, submaps[0].grid, frozen([odom]), pose, frozen(np.zeros(3)),
+    return SlamState(pose, pose, submaps[0].grid, frozen([odom]), (), None, pose, frozen(np.zeros(3)),
                      frozen([odom, odom]), submaps, field_from_grid(submaps[0].grid, params.matching), graph,
-                     AppendLog(4).appended([0.0, 0.0, 0.0, 0.0]), params.matching, math.nan, 0.0, 1, 1, 0, 0,
-                     None)
+                     AppendLog(4).appended([0.0, 0.0, 0.0, 0.0]), params, math.nan, 0.0, 1, 1, 0, 0)
 
 
 def _part(submaps: tuple[Submap, ...], graph: SlamGraph, i: int) -> Part:
@@ -200,11 +246,38 @@ def _repainted_map(canvas: Canvas | None, submaps: tuple[Submap, ...], graph: Sl
     return repainted(canvas, parts), frozen(drawn)
 
 
-def _drawn(grid: LogOddsGrid, footprint: ScanFootprint, T_map_local, local, ranges, angles, range_max,
-           params: SlamParams) -> tuple[LogOddsGrid, np.ndarray]:
-    """The map grid with the node's scan drawn in, and the map pose it was drawn at. When
-    ``T_map_local`` is within the redraw tolerance of a whole-cell shift, the local
-    footprint is reused, shifted; else the scan is inserted at T_map_local * local."""
+def _moved(drawn: np.ndarray, graph: SlamGraph, params: SlamParams) -> np.ndarray:
+    """bool [N]: the nodes whose scans the graph has moved beyond the redraw tolerance from
+    the map poses ``drawn`` [N, 3] they were drawn at."""
+    shift = between(drawn, graph.node_map).reshape(-1, 3)
+    return np.hypot(shift[:, 0], shift[:, 1]) + np.abs(shift[:, 2]) * params.redraw_reach_m > params.redraw_tolerance_m
+
+
+def _materialized(base: LogOddsGrid, pending: tuple[ScanFootprint, ...] | None, canvas: Canvas | None,
+                  drawn: np.ndarray, submaps: tuple[Submap, ...], graph: SlamGraph,
+                  params: SlamParams) -> tuple[LogOddsGrid, Canvas | None, np.ndarray]:
+    """(map, canvas, drawn poses): ``base`` with the ``pending`` footprints drawn in, or,
+    when ``pending`` is None, the map repainted from the submaps where they moved or
+    changed (``_repainted_map``)."""
+    if pending is not None:
+        return apply_footprints(base, pending, params.submaps.mapping)[0], canvas, drawn
+    canvas, drawn = _repainted_map(canvas, submaps, graph, drawn, _moved(drawn, graph, params))
+    return canvas.clamped(params.submaps.mapping.clamp_logodds), canvas, drawn
+
+
+def _map_now(state: SlamState) -> tuple[LogOddsGrid, tuple[ScanFootprint, ...] | None, Canvas | None, np.ndarray]:
+    """(base, pending, canvas, drawn) to build on: the materialized map if it was read."""
+    if "_map" in state.__dict__:
+        grid, canvas, drawn = state._map
+        return grid, (), canvas, drawn
+    return state.map_base, state.map_pending, state.map_canvas, state.map_drawn
+
+
+def _map_footprint(lattice: GridGeometry, footprint: ScanFootprint, T_map_local, local, ranges, angles,
+                   range_max, params: SlamParams) -> tuple[ScanFootprint, np.ndarray]:
+    """The node's scan as a footprint on the map's ``lattice``, and the map pose it is drawn
+    at. When ``T_map_local`` is within the redraw tolerance of a whole-cell shift, the local
+    ``footprint`` is reused, shifted; else the scan is traced at T_map_local * local."""
     res = footprint.lattice.resolution
     cells = np.rint(np.asarray(T_map_local[:2]) / res)
     off = (np.hypot(*(np.asarray(T_map_local[:2]) - cells * res))
@@ -213,17 +286,15 @@ def _drawn(grid: LogOddsGrid, footprint: ScanFootprint, T_map_local, local, rang
         lat = footprint.lattice
         shifted = replace(footprint, lattice=GridGeometry(res, lat.origin_x + cells[0] * res,
                                                           lat.origin_y + cells[1] * res, 1, 1))
-        grid, _ = apply_footprint(grid, shifted, params.submaps.mapping)
-        return grid, compose([cells[0] * res, cells[1] * res, 0.0], local)
+        return shifted, compose([cells[0] * res, cells[1] * res, 0.0], local)
     T_map_robot = compose(T_map_local, local)
-    grid, _ = insert_scan(grid, T_map_robot, ranges, angles, range_max, params.submaps.mapping)
-    return grid, T_map_robot
+    return scan_footprint(lattice, T_map_robot, ranges, angles, range_max, params.submaps.mapping), T_map_robot
 
 
 def _node_added(state: SlamState, local: np.ndarray, ranges, angles, range_max, points,
                 params: SlamParams):
-    """(submaps, tracking field, map grid, drawn poses, graph, T_map_local, canvas) once the
-    scan at ``local`` became a node."""
+    """(submaps, tracking field, map base, pending footprints, drawn poses, canvas, graph,
+    T_map_local) once the scan at ``local`` became a node."""
     node = state.graph.nodes
     T_map_local = state.T_map_local
     T_map_robot = compose(T_map_local, local)
@@ -236,7 +307,13 @@ def _node_added(state: SlamState, local: np.ndarray, ranges, angles, range_max, 
         tracking_field = refreshed_field(state.tracking_field, submaps[tracked].grid, changed, params.matching)
     else:
         tracking_field = field_from_grid(submaps[now_tracked].grid, params.matching)
-    grid, drawn_pose = _drawn(state.grid, footprint, T_map_local, local, ranges, angles, range_max, params)
+    base, pending, canvas, drawn = _map_now(state)
+    if pending is not None and len(pending) < MAX_PENDING_DRAWS:
+        drawing, drawn_pose = _map_footprint(base.geometry, footprint, T_map_local, local, ranges, angles,
+                                             range_max, params)
+        pending = pending + (drawing,)
+    else:
+        pending, drawn_pose = None, T_map_robot
     graph = state.graph
     for _ in range(len(submaps) - len(state.submaps)):
         graph = with_submap(graph, T_map_robot)
@@ -245,18 +322,13 @@ def _node_added(state: SlamState, local: np.ndarray, ranges, angles, range_max, 
                       [(i, submaps[i].anchor) for i in own], params.graph)
     graph = with_loops(graph, closed_loops(graph, submaps, node, own, params.submaps.nodes_per_submap,
                                            params.loop, params.matching), params.graph)
-    drawn = frozen(np.vstack([state.drawn, drawn_pose]))
-    canvas = state.canvas
+    drawn = frozen(np.vstack([drawn, drawn_pose]))
     if due(graph, params.graph):
         graph = solved(graph, params.graph)
         T_map_local = frozen(compose(graph.node_map[-1], inverse(local)))
-        shift = between(drawn, graph.node_map)
-        moved = np.hypot(shift[:, 0], shift[:, 1]) + np.abs(shift[:, 2]) * params.redraw_reach_m \
-            > params.redraw_tolerance_m
-        if moved.any():
-            canvas, drawn = _repainted_map(canvas, submaps, graph, drawn, moved)
-            grid = canvas.clamped(params.submaps.mapping.clamp_logodds)
-    return submaps, tracking_field, grid, drawn, graph, T_map_local, canvas
+        if _moved(drawn, graph, params).any():
+            pending = None          # the next read repaints where the solve moved the map
+    return submaps, tracking_field, base, pending, drawn, canvas, graph, T_map_local
 
 
 def slam_step(state: SlamState | None, ranges, angles, range_max: float, odom_pose,
@@ -287,20 +359,20 @@ def slam_step(state: SlamState | None, ranges, angles, range_max: float, odom_po
                   or abs(moved[2]) >= params.insert_min_rotation_rad)
     # A scan that contradicts the map stays out of it; one that sees only new ground goes in.
     if far_enough and (good or tracked.mapped < params.tracking.min_match_points):
-        submaps, tracking_field, grid, drawn, graph, T_map_local, canvas = _node_added(
+        submaps, tracking_field, base, pending, drawn, canvas, graph, T_map_local = _node_added(
             state, local, ranges, angles, range_max, points, params)
         inserted = state.inserted + 1
         log = state.trajectory_log.appended([graph.nodes - 1, 0.0, 0.0, 0.0])
     else:
-        submaps, tracking_field, grid, graph = state.submaps, state.tracking_field, state.grid, state.graph
-        drawn, canvas = state.drawn, state.canvas
+        submaps, tracking_field, graph = state.submaps, state.tracking_field, state.graph
+        base, pending, canvas, drawn = _map_now(state)
         T_map_local, inserted = state.T_map_local, state.inserted
         log = state.trajectory_log.appended([graph.nodes - 1, *between(graph.node_local[-1], local)])
     anchor = frozen([odom, local]) if prediction.live else state.odom_anchor
-    return SlamState(frozen(compose(T_map_local, local)), frozen(odom), grid, drawn, local, T_map_local,
-                     anchor, submaps, tracking_field, graph, log, params.matching, tracked.quality,
+    return SlamState(frozen(compose(T_map_local, local)), frozen(odom), base, drawn, pending, canvas, local,
+                     T_map_local, anchor, submaps, tracking_field, graph, log, params, tracked.quality,
                      lost_travel, state.scans + 1, inserted, state.rejected + int(tracked.pose is None),
-                     state.searched + tracked.searched, canvas)
+                     state.searched + tracked.searched)
 
 
 def finished(state: SlamState, params: SlamParams) -> SlamState:
@@ -314,5 +386,5 @@ def finished(state: SlamState, params: SlamParams) -> SlamState:
     T_map_local = frozen(compose(graph.node_map[-1], inverse(last_node)))
     canvas = _painted_map(state.submaps, graph)
     return replace(state, pose=frozen(compose(T_map_local, state.local_pose)),
-                   grid=canvas.clamped(params.submaps.mapping.clamp_logodds), drawn=graph.node_map,
-                   T_map_local=T_map_local, graph=graph, canvas=canvas)
+                   map_base=canvas.clamped(params.submaps.mapping.clamp_logodds), map_drawn=graph.node_map,
+                   map_pending=(), map_canvas=canvas, T_map_local=T_map_local, graph=graph, params=params)

@@ -278,7 +278,7 @@ class AgentNode:
         would otherwise cost more than its SLAM)."""
         if self.last_map_stamp is None:
             return True
-        rows, cols = self.state.slam.grid.geometry.shape
+        rows, cols = self.state.slam.map_geometry.shape
         interval = self.map_every_s * max(1.0, rows * cols / SNAPSHOT_CELLS)
         return stamp // interval > self.last_map_stamp // interval
 
@@ -289,7 +289,7 @@ class AgentNode:
 
     def _status(self, scan: LaserScan) -> AgentStatus:
         st = self.state
-        rows, cols = st.slam.grid.geometry.shape
+        rows, cols = st.slam.map_geometry.shape
         pose = tuple(float(x) for x in st.slam.pose)
         members, frame, T, digest = cluster_view(self.meeting, self.robot)
         r = self.radio

@@ -162,3 +162,23 @@ def test_a_footprint_does_not_fit_a_grid_off_its_lattice():
     off = LogOddsGrid(GridGeometry(0.05, 0.012, 0.0, 10, 10), np.zeros((10, 10), np.float32))
     with pytest.raises(ValueError, match="lattice"):
         apply_footprint(off, fp, MappingParams())
+
+
+def test_footprints_applied_together_equal_them_applied_one_at_a_time():
+    """One copy for several scans (a map read now and then) gives the same cells and the same
+    growth as drawing them one by one, the later clamped over the earlier."""
+    from agent.core.mapping import apply_footprint, apply_footprints, scan_footprint
+    rng = np.random.default_rng(4)
+    grid = empty_grid(0.05, (0.0, 0.0), 1.0)
+    angles = np.linspace(-1.5, 1.5, 60)
+    poses = [(0.2, 0.1, 0.0), (3.0, -2.5, 1.0), (-4.2, 1.7, 2.5), (0.5, 0.4, -0.7)]   # two grow the grid
+    footprints = [scan_footprint(grid.geometry, p, rng.uniform(0.5, 6.0, 60), angles, 8.0, MappingParams())
+                  for p in poses]
+    one_by_one = grid
+    for fp in footprints:
+        one_by_one, _ = apply_footprint(one_by_one, fp, MappingParams(clamp_logodds=1.0))
+    together, windows = apply_footprints(grid, footprints, MappingParams(clamp_logodds=1.0))
+    assert together.geometry == one_by_one.geometry and together.geometry.rows > grid.geometry.rows
+    np.testing.assert_array_equal(together.logodds, one_by_one.logodds)
+    assert len(windows) == 4 and np.abs(together.logodds).max() == pytest.approx(1.0)
+    assert apply_footprints(grid, [], MappingParams())[0] is grid

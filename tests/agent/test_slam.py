@@ -11,7 +11,7 @@ from agent.core.se2 import between, compose, wrap
 from agent.core.loopclosure import LoopParams
 from agent.core.render import painted
 from agent.core.submaps import submap_correction
-from agent.core.slam import SlamParams, finished, slam_step
+from agent.core.slam import MAX_PENDING_DRAWS, SlamParams, finished, slam_step
 from agent.core.slamgraph import GraphParams
 from worldsim.lidar import cast_rays
 
@@ -77,8 +77,9 @@ def noisy_odometry(true_poses, rng, scale_sigma=0.03, heading_bias=0.03):
     return np.array(odom)
 
 
-def run(true_poses, odom_poses, walls, rng, params=SlamParams()):
-    """SLAM over the run; returns SLAM poses expressed in the world frame and the final state."""
+def run(true_poses, odom_poses, walls, rng, params=SlamParams(), read_map=False):
+    """SLAM over the run; returns SLAM poses expressed in the world frame and the final state.
+    ``read_map``: read the map after every scan, as an exploring robot does."""
     T_world_map = true_poses[0]      # the map frame is the odom frame at the first scan
     state, estimated = None, []
     for truth, odom in zip(true_poses, odom_poses):
@@ -87,6 +88,8 @@ def run(true_poses, odom_poses, walls, rng, params=SlamParams()):
         ranges[hit] += rng.normal(0.0, 0.02, hit.sum())
         state = slam_step(state, np.minimum(ranges, RANGE_MAX).astype(np.float32), BEAMS,
                           RANGE_MAX, odom, params)
+        if read_map:
+            state.grid
         estimated.append(compose(T_world_map, state.pose))
     return np.array(estimated), state
 
@@ -105,7 +108,7 @@ def loop_run():
     rng = np.random.default_rng(7)
     truth = drive(WAYPOINTS, (2.0, 2.0, 0.3))
     odom = noisy_odometry(truth, rng)
-    estimated, state = run(truth, odom, rooms_walls(), rng)
+    estimated, state = run(truth, odom, rooms_walls(), rng, read_map=True)
     odom_in_world = compose(truth[0], odom)
     return truth, estimated, odom_in_world, state
 
@@ -213,6 +216,53 @@ def test_the_map_is_repainted_where_submaps_moved_and_kept_where_they_did_not(lo
     kept = [k for k, (grid, T) in enumerate(canvas.parts)
             if not np.array_equal(T, submap_correction(state.graph.submap_map[2 * k], state.submaps[2 * k].anchor))]
     assert kept
+
+
+def test_a_map_read_now_and_then_is_the_submaps_painted_and_reading_it_changes_nothing_else(loop_run):
+    """A replayed robot reads its map only for snapshots and merges: its scans wait (at most
+    MAX_PENDING_DRAWS of them) and after a solve the read repaints; the SLAM itself, which
+    tracks on submaps, is the same whether the map is read at every scan or never."""
+    truth, estimated, _, read_always = loop_run
+    rng = np.random.default_rng(7)                        # as loop_run draws them
+    odom = noisy_odometry(truth, rng)
+    unread_estimate, unread = run(truth, odom, rooms_walls(), rng)
+    np.testing.assert_array_equal(unread_estimate, estimated)
+    np.testing.assert_array_equal(unread.trajectory(), read_always.trajectory())
+    assert unread.map_pending is None and "_map" not in unread.__dict__      # too many waited: a repaint
+    assert read_always.map_pending is None or len(read_always.map_pending) <= 1   # read after every scan
+    before = unread.map_geometry
+    parts = [(s.grid, submap_correction(unread.graph.submap_map[i], s.anchor))
+             for i, s in enumerate(unread.submaps) if i % 2 == 0]
+    expected = painted(parts).clamped(SlamParams().submaps.mapping.clamp_logodds)
+    assert unread.grid.geometry == expected.geometry and unread.grid.geometry.shape[0] >= before.shape[0]
+    np.testing.assert_array_equal(unread.grid.logodds, expected.logodds)
+    assert unread.map_geometry == unread.grid.geometry
+    # The two maps differ only by what the tolerance lets stay where it was drawn.
+    a, b = read_always.grid, unread.grid
+    res = a.geometry.resolution
+    dr, dc = (round((b.geometry.origin_y - a.geometry.origin_y) / res),
+              round((b.geometry.origin_x - a.geometry.origin_x) / res))
+    r0, c0 = max(0, dr), max(0, dc)
+    r1, c1 = min(a.geometry.rows, dr + b.geometry.rows), min(a.geometry.cols, dc + b.geometry.cols)
+    la, lb = a.logodds[r0:r1, c0:c1], b.logodds[r0 - dr:r1 - dr, c0 - dc:c1 - dc]
+    known = (la != 0) | (lb != 0)
+    assert known.sum() > 10_000 and np.mean(np.sign(la[known]) == np.sign(lb[known])) > 0.97
+
+
+def test_a_few_unread_scans_wait_and_are_drawn_in_at_the_read():
+    walls = rooms_walls()
+    poses = [(2.0 + 0.3 * k, 2.0, 0.0) for k in range(MAX_PENDING_DRAWS + 2)]
+    state = slam_step(None, cast_rays(poses[0], BEAMS, RANGE_MAX, walls), BEAMS, RANGE_MAX, poses[0], SlamParams())
+    for k, pose in enumerate(poses[1:MAX_PENDING_DRAWS + 1], 1):
+        state = slam_step(state, cast_rays(pose, BEAMS, RANGE_MAX, walls), BEAMS, RANGE_MAX,
+                          pose, SlamParams())
+        assert state.inserted == k + 1 and len(state.map_pending) == k
+    drawn_in = state.grid                                  # the read draws the waiting scans
+    assert (drawn_in.logodds > 0).sum() > (state.map_base.logodds > 0).sum()
+    pose = poses[-1]
+    after = slam_step(state, cast_rays(pose, BEAMS, RANGE_MAX, walls), BEAMS, RANGE_MAX,
+                      pose, SlamParams())
+    assert after.map_base is drawn_in and len(after.map_pending) == 1         # built on the read map
 
 
 def test_first_scan_sets_the_map_frame_to_the_odom_frame():
