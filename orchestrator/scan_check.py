@@ -8,14 +8,15 @@ submaps on a likelihood field): point-to-line ICP of scan i + 1's endpoints onto
 (``icp_point_to_line``: nearest neighbours by scipy's cKDTree, normals from each endpoint's
 ``normal_neighbours`` nearest endpoints, Cauchy weights). ICP starts from two seeds, neither
 of them the estimate: the reference's relative pose and the odometry's; the fit of the lower
-residual is kept.
+residual is kept, and a pair whose fit leaves more than ``max_residual_m`` is left out (its
+scans do not pin their motion).
 
 Against these scan relations, both trajectories get the same relation error
 (``relations.relation_errors``) and a count of the relations they miss by more than
 ``disagree_m`` or ``disagree_deg``. Where the reference is further from the scans than the
 estimate is, its own errors dominate the relation error against it. Two scans ~1 m apart
-pin their relative pose well indoors; in the open (fr-campus) ICP between single scans fails
-now and then, so read the medians there. Indicative, like ``reference_check``.
+pin their relative pose well indoors; in the open (fr-campus) about a quarter of the pairs
+fit too loosely to count. Indicative, like ``reference_check``.
 """
 from __future__ import annotations
 
@@ -41,12 +42,14 @@ class ScanCheckParams:
     iterations: int = 40              # most Gauss-Newton iterations
     tolerance: float = 1e-6           # stop when a step is below this: |dx| + |dy| m + |dtheta| rad
     min_points: int = 20              # a scan with fewer endpoints gives no relation
+    max_residual_m: float = 0.05      # nor does a pair whose best fit leaves more residual, m (two
+                                      # scans that do not pin their motion: outdoors, ~25 % of pairs)
     disagree_m: float = 0.1           # a trajectory misses a scan relation by more than this, m ...
     disagree_deg: float = 3.0         # ... or this, deg
 
     def __post_init__(self):
         for name in ("range_max_m", "cauchy_scale_m", "max_pair_distance_m", "residual_cap_m", "tolerance",
-                     "disagree_m", "disagree_deg"):
+                     "max_residual_m", "disagree_m", "disagree_deg"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"ScanCheckParams: {name} must be > 0")
         if self.normal_neighbours < 2 or self.iterations < 1 or self.min_points < 3 or self.min_range_m < 0.0:
@@ -100,8 +103,8 @@ def scan_relations(ranges: np.ndarray, angles: np.ndarray, seeds: list[np.ndarra
                    params: ScanCheckParams = ScanCheckParams()) -> tuple[np.ndarray, np.ndarray]:
     """For consecutive scans (``ranges`` [n, k] m, ``angles`` [k] rad, laser at the robot
     origin): T_i_(i+1) [n - 1, 3] by ICP from each seed (each [n - 1, 3] relative poses), the
-    lower residual kept; and whether each could be measured (bool [n - 1]: both scans have
-    ``min_points`` endpoints)."""
+    lower residual kept; and whether each was measured (bool [n - 1]: both scans have
+    ``min_points`` endpoints and the kept fit's residual is at most ``max_residual_m``)."""
     ranges = np.asarray(ranges, float)
     if ranges.ndim != 2 or ranges.shape[1] != len(angles) or not seeds:
         raise ValueError(f"scan_relations: need ranges [n, k] with k = {len(angles)} and a seed, got {ranges.shape}")
@@ -118,8 +121,8 @@ def scan_relations(ranges: np.ndarray, angles: np.ndarray, seeds: list[np.ndarra
         tree = cKDTree(a)
         normals = line_normals(a, tree, params.normal_neighbours)
         fits = [icp_point_to_line(a, tree, normals, b, seed[i], params) for seed in seeds]
-        out[i] = min(fits, key=lambda fit: fit[1])[0]
-        measured[i] = True
+        out[i], residual = min(fits, key=lambda fit: fit[1])
+        measured[i] = residual <= params.max_residual_m
     return out, measured
 
 

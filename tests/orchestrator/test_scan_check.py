@@ -87,6 +87,15 @@ def test_scan_check_names_bad_input():
         ScanCheckParams(cauchy_scale_m=0.0)
 
 
+def test_scans_of_two_different_places_give_no_relation():
+    here, elsewhere = np.array([2.0, 1.5, 0.2]), np.array([8.5, 5.0, 2.8])
+    ranges = np.array([scan(here), scan(elsewhere)])
+    _, measured = scan_relations(ranges, ANGLES, [np.zeros((1, 3))])
+    assert measured.tolist() == [False]                       # the best fit leaves too much residual
+    _, loose = scan_relations(ranges, ANGLES, [np.zeros((1, 3))], ScanCheckParams(max_residual_m=1.0))
+    assert loose.tolist() == [True]
+
+
 def test_a_scan_without_returns_gives_no_relation():
     poses = path(3)
     ranges = np.array([scan(p) for p in poses])
