@@ -33,6 +33,9 @@ from orchestrator.relations import KIND_NEIGHBOUR, Relations, relation_errors, r
 
 @dataclass(frozen=True)
 class ScanCheckParams:
+    """Which endpoints the check uses, its ICP, which pairs count and when a trajectory
+    disagrees with a scan relation."""
+
     range_max_m: float = 30.0         # longer readings are left out (far, sparse endpoints), m
     min_range_m: float = 0.1          # shorter ones too (self-hits), m
     normal_neighbours: int = 6        # endpoints a normal is fitted to
