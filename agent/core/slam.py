@@ -246,11 +246,16 @@ def _repainted_map(canvas: Canvas | None, submaps: tuple[Submap, ...], graph: Sl
     return repainted(canvas, parts), frozen(drawn)
 
 
+def _redraw_offset(shift: np.ndarray, params: SlamParams) -> np.ndarray:
+    """How far (m) a shift [..., 3] moves a point ``redraw_reach_m`` away: |xy| + reach |theta|."""
+    shift = np.asarray(shift, float)
+    return np.hypot(shift[..., 0], shift[..., 1]) + np.abs(shift[..., 2]) * params.redraw_reach_m
+
+
 def _moved(drawn: np.ndarray, graph: SlamGraph, params: SlamParams) -> np.ndarray:
     """bool [N]: the nodes whose scans the graph has moved beyond the redraw tolerance from
     the map poses ``drawn`` [N, 3] they were drawn at."""
-    shift = between(drawn, graph.node_map).reshape(-1, 3)
-    return np.hypot(shift[:, 0], shift[:, 1]) + np.abs(shift[:, 2]) * params.redraw_reach_m > params.redraw_tolerance_m
+    return _redraw_offset(between(drawn, graph.node_map).reshape(-1, 3), params) > params.redraw_tolerance_m
 
 
 def _materialized(base: LogOddsGrid, pending: tuple[ScanFootprint, ...] | None, canvas: Canvas | None,
@@ -280,8 +285,7 @@ def _map_footprint(lattice: GridGeometry, footprint: ScanFootprint, T_map_local,
     ``footprint`` is reused, shifted; else the scan is traced at T_map_local * local."""
     res = footprint.lattice.resolution
     cells = np.rint(np.asarray(T_map_local[:2]) / res)
-    off = (np.hypot(*(np.asarray(T_map_local[:2]) - cells * res))
-           + abs(float(T_map_local[2])) * params.redraw_reach_m)
+    off = _redraw_offset([*(np.asarray(T_map_local[:2]) - cells * res), float(T_map_local[2])], params)
     if off <= params.redraw_tolerance_m:
         lat = footprint.lattice
         shifted = replace(footprint, lattice=GridGeometry(res, lat.origin_x + cells[0] * res,
