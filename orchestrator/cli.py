@@ -152,21 +152,21 @@ def main(argv=None) -> int:
         from agent.shell import node
         return node.run(args)
     if args.what == "slam":
-        from orchestrator import bench
+        from orchestrator.bench import slam as bench
         return bench.main(args)
     if args.what == "slam-accuracy":
-        from orchestrator import bench_accuracy
+        from orchestrator.bench import slam_accuracy as bench_accuracy
         return bench_accuracy.main(args)
     if args.what == "merge-pairs":
-        from orchestrator import merge_pairs
+        from orchestrator.bench import merge_pairs
         return merge_pairs.main(args)
-    from orchestrator import bench_thesis
+    from orchestrator.bench import thesis as bench_thesis
     return bench_thesis.main_thesis(args) if args.what == "thesis" else bench_thesis.main_alpha(args)
 
 
 def _run(args) -> int:
     from orchestrator.run import RunConfig, run_fleet
-    from orchestrator.relations import RelationsError
+    from orchestrator.scoring.relations import RelationsError
     from worldsim.carmen import CarmenError
     from worldsim.floorplan import FloorPlanError, load_world
 

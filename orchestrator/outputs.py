@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw
 
-from agent.core.grid import GridGeometry, free_mask, occupied_mask
-from agent.core.se2 import wrap
+from protocol.grid import GridGeometry, free_mask, occupied_mask
+from protocol.se2 import wrap
 
 # ROS map_server trinary values
 PGM_OCCUPIED, PGM_FREE, PGM_UNKNOWN = 0, 254, 205

@@ -8,9 +8,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.core.se2 import transform_points
-from orchestrator.scoring import align_se2
-from orchestrator.relations import Relations, read_relations, relation_errors, relations_from_reference
+from protocol.se2 import transform_points
+from orchestrator.scoring.trajectory import align_se2
+from orchestrator.scoring.relations import Relations, read_relations, relation_errors, relations_from_reference
 from worldsim.carmen import ReferenceTrajectory, split_log
 from worldsim.replay import load_replay_log
 

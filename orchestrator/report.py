@@ -7,11 +7,12 @@ from typing import NamedTuple
 
 import numpy as np
 
-from agent.core import se2
-from agent.core.grid import CLAMP_LOGODDS, GridGeometry, occupancy_int8
-from agent.core.meeting_maps import MemberMap, fused_layer
-from orchestrator import merges as merges_mod
-from orchestrator import outputs, scoring
+from protocol import se2
+from protocol.grid import CLAMP_LOGODDS, GridGeometry, occupancy_int8
+from agent.core.meeting.member_maps import MemberMap, fused_layer
+from orchestrator import outputs
+from orchestrator.scoring import merges as merges_mod
+from orchestrator.scoring import trajectory as scoring
 from protocol.messages import MapSnapshot
 from worldsim.floorplan import FloorPlan, truth_raster
 

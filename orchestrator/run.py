@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from orchestrator import report as report_mod
-from orchestrator.fleet import Child, python_module, stop_children
+from orchestrator.processes import Child, python_module, stop_children
 from orchestrator.observer import Observer
 from protocol import codec
 from protocol.keys import Keys

@@ -26,8 +26,8 @@ DIGEST_BYTES = 32                    # sha256
 MAX_REASON_CHARS = 160
 KIND_RE = re.compile(r"^[A-Za-z0-9_.-]{1,32}$")
 HEX_RE = re.compile(r"^[0-9a-f]{0,64}$")
-STRATEGY_RE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")   # as agent.core.cluster.MergeEvidence.strategy
-MAX_WIRE_EDGES = 4096                # edges one cluster state may carry (as agent.core.cluster)
+STRATEGY_RE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")   # as agent.core.meeting.cluster.MergeEvidence.strategy
+MAX_WIRE_EDGES = 4096                # edges one cluster state may carry (as agent.core.meeting.cluster)
 MAX_BUNDLE_SCANS = 64                # scans one ExchangeBundle may carry
 
 
@@ -49,7 +49,7 @@ def _digest_spec() -> Blob:
 @dataclass(frozen=True)
 class Beacon:
     """Broadcast about once a second: who I am, a digest of my cluster state (anti-entropy
-    compares digests; lowercase hex, e.g. ``agent.core.cluster.state_digest``) and the version
+    compares digests; lowercase hex, e.g. ``agent.core.meeting.cluster.state_digest``) and the version
     of my latest map. The only message without an addressee."""
 
     sender: str = spec(RobotId())
@@ -147,7 +147,7 @@ class TransferAbort:
 
 @dataclass(frozen=True)
 class Evidence:
-    """Scores of one transform by one robot (mirrors ``agent.core.cluster.MergeEvidence``)."""
+    """Scores of one transform by one robot (mirrors ``agent.core.meeting.cluster.MergeEvidence``)."""
 
     omega: float = spec(Float(lo=0.0, hi=1.0))           # acceptance index (thesis eq. 4)
     picture_distance: float = spec(Float(lo=0.0))         # picture distance psi (thesis eq. 2), cells
@@ -157,7 +157,7 @@ class Evidence:
 
 @dataclass(frozen=True)
 class Edge:
-    """A committed merge edge as it travels (mirrors ``agent.core.cluster.MergeEdge``):
+    """A committed merge edge as it travels (mirrors ``agent.core.meeting.cluster.MergeEdge``):
     ``T_a_b`` with the proposer's ``evidence``, committed at sim time ``stamp``."""
 
     a: str = spec(RobotId())
@@ -238,7 +238,7 @@ class MergeCommit:
 @dataclass(frozen=True)
 class MapVersionEntry:
     """The newest map of ``robot`` the sender has heard of (mirrors
-    ``agent.core.cluster.MapVersion``): its version counter and content digest."""
+    ``agent.core.meeting.cluster.MapVersion``): its version counter and content digest."""
 
     robot: str = spec(RobotId())
     version: int = spec(Int())
@@ -254,7 +254,7 @@ def _check_state(msg) -> None:
 class ClusterSync:
     """Anti-entropy: the sender's whole cluster state (committed ``edges`` and the newest
     map version per robot), sent to a peer whose beacon carried another state digest. The
-    addressee joins it into its own (``agent.core.cluster.merge_states``)."""
+    addressee joins it into its own (``agent.core.meeting.cluster.merge_states``)."""
 
     sender: str = spec(RobotId())
     addressee: str = spec(RobotId())

@@ -1,4 +1,5 @@
-"""The functional-core line: zenoh and pymunk are imported only where the design allows."""
+"""The layering and the functional-core line: which package may import which, and zenoh and
+pymunk only where the design allows."""
 import ast
 from pathlib import Path
 
@@ -43,3 +44,33 @@ def test_core_reads_no_clock_and_no_global_rng():
             if bad in text:
                 offenders.append(f"{path.name}: {bad}")
     assert not offenders, offenders
+
+
+# package -> the project packages it must not import (protocol is below everything; the
+# world and the agents never see each other; nothing imports the orchestrator)
+FORBIDDEN = {
+    "protocol": {"agent", "worldsim", "orchestrator"},
+    "worldsim": {"agent", "orchestrator"},
+    "agent": {"worldsim", "orchestrator"},
+}
+
+
+def test_packages_import_only_the_layers_below_them():
+    offenders = []
+    for pkg, forbidden in FORBIDDEN.items():
+        for path in (ROOT / pkg).rglob("*.py"):
+            bad = _imports(path) & forbidden
+            if bad:
+                offenders.append(f"{path.relative_to(ROOT).as_posix()} imports {', '.join(sorted(bad))}")
+    assert not offenders, offenders
+
+
+def test_each_subsystem_has_its_folder_and_a_reader_s_docstring():
+    folders = {p.parent.relative_to(ROOT).as_posix()
+               for pkg in ("agent", "protocol", "worldsim", "orchestrator") for p in (ROOT / pkg).rglob("__init__.py")}
+    assert {"agent/core/slam", "agent/core/slam/matching", "agent/core/explore", "agent/core/meeting",
+            "agent/core/align", "orchestrator/scoring", "orchestrator/bench"} <= folders
+    for folder in sorted(folders):
+        doc = ast.get_docstring(ast.parse((ROOT / folder / "__init__.py").read_text()))
+        assert doc and 5 <= len(doc.splitlines()) <= 10, f"{folder}/__init__.py needs a 5-10 line docstring"
+        assert "Entry" in doc, f"{folder}/__init__.py should name its entry function"

@@ -62,7 +62,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.core.se2 import between, compose, inverse, wrap
+from protocol.se2 import between, compose, inverse, wrap
 from protocol.messages import MAX_BEAMS
 from worldsim.sensors import OdometryParams, odometry_step
 

@@ -28,7 +28,7 @@ from importlib import resources
 import numpy as np
 from scipy import ndimage
 
-from agent.core.grid import GridGeometry
+from protocol.grid import GridGeometry
 
 START_WALL_CLEARANCE = 0.3   # m, least distance from a plan's start to any wall
 START_SEPARATION = 1.0       # m, least distance between two starts

@@ -27,7 +27,7 @@ import zenoh
 
 from protocol import codec
 from protocol.argtypes import link_cut, positive, probability
-from protocol.link import LinkParams
+from worldsim.radio import LinkParams
 from protocol.keys import Keys
 from protocol.messages import MAX_ROBOTS, Stop, VelocityCommand
 from protocol.net import liveliness_change, locators, open_session

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from protocol.link import LinkParams, link_table
+from worldsim.radio import LinkParams, link_table
 from protocol.messages import LaserScan, Odometry, PeerDetections, PeerSighting, TruthFrame
 from worldsim.carmen import (CarmenError, CarmenLog, ReferenceTrajectory, T_world_odom, attach_reference,
                              from_corrected, read_carmen, split_log)

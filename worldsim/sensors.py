@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol.link import pairwise_walls_crossed
+from worldsim.radio import pairwise_walls_crossed
 from worldsim.lidar import cast_rays
 
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from protocol.link import LinkParams, link_table
+from worldsim.radio import LinkParams, link_table
 from protocol.messages import (InFlight, LaserScan, LinkEntry, LinkRow, Odometry, PeerDetections,
                                PeerSighting, TruthFrame)
 from worldsim.floorplan import FloorPlan, starts_for

@@ -1,7 +1,11 @@
-"""One robot's whole per-scan step: SLAM, then exploration on the updated map (pure).
+"""One robot's whole step per scan, as every host runs it (the agent process, the in-process
+fleet of the tests): pure.
 
-The shell (agent/shell/node.py) and the benchmarks call ``robot_step`` with each
-``LaserScan``; it returns the new state and the velocity command (v m/s, w rad/s).
+- ``robot_step``: SLAM, then exploration on the updated map; returns the new state and the
+  velocity command (v m/s, w rad/s). The SLAM benchmark calls it alone.
+- ``agent_tick``: ``robot_step`` on the fused cluster map, then the meeting coordinator;
+  ``take_job_results`` feeds the merge jobs' results back. The caller sends the messages and
+  may time the jobs.
 """
 from __future__ import annotations
 
@@ -9,10 +13,12 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from agent.core.appendlog import AppendLog
-from agent.core.explore import ExploreParams, ExplorerState, explore_step
-from agent.core.grid import GridGeometry, occupancy_int8
-from agent.core.slam import SlamParams, SlamState, finished, slam_step
+from agent.core.explore.explorer import ExploreParams, ExplorerState, explore_step
+from agent.core.meeting.coordinator import (MeetingParams, MeetingState, avoid_goals, fused_map,
+                                            meeting_job_done, meeting_step, set_goal)
+from agent.core.slam.appendlog import AppendLog
+from agent.core.slam.step import SlamParams, SlamState, finished, slam_step
+from protocol.grid import GridGeometry, occupancy_int8
 from protocol.messages import LaserScan
 
 
@@ -106,3 +112,37 @@ def robot_map(state: RobotState) -> tuple[np.ndarray, GridGeometry]:
     g = state.slam.grid
     return occupancy_int8(g.logodds), g.geometry
 
+
+def agent_tick(robot: RobotState, meeting: MeetingState, scan: LaserScan, detections, heard,
+               robot_params: RobotParams, meeting_params: MeetingParams):
+    """``detections``: this scan's PeerSightings; ``heard``: peer messages admitted by the
+    radio since the last scan. Returns (robot, meeting, v m/s, w rad/s, outgoing messages,
+    merge jobs, merge events)."""
+    explore_map = None
+    if robot.slam is not None and meeting.layer is not None:
+        meeting, explore_map = fused_map(meeting, robot.slam)
+    robot, v, w = robot_step(robot, scan, robot_params,
+                             tuple((s.range_m, s.bearing) for s in detections),
+                             avoid_goals(meeting), explore_map=explore_map)
+    meeting = set_goal(meeting, robot.explorer.goal)
+    meeting, outgoing, jobs, events = meeting_step(
+        meeting, t=scan.stamp, slam=robot.slam, scan=scan, sightings=detections, heard=tuple(heard),
+        params=meeting_params)
+    return robot, meeting, v, w, outgoing, jobs, events
+
+
+def finish_jobs(meeting: MeetingState, jobs, t: float, params: MeetingParams, run):
+    """Run each job with ``run(job) -> JobResult`` and take its result. Returns (meeting,
+    outgoing messages, [(event, job)] in order)."""
+    return take_job_results(meeting, [(job, run(job)) for job in jobs], t, params)
+
+
+def take_job_results(meeting: MeetingState, done, t: float, params: MeetingParams):
+    """Take the results ``done`` [(job, JobResult)] in order at sim time ``t`` (s), however
+    long after their jobs were issued. Returns (meeting, outgoing messages, [(event, job)])."""
+    outgoing, events = [], []
+    for job, result in done:
+        meeting, out, evs = meeting_job_done(meeting, job, result, t, params)
+        outgoing.extend(out)
+        events.extend((e, job) for e in evs)
+    return meeting, outgoing, events

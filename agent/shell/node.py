@@ -26,12 +26,12 @@ from collections import deque
 import numpy as np
 import zenoh
 
-from agent.core.meeting import cluster_view, meeting_init, run_merge_job
-from agent.core.meeting_params import params_for_mode
-from agent.core.radio import RadioGate
+from agent.core.meeting.coordinator import cluster_view, meeting_init, run_merge_job
+from agent.core.meeting.params import params_for_mode
+from agent.core.meeting.radio_gate import RadioGate
 from agent.core.robot import RobotParams, robot_finished, robot_init, robot_map, robot_trajectory
-from agent.core.tick import agent_tick, take_job_results
-from agent.shell.radio import PeerRadio
+from agent.core.robot import agent_tick, take_job_results
+from agent.shell.peer_radio import PeerRadio
 from protocol import codec
 from protocol.argtypes import positive
 from protocol.keys import Keys

@@ -5,9 +5,9 @@ import uuid
 import numpy as np
 import pytest
 
-from agent.core.radio import RadioGate, RadioParams
+from agent.core.meeting.radio_gate import RadioGate, RadioParams
 from agent.shell.node import Inbox
-from agent.shell.radio import PeerRadio
+from agent.shell.peer_radio import PeerRadio
 from protocol import codec
 from protocol.keys import Keys
 from protocol.messages import InFlight, LinkEntry, LinkRow, RadioFrame

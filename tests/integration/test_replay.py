@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from tests.worldsim.simlog import T0, record_log
+from tests.harness.simlog import T0, record_log
 
 pytestmark = pytest.mark.integration
 
@@ -64,7 +64,7 @@ def test_a_missing_log_is_one_line(tmp_path):
 
 def _relations_file(path, truth, step=10):
     """Kuemmerle relations (t1 t2 x y z roll pitch yaw) between every step-th true pose."""
-    from agent.core.se2 import between
+    from protocol.se2 import between
     lines = []
     for i in range(0, len(truth) - step, step):
         d = between(truth[i], truth[i + step])

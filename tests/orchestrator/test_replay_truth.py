@@ -3,7 +3,7 @@ import math
 
 import numpy as np
 
-from agent.core.se2 import compose
+from protocol.se2 import compose
 from orchestrator.replay_truth import MIN_PLACEMENT_POSES, ReplayTruth
 from worldsim.carmen import ReferenceTrajectory
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent.core.se2 import between, compose, inverse
+from protocol.se2 import between, compose, inverse
 from worldsim.carmen import (
     CarmenError,
     CarmenParams,

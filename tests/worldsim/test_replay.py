@@ -4,8 +4,8 @@ import math
 import numpy as np
 import pytest
 
-from agent.core.se2 import between, compose
-from tests.worldsim.simlog import T0, record_log
+from protocol.se2 import between, compose
+from tests.harness.simlog import T0, record_log
 from worldsim.replay import LogReplay, ReplayParams, load_replay_log, reference_at, scan_line_of_sight
 
 

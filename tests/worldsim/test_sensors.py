@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from agent.core.se2 import between, compose
+from protocol.se2 import between, compose
 from worldsim.sensors import (LaserParams, OdometryParams, PeerParams, detect_peers, laser_ranges,
                               odometry_step)
 

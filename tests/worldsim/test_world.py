@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from agent.core.se2 import compose
+from protocol.se2 import compose
 from protocol import codec
 from protocol.messages import LaserScan, LinkRow, Odometry, PeerDetections, TruthFrame
 from worldsim.floorplan import load_world

@@ -1,0 +1,403 @@
+"""Frontier-based exploration for one robot: one pure step per control tick.
+
+``explore_step`` takes the robot's log-odds map, its pose ``T_map_robot``, the latest laser
+scan and the sim time, and returns the next ``ExplorerState`` and a velocity command.
+
+- Goal choice (at a replan): one Dijkstra on the planning grid (``agent.core.explore.planner``) gives
+  the path cost to every block; frontier clusters (``agent.core.explore.frontiers``) get the cheapest
+  goal near them, with cells near blacklisted points excluded, cells near other robots' goals
+  (``avoid_goals``) penalized and cells near the current goal favoured (hysteresis); the
+  cluster of least ``goal cost - frontier_size_gain * min(length, frontier_size_cap)`` wins.
+- Replans happen every ``replan_period`` s, and sooner (at most once per
+  ``min_replan_interval``) when there is no goal, the goal's frontier vanished, or a scan
+  point lies on the path ahead; a reached goal is blacklisted (a frontier still there is one
+  the sensor cannot clear from there). Latest scan hits near the robot are planning obstacles,
+  so other robots are planned around.
+- Path following: pure pursuit on the waypoints, slower on turns and near the goal, rotating
+  in place for large heading errors; the latest scan and the map's occupied cells close by
+  cap the speed (stop, turn away; no backing into a wall a forward-only laser cannot see).
+- Stuck: no progress (``stuck_distance`` of motion or of remaining path) for ``stuck_time`` s
+  while following a path -> ``recovering``: back up (if the rear is clear), rotate towards the
+  freer side, blacklist the goal, replan.
+- ``done``: no reachable, non-blacklisted frontier while the robot stands in mapped space;
+  the robot stops and looks again every ``replan_period`` (a map that gains frontiers, e.g.
+  after a merge, resumes exploration). A robot with no map around it turns on the spot.
+
+Pure and deterministic: no clock (``t`` is passed in; a ``t`` before the last replan restarts
+the explorer), no randomness. Nothing indexed by cells is kept between steps: the state holds
+metric points only, so a grid that grew between steps is fine.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from agent.core.explore.frontiers import FrontierParams, find_frontiers, frontier_mask
+from protocol.grid import OCC_ABOVE, GridGeometry
+from agent.core.explore.planner import PlannerParams, block_classes, block_layout, build_planning_grid, cost_field, plan_path
+from protocol.se2 import inverse, transform_points, wrap
+
+EXPLORING, RECOVERING, DONE = "exploring", "recovering", "done"
+
+
+@dataclass(frozen=True)
+class ExploreParams:
+    """Everything the explorer can be tuned by. Distances in m, times in s of sim time."""
+
+    planner: PlannerParams = field(default_factory=PlannerParams)     # planning grid, inflation, costs
+    frontier: FrontierParams = field(default_factory=FrontierParams)  # clusters, goal reach (planning cells)
+    # goal choice
+    frontier_size_gain: float = 0.5      # m of path cost a goal may cost more per m of frontier length
+    frontier_size_cap: float = 4.0       # m, frontier length beyond which a cluster counts no bigger
+    avoid_radius: float = 2.0            # m, goals closer than this to another robot's goal are penalized
+    avoid_penalty: float = 6.0           # m of path cost added at another robot's goal, linearly 0 at avoid_radius
+    keep_goal_radius: float = 1.0        # m, cells this close to the current goal get keep_goal_bonus
+    keep_goal_bonus: float = 1.0         # m of path cost taken off near the current goal (hysteresis)
+    # replanning
+    replan_period: float = 1.5           # s between periodic replans
+    min_replan_interval: float = 0.3     # s since the last replan before an event (vanished, blocked, no goal) replans
+    goal_tolerance: float = 0.3          # m, the goal counts as reached within this distance
+    blocked_check_length: float = 1.5    # m of path ahead checked against the latest scan each tick
+    blocked_clearance: float = 0.3       # m, the path is blocked where a scan hit is closer than this to it
+    scan_obstacle_range: float = 3.0     # m, scan hits within this range of the robot are planning obstacles
+    # path following (command limits)
+    max_speed: float = 0.5               # m/s, forward speed limit
+    max_turn_rate: float = 1.5           # rad/s, turn rate limit
+    lookahead: float = 0.35              # m along the path to the pure-pursuit target point
+    rotate_in_place_angle: float = 0.7   # rad, heading errors beyond this are turned out on the spot
+    turn_gain: float = 2.0               # rad/s of turn rate per rad of heading error, on the spot
+    min_turn_rate: float = 0.3           # rad/s, least turn rate when turning on the spot
+    min_speed_fraction: float = 0.25     # fraction of max_speed kept at the sharpest turn driven through
+    goal_slowdown_distance: float = 0.5  # m, within this of the goal the speed falls (to min_speed_fraction)
+    # safety from the latest scan
+    stop_distance: float = 0.12          # m of free travel ahead of the body below which forward motion stops
+    slow_distance: float = 0.6           # m of free travel ahead from which speed falls linearly to 0 at stop_distance
+    side_margin: float = 0.05            # m added each side of the body to the corridor checked ahead / behind
+    # stuck detection and recovery
+    stuck_time: float = 6.0              # s without progress while following a path -> recovery
+    stuck_distance: float = 0.15         # m of motion, or of remaining path shortened, that counts as progress
+    backup_time: float = 1.5             # s of backing up at the start of a recovery
+    backup_speed: float = 0.15           # m/s backwards
+    recovery_rotate_time: float = 1.5    # s of rotating in place after backing up
+    recovery_turn_rate: float = 1.0      # rad/s while rotating in recovery, and when turning away from an obstacle
+    blacklist_radius: float = 1.0        # m around a failed or reached goal where no goal is picked
+    blacklist_duration: float = 30.0     # s a blacklist entry lasts
+
+    def __post_init__(self):
+        positive = ("replan_period", "goal_tolerance", "max_speed", "max_turn_rate", "lookahead",
+                    "rotate_in_place_angle", "turn_gain", "goal_slowdown_distance", "stuck_time",
+                    "stuck_distance", "blocked_clearance")
+        non_negative = ("frontier_size_gain", "frontier_size_cap", "avoid_radius", "avoid_penalty",
+                        "keep_goal_radius", "keep_goal_bonus", "min_replan_interval", "blocked_check_length",
+                        "scan_obstacle_range", "min_turn_rate", "stop_distance", "side_margin", "backup_time",
+                        "backup_speed", "recovery_rotate_time", "recovery_turn_rate", "blacklist_radius",
+                        "blacklist_duration")
+        for name in positive:
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"ExploreParams: {name} must be > 0, got {getattr(self, name)}")
+        for name in non_negative:
+            if not getattr(self, name) >= 0.0:
+                raise ValueError(f"ExploreParams: {name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 < self.min_speed_fraction <= 1.0:
+            raise ValueError("ExploreParams: min_speed_fraction must be in (0, 1]")
+        if not self.slow_distance > self.stop_distance:
+            raise ValueError("ExploreParams: slow_distance must be > stop_distance")
+        if not (self.min_turn_rate <= self.max_turn_rate and self.recovery_turn_rate <= self.max_turn_rate):
+            raise ValueError("ExploreParams: min_turn_rate and recovery_turn_rate must be <= max_turn_rate")
+        if not self.backup_speed <= self.max_speed:
+            raise ValueError("ExploreParams: backup_speed must be <= max_speed")
+
+
+@dataclass(frozen=True)
+class ExplorerState:
+    """What the explorer remembers between ticks; metric points in the map frame only."""
+
+    mode: str = EXPLORING                               # 'exploring', 'recovering' or 'done'
+    goal: tuple[float, float] | None = None             # m, current goal (a planning-block centre)
+    path: tuple[tuple[float, float], ...] = ()          # m, waypoints from the robot (at plan time) to the goal
+    last_plan_t: float = -math.inf                      # s, sim time of the last replan
+    progress_xy: tuple[float, float] | None = None      # m, where the robot was when it last made progress
+    progress_t: float = 0.0                             # s, when it last made progress
+    best_remaining: float = math.inf                    # m, least remaining path length since then
+    recovery_start_t: float = 0.0                       # s, when the current recovery began
+    recovery_turn: float = 1.0                          # +1 turn left (ccw), -1 right, in recovery
+    blacklist: tuple[tuple[float, float, float], ...] = ()  # (x m, y m, until s): no goals near these
+
+
+def explore_step(state: ExplorerState, logodds: np.ndarray, geometry: GridGeometry, pose,
+                 scan_ranges, scan_angles, range_max: float, t: float, params: ExploreParams,
+                 avoid_goals=()) -> tuple[ExplorerState, float, float, str]:
+    """One control tick. ``logodds`` float [rows, cols] laid out by ``geometry`` (map frame);
+    ``pose`` T_map_robot (x m, y m, theta rad); ``scan_ranges`` [k] m and ``scan_angles`` [k]
+    rad (robot frame), readings >= ``range_max`` are no-returns; ``t`` sim time (s);
+    ``avoid_goals`` [n, 2] m (map frame): goals of other robots, penalized.
+
+    Returns (state, v m/s, w rad/s, status) with |v| <= max_speed, |w| <= max_turn_rate and
+    status one of 'exploring', 'recovering', 'done'.
+    """
+    pose, hits_robot, avoid = _checked_inputs(logodds, geometry, pose, scan_ranges, scan_angles,
+                                              range_max, t, avoid_goals)
+    if t < state.last_plan_t:       # the clock went back (a new run): start afresh
+        state = ExplorerState()
+    xy = pose[:2]
+    hits_map = transform_points(pose, hits_robot)
+    # Safety looks at the scan and at the map's occupied cells close by (behind a forward-only
+    # laser, too).
+    obstacles_robot = np.vstack([hits_robot, _map_obstacles(logodds, geometry, pose, params)])
+    state = replace(state, blacklist=tuple(b for b in state.blacklist if b[2] > t))
+
+    if state.mode == RECOVERING:
+        elapsed = t - state.recovery_start_t
+        if elapsed < params.backup_time + params.recovery_rotate_time:
+            v, w = _recovery_command(state, elapsed, obstacles_robot, params)
+            return state, v, w, RECOVERING
+        state = replace(state, mode=EXPLORING, goal=None, path=(), last_plan_t=-math.inf, progress_xy=None)
+
+    since = t - state.last_plan_t
+    if state.mode == DONE:
+        replan = since >= params.replan_period
+    else:
+        if state.goal is not None and math.dist(xy, state.goal) <= params.goal_tolerance:
+            state = replace(state, goal=None, path=(),
+                            blacklist=state.blacklist + ((*state.goal, t + params.blacklist_duration),))
+        replan = since >= params.replan_period or (since >= params.min_replan_interval and (
+            state.goal is None
+            or not _frontier_near(logodds, geometry, state.goal, params)
+            or _path_blocked(np.array(state.path), xy, hits_map, params)))
+    if replan:
+        state = _replan(state, logodds, geometry, xy, hits_map, avoid, t, params)
+
+    if state.mode == DONE:
+        return replace(state, progress_xy=None), 0.0, 0.0, DONE
+    if not state.path:      # no map around the robot yet, or waiting to replan: look around
+        return replace(state, progress_xy=None), 0.0, params.min_turn_rate, EXPLORING
+
+    path = np.array(state.path)
+    v, w, remaining = _pursue(path, pose, params)
+    state = _track_progress(state, xy, remaining, t, params)
+    if t - state.progress_t >= params.stuck_time:
+        turn = _freer_side(hits_robot)
+        state = replace(state, mode=RECOVERING, recovery_start_t=t, recovery_turn=turn, goal=None, path=(),
+                        blacklist=state.blacklist + ((*state.goal, t + params.blacklist_duration),))
+        v, w = _recovery_command(state, 0.0, obstacles_robot, params)
+        return state, v, w, RECOVERING
+    v, w = _guarded(v, w, obstacles_robot, params)
+    return state, v, w, EXPLORING
+
+
+def _checked_inputs(logodds, geometry, pose, scan_ranges, scan_angles, range_max, t, avoid_goals):
+    """Validated (pose [3], scan hits [k, 2] in the robot frame, avoid goals [n, 2])."""
+    if not isinstance(logodds, np.ndarray) or logodds.ndim != 2:
+        raise ValueError("explore_step: logodds must be a 2-D numpy array")
+    if logodds.shape != geometry.shape:
+        raise ValueError(f"explore_step: logodds shape {logodds.shape} does not match geometry {geometry.shape}")
+    pose = np.asarray(pose, float)
+    if pose.shape != (3,) or not np.isfinite(pose).all():
+        raise ValueError(f"explore_step: pose must be 3 finite numbers (x, y, theta), got {pose}")
+    ranges, angles = np.asarray(scan_ranges, float), np.asarray(scan_angles, float)
+    if ranges.ndim != 1 or ranges.shape != angles.shape:
+        raise ValueError(f"explore_step: scan ranges {ranges.shape} and angles {angles.shape} must be equal 1-D")
+    if not range_max > 0.0:
+        raise ValueError(f"explore_step: range_max must be > 0 m, got {range_max}")
+    if not math.isfinite(t):
+        raise ValueError(f"explore_step: t must be finite, got {t}")
+    avoid = np.asarray(avoid_goals, float).reshape(-1, 2) if len(avoid_goals) else np.empty((0, 2))
+    if not np.isfinite(avoid).all():
+        raise ValueError("explore_step: avoid_goals must be finite (x, y) points")
+    hit = np.isfinite(ranges) & (ranges > 0.0) & (ranges < range_max) & np.isfinite(angles)
+    hits_robot = np.stack([ranges[hit] * np.cos(angles[hit]), ranges[hit] * np.sin(angles[hit])], axis=1)
+    return pose, hits_robot, avoid
+
+
+def _map_obstacles(logodds, geometry: GridGeometry, pose: np.ndarray, params) -> np.ndarray:
+    """Centres [n, 2] (robot frame, m) of the occupied map cells within reach of the safety
+    checks: ``robot_radius + slow_distance + side_margin`` around the robot."""
+    reach = params.planner.robot_radius + params.slow_distance + params.side_margin
+    r_lo, c_lo = geometry.cell_of(pose[:2] - reach)
+    r_hi, c_hi = geometry.cell_of(pose[:2] + reach)
+    r0, c0 = max(int(r_lo), 0), max(int(c_lo), 0)
+    r1, c1 = min(int(r_hi) + 1, geometry.rows), min(int(c_hi) + 1, geometry.cols)
+    if r1 <= r0 or c1 <= c0:
+        return np.empty((0, 2))
+    rows, cols = np.nonzero(logodds[r0:r1, c0:c1] > OCC_ABOVE)
+    return transform_points(inverse(pose), geometry.center_of(rows + r0, cols + c0).reshape(-1, 2))
+
+
+def _replan(state, logodds, geometry, xy, hits_map, avoid, t, params) -> ExplorerState:
+    """Pick the best frontier goal and plan a path to it (or become 'done')."""
+    near_hits = hits_map[np.hypot(*(hits_map - xy).T) <= params.scan_obstacle_range]
+    grid = build_planning_grid(logodds, geometry, xy, params.planner, near_hits)
+    costs = cost_field(grid)
+    score = costs.cost.copy()
+    for x, y, _ in state.blacklist:
+        window, dist = _disc(grid.geometry, (x, y), params.blacklist_radius)
+        score[window][dist <= params.blacklist_radius] = np.inf
+    for x, y in avoid:
+        window, dist = _disc(grid.geometry, (x, y), params.avoid_radius)
+        score[window] += params.avoid_penalty * np.clip(1.0 - dist / max(params.avoid_radius, 1e-9), 0.0, 1.0)
+    if state.goal is not None:
+        window, dist = _disc(grid.geometry, state.goal, params.keep_goal_radius)
+        score[window] -= params.keep_goal_bonus * (dist <= params.keep_goal_radius)
+
+    frontiers = find_frontiers(grid.free, grid.unknown, ~grid.occupied, score, params.frontier)
+    lengths = np.minimum(frontiers.sizes * grid.geometry.resolution, params.frontier_size_cap)
+    utility = frontiers.goal_scores - params.frontier_size_gain * lengths
+    if not np.isfinite(utility).any():
+        mapped = bool(grid.free[grid.start])    # a robot in unknown space has nothing to be done with
+        return replace(state, mode=DONE if mapped else EXPLORING, goal=None, path=(), last_plan_t=t)
+    best = int(np.argmin(utility))
+    goal_cell = (int(frontiers.goal_rows[best]), int(frontiers.goal_cols[best]))
+    path = plan_path(grid, costs, goal_cell, xy, params.planner)
+    goal = tuple(float(v) for v in grid.geometry.center_of(*goal_cell))
+    return replace(state, mode=EXPLORING, goal=goal, path=tuple(map(tuple, path.tolist())),
+                   last_plan_t=t, best_remaining=_length(path))
+
+
+def _disc(geometry: GridGeometry, centre, radius: float):
+    """(window slices, distances m of the window's cell centres to ``centre``): the cells of
+    ``geometry`` within ``radius`` of ``centre`` lie in the window."""
+    r_lo, c_lo = geometry.cell_of(np.asarray(centre, float) - radius)
+    r_hi, c_hi = geometry.cell_of(np.asarray(centre, float) + radius)
+    r0, r1 = max(int(r_lo), 0), min(int(r_hi) + 1, geometry.rows)
+    c0, c1 = max(int(c_lo), 0), min(int(c_hi) + 1, geometry.cols)
+    r1, c1 = max(r1, r0), max(c1, c0)
+    centre_x = geometry.origin_x + (np.arange(c0, c1)[None, :] + 0.5) * geometry.resolution
+    centre_y = geometry.origin_y + (np.arange(r0, r1)[:, None] + 0.5) * geometry.resolution
+    return np.s_[r0:r1, c0:c1], np.hypot(centre_x - centre[0], centre_y - centre[1])
+
+
+def _frontier_near(logodds, geometry, goal, params) -> bool:
+    """Whether a frontier block (on the planning grid's blocks) is still within reach of the
+    goal, judged from the current map in a small window around it."""
+    layout = block_layout(geometry, params.planner)
+    factor = layout.factor
+    block_row, block_col = (int(v) for v in layout.geometry.cell_of(np.asarray(goal)))
+    k = params.frontier.goal_reach_cells + 2
+    r0, c0 = (block_row - k) * factor - layout.lead_rows, (block_col - k) * factor - layout.lead_cols
+    size = (2 * k + 1) * factor
+    window = np.zeros((size, size), np.float32)
+    src_r0, src_c0 = max(r0, 0), max(c0, 0)
+    src_r1, src_c1 = min(r0 + size, geometry.rows), min(c0 + size, geometry.cols)
+    if src_r1 > src_r0 and src_c1 > src_c0:
+        window[src_r0 - r0:src_r1 - r0, src_c0 - c0:src_c1 - c0] = logodds[src_r0:src_r1, src_c0:src_c1]
+    free, _, unknown = block_classes(window, factor)
+    return bool(frontier_mask(free, unknown)[1:-1, 1:-1].any())
+
+
+def _length(path: np.ndarray) -> float:
+    return float(np.hypot(*np.diff(path, axis=0).T).sum()) if len(path) > 1 else 0.0
+
+
+def _locate(path: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, float]:
+    """(cumulative arc length [n] at the waypoints, arc length of the point of ``path`` closest
+    to ``xy``), m."""
+    seg = np.diff(path, axis=0)
+    lengths = np.hypot(seg[:, 0], seg[:, 1])
+    cumulative = np.concatenate([[0.0], np.cumsum(lengths)])
+    if not len(seg):
+        return cumulative, 0.0
+    u = np.clip(np.einsum("ij,ij->i", xy - path[:-1], seg) / np.maximum(lengths**2, 1e-12), 0.0, 1.0)
+    foot = path[:-1] + u[:, None] * seg
+    i = int(np.argmin(np.hypot(*(foot - xy).T)))
+    return cumulative, float(cumulative[i] + u[i] * lengths[i])
+
+
+def _point_at(path: np.ndarray, cumulative: np.ndarray, s) -> np.ndarray:
+    """Points of ``path`` at arc lengths ``s`` (m, clipped to the path)."""
+    return np.stack([np.interp(s, cumulative, path[:, 0]), np.interp(s, cumulative, path[:, 1])], axis=-1)
+
+
+def _path_blocked(path: np.ndarray, xy: np.ndarray, hits_map: np.ndarray, params) -> bool:
+    """Whether a scan hit lies within ``blocked_clearance`` of the next ``blocked_check_length``
+    of path (from 0.1 m ahead of the robot's place on it)."""
+    if len(path) < 2 or not len(hits_map):
+        return False
+    cumulative, s = _locate(path, xy)
+    samples = _point_at(path, cumulative, np.arange(s + 0.1, s + params.blocked_check_length, 0.1))
+    near = hits_map[np.hypot(*(hits_map - xy).T) <= params.blocked_check_length + params.blocked_clearance]
+    if not len(near) or not len(samples):
+        return False
+    gaps = np.hypot(samples[:, None, 0] - near[None, :, 0], samples[:, None, 1] - near[None, :, 1])
+    return bool(gaps.min() < params.blocked_clearance)
+
+
+def _pursue(path: np.ndarray, pose: np.ndarray, params: ExploreParams) -> tuple[float, float, float]:
+    """Pure pursuit: (v m/s, w rad/s, remaining path length m)."""
+    xy = pose[:2]
+    cumulative, s = _locate(path, xy)
+    remaining = float(cumulative[-1] - s)
+    target = _point_at(path, cumulative, min(s + params.lookahead, cumulative[-1]))
+    offset = target - xy
+    distance = float(np.hypot(*offset))
+    if distance < 1e-6:
+        return 0.0, 0.0, remaining
+    alpha = float(wrap(math.atan2(offset[1], offset[0]) - pose[2]))
+    if abs(alpha) > params.rotate_in_place_angle:
+        rate = min(max(params.turn_gain * abs(alpha), params.min_turn_rate), params.max_turn_rate)
+        return 0.0, math.copysign(rate, alpha), remaining
+    floor = params.min_speed_fraction
+    v = params.max_speed * max(1.0 - abs(alpha) / params.rotate_in_place_angle, floor)
+    to_goal = float(np.hypot(*(path[-1] - xy)))
+    v *= min(max(to_goal / params.goal_slowdown_distance, floor), 1.0)
+    w = v * 2.0 * math.sin(alpha) / distance
+    if abs(w) > params.max_turn_rate:
+        v *= params.max_turn_rate / abs(w)
+        w = math.copysign(params.max_turn_rate, w)
+    return v, w, remaining
+
+
+def _track_progress(state: ExplorerState, xy: np.ndarray, remaining: float, t: float, params) -> ExplorerState:
+    """Restart the stuck timer on progress: moved ``stuck_distance`` from the last progress
+    point, or shortened the remaining path by that much."""
+    if (state.progress_xy is None or math.dist(xy, state.progress_xy) >= params.stuck_distance
+            or remaining <= state.best_remaining - params.stuck_distance):
+        return replace(state, progress_xy=(float(xy[0]), float(xy[1])), progress_t=t,
+                       best_remaining=min(remaining, state.best_remaining))
+    return state
+
+
+def _free_travel(hits_robot: np.ndarray, direction: float, params) -> float:
+    """m the body can move straight forward (direction +1) or back (-1) before touching a hit,
+    over a corridor ``side_margin`` wider than the body each side."""
+    radius = params.planner.robot_radius
+    ahead = direction * hits_robot[:, 0]
+    lateral = np.abs(hits_robot[:, 1])
+    inside = (ahead > 0.0) & (lateral < radius + params.side_margin)
+    if not inside.any():
+        return math.inf
+    return float((ahead[inside] - np.sqrt(np.maximum(radius**2 - lateral[inside] ** 2, 0.0))).min())
+
+
+def _freer_side(hits_robot: np.ndarray) -> float:
+    """+1 (left) or -1 (right): the front quadrant whose nearest hit is further away."""
+    ranges = np.hypot(hits_robot[:, 0], hits_robot[:, 1])
+    front = hits_robot[:, 0] >= 0.0
+    left = ranges[front & (hits_robot[:, 1] > 0.0)].min(initial=math.inf)
+    right = ranges[front & (hits_robot[:, 1] < 0.0)].min(initial=math.inf)
+    return 1.0 if left >= right else -1.0
+
+
+def _guarded(v: float, w: float, hits_robot: np.ndarray, params) -> tuple[float, float]:
+    """Cap the forward speed by the free travel ahead; when blocked, turn away from it."""
+    if v <= 0.0:
+        return v, w
+    travel = _free_travel(hits_robot, 1.0, params)
+    cap = params.max_speed * min(max((travel - params.stop_distance)
+                                     / (params.slow_distance - params.stop_distance), 0.0), 1.0)
+    if cap <= 0.0:
+        return 0.0, (w if abs(w) >= params.min_turn_rate else
+                     _freer_side(hits_robot) * params.recovery_turn_rate)
+    if v > cap:
+        w *= cap / v
+        v = cap
+    return v, w
+
+
+def _recovery_command(state: ExplorerState, elapsed: float, hits_robot: np.ndarray, params) -> tuple[float, float]:
+    """Back up while the rear is clear, then rotate towards ``state.recovery_turn``."""
+    if elapsed < params.backup_time:
+        clear = _free_travel(hits_robot, -1.0, params) > params.stop_distance
+        return (-params.backup_speed if clear else 0.0), 0.0
+    return 0.0, state.recovery_turn * params.recovery_turn_rate

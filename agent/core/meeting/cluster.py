@@ -1,0 +1,575 @@
+"""Cluster state without a leader: a state-based CRDT of committed merge edges.
+
+A merge is an edge ``(a, b, T_a_b)`` that both robots verified: ``T_a_b`` maps points of
+robot b's map frame into robot a's map frame (x, y in m, theta in rad). A robot's
+``ClusterState`` is the grow-only set of committed edges it knows plus, per robot, the
+newest map version it has heard. ``merge_states`` is set union plus newest-version-wins:
+commutative, associative and idempotent, so replicas that received the same edges and
+versions, in any order and with duplicates, hold equal states and derive equal views.
+
+Derived views are pure functions of a state and never depend on set iteration order:
+
+- a cluster is a connected component of the edge graph; its frame is the map frame of its
+  lowest robot id in ``robot_order_key`` order (natural sort: ``r2 < r10``);
+- ``transforms`` composes ``T_frame_member`` along a deterministic spanning tree: BFS from
+  the frame robot, neighbours in robot order, the lowest ``edge_id`` among parallel edges;
+- every edge outside the tree closes one cycle; its residual (identity when the cycle
+  closes) measures inconsistency.
+
+Canonical edges: an edge is always stored with ``a`` before ``b`` in robot order (a given
+``(b, a, T_b_a)`` is stored as ``(a, b, T_b_a^-1)``), and its transform is snapped to a grid
+(1 um in x, y; ``2 pi / HEADING_STEPS`` in theta) on which inversion is
+exact to the grid, so the reverse statement of a stored edge is the same edge, bit for bit.
+``edge_id`` hashes the canonical content: the same merge committed twice is one edge.
+"""
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import math
+import numbers
+import re
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Iterable, Mapping
+
+from protocol.se2 import compose, inverse
+from protocol.messages import MAX_ROBOTS
+from protocol.schema import ROBOT_ID_RE, ProtocolError
+
+TRANSLATION_STEPS_PER_M = 10**6   # stored edge translations are multiples of 1 um
+HEADING_STEPS = 1 << 22           # stored edge rotations are multiples of 2 pi / HEADING_STEPS (~1.5 urad)
+MAX_TRANSLATION_M = 1e6           # m; larger |x| or |y| in an edge transform is rejected
+MAX_WIRE_EDGES = 4096             # edges one wire state may carry
+MAX_DIGEST_CHARS = 64             # characters of a member's map digest
+ID_HEX_CHARS = 16                 # hex characters of edge ids and digests (64-bit blake2b)
+_STRATEGY_RE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
+_DIGITS = re.compile(r"(\d+)")
+
+
+@functools.lru_cache(maxsize=4096)
+def robot_order_key(robot: str) -> tuple:
+    """Total order of robot ids: natural sort (digit runs compare as integers, so ``r2 < r10``),
+    ties (``r01`` vs ``r1``) broken by the plain string."""
+    parts = _DIGITS.split(robot)
+    return tuple(int(p) if i % 2 else p for i, p in enumerate(parts)), robot
+
+
+def _count(value, where: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 0:
+        raise ValueError(f"{where}: expected an integer >= 0, got {value!r}")
+    return int(value)
+
+
+def _hash_hex(content) -> str:
+    data = json.dumps(content, separators=(",", ":"), ensure_ascii=True).encode()
+    return hashlib.blake2b(data, digest_size=ID_HEX_CHARS // 2).hexdigest()
+
+
+def _check_robot(value, where: str) -> str:
+    if not isinstance(value, str) or not ROBOT_ID_RE.match(value):
+        raise ValueError(f"{where}: robot id must match {ROBOT_ID_RE.pattern}, got {value!r}")
+    return value
+
+
+def _finite(value, where: str, lo: float = -math.inf, hi: float = math.inf) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{where}: expected a number, got {type(value).__name__}")
+    value = float(value)
+    if not (math.isfinite(value) and lo <= value <= hi):
+        raise ValueError(f"{where}: {value} is not a finite number in [{lo}, {hi}]")
+    return value
+
+
+def _snap(T) -> tuple[tuple[int, int, int], tuple[float, float, float]]:
+    """Grid indices and values of a transform (x, y m; theta rad) snapped to the edge grid."""
+    kx = round(T[0] * TRANSLATION_STEPS_PER_M)
+    ky = round(T[1] * TRANSLATION_STEPS_PER_M)
+    kt = round(T[2] * HEADING_STEPS / (2.0 * math.pi)) % HEADING_STEPS
+    if kt >= HEADING_STEPS // 2:
+        kt -= HEADING_STEPS                      # theta in [-pi, pi)
+    values = (kx / TRANSLATION_STEPS_PER_M, ky / TRANSLATION_STEPS_PER_M,
+              kt * (2.0 * math.pi / HEADING_STEPS))
+    return (kx, ky, kt), values
+
+
+@dataclass(frozen=True)
+class MergeEvidence:
+    """Why a merge was accepted, as scored by the robot that found it."""
+
+    omega: float             # acceptance index (thesis eq. 4), in [0, 1]
+    picture_distance: float  # picture distance psi of the accepted transform (thesis eq. 2), cells
+    overlap_cells: int       # cells known in both maps under the transform
+    strategy: str            # merge strategy that found it, e.g. "clustered" or "basic"
+
+    def __post_init__(self):
+        object.__setattr__(self, "omega", _finite(self.omega, "MergeEvidence.omega", 0.0, 1.0))
+        object.__setattr__(self, "picture_distance",
+                           _finite(self.picture_distance, "MergeEvidence.picture_distance", 0.0))
+        object.__setattr__(self, "overlap_cells",
+                           _count(self.overlap_cells, "MergeEvidence.overlap_cells"))
+        if not isinstance(self.strategy, str) or not _STRATEGY_RE.match(self.strategy):
+            raise ValueError(f"MergeEvidence.strategy: must match {_STRATEGY_RE.pattern}, "
+                             f"got {self.strategy!r}")
+
+
+@dataclass(frozen=True)
+class MergeEdge:
+    """A committed merge: ``T_a_b`` maps robot b's map frame into robot a's (x, y m, theta rad).
+
+    Construction canonicalizes: ``a`` sorts before ``b`` (else the ends swap and the transform
+    inverts), the transform is snapped to the edge grid, ``verified_by`` becomes a frozenset
+    and must contain both ends. ``stamp`` is the commit time in sim seconds. ``edge_id`` is a
+    16-hex-digit hash of all canonical content.
+    """
+
+    a: str
+    b: str
+    T_a_b: tuple
+    evidence: MergeEvidence
+    stamp: float
+    verified_by: frozenset
+    edge_id: str = field(init=False, compare=False)
+
+    def __post_init__(self):
+        a, b = _check_robot(self.a, "MergeEdge.a"), _check_robot(self.b, "MergeEdge.b")
+        if a == b:
+            raise ValueError(f"MergeEdge: a robot cannot merge with itself ({a!r})")
+        try:
+            T = tuple(self.T_a_b)
+        except TypeError:
+            T = ()
+        if len(T) != 3:
+            raise ValueError(f"MergeEdge.T_a_b: expected (x, y, theta), got {self.T_a_b!r}")
+        T = tuple(_finite(v, f"MergeEdge.T_a_b[{i}]", -MAX_TRANSLATION_M if i < 2 else -math.inf,
+                          MAX_TRANSLATION_M if i < 2 else math.inf) for i, v in enumerate(T))
+        if not isinstance(self.evidence, MergeEvidence):
+            raise ValueError(f"MergeEdge.evidence: expected MergeEvidence, "
+                             f"got {type(self.evidence).__name__}")
+        stamp = _finite(self.stamp, "MergeEdge.stamp", 0.0)
+        if isinstance(self.verified_by, str) or not isinstance(self.verified_by, Iterable):
+            raise ValueError(f"MergeEdge.verified_by: expected a collection of robot ids, "
+                             f"got {self.verified_by!r}")
+        verified = frozenset(_check_robot(r, "MergeEdge.verified_by") for r in self.verified_by)
+        if not {a, b} <= verified:
+            raise ValueError(f"MergeEdge.verified_by: a committed edge needs both {a!r} and {b!r}, "
+                             f"got {sorted(verified)}")
+        if robot_order_key(b) < robot_order_key(a):
+            a, b = b, a
+            T = tuple(float(v) for v in inverse(T))
+        grid, T = _snap(T)
+        e = self.evidence
+        edge_id = _hash_hex(["edge-v1", a, b, list(grid), stamp, e.omega, e.picture_distance,
+                             e.overlap_cells, e.strategy, sorted(verified, key=robot_order_key)])
+        for name, value in (("a", a), ("b", b), ("T_a_b", T), ("stamp", stamp),
+                            ("verified_by", verified), ("edge_id", edge_id)):
+            object.__setattr__(self, name, value)
+
+    def T_from(self, robot: str) -> tuple:
+        """The transform from the other end's frame into ``robot``'s frame."""
+        if robot == self.a:
+            return self.T_a_b
+        if robot == self.b:
+            return tuple(float(v) for v in inverse(self.T_a_b))
+        raise ValueError(f"MergeEdge.T_from: {robot!r} is not an end of edge {self.a}-{self.b}")
+
+
+@dataclass(frozen=True)
+class MapVersion:
+    """The newest map of a robot heard of: a version counter and the map's digest."""
+
+    version: int   # increases with every map the robot publishes
+    digest: str    # hash of that map's content (at most MAX_DIGEST_CHARS characters)
+
+    def __post_init__(self):
+        object.__setattr__(self, "version", _count(self.version, "MapVersion.version"))
+        if not isinstance(self.digest, str) or len(self.digest) > MAX_DIGEST_CHARS:
+            raise ValueError(f"MapVersion.digest: expected a string of at most {MAX_DIGEST_CHARS} "
+                             f"characters, got {self.digest!r}")
+
+    def order_key(self) -> tuple[int, str]:
+        """Newer wins; equal versions are ordered by digest so every replica picks the same."""
+        return self.version, self.digest
+
+
+@dataclass(frozen=True)
+class ClusterState:
+    """What one robot knows: committed edges and the newest map version heard per robot.
+
+    ``edges`` normalizes to a frozenset; ``versions`` (a mapping robot -> MapVersion, or
+    pairs) normalizes to a tuple of (robot, MapVersion) pairs in robot order.
+    """
+
+    edges: frozenset = frozenset()
+    versions: tuple = ()
+
+    def __post_init__(self):
+        edges = frozenset(self.edges)
+        for e in edges:
+            if not isinstance(e, MergeEdge):
+                raise ValueError(f"ClusterState.edges: expected MergeEdge items, got {type(e).__name__}")
+        pairs = self.versions.items() if isinstance(self.versions, Mapping) else self.versions
+        versions = {}
+        for robot, v in pairs:
+            _check_robot(robot, "ClusterState.versions")
+            if not isinstance(v, MapVersion):
+                raise ValueError(f"ClusterState.versions[{robot!r}]: expected MapVersion, "
+                                 f"got {type(v).__name__}")
+            if robot in versions:
+                raise ValueError(f"ClusterState.versions: robot {robot!r} appears twice")
+            versions[robot] = v
+        object.__setattr__(self, "edges", edges)
+        object.__setattr__(self, "versions",
+                           tuple(sorted(versions.items(), key=lambda rv: robot_order_key(rv[0]))))
+
+    def version_of(self, robot: str) -> MapVersion | None:
+        for r, v in self.versions:
+            if r == robot:
+                return v
+        return None
+
+
+@dataclass(frozen=True)
+class Cluster:
+    """A connected component: ``members`` in robot order; the frame is the first member's."""
+
+    members: tuple    # robot ids, robot order
+    edge_ids: tuple   # ids of the component's edges, sorted
+
+    @property
+    def frame(self) -> str:
+        return self.members[0]
+
+
+@dataclass(frozen=True)
+class CycleError:
+    """The residual of the cycle that the non-tree edge ``edge_id`` = (a, b) closes.
+
+    The residual is T_b_b' = T_frame_b^-1 * T_frame_a * T_a_b (identity when the cycle
+    closes): ``translation_m`` is its translation at b's map origin, ``rotation_rad`` its
+    absolute rotation. ``cycle`` lists the cycle's edge ids: the tree path, then the edge.
+    """
+
+    edge_id: str
+    cycle: tuple
+    translation_m: float
+    rotation_rad: float
+
+
+@dataclass(frozen=True)
+class ConsistencyParams:
+    max_translation_m: float = 0.25             # m; a cycle residual beyond this is inconsistent
+    max_rotation_rad: float = math.radians(3)   # rad; a cycle residual beyond this is inconsistent
+
+
+# ----------------------------------------------------------------------------- the CRDT
+
+def merge_states(s1: ClusterState, s2: ClusterState) -> ClusterState:
+    """Join of two states: union of edges, per robot the newest map version (ties by digest)."""
+    versions = dict(s1.versions)
+    for robot, v in s2.versions:
+        mine = versions.get(robot)
+        if mine is None or v.order_key() > mine.order_key():
+            versions[robot] = v
+    return ClusterState(s1.edges | s2.edges, versions)
+
+
+def add_edge(state: ClusterState, edge: MergeEdge) -> ClusterState:
+    """The state with ``edge`` committed (no change if it is already known)."""
+    return ClusterState(state.edges | {edge}, state.versions)
+
+
+def note_map_version(state: ClusterState, robot: str, version: int, map_digest: str) -> ClusterState:
+    """The state after hearing that ``robot``'s map is at ``version`` with ``map_digest``."""
+    return merge_states(state, ClusterState(versions={robot: MapVersion(version, map_digest)}))
+
+
+def edge_ids(state: ClusterState) -> frozenset:
+    return frozenset(e.edge_id for e in state.edges)
+
+
+def missing_edges(mine: ClusterState, their_edge_ids: Iterable[str]) -> tuple:
+    """Anti-entropy: the edges of ``mine`` that a peer holding ``their_edge_ids`` lacks, by id."""
+    theirs = frozenset(their_edge_ids)
+    return tuple(sorted((e for e in mine.edges if e.edge_id not in theirs), key=lambda e: e.edge_id))
+
+
+def state_digest(state: ClusterState) -> str:
+    """A short hash of the whole state: equal for equal states, so peers compare in one message."""
+    return _hash_hex(["state-v1", sorted(edge_ids(state)),
+                      [[r, v.version, v.digest] for r, v in state.versions]])
+
+
+# ----------------------------------------------------------------------------- derived views
+
+def _adjacency(state: ClusterState) -> dict[str, tuple[tuple[str, MergeEdge], ...]]:
+    """robot -> ((neighbour, edge), ...), neighbours in robot order and parallel edges by
+    edge_id. Read-only: it is shared by every state with the same edges."""
+    return _adjacency_of(state.edges)
+
+
+@functools.lru_cache(maxsize=16)
+def _adjacency_of(edges: frozenset) -> dict[str, tuple[tuple[str, MergeEdge], ...]]:
+    # A robot's every step derives its cluster views, and edges change only at a merge.
+    adjacency: dict[str, list[tuple[str, MergeEdge]]] = {}
+    for e in edges:
+        adjacency.setdefault(e.a, []).append((e.b, e))
+        adjacency.setdefault(e.b, []).append((e.a, e))
+    return {robot: tuple(sorted(links, key=lambda ne: (robot_order_key(ne[0]), ne[1].edge_id)))
+            for robot, links in adjacency.items()}
+
+
+@dataclass(frozen=True)
+class _Tree:
+    members: tuple                 # robot order
+    parent: dict                   # member -> (parent, tree edge); the root is absent
+    order: tuple                   # BFS order from the root
+    edges: tuple                   # all component edges, by edge_id
+
+
+def _component(adjacency, robot: str) -> set[str]:
+    seen, queue = {robot}, deque([robot])
+    while queue:
+        for neighbour, _ in adjacency.get(queue.popleft(), ()):
+            if neighbour not in seen:
+                seen.add(neighbour)
+                queue.append(neighbour)
+    return seen
+
+
+def _spanning_tree(adjacency, robot: str) -> _Tree:
+    members = tuple(sorted(_component(adjacency, robot), key=robot_order_key))
+    root = members[0]
+    parent, order, queue = {}, [root], deque([root])
+    visited = {root}
+    while queue:
+        node = queue.popleft()
+        for neighbour, e in adjacency.get(node, ()):
+            if neighbour not in visited:      # first (lowest-id) edge to an unvisited neighbour
+                visited.add(neighbour)
+                parent[neighbour] = (node, e)
+                order.append(neighbour)
+                queue.append(neighbour)
+    edges = {e.edge_id: e for m in members for _, e in adjacency.get(m, ())}
+    return _Tree(members, parent, tuple(order), tuple(edges[k] for k in sorted(edges)))
+
+
+def _tree_transforms(tree: _Tree) -> dict[str, tuple]:
+    T_frame = {tree.order[0]: (0.0, 0.0, 0.0)}
+    for node in tree.order[1:]:
+        up, e = tree.parent[node]
+        T_frame[node] = tuple(float(v) for v in compose(T_frame[up], e.T_from(up)))
+    return T_frame
+
+
+def _cluster(adjacency, robot: str) -> Cluster:
+    members = tuple(sorted(_component(adjacency, robot), key=robot_order_key))
+    ids = {e.edge_id for m in members for _, e in adjacency.get(m, ())}
+    return Cluster(members, tuple(sorted(ids)))
+
+
+def cluster_of(state: ClusterState, robot: str) -> Cluster:
+    """The cluster containing ``robot`` (a robot without edges is a cluster of one)."""
+    return _cluster_of(state.edges, _check_robot(robot, "cluster_of"))
+
+
+@functools.lru_cache(maxsize=64)
+def _cluster_of(edges: frozenset, robot: str) -> Cluster:
+    return _cluster(_adjacency_of(edges), robot)
+
+
+def clusters(state: ClusterState) -> tuple:
+    """Every cluster that has at least one edge, ordered by frame robot."""
+    adjacency, found, done = _adjacency(state), [], set()
+    for robot in sorted(adjacency, key=robot_order_key):
+        if robot not in done:
+            c = _cluster(adjacency, robot)
+            done.update(c.members)
+            found.append(c)
+    return tuple(found)
+
+
+def transforms(state: ClusterState, robot: str) -> dict[str, tuple]:
+    """T_frame_member (x, y m, theta rad) for each member of ``robot``'s cluster, where frame is
+    the cluster frame, composed along the deterministic spanning tree."""
+    return dict(_transforms_of(state.edges, _check_robot(robot, "transforms")))
+
+
+@functools.lru_cache(maxsize=64)
+def _transforms_of(edges: frozenset, robot: str) -> tuple[tuple[str, tuple], ...]:
+    return tuple(_tree_transforms(_spanning_tree(_adjacency_of(edges), robot)).items())
+
+
+def transforms_from(state: ClusterState, robot: str) -> dict[str, tuple]:
+    """T_robot_member (x, y m, theta rad) for each member of ``robot``'s cluster: the members'
+    map frames in ``robot``'s own (``transforms`` composed with T_frame_robot^-1)."""
+    return dict(_transforms_from(state.edges, _check_robot(robot, "transforms_from")))
+
+
+@functools.lru_cache(maxsize=64)
+def _transforms_from(edges: frozenset, robot: str) -> tuple[tuple[str, tuple], ...]:
+    T_frame = dict(_transforms_of(edges, robot))
+    T_robot_frame = inverse(T_frame[robot])
+    return tuple((m, tuple(float(v) for v in compose(T_robot_frame, T))) for m, T in T_frame.items())
+
+
+def _residual(T_frame_a, T_a_b, T_frame_b) -> tuple[float, float]:
+    R = compose(inverse(T_frame_b), compose(T_frame_a, T_a_b))
+    return float(math.hypot(R[0], R[1])), float(abs(R[2]))
+
+
+def _tree_path(tree: _Tree, a: str, b: str) -> list[str]:
+    """Edge ids of the tree path between a and b."""
+    def up_chain(node):
+        chain = [node]
+        while node in tree.parent:
+            node = tree.parent[node][0]
+            chain.append(node)
+        return chain
+    chain_a, chain_b = up_chain(a), up_chain(b)
+    common = set(chain_a) & set(chain_b)
+    path = [tree.parent[n][1].edge_id for n in chain_a if n not in common]
+    path += [tree.parent[n][1].edge_id for n in reversed(chain_b) if n not in common]
+    return path
+
+
+def cycle_errors(state: ClusterState) -> tuple:
+    """A CycleError for every edge outside its cluster's spanning tree, ordered by edge_id."""
+    adjacency, found, done = _adjacency(state), [], set()
+    for robot in sorted(adjacency, key=robot_order_key):
+        if robot in done:
+            continue
+        tree = _spanning_tree(adjacency, robot)
+        done.update(tree.members)
+        T_frame = _tree_transforms(tree)
+        tree_ids = {e.edge_id for _, e in tree.parent.values()}
+        for e in tree.edges:
+            if e.edge_id not in tree_ids:
+                t, r = _residual(T_frame[e.a], e.T_a_b, T_frame[e.b])
+                found.append(CycleError(e.edge_id, tuple(_tree_path(tree, e.a, e.b)) + (e.edge_id,),
+                                        t, r))
+    return tuple(sorted(found, key=lambda ce: ce.edge_id))
+
+
+def inconsistent_cycles(state: ClusterState, params: ConsistencyParams = ConsistencyParams()) -> tuple:
+    """The cycle errors beyond ``params``' thresholds: each names the edges of a cycle that does
+    not close (one of them, at least, is wrong)."""
+    return tuple(ce for ce in cycle_errors(state)
+                 if ce.translation_m > params.max_translation_m
+                 or ce.rotation_rad > params.max_rotation_rad)
+
+
+def closure_error(state: ClusterState, edge: MergeEdge) -> CycleError | None:
+    """The cycle residual ``edge`` would close if committed, or None when its ends are in
+    different clusters (the edge joins them and closes no cycle). Check before committing."""
+    adjacency = _adjacency(state)
+    if edge.b not in _component(adjacency, edge.a):
+        return None
+    tree = _spanning_tree(adjacency, edge.a)
+    T_frame = _tree_transforms(tree)
+    t, r = _residual(T_frame[edge.a], edge.T_a_b, T_frame[edge.b])
+    return CycleError(edge.edge_id, tuple(_tree_path(tree, edge.a, edge.b)) + (edge.edge_id,), t, r)
+
+
+def digest(state: ClusterState, cluster: Cluster) -> str:
+    """A short stable hash of a cluster's view: members, frame, the ids of its edges (which fix
+    its transforms exactly, with no float rounding) and its members' map versions."""
+    versions = dict(state.versions)
+    member_versions = [[m, versions[m].version, versions[m].digest] if m in versions else [m]
+                       for m in cluster.members]
+    return _hash_hex(["cluster-v1", list(cluster.members), cluster.frame, list(cluster.edge_ids),
+                      member_versions])
+
+
+# ----------------------------------------------------------------------------- the wire
+
+def edge_to_wire(edge: MergeEdge) -> dict:
+    e = edge.evidence
+    return {"id": edge.edge_id, "a": edge.a, "b": edge.b, "T_a_b": list(edge.T_a_b),
+            "stamp": edge.stamp,
+            "evidence": {"omega": e.omega, "picture_distance": e.picture_distance,
+                         "overlap_cells": e.overlap_cells, "strategy": e.strategy},
+            "verified_by": sorted(edge.verified_by, key=robot_order_key)}
+
+
+def to_wire(state: ClusterState) -> dict:
+    """The state as plain types (dicts, lists, str, int, float) for msgpack."""
+    return {"edges": [edge_to_wire(e) for e in sorted(state.edges, key=lambda e: e.edge_id)],
+            "versions": {r: [v.version, v.digest] for r, v in state.versions}}
+
+
+def _fields(raw, path: str, keys: set[str]) -> dict:
+    if not isinstance(raw, dict):
+        raise ProtocolError(path or "<root>", f"expected a map, got {type(raw).__name__}")
+    if set(raw) != keys:
+        extra, missing = sorted(map(str, set(raw) - keys)), sorted(keys - set(raw))
+        raise ProtocolError(path or "<root>", f"unknown keys {extra}, missing keys {missing}")
+    return raw
+
+
+def _list(raw, path: str, max_len: int) -> list:
+    if not isinstance(raw, (list, tuple)):
+        raise ProtocolError(path, f"expected a list, got {type(raw).__name__}")
+    if len(raw) > max_len:
+        raise ProtocolError(path, f"more than {max_len} items")
+    return list(raw)
+
+
+def _wire_value(make, path: str):
+    try:
+        return make()
+    except ProtocolError:
+        raise
+    except (ValueError, TypeError) as err:
+        raise ProtocolError(path, str(err)) from None
+
+
+def edge_from_wire(raw, path: str = "edge") -> MergeEdge:
+    """A MergeEdge from ``edge_to_wire`` output; ProtocolError (a ValueError) names the field."""
+    raw = _fields(raw, path, {"id", "a", "b", "T_a_b", "stamp", "evidence", "verified_by"})
+    ev = _fields(raw["evidence"], f"{path}.evidence",
+                 {"omega", "picture_distance", "overlap_cells", "strategy"})
+    evidence = _wire_value(lambda: MergeEvidence(ev["omega"], ev["picture_distance"],
+                                                 ev["overlap_cells"], ev["strategy"]),
+                           f"{path}.evidence")
+    for k in ("a", "b"):
+        _wire_value(lambda: _check_robot(raw[k], k), f"{path}.{k}")
+    T = _list(raw["T_a_b"], f"{path}.T_a_b", 3)
+    if len(T) != 3:
+        raise ProtocolError(f"{path}.T_a_b", f"expected 3 numbers, got {len(T)}")
+    for i, v in enumerate(T):
+        _wire_value(lambda: _finite(v, "T_a_b"), f"{path}.T_a_b[{i}]")
+    _wire_value(lambda: _finite(raw["stamp"], "stamp", 0.0), f"{path}.stamp")
+    verified = _list(raw["verified_by"], f"{path}.verified_by", MAX_ROBOTS)
+    if len(set(map(str, verified))) != len(verified):
+        raise ProtocolError(f"{path}.verified_by", "duplicate robot ids")
+    edge = _wire_value(lambda: MergeEdge(raw["a"], raw["b"], tuple(T), evidence, raw["stamp"],
+                                         verified), path)
+    if edge.a != raw["a"]:
+        raise ProtocolError(f"{path}.a", f"{raw['a']!r} must sort before b {raw['b']!r} (canonical form)")
+    if edge.edge_id != raw["id"]:
+        raise ProtocolError(f"{path}.id", f"{raw['id']!r} does not match the edge content "
+                                          f"({edge.edge_id})")
+    return edge
+
+
+def from_wire(raw) -> ClusterState:
+    """A ClusterState from ``to_wire`` output; ProtocolError (a ValueError) names the field."""
+    raw = _fields(raw, "", {"edges", "versions"})
+    edges = [edge_from_wire(e, f"edges[{i}]")
+             for i, e in enumerate(_list(raw["edges"], "edges", MAX_WIRE_EDGES))]
+    versions = raw["versions"]
+    if not isinstance(versions, dict):
+        raise ProtocolError("versions", f"expected a map, got {type(versions).__name__}")
+    if len(versions) > MAX_ROBOTS:
+        raise ProtocolError("versions", f"more than {MAX_ROBOTS} robots")
+    parsed = {}
+    for robot, pair in versions.items():
+        path = f"versions[{robot!r}]"
+        _wire_value(lambda: _check_robot(robot, "robot"), path)
+        pair = _list(pair, path, 2)
+        if len(pair) != 2:
+            raise ProtocolError(path, f"expected [version, digest], got {len(pair)} items")
+        parsed[robot] = _wire_value(lambda: MapVersion(pair[0], pair[1]), path)
+    return ClusterState(edges, parsed)

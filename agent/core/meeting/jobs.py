@@ -1,0 +1,162 @@
+"""The heavy part of a meeting, as jobs the shell runs (and times) outside the tick loop.
+
+A ``MergeJob`` holds everything one decision needs, so ``run_merge_job`` is a pure function
+of it, the params and a seeded generator (safe to run in another thread or process):
+
+- ``propose`` (the pair's proposer, on the peer's exchange bundle): in 'clustered' mode,
+  the gated search around the ``prior`` its probe's localization gave (the thesis localizes
+  once per meeting, Algorithm 1 lines 4-6); without one, partial localization of the peer
+  in my map (``peer_localization.localize_peer`` from my sighting and the bundle's scans) first, and
+  an unusable fix ends the job, no merge is tried (thesis Table 4.1, line 6). In 'basic'
+  and 'global' mode, the search over the whole transform space, no prior.
+- ``localize`` (the pair's proposer in 'clustered' mode, on the peer's ``ScanProbe``, before
+  any map travels): the same partial localization alone; only a usable fix (its
+  ``meeting_prior`` in the result) leads on to the data exchange (thesis 4.1: a robot that
+  cannot localize its peer ignores the meeting).
+- ``verify`` (the addressee of a proposal): the strategy's verdict on the proposed
+  transform, from my current map and the proposer's map of its bundle, no search.
+
+Frames: ``a`` is my map frame, ``b`` the peer's; ``T_a_b`` maps the peer's map into mine.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent.core.meeting.cluster import MergeEvidence as EdgeEvidence
+from protocol.grid import GridGeometry
+from agent.core.slam.mapping import LogOddsGrid
+from agent.core.meeting.params import MeetingParams
+from agent.core.align.strategies import STRATEGIES, MeetingPrior, MergeDecision
+from agent.core.meeting.peer_localization import PeerFix, localize_peer, meeting_prior
+from agent.core.slam.matching.scan_matcher import LikelihoodField
+from protocol.peer import MergePropose
+
+PROPOSE, LOCALIZE, VERIFY = "propose", "localize", "verify"
+
+
+@dataclass(frozen=True)
+class Localization:
+    """My sighting of the peer at the time of ``peer_scans[sighting_index]``: my pose
+    ``T_a_A`` then (my map frame), range (m) and bearing (rad, my robot frame); the bearing
+    at which the peer saw me then (rad, its robot frame) or None; the peer's scans (oldest
+    first, poses in its map frame) and its pose ``T_b_B`` at the last of them."""
+
+    T_a_A: tuple
+    range_m: float
+    bearing_rad: float
+    observer_bearing_rad: float | None
+    sighting_index: int
+    peer_scans: tuple       # agent.core.meeting.peer_localization.PeerScan
+    T_b_B: tuple
+
+
+@dataclass(frozen=True, eq=False)
+class MergeJob:
+    """One decision for robot ``me`` about ``peer``. ``my_map`` / ``peer_map``: ROS int8
+    occupancy with their geometries (each in its own map frame). ``propose`` jobs in
+    'clustered' mode carry my ``grid`` and its likelihood ``field`` and the ``localization``
+    inputs; ``verify`` jobs carry the ``proposal`` and ``T_a_b`` it proposes (as T_me_peer)."""
+
+    job_id: int
+    kind: str                              # PROPOSE, LOCALIZE or VERIFY
+    me: str
+    peer: str
+    strategy: str                          # 'basic' or 'clustered'
+    my_map: np.ndarray
+    my_geometry: GridGeometry
+    peer_map: np.ndarray
+    peer_geometry: GridGeometry
+    grid: LogOddsGrid | None = None
+    field: LikelihoodField | None = None
+    localization: Localization | None = None
+    proposal: MergePropose | None = None
+    T_a_b: tuple | None = None
+    prior: MeetingPrior | None = None      # clustered proposals: the probe's localization
+
+
+@dataclass(frozen=True, eq=False)
+class JobResult:
+    """What a job found: the localization ``fix`` (clustered proposals), the strategy's
+    ``decision`` (None when no search or verification ran), whether the merge is
+    ``accepted`` and a one-line ``reason``; a usable localization's ``prior``."""
+
+    job_id: int
+    fix: PeerFix | None
+    decision: MergeDecision | None
+    accepted: bool
+    reason: str
+    prior: MeetingPrior | None = None
+
+    @property
+    def localized(self) -> bool:
+        return self.fix is None or self.fix.usable
+
+
+def edge_evidence(decision: MergeDecision | None, strategy: str, resolution_m: float) -> EdgeEvidence:
+    """A strategy's evidence as a cluster edge carries it: omega, the picture distance in
+    cells and the overlap in cells (zeros without a decision)."""
+    if decision is None:
+        return EdgeEvidence(0.0, 0.0, 0, strategy)
+    e = decision.evidence
+    omega = min(max(float(e.acceptance_index), 0.0), 1.0) if math.isfinite(e.acceptance_index) else 0.0
+    psi = e.picture_distance_m / resolution_m
+    overlap = e.overlap_m2 / (resolution_m * resolution_m)
+    return EdgeEvidence(omega, psi if math.isfinite(psi) and psi >= 0.0 else 0.0,
+                        int(round(overlap)) if math.isfinite(overlap) and overlap >= 0.0 else 0, strategy)
+
+
+def _strategy_params(strategy: str, params: MeetingParams):
+    return {"basic": params.basic, "clustered": params.clustered, "global": params.global_search}[strategy]
+
+
+def _localize(job: MergeJob, params: MeetingParams, rng: np.random.Generator) -> PeerFix:
+    loc = job.localization
+    return localize_peer(job.grid, job.field, loc.T_a_A, loc.range_m, loc.bearing_rad,
+                         loc.peer_scans, params.peerloc, rng,
+                         observer_bearing_rad=loc.observer_bearing_rad,
+                         sighting_index=loc.sighting_index)
+
+
+def _propose(job: MergeJob, params: MeetingParams, rng: np.random.Generator) -> JobResult:
+    strategy = STRATEGIES[job.strategy]
+    fix, prior = None, job.prior
+    if job.strategy == "clustered" and prior is None:
+        fix = _localize(job, params, rng)
+        if not fix.usable:
+            return JobResult(job.job_id, fix, None, False, f"peer not localized: {fix.reason}")
+        prior = meeting_prior(fix, job.localization.T_b_B, params.peerloc)
+    try:
+        decision = strategy.propose(job.my_map, job.my_geometry, job.peer_map, job.peer_geometry,
+                                    prior, _strategy_params(job.strategy, params), rng)
+    except ValueError as err:
+        return JobResult(job.job_id, fix, None, False, f"{job.strategy}: {err}")
+    return JobResult(job.job_id, fix, decision, decision.accepted, decision.reason)
+
+
+def _verify(job: MergeJob, params: MeetingParams) -> JobResult:
+    decision = STRATEGIES[job.strategy].verify(job.my_map, job.my_geometry, job.peer_map,
+                                               job.peer_geometry, np.asarray(job.T_a_b, float),
+                                               _strategy_params(job.strategy, params))
+    return JobResult(job.job_id, None, decision, decision.accepted, decision.reason)
+
+
+def run_merge_job(job: MergeJob, params: MeetingParams, rng: np.random.Generator) -> JobResult:
+    """Run ``job`` (see the module docstring). Never raises on what the maps hold: a map the
+    strategy cannot use (e.g. no walls yet) gives a rejection with the strategy's reason."""
+    try:
+        if job.kind == PROPOSE:
+            return _propose(job, params, rng)
+        if job.kind == LOCALIZE:
+            fix = _localize(job, params, rng)
+            if not fix.usable:
+                return JobResult(job.job_id, fix, None, False, f"peer not localized: {fix.reason}")
+            return JobResult(job.job_id, fix, None, True, "peer localized",
+                             meeting_prior(fix, job.localization.T_b_B, params.peerloc))
+        if job.kind == VERIFY:
+            return _verify(job, params)
+    except ValueError as err:
+        return JobResult(job.job_id, None, None, False, f"{job.strategy}: {err}")
+    raise ValueError(f"run_merge_job: unknown job kind {job.kind!r}")

@@ -1,0 +1,190 @@
+"""`clusterslam bench slam-accuracy`: the unchanged agent on real laser logs, scored by the
+relation-based error of Kuemmerle et al. 2009 (``orchestrator.scoring.relations``).
+
+Each log is replayed as one robot in lockstep through the real processes (``clusterslam
+replay``); its run folder (report.json, maps, TUM trajectories with the log's timestamps and
+the reference) lands in ``DIR/runs/<log>``. Relations: built from the reference trajectory,
+neighbouring reference poses and loop-like revisits (see ``relations_from_reference``).
+``realtime_factor`` = the log's duration / the replay's wall time, the final solve included
+(above 1: faster than real time; the agent runs on one core, the replay process on another).
+The error figures score the robot's final trajectory (its pose graph's last solution, as
+Cartographer's evaluator scores its optimized trajectory); ``online_*`` its belief at each
+scan's time.
+
+``reference_inconsistency_*``: how far each reference pose moves when its scan is matched to
+its neighbours' scans at their reference poses; ``reference_floor_*``: the relation error of
+those re-matched poses against the same relations (``reference_check``): what a trajectory
+whose every scan agrees with its neighbours' scans scores, an indicative floor of what
+relations built from that reference can resolve. ``scan_check_*`` and
+``reference_scan_check_*`` (``scan_check``): the estimate's and the reference's relation
+errors against the neighbour relations re-measured from the scans alone by an ICP that
+shares nothing with the SLAM, seeded by the reference and the odometry (never the
+estimate); ``*_disagreeing``: relations missed by more than 0.1 m or 3 deg. Where the
+reference is further from its scans than the estimate is, the relation error against it
+measures the reference as much as the estimate.
+
+Published, against the authors' own relations (so indicative only): Cartographer MIT-CSAIL
+0.0319 +- 0.0363 m, 0.369 +- 0.365 deg; Intel: Cartographer 0.0229 m, GMapping 0.070 m,
+scan matching only 0.220 m.
+"""
+from __future__ import annotations
+
+import io
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from orchestrator.outputs import read_tum, write_json
+from orchestrator.scoring.reference_check import reference_corrections, rematched_poses
+from orchestrator.scoring.relations import relation_errors, relations_from_reference
+from orchestrator.scoring.scan_check import SCAN_FIGURES, scan_check
+from orchestrator.run import RunConfig, run_fleet
+from worldsim.replay import load_replay_log
+
+DEFAULT_DATA = Path(__file__).resolve().parents[3] / "shared" / "datasets"
+PUBLISHED_M = {"mit-csail": 0.0319, "intel": 0.0229}   # Cartographer, Hess et al. 2016
+
+
+@dataclass(frozen=True)
+class LogSpec:
+    name: str
+    log: str                    # path inside the data folder
+    reference: str | None       # a corrected log of the same run, or None
+    poses_are_reference: bool   # the log is corrected: odometry is synthesized
+    goal_m: float               # the issue's goal for the mean translational error, m
+
+    def reference_path(self, data: Path) -> str | None:
+        """The corrected log's path in the data folder ``data``, or None."""
+        return str(data / self.reference) if self.reference else None
+
+
+LOGS = (
+    LogSpec("mit-csail", "mit-csail/mit-csail.clf", "mit-csail/csail-corrected.log.gz", False, 0.03),
+    LogSpec("intel", "intel/intel-corrected.log.gz", None, True, 0.05),
+    LogSpec("fr-campus", "fr-campus/freiburg-campus-corrected.log.gz", None, True, 0.05),
+)
+
+
+def run_log(spec: LogSpec, data: Path, out: Path, seed: int) -> dict:
+    """Replay one log as one robot (lockstep) and read its figures from the run's report."""
+    cfg = RunConfig(world="", robots=1, seed=seed, lockstep=True, speed=1.0, max_sim_time=1e9,
+                    until_coverage=None, out=out, mode="single", log=str(data / spec.log),
+                    reference=spec.reference_path(data),
+                    poses_are_reference=spec.poses_are_reference)
+    code = run_fleet(cfg, progress=io.StringIO(), summary_out=io.StringIO())
+    rep = json.loads((out / "report.json").read_text())
+    robot = rep["per_robot"]["r1"]
+    rel = robot.get("relations") or {}
+    online = robot.get("relations_online") or {}
+    duration = rep["sim_time_s"]
+    return {
+        "exit": code,
+        "odometry": rep["replay"]["source"],
+        "scans": robot["scans_processed"],
+        "log_duration_s": duration,
+        "wall_time_s": rep["wall_time_s"],
+        "agent_cpu_s": robot["cpu_s"],
+        "realtime_factor": duration / rep["wall_time_s"] if rep["wall_time_s"] else None,
+        "relations": rel.get("count"),
+        "relations_missing": rel.get("missing"),
+        "trans_error_mean_m": rel.get("trans_error_mean_m"),
+        "trans_error_std_m": rel.get("trans_error_std_m"),
+        "rot_error_mean_deg": rel.get("rot_error_mean_deg"),
+        "rot_error_std_deg": rel.get("rot_error_std_deg"),
+        "estimate": robot.get("estimate"),
+        "online_trans_error_mean_m": online.get("trans_error_mean_m"),
+        "online_trans_error_std_m": online.get("trans_error_std_m"),
+        "online_rot_error_mean_deg": online.get("rot_error_mean_deg"),
+        "goal_m": spec.goal_m,
+        "run": str(out),
+    }
+
+
+def reference_figures(spec: LogSpec, data: Path, seed: int, estimate: tuple[np.ndarray, np.ndarray] | None) -> dict:
+    """Mean and median (m, deg) of ``reference_corrections`` over the log's reference poses,
+    and the relation error of the re-matched poses (a pose that cannot be matched keeps its
+    reference pose) against the relations built from the reference (None below 3 poses);
+    and the ``scan_check`` of the reference and of ``estimate`` (times [n] s, poses [n, 3];
+    None: a run that left no trajectory, no check)."""
+    log, _ = load_replay_log(str(data / spec.log), reference=spec.reference_path(data),
+                             poses_are_reference=spec.poses_are_reference, rng=np.random.default_rng(seed))
+    ref = log.reference
+    ranges = np.minimum(log.ranges[ref.scan_index], log.range_max)
+    rematched = rematched_poses(ranges, log.beam_angles(), ref.poses)
+    step = reference_corrections(ref.poses, rematched)
+    figures = {"reference_inconsistency_mean_m": float(np.nanmean(step[:, 0])),
+               "reference_inconsistency_median_m": float(np.nanmedian(step[:, 0])),
+               "reference_inconsistency_mean_deg": float(np.degrees(np.nanmean(step[:, 1]))),
+               "reference_floor_trans_error_mean_m": None, "reference_floor_trans_error_std_m": None,
+               "reference_floor_rot_error_mean_deg": None, "scan_relations": None,
+               **{f"{prefix}_{key}": None for prefix in ("scan_check", "reference_scan_check") for key in SCAN_FIGURES}}
+    if len(ref.poses) >= 3:
+        floor = relation_errors(relations_from_reference(ref.t_s, ref.poses), ref.t_s,
+                                np.where(np.isnan(rematched), ref.poses, rematched))
+        figures.update(reference_floor_trans_error_mean_m=floor.trans_error_mean_m,
+                       reference_floor_trans_error_std_m=floor.trans_error_std_m,
+                       reference_floor_rot_error_mean_deg=floor.rot_error_mean_deg)
+    if len(ref.poses) >= 3 and estimate is not None:
+        checked = scan_check(ranges, log.beam_angles(), ref.t_s, ref.poses, log.odom_poses[ref.scan_index], *estimate)
+        figures["scan_relations"] = checked["relations"]
+        for who, prefix in (("estimate", "scan_check"), ("reference", "reference_scan_check")):
+            figures.update({f"{prefix}_{key}": checked[who][key] for key in SCAN_FIGURES})
+    return figures
+
+
+def _fmt(x, digits=3):
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
+def main(args) -> int:
+    data = Path(args.data) if args.data is not None else DEFAULT_DATA
+    names = [s.name for s in LOGS]
+    wanted = getattr(args, "logs", None) or names
+    unknown = [n for n in wanted if n not in names]
+    if unknown:
+        print(f"clusterslam bench: error: no log named {unknown[0]!r}; known: {', '.join(names)}", file=sys.stderr)
+        return 2
+    specs = [s for s in LOGS if s.name in wanted]
+    missing = [str(data / s.log) for s in specs if not (data / s.log).is_file()]
+    if missing:
+        print(f"clusterslam bench: error: no such log: {missing[0]} (point --data at a folder laid out "
+              f"like ../shared/datasets)", file=sys.stderr)
+        return 2
+    out = args.out or Path("runs") / f"bench-slam-accuracy-{time.strftime('%Y%m%d-%H%M%S')}"
+    logs = {}
+    for spec in specs:
+        run = run_log(spec, data, out / "runs" / spec.name, args.seed)
+        tum = out / "runs" / spec.name / "trajectories" / "r1.tum"
+        estimate = read_tum(tum) if tum.is_file() else None
+        r = {**run, **reference_figures(spec, data, args.seed, estimate)}
+        logs[spec.name] = r
+        print(f"{spec.name}: {_fmt(r['trans_error_mean_m'])} +- {_fmt(r['trans_error_std_m'])} m, "
+              f"{_fmt(r['rot_error_mean_deg'], 2)} +- {_fmt(r['rot_error_std_deg'], 2)} deg over "
+              f"{r['relations']} relations; {r['scans']} scans, realtime x{_fmt(r['realtime_factor'], 2)}",
+              file=sys.stderr)
+    lines = ["| log | odometry | relations | trans. error (m) | rot. error (deg) | online trans. error (m) "
+             "| goal (m) | realtime factor | reference self-inconsistency (m) | reference floor (m) "
+             "| vs scan relations, estimate / reference: mean (median) m |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name, r in logs.items():
+        odo = "synthetic" if "SYNTHESIZED" in r["odometry"] else "raw"
+        lines.append(f"| {name} | {odo} | {r['relations']} | {_fmt(r['trans_error_mean_m'])} +- "
+                     f"{_fmt(r['trans_error_std_m'])} | {_fmt(r['rot_error_mean_deg'], 2)} +- "
+                     f"{_fmt(r['rot_error_std_deg'], 2)} | {_fmt(r['online_trans_error_mean_m'])} +- "
+                     f"{_fmt(r['online_trans_error_std_m'])} | {r['goal_m']} | {_fmt(r['realtime_factor'], 2)} | "
+                     f"{_fmt(r['reference_inconsistency_mean_m'])} | {_fmt(r['reference_floor_trans_error_mean_m'])} | "
+                     f"{_fmt(r['scan_check_trans_error_mean_m'])} ({_fmt(r['scan_check_trans_error_median_m'])}) / "
+                     f"{_fmt(r['reference_scan_check_trans_error_mean_m'])} "
+                     f"({_fmt(r['reference_scan_check_trans_error_median_m'])}) |")
+    table = "\n".join(lines) + "\n"
+    print(table, end="")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table.md").write_text(table)
+    write_json(out / "report.json", {"bench": "slam-accuracy", "seed": args.seed, "logs": logs,
+                                     "published_cartographer_m": PUBLISHED_M})
+    print(f"figures written to {out / 'report.json'}", file=sys.stderr)
+    return 0 if all(r["exit"] == 0 for r in logs.values()) else 1

@@ -1,0 +1,104 @@
+"""Scores of the merges and clusters of a run against ground truth (pure).
+
+The agents report each step of a merge (``MergeReport``); this module counts them the way
+thesis 5.2.1 does and checks every committed transform against the true relative transform
+T_a_b = inverse(T_world_a) * T_world_b of the two map frames.
+"""
+from __future__ import annotations
+
+import math
+import statistics
+
+import numpy as np
+
+from protocol import se2
+
+FALSE_MERGE_M = 0.25                    # a committed transform farther than this is a false merge, m
+FALSE_MERGE_RAD = math.radians(3.0)     # ... or turned more than this, rad
+
+
+def true_relative(T_world_a, T_world_b) -> np.ndarray:
+    """T_a_b of two map frames given both in the world frame."""
+    return se2.compose(se2.inverse(T_world_a), T_world_b)
+
+
+def transform_error(T_est, T_true) -> tuple[float, float]:
+    """(translation m, |rotation| rad) of T_est against T_true."""
+    d = se2.between(T_true, T_est)
+    return float(math.hypot(d[0], d[1])), float(abs(d[2]))
+
+
+def _canonical(robot: str, peer: str, T_robot_peer) -> tuple[str, str, np.ndarray]:
+    if robot <= peer:
+        return robot, peer, np.asarray(T_robot_peer, float)
+    return peer, robot, se2.inverse(T_robot_peer)
+
+
+def committed_edges(reports) -> list[tuple[str, str, np.ndarray, float]]:
+    """Distinct committed merges (a, b, T_a_b, first stamp): both robots of a merge report
+    the same edge; it counts once."""
+    edges: dict[tuple, tuple] = {}
+    for r in sorted(reports, key=lambda r: r.stamp):
+        if r.kind != "committed":
+            continue
+        a, b, T = _canonical(r.robot, r.peer, r.T_robot_peer)
+        key = (a, b, round(float(T[0]), 2), round(float(T[1]), 2), round(float(T[2]), 2))
+        edges.setdefault(key, (a, b, T, r.stamp))
+    return list(edges.values())
+
+
+def score_merges(reports, origins: dict, bytes_sent: dict) -> dict:
+    """``reports`` MergeReport list; ``origins`` {robot: T_world_map}; ``bytes_sent`` {robot: bytes}.
+    A data exchange is counted by the pair's proposer ('exchange'); a successful
+    transformation is a committed merge; the decision time is per search ('attempt')."""
+    exchanges = [r for r in reports if r.kind == "exchange"]
+    attempts = [r for r in reports if r.kind == "attempt"]
+    edges = committed_edges(reports)
+    errors = []
+    false = []
+    for a, b, T, stamp in edges:
+        if a in origins and b in origins:
+            e_m, e_rad = transform_error(T, true_relative(origins[a], origins[b]))
+            errors.append((e_m, e_rad))
+            if e_m > FALSE_MERGE_M or e_rad > FALSE_MERGE_RAD:
+                false.append({"a": a, "b": b, "stamp": stamp, "error_m": e_m, "error_deg": math.degrees(e_rad)})
+    n_ex = len(exchanges)
+    return {
+        "data_exchanges": n_ex,
+        "successful_transformations": len(edges),
+        "transformation_effectiveness": (len(edges) / n_ex) if n_ex else None,
+        "false_merges": len(false),
+        "false_merge_details": false,
+        "merge_error_m": statistics.fmean(e for e, _ in errors) if errors else None,
+        "merge_error_deg": statistics.fmean(math.degrees(r) for _, r in errors) if errors else None,
+        "merge_time_ms": statistics.median(r.cpu_ms for r in attempts) if attempts else None,
+        "merge_attempts": len(attempts),
+        "rejected": sum(r.kind == "rejected" for r in reports),
+        "radio_bytes": dict(bytes_sent),
+        "events": [{"robot": r.robot, "stamp": r.stamp, "kind": r.kind, "peer": r.peer,
+                    "omega": r.omega, "reason": r.reason} for r in sorted(reports, key=lambda r: (r.stamp, r.robot))],
+    }
+
+
+def score_clusters(status_by_robot: dict, robots: list[str]) -> dict:
+    """Final clusters (from each robot's last status; members that disagree on the cluster's
+    digest show as separate entries) and the first sim time at which every robot reported one
+    cluster holding all of them."""
+    final = {}
+    for rid in robots:
+        history = status_by_robot.get(rid, {})
+        if not history:
+            continue
+        last = history[max(history)]
+        members = tuple(last.cluster_members) or (rid,)
+        final.setdefault((last.cluster_frame or rid, members, last.cluster_digest), []).append(rid)
+    clusters = [{"frame": frame, "members": list(members), "digest": dig, "reported_by": sorted(by)}
+                for (frame, members, dig), by in sorted(final.items())]
+    everyone = set(robots)
+    seqs = set.intersection(*(set(status_by_robot.get(r, {})) for r in robots)) if robots else set()
+    single = None
+    for seq in sorted(seqs):
+        if all(set(status_by_robot[r][seq].cluster_members) == everyone for r in robots):
+            single = status_by_robot[robots[0]][seq].stamp
+            break
+    return {"final": clusters, "time_to_single_cluster_s": single if len(robots) > 1 else 0.0}

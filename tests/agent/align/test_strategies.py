@@ -1,0 +1,154 @@
+"""Merge strategies: proposals, verification, verdicts on right and wrong pairs."""
+import math
+
+import numpy as np
+import pytest
+
+from protocol.grid import GridGeometry
+from agent.core.align import (STRATEGIES, BasicParams, ClusteredParams, MeetingPrior,
+                                MergeDecision)
+from agent.core.align.global_search import GlobalSearchParams
+from agent.core.align.strategies import VerdictParams, judge
+from protocol.se2 import compose, inverse, transform_points, wrap
+from tests.harness.synthmaps import relative, robot_map
+from worldsim.floorplan import load_world
+
+
+def _error(T, T_true):
+    e = compose(inverse(T_true), np.asarray(T))
+    return math.hypot(e[0], e[1]), abs(math.degrees(float(wrap(e[2]))))
+
+
+def _prior(T_a_b, meeting_world, T_a_world, offset, sigma_xy=0.1, sigma_theta=0.02):
+    """A partial-localization prior: the peer seen at ``meeting_world``, the guess moved by
+    ``offset`` (dx m, dy m, dtheta rad) at the meeting point."""
+    meeting_a = transform_points(T_a_world, np.asarray(meeting_world, float)[None])[0]
+    shift = compose(np.array([meeting_a[0] + offset[0], meeting_a[1] + offset[1], offset[2]]),
+                    np.array([-meeting_a[0], -meeting_a[1], 0.0]))
+    return MeetingPrior(compose(shift, T_a_b), sigma_xy, sigma_theta, meeting_a)
+
+
+def test_registry_names_every_strategy():
+    assert set(STRATEGIES) == {"basic", "clustered", "global"}
+    for name, strategy in STRATEGIES.items():
+        assert strategy.name == name
+        assert isinstance(strategy.params_type(), (BasicParams, ClusteredParams, GlobalSearchParams))
+
+
+@pytest.mark.parametrize("name", ["basic", "clustered"])
+def test_verify_accepts_the_true_transform_and_rejects_near_misses(pair, name):
+    (map_a, geom_a, *_), (map_b, geom_b, *_), T_true = pair
+    strategy = STRATEGIES[name]
+    params = strategy.params_type()
+    right = strategy.verify(map_a, geom_a, map_b, geom_b, T_true, params)
+    assert right.accepted, right.reason
+    np.testing.assert_array_equal(right.T_a_b, T_true)
+    assert math.isnan(right.evidence.ambiguity_margin) and right.evidence.candidates_evaluated == 0
+    for miss in ([0.5, 0.0, 0.0], [0.0, -0.5, 0.0], [0.0, 0.0, math.radians(10)]):
+        wrong = strategy.verify(map_a, geom_a, map_b, geom_b, compose(T_true, np.array(miss)), params)
+        assert not wrong.accepted, (miss, wrong.reason)
+        assert wrong.evidence.acceptance_index < right.evidence.acceptance_index
+
+
+def test_evidence_is_the_same_seen_from_either_map(pair):
+    (map_a, geom_a, *_), (map_b, geom_b, *_), T_true = pair
+    strategy, params = STRATEGIES["clustered"], ClusteredParams()
+    ab = strategy.verify(map_a, geom_a, map_b, geom_b, T_true, params).evidence
+    ba = strategy.verify(map_b, geom_b, map_a, geom_a, inverse(T_true), params).evidence
+    assert ab.agreement_cells == pytest.approx(ba.agreement_cells, rel=1e-3)
+    assert ab.acceptance_index == pytest.approx(ba.acceptance_index, abs=1e-3)
+    assert ab.overlap_m2 == pytest.approx(ba.overlap_m2, rel=1e-3)
+    assert ab.wall_contradiction_rate == pytest.approx(ba.wall_contradiction_rate, abs=1e-3)
+
+
+def test_clustered_finds_and_accepts_the_transform_near_the_meeting_point(pair):
+    (map_a, geom_a, T_a_world, _), (map_b, geom_b, _, views_b), T_true = pair
+    prior = _prior(T_true, views_b[-1][:2], T_a_world, (0.25, -0.15, math.radians(2)))
+    decision = STRATEGIES["clustered"].propose(map_a, geom_a, map_b, geom_b, prior, ClusteredParams(),
+                                               np.random.default_rng(0))
+    assert decision.accepted, decision.reason
+    metres, degrees = _error(decision.T_a_b, T_true)
+    assert metres < 0.1 and degrees < 1.0
+    e = decision.evidence
+    assert e.candidates_evaluated > 0 and e.prior_sigmas < 2.0 and e.ambiguity_margin > 0.05
+
+
+def test_clustered_rejects_when_the_truth_lies_outside_its_gate(pair):
+    (map_a, geom_a, T_a_world, _), (map_b, geom_b, _, views_b), T_true = pair
+    prior = _prior(T_true, views_b[-1][:2], T_a_world, (1.8, 1.2, math.radians(12)))
+    decision = STRATEGIES["clustered"].propose(map_a, geom_a, map_b, geom_b, prior, ClusteredParams(),
+                                               np.random.default_rng(0))
+    assert not decision.accepted
+    assert _error(decision.T_a_b, T_true)[0] > 0.5          # it did not escape the gate
+
+
+def test_clustered_rejects_two_different_rooms(area2):
+    room_a = robot_map(area2, (3.0, 2.5), 1.2, 15, 3)
+    room_b = robot_map(area2, (26.0, 2.5), 1.2, 15, 4)
+    (map_a, geom_a, T_a_world, _), (map_b, geom_b, T_b_world, views_b) = room_a, room_b
+    # the observer believes the peer stands where it stands itself: b's room laid on a's
+    pretend = compose(T_a_world, compose(np.array([3.0, 2.5, 0.0]), np.array([-26.0, -2.5, 0.0])))
+    prior = _prior(relative(pretend, T_b_world), views_b[-1][:2], pretend, (0.0, 0.0, 0.0))
+    for seed in range(3):
+        decision = STRATEGIES["clustered"].propose(map_a, geom_a, map_b, geom_b, prior,
+                                                   ClusteredParams(), np.random.default_rng(seed))
+        assert not decision.accepted, decision.reason
+
+
+def test_basic_merges_a_large_overlap_from_no_prior(pair):
+    (map_a, geom_a, *_), (map_b, geom_b, *_), T_true = pair
+    decision = STRATEGIES["basic"].propose(map_a, geom_a, map_b, geom_b, None, BasicParams(),
+                                           np.random.default_rng(1))
+    metres, degrees = _error(decision.T_a_b, T_true)
+    assert metres < 0.1 and degrees < 1.0
+    assert decision.accepted and decision.evidence.acceptance_index >= 0.98
+
+
+def test_basic_rejects_unrelated_maps(pair):
+    (map_a, geom_a, *_), _, _ = pair
+    other, other_geom, *_ = robot_map(load_world("area1"), (12.0, 9.0), 4.0, 40, 5)
+    for seed in range(2):
+        decision = STRATEGIES["basic"].propose(map_a, geom_a, other, other_geom, None, BasicParams(),
+                                               np.random.default_rng(seed))
+        assert not decision.accepted, decision.reason
+
+
+def test_same_seed_same_decision(pair):
+    (map_a, geom_a, T_a_world, _), (map_b, geom_b, _, views_b), T_true = pair
+    prior = _prior(T_true, views_b[-1][:2], T_a_world, (0.1, 0.1, 0.01))
+    strategy, params = STRATEGIES["clustered"], ClusteredParams()
+    first, second = (strategy.propose(map_a, geom_a, map_b, geom_b, prior, params, np.random.default_rng(9))
+                     for _ in range(2))
+    np.testing.assert_array_equal(first.T_a_b, second.T_a_b)
+    assert first.evidence == second.evidence
+
+
+def test_judge_names_the_first_failed_test(pair):
+    (map_a, geom_a, *_), (map_b, geom_b, *_), T_true = pair
+    evidence = STRATEGIES["clustered"].verify(map_a, geom_a, map_b, geom_b, T_true, ClusteredParams()).evidence
+    assert judge(evidence, VerdictParams(min_acceptance_index=0.5))[0]
+    strict = VerdictParams(min_acceptance_index=0.5, min_overlap_m2=1e6)
+    assert judge(evidence, strict) == (False, f"overlap {evidence.overlap_m2:.1f} m2 < 1e+06")
+    accepted, reason = judge(evidence, VerdictParams(min_acceptance_index=1.0))
+    assert not accepted and reason.startswith("acceptance index")
+
+
+def test_maps_without_walls_are_rejected_and_bad_input_is_a_clear_error(pair):
+    (map_a, geom_a, T_a_world, _), (map_b, geom_b, _, views_b), T_true = pair
+    open_floor = np.where(map_b >= 0, 0, -1).astype(np.int8)
+    for name in STRATEGIES:
+        decision = STRATEGIES[name].propose(map_a, geom_a, open_floor, geom_b,
+                                            _prior(T_true, views_b[-1][:2], T_a_world, (0, 0, 0)),
+                                            STRATEGIES[name].params_type(), np.random.default_rng(0))
+        assert isinstance(decision, MergeDecision) and not decision.accepted
+        assert decision.reason == "map b has no walls to match"
+    clustered, params = STRATEGIES["clustered"], ClusteredParams()
+    with pytest.raises(ValueError, match="MeetingPrior"):
+        clustered.propose(map_a, geom_a, map_b, geom_b, None, params, np.random.default_rng(0))
+    coarse = GridGeometry(0.1, geom_b.origin_x, geom_b.origin_y, geom_b.rows, geom_b.cols)
+    with pytest.raises(ValueError, match="cell sizes"):
+        clustered.verify(map_a, geom_a, map_b, coarse, T_true, params)
+    with pytest.raises(ValueError, match="map b: the map has no known cell"):
+        clustered.verify(map_a, geom_a, np.full_like(map_b, -1), geom_b, T_true, params)
+    with pytest.raises(ValueError, match="MeetingPrior"):
+        MeetingPrior(np.zeros(2), 0.1, 0.1, np.zeros(2))

@@ -1,0 +1,250 @@
+"""The explorer: goal choice, following, done, stuck recovery, safety, and a closed loop in a
+small three-room world mapped by ray casting."""
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from agent.core.explore.explorer import ExploreParams, ExplorerState, explore_step
+from protocol.grid import FREE_BELOW, OCC_ABOVE, GridGeometry
+from worldsim.lidar import cast_rays
+
+RES = 0.05
+FREE, OCC = -2.0, 2.0
+PARAMS = ExploreParams()
+ANGLES = np.linspace(-math.pi / 2, math.pi / 2, 181)     # the simulator's laser: 180 deg, 1 deg apart
+RANGE_MAX = 10.0
+
+
+def box(x0, y0, x1, y1):
+    return [[x0, y0, x1, y0], [x1, y0, x1, y1], [x1, y1, x0, y1], [x0, y1, x0, y0]]
+
+
+def raster(walls, width_m, height_m, known_x=None):
+    """(geometry, log-odds) of a world: cells within 0.05 m of a wall occupied, the rest free
+    where x < known_x (all if None) and unknown beyond. Origin (-0.5, -0.5)."""
+    geometry = GridGeometry(RES, -0.5, -0.5, round((height_m + 1) / RES), round((width_m + 1) / RES))
+    rows, cols = np.mgrid[0:geometry.rows, 0:geometry.cols]
+    centres = geometry.center_of(rows.ravel(), cols.ravel())
+    near_wall = distance_to_walls(centres, walls).reshape(geometry.shape) <= 0.05
+    inside = ((centres[:, 0] > 0) & (centres[:, 0] < width_m) & (centres[:, 1] > 0)
+              & (centres[:, 1] < height_m)).reshape(geometry.shape)
+    logodds = np.zeros(geometry.shape, np.float32)
+    known = inside if known_x is None else inside & (centres[:, 0].reshape(geometry.shape) < known_x)
+    logodds[known] = FREE
+    logodds[near_wall & (known | ~inside)] = OCC
+    return geometry, logodds
+
+
+def distance_to_walls(points, walls):
+    walls = np.asarray(walls, float)
+    a, e = walls[:, :2], walls[:, 2:] - walls[:, :2]
+    d = points[:, None, :] - a[None]
+    u = np.clip((d * e).sum(-1) / (e * e).sum(-1), 0.0, 1.0)
+    return np.hypot(d[..., 0] - u * e[:, 0], d[..., 1] - u * e[:, 1]).min(axis=1)
+
+
+def step(state, world, pose, t, walls, params=PARAMS, circles=None, avoid_goals=()):
+    geometry, logodds = world
+    ranges = cast_rays(pose, ANGLES, RANGE_MAX, np.asarray(walls, float), circles)
+    return explore_step(state, logodds, geometry, pose, ranges, ANGLES, RANGE_MAX, t, params, avoid_goals)
+
+
+HALL = box(0, 0, 8, 6)                       # an 8 x 6 m hall, mapped up to x = 3
+
+
+def test_heads_towards_the_frontier():
+    world = raster(HALL, 8, 6, known_x=3.0)
+    state, v, w, status = step(ExplorerState(), world, (1.0, 3.0, 0.0), 0.0, HALL)
+    assert status == "exploring"
+    assert 2.5 < state.goal[0] < 3.2
+    assert v > 0.3 and abs(w) < 0.5
+    state, v, w, status = step(ExplorerState(), world, (1.0, 3.0, math.pi), 0.0, HALL)
+    assert v == 0.0 and abs(w) >= PARAMS.min_turn_rate
+    # Integrating the commands (turn ~2 s, drive ~4 s) brings the robot to the frontier.
+    pose, t = np.array([1.0, 3.0, math.pi]), 0.0
+    for _ in range(70):
+        state, v, w, status = step(state, world, pose, t, HALL)
+        pose = pose + 0.1 * np.array([v * math.cos(pose[2]), v * math.sin(pose[2]), w])
+        t += 0.1
+    assert pose[0] > 2.5 and status == "exploring"
+
+
+def test_stops_when_done_and_resumes_when_the_map_opens():
+    closed = raster(HALL, 8, 6)
+    state, v, w, status = step(ExplorerState(), closed, (2.0, 3.0, 0.0), 0.0, HALL)
+    assert (status, v, w) == ("done", 0.0, 0.0)
+    state, v, w, status = step(state, closed, (2.0, 3.0, 0.0), 0.5, HALL)
+    assert (status, v, w) == ("done", 0.0, 0.0)
+    opened = raster(HALL, 8, 6, known_x=5.0)
+    state, v, w, status = step(state, opened, (2.0, 3.0, 0.0), 0.5 + PARAMS.replan_period, HALL)
+    assert status == "exploring" and state.goal[0] > 4.5
+
+
+def test_a_robot_without_a_map_turns_to_look():
+    geometry = GridGeometry(RES, 0.0, 0.0, 100, 100)
+    world = (geometry, np.zeros(geometry.shape, np.float32))
+    state, v, w, status = step(ExplorerState(), world, (2.5, 2.5, 0.0), 0.0, HALL)
+    assert status == "exploring" and v == 0.0 and w > 0.0
+
+
+def test_recovers_when_stuck_and_blacklists_the_goal():
+    world = raster(HALL, 8, 6, known_x=3.0)
+    pose = (1.0, 3.0, 0.0)                    # it never moves, whatever it commands
+    state, t = ExplorerState(), 0.0
+    statuses, commands = [], []
+    while t < PARAMS.stuck_time + PARAMS.backup_time + PARAMS.recovery_rotate_time + 1.0:
+        state, v, w, status = step(state, world, pose, t, HALL)
+        statuses.append(status)
+        commands.append((t, v, w, status))
+        t = round(t + 0.1, 10)
+    first_recovery = statuses.index("recovering")
+    assert PARAMS.stuck_time - 0.05 <= commands[first_recovery][0] <= PARAMS.stuck_time + 0.25
+    assert all(v > 0 or w != 0 for _, v, w, s in commands[:first_recovery])
+    recovering = [(t, v, w) for t, v, w, s in commands if s == "recovering"]
+    assert recovering[0][1] < 0 and recovering[0][2] == 0          # backs up first
+    assert recovering[-1][1] == 0 and recovering[-1][2] != 0       # then rotates
+    assert recovering[-1][0] - recovering[0][0] == pytest.approx(
+        PARAMS.backup_time + PARAMS.recovery_rotate_time - 0.1, abs=0.11)
+    assert statuses[-1] == "exploring"
+    (bx, by, until), = state.blacklist
+    assert until > t and math.dist(state.goal, (bx, by)) > PARAMS.blacklist_radius
+
+
+def test_recovery_does_not_back_into_a_wall_the_laser_cannot_see():
+    world = raster(HALL, 8, 6, known_x=3.0)
+    pose = (0.34, 3.0, 0.0)                   # 0.09 m between the body and the wall behind
+    state, t, backing = ExplorerState(), 0.0, []
+    while t < PARAMS.stuck_time + PARAMS.backup_time:
+        state, v, w, status = step(state, world, pose, t, HALL)
+        if status == "recovering":
+            backing.append(v)
+        t = round(t + 0.1, 10)
+    assert backing and all(v == 0.0 for v in backing)
+
+
+def test_stops_for_something_close_in_front():
+    world = raster(HALL, 8, 6, known_x=5.0)
+    pose = (1.0, 3.0, 0.0)
+    no_planning_obstacles = replace(PARAMS, scan_obstacle_range=0.0)
+    _, v_free, _, _ = step(ExplorerState(), world, pose, 0.0, HALL, no_planning_obstacles)
+    assert v_free > 0.9 * PARAMS.max_speed
+    for params in (PARAMS, no_planning_obstacles):
+        other = np.array([[1.55, 3.0]])       # another robot, its body 0.05 m from ours
+        _, v, w, status = step(ExplorerState(), world, pose, 0.0, HALL, params, circles=other)
+        assert status == "exploring" and v == 0.0 and w != 0.0
+        other = np.array([[2.2, 3.0]])        # 0.7 m of free travel: slow down
+        _, v, w, _ = step(ExplorerState(), world, pose, 0.0, HALL, no_planning_obstacles, circles=other)
+        assert 0.0 < v < PARAMS.max_speed
+
+
+def test_avoid_goals_send_the_robot_to_another_frontier():
+    corridor = box(0, 0, 12, 2)
+    geometry, logodds = raster(corridor, 12, 2)
+    rows, cols = np.mgrid[0:geometry.rows, 0:geometry.cols]
+    x = geometry.center_of(rows.ravel(), cols.ravel())[:, 0].reshape(geometry.shape)
+    logodds[((x < 4) | (x > 8)) & (logodds < 0)] = 0.0     # mapped between x = 4 and 8 only
+    pose = (6.0, 1.0, math.pi / 2)
+    state, *_ = step(ExplorerState(), (geometry, logodds), pose, 0.0, corridor)
+    side = np.sign(state.goal[0] - 6.0)
+    assert side != 0
+    avoided, *_ = step(ExplorerState(), (geometry, logodds), pose, 0.0, corridor, avoid_goals=[state.goal])
+    assert np.sign(avoided.goal[0] - 6.0) == -side
+
+
+def assert_same_state(a: ExplorerState, b: ExplorerState):
+    """Equal up to float rounding of the metric fields."""
+    assert (a.mode, a.progress_xy is None, len(a.path), len(a.blacklist)) == \
+           (b.mode, b.progress_xy is None, len(b.path), len(b.blacklist))
+    for name in ("goal", "path", "last_plan_t", "progress_xy", "progress_t", "best_remaining", "blacklist"):
+        assert np.allclose(np.asarray(getattr(a, name), float), np.asarray(getattr(b, name), float)), name
+
+
+def test_same_inputs_give_the_same_outputs_and_a_grown_map_changes_nothing():
+    world = raster(HALL, 8, 6, known_x=3.0)
+    first = step(ExplorerState(), world, (1.0, 3.0, 0.3), 0.0, HALL)
+    assert step(ExplorerState(), world, (1.0, 3.0, 0.3), 0.0, HALL) == first
+    geometry, logodds = world
+    grown = GridGeometry(RES, geometry.origin_x - 80 * RES, geometry.origin_y - 37 * RES,
+                         geometry.rows + 37 + 11, geometry.cols + 80 + 5)
+    grown_logodds = np.zeros(grown.shape, np.float32)
+    grown_logodds[37:37 + geometry.rows, 80:80 + geometry.cols] = logodds
+    state = first[0]
+    for t in (0.1, 0.2, 2.0):                # a follow tick, and one with a periodic replan
+        pose = (1.05, 3.02, 0.3)
+        same = step(state, world, pose, t, HALL)
+        moved = step(state, (grown, grown_logodds), pose, t, HALL)
+        assert_same_state(moved[0], same[0])
+        assert moved[1:3] == pytest.approx(same[1:3]) and moved[3] == same[3]
+        state = same[0]
+
+
+def test_far_away_blacklist_and_avoid_points_and_a_clock_jump_are_harmless():
+    world = raster(HALL, 8, 6, known_x=3.0)
+    far = ExplorerState(blacklist=((500.0, -300.0, 99.0),))
+    state, v, w, status = step(far, world, (1.0, 3.0, 0.0), 0.0, HALL, avoid_goals=[(-400.0, 2.0)])
+    assert status == "exploring" and 2.5 < state.goal[0] < 3.2
+    later = replace(state, last_plan_t=50.0, mode="done", goal=None, path=())
+    state, v, w, status = step(later, world, (1.0, 3.0, 0.0), 1.0, HALL)   # t went back from 50 s to 1 s
+    assert status == "exploring" and state.last_plan_t == 1.0
+
+
+def test_bad_input_is_rejected():
+    geometry, logodds = raster(HALL, 8, 6)
+    ranges = np.full(len(ANGLES), 5.0)
+    with pytest.raises(ValueError, match="does not match"):
+        explore_step(ExplorerState(), logodds[1:], geometry, (1, 1, 0), ranges, ANGLES, 8.0, 0.0, PARAMS)
+    with pytest.raises(ValueError, match="pose"):
+        explore_step(ExplorerState(), logodds, geometry, (1, np.nan, 0), ranges, ANGLES, 8.0, 0.0, PARAMS)
+    with pytest.raises(ValueError, match="scan"):
+        explore_step(ExplorerState(), logodds, geometry, (1, 1, 0), ranges[:-1], ANGLES, 8.0, 0.0, PARAMS)
+    with pytest.raises(ValueError, match="outside the map"):
+        explore_step(ExplorerState(), logodds, geometry, (30, 1, 0), ranges, ANGLES, 8.0, 0.0, PARAMS)
+    with pytest.raises(ValueError, match="slow_distance"):
+        ExploreParams(slow_distance=0.1)
+
+
+# A closed loop: three rooms joined by 1.2 m doors, one pillar; the map is built from
+# simulated scans by agent.core.slam.mapping, the robot is a kinematic unicycle.
+ROOMS = np.array(box(0, 0, 10, 8) + [
+    [4, 0, 4, 3], [4, 4.2, 4, 8],             # left room | right rooms, door y 3 .. 4.2
+    [4, 4.5, 6.5, 4.5], [7.7, 4.5, 10, 4.5],  # lower right | upper right, door x 6.5 .. 7.7
+] + box(1.5, 5.0, 2.5, 6.0), float)
+
+
+def test_closed_loop_explores_the_rooms_without_touching_a_wall():
+    from agent.core.slam.mapping import MappingParams, empty_grid, insert_scan
+
+    rng = np.random.default_rng(3)
+    pose, dt = np.array([1.0, 1.0, 0.3]), 0.1
+    grid = empty_grid(RES, pose[:2], 2.0)
+    state, status = ExplorerState(), "exploring"
+    least_clearance, ticks = math.inf, 0
+    for ticks in range(1, 1501):
+        ranges = cast_rays(pose, ANGLES, RANGE_MAX, ROOMS)
+        ranges = np.where(ranges < RANGE_MAX, ranges + rng.normal(0.0, 0.02, ranges.shape), RANGE_MAX)
+        grid, _ = insert_scan(grid, pose, ranges, ANGLES, RANGE_MAX, MappingParams())
+        r, c = grid.geometry.cell_of(pose[:2])
+        assert grid.logodds[r, c] <= OCC_ABOVE, "robot centre in an occupied cell"
+        state, v, w, status = explore_step(state, grid.logodds, grid.geometry, pose, ranges, ANGLES,
+                                           RANGE_MAX, ticks * dt, PARAMS)
+        assert abs(v) <= PARAMS.max_speed + 1e-12 and abs(w) <= PARAMS.max_turn_rate + 1e-12
+        if status == "done":
+            break
+        heading = pose[2] + 0.5 * w * dt
+        pose = pose + np.array([v * dt * math.cos(heading), v * dt * math.sin(heading), w * dt])
+        least_clearance = min(least_clearance, distance_to_walls(pose[None, :2], ROOMS)[0])
+    assert status == "done", f"still {status} after {ticks} ticks"
+    assert least_clearance >= PARAMS.planner.robot_radius + 0.05
+
+    # Coverage: interior points (0.1 m clear of walls, outside the pillar) known free.
+    xs, ys = np.meshgrid(np.arange(0.1, 10.0, 0.1), np.arange(0.1, 8.0, 0.1))
+    points = np.column_stack([xs.ravel(), ys.ravel()])
+    points = points[(distance_to_walls(points, ROOMS) >= 0.1)
+                    & ~((points[:, 0] > 1.5) & (points[:, 0] < 2.5) & (points[:, 1] > 5) & (points[:, 1] < 6))]
+    rows, cols = grid.geometry.cell_of(points)
+    inside = grid.geometry.inside(rows, cols)
+    known_free = np.zeros(len(points), bool)
+    known_free[inside] = grid.logodds[rows[inside], cols[inside]] < FREE_BELOW
+    assert known_free.mean() >= 0.95

@@ -1,0 +1,326 @@
+"""Merge negotiation over a simulated lossy radio: both robots end with the same edge or
+neither, and anti-entropy of the cluster state closes the one gap a cut can leave."""
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from agent.core.meeting.cluster import ClusterState, MergeEvidence, add_edge, merge_states
+from agent.core.meeting.negotiation import (COMMITTED, EXPIRED, LAPSED, REJECTED, SUPERSEDED, CommitEdge,
+                                    NegotiationParams, Negotiator, ProposalEnded, VerifyRequest,
+                                    busy_with, edge_to_wire, negotiator_poll, negotiator_receive,
+                                    negotiator_verdict, propose)
+from protocol.peer import MergeCommit, MergePropose, MergeVerdict
+from protocol.schema import ProtocolError
+
+NP = NegotiationParams()
+DT = 0.05
+T_12 = (2.0, -1.25, 0.4)
+EV_1 = MergeEvidence(0.991, 0.35, 5000, "clustered")
+EV_2 = MergeEvidence(0.987, 0.41, 4900, "clustered")
+
+
+class Radio:
+    """Both directions between two robots: per-message loss and delay up to ``max_delay``
+    (reordering); a message sent while ``cut(t)`` is dropped."""
+
+    def __init__(self, rng, loss, max_delay, cut):
+        self.rng, self.loss, self.max_delay, self.cut = rng, loss, max_delay, cut
+        self.queue, self.serial, self.sent = [], 0, []
+
+    def send(self, msgs, t):
+        for m in msgs:
+            self.sent.append((t, m))
+            if not self.cut(t) and self.rng.random() >= self.loss:
+                self.serial += 1
+                self.queue.append((t + DT + self.rng.uniform(0, self.max_delay), self.serial, m))
+
+    def due(self, t):
+        ready = sorted(q for q in self.queue if q[0] <= t + 1e-9)
+        self.queue = [q for q in self.queue if q[0] > t + 1e-9]
+        return [m for _, _, m in ready]
+
+
+class Fleet:
+    """Two robots' shells: negotiators, cluster states, a verification that takes
+    ``verify_delay`` s and answers ``accept``."""
+
+    def __init__(self, loss=0.0, seed=0, *, max_delay=0.2, cut=lambda t: False, accept=True,
+                 verify_delay=0.3, params=NP):
+        self.rng = np.random.default_rng(seed)
+        self.radio = Radio(self.rng, loss, max_delay, cut)
+        self.neg = {"r1": Negotiator("r1", 10), "r2": Negotiator("r2", 50)}
+        self.state = {"r1": ClusterState(), "r2": ClusterState()}
+        self.accept, self.verify_delay, self.params = accept, verify_delay, params
+        self.pending = []                    # (due, robot, propose)
+        self.actions = {"r1": [], "r2": []}
+        self.t = 0.0
+
+    def handle(self, robot, out, actions):
+        self.radio.send(out, self.t)
+        for a in actions:
+            self.actions[robot].append(a)
+            if isinstance(a, VerifyRequest):
+                self.pending.append((self.t + self.verify_delay, robot, a.propose))
+            elif isinstance(a, CommitEdge):
+                self.state[robot] = add_edge(self.state[robot], a.edge)
+
+    def propose(self, a, b, T=T_12):
+        me = a
+        ev = EV_1 if me == "r1" else EV_2
+        self.neg[me], pid, out = propose(self.neg[me], a, b, T, ev, self.t, self.params)
+        self.handle(me, out, ())
+        return pid
+
+    def run(self, until):
+        while self.t <= until:
+            for m in self.radio.due(self.t):
+                r = m.addressee
+                self.neg[r], out, actions = negotiator_receive(self.neg[r], m, self.t, self.params)
+                self.handle(r, out, actions)
+            for item in [p for p in self.pending if p[0] <= self.t]:
+                self.pending.remove(item)
+                _, r, p = item
+                self.neg[r], out, actions = negotiator_verdict(
+                    self.neg[r], p.sender, p.proposal_id, self.accept, "scored", EV_2 if r == "r2" else EV_1,
+                    self.t, self.params)
+                self.handle(r, out, actions)
+            for r in self.neg:
+                self.neg[r], out, actions = negotiator_poll(self.neg[r], self.t, self.params)
+                self.handle(r, out, actions)
+            self.t = round(self.t + DT, 10)
+        return self
+
+    def anti_entropy(self):
+        joined = merge_states(self.state["r1"], self.state["r2"])
+        self.state = {"r1": joined, "r2": joined}
+
+    def sent(self, cls, sender=None):
+        return [m for _, m in self.radio.sent if isinstance(m, cls) and sender in (None, m.sender)]
+
+    def of(self, robot, cls):
+        return [a for a in self.actions[robot] if isinstance(a, cls)]
+
+
+def schedule_count(span, params=NP):
+    """Sends at 0 and after each re-send interval, within ``span`` s."""
+    n, t = 1, 0.0
+    while True:
+        t += min(params.resend * params.backoff ** (n - 1), params.max_resend)
+        if t > span + 1e-9:
+            return n
+        n += 1
+
+
+def check_bounds(f: Fleet):
+    proposes = f.sent(MergePropose, "r1")
+    assert len(proposes) <= schedule_count(NP.timeout)
+    verdicts = f.sent(MergeVerdict, "r2")
+    assert len(verdicts) <= len(proposes) + schedule_count(NP.timeout + NP.grace)
+    assert len(f.sent(MergeCommit, "r1")) <= len(verdicts)
+    assert len(f.of("r2", VerifyRequest)) <= 1
+    assert all(len(f.of(r, CommitEdge)) <= 1 for r in f.neg)
+
+
+@pytest.mark.parametrize("loss", [0.0, 0.3])
+def test_lossy_negotiation_commits_the_same_edge_on_both_sides(loss):
+    for seed in range(25):
+        f = Fleet(loss, seed)
+        pid = f.propose("r1", "r2")
+        f.run(NP.timeout + NP.grace + 1.0)
+        (c1,), (c2,) = f.of("r1", CommitEdge), f.of("r2", CommitEdge)
+        assert c1.edge == c2.edge and c1.edge.edge_id == c2.edge.edge_id
+        assert f.state["r1"] == f.state["r2"]
+        e = c1.edge
+        assert (e.a, e.b, e.evidence, e.verified_by) == ("r1", "r2", EV_1, frozenset({"r1", "r2"}))
+        assert np.allclose(e.T_a_b, T_12, atol=1e-5)
+        (ended,) = f.of("r1", ProposalEnded)
+        assert (ended.proposal_id, ended.status, ended.verdict.accept) == (pid, COMMITTED, True)
+        check_bounds(f)
+    if loss == 0.0:                     # a prompt radio and verifier: one message each
+        f = Fleet(0.0, 0, max_delay=0.0, verify_delay=0.1)
+        f.propose("r1", "r2")
+        f.run(NP.timeout + NP.grace + 1.0)
+        assert len(f.sent(MergePropose)) == len(f.sent(MergeVerdict)) == len(f.sent(MergeCommit)) == 1
+
+
+def test_heavy_loss_never_half_merges_after_anti_entropy():
+    outcomes = set()
+    for seed in range(40):
+        f = Fleet(0.6, seed, max_delay=0.5, params=replace(NP, timeout=4.0, grace=1.0))
+        f.propose("r1", "r2")
+        f.run(8.0)
+        has = {r: bool(f.state[r].edges) for r in f.neg}
+        assert not has["r2"] or has["r1"]                   # the verifier commits only after the proposer
+        f.anti_entropy()
+        assert f.state["r1"] == f.state["r2"] and len(f.state["r1"].edges) <= 1
+        assert bool(f.state["r1"].edges) == has["r1"]
+        assert all(len(f.of(r, CommitEdge)) <= 1 for r in f.neg)
+        outcomes.add((has["r1"], has["r2"]))
+    assert (True, True) in outcomes and len(outcomes) >= 2  # the loss did bite in some seeds
+
+
+def test_rejection_commits_nothing_and_duplicates_get_the_same_verdict():
+    f = Fleet(0.0, 0, accept=False, verify_delay=3.5)      # slow verifier: proposals are re-sent
+    pid = f.propose("r1", "r2")
+    f.run(5.0)
+    assert len(f.sent(MergePropose)) >= 3 and len(f.of("r2", VerifyRequest)) == 1
+    verdicts = f.sent(MergeVerdict)
+    assert verdicts and all(not v.accept and v == verdicts[0] for v in verdicts)
+    (ended,) = f.of("r1", ProposalEnded)
+    assert (ended.proposal_id, ended.status, ended.reason) == (pid, REJECTED, "scored")
+    assert f.sent(MergeCommit) == [] and not f.state["r1"].edges and not f.state["r2"].edges
+    assert not busy_with(f.neg["r1"], "r2") and not busy_with(f.neg["r2"], "r1")
+
+
+def _cut_after_first(cls):
+    """A cut that starts the moment the first message of type ``cls`` has been sent."""
+    state = {"from": None}
+
+    def cut(t):
+        return state["from"] is not None and t >= state["from"]
+    return state, cut
+
+
+def test_cut_between_verdict_and_commit_converges_by_anti_entropy():
+    f = Fleet(0.0, 0)
+    f.radio.cut = lambda t: f.sent(MergeCommit) != []      # every MergeCommit is lost, for good
+    f.propose("r1", "r2")
+    f.run(NP.timeout + NP.grace + 1.0)
+    assert f.of("r1", CommitEdge) and not f.of("r2", CommitEdge)
+    assert f.neg["r2"].verifications[0].status == LAPSED    # stopped waiting; nothing half-applied
+    assert not busy_with(f.neg["r2"], "r1")
+    f.anti_entropy()
+    assert f.state["r1"] == f.state["r2"] and len(f.state["r2"].edges) == 1
+
+
+def test_cut_between_verdict_and_commit_heals_by_retry_when_contact_returns():
+    f = Fleet(0.0, 0)
+    cut_start = []
+
+    def cut(t):
+        if not cut_start and f.sent(MergeCommit):
+            cut_start.append(t)
+        return bool(cut_start) and t < cut_start[0] + 8.0    # back before deadline + grace
+    f.radio.cut = cut
+    f.propose("r1", "r2")
+    f.run(NP.timeout + NP.grace + 1.0)
+    (c1,), (c2,) = f.of("r1", CommitEdge), f.of("r2", CommitEdge)
+    assert c1.edge == c2.edge and f.state["r1"] == f.state["r2"]
+    check_bounds(f)
+
+
+def test_cut_before_the_verdict_arrives_leaves_both_as_they_were():
+    f = Fleet(0.0, 0)
+    f.radio.cut = lambda t: f.sent(MergeVerdict) != []     # the verdict and all after it are lost
+    f.propose("r1", "r2")
+    f.run(NP.timeout + NP.grace + 1.0)
+    assert f.of("r1", CommitEdge) == [] and f.of("r2", CommitEdge) == []
+    assert f.of("r1", ProposalEnded)[0].status == EXPIRED
+    assert f.neg["r2"].verifications[0].status == LAPSED
+    f.anti_entropy()
+    assert not f.state["r1"].edges and not f.state["r2"].edges
+    # the lost verdict turning up after the deadline commits nothing
+    late = f.sent(MergeVerdict)[-1]
+    neg, out, actions = negotiator_receive(f.neg["r1"], late, f.t, NP)
+    assert out == () and actions == ()
+    check_bounds(f)
+
+
+def test_a_verdict_after_the_deadline_commits_nothing_even_before_the_poll_expires_it():
+    f = Fleet(0.0, 0, max_delay=0.0, verify_delay=0.1)
+    f.radio.cut = lambda t: f.sent(MergeVerdict) != []
+    f.propose("r1", "r2")
+    f.run(1.0)
+    verdict = f.sent(MergeVerdict)[0]
+    deadline = f.neg["r1"].proposals[0].propose.deadline
+    neg, out, actions = negotiator_receive(f.neg["r1"], verdict, deadline + DT, NP)
+    assert out == () and actions == () and neg.proposals[0].status != COMMITTED
+    neg, out, actions = negotiator_receive(f.neg["r1"], verdict, deadline, NP)
+    assert [type(a) for a in actions] == [CommitEdge, ProposalEnded]   # by the deadline it counts
+
+
+def test_duplicates_are_idempotent():
+    f = Fleet(0.0, 0, max_delay=0.0, verify_delay=0.1)
+    f.propose("r1", "r2")
+    f.run(3.0)
+    (propose_msg,) = f.sent(MergePropose)
+    (verdict,) = f.sent(MergeVerdict)
+    (commit,) = f.sent(MergeCommit)
+    n1, n2 = f.neg["r1"], f.neg["r2"]
+    n2, out, actions = negotiator_receive(n2, propose_msg, f.t, NP)   # duplicate proposal
+    assert out == (verdict,) and actions == ()
+    n2, out, actions = negotiator_receive(n2, commit, f.t, NP)        # duplicate commit
+    assert out == () and actions == ()
+    n1, out, actions = negotiator_receive(n1, verdict, f.t, NP)       # duplicate verdict
+    assert out == (commit,) and actions == ()
+
+
+def test_crossing_proposals_commit_one_edge_the_lower_ids():
+    for seed in range(10):
+        f = Fleet(0.3, seed)
+        f.propose("r1", "r2")
+        f.propose("r2", "r1", T=(-2.0, 1.0, -0.4))
+        f.run(NP.timeout + NP.grace + 1.0)
+        (c1,), (c2,) = f.of("r1", CommitEdge), f.of("r2", CommitEdge)
+        assert c1.edge == c2.edge and c1.edge.evidence == EV_1         # r1's proposal won
+        (ended2,) = f.of("r2", ProposalEnded)
+        assert ended2.status in (SUPERSEDED, REJECTED)
+        assert len(f.state["r1"].edges) == len(f.state["r2"].edges) == 1
+
+
+def test_a_commit_that_is_not_the_accepted_proposal_is_a_protocol_error():
+    f = Fleet(0.0, 0)
+    f.radio.cut = lambda t: f.sent(MergeCommit) != []
+    f.propose("r1", "r2")
+    f.run(2.0)
+    (commit,) = f.sent(MergeCommit)
+    forged = replace(commit, edge=replace(commit.edge, T_a_b=(9.0, 9.0, 0.0)))
+    with pytest.raises(ProtocolError, match="not the accepted proposal"):
+        negotiator_receive(f.neg["r2"], forged, f.t, NP)
+    neg, _, actions = negotiator_receive(f.neg["r2"], commit, f.t, NP)
+    assert [type(a) for a in actions] == [CommitEdge]
+    g = Fleet(0.0, 0, accept=False)
+    g.propose("r1", "r2")
+    g.run(2.0)
+    with pytest.raises(ProtocolError, match="not accepted"):
+        negotiator_receive(g.neg["r2"], replace(commit, proposal_id=10), g.t, NP)
+
+
+def test_reused_proposal_id_with_other_content_is_rejected():
+    f = Fleet(0.0, 0)
+    f.propose("r1", "r2")
+    f.run(1.0)
+    first = f.sent(MergePropose)[0]
+    other = replace(first, T_a_b=(0.0, 0.0, 0.0))
+    _, (v,), actions = negotiator_receive(f.neg["r2"], other, f.t, NP)
+    assert not v.accept and "reused" in v.reason and actions == ()
+
+
+def test_records_are_forgotten_and_misuse_is_refused():
+    f = Fleet(0.0, 0, verify_delay=5.0)
+    f.propose("r1", "r2")
+    f.run(1.0)
+    assert busy_with(f.neg["r1"], "r2") and busy_with(f.neg["r2"], "r1")
+    with pytest.raises(ValueError, match="in progress"):
+        propose(f.neg["r1"], "r1", "r2", T_12, EV_1, f.t, NP)
+    f.run(NP.timeout + NP.grace + NP.linger + 1.0)
+    assert f.neg["r1"].proposals == () and f.neg["r2"].verifications == ()
+    with pytest.raises(ValueError, match="must be an end"):
+        propose(f.neg["r1"], "r2", "r3", T_12, EV_1, 0.0, NP)
+    with pytest.raises(ValueError, match="finite"):
+        propose(f.neg["r1"], "r1", "r2", (0.0, float("nan"), 0.0), EV_1, 0.0, NP)
+    with pytest.raises(ProtocolError, match="addressee"):
+        negotiator_receive(f.neg["r1"], f.sent(MergePropose)[0], 0.0, NP)
+    with pytest.raises(ValueError, match="max_resend"):
+        NegotiationParams(resend=5.0, max_resend=1.0)
+
+
+def test_edge_wire_form_round_trips_to_the_same_cluster_edge():
+    f = Fleet(0.0, 0)
+    f.propose("r2", "r1", T=(-3.0, 0.5, 2.9))   # r2 proposes; the edge is stored r1 -> r2
+    f.run(3.0)
+    (c,) = f.of("r2", CommitEdge)
+    assert (c.edge.a, c.edge.b) == ("r1", "r2")
+    assert f.sent(MergeCommit)[0].edge == edge_to_wire(c.edge)
+    assert f.state["r1"] == f.state["r2"]
