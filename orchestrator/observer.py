@@ -3,6 +3,7 @@
 Callbacks only decode small messages and store them under a lock; map snapshots are kept
 as raw bytes (latest per robot) and decoded by the caller's loop.
 """
+
 from __future__ import annotations
 
 import sys
@@ -24,7 +25,7 @@ class Observer:
         self.truth: dict[int, TruthFrame] = {}
         self.status: dict[str, dict[int, AgentStatus]] = {}
         self.latest_status: dict[str, AgentStatus] = {}
-        self.map_bytes: list[tuple[str, bytes]] = []   # (robot, payload) in arrival order
+        self.map_bytes: list[tuple[str, bytes]] = []  # (robot, payload) in arrival order
         self.merges: list[MergeReport] = []
         self.alive: set[str] = set()
         self.bad_messages = 0

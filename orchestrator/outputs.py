@@ -2,6 +2,7 @@
 
 Pillow writes the images (PNG and binary PGM) — a well-kept encoder beats one of our own.
 """
+
 from __future__ import annotations
 
 import json
@@ -16,8 +17,16 @@ from protocol.se2 import wrap
 
 # ROS map_server trinary values
 PGM_OCCUPIED, PGM_FREE, PGM_UNKNOWN = 0, 254, 205
-ROBOT_COLOURS = [(220, 40, 40), (30, 110, 230), (20, 160, 60), (230, 140, 0), (150, 60, 200),
-                 (0, 170, 170), (200, 0, 120), (120, 120, 0)]
+ROBOT_COLOURS = [
+    (220, 40, 40),
+    (30, 110, 230),
+    (20, 160, 60),
+    (230, 140, 0),
+    (150, 60, 200),
+    (0, 170, 170),
+    (200, 0, 120),
+    (120, 120, 0),
+]
 
 
 def trinary_image(occupancy: np.ndarray) -> np.ndarray:
@@ -33,10 +42,12 @@ def write_ros_map(path_stem: Path, occupancy: np.ndarray, geometry: GridGeometry
     img = Image.fromarray(trinary_image(occupancy), mode="L")
     img.save(path_stem.with_suffix(".pgm"))
     img.save(path_stem.with_suffix(".png"))
-    yaml = (f"image: {path_stem.with_suffix('.pgm').name}\n"
-            f"resolution: {geometry.resolution:.6f}\n"
-            f"origin: [{geometry.origin_x:.6f}, {geometry.origin_y:.6f}, 0.0]\n"
-            "negate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\nmode: trinary\n")
+    yaml = (
+        f"image: {path_stem.with_suffix('.pgm').name}\n"
+        f"resolution: {geometry.resolution:.6f}\n"
+        f"origin: [{geometry.origin_x:.6f}, {geometry.origin_y:.6f}, 0.0]\n"
+        "negate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\nmode: trinary\n"
+    )
     path_stem.with_suffix(".yaml").write_text(yaml)
 
 
@@ -59,7 +70,9 @@ def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
         try:
             t, x, y, _z, _qx, _qy, qz, qw = (float(v) for v in line.split())
         except ValueError:
-            raise ValueError(f"{path}:{number}: a TUM line is 8 numbers 't x y z qx qy qz qw', got {line.strip()[:60]!r}") from None
+            raise ValueError(
+                f"{path}:{number}: a TUM line is 8 numbers 't x y z qx qy qz qw', got {line.strip()[:60]!r}"
+            ) from None
         times.append(t)
         poses.append((x, y, 2.0 * math.atan2(qz, qw)))
     poses = np.array(poses, float).reshape(-1, 3)
@@ -67,9 +80,14 @@ def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return np.array(times, float), poses
 
 
-def write_truth_png(path: Path, occupied: np.ndarray, reachable_free: np.ndarray,
-                    geometry: GridGeometry, trajectories: dict[str, tuple[np.ndarray, np.ndarray]],
-                    scale: int = 2) -> None:
+def write_truth_png(
+    path: Path,
+    occupied: np.ndarray,
+    reachable_free: np.ndarray,
+    geometry: GridGeometry,
+    trajectories: dict[str, tuple[np.ndarray, np.ndarray]],
+    scale: int = 2,
+) -> None:
     """The true floor plan (walls black, reachable free white, elsewhere grey) with each
     robot's true trajectory (solid) and estimated one (thin, lighter), world frame."""
     img = np.full(occupied.shape, 170, np.uint8)

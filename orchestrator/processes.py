@@ -1,5 +1,6 @@
 """Child processes of a run: started with subprocess (never fork after zenoh is open),
 stopped with SIGTERM then SIGKILL after a grace period, and only by their own pid."""
+
 from __future__ import annotations
 
 import os
@@ -29,8 +30,14 @@ class Child:
         self._log = open(self.log_path, "wb")
         # One BLAS thread per process: the products here are tiny, and a fleet shares 2 cores.
         env = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", **os.environ, "PYTHONUNBUFFERED": "1"}
-        self.proc = subprocess.Popen(self.argv, stdin=subprocess.DEVNULL, stdout=self._log,
-                                     stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        self.proc = subprocess.Popen(
+            self.argv,
+            stdin=subprocess.DEVNULL,
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+            env=env,
+            start_new_session=True,
+        )
 
     def poll(self) -> int | None:
         if self.proc is not None and self.exit_code is None:

@@ -2,6 +2,7 @@
 error (Kuemmerle et al. 2009) of its estimate against it, over relations built from the
 reference or, when given, read from a Kuemmerle relations file (each robot scored on the
 relations inside its segment's time span)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -10,12 +11,17 @@ import numpy as np
 
 from protocol.se2 import transform_points
 from orchestrator.scoring.trajectory import align_se2
-from orchestrator.scoring.relations import Relations, read_relations, relation_errors, relations_from_reference
+from orchestrator.scoring.relations import (
+    Relations,
+    read_relations,
+    relation_errors,
+    relations_from_reference,
+)
 from worldsim.carmen import ReferenceTrajectory, split_log
 from worldsim.replay import load_replay_log
 
-TIME_MATCH_S = 1e-4        # a log time and a reference time this close are the same scan, s
-MIN_PLACEMENT_POSES = 10   # reference poses a map placement is fitted to, at least
+TIME_MATCH_S = 1e-4  # a log time and a reference time this close are the same scan, s
+MIN_PLACEMENT_POSES = 10  # reference poses a map placement is fitted to, at least
 
 
 @dataclass(frozen=True)
@@ -26,19 +32,27 @@ class ReplayTruth:
     references: dict
     note: str
     scans: int
-    relations: Relations | None = None   # from a relations file, or None: built from the reference
+    relations: Relations | None = None  # from a relations file, or None: built from the reference
 
     @classmethod
     def load(cls, cfg) -> "ReplayTruth":
         """The same log preparation the replay process does (raises CarmenError early)."""
-        log, note = load_replay_log(cfg.log, reference=cfg.reference, on_error=cfg.on_error,
-                                    poses_are_reference=cfg.poses_are_reference,
-                                    rng=np.random.default_rng(cfg.seed))
+        log, note = load_replay_log(
+            cfg.log,
+            reference=cfg.reference,
+            on_error=cfg.on_error,
+            poses_are_reference=cfg.poses_are_reference,
+            rng=np.random.default_rng(cfg.seed),
+        )
         segments = split_log(log, cfg.robots)
         ids = [f"r{i}" for i in range(1, cfg.robots + 1)]
         relations = read_relations(cfg.relations) if cfg.relations else None
-        return cls(references={rid: s.reference for rid, s in zip(ids, segments)}, note=note,
-                   scans=log.n_scans, relations=relations)
+        return cls(
+            references={rid: s.reference for rid, s in zip(ids, segments)},
+            note=note,
+            scans=log.n_scans,
+            relations=relations,
+        )
 
     def errors(self, robot: str, t_s: np.ndarray, poses: np.ndarray) -> dict | None:
         """Relation errors of ``robot``'s estimate (log times ``t_s`` s, poses [n, 3] in any
@@ -52,7 +66,9 @@ class ReplayTruth:
         except ValueError:  # fewer than two relations covered by the estimate
             return None
 
-    def map_placement(self, robot: str, t_s: np.ndarray, poses: np.ndarray, T_world_odom) -> tuple[np.ndarray, str]:
+    def map_placement(
+        self, robot: str, t_s: np.ndarray, poses: np.ndarray, T_world_odom
+    ) -> tuple[np.ndarray, str]:
         """(T_world_map, how it was found) for ``robot``, whose estimate is ``poses`` [n, 3]
         (map frame) at log times ``t_s``: the best rigid fit of the estimate's positions to
         the reference poses at the same scans (``scoring.align_se2``), the placement the
@@ -71,7 +87,10 @@ class ReplayTruth:
         est_xy, ref_xy = np.asarray(poses, float)[k[matched], :2], ref.poses[matched, :2]
         T = align_se2(est_xy, ref_xy)
         rmse = float(np.sqrt(np.mean(np.sum((transform_points(T, est_xy) - ref_xy) ** 2, axis=1))))
-        return T, f"best rigid fit of the estimate to {int(matched.sum())} reference poses (rmse {rmse:.3f} m)"
+        return (
+            T,
+            f"best rigid fit of the estimate to {int(matched.sum())} reference poses (rmse {rmse:.3f} m)",
+        )
 
     def relations_of(self, robot: str) -> Relations:
         """The relations ``robot`` is scored on: the file's within its segment, else built

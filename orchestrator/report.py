@@ -1,4 +1,5 @@
 """report.json and the run folder: scores against ground truth, maps, trajectories."""
+
 from __future__ import annotations
 
 import math
@@ -152,8 +153,11 @@ def robot_tracks(observer, ids, final_trajectories) -> dict[str, Tracks]:
     out = {}
     for rid in ids:
         final = final_trajectories.get(rid)
-        out[rid] = Tracks("final" if final is not None else "online", trajectories(observer, rid, final),
-                          trajectories(observer, rid))
+        out[rid] = Tracks(
+            "final" if final is not None else "online",
+            trajectories(observer, rid, final),
+            trajectories(observer, rid),
+        )
     return out
 
 
@@ -161,8 +165,22 @@ def finite_or_none(x):
     return None if x is None or (isinstance(x, float) and not math.isfinite(x)) else x
 
 
-def build_report(*, cfg, plan_name, ids, observer, scorer, final_maps, tracks, coverage,
-                 wall_time_s, exit_codes, pids, stop_reason, replay=None) -> dict:
+def build_report(
+    *,
+    cfg,
+    plan_name,
+    ids,
+    observer,
+    scorer,
+    final_maps,
+    tracks,
+    coverage,
+    wall_time_s,
+    exit_codes,
+    pids,
+    stop_reason,
+    replay=None,
+) -> dict:
     """The report of a run; ``scorer`` (a floor plan's truth) is None for a log replay, whose
     ``replay`` (ReplayTruth) scores trajectories by the relation-based error instead. A
     robot's trajectory figures score ``tracks[rid].scored`` (its final trajectory, the pose
@@ -190,7 +208,9 @@ def build_report(*, cfg, plan_name, ids, observer, scorer, final_maps, tracks, c
             "odometry_ate_rmse_m": finite_or_none(odo_ate),
             "scans_processed": s.scans_processed if s else 0,
             "scans_dropped": s.scans_dropped if s else 0,
-            "dropped_fraction": (s.scans_dropped / max(1, s.scans_processed + s.scans_dropped)) if s else None,
+            "dropped_fraction": (s.scans_dropped / max(1, s.scans_processed + s.scans_dropped))
+            if s
+            else None,
             "bad_messages": s.bad_messages if s else 0,
             "cpu_s": s.cpu_s if s else None,
             "max_rss_mb": s.max_rss_mb if s else None,
@@ -198,8 +218,11 @@ def build_report(*, cfg, plan_name, ids, observer, scorer, final_maps, tracks, c
             "final_state": s.state if s else None,
             "T_world_map": None if T_world_map is None else [float(v) for v in T_world_map],
             "T_world_map_from": placed,
-            "coverage": (finite_or_none(scorer.coverage(final_maps[rid], observer))
-                         if rid in final_maps and scorer is not None else None),
+            "coverage": (
+                finite_or_none(scorer.coverage(final_maps[rid], observer))
+                if rid in final_maps and scorer is not None
+                else None
+            ),
         }
         if replay is not None:
             per_robot[rid]["relations"] = replay.errors(rid, t, est)
@@ -208,9 +231,13 @@ def build_report(*, cfg, plan_name, ids, observer, scorer, final_maps, tracks, c
         sim_time = max((m.stamp for m in observer.truth.values()), default=0.0)
         reports = list(observer.merges)
         history = {rid: dict(observer.status.get(rid, {})) for rid in ids}
-    origins = {rid: np.asarray(p["T_world_map"]) for rid, p in per_robot.items() if p["T_world_map"] is not None}
-    sent = {rid: (observer.latest_status[rid].radio_bytes_sent if rid in observer.latest_status else 0)
-            for rid in ids}
+    origins = {
+        rid: np.asarray(p["T_world_map"]) for rid, p in per_robot.items() if p["T_world_map"] is not None
+    }
+    sent = {
+        rid: (observer.latest_status[rid].radio_bytes_sent if rid in observer.latest_status else 0)
+        for rid in ids
+    }
     rep = {
         "world": plan_name,
         "robots": ids,
@@ -229,18 +256,23 @@ def build_report(*, cfg, plan_name, ids, observer, scorer, final_maps, tracks, c
         "pids": pids,
         "observer_bad_messages": observer.bad_messages,
         "frames": "trajectories/*.tum are in the world frame (estimated ones through per_robot.<id>.T_world_map, "
-                  "found as T_world_map_from says); "
-                  "<robot>.tum is the final trajectory (the pose graph's last solution), <robot>.online.tum "
-                  "the belief at each scan's time",
+        "found as T_world_map_from says); "
+        "<robot>.tum is the final trajectory (the pose graph's last solution), <robot>.online.tum "
+        "the belief at each scan's time",
     }
     if replay is not None:
-        rep["replay"] = {"log": cfg.log, "scans": replay.scans, "source": replay.note,
-                         "time": "trajectories/*.tum carry the log's timestamps"}
+        rep["replay"] = {
+            "log": cfg.log,
+            "scans": replay.scans,
+            "source": replay.note,
+            "time": "trajectories/*.tum carry the log's timestamps",
+        }
     return rep
 
 
-def write_run_folder(out: Path, rep: dict, observer, scorer: Scorer | None, final_maps, tracks,
-                     replay=None) -> None:
+def write_run_folder(
+    out: Path, rep: dict, observer, scorer: Scorer | None, final_maps, tracks, replay=None
+) -> None:
     (out / "maps").mkdir(parents=True, exist_ok=True)
     (out / "trajectories").mkdir(parents=True, exist_ok=True)
     for rid, snap in final_maps.items():
@@ -255,8 +287,11 @@ def write_run_folder(out: Path, rep: dict, observer, scorer: Scorer | None, fina
             continue
         est_world = se2.compose(np.asarray(T_world_map)[None, :], est)
         outputs.write_tum(out / "trajectories" / f"{rid}.tum", t, est_world)
-        outputs.write_tum(out / "trajectories" / f"{rid}.online.tum", t_on,
-                          se2.compose(np.asarray(T_world_map)[None, :], est_on))
+        outputs.write_tum(
+            out / "trajectories" / f"{rid}.online.tum",
+            t_on,
+            se2.compose(np.asarray(T_world_map)[None, :], est_on),
+        )
         if replay is None:
             outputs.write_tum(out / "trajectories" / f"{rid}.truth.tum", t, tru)
         drawn[rid] = (tru[:, :2], est_world[:, :2])
@@ -270,36 +305,47 @@ def write_run_folder(out: Path, rep: dict, observer, scorer: Scorer | None, fina
 
 
 def summary(rep: dict, out: Path) -> str:
-    lines = [f"run finished ({rep['stop_reason']}): sim {rep['sim_time_s']:.1f} s = "
-             f"{rep['sim_time_s'] / 60:.2f} min, wall {rep['wall_time_s']:.1f} s"]
+    lines = [
+        f"run finished ({rep['stop_reason']}): sim {rep['sim_time_s']:.1f} s = "
+        f"{rep['sim_time_s'] / 60:.2f} min, wall {rep['wall_time_s']:.1f} s"
+    ]
     frac = rep["coverage"]["fraction"]
     ttc = rep["time_to_coverage_s"]
     if "replay" not in rep:
         lines.append(f"coverage {100 * frac[-1]:.1f}%" if frac else "coverage: no map received")
         lines[-1] += "; time to " + ", ".join(
-            f"{float(k):.0%}: {'-' if v is None else f'{v / 60:.2f} min'}" for k, v in ttc.items())
+            f"{float(k):.0%}: {'-' if v is None else f'{v / 60:.2f} min'}" for k, v in ttc.items()
+        )
     for rid, p in rep["per_robot"].items():
         ate = "-" if p["ate_rmse_m"] is None else f"{p['ate_rmse_m']:.3f} m"
         odo = "-" if p["odometry_ate_rmse_m"] is None else f"{p['odometry_ate_rmse_m']:.3f} m"
-        lines.append(f"  {rid}: ATE {ate} ({p['estimate']}; odometry alone {odo}), {p['scans_processed']} scans, "
-                     f"{p['scans_dropped']} dropped, cpu {p['cpu_s'] or 0:.1f} s, "
-                     f"rss {p['max_rss_mb'] or 0:.0f} MB, exit {rep['exit_codes'].get(rid)}")
+        lines.append(
+            f"  {rid}: ATE {ate} ({p['estimate']}; odometry alone {odo}), {p['scans_processed']} scans, "
+            f"{p['scans_dropped']} dropped, cpu {p['cpu_s'] or 0:.1f} s, "
+            f"rss {p['max_rss_mb'] or 0:.0f} MB, exit {rep['exit_codes'].get(rid)}"
+        )
         scored = [(p["estimate"], p.get("relations"))]
         if p["estimate"] != "online":
             scored.append(("online", p.get("relations_online")))
         for label, rel in scored:
             if rel:
-                lines.append(f"      relation error ({label}) {rel['trans_error_mean_m']:.3f} +- "
-                             f"{rel['trans_error_std_m']:.3f} m, {rel['rot_error_mean_deg']:.2f} +- "
-                             f"{rel['rot_error_std_deg']:.2f} deg ({rel['count']} relations, "
-                             f"{rel['missing']} not covered)")
+                lines.append(
+                    f"      relation error ({label}) {rel['trans_error_mean_m']:.3f} +- "
+                    f"{rel['trans_error_std_m']:.3f} m, {rel['rot_error_mean_deg']:.2f} +- "
+                    f"{rel['rot_error_std_deg']:.2f} deg ({rel['count']} relations, "
+                    f"{rel['missing']} not covered)"
+                )
     m = rep["merges"]
     if m["data_exchanges"] or m["successful_transformations"]:
         clusters = ", ".join("+".join(c["members"]) for c in rep["clusters"]["final"])
         t1 = rep["clusters"]["time_to_single_cluster_s"]
-        lines.append(f"merges: {m['successful_transformations']} of {m['data_exchanges']} exchanges, "
-                     f"{m['false_merges']} false; clusters {clusters}"
-                     + (f" (one cluster at {t1 / 60:.2f} min)" if t1 else ""))
-    truth = f"  truth: {out / 'truth.png'}" if "replay" not in rep else f"  trajectories: {out / 'trajectories'}"
+        lines.append(
+            f"merges: {m['successful_transformations']} of {m['data_exchanges']} exchanges, "
+            f"{m['false_merges']} false; clusters {clusters}"
+            + (f" (one cluster at {t1 / 60:.2f} min)" if t1 else "")
+        )
+    truth = (
+        f"  truth: {out / 'truth.png'}" if "replay" not in rep else f"  trajectories: {out / 'trajectories'}"
+    )
     lines.append(f"report: {out / 'report.json'}  maps: {out / 'maps'}{truth}")
     return "\n".join(lines)

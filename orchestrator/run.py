@@ -1,4 +1,5 @@
 """`clusterslam run`: launch the world and N agents as processes, watch, stop, report."""
+
 from __future__ import annotations
 
 import signal
@@ -23,38 +24,38 @@ from worldsim.floorplan import load_world
 class RunConfig:
     """What `clusterslam run` was asked to do."""
 
-    world: str                 # built-in name or floor-plan file
-    robots: int                # fleet size, ids r1..rN
-    seed: int                  # seeds the world (all randomness of the run)
-    lockstep: bool             # deterministic: a tick advances when every agent has acted
-    speed: float               # times real time, when not lockstep
-    max_sim_time: float        # s of sim time
-    until_coverage: float | None   # stop when the best map covers this fraction
+    world: str  # built-in name or floor-plan file
+    robots: int  # fleet size, ids r1..rN
+    seed: int  # seeds the world (all randomness of the run)
+    lockstep: bool  # deterministic: a tick advances when every agent has acted
+    speed: float  # times real time, when not lockstep
+    max_sim_time: float  # s of sim time
+    until_coverage: float | None  # stop when the best map covers this fraction
     out: Path
-    mode: str = "single"       # merging: single (none), basic (Birk and Carpin), clustered (the thesis)
-    alpha: float = 7.0         # clustered: gate std k = alpha * grid cell size (thesis Table 5.1)
-    radio_loss: float = 0.02   # packet loss of every radio link at short range in line of sight
+    mode: str = "single"  # merging: single (none), basic (Birk and Carpin), clustered (the thesis)
+    alpha: float = 7.0  # clustered: gate std k = alpha * grid cell size (thesis Table 5.1)
+    radio_loss: float = 0.02  # packet loss of every radio link at short range in line of sight
     radio_range: float = 15.0  # m
     sight_range: float = 10.0  # m, range of the peer detector in line of sight
-    cuts: tuple = ()           # chaos: (a, b, from s, until s) radio cuts between robot pairs
-    log: str | None = None     # replay this CARMEN log instead of simulating ``world``
-    reference: str | None = None       # replay: a corrected log of the same run (the reference)
+    cuts: tuple = ()  # chaos: (a, b, from s, until s) radio cuts between robot pairs
+    log: str | None = None  # replay this CARMEN log instead of simulating ``world``
+    reference: str | None = None  # replay: a corrected log of the same run (the reference)
     poses_are_reference: bool = False  # replay: the log is corrected; synthesize its odometry
-    on_error: str = "fail"     # replay: malformed log lines stop the run (fail) or are skipped
+    on_error: str = "fail"  # replay: malformed log lines stop the run (fail) or are skipped
     relations: str | None = None  # replay: a Kuemmerle relations file to score on (else built)
     map_every_s: float | None = None  # sim s between map snapshots; None: SIM_MAP_EVERY_S, or
-                                      # REPLAY_MAP_EVERY_S in a replay
+    # REPLAY_MAP_EVERY_S in a replay
     ready_timeout_s: float = 60.0
     stall_timeout_s: float = 60.0  # wall s without sim progress before giving up
-    grace_s: float = 5.0       # SIGTERM -> SIGKILL
-    settle_s: float = 10.0     # sim s the world runs on once every robot is done, so map shares
-                               # and cluster states in flight arrive before the stop
+    grace_s: float = 5.0  # SIGTERM -> SIGKILL
+    settle_s: float = 10.0  # sim s the world runs on once every robot is done, so map shares
+    # and cluster states in flight arrive before the stop
 
 
-SIM_MAP_EVERY_S = 2.0      # the coverage curve's sampling
+SIM_MAP_EVERY_S = 2.0  # the coverage curve's sampling
 REPLAY_MAP_EVERY_S = 30.0  # a replay has no coverage to sample (no floor plan): its snapshots
-                           # only serve a live view, and at 2 s of a sparse log's time they cost
-                           # a fifth of the agent's CPU (intel: a snapshot at nearly every scan)
+# only serve a live view, and at 2 s of a sparse log's time they cost
+# a fifth of the agent's CPU (intel: a snapshot at nearly every scan)
 
 
 def snapshot_interval_s(cfg: RunConfig) -> float:
@@ -93,22 +94,54 @@ def run_fleet(cfg: RunConfig, progress=sys.stderr, summary_out=sys.stdout) -> in
         world_args += ["--poses-are-reference"] if cfg.poses_are_reference else []
     else:
         world_args = ["--world", cfg.world]
-    world_args += ["--robots", str(cfg.robots), "--seed", str(cfg.seed),
-                  "--max-sim-time", str(cfg.max_sim_time), "--await-observer",
-                  "--ready-timeout", str(cfg.ready_timeout_s), "--radio-loss", str(cfg.radio_loss),
-                  "--radio-range", str(cfg.radio_range),
-                  "--sight-range", str(cfg.sight_range)]
+    world_args += [
+        "--robots",
+        str(cfg.robots),
+        "--seed",
+        str(cfg.seed),
+        "--max-sim-time",
+        str(cfg.max_sim_time),
+        "--await-observer",
+        "--ready-timeout",
+        str(cfg.ready_timeout_s),
+        "--radio-loss",
+        str(cfg.radio_loss),
+        "--radio-range",
+        str(cfg.radio_range),
+        "--sight-range",
+        str(cfg.sight_range),
+    ]
     for a, b, t0, t1 in cfg.cuts:
         world_args += ["--cut", f"{a}:{b}:{t0:g}:{t1:g}"]
     world_args += ["--lockstep"] if cfg.lockstep else ["--speed", str(cfg.speed)]
-    children = [Child("world", python_module("worldsim.process", *world_args, *common),
-                      cfg.out / "logs" / "world.log")]
+    children = [
+        Child(
+            "world", python_module("worldsim.process", *world_args, *common), cfg.out / "logs" / "world.log"
+        )
+    ]
     for rid in ids:
-        children.append(Child(rid, python_module(
-            "agent.shell.node", "--id", rid, "--map-every", str(snapshot_interval_s(cfg)), "--mode", cfg.mode,
-            "--alpha", str(cfg.alpha), "--seed", str(cfg.seed * 1000 + int(rid[1:])),
-            *(["--no-explore"] if cfg.log else []), *(["--lockstep"] if cfg.lockstep else []), *common),
-            cfg.out / "logs" / f"{rid}.log"))
+        children.append(
+            Child(
+                rid,
+                python_module(
+                    "agent.shell.node",
+                    "--id",
+                    rid,
+                    "--map-every",
+                    str(snapshot_interval_s(cfg)),
+                    "--mode",
+                    cfg.mode,
+                    "--alpha",
+                    str(cfg.alpha),
+                    "--seed",
+                    str(cfg.seed * 1000 + int(rid[1:])),
+                    *(["--no-explore"] if cfg.log else []),
+                    *(["--lockstep"] if cfg.lockstep else []),
+                    *common,
+                ),
+                cfg.out / "logs" / f"{rid}.log",
+            )
+        )
 
     interrupted = _Interrupted()
     old_int = signal.signal(signal.SIGINT, interrupted)
@@ -120,20 +153,22 @@ def run_fleet(cfg: RunConfig, progress=sys.stderr, summary_out=sys.stdout) -> in
     def score(rid, snap):
         if scorer is not None:
             curve.add(rid, snap.stamp, scorer.covered(snap, observer), snap.cluster_members)
+
     try:
         for c in children:
             c.start()
         if replay:
             print(f"replay of {cfg.log}: {replay.scans} scans; {replay.note}", file=progress)
-        print(f"clusterslam run: {source_name}, robots {', '.join(ids)}, mode {cfg.mode}, seed {cfg.seed}, "
-              f"{'lockstep' if cfg.lockstep else f'speed x{cfg.speed:g}'}; logs in {cfg.out / 'logs'}",
-              file=progress)
+        print(
+            f"clusterslam run: {source_name}, robots {', '.join(ids)}, mode {cfg.mode}, seed {cfg.seed}, "
+            f"{'lockstep' if cfg.lockstep else f'speed x{cfg.speed:g}'}; logs in {cfg.out / 'logs'}",
+            file=progress,
+        )
         failure = _wait_ready(observer, children, ["world", *ids], cfg.ready_timeout_s, interrupted)
         if failure is None and not interrupted.flag:
-            print(f"ready: world and {len(ids)} agents up after {time.monotonic() - t0:.1f} s",
-                  file=progress)
+            print(f"ready: world and {len(ids)} agents up after {time.monotonic() - t0:.1f} s", file=progress)
         last_print, last_progress, last_sim = 0.0, time.monotonic(), -1.0
-        done_at = None             # sim s at which every robot was first seen done
+        done_at = None  # sim s at which every robot was first seen done
         while failure is None and not interrupted.flag:
             time.sleep(0.1)
             for rid, payload in observer.take_maps():
@@ -205,12 +240,20 @@ def run_fleet(cfg: RunConfig, progress=sys.stderr, summary_out=sys.stdout) -> in
     curve.score(final=True)
     tracks = report_mod.robot_tracks(observer, ids, final_trajectories)
     rep = report_mod.build_report(
-        cfg=cfg, plan_name=source_name, ids=ids, observer=observer, scorer=scorer, replay=replay,
-        final_maps=final_maps, tracks=tracks,
-        coverage=(curve.t_s, curve.fraction), wall_time_s=wall,
+        cfg=cfg,
+        plan_name=source_name,
+        ids=ids,
+        observer=observer,
+        scorer=scorer,
+        replay=replay,
+        final_maps=final_maps,
+        tracks=tracks,
+        coverage=(curve.t_s, curve.fraction),
+        wall_time_s=wall,
         exit_codes={c.name: c.exit_code for c in children},
         pids={c.name: c.pid for c in children},
-        stop_reason=failure or stop_reason)
+        stop_reason=failure or stop_reason,
+    )
     report_mod.write_run_folder(cfg.out, rep, observer, scorer, final_maps, tracks, replay)
     observer.close()
     print(report_mod.summary(rep, cfg.out), file=summary_out)
@@ -265,7 +308,9 @@ def _progress_line(wall, sim_t, coverage_f, observer, ids) -> str:
     with observer.lock:
         for rid in ids:
             s = observer.latest_status.get(rid)
-            parts.append(f"{rid} {s.state} {s.scans_processed} scans/{s.scans_dropped} dropped"
-                         if s else f"{rid} -")
-    return f"[wall {wall:6.1f} s] sim {sim_t:7.1f} s ({sim_t / 60:5.2f} min)  coverage {cov}  " + "; ".join(parts)
-
+            parts.append(
+                f"{rid} {s.state} {s.scans_processed} scans/{s.scans_dropped} dropped" if s else f"{rid} -"
+            )
+    return f"[wall {wall:6.1f} s] sim {sim_t:7.1f} s ({sim_t / 60:5.2f} min)  coverage {cov}  " + "; ".join(
+        parts
+    )

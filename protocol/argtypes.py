@@ -1,4 +1,5 @@
 """argparse value types shared by every process's command line."""
+
 from __future__ import annotations
 
 import argparse
@@ -8,6 +9,7 @@ from protocol.schema import ROBOT_ID_RE
 
 def positive(kind):
     """A parser of a positive ``kind`` (int or float) for ``type=``."""
+
     def parse(text):
         try:
             x = kind(text)
@@ -16,6 +18,7 @@ def positive(kind):
         if not x > 0:
             raise argparse.ArgumentTypeError(f"must be positive, got {text}")
         return x
+
     return parse
 
 

@@ -5,6 +5,7 @@ checks the version, the type, every field's presence, type, shape, dtype and fin
 the payload size; anything wrong raises ``ProtocolError`` naming the field. Receivers count
 and log these and carry on.
 """
+
 from __future__ import annotations
 
 import msgpack

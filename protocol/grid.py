@@ -6,17 +6,18 @@ of its frame (metres). Row 0 is the lowest y, so an image of a grid is flipped v
 Cell values in a ``LogOddsGrid`` are log-odds of occupancy (0 = unknown); ``occupancy_int8``
 gives the ROS convention (-1 unknown, 0..100 occupied %).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
 
-FREE_LOGODDS = -0.4      # added to cells a beam passes through
-OCC_LOGODDS = 0.85       # added to the cell a beam ends in
-CLAMP_LOGODDS = 5.0      # |log-odds| is clamped here so cells can still change
-FREE_BELOW = -0.2        # a cell with log-odds below this is free
-OCC_ABOVE = 0.2          # ... above this, occupied; in between, unknown
+FREE_LOGODDS = -0.4  # added to cells a beam passes through
+OCC_LOGODDS = 0.85  # added to the cell a beam ends in
+CLAMP_LOGODDS = 5.0  # |log-odds| is clamped here so cells can still change
+FREE_BELOW = -0.2  # a cell with log-odds below this is free
+OCC_ABOVE = 0.2  # ... above this, occupied; in between, unknown
 
 
 @dataclass(frozen=True)

@@ -1,5 +1,6 @@
 """Zenoh key expressions. Everything of one run lives under ``clusterslam/<run>/`` so that
 several runs (or tests) can share a zenoh network without seeing each other."""
+
 from __future__ import annotations
 
 import re
@@ -29,25 +30,48 @@ class Keys:
         return f"{self.prefix}/robot/{self._id(robot)}/{leaf}"
 
     # world -> one robot's agent
-    def scan(self, robot): return self._robot(robot, "scan")
-    def odom(self, robot): return self._robot(robot, "odom")
-    def peers(self, robot): return self._robot(robot, "peers")
-    def links(self, robot): return self._robot(robot, "links")
+    def scan(self, robot):
+        return self._robot(robot, "scan")
+
+    def odom(self, robot):
+        return self._robot(robot, "odom")
+
+    def peers(self, robot):
+        return self._robot(robot, "peers")
+
+    def links(self, robot):
+        return self._robot(robot, "links")
+
     # agent -> world
-    def cmd(self, robot): return self._robot(robot, "cmd")
+    def cmd(self, robot):
+        return self._robot(robot, "cmd")
+
     # agent -> observers
-    def status(self, robot): return self._robot(robot, "status")
-    def map(self, robot): return self._robot(robot, "map")
-    def trajectory(self, robot): return self._robot(robot, "trajectory")
-    def merges(self, robot): return self._robot(robot, "merges")
+    def status(self, robot):
+        return self._robot(robot, "status")
+
+    def map(self, robot):
+        return self._robot(robot, "map")
+
+    def trajectory(self, robot):
+        return self._robot(robot, "trajectory")
+
+    def merges(self, robot):
+        return self._robot(robot, "merges")
 
     # robot -> robot, over the radio (the receiver's radio gate drops what it could not hear)
     def peer_to(self, sender, addressee):
         return f"{self.prefix}/peer/{self._id(sender)}/to/{self._id(addressee)}"
-    def peer_inbox(self, addressee): return f"{self.prefix}/peer/*/to/{self._id(addressee)}"
-    def beacon(self, sender): return f"{self.prefix}/peer/{self._id(sender)}/beacon"
+
+    def peer_inbox(self, addressee):
+        return f"{self.prefix}/peer/*/to/{self._id(addressee)}"
+
+    def beacon(self, sender):
+        return f"{self.prefix}/peer/{self._id(sender)}/beacon"
+
     @property
-    def all_beacons(self): return f"{self.prefix}/peer/*/beacon"
+    def all_beacons(self):
+        return f"{self.prefix}/peer/*/beacon"
 
     @staticmethod
     def peer_sender_of(key: str) -> str:
@@ -56,23 +80,38 @@ class Keys:
         return parts[parts.index("peer") + 1]
 
     @property
-    def all_cmds(self): return f"{self.prefix}/robot/*/cmd"
+    def all_cmds(self):
+        return f"{self.prefix}/robot/*/cmd"
+
     @property
-    def all_status(self): return f"{self.prefix}/robot/*/status"
+    def all_status(self):
+        return f"{self.prefix}/robot/*/status"
+
     @property
-    def all_maps(self): return f"{self.prefix}/robot/*/map"
+    def all_maps(self):
+        return f"{self.prefix}/robot/*/map"
+
     @property
-    def all_merges(self): return f"{self.prefix}/robot/*/merges"
+    def all_merges(self):
+        return f"{self.prefix}/robot/*/merges"
+
     # world -> orchestrator only
     @property
-    def truth(self): return f"{self.prefix}/truth"
+    def truth(self):
+        return f"{self.prefix}/truth"
+
     # orchestrator -> everyone
     @property
-    def stop(self): return f"{self.prefix}/control/stop"
+    def stop(self):
+        return f"{self.prefix}/control/stop"
+
     # liveliness tokens: declared once a process is subscribed and ready
-    def alive(self, name): return f"{self.prefix}/alive/{name}"
+    def alive(self, name):
+        return f"{self.prefix}/alive/{name}"
+
     @property
-    def all_alive(self): return f"{self.prefix}/alive/*"
+    def all_alive(self):
+        return f"{self.prefix}/alive/*"
 
     @staticmethod
     def robot_of(key: str) -> str:

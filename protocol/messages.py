@@ -7,14 +7,27 @@ Units: metres, radians, seconds of sim time. Poses are (x, y, theta). Frames:
 ``seq`` is the world tick a message belongs to; a ``VelocityCommand`` carries the tick it
 answers, which is how ``--lockstep`` knows every agent has acted.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
 
-from protocol.schema import (Array, Blob, Bool, Float, Int, Nested, ProtocolError, RobotId, Str, StrList, Vec,
-                             spec)
+from protocol.schema import (
+    Array,
+    Blob,
+    Bool,
+    Float,
+    Int,
+    Nested,
+    ProtocolError,
+    RobotId,
+    Str,
+    StrList,
+    Vec,
+    spec,
+)
 
 MAX_BEAMS = 4096
 MAX_ROBOTS = 256
@@ -151,13 +164,15 @@ class AgentStatus:
     cpu_s: float = spec(Float(lo=0.0))
     max_rss_mb: float = spec(Float(lo=0.0))
     pid: int = spec(Int())
-    cluster_frame: str = spec(Str(max_len=32), default="")        # '' until the robot knows its cluster
+    cluster_frame: str = spec(Str(max_len=32), default="")  # '' until the robot knows its cluster
     cluster_members: tuple = spec(StrList(RobotId(), MAX_ROBOTS), default=())
-    T_frame_robot: tuple = spec(Vec(3), default=(0.0, 0.0, 0.0))   # this robot's map frame in the cluster frame
+    T_frame_robot: tuple = spec(
+        Vec(3), default=(0.0, 0.0, 0.0)
+    )  # this robot's map frame in the cluster frame
     cluster_digest: str = spec(Str(max_len=64), default="")
     radio_bytes_sent: int = spec(Int(), default=0)
     radio_bytes_received: int = spec(Int(), default=0)
-    radio_frames_lost: int = spec(Int(), default=0)               # dropped by the radio gate
+    radio_frames_lost: int = spec(Int(), default=0)  # dropped by the radio gate
 
 
 @dataclass(frozen=True)
@@ -188,7 +203,9 @@ class MapSnapshot:
     resolution: float = spec(Float(lo=1e-3, hi=10.0))
     origin: tuple = spec(Vec(2))
     occupancy: np.ndarray = spec(Array("int8", (None, None), max_dim=MAX_MAP_DIM, compress=True))
-    cluster_members: tuple = spec(StrList(RobotId(), MAX_ROBOTS), default=())  # the robot's cluster at this tick
+    cluster_members: tuple = spec(
+        StrList(RobotId(), MAX_ROBOTS), default=()
+    )  # the robot's cluster at this tick
 
 
 @dataclass(frozen=True)
@@ -208,7 +225,9 @@ class Trajectory:
     def __post_init__(self):
         n = len(self.seqs)
         if len(self.stamps) != n or len(self.poses) != n:
-            raise ProtocolError("poses", f"{n} seqs, {len(self.stamps)} stamps and {len(self.poses)} poses differ")
+            raise ProtocolError(
+                "poses", f"{n} seqs, {len(self.stamps)} stamps and {len(self.poses)} poses differ"
+            )
         if n > 1 and not (np.diff(self.seqs) > 0).all():
             raise ProtocolError("seqs", "must increase")
 
@@ -238,6 +257,18 @@ class Stop:
 
 MESSAGE_TYPES: dict[str, type] = {
     cls.__name__: cls
-    for cls in (LaserScan, Odometry, VelocityCommand, PeerDetections, LinkRow, RadioFrame,
-                AgentStatus, MergeReport, MapSnapshot, Trajectory, TruthFrame, Stop)
+    for cls in (
+        LaserScan,
+        Odometry,
+        VelocityCommand,
+        PeerDetections,
+        LinkRow,
+        RadioFrame,
+        AgentStatus,
+        MergeReport,
+        MapSnapshot,
+        Trajectory,
+        TruthFrame,
+        Stop,
+    )
 }

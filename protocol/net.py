@@ -5,6 +5,7 @@ the OS choose), ``tcp/[::1]:PORT`` or ``unixsock-stream/PATH``; anything else is
 a ValueError (``allow_any_host=True`` is for deliberate multi-host setups). Only process
 shells import this module.
 """
+
 from __future__ import annotations
 
 import json
@@ -22,8 +23,9 @@ def check_endpoint(ep: str, allow_any_host: bool = False) -> str:
     return ep
 
 
-def make_config(listen=("tcp/127.0.0.1:0",), connect=(), allow_any_host=False,
-                lease_ms: int = 3000) -> "zenoh.Config":
+def make_config(
+    listen=("tcp/127.0.0.1:0",), connect=(), allow_any_host=False, lease_ms: int = 3000
+) -> "zenoh.Config":
     """A peer-mode config: multicast scouting off, gossip on, explicit endpoints."""
     listen = [check_endpoint(e, allow_any_host) for e in listen]
     connect = [check_endpoint(e, allow_any_host) for e in connect]

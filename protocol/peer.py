@@ -8,6 +8,7 @@ checked on construction (so also on decode) and raise ``ProtocolError`` naming t
 Times are sim seconds (the world's clock, shared by all robots). Transforms ``T_a_b`` map
 robot b's map frame into robot a's (x, y in m, theta in rad).
 """
+
 from __future__ import annotations
 
 import re
@@ -16,19 +17,32 @@ from dataclasses import dataclass
 import numpy as np
 
 from protocol.messages import MAX_BEAMS, MAX_MAP_DIM, MAX_ROBOTS
-from protocol.schema import (Array, Blob, Bool, Float, Int, Nested, ProtocolError, Record, RobotId,
-                             Str, StrList, Vec, spec)
+from protocol.schema import (
+    Array,
+    Blob,
+    Bool,
+    Float,
+    Int,
+    Nested,
+    ProtocolError,
+    Record,
+    RobotId,
+    Str,
+    StrList,
+    Vec,
+    spec,
+)
 
-MAX_CHUNK_BYTES = 16 * 1024          # payload bytes one Chunk may carry
-MAX_CHUNKS = 1 << 16                 # chunks one transfer may have
-MAX_SACK_BYTES = 32                  # selective-ack bitmap: 256 chunks beyond the contiguous prefix
-DIGEST_BYTES = 32                    # sha256
+MAX_CHUNK_BYTES = 16 * 1024  # payload bytes one Chunk may carry
+MAX_CHUNKS = 1 << 16  # chunks one transfer may have
+MAX_SACK_BYTES = 32  # selective-ack bitmap: 256 chunks beyond the contiguous prefix
+DIGEST_BYTES = 32  # sha256
 MAX_REASON_CHARS = 160
 KIND_RE = re.compile(r"^[A-Za-z0-9_.-]{1,32}$")
 HEX_RE = re.compile(r"^[0-9a-f]{0,64}$")
-STRATEGY_RE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")   # as agent.core.meeting.cluster.MergeEvidence.strategy
-MAX_WIRE_EDGES = 4096                # edges one cluster state may carry (as agent.core.meeting.cluster)
-MAX_BUNDLE_SCANS = 64                # scans one ExchangeBundle may carry
+STRATEGY_RE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")  # as agent.core.meeting.cluster.MergeEvidence.strategy
+MAX_WIRE_EDGES = 4096  # edges one cluster state may carry (as agent.core.meeting.cluster)
+MAX_BUNDLE_SCANS = 64  # scans one ExchangeBundle may carry
 
 
 def _check(ok: bool, field_path: str, reason: str) -> None:
@@ -46,6 +60,7 @@ def _digest_spec() -> Blob:
 
 # ----------------------------------------------------------------------------- discovery
 
+
 @dataclass(frozen=True)
 class Beacon:
     """Broadcast about once a second: who I am, a digest of my cluster state (anti-entropy
@@ -59,6 +74,7 @@ class Beacon:
 
 
 # ----------------------------------------------------------------------------- transfers
+
 
 @dataclass(frozen=True)
 class TransferOffer:
@@ -77,10 +93,16 @@ class TransferOffer:
 
     def __post_init__(self):
         _addressed(self)
-        _check(self.total_bytes <= self.count * MAX_CHUNK_BYTES, "total_bytes",
-               f"{self.total_bytes} bytes do not fit in {self.count} chunks of {MAX_CHUNK_BYTES}")
-        _check(self.count <= max(1, self.total_bytes), "count",
-               f"{self.count} chunks for {self.total_bytes} bytes")
+        _check(
+            self.total_bytes <= self.count * MAX_CHUNK_BYTES,
+            "total_bytes",
+            f"{self.total_bytes} bytes do not fit in {self.count} chunks of {MAX_CHUNK_BYTES}",
+        )
+        _check(
+            self.count <= max(1, self.total_bytes),
+            "count",
+            f"{self.count} chunks for {self.total_bytes} bytes",
+        )
 
 
 @dataclass(frozen=True)
@@ -103,10 +125,16 @@ class Chunk:
     def __post_init__(self):
         _addressed(self)
         _check(self.index < self.count, "index", f"{self.index} is not below count {self.count}")
-        _check(self.total_bytes <= self.count * MAX_CHUNK_BYTES, "total_bytes",
-               f"{self.total_bytes} bytes do not fit in {self.count} chunks of {MAX_CHUNK_BYTES}")
-        _check(len(self.data) <= self.total_bytes, "data",
-               f"{len(self.data)} bytes, more than the transfer's {self.total_bytes}")
+        _check(
+            self.total_bytes <= self.count * MAX_CHUNK_BYTES,
+            "total_bytes",
+            f"{self.total_bytes} bytes do not fit in {self.count} chunks of {MAX_CHUNK_BYTES}",
+        )
+        _check(
+            len(self.data) <= self.total_bytes,
+            "data",
+            f"{len(self.data)} bytes, more than the transfer's {self.total_bytes}",
+        )
 
 
 @dataclass(frozen=True)
@@ -145,14 +173,15 @@ class TransferAbort:
 
 # ----------------------------------------------------------------------------- negotiation
 
+
 @dataclass(frozen=True)
 class Evidence:
     """Scores of one transform by one robot (mirrors ``agent.core.meeting.cluster.MergeEvidence``)."""
 
-    omega: float = spec(Float(lo=0.0, hi=1.0))           # acceptance index (thesis eq. 4)
-    picture_distance: float = spec(Float(lo=0.0))         # picture distance psi (thesis eq. 2), cells
-    overlap_cells: int = spec(Int())                      # cells known in both maps under the transform
-    strategy: str = spec(Str(max_len=32, pattern=STRATEGY_RE))   # merge strategy, e.g. "clustered"
+    omega: float = spec(Float(lo=0.0, hi=1.0))  # acceptance index (thesis eq. 4)
+    picture_distance: float = spec(Float(lo=0.0))  # picture distance psi (thesis eq. 2), cells
+    overlap_cells: int = spec(Int())  # cells known in both maps under the transform
+    strategy: str = spec(Str(max_len=32, pattern=STRATEGY_RE))  # merge strategy, e.g. "clustered"
 
 
 @dataclass(frozen=True)
@@ -169,14 +198,20 @@ class Edge:
 
     def __post_init__(self):
         _check(self.a != self.b, "b", f"a robot cannot merge with itself ({self.a!r})")
-        _check(set(self.verified_by) == {self.a, self.b} and len(self.verified_by) == 2,
-               "verified_by", f"must list {self.a!r} and {self.b!r} once each")
+        _check(
+            set(self.verified_by) == {self.a, self.b} and len(self.verified_by) == 2,
+            "verified_by",
+            f"must list {self.a!r} and {self.b!r} once each",
+        )
 
 
 def _pair_is_ends(msg, a: str, b: str) -> None:
     _check(a != b, "b", f"a robot cannot merge with itself ({a!r})")
-    _check({a, b} == {msg.sender, msg.addressee}, "a",
-           f"edge {a}-{b} is not between {msg.sender} and {msg.addressee}")
+    _check(
+        {a, b} == {msg.sender, msg.addressee},
+        "a",
+        f"edge {a}-{b} is not between {msg.sender} and {msg.addressee}",
+    )
 
 
 @dataclass(frozen=True)
@@ -235,6 +270,7 @@ class MergeCommit:
 
 # ----------------------------------------------------------------------------- cluster state
 
+
 @dataclass(frozen=True)
 class MapVersionEntry:
     """The newest map of ``robot`` the sender has heard of (mirrors
@@ -269,10 +305,14 @@ class ClusterSync:
 
 # ----------------------------------------------------------------------------- meeting data
 
+
 def _check_occupancy(occupancy: np.ndarray) -> None:
     _check(occupancy.size > 0, "occupancy", "the map has no cells")
-    _check(bool(np.all((occupancy >= -1) & (occupancy <= 100))), "occupancy",
-           "values must be -1 (unknown) or 0..100 (occupied %)")
+    _check(
+        bool(np.all((occupancy >= -1) & (occupancy <= 100))),
+        "occupancy",
+        "values must be -1 (unknown) or 0..100 (occupied %)",
+    )
 
 
 def _occupancy_spec() -> Array:
@@ -300,8 +340,11 @@ class BundleScan:
         _check(self.range_max > 0.0, "range_max", "must be > 0")
         _check(len(self.ranges) > 0, "ranges", "a scan needs at least one beam")
         _check(bool(np.all(self.ranges >= 0.0)), "ranges", "ranges must be >= 0")
-        _check(self.sighted or self.sighted_bearing == 0.0, "sighted_bearing",
-               "must be 0 when the addressee was not sighted")
+        _check(
+            self.sighted or self.sighted_bearing == 0.0,
+            "sighted_bearing",
+            "must be 0 when the addressee was not sighted",
+        )
 
 
 def _check_scans(msg) -> None:
@@ -393,6 +436,19 @@ class MemberGoal:
 
 PEER_MESSAGE_TYPES: dict[str, type] = {
     cls.__name__: cls
-    for cls in (Beacon, TransferOffer, Chunk, ChunkAck, TransferAbort, MergePropose, MergeVerdict,
-                MergeCommit, ClusterSync, ScanProbe, ExchangeBundle, SharedMap, MemberGoal)
+    for cls in (
+        Beacon,
+        TransferOffer,
+        Chunk,
+        ChunkAck,
+        TransferAbort,
+        MergePropose,
+        MergeVerdict,
+        MergeCommit,
+        ClusterSync,
+        ScanProbe,
+        ExchangeBundle,
+        SharedMap,
+        MemberGoal,
+    )
 }

@@ -4,6 +4,7 @@ Every message field carries one spec in its dataclass metadata (``spec(...)``). 
 turns a decoded msgpack value into the field's Python value or raises ``ProtocolError``
 naming the field; ``encode`` does the reverse. Specs are pure and stateless.
 """
+
 from __future__ import annotations
 
 import functools

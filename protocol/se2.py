@@ -3,6 +3,7 @@
 ``T_a_b`` maps points from frame b into frame a; a pose of a robot in frame a is the
 transform ``T_a_robot``. Angles in radians, wrapped to [-pi, pi).
 """
+
 from __future__ import annotations
 
 import numpy as np

@@ -1,5 +1,6 @@
 """The layering and the functional-core line: which package may import which, and zenoh and
 pymunk only where the design allows."""
+
 import ast
 from pathlib import Path
 
@@ -66,10 +67,20 @@ def test_packages_import_only_the_layers_below_them():
 
 
 def test_each_subsystem_has_its_folder_and_a_reader_s_docstring():
-    folders = {p.parent.relative_to(ROOT).as_posix()
-               for pkg in ("agent", "protocol", "worldsim", "orchestrator") for p in (ROOT / pkg).rglob("__init__.py")}
-    assert {"agent/core/slam", "agent/core/slam/matching", "agent/core/explore", "agent/core/meeting",
-            "agent/core/align", "orchestrator/scoring", "orchestrator/bench"} <= folders
+    folders = {
+        p.parent.relative_to(ROOT).as_posix()
+        for pkg in ("agent", "protocol", "worldsim", "orchestrator")
+        for p in (ROOT / pkg).rglob("__init__.py")
+    }
+    assert {
+        "agent/core/slam",
+        "agent/core/slam/matching",
+        "agent/core/explore",
+        "agent/core/meeting",
+        "agent/core/align",
+        "orchestrator/scoring",
+        "orchestrator/bench",
+    } <= folders
     for folder in sorted(folders):
         doc = ast.get_docstring(ast.parse((ROOT / folder / "__init__.py").read_text()))
         assert doc and 5 <= len(doc.splitlines()) <= 10, f"{folder}/__init__.py needs a 5-10 line docstring"

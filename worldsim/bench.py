@@ -5,6 +5,7 @@ rate, reversing briefly every 15 s) so that they sweep the building, meet walls 
 other. The figure that matters is ``sim_per_wall``: simulated seconds per wall-clock second
 (> 1 is faster than real time).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -22,8 +23,10 @@ from worldsim.world import World, WorldParams
 def wander_commands(robot_ids, sim_time: float, phases: np.ndarray) -> dict:
     """Deterministic commands {id: (v m/s, w rad/s)} at ``sim_time`` for a benchmark drive."""
     reverse = (sim_time % 15.0) > 13.5
-    return {rid: (-0.3 if reverse else 0.5, 0.8 * math.sin(0.3 * sim_time + phases[i]))
-            for i, rid in enumerate(robot_ids)}
+    return {
+        rid: (-0.3 if reverse else 0.5, 0.8 * math.sin(0.3 * sim_time + phases[i]))
+        for i, rid in enumerate(robot_ids)
+    }
 
 
 def bench_world(n_robots: int, sim_seconds: float, seed: int, world: str = "area2") -> dict:
@@ -41,9 +44,17 @@ def bench_world(n_robots: int, sim_seconds: float, seed: int, world: str = "area
             payload_bytes += sum(len(codec.encode(m)) for m in msgs.values())
         payload_bytes += len(codec.encode(out.truth))
     wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
-    return {"world": world, "robots": n_robots, "ticks": ticks, "sim_seconds": w.sim_time,
-            "wall_seconds": wall, "cpu_seconds": cpu, "ms_per_tick": 1e3 * wall / ticks,
-            "sim_per_wall": w.sim_time / wall, "bytes_per_sim_second": payload_bytes / w.sim_time}
+    return {
+        "world": world,
+        "robots": n_robots,
+        "ticks": ticks,
+        "sim_seconds": w.sim_time,
+        "wall_seconds": wall,
+        "cpu_seconds": cpu,
+        "ms_per_tick": 1e3 * wall / ticks,
+        "sim_per_wall": w.sim_time / wall,
+        "bytes_per_sim_second": payload_bytes / w.sim_time,
+    }
 
 
 def main(argv=None) -> int:
@@ -55,8 +66,10 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     for n in args.robots:
         r = bench_world(n, args.sim_seconds, args.seed, args.world)
-        print(f"{r['world']} {n:3d} robots: {r['sim_per_wall']:6.1f} sim s per wall s "
-              f"({r['ms_per_tick']:.2f} ms per tick, {r['bytes_per_sim_second'] / 1e3:.0f} kB per sim s)")
+        print(
+            f"{r['world']} {n:3d} robots: {r['sim_per_wall']:6.1f} sim s per wall s "
+            f"({r['ms_per_tick']:.2f} ms per tick, {r['bytes_per_sim_second'] / 1e3:.0f} kB per sim s)"
+        )
     return 0
 
 

@@ -50,6 +50,7 @@ Frames: ``laser_poses`` and ``odom_poses`` [n, 3] (x m, y m, theta rad) are as l
 odometry frame in a raw log, the SLAM-corrected map frame in a corrected log. A reference
 trajectory (``ReferenceTrajectory``) is in the corrected log's map frame ("world" below).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -67,12 +68,40 @@ from protocol.messages import MAX_BEAMS
 from worldsim.sensors import OdometryParams, odometry_step
 
 GZIP_MAGIC = b"\x1f\x8b"
-SKIPPED_MESSAGES = frozenset({
-    "NEFF", "SYNC", "COMMENT", "TRUEPOS", "GLOBALPOS", "RLASER", "LASER3", "LASER4",
-    "REMISSIONFLASER", "REMISSIONRLASER", "REMISSIONLASER3", "REMISSIONLASER4",
-    "RAWLASER1", "RAWLASER2", "RAWLASER3", "RAWLASER4", "ROBOTLASER0", "ROBOTLASER2",
-    "POSITIONLASER", "NMEAGGA", "NMEARMC", "SONAR", "BUMPER", "SCANMARK", "IMU", "ARM",
-    "VECTORMOVE", "ROBOTVELOCITY", "FOLLOWTRAJECTORY", "BASEVELOCITY"})
+SKIPPED_MESSAGES = frozenset(
+    {
+        "NEFF",
+        "SYNC",
+        "COMMENT",
+        "TRUEPOS",
+        "GLOBALPOS",
+        "RLASER",
+        "LASER3",
+        "LASER4",
+        "REMISSIONFLASER",
+        "REMISSIONRLASER",
+        "REMISSIONLASER3",
+        "REMISSIONLASER4",
+        "RAWLASER1",
+        "RAWLASER2",
+        "RAWLASER3",
+        "RAWLASER4",
+        "ROBOTLASER0",
+        "ROBOTLASER2",
+        "POSITIONLASER",
+        "NMEAGGA",
+        "NMEARMC",
+        "SONAR",
+        "BUMPER",
+        "SCANMARK",
+        "IMU",
+        "ARM",
+        "VECTORMOVE",
+        "ROBOTVELOCITY",
+        "FOLLOWTRAJECTORY",
+        "BASEVELOCITY",
+    }
+)
 TIME_SOURCES = ("ipc_timestamp", "message_order")
 SAME_POSE_TOLERANCE = 1e-6  # m and rad: laser and robot poses this close count as one pose
 
@@ -87,16 +116,22 @@ class _LineError(Exception):
 
 @dataclass(frozen=True)
 class CarmenParams:
-    flaser_range_max_m: float = 80.0        # m, FLASER max usable range when the log has no PARAM robot_front_laser_max
+    flaser_range_max_m: float = (
+        80.0  # m, FLASER max usable range when the log has no PARAM robot_front_laser_max
+    )
     nominal_message_period_s: float = 0.18  # s of synthetic time per ODOM line (0.175 s measured on csail-corrected against the raw log's times, 0.184 s on intel-corrected)
-    max_retimed_fraction: float = 0.01      # fraction of scans whose timestamps may be re-timed before the log's timestamps count as unusable
-    retime_step_s: float = 1e-3             # s, a re-timed scan lands this long after its predecessor
-    max_reported_errors: int = 5            # skipped-line messages kept in CarmenLog.errors
+    max_retimed_fraction: float = 0.01  # fraction of scans whose timestamps may be re-timed before the log's timestamps count as unusable
+    retime_step_s: float = 1e-3  # s, a re-timed scan lands this long after its predecessor
+    max_reported_errors: int = 5  # skipped-line messages kept in CarmenLog.errors
 
     def __post_init__(self):
-        if not (self.flaser_range_max_m > 0.0 and self.nominal_message_period_s > 0.0
-                and 0.0 <= self.max_retimed_fraction <= 1.0 and self.retime_step_s > 0.0
-                and self.max_reported_errors >= 0):
+        if not (
+            self.flaser_range_max_m > 0.0
+            and self.nominal_message_period_s > 0.0
+            and 0.0 <= self.max_retimed_fraction <= 1.0
+            and self.retime_step_s > 0.0
+            and self.max_reported_errors >= 0
+        ):
             raise ValueError(f"bad CarmenParams {self}")
 
 
@@ -119,8 +154,10 @@ class ReferenceTrajectory:
     def __post_init__(self):
         k = len(self.t_s)
         if self.poses.shape != (k, 3) or self.scan_index.shape != (k,):
-            raise ValueError(f"reference arrays disagree: t {self.t_s.shape}, poses {self.poses.shape}, "
-                             f"scan_index {self.scan_index.shape}")
+            raise ValueError(
+                f"reference arrays disagree: t {self.t_s.shape}, poses {self.poses.shape}, "
+                f"scan_index {self.scan_index.shape}"
+            )
 
 
 @dataclass(frozen=True)
@@ -164,12 +201,20 @@ class CarmenLog:
 
     def __post_init__(self):
         n, m = len(self.t_s), len(self.odom_t_s)
-        if (self.ranges.ndim != 2 or len(self.ranges) != n or self.laser_poses.shape != (n, 3)
-                or self.odom_poses.shape != (n, 3) or self.odom_stream.shape != (m, 3)
-                or self.odom_twist.shape != (m, 2) or self.odom_scan_index.shape != (m,)):
+        if (
+            self.ranges.ndim != 2
+            or len(self.ranges) != n
+            or self.laser_poses.shape != (n, 3)
+            or self.odom_poses.shape != (n, 3)
+            or self.odom_stream.shape != (m, 3)
+            or self.odom_twist.shape != (m, 2)
+            or self.odom_scan_index.shape != (m,)
+        ):
             raise ValueError(f"{self.source}: CarmenLog arrays disagree in shape")
         if self.time_source not in TIME_SOURCES:
-            raise ValueError(f"{self.source}: time_source must be one of {TIME_SOURCES}, got {self.time_source!r}")
+            raise ValueError(
+                f"{self.source}: time_source must be one of {TIME_SOURCES}, got {self.time_source!r}"
+            )
 
     @property
     def n_scans(self) -> int:
@@ -192,7 +237,10 @@ class CarmenLog:
 
 # ---------------------------------------------------------------- reading
 
-def read_carmen(path: str | Path, *, on_error: str = "fail", params: CarmenParams = CarmenParams()) -> CarmenLog:
+
+def read_carmen(
+    path: str | Path, *, on_error: str = "fail", params: CarmenParams = CarmenParams()
+) -> CarmenLog:
     """Read a CARMEN log file, gzip-compressed or not (told apart by the gzip magic bytes)."""
     path = Path(path)
     try:
@@ -205,8 +253,13 @@ def read_carmen(path: str | Path, *, on_error: str = "fail", params: CarmenParam
         return parse_carmen(f, source=str(path), on_error=on_error, params=params)
 
 
-def parse_carmen(lines: Iterable[bytes | str], *, source: str, on_error: str = "fail",
-                 params: CarmenParams = CarmenParams()) -> CarmenLog:
+def parse_carmen(
+    lines: Iterable[bytes | str],
+    *,
+    source: str,
+    on_error: str = "fail",
+    params: CarmenParams = CarmenParams(),
+) -> CarmenLog:
     """Parse CARMEN log lines (bytes or str) into a ``CarmenLog``; ``source`` names them in errors."""
     if on_error not in ("fail", "skip"):
         raise ValueError(f"on_error must be 'fail' or 'skip', got {on_error!r}")
@@ -249,7 +302,9 @@ def _floats(words: list[str], what: str) -> list[float]:
         bad = next(w for w in words if not _is_float(w))
         raise _LineError(f"non-numeric {what}: {bad!r}") from None
     if not all(map(math.isfinite, values)):
-        raise _LineError(f"{what} not finite: {next(w for w, v in zip(words, values) if not math.isfinite(v))!r}")
+        raise _LineError(
+            f"{what} not finite: {next(w for w, v in zip(words, values) if not math.isfinite(v))!r}"
+        )
     return values
 
 
@@ -294,8 +349,10 @@ class _Scans:
         if self.geometry is None:
             self.geometry = geometry
         elif geometry != self.geometry:
-            raise _LineError(f"{kind} geometry (beams, angle_min, increment, range_max) {geometry} "
-                             f"differs from this log's first {kind} {self.geometry}")
+            raise _LineError(
+                f"{kind} geometry (beams, angle_min, increment, range_max) {geometry} "
+                f"differs from this log's first {kind} {self.geometry}"
+            )
         self.ranges.append(ranges)
         self.laser.append(tail[0:3])
         self.odom.append(tail[3:6])
@@ -338,31 +395,43 @@ class _Parser:
             raise _LineError("FLASER without a reading count")
         n = _count(words[1], "FLASER reading count", 1)
         if len(words) != n + 11:
-            raise _LineError(f"FLASER with {n} readings needs {n + 11} fields, got {len(words)}"
-                             + (" (truncated?)" if len(words) < n + 11 else ""))
-        ranges = _floats(words[2:2 + n], "range")
-        tail = _floats(words[2 + n:2 + n + 7], "pose or timestamp")
-        _floats(words[n + 10:n + 11], "logger timestamp")
+            raise _LineError(
+                f"FLASER with {n} readings needs {n + 11} fields, got {len(words)}"
+                + (" (truncated?)" if len(words) < n + 11 else "")
+            )
+        ranges = _floats(words[2 : 2 + n], "range")
+        tail = _floats(words[2 + n : 2 + n + 7], "pose or timestamp")
+        _floats(words[n + 10 : n + 11], "logger timestamp")
         self.flaser.add("FLASER", (n, *_flaser_geometry(n), None), ranges, tail)
 
     def _robotlaser(self, words: list[str]) -> None:
         if len(words) < 10:
             raise _LineError(f"ROBOTLASER1 needs at least 10 fields, got {len(words)} (truncated?)")
-        config = _floats(words[1:8], "laser config")  # type start_angle fov resolution max_range accuracy remission_mode
+        config = _floats(
+            words[1:8], "laser config"
+        )  # type start_angle fov resolution max_range accuracy remission_mode
         n = _count(words[8], "ROBOTLASER1 reading count", 1)
         if len(words) < n + 10:
             raise _LineError(f"ROBOTLASER1 with {n} readings is cut short: {len(words)} fields (truncated?)")
         m = _count(words[9 + n], "ROBOTLASER1 remission count", 0)
         if len(words) != n + m + 24:
-            raise _LineError(f"ROBOTLASER1 with {n} readings and {m} remissions needs {n + m + 24} fields, "
-                             f"got {len(words)}" + (" (truncated?)" if len(words) < n + m + 24 else ""))
+            raise _LineError(
+                f"ROBOTLASER1 with {n} readings and {m} remissions needs {n + m + 24} fields, "
+                f"got {len(words)}" + (" (truncated?)" if len(words) < n + m + 24 else "")
+            )
         start, resolution, max_range = config[1], config[3], config[4]
-        if not (resolution != 0.0 and max_range > 0.0 and abs(resolution) * max(n - 1, 0) <= 2 * math.pi + 1e-6):
-            raise _LineError(f"bad ROBOTLASER1 geometry: resolution {resolution}, max range {max_range}, {n} readings")
-        ranges = _floats(words[9:9 + n], "range")
-        _floats(words[10 + n:10 + n + m], "remission")
-        tail = _floats(words[10 + n + m:10 + n + m + 6] + words[10 + n + m + 11:10 + n + m + 12], "pose or timestamp")
-        _floats(words[10 + n + m + 6:10 + n + m + 11] + words[-1:], "velocity or logger timestamp")
+        if not (
+            resolution != 0.0 and max_range > 0.0 and abs(resolution) * max(n - 1, 0) <= 2 * math.pi + 1e-6
+        ):
+            raise _LineError(
+                f"bad ROBOTLASER1 geometry: resolution {resolution}, max range {max_range}, {n} readings"
+            )
+        ranges = _floats(words[9 : 9 + n], "range")
+        _floats(words[10 + n : 10 + n + m], "remission")
+        tail = _floats(
+            words[10 + n + m : 10 + n + m + 6] + words[10 + n + m + 11 : 10 + n + m + 12], "pose or timestamp"
+        )
+        _floats(words[10 + n + m + 6 : 10 + n + m + 11] + words[-1:], "velocity or logger timestamp")
         self.robotlaser.add("ROBOTLASER1", (n, start, resolution, max_range), ranges, tail)
 
     def finish(self, source: str, skipped: int, errors: tuple[str, ...], params: CarmenParams) -> CarmenLog:
@@ -377,21 +446,42 @@ class _Parser:
                 if key == "robot_front_laser_max" and _is_float(value) and 0.0 < float(value) < math.inf:
                     range_max = float(value)
         odom = np.array(self.odom, np.float64).reshape(-1, 6)
-        odom_scan_index = np.array(self.odom_after_robotlaser if use_robotlaser else self.odom_after_flaser, np.int64)
+        odom_scan_index = np.array(
+            self.odom_after_robotlaser if use_robotlaser else self.odom_after_flaser, np.int64
+        )
         scan_odom_before = np.searchsorted(odom_scan_index, np.arange(len(scans.t)), side="right")
-        t_s, time_source, retimed, odom_t = _scan_times(np.array(scans.t, np.float64), scan_odom_before, odom_scan_index,
-                                                        odom[:, 5], params)
+        t_s, time_source, retimed, odom_t = _scan_times(
+            np.array(scans.t, np.float64), scan_odom_before, odom_scan_index, odom[:, 5], params
+        )
         return CarmenLog(
-            source=source, scan_message="ROBOTLASER1" if use_robotlaser else "FLASER", t_s=t_s,
-            time_source=time_source, retimed_scans=retimed, ranges=np.array(scans.ranges, np.float32).reshape(len(scans.t), n),
-            angle_min=float(angle_min), angle_increment=float(angle_increment), range_max=float(range_max),
-            laser_poses=np.array(scans.laser, np.float64), odom_poses=np.array(scans.odom, np.float64),
-            odom_t_s=odom_t, odom_stream=odom[:, 0:3].copy(), odom_twist=odom[:, 3:5].copy(),
-            odom_scan_index=odom_scan_index, params=tuple(self.params), skipped_lines=skipped, errors=errors)
+            source=source,
+            scan_message="ROBOTLASER1" if use_robotlaser else "FLASER",
+            t_s=t_s,
+            time_source=time_source,
+            retimed_scans=retimed,
+            ranges=np.array(scans.ranges, np.float32).reshape(len(scans.t), n),
+            angle_min=float(angle_min),
+            angle_increment=float(angle_increment),
+            range_max=float(range_max),
+            laser_poses=np.array(scans.laser, np.float64),
+            odom_poses=np.array(scans.odom, np.float64),
+            odom_t_s=odom_t,
+            odom_stream=odom[:, 0:3].copy(),
+            odom_twist=odom[:, 3:5].copy(),
+            odom_scan_index=odom_scan_index,
+            params=tuple(self.params),
+            skipped_lines=skipped,
+            errors=errors,
+        )
 
 
-def _scan_times(ipc_t: np.ndarray, scan_odom_before: np.ndarray, odom_scan_index: np.ndarray,
-                odom_ipc_t: np.ndarray, params: CarmenParams):
+def _scan_times(
+    ipc_t: np.ndarray,
+    scan_odom_before: np.ndarray,
+    odom_scan_index: np.ndarray,
+    odom_ipc_t: np.ndarray,
+    params: CarmenParams,
+):
     """(scan times [n], time_source, retimed count, ODOM times [m]) for n >= 1 scans; see the
     module docstring. ``scan_odom_before`` [n]: ODOM lines logged before each scan."""
     n = len(ipc_t)
@@ -414,11 +504,16 @@ def _scan_times(ipc_t: np.ndarray, scan_odom_before: np.ndarray, odom_scan_index
 
 # ---------------------------------------------------------------- reference trajectories
 
+
 def reference_from_corrected(corrected: CarmenLog) -> ReferenceTrajectory:
     """The reference trajectory of a SLAM-corrected log: its laser poses at its scan times."""
-    return ReferenceTrajectory(t_s=corrected.t_s.copy(), poses=corrected.laser_poses.copy(),
-                               scan_index=np.arange(corrected.n_scans), unmatched=0,
-                               source=f"{corrected.source} (corrected poses)")
+    return ReferenceTrajectory(
+        t_s=corrected.t_s.copy(),
+        poses=corrected.laser_poses.copy(),
+        scan_index=np.arange(corrected.n_scans),
+        unmatched=0,
+        source=f"{corrected.source} (corrected poses)",
+    )
 
 
 def attach_reference(raw: CarmenLog, corrected: CarmenLog) -> CarmenLog:
@@ -428,8 +523,10 @@ def attach_reference(raw: CarmenLog, corrected: CarmenLog) -> CarmenLog:
     becomes the reference at that raw scan's timestamp. Corrected scans without a match are
     counted in ``reference.unmatched``."""
     if raw.ranges.shape[1] != corrected.ranges.shape[1]:
-        raise CarmenError(f"{corrected.source}: {corrected.ranges.shape[1]} beams per scan, "
-                          f"but {raw.source} has {raw.ranges.shape[1]}")
+        raise CarmenError(
+            f"{corrected.source}: {corrected.ranges.shape[1]} beams per scan, "
+            f"but {raw.source} has {raw.ranges.shape[1]}"
+        )
     by_ranges: dict[bytes, list[int]] = {}
     for i, row in enumerate(raw.ranges):
         by_ranges.setdefault(row.tobytes(), []).append(i)
@@ -443,17 +540,21 @@ def attach_reference(raw: CarmenLog, corrected: CarmenLog) -> CarmenLog:
             corrected_index.append(j)
     raw_index = np.array(raw_index, np.int64)
     reference = ReferenceTrajectory(
-        t_s=raw.t_s[raw_index], poses=corrected.laser_poses[np.array(corrected_index, np.int64)].reshape(-1, 3),
-        scan_index=raw_index, unmatched=corrected.n_scans - len(raw_index),
-        source=f"{corrected.source} (corrected poses) matched to {raw.source}")
+        t_s=raw.t_s[raw_index],
+        poses=corrected.laser_poses[np.array(corrected_index, np.int64)].reshape(-1, 3),
+        scan_index=raw_index,
+        unmatched=corrected.n_scans - len(raw_index),
+        source=f"{corrected.source} (corrected poses) matched to {raw.source}",
+    )
     return dataclasses.replace(raw, reference=reference)
 
 
 def from_corrected(corrected: CarmenLog, odometry: OdometryParams, rng: np.random.Generator) -> CarmenLog:
     """A corrected log made replayable: its poses become the reference and the odometry is
     synthesized from the reference increments (``with_synthetic_odometry``)."""
-    return with_synthetic_odometry(dataclasses.replace(corrected, reference=reference_from_corrected(corrected)),
-                                   odometry, rng)
+    return with_synthetic_odometry(
+        dataclasses.replace(corrected, reference=reference_from_corrected(corrected)), odometry, rng
+    )
 
 
 def with_synthetic_odometry(log: CarmenLog, odometry: OdometryParams, rng: np.random.Generator) -> CarmenLog:
@@ -472,24 +573,43 @@ def with_synthetic_odometry(log: CarmenLog, odometry: OdometryParams, rng: np.ra
         raise CarmenError(f"{log.source}: synthetic odometry needs a reference pose for every scan")
     offset = between(log.odom_poses, log.laser_poses)
     if np.any(np.abs(offset) > SAME_POSE_TOLERANCE):
-        raise CarmenError(f"{log.source}: laser and robot poses differ (laser offset "
-                          f"{np.abs(offset).max():.3g}); a synthetic odometry of the laser would be wrong")
+        raise CarmenError(
+            f"{log.source}: laser and robot poses differ (laser offset "
+            f"{np.abs(offset).max():.3g}); a synthetic odometry of the laser would be wrong"
+        )
     n = log.n_scans
     # One vectorized draw: each row is a noisy increment from the origin (the motion model is
     # frame-invariant), chained below; the rng stream equals n - 1 single-row calls.
-    steps, twist_times_dt = odometry_step(np.zeros((n - 1, 3)), ref.poses[:-1], ref.poses[1:], 1.0, odometry, rng)
+    steps, twist_times_dt = odometry_step(
+        np.zeros((n - 1, 3)), ref.poses[:-1], ref.poses[1:], 1.0, odometry, rng
+    )
     heading = np.concatenate([[0.0], np.cumsum(steps[:, 2])])
     c, s = np.cos(heading[:-1]), np.sin(heading[:-1])
-    xy = np.vstack([np.zeros((1, 2)), np.cumsum(np.stack([c * steps[:, 0] - s * steps[:, 1],
-                                                          s * steps[:, 0] + c * steps[:, 1]], axis=1), axis=0)])
+    xy = np.vstack(
+        [
+            np.zeros((1, 2)),
+            np.cumsum(
+                np.stack([c * steps[:, 0] - s * steps[:, 1], s * steps[:, 0] + c * steps[:, 1]], axis=1),
+                axis=0,
+            ),
+        ]
+    )
     odom = np.column_stack([xy, wrap(heading)])
     twist = np.vstack([np.zeros((1, 2)), twist_times_dt / np.diff(log.t_s)[:, None]])
-    return dataclasses.replace(log, laser_poses=odom.copy(), odom_poses=odom, odom_t_s=log.t_s.copy(),
-                               odom_stream=odom.copy(), odom_twist=twist, odom_scan_index=np.arange(n),
-                               odometry_synthetic=True)
+    return dataclasses.replace(
+        log,
+        laser_poses=odom.copy(),
+        odom_poses=odom,
+        odom_t_s=log.t_s.copy(),
+        odom_stream=odom.copy(),
+        odom_twist=twist,
+        odom_scan_index=np.arange(n),
+        odometry_synthetic=True,
+    )
 
 
 # ---------------------------------------------------------------- segments
+
 
 def split_log(log: CarmenLog, k: int) -> list[CarmenLog]:
     """Cut ``log`` into ``k`` contiguous segments of scans (sizes differ by at most one), one per robot.
@@ -511,16 +631,27 @@ def split_log(log: CarmenLog, k: int) -> list[CarmenLog]:
         reference = None
         if log.reference is not None:
             keep = (log.reference.scan_index >= a) & (log.reference.scan_index < b)
-            reference = dataclasses.replace(log.reference, t_s=log.reference.t_s[keep],
-                                            poses=log.reference.poses[keep],
-                                            scan_index=log.reference.scan_index[keep] - a)
-        segments.append(dataclasses.replace(
-            log, t_s=log.t_s[a:b], ranges=log.ranges[a:b],
-            laser_poses=compose(T_segment_odom, log.laser_poses[a:b]),
-            odom_poses=compose(T_segment_odom, log.odom_poses[a:b]),
-            odom_t_s=log.odom_t_s[odom_keep], odom_stream=compose(T_segment_odom, log.odom_stream[odom_keep]).reshape(-1, 3),
-            odom_twist=log.odom_twist[odom_keep], odom_scan_index=log.odom_scan_index[odom_keep] - a,
-            reference=reference, first_scan=log.first_scan + a))
+            reference = dataclasses.replace(
+                log.reference,
+                t_s=log.reference.t_s[keep],
+                poses=log.reference.poses[keep],
+                scan_index=log.reference.scan_index[keep] - a,
+            )
+        segments.append(
+            dataclasses.replace(
+                log,
+                t_s=log.t_s[a:b],
+                ranges=log.ranges[a:b],
+                laser_poses=compose(T_segment_odom, log.laser_poses[a:b]),
+                odom_poses=compose(T_segment_odom, log.odom_poses[a:b]),
+                odom_t_s=log.odom_t_s[odom_keep],
+                odom_stream=compose(T_segment_odom, log.odom_stream[odom_keep]).reshape(-1, 3),
+                odom_twist=log.odom_twist[odom_keep],
+                odom_scan_index=log.odom_scan_index[odom_keep] - a,
+                reference=reference,
+                first_scan=log.first_scan + a,
+            )
+        )
     return segments
 
 

@@ -17,6 +17,7 @@ every wall and ``START_SEPARATION`` from the other starts. Any other field, a no
 number or a list of the wrong length is an error (``FloorPlanError``, one line naming the
 file and the field, e.g. ``area9.json: walls[3]: expected 4 numbers``).
 """
+
 from __future__ import annotations
 
 import json
@@ -30,12 +31,12 @@ from scipy import ndimage
 
 from protocol.grid import GridGeometry
 
-START_WALL_CLEARANCE = 0.3   # m, least distance from a plan's start to any wall
-START_SEPARATION = 1.0       # m, least distance between two starts
+START_WALL_CLEARANCE = 0.3  # m, least distance from a plan's start to any wall
+START_SEPARATION = 1.0  # m, least distance between two starts
 SAMPLED_START_CLEARANCE = 0.5  # m, least wall distance of starts drawn by starts_for
 ROBOT_PASSAGE_CLEARANCE = 0.3  # m, wall distance a robot's centre needs to pass (radius 0.25 + slack)
 START_RASTER_RESOLUTION = 0.1  # m per cell of the raster starts_for samples from
-WALL_THICKNESS = 0.05          # m, thickness of walls in the truth raster
+WALL_THICKNESS = 0.05  # m, thickness of walls in the truth raster
 _JSON_FIELDS = {"name", "walls", "starts", "description"}
 _CHUNK_ELEMENTS = 1 << 20
 
@@ -79,6 +80,7 @@ def load_world(name_or_path) -> FloorPlan:
         return plan_from_json((resources.files("worldsim") / "worlds" / source).read_text(), source)
     if text.endswith((".yaml", ".yml")):
         from worldsim.rosmap import load_rosmap
+
         return load_rosmap(text)
     if text.endswith(".json"):
         try:
@@ -87,8 +89,9 @@ def load_world(name_or_path) -> FloorPlan:
         except OSError as e:
             raise FloorPlanError(f"{text}: cannot read ({e.strerror})") from None
         return plan_from_json(data, os.path.basename(text))
-    raise FloorPlanError(f"unknown world {text!r}: expected a built-in "
-                         f"({', '.join(builtin_names())}) or a .json / .yaml file")
+    raise FloorPlanError(
+        f"unknown world {text!r}: expected a built-in ({', '.join(builtin_names())}) or a .json / .yaml file"
+    )
 
 
 def plan_from_json(text: str, source: str) -> FloorPlan:
@@ -101,8 +104,9 @@ def plan_from_json(text: str, source: str) -> FloorPlan:
         raise FloorPlanError(f"{source}: expected a JSON object")
     unknown = sorted(set(data) - _JSON_FIELDS)
     if unknown:
-        raise FloorPlanError(f"{source}: unknown field {unknown[0]!r} "
-                             f"(allowed: {', '.join(sorted(_JSON_FIELDS))})")
+        raise FloorPlanError(
+            f"{source}: unknown field {unknown[0]!r} (allowed: {', '.join(sorted(_JSON_FIELDS))})"
+        )
     for key in ("name", "walls", "starts"):
         if key not in data:
             raise FloorPlanError(f"{source}: missing field {key!r}")
@@ -144,21 +148,30 @@ def make_plan(name, walls, starts, source: str) -> FloorPlan:
     lengths = np.hypot(w[:, 2] - w[:, 0], w[:, 3] - w[:, 1])
     if np.any(lengths <= 1e-9):
         raise FloorPlanError(f"{source}: walls[{int(np.argmax(lengths <= 1e-9))}]: zero-length wall")
-    bounds = (float(min(w[:, 0].min(), w[:, 2].min())), float(min(w[:, 1].min(), w[:, 3].min())),
-              float(max(w[:, 0].max(), w[:, 2].max())), float(max(w[:, 1].max(), w[:, 3].max())))
+    bounds = (
+        float(min(w[:, 0].min(), w[:, 2].min())),
+        float(min(w[:, 1].min(), w[:, 3].min())),
+        float(max(w[:, 0].max(), w[:, 2].max())),
+        float(max(w[:, 1].max(), w[:, 3].max())),
+    )
     s = [tuple(_numbers(item, 3, f"{source}: starts[{i}]")) for i, item in enumerate(starts)]
     clearance = distance_to_walls(np.array([p[:2] for p in s]), w)
     for i, (x, y, _) in enumerate(s):
         if not (bounds[0] < x < bounds[2] and bounds[1] < y < bounds[3]):
-            raise FloorPlanError(f"{source}: starts[{i}]: ({x:g}, {y:g}) is outside the bounds "
-                                 f"({', '.join(f'{b:g}' for b in bounds)})")
+            raise FloorPlanError(
+                f"{source}: starts[{i}]: ({x:g}, {y:g}) is outside the bounds "
+                f"({', '.join(f'{b:g}' for b in bounds)})"
+            )
         if clearance[i] < START_WALL_CLEARANCE:
-            raise FloorPlanError(f"{source}: starts[{i}]: {clearance[i]:.2f} m from a wall, "
-                                 f"closer than {START_WALL_CLEARANCE} m")
+            raise FloorPlanError(
+                f"{source}: starts[{i}]: {clearance[i]:.2f} m from a wall, "
+                f"closer than {START_WALL_CLEARANCE} m"
+            )
         for j in range(i):
             if math.hypot(x - s[j][0], y - s[j][1]) < START_SEPARATION:
-                raise FloorPlanError(f"{source}: starts[{i}]: closer than {START_SEPARATION} m "
-                                     f"to starts[{j}]")
+                raise FloorPlanError(
+                    f"{source}: starts[{i}]: closer than {START_SEPARATION} m to starts[{j}]"
+                )
     w.flags.writeable = False
     return FloorPlan(name=name, walls=w, starts=tuple(s), bounds=bounds)
 
@@ -172,19 +185,23 @@ def distance_to_walls(points: np.ndarray, walls: np.ndarray) -> np.ndarray:
     ee = np.maximum(np.einsum("ij,ij->i", e, e), 1e-18)
     step = max(1, _CHUNK_ELEMENTS // max(1, len(walls)))
     for lo in range(0, len(points), step):
-        p = points[lo:lo + step, None, :] - a[None]                  # [c, m, 2]
+        p = points[lo : lo + step, None, :] - a[None]  # [c, m, 2]
         t = np.clip((p[..., 0] * e[:, 0] + p[..., 1] * e[:, 1]) / ee, 0.0, 1.0)
         dx, dy = p[..., 0] - t * e[:, 0], p[..., 1] - t * e[:, 1]
-        out[lo:lo + step] = np.sqrt((dx * dx + dy * dy).min(axis=1))
+        out[lo : lo + step] = np.sqrt((dx * dx + dy * dy).min(axis=1))
     return out
 
 
 def _raster_geometry(plan: FloorPlan, resolution: float) -> GridGeometry:
     margin = 2 * resolution + WALL_THICKNESS
     xmin, ymin, xmax, ymax = plan.bounds
-    return GridGeometry(resolution=float(resolution), origin_x=xmin - margin, origin_y=ymin - margin,
-                        rows=int(math.ceil((ymax - ymin + 2 * margin) / resolution)),
-                        cols=int(math.ceil((xmax - xmin + 2 * margin) / resolution)))
+    return GridGeometry(
+        resolution=float(resolution),
+        origin_x=xmin - margin,
+        origin_y=ymin - margin,
+        rows=int(math.ceil((ymax - ymin + 2 * margin) / resolution)),
+        cols=int(math.ceil((xmax - xmin + 2 * margin) / resolution)),
+    )
 
 
 def rasterize_walls(walls: np.ndarray, geometry: GridGeometry, half_width: float) -> np.ndarray:
@@ -205,7 +222,7 @@ def rasterize_walls(walls: np.ndarray, geometry: GridGeometry, half_width: float
         px, py = xs[None, :] - x1, ys[:, None] - y1
         t = np.clip((px * ex + py * ey) / (ex * ex + ey * ey), 0.0, 1.0)
         near = np.hypot(px - t * ex, py - t * ey) <= half_width
-        occ[r0:r1 + 1, c0:c1 + 1] |= near
+        occ[r0 : r1 + 1, c0 : c1 + 1] |= near
     return occ
 
 

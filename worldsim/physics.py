@@ -8,6 +8,7 @@ robot's forward speed and turn rate toward its command within the acceleration l
 starting from the body's actual (contact-limited) motion, and removes sideways slip.
 Deterministic: the same walls, poses and commands give the same trajectory.
 """
+
 from __future__ import annotations
 
 import math
@@ -22,18 +23,24 @@ ROBOT_CATEGORY = 0b10
 
 @dataclass(frozen=True)
 class PhysicsParams:
-    robot_radius: float = 0.25     # m (Pioneer 3-DX footprint, ~0.5 m diameter)
-    robot_mass: float = 9.0        # kg (Pioneer 3-DX)
-    max_speed: float = 0.5         # m/s, limit of |v| (mapping speed)
-    max_turn_rate: float = 1.5     # rad/s, limit of |w|
-    max_accel: float = 1.0         # m/s^2, limit of |dv/dt| (speeding up and braking)
-    max_turn_accel: float = 4.0    # rad/s^2, limit of |dw/dt|
-    friction: float = 0.2          # Coulomb friction coefficient of contacts (walls, robots)
+    robot_radius: float = 0.25  # m (Pioneer 3-DX footprint, ~0.5 m diameter)
+    robot_mass: float = 9.0  # kg (Pioneer 3-DX)
+    max_speed: float = 0.5  # m/s, limit of |v| (mapping speed)
+    max_turn_rate: float = 1.5  # rad/s, limit of |w|
+    max_accel: float = 1.0  # m/s^2, limit of |dv/dt| (speeding up and braking)
+    max_turn_accel: float = 4.0  # rad/s^2, limit of |dw/dt|
+    friction: float = 0.2  # Coulomb friction coefficient of contacts (walls, robots)
     collision_slop: float = 0.005  # m of overlap pymunk tolerates before pushing shapes apart
 
     def __post_init__(self):
-        for name in ("robot_radius", "robot_mass", "max_speed", "max_turn_rate", "max_accel",
-                     "max_turn_accel"):
+        for name in (
+            "robot_radius",
+            "robot_mass",
+            "max_speed",
+            "max_turn_rate",
+            "max_accel",
+            "max_turn_accel",
+        ):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"PhysicsParams.{name} must be > 0, got {getattr(self, name)}")
 

@@ -14,6 +14,7 @@ token goes away is gone: its robot stops. With no agent alive a lockstep world w
 Zenoh callbacks only store the latest command per robot and wake the loop; all work happens
 in the loop on the main thread.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -36,51 +37,123 @@ from worldsim.replay import LogReplay, ReplayParams, load_replay_log
 from worldsim.sensors import PeerParams
 from worldsim.world import World, WorldParams
 
-REPUBLISH_PERIOD_S = 1.0   # lockstep: re-publish the current tick this often while waiting
-POLL_S = 0.05              # longest sleep between checks of the stop flag
-LAG_REPORT_S = 10.0        # lockstep: log the agents we wait for this often
-LOGGED_BAD_MESSAGES = 5    # log the first few bad messages, then every 100th
+REPUBLISH_PERIOD_S = 1.0  # lockstep: re-publish the current tick this often while waiting
+POLL_S = 0.05  # longest sleep between checks of the stop flag
+LAG_REPORT_S = 10.0  # lockstep: log the agents we wait for this often
+LOGGED_BAD_MESSAGES = 5  # log the first few bad messages, then every 100th
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--world", default="area1", metavar="NAME|FILE",
-                   help="built-in world (area1, area2), a floor-plan .json or a ROS map .yaml (default area1)")
-    p.add_argument("--log", metavar="FILE",
-                   help="replay this CARMEN log (plain or gzip) instead of simulating a world")
-    p.add_argument("--reference", metavar="FILE",
-                   help="with --log: a SLAM-corrected log of the same run, its poses the reference")
-    p.add_argument("--poses-are-reference", action="store_true",
-                   help="with --log: the log's poses are corrected; synthesize odometry from them plus seeded noise")
-    p.add_argument("--on-error", choices=("fail", "skip"), default="fail",
-                   help="with --log: a malformed line stops the replay (fail, the default) or is skipped and counted")
-    p.add_argument("--robots", type=positive(int), default=2, metavar="N",
-                   help="number of robots, ids r1..rN (default 2)")
-    p.add_argument("--seed", type=int, default=1, metavar="S", help="seed of starts and sensor noise (default 1)")
+    p.add_argument(
+        "--world",
+        default="area1",
+        metavar="NAME|FILE",
+        help="built-in world (area1, area2), a floor-plan .json or a ROS map .yaml (default area1)",
+    )
+    p.add_argument(
+        "--log", metavar="FILE", help="replay this CARMEN log (plain or gzip) instead of simulating a world"
+    )
+    p.add_argument(
+        "--reference",
+        metavar="FILE",
+        help="with --log: a SLAM-corrected log of the same run, its poses the reference",
+    )
+    p.add_argument(
+        "--poses-are-reference",
+        action="store_true",
+        help="with --log: the log's poses are corrected; synthesize odometry from them plus seeded noise",
+    )
+    p.add_argument(
+        "--on-error",
+        choices=("fail", "skip"),
+        default="fail",
+        help="with --log: a malformed line stops the replay (fail, the default) or is skipped and counted",
+    )
+    p.add_argument(
+        "--robots",
+        type=positive(int),
+        default=2,
+        metavar="N",
+        help="number of robots, ids r1..rN (default 2)",
+    )
+    p.add_argument(
+        "--seed", type=int, default=1, metavar="S", help="seed of starts and sensor noise (default 1)"
+    )
     mode = p.add_mutually_exclusive_group()
-    mode.add_argument("--speed", type=positive(float), default=1.0, metavar="X",
-                      help="run X times real time (default 1)")
-    mode.add_argument("--lockstep", action="store_true",
-                      help="advance a tick only when every alive agent has answered the previous one")
-    p.add_argument("--run", required=True, metavar="RUN_ID", help="run id: the key prefix shared with the agents")
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
-                   help="zenoh endpoint to listen on (default tcp/127.0.0.1:0, OS-chosen port)")
-    p.add_argument("--radio-loss", type=probability, default=LinkParams.base_loss, metavar="P",
-                   help=f"packet loss of every radio link at short range in line of sight "
-                   f"(default {LinkParams.base_loss}; walls and distance add to it)")
-    p.add_argument("--radio-range", type=positive(float), default=LinkParams.radio_range, metavar="M",
-                   help=f"radio range in metres (default {LinkParams.radio_range:g})")
-    p.add_argument("--sight-range", type=positive(float), default=PeerParams.max_range, metavar="M",
-                   help=f"range of the peer detector in line of sight (default {PeerParams.max_range:g} m)")
-    p.add_argument("--cut", type=link_cut, action="append", default=[], metavar="A:B:FROM:UNTIL",
-                   help="chaos: no radio between robots A and B from FROM to UNTIL sim seconds (repeatable)")
-    p.add_argument("--max-sim-time", type=positive(float), default=3600.0, metavar="SEC",
-                   help="stop after this much sim time (default 3600 s)")
-    p.add_argument("--await-observer", action="store_true",
-                   help="also wait for the observer's liveliness token before the first tick")
-    p.add_argument("--ready-timeout", type=positive(float), default=60.0, metavar="SEC",
-                   help="give up if the agents are not all up after this many seconds (default 60)")
+    mode.add_argument(
+        "--speed", type=positive(float), default=1.0, metavar="X", help="run X times real time (default 1)"
+    )
+    mode.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="advance a tick only when every alive agent has answered the previous one",
+    )
+    p.add_argument(
+        "--run", required=True, metavar="RUN_ID", help="run id: the key prefix shared with the agents"
+    )
+    p.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    p.add_argument(
+        "--listen",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="zenoh endpoint to listen on (default tcp/127.0.0.1:0, OS-chosen port)",
+    )
+    p.add_argument(
+        "--radio-loss",
+        type=probability,
+        default=LinkParams.base_loss,
+        metavar="P",
+        help=f"packet loss of every radio link at short range in line of sight "
+        f"(default {LinkParams.base_loss}; walls and distance add to it)",
+    )
+    p.add_argument(
+        "--radio-range",
+        type=positive(float),
+        default=LinkParams.radio_range,
+        metavar="M",
+        help=f"radio range in metres (default {LinkParams.radio_range:g})",
+    )
+    p.add_argument(
+        "--sight-range",
+        type=positive(float),
+        default=PeerParams.max_range,
+        metavar="M",
+        help=f"range of the peer detector in line of sight (default {PeerParams.max_range:g} m)",
+    )
+    p.add_argument(
+        "--cut",
+        type=link_cut,
+        action="append",
+        default=[],
+        metavar="A:B:FROM:UNTIL",
+        help="chaos: no radio between robots A and B from FROM to UNTIL sim seconds (repeatable)",
+    )
+    p.add_argument(
+        "--max-sim-time",
+        type=positive(float),
+        default=3600.0,
+        metavar="SEC",
+        help="stop after this much sim time (default 3600 s)",
+    )
+    p.add_argument(
+        "--await-observer",
+        action="store_true",
+        help="also wait for the observer's liveliness token before the first tick",
+    )
+    p.add_argument(
+        "--ready-timeout",
+        type=positive(float),
+        default=60.0,
+        metavar="SEC",
+        help="give up if the agents are not all up after this many seconds (default 60)",
+    )
 
 
 def _log(text: str) -> None:
@@ -99,7 +172,7 @@ class Inputs:
         self.stop_reason = ""
         self.commands: dict[str, tuple[float, float]] = {}
         self.answered: dict[str, int] = {}
-        self.sent: dict[str, VelocityCommand] = {}   # latest command per robot, for its radio counts
+        self.sent: dict[str, VelocityCommand] = {}  # latest command per robot, for its radio counts
         self.alive: set[str] = set()
         self.bad_messages = 0
 
@@ -154,8 +227,10 @@ class Inputs:
         """(commands of alive robots, {alive robot: highest answered tick})."""
         with self.lock:
             alive = self.alive & self.robot_ids
-            return ({r: c for r, c in self.commands.items() if r in alive},
-                    {r: self.answered.get(r, -1) for r in alive})
+            return (
+                {r: c for r, c in self.commands.items() if r in alive},
+                {r: self.answered.get(r, -1) for r in alive},
+            )
 
     def missing(self, names) -> list[str]:
         with self.lock:
@@ -171,14 +246,19 @@ class Outlets:
             for kind in ("scan", "odom", "peers", "links"):
                 self.pubs[(kind, rid)] = session.declare_publisher(getattr(keys, kind)(rid))
         self.pubs[("truth", None)] = session.declare_publisher(
-            keys.truth, congestion_control=zenoh.CongestionControl.BLOCK)
+            keys.truth, congestion_control=zenoh.CongestionControl.BLOCK
+        )
 
     @staticmethod
     def encode(out) -> list[tuple[tuple, bytes]]:
         payloads = []
         # The scan goes last: an agent acting on a tick's scan has that tick's other messages.
-        for kind, msgs in (("peers", out.peers), ("links", out.links), ("odom", out.odometry),
-                           ("scan", out.scans)):
+        for kind, msgs in (
+            ("peers", out.peers),
+            ("links", out.links),
+            ("odom", out.odometry),
+            ("scan", out.scans),
+        ):
             payloads += [((kind, rid), codec.encode(m)) for rid, m in msgs.items()]
         payloads.append((("truth", None), codec.encode(out.truth)))
         return payloads
@@ -273,6 +353,7 @@ def _tick_loop(world: World, inputs: Inputs, outlets: Outlets, args) -> None:
 def _install_signals(inputs: Inputs):
     def on_signal(signum, frame):
         inputs.request_stop(signal.Signals(signum).name)
+
     try:
         return {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     except ValueError:  # not the main thread: the caller handles signals
@@ -290,11 +371,20 @@ def run(args) -> int:
         peers = PeerParams(max_range=args.sight_range)
         rng = np.random.default_rng(args.seed)
         if args.log:
-            log, note = load_replay_log(args.log, reference=args.reference, on_error=args.on_error,
-                                        poses_are_reference=args.poses_are_reference, rng=rng)
+            log, note = load_replay_log(
+                args.log,
+                reference=args.reference,
+                on_error=args.on_error,
+                poses_are_reference=args.poses_are_reference,
+                rng=rng,
+            )
             world = LogReplay(log, robot_ids, ReplayParams(peers=peers, link=link, cuts=tuple(args.cut)), rng)
             name = f"replay of {args.log} ({world.ticks} ticks; {note}"
-            name += f"; {log.skipped_lines} bad lines skipped: {'; '.join(log.errors)})" if log.skipped_lines else ")"
+            name += (
+                f"; {log.skipped_lines} bad lines skipped: {'; '.join(log.errors)})"
+                if log.skipped_lines
+                else ")"
+            )
         else:
             plan = load_world(args.world)
             world = World(plan, robot_ids, WorldParams(link=link, cuts=tuple(args.cut), peers=peers), rng)
@@ -309,23 +399,32 @@ def run(args) -> int:
     outlets = None
     try:
         outlets = Outlets(session, keys, robot_ids)
-        declared += [session.declare_subscriber(keys.all_cmds, inputs.on_cmd),
-                     session.declare_subscriber(keys.stop, inputs.on_stop),
-                     session.liveliness().declare_subscriber(keys.all_alive, inputs.on_alive, history=True)]
+        declared += [
+            session.declare_subscriber(keys.all_cmds, inputs.on_cmd),
+            session.declare_subscriber(keys.stop, inputs.on_stop),
+            session.liveliness().declare_subscriber(keys.all_alive, inputs.on_alive, history=True),
+        ]
         declared.append(session.liveliness().declare_token(keys.alive("world")))
-        _log(f"{name}, robots {robot_ids[0]}..{robot_ids[-1]}, seed {args.seed}, "
-             f"{'lockstep' if args.lockstep else f'speed x{args.speed:g}'}, "
-             f"listening on {', '.join(locators(session))}")
+        _log(
+            f"{name}, robots {robot_ids[0]}..{robot_ids[-1]}, seed {args.seed}, "
+            f"{'lockstep' if args.lockstep else f'speed x{args.speed:g}'}, "
+            f"listening on {', '.join(locators(session))}"
+        )
         needed = robot_ids + (["observer"] if args.await_observer else [])
         if not _wait_ready(inputs, needed, args.ready_timeout):
-            print(f"clusterslam world: error: after {args.ready_timeout:g} s still no liveliness "
-                  f"token from: {', '.join(inputs.missing(needed))}", file=sys.stderr)
+            print(
+                f"clusterslam world: error: after {args.ready_timeout:g} s still no liveliness "
+                f"token from: {', '.join(inputs.missing(needed))}",
+                file=sys.stderr,
+            )
             return 1
         if not inputs.stop.is_set():
             _log("all agents up, starting")
             _tick_loop(world, inputs, outlets, args)
-        _log(f"stopped at tick {world.seq} (sim time {world.sim_time:.1f} s): {inputs.stop_reason}; "
-             f"{inputs.bad_messages} bad messages")
+        _log(
+            f"stopped at tick {world.seq} (sim time {world.sim_time:.1f} s): {inputs.stop_reason}; "
+            f"{inputs.bad_messages} bad messages"
+        )
         return 0
     finally:
         for d in reversed(declared):
@@ -338,8 +437,11 @@ def run(args) -> int:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python3 -m worldsim.process", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python3 -m worldsim.process",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     add_arguments(p)
     return run(p.parse_args(argv))
 

@@ -14,6 +14,7 @@ Loss model (per packet, symmetric)::
 
 Positions and walls are in metres, in any one frame (the world frame in the simulator).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -25,10 +26,10 @@ _CHUNK_ELEMENTS = 1 << 20  # bound on (pairs x walls) temporaries in walls_cross
 
 @dataclass(frozen=True)
 class LinkParams:
-    radio_range: float = 15.0   # m; at and beyond this distance nothing is heard (loss 1)
-    base_loss: float = 0.02     # packet-loss probability at short range with a clear line of sight
-    wall_loss: float = 0.3      # loss probability added by each wall crossed (independently)
-    fade_start: float = 0.8     # fraction of radio_range where the signal starts fading linearly
+    radio_range: float = 15.0  # m; at and beyond this distance nothing is heard (loss 1)
+    base_loss: float = 0.02  # packet-loss probability at short range with a clear line of sight
+    wall_loss: float = 0.3  # loss probability added by each wall crossed (independently)
+    fade_start: float = 0.8  # fraction of radio_range where the signal starts fading linearly
 
     def __post_init__(self):
         if not self.radio_range > 0.0:
@@ -57,17 +58,17 @@ def walls_crossed(p: np.ndarray, q: np.ndarray, walls: np.ndarray) -> np.ndarray
     ax, ay, bx, by = walls[:, 0], walls[:, 1], walls[:, 2], walls[:, 3]
     step = max(1, _CHUNK_ELEMENTS // len(walls))
     for lo in range(0, len(p), step):
-        px, py = p[lo:lo + step, 0:1], p[lo:lo + step, 1:2]          # [c, 1]
-        qx, qy = q[lo:lo + step, 0:1], q[lo:lo + step, 1:2]
+        px, py = p[lo : lo + step, 0:1], p[lo : lo + step, 1:2]  # [c, 1]
+        qx, qy = q[lo : lo + step, 0:1], q[lo : lo + step, 1:2]
         dx, dy = qx - px, qy - py
         # Sides of the wall endpoints relative to the line p->q, and of p, q relative to the wall.
-        side_a = dx * (ay - py) - dy * (ax - px)                      # [c, m]
+        side_a = dx * (ay - py) - dy * (ax - px)  # [c, m]
         side_b = dx * (by - py) - dy * (bx - px)
         ex, ey = bx - ax, by - ay
         side_p = ex * (py - ay) - ey * (px - ax)
         side_q = ex * (qy - ay) - ey * (qx - ax)
         crossing = (side_a * side_b < 0.0) & (side_p * side_q < 0.0)
-        counts[lo:lo + step] = crossing.sum(axis=1)
+        counts[lo : lo + step] = crossing.sum(axis=1)
     return counts
 
 
@@ -96,8 +97,9 @@ def link_loss(distance: np.ndarray, walls: np.ndarray, params: LinkParams) -> np
     return np.clip(1.0 - passing, 0.0, 1.0)
 
 
-def link_table(positions: np.ndarray, walls: np.ndarray, params: LinkParams,
-               forced_loss: np.ndarray | None = None):
+def link_table(
+    positions: np.ndarray, walls: np.ndarray, params: LinkParams, forced_loss: np.ndarray | None = None
+):
     """The radio between every pair of robots.
 
     ``positions`` float [n, 2] (m), ``walls`` float [m, 4]. ``loss[i, j]`` is the probability

@@ -20,6 +20,7 @@ Sight: robot i sees robot j within ``PeerParams.max_range`` when i's own beam to
 reaches at least as far as j (the log's scan stands in for a floor plan). The robots are
 not in each other's scans: each segment was logged at another time.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -29,8 +30,16 @@ import numpy as np
 
 from worldsim.radio import LinkParams, link_table
 from protocol.messages import LaserScan, Odometry, PeerDetections, PeerSighting, TruthFrame
-from worldsim.carmen import (CarmenError, CarmenLog, ReferenceTrajectory, T_world_odom, attach_reference,
-                             from_corrected, read_carmen, split_log)
+from worldsim.carmen import (
+    CarmenError,
+    CarmenLog,
+    ReferenceTrajectory,
+    T_world_odom,
+    attach_reference,
+    from_corrected,
+    read_carmen,
+    split_log,
+)
 from worldsim.sensors import OdometryParams, PeerParams, detections
 from worldsim.world import TickOutput, forced_loss, link_rows
 
@@ -39,13 +48,13 @@ from worldsim.world import TickOutput, forced_loss, link_rows
 class ReplayParams:
     peers: PeerParams = field(default_factory=PeerParams)
     link: LinkParams = field(default_factory=LinkParams)
-    robot_radius: float = 0.25   # m, a beam reaching this close to a peer counts as reaching it
-    cuts: tuple = ()             # chaos: (robot a, robot b, from s, until s): no radio between a and b then
+    robot_radius: float = 0.25  # m, a beam reaching this close to a peer counts as reaching it
+    cuts: tuple = ()  # chaos: (robot a, robot b, from s, until s): no radio between a and b then
 
 
 @dataclass(frozen=True)
 class _Params:
-    tick: float                  # s, the median scan period (what --speed paces by on average)
+    tick: float  # s, the median scan period (what --speed paces by on average)
 
 
 def reference_at(log: CarmenLog, t_s: np.ndarray) -> np.ndarray:
@@ -54,14 +63,21 @@ def reference_at(log: CarmenLog, t_s: np.ndarray) -> np.ndarray:
     if ref is None or len(ref.t_s) == 0:
         raise ValueError(f"{log.source}: no reference trajectory to score against")
     theta = np.unwrap(ref.poses[:, 2])
-    out = np.stack([np.interp(t_s, ref.t_s, ref.poses[:, 0]), np.interp(t_s, ref.t_s, ref.poses[:, 1]),
-                    np.interp(t_s, ref.t_s, theta)], axis=1)
+    out = np.stack(
+        [
+            np.interp(t_s, ref.t_s, ref.poses[:, 0]),
+            np.interp(t_s, ref.t_s, ref.poses[:, 1]),
+            np.interp(t_s, ref.t_s, theta),
+        ],
+        axis=1,
+    )
     out[:, 2] = np.arctan2(np.sin(out[:, 2]), np.cos(out[:, 2]))
     return out
 
 
-def scan_line_of_sight(poses: np.ndarray, ranges: np.ndarray, angles: np.ndarray,
-                       robot_radius: float) -> np.ndarray:
+def scan_line_of_sight(
+    poses: np.ndarray, ranges: np.ndarray, angles: np.ndarray, robot_radius: float
+) -> np.ndarray:
     """bool [n, n]: whether robot i's beam nearest the bearing to robot j (within the scan's
     field of view) reaches j. ``poses`` [n, 3] world frame, ``ranges`` [n, beams] m."""
     n = len(poses)
@@ -89,14 +105,16 @@ class LogReplay:
         self.segments = split_log(log, len(self.robot_ids))
         self.ticks = min(s.n_scans for s in self.segments)
         if self.ticks < 2:
-            raise ValueError(f"{log.source}: {log.n_scans} scans are too few for {len(self.robot_ids)} robots")
+            raise ValueError(
+                f"{log.source}: {log.n_scans} scans are too few for {len(self.robot_ids)} robots"
+            )
         self.scans_not_played = sum(s.n_scans for s in self.segments) - self.ticks * len(self.segments)
         self.replay_params = params
         self.rng = rng
         first = self.segments[0].t_s
-        self.params = _Params(tick=float(np.median(np.diff(first[:self.ticks]))))
-        self._stamps = first[:self.ticks] - first[0] + self.params.tick
-        self._truth = [reference_at(s, s.t_s[:self.ticks]) for s in self.segments]
+        self.params = _Params(tick=float(np.median(np.diff(first[: self.ticks]))))
+        self._stamps = first[: self.ticks] - first[0] + self.params.tick
+        self._truth = [reference_at(s, s.t_s[: self.ticks]) for s in self.segments]
         self._origins = np.array([T_world_odom(s) for s in self.segments])
         self._angles = log.beam_angles()
         self.seq = 0
@@ -115,21 +133,51 @@ class LogReplay:
         scans, odometry, peers = {}, {}, {}
         for i, (rid, s) in enumerate(zip(ids, self.segments)):
             odom = tuple(float(v) for v in s.odom_poses[k])
-            scans[rid] = LaserScan(robot=rid, seq=seq, stamp=stamp, angle_min=s.angle_min,
-                                   angle_increment=s.angle_increment, range_max=s.range_max,
-                                   ranges=np.minimum(s.ranges[k], s.range_max).astype(np.float32), odom=odom)
+            scans[rid] = LaserScan(
+                robot=rid,
+                seq=seq,
+                stamp=stamp,
+                angle_min=s.angle_min,
+                angle_increment=s.angle_increment,
+                range_max=s.range_max,
+                ranges=np.minimum(s.ranges[k], s.range_max).astype(np.float32),
+                odom=odom,
+            )
             odometry[rid] = Odometry(robot=rid, seq=seq, stamp=stamp, pose=odom, twist=self._twist(s, k))
         p = self.replay_params
         sight = scan_line_of_sight(true, ranges, self._angles, p.robot_radius)
         for i, seen in enumerate(detections(true, sight, p.peers, self.rng)):
-            peers[ids[i]] = PeerDetections(robot=ids[i], seq=seq, stamp=stamp, sightings=tuple(
-                PeerSighting(peer=ids[j], range_m=r, bearing=b) for j, r, b in seen))
-        links = link_rows(ids, seq, stamp, link_table(true[:, :2], np.zeros((0, 4)), p.link,
-                                                                forced_loss(p.cuts, ids, stamp)), in_flight or {})
-        truth = TruthFrame(seq=seq, stamp=stamp, robots=ids, poses=true, odom_origins=self._origins.copy(),
-                           source_stamps=np.array([s.t_s[k] for s in self.segments]))
-        return TickOutput(seq=seq, stamp=stamp, scans=scans, odometry=odometry, peers=peers,
-                          links=links, truth=truth, last=self.seq == self.ticks)
+            peers[ids[i]] = PeerDetections(
+                robot=ids[i],
+                seq=seq,
+                stamp=stamp,
+                sightings=tuple(PeerSighting(peer=ids[j], range_m=r, bearing=b) for j, r, b in seen),
+            )
+        links = link_rows(
+            ids,
+            seq,
+            stamp,
+            link_table(true[:, :2], np.zeros((0, 4)), p.link, forced_loss(p.cuts, ids, stamp)),
+            in_flight or {},
+        )
+        truth = TruthFrame(
+            seq=seq,
+            stamp=stamp,
+            robots=ids,
+            poses=true,
+            odom_origins=self._origins.copy(),
+            source_stamps=np.array([s.t_s[k] for s in self.segments]),
+        )
+        return TickOutput(
+            seq=seq,
+            stamp=stamp,
+            scans=scans,
+            odometry=odometry,
+            peers=peers,
+            links=links,
+            truth=truth,
+            last=self.seq == self.ticks,
+        )
 
     @staticmethod
     def _twist(segment: CarmenLog, k: int) -> tuple[float, float]:
@@ -142,9 +190,15 @@ class LogReplay:
         return (float(np.hypot(*(b[:2] - a[:2]))) / dt, dtheta / dt)
 
 
-def load_replay_log(path: str, *, reference: str | None = None, poses_are_reference: bool = False,
-                    on_error: str = "fail", odometry: OdometryParams = OdometryParams(),
-                    rng: np.random.Generator | None = None) -> tuple[CarmenLog, str]:
+def load_replay_log(
+    path: str,
+    *,
+    reference: str | None = None,
+    poses_are_reference: bool = False,
+    on_error: str = "fail",
+    odometry: OdometryParams = OdometryParams(),
+    rng: np.random.Generator | None = None,
+) -> tuple[CarmenLog, str]:
     """The log at ``path`` ready to replay, and a one-line note of where its odometry and
     reference come from.
 
@@ -163,13 +217,23 @@ def load_replay_log(path: str, *, reference: str | None = None, poses_are_refere
         if rng is None:
             raise ValueError("synthetic odometry needs a seeded generator")
         return from_corrected(log, odometry, rng), (
-            f"odometry SYNTHESIZED from the log's corrected poses plus seeded noise; reference = {log.source}'s poses")
+            f"odometry SYNTHESIZED from the log's corrected poses plus seeded noise; reference = {log.source}'s poses"
+        )
     if reference is not None:
         log = attach_reference(log, read_carmen(reference, on_error=on_error))
         if len(log.reference.t_s) == 0:
             raise CarmenError(f"{reference}: no scan matches a scan of {path}")
-        return log, (f"raw odometry; reference = {log.reference.source}, {len(log.reference.t_s)} poses "
-                     f"({log.reference.unmatched} corrected scans unmatched)")
-    own = ReferenceTrajectory(t_s=log.t_s.copy(), poses=log.odom_poses.copy(), scan_index=np.arange(log.n_scans),
-                              unmatched=0, source=f"{log.source} odometry (no reference given)")
-    return dataclasses.replace(log, reference=own), "raw odometry; NO reference: scores compare against odometry"
+        return log, (
+            f"raw odometry; reference = {log.reference.source}, {len(log.reference.t_s)} poses "
+            f"({log.reference.unmatched} corrected scans unmatched)"
+        )
+    own = ReferenceTrajectory(
+        t_s=log.t_s.copy(),
+        poses=log.odom_poses.copy(),
+        scan_index=np.arange(log.n_scans),
+        unmatched=0,
+        source=f"{log.source} odometry (no reference given)",
+    )
+    return dataclasses.replace(
+        log, reference=own
+    ), "raw odometry; NO reference: scores compare against odometry"

@@ -14,6 +14,7 @@ rectangle becoming 4 wall segments; the image's border is a wall as well, so rob
 leave the map. Starts are two seeded samples from the largest robot-reachable known-free
 region (``starts_for`` draws more when needed).
 """
+
 from __future__ import annotations
 
 import math
@@ -24,11 +25,17 @@ import numpy as np
 from PIL import Image
 from scipy import ndimage
 
-from worldsim.floorplan import (ROBOT_PASSAGE_CLEARANCE, SAMPLED_START_CLEARANCE, START_SEPARATION,
-                                FloorPlan, FloorPlanError, make_plan)
+from worldsim.floorplan import (
+    ROBOT_PASSAGE_CLEARANCE,
+    SAMPLED_START_CLEARANCE,
+    START_SEPARATION,
+    FloorPlan,
+    FloorPlanError,
+    make_plan,
+)
 
-MAX_IMAGE_SIDE = 8192   # pixels
-START_SEED = 0          # seed of the start sampling, so a map always gives the same starts
+MAX_IMAGE_SIDE = 8192  # pixels
+START_SEED = 0  # seed of the start sampling, so a map always gives the same starts
 N_STARTS = 2
 _KEYS = {"image", "resolution", "origin", "negate", "occupied_thresh", "free_thresh", "mode"}
 _REQUIRED = ("image", "resolution", "origin", "occupied_thresh", "free_thresh")
@@ -67,8 +74,9 @@ def parse_map_yaml(text: str, source: str) -> dict:
             raise FloorPlanError(f"{source}: line {lineno}: expected 'key: value'")
         key, value = m.group(1), m.group(2).strip()
         if key not in _KEYS:
-            raise FloorPlanError(f"{source}: line {lineno}: unknown key {key!r} "
-                                 f"(allowed: {', '.join(sorted(_KEYS))})")
+            raise FloorPlanError(
+                f"{source}: line {lineno}: unknown key {key!r} (allowed: {', '.join(sorted(_KEYS))})"
+            )
         if key in raw:
             raise FloorPlanError(f"{source}: line {lineno}: duplicate key {key!r}")
         raw[key] = (lineno, value)
@@ -117,8 +125,7 @@ def classify_pixels(values: np.ndarray, meta: dict) -> tuple[np.ndarray, np.ndar
     """(occupied, free) bool masks of an image's mean channel values (0..255)."""
     v = np.asarray(values, float)
     if meta["mode"] == "raw":
-        return ((v > 100.0 * meta["occupied_thresh"]) & (v <= 100.0),
-                v < 100.0 * meta["free_thresh"])
+        return ((v > 100.0 * meta["occupied_thresh"]) & (v <= 100.0), v < 100.0 * meta["free_thresh"])
     p = v / 255.0 if meta["negate"] else (255.0 - v) / 255.0
     return p > meta["occupied_thresh"], p < meta["free_thresh"]
 
@@ -148,8 +155,12 @@ def rectangle_walls(rects: np.ndarray, resolution: float, origin) -> np.ndarray:
     frame, given the map's resolution (m/cell) and origin (x, y, yaw) of cell (0, 0)'s corner."""
     r = np.asarray(rects, float).reshape(-1, 4) * resolution
     y0, x0, y1, x1 = r[:, 0], r[:, 1], r[:, 2], r[:, 3]
-    segs = np.concatenate([np.stack(s, axis=1) for s in (
-        (x0, y0, x1, y0), (x1, y0, x1, y1), (x1, y1, x0, y1), (x0, y1, x0, y0))])
+    segs = np.concatenate(
+        [
+            np.stack(s, axis=1)
+            for s in ((x0, y0, x1, y0), (x1, y0, x1, y1), (x1, y1, x0, y1), (x0, y1, x0, y0))
+        ]
+    )
     ox, oy, yaw = origin
     c, s = math.cos(yaw), math.sin(yaw)
     out = np.empty_like(segs)
@@ -198,20 +209,25 @@ def load_rosmap(yaml_path) -> FloorPlan:
             if img.mode not in ("1", "L", "LA", "P", "RGB", "RGBA"):
                 raise FloorPlanError(f"{source}: image: unsupported pixel mode {img.mode}")
             if max(img.size) > MAX_IMAGE_SIDE:
-                raise FloorPlanError(f"{source}: image: {img.size[0]}x{img.size[1]} pixels, "
-                                     f"more than {MAX_IMAGE_SIDE} per side")
+                raise FloorPlanError(
+                    f"{source}: image: {img.size[0]}x{img.size[1]} pixels, "
+                    f"more than {MAX_IMAGE_SIDE} per side"
+                )
             pixels = np.asarray(img.convert("RGB"), float).mean(axis=2)
     except OSError as e:
         raise FloorPlanError(f"{source}: image: cannot read {meta['image']} ({e})") from None
     occupied, free = classify_pixels(pixels[::-1], meta)  # row 0 = lowest y, as in grid.py
     rows, cols = occupied.shape
     border = np.array([[0, 0, rows, cols]])
-    walls = rectangle_walls(np.vstack([border, occupied_rectangles(occupied)]),
-                            meta["resolution"], meta["origin"])
-    starts = _sample_starts(occupied, free, meta["resolution"], meta["origin"],
-                            np.random.default_rng(START_SEED))
+    walls = rectangle_walls(
+        np.vstack([border, occupied_rectangles(occupied)]), meta["resolution"], meta["origin"]
+    )
+    starts = _sample_starts(
+        occupied, free, meta["resolution"], meta["origin"], np.random.default_rng(START_SEED)
+    )
     if not starts:
-        raise FloorPlanError(f"{source}: no free space with {SAMPLED_START_CLEARANCE} m clearance "
-                             "for a robot start")
+        raise FloorPlanError(
+            f"{source}: no free space with {SAMPLED_START_CLEARANCE} m clearance for a robot start"
+        )
     name = os.path.splitext(source)[0][:64] or "rosmap"
     return make_plan(name, walls, starts, source)

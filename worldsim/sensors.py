@@ -13,6 +13,7 @@
 - Peer detector: range and bearing of every other robot within ``max_range`` in line of
   sight (no wall crossed, the radio model's crossing kernel), with small Gaussian noise.
 """
+
 from __future__ import annotations
 
 import math
@@ -30,14 +31,18 @@ def _wrap(a):
 
 @dataclass(frozen=True)
 class LaserParams:
-    fov: float = math.pi            # rad, field of view centred on the heading (180 deg)
-    n_beams: int = 181              # beams, evenly spaced from -fov/2 to +fov/2 (1 deg apart)
-    range_max: float = 10.0         # m, beams with no return within it read range_max
-    range_noise_std: float = 0.02   # m, std of the Gaussian noise added to each return
+    fov: float = math.pi  # rad, field of view centred on the heading (180 deg)
+    n_beams: int = 181  # beams, evenly spaced from -fov/2 to +fov/2 (1 deg apart)
+    range_max: float = 10.0  # m, beams with no return within it read range_max
+    range_noise_std: float = 0.02  # m, std of the Gaussian noise added to each return
 
     def __post_init__(self):
-        if not (0.0 < self.fov <= 2.0 * math.pi and self.n_beams >= 2 and self.range_max > 0.0
-                and self.range_noise_std >= 0.0):
+        if not (
+            0.0 < self.fov <= 2.0 * math.pi
+            and self.n_beams >= 2
+            and self.range_max > 0.0
+            and self.range_noise_std >= 0.0
+        ):
             raise ValueError(f"bad LaserParams {self}")
 
     @property
@@ -55,10 +60,10 @@ class LaserParams:
 
 @dataclass(frozen=True)
 class OdometryParams:
-    alpha1: float = 0.005          # rad^2 rotation noise variance per rad^2 of rotation (~2 deg per 90 deg turn)
-    alpha2: float = 0.005          # rad^2 rotation noise variance per m^2 of translation (~1 deg per m)
-    alpha3: float = 0.01           # m^2 translation noise variance per m^2 of translation (~2 % of distance)
-    alpha4: float = 0.001          # m^2 translation noise variance per rad^2 of rotation
+    alpha1: float = 0.005  # rad^2 rotation noise variance per rad^2 of rotation (~2 deg per 90 deg turn)
+    alpha2: float = 0.005  # rad^2 rotation noise variance per m^2 of translation (~1 deg per m)
+    alpha3: float = 0.01  # m^2 translation noise variance per m^2 of translation (~2 % of distance)
+    alpha4: float = 0.001  # m^2 translation noise variance per rad^2 of rotation
     min_translation: float = 0.01  # m per tick below which the variances treat motion as a turn in place
 
     def __post_init__(self):
@@ -68,9 +73,9 @@ class OdometryParams:
 
 @dataclass(frozen=True)
 class PeerParams:
-    max_range: float = 10.0         # m, robots farther away are not detected; the laser's range,
-                                    # as the thesis's robots are 'visible' within sensor range (4.1)
-    range_noise_std: float = 0.05   # m, std of the range noise
+    max_range: float = 10.0  # m, robots farther away are not detected; the laser's range,
+    # as the thesis's robots are 'visible' within sensor range (4.1)
+    range_noise_std: float = 0.05  # m, std of the range noise
     bearing_noise_std: float = 0.02  # rad, std of the bearing noise
 
     def __post_init__(self):
@@ -78,8 +83,14 @@ class PeerParams:
             raise ValueError(f"bad PeerParams {self}")
 
 
-def laser_ranges(pose, other_positions: np.ndarray, walls: np.ndarray, params: LaserParams,
-                 robot_radius: float, rng: np.random.Generator) -> np.ndarray:
+def laser_ranges(
+    pose,
+    other_positions: np.ndarray,
+    walls: np.ndarray,
+    params: LaserParams,
+    robot_radius: float,
+    rng: np.random.Generator,
+) -> np.ndarray:
     """One scan (float32 [n_beams], m) from true ``pose`` (x, y, theta; world frame) among
     ``walls`` [m, 4] and the other robots' centres [k, 2] (circles of ``robot_radius``)."""
     true = cast_rays(pose, params.beam_angles(), params.range_max, walls, other_positions, robot_radius)
@@ -89,8 +100,14 @@ def laser_ranges(pose, other_positions: np.ndarray, walls: np.ndarray, params: L
     return ranges.astype(np.float32)
 
 
-def odometry_step(odom: np.ndarray, true_before: np.ndarray, true_after: np.ndarray,
-                  dt: float, params: OdometryParams, rng: np.random.Generator):
+def odometry_step(
+    odom: np.ndarray,
+    true_before: np.ndarray,
+    true_after: np.ndarray,
+    dt: float,
+    params: OdometryParams,
+    rng: np.random.Generator,
+):
     """Integrate one tick of noisy wheel odometry for n robots.
 
     ``odom`` float [n, 3]: odom-frame poses before the tick; ``true_before``/``true_after``
@@ -106,41 +123,57 @@ def odometry_step(odom: np.ndarray, true_before: np.ndarray, true_after: np.ndar
     rot2 = _wrap(b[:, 2] - a[:, 2] - rot1)
     moving = trans >= params.min_translation
     r1 = np.where(moving, np.minimum(np.abs(rot1), np.abs(_wrap(rot1 - np.pi))), 0.0)
-    r2 = np.where(moving, np.minimum(np.abs(rot2), np.abs(_wrap(rot2 - np.pi))),
-                  np.abs(_wrap(b[:, 2] - a[:, 2])))
-    std = np.sqrt(np.stack([
-        params.alpha1 * r1**2 + params.alpha2 * trans**2,
-        params.alpha3 * trans**2 + params.alpha4 * (r1**2 + r2**2),
-        params.alpha1 * r2**2 + params.alpha2 * trans**2], axis=1))
+    r2 = np.where(
+        moving, np.minimum(np.abs(rot2), np.abs(_wrap(rot2 - np.pi))), np.abs(_wrap(b[:, 2] - a[:, 2]))
+    )
+    std = np.sqrt(
+        np.stack(
+            [
+                params.alpha1 * r1**2 + params.alpha2 * trans**2,
+                params.alpha3 * trans**2 + params.alpha4 * (r1**2 + r2**2),
+                params.alpha1 * r2**2 + params.alpha2 * trans**2,
+            ],
+            axis=1,
+        )
+    )
     noisy = np.stack([rot1, trans, rot2], axis=1) + std * rng.standard_normal((len(odom), 3))
     heading = odom[:, 2] + noisy[:, 0]
-    out = np.stack([odom[:, 0] + noisy[:, 1] * np.cos(heading),
-                    odom[:, 1] + noisy[:, 1] * np.sin(heading),
-                    _wrap(heading + noisy[:, 2])], axis=1)
+    out = np.stack(
+        [
+            odom[:, 0] + noisy[:, 1] * np.cos(heading),
+            odom[:, 1] + noisy[:, 1] * np.sin(heading),
+            _wrap(heading + noisy[:, 2]),
+        ],
+        axis=1,
+    )
     forward = np.where(np.abs(rot1) <= np.pi / 2, 1.0, -1.0)
     twist = np.stack([forward * noisy[:, 1] / dt, _wrap(noisy[:, 0] + noisy[:, 2]) / dt], axis=1)
     return out, twist
 
 
-def detect_peers(poses: np.ndarray, walls: np.ndarray, params: PeerParams,
-                 rng: np.random.Generator) -> list[list[tuple[int, float, float]]]:
+def detect_peers(
+    poses: np.ndarray, walls: np.ndarray, params: PeerParams, rng: np.random.Generator
+) -> list[list[tuple[int, float, float]]]:
     """For each robot i, ``[(j, range m, bearing rad in i's frame), ...]`` of the robots j
     within ``max_range`` with no wall on the straight line between them (true poses [n, 3])."""
     poses = np.asarray(poses, float).reshape(-1, 3)
     return detections(poses, pairwise_walls_crossed(poses[:, :2], walls) == 0, params, rng)
 
 
-def detections(poses: np.ndarray, line_of_sight: np.ndarray, params: PeerParams,
-               rng: np.random.Generator) -> list[list[tuple[int, float, float]]]:
+def detections(
+    poses: np.ndarray, line_of_sight: np.ndarray, params: PeerParams, rng: np.random.Generator
+) -> list[list[tuple[int, float, float]]]:
     """``detect_peers`` with line of sight given: ``line_of_sight[i, j]`` bool [n, n] says
     whether i could see j were it in range (poses [n, 3], world frame)."""
     n = len(poses)
-    delta = poses[None, :, :2] - poses[:, None, :2]                  # [i, j, 2]: j seen from i
+    delta = poses[None, :, :2] - poses[:, None, :2]  # [i, j, 2]: j seen from i
     distance = np.hypot(delta[..., 0], delta[..., 1])
     bearing = np.arctan2(delta[..., 1], delta[..., 0]) - poses[:, None, 2]
     noise = rng.standard_normal((n, n, 2))
     visible = (distance <= params.max_range) & ~np.eye(n, dtype=bool) & line_of_sight
     ranges = np.maximum(distance + params.range_noise_std * noise[..., 0], 0.0)
     bearings = _wrap(bearing + params.bearing_noise_std * noise[..., 1])
-    return [[(int(j), float(ranges[i, j]), float(bearings[i, j])) for j in np.nonzero(visible[i])[0]]
-            for i in range(n)]
+    return [
+        [(int(j), float(ranges[i, j]), float(bearings[i, j])) for j in np.nonzero(visible[i])[0]]
+        for i in range(n)
+    ]

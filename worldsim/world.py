@@ -9,6 +9,7 @@ tick 1) and ``stamp`` = sim time (s). True world-frame poses appear only in the 
 odometry starts at (0, 0, 0) in its own odom frame. Deterministic: the same
 plan, ids, params and seed give identical outputs.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -16,29 +17,44 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from worldsim.radio import LinkParams, link_table
-from protocol.messages import (InFlight, LaserScan, LinkEntry, LinkRow, Odometry, PeerDetections,
-                               PeerSighting, TruthFrame)
+from protocol.messages import (
+    InFlight,
+    LaserScan,
+    LinkEntry,
+    LinkRow,
+    Odometry,
+    PeerDetections,
+    PeerSighting,
+    TruthFrame,
+)
 from worldsim.floorplan import FloorPlan, starts_for
 from worldsim.physics import Physics, PhysicsParams
-from worldsim.sensors import (LaserParams, OdometryParams, PeerParams, detect_peers,
-                              laser_ranges, odometry_step)
+from worldsim.sensors import (
+    LaserParams,
+    OdometryParams,
+    PeerParams,
+    detect_peers,
+    laser_ranges,
+    odometry_step,
+)
 
 
 @dataclass(frozen=True)
 class WorldParams:
-    tick: float = 0.1                # s of sim time per step = the laser period (10 Hz)
-    substeps: int = 4                # physics steps per tick
+    tick: float = 0.1  # s of sim time per step = the laser period (10 Hz)
+    substeps: int = 4  # physics steps per tick
     physics: PhysicsParams = field(default_factory=PhysicsParams)
     laser: LaserParams = field(default_factory=LaserParams)
     odometry: OdometryParams = field(default_factory=OdometryParams)
     peers: PeerParams = field(default_factory=PeerParams)
     link: LinkParams = field(default_factory=LinkParams)
-    cuts: tuple = ()                 # chaos: (robot a, robot b, from s, until s): no radio between a and b then
+    cuts: tuple = ()  # chaos: (robot a, robot b, from s, until s): no radio between a and b then
 
     def __post_init__(self):
         if not self.tick > 0.0 or self.substeps < 1:
-            raise ValueError(f"WorldParams needs tick > 0 s and substeps >= 1, got "
-                             f"{self.tick}, {self.substeps}")
+            raise ValueError(
+                f"WorldParams needs tick > 0 s and substeps >= 1, got {self.tick}, {self.substeps}"
+            )
 
 
 @dataclass(frozen=True)
@@ -52,7 +68,7 @@ class TickOutput:
     peers: dict
     links: dict
     truth: TruthFrame
-    last: bool = False     # a log replay's last tick: the source stops after publishing it
+    last: bool = False  # a log replay's last tick: the source stops after publishing it
 
 
 def forced_loss(cuts, robot_ids, stamp: float) -> np.ndarray | None:
@@ -75,9 +91,16 @@ def link_rows(ids, seq: int, stamp: float, table, in_flight: dict) -> dict:
     distance, crossed, loss = table
     rows = {}
     for i, rid in enumerate(ids):
-        entries = tuple(LinkEntry(peer=ids[j], distance_m=float(distance[i, j]),
-                                  walls=int(crossed[i, j]), loss=float(loss[i, j]))
-                        for j in range(len(ids)) if j != i)
+        entries = tuple(
+            LinkEntry(
+                peer=ids[j],
+                distance_m=float(distance[i, j]),
+                walls=int(crossed[i, j]),
+                loss=float(loss[i, j]),
+            )
+            for j in range(len(ids))
+            if j != i
+        )
         flying = tuple(InFlight(peer=s, frames=n) for s, n in sorted(in_flight.get(rid, {}).items()))
         rows[rid] = LinkRow(robot=rid, seq=seq, stamp=stamp, links=entries, in_flight=flying)
     return rows
@@ -130,21 +153,41 @@ class World:
         scans, odometry, peers = {}, {}, {}
         for i, rid in enumerate(ids):
             others = np.delete(xy, i, axis=0)
-            ranges = laser_ranges(self._true[i], others, self._walls, p.laser,
-                                  p.physics.robot_radius, self.rng)
+            ranges = laser_ranges(
+                self._true[i], others, self._walls, p.laser, p.physics.robot_radius, self.rng
+            )
             odom = tuple(float(v) for v in self._odom[i])
-            scans[rid] = LaserScan(robot=rid, seq=seq, stamp=stamp, angle_min=p.laser.angle_min,
-                                   angle_increment=p.laser.angle_increment,
-                                   range_max=p.laser.range_max, ranges=ranges, odom=odom)
-            odometry[rid] = Odometry(robot=rid, seq=seq, stamp=stamp, pose=odom,
-                                     twist=(float(twist[i, 0]), float(twist[i, 1])))
+            scans[rid] = LaserScan(
+                robot=rid,
+                seq=seq,
+                stamp=stamp,
+                angle_min=p.laser.angle_min,
+                angle_increment=p.laser.angle_increment,
+                range_max=p.laser.range_max,
+                ranges=ranges,
+                odom=odom,
+            )
+            odometry[rid] = Odometry(
+                robot=rid, seq=seq, stamp=stamp, pose=odom, twist=(float(twist[i, 0]), float(twist[i, 1]))
+            )
         for i, seen in enumerate(detect_peers(self._true, self._walls, p.peers, self.rng)):
             sightings = tuple(PeerSighting(peer=ids[j], range_m=r, bearing=b) for j, r, b in seen)
             peers[ids[i]] = PeerDetections(robot=ids[i], seq=seq, stamp=stamp, sightings=sightings)
-        links = link_rows(ids, seq, stamp, link_table(xy, self._walls, p.link, forced_loss(self.params.cuts, self.robot_ids, stamp)),
-                          in_flight)
-        truth = TruthFrame(seq=seq, stamp=stamp, robots=ids, poses=self._true.copy(),
-                           odom_origins=self._odom_origins.copy(),
-                           source_stamps=np.full(len(ids), stamp))
-        return TickOutput(seq=seq, stamp=stamp, scans=scans, odometry=odometry, peers=peers,
-                          links=links, truth=truth)
+        links = link_rows(
+            ids,
+            seq,
+            stamp,
+            link_table(xy, self._walls, p.link, forced_loss(self.params.cuts, self.robot_ids, stamp)),
+            in_flight,
+        )
+        truth = TruthFrame(
+            seq=seq,
+            stamp=stamp,
+            robots=ids,
+            poses=self._true.copy(),
+            odom_origins=self._odom_origins.copy(),
+            source_stamps=np.full(len(ids), stamp),
+        )
+        return TickOutput(
+            seq=seq, stamp=stamp, scans=scans, odometry=odometry, peers=peers, links=links, truth=truth
+        )

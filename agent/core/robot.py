@@ -7,6 +7,7 @@ fleet of the tests): pure.
   ``take_job_results`` feeds the merge jobs' results back. The caller sends the messages and
   may time the jobs.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
@@ -14,8 +15,15 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from agent.core.explore.explorer import ExploreParams, ExplorerState, explore_step
-from agent.core.meeting.coordinator import (MeetingParams, MeetingState, avoid_goals, fused_map,
-                                            meeting_job_done, meeting_step, set_goal)
+from agent.core.meeting.coordinator import (
+    MeetingParams,
+    MeetingState,
+    avoid_goals,
+    fused_map,
+    meeting_job_done,
+    meeting_step,
+    set_goal,
+)
 from agent.core.slam.appendlog import AppendLog
 from agent.core.slam.step import SlamParams, SlamState, finished, slam_step
 from protocol.grid import GridGeometry, occupancy_int8
@@ -26,9 +34,11 @@ from protocol.messages import LaserScan
 class RobotParams:
     slam: SlamParams = field(default_factory=SlamParams)
     explore: ExploreParams = field(default_factory=ExploreParams)
-    peer_mask_radius_m: float = 0.45  # beams ending this close to a sighted peer's centre are kept out of SLAM, m
-    drive: bool = True                # False: SLAM and merging only, the robot is driven from outside
-                                      # (a log replay, teleoperation) and commands are zero
+    peer_mask_radius_m: float = (
+        0.45  # beams ending this close to a sighted peer's centre are kept out of SLAM, m
+    )
+    drive: bool = True  # False: SLAM and merging only, the robot is driven from outside
+    # (a log replay, teleoperation) and commands are zero
 
 
 @dataclass(frozen=True)
@@ -42,7 +52,7 @@ class RobotState:
     explorer_status: str = "starting"
     scans_processed: int = 0
     last_stamp: float = 0.0
-    scan_ticks: AppendLog = AppendLog(2)   # (seq, stamp s) of every scan SLAM processed, in order
+    scan_ticks: AppendLog = AppendLog(2)  # (seq, stamp s) of every scan SLAM processed, in order
 
 
 def robot_init() -> RobotState:
@@ -65,27 +75,41 @@ def beams_off_peers(ranges, angles, sightings, radius_m: float) -> np.ndarray:
     px, py = peers[:, 0] * np.cos(peers[:, 1]), peers[:, 0] * np.sin(peers[:, 1])
     ex, ey = ranges * np.cos(angles), ranges * np.sin(angles)
     d2 = (ex[:, None] - px[None, :]) ** 2 + (ey[:, None] - py[None, :]) ** 2
-    return (d2 > radius_m ** 2).all(axis=1)
+    return (d2 > radius_m**2).all(axis=1)
 
 
-def robot_step(state: RobotState, scan: LaserScan, params: RobotParams, sightings=(),
-               avoid_goals=(), explore_map=None) -> tuple[RobotState, float, float]:
+def robot_step(
+    state: RobotState, scan: LaserScan, params: RobotParams, sightings=(), avoid_goals=(), explore_map=None
+) -> tuple[RobotState, float, float]:
     """One scan: SLAM on the beams that did not hit a sighted peer (``sightings``: (range m,
     bearing rad) of robots seen at this scan), then exploration on the whole scan, on the
     SLAM grid or, if given, on ``explore_map`` = (float32 log-odds, GridGeometry) in the same
     map frame (e.g. the cluster's fused map)."""
     angles = beam_angles(scan)
     keep = beams_off_peers(scan.ranges, angles, sightings, params.peer_mask_radius_m)
-    slam = slam_step(state.slam, scan.ranges[keep], angles[keep], scan.range_max, scan.odom,
-                     params.slam)
-    state = replace(state, slam=slam, scans_processed=state.scans_processed + 1, last_stamp=scan.stamp,
-                    scan_ticks=state.scan_ticks.appended((scan.seq, scan.stamp)))
+    slam = slam_step(state.slam, scan.ranges[keep], angles[keep], scan.range_max, scan.odom, params.slam)
+    state = replace(
+        state,
+        slam=slam,
+        scans_processed=state.scans_processed + 1,
+        last_stamp=scan.stamp,
+        scan_ticks=state.scan_ticks.appended((scan.seq, scan.stamp)),
+    )
     if not params.drive:
         return replace(state, explorer_status="driven"), 0.0, 0.0
     logodds, geometry = (slam.grid.logodds, slam.grid.geometry) if explore_map is None else explore_map
     explorer, v, w, status = explore_step(
-        state.explorer, logodds, geometry, slam.pose, scan.ranges, angles,
-        scan.range_max, scan.stamp, params.explore, avoid_goals)
+        state.explorer,
+        logodds,
+        geometry,
+        slam.pose,
+        scan.ranges,
+        angles,
+        scan.range_max,
+        scan.stamp,
+        params.explore,
+        avoid_goals,
+    )
     return replace(state, explorer=explorer, explorer_status=status), v, w
 
 
@@ -113,21 +137,39 @@ def robot_map(state: RobotState) -> tuple[np.ndarray, GridGeometry]:
     return occupancy_int8(g.logodds), g.geometry
 
 
-def agent_tick(robot: RobotState, meeting: MeetingState, scan: LaserScan, detections, heard,
-               robot_params: RobotParams, meeting_params: MeetingParams):
+def agent_tick(
+    robot: RobotState,
+    meeting: MeetingState,
+    scan: LaserScan,
+    detections,
+    heard,
+    robot_params: RobotParams,
+    meeting_params: MeetingParams,
+):
     """``detections``: this scan's PeerSightings; ``heard``: peer messages admitted by the
     radio since the last scan. Returns (robot, meeting, v m/s, w rad/s, outgoing messages,
     merge jobs, merge events)."""
     explore_map = None
     if robot.slam is not None and meeting.layer is not None:
         meeting, explore_map = fused_map(meeting, robot.slam)
-    robot, v, w = robot_step(robot, scan, robot_params,
-                             tuple((s.range_m, s.bearing) for s in detections),
-                             avoid_goals(meeting), explore_map=explore_map)
+    robot, v, w = robot_step(
+        robot,
+        scan,
+        robot_params,
+        tuple((s.range_m, s.bearing) for s in detections),
+        avoid_goals(meeting),
+        explore_map=explore_map,
+    )
     meeting = set_goal(meeting, robot.explorer.goal)
     meeting, outgoing, jobs, events = meeting_step(
-        meeting, t=scan.stamp, slam=robot.slam, scan=scan, sightings=detections, heard=tuple(heard),
-        params=meeting_params)
+        meeting,
+        t=scan.stamp,
+        slam=robot.slam,
+        scan=scan,
+        sightings=detections,
+        heard=tuple(heard),
+        params=meeting_params,
+    )
     return robot, meeting, v, w, outgoing, jobs, events
 
 

@@ -10,6 +10,7 @@ Merge jobs (a search can take seconds of wall time on a loaded machine) run on o
 thread in real time, so the scan loop never waits for one and takes their results at its
 next scans; in lockstep they run in the tick that asks for them, so a seed gives the same run.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -35,18 +36,28 @@ from agent.shell.peer_radio import PeerRadio
 from protocol import codec
 from protocol.argtypes import positive
 from protocol.keys import Keys
-from protocol.messages import (MAX_TRAJECTORY, AgentStatus, LaserScan, LinkRow, MapSnapshot, MergeReport,
-                               PeerDetections, Stop, Trajectory, VelocityCommand)
+from protocol.messages import (
+    MAX_TRAJECTORY,
+    AgentStatus,
+    LaserScan,
+    LinkRow,
+    MapSnapshot,
+    MergeReport,
+    PeerDetections,
+    Stop,
+    Trajectory,
+    VelocityCommand,
+)
 from protocol.net import open_session
 from protocol.schema import ProtocolError
 
-PEER_WAIT_S = 0.5      # longest wait for a tick's peer detections once its scan is here, wall s
+PEER_WAIT_S = 0.5  # longest wait for a tick's peer detections once its scan is here, wall s
 LOCKSTEP_WAIT_S = 60.0  # the same in lockstep, where the world waits for us anyway: long enough
-                        # for any load, so a seed gives the same run; bounded, and said when it expires
-KEPT_TICKS = 32        # peer detections kept per tick, for the most recent ticks
+# for any load, so a seed gives the same run; bounded, and said when it expires
+KEPT_TICKS = 32  # peer detections kept per tick, for the most recent ticks
 JOB_CLOSE_WAIT_S = 2.0  # at exit, how long a merge job still running is waited for, wall s
 SNAPSHOT_CELLS = 4_000_000  # a map this large is published every --map-every s; a larger one
-                            # proportionally less often (a snapshot costs ~25 ns per cell)
+# proportionally less often (a snapshot costs ~25 ns per cell)
 
 
 class Inbox:
@@ -70,6 +81,7 @@ class Inbox:
                 else:
                     self._latest[kind] = payload
                 self._cond.notify_all()
+
         return on_sample
 
     def wait(self, timeout: float) -> tuple[dict[str, bytes], dict[str, list]]:
@@ -102,7 +114,7 @@ class JobWorker:
     def __init__(self, run):
         self._run = run
         self._todo: queue.SimpleQueue = queue.SimpleQueue()
-        self._done: deque = deque()      # (job, result or exception); deque ends are thread-safe
+        self._done: deque = deque()  # (job, result or exception); deque ends are thread-safe
         self._thread = threading.Thread(target=self._loop, name="merge-jobs", daemon=True)
         self._thread.start()
 
@@ -127,15 +139,26 @@ class JobWorker:
         while (job := self._todo.get()) is not None:
             try:
                 result = self._run(job)
-            except BaseException as e:   # handed to the loop, which raises it
+            except BaseException as e:  # handed to the loop, which raises it
                 result = e
             self._done.append((job, result))
 
 
 class AgentNode:
-    def __init__(self, robot: str, keys: Keys, session, params: RobotParams, map_every_s: float,
-                 peer_detector: bool = True, mode: str = "single", alpha: float = 7.0, seed: int = 0,
-                 lockstep: bool = False, log=sys.stderr):
+    def __init__(
+        self,
+        robot: str,
+        keys: Keys,
+        session,
+        params: RobotParams,
+        map_every_s: float,
+        peer_detector: bool = True,
+        mode: str = "single",
+        alpha: float = 7.0,
+        seed: int = 0,
+        lockstep: bool = False,
+        log=sys.stderr,
+    ):
         self.robot, self.keys, self.session, self.log = robot, keys, session, log
         self.params = params
         self.state = robot_init()
@@ -149,27 +172,36 @@ class AgentNode:
         self.last_map_stamp: float | None = None
         self.dropped = 0
         self.bad = 0
-        self.detections: dict[int, PeerDetections] = {}   # by tick, the most recent ticks
-        self.link_rows: dict[int, LinkRow] = {}            # by tick, the most recent ticks
+        self.detections: dict[int, PeerDetections] = {}  # by tick, the most recent ticks
+        self.link_rows: dict[int, LinkRow] = {}  # by tick, the most recent ticks
         self.seed = seed
         self.meeting_params = params_for_mode(mode, alpha)
         self.meeting = meeting_init(robot, self.meeting_params, next_id=seed * 100_000)
-        self.job_cpu_ms: dict[int, float] = {}   # by job id, until its result is taken
+        self.job_cpu_ms: dict[int, float] = {}  # by job id, until its result is taken
         self.jobs = None if lockstep or mode == "single" else JobWorker(self._run_job)
         s = session
-        self._subs = [s.declare_subscriber(keys.scan(robot), self.inbox.callback("scan")),
-                      s.declare_subscriber(keys.peers(robot), self.inbox.callback("peers")),
-                      s.declare_subscriber(keys.stop, self.inbox.callback("stop"))]
-        if mode != "single":     # link rows serve the radio only (a robot alone has none)
+        self._subs = [
+            s.declare_subscriber(keys.scan(robot), self.inbox.callback("scan")),
+            s.declare_subscriber(keys.peers(robot), self.inbox.callback("peers")),
+            s.declare_subscriber(keys.stop, self.inbox.callback("stop")),
+        ]
+        if mode != "single":  # link rows serve the radio only (a robot alone has none)
             self._subs.append(s.declare_subscriber(keys.links(robot), self.inbox.callback("links")))
-        self._queries = [s.declare_queryable(keys.map(robot), zenoh.handlers.FifoChannel(16)),
-                         s.declare_queryable(keys.trajectory(robot), zenoh.handlers.FifoChannel(16))]
+        self._queries = [
+            s.declare_queryable(keys.map(robot), zenoh.handlers.FifoChannel(16)),
+            s.declare_queryable(keys.trajectory(robot), zenoh.handlers.FifoChannel(16)),
+        ]
         self._cmd_pub = s.declare_publisher(keys.cmd(robot), congestion_control=zenoh.CongestionControl.BLOCK)
         self._status_pub = s.declare_publisher(keys.status(robot))
         self._map_pub = s.declare_publisher(keys.map(robot), congestion_control=zenoh.CongestionControl.BLOCK)
-        self._merge_pub = s.declare_publisher(keys.merges(robot), congestion_control=zenoh.CongestionControl.BLOCK)
-        self.radio = None if mode == "single" else PeerRadio(
-            robot, keys, s, self.inbox, RadioGate(), np.random.default_rng([seed, 1]), log=log)
+        self._merge_pub = s.declare_publisher(
+            keys.merges(robot), congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        self.radio = (
+            None
+            if mode == "single"
+            else PeerRadio(robot, keys, s, self.inbox, RadioGate(), np.random.default_rng([seed, 1]), log=log)
+        )
         # Declared last: whoever sees this token can rely on the subscriptions above.
         self._token = s.liveliness().declare_token(keys.alive(robot))
 
@@ -198,7 +230,10 @@ class AgentNode:
 
     def _file(self, queued: dict[str, list]) -> None:
         """File queued peer detections and link rows by tick, radio frames in the radio."""
-        for kind, cls, store in (("peers", PeerDetections, self.detections), ("links", LinkRow, self.link_rows)):
+        for kind, cls, store in (
+            ("peers", PeerDetections, self.detections),
+            ("links", LinkRow, self.link_rows),
+        ):
             for _, payload in queued.get(kind, ()):
                 m = self._decode(payload, cls)
                 if m is not None and m.robot == self.robot:
@@ -224,8 +259,11 @@ class AgentNode:
             left = deadline - time.monotonic()
             if left <= 0:
                 if self.tick_wait_s > PEER_WAIT_S:
-                    print(f"agent {self.robot}: tick {seq} still incomplete after {self.tick_wait_s:g} s; "
-                          "going on without the rest (this run may not repeat)", file=self.log)
+                    print(
+                        f"agent {self.robot}: tick {seq} still incomplete after {self.tick_wait_s:g} s; "
+                        "going on without the rest (this run may not repeat)",
+                        file=self.log,
+                    )
                 return
             self._file(self.inbox.wait_queued(left))
 
@@ -245,7 +283,8 @@ class AgentNode:
             self.radio.begin_tick(scan.seq)
             heard = self.radio.take(self.link_rows.get(scan.seq), scan.stamp)
         self.state, self.meeting, v, w, outgoing, jobs, events = agent_tick(
-            self.state, self.meeting, scan, detections, heard, self.params, self.meeting_params)
+            self.state, self.meeting, scan, detections, heard, self.params, self.meeting_params
+        )
         if self.jobs is None:
             done = [(job, self._run_job(job)) for job in jobs]
         else:
@@ -284,8 +323,11 @@ class AgentNode:
 
     def _report(self, e, cpu_ms: float) -> None:
         T = tuple(float(x) for x in e.T_a_b) if e.T_a_b is not None else (0.0, 0.0, 0.0)
-        self._merge_pub.put(codec.encode(MergeReport(self.robot, e.stamp, e.kind, e.peer, T, float(e.omega),
-                                                     e.reason[:256], cpu_ms)))
+        self._merge_pub.put(
+            codec.encode(
+                MergeReport(self.robot, e.stamp, e.kind, e.peer, T, float(e.omega), e.reason[:256], cpu_ms)
+            )
+        )
 
     def _status(self, scan: LaserScan) -> AgentStatus:
         st = self.state
@@ -294,21 +336,35 @@ class AgentNode:
         members, frame, T, digest = cluster_view(self.meeting, self.robot)
         r = self.radio
         return AgentStatus(
-            robot=self.robot, seq=scan.seq, stamp=scan.stamp, state=st.explorer_status,
-            pose=pose, odom_pose=tuple(scan.odom), map_rows=rows, map_cols=cols,
-            scans_processed=st.scans_processed, scans_dropped=self.dropped, bad_messages=self.bad,
+            robot=self.robot,
+            seq=scan.seq,
+            stamp=scan.stamp,
+            state=st.explorer_status,
+            pose=pose,
+            odom_pose=tuple(scan.odom),
+            map_rows=rows,
+            map_cols=cols,
+            scans_processed=st.scans_processed,
+            scans_dropped=self.dropped,
+            bad_messages=self.bad,
             cpu_s=time.process_time(),
-            max_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, pid=os.getpid(),
-            cluster_frame=frame, cluster_members=tuple(members), T_frame_robot=tuple(float(x) for x in T),
+            max_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+            pid=os.getpid(),
+            cluster_frame=frame,
+            cluster_members=tuple(members),
+            T_frame_robot=tuple(float(x) for x in T),
             cluster_digest=digest,
-            radio_bytes_sent=r.bytes_sent if r else 0, radio_bytes_received=r.bytes_received if r else 0,
-            radio_frames_lost=r.frames_lost if r else 0)
+            radio_bytes_sent=r.bytes_sent if r else 0,
+            radio_bytes_received=r.bytes_received if r else 0,
+            radio_frames_lost=r.frames_lost if r else 0,
+        )
 
     def _snapshot(self, seq: int, stamp: float) -> MapSnapshot:
         occupancy, g = robot_map(self.state)
         members = cluster_view(self.meeting, self.robot)[0]
-        return MapSnapshot(self.robot, seq, stamp, g.resolution, (g.origin_x, g.origin_y), occupancy,
-                           tuple(members))
+        return MapSnapshot(
+            self.robot, seq, stamp, g.resolution, (g.origin_x, g.origin_y), occupancy, tuple(members)
+        )
 
     def _trajectory(self) -> Trajectory:
         """Solves the loops still waiting first (the end of a run asks for this before the
@@ -318,8 +374,10 @@ class AgentNode:
         return Trajectory(self.robot, seqs, stamps, poses)
 
     def _answer_queries(self) -> None:
-        answers = ((self.keys.map(self.robot), lambda: self._snapshot(self.last_seq or 0, self.state.last_stamp)),
-                   (self.keys.trajectory(self.robot), self._trajectory))
+        answers = (
+            (self.keys.map(self.robot), lambda: self._snapshot(self.last_seq or 0, self.state.last_stamp)),
+            (self.keys.trajectory(self.robot), self._trajectory),
+        )
         for queries, (key, answer) in zip(self._queries, answers):
             while (q := queries.try_recv()) is not None:
                 with q:
@@ -340,28 +398,66 @@ class AgentNode:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--id", required=True, help="robot id (letters, digits, _ or -), e.g. r1")
     p.add_argument("--run", required=True, help="run id: the key prefix shared with the world")
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
-                   help="zenoh endpoint to listen on (default tcp/127.0.0.1:0, OS-chosen port)")
-    p.add_argument("--map-every", type=float, default=2.0, metavar="SEC",
-                   help="sim seconds between published map snapshots (default 2; maps above 4 M cells "
-                   "proportionally less often)")
-    p.add_argument("--mode", choices=["single", "basic", "clustered", "global"], default="clustered",
-                   help="map merging with peers: single (none), basic (Birk and Carpin), clustered (the thesis; default), "
-                   "global (radio contact, whole-space search judged on evidence)")
-    p.add_argument("--alpha", type=positive(float), default=7.0, metavar="A",
-                   help="clustered mode: the merge gate's std is A grid cells around the meeting point (default 7)")
-    p.add_argument("--seed", type=int, default=0, metavar="S",
-                   help="seed of this agent's random draws (radio losses, merge search)")
-    p.add_argument("--no-explore", action="store_true",
-                   help="do not drive: SLAM and merging only, the robot is moved from outside (log replay)")
-    p.add_argument("--lockstep", action="store_true",
-                   help="the world runs in lockstep: wait for each tick's peer detections, link row and radio "
-                   f"frames as long as it takes (up to {LOCKSTEP_WAIT_S:g} s), so a seed gives the same run "
-                   f"under any load (default: at most {PEER_WAIT_S:g} s, to keep real time)")
-    p.add_argument("--no-peer-detector", action="store_true",
-                   help="this robot has no peer detector: do not wait for a tick's peer detections")
+    p.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    p.add_argument(
+        "--listen",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="zenoh endpoint to listen on (default tcp/127.0.0.1:0, OS-chosen port)",
+    )
+    p.add_argument(
+        "--map-every",
+        type=float,
+        default=2.0,
+        metavar="SEC",
+        help="sim seconds between published map snapshots (default 2; maps above 4 M cells "
+        "proportionally less often)",
+    )
+    p.add_argument(
+        "--mode",
+        choices=["single", "basic", "clustered", "global"],
+        default="clustered",
+        help="map merging with peers: single (none), basic (Birk and Carpin), clustered (the thesis; default), "
+        "global (radio contact, whole-space search judged on evidence)",
+    )
+    p.add_argument(
+        "--alpha",
+        type=positive(float),
+        default=7.0,
+        metavar="A",
+        help="clustered mode: the merge gate's std is A grid cells around the meeting point (default 7)",
+    )
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        metavar="S",
+        help="seed of this agent's random draws (radio losses, merge search)",
+    )
+    p.add_argument(
+        "--no-explore",
+        action="store_true",
+        help="do not drive: SLAM and merging only, the robot is moved from outside (log replay)",
+    )
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="the world runs in lockstep: wait for each tick's peer detections, link row and radio "
+        f"frames as long as it takes (up to {LOCKSTEP_WAIT_S:g} s), so a seed gives the same run "
+        f"under any load (default: at most {PEER_WAIT_S:g} s, to keep real time)",
+    )
+    p.add_argument(
+        "--no-peer-detector",
+        action="store_true",
+        help="this robot has no peer detector: do not wait for a tick's peer detections",
+    )
 
 
 def run(args) -> int:
@@ -376,12 +472,22 @@ def run(args) -> int:
         return 2
     node = None
     try:
-        node = AgentNode(args.id, keys, session, RobotParams(drive=not args.no_explore), args.map_every,
-                         peer_detector=not args.no_peer_detector, mode=args.mode, alpha=args.alpha,
-                         seed=args.seed, lockstep=args.lockstep)
+        node = AgentNode(
+            args.id,
+            keys,
+            session,
+            RobotParams(drive=not args.no_explore),
+            args.map_every,
+            peer_detector=not args.no_peer_detector,
+            mode=args.mode,
+            alpha=args.alpha,
+            seed=args.seed,
+            lockstep=args.lockstep,
+        )
 
         def on_signal(signum, frame):
             node.stopping = True
+
         signal.signal(signal.SIGTERM, on_signal)
         signal.signal(signal.SIGINT, on_signal)
         print(f"agent {args.id}: ready (pid {os.getpid()})", file=sys.stderr)

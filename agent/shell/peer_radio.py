@@ -8,6 +8,7 @@ its LinkRow) how many to wait for. The receiver takes frames in (tick, sender, i
 and lets the radio gate (agent/core/meeting/radio_gate.py) drop what its link row says it could not hear,
 with its own seeded generator: the same seed gives the same drops in a lockstep run.
 """
+
 from __future__ import annotations
 
 import sys
@@ -27,13 +28,29 @@ KIND = "radio"  # the Inbox kind the radio's subscriptions deliver to
 
 
 class PeerRadio:
-    def __init__(self, robot: str, keys: Keys, session, inbox, gate: RadioGate,
-                 rng: np.random.Generator, log=sys.stderr):
-        self.robot, self.keys, self.session, self.gate, self.rng, self.log = robot, keys, session, gate, rng, log
+    def __init__(
+        self,
+        robot: str,
+        keys: Keys,
+        session,
+        inbox,
+        gate: RadioGate,
+        rng: np.random.Generator,
+        log=sys.stderr,
+    ):
+        self.robot, self.keys, self.session, self.gate, self.rng, self.log = (
+            robot,
+            keys,
+            session,
+            gate,
+            rng,
+            log,
+        )
         on_frame = inbox.callback(KIND)
-        self._subs = [session.declare_subscriber(keys.peer_inbox(robot), on_frame),
-                      session.declare_subscriber(keys.all_beacons, on_frame,
-                                                 allowed_origin=zenoh.Locality.REMOTE)]
+        self._subs = [
+            session.declare_subscriber(keys.peer_inbox(robot), on_frame),
+            session.declare_subscriber(keys.all_beacons, on_frame, allowed_origin=zenoh.Locality.REMOTE),
+        ]
         self._beacon_pub = self._publisher(keys.beacon(robot))
         self._pubs: dict[str, object] = {}
         self.pending: list[RadioFrame] = []
@@ -42,7 +59,7 @@ class PeerRadio:
         self.broadcasts = 0
         self.bytes_sent = 0
         self.bytes_received = 0
-        self.frames_lost = 0   # dropped by the radio gate
+        self.frames_lost = 0  # dropped by the radio gate
         self.bad_frames = 0
 
     # -- sending
@@ -59,15 +76,18 @@ class PeerRadio:
         else:
             pub = self._pubs.get(msg.addressee)
             if pub is None:
-                pub = self._pubs[msg.addressee] = self._publisher(self.keys.peer_to(self.robot, msg.addressee))
+                pub = self._pubs[msg.addressee] = self._publisher(
+                    self.keys.peer_to(self.robot, msg.addressee)
+                )
             pub.put(payload)
             self.sent_to[msg.addressee] += 1
         self.bytes_sent += len(payload)
 
     def _publisher(self, key: str):
         # Frames are counted by the receiver: none may be dropped on the way.
-        return self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
-                                              reliability=zenoh.Reliability.RELIABLE)
+        return self.session.declare_publisher(
+            key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE
+        )
 
     def sent_counts(self) -> tuple[tuple[SentCount, ...], int]:
         """What this tick sent, for the VelocityCommand."""
@@ -104,7 +124,9 @@ class PeerRadio:
         """The peer messages heard from frames sent before the current tick, in a deterministic
         order, after the radio gate. Frames a faster peer already sent on the current tick
         wait for the next one."""
-        frames = sorted((f for f in self.pending if f.tick < self.tick), key=lambda f: (f.tick, f.sender, f.index))
+        frames = sorted(
+            (f for f in self.pending if f.tick < self.tick), key=lambda f: (f.tick, f.sender, f.index)
+        )
         self.pending = [f for f in self.pending if f.tick >= self.tick]
         heard = []
         for f in frames:
@@ -114,7 +136,9 @@ class PeerRadio:
             try:
                 msg = codec.decode(f.payload)
                 if type(msg).__name__ not in PEER_MESSAGE_TYPES or msg.sender != f.sender:
-                    raise ProtocolError("payload", f"{type(msg).__name__} from {f.sender} is not its peer message")
+                    raise ProtocolError(
+                        "payload", f"{type(msg).__name__} from {f.sender} is not its peer message"
+                    )
             except ProtocolError as e:
                 self._bad(f"from {f.sender}: {e}")
                 continue

@@ -31,6 +31,7 @@ pixels is the metric point ((x + 1/2) r, (y + 1/2) r) of a grid with origin (0, 
 and E5's corridors about 2 m wide (35 and 80 px), so the strategies' metric parameters
 (tuned on 5 cm robot maps) meet the sizes they were made for. The tolerances stay in px.
 """
+
 from __future__ import annotations
 
 import math
@@ -53,9 +54,11 @@ from orchestrator.bench import merge_replays
 from orchestrator.bench import slam_accuracy as bench_accuracy
 from orchestrator.outputs import write_json
 
-DEFAULT_DATA = Path(__file__).resolve().parents[3] / "shared" / "datasets" / "map-merging" / "halmstad-robot-maps"
-OCCUPIED_BELOW = 64     # a pixel darker than this is occupied
-FREE_ABOVE = 191        # ... brighter than this is free; in between (the maps' 127) unknown
+DEFAULT_DATA = (
+    Path(__file__).resolve().parents[3] / "shared" / "datasets" / "map-merging" / "halmstad-robot-maps"
+)
+OCCUPIED_BELOW = 64  # a pixel darker than this is occupied
+FREE_ABOVE = 191  # ... brighter than this is free; in between (the maps' 127) unknown
 NO_PRIOR = {"clustered": "needs a MeetingPrior (the peer sighted and localized); there is no prior here"}
 # Params per strategy (the others run with their defaults): ``global`` judges these maps with
 # its pseudo-occupancy verdict (see ``global_search``: their walls carry clutter).
@@ -66,15 +69,15 @@ BENCH_PARAMS = {"global": GlobalSearchParams(verdict=PSEUDO_OCCUPANCY_VERDICT)}
 class MergePairsParams:
     """The bench's conventions and thresholds."""
 
-    resolution_m: float = 0.025     # nominal metres per pixel of the maps (see the module docstring), m
-    tolerance_px: float = 10.0      # a right proposal is within this of the truth at b's key-point centroid, px
-    tolerance_deg: float = 2.0      # ... and within this in heading, degrees
-    near_px: float = 40.0           # a near miss is within this, px
-    near_deg: float = 5.0           # ... and this, degrees
-    outlier_factor: float = 5.0     # a key-point pair is an outlier above this x the median residual
+    resolution_m: float = 0.025  # nominal metres per pixel of the maps (see the module docstring), m
+    tolerance_px: float = 10.0  # a right proposal is within this of the truth at b's key-point centroid, px
+    tolerance_deg: float = 2.0  # ... and within this in heading, degrees
+    near_px: float = 40.0  # a near miss is within this, px
+    near_deg: float = 5.0  # ... and this, degrees
+    outlier_factor: float = 5.0  # a key-point pair is an outlier above this x the median residual
     outlier_floor_px: float = 30.0  # ... and above this, px
     wall_agreement_px: float = 2.0  # a wall pixel of b agrees when this close to a wall of a, px
-    seed: int = 0                   # the strategies' generators are seeded (seed, pair index)
+    seed: int = 0  # the strategies' generators are seeded (seed, pair index)
 
     def __post_init__(self):
         if not self.resolution_m > 0.0:
@@ -82,7 +85,9 @@ class MergePairsParams:
         if not (0.0 < self.tolerance_px <= self.near_px and 0.0 < self.tolerance_deg <= self.near_deg):
             raise ValueError("MergePairsParams: need 0 < tolerance <= near, in px and in degrees")
         if not self.wall_agreement_px >= 0.0:
-            raise ValueError(f"MergePairsParams: wall_agreement_px must be >= 0, got {self.wall_agreement_px}")
+            raise ValueError(
+                f"MergePairsParams: wall_agreement_px must be >= 0, got {self.wall_agreement_px}"
+            )
         if not (self.outlier_factor > 1.0 and self.outlier_floor_px >= 0.0):
             raise ValueError("MergePairsParams: need outlier_factor > 1 and outlier_floor_px >= 0")
 
@@ -106,9 +111,11 @@ def rigid_fit(points_b: np.ndarray, points_a: np.ndarray) -> np.ndarray:
     Umeyama without scale); points [n, 2] in any one unit, n >= 2 and not all coincident."""
     points_b, points_a = np.asarray(points_b, float), np.asarray(points_a, float)
     if points_b.shape != points_a.shape or points_b.ndim != 2 or points_b.shape[1] != 2 or len(points_b) < 2:
-        raise ValueError(f"rigid_fit: need two [n, 2] arrays with n >= 2, got {points_b.shape} and {points_a.shape}")
+        raise ValueError(
+            f"rigid_fit: need two [n, 2] arrays with n >= 2, got {points_b.shape} and {points_a.shape}"
+        )
     mean_b, mean_a = points_b.mean(axis=0), points_a.mean(axis=0)
-    cross = (points_b - mean_b).T @ (points_a - mean_a)        # sum of b a^T
+    cross = (points_b - mean_b).T @ (points_a - mean_a)  # sum of b a^T
     sin = cross[0, 1] - cross[1, 0]
     cos = cross[0, 0] + cross[1, 1]
     if math.hypot(sin, cos) == 0.0:
@@ -134,15 +141,24 @@ def robust_rigid_fit(points_b: np.ndarray, points_a: np.ndarray, params: MergePa
         if inlier.sum() <= 3 or residual[worst] <= limit:
             break
         inlier[worst] = False
-    return TruthFit(T, points_b[inlier].mean(axis=0), int(inlier.sum()), int((~inlier).sum()),
-                    float(residual[inlier].mean()), float(residual[inlier].max()))
+    return TruthFit(
+        T,
+        points_b[inlier].mean(axis=0),
+        int(inlier.sum()),
+        int((~inlier).sum()),
+        float(residual[inlier].mean()),
+        float(residual[inlier].max()),
+    )
 
 
 def transform_error(T_est, T_true, pivot_b) -> tuple[float, float]:
     """(distance m between where T_est and T_true put ``pivot_b`` (m, frame b), |heading
     difference| rad)."""
     pivot = np.asarray(pivot_b, float).reshape(1, 2)
-    d = transform_points(np.asarray(T_est, float), pivot)[0] - transform_points(np.asarray(T_true, float), pivot)[0]
+    d = (
+        transform_points(np.asarray(T_est, float), pivot)[0]
+        - transform_points(np.asarray(T_true, float), pivot)[0]
+    )
     return float(math.hypot(d[0], d[1])), abs(float(wrap(float(T_est[2]) - float(T_true[2]))))
 
 
@@ -151,8 +167,14 @@ def wall_distance_px(occupancy: np.ndarray) -> np.ndarray:
     return distance_transform_edt(occupancy != 100)
 
 
-def wall_agreement(occupancy_a: np.ndarray, wall_distance_a: np.ndarray, occupancy_b: np.ndarray,
-                   T_a_b, resolution_m: float, tolerance_px: float) -> float:
+def wall_agreement(
+    occupancy_a: np.ndarray,
+    wall_distance_a: np.ndarray,
+    occupancy_b: np.ndarray,
+    T_a_b,
+    resolution_m: float,
+    tolerance_px: float,
+) -> float:
     """Of b's wall cells that ``T_a_b`` (m, rad; both grids with origin 0, 0 and cells of
     ``resolution_m``) puts on a's known cells, the fraction within ``tolerance_px`` of a wall
     of a (``wall_distance_a`` from ``wall_distance_px``); nan when none lands there."""
@@ -243,18 +265,29 @@ def find_pairs(data_dir: Path, resolution_m: float) -> list[MapPair]:
     pairs = []
     for _, paths in sorted(by_env.items()):
         for i, path_a in enumerate(paths):
-            for path_b in paths[i + 1:]:
+            for path_b in paths[i + 1 :]:
                 a, b = path_a.stem, path_b.stem
                 forward, backward = notes / f"association_{a}_{b}.npy", notes / f"association_{b}_{a}.npy"
                 if not (forward.exists() or backward.exists()):
                     continue
-                kp_a, kp_b = load_keypoints(notes / f"keypoints_{a}.npy"), load_keypoints(notes / f"keypoints_{b}.npy")
+                kp_a, kp_b = (
+                    load_keypoints(notes / f"keypoints_{a}.npy"),
+                    load_keypoints(notes / f"keypoints_{b}.npy"),
+                )
                 if forward.exists():
                     index = load_association(forward, len(kp_a), len(kp_b))
                 else:
                     index = load_association(backward, len(kp_b), len(kp_a))[:, ::-1]
-                pairs.append(MapPair(a, b, path_a, path_b, (kp_a[index[:, 0]] + 0.5) * resolution_m,
-                                     (kp_b[index[:, 1]] + 0.5) * resolution_m))
+                pairs.append(
+                    MapPair(
+                        a,
+                        b,
+                        path_a,
+                        path_b,
+                        (kp_a[index[:, 0]] + 0.5) * resolution_m,
+                        (kp_b[index[:, 1]] + 0.5) * resolution_m,
+                    )
+                )
     return pairs
 
 
@@ -281,23 +314,33 @@ def _summary(rows: list[dict], truth_agreements: list[float | None]) -> dict:
     accepted = [r for r in rows if r["accepted"]]
     near_accepted = [(r, t) for r, t in zip(rows, truth_agreements) if r["accepted"] and r["class"] == "near"]
     times, cpu = [r["time_s"] for r in rows], [r["cpu_s"] for r in rows]
-    return {"applicable": True, "pairs": n,
-            "success_rate": sum(r["class"] == "right" for r in accepted) / n,
-            "successes": sum(r["class"] == "right" for r in accepted),
-            "wrong_accepted": sum(r["class"] != "right" for r in accepted),
-            "near_accepted": len(near_accepted),
-            "near_accepted_better_aligned": sum(_better_aligned(r, t) for r, t in near_accepted),
-            "gross_wrong_accepted": sum(r["class"] == "wrong" for r in accepted),
-            "accepted": len(accepted),
-            "found_rate": sum(r["class"] == "right" for r in rows) / n,
-            "found_or_near_rate": sum(r["class"] != "wrong" for r in rows) / n,
-            "rejected_right": sum(r["class"] == "right" and not r["accepted"] for r in rows),
-            "median_time_s": statistics.median(times), "max_time_s": max(times),
-            "median_cpu_s": statistics.median(cpu), "max_cpu_s": max(cpu)}
+    return {
+        "applicable": True,
+        "pairs": n,
+        "success_rate": sum(r["class"] == "right" for r in accepted) / n,
+        "successes": sum(r["class"] == "right" for r in accepted),
+        "wrong_accepted": sum(r["class"] != "right" for r in accepted),
+        "near_accepted": len(near_accepted),
+        "near_accepted_better_aligned": sum(_better_aligned(r, t) for r, t in near_accepted),
+        "gross_wrong_accepted": sum(r["class"] == "wrong" for r in accepted),
+        "accepted": len(accepted),
+        "found_rate": sum(r["class"] == "right" for r in rows) / n,
+        "found_or_near_rate": sum(r["class"] != "wrong" for r in rows) / n,
+        "rejected_right": sum(r["class"] == "right" and not r["accepted"] for r in rows),
+        "median_time_s": statistics.median(times),
+        "max_time_s": max(times),
+        "median_cpu_s": statistics.median(cpu),
+        "max_cpu_s": max(cpu),
+    }
 
 
-def run_merge_pairs(data_dir: Path, strategies: list[str] | None, log: TextIO = sys.stderr,
-                    params: MergePairsParams = MergePairsParams(), strategy_params: dict | None = None) -> dict:
+def run_merge_pairs(
+    data_dir: Path,
+    strategies: list[str] | None,
+    log: TextIO = sys.stderr,
+    params: MergePairsParams = MergePairsParams(),
+    strategy_params: dict | None = None,
+) -> dict:
     """Run every strategy named (all of ``STRATEGIES`` when None) on every annotated pair of
     ``data_dir`` from no prior and score it (see the module docstring). ``strategy_params``:
     params by strategy name (default ``BENCH_PARAMS``; a strategy not in it runs with its
@@ -313,7 +356,7 @@ def run_merge_pairs(data_dir: Path, strategies: list[str] | None, log: TextIO = 
         raise ValueError(f"{data_dir}: no pair of sensor maps has an association file")
     res = params.resolution_m
     maps: dict[str, tuple[np.ndarray, GridGeometry]] = {}
-    walls: dict[str, np.ndarray] = {}   # per map name, its wall_distance_px
+    walls: dict[str, np.ndarray] = {}  # per map name, its wall_distance_px
     rows: dict[str, list[dict]] = {n: [] for n in names if n not in NO_PRIOR}
     report_pairs, truth_agreements = [], []
     for index, pair in enumerate(pairs):
@@ -325,71 +368,124 @@ def run_merge_pairs(data_dir: Path, strategies: list[str] | None, log: TextIO = 
         (map_a, geom_a), (map_b, geom_b) = maps[pair.name_a], maps[pair.name_b]
 
         def agreement(T_a_b) -> float | None:
-            return _number(wall_agreement(map_a, walls[pair.name_a], map_b, T_a_b, res, params.wall_agreement_px))
+            return _number(
+                wall_agreement(map_a, walls[pair.name_a], map_b, T_a_b, res, params.wall_agreement_px)
+            )
 
-        entry = {"a": pair.name_a, "b": pair.name_b, "keypoint_pairs": truth.inliers + truth.dropped,
-                 "keypoints_dropped": truth.dropped,
-                 "truth": {"x_px": truth.T_a_b[0] / res, "y_px": truth.T_a_b[1] / res,
-                           "theta_deg": math.degrees(truth.T_a_b[2]),
-                           "mean_residual_px": truth.mean_residual_m / res,
-                           "max_residual_px": truth.max_residual_m / res,
-                           "wall_agreement": agreement(truth.T_a_b)},
-                 "proposals": {}}
+        entry = {
+            "a": pair.name_a,
+            "b": pair.name_b,
+            "keypoint_pairs": truth.inliers + truth.dropped,
+            "keypoints_dropped": truth.dropped,
+            "truth": {
+                "x_px": truth.T_a_b[0] / res,
+                "y_px": truth.T_a_b[1] / res,
+                "theta_deg": math.degrees(truth.T_a_b[2]),
+                "mean_residual_px": truth.mean_residual_m / res,
+                "max_residual_px": truth.max_residual_m / res,
+                "wall_agreement": agreement(truth.T_a_b),
+            },
+            "proposals": {},
+        }
         for name in rows:
             strategy = STRATEGIES[name]
             rng = np.random.default_rng([params.seed, index])
             start, start_cpu = time.perf_counter(), time.process_time()
-            decision = strategy.propose(map_a, geom_a, map_b, geom_b, None,
-                                        chosen.get(name, strategy.params_type()), rng)
+            decision = strategy.propose(
+                map_a, geom_a, map_b, geom_b, None, chosen.get(name, strategy.params_type()), rng
+            )
             elapsed, cpu = time.perf_counter() - start, time.process_time() - start_cpu
             metres, radians = transform_error(decision.T_a_b, truth.T_a_b, truth.centroid_b)
             e = decision.evidence
-            row = {"x_px": float(decision.T_a_b[0]) / res, "y_px": float(decision.T_a_b[1]) / res,
-                   "theta_deg": math.degrees(float(decision.T_a_b[2])),
-                   "error_px": metres / res, "error_deg": math.degrees(radians),
-                   "class": _verdict_class(metres / res, math.degrees(radians), params),
-                   "wall_agreement": agreement(decision.T_a_b),
-                   "accepted": bool(decision.accepted), "reason": decision.reason, "time_s": elapsed, "cpu_s": cpu,
-                   "acceptance_index": _number(e.acceptance_index), "ambiguity_margin": _number(e.ambiguity_margin),
-                   "overlap_m2": _number(e.overlap_m2), "wall_contradiction_rate": _number(e.wall_contradiction_rate)}
+            row = {
+                "x_px": float(decision.T_a_b[0]) / res,
+                "y_px": float(decision.T_a_b[1]) / res,
+                "theta_deg": math.degrees(float(decision.T_a_b[2])),
+                "error_px": metres / res,
+                "error_deg": math.degrees(radians),
+                "class": _verdict_class(metres / res, math.degrees(radians), params),
+                "wall_agreement": agreement(decision.T_a_b),
+                "accepted": bool(decision.accepted),
+                "reason": decision.reason,
+                "time_s": elapsed,
+                "cpu_s": cpu,
+                "acceptance_index": _number(e.acceptance_index),
+                "ambiguity_margin": _number(e.ambiguity_margin),
+                "overlap_m2": _number(e.overlap_m2),
+                "wall_contradiction_rate": _number(e.wall_contradiction_rate),
+            }
             rows[name].append(row)
             entry["proposals"][name] = row
-            print(f"{pair.name_a} {pair.name_b} {name}: {row['error_px']:.1f} px {row['error_deg']:.2f} deg "
-                  f"{row['class']}, {'accepted' if row['accepted'] else 'rejected'} ({decision.reason}), "
-                  f"{elapsed:.2f} s", file=log)
+            print(
+                f"{pair.name_a} {pair.name_b} {name}: {row['error_px']:.1f} px {row['error_deg']:.2f} deg "
+                f"{row['class']}, {'accepted' if row['accepted'] else 'rejected'} ({decision.reason}), "
+                f"{elapsed:.2f} s",
+                file=log,
+            )
         report_pairs.append(entry)
         truth_agreements.append(entry["truth"]["wall_agreement"])
-    summaries = {name: {"applicable": False, "reason": NO_PRIOR[name], "success_rate": None, "wrong_accepted": None,
-                        "median_time_s": None} for name in names if name in NO_PRIOR}
-    summaries.update({name: {**_summary(r, truth_agreements), "params": "bench" if name in chosen else "defaults"}
-                      for name, r in rows.items()})
-    return {"bench": "merge-pairs", "data": str(data_dir), "resolution_m": res,
-            "tolerance": {"px": params.tolerance_px, "deg": params.tolerance_deg},
-            "near": {"px": params.near_px, "deg": params.near_deg}, "wall_agreement_px": params.wall_agreement_px,
-            "strategies": {n: summaries[n] for n in names}, "pairs": report_pairs}
+    summaries = {
+        name: {
+            "applicable": False,
+            "reason": NO_PRIOR[name],
+            "success_rate": None,
+            "wrong_accepted": None,
+            "median_time_s": None,
+        }
+        for name in names
+        if name in NO_PRIOR
+    }
+    summaries.update(
+        {
+            name: {**_summary(r, truth_agreements), "params": "bench" if name in chosen else "defaults"}
+            for name, r in rows.items()
+        }
+    )
+    return {
+        "bench": "merge-pairs",
+        "data": str(data_dir),
+        "resolution_m": res,
+        "tolerance": {"px": params.tolerance_px, "deg": params.tolerance_deg},
+        "near": {"px": params.near_px, "deg": params.near_deg},
+        "wall_agreement_px": params.wall_agreement_px,
+        "strategies": {n: summaries[n] for n in names},
+        "pairs": report_pairs,
+    }
 
 
 def markdown(report: dict) -> str:
     """The per-strategy table of a ``run_merge_pairs`` report."""
-    lines = [f"{len(report['pairs'])} pairs of {report['data']}, {report['resolution_m']} m per px; right within "
-             f"{report['tolerance']['px']:g} px and {report['tolerance']['deg']:g} deg, near within "
-             f"{report['near']['px']:g} px and {report['near']['deg']:g} deg", "",
-             "| strategy | success | accepted wrong (near / gross) | proposed right | right or near "
-             "| median s (CPU) | max s (CPU) |", "|---|---|---|---|---|---|---|"]
+    lines = [
+        f"{len(report['pairs'])} pairs of {report['data']}, {report['resolution_m']} m per px; right within "
+        f"{report['tolerance']['px']:g} px and {report['tolerance']['deg']:g} deg, near within "
+        f"{report['near']['px']:g} px and {report['near']['deg']:g} deg",
+        "",
+        "| strategy | success | accepted wrong (near / gross) | proposed right | right or near "
+        "| median s (CPU) | max s (CPU) |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for name, s in report["strategies"].items():
         if not s["applicable"]:
             lines.append(f"| {name} | not applicable: {s['reason']} | | | | | |")
             continue
-        lines.append(f"| {name} | {s['successes']}/{s['pairs']} ({100 * s['success_rate']:.0f} %) | "
-                     f"{s['wrong_accepted']} ({s['near_accepted']} / {s['gross_wrong_accepted']}) | "
-                     f"{100 * s['found_rate']:.0f} % | {100 * s['found_or_near_rate']:.0f} % | "
-                     f"{s['median_time_s']:.2f} ({s['median_cpu_s']:.2f}) | "
-                     f"{s['max_time_s']:.2f} ({s['max_cpu_s']:.2f}) |")
-    aligned = [f"{name} {s['near_accepted_better_aligned']} of {s['near_accepted']}"
-               for name, s in report["strategies"].items() if s["applicable"] and s["near_accepted"]]
+        lines.append(
+            f"| {name} | {s['successes']}/{s['pairs']} ({100 * s['success_rate']:.0f} %) | "
+            f"{s['wrong_accepted']} ({s['near_accepted']} / {s['gross_wrong_accepted']}) | "
+            f"{100 * s['found_rate']:.0f} % | {100 * s['found_or_near_rate']:.0f} % | "
+            f"{s['median_time_s']:.2f} ({s['median_cpu_s']:.2f}) | "
+            f"{s['max_time_s']:.2f} ({s['max_cpu_s']:.2f}) |"
+        )
+    aligned = [
+        f"{name} {s['near_accepted_better_aligned']} of {s['near_accepted']}"
+        for name, s in report["strategies"].items()
+        if s["applicable"] and s["near_accepted"]
+    ]
     if aligned:
-        lines += ["", f"Accepted near misses whose walls agree better than the key-point fit's (within "
-                      f"{report['wall_agreement_px']:g} px): " + ", ".join(aligned)]
+        lines += [
+            "",
+            f"Accepted near misses whose walls agree better than the key-point fit's (within "
+            f"{report['wall_agreement_px']:g} px): " + ", ".join(aligned),
+        ]
     return "\n".join(lines) + "\n"
 
 
@@ -399,15 +495,19 @@ def main(args) -> int:
     data = args.data if getattr(args, "data", None) is not None else DEFAULT_DATA
     try:
         report = run_merge_pairs(Path(data), getattr(args, "strategies", None), sys.stderr)
-    except (ValueError, OSError) as e:   # a folder not in the layout, an unreadable map
+    except (ValueError, OSError) as e:  # a folder not in the layout, an unreadable map
         print(f"clusterslam bench merge-pairs: error: {e}", file=sys.stderr)
         return 2
     table = markdown(report)
     logs = bench_accuracy.DEFAULT_DATA
     if all((logs / s.log).is_file() for s in bench_accuracy.LOGS if s.name in merge_replays.REPLAYED):
-        out = getattr(args, "out", None) or Path("runs") / f"bench-merge-pairs-{time.strftime('%Y%m%d-%H%M%S')}"
+        out = (
+            getattr(args, "out", None) or Path("runs") / f"bench-merge-pairs-{time.strftime('%Y%m%d-%H%M%S')}"
+        )
         names = [n for n in report["strategies"] if report["strategies"][n]["applicable"]]
-        report["replays"] = merge_replays.run_merge_replays(logs, out, names, getattr(args, "seed", 1), sys.stderr)
+        report["replays"] = merge_replays.run_merge_replays(
+            logs, out, names, getattr(args, "seed", 1), sys.stderr
+        )
         table += "\n" + merge_replays.markdown(report["replays"])
     else:
         print(f"(no replayed pairs: the logs are not in {logs})", file=sys.stderr)

@@ -10,6 +10,7 @@ heading drift (11.5 deg on mit-csail's first half). Right: within the fleet's fa
 3 degrees, ``orchestrator.scoring.merges``) of the truth; the error is measured at the centre of
 map b's known cells, where an alignment matters.
 """
+
 from __future__ import annotations
 
 import io
@@ -54,17 +55,30 @@ def error_at(T_est, T_true, pivot_b) -> tuple[float, float]:
 
 def replay_pair(spec: LogSpec, data: Path, out: Path, seed: int) -> dict:
     """Replay ``spec`` as two robots; their final maps and the true T_r1_r2."""
-    cfg = RunConfig(world="", robots=2, seed=seed, lockstep=True, speed=1.0, max_sim_time=1e9,
-                    until_coverage=None, out=out, mode="single", log=str(data / spec.log),
-                    reference=spec.reference_path(data),
-                    poses_are_reference=spec.poses_are_reference)
+    cfg = RunConfig(
+        world="",
+        robots=2,
+        seed=seed,
+        lockstep=True,
+        speed=1.0,
+        max_sim_time=1e9,
+        until_coverage=None,
+        out=out,
+        mode="single",
+        log=str(data / spec.log),
+        reference=spec.reference_path(data),
+        poses_are_reference=spec.poses_are_reference,
+    )
     run_fleet(cfg, progress=io.StringIO(), summary_out=io.StringIO())
     rep = json.loads((out / "report.json").read_text())
     T = {rid: rep["per_robot"][rid]["T_world_map"] for rid in ("r1", "r2")}
     if None in T.values() or not all((out / "maps" / f"{rid}.yaml").is_file() for rid in T):
         raise RuntimeError(f"replay of {spec.log} gave no maps or no truth (see {out})")
-    return {"maps": [read_ros_map(out / "maps" / f"{rid}.yaml") for rid in ("r1", "r2")],
-            "T_true": compose(inverse(np.asarray(T["r1"])), np.asarray(T["r2"])), "run": str(out)}
+    return {
+        "maps": [read_ros_map(out / "maps" / f"{rid}.yaml") for rid in ("r1", "r2")],
+        "T_true": compose(inverse(np.asarray(T["r1"])), np.asarray(T["r2"])),
+        "run": str(out),
+    }
 
 
 def run_merge_replays(data: Path, out: Path, strategies, seed: int, log) -> dict:
@@ -80,31 +94,52 @@ def run_merge_replays(data: Path, out: Path, strategies, seed: int, log) -> dict
             strategy = STRATEGIES[name]
             start, start_cpu = time.perf_counter(), time.process_time()
             try:
-                d = strategy.propose(map_a, geom_a, map_b, geom_b, None, strategy.params_type(),
-                                     np.random.default_rng([seed, 7]))
+                d = strategy.propose(
+                    map_a,
+                    geom_a,
+                    map_b,
+                    geom_b,
+                    None,
+                    strategy.params_type(),
+                    np.random.default_rng([seed, 7]),
+                )
             except ValueError as e:
                 entry["proposals"][name] = {"accepted": False, "right": False, "reason": str(e)}
                 continue
             elapsed, cpu = time.perf_counter() - start, time.process_time() - start_cpu
             e_m, e_rad = error_at(d.T_a_b, pair["T_true"], pivot_b)
             right = e_m <= FALSE_MERGE_M and e_rad <= FALSE_MERGE_RAD
-            entry["proposals"][name] = {"accepted": bool(d.accepted), "right": right, "error_m": e_m,
-                                        "error_deg": math.degrees(e_rad), "time_s": elapsed, "cpu_s": cpu,
-                                        "reason": d.reason}
-            print(f"{spec.name} halves, {name}: {e_m:.2f} m {math.degrees(e_rad):.2f} deg, "
-                  f"{'accepted' if d.accepted else 'rejected'} ({d.reason}), {elapsed:.2f} s", file=log)
+            entry["proposals"][name] = {
+                "accepted": bool(d.accepted),
+                "right": right,
+                "error_m": e_m,
+                "error_deg": math.degrees(e_rad),
+                "time_s": elapsed,
+                "cpu_s": cpu,
+                "reason": d.reason,
+            }
+            print(
+                f"{spec.name} halves, {name}: {e_m:.2f} m {math.degrees(e_rad):.2f} deg, "
+                f"{'accepted' if d.accepted else 'rejected'} ({d.reason}), {elapsed:.2f} s",
+                file=log,
+            )
         results[spec.name] = entry
     return {"right_within": {"m": FALSE_MERGE_M, "deg": math.degrees(FALSE_MERGE_RAD)}, "logs": results}
 
 
 def markdown(report: dict) -> str:
-    lines = ["Replays cut into two robots (their final maps, from no prior; right within "
-             f"{report['right_within']['m']} m and {report['right_within']['deg']:g} deg):", "",
-             "| log | strategy | error (m, deg) | verdict | right | time (s) |", "|---|---|---|---|---|---|"]
+    lines = [
+        "Replays cut into two robots (their final maps, from no prior; right within "
+        f"{report['right_within']['m']} m and {report['right_within']['deg']:g} deg):",
+        "",
+        "| log | strategy | error (m, deg) | verdict | right | time (s) |",
+        "|---|---|---|---|---|---|",
+    ]
     for name, entry in report["logs"].items():
         for strategy, p in entry["proposals"].items():
             err = f"{p['error_m']:.2f}, {p['error_deg']:.2f}" if "error_m" in p else "-"
-            lines.append(f"| {name} | {strategy} | {err} | {'accepted' if p['accepted'] else 'rejected'} | "
-                         f"{'yes' if p['right'] else 'no'} | {p.get('time_s', 0.0):.2f} |")
+            lines.append(
+                f"| {name} | {strategy} | {err} | {'accepted' if p['accepted'] else 'rejected'} | "
+                f"{'yes' if p['right'] else 'no'} | {p.get('time_s', 0.0):.2f} |"
+            )
     return "\n".join(lines) + "\n"
-

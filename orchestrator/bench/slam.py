@@ -1,4 +1,5 @@
 """`clusterslam bench ...`: benchmarks that print figures (and write DIR/report.json)."""
+
 from __future__ import annotations
 
 import sys
@@ -57,12 +58,15 @@ def time_slam(scans, params: RobotParams, repeats: int = 3) -> dict:
 
     slam_cpu = _best_cpu_s(slam_only, repeats)
     robot_cpu = _best_cpu_s(whole_robot, repeats)
-    return {"scans": len(scans), "beams": int(len(scans[0].ranges)),
-            "slam_scans_per_cpu_s": len(scans) / slam_cpu,
-            "slam_ms_per_scan": 1e3 * slam_cpu / len(scans),
-            "robot_step_scans_per_cpu_s": len(scans) / robot_cpu,
-            "robot_step_ms_per_scan": 1e3 * robot_cpu / len(scans),
-            "map_cells": final["cells"]}
+    return {
+        "scans": len(scans),
+        "beams": int(len(scans[0].ranges)),
+        "slam_scans_per_cpu_s": len(scans) / slam_cpu,
+        "slam_ms_per_scan": 1e3 * slam_cpu / len(scans),
+        "robot_step_scans_per_cpu_s": len(scans) / robot_cpu,
+        "robot_step_ms_per_scan": 1e3 * robot_cpu / len(scans),
+        "map_cells": final["cells"],
+    }
 
 
 def bench_slam(args) -> dict:
@@ -71,16 +75,20 @@ def bench_slam(args) -> dict:
         scans = record_scans(world, args.scans, args.seed)
         figures[world] = time_slam(scans, RobotParams())
         f = figures[world]
-        print(f"slam {world}: {f['scans']} recorded scans of {f['beams']} beams: "
-              f"{f['slam_scans_per_cpu_s']:.0f} scans per CPU second ({f['slam_ms_per_scan']:.2f} ms); "
-              f"with exploration {f['robot_step_scans_per_cpu_s']:.0f} ({f['robot_step_ms_per_scan']:.2f} ms); "
-              f"map {f['map_cells']} cells")
+        print(
+            f"slam {world}: {f['scans']} recorded scans of {f['beams']} beams: "
+            f"{f['slam_scans_per_cpu_s']:.0f} scans per CPU second ({f['slam_ms_per_scan']:.2f} ms); "
+            f"with exploration {f['robot_step_scans_per_cpu_s']:.0f} ({f['robot_step_ms_per_scan']:.2f} ms); "
+            f"map {f['map_cells']} cells"
+        )
     worlds = {}
     for n in (2, 8, 16):
         w = bench_world(n, args.world_sim_s, args.seed, world="area2")
         worlds[str(n)] = w
-        print(f"world area2, {n:2d} robots: {w['sim_per_wall']:.1f} sim s per wall s "
-              f"({w['ms_per_tick']:.2f} ms per tick)")
+        print(
+            f"world area2, {n:2d} robots: {w['sim_per_wall']:.1f} sim s per wall s "
+            f"({w['ms_per_tick']:.2f} ms per tick)"
+        )
     return {"bench": "slam", "slam": figures, "world_sim_per_wall": worlds}
 
 

@@ -27,6 +27,7 @@ Published, against the authors' own relations (so indicative only): Cartographer
 0.0319 +- 0.0363 m, 0.369 +- 0.365 deg; Intel: Cartographer 0.0229 m, GMapping 0.070 m,
 scan matching only 0.220 m.
 """
+
 from __future__ import annotations
 
 import io
@@ -46,16 +47,16 @@ from orchestrator.run import RunConfig, run_fleet
 from worldsim.replay import load_replay_log
 
 DEFAULT_DATA = Path(__file__).resolve().parents[3] / "shared" / "datasets"
-PUBLISHED_M = {"mit-csail": 0.0319, "intel": 0.0229}   # Cartographer, Hess et al. 2016
+PUBLISHED_M = {"mit-csail": 0.0319, "intel": 0.0229}  # Cartographer, Hess et al. 2016
 
 
 @dataclass(frozen=True)
 class LogSpec:
     name: str
-    log: str                    # path inside the data folder
-    reference: str | None       # a corrected log of the same run, or None
-    poses_are_reference: bool   # the log is corrected: odometry is synthesized
-    goal_m: float               # the issue's goal for the mean translational error, m
+    log: str  # path inside the data folder
+    reference: str | None  # a corrected log of the same run, or None
+    poses_are_reference: bool  # the log is corrected: odometry is synthesized
+    goal_m: float  # the issue's goal for the mean translational error, m
 
     def reference_path(self, data: Path) -> str | None:
         """The corrected log's path in the data folder ``data``, or None."""
@@ -71,10 +72,20 @@ LOGS = (
 
 def run_log(spec: LogSpec, data: Path, out: Path, seed: int) -> dict:
     """Replay one log as one robot (lockstep) and read its figures from the run's report."""
-    cfg = RunConfig(world="", robots=1, seed=seed, lockstep=True, speed=1.0, max_sim_time=1e9,
-                    until_coverage=None, out=out, mode="single", log=str(data / spec.log),
-                    reference=spec.reference_path(data),
-                    poses_are_reference=spec.poses_are_reference)
+    cfg = RunConfig(
+        world="",
+        robots=1,
+        seed=seed,
+        lockstep=True,
+        speed=1.0,
+        max_sim_time=1e9,
+        until_coverage=None,
+        out=out,
+        mode="single",
+        log=str(data / spec.log),
+        reference=spec.reference_path(data),
+        poses_are_reference=spec.poses_are_reference,
+    )
     code = run_fleet(cfg, progress=io.StringIO(), summary_out=io.StringIO())
     rep = json.loads((out / "report.json").read_text())
     robot = rep["per_robot"]["r1"]
@@ -104,32 +115,53 @@ def run_log(spec: LogSpec, data: Path, out: Path, seed: int) -> dict:
     }
 
 
-def reference_figures(spec: LogSpec, data: Path, seed: int, estimate: tuple[np.ndarray, np.ndarray] | None) -> dict:
+def reference_figures(
+    spec: LogSpec, data: Path, seed: int, estimate: tuple[np.ndarray, np.ndarray] | None
+) -> dict:
     """Mean and median (m, deg) of ``reference_corrections`` over the log's reference poses,
     and the relation error of the re-matched poses (a pose that cannot be matched keeps its
     reference pose) against the relations built from the reference (None below 3 poses);
     and the ``scan_check`` of the reference and of ``estimate`` (times [n] s, poses [n, 3];
     None: a run that left no trajectory, no check)."""
-    log, _ = load_replay_log(str(data / spec.log), reference=spec.reference_path(data),
-                             poses_are_reference=spec.poses_are_reference, rng=np.random.default_rng(seed))
+    log, _ = load_replay_log(
+        str(data / spec.log),
+        reference=spec.reference_path(data),
+        poses_are_reference=spec.poses_are_reference,
+        rng=np.random.default_rng(seed),
+    )
     ref = log.reference
     ranges = np.minimum(log.ranges[ref.scan_index], log.range_max)
     rematched = rematched_poses(ranges, log.beam_angles(), ref.poses)
     step = reference_corrections(ref.poses, rematched)
-    figures = {"reference_inconsistency_mean_m": float(np.nanmean(step[:, 0])),
-               "reference_inconsistency_median_m": float(np.nanmedian(step[:, 0])),
-               "reference_inconsistency_mean_deg": float(np.degrees(np.nanmean(step[:, 1]))),
-               "reference_floor_trans_error_mean_m": None, "reference_floor_trans_error_std_m": None,
-               "reference_floor_rot_error_mean_deg": None, "scan_relations": None,
-               **{f"{prefix}_{key}": None for prefix in ("scan_check", "reference_scan_check") for key in SCAN_FIGURES}}
+    figures = {
+        "reference_inconsistency_mean_m": float(np.nanmean(step[:, 0])),
+        "reference_inconsistency_median_m": float(np.nanmedian(step[:, 0])),
+        "reference_inconsistency_mean_deg": float(np.degrees(np.nanmean(step[:, 1]))),
+        "reference_floor_trans_error_mean_m": None,
+        "reference_floor_trans_error_std_m": None,
+        "reference_floor_rot_error_mean_deg": None,
+        "scan_relations": None,
+        **{
+            f"{prefix}_{key}": None
+            for prefix in ("scan_check", "reference_scan_check")
+            for key in SCAN_FIGURES
+        },
+    }
     if len(ref.poses) >= 3:
-        floor = relation_errors(relations_from_reference(ref.t_s, ref.poses), ref.t_s,
-                                np.where(np.isnan(rematched), ref.poses, rematched))
-        figures.update(reference_floor_trans_error_mean_m=floor.trans_error_mean_m,
-                       reference_floor_trans_error_std_m=floor.trans_error_std_m,
-                       reference_floor_rot_error_mean_deg=floor.rot_error_mean_deg)
+        floor = relation_errors(
+            relations_from_reference(ref.t_s, ref.poses),
+            ref.t_s,
+            np.where(np.isnan(rematched), ref.poses, rematched),
+        )
+        figures.update(
+            reference_floor_trans_error_mean_m=floor.trans_error_mean_m,
+            reference_floor_trans_error_std_m=floor.trans_error_std_m,
+            reference_floor_rot_error_mean_deg=floor.rot_error_mean_deg,
+        )
     if len(ref.poses) >= 3 and estimate is not None:
-        checked = scan_check(ranges, log.beam_angles(), ref.t_s, ref.poses, log.odom_poses[ref.scan_index], *estimate)
+        checked = scan_check(
+            ranges, log.beam_angles(), ref.t_s, ref.poses, log.odom_poses[ref.scan_index], *estimate
+        )
         figures["scan_relations"] = checked["relations"]
         for who, prefix in (("estimate", "scan_check"), ("reference", "reference_scan_check")):
             figures.update({f"{prefix}_{key}": checked[who][key] for key in SCAN_FIGURES})
@@ -146,13 +178,19 @@ def main(args) -> int:
     wanted = getattr(args, "logs", None) or names
     unknown = [n for n in wanted if n not in names]
     if unknown:
-        print(f"clusterslam bench: error: no log named {unknown[0]!r}; known: {', '.join(names)}", file=sys.stderr)
+        print(
+            f"clusterslam bench: error: no log named {unknown[0]!r}; known: {', '.join(names)}",
+            file=sys.stderr,
+        )
         return 2
     specs = [s for s in LOGS if s.name in wanted]
     missing = [str(data / s.log) for s in specs if not (data / s.log).is_file()]
     if missing:
-        print(f"clusterslam bench: error: no such log: {missing[0]} (point --data at a folder laid out "
-              f"like ../shared/datasets)", file=sys.stderr)
+        print(
+            f"clusterslam bench: error: no such log: {missing[0]} (point --data at a folder laid out "
+            f"like ../shared/datasets)",
+            file=sys.stderr,
+        )
         return 2
     out = args.out or Path("runs") / f"bench-slam-accuracy-{time.strftime('%Y%m%d-%H%M%S')}"
     logs = {}
@@ -162,29 +200,37 @@ def main(args) -> int:
         estimate = read_tum(tum) if tum.is_file() else None
         r = {**run, **reference_figures(spec, data, args.seed, estimate)}
         logs[spec.name] = r
-        print(f"{spec.name}: {_fmt(r['trans_error_mean_m'])} +- {_fmt(r['trans_error_std_m'])} m, "
-              f"{_fmt(r['rot_error_mean_deg'], 2)} +- {_fmt(r['rot_error_std_deg'], 2)} deg over "
-              f"{r['relations']} relations; {r['scans']} scans, realtime x{_fmt(r['realtime_factor'], 2)}",
-              file=sys.stderr)
-    lines = ["| log | odometry | relations | trans. error (m) | rot. error (deg) | online trans. error (m) "
-             "| goal (m) | realtime factor | reference self-inconsistency (m) | reference floor (m) "
-             "| vs scan relations, estimate / reference: mean (median) m |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+        print(
+            f"{spec.name}: {_fmt(r['trans_error_mean_m'])} +- {_fmt(r['trans_error_std_m'])} m, "
+            f"{_fmt(r['rot_error_mean_deg'], 2)} +- {_fmt(r['rot_error_std_deg'], 2)} deg over "
+            f"{r['relations']} relations; {r['scans']} scans, realtime x{_fmt(r['realtime_factor'], 2)}",
+            file=sys.stderr,
+        )
+    lines = [
+        "| log | odometry | relations | trans. error (m) | rot. error (deg) | online trans. error (m) "
+        "| goal (m) | realtime factor | reference self-inconsistency (m) | reference floor (m) "
+        "| vs scan relations, estimate / reference: mean (median) m |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for name, r in logs.items():
         odo = "synthetic" if "SYNTHESIZED" in r["odometry"] else "raw"
-        lines.append(f"| {name} | {odo} | {r['relations']} | {_fmt(r['trans_error_mean_m'])} +- "
-                     f"{_fmt(r['trans_error_std_m'])} | {_fmt(r['rot_error_mean_deg'], 2)} +- "
-                     f"{_fmt(r['rot_error_std_deg'], 2)} | {_fmt(r['online_trans_error_mean_m'])} +- "
-                     f"{_fmt(r['online_trans_error_std_m'])} | {r['goal_m']} | {_fmt(r['realtime_factor'], 2)} | "
-                     f"{_fmt(r['reference_inconsistency_mean_m'])} | {_fmt(r['reference_floor_trans_error_mean_m'])} | "
-                     f"{_fmt(r['scan_check_trans_error_mean_m'])} ({_fmt(r['scan_check_trans_error_median_m'])}) / "
-                     f"{_fmt(r['reference_scan_check_trans_error_mean_m'])} "
-                     f"({_fmt(r['reference_scan_check_trans_error_median_m'])}) |")
+        lines.append(
+            f"| {name} | {odo} | {r['relations']} | {_fmt(r['trans_error_mean_m'])} +- "
+            f"{_fmt(r['trans_error_std_m'])} | {_fmt(r['rot_error_mean_deg'], 2)} +- "
+            f"{_fmt(r['rot_error_std_deg'], 2)} | {_fmt(r['online_trans_error_mean_m'])} +- "
+            f"{_fmt(r['online_trans_error_std_m'])} | {r['goal_m']} | {_fmt(r['realtime_factor'], 2)} | "
+            f"{_fmt(r['reference_inconsistency_mean_m'])} | {_fmt(r['reference_floor_trans_error_mean_m'])} | "
+            f"{_fmt(r['scan_check_trans_error_mean_m'])} ({_fmt(r['scan_check_trans_error_median_m'])}) / "
+            f"{_fmt(r['reference_scan_check_trans_error_mean_m'])} "
+            f"({_fmt(r['reference_scan_check_trans_error_median_m'])}) |"
+        )
     table = "\n".join(lines) + "\n"
     print(table, end="")
     out.mkdir(parents=True, exist_ok=True)
     (out / "table.md").write_text(table)
-    write_json(out / "report.json", {"bench": "slam-accuracy", "seed": args.seed, "logs": logs,
-                                     "published_cartographer_m": PUBLISHED_M})
+    write_json(
+        out / "report.json",
+        {"bench": "slam-accuracy", "seed": args.seed, "logs": logs, "published_cartographer_m": PUBLISHED_M},
+    )
     print(f"figures written to {out / 'report.json'}", file=sys.stderr)
     return 0 if all(r["exit"] == 0 for r in logs.values()) else 1

@@ -5,6 +5,7 @@ Collective mapping time is the sim time until the best map (a cluster's maps tog
 covers 95 % of the building's reachable free space. 'single' runs one robot alone from each
 thesis start (Tables 5.2 and 5.5 list Robot1 and Robot2); 'basic' and 'clustered' run both.
 """
+
 from __future__ import annotations
 
 import io
@@ -34,23 +35,49 @@ def _world_from_start(area: str, start: int, folder: Path) -> str:
     plan = load_world(area)
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"{area}-start{start + 1}.json"
-    path.write_text(json.dumps({"name": f"{area}-start{start + 1}", "walls": plan.walls.tolist(),
-                                "starts": [list(plan.starts[start])]}))
+    path.write_text(
+        json.dumps(
+            {
+                "name": f"{area}-start{start + 1}",
+                "walls": plan.walls.tolist(),
+                "starts": [list(plan.starts[start])],
+            }
+        )
+    )
     return str(path)
 
 
-def _one_run(world: str, robots: int, mode: str, seed: int, out: Path, max_sim_s: float,
-             alpha: float = 7.0) -> dict:
-    cfg = RunConfig(world=world, robots=robots, seed=seed, lockstep=True, speed=1.0,
-                    max_sim_time=max_sim_s, until_coverage=COVERAGE, out=out, mode=mode, alpha=alpha)
+def _one_run(
+    world: str, robots: int, mode: str, seed: int, out: Path, max_sim_s: float, alpha: float = 7.0
+) -> dict:
+    cfg = RunConfig(
+        world=world,
+        robots=robots,
+        seed=seed,
+        lockstep=True,
+        speed=1.0,
+        max_sim_time=max_sim_s,
+        until_coverage=COVERAGE,
+        out=out,
+        mode=mode,
+        alpha=alpha,
+    )
     code = run_fleet(cfg, progress=io.StringIO(), summary_out=io.StringIO())
     rep = json.loads((out / "report.json").read_text())
     t = rep["time_to_coverage_s"][str(COVERAGE)]
     m = rep["merges"]
-    return {"exit": code, "seed": seed, "mode": mode, "mapping_time_min": None if t is None else t / 60.0,
-            "data_exchanges": m["data_exchanges"], "successful_transformations": m["successful_transformations"],
-            "false_merges": m["false_merges"], "merge_time_ms": m["merge_time_ms"],
-            "merge_error_m": m["merge_error_m"], "out": str(out)}
+    return {
+        "exit": code,
+        "seed": seed,
+        "mode": mode,
+        "mapping_time_min": None if t is None else t / 60.0,
+        "data_exchanges": m["data_exchanges"],
+        "successful_transformations": m["successful_transformations"],
+        "false_merges": m["false_merges"],
+        "merge_time_ms": m["merge_time_ms"],
+        "merge_error_m": m["merge_error_m"],
+        "out": str(out),
+    }
 
 
 def _mean(xs):
@@ -71,16 +98,29 @@ def run_thesis(runs: int, out: Path, max_sim_s: float, log=sys.stderr) -> dict:
                 if mode == "single":
                     for start in (0, 1):
                         world = _world_from_start(area, start, out / "worlds")
-                        r = _one_run(world, 1, mode, seed, out / "runs" / f"{area}-{mode}-start{start + 1}-s{seed}", max_sim_s)
+                        r = _one_run(
+                            world,
+                            1,
+                            mode,
+                            seed,
+                            out / "runs" / f"{area}-{mode}-start{start + 1}-s{seed}",
+                            max_sim_s,
+                        )
                         r["robot"] = f"Robot{start + 1}"
                         results[area][mode].append(r)
-                        print(f"{area} {mode} Robot{start + 1} seed {seed}: {_fmt(r['mapping_time_min'])} min", file=log)
+                        print(
+                            f"{area} {mode} Robot{start + 1} seed {seed}: {_fmt(r['mapping_time_min'])} min",
+                            file=log,
+                        )
                 else:
                     r = _one_run(area, 2, mode, seed, out / "runs" / f"{area}-{mode}-s{seed}", max_sim_s)
                     results[area][mode].append(r)
-                    print(f"{area} {mode} seed {seed}: {_fmt(r['mapping_time_min'])} min, exchanges "
-                          f"{r['data_exchanges']}, successes {r['successful_transformations']}, "
-                          f"false {r['false_merges']}", file=log)
+                    print(
+                        f"{area} {mode} seed {seed}: {_fmt(r['mapping_time_min'])} min, exchanges "
+                        f"{r['data_exchanges']}, successes {r['successful_transformations']}, "
+                        f"false {r['false_merges']}",
+                        file=log,
+                    )
     return results
 
 
@@ -116,30 +156,47 @@ def markdown(results: dict, summary: dict) -> str:
     n = {"area1": ("5.2", "5.3", "5.4"), "area2": ("5.5", "5.6", "5.7")}
     for area in AREAS:
         t_single, t_basic, t_clustered = n[area]
-        lines += [f"### {area}: single robot mapping time (as thesis Table {t_single})", "",
-                  "| run | robot | mapping time (min) |", "|---|---|---|"]
+        lines += [
+            f"### {area}: single robot mapping time (as thesis Table {t_single})",
+            "",
+            "| run | robot | mapping time (min) |",
+            "|---|---|---|",
+        ]
         for r in results[area]["single"]:
             lines.append(f"| seed {r['seed']} | {r['robot']} | {_fmt(r['mapping_time_min'])} |")
         lines += [f"| average | | {_fmt(summary[area]['single']['mapping_time_min'])} |", ""]
         for mode, table in (("basic", t_basic), ("clustered", t_clustered)):
-            lines += [f"### {area}: {mode} (as thesis Table {table})", "",
-                      "| run | data exchanges | successful transformations | false merges | collective mapping time (min) |",
-                      "|---|---|---|---|---|"]
+            lines += [
+                f"### {area}: {mode} (as thesis Table {table})",
+                "",
+                "| run | data exchanges | successful transformations | false merges | collective mapping time (min) |",
+                "|---|---|---|---|---|",
+            ]
             for r in results[area][mode]:
-                lines.append(f"| seed {r['seed']} | {r['data_exchanges']} | {r['successful_transformations']} | "
-                             f"{r['false_merges']} | {_fmt(r['mapping_time_min'])} |")
+                lines.append(
+                    f"| seed {r['seed']} | {r['data_exchanges']} | {r['successful_transformations']} | "
+                    f"{r['false_merges']} | {_fmt(r['mapping_time_min'])} |"
+                )
             s = summary[area][mode]
-            lines += [f"| average | {_fmt(s['data_exchanges'], 1)} | {_fmt(s['successful_transformations'], 1)} | "
-                      f"{s['false_merges']} (total) | {_fmt(s['mapping_time_min'])} |", ""]
-    lines += ["### Summary (as thesis Figures 5.9 and 5.10)", "",
-              "| area | mode | mapping time (min) | thesis | effectiveness | thesis | false merges |",
-              "|---|---|---|---|---|---|---|"]
+            lines += [
+                f"| average | {_fmt(s['data_exchanges'], 1)} | {_fmt(s['successful_transformations'], 1)} | "
+                f"{s['false_merges']} (total) | {_fmt(s['mapping_time_min'])} |",
+                "",
+            ]
+    lines += [
+        "### Summary (as thesis Figures 5.9 and 5.10)",
+        "",
+        "| area | mode | mapping time (min) | thesis | effectiveness | thesis | false merges |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for area in AREAS:
         for mode in MODES:
             s = summary[area][mode]
-            lines.append(f"| {area} | {mode} | {_fmt(s['mapping_time_min'])} | {_fmt(s['thesis_mapping_time_min'])} | "
-                         f"{_fmt(s['transformation_effectiveness'])} | {_fmt(s['thesis_transformation_effectiveness'])} | "
-                         f"{s['false_merges']} |")
+            lines.append(
+                f"| {area} | {mode} | {_fmt(s['mapping_time_min'])} | {_fmt(s['thesis_mapping_time_min'])} | "
+                f"{_fmt(s['transformation_effectiveness'])} | {_fmt(s['thesis_transformation_effectiveness'])} | "
+                f"{s['false_merges']} |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -174,14 +231,34 @@ def main_thesis(args) -> int:
     summary = summarize(results)
     md = markdown(results, summary)
     (out / "tables.md").write_text(md)
-    bar_chart(out / "mapping_time.png", "collective mapping time (min): ours, then the thesis",
-              {f"{a}": {**{m: summary[a][m]["mapping_time_min"] for m in MODES},
-                        **{f"th {m}": summary[a][m]["thesis_mapping_time_min"] for m in MODES}} for a in AREAS})
-    bar_chart(out / "effectiveness.png", "transformation effectiveness: ours, then the thesis",
-              {f"{a}": {**{m: summary[a][m]["transformation_effectiveness"] for m in ("basic", "clustered")},
-                        **{f"th {m}": summary[a][m]["thesis_transformation_effectiveness"] for m in ("basic", "clustered")}}
-               for a in AREAS})
-    write_json(out / "report.json", {"bench": "thesis", "runs": args.runs, "summary": summary, "results": results})
+    bar_chart(
+        out / "mapping_time.png",
+        "collective mapping time (min): ours, then the thesis",
+        {
+            f"{a}": {
+                **{m: summary[a][m]["mapping_time_min"] for m in MODES},
+                **{f"th {m}": summary[a][m]["thesis_mapping_time_min"] for m in MODES},
+            }
+            for a in AREAS
+        },
+    )
+    bar_chart(
+        out / "effectiveness.png",
+        "transformation effectiveness: ours, then the thesis",
+        {
+            f"{a}": {
+                **{m: summary[a][m]["transformation_effectiveness"] for m in ("basic", "clustered")},
+                **{
+                    f"th {m}": summary[a][m]["thesis_transformation_effectiveness"]
+                    for m in ("basic", "clustered")
+                },
+            }
+            for a in AREAS
+        },
+    )
+    write_json(
+        out / "report.json", {"bench": "thesis", "runs": args.runs, "summary": summary, "results": results}
+    )
     print(md)
     print(f"tables, plots and report.json in {out}", file=sys.stderr)
     return 0
@@ -193,18 +270,39 @@ def main_alpha(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     rows = {}
     for alpha in range(1, 11):
-        rows[alpha] = [_one_run("area2", 2, "clustered", k + 1, out / "runs" / f"alpha{alpha}-s{k + 1}",
-                                args.max_sim_time, alpha=float(alpha)) for k in range(args.runs)]
+        rows[alpha] = [
+            _one_run(
+                "area2",
+                2,
+                "clustered",
+                k + 1,
+                out / "runs" / f"alpha{alpha}-s{k + 1}",
+                args.max_sim_time,
+                alpha=float(alpha),
+            )
+            for k in range(args.runs)
+        ]
     total_ok = sum(r["successful_transformations"] for rs in rows.values() for r in rs) or 1
     table = {}
-    lines = ["| alpha | " + " | ".join(f"run {k + 1}" for k in range(args.runs)) + " | average |",
-             "|---|" + "---|" * (args.runs + 1)]
+    lines = [
+        "| alpha | " + " | ".join(f"run {k + 1}" for k in range(args.runs)) + " | average |",
+        "|---|" + "---|" * (args.runs + 1),
+    ]
     for alpha, rs in rows.items():
-        wt = [((r["successful_transformations"] / r["data_exchanges"]) if r["data_exchanges"] else 0.0)
-              * r["successful_transformations"] / total_ok for r in rs]
-        table[str(alpha)] = {"weighted_throughput": wt, "average": statistics.fmean(wt),
-                             "false_merges": sum(r["false_merges"] for r in rs)}
-        lines.append(f"| {alpha} | " + " | ".join(f"{x:.3f}" for x in wt) + f" | {statistics.fmean(wt):.3f} |")
+        wt = [
+            ((r["successful_transformations"] / r["data_exchanges"]) if r["data_exchanges"] else 0.0)
+            * r["successful_transformations"]
+            / total_ok
+            for r in rs
+        ]
+        table[str(alpha)] = {
+            "weighted_throughput": wt,
+            "average": statistics.fmean(wt),
+            "false_merges": sum(r["false_merges"] for r in rs),
+        }
+        lines.append(
+            f"| {alpha} | " + " | ".join(f"{x:.3f}" for x in wt) + f" | {statistics.fmean(wt):.3f} |"
+        )
     md = "\n".join(lines) + "\n"
     (out / "alpha.md").write_text(md)
     write_json(out / "report.json", {"bench": "alpha", "runs": args.runs, "alpha": table})

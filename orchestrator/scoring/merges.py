@@ -4,6 +4,7 @@ The agents report each step of a merge (``MergeReport``); this module counts the
 thesis 5.2.1 does and checks every committed transform against the true relative transform
 T_a_b = inverse(T_world_a) * T_world_b of the two map frames.
 """
+
 from __future__ import annotations
 
 import math
@@ -13,8 +14,8 @@ import numpy as np
 
 from protocol import se2
 
-FALSE_MERGE_M = 0.25                    # a committed transform farther than this is a false merge, m
-FALSE_MERGE_RAD = math.radians(3.0)     # ... or turned more than this, rad
+FALSE_MERGE_M = 0.25  # a committed transform farther than this is a false merge, m
+FALSE_MERGE_RAD = math.radians(3.0)  # ... or turned more than this, rad
 
 
 def true_relative(T_world_a, T_world_b) -> np.ndarray:
@@ -61,7 +62,9 @@ def score_merges(reports, origins: dict, bytes_sent: dict) -> dict:
             e_m, e_rad = transform_error(T, true_relative(origins[a], origins[b]))
             errors.append((e_m, e_rad))
             if e_m > FALSE_MERGE_M or e_rad > FALSE_MERGE_RAD:
-                false.append({"a": a, "b": b, "stamp": stamp, "error_m": e_m, "error_deg": math.degrees(e_rad)})
+                false.append(
+                    {"a": a, "b": b, "stamp": stamp, "error_m": e_m, "error_deg": math.degrees(e_rad)}
+                )
     n_ex = len(exchanges)
     return {
         "data_exchanges": n_ex,
@@ -75,8 +78,17 @@ def score_merges(reports, origins: dict, bytes_sent: dict) -> dict:
         "merge_attempts": len(attempts),
         "rejected": sum(r.kind == "rejected" for r in reports),
         "radio_bytes": dict(bytes_sent),
-        "events": [{"robot": r.robot, "stamp": r.stamp, "kind": r.kind, "peer": r.peer,
-                    "omega": r.omega, "reason": r.reason} for r in sorted(reports, key=lambda r: (r.stamp, r.robot))],
+        "events": [
+            {
+                "robot": r.robot,
+                "stamp": r.stamp,
+                "kind": r.kind,
+                "peer": r.peer,
+                "omega": r.omega,
+                "reason": r.reason,
+            }
+            for r in sorted(reports, key=lambda r: (r.stamp, r.robot))
+        ],
     }
 
 
@@ -92,8 +104,10 @@ def score_clusters(status_by_robot: dict, robots: list[str]) -> dict:
         last = history[max(history)]
         members = tuple(last.cluster_members) or (rid,)
         final.setdefault((last.cluster_frame or rid, members, last.cluster_digest), []).append(rid)
-    clusters = [{"frame": frame, "members": list(members), "digest": dig, "reported_by": sorted(by)}
-                for (frame, members, dig), by in sorted(final.items())]
+    clusters = [
+        {"frame": frame, "members": list(members), "digest": dig, "reported_by": sorted(by)}
+        for (frame, members, dig), by in sorted(final.items())
+    ]
     everyone = set(robots)
     seqs = set.intersection(*(set(status_by_robot.get(r, {})) for r in robots)) if robots else set()
     single = None

@@ -16,6 +16,7 @@ scans on each side drawn at their reference poses, starting at its own reference
 
 Both include the matcher's own error and are indicative only.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -30,38 +31,54 @@ from protocol.se2 import between
 
 @dataclass(frozen=True)
 class ReferenceCheckParams:
-    neighbours: int = 8              # reference scans on each side drawn into the map
-    resolution_m: float = 0.05       # cell size of that map, m
-    half_size_m: float = 8.0         # its half side around the checked pose, m
-    range_max_m: float = 30.0        # longer readings count as no return, m
-    prior_sigma_xy_m: float = 1.0    # a loose prior at the reference pose, m ...
+    neighbours: int = 8  # reference scans on each side drawn into the map
+    resolution_m: float = 0.05  # cell size of that map, m
+    half_size_m: float = 8.0  # its half side around the checked pose, m
+    range_max_m: float = 30.0  # longer readings count as no return, m
+    prior_sigma_xy_m: float = 1.0  # a loose prior at the reference pose, m ...
     prior_sigma_theta_rad: float = 1.0  # ... rad
 
     def __post_init__(self):
         if self.neighbours < 1:
             raise ValueError("ReferenceCheckParams: neighbours must be >= 1")
-        for name in ("resolution_m", "half_size_m", "range_max_m", "prior_sigma_xy_m", "prior_sigma_theta_rad"):
+        for name in (
+            "resolution_m",
+            "half_size_m",
+            "range_max_m",
+            "prior_sigma_xy_m",
+            "prior_sigma_theta_rad",
+        ):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"ReferenceCheckParams: {name} must be > 0")
 
 
-def rematched_poses(ranges: np.ndarray, angles: np.ndarray, poses: np.ndarray,
-                    params: ReferenceCheckParams = ReferenceCheckParams(),
-                    matching: MatchParams = MatchParams()) -> np.ndarray:
+def rematched_poses(
+    ranges: np.ndarray,
+    angles: np.ndarray,
+    poses: np.ndarray,
+    params: ReferenceCheckParams = ReferenceCheckParams(),
+    matching: MatchParams = MatchParams(),
+) -> np.ndarray:
     """Each reference pose [n, 3] (T_map_robot) re-matched to its neighbours' scans drawn at
     their reference poses; nan for a pose with no neighbour or no endpoint.
     ``ranges`` [n, k] m of the reference scans, ``angles`` [k] rad (laser at the robot origin)."""
     ranges, poses = np.asarray(ranges, float), np.asarray(poses, float)
     if ranges.ndim != 2 or poses.shape != (len(ranges), 3) or ranges.shape[1] != len(angles):
-        raise ValueError(f"rematched_poses: need ranges [n, k], angles [k] and poses [n, 3], got "
-                         f"{ranges.shape}, {np.shape(angles)} and {poses.shape}")
+        raise ValueError(
+            f"rematched_poses: need ranges [n, k], angles [k] and poses [n, 3], got "
+            f"{ranges.shape}, {np.shape(angles)} and {poses.shape}"
+        )
     clipped = np.minimum(ranges, params.range_max_m)
     mapping = MappingParams()
-    lattice = GridGeometry(params.resolution_m, 0.0, 0.0, 1, 1)   # empty_grid puts every grid on it
-    footprints: dict[int, ScanFootprint] = {}   # the scans of the sliding window, each drawn once
+    lattice = GridGeometry(params.resolution_m, 0.0, 0.0, 1, 1)  # empty_grid puts every grid on it
+    footprints: dict[int, ScanFootprint] = {}  # the scans of the sliding window, each drawn once
     out = np.full_like(poses, np.nan)
     for k in range(len(poses)):
-        near = [j for j in range(k - params.neighbours, k + params.neighbours + 1) if j != k and 0 <= j < len(poses)]
+        near = [
+            j
+            for j in range(k - params.neighbours, k + params.neighbours + 1)
+            if j != k and 0 <= j < len(poses)
+        ]
         for j in [j for j in footprints if j < k - params.neighbours]:
             del footprints[j]
         points = scan_points(clipped[k], angles, params.range_max_m)
@@ -70,10 +87,18 @@ def rematched_poses(ranges: np.ndarray, angles: np.ndarray, poses: np.ndarray,
         grid = empty_grid(params.resolution_m, poses[k, :2], params.half_size_m)
         for j in near:
             if j not in footprints:
-                footprints[j] = scan_footprint(lattice, poses[j], clipped[j], angles, params.range_max_m, mapping)
+                footprints[j] = scan_footprint(
+                    lattice, poses[j], clipped[j], angles, params.range_max_m, mapping
+                )
             grid, _ = apply_footprint(grid, footprints[j], mapping)
-        out[k] = refine_pose(field_from_grid(grid, matching), points, poses[k], poses[k],
-                             (params.prior_sigma_xy_m, params.prior_sigma_theta_rad), matching)
+        out[k] = refine_pose(
+            field_from_grid(grid, matching),
+            points,
+            poses[k],
+            poses[k],
+            (params.prior_sigma_xy_m, params.prior_sigma_theta_rad),
+            matching,
+        )
     return out
 
 

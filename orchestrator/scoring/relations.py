@@ -37,6 +37,7 @@ Relations files (``read_relations``): Kuemmerle's text format, ``t1 t2 x y z rol
 per line (m, rad), ``#`` comments and blank lines allowed; only planar relations (z, roll,
 pitch zero) are accepted.
 """
+
 from __future__ import annotations
 
 import math
@@ -79,15 +80,20 @@ class Relations:
 
     def of_kind(self, kind: int) -> Relations:
         keep = self.kind == kind
-        return Relations(self.t1_s[keep], self.t2_s[keep], self.T_1_2[keep], self.kind[keep],
-                         f"{self.source} ({KIND_NAMES[kind]})")
+        return Relations(
+            self.t1_s[keep],
+            self.t2_s[keep],
+            self.T_1_2[keep],
+            self.kind[keep],
+            f"{self.source} ({KIND_NAMES[kind]})",
+        )
 
 
 @dataclass(frozen=True)
 class RelationParams:
-    loop_radius_m: float = 2.0       # m, a later pose this close to an anchor's position can pair with it
+    loop_radius_m: float = 2.0  # m, a later pose this close to an anchor's position can pair with it
     loop_min_travel_m: float = 10.0  # m of travel along the reference between an anchor and its loop partner
-    loop_anchor_stride: int = 5      # every this-many-th reference pose is a loop anchor
+    loop_anchor_stride: int = 5  # every this-many-th reference pose is a loop anchor
 
     def __post_init__(self):
         if not (self.loop_radius_m > 0.0 and self.loop_min_travel_m >= 0.0 and self.loop_anchor_stride >= 1):
@@ -96,7 +102,9 @@ class RelationParams:
 
 @dataclass(frozen=True)
 class LookupParams:
-    time_tolerance_s: float = 1e-3        # s, an estimated pose this close in time is used as is (TUM files print 6 decimals)
+    time_tolerance_s: float = (
+        1e-3  # s, an estimated pose this close in time is used as is (TUM files print 6 decimals)
+    )
     max_interpolation_gap_s: float = 2.0  # s, interpolate only between estimated poses at most this far apart
 
     def __post_init__(self):
@@ -137,8 +145,9 @@ def _checked_trajectory(t_s, poses, what: str) -> tuple[np.ndarray, np.ndarray]:
     return t_s, poses
 
 
-def relations_from_reference(t_s, poses, params: RelationParams = RelationParams(),
-                             source: str = "reference") -> Relations:
+def relations_from_reference(
+    t_s, poses, params: RelationParams = RelationParams(), source: str = "reference"
+) -> Relations:
     """Neighbour and loop relations from a reference trajectory (times [n] s strictly
     increasing, poses [n, 3] T_world_robot); see the module docstring for the choice."""
     t_s, poses = _checked_trajectory(t_s, poses, source)
@@ -149,13 +158,18 @@ def relations_from_reference(t_s, poses, params: RelationParams = RelationParams
     for i in range(0, n, params.loop_anchor_stride):
         distance = np.hypot(*(xy - xy[i]).T)
         candidate = (travel - travel[i] >= params.loop_min_travel_m) & (distance <= params.loop_radius_m)
-        candidate[:i + 1] = False
+        candidate[: i + 1] = False
         if candidate.any():
             pairs.append((i, int(np.argmin(np.where(candidate, distance, np.inf))), KIND_LOOP))
     table = np.array(pairs, np.int64).reshape(-1, 3)
     first, second = table[:, 0], table[:, 1]
-    return Relations(t_s[first], t_s[second], between(poses[first], poses[second]).reshape(-1, 3),
-                     table[:, 2].astype(np.int8), source)
+    return Relations(
+        t_s[first],
+        t_s[second],
+        between(poses[first], poses[second]).reshape(-1, 3),
+        table[:, 2].astype(np.int8),
+        source,
+    )
 
 
 def read_relations(path: str | Path) -> Relations:
@@ -178,7 +192,9 @@ def parse_relations(lines: Iterable[str], *, source: str) -> Relations:
         if not words or words[0].startswith("#"):
             continue
         if len(words) != 8:
-            raise RelationsError(f"{source}:{number}: expected 8 fields (t1 t2 x y z roll pitch yaw), got {len(words)}")
+            raise RelationsError(
+                f"{source}:{number}: expected 8 fields (t1 t2 x y z roll pitch yaw), got {len(words)}"
+            )
         try:
             values = [float(w) for w in words]
         except ValueError:
@@ -187,12 +203,18 @@ def parse_relations(lines: Iterable[str], *, source: str) -> Relations:
             raise RelationsError(f"{source}:{number}: not finite: {line.strip()!r}")
         t1, t2, x, y, z, roll, pitch, yaw = values
         if max(abs(z), abs(roll), abs(pitch)) > PLANAR_TOLERANCE:
-            raise RelationsError(f"{source}:{number}: relation is not planar (z {z}, roll {roll}, pitch {pitch})")
+            raise RelationsError(
+                f"{source}:{number}: relation is not planar (z {z}, roll {roll}, pitch {pitch})"
+            )
         rows.append((t1, t2, x, y, yaw))
     table = np.array(rows, np.float64).reshape(-1, 5)
-    return Relations(table[:, 0].copy(), table[:, 1].copy(),
-                     np.column_stack([table[:, 2:4], wrap(table[:, 4])]),
-                     np.full(len(table), KIND_FILE, np.int8), source)
+    return Relations(
+        table[:, 0].copy(),
+        table[:, 1].copy(),
+        np.column_stack([table[:, 2:4], wrap(table[:, 4])]),
+        np.full(len(table), KIND_FILE, np.int8),
+        source,
+    )
 
 
 def lookup_poses(t_query, t_s, poses, params: LookupParams = LookupParams()) -> tuple[np.ndarray, np.ndarray]:
@@ -220,8 +242,9 @@ def lookup_poses(t_query, t_s, poses, params: LookupParams = LookupParams()) -> 
     return out, exact | interpolate
 
 
-def relation_residuals(relations: Relations, t_s, poses,
-                       params: LookupParams = LookupParams()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def relation_residuals(
+    relations: Relations, t_s, poses, params: LookupParams = LookupParams()
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per relation covered by an estimated trajectory (``t_s`` [n] s, ``poses`` [n, 3] in
     any fixed frame): its translational error (m) and rotational error (deg), and which
     relations were covered (bool [m])."""
@@ -232,17 +255,27 @@ def relation_residuals(relations: Relations, t_s, poses,
     return np.hypot(error[:, 0], error[:, 1]), np.degrees(np.abs(wrap(error[:, 2]))), covered
 
 
-def relation_errors(relations: Relations, t_s, poses, params: LookupParams = LookupParams()) -> RelationErrors:
+def relation_errors(
+    relations: Relations, t_s, poses, params: LookupParams = LookupParams()
+) -> RelationErrors:
     """The relation-based error of an estimated trajectory (``t_s`` [n] s, ``poses`` [n, 3]
     in any fixed frame) against ``relations``. Needs at least two covered relations."""
     trans, rot_deg, covered = relation_residuals(relations, t_s, poses, params)
     count = int(covered.sum())
     if count < 2:
-        raise ValueError(f"{relations.source}: need at least 2 relations covered by the estimated trajectory, "
-                         f"got {count} of {len(relations)}")
+        raise ValueError(
+            f"{relations.source}: need at least 2 relations covered by the estimated trajectory, "
+            f"got {count} of {len(relations)}"
+        )
     return RelationErrors(
-        count=count, missing=len(relations) - count,
-        trans_error_mean_m=float(trans.mean()), trans_error_std_m=float(trans.std(ddof=1)),
-        rot_error_mean_deg=float(rot_deg.mean()), rot_error_std_deg=float(rot_deg.std(ddof=1)),
-        trans_error_sq_mean_m2=float((trans**2).mean()), trans_error_sq_std_m2=float((trans**2).std(ddof=1)),
-        rot_error_sq_mean_deg2=float((rot_deg**2).mean()), rot_error_sq_std_deg2=float((rot_deg**2).std(ddof=1)))
+        count=count,
+        missing=len(relations) - count,
+        trans_error_mean_m=float(trans.mean()),
+        trans_error_std_m=float(trans.std(ddof=1)),
+        rot_error_mean_deg=float(rot_deg.mean()),
+        rot_error_std_deg=float(rot_deg.std(ddof=1)),
+        trans_error_sq_mean_m2=float((trans**2).mean()),
+        trans_error_sq_std_m2=float((trans**2).std(ddof=1)),
+        rot_error_sq_mean_deg2=float((rot_deg**2).mean()),
+        rot_error_sq_std_deg2=float((rot_deg**2).std(ddof=1)),
+    )

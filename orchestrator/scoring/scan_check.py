@@ -18,6 +18,7 @@ estimate is, its own errors dominate the relation error against it. Two scans ~1
 pin their relative pose well indoors; in the open (fr-campus) about a quarter of the pairs
 fit too loosely to count. Indicative, like ``reference_check``.
 """
+
 from __future__ import annotations
 
 import math
@@ -36,28 +37,38 @@ class ScanCheckParams:
     """Which endpoints the check uses, its ICP, which pairs count and when a trajectory
     disagrees with a scan relation."""
 
-    range_max_m: float = 30.0         # longer readings are left out (far, sparse endpoints), m
-    min_range_m: float = 0.1          # shorter ones too (self-hits), m
-    normal_neighbours: int = 6        # endpoints a normal is fitted to
-    cauchy_scale_m: float = 0.05      # Cauchy weight scale on point-to-line residuals, m
+    range_max_m: float = 30.0  # longer readings are left out (far, sparse endpoints), m
+    min_range_m: float = 0.1  # shorter ones too (self-hits), m
+    normal_neighbours: int = 6  # endpoints a normal is fitted to
+    cauchy_scale_m: float = 0.05  # Cauchy weight scale on point-to-line residuals, m
     max_pair_distance_m: float = 0.5  # farther nearest neighbours carry no weight, m
-    residual_cap_m: float = 0.1       # a fit's residual: mean point-to-line distance capped here, m
-    iterations: int = 40              # most Gauss-Newton iterations
-    tolerance: float = 1e-6           # stop when a step is below this: |dx| + |dy| m + |dtheta| rad
-    min_points: int = 20              # a scan with fewer endpoints gives no relation
-    max_residual_m: float = 0.05      # nor does a pair whose best fit leaves more residual, m (two
-                                      # scans that do not pin their motion: outdoors, ~25 % of pairs)
-    disagree_m: float = 0.1           # a trajectory misses a scan relation by more than this, m ...
-    disagree_deg: float = 3.0         # ... or this, deg
+    residual_cap_m: float = 0.1  # a fit's residual: mean point-to-line distance capped here, m
+    iterations: int = 40  # most Gauss-Newton iterations
+    tolerance: float = 1e-6  # stop when a step is below this: |dx| + |dy| m + |dtheta| rad
+    min_points: int = 20  # a scan with fewer endpoints gives no relation
+    max_residual_m: float = 0.05  # nor does a pair whose best fit leaves more residual, m (two
+    # scans that do not pin their motion: outdoors, ~25 % of pairs)
+    disagree_m: float = 0.1  # a trajectory misses a scan relation by more than this, m ...
+    disagree_deg: float = 3.0  # ... or this, deg
 
     def __post_init__(self):
-        for name in ("range_max_m", "cauchy_scale_m", "max_pair_distance_m", "residual_cap_m", "tolerance",
-                     "max_residual_m", "disagree_m", "disagree_deg"):
+        for name in (
+            "range_max_m",
+            "cauchy_scale_m",
+            "max_pair_distance_m",
+            "residual_cap_m",
+            "tolerance",
+            "max_residual_m",
+            "disagree_m",
+            "disagree_deg",
+        ):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"ScanCheckParams: {name} must be > 0")
         if self.normal_neighbours < 2 or self.iterations < 1 or self.min_points < 3 or self.min_range_m < 0.0:
-            raise ValueError("ScanCheckParams: need normal_neighbours >= 2, iterations >= 1, min_points >= 3 "
-                             "and min_range_m >= 0")
+            raise ValueError(
+                "ScanCheckParams: need normal_neighbours >= 2, iterations >= 1, min_points >= 3 "
+                "and min_range_m >= 0"
+            )
 
 
 def line_normals(points: np.ndarray, tree: cKDTree, neighbours: int) -> np.ndarray:
@@ -71,15 +82,23 @@ def line_normals(points: np.ndarray, tree: cKDTree, neighbours: int) -> np.ndarr
     return vectors[:, :, 0]
 
 
-def _fit_residual(tree, points_a, normals_a, points_b, T_a_b, params) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _fit_residual(
+    tree, points_a, normals_a, points_b, T_a_b, params
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     placed = transform_points(T_a_b, points_b)
     distance, j = tree.query(placed)
     residual = np.sum((placed - points_a[j]) * normals_a[j], axis=1)
     return placed, j, np.where(distance <= params.max_pair_distance_m, residual, np.nan)
 
 
-def icp_point_to_line(points_a: np.ndarray, tree_a: cKDTree, normals_a: np.ndarray, points_b: np.ndarray,
-                      T_start, params: ScanCheckParams) -> tuple[np.ndarray, float]:
+def icp_point_to_line(
+    points_a: np.ndarray,
+    tree_a: cKDTree,
+    normals_a: np.ndarray,
+    points_b: np.ndarray,
+    T_start,
+    params: ScanCheckParams,
+) -> tuple[np.ndarray, float]:
     """T_a_b (x m, y m, theta rad) placing ``points_b`` [m, 2] on the lines of ``points_a``
     [n, 2] (``tree_a`` and ``normals_a`` built on them), from ``T_start``; and the fit's
     residual: the mean |point-to-line distance| (m) of b's points, each capped at
@@ -90,7 +109,9 @@ def icp_point_to_line(points_a: np.ndarray, tree_a: cKDTree, normals_a: np.ndarr
         weight = np.where(np.isnan(r), 0.0, 1.0 / (1.0 + (np.nan_to_num(r) / params.cauchy_scale_m) ** 2))
         n = normals_a[j]
         c, s = math.cos(T[2]), math.sin(T[2])
-        d_placed = np.column_stack([-s * points_b[:, 0] - c * points_b[:, 1], c * points_b[:, 0] - s * points_b[:, 1]])
+        d_placed = np.column_stack(
+            [-s * points_b[:, 0] - c * points_b[:, 1], c * points_b[:, 0] - s * points_b[:, 1]]
+        )
         J = np.column_stack([n[:, 0], n[:, 1], np.sum(n * d_placed, axis=1)])
         H = (J * weight[:, None]).T @ J + 1e-9 * np.eye(3)
         step = -np.linalg.solve(H, (J * weight[:, None]).T @ np.nan_to_num(r))
@@ -99,21 +120,31 @@ def icp_point_to_line(points_a: np.ndarray, tree_a: cKDTree, normals_a: np.ndarr
         if abs(step[0]) + abs(step[1]) + abs(step[2]) < params.tolerance:
             break
     _, _, r = _fit_residual(tree_a, points_a, normals_a, points_b, T, params)
-    return T, float(np.mean(np.minimum(np.nan_to_num(np.abs(r), nan=params.residual_cap_m), params.residual_cap_m)))
+    return T, float(
+        np.mean(np.minimum(np.nan_to_num(np.abs(r), nan=params.residual_cap_m), params.residual_cap_m))
+    )
 
 
-def scan_relations(ranges: np.ndarray, angles: np.ndarray, seeds: list[np.ndarray],
-                   params: ScanCheckParams = ScanCheckParams()) -> tuple[np.ndarray, np.ndarray]:
+def scan_relations(
+    ranges: np.ndarray,
+    angles: np.ndarray,
+    seeds: list[np.ndarray],
+    params: ScanCheckParams = ScanCheckParams(),
+) -> tuple[np.ndarray, np.ndarray]:
     """For consecutive scans (``ranges`` [n, k] m, ``angles`` [k] rad, laser at the robot
     origin): T_i_(i+1) [n - 1, 3] by ICP from each seed (each [n - 1, 3] relative poses), the
     lower residual kept; and whether each was measured (bool [n - 1]: both scans have
     ``min_points`` endpoints and the kept fit's residual is at most ``max_residual_m``)."""
     ranges = np.asarray(ranges, float)
     if ranges.ndim != 2 or ranges.shape[1] != len(angles) or not seeds:
-        raise ValueError(f"scan_relations: need ranges [n, k] with k = {len(angles)} and a seed, got {ranges.shape}")
+        raise ValueError(
+            f"scan_relations: need ranges [n, k] with k = {len(angles)} and a seed, got {ranges.shape}"
+        )
     for seed in seeds:
         if np.shape(seed) != (len(ranges) - 1, 3):
-            raise ValueError(f"scan_relations: each seed must be [{len(ranges) - 1}, 3], got {np.shape(seed)}")
+            raise ValueError(
+                f"scan_relations: each seed must be [{len(ranges) - 1}, 3], got {np.shape(seed)}"
+            )
     points = [scan_points(r, angles, params.range_max_m, params.min_range_m) for r in ranges]
     out = np.zeros((max(len(ranges) - 1, 0), 3))
     measured = np.zeros(len(out), bool)
@@ -129,8 +160,13 @@ def scan_relations(ranges: np.ndarray, angles: np.ndarray, seeds: list[np.ndarra
     return out, measured
 
 
-SCAN_FIGURES = ("trans_error_mean_m", "trans_error_median_m", "rot_error_mean_deg", "rot_error_median_deg",
-                "disagreeing")
+SCAN_FIGURES = (
+    "trans_error_mean_m",
+    "trans_error_median_m",
+    "rot_error_mean_deg",
+    "rot_error_median_deg",
+    "disagreeing",
+)
 
 
 def _figures(relations: Relations, t_s, poses, params: ScanCheckParams) -> dict:
@@ -138,13 +174,25 @@ def _figures(relations: Relations, t_s, poses, params: ScanCheckParams) -> dict:
     (m, deg) and how many relations it misses by more than the ``disagree_*`` bounds."""
     errors = relation_errors(relations, t_s, poses)
     trans, rot_deg, _ = relation_residuals(relations, t_s, poses)
-    return {"trans_error_mean_m": errors.trans_error_mean_m, "trans_error_median_m": float(np.median(trans)),
-            "rot_error_mean_deg": errors.rot_error_mean_deg, "rot_error_median_deg": float(np.median(rot_deg)),
-            "disagreeing": int(np.count_nonzero((trans > params.disagree_m) | (rot_deg > params.disagree_deg)))}
+    return {
+        "trans_error_mean_m": errors.trans_error_mean_m,
+        "trans_error_median_m": float(np.median(trans)),
+        "rot_error_mean_deg": errors.rot_error_mean_deg,
+        "rot_error_median_deg": float(np.median(rot_deg)),
+        "disagreeing": int(np.count_nonzero((trans > params.disagree_m) | (rot_deg > params.disagree_deg))),
+    }
 
 
-def scan_check(ranges: np.ndarray, angles: np.ndarray, ref_t_s, ref_poses, odom_poses, est_t_s, est_poses,
-               params: ScanCheckParams = ScanCheckParams()) -> dict:
+def scan_check(
+    ranges: np.ndarray,
+    angles: np.ndarray,
+    ref_t_s,
+    ref_poses,
+    odom_poses,
+    est_t_s,
+    est_poses,
+    params: ScanCheckParams = ScanCheckParams(),
+) -> dict:
     """The reference's and the estimate's relation errors against the scan relations of the
     reference scans (``ranges`` [n, k] m of the n reference scans, ``angles`` [k] rad,
     ``ref_t_s`` [n] s and ``ref_poses`` [n, 3] of the reference, ``odom_poses`` [n, 3] the
@@ -152,13 +200,22 @@ def scan_check(ranges: np.ndarray, angles: np.ndarray, ref_t_s, ref_poses, odom_
     frame): ``{"relations", "estimate": {...}, "reference": {...}}`` (see ``_figures``)."""
     ref_poses, odom_poses = np.asarray(ref_poses, float), np.asarray(odom_poses, float)
     if len(ref_poses) < 3 or np.shape(odom_poses) != ref_poses.shape:
-        raise ValueError(f"scan_check: need 3 or more reference poses and odometry of the same shape, got "
-                         f"{ref_poses.shape} and {np.shape(odom_poses)}")
+        raise ValueError(
+            f"scan_check: need 3 or more reference poses and odometry of the same shape, got "
+            f"{ref_poses.shape} and {np.shape(odom_poses)}"
+        )
     seeds = [between(ref_poses[:-1], ref_poses[1:]), between(odom_poses[:-1], odom_poses[1:])]
     T, measured = scan_relations(ranges, angles, seeds, params)
     ref_t_s = np.asarray(ref_t_s, float)
-    relations = Relations(ref_t_s[:-1][measured], ref_t_s[1:][measured], T[measured],
-                          np.full(int(measured.sum()), KIND_NEIGHBOUR, np.int8), "scan relations")
-    return {"relations": len(relations),
-            "estimate": _figures(relations, est_t_s, est_poses, params),
-            "reference": _figures(relations, ref_t_s, ref_poses, params)}
+    relations = Relations(
+        ref_t_s[:-1][measured],
+        ref_t_s[1:][measured],
+        T[measured],
+        np.full(int(measured.sum()), KIND_NEIGHBOUR, np.int8),
+        "scan relations",
+    )
+    return {
+        "relations": len(relations),
+        "estimate": _figures(relations, est_t_s, est_poses, params),
+        "reference": _figures(relations, ref_t_s, ref_poses, params),
+    }

@@ -3,6 +3,7 @@
 Frames: ``world`` is the simulator's frame; each robot's ``map`` frame is its pose at its
 first scan, so ``T_world_map`` is the robot's true pose at that tick.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -11,8 +12,9 @@ from protocol import se2
 from protocol.grid import GridGeometry, free_mask
 
 
-def covered_cells(truth_free_xy: np.ndarray, occupancy: np.ndarray, geometry: GridGeometry,
-                  T_world_map) -> np.ndarray:
+def covered_cells(
+    truth_free_xy: np.ndarray, occupancy: np.ndarray, geometry: GridGeometry, T_world_map
+) -> np.ndarray:
     """Which of the truth's reachable free cells (centres ``truth_free_xy`` [n, 2], world
     frame) a map (ROS int8 ``occupancy`` on ``geometry``, map frame) marks free: bool [n]."""
     pts_map = se2.transform_points(se2.inverse(T_world_map), truth_free_xy)

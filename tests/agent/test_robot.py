@@ -1,10 +1,18 @@
 """The robot step keeps other robots out of its map and keeps its trajectory by tick."""
+
 import math
 
 import numpy as np
 
-from agent.core.robot import (RobotParams, beams_off_peers, robot_finished, robot_init, robot_map, robot_step,
-                              robot_trajectory)
+from agent.core.robot import (
+    RobotParams,
+    beams_off_peers,
+    robot_finished,
+    robot_init,
+    robot_map,
+    robot_step,
+    robot_trajectory,
+)
 from protocol.messages import LaserScan
 
 
@@ -30,7 +38,7 @@ def test_a_sighted_peer_leaves_no_wall_in_the_map():
     for state, expect_occupied in ((with_peer, False), (blind, True)):
         occ, g = robot_map(state)
         r, c = g.cell_of(np.array([[1.8, 0.0]]))
-        patch = occ[r[0] - 2:r[0] + 3, c[0] - 2:c[0] + 3]
+        patch = occ[r[0] - 2 : r[0] + 3, c[0] - 2 : c[0] + 3]
         assert (patch >= 50).any() == expect_occupied
 
 
@@ -42,13 +50,21 @@ def test_the_trajectory_has_one_row_per_processed_scan_by_tick():
     for seq in (3, 4, 9):  # ticks 5-8 were dropped before SLAM saw them
         x = 0.05 * seq
         wall = (4.0 - x) / np.maximum(np.cos(angles), 1e-6)
-        scan = LaserScan("r1", seq, 0.1 * seq, float(angles[0]), math.pi / 180, 10.0,
-                         np.minimum(wall, 10.0).astype(np.float32), (x, 0.0, 0.0))
+        scan = LaserScan(
+            "r1",
+            seq,
+            0.1 * seq,
+            float(angles[0]),
+            math.pi / 180,
+            10.0,
+            np.minimum(wall, 10.0).astype(np.float32),
+            (x, 0.0, 0.0),
+        )
         state, _, _ = robot_step(state, scan, params)
     seqs, stamps, poses = robot_trajectory(state)
     assert seqs.tolist() == [3, 4, 9] and seqs.dtype == np.int64
     np.testing.assert_allclose(stamps, [0.3, 0.4, 0.9])
     np.testing.assert_allclose(poses[-1], state.slam.pose, atol=1e-9)
     assert poses[-1, 0] > poses[0, 0] + 0.2
-    assert robot_finished(state, params) is state          # no loop waits: nothing to solve
+    assert robot_finished(state, params) is state  # no loop waits: nothing to solve
     assert robot_finished(robot_init(), params) == robot_init()

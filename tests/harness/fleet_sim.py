@@ -12,6 +12,7 @@ tick k + 1) passes it, then an extra per-packet loss, and no forced cut of that 
 is active. Deterministic for a seed: the world, the radio and every job draw from
 generators derived from it.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -49,8 +50,9 @@ class FleetSim:
     ``events`` collects (robot, MergeEvent) in order; ``radio_bytes`` the encoded bytes each
     robot sent; ``job_runner(job, params, rng)`` runs merge jobs (a bench may time it)."""
 
-    def __init__(self, plan: FloorPlan, robot_ids, params: FleetSimParams, seed: int,
-                 job_runner=run_merge_job):
+    def __init__(
+        self, plan: FloorPlan, robot_ids, params: FleetSimParams, seed: int, job_runner=run_merge_job
+    ):
         self.params, self.seed, self.job_runner = params, seed, job_runner
         self.world = World(plan, robot_ids, params.world, np.random.default_rng([seed, 0]))
         self.ids = self.world.robot_ids
@@ -63,10 +65,10 @@ class FleetSim:
         self.radio_bytes = {r: 0 for r in self.ids}
         self.delivered = 0
         self.dropped = 0
-        self.hold = False                 # True: every robot stands still (its map stops changing)
-        self.truth = None                 # the latest TruthFrame
-        self._cuts: dict = {}             # (sender, receiver) -> sim s until which it is cut
-        self._pending: list = []          # (sender, addressee or None, encoded message)
+        self.hold = False  # True: every robot stands still (its map stops changing)
+        self.truth = None  # the latest TruthFrame
+        self._cuts: dict = {}  # (sender, receiver) -> sim s until which it is cut
+        self._pending: list = []  # (sender, addressee or None, encoded message)
 
     @property
     def t(self) -> float:
@@ -90,7 +92,7 @@ class FleetSim:
         inbox = {r: [] for r in self.ids}
         extra = self.params.extra_loss
         for sender, addressee, payload in self._pending:
-            for receiver in ([addressee] if addressee is not None else self.ids):
+            for receiver in [addressee] if addressee is not None else self.ids:
                 if receiver == sender or receiver not in inbox:
                     continue
                 heard = self.gate.admits(links.get(receiver), sender, t, self.radio_rng)
@@ -117,13 +119,23 @@ class FleetSim:
         mp = self.params.meeting
         for i, rid in enumerate(self.ids):
             robot, meeting, v, w, outgoing, jobs, events = agent_tick(
-                self.robots[rid], self.meetings[rid], out.scans[rid], out.peers[rid].sightings,
-                inbox[rid], self.params.robot, mp)
+                self.robots[rid],
+                self.meetings[rid],
+                out.scans[rid],
+                out.peers[rid].sightings,
+                inbox[rid],
+                self.params.robot,
+                mp,
+            )
             self._send(rid, outgoing)
             self.events.extend((rid, e) for e in events)
             meeting, outgoing, job_events = finish_jobs(
-                meeting, jobs, t, mp,
-                lambda job: self.job_runner(job, mp, np.random.default_rng([self.seed, 2, i, job.job_id])))
+                meeting,
+                jobs,
+                t,
+                mp,
+                lambda job: self.job_runner(job, mp, np.random.default_rng([self.seed, 2, i, job.job_id])),
+            )
             self._send(rid, outgoing)
             self.events.extend((rid, e) for e, _ in job_events)
             self.robots[rid], self.meetings[rid] = robot, meeting

@@ -1,4 +1,5 @@
 """The 8 x 6 m test room the SLAM unit tests scan: a half wall, a box and a slanted wall."""
+
 import math
 
 import numpy as np
@@ -6,11 +7,23 @@ import numpy as np
 from agent.core.slam.mapping import LogOddsGrid, MappingParams, empty_grid, insert_scan
 from worldsim.lidar import cast_rays
 
-BEAMS = np.linspace(-math.pi / 2, math.pi / 2, 181)   # rad, robot frame
-RANGE_MAX = 10.0                                      # m
-ROOM = np.array([(0, 0, 8, 0), (8, 0, 8, 6), (8, 6, 0, 6), (0, 6, 0, 0),
-                 (5, 0, 5, 2.5), (1.5, 4, 2.5, 4), (2.5, 4, 2.5, 4.6), (2.5, 4.6, 1.5, 4.6),
-                 (1.5, 4.6, 1.5, 4), (6, 6, 8, 4.5)], float)   # walls (x1, y1, x2, y2), m
+BEAMS = np.linspace(-math.pi / 2, math.pi / 2, 181)  # rad, robot frame
+RANGE_MAX = 10.0  # m
+ROOM = np.array(
+    [
+        (0, 0, 8, 0),
+        (8, 0, 8, 6),
+        (8, 6, 0, 6),
+        (0, 6, 0, 0),
+        (5, 0, 5, 2.5),
+        (1.5, 4, 2.5, 4),
+        (2.5, 4, 2.5, 4.6),
+        (2.5, 4.6, 1.5, 4.6),
+        (1.5, 4.6, 1.5, 4),
+        (6, 6, 8, 4.5),
+    ],
+    float,
+)  # walls (x1, y1, x2, y2), m
 
 
 def noisy_scan(pose, rng: np.random.Generator, walls=ROOM) -> np.ndarray:

@@ -3,6 +3,7 @@
 The robot drives a fixed arc in area1; each tick becomes one FLASER line whose two poses are
 the true pose (so the log reads like a SLAM-corrected log: replay it with
 ``poses_are_reference``), with timestamps ``t0 + 0.1 * tick``."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -19,8 +20,13 @@ def record_log(path: Path, ticks: int, seed: int = 0, command=(0.35, 0.25)) -> n
     """Write ``ticks`` FLASER lines to ``path``; returns the true poses [ticks, 3] (world)."""
     world = World(load_world("area1"), ["r1"], WorldParams(), np.random.default_rng(seed))
     range_max = world.params.laser.range_max
-    lines, poses = ["# recorded from the clusterslam simulator",
-                    f"PARAM robot_front_laser_max {range_max:g} {T0:.6f} sim {T0:.6f}"], []
+    lines, poses = (
+        [
+            "# recorded from the clusterslam simulator",
+            f"PARAM robot_front_laser_max {range_max:g} {T0:.6f} sim {T0:.6f}",
+        ],
+        [],
+    )
     for k in range(ticks):
         out = world.step({"r1": command if k % 80 < 60 else (0.0, 0.6)})
         pose = out.truth.poses[0]

@@ -5,6 +5,7 @@ from viewpoints in a region of the plan, inserted (``agent.core.slam.mapping.ins
 the viewpoints expressed in frame f, optionally with pose noise. Two such maps of frames a
 and b relate by the exact ``T_a_b = T_a_world * T_world_b``.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -15,12 +16,13 @@ from protocol.se2 import compose, inverse, transform_points
 from worldsim.floorplan import FloorPlan, robot_reachable_mask
 from worldsim.lidar import cast_rays
 
-BEAMS = np.linspace(-np.pi / 2, np.pi / 2, 181)   # the simulator's 180 degree laser
+BEAMS = np.linspace(-np.pi / 2, np.pi / 2, 181)  # the simulator's 180 degree laser
 RANGE_MAX_M = 10.0
 
 
-def viewpoints(plan: FloorPlan, center_xy, radius_m: float, n: int, rng: np.random.Generator,
-               clearance_m: float = 0.4) -> np.ndarray:
+def viewpoints(
+    plan: FloorPlan, center_xy, radius_m: float, n: int, rng: np.random.Generator, clearance_m: float = 0.4
+) -> np.ndarray:
     """``n`` poses (x, y, theta) [n, 3], world frame, at reachable places within ``radius_m``
     of ``center_xy`` at least ``clearance_m`` from walls, headings uniform."""
     raster, clearance, reachable = robot_reachable_mask(plan)
@@ -34,9 +36,15 @@ def viewpoints(plan: FloorPlan, center_xy, radius_m: float, n: int, rng: np.rand
     return np.column_stack([pick, rng.uniform(-np.pi, np.pi, n)])
 
 
-def map_from_views(plan: FloorPlan, views_world: np.ndarray, T_f_world, rng: np.random.Generator,
-                   pose_noise=(0.0, 0.0), range_noise_m: float = 0.02,
-                   resolution_m: float = 0.05) -> tuple[np.ndarray, GridGeometry]:
+def map_from_views(
+    plan: FloorPlan,
+    views_world: np.ndarray,
+    T_f_world,
+    rng: np.random.Generator,
+    pose_noise=(0.0, 0.0),
+    range_noise_m: float = 0.02,
+    resolution_m: float = 0.05,
+) -> tuple[np.ndarray, GridGeometry]:
     """ROS int8 map and geometry, in frame f, of scans from ``views_world`` [n, 3]; each pose
     is perturbed by Gaussian noise of std ``pose_noise`` = (xy m, theta rad) before insertion."""
     T_f_world = np.asarray(T_f_world, float)
@@ -58,8 +66,16 @@ def relative(T_a_world, T_b_world) -> np.ndarray:
     return compose(np.asarray(T_a_world, float), inverse(np.asarray(T_b_world, float)))
 
 
-def resampled_copy(occupancy: np.ndarray, geometry: GridGeometry, T_a_b, center_b, half_size_m: float,
-                   keep_radius_m: float, noise_fraction: float, rng: np.random.Generator):
+def resampled_copy(
+    occupancy: np.ndarray,
+    geometry: GridGeometry,
+    T_a_b,
+    center_b,
+    half_size_m: float,
+    keep_radius_m: float,
+    noise_fraction: float,
+    rng: np.random.Generator,
+):
     """Map a seen from frame b: a square grid of side 2 ``half_size_m`` around ``center_b``
     (m, frame b) whose cells take the value of a's cell under their centre moved by T_a_b
     (nearest cell), cropped to ``keep_radius_m`` around ``center_b`` (unknown beyond), with

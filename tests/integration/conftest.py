@@ -1,4 +1,5 @@
 """Helpers for tests that start real processes talking zenoh on loopback."""
+
 import os
 import signal
 import subprocess

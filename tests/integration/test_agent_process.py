@@ -1,4 +1,5 @@
 """A real agent process on loopback: it answers scans, survives garbage, stops on SIGTERM."""
+
 import math
 import signal
 import time
@@ -10,7 +11,14 @@ import pytest
 
 from protocol import codec
 from protocol.keys import Keys
-from protocol.messages import AgentStatus, LaserScan, MapSnapshot, PeerDetections, PeerSighting, VelocityCommand
+from protocol.messages import (
+    AgentStatus,
+    LaserScan,
+    MapSnapshot,
+    PeerDetections,
+    PeerSighting,
+    VelocityCommand,
+)
 from protocol.net import locators, open_session
 
 pytestmark = pytest.mark.integration
@@ -35,16 +43,26 @@ def test_agent_answers_survives_garbage_and_stops(procs):
     with open_session(listen=["tcp/127.0.0.1:0"]) as s:
         ep = locators(s)[0]
         cmds, statuses, alive = [], [], []
-        subs = [s.declare_subscriber(keys.cmd("r1"), lambda m: cmds.append(codec.decode(m.payload.to_bytes(), VelocityCommand))),
-                s.declare_subscriber(keys.status("r1"), lambda m: statuses.append(codec.decode(m.payload.to_bytes(), AgentStatus))),
-                s.liveliness().declare_subscriber(keys.alive("r1"), lambda m: alive.append(m), history=True)]
+        subs = [
+            s.declare_subscriber(
+                keys.cmd("r1"), lambda m: cmds.append(codec.decode(m.payload.to_bytes(), VelocityCommand))
+            ),
+            s.declare_subscriber(
+                keys.status("r1"), lambda m: statuses.append(codec.decode(m.payload.to_bytes(), AgentStatus))
+            ),
+            s.liveliness().declare_subscriber(keys.alive("r1"), lambda m: alive.append(m), history=True),
+        ]
         agent = procs.start("-m", "agent.shell.node", "--id", "r1", "--run", keys.run, "--connect", ep)
         assert _wait(lambda: alive, 30), "agent never declared its liveliness token"
         pub = s.declare_publisher(keys.scan("r1"))
         nan_scan = msgpack.unpackb(codec.encode(_scan(1)))
         nan_scan["d"]["ranges"]["data"] = np.full(181, np.nan, np.float32).tobytes()
-        garbage = [b"\x00\xffgarbage", msgpack.packb({"v": 1, "t": "LaserScan", "d": {"robot": 3}}),
-                   msgpack.packb(nan_scan), codec.encode(VelocityCommand("r1", 1, 0.0, 0.0))]
+        garbage = [
+            b"\x00\xffgarbage",
+            msgpack.packb({"v": 1, "t": "LaserScan", "d": {"robot": 3}}),
+            msgpack.packb(nan_scan),
+            codec.encode(VelocityCommand("r1", 1, 0.0, 0.0)),
+        ]
         for g in garbage:
             pub.put(g)
             time.sleep(0.1)  # the agent keeps only the latest scan payload
@@ -54,7 +72,9 @@ def test_agent_answers_survives_garbage_and_stops(procs):
             peers.put(codec.encode(PeerDetections("r1", seq, 0.1 * seq, (PeerSighting("r2", 2.0, 0.0),))))
             pub.put(codec.encode(_scan(seq)))
             assert _wait(lambda: any(c.seq == seq for c in cmds), 10), f"no command for scan {seq}"
-        pub.put(codec.encode(_scan(7)))  # ticks 4..6 never arrived: counted as dropped; no peers: waits, then goes on
+        pub.put(
+            codec.encode(_scan(7))
+        )  # ticks 4..6 never arrived: counted as dropped; no peers: waits, then goes on
         assert _wait(lambda: any(st.seq == 7 for st in statuses), 10)
         last = [st for st in statuses if st.seq == 7][0]
         assert last.bad_messages == len(garbage)

@@ -1,4 +1,5 @@
 """The world and two agents as real processes on loopback, driven by `clusterslam run`."""
+
 import json
 import subprocess
 import sys
@@ -14,10 +15,29 @@ pytestmark = pytest.mark.integration
 def lockstep_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("run")
     proc = subprocess.run(
-        [sys.executable, "-m", "orchestrator.cli", "run", "--world", "area1", "--robots", "2",
-         "--seed", "3", "--lockstep", "--max-sim-time", "60", "--until-coverage", "1.0",
-         "--out", str(out)],
-        capture_output=True, text=True, timeout=600)
+        [
+            sys.executable,
+            "-m",
+            "orchestrator.cli",
+            "run",
+            "--world",
+            "area1",
+            "--robots",
+            "2",
+            "--seed",
+            "3",
+            "--lockstep",
+            "--max-sim-time",
+            "60",
+            "--until-coverage",
+            "1.0",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     return proc, out
 
 
@@ -33,7 +53,7 @@ def test_run_exits_cleanly_and_writes_the_folder(lockstep_run):
             assert (out / "maps" / f"{rid}{suffix}").stat().st_size > 0
         tum = (out / "trajectories" / f"{rid}.tum").read_text().splitlines()
         truth = (out / "trajectories" / f"{rid}.truth.tum").read_text().splitlines()
-        assert len(tum) == len(truth) >= 500          # 10 Hz for ~60 s
+        assert len(tum) == len(truth) >= 500  # 10 Hz for ~60 s
         assert all(len(line.split()) == 8 for line in tum[:50])
     assert (out / "truth.png").stat().st_size > 0
 
@@ -50,9 +70,9 @@ def test_maps_grow_and_ate_stays_bounded(lockstep_run):
     rep = json.loads((out / "report.json").read_text())
     frac = rep["coverage"]["fraction"]
     assert len(frac) >= 10
-    assert frac[-1] > frac[0] + 0.1            # the robots mapped more of the building
+    assert frac[-1] > frac[0] + 0.1  # the robots mapped more of the building
     for rid, p in rep["per_robot"].items():
         assert p["scans_processed"] >= 550
-        assert p["scans_dropped"] == 0          # lockstep drops nothing
+        assert p["scans_dropped"] == 0  # lockstep drops nothing
         assert p["bad_messages"] == 0
         assert p["ate_rmse_m"] is not None and p["ate_rmse_m"] < 0.15, (rid, p)

@@ -1,4 +1,5 @@
 """`clusterslam run` when things go wrong: Ctrl-C, a crashed agent; and lockstep determinism."""
+
 import json
 import os
 import re
@@ -16,8 +17,23 @@ pytestmark = pytest.mark.integration
 
 
 def _run_cmd(out: Path, *extra):
-    return [sys.executable, "-m", "orchestrator.cli", "run", "--world", "area1", "--robots", "2",
-            "--seed", "5", "--until-coverage", "1.0", "--out", str(out), *extra]
+    return [
+        sys.executable,
+        "-m",
+        "orchestrator.cli",
+        "run",
+        "--world",
+        "area1",
+        "--robots",
+        "2",
+        "--seed",
+        "5",
+        "--until-coverage",
+        "1.0",
+        "--out",
+        str(out),
+        *extra,
+    ]
 
 
 def _ready_agents(out: Path) -> int:
@@ -35,8 +51,12 @@ def _wait_for(pred, timeout_s):
 
 def test_ctrl_c_stops_every_process_and_writes_the_report(tmp_path, procs):
     out = tmp_path / "run"
-    p = procs.start(*_run_cmd(out, "--lockstep", "--max-sim-time", "600")[1:],
-                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = procs.start(
+        *_run_cmd(out, "--lockstep", "--max-sim-time", "600")[1:],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     assert _wait_for(lambda: _ready_agents(out) == 2, 60), "agents never became ready"
     time.sleep(2.0)
     p.send_signal(signal.SIGINT)
@@ -50,10 +70,15 @@ def test_ctrl_c_stops_every_process_and_writes_the_report(tmp_path, procs):
 
 def test_a_killed_agent_is_named_and_everything_stops(tmp_path, procs):
     out = tmp_path / "run"
-    p = procs.start(*_run_cmd(out, "--speed", "1", "--max-sim-time", "600")[1:],
-                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    assert _wait_for(lambda: (out / "logs" / "r2.log").exists()
-                     and "ready" in (out / "logs" / "r2.log").read_text(), 60)
+    p = procs.start(
+        *_run_cmd(out, "--speed", "1", "--max-sim-time", "600")[1:],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    assert _wait_for(
+        lambda: (out / "logs" / "r2.log").exists() and "ready" in (out / "logs" / "r2.log").read_text(), 60
+    )
     victim = int(re.search(r"pid (\d+)", (out / "logs" / "r2.log").read_text()).group(1))
     time.sleep(1.0)
     os.kill(victim, signal.SIGKILL)  # a process this test's run started
@@ -76,12 +101,14 @@ def test_lockstep_same_seed_same_run_merges_included(tmp_path):
         assert proc.returncode == 0, proc.stderr[-2000:]
         runs.append(out)
     reps = [json.loads((r / "report.json").read_text()) for r in runs]
-    assert reps[0]["merges"]["successful_transformations"] >= 1   # radio traffic was part of the run
+    assert reps[0]["merges"]["successful_transformations"] >= 1  # radio traffic was part of the run
     for rep in reps:
-        rep["merges"].pop("merge_time_ms")   # CPU time: the one figure that is measured, not simulated
+        rep["merges"].pop("merge_time_ms")  # CPU time: the one figure that is measured, not simulated
     for key in ("merges", "clusters", "coverage"):
         assert reps[0][key] == reps[1][key], key
     for rid in ("r1", "r2"):
         a, b = ((r / "trajectories" / f"{rid}.tum").read_text() for r in runs)
         assert len(a.splitlines()) >= 700 and a == b
-        assert (runs[0] / "maps" / f"{rid}.pgm").read_bytes() == (runs[1] / "maps" / f"{rid}.pgm").read_bytes()
+        assert (runs[0] / "maps" / f"{rid}.pgm").read_bytes() == (
+            runs[1] / "maps" / f"{rid}.pgm"
+        ).read_bytes()

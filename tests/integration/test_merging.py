@@ -1,5 +1,6 @@
 """Map merging between real agent processes on loopback (clustered mode; lockstep, and once
 in real time, where the agents run their merge jobs on a worker thread)."""
+
 import json
 import subprocess
 import sys
@@ -12,20 +13,42 @@ pytestmark = pytest.mark.integration
 def _run(tmp_path, robots, seed, sim_s, *extra, pacing=("--lockstep",)):
     out = tmp_path / "run"
     proc = subprocess.run(
-        [sys.executable, "-m", "orchestrator.cli", "run", "--world", "area1", "--robots", str(robots),
-         "--seed", str(seed), "--mode", "clustered", *pacing, "--max-sim-time", str(sim_s),
-         "--until-coverage", "1.0", "--out", str(out), *extra],
-        capture_output=True, text=True, timeout=900)
+        [
+            sys.executable,
+            "-m",
+            "orchestrator.cli",
+            "run",
+            "--world",
+            "area1",
+            "--robots",
+            str(robots),
+            "--seed",
+            str(seed),
+            "--mode",
+            "clustered",
+            *pacing,
+            "--max-sim-time",
+            str(sim_s),
+            "--until-coverage",
+            "1.0",
+            "--out",
+            str(out),
+            *extra,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     return json.loads((out / "report.json").read_text()), out
 
 
 def _one_cluster(rep, robots):
     final = rep["clusters"]["final"]
-    assert len(final) == 1, final                    # every robot reports the same cluster ...
+    assert len(final) == 1, final  # every robot reports the same cluster ...
     c = final[0]
     assert c["members"] == robots and c["frame"] == robots[0] and c["reported_by"] == robots
-    assert c["digest"]                                # ... with the same digest
+    assert c["digest"]  # ... with the same digest
 
 
 def test_two_robots_merge_under_30_percent_loss(tmp_path):
@@ -52,16 +75,34 @@ def test_three_robots_end_in_one_cluster(tmp_path):
     rep, _ = _run(tmp_path, 3, 2, 240)
     m = rep["merges"]
     assert m["false_merges"] == 0, m
-    assert m["successful_transformations"] >= 2     # a spanning tree of 3 robots needs 2 merges
+    assert m["successful_transformations"] >= 2  # a spanning tree of 3 robots needs 2 merges
     _one_cluster(rep, ["r1", "r2", "r3"])
 
 
 def test_single_mode_sends_nothing(tmp_path):
     out = tmp_path / "run"
     proc = subprocess.run(
-        [sys.executable, "-m", "orchestrator.cli", "run", "--robots", "2", "--mode", "single",
-         "--lockstep", "--max-sim-time", "20", "--until-coverage", "1.0", "--out", str(out)],
-        capture_output=True, text=True, timeout=300)
+        [
+            sys.executable,
+            "-m",
+            "orchestrator.cli",
+            "run",
+            "--robots",
+            "2",
+            "--mode",
+            "single",
+            "--lockstep",
+            "--max-sim-time",
+            "20",
+            "--until-coverage",
+            "1.0",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     rep = json.loads((out / "report.json").read_text())
     assert rep["merges"]["data_exchanges"] == 0
@@ -88,14 +129,16 @@ def timeline(tmp_path_factory):
 def test_a_cut_before_the_verdict_arrives_leaves_both_unmerged(tmp_path, timeline):
     verified, _ = timeline
     rep, _ = _run(tmp_path, 2, 1, verified + 28.0, "--cut", f"r1:r2:{verified + 0.05:.2f}:1000")
-    assert [e["robot"] for e in _events(rep, "verified")] == ["r2"]   # r2 did verify ...
-    assert _events(rep, "committed") == []                            # ... but nobody committed
+    assert [e["robot"] for e in _events(rep, "verified")] == ["r2"]  # r2 did verify ...
+    assert _events(rep, "committed") == []  # ... but nobody committed
     final = rep["clusters"]["final"]
     assert sorted(c["members"] for c in final) == [["r1"], ["r2"]], final
 
 
 def test_a_cut_after_the_commit_heals_when_contact_returns(tmp_path, timeline):
     _, committed = timeline
-    rep, _ = _run(tmp_path, 2, 1, committed + 48.0, "--cut", f"r1:r2:{committed + 0.05:.2f}:{committed + 18:.2f}")
+    rep, _ = _run(
+        tmp_path, 2, 1, committed + 48.0, "--cut", f"r1:r2:{committed + 0.05:.2f}:{committed + 18:.2f}"
+    )
     assert [e["robot"] for e in _events(rep, "committed")] == ["r1"]
     _one_cluster(rep, ["r1", "r2"])

@@ -1,4 +1,5 @@
 """The agents' radio over real zenoh sessions on loopback: frames, counts, the gate, order."""
+
 import time
 import uuid
 
@@ -36,8 +37,10 @@ def pair():
     b = open_session(listen=[], connect=[locators(a)[0]])
     inboxes = (Inbox(), Inbox())
     gate = RadioGate(RadioParams(max_row_age_s=1.0))
-    radios = [PeerRadio(rid, keys, s, ib, gate, np.random.default_rng(7))
-              for rid, s, ib in (("r1", a, inboxes[0]), ("r2", b, inboxes[1]))]
+    radios = [
+        PeerRadio(rid, keys, s, ib, gate, np.random.default_rng(7))
+        for rid, s, ib in (("r1", a, inboxes[0]), ("r2", b, inboxes[1]))
+    ]
     time.sleep(0.5)  # let the declarations reach the other session
     yield keys, (a, b), radios, inboxes
     for r in radios:
@@ -49,8 +52,11 @@ def pair():
 def _send_tick(radio, tick, n):
     radio.begin_tick(tick)
     for i in range(n):
-        radio.send(Beacon("r1", 0.1 * tick, "ab", i) if i % 2 else
-                   TransferAbort("r1", "r2", i, b"\x00" * 32, False, "test"))
+        radio.send(
+            Beacon("r1", 0.1 * tick, "ab", i)
+            if i % 2
+            else TransferAbort("r1", "r2", i, b"\x00" * 32, False, "test")
+        )
     sent, broadcasts = radio.sent_counts()
     return sum(s.frames for s in sent) + broadcasts
 
@@ -74,7 +80,7 @@ def test_frames_arrive_counted_in_order_and_through_the_gate(pair):
 
 def test_a_spoofed_or_broken_frame_is_counted_and_dropped(pair):
     keys, (a, b), (r1, r2), (_, inbox2) = pair
-    spoof = a.declare_publisher(keys.peer_to("r3", "r2"))   # claims to come from r3 ...
+    spoof = a.declare_publisher(keys.peer_to("r3", "r2"))  # claims to come from r3 ...
     spoof.put(codec.encode(RadioFrame("r1", 1, 0, codec.encode(Beacon("r1", 0.1, "ab", 1)))))
     bad = a.declare_publisher(keys.peer_to("r1", "r2"))
     bad.put(b"\x00not a frame")
@@ -83,10 +89,10 @@ def test_a_spoofed_or_broken_frame_is_counted_and_dropped(pair):
     # Two publishers: the three puts may arrive in any order, so wait for all of them.
     while (r2.bad_frames < 2 or not r2.pending) and time.monotonic() < deadline:
         r2.file(inbox2.wait_queued(0.1).get("radio", ()))
-    assert r2.bad_frames == 2          # the spoofed key and the non-frame
+    assert r2.bad_frames == 2  # the spoofed key and the non-frame
     r2.begin_tick(2)
     assert r2.take(_row(2, 0.0), 0.2) == []
-    assert r2.bad_frames == 3          # the frame whose payload is garbage
+    assert r2.bad_frames == 3  # the frame whose payload is garbage
     spoof.undeclare()
     bad.undeclare()
 
@@ -94,7 +100,7 @@ def test_a_spoofed_or_broken_frame_is_counted_and_dropped(pair):
 def test_frames_a_faster_peer_sent_on_the_current_tick_wait(pair):
     keys, sessions, (r1, r2), (_, inbox2) = pair
     early = _send_tick(r1, 5, 3)
-    ahead = _send_tick(r1, 6, 2)   # r1 already acted on tick 6
+    ahead = _send_tick(r1, 6, 2)  # r1 already acted on tick 6
     deadline = time.monotonic() + 10
     while len(r2.pending) < early + ahead and time.monotonic() < deadline:
         r2.file(inbox2.wait_queued(0.1).get("radio", ()))

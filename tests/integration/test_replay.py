@@ -1,4 +1,5 @@
 """`clusterslam replay`: a CARMEN log played to real agent processes over zenoh on loopback."""
+
 import json
 import subprocess
 import sys
@@ -12,16 +13,29 @@ pytestmark = pytest.mark.integration
 
 
 def _replay(*args, timeout=600):
-    return subprocess.run([sys.executable, "-m", "orchestrator.cli", "replay", *args],
-                          capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "orchestrator.cli", "replay", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 def test_two_robots_replay_a_log_and_are_scored_against_its_reference(tmp_path):
     log = tmp_path / "sim.log"
     truth = record_log(log, 160)
     out = tmp_path / "run"
-    proc = _replay(str(log), "--poses-are-reference", "--robots", "2", "--lockstep", "--mode", "single",
-                   "--out", str(out))
+    proc = _replay(
+        str(log),
+        "--poses-are-reference",
+        "--robots",
+        "2",
+        "--lockstep",
+        "--mode",
+        "single",
+        "--out",
+        str(out),
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     rep = json.loads((out / "report.json").read_text())
     assert rep["stop_reason"] == "end of the log"
@@ -31,10 +45,10 @@ def test_two_robots_replay_a_log_and_are_scored_against_its_reference(tmp_path):
         assert p["scans_processed"] == 80 and p["final_state"] == "driven"
         rel = p["relations"]
         assert rel["count"] >= 70 and rel["missing"] == 0
-        assert rel["trans_error_mean_m"] < 0.05, rel           # SLAM on the log's real scans
+        assert rel["trans_error_mean_m"] < 0.05, rel  # SLAM on the log's real scans
         assert p["ate_rmse_m"] < 0.15, p
         assert p["estimate"] == "final" and p["relations_online"]["count"] == rel["count"]
-    est = np.loadtxt(out / "trajectories" / "r2.tum")          # the final trajectory the robot sent
+    est = np.loadtxt(out / "trajectories" / "r2.tum")  # the final trajectory the robot sent
     online = np.loadtxt(out / "trajectories" / "r2.online.tum")
     ref = np.loadtxt(out / "trajectories" / "r2.reference.tum")
     np.testing.assert_allclose(est[:, 0], T0 + 0.1 * np.arange(81, 161), atol=1e-4)  # the log's clock
@@ -65,10 +79,13 @@ def test_a_missing_log_is_one_line(tmp_path):
 def _relations_file(path, truth, step=10):
     """Kuemmerle relations (t1 t2 x y z roll pitch yaw) between every step-th true pose."""
     from protocol.se2 import between
+
     lines = []
     for i in range(0, len(truth) - step, step):
         d = between(truth[i], truth[i + step])
-        lines.append(f"{T0 + 0.1 * (i + 1):.6f} {T0 + 0.1 * (i + 1 + step):.6f} {d[0]:.6f} {d[1]:.6f} 0 0 0 {d[2]:.6f}")
+        lines.append(
+            f"{T0 + 0.1 * (i + 1):.6f} {T0 + 0.1 * (i + 1 + step):.6f} {d[0]:.6f} {d[1]:.6f} 0 0 0 {d[2]:.6f}"
+        )
     path.write_text("# relations\n" + "\n".join(lines) + "\n")
     return len(lines)
 
@@ -78,14 +95,22 @@ def test_a_relations_file_is_what_the_replay_is_scored_on(tmp_path):
     truth = record_log(log, 100)
     count = _relations_file(tmp_path / "sim.relations", truth)
     out = tmp_path / "run"
-    proc = _replay(str(log), "--poses-are-reference", "--relations", str(tmp_path / "sim.relations"),
-                   "--out", str(out))
+    proc = _replay(
+        str(log), "--poses-are-reference", "--relations", str(tmp_path / "sim.relations"), "--out", str(out)
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     rel = json.loads((out / "report.json").read_text())["per_robot"]["r1"]["relations"]
     assert rel["count"] == count and rel["missing"] == 0 and rel["relations"].endswith("sim.relations")
     assert rel["trans_error_mean_m"] < 0.05
     (tmp_path / "bad.relations").write_text("1.0 2.0 0.5 0 0 0 0\n")
-    proc = _replay(str(log), "--poses-are-reference", "--relations", str(tmp_path / "bad.relations"),
-                   "--out", str(tmp_path / "run2"), timeout=60)
+    proc = _replay(
+        str(log),
+        "--poses-are-reference",
+        "--relations",
+        str(tmp_path / "bad.relations"),
+        "--out",
+        str(tmp_path / "run2"),
+        timeout=60,
+    )
     assert proc.returncode == 2 and "bad.relations:1:" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr

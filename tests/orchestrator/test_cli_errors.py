@@ -1,4 +1,5 @@
 """Bad input on the command line: one line on stderr, exit code 2, no traceback."""
+
 import json
 import subprocess
 import sys
@@ -7,8 +8,9 @@ import pytest
 
 
 def _cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "orchestrator.cli", *args], capture_output=True,
-                          text=True, timeout=60, cwd=cwd)
+    return subprocess.run(
+        [sys.executable, "-m", "orchestrator.cli", *args], capture_output=True, text=True, timeout=60, cwd=cwd
+    )
 
 
 def _one_line_error(proc, *needles):
@@ -20,23 +22,27 @@ def _one_line_error(proc, *needles):
         assert n in lines[0], lines[0]
 
 
-@pytest.mark.parametrize("args,needles", [
-    (["run", "--robots", "two"], ["--robots", "two"]),
-    (["run", "--robots", "0"], ["--robots", "positive"]),
-    (["run", "--until-coverage", "1.5"], ["--until-coverage"]),
-    (["run", "--speed", "2", "--lockstep"], ["not allowed"]),
-    (["run", "--frobnicate"], ["--frobnicate"]),
-    (["bench", "nothing"], ["nothing"]),
-    (["bench", "slam-accuracy", "--logs", "atlantis"], ["atlantis", "mit-csail"]),
-    (["fly"], ["fly"]),
-])
+@pytest.mark.parametrize(
+    "args,needles",
+    [
+        (["run", "--robots", "two"], ["--robots", "two"]),
+        (["run", "--robots", "0"], ["--robots", "positive"]),
+        (["run", "--until-coverage", "1.5"], ["--until-coverage"]),
+        (["run", "--speed", "2", "--lockstep"], ["not allowed"]),
+        (["run", "--frobnicate"], ["--frobnicate"]),
+        (["bench", "nothing"], ["nothing"]),
+        (["bench", "slam-accuracy", "--logs", "atlantis"], ["atlantis", "mit-csail"]),
+        (["fly"], ["fly"]),
+    ],
+)
 def test_bad_flags(args, needles):
     _one_line_error(_cli(*args), *needles)
 
 
 def test_slam_accuracy_names_a_missing_log(tmp_path):
-    _one_line_error(_cli("bench", "slam-accuracy", "--data", str(tmp_path), "--logs", "intel"),
-                    "intel-corrected.log.gz")
+    _one_line_error(
+        _cli("bench", "slam-accuracy", "--data", str(tmp_path), "--logs", "intel"), "intel-corrected.log.gz"
+    )
 
 
 def test_unknown_world():

@@ -1,4 +1,5 @@
 """Where a replayed robot's map frame lies in the world (the truth its merges are scored on)."""
+
 import math
 
 import numpy as np
@@ -9,8 +10,13 @@ from worldsim.carmen import ReferenceTrajectory
 
 
 def _truth(ref_t, ref_poses):
-    ref = ReferenceTrajectory(t_s=np.asarray(ref_t, float), poses=np.asarray(ref_poses, float),
-                              scan_index=np.arange(len(ref_t)), unmatched=0, source="test")
+    ref = ReferenceTrajectory(
+        t_s=np.asarray(ref_t, float),
+        poses=np.asarray(ref_poses, float),
+        scan_index=np.arange(len(ref_t)),
+        unmatched=0,
+        source="test",
+    )
     return ReplayTruth(references={"r1": ref}, note="test", scans=len(ref_t))
 
 

@@ -1,13 +1,23 @@
 """The run's map-snapshot interval: the coverage curve's sampling in a simulated world, sparse
 in a replay (no coverage to sample), and whatever the caller sets."""
+
 from pathlib import Path
 
 from orchestrator.run import REPLAY_MAP_EVERY_S, SIM_MAP_EVERY_S, RunConfig, snapshot_interval_s
 
 
 def _cfg(**kw) -> RunConfig:
-    return RunConfig(world="area1", robots=2, seed=1, lockstep=True, speed=1.0, max_sim_time=60.0,
-                     until_coverage=None, out=Path("unused"), **kw)
+    return RunConfig(
+        world="area1",
+        robots=2,
+        seed=1,
+        lockstep=True,
+        speed=1.0,
+        max_sim_time=60.0,
+        until_coverage=None,
+        out=Path("unused"),
+        **kw,
+    )
 
 
 def test_a_simulated_world_samples_coverage_every_two_seconds():

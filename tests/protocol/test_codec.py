@@ -1,4 +1,5 @@
 """Codec round trip and rejection, for every message type."""
+
 import math
 
 import msgpack
@@ -6,30 +7,78 @@ import numpy as np
 import pytest
 
 from protocol import codec
-from protocol.messages import (MESSAGE_TYPES, AgentStatus, InFlight, LaserScan, LinkEntry, LinkRow,
-                               MapSnapshot, MergeReport, Odometry, PeerDetections, PeerSighting, RadioFrame,
-                               SentCount, Stop, Trajectory, TruthFrame, VelocityCommand)
+from protocol.messages import (
+    MESSAGE_TYPES,
+    AgentStatus,
+    InFlight,
+    LaserScan,
+    LinkEntry,
+    LinkRow,
+    MapSnapshot,
+    MergeReport,
+    Odometry,
+    PeerDetections,
+    PeerSighting,
+    RadioFrame,
+    SentCount,
+    Stop,
+    Trajectory,
+    TruthFrame,
+    VelocityCommand,
+)
 from protocol.schema import ProtocolError
 
 rng = np.random.default_rng(0)
 
 EXAMPLES = {
-    "LaserScan": LaserScan("r1", 7, 0.7, -math.pi / 2, math.pi / 180, 10.0,
-                           rng.uniform(0, 10, 181).astype(np.float32), (0.1, -0.2, 0.3)),
+    "LaserScan": LaserScan(
+        "r1",
+        7,
+        0.7,
+        -math.pi / 2,
+        math.pi / 180,
+        10.0,
+        rng.uniform(0, 10, 181).astype(np.float32),
+        (0.1, -0.2, 0.3),
+    ),
     "Odometry": Odometry("r1", 7, 0.7, (1.0, 2.0, -3.0), (0.5, 0.1)),
     "VelocityCommand": VelocityCommand("r2", 8, 0.4, -1.2, (SentCount("r1", 3),), 2),
-    "PeerDetections": PeerDetections("r1", 9, 0.9, (PeerSighting("r2", 3.2, 0.5), PeerSighting("r3", 1.0, -2.0))),
+    "PeerDetections": PeerDetections(
+        "r1", 9, 0.9, (PeerSighting("r2", 3.2, 0.5), PeerSighting("r3", 1.0, -2.0))
+    ),
     "LinkRow": LinkRow("r1", 9, 0.9, (LinkEntry("r2", 4.0, 1, 0.25),), (InFlight("r2", 4),)),
     "RadioFrame": RadioFrame("r2", 8, 1, b"\x93\x01\x02\x03"),
-    "AgentStatus": AgentStatus("r1", 10, 1.0, "exploring", (1.0, 2.0, 0.1), (1.1, 2.1, 0.2), 120, 80,
-                               10, 1, 0, 2.5, 80.0, 1234, "r1", ("r1", "r2"), (0.5, -1.0, 0.3), "ab12",
-                               100, 200, 3),
+    "AgentStatus": AgentStatus(
+        "r1",
+        10,
+        1.0,
+        "exploring",
+        (1.0, 2.0, 0.1),
+        (1.1, 2.1, 0.2),
+        120,
+        80,
+        10,
+        1,
+        0,
+        2.5,
+        80.0,
+        1234,
+        "r1",
+        ("r1", "r2"),
+        (0.5, -1.0, 0.3),
+        "ab12",
+        100,
+        200,
+        3,
+    ),
     "MergeReport": MergeReport("r1", 12.0, "committed", "r2", (1.0, 2.0, -0.5), 0.97, "ok", 41.5),
-    "MapSnapshot": MapSnapshot("r1", 20, 2.0, 0.05, (-3.0, -2.5),
-                               rng.integers(-1, 101, (60, 80)).astype(np.int8)),
+    "MapSnapshot": MapSnapshot(
+        "r1", 20, 2.0, 0.05, (-3.0, -2.5), rng.integers(-1, 101, (60, 80)).astype(np.int8)
+    ),
     "Trajectory": Trajectory("r1", np.array([3, 4, 7]), np.array([0.3, 0.4, 0.7]), rng.normal(size=(3, 3))),
-    "TruthFrame": TruthFrame(3, 0.3, ("r1", "r2"), rng.normal(size=(2, 3)), rng.normal(size=(2, 3)),
-                             np.array([0.3, 0.3])),
+    "TruthFrame": TruthFrame(
+        3, 0.3, ("r1", "r2"), rng.normal(size=(2, 3)), rng.normal(size=(2, 3)), np.array([0.3, 0.3])
+    ),
     "Stop": Stop("coverage reached", True),
 }
 
@@ -174,7 +223,9 @@ def test_a_trajectory_must_be_one_row_per_scan_in_tick_order():
     with pytest.raises(ProtocolError, match="seqs"):
         Trajectory("r1", ok.seqs[::-1], ok.stamps, ok.poses)
     # The same checks guard what arrives: a payload whose stamps are one row short.
-    short = msgpack.unpackb(codec.encode(Trajectory("r1", ok.seqs[:2], ok.stamps[:2], ok.poses[:2])), raw=False)
+    short = msgpack.unpackb(
+        codec.encode(Trajectory("r1", ok.seqs[:2], ok.stamps[:2], ok.poses[:2])), raw=False
+    )
     env = msgpack.unpackb(codec.encode(ok), raw=False)
     env["d"]["stamps"] = short["d"]["stamps"]
     with pytest.raises(ProtocolError, match="poses"):

@@ -1,4 +1,5 @@
 """Key expressions and the loopback-only zenoh config (no network needed)."""
+
 import json
 
 import pytest
@@ -23,11 +24,12 @@ def test_keys_are_scoped_by_run_and_robot():
         Keys("a b")
 
 
-ANY_V4 = ".".join(["0"] * 4)   # the all-interfaces address, spelled so no grep for it trips here
+ANY_V4 = ".".join(["0"] * 4)  # the all-interfaces address, spelled so no grep for it trips here
 
 
-@pytest.mark.parametrize("ep", [f"tcp/{ANY_V4}:7447", "tcp/[" + "::]:0", "udp/127.0.0.1:7447x", "tcp/10.0.0.1:7447",
-                                "nonsense"])
+@pytest.mark.parametrize(
+    "ep", [f"tcp/{ANY_V4}:7447", "tcp/[" + "::]:0", "udp/127.0.0.1:7447x", "tcp/10.0.0.1:7447", "nonsense"]
+)
 def test_non_loopback_endpoints_are_refused(ep):
     with pytest.raises(ValueError):
         check_endpoint(ep)

@@ -1,5 +1,6 @@
 """Peer messages on the wire: round trip and rejection for every type, through the same
 envelope as protocol.codec with a registry of the peer types."""
+
 import hashlib
 
 import msgpack
@@ -8,10 +9,28 @@ import pytest
 from protocol import codec
 import numpy as np
 
-from protocol.peer import (MAX_CHUNK_BYTES, MAX_SACK_BYTES, PEER_MESSAGE_TYPES, Beacon, BundleScan, Chunk,
-                           ChunkAck, ClusterSync, Edge, Evidence, ExchangeBundle, MapVersionEntry, ScanProbe,
-                           MemberGoal, MergeCommit, MergePropose, MergeVerdict, SharedMap, TransferAbort,
-                           TransferOffer)
+from protocol.peer import (
+    MAX_CHUNK_BYTES,
+    MAX_SACK_BYTES,
+    PEER_MESSAGE_TYPES,
+    Beacon,
+    BundleScan,
+    Chunk,
+    ChunkAck,
+    ClusterSync,
+    Edge,
+    Evidence,
+    ExchangeBundle,
+    MapVersionEntry,
+    ScanProbe,
+    MemberGoal,
+    MergeCommit,
+    MergePropose,
+    MergeVerdict,
+    SharedMap,
+    TransferAbort,
+    TransferOffer,
+)
 from tests.protocol.test_codec import _equal
 from protocol.schema import ProtocolError, decode_fields, encode_fields
 
@@ -30,13 +49,27 @@ EXAMPLES = {
     "MergeCommit": MergeCommit("r1", "r2", 9, EDGE),
     "ClusterSync": ClusterSync("r1", "r2", 4.0, (EDGE,), (MapVersionEntry("r1", 3, "ab12"),)),
     "ExchangeBundle": ExchangeBundle(
-        "r1", "r2", 20.0, 12, 0.05, (-2.0, -3.0), np.array([[-1, 0], [100, 0]], np.int8),
-        (BundleScan(19.8, -1.57, 0.0175, 10.0, np.full(181, 3.0, np.float32), (0.1, 0.2, 0.3), True, 0.4),
-         BundleScan(20.0, -1.57, 0.0175, 10.0, np.full(181, 2.0, np.float32), (0.2, 0.2, 0.3), False, 0.0)),
-        (EDGE,), (MapVersionEntry("r1", 12, "ab12"),)),
+        "r1",
+        "r2",
+        20.0,
+        12,
+        0.05,
+        (-2.0, -3.0),
+        np.array([[-1, 0], [100, 0]], np.int8),
+        (
+            BundleScan(19.8, -1.57, 0.0175, 10.0, np.full(181, 3.0, np.float32), (0.1, 0.2, 0.3), True, 0.4),
+            BundleScan(20.0, -1.57, 0.0175, 10.0, np.full(181, 2.0, np.float32), (0.2, 0.2, 0.3), False, 0.0),
+        ),
+        (EDGE,),
+        (MapVersionEntry("r1", 12, "ab12"),),
+    ),
     "ScanProbe": ScanProbe(
-        "r2", "r1", 20.0, 12,
-        (BundleScan(20.0, -1.57, 0.0175, 10.0, np.full(181, 2.0, np.float32), (0.2, 0.2, 0.3), True, 0.1),)),
+        "r2",
+        "r1",
+        20.0,
+        12,
+        (BundleScan(20.0, -1.57, 0.0175, 10.0, np.full(181, 2.0, np.float32), (0.2, 0.2, 0.3), True, 0.1),),
+    ),
     "SharedMap": SharedMap("r1", "r2", 25.0, 13, 0.05, (-2.0, -3.0), np.array([[-1, 0], [100, 0]], np.int8)),
     "MemberGoal": MemberGoal("r1", "r2", 26.0, True, (4.0, -1.5)),
 }
@@ -44,8 +77,9 @@ EXAMPLES = {
 
 def encode(msg) -> bytes:
     """protocol.codec.encode's envelope, with the peer registry."""
-    return msgpack.packb({"v": codec.VERSION, "t": type(msg).__name__, "d": encode_fields(msg)},
-                         use_bin_type=True)
+    return msgpack.packb(
+        {"v": codec.VERSION, "t": type(msg).__name__, "d": encode_fields(msg)}, use_bin_type=True
+    )
 
 
 def decode(payload: bytes):
@@ -118,26 +152,29 @@ def test_rejects_a_message_to_itself(name):
         _decode_fields(name, d)
 
 
-@pytest.mark.parametrize("name, field, value, match", [
-    ("Chunk", "data", b"\x00" * (MAX_CHUNK_BYTES + 1), "'data'"),
-    ("Chunk", "index", 3, "'index': 3 is not below count 3"),
-    ("Chunk", "digest", b"\x00" * 31, "'digest': 31 bytes"),
-    ("Chunk", "crc32", 2**32, "'crc32'"),
-    ("Chunk", "total_bytes", 3 * MAX_CHUNK_BYTES + 1, "'total_bytes'"),
-    ("TransferOffer", "count", 0, "'count'"),
-    ("TransferOffer", "count", 30000, "'count': 30000 chunks for 20000 bytes"),
-    ("TransferOffer", "kind", "map/../x", "'kind'"),
-    ("ChunkAck", "highest_contiguous", -2, "'highest_contiguous'"),
-    ("ChunkAck", "selective", b"\x00" * (MAX_SACK_BYTES + 1), "'selective'"),
-    ("TransferAbort", "reason", "x" * 1000, "'reason'"),
-    ("Beacon", "cluster_digest", "NOT-HEX", "'cluster_digest'"),
-    ("Beacon", "stamp", float("nan"), "'stamp'"),
-    ("MergePropose", "a", "r3", "'a': edge r3-r2 is not between r1 and r2"),
-    ("MergePropose", "b", "r1", "'b'"),
-    ("MergePropose", "T_a_b", [0.0, float("inf"), 0.0], r"T_a_b\[1\]"),
-    ("MergePropose", "deadline", 5.0, "'deadline'"),
-    ("MergeVerdict", "accept", 1, "'accept'"),
-])
+@pytest.mark.parametrize(
+    "name, field, value, match",
+    [
+        ("Chunk", "data", b"\x00" * (MAX_CHUNK_BYTES + 1), "'data'"),
+        ("Chunk", "index", 3, "'index': 3 is not below count 3"),
+        ("Chunk", "digest", b"\x00" * 31, "'digest': 31 bytes"),
+        ("Chunk", "crc32", 2**32, "'crc32'"),
+        ("Chunk", "total_bytes", 3 * MAX_CHUNK_BYTES + 1, "'total_bytes'"),
+        ("TransferOffer", "count", 0, "'count'"),
+        ("TransferOffer", "count", 30000, "'count': 30000 chunks for 20000 bytes"),
+        ("TransferOffer", "kind", "map/../x", "'kind'"),
+        ("ChunkAck", "highest_contiguous", -2, "'highest_contiguous'"),
+        ("ChunkAck", "selective", b"\x00" * (MAX_SACK_BYTES + 1), "'selective'"),
+        ("TransferAbort", "reason", "x" * 1000, "'reason'"),
+        ("Beacon", "cluster_digest", "NOT-HEX", "'cluster_digest'"),
+        ("Beacon", "stamp", float("nan"), "'stamp'"),
+        ("MergePropose", "a", "r3", "'a': edge r3-r2 is not between r1 and r2"),
+        ("MergePropose", "b", "r1", "'b'"),
+        ("MergePropose", "T_a_b", [0.0, float("inf"), 0.0], r"T_a_b\[1\]"),
+        ("MergePropose", "deadline", 5.0, "'deadline'"),
+        ("MergeVerdict", "accept", 1, "'accept'"),
+    ],
+)
 def test_rejects_bad_values(name, field, value, match):
     d = _fields(name)
     d[field] = value
@@ -145,11 +182,14 @@ def test_rejects_bad_values(name, field, value, match):
         _decode_fields(name, d)
 
 
-@pytest.mark.parametrize("path, value, match", [
-    (("evidence", "omega"), 1.5, r"evidence\.omega"),
-    (("evidence", "strategy"), "no spaces", r"evidence\.strategy"),
-    (("evidence", "overlap_cells"), -1, r"evidence\.overlap_cells"),
-])
+@pytest.mark.parametrize(
+    "path, value, match",
+    [
+        (("evidence", "omega"), 1.5, r"evidence\.omega"),
+        (("evidence", "strategy"), "no spaces", r"evidence\.strategy"),
+        (("evidence", "overlap_cells"), -1, r"evidence\.overlap_cells"),
+    ],
+)
 def test_rejects_bad_nested_evidence(path, value, match):
     d = _fields("MergePropose")
     d[path[0]][path[1]] = value
@@ -190,5 +230,6 @@ def test_largest_chunk_fits_the_codec_payload_limit():
 def test_the_codec_carries_peer_messages():
     from protocol import codec
     from protocol.peer import Beacon
+
     b = Beacon("r1", 12.5, "ab" * 8, 3)
     assert codec.decode(codec.encode(b), Beacon) == b

@@ -1,4 +1,5 @@
 """The world benchmark measures what it says (figures, not speed, are checked here)."""
+
 import numpy as np
 
 from worldsim.bench import bench_world, wander_commands

@@ -1,4 +1,5 @@
 """CARMEN log reading, reference trajectories, synthetic odometry and per-robot segments."""
+
 import gzip
 import math
 import shutil
@@ -23,7 +24,9 @@ from worldsim.carmen import (
 from worldsim.sensors import OdometryParams
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "carmen"
-DATASETS = Path(__file__).resolve().parents[3] / "shared" / "datasets"   # ../shared/datasets beside the checkout
+DATASETS = (
+    Path(__file__).resolve().parents[3] / "shared" / "datasets"
+)  # ../shared/datasets beside the checkout
 NO_NOISE = OdometryParams(alpha1=0.0, alpha2=0.0, alpha3=0.0, alpha4=0.0)
 
 
@@ -39,8 +42,14 @@ def _flaser_fields(path: Path):
         w = line.split()
         if w and w[0] == "FLASER":
             n = int(w[1])
-            out.append(([float(v) for v in w[2:2 + n]], [float(v) for v in w[2 + n:5 + n]],
-                        [float(v) for v in w[5 + n:8 + n]], float(w[8 + n])))
+            out.append(
+                (
+                    [float(v) for v in w[2 : 2 + n]],
+                    [float(v) for v in w[2 + n : 5 + n]],
+                    [float(v) for v in w[5 + n : 8 + n]],
+                    float(w[8 + n]),
+                )
+            )
     return out
 
 
@@ -59,7 +68,7 @@ def test_raw_flaser_log_as_written():
     # 361 readings: 0.5 degree apart from -90 to +90 degrees (CARMEN readlog.c)
     angles = log.beam_angles()
     assert angles[0] == pytest.approx(-math.pi / 2) and angles[-1] == pytest.approx(math.pi / 2)
-    assert log.range_max == CarmenParams().flaser_range_max_m      # no PARAM in this file
+    assert log.range_max == CarmenParams().flaser_range_max_m  # no PARAM in this file
     assert len(log.odom_t_s) == 0 and log.skipped_lines == 0 and log.errors == ()
 
 
@@ -77,8 +86,10 @@ def test_corrected_logs_params_odom_stream_and_dropped_last_beam():
     expected_index = [order[:i].count("FLASER") for i, kind in enumerate(order) if kind == "ODOM"]
     np.testing.assert_array_equal(intel.odom_scan_index, expected_index)
     csail = read_carmen(DATA / "csail_corrected_excerpt.log.gz")
-    assert csail.range_max == 50.0                             # PARAM robot_front_laser_max
-    assert read_carmen(DATA / "fr_campus_corrected_excerpt.log.gz").angle_increment == pytest.approx(math.pi / 360)
+    assert csail.range_max == 50.0  # PARAM robot_front_laser_max
+    assert read_carmen(DATA / "fr_campus_corrected_excerpt.log.gz").angle_increment == pytest.approx(
+        math.pi / 360
+    )
 
 
 def test_all_zero_timestamps_give_a_flagged_message_order_clock():
@@ -94,14 +105,16 @@ def test_all_zero_timestamps_give_a_flagged_message_order_clock():
 
 
 def test_ten_second_timestamps_are_replaced_but_a_few_steps_back_are_retimed():
-    csail = read_carmen(DATA / "csail_corrected_excerpt.log.gz")   # both scans stamped 1.13486e+09
+    csail = read_carmen(DATA / "csail_corrected_excerpt.log.gz")  # both scans stamped 1.13486e+09
     assert csail.time_source == "message_order" and np.all(np.diff(csail.t_s) > 0)
     good = [l for l in _text_lines(DATA / "mit_csail_raw_excerpt.clf") if l.startswith("FLASER")]
     fields = [l.split() for l in good]
     stamps = [float(w[-3]) for w in fields]
-    fields[2][-3] = f"{stamps[0] - 0.5:.6f}"                         # scan 2 steps back in time
+    fields[2][-3] = f"{stamps[0] - 0.5:.6f}"  # scan 2 steps back in time
     lines = [" ".join(w) for w in fields]
-    retimed = parse_carmen(lines, source="t", params=CarmenParams(max_retimed_fraction=0.25, retime_step_s=0.01))
+    retimed = parse_carmen(
+        lines, source="t", params=CarmenParams(max_retimed_fraction=0.25, retime_step_s=0.01)
+    )
     assert retimed.time_source == "ipc_timestamp" and retimed.retimed_scans == 1
     np.testing.assert_allclose(retimed.t_s, [stamps[0], stamps[1], stamps[1] + 0.01, stamps[3]])
     strict = parse_carmen(lines, source="t", params=CarmenParams(max_retimed_fraction=0.0))
@@ -115,17 +128,19 @@ def test_gzip_is_detected_by_magic_bytes_not_by_name(tmp_path):
     shutil.copy(DATA / "intel_corrected_excerpt.log", plain_named_gz)
     gz_named_plain = tmp_path / "compressed.log"
     shutil.copy(DATA / "fr_campus_corrected_excerpt.log.gz", gz_named_plain)
-    np.testing.assert_array_equal(read_carmen(plain_named_gz).ranges,
-                                  read_carmen(DATA / "intel_corrected_excerpt.log").ranges)
-    np.testing.assert_array_equal(read_carmen(gz_named_plain).ranges,
-                                  read_carmen(DATA / "fr_campus_corrected_excerpt.log.gz").ranges)
+    np.testing.assert_array_equal(
+        read_carmen(plain_named_gz).ranges, read_carmen(DATA / "intel_corrected_excerpt.log").ranges
+    )
+    np.testing.assert_array_equal(
+        read_carmen(gz_named_plain).ranges, read_carmen(DATA / "fr_campus_corrected_excerpt.log.gz").ranges
+    )
 
 
 def test_robotlaser1_geometry_poses_and_preference_over_flaser():
     log = read_carmen(DATA / "robotlaser1_handmade.log")
     assert log.scan_message == "ROBOTLASER1" and log.n_scans == 3
     assert log.angle_min == pytest.approx(-0.4) and log.angle_increment == pytest.approx(0.2)
-    assert log.range_max == 8.0                                  # the line's own, not the PARAM's 50
+    assert log.range_max == 8.0  # the line's own, not the PARAM's 50
     np.testing.assert_allclose(log.ranges[1], [1.10, 1.11, 1.12, 1.13, 1.14], rtol=1e-6)
     np.testing.assert_allclose(log.laser_poses[:, 0] - log.odom_poses[:, 0], 0.1)  # laser 0.1 m ahead
     np.testing.assert_allclose(log.t_s, [100.0, 100.5, 101.0])
@@ -133,8 +148,13 @@ def test_robotlaser1_geometry_poses_and_preference_over_flaser():
     np.testing.assert_array_equal(log.odom_scan_index, [0, 1])
 
 
-MALFORMED = {6: "not finite", 8: "needs 191 fields, got 190", 9: "non-numeric ODOM field", 10: "unknown message type",
-             11: "not finite"}
+MALFORMED = {
+    6: "not finite",
+    8: "needs 191 fields, got 190",
+    9: "non-numeric ODOM field",
+    10: "unknown message type",
+    11: "not finite",
+}
 
 
 def test_malformed_lines_fail_with_source_and_line_number():
@@ -148,7 +168,7 @@ def test_malformed_lines_fail_with_source_and_line_number():
 @pytest.mark.parametrize("number", sorted(MALFORMED))
 def test_each_malformed_line_is_named(number):
     lines = _text_lines(DATA / "malformed.log")
-    keep = lines[:4] + [lines[number - 1]]       # the header and just this bad line
+    keep = lines[:4] + [lines[number - 1]]  # the header and just this bad line
     with pytest.raises(CarmenError, match=rf"^x:5: .*{MALFORMED[number]}"):
         parse_carmen(keep, source="x")
 
@@ -166,8 +186,10 @@ def test_skip_policy_counts_bad_lines_and_keeps_the_good_ones():
 
 
 def test_truncated_plain_and_gzip_logs():
-    last = len(_text_lines(DATA / "truncated.log"))           # the cut line is the last one
-    with pytest.raises(CarmenError, match=rf"truncated\.log:{last}: FLASER with 180 readings needs 191 fields.*truncated"):
+    last = len(_text_lines(DATA / "truncated.log"))  # the cut line is the last one
+    with pytest.raises(
+        CarmenError, match=rf"truncated\.log:{last}: FLASER with 180 readings needs 191 fields.*truncated"
+    ):
         read_carmen(DATA / "truncated.log")
     skipped = read_carmen(DATA / "truncated.log", on_error="skip")
     assert skipped.n_scans == 1 and skipped.skipped_lines == 1
@@ -212,7 +234,7 @@ def test_full_mit_csail_reference_attaches_all_406_scans():
     corrected = read_carmen(DATASETS / "mit-csail" / "csail-corrected.log.gz")
     ref = attach_reference(raw, corrected).reference
     assert (raw.n_scans, corrected.n_scans, len(ref.t_s), ref.unmatched) == (1988, 406, 406, 0)
-    assert list(ref.scan_index[:6]) == [61, 64, 67, 70, 76, 83]     # SOURCE.md section 3
+    assert list(ref.scan_index[:6]) == [61, 64, 67, 70, 76, 83]  # SOURCE.md section 3
 
 
 def test_synthetic_odometry_follows_reference_increments():
@@ -222,9 +244,14 @@ def test_synthetic_odometry_follows_reference_increments():
     assert exact.odometry_synthetic and exact.reference.source == reference.source
     np.testing.assert_array_equal(exact.reference.poses, corrected.laser_poses)
     # without noise the odometry is the reference seen from its first pose
-    np.testing.assert_allclose(exact.odom_poses, between(corrected.laser_poses[0], corrected.laser_poses), atol=1e-9)
+    np.testing.assert_allclose(
+        exact.odom_poses, between(corrected.laser_poses[0], corrected.laser_poses), atol=1e-9
+    )
     np.testing.assert_array_equal(exact.laser_poses, exact.odom_poses)
-    noisy = [from_corrected(corrected, OdometryParams(), np.random.default_rng(seed)).odom_poses for seed in (1, 1, 2)]
+    noisy = [
+        from_corrected(corrected, OdometryParams(), np.random.default_rng(seed)).odom_poses
+        for seed in (1, 1, 2)
+    ]
     np.testing.assert_array_equal(noisy[0], noisy[1])
     assert not np.allclose(noisy[0], noisy[2])
     np.testing.assert_array_equal(noisy[0][0], [0.0, 0.0, 0.0])
@@ -232,7 +259,7 @@ def test_synthetic_odometry_follows_reference_increments():
 
 def test_synthetic_odometry_refuses_logs_it_would_get_wrong():
     raw = read_carmen(DATA / "mit_csail_raw_excerpt.clf")
-    sparse = attach_reference(raw, read_carmen(DATA / "csail_corrected_excerpt.log.gz"))   # 2 of 4 scans
+    sparse = attach_reference(raw, read_carmen(DATA / "csail_corrected_excerpt.log.gz"))  # 2 of 4 scans
     with pytest.raises(CarmenError, match="reference pose for every scan"):
         with_synthetic_odometry(sparse, NO_NOISE, np.random.default_rng(0))
     with pytest.raises(CarmenError, match="laser and robot poses differ"):
@@ -240,10 +267,12 @@ def test_synthetic_odometry_refuses_logs_it_would_get_wrong():
 
 
 def test_split_log_rebases_each_segment_and_keeps_the_reference_in_world():
-    log = from_corrected(read_carmen(DATA / "fr_campus_corrected_excerpt.log.gz"), OdometryParams(),
-                         np.random.default_rng(5))
-    raw = attach_reference(read_carmen(DATA / "mit_csail_raw_excerpt.clf"),
-                           read_carmen(DATA / "csail_corrected_excerpt.log.gz"))
+    log = from_corrected(
+        read_carmen(DATA / "fr_campus_corrected_excerpt.log.gz"), OdometryParams(), np.random.default_rng(5)
+    )
+    raw = attach_reference(
+        read_carmen(DATA / "mit_csail_raw_excerpt.clf"), read_carmen(DATA / "csail_corrected_excerpt.log.gz")
+    )
     for source, k in ((log, 2), (log, 3), (raw, 2)):
         segments = split_log(source, k)
         assert [s.first_scan for s in segments] == list(np.cumsum([0] + [s.n_scans for s in segments[:-1]]))
@@ -253,27 +282,32 @@ def test_split_log_rebases_each_segment_and_keeps_the_reference_in_world():
             a = s.first_scan
             np.testing.assert_allclose(s.odom_poses[0], [0.0, 0.0, 0.0], atol=1e-12)
             # relative motion inside the segment is the log's
-            np.testing.assert_allclose(between(s.odom_poses[:-1], s.odom_poses[1:]),
-                                       between(source.odom_poses[a:a + s.n_scans - 1], source.odom_poses[a + 1:a + s.n_scans]),
-                                       atol=1e-9)
+            np.testing.assert_allclose(
+                between(s.odom_poses[:-1], s.odom_poses[1:]),
+                between(source.odom_poses[a : a + s.n_scans - 1], source.odom_poses[a + 1 : a + s.n_scans]),
+                atol=1e-9,
+            )
             keep = (source.reference.scan_index >= a) & (source.reference.scan_index < a + s.n_scans)
             np.testing.assert_array_equal(s.reference.poses, source.reference.poses[keep])
             np.testing.assert_array_equal(s.reference.scan_index + a, source.reference.scan_index[keep])
     # with synthetic odometry every scan has a reference: the segment frame sits at its first reference pose
     for s in split_log(log, 3):
         np.testing.assert_allclose(T_world_odom(s), s.reference.poses[0], atol=1e-12)
-        np.testing.assert_allclose(compose(T_world_odom(s), s.odom_poses[:1])[0], s.reference.poses[0], atol=1e-12)
+        np.testing.assert_allclose(
+            compose(T_world_odom(s), s.odom_poses[:1])[0], s.reference.poses[0], atol=1e-12
+        )
     with pytest.raises(ValueError, match="cannot cut"):
         split_log(log, log.n_scans + 1)
 
 
 def test_split_log_keeps_the_odom_lines_between_a_segments_scans():
     intel = read_carmen(DATA / "intel_corrected_excerpt.log")
-    first, second = split_log(intel, 2)       # one scan each: no ODOM line lies between first and last scan
+    first, second = split_log(intel, 2)  # one scan each: no ODOM line lies between first and last scan
     assert len(first.odom_t_s) == len(second.odom_t_s) == 0
     whole = split_log(intel, 1)[0]
     between_scans = (intel.odom_scan_index > 0) & (intel.odom_scan_index < 2)
     assert 0 < between_scans.sum() < len(intel.odom_t_s)
     np.testing.assert_array_equal(whole.odom_t_s, intel.odom_t_s[between_scans])
-    np.testing.assert_allclose(whole.odom_stream, compose(inverse(intel.odom_poses[0]), intel.odom_stream[between_scans]),
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        whole.odom_stream, compose(inverse(intel.odom_poses[0]), intel.odom_stream[between_scans]), atol=1e-12
+    )

@@ -1,12 +1,21 @@
 """Floor plans: strict loading, the built-in worlds, start sampling, the truth raster."""
+
 import json
 
 import numpy as np
 import pytest
 from scipy import ndimage
 
-from worldsim.floorplan import (FloorPlanError, builtin_names, distance_to_walls, load_world,
-                                plan_from_json, robot_reachable_mask, starts_for, truth_raster)
+from worldsim.floorplan import (
+    FloorPlanError,
+    builtin_names,
+    distance_to_walls,
+    load_world,
+    plan_from_json,
+    robot_reachable_mask,
+    starts_for,
+    truth_raster,
+)
 
 BOX = [[0, 0, 10, 0], [10, 0, 10, 8], [10, 8, 0, 8], [0, 8, 0, 0]]
 
@@ -17,26 +26,35 @@ def _plan_text(**overrides):
     return json.dumps(data)
 
 
-@pytest.mark.parametrize("text, message", [
-    ("{nope", "area9.json: not valid JSON"),
-    ("[1, 2]", "area9.json: expected a JSON object"),
-    (_plan_text(colour="red"), "area9.json: unknown field 'colour'"),
-    (json.dumps({"name": "x", "walls": BOX}), "area9.json: missing field 'starts'"),
-    (_plan_text(name=""), "area9.json: name: expected a string"),
-    (_plan_text(walls=[]), "area9.json: walls: expected a non-empty list"),
-    (_plan_text(walls=BOX + [[1, 2, 3]]), "area9.json: walls[4]: expected 4 numbers"),
-    (_plan_text(walls=BOX + [[1, 2, 3, "4"]]), "area9.json: walls[4]: expected 4 numbers, got str"),
-    (_plan_text(walls=BOX + [[1, 2, 3, True]]), "area9.json: walls[4]: expected 4 numbers, got bool"),
-    (_plan_text(walls=BOX + [[1, 2, 3, float("nan")]]), "area9.json: walls[4]: nan is not a finite number"),
-    (_plan_text(walls=BOX + [[1, 1e999, 3, 4]]), "area9.json: walls[4]: inf is not a finite number"),
-    (_plan_text(walls=BOX + [[3, 3, 3, 3]]), "area9.json: walls[4]: zero-length wall"),
-    (_plan_text(starts=[]), "area9.json: starts: expected a non-empty list"),
-    (_plan_text(starts=[[2, 2]]), "area9.json: starts[0]: expected 3 numbers"),
-    (_plan_text(starts=[[2, 2, 0], [12, 4, 0]]), "area9.json: starts[1]: (12, 4) is outside the bounds"),
-    (_plan_text(starts=[[2, 2, 0], [5.2, 2, 0]]), "area9.json: starts[1]: 0.20 m from a wall"),
-    (_plan_text(starts=[[2, 2, 0], [2.5, 2.5, 0]]), "area9.json: starts[1]: closer than 1.0 m to starts[0]"),
-    (_plan_text(description=3), "area9.json: description: expected a string"),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("{nope", "area9.json: not valid JSON"),
+        ("[1, 2]", "area9.json: expected a JSON object"),
+        (_plan_text(colour="red"), "area9.json: unknown field 'colour'"),
+        (json.dumps({"name": "x", "walls": BOX}), "area9.json: missing field 'starts'"),
+        (_plan_text(name=""), "area9.json: name: expected a string"),
+        (_plan_text(walls=[]), "area9.json: walls: expected a non-empty list"),
+        (_plan_text(walls=BOX + [[1, 2, 3]]), "area9.json: walls[4]: expected 4 numbers"),
+        (_plan_text(walls=BOX + [[1, 2, 3, "4"]]), "area9.json: walls[4]: expected 4 numbers, got str"),
+        (_plan_text(walls=BOX + [[1, 2, 3, True]]), "area9.json: walls[4]: expected 4 numbers, got bool"),
+        (
+            _plan_text(walls=BOX + [[1, 2, 3, float("nan")]]),
+            "area9.json: walls[4]: nan is not a finite number",
+        ),
+        (_plan_text(walls=BOX + [[1, 1e999, 3, 4]]), "area9.json: walls[4]: inf is not a finite number"),
+        (_plan_text(walls=BOX + [[3, 3, 3, 3]]), "area9.json: walls[4]: zero-length wall"),
+        (_plan_text(starts=[]), "area9.json: starts: expected a non-empty list"),
+        (_plan_text(starts=[[2, 2]]), "area9.json: starts[0]: expected 3 numbers"),
+        (_plan_text(starts=[[2, 2, 0], [12, 4, 0]]), "area9.json: starts[1]: (12, 4) is outside the bounds"),
+        (_plan_text(starts=[[2, 2, 0], [5.2, 2, 0]]), "area9.json: starts[1]: 0.20 m from a wall"),
+        (
+            _plan_text(starts=[[2, 2, 0], [2.5, 2.5, 0]]),
+            "area9.json: starts[1]: closer than 1.0 m to starts[0]",
+        ),
+        (_plan_text(description=3), "area9.json: description: expected a string"),
+    ],
+)
 def test_bad_plans_give_one_line_errors_naming_file_and_field(text, message):
     with pytest.raises(FloorPlanError) as err:
         plan_from_json(text, "area9.json")
@@ -51,7 +69,7 @@ def test_a_good_plan_loads_from_a_file(tmp_path):
     assert plan.name == "area9" and plan.walls.shape == (5, 4) and plan.bounds == (0, 0, 10, 8)
     assert plan.starts == ((2.0, 2.0, 0.0), (8.0, 6.0, 1.0))
     with pytest.raises(ValueError):
-        plan.walls[0, 0] = 1.0               # frozen
+        plan.walls[0, 0] = 1.0  # frozen
 
 
 def test_unknown_names_and_missing_files_are_clear():
@@ -102,8 +120,10 @@ def test_truth_raster_marks_walls_and_keeps_the_outside_unreachable(builtin):
     along = np.linspace(0.0, 1.0, 11)[:, None, None]
     points = (builtin.walls[:, :2] * (1 - along) + builtin.walls[:, 2:] * along).reshape(-1, 2)
     rows, cols = raster.geometry.cell_of(points)
-    assert ndimage.binary_dilation(raster.occupied, np.ones((3, 3)))[rows, cols].all()   # within a cell of every wall
-    assert raster.occupied.mean() < 0.05                                # and thin
+    assert ndimage.binary_dilation(raster.occupied, np.ones((3, 3)))[
+        rows, cols
+    ].all()  # within a cell of every wall
+    assert raster.occupied.mean() < 0.05  # and thin
     outside = raster.geometry.cell_of(np.array([builtin.bounds[0] - 0.05, builtin.bounds[1] - 0.05]))
     assert not raster.reachable_free[outside]
     assert not (raster.occupied & raster.reachable_free).any()
@@ -126,7 +146,15 @@ def test_starts_for_puts_plan_starts_first_then_spread_out_reachable_ones(builti
 
 
 def test_starts_for_says_when_the_world_is_full():
-    tiny = plan_from_json(json.dumps({"name": "tiny", "walls": [[0, 0, 2, 0], [2, 0, 2, 2], [2, 2, 0, 2],
-                                                                   [0, 2, 0, 0]], "starts": [[1, 1, 0]]}), "t")
+    tiny = plan_from_json(
+        json.dumps(
+            {
+                "name": "tiny",
+                "walls": [[0, 0, 2, 0], [2, 0, 2, 2], [2, 2, 0, 2], [0, 2, 0, 0]],
+                "starts": [[1, 1, 0]],
+            }
+        ),
+        "t",
+    )
     with pytest.raises(FloorPlanError, match="room for only 1 robot starts, 3 requested"):
         starts_for(tiny, 3, np.random.default_rng(0))

@@ -1,4 +1,5 @@
 """worldsim.lidar.cast_rays agrees with pymunk's segment_query_first."""
+
 import numpy as np
 import pymunk
 
@@ -28,7 +29,7 @@ def test_cast_rays_matches_pymunk_on_random_rays_in_area2():
     for _ in range(40):
         pose = (rng.uniform(0.5, 35.5), rng.uniform(0.5, 11.5), rng.uniform(-np.pi, np.pi))
         if np.min(np.hypot(*(circles - pose[:2]).T)) < RADIUS + 0.05:
-            continue                                   # the sensor would be inside a robot
+            continue  # the sensor would be inside a robot
         angles = rng.uniform(-np.pi, np.pi, 30)
         ours = cast_rays(pose, angles, max_range, walls, circles, RADIUS)
         for a, r in zip(angles, ours):

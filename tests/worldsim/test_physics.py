@@ -1,4 +1,5 @@
 """Robot physics: contact with walls and robots, speed and acceleration limits, determinism."""
+
 import math
 
 import numpy as np
@@ -37,19 +38,19 @@ def test_two_robots_driving_head_on_stop_at_contact():
     poses = _drive(physics, (0.5, 0.0), 8.0)
     gap = math.hypot(*(poses[0, :2] - poses[1, :2]))
     assert gap == pytest.approx(0.5, abs=0.03)
-    assert poses[0, 0] == pytest.approx(5.0 - 0.25, abs=0.05)   # symmetric push: they meet halfway
+    assert poses[0, 0] == pytest.approx(5.0 - 0.25, abs=0.05)  # symmetric push: they meet halfway
 
 
 def test_speed_and_acceleration_limits():
     params = PhysicsParams(max_speed=0.5, max_turn_rate=1.5, max_accel=1.0, max_turn_accel=4.0)
-    substep = 0.1 / 4          # positions lag the velocity by at most one substep
+    substep = 0.1 / 4  # positions lag the velocity by at most one substep
     physics = Physics(BOX, [[2.0, 5.0, 0.0]], params)
     # 5 m/s asked: accelerate at 1 m/s^2 for 0.5 s (0.125 m), then 0.5 m/s for 1.5 s (0.75 m)
     pose = _drive(physics, (5.0, 0.0), 2.0)
     assert pose[0, 0] - 2.0 == pytest.approx(0.875, abs=0.5 * substep)
     assert physics.bodies[0].velocity.x == pytest.approx(0.5)
     physics.step(np.array([[0.0, 0.0]]), 0.1, 4)
-    assert physics.bodies[0].velocity.x == pytest.approx(0.4)     # braking at 1 m/s^2
+    assert physics.bodies[0].velocity.x == pytest.approx(0.4)  # braking at 1 m/s^2
     physics = Physics(BOX, [[5.0, 5.0, 0.0]], params)
     # 10 rad/s asked: ramp to 1.5 rad/s in 0.375 s, then 1.5 rad/s: 0.28125 + 0.9375 rad after 1 s
     pose = _drive(physics, (0.0, 10.0), 1.0)
@@ -67,4 +68,5 @@ def test_physics_is_deterministic():
             physics.step(cmd, 0.1, 4)
             out.append(physics.poses())
         return np.array(out)
+
     assert np.array_equal(run(), run())

@@ -1,4 +1,5 @@
 """The world process over real zenoh on loopback, with the test acting as the agents."""
+
 import argparse
 import os
 import signal
@@ -40,18 +41,40 @@ def test_a_bad_world_is_one_line_on_stderr_and_exit_2(capsys):
 
 
 def test_without_agents_the_ready_timeout_names_the_missing(capsys):
-    code = process.run(_args(world="area1", robots=2, run=f"t{uuid.uuid4().hex[:8]}",
-                             ready_timeout=0.5, await_observer=True))
+    code = process.run(
+        _args(world="area1", robots=2, run=f"t{uuid.uuid4().hex[:8]}", ready_timeout=0.5, await_observer=True)
+    )
     assert code == 1
     assert "no liveliness token from: r1, r2, observer" in capsys.readouterr().err
 
 
 def _start_world(endpoint, run, *extra):
     return subprocess.Popen(
-        [sys.executable, "-m", "worldsim.process", "--world", "area1", "--robots", "2", "--seed", "4",
-         "--run", run, "--connect", endpoint, "--ready-timeout", "30", *extra],
-        cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1"),
-        stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        [
+            sys.executable,
+            "-m",
+            "worldsim.process",
+            "--world",
+            "area1",
+            "--robots",
+            "2",
+            "--seed",
+            "4",
+            "--run",
+            run,
+            "--connect",
+            endpoint,
+            "--ready-timeout",
+            "30",
+            *extra,
+        ],
+        cwd=ROOT,
+        env=dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1"),
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def _drain(sub, cls):
@@ -70,8 +93,10 @@ def test_lockstep_world_waits_for_every_agent_and_stops_on_sigterm():
     try:
         scans = {r: session.declare_subscriber(keys.scan(r), zenoh.handlers.FifoChannel(256)) for r in robots}
         truth_sub = session.declare_subscriber(keys.truth, zenoh.handlers.FifoChannel(256))
-        cmd_pubs = {r: session.declare_publisher(keys.cmd(r), congestion_control=zenoh.CongestionControl.BLOCK)
-                    for r in robots}
+        cmd_pubs = {
+            r: session.declare_publisher(keys.cmd(r), congestion_control=zenoh.CongestionControl.BLOCK)
+            for r in robots
+        }
         proc = _start_world(locators(session)[0], keys.run, "--lockstep")
         tokens = [session.liveliness().declare_token(keys.alive(r)) for r in robots]
         answered, latest, violations = 0, {r: 0 for r in robots}, []
@@ -93,7 +118,7 @@ def test_lockstep_world_waits_for_every_agent_and_stops_on_sigterm():
         time.sleep(0.3)
         truths = _drain(truth_sub, TruthFrame)
         seqs = [t.seq for t in truths]
-        assert seqs[:21] == list(range(1, 22)) and max(seqs) == 21   # never ahead of our answers
+        assert seqs[:21] == list(range(1, 22)) and max(seqs) == 21  # never ahead of our answers
         moved = np.linalg.norm(truths[-1].poses[:, :2] - truths[0].poses[:, :2], axis=1)
         assert (moved > 0.3).all()
         proc.send_signal(signal.SIGTERM)
@@ -140,8 +165,11 @@ def test_free_running_world_stops_on_a_stop_message():
 def test_in_flight_counts_frames_sent_on_the_tick():
     from protocol.messages import SentCount
     from worldsim.process import in_flight
-    cmds = [VelocityCommand("r1", 7, 0.0, 0.0, (SentCount("r2", 3),), 2),
-            VelocityCommand("r2", 7, 0.0, 0.0, (), 1),
-            VelocityCommand("r3", 6, 0.0, 0.0, (SentCount("r1", 5),), 4)]  # answers an older tick
+
+    cmds = [
+        VelocityCommand("r1", 7, 0.0, 0.0, (SentCount("r2", 3),), 2),
+        VelocityCommand("r2", 7, 0.0, 0.0, (), 1),
+        VelocityCommand("r3", 6, 0.0, 0.0, (SentCount("r1", 5),), 4),
+    ]  # answers an older tick
     got = in_flight(cmds, 7, ["r1", "r2", "r3"])
     assert got == {"r1": {"r2": 1}, "r2": {"r1": 5}, "r3": {"r1": 2, "r2": 1}}

@@ -1,4 +1,5 @@
 """The radio link model on small hand-made layouts."""
+
 import math
 
 import numpy as np
@@ -18,10 +19,14 @@ def test_walls_crossed_counts_each_wall_on_the_way():
 
 
 def test_walls_crossed_ignores_lines_that_pass_beside_touch_or_run_along_a_wall():
-    p = np.array([[0.0, 11.0],   # passes above the wall's end
-                  [0.0, 5.0],    # stops exactly on the wall
-                  [5.0, 1.0],    # runs along the wall
-                  [0.0, 10.0]])  # grazes the wall's end point
+    p = np.array(
+        [
+            [0.0, 11.0],  # passes above the wall's end
+            [0.0, 5.0],  # stops exactly on the wall
+            [5.0, 1.0],  # runs along the wall
+            [0.0, 10.0],
+        ]
+    )  # grazes the wall's end point
     q = np.array([[9.0, 11.0], [5.0, 5.0], [5.0, 9.0], [9.0, 10.0]])
     assert walls_crossed(p, q, ONE_WALL).tolist() == [0, 0, 0, 0]
 
@@ -29,11 +34,12 @@ def test_walls_crossed_ignores_lines_that_pass_beside_touch_or_run_along_a_wall(
 def test_walls_crossed_matches_a_brute_force_loop_across_chunks():
     rng = np.random.default_rng(4)
     walls = rng.uniform(0, 20, (300, 4))
-    p, q = rng.uniform(0, 20, (4000, 2)), rng.uniform(0, 20, (4000, 2))   # > one chunk of pairs x walls
+    p, q = rng.uniform(0, 20, (4000, 2)), rng.uniform(0, 20, (4000, 2))  # > one chunk of pairs x walls
 
     def crosses(a, b, w):
         def side(o, u, v):
             return (u[0] - o[0]) * (v[1] - o[1]) - (u[1] - o[1]) * (v[0] - o[0])
+
         c, d = w[:2], w[2:]
         return side(a, b, c) * side(a, b, d) < 0 and side(c, d, a) * side(c, d, b) < 0
 
@@ -50,7 +56,7 @@ def test_pairwise_walls_crossed_is_symmetric_with_zero_diagonal():
 
 def test_loss_is_base_loss_nearby_and_one_beyond_range():
     params = LinkParams(radio_range=15.0, base_loss=0.05, wall_loss=0.3, fade_start=0.8)
-    pos = np.array([[0.0, 20.0], [3.0, 20.0], [0.0, 36.0]])      # no wall anywhere near
+    pos = np.array([[0.0, 20.0], [3.0, 20.0], [0.0, 36.0]])  # no wall anywhere near
     distance, crossed, loss = link_table(pos, ONE_WALL, params)
     assert distance[0, 1] == pytest.approx(3.0) and distance[0, 2] == pytest.approx(16.0)
     assert loss[0, 1] == pytest.approx(0.05)
@@ -78,7 +84,7 @@ def test_fade_is_linear_between_fade_start_and_range():
 def test_forced_loss_overrides_only_the_given_ordered_pairs():
     pos = np.array([[0.0, 20.0], [3.0, 20.0], [6.0, 20.0]])
     forced = np.full((3, 3), np.nan)
-    forced[0, 1] = 1.0        # robot 0 cannot hear robot 1; robot 1 still hears robot 0
+    forced[0, 1] = 1.0  # robot 0 cannot hear robot 1; robot 1 still hears robot 0
     _, _, base = link_table(pos, ONE_WALL, LinkParams())
     _, _, loss = link_table(pos, ONE_WALL, LinkParams(), forced_loss=forced)
     assert loss[0, 1] == 1.0 and loss[1, 0] == base[1, 0]
@@ -89,10 +95,15 @@ def test_forced_loss_overrides_only_the_given_ordered_pairs():
         link_table(pos, ONE_WALL, LinkParams(), forced_loss=np.full((3, 3), 2.0))
 
 
-@pytest.mark.parametrize("kwargs, field", [({"radio_range": 0.0}, "radio_range"),
-                                           ({"base_loss": 1.5}, "base_loss"),
-                                           ({"wall_loss": -0.1}, "wall_loss"),
-                                           ({"fade_start": math.nan}, "fade_start")])
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        ({"radio_range": 0.0}, "radio_range"),
+        ({"base_loss": 1.5}, "base_loss"),
+        ({"wall_loss": -0.1}, "wall_loss"),
+        ({"fade_start": math.nan}, "fade_start"),
+    ],
+)
 def test_link_params_reject_nonsense(kwargs, field):
     with pytest.raises(ValueError, match=field):
         LinkParams(**kwargs)

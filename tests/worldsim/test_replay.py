@@ -1,4 +1,5 @@
 """LogReplay: a CARMEN log played as robots, tick by tick (pure: no processes)."""
+
 import math
 
 import numpy as np
@@ -32,7 +33,7 @@ def test_one_robot_plays_every_scan_with_the_log_timing_and_truth(recorded):
     with pytest.raises(ValueError, match="end"):
         replay.step({})
     stamps = np.array([o.stamp for o in outs])
-    np.testing.assert_allclose(np.diff(stamps), 0.1, atol=1e-5)                 # the log's own rate
+    np.testing.assert_allclose(np.diff(stamps), 0.1, atol=1e-5)  # the log's own rate
     source = np.array([o.truth.source_stamps[0] for o in outs])
     np.testing.assert_allclose(source, T0 + 0.1 * np.arange(1, 121), atol=1e-5)  # log timestamps
     np.testing.assert_allclose(np.array([o.truth.poses[0] for o in outs]), truth, atol=1e-5)
@@ -44,7 +45,9 @@ def test_one_robot_plays_every_scan_with_the_log_timing_and_truth(recorded):
     assert 0.0 < drift.max() < 1.0
     scan = outs[5].scans["r1"]
     assert scan.range_max == pytest.approx(10.0) and len(scan.ranges) == 181
-    assert scan.angle_min == pytest.approx(-math.pi / 2) and scan.angle_increment == pytest.approx(math.pi / 180)
+    assert scan.angle_min == pytest.approx(-math.pi / 2) and scan.angle_increment == pytest.approx(
+        math.pi / 180
+    )
 
 
 def test_two_robots_play_segments_in_their_own_frames(recorded):
@@ -71,9 +74,9 @@ def test_sight_needs_the_observers_beam_to_reach_the_peer():
     open_ranges = np.full((3, 181), 10.0)
     seen = scan_line_of_sight(poses, open_ranges, angles, 0.25)
     assert seen[0, 1] and seen[0, 2] and seen[1, 0] and not seen[0, 0]
-    assert not seen[2, 0]                         # robot 0 is behind robot 2 (outside its 180 deg)
+    assert not seen[2, 0]  # robot 0 is behind robot 2 (outside its 180 deg)
     blocked = open_ranges.copy()
-    blocked[0, 90] = 2.0                          # a wall 2 m ahead of robot 0
+    blocked[0, 90] = 2.0  # a wall 2 m ahead of robot 0
     assert not scan_line_of_sight(poses, blocked, angles, 0.25)[0, 1]
 
 

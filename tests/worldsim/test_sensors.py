@@ -1,12 +1,19 @@
 """Simulated laser, wheel odometry and peer detector."""
+
 import math
 
 import numpy as np
 import pytest
 
 from protocol.se2 import between, compose
-from worldsim.sensors import (LaserParams, OdometryParams, PeerParams, detect_peers, laser_ranges,
-                              odometry_step)
+from worldsim.sensors import (
+    LaserParams,
+    OdometryParams,
+    PeerParams,
+    detect_peers,
+    laser_ranges,
+    odometry_step,
+)
 
 BOX = np.array([[0, 0, 10, 0], [10, 0, 10, 10], [10, 10, 0, 10], [0, 10, 0, 0]], float)
 NO_NOISE = OdometryParams(alpha1=0.0, alpha2=0.0, alpha3=0.0, alpha4=0.0)
@@ -23,7 +30,7 @@ def test_laser_geometry_other_robots_and_no_return_beams():
     assert r[135] == pytest.approx(5.0 * math.sqrt(2), rel=1e-6)
     r = laser_ranges((5.0, 5.0, 0.0), np.array([[7.0, 5.0]]), BOX, exact, 0.25, np.random.default_rng(0))
     assert r[90] == pytest.approx(1.75)
-    short = LaserParams(range_max=3.0)                  # noisy, but no beam returns
+    short = LaserParams(range_max=3.0)  # noisy, but no beam returns
     r = laser_ranges((5.0, 5.0, 0.3), np.empty((0, 2)), BOX, short, 0.25, np.random.default_rng(0))
     assert (r == 3.0).all()
 
@@ -33,8 +40,9 @@ def test_laser_noise_has_the_configured_spread():
     rng = np.random.default_rng(1)
     pose = (3.0, 4.0, 0.7)
     truth = laser_ranges(pose, np.empty((0, 2)), BOX, LaserParams(range_noise_std=0.0), 0.25, rng)
-    errors = np.array([laser_ranges(pose, np.empty((0, 2)), BOX, params, 0.25, rng) - truth
-                       for _ in range(100)])
+    errors = np.array(
+        [laser_ranges(pose, np.empty((0, 2)), BOX, params, 0.25, rng) - truth for _ in range(100)]
+    )
     assert abs(errors.mean()) < 0.001
     assert errors.std() == pytest.approx(params.range_noise_std, rel=0.05)
 
@@ -46,8 +54,11 @@ def _random_trajectory(rng, n_robots, n_steps):
         v = rng.choice([0.05, -0.03, 0.0, 0.004]) * np.ones(n_robots)
         w = rng.uniform(-0.15, 0.15, n_robots)
         p = poses[-1]
-        poses.append(np.column_stack([p[:, 0] + v * np.cos(p[:, 2] + w / 2),
-                                      p[:, 1] + v * np.sin(p[:, 2] + w / 2), p[:, 2] + w]))
+        poses.append(
+            np.column_stack(
+                [p[:, 0] + v * np.cos(p[:, 2] + w / 2), p[:, 1] + v * np.sin(p[:, 2] + w / 2), p[:, 2] + w]
+            )
+        )
     return np.array(poses)
 
 
@@ -67,7 +78,7 @@ def test_odometry_without_noise_is_the_true_motion_in_the_odom_frame():
 def test_odometry_drift_on_a_straight_line_has_the_model_statistics(direction):
     params = OdometryParams()
     rng = np.random.default_rng(3)
-    n, steps, step = 4000, 20, 0.05                      # 4000 robots drive 1 m each
+    n, steps, step = 4000, 20, 0.05  # 4000 robots drive 1 m each
     odom = np.zeros((n, 3))
     for k in range(steps):
         before = np.column_stack([np.full(n, direction * k * step), np.zeros(n), np.zeros(n)])
@@ -77,7 +88,7 @@ def test_odometry_drift_on_a_straight_line_has_the_model_statistics(direction):
     assert along.mean() == pytest.approx(1.0, abs=0.003)
     assert along.var() == pytest.approx(steps * params.alpha3 * step**2, rel=0.1)
     assert odom[:, 2].var() == pytest.approx(steps * 2 * params.alpha2 * step**2, rel=0.1)
-    assert twist[:, 0].mean() == pytest.approx(direction * 0.5, rel=0.01)   # signed speed
+    assert twist[:, 0].mean() == pytest.approx(direction * 0.5, rel=0.01)  # signed speed
 
 
 def test_odometry_drift_when_turning_in_place_scales_with_rotation():
@@ -95,17 +106,21 @@ def test_odometry_drift_when_turning_in_place_scales_with_rotation():
 
 def test_peer_detection_respects_range_and_walls():
     walls = np.array([[0.0, 6.5, 1.8, 6.5]])
-    poses = np.array([[1.0, 5.0, 0.0],          # 0
-                      [3.0, 5.0, math.pi / 2],  # 1: 2 m east of 0
-                      [8.0, 5.0, 0.0],          # 2: 7 m east of 0, 5 m from 1
-                      [1.0, 8.0, 0.0]])         # 3: behind the wall from 0
+    poses = np.array(
+        [
+            [1.0, 5.0, 0.0],  # 0
+            [3.0, 5.0, math.pi / 2],  # 1: 2 m east of 0
+            [8.0, 5.0, 0.0],  # 2: 7 m east of 0, 5 m from 1
+            [1.0, 8.0, 0.0],
+        ]
+    )  # 3: behind the wall from 0
     exact = PeerParams(max_range=5.0, range_noise_std=0.0, bearing_noise_std=0.0)
     seen = detect_peers(poses, walls, exact, np.random.default_rng(0))
     assert [j for j, _, _ in seen[0]] == [1]
-    assert [j for j, _, _ in seen[1]] == [0, 2, 3]    # 5 m is still in range
-    assert [j for j, _, _ in seen[3]] == [1]          # the line to robot 1 passes beside the wall
+    assert [j for j, _, _ in seen[1]] == [0, 2, 3]  # 5 m is still in range
+    assert [j for j, _, _ in seen[3]] == [1]  # the line to robot 1 passes beside the wall
     j, r, b = seen[1][0]
-    assert r == pytest.approx(2.0) and b == pytest.approx(math.pi / 2)   # robot 0 is to 1's left
+    assert r == pytest.approx(2.0) and b == pytest.approx(math.pi / 2)  # robot 0 is to 1's left
     assert seen[0][0][2] == pytest.approx(0.0)
     rng = np.random.default_rng(1)
     noisy = [detect_peers(poses, walls, PeerParams(), rng)[0][0] for _ in range(500)]

@@ -1,4 +1,5 @@
 """World.step: message contents, frames, determinism."""
+
 import math
 
 import numpy as np
@@ -42,8 +43,12 @@ def test_messages_carry_tick_and_sim_time_and_pass_the_codec():
     for k, out in enumerate(outs, 1):
         assert out.seq == k and out.stamp == pytest.approx(0.1 * k)
         for rid in IDS:
-            for msg, cls in ((out.scans[rid], LaserScan), (out.odometry[rid], Odometry),
-                             (out.peers[rid], PeerDetections), (out.links[rid], LinkRow)):
+            for msg, cls in (
+                (out.scans[rid], LaserScan),
+                (out.odometry[rid], Odometry),
+                (out.peers[rid], PeerDetections),
+                (out.links[rid], LinkRow),
+            ):
                 assert (msg.robot, msg.seq, msg.stamp) == (rid, k, out.stamp)
                 wire = codec.encode(msg)
                 assert codec.encode(codec.decode(wire, cls)) == wire
@@ -60,7 +65,7 @@ def test_odometry_starts_at_zero_and_truth_holds_the_odom_origins():
     origins = world.true_poses()
     assert np.allclose(origins[:2], [s for s in load_world("area1").starts])
     first = world.step({})
-    assert all(np.allclose(first.odometry[r].pose, 0.0, atol=1e-9) for r in IDS)   # standing still
+    assert all(np.allclose(first.odometry[r].pose, 0.0, atol=1e-9) for r in IDS)  # standing still
     for k in range(40):
         out = world.step(_commands(k))
     assert np.array_equal(out.truth.odom_origins, origins)
@@ -68,7 +73,7 @@ def test_odometry_starts_at_zero_and_truth_holds_the_odom_origins():
     recomposed = compose(out.truth.odom_origins, odom)
     assert np.allclose(recomposed[:, :2], out.truth.poses[:, :2], atol=1e-6)
     assert np.allclose(np.cos(recomposed[:, 2] - out.truth.poses[:, 2]), 1.0)
-    assert np.linalg.norm(out.truth.poses[:, :2] - origins[:, :2], axis=1).min() > 0.5   # they moved
+    assert np.linalg.norm(out.truth.poses[:, :2] - origins[:, :2], axis=1).min() > 0.5  # they moved
 
 
 def test_only_truth_holds_world_poses():
@@ -91,6 +96,7 @@ def test_link_rows_tell_the_frames_in_flight():
     import numpy as np
     from worldsim.floorplan import load_world
     from worldsim.world import World, WorldParams
+
     w = World(load_world("area1"), ["r1", "r2"], WorldParams(), np.random.default_rng(0))
     out = w.step({}, {"r1": {"r2": 4}})
     assert [(f.peer, f.frames) for f in out.links["r1"].in_flight] == [("r2", 4)]
@@ -101,8 +107,13 @@ def test_a_cut_silences_the_pair_only_while_it_lasts():
     import numpy as np
     from worldsim.floorplan import load_world
     from worldsim.world import World, WorldParams
-    w = World(load_world("area1"), ["r1", "r2", "r3"], WorldParams(cuts=(("r1", "r2", 0.15, 0.35),)),
-              np.random.default_rng(0))
+
+    w = World(
+        load_world("area1"),
+        ["r1", "r2", "r3"],
+        WorldParams(cuts=(("r1", "r2", 0.15, 0.35),)),
+        np.random.default_rng(0),
+    )
     losses = []
     for _ in range(4):
         out = w.step({})

@@ -6,9 +6,25 @@ Entry: ``STRATEGIES[name].propose(...)`` and ``.verify(...)`` ("basic", "cluster
 "global"). Read ``strategies.py`` first, then ``search.py`` (the random walk),
 ``similarity.py`` (the evidence) and ``global_search.py`` with ``hypotheses.py``.
 """
-from agent.core.align.similarity import MergeEvidence
-from agent.core.align.strategies import (STRATEGIES, BasicParams, ClusteredParams, MeetingPrior,
-                                         MergeDecision, MergeStrategy, VerdictParams)
 
-__all__ = ["STRATEGIES", "BasicParams", "ClusteredParams", "MeetingPrior", "MergeDecision",
-           "MergeEvidence", "MergeStrategy", "VerdictParams"]
+from agent.core.align.similarity import MergeEvidence
+from agent.core.align.strategies import (
+    STRATEGIES,
+    BasicParams,
+    ClusteredParams,
+    MeetingPrior,
+    MergeDecision,
+    MergeStrategy,
+    VerdictParams,
+)
+
+__all__ = [
+    "STRATEGIES",
+    "BasicParams",
+    "ClusteredParams",
+    "MeetingPrior",
+    "MergeDecision",
+    "MergeEvidence",
+    "MergeStrategy",
+    "VerdictParams",
+]

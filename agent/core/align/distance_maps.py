@@ -21,6 +21,7 @@ are too many). ``map_levels`` builds them, coarse to fine, from a ROS int8 map; 
 cells are blocks of ``factor x factor`` native cells, occupied if any native cell is, else
 free if any is.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -29,7 +30,7 @@ import numpy as np
 
 from protocol.grid import GridGeometry, free_mask, occupied_mask
 
-MAX_CAP_CELLS = 255     # capped distances are stored as uint8 (the cap + 1 must fit)
+MAX_CAP_CELLS = 255  # capped distances are stored as uint8 (the cap + 1 must fit)
 
 
 def manhattan_distance_map(mask: np.ndarray, cap_cells: int) -> np.ndarray:
@@ -91,12 +92,12 @@ class MapLevel:
 class LevelSpec:
     """How to build one level of a map for matching."""
 
-    cell_m: float               # cell size of the level, m (rounded to whole native cells)
-    cap_cells: int              # distance maps are capped at this many level cells
-    max_occupied_points: int    # at most this many occupied cell centres take part, per map
-    max_free_points: int        # at most this many free cell centres take part, per map
-    unknown_cap_cells: int      # distances read on the map's unseen cells are capped here
-                                # instead, level cells (= cap_cells: eq. 2 as the thesis)
+    cell_m: float  # cell size of the level, m (rounded to whole native cells)
+    cap_cells: int  # distance maps are capped at this many level cells
+    max_occupied_points: int  # at most this many occupied cell centres take part, per map
+    max_free_points: int  # at most this many free cell centres take part, per map
+    unknown_cap_cells: int  # distances read on the map's unseen cells are capped here
+    # instead, level cells (= cap_cells: eq. 2 as the thesis)
 
     def __post_init__(self):
         if not self.cell_m > 0.0:
@@ -104,7 +105,9 @@ class LevelSpec:
         if not 1 <= self.cap_cells <= MAX_CAP_CELLS - 1:
             raise ValueError(f"LevelSpec: cap_cells must be 1..{MAX_CAP_CELLS - 1}, got {self.cap_cells}")
         if not 1 <= self.unknown_cap_cells <= self.cap_cells:
-            raise ValueError(f"LevelSpec: unknown_cap_cells must be 1..cap_cells, got {self.unknown_cap_cells}")
+            raise ValueError(
+                f"LevelSpec: unknown_cap_cells must be 1..cap_cells, got {self.unknown_cap_cells}"
+            )
         if self.max_occupied_points < 1 or self.max_free_points < 0:
             raise ValueError("LevelSpec: need max_occupied_points >= 1 and max_free_points >= 0")
 
@@ -161,8 +164,9 @@ def _lattice_cells(mask: np.ndarray, count: int, limit: int):
     return _even_subset(rows * stride, cols * stride, limit)
 
 
-def map_level(occupied: np.ndarray, free: np.ndarray, geometry: GridGeometry, factor: int,
-              spec: LevelSpec) -> MapLevel:
+def map_level(
+    occupied: np.ndarray, free: np.ndarray, geometry: GridGeometry, factor: int, spec: LevelSpec
+) -> MapLevel:
     """The level of a map given as native class masks laid out by ``geometry``, with cells
     of ``factor`` native cells a side. Distances near the masks' edge are exact only if
     they hold a margin of ``spec.cap_cells`` unknown level cells around every known cell;
@@ -181,18 +185,28 @@ def map_level(occupied: np.ndarray, free: np.ndarray, geometry: GridGeometry, fa
         if spec.unknown_cap_cells < cap:
             np.minimum(d, spec.unknown_cap_cells, out=d, where=unknown)
         distance[cls, 1:-1, 1:-1] = d
-    bordered = GridGeometry(res, geometry.origin_x - res, geometry.origin_y - res,
-                            level_rows + 2, level_cols + 2)
+    bordered = GridGeometry(
+        res, geometry.origin_x - res, geometry.origin_y - res, level_rows + 2, level_cols + 2
+    )
     inner = GridGeometry(res, geometry.origin_x, geometry.origin_y, level_rows, level_cols)
     occ_rows, occ_cols = np.nonzero(occ)
     free_count = int(np.count_nonzero(fre))
     occ_points = inner.center_of(*_even_subset(occ_rows, occ_cols, spec.max_occupied_points))
     free_points = inner.center_of(*_lattice_cells(fre, free_count, spec.max_free_points))
-    return MapLevel(bordered, distance, cap, occ_points.reshape(-1, 2),
-                    free_points.reshape(-1, 2), len(occ_rows), free_count)
+    return MapLevel(
+        bordered,
+        distance,
+        cap,
+        occ_points.reshape(-1, 2),
+        free_points.reshape(-1, 2),
+        len(occ_rows),
+        free_count,
+    )
 
 
-def map_levels(occupancy: np.ndarray, geometry: GridGeometry, specs: tuple[LevelSpec, ...]) -> tuple[MapLevel, ...]:
+def map_levels(
+    occupancy: np.ndarray, geometry: GridGeometry, specs: tuple[LevelSpec, ...]
+) -> tuple[MapLevel, ...]:
     """The levels of ROS int8 map ``occupancy`` laid out by ``geometry``, one per spec, in
     the order given. Only the box of known cells (plus a capped-distance margin) is used."""
     occupancy = np.asarray(occupancy)
@@ -219,7 +233,12 @@ def map_levels(occupancy: np.ndarray, geometry: GridGeometry, specs: tuple[Level
         dst_c = slice(src_c.start - c0, src_c.stop - c0)
         occ[dst_r, dst_c] = occupied[src_r, src_c]
         fre[dst_r, dst_c] = free[src_r, src_c]
-        sub = GridGeometry(geometry.resolution, geometry.origin_x + c0 * geometry.resolution,
-                           geometry.origin_y + r0 * geometry.resolution, r1 - r0, c1 - c0)
+        sub = GridGeometry(
+            geometry.resolution,
+            geometry.origin_x + c0 * geometry.resolution,
+            geometry.origin_y + r0 * geometry.resolution,
+            r1 - r0,
+            c1 - c0,
+        )
         levels.append(map_level(occ, fre, sub, factor, spec))
     return tuple(levels)

@@ -20,6 +20,7 @@ more evidence than the acceptance index.
 Maps are ROS int8 occupancy (-1 unknown, 0..100) with their ``GridGeometry``, each in its
 own frame, with the same cell size; T_a_b maps frame b into frame a (x m, y m, theta rad).
 """
+
 from __future__ import annotations
 
 import math
@@ -32,8 +33,14 @@ from agent.core.align.hypotheses import HypothesisParams, hypotheses
 from agent.core.align.distance_maps import LevelSpec, MapLevel
 from agent.core.align.search import GaussianGate, SearchParams, search, state_of, wall_radius
 from agent.core.align.similarity import merge_evidence, picture_distance
-from agent.core.align.strategies import (MeetingPrior, MergeDecision, VerdictParams, check_maps, judge,
-                                           named_levels)
+from agent.core.align.strategies import (
+    MeetingPrior,
+    MergeDecision,
+    VerdictParams,
+    check_maps,
+    judge,
+    named_levels,
+)
 from protocol.se2 import wrap
 
 
@@ -45,17 +52,26 @@ from protocol.se2 import wrap
 # free space (up to 30 % even 0.5 m deep inside it), so there the margin, overlap and
 # constraint must tell right from wrong and contradictions are only a sanity bound. A margin
 # of 0.1 lies above that of every wrong best transform seen (at most 0.06 on the 97 pairs).
-ROBOT_MAP_VERDICT = VerdictParams(min_acceptance_index=0.85, min_overlap_m2=4.0, min_shared_wall_m=4.0,
-                                  max_wall_contradiction_rate=0.2, min_constraint_m=0.5,
-                                  min_ambiguity_margin=0.1)
+ROBOT_MAP_VERDICT = VerdictParams(
+    min_acceptance_index=0.85,
+    min_overlap_m2=4.0,
+    min_shared_wall_m=4.0,
+    max_wall_contradiction_rate=0.2,
+    min_constraint_m=0.5,
+    min_ambiguity_margin=0.1,
+)
 PSEUDO_OCCUPANCY_VERDICT = replace(ROBOT_MAP_VERDICT, max_wall_contradiction_rate=0.7)
 
 
 def _levels_default() -> tuple[LevelSpec, ...]:
-    return (LevelSpec(cell_m=0.1, cap_cells=10, max_occupied_points=1000, max_free_points=600,
-                      unknown_cap_cells=2),
-            LevelSpec(cell_m=0.05, cap_cells=10, max_occupied_points=2000, max_free_points=1000,
-                      unknown_cap_cells=2))
+    return (
+        LevelSpec(
+            cell_m=0.1, cap_cells=10, max_occupied_points=1000, max_free_points=600, unknown_cap_cells=2
+        ),
+        LevelSpec(
+            cell_m=0.05, cap_cells=10, max_occupied_points=2000, max_free_points=1000, unknown_cap_cells=2
+        ),
+    )
 
 
 @dataclass(frozen=True)
@@ -66,24 +82,33 @@ class GlobalSearchParams:
 
     hypotheses: HypothesisParams = field(default_factory=HypothesisParams)  # headings x translations
     levels: tuple[LevelSpec, ...] = field(default_factory=_levels_default)  # 0.1, 0.05 m cells
-    refined: int = 8                        # hypotheses refined (best pre-screened first)
-    refine: SearchParams = field(default_factory=lambda: SearchParams(      # one per hypothesis, in its gate
-        initial_samples=48, walkers=6, iterations=(15,), survivors=(1,)))
-    refine_sigma_xy_m: float = 0.3          # gate around a hypothesis: position std, m
-    refine_sigma_theta_rad: float = 0.035   # ... heading std (2 degrees), rad
-    refine_radius_sigmas: float = 3.0       # ... radius, sigmas
-    distinct_m: float = 0.6                 # two refined transforms are distinct when b's walls move
-                                            # more than this between them (|dq| + wall radius |dtheta|), m
+    refined: int = 8  # hypotheses refined (best pre-screened first)
+    refine: SearchParams = field(
+        default_factory=lambda: SearchParams(  # one per hypothesis, in its gate
+            initial_samples=48, walkers=6, iterations=(15,), survivors=(1,)
+        )
+    )
+    refine_sigma_xy_m: float = 0.3  # gate around a hypothesis: position std, m
+    refine_sigma_theta_rad: float = 0.035  # ... heading std (2 degrees), rad
+    refine_radius_sigmas: float = 3.0  # ... radius, sigmas
+    distinct_m: float = 0.6  # two refined transforms are distinct when b's walls move
+    # more than this between them (|dq| + wall radius |dtheta|), m
     verdict: VerdictParams = field(default_factory=lambda: ROBOT_MAP_VERDICT)  # for robot maps; see above
 
     def __post_init__(self):
         if self.refined < 1:
             raise ValueError(f"GlobalSearchParams: refined must be >= 1, got {self.refined}")
         if len(self.levels) != len(self.refine.iterations) + 1:
-            raise ValueError(f"GlobalSearchParams: need {len(self.refine.iterations) + 1} levels for the "
-                             f"refinement, got {len(self.levels)}")
-        if not (self.refine_sigma_xy_m > 0.0 and self.refine_sigma_theta_rad > 0.0
-                and self.refine_radius_sigmas > 0.0 and self.distinct_m > 0.0):
+            raise ValueError(
+                f"GlobalSearchParams: need {len(self.refine.iterations) + 1} levels for the "
+                f"refinement, got {len(self.levels)}"
+            )
+        if not (
+            self.refine_sigma_xy_m > 0.0
+            and self.refine_sigma_theta_rad > 0.0
+            and self.refine_radius_sigmas > 0.0
+            and self.distinct_m > 0.0
+        ):
             raise ValueError("GlobalSearchParams: refinement sigmas, radius and distinct_m must be > 0")
 
 
@@ -97,22 +122,30 @@ class RefinedHypotheses:
     evaluated: int
 
 
-
-
-def refine_hypotheses(levels_a: tuple[MapLevel, ...], levels_b: tuple[MapLevel, ...], coarse_T_a_b: np.ndarray,
-                      params: GlobalSearchParams, rng: np.random.Generator) -> RefinedHypotheses:
+def refine_hypotheses(
+    levels_a: tuple[MapLevel, ...],
+    levels_b: tuple[MapLevel, ...],
+    coarse_T_a_b: np.ndarray,
+    params: GlobalSearchParams,
+    rng: np.random.Generator,
+) -> RefinedHypotheses:
     """Pre-screen the coarse hypotheses [n, 3] on the first level, refine the best
     ``params.refined`` each inside its own gate, and sort them by picture distance."""
     coarse_T_a_b = np.asarray(coarse_T_a_b, float).reshape(-1, 3)
     screened = picture_distance(levels_a[0], levels_b[0], coarse_T_a_b)
-    keep = coarse_T_a_b[np.argsort(screened, kind="stable")[:params.refined]]
+    keep = coarse_T_a_b[np.argsort(screened, kind="stable")[: params.refined]]
     pivot = levels_b[-1].occupied_points.mean(axis=0)
     refined, costs, evaluated = [], [], len(coarse_T_a_b)
     for T in keep:
         state = state_of(T, pivot)
-        gate = GaussianGate(pivot_b=pivot, center_a=state[:2], theta_rad=float(state[2]),
-                            sigma_xy_m=params.refine_sigma_xy_m, sigma_theta_rad=params.refine_sigma_theta_rad,
-                            radius_sigmas=params.refine_radius_sigmas)
+        gate = GaussianGate(
+            pivot_b=pivot,
+            center_a=state[:2],
+            theta_rad=float(state[2]),
+            sigma_xy_m=params.refine_sigma_xy_m,
+            sigma_theta_rad=params.refine_sigma_theta_rad,
+            radius_sigmas=params.refine_radius_sigmas,
+        )
         found = search(levels_a, levels_b, gate, params.refine, rng)
         refined.append(found.T_a_b)
         costs.append(found.picture_distance_m)
@@ -121,7 +154,9 @@ def refine_hypotheses(levels_a: tuple[MapLevel, ...], levels_b: tuple[MapLevel, 
     return RefinedHypotheses(np.asarray(refined)[order], np.asarray(costs)[order], evaluated)
 
 
-def runner_up(refined: RefinedHypotheses, pivot_b: np.ndarray, radius_m: float, distinct_m: float) -> int | None:
+def runner_up(
+    refined: RefinedHypotheses, pivot_b: np.ndarray, radius_m: float, distinct_m: float
+) -> int | None:
     """Index of the best refined transform distinct from the first (b's walls, of RMS
     radius ``radius_m`` m about ``pivot_b``, move more than ``distinct_m`` m), None if none."""
     best = state_of(refined.T_a_b[0], pivot_b)
@@ -140,12 +175,19 @@ def _walls_missing(levels_a, levels_b) -> str | None:
     return None
 
 
-def _decision(levels_a, levels_b, T_a_b, verdict: VerdictParams, rejected: str | None = None,
-              **search_numbers) -> MergeDecision:
+def _decision(
+    levels_a, levels_b, T_a_b, verdict: VerdictParams, rejected: str | None = None, **search_numbers
+) -> MergeDecision:
     """The evidence of T_a_b on the last levels, with the search's numbers, and its
     verdict; ``rejected``: a reason to reject whatever the evidence."""
-    evidence = merge_evidence(levels_a[-1], levels_b[-1], T_a_b, verdict.wall_tolerance_cells,
-                              verdict.probe_shift_m, verdict.probe_turn_rad)
+    evidence = merge_evidence(
+        levels_a[-1],
+        levels_b[-1],
+        T_a_b,
+        verdict.wall_tolerance_cells,
+        verdict.probe_shift_m,
+        verdict.probe_turn_rad,
+    )
     evidence = replace(evidence, **search_numbers)
     accepted, reason = (False, rejected) if rejected is not None else judge(evidence, verdict)
     return MergeDecision(T_a_b, evidence, accepted, reason)
@@ -158,8 +200,16 @@ class GlobalSearchStrategy:
     name = "global"
     params_type = GlobalSearchParams
 
-    def propose(self, map_a, geom_a: GridGeometry, map_b, geom_b: GridGeometry,
-                prior: MeetingPrior | None, params: GlobalSearchParams, rng: np.random.Generator) -> MergeDecision:
+    def propose(
+        self,
+        map_a,
+        geom_a: GridGeometry,
+        map_b,
+        geom_b: GridGeometry,
+        prior: MeetingPrior | None,
+        params: GlobalSearchParams,
+        rng: np.random.Generator,
+    ) -> MergeDecision:
         """The best T_a_b over the whole transform space (``prior`` is not used) and its verdict."""
         check_maps(geom_a, geom_b)
         levels_a = named_levels(map_a, geom_a, params.levels, "a")
@@ -179,14 +229,23 @@ class GlobalSearchStrategy:
         else:
             c2 = float(refined.picture_distance_m[second])
             margin = (c2 - c1) / c2 if c2 > 0.0 else 0.0
-        return _decision(levels_a, levels_b, refined.T_a_b[0], params.verdict, runner_up_picture_distance_m=c2,
-                         ambiguity_margin=margin, candidates_evaluated=refined.evaluated)
+        return _decision(
+            levels_a,
+            levels_b,
+            refined.T_a_b[0],
+            params.verdict,
+            runner_up_picture_distance_m=c2,
+            ambiguity_margin=margin,
+            candidates_evaluated=refined.evaluated,
+        )
 
-    def verify(self, map_a, geom_a: GridGeometry, map_b, geom_b: GridGeometry, T_a_b,
-               params: GlobalSearchParams) -> MergeDecision:
+    def verify(
+        self, map_a, geom_a: GridGeometry, map_b, geom_b: GridGeometry, T_a_b, params: GlobalSearchParams
+    ) -> MergeDecision:
         """The verdict on a given T_a_b from these maps alone (no search, so no margin test)."""
         check_maps(geom_a, geom_b)
         last = params.levels[-1:]
         levels_a, levels_b = named_levels(map_a, geom_a, last, "a"), named_levels(map_b, geom_b, last, "b")
-        return _decision(levels_a, levels_b, np.asarray(T_a_b, float), params.verdict,
-                         _walls_missing(levels_a, levels_b))
+        return _decision(
+            levels_a, levels_b, np.asarray(T_a_b, float), params.verdict, _walls_missing(levels_a, levels_b)
+        )

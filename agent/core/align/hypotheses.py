@@ -18,6 +18,7 @@ cell. The highest local maxima are the hypotheses.
 Frames: each raster lies in its own map's frame (m); a hypothesis is T_a_b (x m, y m,
 theta rad) mapping points of frame b into frame a.
 """
+
 from __future__ import annotations
 
 import math
@@ -65,9 +66,10 @@ def _known_crop(occupancy: np.ndarray, geometry: GridGeometry, factor: int):
         raise ValueError("the map has no known cell")
     r0 = window[0].start // factor * factor
     c0 = window[1].start // factor * factor
-    crop = occupancy[r0:window[0].stop, c0:window[1].stop]
-    origin = np.array([geometry.origin_x + c0 * geometry.resolution,
-                       geometry.origin_y + r0 * geometry.resolution])
+    crop = occupancy[r0 : window[0].stop, c0 : window[1].stop]
+    origin = np.array(
+        [geometry.origin_x + c0 * geometry.resolution, geometry.origin_y + r0 * geometry.resolution]
+    )
     return crop, origin
 
 
@@ -75,8 +77,9 @@ def _factor(cell_m: float, geometry: GridGeometry) -> int:
     return max(1, int(round(cell_m / geometry.resolution)))
 
 
-def signed_raster(occupancy: np.ndarray, geometry: GridGeometry, cell_m: float, wall_weight: float,
-                  wall_dilation_cells: int) -> SignedRaster:
+def signed_raster(
+    occupancy: np.ndarray, geometry: GridGeometry, cell_m: float, wall_weight: float, wall_dilation_cells: int
+) -> SignedRaster:
     """The ``SignedRaster`` of ROS int8 map ``occupancy`` laid out by ``geometry``, on
     cells of ``cell_m`` (m, rounded to whole map cells). A cell is a wall when its walls
     would draw a line across it (occupied fraction >= 1 / factor); walls spread
@@ -99,8 +102,7 @@ def heading_histogram(occupancy: np.ndarray, geometry: GridGeometry, cell_m: flo
     crop, _ = _known_crop(occupancy, geometry, factor)
     free = ndimage.gaussian_filter(_block_mean(free_mask(crop), factor), 1.0)
     gy, gx = ndimage.sobel(free, 0), ndimage.sobel(free, 1)
-    hist, _ = np.histogram(np.arctan2(gy, gx), bins=bins, range=(-math.pi, math.pi),
-                           weights=np.hypot(gx, gy))
+    hist, _ = np.histogram(np.arctan2(gy, gx), bins=bins, range=(-math.pi, math.pi), weights=np.hypot(gx, gy))
     return hist
 
 
@@ -134,8 +136,9 @@ def rotated_values(raster: SignedRaster, theta_rad: float) -> tuple[np.ndarray, 
     # is R^T y - origin in the raster's frame, at raster index (row, col) = that / cell - 1/2.
     # With (x, y) swapped to (row, col) order R^T becomes R, so source = R (i, j) + offset.
     offset = (rotation.T @ (lo + 0.5 * cell) - raster.origin_xy)[::-1] / cell - 0.5
-    values = ndimage.affine_transform(raster.values, rotation, offset,
-                                      output_shape=(int(size[1]), int(size[0])), order=1, cval=0.0)
+    values = ndimage.affine_transform(
+        raster.values, rotation, offset, output_shape=(int(size[1]), int(size[0])), order=1, cval=0.0
+    )
     return values.astype(np.float32), lo
 
 
@@ -151,38 +154,46 @@ def _local_maxima(score: np.ndarray, count: int, window_cells: int) -> np.ndarra
 class HypothesisParams:
     """How many hypotheses the coarse stage makes and how."""
 
-    cell_m: float = 0.2                 # cell of the signed rasters, m
-    wall_weight: float = 4.0            # a wall cell weighs this many free cells, -
-    wall_dilation_cells: int = 1        # walls spread this many raster cells, cells
-    heading_cell_m: float = 0.1         # cell of the raster whose edges vote for headings, m
-    heading_bins: int = 360             # heading histogram bins over 2 pi
-    heading_smooth_bins: float = 1.0    # Gaussian smoothing of the heading correlation, bins
-    headings: int = 8                   # heading peaks tried
-    peaks_per_heading: int = 3          # translation peaks kept per heading
-    peak_window_m: float = 0.6          # a translation peak is the best within this radius, m
+    cell_m: float = 0.2  # cell of the signed rasters, m
+    wall_weight: float = 4.0  # a wall cell weighs this many free cells, -
+    wall_dilation_cells: int = 1  # walls spread this many raster cells, cells
+    heading_cell_m: float = 0.1  # cell of the raster whose edges vote for headings, m
+    heading_bins: int = 360  # heading histogram bins over 2 pi
+    heading_smooth_bins: float = 1.0  # Gaussian smoothing of the heading correlation, bins
+    headings: int = 8  # heading peaks tried
+    peaks_per_heading: int = 3  # translation peaks kept per heading
+    peak_window_m: float = 0.6  # a translation peak is the best within this radius, m
 
     def __post_init__(self):
         if not (self.cell_m > 0.0 and self.heading_cell_m > 0.0 and self.peak_window_m > 0.0):
             raise ValueError("HypothesisParams: cell sizes and peak_window_m must be > 0 m")
         if not self.wall_weight >= 0.0 or self.wall_dilation_cells < 0 or self.heading_smooth_bins < 0.0:
-            raise ValueError("HypothesisParams: wall_weight, wall_dilation_cells, heading_smooth_bins must be >= 0")
+            raise ValueError(
+                "HypothesisParams: wall_weight, wall_dilation_cells, heading_smooth_bins must be >= 0"
+            )
         if self.heading_bins < 8 or self.headings < 1 or self.peaks_per_heading < 1:
-            raise ValueError("HypothesisParams: need heading_bins >= 8, headings >= 1, peaks_per_heading >= 1")
+            raise ValueError(
+                "HypothesisParams: need heading_bins >= 8, headings >= 1, peaks_per_heading >= 1"
+            )
 
 
-def hypotheses(map_a: np.ndarray, geom_a: GridGeometry, map_b: np.ndarray, geom_b: GridGeometry,
-               params: HypothesisParams) -> tuple[np.ndarray, np.ndarray]:
+def hypotheses(
+    map_a: np.ndarray, geom_a: GridGeometry, map_b: np.ndarray, geom_b: GridGeometry, params: HypothesisParams
+) -> tuple[np.ndarray, np.ndarray]:
     """Coarse T_a_b hypotheses of two ROS int8 maps (same cell size), best first:
     (T_a_b float64 [n, 3] (x m, y m, theta rad), correlation scores float64 [n], in
     agreement-minus-disagreement raster cells). Translations are whole raster cells, headings
     whole histogram bins: a refinement should follow."""
     raster_a = signed_raster(map_a, geom_a, params.cell_m, params.wall_weight, params.wall_dilation_cells)
     raster_b = signed_raster(map_b, geom_b, params.cell_m, params.wall_weight, params.wall_dilation_cells)
-    thetas = heading_candidates(heading_histogram(map_a, geom_a, params.heading_cell_m, params.heading_bins),
-                                heading_histogram(map_b, geom_b, params.heading_cell_m, params.heading_bins),
-                                params.headings, params.heading_smooth_bins)
+    thetas = heading_candidates(
+        heading_histogram(map_a, geom_a, params.heading_cell_m, params.heading_bins),
+        heading_histogram(map_b, geom_b, params.heading_cell_m, params.heading_bins),
+        params.headings,
+        params.heading_smooth_bins,
+    )
     cell = raster_a.cell_m
-    diagonal = int(math.ceil(math.hypot(*raster_b.values.shape))) + 2     # any turn of b fits
+    diagonal = int(math.ceil(math.hypot(*raster_b.values.shape))) + 2  # any turn of b fits
     shape = [sfft.next_fast_len(n + diagonal - 1, real=True) for n in raster_a.values.shape]
     spectrum_a = sfft.rfft2(raster_a.values, shape)
     window = max(1, int(round(params.peak_window_m / cell)))
@@ -191,8 +202,10 @@ def hypotheses(map_a: np.ndarray, geom_a: GridGeometry, map_b: np.ndarray, geom_
         values_b, lo_b = rotated_values(raster_b, float(theta))
         # score[m] = sum_i a[i + m - (n_b - 1)] b[i]: b's cell i on a's cell i + k, k = m - (n_b - 1)
         score = sfft.irfft2(spectrum_a * sfft.rfft2(values_b[::-1, ::-1], shape), shape)
-        score = score[:raster_a.values.shape[0] + values_b.shape[0] - 1,
-                      :raster_a.values.shape[1] + values_b.shape[1] - 1]
+        score = score[
+            : raster_a.values.shape[0] + values_b.shape[0] - 1,
+            : raster_a.values.shape[1] + values_b.shape[1] - 1,
+        ]
         for flat in _local_maxima(score, params.peaks_per_heading, window):
             m_row, m_col = divmod(int(flat), score.shape[1])
             k = np.array([m_col - (values_b.shape[1] - 1), m_row - (values_b.shape[0] - 1)], float)

@@ -19,6 +19,7 @@ The search space is a ``GaussianGate`` (the thesis's gate around the meeting poi
 ``UniformBox`` (the whole transform space: theta uniform, the pivot anywhere on a's known
 extent). No candidate outside the space is ever scored.
 """
+
 from __future__ import annotations
 
 import math
@@ -63,13 +64,19 @@ class GaussianGate:
 
     def __post_init__(self):
         if not (self.sigma_xy_m > 0.0 and self.sigma_theta_rad > 0.0 and self.radius_sigmas > 0.0):
-            raise ValueError(f"GaussianGate: sigmas and radius must be > 0, got {self.sigma_xy_m}, "
-                             f"{self.sigma_theta_rad}, {self.radius_sigmas}")
+            raise ValueError(
+                f"GaussianGate: sigmas and radius must be > 0, got {self.sigma_xy_m}, "
+                f"{self.sigma_theta_rad}, {self.radius_sigmas}"
+            )
 
     def _normalised(self, states: np.ndarray) -> np.ndarray:
-        return np.column_stack([(states[:, 0] - self.center_a[0]) / self.sigma_xy_m,
-                                (states[:, 1] - self.center_a[1]) / self.sigma_xy_m,
-                                wrap(states[:, 2] - self.theta_rad) / self.sigma_theta_rad])
+        return np.column_stack(
+            [
+                (states[:, 0] - self.center_a[0]) / self.sigma_xy_m,
+                (states[:, 1] - self.center_a[1]) / self.sigma_xy_m,
+                wrap(states[:, 2] - self.theta_rad) / self.sigma_theta_rad,
+            ]
+        )
 
     def sigmas(self, states: np.ndarray) -> np.ndarray:
         """Mahalanobis distance [n] of states [n, 3] from the gate's centre, sigmas."""
@@ -89,9 +96,13 @@ class GaussianGate:
         z = rng.standard_normal((n, 3))
         norm = np.linalg.norm(z, axis=1)
         z *= np.minimum(1.0, (1.0 - 1e-9) * self.radius_sigmas / np.maximum(norm, 1e-12))[:, None]
-        return np.column_stack([self.center_a[0] + self.sigma_xy_m * z[:, 0],
-                                self.center_a[1] + self.sigma_xy_m * z[:, 1],
-                                wrap(self.theta_rad + self.sigma_theta_rad * z[:, 2])])
+        return np.column_stack(
+            [
+                self.center_a[0] + self.sigma_xy_m * z[:, 0],
+                self.center_a[1] + self.sigma_xy_m * z[:, 1],
+                wrap(self.theta_rad + self.sigma_theta_rad * z[:, 2]),
+            ]
+        )
 
 
 @dataclass(frozen=True)
@@ -131,20 +142,20 @@ class SearchParams:
     """Adaptive random walk, coarse to fine. Level k below means the k-th of the levels the
     search is given (coarsest first); the last level is only refined."""
 
-    initial_samples: int = 2000          # candidates drawn from the space, scored at level 0
-    walkers: int = 64                    # the best of them start one walk each
-    iterations: tuple[int, ...] = (40, 25)   # walk steps at each level but the last
+    initial_samples: int = 2000  # candidates drawn from the space, scored at level 0
+    walkers: int = 64  # the best of them start one walk each
+    iterations: tuple[int, ...] = (40, 25)  # walk steps at each level but the last
     survivors: tuple[int, ...] = (8, 3)  # distinct walks kept after each level but the last
-    step_cells: float = 2.0              # first step std at a level, in that level's cells
-    step_grow: float = 1.5               # a step std grows by this after a successful step
-    step_shrink: float = 0.85            # ... and shrinks by this after a failed one
-    min_step_cells: float = 0.3          # step std bounds, in the level's cells
+    step_cells: float = 2.0  # first step std at a level, in that level's cells
+    step_grow: float = 1.5  # a step std grows by this after a successful step
+    step_shrink: float = 0.85  # ... and shrinks by this after a failed one
+    min_step_cells: float = 0.3  # step std bounds, in the level's cells
     max_step_cells: float = 12.0
-    refine_start_cells: float = 2.0      # pattern search: first step, cells of the last level
-    refine_stop_cells: float = 0.2       # ... halved until below this, cells of the last level
-    refine_max_rounds: int = 30          # pattern-search rounds at most
-    distinct_m: float = 0.6              # two solutions are distinct when b's walls move more than
-                                         # this between them, m (|dq| + wall radius * |dtheta|)
+    refine_start_cells: float = 2.0  # pattern search: first step, cells of the last level
+    refine_stop_cells: float = 0.2  # ... halved until below this, cells of the last level
+    refine_max_rounds: int = 30  # pattern-search rounds at most
+    distinct_m: float = 0.6  # two solutions are distinct when b's walls move more than
+    # this between them, m (|dq| + wall radius * |dtheta|)
 
     def __post_init__(self):
         if self.initial_samples < 1 or not 1 <= self.walkers <= self.initial_samples:
@@ -184,8 +195,9 @@ class SearchResult:
 def wall_radius(level_b: MapLevel, pivot_b: np.ndarray) -> float:
     """RMS distance (m) of b's occupied points from the pivot; at least one cell."""
     d = level_b.occupied_points - pivot_b
-    return max(float(np.sqrt(np.mean(np.einsum("ij,ij->i", d, d)))) if len(d) else 0.0,
-               level_b.geometry.resolution)
+    return max(
+        float(np.sqrt(np.mean(np.einsum("ij,ij->i", d, d)))) if len(d) else 0.0, level_b.geometry.resolution
+    )
 
 
 def _distinct(states: np.ndarray, costs: np.ndarray, count: int, radius_m: float, distinct_m: float):
@@ -223,8 +235,16 @@ class _Scorer:
         return costs
 
 
-def _walk(score: _Scorer, states: np.ndarray, costs: np.ndarray, iterations: int, cell_m: float,
-          radius_m: float, params: SearchParams, rng: np.random.Generator):
+def _walk(
+    score: _Scorer,
+    states: np.ndarray,
+    costs: np.ndarray,
+    iterations: int,
+    cell_m: float,
+    radius_m: float,
+    params: SearchParams,
+    rng: np.random.Generator,
+):
     """Adaptive random walks from ``states`` [w, 3] (scored ``costs``), all in lock-step."""
     step = np.full(len(states), params.step_cells * cell_m)
     lo, hi = params.min_step_cells * cell_m, params.max_step_cells * cell_m
@@ -240,8 +260,14 @@ def _walk(score: _Scorer, states: np.ndarray, costs: np.ndarray, iterations: int
     return states, costs
 
 
-def _refine(score: _Scorer, states: np.ndarray, costs: np.ndarray, cell_m: float, radius_m: float,
-            params: SearchParams):
+def _refine(
+    score: _Scorer,
+    states: np.ndarray,
+    costs: np.ndarray,
+    cell_m: float,
+    radius_m: float,
+    params: SearchParams,
+):
     """Pattern search from each state: try +-step along x, y and theta (theta steps scaled by
     the wall radius), move to the best improvement, halve the step when none improves."""
     step = np.full(len(states), params.refine_start_cells * cell_m)
@@ -266,14 +292,21 @@ def _refine(score: _Scorer, states: np.ndarray, costs: np.ndarray, cell_m: float
     return states, costs
 
 
-def search(levels_a: tuple[MapLevel, ...], levels_b: tuple[MapLevel, ...], space: GaussianGate | UniformBox,
-           params: SearchParams, rng: np.random.Generator) -> SearchResult:
+def search(
+    levels_a: tuple[MapLevel, ...],
+    levels_b: tuple[MapLevel, ...],
+    space: GaussianGate | UniformBox,
+    params: SearchParams,
+    rng: np.random.Generator,
+) -> SearchResult:
     """Minimise the picture distance of b moved into a over ``space`` (``GaussianGate`` or
     ``UniformBox``). ``levels_a`` / ``levels_b``: the two maps' levels, coarsest first, one
     more than ``params.iterations`` has entries; every random draw comes from ``rng``."""
     if len(levels_a) != len(levels_b) or len(levels_a) != len(params.iterations) + 1:
-        raise ValueError(f"search: need {len(params.iterations) + 1} levels per map, got "
-                         f"{len(levels_a)} and {len(levels_b)}")
+        raise ValueError(
+            f"search: need {len(params.iterations) + 1} levels per map, got "
+            f"{len(levels_a)} and {len(levels_b)}"
+        )
     pivot = np.asarray(space.pivot_b, float)
     radius = wall_radius(levels_b[-1], pivot)
     scorers = [_Scorer(space, a, b) for a, b in zip(levels_a, levels_b)]
@@ -282,7 +315,7 @@ def search(levels_a: tuple[MapLevel, ...], levels_b: tuple[MapLevel, ...], space
     if centre is not None:
         states[0] = centre
     costs = scorers[0](states)
-    order = np.argsort(costs, kind="stable")[:params.walkers]
+    order = np.argsort(costs, kind="stable")[: params.walkers]
     states, costs = states[order], costs[order]
     for k, (iterations, survivors) in enumerate(zip(params.iterations, params.survivors)):
         cell = levels_a[k].geometry.resolution

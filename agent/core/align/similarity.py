@@ -21,6 +21,7 @@ one map lying in the other's free space farther than a tolerance from any of its
 how firmly the walls pin the transform down (``least_constraint_m``), and, filled in by a
 search, the margin over the best distinct other solution and the distance from the prior.
 """
+
 from __future__ import annotations
 
 import math
@@ -31,7 +32,7 @@ import numpy as np
 from agent.core.align.distance_maps import MapLevel
 from protocol.se2 import compose, inverse, transform_points
 
-OCCUPIED, FREE = 0, 1     # class index of MapLevel.distance
+OCCUPIED, FREE = 0, 1  # class index of MapLevel.distance
 
 
 def landing_cells(level_to: MapLevel, points_from: np.ndarray, T_to_from: np.ndarray) -> np.ndarray:
@@ -42,14 +43,14 @@ def landing_cells(level_to: MapLevel, points_from: np.ndarray, T_to_from: np.nda
     T = np.asarray(T_to_from, np.float64).reshape(-1, 3)
     inv = 1.0 / g.resolution
     c, s = np.cos(T[:, 2]) * inv, np.sin(T[:, 2]) * inv
-    points_t = np.asarray(points_from, np.float32).T                 # [2, n]
-    col = np.column_stack([c, -s]).astype(np.float32) @ points_t     # [K, n] grid columns
+    points_t = np.asarray(points_from, np.float32).T  # [2, n]
+    col = np.column_stack([c, -s]).astype(np.float32) @ points_t  # [K, n] grid columns
     col += ((T[:, 0] - g.origin_x) * inv).astype(np.float32)[:, None]
     row = np.column_stack([s, c]).astype(np.float32) @ points_t
     row += ((T[:, 1] - g.origin_y) * inv).astype(np.float32)[:, None]
     flat = np.empty(col.shape, np.int32)
     col_index = np.empty(col.shape, np.int32)
-    np.clip(row, 0, g.rows - 1, out=flat, casting="unsafe")         # truncation = floor here
+    np.clip(row, 0, g.rows - 1, out=flat, casting="unsafe")  # truncation = floor here
     np.clip(col, 0, g.cols - 1, out=col_index, casting="unsafe")
     flat *= g.cols
     flat += col_index
@@ -62,7 +63,7 @@ def one_way_distance(level_to: MapLevel, level_from: MapLevel, T_to_from: np.nda
     same class of ``level_to``. A class with no points in ``level_from`` adds 0."""
     flat = landing_cells(level_to, level_from.points, T_to_from)
     n_occ = len(level_from.occupied_points)
-    flat[:, n_occ:] += level_to.geometry.rows * level_to.geometry.cols     # the free plane
+    flat[:, n_occ:] += level_to.geometry.rows * level_to.geometry.cols  # the free plane
     values = level_to.distance.reshape(-1)[flat]
     total = np.zeros(len(flat))
     for part in (values[:, :n_occ], values[:, n_occ:]):
@@ -84,15 +85,15 @@ class OverlapCounts:
 
     occupied_on_occupied: int
     free_on_free: int
-    occupied_on_free: int         # a wall of "from" on free space of "to" (any distance to its walls)
+    occupied_on_free: int  # a wall of "from" on free space of "to" (any distance to its walls)
     free_on_occupied: int
-    free_on_known: int            # free cells of "from" landing on known cells of "to"
-    occupied_on_known: int        # occupied cells of "from" landing on known cells of "to"
-    wall_contradictions: int      # occupied cells of "from" on free cells of "to" farther than the
-                                  # tolerance from every occupied cell of "to"
-    distance_sum_cells: tuple[float, float]   # sum over occupied / free cells of "from" of the
-                                              # capped distance to the same class of "to", cells
-    class_cells: tuple[int, int]              # how many occupied / free cells "from" has
+    free_on_known: int  # free cells of "from" landing on known cells of "to"
+    occupied_on_known: int  # occupied cells of "from" landing on known cells of "to"
+    wall_contradictions: int  # occupied cells of "from" on free cells of "to" farther than the
+    # tolerance from every occupied cell of "to"
+    distance_sum_cells: tuple[float, float]  # sum over occupied / free cells of "from" of the
+    # capped distance to the same class of "to", cells
+    class_cells: tuple[int, int]  # how many occupied / free cells "from" has
 
 
 def class_cells(level: MapLevel) -> tuple[np.ndarray, np.ndarray]:
@@ -109,8 +110,9 @@ def class_cells(level: MapLevel) -> tuple[np.ndarray, np.ndarray]:
     return out[0], out[1]
 
 
-def overlap_counts(level_to: MapLevel, cells_from: tuple[np.ndarray, np.ndarray], T_to_from,
-                   tolerance_cells: int) -> OverlapCounts:
+def overlap_counts(
+    level_to: MapLevel, cells_from: tuple[np.ndarray, np.ndarray], T_to_from, tolerance_cells: int
+) -> OverlapCounts:
     """Counts of the occupied and free cells ``cells_from`` (``class_cells`` of the other
     level) moved by T_to_from [3] into ``level_to``."""
     to_occ = level_to.distance[OCCUPIED].reshape(-1)
@@ -120,13 +122,19 @@ def overlap_counts(level_to: MapLevel, cells_from: tuple[np.ndarray, np.ndarray]
     walls_on_occ, walls_on_free = to_occ[walls] == 0, to_free[walls] == 0
     floor_on_occ, floor_on_free = to_occ[floor] == 0, to_free[floor] == 0
     return OverlapCounts(
-        occupied_on_occupied=int(walls_on_occ.sum()), free_on_free=int(floor_on_free.sum()),
-        occupied_on_free=int(walls_on_free.sum()), free_on_occupied=int(floor_on_occ.sum()),
+        occupied_on_occupied=int(walls_on_occ.sum()),
+        free_on_free=int(floor_on_free.sum()),
+        occupied_on_free=int(walls_on_free.sum()),
+        free_on_occupied=int(floor_on_occ.sum()),
         free_on_known=int((floor_on_occ | floor_on_free).sum()),
         occupied_on_known=int((walls_on_occ | walls_on_free).sum()),
         wall_contradictions=int((walls_on_free & (to_occ[walls] > tolerance_cells)).sum()),
-        distance_sum_cells=(float(to_occ[walls].sum(dtype=np.int64)), float(to_free[floor].sum(dtype=np.int64))),
-        class_cells=(len(walls), len(floor)))
+        distance_sum_cells=(
+            float(to_occ[walls].sum(dtype=np.int64)),
+            float(to_free[floor].sum(dtype=np.int64)),
+        ),
+        class_cells=(len(walls), len(floor)),
+    )
 
 
 def _matched_walls(level_to: MapLevel, walls: np.ndarray, T_to_from, tolerance_cells: int) -> np.ndarray:
@@ -144,13 +152,26 @@ def _moves(pivot_xy: np.ndarray, shift_m: float, turn_rad: float) -> np.ndarray:
     turns = []
     for turn in (turn_rad, -turn_rad):
         c, s = math.cos(turn), math.sin(turn)
-        turns.append([pivot_xy[0] - (c * pivot_xy[0] - s * pivot_xy[1]),
-                      pivot_xy[1] - (s * pivot_xy[0] + c * pivot_xy[1]), turn])
+        turns.append(
+            [
+                pivot_xy[0] - (c * pivot_xy[0] - s * pivot_xy[1]),
+                pivot_xy[1] - (s * pivot_xy[0] + c * pivot_xy[1]),
+                turn,
+            ]
+        )
     return np.vstack([shifts, np.array(turns)])
 
 
-def least_constraint_m(level_a: MapLevel, level_b: MapLevel, T_a_b, tolerance_cells: int,
-                       shift_m: float, turn_rad: float, walls_a=None, walls_b=None) -> float:
+def least_constraint_m(
+    level_a: MapLevel,
+    level_b: MapLevel,
+    T_a_b,
+    tolerance_cells: int,
+    shift_m: float,
+    turn_rad: float,
+    walls_a=None,
+    walls_b=None,
+) -> float:
     """How firmly the walls pin T_a_b [3] down, m: of the walls of either map lying within
     the tolerance of the other's walls, the length (m, mean of the two ways) that no longer
     does when frame b moves ``shift_m`` (m) in any of 8 directions or turns +-``turn_rad``
@@ -166,7 +187,7 @@ def least_constraint_m(level_a: MapLevel, level_b: MapLevel, T_a_b, tolerance_ce
     if total == 0:
         return 0.0
     pivot = np.vstack([walls_a, transform_points(T_a_b, walls_b)]).mean(axis=0)
-    moved = compose(_moves(pivot, shift_m, turn_rad), T_a_b)          # [10, 3] moved T_a_b
+    moved = compose(_moves(pivot, shift_m, turn_rad), T_a_b)  # [10, 3] moved T_a_b
     still = np.zeros(len(moved))
     if len(walls_b):
         flat = landing_cells(level_a, walls_b, moved)
@@ -221,8 +242,14 @@ def acceptance_index(agreement: int, disagreement: int) -> float:
     return 0.0 if agreement == 0 else agreement / (agreement + disagreement)
 
 
-def merge_evidence(level_a: MapLevel, level_b: MapLevel, T_a_b, tolerance_cells: int,
-                   probe_shift_m: float, probe_turn_rad: float) -> MergeEvidence:
+def merge_evidence(
+    level_a: MapLevel,
+    level_b: MapLevel,
+    T_a_b,
+    tolerance_cells: int,
+    probe_shift_m: float,
+    probe_turn_rad: float,
+) -> MergeEvidence:
     """The evidence (no search numbers) of T_a_b [3] from every cell of the two levels,
     which must have the same cell size (normally the maps' own). ``tolerance_cells``: a wall
     this close (Manhattan, cells) to a wall of the other map matches it; ``probe_shift_m``
@@ -242,15 +269,31 @@ def merge_evidence(level_a: MapLevel, level_b: MapLevel, T_a_b, tolerance_cells:
     disagreement = sum(w.occupied_on_free + w.free_on_occupied for w in (ba, ab))
     walls_on_known = ba.occupied_on_known + ab.occupied_on_known
     rates = [w.wall_contradictions / w.occupied_on_known for w in (ba, ab) if w.occupied_on_known]
-    psi = sum(total / count for w in (ba, ab) for total, count in zip(w.distance_sum_cells, w.class_cells)
-              if count > 0)
+    psi = sum(
+        total / count
+        for w in (ba, ab)
+        for total, count in zip(w.distance_sum_cells, w.class_cells)
+        if count > 0
+    )
     return MergeEvidence(
         acceptance_index=acceptance_index(agreement, disagreement),
-        agreement_cells=agreement, disagreement_cells=disagreement,
-        overlap_m2=0.5 * (ba.free_on_known + ba.occupied_on_known + ab.free_on_known
-                          + ab.occupied_on_known) * res * res,
+        agreement_cells=agreement,
+        disagreement_cells=disagreement,
+        overlap_m2=0.5
+        * (ba.free_on_known + ba.occupied_on_known + ab.free_on_known + ab.occupied_on_known)
+        * res
+        * res,
         shared_wall_m=0.5 * walls_on_known * res,
         wall_contradiction_rate=max(rates) if rates else 1.0,
-        least_constraint_m=least_constraint_m(level_a, level_b, T_a_b, tolerance_cells, probe_shift_m,
-                                              probe_turn_rad, cells_a[OCCUPIED], cells_b[OCCUPIED]),
-        picture_distance_m=psi * res)
+        least_constraint_m=least_constraint_m(
+            level_a,
+            level_b,
+            T_a_b,
+            tolerance_cells,
+            probe_shift_m,
+            probe_turn_rad,
+            cells_a[OCCUPIED],
+            cells_b[OCCUPIED],
+        ),
+        picture_distance_m=psi * res,
+    )

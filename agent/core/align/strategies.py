@@ -24,6 +24,7 @@ localization's (sqrt(k^2 + sigma_xy^2)), the heading sigma is the localization's
 Maps are ROS int8 occupancy (-1 unknown, 0..100) with their ``GridGeometry``, each in its
 own map frame; both must have the same cell size.
 """
+
 from __future__ import annotations
 
 import math
@@ -34,8 +35,7 @@ import numpy as np
 
 from protocol.grid import GridGeometry
 from agent.core.align.distance_maps import LevelSpec, MapLevel, map_levels
-from agent.core.align.search import (GaussianGate, SearchParams, SearchResult, UniformBox, search,
-                                       wall_radius)
+from agent.core.align.search import GaussianGate, SearchParams, SearchResult, UniformBox, search, wall_radius
 from agent.core.align.similarity import MergeEvidence, merge_evidence
 from protocol.se2 import inverse, transform_points
 
@@ -55,12 +55,19 @@ class MeetingPrior:
     def __post_init__(self):
         guess = np.array(self.T_a_b_guess, float)
         meeting = np.array(self.meeting_xy_a, float)
-        if guess.shape != (3,) or meeting.shape != (2,) or not (np.all(np.isfinite(guess))
-                                                                and np.all(np.isfinite(meeting))):
-            raise ValueError(f"MeetingPrior: need a finite T_a_b_guess of 3 and meeting_xy_a of 2, "
-                             f"got {self.T_a_b_guess!r}, {self.meeting_xy_a!r}")
+        if (
+            guess.shape != (3,)
+            or meeting.shape != (2,)
+            or not (np.all(np.isfinite(guess)) and np.all(np.isfinite(meeting)))
+        ):
+            raise ValueError(
+                f"MeetingPrior: need a finite T_a_b_guess of 3 and meeting_xy_a of 2, "
+                f"got {self.T_a_b_guess!r}, {self.meeting_xy_a!r}"
+            )
         if not (self.sigma_xy_m >= 0.0 and self.sigma_theta_rad >= 0.0):
-            raise ValueError(f"MeetingPrior: sigmas must be >= 0, got {self.sigma_xy_m}, {self.sigma_theta_rad}")
+            raise ValueError(
+                f"MeetingPrior: sigmas must be >= 0, got {self.sigma_xy_m}, {self.sigma_theta_rad}"
+            )
         for name, value in (("T_a_b_guess", guess), ("meeting_xy_a", meeting)):
             value.setflags(write=False)
             object.__setattr__(self, name, value)
@@ -86,24 +93,27 @@ class MergeDecision:
 class VerdictParams:
     """Thresholds a transform's evidence must meet to be accepted (see ``MergeEvidence``)."""
 
-    min_acceptance_index: float             # omega (eq. 4) at least this
-    min_overlap_m2: float = 0.0             # area known in both maps at least this, m^2
-    min_shared_wall_m: float = 0.0          # wall length in the overlap at least this, m
+    min_acceptance_index: float  # omega (eq. 4) at least this
+    min_overlap_m2: float = 0.0  # area known in both maps at least this, m^2
+    min_shared_wall_m: float = 0.0  # wall length in the overlap at least this, m
     max_wall_contradiction_rate: float = 1.0  # walls in the other's free space at most this rate
-    min_constraint_m: float = 0.0           # least_constraint_m at least this, m
-    max_prior_sigmas: float = math.inf      # the transform at most this far from the gate's centre
-                                            # (a best fit on the gate's edge may be cut off), sigmas
-    min_ambiguity_margin: float = 0.0       # search margin over a distinct solution at least this
-    wall_tolerance_cells: int = 2           # a wall this close (Manhattan, cells) to the other
-                                            # map's wall matches it (no contradiction), cells
-    probe_shift_m: float = 0.25             # least_constraint's probe shift, m
-    probe_turn_rad: float = 0.0524          # ... and turn (3 degrees), rad
+    min_constraint_m: float = 0.0  # least_constraint_m at least this, m
+    max_prior_sigmas: float = math.inf  # the transform at most this far from the gate's centre
+    # (a best fit on the gate's edge may be cut off), sigmas
+    min_ambiguity_margin: float = 0.0  # search margin over a distinct solution at least this
+    wall_tolerance_cells: int = 2  # a wall this close (Manhattan, cells) to the other
+    # map's wall matches it (no contradiction), cells
+    probe_shift_m: float = 0.25  # least_constraint's probe shift, m
+    probe_turn_rad: float = 0.0524  # ... and turn (3 degrees), rad
 
     def __post_init__(self):
         for name in ("min_acceptance_index", "max_wall_contradiction_rate", "min_ambiguity_margin"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"VerdictParams: {name} must be in [0, 1], got {getattr(self, name)}")
-        if min(self.min_overlap_m2, self.min_shared_wall_m, self.min_constraint_m, self.wall_tolerance_cells) < 0:
+        if (
+            min(self.min_overlap_m2, self.min_shared_wall_m, self.min_constraint_m, self.wall_tolerance_cells)
+            < 0
+        ):
             raise ValueError("VerdictParams: overlap, wall lengths and tolerance must be >= 0")
         if not self.max_prior_sigmas > 0.0:
             raise ValueError("VerdictParams: max_prior_sigmas must be > 0")
@@ -117,33 +127,52 @@ def judge(evidence: MergeEvidence, verdict: VerdictParams) -> tuple[bool, str]:
     e, v = evidence, verdict
     tests = (
         (e.overlap_m2 >= v.min_overlap_m2, f"overlap {e.overlap_m2:.1f} m2 < {v.min_overlap_m2:g}"),
-        (e.shared_wall_m >= v.min_shared_wall_m,
-         f"shared wall {e.shared_wall_m:.1f} m < {v.min_shared_wall_m:g}"),
-        (e.wall_contradiction_rate <= v.max_wall_contradiction_rate,
-         f"wall contradictions {e.wall_contradiction_rate:.3f} > {v.max_wall_contradiction_rate:g}"),
-        (e.least_constraint_m >= v.min_constraint_m,
-         f"weakly constrained: {e.least_constraint_m:.2f} m < {v.min_constraint_m:g}"),
-        (math.isnan(e.prior_sigmas) or e.prior_sigmas <= v.max_prior_sigmas,
-         f"on the gate's edge: {e.prior_sigmas:.2f} sigmas > {v.max_prior_sigmas:g}"),
-        (math.isnan(e.ambiguity_margin) or e.ambiguity_margin >= v.min_ambiguity_margin,
-         f"ambiguous: margin {e.ambiguity_margin:.3f} < {v.min_ambiguity_margin:g}"),
-        (e.acceptance_index >= v.min_acceptance_index,
-         f"acceptance index {e.acceptance_index:.3f} < {v.min_acceptance_index:g}"),
+        (
+            e.shared_wall_m >= v.min_shared_wall_m,
+            f"shared wall {e.shared_wall_m:.1f} m < {v.min_shared_wall_m:g}",
+        ),
+        (
+            e.wall_contradiction_rate <= v.max_wall_contradiction_rate,
+            f"wall contradictions {e.wall_contradiction_rate:.3f} > {v.max_wall_contradiction_rate:g}",
+        ),
+        (
+            e.least_constraint_m >= v.min_constraint_m,
+            f"weakly constrained: {e.least_constraint_m:.2f} m < {v.min_constraint_m:g}",
+        ),
+        (
+            math.isnan(e.prior_sigmas) or e.prior_sigmas <= v.max_prior_sigmas,
+            f"on the gate's edge: {e.prior_sigmas:.2f} sigmas > {v.max_prior_sigmas:g}",
+        ),
+        (
+            math.isnan(e.ambiguity_margin) or e.ambiguity_margin >= v.min_ambiguity_margin,
+            f"ambiguous: margin {e.ambiguity_margin:.3f} < {v.min_ambiguity_margin:g}",
+        ),
+        (
+            e.acceptance_index >= v.min_acceptance_index,
+            f"acceptance index {e.acceptance_index:.3f} < {v.min_acceptance_index:g}",
+        ),
     )
     for passed, failure in tests:
         if not passed:
             return False, failure
-    return True, (f"accepted: omega {e.acceptance_index:.3f}, overlap {e.overlap_m2:.1f} m2, "
-                  f"contradictions {e.wall_contradiction_rate:.3f}")
+    return True, (
+        f"accepted: omega {e.acceptance_index:.3f}, overlap {e.overlap_m2:.1f} m2, "
+        f"contradictions {e.wall_contradiction_rate:.3f}"
+    )
 
 
 def _global_levels() -> tuple[LevelSpec, ...]:
-    return (LevelSpec(cell_m=0.4, cap_cells=10, max_occupied_points=400, max_free_points=300,
-                      unknown_cap_cells=2),
-            LevelSpec(cell_m=0.2, cap_cells=10, max_occupied_points=600, max_free_points=300,
-                      unknown_cap_cells=2),
-            LevelSpec(cell_m=0.05, cap_cells=10, max_occupied_points=1500, max_free_points=500,
-                      unknown_cap_cells=2))
+    return (
+        LevelSpec(
+            cell_m=0.4, cap_cells=10, max_occupied_points=400, max_free_points=300, unknown_cap_cells=2
+        ),
+        LevelSpec(
+            cell_m=0.2, cap_cells=10, max_occupied_points=600, max_free_points=300, unknown_cap_cells=2
+        ),
+        LevelSpec(
+            cell_m=0.05, cap_cells=10, max_occupied_points=1500, max_free_points=500, unknown_cap_cells=2
+        ),
+    )
 
 
 def _gated_levels() -> tuple[LevelSpec, ...]:
@@ -157,10 +186,10 @@ class BasicParams:
     omega >= 0.98 and nothing else) and how far the search space reaches."""
 
     levels: tuple[LevelSpec, ...] = field(default_factory=_global_levels)  # 0.4, 0.2, 0.05 m cells
-    search: SearchParams = field(default_factory=SearchParams)            # walks over the whole space
+    search: SearchParams = field(default_factory=SearchParams)  # walks over the whole space
     verdict: VerdictParams = field(default_factory=lambda: VerdictParams(min_acceptance_index=0.98))
-    box_margin_radii: float = 0.5    # b's wall centre may land this many b wall radii outside
-                                     # the box of a's walls (partial overlaps), radii
+    box_margin_radii: float = 0.5  # b's wall centre may land this many b wall radii outside
+    # the box of a's walls (partial overlaps), radii
 
     def __post_init__(self):
         if not self.box_margin_radii >= 0.0:
@@ -173,15 +202,25 @@ class ClusteredParams:
     (thesis 4.4 and Table 5.1) and the verdict on the full evidence."""
 
     levels: tuple[LevelSpec, ...] = field(default_factory=_gated_levels)  # 0.2, 0.05 m cells
-    search: SearchParams = field(default_factory=lambda: SearchParams(    # walks inside the gate
-        initial_samples=200, walkers=16, iterations=(25,), survivors=(4,)))
-    alpha: float = 7.0                      # gate std k = alpha * map a's cell size (Table 5.1)
-    min_sigma_theta_rad: float = 0.05       # gate heading std at least this, rad
-    gate_radius_sigmas: float = 3.0         # the gate encloses this Mahalanobis radius, sigmas
-    verdict: VerdictParams = field(default_factory=lambda: VerdictParams(  # calibrated: see the note
-        min_acceptance_index=0.85, min_overlap_m2=4.0, min_shared_wall_m=4.0,
-        max_wall_contradiction_rate=0.2, min_constraint_m=0.5, max_prior_sigmas=2.7,
-        min_ambiguity_margin=0.05))
+    search: SearchParams = field(
+        default_factory=lambda: SearchParams(  # walks inside the gate
+            initial_samples=200, walkers=16, iterations=(25,), survivors=(4,)
+        )
+    )
+    alpha: float = 7.0  # gate std k = alpha * map a's cell size (Table 5.1)
+    min_sigma_theta_rad: float = 0.05  # gate heading std at least this, rad
+    gate_radius_sigmas: float = 3.0  # the gate encloses this Mahalanobis radius, sigmas
+    verdict: VerdictParams = field(
+        default_factory=lambda: VerdictParams(  # calibrated: see the note
+            min_acceptance_index=0.85,
+            min_overlap_m2=4.0,
+            min_shared_wall_m=4.0,
+            max_wall_contradiction_rate=0.2,
+            min_constraint_m=0.5,
+            max_prior_sigmas=2.7,
+            min_ambiguity_margin=0.05,
+        )
+    )
 
     def __post_init__(self):
         if not (self.alpha > 0.0 and self.min_sigma_theta_rad > 0.0 and self.gate_radius_sigmas > 0.0):
@@ -200,15 +239,30 @@ def named_levels(occupancy, geometry: GridGeometry, specs, which: str) -> tuple[
         raise ValueError(f"map {which}: {error}") from None
 
 
-def _decision(levels_a: tuple[MapLevel, ...], levels_b: tuple[MapLevel, ...], T_a_b,
-              verdict: VerdictParams, found: SearchResult | None = None) -> MergeDecision:
+def _decision(
+    levels_a: tuple[MapLevel, ...],
+    levels_b: tuple[MapLevel, ...],
+    T_a_b,
+    verdict: VerdictParams,
+    found: SearchResult | None = None,
+) -> MergeDecision:
     """The evidence of T_a_b on the last levels (plus the search's numbers) and its verdict."""
-    evidence = merge_evidence(levels_a[-1], levels_b[-1], T_a_b, verdict.wall_tolerance_cells,
-                              verdict.probe_shift_m, verdict.probe_turn_rad)
+    evidence = merge_evidence(
+        levels_a[-1],
+        levels_b[-1],
+        T_a_b,
+        verdict.wall_tolerance_cells,
+        verdict.probe_shift_m,
+        verdict.probe_turn_rad,
+    )
     if found is not None:
-        evidence = replace(evidence, runner_up_picture_distance_m=found.runner_up_picture_distance_m,
-                           ambiguity_margin=found.ambiguity_margin, prior_sigmas=found.prior_sigmas,
-                           candidates_evaluated=found.evaluated)
+        evidence = replace(
+            evidence,
+            runner_up_picture_distance_m=found.runner_up_picture_distance_m,
+            ambiguity_margin=found.ambiguity_margin,
+            prior_sigmas=found.prior_sigmas,
+            candidates_evaluated=found.evaluated,
+        )
     accepted, reason = judge(evidence, verdict)
     return MergeDecision(T_a_b, evidence, accepted, reason)
 
@@ -237,11 +291,20 @@ class MergeStrategy(Protocol):
     name: str
     params_type: type
 
-    def propose(self, map_a: np.ndarray, geom_a: GridGeometry, map_b: np.ndarray, geom_b: GridGeometry,
-                prior: MeetingPrior | None, params, rng: np.random.Generator) -> MergeDecision: ...
+    def propose(
+        self,
+        map_a: np.ndarray,
+        geom_a: GridGeometry,
+        map_b: np.ndarray,
+        geom_b: GridGeometry,
+        prior: MeetingPrior | None,
+        params,
+        rng: np.random.Generator,
+    ) -> MergeDecision: ...
 
-    def verify(self, map_a: np.ndarray, geom_a: GridGeometry, map_b: np.ndarray, geom_b: GridGeometry,
-               T_a_b, params) -> MergeDecision: ...
+    def verify(
+        self, map_a: np.ndarray, geom_a: GridGeometry, map_b: np.ndarray, geom_b: GridGeometry, T_a_b, params
+    ) -> MergeDecision: ...
 
 
 class BasicStrategy:
@@ -250,8 +313,16 @@ class BasicStrategy:
     name = "basic"
     params_type = BasicParams
 
-    def propose(self, map_a, geom_a: GridGeometry, map_b, geom_b: GridGeometry,
-                prior: MeetingPrior | None, params: BasicParams, rng: np.random.Generator) -> MergeDecision:
+    def propose(
+        self,
+        map_a,
+        geom_a: GridGeometry,
+        map_b,
+        geom_b: GridGeometry,
+        prior: MeetingPrior | None,
+        params: BasicParams,
+        rng: np.random.Generator,
+    ) -> MergeDecision:
         """The best T_a_b over the whole space (``prior`` is not used) and its verdict."""
         check_maps(geom_a, geom_b)
         levels_a = named_levels(map_a, geom_a, params.levels, "a")
@@ -266,8 +337,9 @@ class BasicStrategy:
         found = search(levels_a, levels_b, space, params.search, rng)
         return _decision(levels_a, levels_b, found.T_a_b, params.verdict, found)
 
-    def verify(self, map_a, geom_a: GridGeometry, map_b, geom_b: GridGeometry, T_a_b,
-               params: BasicParams) -> MergeDecision:
+    def verify(
+        self, map_a, geom_a: GridGeometry, map_b, geom_b: GridGeometry, T_a_b, params: BasicParams
+    ) -> MergeDecision:
         """The verdict on a given T_a_b, from these maps alone (no search)."""
         return _verify(map_a, geom_a, map_b, geom_b, T_a_b, params.levels, params.verdict)
 
@@ -278,10 +350,14 @@ def gate_of(prior: MeetingPrior, resolution_m: float, params: ClusteredParams) -
     guess = prior.T_a_b_guess
     pivot_b = transform_points(inverse(guess), prior.meeting_xy_a[None])[0]
     k = params.alpha * resolution_m
-    return GaussianGate(pivot_b=pivot_b, center_a=prior.meeting_xy_a.copy(), theta_rad=float(guess[2]),
-                        sigma_xy_m=math.hypot(k, prior.sigma_xy_m),
-                        sigma_theta_rad=max(prior.sigma_theta_rad, params.min_sigma_theta_rad),
-                        radius_sigmas=params.gate_radius_sigmas)
+    return GaussianGate(
+        pivot_b=pivot_b,
+        center_a=prior.meeting_xy_a.copy(),
+        theta_rad=float(guess[2]),
+        sigma_xy_m=math.hypot(k, prior.sigma_xy_m),
+        sigma_theta_rad=max(prior.sigma_theta_rad, params.min_sigma_theta_rad),
+        radius_sigmas=params.gate_radius_sigmas,
+    )
 
 
 class ClusteredStrategy:
@@ -290,8 +366,16 @@ class ClusteredStrategy:
     name = "clustered"
     params_type = ClusteredParams
 
-    def propose(self, map_a, geom_a: GridGeometry, map_b, geom_b: GridGeometry,
-                prior: MeetingPrior | None, params: ClusteredParams, rng: np.random.Generator) -> MergeDecision:
+    def propose(
+        self,
+        map_a,
+        geom_a: GridGeometry,
+        map_b,
+        geom_b: GridGeometry,
+        prior: MeetingPrior | None,
+        params: ClusteredParams,
+        rng: np.random.Generator,
+    ) -> MergeDecision:
         """The best T_a_b inside the gate of ``prior`` and its verdict."""
         if prior is None:
             raise ValueError("clustered: needs a MeetingPrior from partial localization, got None")
@@ -304,8 +388,9 @@ class ClusteredStrategy:
         found = search(levels_a, levels_b, gate_of(prior, geom_a.resolution, params), params.search, rng)
         return _decision(levels_a, levels_b, found.T_a_b, params.verdict, found)
 
-    def verify(self, map_a, geom_a: GridGeometry, map_b, geom_b: GridGeometry, T_a_b,
-               params: ClusteredParams) -> MergeDecision:
+    def verify(
+        self, map_a, geom_a: GridGeometry, map_b, geom_b: GridGeometry, T_a_b, params: ClusteredParams
+    ) -> MergeDecision:
         """The verdict on a given T_a_b, from these maps alone (no search, so no ambiguity
         or gate test)."""
         return _verify(map_a, geom_a, map_b, geom_b, T_a_b, params.levels, params.verdict)
@@ -314,5 +399,8 @@ class ClusteredStrategy:
 # ``global`` builds on the definitions above (verdict, decision), so it is imported after them.
 from agent.core.align.global_search import GlobalSearchStrategy  # noqa: E402
 
-STRATEGIES: dict[str, MergeStrategy] = {"basic": BasicStrategy(), "clustered": ClusteredStrategy(),
-                                        "global": GlobalSearchStrategy()}
+STRATEGIES: dict[str, MergeStrategy] = {
+    "basic": BasicStrategy(),
+    "clustered": ClusteredStrategy(),
+    "global": GlobalSearchStrategy(),
+}

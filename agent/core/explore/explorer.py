@@ -27,6 +27,7 @@ Pure and deterministic: no clock (``t`` is passed in; a ``t`` before the last re
 the explorer), no randomness. Nothing indexed by cells is kept between steps: the state holds
 metric points only, so a grid that grew between steps is fine.
 """
+
 from __future__ import annotations
 
 import math
@@ -36,7 +37,14 @@ import numpy as np
 
 from agent.core.explore.frontiers import FrontierParams, find_frontiers, frontier_mask
 from protocol.grid import OCC_ABOVE, GridGeometry
-from agent.core.explore.planner import PlannerParams, block_classes, block_layout, build_planning_grid, cost_field, plan_path
+from agent.core.explore.planner import (
+    PlannerParams,
+    block_classes,
+    block_layout,
+    build_planning_grid,
+    cost_field,
+    plan_path,
+)
 from protocol.se2 import inverse, transform_points, wrap
 
 EXPLORING, RECOVERING, DONE = "exploring", "recovering", "done"
@@ -46,54 +54,83 @@ EXPLORING, RECOVERING, DONE = "exploring", "recovering", "done"
 class ExploreParams:
     """Everything the explorer can be tuned by. Distances in m, times in s of sim time."""
 
-    planner: PlannerParams = field(default_factory=PlannerParams)     # planning grid, inflation, costs
+    planner: PlannerParams = field(default_factory=PlannerParams)  # planning grid, inflation, costs
     frontier: FrontierParams = field(default_factory=FrontierParams)  # clusters, goal reach (planning cells)
     # goal choice
-    frontier_size_gain: float = 0.5      # m of path cost a goal may cost more per m of frontier length
-    frontier_size_cap: float = 4.0       # m, frontier length beyond which a cluster counts no bigger
-    avoid_radius: float = 2.0            # m, goals closer than this to another robot's goal are penalized
-    avoid_penalty: float = 6.0           # m of path cost added at another robot's goal, linearly 0 at avoid_radius
-    keep_goal_radius: float = 1.0        # m, cells this close to the current goal get keep_goal_bonus
-    keep_goal_bonus: float = 1.0         # m of path cost taken off near the current goal (hysteresis)
+    frontier_size_gain: float = 0.5  # m of path cost a goal may cost more per m of frontier length
+    frontier_size_cap: float = 4.0  # m, frontier length beyond which a cluster counts no bigger
+    avoid_radius: float = 2.0  # m, goals closer than this to another robot's goal are penalized
+    avoid_penalty: float = 6.0  # m of path cost added at another robot's goal, linearly 0 at avoid_radius
+    keep_goal_radius: float = 1.0  # m, cells this close to the current goal get keep_goal_bonus
+    keep_goal_bonus: float = 1.0  # m of path cost taken off near the current goal (hysteresis)
     # replanning
-    replan_period: float = 1.5           # s between periodic replans
-    min_replan_interval: float = 0.3     # s since the last replan before an event (vanished, blocked, no goal) replans
-    goal_tolerance: float = 0.3          # m, the goal counts as reached within this distance
-    blocked_check_length: float = 1.5    # m of path ahead checked against the latest scan each tick
-    blocked_clearance: float = 0.3       # m, the path is blocked where a scan hit is closer than this to it
-    scan_obstacle_range: float = 3.0     # m, scan hits within this range of the robot are planning obstacles
+    replan_period: float = 1.5  # s between periodic replans
+    min_replan_interval: float = (
+        0.3  # s since the last replan before an event (vanished, blocked, no goal) replans
+    )
+    goal_tolerance: float = 0.3  # m, the goal counts as reached within this distance
+    blocked_check_length: float = 1.5  # m of path ahead checked against the latest scan each tick
+    blocked_clearance: float = 0.3  # m, the path is blocked where a scan hit is closer than this to it
+    scan_obstacle_range: float = 3.0  # m, scan hits within this range of the robot are planning obstacles
     # path following (command limits)
-    max_speed: float = 0.5               # m/s, forward speed limit
-    max_turn_rate: float = 1.5           # rad/s, turn rate limit
-    lookahead: float = 0.35              # m along the path to the pure-pursuit target point
-    rotate_in_place_angle: float = 0.7   # rad, heading errors beyond this are turned out on the spot
-    turn_gain: float = 2.0               # rad/s of turn rate per rad of heading error, on the spot
-    min_turn_rate: float = 0.3           # rad/s, least turn rate when turning on the spot
-    min_speed_fraction: float = 0.25     # fraction of max_speed kept at the sharpest turn driven through
+    max_speed: float = 0.5  # m/s, forward speed limit
+    max_turn_rate: float = 1.5  # rad/s, turn rate limit
+    lookahead: float = 0.35  # m along the path to the pure-pursuit target point
+    rotate_in_place_angle: float = 0.7  # rad, heading errors beyond this are turned out on the spot
+    turn_gain: float = 2.0  # rad/s of turn rate per rad of heading error, on the spot
+    min_turn_rate: float = 0.3  # rad/s, least turn rate when turning on the spot
+    min_speed_fraction: float = 0.25  # fraction of max_speed kept at the sharpest turn driven through
     goal_slowdown_distance: float = 0.5  # m, within this of the goal the speed falls (to min_speed_fraction)
     # safety from the latest scan
-    stop_distance: float = 0.12          # m of free travel ahead of the body below which forward motion stops
-    slow_distance: float = 0.6           # m of free travel ahead from which speed falls linearly to 0 at stop_distance
-    side_margin: float = 0.05            # m added each side of the body to the corridor checked ahead / behind
+    stop_distance: float = 0.12  # m of free travel ahead of the body below which forward motion stops
+    slow_distance: float = 0.6  # m of free travel ahead from which speed falls linearly to 0 at stop_distance
+    side_margin: float = 0.05  # m added each side of the body to the corridor checked ahead / behind
     # stuck detection and recovery
-    stuck_time: float = 6.0              # s without progress while following a path -> recovery
-    stuck_distance: float = 0.15         # m of motion, or of remaining path shortened, that counts as progress
-    backup_time: float = 1.5             # s of backing up at the start of a recovery
-    backup_speed: float = 0.15           # m/s backwards
-    recovery_rotate_time: float = 1.5    # s of rotating in place after backing up
-    recovery_turn_rate: float = 1.0      # rad/s while rotating in recovery, and when turning away from an obstacle
-    blacklist_radius: float = 1.0        # m around a failed or reached goal where no goal is picked
-    blacklist_duration: float = 30.0     # s a blacklist entry lasts
+    stuck_time: float = 6.0  # s without progress while following a path -> recovery
+    stuck_distance: float = 0.15  # m of motion, or of remaining path shortened, that counts as progress
+    backup_time: float = 1.5  # s of backing up at the start of a recovery
+    backup_speed: float = 0.15  # m/s backwards
+    recovery_rotate_time: float = 1.5  # s of rotating in place after backing up
+    recovery_turn_rate: float = (
+        1.0  # rad/s while rotating in recovery, and when turning away from an obstacle
+    )
+    blacklist_radius: float = 1.0  # m around a failed or reached goal where no goal is picked
+    blacklist_duration: float = 30.0  # s a blacklist entry lasts
 
     def __post_init__(self):
-        positive = ("replan_period", "goal_tolerance", "max_speed", "max_turn_rate", "lookahead",
-                    "rotate_in_place_angle", "turn_gain", "goal_slowdown_distance", "stuck_time",
-                    "stuck_distance", "blocked_clearance")
-        non_negative = ("frontier_size_gain", "frontier_size_cap", "avoid_radius", "avoid_penalty",
-                        "keep_goal_radius", "keep_goal_bonus", "min_replan_interval", "blocked_check_length",
-                        "scan_obstacle_range", "min_turn_rate", "stop_distance", "side_margin", "backup_time",
-                        "backup_speed", "recovery_rotate_time", "recovery_turn_rate", "blacklist_radius",
-                        "blacklist_duration")
+        positive = (
+            "replan_period",
+            "goal_tolerance",
+            "max_speed",
+            "max_turn_rate",
+            "lookahead",
+            "rotate_in_place_angle",
+            "turn_gain",
+            "goal_slowdown_distance",
+            "stuck_time",
+            "stuck_distance",
+            "blocked_clearance",
+        )
+        non_negative = (
+            "frontier_size_gain",
+            "frontier_size_cap",
+            "avoid_radius",
+            "avoid_penalty",
+            "keep_goal_radius",
+            "keep_goal_bonus",
+            "min_replan_interval",
+            "blocked_check_length",
+            "scan_obstacle_range",
+            "min_turn_rate",
+            "stop_distance",
+            "side_margin",
+            "backup_time",
+            "backup_speed",
+            "recovery_rotate_time",
+            "recovery_turn_rate",
+            "blacklist_radius",
+            "blacklist_duration",
+        )
         for name in positive:
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"ExploreParams: {name} must be > 0, got {getattr(self, name)}")
@@ -114,21 +151,30 @@ class ExploreParams:
 class ExplorerState:
     """What the explorer remembers between ticks; metric points in the map frame only."""
 
-    mode: str = EXPLORING                               # 'exploring', 'recovering' or 'done'
-    goal: tuple[float, float] | None = None             # m, current goal (a planning-block centre)
-    path: tuple[tuple[float, float], ...] = ()          # m, waypoints from the robot (at plan time) to the goal
-    last_plan_t: float = -math.inf                      # s, sim time of the last replan
-    progress_xy: tuple[float, float] | None = None      # m, where the robot was when it last made progress
-    progress_t: float = 0.0                             # s, when it last made progress
-    best_remaining: float = math.inf                    # m, least remaining path length since then
-    recovery_start_t: float = 0.0                       # s, when the current recovery began
-    recovery_turn: float = 1.0                          # +1 turn left (ccw), -1 right, in recovery
+    mode: str = EXPLORING  # 'exploring', 'recovering' or 'done'
+    goal: tuple[float, float] | None = None  # m, current goal (a planning-block centre)
+    path: tuple[tuple[float, float], ...] = ()  # m, waypoints from the robot (at plan time) to the goal
+    last_plan_t: float = -math.inf  # s, sim time of the last replan
+    progress_xy: tuple[float, float] | None = None  # m, where the robot was when it last made progress
+    progress_t: float = 0.0  # s, when it last made progress
+    best_remaining: float = math.inf  # m, least remaining path length since then
+    recovery_start_t: float = 0.0  # s, when the current recovery began
+    recovery_turn: float = 1.0  # +1 turn left (ccw), -1 right, in recovery
     blacklist: tuple[tuple[float, float, float], ...] = ()  # (x m, y m, until s): no goals near these
 
 
-def explore_step(state: ExplorerState, logodds: np.ndarray, geometry: GridGeometry, pose,
-                 scan_ranges, scan_angles, range_max: float, t: float, params: ExploreParams,
-                 avoid_goals=()) -> tuple[ExplorerState, float, float, str]:
+def explore_step(
+    state: ExplorerState,
+    logodds: np.ndarray,
+    geometry: GridGeometry,
+    pose,
+    scan_ranges,
+    scan_angles,
+    range_max: float,
+    t: float,
+    params: ExploreParams,
+    avoid_goals=(),
+) -> tuple[ExplorerState, float, float, str]:
     """One control tick. ``logodds`` float [rows, cols] laid out by ``geometry`` (map frame);
     ``pose`` T_map_robot (x m, y m, theta rad); ``scan_ranges`` [k] m and ``scan_angles`` [k]
     rad (robot frame), readings >= ``range_max`` are no-returns; ``t`` sim time (s);
@@ -137,9 +183,10 @@ def explore_step(state: ExplorerState, logodds: np.ndarray, geometry: GridGeomet
     Returns (state, v m/s, w rad/s, status) with |v| <= max_speed, |w| <= max_turn_rate and
     status one of 'exploring', 'recovering', 'done'.
     """
-    pose, hits_robot, avoid = _checked_inputs(logodds, geometry, pose, scan_ranges, scan_angles,
-                                              range_max, t, avoid_goals)
-    if t < state.last_plan_t:       # the clock went back (a new run): start afresh
+    pose, hits_robot, avoid = _checked_inputs(
+        logodds, geometry, pose, scan_ranges, scan_angles, range_max, t, avoid_goals
+    )
+    if t < state.last_plan_t:  # the clock went back (a new run): start afresh
         state = ExplorerState()
     xy = pose[:2]
     hits_map = transform_points(pose, hits_robot)
@@ -160,18 +207,26 @@ def explore_step(state: ExplorerState, logodds: np.ndarray, geometry: GridGeomet
         replan = since >= params.replan_period
     else:
         if state.goal is not None and math.dist(xy, state.goal) <= params.goal_tolerance:
-            state = replace(state, goal=None, path=(),
-                            blacklist=state.blacklist + ((*state.goal, t + params.blacklist_duration),))
-        replan = since >= params.replan_period or (since >= params.min_replan_interval and (
-            state.goal is None
-            or not _frontier_near(logodds, geometry, state.goal, params)
-            or _path_blocked(np.array(state.path), xy, hits_map, params)))
+            state = replace(
+                state,
+                goal=None,
+                path=(),
+                blacklist=state.blacklist + ((*state.goal, t + params.blacklist_duration),),
+            )
+        replan = since >= params.replan_period or (
+            since >= params.min_replan_interval
+            and (
+                state.goal is None
+                or not _frontier_near(logodds, geometry, state.goal, params)
+                or _path_blocked(np.array(state.path), xy, hits_map, params)
+            )
+        )
     if replan:
         state = _replan(state, logodds, geometry, xy, hits_map, avoid, t, params)
 
     if state.mode == DONE:
         return replace(state, progress_xy=None), 0.0, 0.0, DONE
-    if not state.path:      # no map around the robot yet, or waiting to replan: look around
+    if not state.path:  # no map around the robot yet, or waiting to replan: look around
         return replace(state, progress_xy=None), 0.0, params.min_turn_rate, EXPLORING
 
     path = np.array(state.path)
@@ -179,8 +234,15 @@ def explore_step(state: ExplorerState, logodds: np.ndarray, geometry: GridGeomet
     state = _track_progress(state, xy, remaining, t, params)
     if t - state.progress_t >= params.stuck_time:
         turn = _freer_side(hits_robot)
-        state = replace(state, mode=RECOVERING, recovery_start_t=t, recovery_turn=turn, goal=None, path=(),
-                        blacklist=state.blacklist + ((*state.goal, t + params.blacklist_duration),))
+        state = replace(
+            state,
+            mode=RECOVERING,
+            recovery_start_t=t,
+            recovery_turn=turn,
+            goal=None,
+            path=(),
+            blacklist=state.blacklist + ((*state.goal, t + params.blacklist_duration),),
+        )
         v, w = _recovery_command(state, 0.0, obstacles_robot, params)
         return state, v, w, RECOVERING
     v, w = _guarded(v, w, obstacles_robot, params)
@@ -192,13 +254,17 @@ def _checked_inputs(logodds, geometry, pose, scan_ranges, scan_angles, range_max
     if not isinstance(logodds, np.ndarray) or logodds.ndim != 2:
         raise ValueError("explore_step: logodds must be a 2-D numpy array")
     if logodds.shape != geometry.shape:
-        raise ValueError(f"explore_step: logodds shape {logodds.shape} does not match geometry {geometry.shape}")
+        raise ValueError(
+            f"explore_step: logodds shape {logodds.shape} does not match geometry {geometry.shape}"
+        )
     pose = np.asarray(pose, float)
     if pose.shape != (3,) or not np.isfinite(pose).all():
         raise ValueError(f"explore_step: pose must be 3 finite numbers (x, y, theta), got {pose}")
     ranges, angles = np.asarray(scan_ranges, float), np.asarray(scan_angles, float)
     if ranges.ndim != 1 or ranges.shape != angles.shape:
-        raise ValueError(f"explore_step: scan ranges {ranges.shape} and angles {angles.shape} must be equal 1-D")
+        raise ValueError(
+            f"explore_step: scan ranges {ranges.shape} and angles {angles.shape} must be equal 1-D"
+        )
     if not range_max > 0.0:
         raise ValueError(f"explore_step: range_max must be > 0 m, got {range_max}")
     if not math.isfinite(t):
@@ -245,14 +311,20 @@ def _replan(state, logodds, geometry, xy, hits_map, avoid, t, params) -> Explore
     lengths = np.minimum(frontiers.sizes * grid.geometry.resolution, params.frontier_size_cap)
     utility = frontiers.goal_scores - params.frontier_size_gain * lengths
     if not np.isfinite(utility).any():
-        mapped = bool(grid.free[grid.start])    # a robot in unknown space has nothing to be done with
+        mapped = bool(grid.free[grid.start])  # a robot in unknown space has nothing to be done with
         return replace(state, mode=DONE if mapped else EXPLORING, goal=None, path=(), last_plan_t=t)
     best = int(np.argmin(utility))
     goal_cell = (int(frontiers.goal_rows[best]), int(frontiers.goal_cols[best]))
     path = plan_path(grid, costs, goal_cell, xy, params.planner)
     goal = tuple(float(v) for v in grid.geometry.center_of(*goal_cell))
-    return replace(state, mode=EXPLORING, goal=goal, path=tuple(map(tuple, path.tolist())),
-                   last_plan_t=t, best_remaining=_length(path))
+    return replace(
+        state,
+        mode=EXPLORING,
+        goal=goal,
+        path=tuple(map(tuple, path.tolist())),
+        last_plan_t=t,
+        best_remaining=_length(path),
+    )
 
 
 def _disc(geometry: GridGeometry, centre, radius: float):
@@ -281,7 +353,7 @@ def _frontier_near(logodds, geometry, goal, params) -> bool:
     src_r0, src_c0 = max(r0, 0), max(c0, 0)
     src_r1, src_c1 = min(r0 + size, geometry.rows), min(c0 + size, geometry.cols)
     if src_r1 > src_r0 and src_c1 > src_c0:
-        window[src_r0 - r0:src_r1 - r0, src_c0 - c0:src_c1 - c0] = logodds[src_r0:src_r1, src_c0:src_c1]
+        window[src_r0 - r0 : src_r1 - r0, src_c0 - c0 : src_c1 - c0] = logodds[src_r0:src_r1, src_c0:src_c1]
     free, _, unknown = block_classes(window, factor)
     return bool(frontier_mask(free, unknown)[1:-1, 1:-1].any())
 
@@ -348,13 +420,22 @@ def _pursue(path: np.ndarray, pose: np.ndarray, params: ExploreParams) -> tuple[
     return v, w, remaining
 
 
-def _track_progress(state: ExplorerState, xy: np.ndarray, remaining: float, t: float, params) -> ExplorerState:
+def _track_progress(
+    state: ExplorerState, xy: np.ndarray, remaining: float, t: float, params
+) -> ExplorerState:
     """Restart the stuck timer on progress: moved ``stuck_distance`` from the last progress
     point, or shortened the remaining path by that much."""
-    if (state.progress_xy is None or math.dist(xy, state.progress_xy) >= params.stuck_distance
-            or remaining <= state.best_remaining - params.stuck_distance):
-        return replace(state, progress_xy=(float(xy[0]), float(xy[1])), progress_t=t,
-                       best_remaining=min(remaining, state.best_remaining))
+    if (
+        state.progress_xy is None
+        or math.dist(xy, state.progress_xy) >= params.stuck_distance
+        or remaining <= state.best_remaining - params.stuck_distance
+    ):
+        return replace(
+            state,
+            progress_xy=(float(xy[0]), float(xy[1])),
+            progress_t=t,
+            best_remaining=min(remaining, state.best_remaining),
+        )
     return state
 
 
@@ -384,18 +465,22 @@ def _guarded(v: float, w: float, hits_robot: np.ndarray, params) -> tuple[float,
     if v <= 0.0:
         return v, w
     travel = _free_travel(hits_robot, 1.0, params)
-    cap = params.max_speed * min(max((travel - params.stop_distance)
-                                     / (params.slow_distance - params.stop_distance), 0.0), 1.0)
+    cap = params.max_speed * min(
+        max((travel - params.stop_distance) / (params.slow_distance - params.stop_distance), 0.0), 1.0
+    )
     if cap <= 0.0:
-        return 0.0, (w if abs(w) >= params.min_turn_rate else
-                     _freer_side(hits_robot) * params.recovery_turn_rate)
+        return 0.0, (
+            w if abs(w) >= params.min_turn_rate else _freer_side(hits_robot) * params.recovery_turn_rate
+        )
     if v > cap:
         w *= cap / v
         v = cap
     return v, w
 
 
-def _recovery_command(state: ExplorerState, elapsed: float, hits_robot: np.ndarray, params) -> tuple[float, float]:
+def _recovery_command(
+    state: ExplorerState, elapsed: float, hits_robot: np.ndarray, params
+) -> tuple[float, float]:
     """Back up while the rear is clear, then rotate towards ``state.recovery_turn``."""
     if elapsed < params.backup_time:
         clear = _free_travel(hits_robot, -1.0, params) > params.stop_distance

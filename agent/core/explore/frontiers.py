@@ -9,6 +9,7 @@ few 4-connected steps from the cluster (through passable cells, at most
 ``goal_reach_cells``) as possible, the least scored of those: a frontier cell itself when one
 is reachable, else one a little back (frontier cells often hug walls, inside the inflation).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -23,8 +24,8 @@ _EIGHT_CONNECTED = np.ones((3, 3), bool)
 class FrontierParams:
     """How frontier cells become clusters with goals."""
 
-    min_cluster_cells: int = 5      # clusters with fewer frontier cells are dropped (cells of the grid used)
-    goal_reach_cells: int = 3       # a goal lies at most this many 4-connected steps from its cluster (cells)
+    min_cluster_cells: int = 5  # clusters with fewer frontier cells are dropped (cells of the grid used)
+    goal_reach_cells: int = 3  # a goal lies at most this many 4-connected steps from its cluster (cells)
 
     def __post_init__(self):
         if not self.min_cluster_cells >= 1:
@@ -67,16 +68,22 @@ def _grow_labels(labels: np.ndarray, passable: np.ndarray, steps: int) -> tuple[
     taken = np.zeros(labels.shape, np.int32)
     for step in range(1, steps + 1):
         padded = np.pad(grown, 1)
-        neighbour = np.maximum(np.maximum(padded[:-2, 1:-1], padded[2:, 1:-1]),
-                               np.maximum(padded[1:-1, :-2], padded[1:-1, 2:]))
+        neighbour = np.maximum(
+            np.maximum(padded[:-2, 1:-1], padded[2:, 1:-1]), np.maximum(padded[1:-1, :-2], padded[1:-1, 2:])
+        )
         new = (grown == 0) & passable & (neighbour > 0)
         grown = np.where(new, neighbour, grown)
         taken[new] = step
     return grown, taken
 
 
-def find_frontiers(free: np.ndarray, unknown: np.ndarray, passable: np.ndarray,
-                   goal_score: np.ndarray, params: FrontierParams) -> Frontiers:
+def find_frontiers(
+    free: np.ndarray,
+    unknown: np.ndarray,
+    passable: np.ndarray,
+    goal_score: np.ndarray,
+    params: FrontierParams,
+) -> Frontiers:
     """Frontier clusters of a grid and their goals.
 
     ``free``, ``unknown``, ``passable`` bool [rows, cols]; ``passable`` cells are those a

@@ -22,6 +22,7 @@ One Dijkstra (``scipy.sparse.csgraph``) from the robot's block over the 8-connec
 gives the cost to every block at once; an edge costs its length (m) times the mean cell cost
 of its two ends, and the cell cost rises from 1 to ``1 + wall_cost_gain`` towards walls.
 """
+
 from __future__ import annotations
 
 import functools
@@ -40,13 +41,17 @@ from protocol.grid import FREE_BELOW, OCC_ABOVE, GridGeometry
 class PlannerParams:
     """How exploration paths are planned."""
 
-    robot_radius: float = 0.25          # m, radius of the (disc) robot body
-    inflation_radius: float = 0.35      # m, least clearance of a planned block centre from occupied cell centres
-    plan_resolution: float = 0.15       # m per planning block (rounded to a whole multiple of the map's cells)
-    wall_cost_distance: float = 0.5     # m beyond inflation_radius over which the extra wall cost falls to 0
-    wall_cost_gain: float = 3.0         # extra cell cost at inflation_radius (cell cost is 1 in the open), unitless
-    start_free_radius: float = 0.5      # m around the robot where unknown / inflated (not lethal) blocks are traversable
-    shortcut_margin: float = 0.05       # m of clearance above inflation_radius a shortcut segment keeps at every point
+    robot_radius: float = 0.25  # m, radius of the (disc) robot body
+    inflation_radius: float = 0.35  # m, least clearance of a planned block centre from occupied cell centres
+    plan_resolution: float = 0.15  # m per planning block (rounded to a whole multiple of the map's cells)
+    wall_cost_distance: float = 0.5  # m beyond inflation_radius over which the extra wall cost falls to 0
+    wall_cost_gain: float = 3.0  # extra cell cost at inflation_radius (cell cost is 1 in the open), unitless
+    start_free_radius: float = (
+        0.5  # m around the robot where unknown / inflated (not lethal) blocks are traversable
+    )
+    shortcut_margin: float = (
+        0.05  # m of clearance above inflation_radius a shortcut segment keeps at every point
+    )
 
     def __post_init__(self):
         if not self.robot_radius > 0.0:
@@ -66,14 +71,14 @@ class PlanningGrid:
     """The coarse grid one plan is made on. All arrays are [rows, cols] of ``geometry``
     (map frame); ``start`` is the robot's block (row, col)."""
 
-    geometry: GridGeometry      # planning blocks, map frame, same origin as the map
-    factor: int                 # map cells per block side
-    free: np.ndarray            # bool, known free (no occupied cell, at least one free cell)
-    occupied: np.ndarray        # bool, some occupied cell (or a given obstacle point)
-    unknown: np.ndarray         # bool, neither
-    clearance: np.ndarray       # float64 m, lower bound of the distance to occupied map cells
-    traversable: np.ndarray     # bool, a robot centre may be planned here
-    cell_cost: np.ndarray       # float64, >= 1 where traversable, inf elsewhere
+    geometry: GridGeometry  # planning blocks, map frame, same origin as the map
+    factor: int  # map cells per block side
+    free: np.ndarray  # bool, known free (no occupied cell, at least one free cell)
+    occupied: np.ndarray  # bool, some occupied cell (or a given obstacle point)
+    unknown: np.ndarray  # bool, neither
+    clearance: np.ndarray  # float64 m, lower bound of the distance to occupied map cells
+    traversable: np.ndarray  # bool, a robot centre may be planned here
+    cell_cost: np.ndarray  # float64, >= 1 where traversable, inf elsewhere
     start: tuple[int, int]
 
 
@@ -102,7 +107,7 @@ class BlockLayout:
     factor: int
     lead_rows: int
     lead_cols: int
-    geometry: GridGeometry      # the blocks, map frame
+    geometry: GridGeometry  # the blocks, map frame
 
 
 def block_layout(geometry: GridGeometry, params: PlannerParams) -> BlockLayout:
@@ -111,13 +116,19 @@ def block_layout(geometry: GridGeometry, params: PlannerParams) -> BlockLayout:
     res = geometry.resolution
     lead_cols = int(round(geometry.origin_x / res)) % factor
     lead_rows = int(round(geometry.origin_y / res)) % factor
-    blocks = GridGeometry(res * factor, geometry.origin_x - lead_cols * res, geometry.origin_y - lead_rows * res,
-                          -(-(geometry.rows + lead_rows) // factor), -(-(geometry.cols + lead_cols) // factor))
+    blocks = GridGeometry(
+        res * factor,
+        geometry.origin_x - lead_cols * res,
+        geometry.origin_y - lead_rows * res,
+        -(-(geometry.rows + lead_rows) // factor),
+        -(-(geometry.cols + lead_cols) // factor),
+    )
     return BlockLayout(factor, lead_rows, lead_cols, blocks)
 
 
-def block_classes(logodds: np.ndarray, factor: int, lead: tuple[int, int] = (0, 0)
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def block_classes(
+    logodds: np.ndarray, factor: int, lead: tuple[int, int] = (0, 0)
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(free, occupied, unknown) bool block grids of a log-odds array pooled in ``factor x
     factor`` blocks, the first block row / column starting ``lead`` (rows, cols) cells before
     the array; cells beyond the array count as unknown."""
@@ -128,9 +139,9 @@ def block_classes(logodds: np.ndarray, factor: int, lead: tuple[int, int] = (0, 
     def pooled_any(mask: np.ndarray) -> np.ndarray:
         if mask.shape != (block_rows * factor, block_cols * factor):
             padded = np.zeros((block_rows * factor, block_cols * factor), bool)
-            padded[lead_rows:lead_rows + rows, lead_cols:lead_cols + cols] = mask
+            padded[lead_rows : lead_rows + rows, lead_cols : lead_cols + cols] = mask
             mask = padded
-        across_rows = mask[0::factor].copy()         # strided ORs: ~15x faster than .any(axis=(1, 3))
+        across_rows = mask[0::factor].copy()  # strided ORs: ~15x faster than .any(axis=(1, 3))
         for i in range(1, factor):
             across_rows |= mask[i::factor]
         blocks = across_rows.reshape(block_rows, block_cols, factor)
@@ -144,8 +155,9 @@ def block_classes(logodds: np.ndarray, factor: int, lead: tuple[int, int] = (0, 
     return free, occupied, ~(free | occupied)
 
 
-def build_planning_grid(logodds: np.ndarray, geometry: GridGeometry, robot_xy, params: PlannerParams,
-                        obstacle_xy=None) -> PlanningGrid:
+def build_planning_grid(
+    logodds: np.ndarray, geometry: GridGeometry, robot_xy, params: PlannerParams, obstacle_xy=None
+) -> PlanningGrid:
     """The planning grid of a log-odds map (float [rows, cols] laid out by ``geometry``) for a
     robot at ``robot_xy`` (map frame, m). ``obstacle_xy`` [n, 2] (map frame, m): extra
     obstacle points, e.g. the latest scan's hits, so other robots are planned around."""
@@ -183,8 +195,9 @@ def build_planning_grid(logodds: np.ndarray, geometry: GridGeometry, robot_xy, p
 
     closeness = np.clip(1.0 - (clearance - params.inflation_radius) / params.wall_cost_distance, 0.0, 1.0)
     cell_cost = np.where(traversable, 1.0 + params.wall_cost_gain * closeness, np.inf)
-    return PlanningGrid(coarse, factor, free, occupied, unknown, clearance, traversable, cell_cost,
-                        (start_row, start_col))
+    return PlanningGrid(
+        coarse, factor, free, occupied, unknown, clearance, traversable, cell_cost, (start_row, start_col)
+    )
 
 
 _OFFSETS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
@@ -211,11 +224,13 @@ def cost_field(grid: PlanningGrid) -> CostField:
     padded[1:-1, 1:-1] = grid.cell_cost
     weights = np.empty((rows, cols, 8))
     for k, (dr, dc) in enumerate(_OFFSETS):
-        np.add(padded[1 + dr:rows + 1 + dr, 1 + dc:cols + 1 + dc], grid.cell_cost, out=weights[:, :, k])
+        np.add(padded[1 + dr : rows + 1 + dr, 1 + dc : cols + 1 + dc], grid.cell_cost, out=weights[:, :, k])
     weights *= 0.5 * grid.geometry.resolution * _STEP_LENGTHS
     n = rows * cols
-    graph = csr_matrix((weights.reshape(-1), _neighbour_indices(rows, cols),
-                        np.arange(0, 8 * n + 1, 8, dtype=np.int32)), shape=(n, n))
+    graph = csr_matrix(
+        (weights.reshape(-1), _neighbour_indices(rows, cols), np.arange(0, 8 * n + 1, 8, dtype=np.int32)),
+        shape=(n, n),
+    )
     start = grid.start[0] * cols + grid.start[1]
     cost, predecessors = dijkstra(graph, directed=True, indices=start, return_predecessors=True)
     return CostField(cost.reshape(rows, cols), predecessors)
@@ -240,7 +255,7 @@ def _segment_clear(grid: PlanningGrid, a, b, least_clearance: float) -> bool:
     credited its block's clearance less its distance from that block's centre."""
     steps = int(4 * max(abs(b[0] - a[0]), abs(b[1] - a[1]))) + 1
     t = np.linspace(0.0, 1.0, steps + 1)
-    row_f = a[0] + 0.5 + t * (b[0] - a[0])          # sample positions in block units
+    row_f = a[0] + 0.5 + t * (b[0] - a[0])  # sample positions in block units
     col_f = a[1] + 0.5 + t * (b[1] - a[1])
     rows, cols = np.floor(row_f).astype(np.intp), np.floor(col_f).astype(np.intp)
     if not grid.traversable[rows, cols].all():
@@ -274,8 +289,9 @@ def simplify_cells(grid: PlanningGrid, cells: np.ndarray, params: PlannerParams)
     return cells[kept]
 
 
-def plan_path(grid: PlanningGrid, field: CostField, goal: tuple[int, int], robot_xy,
-              params: PlannerParams) -> np.ndarray:
+def plan_path(
+    grid: PlanningGrid, field: CostField, goal: tuple[int, int], robot_xy, params: PlannerParams
+) -> np.ndarray:
     """Waypoints float [n, 2] (map frame, m) from ``robot_xy`` to the centre of block
     ``goal``: cheapest path, shortcut; the first waypoint is the robot position itself."""
     cells = simplify_cells(grid, path_cells(field, goal), params)

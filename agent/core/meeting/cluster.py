@@ -22,6 +22,7 @@ Canonical edges: an edge is always stored with ``a`` before ``b`` in robot order
 exact to the grid, so the reverse statement of a stored edge is the same edge, bit for bit.
 ``edge_id`` hashes the canonical content: the same merge committed twice is one edge.
 """
+
 from __future__ import annotations
 
 import functools
@@ -38,12 +39,12 @@ from protocol.se2 import compose, inverse
 from protocol.messages import MAX_ROBOTS
 from protocol.schema import ROBOT_ID_RE, ProtocolError
 
-TRANSLATION_STEPS_PER_M = 10**6   # stored edge translations are multiples of 1 um
-HEADING_STEPS = 1 << 22           # stored edge rotations are multiples of 2 pi / HEADING_STEPS (~1.5 urad)
-MAX_TRANSLATION_M = 1e6           # m; larger |x| or |y| in an edge transform is rejected
-MAX_WIRE_EDGES = 4096             # edges one wire state may carry
-MAX_DIGEST_CHARS = 64             # characters of a member's map digest
-ID_HEX_CHARS = 16                 # hex characters of edge ids and digests (64-bit blake2b)
+TRANSLATION_STEPS_PER_M = 10**6  # stored edge translations are multiples of 1 um
+HEADING_STEPS = 1 << 22  # stored edge rotations are multiples of 2 pi / HEADING_STEPS (~1.5 urad)
+MAX_TRANSLATION_M = 1e6  # m; larger |x| or |y| in an edge transform is rejected
+MAX_WIRE_EDGES = 4096  # edges one wire state may carry
+MAX_DIGEST_CHARS = 64  # characters of a member's map digest
+ID_HEX_CHARS = 16  # hex characters of edge ids and digests (64-bit blake2b)
 _STRATEGY_RE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
 _DIGITS = re.compile(r"(\d+)")
 
@@ -88,9 +89,12 @@ def _snap(T) -> tuple[tuple[int, int, int], tuple[float, float, float]]:
     ky = round(T[1] * TRANSLATION_STEPS_PER_M)
     kt = round(T[2] * HEADING_STEPS / (2.0 * math.pi)) % HEADING_STEPS
     if kt >= HEADING_STEPS // 2:
-        kt -= HEADING_STEPS                      # theta in [-pi, pi)
-    values = (kx / TRANSLATION_STEPS_PER_M, ky / TRANSLATION_STEPS_PER_M,
-              kt * (2.0 * math.pi / HEADING_STEPS))
+        kt -= HEADING_STEPS  # theta in [-pi, pi)
+    values = (
+        kx / TRANSLATION_STEPS_PER_M,
+        ky / TRANSLATION_STEPS_PER_M,
+        kt * (2.0 * math.pi / HEADING_STEPS),
+    )
     return (kx, ky, kt), values
 
 
@@ -98,20 +102,21 @@ def _snap(T) -> tuple[tuple[int, int, int], tuple[float, float, float]]:
 class MergeEvidence:
     """Why a merge was accepted, as scored by the robot that found it."""
 
-    omega: float             # acceptance index (thesis eq. 4), in [0, 1]
+    omega: float  # acceptance index (thesis eq. 4), in [0, 1]
     picture_distance: float  # picture distance psi of the accepted transform (thesis eq. 2), cells
-    overlap_cells: int       # cells known in both maps under the transform
-    strategy: str            # merge strategy that found it, e.g. "clustered" or "basic"
+    overlap_cells: int  # cells known in both maps under the transform
+    strategy: str  # merge strategy that found it, e.g. "clustered" or "basic"
 
     def __post_init__(self):
         object.__setattr__(self, "omega", _finite(self.omega, "MergeEvidence.omega", 0.0, 1.0))
-        object.__setattr__(self, "picture_distance",
-                           _finite(self.picture_distance, "MergeEvidence.picture_distance", 0.0))
-        object.__setattr__(self, "overlap_cells",
-                           _count(self.overlap_cells, "MergeEvidence.overlap_cells"))
+        object.__setattr__(
+            self, "picture_distance", _finite(self.picture_distance, "MergeEvidence.picture_distance", 0.0)
+        )
+        object.__setattr__(self, "overlap_cells", _count(self.overlap_cells, "MergeEvidence.overlap_cells"))
         if not isinstance(self.strategy, str) or not _STRATEGY_RE.match(self.strategy):
-            raise ValueError(f"MergeEvidence.strategy: must match {_STRATEGY_RE.pattern}, "
-                             f"got {self.strategy!r}")
+            raise ValueError(
+                f"MergeEvidence.strategy: must match {_STRATEGY_RE.pattern}, got {self.strategy!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -142,28 +147,56 @@ class MergeEdge:
             T = ()
         if len(T) != 3:
             raise ValueError(f"MergeEdge.T_a_b: expected (x, y, theta), got {self.T_a_b!r}")
-        T = tuple(_finite(v, f"MergeEdge.T_a_b[{i}]", -MAX_TRANSLATION_M if i < 2 else -math.inf,
-                          MAX_TRANSLATION_M if i < 2 else math.inf) for i, v in enumerate(T))
+        T = tuple(
+            _finite(
+                v,
+                f"MergeEdge.T_a_b[{i}]",
+                -MAX_TRANSLATION_M if i < 2 else -math.inf,
+                MAX_TRANSLATION_M if i < 2 else math.inf,
+            )
+            for i, v in enumerate(T)
+        )
         if not isinstance(self.evidence, MergeEvidence):
-            raise ValueError(f"MergeEdge.evidence: expected MergeEvidence, "
-                             f"got {type(self.evidence).__name__}")
+            raise ValueError(
+                f"MergeEdge.evidence: expected MergeEvidence, got {type(self.evidence).__name__}"
+            )
         stamp = _finite(self.stamp, "MergeEdge.stamp", 0.0)
         if isinstance(self.verified_by, str) or not isinstance(self.verified_by, Iterable):
-            raise ValueError(f"MergeEdge.verified_by: expected a collection of robot ids, "
-                             f"got {self.verified_by!r}")
+            raise ValueError(
+                f"MergeEdge.verified_by: expected a collection of robot ids, got {self.verified_by!r}"
+            )
         verified = frozenset(_check_robot(r, "MergeEdge.verified_by") for r in self.verified_by)
         if not {a, b} <= verified:
-            raise ValueError(f"MergeEdge.verified_by: a committed edge needs both {a!r} and {b!r}, "
-                             f"got {sorted(verified)}")
+            raise ValueError(
+                f"MergeEdge.verified_by: a committed edge needs both {a!r} and {b!r}, got {sorted(verified)}"
+            )
         if robot_order_key(b) < robot_order_key(a):
             a, b = b, a
             T = tuple(float(v) for v in inverse(T))
         grid, T = _snap(T)
         e = self.evidence
-        edge_id = _hash_hex(["edge-v1", a, b, list(grid), stamp, e.omega, e.picture_distance,
-                             e.overlap_cells, e.strategy, sorted(verified, key=robot_order_key)])
-        for name, value in (("a", a), ("b", b), ("T_a_b", T), ("stamp", stamp),
-                            ("verified_by", verified), ("edge_id", edge_id)):
+        edge_id = _hash_hex(
+            [
+                "edge-v1",
+                a,
+                b,
+                list(grid),
+                stamp,
+                e.omega,
+                e.picture_distance,
+                e.overlap_cells,
+                e.strategy,
+                sorted(verified, key=robot_order_key),
+            ]
+        )
+        for name, value in (
+            ("a", a),
+            ("b", b),
+            ("T_a_b", T),
+            ("stamp", stamp),
+            ("verified_by", verified),
+            ("edge_id", edge_id),
+        ):
             object.__setattr__(self, name, value)
 
     def T_from(self, robot: str) -> tuple:
@@ -179,14 +212,16 @@ class MergeEdge:
 class MapVersion:
     """The newest map of a robot heard of: a version counter and the map's digest."""
 
-    version: int   # increases with every map the robot publishes
-    digest: str    # hash of that map's content (at most MAX_DIGEST_CHARS characters)
+    version: int  # increases with every map the robot publishes
+    digest: str  # hash of that map's content (at most MAX_DIGEST_CHARS characters)
 
     def __post_init__(self):
         object.__setattr__(self, "version", _count(self.version, "MapVersion.version"))
         if not isinstance(self.digest, str) or len(self.digest) > MAX_DIGEST_CHARS:
-            raise ValueError(f"MapVersion.digest: expected a string of at most {MAX_DIGEST_CHARS} "
-                             f"characters, got {self.digest!r}")
+            raise ValueError(
+                f"MapVersion.digest: expected a string of at most {MAX_DIGEST_CHARS} "
+                f"characters, got {self.digest!r}"
+            )
 
     def order_key(self) -> tuple[int, str]:
         """Newer wins; equal versions are ordered by digest so every replica picks the same."""
@@ -214,14 +249,16 @@ class ClusterState:
         for robot, v in pairs:
             _check_robot(robot, "ClusterState.versions")
             if not isinstance(v, MapVersion):
-                raise ValueError(f"ClusterState.versions[{robot!r}]: expected MapVersion, "
-                                 f"got {type(v).__name__}")
+                raise ValueError(
+                    f"ClusterState.versions[{robot!r}]: expected MapVersion, got {type(v).__name__}"
+                )
             if robot in versions:
                 raise ValueError(f"ClusterState.versions: robot {robot!r} appears twice")
             versions[robot] = v
         object.__setattr__(self, "edges", edges)
-        object.__setattr__(self, "versions",
-                           tuple(sorted(versions.items(), key=lambda rv: robot_order_key(rv[0]))))
+        object.__setattr__(
+            self, "versions", tuple(sorted(versions.items(), key=lambda rv: robot_order_key(rv[0])))
+        )
 
     def version_of(self, robot: str) -> MapVersion | None:
         for r, v in self.versions:
@@ -234,8 +271,8 @@ class ClusterState:
 class Cluster:
     """A connected component: ``members`` in robot order; the frame is the first member's."""
 
-    members: tuple    # robot ids, robot order
-    edge_ids: tuple   # ids of the component's edges, sorted
+    members: tuple  # robot ids, robot order
+    edge_ids: tuple  # ids of the component's edges, sorted
 
     @property
     def frame(self) -> str:
@@ -259,11 +296,12 @@ class CycleError:
 
 @dataclass(frozen=True)
 class ConsistencyParams:
-    max_translation_m: float = 0.25             # m; a cycle residual beyond this is inconsistent
-    max_rotation_rad: float = math.radians(3)   # rad; a cycle residual beyond this is inconsistent
+    max_translation_m: float = 0.25  # m; a cycle residual beyond this is inconsistent
+    max_rotation_rad: float = math.radians(3)  # rad; a cycle residual beyond this is inconsistent
 
 
 # ----------------------------------------------------------------------------- the CRDT
+
 
 def merge_states(s1: ClusterState, s2: ClusterState) -> ClusterState:
     """Join of two states: union of edges, per robot the newest map version (ties by digest)."""
@@ -297,11 +335,13 @@ def missing_edges(mine: ClusterState, their_edge_ids: Iterable[str]) -> tuple:
 
 def state_digest(state: ClusterState) -> str:
     """A short hash of the whole state: equal for equal states, so peers compare in one message."""
-    return _hash_hex(["state-v1", sorted(edge_ids(state)),
-                      [[r, v.version, v.digest] for r, v in state.versions]])
+    return _hash_hex(
+        ["state-v1", sorted(edge_ids(state)), [[r, v.version, v.digest] for r, v in state.versions]]
+    )
 
 
 # ----------------------------------------------------------------------------- derived views
+
 
 def _adjacency(state: ClusterState) -> dict[str, tuple[tuple[str, MergeEdge], ...]]:
     """robot -> ((neighbour, edge), ...), neighbours in robot order and parallel edges by
@@ -316,16 +356,18 @@ def _adjacency_of(edges: frozenset) -> dict[str, tuple[tuple[str, MergeEdge], ..
     for e in edges:
         adjacency.setdefault(e.a, []).append((e.b, e))
         adjacency.setdefault(e.b, []).append((e.a, e))
-    return {robot: tuple(sorted(links, key=lambda ne: (robot_order_key(ne[0]), ne[1].edge_id)))
-            for robot, links in adjacency.items()}
+    return {
+        robot: tuple(sorted(links, key=lambda ne: (robot_order_key(ne[0]), ne[1].edge_id)))
+        for robot, links in adjacency.items()
+    }
 
 
 @dataclass(frozen=True)
 class _Tree:
-    members: tuple                 # robot order
-    parent: dict                   # member -> (parent, tree edge); the root is absent
-    order: tuple                   # BFS order from the root
-    edges: tuple                   # all component edges, by edge_id
+    members: tuple  # robot order
+    parent: dict  # member -> (parent, tree edge); the root is absent
+    order: tuple  # BFS order from the root
+    edges: tuple  # all component edges, by edge_id
 
 
 def _component(adjacency, robot: str) -> set[str]:
@@ -346,7 +388,7 @@ def _spanning_tree(adjacency, robot: str) -> _Tree:
     while queue:
         node = queue.popleft()
         for neighbour, e in adjacency.get(node, ()):
-            if neighbour not in visited:      # first (lowest-id) edge to an unvisited neighbour
+            if neighbour not in visited:  # first (lowest-id) edge to an unvisited neighbour
                 visited.add(neighbour)
                 parent[neighbour] = (node, e)
                 order.append(neighbour)
@@ -421,12 +463,14 @@ def _residual(T_frame_a, T_a_b, T_frame_b) -> tuple[float, float]:
 
 def _tree_path(tree: _Tree, a: str, b: str) -> list[str]:
     """Edge ids of the tree path between a and b."""
+
     def up_chain(node):
         chain = [node]
         while node in tree.parent:
             node = tree.parent[node][0]
             chain.append(node)
         return chain
+
     chain_a, chain_b = up_chain(a), up_chain(b)
     common = set(chain_a) & set(chain_b)
     path = [tree.parent[n][1].edge_id for n in chain_a if n not in common]
@@ -447,17 +491,18 @@ def cycle_errors(state: ClusterState) -> tuple:
         for e in tree.edges:
             if e.edge_id not in tree_ids:
                 t, r = _residual(T_frame[e.a], e.T_a_b, T_frame[e.b])
-                found.append(CycleError(e.edge_id, tuple(_tree_path(tree, e.a, e.b)) + (e.edge_id,),
-                                        t, r))
+                found.append(CycleError(e.edge_id, tuple(_tree_path(tree, e.a, e.b)) + (e.edge_id,), t, r))
     return tuple(sorted(found, key=lambda ce: ce.edge_id))
 
 
 def inconsistent_cycles(state: ClusterState, params: ConsistencyParams = ConsistencyParams()) -> tuple:
     """The cycle errors beyond ``params``' thresholds: each names the edges of a cycle that does
     not close (one of them, at least, is wrong)."""
-    return tuple(ce for ce in cycle_errors(state)
-                 if ce.translation_m > params.max_translation_m
-                 or ce.rotation_rad > params.max_rotation_rad)
+    return tuple(
+        ce
+        for ce in cycle_errors(state)
+        if ce.translation_m > params.max_translation_m or ce.rotation_rad > params.max_rotation_rad
+    )
 
 
 def closure_error(state: ClusterState, edge: MergeEdge) -> CycleError | None:
@@ -476,27 +521,41 @@ def digest(state: ClusterState, cluster: Cluster) -> str:
     """A short stable hash of a cluster's view: members, frame, the ids of its edges (which fix
     its transforms exactly, with no float rounding) and its members' map versions."""
     versions = dict(state.versions)
-    member_versions = [[m, versions[m].version, versions[m].digest] if m in versions else [m]
-                       for m in cluster.members]
-    return _hash_hex(["cluster-v1", list(cluster.members), cluster.frame, list(cluster.edge_ids),
-                      member_versions])
+    member_versions = [
+        [m, versions[m].version, versions[m].digest] if m in versions else [m] for m in cluster.members
+    ]
+    return _hash_hex(
+        ["cluster-v1", list(cluster.members), cluster.frame, list(cluster.edge_ids), member_versions]
+    )
 
 
 # ----------------------------------------------------------------------------- the wire
 
+
 def edge_to_wire(edge: MergeEdge) -> dict:
     e = edge.evidence
-    return {"id": edge.edge_id, "a": edge.a, "b": edge.b, "T_a_b": list(edge.T_a_b),
-            "stamp": edge.stamp,
-            "evidence": {"omega": e.omega, "picture_distance": e.picture_distance,
-                         "overlap_cells": e.overlap_cells, "strategy": e.strategy},
-            "verified_by": sorted(edge.verified_by, key=robot_order_key)}
+    return {
+        "id": edge.edge_id,
+        "a": edge.a,
+        "b": edge.b,
+        "T_a_b": list(edge.T_a_b),
+        "stamp": edge.stamp,
+        "evidence": {
+            "omega": e.omega,
+            "picture_distance": e.picture_distance,
+            "overlap_cells": e.overlap_cells,
+            "strategy": e.strategy,
+        },
+        "verified_by": sorted(edge.verified_by, key=robot_order_key),
+    }
 
 
 def to_wire(state: ClusterState) -> dict:
     """The state as plain types (dicts, lists, str, int, float) for msgpack."""
-    return {"edges": [edge_to_wire(e) for e in sorted(state.edges, key=lambda e: e.edge_id)],
-            "versions": {r: [v.version, v.digest] for r, v in state.versions}}
+    return {
+        "edges": [edge_to_wire(e) for e in sorted(state.edges, key=lambda e: e.edge_id)],
+        "versions": {r: [v.version, v.digest] for r, v in state.versions},
+    }
 
 
 def _fields(raw, path: str, keys: set[str]) -> dict:
@@ -528,11 +587,13 @@ def _wire_value(make, path: str):
 def edge_from_wire(raw, path: str = "edge") -> MergeEdge:
     """A MergeEdge from ``edge_to_wire`` output; ProtocolError (a ValueError) names the field."""
     raw = _fields(raw, path, {"id", "a", "b", "T_a_b", "stamp", "evidence", "verified_by"})
-    ev = _fields(raw["evidence"], f"{path}.evidence",
-                 {"omega", "picture_distance", "overlap_cells", "strategy"})
-    evidence = _wire_value(lambda: MergeEvidence(ev["omega"], ev["picture_distance"],
-                                                 ev["overlap_cells"], ev["strategy"]),
-                           f"{path}.evidence")
+    ev = _fields(
+        raw["evidence"], f"{path}.evidence", {"omega", "picture_distance", "overlap_cells", "strategy"}
+    )
+    evidence = _wire_value(
+        lambda: MergeEvidence(ev["omega"], ev["picture_distance"], ev["overlap_cells"], ev["strategy"]),
+        f"{path}.evidence",
+    )
     for k in ("a", "b"):
         _wire_value(lambda: _check_robot(raw[k], k), f"{path}.{k}")
     T = _list(raw["T_a_b"], f"{path}.T_a_b", 3)
@@ -544,21 +605,22 @@ def edge_from_wire(raw, path: str = "edge") -> MergeEdge:
     verified = _list(raw["verified_by"], f"{path}.verified_by", MAX_ROBOTS)
     if len(set(map(str, verified))) != len(verified):
         raise ProtocolError(f"{path}.verified_by", "duplicate robot ids")
-    edge = _wire_value(lambda: MergeEdge(raw["a"], raw["b"], tuple(T), evidence, raw["stamp"],
-                                         verified), path)
+    edge = _wire_value(
+        lambda: MergeEdge(raw["a"], raw["b"], tuple(T), evidence, raw["stamp"], verified), path
+    )
     if edge.a != raw["a"]:
         raise ProtocolError(f"{path}.a", f"{raw['a']!r} must sort before b {raw['b']!r} (canonical form)")
     if edge.edge_id != raw["id"]:
-        raise ProtocolError(f"{path}.id", f"{raw['id']!r} does not match the edge content "
-                                          f"({edge.edge_id})")
+        raise ProtocolError(f"{path}.id", f"{raw['id']!r} does not match the edge content ({edge.edge_id})")
     return edge
 
 
 def from_wire(raw) -> ClusterState:
     """A ClusterState from ``to_wire`` output; ProtocolError (a ValueError) names the field."""
     raw = _fields(raw, "", {"edges", "versions"})
-    edges = [edge_from_wire(e, f"edges[{i}]")
-             for i, e in enumerate(_list(raw["edges"], "edges", MAX_WIRE_EDGES))]
+    edges = [
+        edge_from_wire(e, f"edges[{i}]") for i, e in enumerate(_list(raw["edges"], "edges", MAX_WIRE_EDGES))
+    ]
     versions = raw["versions"]
     if not isinstance(versions, dict):
         raise ProtocolError("versions", f"expected a map, got {type(versions).__name__}")

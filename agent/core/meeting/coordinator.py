@@ -66,6 +66,7 @@ Events (``MergeEvent``) for the observer; ``T_a_b`` is always T_me_peer:
 - 'committed': the edge of my proposal entered my cluster state (the proposer only, so one
   event per successful transformation; the verifier adds the same edge silently).
 """
+
 from __future__ import annotations
 
 import math
@@ -73,33 +74,100 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from agent.core.meeting.cluster import (ClusterState, MapVersion, MergeEdge, add_edge, closure_error,
-                                cluster_of, digest, merge_states, note_map_version, robot_order_key,
-                                state_digest, transforms, transforms_from)
+from agent.core.meeting.cluster import (
+    ClusterState,
+    MapVersion,
+    MergeEdge,
+    add_edge,
+    closure_error,
+    cluster_of,
+    digest,
+    merge_states,
+    note_map_version,
+    robot_order_key,
+    state_digest,
+    transforms,
+    transforms_from,
+)
 from protocol.grid import GridGeometry, occupancy_int8
-from agent.core.meeting.jobs import (LOCALIZE, PROPOSE, VERIFY, JobResult, Localization, MergeJob,
-                                     edge_evidence, run_merge_job)
+from agent.core.meeting.jobs import (
+    LOCALIZE,
+    PROPOSE,
+    VERIFY,
+    JobResult,
+    Localization,
+    MergeJob,
+    edge_evidence,
+    run_merge_job,
+)
 from agent.core.meeting.member_maps import FusedLayer, MemberMap, fused_layer, fused_logodds, map_digest
 from agent.core.meeting.params import MeetingParams
 from agent.core.align.strategies import MeetingPrior
-from agent.core.meeting.negotiation import (COMMITTED, CommitEdge, Negotiator, ProposalEnded, VerifyRequest,
-                                    busy_with, edge_from_wire, edge_to_wire, evidence_from_wire,
-                                    negotiator_poll, negotiator_receive, negotiator_verdict, propose)
+from agent.core.meeting.negotiation import (
+    COMMITTED,
+    CommitEdge,
+    Negotiator,
+    ProposalEnded,
+    VerifyRequest,
+    busy_with,
+    edge_from_wire,
+    edge_to_wire,
+    evidence_from_wire,
+    negotiator_poll,
+    negotiator_receive,
+    negotiator_verdict,
+    propose,
+)
 from agent.core.meeting.peer_localization import PeerScan
 from protocol.se2 import inverse, transform_points
 from agent.core.slam.step import SlamState
-from agent.core.meeting.transfer import (Inbound, Outbound, inbound_poll, inbound_receive, outbound_contact,
-                                 outbound_poll, outbound_receive, outbound_start)
+from agent.core.meeting.transfer import (
+    Inbound,
+    Outbound,
+    inbound_poll,
+    inbound_receive,
+    outbound_contact,
+    outbound_poll,
+    outbound_receive,
+    outbound_start,
+)
 from protocol import codec
 from protocol.messages import LaserScan
-from protocol.peer import (Beacon, BundleScan, Chunk, ChunkAck, ClusterSync, ExchangeBundle,
-                           MapVersionEntry, MemberGoal, MergeCommit, MergePropose, MergeVerdict,
-                           ScanProbe, SharedMap, TransferAbort, TransferOffer)
+from protocol.peer import (
+    Beacon,
+    BundleScan,
+    Chunk,
+    ChunkAck,
+    ClusterSync,
+    ExchangeBundle,
+    MapVersionEntry,
+    MemberGoal,
+    MergeCommit,
+    MergePropose,
+    MergeVerdict,
+    ScanProbe,
+    SharedMap,
+    TransferAbort,
+    TransferOffer,
+)
 from protocol.schema import ProtocolError
 
-__all__ = ["MeetingParams", "MeetingState", "MergeEvent", "MergeJob", "JobResult", "meeting_init",
-           "meeting_step", "exchange_bundle", "run_merge_job", "meeting_job_done", "fused_map",
-           "cluster_view", "avoid_goals", "set_goal"]
+__all__ = [
+    "MeetingParams",
+    "MeetingState",
+    "MergeEvent",
+    "MergeJob",
+    "JobResult",
+    "meeting_init",
+    "meeting_step",
+    "exchange_bundle",
+    "run_merge_job",
+    "meeting_job_done",
+    "fused_map",
+    "cluster_view",
+    "avoid_goals",
+    "set_goal",
+]
 
 EXCHANGE_KIND, MAP_KIND, PROBE_KIND = "exchange", "map", "probe"
 EVENT_KINDS = ("exchange", "attempt", "accepted", "rejected", "committed", "verified")
@@ -192,28 +260,28 @@ class MeetingState:
     outbound: Outbound
     inbound: Inbound
     negotiator: Negotiator
-    next_beacon_at: float = -math.inf     # s
-    next_share_at: float = -math.inf      # s
-    scans: tuple = ()                     # KeptScan, oldest first
-    sightings: tuple = ()                 # SightingRecord, oldest first
-    heard_at: dict = field(default_factory=dict)      # peer -> s it was last heard
-    beacons: dict = field(default_factory=dict)       # peer -> its latest Beacon
-    exchanges: dict = field(default_factory=dict)     # peer -> Exchange
-    bundles: dict = field(default_factory=dict)       # peer -> HeldBundle
-    localized: tuple = ()                 # peers my localize jobs fixed, their data exchange not yet open
-    member_maps: dict = field(default_factory=dict)   # member -> MemberMap
-    shares: dict = field(default_factory=dict)        # member -> Share
-    goals: dict = field(default_factory=dict)         # member -> ((x, y) in its map frame, s heard)
-    synced_at: dict = field(default_factory=dict)     # peer -> s my cluster state was last sent to it
-    awaiting: tuple = ()                  # MergePropose to verify once the proposer's bundle is here
+    next_beacon_at: float = -math.inf  # s
+    next_share_at: float = -math.inf  # s
+    scans: tuple = ()  # KeptScan, oldest first
+    sightings: tuple = ()  # SightingRecord, oldest first
+    heard_at: dict = field(default_factory=dict)  # peer -> s it was last heard
+    beacons: dict = field(default_factory=dict)  # peer -> its latest Beacon
+    exchanges: dict = field(default_factory=dict)  # peer -> Exchange
+    bundles: dict = field(default_factory=dict)  # peer -> HeldBundle
+    localized: tuple = ()  # peers my localize jobs fixed, their data exchange not yet open
+    member_maps: dict = field(default_factory=dict)  # member -> MemberMap
+    shares: dict = field(default_factory=dict)  # member -> Share
+    goals: dict = field(default_factory=dict)  # member -> ((x, y) in its map frame, s heard)
+    synced_at: dict = field(default_factory=dict)  # peer -> s my cluster state was last sent to it
+    awaiting: tuple = ()  # MergePropose to verify once the proposer's bundle is here
     jobs_in_flight: dict = field(default_factory=dict)  # job id -> (kind, peer)
     next_job_id: int = 0
-    my_goal: tuple | None = None          # (x, y) m, my map frame
-    layer: FusedLayer | None = None       # members' maps in my frame
-    fused: tuple | None = None            # (grid, layer, fused map) of the last fused_map, reused
-                                          # while the grid and the layer are the same objects
-    data_exchanges: int = 0               # exchanges I counted (as the pair's proposer)
-    bad_messages: int = 0                 # peer messages and deliveries dropped as malformed
+    my_goal: tuple | None = None  # (x, y) m, my map frame
+    layer: FusedLayer | None = None  # members' maps in my frame
+    fused: tuple | None = None  # (grid, layer, fused map) of the last fused_map, reused
+    # while the grid and the layer are the same objects
+    data_exchanges: int = 0  # exchanges I counted (as the pair's proposer)
+    bad_messages: int = 0  # peer messages and deliveries dropped as malformed
 
 
 def meeting_init(me: str, params: MeetingParams, next_id: int) -> MeetingState:
@@ -232,8 +300,10 @@ def _is_proposer(me: str, peer: str) -> bool:
 
 def _state_from_wire(edges, versions) -> ClusterState:
     try:
-        return ClusterState(frozenset(edge_from_wire(e) for e in edges),
-                            {v.robot: MapVersion(v.version, v.digest) for v in versions})
+        return ClusterState(
+            frozenset(edge_from_wire(e) for e in edges),
+            {v.robot: MapVersion(v.version, v.digest) for v in versions},
+        )
     except ProtocolError:
         raise
     except ValueError as err:
@@ -252,8 +322,10 @@ def _cycle_failure(cluster: ClusterState, edge: MergeEdge, params: MeetingParams
     c = params.consistency
     if ce is None or (ce.translation_m <= c.max_translation_m and ce.rotation_rad <= c.max_rotation_rad):
         return None
-    return (f"cycle does not close: {ce.translation_m:.2f} m, {math.degrees(ce.rotation_rad):.1f} deg "
-            f"over {len(ce.cycle)} edges")
+    return (
+        f"cycle does not close: {ce.translation_m:.2f} m, {math.degrees(ce.rotation_rad):.1f} deg "
+        f"over {len(ce.cycle)} edges"
+    )
 
 
 class _Step:
@@ -263,8 +335,12 @@ class _Step:
     def __init__(self, state: MeetingState, t: float, slam: SlamState | None, params: MeetingParams):
         self.s, self.t, self.slam, self.p = state, t, slam, params
         self.me = state.me
-        self.cluster, self.outbound, self.inbound, self.neg = (state.cluster, state.outbound,
-                                                               state.inbound, state.negotiator)
+        self.cluster, self.outbound, self.inbound, self.neg = (
+            state.cluster,
+            state.outbound,
+            state.inbound,
+            state.negotiator,
+        )
         self.heard_at, self.beacons = dict(state.heard_at), dict(state.beacons)
         self.exchanges, self.bundles = dict(state.exchanges), dict(state.bundles)
         self.member_maps, self.shares = dict(state.member_maps), dict(state.shares)
@@ -282,15 +358,31 @@ class _Step:
         self.events: list[MergeEvent] = []
 
     def freeze(self, **changes) -> MeetingState:
-        return replace(self.s, scans=self.s_scans, sightings=self.s_sightings, cluster=self.cluster,
-                       outbound=self.outbound, inbound=self.inbound, negotiator=self.neg,
-                       heard_at=self.heard_at, beacons=self.beacons, exchanges=self.exchanges,
-                       bundles=self.bundles, member_maps=self.member_maps, shares=self.shares,
-                       goals=self.goals, synced_at=self.synced_at, jobs_in_flight=self.jobs_in_flight,
-                       awaiting=tuple(self.awaiting), localized=tuple(self.localized),
-                       next_job_id=self.next_job_id,
-                       data_exchanges=self.data_exchanges, bad_messages=self.bad_messages,
-                       next_share_at=self.next_share_at, **changes)
+        return replace(
+            self.s,
+            scans=self.s_scans,
+            sightings=self.s_sightings,
+            cluster=self.cluster,
+            outbound=self.outbound,
+            inbound=self.inbound,
+            negotiator=self.neg,
+            heard_at=self.heard_at,
+            beacons=self.beacons,
+            exchanges=self.exchanges,
+            bundles=self.bundles,
+            member_maps=self.member_maps,
+            shares=self.shares,
+            goals=self.goals,
+            synced_at=self.synced_at,
+            jobs_in_flight=self.jobs_in_flight,
+            awaiting=tuple(self.awaiting),
+            localized=tuple(self.localized),
+            next_job_id=self.next_job_id,
+            data_exchanges=self.data_exchanges,
+            bad_messages=self.bad_messages,
+            next_share_at=self.next_share_at,
+            **changes,
+        )
 
     # ------------------------------------------------------------------ helpers
 
@@ -319,13 +411,27 @@ class _Step:
         """A job on ``bundle``'s map; a localize job has none (one unknown cell stands in)."""
         my_map, my_geometry = self.my_map()
         if bundle is None:
-            peer_map, peer_geometry = np.full((1, 1), -1, np.int8), GridGeometry(my_geometry.resolution, 0.0, 0.0, 1, 1)
+            peer_map, peer_geometry = (
+                np.full((1, 1), -1, np.int8),
+                GridGeometry(my_geometry.resolution, 0.0, 0.0, 1, 1),
+            )
         else:
             peer_map = bundle.occupancy
-            peer_geometry = GridGeometry(bundle.resolution, bundle.origin[0], bundle.origin[1],
-                                         *bundle.occupancy.shape)
-        job = MergeJob(self.next_job_id, kind, self.me, peer, self.strategy(), my_map, my_geometry,
-                       peer_map, peer_geometry, **inputs)
+            peer_geometry = GridGeometry(
+                bundle.resolution, bundle.origin[0], bundle.origin[1], *bundle.occupancy.shape
+            )
+        job = MergeJob(
+            self.next_job_id,
+            kind,
+            self.me,
+            peer,
+            self.strategy(),
+            my_map,
+            my_geometry,
+            peer_map,
+            peer_geometry,
+            **inputs,
+        )
         self.jobs_in_flight[job.job_id] = (kind, peer)
         self.next_job_id += 1
         self.jobs.append(job)
@@ -342,7 +448,7 @@ class _Step:
             if getattr(msg, "addressee", self.me) != self.me:
                 raise ProtocolError("addressee", f"{msg.addressee!r} is not this robot ({self.me!r})")
             self.dispatch(msg)
-        except ValueError:      # ProtocolError and the cluster rules' ValueErrors: the peer's fault
+        except ValueError:  # ProtocolError and the cluster rules' ValueErrors: the peer's fault
             self.bad_messages += 1
             return
         self.heard_at[sender] = self.t
@@ -353,8 +459,9 @@ class _Step:
             self.beacons[msg.sender] = msg
             self.fresh_beacons.append(msg.sender)
             self.outbound = outbound_contact(self.outbound, msg.sender, t, tp)
-        elif isinstance(msg, (TransferOffer, Chunk)) or (isinstance(msg, TransferAbort)
-                                                         and not msg.by_receiver):
+        elif isinstance(msg, (TransferOffer, Chunk)) or (
+            isinstance(msg, TransferAbort) and not msg.by_receiver
+        ):
             self.inbound, out, delivered = inbound_receive(self.inbound, msg, t, tp)
             self.out.extend(out)
             for d in delivered:
@@ -388,15 +495,18 @@ class _Step:
             shared = codec.decode(d.payload, expect=SharedMap)
             self.check_origin(shared, d.sender)
             if d.sender in self.members():
-                self.store_member_map(d.sender, shared.version, shared.occupancy, shared.resolution,
-                                      shared.origin)
+                self.store_member_map(
+                    d.sender, shared.version, shared.occupancy, shared.resolution, shared.origin
+                )
         else:
             raise ProtocolError("kind", f"unknown transfer kind {d.kind!r}")
 
     def check_origin(self, msg, sender: str) -> None:
         if msg.sender != sender or msg.addressee != self.me:
-            raise ProtocolError("sender", f"payload from {msg.sender!r} to {msg.addressee!r} came "
-                                          f"from {sender!r} to {self.me!r}")
+            raise ProtocolError(
+                "sender",
+                f"payload from {msg.sender!r} to {msg.addressee!r} came from {sender!r} to {self.me!r}",
+            )
 
     def store_member_map(self, member: str, version: int, occupancy, resolution, origin) -> None:
         held = self.member_maps.get(member)
@@ -429,23 +539,29 @@ class _Step:
         if any(s.peer == peer and s.kind == PROBE_KIND for s in self.outbound.transfers):
             return
         probe = ScanProbe(self.me, peer, self.t, self.slam.inserted, bundle_scans(self.s_scans, peer, self.p))
-        self.outbound, _ = outbound_start(self.outbound, peer, PROBE_KIND, codec.encode(probe), self.t,
-                                          self.p.transfer)
+        self.outbound, _ = outbound_start(
+            self.outbound, peer, PROBE_KIND, codec.encode(probe), self.t, self.p.transfer
+        )
         self.exchanges[peer] = Exchange(self.t)
 
     def on_probe(self, peer: str, probe: ScanProbe) -> None:
         """The proposer localizes the peer on its probe (a localize job); the data exchange
         opens only if that succeeds (``open_localized``)."""
-        if (peer in self.members() or not _is_proposer(self.me, peer) or not self.probes_first()
-                or self.exchange_open(peer)):
+        if (
+            peer in self.members()
+            or not _is_proposer(self.me, peer)
+            or not self.probes_first()
+            or self.exchange_open(peer)
+        ):
             return
         self.exchanges[peer] = Exchange(self.t)
         localization = self.localization(peer, probe)
         if localization is None:
             self.event("rejected", peer, reason=f"not localized: no sighting of {peer} during its scans")
             return
-        self.new_job(LOCALIZE, peer, None, grid=self.slam.grid, field=self.slam.field,
-                     localization=localization)
+        self.new_job(
+            LOCALIZE, peer, None, grid=self.slam.grid, field=self.slam.field, localization=localization
+        )
 
     def open_localized(self) -> None:
         for peer in self.localized:
@@ -455,11 +571,12 @@ class _Step:
 
     def open_exchange(self, peer: str) -> None:
         if any(s.peer == peer and s.kind == EXCHANGE_KIND for s in self.outbound.transfers):
-            return                                   # the last bundle is still on its way
+            return  # the last bundle is still on its way
         now = replace(self.s, scans=self.s_scans, cluster=self.cluster)
         payload = codec.encode(exchange_bundle(now, self.slam, peer, self.t, self.p))
-        self.outbound, _ = outbound_start(self.outbound, peer, EXCHANGE_KIND, payload, self.t,
-                                          self.p.transfer)
+        self.outbound, _ = outbound_start(
+            self.outbound, peer, EXCHANGE_KIND, payload, self.t, self.p.transfer
+        )
         probed = self.exchanges.get(peer)
         self.exchanges[peer] = Exchange(self.t, bundle_sent=True, prior=probed.prior if probed else None)
         if not _is_proposer(self.me, peer):
@@ -475,19 +592,20 @@ class _Step:
         held = self.bundles[peer]
         self.bundles[peer] = replace(held, used=True)
         self.exchanges[peer] = replace(self.exchanges[peer], attempted=True)
-        if self.strategy() != "clustered":          # a search from no prior
+        if self.strategy() != "clustered":  # a search from no prior
             self.new_job(PROPOSE, peer, held.bundle)
             return
         prior = self.exchanges[peer].prior
-        if prior is not None:                       # localized on its probe: search around that
+        if prior is not None:  # localized on its probe: search around that
             self.new_job(PROPOSE, peer, held.bundle, prior=prior)
             return
         localization = self.localization(peer, held.bundle)
         if localization is None:
             self.event("rejected", peer, reason=f"not localized: no sighting of {peer} during its scans")
             return
-        self.new_job(PROPOSE, peer, held.bundle, grid=self.slam.grid, field=self.slam.field,
-                     localization=localization)
+        self.new_job(
+            PROPOSE, peer, held.bundle, grid=self.slam.grid, field=self.slam.field, localization=localization
+        )
 
     def localization(self, peer: str, bundle: ExchangeBundle | ScanProbe) -> Localization | None:
         """My latest sighting of ``peer`` at the time of one of its bundle's (or probe's)
@@ -498,12 +616,25 @@ class _Step:
                 continue
             k = int(np.argmin(np.abs(stamps - rec.stamp)))
             if abs(stamps[k] - rec.stamp) <= self.p.stamp_tolerance_s:
-                scans = tuple(PeerScan(s.ranges, s.angle_min + s.angle_increment * np.arange(len(s.ranges)),
-                                       s.range_max, np.asarray(s.pose, float)) for s in bundle.scans)
+                scans = tuple(
+                    PeerScan(
+                        s.ranges,
+                        s.angle_min + s.angle_increment * np.arange(len(s.ranges)),
+                        s.range_max,
+                        np.asarray(s.pose, float),
+                    )
+                    for s in bundle.scans
+                )
                 seen = bundle.scans[k]
-                return Localization(rec.T_a_A, rec.range_m, rec.bearing,
-                                    seen.sighted_bearing if seen.sighted else None, k, scans,
-                                    tuple(bundle.scans[-1].pose))
+                return Localization(
+                    rec.T_a_A,
+                    rec.range_m,
+                    rec.bearing,
+                    seen.sighted_bearing if seen.sighted else None,
+                    k,
+                    scans,
+                    tuple(bundle.scans[-1].pose),
+                )
         return None
 
     def request_verification(self, proposal: MergePropose) -> bool:
@@ -533,18 +664,18 @@ class _Step:
         peer = edge.b if edge.a == self.me else edge.a
         failure = _cycle_failure(self.cluster, edge, self.p)
         if failure is not None:
-            self.event("rejected", peer, edge.T_from(self.me), edge.evidence.omega,
-                       f"commit refused: {failure}")
+            self.event(
+                "rejected", peer, edge.T_from(self.me), edge.evidence.omega, f"commit refused: {failure}"
+            )
             return
         self.cluster = add_edge(self.cluster, edge)
         if any(p.edge is not None and p.edge.edge_id == edge.edge_id for p in self.neg.proposals):
-            self.event("committed", peer, edge.T_from(self.me), edge.evidence.omega,
-                       f"edge {edge.edge_id}")
+            self.event("committed", peer, edge.T_from(self.me), edge.evidence.omega, f"edge {edge.edge_id}")
         held = self.bundles.get(peer)
         if held is not None:
             b = held.bundle
             self.store_member_map(peer, b.map_version, b.occupancy, b.resolution, b.origin)
-        self.next_share_at = self.t                  # share my map with the new member at once
+        self.next_share_at = self.t  # share my map with the new member at once
 
     # ------------------------------------------------------------------ periodic work
 
@@ -553,14 +684,19 @@ class _Step:
             return
         members = self.members()
         seen = set()
-        for r in reversed(self.s_sightings):     # newest last: the recent ones are a suffix
+        for r in reversed(self.s_sightings):  # newest last: the recent ones are a suffix
             if self.t - r.stamp > self.p.sighting_max_age_s:
                 break
             seen.add(r.peer)
         for peer in sorted(self.heard_at, key=robot_order_key):
-            if (self.in_contact(peer) and peer not in members and not self.exchange_open(peer)
-                    and (peer in seen or not self.p.meet_on_sighting)
-                    and peer in self.beacons and self.beacons[peer].map_version >= self.p.min_inserted_scans):
+            if (
+                self.in_contact(peer)
+                and peer not in members
+                and not self.exchange_open(peer)
+                and (peer in seen or not self.p.meet_on_sighting)
+                and peer in self.beacons
+                and self.beacons[peer].map_version >= self.p.min_inserted_scans
+            ):
                 if not self.probes_first():
                     self.open_exchange(peer)
                 elif not _is_proposer(self.me, peer):
@@ -568,8 +704,10 @@ class _Step:
         mine = state_digest(self.cluster)
         interval = self.p.sync_interval_s * self.stretch()
         for peer in self.fresh_beacons:
-            if (self.beacons[peer].cluster_digest != mine
-                    and self.t - self.synced_at.get(peer, -math.inf) >= interval):
+            if (
+                self.beacons[peer].cluster_digest != mine
+                and self.t - self.synced_at.get(peer, -math.inf) >= interval
+            ):
                 edges, versions = _state_to_wire(self.cluster)
                 self.out.append(ClusterSync(self.me, peer, self.t, edges, versions))
                 self.synced_at[peer] = self.t
@@ -580,20 +718,28 @@ class _Step:
         members = self.members()
         self.next_share_at = self.t + self.p.map_share_period_s * self.stretch()
         version = self.slam.inserted
-        due = [m for m in members if m != self.me and self.in_contact(m)
-               and self.shares.get(m, Share()).in_flight_id is None
-               and self.shares.get(m, Share()).delivered_version < version]
+        due = [
+            m
+            for m in members
+            if m != self.me
+            and self.in_contact(m)
+            and self.shares.get(m, Share()).in_flight_id is None
+            and self.shares.get(m, Share()).delivered_version < version
+        ]
         if not due:
             return
         occupancy, g = self.my_map()
         self.cluster = note_map_version(self.cluster, self.me, version, map_digest(occupancy))
         for member in due:
-            payload = codec.encode(SharedMap(self.me, member, self.t, version, g.resolution,
-                                             (g.origin_x, g.origin_y), occupancy))
-            self.outbound, tid = outbound_start(self.outbound, member, MAP_KIND, payload, self.t,
-                                                self.p.transfer)
-            self.shares[member] = replace(self.shares.get(member, Share()), in_flight_id=tid,
-                                          in_flight_version=version)
+            payload = codec.encode(
+                SharedMap(self.me, member, self.t, version, g.resolution, (g.origin_x, g.origin_y), occupancy)
+            )
+            self.outbound, tid = outbound_start(
+                self.outbound, member, MAP_KIND, payload, self.t, self.p.transfer
+            )
+            self.shares[member] = replace(
+                self.shares.get(member, Share()), in_flight_id=tid, in_flight_version=version
+            )
 
     def beacon(self) -> float:
         if self.t < self.s.next_beacon_at:
@@ -602,8 +748,11 @@ class _Step:
         goal = self.s.my_goal
         for member in self.members():
             if member != self.me and self.in_contact(member):
-                self.out.append(MemberGoal(self.me, member, self.t, goal is not None,
-                                           goal if goal is not None else (0.0, 0.0)))
+                self.out.append(
+                    MemberGoal(
+                        self.me, member, self.t, goal is not None, goal if goal is not None else (0.0, 0.0)
+                    )
+                )
         return self.t + self.p.beacon_period_s
 
     def poll(self) -> None:
@@ -645,28 +794,57 @@ class _Step:
         return fused_layer(self.slam.grid.geometry, pairs, key, previous=self.s.layer) if pairs else None
 
 
-def exchange_bundle(state: MeetingState, slam: SlamState, peer: str, t: float,
-                    params: MeetingParams) -> ExchangeBundle:
+def exchange_bundle(
+    state: MeetingState, slam: SlamState, peer: str, t: float, params: MeetingParams
+) -> ExchangeBundle:
     """My data for ``peer`` at sim time ``t`` (s): my map, every ``scan_stride``-th of my kept
     scans ending with the latest (each with my SLAM pose and whether I saw ``peer`` then) and
     my cluster state."""
     occupancy, g = occupancy_int8(slam.grid.logodds), slam.grid.geometry
     edges, versions = _state_to_wire(state.cluster)
-    return ExchangeBundle(state.me, peer, t, slam.inserted, g.resolution, (g.origin_x, g.origin_y),
-                          occupancy, bundle_scans(state.scans, peer, params), edges, versions)
+    return ExchangeBundle(
+        state.me,
+        peer,
+        t,
+        slam.inserted,
+        g.resolution,
+        (g.origin_x, g.origin_y),
+        occupancy,
+        bundle_scans(state.scans, peer, params),
+        edges,
+        versions,
+    )
 
 
 def bundle_scans(kept_scans: tuple, peer: str, params: MeetingParams) -> tuple:
     """Every ``scan_stride``-th of my kept scans ending with the latest, as BundleScans (with
     my SLAM pose and whether I saw ``peer`` at each)."""
-    kept = kept_scans[::-1][::params.scan_stride][::-1]
-    return tuple(BundleScan(k.stamp, k.angle_min, k.angle_increment, k.range_max, k.ranges, k.pose,
-                            any(p == peer for p, _ in k.seen),
-                            next((b for p, b in k.seen if p == peer), 0.0)) for k in kept)
+    kept = kept_scans[::-1][:: params.scan_stride][::-1]
+    return tuple(
+        BundleScan(
+            k.stamp,
+            k.angle_min,
+            k.angle_increment,
+            k.range_max,
+            k.ranges,
+            k.pose,
+            any(p == peer for p, _ in k.seen),
+            next((b for p, b in k.seen if p == peer), 0.0),
+        )
+        for k in kept
+    )
 
 
-def meeting_step(state: MeetingState, *, t: float, slam: SlamState, scan: LaserScan, sightings=(),
-                 heard=(), params: MeetingParams) -> tuple[MeetingState, tuple, tuple, tuple]:
+def meeting_step(
+    state: MeetingState,
+    *,
+    t: float,
+    slam: SlamState,
+    scan: LaserScan,
+    sightings=(),
+    heard=(),
+    params: MeetingParams,
+) -> tuple[MeetingState, tuple, tuple, tuple]:
     """One processed scan at sim time ``t`` (s): ``slam`` my SLAM state after it, ``scan`` the
     scan, ``sightings`` my detector's PeerSightings at it, ``heard`` the peer messages the
     radio gate admitted since the last step. Returns (state, outgoing peer messages, MergeJobs
@@ -680,15 +858,25 @@ def meeting_step(state: MeetingState, *, t: float, slam: SlamState, scan: LaserS
     seen = tuple((s.peer, float(s.bearing)) for s in sightings if s.peer != state.me)
     scans = state.scans
     if not scans or scan.stamp > scans[-1].stamp:
-        kept = KeptScan(scan.stamp, scan.angle_min, scan.angle_increment, scan.range_max,
-                        np.asarray(scan.ranges, np.float32), pose, seen)
-        scans = (scans + (kept,))[-params.scans_kept:]
-    records, first = state.sightings, 0      # oldest first: what expired is a prefix
+        kept = KeptScan(
+            scan.stamp,
+            scan.angle_min,
+            scan.angle_increment,
+            scan.range_max,
+            np.asarray(scan.ranges, np.float32),
+            pose,
+            seen,
+        )
+        scans = (scans + (kept,))[-params.scans_kept :]
+    records, first = state.sightings, 0  # oldest first: what expired is a prefix
     while first < len(records) and t - records[first].stamp > params.sighting_history_s:
         first += 1
     records = records[first:]
-    records += tuple(SightingRecord(scan.stamp, s.peer, float(s.range_m), float(s.bearing), pose)
-                     for s in sightings if s.peer != state.me and s.range_m > 0.0)
+    records += tuple(
+        SightingRecord(scan.stamp, s.peer, float(s.range_m), float(s.bearing), pose)
+        for s in sightings
+        if s.peer != state.me and s.range_m > 0.0
+    )
     w.s_scans, w.s_sightings = scans, records
     for msg in heard:
         w.receive(msg)
@@ -698,12 +886,17 @@ def meeting_step(state: MeetingState, *, t: float, slam: SlamState, scan: LaserS
     next_beacon_at = w.beacon()
     w.poll()
     layer = w.refreshed_layer()
-    return (w.freeze(next_beacon_at=next_beacon_at, layer=layer),
-            tuple(w.out), tuple(w.jobs), tuple(w.events))
+    return (
+        w.freeze(next_beacon_at=next_beacon_at, layer=layer),
+        tuple(w.out),
+        tuple(w.jobs),
+        tuple(w.events),
+    )
 
 
-def meeting_job_done(state: MeetingState, job: MergeJob, result: JobResult, t: float,
-                     params: MeetingParams) -> tuple[MeetingState, tuple, tuple]:
+def meeting_job_done(
+    state: MeetingState, job: MergeJob, result: JobResult, t: float, params: MeetingParams
+) -> tuple[MeetingState, tuple, tuple]:
     """Take the result of ``job`` (run by ``run_merge_job``) at sim time ``t`` (s). Returns
     (state, outgoing peer messages, MergeEvents). A result for a job this state did not issue
     (or already took) changes nothing."""
@@ -737,8 +930,9 @@ def meeting_job_done(state: MeetingState, job: MergeJob, result: JobResult, t: f
         w.event("rejected", peer, d.T_a_b, omega, f"a negotiation with {peer} is in progress")
     else:
         evidence = edge_evidence(d, job.strategy, job.my_geometry.resolution)
-        w.neg, _, out = propose(w.neg, state.me, peer, tuple(float(v) for v in d.T_a_b), evidence, t,
-                                params.negotiation)
+        w.neg, _, out = propose(
+            w.neg, state.me, peer, tuple(float(v) for v in d.T_a_b), evidence, t, params.negotiation
+        )
         w.out.extend(out)
         w.event("accepted", peer, d.T_a_b, omega, result.reason)
     return w.freeze(), tuple(w.out), tuple(w.events)
@@ -755,8 +949,9 @@ def _verdict(w: _Step, job: MergeJob, result: JobResult) -> None:
             accept, reason = False, failure
     if not accept and not reason.startswith("rejected"):
         reason = f"rejected: {reason}"
-    w.neg, out, _ = negotiator_verdict(w.neg, p.sender, p.proposal_id, accept, reason[:160], evidence,
-                                       w.t, w.p.negotiation)
+    w.neg, out, _ = negotiator_verdict(
+        w.neg, p.sender, p.proposal_id, accept, reason[:160], evidence, w.t, w.p.negotiation
+    )
     w.out.extend(out)
     if not out:
         reason += " (not sent: the proposal is past its deadline)"
@@ -764,6 +959,7 @@ def _verdict(w: _Step, job: MergeJob, result: JobResult) -> None:
 
 
 # ----------------------------------------------------------------------------- views
+
 
 def fused_map(state: MeetingState, slam: SlamState) -> tuple[MeetingState, tuple[np.ndarray, GridGeometry]]:
     """(state, fused map): my map with the cluster members' latest maps blended in, float32

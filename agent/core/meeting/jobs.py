@@ -18,6 +18,7 @@ of it, the params and a seeded generator (safe to run in another thread or proce
 
 Frames: ``a`` is my map frame, ``b`` the peer's; ``T_a_b`` maps the peer's map into mine.
 """
+
 from __future__ import annotations
 
 import math
@@ -49,7 +50,7 @@ class Localization:
     bearing_rad: float
     observer_bearing_rad: float | None
     sighting_index: int
-    peer_scans: tuple       # agent.core.meeting.peer_localization.PeerScan
+    peer_scans: tuple  # agent.core.meeting.peer_localization.PeerScan
     T_b_B: tuple
 
 
@@ -61,10 +62,10 @@ class MergeJob:
     inputs; ``verify`` jobs carry the ``proposal`` and ``T_a_b`` it proposes (as T_me_peer)."""
 
     job_id: int
-    kind: str                              # PROPOSE, LOCALIZE or VERIFY
+    kind: str  # PROPOSE, LOCALIZE or VERIFY
     me: str
     peer: str
-    strategy: str                          # 'basic' or 'clustered'
+    strategy: str  # 'basic' or 'clustered'
     my_map: np.ndarray
     my_geometry: GridGeometry
     peer_map: np.ndarray
@@ -74,7 +75,7 @@ class MergeJob:
     localization: Localization | None = None
     proposal: MergePropose | None = None
     T_a_b: tuple | None = None
-    prior: MeetingPrior | None = None      # clustered proposals: the probe's localization
+    prior: MeetingPrior | None = None  # clustered proposals: the probe's localization
 
 
 @dataclass(frozen=True, eq=False)
@@ -104,8 +105,12 @@ def edge_evidence(decision: MergeDecision | None, strategy: str, resolution_m: f
     omega = min(max(float(e.acceptance_index), 0.0), 1.0) if math.isfinite(e.acceptance_index) else 0.0
     psi = e.picture_distance_m / resolution_m
     overlap = e.overlap_m2 / (resolution_m * resolution_m)
-    return EdgeEvidence(omega, psi if math.isfinite(psi) and psi >= 0.0 else 0.0,
-                        int(round(overlap)) if math.isfinite(overlap) and overlap >= 0.0 else 0, strategy)
+    return EdgeEvidence(
+        omega,
+        psi if math.isfinite(psi) and psi >= 0.0 else 0.0,
+        int(round(overlap)) if math.isfinite(overlap) and overlap >= 0.0 else 0,
+        strategy,
+    )
 
 
 def _strategy_params(strategy: str, params: MeetingParams):
@@ -114,10 +119,18 @@ def _strategy_params(strategy: str, params: MeetingParams):
 
 def _localize(job: MergeJob, params: MeetingParams, rng: np.random.Generator) -> PeerFix:
     loc = job.localization
-    return localize_peer(job.grid, job.field, loc.T_a_A, loc.range_m, loc.bearing_rad,
-                         loc.peer_scans, params.peerloc, rng,
-                         observer_bearing_rad=loc.observer_bearing_rad,
-                         sighting_index=loc.sighting_index)
+    return localize_peer(
+        job.grid,
+        job.field,
+        loc.T_a_A,
+        loc.range_m,
+        loc.bearing_rad,
+        loc.peer_scans,
+        params.peerloc,
+        rng,
+        observer_bearing_rad=loc.observer_bearing_rad,
+        sighting_index=loc.sighting_index,
+    )
 
 
 def _propose(job: MergeJob, params: MeetingParams, rng: np.random.Generator) -> JobResult:
@@ -129,17 +142,29 @@ def _propose(job: MergeJob, params: MeetingParams, rng: np.random.Generator) -> 
             return JobResult(job.job_id, fix, None, False, f"peer not localized: {fix.reason}")
         prior = meeting_prior(fix, job.localization.T_b_B, params.peerloc)
     try:
-        decision = strategy.propose(job.my_map, job.my_geometry, job.peer_map, job.peer_geometry,
-                                    prior, _strategy_params(job.strategy, params), rng)
+        decision = strategy.propose(
+            job.my_map,
+            job.my_geometry,
+            job.peer_map,
+            job.peer_geometry,
+            prior,
+            _strategy_params(job.strategy, params),
+            rng,
+        )
     except ValueError as err:
         return JobResult(job.job_id, fix, None, False, f"{job.strategy}: {err}")
     return JobResult(job.job_id, fix, decision, decision.accepted, decision.reason)
 
 
 def _verify(job: MergeJob, params: MeetingParams) -> JobResult:
-    decision = STRATEGIES[job.strategy].verify(job.my_map, job.my_geometry, job.peer_map,
-                                               job.peer_geometry, np.asarray(job.T_a_b, float),
-                                               _strategy_params(job.strategy, params))
+    decision = STRATEGIES[job.strategy].verify(
+        job.my_map,
+        job.my_geometry,
+        job.peer_map,
+        job.peer_geometry,
+        np.asarray(job.T_a_b, float),
+        _strategy_params(job.strategy, params),
+    )
     return JobResult(job.job_id, None, decision, decision.accepted, decision.reason)
 
 
@@ -153,8 +178,14 @@ def run_merge_job(job: MergeJob, params: MeetingParams, rng: np.random.Generator
             fix = _localize(job, params, rng)
             if not fix.usable:
                 return JobResult(job.job_id, fix, None, False, f"peer not localized: {fix.reason}")
-            return JobResult(job.job_id, fix, None, True, "peer localized",
-                             meeting_prior(fix, job.localization.T_b_B, params.peerloc))
+            return JobResult(
+                job.job_id,
+                fix,
+                None,
+                True,
+                "peer localized",
+                meeting_prior(fix, job.localization.T_b_B, params.peerloc),
+            )
         if job.kind == VERIFY:
             return _verify(job, params)
     except ValueError as err:

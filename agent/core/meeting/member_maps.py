@@ -7,6 +7,7 @@ grid only ever grows by whole cells (``agent.core.slam.mapping``), so a layer bu
 aligned with it; ``fused_logodds`` adds it to my current grid and clamps. The layer is rebuilt
 only when a member map or a transform changes, not per scan.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -69,8 +70,12 @@ def _known_box(m: MemberMap):
     if len(rows) == 0:
         return None
     g = m.geometry
-    return (g.origin_x + cols[0] * g.resolution, g.origin_y + rows[0] * g.resolution,
-            g.origin_x + (cols[-1] + 1) * g.resolution, g.origin_y + (rows[-1] + 1) * g.resolution)
+    return (
+        g.origin_x + cols[0] * g.resolution,
+        g.origin_y + rows[0] * g.resolution,
+        g.origin_x + (cols[-1] + 1) * g.resolution,
+        g.origin_y + (rows[-1] + 1) * g.resolution,
+    )
 
 
 def _on_lattice(lattice: GridGeometry, g: GridGeometry) -> bool:
@@ -116,14 +121,19 @@ def member_layer(lattice: GridGeometry, m: MemberMap, T_me_member, key: tuple) -
     return MemberLayer(key, geometry, values)
 
 
-def fused_layer(lattice: GridGeometry, members: list[tuple[MemberMap, tuple]], key: tuple,
-                previous: FusedLayer | None = None) -> FusedLayer | None:
+def fused_layer(
+    lattice: GridGeometry,
+    members: list[tuple[MemberMap, tuple]],
+    key: tuple,
+    previous: FusedLayer | None = None,
+) -> FusedLayer | None:
     """The layer of ``members`` ((MemberMap, T_me_member) pairs) on the cell lattice of
     ``lattice`` (my grid's geometry; my map frame); None if no member map has a known cell.
     Parts of ``previous`` made from the same member map version and transform, on the same
     lattice, are reused instead of resampled."""
-    kept = {p.key: p for p in (previous.parts if previous is not None else ())
-            if _on_lattice(lattice, p.geometry)}
+    kept = {
+        p.key: p for p in (previous.parts if previous is not None else ()) if _on_lattice(lattice, p.geometry)
+    }
     parts = []
     for m, T in members:
         part_key = (m.digest, m.version, m.geometry, tuple(float(v) for v in T))
@@ -133,8 +143,13 @@ def fused_layer(lattice: GridGeometry, members: list[tuple[MemberMap, tuple]], k
     if not parts:
         return None
     res = lattice.resolution
-    offsets = [(round((p.geometry.origin_y - lattice.origin_y) / res),
-                round((p.geometry.origin_x - lattice.origin_x) / res)) for p in parts]
+    offsets = [
+        (
+            round((p.geometry.origin_y - lattice.origin_y) / res),
+            round((p.geometry.origin_x - lattice.origin_x) / res),
+        )
+        for p in parts
+    ]
     r0 = min(r for r, _ in offsets)
     c0 = min(c for _, c in offsets)
     r1 = max(r + p.geometry.rows for (r, _), p in zip(offsets, parts))
@@ -142,7 +157,7 @@ def fused_layer(lattice: GridGeometry, members: list[tuple[MemberMap, tuple]], k
     geometry = GridGeometry(res, lattice.origin_x + c0 * res, lattice.origin_y + r0 * res, r1 - r0, c1 - c0)
     layer = np.zeros(geometry.shape, np.float32)
     for (r, c), p in zip(offsets, parts):
-        layer[r - r0:r - r0 + p.geometry.rows, c - c0:c - c0 + p.geometry.cols] += p.logodds
+        layer[r - r0 : r - r0 + p.geometry.rows, c - c0 : c - c0 + p.geometry.cols] += p.logodds
     layer.setflags(write=False)
     return FusedLayer(key, geometry, layer, tuple(parts))
 
@@ -162,8 +177,9 @@ def fused_logodds(grid: LogOddsGrid, layer: FusedLayer | None) -> tuple[np.ndarr
     r0, c0 = min(0, dr), min(0, dc)
     r1, c1 = max(g.rows, dr + lg.rows), max(g.cols, dc + lg.cols)
     out = np.zeros((r1 - r0, c1 - c0), np.float32)
-    out[-r0:-r0 + g.rows, -c0:-c0 + g.cols] = grid.logodds
-    out[dr - r0:dr - r0 + lg.rows, dc - c0:dc - c0 + lg.cols] += layer.logodds
+    out[-r0 : -r0 + g.rows, -c0 : -c0 + g.cols] = grid.logodds
+    out[dr - r0 : dr - r0 + lg.rows, dc - c0 : dc - c0 + lg.cols] += layer.logodds
     np.clip(out, -CLAMP_LOGODDS, CLAMP_LOGODDS, out=out)
-    return out, GridGeometry(g.resolution, g.origin_x + c0 * g.resolution, g.origin_y + r0 * g.resolution,
-                             r1 - r0, c1 - c0)
+    return out, GridGeometry(
+        g.resolution, g.origin_x + c0 * g.resolution, g.origin_y + r0 * g.resolution, r1 - r0, c1 - c0
+    )

@@ -31,6 +31,7 @@ Crossing proposals (each robot proposes to the other): the robot lower in
 late duplicates, then forgotten. Proposal ids must be unique per proposer: start ``next_id``
 from something unique per process start (e.g. the wall-clock ms).
 """
+
 from __future__ import annotations
 
 import functools
@@ -42,21 +43,26 @@ from protocol.peer import Edge, Evidence, MergeCommit, MergePropose, MergeVerdic
 from protocol.schema import ROBOT_ID_RE, ProtocolError
 
 PROPOSING, COMMITTED, REJECTED, EXPIRED, SUPERSEDED = (
-    "proposing", "committed", "rejected", "expired", "superseded")
-VERIFYING, ACCEPTED, LAPSED = "verifying", "accepted", "lapsed"   # verifier, with COMMITTED, REJECTED, EXPIRED
-NO_EVIDENCE = Evidence(0.0, 0.0, 0, "none")     # in verdicts given without verifying
+    "proposing",
+    "committed",
+    "rejected",
+    "expired",
+    "superseded",
+)
+VERIFYING, ACCEPTED, LAPSED = "verifying", "accepted", "lapsed"  # verifier, with COMMITTED, REJECTED, EXPIRED
+NO_EVIDENCE = Evidence(0.0, 0.0, 0, "none")  # in verdicts given without verifying
 
 
 @dataclass(frozen=True)
 class NegotiationParams:
     """Timing of both roles, in s of sim time."""
 
-    resend: float = 1.0        # s before the first re-send of an unanswered message (> RTT + verify time)
-    backoff: float = 2.0       # factor on the re-send interval per send
-    max_resend: float = 4.0    # s, the re-send interval grows no further
-    timeout: float = 20.0      # s from proposing to the deadline, after which no verdict counts
-    grace: float = 2.0         # s after the deadline an accepting verifier still re-sends its verdict
-    linger: float = 30.0       # s after deadline + grace a finished record still answers duplicates
+    resend: float = 1.0  # s before the first re-send of an unanswered message (> RTT + verify time)
+    backoff: float = 2.0  # factor on the re-send interval per send
+    max_resend: float = 4.0  # s, the re-send interval grows no further
+    timeout: float = 20.0  # s from proposing to the deadline, after which no verdict counts
+    grace: float = 2.0  # s after the deadline an accepting verifier still re-sends its verdict
+    linger: float = 30.0  # s after deadline + grace a finished record still answers duplicates
 
     def __post_init__(self):
         for name in ("resend", "timeout"):
@@ -65,8 +71,9 @@ class NegotiationParams:
         if self.backoff < 1.0:
             raise ValueError(f"NegotiationParams.backoff must be >= 1, got {self.backoff}")
         if self.max_resend < self.resend:
-            raise ValueError(f"NegotiationParams.max_resend must be >= resend ({self.resend} s), "
-                             f"got {self.max_resend}")
+            raise ValueError(
+                f"NegotiationParams.max_resend must be >= resend ({self.resend} s), got {self.max_resend}"
+            )
         for name in ("grace", "linger"):
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f"NegotiationParams.{name} must be >= 0 s, got {getattr(self, name)}")
@@ -74,16 +81,17 @@ class NegotiationParams:
 
 # ----------------------------------------------------------------------------- records, actions
 
+
 @dataclass(frozen=True)
 class Proposal:
     """A proposal of ours, as sent."""
 
     propose: MergePropose
-    status: str                      # PROPOSING, COMMITTED, REJECTED, EXPIRED or SUPERSEDED
-    sends: int                       # MergePropose messages sent
-    next_send: float                 # sim s of the next re-send
-    verdict: MergeVerdict | None     # the peer's answer, once heard
-    edge: MergeEdge | None           # the committed edge
+    status: str  # PROPOSING, COMMITTED, REJECTED, EXPIRED or SUPERSEDED
+    sends: int  # MergePropose messages sent
+    next_send: float  # sim s of the next re-send
+    verdict: MergeVerdict | None  # the peer's answer, once heard
+    edge: MergeEdge | None  # the committed edge
 
     @property
     def peer(self) -> str:
@@ -95,12 +103,12 @@ class Verification:
     """A peer's proposal we verify, as received."""
 
     propose: MergePropose
-    status: str                      # VERIFYING, ACCEPTED, LAPSED (accepted, no longer waiting),
-                                     # COMMITTED, REJECTED or EXPIRED (no verdict by the deadline)
-    verdict: MergeVerdict | None     # our answer, once the shell decided
-    sends: int                       # MergeVerdict messages sent
-    next_send: float                 # sim s of the next re-send (accepted, not committed)
-    edge: MergeEdge | None           # the committed edge
+    status: str  # VERIFYING, ACCEPTED, LAPSED (accepted, no longer waiting),
+    # COMMITTED, REJECTED or EXPIRED (no verdict by the deadline)
+    verdict: MergeVerdict | None  # our answer, once the shell decided
+    sends: int  # MergeVerdict messages sent
+    next_send: float  # sim s of the next re-send (accepted, not committed)
+    edge: MergeEdge | None  # the committed edge
 
 
 @dataclass(frozen=True)
@@ -109,8 +117,8 @@ class Negotiator:
 
     me: str
     next_id: int = 0
-    proposals: tuple = ()            # Proposal
-    verifications: tuple = ()        # Verification
+    proposals: tuple = ()  # Proposal
+    verifications: tuple = ()  # Verification
 
 
 @dataclass(frozen=True)
@@ -141,6 +149,7 @@ class ProposalEnded:
 
 # ----------------------------------------------------------------------------- conversions
 
+
 def evidence_to_wire(e: MergeEvidence) -> Evidence:
     return Evidence(e.omega, e.picture_distance, e.overlap_cells, e.strategy)
 
@@ -150,8 +159,14 @@ def evidence_from_wire(e: Evidence) -> MergeEvidence:
 
 
 def edge_to_wire(edge: MergeEdge) -> Edge:
-    return Edge(edge.a, edge.b, edge.T_a_b, evidence_to_wire(edge.evidence), edge.stamp,
-                tuple(sorted(edge.verified_by, key=robot_order_key)))
+    return Edge(
+        edge.a,
+        edge.b,
+        edge.T_a_b,
+        evidence_to_wire(edge.evidence),
+        edge.stamp,
+        tuple(sorted(edge.verified_by, key=robot_order_key)),
+    )
 
 
 @functools.lru_cache(maxsize=1024)
@@ -170,6 +185,7 @@ def _edge_of(p: MergePropose, stamp: float) -> MergeEdge:
 
 # ----------------------------------------------------------------------------- helpers
 
+
 def _interval(sends: int, params: NegotiationParams) -> float:
     return min(params.resend * params.backoff ** max(0, sends - 1), params.max_resend)
 
@@ -182,7 +198,7 @@ def _find(records: tuple, sender: str, proposal_id: int) -> int | None:
 
 
 def _put(records: tuple, k: int | None, record) -> tuple:
-    return records + (record,) if k is None else records[:k] + (record,) + records[k + 1:]
+    return records + (record,) if k is None else records[:k] + (record,) + records[k + 1 :]
 
 
 def _ended(p: Proposal, reason: str) -> ProposalEnded:
@@ -190,21 +206,29 @@ def _ended(p: Proposal, reason: str) -> ProposalEnded:
 
 
 def _same_proposal(x: MergePropose, y: MergePropose) -> bool:
-    return (x.a, x.b, tuple(x.T_a_b), x.evidence, x.deadline) == (y.a, y.b, tuple(y.T_a_b), y.evidence, y.deadline)
+    return (x.a, x.b, tuple(x.T_a_b), x.evidence, x.deadline) == (
+        y.a,
+        y.b,
+        tuple(y.T_a_b),
+        y.evidence,
+        y.deadline,
+    )
 
 
 def busy_with(neg: Negotiator, peer: str) -> bool:
     """True while a proposal to ``peer`` waits for its verdict, or one from ``peer`` waits for
     our verdict or its commit: do not propose to ``peer`` then."""
-    return (any(p.peer == peer and p.status == PROPOSING for p in neg.proposals)
-            or any(v.propose.sender == peer and v.status in (VERIFYING, ACCEPTED)
-                   for v in neg.verifications))
+    return any(p.peer == peer and p.status == PROPOSING for p in neg.proposals) or any(
+        v.propose.sender == peer and v.status in (VERIFYING, ACCEPTED) for v in neg.verifications
+    )
 
 
 # ----------------------------------------------------------------------------- proposer
 
-def propose(neg: Negotiator, a: str, b: str, T_a_b, evidence: MergeEvidence, t: float,
-            params: NegotiationParams) -> tuple[Negotiator, int, tuple]:
+
+def propose(
+    neg: Negotiator, a: str, b: str, T_a_b, evidence: MergeEvidence, t: float, params: NegotiationParams
+) -> tuple[Negotiator, int, tuple]:
     """Propose the merge ``T_a_b`` (x, y m, theta rad; b's map frame into a's) to the other
     end; this robot must be ``a`` or ``b``. Returns the state, the proposal id and the
     MergePropose to send now. ValueError if ``busy_with`` the peer or the input is bad."""
@@ -218,9 +242,8 @@ def propose(neg: Negotiator, a: str, b: str, T_a_b, evidence: MergeEvidence, t: 
     T = tuple(float(v) for v in T_a_b)
     if len(T) != 3 or not all(math.isfinite(v) for v in T):
         raise ValueError(f"propose: T_a_b must be 3 finite numbers, got {T_a_b!r}")
-    msg = MergePropose(neg.me, peer, neg.next_id, a, b, T, evidence_to_wire(evidence), t,
-                       t + params.timeout)
-    _edge_of(msg, t)                                   # the cluster's edge rules, checked now
+    msg = MergePropose(neg.me, peer, neg.next_id, a, b, T, evidence_to_wire(evidence), t, t + params.timeout)
+    _edge_of(msg, t)  # the cluster's edge rules, checked now
     p = Proposal(msg, PROPOSING, 1, t + _interval(1, params), None, None)
     return replace(neg, next_id=neg.next_id + 1, proposals=neg.proposals + (p,)), msg.proposal_id, (msg,)
 
@@ -230,7 +253,7 @@ def _on_verdict(neg: Negotiator, v: MergeVerdict, t: float) -> tuple[Negotiator,
     if k is None or neg.proposals[k].peer != v.sender:
         return neg, (), ()
     p = neg.proposals[k]
-    if p.status == COMMITTED:       # V has not got our commit yet
+    if p.status == COMMITTED:  # V has not got our commit yet
         return neg, (MergeCommit(neg.me, p.peer, v.proposal_id, edge_to_wire(p.edge)),), ()
     if p.status != PROPOSING or t > p.propose.deadline:
         return neg, (), ()
@@ -238,15 +261,19 @@ def _on_verdict(neg: Negotiator, v: MergeVerdict, t: float) -> tuple[Negotiator,
         p = replace(p, status=REJECTED, verdict=v)
         return replace(neg, proposals=_put(neg.proposals, k, p)), (), (_ended(p, v.reason),)
     p = replace(p, status=COMMITTED, verdict=v, edge=_edge_of(p.propose, t))
-    return (replace(neg, proposals=_put(neg.proposals, k, p)),
-            (MergeCommit(neg.me, p.peer, v.proposal_id, edge_to_wire(p.edge)),),
-            (CommitEdge(p.edge), _ended(p, v.reason)))
+    return (
+        replace(neg, proposals=_put(neg.proposals, k, p)),
+        (MergeCommit(neg.me, p.peer, v.proposal_id, edge_to_wire(p.edge)),),
+        (CommitEdge(p.edge), _ended(p, v.reason)),
+    )
 
 
 # ----------------------------------------------------------------------------- verifier
 
-def _verdict_msg(neg: Negotiator, p: MergePropose, accept: bool, reason: str, evidence: Evidence,
-                 t: float) -> MergeVerdict:
+
+def _verdict_msg(
+    neg: Negotiator, p: MergePropose, accept: bool, reason: str, evidence: Evidence, t: float
+) -> MergeVerdict:
     return MergeVerdict(neg.me, p.sender, p.proposal_id, accept, reason, evidence, t)
 
 
@@ -255,12 +282,27 @@ def _on_propose(neg: Negotiator, m: MergePropose, t: float) -> tuple[Negotiator,
     if k is not None:
         v = neg.verifications[k]
         if not _same_proposal(v.propose, m):
-            return neg, (_verdict_msg(neg, m, False, f"proposal id {m.proposal_id} reused with other "
-                                                     f"content", NO_EVIDENCE, t),), ()
+            return (
+                neg,
+                (
+                    _verdict_msg(
+                        neg,
+                        m,
+                        False,
+                        f"proposal id {m.proposal_id} reused with other content",
+                        NO_EVIDENCE,
+                        t,
+                    ),
+                ),
+                (),
+            )
         if v.verdict is None:
             return neg, (), ()
-        return (replace(neg, verifications=_put(neg.verifications, k, replace(v, sends=v.sends + 1))),
-                (v.verdict,), ())
+        return (
+            replace(neg, verifications=_put(neg.verifications, k, replace(v, sends=v.sends + 1))),
+            (v.verdict,),
+            (),
+        )
     if t > m.deadline:
         return neg, (), ()
     try:
@@ -279,13 +321,23 @@ def _on_propose(neg: Negotiator, m: MergePropose, t: float) -> tuple[Negotiator,
         proposals = _put(proposals, i, p)
         actions += (_ended(p, f"crossing proposals: {m.sender} proposes"),)
     v = Verification(m, VERIFYING, None, 0, math.inf, None)
-    return (replace(neg, proposals=proposals, verifications=neg.verifications + (v,)), (),
-            actions + (VerifyRequest(m),))
+    return (
+        replace(neg, proposals=proposals, verifications=neg.verifications + (v,)),
+        (),
+        actions + (VerifyRequest(m),),
+    )
 
 
-def negotiator_verdict(neg: Negotiator, proposer: str, proposal_id: int, accept: bool, reason: str,
-                       evidence: MergeEvidence, t: float,
-                       params: NegotiationParams) -> tuple[Negotiator, tuple, tuple]:
+def negotiator_verdict(
+    neg: Negotiator,
+    proposer: str,
+    proposal_id: int,
+    accept: bool,
+    reason: str,
+    evidence: MergeEvidence,
+    t: float,
+    params: NegotiationParams,
+) -> tuple[Negotiator, tuple, tuple]:
     """The shell's answer to a VerifyRequest: ``accept`` or not, why, and our own scores of the
     proposed transform. Returns the state and the MergeVerdict to send (nothing if the
     proposal is unknown, already answered, or past its deadline)."""
@@ -296,15 +348,20 @@ def negotiator_verdict(neg: Negotiator, proposer: str, proposal_id: int, accept:
     if t > v.propose.deadline:
         return replace(neg, verifications=_put(neg.verifications, k, replace(v, status=EXPIRED))), (), ()
     verdict = _verdict_msg(neg, v.propose, bool(accept), reason, evidence_to_wire(evidence), t)
-    v = replace(v, status=ACCEPTED if accept else REJECTED, verdict=verdict, sends=1,
-                next_send=t + _interval(1, params) if accept else math.inf)
+    v = replace(
+        v,
+        status=ACCEPTED if accept else REJECTED,
+        verdict=verdict,
+        sends=1,
+        next_send=t + _interval(1, params) if accept else math.inf,
+    )
     return replace(neg, verifications=_put(neg.verifications, k, v)), (verdict,), ()
 
 
 def _on_commit(neg: Negotiator, c: MergeCommit) -> tuple[Negotiator, tuple, tuple]:
     k = _find(neg.verifications, c.sender, c.proposal_id)
     if k is None:
-        return neg, (), ()          # forgotten: anti-entropy brings the edge
+        return neg, (), ()  # forgotten: anti-entropy brings the edge
     v = neg.verifications[k]
     if v.status == COMMITTED:
         return neg, (), ()
@@ -319,8 +376,10 @@ def _on_commit(neg: Negotiator, c: MergeCommit) -> tuple[Negotiator, tuple, tupl
 
 # ----------------------------------------------------------------------------- entry points
 
-def negotiator_receive(neg: Negotiator, msg, t: float,
-                       params: NegotiationParams) -> tuple[Negotiator, tuple, tuple]:
+
+def negotiator_receive(
+    neg: Negotiator, msg, t: float, params: NegotiationParams
+) -> tuple[Negotiator, tuple, tuple]:
     """Take a MergePropose, MergeVerdict or MergeCommit from a peer. Returns the state, the
     messages to send and the actions for the shell. ProtocolError for a message that is not
     addressed to us or contradicts the negotiation."""
@@ -335,8 +394,7 @@ def negotiator_receive(neg: Negotiator, msg, t: float,
     raise ProtocolError("t", f"{type(msg).__name__} is not a negotiation message")
 
 
-def negotiator_poll(neg: Negotiator, t: float,
-                    params: NegotiationParams) -> tuple[Negotiator, tuple, tuple]:
+def negotiator_poll(neg: Negotiator, t: float, params: NegotiationParams) -> tuple[Negotiator, tuple, tuple]:
     """Time passes to ``t``: re-send due proposals and accepting verdicts, expire what passed
     its deadline, forget records past ``deadline + grace + linger``."""
     out, actions, proposals, verifications = [], [], [], []
@@ -363,5 +421,8 @@ def negotiator_poll(neg: Negotiator, t: float,
             out.append(v.verdict)
             v = replace(v, sends=v.sends + 1, next_send=t + _interval(v.sends + 1, params))
         verifications.append(v)
-    return (replace(neg, proposals=tuple(proposals), verifications=tuple(verifications)),
-            tuple(out), tuple(actions))
+    return (
+        replace(neg, proposals=tuple(proposals), verifications=tuple(verifications)),
+        tuple(out),
+        tuple(actions),
+    )

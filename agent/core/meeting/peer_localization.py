@@ -31,6 +31,7 @@ sees me, I am not in my map) count as hits. ``converged``: the particles' spread
 thresholds. ``consistent``: enough of B's scan falls in my mapped space, the fraction of it
 that lies on my obstacles is high enough, and the estimate is within the sighting's gate.
 """
+
 from __future__ import annotations
 
 import math
@@ -46,72 +47,95 @@ from agent.core.slam.matching.scan_matcher import LikelihoodField, MatchParams, 
 from protocol.se2 import between, compose, inverse, wrap
 
 
-_JITTER_REACH_M = 0.5   # room left for the roughening's drift beyond the prior and B's travel, m
+_JITTER_REACH_M = 0.5  # room left for the roughening's drift beyond the prior and B's travel, m
 
 
 @dataclass(frozen=True)
 class PeerLocParams:
     """Partial-localization settings."""
 
-    n_particles: int = 600                  # particles of the filter
-    beams_per_scan: int = 60                # endpoints weighted per scan (evenly subsampled)
-    min_range_m: float = 0.1                # shorter returns are self-hits and are ignored, m
-    range_sigma_m: float = 0.05             # std of the detector's range (worldsim PeerParams), m
-    bearing_sigma_rad: float = 0.02         # std of the detector's bearing (worldsim PeerParams), rad
-    prior_inflation: float = 1.5            # the prior's stds are the detector's times this
-                                            # (covers my own pose error too)
-    prior_min_sigma_xy_m: float = 0.03      # floor of the prior's range and lateral stds, m
-    observer_radius_m: float = 0.25         # my body, a circle this size; B's endpoints on it are hits, m
-    hit_sigma_m: float = 0.08               # std of an endpoint's distance to my nearest obstacle, m
-    outlier_probability: float = 0.1        # mixture weight of endpoints my map cannot explain
-    unmapped_likelihood: float = 0.25       # likelihood of an endpoint in unmapped space
-                                            # (a perfect hit has 1)
-    effective_beams: float = 20.0           # a scan weighs like this many independent endpoints
-                                            # (beams are correlated; tempers the weights)
-    motion_sigma_xy_per_m: float = 0.1      # std of the motion noise per m travelled, m/m
+    n_particles: int = 600  # particles of the filter
+    beams_per_scan: int = 60  # endpoints weighted per scan (evenly subsampled)
+    min_range_m: float = 0.1  # shorter returns are self-hits and are ignored, m
+    range_sigma_m: float = 0.05  # std of the detector's range (worldsim PeerParams), m
+    bearing_sigma_rad: float = 0.02  # std of the detector's bearing (worldsim PeerParams), rad
+    prior_inflation: float = 1.5  # the prior's stds are the detector's times this
+    # (covers my own pose error too)
+    prior_min_sigma_xy_m: float = 0.03  # floor of the prior's range and lateral stds, m
+    observer_radius_m: float = 0.25  # my body, a circle this size; B's endpoints on it are hits, m
+    hit_sigma_m: float = 0.08  # std of an endpoint's distance to my nearest obstacle, m
+    outlier_probability: float = 0.1  # mixture weight of endpoints my map cannot explain
+    unmapped_likelihood: float = 0.25  # likelihood of an endpoint in unmapped space
+    # (a perfect hit has 1)
+    effective_beams: float = 20.0  # a scan weighs like this many independent endpoints
+    # (beams are correlated; tempers the weights)
+    motion_sigma_xy_per_m: float = 0.1  # std of the motion noise per m travelled, m/m
     motion_sigma_theta_per_rad: float = 0.1  # heading noise per rad turned, rad/rad
     motion_sigma_theta_per_m: float = 0.05  # heading noise per m travelled, rad/m
-    roughening_xy_m: float = 0.01           # position noise added every step (keeps diversity), m
-    roughening_theta_rad: float = 0.005     # heading noise added every step, rad
-    resample_below_fraction: float = 0.5    # resample when n_eff falls below this fraction of
-                                            # n_particles; a scan is weighed in tempered stages
-                                            # that keep n_eff at least this high
-    max_tempering_stages: int = 16          # most stages per scan (the last takes what is left)
-    mode_radius_m: float = 0.3              # particles this close to the heaviest one form the mode, m
-    mode_radius_rad: float = 0.2            # ... and this close in heading, rad
-    converged_xy_std_m: float = 0.15        # converged: position std (largest axis) below this, m
+    roughening_xy_m: float = 0.01  # position noise added every step (keeps diversity), m
+    roughening_theta_rad: float = 0.005  # heading noise added every step, rad
+    resample_below_fraction: float = 0.5  # resample when n_eff falls below this fraction of
+    # n_particles; a scan is weighed in tempered stages
+    # that keep n_eff at least this high
+    max_tempering_stages: int = 16  # most stages per scan (the last takes what is left)
+    mode_radius_m: float = 0.3  # particles this close to the heaviest one form the mode, m
+    mode_radius_rad: float = 0.2  # ... and this close in heading, rad
+    converged_xy_std_m: float = 0.15  # converged: position std (largest axis) below this, m
     converged_theta_std_rad: float = math.radians(3.0)  # ... and heading std below this, rad
-    inlier_distance_m: float = 0.1          # a mapped endpoint this close to my obstacles agrees, m
-    min_quality: float = 0.75               # consistent: agreeing fraction of the mapped endpoints
-    min_mapped_fraction: float = 0.3        # consistent: at least this fraction of the endpoints
-    min_mapped_points: int = 20             # ... and this many fall in my mapped space
-    gate_sigmas: float = 3.0                # consistent: estimate within this many prior stds
-                                            # of the sighting (range, bearing; heading if seen)
-    min_prior_sigma_xy_m: float = 0.05      # floor of meeting_prior's position std, m
+    inlier_distance_m: float = 0.1  # a mapped endpoint this close to my obstacles agrees, m
+    min_quality: float = 0.75  # consistent: agreeing fraction of the mapped endpoints
+    min_mapped_fraction: float = 0.3  # consistent: at least this fraction of the endpoints
+    min_mapped_points: int = 20  # ... and this many fall in my mapped space
+    gate_sigmas: float = 3.0  # consistent: estimate within this many prior stds
+    # of the sighting (range, bearing; heading if seen)
+    min_prior_sigma_xy_m: float = 0.05  # floor of meeting_prior's position std, m
     min_prior_sigma_theta_rad: float = 0.01  # floor of meeting_prior's heading std, rad
     matching: MatchParams = field(default_factory=MatchParams)  # final refinement
 
     def __post_init__(self):
-        if (self.n_particles < 10 or self.beams_per_scan < 3 or self.min_mapped_points < 1
-                or self.max_tempering_stages < 1):
-            raise ValueError("PeerLocParams: need n_particles >= 10, beams_per_scan >= 3, "
-                             "min_mapped_points >= 1, max_tempering_stages >= 1")
-        positive = ("range_sigma_m", "bearing_sigma_rad", "prior_inflation", "prior_min_sigma_xy_m",
-                    "hit_sigma_m", "unmapped_likelihood", "effective_beams", "mode_radius_m",
-                    "mode_radius_rad", "converged_xy_std_m", "converged_theta_std_rad",
-                    "inlier_distance_m", "gate_sigmas", "min_prior_sigma_xy_m",
-                    "min_prior_sigma_theta_rad")
+        if (
+            self.n_particles < 10
+            or self.beams_per_scan < 3
+            or self.min_mapped_points < 1
+            or self.max_tempering_stages < 1
+        ):
+            raise ValueError(
+                "PeerLocParams: need n_particles >= 10, beams_per_scan >= 3, "
+                "min_mapped_points >= 1, max_tempering_stages >= 1"
+            )
+        positive = (
+            "range_sigma_m",
+            "bearing_sigma_rad",
+            "prior_inflation",
+            "prior_min_sigma_xy_m",
+            "hit_sigma_m",
+            "unmapped_likelihood",
+            "effective_beams",
+            "mode_radius_m",
+            "mode_radius_rad",
+            "converged_xy_std_m",
+            "converged_theta_std_rad",
+            "inlier_distance_m",
+            "gate_sigmas",
+            "min_prior_sigma_xy_m",
+            "min_prior_sigma_theta_rad",
+        )
         for name in positive:
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"PeerLocParams: {name} must be > 0")
-        non_negative = ("min_range_m", "observer_radius_m", "motion_sigma_xy_per_m",
-                        "motion_sigma_theta_per_rad", "motion_sigma_theta_per_m",
-                        "roughening_xy_m", "roughening_theta_rad")
+        non_negative = (
+            "min_range_m",
+            "observer_radius_m",
+            "motion_sigma_xy_per_m",
+            "motion_sigma_theta_per_rad",
+            "motion_sigma_theta_per_m",
+            "roughening_xy_m",
+            "roughening_theta_rad",
+        )
         for name in non_negative:
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f"PeerLocParams: {name} must be >= 0")
-        for name in ("outlier_probability", "resample_below_fraction", "min_quality",
-                     "min_mapped_fraction"):
+        for name in ("outlier_probability", "resample_below_fraction", "min_quality", "min_mapped_fraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"PeerLocParams: {name} must be in [0, 1]")
         if not self.unmapped_likelihood <= 1.0:
@@ -142,8 +166,10 @@ class PeerScan:
         ranges, angles = np.asarray(self.ranges, float), np.asarray(self.angles, float)
         pose = np.asarray(self.T_o_B, float)
         if ranges.ndim != 1 or ranges.shape != angles.shape or len(ranges) == 0:
-            raise ValueError(f"PeerScan: ranges and angles must be equal non-empty 1-D arrays, "
-                             f"got {ranges.shape} and {angles.shape}")
+            raise ValueError(
+                f"PeerScan: ranges and angles must be equal non-empty 1-D arrays, "
+                f"got {ranges.shape} and {angles.shape}"
+            )
         if not (np.isfinite(angles).all() and not np.isnan(ranges).any()):
             raise ValueError("PeerScan: angles must be finite and ranges not NaN")
         if not (math.isfinite(self.range_max) and self.range_max > 0.0):
@@ -175,8 +201,6 @@ class PeerFix:
         return self.converged and self.consistent
 
 
-
-
 @dataclass(frozen=True)
 class _MapLookup:
     """My map around the meeting as B's endpoints see it. ``geometry``: a window of my grid
@@ -202,8 +226,14 @@ def _endpoint_loglik(distance_m, params: PeerLocParams):
     return np.log(params.outlier_probability + (1.0 - params.outlier_probability) * hit)
 
 
-def _map_lookup(grid: LogOddsGrid, field: LikelihoodField, T_a_A: np.ndarray, center_xy: np.ndarray,
-                half_size_m: float, params: PeerLocParams) -> _MapLookup:
+def _map_lookup(
+    grid: LogOddsGrid,
+    field: LikelihoodField,
+    T_a_A: np.ndarray,
+    center_xy: np.ndarray,
+    half_size_m: float,
+    params: PeerLocParams,
+) -> _MapLookup:
     """The lookup of the window of my map within ``half_size_m`` of ``center_xy`` (m, frame a)."""
     g = field.geometry
     max_cells = int(round(field.max_distance_m / g.resolution))
@@ -218,12 +248,19 @@ def _map_lookup(grid: LogOddsGrid, field: LikelihoodField, T_a_A: np.ndarray, ce
     codes[1:-1, 1:-1] = np.where(mapped, np.rint(cells * cells).astype(np.int16), np.int16(unmapped))
     loglik = _endpoint_loglik(np.sqrt(np.arange(unmapped + 1)) * g.resolution, params)
     loglik[unmapped] = math.log(params.unmapped_likelihood)
-    window = GridGeometry(g.resolution, g.origin_x + (c0 - 1) * g.resolution,
-                          g.origin_y + (r0 - 1) * g.resolution, codes.shape[0], codes.shape[1])
-    observer_uv = np.array([(T_a_A[0] - window.origin_x) / g.resolution,
-                            (T_a_A[1] - window.origin_y) / g.resolution])
-    return _MapLookup(window, codes, loglik, max_cells ** 2, unmapped, observer_uv,
-                      params.observer_radius_m / g.resolution)
+    window = GridGeometry(
+        g.resolution,
+        g.origin_x + (c0 - 1) * g.resolution,
+        g.origin_y + (r0 - 1) * g.resolution,
+        codes.shape[0],
+        codes.shape[1],
+    )
+    observer_uv = np.array(
+        [(T_a_A[0] - window.origin_x) / g.resolution, (T_a_A[1] - window.origin_y) / g.resolution]
+    )
+    return _MapLookup(
+        window, codes, loglik, max_cells**2, unmapped, observer_uv, params.observer_radius_m / g.resolution
+    )
 
 
 def _placed(lookup: _MapLookup, points: np.ndarray, poses: np.ndarray):
@@ -261,8 +298,9 @@ def _codes_at(lookup: _MapLookup, u: np.ndarray, v: np.ndarray, maybe_on_me: np.
     return codes
 
 
-def _scan_loglik(lookup: _MapLookup, points: np.ndarray, maybe_on_me: np.ndarray,
-                 poses: np.ndarray, params: PeerLocParams) -> np.ndarray:
+def _scan_loglik(
+    lookup: _MapLookup, points: np.ndarray, maybe_on_me: np.ndarray, poses: np.ndarray, params: PeerLocParams
+) -> np.ndarray:
     """Tempered log-likelihood [P] of the endpoints [n, 2] at each pose [P, 3]; those flagged
     in ``maybe_on_me`` [n] (their range could put them on my body) may hit my body."""
     u, v = _placed(lookup, points, poses)
@@ -270,8 +308,9 @@ def _scan_loglik(lookup: _MapLookup, points: np.ndarray, maybe_on_me: np.ndarray
     return (params.effective_beams / len(points)) * loglik.sum(axis=1, dtype=np.float64)
 
 
-def _agreement(lookup: _MapLookup, points: np.ndarray, pose: np.ndarray,
-               params: PeerLocParams) -> tuple[int, float]:
+def _agreement(
+    lookup: _MapLookup, points: np.ndarray, pose: np.ndarray, params: PeerLocParams
+) -> tuple[int, float]:
     """(endpoints [n, 2] in my mapped space or on my body, the fraction of those within
     ``inlier_distance_m`` of an obstacle or my body) at ``pose``."""
     if len(points) == 0:
@@ -295,8 +334,9 @@ def _low_variance_indices(weights: np.ndarray, rng: np.random.Generator) -> np.n
 def _sighting_sigmas(range_m: float, params: PeerLocParams) -> tuple[float, float]:
     """The prior's stds of the sighting: range (m) and bearing (rad)."""
     sigma_range = max(params.prior_inflation * params.range_sigma_m, params.prior_min_sigma_xy_m)
-    sigma_bearing = max(params.prior_inflation * params.bearing_sigma_rad,
-                        params.prior_min_sigma_xy_m / range_m)
+    sigma_bearing = max(
+        params.prior_inflation * params.bearing_sigma_rad, params.prior_min_sigma_xy_m / range_m
+    )
     return sigma_range, sigma_bearing
 
 
@@ -320,8 +360,9 @@ def _prior(T_a_A, range_m, bearing, observer_bearing, params, rng) -> np.ndarray
     if observer_bearing is None:
         theta = -math.pi + 2.0 * math.pi * (np.arange(n) + rng.random(n)) / n
     else:
-        theta = (_implied_heading(T_a_A, xy, observer_bearing)
-                 + _heading_sigma(params) * rng.standard_normal(n))
+        theta = _implied_heading(T_a_A, xy, observer_bearing) + _heading_sigma(params) * rng.standard_normal(
+            n
+        )
     return np.column_stack([xy, wrap(theta)])
 
 
@@ -351,8 +392,9 @@ def _tempering_step(log_w: np.ndarray, loglik: np.ndarray, remaining: float, tar
     return max(low, remaining / 256.0)
 
 
-def _roughened(particles: np.ndarray, weighed: float, params: PeerLocParams,
-               rng: np.random.Generator) -> np.ndarray:
+def _roughened(
+    particles: np.ndarray, weighed: float, params: PeerLocParams, rng: np.random.Generator
+) -> np.ndarray:
     """Resampled particles jittered by the roughening noise widened by 1 / sqrt(``weighed``),
     the likelihood exponent taken so far: wide while the filter is still hot, so the few
     survivors of the first scan spread out again, and the plain roughening once a scan has
@@ -364,14 +406,18 @@ def _roughened(particles: np.ndarray, weighed: float, params: PeerLocParams,
     return jittered
 
 
-def _moved(particles: np.ndarray, step: np.ndarray, params: PeerLocParams,
-           rng: np.random.Generator) -> np.ndarray:
+def _moved(
+    particles: np.ndarray, step: np.ndarray, params: PeerLocParams, rng: np.random.Generator
+) -> np.ndarray:
     """Particles moved by the increment ``step`` (in the robot frame) plus noise."""
     n = len(particles)
     travel, turn = math.hypot(step[0], step[1]), abs(float(step[2]))
     sigma_xy = params.motion_sigma_xy_per_m * travel + params.roughening_xy_m
-    sigma_theta = (params.motion_sigma_theta_per_rad * turn + params.motion_sigma_theta_per_m * travel
-                   + params.roughening_theta_rad)
+    sigma_theta = (
+        params.motion_sigma_theta_per_rad * turn
+        + params.motion_sigma_theta_per_m * travel
+        + params.roughening_theta_rad
+    )
     noise = rng.standard_normal((n, 3)) * np.array([sigma_xy, sigma_xy, sigma_theta])
     return compose(particles, step + noise)
 
@@ -380,8 +426,9 @@ def _mode(particles: np.ndarray, weights: np.ndarray, params: PeerLocParams) -> 
     """Weighted mean of the particles near the heaviest one."""
     best = particles[int(np.argmax(weights))]
     dtheta = wrap(particles[:, 2] - best[2])
-    near = ((np.hypot(particles[:, 0] - best[0], particles[:, 1] - best[1]) <= params.mode_radius_m)
-            & (np.abs(dtheta) <= params.mode_radius_rad))
+    near = (np.hypot(particles[:, 0] - best[0], particles[:, 1] - best[1]) <= params.mode_radius_m) & (
+        np.abs(dtheta) <= params.mode_radius_rad
+    )
     w = weights * near
     w = w / w.sum()
     return np.array([w @ particles[:, 0], w @ particles[:, 1], wrap(best[2] + w @ dtheta)])
@@ -399,10 +446,19 @@ def _subsample(points: np.ndarray, count: int) -> np.ndarray:
     return points[np.linspace(0, len(points) - 1, count).round().astype(np.int64)]
 
 
-def localize_peer(grid: LogOddsGrid, field: LikelihoodField, T_a_A, sighting_range_m: float,
-                  sighting_bearing_rad: float, peer_scans: Sequence[PeerScan],
-                  params: PeerLocParams, rng: np.random.Generator, *,
-                  observer_bearing_rad: float | None = None, sighting_index: int = -1) -> PeerFix:
+def localize_peer(
+    grid: LogOddsGrid,
+    field: LikelihoodField,
+    T_a_A,
+    sighting_range_m: float,
+    sighting_bearing_rad: float,
+    peer_scans: Sequence[PeerScan],
+    params: PeerLocParams,
+    rng: np.random.Generator,
+    *,
+    observer_bearing_rad: float | None = None,
+    sighting_index: int = -1,
+) -> PeerFix:
     """Localize the peer B in my map (frame a) from my sighting and B's scans.
 
     ``grid`` and ``field`` (same geometry) are my map and its likelihood field; ``T_a_A`` my
@@ -434,25 +490,34 @@ def localize_peer(grid: LogOddsGrid, field: LikelihoodField, T_a_A, sighting_ran
     # the sighting: its endpoints within its range of that, and only those at about the
     # sighting's range from B can be on my body.
     sighting_xy = T_a_A[:2] + sighting_range_m * np.array(
-        [math.cos(T_a_A[2] + sighting_bearing_rad), math.sin(T_a_A[2] + sighting_bearing_rad)])
+        [math.cos(T_a_A[2] + sighting_bearing_rad), math.sin(T_a_A[2] + sighting_bearing_rad)]
+    )
     travel = max(math.hypot(*between(scans[sighting_index].T_o_B, s.T_o_B)[:2]) for s in scans)
     spread = float(np.max(np.hypot(*(particles[:, :2] - sighting_xy).T)))
     body_margin = travel + spread + 2.0 * params.motion_sigma_xy_per_m * travel + _JITTER_REACH_M
-    lookup = _map_lookup(grid, field, T_a_A, sighting_xy,
-                         max(s.range_max for s in scans) + body_margin + _JITTER_REACH_M, params)
+    lookup = _map_lookup(
+        grid,
+        field,
+        T_a_A,
+        sighting_xy,
+        max(s.range_max for s in scans) + body_margin + _JITTER_REACH_M,
+        params,
+    )
     particles = compose(particles, between(scans[sighting_index].T_o_B, scans[0].T_o_B))
     log_w = np.zeros(len(particles))
     target = params.resample_below_fraction * params.n_particles
-    weighed = 0.0                                   # sum of the likelihood exponents so far
+    weighed = 0.0  # sum of the likelihood exponents so far
     for k, scan in enumerate(scans):
         if k > 0:
             particles = _moved(particles, between(scans[k - 1].T_o_B, scan.T_o_B), params, rng)
         if len(points[k]) == 0:
             continue
         subsample = _subsample(points[k], params.beams_per_scan)
-        maybe_on_me = (np.abs(np.hypot(subsample[:, 0], subsample[:, 1]) - sighting_range_m)
-                       <= params.observer_radius_m + body_margin)
-        remaining = 1.0                             # of this scan's likelihood exponent
+        maybe_on_me = (
+            np.abs(np.hypot(subsample[:, 0], subsample[:, 1]) - sighting_range_m)
+            <= params.observer_radius_m + body_margin
+        )
+        remaining = 1.0  # of this scan's likelihood exponent
         for stage in range(params.max_tempering_stages):
             if _n_eff(log_w) < target:
                 particles = particles[_low_variance_indices(_normalized(log_w), rng)]
@@ -472,18 +537,20 @@ def localize_peer(grid: LogOddsGrid, field: LikelihoodField, T_a_A, sighting_ran
     cov = _covariance(particles, weights, estimate)
     pose, mapped_count, quality = _refined(lookup, field, points[-1], estimate, cov, params)
     sighted = compose(pose, between(scans[-1].T_o_B, scans[sighting_index].T_o_B))
-    gate = _gate_sigmas(T_a_A, sighting_range_m, sighting_bearing_rad, observer_bearing_rad,
-                        sighted, params)
+    gate = _gate_sigmas(T_a_A, sighting_range_m, sighting_bearing_rad, observer_bearing_rad, sighted, params)
     std_xy, std_theta = _stds(cov)
     failures = []
     if not (std_xy < params.converged_xy_std_m and std_theta < params.converged_theta_std_rad):
-        failures.append(f"not converged: position std {std_xy:.3f} m (limit {params.converged_xy_std_m} m), "
-                        f"heading std {math.degrees(std_theta):.1f} deg "
-                        f"(limit {math.degrees(params.converged_theta_std_rad):.1f} deg)")
+        failures.append(
+            f"not converged: position std {std_xy:.3f} m (limit {params.converged_xy_std_m} m), "
+            f"heading std {math.degrees(std_theta):.1f} deg "
+            f"(limit {math.degrees(params.converged_theta_std_rad):.1f} deg)"
+        )
     converged = not failures
     if mapped_count < max(params.min_mapped_points, params.min_mapped_fraction * len(points[-1])):
-        failures.append(f"only {mapped_count} of {len(points[-1])} endpoints of the last scan "
-                        f"fall in my mapped space")
+        failures.append(
+            f"only {mapped_count} of {len(points[-1])} endpoints of the last scan fall in my mapped space"
+        )
     if quality < params.min_quality:
         failures.append(f"scan disagrees with my map: quality {quality:.2f} < {params.min_quality}")
     if gate > params.gate_sigmas:
@@ -497,12 +564,20 @@ def localize_peer(grid: LogOddsGrid, field: LikelihoodField, T_a_A, sighting_ran
 
 def _stds(cov: np.ndarray) -> tuple[float, float]:
     """Position std along the widest axis (m) and heading std (rad) of a covariance."""
-    return (math.sqrt(max(float(np.linalg.eigvalsh(cov[:2, :2]).max()), 0.0)),
-            math.sqrt(max(float(cov[2, 2]), 0.0)))
+    return (
+        math.sqrt(max(float(np.linalg.eigvalsh(cov[:2, :2]).max()), 0.0)),
+        math.sqrt(max(float(cov[2, 2]), 0.0)),
+    )
 
 
-def _refined(lookup: _MapLookup, field: LikelihoodField, points: np.ndarray, estimate: np.ndarray,
-             cov: np.ndarray, params: PeerLocParams) -> tuple[np.ndarray, int, float]:
+def _refined(
+    lookup: _MapLookup,
+    field: LikelihoodField,
+    points: np.ndarray,
+    estimate: np.ndarray,
+    cov: np.ndarray,
+    params: PeerLocParams,
+) -> tuple[np.ndarray, int, float]:
     """The estimate refined by scan matching the last scan's endpoints [n, 2] (those not on
     my body) when that agrees better with my map; with its mapped count and quality."""
     count, quality = _agreement(lookup, points, estimate, params)
@@ -519,14 +594,22 @@ def _refined(lookup: _MapLookup, field: LikelihoodField, points: np.ndarray, est
     return estimate, count, quality
 
 
-def _gate_sigmas(T_a_A: np.ndarray, range_m: float, bearing: float, observer_bearing: float | None,
-                 T_a_B: np.ndarray, params: PeerLocParams) -> float:
+def _gate_sigmas(
+    T_a_A: np.ndarray,
+    range_m: float,
+    bearing: float,
+    observer_bearing: float | None,
+    T_a_B: np.ndarray,
+    params: PeerLocParams,
+) -> float:
     """How many prior stds the pose ``T_a_B`` lies from the sighting: the largest of its
     range, bearing and (if B saw me) heading errors, each over its std."""
     sigma_range, sigma_bearing = _sighting_sigmas(range_m, params)
     delta = T_a_B[:2] - T_a_A[:2]
-    errors = [abs(math.hypot(delta[0], delta[1]) - range_m) / sigma_range,
-              abs(float(wrap(math.atan2(delta[1], delta[0]) - T_a_A[2] - bearing))) / sigma_bearing]
+    errors = [
+        abs(math.hypot(delta[0], delta[1]) - range_m) / sigma_range,
+        abs(float(wrap(math.atan2(delta[1], delta[0]) - T_a_A[2] - bearing))) / sigma_bearing,
+    ]
     if observer_bearing is not None:
         implied = _implied_heading(T_a_A, T_a_B[:2], observer_bearing)
         errors.append(abs(float(wrap(T_a_B[2] - implied))) / _heading_sigma(params))
@@ -548,5 +631,9 @@ def meeting_prior(fix: PeerFix, T_b_B, params: PeerLocParams) -> MeetingPrior:
     meeting = np.array(fix.T_a_B[:2], float)
     for array in (T_a_b, meeting):
         array.setflags(write=False)
-    return MeetingPrior(T_a_b, max(std_xy, params.min_prior_sigma_xy_m),
-                        max(std_theta, params.min_prior_sigma_theta_rad), meeting)
+    return MeetingPrior(
+        T_a_b,
+        max(std_xy, params.min_prior_sigma_xy_m),
+        max(std_theta, params.min_prior_sigma_theta_rad),
+        meeting,
+    )

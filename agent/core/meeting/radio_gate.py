@@ -6,6 +6,7 @@ range). A message from a peer is heard only if the latest row is fresh (at most
 generator passes the row's loss. On a real robot there is no link table: ``passthrough``
 hears everything and draws nothing.
 """
+
 from __future__ import annotations
 
 import math
@@ -18,13 +19,14 @@ from protocol.messages import LinkEntry, LinkRow
 
 @dataclass(frozen=True)
 class RadioParams:
-    max_row_age_s: float = 1.0   # sim s; a link row older than this (receiver's clock) means no link
-    passthrough: bool = False    # True on real robots: no link table, every message is heard
+    max_row_age_s: float = 1.0  # sim s; a link row older than this (receiver's clock) means no link
+    passthrough: bool = False  # True on real robots: no link table, every message is heard
 
     def __post_init__(self):
         if not (math.isfinite(self.max_row_age_s) and self.max_row_age_s >= 0.0):
-            raise ValueError(f"RadioParams.max_row_age_s must be a finite number >= 0 s, "
-                             f"got {self.max_row_age_s}")
+            raise ValueError(
+                f"RadioParams.max_row_age_s must be a finite number >= 0 s, got {self.max_row_age_s}"
+            )
 
 
 @dataclass(frozen=True)

@@ -40,18 +40,27 @@ peer's Beacon to ``outbound_contact``. Poll both every tick and send what comes 
 
 Chunk bookkeeping uses Python ints as bitsets (bit i = chunk i); per-message work is O(count).
 """
+
 from __future__ import annotations
 
 import hashlib
 import zlib
 from dataclasses import dataclass, replace
 
-from protocol.peer import (KIND_RE, MAX_CHUNK_BYTES, MAX_CHUNKS, MAX_SACK_BYTES, Chunk, ChunkAck,
-                           TransferAbort, TransferOffer)
+from protocol.peer import (
+    KIND_RE,
+    MAX_CHUNK_BYTES,
+    MAX_CHUNKS,
+    MAX_SACK_BYTES,
+    Chunk,
+    ChunkAck,
+    TransferAbort,
+    TransferOffer,
+)
 from protocol.schema import ROBOT_ID_RE, ProtocolError
 
 SENDING, RECEIVING, DELIVERED, ABANDONED = "sending", "receiving", "delivered", "abandoned"
-NEVER = -1          # send_order of a chunk never sent
+NEVER = -1  # send_order of a chunk never sent
 SACK_BITS = 8 * MAX_SACK_BYTES
 
 
@@ -59,30 +68,43 @@ SACK_BITS = 8 * MAX_SACK_BYTES
 class TransferParams:
     """Tuning of both ends. Times in s of sim time, sizes in bytes."""
 
-    chunk_bytes: int = 8192                     # payload bytes per chunk (<= protocol.peer.MAX_CHUNK_BYTES)
-    window: int = 16                            # unacknowledged chunks in flight at most
-    rto: float = 0.5                            # s without an ack before chunks in flight count as lost
-    backoff: float = 2.0                        # factor on the timeout per round without an ack
-    max_rto: float = 2.0                        # s, the timeout grows no further
-    abandon_after: float = 30.0                 # s without hearing the peer before a transfer is dropped
-    linger: float = 60.0                        # s a finished transfer is remembered (>= abandon_after + radio delay)
-    max_payload_bytes: int = 16 * 1024 * 1024   # larger incoming transfers are refused
-    max_chunks: int = 4096                      # chunks of one incoming transfer, at most (work is O(count) per chunk)
-    max_incoming: int = 32                      # incoming transfers in progress at once, at most
+    chunk_bytes: int = 8192  # payload bytes per chunk (<= protocol.peer.MAX_CHUNK_BYTES)
+    window: int = 16  # unacknowledged chunks in flight at most
+    rto: float = 0.5  # s without an ack before chunks in flight count as lost
+    backoff: float = 2.0  # factor on the timeout per round without an ack
+    max_rto: float = 2.0  # s, the timeout grows no further
+    abandon_after: float = 30.0  # s without hearing the peer before a transfer is dropped
+    linger: float = 60.0  # s a finished transfer is remembered (>= abandon_after + radio delay)
+    max_payload_bytes: int = 16 * 1024 * 1024  # larger incoming transfers are refused
+    max_chunks: int = 4096  # chunks of one incoming transfer, at most (work is O(count) per chunk)
+    max_incoming: int = 32  # incoming transfers in progress at once, at most
 
     def __post_init__(self):
-        _require(1 <= self.chunk_bytes <= MAX_CHUNK_BYTES,
-                 f"TransferParams.chunk_bytes must be in [1, {MAX_CHUNK_BYTES}], got {self.chunk_bytes}")
-        _require(1 <= self.window <= SACK_BITS,
-                 f"TransferParams.window must be in [1, {SACK_BITS}] chunks, got {self.window}")
-        _require(0.0 < self.rto <= self.max_rto,
-                 f"TransferParams: need 0 < rto <= max_rto, got {self.rto} and {self.max_rto} s")
+        _require(
+            1 <= self.chunk_bytes <= MAX_CHUNK_BYTES,
+            f"TransferParams.chunk_bytes must be in [1, {MAX_CHUNK_BYTES}], got {self.chunk_bytes}",
+        )
+        _require(
+            1 <= self.window <= SACK_BITS,
+            f"TransferParams.window must be in [1, {SACK_BITS}] chunks, got {self.window}",
+        )
+        _require(
+            0.0 < self.rto <= self.max_rto,
+            f"TransferParams: need 0 < rto <= max_rto, got {self.rto} and {self.max_rto} s",
+        )
         _require(self.backoff >= 1.0, f"TransferParams.backoff must be >= 1, got {self.backoff}")
-        _require(self.abandon_after > self.max_rto,
-                 f"TransferParams.abandon_after must exceed max_rto ({self.max_rto} s), got {self.abandon_after}")
-        _require(self.linger >= self.abandon_after,
-                 f"TransferParams.linger must be >= abandon_after ({self.abandon_after} s), got {self.linger}")
-        _require(self.max_payload_bytes >= 0, f"TransferParams.max_payload_bytes must be >= 0, got {self.max_payload_bytes}")
+        _require(
+            self.abandon_after > self.max_rto,
+            f"TransferParams.abandon_after must exceed max_rto ({self.max_rto} s), got {self.abandon_after}",
+        )
+        _require(
+            self.linger >= self.abandon_after,
+            f"TransferParams.linger must be >= abandon_after ({self.abandon_after} s), got {self.linger}",
+        )
+        _require(
+            self.max_payload_bytes >= 0,
+            f"TransferParams.max_payload_bytes must be >= 0, got {self.max_payload_bytes}",
+        )
         _require(self.max_chunks >= 1, f"TransferParams.max_chunks must be >= 1, got {self.max_chunks}")
         _require(self.max_incoming >= 1, f"TransferParams.max_incoming must be >= 1, got {self.max_incoming}")
 
@@ -93,8 +115,10 @@ def _require(ok: bool, message: str) -> None:
 
 
 def _check_robot(robot: str, what: str) -> None:
-    _require(isinstance(robot, str) and bool(ROBOT_ID_RE.match(robot)),
-             f"{what}: robot id must match {ROBOT_ID_RE.pattern}, got {robot!r}")
+    _require(
+        isinstance(robot, str) and bool(ROBOT_ID_RE.match(robot)),
+        f"{what}: robot id must match {ROBOT_ID_RE.pattern}, got {robot!r}",
+    )
 
 
 def _bits(mask: int, count: int):
@@ -103,6 +127,7 @@ def _bits(mask: int, count: int):
 
 # ----------------------------------------------------------------------------- sender
 
+
 @dataclass(frozen=True)
 class Sender:
     """One outgoing transfer of ``payload`` from ``me`` to ``peer``."""
@@ -110,45 +135,67 @@ class Sender:
     me: str
     peer: str
     transfer_id: int
-    kind: str                 # what the payload is, for the receiving shell (e.g. "map")
+    kind: str  # what the payload is, for the receiving shell (e.g. "map")
     payload: bytes
-    digest: bytes             # sha256 of payload
-    count: int                # chunks
+    digest: bytes  # sha256 of payload
+    count: int  # chunks
     chunk_bytes: int
-    acked: int                # bit i set: the receiver holds chunk i
-    send_order: tuple         # per chunk the serial (chunks_sent before it) of its last send; NEVER if unsent
-    lost: int                 # bit i set: chunk i is presumed lost (due again)
-    timeouts: int             # retransmission timeouts since the receiver was last heard
-    retransmit_at: float      # sim s at which chunks in flight count as lost
-    last_heard: float         # sim s the receiver was last heard (the start, at first)
-    offer_due: bool           # the next poll sends a TransferOffer
-    status: str               # SENDING, DELIVERED or ABANDONED
-    reason: str               # why it was abandoned
-    chunks_sent: int          # chunk messages sent, retransmissions included
+    acked: int  # bit i set: the receiver holds chunk i
+    send_order: tuple  # per chunk the serial (chunks_sent before it) of its last send; NEVER if unsent
+    lost: int  # bit i set: chunk i is presumed lost (due again)
+    timeouts: int  # retransmission timeouts since the receiver was last heard
+    retransmit_at: float  # sim s at which chunks in flight count as lost
+    last_heard: float  # sim s the receiver was last heard (the start, at first)
+    offer_due: bool  # the next poll sends a TransferOffer
+    status: str  # SENDING, DELIVERED or ABANDONED
+    reason: str  # why it was abandoned
+    chunks_sent: int  # chunk messages sent, retransmissions included
 
     @property
     def finished(self) -> bool:
         return self.status != SENDING
 
 
-def sender_start(me: str, peer: str, transfer_id: int, kind: str, payload: bytes, t: float,
-                 params: TransferParams) -> Sender:
+def sender_start(
+    me: str, peer: str, transfer_id: int, kind: str, payload: bytes, t: float, params: TransferParams
+) -> Sender:
     """A new transfer of ``payload`` (bytes); the first poll sends the offer and a window."""
     _check_robot(me, "sender_start me")
     _check_robot(peer, "sender_start peer")
     _require(me != peer, f"sender_start: {me!r} cannot send to itself")
-    _require(isinstance(kind, str) and bool(KIND_RE.match(kind)),
-             f"sender_start kind must match {KIND_RE.pattern}, got {kind!r}")
+    _require(
+        isinstance(kind, str) and bool(KIND_RE.match(kind)),
+        f"sender_start kind must match {KIND_RE.pattern}, got {kind!r}",
+    )
     _require(isinstance(payload, bytes), f"sender_start payload must be bytes, got {type(payload).__name__}")
-    _require(isinstance(transfer_id, int) and transfer_id >= 0,
-             f"sender_start transfer_id must be an integer >= 0, got {transfer_id!r}")
+    _require(
+        isinstance(transfer_id, int) and transfer_id >= 0,
+        f"sender_start transfer_id must be an integer >= 0, got {transfer_id!r}",
+    )
     count = max(1, -(-len(payload) // params.chunk_bytes))
-    _require(count <= MAX_CHUNKS, f"sender_start: {len(payload)} bytes need {count} chunks, "
-                                  f"more than {MAX_CHUNKS}")
-    return Sender(me, peer, transfer_id, kind, payload, hashlib.sha256(payload).digest(), count,
-                  params.chunk_bytes, acked=0, send_order=(NEVER,) * count, lost=0, timeouts=0,
-                  retransmit_at=t + params.rto, last_heard=t, offer_due=True, status=SENDING,
-                  reason="", chunks_sent=0)
+    _require(
+        count <= MAX_CHUNKS, f"sender_start: {len(payload)} bytes need {count} chunks, more than {MAX_CHUNKS}"
+    )
+    return Sender(
+        me,
+        peer,
+        transfer_id,
+        kind,
+        payload,
+        hashlib.sha256(payload).digest(),
+        count,
+        params.chunk_bytes,
+        acked=0,
+        send_order=(NEVER,) * count,
+        lost=0,
+        timeouts=0,
+        retransmit_at=t + params.rto,
+        last_heard=t,
+        offer_due=True,
+        status=SENDING,
+        reason="",
+        chunks_sent=0,
+    )
 
 
 def _offer(s: Sender) -> TransferOffer:
@@ -156,18 +203,21 @@ def _offer(s: Sender) -> TransferOffer:
 
 
 def _chunk(s: Sender, index: int) -> Chunk:
-    data = s.payload[index * s.chunk_bytes:(index + 1) * s.chunk_bytes]
-    return Chunk(s.me, s.peer, s.transfer_id, s.kind, index, s.count, len(s.payload), s.digest,
-                 zlib.crc32(data), data)
+    data = s.payload[index * s.chunk_bytes : (index + 1) * s.chunk_bytes]
+    return Chunk(
+        s.me, s.peer, s.transfer_id, s.kind, index, s.count, len(s.payload), s.digest, zlib.crc32(data), data
+    )
 
 
 def _abandon(s: Sender, reason: str) -> tuple[Sender, tuple]:
-    return (replace(s, status=ABANDONED, reason=reason),
-            (TransferAbort(s.me, s.peer, s.transfer_id, s.digest, False, reason),))
+    return (
+        replace(s, status=ABANDONED, reason=reason),
+        (TransferAbort(s.me, s.peer, s.transfer_id, s.digest, False, reason),),
+    )
 
 
 def _timeout(timeouts: int, params: TransferParams) -> float:
-    return min(params.rto * params.backoff ** timeouts, params.max_rto)
+    return min(params.rto * params.backoff**timeouts, params.max_rto)
 
 
 def sender_poll(s: Sender, t: float, params: TransferParams) -> tuple[Sender, tuple]:
@@ -187,21 +237,31 @@ def sender_poll(s: Sender, t: float, params: TransferParams) -> tuple[Sender, tu
         in_flight = []
         timeouts += 1
     window = max(1, params.window >> timeouts)
-    due = sorted((i for i in unacked if order[i] == NEVER or (lost >> i) & 1),
-                 key=lambda i: (order[i], i))[:max(0, window - len(in_flight))]
+    due = sorted((i for i in unacked if order[i] == NEVER or (lost >> i) & 1), key=lambda i: (order[i], i))[
+        : max(0, window - len(in_flight))
+    ]
     if due and not in_flight:
         retransmit_at = t + _timeout(timeouts, params)
     for serial, i in enumerate(due, s.chunks_sent):
         order[i] = serial
         lost &= ~(1 << i)
     out = ((_offer(s),) if s.offer_due else ()) + tuple(_chunk(s, i) for i in due)
-    return replace(s, send_order=tuple(order), lost=lost, timeouts=timeouts, retransmit_at=retransmit_at,
-                   offer_due=False, chunks_sent=s.chunks_sent + len(due)), out
+    return replace(
+        s,
+        send_order=tuple(order),
+        lost=lost,
+        timeouts=timeouts,
+        retransmit_at=retransmit_at,
+        offer_due=False,
+        chunks_sent=s.chunks_sent + len(due),
+    ), out
 
 
 def _held_mask(ack: ChunkAck, count: int) -> int:
     if ack.highest_contiguous >= count:
-        raise ProtocolError("highest_contiguous", f"{ack.highest_contiguous} for a transfer of {count} chunks")
+        raise ProtocolError(
+            "highest_contiguous", f"{ack.highest_contiguous} for a transfer of {count} chunks"
+        )
     base = ack.highest_contiguous + 1
     mask = ((1 << base) - 1) | (int.from_bytes(ack.selective, "little") << base)
     if mask >> count:
@@ -220,11 +280,21 @@ def sender_on_ack(s: Sender, ack: ChunkAck, t: float, params: TransferParams) ->
     held = _held_mask(ack, s.count)
     acked = s.acked | held
     newest_held = max((s.send_order[i] for i in _bits(held, s.count)), default=NEVER)
-    lost = s.lost | sum(1 << i for i, serial in enumerate(s.send_order)
-                        if not (acked >> i) & 1 and NEVER < serial < newest_held)
+    lost = s.lost | sum(
+        1 << i
+        for i, serial in enumerate(s.send_order)
+        if not (acked >> i) & 1 and NEVER < serial < newest_held
+    )
     done = acked == (1 << s.count) - 1
-    return replace(s, acked=acked, lost=lost & ~acked, timeouts=0, retransmit_at=t + params.rto,
-                   last_heard=t, status=DELIVERED if done else SENDING)
+    return replace(
+        s,
+        acked=acked,
+        lost=lost & ~acked,
+        timeouts=0,
+        retransmit_at=t + params.rto,
+        last_heard=t,
+        status=DELIVERED if done else SENDING,
+    )
 
 
 def sender_on_abort(s: Sender, abort: TransferAbort) -> Sender:
@@ -249,6 +319,7 @@ def sender_cancel(s: Sender, reason: str) -> tuple[Sender, tuple]:
 
 # ----------------------------------------------------------------------------- receiver
 
+
 @dataclass(frozen=True)
 class Receiver:
     """One incoming transfer from ``peer`` to ``me``; finished ones keep no chunk data."""
@@ -260,13 +331,13 @@ class Receiver:
     count: int
     total_bytes: int
     digest: bytes
-    chunks: tuple             # per chunk its bytes or None; () once finished
-    held: int                 # bit i set: chunk i is here (all bits once delivered)
-    last_heard: float         # sim s of the last offer or chunk from peer
-    ack_due: bool             # the next poll sends a ChunkAck
-    status: str               # RECEIVING, DELIVERED or ABANDONED
-    reason: str               # why it was abandoned
-    finished_at: float        # sim s it was delivered or abandoned
+    chunks: tuple  # per chunk its bytes or None; () once finished
+    held: int  # bit i set: chunk i is here (all bits once delivered)
+    last_heard: float  # sim s of the last offer or chunk from peer
+    ack_due: bool  # the next poll sends a ChunkAck
+    status: str  # RECEIVING, DELIVERED or ABANDONED
+    reason: str  # why it was abandoned
+    finished_at: float  # sim s it was delivered or abandoned
 
 
 @dataclass(frozen=True)
@@ -284,9 +355,22 @@ def _describes(r: Receiver, msg) -> bool:
 
 
 def _new_receiver(me: str, msg, t: float) -> Receiver:
-    return Receiver(me, msg.sender, msg.transfer_id, msg.kind, msg.count, msg.total_bytes,
-                    msg.digest, chunks=(None,) * msg.count, held=0, last_heard=t, ack_due=True,
-                    status=RECEIVING, reason="", finished_at=0.0)
+    return Receiver(
+        me,
+        msg.sender,
+        msg.transfer_id,
+        msg.kind,
+        msg.count,
+        msg.total_bytes,
+        msg.digest,
+        chunks=(None,) * msg.count,
+        held=0,
+        last_heard=t,
+        ack_due=True,
+        status=RECEIVING,
+        reason="",
+        finished_at=0.0,
+    )
 
 
 def _abort_of(r: Receiver, reason: str) -> TransferAbort:
@@ -294,10 +378,16 @@ def _abort_of(r: Receiver, reason: str) -> TransferAbort:
 
 
 def _ack(r: Receiver) -> ChunkAck:
-    contiguous = (~r.held & (r.held + 1)).bit_length() - 1     # index of the lowest missing chunk
+    contiguous = (~r.held & (r.held + 1)).bit_length() - 1  # index of the lowest missing chunk
     rest = (r.held >> contiguous) & ((1 << SACK_BITS) - 1)
-    return ChunkAck(r.me, r.peer, r.transfer_id, r.digest, contiguous - 1,
-                    rest.to_bytes((rest.bit_length() + 7) // 8, "little"))
+    return ChunkAck(
+        r.me,
+        r.peer,
+        r.transfer_id,
+        r.digest,
+        contiguous - 1,
+        rest.to_bytes((rest.bit_length() + 7) // 8, "little"),
+    )
 
 
 def _finish(r: Receiver, status: str, reason: str, t: float) -> Receiver:
@@ -311,8 +401,8 @@ def _on_chunk(r: Receiver, c: Chunk, t: float) -> tuple[Receiver, tuple, tuple]:
         return replace(r, ack_due=True), (), ()
     r = replace(r, last_heard=t, ack_due=True)
     if (r.held >> c.index) & 1 or zlib.crc32(c.data) != c.crc32:
-        return r, (), ()                   # a duplicate, or damaged: it will come again
-    chunks = r.chunks[:c.index] + (c.data,) + r.chunks[c.index + 1:]
+        return r, (), ()  # a duplicate, or damaged: it will come again
+    chunks = r.chunks[: c.index] + (c.data,) + r.chunks[c.index + 1 :]
     r = replace(r, chunks=chunks, held=r.held | (1 << c.index))
     if r.held != (1 << r.count) - 1:
         return r, (), ()
@@ -328,7 +418,7 @@ class Inbound:
     """All of robot ``me``'s incoming transfers, in progress and recently finished."""
 
     me: str
-    transfers: tuple = ()     # Receiver, at most one per (peer, transfer_id)
+    transfers: tuple = ()  # Receiver, at most one per (peer, transfer_id)
 
 
 def _index_of(transfers: tuple, peer: str, transfer_id: int) -> int | None:
@@ -343,8 +433,7 @@ def _addressed_to(me: str, msg) -> None:
         raise ProtocolError("addressee", f"{msg.addressee!r} is not this robot ({me!r})")
 
 
-def inbound_receive(inbound: Inbound, msg, t: float,
-                    params: TransferParams) -> tuple[Inbound, tuple, tuple]:
+def inbound_receive(inbound: Inbound, msg, t: float, params: TransferParams) -> tuple[Inbound, tuple, tuple]:
     """Take a TransferOffer, Chunk or TransferAbort from a peer. Returns the new state,
     messages to send now (aborts; acks wait for the poll) and the Deliveries completed."""
     _addressed_to(inbound.me, msg)
@@ -355,11 +444,11 @@ def inbound_receive(inbound: Inbound, msg, t: float,
         if msg.by_receiver or r is None or r.status != RECEIVING or r.digest != msg.digest:
             return inbound, (), ()
         r = _finish(r, ABANDONED, f"{msg.sender} aborted: {msg.reason}", t)
-        return replace(inbound, transfers=transfers[:k] + (r,) + transfers[k + 1:]), (), ()
+        return replace(inbound, transfers=transfers[:k] + (r,) + transfers[k + 1 :]), (), ()
     if not isinstance(msg, (TransferOffer, Chunk)):
         raise ProtocolError("t", f"{type(msg).__name__} is not a transfer message")
     if k is not None and not _describes(transfers[k], msg):
-        transfers, k = transfers[:k] + transfers[k + 1:], None     # the id now names a new transfer
+        transfers, k = transfers[:k] + transfers[k + 1 :], None  # the id now names a new transfer
     if k is None:
         refusal = None
         if msg.total_bytes > params.max_payload_bytes:
@@ -369,8 +458,11 @@ def inbound_receive(inbound: Inbound, msg, t: float,
         elif sum(x.status == RECEIVING for x in transfers) >= params.max_incoming:
             refusal = f"busy: {params.max_incoming} transfers in progress"
         if refusal is not None:
-            return replace(inbound, transfers=transfers), (TransferAbort(
-                inbound.me, msg.sender, msg.transfer_id, msg.digest, True, refusal),), ()
+            return (
+                replace(inbound, transfers=transfers),
+                (TransferAbort(inbound.me, msg.sender, msg.transfer_id, msg.digest, True, refusal),),
+                (),
+            )
         transfers, k = transfers + (_new_receiver(inbound.me, msg, t),), len(transfers)
     r = transfers[k]
     if isinstance(msg, Chunk):
@@ -379,7 +471,7 @@ def inbound_receive(inbound: Inbound, msg, t: float,
         out, delivered = (_abort_of(r, r.reason),), ()
     else:
         r, out, delivered = replace(r, ack_due=True, last_heard=max(r.last_heard, t)), (), ()
-    return replace(inbound, transfers=transfers[:k] + (r,) + transfers[k + 1:]), out, delivered
+    return replace(inbound, transfers=transfers[:k] + (r,) + transfers[k + 1 :]), out, delivered
 
 
 def inbound_poll(inbound: Inbound, t: float, params: TransferParams) -> tuple[Inbound, tuple]:
@@ -403,6 +495,7 @@ def inbound_poll(inbound: Inbound, t: float, params: TransferParams) -> tuple[In
 
 # ----------------------------------------------------------------------------- outbound
 
+
 @dataclass(frozen=True)
 class Outbound:
     """All of robot ``me``'s outgoing transfers in progress; ``next_id`` is the next transfer
@@ -411,15 +504,15 @@ class Outbound:
 
     me: str
     next_id: int = 0
-    transfers: tuple = ()     # Sender, in start order
+    transfers: tuple = ()  # Sender, in start order
 
 
-def outbound_start(outbound: Outbound, peer: str, kind: str, payload: bytes, t: float,
-                   params: TransferParams) -> tuple[Outbound, int]:
+def outbound_start(
+    outbound: Outbound, peer: str, kind: str, payload: bytes, t: float, params: TransferParams
+) -> tuple[Outbound, int]:
     """Start sending ``payload`` to ``peer``; returns the state and the new transfer id."""
     s = sender_start(outbound.me, peer, outbound.next_id, kind, payload, t, params)
-    return replace(outbound, next_id=outbound.next_id + 1,
-                   transfers=outbound.transfers + (s,)), s.transfer_id
+    return replace(outbound, next_id=outbound.next_id + 1, transfers=outbound.transfers + (s,)), s.transfer_id
 
 
 def outbound_receive(outbound: Outbound, msg, t: float, params: TransferParams) -> Outbound:
@@ -435,13 +528,15 @@ def outbound_receive(outbound: Outbound, msg, t: float, params: TransferParams) 
         s = sender_on_abort(s, msg)
     else:
         raise ProtocolError("t", f"{type(msg).__name__} is not an answer to a transfer")
-    return replace(outbound, transfers=outbound.transfers[:k] + (s,) + outbound.transfers[k + 1:])
+    return replace(outbound, transfers=outbound.transfers[:k] + (s,) + outbound.transfers[k + 1 :])
 
 
 def outbound_contact(outbound: Outbound, peer: str, t: float, params: TransferParams) -> Outbound:
     """``peer``'s beacon was heard: probe its silent transfers (see ``sender_on_contact``)."""
-    return replace(outbound, transfers=tuple(
-        sender_on_contact(s, t, params) if s.peer == peer else s for s in outbound.transfers))
+    return replace(
+        outbound,
+        transfers=tuple(sender_on_contact(s, t, params) if s.peer == peer else s for s in outbound.transfers),
+    )
 
 
 def outbound_cancel(outbound: Outbound, transfer_id: int, reason: str) -> tuple[Outbound, tuple]:
@@ -454,8 +549,7 @@ def outbound_cancel(outbound: Outbound, transfer_id: int, reason: str) -> tuple[
     return replace(outbound, transfers=tuple(transfers)), out
 
 
-def outbound_poll(outbound: Outbound, t: float,
-                  params: TransferParams) -> tuple[Outbound, tuple, tuple]:
+def outbound_poll(outbound: Outbound, t: float, params: TransferParams) -> tuple[Outbound, tuple, tuple]:
     """Poll every transfer. Returns the state (finished transfers removed), the messages to
     send and the finished Senders (status DELIVERED or ABANDONED, with the reason)."""
     kept, out, finished = [], [], []

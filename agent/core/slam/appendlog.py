@@ -4,6 +4,7 @@
 ``CHUNK_ROWS`` rows are read-only arrays shared between versions, the rows since the last
 full chunk are a short tuple. Appending costs O(CHUNK_ROWS), reading ``array()`` O(rows).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

@@ -16,6 +16,7 @@ doors, says nothing about which place it is), and, after Gauss-Newton refinement
 submap's likelihood field, at least ``min_quality`` of the endpoints lie on the submap's
 obstacles.
 """
+
 from __future__ import annotations
 
 import math
@@ -24,8 +25,12 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from agent.core.slam.matching.branch_and_bound import (CorrelativeParams, score_map_from_distance, score_pyramid,
-                                    search)
+from agent.core.slam.matching.branch_and_bound import (
+    CorrelativeParams,
+    score_map_from_distance,
+    score_pyramid,
+    search,
+)
 from agent.core.slam.mapping import LogOddsGrid
 from agent.core.slam.matching.scan_matcher import MatchParams, field_from_grid, match_quality, refine_pose
 from protocol.se2 import between, compose
@@ -37,28 +42,31 @@ from agent.core.slam.submaps import Submap
 class LoopParams:
     """Loop-closure settings."""
 
-    every_nodes: int = 3                      # search at every this many nodes
-    searches_per_node: int = 2                # at most this many submaps searched then
-    radius_m: float = 8.0                     # submaps whose centre lies this close to the node, m
-    skip_recent_submaps: int = 1              # finished submaps this recent are not searched
-    cooldown_nodes: int = 6                   # a submap with a loop constraint this few nodes ago
-                                              # is not searched again
-    search: CorrelativeParams = field(default_factory=lambda: CorrelativeParams(
-        window_xy_m=3.0, window_theta_rad=0.35, theta_step_rad=0.0087, levels=6))
-                                              # branch and bound (its windows are the caps)
-    window_xy_base_m: float = 0.5             # search half-width at no travel, m
-    window_xy_per_m: float = 0.05             # ... plus this per m travelled since the submap, m/m
-    window_theta_base_rad: float = 0.1        # heading half-width at no travel, rad
-    window_theta_per_m: float = 0.005         # ... plus this per m travelled, rad/m
-    score_sigma_m: float = 0.1                # score falls as exp(-d^2 / 2 sigma^2) with the
-                                              # distance to the nearest obstacle, m
-    min_score: float = 0.55                   # least branch-and-bound score (0..1)
-    min_quality: float = 0.6                  # least inlier fraction after refinement (0..1)
-    distinct_m: float = 0.5                   # a runner-up match lies farther than this from the best, m
-    max_runner_up_ratio: float = 0.9          # ambiguous (rejected) when the runner-up scores at least
-                                              # this fraction of the best (0..1; 1: no test)
-    refine_sigma_xy_m: float = 0.1            # prior std of the refinement around the match, m
-    refine_sigma_theta_rad: float = 0.05      # ... rad
+    every_nodes: int = 3  # search at every this many nodes
+    searches_per_node: int = 2  # at most this many submaps searched then
+    radius_m: float = 8.0  # submaps whose centre lies this close to the node, m
+    skip_recent_submaps: int = 1  # finished submaps this recent are not searched
+    cooldown_nodes: int = 6  # a submap with a loop constraint this few nodes ago
+    # is not searched again
+    search: CorrelativeParams = field(
+        default_factory=lambda: CorrelativeParams(
+            window_xy_m=3.0, window_theta_rad=0.35, theta_step_rad=0.0087, levels=6
+        )
+    )
+    # branch and bound (its windows are the caps)
+    window_xy_base_m: float = 0.5  # search half-width at no travel, m
+    window_xy_per_m: float = 0.05  # ... plus this per m travelled since the submap, m/m
+    window_theta_base_rad: float = 0.1  # heading half-width at no travel, rad
+    window_theta_per_m: float = 0.005  # ... plus this per m travelled, rad/m
+    score_sigma_m: float = 0.1  # score falls as exp(-d^2 / 2 sigma^2) with the
+    # distance to the nearest obstacle, m
+    min_score: float = 0.55  # least branch-and-bound score (0..1)
+    min_quality: float = 0.6  # least inlier fraction after refinement (0..1)
+    distinct_m: float = 0.5  # a runner-up match lies farther than this from the best, m
+    max_runner_up_ratio: float = 0.9  # ambiguous (rejected) when the runner-up scores at least
+    # this fraction of the best (0..1; 1: no test)
+    refine_sigma_xy_m: float = 0.1  # prior std of the refinement around the match, m
+    refine_sigma_theta_rad: float = 0.05  # ... rad
 
     def __post_init__(self):
         if self.every_nodes < 1:
@@ -66,14 +74,22 @@ class LoopParams:
         for name in ("searches_per_node", "skip_recent_submaps", "cooldown_nodes"):
             if getattr(self, name) < 0:
                 raise ValueError(f"LoopParams: {name} must be >= 0")
-        for name in ("radius_m", "window_xy_base_m", "window_xy_per_m", "window_theta_base_rad",
-                     "window_theta_per_m", "distinct_m"):
+        for name in (
+            "radius_m",
+            "window_xy_base_m",
+            "window_xy_per_m",
+            "window_theta_base_rad",
+            "window_theta_per_m",
+            "distinct_m",
+        ):
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f"LoopParams: {name} must be >= 0")
         for name in ("score_sigma_m", "refine_sigma_xy_m", "refine_sigma_theta_rad"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"LoopParams: {name} must be > 0")
-        if not all(0.0 <= getattr(self, name) <= 1.0 for name in ("min_score", "min_quality", "max_runner_up_ratio")):
+        if not all(
+            0.0 <= getattr(self, name) <= 1.0 for name in ("min_score", "min_quality", "max_runner_up_ratio")
+        ):
             raise ValueError("LoopParams: min_score, min_quality and max_runner_up_ratio must be in [0, 1]")
 
 
@@ -98,8 +114,14 @@ def search_window(travelled_m: float, params: LoopParams, resolution_m: float) -
     return replace(cap, window_xy_m=xy, window_theta_rad=theta, levels=levels)
 
 
-def find_in_submap(grid: LogOddsGrid, points: np.ndarray, T_guess, travelled_m: float,
-                   params: LoopParams, matching: MatchParams) -> LoopMatch | None:
+def find_in_submap(
+    grid: LogOddsGrid,
+    points: np.ndarray,
+    T_guess,
+    travelled_m: float,
+    params: LoopParams,
+    matching: MatchParams,
+) -> LoopMatch | None:
     """Match endpoints ``points`` [n, 2] (robot frame, m) in submap ``grid`` around
     ``T_guess`` (the scan's predicted pose in the grid's frame). None when not verified."""
     window = search_window(travelled_m, params, grid.geometry.resolution)
@@ -115,16 +137,28 @@ def find_in_submap(grid: LogOddsGrid, points: np.ndarray, T_guess, travelled_m: 
         evaluated += runner_up.evaluated
         if runner_up.score >= bar:
             return None
-    pose = refine_pose(lf, points, found.pose, found.pose,
-                       (params.refine_sigma_xy_m, params.refine_sigma_theta_rad), matching)
+    pose = refine_pose(
+        lf,
+        points,
+        found.pose,
+        found.pose,
+        (params.refine_sigma_xy_m, params.refine_sigma_theta_rad),
+        matching,
+    )
     quality = match_quality(lf, points, pose, matching)
     if quality < params.min_quality:
         return None
     return LoopMatch(pose, found.score, quality, evaluated)
 
 
-def loop_candidates(graph: SlamGraph, submaps: Sequence[Submap], node: int, own: Sequence[int],
-                    full_nodes: int, params: LoopParams) -> list[int]:
+def loop_candidates(
+    graph: SlamGraph,
+    submaps: Sequence[Submap],
+    node: int,
+    own: Sequence[int],
+    full_nodes: int,
+    params: LoopParams,
+) -> list[int]:
     """The submaps to search for ``node`` (see the module docstring); ``own`` the node's
     submaps, ``full_nodes`` the node count of a finished submap."""
     if node % params.every_nodes or params.searches_per_node == 0:
@@ -136,20 +170,27 @@ def loop_candidates(graph: SlamGraph, submaps: Sequence[Submap], node: int, own:
             continue
         if graph.submap_last_loop[i] >= 0 and node - graph.submap_last_loop[i] < params.cooldown_nodes:
             continue
-        centre = graph.node_map[s.first_node:s.first_node + s.nodes, :2].mean(axis=0)
+        centre = graph.node_map[s.first_node : s.first_node + s.nodes, :2].mean(axis=0)
         distance = float(np.hypot(*(centre - here)))
         if distance <= params.radius_m:
             found.append((distance, i))
-    return [i for _, i in sorted(found)[:params.searches_per_node]]
+    return [i for _, i in sorted(found)[: params.searches_per_node]]
 
 
-def closed_loops(graph: SlamGraph, submaps: Sequence[Submap], node: int, own: Sequence[int],
-                 full_nodes: int, params: LoopParams, matching: MatchParams) -> list[tuple[int, int, np.ndarray]]:
+def closed_loops(
+    graph: SlamGraph,
+    submaps: Sequence[Submap],
+    node: int,
+    own: Sequence[int],
+    full_nodes: int,
+    params: LoopParams,
+    matching: MatchParams,
+) -> list[tuple[int, int, np.ndarray]]:
     """Verified loop constraints (submap index, node, measured T_submap_node) of ``node``."""
     out = []
     for i in loop_candidates(graph, submaps, node, own, full_nodes, params):
         s = submaps[i]
-        guess = compose(s.anchor, between(graph.submap_map[i], graph.node_map[node]))   # grid frame
+        guess = compose(s.anchor, between(graph.submap_map[i], graph.node_map[node]))  # grid frame
         travelled = float(graph.node_travel[node] - graph.node_travel[s.first_node])
         match = find_in_submap(s.grid, graph.node_points[node], guess, travelled, params, matching)
         if match is not None:

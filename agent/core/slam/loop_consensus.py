@@ -20,6 +20,7 @@ mit-csail five loops to three adjacent submaps all put their nodes 2.3 m along a
 and trusting them raised its error from 0.034 to 0.045 m. Matches against maps built on
 separate visits that agree are independent evidence.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -34,16 +35,16 @@ from protocol.se2 import between, compose, wrap
 class ConsensusParams:
     """When violated loops that agree are trusted (see the module docstring)."""
 
-    min_sigmas: float = 10.0         # a loop violated by more than this (whitened norm) is a candidate
-    min_loops: int = 4               # a trusted group holds at least this many loops ...
-    min_passes: int = 2              # ... to submaps of at least this many separate passes
-    pass_gap: int = 3                # submaps this many indices apart belong to separate passes
-    max_path_m: float = 30.0         # two loops are compared when their nodes are this close along
-                                     # the path, m
-    tolerance_m: float = 0.1         # consistent: the implied and the chain's motion between the two
-                                     # nodes differ by at most this, m ...
-    tolerance_per_m: float = 0.01    # ... plus this per m of path between them, m/m ...
-    tolerance_rad: float = 0.035     # ... and at most this in heading, rad
+    min_sigmas: float = 10.0  # a loop violated by more than this (whitened norm) is a candidate
+    min_loops: int = 4  # a trusted group holds at least this many loops ...
+    min_passes: int = 2  # ... to submaps of at least this many separate passes
+    pass_gap: int = 3  # submaps this many indices apart belong to separate passes
+    max_path_m: float = 30.0  # two loops are compared when their nodes are this close along
+    # the path, m
+    tolerance_m: float = 0.1  # consistent: the implied and the chain's motion between the two
+    # nodes differ by at most this, m ...
+    tolerance_per_m: float = 0.01  # ... plus this per m of path between them, m/m ...
+    tolerance_rad: float = 0.035  # ... and at most this in heading, rad
 
     def __post_init__(self):
         if self.min_loops < 2 or self.min_passes < 1 or self.pass_gap < 1:
@@ -53,8 +54,9 @@ class ConsensusParams:
                 raise ValueError(f"ConsensusParams: {name} must be >= 0")
 
 
-def _consistent_pairs(implied: np.ndarray, chain: np.ndarray, path_m: np.ndarray,
-                      params: ConsensusParams) -> np.ndarray:
+def _consistent_pairs(
+    implied: np.ndarray, chain: np.ndarray, path_m: np.ndarray, params: ConsensusParams
+) -> np.ndarray:
     """[m, m] bool: loops k and l agree (see the module docstring). ``implied`` [m, 3] the
     nodes' map poses the loops imply, ``chain`` [m, 3] their solved poses, ``path_m`` [m]
     the distance travelled at each node."""
@@ -64,8 +66,11 @@ def _consistent_pairs(implied: np.ndarray, chain: np.ndarray, path_m: np.ndarray
         apart = np.abs(path_m - path_m[k])
         off = np.hypot(*(by_loops[:, :2] - by_chain[:, :2]).T)
         turn = np.abs(wrap(by_loops[:, 2] - by_chain[:, 2]))
-        agree[k] = ((apart <= params.max_path_m) & (off <= params.tolerance_m + params.tolerance_per_m * apart)
-                    & (turn <= params.tolerance_rad))
+        agree[k] = (
+            (apart <= params.max_path_m)
+            & (off <= params.tolerance_m + params.tolerance_per_m * apart)
+            & (turn <= params.tolerance_rad)
+        )
     return agree & agree.T
 
 
@@ -90,8 +95,13 @@ def _passes(submaps: np.ndarray, gap: int) -> int:
     return 1 + int(np.count_nonzero(np.diff(s) >= gap))
 
 
-def trusted_loops(node_map: np.ndarray, submap_map: np.ndarray, node_travel: np.ndarray,
-                  constraints: Constraints, params: ConsensusParams) -> np.ndarray:
+def trusted_loops(
+    node_map: np.ndarray,
+    submap_map: np.ndarray,
+    node_travel: np.ndarray,
+    constraints: Constraints,
+    params: ConsensusParams,
+) -> np.ndarray:
     """Indices into ``constraints`` of the loop constraints to trust (empty when no group
     qualifies). ``constraints`` in the SLAM graph's numbering (``pose_graph``: a node is its
     index, submap s is -1 - s; loops are the robust ones from a submap to a node);

@@ -8,6 +8,7 @@ cells). Blending another grid in (a peer's, given ``T_map_peer``) is then: grow 
 peer's transformed bounds, sample the peer's log-odds at this grid's cell centres mapped
 into the peer frame, add, clamp.
 """
+
 from __future__ import annotations
 
 import math
@@ -23,16 +24,16 @@ from protocol.grid import CLAMP_LOGODDS, FREE_LOGODDS, OCC_LOGODDS, GridGeometry
 class MappingParams:
     """How a scan updates the grid."""
 
-    free_logodds: float = FREE_LOGODDS        # log-odds added to a cell a beam passes through (< 0)
-    occupied_logodds: float = OCC_LOGODDS     # log-odds added to the cell a beam ends in (> 0)
-    clamp_logodds: float = CLAMP_LOGODDS      # |log-odds| is clamped to this after each update
+    free_logodds: float = FREE_LOGODDS  # log-odds added to a cell a beam passes through (< 0)
+    occupied_logodds: float = OCC_LOGODDS  # log-odds added to the cell a beam ends in (> 0)
+    clamp_logodds: float = CLAMP_LOGODDS  # |log-odds| is clamped to this after each update
     no_return_free_range_m: float = math.inf  # a no-return beam clears up to min(range_max, this), m
-    ray_step_cells: float = 0.5               # spacing of the samples along a beam, in cells
-    growth_chunk_m: float = 4.0               # the grid grows by whole multiples of this per side, m
-    hit_guard_cells: int = 1                  # cells this close (Chebyshev) to a hit of the scan
-                                              # get no free update from it, cells
-    connect_hits_within_m: float = 0.25       # endpoints of consecutive beams closer than this are
-                                              # joined by a line of occupied cells, m (0: off)
+    ray_step_cells: float = 0.5  # spacing of the samples along a beam, in cells
+    growth_chunk_m: float = 4.0  # the grid grows by whole multiples of this per side, m
+    hit_guard_cells: int = 1  # cells this close (Chebyshev) to a hit of the scan
+    # get no free update from it, cells
+    connect_hits_within_m: float = 0.25  # endpoints of consecutive beams closer than this are
+    # joined by a line of occupied cells, m (0: off)
 
     def __post_init__(self):
         if not self.free_logodds < 0.0 < self.occupied_logodds:
@@ -61,8 +62,10 @@ class LogOddsGrid:
 
     def __post_init__(self):
         if self.logodds.shape != self.geometry.shape or self.logodds.dtype != np.float32:
-            raise ValueError(f"LogOddsGrid: logodds must be float32 {self.geometry.shape}, "
-                             f"got {self.logodds.dtype} {self.logodds.shape}")
+            raise ValueError(
+                f"LogOddsGrid: logodds must be float32 {self.geometry.shape}, "
+                f"got {self.logodds.dtype} {self.logodds.shape}"
+            )
         self.logodds.setflags(write=False)
 
 
@@ -109,15 +112,21 @@ def grown_to_cover(grid: LogOddsGrid, lo_xy, hi_xy, chunk_m: float) -> LogOddsGr
     down, up = pad(-int(r_lo)), pad(int(r_hi) - (g.rows - 1))
     if left == right == down == up == 0:
         return grid
-    geometry = GridGeometry(g.resolution, g.origin_x - left * g.resolution,
-                            g.origin_y - down * g.resolution, g.rows + down + up, g.cols + left + right)
+    geometry = GridGeometry(
+        g.resolution,
+        g.origin_x - left * g.resolution,
+        g.origin_y - down * g.resolution,
+        g.rows + down + up,
+        g.cols + left + right,
+    )
     logodds = np.zeros(geometry.shape, np.float32)
-    logodds[down:down + g.rows, left:left + g.cols] = grid.logodds
+    logodds[down : down + g.rows, left : left + g.cols] = grid.logodds
     return LogOddsGrid(geometry, logodds)
 
 
-def _segment_cells(geometry: GridGeometry, starts: np.ndarray, stops: np.ndarray,
-                   step: float) -> tuple[np.ndarray, np.ndarray]:
+def _segment_cells(
+    geometry: GridGeometry, starts: np.ndarray, stops: np.ndarray, step: float
+) -> tuple[np.ndarray, np.ndarray]:
     """(rows, cols) [k] of the points at distances 0, step, 2 step, ... short of each stop
     from its start (at least the start itself), for segments [n, 2] at once: only the
     points there are, segment after segment (a scan's beams differ in length)."""
@@ -127,10 +136,12 @@ def _segment_cells(geometry: GridGeometry, starts: np.ndarray, stops: np.ndarray
     segment = np.repeat(np.arange(len(starts)), counts)
     j = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
     per_step = (np.where(length > 0.0, step / np.maximum(length, 1e-300), 0.0) / geometry.resolution)[segment]
-    cols = np.floor((starts[segment, 0] - geometry.origin_x) / geometry.resolution
-                    + j * (delta[segment, 0] * per_step)).astype(np.int64)
-    rows = np.floor((starts[segment, 1] - geometry.origin_y) / geometry.resolution
-                    + j * (delta[segment, 1] * per_step)).astype(np.int64)
+    cols = np.floor(
+        (starts[segment, 0] - geometry.origin_x) / geometry.resolution + j * (delta[segment, 0] * per_step)
+    ).astype(np.int64)
+    rows = np.floor(
+        (starts[segment, 1] - geometry.origin_y) / geometry.resolution + j * (delta[segment, 1] * per_step)
+    ).astype(np.int64)
     return rows, cols
 
 
@@ -160,15 +171,18 @@ class ScanFootprint:
     delta: np.ndarray
 
 
-def scan_footprint(lattice: GridGeometry, T_map_robot, ranges, angles, range_max: float,
-                   params: MappingParams) -> ScanFootprint:
+def scan_footprint(
+    lattice: GridGeometry, T_map_robot, ranges, angles, range_max: float, params: MappingParams
+) -> ScanFootprint:
     """The update ``insert_scan`` makes for one scan, on the cells of ``lattice`` (see there)."""
     T = np.asarray(T_map_robot, float)
     ranges = np.asarray(ranges, float)
     angles = np.asarray(angles, float)
     if T.shape != (3,) or ranges.ndim != 1 or ranges.shape != angles.shape:
-        raise ValueError(f"insert_scan: need a pose of 3 and equal 1-D ranges/angles, got "
-                         f"{T.shape}, {ranges.shape}, {angles.shape}")
+        raise ValueError(
+            f"insert_scan: need a pose of 3 and equal 1-D ranges/angles, got "
+            f"{T.shape}, {ranges.shape}, {angles.shape}"
+        )
     hit = ranges < range_max
     free_len = np.where(hit, ranges, min(range_max, params.no_return_free_range_m))
     phi = T[2] + angles
@@ -179,7 +193,7 @@ def scan_footprint(lattice: GridGeometry, T_map_robot, ranges, angles, range_max
     sensor = np.broadcast_to(T[:2], ends.shape)
     free_rows, free_cols = _segment_cells(g, sensor, ends, step)
     sensor_row, sensor_col = g.cell_of(T[:2])
-    free_rows = np.append(free_rows, sensor_row)           # the sensor's own cell is free
+    free_rows = np.append(free_rows, sensor_row)  # the sensor's own cell is free
     free_cols = np.append(free_cols, sensor_col)
     hits = ends[hit]
     hit_rows, hit_cols = g.cell_of(hits)
@@ -199,7 +213,7 @@ def scan_footprint(lattice: GridGeometry, T_map_robot, ranges, angles, range_max
     is_free = np.zeros(size, bool)
     is_free[(free_rows - row0) * width + (free_cols - col0)] = True
     is_free &= ~_dilated(is_hit.reshape(-1, width), params.hit_guard_cells).reshape(-1)
-    delta = (is_free * np.float32(params.free_logodds) + is_hit * np.float32(params.occupied_logodds))
+    delta = is_free * np.float32(params.free_logodds) + is_hit * np.float32(params.occupied_logodds)
     return ScanFootprint(lattice, row0, col0, delta.reshape(height, width))
 
 
@@ -217,12 +231,15 @@ def _placed(grid: LogOddsGrid, footprint: ScanFootprint) -> CellWindow:
 def _corners(footprint: ScanFootprint) -> np.ndarray:
     """Metric centres [2, 2] of the footprint's first and last cells."""
     height, width = footprint.delta.shape
-    return footprint.lattice.center_of(np.array([footprint.row0, footprint.row0 + height - 1]),
-                                       np.array([footprint.col0, footprint.col0 + width - 1]))
+    return footprint.lattice.center_of(
+        np.array([footprint.row0, footprint.row0 + height - 1]),
+        np.array([footprint.col0, footprint.col0 + width - 1]),
+    )
 
 
-def apply_footprints(grid: LogOddsGrid, footprints: Sequence[ScanFootprint],
-                     params: MappingParams) -> tuple[LogOddsGrid, list[CellWindow]]:
+def apply_footprints(
+    grid: LogOddsGrid, footprints: Sequence[ScanFootprint], params: MappingParams
+) -> tuple[LogOddsGrid, list[CellWindow]]:
     """``grid`` grown to hold the ``footprints`` (in whole chunks), updated by each in turn and
     clamped after each, with one copy of the grid; and the window of cells each may have
     changed. ``grid`` itself when there are none. The same as applying them one at a time
@@ -241,8 +258,9 @@ def apply_footprints(grid: LogOddsGrid, footprints: Sequence[ScanFootprint],
     return LogOddsGrid(grid.geometry, logodds), windows
 
 
-def apply_footprint(grid: LogOddsGrid, footprint: ScanFootprint,
-                    params: MappingParams) -> tuple[LogOddsGrid, CellWindow]:
+def apply_footprint(
+    grid: LogOddsGrid, footprint: ScanFootprint, params: MappingParams
+) -> tuple[LogOddsGrid, CellWindow]:
     """``grid`` grown to hold ``footprint`` (in whole chunks), updated by it and clamped, and
     the window of cells that may have changed. The grid's origin must lie whole cells away
     from the footprint's lattice origin."""
@@ -250,8 +268,9 @@ def apply_footprint(grid: LogOddsGrid, footprint: ScanFootprint,
     return grid, window
 
 
-def insert_scan(grid: LogOddsGrid, T_map_robot, ranges, angles, range_max: float,
-                params: MappingParams) -> tuple[LogOddsGrid, CellWindow]:
+def insert_scan(
+    grid: LogOddsGrid, T_map_robot, ranges, angles, range_max: float, params: MappingParams
+) -> tuple[LogOddsGrid, CellWindow]:
     """Integrate one scan taken at pose ``T_map_robot`` (x, y, theta; sensor at the robot
     origin). ``ranges`` [k] m and ``angles`` [k] rad (robot frame) of the beams to use, in
     scan order; a beam reading ``range_max`` or more had no return and only clears free
@@ -265,5 +284,6 @@ def insert_scan(grid: LogOddsGrid, T_map_robot, ranges, angles, range_max: float
     wall do not erode it). Log-odds are then clamped. Returns the new grid (grown if the
     scan reached past the border) and the window of cells that may have changed.
     """
-    return apply_footprint(grid, scan_footprint(grid.geometry, T_map_robot, ranges, angles, range_max,
-                                                params), params)
+    return apply_footprint(
+        grid, scan_footprint(grid.geometry, T_map_robot, ranges, angles, range_max, params), params
+    )

@@ -14,6 +14,7 @@ so a minimum-degree ordering of A^T + A and no pivoting keep its factor sparse: 
 than the default ordering on a 1100-node graph).
 One pose is held fixed (the gauge).
 """
+
 from __future__ import annotations
 
 import math
@@ -30,11 +31,11 @@ from protocol.se2 import wrap
 class PoseGraphParams:
     """Optimiser settings."""
 
-    max_iterations: int = 15        # most Levenberg-Marquardt iterations per solve
-    tolerance: float = 1e-5         # stop when the relative cost decrease is below this
-    huber_scale: float = 3.0        # robust constraints: Huber scale on the whitened residual
-                                    # norm (in standard deviations)
-    initial_damping: float = 1e-4   # Levenberg-Marquardt damping, relative to diag(J^T J)
+    max_iterations: int = 15  # most Levenberg-Marquardt iterations per solve
+    tolerance: float = 1e-5  # stop when the relative cost decrease is below this
+    huber_scale: float = 3.0  # robust constraints: Huber scale on the whitened residual
+    # norm (in standard deviations)
+    initial_damping: float = 1e-4  # Levenberg-Marquardt damping, relative to diag(J^T J)
 
     def __post_init__(self):
         if self.max_iterations < 1:
@@ -58,23 +59,29 @@ class Constraints:
 
     def __post_init__(self):
         m = len(self.a)
-        if not (self.b.shape == (m,) and self.z.shape == (m, 3) and self.sqrt_info.shape == (m, 3, 3)
-                and self.robust.shape == (m,)):
-            raise ValueError(f"Constraints: inconsistent shapes a {self.a.shape}, b {self.b.shape}, "
-                             f"z {self.z.shape}, sqrt_info {self.sqrt_info.shape}, robust {self.robust.shape}")
+        if not (
+            self.b.shape == (m,)
+            and self.z.shape == (m, 3)
+            and self.sqrt_info.shape == (m, 3, 3)
+            and self.robust.shape == (m,)
+        ):
+            raise ValueError(
+                f"Constraints: inconsistent shapes a {self.a.shape}, b {self.b.shape}, "
+                f"z {self.z.shape}, sqrt_info {self.sqrt_info.shape}, robust {self.robust.shape}"
+            )
 
 
 def diagonal_sqrt_info(sigma_xy: float, sigma_theta: float, count: int = 1) -> np.ndarray:
     """[count, 3, 3] whitening of independent errors with standard deviations (m, m, rad)."""
     if not (sigma_xy > 0.0 and sigma_theta > 0.0):
         raise ValueError("diagonal_sqrt_info: standard deviations must be > 0")
-    return np.broadcast_to(np.diag([1.0 / sigma_xy, 1.0 / sigma_xy, 1.0 / sigma_theta]),
-                           (count, 3, 3)).copy()
+    return np.broadcast_to(np.diag([1.0 / sigma_xy, 1.0 / sigma_xy, 1.0 / sigma_theta]), (count, 3, 3)).copy()
 
 
 def concatenated(*parts: Constraints) -> Constraints:
-    return Constraints(*(np.concatenate([getattr(p, f) for p in parts])
-                         for f in ("a", "b", "z", "sqrt_info", "robust")))
+    return Constraints(
+        *(np.concatenate([getattr(p, f) for p in parts]) for f in ("a", "b", "z", "sqrt_info", "robust"))
+    )
 
 
 def _errors(poses: np.ndarray, c: Constraints):
@@ -145,8 +152,9 @@ def optimize(poses, constraints: Constraints, fixed: int, params: PoseGraphParam
             blocks.append(SJ[keep].reshape(-1))
             rows_.append(np.broadcast_to(rows[keep][:, :, None], (keep.sum(), 3, 3)).reshape(-1))
             cols_.append((col0[:, None, None] + np.arange(3)[None, None, :]).repeat(3, axis=1).reshape(-1))
-        return sparse.csr_matrix((np.concatenate(blocks), (np.concatenate(rows_), np.concatenate(cols_))),
-                                 shape=(m3, 3 * (n - 1)))
+        return sparse.csr_matrix(
+            (np.concatenate(blocks), (np.concatenate(rows_), np.concatenate(cols_))), shape=(m3, 3 * (n - 1))
+        )
 
     e, Ja, Jb = _errors(x, c)
     r = np.einsum("mij,mj->mi", c.sqrt_info, e)

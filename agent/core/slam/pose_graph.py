@@ -11,6 +11,7 @@ Solving holds node 0 fixed (the map frame is the odometry frame at the first sca
 solve, a group of violated loops that agree with one another across separate passes
 (``loop_consensus``) loses the robust loss for good, and the graph is solved again.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -26,17 +27,17 @@ from protocol.se2 import between
 class GraphParams:
     """Constraint weights and when to solve; ``solver`` holds the optimiser's own."""
 
-    node_sigma_xy_m: float = 0.02        # std of tracking's relative poses (node to node, node
-                                         # to submap), m
+    node_sigma_xy_m: float = 0.02  # std of tracking's relative poses (node to node, node
+    # to submap), m
     node_sigma_theta_rad: float = 0.005  # ... rad
-    loop_sigma_xy_m: float = 0.03        # std of a loop-closure constraint, m
-    loop_sigma_theta_rad: float = 0.01   # ... rad
-    optimize_every_m: float = 1.0        # with new loop constraints, solve once the robot has
-                                         # travelled this far since the last solve, m ...
-    optimize_every_nodes: int = 2        # ... and at least this many nodes ...
+    loop_sigma_xy_m: float = 0.03  # std of a loop-closure constraint, m
+    loop_sigma_theta_rad: float = 0.01  # ... rad
+    optimize_every_m: float = 1.0  # with new loop constraints, solve once the robot has
+    # travelled this far since the last solve, m ...
+    optimize_every_nodes: int = 2  # ... and at least this many nodes ...
     optimize_every_fraction: float = 0.01  # ... and this fraction of all nodes (a solve costs
-                                           # about linear time in the graph: this bounds its
-                                           # amortised cost per node)
+    # about linear time in the graph: this bounds its
+    # amortised cost per node)
     solver: PoseGraphParams = field(default_factory=PoseGraphParams)
     consensus: ConsensusParams = field(default_factory=ConsensusParams)  # when violated loops are trusted
 
@@ -83,65 +84,124 @@ class SlamGraph:
 
 
 def _one(a: int, b: int, z, sigma_xy: float, sigma_theta: float, robust: bool) -> Constraints:
-    return Constraints(np.array([a]), np.array([b]), np.asarray(z, float).reshape(1, 3),
-                       diagonal_sqrt_info(sigma_xy, sigma_theta), np.array([robust]))
+    return Constraints(
+        np.array([a]),
+        np.array([b]),
+        np.asarray(z, float).reshape(1, 3),
+        diagonal_sqrt_info(sigma_xy, sigma_theta),
+        np.array([robust]),
+    )
 
 
 def first_graph(T_local_robot, points: np.ndarray) -> SlamGraph:
     """A graph of one node at ``T_local_robot`` (= T_map_robot: the frames start equal)."""
-    none = Constraints(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)),
-                       np.zeros((0, 3, 3)), np.zeros(0, bool))
+    none = Constraints(
+        np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0, bool)
+    )
     pose = frozen([T_local_robot])
-    return SlamGraph(pose, pose, frozen([0.0]), (points,), frozen(np.zeros((0, 3))),
-                     np.zeros(0, np.int64), none)
+    return SlamGraph(
+        pose, pose, frozen([0.0]), (points,), frozen(np.zeros((0, 3))), np.zeros(0, np.int64), none
+    )
 
 
 def with_submap(graph: SlamGraph, T_map_submap) -> SlamGraph:
     """``graph`` with one more submap, anchored at ``T_map_submap``."""
-    return SlamGraph(graph.node_local, graph.node_map, graph.node_travel, graph.node_points,
-                     frozen(np.vstack([graph.submap_map.reshape(-1, 3), T_map_submap])),
-                     np.append(graph.submap_last_loop, -1), graph.constraints, graph.loops,
-                     graph.pending_loops, graph.solved_at)
+    return SlamGraph(
+        graph.node_local,
+        graph.node_map,
+        graph.node_travel,
+        graph.node_points,
+        frozen(np.vstack([graph.submap_map.reshape(-1, 3), T_map_submap])),
+        np.append(graph.submap_last_loop, -1),
+        graph.constraints,
+        graph.loops,
+        graph.pending_loops,
+        graph.solved_at,
+    )
 
 
-def with_node(graph: SlamGraph, T_local_robot, T_map_robot, points: np.ndarray,
-              in_submaps: list[tuple[int, np.ndarray]], params: GraphParams) -> SlamGraph:
+def with_node(
+    graph: SlamGraph,
+    T_local_robot,
+    T_map_robot,
+    points: np.ndarray,
+    in_submaps: list[tuple[int, np.ndarray]],
+    params: GraphParams,
+) -> SlamGraph:
     """``graph`` with a new node: ``points`` its endpoints, ``in_submaps`` (submap index,
     anchor T_local_submap) of the submaps it was inserted into."""
     node = graph.nodes
     previous = graph.node_local[-1]
-    new = [_one(node - 1, node, between(previous, T_local_robot), params.node_sigma_xy_m,
-                params.node_sigma_theta_rad, False)]
-    new += [_one(-1 - i, node, between(anchor, T_local_robot), params.node_sigma_xy_m,
-                 params.node_sigma_theta_rad, False) for i, anchor in in_submaps]
+    new = [
+        _one(
+            node - 1,
+            node,
+            between(previous, T_local_robot),
+            params.node_sigma_xy_m,
+            params.node_sigma_theta_rad,
+            False,
+        )
+    ]
+    new += [
+        _one(
+            -1 - i,
+            node,
+            between(anchor, T_local_robot),
+            params.node_sigma_xy_m,
+            params.node_sigma_theta_rad,
+            False,
+        )
+        for i, anchor in in_submaps
+    ]
     travel = graph.node_travel[-1] + float(np.hypot(*between(previous, T_local_robot)[:2]))
-    return SlamGraph(frozen(np.vstack([graph.node_local, T_local_robot])),
-                     frozen(np.vstack([graph.node_map, T_map_robot])),
-                     frozen(np.append(graph.node_travel, travel)), graph.node_points + (points,),
-                     graph.submap_map, graph.submap_last_loop,
-                     concatenated(graph.constraints, *new), graph.loops, graph.pending_loops, graph.solved_at)
+    return SlamGraph(
+        frozen(np.vstack([graph.node_local, T_local_robot])),
+        frozen(np.vstack([graph.node_map, T_map_robot])),
+        frozen(np.append(graph.node_travel, travel)),
+        graph.node_points + (points,),
+        graph.submap_map,
+        graph.submap_last_loop,
+        concatenated(graph.constraints, *new),
+        graph.loops,
+        graph.pending_loops,
+        graph.solved_at,
+    )
 
 
 def with_loops(graph: SlamGraph, loops: list[tuple[int, int, np.ndarray]], params: GraphParams) -> SlamGraph:
     """``graph`` with loop constraints (submap index, node, measured T_submap_node)."""
     if not loops:
         return graph
-    new = [_one(-1 - s, node, z, params.loop_sigma_xy_m, params.loop_sigma_theta_rad, True)
-           for s, node, z in loops]
+    new = [
+        _one(-1 - s, node, z, params.loop_sigma_xy_m, params.loop_sigma_theta_rad, True)
+        for s, node, z in loops
+    ]
     last = graph.submap_last_loop.copy()
     for s, node, _ in loops:
         last[s] = max(last[s], node)
-    return SlamGraph(graph.node_local, graph.node_map, graph.node_travel, graph.node_points,
-                     graph.submap_map, last, concatenated(graph.constraints, *new),
-                     graph.loops + len(loops), graph.pending_loops + len(loops), graph.solved_at)
+    return SlamGraph(
+        graph.node_local,
+        graph.node_map,
+        graph.node_travel,
+        graph.node_points,
+        graph.submap_map,
+        last,
+        concatenated(graph.constraints, *new),
+        graph.loops + len(loops),
+        graph.pending_loops + len(loops),
+        graph.solved_at,
+    )
 
 
 def due(graph: SlamGraph, params: GraphParams) -> bool:
     """New loop constraints wait and the last solve is old enough (``GraphParams``)."""
     wait = max(params.optimize_every_nodes, params.optimize_every_fraction * graph.nodes)
     travelled = graph.node_travel[-1] - graph.node_travel[graph.solved_at]
-    return (graph.pending_loops > 0 and graph.nodes - 1 - graph.solved_at >= wait
-            and travelled >= params.optimize_every_m)
+    return (
+        graph.pending_loops > 0
+        and graph.nodes - 1 - graph.solved_at >= wait
+        and travelled >= params.optimize_every_m
+    )
 
 
 def solved(graph: SlamGraph, params: GraphParams) -> SlamGraph:
@@ -151,11 +211,21 @@ def solved(graph: SlamGraph, params: GraphParams) -> SlamGraph:
     c = graph.constraints
 
     def index(k):
-        return np.where(k >= 0, k, n - 1 - k)          # submap s (k = -1 - s) -> n + s
+        return np.where(k >= 0, k, n - 1 - k)  # submap s (k = -1 - s) -> n + s
 
     def optimized(poses, constraints: Constraints) -> np.ndarray:
-        return optimize(poses, Constraints(index(constraints.a), index(constraints.b), constraints.z,
-                                           constraints.sqrt_info, constraints.robust), 0, params.solver)
+        return optimize(
+            poses,
+            Constraints(
+                index(constraints.a),
+                index(constraints.b),
+                constraints.z,
+                constraints.sqrt_info,
+                constraints.robust,
+            ),
+            0,
+            params.solver,
+        )
 
     out = optimized(np.vstack([graph.node_map, graph.submap_map.reshape(-1, 3)]), c)
     trusted = trusted_loops(out[:n], out[n:], graph.node_travel, c, params.consensus)
@@ -164,5 +234,15 @@ def solved(graph: SlamGraph, params: GraphParams) -> SlamGraph:
         robust[trusted] = False
         c = Constraints(c.a, c.b, c.z, c.sqrt_info, robust)
         out = optimized(out, c)
-    return SlamGraph(graph.node_local, frozen(out[:n]), graph.node_travel, graph.node_points,
-                     frozen(out[n:]), graph.submap_last_loop, c, graph.loops, 0, n - 1)
+    return SlamGraph(
+        graph.node_local,
+        frozen(out[:n]),
+        graph.node_travel,
+        graph.node_points,
+        frozen(out[n:]),
+        graph.submap_last_loop,
+        c,
+        graph.loops,
+        0,
+        n - 1,
+    )

@@ -13,6 +13,7 @@ Cells are addressed on the map frame's lattice of whole multiples of the resolut
 cell (i, j) of lattice row i and column j has its centre at ((j + 1/2) r, (i + 1/2) r)), so
 a part's samples do not depend on how far the map happens to extend.
 """
+
 from __future__ import annotations
 
 import math
@@ -25,11 +26,11 @@ from protocol.grid import GridGeometry
 from agent.core.slam.mapping import LogOddsGrid
 from protocol.se2 import inverse
 
-Part = tuple[LogOddsGrid, np.ndarray]     # (grid in its own frame, T_map_part)
-Window = tuple[int, int, int, int]        # lattice rows [r0, r1) and columns [c0, c1)
+Part = tuple[LogOddsGrid, np.ndarray]  # (grid in its own frame, T_map_part)
+Window = tuple[int, int, int, int]  # lattice rows [r0, r1) and columns [c0, c1)
 
 
-FIXED_POINT = 2.0 ** 12        # the canvas sums log-odds in units of 1 / FIXED_POINT
+FIXED_POINT = 2.0**12  # the canvas sums log-odds in units of 1 / FIXED_POINT
 
 
 @dataclass(frozen=True)
@@ -44,8 +45,10 @@ class Canvas:
 
     def __post_init__(self):
         if self.total.shape != self.geometry.shape or self.total.dtype != np.int32:
-            raise ValueError(f"Canvas: total must be int32 {self.geometry.shape}, got {self.total.dtype} "
-                             f"{self.total.shape}")
+            raise ValueError(
+                f"Canvas: total must be int32 {self.geometry.shape}, got {self.total.dtype} "
+                f"{self.total.shape}"
+            )
         self.total.setflags(write=False)
 
     def clamped(self, clamp_logodds: float) -> LogOddsGrid:
@@ -91,8 +94,12 @@ def _box(part: Part) -> Window:
     xs = T[0] + cos * corners[:, 0] - sin * corners[:, 1]
     ys = T[1] + sin * corners[:, 0] + cos * corners[:, 1]
     res = g.resolution
-    return (int(math.floor(ys.min() / res)), int(math.ceil(ys.max() / res)),
-            int(math.floor(xs.min() / res)), int(math.ceil(xs.max() / res)))
+    return (
+        int(math.floor(ys.min() / res)),
+        int(math.ceil(ys.max() / res)),
+        int(math.floor(xs.min() / res)),
+        int(math.ceil(xs.max() / res)),
+    )
 
 
 def _intersection(a: Window, b: Window) -> Window | None:
@@ -101,8 +108,12 @@ def _intersection(a: Window, b: Window) -> Window | None:
 
 
 def _hull(windows: Sequence[Window]) -> Window:
-    return (min(w[0] for w in windows), max(w[1] for w in windows),
-            min(w[2] for w in windows), max(w[3] for w in windows))
+    return (
+        min(w[0] for w in windows),
+        max(w[1] for w in windows),
+        min(w[2] for w in windows),
+        max(w[3] for w in windows),
+    )
 
 
 def _area(w: Window) -> int:
@@ -117,14 +128,14 @@ def _samples(part: Part, window: Window) -> np.ndarray:
     r0, r1, c0, c1 = window
     if _is_identity_on_lattice(T, res):
         gr0, gc0 = _lattice_offset(part)
-        return grid.logodds[r0 - gr0:r1 - gr0, c0 - gc0:c1 - gc0]
+        return grid.logodds[r0 - gr0 : r1 - gr0, c0 - gc0 : c1 - gc0]
     xs = (np.arange(c0, c1) + 0.5) * res
     ys = (np.arange(r0, r1) + 0.5) * res
     T_part_map = inverse(T)
     cos, sin = math.cos(T_part_map[2]), math.sin(T_part_map[2])
     # Source cell of each map cell centre, separably: u = a + cos x - sin y, v = b + sin x + cos y.
-    u = ((T_part_map[0] - g.origin_x) / res + (cos / res) * xs[None, :] - (sin / res) * ys[:, None])
-    v = ((T_part_map[1] - g.origin_y) / res + (sin / res) * xs[None, :] + (cos / res) * ys[:, None])
+    u = (T_part_map[0] - g.origin_x) / res + (cos / res) * xs[None, :] - (sin / res) * ys[:, None]
+    v = (T_part_map[1] - g.origin_y) / res + (sin / res) * xs[None, :] + (cos / res) * ys[:, None]
     # floor(u) lies in [0, cols) exactly when u does, and equals int(u) there; a centre
     # outside the part reads the unknown cell appended after its last one.
     outside = (u < 0.0) | (u >= g.cols) | (v < 0.0) | (v >= g.rows)
@@ -153,7 +164,7 @@ def _add(total: np.ndarray, at: Window, part: Part, box: Window, sign: int) -> N
         return
     r0, r1, c0, c1 = window
     fixed = np.rint(_samples(part, window) * np.float32(FIXED_POINT)).astype(np.int32)
-    out = total[r0 - at[0]:r1 - at[0], c0 - at[2]:c1 - at[2]]
+    out = total[r0 - at[0] : r1 - at[0], c0 - at[2] : c1 - at[2]]
     if sign > 0:
         out += fixed
     else:
@@ -161,7 +172,9 @@ def _add(total: np.ndarray, at: Window, part: Part, box: Window, sign: int) -> N
 
 
 def _canvas(total: np.ndarray, at: Window, res: float, parts: Sequence[Part]) -> Canvas:
-    return Canvas(GridGeometry(res, at[2] * res, at[0] * res, at[1] - at[0], at[3] - at[2]), total, tuple(parts))
+    return Canvas(
+        GridGeometry(res, at[2] * res, at[0] * res, at[1] - at[0], at[3] - at[2]), total, tuple(parts)
+    )
 
 
 def painted(parts: Sequence[Part]) -> Canvas:
@@ -187,8 +200,12 @@ def repainted(canvas: Canvas, parts: Sequence[Part]) -> Canvas:
     if len(parts) < len(canvas.parts) or not math.isclose(res, canvas.geometry.resolution):
         raise ValueError("repainted: the parts must extend the canvas's parts at its resolution")
     boxes = [_box(p) for p in parts]
-    changed = [i for i, part in enumerate(parts) if i >= len(canvas.parts) or not (
-        canvas.parts[i][0] is part[0] and np.array_equal(canvas.parts[i][1], part[1]))]
+    changed = [
+        i
+        for i, part in enumerate(parts)
+        if i >= len(canvas.parts)
+        or not (canvas.parts[i][0] is part[0] and np.array_equal(canvas.parts[i][1], part[1]))
+    ]
     old_boxes = {i: _box(canvas.parts[i]) for i in changed if i < len(canvas.parts)}
     if sum(map(_area, old_boxes.values())) + sum(_area(boxes[i]) for i in changed) >= sum(map(_area, boxes)):
         return painted(parts)
@@ -200,8 +217,9 @@ def repainted(canvas: Canvas, parts: Sequence[Part]) -> Canvas:
     kept = _intersection(old_at, at)
     if kept is not None:
         r0, r1, c0, c1 = kept
-        total[r0 - at[0]:r1 - at[0], c0 - at[2]:c1 - at[2]] = \
-            canvas.total[r0 - old_at[0]:r1 - old_at[0], c0 - old_at[2]:c1 - old_at[2]]
+        total[r0 - at[0] : r1 - at[0], c0 - at[2] : c1 - at[2]] = canvas.total[
+            r0 - old_at[0] : r1 - old_at[0], c0 - old_at[2] : c1 - old_at[2]
+        ]
     for i in changed:
         if i in old_boxes:
             _add(total, at, canvas.parts[i], old_boxes[i], -1)

@@ -31,6 +31,7 @@ repaint of step 4. A robot that reads it at every scan gets what eager drawing g
 that reads it now and then (a log replay: maps for snapshots and merges) skips the copies
 and renders in between (on fr-campus half of the SLAM's CPU).
 """
+
 from __future__ import annotations
 
 import math
@@ -43,11 +44,25 @@ from agent.core.slam.appendlog import AppendLog
 from protocol.grid import GridGeometry
 from agent.core.slam.loop_closure import LoopParams, closed_loops
 from agent.core.slam.mapping import LogOddsGrid, ScanFootprint, apply_footprints, scan_footprint
-from agent.core.slam.matching.scan_matcher import (LikelihoodField, MatchParams, field_from_grid, refreshed_field,
-                                  scan_points)
+from agent.core.slam.matching.scan_matcher import (
+    LikelihoodField,
+    MatchParams,
+    field_from_grid,
+    refreshed_field,
+    scan_points,
+)
 from protocol.se2 import between, compose, inverse
-from agent.core.slam.pose_graph import (GraphParams, SlamGraph, due, first_graph, frozen, solved, with_loops,
-                                  with_node, with_submap)
+from agent.core.slam.pose_graph import (
+    GraphParams,
+    SlamGraph,
+    due,
+    first_graph,
+    frozen,
+    solved,
+    with_loops,
+    with_node,
+    with_submap,
+)
 from agent.core.slam.render import Canvas, Part, painted, repainted
 from agent.core.slam.submaps import Submap, SubmapParams, active, new_submap, submap_correction
 from agent.core.slam.submaps import with_node as submaps_with_node
@@ -58,15 +73,15 @@ from agent.core.slam.tracking import Prediction, TrackingParams, predict, track,
 class SlamParams:
     """SLAM settings; the components hold their own."""
 
-    min_range_m: float = 0.1               # beams shorter than this are ignored (self-hits), m
-    max_range_m: float = 50.0              # readings beyond this count as no return (real lasers
-                                           # see far; far endpoints cost time and add little), m
-    insert_min_distance_m: float = 0.2     # a new node once moved this far since the last node, m
-    insert_min_rotation_rad: float = 0.2   # ... or turned this much, rad
-    node_voxel_m: float = 0.1              # a node keeps one endpoint per voxel for loop search, m
-    redraw_tolerance_m: float = 0.025      # after a solve a submap is repainted only if one of its nodes
-                                           # moved a point ``redraw_reach_m`` from it more than this, m
-    redraw_reach_m: float = 10.0           # ... m
+    min_range_m: float = 0.1  # beams shorter than this are ignored (self-hits), m
+    max_range_m: float = 50.0  # readings beyond this count as no return (real lasers
+    # see far; far endpoints cost time and add little), m
+    insert_min_distance_m: float = 0.2  # a new node once moved this far since the last node, m
+    insert_min_rotation_rad: float = 0.2  # ... or turned this much, rad
+    node_voxel_m: float = 0.1  # a node keeps one endpoint per voxel for loop search, m
+    redraw_tolerance_m: float = 0.025  # after a solve a submap is repainted only if one of its nodes
+    # moved a point ``redraw_reach_m`` from it more than this, m
+    redraw_reach_m: float = 10.0  # ... m
     tracking: TrackingParams = field(default_factory=TrackingParams)
     submaps: SubmapParams = field(default_factory=SubmapParams)
     loop: LoopParams = field(default_factory=LoopParams)
@@ -75,8 +90,13 @@ class SlamParams:
     def __post_init__(self):
         if not (self.max_range_m > 0.0 and self.node_voxel_m > 0.0):
             raise ValueError("SlamParams: max_range_m and node_voxel_m must be > 0")
-        for name in ("min_range_m", "insert_min_distance_m", "insert_min_rotation_rad",
-                     "redraw_tolerance_m", "redraw_reach_m"):
+        for name in (
+            "min_range_m",
+            "insert_min_distance_m",
+            "insert_min_rotation_rad",
+            "redraw_tolerance_m",
+            "redraw_reach_m",
+        ):
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f"SlamParams: {name} must be >= 0")
 
@@ -85,7 +105,7 @@ class SlamParams:
         return self.tracking.matching
 
 
-MAX_PENDING_DRAWS = 4     # scans drawn into a map nobody read; one more and the next read repaints
+MAX_PENDING_DRAWS = 4  # scans drawn into a map nobody read; one more and the next read repaints
 
 
 @dataclass(frozen=True)
@@ -134,8 +154,15 @@ class SlamState:
 
     @cached_property
     def _map(self) -> tuple[LogOddsGrid, Canvas | None, np.ndarray]:
-        return _materialized(self.map_base, self.map_pending, self.map_canvas, self.map_drawn, self.submaps,
-                             self.graph, self.params)
+        return _materialized(
+            self.map_base,
+            self.map_pending,
+            self.map_canvas,
+            self.map_drawn,
+            self.submaps,
+            self.graph,
+            self.params,
+        )
 
     @property
     def grid(self) -> LogOddsGrid:
@@ -191,8 +218,9 @@ def _checked(ranges, angles, range_max, odom_pose):
     angles = np.asarray(angles, float)
     odom = np.asarray(odom_pose, float)
     if ranges.ndim != 1 or ranges.shape != angles.shape:
-        raise ValueError(f"slam_step: ranges {ranges.shape} and angles {angles.shape} "
-                         "must be equal 1-D shapes")
+        raise ValueError(
+            f"slam_step: ranges {ranges.shape} and angles {angles.shape} must be equal 1-D shapes"
+        )
     if not (math.isfinite(range_max) and range_max > 0.0):
         raise ValueError(f"slam_step: range_max must be finite and > 0, got {range_max}")
     if np.isnan(ranges).any() or (ranges < 0.0).any():
@@ -200,8 +228,7 @@ def _checked(ranges, angles, range_max, odom_pose):
     if not np.isfinite(angles).all():
         raise ValueError("slam_step: beam angles must be finite")
     if odom.shape != (3,) or not np.isfinite(odom).all():
-        raise ValueError(f"slam_step: odom_pose must be 3 finite numbers (x, y, theta), "
-                         f"got {odom_pose!r}")
+        raise ValueError(f"slam_step: odom_pose must be 3 finite numbers (x, y, theta), got {odom_pose!r}")
     return np.minimum(ranges, range_max), angles, odom
 
 
@@ -211,9 +238,28 @@ def _first_state(ranges, angles, range_max, odom, points, params: SlamParams) ->
     submaps, _ = submaps_with_node((blank,), footprint, 0, odom, params.submaps)
     graph = with_submap(first_graph(odom, voxel_filtered(points, params.node_voxel_m)), odom)
     pose = frozen(odom)
-    return SlamState(pose, pose, submaps[0].grid, frozen([odom]), (), None, pose, frozen(np.zeros(3)),
-                     frozen([odom, odom]), submaps, field_from_grid(submaps[0].grid, params.matching), graph,
-                     AppendLog(4).appended([0.0, 0.0, 0.0, 0.0]), params, math.nan, 0.0, 1, 1, 0, 0)
+    return SlamState(
+        pose,
+        pose,
+        submaps[0].grid,
+        frozen([odom]),
+        (),
+        None,
+        pose,
+        frozen(np.zeros(3)),
+        frozen([odom, odom]),
+        submaps,
+        field_from_grid(submaps[0].grid, params.matching),
+        graph,
+        AppendLog(4).appended([0.0, 0.0, 0.0, 0.0]),
+        params,
+        math.nan,
+        0.0,
+        1,
+        1,
+        0,
+        0,
+    )
 
 
 def _part(submaps: tuple[Submap, ...], graph: SlamGraph, i: int) -> Part:
@@ -225,8 +271,9 @@ def _painted_map(submaps: tuple[Submap, ...], graph: SlamGraph) -> Canvas:
     return painted([_part(submaps, graph, i) for i in range(0, len(submaps), 2)])
 
 
-def _repainted_map(canvas: Canvas | None, submaps: tuple[Submap, ...], graph: SlamGraph, drawn: np.ndarray,
-                   moved: np.ndarray) -> tuple[Canvas, np.ndarray]:
+def _repainted_map(
+    canvas: Canvas | None, submaps: tuple[Submap, ...], graph: SlamGraph, drawn: np.ndarray, moved: np.ndarray
+) -> tuple[Canvas, np.ndarray]:
     """(canvas, drawn poses) after a solve that ``moved`` [N] some nodes beyond the redraw
     tolerance: an even submap holding such a node, or whose grid changed since it was drawn,
     is drawn at the graph's pose (and its nodes' drawn poses become theirs); the others stay
@@ -258,9 +305,15 @@ def _moved(drawn: np.ndarray, graph: SlamGraph, params: SlamParams) -> np.ndarra
     return _redraw_offset(between(drawn, graph.node_map).reshape(-1, 3), params) > params.redraw_tolerance_m
 
 
-def _materialized(base: LogOddsGrid, pending: tuple[ScanFootprint, ...] | None, canvas: Canvas | None,
-                  drawn: np.ndarray, submaps: tuple[Submap, ...], graph: SlamGraph,
-                  params: SlamParams) -> tuple[LogOddsGrid, Canvas | None, np.ndarray]:
+def _materialized(
+    base: LogOddsGrid,
+    pending: tuple[ScanFootprint, ...] | None,
+    canvas: Canvas | None,
+    drawn: np.ndarray,
+    submaps: tuple[Submap, ...],
+    graph: SlamGraph,
+    params: SlamParams,
+) -> tuple[LogOddsGrid, Canvas | None, np.ndarray]:
     """(map, canvas, drawn poses): ``base`` with the ``pending`` footprints drawn in, or,
     when ``pending`` is None, the map repainted from the submaps where they moved or
     changed (``_repainted_map``)."""
@@ -270,7 +323,9 @@ def _materialized(base: LogOddsGrid, pending: tuple[ScanFootprint, ...] | None, 
     return canvas.clamped(params.submaps.mapping.clamp_logodds), canvas, drawn
 
 
-def _map_now(state: SlamState) -> tuple[LogOddsGrid, tuple[ScanFootprint, ...] | None, Canvas | None, np.ndarray]:
+def _map_now(
+    state: SlamState,
+) -> tuple[LogOddsGrid, tuple[ScanFootprint, ...] | None, Canvas | None, np.ndarray]:
     """(base, pending, canvas, drawn) to build on: the materialized map if it was read."""
     if "_map" in state.__dict__:
         grid, canvas, drawn = state._map
@@ -278,8 +333,16 @@ def _map_now(state: SlamState) -> tuple[LogOddsGrid, tuple[ScanFootprint, ...] |
     return state.map_base, state.map_pending, state.map_canvas, state.map_drawn
 
 
-def _map_footprint(lattice: GridGeometry, footprint: ScanFootprint, T_map_local, local, ranges, angles,
-                   range_max, params: SlamParams) -> tuple[ScanFootprint, np.ndarray]:
+def _map_footprint(
+    lattice: GridGeometry,
+    footprint: ScanFootprint,
+    T_map_local,
+    local,
+    ranges,
+    angles,
+    range_max,
+    params: SlamParams,
+) -> tuple[ScanFootprint, np.ndarray]:
     """The node's scan as a footprint on the map's ``lattice``, and the map pose it is drawn
     at. When ``T_map_local`` is within the redraw tolerance of a whole-cell shift, the local
     ``footprint`` is reused, shifted; else the scan is traced at T_map_local * local."""
@@ -288,33 +351,40 @@ def _map_footprint(lattice: GridGeometry, footprint: ScanFootprint, T_map_local,
     off = _redraw_offset([*(np.asarray(T_map_local[:2]) - cells * res), float(T_map_local[2])], params)
     if off <= params.redraw_tolerance_m:
         lat = footprint.lattice
-        shifted = replace(footprint, lattice=GridGeometry(res, lat.origin_x + cells[0] * res,
-                                                          lat.origin_y + cells[1] * res, 1, 1))
+        shifted = replace(
+            footprint,
+            lattice=GridGeometry(res, lat.origin_x + cells[0] * res, lat.origin_y + cells[1] * res, 1, 1),
+        )
         return shifted, compose([cells[0] * res, cells[1] * res, 0.0], local)
     T_map_robot = compose(T_map_local, local)
-    return scan_footprint(lattice, T_map_robot, ranges, angles, range_max, params.submaps.mapping), T_map_robot
+    return scan_footprint(
+        lattice, T_map_robot, ranges, angles, range_max, params.submaps.mapping
+    ), T_map_robot
 
 
-def _node_added(state: SlamState, local: np.ndarray, ranges, angles, range_max, points,
-                params: SlamParams):
+def _node_added(state: SlamState, local: np.ndarray, ranges, angles, range_max, points, params: SlamParams):
     """(submaps, tracking field, map base, pending footprints, drawn poses, canvas, graph,
     T_map_local) once the scan at ``local`` became a node."""
     node = state.graph.nodes
     T_map_local = state.T_map_local
     T_map_robot = compose(T_map_local, local)
     tracked = active(state.submaps, params.submaps)[0]
-    footprint = scan_footprint(state.submaps[tracked].grid.geometry, local, ranges, angles, range_max,
-                               params.submaps.mapping)
+    footprint = scan_footprint(
+        state.submaps[tracked].grid.geometry, local, ranges, angles, range_max, params.submaps.mapping
+    )
     submaps, changed = submaps_with_node(state.submaps, footprint, node, local, params.submaps)
     now_tracked = active(submaps, params.submaps)[0]
     if now_tracked == tracked:
-        tracking_field = refreshed_field(state.tracking_field, submaps[tracked].grid, changed, params.matching)
+        tracking_field = refreshed_field(
+            state.tracking_field, submaps[tracked].grid, changed, params.matching
+        )
     else:
         tracking_field = field_from_grid(submaps[now_tracked].grid, params.matching)
     base, pending, canvas, drawn = _map_now(state)
     if pending is not None and len(pending) < MAX_PENDING_DRAWS:
-        drawing, drawn_pose = _map_footprint(base.geometry, footprint, T_map_local, local, ranges, angles,
-                                             range_max, params)
+        drawing, drawn_pose = _map_footprint(
+            base.geometry, footprint, T_map_local, local, ranges, angles, range_max, params
+        )
         pending = pending + (drawing,)
     else:
         pending, drawn_pose = None, T_map_robot
@@ -322,21 +392,33 @@ def _node_added(state: SlamState, local: np.ndarray, ranges, angles, range_max, 
     for _ in range(len(submaps) - len(state.submaps)):
         graph = with_submap(graph, T_map_robot)
     own = [i for i, s in enumerate(submaps) if s.first_node <= node < s.first_node + s.nodes]
-    graph = with_node(graph, local, T_map_robot, voxel_filtered(points, params.node_voxel_m),
-                      [(i, submaps[i].anchor) for i in own], params.graph)
-    graph = with_loops(graph, closed_loops(graph, submaps, node, own, params.submaps.nodes_per_submap,
-                                           params.loop, params.matching), params.graph)
+    graph = with_node(
+        graph,
+        local,
+        T_map_robot,
+        voxel_filtered(points, params.node_voxel_m),
+        [(i, submaps[i].anchor) for i in own],
+        params.graph,
+    )
+    graph = with_loops(
+        graph,
+        closed_loops(
+            graph, submaps, node, own, params.submaps.nodes_per_submap, params.loop, params.matching
+        ),
+        params.graph,
+    )
     drawn = frozen(np.vstack([drawn, drawn_pose]))
     if due(graph, params.graph):
         graph = solved(graph, params.graph)
         T_map_local = frozen(compose(graph.node_map[-1], inverse(local)))
         if _moved(drawn, graph, params).any():
-            pending = None          # the next read repaints where the solve moved the map
+            pending = None  # the next read repaints where the solve moved the map
     return submaps, tracking_field, base, pending, drawn, canvas, graph, T_map_local
 
 
-def slam_step(state: SlamState | None, ranges, angles, range_max: float, odom_pose,
-              params: SlamParams) -> SlamState:
+def slam_step(
+    state: SlamState | None, ranges, angles, range_max: float, odom_pose, params: SlamParams
+) -> SlamState:
     """Process one scan. ``state`` is None for the first scan. ``ranges`` [k] m (a beam
     reading ``range_max`` or +inf had no return), ``angles`` [k] rad in the robot frame,
     ``odom_pose`` (x, y, theta) the odometry pose at capture time."""
@@ -349,22 +431,27 @@ def slam_step(state: SlamState | None, ranges, angles, range_max: float, odom_po
     if state is None:
         return _first_state(ranges, angles, range_max, odom, points, params)
 
-    prediction: Prediction = predict(state.odom_anchor[0], state.odom_anchor[1], state.odom_pose,
-                                     state.local_pose, odom, params.tracking)
+    prediction: Prediction = predict(
+        state.odom_anchor[0], state.odom_anchor[1], state.odom_pose, state.local_pose, odom, params.tracking
+    )
     tracked_submap = state.submaps[active(state.submaps, params.submaps)[0]]
-    tracked = track(tracked_submap.grid, state.tracking_field, points, prediction, state.lost_travel_m,
-                    params.tracking)
+    tracked = track(
+        tracked_submap.grid, state.tracking_field, points, prediction, state.lost_travel_m, params.tracking
+    )
     local = frozen(tracked.pose if tracked.pose is not None else prediction.pose)
     good = tracked.pose is not None and tracked.quality >= params.tracking.good_match_quality
     lost_travel = 0.0 if good else state.lost_travel_m + prediction.driven_m
 
     moved = between(state.last_insert_pose, local)
-    far_enough = (math.hypot(moved[0], moved[1]) >= params.insert_min_distance_m
-                  or abs(moved[2]) >= params.insert_min_rotation_rad)
+    far_enough = (
+        math.hypot(moved[0], moved[1]) >= params.insert_min_distance_m
+        or abs(moved[2]) >= params.insert_min_rotation_rad
+    )
     # A scan that contradicts the map stays out of it; one that sees only new ground goes in.
     if far_enough and (good or tracked.mapped < params.tracking.min_match_points):
         submaps, tracking_field, base, pending, drawn, canvas, graph, T_map_local = _node_added(
-            state, local, ranges, angles, range_max, points, params)
+            state, local, ranges, angles, range_max, points, params
+        )
         inserted = state.inserted + 1
         log = state.trajectory_log.appended([graph.nodes - 1, 0.0, 0.0, 0.0])
     else:
@@ -373,10 +460,28 @@ def slam_step(state: SlamState | None, ranges, angles, range_max: float, odom_po
         T_map_local, inserted = state.T_map_local, state.inserted
         log = state.trajectory_log.appended([graph.nodes - 1, *between(graph.node_local[-1], local)])
     anchor = frozen([odom, local]) if prediction.live else state.odom_anchor
-    return SlamState(frozen(compose(T_map_local, local)), frozen(odom), base, drawn, pending, canvas, local,
-                     T_map_local, anchor, submaps, tracking_field, graph, log, params, tracked.quality,
-                     lost_travel, state.scans + 1, inserted, state.rejected + int(tracked.pose is None),
-                     state.searched + tracked.searched)
+    return SlamState(
+        frozen(compose(T_map_local, local)),
+        frozen(odom),
+        base,
+        drawn,
+        pending,
+        canvas,
+        local,
+        T_map_local,
+        anchor,
+        submaps,
+        tracking_field,
+        graph,
+        log,
+        params,
+        tracked.quality,
+        lost_travel,
+        state.scans + 1,
+        inserted,
+        state.rejected + int(tracked.pose is None),
+        state.searched + tracked.searched,
+    )
 
 
 def finished(state: SlamState, params: SlamParams) -> SlamState:
@@ -389,6 +494,14 @@ def finished(state: SlamState, params: SlamParams) -> SlamState:
     last_node = graph.node_local[-1]
     T_map_local = frozen(compose(graph.node_map[-1], inverse(last_node)))
     canvas = _painted_map(state.submaps, graph)
-    return replace(state, pose=frozen(compose(T_map_local, state.local_pose)),
-                   map_base=canvas.clamped(params.submaps.mapping.clamp_logodds), map_drawn=graph.node_map,
-                   map_pending=(), map_canvas=canvas, T_map_local=T_map_local, graph=graph, params=params)
+    return replace(
+        state,
+        pose=frozen(compose(T_map_local, state.local_pose)),
+        map_base=canvas.clamped(params.submaps.mapping.clamp_logodds),
+        map_drawn=graph.node_map,
+        map_pending=(),
+        map_canvas=canvas,
+        T_map_local=T_map_local,
+        graph=graph,
+        params=params,
+    )

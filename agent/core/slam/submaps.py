@@ -17,6 +17,7 @@ The map frame grid is the sum of the log-odds of a set of submaps that holds eve
 once, each resampled (nearest cell) into the map frame by its correction, then clamped
 (``render``).
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -25,8 +26,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from protocol.grid import GridGeometry
-from agent.core.slam.mapping import (CellWindow, LogOddsGrid, MappingParams, ScanFootprint, apply_footprint,
-                                empty_grid)
+from agent.core.slam.mapping import (
+    CellWindow,
+    LogOddsGrid,
+    MappingParams,
+    ScanFootprint,
+    apply_footprint,
+    empty_grid,
+)
 from protocol.se2 import compose, inverse
 
 
@@ -34,12 +41,12 @@ from protocol.se2 import compose, inverse
 class SubmapParams:
     """Submap settings; ``mapping`` says how a scan updates a grid."""
 
-    resolution_m: float = 0.05          # cell size, m
-    initial_half_size_m: float = 6.0    # a new submap: a square of side ~2x this, m (it grows)
-    nodes_per_submap: int = 40          # scan nodes per submap (a new one starts every half), >= 2
+    resolution_m: float = 0.05  # cell size, m
+    initial_half_size_m: float = 6.0  # a new submap: a square of side ~2x this, m (it grows)
+    nodes_per_submap: int = 40  # scan nodes per submap (a new one starts every half), >= 2
     mapping: MappingParams = field(default_factory=lambda: MappingParams(no_return_free_range_m=10.0))
-                                        # no-return beams clear at most 10 m: a real laser's
-                                        # max-range reading is no proof of free space far off
+    # no-return beams clear at most 10 m: a real laser's
+    # max-range reading is no proof of free space far off
 
     def __post_init__(self):
         if not (self.resolution_m > 0.0 and self.initial_half_size_m > 0.0):
@@ -66,10 +73,17 @@ def cropped(grid: LogOddsGrid) -> LogOddsGrid:
     cols = np.flatnonzero(np.any(grid.logodds != 0.0, axis=0))
     g = grid.geometry
     if len(rows) == 0:
-        return LogOddsGrid(GridGeometry(g.resolution, g.origin_x, g.origin_y, 1, 1), np.zeros((1, 1), np.float32))
+        return LogOddsGrid(
+            GridGeometry(g.resolution, g.origin_x, g.origin_y, 1, 1), np.zeros((1, 1), np.float32)
+        )
     r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
-    geometry = GridGeometry(g.resolution, g.origin_x + c0 * g.resolution, g.origin_y + r0 * g.resolution,
-                            int(r1 - r0), int(c1 - c0))
+    geometry = GridGeometry(
+        g.resolution,
+        g.origin_x + c0 * g.resolution,
+        g.origin_y + r0 * g.resolution,
+        int(r1 - r0),
+        int(c1 - c0),
+    )
     return LogOddsGrid(geometry, grid.logodds[r0:r1, c0:c1].copy())
 
 
@@ -83,18 +97,22 @@ def new_submap(T_local_robot, first_node: int, params: SubmapParams) -> Submap:
     """An empty submap anchored at ``T_local_robot`` whose first node will be ``first_node``."""
     anchor = np.array(T_local_robot, float)
     anchor.setflags(write=False)
-    return Submap(empty_grid(params.resolution_m, anchor[:2], params.initial_half_size_m), anchor, first_node, 0)
+    return Submap(
+        empty_grid(params.resolution_m, anchor[:2], params.initial_half_size_m), anchor, first_node, 0
+    )
 
 
 def active(submaps: Sequence[Submap], params: SubmapParams) -> list[int]:
     """Indices of the submaps still taking scans (the last one or two), oldest first; the
     first is the one tracking matches against."""
-    return [i for i in range(max(0, len(submaps) - 2), len(submaps))
-            if submaps[i].nodes < params.nodes_per_submap]
+    return [
+        i for i in range(max(0, len(submaps) - 2), len(submaps)) if submaps[i].nodes < params.nodes_per_submap
+    ]
 
 
-def with_node(submaps: tuple[Submap, ...], footprint: ScanFootprint, node: int, T_local_robot,
-              params: SubmapParams) -> tuple[tuple[Submap, ...], CellWindow]:
+def with_node(
+    submaps: tuple[Submap, ...], footprint: ScanFootprint, node: int, T_local_robot, params: SubmapParams
+) -> tuple[tuple[Submap, ...], CellWindow]:
     """The submaps after node ``node`` (taken at ``T_local_robot``, its scan's update
     ``footprint`` on the local lattice) joined them: a new submap starts when the newest
     holds half a submap; the node goes into every active submap; a submap that is full is

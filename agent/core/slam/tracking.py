@@ -18,6 +18,7 @@ field), the pose stays where odometry put it instead of sliding to the window's 
 Quality is the inlier fraction of the endpoints that fall in *mapped* space: endpoints in
 unknown space say nothing for or against a pose, and a robot entering new ground sees many.
 """
+
 from __future__ import annotations
 
 import math
@@ -25,8 +26,12 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from agent.core.slam.matching.branch_and_bound import (CorrelativeParams, score_map_from_distance, score_pyramid,
-                                    search)
+from agent.core.slam.matching.branch_and_bound import (
+    CorrelativeParams,
+    score_map_from_distance,
+    score_pyramid,
+    search,
+)
 from protocol.grid import FREE_BELOW, OCC_ABOVE
 from agent.core.slam.mapping import LogOddsGrid
 from agent.core.slam.matching.scan_matcher import LikelihoodField, MatchParams, match_scan, refine_pose
@@ -37,46 +42,60 @@ from protocol.se2 import between, compose, transform_points
 class TrackingParams:
     """Tracking settings; ``matching`` and ``wide_search`` hold the matchers' own."""
 
-    prior_sigma_xy_m: float = 0.01          # std. dev. of the predicted position at zero motion, m
-    prior_sigma_theta_rad: float = 0.005    # ... of the predicted heading at zero motion, rad
-    odom_error_fraction: float = 0.1        # the prediction's std. devs. grow by this fraction of
-                                            # the odometry increment (m per m, rad per rad) ...
+    prior_sigma_xy_m: float = 0.01  # std. dev. of the predicted position at zero motion, m
+    prior_sigma_theta_rad: float = 0.005  # ... of the predicted heading at zero motion, rad
+    odom_error_fraction: float = 0.1  # the prediction's std. devs. grow by this fraction of
+    # the odometry increment (m per m, rad per rad) ...
     odom_heading_error_per_m: float = 0.07  # ... and the heading's by this per m driven, rad/m
-    min_match_points: int = 20              # fewer endpoints (or mapped endpoints) than this: the
-                                            # pose follows odometry
-    min_match_quality: float = 0.4          # below this quality the match is rejected and the pose
-                                            # follows odometry
-    good_match_quality: float = 0.5         # a match at least this good may extend the map and
-                                            # ends a "lost" stretch
+    min_match_points: int = 20  # fewer endpoints (or mapped endpoints) than this: the
+    # pose follows odometry
+    min_match_quality: float = 0.4  # below this quality the match is rejected and the pose
+    # follows odometry
+    good_match_quality: float = 0.5  # a match at least this good may extend the map and
+    # ends a "lost" stretch
     wide_search_below_quality: float = 0.8  # a match scoring below this, or one for which the
-                                            # matcher's own small search ran (the prediction
-                                            # looked wrong), gets the wide search
-    wide_search: CorrelativeParams = field(default_factory=lambda: CorrelativeParams(
-        window_xy_m=0.5, window_theta_rad=0.4, theta_step_rad=0.0087, levels=4))
-                                            # the wide search at no lost travel
-    wide_search_prior_factor: float = 3.0   # the wide search weighs positions by a Gaussian prior
-                                            # at the prediction, this many times the prediction's
-                                            # std. dev. (plus the lost window's growth); 0: none
-    wide_search_prior_min_m: float = 0.25   # ... and never tighter than this, m: the wide search
-                                            # runs when the prediction looked wrong
-    wide_search_sigma_m: float = 0.1        # its score falls as exp(-d^2 / 2 sigma^2) with the
-                                            # distance d to the nearest obstacle, m
-    lost_window_xy_per_m: float = 0.5       # its half-width grows by this per m driven since the
-                                            # last good match, m/m ...
-    lost_window_xy_max_m: float = 2.0       # ... up to this, m
-    lost_window_theta_per_m: float = 0.2    # its heading half-width grows by this, rad/m ...
+    # matcher's own small search ran (the prediction
+    # looked wrong), gets the wide search
+    wide_search: CorrelativeParams = field(
+        default_factory=lambda: CorrelativeParams(
+            window_xy_m=0.5, window_theta_rad=0.4, theta_step_rad=0.0087, levels=4
+        )
+    )
+    # the wide search at no lost travel
+    wide_search_prior_factor: float = 3.0  # the wide search weighs positions by a Gaussian prior
+    # at the prediction, this many times the prediction's
+    # std. dev. (plus the lost window's growth); 0: none
+    wide_search_prior_min_m: float = 0.25  # ... and never tighter than this, m: the wide search
+    # runs when the prediction looked wrong
+    wide_search_sigma_m: float = 0.1  # its score falls as exp(-d^2 / 2 sigma^2) with the
+    # distance d to the nearest obstacle, m
+    lost_window_xy_per_m: float = 0.5  # its half-width grows by this per m driven since the
+    # last good match, m/m ...
+    lost_window_xy_max_m: float = 2.0  # ... up to this, m
+    lost_window_theta_per_m: float = 0.2  # its heading half-width grows by this, rad/m ...
     lost_window_theta_max_rad: float = 0.7  # ... up to this, rad
-    search_voxel_m: float = 0.1             # endpoints the wide search scores: one per voxel, m
+    search_voxel_m: float = 0.1  # endpoints the wide search scores: one per voxel, m
     matching: MatchParams = field(default_factory=MatchParams)
 
     def __post_init__(self):
-        for name in ("prior_sigma_xy_m", "prior_sigma_theta_rad", "wide_search_sigma_m", "search_voxel_m",
-                     "wide_search_prior_min_m"):
+        for name in (
+            "prior_sigma_xy_m",
+            "prior_sigma_theta_rad",
+            "wide_search_sigma_m",
+            "search_voxel_m",
+            "wide_search_prior_min_m",
+        ):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"TrackingParams: {name} must be > 0")
-        for name in ("odom_error_fraction", "odom_heading_error_per_m", "wide_search_prior_factor",
-                     "lost_window_xy_per_m", "lost_window_xy_max_m", "lost_window_theta_per_m",
-                     "lost_window_theta_max_rad"):
+        for name in (
+            "odom_error_fraction",
+            "odom_heading_error_per_m",
+            "wide_search_prior_factor",
+            "lost_window_xy_per_m",
+            "lost_window_xy_max_m",
+            "lost_window_theta_per_m",
+            "lost_window_theta_max_rad",
+        ):
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f"TrackingParams: {name} must be >= 0")
         for name in ("min_match_quality", "good_match_quality", "wide_search_below_quality"):
@@ -98,20 +117,28 @@ class Prediction:
     live: bool
 
 
-def predict(anchor_odom, anchor_local, previous_odom, previous_local, odom,
-            params: TrackingParams) -> Prediction:
+def predict(
+    anchor_odom, anchor_local, previous_odom, previous_local, odom, params: TrackingParams
+) -> Prediction:
     """The pose of a scan with odometry pose ``odom``, given the anchor (odometry and local
     poses of the last scan whose odometry moved) and the previous scan's (odometry, local)
     poses. Odometry that repeats the previous pose predicts no motion."""
     odom = np.asarray(odom, float)
     if not np.any(odom != np.asarray(previous_odom, float)):
-        return Prediction(np.array(previous_local, float), (params.prior_sigma_xy_m, params.prior_sigma_theta_rad),
-                          0.0, False)
+        return Prediction(
+            np.array(previous_local, float),
+            (params.prior_sigma_xy_m, params.prior_sigma_theta_rad),
+            0.0,
+            False,
+        )
     increment = between(anchor_odom, odom)
     driven = math.hypot(increment[0], increment[1])
-    sigma = (params.prior_sigma_xy_m + params.odom_error_fraction * driven,
-             params.prior_sigma_theta_rad + params.odom_error_fraction * abs(float(increment[2]))
-             + params.odom_heading_error_per_m * driven)
+    sigma = (
+        params.prior_sigma_xy_m + params.odom_error_fraction * driven,
+        params.prior_sigma_theta_rad
+        + params.odom_error_fraction * abs(float(increment[2]))
+        + params.odom_heading_error_per_m * driven,
+    )
     return Prediction(compose(anchor_local, increment), sigma, driven, True)
 
 
@@ -125,8 +152,9 @@ def voxel_filtered(points: np.ndarray, voxel_m: float) -> np.ndarray:
     return points[np.sort(first)]
 
 
-def overlap_quality(grid: LogOddsGrid, fld: LikelihoodField, points: np.ndarray, T_grid_robot,
-                    params: MatchParams) -> tuple[float, int]:
+def overlap_quality(
+    grid: LogOddsGrid, fld: LikelihoodField, points: np.ndarray, T_grid_robot, params: MatchParams
+) -> tuple[float, int]:
     """(inlier fraction, mapped count) of endpoints ``points`` [n, 2] (robot frame, m) placed
     at ``T_grid_robot``: an endpoint is mapped when its cell is known (free or occupied) or
     it lies within ``inlier_distance_m`` of an obstacle (an inlier). ``fld`` is ``grid``'s
@@ -156,15 +184,22 @@ class Tracked:
 def wide_window(lost_travel_m: float, params: TrackingParams) -> CorrelativeParams:
     """The wide search's settings after ``lost_travel_m`` m without a good match."""
     base = params.wide_search
-    return replace(base,
-                   window_xy_m=min(base.window_xy_m + params.lost_window_xy_per_m * lost_travel_m,
-                                   max(params.lost_window_xy_max_m, base.window_xy_m)),
-                   window_theta_rad=min(base.window_theta_rad + params.lost_window_theta_per_m * lost_travel_m,
-                                        max(params.lost_window_theta_max_rad, base.window_theta_rad)))
+    return replace(
+        base,
+        window_xy_m=min(
+            base.window_xy_m + params.lost_window_xy_per_m * lost_travel_m,
+            max(params.lost_window_xy_max_m, base.window_xy_m),
+        ),
+        window_theta_rad=min(
+            base.window_theta_rad + params.lost_window_theta_per_m * lost_travel_m,
+            max(params.lost_window_theta_max_rad, base.window_theta_rad),
+        ),
+    )
 
 
-def wide_prior(prediction: Prediction, lost_travel_m: float,
-               params: TrackingParams) -> tuple[float, float] | None:
+def wide_prior(
+    prediction: Prediction, lost_travel_m: float, params: TrackingParams
+) -> tuple[float, float] | None:
     """The wide search's prior (sigma_xy m, sigma_theta rad) around ``prediction``: the
     prediction's position std. dev. times ``wide_search_prior_factor`` (at least
     ``wide_search_prior_min_m``), widened as the window is after ``lost_travel_m`` m without a
@@ -179,8 +214,14 @@ def wide_prior(prediction: Prediction, lost_travel_m: float,
     return (sigma_xy + params.lost_window_xy_per_m * lost_travel_m, math.inf)
 
 
-def track(grid: LogOddsGrid, fld: LikelihoodField, points: np.ndarray, prediction: Prediction,
-          lost_travel_m: float, params: TrackingParams) -> Tracked:
+def track(
+    grid: LogOddsGrid,
+    fld: LikelihoodField,
+    points: np.ndarray,
+    prediction: Prediction,
+    lost_travel_m: float,
+    params: TrackingParams,
+) -> Tracked:
     """Match endpoints ``points`` [n, 2] (robot frame, m) to the submap ``grid`` (whose field
     is ``fld``) around ``prediction``."""
     if len(points) < params.min_match_points:
@@ -190,14 +231,26 @@ def track(grid: LogOddsGrid, fld: LikelihoodField, points: np.ndarray, predictio
     quality, mapped = overlap_quality(grid, fld, points, pose, params.matching)
     if quality < params.wide_search_below_quality or match.searched:
         window = wide_window(lost_travel_m, params)
-        pyramid = score_pyramid(score_map_from_distance(fld.distance, params.wide_search_sigma_m),
-                                fld.geometry, window)
-        found = search(pyramid, voxel_filtered(points, params.search_voxel_m), prediction.pose, window,
-                       prior=wide_prior(prediction, lost_travel_m, params))
+        pyramid = score_pyramid(
+            score_map_from_distance(fld.distance, params.wide_search_sigma_m), fld.geometry, window
+        )
+        found = search(
+            pyramid,
+            voxel_filtered(points, params.search_voxel_m),
+            prediction.pose,
+            window,
+            prior=wide_prior(prediction, lost_travel_m, params),
+        )
         if found.score > 0.0:
             # A weak prior at the prediction settles what the scan leaves ambiguous.
-            refined = refine_pose(fld, points, found.pose, prediction.pose,
-                                  (0.5 * window.window_xy_m, 0.5 * window.window_theta_rad), params.matching)
+            refined = refine_pose(
+                fld,
+                points,
+                found.pose,
+                prediction.pose,
+                (0.5 * window.window_xy_m, 0.5 * window.window_theta_rad),
+                params.matching,
+            )
             refined_quality, refined_mapped = overlap_quality(grid, fld, points, refined, params.matching)
             if refined_quality > quality:
                 pose, quality, mapped = refined, refined_quality, refined_mapped

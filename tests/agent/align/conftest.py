@@ -1,4 +1,5 @@
 """Shared fixtures of the merge-strategy tests."""
+
 import pytest
 
 from tests.harness.synthmaps import relative, robot_map

@@ -1,4 +1,5 @@
 """Distance maps (thesis eq. 1) and map levels."""
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -13,11 +14,7 @@ from agent.core.align.distance_maps import LevelSpec, manhattan_distance_map, ma
 def test_square_room_outline_like_thesis_figure_4_7():
     room = np.ones((5, 5), bool)
     room[1:-1, 1:-1] = False
-    expected = np.array([[0, 0, 0, 0, 0],
-                         [0, 1, 1, 1, 0],
-                         [0, 1, 2, 1, 0],
-                         [0, 1, 1, 1, 0],
-                         [0, 0, 0, 0, 0]])
+    expected = np.array([[0, 0, 0, 0, 0], [0, 1, 1, 1, 0], [0, 1, 2, 1, 0], [0, 1, 1, 1, 0], [0, 0, 0, 0, 0]])
     np.testing.assert_array_equal(manhattan_distance_map(room, 10), expected)
 
 
@@ -25,10 +22,7 @@ def test_l_shaped_obstacle_hand_computed_and_capped():
     grid = np.zeros((4, 5), bool)
     grid[0:3, 0] = True
     grid[2, 1] = True
-    expected = np.array([[0, 1, 2, 3, 4],
-                         [0, 1, 2, 3, 4],
-                         [0, 0, 1, 2, 3],
-                         [1, 1, 2, 3, 4]])
+    expected = np.array([[0, 1, 2, 3, 4], [0, 1, 2, 3, 4], [0, 0, 1, 2, 3], [1, 1, 2, 3, 4]])
     np.testing.assert_array_equal(manhattan_distance_map(grid, 10), expected)
     np.testing.assert_array_equal(manhattan_distance_map(grid, 3), np.minimum(expected, 3))
 
@@ -41,8 +35,11 @@ def test_no_target_cell_reads_the_cap_everywhere():
 @settings(max_examples=60, deadline=None)
 @given(arrays(bool, st.tuples(st.integers(1, 25), st.integers(1, 25))), st.integers(1, 40))
 def test_equals_scipy_taxicab_transform_capped(mask, cap):
-    expected = (np.full(mask.shape, cap) if not mask.any() else
-                np.minimum(ndimage.distance_transform_cdt(~mask, metric="taxicab"), cap))
+    expected = (
+        np.full(mask.shape, cap)
+        if not mask.any()
+        else np.minimum(ndimage.distance_transform_cdt(~mask, metric="taxicab"), cap)
+    )
     np.testing.assert_array_equal(manhattan_distance_map(mask, cap), expected)
 
 
@@ -53,14 +50,19 @@ def test_bad_cap_is_a_clear_error(cap):
 
 
 def _spec(cell_m, cap=10, unknown_cap=None, occ=1000, free=1000):
-    return LevelSpec(cell_m=cell_m, cap_cells=cap, max_occupied_points=occ, max_free_points=free,
-                     unknown_cap_cells=cap if unknown_cap is None else unknown_cap)
+    return LevelSpec(
+        cell_m=cell_m,
+        cap_cells=cap,
+        max_occupied_points=occ,
+        max_free_points=free,
+        unknown_cap_cells=cap if unknown_cap is None else unknown_cap,
+    )
 
 
 def test_native_level_holds_every_cell_and_reads_distances_at_cell_centres():
     occ = np.full((6, 8), -1, np.int8)
     occ[1:5, 1:7] = 0
-    occ[1, 1:7] = 100                                  # a wall along row 1
+    occ[1, 1:7] = 100  # a wall along row 1
     geom = GridGeometry(0.1, 2.0, -1.0, 6, 8)
     (level,) = map_levels(occ, geom, (_spec(0.1),))
     assert level.occupied_count == 6 and level.free_count == 18
@@ -80,19 +82,19 @@ def test_native_level_holds_every_cell_and_reads_distances_at_cell_centres():
 def test_unknown_cells_read_the_lower_unknown_cap():
     occ = np.full((3, 30), -1, np.int8)
     occ[1, 0] = 100
-    occ[1, 1:10] = 0                                   # free to 9 cells, then unseen
+    occ[1, 1:10] = 0  # free to 9 cells, then unseen
     (level,) = map_levels(occ, GridGeometry(0.05, 0.0, 0.0, 3, 30), (_spec(0.05, cap=12, unknown_cap=2),))
     g = level.geometry
     r, c = g.cell_of(np.array([[0.05 * 8.5, 0.075], [0.05 * 20.5, 0.075]]))
-    assert level.distance[0][r[0], c[0]] == 8          # known free: the true distance
-    assert level.distance[0][r[1], c[1]] == 2          # unseen: capped at 2
+    assert level.distance[0][r[0], c[0]] == 8  # known free: the true distance
+    assert level.distance[0][r[1], c[1]] == 2  # unseen: capped at 2
 
 
 def test_coarse_cell_is_occupied_if_any_native_cell_is_else_free_if_any():
     occ = np.full((8, 8), -1, np.int8)
     occ[0:4, 0:4] = 0
-    occ[2, 2] = 100                                    # block (0, 0) of 4x4: occupied
-    occ[4:8, 4] = 0                                    # block (1, 1): one free column -> free
+    occ[2, 2] = 100  # block (0, 0) of 4x4: occupied
+    occ[4:8, 4] = 0  # block (1, 1): one free column -> free
     (level,) = map_levels(occ, GridGeometry(0.05, 0.0, 0.0, 8, 8), (_spec(0.2),))
     assert level.geometry.resolution == pytest.approx(0.2)
     assert level.occupied_count == 1 and level.free_count == 1
@@ -102,11 +104,11 @@ def test_coarse_cell_is_occupied_if_any_native_cell_is_else_free_if_any():
 
 def test_point_sets_are_limited_and_spread_over_the_map():
     occ = np.zeros((100, 100), np.int8)
-    occ[::10, :] = 100                                 # 10 walls of 100 cells
+    occ[::10, :] = 100  # 10 walls of 100 cells
     (level,) = map_levels(occ, GridGeometry(0.05, 0.0, 0.0, 100, 100), (_spec(0.05, occ=50, free=40),))
     assert len(level.occupied_points) == 50 and len(level.free_points) <= 40
     assert level.occupied_count == 1000 and level.free_count == 9000
-    assert len(np.unique(level.occupied_points[:, 1])) == 10          # every wall is represented
+    assert len(np.unique(level.occupied_points[:, 1])) == 10  # every wall is represented
     assert np.ptp(level.free_points[:, 0]) > 3.0 and np.ptp(level.free_points[:, 1]) > 3.0
 
 

@@ -1,4 +1,5 @@
 """Adaptive random walk search: recovers planted transforms, stays inside its gate."""
+
 import math
 
 import numpy as np
@@ -6,14 +7,13 @@ import pytest
 
 from protocol.grid import GridGeometry
 from agent.core.align.distance_maps import map_levels
-from agent.core.align.search import (GaussianGate, SearchParams, UniformBox, search, state_of,
-                                       transforms_of)
+from agent.core.align.search import GaussianGate, SearchParams, UniformBox, search, state_of, transforms_of
 from agent.core.align.strategies import BasicParams, ClusteredParams
 from protocol.se2 import compose, inverse, transform_points, wrap
 from tests.harness.synthmaps import map_from_views, resampled_copy, viewpoints
 from worldsim.floorplan import load_world
 
-T_TRUE = np.array([3.0, -2.0, 2.3])      # planted T_a_b
+T_TRUE = np.array([3.0, -2.0, 2.3])  # planted T_a_b
 
 
 def _error(T, T_true):
@@ -28,8 +28,12 @@ def planted():
     plan = load_world("area2")
     views = viewpoints(plan, (10.0, 12.0), 6.0, 50, rng)
     map_a, geom_a = map_from_views(plan, views, inverse(views[0]), rng)
-    centre_a = np.array([geom_a.origin_x + geom_a.cols * geom_a.resolution / 2,
-                         geom_a.origin_y + geom_a.rows * geom_a.resolution / 2])
+    centre_a = np.array(
+        [
+            geom_a.origin_x + geom_a.cols * geom_a.resolution / 2,
+            geom_a.origin_y + geom_a.rows * geom_a.resolution / 2,
+        ]
+    )
     centre_b = transform_points(inverse(T_TRUE), centre_a[None])[0]
     map_b, geom_b = resampled_copy(map_a, geom_a, T_TRUE, centre_b, 9.0, 7.0, 0.01, rng)
     return map_a, geom_a, map_b, geom_b
@@ -46,11 +50,12 @@ def test_random_walk_over_the_whole_space_recovers_a_planted_transform(planted, 
     map_a, geom_a, map_b, geom_b = planted
     specs = BasicParams().levels
     levels_a, levels_b = map_levels(map_a, geom_a, specs), map_levels(map_b, geom_b, specs)
-    found = search(levels_a, levels_b, _box_of(levels_a, levels_b), SearchParams(),
-                   np.random.default_rng(seed))
+    found = search(
+        levels_a, levels_b, _box_of(levels_a, levels_b), SearchParams(), np.random.default_rng(seed)
+    )
     metres, degrees = _error(found.T_a_b, T_TRUE)
     assert metres < 0.1 and degrees < 1.0
-    assert found.ambiguity_margin > 0.2                   # nothing else fits nearly as well
+    assert found.ambiguity_margin > 0.2  # nothing else fits nearly as well
     assert math.isnan(found.prior_sigmas)
     assert found.evaluated >= SearchParams().initial_samples
 
@@ -74,7 +79,7 @@ def test_gated_walk_never_leaves_its_gate(planted, seed):
     specs = ClusteredParams().levels
     levels_a, levels_b = map_levels(map_a, geom_a, specs), map_levels(map_b, geom_b, specs)
     pivot = levels_b[-1].occupied_points.mean(axis=0)
-    wrong = state_of(T_TRUE, pivot) + np.array([2.5, 0.0, 0.0])     # the truth lies outside
+    wrong = state_of(T_TRUE, pivot) + np.array([2.5, 0.0, 0.0])  # the truth lies outside
     gate = GaussianGate(pivot, wrong[:2], float(wrong[2]), 0.35, 0.05, 3.0)
     found = search(levels_a, levels_b, gate, ClusteredParams().search, np.random.default_rng(seed))
     assert gate.contains(state_of(found.T_a_b, pivot)[None])[0]
@@ -93,7 +98,7 @@ def test_square_room_is_ambiguous_under_rotation():
     levels = map_levels(room, geom, specs)
     found = search(levels, levels, _box_of(levels, levels), SearchParams(), np.random.default_rng(0))
     assert found.runner_up_T_a_b is not None
-    assert found.ambiguity_margin < 0.05                    # a quarter turn fits as well
+    assert found.ambiguity_margin < 0.05  # a quarter turn fits as well
 
 
 def test_gaussian_gate_samples_the_prior_and_cuts_it_at_its_radius():
@@ -102,9 +107,9 @@ def test_gaussian_gate_samples_the_prior_and_cuts_it_at_its_radius():
     assert np.all(gate.contains(states)) and np.all(gate.sigmas(states) <= 3.0)
     np.testing.assert_allclose(states[:, :2].mean(axis=0), [-3.0, 4.0], atol=0.01)
     np.testing.assert_allclose(states[:, :2].std(axis=0), 0.35, rtol=0.05)
-    assert abs(float(np.mean(wrap(states[:, 2] - 3.1)))) < 0.002    # heading wraps around pi
+    assert abs(float(np.mean(wrap(states[:, 2] - 3.1)))) < 0.002  # heading wraps around pi
     assert not gate.contains(np.array([[-3.0 + 1.1, 4.0, 3.1]]))[0]  # 3.14 sigmas out
-    assert gate.contains(np.array([[-3.0, 4.0, 3.1 + 0.14]]))[0]      # 2.8 sigmas
+    assert gate.contains(np.array([[-3.0, 4.0, 3.1 + 0.14]]))[0]  # 2.8 sigmas
 
 
 def test_uniform_box_covers_its_box_and_all_headings():

@@ -1,4 +1,5 @@
 """Picture distance (eq. 2), acceptance index (eq. 4) and the other merge evidence."""
+
 import math
 
 import numpy as np
@@ -6,16 +7,20 @@ import pytest
 
 from protocol.grid import GridGeometry
 from agent.core.align.distance_maps import LevelSpec, map_levels
-from agent.core.align.similarity import (acceptance_index, least_constraint_m, merge_evidence,
-                                           picture_distance)
+from agent.core.align.similarity import acceptance_index, least_constraint_m, merge_evidence, picture_distance
 from protocol.se2 import inverse
 
 RES = 0.05
 
 
 def _level(occ, origin=(0.0, 0.0), cap=10, unknown_cap=None):
-    spec = LevelSpec(cell_m=RES, cap_cells=cap, max_occupied_points=100000, max_free_points=100000,
-                     unknown_cap_cells=cap if unknown_cap is None else unknown_cap)
+    spec = LevelSpec(
+        cell_m=RES,
+        cap_cells=cap,
+        max_occupied_points=100000,
+        max_free_points=100000,
+        unknown_cap_cells=cap if unknown_cap is None else unknown_cap,
+    )
     geom = GridGeometry(RES, origin[0], origin[1], *occ.shape)
     return map_levels(np.asarray(occ, np.int8), geom, (spec,))[0]
 
@@ -39,8 +44,8 @@ def test_picture_distance_of_one_cell_shift_computed_by_hand():
 def test_picture_distance_is_zero_for_the_aligning_transform_only():
     a = np.full((12, 12), -1)
     a[2:10, 2:10] = 0
-    a[2, 2:10] = a[2:10, 2] = 100                       # an L-shaped corner
-    b_origin = (1.0, -2.0)                               # the same map, another frame
+    a[2, 2:10] = a[2:10, 2] = 100  # an L-shaped corner
+    b_origin = (1.0, -2.0)  # the same map, another frame
     level_a, level_b = _level(a), _level(a, origin=b_origin)
     T_true = np.array([[-b_origin[0], -b_origin[1], 0.0]])
     assert picture_distance(level_a, level_b, T_true)[0] == pytest.approx(0.0, abs=1e-12)
@@ -55,8 +60,9 @@ def test_picture_distance_is_symmetric_in_the_two_maps():
     b[rng.random(b.shape) < 0.3] = -1
     level_a, level_b = _level(a), _level(b, origin=(0.3, 0.1))
     T = np.array([[0.2, -0.15, math.pi / 2], [0.05, 0.1, 0.0]])
-    np.testing.assert_allclose(picture_distance(level_a, level_b, T),
-                               picture_distance(level_b, level_a, inverse(T)), rtol=1e-9)
+    np.testing.assert_allclose(
+        picture_distance(level_a, level_b, T), picture_distance(level_b, level_a, inverse(T)), rtol=1e-9
+    )
 
 
 def test_acceptance_index_example_by_hand():
@@ -68,7 +74,7 @@ def test_acceptance_index_example_by_hand():
     # a into b: wall-wall agrees, free-wall disagrees, free-free agrees.
     assert (e.agreement_cells, e.disagreement_cells) == (4, 2)
     assert e.acceptance_index == pytest.approx(4 / 6)
-    assert e.overlap_m2 == pytest.approx(3 * RES * RES)          # 3 cells known in both
+    assert e.overlap_m2 == pytest.approx(3 * RES * RES)  # 3 cells known in both
     assert e.shared_wall_m == pytest.approx(0.5 * (2 + 1) * RES)
     # b's second wall cell lies on a's free space: 1 of b's 2 walls, 0 of a's 1 (the larger counts)
     assert e.wall_contradiction_rate == pytest.approx(1 / 2)
@@ -105,9 +111,9 @@ def test_wall_in_free_space_is_a_contradiction_beyond_the_tolerance():
 
 def test_straight_wall_is_weakly_constrained_a_corner_is_not():
     straight = np.zeros((30, 160))
-    straight[15, :] = 100                               # an 8 m wall in free space
+    straight[15, :] = 100  # an 8 m wall in free space
     crossed = straight.copy()
-    crossed[0:30, 80] = 100                             # plus a 1.5 m wall across it
+    crossed[0:30, 80] = 100  # plus a 1.5 m wall across it
     # sliding along the straight wall loses only its ends (3 cells beyond the tolerance, per map)
     for occ, low, high in ((straight, 0.1, 0.2), (crossed, 1.0, 2.0)):
         level = _level(occ)
@@ -119,8 +125,9 @@ def test_evidence_rejects_bad_input():
     level = _level(np.zeros((4, 4)))
     with pytest.raises(ValueError, match="T_a_b"):
         _evidence(level, level, (0.0, math.nan, 0.0))
-    coarse = map_levels(np.zeros((4, 4), np.int8), GridGeometry(0.1, 0, 0, 4, 4),
-                        (LevelSpec(0.1, 10, 10, 10, 10),))[0]
+    coarse = map_levels(
+        np.zeros((4, 4), np.int8), GridGeometry(0.1, 0, 0, 4, 4), (LevelSpec(0.1, 10, 10, 10, 10),)
+    )[0]
     with pytest.raises(ValueError, match="cell sizes differ"):
         _evidence(level, coarse, (0, 0, 0))
     with pytest.raises(ValueError, match="tolerance"):

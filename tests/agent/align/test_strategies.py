@@ -1,12 +1,12 @@
 """Merge strategies: proposals, verification, verdicts on right and wrong pairs."""
+
 import math
 
 import numpy as np
 import pytest
 
 from protocol.grid import GridGeometry
-from agent.core.align import (STRATEGIES, BasicParams, ClusteredParams, MeetingPrior,
-                                MergeDecision)
+from agent.core.align import STRATEGIES, BasicParams, ClusteredParams, MeetingPrior, MergeDecision
 from agent.core.align.global_search import GlobalSearchParams
 from agent.core.align.strategies import VerdictParams, judge
 from protocol.se2 import compose, inverse, transform_points, wrap
@@ -23,8 +23,10 @@ def _prior(T_a_b, meeting_world, T_a_world, offset, sigma_xy=0.1, sigma_theta=0.
     """A partial-localization prior: the peer seen at ``meeting_world``, the guess moved by
     ``offset`` (dx m, dy m, dtheta rad) at the meeting point."""
     meeting_a = transform_points(T_a_world, np.asarray(meeting_world, float)[None])[0]
-    shift = compose(np.array([meeting_a[0] + offset[0], meeting_a[1] + offset[1], offset[2]]),
-                    np.array([-meeting_a[0], -meeting_a[1], 0.0]))
+    shift = compose(
+        np.array([meeting_a[0] + offset[0], meeting_a[1] + offset[1], offset[2]]),
+        np.array([-meeting_a[0], -meeting_a[1], 0.0]),
+    )
     return MeetingPrior(compose(shift, T_a_b), sigma_xy, sigma_theta, meeting_a)
 
 
@@ -64,8 +66,9 @@ def test_evidence_is_the_same_seen_from_either_map(pair):
 def test_clustered_finds_and_accepts_the_transform_near_the_meeting_point(pair):
     (map_a, geom_a, T_a_world, _), (map_b, geom_b, _, views_b), T_true = pair
     prior = _prior(T_true, views_b[-1][:2], T_a_world, (0.25, -0.15, math.radians(2)))
-    decision = STRATEGIES["clustered"].propose(map_a, geom_a, map_b, geom_b, prior, ClusteredParams(),
-                                               np.random.default_rng(0))
+    decision = STRATEGIES["clustered"].propose(
+        map_a, geom_a, map_b, geom_b, prior, ClusteredParams(), np.random.default_rng(0)
+    )
     assert decision.accepted, decision.reason
     metres, degrees = _error(decision.T_a_b, T_true)
     assert metres < 0.1 and degrees < 1.0
@@ -76,10 +79,11 @@ def test_clustered_finds_and_accepts_the_transform_near_the_meeting_point(pair):
 def test_clustered_rejects_when_the_truth_lies_outside_its_gate(pair):
     (map_a, geom_a, T_a_world, _), (map_b, geom_b, _, views_b), T_true = pair
     prior = _prior(T_true, views_b[-1][:2], T_a_world, (1.8, 1.2, math.radians(12)))
-    decision = STRATEGIES["clustered"].propose(map_a, geom_a, map_b, geom_b, prior, ClusteredParams(),
-                                               np.random.default_rng(0))
+    decision = STRATEGIES["clustered"].propose(
+        map_a, geom_a, map_b, geom_b, prior, ClusteredParams(), np.random.default_rng(0)
+    )
     assert not decision.accepted
-    assert _error(decision.T_a_b, T_true)[0] > 0.5          # it did not escape the gate
+    assert _error(decision.T_a_b, T_true)[0] > 0.5  # it did not escape the gate
 
 
 def test_clustered_rejects_two_different_rooms(area2):
@@ -90,15 +94,17 @@ def test_clustered_rejects_two_different_rooms(area2):
     pretend = compose(T_a_world, compose(np.array([3.0, 2.5, 0.0]), np.array([-26.0, -2.5, 0.0])))
     prior = _prior(relative(pretend, T_b_world), views_b[-1][:2], pretend, (0.0, 0.0, 0.0))
     for seed in range(3):
-        decision = STRATEGIES["clustered"].propose(map_a, geom_a, map_b, geom_b, prior,
-                                                   ClusteredParams(), np.random.default_rng(seed))
+        decision = STRATEGIES["clustered"].propose(
+            map_a, geom_a, map_b, geom_b, prior, ClusteredParams(), np.random.default_rng(seed)
+        )
         assert not decision.accepted, decision.reason
 
 
 def test_basic_merges_a_large_overlap_from_no_prior(pair):
     (map_a, geom_a, *_), (map_b, geom_b, *_), T_true = pair
-    decision = STRATEGIES["basic"].propose(map_a, geom_a, map_b, geom_b, None, BasicParams(),
-                                           np.random.default_rng(1))
+    decision = STRATEGIES["basic"].propose(
+        map_a, geom_a, map_b, geom_b, None, BasicParams(), np.random.default_rng(1)
+    )
     metres, degrees = _error(decision.T_a_b, T_true)
     assert metres < 0.1 and degrees < 1.0
     assert decision.accepted and decision.evidence.acceptance_index >= 0.98
@@ -108,8 +114,9 @@ def test_basic_rejects_unrelated_maps(pair):
     (map_a, geom_a, *_), _, _ = pair
     other, other_geom, *_ = robot_map(load_world("area1"), (12.0, 9.0), 4.0, 40, 5)
     for seed in range(2):
-        decision = STRATEGIES["basic"].propose(map_a, geom_a, other, other_geom, None, BasicParams(),
-                                               np.random.default_rng(seed))
+        decision = STRATEGIES["basic"].propose(
+            map_a, geom_a, other, other_geom, None, BasicParams(), np.random.default_rng(seed)
+        )
         assert not decision.accepted, decision.reason
 
 
@@ -117,15 +124,19 @@ def test_same_seed_same_decision(pair):
     (map_a, geom_a, T_a_world, _), (map_b, geom_b, _, views_b), T_true = pair
     prior = _prior(T_true, views_b[-1][:2], T_a_world, (0.1, 0.1, 0.01))
     strategy, params = STRATEGIES["clustered"], ClusteredParams()
-    first, second = (strategy.propose(map_a, geom_a, map_b, geom_b, prior, params, np.random.default_rng(9))
-                     for _ in range(2))
+    first, second = (
+        strategy.propose(map_a, geom_a, map_b, geom_b, prior, params, np.random.default_rng(9))
+        for _ in range(2)
+    )
     np.testing.assert_array_equal(first.T_a_b, second.T_a_b)
     assert first.evidence == second.evidence
 
 
 def test_judge_names_the_first_failed_test(pair):
     (map_a, geom_a, *_), (map_b, geom_b, *_), T_true = pair
-    evidence = STRATEGIES["clustered"].verify(map_a, geom_a, map_b, geom_b, T_true, ClusteredParams()).evidence
+    evidence = (
+        STRATEGIES["clustered"].verify(map_a, geom_a, map_b, geom_b, T_true, ClusteredParams()).evidence
+    )
     assert judge(evidence, VerdictParams(min_acceptance_index=0.5))[0]
     strict = VerdictParams(min_acceptance_index=0.5, min_overlap_m2=1e6)
     assert judge(evidence, strict) == (False, f"overlap {evidence.overlap_m2:.1f} m2 < 1e+06")
@@ -137,9 +148,15 @@ def test_maps_without_walls_are_rejected_and_bad_input_is_a_clear_error(pair):
     (map_a, geom_a, T_a_world, _), (map_b, geom_b, _, views_b), T_true = pair
     open_floor = np.where(map_b >= 0, 0, -1).astype(np.int8)
     for name in STRATEGIES:
-        decision = STRATEGIES[name].propose(map_a, geom_a, open_floor, geom_b,
-                                            _prior(T_true, views_b[-1][:2], T_a_world, (0, 0, 0)),
-                                            STRATEGIES[name].params_type(), np.random.default_rng(0))
+        decision = STRATEGIES[name].propose(
+            map_a,
+            geom_a,
+            open_floor,
+            geom_b,
+            _prior(T_true, views_b[-1][:2], T_a_world, (0, 0, 0)),
+            STRATEGIES[name].params_type(),
+            np.random.default_rng(0),
+        )
         assert isinstance(decision, MergeDecision) and not decision.accepted
         assert decision.reason == "map b has no walls to match"
     clustered, params = STRATEGIES["clustered"], ClusteredParams()

@@ -1,5 +1,6 @@
 """The explorer: goal choice, following, done, stuck recovery, safety, and a closed loop in a
 small three-room world mapped by ray casting."""
+
 import math
 from dataclasses import replace
 
@@ -13,7 +14,7 @@ from worldsim.lidar import cast_rays
 RES = 0.05
 FREE, OCC = -2.0, 2.0
 PARAMS = ExploreParams()
-ANGLES = np.linspace(-math.pi / 2, math.pi / 2, 181)     # the simulator's laser: 180 deg, 1 deg apart
+ANGLES = np.linspace(-math.pi / 2, math.pi / 2, 181)  # the simulator's laser: 180 deg, 1 deg apart
 RANGE_MAX = 10.0
 
 
@@ -25,11 +26,12 @@ def raster(walls, width_m, height_m, known_x=None):
     """(geometry, log-odds) of a world: cells within 0.05 m of a wall occupied, the rest free
     where x < known_x (all if None) and unknown beyond. Origin (-0.5, -0.5)."""
     geometry = GridGeometry(RES, -0.5, -0.5, round((height_m + 1) / RES), round((width_m + 1) / RES))
-    rows, cols = np.mgrid[0:geometry.rows, 0:geometry.cols]
+    rows, cols = np.mgrid[0 : geometry.rows, 0 : geometry.cols]
     centres = geometry.center_of(rows.ravel(), cols.ravel())
     near_wall = distance_to_walls(centres, walls).reshape(geometry.shape) <= 0.05
-    inside = ((centres[:, 0] > 0) & (centres[:, 0] < width_m) & (centres[:, 1] > 0)
-              & (centres[:, 1] < height_m)).reshape(geometry.shape)
+    inside = (
+        (centres[:, 0] > 0) & (centres[:, 0] < width_m) & (centres[:, 1] > 0) & (centres[:, 1] < height_m)
+    ).reshape(geometry.shape)
     logodds = np.zeros(geometry.shape, np.float32)
     known = inside if known_x is None else inside & (centres[:, 0].reshape(geometry.shape) < known_x)
     logodds[known] = FREE
@@ -51,7 +53,7 @@ def step(state, world, pose, t, walls, params=PARAMS, circles=None, avoid_goals=
     return explore_step(state, logodds, geometry, pose, ranges, ANGLES, RANGE_MAX, t, params, avoid_goals)
 
 
-HALL = box(0, 0, 8, 6)                       # an 8 x 6 m hall, mapped up to x = 3
+HALL = box(0, 0, 8, 6)  # an 8 x 6 m hall, mapped up to x = 3
 
 
 def test_heads_towards_the_frontier():
@@ -91,7 +93,7 @@ def test_a_robot_without_a_map_turns_to_look():
 
 def test_recovers_when_stuck_and_blacklists_the_goal():
     world = raster(HALL, 8, 6, known_x=3.0)
-    pose = (1.0, 3.0, 0.0)                    # it never moves, whatever it commands
+    pose = (1.0, 3.0, 0.0)  # it never moves, whatever it commands
     state, t = ExplorerState(), 0.0
     statuses, commands = [], []
     while t < PARAMS.stuck_time + PARAMS.backup_time + PARAMS.recovery_rotate_time + 1.0:
@@ -103,18 +105,19 @@ def test_recovers_when_stuck_and_blacklists_the_goal():
     assert PARAMS.stuck_time - 0.05 <= commands[first_recovery][0] <= PARAMS.stuck_time + 0.25
     assert all(v > 0 or w != 0 for _, v, w, s in commands[:first_recovery])
     recovering = [(t, v, w) for t, v, w, s in commands if s == "recovering"]
-    assert recovering[0][1] < 0 and recovering[0][2] == 0          # backs up first
-    assert recovering[-1][1] == 0 and recovering[-1][2] != 0       # then rotates
+    assert recovering[0][1] < 0 and recovering[0][2] == 0  # backs up first
+    assert recovering[-1][1] == 0 and recovering[-1][2] != 0  # then rotates
     assert recovering[-1][0] - recovering[0][0] == pytest.approx(
-        PARAMS.backup_time + PARAMS.recovery_rotate_time - 0.1, abs=0.11)
+        PARAMS.backup_time + PARAMS.recovery_rotate_time - 0.1, abs=0.11
+    )
     assert statuses[-1] == "exploring"
-    (bx, by, until), = state.blacklist
+    ((bx, by, until),) = state.blacklist
     assert until > t and math.dist(state.goal, (bx, by)) > PARAMS.blacklist_radius
 
 
 def test_recovery_does_not_back_into_a_wall_the_laser_cannot_see():
     world = raster(HALL, 8, 6, known_x=3.0)
-    pose = (0.34, 3.0, 0.0)                   # 0.09 m between the body and the wall behind
+    pose = (0.34, 3.0, 0.0)  # 0.09 m between the body and the wall behind
     state, t, backing = ExplorerState(), 0.0, []
     while t < PARAMS.stuck_time + PARAMS.backup_time:
         state, v, w, status = step(state, world, pose, t, HALL)
@@ -131,10 +134,10 @@ def test_stops_for_something_close_in_front():
     _, v_free, _, _ = step(ExplorerState(), world, pose, 0.0, HALL, no_planning_obstacles)
     assert v_free > 0.9 * PARAMS.max_speed
     for params in (PARAMS, no_planning_obstacles):
-        other = np.array([[1.55, 3.0]])       # another robot, its body 0.05 m from ours
+        other = np.array([[1.55, 3.0]])  # another robot, its body 0.05 m from ours
         _, v, w, status = step(ExplorerState(), world, pose, 0.0, HALL, params, circles=other)
         assert status == "exploring" and v == 0.0 and w != 0.0
-        other = np.array([[2.2, 3.0]])        # 0.7 m of free travel: slow down
+        other = np.array([[2.2, 3.0]])  # 0.7 m of free travel: slow down
         _, v, w, _ = step(ExplorerState(), world, pose, 0.0, HALL, no_planning_obstacles, circles=other)
         assert 0.0 < v < PARAMS.max_speed
 
@@ -142,9 +145,9 @@ def test_stops_for_something_close_in_front():
 def test_avoid_goals_send_the_robot_to_another_frontier():
     corridor = box(0, 0, 12, 2)
     geometry, logodds = raster(corridor, 12, 2)
-    rows, cols = np.mgrid[0:geometry.rows, 0:geometry.cols]
+    rows, cols = np.mgrid[0 : geometry.rows, 0 : geometry.cols]
     x = geometry.center_of(rows.ravel(), cols.ravel())[:, 0].reshape(geometry.shape)
-    logodds[((x < 4) | (x > 8)) & (logodds < 0)] = 0.0     # mapped between x = 4 and 8 only
+    logodds[((x < 4) | (x > 8)) & (logodds < 0)] = 0.0  # mapped between x = 4 and 8 only
     pose = (6.0, 1.0, math.pi / 2)
     state, *_ = step(ExplorerState(), (geometry, logodds), pose, 0.0, corridor)
     side = np.sign(state.goal[0] - 6.0)
@@ -155,8 +158,12 @@ def test_avoid_goals_send_the_robot_to_another_frontier():
 
 def assert_same_state(a: ExplorerState, b: ExplorerState):
     """Equal up to float rounding of the metric fields."""
-    assert (a.mode, a.progress_xy is None, len(a.path), len(a.blacklist)) == \
-           (b.mode, b.progress_xy is None, len(b.path), len(b.blacklist))
+    assert (a.mode, a.progress_xy is None, len(a.path), len(a.blacklist)) == (
+        b.mode,
+        b.progress_xy is None,
+        len(b.path),
+        len(b.blacklist),
+    )
     for name in ("goal", "path", "last_plan_t", "progress_xy", "progress_t", "best_remaining", "blacklist"):
         assert np.allclose(np.asarray(getattr(a, name), float), np.asarray(getattr(b, name), float)), name
 
@@ -166,12 +173,17 @@ def test_same_inputs_give_the_same_outputs_and_a_grown_map_changes_nothing():
     first = step(ExplorerState(), world, (1.0, 3.0, 0.3), 0.0, HALL)
     assert step(ExplorerState(), world, (1.0, 3.0, 0.3), 0.0, HALL) == first
     geometry, logodds = world
-    grown = GridGeometry(RES, geometry.origin_x - 80 * RES, geometry.origin_y - 37 * RES,
-                         geometry.rows + 37 + 11, geometry.cols + 80 + 5)
+    grown = GridGeometry(
+        RES,
+        geometry.origin_x - 80 * RES,
+        geometry.origin_y - 37 * RES,
+        geometry.rows + 37 + 11,
+        geometry.cols + 80 + 5,
+    )
     grown_logodds = np.zeros(grown.shape, np.float32)
-    grown_logodds[37:37 + geometry.rows, 80:80 + geometry.cols] = logodds
+    grown_logodds[37 : 37 + geometry.rows, 80 : 80 + geometry.cols] = logodds
     state = first[0]
-    for t in (0.1, 0.2, 2.0):                # a follow tick, and one with a periodic replan
+    for t in (0.1, 0.2, 2.0):  # a follow tick, and one with a periodic replan
         pose = (1.05, 3.02, 0.3)
         same = step(state, world, pose, t, HALL)
         moved = step(state, (grown, grown_logodds), pose, t, HALL)
@@ -186,7 +198,7 @@ def test_far_away_blacklist_and_avoid_points_and_a_clock_jump_are_harmless():
     state, v, w, status = step(far, world, (1.0, 3.0, 0.0), 0.0, HALL, avoid_goals=[(-400.0, 2.0)])
     assert status == "exploring" and 2.5 < state.goal[0] < 3.2
     later = replace(state, last_plan_t=50.0, mode="done", goal=None, path=())
-    state, v, w, status = step(later, world, (1.0, 3.0, 0.0), 1.0, HALL)   # t went back from 50 s to 1 s
+    state, v, w, status = step(later, world, (1.0, 3.0, 0.0), 1.0, HALL)  # t went back from 50 s to 1 s
     assert status == "exploring" and state.last_plan_t == 1.0
 
 
@@ -207,10 +219,17 @@ def test_bad_input_is_rejected():
 
 # A closed loop: three rooms joined by 1.2 m doors, one pillar; the map is built from
 # simulated scans by agent.core.slam.mapping, the robot is a kinematic unicycle.
-ROOMS = np.array(box(0, 0, 10, 8) + [
-    [4, 0, 4, 3], [4, 4.2, 4, 8],             # left room | right rooms, door y 3 .. 4.2
-    [4, 4.5, 6.5, 4.5], [7.7, 4.5, 10, 4.5],  # lower right | upper right, door x 6.5 .. 7.7
-] + box(1.5, 5.0, 2.5, 6.0), float)
+ROOMS = np.array(
+    box(0, 0, 10, 8)
+    + [
+        [4, 0, 4, 3],
+        [4, 4.2, 4, 8],  # left room | right rooms, door y 3 .. 4.2
+        [4, 4.5, 6.5, 4.5],
+        [7.7, 4.5, 10, 4.5],  # lower right | upper right, door x 6.5 .. 7.7
+    ]
+    + box(1.5, 5.0, 2.5, 6.0),
+    float,
+)
 
 
 def test_closed_loop_explores_the_rooms_without_touching_a_wall():
@@ -227,8 +246,9 @@ def test_closed_loop_explores_the_rooms_without_touching_a_wall():
         grid, _ = insert_scan(grid, pose, ranges, ANGLES, RANGE_MAX, MappingParams())
         r, c = grid.geometry.cell_of(pose[:2])
         assert grid.logodds[r, c] <= OCC_ABOVE, "robot centre in an occupied cell"
-        state, v, w, status = explore_step(state, grid.logodds, grid.geometry, pose, ranges, ANGLES,
-                                           RANGE_MAX, ticks * dt, PARAMS)
+        state, v, w, status = explore_step(
+            state, grid.logodds, grid.geometry, pose, ranges, ANGLES, RANGE_MAX, ticks * dt, PARAMS
+        )
         assert abs(v) <= PARAMS.max_speed + 1e-12 and abs(w) <= PARAMS.max_turn_rate + 1e-12
         if status == "done":
             break
@@ -241,8 +261,10 @@ def test_closed_loop_explores_the_rooms_without_touching_a_wall():
     # Coverage: interior points (0.1 m clear of walls, outside the pillar) known free.
     xs, ys = np.meshgrid(np.arange(0.1, 10.0, 0.1), np.arange(0.1, 8.0, 0.1))
     points = np.column_stack([xs.ravel(), ys.ravel()])
-    points = points[(distance_to_walls(points, ROOMS) >= 0.1)
-                    & ~((points[:, 0] > 1.5) & (points[:, 0] < 2.5) & (points[:, 1] > 5) & (points[:, 1] < 6))]
+    points = points[
+        (distance_to_walls(points, ROOMS) >= 0.1)
+        & ~((points[:, 0] > 1.5) & (points[:, 0] < 2.5) & (points[:, 1] > 5) & (points[:, 1] < 6))
+    ]
     rows, cols = grid.geometry.cell_of(points)
     inside = grid.geometry.inside(rows, cols)
     known_free = np.zeros(len(points), bool)

@@ -1,4 +1,5 @@
 """Frontier cells, clusters and goals on small hand-made grids (exact cells)."""
+
 import numpy as np
 import pytest
 
@@ -58,11 +59,15 @@ def test_clusters_are_8_connected_and_small_ones_dropped():
     # (0,1) and (1,2) touch diagonally; (2,2) has no unknown 4-neighbour; the bottom ones are apart.
     assert cells(mask) == {(0, 1), (1, 2), (4, 1), (4, 3), (4, 5), (4, 7)}
     score = np.where(free, 1.0, np.inf)
-    found = find_frontiers(free, unknown, ~occupied, score, FrontierParams(min_cluster_cells=2, goal_reach_cells=0))
+    found = find_frontiers(
+        free, unknown, ~occupied, score, FrontierParams(min_cluster_cells=2, goal_reach_cells=0)
+    )
     assert found.count == 1
     assert cells(found.labels == 1) == {(0, 1), (1, 2)}
     assert found.sizes.tolist() == [2]
-    found = find_frontiers(free, unknown, ~occupied, score, FrontierParams(min_cluster_cells=1, goal_reach_cells=0))
+    found = find_frontiers(
+        free, unknown, ~occupied, score, FrontierParams(min_cluster_cells=1, goal_reach_cells=0)
+    )
     assert sorted(found.sizes.tolist()) == [1, 1, 1, 1, 2]
 
 
@@ -76,15 +81,17 @@ def test_goal_is_the_nearest_best_scored_cell_within_reach_and_not_across_walls(
         #########
     """)
     score = np.full(free.shape, np.inf)
-    score[2, 6] = 3.0        # goal candidates one step below the frontier row
+    score[2, 6] = 3.0  # goal candidates one step below the frontier row
     score[2, 2] = 2.0
-    score[4, 1] = 0.5        # cheapest, but across the wall from the frontier
-    params = FrontierParams(min_cluster_cells=1, goal_reach_cells=3)   # row 4 is 3 steps away
+    score[4, 1] = 0.5  # cheapest, but across the wall from the frontier
+    params = FrontierParams(min_cluster_cells=1, goal_reach_cells=3)  # row 4 is 3 steps away
     found = find_frontiers(free, unknown, ~occupied, score, params)
     assert found.count == 1 and found.sizes.tolist() == [7]
     assert (found.goal_rows[0], found.goal_cols[0], found.goal_scores[0]) == (2, 2, 2.0)
     # With no reach, only the frontier cells themselves (none scored) can be goals.
-    found = find_frontiers(free, unknown, ~occupied, score, FrontierParams(min_cluster_cells=1, goal_reach_cells=0))
+    found = find_frontiers(
+        free, unknown, ~occupied, score, FrontierParams(min_cluster_cells=1, goal_reach_cells=0)
+    )
     assert found.goal_rows[0] == -1 and found.goal_scores[0] == np.inf
 
 
@@ -96,13 +103,15 @@ def test_each_cluster_gets_its_own_goal_and_ties_go_to_the_lowest_index():
         #########
     """)
     score = np.where(free, 1.0, np.inf)
-    score[1, 2] = 0.5              # cheaper, but a step back from the frontier: frontier cells go first
-    score[1, 7] = np.inf           # the right cluster's upper cell cannot be a goal
-    found = find_frontiers(free, unknown, ~occupied, score, FrontierParams(min_cluster_cells=1, goal_reach_cells=1))
+    score[1, 2] = 0.5  # cheaper, but a step back from the frontier: frontier cells go first
+    score[1, 7] = np.inf  # the right cluster's upper cell cannot be a goal
+    found = find_frontiers(
+        free, unknown, ~occupied, score, FrontierParams(min_cluster_cells=1, goal_reach_cells=1)
+    )
     assert found.count == 2 and found.sizes.tolist() == [2, 2]
     left, right = (found.labels[1, 1], found.labels[1, 7])
     assert {left, right} == {1, 2}
-    assert (found.goal_rows[left - 1], found.goal_cols[left - 1]) == (1, 1)      # tie with (2, 1)
+    assert (found.goal_rows[left - 1], found.goal_cols[left - 1]) == (1, 1)  # tie with (2, 1)
     assert (found.goal_rows[right - 1], found.goal_cols[right - 1]) == (2, 7)
 
 

@@ -1,4 +1,5 @@
 """Planning on the coarse inflated grid: blocks, inflation, unknown space, costs, paths."""
+
 import heapq
 import math
 
@@ -6,8 +7,15 @@ import numpy as np
 import pytest
 
 from protocol.grid import GridGeometry
-from agent.core.explore.planner import (PlannerParams, block_classes, block_layout, build_planning_grid, cost_field,
-                                path_cells, plan_path)
+from agent.core.explore.planner import (
+    PlannerParams,
+    block_classes,
+    block_layout,
+    build_planning_grid,
+    cost_field,
+    path_cells,
+    plan_path,
+)
 
 RES = 0.05
 FREE, OCC = -2.0, 2.0
@@ -38,7 +46,9 @@ def occupied_centres(geometry, logodds):
 
 def clearance_of(points, obstacles):
     points = np.asarray(points, float).reshape(-1, 2)
-    return np.hypot(points[:, None, 0] - obstacles[None, :, 0], points[:, None, 1] - obstacles[None, :, 1]).min(axis=1)
+    return np.hypot(
+        points[:, None, 0] - obstacles[None, :, 0], points[:, None, 1] - obstacles[None, :, 1]
+    ).min(axis=1)
 
 
 def densify(path, step=0.02):
@@ -69,9 +79,9 @@ def crossing_y(path, x):
 
 def test_block_classes_pool_occupied_first_then_free():
     logodds = np.zeros((4, 7), np.float32)
-    logodds[0, 0] = FREE                 # block (0, 0): one free cell -> free
-    logodds[1, 4], logodds[2, 5] = FREE, OCC   # block (0, 1): free and occupied -> occupied
-    logodds[3, 6] = FREE                 # block (1, 2) is mostly beyond the array -> free
+    logodds[0, 0] = FREE  # block (0, 0): one free cell -> free
+    logodds[1, 4], logodds[2, 5] = FREE, OCC  # block (0, 1): free and occupied -> occupied
+    logodds[3, 6] = FREE  # block (1, 2) is mostly beyond the array -> free
     free, occupied, unknown = block_classes(logodds, 3)
     assert free.shape == (2, 3)
     assert free.tolist() == [[True, False, False], [False, False, True]]
@@ -96,7 +106,7 @@ def test_blocks_stay_on_a_fixed_lattice_when_the_map_grows():
 
 def test_path_goes_around_an_obstacle_and_keeps_the_inflation_clearance():
     geometry, logodds = room(6.0, 5.0)
-    paint(logodds, 2.8, 0.0, 3.2, 3.0, OCC)     # a wall from the bottom, 1.95 m gap above it
+    paint(logodds, 2.8, 0.0, 3.2, 3.0, OCC)  # a wall from the bottom, 1.95 m gap above it
     start, goal = (1.0, 1.0), (5.0, 1.0)
     path = plan(geometry, logodds, start, goal)
     assert path is not None
@@ -113,7 +123,7 @@ def test_path_goes_around_an_obstacle_and_keeps_the_inflation_clearance():
             assert least >= PARAMS.inflation_radius + PARAMS.shortcut_margin
         else:
             assert least >= PARAMS.inflation_radius - step / 2
-    assert len(path) <= 6                       # shortcutting leaves a few waypoints
+    assert len(path) <= 6  # shortcutting leaves a few waypoints
 
 
 @pytest.mark.parametrize("offset", [0.0, 0.05, 0.1])
@@ -137,7 +147,7 @@ def test_never_through_a_gap_narrower_than_twice_the_inflation(offset):
 
 def test_unknown_space_is_not_traversed():
     geometry, logodds = room(6.0, 3.0)
-    paint(logodds, 2.5, 0.0, 3.5, 3.0, 0.0)     # an unknown band across the room
+    paint(logodds, 2.5, 0.0, 3.5, 3.0, 0.0)  # an unknown band across the room
     assert plan(geometry, logodds, (1.0, 1.5), (5.0, 1.5)) is None
     paint(logodds, 2.5, 0.05, 3.5, 2.95, FREE)
     assert plan(geometry, logodds, (1.0, 1.5), (5.0, 1.5)) is not None
@@ -155,7 +165,7 @@ def test_a_robot_in_unknown_space_can_move_nearby_only():
 
 def test_a_robot_inside_the_inflation_can_still_leave():
     geometry, logodds = room(4.0, 4.0)
-    start = (0.35, 2.0)                          # 0.3 m from the wall: inside the inflation
+    start = (0.35, 2.0)  # 0.3 m from the wall: inside the inflation
     path = plan(geometry, logodds, start, (3.0, 2.0))
     assert path is not None and np.allclose(path[0], start)
 
@@ -163,8 +173,8 @@ def test_a_robot_inside_the_inflation_can_still_leave():
 def test_wall_cost_prefers_the_roomier_opening():
     geometry, logodds = room(8.0, 6.0)
     paint(logodds, 3.8, 0.0, 4.2, 6.0, OCC)
-    paint(logodds, 3.8, 2.0, 4.2, 3.05, FREE)    # narrow opening on the straight line
-    paint(logodds, 3.8, 3.6, 4.2, 5.6, FREE)     # wide opening, a detour
+    paint(logodds, 3.8, 2.0, 4.2, 3.05, FREE)  # narrow opening on the straight line
+    paint(logodds, 3.8, 3.6, 4.2, 5.6, FREE)  # wide opening, a detour
     start, goal = (2.0, 2.5), (6.0, 2.5)
     direct = plan(geometry, logodds, start, goal, PlannerParams(wall_cost_gain=0.0))
     roomy = plan(geometry, logodds, start, goal, PlannerParams(wall_cost_gain=10.0))
@@ -216,7 +226,7 @@ def test_obstacle_points_close_a_corridor():
     geometry, logodds = room(6.0, 1.6)
     start, goal = (1.0, 0.8), (5.0, 0.8)
     assert plan(geometry, logodds, start, goal) is not None
-    robot = np.column_stack([np.full(9, 3.0), np.linspace(0.6, 1.0, 9)])   # another robot, seen by the laser
+    robot = np.column_stack([np.full(9, 3.0), np.linspace(0.6, 1.0, 9)])  # another robot, seen by the laser
     assert plan(geometry, logodds, start, goal, obstacle_xy=robot) is None
 
 
@@ -225,7 +235,7 @@ def test_a_grown_map_gives_the_same_plan():
     paint(logodds, 2.8, 0.0, 3.2, 3.0, OCC)
     grown_geometry = GridGeometry(RES, -80 * RES, -40 * RES, geometry.rows + 40 + 13, geometry.cols + 80 + 7)
     grown = np.zeros(grown_geometry.shape, np.float32)
-    grown[40:40 + geometry.rows, 80:80 + geometry.cols] = logodds
+    grown[40 : 40 + geometry.rows, 80 : 80 + geometry.cols] = logodds
     start, goal = (1.0, 1.0), (5.0, 1.0)
     assert np.allclose(plan(geometry, logodds, start, goal), plan(grown_geometry, grown, start, goal))
 

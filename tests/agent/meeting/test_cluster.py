@@ -1,4 +1,5 @@
 """Cluster-state CRDT: merge laws, replica convergence, transitivity, cycle consistency, wire."""
+
 from __future__ import annotations
 
 import json
@@ -15,12 +16,31 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from agent.core.meeting.cluster import (ClusterState, ConsistencyParams, MapVersion, MergeEdge,
-                                MergeEvidence, add_edge, closure_error, cluster_of, clusters,
-                                cycle_errors, digest, edge_from_wire, edge_ids, edge_to_wire,
-                                from_wire, inconsistent_cycles, merge_states, missing_edges,
-                                note_map_version, robot_order_key, state_digest, to_wire,
-                                transforms)
+from agent.core.meeting.cluster import (
+    ClusterState,
+    ConsistencyParams,
+    MapVersion,
+    MergeEdge,
+    MergeEvidence,
+    add_edge,
+    closure_error,
+    cluster_of,
+    clusters,
+    cycle_errors,
+    digest,
+    edge_from_wire,
+    edge_ids,
+    edge_to_wire,
+    from_wire,
+    inconsistent_cycles,
+    merge_states,
+    missing_edges,
+    note_map_version,
+    robot_order_key,
+    state_digest,
+    to_wire,
+    transforms,
+)
 from protocol.se2 import between, compose, inverse, wrap
 
 ROBOTS = ["r1", "r2", "r3", "r4", "r5", "r10", "r11"]
@@ -35,16 +55,23 @@ transforms_st = st.tuples(finite, finite, angles)
 @st.composite
 def edges_st(draw):
     a, b = draw(st.lists(st.sampled_from(ROBOTS), min_size=2, max_size=2, unique=True))
-    evidence = MergeEvidence(draw(st.floats(0.0, 1.0)), draw(st.floats(0.0, 1e4)),
-                             draw(st.integers(0, 10**6)), draw(st.sampled_from(["basic", "clustered"])))
+    evidence = MergeEvidence(
+        draw(st.floats(0.0, 1.0)),
+        draw(st.floats(0.0, 1e4)),
+        draw(st.integers(0, 10**6)),
+        draw(st.sampled_from(["basic", "clustered"])),
+    )
     extra = draw(st.sets(st.sampled_from(ROBOTS), max_size=2))
-    return MergeEdge(a, b, draw(transforms_st), evidence, draw(st.floats(0.0, 1e4)),
-                     frozenset({a, b}) | extra)
+    return MergeEdge(
+        a, b, draw(transforms_st), evidence, draw(st.floats(0.0, 1e4)), frozenset({a, b}) | extra
+    )
 
 
-versions_st = st.dictionaries(st.sampled_from(ROBOTS),
-                              st.builds(MapVersion, st.integers(0, 4), st.sampled_from(["aa", "bb", "cc"])),
-                              max_size=4)
+versions_st = st.dictionaries(
+    st.sampled_from(ROBOTS),
+    st.builds(MapVersion, st.integers(0, 4), st.sampled_from(["aa", "bb", "cc"])),
+    max_size=4,
+)
 states_st = st.builds(ClusterState, st.frozensets(edges_st(), max_size=6), versions_st)
 
 
@@ -53,6 +80,7 @@ def edge(a, b, T, stamp=1.0):
 
 
 # ----------------------------------------------------------------------------- merge laws
+
 
 @given(states_st, states_st)
 def test_merge_is_commutative(s1, s2):
@@ -77,16 +105,21 @@ def test_newest_version_wins_ties_by_digest():
     assert note_map_version(s, "r1", 2, "zz").version_of("r1") == MapVersion(3, "bb")
     assert note_map_version(s, "r1", 4, "aa").version_of("r1") == MapVersion(4, "aa")
     assert note_map_version(s, "r1", 3, "cc").version_of("r1") == MapVersion(3, "cc")
-    assert note_map_version(note_map_version(ClusterState(), "r1", 3, "cc"), "r1", 3, "bb") \
-        .version_of("r1") == MapVersion(3, "cc")
+    assert note_map_version(note_map_version(ClusterState(), "r1", 3, "cc"), "r1", 3, "bb").version_of(
+        "r1"
+    ) == MapVersion(3, "cc")
     assert s.version_of("r2") is None
 
 
 # ----------------------------------------------------------------------------- replicas converge
 
-events_st = st.lists(st.one_of(edges_st(), st.tuples(st.sampled_from(ROBOTS), st.integers(0, 4),
-                                                     st.sampled_from(["aa", "bb"]))),
-                     min_size=1, max_size=12)
+events_st = st.lists(
+    st.one_of(
+        edges_st(), st.tuples(st.sampled_from(ROBOTS), st.integers(0, 4), st.sampled_from(["aa", "bb"]))
+    ),
+    min_size=1,
+    max_size=12,
+)
 
 
 def apply(state, event):
@@ -101,8 +134,9 @@ def reverse_statement(e: MergeEdge) -> MergeEdge:
 
 
 def view(state):
-    return {r: (cluster_of(state, r), transforms(state, r), digest(state, cluster_of(state, r)))
-            for r in ROBOTS}
+    return {
+        r: (cluster_of(state, r), transforms(state, r), digest(state, cluster_of(state, r))) for r in ROBOTS
+    }
 
 
 @given(events_st, st.randoms(use_true_random=False))
@@ -115,12 +149,13 @@ def test_replicas_with_the_same_events_in_any_order_agree(events, rnd):
     pieces = []
     for ev in shuffled:
         if isinstance(ev, MergeEdge):
-            ev = rnd.choice([ev, edge_from_wire(msgpack.unpackb(msgpack.packb(edge_to_wire(ev)))),
-                             reverse_statement(ev)])
+            ev = rnd.choice(
+                [ev, edge_from_wire(msgpack.unpackb(msgpack.packb(edge_to_wire(ev)))), reverse_statement(ev)]
+            )
         pieces.append(apply(ClusterState(), ev))
     while len(pieces) > 1:
         i = rnd.randrange(len(pieces) - 1)
-        pieces[i:i + 2] = [merge_states(pieces[i], pieces[i + 1])]
+        pieces[i : i + 2] = [merge_states(pieces[i], pieces[i + 1])]
     assert pieces[0] == one_by_one
     assert view(pieces[0]) == view(one_by_one)
     assert state_digest(pieces[0]) == state_digest(one_by_one)
@@ -136,10 +171,11 @@ def test_views_do_not_depend_on_the_process_hash_seed():
         " for r in ['r1', 'r4', 'r10']}\n"
         "out['errors'] = [[c.edge_id, list(c.cycle), c.translation_m] for c in cycle_errors(s)]\n"
         "out['state'] = state_digest(s)\n"
-        "print(json.dumps(out))\n")
+        "print(json.dumps(out))\n"
+    )
     rng = np.random.default_rng(11)
     state = ClusterState()
-    for _ in range(14):           # parallel edges, cycles and two clusters among 7 robots
+    for _ in range(14):  # parallel edges, cycles and two clusters among 7 robots
         a, b = rng.choice(ROBOTS, 2, replace=False)
         state = add_edge(state, edge(a, b, rng.uniform(-5, 5, 3), stamp=float(rng.uniform(0, 100))))
     state = note_map_version(state, "r4", 7, "d4")
@@ -147,14 +183,22 @@ def test_views_do_not_depend_on_the_process_hash_seed():
     outputs = set()
     for seed in ("0", "1", "4242"):
         env = dict(os.environ, PYTHONHASHSEED=seed, PYTHONPATH=str(REPO))
-        run = subprocess.run([sys.executable, "-c", script], input=wire, capture_output=True,
-                             text=True, env=env, timeout=60, check=True)
+        run = subprocess.run(
+            [sys.executable, "-c", script],
+            input=wire,
+            capture_output=True,
+            text=True,
+            env=env,
+            timeout=60,
+            check=True,
+        )
         outputs.add(run.stdout)
     assert len(outputs) == 1
     assert len(json.loads(outputs.pop())["errors"]) > 0
 
 
 # ----------------------------------------------------------------------------- edges
+
 
 def test_robot_order_is_natural():
     ordered = sorted(["r10", "r2", "r1", "r11", "a3", "r01"], key=robot_order_key)
@@ -183,34 +227,47 @@ def test_same_merge_twice_is_one_edge_and_content_changes_the_id():
     e = edge("r1", "r2", (1.0, 2.0, 0.3))
     twice = add_edge(add_edge(ClusterState(), e), edge("r1", "r2", (1.0, 2.0, 0.3)))
     assert len(twice.edges) == 1
-    variants = [edge("r1", "r2", (1.0, 2.0, 0.31)), edge("r1", "r2", (1.0, 2.0, 0.3), stamp=2.0),
-                edge("r1", "r3", (1.0, 2.0, 0.3)),
-                MergeEdge("r1", "r2", (1.0, 2.0, 0.3), EVIDENCE, 1.0, {"r1", "r2", "r3"})]
+    variants = [
+        edge("r1", "r2", (1.0, 2.0, 0.31)),
+        edge("r1", "r2", (1.0, 2.0, 0.3), stamp=2.0),
+        edge("r1", "r3", (1.0, 2.0, 0.3)),
+        MergeEdge("r1", "r2", (1.0, 2.0, 0.3), EVIDENCE, 1.0, {"r1", "r2", "r3"}),
+    ]
     assert len({v.edge_id for v in variants} | {e.edge_id}) == len(variants) + 1
 
 
-@pytest.mark.parametrize("kwargs, field", [
-    (dict(a="r1", b="r1"), "itself"),
-    (dict(a="r 1"), "MergeEdge.a"),
-    (dict(T_a_b=(1.0, 2.0)), "MergeEdge.T_a_b"),
-    (dict(T_a_b=(1.0, float("nan"), 0.0)), r"MergeEdge.T_a_b\[1\]"),
-    (dict(T_a_b=(2e6, 0.0, 0.0)), r"MergeEdge.T_a_b\[0\]"),
-    (dict(stamp=-1.0), "MergeEdge.stamp"),
-    (dict(verified_by={"r1"}), "MergeEdge.verified_by"),
-    (dict(verified_by="r1r2"), "MergeEdge.verified_by"),
-    (dict(evidence=None), "MergeEdge.evidence"),
-])
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        (dict(a="r1", b="r1"), "itself"),
+        (dict(a="r 1"), "MergeEdge.a"),
+        (dict(T_a_b=(1.0, 2.0)), "MergeEdge.T_a_b"),
+        (dict(T_a_b=(1.0, float("nan"), 0.0)), r"MergeEdge.T_a_b\[1\]"),
+        (dict(T_a_b=(2e6, 0.0, 0.0)), r"MergeEdge.T_a_b\[0\]"),
+        (dict(stamp=-1.0), "MergeEdge.stamp"),
+        (dict(verified_by={"r1"}), "MergeEdge.verified_by"),
+        (dict(verified_by="r1r2"), "MergeEdge.verified_by"),
+        (dict(evidence=None), "MergeEdge.evidence"),
+    ],
+)
 def test_bad_edges_are_rejected(kwargs, field):
-    args = dict(a="r1", b="r2", T_a_b=(0.0, 0.0, 0.0), evidence=EVIDENCE, stamp=0.0,
-                verified_by={"r1", "r2"}) | kwargs
+    args = (
+        dict(a="r1", b="r2", T_a_b=(0.0, 0.0, 0.0), evidence=EVIDENCE, stamp=0.0, verified_by={"r1", "r2"})
+        | kwargs
+    )
     with pytest.raises(ValueError, match=field):
         MergeEdge(**args)
 
 
-@pytest.mark.parametrize("args, field", [
-    ((1.5, 1.0, 1, "basic"), "omega"), ((0.5, -1.0, 1, "basic"), "picture_distance"),
-    ((0.5, 1.0, True, "basic"), "overlap_cells"), ((0.5, 1.0, 1, "no spaces"), "strategy"),
-])
+@pytest.mark.parametrize(
+    "args, field",
+    [
+        ((1.5, 1.0, 1, "basic"), "omega"),
+        ((0.5, -1.0, 1, "basic"), "picture_distance"),
+        ((0.5, 1.0, True, "basic"), "overlap_cells"),
+        ((0.5, 1.0, 1, "no spaces"), "strategy"),
+    ],
+)
 def test_bad_evidence_is_rejected(args, field):
     with pytest.raises(ValueError, match=field):
         MergeEvidence(*args)
@@ -218,10 +275,13 @@ def test_bad_evidence_is_rejected(args, field):
 
 # ----------------------------------------------------------------------------- clusters
 
+
 def true_frames(rng, robots):
     """Random true map-frame poses T_w_robot (the world frame nobody knows)."""
-    return {r: np.array([rng.uniform(-20, 20), rng.uniform(-20, 20), rng.uniform(-math.pi, math.pi)])
-            for r in robots}
+    return {
+        r: np.array([rng.uniform(-20, 20), rng.uniform(-20, 20), rng.uniform(-math.pi, math.pi)])
+        for r in robots
+    }
 
 
 def true_edge(T_w, a, b, stamp=1.0):
@@ -235,9 +295,9 @@ def assert_close(T1, T2, atol=1e-4):
 
 def test_transitive_merges_make_one_cluster_in_the_lowest_frame():
     T_w = true_frames(np.random.default_rng(1), ["r1", "r2", "r3"])
-    r2_side = add_edge(ClusterState(), true_edge(T_w, "r2", "r3"))       # R2 meets R3 first
-    r1_side = add_edge(ClusterState(), true_edge(T_w, "r1", "r2"))       # R1 meets R2 later
-    state = merge_states(r1_side, r2_side)                               # R1 never met R3
+    r2_side = add_edge(ClusterState(), true_edge(T_w, "r2", "r3"))  # R2 meets R3 first
+    r1_side = add_edge(ClusterState(), true_edge(T_w, "r1", "r2"))  # R1 meets R2 later
+    state = merge_states(r1_side, r2_side)  # R1 never met R3
     c = cluster_of(state, "r3")
     assert c.members == ("r1", "r2", "r3") and c.frame == "r1"
     assert cluster_of(state, "r1") == c
@@ -265,7 +325,7 @@ def test_transforms_match_truth_and_consistent_cycles_close(seed, n, extra):
     robots = ROBOTS[:n]
     T_w = true_frames(rng, robots)
     edges = [true_edge(T_w, robots[i], robots[rng.integers(i)]) for i in range(1, n)]  # a random tree
-    for _ in range(extra):                                              # plus consistent extra edges
+    for _ in range(extra):  # plus consistent extra edges
         a, b = rng.choice(robots, 2, replace=False)
         edges.append(true_edge(T_w, a, b, stamp=float(rng.uniform(2, 9))))
     state = ClusterState(edges)
@@ -273,7 +333,7 @@ def test_transforms_match_truth_and_consistent_cycles_close(seed, n, extra):
     for r, T in transforms(state, robots[-1]).items():
         assert_close(T, between(T_w[frame], T_w[r]))
     errors = cycle_errors(state)
-    assert len(errors) == len(state.edges) - (n - 1)                     # one per non-tree edge
+    assert len(errors) == len(state.edges) - (n - 1)  # one per non-tree edge
     assert all(ce.translation_m < 1e-4 and ce.rotation_rad < 1e-4 for ce in errors)
     assert inconsistent_cycles(state) == ()
 
@@ -311,13 +371,17 @@ def test_digest_covers_its_cluster_only():
     elsewhere = add_edge(note_map_version(base, "r4", 9, "x"), true_edge(T_w, "r3", "r4"))
     assert digest(elsewhere, cluster_of(elsewhere, "r2")) == d
     assert state_digest(elsewhere) != state_digest(base)
-    for changed in (note_map_version(base, "r2", 1, "b"), note_map_version(base, "r1", 2, "a"),
-                    add_edge(base, true_edge(T_w, "r2", "r5")),
-                    add_edge(base, true_edge(T_w, "r1", "r2", stamp=3.0))):
+    for changed in (
+        note_map_version(base, "r2", 1, "b"),
+        note_map_version(base, "r1", 2, "a"),
+        add_edge(base, true_edge(T_w, "r2", "r5")),
+        add_edge(base, true_edge(T_w, "r1", "r2", stamp=3.0)),
+    ):
         assert digest(changed, cluster_of(changed, "r1")) != d
 
 
 # ----------------------------------------------------------------------------- anti-entropy
+
 
 def test_gossip_between_peers_in_contact_converges():
     """Robots meet in random pairs and send each other what the other lacks; a robot that was
@@ -326,7 +390,7 @@ def test_gossip_between_peers_in_contact_converges():
     robots = ROBOTS[:6]
     T_w = true_frames(rng, robots)
     known = {r: ClusterState() for r in robots}
-    for i in range(1, 6):                    # each merge is known only to its two ends at first
+    for i in range(1, 6):  # each merge is known only to its two ends at first
         a, b = robots[i - 1], robots[i]
         e = true_edge(T_w, a, b)
         known[a], known[b] = add_edge(known[a], e), add_edge(known[b], e)
@@ -349,10 +413,13 @@ def test_gossip_between_peers_in_contact_converges():
 
 # ----------------------------------------------------------------------------- wire
 
+
 def sample_state():
     T_w = true_frames(np.random.default_rng(7), ["r1", "r2", "r10"])
-    return ClusterState([true_edge(T_w, "r1", "r2"), true_edge(T_w, "r10", "r2", stamp=4.5)],
-                        {"r1": MapVersion(3, "abc"), "r10": MapVersion(0, "")})
+    return ClusterState(
+        [true_edge(T_w, "r1", "r2"), true_edge(T_w, "r10", "r2", stamp=4.5)],
+        {"r1": MapVersion(3, "abc"), "r10": MapVersion(0, "")},
+    )
 
 
 @given(states_st)
@@ -372,36 +439,40 @@ def mutate(path, value):
         else:
             target[path[-1]] = value
         return wire
+
     return apply_to
 
 
 DELETE = object()
 
 
-@pytest.mark.parametrize("change, field", [
-    (mutate(["edges"], DELETE), "<root>"),
-    (mutate(["extra"], 1), "<root>"),
-    (mutate(["edges"], {}), "edges"),
-    (mutate(["edges"], [{}] * 4097), "edges"),
-    (mutate(["edges", 0, "a"], 7), r"edges\[0\]\.a"),
-    (mutate(["edges", 0, "b"], "r/2"), r"edges\[0\]\.b"),
-    (mutate(["edges", 0, "T_a_b"], [1.0, 2.0]), r"edges\[0\]\.T_a_b"),
-    (mutate(["edges", 1, "T_a_b", 2], float("inf")), r"edges\[1\]\.T_a_b\[2\]"),
-    (mutate(["edges", 0, "T_a_b", 0], "1.0"), r"edges\[0\]\.T_a_b\[0\]"),
-    (mutate(["edges", 0, "stamp"], -2.0), r"edges\[0\]\.stamp"),
-    (mutate(["edges", 0, "evidence", "omega"], 1.2), r"edges\[0\]\.evidence"),
-    (mutate(["edges", 0, "evidence", "overlap_cells"], 2.5), r"edges\[0\]\.evidence"),
-    (mutate(["edges", 0, "evidence", "bogus"], 1), r"edges\[0\]\.evidence"),
-    (mutate(["edges", 0, "verified_by"], ["r1"]), r"edges\[0\]"),
-    (mutate(["edges", 0, "verified_by"], ["r1", "r2", "r2"]), r"edges\[0\]\.verified_by"),
-    (mutate(["edges", 0, "id"], "0123456789abcdef"), r"edges\[0\]\.id"),
-    (mutate(["edges", 0, "T_a_b", 0], 0.1234567891), r"edges\[0\]\.id"),
-    (mutate(["versions"], [["r1", 3, "abc"]]), "versions"),
-    (mutate(["versions", "r1"], [-1, "abc"]), r"versions\['r1'\]"),
-    (mutate(["versions", "r1"], [3, "x" * 65]), r"versions\['r1'\]"),
-    (mutate(["versions", "r1"], [3]), r"versions\['r1'\]"),
-    (mutate(["versions", "bad id"], [3, "abc"]), "versions"),
-])
+@pytest.mark.parametrize(
+    "change, field",
+    [
+        (mutate(["edges"], DELETE), "<root>"),
+        (mutate(["extra"], 1), "<root>"),
+        (mutate(["edges"], {}), "edges"),
+        (mutate(["edges"], [{}] * 4097), "edges"),
+        (mutate(["edges", 0, "a"], 7), r"edges\[0\]\.a"),
+        (mutate(["edges", 0, "b"], "r/2"), r"edges\[0\]\.b"),
+        (mutate(["edges", 0, "T_a_b"], [1.0, 2.0]), r"edges\[0\]\.T_a_b"),
+        (mutate(["edges", 1, "T_a_b", 2], float("inf")), r"edges\[1\]\.T_a_b\[2\]"),
+        (mutate(["edges", 0, "T_a_b", 0], "1.0"), r"edges\[0\]\.T_a_b\[0\]"),
+        (mutate(["edges", 0, "stamp"], -2.0), r"edges\[0\]\.stamp"),
+        (mutate(["edges", 0, "evidence", "omega"], 1.2), r"edges\[0\]\.evidence"),
+        (mutate(["edges", 0, "evidence", "overlap_cells"], 2.5), r"edges\[0\]\.evidence"),
+        (mutate(["edges", 0, "evidence", "bogus"], 1), r"edges\[0\]\.evidence"),
+        (mutate(["edges", 0, "verified_by"], ["r1"]), r"edges\[0\]"),
+        (mutate(["edges", 0, "verified_by"], ["r1", "r2", "r2"]), r"edges\[0\]\.verified_by"),
+        (mutate(["edges", 0, "id"], "0123456789abcdef"), r"edges\[0\]\.id"),
+        (mutate(["edges", 0, "T_a_b", 0], 0.1234567891), r"edges\[0\]\.id"),
+        (mutate(["versions"], [["r1", 3, "abc"]]), "versions"),
+        (mutate(["versions", "r1"], [-1, "abc"]), r"versions\['r1'\]"),
+        (mutate(["versions", "r1"], [3, "x" * 65]), r"versions\['r1'\]"),
+        (mutate(["versions", "r1"], [3]), r"versions\['r1'\]"),
+        (mutate(["versions", "bad id"], [3, "abc"]), "versions"),
+    ],
+)
 def test_malformed_wire_is_rejected_naming_the_field(change, field):
     wire = change(to_wire(sample_state()))
     with pytest.raises(ValueError, match=field):

@@ -3,6 +3,7 @@ turn on the spot in area1 (real SLAM on ray-cast scans, each in its own map fram
 other, exchange bundles, localize, propose, verify and commit the true transform; plus the
 pieces one at a time: modes, beacons, anti-entropy, map shares, the fused map, member goals,
 the cycle check, stale jobs and everything a misbehaving peer can send."""
+
 from __future__ import annotations
 
 import math
@@ -11,12 +12,28 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from agent.core.meeting.cluster import (ClusterState, MergeEdge, MergeEvidence, add_edge, cluster_of,
-                                state_digest)
+from agent.core.meeting.cluster import (
+    ClusterState,
+    MergeEdge,
+    MergeEvidence,
+    add_edge,
+    cluster_of,
+    state_digest,
+)
 from protocol.grid import OCC_ABOVE, GridGeometry
-from agent.core.meeting.coordinator import (JobResult, MeetingParams, avoid_goals, cluster_view,
-                                exchange_bundle, fused_map, meeting_init, meeting_job_done, meeting_step,
-                                run_merge_job, set_goal)
+from agent.core.meeting.coordinator import (
+    JobResult,
+    MeetingParams,
+    avoid_goals,
+    cluster_view,
+    exchange_bundle,
+    fused_map,
+    meeting_init,
+    meeting_job_done,
+    meeting_step,
+    run_merge_job,
+    set_goal,
+)
 from agent.core.meeting.member_maps import MemberMap, fused_layer, map_digest
 from agent.core.meeting.negotiation import edge_to_wire
 from agent.core.robot import beam_angles, beams_off_peers
@@ -25,8 +42,19 @@ from agent.core.slam.step import SlamParams, slam_step
 from agent.core.meeting.transfer import outbound_start
 from protocol import codec
 from protocol.messages import LaserScan, PeerSighting
-from protocol.peer import (Beacon, Chunk, ClusterSync, Edge, Evidence, MapVersionEntry, MemberGoal,
-                           MergeCommit, MergePropose, SharedMap, TransferOffer)
+from protocol.peer import (
+    Beacon,
+    Chunk,
+    ClusterSync,
+    Edge,
+    Evidence,
+    MapVersionEntry,
+    MemberGoal,
+    MergeCommit,
+    MergePropose,
+    SharedMap,
+    TransferOffer,
+)
 from protocol.schema import ProtocolError
 from worldsim.floorplan import distance_to_walls, load_world
 from worldsim.lidar import cast_rays
@@ -34,8 +62,8 @@ from worldsim.sensors import LaserParams
 
 WALLS = load_world("area1").walls
 LASER = LaserParams()
-ORIGINS = {"r1": np.array([12.0, 9.0, 0.3]), "r2": np.array([14.5, 10.5, 2.8])}   # T_world_odom
-TURN_RATE = 0.35          # rad per scan (the robots turn on the spot, one full turn in ~18 scans)
+ORIGINS = {"r1": np.array([12.0, 9.0, 0.3]), "r2": np.array([14.5, 10.5, 2.8])}  # T_world_odom
+TURN_RATE = 0.35  # rad per scan (the robots turn on the spot, one full turn in ~18 scans)
 N_SCANS = 40
 PARAMS = MeetingParams(min_inserted_scans=5)
 
@@ -62,13 +90,22 @@ def recording(robot: str):
     slam, out = None, []
     for k in range(1, N_SCANS + 1):
         pose = true_pose(robot, k)
-        ranges = cast_rays(pose, LASER.beam_angles(), LASER.range_max, WALLS,
-                           true_pose(other, k)[None, :2], 0.25)
+        ranges = cast_rays(
+            pose, LASER.beam_angles(), LASER.range_max, WALLS, true_pose(other, k)[None, :2], 0.25
+        )
         hit = ranges < LASER.range_max
         ranges[hit] += rng.normal(0.0, LASER.range_noise_std, hit.sum())
         odom = tuple(float(v) for v in compose(inverse(ORIGINS[robot]), pose))
-        scan = LaserScan(robot, k, round(0.1 * k, 6), LASER.angle_min, LASER.angle_increment,
-                         LASER.range_max, np.minimum(ranges, LASER.range_max).astype(np.float32), odom)
+        scan = LaserScan(
+            robot,
+            k,
+            round(0.1 * k, 6),
+            LASER.angle_min,
+            LASER.angle_increment,
+            LASER.range_max,
+            np.minimum(ranges, LASER.range_max).astype(np.float32),
+            odom,
+        )
         seen = (sighting(robot, other, k),)
         angles = beam_angles(scan)
         keep = beams_off_peers(scan.ranges, angles, [(s.range_m, s.bearing) for s in seen], 0.45)
@@ -96,7 +133,7 @@ class Pair:
             self.sent.append((sender, m))
             if self.drop(sender, m):
                 continue
-            back = codec.decode(codec.encode(m))          # every message crosses the wire format
+            back = codec.decode(codec.encode(m))  # every message crosses the wire format
             for r in self.states:
                 if r != sender and (isinstance(m, Beacon) or m.addressee == r):
                     self.inbox[r].append(back)
@@ -107,8 +144,15 @@ class Pair:
         for i, r in enumerate(sorted(self.states)):
             scan, slam, seen = self.rec[r][k - 1]
             scan = scan if stamp is None else replace(scan, stamp=stamp)
-            state, out, jobs, events = meeting_step(self.states[r], t=scan.stamp, slam=slam, scan=scan,
-                                                    sightings=seen, heard=tuple(inbox[r]), params=self.params)
+            state, out, jobs, events = meeting_step(
+                self.states[r],
+                t=scan.stamp,
+                slam=slam,
+                scan=scan,
+                sightings=seen,
+                heard=tuple(inbox[r]),
+                params=self.params,
+            )
             self.post(r, out)
             self.events += [(r, e) for e in events]
             for job in jobs:
@@ -134,6 +178,7 @@ def pose_error(T_true, T):
 
 # ----------------------------------------------------------------------------- the whole protocol
 
+
 def test_two_robots_meet_localize_merge_and_agree(recordings):
     pair = Pair(recordings)
     pair.run()
@@ -145,7 +190,7 @@ def test_two_robots_meet_localize_merge_and_agree(recordings):
     assert error_m < 0.25 and error_deg < 3.0, (error_m, error_deg)
     v1, v2 = cluster_view(pair.states["r1"], "r1"), cluster_view(pair.states["r2"], "r2")
     assert v1[0] == v2[0] == ("r1", "r2") and v1[1] == v2[1] == "r1"
-    assert v1[3] == v2[3]                                       # one cluster digest
+    assert v1[3] == v2[3]  # one cluster digest
     assert v1[2] == (0.0, 0.0, 0.0)
     error_m, error_deg = pose_error(true_T("r1", "r2"), v2[2])  # T_frame_r2 is T_r1_r2
     assert error_m < 0.25 and error_deg < 3.0
@@ -169,8 +214,8 @@ def test_no_map_travels_when_the_proposer_cannot_localize_its_peer(recordings):
     pair = Pair(blind)
     pair.run()
     offers = [(r, m.kind) for r, m in pair.sent if isinstance(m, TransferOffer)]
-    assert ("r2", "probe") in offers                          # r2 saw r1 and probed ...
-    assert not any(kind == "exchange" for _, kind in offers)   # ... but no map went anywhere
+    assert ("r2", "probe") in offers  # r2 saw r1 and probed ...
+    assert not any(kind == "exchange" for _, kind in offers)  # ... but no map went anywhere
     assert pair.states["r1"].data_exchanges == 0 and "exchange" not in pair.kinds("r1")
     assert any(e.kind == "rejected" and "not localized" in e.reason for r, e in pair.events if r == "r1")
     assert cluster_view(pair.states["r1"], "r1")[0] == ("r1",)
@@ -183,10 +228,10 @@ def test_after_the_merge_maps_are_shared_and_fused_and_goals_avoided(recordings)
     assert set(s1.member_maps) == {"r2"} and set(s2.member_maps) == {"r1"}
     _, slam1, _ = recordings["r1"][-1]
     kept, (fused, g) = fused_map(s1, slam1)
-    assert fused_map(kept, slam1)[1][0] is fused                        # reused while nothing changed
+    assert fused_map(kept, slam1)[1][0] is fused  # reused while nothing changed
     own = slam1.grid
     assert fused.dtype == np.float32 and g.resolution == own.geometry.resolution
-    assert np.count_nonzero(fused) > np.count_nonzero(own.logodds)     # r2's map adds cells
+    assert np.count_nonzero(fused) > np.count_nonzero(own.logodds)  # r2's map adds cells
     # r2's walls are in the fused map where the cluster transform puts them, and that is
     # on the true walls
     m2 = s1.member_maps["r2"]
@@ -202,7 +247,7 @@ def test_after_the_merge_maps_are_shared_and_fused_and_goals_avoided(recordings)
     goal_b = (1.0, -2.0)
     s2 = set_goal(s2, goal_b)
     pair.states["r2"] = s2
-    for j in range(1, 15):                    # both stand still 1.4 s: beacons with goals go out
+    for j in range(1, 15):  # both stand still 1.4 s: beacons with goals go out
         pair.step(N_SCANS, stamp=N_SCANS * 0.1 + 0.1 * j)
     goals = avoid_goals(pair.states["r1"])
     assert len(goals) == 1
@@ -211,6 +256,7 @@ def test_after_the_merge_maps_are_shared_and_fused_and_goals_avoided(recordings)
 
 
 # ----------------------------------------------------------------------------- modes, beacons
+
 
 def test_single_mode_sends_nothing_and_never_merges(recordings):
     pair = Pair(recordings, params=MeetingParams(mode="single"))
@@ -233,8 +279,9 @@ def test_beacons_carry_the_state_digest_once_a_period(recordings):
     state = meeting_init("r1", PARAMS, 0)
     beacons = []
     for scan, slam, _ in recordings["r1"][:25]:
-        state, out, _, _ = meeting_step(state, t=scan.stamp, slam=slam, scan=scan, sightings=(),
-                                        heard=(), params=PARAMS)
+        state, out, _, _ = meeting_step(
+            state, t=scan.stamp, slam=slam, scan=scan, sightings=(), heard=(), params=PARAMS
+        )
         beacons += [m for m in out if isinstance(m, Beacon)]
     assert [round(b.stamp, 3) for b in beacons] == [0.1, 1.1, 2.1]
     assert all(b.cluster_digest == state_digest(ClusterState()) for b in beacons)
@@ -258,9 +305,14 @@ def test_no_exchange_without_a_sighting_when_meetings_need_one(recordings):
 
 def test_params_validate_and_alpha_drives_the_gate():
     assert MeetingParams(alpha=3.0).clustered.alpha == 3.0
-    for bad in (dict(mode="solo"), dict(beacon_period_s=0.0), dict(scan_stride=0),
-                dict(exchange_cooldown_s=-1.0), dict(min_inserted_scans=-1),
-                dict(sighting_history_s=1.0)):
+    for bad in (
+        dict(mode="solo"),
+        dict(beacon_period_s=0.0),
+        dict(scan_stride=0),
+        dict(exchange_cooldown_s=-1.0),
+        dict(min_inserted_scans=-1),
+        dict(sighting_history_s=1.0),
+    ):
         with pytest.raises(ValueError, match="MeetingParams"):
             MeetingParams(**bad)
     with pytest.raises(ValueError, match="next_id"):
@@ -286,26 +338,31 @@ def test_a_differing_beacon_gets_my_state_and_joining_it_converges(recordings):
     syncs = [m for m in out if isinstance(m, ClusterSync)]
     assert len(syncs) == 1 and syncs[0].addressee == "r2"
     _, out, _, _ = meeting_step(s1, t=1.05, slam=slam, scan=scan, heard=(beacon,), params=PARAMS)
-    assert not any(isinstance(m, ClusterSync) for m in out)          # once per sync_interval_s
+    assert not any(isinstance(m, ClusterSync) for m in out)  # once per sync_interval_s
     scan2, slam2, _ = recordings["r2"][10]
-    s2, _, _, _ = meeting_step(s2, t=1.1, slam=slam2, scan=scan2,
-                               heard=(codec.decode(codec.encode(syncs[0])),), params=PARAMS)
+    s2, _, _, _ = meeting_step(
+        s2, t=1.1, slam=slam2, scan=scan2, heard=(codec.decode(codec.encode(syncs[0])),), params=PARAMS
+    )
     assert s2.cluster == s1.cluster and state_digest(s2.cluster) == state_digest(s1.cluster)
     assert cluster_of(s2.cluster, "r3").members == ("r1", "r3")
 
 
 def test_a_big_cluster_shares_maps_and_syncs_proportionally_less_often(recordings):
     scan, slam, _ = recordings["r1"][10]
-    others = [f"r{k}" for k in range(2, 2 + 2 * PARAMS.full_rate_members)]   # twice the full rate
+    others = [f"r{k}" for k in range(2, 2 + 2 * PARAMS.full_rate_members)]  # twice the full rate
     s = meeting_init("r1", PARAMS, 0)
     for k, other in enumerate(others):
         s = replace(s, cluster=add_edge(s.cluster, edge("r1", other, (float(k), 1.0, 0.1))))
-    stranger = Beacon("r99", 0.0, state_digest(ClusterState()), 3)   # another state: syncs are due
+    stranger = Beacon("r99", 0.0, state_digest(ClusterState()), 3)  # another state: syncs are due
     synced, share_due = [], []
     for j in range(60):
         t = 1.0 + 0.1 * j
-        heard = tuple(Beacon(o, t, state_digest(s.cluster), 3) for o in others) + (replace(stranger, stamp=t),)
-        s, out, _, _ = meeting_step(s, t=t, slam=slam, scan=replace(scan, stamp=t), heard=heard, params=PARAMS)
+        heard = tuple(Beacon(o, t, state_digest(s.cluster), 3) for o in others) + (
+            replace(stranger, stamp=t),
+        )
+        s, out, _, _ = meeting_step(
+            s, t=t, slam=slam, scan=replace(scan, stamp=t), heard=heard, params=PARAMS
+        )
         synced += [t for m in out if isinstance(m, ClusterSync) and m.addressee == "r99"]
         share_due.append(s.next_share_at)
     assert len(synced) >= 2 and min(np.diff(synced)) >= 2 * PARAMS.sync_interval_s - 1e-9
@@ -328,10 +385,12 @@ def test_the_cycle_check_refuses_a_verdict_that_breaks_a_cycle(recordings):
     for offset, consistent in ((1.0, False), (0.0, True)):
         wrong = (float(T13[0]) + offset, float(T13[1]), float(T13[2]))
         pid = 7 if consistent else 6
-        propose_msg = MergePropose("r1", "r3", pid, "r1", "r3", wrong, Evidence(0.99, 0.5, 1000, "clustered"),
-                                   4.0, 24.0)
-        state, out, jobs, _ = meeting_step(s3, t=4.0, slam=slam, scan=scan, heard=(propose_msg,),
-                                           params=PARAMS)
+        propose_msg = MergePropose(
+            "r1", "r3", pid, "r1", "r3", wrong, Evidence(0.99, 0.5, 1000, "clustered"), 4.0, 24.0
+        )
+        state, out, jobs, _ = meeting_step(
+            s3, t=4.0, slam=slam, scan=scan, heard=(propose_msg,), params=PARAMS
+        )
         job = next(j for j in jobs if j.kind == "verify")
         assert job.peer == "r1" and np.allclose(job.T_a_b, inverse(np.array(wrong)))
         accepting = JobResult(job.job_id, None, None, True, "accepted: stub verification")
@@ -345,6 +404,7 @@ def test_the_cycle_check_refuses_a_verdict_that_breaks_a_cycle(recordings):
 def deliver(state, sender, kind, payload, slam, scan, t=3.5):
     """``payload`` reaches ``state`` as a whole transfer of ``kind`` from ``sender``."""
     from agent.core.meeting.transfer import Outbound, outbound_poll
+
     ob, _ = outbound_start(Outbound(sender, 50), state.me, kind, payload, t, PARAMS.transfer)
     _, msgs, _ = outbound_poll(ob, t, PARAMS.transfer)
     state, _, _, _ = meeting_step(state, t=t, slam=slam, scan=scan, heard=msgs, params=PARAMS)
@@ -352,6 +412,7 @@ def deliver(state, sender, kind, payload, slam, scan, t=3.5):
 
 
 # ----------------------------------------------------------------------------- hostile peers
+
 
 def test_malformed_deliveries_and_messages_are_counted_and_dropped(recordings):
     scan, slam, _ = recordings["r2"][20]
@@ -374,12 +435,15 @@ def test_malformed_deliveries_and_messages_are_counted_and_dropped(recordings):
     # someone else, a bundle outside a transfer; and a commit of a proposal never made
     # (not an error: it is ignored, anti-entropy would bring a real edge)
     huge = Edge("r1", "r2", (5e6, 0.0, 0.0), Evidence(0.99, 0.5, 10, "clustered"), 1.0, ("r1", "r2"))
-    bad = [ClusterSync("r1", "r2", 3.0, (huge,), ()),
-           codec.decode(codec.encode(MemberGoal("r1", "r3", 3.0, False, (0.0, 0.0)))),
-           bundle]
+    bad = [
+        ClusterSync("r1", "r2", 3.0, (huge,), ()),
+        codec.decode(codec.encode(MemberGoal("r1", "r3", 3.0, False, (0.0, 0.0)))),
+        bundle,
+    ]
     commit = MergeCommit("r1", "r2", 99, edge_to_wire(edge("r1", "r2", (1.0, 0.0, 0.0))))
-    s, out, jobs, events = meeting_step(s, t=3.9, slam=slam, scan=scan, heard=tuple(bad) + (commit,),
-                                        params=PARAMS)
+    s, out, jobs, events = meeting_step(
+        s, t=3.9, slam=slam, scan=scan, heard=tuple(bad) + (commit,), params=PARAMS
+    )
     assert s.bad_messages == 3 + len(bad) and not jobs and not events
     assert s.cluster == ClusterState()
 
@@ -393,7 +457,7 @@ def test_chunks_of_garbage_never_reach_the_coordinator_as_a_bundle(recordings):
     s = deliver(s, "r1", "exchange", wrong_type, slam, scan)
     assert s.bad_messages == 1
     digest = bytes(32)
-    chunk = Chunk("r1", "r2", 1, "exchange", 0, 1, 4, digest, 0, b"abcd")      # crc 0 is wrong
+    chunk = Chunk("r1", "r2", 1, "exchange", 0, 1, 4, digest, 0, b"abcd")  # crc 0 is wrong
     s, _, _, _ = meeting_step(s, t=3.6, slam=slam, scan=scan, heard=(chunk,), params=PARAMS)
     assert s.bad_messages == 1 and not s.bundles
 
@@ -410,11 +474,12 @@ def test_a_stale_or_foreign_job_result_changes_nothing(recordings):
 
 # ----------------------------------------------------------------------------- maps
 
+
 def test_fused_layer_puts_a_member_cell_where_the_transform_says():
     lattice = GridGeometry(0.05, -1.0, -1.0, 40, 40)
     occupancy = np.full((20, 20), -1, np.int8)
     occupancy[5:15, 5:15] = 0
-    occupancy[10, 12] = 100                       # member frame: cell centre (0.625, 0.525)
+    occupancy[10, 12] = 100  # member frame: cell centre (0.625, 0.525)
     member = MemberMap(3, occupancy, GridGeometry(0.05, 0.0, 0.0, 20, 20), map_digest(occupancy))
     T = (1.0, 0.5, math.pi / 2)
     layer = fused_layer(lattice, [(member, T)], key=("x",))
@@ -422,7 +487,7 @@ def test_fused_layer_puts_a_member_cell_where_the_transform_says():
     r, c = layer.geometry.cell_of(want[None])
     assert layer.logodds[r[0], c[0]] > 4.0
     assert np.count_nonzero(layer.logodds > 0) == 1
-    assert np.count_nonzero(layer.logodds < 0) == 99           # the free block, rotated
+    assert np.count_nonzero(layer.logodds < 0) == 99  # the free block, rotated
     # on the lattice: the origin is a whole number of cells from the lattice's
     for o, lo in ((layer.geometry.origin_x, lattice.origin_x), (layer.geometry.origin_y, lattice.origin_y)):
         assert abs((o - lo) / 0.05 - round((o - lo) / 0.05)) < 1e-9
@@ -439,12 +504,12 @@ def test_fused_layer_resamples_only_the_members_that_changed():
 
     T2, T3 = (0.4, -0.2, 0.7), tuple(float(v) for v in rng.uniform(-1, 1, 3))
     first = fused_layer(lattice, [(member(1, 1), T2), (member(1, 2), T3)], ("a",))
-    grown = GridGeometry(0.05, -1.5, -1.1, 60, 50)            # my grid grew by whole cells
+    grown = GridGeometry(0.05, -1.5, -1.1, 60, 50)  # my grid grew by whole cells
     again = fused_layer(grown, [(member(1, 1), T2), (member(2, 5), T3)], ("b",), previous=first)
     fresh = fused_layer(grown, [(member(1, 1), T2), (member(2, 5), T3)], ("b",))
     assert again.parts[0] is first.parts[0] and again.parts[1] is not first.parts[1]
     assert again.geometry == fresh.geometry and np.array_equal(again.logodds, fresh.logodds)
-    shifted = GridGeometry(0.05, -1.01, -1.0, 40, 40)          # another lattice: nothing is reused
+    shifted = GridGeometry(0.05, -1.01, -1.0, 40, 40)  # another lattice: nothing is reused
     other = fused_layer(shifted, [(member(1, 1), T2)], ("c",), previous=first)
     assert other.parts[0] is not first.parts[0]
 
@@ -458,6 +523,7 @@ def test_set_goal_validates():
 
 
 # ----------------------------------------------------------------------------- new wire messages
+
 
 def _same(x, y) -> bool:
     if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
@@ -480,8 +546,13 @@ def test_meeting_messages_round_trip_and_reject_bad_content(recordings):
     assert bundle.scans[-1].stamp == scan.stamp and bundle.scans[-1].pose == tuple(slam.pose)
     assert all(b.sighted for b in bundle.scans)
 
-    sync = ClusterSync("r1", "r2", 3.0, (edge_to_wire(edge("r1", "r3", (1.0, 2.0, 0.3))),),
-                       (MapVersionEntry("r1", 4, "abc"),))
+    sync = ClusterSync(
+        "r1",
+        "r2",
+        3.0,
+        (edge_to_wire(edge("r1", "r3", (1.0, 2.0, 0.3))),),
+        (MapVersionEntry("r1", 4, "abc"),),
+    )
     shared = SharedMap("r1", "r2", 3.0, 4, 0.05, (1.0, -2.0), np.array([[-1, 0], [50, 100]], np.int8))
     goal = MemberGoal("r1", "r2", 3.0, True, (1.5, 2.5))
     for msg in (bundle, sync, shared, goal):

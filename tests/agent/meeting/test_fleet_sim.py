@@ -3,6 +3,7 @@ cores and a lossy radio through each receiver's radio gate, no zenoh): two robot
 the true transform and agree on their cluster, 'single' sends nothing, a chain R1-R2 then
 R2-R3 ends in one cluster though R1 and R3 never hear each other, a merge survives 30 %
 extra packet loss, and a link cut in the middle of a merge leaves no half-merge."""
+
 from __future__ import annotations
 
 import math
@@ -15,7 +16,7 @@ from protocol.se2 import between
 from worldsim.floorplan import load_world, make_plan
 
 AREA1 = load_world("area1")
-NEAR = [(12.0, 9.0, 0.0), (14.5, 10.5, 3.0)]          # two robots that see each other at once
+NEAR = [(12.0, 9.0, 0.0), (14.5, 10.5, 3.0)]  # two robots that see each other at once
 
 
 def plan(starts):
@@ -118,14 +119,14 @@ def test_a_cut_right_after_the_proposal_leaves_neither_merged():
     sim = sim_of(NEAR)
     sim.run(600, until=lambda s: events(s, "accepted"))
     assert events(sim, "accepted") and not events(sim, "committed")
-    cut_until = sim.t + 25.0                         # past the proposal's deadline and grace
+    cut_until = sim.t + 25.0  # past the proposal's deadline and grace
     sim.cut("r1", "r2", cut_until)
     sim.cut("r2", "r1", cut_until)
-    sim.run(240)                                     # 24 s of the cut
+    sim.run(240)  # 24 s of the cut
     assert sim.meetings["r1"].cluster.edges == sim.meetings["r2"].cluster.edges == frozenset()
     assert any("expired" in e.reason for _, e in events(sim, "rejected", "r1"))
     sim.hold = True
-    sim.run(150)                                     # contact again: no stale half of the old merge
+    sim.run(150)  # contact again: no stale half of the old merge
     assert sim.meetings["r1"].cluster == sim.meetings["r2"].cluster
 
 
@@ -136,11 +137,11 @@ def test_a_cut_after_the_verdict_is_healed_by_anti_entropy():
     sim = sim_of(NEAR)
     sim.run(600, until=lambda s: events(s, "verified", "r2"))
     cut_until = sim.t + 25.0
-    sim.hold = True                                  # both stay within radio range of each other
-    sim.cut("r1", "r2", cut_until)                   # r2 hears nothing from r1
+    sim.hold = True  # both stay within radio range of each other
+    sim.cut("r1", "r2", cut_until)  # r2 hears nothing from r1
     sim.run(200)
     e1, e2 = sim.meetings["r1"].cluster.edges, sim.meetings["r2"].cluster.edges
-    assert len(e1) == 1 and e2 == frozenset()        # the transient half
+    assert len(e1) == 1 and e2 == frozenset()  # the transient half
     sim.run(100)
     assert settle(sim, ["r1", "r2"])
     assert sim.meetings["r2"].cluster.edges == e1
@@ -151,7 +152,15 @@ def test_the_fleet_is_deterministic_for_a_seed():
     for _ in range(2):
         sim = sim_of(NEAR, seed=5, extra_loss=0.1)
         sim.run(300, until=lambda s: events(s, "committed"))
-        runs.append((sim.events, sim.radio_bytes, sim.delivered, sim.dropped,
-                     {r: sim.view(r) for r in sim.ids}, sim.world.true_poses().tolist()))
+        runs.append(
+            (
+                sim.events,
+                sim.radio_bytes,
+                sim.delivered,
+                sim.dropped,
+                {r: sim.view(r) for r in sim.ids},
+                sim.world.true_poses().tolist(),
+            )
+        )
     assert runs[0] == runs[1]
     assert any(e.kind == "committed" for _, e in runs[0][0])

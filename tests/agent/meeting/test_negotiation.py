@@ -1,15 +1,30 @@
 """Merge negotiation over a simulated lossy radio: both robots end with the same edge or
 neither, and anti-entropy of the cluster state closes the one gap a cut can leave."""
+
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from agent.core.meeting.cluster import ClusterState, MergeEvidence, add_edge, merge_states
-from agent.core.meeting.negotiation import (COMMITTED, EXPIRED, LAPSED, REJECTED, SUPERSEDED, CommitEdge,
-                                    NegotiationParams, Negotiator, ProposalEnded, VerifyRequest,
-                                    busy_with, edge_to_wire, negotiator_poll, negotiator_receive,
-                                    negotiator_verdict, propose)
+from agent.core.meeting.negotiation import (
+    COMMITTED,
+    EXPIRED,
+    LAPSED,
+    REJECTED,
+    SUPERSEDED,
+    CommitEdge,
+    NegotiationParams,
+    Negotiator,
+    ProposalEnded,
+    VerifyRequest,
+    busy_with,
+    edge_to_wire,
+    negotiator_poll,
+    negotiator_receive,
+    negotiator_verdict,
+    propose,
+)
 from protocol.peer import MergeCommit, MergePropose, MergeVerdict
 from protocol.schema import ProtocolError
 
@@ -45,14 +60,23 @@ class Fleet:
     """Two robots' shells: negotiators, cluster states, a verification that takes
     ``verify_delay`` s and answers ``accept``."""
 
-    def __init__(self, loss=0.0, seed=0, *, max_delay=0.2, cut=lambda t: False, accept=True,
-                 verify_delay=0.3, params=NP):
+    def __init__(
+        self,
+        loss=0.0,
+        seed=0,
+        *,
+        max_delay=0.2,
+        cut=lambda t: False,
+        accept=True,
+        verify_delay=0.3,
+        params=NP,
+    ):
         self.rng = np.random.default_rng(seed)
         self.radio = Radio(self.rng, loss, max_delay, cut)
         self.neg = {"r1": Negotiator("r1", 10), "r2": Negotiator("r2", 50)}
         self.state = {"r1": ClusterState(), "r2": ClusterState()}
         self.accept, self.verify_delay, self.params = accept, verify_delay, params
-        self.pending = []                    # (due, robot, propose)
+        self.pending = []  # (due, robot, propose)
         self.actions = {"r1": [], "r2": []}
         self.t = 0.0
 
@@ -82,8 +106,15 @@ class Fleet:
                 self.pending.remove(item)
                 _, r, p = item
                 self.neg[r], out, actions = negotiator_verdict(
-                    self.neg[r], p.sender, p.proposal_id, self.accept, "scored", EV_2 if r == "r2" else EV_1,
-                    self.t, self.params)
+                    self.neg[r],
+                    p.sender,
+                    p.proposal_id,
+                    self.accept,
+                    "scored",
+                    EV_2 if r == "r2" else EV_1,
+                    self.t,
+                    self.params,
+                )
                 self.handle(r, out, actions)
             for r in self.neg:
                 self.neg[r], out, actions = negotiator_poll(self.neg[r], self.t, self.params)
@@ -137,7 +168,7 @@ def test_lossy_negotiation_commits_the_same_edge_on_both_sides(loss):
         (ended,) = f.of("r1", ProposalEnded)
         assert (ended.proposal_id, ended.status, ended.verdict.accept) == (pid, COMMITTED, True)
         check_bounds(f)
-    if loss == 0.0:                     # a prompt radio and verifier: one message each
+    if loss == 0.0:  # a prompt radio and verifier: one message each
         f = Fleet(0.0, 0, max_delay=0.0, verify_delay=0.1)
         f.propose("r1", "r2")
         f.run(NP.timeout + NP.grace + 1.0)
@@ -151,7 +182,7 @@ def test_heavy_loss_never_half_merges_after_anti_entropy():
         f.propose("r1", "r2")
         f.run(8.0)
         has = {r: bool(f.state[r].edges) for r in f.neg}
-        assert not has["r2"] or has["r1"]                   # the verifier commits only after the proposer
+        assert not has["r2"] or has["r1"]  # the verifier commits only after the proposer
         f.anti_entropy()
         assert f.state["r1"] == f.state["r2"] and len(f.state["r1"].edges) <= 1
         assert bool(f.state["r1"].edges) == has["r1"]
@@ -161,7 +192,7 @@ def test_heavy_loss_never_half_merges_after_anti_entropy():
 
 
 def test_rejection_commits_nothing_and_duplicates_get_the_same_verdict():
-    f = Fleet(0.0, 0, accept=False, verify_delay=3.5)      # slow verifier: proposals are re-sent
+    f = Fleet(0.0, 0, accept=False, verify_delay=3.5)  # slow verifier: proposals are re-sent
     pid = f.propose("r1", "r2")
     f.run(5.0)
     assert len(f.sent(MergePropose)) >= 3 and len(f.of("r2", VerifyRequest)) == 1
@@ -179,16 +210,17 @@ def _cut_after_first(cls):
 
     def cut(t):
         return state["from"] is not None and t >= state["from"]
+
     return state, cut
 
 
 def test_cut_between_verdict_and_commit_converges_by_anti_entropy():
     f = Fleet(0.0, 0)
-    f.radio.cut = lambda t: f.sent(MergeCommit) != []      # every MergeCommit is lost, for good
+    f.radio.cut = lambda t: f.sent(MergeCommit) != []  # every MergeCommit is lost, for good
     f.propose("r1", "r2")
     f.run(NP.timeout + NP.grace + 1.0)
     assert f.of("r1", CommitEdge) and not f.of("r2", CommitEdge)
-    assert f.neg["r2"].verifications[0].status == LAPSED    # stopped waiting; nothing half-applied
+    assert f.neg["r2"].verifications[0].status == LAPSED  # stopped waiting; nothing half-applied
     assert not busy_with(f.neg["r2"], "r1")
     f.anti_entropy()
     assert f.state["r1"] == f.state["r2"] and len(f.state["r2"].edges) == 1
@@ -201,7 +233,8 @@ def test_cut_between_verdict_and_commit_heals_by_retry_when_contact_returns():
     def cut(t):
         if not cut_start and f.sent(MergeCommit):
             cut_start.append(t)
-        return bool(cut_start) and t < cut_start[0] + 8.0    # back before deadline + grace
+        return bool(cut_start) and t < cut_start[0] + 8.0  # back before deadline + grace
+
     f.radio.cut = cut
     f.propose("r1", "r2")
     f.run(NP.timeout + NP.grace + 1.0)
@@ -212,7 +245,7 @@ def test_cut_between_verdict_and_commit_heals_by_retry_when_contact_returns():
 
 def test_cut_before_the_verdict_arrives_leaves_both_as_they_were():
     f = Fleet(0.0, 0)
-    f.radio.cut = lambda t: f.sent(MergeVerdict) != []     # the verdict and all after it are lost
+    f.radio.cut = lambda t: f.sent(MergeVerdict) != []  # the verdict and all after it are lost
     f.propose("r1", "r2")
     f.run(NP.timeout + NP.grace + 1.0)
     assert f.of("r1", CommitEdge) == [] and f.of("r2", CommitEdge) == []
@@ -237,7 +270,7 @@ def test_a_verdict_after_the_deadline_commits_nothing_even_before_the_poll_expir
     neg, out, actions = negotiator_receive(f.neg["r1"], verdict, deadline + DT, NP)
     assert out == () and actions == () and neg.proposals[0].status != COMMITTED
     neg, out, actions = negotiator_receive(f.neg["r1"], verdict, deadline, NP)
-    assert [type(a) for a in actions] == [CommitEdge, ProposalEnded]   # by the deadline it counts
+    assert [type(a) for a in actions] == [CommitEdge, ProposalEnded]  # by the deadline it counts
 
 
 def test_duplicates_are_idempotent():
@@ -248,11 +281,11 @@ def test_duplicates_are_idempotent():
     (verdict,) = f.sent(MergeVerdict)
     (commit,) = f.sent(MergeCommit)
     n1, n2 = f.neg["r1"], f.neg["r2"]
-    n2, out, actions = negotiator_receive(n2, propose_msg, f.t, NP)   # duplicate proposal
+    n2, out, actions = negotiator_receive(n2, propose_msg, f.t, NP)  # duplicate proposal
     assert out == (verdict,) and actions == ()
-    n2, out, actions = negotiator_receive(n2, commit, f.t, NP)        # duplicate commit
+    n2, out, actions = negotiator_receive(n2, commit, f.t, NP)  # duplicate commit
     assert out == () and actions == ()
-    n1, out, actions = negotiator_receive(n1, verdict, f.t, NP)       # duplicate verdict
+    n1, out, actions = negotiator_receive(n1, verdict, f.t, NP)  # duplicate verdict
     assert out == (commit,) and actions == ()
 
 
@@ -263,7 +296,7 @@ def test_crossing_proposals_commit_one_edge_the_lower_ids():
         f.propose("r2", "r1", T=(-2.0, 1.0, -0.4))
         f.run(NP.timeout + NP.grace + 1.0)
         (c1,), (c2,) = f.of("r1", CommitEdge), f.of("r2", CommitEdge)
-        assert c1.edge == c2.edge and c1.edge.evidence == EV_1         # r1's proposal won
+        assert c1.edge == c2.edge and c1.edge.evidence == EV_1  # r1's proposal won
         (ended2,) = f.of("r2", ProposalEnded)
         assert ended2.status in (SUPERSEDED, REJECTED)
         assert len(f.state["r1"].edges) == len(f.state["r2"].edges) == 1
@@ -318,7 +351,7 @@ def test_records_are_forgotten_and_misuse_is_refused():
 
 def test_edge_wire_form_round_trips_to_the_same_cluster_edge():
     f = Fleet(0.0, 0)
-    f.propose("r2", "r1", T=(-3.0, 0.5, 2.9))   # r2 proposes; the edge is stored r1 -> r2
+    f.propose("r2", "r1", T=(-3.0, 0.5, 2.9))  # r2 proposes; the edge is stored r1 -> r2
     f.run(3.0)
     (c,) = f.of("r2", CommitEdge)
     assert (c.edge.a, c.edge.b) == ("r1", "r2")

@@ -1,4 +1,5 @@
 """Radio gate: link-row lookup, staleness, seeded per-packet loss, passthrough."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -29,9 +30,11 @@ def test_loss_probability_is_the_drop_rate():
 
 def test_decisions_are_deterministic_for_a_seed():
     link_row = row(5.0, r2=0.5, r3=0.2)
+
     def decisions(seed):
         rng = np.random.default_rng(seed)
         return [GATE.admits(link_row, peer, 5.0, rng) for peer in ("r2", "r3") * 200]
+
     assert decisions(3) == decisions(3)
     assert decisions(3) != decisions(4)
 
@@ -53,9 +56,9 @@ def test_stale_rows_count_as_no_link():
     link_row = row(10.0, r2=0.0)
     rng = np.random.default_rng(0)
     assert GATE.admits(link_row, "r2", 10.9, rng)
-    assert GATE.admits(link_row, "r2", 11.0, rng)            # exactly max age: still fresh
+    assert GATE.admits(link_row, "r2", 11.0, rng)  # exactly max age: still fresh
     assert not GATE.admits(link_row, "r2", 11.01, rng)
-    assert GATE.admits(link_row, "r2", 9.5, rng)             # a row newer than the clock is fresh
+    assert GATE.admits(link_row, "r2", 9.5, rng)  # a row newer than the clock is fresh
     assert not RadioGate(RadioParams(max_row_age_s=0.0)).admits(link_row, "r2", 10.1, rng)
 
 

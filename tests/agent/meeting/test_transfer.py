@@ -1,19 +1,34 @@
 """Chunked transfers over a simulated lossy radio: exactly the payload or nothing."""
+
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from agent.core.meeting.transfer import (ABANDONED, DELIVERED, RECEIVING, Inbound, Outbound, TransferParams,
-                                 inbound_poll, inbound_receive, outbound_cancel, outbound_contact,
-                                 outbound_poll, outbound_receive, outbound_start, sender_on_ack,
-                                 sender_poll, sender_start)
+from agent.core.meeting.transfer import (
+    ABANDONED,
+    DELIVERED,
+    RECEIVING,
+    Inbound,
+    Outbound,
+    TransferParams,
+    inbound_poll,
+    inbound_receive,
+    outbound_cancel,
+    outbound_contact,
+    outbound_poll,
+    outbound_receive,
+    outbound_start,
+    sender_on_ack,
+    sender_poll,
+    sender_start,
+)
 from protocol.peer import Chunk, ChunkAck, TransferAbort, TransferOffer
 from protocol.schema import ProtocolError
 
 P = TransferParams()
-DT = 0.05          # s per simulated tick
-BEACON_S = 1.0     # s between beacons
+DT = 0.05  # s per simulated tick
+BEACON_S = 1.0  # s between beacons
 
 
 class Channel:
@@ -23,10 +38,16 @@ class Channel:
 
     def __init__(self, rng, loss, dup=0.0, max_delay=0.0, corrupt=0.0, cut=lambda t: False):
         self.rng, self.loss, self.dup, self.max_delay, self.corrupt, self.cut = (
-            rng, loss, dup, max_delay, corrupt, cut)
-        self.queue = []     # (deliver_at, serial, message)
+            rng,
+            loss,
+            dup,
+            max_delay,
+            corrupt,
+            cut,
+        )
+        self.queue = []  # (deliver_at, serial, message)
         self.serial = 0
-        self.sent = []      # (t, message) of every message handed to the radio
+        self.sent = []  # (t, message) of every message handed to the radio
 
     def send(self, msgs, t):
         for m in msgs:
@@ -49,8 +70,19 @@ class Channel:
         return [m for _, _, m in ready]
 
 
-def run(payload, loss=0.0, seed=0, *, dup=0.0, max_delay=0.0, corrupt=0.0, cut=lambda t: False,
-        until=120.0, params=P, after=None):
+def run(
+    payload,
+    loss=0.0,
+    seed=0,
+    *,
+    dup=0.0,
+    max_delay=0.0,
+    corrupt=0.0,
+    cut=lambda t: False,
+    until=120.0,
+    params=P,
+    after=None,
+):
     """r1 sends ``payload`` to r2; both poll every tick; r2's beacon reaches r1 every
     BEACON_S while the link is up (subject to loss). Runs until ``until`` s, or until r1 is
     finished and r2 has forgotten the transfer. ``after(t, out, inb)`` may inspect states."""
@@ -79,8 +111,16 @@ def run(payload, loss=0.0, seed=0, *, dup=0.0, max_delay=0.0, corrupt=0.0, cut=l
             after(t, out, inb)
         if finished and not inb.transfers:
             break
-    return dict(tid=tid, delivered=delivered, finished=finished, out=out, inb=inb, t=t,
-                a_to_b=a_to_b.sent, b_to_a=b_to_a.sent)
+    return dict(
+        tid=tid,
+        delivered=delivered,
+        finished=finished,
+        out=out,
+        inb=inb,
+        t=t,
+        a_to_b=a_to_b.sent,
+        b_to_a=b_to_a.sent,
+    )
 
 
 def chunk_sends(result, lo=-np.inf, hi=np.inf):
@@ -99,7 +139,7 @@ def payload_of(n, seed=1):
 
 @pytest.mark.parametrize("loss", [0.0, 0.3, 0.6])
 def test_lossy_reordering_duplicating_radio_delivers_exactly_the_payload_once(loss):
-    payload = payload_of(100_000)       # 13 chunks
+    payload = payload_of(100_000)  # 13 chunks
     count = -(-len(payload) // P.chunk_bytes)
     for seed in range(8):
         r = run(payload, loss, seed, dup=0.2, max_delay=0.3)
@@ -110,7 +150,7 @@ def test_lossy_reordering_duplicating_radio_delivers_exactly_the_payload_once(lo
         sends = len(chunk_sends(r))
         # every chunk at least once; retransmissions bounded by the loss (acks lost too)
         assert count <= sends <= count / (1 - loss) ** 2 * 2 + P.window, (seed, sends)
-    if loss == 0.0:                      # a clean, prompt radio: no retransmission at all
+    if loss == 0.0:  # a clean, prompt radio: no retransmission at all
         assert len(chunk_sends(run(payload))) == count
 
 
@@ -118,20 +158,27 @@ def test_many_seeds_never_deliver_anything_but_the_payload():
     payload = payload_of(30_000, seed=5)
     outcomes = set()
     for seed in range(40):
-        r = run(payload, 0.6, seed, dup=0.3, max_delay=0.5, until=40.0,
-                params=replace(P, abandon_after=5.0, linger=10.0))
+        r = run(
+            payload,
+            0.6,
+            seed,
+            dup=0.3,
+            max_delay=0.5,
+            until=40.0,
+            params=replace(P, abandon_after=5.0, linger=10.0),
+        )
         assert all(d.payload == payload for d in r["delivered"]) and len(r["delivered"]) <= 1
         s = r["finished"][0] if r["finished"] else None
         if s is not None and s.status == DELIVERED:
-            assert len(r["delivered"]) == 1     # the sender only says delivered when it was
+            assert len(r["delivered"]) == 1  # the sender only says delivered when it was
         outcomes.add(len(r["delivered"]))
     assert 1 in outcomes
 
 
 def test_cut_link_resumes_where_it_was():
-    payload = payload_of(1_000_000)     # 123 chunks, about a second at this rate
+    payload = payload_of(1_000_000)  # 123 chunks, about a second at this rate
     count = -(-len(payload) // P.chunk_bytes)
-    cut_from, cut_to = 0.3, 20.3        # shorter than abandon_after
+    cut_from, cut_to = 0.3, 20.3  # shorter than abandon_after
     seen = {}
 
     def after(t, out, inb):
@@ -143,14 +190,14 @@ def test_cut_link_resumes_where_it_was():
     assert len(r["delivered"]) == 1 and r["delivered"][0].payload == payload
     assert [s.status for s in r["finished"]] == [DELIVERED]
     (s0, held0), (s1, held1) = seen[round(cut_from, 2)], seen[round(cut_to - DT, 2)]
-    assert s0 == s1 == RECEIVING and held0 == held1            # the receiver kept its chunks
+    assert s0 == s1 == RECEIVING and held0 == held1  # the receiver kept its chunks
     n_held = bin(held0).count("1")
-    assert 0 < n_held < count                                  # the cut came mid-way
+    assert 0 < n_held < count  # the cut came mid-way
     during = chunk_sends(r, cut_from, cut_to)
     assert len(during) <= silent_budget(cut_to - cut_from)
     resent_after = chunk_sends(r, cut_to)
     held_before = {i for i in range(count) if held0 >> i & 1}
-    assert len(set(resent_after) & held_before) <= 1           # resumed, not restarted
+    assert len(set(resent_after) & held_before) <= 1  # resumed, not restarted
     assert set(resent_after) | held_before == set(range(count))
     probes = [m for t, m in r["a_to_b"] if isinstance(m, TransferOffer) and t >= cut_to]
     assert 1 <= len(probes) <= 2
@@ -160,13 +207,19 @@ def test_cut_for_good_abandons_cleanly_on_both_sides():
     payload = payload_of(1_000_000)
     cut_from = 0.3
     states = []
-    r = run(payload, 0.0, 0, cut=lambda t: t >= cut_from, until=200.0,
-            after=lambda t, out, inb: states.append((t, inb.transfers)))
+    r = run(
+        payload,
+        0.0,
+        0,
+        cut=lambda t: t >= cut_from,
+        until=200.0,
+        after=lambda t, out, inb: states.append((t, inb.transfers)),
+    )
     assert r["delivered"] == []
     (s,) = r["finished"]
     assert s.status == ABANDONED and "no answer" in s.reason
     assert cut_from + P.abandon_after - 1 <= r["t"] <= cut_from + P.abandon_after + P.linger + 1
-    assert r["out"].transfers == () and r["inb"].transfers == ()           # both forgot
+    assert r["out"].transfers == () and r["inb"].transfers == ()  # both forgot
     rx_abandoned = [t for t, xs in states if xs and xs[0].status == ABANDONED]
     assert rx_abandoned and rx_abandoned[0] <= cut_from + P.abandon_after + 2 * DT
     assert all(x.chunks == () for t, xs in states if t >= rx_abandoned[0] for x in xs)
@@ -213,7 +266,7 @@ def test_replayed_chunks_after_delivery_are_acked_not_delivered_again():
     s = sender_start("r1", "r2", 1, "map", payload, 0.0, P)
     s, msgs = sender_poll(s, 0.0, P)
     inb, delivered = Inbound("r2"), []
-    for rnd in range(3):                     # the whole transfer, three times over
+    for rnd in range(3):  # the whole transfer, three times over
         for m in msgs:
             inb, rep, d = inbound_receive(inb, m, 0.1 * rnd, P)
             assert rep == ()
@@ -235,7 +288,7 @@ def test_selective_ack_reports_exactly_the_chunks_held():
         s, msgs = sender_poll(s, 0.0, replace(P, window=64))
         chunks = [m for m in msgs if isinstance(m, Chunk)]
         keep = rng.random(len(chunks)) < 0.5
-        keep[-1] = False                     # never complete
+        keep[-1] = False  # never complete
         inb = Inbound("r2")
         for m, k in zip(chunks, keep):
             if k:
@@ -255,7 +308,7 @@ def test_ack_for_chunks_beyond_the_transfer_is_a_protocol_error():
     with pytest.raises(ProtocolError, match="highest_contiguous"):
         sender_on_ack(s, ChunkAck("r2", "r1", 3, s.digest, 1, b""), 0.1, P)
     other = sender_on_ack(s, ChunkAck("r2", "r1", 3, b"\x00" * 32, 0, b""), 0.1, P)
-    assert other == s                        # another transfer's ack: ignored
+    assert other == s  # another transfer's ack: ignored
 
 
 def test_refusals_abandon_the_sender_with_the_reason():
@@ -276,7 +329,7 @@ def test_refusals_abandon_the_sender_with_the_reason():
 
 def test_a_reused_id_with_another_digest_is_a_new_transfer():
     old = sender_start("r1", "r2", 1, "map", payload_of(30_000, 1), 0.0, P)
-    new = sender_start("r1", "r2", 1, "map", payload_of(30_000, 2), 0.0, P)   # restarted robot
+    new = sender_start("r1", "r2", 1, "map", payload_of(30_000, 2), 0.0, P)  # restarted robot
     _, m_old = sender_poll(old, 0.0, P)
     _, m_new = sender_poll(new, 0.0, P)
     inb, delivered = Inbound("r2"), []
@@ -297,7 +350,7 @@ def test_cancel_aborts_and_the_receiver_drops_its_chunks():
     assert not abort.by_receiver
     inb, _, d = inbound_receive(inb, abort, 0.1, P)
     assert d == () and inb.transfers[0].status == ABANDONED and inb.transfers[0].chunks == ()
-    for m in msgs[3:]:                       # the rest arrives late: answered with aborts only
+    for m in msgs[3:]:  # the rest arrives late: answered with aborts only
         inb, rep, d = inbound_receive(inb, m, 0.2, P)
         assert d == () and all(isinstance(x, TransferAbort) for x in rep)
     out, _, finished = outbound_poll(out, 0.2, P)

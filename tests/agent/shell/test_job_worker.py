@@ -1,5 +1,6 @@
 """The agent's merge-job worker: jobs run off the loop's thread, in order, results are
 handed over once finished, and a job that raises is raised by the loop."""
+
 import threading
 import time
 

@@ -1,4 +1,5 @@
 """Append-only log: versions stay as they were, rows come back in order across chunks."""
+
 from __future__ import annotations
 
 import numpy as np

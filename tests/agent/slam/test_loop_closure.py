@@ -1,6 +1,7 @@
 """Loop closure: a scan is found in an older submap from a drifted guess, a scan of another
 place is not, nor one that fits as well a door period along a corridor, the window grows
 with travel, and the candidate rules (own and recent submaps, cooldown, radius)."""
+
 from __future__ import annotations
 
 from dataclasses import replace
@@ -21,15 +22,17 @@ PARAMS = LoopParams()
 
 @pytest.fixture(scope="module")
 def submap_grid():
-    return room_grid([(1.5, 1.5, 0.2), (3.0, 1.8, 0.9), (4.0, 3.5, 2.4), (6.5, 3.0, -2.8), (2.0, 3.0, -0.6)],
-                     np.random.default_rng(6))
+    return room_grid(
+        [(1.5, 1.5, 0.2), (3.0, 1.8, 0.9), (4.0, 3.5, 2.4), (6.5, 3.0, -2.8), (2.0, 3.0, -0.6)],
+        np.random.default_rng(6),
+    )
 
 
 def test_a_revisit_is_found_from_a_drifted_guess(submap_grid):
     rng = np.random.default_rng(7)
     truth = np.array([3.6, 2.7, 1.7])
     points = scan_points(noisy_scan(truth, rng), BEAMS, RANGE_MAX)
-    guess = compose(truth, [0.6, -0.5, 0.12])                     # drift after ~20 m of travel
+    guess = compose(truth, [0.6, -0.5, 0.12])  # drift after ~20 m of travel
     match = find_in_submap(submap_grid, points, guess, 20.0, PARAMS, MatchParams())
     assert match is not None
     assert np.hypot(*(match.pose[:2] - truth[:2])) < 0.03 and abs(match.pose[2] - truth[2]) < 0.01
@@ -58,7 +61,7 @@ def test_a_match_that_fits_as_well_elsewhere_is_ambiguous_and_not_accepted():
     guess = compose(truth, [0.5, 0.05, 0.02])
     assert find_in_submap(grid, points, guess, 40.0, PARAMS, MatchParams()) is None
     alone = find_in_submap(grid, points, guess, 40.0, replace(PARAMS, max_runner_up_ratio=1.0), MatchParams())
-    assert alone is not None                           # it is the runner-up test that refuses it
+    assert alone is not None  # it is the runner-up test that refuses it
 
 
 def test_the_window_grows_with_travel_up_to_the_caps():
@@ -72,8 +75,15 @@ def test_the_window_grows_with_travel_up_to_the_caps():
 def line_graph(n_submaps=6, nodes_per=4):
     """Nodes every 1 m along x; submap s holds nodes [2s, 2s + nodes_per)."""
     node_map = np.array([[float(k), 0.0, 0.0] for k in range(2 * n_submaps + 2)])
-    graph = SlamGraph(node_map, node_map, node_map[:, 0].copy(), tuple(np.zeros((0, 2)) for _ in node_map),
-                      np.zeros((0, 3)), np.zeros(0, np.int64), first_graph(np.zeros(3), np.zeros((0, 2))).constraints)
+    graph = SlamGraph(
+        node_map,
+        node_map,
+        node_map[:, 0].copy(),
+        tuple(np.zeros((0, 2)) for _ in node_map),
+        np.zeros((0, 3)),
+        np.zeros(0, np.int64),
+        first_graph(np.zeros(3), np.zeros((0, 2))).constraints,
+    )
     submaps = []
     for s in range(n_submaps):
         graph = with_submap(graph, node_map[2 * s])
@@ -86,9 +96,18 @@ def test_candidates_skip_own_and_recent_submaps_and_far_ones_nearest_first():
     params = LoopParams(every_nodes=1, searches_per_node=10, radius_m=6.0, skip_recent_submaps=1)
     # Node 11 lies in submap 5 (nodes 10..13); submap 4 is its recent neighbour.
     found = loop_candidates(graph, submaps, 11, own=[5], full_nodes=4, params=params)
-    assert found == [3, 2]        # centres at x 7.5, 5.5 m: 3.5, 5.5 m away; submap 1 is 7.5 m away
-    assert loop_candidates(graph, submaps, 11, own=[5], full_nodes=4,
-                           params=LoopParams(every_nodes=2, searches_per_node=10, radius_m=6.0)) == []
+    assert found == [3, 2]  # centres at x 7.5, 5.5 m: 3.5, 5.5 m away; submap 1 is 7.5 m away
+    assert (
+        loop_candidates(
+            graph,
+            submaps,
+            11,
+            own=[5],
+            full_nodes=4,
+            params=LoopParams(every_nodes=2, searches_per_node=10, radius_m=6.0),
+        )
+        == []
+    )
 
 
 def test_a_submap_just_closed_against_waits_for_its_cooldown():

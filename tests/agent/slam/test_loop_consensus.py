@@ -8,6 +8,7 @@ makes a 9 degree heading error between two nodes. As in the SLAM, a submap start
 ``NEW_EVERY`` nodes and holds twice as many, so each node lies in two. Nodes of pass C after
 the error are found in the submaps of passes A and B at their true relative poses.
 """
+
 from __future__ import annotations
 
 import math
@@ -19,19 +20,19 @@ from agent.core.slam.loop_consensus import ConsensusParams, trusted_loops
 from protocol.se2 import between, compose
 from agent.core.slam.pose_graph import GraphParams, first_graph, solved, with_loops, with_node, with_submap
 
-STEP = 0.5                      # m between nodes
-NEW_EVERY = 20                  # a submap starts every this many nodes and holds twice as many
-GLITCH_NODE = 151               # tracking's increment into this node is turned ...
+STEP = 0.5  # m between nodes
+NEW_EVERY = 20  # a submap starts every this many nodes and holds twice as many
+GLITCH_NODE = 151  # tracking's increment into this node is turned ...
 GLITCH_RAD = math.radians(9.0)  # ... by this much
 NO_CONSENSUS = GraphParams(consensus=ConsensusParams(min_passes=99))
 
 
 def true_poses() -> np.ndarray:
-    east = [(STEP * i, 0.0, 0.0) for i in range(40)]                         # nodes 0-39
-    north = [(19.5, STEP * (i + 1), math.pi / 2) for i in range(30)]         # 40-69
+    east = [(STEP * i, 0.0, 0.0) for i in range(40)]  # nodes 0-39
+    north = [(19.5, STEP * (i + 1), math.pi / 2) for i in range(30)]  # 40-69
     south = [(19.5, 15.0 - STEP * (i + 1), -math.pi / 2) for i in range(30)]  # 70-99
-    west = [(19.5 - STEP * i, 0.0, math.pi) for i in range(40)]              # 100-139
-    east_again = [(STEP * i, 0.0, 0.0) for i in range(40)]                   # 140-179
+    west = [(19.5 - STEP * i, 0.0, math.pi) for i in range(40)]  # 100-139
+    east_again = [(STEP * i, 0.0, 0.0) for i in range(40)]  # 140-179
     return np.array(east + north + south + west + east_again)
 
 
@@ -66,7 +67,7 @@ def corridor_graph(loop_nodes, to_a: bool, to_b: bool, params: GraphParams = Gra
         graph = with_node(graph, local[i], local[i], empty, [(s, local[NEW_EVERY * s]) for s in own], params)
     loops = []
     for node in loop_nodes:
-        along = int(round(truth[node, 0] / STEP))           # the node's place: the along-th of 40
+        along = int(round(truth[node, 0] / STEP))  # the node's place: the along-th of 40
         for wanted, then in ((to_a, along), (to_b, 139 - along)):
             if wanted:
                 submap = covering_submap(then)
@@ -118,14 +119,16 @@ def test_loops_that_disagree_are_not_trusted():
 def test_trusted_loops_needs_the_group_violated_and_large_enough():
     graph, truth, count = corridor_graph(LOOP_NODES, True, True)
     c, travel = graph.constraints, graph.node_travel
-    assert len(trusted_loops(truth, graph.submap_map, travel, c, ConsensusParams())) == 0   # they fit
-    turned = graph.node_map                                     # the chain as tracked
+    assert len(trusted_loops(truth, graph.submap_map, travel, c, ConsensusParams())) == 0  # they fit
+    turned = graph.node_map  # the chain as tracked
     assert len(trusted_loops(turned, graph.submap_map, travel, c, ConsensusParams())) == count == 8
     assert len(trusted_loops(turned, graph.submap_map, travel, c, ConsensusParams(min_loops=9))) == 0
 
 
-@pytest.mark.parametrize("field, value", [("min_loops", 1), ("min_passes", 0), ("pass_gap", 0),
-                                          ("min_sigmas", -1.0), ("tolerance_m", -0.1)])
+@pytest.mark.parametrize(
+    "field, value",
+    [("min_loops", 1), ("min_passes", 0), ("pass_gap", 0), ("min_sigmas", -1.0), ("tolerance_m", -0.1)],
+)
 def test_bad_params_are_named(field, value):
     with pytest.raises(ValueError, match=field):
         ConsensusParams(**{field: value})

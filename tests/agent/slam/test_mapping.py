@@ -1,4 +1,5 @@
 """Log-odds grid: hand-checked insertion, clamping, the hit guard, joined endpoints, growth."""
+
 from __future__ import annotations
 
 import math
@@ -7,8 +8,7 @@ import numpy as np
 import pytest
 
 from protocol.grid import GridGeometry
-from agent.core.slam.mapping import (LogOddsGrid, MappingParams, empty_grid, grown_to_cover,
-                                insert_scan)
+from agent.core.slam.mapping import LogOddsGrid, MappingParams, empty_grid, grown_to_cover, insert_scan
 
 PLAIN = MappingParams(hit_guard_cells=0, connect_hits_within_m=0.0)
 
@@ -32,8 +32,14 @@ def test_no_return_clears_only_and_each_cell_is_updated_once_per_scan():
     # Three beams along +y from (0.5, 0.5): all no-return, capped at 2.5 m; they share every
     # cell they cross, which still gets one free update. A +x return ends in cell (0, 2).
     params = MappingParams(hit_guard_cells=0, connect_hits_within_m=0.0, no_return_free_range_m=2.5)
-    grid, _ = insert_scan(unit_grid(), [0.5, 0.5, 0.0], [5.0, 5.0, 5.0, 2.1],
-                          [math.pi / 2, math.pi / 2 + 1e-3, math.pi / 2 - 1e-3, 0.0], 5.0, params)
+    grid, _ = insert_scan(
+        unit_grid(),
+        [0.5, 0.5, 0.0],
+        [5.0, 5.0, 5.0, 2.1],
+        [math.pi / 2, math.pi / 2 + 1e-3, math.pi / 2 - 1e-3, 0.0],
+        5.0,
+        params,
+    )
     expected = np.zeros((6, 6), np.float32)
     expected[0:3, 0] = params.free_logodds
     expected[0, 1] = params.free_logodds
@@ -53,7 +59,7 @@ def test_hit_guard_keeps_neighbours_of_hits_from_being_cleared():
     guarded = MappingParams(hit_guard_cells=1, connect_hits_within_m=0.0)
     grid, _ = insert_scan(unit_grid(), [0.5, 0.5, 0.0], [4.0], [0.0], 10.0, guarded)
     assert grid.logodds[0, 4] == pytest.approx(guarded.occupied_logodds)
-    assert grid.logodds[0, 3] == 0.0                      # next to the hit: untouched
+    assert grid.logodds[0, 3] == 0.0  # next to the hit: untouched
     np.testing.assert_allclose(grid.logodds[0, 0:3], guarded.free_logodds)
 
 
@@ -73,14 +79,26 @@ def test_consecutive_endpoints_on_one_wall_are_joined_and_far_ones_are_not():
     sensor = np.array([0.05, 0.05])
     targets = np.array([[3.02, 1.01], [3.02, 1.21], [3.02, 2.51]])  # gaps 0.2 m, then 1.3 m
     d = targets - sensor
-    joined, _ = insert_scan(grid, [*sensor, 0.0], np.hypot(*d.T), np.arctan2(d[:, 1], d[:, 0]), 10.0,
-                            MappingParams(connect_hits_within_m=0.25))
-    wall = joined.logodds[:, 60] > 0                               # x in [3.00, 3.05)
-    assert wall[20:25].all()                                       # y 1.01 .. 1.21: filled
-    assert not wall[25:50].any()                                   # y 1.21 .. 2.51: not
+    joined, _ = insert_scan(
+        grid,
+        [*sensor, 0.0],
+        np.hypot(*d.T),
+        np.arctan2(d[:, 1], d[:, 0]),
+        10.0,
+        MappingParams(connect_hits_within_m=0.25),
+    )
+    wall = joined.logodds[:, 60] > 0  # x in [3.00, 3.05)
+    assert wall[20:25].all()  # y 1.01 .. 1.21: filled
+    assert not wall[25:50].any()  # y 1.21 .. 2.51: not
     assert wall[50]
-    apart, _ = insert_scan(grid, [*sensor, 0.0], np.hypot(*d.T), np.arctan2(d[:, 1], d[:, 0]), 10.0,
-                           MappingParams(connect_hits_within_m=0.0))
+    apart, _ = insert_scan(
+        grid,
+        [*sensor, 0.0],
+        np.hypot(*d.T),
+        np.arctan2(d[:, 1], d[:, 0]),
+        10.0,
+        MappingParams(connect_hits_within_m=0.0),
+    )
     assert (apart.logodds > 0).sum() == 3
 
 
@@ -91,12 +109,12 @@ def test_growth_keeps_every_cell_at_its_metric_place():
     grown = grown_to_cover(grid, (-3.0, -0.5), (0.5, 2.7), 4.0)
     g1 = grown.geometry
     chunk = round(4.0 / 0.05)
-    assert (g1.cols - g0.cols, g1.rows - g0.rows) == (chunk, chunk)   # one chunk west, one north
+    assert (g1.cols - g0.cols, g1.rows - g0.rows) == (chunk, chunk)  # one chunk west, one north
     assert g1.origin_x <= -3.0 and g1.origin_y + g1.rows * g1.resolution >= 2.7
     rows, cols = np.meshgrid(np.arange(g0.rows), np.arange(g0.cols), indexing="ij")
     new_rows, new_cols = g1.cell_of(g0.center_of(rows.ravel(), cols.ravel()))
     np.testing.assert_array_equal(grown.logodds[new_rows, new_cols], grid.logodds.ravel())
-    assert grown.logodds.sum() == pytest.approx(grid.logodds.sum(), abs=1e-3)   # the rest is unknown
+    assert grown.logodds.sum() == pytest.approx(grid.logodds.sum(), abs=1e-3)  # the rest is unknown
 
 
 def test_a_scan_past_the_border_grows_the_grid_and_lands_there():
@@ -141,12 +159,15 @@ def test_bad_input_is_named():
 
 def test_one_footprint_updates_grids_on_the_same_lattice_as_insert_scan_would():
     from agent.core.slam.mapping import apply_footprint, scan_footprint
+
     a = empty_grid(0.05, (0.0, 0.0), 2.0)
-    b = empty_grid(0.05, (1.3, -0.4), 1.0)               # another origin, whole cells away
+    b = empty_grid(0.05, (1.3, -0.4), 1.0)  # another origin, whole cells away
     pose, ranges, angles = [0.1, 0.2, 0.3], np.array([1.5, 2.5, 10.0, 0.8]), np.array([-1.0, 0.0, 0.5, 1.2])
     fp = scan_footprint(a.geometry, pose, ranges, angles, 10.0, MappingParams())
     via_a, _ = apply_footprint(a, fp, MappingParams())
-    np.testing.assert_array_equal(via_a.logodds, insert_scan(a, pose, ranges, angles, 10.0, MappingParams())[0].logodds)
+    np.testing.assert_array_equal(
+        via_a.logodds, insert_scan(a, pose, ranges, angles, 10.0, MappingParams())[0].logodds
+    )
     # On b the cell edges are the same lines computed from another origin: floating point may
     # put a sample lying exactly on an edge in the other cell, nothing more.
     via_b, _ = apply_footprint(b, fp, MappingParams())
@@ -158,7 +179,10 @@ def test_one_footprint_updates_grids_on_the_same_lattice_as_insert_scan_would():
 
 def test_a_footprint_does_not_fit_a_grid_off_its_lattice():
     from agent.core.slam.mapping import apply_footprint, scan_footprint
-    fp = scan_footprint(empty_grid(0.05, (0.0, 0.0), 1.0).geometry, [0, 0, 0], [1.0], [0.0], 5.0, MappingParams())
+
+    fp = scan_footprint(
+        empty_grid(0.05, (0.0, 0.0), 1.0).geometry, [0, 0, 0], [1.0], [0.0], 5.0, MappingParams()
+    )
     off = LogOddsGrid(GridGeometry(0.05, 0.012, 0.0, 10, 10), np.zeros((10, 10), np.float32))
     with pytest.raises(ValueError, match="lattice"):
         apply_footprint(off, fp, MappingParams())
@@ -168,12 +192,15 @@ def test_footprints_applied_together_equal_them_applied_one_at_a_time():
     """One copy for several scans (a map read now and then) gives the same cells and the same
     growth as drawing them one by one, the later clamped over the earlier."""
     from agent.core.slam.mapping import apply_footprint, apply_footprints, scan_footprint
+
     rng = np.random.default_rng(4)
     grid = empty_grid(0.05, (0.0, 0.0), 1.0)
     angles = np.linspace(-1.5, 1.5, 60)
-    poses = [(0.2, 0.1, 0.0), (3.0, -2.5, 1.0), (-4.2, 1.7, 2.5), (0.5, 0.4, -0.7)]   # two grow the grid
-    footprints = [scan_footprint(grid.geometry, p, rng.uniform(0.5, 6.0, 60), angles, 8.0, MappingParams())
-                  for p in poses]
+    poses = [(0.2, 0.1, 0.0), (3.0, -2.5, 1.0), (-4.2, 1.7, 2.5), (0.5, 0.4, -0.7)]  # two grow the grid
+    footprints = [
+        scan_footprint(grid.geometry, p, rng.uniform(0.5, 6.0, 60), angles, 8.0, MappingParams())
+        for p in poses
+    ]
     one_by_one = grid
     for fp in footprints:
         one_by_one, _ = apply_footprint(one_by_one, fp, MappingParams(clamp_logodds=1.0))

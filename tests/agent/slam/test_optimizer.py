@@ -1,5 +1,6 @@
 """Pose-graph optimiser: exact constraints are met, a loop closure removes drift, a robust
 constraint bounds a wrong loop's pull, the fixed pose stays, bad input is named."""
+
 from __future__ import annotations
 
 import math
@@ -7,8 +8,14 @@ import math
 import numpy as np
 import pytest
 
-from agent.core.slam.optimizer import (Constraints, PoseGraphParams, concatenated, diagonal_sqrt_info,
-                                  optimize, whitened_residuals)
+from agent.core.slam.optimizer import (
+    Constraints,
+    PoseGraphParams,
+    concatenated,
+    diagonal_sqrt_info,
+    optimize,
+    whitened_residuals,
+)
 from protocol.se2 import between, compose, wrap
 
 PARAMS = PoseGraphParams()
@@ -27,8 +34,13 @@ def square_loop(n_side=10, side_m=4.0):
 
 def chain(a, b, z, sigma_xy=0.02, sigma_theta=0.005, robust=False) -> Constraints:
     a, b = np.atleast_1d(a), np.atleast_1d(b)
-    return Constraints(a, b, np.asarray(z, float).reshape(-1, 3), diagonal_sqrt_info(sigma_xy, sigma_theta, len(a)),
-                       np.full(len(a), robust))
+    return Constraints(
+        a,
+        b,
+        np.asarray(z, float).reshape(-1, 3),
+        diagonal_sqrt_info(sigma_xy, sigma_theta, len(a)),
+        np.full(len(a), robust),
+    )
 
 
 def odometry(truth, rng, bias=0.01):
@@ -85,8 +97,14 @@ def test_a_wrong_robust_loop_constraint_pulls_with_a_bounded_force():
     errors = {False: [], True: []}
     for robust in (False, True):
         for size in (2.0, 8.0, 32.0):
-            wrong = chain([20], [5], [compose(between(truth[20], truth[5]), [size, -size / 2, 0.0])],
-                          0.01, 0.002, robust=robust)
+            wrong = chain(
+                [20],
+                [5],
+                [compose(between(truth[20], truth[5]), [size, -size / 2, 0.0])],
+                0.01,
+                0.002,
+                robust=robust,
+            )
             solved = optimize(start, concatenated(odo, right, wrong), 0, PARAMS)
             errors[robust].append(np.hypot(*(solved - truth)[:, :2].T).max())
     quadratic, huber = errors[False], errors[True]
@@ -97,7 +115,9 @@ def test_a_wrong_robust_loop_constraint_pulls_with_a_bounded_force():
 
 def test_no_constraints_leave_the_poses_alone():
     poses = square_loop()[:5]
-    empty = Constraints(np.zeros(0, int), np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0, bool))
+    empty = Constraints(
+        np.zeros(0, int), np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0, bool)
+    )
     np.testing.assert_array_equal(optimize(poses, empty, 0, PARAMS), poses)
 
 
@@ -109,6 +129,8 @@ def test_bad_input_is_named():
     with pytest.raises(ValueError, match="fixed"):
         optimize(poses, chain([0], [1], [[1.0, 0.0, 0.0]]), 9, PARAMS)
     with pytest.raises(ValueError, match="shapes"):
-        Constraints(np.zeros(2, int), np.zeros(1, int), np.zeros((2, 3)), np.zeros((2, 3, 3)), np.zeros(2, bool))
+        Constraints(
+            np.zeros(2, int), np.zeros(1, int), np.zeros((2, 3)), np.zeros((2, 3, 3)), np.zeros(2, bool)
+        )
     with pytest.raises(ValueError, match="huber_scale"):
         PoseGraphParams(huber_scale=0.0)

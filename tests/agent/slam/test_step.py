@@ -1,4 +1,5 @@
 """SLAM step: a long simulated run through a few rooms with noisy odometry and lidar."""
+
 from __future__ import annotations
 
 import math
@@ -24,20 +25,46 @@ def rooms_walls() -> np.ndarray:
     """A 20 x 15 m building: a west hall with a pillar and a slanted wall, two east rooms
     above each other, doors between them (x1, y1, x2, y2 in m)."""
     segments = [
-        (0, 0, 20, 0), (20, 0, 20, 15), (20, 15, 0, 15), (0, 15, 0, 0),     # outer box
-        (8, 0, 8, 3), (8, 4.2, 8, 10), (8, 11.2, 8, 15),                    # west | east, two doors
-        (8, 7, 13, 7), (14.2, 7, 20, 7),                                     # south-east | north-east, door
-        (14, 7, 14, 11), (14, 12.2, 14, 15),                                 # north-east split, door
-        (3, 9, 4, 9), (4, 9, 4, 10), (4, 10, 3, 10), (3, 10, 3, 9),         # pillar
-        (1, 12, 3, 14),                                                      # slanted wall
-        (16, 2, 18.5, 2), (18.5, 2, 18.5, 3.5),                              # L-shaped cabinet
-        (10, 12.5, 11.5, 12.5),                                              # bench
+        (0, 0, 20, 0),
+        (20, 0, 20, 15),
+        (20, 15, 0, 15),
+        (0, 15, 0, 0),  # outer box
+        (8, 0, 8, 3),
+        (8, 4.2, 8, 10),
+        (8, 11.2, 8, 15),  # west | east, two doors
+        (8, 7, 13, 7),
+        (14.2, 7, 20, 7),  # south-east | north-east, door
+        (14, 7, 14, 11),
+        (14, 12.2, 14, 15),  # north-east split, door
+        (3, 9, 4, 9),
+        (4, 9, 4, 10),
+        (4, 10, 3, 10),
+        (3, 10, 3, 9),  # pillar
+        (1, 12, 3, 14),  # slanted wall
+        (16, 2, 18.5, 2),
+        (18.5, 2, 18.5, 3.5),  # L-shaped cabinet
+        (10, 12.5, 11.5, 12.5),  # bench
     ]
     return np.array(segments, float)
 
 
-WAYPOINTS = [(2, 2), (6, 2), (6, 6), (7.5, 3.6), (11, 3.5), (14, 4.5), (13.6, 6.0),
-             (13.6, 9), (11, 10), (9, 10.6), (7, 10.6), (5, 12), (5, 8), (2, 7), (2, 2.5)]
+WAYPOINTS = [
+    (2, 2),
+    (6, 2),
+    (6, 6),
+    (7.5, 3.6),
+    (11, 3.5),
+    (14, 4.5),
+    (13.6, 6.0),
+    (13.6, 9),
+    (11, 10),
+    (9, 10.6),
+    (7, 10.6),
+    (5, 12),
+    (5, 8),
+    (2, 7),
+    (2, 2.5),
+]
 
 
 def drive(waypoints, start, speed=0.5, turn_rate=1.5, spin_ticks=45):
@@ -57,8 +84,11 @@ def drive(waypoints, start, speed=0.5, turn_rate=1.5, spin_ticks=45):
             err = float(wrap(math.atan2(dy, dx) - pose[2]))
             w = float(np.clip(3.0 * err, -turn_rate, turn_rate))
             v = speed * max(0.0, math.cos(err)) ** 4
-            pose = compose(pose, [v * DT, 0.0, w * DT]) if abs(w) < 1e-9 else compose(
-                pose, [v / w * math.sin(w * DT), v / w * (1 - math.cos(w * DT)), w * DT])
+            pose = (
+                compose(pose, [v * DT, 0.0, w * DT])
+                if abs(w) < 1e-9
+                else compose(pose, [v / w * math.sin(w * DT), v / w * (1 - math.cos(w * DT)), w * DT])
+            )
             poses.append(pose.copy())
     return np.array(poses)
 
@@ -69,10 +99,13 @@ def noisy_odometry(true_poses, rng, scale_sigma=0.03, heading_bias=0.03):
     odom = [np.zeros(3)]
     for a, b in zip(true_poses[:-1], true_poses[1:]):
         d = between(a, b)
-        step = np.array([d[0] * (1 + rng.normal(0, scale_sigma)),
-                         d[1] * (1 + rng.normal(0, scale_sigma)),
-                         d[2] * (1 + heading_bias + rng.normal(0, scale_sigma))
-                         + rng.normal(0, 0.002) * abs(d[0])])
+        step = np.array(
+            [
+                d[0] * (1 + rng.normal(0, scale_sigma)),
+                d[1] * (1 + rng.normal(0, scale_sigma)),
+                d[2] * (1 + heading_bias + rng.normal(0, scale_sigma)) + rng.normal(0, 0.002) * abs(d[0]),
+            ]
+        )
         odom.append(compose(odom[-1], step))
     return np.array(odom)
 
@@ -80,14 +113,15 @@ def noisy_odometry(true_poses, rng, scale_sigma=0.03, heading_bias=0.03):
 def run(true_poses, odom_poses, walls, rng, params=SlamParams(), read_map=False):
     """SLAM over the run; returns SLAM poses expressed in the world frame and the final state.
     ``read_map``: read the map after every scan, as an exploring robot does."""
-    T_world_map = true_poses[0]      # the map frame is the odom frame at the first scan
+    T_world_map = true_poses[0]  # the map frame is the odom frame at the first scan
     state, estimated = None, []
     for truth, odom in zip(true_poses, odom_poses):
         ranges = cast_rays(truth, BEAMS, RANGE_MAX, walls)
         hit = ranges < RANGE_MAX
         ranges[hit] += rng.normal(0.0, 0.02, hit.sum())
-        state = slam_step(state, np.minimum(ranges, RANGE_MAX).astype(np.float32), BEAMS,
-                          RANGE_MAX, odom, params)
+        state = slam_step(
+            state, np.minimum(ranges, RANGE_MAX).astype(np.float32), BEAMS, RANGE_MAX, odom, params
+        )
         if read_map:
             state.grid
         estimated.append(compose(T_world_map, state.pose))
@@ -118,9 +152,9 @@ def test_loop_through_rooms_stays_within_a_cell_while_odometry_drifts(loop_run):
     assert len(truth) > 300
     slam_err = position_errors(estimated, truth)
     odom_err = position_errors(odom_in_world, truth)
-    slam_rmse = math.sqrt(np.mean(slam_err ** 2))
-    odom_rmse = math.sqrt(np.mean(odom_err ** 2))
-    assert slam_rmse <= 0.05                              # ATE RMSE within one cell
+    slam_rmse = math.sqrt(np.mean(slam_err**2))
+    odom_rmse = math.sqrt(np.mean(odom_err**2))
+    assert slam_rmse <= 0.05  # ATE RMSE within one cell
     assert slam_err[-1] <= 0.05
     assert odom_rmse > 0.5 and odom_rmse > 10 * slam_rmse
     assert np.max(np.abs(wrap(estimated[:, 2] - truth[:, 2]))) < math.radians(1)
@@ -129,10 +163,10 @@ def test_loop_through_rooms_stays_within_a_cell_while_odometry_drifts(loop_run):
 
 def test_the_loop_is_closed_and_closing_it_halves_the_error(loop_run):
     truth, estimated, _, state = loop_run
-    assert state.loops >= 5                                # the revisits were recognised
-    final = compose(truth[0], state.trajectory())         # every scan at the graph's poses
+    assert state.loops >= 5  # the revisits were recognised
+    final = compose(truth[0], state.trajectory())  # every scan at the graph's poses
     assert final.shape == truth.shape
-    np.testing.assert_allclose(final[-1], estimated[-1], atol=1e-9)   # the newest pose is the online one
+    np.testing.assert_allclose(final[-1], estimated[-1], atol=1e-9)  # the newest pose is the online one
     assert math.sqrt(np.mean(position_errors(final, truth) ** 2)) <= 0.05
     # With loop closure off, tracking alone drifts (on DENSE_NODES).
     rmse = lambda e: math.sqrt(np.mean(position_errors(e, truth) ** 2))
@@ -167,8 +201,9 @@ def test_an_odometry_jump_is_caught_by_the_search_and_leaves_no_trace():
     truth = drive(WAYPOINTS[:4], (2.0, 2.0, 0.3))
     odom = noisy_odometry(truth, rng)
     jump_at = 150
-    odom[jump_at:] = compose(odom[jump_at - 1], compose([0.3, -0.1, math.radians(5)],
-                                                         between(odom[jump_at - 1], odom[jump_at:])))
+    odom[jump_at:] = compose(
+        odom[jump_at - 1], compose([0.3, -0.1, math.radians(5)], between(odom[jump_at - 1], odom[jump_at:]))
+    )
     estimated, state = run(truth, odom, rooms_walls(), rng)
     err = position_errors(estimated, truth)
     assert state.searched >= 1 and state.rejected == 0
@@ -181,7 +216,7 @@ def test_state_counts_and_motion_filter(loop_run):
     assert state.scans == len(truth)
     path = np.sum(np.hypot(*np.diff(truth[:, :2], axis=0).T))
     assert 1 < state.inserted < state.scans
-    assert state.inserted >= path / SlamParams().insert_min_distance_m * 0.5   # about one node per 20 cm
+    assert state.inserted >= path / SlamParams().insert_min_distance_m * 0.5  # about one node per 20 cm
     assert state.grid.logodds.shape == state.field.distance.shape
 
 
@@ -206,15 +241,22 @@ def test_the_map_is_repainted_where_submaps_moved_and_kept_where_they_did_not(lo
     _, _, _, state = loop_run
     params = SlamParams()
     canvas = state.canvas
-    assert canvas is not None and 1 < len(canvas.parts) <= (len(state.submaps) + 1) // 2   # as last rendered
+    assert canvas is not None and 1 < len(canvas.parts) <= (len(state.submaps) + 1) // 2  # as last rendered
     np.testing.assert_array_equal(canvas.total, painted(canvas.parts).total)
     # Every node's scan is drawn within the redraw tolerance of where the graph now puts it.
     shift = between(state.drawn, state.graph.node_map)
-    assert np.max(np.hypot(shift[:, 0], shift[:, 1]) + np.abs(shift[:, 2]) * params.redraw_reach_m) \
+    assert (
+        np.max(np.hypot(shift[:, 0], shift[:, 1]) + np.abs(shift[:, 2]) * params.redraw_reach_m)
         <= params.redraw_tolerance_m
+    )
     # Some finished submap was kept where an earlier render put it, within that tolerance.
-    kept = [k for k, (grid, T) in enumerate(canvas.parts)
-            if not np.array_equal(T, submap_correction(state.graph.submap_map[2 * k], state.submaps[2 * k].anchor))]
+    kept = [
+        k
+        for k, (grid, T) in enumerate(canvas.parts)
+        if not np.array_equal(
+            T, submap_correction(state.graph.submap_map[2 * k], state.submaps[2 * k].anchor)
+        )
+    ]
     assert kept
 
 
@@ -223,16 +265,19 @@ def test_a_map_read_now_and_then_is_the_submaps_painted_and_reading_it_changes_n
     MAX_PENDING_DRAWS of them) and after a solve the read repaints; the SLAM itself, which
     tracks on submaps, is the same whether the map is read at every scan or never."""
     truth, estimated, _, read_always = loop_run
-    rng = np.random.default_rng(7)                        # as loop_run draws them
+    rng = np.random.default_rng(7)  # as loop_run draws them
     odom = noisy_odometry(truth, rng)
     unread_estimate, unread = run(truth, odom, rooms_walls(), rng)
     np.testing.assert_array_equal(unread_estimate, estimated)
     np.testing.assert_array_equal(unread.trajectory(), read_always.trajectory())
-    assert unread.map_pending is None and "_map" not in unread.__dict__      # too many waited: a repaint
-    assert read_always.map_pending is None or len(read_always.map_pending) <= 1   # read after every scan
+    assert unread.map_pending is None and "_map" not in unread.__dict__  # too many waited: a repaint
+    assert read_always.map_pending is None or len(read_always.map_pending) <= 1  # read after every scan
     before = unread.map_geometry
-    parts = [(s.grid, submap_correction(unread.graph.submap_map[i], s.anchor))
-             for i, s in enumerate(unread.submaps) if i % 2 == 0]
+    parts = [
+        (s.grid, submap_correction(unread.graph.submap_map[i], s.anchor))
+        for i, s in enumerate(unread.submaps)
+        if i % 2 == 0
+    ]
     expected = painted(parts).clamped(SlamParams().submaps.mapping.clamp_logodds)
     assert unread.grid.geometry == expected.geometry and unread.grid.geometry.shape[0] >= before.shape[0]
     np.testing.assert_array_equal(unread.grid.logodds, expected.logodds)
@@ -240,11 +285,13 @@ def test_a_map_read_now_and_then_is_the_submaps_painted_and_reading_it_changes_n
     # The two maps differ only by what the tolerance lets stay where it was drawn.
     a, b = read_always.grid, unread.grid
     res = a.geometry.resolution
-    dr, dc = (round((b.geometry.origin_y - a.geometry.origin_y) / res),
-              round((b.geometry.origin_x - a.geometry.origin_x) / res))
+    dr, dc = (
+        round((b.geometry.origin_y - a.geometry.origin_y) / res),
+        round((b.geometry.origin_x - a.geometry.origin_x) / res),
+    )
     r0, c0 = max(0, dr), max(0, dc)
     r1, c1 = min(a.geometry.rows, dr + b.geometry.rows), min(a.geometry.cols, dc + b.geometry.cols)
-    la, lb = a.logodds[r0:r1, c0:c1], b.logodds[r0 - dr:r1 - dr, c0 - dc:c1 - dc]
+    la, lb = a.logodds[r0:r1, c0:c1], b.logodds[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
     known = (la != 0) | (lb != 0)
     assert known.sum() > 10_000 and np.mean(np.sign(la[known]) == np.sign(lb[known])) > 0.97
 
@@ -252,17 +299,19 @@ def test_a_map_read_now_and_then_is_the_submaps_painted_and_reading_it_changes_n
 def test_a_few_unread_scans_wait_and_are_drawn_in_at_the_read():
     walls = rooms_walls()
     poses = [(2.0 + 0.3 * k, 2.0, 0.0) for k in range(MAX_PENDING_DRAWS + 2)]
-    state = slam_step(None, cast_rays(poses[0], BEAMS, RANGE_MAX, walls), BEAMS, RANGE_MAX, poses[0], SlamParams())
-    for k, pose in enumerate(poses[1:MAX_PENDING_DRAWS + 1], 1):
-        state = slam_step(state, cast_rays(pose, BEAMS, RANGE_MAX, walls), BEAMS, RANGE_MAX,
-                          pose, SlamParams())
+    state = slam_step(
+        None, cast_rays(poses[0], BEAMS, RANGE_MAX, walls), BEAMS, RANGE_MAX, poses[0], SlamParams()
+    )
+    for k, pose in enumerate(poses[1 : MAX_PENDING_DRAWS + 1], 1):
+        state = slam_step(
+            state, cast_rays(pose, BEAMS, RANGE_MAX, walls), BEAMS, RANGE_MAX, pose, SlamParams()
+        )
         assert state.inserted == k + 1 and len(state.map_pending) == k
-    drawn_in = state.grid                                  # the read draws the waiting scans
+    drawn_in = state.grid  # the read draws the waiting scans
     assert (drawn_in.logodds > 0).sum() > (state.map_base.logodds > 0).sum()
     pose = poses[-1]
-    after = slam_step(state, cast_rays(pose, BEAMS, RANGE_MAX, walls), BEAMS, RANGE_MAX,
-                      pose, SlamParams())
-    assert after.map_base is drawn_in and len(after.map_pending) == 1         # built on the read map
+    after = slam_step(state, cast_rays(pose, BEAMS, RANGE_MAX, walls), BEAMS, RANGE_MAX, pose, SlamParams())
+    assert after.map_base is drawn_in and len(after.map_pending) == 1  # built on the read map
 
 
 def test_first_scan_sets_the_map_frame_to_the_odom_frame():
@@ -291,14 +340,20 @@ def test_standing_still_does_not_insert_again():
 
 def test_poor_match_falls_back_to_odometry():
     walls = rooms_walls()
-    state = slam_step(None, cast_rays([2.0, 2.0, 0.0], BEAMS, RANGE_MAX, walls), BEAMS, RANGE_MAX,
-                      [0.0, 0.0, 0.0], SlamParams())
+    state = slam_step(
+        None,
+        cast_rays([2.0, 2.0, 0.0], BEAMS, RANGE_MAX, walls),
+        BEAMS,
+        RANGE_MAX,
+        [0.0, 0.0, 0.0],
+        SlamParams(),
+    )
     # A scan of a different place entirely: nothing in it matches the map.
     elsewhere = cast_rays([17.0, 11.0, 2.0], BEAMS, RANGE_MAX, walls)
     after = slam_step(state, elsewhere, BEAMS, RANGE_MAX, [0.15, 0.0, 0.0], SlamParams())
     assert after.rejected == 1
     np.testing.assert_allclose(after.pose, [0.15, 0.0, 0.0], atol=1e-12)
-    assert after.inserted == state.inserted                 # a contradicting scan stays out of the map
+    assert after.inserted == state.inserted  # a contradicting scan stays out of the map
     np.testing.assert_array_equal(after.grid.logodds, state.grid.logodds)
 
 
@@ -318,24 +373,39 @@ def test_odometry_that_stalls_while_the_robot_turns_is_not_counted_twice():
 
 def test_previous_state_is_not_changed_by_a_step():
     walls = rooms_walls()
-    first = slam_step(None, cast_rays([2.0, 2.0, 0.0], BEAMS, RANGE_MAX, walls), BEAMS, RANGE_MAX,
-                      [0.0, 0.0, 0.0], SlamParams())
+    first = slam_step(
+        None,
+        cast_rays([2.0, 2.0, 0.0], BEAMS, RANGE_MAX, walls),
+        BEAMS,
+        RANGE_MAX,
+        [0.0, 0.0, 0.0],
+        SlamParams(),
+    )
     before = first.grid.logodds.copy()
-    second = slam_step(first, cast_rays([2.5, 2.0, 0.0], BEAMS, RANGE_MAX, walls), BEAMS, RANGE_MAX,
-                       [0.5, 0.0, 0.0], SlamParams())
+    second = slam_step(
+        first,
+        cast_rays([2.5, 2.0, 0.0], BEAMS, RANGE_MAX, walls),
+        BEAMS,
+        RANGE_MAX,
+        [0.5, 0.0, 0.0],
+        SlamParams(),
+    )
     assert second.inserted == 2
     np.testing.assert_array_equal(first.grid.logodds, before)
     assert not first.grid.logodds.flags.writeable
 
 
-@pytest.mark.parametrize("ranges, angles, range_max, odom, needle", [
-    (np.ones(3), np.zeros(4), 10.0, [0, 0, 0], "equal 1-D shapes"),
-    (np.array([1.0, np.nan]), np.zeros(2), 10.0, [0, 0, 0], "NaN"),
-    (np.array([1.0, -1.0]), np.zeros(2), 10.0, [0, 0, 0], ">= 0"),
-    (np.ones(2), np.zeros(2), 0.0, [0, 0, 0], "range_max"),
-    (np.ones(2), np.zeros(2), 10.0, [0, 0], "odom_pose"),
-    (np.ones(2), np.array([0.0, np.inf]), 10.0, [0, 0, 0], "angles"),
-])
+@pytest.mark.parametrize(
+    "ranges, angles, range_max, odom, needle",
+    [
+        (np.ones(3), np.zeros(4), 10.0, [0, 0, 0], "equal 1-D shapes"),
+        (np.array([1.0, np.nan]), np.zeros(2), 10.0, [0, 0, 0], "NaN"),
+        (np.array([1.0, -1.0]), np.zeros(2), 10.0, [0, 0, 0], ">= 0"),
+        (np.ones(2), np.zeros(2), 0.0, [0, 0, 0], "range_max"),
+        (np.ones(2), np.zeros(2), 10.0, [0, 0], "odom_pose"),
+        (np.ones(2), np.array([0.0, np.inf]), 10.0, [0, 0, 0], "angles"),
+    ],
+)
 def test_bad_input_is_named(ranges, angles, range_max, odom, needle):
     with pytest.raises(ValueError, match=needle):
         slam_step(None, ranges, angles, range_max, odom, SlamParams())

@@ -1,5 +1,6 @@
 """Submaps: cropping, the correction, and the two-active life cycle (every node in one or
 two submaps, the even ones hold each node once)."""
+
 from __future__ import annotations
 
 
@@ -31,7 +32,7 @@ def test_cropping_keeps_every_known_cell_in_its_metric_place():
 
 
 def test_the_correction_maps_the_submap_grid_into_the_map():
-    anchor = np.array([2.0, 1.0, 0.4])                 # T_local_submap
+    anchor = np.array([2.0, 1.0, 0.4])  # T_local_submap
     T_map_submap = np.array([-1.0, 3.0, 1.1])
     T_map_local = submap_correction(T_map_submap, anchor)
     np.testing.assert_allclose(compose(T_map_local, anchor), T_map_submap, atol=1e-12)
@@ -48,7 +49,9 @@ def test_every_node_is_in_one_or_two_submaps_and_the_even_ones_hold_it_once():
         submaps, changed = with_node(submaps, fp, node, pose, params)
         assert len(active(submaps, params)) <= 2
         assert changed.row1 > changed.row0 and before[0] in range(len(submaps))
-    holders = [[i for i, s in enumerate(submaps) if s.first_node <= n < s.first_node + s.nodes] for n in range(23)]
+    holders = [
+        [i for i, s in enumerate(submaps) if s.first_node <= n < s.first_node + s.nodes] for n in range(23)
+    ]
     assert all(1 <= len(h) <= 2 for h in holders)
     assert all(sum(1 for i in h if i % 2 == 0) == 1 for h in holders)
     finished = [s for s in submaps if s.nodes == params.nodes_per_submap]

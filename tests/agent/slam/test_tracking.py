@@ -1,5 +1,6 @@
 """Tracking: the odometry prediction (stalls are not counted twice), the mapped-space
 quality, the voxel filter, and recovery of a turn the odometry missed by the wide search."""
+
 from __future__ import annotations
 
 import math
@@ -11,8 +12,16 @@ from protocol.grid import GridGeometry
 from agent.core.slam.mapping import LogOddsGrid
 from agent.core.slam.matching.scan_matcher import MatchParams, field_from_grid, scan_points
 from protocol.se2 import between, compose
-from agent.core.slam.tracking import (Prediction, TrackingParams, overlap_quality, predict, track,
-                                 voxel_filtered, wide_prior, wide_window)
+from agent.core.slam.tracking import (
+    Prediction,
+    TrackingParams,
+    overlap_quality,
+    predict,
+    track,
+    voxel_filtered,
+    wide_prior,
+    wide_window,
+)
 from tests.harness.room import BEAMS, RANGE_MAX, noisy_scan, room_grid
 from worldsim.lidar import cast_rays
 
@@ -21,8 +30,10 @@ PARAMS = TrackingParams()
 
 @pytest.fixture(scope="module")
 def room():
-    grid = room_grid([(2.0, 2.0, 0.0), (2.5, 2.2, 0.8), (3.0, 2.5, 1.6), (4.0, 3.5, 2.5), (6.5, 2.0, -2.5)],
-                     np.random.default_rng(4))
+    grid = room_grid(
+        [(2.0, 2.0, 0.0), (2.5, 2.2, 0.8), (3.0, 2.5, 1.6), (4.0, 3.5, 2.5), (6.5, 2.0, -2.5)],
+        np.random.default_rng(4),
+    )
     return grid, field_from_grid(grid, PARAMS.matching)
 
 
@@ -40,25 +51,25 @@ def test_stalled_odometry_predicts_no_motion_and_its_catch_up_is_not_counted_twi
     # scan; then it catches up at once. The catch-up counts from the anchor, not from the
     # last tracked pose.
     anchor_odom, anchor_local = np.zeros(3), np.zeros(3)
-    tracked = np.array([0.0, 0.0, 0.6])              # what tracking found during the stall
+    tracked = np.array([0.0, 0.0, 0.6])  # what tracking found during the stall
     stalled = predict(anchor_odom, anchor_local, anchor_odom, tracked, anchor_odom, PARAMS)
     assert not stalled.live and stalled.driven_m == 0.0
     np.testing.assert_allclose(stalled.pose, tracked)
     caught_up = predict(anchor_odom, anchor_local, anchor_odom, tracked, [0.0, 0.0, 0.9], PARAMS)
     assert caught_up.live
-    np.testing.assert_allclose(caught_up.pose, [0.0, 0.0, 0.9], atol=1e-12)   # not 0.6 + 0.9
+    np.testing.assert_allclose(caught_up.pose, [0.0, 0.0, 0.9], atol=1e-12)  # not 0.6 + 0.9
 
 
 def test_endpoints_in_unknown_space_do_not_count_against_a_pose():
     g = GridGeometry(0.1, 0.0, 0.0, 20, 20)
     logodds = np.zeros(g.shape, np.float32)
-    logodds[:, 10] = 3.0                         # a wall at x in [1.0, 1.1)
-    logodds[:, :10] = -1.0                       # free space in front of it
+    logodds[:, 10] = 3.0  # a wall at x in [1.0, 1.1)
+    logodds[:, :10] = -1.0  # free space in front of it
     grid = LogOddsGrid(g, logodds)
     fld = field_from_grid(grid, MatchParams())
     on_wall = np.array([[1.05, y] for y in np.linspace(0.2, 1.8, 9)])
-    in_front = np.array([[0.5, 1.0], [0.3, 1.2]])        # known free: contradicts the pose
-    beyond = np.array([[1.6, 1.0], [1.8, 0.5], [1.9, 1.5]])   # unknown: no evidence
+    in_front = np.array([[0.5, 1.0], [0.3, 1.2]])  # known free: contradicts the pose
+    beyond = np.array([[1.6, 1.0], [1.8, 0.5], [1.9, 1.5]])  # unknown: no evidence
     q, mapped = overlap_quality(grid, fld, np.vstack([on_wall, beyond]), [0.0, 0.0, 0.0], MatchParams())
     assert (q, mapped) == (1.0, 9)
     q, mapped = overlap_quality(grid, fld, np.vstack([on_wall, in_front]), [0.0, 0.0, 0.0], MatchParams())
@@ -76,7 +87,7 @@ def test_a_turn_the_odometry_missed_is_recovered_by_the_wide_search(room):
     rng = np.random.default_rng(5)
     truth = np.array([3.2, 2.6, 0.9])
     points = scan_points(noisy_scan(truth, rng), BEAMS, RANGE_MAX)
-    wrong = compose(truth, [0.25, -0.15, -0.3])          # 17 degrees off, a tight prior around it
+    wrong = compose(truth, [0.25, -0.15, -0.3])  # 17 degrees off, a tight prior around it
     result = track(grid, fld, points, Prediction(wrong, (0.02, 0.01), 0.2, True), 0.0, PARAMS)
     assert result.pose is not None and result.searched >= 1
     assert np.hypot(*(result.pose[:2] - truth[:2])) < 0.03
@@ -86,11 +97,12 @@ def test_a_turn_the_odometry_missed_is_recovered_by_the_wide_search(room):
 
 def test_a_scan_of_another_place_is_rejected(room):
     grid, fld = room
-    other = np.array([(0, 0, 3, 0), (3, 0, 3, 1), (0, 2, 10, 2)], float)      # a different room
+    other = np.array([(0, 0, 3, 0), (3, 0, 3, 1), (0, 2, 10, 2)], float)  # a different room
     ranges = np.minimum(cast_rays([1.0, 1.0, 0.0], BEAMS, RANGE_MAX, other), RANGE_MAX)
     points = scan_points(ranges, BEAMS, RANGE_MAX)
-    result = track(grid, fld, points, Prediction(np.array([4.0, 3.0, 0.0]), (0.02, 0.01), 0.1, True),
-                   0.0, PARAMS)
+    result = track(
+        grid, fld, points, Prediction(np.array([4.0, 3.0, 0.0]), (0.02, 0.01), 0.1, True), 0.0, PARAMS
+    )
     assert result.pose is None
 
 
@@ -99,17 +111,21 @@ def test_the_wide_window_grows_with_lost_travel_up_to_its_caps():
     grown = wide_window(1.0, PARAMS)
     assert grown.window_xy_m > PARAMS.wide_search.window_xy_m
     capped = wide_window(1e6, PARAMS)
-    assert (capped.window_xy_m, capped.window_theta_rad) == (PARAMS.lost_window_xy_max_m,
-                                                            PARAMS.lost_window_theta_max_rad)
+    assert (capped.window_xy_m, capped.window_theta_rad) == (
+        PARAMS.lost_window_xy_max_m,
+        PARAMS.lost_window_theta_max_rad,
+    )
 
 
 def test_the_wide_search_prior_follows_the_prediction_and_lost_travel():
     confident = Prediction(np.zeros(3), (0.01, 0.005), 0.0, True)
     uncertain = Prediction(np.zeros(3), (0.15, 0.05), 1.4, True)
-    assert wide_prior(confident, 0.0, PARAMS) == (PARAMS.wide_search_prior_min_m, math.inf)   # the floor
+    assert wide_prior(confident, 0.0, PARAMS) == (PARAMS.wide_search_prior_min_m, math.inf)  # the floor
     sigma_xy, sigma_theta = wide_prior(uncertain, 0.0, PARAMS)
     assert sigma_xy == pytest.approx(PARAMS.wide_search_prior_factor * 0.15) and sigma_theta == math.inf
-    assert wide_prior(uncertain, 2.0, PARAMS)[0] == pytest.approx(sigma_xy + 2.0 * PARAMS.lost_window_xy_per_m)
+    assert wide_prior(uncertain, 2.0, PARAMS)[0] == pytest.approx(
+        sigma_xy + 2.0 * PARAMS.lost_window_xy_per_m
+    )
     assert wide_prior(uncertain, 0.0, TrackingParams(wide_search_prior_factor=0.0)) is None
 
 

@@ -1,5 +1,6 @@
 """`bench merge-pairs`: the key-point rigid fit, the data layout, and a whole run on a small
 synthetic data folder with a known transform."""
+
 import argparse
 import io
 import json
@@ -10,11 +11,21 @@ import pytest
 from PIL import Image, ImageDraw
 
 from protocol.se2 import compose, inverse, transform_points
-from orchestrator.bench.merge_pairs import (MergePairsParams, find_pairs, main, markdown, occupancy_from_png,
-                                      rigid_fit, robust_rigid_fit, run_merge_pairs, transform_error,
-                                      wall_agreement, wall_distance_px)
+from orchestrator.bench.merge_pairs import (
+    MergePairsParams,
+    find_pairs,
+    main,
+    markdown,
+    occupancy_from_png,
+    rigid_fit,
+    robust_rigid_fit,
+    run_merge_pairs,
+    transform_error,
+    wall_agreement,
+    wall_distance_px,
+)
 
-RES = 0.025          # m per px, the bench's nominal resolution
+RES = 0.025  # m per px, the bench's nominal resolution
 # An office floor (m): a corridor, three rooms of different sizes with doors, one alcove.
 ROOMS = [(0.5, 0.5, 9.5, 2.5), (0.5, 2.5, 3.5, 6.5), (3.5, 2.5, 8.0, 5.0), (8.0, 2.5, 9.5, 7.5)]
 DOORS = [(1.5, 2.5, 2.4, 2.5), (5.0, 2.5, 5.9, 2.5), (8.3, 2.5, 9.2, 2.5)]
@@ -34,8 +45,8 @@ def _render(T_map_world, size_px, keep=None) -> Image.Image:
     draw = ImageDraw.Draw(image)
 
     def px(points_world):
-        xy = transform_points(T_map_world, np.asarray(points_world, float)) / RES - 0.5   # pixel centres
-        return [(float(x), float(size_px[1] - 1 - y)) for x, y in xy]       # image rows run downwards
+        xy = transform_points(T_map_world, np.asarray(points_world, float)) / RES - 0.5  # pixel centres
+        return [(float(x), float(size_px[1] - 1 - y)) for x, y in xy]  # image rows run downwards
 
     for x0, y0, x1, y1 in ROOMS:
         draw.polygon(px([(x0, y0), (x1, y0), (x1, y1), (x0, y1)]), fill=255)
@@ -45,7 +56,7 @@ def _render(T_map_world, size_px, keep=None) -> Image.Image:
         draw.line(px([(x0, y0), (x1, y1)]), fill=255, width=5)
     if keep is not None:
         gray = np.asarray(image).copy()
-        rows, cols = np.mgrid[0:size_px[1], 0:size_px[0]]
+        rows, cols = np.mgrid[0 : size_px[1], 0 : size_px[0]]
         pts_map = np.column_stack([(cols.ravel() + 0.5) * RES, (size_px[1] - 1 - rows.ravel() + 0.5) * RES])
         world = transform_points(inverse(T_map_world), pts_map)
         gray.reshape(-1)[~keep(world[:, 0], world[:, 1])] = 127
@@ -54,8 +65,15 @@ def _render(T_map_world, size_px, keep=None) -> Image.Image:
 
 
 def _corners_world():
-    return np.array(sorted({(x, y) for room in ROOMS for x, y in ((room[0], room[1]), (room[2], room[1]),
-                                                                  (room[2], room[3]), (room[0], room[3]))}))
+    return np.array(
+        sorted(
+            {
+                (x, y)
+                for room in ROOMS
+                for x, y in ((room[0], room[1]), (room[2], room[1]), (room[2], room[3]), (room[0], room[3]))
+            }
+        )
+    )
 
 
 def _keypoints_px(T_map_world, corners_world):
@@ -73,9 +91,11 @@ def data_dir(tmp_path_factory):
     notes = root / "annotations"
     maps.mkdir(parents=True)
     notes.mkdir()
-    frames = {"ENV_01": np.array([0.5, 0.5, 0.0]),
-              "ENV_02": np.array([0.5, 9.6, math.radians(-70.0)]),
-              "ENV_03": np.array([12.2, 7.5, math.radians(160.0)])}
+    frames = {
+        "ENV_01": np.array([0.5, 0.5, 0.0]),
+        "ENV_02": np.array([0.5, 9.6, math.radians(-70.0)]),
+        "ENV_03": np.array([12.2, 7.5, math.radians(160.0)]),
+    }
     keeps = {"ENV_03": lambda x, y: x > 2.8}
     corners = _corners_world()
     for name, T in frames.items():
@@ -101,8 +121,8 @@ def test_rigid_fit_recovers_a_known_transform():
     np.testing.assert_allclose(rigid_fit(points_b, points_a), T_a_b, atol=1e-9)
     noisy = points_a + rng.normal(0.0, 0.05, points_a.shape)
     fit = rigid_fit(points_b, noisy)
-    cost = lambda T: np.sum((transform_points(T, points_b) - noisy) ** 2)     # noqa: E731
-    for nudge in np.eye(3) * 1e-3:                                           # least squares: a minimum
+    cost = lambda T: np.sum((transform_points(T, points_b) - noisy) ** 2)  # noqa: E731
+    for nudge in np.eye(3) * 1e-3:  # least squares: a minimum
         assert cost(fit) < cost(fit + nudge) and cost(fit) < cost(fit - nudge)
     with pytest.raises(ValueError, match="n >= 2"):
         rigid_fit(points_b[:1], points_a[:1])
@@ -115,7 +135,7 @@ def test_robust_fit_drops_a_wrong_association():
     points_b = rng.uniform(0.0, 30.0, (20, 2))
     T_a_b = np.array([1.0, 2.0, math.radians(-40.0)])
     points_a = transform_points(T_a_b, points_b) + rng.normal(0.0, 0.1, (20, 2))
-    points_a[7] += (25.0, -10.0)                       # one key point paired with the wrong one
+    points_a[7] += (25.0, -10.0)  # one key point paired with the wrong one
     params = MergePairsParams()
     fit = robust_rigid_fit(points_b, points_a, params)
     assert fit.dropped == 1 and fit.inliers == 19
@@ -130,7 +150,9 @@ def test_transform_error_is_measured_at_the_pivot():
     assert transform_error(T, np.zeros(3), [5.0, 5.0]) == pytest.approx((1.0, 0.0))
     metres, radians = transform_error(turned, np.zeros(3), [0.0, 0.0])
     assert metres == pytest.approx(0.0, abs=1e-12) and radians == pytest.approx(math.radians(3.0))
-    assert transform_error(turned, np.zeros(3), [10.0, 0.0])[0] == pytest.approx(2 * 10.0 * math.sin(math.radians(1.5)))
+    assert transform_error(turned, np.zeros(3), [10.0, 0.0])[0] == pytest.approx(
+        2 * 10.0 * math.sin(math.radians(1.5))
+    )
 
 
 def test_wall_agreement_is_highest_at_the_true_transform(data_dir):
@@ -144,12 +166,12 @@ def test_wall_agreement_is_highest_at_the_true_transform(data_dir):
     assert right > 0.95
     for nudge in ([10 * RES, 0.0, 0.0], [0.0, -10 * RES, 0.0], [0.0, 0.0, math.radians(2.0)]):
         assert wall_agreement(a, walls_a, b, compose(np.asarray(nudge), T_true), RES, 2.0) < right - 0.2
-    assert math.isnan(wall_agreement(a, walls_a, b, [100.0, 100.0, 0.0], RES, 2.0))     # no overlap
+    assert math.isnan(wall_agreement(a, walls_a, b, [100.0, 100.0, 0.0], RES, 2.0))  # no overlap
 
 
 def test_png_convention_flips_rows(tmp_path):
     pixels = np.full((4, 5), 127, np.uint8)
-    pixels[0, 1] = 0          # top row of the image: the highest y
+    pixels[0, 1] = 0  # top row of the image: the highest y
     pixels[3, 2] = 255
     Image.fromarray(pixels).save(tmp_path / "m.png")
     occupancy, geometry = occupancy_from_png(tmp_path / "m.png", 0.1)
@@ -163,12 +185,16 @@ def test_png_convention_flips_rows(tmp_path):
 def test_pairs_found_in_every_layout_and_fit_exactly(data_dir):
     root, frames = data_dir
     pairs = find_pairs(root, RES)
-    assert [(p.name_a, p.name_b) for p in pairs] == [("ENV_01", "ENV_02"), ("ENV_01", "ENV_03"),
-                                                    ("ENV_02", "ENV_03")]
+    assert [(p.name_a, p.name_b) for p in pairs] == [
+        ("ENV_01", "ENV_02"),
+        ("ENV_01", "ENV_03"),
+        ("ENV_02", "ENV_03"),
+    ]
     for pair in pairs:
         fit = robust_rigid_fit(pair.keypoints_b, pair.keypoints_a, MergePairsParams())
-        np.testing.assert_allclose(compose(inverse(_true_T(frames, pair.name_a, pair.name_b)), fit.T_a_b),
-                                   np.zeros(3), atol=1e-9)
+        np.testing.assert_allclose(
+            compose(inverse(_true_T(frames, pair.name_a, pair.name_b)), fit.T_a_b), np.zeros(3), atol=1e-9
+        )
         assert fit.dropped == 0 and fit.max_residual_m < 1e-9
 
 
@@ -181,13 +207,16 @@ def test_bad_layouts_are_clear_errors(tmp_path, data_dir):
     (broken / "annotations").mkdir()
     for name in ("ENV_01", "ENV_02"):
         (broken / "maps" / "ENV" / "pseudo_occupancy" / f"{name}.png").write_bytes(
-            (root / "maps" / "ENV" / "pseudo_occupancy" / f"{name}.png").read_bytes())
+            (root / "maps" / "ENV" / "pseudo_occupancy" / f"{name}.png").read_bytes()
+        )
         np.save(broken / "annotations" / f"keypoints_{name}.npy", np.zeros((3, 2)))
     np.save(broken / "annotations" / "association_ENV_01_ENV_02.npy", np.array([[0, 0], [1, 5]]))
     with pytest.raises(ValueError, match="association_ENV_01_ENV_02.npy: an index is outside the key points"):
         find_pairs(broken, RES)
     np.save(broken / "annotations" / "association_ENV_01_ENV_02.npy", np.array([[0, 0], [1, 1]]))
-    (broken / "annotations" / "association_ENV_01_ENV_02.npy").rename(broken / "annotations" / "unrelated.npy")
+    (broken / "annotations" / "association_ENV_01_ENV_02.npy").rename(
+        broken / "annotations" / "unrelated.npy"
+    )
     with pytest.raises(ValueError, match="no pair of sensor maps has an association file"):
         run_merge_pairs(broken, ["global"], io.StringIO())
     with pytest.raises(ValueError, match="unknown strategies"):

@@ -1,5 +1,6 @@
 """Merge figures on replayed logs: reading back the run folder's maps, the error measure,
 and a two-robot replay giving both maps and the true relative transform."""
+
 import math
 
 import numpy as np
@@ -17,7 +18,7 @@ def test_a_written_map_reads_back_with_its_classes_and_geometry(tmp_path):
     occ = np.full((30, 40), -1, np.int8)
     occ[5:10, 5:30] = 0
     occ[12, 3:20] = 100
-    occ[20:25, 30:35] = 80                      # above the occupied threshold
+    occ[20:25, 30:35] = 80  # above the occupied threshold
     g = GridGeometry(0.05, -1.25, 2.5, 30, 40)
     write_ros_map(tmp_path / "r1", occ, g)
     back, gb = read_ros_map(tmp_path / "r1.yaml")
@@ -34,7 +35,7 @@ def test_error_is_measured_at_the_pivot():
     e_m, e_rad = error_at(T_true + [0.1, 0.0, 0.0], T_true, (5.0, 5.0))
     assert e_m == pytest.approx(0.1) and e_rad == pytest.approx(0.0)
     turned = T_true + [0.0, 0.0, math.radians(2.0)]
-    e_m, e_rad = error_at(turned, T_true, (0.0, 0.0))       # at b's origin only the heading differs
+    e_m, e_rad = error_at(turned, T_true, (0.0, 0.0))  # at b's origin only the heading differs
     assert e_m == pytest.approx(0.0, abs=1e-12) and math.degrees(e_rad) == pytest.approx(2.0)
     assert error_at(turned, T_true, (10.0, 0.0))[0] == pytest.approx(2 * 10.0 * math.sin(math.radians(1.0)))
 

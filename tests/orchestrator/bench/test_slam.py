@@ -1,13 +1,29 @@
 """`clusterslam bench slam` prints its figures and writes them to DIR/report.json."""
+
 import json
 import subprocess
 import sys
 
 
 def test_bench_slam_writes_its_figures(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "orchestrator.cli", "bench", "slam", "--scans", "40",
-                           "--world-sim-s", "0.5", "--out", str(tmp_path)],
-                          capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "orchestrator.cli",
+            "bench",
+            "slam",
+            "--scans",
+            "40",
+            "--world-sim-s",
+            "0.5",
+            "--out",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr
     rep = json.loads((tmp_path / "report.json").read_text())
     for world in ("area1", "area2"):

@@ -1,4 +1,5 @@
 """Merge and cluster scoring against ground truth."""
+
 import math
 
 import numpy as np
@@ -17,9 +18,12 @@ def _report(robot, peer, kind, T, stamp=10.0, cpu_ms=20.0):
 
 def test_a_true_merge_reported_by_both_sides_counts_once():
     T12 = true_relative(ORIGINS["r1"], ORIGINS["r2"])
-    reps = [_report("r1", "r2", "exchange", T12), _report("r1", "r2", "attempt", T12, cpu_ms=30.0),
-            _report("r1", "r2", "committed", T12),
-            _report("r2", "r1", "committed", se2.inverse(T12), stamp=10.2)]
+    reps = [
+        _report("r1", "r2", "exchange", T12),
+        _report("r1", "r2", "attempt", T12, cpu_ms=30.0),
+        _report("r1", "r2", "committed", T12),
+        _report("r2", "r1", "committed", se2.inverse(T12), stamp=10.2),
+    ]
     assert len(committed_edges(reps)) == 1
     s = score_merges(reps, ORIGINS, {"r1": 100, "r2": 50})
     assert s["data_exchanges"] == 1 and s["successful_transformations"] == 1
@@ -31,21 +35,47 @@ def test_a_true_merge_reported_by_both_sides_counts_once():
 def test_a_wrong_merge_is_a_false_merge():
     T12 = true_relative(ORIGINS["r1"], ORIGINS["r2"])
     off = se2.compose(T12, [0.0, 0.0, math.radians(5)])
-    reps = [_report("r1", "r2", "exchange", off), _report("r1", "r2", "exchange", off),
-            _report("r1", "r2", "attempt", off), _report("r1", "r2", "committed", off)]
+    reps = [
+        _report("r1", "r2", "exchange", off),
+        _report("r1", "r2", "exchange", off),
+        _report("r1", "r2", "attempt", off),
+        _report("r1", "r2", "committed", off),
+    ]
     s = score_merges(reps, ORIGINS, {})
     assert s["false_merges"] == 1 and s["transformation_effectiveness"] == 0.5
     assert s["merge_error_deg"] == pytest.approx(5.0)
 
 
 def _status(robot, seq, members):
-    return AgentStatus(robot, seq, 0.1 * seq, "exploring", (0, 0, 0), (0, 0, 0), 1, 1, seq, 0, 0, 0.0, 1.0, 1,
-                       min(members), tuple(members))
+    return AgentStatus(
+        robot,
+        seq,
+        0.1 * seq,
+        "exploring",
+        (0, 0, 0),
+        (0, 0, 0),
+        1,
+        1,
+        seq,
+        0,
+        0,
+        0.0,
+        1.0,
+        1,
+        min(members),
+        tuple(members),
+    )
 
 
 def test_time_to_single_cluster():
-    hist = {"r1": {1: _status("r1", 1, ["r1"]), 2: _status("r1", 2, ["r1", "r2"]), 3: _status("r1", 3, ["r1", "r2"])},
-            "r2": {1: _status("r2", 1, ["r2"]), 2: _status("r2", 2, ["r2"]), 3: _status("r2", 3, ["r1", "r2"])}}
+    hist = {
+        "r1": {
+            1: _status("r1", 1, ["r1"]),
+            2: _status("r1", 2, ["r1", "r2"]),
+            3: _status("r1", 3, ["r1", "r2"]),
+        },
+        "r2": {1: _status("r2", 1, ["r2"]), 2: _status("r2", 2, ["r2"]), 3: _status("r2", 3, ["r1", "r2"])},
+    }
     c = score_clusters(hist, ["r1", "r2"])
     assert c["time_to_single_cluster_s"] == pytest.approx(0.3)
     assert c["final"] == [{"frame": "r1", "members": ["r1", "r2"], "digest": "", "reported_by": ["r1", "r2"]}]

@@ -1,4 +1,5 @@
 """The relation-based error (Kuemmerle et al. 2009, Cartographer's formula) on hand-made trajectories."""
+
 import math
 
 import numpy as np
@@ -50,7 +51,7 @@ def test_identity_gives_zero_error():
 def test_a_rigid_offset_of_the_whole_estimate_gives_zero_error(x, y, theta):
     t, ref = _square_loop()
     relations = relations_from_reference(t, ref)
-    moved = compose(np.array([x, y, theta]), ref)             # the estimate in another fixed frame
+    moved = compose(np.array([x, y, theta]), ref)  # the estimate in another fixed frame
     errors = relation_errors(relations, t, moved)
     assert errors.trans_error_mean_m < 1e-9 and errors.rot_error_mean_deg < 1e-7
 
@@ -60,7 +61,7 @@ def test_one_displaced_pose_shows_in_exactly_its_relations():
     relations = relations_from_reference(t, ref)
     d = 0.3
     estimate = ref.copy()
-    estimate[10] = compose(ref[10], np.array([d, 0.0, 0.0]))    # moved 0.3 m along its own heading
+    estimate[10] = compose(ref[10], np.array([d, 0.0, 0.0]))  # moved 0.3 m along its own heading
     touched = (relations.t1_s == t[10]) | (relations.t2_s == t[10])
     errors = relation_errors(relations, t, estimate)
     expected = np.where(touched, d, 0.0)
@@ -74,10 +75,15 @@ def test_a_pure_rotation_of_the_second_pose():
     t = np.array([0.0, 1.0])
     ref = np.array([[0.0, 0.0, 0.0], [2.0, 1.0, 0.5]])
     phi = math.radians(4.0)
-    relations = Relations(np.array([0.0, 0.0]), np.array([1.0, 1.0]), between(ref[[0, 0]], ref[[1, 1]]),
-                          np.array([KIND_FILE, KIND_FILE], np.int8), "hand-made")
+    relations = Relations(
+        np.array([0.0, 0.0]),
+        np.array([1.0, 1.0]),
+        between(ref[[0, 0]], ref[[1, 1]]),
+        np.array([KIND_FILE, KIND_FILE], np.int8),
+        "hand-made",
+    )
     estimate = ref.copy()
-    estimate[1] = compose(ref[1], np.array([0.0, 0.0, phi]))    # turned in place by 4 degrees
+    estimate[1] = compose(ref[1], np.array([0.0, 0.0, phi]))  # turned in place by 4 degrees
     errors = relation_errors(relations, t, estimate)
     # E = B R(phi) B^-1: rotation phi, translation (I - R(phi)) t_B of norm 2 |t_B| sin(phi / 2)
     assert errors.rot_error_mean_deg == pytest.approx(4.0)
@@ -106,8 +112,10 @@ def test_interpolation_takes_the_short_way_round_and_refuses_long_gaps():
     t = np.array([0.0, 1.0, 10.0])
     poses = np.array([[0.0, 0.0, 3.0], [0.0, 0.0, -3.0], [9.0, 0.0, -3.0]])
     looked, covered = lookup_poses([0.5, 5.0, 10.0005], t, poses, LookupParams(max_interpolation_gap_s=2.0))
-    assert abs(abs(looked[0, 2]) - math.pi) < 1e-9          # halfway between 3 and -3 rad across pi
-    np.testing.assert_array_equal(covered, [True, False, True])   # 9 s gap; 0.5 ms past the end is within tolerance
+    assert abs(abs(looked[0, 2]) - math.pi) < 1e-9  # halfway between 3 and -3 rad across pi
+    np.testing.assert_array_equal(
+        covered, [True, False, True]
+    )  # 9 s gap; 0.5 ms past the end is within tolerance
 
 
 def test_neighbour_and_loop_relations_from_a_reference():
@@ -140,22 +148,27 @@ def test_loop_anchor_stride_thins_the_loop_relations():
 
 def test_relations_file_reader(tmp_path):
     path = tmp_path / "x.relations"
-    path.write_text("# timestamp1 timestamp2 x y z roll pitch yaw\n"
-                    "1232658478.161285 1232658644.149293 1.031273 -0.003531 0.000000 0.000000 -0.000000 -0.009755\n"
-                    "\n"
-                    "1232658478.161285 1232658647.058497 2.039538 -0.014451 0.000000 0.000000 -0.000000 -0.016492\n")
+    path.write_text(
+        "# timestamp1 timestamp2 x y z roll pitch yaw\n"
+        "1232658478.161285 1232658644.149293 1.031273 -0.003531 0.000000 0.000000 -0.000000 -0.009755\n"
+        "\n"
+        "1232658478.161285 1232658647.058497 2.039538 -0.014451 0.000000 0.000000 -0.000000 -0.016492\n"
+    )
     relations = read_relations(path)
     assert len(relations) == 2 and np.all(relations.kind == KIND_FILE)
     np.testing.assert_array_equal(relations.t2_s, [1232658644.149293, 1232658647.058497])
     np.testing.assert_allclose(relations.T_1_2[1], [2.039538, -0.014451, -0.016492])
 
 
-@pytest.mark.parametrize("line, problem", [
-    ("1 2 3 4 5 6 7", "expected 8 fields"),
-    ("1 2 x 0 0 0 0 0", "non-numeric"),
-    ("1 2 nan 0 0 0 0 0", "not finite"),
-    ("1 2 1 0 0 0.2 0 0", "not planar"),
-])
+@pytest.mark.parametrize(
+    "line, problem",
+    [
+        ("1 2 3 4 5 6 7", "expected 8 fields"),
+        ("1 2 x 0 0 0 0 0", "non-numeric"),
+        ("1 2 nan 0 0 0 0 0", "not finite"),
+        ("1 2 1 0 0 0.2 0 0", "not planar"),
+    ],
+)
 def test_relations_file_errors_name_the_line(line, problem):
     with pytest.raises(RelationsError, match=rf"^f:3: .*{problem}"):
         parse_relations(["# header", "1 2 0.5 0 0 0 0 0.1", line], source="f")

@@ -1,4 +1,5 @@
 """Scoring against ground truth: ATE, alignment, coverage, time to coverage; TUM and ROS files."""
+
 import math
 
 import numpy as np
@@ -34,8 +35,8 @@ def test_trajectory_errors_known_start_and_aligned():
 def test_coverage_counts_cells_marked_free_through_the_frame():
     g = GridGeometry(0.5, 0.0, 0.0, 4, 4)  # map frame
     occ = np.full((4, 4), -1, np.int8)
-    occ[:2, :] = 0      # lower half free
-    occ[2, 0] = 100     # one occupied
+    occ[:2, :] = 0  # lower half free
+    occ[2, 0] = 100  # one occupied
     T_world_map = np.array([10.0, 0.0, 0.0])
     truth = g.center_of(*np.nonzero(np.ones((4, 4), bool))) + np.array([10.0, 0.0])
     assert scoring.covered_cells(truth, occ, g, T_world_map).mean() == pytest.approx(0.5)
@@ -65,7 +66,7 @@ def test_ros_map_files(tmp_path):
     outputs.write_ros_map(tmp_path / "r1", occ, g)
     img = np.array(Image.open(tmp_path / "r1.pgm"))
     assert img.shape == (3, 2)
-    assert img[2].tolist() == [254, 0]          # bottom image row = row 0
+    assert img[2].tolist() == [254, 0]  # bottom image row = row 0
     assert img[1].tolist() == [205, 205]
     yaml = (tmp_path / "r1.yaml").read_text()
     assert "image: r1.pgm" in yaml and "origin: [-1.000000, -2.000000, 0.0]" in yaml
@@ -74,6 +75,7 @@ def test_ros_map_files(tmp_path):
 
 def test_coverage_curve_is_independent_of_arrival_order():
     from orchestrator.report import CoverageCurve
+
     rng = np.random.default_rng(1)
     masks = {(r, s): rng.random(100) < 0.2 * s for r in ("r1", "r2") for s in (1, 2, 3)}
     members = {1: (), 2: ("r1", "r2"), 3: ("r1", "r2")}
@@ -92,5 +94,5 @@ def test_coverage_curve_is_independent_of_arrival_order():
     assert curves[0] == curves[1] == curves[2]
     t, f = curves[0]
     assert t == [2.0, 4.0, 6.0]
-    assert f[0] == max(masks[("r1", 1)].mean(), masks[("r2", 1)].mean())        # alone: the best map
-    assert f[1] == (masks[("r1", 2)] | masks[("r2", 2)]).mean()                  # merged: both maps
+    assert f[0] == max(masks[("r1", 1)].mean(), masks[("r2", 1)].mean())  # alone: the best map
+    assert f[1] == (masks[("r1", 2)] | masks[("r2", 2)]).mean()  # merged: both maps

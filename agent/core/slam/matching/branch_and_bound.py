@@ -21,6 +21,7 @@ bound takes the factor of the block's point nearest the centre, so it stays an u
 
 Score maps are uint8 (score x 255) to keep the pyramid small.
 """
+
 from __future__ import annotations
 
 import math
@@ -35,12 +36,12 @@ from protocol.grid import GridGeometry
 class CorrelativeParams:
     """Branch-and-bound search settings."""
 
-    window_xy_m: float = 0.5            # search half-width in x and y, m (rounded to whole cells)
-    window_theta_rad: float = 0.35      # search half-width in heading, rad
-    theta_step_rad: float = 0.0087      # heading step, rad
-    levels: int = 4                     # block sizes 1, 2, .., 2^(levels-1) cells
-    max_candidates: int = 4000          # most blocks expanded per level (keeps the worst case
-                                        # bounded; the best bounds are kept)
+    window_xy_m: float = 0.5  # search half-width in x and y, m (rounded to whole cells)
+    window_theta_rad: float = 0.35  # search half-width in heading, rad
+    theta_step_rad: float = 0.0087  # heading step, rad
+    levels: int = 4  # block sizes 1, 2, .., 2^(levels-1) cells
+    max_candidates: int = 4000  # most blocks expanded per level (keeps the worst case
+    # bounded; the best bounds are kept)
 
     def __post_init__(self):
         if not (self.window_xy_m >= 0.0 and self.window_theta_rad >= 0.0):
@@ -91,8 +92,9 @@ def score_pyramid(score: np.ndarray, geometry: GridGeometry, params: Correlative
     """The pyramid of ``score`` (uint8 [rows, cols] laid out by ``geometry``) for searches
     with ``params``'s window and levels."""
     if score.shape != geometry.shape or score.dtype != np.uint8:
-        raise ValueError(f"score_pyramid: score must be uint8 {geometry.shape}, got "
-                         f"{score.dtype} {score.shape}")
+        raise ValueError(
+            f"score_pyramid: score must be uint8 {geometry.shape}, got {score.dtype} {score.shape}"
+        )
     top = 1 << (params.levels - 1)
     margin = 2 * window_cells(geometry, params) + top + 1
     level = np.pad(score, margin)
@@ -110,9 +112,15 @@ def score_pyramid(score: np.ndarray, geometry: GridGeometry, params: Correlative
     return ScorePyramid(geometry, tuple(maps), margin)
 
 
-def search(pyramid: ScorePyramid, points: np.ndarray, T_center, params: CorrelativeParams,
-           min_score: float = 0.0, prior: tuple[float, float] | None = None,
-           exclude: tuple[np.ndarray, float] | None = None) -> CorrelativeMatch:
+def search(
+    pyramid: ScorePyramid,
+    points: np.ndarray,
+    T_center,
+    params: CorrelativeParams,
+    min_score: float = 0.0,
+    prior: tuple[float, float] | None = None,
+    exclude: tuple[np.ndarray, float] | None = None,
+) -> CorrelativeMatch:
     """Best lattice pose around ``T_center`` (x, y, theta in the score map's frame) for the
     endpoints ``points`` [n, 2] (robot frame, m). Poses scoring below ``min_score`` are
     pruned; if none reaches it, the result has score 0 and ``pose`` = ``T_center``.
@@ -123,8 +131,9 @@ def search(pyramid: ScorePyramid, points: np.ndarray, T_center, params: Correlat
     center = np.asarray(T_center, float)
     points = np.asarray(points, float)
     if center.shape != (3,) or points.ndim != 2 or points.shape[1:] != (2,):
-        raise ValueError(f"search: need a centre pose of 3 and points [n, 2], got "
-                         f"{center.shape}, {points.shape}")
+        raise ValueError(
+            f"search: need a centre pose of 3 and points [n, 2], got {center.shape}, {points.shape}"
+        )
     if prior is not None and not (prior[0] > 0.0 and prior[1] > 0.0):
         raise ValueError(f"search: prior std. devs. must be > 0, got {prior}")
     if len(points) == 0:
@@ -134,15 +143,15 @@ def search(pyramid: ScorePyramid, points: np.ndarray, T_center, params: Correlat
     n_th = int(round(params.window_theta_rad / params.theta_step_rad))
     thetas = center[2] + np.arange(-n_th, n_th + 1) * params.theta_step_rad
     c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
-    px = center[0] + c * points[:, 0] - s * points[:, 1]                       # [A, n]
+    px = center[0] + c * points[:, 0] - s * points[:, 1]  # [A, n]
     py = center[1] + s * points[:, 0] + c * points[:, 1]
     top = 1 << (params.levels - 1)
     m = pyramid.margin
-    reach = n_xy + top + 1           # a base cell this far outside sees only padding
+    reach = n_xy + top + 1  # a base cell this far outside sees only padding
     col = np.clip(np.floor((px - g.origin_x) / g.resolution).astype(np.int64), -reach, g.cols + reach - 1)
     row = np.clip(np.floor((py - g.origin_y) / g.resolution).astype(np.int64), -reach, g.rows + reach - 1)
     width = pyramid.maps[0].shape[1]
-    base = (row + m) * width + (col + m)                                         # [A, n]
+    base = (row + m) * width + (col + m)  # [A, n]
     n = points.shape[0]
     threshold = 255.0 * n * min_score
 
@@ -162,7 +171,7 @@ def search(pyramid: ScorePyramid, points: np.ndarray, T_center, params: Correlat
         total = flat[base[a] + (yy * width + xx)[:, None]].sum(axis=1, dtype=np.int64)
         if prior is None:
             return total
-        last = (1 << level) - 1      # the block covers offsets yy..yy+last, xx..xx+last
+        last = (1 << level) - 1  # the block covers offsets yy..yy+last, xx..xx+last
         ny, nx = np.clip(0, yy, yy + last), np.clip(0, xx, xx + last)
         return total * (theta_factor[a] * np.exp(-0.5 * cells_sq * (ny * ny + nx * nx)))
 
@@ -191,13 +200,13 @@ def search(pyramid: ScorePyramid, points: np.ndarray, T_center, params: Correlat
     # Greedy descent from the best top block: a first exact score to prune with.
     best_total, best = -1, None
     k = int(np.argmax(b))
-    ga, gy, gx = cand_a[k:k + 1], cand_dy[k:k + 1], cand_dx[k:k + 1]
+    ga, gy, gx = cand_a[k : k + 1], cand_dy[k : k + 1], cand_dx[k : k + 1]
     for level in range(params.levels - 1, 0, -1):
         ga, gy, gx = children(ga, gy, gx, level)
         gb = scored(level - 1, ga, gy, gx)
         evaluated += len(gb)
         j = int(np.argmax(gb))
-        ga, gy, gx = ga[j:j + 1], gy[j:j + 1], gx[j:j + 1]
+        ga, gy, gx = ga[j : j + 1], gy[j : j + 1], gx[j : j + 1]
         if level == 1:
             best_total, best = gb[j], (int(ga[0]), int(gy[0]), int(gx[0]))
     if params.levels == 1:
@@ -208,7 +217,7 @@ def search(pyramid: ScorePyramid, points: np.ndarray, T_center, params: Correlat
         keep = b > max(best_total, threshold - 0.5)
         cand_a, cand_dy, cand_dx, b = cand_a[keep], cand_dy[keep], cand_dx[keep], b[keep]
         if len(b) > params.max_candidates:
-            order = np.argsort(-b, kind="stable")[:params.max_candidates]
+            order = np.argsort(-b, kind="stable")[: params.max_candidates]
             cand_a, cand_dy, cand_dx = cand_a[order], cand_dy[order], cand_dx[order]
         if len(cand_a) == 0:
             break
@@ -223,6 +232,11 @@ def search(pyramid: ScorePyramid, points: np.ndarray, T_center, params: Correlat
     if best_total < threshold:
         return CorrelativeMatch(center.copy(), 0.0, evaluated)
     a, yy, xx = best
-    pose = np.array([center[0] + xx * g.resolution, center[1] + yy * g.resolution,
-                     (thetas[a] + math.pi) % (2.0 * math.pi) - math.pi])
+    pose = np.array(
+        [
+            center[0] + xx * g.resolution,
+            center[1] + yy * g.resolution,
+            (thetas[a] + math.pi) % (2.0 * math.pi) - math.pi,
+        ]
+    )
     return CorrelativeMatch(pose, float(best_total) / (255.0 * n), evaluated)

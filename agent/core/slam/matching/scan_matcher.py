@@ -11,6 +11,7 @@ caller can fall back to odometry.
 The field is kept fresh by ``refreshed_field``, which recomputes only the cells within
 reach of the obstacle cells that changed; it gives exactly what ``field_from_grid`` would.
 """
+
 from __future__ import annotations
 
 import math
@@ -27,23 +28,30 @@ from protocol.se2 import wrap
 class MatchParams:
     """Scan matcher settings."""
 
-    occupied_above: float = OCC_ABOVE       # a cell with log-odds above this is an obstacle
-    field_max_distance_m: float = 0.3       # field distances are truncated here, m (<= 100 cells)
-    search_xy_m: float = 0.2                # correlative search half-width in x and y, m (whole cells)
-    search_theta_rad: float = 0.07          # correlative search half-width in heading, rad
-    search_theta_step_rad: float = 0.0087   # heading step of the correlative search, rad
-    refine_iterations: int = 12             # most Gauss-Newton iterations per refinement
-    refine_tolerance_m: float = 1e-4        # stop when a step is below this: |dx, dy| m + |dtheta| rad
-    point_sigma_m: float = 0.05             # expected distance of a matched endpoint to the map, m
-    robust_scale_m: float = 0.03            # final Cauchy weight scale on endpoint distances, m
-    robust_scale_start_m: float = 0.2       # first iteration's Cauchy scale, halved per iteration, m
-    inlier_distance_m: float = 0.1          # an endpoint this close to an obstacle is an inlier, m
-    search_below_quality: float = 0.7       # search when refining from the prior scores below this,
-    search_beyond_sigmas: float = 3.0       # ... or moves the pose more than this many prior sigmas
+    occupied_above: float = OCC_ABOVE  # a cell with log-odds above this is an obstacle
+    field_max_distance_m: float = 0.3  # field distances are truncated here, m (<= 100 cells)
+    search_xy_m: float = 0.2  # correlative search half-width in x and y, m (whole cells)
+    search_theta_rad: float = 0.07  # correlative search half-width in heading, rad
+    search_theta_step_rad: float = 0.0087  # heading step of the correlative search, rad
+    refine_iterations: int = 12  # most Gauss-Newton iterations per refinement
+    refine_tolerance_m: float = 1e-4  # stop when a step is below this: |dx, dy| m + |dtheta| rad
+    point_sigma_m: float = 0.05  # expected distance of a matched endpoint to the map, m
+    robust_scale_m: float = 0.03  # final Cauchy weight scale on endpoint distances, m
+    robust_scale_start_m: float = 0.2  # first iteration's Cauchy scale, halved per iteration, m
+    inlier_distance_m: float = 0.1  # an endpoint this close to an obstacle is an inlier, m
+    search_below_quality: float = 0.7  # search when refining from the prior scores below this,
+    search_beyond_sigmas: float = 3.0  # ... or moves the pose more than this many prior sigmas
 
     def __post_init__(self):
-        positive = ("field_max_distance_m", "search_theta_step_rad", "refine_tolerance_m",
-                    "point_sigma_m", "robust_scale_m", "robust_scale_start_m", "inlier_distance_m")
+        positive = (
+            "field_max_distance_m",
+            "search_theta_step_rad",
+            "refine_tolerance_m",
+            "point_sigma_m",
+            "robust_scale_m",
+            "robust_scale_start_m",
+            "inlier_distance_m",
+        )
         for name in positive:
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"MatchParams: {name} must be > 0")
@@ -90,11 +98,11 @@ def truncated_distance_cells(obstacle: np.ndarray, max_cells: int) -> np.ndarray
     """Euclidean distance (in cells, float32) from each cell to the nearest ``True`` cell of
     ``obstacle`` [rows, cols], truncated at ``max_cells``. Exact: a 1-D pass down the columns
     then a lower envelope over at most ``max_cells`` rows either side along each row."""
-    dtype = np.uint8 if (max_cells + 1) ** 2 + max_cells ** 2 <= 255 else np.uint32
+    dtype = np.uint8 if (max_cells + 1) ** 2 + max_cells**2 <= 255 else np.uint32
     beyond = dtype(max_cells + 1)
     along = np.where(obstacle, dtype(0), beyond)
     one = dtype(1)
-    for _ in range(max_cells):                       # exact 1-D distance, truncated
+    for _ in range(max_cells):  # exact 1-D distance, truncated
         np.minimum(along[1:], along[:-1] + one, out=along[1:])
         np.minimum(along[:-1], along[1:] + one, out=along[:-1])
     squared = along * along
@@ -116,8 +124,9 @@ def field_from_grid(grid: LogOddsGrid, params: MatchParams) -> LikelihoodField:
     return LikelihoodField(grid.geometry, distance, cells * res)
 
 
-def refreshed_field(field: LikelihoodField, grid: LogOddsGrid, changed: CellWindow,
-                    params: MatchParams) -> LikelihoodField:
+def refreshed_field(
+    field: LikelihoodField, grid: LogOddsGrid, changed: CellWindow, params: MatchParams
+) -> LikelihoodField:
     """The field of ``grid`` given that ``field`` was the field of a grid differing from it
     only inside ``changed``. Recomputes only around the cells whose obstacle status flipped;
     rebuilds everything if the grid geometry changed (growth)."""
@@ -140,11 +149,12 @@ def refreshed_field(field: LikelihoodField, grid: LogOddsGrid, changed: CellWind
     out_c = span(changed.col0 + c_idx.min(), changed.col0 + c_idx.max() + 1, cells, g.cols)
     in_r = span(*out_r, cells, g.rows)
     in_c = span(*out_c, cells, g.cols)
-    obstacle = grid.logodds[in_r[0]:in_r[1], in_c[0]:in_c[1]] > params.occupied_above
+    obstacle = grid.logodds[in_r[0] : in_r[1], in_c[0] : in_c[1]] > params.occupied_above
     local = truncated_distance_cells(obstacle, cells) * np.float32(g.resolution)
     distance = field.distance.copy()
-    distance[out_r[0]:out_r[1], out_c[0]:out_c[1]] = local[out_r[0] - in_r[0]:out_r[1] - in_r[0],
-                                                           out_c[0] - in_c[0]:out_c[1] - in_c[0]]
+    distance[out_r[0] : out_r[1], out_c[0] : out_c[1]] = local[
+        out_r[0] - in_r[0] : out_r[1] - in_r[0], out_c[0] - in_c[0] : out_c[1] - in_c[0]
+    ]
     return LikelihoodField(g, distance, field.max_distance_m)
 
 
@@ -175,8 +185,7 @@ def _sample(field: LikelihoodField, x: np.ndarray, y: np.ndarray):
     d = (1 - fv) * ((1 - fu) * d00 + fu * d01) + fv * ((1 - fu) * d10 + fu * d11)
     ddx = ((1 - fv) * (d01 - d00) + fv * (d11 - d10)) / g.resolution
     ddy = ((1 - fu) * (d10 - d00) + fu * (d11 - d01)) / g.resolution
-    return (np.where(inside, d, field.max_distance_m), np.where(inside, ddx, 0.0),
-            np.where(inside, ddy, 0.0))
+    return (np.where(inside, d, field.max_distance_m), np.where(inside, ddx, 0.0), np.where(inside, ddy, 0.0))
 
 
 def _rotated(points: np.ndarray, theta: float):
@@ -184,8 +193,7 @@ def _rotated(points: np.ndarray, theta: float):
     return c * points[:, 0] - s * points[:, 1], s * points[:, 0] + c * points[:, 1]
 
 
-def match_quality(field: LikelihoodField, points: np.ndarray, T_map_robot,
-                  params: MatchParams) -> float:
+def match_quality(field: LikelihoodField, points: np.ndarray, T_map_robot, params: MatchParams) -> float:
     """Fraction of ``points`` (robot frame) lying within ``inlier_distance_m`` of an obstacle
     when placed at ``T_map_robot``; 0 for an empty scan."""
     if len(points) == 0:
@@ -195,14 +203,15 @@ def match_quality(field: LikelihoodField, points: np.ndarray, T_map_robot,
     return float(np.mean(d < params.inlier_distance_m))
 
 
-def _normal_equations(field: LikelihoodField, points: np.ndarray, pose: np.ndarray, scale: float,
-                      params: MatchParams) -> tuple[np.ndarray, np.ndarray]:
+def _normal_equations(
+    field: LikelihoodField, points: np.ndarray, pose: np.ndarray, scale: float, params: MatchParams
+) -> tuple[np.ndarray, np.ndarray]:
     """Gauss-Newton system (H [3, 3], b [3]) of the endpoint distances at ``pose`` with
     Cauchy weights of ``scale`` (m)."""
     rx, ry = _rotated(points, pose[2])
     d, gx, gy = _sample(field, pose[0] + rx, pose[1] + ry)
-    w = params.point_sigma_m ** -2 / (1.0 + (d / scale) ** 2)
-    J = np.empty((3, len(d)))                     # rows: d/dx, d/dy, d/dtheta of each distance
+    w = params.point_sigma_m**-2 / (1.0 + (d / scale) ** 2)
+    J = np.empty((3, len(d)))  # rows: d/dx, d/dy, d/dtheta of each distance
     J[0], J[1], J[2] = gx, gy, gy * rx - gx * ry
     Jw = J * w
     return Jw @ J.T, Jw @ d
@@ -212,11 +221,12 @@ def _information(sigma) -> np.ndarray:
     sigma_xy, sigma_theta = (float(v) for v in sigma)
     if not (sigma_xy > 0.0 and sigma_theta > 0.0):
         raise ValueError(f"prior_sigma must be two positive numbers (m, rad), got {sigma!r}")
-    return np.diag([sigma_xy ** -2, sigma_xy ** -2, sigma_theta ** -2])
+    return np.diag([sigma_xy**-2, sigma_xy**-2, sigma_theta**-2])
 
 
-def refine_pose(field: LikelihoodField, points: np.ndarray, T_start, T_prior, prior_sigma,
-                params: MatchParams) -> np.ndarray:
+def refine_pose(
+    field: LikelihoodField, points: np.ndarray, T_start, T_prior, prior_sigma, params: MatchParams
+) -> np.ndarray:
     """Gauss-Newton on the endpoint distances from ``T_start`` with Cauchy weights whose
     scale halves each iteration from ``robust_scale_start_m`` down to ``robust_scale_m`` (a
     wide basin first, outliers ignored at the end), plus a Gaussian prior at ``T_prior``
@@ -240,8 +250,9 @@ def refine_pose(field: LikelihoodField, points: np.ndarray, T_start, T_prior, pr
     return pose
 
 
-def correlative_search(field: LikelihoodField, points: np.ndarray, T_prior,
-                       params: MatchParams) -> np.ndarray:
+def correlative_search(
+    field: LikelihoodField, points: np.ndarray, T_prior, params: MatchParams
+) -> np.ndarray:
     """The pose on the lattice around ``T_prior`` (whole-cell shifts up to ``search_xy_m``,
     heading steps up to ``search_theta_rad``) minimising the summed truncated distance of
     the endpoints (nearest cell; outside the grid counts as the truncation distance).
@@ -254,7 +265,7 @@ def correlative_search(field: LikelihoodField, points: np.ndarray, T_prior,
     n_th = int(round(params.search_theta_rad / params.search_theta_step_rad))
     thetas = prior[2] + np.arange(-n_th, n_th + 1) * params.search_theta_step_rad
     c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
-    px = prior[0] + c * points[:, 0] - s * points[:, 1]                   # [A, n]
+    px = prior[0] + c * points[:, 0] - s * points[:, 1]  # [A, n]
     py = prior[1] + s * points[:, 0] + c * points[:, 1]
     col = np.floor((px - g.origin_x) / g.resolution).astype(np.int64) + 2 * n_xy
     row = np.floor((py - g.origin_y) / g.resolution).astype(np.int64) + 2 * n_xy
@@ -262,19 +273,20 @@ def correlative_search(field: LikelihoodField, points: np.ndarray, T_prior,
     width = padded.shape[1]
     # A base cell farther than n_xy from the grid sees only the outside whatever the shift.
     near = (row >= n_xy) & (row < g.rows + 3 * n_xy) & (col >= n_xy) & (col < g.cols + 3 * n_xy)
-    base = np.where(near, row * width + col, n_xy * width + n_xy)           # any cell with a full margin
+    base = np.where(near, row * width + col, n_xy * width + n_xy)  # any cell with a full margin
     shifts = np.arange(-n_xy, n_xy + 1)
-    offsets = (shifts[:, None] * width + shifts[None, :]).reshape(-1)      # [dy, dx] flattened
-    values = padded.reshape(-1)[base[:, :, None] + offsets]                # [A, n, S]
+    offsets = (shifts[:, None] * width + shifts[None, :]).reshape(-1)  # [dy, dx] flattened
+    values = padded.reshape(-1)[base[:, :, None] + offsets]  # [A, n, S]
     values = np.where(near[:, :, None], values, np.float32(field.max_distance_m))
-    cost = values.sum(axis=1, dtype=np.float64)                             # [A, S]
+    cost = values.sum(axis=1, dtype=np.float64)  # [A, S]
     a, k = np.unravel_index(int(np.argmin(cost)), cost.shape)
     dy, dx = shifts[k // len(shifts)], shifts[k % len(shifts)]
     return np.array([prior[0] + dx * g.resolution, prior[1] + dy * g.resolution, wrap(thetas[a])])
 
 
-def match_scan(field: LikelihoodField, points: np.ndarray, T_prior, prior_sigma,
-               params: MatchParams) -> MatchResult:
+def match_scan(
+    field: LikelihoodField, points: np.ndarray, T_prior, prior_sigma, params: MatchParams
+) -> MatchResult:
     """Match endpoints ``points`` [n, 2] (robot frame, m) to the field. ``T_prior`` is the
     predicted T_map_robot, ``prior_sigma`` its standard deviations (xy in m, theta in rad).
     Refines from the prior; if that scores below ``search_below_quality`` or had to move
@@ -288,13 +300,17 @@ def match_scan(field: LikelihoodField, points: np.ndarray, T_prior, prior_sigma,
     pose = refine_pose(field, points, prior, prior, prior_sigma, params)
     quality = match_quality(field, points, pose, params)
     correction = pose - prior
-    pulled = max(math.hypot(correction[0], correction[1]) / float(prior_sigma[0]),
-                 abs(float(wrap(correction[2]))) / float(prior_sigma[1]))
+    pulled = max(
+        math.hypot(correction[0], correction[1]) / float(prior_sigma[0]),
+        abs(float(wrap(correction[2]))) / float(prior_sigma[1]),
+    )
     if quality >= params.search_below_quality and pulled <= params.search_beyond_sigmas:
         return MatchResult(pose, quality, False)
     start = correlative_search(field, points, prior, params)
-    wide = (max(float(prior_sigma[0]), params.search_xy_m),
-            max(float(prior_sigma[1]), params.search_theta_rad))
+    wide = (
+        max(float(prior_sigma[0]), params.search_xy_m),
+        max(float(prior_sigma[1]), params.search_theta_rad),
+    )
     searched_pose = refine_pose(field, points, start, prior, wide, params)
     searched_quality = match_quality(field, points, searched_pose, params)
     if searched_quality > quality:

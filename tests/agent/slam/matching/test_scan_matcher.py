@@ -1,5 +1,6 @@
 """Scan matcher: the field against scipy's EDT, windowed refresh against a full rebuild, the
 correlative search against brute force, and recovery of planted pose offsets."""
+
 from __future__ import annotations
 
 import math
@@ -10,16 +11,29 @@ from scipy import ndimage
 
 from protocol.grid import OCC_ABOVE
 from agent.core.slam.mapping import MappingParams, empty_grid, insert_scan
-from agent.core.slam.matching.scan_matcher import (MatchParams, correlative_search, field_from_grid,
-                                  match_quality, match_scan, refreshed_field, scan_points,
-                                  truncated_distance_cells)
+from agent.core.slam.matching.scan_matcher import (
+    MatchParams,
+    correlative_search,
+    field_from_grid,
+    match_quality,
+    match_scan,
+    refreshed_field,
+    scan_points,
+    truncated_distance_cells,
+)
 from protocol.se2 import compose, transform_points, wrap
 from tests.harness.room import BEAMS, RANGE_MAX, noisy_scan, room_grid
 
 PARAMS = MatchParams()
-TIGHT = (0.01, 0.005)            # prior std. devs. (m, rad) of a normal step
-MAP_POSES = [(1.0, 1.0, 0.3), (3.0, 2.0, 1.2), (6.5, 3.0, 2.8), (4.0, 4.5, -1.0),
-             (2.0, 2.5, -0.5), (7.0, 1.5, 1.9)]
+TIGHT = (0.01, 0.005)  # prior std. devs. (m, rad) of a normal step
+MAP_POSES = [
+    (1.0, 1.0, 0.3),
+    (3.0, 2.0, 1.2),
+    (6.5, 3.0, 2.8),
+    (4.0, 4.5, -1.0),
+    (2.0, 2.5, -0.5),
+    (7.0, 1.5, 1.9),
+]
 
 
 @pytest.fixture(scope="module")
@@ -78,11 +92,15 @@ def test_correlative_search_returns_the_brute_force_minimum(room_map):
     params = MatchParams(search_xy_m=0.15, search_theta_rad=0.05, search_theta_step_rad=0.01)
     prior = compose(truth, [0.07, -0.04, 0.02])
     found = correlative_search(field, points, prior, params)
-    lattice = [np.array([prior[0] + dx * 0.05, prior[1] + dy * 0.05, prior[2] + k * 0.01])
-               for dx in range(-3, 4) for dy in range(-3, 4) for k in range(-5, 6)]
+    lattice = [
+        np.array([prior[0] + dx * 0.05, prior[1] + dy * 0.05, prior[2] + k * 0.01])
+        for dx in range(-3, 4)
+        for dy in range(-3, 4)
+        for k in range(-5, 6)
+    ]
     costs = [brute_force_cost(field, points, pose) for pose in lattice]
     assert brute_force_cost(field, points, found) == pytest.approx(min(costs), abs=1e-3)
-    assert min(np.max(np.abs(found - pose)) for pose in lattice) < 1e-9      # on the lattice
+    assert min(np.max(np.abs(found - pose)) for pose in lattice) < 1e-9  # on the lattice
 
 
 def test_correlative_search_near_the_border_agrees_with_brute_force(room_map):
@@ -93,8 +111,11 @@ def test_correlative_search_near_the_border_agrees_with_brute_force(room_map):
     prior = np.array([g.origin_x + 0.02, 3.0, 0.0])
     params = MatchParams(search_xy_m=0.1, search_theta_rad=0.0)
     found = correlative_search(field, points, prior, params)
-    costs = [brute_force_cost(field, points, [prior[0] + dx * 0.05, prior[1] + dy * 0.05, 0.0])
-             for dx in range(-2, 3) for dy in range(-2, 3)]
+    costs = [
+        brute_force_cost(field, points, [prior[0] + dx * 0.05, prior[1] + dy * 0.05, 0.0])
+        for dx in range(-2, 3)
+        for dy in range(-2, 3)
+    ]
     assert brute_force_cost(field, points, found) == pytest.approx(min(costs), abs=1e-4)
 
 
