@@ -309,7 +309,8 @@ def _run(args) -> int:
     out = args.out or default_out
     if (out / "report.json").exists() and not args.overwrite:
         print(
-            f"clusterslam {args.command}: error: {out} already holds a report (pass --overwrite or another --out)",
+            f"clusterslam {args.command}: error: {out} already holds a report "
+            "(pass --overwrite or another --out)",
             file=sys.stderr,
         )
         return 2

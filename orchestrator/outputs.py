@@ -54,7 +54,7 @@ def write_ros_map(path_stem: Path, occupancy: np.ndarray, geometry: GridGeometry
 def write_tum(path: Path, t_s, poses) -> None:
     """TUM trajectory: ``t x y z qx qy qz qw`` per line (z = 0, rotation about z)."""
     lines = []
-    for t, (x, y, th) in zip(t_s, poses):
+    for t, (x, y, th) in zip(t_s, poses, strict=True):
         lines.append(f"{t:.6f} {x:.6f} {y:.6f} 0 0 0 {math.sin(th / 2):.9f} {math.cos(th / 2):.9f}")
     path.write_text("\n".join(lines) + ("\n" if lines else ""))
 
@@ -100,7 +100,7 @@ def write_truth_png(
     def px(xy):
         c = (xy[:, 0] - geometry.origin_x) / geometry.resolution * scale
         r = (geometry.rows - (xy[:, 1] - geometry.origin_y) / geometry.resolution) * scale
-        return [(float(a), float(b)) for a, b in zip(c, r)]
+        return [(float(a), float(b)) for a, b in zip(c, r, strict=True)]
 
     for i, (robot, (truth_xy, est_xy)) in enumerate(sorted(trajectories.items())):
         colour = ROBOT_COLOURS[i % len(ROBOT_COLOURS)]

@@ -9,14 +9,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol.se2 import transform_points
-from orchestrator.scoring.trajectory import align_se2
 from orchestrator.scoring.relations import (
     Relations,
     read_relations,
     relation_errors,
     relations_from_reference,
 )
+from orchestrator.scoring.trajectory import align_se2
+from protocol.se2 import transform_points
 from worldsim.carmen import ReferenceTrajectory, split_log
 from worldsim.replay import load_replay_log
 
@@ -48,7 +48,7 @@ class ReplayTruth:
         ids = [f"r{i}" for i in range(1, cfg.robots + 1)]
         relations = read_relations(cfg.relations) if cfg.relations else None
         return cls(
-            references={rid: s.reference for rid, s in zip(ids, segments)},
+            references={rid: s.reference for rid, s in zip(ids, segments, strict=True)},
             note=note,
             scans=log.n_scans,
             relations=relations,

@@ -8,12 +8,12 @@ from typing import NamedTuple
 
 import numpy as np
 
-from protocol import se2
-from protocol.grid import CLAMP_LOGODDS, GridGeometry, occupancy_int8
 from agent.core.meeting.member_maps import MemberMap, fused_layer
 from orchestrator import outputs
 from orchestrator.scoring import merges as merges_mod
 from orchestrator.scoring import trajectory as scoring
+from protocol import se2
+from protocol.grid import CLAMP_LOGODDS, GridGeometry, occupancy_int8
 from protocol.messages import MapSnapshot
 from worldsim.floorplan import FloorPlan, truth_raster
 
@@ -255,8 +255,8 @@ def build_report(
         "exit_codes": exit_codes,
         "pids": pids,
         "observer_bad_messages": observer.bad_messages,
-        "frames": "trajectories/*.tum are in the world frame (estimated ones through per_robot.<id>.T_world_map, "
-        "found as T_world_map_from says); "
+        "frames": "trajectories/*.tum are in the world frame (estimated ones through "
+        "per_robot.<id>.T_world_map, found as T_world_map_from says); "
         "<robot>.tum is the final trajectory (the pose graph's last solution), <robot>.online.tum "
         "the belief at each scan's time",
     }
@@ -277,7 +277,7 @@ def write_run_folder(
     (out / "trajectories").mkdir(parents=True, exist_ok=True)
     for rid, snap in final_maps.items():
         outputs.write_ros_map(out / "maps" / rid, snap.occupancy, snapshot_geometry(snap))
-    for frame, (occ, geometry, members) in cluster_maps(final_maps, observer).items():
+    for frame, (occ, geometry, _members) in cluster_maps(final_maps, observer).items():
         outputs.write_ros_map(out / "maps" / f"cluster-{frame}", occ, geometry)
     drawn = {}
     for rid in rep["robots"]:

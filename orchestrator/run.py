@@ -10,13 +10,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from orchestrator import report as report_mod
-from orchestrator.processes import Child, python_module, stop_children
 from orchestrator.observer import Observer
+from orchestrator.processes import Child, python_module, stop_children
+from orchestrator.replay_truth import ReplayTruth
 from protocol import codec
 from protocol.keys import Keys
 from protocol.messages import MapSnapshot
 from protocol.schema import ProtocolError
-from orchestrator.replay_truth import ReplayTruth
 from worldsim.floorplan import load_world
 
 
@@ -218,7 +218,7 @@ def run_fleet(cfg: RunConfig, progress=sys.stderr, summary_out=sys.stdout) -> in
         # (it solves its waiting loops) and then its map (drawn at that solution).
         stop_children(children[:1], cfg.grace_s)
         final_maps, final_trajectories = {}, {}
-        for rid, c in zip(ids, children[1:]):
+        for rid, c in zip(ids, children[1:], strict=True):
             if c.poll() is None:
                 traj = observer.query_trajectory(rid)
                 if traj is not None:

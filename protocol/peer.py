@@ -350,7 +350,7 @@ class BundleScan:
 def _check_scans(msg) -> None:
     _check(len(msg.scans) > 0, "scans", "at least one scan is needed")
     stamps = [s.stamp for s in msg.scans]
-    _check(all(a < b for a, b in zip(stamps, stamps[1:])), "scans", "stamps must increase")
+    _check(all(a < b for a, b in zip(stamps, stamps[1:], strict=False)), "scans", "stamps must increase")
     _check(stamps[-1] <= msg.stamp, "scans", f"scan at {stamps[-1]} s after the message's stamp")
 
 

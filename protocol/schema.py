@@ -167,7 +167,7 @@ class Array(Spec):
         shape, data = raw["shape"], raw["data"]
         if not isinstance(shape, list) or len(shape) != len(self.shape):
             raise ProtocolError(path, f"expected {len(self.shape)} dimensions")
-        for i, (got, want) in enumerate(zip(shape, self.shape)):
+        for i, (got, want) in enumerate(zip(shape, self.shape, strict=True)):
             if isinstance(got, bool) or not isinstance(got, int) or got < 0:
                 raise ProtocolError(path, f"dimension {i} is not a size")
             if want is not None and got != want:

@@ -63,8 +63,8 @@ from pathlib import Path
 
 import numpy as np
 
-from protocol.se2 import between, compose, inverse, wrap
 from protocol.messages import MAX_BEAMS
+from protocol.se2 import between, compose, inverse, wrap
 from worldsim.sensors import OdometryParams, odometry_step
 
 GZIP_MAGIC = b"\x1f\x8b"
@@ -119,8 +119,12 @@ class CarmenParams:
     flaser_range_max_m: float = (
         80.0  # m, FLASER max usable range when the log has no PARAM robot_front_laser_max
     )
-    nominal_message_period_s: float = 0.18  # s of synthetic time per ODOM line (0.175 s measured on csail-corrected against the raw log's times, 0.184 s on intel-corrected)
-    max_retimed_fraction: float = 0.01  # fraction of scans whose timestamps may be re-timed before the log's timestamps count as unusable
+    # s of synthetic time per ODOM line (0.175 s measured on csail-corrected against the raw
+    # log's times, 0.184 s on intel-corrected)
+    nominal_message_period_s: float = 0.18
+    # fraction of scans whose timestamps may be re-timed before the log's timestamps count as
+    # unusable
+    max_retimed_fraction: float = 0.01
     retime_step_s: float = 1e-3  # s, a re-timed scan lands this long after its predecessor
     max_reported_errors: int = 5  # skipped-line messages kept in CarmenLog.errors
 
@@ -302,9 +306,8 @@ def _floats(words: list[str], what: str) -> list[float]:
         bad = next(w for w in words if not _is_float(w))
         raise _LineError(f"non-numeric {what}: {bad!r}") from None
     if not all(map(math.isfinite, values)):
-        raise _LineError(
-            f"{what} not finite: {next(w for w, v in zip(words, values) if not math.isfinite(v))!r}"
-        )
+        bad = next(w for w, v in zip(words, values, strict=True) if not math.isfinite(v))
+        raise _LineError(f"{what} not finite: {bad!r}")
     return values
 
 

@@ -28,11 +28,11 @@ import zenoh
 
 from protocol import codec
 from protocol.argtypes import link_cut, positive, probability
-from worldsim.radio import LinkParams
 from protocol.keys import Keys
 from protocol.messages import MAX_ROBOTS, Stop, VelocityCommand
 from protocol.net import liveliness_change, locators, open_session
 from worldsim.floorplan import FloorPlanError, load_world
+from worldsim.radio import LinkParams
 from worldsim.replay import LogReplay, ReplayParams, load_replay_log
 from worldsim.sensors import PeerParams
 from worldsim.world import World, WorldParams

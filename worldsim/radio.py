@@ -105,8 +105,9 @@ def link_table(
     ``positions`` float [n, 2] (m), ``walls`` float [m, 4]. ``loss[i, j]`` is the probability
     that robot i misses a packet sent by robot j (row i is robot i's ``LinkRow``); the model
     is symmetric. ``forced_loss`` optional float [n, n] chaos override: finite entries
-    replace the modelled loss of that ordered pair, NaN keeps the model. Returns ``(distance [n, n] m, walls_crossed [n, n] int64,
-    loss [n, n])``; the diagonal is distance 0, 0 walls, loss 0.
+    replace the modelled loss of that ordered pair, NaN keeps the model. Returns ``(distance
+    [n, n] m, walls_crossed [n, n] int64, loss [n, n])``; the diagonal is distance 0, 0 walls,
+    loss 0.
     """
     positions = np.asarray(positions, float).reshape(-1, 2)
     n = len(positions)

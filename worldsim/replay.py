@@ -28,7 +28,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from worldsim.radio import LinkParams, link_table
 from protocol.messages import LaserScan, Odometry, PeerDetections, PeerSighting, TruthFrame
 from worldsim.carmen import (
     CarmenError,
@@ -40,6 +39,7 @@ from worldsim.carmen import (
     read_carmen,
     split_log,
 )
+from worldsim.radio import LinkParams, link_table
 from worldsim.sensors import OdometryParams, PeerParams, detections
 from worldsim.world import TickOutput, forced_loss, link_rows
 
@@ -131,7 +131,7 @@ class LogReplay:
         true = np.array([t[k] for t in self._truth])
         ranges = np.stack([s.ranges[k] for s in self.segments])
         scans, odometry, peers = {}, {}, {}
-        for i, (rid, s) in enumerate(zip(ids, self.segments)):
+        for rid, s in zip(ids, self.segments, strict=True):
             odom = tuple(float(v) for v in s.odom_poses[k])
             scans[rid] = LaserScan(
                 robot=rid,
@@ -217,7 +217,8 @@ def load_replay_log(
         if rng is None:
             raise ValueError("synthetic odometry needs a seeded generator")
         return from_corrected(log, odometry, rng), (
-            f"odometry SYNTHESIZED from the log's corrected poses plus seeded noise; reference = {log.source}'s poses"
+            "odometry SYNTHESIZED from the log's corrected poses plus seeded noise; "
+            f"reference = {log.source}'s poses"
         )
     if reference is not None:
         log = attach_reference(log, read_carmen(reference, on_error=on_error))

@@ -142,7 +142,7 @@ def occupied_rectangles(occupied: np.ndarray) -> np.ndarray:
     rects = []
     for r in range(occ.shape[0] + 1):
         lo, hi = (bounds[r], bounds[r + 1]) if r < occ.shape[0] else (0, 0)
-        current = set(zip(run_c0[lo:hi].tolist(), run_c1[lo:hi].tolist()))
+        current = set(zip(run_c0[lo:hi].tolist(), run_c1[lo:hi].tolist(), strict=True))
         for key in [k for k in open_runs if k not in current]:
             rects.append((open_runs.pop(key), key[0], r, key[1]))
         for key in current:

@@ -21,8 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from worldsim.radio import pairwise_walls_crossed
 from worldsim.lidar import cast_rays
+from worldsim.radio import pairwise_walls_crossed
 
 
 def _wrap(a):

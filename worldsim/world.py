@@ -16,7 +16,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from worldsim.radio import LinkParams, link_table
 from protocol.messages import (
     InFlight,
     LaserScan,
@@ -29,6 +28,7 @@ from protocol.messages import (
 )
 from worldsim.floorplan import FloorPlan, starts_for
 from worldsim.physics import Physics, PhysicsParams
+from worldsim.radio import LinkParams, link_table
 from worldsim.sensors import (
     LaserParams,
     OdometryParams,

@@ -30,8 +30,15 @@ import zenoh
 from agent.core.meeting.coordinator import cluster_view, meeting_init, run_merge_job
 from agent.core.meeting.params import params_for_mode
 from agent.core.meeting.radio_gate import RadioGate
-from agent.core.robot import RobotParams, robot_finished, robot_init, robot_map, robot_trajectory
-from agent.core.robot import agent_tick, take_job_results
+from agent.core.robot import (
+    RobotParams,
+    agent_tick,
+    robot_finished,
+    robot_init,
+    robot_map,
+    robot_trajectory,
+    take_job_results,
+)
 from agent.shell.peer_radio import PeerRadio
 from protocol import codec
 from protocol.argtypes import positive
@@ -378,7 +385,7 @@ class AgentNode:
             (self.keys.map(self.robot), lambda: self._snapshot(self.last_seq or 0, self.state.last_stamp)),
             (self.keys.trajectory(self.robot), self._trajectory),
         )
-        for queries, (key, answer) in zip(self._queries, answers):
+        for queries, (key, answer) in zip(self._queries, answers, strict=True):
             while (q := queries.try_recv()) is not None:
                 with q:
                     q.reply(key, codec.encode(answer()))
@@ -424,8 +431,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--mode",
         choices=["single", "basic", "clustered", "global"],
         default="clustered",
-        help="map merging with peers: single (none), basic (Birk and Carpin), clustered (the thesis; default), "
-        "global (radio contact, whole-space search judged on evidence)",
+        help="map merging with peers: single (none), basic (Birk and Carpin), clustered (the thesis; "
+        "default), global (radio contact, whole-space search judged on evidence)",
     )
     p.add_argument(
         "--alpha",

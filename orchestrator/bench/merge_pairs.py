@@ -46,13 +46,13 @@ import numpy as np
 from PIL import Image
 from scipy.ndimage import distance_transform_edt
 
-from protocol.grid import GridGeometry
 from agent.core.align import STRATEGIES
 from agent.core.align.global_search import PSEUDO_OCCUPANCY_VERDICT, GlobalSearchParams
-from protocol.se2 import transform_points, wrap
 from orchestrator.bench import merge_replays
 from orchestrator.bench import slam_accuracy as bench_accuracy
 from orchestrator.outputs import write_json
+from protocol.grid import GridGeometry
+from protocol.se2 import transform_points, wrap
 
 DEFAULT_DATA = (
     Path(__file__).resolve().parents[3] / "shared" / "datasets" / "map-merging" / "halmstad-robot-maps"
@@ -312,7 +312,9 @@ def _summary(rows: list[dict], truth_agreements: list[float | None]) -> dict:
     fits' wall agreements, pair by pair."""
     n = len(rows)
     accepted = [r for r in rows if r["accepted"]]
-    near_accepted = [(r, t) for r, t in zip(rows, truth_agreements) if r["accepted"] and r["class"] == "near"]
+    near_accepted = [
+        (r, t) for r, t in zip(rows, truth_agreements, strict=True) if r["accepted"] and r["class"] == "near"
+    ]
     times, cpu = [r["time_s"] for r in rows], [r["cpu_s"] for r in rows]
     return {
         "applicable": True,
@@ -367,7 +369,7 @@ def run_merge_pairs(
         truth = robust_rigid_fit(pair.keypoints_b, pair.keypoints_a, params)
         (map_a, geom_a), (map_b, geom_b) = maps[pair.name_a], maps[pair.name_b]
 
-        def agreement(T_a_b) -> float | None:
+        def agreement(T_a_b, pair=pair, map_a=map_a, map_b=map_b) -> float | None:
             return _number(
                 wall_agreement(map_a, walls[pair.name_a], map_b, T_a_b, res, params.wall_agreement_px)
             )

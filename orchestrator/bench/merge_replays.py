@@ -22,12 +22,12 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from protocol.grid import GridGeometry
 from agent.core.align import STRATEGIES
-from protocol.se2 import compose, inverse, transform_points, wrap
 from orchestrator.bench.slam_accuracy import LOGS, LogSpec
-from orchestrator.scoring.merges import FALSE_MERGE_M, FALSE_MERGE_RAD
 from orchestrator.run import RunConfig, run_fleet
+from orchestrator.scoring.merges import FALSE_MERGE_M, FALSE_MERGE_RAD
+from protocol.grid import GridGeometry
+from protocol.se2 import compose, inverse, transform_points, wrap
 from worldsim.rosmap import classify_pixels, parse_map_yaml
 
 REPLAYED = ("mit-csail", "intel")

@@ -47,7 +47,7 @@ def time_slam(scans, params: RobotParams, repeats: int = 3) -> dict:
 
     def slam_only():
         state = None
-        for s, a in zip(scans, angles):
+        for s, a in zip(scans, angles, strict=True):
             state = slam_step(state, s.ranges, a, s.range_max, s.odom, params.slam)
         final["cells"] = int(np.prod(state.grid.geometry.shape))
 

@@ -40,10 +40,10 @@ from pathlib import Path
 import numpy as np
 
 from orchestrator.outputs import read_tum, write_json
+from orchestrator.run import RunConfig, run_fleet
 from orchestrator.scoring.reference_check import reference_corrections, rematched_poses
 from orchestrator.scoring.relations import relation_errors, relations_from_reference
 from orchestrator.scoring.scan_check import SCAN_FIGURES, scan_check
-from orchestrator.run import RunConfig, run_fleet
 from worldsim.replay import load_replay_log
 
 DEFAULT_DATA = Path(__file__).resolve().parents[3] / "shared" / "datasets"
@@ -219,7 +219,8 @@ def main(args) -> int:
             f"{_fmt(r['trans_error_std_m'])} | {_fmt(r['rot_error_mean_deg'], 2)} +- "
             f"{_fmt(r['rot_error_std_deg'], 2)} | {_fmt(r['online_trans_error_mean_m'])} +- "
             f"{_fmt(r['online_trans_error_std_m'])} | {r['goal_m']} | {_fmt(r['realtime_factor'], 2)} | "
-            f"{_fmt(r['reference_inconsistency_mean_m'])} | {_fmt(r['reference_floor_trans_error_mean_m'])} | "
+            f"{_fmt(r['reference_inconsistency_mean_m'])} | "
+            f"{_fmt(r['reference_floor_trans_error_mean_m'])} | "
             f"{_fmt(r['scan_check_trans_error_mean_m'])} ({_fmt(r['scan_check_trans_error_median_m'])}) / "
             f"{_fmt(r['reference_scan_check_trans_error_mean_m'])} "
             f"({_fmt(r['reference_scan_check_trans_error_median_m'])}) |"

@@ -169,7 +169,8 @@ def markdown(results: dict, summary: dict) -> str:
             lines += [
                 f"### {area}: {mode} (as thesis Table {table})",
                 "",
-                "| run | data exchanges | successful transformations | false merges | collective mapping time (min) |",
+                "| run | data exchanges | successful transformations | false merges "
+                "| collective mapping time (min) |",
                 "|---|---|---|---|---|",
             ]
             for r in results[area][mode]:
@@ -194,7 +195,8 @@ def markdown(results: dict, summary: dict) -> str:
             s = summary[area][mode]
             lines.append(
                 f"| {area} | {mode} | {_fmt(s['mapping_time_min'])} | {_fmt(s['thesis_mapping_time_min'])} | "
-                f"{_fmt(s['transformation_effectiveness'])} | {_fmt(s['thesis_transformation_effectiveness'])} | "
+                f"{_fmt(s['transformation_effectiveness'])} | "
+                f"{_fmt(s['thesis_transformation_effectiveness'])} | "
                 f"{s['false_merges']} |"
             )
     return "\n".join(lines) + "\n"

@@ -23,9 +23,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol.grid import GridGeometry
 from agent.core.slam.mapping import MappingParams, ScanFootprint, apply_footprint, empty_grid, scan_footprint
 from agent.core.slam.matching.scan_matcher import MatchParams, field_from_grid, refine_pose, scan_points
+from protocol.grid import GridGeometry
 from protocol.se2 import between
 
 

@@ -28,8 +28,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from agent.core.slam.matching.scan_matcher import scan_points
-from protocol.se2 import between, transform_points, wrap
 from orchestrator.scoring.relations import KIND_NEIGHBOUR, Relations, relation_errors, relation_residuals
+from protocol.se2 import between, transform_points, wrap
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,7 @@ def covered_cells(
 
 def time_to_fraction(t_s, fraction, target: float):
     """First time (s) at which ``fraction`` reaches ``target``, or None."""
-    for t, f in zip(t_s, fraction):
+    for t, f in zip(t_s, fraction, strict=True):
         if f >= target:
             return float(t)
     return None

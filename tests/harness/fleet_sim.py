@@ -21,11 +21,10 @@ import numpy as np
 
 from agent.core.meeting.coordinator import MeetingParams, cluster_view, meeting_init, run_merge_job
 from agent.core.meeting.radio_gate import RadioGate
-from agent.core.robot import RobotParams, robot_init
-from agent.core.robot import agent_tick, finish_jobs
-from protocol.se2 import compose, inverse
+from agent.core.robot import RobotParams, agent_tick, finish_jobs, robot_init
 from protocol import codec
 from protocol.peer import Beacon
+from protocol.se2 import compose, inverse
 from worldsim.floorplan import FloorPlan
 from worldsim.world import World, WorldParams
 
@@ -81,7 +80,7 @@ class FleetSim:
     def true_T(self, a: str, b: str) -> np.ndarray:
         """The true T_a_b between robots a's and b's map frames (their odometry frames):
         inverse(odom_origin_a) * odom_origin_b."""
-        origins = dict(zip(self.truth.robots, self.truth.odom_origins))
+        origins = dict(zip(self.truth.robots, self.truth.odom_origins, strict=True))
         return compose(inverse(origins[a]), origins[b])
 
     def view(self, robot: str):
@@ -134,7 +133,9 @@ class FleetSim:
                 jobs,
                 t,
                 mp,
-                lambda job: self.job_runner(job, mp, np.random.default_rng([self.seed, 2, i, job.job_id])),
+                lambda job, i=i: self.job_runner(
+                    job, mp, np.random.default_rng([self.seed, 2, i, job.job_id])
+                ),
             )
             self._send(rid, outgoing)
             self.events.extend((rid, e) for e, _ in job_events)

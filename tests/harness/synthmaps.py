@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from protocol.grid import GridGeometry, occupancy_int8
 from agent.core.slam.mapping import MappingParams, empty_grid, insert_scan
+from protocol.grid import GridGeometry, occupancy_int8
 from protocol.se2 import compose, inverse, transform_points
 from worldsim.floorplan import FloorPlan, robot_reachable_mask
 from worldsim.lidar import cast_rays

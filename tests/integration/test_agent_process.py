@@ -71,7 +71,7 @@ def test_agent_answers_survives_garbage_and_stops(procs):
             # a robot 2 m ahead: its returns must be kept out of the map
             peers.put(codec.encode(PeerDetections("r1", seq, 0.1 * seq, (PeerSighting("r2", 2.0, 0.0),))))
             pub.put(codec.encode(_scan(seq)))
-            assert _wait(lambda: any(c.seq == seq for c in cmds), 10), f"no command for scan {seq}"
+            assert _wait(lambda seq=seq: any(c.seq == seq for c in cmds), 10), f"no command for scan {seq}"
         pub.put(
             codec.encode(_scan(7))
         )  # ticks 4..6 never arrived: counted as dropped; no peers: waits, then goes on

@@ -110,10 +110,11 @@ def test_single_mode_sends_nothing(tmp_path):
     assert len(rep["clusters"]["final"]) == 2
 
 
-# With seed 1 in area1 the merge runs the same way every time (lockstep, deterministic). An uncut run gives its timeline: r2 verifies and sends its verdict at
-# `verified`, which reaches r1 one tick (0.1 s) later; r1 commits at `committed`, which
-# reaches r2 one tick later. A frame is gated with the receiver's link row of the tick it is
-# heard in, so a cut starting half a tick after a send stops that frame.
+# With seed 1 in area1 the merge runs the same way every time (lockstep, deterministic). An
+# uncut run gives its timeline: r2 verifies and sends its verdict at `verified`, which
+# reaches r1 one tick (0.1 s) later; r1 commits at `committed`, which reaches r2 one tick
+# later. A frame is gated with the receiver's link row of the tick it is heard in, so a cut
+# starting half a tick after a send stops that frame.
 def _events(rep, kind):
     return [e for e in rep["merges"]["events"] if e["kind"] == kind]
 

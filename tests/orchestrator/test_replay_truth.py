@@ -4,8 +4,8 @@ import math
 
 import numpy as np
 
-from protocol.se2 import compose
 from orchestrator.replay_truth import MIN_PLACEMENT_POSES, ReplayTruth
+from protocol.se2 import compose
 from worldsim.carmen import ReferenceTrajectory
 
 

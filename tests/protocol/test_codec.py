@@ -95,7 +95,7 @@ def _equal(a, b):
             assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y), name
         elif isinstance(x, tuple) and x and hasattr(x[0], "__dataclass_fields__"):
             assert len(x) == len(y)
-            for u, v in zip(x, y):
+            for u, v in zip(x, y, strict=True):
                 _equal(u, v)
         else:
             assert tuple(x) == tuple(y) if isinstance(x, tuple) else x == y, name

@@ -4,11 +4,10 @@ envelope as protocol.codec with a registry of the peer types."""
 import hashlib
 
 import msgpack
+import numpy as np
 import pytest
 
 from protocol import codec
-import numpy as np
-
 from protocol.peer import (
     MAX_CHUNK_BYTES,
     MAX_SACK_BYTES,
@@ -22,17 +21,17 @@ from protocol.peer import (
     Evidence,
     ExchangeBundle,
     MapVersionEntry,
-    ScanProbe,
     MemberGoal,
     MergeCommit,
     MergePropose,
     MergeVerdict,
+    ScanProbe,
     SharedMap,
     TransferAbort,
     TransferOffer,
 )
-from tests.protocol.test_codec import _equal
 from protocol.schema import ProtocolError, decode_fields, encode_fields
+from tests.protocol.test_codec import _equal
 
 DIGEST = hashlib.sha256(b"payload").digest()
 EV = Evidence(0.991, 0.42, 1234, "clustered")

@@ -75,14 +75,14 @@ def test_raw_flaser_log_as_written():
 def test_corrected_logs_params_odom_stream_and_dropped_last_beam():
     intel = read_carmen(DATA / "intel_corrected_excerpt.log")
     lines = _text_lines(DATA / "intel_corrected_excerpt.log")
-    odom_lines = [l.split() for l in lines if l.startswith("ODOM")]
+    odom_lines = [line.split() for line in lines if line.startswith("ODOM")]
     assert intel.ranges.shape == (2, 180)
     # 180 readings are 1 degree apart from -90 degrees: the 181st beam was dropped
     assert intel.angle_increment == pytest.approx(math.radians(1.0))
     assert intel.param("robot_frontlaser_offset") == "0.0" and intel.param("no_such_param") is None
     np.testing.assert_array_equal(intel.odom_stream, [[float(v) for v in w[1:4]] for w in odom_lines])
     # the number of scans logged before each ODOM line, in file order
-    order = [l.split()[0] for l in lines if l.split() and l.split()[0] in ("ODOM", "FLASER")]
+    order = [line.split()[0] for line in lines if line.split() and line.split()[0] in ("ODOM", "FLASER")]
     expected_index = [order[:i].count("FLASER") for i, kind in enumerate(order) if kind == "ODOM"]
     np.testing.assert_array_equal(intel.odom_scan_index, expected_index)
     csail = read_carmen(DATA / "csail_corrected_excerpt.log.gz")
@@ -97,7 +97,11 @@ def test_all_zero_timestamps_give_a_flagged_message_order_clock():
     params = CarmenParams(nominal_message_period_s=0.25)
     log = read_carmen(path, params=params)
     assert log.synthetic_time and log.time_source == "message_order"
-    kinds = [l.split()[0] for l in _text_lines(path) if l.split() and l.split()[0] in ("ODOM", "FLASER")]
+    kinds = [
+        line.split()[0]
+        for line in _text_lines(path)
+        if line.split() and line.split()[0] in ("ODOM", "FLASER")
+    ]
     odom_before = [kinds[:i].count("ODOM") for i, k in enumerate(kinds) if k == "FLASER"]
     np.testing.assert_allclose(log.t_s, 0.25 * np.array(odom_before))
     np.testing.assert_allclose(log.odom_t_s, 0.25 * np.arange(kinds.count("ODOM")))
@@ -107,8 +111,8 @@ def test_all_zero_timestamps_give_a_flagged_message_order_clock():
 def test_ten_second_timestamps_are_replaced_but_a_few_steps_back_are_retimed():
     csail = read_carmen(DATA / "csail_corrected_excerpt.log.gz")  # both scans stamped 1.13486e+09
     assert csail.time_source == "message_order" and np.all(np.diff(csail.t_s) > 0)
-    good = [l for l in _text_lines(DATA / "mit_csail_raw_excerpt.clf") if l.startswith("FLASER")]
-    fields = [l.split() for l in good]
+    good = [line for line in _text_lines(DATA / "mit_csail_raw_excerpt.clf") if line.startswith("FLASER")]
+    fields = [line.split() for line in good]
     stamps = [float(w[-3]) for w in fields]
     fields[2][-3] = f"{stamps[0] - 0.5:.6f}"  # scan 2 steps back in time
     lines = [" ".join(w) for w in fields]
@@ -201,11 +205,11 @@ def test_truncated_plain_and_gzip_logs():
 
 def test_geometry_change_and_logs_without_scans_are_errors():
     lines = _text_lines(DATA / "intel_corrected_excerpt.log")
-    raw = [l for l in _text_lines(DATA / "mit_csail_raw_excerpt.clf") if l.startswith("FLASER")]
+    raw = [line for line in _text_lines(DATA / "mit_csail_raw_excerpt.clf") if line.startswith("FLASER")]
     with pytest.raises(CarmenError, match="geometry .* differs"):
         parse_carmen(lines + raw[:1], source="mixed")
     with pytest.raises(CarmenError, match="no laser scans"):
-        parse_carmen([l for l in lines if not l.startswith("FLASER")], source="empty")
+        parse_carmen([line for line in lines if not line.startswith("FLASER")], source="empty")
     with pytest.raises(CarmenError, match="negative range"):
         words = raw[0].split()
         parse_carmen([" ".join(words[:2] + ["-" + words[2]] + words[3:])], source="neg")
@@ -223,7 +227,7 @@ def test_attach_reference_matches_identical_range_arrays():
     assert ref.unmatched == 0 and replay.odom_poses is raw.odom_poses and not replay.odometry_synthetic
     # a corrected scan found nowhere in the raw log is counted, not guessed
     lines = _text_lines(DATA / "csail_corrected_excerpt.log.gz")
-    altered = [l.replace("FLASER 361 6.08", "FLASER 361 6.09", 1) for l in lines]
+    altered = [line.replace("FLASER 361 6.08", "FLASER 361 6.09", 1) for line in lines]
     partial = attach_reference(raw, parse_carmen(altered, source="altered"))
     assert partial.reference.unmatched == 1 and list(partial.reference.scan_index) == [0]
 

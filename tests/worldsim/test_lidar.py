@@ -32,7 +32,7 @@ def test_cast_rays_matches_pymunk_on_random_rays_in_area2():
             continue  # the sensor would be inside a robot
         angles = rng.uniform(-np.pi, np.pi, 30)
         ours = cast_rays(pose, angles, max_range, walls, circles, RADIUS)
-        for a, r in zip(angles, ours):
+        for a, r in zip(angles, ours, strict=True):
             end = (pose[0] + max_range * np.cos(pose[2] + a), pose[1] + max_range * np.sin(pose[2] + a))
             hit = space.segment_query_first(pose[:2], end, 0.0, pymunk.ShapeFilter())
             expected = hit.alpha * max_range if hit is not None else max_range

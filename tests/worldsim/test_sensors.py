@@ -50,7 +50,7 @@ def test_laser_noise_has_the_configured_spread():
 def _random_trajectory(rng, n_robots, n_steps):
     """True poses [steps + 1, n, 3]: forward, reverse, turns in place and arcs."""
     poses = [np.column_stack([rng.uniform(-5, 5, (n_robots, 2)), rng.uniform(-3, 3, n_robots)])]
-    for k in range(n_steps):
+    for _ in range(n_steps):
         v = rng.choice([0.05, -0.03, 0.0, 0.004]) * np.ones(n_robots)
         w = rng.uniform(-0.15, 0.15, n_robots)
         p = poses[-1]

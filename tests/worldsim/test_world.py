@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from protocol.se2 import compose
 from protocol import codec
 from protocol.messages import LaserScan, LinkRow, Odometry, PeerDetections, TruthFrame
+from protocol.se2 import compose
 from worldsim.floorplan import load_world
 from worldsim.sensors import OdometryParams
 from worldsim.world import World, WorldParams
@@ -94,6 +94,7 @@ def test_commands_for_unknown_robots_are_refused():
 
 def test_link_rows_tell_the_frames_in_flight():
     import numpy as np
+
     from worldsim.floorplan import load_world
     from worldsim.world import World, WorldParams
 
@@ -105,6 +106,7 @@ def test_link_rows_tell_the_frames_in_flight():
 
 def test_a_cut_silences_the_pair_only_while_it_lasts():
     import numpy as np
+
     from worldsim.floorplan import load_world
     from worldsim.world import World, WorldParams
 

@@ -219,7 +219,7 @@ def map_levels(
     factors = [max(1, int(round(s.cell_m / geometry.resolution))) for s in specs]
     rows, cols = window
     levels = []
-    for spec, factor in zip(specs, factors):
+    for spec, factor in zip(specs, factors, strict=True):
         margin = (spec.cap_cells + 1) * factor
         # Keep the level's cells aligned to whole blocks of the native grid.
         r0 = (rows.start - margin) // factor * factor

@@ -28,9 +28,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from protocol.grid import GridGeometry
-from agent.core.align.hypotheses import HypothesisParams, hypotheses
 from agent.core.align.distance_maps import LevelSpec, MapLevel
+from agent.core.align.hypotheses import HypothesisParams, hypotheses
 from agent.core.align.search import GaussianGate, SearchParams, search, state_of, wall_radius
 from agent.core.align.similarity import merge_evidence, picture_distance
 from agent.core.align.strategies import (
@@ -41,8 +40,8 @@ from agent.core.align.strategies import (
     judge,
     named_levels,
 )
+from protocol.grid import GridGeometry
 from protocol.se2 import wrap
-
 
 # Verdicts. On robot SLAM maps (5 cm; synthetic pairs of area1 and area2) right merges show
 # omega >= 0.98 and wall contradictions <= 0.05, and an unrelated pair that slipped past the

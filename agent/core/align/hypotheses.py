@@ -28,8 +28,8 @@ import numpy as np
 from scipy import fft as sfft
 from scipy import ndimage
 
-from protocol.grid import GridGeometry, free_mask, occupied_mask
 from agent.core.align.distance_maps import known_window
+from protocol.grid import GridGeometry, free_mask, occupied_mask
 from protocol.se2 import wrap
 
 

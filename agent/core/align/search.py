@@ -309,7 +309,7 @@ def search(
         )
     pivot = np.asarray(space.pivot_b, float)
     radius = wall_radius(levels_b[-1], pivot)
-    scorers = [_Scorer(space, a, b) for a, b in zip(levels_a, levels_b)]
+    scorers = [_Scorer(space, a, b) for a, b in zip(levels_a, levels_b, strict=True)]
     states = space.sample(params.initial_samples, rng)
     centre = space.centre()
     if centre is not None:
@@ -317,7 +317,7 @@ def search(
     costs = scorers[0](states)
     order = np.argsort(costs, kind="stable")[: params.walkers]
     states, costs = states[order], costs[order]
-    for k, (iterations, survivors) in enumerate(zip(params.iterations, params.survivors)):
+    for k, (iterations, survivors) in enumerate(zip(params.iterations, params.survivors, strict=True)):
         cell = levels_a[k].geometry.resolution
         states, costs = _walk(scorers[k], states, costs, iterations, cell, radius, params, rng)
         keep = _distinct(states, costs, survivors, radius, params.distinct_m)

@@ -272,7 +272,7 @@ def merge_evidence(
     psi = sum(
         total / count
         for w in (ba, ab)
-        for total, count in zip(w.distance_sum_cells, w.class_cells)
+        for total, count in zip(w.distance_sum_cells, w.class_cells, strict=True)
         if count > 0
     )
     return MergeEvidence(

@@ -33,10 +33,10 @@ from typing import Protocol
 
 import numpy as np
 
-from protocol.grid import GridGeometry
 from agent.core.align.distance_maps import LevelSpec, MapLevel, map_levels
 from agent.core.align.search import GaussianGate, SearchParams, SearchResult, UniformBox, search, wall_radius
 from agent.core.align.similarity import MergeEvidence, merge_evidence
+from protocol.grid import GridGeometry
 from protocol.se2 import inverse, transform_points
 
 

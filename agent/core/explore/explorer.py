@@ -36,7 +36,6 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from agent.core.explore.frontiers import FrontierParams, find_frontiers, frontier_mask
-from protocol.grid import OCC_ABOVE, GridGeometry
 from agent.core.explore.planner import (
     PlannerParams,
     block_classes,
@@ -45,6 +44,7 @@ from agent.core.explore.planner import (
     cost_field,
     plan_path,
 )
+from protocol.grid import OCC_ABOVE, GridGeometry
 from protocol.se2 import inverse, transform_points, wrap
 
 EXPLORING, RECOVERING, DONE = "exploring", "recovering", "done"

@@ -35,9 +35,9 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Iterable, Mapping
 
-from protocol.se2 import compose, inverse
 from protocol.messages import MAX_ROBOTS
 from protocol.schema import ROBOT_ID_RE, ProtocolError
+from protocol.se2 import compose, inverse
 
 TRANSLATION_STEPS_PER_M = 10**6  # stored edge translations are multiples of 1 um
 HEADING_STEPS = 1 << 22  # stored edge rotations are multiples of 2 pi / HEADING_STEPS (~1.5 urad)
@@ -595,12 +595,12 @@ def edge_from_wire(raw, path: str = "edge") -> MergeEdge:
         f"{path}.evidence",
     )
     for k in ("a", "b"):
-        _wire_value(lambda: _check_robot(raw[k], k), f"{path}.{k}")
+        _wire_value(lambda k=k: _check_robot(raw[k], k), f"{path}.{k}")
     T = _list(raw["T_a_b"], f"{path}.T_a_b", 3)
     if len(T) != 3:
         raise ProtocolError(f"{path}.T_a_b", f"expected 3 numbers, got {len(T)}")
     for i, v in enumerate(T):
-        _wire_value(lambda: _finite(v, "T_a_b"), f"{path}.T_a_b[{i}]")
+        _wire_value(lambda v=v: _finite(v, "T_a_b"), f"{path}.T_a_b[{i}]")
     _wire_value(lambda: _finite(raw["stamp"], "stamp", 0.0), f"{path}.stamp")
     verified = _list(raw["verified_by"], f"{path}.verified_by", MAX_ROBOTS)
     if len(set(map(str, verified))) != len(verified):
@@ -629,9 +629,9 @@ def from_wire(raw) -> ClusterState:
     parsed = {}
     for robot, pair in versions.items():
         path = f"versions[{robot!r}]"
-        _wire_value(lambda: _check_robot(robot, "robot"), path)
+        _wire_value(lambda robot=robot: _check_robot(robot, "robot"), path)
         pair = _list(pair, path, 2)
         if len(pair) != 2:
             raise ProtocolError(path, f"expected [version, digest], got {len(pair)} items")
-        parsed[robot] = _wire_value(lambda: MapVersion(pair[0], pair[1]), path)
+        parsed[robot] = _wire_value(lambda pair=pair: MapVersion(pair[0], pair[1]), path)
     return ClusterState(edges, parsed)

@@ -74,6 +74,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from agent.core.align.strategies import MeetingPrior
 from agent.core.meeting.cluster import (
     ClusterState,
     MapVersion,
@@ -89,7 +90,6 @@ from agent.core.meeting.cluster import (
     transforms,
     transforms_from,
 )
-from protocol.grid import GridGeometry, occupancy_int8
 from agent.core.meeting.jobs import (
     LOCALIZE,
     PROPOSE,
@@ -101,8 +101,6 @@ from agent.core.meeting.jobs import (
     run_merge_job,
 )
 from agent.core.meeting.member_maps import FusedLayer, MemberMap, fused_layer, fused_logodds, map_digest
-from agent.core.meeting.params import MeetingParams
-from agent.core.align.strategies import MeetingPrior
 from agent.core.meeting.negotiation import (
     COMMITTED,
     CommitEdge,
@@ -118,9 +116,8 @@ from agent.core.meeting.negotiation import (
     negotiator_verdict,
     propose,
 )
+from agent.core.meeting.params import MeetingParams
 from agent.core.meeting.peer_localization import PeerScan
-from protocol.se2 import inverse, transform_points
-from agent.core.slam.step import SlamState
 from agent.core.meeting.transfer import (
     Inbound,
     Outbound,
@@ -131,7 +128,9 @@ from agent.core.meeting.transfer import (
     outbound_receive,
     outbound_start,
 )
+from agent.core.slam.step import SlamState
 from protocol import codec
+from protocol.grid import GridGeometry, occupancy_int8
 from protocol.messages import LaserScan
 from protocol.peer import (
     Beacon,
@@ -151,6 +150,7 @@ from protocol.peer import (
     TransferOffer,
 )
 from protocol.schema import ProtocolError
+from protocol.se2 import inverse, transform_points
 
 __all__ = [
     "MeetingParams",

@@ -26,13 +26,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.core.meeting.cluster import MergeEvidence as EdgeEvidence
-from protocol.grid import GridGeometry
-from agent.core.slam.mapping import LogOddsGrid
-from agent.core.meeting.params import MeetingParams
 from agent.core.align.strategies import STRATEGIES, MeetingPrior, MergeDecision
+from agent.core.meeting.cluster import MergeEvidence as EdgeEvidence
+from agent.core.meeting.params import MeetingParams
 from agent.core.meeting.peer_localization import PeerFix, localize_peer, meeting_prior
+from agent.core.slam.mapping import LogOddsGrid
 from agent.core.slam.matching.scan_matcher import LikelihoodField
+from protocol.grid import GridGeometry
 from protocol.peer import MergePropose
 
 PROPOSE, LOCALIZE, VERIFY = "propose", "localize", "verify"

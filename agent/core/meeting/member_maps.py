@@ -16,8 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol.grid import CLAMP_LOGODDS, GridGeometry, logodds_from_int8
 from agent.core.slam.mapping import LogOddsGrid
+from protocol.grid import CLAMP_LOGODDS, GridGeometry, logodds_from_int8
 from protocol.se2 import transform_points
 
 
@@ -152,11 +152,11 @@ def fused_layer(
     ]
     r0 = min(r for r, _ in offsets)
     c0 = min(c for _, c in offsets)
-    r1 = max(r + p.geometry.rows for (r, _), p in zip(offsets, parts))
-    c1 = max(c + p.geometry.cols for (_, c), p in zip(offsets, parts))
+    r1 = max(r + p.geometry.rows for (r, _), p in zip(offsets, parts, strict=True))
+    c1 = max(c + p.geometry.cols for (_, c), p in zip(offsets, parts, strict=True))
     geometry = GridGeometry(res, lattice.origin_x + c0 * res, lattice.origin_y + r0 * res, r1 - r0, c1 - c0)
     layer = np.zeros(geometry.shape, np.float32)
-    for (r, c), p in zip(offsets, parts):
+    for (r, c), p in zip(offsets, parts, strict=True):
         layer[r - r0 : r - r0 + p.geometry.rows, c - c0 : c - c0 + p.geometry.cols] += p.logodds
     layer.setflags(write=False)
     return FusedLayer(key, geometry, layer, tuple(parts))

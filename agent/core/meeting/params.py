@@ -8,9 +8,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
-from agent.core.meeting.cluster import ConsistencyParams
 from agent.core.align.global_search import GlobalSearchParams
 from agent.core.align.strategies import BasicParams, ClusteredParams
+from agent.core.meeting.cluster import ConsistencyParams
 from agent.core.meeting.negotiation import NegotiationParams
 from agent.core.meeting.peer_localization import PeerLocParams
 from agent.core.meeting.transfer import TransferParams

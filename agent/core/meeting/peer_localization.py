@@ -35,17 +35,16 @@ that lies on my obstacles is high enough, and the estimate is within the sightin
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from protocol.grid import FREE_BELOW, OCC_ABOVE, GridGeometry
-from agent.core.slam.mapping import LogOddsGrid
 from agent.core.align.strategies import MeetingPrior
+from agent.core.slam.mapping import LogOddsGrid
 from agent.core.slam.matching.scan_matcher import LikelihoodField, MatchParams, refine_pose, scan_points
+from protocol.grid import FREE_BELOW, OCC_ABOVE, GridGeometry
 from protocol.se2 import between, compose, inverse, wrap
-
 
 _JITTER_REACH_M = 0.5  # room left for the roughening's drift beyond the prior and B's travel, m
 

@@ -25,17 +25,17 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from agent.core.slam.mapping import LogOddsGrid
 from agent.core.slam.matching.branch_and_bound import (
     CorrelativeParams,
     score_map_from_distance,
     score_pyramid,
     search,
 )
-from agent.core.slam.mapping import LogOddsGrid
 from agent.core.slam.matching.scan_matcher import MatchParams, field_from_grid, match_quality, refine_pose
-from protocol.se2 import between, compose
 from agent.core.slam.pose_graph import SlamGraph
 from agent.core.slam.submaps import Submap
+from protocol.se2 import between, compose
 
 
 @dataclass(frozen=True)

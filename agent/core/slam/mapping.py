@@ -250,7 +250,7 @@ def apply_footprints(
     grid = grown_to_cover(grid, corners.min(axis=0), corners.max(axis=0), params.growth_chunk_m)
     windows = [_placed(grid, f) for f in footprints]
     logodds = grid.logodds.copy()
-    for footprint, window in zip(footprints, windows):
+    for footprint, window in zip(footprints, windows, strict=True):
         rows, cols = window.slices
         patch = logodds[rows, cols] + footprint.delta
         np.clip(patch, -params.clamp_logodds, params.clamp_logodds, out=patch)

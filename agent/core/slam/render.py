@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol.grid import GridGeometry
 from agent.core.slam.mapping import LogOddsGrid
+from protocol.grid import GridGeometry
 from protocol.se2 import inverse
 
 Part = tuple[LogOddsGrid, np.ndarray]  # (grid in its own frame, T_map_part)
@@ -186,7 +186,7 @@ def painted(parts: Sequence[Part]) -> Canvas:
     boxes = [_box(p) for p in parts]
     at = _hull(boxes)
     total = np.zeros((at[1] - at[0], at[3] - at[2]), np.int32)
-    for part, box in zip(parts, boxes):
+    for part, box in zip(parts, boxes, strict=True):
         _add(total, at, part, box, 1)
     return _canvas(total, at, res, parts)
 

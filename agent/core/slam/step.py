@@ -41,7 +41,6 @@ from functools import cached_property
 import numpy as np
 
 from agent.core.slam.appendlog import AppendLog
-from protocol.grid import GridGeometry
 from agent.core.slam.loop_closure import LoopParams, closed_loops
 from agent.core.slam.mapping import LogOddsGrid, ScanFootprint, apply_footprints, scan_footprint
 from agent.core.slam.matching.scan_matcher import (
@@ -51,7 +50,6 @@ from agent.core.slam.matching.scan_matcher import (
     refreshed_field,
     scan_points,
 )
-from protocol.se2 import between, compose, inverse
 from agent.core.slam.pose_graph import (
     GraphParams,
     SlamGraph,
@@ -67,6 +65,8 @@ from agent.core.slam.render import Canvas, Part, painted, repainted
 from agent.core.slam.submaps import Submap, SubmapParams, active, new_submap, submap_correction
 from agent.core.slam.submaps import with_node as submaps_with_node
 from agent.core.slam.tracking import Prediction, TrackingParams, predict, track, voxel_filtered
+from protocol.grid import GridGeometry
+from protocol.se2 import between, compose, inverse
 
 
 @dataclass(frozen=True)

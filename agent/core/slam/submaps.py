@@ -25,7 +25,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from protocol.grid import GridGeometry
 from agent.core.slam.mapping import (
     CellWindow,
     LogOddsGrid,
@@ -34,6 +33,7 @@ from agent.core.slam.mapping import (
     apply_footprint,
     empty_grid,
 )
+from protocol.grid import GridGeometry
 from protocol.se2 import compose, inverse
 
 

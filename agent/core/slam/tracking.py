@@ -26,15 +26,15 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from agent.core.slam.mapping import LogOddsGrid
 from agent.core.slam.matching.branch_and_bound import (
     CorrelativeParams,
     score_map_from_distance,
     score_pyramid,
     search,
 )
-from protocol.grid import FREE_BELOW, OCC_ABOVE
-from agent.core.slam.mapping import LogOddsGrid
 from agent.core.slam.matching.scan_matcher import LikelihoodField, MatchParams, match_scan, refine_pose
+from protocol.grid import FREE_BELOW, OCC_ABOVE
 from protocol.se2 import between, compose, transform_points
 
 

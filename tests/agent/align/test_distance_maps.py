@@ -7,8 +7,8 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy import ndimage
 
-from protocol.grid import GridGeometry
 from agent.core.align.distance_maps import LevelSpec, manhattan_distance_map, map_levels
+from protocol.grid import GridGeometry
 
 
 def test_square_room_outline_like_thesis_figure_4_7():

@@ -6,8 +6,13 @@ import math
 import numpy as np
 import pytest
 
-from protocol.grid import GridGeometry
 from agent.core.align import STRATEGIES
+from agent.core.align.global_search import (
+    PSEUDO_OCCUPANCY_VERDICT,
+    ROBOT_MAP_VERDICT,
+    GlobalSearchParams,
+    GlobalSearchStrategy,
+)
 from agent.core.align.hypotheses import (
     HypothesisParams,
     SignedRaster,
@@ -17,12 +22,7 @@ from agent.core.align.hypotheses import (
     rotated_values,
     signed_raster,
 )
-from agent.core.align.global_search import (
-    PSEUDO_OCCUPANCY_VERDICT,
-    ROBOT_MAP_VERDICT,
-    GlobalSearchParams,
-    GlobalSearchStrategy,
-)
+from protocol.grid import GridGeometry
 from protocol.se2 import compose, inverse, transform_points, wrap
 from tests.harness.synthmaps import resampled_copy, robot_map
 from worldsim.floorplan import load_world

@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from protocol.grid import GridGeometry
 from agent.core.align.distance_maps import map_levels
 from agent.core.align.search import GaussianGate, SearchParams, UniformBox, search, state_of, transforms_of
 from agent.core.align.strategies import BasicParams, ClusteredParams
+from protocol.grid import GridGeometry
 from protocol.se2 import compose, inverse, transform_points, wrap
 from tests.harness.synthmaps import map_from_views, resampled_copy, viewpoints
 from worldsim.floorplan import load_world

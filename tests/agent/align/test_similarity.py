@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from protocol.grid import GridGeometry
 from agent.core.align.distance_maps import LevelSpec, map_levels
 from agent.core.align.similarity import acceptance_index, least_constraint_m, merge_evidence, picture_distance
+from protocol.grid import GridGeometry
 from protocol.se2 import inverse
 
 RES = 0.05

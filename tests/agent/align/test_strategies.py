@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from protocol.grid import GridGeometry
 from agent.core.align import STRATEGIES, BasicParams, ClusteredParams, MeetingPrior, MergeDecision
 from agent.core.align.global_search import GlobalSearchParams
 from agent.core.align.strategies import VerdictParams, judge
+from protocol.grid import GridGeometry
 from protocol.se2 import compose, inverse, transform_points, wrap
 from tests.harness.synthmaps import relative, robot_map
 from worldsim.floorplan import load_world

@@ -14,7 +14,7 @@ def masks(picture: str):
 
 
 def cells(mask) -> set:
-    return {(int(r), int(c)) for r, c in zip(*np.nonzero(mask))}
+    return {(int(r), int(c)) for r, c in zip(*np.nonzero(mask), strict=True)}
 
 
 def test_frontier_cells_are_free_cells_with_an_unknown_4_neighbour():

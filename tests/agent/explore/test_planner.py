@@ -6,7 +6,6 @@ import math
 import numpy as np
 import pytest
 
-from protocol.grid import GridGeometry
 from agent.core.explore.planner import (
     PlannerParams,
     block_classes,
@@ -16,6 +15,7 @@ from agent.core.explore.planner import (
     path_cells,
     plan_path,
 )
+from protocol.grid import GridGeometry
 
 RES = 0.05
 FREE, OCC = -2.0, 2.0
@@ -53,7 +53,7 @@ def clearance_of(points, obstacles):
 
 def densify(path, step=0.02):
     out = [path[0]]
-    for a, b in zip(path[:-1], path[1:]):
+    for a, b in zip(path[:-1], path[1:], strict=True):
         n = max(1, int(math.ceil(np.hypot(*(b - a)) / step)))
         out.extend(a + (b - a) * (np.arange(1, n + 1)[:, None] / n))
     return np.vstack(out)
@@ -71,7 +71,7 @@ def plan(geometry, logodds, start, goal, params=PARAMS, obstacle_xy=None):
 
 def crossing_y(path, x):
     """y where the path first crosses the vertical line at x."""
-    for a, b in zip(path[:-1], path[1:]):
+    for a, b in zip(path[:-1], path[1:], strict=True):
         if (a[0] - x) * (b[0] - x) <= 0 and a[0] != b[0]:
             return a[1] + (x - a[0]) / (b[0] - a[0]) * (b[1] - a[1])
     raise AssertionError("path does not cross x")
@@ -117,7 +117,7 @@ def test_path_goes_around_an_obstacle_and_keeps_the_inflation_clearance():
     # Shortcut segments (longer than a block step) keep inflation + margin at every point;
     # a step between neighbouring blocks stays within half a block diagonal of their centres.
     step = PARAMS.plan_resolution * math.sqrt(2.0) + 1e-9
-    for a, b in zip(path[1:-1], path[2:]):
+    for a, b in zip(path[1:-1], path[2:], strict=True):
         least = clearance_of(densify(np.array([a, b])), obstacles).min()
         if np.hypot(*(b - a)) > step:
             assert least >= PARAMS.inflation_radius + PARAMS.shortcut_margin

@@ -20,7 +20,6 @@ from agent.core.meeting.cluster import (
     cluster_of,
     state_digest,
 )
-from protocol.grid import OCC_ABOVE, GridGeometry
 from agent.core.meeting.coordinator import (
     JobResult,
     MeetingParams,
@@ -36,11 +35,11 @@ from agent.core.meeting.coordinator import (
 )
 from agent.core.meeting.member_maps import MemberMap, fused_layer, map_digest
 from agent.core.meeting.negotiation import edge_to_wire
-from agent.core.robot import beam_angles, beams_off_peers
-from protocol.se2 import between, compose, inverse, transform_points, wrap
-from agent.core.slam.step import SlamParams, slam_step
 from agent.core.meeting.transfer import outbound_start
+from agent.core.robot import beam_angles, beams_off_peers
+from agent.core.slam.step import SlamParams, slam_step
 from protocol import codec
+from protocol.grid import OCC_ABOVE, GridGeometry
 from protocol.messages import LaserScan, PeerSighting
 from protocol.peer import (
     Beacon,
@@ -56,6 +55,7 @@ from protocol.peer import (
     TransferOffer,
 )
 from protocol.schema import ProtocolError
+from protocol.se2 import between, compose, inverse, transform_points, wrap
 from worldsim.floorplan import distance_to_walls, load_world
 from worldsim.lidar import cast_rays
 from worldsim.sensors import LaserParams
@@ -529,7 +529,7 @@ def _same(x, y) -> bool:
     if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
         return x.dtype == y.dtype and np.array_equal(x, y)
     if isinstance(x, tuple) and isinstance(y, tuple):
-        return len(x) == len(y) and all(_same(a, b) for a, b in zip(x, y))
+        return len(x) == len(y) and all(_same(a, b) for a, b in zip(x, y, strict=True))
     if hasattr(x, "__dataclass_fields__"):
         return type(x) is type(y) and all(_same(getattr(x, f), getattr(y, f)) for f in x.__dataclass_fields__)
     return x == y

@@ -10,9 +10,9 @@ import math
 
 import numpy as np
 
-from tests.harness.fleet_sim import FleetSim, FleetSimParams
 from agent.core.meeting.coordinator import MeetingParams
 from protocol.se2 import between
+from tests.harness.fleet_sim import FleetSim, FleetSimParams
 from worldsim.floorplan import load_world, make_plan
 
 AREA1 = load_world("area1")

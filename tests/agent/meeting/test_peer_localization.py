@@ -9,7 +9,6 @@ import math
 import numpy as np
 import pytest
 
-from agent.core.slam.mapping import LogOddsGrid, MappingParams, empty_grid, insert_scan
 from agent.core.meeting.peer_localization import (
     MeetingPrior,
     PeerLocParams,
@@ -17,6 +16,7 @@ from agent.core.meeting.peer_localization import (
     localize_peer,
     meeting_prior,
 )
+from agent.core.slam.mapping import LogOddsGrid, MappingParams, empty_grid, insert_scan
 from agent.core.slam.matching.scan_matcher import MatchParams, field_from_grid
 from protocol.se2 import between, compose, inverse, transform_points, wrap
 from worldsim.floorplan import load_world
@@ -87,10 +87,11 @@ def meeting(
     true = drive_to(B_world, n_scans, v, w)
     scanned = true if scans_from is None else drive_to(scans_from, n_scans, v, w)
     odom = [np.array([1.0, 2.0, 0.3])]  # B's own odometry frame
-    for before, after in zip(scanned[:-1], scanned[1:]):
+    for before, after in zip(scanned[:-1], scanned[1:], strict=True):
         odom.append(compose(odom[-1], between(before, after) + rng.normal(0.0, [0.005, 0.005, 0.003])))
     scans = [
-        PeerScan(scan(walls, pose, rng, [A_world[:2]]), BEAMS, RANGE_MAX, o) for pose, o in zip(scanned, odom)
+        PeerScan(scan(walls, pose, rng, [A_world[:2]]), BEAMS, RANGE_MAX, o)
+        for pose, o in zip(scanned, odom, strict=True)
     ]
     delta = np.array(B_world[:2], float) - np.array(A_world[:2], float)
     range_m = math.hypot(delta[0], delta[1]) + rng.normal(0.0, peer.range_noise_std)

@@ -290,7 +290,7 @@ def test_selective_ack_reports_exactly_the_chunks_held():
         keep = rng.random(len(chunks)) < 0.5
         keep[-1] = False  # never complete
         inb = Inbound("r2")
-        for m, k in zip(chunks, keep):
+        for m, k in zip(chunks, keep, strict=True):
             if k:
                 inb, _, _ = inbound_receive(inb, m, 0.05, P)
         inb, acks = inbound_poll(inb, 0.1, P)

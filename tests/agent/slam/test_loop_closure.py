@@ -12,9 +12,9 @@ import pytest
 from agent.core.slam.loop_closure import LoopParams, find_in_submap, loop_candidates, search_window
 from agent.core.slam.mapping import MappingParams, empty_grid, insert_scan
 from agent.core.slam.matching.scan_matcher import MatchParams, scan_points
-from protocol.se2 import compose
 from agent.core.slam.pose_graph import GraphParams, SlamGraph, first_graph, with_loops, with_submap
 from agent.core.slam.submaps import Submap
+from protocol.se2 import compose
 from tests.harness.room import BEAMS, RANGE_MAX, noisy_scan, room_grid
 
 PARAMS = LoopParams()

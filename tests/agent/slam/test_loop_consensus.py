@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from agent.core.slam.loop_consensus import ConsensusParams, trusted_loops
-from protocol.se2 import between, compose
 from agent.core.slam.pose_graph import GraphParams, first_graph, solved, with_loops, with_node, with_submap
+from protocol.se2 import between, compose
 
 STEP = 0.5  # m between nodes
 NEW_EVERY = 20  # a submap starts every this many nodes and holds twice as many

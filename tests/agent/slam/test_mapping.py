@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from protocol.grid import GridGeometry
 from agent.core.slam.mapping import LogOddsGrid, MappingParams, empty_grid, grown_to_cover, insert_scan
+from protocol.grid import GridGeometry
 
 PLAIN = MappingParams(hit_guard_cells=0, connect_hits_within_m=0.0)
 

@@ -9,9 +9,9 @@ import math
 import numpy as np
 import pytest
 
-from protocol.grid import GridGeometry
 from agent.core.slam.mapping import LogOddsGrid
 from agent.core.slam.render import FIXED_POINT, Canvas, painted, repainted
+from protocol.grid import GridGeometry
 from protocol.se2 import compose
 from tests.agent.slam.test_submaps import grid_with
 

@@ -8,12 +8,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from protocol.se2 import between, compose, wrap
 from agent.core.slam.loop_closure import LoopParams
-from agent.core.slam.render import painted
-from agent.core.slam.submaps import submap_correction
-from agent.core.slam.step import MAX_PENDING_DRAWS, SlamParams, finished, slam_step
 from agent.core.slam.pose_graph import GraphParams
+from agent.core.slam.render import painted
+from agent.core.slam.step import MAX_PENDING_DRAWS, SlamParams, finished, slam_step
+from agent.core.slam.submaps import submap_correction
+from protocol.se2 import between, compose, wrap
 from worldsim.lidar import cast_rays
 
 BEAMS = np.linspace(-math.pi / 2, math.pi / 2, 181)
@@ -97,7 +97,7 @@ def noisy_odometry(true_poses, rng, scale_sigma=0.03, heading_bias=0.03):
     """Odometry poses (odom frame = true start pose) whose increments carry a per-step
     multiplicative noise of ``scale_sigma`` and a systematic heading scale error."""
     odom = [np.zeros(3)]
-    for a, b in zip(true_poses[:-1], true_poses[1:]):
+    for a, b in zip(true_poses[:-1], true_poses[1:], strict=True):
         d = between(a, b)
         step = np.array(
             [
@@ -115,7 +115,7 @@ def run(true_poses, odom_poses, walls, rng, params=SlamParams(), read_map=False)
     ``read_map``: read the map after every scan, as an exploring robot does."""
     T_world_map = true_poses[0]  # the map frame is the odom frame at the first scan
     state, estimated = None, []
-    for truth, odom in zip(true_poses, odom_poses):
+    for truth, odom in zip(true_poses, odom_poses, strict=True):
         ranges = cast_rays(truth, BEAMS, RANGE_MAX, walls)
         hit = ranges < RANGE_MAX
         ranges[hit] += rng.normal(0.0, 0.02, hit.sum())
@@ -123,7 +123,7 @@ def run(true_poses, odom_poses, walls, rng, params=SlamParams(), read_map=False)
             state, np.minimum(ranges, RANGE_MAX).astype(np.float32), BEAMS, RANGE_MAX, odom, params
         )
         if read_map:
-            state.grid
+            _ = state.grid  # as an exploring robot reads it
         estimated.append(compose(T_world_map, state.pose))
     return np.array(estimated), state
 
@@ -169,7 +169,10 @@ def test_the_loop_is_closed_and_closing_it_halves_the_error(loop_run):
     np.testing.assert_allclose(final[-1], estimated[-1], atol=1e-9)  # the newest pose is the online one
     assert math.sqrt(np.mean(position_errors(final, truth) ** 2)) <= 0.05
     # With loop closure off, tracking alone drifts (on DENSE_NODES).
-    rmse = lambda e: math.sqrt(np.mean(position_errors(e, truth) ** 2))
+
+    def rmse(e):
+        return math.sqrt(np.mean(position_errors(e, truth) ** 2))
+
     dense = SlamParams(**DENSE_NODES)
     runs = {}
     for name, params in (("loops", dense), ("open", replace(dense, loop=LoopParams(searches_per_node=0)))):
@@ -189,7 +192,10 @@ def test_finishing_solves_the_loops_still_waiting():
     assert state.graph.pending_loops == state.loops >= 5
     done = finished(state, never)
     assert done.graph.pending_loops == 0 and finished(done, never) is done
-    rmse = lambda e: math.sqrt(np.mean(position_errors(e, truth) ** 2))
+
+    def rmse(e):
+        return math.sqrt(np.mean(position_errors(e, truth) ** 2))
+
     before, after = rmse(compose(truth[0], state.trajectory())), rmse(compose(truth[0], done.trajectory()))
     assert after < 0.5 * before and after <= 0.05
     np.testing.assert_allclose(done.pose, compose(done.T_map_local, done.local_pose), atol=1e-12)

@@ -3,14 +3,13 @@ two submaps, the even ones hold each node once)."""
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 
-from protocol.grid import GridGeometry
 from agent.core.slam.mapping import LogOddsGrid, MappingParams, scan_footprint
-from protocol.se2 import compose
 from agent.core.slam.submaps import SubmapParams, active, cropped, new_submap, submap_correction, with_node
+from protocol.grid import GridGeometry
+from protocol.se2 import compose
 
 
 def grid_with(cells, value=2.0, geometry=GridGeometry(0.1, -1.0, 2.0, 40, 50)) -> LogOddsGrid:

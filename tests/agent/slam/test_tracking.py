@@ -8,10 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from protocol.grid import GridGeometry
 from agent.core.slam.mapping import LogOddsGrid
 from agent.core.slam.matching.scan_matcher import MatchParams, field_from_grid, scan_points
-from protocol.se2 import between, compose
 from agent.core.slam.tracking import (
     Prediction,
     TrackingParams,
@@ -22,6 +20,8 @@ from agent.core.slam.tracking import (
     wide_prior,
     wide_window,
 )
+from protocol.grid import GridGeometry
+from protocol.se2 import between, compose
 from tests.harness.room import BEAMS, RANGE_MAX, noisy_scan, room_grid
 from worldsim.lidar import cast_rays
 

@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 from PIL import Image, ImageDraw
 
-from protocol.se2 import compose, inverse, transform_points
 from orchestrator.bench.merge_pairs import (
     MergePairsParams,
     find_pairs,
@@ -24,6 +23,7 @@ from orchestrator.bench.merge_pairs import (
     wall_agreement,
     wall_distance_px,
 )
+from protocol.se2 import compose, inverse, transform_points
 
 RES = 0.025  # m per px, the bench's nominal resolution
 # An office floor (m): a corridor, three rooms of different sizes with doors, one alcove.

@@ -6,11 +6,11 @@ import math
 import numpy as np
 import pytest
 
+from orchestrator.bench.merge_replays import error_at, read_ros_map, replay_pair
+from orchestrator.bench.slam_accuracy import LogSpec
+from orchestrator.outputs import write_ros_map
 from protocol.grid import GridGeometry
 from protocol.se2 import between
-from orchestrator.bench.slam_accuracy import LogSpec
-from orchestrator.bench.merge_replays import error_at, read_ros_map, replay_pair
-from orchestrator.outputs import write_ros_map
 from tests.harness.simlog import record_log
 
 

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from protocol import se2
 from orchestrator.scoring.merges import committed_edges, score_clusters, score_merges, true_relative
+from protocol import se2
 from protocol.messages import AgentStatus, MergeReport
 
 ORIGINS = {"r1": np.array([12.0, 9.0, 0.0]), "r2": np.array([3.5, 8.5, 0.7])}

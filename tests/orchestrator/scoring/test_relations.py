@@ -7,7 +7,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol.se2 import between, compose
 from orchestrator.scoring.relations import (
     KIND_FILE,
     KIND_LOOP,
@@ -22,6 +21,7 @@ from orchestrator.scoring.relations import (
     relation_errors,
     relations_from_reference,
 )
+from protocol.se2 import between, compose
 
 
 def _square_loop(n_per_side=20, side=8.0):
@@ -127,10 +127,10 @@ def test_neighbour_and_loop_relations_from_a_reference():
     np.testing.assert_array_equal(neighbours.t2_s, t[1:])
     np.testing.assert_allclose(neighbours.T_1_2, between(ref[:-1], ref[1:]))
     # the square closes on itself: the start pairs with the end
-    assert len(loops) >= 1 and (0.0, t[-1]) in set(zip(loops.t1_s, loops.t2_s))
+    assert len(loops) >= 1 and (0.0, t[-1]) in set(zip(loops.t1_s, loops.t2_s, strict=True))
     index = {v: i for i, v in enumerate(t)}
     travel = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(ref[:, :2], axis=0).T))])
-    for t1, t2 in zip(loops.t1_s, loops.t2_s):
+    for t1, t2 in zip(loops.t1_s, loops.t2_s, strict=True):
         i, j = index[t1], index[t2]
         assert j > i and np.hypot(*(ref[j, :2] - ref[i, :2])) <= 1.0 and travel[j] - travel[i] >= 10.0
     straight = np.column_stack([np.arange(50.0), np.zeros(50), np.zeros(50)])

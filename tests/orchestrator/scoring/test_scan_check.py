@@ -8,7 +8,6 @@ import pytest
 from scipy.spatial import cKDTree
 
 from agent.core.slam.matching.scan_matcher import scan_points
-from protocol.se2 import between, compose
 from orchestrator import outputs
 from orchestrator.scoring.scan_check import (
     ScanCheckParams,
@@ -17,6 +16,7 @@ from orchestrator.scoring.scan_check import (
     scan_check,
     scan_relations,
 )
+from protocol.se2 import between, compose
 from worldsim.lidar import cast_rays
 
 # A 10 m x 6 m room with a pillar and a wall stub: no symmetry leaves a pose ambiguous.

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from protocol import se2
-from protocol.grid import GridGeometry
 from orchestrator import outputs
 from orchestrator.scoring import trajectory as scoring
+from protocol import se2
+from protocol.grid import GridGeometry
 
 
 def test_align_recovers_a_planted_rigid_transform():

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol.grid import OCC_ABOVE, GridGeometry
 from agent.core.slam.mapping import CellWindow, LogOddsGrid
+from protocol.grid import OCC_ABOVE, GridGeometry
 from protocol.se2 import wrap
 
 

@@ -15,8 +15,8 @@ from agent.core.slam.matching.branch_and_bound import (
     search,
     window_cells,
 )
-from protocol.grid import GridGeometry
 from agent.core.slam.matching.scan_matcher import MatchParams, field_from_grid, scan_points
+from protocol.grid import GridGeometry
 from protocol.se2 import compose
 from tests.harness.room import BEAMS, RANGE_MAX, noisy_scan, room_grid
 

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from protocol.grid import OCC_ABOVE
 from agent.core.slam.mapping import MappingParams, empty_grid, insert_scan
 from agent.core.slam.matching.scan_matcher import (
     MatchParams,
@@ -21,6 +20,7 @@ from agent.core.slam.matching.scan_matcher import (
     scan_points,
     truncated_distance_cells,
 )
+from protocol.grid import OCC_ABOVE
 from protocol.se2 import compose, transform_points, wrap
 from tests.harness.room import BEAMS, RANGE_MAX, noisy_scan, room_grid
 
