@@ -17,7 +17,8 @@ import numpy as np
 
 from protocol import codec
 from worldsim.floorplan import load_world
-from worldsim.world import World, WorldParams
+from worldsim.params import WorldParams
+from worldsim.world import World
 
 
 def wander_commands(robot_ids, sim_time: float, phases: np.ndarray) -> dict:
@@ -35,7 +36,7 @@ def bench_world(n_robots: int, sim_seconds: float, seed: int, world: str = "area
     rng = np.random.default_rng(seed)
     w = World(load_world(world), ids, WorldParams(), rng)
     phases = rng.uniform(0.0, 2.0 * math.pi, n_robots)
-    ticks = max(1, int(round(sim_seconds / w.params.tick)))
+    ticks = max(1, int(round(sim_seconds / w.params.tick_s)))
     payload_bytes = 0
     cpu0, t0 = time.process_time(), time.perf_counter()
     for _ in range(ticks):

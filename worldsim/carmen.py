@@ -64,6 +64,7 @@ from pathlib import Path
 import numpy as np
 
 from protocol.messages import MAX_BEAMS
+from protocol.params import Params, at_least, fraction, positive
 from protocol.se2 import between, compose, inverse, wrap
 from worldsim.sensors import OdometryParams, odometry_step
 
@@ -115,28 +116,16 @@ class _LineError(Exception):
 
 
 @dataclass(frozen=True)
-class CarmenParams:
-    flaser_range_max_m: float = (
-        80.0  # m, FLASER max usable range when the log has no PARAM robot_front_laser_max
-    )
-    # s of synthetic time per ODOM line (0.175 s measured on csail-corrected against the raw
-    # log's times, 0.184 s on intel-corrected)
-    nominal_message_period_s: float = 0.18
-    # fraction of scans whose timestamps may be re-timed before the log's timestamps count as
-    # unusable
-    max_retimed_fraction: float = 0.01
-    retime_step_s: float = 1e-3  # s, a re-timed scan lands this long after its predecessor
-    max_reported_errors: int = 5  # skipped-line messages kept in CarmenLog.errors
-
-    def __post_init__(self):
-        if not (
-            self.flaser_range_max_m > 0.0
-            and self.nominal_message_period_s > 0.0
-            and 0.0 <= self.max_retimed_fraction <= 1.0
-            and self.retime_step_s > 0.0
-            and self.max_reported_errors >= 0
-        ):
-            raise ValueError(f"bad CarmenParams {self}")
+class CarmenParams(Params):
+    # FLASER max usable range when the log has no PARAM robot_front_laser_max
+    flaser_range_max_m: float = positive(80.0)
+    # synthetic time per ODOM line (0.175 s measured on csail-corrected against the raw log's
+    # times, 0.184 s on intel-corrected)
+    nominal_message_period_s: float = positive(0.18)
+    # scans whose timestamps may be re-timed before the log's timestamps count as unusable
+    max_retimed_fraction: float = fraction(0.01)
+    retime_step_s: float = positive(1e-3)  # a re-timed scan lands this long after its predecessor
+    max_reported_errors: int = at_least(5, 0)  # skipped-line messages kept in CarmenLog.errors
 
 
 @dataclass(frozen=True)

@@ -17,32 +17,22 @@ from dataclasses import dataclass
 import numpy as np
 import pymunk
 
+from protocol.params import Params, non_negative, positive
+
 WALL_CATEGORY = 0b01
 ROBOT_CATEGORY = 0b10
 
 
 @dataclass(frozen=True)
-class PhysicsParams:
-    robot_radius: float = 0.25  # m (Pioneer 3-DX footprint, ~0.5 m diameter)
-    robot_mass: float = 9.0  # kg (Pioneer 3-DX)
-    max_speed: float = 0.5  # m/s, limit of |v| (mapping speed)
-    max_turn_rate: float = 1.5  # rad/s, limit of |w|
-    max_accel: float = 1.0  # m/s^2, limit of |dv/dt| (speeding up and braking)
-    max_turn_accel: float = 4.0  # rad/s^2, limit of |dw/dt|
-    friction: float = 0.2  # Coulomb friction coefficient of contacts (walls, robots)
-    collision_slop: float = 0.005  # m of overlap pymunk tolerates before pushing shapes apart
-
-    def __post_init__(self):
-        for name in (
-            "robot_radius",
-            "robot_mass",
-            "max_speed",
-            "max_turn_rate",
-            "max_accel",
-            "max_turn_accel",
-        ):
-            if not getattr(self, name) > 0.0:
-                raise ValueError(f"PhysicsParams.{name} must be > 0, got {getattr(self, name)}")
+class PhysicsParams(Params):
+    robot_radius_m: float = positive(0.25)  # Pioneer 3-DX footprint, ~0.5 m diameter
+    robot_mass_kg: float = positive(9.0)  # Pioneer 3-DX
+    max_speed_mps: float = positive(0.5)  # limit of |v| (mapping speed)
+    max_turn_rate_radps: float = positive(1.5)  # limit of |w|
+    max_accel_mps2: float = positive(1.0)  # limit of |dv/dt| (speeding up and braking)
+    max_turn_accel_radps2: float = positive(4.0)  # limit of |dw/dt|
+    friction: float = non_negative(0.2)  # Coulomb friction coefficient of contacts (walls, robots)
+    collision_slop_m: float = non_negative(0.005)  # overlap pymunk tolerates before pushing shapes apart
 
 
 class Physics:
@@ -51,7 +41,7 @@ class Physics:
     def __init__(self, walls: np.ndarray, poses: np.ndarray, params: PhysicsParams):
         self.params = params
         self.space = pymunk.Space()
-        self.space.collision_slop = params.collision_slop
+        self.space.collision_slop = params.collision_slop_m
         wall_filter = pymunk.ShapeFilter(categories=WALL_CATEGORY)
         for x1, y1, x2, y2 in np.asarray(walls, float):
             seg = pymunk.Segment(self.space.static_body, (x1, y1), (x2, y2), 0.0)
@@ -61,13 +51,13 @@ class Physics:
         poses = np.asarray(poses, float).reshape(-1, 3)
         self._commands = np.zeros((len(poses), 2))
         self.bodies: list[pymunk.Body] = []
-        moment = pymunk.moment_for_circle(params.robot_mass, 0.0, params.robot_radius)
+        moment = pymunk.moment_for_circle(params.robot_mass_kg, 0.0, params.robot_radius_m)
         for i, (x, y, theta) in enumerate(poses):
-            body = pymunk.Body(params.robot_mass, moment)
+            body = pymunk.Body(params.robot_mass_kg, moment)
             body.position = (float(x), float(y))
             body.angle = float(theta)
             body.velocity_func = self._drive(i)
-            shape = pymunk.Circle(body, params.robot_radius)
+            shape = pymunk.Circle(body, params.robot_radius_m)
             shape.friction = params.friction
             shape.filter = pymunk.ShapeFilter(group=i + 1, categories=ROBOT_CATEGORY)
             self.space.add(body, shape)
@@ -81,7 +71,7 @@ class Physics:
             vx, vy = body.velocity
             v_now, w_now = vx * c + vy * s, body.angular_velocity
             v_cmd, w_cmd = commands[i]
-            dv, dw = p.max_accel * dt, p.max_turn_accel * dt
+            dv, dw = p.max_accel_mps2 * dt, p.max_turn_accel_radps2 * dt
             v = v_now + min(max(v_cmd - v_now, -dv), dv)
             w = w_now + min(max(w_cmd - w_now, -dw), dw)
             body.velocity = (v * c, v * s)
@@ -93,8 +83,10 @@ class Physics:
         """Advance ``dt`` seconds in ``substeps`` equal steps, commands float [n, 2] (v m/s,
         w rad/s; clipped to the speed limits) held constant throughout."""
         cmd = np.asarray(commands, float).reshape(self._commands.shape)
-        self._commands[:, 0] = np.clip(cmd[:, 0], -self.params.max_speed, self.params.max_speed)
-        self._commands[:, 1] = np.clip(cmd[:, 1], -self.params.max_turn_rate, self.params.max_turn_rate)
+        self._commands[:, 0] = np.clip(cmd[:, 0], -self.params.max_speed_mps, self.params.max_speed_mps)
+        self._commands[:, 1] = np.clip(
+            cmd[:, 1], -self.params.max_turn_rate_radps, self.params.max_turn_rate_radps
+        )
         h = dt / substeps
         for _ in range(substeps):
             self.space.step(h)

@@ -32,10 +32,11 @@ from protocol.keys import Keys
 from protocol.messages import MAX_ROBOTS, Stop, VelocityCommand
 from protocol.net import liveliness_change, locators, open_session
 from worldsim.floorplan import FloorPlanError, load_world
+from worldsim.params import WorldParams
 from worldsim.radio import LinkParams
-from worldsim.replay import LogReplay, ReplayParams, load_replay_log
+from worldsim.replay import LogReplay, load_replay_log
 from worldsim.sensors import PeerParams
-from worldsim.world import World, WorldParams
+from worldsim.world import World
 
 REPUBLISH_PERIOD_S = 1.0  # lockstep: re-publish the current tick this often while waiting
 POLL_S = 0.05  # longest sleep between checks of the stop flag
@@ -116,16 +117,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--radio-range",
         type=positive(float),
-        default=LinkParams.radio_range,
+        default=LinkParams.radio_range_m,
         metavar="M",
-        help=f"radio range in metres (default {LinkParams.radio_range:g})",
+        help=f"radio range in metres (default {LinkParams.radio_range_m:g})",
     )
     p.add_argument(
         "--sight-range",
         type=positive(float),
-        default=PeerParams.max_range,
+        default=PeerParams.max_range_m,
         metavar="M",
-        help=f"range of the peer detector in line of sight (default {PeerParams.max_range:g} m)",
+        help=f"range of the peer detector in line of sight (default {PeerParams.max_range_m:g} m)",
     )
     p.add_argument(
         "--cut",
@@ -367,8 +368,9 @@ def run(args) -> int:
         if args.robots > MAX_ROBOTS:
             raise ValueError(f"--robots {args.robots}: at most {MAX_ROBOTS}")
         keys = Keys(args.run)
-        link = LinkParams(radio_range=args.radio_range, base_loss=args.radio_loss)
-        peers = PeerParams(max_range=args.sight_range)
+        link = LinkParams(radio_range_m=args.radio_range, base_loss=args.radio_loss)
+        peers = PeerParams(max_range_m=args.sight_range)
+        params = WorldParams(link=link, cuts=tuple(args.cut), peers=peers)
         rng = np.random.default_rng(args.seed)
         if args.log:
             log, note = load_replay_log(
@@ -378,7 +380,7 @@ def run(args) -> int:
                 poses_are_reference=args.poses_are_reference,
                 rng=rng,
             )
-            world = LogReplay(log, robot_ids, ReplayParams(peers=peers, link=link, cuts=tuple(args.cut)), rng)
+            world = LogReplay(log, robot_ids, params, rng)
             name = f"replay of {args.log} ({world.ticks} ticks; {note}"
             name += (
                 f"; {log.skipped_lines} bad lines skipped: {'; '.join(log.errors)})"
@@ -387,7 +389,7 @@ def run(args) -> int:
             )
         else:
             plan = load_world(args.world)
-            world = World(plan, robot_ids, WorldParams(link=link, cuts=tuple(args.cut), peers=peers), rng)
+            world = World(plan, robot_ids, params, rng)
             name = plan.name
         session = open_session(listen=args.listen or ["tcp/127.0.0.1:0"], connect=args.connect)
     except (FloorPlanError, ValueError) as e:

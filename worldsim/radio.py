@@ -8,8 +8,8 @@ Loss model (per packet, symmetric)::
 
     pass  = (1 - base_loss) * (1 - wall_loss) ** walls * fade(distance)
     loss  = 1 - pass
-    fade  = 1                                   for d <= fade_start * radio_range
-          = linear from 1 down to 0             up to d = radio_range
+    fade  = 1                                   for d <= fade_start * radio_range_m
+          = linear from 1 down to 0             up to d = radio_range_m
           = 0 (loss 1: out of range)            beyond
 
 Positions and walls are in metres, in any one frame (the world frame in the simulator).
@@ -21,25 +21,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from protocol.params import Params, fraction, positive
+
 _CHUNK_ELEMENTS = 1 << 20  # bound on (pairs x walls) temporaries in walls_crossed
 
 
 @dataclass(frozen=True)
-class LinkParams:
-    radio_range: float = 15.0  # m; at and beyond this distance nothing is heard (loss 1)
-    base_loss: float = 0.02  # packet-loss probability at short range with a clear line of sight
-    wall_loss: float = 0.3  # loss probability added by each wall crossed (independently)
-    fade_start: float = 0.8  # fraction of radio_range where the signal starts fading linearly
-
-    def __post_init__(self):
-        if not self.radio_range > 0.0:
-            raise ValueError(f"LinkParams.radio_range must be > 0 m, got {self.radio_range}")
-        for name in ("base_loss", "wall_loss"):
-            v = getattr(self, name)
-            if not 0.0 <= v <= 1.0:
-                raise ValueError(f"LinkParams.{name} must be a probability in [0, 1], got {v}")
-        if not 0.0 <= self.fade_start <= 1.0:
-            raise ValueError(f"LinkParams.fade_start must be in [0, 1], got {self.fade_start}")
+class LinkParams(Params):
+    radio_range_m: float = positive(15.0)  # at and beyond this distance nothing is heard (loss 1)
+    base_loss: float = fraction(0.02)  # packet-loss probability at short range in line of sight
+    wall_loss: float = fraction(0.3)  # loss probability added by each wall crossed (independently)
+    fade_start: float = fraction(0.8)  # fraction of radio_range_m where the signal starts fading
 
 
 def walls_crossed(p: np.ndarray, q: np.ndarray, walls: np.ndarray) -> np.ndarray:
@@ -87,12 +79,12 @@ def pairwise_walls_crossed(positions: np.ndarray, walls: np.ndarray) -> np.ndarr
 def link_loss(distance: np.ndarray, walls: np.ndarray, params: LinkParams) -> np.ndarray:
     """Packet-loss probability in [0, 1] for distances (m) and wall counts of the same shape."""
     distance = np.asarray(distance, float)
-    r0 = params.fade_start * params.radio_range
-    if params.radio_range > r0:
-        fade = np.clip((params.radio_range - distance) / (params.radio_range - r0), 0.0, 1.0)
+    r0 = params.fade_start * params.radio_range_m
+    if params.radio_range_m > r0:
+        fade = np.clip((params.radio_range_m - distance) / (params.radio_range_m - r0), 0.0, 1.0)
     else:
-        fade = (distance < params.radio_range).astype(float)
-    fade = np.where(distance >= params.radio_range, 0.0, fade)
+        fade = (distance < params.radio_range_m).astype(float)
+    fade = np.where(distance >= params.radio_range_m, 0.0, fade)
     passing = (1.0 - params.base_loss) * (1.0 - params.wall_loss) ** np.asarray(walls) * fade
     return np.clip(1.0 - passing, 0.0, 1.0)
 

@@ -16,7 +16,7 @@ interpolated to scans that have no reference pose of their own (linear in x, y a
 unwrapped heading; clamped at the ends); ``odom_origins`` is each segment's T_world_odom.
 
 Radio: the link table of the reference positions with no walls (the log has no floor plan).
-Sight: robot i sees robot j within ``PeerParams.max_range`` when i's own beam towards j
+Sight: robot i sees robot j within ``PeerParams.max_range_m`` when i's own beam towards j
 reaches at least as far as j (the log's scan stands in for a floor plan). The robots are
 not in each other's scans: each segment was logged at another time.
 """
@@ -24,7 +24,7 @@ not in each other's scans: each segment was logged at another time.
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -39,22 +39,15 @@ from worldsim.carmen import (
     read_carmen,
     split_log,
 )
-from worldsim.radio import LinkParams, link_table
-from worldsim.sensors import OdometryParams, PeerParams, detections
+from worldsim.params import WorldParams
+from worldsim.radio import link_table
+from worldsim.sensors import detections
 from worldsim.world import TickOutput, forced_loss, link_rows
 
 
 @dataclass(frozen=True)
-class ReplayParams:
-    peers: PeerParams = field(default_factory=PeerParams)
-    link: LinkParams = field(default_factory=LinkParams)
-    robot_radius: float = 0.25  # m, a beam reaching this close to a peer counts as reaching it
-    cuts: tuple = ()  # chaos: (robot a, robot b, from s, until s): no radio between a and b then
-
-
-@dataclass(frozen=True)
-class _Params:
-    tick: float  # s, the median scan period (what --speed paces by on average)
+class Pacing:
+    tick_s: float  # the median scan period (what --speed paces by on average)
 
 
 def reference_at(log: CarmenLog, t_s: np.ndarray) -> np.ndarray:
@@ -96,7 +89,7 @@ class LogReplay:
     """``robot_ids`` play ``log`` cut into ``len(robot_ids)`` segments; ``rng`` drives the
     detector noise. ``step`` returns a ``TickOutput`` with ``last`` set on the final tick."""
 
-    def __init__(self, log: CarmenLog, robot_ids, params: ReplayParams, rng: np.random.Generator):
+    def __init__(self, log: CarmenLog, robot_ids, params: WorldParams, rng: np.random.Generator):
         self.robot_ids = tuple(robot_ids)
         if len(set(self.robot_ids)) != len(self.robot_ids) or not self.robot_ids:
             raise ValueError(f"robot ids must be distinct and non-empty, got {self.robot_ids}")
@@ -109,11 +102,11 @@ class LogReplay:
                 f"{log.source}: {log.n_scans} scans are too few for {len(self.robot_ids)} robots"
             )
         self.scans_not_played = sum(s.n_scans for s in self.segments) - self.ticks * len(self.segments)
-        self.replay_params = params
+        self.world_params = params
         self.rng = rng
         first = self.segments[0].t_s
-        self.params = _Params(tick=float(np.median(np.diff(first[: self.ticks]))))
-        self._stamps = first[: self.ticks] - first[0] + self.params.tick
+        self.params = Pacing(tick_s=float(np.median(np.diff(first[: self.ticks]))))
+        self._stamps = first[: self.ticks] - first[0] + self.params.tick_s
         self._truth = [reference_at(s, s.t_s[: self.ticks]) for s in self.segments]
         self._origins = np.array([T_world_odom(s) for s in self.segments])
         self._angles = log.beam_angles()
@@ -144,8 +137,8 @@ class LogReplay:
                 odom=odom,
             )
             odometry[rid] = Odometry(robot=rid, seq=seq, stamp=stamp, pose=odom, twist=self._twist(s, k))
-        p = self.replay_params
-        sight = scan_line_of_sight(true, ranges, self._angles, p.robot_radius)
+        p = self.world_params
+        sight = scan_line_of_sight(true, ranges, self._angles, p.replay.robot_radius_m)
         for i, seen in enumerate(detections(true, sight, p.peers, self.rng)):
             peers[ids[i]] = PeerDetections(
                 robot=ids[i],
@@ -196,7 +189,7 @@ def load_replay_log(
     reference: str | None = None,
     poses_are_reference: bool = False,
     on_error: str = "fail",
-    odometry: OdometryParams = OdometryParams(),
+    params: WorldParams = WorldParams(),
     rng: np.random.Generator | None = None,
 ) -> tuple[CarmenLog, str]:
     """The log at ``path`` ready to replay, and a one-line note of where its odometry and
@@ -206,22 +199,22 @@ def load_replay_log(
       mit-csail.clf); its poses become the reference at the scans with identical ranges.
     - ``poses_are_reference``: the log itself is corrected (intel, fr-campus): its poses are
       the reference and the odometry is synthesized from their increments with seeded noise
-      (``rng``, the simulator's odometry model).
+      (``rng``, the simulator's odometry model, ``params.odometry``).
     - neither: the log's odometry stands in as the reference (scores then compare against
       raw odometry and mean little).
     Raises ``CarmenError`` naming the file and line of a malformed log."""
-    log = read_carmen(path, on_error=on_error)
+    log = read_carmen(path, on_error=on_error, params=params.replay.carmen)
     if poses_are_reference:
         if reference is not None:
             raise ValueError("give --reference or --poses-are-reference, not both")
         if rng is None:
             raise ValueError("synthetic odometry needs a seeded generator")
-        return from_corrected(log, odometry, rng), (
+        return from_corrected(log, params.odometry, rng), (
             "odometry SYNTHESIZED from the log's corrected poses plus seeded noise; "
             f"reference = {log.source}'s poses"
         )
     if reference is not None:
-        log = attach_reference(log, read_carmen(reference, on_error=on_error))
+        log = attach_reference(log, read_carmen(reference, on_error=on_error, params=params.replay.carmen))
         if len(log.reference.t_s) == 0:
             raise CarmenError(f"{reference}: no scan matches a scan of {path}")
         return log, (

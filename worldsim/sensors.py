@@ -2,15 +2,15 @@
 
 - Laser: a planar scanner at the robot's centre (beams counter-clockwise, robot frame x
   forward), hitting walls and other robots; Gaussian range noise on returns, beams without
-  a return read ``range_max``. It fires once per world tick (0.1 s, 10 Hz by default).
+  a return read ``range_max_m``. It fires once per world tick (0.1 s, 10 Hz by default).
 - Wheel odometry: the odometry motion model of Thrun, Burgard and Fox (Probabilistic
   Robotics, table 5.6): the true motion of each tick is decomposed into (rot1, trans, rot2),
   each perturbed by zero-mean Gaussian noise with variances
   ``alpha1*rot1^2 + alpha2*trans^2``, ``alpha3*trans^2 + alpha4*(rot1^2 + rot2^2)`` and
   ``alpha1*rot2^2 + alpha2*trans^2``, then integrated into the odom-frame pose. As in ROS
   AMCL, the variances use rotations taken modulo pi (so reversing is not a half turn) and
-  treat a tick with less than ``min_translation`` of travel as a turn in place.
-- Peer detector: range and bearing of every other robot within ``max_range`` in line of
+  treat a tick with less than ``min_translation_m`` of travel as a turn in place.
+- Peer detector: range and bearing of every other robot within ``max_range_m`` in line of
   sight (no wall crossed, the radio model's crossing kernel), with small Gaussian noise.
 """
 
@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from protocol.params import Params, at_least, non_negative, positive, within
 from worldsim.lidar import cast_rays
 from worldsim.radio import pairwise_walls_crossed
 
@@ -30,28 +31,19 @@ def _wrap(a):
 
 
 @dataclass(frozen=True)
-class LaserParams:
-    fov: float = math.pi  # rad, field of view centred on the heading (180 deg)
-    n_beams: int = 181  # beams, evenly spaced from -fov/2 to +fov/2 (1 deg apart)
-    range_max: float = 10.0  # m, beams with no return within it read range_max
-    range_noise_std: float = 0.02  # m, std of the Gaussian noise added to each return
-
-    def __post_init__(self):
-        if not (
-            0.0 < self.fov <= 2.0 * math.pi
-            and self.n_beams >= 2
-            and self.range_max > 0.0
-            and self.range_noise_std >= 0.0
-        ):
-            raise ValueError(f"bad LaserParams {self}")
+class LaserParams(Params):
+    fov_rad: float = within(math.pi, 0.0, 2.0 * math.pi, lo_open=True)  # field of view about the heading
+    n_beams: int = at_least(181, 2)  # beams, evenly spaced across the field of view (1 deg apart)
+    range_max_m: float = positive(10.0)  # beams with no return within it read range_max_m
+    range_noise_std_m: float = non_negative(0.02)  # std of the Gaussian noise added to each return
 
     @property
     def angle_min(self) -> float:
-        return -self.fov / 2.0
+        return -self.fov_rad / 2.0
 
     @property
     def angle_increment(self) -> float:
-        return self.fov / (self.n_beams - 1)
+        return self.fov_rad / (self.n_beams - 1)
 
     def beam_angles(self) -> np.ndarray:
         """Beam directions (rad, robot frame) float [n_beams]."""
@@ -59,28 +51,23 @@ class LaserParams:
 
 
 @dataclass(frozen=True)
-class OdometryParams:
-    alpha1: float = 0.005  # rad^2 rotation noise variance per rad^2 of rotation (~2 deg per 90 deg turn)
-    alpha2: float = 0.005  # rad^2 rotation noise variance per m^2 of translation (~1 deg per m)
-    alpha3: float = 0.01  # m^2 translation noise variance per m^2 of translation (~2 % of distance)
-    alpha4: float = 0.001  # m^2 translation noise variance per rad^2 of rotation
-    min_translation: float = 0.01  # m per tick below which the variances treat motion as a turn in place
+class OdometryParams(Params):
+    """The odometry motion model's noise (Probabilistic Robotics, table 5.6)."""
 
-    def __post_init__(self):
-        if min(self.alpha1, self.alpha2, self.alpha3, self.alpha4, self.min_translation) < 0.0:
-            raise ValueError(f"OdometryParams must be >= 0, got {self}")
+    alpha1: float = non_negative(0.005)  # rad^2 rotation variance per rad^2 of rotation (~2 deg per 90 deg)
+    alpha2: float = non_negative(0.005)  # rad^2 rotation variance per m^2 of translation (~1 deg per m)
+    alpha3: float = non_negative(0.01)  # m^2 translation variance per m^2 of translation (~2 % of distance)
+    alpha4: float = non_negative(0.001)  # m^2 translation variance per rad^2 of rotation
+    min_translation_m: float = non_negative(0.01)  # per tick; less travel counts as a turn in place
 
 
 @dataclass(frozen=True)
-class PeerParams:
-    max_range: float = 10.0  # m, robots farther away are not detected; the laser's range,
-    # as the thesis's robots are 'visible' within sensor range (4.1)
-    range_noise_std: float = 0.05  # m, std of the range noise
-    bearing_noise_std: float = 0.02  # rad, std of the bearing noise
-
-    def __post_init__(self):
-        if not (self.max_range > 0.0 and self.range_noise_std >= 0.0 and self.bearing_noise_std >= 0.0):
-            raise ValueError(f"bad PeerParams {self}")
+class PeerParams(Params):
+    # robots farther away are not detected; the laser's range, as the thesis's robots are
+    # 'visible' within sensor range (4.1)
+    max_range_m: float = positive(10.0)
+    range_noise_std_m: float = non_negative(0.05)  # std of the range noise
+    bearing_noise_std_rad: float = non_negative(0.02)  # std of the bearing noise
 
 
 def laser_ranges(
@@ -93,10 +80,10 @@ def laser_ranges(
 ) -> np.ndarray:
     """One scan (float32 [n_beams], m) from true ``pose`` (x, y, theta; world frame) among
     ``walls`` [m, 4] and the other robots' centres [k, 2] (circles of ``robot_radius``)."""
-    true = cast_rays(pose, params.beam_angles(), params.range_max, walls, other_positions, robot_radius)
-    noise = rng.standard_normal(params.n_beams) * params.range_noise_std
-    hit = true < params.range_max
-    ranges = np.where(hit, np.clip(true + noise, 0.0, params.range_max), params.range_max)
+    true = cast_rays(pose, params.beam_angles(), params.range_max_m, walls, other_positions, robot_radius)
+    noise = rng.standard_normal(params.n_beams) * params.range_noise_std_m
+    hit = true < params.range_max_m
+    ranges = np.where(hit, np.clip(true + noise, 0.0, params.range_max_m), params.range_max_m)
     return ranges.astype(np.float32)
 
 
@@ -121,7 +108,7 @@ def odometry_step(
     trans = np.hypot(dx, dy)
     rot1 = np.where(trans > 1e-12, _wrap(np.arctan2(dy, dx) - a[:, 2]), 0.0)
     rot2 = _wrap(b[:, 2] - a[:, 2] - rot1)
-    moving = trans >= params.min_translation
+    moving = trans >= params.min_translation_m
     r1 = np.where(moving, np.minimum(np.abs(rot1), np.abs(_wrap(rot1 - np.pi))), 0.0)
     r2 = np.where(
         moving, np.minimum(np.abs(rot2), np.abs(_wrap(rot2 - np.pi))), np.abs(_wrap(b[:, 2] - a[:, 2]))
@@ -155,7 +142,7 @@ def detect_peers(
     poses: np.ndarray, walls: np.ndarray, params: PeerParams, rng: np.random.Generator
 ) -> list[list[tuple[int, float, float]]]:
     """For each robot i, ``[(j, range m, bearing rad in i's frame), ...]`` of the robots j
-    within ``max_range`` with no wall on the straight line between them (true poses [n, 3])."""
+    within ``max_range_m`` with no wall on the straight line between them (true poses [n, 3])."""
     poses = np.asarray(poses, float).reshape(-1, 3)
     return detections(poses, pairwise_walls_crossed(poses[:, :2], walls) == 0, params, rng)
 
@@ -170,9 +157,9 @@ def detections(
     distance = np.hypot(delta[..., 0], delta[..., 1])
     bearing = np.arctan2(delta[..., 1], delta[..., 0]) - poses[:, None, 2]
     noise = rng.standard_normal((n, n, 2))
-    visible = (distance <= params.max_range) & ~np.eye(n, dtype=bool) & line_of_sight
-    ranges = np.maximum(distance + params.range_noise_std * noise[..., 0], 0.0)
-    bearings = _wrap(bearing + params.bearing_noise_std * noise[..., 1])
+    visible = (distance <= params.max_range_m) & ~np.eye(n, dtype=bool) & line_of_sight
+    ranges = np.maximum(distance + params.range_noise_std_m * noise[..., 0], 0.0)
+    bearings = _wrap(bearing + params.bearing_noise_std_rad * noise[..., 1])
     return [
         [(int(j), float(ranges[i, j]), float(bearings[i, j])) for j in np.nonzero(visible[i])[0]]
         for i in range(n)

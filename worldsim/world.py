@@ -12,7 +12,7 @@ plan, ids, params and seed give identical outputs.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -27,34 +27,10 @@ from protocol.messages import (
     TruthFrame,
 )
 from worldsim.floorplan import FloorPlan, starts_for
-from worldsim.physics import Physics, PhysicsParams
-from worldsim.radio import LinkParams, link_table
-from worldsim.sensors import (
-    LaserParams,
-    OdometryParams,
-    PeerParams,
-    detect_peers,
-    laser_ranges,
-    odometry_step,
-)
-
-
-@dataclass(frozen=True)
-class WorldParams:
-    tick: float = 0.1  # s of sim time per step = the laser period (10 Hz)
-    substeps: int = 4  # physics steps per tick
-    physics: PhysicsParams = field(default_factory=PhysicsParams)
-    laser: LaserParams = field(default_factory=LaserParams)
-    odometry: OdometryParams = field(default_factory=OdometryParams)
-    peers: PeerParams = field(default_factory=PeerParams)
-    link: LinkParams = field(default_factory=LinkParams)
-    cuts: tuple = ()  # chaos: (robot a, robot b, from s, until s): no radio between a and b then
-
-    def __post_init__(self):
-        if not self.tick > 0.0 or self.substeps < 1:
-            raise ValueError(
-                f"WorldParams needs tick > 0 s and substeps >= 1, got {self.tick}, {self.substeps}"
-            )
+from worldsim.params import WorldParams
+from worldsim.physics import Physics
+from worldsim.radio import link_table
+from worldsim.sensors import detect_peers, laser_ranges, odometry_step
 
 
 @dataclass(frozen=True)
@@ -140,11 +116,11 @@ class World:
                 raise ValueError(f"command for unknown robot {rid!r}")
             cmd[self._index[rid]] = (v, w)
         p = self.params
-        self.physics.step(cmd, p.tick, p.substeps)
+        self.physics.step(cmd, p.tick_s, p.substeps)
         before, self._true = self._true, self.physics.poses()
-        self._odom, twist = odometry_step(self._odom, before, self._true, p.tick, p.odometry, self.rng)
+        self._odom, twist = odometry_step(self._odom, before, self._true, p.tick_s, p.odometry, self.rng)
         self.seq += 1
-        self.sim_time = self.seq * p.tick
+        self.sim_time = self.seq * p.tick_s
         return self._sense(twist, in_flight or {})
 
     def _sense(self, twist: np.ndarray, in_flight: dict) -> TickOutput:
@@ -154,7 +130,7 @@ class World:
         for i, rid in enumerate(ids):
             others = np.delete(xy, i, axis=0)
             ranges = laser_ranges(
-                self._true[i], others, self._walls, p.laser, p.physics.robot_radius, self.rng
+                self._true[i], others, self._walls, p.laser, p.physics.robot_radius_m, self.rng
             )
             odom = tuple(float(v) for v in self._odom[i])
             scans[rid] = LaserScan(
@@ -163,7 +139,7 @@ class World:
                 stamp=stamp,
                 angle_min=p.laser.angle_min,
                 angle_increment=p.laser.angle_increment,
-                range_max=p.laser.range_max,
+                range_max=p.laser.range_max_m,
                 ranges=ranges,
                 odom=odom,
             )

@@ -12,7 +12,8 @@ from agent.core.slam.step import slam_step
 from orchestrator.outputs import write_json
 from worldsim.bench import bench_world
 from worldsim.floorplan import load_world
-from worldsim.world import World, WorldParams
+from worldsim.params import WorldParams
+from worldsim.world import World
 
 
 def record_scans(world: str, n_scans: int, seed: int):

@@ -26,7 +26,8 @@ from protocol import codec
 from protocol.peer import Beacon
 from protocol.se2 import compose, inverse
 from worldsim.floorplan import FloorPlan
-from worldsim.world import World, WorldParams
+from worldsim.params import WorldParams
+from worldsim.world import World
 
 
 @dataclass(frozen=True)

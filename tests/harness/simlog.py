@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 
 from worldsim.floorplan import load_world
-from worldsim.world import World, WorldParams
+from worldsim.params import WorldParams
+from worldsim.world import World
 
 T0 = 1_134_864_629.5  # s, a Unix-time start like the raw MIT log's
 
@@ -19,7 +20,7 @@ T0 = 1_134_864_629.5  # s, a Unix-time start like the raw MIT log's
 def record_log(path: Path, ticks: int, seed: int = 0, command=(0.35, 0.25)) -> np.ndarray:
     """Write ``ticks`` FLASER lines to ``path``; returns the true poses [ticks, 3] (world)."""
     world = World(load_world("area1"), ["r1"], WorldParams(), np.random.default_rng(seed))
-    range_max = world.params.laser.range_max
+    range_max = world.params.laser.range_max_m
     lines, poses = (
         [
             "# recorded from the clusterslam simulator",

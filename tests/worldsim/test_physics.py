@@ -19,10 +19,10 @@ def _drive(physics, command, seconds, tick=0.1, substeps=4):
 
 @pytest.mark.parametrize("speed", [0.5, 3.0])
 def test_a_robot_driven_into_a_wall_stops_at_contact(speed):
-    params = PhysicsParams(max_speed=speed, max_accel=10.0)
+    params = PhysicsParams(max_speed_mps=speed, max_accel_mps2=10.0)
     physics = Physics(BOX, [[5.0, 5.0, 0.0]], params)
     pose = _drive(physics, (speed, 0.0), 12.0)
-    assert pose[0, 0] == pytest.approx(10.0 - params.robot_radius, abs=0.02)
+    assert pose[0, 0] == pytest.approx(10.0 - params.robot_radius_m, abs=0.02)
     assert abs(pose[0, 1] - 5.0) < 0.01
 
 
@@ -42,7 +42,9 @@ def test_two_robots_driving_head_on_stop_at_contact():
 
 
 def test_speed_and_acceleration_limits():
-    params = PhysicsParams(max_speed=0.5, max_turn_rate=1.5, max_accel=1.0, max_turn_accel=4.0)
+    params = PhysicsParams(
+        max_speed_mps=0.5, max_turn_rate_radps=1.5, max_accel_mps2=1.0, max_turn_accel_radps2=4.0
+    )
     substep = 0.1 / 4  # positions lag the velocity by at most one substep
     physics = Physics(BOX, [[2.0, 5.0, 0.0]], params)
     # 5 m/s asked: accelerate at 1 m/s^2 for 0.5 s (0.125 m), then 0.5 m/s for 1.5 s (0.75 m)

@@ -55,7 +55,7 @@ def test_pairwise_walls_crossed_is_symmetric_with_zero_diagonal():
 
 
 def test_loss_is_base_loss_nearby_and_one_beyond_range():
-    params = LinkParams(radio_range=15.0, base_loss=0.05, wall_loss=0.3, fade_start=0.8)
+    params = LinkParams(radio_range_m=15.0, base_loss=0.05, wall_loss=0.3, fade_start=0.8)
     pos = np.array([[0.0, 20.0], [3.0, 20.0], [0.0, 36.0]])  # no wall anywhere near
     distance, crossed, loss = link_table(pos, ONE_WALL, params)
     assert distance[0, 1] == pytest.approx(3.0) and distance[0, 2] == pytest.approx(16.0)
@@ -65,7 +65,7 @@ def test_loss_is_base_loss_nearby_and_one_beyond_range():
 
 
 def test_each_wall_multiplies_the_pass_probability():
-    params = LinkParams(radio_range=15.0, base_loss=0.1, wall_loss=0.25, fade_start=1.0)
+    params = LinkParams(radio_range_m=15.0, base_loss=0.1, wall_loss=0.25, fade_start=1.0)
     pos = np.array([[1.0, 5.0], [6.0, 5.0], [9.0, 5.0]])
     _, crossed, loss = link_table(pos, TWO_WALLS, params)
     assert loss[0, 1] == pytest.approx(1 - 0.9 * 0.75)
@@ -75,7 +75,7 @@ def test_each_wall_multiplies_the_pass_probability():
 
 
 def test_fade_is_linear_between_fade_start_and_range():
-    params = LinkParams(radio_range=10.0, base_loss=0.0, wall_loss=0.5, fade_start=0.6)
+    params = LinkParams(radio_range_m=10.0, base_loss=0.0, wall_loss=0.5, fade_start=0.6)
     d = np.array([5.0, 6.0, 8.0, 9.0, 10.0, 12.0])
     loss = link_loss(d, np.zeros(6, int), params)
     assert loss == pytest.approx([0.0, 0.0, 0.5, 0.75, 1.0, 1.0])
@@ -98,7 +98,7 @@ def test_forced_loss_overrides_only_the_given_ordered_pairs():
 @pytest.mark.parametrize(
     "kwargs, field",
     [
-        ({"radio_range": 0.0}, "radio_range"),
+        ({"radio_range_m": 0.0}, "radio_range_m"),
         ({"base_loss": 1.5}, "base_loss"),
         ({"wall_loss": -0.1}, "wall_loss"),
         ({"fade_start": math.nan}, "fade_start"),

@@ -7,7 +7,8 @@ import pytest
 
 from protocol.se2 import between, compose
 from tests.harness.simlog import T0, record_log
-from worldsim.replay import LogReplay, ReplayParams, load_replay_log, reference_at, scan_line_of_sight
+from worldsim.params import WorldParams
+from worldsim.replay import LogReplay, load_replay_log, reference_at, scan_line_of_sight
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +28,7 @@ def test_one_robot_plays_every_scan_with_the_log_timing_and_truth(recorded):
     path, truth = recorded
     log, note = load_replay_log(str(path), poses_are_reference=True, rng=np.random.default_rng(3))
     assert "SYNTHESIZED" in note and log.odometry_synthetic
-    replay = LogReplay(log, ["r1"], ReplayParams(), np.random.default_rng(0))
+    replay = LogReplay(log, ["r1"], WorldParams(), np.random.default_rng(0))
     outs = _play(replay)
     assert replay.ticks == 120 and outs[-1].last and not any(o.last for o in outs[:-1])
     with pytest.raises(ValueError, match="end"):
@@ -53,7 +54,7 @@ def test_one_robot_plays_every_scan_with_the_log_timing_and_truth(recorded):
 def test_two_robots_play_segments_in_their_own_frames(recorded):
     path, truth = recorded
     log, _ = load_replay_log(str(path), poses_are_reference=True, rng=np.random.default_rng(3))
-    replay = LogReplay(log, ["r1", "r2"], ReplayParams(), np.random.default_rng(0))
+    replay = LogReplay(log, ["r1", "r2"], WorldParams(), np.random.default_rng(0))
     outs = _play(replay)
     assert replay.ticks == 60 and replay.scans_not_played == 0
     first = outs[0]

@@ -20,7 +20,7 @@ NO_NOISE = OdometryParams(alpha1=0.0, alpha2=0.0, alpha3=0.0, alpha4=0.0)
 
 
 def test_laser_geometry_other_robots_and_no_return_beams():
-    exact = LaserParams(range_noise_std=0.0)
+    exact = LaserParams(range_noise_std_m=0.0)
     angles = exact.beam_angles()
     assert len(angles) == 181 and angles[0] == pytest.approx(-math.pi / 2)
     assert angles[1] - angles[0] == pytest.approx(math.radians(1.0))
@@ -30,7 +30,7 @@ def test_laser_geometry_other_robots_and_no_return_beams():
     assert r[135] == pytest.approx(5.0 * math.sqrt(2), rel=1e-6)
     r = laser_ranges((5.0, 5.0, 0.0), np.array([[7.0, 5.0]]), BOX, exact, 0.25, np.random.default_rng(0))
     assert r[90] == pytest.approx(1.75)
-    short = LaserParams(range_max=3.0)  # noisy, but no beam returns
+    short = LaserParams(range_max_m=3.0)  # noisy, but no beam returns
     r = laser_ranges((5.0, 5.0, 0.3), np.empty((0, 2)), BOX, short, 0.25, np.random.default_rng(0))
     assert (r == 3.0).all()
 
@@ -39,12 +39,12 @@ def test_laser_noise_has_the_configured_spread():
     params = LaserParams()
     rng = np.random.default_rng(1)
     pose = (3.0, 4.0, 0.7)
-    truth = laser_ranges(pose, np.empty((0, 2)), BOX, LaserParams(range_noise_std=0.0), 0.25, rng)
+    truth = laser_ranges(pose, np.empty((0, 2)), BOX, LaserParams(range_noise_std_m=0.0), 0.25, rng)
     errors = np.array(
         [laser_ranges(pose, np.empty((0, 2)), BOX, params, 0.25, rng) - truth for _ in range(100)]
     )
     assert abs(errors.mean()) < 0.001
-    assert errors.std() == pytest.approx(params.range_noise_std, rel=0.05)
+    assert errors.std() == pytest.approx(params.range_noise_std_m, rel=0.05)
 
 
 def _random_trajectory(rng, n_robots, n_steps):
@@ -114,7 +114,7 @@ def test_peer_detection_respects_range_and_walls():
             [1.0, 8.0, 0.0],
         ]
     )  # 3: behind the wall from 0
-    exact = PeerParams(max_range=5.0, range_noise_std=0.0, bearing_noise_std=0.0)
+    exact = PeerParams(max_range_m=5.0, range_noise_std_m=0.0, bearing_noise_std_rad=0.0)
     seen = detect_peers(poses, walls, exact, np.random.default_rng(0))
     assert [j for j, _, _ in seen[0]] == [1]
     assert [j for j, _, _ in seen[1]] == [0, 2, 3]  # 5 m is still in range

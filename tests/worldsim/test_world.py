@@ -9,8 +9,9 @@ from protocol import codec
 from protocol.messages import LaserScan, LinkRow, Odometry, PeerDetections, TruthFrame
 from protocol.se2 import compose
 from worldsim.floorplan import load_world
+from worldsim.params import WorldParams
 from worldsim.sensors import OdometryParams
-from worldsim.world import World, WorldParams
+from worldsim.world import World
 
 IDS = ("r1", "r2", "r3")
 
@@ -96,7 +97,8 @@ def test_link_rows_tell_the_frames_in_flight():
     import numpy as np
 
     from worldsim.floorplan import load_world
-    from worldsim.world import World, WorldParams
+    from worldsim.params import WorldParams
+    from worldsim.world import World
 
     w = World(load_world("area1"), ["r1", "r2"], WorldParams(), np.random.default_rng(0))
     out = w.step({}, {"r1": {"r2": 4}})
@@ -108,7 +110,8 @@ def test_a_cut_silences_the_pair_only_while_it_lasts():
     import numpy as np
 
     from worldsim.floorplan import load_world
-    from worldsim.world import World, WorldParams
+    from worldsim.params import WorldParams
+    from worldsim.world import World
 
     w = World(
         load_world("area1"),

@@ -91,10 +91,10 @@ def recording(robot: str):
     for k in range(1, N_SCANS + 1):
         pose = true_pose(robot, k)
         ranges = cast_rays(
-            pose, LASER.beam_angles(), LASER.range_max, WALLS, true_pose(other, k)[None, :2], 0.25
+            pose, LASER.beam_angles(), LASER.range_max_m, WALLS, true_pose(other, k)[None, :2], 0.25
         )
-        hit = ranges < LASER.range_max
-        ranges[hit] += rng.normal(0.0, LASER.range_noise_std, hit.sum())
+        hit = ranges < LASER.range_max_m
+        ranges[hit] += rng.normal(0.0, LASER.range_noise_std_m, hit.sum())
         odom = tuple(float(v) for v in compose(inverse(ORIGINS[robot]), pose))
         scan = LaserScan(
             robot,
@@ -102,8 +102,8 @@ def recording(robot: str):
             round(0.1 * k, 6),
             LASER.angle_min,
             LASER.angle_increment,
-            LASER.range_max,
-            np.minimum(ranges, LASER.range_max).astype(np.float32),
+            LASER.range_max_m,
+            np.minimum(ranges, LASER.range_max_m).astype(np.float32),
             odom,
         )
         seen = (sighting(robot, other, k),)

@@ -25,7 +25,7 @@ from worldsim.sensors import LaserParams, PeerParams
 
 LASER = LaserParams()
 BEAMS = LASER.beam_angles()
-RANGE_MAX = LASER.range_max
+RANGE_MAX = LASER.range_max_m
 ROBOT_RADIUS = 0.25
 PARAMS = PeerLocParams()
 AREA1 = load_world("area1").walls
@@ -44,7 +44,7 @@ MAPPING_POSES = (
 def scan(walls, pose, rng, robots=()):
     ranges = cast_rays(pose, BEAMS, RANGE_MAX, walls, np.array(robots, float).reshape(-1, 2), ROBOT_RADIUS)
     hit = ranges < RANGE_MAX
-    ranges[hit] += rng.normal(0.0, LASER.range_noise_std, hit.sum())
+    ranges[hit] += rng.normal(0.0, LASER.range_noise_std_m, hit.sum())
     return np.minimum(ranges, RANGE_MAX)
 
 
@@ -94,12 +94,12 @@ def meeting(
         for pose, o in zip(scanned, odom, strict=True)
     ]
     delta = np.array(B_world[:2], float) - np.array(A_world[:2], float)
-    range_m = math.hypot(delta[0], delta[1]) + rng.normal(0.0, peer.range_noise_std)
+    range_m = math.hypot(delta[0], delta[1]) + rng.normal(0.0, peer.range_noise_std_m)
     bearing = float(
-        wrap(math.atan2(delta[1], delta[0]) - A_world[2] + rng.normal(0.0, peer.bearing_noise_std))
+        wrap(math.atan2(delta[1], delta[0]) - A_world[2] + rng.normal(0.0, peer.bearing_noise_std_rad))
     )
     seen_by_B = float(
-        wrap(math.atan2(-delta[1], -delta[0]) - B_world[2] + rng.normal(0.0, peer.bearing_noise_std))
+        wrap(math.atan2(-delta[1], -delta[0]) - B_world[2] + rng.normal(0.0, peer.bearing_noise_std_rad))
     )
     T_a_A = compose(inverse(T_world_map), np.array(A_world, float))
     T_a_B_true = compose(inverse(T_world_map), np.array(B_world, float))

@@ -1,0 +1,47 @@
+"""Every knob of the world process, in one tree (the ``world`` section of a params file):
+the simulation's tick, physics and sensors, the radio model and its chaos cuts, how a
+replayed log plays, and the process's own timing."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from protocol.params import Params, at_least, nested, positive
+from worldsim.carmen import CarmenParams
+from worldsim.physics import PhysicsParams
+from worldsim.radio import LinkParams
+from worldsim.sensors import LaserParams, OdometryParams, PeerParams
+
+
+@dataclass(frozen=True)
+class ReplayParams(Params):
+    """How a replayed log plays (``worldsim.replay``); its odometry noise, when synthesized,
+    is the simulator's (``WorldParams.odometry``)."""
+
+    robot_radius_m: float = positive(0.25)  # a beam reaching this close to a peer counts as reaching it
+    carmen: CarmenParams = nested(CarmenParams)  # how the log is read
+
+
+@dataclass(frozen=True)
+class ProcessParams(Params):
+    """The world process's own timing (``worldsim.process``), in wall seconds."""
+
+    republish_period_s: float = positive(1.0)  # lockstep: re-publish the waiting tick this often
+    poll_s: float = positive(0.05)  # longest sleep between checks of the stop flag
+    lag_report_s: float = positive(10.0)  # lockstep: log the agents waited for this often
+    logged_bad_messages: int = at_least(5, 0)  # bad messages logged in full, then every 100th
+
+
+@dataclass(frozen=True)
+class WorldParams(Params):
+    tick_s: float = positive(0.1)  # sim time per step = the laser period (10 Hz)
+    substeps: int = at_least(4, 1)  # physics steps per tick
+    physics: PhysicsParams = nested(PhysicsParams)
+    laser: LaserParams = nested(LaserParams)
+    odometry: OdometryParams = nested(OdometryParams)
+    peers: PeerParams = nested(PeerParams)
+    link: LinkParams = nested(LinkParams)
+    # chaos: (robot a, robot b, from s, until s): no radio between a and b then
+    cuts: tuple[tuple[str, str, float, float], ...] = ()
+    replay: ReplayParams = nested(ReplayParams)
+    process: ProcessParams = nested(ProcessParams)
