@@ -5,10 +5,11 @@ relations inside its segment's time span)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from orchestrator.scoring.params import ScoringParams
 from orchestrator.scoring.relations import (
     Relations,
     read_relations,
@@ -16,12 +17,11 @@ from orchestrator.scoring.relations import (
     relations_from_reference,
 )
 from orchestrator.scoring.trajectory import align_se2
+from protocol.run import RunParams
 from protocol.se2 import transform_points
 from worldsim.carmen import ReferenceTrajectory, split_log
+from worldsim.params import WorldParams
 from worldsim.replay import load_replay_log
-
-TIME_MATCH_S = 1e-4  # a log time and a reference time this close are the same scan, s
-MIN_PLACEMENT_POSES = 10  # reference poses a map placement is fitted to, at least
 
 
 @dataclass(frozen=True)
@@ -33,25 +33,29 @@ class ReplayTruth:
     note: str
     scans: int
     relations: Relations | None = None  # from a relations file, or None: built from the reference
+    score: ScoringParams = field(default_factory=ScoringParams)  # time matching, placement, relations
 
     @classmethod
-    def load(cls, cfg) -> "ReplayTruth":
+    def load(cls, run: RunParams, world: WorldParams, score: ScoringParams) -> "ReplayTruth":
         """The same log preparation the replay process does (raises CarmenError early)."""
+        source = run.replay
         log, note = load_replay_log(
-            cfg.log,
-            reference=cfg.reference,
-            on_error=cfg.on_error,
-            poses_are_reference=cfg.poses_are_reference,
-            rng=np.random.default_rng(cfg.seed),
+            source.log,
+            reference=source.reference or None,
+            on_error=source.on_error,
+            poses_are_reference=source.poses_are_reference,
+            params=world,
+            rng=np.random.default_rng(run.seed),
         )
-        segments = split_log(log, cfg.robots)
-        ids = [f"r{i}" for i in range(1, cfg.robots + 1)]
-        relations = read_relations(cfg.relations) if cfg.relations else None
+        segments = split_log(log, run.robots)
+        ids = run.robot_ids
+        relations = read_relations(source.relations) if source.relations else None
         return cls(
             references={rid: s.reference for rid, s in zip(ids, segments, strict=True)},
             note=note,
             scans=log.n_scans,
             relations=relations,
+            score=score,
         )
 
     def errors(self, robot: str, t_s: np.ndarray, poses: np.ndarray) -> dict | None:
@@ -62,7 +66,8 @@ class ReplayTruth:
             return None
         relations = self.relations_of(robot)
         try:
-            return {**relation_errors(relations, t_s, poses).as_dict(), "relations": relations.source}
+            errors = relation_errors(relations, t_s, poses, self.score.lookup)
+            return {**errors.as_dict(), "relations": relations.source}
         except ValueError:  # fewer than two relations covered by the estimate
             return None
 
@@ -77,12 +82,13 @@ class ReplayTruth:
         scan with a reference pose) carries the odometry's drift until then (mit-csail's first
         half: 13 s of turning on the spot, 11.5 deg), and the SLAM's heading drift before its
         first loop closure turns the whole map (2 deg on intel's second half). With fewer
-        than ``MIN_PLACEMENT_POSES`` matched scans, ``T_world_odom``."""
+        than ``score.min_placement_poses`` matched scans, ``T_world_odom``."""
         ref = self.references[robot]
         t_s = np.asarray(t_s, float)
-        k = np.clip(np.searchsorted(t_s, ref.t_s - TIME_MATCH_S), 0, max(len(t_s) - 1, 0))
-        matched = (np.abs(t_s[k] - ref.t_s) <= TIME_MATCH_S) if len(t_s) else np.zeros(len(ref.t_s), bool)
-        if matched.sum() < MIN_PLACEMENT_POSES:
+        tolerance_s = self.score.time_match_s
+        k = np.clip(np.searchsorted(t_s, ref.t_s - tolerance_s), 0, max(len(t_s) - 1, 0))
+        matched = (np.abs(t_s[k] - ref.t_s) <= tolerance_s) if len(t_s) else np.zeros(len(ref.t_s), bool)
+        if matched.sum() < self.score.min_placement_poses:
             return np.asarray(T_world_odom, float), "the odometry frame (too few referenced scans to fit)"
         est_xy, ref_xy = np.asarray(poses, float)[k[matched], :2], ref.poses[matched, :2]
         T = align_se2(est_xy, ref_xy)
@@ -97,7 +103,9 @@ class ReplayTruth:
         from its reference."""
         ref = self.references[robot]
         if self.relations is None:
-            return relations_from_reference(ref.t_s, ref.poses, source=f"built from {ref.source}")
+            return relations_from_reference(
+                ref.t_s, ref.poses, self.score.relations, source=f"built from {ref.source}"
+            )
         r = self.relations
         inside = (np.minimum(r.t1_s, r.t2_s) >= ref.t_s[0]) & (np.maximum(r.t1_s, r.t2_s) <= ref.t_s[-1])
         return Relations(r.t1_s[inside], r.t2_s[inside], r.T_1_2[inside], r.kind[inside], r.source)

@@ -15,10 +15,8 @@ from orchestrator.scoring import trajectory as scoring
 from protocol import se2
 from protocol.grid import CLAMP_LOGODDS, GridGeometry, occupancy_int8
 from protocol.messages import MapSnapshot
+from protocol.params import as_dict
 from worldsim.floorplan import FloorPlan, truth_raster
-
-TRUTH_RESOLUTION = 0.05  # m per cell of the scoring raster
-COVERAGE_TARGETS = ("0.9", "0.95")
 
 
 def snapshot_geometry(s: MapSnapshot) -> GridGeometry:
@@ -28,8 +26,8 @@ def snapshot_geometry(s: MapSnapshot) -> GridGeometry:
 class Scorer:
     """Ground truth of one floor plan, for scoring maps (world frame)."""
 
-    def __init__(self, plan: FloorPlan):
-        self.raster = truth_raster(plan, TRUTH_RESOLUTION)
+    def __init__(self, plan: FloorPlan, resolution_m: float):
+        self.raster = truth_raster(plan, resolution_m)
         rows, cols = np.nonzero(self.raster.reachable_free)
         self.free_xy = self.raster.geometry.center_of(rows, cols)
 
@@ -161,13 +159,25 @@ def robot_tracks(observer, ids, final_trajectories) -> dict[str, Tracks]:
     return out
 
 
+def json_params(table):
+    """A params table for JSON, which has no infinity: an infinite value is written "inf" or
+    "-inf" (the run folder's params.toml keeps it as a number)."""
+    if isinstance(table, dict):
+        return {k: json_params(v) for k, v in table.items()}
+    if isinstance(table, list):
+        return [json_params(v) for v in table]
+    if isinstance(table, float) and math.isinf(table):
+        return "inf" if table > 0 else "-inf"
+    return table
+
+
 def finite_or_none(x):
     return None if x is None or (isinstance(x, float) and not math.isfinite(x)) else x
 
 
 def build_report(
     *,
-    cfg,
+    params,
     plan_name,
     ids,
     observer,
@@ -185,6 +195,7 @@ def build_report(
     ``replay`` (ReplayTruth) scores trajectories by the relation-based error instead. A
     robot's trajectory figures score ``tracks[rid].scored`` (its final trajectory, the pose
     graph's last solution, when it answered), the ``*_online`` ones its belief at each scan."""
+    run = params.run
     t_s, frac = coverage
     per_robot = {}
     for rid in ids:
@@ -241,16 +252,19 @@ def build_report(
     rep = {
         "world": plan_name,
         "robots": ids,
-        "seed": cfg.seed,
-        "timing": "lockstep" if cfg.lockstep else f"speed x{cfg.speed:g}",
+        "seed": run.seed,
+        "timing": "lockstep" if run.lockstep else f"speed x{run.speed:g}",
         "sim_time_s": sim_time,
         "wall_time_s": wall_time_s,
         "stop_reason": stop_reason,
         "coverage": {"t_s": t_s, "fraction": frac},
-        "time_to_coverage_s": {k: scoring.time_to_fraction(t_s, frac, float(k)) for k in COVERAGE_TARGETS},
+        "time_to_coverage_s": {
+            f"{k:g}": scoring.time_to_fraction(t_s, frac, k) for k in params.score.coverage_targets
+        },
         "per_robot": per_robot,
-        "mode": cfg.mode,
-        "merges": merges_mod.score_merges(reports, origins, sent),
+        "mode": params.agent.meeting.mode,
+        "params": json_params(as_dict(params)),
+        "merges": merges_mod.score_merges(reports, origins, sent, params.score),
         "clusters": merges_mod.score_clusters(history, ids),
         "exit_codes": exit_codes,
         "pids": pids,
@@ -262,7 +276,7 @@ def build_report(
     }
     if replay is not None:
         rep["replay"] = {
-            "log": cfg.log,
+            "log": run.replay.log,
             "scans": replay.scans,
             "source": replay.note,
             "time": "trajectories/*.tum carry the log's timestamps",

@@ -39,7 +39,7 @@ from pathlib import Path
 
 import tomli_w
 
-SECTIONS = ("run", "world", "agent", "bench")  # the top-level tables of a params file
+SECTIONS = ("run", "world", "agent", "score", "bench")  # the top-level tables of a params file
 
 
 class ParamsError(ValueError):
@@ -143,6 +143,11 @@ def _optional(tp) -> tuple[object, bool]:
     return tp, False
 
 
+def _is_tree(tp) -> bool:
+    """Whether ``tp`` is a nested params dataclass (a table in a file)."""
+    return isinstance(tp, type) and dataclasses.is_dataclass(tp)
+
+
 def _type_name(tp) -> str:
     if tp is float:
         return "a number"
@@ -152,7 +157,7 @@ def _type_name(tp) -> str:
         return "true or false"
     if tp is str:
         return "a string"
-    if isinstance(tp, type) and issubclass(tp, Params):
+    if _is_tree(tp):
         return f"a table of {tp.__name__}"
     if typing.get_origin(tp) is tuple:
         return "a list"
@@ -224,7 +229,7 @@ def _converted(value, tp, where: str):
     inner, optional = _optional(tp)
     if value is None and optional:
         return None
-    if isinstance(inner, type) and issubclass(inner, Params):
+    if _is_tree(inner):
         if not isinstance(value, Mapping):
             raise ParamsError(f"{where}: expected {_type_name(inner)}, got {value!r}")
         return overlaid(inner(), value, where)
@@ -286,7 +291,7 @@ def overlaid(params: Params, values: Mapping, where: str = "") -> Params:
             raise ParamsError(f"{path}: no such field in {cls.__name__}{_suggestion(str(key), names)}")
         tp, _ = _optional(hints[key])
         current = getattr(params, key)
-        if isinstance(tp, type) and issubclass(tp, Params) and isinstance(current, Params):
+        if _is_tree(tp) and dataclasses.is_dataclass(current):
             if not isinstance(value, Mapping):
                 raise ParamsError(f"{path}: expected {_type_name(tp)}, got {value!r}")
             changes[key] = overlaid(current, value, path)
@@ -312,12 +317,7 @@ def _tuple_of_params(tp):
     """The item class of ``tuple[SomeParams, ...]``, else None."""
     if typing.get_origin(tp) is tuple:
         args = typing.get_args(tp)
-        if (
-            len(args) == 2
-            and args[1] is Ellipsis
-            and isinstance(args[0], type)
-            and issubclass(args[0], Params)
-        ):
+        if len(args) == 2 and args[1] is Ellipsis and isinstance(args[0], type) and _is_tree(args[0]):
             return args[0]
     return None
 
@@ -334,7 +334,7 @@ def as_dict(params: Params) -> dict:
 
 
 def _plain(value):
-    if isinstance(value, Params):
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
         return as_dict(value)
     if isinstance(value, tuple):
         return [_plain(v) for v in value]
@@ -400,3 +400,44 @@ def choices_of(cls, name: str) -> tuple:
     """The values field ``name`` of ``cls`` allows (``one_of``)."""
     f = next(f for f in dataclasses.fields(cls) if f.name == name)
     return f.metadata["bound"].choices
+
+
+@dataclasses.dataclass(frozen=True)
+class FieldInfo:
+    """What a tree says about one of its fields: the annotated ``type`` (inside ``X | None``),
+    its ``bound`` (None without one) and its current ``value``."""
+
+    type: object
+    bound: Bound | None
+    value: object
+
+
+def field_info(tree: Mapping[str, Params] | Params, path: str) -> FieldInfo:
+    """The field at dotted ``path`` of ``tree`` (a params object, or sections by name)."""
+    parts = path.split(".")
+    node = tree[parts[0]] if isinstance(tree, Mapping) else getattr(tree, parts[0])
+    parts = parts[1:] if isinstance(tree, Mapping) else parts
+    if not parts:
+        raise KeyError(f"{path} names a section, not a field")
+    for name in parts[:-1]:
+        node = getattr(node, name)
+    f = next((f for f in dataclasses.fields(node) if f.name == parts[-1]), None)
+    if f is None:
+        raise KeyError(f"{type(node).__name__} has no field {parts[-1]!r} ({path})")
+    return FieldInfo(_optional(_hints(type(node))[f.name])[0], f.metadata.get("bound"), getattr(node, f.name))
+
+
+def load_sections(path, roots: Mapping[str, Params]) -> dict[str, Params]:
+    """``roots`` (section name -> its params) with the file at ``path`` overlaid, section by
+    section; the file's other sections are left for the processes that own them."""
+    table = read_params_file(path)
+    out = {}
+    for name, root in roots.items():
+        section = table.get(name, {})
+        if not isinstance(section, Mapping):
+            raise ParamsError(f"{path}: {name}: expected a table")
+        try:
+            out[name] = overlaid(root, section, name)
+        except ParamsError as err:
+            raise ParamsError(f"{path}: {err}") from None
+    return out

@@ -8,9 +8,7 @@ other. The figure that matters is ``sim_per_wall``: simulated seconds per wall-c
 
 from __future__ import annotations
 
-import argparse
 import math
-import sys
 import time
 
 import numpy as np
@@ -30,11 +28,11 @@ def wander_commands(robot_ids, sim_time: float, phases: np.ndarray) -> dict:
     }
 
 
-def bench_world(n_robots: int, sim_seconds: float, seed: int, world: str = "area2") -> dict:
+def bench_world(n_robots: int, sim_seconds: float, seed: int, world: str, params: WorldParams) -> dict:
     """Time ``sim_seconds`` of ``n_robots`` in ``world``; returns the figures as a dict."""
     ids = [f"r{i}" for i in range(1, n_robots + 1)]
     rng = np.random.default_rng(seed)
-    w = World(load_world(world), ids, WorldParams(), rng)
+    w = World(load_world(world), ids, params, rng)
     phases = rng.uniform(0.0, 2.0 * math.pi, n_robots)
     ticks = max(1, int(round(sim_seconds / w.params.tick_s)))
     payload_bytes = 0
@@ -56,23 +54,3 @@ def bench_world(n_robots: int, sim_seconds: float, seed: int, world: str = "area
         "sim_per_wall": w.sim_time / wall,
         "bytes_per_sim_second": payload_bytes / w.sim_time,
     }
-
-
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python3 -m worldsim.bench", description=__doc__)
-    p.add_argument("--robots", type=int, nargs="+", default=[2, 8, 16])
-    p.add_argument("--sim-seconds", type=float, default=20.0)
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--world", default="area2")
-    args = p.parse_args(argv)
-    for n in args.robots:
-        r = bench_world(n, args.sim_seconds, args.seed, args.world)
-        print(
-            f"{r['world']} {n:3d} robots: {r['sim_per_wall']:6.1f} sim s per wall s "
-            f"({r['ms_per_tick']:.2f} ms per tick, {r['bytes_per_sim_second'] / 1e3:.0f} kB per sim s)"
-        )
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -18,6 +18,7 @@ in the loop on the main thread.
 from __future__ import annotations
 
 import argparse
+import math
 import signal
 import sys
 import threading
@@ -27,68 +28,63 @@ import numpy as np
 import zenoh
 
 from protocol import codec
-from protocol.argtypes import link_cut, positive, probability
+from protocol.argtypes import link_cut
+from protocol.flags import Flag, add_flags, add_params_argument, with_flags
 from protocol.keys import Keys
-from protocol.messages import MAX_ROBOTS, Stop, VelocityCommand
+from protocol.messages import Stop, VelocityCommand
 from protocol.net import liveliness_change, locators, open_session
+from protocol.params import load_sections
+from protocol.run import RUN_FLAGS, RunParams
 from worldsim.floorplan import FloorPlanError, load_world
-from worldsim.params import WorldParams
-from worldsim.radio import LinkParams
+from worldsim.params import ProcessParams, WorldParams
 from worldsim.replay import LogReplay, load_replay_log
-from worldsim.sensors import PeerParams
 from worldsim.world import World
 
-REPUBLISH_PERIOD_S = 1.0  # lockstep: re-publish the current tick this often while waiting
-POLL_S = 0.05  # longest sleep between checks of the stop flag
-LAG_REPORT_S = 10.0  # lockstep: log the agents we wait for this often
-LOGGED_BAD_MESSAGES = 5  # log the first few bad messages, then every 100th
+WORLD_FLAGS = {
+    f.name: f
+    for f in (
+        Flag(
+            "--radio-loss",
+            "world.link.base_loss",
+            "packet loss of every radio link at short range in line of sight (walls and distance add to it)",
+            metavar="P",
+        ),
+        Flag("--radio-range", "world.link.radio_range_m", "radio range in metres", metavar="M"),
+        Flag(
+            "--sight-range",
+            "world.peers.max_range_m",
+            "range at which robots see each other in line of sight (the laser's)",
+            metavar="M",
+        ),
+        Flag(
+            "--cut",
+            "world.cuts",
+            "chaos: no radio between robots A and B from FROM to UNTIL sim seconds (repeatable)",
+            metavar="A:B:FROM:UNTIL",
+            parse=link_cut,
+            repeat=True,
+        ),
+    )
+}
+# the run's flags the world takes: what it plays, the fleet, the seed, the pacing, the limits
+RUN_FLAGS_OF_WORLD = tuple(
+    RUN_FLAGS[name]
+    for name in (
+        "--world",
+        "--log",
+        "--reference",
+        "--poses-are-reference",
+        "--on-error",
+        "--robots",
+        "--seed",
+        "--max-sim-time",
+        "--ready-timeout",
+    )
+)
+PACING_FLAGS = (RUN_FLAGS["--speed"], RUN_FLAGS["--lockstep"])
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--world",
-        default="area1",
-        metavar="NAME|FILE",
-        help="built-in world (area1, area2), a floor-plan .json or a ROS map .yaml (default area1)",
-    )
-    p.add_argument(
-        "--log", metavar="FILE", help="replay this CARMEN log (plain or gzip) instead of simulating a world"
-    )
-    p.add_argument(
-        "--reference",
-        metavar="FILE",
-        help="with --log: a SLAM-corrected log of the same run, its poses the reference",
-    )
-    p.add_argument(
-        "--poses-are-reference",
-        action="store_true",
-        help="with --log: the log's poses are corrected; synthesize odometry from them plus seeded noise",
-    )
-    p.add_argument(
-        "--on-error",
-        choices=("fail", "skip"),
-        default="fail",
-        help="with --log: a malformed line stops the replay (fail, the default) or is skipped and counted",
-    )
-    p.add_argument(
-        "--robots",
-        type=positive(int),
-        default=2,
-        metavar="N",
-        help="number of robots, ids r1..rN (default 2)",
-    )
-    p.add_argument(
-        "--seed", type=int, default=1, metavar="S", help="seed of starts and sensor noise (default 1)"
-    )
-    mode = p.add_mutually_exclusive_group()
-    mode.add_argument(
-        "--speed", type=positive(float), default=1.0, metavar="X", help="run X times real time (default 1)"
-    )
-    mode.add_argument(
-        "--lockstep",
-        action="store_true",
-        help="advance a tick only when every alive agent has answered the previous one",
-    )
     p.add_argument(
         "--run", required=True, metavar="RUN_ID", help="run id: the key prefix shared with the agents"
     )
@@ -107,54 +103,32 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="zenoh endpoint to listen on (default tcp/127.0.0.1:0, OS-chosen port)",
     )
     p.add_argument(
-        "--radio-loss",
-        type=probability,
-        default=LinkParams.base_loss,
-        metavar="P",
-        help=f"packet loss of every radio link at short range in line of sight "
-        f"(default {LinkParams.base_loss}; walls and distance add to it)",
-    )
-    p.add_argument(
-        "--radio-range",
-        type=positive(float),
-        default=LinkParams.radio_range_m,
-        metavar="M",
-        help=f"radio range in metres (default {LinkParams.radio_range_m:g})",
-    )
-    p.add_argument(
-        "--sight-range",
-        type=positive(float),
-        default=PeerParams.max_range_m,
-        metavar="M",
-        help=f"range of the peer detector in line of sight (default {PeerParams.max_range_m:g} m)",
-    )
-    p.add_argument(
-        "--cut",
-        type=link_cut,
-        action="append",
-        default=[],
-        metavar="A:B:FROM:UNTIL",
-        help="chaos: no radio between robots A and B from FROM to UNTIL sim seconds (repeatable)",
-    )
-    p.add_argument(
-        "--max-sim-time",
-        type=positive(float),
-        default=3600.0,
-        metavar="SEC",
-        help="stop after this much sim time (default 3600 s)",
-    )
-    p.add_argument(
         "--await-observer",
         action="store_true",
         help="also wait for the observer's liveliness token before the first tick",
     )
-    p.add_argument(
-        "--ready-timeout",
-        type=positive(float),
-        default=60.0,
-        metavar="SEC",
-        help="give up if the agents are not all up after this many seconds (default 60)",
-    )
+    add_params_argument(p)
+    roots = default_sections()
+    add_flags(p, RUN_FLAGS_OF_WORLD, roots)
+    add_flags(p.add_mutually_exclusive_group(), PACING_FLAGS, roots)
+    add_flags(p, WORLD_FLAGS.values(), roots)
+
+
+def default_sections() -> dict:
+    """The world's sections of a params file, at their defaults."""
+    return {"run": RunParams(), "world": WorldParams()}
+
+
+def world_argv(run_id: str, connect: list[str], params_file, await_observer: bool = False) -> list[str]:
+    """The command line of the world of run ``run_id`` whose params are in ``params_file``."""
+    return [
+        "--run",
+        run_id,
+        *(a for ep in connect for a in ("--connect", ep)),
+        "--params",
+        str(params_file),
+        *(["--await-observer"] if await_observer else []),
+    ]
 
 
 def _log(text: str) -> None:
@@ -165,8 +139,9 @@ class Inputs:
     """What zenoh callbacks hand to the loop: latest command and highest answered tick per
     robot, the alive set, the stop flag. ``wake`` is set on every change."""
 
-    def __init__(self, robot_ids):
+    def __init__(self, robot_ids, logged_bad_messages: int):
         self.robot_ids = set(robot_ids)
+        self.logged_bad_messages = logged_bad_messages
         self.lock = threading.Lock()
         self.wake = threading.Event()
         self.stop = threading.Event()
@@ -181,7 +156,7 @@ class Inputs:
         with self.lock:
             self.bad_messages += 1
             n = self.bad_messages
-        if n <= LOGGED_BAD_MESSAGES or n % 100 == 0:
+        if n <= self.logged_bad_messages or n % 100 == 0:
             _log(f"bad message #{n}: {what}")
 
     def on_cmd(self, sample) -> None:
@@ -273,7 +248,7 @@ class Outlets:
             pub.undeclare()
 
 
-def _wait_ready(inputs: Inputs, names, timeout_s: float) -> bool:
+def _wait_ready(inputs: Inputs, names, timeout_s: float, poll_s: float) -> bool:
     deadline = time.monotonic() + timeout_s
     while not inputs.stop.is_set():
         if not inputs.missing(names):
@@ -281,12 +256,12 @@ def _wait_ready(inputs: Inputs, names, timeout_s: float) -> bool:
         left = deadline - time.monotonic()
         if left <= 0:
             return False
-        inputs.wake.wait(min(left, POLL_S))
+        inputs.wake.wait(min(left, poll_s))
         inputs.wake.clear()
     return True
 
 
-def _lockstep_wait(inputs: Inputs, outlets: Outlets, payloads, seq: int) -> None:
+def _lockstep_wait(inputs: Inputs, outlets: Outlets, payloads, seq: int, timing: ProcessParams) -> None:
     """Block until every alive agent answered ``seq`` (or stop), re-publishing meanwhile."""
     last_publish = last_report = t0 = time.monotonic()
     while not inputs.stop.is_set():
@@ -295,14 +270,14 @@ def _lockstep_wait(inputs: Inputs, outlets: Outlets, payloads, seq: int) -> None
         if answered and all(s >= seq for s in answered.values()):
             return
         now = time.monotonic()
-        if now - last_publish >= REPUBLISH_PERIOD_S:
+        if now - last_publish >= timing.republish_period_s:
             outlets.publish(payloads)
             last_publish = now
-        if now - last_report >= LAG_REPORT_S:
+        if now - last_report >= timing.lag_report_s:
             waiting = sorted(r for r, s in answered.items() if s < seq) or ["any agent (none alive)"]
             _log(f"tick {seq}: waiting {now - t0:.0f} s for {', '.join(waiting)}")
             last_report = now
-        inputs.wake.wait(POLL_S)
+        inputs.wake.wait(timing.poll_s)
 
 
 def in_flight(commands: list[VelocityCommand], tick: int, robot_ids) -> dict[str, dict[str, int]]:
@@ -320,7 +295,10 @@ def in_flight(commands: list[VelocityCommand], tick: int, robot_ids) -> dict[str
     return out
 
 
-def _tick_loop(world: World, inputs: Inputs, outlets: Outlets, args) -> None:
+def _tick_loop(world: World, inputs: Inputs, outlets: Outlets, run: RunParams, timing: ProcessParams) -> None:
+    """Step the world until stopped: at the end of a log, at ``run.max_sim_time_s`` (a
+    simulation), paced by ``run.lockstep`` or ``run.speed``."""
+    max_sim_time_s = math.inf if run.replay.log else run.max_sim_time_s
     next_tick = time.monotonic()
     commands: dict = {}
     while not inputs.stop.is_set():
@@ -331,22 +309,22 @@ def _tick_loop(world: World, inputs: Inputs, outlets: Outlets, args) -> None:
         payloads = outlets.encode(out)
         outlets.publish(payloads)
         if out.last:
-            if args.lockstep:  # the agents act on the last scan before the replay stops
-                _lockstep_wait(inputs, outlets, payloads, out.seq)
+            if run.lockstep:  # the agents act on the last scan before the replay stops
+                _lockstep_wait(inputs, outlets, payloads, out.seq, timing)
             inputs.request_stop("end of the log")
             break
-        if out.stamp >= args.max_sim_time - 1e-9:
-            inputs.request_stop(f"sim time limit {args.max_sim_time:g} s")
+        if out.stamp >= max_sim_time_s - 1e-9:
+            inputs.request_stop(f"sim time limit {max_sim_time_s:g} s")
             break
-        if args.lockstep:
-            _lockstep_wait(inputs, outlets, payloads, out.seq)
+        if run.lockstep:
+            _lockstep_wait(inputs, outlets, payloads, out.seq, timing)
         else:
-            next_tick += (out.stamp - before) / args.speed
+            next_tick += (out.stamp - before) / run.speed
             while not inputs.stop.is_set():
                 left = next_tick - time.monotonic()
                 if left <= 0:
                     break
-                inputs.stop.wait(min(left, POLL_S))
+                inputs.stop.wait(min(left, timing.poll_s))
             next_tick = max(next_tick, time.monotonic())  # behind: go on, no catch-up burst
         commands, _ = inputs.snapshot()
 
@@ -363,39 +341,41 @@ def _install_signals(inputs: Inputs):
 
 def run(args) -> int:
     """Run the world until stopped; 0 on a clean stop, 1 if agents never came up, 2 on bad input."""
-    robot_ids = [f"r{i}" for i in range(1, args.robots + 1)]
     try:
-        if args.robots > MAX_ROBOTS:
-            raise ValueError(f"--robots {args.robots}: at most {MAX_ROBOTS}")
         keys = Keys(args.run)
-        link = LinkParams(radio_range_m=args.radio_range, base_loss=args.radio_loss)
-        peers = PeerParams(max_range_m=args.sight_range)
-        params = WorldParams(link=link, cuts=tuple(args.cut), peers=peers)
-        rng = np.random.default_rng(args.seed)
-        if args.log:
+        sections = default_sections()
+        if args.params is not None:
+            sections = load_sections(args.params, sections)
+        sections = with_flags(sections, args, (*RUN_FLAGS_OF_WORLD, *PACING_FLAGS, *WORLD_FLAGS.values()))
+        run_params, params = sections["run"], sections["world"]
+        robot_ids = run_params.robot_ids
+        source = run_params.replay
+        rng = np.random.default_rng(run_params.seed)
+        if source.log:
             log, note = load_replay_log(
-                args.log,
-                reference=args.reference,
-                on_error=args.on_error,
-                poses_are_reference=args.poses_are_reference,
+                source.log,
+                reference=source.reference or None,
+                on_error=source.on_error,
+                poses_are_reference=source.poses_are_reference,
+                params=params,
                 rng=rng,
             )
             world = LogReplay(log, robot_ids, params, rng)
-            name = f"replay of {args.log} ({world.ticks} ticks; {note}"
+            name = f"replay of {source.log} ({world.ticks} ticks; {note}"
             name += (
                 f"; {log.skipped_lines} bad lines skipped: {'; '.join(log.errors)})"
                 if log.skipped_lines
                 else ")"
             )
         else:
-            plan = load_world(args.world)
+            plan = load_world(run_params.world)
             world = World(plan, robot_ids, params, rng)
             name = plan.name
         session = open_session(listen=args.listen or ["tcp/127.0.0.1:0"], connect=args.connect)
-    except (FloorPlanError, ValueError) as e:
+    except (FloorPlanError, ValueError) as e:  # ParamsError and CarmenError too
         print(f"clusterslam world: error: {e}", file=sys.stderr)
         return 2
-    inputs = Inputs(robot_ids)
+    inputs = Inputs(robot_ids, params.process.logged_bad_messages)
     old_handlers = _install_signals(inputs)
     declared = []
     outlets = None
@@ -408,21 +388,21 @@ def run(args) -> int:
         ]
         declared.append(session.liveliness().declare_token(keys.alive("world")))
         _log(
-            f"{name}, robots {robot_ids[0]}..{robot_ids[-1]}, seed {args.seed}, "
-            f"{'lockstep' if args.lockstep else f'speed x{args.speed:g}'}, "
+            f"{name}, robots {robot_ids[0]}..{robot_ids[-1]}, seed {run_params.seed}, "
+            f"{'lockstep' if run_params.lockstep else f'speed x{run_params.speed:g}'}, "
             f"listening on {', '.join(locators(session))}"
         )
         needed = robot_ids + (["observer"] if args.await_observer else [])
-        if not _wait_ready(inputs, needed, args.ready_timeout):
+        if not _wait_ready(inputs, needed, run_params.ready_timeout_s, params.process.poll_s):
             print(
-                f"clusterslam world: error: after {args.ready_timeout:g} s still no liveliness "
+                f"clusterslam world: error: after {run_params.ready_timeout_s:g} s still no liveliness "
                 f"token from: {', '.join(inputs.missing(needed))}",
                 file=sys.stderr,
             )
             return 1
         if not inputs.stop.is_set():
             _log("all agents up, starting")
-            _tick_loop(world, inputs, outlets, args)
+            _tick_loop(world, inputs, outlets, run_params, params.process)
         _log(
             f"stopped at tick {world.seq} (sim time {world.sim_time:.1f} s): {inputs.stop_reason}; "
             f"{inputs.bad_messages} bad messages"

@@ -31,7 +31,6 @@ from agent.core.meeting.coordinator import cluster_view, meeting_init, run_merge
 from agent.core.meeting.params import params_for_mode
 from agent.core.meeting.radio_gate import RadioGate
 from agent.core.robot import (
-    RobotParams,
     agent_tick,
     robot_finished,
     robot_init,
@@ -39,9 +38,10 @@ from agent.core.robot import (
     robot_trajectory,
     take_job_results,
 )
+from agent.params import AgentParams
 from agent.shell.peer_radio import PeerRadio
 from protocol import codec
-from protocol.argtypes import positive
+from protocol.flags import Flag, add_flags, add_params_argument, with_flags
 from protocol.keys import Keys
 from protocol.messages import (
     MAX_TRAJECTORY,
@@ -56,15 +56,43 @@ from protocol.messages import (
     VelocityCommand,
 )
 from protocol.net import open_session
+from protocol.params import load_sections
+from protocol.run import RUN_FLAGS, RunParams, robot_seed
 from protocol.schema import ProtocolError
 
-PEER_WAIT_S = 0.5  # longest wait for a tick's peer detections once its scan is here, wall s
-LOCKSTEP_WAIT_S = 60.0  # the same in lockstep, where the world waits for us anyway: long enough
-# for any load, so a seed gives the same run; bounded, and said when it expires
-KEPT_TICKS = 32  # peer detections kept per tick, for the most recent ticks
-JOB_CLOSE_WAIT_S = 2.0  # at exit, how long a merge job still running is waited for, wall s
-SNAPSHOT_CELLS = 4_000_000  # a map this large is published every --map-every s; a larger one
-# proportionally less often (a snapshot costs ~25 ns per cell)
+AGENT_FLAGS = {
+    f.name: f
+    for f in (
+        Flag(
+            "--mode",
+            "agent.meeting.mode",
+            "map merging with peers: single (none), basic (Birk and Carpin: "
+            "search the whole transform space at every exchange), clustered (the thesis: localize the peer "
+            "first, search near the meeting point), global (radio contact, whole space by rotation "
+            "hypotheses and correlation, judged on evidence)",
+        ),
+        Flag(
+            "--alpha",
+            "agent.meeting.alpha",
+            "clustered mode: the merge gate's std is A grid cells around the meeting point",
+            metavar="A",
+        ),
+        Flag(
+            "--no-explore",
+            "agent.robot.drive",
+            "do not drive: SLAM and merging only, the robot is moved from outside (log replay)",
+            const=False,
+        ),
+        Flag(
+            "--no-peer-detector",
+            "agent.node.peer_detector",
+            "this robot has no peer detector: do not wait for a tick's peer detections",
+            const=False,
+        ),
+    )
+}
+# the run's own flags an agent takes (its seed derives from the run's and its id)
+RUN_FLAGS_OF_AGENT = tuple(RUN_FLAGS[name] for name in ("--seed", "--lockstep", "--map-every"))
 
 
 class Inbox:
@@ -118,8 +146,9 @@ class JobWorker:
     JobResult`` on one daemon thread, in the order given; ``take`` hands over the finished
     ones. A job that raises is re-raised by ``take``, as it would be had the loop run it."""
 
-    def __init__(self, run):
+    def __init__(self, run, close_wait_s: float):
         self._run = run
+        self._close_wait_s = close_wait_s
         self._todo: queue.SimpleQueue = queue.SimpleQueue()
         self._done: deque = deque()  # (job, result or exception); deque ends are thread-safe
         self._thread = threading.Thread(target=self._loop, name="merge-jobs", daemon=True)
@@ -140,7 +169,7 @@ class JobWorker:
 
     def close(self) -> None:
         self._todo.put(None)
-        self._thread.join(JOB_CLOSE_WAIT_S)
+        self._thread.join(self._close_wait_s)
 
     def _loop(self) -> None:
         while (job := self._todo.get()) is not None:
@@ -152,26 +181,16 @@ class JobWorker:
 
 
 class AgentNode:
-    def __init__(
-        self,
-        robot: str,
-        keys: Keys,
-        session,
-        params: RobotParams,
-        map_every_s: float,
-        peer_detector: bool = True,
-        mode: str = "single",
-        alpha: float = 7.0,
-        seed: int = 0,
-        lockstep: bool = False,
-        log=sys.stderr,
-    ):
+    """Robot ``robot``'s shell in run ``run`` (its params: seed, pacing, snapshot interval),
+    with the agent params ``params``."""
+
+    def __init__(self, robot: str, keys: Keys, session, params: AgentParams, run: RunParams, log=sys.stderr):
         self.robot, self.keys, self.session, self.log = robot, keys, session, log
         self.params = params
+        self.node_params = params.node
         self.state = robot_init()
-        self.map_every_s = map_every_s
-        self.peer_detector = peer_detector
-        self.tick_wait_s = LOCKSTEP_WAIT_S if lockstep else PEER_WAIT_S
+        self.map_every_s = run.snapshot_interval_s
+        self.tick_wait_s = params.node.lockstep_wait_s if run.lockstep else params.node.peer_wait_s
         self.inbox = Inbox()
         self.stopping = False
         self.last_seq: int | None = None
@@ -181,11 +200,13 @@ class AgentNode:
         self.bad = 0
         self.detections: dict[int, PeerDetections] = {}  # by tick, the most recent ticks
         self.link_rows: dict[int, LinkRow] = {}  # by tick, the most recent ticks
-        self.seed = seed
-        self.meeting_params = params_for_mode(mode, alpha)
-        self.meeting = meeting_init(robot, self.meeting_params, next_id=seed * 100_000)
+        self.seed = robot_seed(run.seed, robot)
+        mode = params.meeting.mode
+        self.meeting_params = params_for_mode(mode, params.meeting.alpha)
+        self.meeting = meeting_init(robot, self.meeting_params, next_id=self.seed * 100_000)
         self.job_cpu_ms: dict[int, float] = {}  # by job id, until its result is taken
-        self.jobs = None if lockstep or mode == "single" else JobWorker(self._run_job)
+        single = mode == "single"
+        self.jobs = None if run.lockstep or single else JobWorker(self._run_job, params.node.job_close_wait_s)
         s = session
         self._subs = [
             s.declare_subscriber(keys.scan(robot), self.inbox.callback("scan")),
@@ -207,7 +228,15 @@ class AgentNode:
         self.radio = (
             None
             if mode == "single"
-            else PeerRadio(robot, keys, s, self.inbox, RadioGate(), np.random.default_rng([seed, 1]), log=log)
+            else PeerRadio(
+                robot,
+                keys,
+                s,
+                self.inbox,
+                RadioGate(params.radio),
+                np.random.default_rng([self.seed, 1]),
+                log=log,
+            )
         )
         # Declared last: whoever sees this token can rely on the subscriptions above.
         self._token = s.liveliness().declare_token(keys.alive(robot))
@@ -245,13 +274,13 @@ class AgentNode:
                 m = self._decode(payload, cls)
                 if m is not None and m.robot == self.robot:
                     store[m.seq] = m
-            for seq in sorted(store)[:-KEPT_TICKS]:
+            for seq in sorted(store)[: -self.node_params.kept_ticks]:
                 del store[seq]
         if self.radio is not None and "radio" in queued:
             self.radio.file(queued["radio"])
 
     def _tick_ready(self, seq: int) -> bool:
-        if self.peer_detector and seq not in self.detections:
+        if self.node_params.peer_detector and seq not in self.detections:
             return False
         if self.radio is not None:
             return seq in self.link_rows and self.radio.missing(self.link_rows[seq]) == 0
@@ -265,7 +294,7 @@ class AgentNode:
         while not self._tick_ready(seq) and not self.stopping:
             left = deadline - time.monotonic()
             if left <= 0:
-                if self.tick_wait_s > PEER_WAIT_S:
+                if self.tick_wait_s > self.node_params.peer_wait_s:
                     print(
                         f"agent {self.robot}: tick {seq} still incomplete after {self.tick_wait_s:g} s; "
                         "going on without the rest (this run may not repeat)",
@@ -290,7 +319,7 @@ class AgentNode:
             self.radio.begin_tick(scan.seq)
             heard = self.radio.take(self.link_rows.get(scan.seq), scan.stamp)
         self.state, self.meeting, v, w, outgoing, jobs, events = agent_tick(
-            self.state, self.meeting, scan, detections, heard, self.params, self.meeting_params
+            self.state, self.meeting, scan, detections, heard, self.params.robot, self.meeting_params
         )
         if self.jobs is None:
             done = [(job, self._run_job(job)) for job in jobs]
@@ -320,12 +349,12 @@ class AgentNode:
 
     def _snapshot_due(self, stamp: float) -> bool:
         """A snapshot at the first scan of every interval of ``map_every_s`` s of the source's
-        clock, the interval stretched for maps above SNAPSHOT_CELLS (a campus-sized grid
+        clock, the interval stretched for maps above ``snapshot_cells`` (a campus-sized grid
         would otherwise cost more than its SLAM)."""
         if self.last_map_stamp is None:
             return True
         rows, cols = self.state.slam.map_geometry.shape
-        interval = self.map_every_s * max(1.0, rows * cols / SNAPSHOT_CELLS)
+        interval = self.map_every_s * max(1.0, rows * cols / self.node_params.snapshot_cells)
         return stamp // interval > self.last_map_stamp // interval
 
     def _report(self, e, cpu_ms: float) -> None:
@@ -376,7 +405,7 @@ class AgentNode:
     def _trajectory(self) -> Trajectory:
         """Solves the loops still waiting first (the end of a run asks for this before the
         final map, so the map is drawn at the same solution)."""
-        self.state = robot_finished(self.state, self.params)
+        self.state = robot_finished(self.state, self.params.robot)
         seqs, stamps, poses = (a[-MAX_TRAJECTORY:] for a in robot_trajectory(self.state))
         return Trajectory(self.robot, seqs, stamps, poses)
 
@@ -419,78 +448,45 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="ENDPOINT",
         help="zenoh endpoint to listen on (default tcp/127.0.0.1:0, OS-chosen port)",
     )
-    p.add_argument(
-        "--map-every",
-        type=float,
-        default=2.0,
-        metavar="SEC",
-        help="sim seconds between published map snapshots (default 2; maps above 4 M cells "
-        "proportionally less often)",
-    )
-    p.add_argument(
-        "--mode",
-        choices=["single", "basic", "clustered", "global"],
-        default="clustered",
-        help="map merging with peers: single (none), basic (Birk and Carpin), clustered (the thesis; "
-        "default), global (radio contact, whole-space search judged on evidence)",
-    )
-    p.add_argument(
-        "--alpha",
-        type=positive(float),
-        default=7.0,
-        metavar="A",
-        help="clustered mode: the merge gate's std is A grid cells around the meeting point (default 7)",
-    )
-    p.add_argument(
-        "--seed",
-        type=int,
-        default=0,
-        metavar="S",
-        help="seed of this agent's random draws (radio losses, merge search)",
-    )
-    p.add_argument(
-        "--no-explore",
-        action="store_true",
-        help="do not drive: SLAM and merging only, the robot is moved from outside (log replay)",
-    )
-    p.add_argument(
-        "--lockstep",
-        action="store_true",
-        help="the world runs in lockstep: wait for each tick's peer detections, link row and radio "
-        f"frames as long as it takes (up to {LOCKSTEP_WAIT_S:g} s), so a seed gives the same run "
-        f"under any load (default: at most {PEER_WAIT_S:g} s, to keep real time)",
-    )
-    p.add_argument(
-        "--no-peer-detector",
-        action="store_true",
-        help="this robot has no peer detector: do not wait for a tick's peer detections",
-    )
+    add_params_argument(p)
+    roots = default_sections()
+    add_flags(p, AGENT_FLAGS.values(), roots)
+    add_flags(p, RUN_FLAGS_OF_AGENT, roots)
+
+
+def default_sections() -> dict:
+    """The agent's sections of a params file, at their defaults."""
+    return {"run": RunParams(), "agent": AgentParams()}
+
+
+def agent_argv(robot: str, run_id: str, connect: list[str], params_file) -> list[str]:
+    """The command line of agent ``robot`` in run ``run_id`` whose params are in ``params_file``."""
+    return [
+        "--id",
+        robot,
+        "--run",
+        run_id,
+        *(a for ep in connect for a in ("--connect", ep)),
+        "--params",
+        str(params_file),
+    ]
 
 
 def run(args) -> int:
     try:
         keys = Keys(args.run)
         keys.scan(args.id)  # validates the robot id
-        if not args.map_every > 0:
-            raise ValueError("--map-every must be positive")
+        sections = default_sections()
+        if args.params is not None:
+            sections = load_sections(args.params, sections)
+        sections = with_flags(sections, args, (*AGENT_FLAGS.values(), *RUN_FLAGS_OF_AGENT))
         session = open_session(listen=args.listen or ["tcp/127.0.0.1:0"], connect=args.connect)
-    except ValueError as e:
+    except ValueError as e:  # ParamsError too
         print(f"clusterslam agent: error: {e}", file=sys.stderr)
         return 2
     node = None
     try:
-        node = AgentNode(
-            args.id,
-            keys,
-            session,
-            RobotParams(drive=not args.no_explore),
-            args.map_every,
-            peer_detector=not args.no_peer_detector,
-            mode=args.mode,
-            alpha=args.alpha,
-            seed=args.seed,
-            lockstep=args.lockstep,
-        )
+        node = AgentNode(args.id, keys, session, sections["agent"], sections["run"])
 
         def on_signal(signum, frame):
             node.stopping = True

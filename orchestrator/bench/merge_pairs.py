@@ -50,46 +50,21 @@ from agent.core.align import STRATEGIES
 from agent.core.align.global_search import PSEUDO_OCCUPANCY_VERDICT, GlobalSearchParams
 from orchestrator.bench import merge_replays
 from orchestrator.bench import slam_accuracy as bench_accuracy
+from orchestrator.bench.command import Bench
+from orchestrator.bench.params import BenchParams, MergePairsParams
 from orchestrator.outputs import write_json
+from orchestrator.params import FleetParams, write_bench_params
+from protocol.flags import Flag
 from protocol.grid import GridGeometry
+from protocol.run import RUN_FLAGS
 from protocol.se2 import transform_points, wrap
 
-DEFAULT_DATA = (
-    Path(__file__).resolve().parents[3] / "shared" / "datasets" / "map-merging" / "halmstad-robot-maps"
-)
 OCCUPIED_BELOW = 64  # a pixel darker than this is occupied
 FREE_ABOVE = 191  # ... brighter than this is free; in between (the maps' 127) unknown
 NO_PRIOR = {"clustered": "needs a MeetingPrior (the peer sighted and localized); there is no prior here"}
 # Params per strategy (the others run with their defaults): ``global`` judges these maps with
 # its pseudo-occupancy verdict (see ``global_search``: their walls carry clutter).
 BENCH_PARAMS = {"global": GlobalSearchParams(verdict=PSEUDO_OCCUPANCY_VERDICT)}
-
-
-@dataclass(frozen=True)
-class MergePairsParams:
-    """The bench's conventions and thresholds."""
-
-    resolution_m: float = 0.025  # nominal metres per pixel of the maps (see the module docstring), m
-    tolerance_px: float = 10.0  # a right proposal is within this of the truth at b's key-point centroid, px
-    tolerance_deg: float = 2.0  # ... and within this in heading, degrees
-    near_px: float = 40.0  # a near miss is within this, px
-    near_deg: float = 5.0  # ... and this, degrees
-    outlier_factor: float = 5.0  # a key-point pair is an outlier above this x the median residual
-    outlier_floor_px: float = 30.0  # ... and above this, px
-    wall_agreement_px: float = 2.0  # a wall pixel of b agrees when this close to a wall of a, px
-    seed: int = 0  # the strategies' generators are seeded (seed, pair index)
-
-    def __post_init__(self):
-        if not self.resolution_m > 0.0:
-            raise ValueError(f"MergePairsParams: resolution_m must be > 0, got {self.resolution_m}")
-        if not (0.0 < self.tolerance_px <= self.near_px and 0.0 < self.tolerance_deg <= self.near_deg):
-            raise ValueError("MergePairsParams: need 0 < tolerance <= near, in px and in degrees")
-        if not self.wall_agreement_px >= 0.0:
-            raise ValueError(
-                f"MergePairsParams: wall_agreement_px must be >= 0, got {self.wall_agreement_px}"
-            )
-        if not (self.outlier_factor > 1.0 and self.outlier_floor_px >= 0.0):
-            raise ValueError("MergePairsParams: need outlier_factor > 1 and outlier_floor_px >= 0")
 
 
 @dataclass(frozen=True)
@@ -491,32 +466,49 @@ def markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(args) -> int:
-    """CLI entry: ``args.data`` (Path or None: the shared Halmstad copy), ``args.out`` (Path
-    or None), optional ``args.strategies`` (list of names or None)."""
-    data = args.data if getattr(args, "data", None) is not None else DEFAULT_DATA
+def main(args, fleet: FleetParams, params: BenchParams) -> int:
+    """CLI entry: the Halmstad pairs in ``bench.merge_pairs.data``, then (when the logs are
+    there) two replayed halves of mit-csail and intel; ``args.out`` (Path or None)."""
+    bench = params.merge_pairs
     try:
-        report = run_merge_pairs(Path(data), getattr(args, "strategies", None), sys.stderr)
+        report = run_merge_pairs(Path(bench.data), list(bench.strategies), sys.stderr, bench.pairs)
     except (ValueError, OSError) as e:  # a folder not in the layout, an unreadable map
         print(f"clusterslam bench merge-pairs: error: {e}", file=sys.stderr)
         return 2
     table = markdown(report)
-    logs = bench_accuracy.DEFAULT_DATA
+    logs = Path(params.slam_accuracy.data)
     if all((logs / s.log).is_file() for s in bench_accuracy.LOGS if s.name in merge_replays.REPLAYED):
-        out = (
-            getattr(args, "out", None) or Path("runs") / f"bench-merge-pairs-{time.strftime('%Y%m%d-%H%M%S')}"
-        )
+        out = args.out or Path("runs") / f"bench-merge-pairs-{time.strftime('%Y%m%d-%H%M%S')}"
         names = [n for n in report["strategies"] if report["strategies"][n]["applicable"]]
-        report["replays"] = merge_replays.run_merge_replays(
-            logs, out, names, getattr(args, "seed", 1), sys.stderr
-        )
+        report["replays"] = merge_replays.run_merge_replays(fleet, logs, out, names, sys.stderr)
         table += "\n" + merge_replays.markdown(report["replays"])
     else:
         print(f"(no replayed pairs: the logs are not in {logs})", file=sys.stderr)
     print(table, end="")
-    if getattr(args, "out", None) is not None:
+    if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
         write_json(args.out / "report.json", report)
+        write_bench_params(args.out / "params.toml", fleet, params)
         (args.out / "table.md").write_text(table)
         print(f"figures written to {args.out / 'report.json'}", file=sys.stderr)
     return 0
+
+
+BENCH = Bench(
+    name="merge-pairs",
+    summary="merge strategies on real map pairs, no prior",
+    description="Every merge strategy on the Halmstad map pairs from no prior, scored against the annotated "
+    "key points; then mit-csail and intel replayed as two robots each and their final maps merged.",
+    flags=(
+        Flag("--data", "bench.merge_pairs.data", "a folder of maps in the Halmstad layout", metavar="DIR"),
+        Flag(
+            "--strategies",
+            "bench.merge_pairs.strategies",
+            "only these merge strategies",
+            metavar="NAME",
+            many=True,
+        ),
+        RUN_FLAGS["--seed"],
+    ),
+    main=main,
+)

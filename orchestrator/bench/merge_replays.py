@@ -23,9 +23,10 @@ import numpy as np
 from PIL import Image
 
 from agent.core.align import STRATEGIES
-from orchestrator.bench.slam_accuracy import LOGS, LogSpec
-from orchestrator.run import RunConfig, run_fleet
-from orchestrator.scoring.merges import FALSE_MERGE_M, FALSE_MERGE_RAD
+from orchestrator.bench.slam_accuracy import LOGS, LogSpec, replay_params
+from orchestrator.params import FleetParams
+from orchestrator.run import run_fleet
+from orchestrator.scoring.merges import is_false_merge
 from protocol.grid import GridGeometry
 from protocol.se2 import compose, inverse, transform_points, wrap
 from worldsim.rosmap import classify_pixels, parse_map_yaml
@@ -53,23 +54,11 @@ def error_at(T_est, T_true, pivot_b) -> tuple[float, float]:
     return float(np.hypot(*d)), abs(float(wrap(T_est[2] - T_true[2])))
 
 
-def replay_pair(spec: LogSpec, data: Path, out: Path, seed: int) -> dict:
+def replay_pair(base: FleetParams, spec: LogSpec, data: Path, out: Path) -> dict:
     """Replay ``spec`` as two robots; their final maps and the true T_r1_r2."""
-    cfg = RunConfig(
-        world="",
-        robots=2,
-        seed=seed,
-        lockstep=True,
-        speed=1.0,
-        max_sim_time=1e9,
-        until_coverage=None,
-        out=out,
-        mode="single",
-        log=str(data / spec.log),
-        reference=spec.reference_path(data),
-        poses_are_reference=spec.poses_are_reference,
+    run_fleet(
+        replay_params(base, spec, data, robots=2), out, progress=io.StringIO(), summary_out=io.StringIO()
     )
-    run_fleet(cfg, progress=io.StringIO(), summary_out=io.StringIO())
     rep = json.loads((out / "report.json").read_text())
     T = {rid: rep["per_robot"][rid]["T_world_map"] for rid in ("r1", "r2")}
     if None in T.values() or not all((out / "maps" / f"{rid}.yaml").is_file() for rid in T):
@@ -81,11 +70,11 @@ def replay_pair(spec: LogSpec, data: Path, out: Path, seed: int) -> dict:
     }
 
 
-def run_merge_replays(data: Path, out: Path, strategies, seed: int, log) -> dict:
+def run_merge_replays(base: FleetParams, data: Path, out: Path, strategies, log) -> dict:
     """Per replayed log and strategy: the proposal, its error, verdict and time."""
-    results = {}
+    results, seed = {}, base.run.seed
     for spec in (s for s in LOGS if s.name in REPLAYED):
-        pair = replay_pair(spec, data, out / "runs" / f"{spec.name}-2r", seed)
+        pair = replay_pair(base, spec, data, out / "runs" / f"{spec.name}-2r")
         (map_a, geom_a), (map_b, geom_b) = pair["maps"]
         rows, cols = np.nonzero(map_b >= 0)
         pivot_b = geom_b.center_of(rows, cols).mean(axis=0)
@@ -108,7 +97,7 @@ def run_merge_replays(data: Path, out: Path, strategies, seed: int, log) -> dict
                 continue
             elapsed, cpu = time.perf_counter() - start, time.process_time() - start_cpu
             e_m, e_rad = error_at(d.T_a_b, pair["T_true"], pivot_b)
-            right = e_m <= FALSE_MERGE_M and e_rad <= FALSE_MERGE_RAD
+            right = not is_false_merge(e_m, e_rad, base.score)
             entry["proposals"][name] = {
                 "accepted": bool(d.accepted),
                 "right": right,
@@ -124,7 +113,8 @@ def run_merge_replays(data: Path, out: Path, strategies, seed: int, log) -> dict
                 file=log,
             )
         results[spec.name] = entry
-    return {"right_within": {"m": FALSE_MERGE_M, "deg": math.degrees(FALSE_MERGE_RAD)}, "logs": results}
+    right_within = {"m": base.score.false_merge_m, "deg": base.score.false_merge_deg}
+    return {"right_within": right_within, "logs": results}
 
 
 def markdown(report: dict) -> str:

@@ -34,19 +34,23 @@ import io
 import json
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
+from orchestrator.bench.command import Bench
+from orchestrator.bench.params import BenchParams, SlamAccuracyBenchParams
 from orchestrator.outputs import read_tum, write_json
-from orchestrator.run import RunConfig, run_fleet
+from orchestrator.params import FleetParams, write_bench_params
+from orchestrator.run import run_fleet
 from orchestrator.scoring.reference_check import reference_corrections, rematched_poses
 from orchestrator.scoring.relations import relation_errors, relations_from_reference
 from orchestrator.scoring.scan_check import SCAN_FIGURES, scan_check
+from protocol.flags import Flag
+from protocol.run import RUN_FLAGS
 from worldsim.replay import load_replay_log
 
-DEFAULT_DATA = Path(__file__).resolve().parents[3] / "shared" / "datasets"
 PUBLISHED_M = {"mit-csail": 0.0319, "intel": 0.0229}  # Cartographer, Hess et al. 2016
 
 
@@ -70,23 +74,27 @@ LOGS = (
 )
 
 
-def run_log(spec: LogSpec, data: Path, out: Path, seed: int) -> dict:
-    """Replay one log as one robot (lockstep) and read its figures from the run's report."""
-    cfg = RunConfig(
-        world="",
-        robots=1,
-        seed=seed,
-        lockstep=True,
-        speed=1.0,
-        max_sim_time=1e9,
-        until_coverage=None,
-        out=out,
-        mode="single",
+def replay_params(base: FleetParams, spec: LogSpec, data: Path, robots: int) -> FleetParams:
+    """``base`` replaying ``spec``'s log from ``data`` as ``robots`` robots: lockstep, no
+    merging, the robots driven by the log."""
+    source = replace(
+        base.run.replay,
         log=str(data / spec.log),
-        reference=spec.reference_path(data),
+        reference=spec.reference_path(data) or "",
         poses_are_reference=spec.poses_are_reference,
     )
-    code = run_fleet(cfg, progress=io.StringIO(), summary_out=io.StringIO())
+    agent = replace(
+        base.agent,
+        meeting=replace(base.agent.meeting, mode="single"),
+        robot=replace(base.agent.robot, drive=False),
+    )
+    return replace(base, run=replace(base.run, robots=robots, lockstep=True, replay=source), agent=agent)
+
+
+def run_log(base: FleetParams, spec: LogSpec, data: Path, out: Path) -> dict:
+    """Replay one log as one robot (lockstep) and read its figures from the run's report."""
+    params = replay_params(base, spec, data, robots=1)
+    code = run_fleet(params, out, progress=io.StringIO(), summary_out=io.StringIO())
     rep = json.loads((out / "report.json").read_text())
     robot = rep["per_robot"]["r1"]
     rel = robot.get("relations") or {}
@@ -116,7 +124,11 @@ def run_log(spec: LogSpec, data: Path, out: Path, seed: int) -> dict:
 
 
 def reference_figures(
-    spec: LogSpec, data: Path, seed: int, estimate: tuple[np.ndarray, np.ndarray] | None
+    base: FleetParams,
+    bench: SlamAccuracyBenchParams,
+    spec: LogSpec,
+    data: Path,
+    estimate: tuple[np.ndarray, np.ndarray] | None,
 ) -> dict:
     """Mean and median (m, deg) of ``reference_corrections`` over the log's reference poses,
     and the relation error of the re-matched poses (a pose that cannot be matched keeps its
@@ -127,11 +139,14 @@ def reference_figures(
         str(data / spec.log),
         reference=spec.reference_path(data),
         poses_are_reference=spec.poses_are_reference,
-        rng=np.random.default_rng(seed),
+        params=base.world,
+        rng=np.random.default_rng(base.run.seed),
     )
     ref = log.reference
     ranges = np.minimum(log.ranges[ref.scan_index], log.range_max)
-    rematched = rematched_poses(ranges, log.beam_angles(), ref.poses)
+    rematched = rematched_poses(
+        ranges, log.beam_angles(), ref.poses, bench.reference_check, base.agent.robot.slam.matching
+    )
     step = reference_corrections(ref.poses, rematched)
     figures = {
         "reference_inconsistency_mean_m": float(np.nanmean(step[:, 0])),
@@ -149,9 +164,10 @@ def reference_figures(
     }
     if len(ref.poses) >= 3:
         floor = relation_errors(
-            relations_from_reference(ref.t_s, ref.poses),
+            relations_from_reference(ref.t_s, ref.poses, base.score.relations),
             ref.t_s,
             np.where(np.isnan(rematched), ref.poses, rematched),
+            base.score.lookup,
         )
         figures.update(
             reference_floor_trans_error_mean_m=floor.trans_error_mean_m,
@@ -160,7 +176,13 @@ def reference_figures(
         )
     if len(ref.poses) >= 3 and estimate is not None:
         checked = scan_check(
-            ranges, log.beam_angles(), ref.t_s, ref.poses, log.odom_poses[ref.scan_index], *estimate
+            ranges,
+            log.beam_angles(),
+            ref.t_s,
+            ref.poses,
+            log.odom_poses[ref.scan_index],
+            *estimate,
+            bench.scan_check,
         )
         figures["scan_relations"] = checked["relations"]
         for who, prefix in (("estimate", "scan_check"), ("reference", "reference_scan_check")):
@@ -172,33 +194,35 @@ def _fmt(x, digits=3):
     return "-" if x is None else f"{x:.{digits}f}"
 
 
-def main(args) -> int:
-    data = Path(args.data) if args.data is not None else DEFAULT_DATA
+def main(args, fleet: FleetParams, params: BenchParams) -> int:
+    bench = params.slam_accuracy
+    data = Path(bench.data)
     names = [s.name for s in LOGS]
-    wanted = getattr(args, "logs", None) or names
-    unknown = [n for n in wanted if n not in names]
+    unknown = [n for n in bench.logs if n not in names]
     if unknown:
         print(
-            f"clusterslam bench: error: no log named {unknown[0]!r}; known: {', '.join(names)}",
+            f"clusterslam bench slam-accuracy: error: no log named {unknown[0]!r}; known: {', '.join(names)}",
             file=sys.stderr,
         )
         return 2
-    specs = [s for s in LOGS if s.name in wanted]
+    specs = [s for s in LOGS if s.name in bench.logs]
     missing = [str(data / s.log) for s in specs if not (data / s.log).is_file()]
     if missing:
         print(
-            f"clusterslam bench: error: no such log: {missing[0]} (point --data at a folder laid out "
-            f"like ../shared/datasets)",
+            f"clusterslam bench slam-accuracy: error: no such log: {missing[0]} (point --data at a folder "
+            f"laid out like ../shared/datasets)",
             file=sys.stderr,
         )
         return 2
     out = args.out or Path("runs") / f"bench-slam-accuracy-{time.strftime('%Y%m%d-%H%M%S')}"
+    out.mkdir(parents=True, exist_ok=True)
+    write_bench_params(out / "params.toml", fleet, params)
     logs = {}
     for spec in specs:
-        run = run_log(spec, data, out / "runs" / spec.name, args.seed)
+        run = run_log(fleet, spec, data, out / "runs" / spec.name)
         tum = out / "runs" / spec.name / "trajectories" / "r1.tum"
         estimate = read_tum(tum) if tum.is_file() else None
-        r = {**run, **reference_figures(spec, data, args.seed, estimate)}
+        r = {**run, **reference_figures(fleet, bench, spec, data, estimate)}
         logs[spec.name] = r
         print(
             f"{spec.name}: {_fmt(r['trans_error_mean_m'])} +- {_fmt(r['trans_error_std_m'])} m, "
@@ -227,11 +251,30 @@ def main(args) -> int:
         )
     table = "\n".join(lines) + "\n"
     print(table, end="")
-    out.mkdir(parents=True, exist_ok=True)
     (out / "table.md").write_text(table)
     write_json(
         out / "report.json",
-        {"bench": "slam-accuracy", "seed": args.seed, "logs": logs, "published_cartographer_m": PUBLISHED_M},
+        {
+            "bench": "slam-accuracy",
+            "seed": fleet.run.seed,
+            "logs": logs,
+            "published_cartographer_m": PUBLISHED_M,
+        },
     )
     print(f"figures written to {out / 'report.json'}", file=sys.stderr)
     return 0 if all(r["exit"] == 0 for r in logs.values()) else 1
+
+
+BENCH = Bench(
+    name="slam-accuracy",
+    summary="the agent on the real laser logs, relation error",
+    description="The agent on the real laser logs (mit-csail, intel, fr-campus), one robot each, lockstep: "
+    "the relation-based error (Kuemmerle et al. 2009) of its final trajectory against each log's "
+    "reference, beside what the reference itself resolves (its floor and the scan check).",
+    flags=(
+        Flag("--data", "bench.slam_accuracy.data", "the datasets folder", metavar="DIR"),
+        Flag("--logs", "bench.slam_accuracy.logs", "only these logs", metavar="NAME", many=True),
+        RUN_FLAGS["--seed"],
+    ),
+    main=main,
+)

@@ -13,12 +13,19 @@ import json
 import statistics
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from PIL import Image, ImageDraw
 
+from orchestrator.bench.command import Bench
+from orchestrator.bench.params import BenchParams
 from orchestrator.outputs import write_json
-from orchestrator.run import RunConfig, run_fleet
+from orchestrator.params import FleetParams, write_bench_params
+from orchestrator.run import run_fleet
+from orchestrator.scoring.trajectory import time_to_fraction
+from protocol.flags import Flag
+from protocol.run import RUN_FLAGS
 from worldsim.floorplan import load_world
 
 AREAS = ("area1", "area2")
@@ -27,7 +34,7 @@ THESIS = {  # thesis Figures 5.9 and 5.10
     "area1": {"single": (16.05, None), "basic": (13.56, 0.61), "clustered": (11.45, 0.84)},
     "area2": {"single": (34.31, None), "basic": (23.90, 0.71), "clustered": (21.36, 0.86)},
 }
-COVERAGE = 0.95
+ALPHAS = range(1, 11)  # thesis Table 5.1
 
 
 def _world_from_start(area: str, start: int, folder: Path) -> str:
@@ -47,24 +54,17 @@ def _world_from_start(area: str, start: int, folder: Path) -> str:
     return str(path)
 
 
-def _one_run(
-    world: str, robots: int, mode: str, seed: int, out: Path, max_sim_s: float, alpha: float = 7.0
-) -> dict:
-    cfg = RunConfig(
-        world=world,
-        robots=robots,
-        seed=seed,
-        lockstep=True,
-        speed=1.0,
-        max_sim_time=max_sim_s,
-        until_coverage=COVERAGE,
-        out=out,
-        mode=mode,
-        alpha=alpha,
+def _one_run(base: FleetParams, world: str, robots: int, mode: str, seed: int, out: Path, alpha=None) -> dict:
+    """One lockstep run of ``base`` in ``world`` with ``robots`` robots merging by ``mode``."""
+    meeting = replace(base.agent.meeting, mode=mode, **({} if alpha is None else {"alpha": alpha}))
+    params = replace(
+        base,
+        run=replace(base.run, world=world, robots=robots, seed=seed, lockstep=True),
+        agent=replace(base.agent, meeting=meeting),
     )
-    code = run_fleet(cfg, progress=io.StringIO(), summary_out=io.StringIO())
+    code = run_fleet(params, out, progress=io.StringIO(), summary_out=io.StringIO())
     rep = json.loads((out / "report.json").read_text())
-    t = rep["time_to_coverage_s"][str(COVERAGE)]
+    t = time_to_fraction(rep["coverage"]["t_s"], rep["coverage"]["fraction"], base.run.until_coverage)
     m = rep["merges"]
     return {
         "exit": code,
@@ -89,7 +89,7 @@ def _fmt(x, digits=2):
     return "-" if x is None else f"{x:.{digits}f}"
 
 
-def run_thesis(runs: int, out: Path, max_sim_s: float, log=sys.stderr) -> dict:
+def run_thesis(base: FleetParams, runs: int, out: Path, log=sys.stderr) -> dict:
     results: dict = {a: {m: [] for m in MODES} for a in AREAS}
     for area in AREAS:
         for mode in MODES:
@@ -99,12 +99,12 @@ def run_thesis(runs: int, out: Path, max_sim_s: float, log=sys.stderr) -> dict:
                     for start in (0, 1):
                         world = _world_from_start(area, start, out / "worlds")
                         r = _one_run(
+                            base,
                             world,
                             1,
                             mode,
                             seed,
                             out / "runs" / f"{area}-{mode}-start{start + 1}-s{seed}",
-                            max_sim_s,
                         )
                         r["robot"] = f"Robot{start + 1}"
                         results[area][mode].append(r)
@@ -113,7 +113,7 @@ def run_thesis(runs: int, out: Path, max_sim_s: float, log=sys.stderr) -> dict:
                             file=log,
                         )
                 else:
-                    r = _one_run(area, 2, mode, seed, out / "runs" / f"{area}-{mode}-s{seed}", max_sim_s)
+                    r = _one_run(base, area, 2, mode, seed, out / "runs" / f"{area}-{mode}-s{seed}")
                     results[area][mode].append(r)
                     print(
                         f"{area} {mode} seed {seed}: {_fmt(r['mapping_time_min'])} min, exchanges "
@@ -226,10 +226,12 @@ def bar_chart(path: Path, title: str, groups: dict[str, dict[str, float | None]]
     img.save(path)
 
 
-def main_thesis(args) -> int:
+def main_thesis(args, fleet: FleetParams, bench: BenchParams) -> int:
     out = args.out or Path("runs") / f"bench-thesis-{time.strftime('%Y%m%d-%H%M%S')}"
     out.mkdir(parents=True, exist_ok=True)
-    results = run_thesis(args.runs, out, args.max_sim_time)
+    write_bench_params(out / "params.toml", fleet, bench)
+    runs = bench.thesis.runs
+    results = run_thesis(fleet, runs, out)
     summary = summarize(results)
     md = markdown(results, summary)
     (out / "tables.md").write_text(md)
@@ -258,37 +260,31 @@ def main_thesis(args) -> int:
             for a in AREAS
         },
     )
-    write_json(
-        out / "report.json", {"bench": "thesis", "runs": args.runs, "summary": summary, "results": results}
-    )
+    write_json(out / "report.json", {"bench": "thesis", "runs": runs, "summary": summary, "results": results})
     print(md)
     print(f"tables, plots and report.json in {out}", file=sys.stderr)
     return 0
 
 
-def main_alpha(args) -> int:
+def main_alpha(args, fleet: FleetParams, bench: BenchParams) -> int:
     """Thesis Table 5.1: weighted throughput per alpha (clustered, area2, 2 robots)."""
     out = args.out or Path("runs") / f"bench-alpha-{time.strftime('%Y%m%d-%H%M%S')}"
     out.mkdir(parents=True, exist_ok=True)
+    write_bench_params(out / "params.toml", fleet, bench)
+    runs = bench.alpha.runs
     rows = {}
-    for alpha in range(1, 11):
+    for alpha in ALPHAS:
         rows[alpha] = [
             _one_run(
-                "area2",
-                2,
-                "clustered",
-                k + 1,
-                out / "runs" / f"alpha{alpha}-s{k + 1}",
-                args.max_sim_time,
-                alpha=float(alpha),
+                fleet, "area2", 2, "clustered", k + 1, out / "runs" / f"alpha{alpha}-s{k + 1}", float(alpha)
             )
-            for k in range(args.runs)
+            for k in range(runs)
         ]
     total_ok = sum(r["successful_transformations"] for rs in rows.values() for r in rs) or 1
     table = {}
     lines = [
-        "| alpha | " + " | ".join(f"run {k + 1}" for k in range(args.runs)) + " | average |",
-        "|---|" + "---|" * (args.runs + 1),
+        "| alpha | " + " | ".join(f"run {k + 1}" for k in range(runs)) + " | average |",
+        "|---|" + "---|" * (runs + 1),
     ]
     for alpha, rs in rows.items():
         wt = [
@@ -307,6 +303,31 @@ def main_alpha(args) -> int:
         )
     md = "\n".join(lines) + "\n"
     (out / "alpha.md").write_text(md)
-    write_json(out / "report.json", {"bench": "alpha", "runs": args.runs, "alpha": table})
+    write_json(out / "report.json", {"bench": "alpha", "runs": runs, "alpha": table})
     print(md)
     return 0
+
+
+THESIS_BENCH = Bench(
+    name="thesis",
+    summary="thesis Tables 5.2-5.7, Figures 5.9-5.10",
+    description="area1 and area2 x {single, basic, clustered} x K seeds, lockstep: collective mapping time "
+    "to the run's coverage target, data exchanges, successful transformations, false merges "
+    "(thesis Tables 5.2-5.7, Figures 5.9 and 5.10).",
+    flags=(
+        Flag("--runs", "bench.thesis.runs", "seeds per configuration", metavar="K"),
+        RUN_FLAGS["--max-sim-time"],
+    ),
+    main=main_thesis,
+)
+ALPHA_BENCH = Bench(
+    name="alpha",
+    summary="thesis Table 5.1: the gate's alpha = 1..10",
+    description="The clustered gate's alpha = 1..10 on area2 with 2 robots, K seeds each: the weighted "
+    "throughput of each alpha (thesis Table 5.1).",
+    flags=(
+        Flag("--runs", "bench.alpha.runs", "seeds per alpha", metavar="K"),
+        RUN_FLAGS["--max-sim-time"],
+    ),
+    main=main_alpha,
+)

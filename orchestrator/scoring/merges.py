@@ -12,10 +12,8 @@ import statistics
 
 import numpy as np
 
+from orchestrator.scoring.params import ScoringParams
 from protocol import se2
-
-FALSE_MERGE_M = 0.25  # a committed transform farther than this is a false merge, m
-FALSE_MERGE_RAD = math.radians(3.0)  # ... or turned more than this, rad
 
 
 def true_relative(T_world_a, T_world_b) -> np.ndarray:
@@ -48,7 +46,13 @@ def committed_edges(reports) -> list[tuple[str, str, np.ndarray, float]]:
     return list(edges.values())
 
 
-def score_merges(reports, origins: dict, bytes_sent: dict) -> dict:
+def is_false_merge(error_m: float, error_rad: float, params: ScoringParams) -> bool:
+    """Whether a committed transform ``error_m`` (m) and ``error_rad`` (rad) off the truth is a
+    false merge (``false_merge_m``, ``false_merge_deg``)."""
+    return error_m > params.false_merge_m or error_rad > math.radians(params.false_merge_deg)
+
+
+def score_merges(reports, origins: dict, bytes_sent: dict, params: ScoringParams) -> dict:
     """``reports`` MergeReport list; ``origins`` {robot: T_world_map}; ``bytes_sent`` {robot: bytes}.
     A data exchange is counted by the pair's proposer ('exchange'); a successful
     transformation is a committed merge; the decision time is per search ('attempt')."""
@@ -61,7 +65,7 @@ def score_merges(reports, origins: dict, bytes_sent: dict) -> dict:
         if a in origins and b in origins:
             e_m, e_rad = transform_error(T, true_relative(origins[a], origins[b]))
             errors.append((e_m, e_rad))
-            if e_m > FALSE_MERGE_M or e_rad > FALSE_MERGE_RAD:
+            if is_false_merge(e_m, e_rad, params):
                 false.append(
                     {"a": a, "b": b, "stamp": stamp, "error_m": e_m, "error_deg": math.degrees(e_rad)}
                 )

@@ -26,30 +26,18 @@ import numpy as np
 from agent.core.slam.mapping import MappingParams, ScanFootprint, apply_footprint, empty_grid, scan_footprint
 from agent.core.slam.matching.scan_matcher import MatchParams, field_from_grid, refine_pose, scan_points
 from protocol.grid import GridGeometry
+from protocol.params import Params, at_least, positive
 from protocol.se2 import between
 
 
 @dataclass(frozen=True)
-class ReferenceCheckParams:
-    neighbours: int = 8  # reference scans on each side drawn into the map
-    resolution_m: float = 0.05  # cell size of that map, m
-    half_size_m: float = 8.0  # its half side around the checked pose, m
-    range_max_m: float = 30.0  # longer readings count as no return, m
-    prior_sigma_xy_m: float = 1.0  # a loose prior at the reference pose, m ...
-    prior_sigma_theta_rad: float = 1.0  # ... rad
-
-    def __post_init__(self):
-        if self.neighbours < 1:
-            raise ValueError("ReferenceCheckParams: neighbours must be >= 1")
-        for name in (
-            "resolution_m",
-            "half_size_m",
-            "range_max_m",
-            "prior_sigma_xy_m",
-            "prior_sigma_theta_rad",
-        ):
-            if not getattr(self, name) > 0.0:
-                raise ValueError(f"ReferenceCheckParams: {name} must be > 0")
+class ReferenceCheckParams(Params):
+    neighbours: int = at_least(8, 1)  # reference scans on each side drawn into the map
+    resolution_m: float = positive(0.05)  # cell size of that map
+    half_size_m: float = positive(8.0)  # its half side around the checked pose
+    range_max_m: float = positive(30.0)  # longer readings count as no return
+    prior_sigma_xy_m: float = positive(1.0)  # a loose prior at the reference pose ...
+    prior_sigma_theta_rad: float = positive(1.0)  # ... and in heading
 
 
 def rematched_poses(

@@ -47,6 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
+from protocol.params import Params, at_least, non_negative, positive
 from protocol.se2 import between, compose, inverse, wrap
 
 KIND_NEIGHBOUR, KIND_LOOP, KIND_FILE = 0, 1, 2
@@ -90,26 +91,18 @@ class Relations:
 
 
 @dataclass(frozen=True)
-class RelationParams:
-    loop_radius_m: float = 2.0  # m, a later pose this close to an anchor's position can pair with it
-    loop_min_travel_m: float = 10.0  # m of travel along the reference between an anchor and its loop partner
-    loop_anchor_stride: int = 5  # every this-many-th reference pose is a loop anchor
-
-    def __post_init__(self):
-        if not (self.loop_radius_m > 0.0 and self.loop_min_travel_m >= 0.0 and self.loop_anchor_stride >= 1):
-            raise ValueError(f"bad RelationParams {self}")
+class RelationParams(Params):
+    loop_radius_m: float = positive(2.0)  # a later pose this close to an anchor's position can pair with it
+    loop_min_travel_m: float = non_negative(10.0)  # travel along the reference between anchor and partner
+    loop_anchor_stride: int = at_least(5, 1)  # every this-many-th reference pose is a loop anchor
 
 
 @dataclass(frozen=True)
-class LookupParams:
-    time_tolerance_s: float = (
-        1e-3  # s, an estimated pose this close in time is used as is (TUM files print 6 decimals)
-    )
-    max_interpolation_gap_s: float = 2.0  # s, interpolate only between estimated poses at most this far apart
-
-    def __post_init__(self):
-        if not (self.time_tolerance_s >= 0.0 and self.max_interpolation_gap_s >= 0.0):
-            raise ValueError(f"bad LookupParams {self}")
+class LookupParams(Params):
+    # an estimated pose this close in time is used as is (TUM files print 6 decimals)
+    time_tolerance_s: float = non_negative(1e-3)
+    # interpolate only between estimated poses at most this far apart
+    max_interpolation_gap_s: float = non_negative(2.0)
 
 
 @dataclass(frozen=True)

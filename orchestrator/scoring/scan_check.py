@@ -29,46 +29,29 @@ from scipy.spatial import cKDTree
 
 from agent.core.slam.matching.scan_matcher import scan_points
 from orchestrator.scoring.relations import KIND_NEIGHBOUR, Relations, relation_errors, relation_residuals
+from protocol.params import Params, at_least, non_negative, positive
 from protocol.se2 import between, transform_points, wrap
 
 
 @dataclass(frozen=True)
-class ScanCheckParams:
+class ScanCheckParams(Params):
     """Which endpoints the check uses, its ICP, which pairs count and when a trajectory
     disagrees with a scan relation."""
 
-    range_max_m: float = 30.0  # longer readings are left out (far, sparse endpoints), m
-    min_range_m: float = 0.1  # shorter ones too (self-hits), m
-    normal_neighbours: int = 6  # endpoints a normal is fitted to
-    cauchy_scale_m: float = 0.05  # Cauchy weight scale on point-to-line residuals, m
-    max_pair_distance_m: float = 0.5  # farther nearest neighbours carry no weight, m
-    residual_cap_m: float = 0.1  # a fit's residual: mean point-to-line distance capped here, m
-    iterations: int = 40  # most Gauss-Newton iterations
-    tolerance: float = 1e-6  # stop when a step is below this: |dx| + |dy| m + |dtheta| rad
-    min_points: int = 20  # a scan with fewer endpoints gives no relation
-    max_residual_m: float = 0.05  # nor does a pair whose best fit leaves more residual, m (two
-    # scans that do not pin their motion: outdoors, ~25 % of pairs)
-    disagree_m: float = 0.1  # a trajectory misses a scan relation by more than this, m ...
-    disagree_deg: float = 3.0  # ... or this, deg
-
-    def __post_init__(self):
-        for name in (
-            "range_max_m",
-            "cauchy_scale_m",
-            "max_pair_distance_m",
-            "residual_cap_m",
-            "tolerance",
-            "max_residual_m",
-            "disagree_m",
-            "disagree_deg",
-        ):
-            if not getattr(self, name) > 0.0:
-                raise ValueError(f"ScanCheckParams: {name} must be > 0")
-        if self.normal_neighbours < 2 or self.iterations < 1 or self.min_points < 3 or self.min_range_m < 0.0:
-            raise ValueError(
-                "ScanCheckParams: need normal_neighbours >= 2, iterations >= 1, min_points >= 3 "
-                "and min_range_m >= 0"
-            )
+    range_max_m: float = positive(30.0)  # longer readings are left out (far, sparse endpoints)
+    min_range_m: float = non_negative(0.1)  # shorter ones too (self-hits)
+    normal_neighbours: int = at_least(6, 2)  # endpoints a normal is fitted to
+    cauchy_scale_m: float = positive(0.05)  # Cauchy weight scale on point-to-line residuals
+    max_pair_distance_m: float = positive(0.5)  # farther nearest neighbours carry no weight
+    residual_cap_m: float = positive(0.1)  # a fit's residual: mean point-to-line distance capped here
+    iterations: int = at_least(40, 1)  # most Gauss-Newton iterations
+    tolerance: float = positive(1e-6)  # stop when a step is below this: |dx| + |dy| m + |dtheta| rad
+    min_points: int = at_least(20, 3)  # a scan with fewer endpoints gives no relation
+    # nor does a pair whose best fit leaves more residual (two scans that do not pin their
+    # motion: outdoors, ~25 % of pairs)
+    max_residual_m: float = positive(0.05)
+    disagree_m: float = positive(0.1)  # a trajectory misses a scan relation by more than this ...
+    disagree_deg: float = positive(3.0)  # ... or this
 
 
 def line_normals(points: np.ndarray, tree: cKDTree, neighbours: int) -> np.ndarray:

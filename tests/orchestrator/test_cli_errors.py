@@ -26,7 +26,7 @@ def _one_line_error(proc, *needles):
     "args,needles",
     [
         (["run", "--robots", "two"], ["--robots", "two"]),
-        (["run", "--robots", "0"], ["--robots", "positive"]),
+        (["run", "--robots", "0"], ["--robots", ">= 1", "got 0"]),
         (["run", "--until-coverage", "1.5"], ["--until-coverage"]),
         (["run", "--speed", "2", "--lockstep"], ["not allowed"]),
         (["run", "--frobnicate"], ["--frobnicate"]),

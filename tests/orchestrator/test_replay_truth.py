@@ -4,7 +4,8 @@ import math
 
 import numpy as np
 
-from orchestrator.replay_truth import MIN_PLACEMENT_POSES, ReplayTruth
+from orchestrator.replay_truth import ReplayTruth
+from orchestrator.scoring.params import ScoringParams
 from protocol.se2 import compose
 from worldsim.carmen import ReferenceTrajectory
 
@@ -40,7 +41,7 @@ def test_the_map_frame_is_placed_by_the_best_fit_of_the_estimate_to_the_referenc
 
 
 def test_too_few_matched_scans_keep_the_odometry_placement():
-    t = np.arange(MIN_PLACEMENT_POSES - 1.0)
+    t = np.arange(ScoringParams().min_placement_poses - 1.0)
     truth = _truth(t, np.zeros((len(t), 3)))
     T, how = truth.map_placement("r1", t, _estimate(len(t)), (1.0, 2.0, 0.5))
     np.testing.assert_allclose(T, [1.0, 2.0, 0.5])

@@ -3,10 +3,11 @@
 import numpy as np
 
 from worldsim.bench import bench_world, wander_commands
+from worldsim.params import WorldParams
 
 
 def test_bench_world_reports_consistent_figures():
-    r = bench_world(3, 2.0, seed=1, world="area1")
+    r = bench_world(3, 2.0, seed=1, world="area1", params=WorldParams())
     assert r["robots"] == 3 and r["ticks"] == 20 and abs(r["sim_seconds"] - 2.0) < 1e-9
     assert r["sim_per_wall"] == r["sim_seconds"] / r["wall_seconds"] > 0
     assert r["ms_per_tick"] == 1e3 * r["wall_seconds"] / 20

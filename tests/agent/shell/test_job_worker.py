@@ -26,7 +26,7 @@ def test_jobs_run_on_another_thread_in_order_and_are_handed_over_once():
         threads.append(threading.get_ident())
         return job * 10
 
-    worker = JobWorker(run)
+    worker = JobWorker(run, close_wait_s=2.0)
     try:
         worker.submit([1, 2])
         worker.submit([3])
@@ -39,7 +39,7 @@ def test_jobs_run_on_another_thread_in_order_and_are_handed_over_once():
 
 def test_take_does_not_wait_for_a_running_job():
     release = threading.Event()
-    worker = JobWorker(lambda job: release.wait(WAIT_S) and job)
+    worker = JobWorker(lambda job: release.wait(WAIT_S) and job, close_wait_s=2.0)
     try:
         worker.submit(["slow"])
         assert worker.take() == []
@@ -55,7 +55,7 @@ def test_a_job_that_raises_is_raised_by_take_and_later_jobs_still_run():
             raise RuntimeError("search failed")
         return job
 
-    worker = JobWorker(run)
+    worker = JobWorker(run, close_wait_s=2.0)
     try:
         worker.submit(["bad", "good"])
         deadline = time.monotonic() + WAIT_S

@@ -5,6 +5,7 @@ import argparse
 import io
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -23,6 +24,8 @@ from orchestrator.bench.merge_pairs import (
     wall_agreement,
     wall_distance_px,
 )
+from orchestrator.bench.params import BenchParams
+from orchestrator.params import FleetParams
 from protocol.se2 import compose, inverse, transform_points
 
 RES = 0.025  # m per px, the bench's nominal resolution
@@ -248,8 +251,10 @@ def test_a_whole_run_scores_the_strategies(data_dir):
 
 def test_main_writes_the_report_the_issue_names(data_dir, tmp_path, capsys):
     root, _ = data_dir
-    args = argparse.Namespace(data=root, out=tmp_path / "out", strategies=["global", "clustered"])
-    assert main(args) == 0
+    args = argparse.Namespace(out=tmp_path / "out")
+    bench = BenchParams()
+    pairs = replace(bench.merge_pairs, data=str(root), strategies=("global", "clustered"))
+    assert main(args, FleetParams(), replace(bench, merge_pairs=pairs)) == 0
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     for key in ("success_rate", "wrong_accepted", "median_time_s"):
         assert key in report["strategies"]["global"] and key in report["strategies"]["clustered"]

@@ -9,6 +9,7 @@ import pytest
 from orchestrator.bench.merge_replays import error_at, read_ros_map, replay_pair
 from orchestrator.bench.slam_accuracy import LogSpec
 from orchestrator.outputs import write_ros_map
+from orchestrator.params import FleetParams
 from protocol.grid import GridGeometry
 from protocol.se2 import between
 from tests.harness.simlog import record_log
@@ -43,7 +44,7 @@ def test_error_is_measured_at_the_pivot():
 @pytest.mark.integration
 def test_a_log_replayed_as_two_robots_gives_two_maps_and_the_true_transform(tmp_path):
     truth = record_log(tmp_path / "sim.log", 160)
-    pair = replay_pair(LogSpec("sim", "sim.log", None, True, 0.05), tmp_path, tmp_path / "run", seed=1)
+    pair = replay_pair(FleetParams(), LogSpec("sim", "sim.log", None, True, 0.05), tmp_path, tmp_path / "run")
     # Each map frame is placed by the best fit of its robot's trajectory to the reference,
     # so the truth is the true start-to-start transform up to the SLAM's own error.
     T_start = between(truth[0], truth[80])

@@ -8,7 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from orchestrator.bench.params import BenchParams
 from orchestrator.bench.slam_accuracy import LogSpec, reference_figures
+from orchestrator.params import FleetParams
 from orchestrator.scoring.reference_check import ReferenceCheckParams, reference_corrections, rematched_poses
 from orchestrator.scoring.relations import relation_errors, relations_from_reference
 from orchestrator.scoring.scan_check import SCAN_FIGURES
@@ -63,7 +65,8 @@ def test_bad_input_is_named():
 def test_the_bench_reads_a_real_log_excerpt_and_its_corrected_reference():
     data = Path(__file__).resolve().parents[2] / "data" / "carmen"
     spec = LogSpec("mit-csail", "mit_csail_raw_excerpt.clf", "csail_corrected_excerpt.log.gz", False, 0.03)
-    figures = reference_figures(spec, data, seed=1, estimate=None)
+    params = BenchParams()
+    figures = reference_figures(FleetParams(), params.slam_accuracy, spec, data, estimate=None)
     scan_keys = {
         f"{prefix}_{key}" for prefix in ("scan_check", "reference_scan_check") for key in SCAN_FIGURES
     }

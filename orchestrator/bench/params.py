@@ -1,0 +1,82 @@
+"""Every knob of the benchmarks (the ``bench`` section of a params file). The runs a bench
+launches take the ``run``, ``world``, ``agent`` and ``score`` sections as any run does; a
+bench sets only what it varies (world, seed, mode, alpha ...)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from orchestrator.scoring.reference_check import ReferenceCheckParams
+from orchestrator.scoring.scan_check import ScanCheckParams
+from protocol.params import Params, at_least, nested, non_negative, positive, require
+
+DATASETS = (
+    Path(__file__).resolve().parents[3] / "shared" / "datasets"
+)  # ../shared/datasets beside the checkout
+
+
+@dataclass(frozen=True)
+class MergePairsParams(Params):
+    """The bench's conventions and thresholds."""
+
+    resolution_m: float = positive(0.025)  # nominal metres per pixel of the maps (see the module docstring)
+    tolerance_px: float = positive(10.0)  # a right proposal is within this of the truth at b's key points
+    tolerance_deg: float = positive(2.0)  # ... and within this in heading
+    near_px: float = positive(40.0)  # a near miss is within this
+    near_deg: float = positive(5.0)  # ... and this
+    outlier_factor: float = at_least(
+        5.0, 1.0
+    )  # a key-point pair is an outlier above this x the median residual
+    outlier_floor_px: float = non_negative(30.0)  # ... and above this
+    wall_agreement_px: float = non_negative(2.0)  # a wall pixel of b agrees when this close to a wall of a
+    seed: int = at_least(0, 0)  # the strategies' generators are seeded (seed, pair index)
+
+    def check(self):
+        require(
+            self.tolerance_px <= self.near_px and self.tolerance_deg <= self.near_deg,
+            "need tolerance <= near, in px and in degrees",
+        )
+        require(self.outlier_factor > 1.0, "need outlier_factor > 1")
+
+
+@dataclass(frozen=True)
+class SlamBenchParams(Params):
+    scans: int = at_least(600, 1)  # recorded scans the SLAM step is timed on
+    repeats: int = at_least(3, 1)  # timed passes over them (the fastest counts)
+    world_sim_s: float = positive(20.0)  # sim seconds the world benchmark runs per fleet size
+    fleet_sizes: tuple[int, ...] = (2, 8, 16)  # fleet sizes the world benchmark runs
+
+
+@dataclass(frozen=True)
+class ThesisBenchParams(Params):
+    runs: int = at_least(5, 1)  # seeds per configuration
+
+
+@dataclass(frozen=True)
+class AlphaBenchParams(Params):
+    runs: int = at_least(3, 1)  # seeds per alpha (3, as the thesis's Table 5.1)
+
+
+@dataclass(frozen=True)
+class SlamAccuracyBenchParams(Params):
+    data: str = str(DATASETS)  # a folder laid out like ../shared/datasets
+    logs: tuple[str, ...] = ("mit-csail", "intel", "fr-campus")
+    scan_check: ScanCheckParams = nested(ScanCheckParams)
+    reference_check: ReferenceCheckParams = nested(ReferenceCheckParams)
+
+
+@dataclass(frozen=True)
+class MergePairsBenchParams(Params):
+    data: str = str(DATASETS / "map-merging" / "halmstad-robot-maps")  # maps in the Halmstad layout
+    strategies: tuple[str, ...] = ("basic", "clustered", "global")  # the merge strategies tried
+    pairs: MergePairsParams = nested(MergePairsParams)
+
+
+@dataclass(frozen=True)
+class BenchParams(Params):
+    slam: SlamBenchParams = nested(SlamBenchParams)
+    thesis: ThesisBenchParams = nested(ThesisBenchParams)
+    alpha: AlphaBenchParams = nested(AlphaBenchParams)
+    slam_accuracy: SlamAccuracyBenchParams = nested(SlamAccuracyBenchParams)
+    merge_pairs: MergePairsBenchParams = nested(MergePairsBenchParams)

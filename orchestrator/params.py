@@ -1,0 +1,68 @@
+"""The tree of a whole run (``FleetParams``: the run, world, agent and score sections of a
+params file) and how a command builds it: defaults, then the command's own defaults (a
+replay's), then ``--params FILE``, then the flags given."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from agent.params import AgentParams
+from orchestrator.bench.params import BenchParams
+from orchestrator.scoring.params import ScoringParams
+from protocol.flags import with_flags
+from protocol.params import Params, as_dict, load_sections, nested, overlaid, write_params_file
+from protocol.run import RunParams
+from worldsim.params import WorldParams
+
+FLEET_SECTIONS = ("run", "world", "agent", "score")
+
+# `clusterslam replay`'s own defaults over the tree's: one robot, no merging, driven by the log
+REPLAY_DEFAULTS = {"run": {"robots": 1}, "agent": {"meeting": {"mode": "single"}, "robot": {"drive": False}}}
+
+
+@dataclass(frozen=True)
+class FleetParams(Params):
+    """Everything one run is made of, one field per section of its params file."""
+
+    run: RunParams = nested(RunParams)
+    world: WorldParams = nested(WorldParams)
+    agent: AgentParams = nested(AgentParams)
+    score: ScoringParams = nested(ScoringParams)
+
+    def sections(self) -> dict[str, Params]:
+        return {name: getattr(self, name) for name in FLEET_SECTIONS}
+
+
+def fleet_defaults(replay: bool = False) -> FleetParams:
+    """The tree a ``run`` (or, with ``replay``, a ``replay``) starts from."""
+    return overlaid(FleetParams(), REPLAY_DEFAULTS) if replay else FleetParams()
+
+
+def fleet_params(args, flags, replay: bool = False) -> FleetParams:
+    """The tree of a command: its defaults, ``args.params`` over them, the flags over that.
+    ParamsError (one line, naming the file and the field) on a bad file or value."""
+    sections = fleet_defaults(replay).sections()
+    if getattr(args, "params", None) is not None:
+        sections = load_sections(args.params, sections)
+    return FleetParams(**with_flags(sections, args, flags))
+
+
+def write_fleet_params(path, params: FleetParams) -> None:
+    """The run folder's params file: ``--params`` takes it back and repeats the run."""
+    write_params_file(path, as_dict(params))
+
+
+def bench_params(args, flags) -> tuple[FleetParams, BenchParams]:
+    """The runs' tree and the bench's own params of a ``bench`` command, built as
+    ``fleet_params`` builds a run's (the file's bench section included)."""
+    sections = {**FleetParams().sections(), "bench": BenchParams()}
+    if getattr(args, "params", None) is not None:
+        sections = load_sections(args.params, sections)
+    sections = with_flags(sections, args, flags)
+    bench = sections.pop("bench")
+    return FleetParams(**sections), bench
+
+
+def write_bench_params(path, fleet: FleetParams, bench: BenchParams) -> None:
+    """A bench folder's params file: ``--params`` takes it back and repeats the bench."""
+    write_params_file(path, {**as_dict(fleet), "bench": as_dict(bench)})

@@ -1,0 +1,20 @@
+"""Every convention a run is scored by (the ``score`` section of a params file)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from orchestrator.scoring.relations import LookupParams, RelationParams
+from protocol.params import Params, at_least, nested, positive
+
+
+@dataclass(frozen=True)
+class ScoringParams(Params):
+    truth_resolution_m: float = positive(0.05)  # cell of the truth raster coverage is scored on
+    coverage_targets: tuple[float, ...] = (0.9, 0.95)  # the report gives the sim time to each of these
+    false_merge_m: float = positive(0.25)  # a committed transform farther than this from the truth is false
+    false_merge_deg: float = positive(3.0)  # ... or turned more than this
+    time_match_s: float = positive(1e-4)  # a log time and a reference time this close are the same scan
+    min_placement_poses: int = at_least(10, 3)  # reference poses a replayed map's placement is fitted to
+    relations: RelationParams = nested(RelationParams)  # relations built from a log's reference
+    lookup: LookupParams = nested(LookupParams)  # estimated poses looked up at relation times
