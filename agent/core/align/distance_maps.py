@@ -24,11 +24,12 @@ free if any is.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field
 
 import numpy as np
 
 from protocol.grid import GridGeometry, free_mask, occupied_mask
+from protocol.params import Params, at_least, non_negative, positive, require, within
 
 MAX_CAP_CELLS = 255  # capped distances are stored as uint8 (the cap + 1 must fit)
 
@@ -89,27 +90,19 @@ class MapLevel:
 
 
 @dataclass(frozen=True)
-class LevelSpec:
+class LevelSpec(Params):
     """How to build one level of a map for matching."""
 
-    cell_m: float  # cell size of the level, m (rounded to whole native cells)
-    cap_cells: int  # distance maps are capped at this many level cells
-    max_occupied_points: int  # at most this many occupied cell centres take part, per map
-    max_free_points: int  # at most this many free cell centres take part, per map
-    unknown_cap_cells: int  # distances read on the map's unseen cells are capped here
-    # instead, level cells (= cap_cells: eq. 2 as the thesis)
+    cell_m: float = positive(MISSING)  # cell size of the level (rounded to whole native cells)
+    cap_cells: int = within(MISSING, 1, MAX_CAP_CELLS - 1)  # distance maps are capped here, level cells
+    max_occupied_points: int = at_least(MISSING, 1)  # occupied cell centres taking part, per map, at most
+    max_free_points: int = non_negative(MISSING)  # free cell centres taking part, per map, at most
+    # distances read on the map's unseen cells are capped here instead, level cells (= cap_cells:
+    # eq. 2 as the thesis)
+    unknown_cap_cells: int = at_least(MISSING, 1)
 
-    def __post_init__(self):
-        if not self.cell_m > 0.0:
-            raise ValueError(f"LevelSpec: cell_m must be > 0 m, got {self.cell_m}")
-        if not 1 <= self.cap_cells <= MAX_CAP_CELLS - 1:
-            raise ValueError(f"LevelSpec: cap_cells must be 1..{MAX_CAP_CELLS - 1}, got {self.cap_cells}")
-        if not 1 <= self.unknown_cap_cells <= self.cap_cells:
-            raise ValueError(
-                f"LevelSpec: unknown_cap_cells must be 1..cap_cells, got {self.unknown_cap_cells}"
-            )
-        if self.max_occupied_points < 1 or self.max_free_points < 0:
-            raise ValueError("LevelSpec: need max_occupied_points >= 1 and max_free_points >= 0")
+    def check(self):
+        require(self.unknown_cap_cells <= self.cap_cells, "need unknown_cap_cells <= cap_cells")
 
 
 def class_masks(occupancy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -41,6 +41,7 @@ from agent.core.align.strategies import (
     named_levels,
 )
 from protocol.grid import GridGeometry
+from protocol.params import Params, at_least, nested, positive, require
 from protocol.se2 import wrap
 
 # Verdicts. On robot SLAM maps (5 cm; synthetic pairs of area1 and area2) right merges show
@@ -74,41 +75,32 @@ def _levels_default() -> tuple[LevelSpec, ...]:
 
 
 @dataclass(frozen=True)
-class GlobalSearchParams:
+class GlobalSearchParams(Params):
     """``global``: the coarse hypotheses, the levels (coarsest first; the last, where the
     evidence is taken, should be the maps' cell size or a small multiple), the refinement
     around each hypothesis and the verdict."""
 
-    hypotheses: HypothesisParams = field(default_factory=HypothesisParams)  # headings x translations
+    hypotheses: HypothesisParams = nested(HypothesisParams)  # headings x translations
     levels: tuple[LevelSpec, ...] = field(default_factory=_levels_default)  # 0.1, 0.05 m cells
-    refined: int = 8  # hypotheses refined (best pre-screened first)
+    refined: int = at_least(8, 1)  # hypotheses refined (best pre-screened first)
     refine: SearchParams = field(
         default_factory=lambda: SearchParams(  # one per hypothesis, in its gate
             initial_samples=48, walkers=6, iterations=(15,), survivors=(1,)
         )
     )
-    refine_sigma_xy_m: float = 0.3  # gate around a hypothesis: position std, m
-    refine_sigma_theta_rad: float = 0.035  # ... heading std (2 degrees), rad
-    refine_radius_sigmas: float = 3.0  # ... radius, sigmas
-    distinct_m: float = 0.6  # two refined transforms are distinct when b's walls move
-    # more than this between them (|dq| + wall radius |dtheta|), m
+    refine_sigma_xy_m: float = positive(0.3)  # gate around a hypothesis: position std
+    refine_sigma_theta_rad: float = positive(0.035)  # ... heading std (2 degrees)
+    refine_radius_sigmas: float = positive(3.0)  # ... radius, sigmas
+    # two refined transforms are distinct when b's walls move more than this between them
+    # (|dq| + wall radius |dtheta|)
+    distinct_m: float = positive(0.6)
     verdict: VerdictParams = field(default_factory=lambda: ROBOT_MAP_VERDICT)  # for robot maps; see above
 
-    def __post_init__(self):
-        if self.refined < 1:
-            raise ValueError(f"GlobalSearchParams: refined must be >= 1, got {self.refined}")
-        if len(self.levels) != len(self.refine.iterations) + 1:
-            raise ValueError(
-                f"GlobalSearchParams: need {len(self.refine.iterations) + 1} levels for the "
-                f"refinement, got {len(self.levels)}"
-            )
-        if not (
-            self.refine_sigma_xy_m > 0.0
-            and self.refine_sigma_theta_rad > 0.0
-            and self.refine_radius_sigmas > 0.0
-            and self.distinct_m > 0.0
-        ):
-            raise ValueError("GlobalSearchParams: refinement sigmas, radius and distinct_m must be > 0")
+    def check(self):
+        require(
+            len(self.levels) == len(self.refine.iterations) + 1,
+            f"need {len(self.refine.iterations) + 1} levels for the refinement, got {len(self.levels)}",
+        )
 
 
 @dataclass(frozen=True)

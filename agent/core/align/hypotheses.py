@@ -30,6 +30,7 @@ from scipy import ndimage
 
 from agent.core.align.distance_maps import known_window
 from protocol.grid import GridGeometry, free_mask, occupied_mask
+from protocol.params import Params, at_least, non_negative, positive
 from protocol.se2 import wrap
 
 
@@ -151,30 +152,18 @@ def _local_maxima(score: np.ndarray, count: int, window_cells: int) -> np.ndarra
 
 
 @dataclass(frozen=True)
-class HypothesisParams:
+class HypothesisParams(Params):
     """How many hypotheses the coarse stage makes and how."""
 
-    cell_m: float = 0.2  # cell of the signed rasters, m
-    wall_weight: float = 4.0  # a wall cell weighs this many free cells, -
-    wall_dilation_cells: int = 1  # walls spread this many raster cells, cells
-    heading_cell_m: float = 0.1  # cell of the raster whose edges vote for headings, m
-    heading_bins: int = 360  # heading histogram bins over 2 pi
-    heading_smooth_bins: float = 1.0  # Gaussian smoothing of the heading correlation, bins
-    headings: int = 8  # heading peaks tried
-    peaks_per_heading: int = 3  # translation peaks kept per heading
-    peak_window_m: float = 0.6  # a translation peak is the best within this radius, m
-
-    def __post_init__(self):
-        if not (self.cell_m > 0.0 and self.heading_cell_m > 0.0 and self.peak_window_m > 0.0):
-            raise ValueError("HypothesisParams: cell sizes and peak_window_m must be > 0 m")
-        if not self.wall_weight >= 0.0 or self.wall_dilation_cells < 0 or self.heading_smooth_bins < 0.0:
-            raise ValueError(
-                "HypothesisParams: wall_weight, wall_dilation_cells, heading_smooth_bins must be >= 0"
-            )
-        if self.heading_bins < 8 or self.headings < 1 or self.peaks_per_heading < 1:
-            raise ValueError(
-                "HypothesisParams: need heading_bins >= 8, headings >= 1, peaks_per_heading >= 1"
-            )
+    cell_m: float = positive(0.2)  # cell of the signed rasters
+    wall_weight: float = non_negative(4.0)  # a wall cell weighs this many free cells
+    wall_dilation_cells: int = non_negative(1)  # walls spread this many raster cells
+    heading_cell_m: float = positive(0.1)  # cell of the raster whose edges vote for headings
+    heading_bins: int = at_least(360, 8)  # heading histogram bins over 2 pi
+    heading_smooth_bins: float = non_negative(1.0)  # Gaussian smoothing of the heading correlation, bins
+    headings: int = at_least(8, 1)  # heading peaks tried
+    peaks_per_heading: int = at_least(3, 1)  # translation peaks kept per heading
+    peak_window_m: float = positive(0.6)  # a translation peak is the best within this radius
 
 
 def hypotheses(

@@ -29,6 +29,7 @@ import numpy as np
 
 from agent.core.align.distance_maps import MapLevel
 from agent.core.align.similarity import picture_distance
+from protocol.params import Params, at_least, positive, require, within
 from protocol.se2 import wrap
 
 
@@ -63,11 +64,11 @@ class GaussianGate:
     radius_sigmas: float
 
     def __post_init__(self):
-        if not (self.sigma_xy_m > 0.0 and self.sigma_theta_rad > 0.0 and self.radius_sigmas > 0.0):
-            raise ValueError(
-                f"GaussianGate: sigmas and radius must be > 0, got {self.sigma_xy_m}, "
-                f"{self.sigma_theta_rad}, {self.radius_sigmas}"
-            )
+        require(
+            self.sigma_xy_m > 0.0 and self.sigma_theta_rad > 0.0 and self.radius_sigmas > 0.0,
+            f"GaussianGate: sigmas and radius must be > 0, got {self.sigma_xy_m}, "
+            f"{self.sigma_theta_rad}, {self.radius_sigmas}",
+        )
 
     def _normalised(self, states: np.ndarray) -> np.ndarray:
         return np.column_stack(
@@ -115,8 +116,10 @@ class UniformBox:
     hi_a: np.ndarray
 
     def __post_init__(self):
-        if not np.all(np.asarray(self.hi_a) > np.asarray(self.lo_a)):
-            raise ValueError(f"UniformBox: need hi_a > lo_a, got {self.lo_a}, {self.hi_a}")
+        require(
+            bool(np.all(np.asarray(self.hi_a) > np.asarray(self.lo_a))),
+            f"UniformBox: need hi_a > lo_a, got {self.lo_a}, {self.hi_a}",
+        )
 
     def contains(self, states: np.ndarray) -> np.ndarray:
         """Whether each of the states [n, 3] lies in the box."""
@@ -138,40 +141,42 @@ class UniformBox:
 
 
 @dataclass(frozen=True)
-class SearchParams:
+class SearchParams(Params):
     """Adaptive random walk, coarse to fine. Level k below means the k-th of the levels the
     search is given (coarsest first); the last level is only refined."""
 
-    initial_samples: int = 2000  # candidates drawn from the space, scored at level 0
-    walkers: int = 64  # the best of them start one walk each
+    initial_samples: int = at_least(2000, 1)  # candidates drawn from the space, scored at level 0
+    walkers: int = at_least(64, 1)  # the best of them start one walk each
     iterations: tuple[int, ...] = (40, 25)  # walk steps at each level but the last
     survivors: tuple[int, ...] = (8, 3)  # distinct walks kept after each level but the last
-    step_cells: float = 2.0  # first step std at a level, in that level's cells
-    step_grow: float = 1.5  # a step std grows by this after a successful step
-    step_shrink: float = 0.85  # ... and shrinks by this after a failed one
-    min_step_cells: float = 0.3  # step std bounds, in the level's cells
-    max_step_cells: float = 12.0
-    refine_start_cells: float = 2.0  # pattern search: first step, cells of the last level
-    refine_stop_cells: float = 0.2  # ... halved until below this, cells of the last level
-    refine_max_rounds: int = 30  # pattern-search rounds at most
-    distinct_m: float = 0.6  # two solutions are distinct when b's walls move more than
-    # this between them, m (|dq| + wall radius * |dtheta|)
+    step_cells: float = positive(2.0)  # first step std at a level, in that level's cells
+    step_grow: float = positive(1.5)  # a step std grows by this after a successful step
+    # ... and shrinks by this after a failed one
+    step_shrink: float = within(0.85, 0.0, 1.0, lo_open=True, hi_open=True)
+    min_step_cells: float = positive(0.3)  # step std at least this, in the level's cells
+    max_step_cells: float = positive(12.0)  # step std at most this, in the level's cells
+    refine_start_cells: float = positive(2.0)  # pattern search: first step, cells of the last level
+    refine_stop_cells: float = positive(0.2)  # ... halved until below this, cells of the last level
+    refine_max_rounds: int = at_least(30, 1)  # pattern-search rounds at most
+    # two solutions are distinct when b's walls move more than this between them
+    # (|dq| + wall radius * |dtheta|)
+    distinct_m: float = positive(0.6)
 
-    def __post_init__(self):
-        if self.initial_samples < 1 or not 1 <= self.walkers <= self.initial_samples:
-            raise ValueError("SearchParams: need initial_samples >= walkers >= 1")
-        if len(self.iterations) != len(self.survivors) or min(self.survivors, default=1) < 1:
-            raise ValueError("SearchParams: need one survivors count >= 1 per level with iterations")
-        if min(self.iterations, default=0) < 0:
-            raise ValueError("SearchParams: iterations must be >= 0")
-        if not (self.step_grow > 1.0 > self.step_shrink > 0.0):
-            raise ValueError("SearchParams: need step_grow > 1 > step_shrink > 0")
-        if not 0.0 < self.min_step_cells <= self.step_cells <= self.max_step_cells:
-            raise ValueError("SearchParams: need 0 < min_step_cells <= step_cells <= max_step_cells")
-        if not 0.0 < self.refine_stop_cells <= self.refine_start_cells or self.refine_max_rounds < 1:
-            raise ValueError("SearchParams: need 0 < refine_stop_cells <= refine_start_cells, rounds >= 1")
-        if not self.distinct_m > 0.0:
-            raise ValueError("SearchParams: distinct_m must be > 0")
+    def check(self):
+        require(self.walkers <= self.initial_samples, "need initial_samples >= walkers")
+        require(
+            len(self.iterations) == len(self.survivors) and min(self.survivors, default=1) >= 1,
+            "need one survivors count >= 1 per level with iterations",
+        )
+        require(min(self.iterations, default=0) >= 0, "iterations must be >= 0")
+        require(self.step_grow > 1.0, "need step_grow > 1")
+        require(
+            self.min_step_cells <= self.step_cells <= self.max_step_cells,
+            "need min_step_cells <= step_cells <= max_step_cells",
+        )
+        require(
+            self.refine_stop_cells <= self.refine_start_cells, "need refine_stop_cells <= refine_start_cells"
+        )
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,7 @@ own map frame; both must have the same cell size.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import MISSING, dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
@@ -37,6 +37,7 @@ from agent.core.align.distance_maps import LevelSpec, MapLevel, map_levels
 from agent.core.align.search import GaussianGate, SearchParams, SearchResult, UniformBox, search, wall_radius
 from agent.core.align.similarity import MergeEvidence, merge_evidence
 from protocol.grid import GridGeometry
+from protocol.params import Params, fraction, nested, non_negative, positive, require
 from protocol.se2 import inverse, transform_points
 
 
@@ -55,19 +56,17 @@ class MeetingPrior:
     def __post_init__(self):
         guess = np.array(self.T_a_b_guess, float)
         meeting = np.array(self.meeting_xy_a, float)
-        if (
-            guess.shape != (3,)
-            or meeting.shape != (2,)
-            or not (np.all(np.isfinite(guess)) and np.all(np.isfinite(meeting)))
-        ):
-            raise ValueError(
-                f"MeetingPrior: need a finite T_a_b_guess of 3 and meeting_xy_a of 2, "
-                f"got {self.T_a_b_guess!r}, {self.meeting_xy_a!r}"
-            )
-        if not (self.sigma_xy_m >= 0.0 and self.sigma_theta_rad >= 0.0):
-            raise ValueError(
-                f"MeetingPrior: sigmas must be >= 0, got {self.sigma_xy_m}, {self.sigma_theta_rad}"
-            )
+        require(
+            guess.shape == (3,)
+            and meeting.shape == (2,)
+            and bool(np.all(np.isfinite(guess)) and np.all(np.isfinite(meeting))),
+            f"MeetingPrior: need a finite T_a_b_guess of 3 and meeting_xy_a of 2, "
+            f"got {self.T_a_b_guess!r}, {self.meeting_xy_a!r}",
+        )
+        require(
+            self.sigma_xy_m >= 0.0 and self.sigma_theta_rad >= 0.0,
+            f"MeetingPrior: sigmas must be >= 0, got {self.sigma_xy_m}, {self.sigma_theta_rad}",
+        )
         for name, value in (("T_a_b_guess", guess), ("meeting_xy_a", meeting)):
             value.setflags(write=False)
             object.__setattr__(self, name, value)
@@ -90,35 +89,22 @@ class MergeDecision:
 
 
 @dataclass(frozen=True)
-class VerdictParams:
+class VerdictParams(Params):
     """Thresholds a transform's evidence must meet to be accepted (see ``MergeEvidence``)."""
 
-    min_acceptance_index: float  # omega (eq. 4) at least this
-    min_overlap_m2: float = 0.0  # area known in both maps at least this, m^2
-    min_shared_wall_m: float = 0.0  # wall length in the overlap at least this, m
-    max_wall_contradiction_rate: float = 1.0  # walls in the other's free space at most this rate
-    min_constraint_m: float = 0.0  # least_constraint_m at least this, m
-    max_prior_sigmas: float = math.inf  # the transform at most this far from the gate's centre
-    # (a best fit on the gate's edge may be cut off), sigmas
-    min_ambiguity_margin: float = 0.0  # search margin over a distinct solution at least this
-    wall_tolerance_cells: int = 2  # a wall this close (Manhattan, cells) to the other
-    # map's wall matches it (no contradiction), cells
-    probe_shift_m: float = 0.25  # least_constraint's probe shift, m
-    probe_turn_rad: float = 0.0524  # ... and turn (3 degrees), rad
-
-    def __post_init__(self):
-        for name in ("min_acceptance_index", "max_wall_contradiction_rate", "min_ambiguity_margin"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"VerdictParams: {name} must be in [0, 1], got {getattr(self, name)}")
-        if (
-            min(self.min_overlap_m2, self.min_shared_wall_m, self.min_constraint_m, self.wall_tolerance_cells)
-            < 0
-        ):
-            raise ValueError("VerdictParams: overlap, wall lengths and tolerance must be >= 0")
-        if not self.max_prior_sigmas > 0.0:
-            raise ValueError("VerdictParams: max_prior_sigmas must be > 0")
-        if not (self.probe_shift_m > 0.0 and self.probe_turn_rad > 0.0):
-            raise ValueError("VerdictParams: probe_shift_m and probe_turn_rad must be > 0")
+    min_acceptance_index: float = fraction(MISSING)  # omega (eq. 4) at least this
+    min_overlap_m2: float = non_negative(0.0)  # area known in both maps at least this
+    min_shared_wall_m: float = non_negative(0.0)  # wall length in the overlap at least this
+    max_wall_contradiction_rate: float = fraction(1.0)  # walls in the other's free space at most this rate
+    min_constraint_m: float = non_negative(0.0)  # least_constraint_m at least this
+    # the transform at most this far from the gate's centre (a best fit on the gate's edge may be
+    # cut off), sigmas
+    max_prior_sigmas: float = positive(math.inf, finite=False)
+    min_ambiguity_margin: float = fraction(0.0)  # search margin over a distinct solution at least this
+    # a wall this close (Manhattan) to the other map's wall matches it (no contradiction)
+    wall_tolerance_cells: int = non_negative(2)
+    probe_shift_m: float = positive(0.25)  # least_constraint's probe shift
+    probe_turn_rad: float = positive(0.0524)  # ... and turn (3 degrees)
 
 
 def judge(evidence: MergeEvidence, verdict: VerdictParams) -> tuple[bool, str]:
@@ -180,24 +166,20 @@ def _gated_levels() -> tuple[LevelSpec, ...]:
 
 
 @dataclass(frozen=True)
-class BasicParams:
+class BasicParams(Params):
     """``basic``: the search levels (coarsest first; the last should be the maps' own cell
     size, which is where the evidence is taken), the search, the verdict (the thesis:
     omega >= 0.98 and nothing else) and how far the search space reaches."""
 
     levels: tuple[LevelSpec, ...] = field(default_factory=_global_levels)  # 0.4, 0.2, 0.05 m cells
-    search: SearchParams = field(default_factory=SearchParams)  # walks over the whole space
+    search: SearchParams = nested(SearchParams)  # walks over the whole space
     verdict: VerdictParams = field(default_factory=lambda: VerdictParams(min_acceptance_index=0.98))
-    box_margin_radii: float = 0.5  # b's wall centre may land this many b wall radii outside
-    # the box of a's walls (partial overlaps), radii
-
-    def __post_init__(self):
-        if not self.box_margin_radii >= 0.0:
-            raise ValueError(f"BasicParams: box_margin_radii must be >= 0, got {self.box_margin_radii}")
+    # b's wall centre may land this many b wall radii outside the box of a's walls (partial overlaps)
+    box_margin_radii: float = non_negative(0.5)
 
 
 @dataclass(frozen=True)
-class ClusteredParams:
+class ClusteredParams(Params):
     """``clustered``: levels and search as ``BasicParams`` (over the gate only), the gate
     (thesis 4.4 and Table 5.1) and the verdict on the full evidence."""
 
@@ -207,9 +189,9 @@ class ClusteredParams:
             initial_samples=200, walkers=16, iterations=(25,), survivors=(4,)
         )
     )
-    alpha: float = 7.0  # gate std k = alpha * map a's cell size (Table 5.1)
-    min_sigma_theta_rad: float = 0.05  # gate heading std at least this, rad
-    gate_radius_sigmas: float = 3.0  # the gate encloses this Mahalanobis radius, sigmas
+    alpha: float = positive(7.0)  # gate std k = alpha * map a's cell size (Table 5.1)
+    min_sigma_theta_rad: float = positive(0.05)  # gate heading std at least this
+    gate_radius_sigmas: float = positive(3.0)  # the gate encloses this Mahalanobis radius, sigmas
     verdict: VerdictParams = field(
         default_factory=lambda: VerdictParams(  # calibrated: see the note
             min_acceptance_index=0.85,
@@ -221,10 +203,6 @@ class ClusteredParams:
             min_ambiguity_margin=0.05,
         )
     )
-
-    def __post_init__(self):
-        if not (self.alpha > 0.0 and self.min_sigma_theta_rad > 0.0 and self.gate_radius_sigmas > 0.0):
-            raise ValueError("ClusteredParams: alpha, min_sigma_theta_rad and gate_radius_sigmas must be > 0")
 
 
 def check_maps(geom_a: GridGeometry, geom_b: GridGeometry) -> None:

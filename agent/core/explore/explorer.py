@@ -7,20 +7,20 @@ scan and the sim time, and returns the next ``ExplorerState`` and a velocity com
   the path cost to every block; frontier clusters (``agent.core.explore.frontiers``) get the cheapest
   goal near them, with cells near blacklisted points excluded, cells near other robots' goals
   (``avoid_goals``) penalized and cells near the current goal favoured (hysteresis); the
-  cluster of least ``goal cost - frontier_size_gain * min(length, frontier_size_cap)`` wins.
-- Replans happen every ``replan_period`` s, and sooner (at most once per
-  ``min_replan_interval``) when there is no goal, the goal's frontier vanished, or a scan
+  cluster of least ``goal cost - frontier_size_gain * min(length, frontier_size_cap_m)`` wins.
+- Replans happen every ``replan_period_s``, and sooner (at most once per
+  ``min_replan_interval_s``) when there is no goal, the goal's frontier vanished, or a scan
   point lies on the path ahead; a reached goal is blacklisted (a frontier still there is one
   the sensor cannot clear from there). Latest scan hits near the robot are planning obstacles,
   so other robots are planned around.
 - Path following: pure pursuit on the waypoints, slower on turns and near the goal, rotating
   in place for large heading errors; the latest scan and the map's occupied cells close by
   cap the speed (stop, turn away; no backing into a wall a forward-only laser cannot see).
-- Stuck: no progress (``stuck_distance`` of motion or of remaining path) for ``stuck_time`` s
+- Stuck: no progress (``stuck_distance_m`` of motion or of remaining path) for ``stuck_time_s``
   while following a path -> ``recovering``: back up (if the rear is clear), rotate towards the
   freer side, blacklist the goal, replan.
 - ``done``: no reachable, non-blacklisted frontier while the robot stands in mapped space;
-  the robot stops and looks again every ``replan_period`` (a map that gains frontiers, e.g.
+  the robot stops and looks again every ``replan_period_s`` (a map that gains frontiers, e.g.
   after a merge, resumes exploration). A robot with no map around it turns on the spot.
 
 Pure and deterministic: no clock (``t`` is passed in; a ``t`` before the last replan restarts
@@ -31,7 +31,7 @@ metric points only, so a grid that grew between steps is fine.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -45,106 +45,80 @@ from agent.core.explore.planner import (
     plan_path,
 )
 from protocol.grid import OCC_ABOVE, GridGeometry
+from protocol.params import Params, nested, non_negative, positive, require, within
 from protocol.se2 import inverse, transform_points, wrap
 
 EXPLORING, RECOVERING, DONE = "exploring", "recovering", "done"
 
 
 @dataclass(frozen=True)
-class ExploreParams:
-    """Everything the explorer can be tuned by. Distances in m, times in s of sim time."""
+class ExploreParams(Params):
+    """Everything the explorer can be tuned by. Times are sim time."""
 
-    planner: PlannerParams = field(default_factory=PlannerParams)  # planning grid, inflation, costs
-    frontier: FrontierParams = field(default_factory=FrontierParams)  # clusters, goal reach (planning cells)
+    planner: PlannerParams = nested(PlannerParams)  # planning grid, inflation, costs
+    frontier: FrontierParams = nested(FrontierParams)  # clusters, goal reach (planning cells)
+
     # goal choice
-    frontier_size_gain: float = 0.5  # m of path cost a goal may cost more per m of frontier length
-    frontier_size_cap: float = 4.0  # m, frontier length beyond which a cluster counts no bigger
-    avoid_radius: float = 2.0  # m, goals closer than this to another robot's goal are penalized
-    avoid_penalty: float = 6.0  # m of path cost added at another robot's goal, linearly 0 at avoid_radius
-    keep_goal_radius: float = 1.0  # m, cells this close to the current goal get keep_goal_bonus
-    keep_goal_bonus: float = 1.0  # m of path cost taken off near the current goal (hysteresis)
-    # replanning
-    replan_period: float = 1.5  # s between periodic replans
-    min_replan_interval: float = (
-        0.3  # s since the last replan before an event (vanished, blocked, no goal) replans
-    )
-    goal_tolerance: float = 0.3  # m, the goal counts as reached within this distance
-    blocked_check_length: float = 1.5  # m of path ahead checked against the latest scan each tick
-    blocked_clearance: float = 0.3  # m, the path is blocked where a scan hit is closer than this to it
-    scan_obstacle_range: float = 3.0  # m, scan hits within this range of the robot are planning obstacles
-    # path following (command limits)
-    max_speed: float = 0.5  # m/s, forward speed limit
-    max_turn_rate: float = 1.5  # rad/s, turn rate limit
-    lookahead: float = 0.35  # m along the path to the pure-pursuit target point
-    rotate_in_place_angle: float = 0.7  # rad, heading errors beyond this are turned out on the spot
-    turn_gain: float = 2.0  # rad/s of turn rate per rad of heading error, on the spot
-    min_turn_rate: float = 0.3  # rad/s, least turn rate when turning on the spot
-    min_speed_fraction: float = 0.25  # fraction of max_speed kept at the sharpest turn driven through
-    goal_slowdown_distance: float = 0.5  # m, within this of the goal the speed falls (to min_speed_fraction)
-    # safety from the latest scan
-    stop_distance: float = 0.12  # m of free travel ahead of the body below which forward motion stops
-    slow_distance: float = 0.6  # m of free travel ahead from which speed falls linearly to 0 at stop_distance
-    side_margin: float = 0.05  # m added each side of the body to the corridor checked ahead / behind
-    # stuck detection and recovery
-    stuck_time: float = 6.0  # s without progress while following a path -> recovery
-    stuck_distance: float = 0.15  # m of motion, or of remaining path shortened, that counts as progress
-    backup_time: float = 1.5  # s of backing up at the start of a recovery
-    backup_speed: float = 0.15  # m/s backwards
-    recovery_rotate_time: float = 1.5  # s of rotating in place after backing up
-    recovery_turn_rate: float = (
-        1.0  # rad/s while rotating in recovery, and when turning away from an obstacle
-    )
-    blacklist_radius: float = 1.0  # m around a failed or reached goal where no goal is picked
-    blacklist_duration: float = 30.0  # s a blacklist entry lasts
+    # m of path cost a goal may cost more per m of frontier length
+    frontier_size_gain: float = non_negative(0.5)
+    frontier_size_cap_m: float = non_negative(4.0)  # frontier length beyond which a cluster counts no bigger
+    avoid_radius_m: float = non_negative(2.0)  # goals closer than this to another robot's goal are penalized
+    # m of path cost added at another robot's goal, falling linearly to 0 at avoid_radius_m
+    avoid_penalty_m: float = non_negative(6.0)
+    # cells this close to the current goal get keep_goal_bonus_m
+    keep_goal_radius_m: float = non_negative(1.0)
+    # m of path cost taken off near the current goal (hysteresis)
+    keep_goal_bonus_m: float = non_negative(1.0)
 
-    def __post_init__(self):
-        positive = (
-            "replan_period",
-            "goal_tolerance",
-            "max_speed",
-            "max_turn_rate",
-            "lookahead",
-            "rotate_in_place_angle",
-            "turn_gain",
-            "goal_slowdown_distance",
-            "stuck_time",
-            "stuck_distance",
-            "blocked_clearance",
+    # replanning
+    replan_period_s: float = positive(1.5)  # time between periodic replans
+    # least time since the last replan before an event (vanished, blocked, no goal) replans
+    min_replan_interval_s: float = non_negative(0.3)
+    goal_tolerance_m: float = positive(0.3)  # the goal counts as reached within this distance
+    blocked_check_length_m: float = non_negative(1.5)  # path length ahead checked against the scan
+    blocked_clearance_m: float = positive(0.3)  # the path is blocked where a scan hit is closer than this
+    scan_obstacle_range_m: float = non_negative(3.0)  # scan hits within this range are planning obstacles
+
+    # path following (command limits)
+    max_speed_mps: float = positive(0.5)  # forward speed limit
+    max_turn_rate_radps: float = positive(1.5)  # turn rate limit
+    lookahead_m: float = positive(0.35)  # distance along the path to the pure-pursuit target
+    rotate_in_place_angle_rad: float = positive(0.7)  # heading errors beyond this are turned out on the spot
+    turn_gain_per_s: float = positive(2.0)  # rad/s of turn rate per rad of heading error, on the spot
+    min_turn_rate_radps: float = non_negative(0.3)  # least turn rate when turning on the spot
+    # fraction of max_speed_mps kept at the sharpest turn driven through
+    min_speed_fraction: float = within(0.25, 0.0, 1.0, lo_open=True)
+    # within this of the goal the speed falls (to min_speed_fraction)
+    goal_slowdown_distance_m: float = positive(0.5)
+
+    # safety from the latest scan
+    # free travel ahead of the body below which forward motion stops
+    stop_distance_m: float = non_negative(0.12)
+    # free travel ahead from which speed falls linearly to 0 at stop_distance_m
+    slow_distance_m: float = non_negative(0.6)
+    # the corridor checked ahead / behind is the body plus this each side
+    side_margin_m: float = non_negative(0.05)
+
+    # stuck detection and recovery
+    stuck_time_s: float = positive(6.0)  # time without progress on a path before a recovery
+    # motion, or shortening of the remaining path, that counts as progress
+    stuck_distance_m: float = positive(0.15)
+    backup_time_s: float = non_negative(1.5)  # backing up at the start of a recovery lasts this long
+    backup_speed_mps: float = non_negative(0.15)  # speed when backing up
+    recovery_rotate_time_s: float = non_negative(1.5)  # rotating in place after backing up lasts this long
+    # turn rate rotating in recovery, and turning away from an obstacle
+    recovery_turn_rate_radps: float = non_negative(1.0)
+    blacklist_radius_m: float = non_negative(1.0)  # around a failed or reached goal where no goal is picked
+    blacklist_duration_s: float = non_negative(30.0)  # a blacklist entry lasts this long
+
+    def check(self):
+        require(self.slow_distance_m > self.stop_distance_m, "need slow_distance_m > stop_distance_m")
+        require(
+            self.min_turn_rate_radps <= self.max_turn_rate_radps
+            and self.recovery_turn_rate_radps <= self.max_turn_rate_radps,
+            "need min_turn_rate_radps and recovery_turn_rate_radps <= max_turn_rate_radps",
         )
-        non_negative = (
-            "frontier_size_gain",
-            "frontier_size_cap",
-            "avoid_radius",
-            "avoid_penalty",
-            "keep_goal_radius",
-            "keep_goal_bonus",
-            "min_replan_interval",
-            "blocked_check_length",
-            "scan_obstacle_range",
-            "min_turn_rate",
-            "stop_distance",
-            "side_margin",
-            "backup_time",
-            "backup_speed",
-            "recovery_rotate_time",
-            "recovery_turn_rate",
-            "blacklist_radius",
-            "blacklist_duration",
-        )
-        for name in positive:
-            if not getattr(self, name) > 0.0:
-                raise ValueError(f"ExploreParams: {name} must be > 0, got {getattr(self, name)}")
-        for name in non_negative:
-            if not getattr(self, name) >= 0.0:
-                raise ValueError(f"ExploreParams: {name} must be >= 0, got {getattr(self, name)}")
-        if not 0.0 < self.min_speed_fraction <= 1.0:
-            raise ValueError("ExploreParams: min_speed_fraction must be in (0, 1]")
-        if not self.slow_distance > self.stop_distance:
-            raise ValueError("ExploreParams: slow_distance must be > stop_distance")
-        if not (self.min_turn_rate <= self.max_turn_rate and self.recovery_turn_rate <= self.max_turn_rate):
-            raise ValueError("ExploreParams: min_turn_rate and recovery_turn_rate must be <= max_turn_rate")
-        if not self.backup_speed <= self.max_speed:
-            raise ValueError("ExploreParams: backup_speed must be <= max_speed")
+        require(self.backup_speed_mps <= self.max_speed_mps, "need backup_speed_mps <= max_speed_mps")
 
 
 @dataclass(frozen=True)
@@ -154,11 +128,11 @@ class ExplorerState:
     mode: str = EXPLORING  # 'exploring', 'recovering' or 'done'
     goal: tuple[float, float] | None = None  # m, current goal (a planning-block centre)
     path: tuple[tuple[float, float], ...] = ()  # m, waypoints from the robot (at plan time) to the goal
-    last_plan_t: float = -math.inf  # s, sim time of the last replan
+    last_plan_time_s: float = -math.inf  # sim time of the last replan
     progress_xy: tuple[float, float] | None = None  # m, where the robot was when it last made progress
-    progress_t: float = 0.0  # s, when it last made progress
-    best_remaining: float = math.inf  # m, least remaining path length since then
-    recovery_start_t: float = 0.0  # s, when the current recovery began
+    progress_time_s: float = 0.0  # sim time it last made progress
+    best_remaining_m: float = math.inf  # least remaining path length since then
+    recovery_start_time_s: float = 0.0  # sim time the current recovery began
     recovery_turn: float = 1.0  # +1 turn left (ccw), -1 right, in recovery
     blacklist: tuple[tuple[float, float, float], ...] = ()  # (x m, y m, until s): no goals near these
 
@@ -180,13 +154,13 @@ def explore_step(
     rad (robot frame), readings >= ``range_max`` are no-returns; ``t`` sim time (s);
     ``avoid_goals`` [n, 2] m (map frame): goals of other robots, penalized.
 
-    Returns (state, v m/s, w rad/s, status) with |v| <= max_speed, |w| <= max_turn_rate and
+    Returns (state, v m/s, w rad/s, status) with |v| <= max_speed_mps, |w| <= max_turn_rate_radps and
     status one of 'exploring', 'recovering', 'done'.
     """
     pose, hits_robot, avoid = _checked_inputs(
         logodds, geometry, pose, scan_ranges, scan_angles, range_max, t, avoid_goals
     )
-    if t < state.last_plan_t:  # the clock went back (a new run): start afresh
+    if t < state.last_plan_time_s:  # the clock went back (a new run): start afresh
         state = ExplorerState()
     xy = pose[:2]
     hits_map = transform_points(pose, hits_robot)
@@ -196,25 +170,27 @@ def explore_step(
     state = replace(state, blacklist=tuple(b for b in state.blacklist if b[2] > t))
 
     if state.mode == RECOVERING:
-        elapsed = t - state.recovery_start_t
-        if elapsed < params.backup_time + params.recovery_rotate_time:
+        elapsed = t - state.recovery_start_time_s
+        if elapsed < params.backup_time_s + params.recovery_rotate_time_s:
             v, w = _recovery_command(state, elapsed, obstacles_robot, params)
             return state, v, w, RECOVERING
-        state = replace(state, mode=EXPLORING, goal=None, path=(), last_plan_t=-math.inf, progress_xy=None)
+        state = replace(
+            state, mode=EXPLORING, goal=None, path=(), last_plan_time_s=-math.inf, progress_xy=None
+        )
 
-    since = t - state.last_plan_t
+    since = t - state.last_plan_time_s
     if state.mode == DONE:
-        replan = since >= params.replan_period
+        replan = since >= params.replan_period_s
     else:
-        if state.goal is not None and math.dist(xy, state.goal) <= params.goal_tolerance:
+        if state.goal is not None and math.dist(xy, state.goal) <= params.goal_tolerance_m:
             state = replace(
                 state,
                 goal=None,
                 path=(),
-                blacklist=state.blacklist + ((*state.goal, t + params.blacklist_duration),),
+                blacklist=state.blacklist + ((*state.goal, t + params.blacklist_duration_s),),
             )
-        replan = since >= params.replan_period or (
-            since >= params.min_replan_interval
+        replan = since >= params.replan_period_s or (
+            since >= params.min_replan_interval_s
             and (
                 state.goal is None
                 or not _frontier_near(logodds, geometry, state.goal, params)
@@ -227,21 +203,21 @@ def explore_step(
     if state.mode == DONE:
         return replace(state, progress_xy=None), 0.0, 0.0, DONE
     if not state.path:  # no map around the robot yet, or waiting to replan: look around
-        return replace(state, progress_xy=None), 0.0, params.min_turn_rate, EXPLORING
+        return replace(state, progress_xy=None), 0.0, params.min_turn_rate_radps, EXPLORING
 
     path = np.array(state.path)
     v, w, remaining = _pursue(path, pose, params)
     state = _track_progress(state, xy, remaining, t, params)
-    if t - state.progress_t >= params.stuck_time:
+    if t - state.progress_time_s >= params.stuck_time_s:
         turn = _freer_side(hits_robot)
         state = replace(
             state,
             mode=RECOVERING,
-            recovery_start_t=t,
+            recovery_start_time_s=t,
             recovery_turn=turn,
             goal=None,
             path=(),
-            blacklist=state.blacklist + ((*state.goal, t + params.blacklist_duration),),
+            blacklist=state.blacklist + ((*state.goal, t + params.blacklist_duration_s),),
         )
         v, w = _recovery_command(state, 0.0, obstacles_robot, params)
         return state, v, w, RECOVERING
@@ -279,8 +255,8 @@ def _checked_inputs(logodds, geometry, pose, scan_ranges, scan_angles, range_max
 
 def _map_obstacles(logodds, geometry: GridGeometry, pose: np.ndarray, params) -> np.ndarray:
     """Centres [n, 2] (robot frame, m) of the occupied map cells within reach of the safety
-    checks: ``robot_radius + slow_distance + side_margin`` around the robot."""
-    reach = params.planner.robot_radius + params.slow_distance + params.side_margin
+    checks: ``robot_radius_m + slow_distance_m + side_margin_m`` around the robot."""
+    reach = params.planner.robot_radius_m + params.slow_distance_m + params.side_margin_m
     r_lo, c_lo = geometry.cell_of(pose[:2] - reach)
     r_hi, c_hi = geometry.cell_of(pose[:2] + reach)
     r0, c0 = max(int(r_lo), 0), max(int(c_lo), 0)
@@ -293,26 +269,28 @@ def _map_obstacles(logodds, geometry: GridGeometry, pose: np.ndarray, params) ->
 
 def _replan(state, logodds, geometry, xy, hits_map, avoid, t, params) -> ExplorerState:
     """Pick the best frontier goal and plan a path to it (or become 'done')."""
-    near_hits = hits_map[np.hypot(*(hits_map - xy).T) <= params.scan_obstacle_range]
+    near_hits = hits_map[np.hypot(*(hits_map - xy).T) <= params.scan_obstacle_range_m]
     grid = build_planning_grid(logodds, geometry, xy, params.planner, near_hits)
     costs = cost_field(grid)
     score = costs.cost.copy()
     for x, y, _ in state.blacklist:
-        window, dist = _disc(grid.geometry, (x, y), params.blacklist_radius)
-        score[window][dist <= params.blacklist_radius] = np.inf
+        window, dist = _disc(grid.geometry, (x, y), params.blacklist_radius_m)
+        score[window][dist <= params.blacklist_radius_m] = np.inf
     for x, y in avoid:
-        window, dist = _disc(grid.geometry, (x, y), params.avoid_radius)
-        score[window] += params.avoid_penalty * np.clip(1.0 - dist / max(params.avoid_radius, 1e-9), 0.0, 1.0)
+        window, dist = _disc(grid.geometry, (x, y), params.avoid_radius_m)
+        score[window] += params.avoid_penalty_m * np.clip(
+            1.0 - dist / max(params.avoid_radius_m, 1e-9), 0.0, 1.0
+        )
     if state.goal is not None:
-        window, dist = _disc(grid.geometry, state.goal, params.keep_goal_radius)
-        score[window] -= params.keep_goal_bonus * (dist <= params.keep_goal_radius)
+        window, dist = _disc(grid.geometry, state.goal, params.keep_goal_radius_m)
+        score[window] -= params.keep_goal_bonus_m * (dist <= params.keep_goal_radius_m)
 
     frontiers = find_frontiers(grid.free, grid.unknown, ~grid.occupied, score, params.frontier)
-    lengths = np.minimum(frontiers.sizes * grid.geometry.resolution, params.frontier_size_cap)
+    lengths = np.minimum(frontiers.sizes * grid.geometry.resolution, params.frontier_size_cap_m)
     utility = frontiers.goal_scores - params.frontier_size_gain * lengths
     if not np.isfinite(utility).any():
         mapped = bool(grid.free[grid.start])  # a robot in unknown space has nothing to be done with
-        return replace(state, mode=DONE if mapped else EXPLORING, goal=None, path=(), last_plan_t=t)
+        return replace(state, mode=DONE if mapped else EXPLORING, goal=None, path=(), last_plan_time_s=t)
     best = int(np.argmin(utility))
     goal_cell = (int(frontiers.goal_rows[best]), int(frontiers.goal_cols[best]))
     path = plan_path(grid, costs, goal_cell, xy, params.planner)
@@ -322,8 +300,8 @@ def _replan(state, logodds, geometry, xy, hits_map, avoid, t, params) -> Explore
         mode=EXPLORING,
         goal=goal,
         path=tuple(map(tuple, path.tolist())),
-        last_plan_t=t,
-        best_remaining=_length(path),
+        last_plan_time_s=t,
+        best_remaining_m=_length(path),
     )
 
 
@@ -382,17 +360,19 @@ def _point_at(path: np.ndarray, cumulative: np.ndarray, s) -> np.ndarray:
 
 
 def _path_blocked(path: np.ndarray, xy: np.ndarray, hits_map: np.ndarray, params) -> bool:
-    """Whether a scan hit lies within ``blocked_clearance`` of the next ``blocked_check_length``
+    """Whether a scan hit lies within ``blocked_clearance_m`` of the next ``blocked_check_length_m``
     of path (from 0.1 m ahead of the robot's place on it)."""
     if len(path) < 2 or not len(hits_map):
         return False
     cumulative, s = _locate(path, xy)
-    samples = _point_at(path, cumulative, np.arange(s + 0.1, s + params.blocked_check_length, 0.1))
-    near = hits_map[np.hypot(*(hits_map - xy).T) <= params.blocked_check_length + params.blocked_clearance]
+    samples = _point_at(path, cumulative, np.arange(s + 0.1, s + params.blocked_check_length_m, 0.1))
+    near = hits_map[
+        np.hypot(*(hits_map - xy).T) <= params.blocked_check_length_m + params.blocked_clearance_m
+    ]
     if not len(near) or not len(samples):
         return False
     gaps = np.hypot(samples[:, None, 0] - near[None, :, 0], samples[:, None, 1] - near[None, :, 1])
-    return bool(gaps.min() < params.blocked_clearance)
+    return bool(gaps.min() < params.blocked_clearance_m)
 
 
 def _pursue(path: np.ndarray, pose: np.ndarray, params: ExploreParams) -> tuple[float, float, float]:
@@ -400,52 +380,54 @@ def _pursue(path: np.ndarray, pose: np.ndarray, params: ExploreParams) -> tuple[
     xy = pose[:2]
     cumulative, s = _locate(path, xy)
     remaining = float(cumulative[-1] - s)
-    target = _point_at(path, cumulative, min(s + params.lookahead, cumulative[-1]))
+    target = _point_at(path, cumulative, min(s + params.lookahead_m, cumulative[-1]))
     offset = target - xy
     distance = float(np.hypot(*offset))
     if distance < 1e-6:
         return 0.0, 0.0, remaining
     alpha = float(wrap(math.atan2(offset[1], offset[0]) - pose[2]))
-    if abs(alpha) > params.rotate_in_place_angle:
-        rate = min(max(params.turn_gain * abs(alpha), params.min_turn_rate), params.max_turn_rate)
+    if abs(alpha) > params.rotate_in_place_angle_rad:
+        rate = min(
+            max(params.turn_gain_per_s * abs(alpha), params.min_turn_rate_radps), params.max_turn_rate_radps
+        )
         return 0.0, math.copysign(rate, alpha), remaining
     floor = params.min_speed_fraction
-    v = params.max_speed * max(1.0 - abs(alpha) / params.rotate_in_place_angle, floor)
+    v = params.max_speed_mps * max(1.0 - abs(alpha) / params.rotate_in_place_angle_rad, floor)
     to_goal = float(np.hypot(*(path[-1] - xy)))
-    v *= min(max(to_goal / params.goal_slowdown_distance, floor), 1.0)
+    v *= min(max(to_goal / params.goal_slowdown_distance_m, floor), 1.0)
     w = v * 2.0 * math.sin(alpha) / distance
-    if abs(w) > params.max_turn_rate:
-        v *= params.max_turn_rate / abs(w)
-        w = math.copysign(params.max_turn_rate, w)
+    if abs(w) > params.max_turn_rate_radps:
+        v *= params.max_turn_rate_radps / abs(w)
+        w = math.copysign(params.max_turn_rate_radps, w)
     return v, w, remaining
 
 
 def _track_progress(
     state: ExplorerState, xy: np.ndarray, remaining: float, t: float, params
 ) -> ExplorerState:
-    """Restart the stuck timer on progress: moved ``stuck_distance`` from the last progress
+    """Restart the stuck timer on progress: moved ``stuck_distance_m`` from the last progress
     point, or shortened the remaining path by that much."""
     if (
         state.progress_xy is None
-        or math.dist(xy, state.progress_xy) >= params.stuck_distance
-        or remaining <= state.best_remaining - params.stuck_distance
+        or math.dist(xy, state.progress_xy) >= params.stuck_distance_m
+        or remaining <= state.best_remaining_m - params.stuck_distance_m
     ):
         return replace(
             state,
             progress_xy=(float(xy[0]), float(xy[1])),
-            progress_t=t,
-            best_remaining=min(remaining, state.best_remaining),
+            progress_time_s=t,
+            best_remaining_m=min(remaining, state.best_remaining_m),
         )
     return state
 
 
 def _free_travel(hits_robot: np.ndarray, direction: float, params) -> float:
     """m the body can move straight forward (direction +1) or back (-1) before touching a hit,
-    over a corridor ``side_margin`` wider than the body each side."""
-    radius = params.planner.robot_radius
+    over a corridor ``side_margin_m`` wider than the body each side."""
+    radius = params.planner.robot_radius_m
     ahead = direction * hits_robot[:, 0]
     lateral = np.abs(hits_robot[:, 1])
-    inside = (ahead > 0.0) & (lateral < radius + params.side_margin)
+    inside = (ahead > 0.0) & (lateral < radius + params.side_margin_m)
     if not inside.any():
         return math.inf
     return float((ahead[inside] - np.sqrt(np.maximum(radius**2 - lateral[inside] ** 2, 0.0))).min())
@@ -465,12 +447,14 @@ def _guarded(v: float, w: float, hits_robot: np.ndarray, params) -> tuple[float,
     if v <= 0.0:
         return v, w
     travel = _free_travel(hits_robot, 1.0, params)
-    cap = params.max_speed * min(
-        max((travel - params.stop_distance) / (params.slow_distance - params.stop_distance), 0.0), 1.0
+    cap = params.max_speed_mps * min(
+        max((travel - params.stop_distance_m) / (params.slow_distance_m - params.stop_distance_m), 0.0), 1.0
     )
     if cap <= 0.0:
         return 0.0, (
-            w if abs(w) >= params.min_turn_rate else _freer_side(hits_robot) * params.recovery_turn_rate
+            w
+            if abs(w) >= params.min_turn_rate_radps
+            else _freer_side(hits_robot) * params.recovery_turn_rate_radps
         )
     if v > cap:
         w *= cap / v
@@ -482,7 +466,7 @@ def _recovery_command(
     state: ExplorerState, elapsed: float, hits_robot: np.ndarray, params
 ) -> tuple[float, float]:
     """Back up while the rear is clear, then rotate towards ``state.recovery_turn``."""
-    if elapsed < params.backup_time:
-        clear = _free_travel(hits_robot, -1.0, params) > params.stop_distance
-        return (-params.backup_speed if clear else 0.0), 0.0
-    return 0.0, state.recovery_turn * params.recovery_turn_rate
+    if elapsed < params.backup_time_s:
+        clear = _free_travel(hits_robot, -1.0, params) > params.stop_distance_m
+        return (-params.backup_speed_mps if clear else 0.0), 0.0
+    return 0.0, state.recovery_turn * params.recovery_turn_rate_radps

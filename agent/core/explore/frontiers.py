@@ -17,21 +17,18 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+from protocol.params import Params, at_least, non_negative
+
 _EIGHT_CONNECTED = np.ones((3, 3), bool)
 
 
 @dataclass(frozen=True)
-class FrontierParams:
-    """How frontier cells become clusters with goals."""
+class FrontierParams(Params):
+    """How frontier cells become clusters with goals (cells of the grid used)."""
 
-    min_cluster_cells: int = 5  # clusters with fewer frontier cells are dropped (cells of the grid used)
-    goal_reach_cells: int = 3  # a goal lies at most this many 4-connected steps from its cluster (cells)
-
-    def __post_init__(self):
-        if not self.min_cluster_cells >= 1:
-            raise ValueError(f"FrontierParams: min_cluster_cells must be >= 1, got {self.min_cluster_cells}")
-        if not self.goal_reach_cells >= 0:
-            raise ValueError(f"FrontierParams: goal_reach_cells must be >= 0, got {self.goal_reach_cells}")
+    min_cluster_cells: int = at_least(5, 1)  # clusters with fewer frontier cells are dropped
+    # a goal lies at most this many 4-connected steps from its cluster
+    goal_reach_cells: int = non_negative(3)
 
 
 @dataclass(frozen=True, eq=False)

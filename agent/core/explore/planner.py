@@ -1,7 +1,7 @@
 """Path planning for exploration on a coarse, inflated copy of the occupancy grid.
 
 The log-odds map (e.g. 5 cm) is pooled into blocks of ``factor x factor`` cells
-(``plan_resolution``, default 15 cm). A block is *occupied* if any of its cells is, *free* if
+(``plan_resolution_m``, default 15 cm). A block is *occupied* if any of its cells is, *free* if
 none is occupied and at least one is free, *unknown* otherwise. Blocks lie on a fixed lattice
 of the map frame (``BlockLayout``), so a map that grows keeps its blocks; the planning grid
 is rebuilt from the map at every replan, so a new origin or shape needs nothing special.
@@ -10,7 +10,7 @@ Clearance of a block is the distance between its centre and the nearest occupied
 centre (``distance_transform_edt``) minus the largest offset of a map cell centre from its
 block centre, ``(f - 1) / 2 * res * sqrt(2)``: a lower bound (m) of the distance from the block
 centre to any occupied map cell centre. A block is traversable when it is free and its
-clearance is at least ``inflation_radius``; near the robot, unknown blocks and blocks inside
+clearance is at least ``inflation_radius_m``; near the robot, unknown blocks and blocks inside
 the inflation (but clear of the robot's own radius) are traversable too, so a robot that
 starts in unknown space or close to a wall can move. The bound is conservative: with the
 defaults (15 cm blocks on a 5 cm map, 0.35 m inflation) a block centre needs 3 whole free
@@ -35,35 +35,28 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from protocol.grid import FREE_BELOW, OCC_ABOVE, GridGeometry
+from protocol.params import Params, non_negative, positive, require
 
 
 @dataclass(frozen=True)
-class PlannerParams:
+class PlannerParams(Params):
     """How exploration paths are planned."""
 
-    robot_radius: float = 0.25  # m, radius of the (disc) robot body
-    inflation_radius: float = 0.35  # m, least clearance of a planned block centre from occupied cell centres
-    plan_resolution: float = 0.15  # m per planning block (rounded to a whole multiple of the map's cells)
-    wall_cost_distance: float = 0.5  # m beyond inflation_radius over which the extra wall cost falls to 0
-    wall_cost_gain: float = 3.0  # extra cell cost at inflation_radius (cell cost is 1 in the open), unitless
-    start_free_radius: float = (
-        0.5  # m around the robot where unknown / inflated (not lethal) blocks are traversable
-    )
-    shortcut_margin: float = (
-        0.05  # m of clearance above inflation_radius a shortcut segment keeps at every point
-    )
+    robot_radius_m: float = positive(0.25)  # radius of the (disc) robot body
+    # least clearance of a planned block centre from occupied cell centres
+    inflation_radius_m: float = positive(0.35)
+    # m per planning block (rounded to a whole multiple of the map's cells)
+    plan_resolution_m: float = positive(0.15)
+    # beyond inflation_radius_m, the extra wall cost falls to 0 over this distance
+    wall_cost_distance_m: float = positive(0.5)
+    wall_cost_gain: float = non_negative(3.0)  # extra cell cost at inflation_radius_m (1 in the open)
+    # around the robot, unknown / inflated (not lethal) blocks are traversable
+    start_free_radius_m: float = non_negative(0.5)
+    # clearance above inflation_radius_m a shortcut segment keeps at every point
+    shortcut_margin_m: float = non_negative(0.05)
 
-    def __post_init__(self):
-        if not self.robot_radius > 0.0:
-            raise ValueError(f"PlannerParams: robot_radius must be > 0 m, got {self.robot_radius}")
-        if not self.inflation_radius >= self.robot_radius:
-            raise ValueError("PlannerParams: inflation_radius must be >= robot_radius")
-        for name in ("plan_resolution", "wall_cost_distance"):
-            if not getattr(self, name) > 0.0:
-                raise ValueError(f"PlannerParams: {name} must be > 0, got {getattr(self, name)}")
-        for name in ("wall_cost_gain", "start_free_radius", "shortcut_margin"):
-            if not getattr(self, name) >= 0.0:
-                raise ValueError(f"PlannerParams: {name} must be >= 0, got {getattr(self, name)}")
+    def check(self):
+        require(self.inflation_radius_m >= self.robot_radius_m, "need inflation_radius_m >= robot_radius_m")
 
 
 @dataclass(frozen=True, eq=False)
@@ -93,8 +86,8 @@ class CostField:
 
 
 def planning_factor(map_resolution: float, params: PlannerParams) -> int:
-    """Map cells per planning block side: ``plan_resolution / map_resolution``, rounded, >= 1."""
-    return max(1, int(round(params.plan_resolution / map_resolution)))
+    """Map cells per planning block side: ``plan_resolution_m / map_resolution``, rounded, >= 1."""
+    return max(1, int(round(params.plan_resolution_m / map_resolution)))
 
 
 @dataclass(frozen=True)
@@ -178,22 +171,22 @@ def build_planning_grid(
         clearance = ndimage.distance_transform_edt(~occupied, sampling=coarse.resolution) - slack
     else:
         clearance = np.full(coarse.shape, np.inf)
-    traversable = free & (clearance >= params.inflation_radius)
+    traversable = free & (clearance >= params.inflation_radius_m)
 
     start_row, start_col = (int(v) for v in coarse.cell_of(np.asarray(robot_xy, float)[:2]))
     if not coarse.inside(start_row, start_col):
         raise ValueError(f"robot position ({robot_xy[0]:.2f}, {robot_xy[1]:.2f}) m lies outside the map grid")
-    reach = int(math.ceil(params.start_free_radius / coarse.resolution))
+    reach = int(math.ceil(params.start_free_radius_m / coarse.resolution))
     r0, r1 = max(start_row - reach, 0), min(start_row + reach + 1, coarse.rows)
     c0, c1 = max(start_col - reach, 0), min(start_col + reach + 1, coarse.cols)
     centre_x = coarse.origin_x + (np.arange(c0, c1)[None, :] + 0.5) * coarse.resolution
     centre_y = coarse.origin_y + (np.arange(r0, r1)[:, None] + 0.5) * coarse.resolution
-    near = np.hypot(centre_x - robot_xy[0], centre_y - robot_xy[1]) <= params.start_free_radius
+    near = np.hypot(centre_x - robot_xy[0], centre_y - robot_xy[1]) <= params.start_free_radius_m
     window = np.s_[r0:r1, c0:c1]
-    traversable[window] |= near & ~occupied[window] & (clearance[window] >= params.robot_radius)
+    traversable[window] |= near & ~occupied[window] & (clearance[window] >= params.robot_radius_m)
     traversable[start_row, start_col] = True
 
-    closeness = np.clip(1.0 - (clearance - params.inflation_radius) / params.wall_cost_distance, 0.0, 1.0)
+    closeness = np.clip(1.0 - (clearance - params.inflation_radius_m) / params.wall_cost_distance_m, 0.0, 1.0)
     cell_cost = np.where(traversable, 1.0 + params.wall_cost_gain * closeness, np.inf)
     return PlanningGrid(
         coarse, factor, free, occupied, unknown, clearance, traversable, cell_cost, (start_row, start_col)
@@ -266,10 +259,10 @@ def _segment_clear(grid: PlanningGrid, a, b, least_clearance: float) -> bool:
 
 def simplify_cells(grid: PlanningGrid, cells: np.ndarray, params: PlannerParams) -> np.ndarray:
     """Line-of-sight shortcutting of a block path: from each kept block, jump to the furthest
-    later block (galloping then bisection) whose straight segment keeps ``inflation_radius +
-    shortcut_margin`` of clearance at every point; consecutive blocks are always kept as a
+    later block (galloping then bisection) whose straight segment keeps ``inflation_radius_m +
+    shortcut_margin_m`` of clearance at every point; consecutive blocks are always kept as a
     fallback."""
-    least = params.inflation_radius + params.shortcut_margin
+    least = params.inflation_radius_m + params.shortcut_margin_m
     n = len(cells)
     kept = [0]
     i = 0

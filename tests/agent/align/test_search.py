@@ -45,6 +45,18 @@ def _box_of(levels_a, levels_b):
     return UniformBox(pivot, walls_a.min(axis=0) - 2.0, walls_a.max(axis=0) + 2.0)
 
 
+def _gate_around(pivot: np.ndarray, state: np.ndarray) -> GaussianGate:
+    """The clustered gate (0.35 m, 0.05 rad, 3 sigmas) around ``state`` (qx m, qy m, theta rad)."""
+    return GaussianGate(
+        pivot_b=pivot,
+        center_a=state[:2],
+        theta_rad=float(state[2]),
+        sigma_xy_m=0.35,
+        sigma_theta_rad=0.05,
+        radius_sigmas=3.0,
+    )
+
+
 @pytest.mark.parametrize("seed", [0, 1])
 def test_random_walk_over_the_whole_space_recovers_a_planted_transform(planted, seed):
     map_a, geom_a, map_b, geom_b = planted
@@ -66,7 +78,7 @@ def test_gated_walk_recovers_from_an_offset_prior(planted):
     levels_a, levels_b = map_levels(map_a, geom_a, specs), map_levels(map_b, geom_b, specs)
     pivot = levels_b[-1].occupied_points.mean(axis=0)
     guess = state_of(T_TRUE, pivot) + np.array([0.3, -0.2, math.radians(3)])
-    gate = GaussianGate(pivot, guess[:2], float(guess[2]), 0.35, 0.05, 3.0)
+    gate = _gate_around(pivot, guess)
     found = search(levels_a, levels_b, gate, ClusteredParams().search, np.random.default_rng(0))
     metres, degrees = _error(found.T_a_b, T_TRUE)
     assert metres < 0.1 and degrees < 1.0
@@ -80,7 +92,7 @@ def test_gated_walk_never_leaves_its_gate(planted, seed):
     levels_a, levels_b = map_levels(map_a, geom_a, specs), map_levels(map_b, geom_b, specs)
     pivot = levels_b[-1].occupied_points.mean(axis=0)
     wrong = state_of(T_TRUE, pivot) + np.array([2.5, 0.0, 0.0])  # the truth lies outside
-    gate = GaussianGate(pivot, wrong[:2], float(wrong[2]), 0.35, 0.05, 3.0)
+    gate = _gate_around(pivot, wrong)
     found = search(levels_a, levels_b, gate, ClusteredParams().search, np.random.default_rng(seed))
     assert gate.contains(state_of(found.T_a_b, pivot)[None])[0]
     assert found.prior_sigmas <= 3.0
@@ -102,7 +114,14 @@ def test_square_room_is_ambiguous_under_rotation():
 
 
 def test_gaussian_gate_samples_the_prior_and_cuts_it_at_its_radius():
-    gate = GaussianGate(np.array([1.0, 2.0]), np.array([-3.0, 4.0]), 3.1, 0.35, 0.05, 3.0)
+    gate = GaussianGate(
+        pivot_b=np.array([1.0, 2.0]),
+        center_a=np.array([-3.0, 4.0]),
+        theta_rad=3.1,
+        sigma_xy_m=0.35,
+        sigma_theta_rad=0.05,
+        radius_sigmas=3.0,
+    )
     states = gate.sample(20000, np.random.default_rng(0))
     assert np.all(gate.contains(states)) and np.all(gate.sigmas(states) <= 3.0)
     np.testing.assert_allclose(states[:, :2].mean(axis=0), [-3.0, 4.0], atol=0.01)
@@ -135,7 +154,14 @@ def test_bad_params_and_levels_are_clear_errors(planted):
     with pytest.raises(ValueError, match="survivors"):
         SearchParams(iterations=(10, 10), survivors=(4,))
     with pytest.raises(ValueError, match="sigmas"):
-        GaussianGate(np.zeros(2), np.zeros(2), 0.0, 0.0, 0.1, 3.0)
+        GaussianGate(
+            pivot_b=np.zeros(2),
+            center_a=np.zeros(2),
+            theta_rad=0.0,
+            sigma_xy_m=0.0,
+            sigma_theta_rad=0.1,
+            radius_sigmas=3.0,
+        )
     map_a, geom_a, _, _ = planted
     levels = map_levels(map_a, geom_a, ClusteredParams().levels)
     with pytest.raises(ValueError, match="levels per map"):

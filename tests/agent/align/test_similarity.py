@@ -126,7 +126,13 @@ def test_evidence_rejects_bad_input():
     with pytest.raises(ValueError, match="T_a_b"):
         _evidence(level, level, (0.0, math.nan, 0.0))
     coarse = map_levels(
-        np.zeros((4, 4), np.int8), GridGeometry(0.1, 0, 0, 4, 4), (LevelSpec(0.1, 10, 10, 10, 10),)
+        np.zeros((4, 4), np.int8),
+        GridGeometry(0.1, 0, 0, 4, 4),
+        (
+            LevelSpec(
+                cell_m=0.1, cap_cells=10, max_occupied_points=10, max_free_points=10, unknown_cap_cells=10
+            ),
+        ),
     )[0]
     with pytest.raises(ValueError, match="cell sizes differ"):
         _evidence(level, coarse, (0, 0, 0))

@@ -1,6 +1,8 @@
 """Merge strategies: proposals, verification, verdicts on right and wrong pairs."""
 
 import math
+import re
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -9,6 +11,7 @@ from agent.core.align import STRATEGIES, BasicParams, ClusteredParams, MeetingPr
 from agent.core.align.global_search import GlobalSearchParams
 from agent.core.align.strategies import VerdictParams, judge
 from protocol.grid import GridGeometry
+from protocol.params import ParamsError, as_dict, overlaid
 from protocol.se2 import compose, inverse, transform_points, wrap
 from tests.harness.synthmaps import relative, robot_map
 from worldsim.floorplan import load_world
@@ -169,3 +172,34 @@ def test_maps_without_walls_are_rejected_and_bad_input_is_a_clear_error(pair):
         clustered.verify(map_a, geom_a, np.full_like(map_b, -1), geom_b, T_true, params)
     with pytest.raises(ValueError, match="MeetingPrior"):
         MeetingPrior(np.zeros(2), 0.1, 0.1, np.zeros(2))
+
+
+def test_strategy_params_check_their_bounds_and_write_back_to_the_same_tree():
+    with pytest.raises(
+        ParamsError, match=re.escape("VerdictParams.min_acceptance_index must be <= 1, got 1.5")
+    ):
+        VerdictParams(min_acceptance_index=1.5)
+    with pytest.raises(ParamsError, match="LevelSpec: need unknown_cap_cells <= cap_cells"):
+        replace(ClusteredParams().levels[0], unknown_cap_cells=11)
+    with pytest.raises(ParamsError, match="ClusteredParams.alpha must be > 0"):
+        ClusteredParams(alpha=0.0)
+    with pytest.raises(ParamsError, match="GlobalSearchParams: need 2 levels for the refinement, got 1"):
+        GlobalSearchParams(levels=GlobalSearchParams().levels[:1])
+    for params in (BasicParams(), ClusteredParams(), GlobalSearchParams()):
+        assert overlaid(type(params)(), as_dict(params)) == params  # infinity and level lists too
+    coarse, fine = (as_dict(spec) for spec in ClusteredParams().levels)
+    tighter = overlaid(
+        ClusteredParams(), {"verdict": {"min_overlap_m2": 9}, "levels": [coarse, fine | {"cap_cells": 4}]}
+    )
+    assert tighter.verdict.min_overlap_m2 == 9.0 and tighter.verdict.min_acceptance_index == 0.85
+    assert tighter.levels[0] == ClusteredParams().levels[0] and tighter.levels[1].cap_cells == 4
+    with pytest.raises(ParamsError, match=re.escape("levels[1]: LevelSpec needs unknown_cap_cells")):
+        overlaid(
+            ClusteredParams(),
+            {
+                "levels": [
+                    coarse,
+                    {"cell_m": 0.05, "cap_cells": 4, "max_occupied_points": 9, "max_free_points": 0},
+                ]
+            },
+        )

@@ -2,13 +2,16 @@
 small three-room world mapped by ray casting."""
 
 import math
+import re
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from agent.core.explore.explorer import ExploreParams, ExplorerState, explore_step
+from agent.core.explore.planner import PlannerParams
 from protocol.grid import FREE_BELOW, OCC_ABOVE, GridGeometry
+from protocol.params import ParamsError, as_dict, overlaid
 from worldsim.lidar import cast_rays
 
 RES = 0.05
@@ -63,7 +66,7 @@ def test_heads_towards_the_frontier():
     assert 2.5 < state.goal[0] < 3.2
     assert v > 0.3 and abs(w) < 0.5
     state, v, w, status = step(ExplorerState(), world, (1.0, 3.0, math.pi), 0.0, HALL)
-    assert v == 0.0 and abs(w) >= PARAMS.min_turn_rate
+    assert v == 0.0 and abs(w) >= PARAMS.min_turn_rate_radps
     # Integrating the commands (turn ~2 s, drive ~4 s) brings the robot to the frontier.
     pose, t = np.array([1.0, 3.0, math.pi]), 0.0
     for _ in range(70):
@@ -80,7 +83,7 @@ def test_stops_when_done_and_resumes_when_the_map_opens():
     state, v, w, status = step(state, closed, (2.0, 3.0, 0.0), 0.5, HALL)
     assert (status, v, w) == ("done", 0.0, 0.0)
     opened = raster(HALL, 8, 6, known_x=5.0)
-    state, v, w, status = step(state, opened, (2.0, 3.0, 0.0), 0.5 + PARAMS.replan_period, HALL)
+    state, v, w, status = step(state, opened, (2.0, 3.0, 0.0), 0.5 + PARAMS.replan_period_s, HALL)
     assert status == "exploring" and state.goal[0] > 4.5
 
 
@@ -96,30 +99,30 @@ def test_recovers_when_stuck_and_blacklists_the_goal():
     pose = (1.0, 3.0, 0.0)  # it never moves, whatever it commands
     state, t = ExplorerState(), 0.0
     statuses, commands = [], []
-    while t < PARAMS.stuck_time + PARAMS.backup_time + PARAMS.recovery_rotate_time + 1.0:
+    while t < PARAMS.stuck_time_s + PARAMS.backup_time_s + PARAMS.recovery_rotate_time_s + 1.0:
         state, v, w, status = step(state, world, pose, t, HALL)
         statuses.append(status)
         commands.append((t, v, w, status))
         t = round(t + 0.1, 10)
     first_recovery = statuses.index("recovering")
-    assert PARAMS.stuck_time - 0.05 <= commands[first_recovery][0] <= PARAMS.stuck_time + 0.25
+    assert PARAMS.stuck_time_s - 0.05 <= commands[first_recovery][0] <= PARAMS.stuck_time_s + 0.25
     assert all(v > 0 or w != 0 for _, v, w, s in commands[:first_recovery])
     recovering = [(t, v, w) for t, v, w, s in commands if s == "recovering"]
     assert recovering[0][1] < 0 and recovering[0][2] == 0  # backs up first
     assert recovering[-1][1] == 0 and recovering[-1][2] != 0  # then rotates
     assert recovering[-1][0] - recovering[0][0] == pytest.approx(
-        PARAMS.backup_time + PARAMS.recovery_rotate_time - 0.1, abs=0.11
+        PARAMS.backup_time_s + PARAMS.recovery_rotate_time_s - 0.1, abs=0.11
     )
     assert statuses[-1] == "exploring"
     ((bx, by, until),) = state.blacklist
-    assert until > t and math.dist(state.goal, (bx, by)) > PARAMS.blacklist_radius
+    assert until > t and math.dist(state.goal, (bx, by)) > PARAMS.blacklist_radius_m
 
 
 def test_recovery_does_not_back_into_a_wall_the_laser_cannot_see():
     world = raster(HALL, 8, 6, known_x=3.0)
     pose = (0.34, 3.0, 0.0)  # 0.09 m between the body and the wall behind
     state, t, backing = ExplorerState(), 0.0, []
-    while t < PARAMS.stuck_time + PARAMS.backup_time:
+    while t < PARAMS.stuck_time_s + PARAMS.backup_time_s:
         state, v, w, status = step(state, world, pose, t, HALL)
         if status == "recovering":
             backing.append(v)
@@ -130,16 +133,16 @@ def test_recovery_does_not_back_into_a_wall_the_laser_cannot_see():
 def test_stops_for_something_close_in_front():
     world = raster(HALL, 8, 6, known_x=5.0)
     pose = (1.0, 3.0, 0.0)
-    no_planning_obstacles = replace(PARAMS, scan_obstacle_range=0.0)
+    no_planning_obstacles = replace(PARAMS, scan_obstacle_range_m=0.0)
     _, v_free, _, _ = step(ExplorerState(), world, pose, 0.0, HALL, no_planning_obstacles)
-    assert v_free > 0.9 * PARAMS.max_speed
+    assert v_free > 0.9 * PARAMS.max_speed_mps
     for params in (PARAMS, no_planning_obstacles):
         other = np.array([[1.55, 3.0]])  # another robot, its body 0.05 m from ours
         _, v, w, status = step(ExplorerState(), world, pose, 0.0, HALL, params, circles=other)
         assert status == "exploring" and v == 0.0 and w != 0.0
         other = np.array([[2.2, 3.0]])  # 0.7 m of free travel: slow down
         _, v, w, _ = step(ExplorerState(), world, pose, 0.0, HALL, no_planning_obstacles, circles=other)
-        assert 0.0 < v < PARAMS.max_speed
+        assert 0.0 < v < PARAMS.max_speed_mps
 
 
 def test_avoid_goals_send_the_robot_to_another_frontier():
@@ -164,7 +167,15 @@ def assert_same_state(a: ExplorerState, b: ExplorerState):
         len(b.path),
         len(b.blacklist),
     )
-    for name in ("goal", "path", "last_plan_t", "progress_xy", "progress_t", "best_remaining", "blacklist"):
+    for name in (
+        "goal",
+        "path",
+        "last_plan_time_s",
+        "progress_xy",
+        "progress_time_s",
+        "best_remaining_m",
+        "blacklist",
+    ):
         assert np.allclose(np.asarray(getattr(a, name), float), np.asarray(getattr(b, name), float)), name
 
 
@@ -197,9 +208,9 @@ def test_far_away_blacklist_and_avoid_points_and_a_clock_jump_are_harmless():
     far = ExplorerState(blacklist=((500.0, -300.0, 99.0),))
     state, v, w, status = step(far, world, (1.0, 3.0, 0.0), 0.0, HALL, avoid_goals=[(-400.0, 2.0)])
     assert status == "exploring" and 2.5 < state.goal[0] < 3.2
-    later = replace(state, last_plan_t=50.0, mode="done", goal=None, path=())
+    later = replace(state, last_plan_time_s=50.0, mode="done", goal=None, path=())
     state, v, w, status = step(later, world, (1.0, 3.0, 0.0), 1.0, HALL)  # t went back from 50 s to 1 s
-    assert status == "exploring" and state.last_plan_t == 1.0
+    assert status == "exploring" and state.last_plan_time_s == 1.0
 
 
 def test_bad_input_is_rejected():
@@ -213,8 +224,28 @@ def test_bad_input_is_rejected():
         explore_step(ExplorerState(), logodds, geometry, (1, 1, 0), ranges[:-1], ANGLES, 8.0, 0.0, PARAMS)
     with pytest.raises(ValueError, match="outside the map"):
         explore_step(ExplorerState(), logodds, geometry, (30, 1, 0), ranges, ANGLES, 8.0, 0.0, PARAMS)
-    with pytest.raises(ValueError, match="slow_distance"):
-        ExploreParams(slow_distance=0.1)
+    with pytest.raises(ValueError, match="slow_distance_m"):
+        ExploreParams(slow_distance_m=0.1)
+
+
+def test_params_check_bounds_and_rules_and_take_a_file_table():
+    with pytest.raises(ParamsError, match=re.escape("ExploreParams.max_speed_mps must be > 0, got 0.0")):
+        ExploreParams(max_speed_mps=0.0)
+    with pytest.raises(ParamsError, match="ExploreParams: need backup_speed_mps <= max_speed_mps"):
+        ExploreParams(backup_speed_mps=1.0)
+    with pytest.raises(ParamsError, match="ExploreParams.min_speed_fraction must be > 0"):
+        ExploreParams(min_speed_fraction=0.0)
+    with pytest.raises(ParamsError, match="PlannerParams: need inflation_radius_m >= robot_radius_m"):
+        ExploreParams(planner=PlannerParams(robot_radius_m=0.4))
+    tree = overlaid(PARAMS, {"replan_period_s": 2, "planner": {"robot_radius_m": 0.3}})
+    assert (
+        tree.replan_period_s == 2.0
+        and tree.planner.robot_radius_m == 0.3
+        and tree.frontier == PARAMS.frontier
+    )
+    with pytest.raises(ParamsError, match=re.escape("planner.robot_radius: no such field in PlannerParams")):
+        overlaid(PARAMS, {"planner": {"robot_radius": 0.3}})
+    assert overlaid(ExploreParams(), as_dict(PARAMS)) == PARAMS
 
 
 # A closed loop: three rooms joined by 1.2 m doors, one pillar; the map is built from
@@ -249,14 +280,14 @@ def test_closed_loop_explores_the_rooms_without_touching_a_wall():
         state, v, w, status = explore_step(
             state, grid.logodds, grid.geometry, pose, ranges, ANGLES, RANGE_MAX, ticks * dt, PARAMS
         )
-        assert abs(v) <= PARAMS.max_speed + 1e-12 and abs(w) <= PARAMS.max_turn_rate + 1e-12
+        assert abs(v) <= PARAMS.max_speed_mps + 1e-12 and abs(w) <= PARAMS.max_turn_rate_radps + 1e-12
         if status == "done":
             break
         heading = pose[2] + 0.5 * w * dt
         pose = pose + np.array([v * dt * math.cos(heading), v * dt * math.sin(heading), w * dt])
         least_clearance = min(least_clearance, distance_to_walls(pose[None, :2], ROOMS)[0])
     assert status == "done", f"still {status} after {ticks} ticks"
-    assert least_clearance >= PARAMS.planner.robot_radius + 0.05
+    assert least_clearance >= PARAMS.planner.robot_radius_m + 0.05
 
     # Coverage: interior points (0.1 m clear of walls, outside the pillar) known free.
     xs, ys = np.meshgrid(np.arange(0.1, 10.0, 0.1), np.arange(0.1, 8.0, 0.1))

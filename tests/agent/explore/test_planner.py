@@ -113,16 +113,16 @@ def test_path_goes_around_an_obstacle_and_keeps_the_inflation_clearance():
     assert np.allclose(path[0], start) and np.hypot(*(path[-1] - goal)) < 0.15
     assert crossing_y(path, 3.0) > 3.0
     obstacles = occupied_centres(geometry, logodds)
-    assert clearance_of(path[1:], obstacles).min() >= PARAMS.inflation_radius
+    assert clearance_of(path[1:], obstacles).min() >= PARAMS.inflation_radius_m
     # Shortcut segments (longer than a block step) keep inflation + margin at every point;
     # a step between neighbouring blocks stays within half a block diagonal of their centres.
-    step = PARAMS.plan_resolution * math.sqrt(2.0) + 1e-9
+    step = PARAMS.plan_resolution_m * math.sqrt(2.0) + 1e-9
     for a, b in zip(path[1:-1], path[2:], strict=True):
         least = clearance_of(densify(np.array([a, b])), obstacles).min()
         if np.hypot(*(b - a)) > step:
-            assert least >= PARAMS.inflation_radius + PARAMS.shortcut_margin
+            assert least >= PARAMS.inflation_radius_m + PARAMS.shortcut_margin_m
         else:
-            assert least >= PARAMS.inflation_radius - step / 2
+            assert least >= PARAMS.inflation_radius_m - step / 2
     assert len(path) <= 6  # shortcutting leaves a few waypoints
 
 
@@ -160,7 +160,7 @@ def test_a_robot_in_unknown_space_can_move_nearby_only():
     field = cost_field(grid)
     centres = grid.geometry.center_of(*np.nonzero(np.isfinite(field.cost)))
     reach = np.hypot(centres[:, 0] - 2.0, centres[:, 1] - 2.0)
-    assert len(centres) > 9 and reach.max() <= PARAMS.start_free_radius + 1e-9
+    assert len(centres) > 9 and reach.max() <= PARAMS.start_free_radius_m + 1e-9
 
 
 def test_a_robot_inside_the_inflation_can_still_leave():
@@ -207,7 +207,7 @@ def test_cost_field_matches_a_reference_dijkstra():
     rng = np.random.default_rng(7)
     geometry = GridGeometry(0.15, 0.0, 0.0, 23, 31)
     logodds = np.where(rng.random(geometry.shape) < 0.08, OCC, FREE).astype(np.float32)
-    params = PlannerParams(plan_resolution=0.15, inflation_radius=0.25, start_free_radius=0.0)
+    params = PlannerParams(plan_resolution_m=0.15, inflation_radius_m=0.25, start_free_radius_m=0.0)
     grid = build_planning_grid(logodds, geometry, (2.3, 1.6), params)
     assert grid.factor == 1
     field = cost_field(grid)
@@ -246,8 +246,8 @@ def test_bad_input_is_rejected():
         build_planning_grid(logodds, geometry, (5.0, 1.0), PARAMS)
     with pytest.raises(ValueError, match="does not match"):
         build_planning_grid(logodds[:, :-1], geometry, (1.0, 1.0), PARAMS)
-    with pytest.raises(ValueError, match="inflation_radius"):
-        PlannerParams(inflation_radius=0.2)
+    with pytest.raises(ValueError, match="inflation_radius_m"):
+        PlannerParams(inflation_radius_m=0.2)
     grid = build_planning_grid(logodds, geometry, (1.0, 1.0), PARAMS)
     with pytest.raises(ValueError, match="not reachable"):
         path_cells(cost_field(grid), (0, 0))
