@@ -8,6 +8,8 @@ and b relate by the exact ``T_a_b = T_a_world * T_world_b``.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from agent.core.slam.mapping import MappingParams, empty_grid, insert_scan
@@ -97,11 +99,20 @@ def resampled_copy(
     return values.reshape(n, n), geom_b
 
 
-def robot_map(plan, centre, radius, n, seed):
-    """A map in the robot's own frame (its first view, at a random heading): (occupancy,
-    geometry, T_map_world, the views in the world frame)."""
+class RobotMap(NamedTuple):
+    """A robot's map in its own frame and where that frame lies."""
+
+    occupancy: np.ndarray  # ROS int8 [rows, cols]
+    geometry: GridGeometry
+    T_map_world: np.ndarray  # (x m, y m, theta rad)
+    views_world: np.ndarray  # [n, 3] the poses the map was seen from, world frame
+
+
+def robot_map(plan, centre, radius_m: float, n: int, seed: int) -> RobotMap:
+    """A map of ``n`` views within ``radius_m`` of ``centre`` (world frame, m), in the
+    robot's own frame (its first view, at a random heading)."""
     rng = np.random.default_rng(seed)
-    views = viewpoints(plan, centre, radius, n, rng)
+    views = viewpoints(plan, centre, radius_m, n, rng)
     T_map_world = inverse(views[0])
-    occ, geom = map_from_views(plan, views, T_map_world, rng, pose_noise=(0.01, 0.003))
-    return occ, geom, T_map_world, views
+    occupancy, geometry = map_from_views(plan, views, T_map_world, rng, pose_noise=(0.01, 0.003))
+    return RobotMap(occupancy, geometry, T_map_world, views)

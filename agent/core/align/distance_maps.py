@@ -187,13 +187,13 @@ def map_level(
     occ_points = inner.center_of(*_even_subset(occ_rows, occ_cols, spec.max_occupied_points))
     free_points = inner.center_of(*_lattice_cells(fre, free_count, spec.max_free_points))
     return MapLevel(
-        bordered,
-        distance,
-        cap,
-        occ_points.reshape(-1, 2),
-        free_points.reshape(-1, 2),
-        len(occ_rows),
-        free_count,
+        geometry=bordered,
+        distance=distance,
+        cap_cells=cap,
+        occupied_points=occ_points.reshape(-1, 2),
+        free_points=free_points.reshape(-1, 2),
+        occupied_count=len(occ_rows),
+        free_count=free_count,
     )
 
 

@@ -30,7 +30,14 @@ import numpy as np
 
 from agent.core.align.distance_maps import LevelSpec, MapLevel
 from agent.core.align.hypotheses import HypothesisParams, hypotheses
-from agent.core.align.search import GaussianGate, SearchParams, search, state_of, wall_radius
+from agent.core.align.search import (
+    GaussianGate,
+    SearchParams,
+    ambiguity_margin,
+    search,
+    state_of,
+    wall_radius,
+)
 from agent.core.align.similarity import merge_evidence, picture_distance
 from agent.core.align.strategies import (
     MeetingPrior,
@@ -142,7 +149,9 @@ def refine_hypotheses(
         costs.append(found.picture_distance_m)
         evaluated += found.evaluated
     order = np.argsort(costs, kind="stable")
-    return RefinedHypotheses(np.asarray(refined)[order], np.asarray(costs)[order], evaluated)
+    return RefinedHypotheses(
+        T_a_b=np.asarray(refined)[order], picture_distance_m=np.asarray(costs)[order], evaluated=evaluated
+    )
 
 
 def runner_up(
@@ -214,19 +223,15 @@ class GlobalSearchStrategy:
         refined = refine_hypotheses(levels_a, levels_b, coarse_T, params, rng)
         pivot = levels_b[-1].occupied_points.mean(axis=0)
         second = runner_up(refined, pivot, wall_radius(levels_b[-1], pivot), params.distinct_m)
-        c1 = float(refined.picture_distance_m[0])
-        if second is None:
-            c2, margin = math.nan, 1.0
-        else:
-            c2 = float(refined.picture_distance_m[second])
-            margin = (c2 - c1) / c2 if c2 > 0.0 else 0.0
+        best_m = float(refined.picture_distance_m[0])
+        runner_up_m = None if second is None else float(refined.picture_distance_m[second])
         return _decision(
             levels_a,
             levels_b,
             refined.T_a_b[0],
             params.verdict,
-            runner_up_picture_distance_m=c2,
-            ambiguity_margin=margin,
+            runner_up_picture_distance_m=math.nan if runner_up_m is None else runner_up_m,
+            ambiguity_margin=ambiguity_margin(best_m, runner_up_m),
             candidates_evaluated=refined.evaluated,
         )
 

@@ -197,6 +197,14 @@ class SearchResult:
     evaluated: int
 
 
+def ambiguity_margin(best_m: float, runner_up_m: float | None) -> float:
+    """(runner-up - best) / runner-up of two picture distances (m): 1 without a runner-up
+    (None), 0 when the runner-up fits perfectly."""
+    if runner_up_m is None:
+        return 1.0
+    return (runner_up_m - best_m) / runner_up_m if runner_up_m > 0.0 else 0.0
+
+
 def wall_radius(level_b: MapLevel, pivot_b: np.ndarray) -> float:
     """RMS distance (m) of b's occupied points from the pivot; at least one cell."""
     d = level_b.occupied_points - pivot_b
@@ -331,11 +339,15 @@ def search(
     cell = levels_a[-1].geometry.resolution
     states, costs = _refine(scorers[-1], states, costs, cell, radius, params)
     keep = _distinct(states, costs, 2, radius, params.distinct_m)
-    evaluated = sum(s.evaluated for s in scorers)
-    best = transforms_of(states[keep[0]], pivot)[0]
-    sigmas = float(space.sigmas(states[keep[0]])[0])
-    if len(keep) < 2:
-        return SearchResult(best, float(costs[keep[0]]), None, math.nan, 1.0, sigmas, evaluated)
-    c1, c2 = float(costs[keep[0]]), float(costs[keep[1]])
-    margin = (c2 - c1) / c2 if c2 > 0.0 else 0.0
-    return SearchResult(best, c1, transforms_of(states[keep[1]], pivot)[0], c2, margin, sigmas, evaluated)
+    best_m = float(costs[keep[0]])
+    runner_up = keep[1] if len(keep) > 1 else None
+    runner_up_m = None if runner_up is None else float(costs[runner_up])
+    return SearchResult(
+        T_a_b=transforms_of(states[keep[0]], pivot)[0],
+        picture_distance_m=best_m,
+        runner_up_T_a_b=None if runner_up is None else transforms_of(states[runner_up], pivot)[0],
+        runner_up_picture_distance_m=math.nan if runner_up_m is None else runner_up_m,
+        ambiguity_margin=ambiguity_margin(best_m, runner_up_m),
+        prior_sigmas=float(space.sigmas(states[keep[0]])[0]),
+        evaluated=sum(scorer.evaluated for scorer in scorers),
+    )

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from typing import NamedTuple
 
 import numpy as np
 
@@ -137,6 +138,15 @@ class ExplorerState:
     blacklist: tuple[tuple[float, float, float], ...] = ()  # (x m, y m, until s): no goals near these
 
 
+class ExploreStep(NamedTuple):
+    """What one control tick gives: the next state and the velocity command."""
+
+    state: ExplorerState
+    speed_mps: float  # forward speed v, |v| <= max_speed_mps (negative: backing up)
+    turn_rate_radps: float  # turn rate w (counter-clockwise), |w| <= max_turn_rate_radps
+    status: str  # 'exploring', 'recovering' or 'done'
+
+
 def explore_step(
     state: ExplorerState,
     logodds: np.ndarray,
@@ -148,14 +158,13 @@ def explore_step(
     t: float,
     params: ExploreParams,
     avoid_goals=(),
-) -> tuple[ExplorerState, float, float, str]:
+) -> ExploreStep:
     """One control tick. ``logodds`` float [rows, cols] laid out by ``geometry`` (map frame);
     ``pose`` T_map_robot (x m, y m, theta rad); ``scan_ranges`` [k] m and ``scan_angles`` [k]
     rad (robot frame), readings >= ``range_max`` are no-returns; ``t`` sim time (s);
     ``avoid_goals`` [n, 2] m (map frame): goals of other robots, penalized.
 
-    Returns (state, v m/s, w rad/s, status) with |v| <= max_speed_mps, |w| <= max_turn_rate_radps and
-    status one of 'exploring', 'recovering', 'done'.
+    Returns the next state, the command and the status (``ExploreStep``).
     """
     pose, hits_robot, avoid = _checked_inputs(
         logodds, geometry, pose, scan_ranges, scan_angles, range_max, t, avoid_goals
@@ -173,7 +182,7 @@ def explore_step(
         elapsed = t - state.recovery_start_time_s
         if elapsed < params.backup_time_s + params.recovery_rotate_time_s:
             v, w = _recovery_command(state, elapsed, obstacles_robot, params)
-            return state, v, w, RECOVERING
+            return ExploreStep(state, v, w, RECOVERING)
         state = replace(
             state, mode=EXPLORING, goal=None, path=(), last_plan_time_s=-math.inf, progress_xy=None
         )
@@ -201,9 +210,9 @@ def explore_step(
         state = _replan(state, logodds, geometry, xy, hits_map, avoid, t, params)
 
     if state.mode == DONE:
-        return replace(state, progress_xy=None), 0.0, 0.0, DONE
+        return ExploreStep(replace(state, progress_xy=None), 0.0, 0.0, DONE)
     if not state.path:  # no map around the robot yet, or waiting to replan: look around
-        return replace(state, progress_xy=None), 0.0, params.min_turn_rate_radps, EXPLORING
+        return ExploreStep(replace(state, progress_xy=None), 0.0, params.min_turn_rate_radps, EXPLORING)
 
     path = np.array(state.path)
     v, w, remaining = _pursue(path, pose, params)
@@ -220,9 +229,9 @@ def explore_step(
             blacklist=state.blacklist + ((*state.goal, t + params.blacklist_duration_s),),
         )
         v, w = _recovery_command(state, 0.0, obstacles_robot, params)
-        return state, v, w, RECOVERING
+        return ExploreStep(state, v, w, RECOVERING)
     v, w = _guarded(v, w, obstacles_robot, params)
-    return state, v, w, EXPLORING
+    return ExploreStep(state, v, w, EXPLORING)
 
 
 def _checked_inputs(logodds, geometry, pose, scan_ranges, scan_angles, range_max, t, avoid_goals):

@@ -111,4 +111,6 @@ def find_frontiers(
     goal_scores = np.full(n, np.inf)
     goal_rows[best_labels - 1], goal_cols[best_labels - 1] = np.divmod(best, free.shape[1])
     goal_scores[best_labels - 1] = goal_score.ravel()[best]
-    return Frontiers(labels, sizes, goal_rows, goal_cols, goal_scores)
+    return Frontiers(
+        labels=labels, sizes=sizes, goal_rows=goal_rows, goal_cols=goal_cols, goal_scores=goal_scores
+    )

@@ -116,7 +116,7 @@ def block_layout(geometry: GridGeometry, params: PlannerParams) -> BlockLayout:
         -(-(geometry.rows + lead_rows) // factor),
         -(-(geometry.cols + lead_cols) // factor),
     )
-    return BlockLayout(factor, lead_rows, lead_cols, blocks)
+    return BlockLayout(factor=factor, lead_rows=lead_rows, lead_cols=lead_cols, geometry=blocks)
 
 
 def block_classes(
@@ -189,7 +189,15 @@ def build_planning_grid(
     closeness = np.clip(1.0 - (clearance - params.inflation_radius_m) / params.wall_cost_distance_m, 0.0, 1.0)
     cell_cost = np.where(traversable, 1.0 + params.wall_cost_gain * closeness, np.inf)
     return PlanningGrid(
-        coarse, factor, free, occupied, unknown, clearance, traversable, cell_cost, (start_row, start_col)
+        geometry=coarse,
+        factor=factor,
+        free=free,
+        occupied=occupied,
+        unknown=unknown,
+        clearance=clearance,
+        traversable=traversable,
+        cell_cost=cell_cost,
+        start=(start_row, start_col),
     )
 
 

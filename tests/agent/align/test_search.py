@@ -1,6 +1,7 @@
 """Adaptive random walk search: recovers planted transforms, stays inside its gate."""
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 import pytest
@@ -21,8 +22,15 @@ def _error(T, T_true):
     return math.hypot(e[0], e[1]), abs(math.degrees(float(wrap(e[2]))))
 
 
+class PlantedPair(NamedTuple):
+    map_a: np.ndarray
+    geom_a: GridGeometry
+    map_b: np.ndarray  # map a moved by T_TRUE into frame b
+    geom_b: GridGeometry
+
+
 @pytest.fixture(scope="module")
-def planted():
+def planted() -> PlantedPair:
     """Map a of part of area2 and b: a rotated, translated, cropped, noisy copy of it."""
     rng = np.random.default_rng(7)
     plan = load_world("area2")
@@ -36,7 +44,7 @@ def planted():
     )
     centre_b = transform_points(inverse(T_TRUE), centre_a[None])[0]
     map_b, geom_b = resampled_copy(map_a, geom_a, T_TRUE, centre_b, 9.0, 7.0, 0.01, rng)
-    return map_a, geom_a, map_b, geom_b
+    return PlantedPair(map_a, geom_a, map_b, geom_b)
 
 
 def _box_of(levels_a, levels_b):
