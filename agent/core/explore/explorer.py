@@ -181,57 +181,59 @@ def explore_step(
     if state.mode == RECOVERING:
         elapsed = t - state.recovery_start_time_s
         if elapsed < params.backup_time_s + params.recovery_rotate_time_s:
-            v, w = _recovery_command(state, elapsed, obstacles_robot, params)
-            return ExploreStep(state, v, w, RECOVERING)
+            return ExploreStep(state, *_recovery_command(state, elapsed, obstacles_robot, params), RECOVERING)
         state = replace(
             state, mode=EXPLORING, goal=None, path=(), last_plan_time_s=-math.inf, progress_xy=None
         )
-
-    since = t - state.last_plan_time_s
-    if state.mode == DONE:
-        replan = since >= params.replan_period_s
-    else:
-        if state.goal is not None and math.dist(xy, state.goal) <= params.goal_tolerance_m:
-            state = replace(
-                state,
-                goal=None,
-                path=(),
-                blacklist=state.blacklist + ((*state.goal, t + params.blacklist_duration_s),),
-            )
-        replan = since >= params.replan_period_s or (
-            since >= params.min_replan_interval_s
-            and (
-                state.goal is None
-                or not _frontier_near(logodds, geometry, state.goal, params)
-                or _path_blocked(np.array(state.path), xy, hits_map, params)
-            )
-        )
-    if replan:
+    if state.mode != DONE and state.goal is not None and math.dist(xy, state.goal) <= params.goal_tolerance_m:
+        state = replace(_goal_blacklisted(state, t, params), goal=None, path=())
+    if _replan_due(state, logodds, geometry, xy, hits_map, t, params):
         state = _replan(state, logodds, geometry, xy, hits_map, avoid, t, params)
 
     if state.mode == DONE:
         return ExploreStep(replace(state, progress_xy=None), 0.0, 0.0, DONE)
     if not state.path:  # no map around the robot yet, or waiting to replan: look around
         return ExploreStep(replace(state, progress_xy=None), 0.0, params.min_turn_rate_radps, EXPLORING)
+    return _follow(state, pose, hits_robot, obstacles_robot, t, params)
 
-    path = np.array(state.path)
-    v, w, remaining = _pursue(path, pose, params)
-    state = _track_progress(state, xy, remaining, t, params)
-    if t - state.progress_time_s >= params.stuck_time_s:
-        turn = _freer_side(hits_robot)
-        state = replace(
-            state,
-            mode=RECOVERING,
-            recovery_start_time_s=t,
-            recovery_turn=turn,
-            goal=None,
-            path=(),
-            blacklist=state.blacklist + ((*state.goal, t + params.blacklist_duration_s),),
+
+def _goal_blacklisted(state: ExplorerState, t: float, params: ExploreParams) -> ExplorerState:
+    """``state`` with its goal on the blacklist for ``blacklist_duration_s`` from ``t``."""
+    return replace(state, blacklist=state.blacklist + ((*state.goal, t + params.blacklist_duration_s),))
+
+
+def _replan_due(state: ExplorerState, logodds, geometry, xy, hits_map, t: float, params) -> bool:
+    """Every ``replan_period_s``; when exploring, also after ``min_replan_interval_s`` if there
+    is no goal, its frontier vanished or a scan hit lies on the path ahead."""
+    since = t - state.last_plan_time_s
+    if state.mode == DONE:
+        return since >= params.replan_period_s
+    return since >= params.replan_period_s or (
+        since >= params.min_replan_interval_s
+        and (
+            state.goal is None
+            or not _frontier_near(logodds, geometry, state.goal, params)
+            or _path_blocked(np.array(state.path), xy, hits_map, params)
         )
-        v, w = _recovery_command(state, 0.0, obstacles_robot, params)
-        return ExploreStep(state, v, w, RECOVERING)
-    v, w = _guarded(v, w, obstacles_robot, params)
-    return ExploreStep(state, v, w, EXPLORING)
+    )
+
+
+def _follow(state: ExplorerState, pose, hits_robot, obstacles_robot, t: float, params) -> ExploreStep:
+    """Pure pursuit along the path, guarded by the obstacles close by; a recovery (the goal
+    blacklisted) after ``stuck_time_s`` without progress."""
+    v, w, remaining = _pursue(np.array(state.path), pose, params)
+    state = _track_progress(state, pose[:2], remaining, t, params)
+    if t - state.progress_time_s < params.stuck_time_s:
+        return ExploreStep(state, *_guarded(v, w, obstacles_robot, params), EXPLORING)
+    state = replace(
+        _goal_blacklisted(state, t, params),
+        mode=RECOVERING,
+        recovery_start_time_s=t,
+        recovery_turn=_freer_side(hits_robot),
+        goal=None,
+        path=(),
+    )
+    return ExploreStep(state, *_recovery_command(state, 0.0, obstacles_robot, params), RECOVERING)
 
 
 def _checked_inputs(logodds, geometry, pose, scan_ranges, scan_angles, range_max, t, avoid_goals):
