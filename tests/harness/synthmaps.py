@@ -8,13 +8,14 @@ and b relate by the exact ``T_a_b = T_a_world * T_world_b``.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
 
 from agent.core.slam.mapping import MappingParams, empty_grid, insert_scan
 from protocol.grid import GridGeometry, occupancy_int8
-from protocol.se2 import compose, inverse, transform_points
+from protocol.se2 import compose, inverse, transform_points, wrap
 from worldsim.floorplan import FloorPlan, robot_reachable_mask
 from worldsim.lidar import cast_rays
 
@@ -61,6 +62,18 @@ def map_from_views(
         pose_f = compose(T_f_world, view) + noise
         grid, _ = insert_scan(grid, pose_f, ranges, BEAMS, RANGE_MAX_M, params)
     return occupancy_int8(grid.logodds), grid.geometry
+
+
+def known_centre(occupancy: np.ndarray, geometry: GridGeometry) -> np.ndarray:
+    """The mean of a map's known cell centres (m, the map's frame)."""
+    rows, cols = np.nonzero(occupancy >= 0)
+    return geometry.center_of(rows, cols).mean(axis=0)
+
+
+def transform_error(T, T_true) -> tuple[float, float]:
+    """How far T is from T_true: (translation m, |heading| degrees) of T_true^-1 T."""
+    error = compose(inverse(np.asarray(T_true, float)), np.asarray(T, float))
+    return math.hypot(error[0], error[1]), abs(math.degrees(float(wrap(error[2]))))
 
 
 def relative(T_a_world, T_b_world) -> np.ndarray:

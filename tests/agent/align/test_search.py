@@ -10,16 +10,11 @@ from agent.core.align.distance_maps import map_levels
 from agent.core.align.search import GaussianGate, SearchParams, UniformBox, search, state_of, transforms_of
 from agent.core.align.strategies import BasicParams, ClusteredParams
 from protocol.grid import GridGeometry
-from protocol.se2 import compose, inverse, transform_points, wrap
-from tests.harness.synthmaps import map_from_views, resampled_copy, viewpoints
+from protocol.se2 import inverse, transform_points, wrap
+from tests.harness.synthmaps import map_from_views, resampled_copy, transform_error, viewpoints
 from worldsim.floorplan import load_world
 
 T_TRUE = np.array([3.0, -2.0, 2.3])  # planted T_a_b
-
-
-def _error(T, T_true):
-    e = compose(inverse(T_true), T)
-    return math.hypot(e[0], e[1]), abs(math.degrees(float(wrap(e[2]))))
 
 
 class PlantedPair(NamedTuple):
@@ -73,7 +68,7 @@ def test_random_walk_over_the_whole_space_recovers_a_planted_transform(planted, 
     found = search(
         levels_a, levels_b, _box_of(levels_a, levels_b), SearchParams(), np.random.default_rng(seed)
     )
-    metres, degrees = _error(found.T_a_b, T_TRUE)
+    metres, degrees = transform_error(found.T_a_b, T_TRUE)
     assert metres < 0.1 and degrees < 1.0
     assert found.ambiguity_margin > 0.2  # nothing else fits nearly as well
     assert math.isnan(found.prior_sigmas)
@@ -88,7 +83,7 @@ def test_gated_walk_recovers_from_an_offset_prior(planted):
     guess = state_of(T_TRUE, pivot) + np.array([0.3, -0.2, math.radians(3)])
     gate = _gate_around(pivot, guess)
     found = search(levels_a, levels_b, gate, ClusteredParams().search, np.random.default_rng(0))
-    metres, degrees = _error(found.T_a_b, T_TRUE)
+    metres, degrees = transform_error(found.T_a_b, T_TRUE)
     assert metres < 0.1 and degrees < 1.0
     assert found.prior_sigmas < 2.0
 
@@ -104,7 +99,7 @@ def test_gated_walk_never_leaves_its_gate(planted, seed):
     found = search(levels_a, levels_b, gate, ClusteredParams().search, np.random.default_rng(seed))
     assert gate.contains(state_of(found.T_a_b, pivot)[None])[0]
     assert found.prior_sigmas <= 3.0
-    assert _error(found.T_a_b, T_TRUE)[0] > 1.0
+    assert transform_error(found.T_a_b, T_TRUE)[0] > 1.0
 
 
 def test_square_room_is_ambiguous_under_rotation():

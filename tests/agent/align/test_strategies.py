@@ -12,14 +12,9 @@ from agent.core.align.global_search import GlobalSearchParams
 from agent.core.align.strategies import VerdictParams, judge
 from protocol.grid import GridGeometry
 from protocol.params import ParamsError, as_dict, overlaid
-from protocol.se2 import compose, inverse, transform_points, wrap
-from tests.harness.synthmaps import relative, robot_map
+from protocol.se2 import compose, inverse, transform_points
+from tests.harness.synthmaps import relative, robot_map, transform_error
 from worldsim.floorplan import load_world
-
-
-def _error(T, T_true):
-    e = compose(inverse(T_true), np.asarray(T))
-    return math.hypot(e[0], e[1]), abs(math.degrees(float(wrap(e[2]))))
 
 
 def _prior(T_a_b, meeting_world, T_a_world, offset, sigma_xy=0.1, sigma_theta=0.02):
@@ -73,7 +68,7 @@ def test_clustered_finds_and_accepts_the_transform_near_the_meeting_point(pair):
         map_a, geom_a, map_b, geom_b, prior, ClusteredParams(), np.random.default_rng(0)
     )
     assert decision.accepted, decision.reason
-    metres, degrees = _error(decision.T_a_b, T_true)
+    metres, degrees = transform_error(decision.T_a_b, T_true)
     assert metres < 0.1 and degrees < 1.0
     e = decision.evidence
     assert e.candidates_evaluated > 0 and e.prior_sigmas < 2.0 and e.ambiguity_margin > 0.05
@@ -86,7 +81,7 @@ def test_clustered_rejects_when_the_truth_lies_outside_its_gate(pair):
         map_a, geom_a, map_b, geom_b, prior, ClusteredParams(), np.random.default_rng(0)
     )
     assert not decision.accepted
-    assert _error(decision.T_a_b, T_true)[0] > 0.5  # it did not escape the gate
+    assert transform_error(decision.T_a_b, T_true)[0] > 0.5  # it did not escape the gate
 
 
 def test_clustered_rejects_two_different_rooms(area2):
@@ -108,7 +103,7 @@ def test_basic_merges_a_large_overlap_from_no_prior(pair):
     decision = STRATEGIES["basic"].propose(
         map_a, geom_a, map_b, geom_b, None, BasicParams(), np.random.default_rng(1)
     )
-    metres, degrees = _error(decision.T_a_b, T_true)
+    metres, degrees = transform_error(decision.T_a_b, T_true)
     assert metres < 0.1 and degrees < 1.0
     assert decision.accepted and decision.evidence.acceptance_index >= 0.98
 
@@ -147,7 +142,7 @@ def test_judge_names_the_first_failed_test(pair):
     assert not accepted and reason.startswith("acceptance index")
 
 
-def test_maps_without_walls_are_rejected_and_bad_input_is_a_clear_error(pair):
+def test_maps_without_walls_are_rejected_and_bad_input_is_a_cleartransform_error(pair):
     (map_a, geom_a, T_a_world, _), (map_b, geom_b, _, views_b), T_true = pair
     open_floor = np.where(map_b >= 0, 0, -1).astype(np.int8)
     for name in STRATEGIES:
