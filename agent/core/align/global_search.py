@@ -38,14 +38,15 @@ from agent.core.align.search import (
     state_of,
     wall_radius,
 )
-from agent.core.align.similarity import merge_evidence, picture_distance
+from agent.core.align.similarity import picture_distance
 from agent.core.align.strategies import (
     MeetingPrior,
     MergeDecision,
     VerdictParams,
-    check_maps,
-    judge,
-    named_levels,
+    checked_levels,
+    decided,
+    verified,
+    walls_missing,
 )
 from protocol.grid import GridGeometry
 from protocol.params import Params, at_least, nested, positive, require
@@ -168,31 +169,6 @@ def runner_up(
     return None
 
 
-def _walls_missing(levels_a, levels_b) -> str | None:
-    for which, levels in (("a", levels_a), ("b", levels_b)):
-        if levels[-1].occupied_count == 0:
-            return f"map {which} has no walls to match"
-    return None
-
-
-def _decision(
-    levels_a, levels_b, T_a_b, verdict: VerdictParams, rejected: str | None = None, **search_numbers
-) -> MergeDecision:
-    """The evidence of T_a_b on the last levels, with the search's numbers, and its
-    verdict; ``rejected``: a reason to reject whatever the evidence."""
-    evidence = merge_evidence(
-        levels_a[-1],
-        levels_b[-1],
-        T_a_b,
-        verdict.wall_tolerance_cells,
-        verdict.probe_shift_m,
-        verdict.probe_turn_rad,
-    )
-    evidence = replace(evidence, **search_numbers)
-    accepted, reason = (False, rejected) if rejected is not None else judge(evidence, verdict)
-    return MergeDecision(T_a_b, evidence, accepted, reason)
-
-
 class GlobalSearchStrategy:
     """Hypotheses from edge headings and FFT correlation, refined, judged on the margin
     over a distinct second solution and the full evidence."""
@@ -211,21 +187,19 @@ class GlobalSearchStrategy:
         rng: np.random.Generator,
     ) -> MergeDecision:
         """The best T_a_b over the whole transform space (``prior`` is not used) and its verdict."""
-        check_maps(geom_a, geom_b)
-        levels_a = named_levels(map_a, geom_a, params.levels, "a")
-        levels_b = named_levels(map_b, geom_b, params.levels, "b")
-        missing = _walls_missing(levels_a, levels_b)
+        levels_a, levels_b = checked_levels(map_a, geom_a, map_b, geom_b, params.levels)
+        missing = walls_missing(levels_a, levels_b)
         if missing is not None:
-            return _decision(levels_a, levels_b, np.zeros(3), params.verdict, missing)
+            return decided(levels_a, levels_b, np.zeros(3), params.verdict, missing)
         coarse_T, _ = hypotheses(map_a, geom_a, map_b, geom_b, params.hypotheses)
         if len(coarse_T) == 0:
-            return _decision(levels_a, levels_b, np.zeros(3), params.verdict, "no hypothesis found")
+            return decided(levels_a, levels_b, np.zeros(3), params.verdict, "no hypothesis found")
         refined = refine_hypotheses(levels_a, levels_b, coarse_T, params, rng)
         pivot = levels_b[-1].occupied_points.mean(axis=0)
         second = runner_up(refined, pivot, wall_radius(levels_b[-1], pivot), params.distinct_m)
         best_m = float(refined.picture_distance_m[0])
         runner_up_m = None if second is None else float(refined.picture_distance_m[second])
-        return _decision(
+        return decided(
             levels_a,
             levels_b,
             refined.T_a_b[0],
@@ -239,9 +213,4 @@ class GlobalSearchStrategy:
         self, map_a, geom_a: GridGeometry, map_b, geom_b: GridGeometry, T_a_b, params: GlobalSearchParams
     ) -> MergeDecision:
         """The verdict on a given T_a_b from these maps alone (no search, so no margin test)."""
-        check_maps(geom_a, geom_b)
-        last = params.levels[-1:]
-        levels_a, levels_b = named_levels(map_a, geom_a, last, "a"), named_levels(map_b, geom_b, last, "b")
-        return _decision(
-            levels_a, levels_b, np.asarray(T_a_b, float), params.verdict, _walls_missing(levels_a, levels_b)
-        )
+        return verified(map_a, geom_a, map_b, geom_b, T_a_b, params.levels, params.verdict)

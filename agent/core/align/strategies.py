@@ -205,26 +205,41 @@ class ClusteredParams(Params):
     )
 
 
-def check_maps(geom_a: GridGeometry, geom_b: GridGeometry) -> None:
+def checked_levels(
+    map_a, geom_a: GridGeometry, map_b, geom_b: GridGeometry, specs: tuple[LevelSpec, ...]
+) -> tuple[tuple[MapLevel, ...], tuple[MapLevel, ...]]:
+    """The levels ``specs`` of both maps, which must have one cell size; an error about a
+    map names it ("map a: ...")."""
     if not math.isclose(geom_a.resolution, geom_b.resolution, rel_tol=1e-9):
         raise ValueError(f"maps have different cell sizes: {geom_a.resolution} m and {geom_b.resolution} m")
+    levels = []
+    for which, occupancy, geometry in (("a", map_a, geom_a), ("b", map_b, geom_b)):
+        try:
+            levels.append(map_levels(occupancy, geometry, specs))
+        except ValueError as error:
+            raise ValueError(f"map {which}: {error}") from None
+    return levels[0], levels[1]
 
 
-def named_levels(occupancy, geometry: GridGeometry, specs, which: str) -> tuple[MapLevel, ...]:
-    try:
-        return map_levels(occupancy, geometry, specs)
-    except ValueError as error:
-        raise ValueError(f"map {which}: {error}") from None
+def walls_missing(levels_a: tuple[MapLevel, ...], levels_b: tuple[MapLevel, ...]) -> str | None:
+    """Why the maps cannot be matched when either has no wall on its last level, else None."""
+    for which, levels in (("a", levels_a), ("b", levels_b)):
+        if levels[-1].occupied_count == 0:
+            return f"map {which} has no walls to match"
+    return None
 
 
-def _decision(
+def decided(
     levels_a: tuple[MapLevel, ...],
     levels_b: tuple[MapLevel, ...],
     T_a_b,
     verdict: VerdictParams,
-    found: SearchResult | None = None,
+    rejected: str | None = None,
+    **search_numbers,
 ) -> MergeDecision:
-    """The evidence of T_a_b on the last levels (plus the search's numbers) and its verdict."""
+    """The evidence of T_a_b on the last levels, with the ``MergeEvidence`` fields a search
+    fills in (``search_numbers``), and its verdict; ``rejected``: a reason to reject it
+    whatever the evidence."""
     evidence = merge_evidence(
         levels_a[-1],
         levels_b[-1],
@@ -233,32 +248,30 @@ def _decision(
         verdict.probe_shift_m,
         verdict.probe_turn_rad,
     )
-    if found is not None:
-        evidence = replace(
-            evidence,
-            runner_up_picture_distance_m=found.runner_up_picture_distance_m,
-            ambiguity_margin=found.ambiguity_margin,
-            prior_sigmas=found.prior_sigmas,
-            candidates_evaluated=found.evaluated,
-        )
-    accepted, reason = judge(evidence, verdict)
+    evidence = replace(evidence, **search_numbers)
+    accepted, reason = (False, rejected) if rejected is not None else judge(evidence, verdict)
     return MergeDecision(T_a_b, evidence, accepted, reason)
 
 
-def _without_walls(levels_a, levels_b, T_a_b, verdict: VerdictParams) -> MergeDecision | None:
-    """A rejection when either map has no wall to match (None when both have walls)."""
-    for which, levels in (("a", levels_a), ("b", levels_b)):
-        if levels[-1].occupied_count == 0:
-            decision = _decision(levels_a, levels_b, T_a_b, verdict)
-            return replace(decision, accepted=False, reason=f"map {which} has no walls to match")
-    return None
+def _searched(levels_a, levels_b, found: SearchResult, verdict: VerdictParams) -> MergeDecision:
+    """The decision on the random walk's best transform, with its numbers."""
+    return decided(
+        levels_a,
+        levels_b,
+        found.T_a_b,
+        verdict,
+        runner_up_picture_distance_m=found.runner_up_picture_distance_m,
+        ambiguity_margin=found.ambiguity_margin,
+        prior_sigmas=found.prior_sigmas,
+        candidates_evaluated=found.evaluated,
+    )
 
 
-def _verify(map_a, geom_a, map_b, geom_b, T_a_b, levels, verdict) -> MergeDecision:
-    check_maps(geom_a, geom_b)
-    last = levels[-1:]
-    levels_a, levels_b = named_levels(map_a, geom_a, last, "a"), named_levels(map_b, geom_b, last, "b")
-    return _without_walls(levels_a, levels_b, T_a_b, verdict) or _decision(levels_a, levels_b, T_a_b, verdict)
+def verified(map_a, geom_a, map_b, geom_b, T_a_b, specs, verdict: VerdictParams) -> MergeDecision:
+    """The verdict on a given T_a_b from these maps alone, on the last of the levels
+    ``specs`` (no search: no ambiguity or gate test)."""
+    levels_a, levels_b = checked_levels(map_a, geom_a, map_b, geom_b, specs[-1:])
+    return decided(levels_a, levels_b, T_a_b, verdict, walls_missing(levels_a, levels_b))
 
 
 class MergeStrategy(Protocol):
@@ -302,24 +315,22 @@ class BasicStrategy:
         rng: np.random.Generator,
     ) -> MergeDecision:
         """The best T_a_b over the whole space (``prior`` is not used) and its verdict."""
-        check_maps(geom_a, geom_b)
-        levels_a = named_levels(map_a, geom_a, params.levels, "a")
-        levels_b = named_levels(map_b, geom_b, params.levels, "b")
-        rejected = _without_walls(levels_a, levels_b, np.zeros(3), params.verdict)
-        if rejected is not None:
-            return rejected
+        levels_a, levels_b = checked_levels(map_a, geom_a, map_b, geom_b, params.levels)
+        missing = walls_missing(levels_a, levels_b)
+        if missing is not None:
+            return decided(levels_a, levels_b, np.zeros(3), params.verdict, missing)
         walls_a, walls_b = levels_a[-1].occupied_points, levels_b[-1].occupied_points
         pivot = walls_b.mean(axis=0)
         margin = params.box_margin_radii * wall_radius(levels_b[-1], pivot) + geom_a.resolution
         space = UniformBox(pivot, walls_a.min(axis=0) - margin, walls_a.max(axis=0) + margin)
         found = search(levels_a, levels_b, space, params.search, rng)
-        return _decision(levels_a, levels_b, found.T_a_b, params.verdict, found)
+        return _searched(levels_a, levels_b, found, params.verdict)
 
     def verify(
         self, map_a, geom_a: GridGeometry, map_b, geom_b: GridGeometry, T_a_b, params: BasicParams
     ) -> MergeDecision:
         """The verdict on a given T_a_b, from these maps alone (no search)."""
-        return _verify(map_a, geom_a, map_b, geom_b, T_a_b, params.levels, params.verdict)
+        return verified(map_a, geom_a, map_b, geom_b, T_a_b, params.levels, params.verdict)
 
 
 def gate_of(prior: MeetingPrior, resolution_m: float, params: ClusteredParams) -> GaussianGate:
@@ -357,21 +368,19 @@ class ClusteredStrategy:
         """The best T_a_b inside the gate of ``prior`` and its verdict."""
         if prior is None:
             raise ValueError("clustered: needs a MeetingPrior from partial localization, got None")
-        check_maps(geom_a, geom_b)
-        levels_a = named_levels(map_a, geom_a, params.levels, "a")
-        levels_b = named_levels(map_b, geom_b, params.levels, "b")
-        rejected = _without_walls(levels_a, levels_b, prior.T_a_b_guess, params.verdict)
-        if rejected is not None:
-            return rejected
+        levels_a, levels_b = checked_levels(map_a, geom_a, map_b, geom_b, params.levels)
+        missing = walls_missing(levels_a, levels_b)
+        if missing is not None:
+            return decided(levels_a, levels_b, prior.T_a_b_guess, params.verdict, missing)
         found = search(levels_a, levels_b, gate_of(prior, geom_a.resolution, params), params.search, rng)
-        return _decision(levels_a, levels_b, found.T_a_b, params.verdict, found)
+        return _searched(levels_a, levels_b, found, params.verdict)
 
     def verify(
         self, map_a, geom_a: GridGeometry, map_b, geom_b: GridGeometry, T_a_b, params: ClusteredParams
     ) -> MergeDecision:
         """The verdict on a given T_a_b, from these maps alone (no search, so no ambiguity
         or gate test)."""
-        return _verify(map_a, geom_a, map_b, geom_b, T_a_b, params.levels, params.verdict)
+        return verified(map_a, geom_a, map_b, geom_b, T_a_b, params.levels, params.verdict)
 
 
 # ``global`` builds on the definitions above (verdict, decision), so it is imported after them.

@@ -142,7 +142,7 @@ def test_judge_names_the_first_failed_test(pair):
     assert not accepted and reason.startswith("acceptance index")
 
 
-def test_maps_without_walls_are_rejected_and_bad_input_is_a_cleartransform_error(pair):
+def test_maps_without_walls_are_rejected_and_bad_input_is_a_clear_error(pair):
     (map_a, geom_a, T_a_world, _), (map_b, geom_b, _, views_b), T_true = pair
     open_floor = np.where(map_b >= 0, 0, -1).astype(np.int8)
     for name in STRATEGIES:
