@@ -8,11 +8,14 @@ and b relate by the exact ``T_a_b = T_a_world * T_world_b``.
 
 from __future__ import annotations
 
+import math
+from typing import NamedTuple
+
 import numpy as np
 
 from agent.core.slam.mapping import MappingParams, empty_grid, insert_scan
 from protocol.grid import GridGeometry, occupancy_int8
-from protocol.se2 import compose, inverse, transform_points
+from protocol.se2 import compose, inverse, transform_points, wrap
 from worldsim.floorplan import FloorPlan, robot_reachable_mask
 from worldsim.lidar import cast_rays
 
@@ -61,6 +64,18 @@ def map_from_views(
     return occupancy_int8(grid.logodds), grid.geometry
 
 
+def known_centre(occupancy: np.ndarray, geometry: GridGeometry) -> np.ndarray:
+    """The mean of a map's known cell centres (m, the map's frame)."""
+    rows, cols = np.nonzero(occupancy >= 0)
+    return geometry.center_of(rows, cols).mean(axis=0)
+
+
+def transform_error(T, T_true) -> tuple[float, float]:
+    """How far T is from T_true: (translation m, |heading| degrees) of T_true^-1 T."""
+    error = compose(inverse(np.asarray(T_true, float)), np.asarray(T, float))
+    return math.hypot(error[0], error[1]), abs(math.degrees(float(wrap(error[2]))))
+
+
 def relative(T_a_world, T_b_world) -> np.ndarray:
     """T_a_b of two frames given each frame's T_f_world."""
     return compose(np.asarray(T_a_world, float), inverse(np.asarray(T_b_world, float)))
@@ -97,11 +112,20 @@ def resampled_copy(
     return values.reshape(n, n), geom_b
 
 
-def robot_map(plan, centre, radius, n, seed):
-    """A map in the robot's own frame (its first view, at a random heading): (occupancy,
-    geometry, T_map_world, the views in the world frame)."""
+class RobotMap(NamedTuple):
+    """A robot's map in its own frame and where that frame lies."""
+
+    occupancy: np.ndarray  # ROS int8 [rows, cols]
+    geometry: GridGeometry
+    T_map_world: np.ndarray  # (x m, y m, theta rad)
+    views_world: np.ndarray  # [n, 3] the poses the map was seen from, world frame
+
+
+def robot_map(plan, centre, radius_m: float, n: int, seed: int) -> RobotMap:
+    """A map of ``n`` views within ``radius_m`` of ``centre`` (world frame, m), in the
+    robot's own frame (its first view, at a random heading)."""
     rng = np.random.default_rng(seed)
-    views = viewpoints(plan, centre, radius, n, rng)
+    views = viewpoints(plan, centre, radius_m, n, rng)
     T_map_world = inverse(views[0])
-    occ, geom = map_from_views(plan, views, T_map_world, rng, pose_noise=(0.01, 0.003))
-    return occ, geom, T_map_world, views
+    occupancy, geometry = map_from_views(plan, views, T_map_world, rng, pose_noise=(0.01, 0.003))
+    return RobotMap(occupancy, geometry, T_map_world, views)

@@ -30,17 +30,26 @@ import numpy as np
 
 from agent.core.align.distance_maps import LevelSpec, MapLevel
 from agent.core.align.hypotheses import HypothesisParams, hypotheses
-from agent.core.align.search import GaussianGate, SearchParams, search, state_of, wall_radius
-from agent.core.align.similarity import merge_evidence, picture_distance
+from agent.core.align.search import (
+    GaussianGate,
+    SearchParams,
+    ambiguity_margin,
+    search,
+    state_of,
+    wall_radius,
+)
+from agent.core.align.similarity import picture_distance
 from agent.core.align.strategies import (
     MeetingPrior,
     MergeDecision,
     VerdictParams,
-    check_maps,
-    judge,
-    named_levels,
+    checked_levels,
+    decided,
+    verified,
+    walls_missing,
 )
 from protocol.grid import GridGeometry
+from protocol.params import Params, at_least, nested, positive, require
 from protocol.se2 import wrap
 
 # Verdicts. On robot SLAM maps (5 cm; synthetic pairs of area1 and area2) right merges show
@@ -74,41 +83,32 @@ def _levels_default() -> tuple[LevelSpec, ...]:
 
 
 @dataclass(frozen=True)
-class GlobalSearchParams:
+class GlobalSearchParams(Params):
     """``global``: the coarse hypotheses, the levels (coarsest first; the last, where the
     evidence is taken, should be the maps' cell size or a small multiple), the refinement
     around each hypothesis and the verdict."""
 
-    hypotheses: HypothesisParams = field(default_factory=HypothesisParams)  # headings x translations
+    hypotheses: HypothesisParams = nested(HypothesisParams)  # headings x translations
     levels: tuple[LevelSpec, ...] = field(default_factory=_levels_default)  # 0.1, 0.05 m cells
-    refined: int = 8  # hypotheses refined (best pre-screened first)
+    refined: int = at_least(8, 1)  # hypotheses refined (best pre-screened first)
     refine: SearchParams = field(
         default_factory=lambda: SearchParams(  # one per hypothesis, in its gate
             initial_samples=48, walkers=6, iterations=(15,), survivors=(1,)
         )
     )
-    refine_sigma_xy_m: float = 0.3  # gate around a hypothesis: position std, m
-    refine_sigma_theta_rad: float = 0.035  # ... heading std (2 degrees), rad
-    refine_radius_sigmas: float = 3.0  # ... radius, sigmas
-    distinct_m: float = 0.6  # two refined transforms are distinct when b's walls move
-    # more than this between them (|dq| + wall radius |dtheta|), m
+    refine_sigma_xy_m: float = positive(0.3)  # gate around a hypothesis: position std
+    refine_sigma_theta_rad: float = positive(0.035)  # ... heading std (2 degrees)
+    refine_radius_sigmas: float = positive(3.0)  # ... radius, sigmas
+    # two refined transforms are distinct when b's walls move more than this between them
+    # (|dq| + wall radius |dtheta|)
+    distinct_m: float = positive(0.6)
     verdict: VerdictParams = field(default_factory=lambda: ROBOT_MAP_VERDICT)  # for robot maps; see above
 
-    def __post_init__(self):
-        if self.refined < 1:
-            raise ValueError(f"GlobalSearchParams: refined must be >= 1, got {self.refined}")
-        if len(self.levels) != len(self.refine.iterations) + 1:
-            raise ValueError(
-                f"GlobalSearchParams: need {len(self.refine.iterations) + 1} levels for the "
-                f"refinement, got {len(self.levels)}"
-            )
-        if not (
-            self.refine_sigma_xy_m > 0.0
-            and self.refine_sigma_theta_rad > 0.0
-            and self.refine_radius_sigmas > 0.0
-            and self.distinct_m > 0.0
-        ):
-            raise ValueError("GlobalSearchParams: refinement sigmas, radius and distinct_m must be > 0")
+    def check(self):
+        require(
+            len(self.levels) == len(self.refine.iterations) + 1,
+            f"need {len(self.refine.iterations) + 1} levels for the refinement, got {len(self.levels)}",
+        )
 
 
 @dataclass(frozen=True)
@@ -150,7 +150,9 @@ def refine_hypotheses(
         costs.append(found.picture_distance_m)
         evaluated += found.evaluated
     order = np.argsort(costs, kind="stable")
-    return RefinedHypotheses(np.asarray(refined)[order], np.asarray(costs)[order], evaluated)
+    return RefinedHypotheses(
+        T_a_b=np.asarray(refined)[order], picture_distance_m=np.asarray(costs)[order], evaluated=evaluated
+    )
 
 
 def runner_up(
@@ -165,31 +167,6 @@ def runner_up(
         if moved > distinct_m:
             return i
     return None
-
-
-def _walls_missing(levels_a, levels_b) -> str | None:
-    for which, levels in (("a", levels_a), ("b", levels_b)):
-        if levels[-1].occupied_count == 0:
-            return f"map {which} has no walls to match"
-    return None
-
-
-def _decision(
-    levels_a, levels_b, T_a_b, verdict: VerdictParams, rejected: str | None = None, **search_numbers
-) -> MergeDecision:
-    """The evidence of T_a_b on the last levels, with the search's numbers, and its
-    verdict; ``rejected``: a reason to reject whatever the evidence."""
-    evidence = merge_evidence(
-        levels_a[-1],
-        levels_b[-1],
-        T_a_b,
-        verdict.wall_tolerance_cells,
-        verdict.probe_shift_m,
-        verdict.probe_turn_rad,
-    )
-    evidence = replace(evidence, **search_numbers)
-    accepted, reason = (False, rejected) if rejected is not None else judge(evidence, verdict)
-    return MergeDecision(T_a_b, evidence, accepted, reason)
 
 
 class GlobalSearchStrategy:
@@ -210,31 +187,25 @@ class GlobalSearchStrategy:
         rng: np.random.Generator,
     ) -> MergeDecision:
         """The best T_a_b over the whole transform space (``prior`` is not used) and its verdict."""
-        check_maps(geom_a, geom_b)
-        levels_a = named_levels(map_a, geom_a, params.levels, "a")
-        levels_b = named_levels(map_b, geom_b, params.levels, "b")
-        missing = _walls_missing(levels_a, levels_b)
+        levels_a, levels_b = checked_levels(map_a, geom_a, map_b, geom_b, params.levels)
+        missing = walls_missing(levels_a, levels_b)
         if missing is not None:
-            return _decision(levels_a, levels_b, np.zeros(3), params.verdict, missing)
+            return decided(levels_a, levels_b, np.zeros(3), params.verdict, missing)
         coarse_T, _ = hypotheses(map_a, geom_a, map_b, geom_b, params.hypotheses)
         if len(coarse_T) == 0:
-            return _decision(levels_a, levels_b, np.zeros(3), params.verdict, "no hypothesis found")
+            return decided(levels_a, levels_b, np.zeros(3), params.verdict, "no hypothesis found")
         refined = refine_hypotheses(levels_a, levels_b, coarse_T, params, rng)
         pivot = levels_b[-1].occupied_points.mean(axis=0)
         second = runner_up(refined, pivot, wall_radius(levels_b[-1], pivot), params.distinct_m)
-        c1 = float(refined.picture_distance_m[0])
-        if second is None:
-            c2, margin = math.nan, 1.0
-        else:
-            c2 = float(refined.picture_distance_m[second])
-            margin = (c2 - c1) / c2 if c2 > 0.0 else 0.0
-        return _decision(
+        best_m = float(refined.picture_distance_m[0])
+        runner_up_m = None if second is None else float(refined.picture_distance_m[second])
+        return decided(
             levels_a,
             levels_b,
             refined.T_a_b[0],
             params.verdict,
-            runner_up_picture_distance_m=c2,
-            ambiguity_margin=margin,
+            runner_up_picture_distance_m=math.nan if runner_up_m is None else runner_up_m,
+            ambiguity_margin=ambiguity_margin(best_m, runner_up_m),
             candidates_evaluated=refined.evaluated,
         )
 
@@ -242,9 +213,4 @@ class GlobalSearchStrategy:
         self, map_a, geom_a: GridGeometry, map_b, geom_b: GridGeometry, T_a_b, params: GlobalSearchParams
     ) -> MergeDecision:
         """The verdict on a given T_a_b from these maps alone (no search, so no margin test)."""
-        check_maps(geom_a, geom_b)
-        last = params.levels[-1:]
-        levels_a, levels_b = named_levels(map_a, geom_a, last, "a"), named_levels(map_b, geom_b, last, "b")
-        return _decision(
-            levels_a, levels_b, np.asarray(T_a_b, float), params.verdict, _walls_missing(levels_a, levels_b)
-        )
+        return verified(map_a, geom_a, map_b, geom_b, T_a_b, params.levels, params.verdict)

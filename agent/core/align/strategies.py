@@ -28,7 +28,7 @@ own map frame; both must have the same cell size.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import MISSING, dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
@@ -37,6 +37,7 @@ from agent.core.align.distance_maps import LevelSpec, MapLevel, map_levels
 from agent.core.align.search import GaussianGate, SearchParams, SearchResult, UniformBox, search, wall_radius
 from agent.core.align.similarity import MergeEvidence, merge_evidence
 from protocol.grid import GridGeometry
+from protocol.params import Params, fraction, nested, non_negative, positive, require
 from protocol.se2 import inverse, transform_points
 
 
@@ -55,19 +56,17 @@ class MeetingPrior:
     def __post_init__(self):
         guess = np.array(self.T_a_b_guess, float)
         meeting = np.array(self.meeting_xy_a, float)
-        if (
-            guess.shape != (3,)
-            or meeting.shape != (2,)
-            or not (np.all(np.isfinite(guess)) and np.all(np.isfinite(meeting)))
-        ):
-            raise ValueError(
-                f"MeetingPrior: need a finite T_a_b_guess of 3 and meeting_xy_a of 2, "
-                f"got {self.T_a_b_guess!r}, {self.meeting_xy_a!r}"
-            )
-        if not (self.sigma_xy_m >= 0.0 and self.sigma_theta_rad >= 0.0):
-            raise ValueError(
-                f"MeetingPrior: sigmas must be >= 0, got {self.sigma_xy_m}, {self.sigma_theta_rad}"
-            )
+        require(
+            guess.shape == (3,)
+            and meeting.shape == (2,)
+            and bool(np.all(np.isfinite(guess)) and np.all(np.isfinite(meeting))),
+            f"MeetingPrior: need a finite T_a_b_guess of 3 and meeting_xy_a of 2, "
+            f"got {self.T_a_b_guess!r}, {self.meeting_xy_a!r}",
+        )
+        require(
+            self.sigma_xy_m >= 0.0 and self.sigma_theta_rad >= 0.0,
+            f"MeetingPrior: sigmas must be >= 0, got {self.sigma_xy_m}, {self.sigma_theta_rad}",
+        )
         for name, value in (("T_a_b_guess", guess), ("meeting_xy_a", meeting)):
             value.setflags(write=False)
             object.__setattr__(self, name, value)
@@ -90,35 +89,22 @@ class MergeDecision:
 
 
 @dataclass(frozen=True)
-class VerdictParams:
+class VerdictParams(Params):
     """Thresholds a transform's evidence must meet to be accepted (see ``MergeEvidence``)."""
 
-    min_acceptance_index: float  # omega (eq. 4) at least this
-    min_overlap_m2: float = 0.0  # area known in both maps at least this, m^2
-    min_shared_wall_m: float = 0.0  # wall length in the overlap at least this, m
-    max_wall_contradiction_rate: float = 1.0  # walls in the other's free space at most this rate
-    min_constraint_m: float = 0.0  # least_constraint_m at least this, m
-    max_prior_sigmas: float = math.inf  # the transform at most this far from the gate's centre
-    # (a best fit on the gate's edge may be cut off), sigmas
-    min_ambiguity_margin: float = 0.0  # search margin over a distinct solution at least this
-    wall_tolerance_cells: int = 2  # a wall this close (Manhattan, cells) to the other
-    # map's wall matches it (no contradiction), cells
-    probe_shift_m: float = 0.25  # least_constraint's probe shift, m
-    probe_turn_rad: float = 0.0524  # ... and turn (3 degrees), rad
-
-    def __post_init__(self):
-        for name in ("min_acceptance_index", "max_wall_contradiction_rate", "min_ambiguity_margin"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"VerdictParams: {name} must be in [0, 1], got {getattr(self, name)}")
-        if (
-            min(self.min_overlap_m2, self.min_shared_wall_m, self.min_constraint_m, self.wall_tolerance_cells)
-            < 0
-        ):
-            raise ValueError("VerdictParams: overlap, wall lengths and tolerance must be >= 0")
-        if not self.max_prior_sigmas > 0.0:
-            raise ValueError("VerdictParams: max_prior_sigmas must be > 0")
-        if not (self.probe_shift_m > 0.0 and self.probe_turn_rad > 0.0):
-            raise ValueError("VerdictParams: probe_shift_m and probe_turn_rad must be > 0")
+    min_acceptance_index: float = fraction(MISSING)  # omega (eq. 4) at least this
+    min_overlap_m2: float = non_negative(0.0)  # area known in both maps at least this
+    min_shared_wall_m: float = non_negative(0.0)  # wall length in the overlap at least this
+    max_wall_contradiction_rate: float = fraction(1.0)  # walls in the other's free space at most this rate
+    min_constraint_m: float = non_negative(0.0)  # least_constraint_m at least this
+    # the transform at most this far from the gate's centre (a best fit on the gate's edge may be
+    # cut off), sigmas
+    max_prior_sigmas: float = positive(math.inf, finite=False)
+    min_ambiguity_margin: float = fraction(0.0)  # search margin over a distinct solution at least this
+    # a wall this close (Manhattan) to the other map's wall matches it (no contradiction)
+    wall_tolerance_cells: int = non_negative(2)
+    probe_shift_m: float = positive(0.25)  # least_constraint's probe shift
+    probe_turn_rad: float = positive(0.0524)  # ... and turn (3 degrees)
 
 
 def judge(evidence: MergeEvidence, verdict: VerdictParams) -> tuple[bool, str]:
@@ -180,24 +166,20 @@ def _gated_levels() -> tuple[LevelSpec, ...]:
 
 
 @dataclass(frozen=True)
-class BasicParams:
+class BasicParams(Params):
     """``basic``: the search levels (coarsest first; the last should be the maps' own cell
     size, which is where the evidence is taken), the search, the verdict (the thesis:
     omega >= 0.98 and nothing else) and how far the search space reaches."""
 
     levels: tuple[LevelSpec, ...] = field(default_factory=_global_levels)  # 0.4, 0.2, 0.05 m cells
-    search: SearchParams = field(default_factory=SearchParams)  # walks over the whole space
+    search: SearchParams = nested(SearchParams)  # walks over the whole space
     verdict: VerdictParams = field(default_factory=lambda: VerdictParams(min_acceptance_index=0.98))
-    box_margin_radii: float = 0.5  # b's wall centre may land this many b wall radii outside
-    # the box of a's walls (partial overlaps), radii
-
-    def __post_init__(self):
-        if not self.box_margin_radii >= 0.0:
-            raise ValueError(f"BasicParams: box_margin_radii must be >= 0, got {self.box_margin_radii}")
+    # b's wall centre may land this many b wall radii outside the box of a's walls (partial overlaps)
+    box_margin_radii: float = non_negative(0.5)
 
 
 @dataclass(frozen=True)
-class ClusteredParams:
+class ClusteredParams(Params):
     """``clustered``: levels and search as ``BasicParams`` (over the gate only), the gate
     (thesis 4.4 and Table 5.1) and the verdict on the full evidence."""
 
@@ -207,9 +189,9 @@ class ClusteredParams:
             initial_samples=200, walkers=16, iterations=(25,), survivors=(4,)
         )
     )
-    alpha: float = 7.0  # gate std k = alpha * map a's cell size (Table 5.1)
-    min_sigma_theta_rad: float = 0.05  # gate heading std at least this, rad
-    gate_radius_sigmas: float = 3.0  # the gate encloses this Mahalanobis radius, sigmas
+    alpha: float = positive(7.0)  # gate std k = alpha * map a's cell size (Table 5.1)
+    min_sigma_theta_rad: float = positive(0.05)  # gate heading std at least this
+    gate_radius_sigmas: float = positive(3.0)  # the gate encloses this Mahalanobis radius, sigmas
     verdict: VerdictParams = field(
         default_factory=lambda: VerdictParams(  # calibrated: see the note
             min_acceptance_index=0.85,
@@ -222,31 +204,42 @@ class ClusteredParams:
         )
     )
 
-    def __post_init__(self):
-        if not (self.alpha > 0.0 and self.min_sigma_theta_rad > 0.0 and self.gate_radius_sigmas > 0.0):
-            raise ValueError("ClusteredParams: alpha, min_sigma_theta_rad and gate_radius_sigmas must be > 0")
 
-
-def check_maps(geom_a: GridGeometry, geom_b: GridGeometry) -> None:
+def checked_levels(
+    map_a, geom_a: GridGeometry, map_b, geom_b: GridGeometry, specs: tuple[LevelSpec, ...]
+) -> tuple[tuple[MapLevel, ...], tuple[MapLevel, ...]]:
+    """The levels ``specs`` of both maps, which must have one cell size; an error about a
+    map names it ("map a: ...")."""
     if not math.isclose(geom_a.resolution, geom_b.resolution, rel_tol=1e-9):
         raise ValueError(f"maps have different cell sizes: {geom_a.resolution} m and {geom_b.resolution} m")
+    levels = []
+    for which, occupancy, geometry in (("a", map_a, geom_a), ("b", map_b, geom_b)):
+        try:
+            levels.append(map_levels(occupancy, geometry, specs))
+        except ValueError as error:
+            raise ValueError(f"map {which}: {error}") from None
+    return levels[0], levels[1]
 
 
-def named_levels(occupancy, geometry: GridGeometry, specs, which: str) -> tuple[MapLevel, ...]:
-    try:
-        return map_levels(occupancy, geometry, specs)
-    except ValueError as error:
-        raise ValueError(f"map {which}: {error}") from None
+def walls_missing(levels_a: tuple[MapLevel, ...], levels_b: tuple[MapLevel, ...]) -> str | None:
+    """Why the maps cannot be matched when either has no wall on its last level, else None."""
+    for which, levels in (("a", levels_a), ("b", levels_b)):
+        if levels[-1].occupied_count == 0:
+            return f"map {which} has no walls to match"
+    return None
 
 
-def _decision(
+def decided(
     levels_a: tuple[MapLevel, ...],
     levels_b: tuple[MapLevel, ...],
     T_a_b,
     verdict: VerdictParams,
-    found: SearchResult | None = None,
+    rejected: str | None = None,
+    **search_numbers,
 ) -> MergeDecision:
-    """The evidence of T_a_b on the last levels (plus the search's numbers) and its verdict."""
+    """The evidence of T_a_b on the last levels, with the ``MergeEvidence`` fields a search
+    fills in (``search_numbers``), and its verdict; ``rejected``: a reason to reject it
+    whatever the evidence."""
     evidence = merge_evidence(
         levels_a[-1],
         levels_b[-1],
@@ -255,32 +248,30 @@ def _decision(
         verdict.probe_shift_m,
         verdict.probe_turn_rad,
     )
-    if found is not None:
-        evidence = replace(
-            evidence,
-            runner_up_picture_distance_m=found.runner_up_picture_distance_m,
-            ambiguity_margin=found.ambiguity_margin,
-            prior_sigmas=found.prior_sigmas,
-            candidates_evaluated=found.evaluated,
-        )
-    accepted, reason = judge(evidence, verdict)
+    evidence = replace(evidence, **search_numbers)
+    accepted, reason = (False, rejected) if rejected is not None else judge(evidence, verdict)
     return MergeDecision(T_a_b, evidence, accepted, reason)
 
 
-def _without_walls(levels_a, levels_b, T_a_b, verdict: VerdictParams) -> MergeDecision | None:
-    """A rejection when either map has no wall to match (None when both have walls)."""
-    for which, levels in (("a", levels_a), ("b", levels_b)):
-        if levels[-1].occupied_count == 0:
-            decision = _decision(levels_a, levels_b, T_a_b, verdict)
-            return replace(decision, accepted=False, reason=f"map {which} has no walls to match")
-    return None
+def _searched(levels_a, levels_b, found: SearchResult, verdict: VerdictParams) -> MergeDecision:
+    """The decision on the random walk's best transform, with its numbers."""
+    return decided(
+        levels_a,
+        levels_b,
+        found.T_a_b,
+        verdict,
+        runner_up_picture_distance_m=found.runner_up_picture_distance_m,
+        ambiguity_margin=found.ambiguity_margin,
+        prior_sigmas=found.prior_sigmas,
+        candidates_evaluated=found.evaluated,
+    )
 
 
-def _verify(map_a, geom_a, map_b, geom_b, T_a_b, levels, verdict) -> MergeDecision:
-    check_maps(geom_a, geom_b)
-    last = levels[-1:]
-    levels_a, levels_b = named_levels(map_a, geom_a, last, "a"), named_levels(map_b, geom_b, last, "b")
-    return _without_walls(levels_a, levels_b, T_a_b, verdict) or _decision(levels_a, levels_b, T_a_b, verdict)
+def verified(map_a, geom_a, map_b, geom_b, T_a_b, specs, verdict: VerdictParams) -> MergeDecision:
+    """The verdict on a given T_a_b from these maps alone, on the last of the levels
+    ``specs`` (no search: no ambiguity or gate test)."""
+    levels_a, levels_b = checked_levels(map_a, geom_a, map_b, geom_b, specs[-1:])
+    return decided(levels_a, levels_b, T_a_b, verdict, walls_missing(levels_a, levels_b))
 
 
 class MergeStrategy(Protocol):
@@ -324,24 +315,22 @@ class BasicStrategy:
         rng: np.random.Generator,
     ) -> MergeDecision:
         """The best T_a_b over the whole space (``prior`` is not used) and its verdict."""
-        check_maps(geom_a, geom_b)
-        levels_a = named_levels(map_a, geom_a, params.levels, "a")
-        levels_b = named_levels(map_b, geom_b, params.levels, "b")
-        rejected = _without_walls(levels_a, levels_b, np.zeros(3), params.verdict)
-        if rejected is not None:
-            return rejected
+        levels_a, levels_b = checked_levels(map_a, geom_a, map_b, geom_b, params.levels)
+        missing = walls_missing(levels_a, levels_b)
+        if missing is not None:
+            return decided(levels_a, levels_b, np.zeros(3), params.verdict, missing)
         walls_a, walls_b = levels_a[-1].occupied_points, levels_b[-1].occupied_points
         pivot = walls_b.mean(axis=0)
         margin = params.box_margin_radii * wall_radius(levels_b[-1], pivot) + geom_a.resolution
         space = UniformBox(pivot, walls_a.min(axis=0) - margin, walls_a.max(axis=0) + margin)
         found = search(levels_a, levels_b, space, params.search, rng)
-        return _decision(levels_a, levels_b, found.T_a_b, params.verdict, found)
+        return _searched(levels_a, levels_b, found, params.verdict)
 
     def verify(
         self, map_a, geom_a: GridGeometry, map_b, geom_b: GridGeometry, T_a_b, params: BasicParams
     ) -> MergeDecision:
         """The verdict on a given T_a_b, from these maps alone (no search)."""
-        return _verify(map_a, geom_a, map_b, geom_b, T_a_b, params.levels, params.verdict)
+        return verified(map_a, geom_a, map_b, geom_b, T_a_b, params.levels, params.verdict)
 
 
 def gate_of(prior: MeetingPrior, resolution_m: float, params: ClusteredParams) -> GaussianGate:
@@ -379,21 +368,19 @@ class ClusteredStrategy:
         """The best T_a_b inside the gate of ``prior`` and its verdict."""
         if prior is None:
             raise ValueError("clustered: needs a MeetingPrior from partial localization, got None")
-        check_maps(geom_a, geom_b)
-        levels_a = named_levels(map_a, geom_a, params.levels, "a")
-        levels_b = named_levels(map_b, geom_b, params.levels, "b")
-        rejected = _without_walls(levels_a, levels_b, prior.T_a_b_guess, params.verdict)
-        if rejected is not None:
-            return rejected
+        levels_a, levels_b = checked_levels(map_a, geom_a, map_b, geom_b, params.levels)
+        missing = walls_missing(levels_a, levels_b)
+        if missing is not None:
+            return decided(levels_a, levels_b, prior.T_a_b_guess, params.verdict, missing)
         found = search(levels_a, levels_b, gate_of(prior, geom_a.resolution, params), params.search, rng)
-        return _decision(levels_a, levels_b, found.T_a_b, params.verdict, found)
+        return _searched(levels_a, levels_b, found, params.verdict)
 
     def verify(
         self, map_a, geom_a: GridGeometry, map_b, geom_b: GridGeometry, T_a_b, params: ClusteredParams
     ) -> MergeDecision:
         """The verdict on a given T_a_b, from these maps alone (no search, so no ambiguity
         or gate test)."""
-        return _verify(map_a, geom_a, map_b, geom_b, T_a_b, params.levels, params.verdict)
+        return verified(map_a, geom_a, map_b, geom_b, T_a_b, params.levels, params.verdict)
 
 
 # ``global`` builds on the definitions above (verdict, decision), so it is imported after them.
