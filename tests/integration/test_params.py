@@ -1,0 +1,112 @@
+"""Params end to end, with real processes: a run records its effective params (report.json
+and params.toml), `--params` on that file repeats it exactly, flags overlay the file, and a
+bad file is one line and exit 2 before anything starts."""
+
+import json
+import subprocess
+import sys
+import tomllib
+
+import pytest
+
+pytestmark = pytest.mark.integration
+
+
+def _cli(*args, timeout=300):
+    return subprocess.run(
+        [sys.executable, "-m", "orchestrator.cli", *args], capture_output=True, text=True, timeout=timeout
+    )
+
+
+@pytest.fixture(scope="module")
+def first_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("params") / "first"
+    proc = _cli(
+        "run",
+        "--seed",
+        "4",
+        "--max-sim-time",
+        "20",
+        "--until-coverage",
+        "1",
+        "--mode",
+        "basic",
+        "--radio-loss",
+        "0.1",
+        "--out",
+        str(out),
+    )
+    assert proc.returncode == 0, proc.stderr
+    return out
+
+
+def test_the_run_folder_records_the_effective_params(first_run):
+    params = json.loads((first_run / "report.json").read_text())["params"]
+    file = tomllib.loads((first_run / "params.toml").read_text())
+    for table in (params, file):
+        assert table["run"]["seed"] == 4 and table["run"]["max_sim_time_s"] == 20.0
+        assert table["agent"]["meeting"]["mode"] == "basic" and table["world"]["link"]["base_loss"] == 0.1
+        assert table["agent"]["robot"]["slam"]["submaps"]["resolution_m"] == 0.05  # defaults too
+    assert set(file) == {"run", "world", "agent", "score"}
+
+
+def test_params_from_a_run_folder_repeat_the_run(first_run, tmp_path):
+    again = tmp_path / "again"
+    proc = _cli("run", "--params", str(first_run / "params.toml"), "--out", str(again))
+    assert proc.returncode == 0, proc.stderr
+    for name in ("r1.tum", "r2.tum", "r1.online.tum", "r2.online.tum"):
+        assert (again / "trajectories" / name).read_bytes() == (
+            first_run / "trajectories" / name
+        ).read_bytes()
+    assert (again / "maps" / "r1.pgm").read_bytes() == (first_run / "maps" / "r1.pgm").read_bytes()
+    assert (again / "params.toml").read_text() == (first_run / "params.toml").read_text()
+
+
+def test_a_flag_overlays_the_file(first_run, tmp_path):
+    out = tmp_path / "one"
+    proc = _cli(
+        "run",
+        "--params",
+        str(first_run / "params.toml"),
+        "--robots",
+        "1",
+        "--max-sim-time",
+        "5",
+        "--out",
+        str(out),
+    )
+    assert proc.returncode == 0, proc.stderr
+    run = json.loads((out / "report.json").read_text())["params"]["run"]
+    assert run["robots"] == 1 and run["max_sim_time_s"] == 5.0 and run["seed"] == 4  # the rest from the file
+
+
+RUN = ["run"]
+AGENT = ["agent", "--id", "r1", "--run", "x"]
+WORLD = ["world", "--run", "x"]
+BENCH = ["bench", "thesis"]
+
+
+@pytest.mark.parametrize(
+    "text, needle, commands",
+    [
+        (
+            "[agent.meeting]\nalpah = 3\n",
+            "agent.meeting.alpah: no such field in MeetingParams",
+            (RUN, AGENT, BENCH),
+        ),
+        ('[run]\nrobots = "two"\n', "run.robots: expected an integer, got 'two'", (RUN, AGENT, WORLD, BENCH)),
+        ("[run]\nrobots = 0\n", "RunParams.robots must be >= 1, got 0", (RUN, AGENT, WORLD, BENCH)),
+        ("[wrld]\n", "wrld: no such section", (RUN, AGENT, WORLD, BENCH)),
+        ("[run\n", "bad.toml: ", (RUN, AGENT, WORLD, BENCH)),
+    ],
+)
+def test_a_bad_params_file_is_one_line_and_exit_2(tmp_path, text, needle, commands):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text)
+    out = tmp_path / "out"
+    for command in commands:
+        proc = _cli(*command, "--params", str(bad), *(["--out", str(out)] if command in (RUN, BENCH) else []))
+        lines = proc.stderr.strip().splitlines()
+        assert proc.returncode == 2 and len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+        assert needle in lines[0], lines[0]
+    assert not out.exists()
