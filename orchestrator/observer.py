@@ -87,11 +87,11 @@ class Observer:
             out, self.map_bytes = self.map_bytes, []
         return out
 
-    def query_map(self, robot: str, timeout: float = 5.0) -> MapSnapshot | None:
+    def query_map(self, robot: str, timeout: float) -> MapSnapshot | None:
         """Ask an agent for its current map (its loop answers the query)."""
         return self._query(self.keys.map(robot), MapSnapshot, robot, timeout)
 
-    def query_trajectory(self, robot: str, timeout: float = 30.0) -> Trajectory | None:
+    def query_trajectory(self, robot: str, timeout: float) -> Trajectory | None:
         """Ask an agent for its whole trajectory at its pose graph's final solution (it solves
         the loops still waiting first, which on a long log takes a few seconds)."""
         return self._query(self.keys.trajectory(robot), Trajectory, robot, timeout)

@@ -61,7 +61,7 @@ def python_module(module: str, *args: str) -> list[str]:
     return [sys.executable, "-m", module, *args]
 
 
-def stop_children(children: list[Child], grace_s: float = 5.0) -> None:
+def stop_children(children: list[Child], grace_s: float) -> None:
     """SIGTERM every live child, wait up to ``grace_s``, then SIGKILL what is left."""
     for c in children:
         if c.proc is not None and c.poll() is None:

@@ -30,9 +30,6 @@ from protocol.schema import ProtocolError
 from worldsim.floorplan import load_world
 from worldsim.process import world_argv
 
-PROGRESS_PERIOD_S = 2.0  # wall s between progress lines
-WATCH_PERIOD_S = 0.1  # wall s between looks at the run
-
 
 @dataclass
 class _Fleet:
@@ -154,7 +151,7 @@ def _watch(fleet: _Fleet, interrupted, progress) -> _Outcome:
     last_print, last_progress, last_sim = 0.0, time.monotonic(), -1.0
     done_at = None  # sim s at which every robot was first seen done
     while outcome.failure is None and not interrupted.flag:
-        time.sleep(WATCH_PERIOD_S)
+        time.sleep(run.watch_period_s)
         _take_maps(fleet)
         fleet.curve.score()
         coverage_f = fleet.curve.fraction
@@ -162,7 +159,7 @@ def _watch(fleet: _Fleet, interrupted, progress) -> _Outcome:
         now = time.monotonic()
         if sim_t > last_sim:
             last_sim, last_progress = sim_t, now
-        if now - last_print >= PROGRESS_PERIOD_S:
+        if now - last_print >= run.progress_period_s:
             last_print = now
             print(
                 _progress_line(now - outcome.started_at, sim_t, coverage_f, observer, fleet.ids),
@@ -208,10 +205,10 @@ def _collect(fleet: _Fleet) -> tuple[dict, dict]:
     final_maps, final_trajectories = {}, {}
     for rid, c in zip(fleet.ids, fleet.children[1:], strict=True):
         if c.poll() is None:
-            traj = fleet.observer.query_trajectory(rid)
+            traj = fleet.observer.query_trajectory(rid, fleet.params.run.trajectory_query_timeout_s)
             if traj is not None:
                 final_trajectories[rid] = traj
-            snap = fleet.observer.query_map(rid)
+            snap = fleet.observer.query_map(rid, fleet.params.run.map_query_timeout_s)
             if snap is not None:
                 final_maps[rid] = snap
     return final_maps, final_trajectories

@@ -91,8 +91,9 @@ AGENT_FLAGS = {
         ),
     )
 }
-# the run's own flags an agent takes (its seed derives from the run's and its id)
-RUN_FLAGS_OF_AGENT = tuple(RUN_FLAGS[name] for name in ("--seed", "--lockstep", "--map-every"))
+# the run's own flags an agent takes (its seed derives from the run's and its id) and its pacing
+RUN_FLAGS_OF_AGENT = tuple(RUN_FLAGS[name] for name in ("--seed", "--map-every"))
+PACING_FLAGS = (RUN_FLAGS["--speed"], RUN_FLAGS["--lockstep"])
 
 
 class Inbox:
@@ -452,6 +453,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     roots = default_sections()
     add_flags(p, AGENT_FLAGS.values(), roots)
     add_flags(p, RUN_FLAGS_OF_AGENT, roots)
+    add_flags(p.add_mutually_exclusive_group(), PACING_FLAGS, roots)
 
 
 def default_sections() -> dict:
@@ -479,7 +481,7 @@ def run(args) -> int:
         sections = default_sections()
         if args.params is not None:
             sections = load_sections(args.params, sections)
-        sections = with_flags(sections, args, (*AGENT_FLAGS.values(), *RUN_FLAGS_OF_AGENT))
+        sections = with_flags(sections, args, (*AGENT_FLAGS.values(), *RUN_FLAGS_OF_AGENT, *PACING_FLAGS))
         session = open_session(listen=args.listen or ["tcp/127.0.0.1:0"], connect=args.connect)
     except ValueError as e:  # ParamsError too
         print(f"clusterslam agent: error: {e}", file=sys.stderr)
