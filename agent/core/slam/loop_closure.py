@@ -35,62 +35,39 @@ from agent.core.slam.matching.branch_and_bound import (
 from agent.core.slam.matching.scan_matcher import MatchParams, field_from_grid, match_quality, refine_pose
 from agent.core.slam.pose_graph import SlamGraph
 from agent.core.slam.submaps import Submap
+from protocol.params import Params, at_least, fraction, non_negative, positive
 from protocol.se2 import between, compose
 
 
 @dataclass(frozen=True)
-class LoopParams:
+class LoopParams(Params):
     """Loop-closure settings."""
 
-    every_nodes: int = 3  # search at every this many nodes
-    searches_per_node: int = 2  # at most this many submaps searched then
-    radius_m: float = 8.0  # submaps whose centre lies this close to the node, m
-    skip_recent_submaps: int = 1  # finished submaps this recent are not searched
-    cooldown_nodes: int = 6  # a submap with a loop constraint this few nodes ago
-    # is not searched again
+    every_nodes: int = at_least(3, 1)  # search at every this many nodes
+    searches_per_node: int = non_negative(2)  # at most this many submaps searched then
+    radius_m: float = non_negative(8.0)  # submaps whose centre lies this close to the node, m
+    skip_recent_submaps: int = non_negative(1)  # finished submaps this recent are not searched
+    # a submap with a loop constraint this few nodes ago is not searched again
+    cooldown_nodes: int = non_negative(6)
+    # branch and bound (its windows are the caps)
     search: CorrelativeParams = field(
         default_factory=lambda: CorrelativeParams(
             window_xy_m=3.0, window_theta_rad=0.35, theta_step_rad=0.0087, levels=6
         )
     )
-    # branch and bound (its windows are the caps)
-    window_xy_base_m: float = 0.5  # search half-width at no travel, m
-    window_xy_per_m: float = 0.05  # ... plus this per m travelled since the submap, m/m
-    window_theta_base_rad: float = 0.1  # heading half-width at no travel, rad
-    window_theta_per_m: float = 0.005  # ... plus this per m travelled, rad/m
-    score_sigma_m: float = 0.1  # score falls as exp(-d^2 / 2 sigma^2) with the
-    # distance to the nearest obstacle, m
-    min_score: float = 0.55  # least branch-and-bound score (0..1)
-    min_quality: float = 0.6  # least inlier fraction after refinement (0..1)
-    distinct_m: float = 0.5  # a runner-up match lies farther than this from the best, m
-    max_runner_up_ratio: float = 0.9  # ambiguous (rejected) when the runner-up scores at least
-    # this fraction of the best (0..1; 1: no test)
-    refine_sigma_xy_m: float = 0.1  # prior std of the refinement around the match, m
-    refine_sigma_theta_rad: float = 0.05  # ... rad
-
-    def __post_init__(self):
-        if self.every_nodes < 1:
-            raise ValueError("LoopParams: every_nodes must be >= 1")
-        for name in ("searches_per_node", "skip_recent_submaps", "cooldown_nodes"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"LoopParams: {name} must be >= 0")
-        for name in (
-            "radius_m",
-            "window_xy_base_m",
-            "window_xy_per_m",
-            "window_theta_base_rad",
-            "window_theta_per_m",
-            "distinct_m",
-        ):
-            if not getattr(self, name) >= 0.0:
-                raise ValueError(f"LoopParams: {name} must be >= 0")
-        for name in ("score_sigma_m", "refine_sigma_xy_m", "refine_sigma_theta_rad"):
-            if not getattr(self, name) > 0.0:
-                raise ValueError(f"LoopParams: {name} must be > 0")
-        if not all(
-            0.0 <= getattr(self, name) <= 1.0 for name in ("min_score", "min_quality", "max_runner_up_ratio")
-        ):
-            raise ValueError("LoopParams: min_score, min_quality and max_runner_up_ratio must be in [0, 1]")
+    window_xy_base_m: float = non_negative(0.5)  # search half-width at no travel, m
+    window_xy_per_m: float = non_negative(0.05)  # ... plus this per m travelled since the submap, m/m
+    window_theta_base_rad: float = non_negative(0.1)  # heading half-width at no travel, rad
+    window_theta_per_m: float = non_negative(0.005)  # ... plus this per m travelled, rad/m
+    # score falls as exp(-d^2 / 2 sigma^2) with the distance to the nearest obstacle, m
+    score_sigma_m: float = positive(0.1)
+    min_score: float = fraction(0.55)  # least branch-and-bound score
+    min_quality: float = fraction(0.6)  # least inlier fraction after refinement
+    distinct_m: float = non_negative(0.5)  # a runner-up match lies farther than this from the best, m
+    # ambiguous (rejected) when the runner-up scores at least this fraction of the best (1: no test)
+    max_runner_up_ratio: float = fraction(0.9)
+    refine_sigma_xy_m: float = positive(0.1)  # prior std of the refinement around the match, m
+    refine_sigma_theta_rad: float = positive(0.05)  # prior std of the refinement in heading, rad
 
 
 @dataclass(frozen=True)

@@ -28,30 +28,26 @@ from dataclasses import dataclass
 import numpy as np
 
 from agent.core.slam.optimizer import Constraints, whitened_residuals
+from protocol.params import Params, at_least, non_negative
 from protocol.se2 import between, compose, wrap
 
 
 @dataclass(frozen=True)
-class ConsensusParams:
+class ConsensusParams(Params):
     """When violated loops that agree are trusted (see the module docstring)."""
 
-    min_sigmas: float = 10.0  # a loop violated by more than this (whitened norm) is a candidate
-    min_loops: int = 4  # a trusted group holds at least this many loops ...
-    min_passes: int = 2  # ... to submaps of at least this many separate passes
-    pass_gap: int = 3  # submaps this many indices apart belong to separate passes
-    max_path_m: float = 30.0  # two loops are compared when their nodes are this close along
-    # the path, m
-    tolerance_m: float = 0.1  # consistent: the implied and the chain's motion between the two
-    # nodes differ by at most this, m ...
-    tolerance_per_m: float = 0.01  # ... plus this per m of path between them, m/m ...
-    tolerance_rad: float = 0.035  # ... and at most this in heading, rad
-
-    def __post_init__(self):
-        if self.min_loops < 2 or self.min_passes < 1 or self.pass_gap < 1:
-            raise ValueError("ConsensusParams: need min_loops >= 2, min_passes >= 1 and pass_gap >= 1")
-        for name in ("min_sigmas", "max_path_m", "tolerance_m", "tolerance_per_m", "tolerance_rad"):
-            if not getattr(self, name) >= 0.0:
-                raise ValueError(f"ConsensusParams: {name} must be >= 0")
+    # a loop violated by more than this (norm of its whitened residual) is a candidate
+    min_sigmas: float = non_negative(10.0)
+    min_loops: int = at_least(4, 2)  # a trusted group holds at least this many loops ...
+    min_passes: int = at_least(2, 1)  # ... to submaps of at least this many separate passes
+    pass_gap: int = at_least(3, 1)  # submaps this many indices apart belong to separate passes
+    # two loops are compared when their nodes are this close along the path, m
+    max_path_m: float = non_negative(30.0)
+    # consistent: the implied and the chain's motion between the two nodes differ by at most
+    # this, m ...
+    tolerance_m: float = non_negative(0.1)
+    tolerance_per_m: float = non_negative(0.01)  # ... plus this per m of path between them, m/m ...
+    tolerance_rad: float = non_negative(0.035)  # ... and at most this in heading, rad
 
 
 def _consistent_pairs(

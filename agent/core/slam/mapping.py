@@ -18,38 +18,28 @@ from dataclasses import dataclass
 import numpy as np
 
 from protocol.grid import CLAMP_LOGODDS, FREE_LOGODDS, OCC_LOGODDS, GridGeometry
+from protocol.params import Params, non_negative, positive, require, within
 
 
 @dataclass(frozen=True)
-class MappingParams:
+class MappingParams(Params):
     """How a scan updates the grid."""
 
     free_logodds: float = FREE_LOGODDS  # log-odds added to a cell a beam passes through (< 0)
-    occupied_logodds: float = OCC_LOGODDS  # log-odds added to the cell a beam ends in (> 0)
-    clamp_logodds: float = CLAMP_LOGODDS  # |log-odds| is clamped to this after each update
-    no_return_free_range_m: float = math.inf  # a no-return beam clears up to min(range_max, this), m
-    ray_step_cells: float = 0.5  # spacing of the samples along a beam, in cells
-    growth_chunk_m: float = 4.0  # the grid grows by whole multiples of this per side, m
-    hit_guard_cells: int = 1  # cells this close (Chebyshev) to a hit of the scan
-    # get no free update from it, cells
-    connect_hits_within_m: float = 0.25  # endpoints of consecutive beams closer than this are
-    # joined by a line of occupied cells, m (0: off)
+    occupied_logodds: float = positive(OCC_LOGODDS)  # log-odds added to the cell a beam ends in
+    clamp_logodds: float = positive(CLAMP_LOGODDS)  # |log-odds| is clamped to this after each update
+    # a no-return beam clears up to min(range_max, this), m
+    no_return_free_range_m: float = non_negative(math.inf, finite=False)
+    ray_step_cells: float = within(0.5, 0.0, 1.0, lo_open=True)  # spacing of the samples along a beam, cells
+    growth_chunk_m: float = positive(4.0)  # the grid grows by whole multiples of this per side, m
+    # cells this close (Chebyshev) to a hit of the scan get no free update from it, cells
+    hit_guard_cells: int = non_negative(1)
+    # endpoints of consecutive beams closer than this are joined by a line of occupied cells,
+    # m (0: off)
+    connect_hits_within_m: float = non_negative(0.25)
 
-    def __post_init__(self):
-        if not self.free_logodds < 0.0 < self.occupied_logodds:
-            raise ValueError("MappingParams: need free_logodds < 0 < occupied_logodds")
-        if not self.clamp_logodds > 0.0:
-            raise ValueError("MappingParams: clamp_logodds must be > 0")
-        if not self.no_return_free_range_m >= 0.0:
-            raise ValueError("MappingParams: no_return_free_range_m must be >= 0")
-        if not 0.0 < self.ray_step_cells <= 1.0:
-            raise ValueError("MappingParams: ray_step_cells must be in (0, 1]")
-        if self.hit_guard_cells < 0:
-            raise ValueError("MappingParams: hit_guard_cells must be >= 0")
-        if not self.connect_hits_within_m >= 0.0:
-            raise ValueError("MappingParams: connect_hits_within_m must be >= 0")
-        if not self.growth_chunk_m > 0.0:
-            raise ValueError("MappingParams: growth_chunk_m must be > 0")
+    def check(self):
+        require(self.free_logodds < 0.0, "need free_logodds < 0")
 
 
 @dataclass(frozen=True)
@@ -61,11 +51,11 @@ class LogOddsGrid:
     logodds: np.ndarray
 
     def __post_init__(self):
-        if self.logodds.shape != self.geometry.shape or self.logodds.dtype != np.float32:
-            raise ValueError(
-                f"LogOddsGrid: logodds must be float32 {self.geometry.shape}, "
-                f"got {self.logodds.dtype} {self.logodds.shape}"
-            )
+        require(
+            self.logodds.shape == self.geometry.shape and self.logodds.dtype == np.float32,
+            f"LogOddsGrid: logodds must be float32 {self.geometry.shape}, "
+            f"got {self.logodds.dtype} {self.logodds.shape}",
+        )
         self.logodds.setflags(write=False)
 
 

@@ -24,25 +24,19 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse.linalg import splu
 
+from protocol.params import Params, at_least, positive, require
 from protocol.se2 import wrap
 
 
 @dataclass(frozen=True)
-class PoseGraphParams:
+class PoseGraphParams(Params):
     """Optimiser settings."""
 
-    max_iterations: int = 15  # most Levenberg-Marquardt iterations per solve
-    tolerance: float = 1e-5  # stop when the relative cost decrease is below this
-    huber_scale: float = 3.0  # robust constraints: Huber scale on the whitened residual
-    # norm (in standard deviations)
-    initial_damping: float = 1e-4  # Levenberg-Marquardt damping, relative to diag(J^T J)
-
-    def __post_init__(self):
-        if self.max_iterations < 1:
-            raise ValueError("PoseGraphParams: max_iterations must be >= 1")
-        for name in ("tolerance", "huber_scale", "initial_damping"):
-            if not getattr(self, name) > 0.0:
-                raise ValueError(f"PoseGraphParams: {name} must be > 0")
+    max_iterations: int = at_least(15, 1)  # most Levenberg-Marquardt iterations per solve
+    tolerance: float = positive(1e-5)  # stop when the relative cost decrease is below this
+    # robust constraints: Huber scale on the whitened residual norm (in standard deviations)
+    huber_scale: float = positive(3.0)
+    initial_damping: float = positive(1e-4)  # Levenberg-Marquardt damping, relative to diag(J^T J)
 
 
 @dataclass(frozen=True)
@@ -59,16 +53,14 @@ class Constraints:
 
     def __post_init__(self):
         m = len(self.a)
-        if not (
+        require(
             self.b.shape == (m,)
             and self.z.shape == (m, 3)
             and self.sqrt_info.shape == (m, 3, 3)
-            and self.robust.shape == (m,)
-        ):
-            raise ValueError(
-                f"Constraints: inconsistent shapes a {self.a.shape}, b {self.b.shape}, "
-                f"z {self.z.shape}, sqrt_info {self.sqrt_info.shape}, robust {self.robust.shape}"
-            )
+            and self.robust.shape == (m,),
+            f"Constraints: inconsistent shapes a {self.a.shape}, b {self.b.shape}, "
+            f"z {self.z.shape}, sqrt_info {self.sqrt_info.shape}, robust {self.robust.shape}",
+        )
 
 
 def diagonal_sqrt_info(sigma_xy: float, sigma_theta: float, count: int = 1) -> np.ndarray:

@@ -14,41 +14,34 @@ solve, a group of violated loops that agree with one another across separate pas
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from agent.core.slam.loop_consensus import ConsensusParams, trusted_loops
 from agent.core.slam.optimizer import Constraints, PoseGraphParams, concatenated, diagonal_sqrt_info, optimize
+from protocol.params import Params, at_least, nested, non_negative, positive
 from protocol.se2 import between
 
 
 @dataclass(frozen=True)
-class GraphParams:
+class GraphParams(Params):
     """Constraint weights and when to solve; ``solver`` holds the optimiser's own."""
 
-    node_sigma_xy_m: float = 0.02  # std of tracking's relative poses (node to node, node
-    # to submap), m
-    node_sigma_theta_rad: float = 0.005  # ... rad
-    loop_sigma_xy_m: float = 0.03  # std of a loop-closure constraint, m
-    loop_sigma_theta_rad: float = 0.01  # ... rad
-    optimize_every_m: float = 1.0  # with new loop constraints, solve once the robot has
-    # travelled this far since the last solve, m ...
-    optimize_every_nodes: int = 2  # ... and at least this many nodes ...
-    optimize_every_fraction: float = 0.01  # ... and this fraction of all nodes (a solve costs
-    # about linear time in the graph: this bounds its
-    # amortised cost per node)
-    solver: PoseGraphParams = field(default_factory=PoseGraphParams)
-    consensus: ConsensusParams = field(default_factory=ConsensusParams)  # when violated loops are trusted
-
-    def __post_init__(self):
-        for name in ("node_sigma_xy_m", "node_sigma_theta_rad", "loop_sigma_xy_m", "loop_sigma_theta_rad"):
-            if not getattr(self, name) > 0.0:
-                raise ValueError(f"GraphParams: {name} must be > 0")
-        if self.optimize_every_nodes < 1:
-            raise ValueError("GraphParams: optimize_every_nodes must be >= 1")
-        if not (self.optimize_every_fraction >= 0.0 and self.optimize_every_m >= 0.0):
-            raise ValueError("GraphParams: optimize_every_fraction and optimize_every_m must be >= 0")
+    # std of tracking's relative poses (node to node, node to submap), m
+    node_sigma_xy_m: float = positive(0.02)
+    node_sigma_theta_rad: float = positive(0.005)  # ... and in heading, rad
+    loop_sigma_xy_m: float = positive(0.03)  # std of a loop-closure constraint, m
+    loop_sigma_theta_rad: float = positive(0.01)  # ... and in heading, rad
+    # with new loop constraints, solve once the robot has travelled this far since the last
+    # solve, m ...
+    optimize_every_m: float = non_negative(1.0)
+    optimize_every_nodes: int = at_least(2, 1)  # ... and at least this many nodes ...
+    # ... and this fraction of all nodes (a solve costs about linear time in the graph: this
+    # bounds its amortised cost per node)
+    optimize_every_fraction: float = non_negative(0.01)
+    solver: PoseGraphParams = nested(PoseGraphParams)
+    consensus: ConsensusParams = nested(ConsensusParams)  # when violated loops are trusted
 
 
 def frozen(a) -> np.ndarray:

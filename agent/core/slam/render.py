@@ -24,6 +24,7 @@ import numpy as np
 
 from agent.core.slam.mapping import LogOddsGrid
 from protocol.grid import GridGeometry
+from protocol.params import require
 from protocol.se2 import inverse
 
 Part = tuple[LogOddsGrid, np.ndarray]  # (grid in its own frame, T_map_part)
@@ -44,11 +45,10 @@ class Canvas:
     parts: tuple[Part, ...]
 
     def __post_init__(self):
-        if self.total.shape != self.geometry.shape or self.total.dtype != np.int32:
-            raise ValueError(
-                f"Canvas: total must be int32 {self.geometry.shape}, got {self.total.dtype} "
-                f"{self.total.shape}"
-            )
+        require(
+            self.total.shape == self.geometry.shape and self.total.dtype == np.int32,
+            f"Canvas: total must be int32 {self.geometry.shape}, got {self.total.dtype} {self.total.shape}",
+        )
         self.total.setflags(write=False)
 
     def clamped(self, clamp_logodds: float) -> LogOddsGrid:

@@ -26,7 +26,7 @@ Per scan:
    since, at their new poses; the others stay where they were drawn.
 
 The map-frame grid is built when read (``SlamState.grid``): the new nodes' scans drawn in,
-or, after a solve that moved the map or when more than ``MAX_PENDING_DRAWS`` scans wait, the
+or, after a solve that moved the map or when more than ``SlamParams.max_pending_draws`` scans wait, the
 repaint of step 4. A robot that reads it at every scan gets what eager drawing gives; one
 that reads it now and then (a log replay: maps for snapshots and merges) skips the copies
 and renders in between (on fr-campus half of the SLAM's CPU).
@@ -35,7 +35,7 @@ and renders in between (on fr-campus half of the SLAM's CPU).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from functools import cached_property
 
 import numpy as np
@@ -66,46 +66,35 @@ from agent.core.slam.submaps import Submap, SubmapParams, active, new_submap, su
 from agent.core.slam.submaps import with_node as submaps_with_node
 from agent.core.slam.tracking import Prediction, TrackingParams, predict, track, voxel_filtered
 from protocol.grid import GridGeometry
+from protocol.params import Params, nested, non_negative, positive
 from protocol.se2 import between, compose, inverse
 
 
 @dataclass(frozen=True)
-class SlamParams:
+class SlamParams(Params):
     """SLAM settings; the components hold their own."""
 
-    min_range_m: float = 0.1  # beams shorter than this are ignored (self-hits), m
-    max_range_m: float = 50.0  # readings beyond this count as no return (real lasers
-    # see far; far endpoints cost time and add little), m
-    insert_min_distance_m: float = 0.2  # a new node once moved this far since the last node, m
-    insert_min_rotation_rad: float = 0.2  # ... or turned this much, rad
-    node_voxel_m: float = 0.1  # a node keeps one endpoint per voxel for loop search, m
-    redraw_tolerance_m: float = 0.025  # after a solve a submap is repainted only if one of its nodes
-    # moved a point ``redraw_reach_m`` from it more than this, m
-    redraw_reach_m: float = 10.0  # ... m
-    tracking: TrackingParams = field(default_factory=TrackingParams)
-    submaps: SubmapParams = field(default_factory=SubmapParams)
-    loop: LoopParams = field(default_factory=LoopParams)
-    graph: GraphParams = field(default_factory=GraphParams)
-
-    def __post_init__(self):
-        if not (self.max_range_m > 0.0 and self.node_voxel_m > 0.0):
-            raise ValueError("SlamParams: max_range_m and node_voxel_m must be > 0")
-        for name in (
-            "min_range_m",
-            "insert_min_distance_m",
-            "insert_min_rotation_rad",
-            "redraw_tolerance_m",
-            "redraw_reach_m",
-        ):
-            if not getattr(self, name) >= 0.0:
-                raise ValueError(f"SlamParams: {name} must be >= 0")
+    min_range_m: float = non_negative(0.1)  # beams shorter than this are ignored (self-hits), m
+    # readings beyond this count as no return (real lasers see far; far endpoints cost time and
+    # add little), m
+    max_range_m: float = positive(50.0)
+    insert_min_distance_m: float = non_negative(0.2)  # a new node once moved this far since the last node, m
+    insert_min_rotation_rad: float = non_negative(0.2)  # ... or turned this much since it, rad
+    node_voxel_m: float = positive(0.1)  # a node keeps one endpoint per voxel for loop search, m
+    # after a solve a submap is repainted only if one of its nodes moved a point
+    # ``redraw_reach_m`` from it more than this, m
+    redraw_tolerance_m: float = non_negative(0.025)
+    redraw_reach_m: float = non_negative(10.0)  # the lever arm of a node's turn in that test, m
+    # scans drawn into a map nobody read; one more and the next read repaints it instead
+    max_pending_draws: int = non_negative(4)
+    tracking: TrackingParams = nested(TrackingParams)
+    submaps: SubmapParams = nested(SubmapParams)
+    loop: LoopParams = nested(LoopParams)
+    graph: GraphParams = nested(GraphParams)
 
     @property
     def matching(self) -> MatchParams:
         return self.tracking.matching
-
-
-MAX_PENDING_DRAWS = 4  # scans drawn into a map nobody read; one more and the next read repaints
 
 
 @dataclass(frozen=True)
@@ -381,7 +370,7 @@ def _node_added(state: SlamState, local: np.ndarray, ranges, angles, range_max, 
     else:
         tracking_field = field_from_grid(submaps[now_tracked].grid, params.matching)
     base, pending, canvas, drawn = _map_now(state)
-    if pending is not None and len(pending) < MAX_PENDING_DRAWS:
+    if pending is not None and len(pending) < params.max_pending_draws:
         drawing, drawn_pose = _map_footprint(
             base.geometry, footprint, T_map_local, local, ranges, angles, range_max, params
         )

@@ -34,25 +34,20 @@ from agent.core.slam.mapping import (
     empty_grid,
 )
 from protocol.grid import GridGeometry
+from protocol.params import Params, at_least, positive
 from protocol.se2 import compose, inverse
 
 
 @dataclass(frozen=True)
-class SubmapParams:
+class SubmapParams(Params):
     """Submap settings; ``mapping`` says how a scan updates a grid."""
 
-    resolution_m: float = 0.05  # cell size, m
-    initial_half_size_m: float = 6.0  # a new submap: a square of side ~2x this, m (it grows)
-    nodes_per_submap: int = 40  # scan nodes per submap (a new one starts every half), >= 2
+    resolution_m: float = positive(0.05)  # cell size, m
+    initial_half_size_m: float = positive(6.0)  # a new submap: a square of side ~2x this, m (it grows)
+    nodes_per_submap: int = at_least(40, 2)  # scan nodes per submap (a new one starts every half)
+    # no-return beams clear at most 10 m: a real laser's max-range reading is no proof of free
+    # space far off
     mapping: MappingParams = field(default_factory=lambda: MappingParams(no_return_free_range_m=10.0))
-    # no-return beams clear at most 10 m: a real laser's
-    # max-range reading is no proof of free space far off
-
-    def __post_init__(self):
-        if not (self.resolution_m > 0.0 and self.initial_half_size_m > 0.0):
-            raise ValueError("SubmapParams: resolution_m and initial_half_size_m must be > 0")
-        if self.nodes_per_submap < 2:
-            raise ValueError("SubmapParams: nodes_per_submap must be >= 2")
 
 
 @dataclass(frozen=True)

@@ -35,74 +35,50 @@ from agent.core.slam.matching.branch_and_bound import (
 )
 from agent.core.slam.matching.scan_matcher import LikelihoodField, MatchParams, match_scan, refine_pose
 from protocol.grid import FREE_BELOW, OCC_ABOVE
+from protocol.params import Params, at_least, fraction, nested, non_negative, positive
 from protocol.se2 import between, compose, transform_points
 
 
 @dataclass(frozen=True)
-class TrackingParams:
+class TrackingParams(Params):
     """Tracking settings; ``matching`` and ``wide_search`` hold the matchers' own."""
 
-    prior_sigma_xy_m: float = 0.01  # std. dev. of the predicted position at zero motion, m
-    prior_sigma_theta_rad: float = 0.005  # ... of the predicted heading at zero motion, rad
-    odom_error_fraction: float = 0.1  # the prediction's std. devs. grow by this fraction of
-    # the odometry increment (m per m, rad per rad) ...
-    odom_heading_error_per_m: float = 0.07  # ... and the heading's by this per m driven, rad/m
-    min_match_points: int = 20  # fewer endpoints (or mapped endpoints) than this: the
-    # pose follows odometry
-    min_match_quality: float = 0.4  # below this quality the match is rejected and the pose
-    # follows odometry
-    good_match_quality: float = 0.5  # a match at least this good may extend the map and
-    # ends a "lost" stretch
-    wide_search_below_quality: float = 0.8  # a match scoring below this, or one for which the
-    # matcher's own small search ran (the prediction
-    # looked wrong), gets the wide search
+    prior_sigma_xy_m: float = positive(0.01)  # std. dev. of the predicted position at zero motion, m
+    prior_sigma_theta_rad: float = positive(0.005)  # std. dev. of the predicted heading at zero motion, rad
+    # the prediction's std. devs. grow by this fraction of the odometry increment (m per m,
+    # rad per rad) ...
+    odom_error_fraction: float = non_negative(0.1)
+    odom_heading_error_per_m: float = non_negative(0.07)  # ... and the heading's by this per m driven, rad/m
+    # fewer endpoints (or mapped endpoints) than this: the pose follows odometry
+    min_match_points: int = at_least(20, 1)
+    # below this quality the match is rejected and the pose follows odometry
+    min_match_quality: float = fraction(0.4)
+    # a match at least this good may extend the map and ends a "lost" stretch
+    good_match_quality: float = fraction(0.5)
+    # a match scoring below this, or one for which the matcher's own small search ran (the
+    # prediction looked wrong), gets the wide search
+    wide_search_below_quality: float = fraction(0.8)
+    # the wide search at no lost travel
     wide_search: CorrelativeParams = field(
         default_factory=lambda: CorrelativeParams(
             window_xy_m=0.5, window_theta_rad=0.4, theta_step_rad=0.0087, levels=4
         )
     )
-    # the wide search at no lost travel
-    wide_search_prior_factor: float = 3.0  # the wide search weighs positions by a Gaussian prior
-    # at the prediction, this many times the prediction's
-    # std. dev. (plus the lost window's growth); 0: none
-    wide_search_prior_min_m: float = 0.25  # ... and never tighter than this, m: the wide search
-    # runs when the prediction looked wrong
-    wide_search_sigma_m: float = 0.1  # its score falls as exp(-d^2 / 2 sigma^2) with the
-    # distance d to the nearest obstacle, m
-    lost_window_xy_per_m: float = 0.5  # its half-width grows by this per m driven since the
-    # last good match, m/m ...
-    lost_window_xy_max_m: float = 2.0  # ... up to this, m
-    lost_window_theta_per_m: float = 0.2  # its heading half-width grows by this, rad/m ...
-    lost_window_theta_max_rad: float = 0.7  # ... up to this, rad
-    search_voxel_m: float = 0.1  # endpoints the wide search scores: one per voxel, m
-    matching: MatchParams = field(default_factory=MatchParams)
-
-    def __post_init__(self):
-        for name in (
-            "prior_sigma_xy_m",
-            "prior_sigma_theta_rad",
-            "wide_search_sigma_m",
-            "search_voxel_m",
-            "wide_search_prior_min_m",
-        ):
-            if not getattr(self, name) > 0.0:
-                raise ValueError(f"TrackingParams: {name} must be > 0")
-        for name in (
-            "odom_error_fraction",
-            "odom_heading_error_per_m",
-            "wide_search_prior_factor",
-            "lost_window_xy_per_m",
-            "lost_window_xy_max_m",
-            "lost_window_theta_per_m",
-            "lost_window_theta_max_rad",
-        ):
-            if not getattr(self, name) >= 0.0:
-                raise ValueError(f"TrackingParams: {name} must be >= 0")
-        for name in ("min_match_quality", "good_match_quality", "wide_search_below_quality"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"TrackingParams: {name} must be in [0, 1]")
-        if self.min_match_points < 1:
-            raise ValueError("TrackingParams: min_match_points must be >= 1")
+    # the wide search weighs positions by a Gaussian prior at the prediction, this many times
+    # the prediction's std. dev. (plus the lost window's growth); 0: none
+    wide_search_prior_factor: float = non_negative(3.0)
+    # ... and never tighter than this, m: the wide search runs when the prediction looked wrong
+    wide_search_prior_min_m: float = positive(0.25)
+    # the wide search's score falls as exp(-d^2 / 2 sigma^2) with the distance d to the nearest
+    # obstacle, m
+    wide_search_sigma_m: float = positive(0.1)
+    # the wide search's half-width grows by this per m driven since the last good match, m/m ...
+    lost_window_xy_per_m: float = non_negative(0.5)
+    lost_window_xy_max_m: float = non_negative(2.0)  # ... up to this, m
+    lost_window_theta_per_m: float = non_negative(0.2)  # its heading half-width grows by this, rad/m ...
+    lost_window_theta_max_rad: float = non_negative(0.7)  # ... up to this, rad
+    search_voxel_m: float = positive(0.1)  # endpoints the wide search scores: one per voxel, m
+    matching: MatchParams = nested(MatchParams)
 
 
 @dataclass(frozen=True)

@@ -3,16 +3,19 @@
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from agent.core.slam.loop_closure import LoopParams
+from agent.core.slam.matching.scan_matcher import MatchParams
 from agent.core.slam.pose_graph import GraphParams
 from agent.core.slam.render import painted
-from agent.core.slam.step import MAX_PENDING_DRAWS, SlamParams, finished, slam_step
-from agent.core.slam.submaps import submap_correction
+from agent.core.slam.step import SlamParams, finished, slam_step
+from agent.core.slam.submaps import SubmapParams, submap_correction
+from protocol.params import ParamsError, as_dict, overlaid, section_of, write_params_file
 from protocol.se2 import between, compose, wrap
 from worldsim.lidar import cast_rays
 
@@ -268,7 +271,7 @@ def test_the_map_is_repainted_where_submaps_moved_and_kept_where_they_did_not(lo
 
 def test_a_map_read_now_and_then_is_the_submaps_painted_and_reading_it_changes_nothing_else(loop_run):
     """A replayed robot reads its map only for snapshots and merges: its scans wait (at most
-    MAX_PENDING_DRAWS of them) and after a solve the read repaints; the SLAM itself, which
+    ``max_pending_draws`` of them) and after a solve the read repaints; the SLAM itself, which
     tracks on submaps, is the same whether the map is read at every scan or never."""
     truth, estimated, _, read_always = loop_run
     rng = np.random.default_rng(7)  # as loop_run draws them
@@ -304,11 +307,12 @@ def test_a_map_read_now_and_then_is_the_submaps_painted_and_reading_it_changes_n
 
 def test_a_few_unread_scans_wait_and_are_drawn_in_at_the_read():
     walls = rooms_walls()
-    poses = [(2.0 + 0.3 * k, 2.0, 0.0) for k in range(MAX_PENDING_DRAWS + 2)]
+    waiting = SlamParams().max_pending_draws
+    poses = [(2.0 + 0.3 * k, 2.0, 0.0) for k in range(waiting + 2)]
     state = slam_step(
         None, cast_rays(poses[0], BEAMS, RANGE_MAX, walls), BEAMS, RANGE_MAX, poses[0], SlamParams()
     )
-    for k, pose in enumerate(poses[1 : MAX_PENDING_DRAWS + 1], 1):
+    for k, pose in enumerate(poses[1 : waiting + 1], 1):
         state = slam_step(
             state, cast_rays(pose, BEAMS, RANGE_MAX, walls), BEAMS, RANGE_MAX, pose, SlamParams()
         )
@@ -415,3 +419,17 @@ def test_previous_state_is_not_changed_by_a_step():
 def test_bad_input_is_named(ranges, angles, range_max, odom, needle):
     with pytest.raises(ValueError, match=needle):
         slam_step(None, ranges, angles, range_max, odom, SlamParams())
+
+
+def test_the_slam_params_tree_goes_through_a_params_file_and_names_a_bad_nested_field(tmp_path):
+    path = tmp_path / "params.toml"
+    write_params_file(path, {"agent": as_dict(SlamParams())})
+    assert overlaid(SlamParams(), section_of(path, "agent")) == SlamParams()
+    tuned = overlaid(SlamParams(), {"loop": {"search": {"levels": 5}}, "max_pending_draws": 2})
+    assert tuned.loop.search.levels == 5 and tuned.max_pending_draws == 2
+    assert tuned.loop.search.window_xy_m == SlamParams().loop.search.window_xy_m  # the rest stays
+    message = "tracking.matching: MatchParams.refine_iterations must be >= 1, got 0"
+    with pytest.raises(ParamsError, match=re.escape(message)):
+        overlaid(SlamParams(), {"tracking": {"matching": {"refine_iterations": 0}}})
+    with pytest.raises(ParamsError, match=re.escape("SubmapParams.mapping must be a table of MappingParams")):
+        SlamParams(submaps=SubmapParams(mapping=MatchParams()))

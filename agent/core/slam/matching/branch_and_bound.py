@@ -30,28 +30,19 @@ from dataclasses import dataclass
 import numpy as np
 
 from protocol.grid import GridGeometry
+from protocol.params import Params, at_least, non_negative, positive, within
 
 
 @dataclass(frozen=True)
-class CorrelativeParams:
+class CorrelativeParams(Params):
     """Branch-and-bound search settings."""
 
-    window_xy_m: float = 0.5  # search half-width in x and y, m (rounded to whole cells)
-    window_theta_rad: float = 0.35  # search half-width in heading, rad
-    theta_step_rad: float = 0.0087  # heading step, rad
-    levels: int = 4  # block sizes 1, 2, .., 2^(levels-1) cells
-    max_candidates: int = 4000  # most blocks expanded per level (keeps the worst case
-    # bounded; the best bounds are kept)
-
-    def __post_init__(self):
-        if not (self.window_xy_m >= 0.0 and self.window_theta_rad >= 0.0):
-            raise ValueError("CorrelativeParams: window half-widths must be >= 0")
-        if not self.theta_step_rad > 0.0:
-            raise ValueError("CorrelativeParams: theta_step_rad must be > 0")
-        if not 1 <= self.levels <= 8:
-            raise ValueError("CorrelativeParams: levels must be in 1..8")
-        if self.max_candidates < 1:
-            raise ValueError("CorrelativeParams: max_candidates must be >= 1")
+    window_xy_m: float = non_negative(0.5)  # search half-width in x and y, m (rounded to whole cells)
+    window_theta_rad: float = non_negative(0.35)  # search half-width in heading, rad
+    theta_step_rad: float = positive(0.0087)  # heading step, rad
+    levels: int = within(4, 1, 8)  # block sizes 1, 2, .., 2^(levels-1) cells
+    # most blocks expanded per level (keeps the worst case bounded; the best bounds are kept)
+    max_candidates: int = at_least(4000, 1)
 
 
 @dataclass(frozen=True)

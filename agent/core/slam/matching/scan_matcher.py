@@ -21,46 +21,29 @@ import numpy as np
 
 from agent.core.slam.mapping import CellWindow, LogOddsGrid
 from protocol.grid import OCC_ABOVE, GridGeometry
+from protocol.params import Params, at_least, non_negative, positive
 from protocol.se2 import wrap
 
 
 @dataclass(frozen=True)
-class MatchParams:
+class MatchParams(Params):
     """Scan matcher settings."""
 
     occupied_above: float = OCC_ABOVE  # a cell with log-odds above this is an obstacle
-    field_max_distance_m: float = 0.3  # field distances are truncated here, m (<= 100 cells)
-    search_xy_m: float = 0.2  # correlative search half-width in x and y, m (whole cells)
-    search_theta_rad: float = 0.07  # correlative search half-width in heading, rad
-    search_theta_step_rad: float = 0.0087  # heading step of the correlative search, rad
-    refine_iterations: int = 12  # most Gauss-Newton iterations per refinement
-    refine_tolerance_m: float = 1e-4  # stop when a step is below this: |dx, dy| m + |dtheta| rad
-    point_sigma_m: float = 0.05  # expected distance of a matched endpoint to the map, m
-    robust_scale_m: float = 0.03  # final Cauchy weight scale on endpoint distances, m
-    robust_scale_start_m: float = 0.2  # first iteration's Cauchy scale, halved per iteration, m
-    inlier_distance_m: float = 0.1  # an endpoint this close to an obstacle is an inlier, m
-    search_below_quality: float = 0.7  # search when refining from the prior scores below this,
-    search_beyond_sigmas: float = 3.0  # ... or moves the pose more than this many prior sigmas
-
-    def __post_init__(self):
-        positive = (
-            "field_max_distance_m",
-            "search_theta_step_rad",
-            "refine_tolerance_m",
-            "point_sigma_m",
-            "robust_scale_m",
-            "robust_scale_start_m",
-            "inlier_distance_m",
-        )
-        for name in positive:
-            if not getattr(self, name) > 0.0:
-                raise ValueError(f"MatchParams: {name} must be > 0")
-        if self.search_xy_m < 0.0 or self.search_theta_rad < 0.0:
-            raise ValueError("MatchParams: search half-widths must be >= 0")
-        if not self.search_beyond_sigmas > 0.0:
-            raise ValueError("MatchParams: search_beyond_sigmas must be > 0")
-        if self.refine_iterations < 1:
-            raise ValueError("MatchParams: refine_iterations must be >= 1")
+    field_max_distance_m: float = positive(0.3)  # field distances are truncated here, m (<= 100 cells)
+    search_xy_m: float = non_negative(0.2)  # correlative search half-width in x and y, m (whole cells)
+    search_theta_rad: float = non_negative(0.07)  # correlative search half-width in heading, rad
+    search_theta_step_rad: float = positive(0.0087)  # heading step of the correlative search, rad
+    refine_iterations: int = at_least(12, 1)  # most Gauss-Newton iterations per refinement
+    # stop when a step is below this: |dx, dy| m + |dtheta| rad
+    refine_tolerance_m: float = positive(1e-4)
+    point_sigma_m: float = positive(0.05)  # expected distance of a matched endpoint to the map, m
+    robust_scale_m: float = positive(0.03)  # final Cauchy weight scale on endpoint distances, m
+    robust_scale_start_m: float = positive(0.2)  # first iteration's Cauchy scale, halved per iteration, m
+    inlier_distance_m: float = positive(0.1)  # an endpoint this close to an obstacle is an inlier, m
+    # search when refining from the prior scores below this (above 1: always) ...
+    search_below_quality: float = 0.7
+    search_beyond_sigmas: float = positive(3.0)  # ... or moves the pose more than this many prior sigmas
 
 
 @dataclass(frozen=True)
