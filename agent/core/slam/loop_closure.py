@@ -102,8 +102,10 @@ def find_in_submap(
     """Match endpoints ``points`` [n, 2] (robot frame, m) in submap ``grid`` around
     ``T_guess`` (the scan's predicted pose in the grid's frame). None when not verified."""
     window = search_window(travelled_m, params, grid.geometry.resolution)
-    lf = field_from_grid(grid, matching)
-    pyramid = score_pyramid(score_map_from_distance(lf.distance, params.score_sigma_m), lf.geometry, window)
+    likelihood = field_from_grid(grid, matching)
+    pyramid = score_pyramid(
+        score_map_from_distance(likelihood.distance, params.score_sigma_m), likelihood.geometry, window
+    )
     found = search(pyramid, points, T_guess, window, params.min_score)
     if found.score < params.min_score:
         return None
@@ -115,14 +117,14 @@ def find_in_submap(
         if runner_up.score >= bar:
             return None
     pose = refine_pose(
-        lf,
+        likelihood,
         points,
         found.pose,
         found.pose,
         (params.refine_sigma_xy_m, params.refine_sigma_theta_rad),
         matching,
     )
-    quality = match_quality(lf, points, pose, matching)
+    quality = match_quality(likelihood, points, pose, matching)
     if quality < params.min_quality:
         return None
     return LoopMatch(pose, found.score, quality, evaluated)
@@ -142,12 +144,12 @@ def loop_candidates(
         return []
     here = graph.node_map[node, :2]
     found = []
-    for i, s in enumerate(submaps):
-        if s.nodes < full_nodes or i >= min(own) - params.skip_recent_submaps:
+    for i, submap in enumerate(submaps):
+        if submap.nodes < full_nodes or i >= min(own) - params.skip_recent_submaps:
             continue
         if graph.submap_last_loop[i] >= 0 and node - graph.submap_last_loop[i] < params.cooldown_nodes:
             continue
-        centre = graph.node_map[s.first_node : s.first_node + s.nodes, :2].mean(axis=0)
+        centre = graph.node_map[submap.first_node : submap.first_node + submap.nodes, :2].mean(axis=0)
         distance = float(np.hypot(*(centre - here)))
         if distance <= params.radius_m:
             found.append((distance, i))
@@ -166,10 +168,10 @@ def closed_loops(
     """Verified loop constraints (submap index, node, measured T_submap_node) of ``node``."""
     out = []
     for i in loop_candidates(graph, submaps, node, own, full_nodes, params):
-        s = submaps[i]
-        guess = compose(s.anchor, between(graph.submap_map[i], graph.node_map[node]))  # grid frame
-        travelled = float(graph.node_travel[node] - graph.node_travel[s.first_node])
-        match = find_in_submap(s.grid, graph.node_points[node], guess, travelled, params, matching)
+        submap = submaps[i]
+        guess = compose(submap.anchor, between(graph.submap_map[i], graph.node_map[node]))  # grid frame
+        travelled_m = float(graph.node_travel_m[node] - graph.node_travel_m[submap.first_node])
+        match = find_in_submap(submap.grid, graph.node_points[node], guess, travelled_m, params, matching)
         if match is not None:
-            out.append((i, node, between(s.anchor, match.pose)))
+            out.append((i, node, between(submap.anchor, match.pose)))
     return out

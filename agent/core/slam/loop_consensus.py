@@ -87,35 +87,40 @@ def _largest_clique(agree: np.ndarray) -> list[int]:
 
 def _passes(submaps: np.ndarray, gap: int) -> int:
     """How many separate passes the submap indices cover (runs with gaps under ``gap``)."""
-    s = np.unique(submaps)
-    return 1 + int(np.count_nonzero(np.diff(s) >= gap))
+    indices = np.unique(submaps)
+    return 1 + int(np.count_nonzero(np.diff(indices) >= gap))
 
 
 def trusted_loops(
     node_map: np.ndarray,
     submap_map: np.ndarray,
-    node_travel: np.ndarray,
+    node_travel_m: np.ndarray,
     constraints: Constraints,
     params: ConsensusParams,
 ) -> np.ndarray:
     """Indices into ``constraints`` of the loop constraints to trust (empty when no group
     qualifies). ``constraints`` in the SLAM graph's numbering (``pose_graph``: a node is its
     index, submap s is -1 - s; loops are the robust ones from a submap to a node);
-    ``node_map`` [N, 3] and ``submap_map`` [S, 3] the solved poses, ``node_travel`` [N] m."""
-    c = constraints
-    candidate = np.flatnonzero(c.robust & (c.a < 0) & (c.b >= 0))
+    ``node_map`` [N, 3] and ``submap_map`` [S, 3] the solved poses, ``node_travel_m`` [N]."""
+    candidate = np.flatnonzero(constraints.robust & (constraints.a < 0) & (constraints.b >= 0))
     if len(candidate) < params.min_loops:
         return np.zeros(0, np.int64)
-    submap, node = -1 - c.a[candidate], c.b[candidate]
+    submap, node = -1 - constraints.a[candidate], constraints.b[candidate]
     poses = np.vstack([node_map, submap_map])
     n = len(node_map)
-    loops = Constraints(n + submap, node, c.z[candidate], c.sqrt_info[candidate], c.robust[candidate])
+    loops = Constraints(
+        n + submap,
+        node,
+        constraints.z[candidate],
+        constraints.sqrt_info[candidate],
+        constraints.robust[candidate],
+    )
     violated = np.linalg.norm(whitened_residuals(poses, loops), axis=1) > params.min_sigmas
     if np.count_nonzero(violated) < params.min_loops:
         return np.zeros(0, np.int64)
     candidate, submap, node = candidate[violated], submap[violated], node[violated]
-    implied = compose(submap_map[submap], c.z[candidate])
-    group = _largest_clique(_consistent_pairs(implied, node_map[node], node_travel[node], params))
+    implied = compose(submap_map[submap], constraints.z[candidate])
+    group = _largest_clique(_consistent_pairs(implied, node_map[node], node_travel_m[node], params))
     if len(group) < params.min_loops or _passes(submap[group], params.pass_gap) < params.min_passes:
         return np.zeros(0, np.int64)
     return np.sort(candidate[group])

@@ -72,6 +72,17 @@ class CellWindow:
     def slices(self) -> tuple[slice, slice]:
         return slice(self.row0, self.row1), slice(self.col0, self.col1)
 
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.row1 - self.row0, self.col1 - self.col0
+
+    def slices_in(self, outer: CellWindow) -> tuple[slice, slice]:
+        """Its cells in an array that covers the window ``outer``."""
+        return (
+            slice(self.row0 - outer.row0, self.row1 - outer.row0),
+            slice(self.col0 - outer.col0, self.col1 - outer.col0),
+        )
+
 
 def empty_grid(resolution_m: float, center_xy, half_size_m: float) -> LogOddsGrid:
     """An all-unknown square grid of side ~2 ``half_size_m`` around ``center_xy`` (map frame,

@@ -63,33 +63,38 @@ class Constraints:
         )
 
 
-def diagonal_sqrt_info(sigma_xy: float, sigma_theta: float, count: int = 1) -> np.ndarray:
+def diagonal_sqrt_info(sigma_xy_m: float, sigma_theta_rad: float, count: int = 1) -> np.ndarray:
     """[count, 3, 3] whitening of independent errors with standard deviations (m, m, rad)."""
-    if not (sigma_xy > 0.0 and sigma_theta > 0.0):
+    if not (sigma_xy_m > 0.0 and sigma_theta_rad > 0.0):
         raise ValueError("diagonal_sqrt_info: standard deviations must be > 0")
-    return np.broadcast_to(np.diag([1.0 / sigma_xy, 1.0 / sigma_xy, 1.0 / sigma_theta]), (count, 3, 3)).copy()
+    return np.broadcast_to(
+        np.diag([1.0 / sigma_xy_m, 1.0 / sigma_xy_m, 1.0 / sigma_theta_rad]), (count, 3, 3)
+    ).copy()
 
 
 def concatenated(*parts: Constraints) -> Constraints:
     return Constraints(
-        *(np.concatenate([getattr(p, f) for p in parts]) for f in ("a", "b", "z", "sqrt_info", "robust"))
+        *(
+            np.concatenate([getattr(part, name) for part in parts])
+            for name in ("a", "b", "z", "sqrt_info", "robust")
+        )
     )
 
 
-def _errors(poses: np.ndarray, c: Constraints):
+def _errors(poses: np.ndarray, constraints: Constraints):
     """Unwhitened errors [m, 3] and their Jacobians w.r.t. pose a and pose b [m, 3, 3]."""
-    pa, pb = poses[c.a], poses[c.b]
+    pa, pb = poses[constraints.a], poses[constraints.b]
     cos, sin = np.cos(pa[:, 2]), np.sin(pa[:, 2])
     dx, dy = pb[:, 0] - pa[:, 0], pb[:, 1] - pa[:, 1]
-    e = np.empty((len(c.a), 3))
-    e[:, 0] = cos * dx + sin * dy - c.z[:, 0]
-    e[:, 1] = -sin * dx + cos * dy - c.z[:, 1]
-    e[:, 2] = wrap(pb[:, 2] - pa[:, 2] - c.z[:, 2])
-    Ja = np.zeros((len(c.a), 3, 3))
+    e = np.empty((len(constraints.a), 3))
+    e[:, 0] = cos * dx + sin * dy - constraints.z[:, 0]
+    e[:, 1] = -sin * dx + cos * dy - constraints.z[:, 1]
+    e[:, 2] = wrap(pb[:, 2] - pa[:, 2] - constraints.z[:, 2])
+    Ja = np.zeros((len(constraints.a), 3, 3))
     Ja[:, 0, 0], Ja[:, 0, 1], Ja[:, 0, 2] = -cos, -sin, -sin * dx + cos * dy
     Ja[:, 1, 0], Ja[:, 1, 1], Ja[:, 1, 2] = sin, -cos, -cos * dx - sin * dy
     Ja[:, 2, 2] = -1.0
-    Jb = np.zeros((len(c.a), 3, 3))
+    Jb = np.zeros((len(constraints.a), 3, 3))
     Jb[:, 0, 0], Jb[:, 0, 1] = cos, sin
     Jb[:, 1, 0], Jb[:, 1, 1] = -sin, cos
     Jb[:, 2, 2] = 1.0
@@ -108,10 +113,10 @@ def _cost(r: np.ndarray, robust: np.ndarray, scale: float) -> float:
     return float(np.sum(np.where(robust, huber, sq)))
 
 
-def whitened_residuals(poses: np.ndarray, c: Constraints) -> np.ndarray:
+def whitened_residuals(poses: np.ndarray, constraints: Constraints) -> np.ndarray:
     """[m, 3] residuals sqrt_info @ error of every constraint at ``poses``."""
-    e, _, _ = _errors(np.asarray(poses, float), c)
-    return np.einsum("mij,mj->mi", c.sqrt_info, e)
+    e, _, _ = _errors(np.asarray(poses, float), constraints)
+    return np.einsum("mij,mj->mi", constraints.sqrt_info, e)
 
 
 def optimize(poses, constraints: Constraints, fixed: int, params: PoseGraphParams) -> np.ndarray:
@@ -119,26 +124,28 @@ def optimize(poses, constraints: Constraints, fixed: int, params: PoseGraphParam
     ``poses``; pose ``fixed`` does not move. Returns a new array."""
     x = np.array(poses, float)
     n = len(x)
-    c = constraints
     if x.ndim != 2 or x.shape[1] != 3:
         raise ValueError(f"optimize: poses must be [n, 3], got {x.shape}")
     if not 0 <= fixed < n:
         raise ValueError(f"optimize: fixed pose {fixed} is not one of the {n} poses")
-    if len(c.a) and (min(c.a.min(), c.b.min()) < 0 or max(c.a.max(), c.b.max()) >= n):
+    if len(constraints.a) and (
+        min(constraints.a.min(), constraints.b.min()) < 0
+        or max(constraints.a.max(), constraints.b.max()) >= n
+    ):
         raise ValueError(f"optimize: a constraint refers to a pose outside 0..{n - 1}")
-    if len(c.a) == 0 or n == 1:
+    if len(constraints.a) == 0 or n == 1:
         return x
     free = np.ones(n, bool)
     free[fixed] = False
     column = np.full(n, -1)
     column[free] = np.arange(n - 1)
-    rows = np.arange(3 * len(c.a)).reshape(-1, 3)
-    m3 = 3 * len(c.a)
+    rows = np.arange(3 * len(constraints.a)).reshape(-1, 3)
+    m3 = 3 * len(constraints.a)
 
-    def jacobian(Ja, Jb, w):
+    def jacobian(Ja, Jb, weights):
         blocks, cols_, rows_ = [], [], []
-        for J, idx in ((Ja, c.a), (Jb, c.b)):
-            SJ = np.einsum("mij,mjk->mik", c.sqrt_info, J) * np.sqrt(w)[:, None, None]
+        for J, idx in ((Ja, constraints.a), (Jb, constraints.b)):
+            SJ = np.einsum("mij,mjk->mik", constraints.sqrt_info, J) * np.sqrt(weights)[:, None, None]
             keep = free[idx]
             col0 = 3 * column[idx[keep]]
             blocks.append(SJ[keep].reshape(-1))
@@ -148,27 +155,27 @@ def optimize(poses, constraints: Constraints, fixed: int, params: PoseGraphParam
             (np.concatenate(blocks), (np.concatenate(rows_), np.concatenate(cols_))), shape=(m3, 3 * (n - 1))
         )
 
-    e, Ja, Jb = _errors(x, c)
-    r = np.einsum("mij,mj->mi", c.sqrt_info, e)
-    cost = _cost(r, c.robust, params.huber_scale)
+    e, Ja, Jb = _errors(x, constraints)
+    r = np.einsum("mij,mj->mi", constraints.sqrt_info, e)
+    cost = _cost(r, constraints.robust, params.huber_scale)
     damping = params.initial_damping
     for _ in range(params.max_iterations):
-        w = _huber_weights(r, c.robust, params.huber_scale)
-        J = jacobian(Ja, Jb, w)
-        rw = (r * np.sqrt(w)[:, None]).reshape(-1)
+        weights = _huber_weights(r, constraints.robust, params.huber_scale)
+        J = jacobian(Ja, Jb, weights)
+        rw = (r * np.sqrt(weights)[:, None]).reshape(-1)
         H = (J.T @ J).tocsc()
-        g = J.T @ rw
+        gradient = J.T @ rw
         diag = H.diagonal()
         improved = False
         for _ in range(8):
             A = H + sparse.diags(damping * np.maximum(diag, 1e-9), format="csc")
-            step = splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0).solve(-g)
+            step = splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0).solve(-gradient)
             trial = x.copy()
             trial[free] += step.reshape(-1, 3)
             trial[:, 2] = wrap(trial[:, 2])
-            e_t, Ja_t, Jb_t = _errors(trial, c)
-            r_t = np.einsum("mij,mj->mi", c.sqrt_info, e_t)
-            cost_t = _cost(r_t, c.robust, params.huber_scale)
+            e_t, Ja_t, Jb_t = _errors(trial, constraints)
+            r_t = np.einsum("mij,mj->mi", constraints.sqrt_info, e_t)
+            cost_t = _cost(r_t, constraints.robust, params.huber_scale)
             if cost_t <= cost:
                 improved = True
                 break

@@ -14,7 +14,7 @@ solve, a group of violated loops that agree with one another across separate pas
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -53,7 +53,7 @@ def frozen(a) -> np.ndarray:
 
 @dataclass(frozen=True)
 class SlamGraph:
-    """``node_local`` [N, 3] T_local_node; ``node_map`` [N, 3] T_map_node; ``node_travel``
+    """``node_local`` [N, 3] T_local_node; ``node_map`` [N, 3] T_map_node; ``node_travel_m``
     [N] distance travelled at each node (m, local frame); ``node_points`` each node's
     endpoints kept for loop search (robot frame, m); ``submap_map`` [S, 3] T_map_submap;
     ``submap_last_loop`` [S] the last node with a loop constraint to each submap (-1: none);
@@ -62,7 +62,7 @@ class SlamGraph:
 
     node_local: np.ndarray
     node_map: np.ndarray
-    node_travel: np.ndarray
+    node_travel_m: np.ndarray
     node_points: tuple[np.ndarray, ...]
     submap_map: np.ndarray
     submap_last_loop: np.ndarray
@@ -76,12 +76,12 @@ class SlamGraph:
         return len(self.node_local)
 
 
-def _one(a: int, b: int, z, sigma_xy: float, sigma_theta: float, robust: bool) -> Constraints:
+def _one(a: int, b: int, z, sigma_xy_m: float, sigma_theta_rad: float, robust: bool) -> Constraints:
     return Constraints(
         np.array([a]),
         np.array([b]),
         np.asarray(z, float).reshape(1, 3),
-        diagonal_sqrt_info(sigma_xy, sigma_theta),
+        diagonal_sqrt_info(sigma_xy_m, sigma_theta_rad),
         np.array([robust]),
     )
 
@@ -93,23 +93,22 @@ def first_graph(T_local_robot, points: np.ndarray) -> SlamGraph:
     )
     pose = frozen([T_local_robot])
     return SlamGraph(
-        pose, pose, frozen([0.0]), (points,), frozen(np.zeros((0, 3))), np.zeros(0, np.int64), none
+        node_local=pose,
+        node_map=pose,
+        node_travel_m=frozen([0.0]),
+        node_points=(points,),
+        submap_map=frozen(np.zeros((0, 3))),
+        submap_last_loop=np.zeros(0, np.int64),
+        constraints=none,
     )
 
 
 def with_submap(graph: SlamGraph, T_map_submap) -> SlamGraph:
     """``graph`` with one more submap, anchored at ``T_map_submap``."""
-    return SlamGraph(
-        graph.node_local,
-        graph.node_map,
-        graph.node_travel,
-        graph.node_points,
-        frozen(np.vstack([graph.submap_map.reshape(-1, 3), T_map_submap])),
-        np.append(graph.submap_last_loop, -1),
-        graph.constraints,
-        graph.loops,
-        graph.pending_loops,
-        graph.solved_at,
+    return replace(
+        graph,
+        submap_map=frozen(np.vstack([graph.submap_map.reshape(-1, 3), T_map_submap])),
+        submap_last_loop=np.append(graph.submap_last_loop, -1),
     )
 
 
@@ -146,18 +145,14 @@ def with_node(
         )
         for i, anchor in in_submaps
     ]
-    travel = graph.node_travel[-1] + float(np.hypot(*between(previous, T_local_robot)[:2]))
-    return SlamGraph(
-        frozen(np.vstack([graph.node_local, T_local_robot])),
-        frozen(np.vstack([graph.node_map, T_map_robot])),
-        frozen(np.append(graph.node_travel, travel)),
-        graph.node_points + (points,),
-        graph.submap_map,
-        graph.submap_last_loop,
-        concatenated(graph.constraints, *new),
-        graph.loops,
-        graph.pending_loops,
-        graph.solved_at,
+    travel_m = graph.node_travel_m[-1] + float(np.hypot(*between(previous, T_local_robot)[:2]))
+    return replace(
+        graph,
+        node_local=frozen(np.vstack([graph.node_local, T_local_robot])),
+        node_map=frozen(np.vstack([graph.node_map, T_map_robot])),
+        node_travel_m=frozen(np.append(graph.node_travel_m, travel_m)),
+        node_points=graph.node_points + (points,),
+        constraints=concatenated(graph.constraints, *new),
     )
 
 
@@ -172,28 +167,23 @@ def with_loops(graph: SlamGraph, loops: list[tuple[int, int, np.ndarray]], param
     last = graph.submap_last_loop.copy()
     for s, node, _ in loops:
         last[s] = max(last[s], node)
-    return SlamGraph(
-        graph.node_local,
-        graph.node_map,
-        graph.node_travel,
-        graph.node_points,
-        graph.submap_map,
-        last,
-        concatenated(graph.constraints, *new),
-        graph.loops + len(loops),
-        graph.pending_loops + len(loops),
-        graph.solved_at,
+    return replace(
+        graph,
+        submap_last_loop=last,
+        constraints=concatenated(graph.constraints, *new),
+        loops=graph.loops + len(loops),
+        pending_loops=graph.pending_loops + len(loops),
     )
 
 
 def due(graph: SlamGraph, params: GraphParams) -> bool:
     """New loop constraints wait and the last solve is old enough (``GraphParams``)."""
     wait = max(params.optimize_every_nodes, params.optimize_every_fraction * graph.nodes)
-    travelled = graph.node_travel[-1] - graph.node_travel[graph.solved_at]
+    travelled_m = graph.node_travel_m[-1] - graph.node_travel_m[graph.solved_at]
     return (
         graph.pending_loops > 0
         and graph.nodes - 1 - graph.solved_at >= wait
-        and travelled >= params.optimize_every_m
+        and travelled_m >= params.optimize_every_m
     )
 
 
@@ -201,41 +191,27 @@ def solved(graph: SlamGraph, params: GraphParams) -> SlamGraph:
     """``graph`` with every pose optimised (node 0 fixed), the loops ``trusted_loops`` picks
     at that solution made non-robust and the graph solved again."""
     n = graph.nodes
-    c = graph.constraints
 
     def index(k):
         return np.where(k >= 0, k, n - 1 - k)  # submap s (k = -1 - s) -> n + s
 
     def optimized(poses, constraints: Constraints) -> np.ndarray:
-        return optimize(
-            poses,
-            Constraints(
-                index(constraints.a),
-                index(constraints.b),
-                constraints.z,
-                constraints.sqrt_info,
-                constraints.robust,
-            ),
-            0,
-            params.solver,
-        )
+        numbered = replace(constraints, a=index(constraints.a), b=index(constraints.b))
+        return optimize(poses, numbered, 0, params.solver)
 
-    out = optimized(np.vstack([graph.node_map, graph.submap_map.reshape(-1, 3)]), c)
-    trusted = trusted_loops(out[:n], out[n:], graph.node_travel, c, params.consensus)
+    constraints = graph.constraints
+    out = optimized(np.vstack([graph.node_map, graph.submap_map.reshape(-1, 3)]), constraints)
+    trusted = trusted_loops(out[:n], out[n:], graph.node_travel_m, constraints, params.consensus)
     if len(trusted):
-        robust = c.robust.copy()
+        robust = constraints.robust.copy()
         robust[trusted] = False
-        c = Constraints(c.a, c.b, c.z, c.sqrt_info, robust)
-        out = optimized(out, c)
-    return SlamGraph(
-        graph.node_local,
-        frozen(out[:n]),
-        graph.node_travel,
-        graph.node_points,
-        frozen(out[n:]),
-        graph.submap_last_loop,
-        c,
-        graph.loops,
-        0,
-        n - 1,
+        constraints = replace(constraints, robust=robust)
+        out = optimized(out, constraints)
+    return replace(
+        graph,
+        node_map=frozen(out[:n]),
+        submap_map=frozen(out[n:]),
+        constraints=constraints,
+        pending_loops=0,
+        solved_at=n - 1,
     )

@@ -22,13 +22,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.core.slam.mapping import LogOddsGrid
+from agent.core.slam.mapping import CellWindow, LogOddsGrid
 from protocol.grid import GridGeometry
 from protocol.params import require
 from protocol.se2 import inverse
 
 Part = tuple[LogOddsGrid, np.ndarray]  # (grid in its own frame, T_map_part)
-Window = tuple[int, int, int, int]  # lattice rows [r0, r1) and columns [c0, c1)
 
 
 FIXED_POINT = 2.0**12  # the canvas sums log-odds in units of 1 / FIXED_POINT
@@ -80,13 +79,13 @@ def _lattice_offset(part: Part) -> tuple[int, int]:
     return int(round((g.origin_y + T[1]) / g.resolution)), int(round((g.origin_x + T[0]) / g.resolution))
 
 
-def _box(part: Part) -> Window:
+def _box(part: Part) -> CellWindow:
     """The lattice window covering the part's grid placed by its transform."""
     grid, T = part
     g = grid.geometry
     if _is_identity_on_lattice(T, g.resolution):
         r, c = _lattice_offset(part)
-        return r, r + g.rows, c, c + g.cols
+        return CellWindow(r, r + g.rows, c, c + g.cols)
     x0, y0 = g.origin_x, g.origin_y
     x1, y1 = x0 + g.cols * g.resolution, y0 + g.rows * g.resolution
     corners = np.array([[x0, y0], [x1, y0], [x0, y1], [x1, y1]])
@@ -94,7 +93,7 @@ def _box(part: Part) -> Window:
     xs = T[0] + cos * corners[:, 0] - sin * corners[:, 1]
     ys = T[1] + sin * corners[:, 0] + cos * corners[:, 1]
     res = g.resolution
-    return (
+    return CellWindow(
         int(math.floor(ys.min() / res)),
         int(math.ceil(ys.max() / res)),
         int(math.floor(xs.min() / res)),
@@ -102,30 +101,31 @@ def _box(part: Part) -> Window:
     )
 
 
-def _intersection(a: Window, b: Window) -> Window | None:
-    r0, r1, c0, c1 = max(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), min(a[3], b[3])
-    return (r0, r1, c0, c1) if r0 < r1 and c0 < c1 else None
+def _intersection(a: CellWindow, b: CellWindow) -> CellWindow | None:
+    both = CellWindow(max(a.row0, b.row0), min(a.row1, b.row1), max(a.col0, b.col0), min(a.col1, b.col1))
+    return both if both.row0 < both.row1 and both.col0 < both.col1 else None
 
 
-def _hull(windows: Sequence[Window]) -> Window:
-    return (
-        min(w[0] for w in windows),
-        max(w[1] for w in windows),
-        min(w[2] for w in windows),
-        max(w[3] for w in windows),
+def _hull(windows: Sequence[CellWindow]) -> CellWindow:
+    return CellWindow(
+        min(w.row0 for w in windows),
+        max(w.row1 for w in windows),
+        min(w.col0 for w in windows),
+        max(w.col1 for w in windows),
     )
 
 
-def _area(w: Window) -> int:
-    return (w[1] - w[0]) * (w[3] - w[2])
+def _area(window: CellWindow) -> int:
+    rows, cols = window.shape
+    return rows * cols
 
 
-def _samples(part: Part, window: Window) -> np.ndarray:
+def _samples(part: Part, window: CellWindow) -> np.ndarray:
     """float32 [rows, cols] of ``window`` (lattice cells inside the part's box): the part's
     log-odds at each cell centre."""
     grid, T = part
     g, res = grid.geometry, grid.geometry.resolution
-    r0, r1, c0, c1 = window
+    r0, r1, c0, c1 = window.row0, window.row1, window.col0, window.col1
     if _is_identity_on_lattice(T, res):
         gr0, gc0 = _lattice_offset(part)
         return grid.logodds[r0 - gr0 : r1 - gr0, c0 - gc0 : c1 - gc0]
@@ -156,25 +156,22 @@ def _samples(part: Part, window: Window) -> np.ndarray:
     return values
 
 
-def _add(total: np.ndarray, at: Window, part: Part, box: Window, sign: int) -> None:
+def _add(total: np.ndarray, at: CellWindow, part: Part, box: CellWindow, sign: int) -> None:
     """Add (``sign`` 1) or take out (-1) ``part``, whose box is ``box``, in fixed point, over
     the cells of its box inside ``total`` (the lattice window ``at``)."""
     window = _intersection(box, at)
     if window is None:
         return
-    r0, r1, c0, c1 = window
     fixed = np.rint(_samples(part, window) * np.float32(FIXED_POINT)).astype(np.int32)
-    out = total[r0 - at[0] : r1 - at[0], c0 - at[2] : c1 - at[2]]
+    out = total[window.slices_in(at)]
     if sign > 0:
         out += fixed
     else:
         out -= fixed
 
 
-def _canvas(total: np.ndarray, at: Window, res: float, parts: Sequence[Part]) -> Canvas:
-    return Canvas(
-        GridGeometry(res, at[2] * res, at[0] * res, at[1] - at[0], at[3] - at[2]), total, tuple(parts)
-    )
+def _canvas(total: np.ndarray, at: CellWindow, res: float, parts: Sequence[Part]) -> Canvas:
+    return Canvas(GridGeometry(res, at.col0 * res, at.row0 * res, *at.shape), total, tuple(parts))
 
 
 def painted(parts: Sequence[Part]) -> Canvas:
@@ -185,7 +182,7 @@ def painted(parts: Sequence[Part]) -> Canvas:
     res = _checked_parts(parts)
     boxes = [_box(p) for p in parts]
     at = _hull(boxes)
-    total = np.zeros((at[1] - at[0], at[3] - at[2]), np.int32)
+    total = np.zeros(at.shape, np.int32)
     for part, box in zip(parts, boxes, strict=True):
         _add(total, at, part, box, 1)
     return _canvas(total, at, res, parts)
@@ -212,14 +209,11 @@ def repainted(canvas: Canvas, parts: Sequence[Part]) -> Canvas:
     at = _hull(boxes)
     g = canvas.geometry
     old_r0, old_c0 = int(round(g.origin_y / res)), int(round(g.origin_x / res))
-    old_at = (old_r0, old_r0 + g.rows, old_c0, old_c0 + g.cols)
-    total = np.zeros((at[1] - at[0], at[3] - at[2]), np.int32)
+    old_at = CellWindow(old_r0, old_r0 + g.rows, old_c0, old_c0 + g.cols)
+    total = np.zeros(at.shape, np.int32)
     kept = _intersection(old_at, at)
     if kept is not None:
-        r0, r1, c0, c1 = kept
-        total[r0 - at[0] : r1 - at[0], c0 - at[2] : c1 - at[2]] = canvas.total[
-            r0 - old_at[0] : r1 - old_at[0], c0 - old_at[2] : c1 - old_at[2]
-        ]
+        total[kept.slices_in(at)] = canvas.total[kept.slices_in(old_at)]
     for i in changed:
         if i in old_boxes:
             _add(total, at, canvas.parts[i], old_boxes[i], -1)

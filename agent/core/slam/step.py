@@ -37,6 +37,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 from functools import cached_property
+from typing import NamedTuple
 
 import numpy as np
 
@@ -228,26 +229,26 @@ def _first_state(ranges, angles, range_max, odom, points, params: SlamParams) ->
     graph = with_submap(first_graph(odom, voxel_filtered(points, params.node_voxel_m)), odom)
     pose = frozen(odom)
     return SlamState(
-        pose,
-        pose,
-        submaps[0].grid,
-        frozen([odom]),
-        (),
-        None,
-        pose,
-        frozen(np.zeros(3)),
-        frozen([odom, odom]),
-        submaps,
-        field_from_grid(submaps[0].grid, params.matching),
-        graph,
-        AppendLog(4).appended([0.0, 0.0, 0.0, 0.0]),
-        params,
-        math.nan,
-        0.0,
-        1,
-        1,
-        0,
-        0,
+        pose=pose,
+        odom_pose=pose,
+        map_base=submaps[0].grid,
+        map_drawn=frozen([odom]),
+        map_pending=(),
+        map_canvas=None,
+        local_pose=pose,
+        T_map_local=frozen(np.zeros(3)),
+        odom_anchor=frozen([odom, odom]),
+        submaps=submaps,
+        tracking_field=field_from_grid(submaps[0].grid, params.matching),
+        graph=graph,
+        trajectory_log=AppendLog(4).appended([0.0, 0.0, 0.0, 0.0]),
+        params=params,
+        match_quality=math.nan,
+        lost_travel_m=0.0,
+        scans=1,
+        inserted=1,
+        rejected=0,
+        searched=0,
     )
 
 
@@ -272,9 +273,9 @@ def _repainted_map(
     drawn = drawn.copy()
     parts = []
     for k, i in enumerate(range(0, len(submaps), 2)):
-        s = submaps[i]
-        nodes = slice(s.first_node, s.first_node + s.nodes)
-        if k < len(canvas.parts) and canvas.parts[k][0] is s.grid and not moved[nodes].any():
+        submap = submaps[i]
+        nodes = slice(submap.first_node, submap.first_node + submap.nodes)
+        if k < len(canvas.parts) and canvas.parts[k][0] is submap.grid and not moved[nodes].any():
             parts.append(canvas.parts[k])
         else:
             parts.append(_part(submaps, graph, i))
@@ -312,14 +313,26 @@ def _materialized(
     return canvas.clamped(params.submaps.mapping.clamp_logodds), canvas, drawn
 
 
-def _map_now(
-    state: SlamState,
-) -> tuple[LogOddsGrid, tuple[ScanFootprint, ...] | None, Canvas | None, np.ndarray]:
-    """(base, pending, canvas, drawn) to build on: the materialized map if it was read."""
+class MapSoFar(NamedTuple):
+    """The map-frame map a step builds on (``SlamState``'s fields of the same names)."""
+
+    map_base: LogOddsGrid
+    map_pending: tuple[ScanFootprint, ...] | None
+    map_canvas: Canvas | None
+    map_drawn: np.ndarray
+
+
+def _map_now(state: SlamState) -> MapSoFar:
+    """The map to build on: the materialized map if it was read."""
     if "_map" in state.__dict__:
         grid, canvas, drawn = state._map
-        return grid, (), canvas, drawn
-    return state.map_base, state.map_pending, state.map_canvas, state.map_drawn
+        return MapSoFar(map_base=grid, map_pending=(), map_canvas=canvas, map_drawn=drawn)
+    return MapSoFar(
+        map_base=state.map_base,
+        map_pending=state.map_pending,
+        map_canvas=state.map_canvas,
+        map_drawn=state.map_drawn,
+    )
 
 
 def _map_footprint(
@@ -351,9 +364,23 @@ def _map_footprint(
     ), T_map_robot
 
 
-def _node_added(state: SlamState, local: np.ndarray, ranges, angles, range_max, points, params: SlamParams):
-    """(submaps, tracking field, map base, pending footprints, drawn poses, canvas, graph,
-    T_map_local) once the scan at ``local`` became a node."""
+class NodeAdded(NamedTuple):
+    """What a new node changes in the state (``SlamState``'s fields of the same names)."""
+
+    submaps: tuple[Submap, ...]
+    tracking_field: LikelihoodField
+    map_base: LogOddsGrid
+    map_pending: tuple[ScanFootprint, ...] | None
+    map_canvas: Canvas | None
+    map_drawn: np.ndarray
+    graph: SlamGraph
+    T_map_local: np.ndarray
+
+
+def _node_added(
+    state: SlamState, local: np.ndarray, ranges, angles, range_max, points, params: SlamParams
+) -> NodeAdded:
+    """The state's parts once the scan at ``local`` became a node."""
     node = state.graph.nodes
     T_map_local = state.T_map_local
     T_map_robot = compose(T_map_local, local)
@@ -380,7 +407,9 @@ def _node_added(state: SlamState, local: np.ndarray, ranges, angles, range_max, 
     graph = state.graph
     for _ in range(len(submaps) - len(state.submaps)):
         graph = with_submap(graph, T_map_robot)
-    own = [i for i, s in enumerate(submaps) if s.first_node <= node < s.first_node + s.nodes]
+    own = [
+        i for i, submap in enumerate(submaps) if submap.first_node <= node < submap.first_node + submap.nodes
+    ]
     graph = with_node(
         graph,
         local,
@@ -402,7 +431,16 @@ def _node_added(state: SlamState, local: np.ndarray, ranges, angles, range_max, 
         T_map_local = frozen(compose(graph.node_map[-1], inverse(local)))
         if _moved(drawn, graph, params).any():
             pending = None  # the next read repaints where the solve moved the map
-    return submaps, tracking_field, base, pending, drawn, canvas, graph, T_map_local
+    return NodeAdded(
+        submaps=submaps,
+        tracking_field=tracking_field,
+        map_base=base,
+        map_pending=pending,
+        map_canvas=canvas,
+        map_drawn=drawn,
+        graph=graph,
+        T_map_local=T_map_local,
+    )
 
 
 def slam_step(
@@ -429,7 +467,7 @@ def slam_step(
     )
     local = frozen(tracked.pose if tracked.pose is not None else prediction.pose)
     good = tracked.pose is not None and tracked.quality >= params.tracking.good_match_quality
-    lost_travel = 0.0 if good else state.lost_travel_m + prediction.driven_m
+    lost_travel_m = 0.0 if good else state.lost_travel_m + prediction.driven_m
 
     moved = between(state.last_insert_pose, local)
     far_enough = (
@@ -438,7 +476,7 @@ def slam_step(
     )
     # A scan that contradicts the map stays out of it; one that sees only new ground goes in.
     if far_enough and (good or tracked.mapped < params.tracking.min_match_points):
-        submaps, tracking_field, base, pending, drawn, canvas, graph, T_map_local = _node_added(
+        submaps, tracking_field, base, pending, canvas, drawn, graph, T_map_local = _node_added(
             state, local, ranges, angles, range_max, points, params
         )
         inserted = state.inserted + 1
@@ -450,26 +488,26 @@ def slam_step(
         log = state.trajectory_log.appended([graph.nodes - 1, *between(graph.node_local[-1], local)])
     anchor = frozen([odom, local]) if prediction.live else state.odom_anchor
     return SlamState(
-        frozen(compose(T_map_local, local)),
-        frozen(odom),
-        base,
-        drawn,
-        pending,
-        canvas,
-        local,
-        T_map_local,
-        anchor,
-        submaps,
-        tracking_field,
-        graph,
-        log,
-        params,
-        tracked.quality,
-        lost_travel,
-        state.scans + 1,
-        inserted,
-        state.rejected + int(tracked.pose is None),
-        state.searched + tracked.searched,
+        pose=frozen(compose(T_map_local, local)),
+        odom_pose=frozen(odom),
+        map_base=base,
+        map_drawn=drawn,
+        map_pending=pending,
+        map_canvas=canvas,
+        local_pose=local,
+        T_map_local=T_map_local,
+        odom_anchor=anchor,
+        submaps=submaps,
+        tracking_field=tracking_field,
+        graph=graph,
+        trajectory_log=log,
+        params=params,
+        match_quality=tracked.quality,
+        lost_travel_m=lost_travel_m,
+        scans=state.scans + 1,
+        inserted=inserted,
+        rejected=state.rejected + int(tracked.pose is None),
+        searched=state.searched + tracked.searched,
     )
 
 

@@ -118,11 +118,11 @@ def with_node(
         submaps.append(new_submap(T_local_robot, node, params))
     current = active(submaps, params)
     for i in current:
-        s = submaps[i]
-        grid, changed = apply_footprint(s.grid, footprint, params.mapping)
+        submap = submaps[i]
+        grid, changed = apply_footprint(submap.grid, footprint, params.mapping)
         if i == current[0]:
             tracked_changed = changed
-        if s.nodes + 1 == params.nodes_per_submap:
+        if submap.nodes + 1 == params.nodes_per_submap:
             grid = cropped(grid)
-        submaps[i] = Submap(grid, s.anchor, s.first_node, s.nodes + 1)
+        submaps[i] = Submap(grid, submap.anchor, submap.first_node, submap.nodes + 1)
     return tuple(submaps), tracked_changed

@@ -129,17 +129,17 @@ def voxel_filtered(points: np.ndarray, voxel_m: float) -> np.ndarray:
 
 
 def overlap_quality(
-    grid: LogOddsGrid, fld: LikelihoodField, points: np.ndarray, T_grid_robot, params: MatchParams
+    grid: LogOddsGrid, likelihood: LikelihoodField, points: np.ndarray, T_grid_robot, params: MatchParams
 ) -> tuple[float, int]:
     """(inlier fraction, mapped count) of endpoints ``points`` [n, 2] (robot frame, m) placed
     at ``T_grid_robot``: an endpoint is mapped when its cell is known (free or occupied) or
-    it lies within ``inlier_distance_m`` of an obstacle (an inlier). ``fld`` is ``grid``'s
+    it lies within ``inlier_distance_m`` of an obstacle (an inlier). ``likelihood`` is ``grid``'s
     likelihood field."""
     g = grid.geometry
     rows, cols = g.cell_of(transform_points(T_grid_robot, points))
     inside = g.inside(rows, cols)
     r, c = rows[inside], cols[inside]
-    inlier = fld.distance[r, c] < params.inlier_distance_m
+    inlier = likelihood.distance[r, c] < params.inlier_distance_m
     cell = grid.logodds[r, c]
     mapped = int(np.count_nonzero(inlier | (cell <= FREE_BELOW) | (cell >= OCC_ABOVE)))
     return (float(np.count_nonzero(inlier)) / mapped if mapped else 0.0), mapped
@@ -183,32 +183,34 @@ def wide_prior(
     odometry's heading errors are heavy-tailed (a turn in place, a wheel slipping), and a scan
     pins its heading far better than its position along a corridor, which is what the prior
     is for."""
-    k = params.wide_search_prior_factor
-    if k == 0.0:
+    factor = params.wide_search_prior_factor
+    if factor == 0.0:
         return None
-    sigma_xy = max(k * prediction.sigma[0], params.wide_search_prior_min_m)
-    return (sigma_xy + params.lost_window_xy_per_m * lost_travel_m, math.inf)
+    sigma_xy_m = max(factor * prediction.sigma[0], params.wide_search_prior_min_m)
+    return (sigma_xy_m + params.lost_window_xy_per_m * lost_travel_m, math.inf)
 
 
 def track(
     grid: LogOddsGrid,
-    fld: LikelihoodField,
+    likelihood: LikelihoodField,
     points: np.ndarray,
     prediction: Prediction,
     lost_travel_m: float,
     params: TrackingParams,
 ) -> Tracked:
     """Match endpoints ``points`` [n, 2] (robot frame, m) to the submap ``grid`` (whose field
-    is ``fld``) around ``prediction``."""
+    is ``likelihood``) around ``prediction``."""
     if len(points) < params.min_match_points:
         return Tracked(None, 0.0, 0, 0)
-    match = match_scan(fld, points, prediction.pose, prediction.sigma, params.matching)
+    match = match_scan(likelihood, points, prediction.pose, prediction.sigma, params.matching)
     pose, searched = match.pose, int(match.searched)
-    quality, mapped = overlap_quality(grid, fld, points, pose, params.matching)
+    quality, mapped = overlap_quality(grid, likelihood, points, pose, params.matching)
     if quality < params.wide_search_below_quality or match.searched:
         window = wide_window(lost_travel_m, params)
         pyramid = score_pyramid(
-            score_map_from_distance(fld.distance, params.wide_search_sigma_m), fld.geometry, window
+            score_map_from_distance(likelihood.distance, params.wide_search_sigma_m),
+            likelihood.geometry,
+            window,
         )
         found = search(
             pyramid,
@@ -220,14 +222,16 @@ def track(
         if found.score > 0.0:
             # A weak prior at the prediction settles what the scan leaves ambiguous.
             refined = refine_pose(
-                fld,
+                likelihood,
                 points,
                 found.pose,
                 prediction.pose,
                 (0.5 * window.window_xy_m, 0.5 * window.window_theta_rad),
                 params.matching,
             )
-            refined_quality, refined_mapped = overlap_quality(grid, fld, points, refined, params.matching)
+            refined_quality, refined_mapped = overlap_quality(
+                grid, likelihood, points, refined, params.matching
+            )
             if refined_quality > quality:
                 pose, quality, mapped = refined, refined_quality, refined_mapped
         searched += 1

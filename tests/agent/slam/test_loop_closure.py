@@ -12,7 +12,7 @@ import pytest
 from agent.core.slam.loop_closure import LoopParams, find_in_submap, loop_candidates, search_window
 from agent.core.slam.mapping import MappingParams, empty_grid, insert_scan
 from agent.core.slam.matching.scan_matcher import MatchParams, scan_points
-from agent.core.slam.pose_graph import GraphParams, SlamGraph, first_graph, with_loops, with_submap
+from agent.core.slam.pose_graph import GraphParams, first_graph, with_loops, with_submap
 from agent.core.slam.submaps import Submap
 from protocol.se2 import compose
 from tests.harness.room import BEAMS, RANGE_MAX, noisy_scan, room_grid
@@ -75,19 +75,17 @@ def test_the_window_grows_with_travel_up_to_the_caps():
 def line_graph(n_submaps=6, nodes_per=4):
     """Nodes every 1 m along x; submap s holds nodes [2s, 2s + nodes_per)."""
     node_map = np.array([[float(k), 0.0, 0.0] for k in range(2 * n_submaps + 2)])
-    graph = SlamGraph(
-        node_map,
-        node_map,
-        node_map[:, 0].copy(),
-        tuple(np.zeros((0, 2)) for _ in node_map),
-        np.zeros((0, 3)),
-        np.zeros(0, np.int64),
-        first_graph(np.zeros(3), np.zeros((0, 2))).constraints,
+    graph = replace(
+        first_graph(np.zeros(3), np.zeros((0, 2))),
+        node_local=node_map,
+        node_map=node_map,
+        node_travel_m=node_map[:, 0].copy(),
+        node_points=tuple(np.zeros((0, 2)) for _ in node_map),
     )
     submaps = []
-    for s in range(n_submaps):
-        graph = with_submap(graph, node_map[2 * s])
-        submaps.append(Submap(empty_grid(0.05, (0, 0), 1.0), node_map[2 * s], 2 * s, nodes_per))
+    for index in range(n_submaps):
+        graph = with_submap(graph, node_map[2 * index])
+        submaps.append(Submap(empty_grid(0.05, (0, 0), 1.0), node_map[2 * index], 2 * index, nodes_per))
     return graph, submaps
 
 

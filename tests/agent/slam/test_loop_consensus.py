@@ -118,7 +118,7 @@ def test_loops_that_disagree_are_not_trusted():
 
 def test_trusted_loops_needs_the_group_violated_and_large_enough():
     graph, truth, count = corridor_graph(LOOP_NODES, True, True)
-    c, travel = graph.constraints, graph.node_travel
+    c, travel = graph.constraints, graph.node_travel_m
     assert len(trusted_loops(truth, graph.submap_map, travel, c, ConsensusParams())) == 0  # they fit
     turned = graph.node_map  # the chain as tracked
     assert len(trusted_loops(turned, graph.submap_map, travel, c, ConsensusParams())) == count == 8

@@ -66,13 +66,17 @@ def test_endpoints_in_unknown_space_do_not_count_against_a_pose():
     logodds[:, 10] = 3.0  # a wall at x in [1.0, 1.1)
     logodds[:, :10] = -1.0  # free space in front of it
     grid = LogOddsGrid(g, logodds)
-    fld = field_from_grid(grid, MatchParams())
+    likelihood = field_from_grid(grid, MatchParams())
     on_wall = np.array([[1.05, y] for y in np.linspace(0.2, 1.8, 9)])
     in_front = np.array([[0.5, 1.0], [0.3, 1.2]])  # known free: contradicts the pose
     beyond = np.array([[1.6, 1.0], [1.8, 0.5], [1.9, 1.5]])  # unknown: no evidence
-    q, mapped = overlap_quality(grid, fld, np.vstack([on_wall, beyond]), [0.0, 0.0, 0.0], MatchParams())
+    q, mapped = overlap_quality(
+        grid, likelihood, np.vstack([on_wall, beyond]), [0.0, 0.0, 0.0], MatchParams()
+    )
     assert (q, mapped) == (1.0, 9)
-    q, mapped = overlap_quality(grid, fld, np.vstack([on_wall, in_front]), [0.0, 0.0, 0.0], MatchParams())
+    q, mapped = overlap_quality(
+        grid, likelihood, np.vstack([on_wall, in_front]), [0.0, 0.0, 0.0], MatchParams()
+    )
     assert mapped == 11 and q == pytest.approx(9 / 11)
 
 
@@ -83,12 +87,12 @@ def test_the_voxel_filter_keeps_the_first_point_per_voxel_in_order():
 
 
 def test_a_turn_the_odometry_missed_is_recovered_by_the_wide_search(room):
-    grid, fld = room
+    grid, likelihood = room
     rng = np.random.default_rng(5)
     truth = np.array([3.2, 2.6, 0.9])
     points = scan_points(noisy_scan(truth, rng), BEAMS, RANGE_MAX)
     wrong = compose(truth, [0.25, -0.15, -0.3])  # 17 degrees off, a tight prior around it
-    result = track(grid, fld, points, Prediction(wrong, (0.02, 0.01), 0.2, True), 0.0, PARAMS)
+    result = track(grid, likelihood, points, Prediction(wrong, (0.02, 0.01), 0.2, True), 0.0, PARAMS)
     assert result.pose is not None and result.searched >= 1
     assert np.hypot(*(result.pose[:2] - truth[:2])) < 0.03
     assert abs(result.pose[2] - truth[2]) < 0.01
@@ -96,12 +100,12 @@ def test_a_turn_the_odometry_missed_is_recovered_by_the_wide_search(room):
 
 
 def test_a_scan_of_another_place_is_rejected(room):
-    grid, fld = room
+    grid, likelihood = room
     other = np.array([(0, 0, 3, 0), (3, 0, 3, 1), (0, 2, 10, 2)], float)  # a different room
     ranges = np.minimum(cast_rays([1.0, 1.0, 0.0], BEAMS, RANGE_MAX, other), RANGE_MAX)
     points = scan_points(ranges, BEAMS, RANGE_MAX)
     result = track(
-        grid, fld, points, Prediction(np.array([4.0, 3.0, 0.0]), (0.02, 0.01), 0.1, True), 0.0, PARAMS
+        grid, likelihood, points, Prediction(np.array([4.0, 3.0, 0.0]), (0.02, 0.01), 0.1, True), 0.0, PARAMS
     )
     assert result.pose is None
 

@@ -141,11 +141,11 @@ def refreshed_field(
     return LikelihoodField(g, distance, field.max_distance_m)
 
 
-def scan_points(ranges, angles, range_max: float, min_range: float = 0.0) -> np.ndarray:
-    """Endpoints [n, 2] (robot frame, m) of the beams with a return (min_range <= r < range_max)."""
+def scan_points(ranges, angles, range_max: float, min_range_m: float = 0.0) -> np.ndarray:
+    """Endpoints [n, 2] (robot frame, m) of the beams with a return (min_range_m <= r < range_max)."""
     ranges = np.asarray(ranges, float)
     angles = np.asarray(angles, float)
-    keep = (ranges >= min_range) & (ranges < range_max)
+    keep = (ranges >= min_range_m) & (ranges < range_max)
     r, a = ranges[keep], angles[keep]
     return np.stack([r * np.cos(a), r * np.sin(a)], axis=-1)
 
@@ -172,8 +172,8 @@ def _sample(field: LikelihoodField, x: np.ndarray, y: np.ndarray):
 
 
 def _rotated(points: np.ndarray, theta: float):
-    c, s = math.cos(theta), math.sin(theta)
-    return c * points[:, 0] - s * points[:, 1], s * points[:, 0] + c * points[:, 1]
+    cos, sin = math.cos(theta), math.sin(theta)
+    return cos * points[:, 0] - sin * points[:, 1], sin * points[:, 0] + cos * points[:, 1]
 
 
 def match_quality(field: LikelihoodField, points: np.ndarray, T_map_robot, params: MatchParams) -> float:
@@ -193,18 +193,18 @@ def _normal_equations(
     Cauchy weights of ``scale`` (m)."""
     rx, ry = _rotated(points, pose[2])
     d, gx, gy = _sample(field, pose[0] + rx, pose[1] + ry)
-    w = params.point_sigma_m**-2 / (1.0 + (d / scale) ** 2)
+    weights = params.point_sigma_m**-2 / (1.0 + (d / scale) ** 2)
     J = np.empty((3, len(d)))  # rows: d/dx, d/dy, d/dtheta of each distance
     J[0], J[1], J[2] = gx, gy, gy * rx - gx * ry
-    Jw = J * w
+    Jw = J * weights
     return Jw @ J.T, Jw @ d
 
 
 def _information(sigma) -> np.ndarray:
-    sigma_xy, sigma_theta = (float(v) for v in sigma)
-    if not (sigma_xy > 0.0 and sigma_theta > 0.0):
+    sigma_xy_m, sigma_theta_rad = (float(v) for v in sigma)
+    if not (sigma_xy_m > 0.0 and sigma_theta_rad > 0.0):
         raise ValueError(f"prior_sigma must be two positive numbers (m, rad), got {sigma!r}")
-    return np.diag([sigma_xy**-2, sigma_xy**-2, sigma_theta**-2])
+    return np.diag([sigma_xy_m**-2, sigma_xy_m**-2, sigma_theta_rad**-2])
 
 
 def refine_pose(
@@ -247,9 +247,9 @@ def correlative_search(
     n_xy = int(round(params.search_xy_m / g.resolution))
     n_th = int(round(params.search_theta_rad / params.search_theta_step_rad))
     thetas = prior[2] + np.arange(-n_th, n_th + 1) * params.search_theta_step_rad
-    c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
-    px = prior[0] + c * points[:, 0] - s * points[:, 1]  # [A, n]
-    py = prior[1] + s * points[:, 0] + c * points[:, 1]
+    cos, sin = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
+    px = prior[0] + cos * points[:, 0] - sin * points[:, 1]  # [A, n]
+    py = prior[1] + sin * points[:, 0] + cos * points[:, 1]
     col = np.floor((px - g.origin_x) / g.resolution).astype(np.int64) + 2 * n_xy
     row = np.floor((py - g.origin_y) / g.resolution).astype(np.int64) + 2 * n_xy
     padded = np.pad(field.distance, 2 * n_xy, constant_values=np.float32(field.max_distance_m))

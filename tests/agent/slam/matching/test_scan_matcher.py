@@ -179,7 +179,7 @@ def test_an_empty_scan_returns_the_prior_with_zero_quality(room_map):
 
 
 def test_scan_points_keep_returns_only():
-    points = scan_points([1.0, 10.0, 0.05, 2.0], [0.0, 0.1, 0.2, math.pi / 2], 10.0, min_range=0.1)
+    points = scan_points([1.0, 10.0, 0.05, 2.0], [0.0, 0.1, 0.2, math.pi / 2], 10.0, min_range_m=0.1)
     np.testing.assert_allclose(points, [[1.0, 0.0], [0.0, 2.0]], atol=1e-12)
 
 
