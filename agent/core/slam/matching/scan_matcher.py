@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from agent.core.slam.mapping import CellWindow, LogOddsGrid
+from agent.core.slam.matching.branch_and_bound import rotated_scans
 from protocol.grid import OCC_ABOVE, GridGeometry
 from protocol.params import Params, at_least, non_negative, positive
 from protocol.se2 import wrap
@@ -245,13 +246,9 @@ def correlative_search(
     g = field.geometry
     prior = np.asarray(T_prior, float)
     n_xy = int(round(params.search_xy_m / g.resolution))
-    n_th = int(round(params.search_theta_rad / params.search_theta_step_rad))
-    thetas = prior[2] + np.arange(-n_th, n_th + 1) * params.search_theta_step_rad
-    cos, sin = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
-    px = prior[0] + cos * points[:, 0] - sin * points[:, 1]  # [A, n]
-    py = prior[1] + sin * points[:, 0] + cos * points[:, 1]
-    col = np.floor((px - g.origin_x) / g.resolution).astype(np.int64) + 2 * n_xy
-    row = np.floor((py - g.origin_y) / g.resolution).astype(np.int64) + 2 * n_xy
+    rotated = rotated_scans(points, prior, params.search_theta_rad, params.search_theta_step_rad)
+    col = np.floor((rotated.x - g.origin_x) / g.resolution).astype(np.int64) + 2 * n_xy  # [A, n]
+    row = np.floor((rotated.y - g.origin_y) / g.resolution).astype(np.int64) + 2 * n_xy
     padded = np.pad(field.distance, 2 * n_xy, constant_values=np.float32(field.max_distance_m))
     width = padded.shape[1]
     # A base cell farther than n_xy from the grid sees only the outside whatever the shift.
@@ -264,7 +261,7 @@ def correlative_search(
     cost = values.sum(axis=1, dtype=np.float64)  # [A, S]
     a, k = np.unravel_index(int(np.argmin(cost)), cost.shape)
     dy, dx = shifts[k // len(shifts)], shifts[k % len(shifts)]
-    return np.array([prior[0] + dx * g.resolution, prior[1] + dy * g.resolution, wrap(thetas[a])])
+    return np.array([prior[0] + dx * g.resolution, prior[1] + dy * g.resolution, wrap(rotated.thetas[a])])
 
 
 def match_scan(

@@ -9,10 +9,17 @@ import numpy as np
 import pytest
 
 from agent.core.slam.matching.branch_and_bound import (
+    Candidates,
     CorrelativeParams,
+    Scoring,
+    children,
+    discrete_scans,
+    greedy_descent,
     score_map_from_distance,
     score_pyramid,
+    scores,
     search,
+    top_candidates,
     window_cells,
 )
 from agent.core.slam.matching.scan_matcher import MatchParams, field_from_grid, scan_points
@@ -127,6 +134,40 @@ def test_excluding_the_best_returns_the_runner_up_elsewhere(room, levels):
     assert runner_up.score == pytest.approx(
         brute_force(score, lf.geometry, points, center, params, exclude=exclude), abs=1e-9
     )
+
+
+@pytest.mark.parametrize("levels", [1, 2, 3, 5])
+def test_the_blocks_split_level_by_level_tile_the_window_once(room, levels):
+    lf, score = room
+    params = CorrelativeParams(window_xy_m=0.35, window_theta_rad=0.04, theta_step_rad=0.02, levels=levels)
+    scans = discrete_scans(score_pyramid(score, lf.geometry, params), np.ones((3, 2)), np.zeros(3), params)
+    n_xy, headings = scans.window_cells, len(scans.thetas)
+    assert n_xy == 7 and headings == 5
+    blocks = top_candidates(scans, levels)
+    for level in range(levels - 1, 0, -1):
+        blocks = children(blocks, level, n_xy)
+    cells = sorted(zip(blocks.heading.tolist(), blocks.dy.tolist(), blocks.dx.tolist(), strict=True))
+    shifts = range(-n_xy, n_xy + 1)
+    assert cells == [(a, dy, dx) for a in range(headings) for dy in shifts for dx in shifts]
+
+
+def test_the_greedy_descent_ends_on_an_exact_score_no_better_than_the_search(room):
+    lf, score = room
+    rng = np.random.default_rng(5)
+    truth = np.array([3.5, 2.2, 0.7])
+    points = scan_points(noisy_scan(truth, rng), BEAMS, RANGE_MAX)[::3]
+    params = CorrelativeParams(window_xy_m=0.5, window_theta_rad=0.2, theta_step_rad=0.02, levels=4)
+    center = compose(truth, (0.3, -0.2, 0.1))
+    pyramid = score_pyramid(score, lf.geometry, params)
+    scoring = Scoring(pyramid, discrete_scans(pyramid, points, center, params), None, None)
+    top = top_candidates(scoring.scans, params.levels)
+    top_scores = scores(scoring, top, params.levels - 1)
+    first, evaluated = greedy_descent(scoring, top, top_scores, params.levels)
+    assert evaluated > 0 and top_scores.max() >= first.score  # a block's bound holds for its poses
+    one = Candidates(np.array([first.heading]), np.array([first.dy]), np.array([first.dx]))
+    assert scores(scoring, one, 0)[0] == first.score  # an exact score of a single pose
+    found = search(pyramid, points, center, params)
+    assert first.score / (255.0 * len(points)) <= found.score
 
 
 def test_a_prior_keeps_a_corridor_scan_at_the_prediction():
