@@ -6,7 +6,7 @@ other than the node's own submaps and the ``skip_recent_submaps`` before them (t
 links those already), and not given a loop constraint in the last ``cooldown_nodes`` nodes
 (one pass through a place needs few); the ``searches_per_node`` nearest.
 
-How (``find_in_submap``): a branch-and-bound search (``correlative``) of the node's
+How (``find_in_submap``): a branch-and-bound search (``branch_and_bound.search``) of the node's
 endpoints in the submap, around the pose the graph predicts, in a window that grows with
 the distance travelled between the submap and the node (the drift the graph could not have
 corrected yet), up to a cap. A match is accepted only if its score reaches ``min_score``,

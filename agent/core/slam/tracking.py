@@ -10,11 +10,12 @@ twice. The prediction's standard deviations grow with the odometry increment.
 
 Matching (``track``): Gauss-Newton on the submap's likelihood field with the small
 correlative search of ``scan_matcher.match_scan``; when that search had to run or the result
-still scores below ``wide_search_below_quality``, a wide branch-and-bound search (``correlative``) around the
-prediction, whose window grows with the distance driven since the last good match (a robot
-that lost track searches wider). The wide search weighs positions by a Gaussian prior at the
-prediction (``wide_prior``): where the scan leaves a direction open (a corridor, an open
-field), the pose stays where odometry put it instead of sliding to the window's edge.
+still scores below ``wide_search_below_quality``, a wide branch-and-bound search
+(``branch_and_bound.search``) around the prediction, whose window grows with the distance
+driven since the last good match (a robot that lost track searches wider). The wide search
+weighs positions by a Gaussian prior at the prediction (``wide_prior``): where the scan
+leaves a direction open (a corridor, an open field), the pose stays where odometry put it
+instead of sliding to the window's edge.
 Quality is the inlier fraction of the endpoints that fall in *mapped* space: endpoints in
 unknown space say nothing for or against a pose, and a robot entering new ground sees many.
 """
