@@ -6,7 +6,7 @@ other than the node's own submaps and the ``skip_recent_submaps`` before them (t
 links those already), and not given a loop constraint in the last ``cooldown_nodes`` nodes
 (one pass through a place needs few); the ``searches_per_node`` nearest.
 
-How (``find_in_submap``): a branch-and-bound search (``correlative``) of the node's
+How (``find_in_submap``): a branch-and-bound search (``branch_and_bound.search``) of the node's
 endpoints in the submap, around the pose the graph predicts, in a window that grows with
 the distance travelled between the submap and the node (the drift the graph could not have
 corrected yet), up to a cap. A match is accepted only if its score reaches ``min_score``,
@@ -35,62 +35,39 @@ from agent.core.slam.matching.branch_and_bound import (
 from agent.core.slam.matching.scan_matcher import MatchParams, field_from_grid, match_quality, refine_pose
 from agent.core.slam.pose_graph import SlamGraph
 from agent.core.slam.submaps import Submap
+from protocol.params import Params, at_least, fraction, non_negative, positive
 from protocol.se2 import between, compose
 
 
 @dataclass(frozen=True)
-class LoopParams:
+class LoopParams(Params):
     """Loop-closure settings."""
 
-    every_nodes: int = 3  # search at every this many nodes
-    searches_per_node: int = 2  # at most this many submaps searched then
-    radius_m: float = 8.0  # submaps whose centre lies this close to the node, m
-    skip_recent_submaps: int = 1  # finished submaps this recent are not searched
-    cooldown_nodes: int = 6  # a submap with a loop constraint this few nodes ago
-    # is not searched again
+    every_nodes: int = at_least(3, 1)  # search at every this many nodes
+    searches_per_node: int = non_negative(2)  # at most this many submaps searched then
+    radius_m: float = non_negative(8.0)  # submaps whose centre lies this close to the node, m
+    skip_recent_submaps: int = non_negative(1)  # finished submaps this recent are not searched
+    # a submap with a loop constraint this few nodes ago is not searched again
+    cooldown_nodes: int = non_negative(6)
+    # branch and bound (its windows are the caps)
     search: CorrelativeParams = field(
         default_factory=lambda: CorrelativeParams(
             window_xy_m=3.0, window_theta_rad=0.35, theta_step_rad=0.0087, levels=6
         )
     )
-    # branch and bound (its windows are the caps)
-    window_xy_base_m: float = 0.5  # search half-width at no travel, m
-    window_xy_per_m: float = 0.05  # ... plus this per m travelled since the submap, m/m
-    window_theta_base_rad: float = 0.1  # heading half-width at no travel, rad
-    window_theta_per_m: float = 0.005  # ... plus this per m travelled, rad/m
-    score_sigma_m: float = 0.1  # score falls as exp(-d^2 / 2 sigma^2) with the
-    # distance to the nearest obstacle, m
-    min_score: float = 0.55  # least branch-and-bound score (0..1)
-    min_quality: float = 0.6  # least inlier fraction after refinement (0..1)
-    distinct_m: float = 0.5  # a runner-up match lies farther than this from the best, m
-    max_runner_up_ratio: float = 0.9  # ambiguous (rejected) when the runner-up scores at least
-    # this fraction of the best (0..1; 1: no test)
-    refine_sigma_xy_m: float = 0.1  # prior std of the refinement around the match, m
-    refine_sigma_theta_rad: float = 0.05  # ... rad
-
-    def __post_init__(self):
-        if self.every_nodes < 1:
-            raise ValueError("LoopParams: every_nodes must be >= 1")
-        for name in ("searches_per_node", "skip_recent_submaps", "cooldown_nodes"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"LoopParams: {name} must be >= 0")
-        for name in (
-            "radius_m",
-            "window_xy_base_m",
-            "window_xy_per_m",
-            "window_theta_base_rad",
-            "window_theta_per_m",
-            "distinct_m",
-        ):
-            if not getattr(self, name) >= 0.0:
-                raise ValueError(f"LoopParams: {name} must be >= 0")
-        for name in ("score_sigma_m", "refine_sigma_xy_m", "refine_sigma_theta_rad"):
-            if not getattr(self, name) > 0.0:
-                raise ValueError(f"LoopParams: {name} must be > 0")
-        if not all(
-            0.0 <= getattr(self, name) <= 1.0 for name in ("min_score", "min_quality", "max_runner_up_ratio")
-        ):
-            raise ValueError("LoopParams: min_score, min_quality and max_runner_up_ratio must be in [0, 1]")
+    window_xy_base_m: float = non_negative(0.5)  # search half-width at no travel, m
+    window_xy_per_m: float = non_negative(0.05)  # ... plus this per m travelled since the submap, m/m
+    window_theta_base_rad: float = non_negative(0.1)  # heading half-width at no travel, rad
+    window_theta_per_m: float = non_negative(0.005)  # ... plus this per m travelled, rad/m
+    # score falls as exp(-d^2 / 2 sigma^2) with the distance to the nearest obstacle, m
+    score_sigma_m: float = positive(0.1)
+    min_score: float = fraction(0.55)  # least branch-and-bound score
+    min_quality: float = fraction(0.6)  # least inlier fraction after refinement
+    distinct_m: float = non_negative(0.5)  # a runner-up match lies farther than this from the best, m
+    # ambiguous (rejected) when the runner-up scores at least this fraction of the best (1: no test)
+    max_runner_up_ratio: float = fraction(0.9)
+    refine_sigma_xy_m: float = positive(0.1)  # prior std of the refinement around the match, m
+    refine_sigma_theta_rad: float = positive(0.05)  # prior std of the refinement in heading, rad
 
 
 @dataclass(frozen=True)
@@ -125,8 +102,10 @@ def find_in_submap(
     """Match endpoints ``points`` [n, 2] (robot frame, m) in submap ``grid`` around
     ``T_guess`` (the scan's predicted pose in the grid's frame). None when not verified."""
     window = search_window(travelled_m, params, grid.geometry.resolution)
-    lf = field_from_grid(grid, matching)
-    pyramid = score_pyramid(score_map_from_distance(lf.distance, params.score_sigma_m), lf.geometry, window)
+    likelihood = field_from_grid(grid, matching)
+    pyramid = score_pyramid(
+        score_map_from_distance(likelihood.distance, params.score_sigma_m), likelihood.geometry, window
+    )
     found = search(pyramid, points, T_guess, window, params.min_score)
     if found.score < params.min_score:
         return None
@@ -138,14 +117,14 @@ def find_in_submap(
         if runner_up.score >= bar:
             return None
     pose = refine_pose(
-        lf,
+        likelihood,
         points,
         found.pose,
         found.pose,
         (params.refine_sigma_xy_m, params.refine_sigma_theta_rad),
         matching,
     )
-    quality = match_quality(lf, points, pose, matching)
+    quality = match_quality(likelihood, points, pose, matching)
     if quality < params.min_quality:
         return None
     return LoopMatch(pose, found.score, quality, evaluated)
@@ -165,12 +144,12 @@ def loop_candidates(
         return []
     here = graph.node_map[node, :2]
     found = []
-    for i, s in enumerate(submaps):
-        if s.nodes < full_nodes or i >= min(own) - params.skip_recent_submaps:
+    for i, submap in enumerate(submaps):
+        if submap.nodes < full_nodes or i >= min(own) - params.skip_recent_submaps:
             continue
         if graph.submap_last_loop[i] >= 0 and node - graph.submap_last_loop[i] < params.cooldown_nodes:
             continue
-        centre = graph.node_map[s.first_node : s.first_node + s.nodes, :2].mean(axis=0)
+        centre = graph.node_map[submap.first_node : submap.first_node + submap.nodes, :2].mean(axis=0)
         distance = float(np.hypot(*(centre - here)))
         if distance <= params.radius_m:
             found.append((distance, i))
@@ -189,10 +168,10 @@ def closed_loops(
     """Verified loop constraints (submap index, node, measured T_submap_node) of ``node``."""
     out = []
     for i in loop_candidates(graph, submaps, node, own, full_nodes, params):
-        s = submaps[i]
-        guess = compose(s.anchor, between(graph.submap_map[i], graph.node_map[node]))  # grid frame
-        travelled = float(graph.node_travel[node] - graph.node_travel[s.first_node])
-        match = find_in_submap(s.grid, graph.node_points[node], guess, travelled, params, matching)
+        submap = submaps[i]
+        guess = compose(submap.anchor, between(graph.submap_map[i], graph.node_map[node]))  # grid frame
+        travelled_m = float(graph.node_travel_m[node] - graph.node_travel_m[submap.first_node])
+        match = find_in_submap(submap.grid, graph.node_points[node], guess, travelled_m, params, matching)
         if match is not None:
-            out.append((i, node, between(s.anchor, match.pose)))
+            out.append((i, node, between(submap.anchor, match.pose)))
     return out

@@ -28,30 +28,26 @@ from dataclasses import dataclass
 import numpy as np
 
 from agent.core.slam.optimizer import Constraints, whitened_residuals
+from protocol.params import Params, at_least, non_negative
 from protocol.se2 import between, compose, wrap
 
 
 @dataclass(frozen=True)
-class ConsensusParams:
+class ConsensusParams(Params):
     """When violated loops that agree are trusted (see the module docstring)."""
 
-    min_sigmas: float = 10.0  # a loop violated by more than this (whitened norm) is a candidate
-    min_loops: int = 4  # a trusted group holds at least this many loops ...
-    min_passes: int = 2  # ... to submaps of at least this many separate passes
-    pass_gap: int = 3  # submaps this many indices apart belong to separate passes
-    max_path_m: float = 30.0  # two loops are compared when their nodes are this close along
-    # the path, m
-    tolerance_m: float = 0.1  # consistent: the implied and the chain's motion between the two
-    # nodes differ by at most this, m ...
-    tolerance_per_m: float = 0.01  # ... plus this per m of path between them, m/m ...
-    tolerance_rad: float = 0.035  # ... and at most this in heading, rad
-
-    def __post_init__(self):
-        if self.min_loops < 2 or self.min_passes < 1 or self.pass_gap < 1:
-            raise ValueError("ConsensusParams: need min_loops >= 2, min_passes >= 1 and pass_gap >= 1")
-        for name in ("min_sigmas", "max_path_m", "tolerance_m", "tolerance_per_m", "tolerance_rad"):
-            if not getattr(self, name) >= 0.0:
-                raise ValueError(f"ConsensusParams: {name} must be >= 0")
+    # a loop violated by more than this (norm of its whitened residual) is a candidate
+    min_sigmas: float = non_negative(10.0)
+    min_loops: int = at_least(4, 2)  # a trusted group holds at least this many loops ...
+    min_passes: int = at_least(2, 1)  # ... to submaps of at least this many separate passes
+    pass_gap: int = at_least(3, 1)  # submaps this many indices apart belong to separate passes
+    # two loops are compared when their nodes are this close along the path, m
+    max_path_m: float = non_negative(30.0)
+    # consistent: the implied and the chain's motion between the two nodes differ by at most
+    # this, m ...
+    tolerance_m: float = non_negative(0.1)
+    tolerance_per_m: float = non_negative(0.01)  # ... plus this per m of path between them, m/m ...
+    tolerance_rad: float = non_negative(0.035)  # ... and at most this in heading, rad
 
 
 def _consistent_pairs(
@@ -91,35 +87,40 @@ def _largest_clique(agree: np.ndarray) -> list[int]:
 
 def _passes(submaps: np.ndarray, gap: int) -> int:
     """How many separate passes the submap indices cover (runs with gaps under ``gap``)."""
-    s = np.unique(submaps)
-    return 1 + int(np.count_nonzero(np.diff(s) >= gap))
+    indices = np.unique(submaps)
+    return 1 + int(np.count_nonzero(np.diff(indices) >= gap))
 
 
 def trusted_loops(
     node_map: np.ndarray,
     submap_map: np.ndarray,
-    node_travel: np.ndarray,
+    node_travel_m: np.ndarray,
     constraints: Constraints,
     params: ConsensusParams,
 ) -> np.ndarray:
     """Indices into ``constraints`` of the loop constraints to trust (empty when no group
     qualifies). ``constraints`` in the SLAM graph's numbering (``pose_graph``: a node is its
     index, submap s is -1 - s; loops are the robust ones from a submap to a node);
-    ``node_map`` [N, 3] and ``submap_map`` [S, 3] the solved poses, ``node_travel`` [N] m."""
-    c = constraints
-    candidate = np.flatnonzero(c.robust & (c.a < 0) & (c.b >= 0))
+    ``node_map`` [N, 3] and ``submap_map`` [S, 3] the solved poses, ``node_travel_m`` [N]."""
+    candidate = np.flatnonzero(constraints.robust & (constraints.a < 0) & (constraints.b >= 0))
     if len(candidate) < params.min_loops:
         return np.zeros(0, np.int64)
-    submap, node = -1 - c.a[candidate], c.b[candidate]
+    submap, node = -1 - constraints.a[candidate], constraints.b[candidate]
     poses = np.vstack([node_map, submap_map])
     n = len(node_map)
-    loops = Constraints(n + submap, node, c.z[candidate], c.sqrt_info[candidate], c.robust[candidate])
+    loops = Constraints(
+        n + submap,
+        node,
+        constraints.z[candidate],
+        constraints.sqrt_info[candidate],
+        constraints.robust[candidate],
+    )
     violated = np.linalg.norm(whitened_residuals(poses, loops), axis=1) > params.min_sigmas
     if np.count_nonzero(violated) < params.min_loops:
         return np.zeros(0, np.int64)
     candidate, submap, node = candidate[violated], submap[violated], node[violated]
-    implied = compose(submap_map[submap], c.z[candidate])
-    group = _largest_clique(_consistent_pairs(implied, node_map[node], node_travel[node], params))
+    implied = compose(submap_map[submap], constraints.z[candidate])
+    group = _largest_clique(_consistent_pairs(implied, node_map[node], node_travel_m[node], params))
     if len(group) < params.min_loops or _passes(submap[group], params.pass_gap) < params.min_passes:
         return np.zeros(0, np.int64)
     return np.sort(candidate[group])

@@ -20,47 +20,31 @@ from dataclasses import dataclass
 import numpy as np
 
 from agent.core.slam.mapping import CellWindow, LogOddsGrid
+from agent.core.slam.matching.branch_and_bound import rotated_scans
 from protocol.grid import OCC_ABOVE, GridGeometry
+from protocol.params import Params, at_least, non_negative, positive
 from protocol.se2 import wrap
 
 
 @dataclass(frozen=True)
-class MatchParams:
+class MatchParams(Params):
     """Scan matcher settings."""
 
     occupied_above: float = OCC_ABOVE  # a cell with log-odds above this is an obstacle
-    field_max_distance_m: float = 0.3  # field distances are truncated here, m (<= 100 cells)
-    search_xy_m: float = 0.2  # correlative search half-width in x and y, m (whole cells)
-    search_theta_rad: float = 0.07  # correlative search half-width in heading, rad
-    search_theta_step_rad: float = 0.0087  # heading step of the correlative search, rad
-    refine_iterations: int = 12  # most Gauss-Newton iterations per refinement
-    refine_tolerance_m: float = 1e-4  # stop when a step is below this: |dx, dy| m + |dtheta| rad
-    point_sigma_m: float = 0.05  # expected distance of a matched endpoint to the map, m
-    robust_scale_m: float = 0.03  # final Cauchy weight scale on endpoint distances, m
-    robust_scale_start_m: float = 0.2  # first iteration's Cauchy scale, halved per iteration, m
-    inlier_distance_m: float = 0.1  # an endpoint this close to an obstacle is an inlier, m
-    search_below_quality: float = 0.7  # search when refining from the prior scores below this,
-    search_beyond_sigmas: float = 3.0  # ... or moves the pose more than this many prior sigmas
-
-    def __post_init__(self):
-        positive = (
-            "field_max_distance_m",
-            "search_theta_step_rad",
-            "refine_tolerance_m",
-            "point_sigma_m",
-            "robust_scale_m",
-            "robust_scale_start_m",
-            "inlier_distance_m",
-        )
-        for name in positive:
-            if not getattr(self, name) > 0.0:
-                raise ValueError(f"MatchParams: {name} must be > 0")
-        if self.search_xy_m < 0.0 or self.search_theta_rad < 0.0:
-            raise ValueError("MatchParams: search half-widths must be >= 0")
-        if not self.search_beyond_sigmas > 0.0:
-            raise ValueError("MatchParams: search_beyond_sigmas must be > 0")
-        if self.refine_iterations < 1:
-            raise ValueError("MatchParams: refine_iterations must be >= 1")
+    field_max_distance_m: float = positive(0.3)  # field distances are truncated here, m (<= 100 cells)
+    search_xy_m: float = non_negative(0.2)  # correlative search half-width in x and y, m (whole cells)
+    search_theta_rad: float = non_negative(0.07)  # correlative search half-width in heading, rad
+    search_theta_step_rad: float = positive(0.0087)  # heading step of the correlative search, rad
+    refine_iterations: int = at_least(12, 1)  # most Gauss-Newton iterations per refinement
+    # stop when a step is below this: |dx, dy| m + |dtheta| rad
+    refine_tolerance_m: float = positive(1e-4)
+    point_sigma_m: float = positive(0.05)  # expected distance of a matched endpoint to the map, m
+    robust_scale_m: float = positive(0.03)  # final Cauchy weight scale on endpoint distances, m
+    robust_scale_start_m: float = positive(0.2)  # first iteration's Cauchy scale, halved per iteration, m
+    inlier_distance_m: float = positive(0.1)  # an endpoint this close to an obstacle is an inlier, m
+    # search when refining from the prior scores below this (above 1: always) ...
+    search_below_quality: float = 0.7
+    search_beyond_sigmas: float = positive(3.0)  # ... or moves the pose more than this many prior sigmas
 
 
 @dataclass(frozen=True)
@@ -158,11 +142,11 @@ def refreshed_field(
     return LikelihoodField(g, distance, field.max_distance_m)
 
 
-def scan_points(ranges, angles, range_max: float, min_range: float = 0.0) -> np.ndarray:
-    """Endpoints [n, 2] (robot frame, m) of the beams with a return (min_range <= r < range_max)."""
+def scan_points(ranges, angles, range_max: float, min_range_m: float = 0.0) -> np.ndarray:
+    """Endpoints [n, 2] (robot frame, m) of the beams with a return (min_range_m <= r < range_max)."""
     ranges = np.asarray(ranges, float)
     angles = np.asarray(angles, float)
-    keep = (ranges >= min_range) & (ranges < range_max)
+    keep = (ranges >= min_range_m) & (ranges < range_max)
     r, a = ranges[keep], angles[keep]
     return np.stack([r * np.cos(a), r * np.sin(a)], axis=-1)
 
@@ -189,8 +173,8 @@ def _sample(field: LikelihoodField, x: np.ndarray, y: np.ndarray):
 
 
 def _rotated(points: np.ndarray, theta: float):
-    c, s = math.cos(theta), math.sin(theta)
-    return c * points[:, 0] - s * points[:, 1], s * points[:, 0] + c * points[:, 1]
+    cos, sin = math.cos(theta), math.sin(theta)
+    return cos * points[:, 0] - sin * points[:, 1], sin * points[:, 0] + cos * points[:, 1]
 
 
 def match_quality(field: LikelihoodField, points: np.ndarray, T_map_robot, params: MatchParams) -> float:
@@ -210,18 +194,18 @@ def _normal_equations(
     Cauchy weights of ``scale`` (m)."""
     rx, ry = _rotated(points, pose[2])
     d, gx, gy = _sample(field, pose[0] + rx, pose[1] + ry)
-    w = params.point_sigma_m**-2 / (1.0 + (d / scale) ** 2)
+    weights = params.point_sigma_m**-2 / (1.0 + (d / scale) ** 2)
     J = np.empty((3, len(d)))  # rows: d/dx, d/dy, d/dtheta of each distance
     J[0], J[1], J[2] = gx, gy, gy * rx - gx * ry
-    Jw = J * w
+    Jw = J * weights
     return Jw @ J.T, Jw @ d
 
 
 def _information(sigma) -> np.ndarray:
-    sigma_xy, sigma_theta = (float(v) for v in sigma)
-    if not (sigma_xy > 0.0 and sigma_theta > 0.0):
+    sigma_xy_m, sigma_theta_rad = (float(v) for v in sigma)
+    if not (sigma_xy_m > 0.0 and sigma_theta_rad > 0.0):
         raise ValueError(f"prior_sigma must be two positive numbers (m, rad), got {sigma!r}")
-    return np.diag([sigma_xy**-2, sigma_xy**-2, sigma_theta**-2])
+    return np.diag([sigma_xy_m**-2, sigma_xy_m**-2, sigma_theta_rad**-2])
 
 
 def refine_pose(
@@ -262,13 +246,9 @@ def correlative_search(
     g = field.geometry
     prior = np.asarray(T_prior, float)
     n_xy = int(round(params.search_xy_m / g.resolution))
-    n_th = int(round(params.search_theta_rad / params.search_theta_step_rad))
-    thetas = prior[2] + np.arange(-n_th, n_th + 1) * params.search_theta_step_rad
-    c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
-    px = prior[0] + c * points[:, 0] - s * points[:, 1]  # [A, n]
-    py = prior[1] + s * points[:, 0] + c * points[:, 1]
-    col = np.floor((px - g.origin_x) / g.resolution).astype(np.int64) + 2 * n_xy
-    row = np.floor((py - g.origin_y) / g.resolution).astype(np.int64) + 2 * n_xy
+    rotated = rotated_scans(points, prior, params.search_theta_rad, params.search_theta_step_rad)
+    col = np.floor((rotated.x - g.origin_x) / g.resolution).astype(np.int64) + 2 * n_xy  # [A, n]
+    row = np.floor((rotated.y - g.origin_y) / g.resolution).astype(np.int64) + 2 * n_xy
     padded = np.pad(field.distance, 2 * n_xy, constant_values=np.float32(field.max_distance_m))
     width = padded.shape[1]
     # A base cell farther than n_xy from the grid sees only the outside whatever the shift.
@@ -281,7 +261,7 @@ def correlative_search(
     cost = values.sum(axis=1, dtype=np.float64)  # [A, S]
     a, k = np.unravel_index(int(np.argmin(cost)), cost.shape)
     dy, dx = shifts[k // len(shifts)], shifts[k % len(shifts)]
-    return np.array([prior[0] + dx * g.resolution, prior[1] + dy * g.resolution, wrap(thetas[a])])
+    return np.array([prior[0] + dx * g.resolution, prior[1] + dy * g.resolution, wrap(rotated.thetas[a])])
 
 
 def match_scan(
