@@ -28,17 +28,18 @@ from agent.core.slam.appendlog import AppendLog
 from agent.core.slam.step import SlamParams, SlamState, finished, slam_step
 from protocol.grid import GridGeometry, occupancy_int8
 from protocol.messages import LaserScan
+from protocol.params import Params, nested, non_negative
 
 
 @dataclass(frozen=True)
-class RobotParams:
-    slam: SlamParams = field(default_factory=SlamParams)
-    explore: ExploreParams = field(default_factory=ExploreParams)
-    peer_mask_radius_m: float = (
-        0.45  # beams ending this close to a sighted peer's centre are kept out of SLAM, m
-    )
-    drive: bool = True  # False: SLAM and merging only, the robot is driven from outside
-    # (a log replay, teleoperation) and commands are zero
+class RobotParams(Params):
+    slam: SlamParams = nested(SlamParams)
+    explore: ExploreParams = nested(ExploreParams)
+    # beams ending this close to a sighted peer are kept out of SLAM
+    peer_mask_radius_m: float = non_negative(0.45)
+    # False: SLAM and merging only, the robot is driven from outside (a log replay,
+    # teleoperation) and commands are zero
+    drive: bool = True
 
 
 @dataclass(frozen=True)

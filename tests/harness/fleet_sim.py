@@ -15,7 +15,7 @@ generators derived from it.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -23,6 +23,7 @@ from agent.core.meeting.coordinator import MeetingParams, cluster_view, meeting_
 from agent.core.meeting.radio_gate import RadioGate
 from agent.core.robot import RobotParams, agent_tick, finish_jobs, robot_init
 from protocol import codec
+from protocol.params import Params, fraction, nested
 from protocol.peer import Beacon
 from protocol.se2 import compose, inverse
 from worldsim.floorplan import FloorPlan
@@ -30,18 +31,11 @@ from worldsim.world import World, WorldParams
 
 
 @dataclass(frozen=True)
-class FleetSimParams:
-    """``meeting`` for every robot; ``extra_loss`` a per-packet loss probability applied to
-    every peer message after the radio gate (0..1)."""
-
-    meeting: MeetingParams = field(default_factory=MeetingParams)
-    robot: RobotParams = field(default_factory=RobotParams)
-    world: WorldParams = field(default_factory=WorldParams)
-    extra_loss: float = 0.0
-
-    def __post_init__(self):
-        if not 0.0 <= self.extra_loss <= 1.0:
-            raise ValueError(f"FleetSimParams.extra_loss must be in [0, 1], got {self.extra_loss}")
+class FleetSimParams(Params):
+    meeting: MeetingParams = nested(MeetingParams)  # every robot's meeting coordinator
+    robot: RobotParams = nested(RobotParams)  # every robot's SLAM and exploration
+    world: WorldParams = nested(WorldParams)
+    extra_loss: float = fraction(0.0)  # loss probability per peer message after the radio gate
 
 
 class FleetSim:

@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from typing import Iterable, Mapping
 
 from protocol.messages import MAX_ROBOTS
+from protocol.params import Params, non_negative
 from protocol.schema import ROBOT_ID_RE, ProtocolError
 from protocol.se2 import compose, inverse
 
@@ -295,9 +296,10 @@ class CycleError:
 
 
 @dataclass(frozen=True)
-class ConsistencyParams:
-    max_translation_m: float = 0.25  # m; a cycle residual beyond this is inconsistent
-    max_rotation_rad: float = math.radians(3)  # rad; a cycle residual beyond this is inconsistent
+class ConsistencyParams(Params):
+    max_translation_m: float = non_negative(0.25)  # m; a cycle residual beyond this is inconsistent
+    # rad; a cycle residual beyond this is inconsistent
+    max_rotation_rad: float = non_negative(math.radians(3))
 
 
 # ----------------------------------------------------------------------------- the CRDT

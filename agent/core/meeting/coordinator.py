@@ -19,7 +19,7 @@ Behaviour, per peer P (frames: mine ``a``, P's ``b``; transforms T_a_b map b int
 - Beacons every ``beacon_period_s``: my cluster state digest and map version (my SLAM
   grid's insertion count). Every message from P puts P in radio contact for
   ``contact_timeout_s``.
-- Meeting: P in contact, not in my cluster and (``meet_on_sighting``) seen by my detector
+- Meeting: P in contact, not in my cluster and (``meets_on_sighting``) seen by my detector
   within ``sighting_max_age_s``, once my map holds ``min_inserted_scans`` scans. Then, at
   most once per ``exchange_cooldown_s`` and never while the last one is in flight, a data
   exchange: my ``ExchangeBundle`` (map, latest scans
@@ -693,7 +693,7 @@ class _Step:
                 self.in_contact(peer)
                 and peer not in members
                 and not self.exchange_open(peer)
-                and (peer in seen or not self.p.meet_on_sighting)
+                and (peer in seen or not self.p.meets_on_sighting)
                 and peer in self.beacons
                 and self.beacons[peer].map_version >= self.p.min_inserted_scans
             ):
@@ -773,7 +773,7 @@ class _Step:
         for proposal in waiting:
             if t <= proposal.deadline and not self.request_verification(proposal):
                 self.awaiting.append(proposal)
-        keep_bundles = p.bundle_max_age_s + p.negotiation.timeout
+        keep_bundles = p.bundle_max_age_s + p.negotiation.timeout_s
         self.bundles = {k: v for k, v in self.bundles.items() if t - v.received_at <= keep_bundles}
         self.goals = {k: v for k, v in self.goals.items() if t - v[1] <= p.goal_max_age_s}
 

@@ -7,12 +7,12 @@ carries out the actions: ``VerifyRequest`` (verify the transform with your own m
 ``negotiator_verdict``), ``CommitEdge`` (add the edge to the cluster state,
 ``agent.core.meeting.cluster.add_edge``) and ``ProposalEnded`` (the outcome of a proposal of ours).
 
-Protocol, for proposal (proposer P, ``proposal_id``) with ``deadline`` = start + ``timeout``:
-1. P sends MergePropose, again after ``resend`` s (times ``backoff`` per send, at most
-   ``max_resend``) until a verdict arrives or the deadline passes (then: expired).
+Protocol, for proposal (proposer P, ``proposal_id``) with ``deadline`` = start + ``timeout_s``:
+1. P sends MergePropose, again after ``resend_s`` (times ``backoff`` per send, at most
+   ``max_resend_s``) until a verdict arrives or the deadline passes (then: expired).
 2. The verifier V asks its shell to verify, once; it answers with MergeVerdict and sends the
    same verdict again for every duplicate proposal. An accepting V also re-sends its verdict
-   on the resend schedule until MergeCommit arrives or ``deadline + grace`` passes.
+   on the resend schedule until MergeCommit arrives or ``deadline + grace_s`` passes.
 3. P commits when an accepting verdict arrives by the deadline: CommitEdge, then MergeCommit
    to V, and MergeCommit again for every further verdict. A rejecting verdict ends it.
 4. V commits the edge carried by MergeCommit for a proposal it accepted, once, after checking
@@ -21,13 +21,13 @@ Protocol, for proposal (proposer P, ``proposal_id``) with ``deadline`` = start +
 When each side adds the edge: P on the accepting verdict, V on MergeCommit. So V has the
 edge only if P has it. A link cut before P hears the verdict leaves both as they were (P
 expires, V stops re-sending); a cut after leaves P committed and V not yet: V gets the edge
-when contact returns before ``deadline + grace`` (its verdict re-sends draw MergeCommit) or
+when contact returns before ``deadline + grace_s`` (its verdict re-sends draw MergeCommit) or
 else from anti-entropy of the cluster state with any robot that has it. Both build the edge
 from the same content (``agent.core.meeting.cluster.MergeEdge``: canonical, hashed), so it is one edge.
 
 Crossing proposals (each robot proposes to the other): the robot lower in
 ``robot_order_key`` keeps its own and rejects the other's; the higher one drops its own
-(``superseded``) and verifies. Records are kept until ``deadline + grace + linger`` to answer
+(``superseded``) and verifies. Records are kept until ``deadline + grace_s + linger_s`` to answer
 late duplicates, then forgotten. Proposal ids must be unique per proposer: start ``next_id``
 from something unique per process start (e.g. the wall-clock ms).
 """
@@ -39,6 +39,7 @@ import math
 from dataclasses import dataclass, replace
 
 from agent.core.meeting.cluster import MergeEdge, MergeEvidence, robot_order_key
+from protocol.params import Params, at_least, non_negative, positive, require
 from protocol.peer import Edge, Evidence, MergeCommit, MergePropose, MergeVerdict
 from protocol.schema import ROBOT_ID_RE, ProtocolError
 
@@ -54,29 +55,21 @@ NO_EVIDENCE = Evidence(0.0, 0.0, 0, "none")  # in verdicts given without verifyi
 
 
 @dataclass(frozen=True)
-class NegotiationParams:
+class NegotiationParams(Params):
     """Timing of both roles, in s of sim time."""
 
-    resend: float = 1.0  # s before the first re-send of an unanswered message (> RTT + verify time)
-    backoff: float = 2.0  # factor on the re-send interval per send
-    max_resend: float = 4.0  # s, the re-send interval grows no further
-    timeout: float = 20.0  # s from proposing to the deadline, after which no verdict counts
-    grace: float = 2.0  # s after the deadline an accepting verifier still re-sends its verdict
-    linger: float = 30.0  # s after deadline + grace a finished record still answers duplicates
+    # s before the first re-send of an unanswered message (> RTT + verify time)
+    resend_s: float = positive(1.0)
+    backoff: float = at_least(2.0, 1.0)  # factor on the re-send interval per send
+    max_resend_s: float = positive(4.0)  # s, the re-send interval grows no further
+    timeout_s: float = positive(20.0)  # s from proposing to the deadline, after which no verdict counts
+    # s after the deadline an accepting verifier still re-sends its verdict
+    grace_s: float = non_negative(2.0)
+    # s after deadline + grace_s a finished record still answers duplicates
+    linger_s: float = non_negative(30.0)
 
-    def __post_init__(self):
-        for name in ("resend", "timeout"):
-            if not getattr(self, name) > 0.0:
-                raise ValueError(f"NegotiationParams.{name} must be > 0 s, got {getattr(self, name)}")
-        if self.backoff < 1.0:
-            raise ValueError(f"NegotiationParams.backoff must be >= 1, got {self.backoff}")
-        if self.max_resend < self.resend:
-            raise ValueError(
-                f"NegotiationParams.max_resend must be >= resend ({self.resend} s), got {self.max_resend}"
-            )
-        for name in ("grace", "linger"):
-            if not getattr(self, name) >= 0.0:
-                raise ValueError(f"NegotiationParams.{name} must be >= 0 s, got {getattr(self, name)}")
+    def check(self):
+        require(self.max_resend_s >= self.resend_s, "need max_resend_s >= resend_s")
 
 
 # ----------------------------------------------------------------------------- records, actions
@@ -103,8 +96,9 @@ class Verification:
     """A peer's proposal we verify, as received."""
 
     propose: MergePropose
-    status: str  # VERIFYING, ACCEPTED, LAPSED (accepted, no longer waiting),
-    # COMMITTED, REJECTED or EXPIRED (no verdict by the deadline)
+    # VERIFYING, ACCEPTED, LAPSED (accepted, no longer waiting), COMMITTED, REJECTED or
+    # EXPIRED (no verdict by the deadline)
+    status: str
     verdict: MergeVerdict | None  # our answer, once the shell decided
     sends: int  # MergeVerdict messages sent
     next_send: float  # sim s of the next re-send (accepted, not committed)
@@ -187,7 +181,7 @@ def _edge_of(p: MergePropose, stamp: float) -> MergeEdge:
 
 
 def _interval(sends: int, params: NegotiationParams) -> float:
-    return min(params.resend * params.backoff ** max(0, sends - 1), params.max_resend)
+    return min(params.resend_s * params.backoff ** max(0, sends - 1), params.max_resend_s)
 
 
 def _find(records: tuple, sender: str, proposal_id: int) -> int | None:
@@ -242,7 +236,9 @@ def propose(
     T = tuple(float(v) for v in T_a_b)
     if len(T) != 3 or not all(math.isfinite(v) for v in T):
         raise ValueError(f"propose: T_a_b must be 3 finite numbers, got {T_a_b!r}")
-    msg = MergePropose(neg.me, peer, neg.next_id, a, b, T, evidence_to_wire(evidence), t, t + params.timeout)
+    msg = MergePropose(
+        neg.me, peer, neg.next_id, a, b, T, evidence_to_wire(evidence), t, t + params.timeout_s
+    )
     _edge_of(msg, t)  # the cluster's edge rules, checked now
     p = Proposal(msg, PROPOSING, 1, t + _interval(1, params), None, None)
     return replace(neg, next_id=neg.next_id + 1, proposals=neg.proposals + (p,)), msg.proposal_id, (msg,)
@@ -396,11 +392,11 @@ def negotiator_receive(
 
 def negotiator_poll(neg: Negotiator, t: float, params: NegotiationParams) -> tuple[Negotiator, tuple, tuple]:
     """Time passes to ``t``: re-send due proposals and accepting verdicts, expire what passed
-    its deadline, forget records past ``deadline + grace + linger``."""
+    its deadline, forget records past ``deadline + grace_s + linger_s``."""
     out, actions, proposals, verifications = [], [], [], []
     for p in neg.proposals:
         deadline = p.propose.deadline
-        if t > deadline + params.grace + params.linger:
+        if t > deadline + params.grace_s + params.linger_s:
             continue
         if p.status == PROPOSING and t > deadline:
             p = replace(p, status=EXPIRED)
@@ -411,11 +407,11 @@ def negotiator_poll(neg: Negotiator, t: float, params: NegotiationParams) -> tup
         proposals.append(p)
     for v in neg.verifications:
         deadline = v.propose.deadline
-        if t > deadline + params.grace + params.linger:
+        if t > deadline + params.grace_s + params.linger_s:
             continue
         if v.status == VERIFYING and t > deadline:
             v = replace(v, status=EXPIRED)
-        elif v.status == ACCEPTED and t > deadline + params.grace:
+        elif v.status == ACCEPTED and t > deadline + params.grace_s:
             v = replace(v, status=LAPSED)
         elif v.status == ACCEPTED and t >= v.next_send:
             out.append(v.verdict)

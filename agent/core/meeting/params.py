@@ -5,8 +5,7 @@ Times are s of sim time (the world's clock, shared by all robots).
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 from agent.core.align.global_search import GlobalSearchParams
 from agent.core.align.strategies import BasicParams, ClusteredParams
@@ -14,102 +13,74 @@ from agent.core.meeting.cluster import ConsistencyParams
 from agent.core.meeting.negotiation import NegotiationParams
 from agent.core.meeting.peer_localization import PeerLocParams
 from agent.core.meeting.transfer import TransferParams
+from protocol.params import Params, at_least, default_of, nested, non_negative, one_of, positive, require
 
 MODES = ("single", "basic", "clustered", "global")
+RADIO_MEETING_MODES = ("basic", "global")  # modes that meet on radio contact alone, by default
+LASER_PERIOD_S = 0.1  # s between two scans
 
 
 @dataclass(frozen=True)
-class MeetingParams:
+class MeetingParams(Params):
     """``mode``: 'single' (no radio traffic at all, no merging), 'basic' (Birk and Carpin:
-    a merge search over the whole transform space at every data exchange) or 'clustered'
+    a merge search over the whole transform space at every data exchange), 'clustered'
     (the thesis: localize the peer first, search only the Gaussian gate around the meeting
-    point). ``alpha`` is the one gate knob: ``clustered.alpha`` is set from it."""
+    point) or 'global' (rotation hypotheses and correlation, judged on evidence). The gate's
+    one knob is ``clustered.alpha``."""
 
-    mode: str = "clustered"
-    alpha: float = 7.0  # gate std k = alpha * grid cell size (thesis Table 5.1)
-    beacon_period_s: float = 1.0  # s between two beacons of mine
-    meet_on_sighting: bool = True  # a meeting needs my detector to see the peer as well as
-    # my radio to hear its beacon (the thesis's "visible"
-    # status); False: a beacon alone is a meeting
-    sighting_max_age_s: float = 1.0  # s; a sighting this recent makes a heard peer "met"
-    contact_timeout_s: float = 3.0  # s; a peer heard within this is in radio contact
-    exchange_cooldown_s: float = 30.0  # s after a data exchange with a peer before the next one
-    min_inserted_scans: int = 30  # no exchange before my map and the peer's (its beacon
-    # tells) hold this many scan nodes (one per 0.2 m or
-    # 0.2 rad, so about 6 m of travel): too little to merge yet
-    bundle_max_age_s: float = 10.0  # s; an older bundle of a peer starts no merge attempt
-    scans_kept: int = 20  # my latest scans kept for bundles (2 s at 10 Hz)
-    scan_stride: int = 2  # a bundle carries every scan_stride-th of them, ending
-    # with the latest
-    sighting_history_s: float = 12.0  # s of my sightings (with my pose) kept to localize peers
-    stamp_tolerance_s: float = 0.04  # s; a sighting and a peer's scan this close in time are
-    # the same tick (the laser period is 0.1 s)
-    sync_interval_s: float = 1.0  # s; least time between two cluster states sent to a peer
-    map_share_period_s: float = 5.0  # s between map updates sent to each member in contact
-    full_rate_members: int = 4  # in a cluster with more members than this besides me,
-    # map shares and cluster syncs come proportionally less
-    # often: what each robot takes in (and fuses) per second
-    # stays bounded as the cluster grows
-    goal_max_age_s: float = 5.0  # s; a member's goal older than this is forgotten
-    transfer: TransferParams = field(default_factory=TransferParams)  # chunked transfers
-    negotiation: NegotiationParams = field(default_factory=NegotiationParams)  # propose/verify/commit
-    peerloc: PeerLocParams = field(default_factory=PeerLocParams)  # partial localization
-    basic: BasicParams = field(default_factory=BasicParams)  # 'basic' strategy
-    clustered: ClusteredParams = field(default_factory=ClusteredParams)  # 'clustered' strategy
-    global_search: GlobalSearchParams = field(default_factory=GlobalSearchParams)  # 'global' strategy
-    consistency: ConsistencyParams = field(default_factory=ConsistencyParams)  # cycle-closure limits
+    mode: str = one_of("clustered", MODES)
+    beacon_period_s: float = positive(1.0)  # s between two beacons of mine
+    # True: a meeting needs my detector to see the peer as well as my radio to hear its beacon
+    # (the thesis's "visible" status); False: a beacon alone is a meeting; None (the default):
+    # as the mode wants (``meets_on_sighting``)
+    meet_on_sighting: bool | None = None
+    sighting_max_age_s: float = positive(1.0)  # s; a sighting this recent makes a heard peer "met"
+    contact_timeout_s: float = positive(3.0)  # s; a peer heard within this is in radio contact
+    exchange_cooldown_s: float = non_negative(30.0)  # s after a data exchange with a peer before the next one
+    # no exchange before my map and the peer's (its beacon tells) hold this many scan nodes
+    # (one per 0.2 m or 0.2 rad, so about 6 m of travel): too little to merge yet
+    min_inserted_scans: int = at_least(30, 0)
+    bundle_max_age_s: float = positive(10.0)  # s; an older bundle of a peer starts no merge attempt
+    scans_kept: int = at_least(20, 1)  # my latest scans kept for bundles (2 s at 10 Hz)
+    scan_stride: int = at_least(2, 1)  # a bundle carries every scan_stride-th of them, ending with the latest
+    sighting_history_s: float = positive(12.0)  # s of my sightings (with my pose) kept to localize peers
+    # s; a sighting and a peer's scan this close in time are the same tick (the laser period is 0.1 s)
+    stamp_tolerance_s: float = positive(0.04)
+    sync_interval_s: float = non_negative(1.0)  # s; least time between two cluster states sent to a peer
+    map_share_period_s: float = positive(5.0)  # s between map updates sent to each member in contact
+    # in a cluster with more members than this besides me, map shares and cluster syncs come
+    # proportionally less often: what each robot takes in (and fuses) per second stays
+    # bounded as the cluster grows
+    full_rate_members: int = at_least(4, 1)
+    goal_max_age_s: float = positive(5.0)  # s; a member's goal older than this is forgotten
+    transfer: TransferParams = nested(TransferParams)  # chunked transfers
+    negotiation: NegotiationParams = nested(NegotiationParams)  # propose/verify/commit
+    peerloc: PeerLocParams = nested(PeerLocParams)  # partial localization
+    basic: BasicParams = nested(BasicParams)  # 'basic' strategy
+    clustered: ClusteredParams = nested(ClusteredParams)  # 'clustered' strategy, its gate's alpha
+    global_search: GlobalSearchParams = nested(GlobalSearchParams)  # 'global' strategy
+    consistency: ConsistencyParams = nested(ConsistencyParams)  # cycle-closure limits
 
-    def __post_init__(self):
-        if self.mode not in MODES:
-            raise ValueError(f"MeetingParams.mode must be one of {', '.join(MODES)}, got {self.mode!r}")
-        positive = (
-            "alpha",
-            "beacon_period_s",
-            "sighting_max_age_s",
-            "contact_timeout_s",
-            "bundle_max_age_s",
-            "sighting_history_s",
-            "stamp_tolerance_s",
-            "map_share_period_s",
-            "goal_max_age_s",
+    def check(self):
+        require(self.scan_stride <= self.scans_kept, "need scan_stride <= scans_kept")
+        require(
+            self.sighting_history_s >= self.scans_kept * LASER_PERIOD_S,
+            f"sighting_history_s ({self.sighting_history_s} s) must cover the {self.scans_kept} kept scans "
+            f"({LASER_PERIOD_S} s each)",
         )
-        for name in positive:
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0.0):
-                raise ValueError(f"MeetingParams.{name} must be a finite number > 0, got {value!r}")
-        for name in ("exchange_cooldown_s", "sync_interval_s"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0):
-                raise ValueError(f"MeetingParams.{name} must be a finite number >= 0, got {value!r}")
-        if not (isinstance(self.min_inserted_scans, int) and self.min_inserted_scans >= 0):
-            raise ValueError(
-                f"MeetingParams.min_inserted_scans must be an integer >= 0, got {self.min_inserted_scans!r}"
-            )
-        if not (isinstance(self.full_rate_members, int) and self.full_rate_members >= 1):
-            raise ValueError(
-                f"MeetingParams.full_rate_members must be an integer >= 1, got {self.full_rate_members!r}"
-            )
-        if not (
-            isinstance(self.scans_kept, int)
-            and isinstance(self.scan_stride, int)
-            and 1 <= self.scan_stride <= self.scans_kept
-        ):
-            raise ValueError(
-                f"MeetingParams: need integers 1 <= scan_stride <= scans_kept, got "
-                f"{self.scan_stride!r} and {self.scans_kept!r}"
-            )
-        if self.sighting_history_s < self.scans_kept * 0.1:
-            raise ValueError(
-                f"MeetingParams.sighting_history_s ({self.sighting_history_s} s) must cover "
-                f"the {self.scans_kept} kept scans (0.1 s each)"
-            )
-        if self.clustered.alpha != self.alpha:
-            object.__setattr__(self, "clustered", replace(self.clustered, alpha=float(self.alpha)))
+
+    @property
+    def meets_on_sighting(self) -> bool:
+        """Whether a meeting needs a sighting: ``meet_on_sighting`` if set, else as the mode
+        wants: 'clustered' meets on sight (the thesis's partial localization needs the peer's
+        range and bearing); 'basic' and 'global' meet on radio contact alone and search the
+        whole transform space at every data exchange."""
+        if self.meet_on_sighting is not None:
+            return self.meet_on_sighting
+        return self.mode not in RADIO_MEETING_MODES
 
 
-def params_for_mode(mode: str, alpha: float = 7.0) -> MeetingParams:
-    """The parameters a mode runs with: 'clustered' meets on sight (the thesis's partial
-    localization needs the peer's range and bearing); 'basic' and 'global' meet on radio
-    contact alone and search the whole transform space at every data exchange ('basic' as
-    Birk and Carpin do; 'global' by rotation hypotheses and correlation, judged on evidence)."""
-    return MeetingParams(mode=mode, alpha=alpha, meet_on_sighting=(mode not in ("basic", "global")))
+def params_for_mode(mode: str, alpha: float = default_of(ClusteredParams, "alpha")) -> MeetingParams:
+    """The parameters of ``mode`` with the clustered gate's ``alpha`` (the two knobs the
+    agent's command line sets)."""
+    return MeetingParams(mode=mode, clustered=replace(ClusteredParams(), alpha=float(alpha)))

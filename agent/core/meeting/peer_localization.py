@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -44,101 +44,54 @@ from agent.core.align.strategies import MeetingPrior
 from agent.core.slam.mapping import LogOddsGrid
 from agent.core.slam.matching.scan_matcher import LikelihoodField, MatchParams, refine_pose, scan_points
 from protocol.grid import FREE_BELOW, OCC_ABOVE, GridGeometry
+from protocol.params import Params, at_least, fraction, nested, non_negative, positive, within
 from protocol.se2 import between, compose, inverse, wrap
 
 _JITTER_REACH_M = 0.5  # room left for the roughening's drift beyond the prior and B's travel, m
 
 
 @dataclass(frozen=True)
-class PeerLocParams:
+class PeerLocParams(Params):
     """Partial-localization settings."""
 
-    n_particles: int = 600  # particles of the filter
-    beams_per_scan: int = 60  # endpoints weighted per scan (evenly subsampled)
-    min_range_m: float = 0.1  # shorter returns are self-hits and are ignored, m
-    range_sigma_m: float = 0.05  # std of the detector's range (worldsim PeerParams), m
-    bearing_sigma_rad: float = 0.02  # std of the detector's bearing (worldsim PeerParams), rad
-    prior_inflation: float = 1.5  # the prior's stds are the detector's times this
-    # (covers my own pose error too)
-    prior_min_sigma_xy_m: float = 0.03  # floor of the prior's range and lateral stds, m
-    observer_radius_m: float = 0.25  # my body, a circle this size; B's endpoints on it are hits, m
-    hit_sigma_m: float = 0.08  # std of an endpoint's distance to my nearest obstacle, m
-    outlier_probability: float = 0.1  # mixture weight of endpoints my map cannot explain
-    unmapped_likelihood: float = 0.25  # likelihood of an endpoint in unmapped space
-    # (a perfect hit has 1)
-    effective_beams: float = 20.0  # a scan weighs like this many independent endpoints
-    # (beams are correlated; tempers the weights)
-    motion_sigma_xy_per_m: float = 0.1  # std of the motion noise per m travelled, m/m
-    motion_sigma_theta_per_rad: float = 0.1  # heading noise per rad turned, rad/rad
-    motion_sigma_theta_per_m: float = 0.05  # heading noise per m travelled, rad/m
-    roughening_xy_m: float = 0.01  # position noise added every step (keeps diversity), m
-    roughening_theta_rad: float = 0.005  # heading noise added every step, rad
-    resample_below_fraction: float = 0.5  # resample when n_eff falls below this fraction of
-    # n_particles; a scan is weighed in tempered stages
-    # that keep n_eff at least this high
-    max_tempering_stages: int = 16  # most stages per scan (the last takes what is left)
-    mode_radius_m: float = 0.3  # particles this close to the heaviest one form the mode, m
-    mode_radius_rad: float = 0.2  # ... and this close in heading, rad
-    converged_xy_std_m: float = 0.15  # converged: position std (largest axis) below this, m
-    converged_theta_std_rad: float = math.radians(3.0)  # ... and heading std below this, rad
-    inlier_distance_m: float = 0.1  # a mapped endpoint this close to my obstacles agrees, m
-    min_quality: float = 0.75  # consistent: agreeing fraction of the mapped endpoints
-    min_mapped_fraction: float = 0.3  # consistent: at least this fraction of the endpoints
-    min_mapped_points: int = 20  # ... and this many fall in my mapped space
-    gate_sigmas: float = 3.0  # consistent: estimate within this many prior stds
-    # of the sighting (range, bearing; heading if seen)
-    min_prior_sigma_xy_m: float = 0.05  # floor of meeting_prior's position std, m
-    min_prior_sigma_theta_rad: float = 0.01  # floor of meeting_prior's heading std, rad
-    matching: MatchParams = field(default_factory=MatchParams)  # final refinement
-
-    def __post_init__(self):
-        if (
-            self.n_particles < 10
-            or self.beams_per_scan < 3
-            or self.min_mapped_points < 1
-            or self.max_tempering_stages < 1
-        ):
-            raise ValueError(
-                "PeerLocParams: need n_particles >= 10, beams_per_scan >= 3, "
-                "min_mapped_points >= 1, max_tempering_stages >= 1"
-            )
-        positive = (
-            "range_sigma_m",
-            "bearing_sigma_rad",
-            "prior_inflation",
-            "prior_min_sigma_xy_m",
-            "hit_sigma_m",
-            "unmapped_likelihood",
-            "effective_beams",
-            "mode_radius_m",
-            "mode_radius_rad",
-            "converged_xy_std_m",
-            "converged_theta_std_rad",
-            "inlier_distance_m",
-            "gate_sigmas",
-            "min_prior_sigma_xy_m",
-            "min_prior_sigma_theta_rad",
-        )
-        for name in positive:
-            if not getattr(self, name) > 0.0:
-                raise ValueError(f"PeerLocParams: {name} must be > 0")
-        non_negative = (
-            "min_range_m",
-            "observer_radius_m",
-            "motion_sigma_xy_per_m",
-            "motion_sigma_theta_per_rad",
-            "motion_sigma_theta_per_m",
-            "roughening_xy_m",
-            "roughening_theta_rad",
-        )
-        for name in non_negative:
-            if not getattr(self, name) >= 0.0:
-                raise ValueError(f"PeerLocParams: {name} must be >= 0")
-        for name in ("outlier_probability", "resample_below_fraction", "min_quality", "min_mapped_fraction"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"PeerLocParams: {name} must be in [0, 1]")
-        if not self.unmapped_likelihood <= 1.0:
-            raise ValueError("PeerLocParams: unmapped_likelihood must be in (0, 1]")
+    n_particles: int = at_least(600, 10)  # particles of the filter
+    beams_per_scan: int = at_least(60, 3)  # endpoints weighted per scan (evenly subsampled)
+    min_range_m: float = non_negative(0.1)  # shorter returns are self-hits and are ignored, m
+    range_sigma_m: float = positive(0.05)  # std of the detector's range (worldsim PeerParams), m
+    bearing_sigma_rad: float = positive(0.02)  # std of the detector's bearing (worldsim PeerParams), rad
+    # the prior's stds are the detector's times this (covers my own pose error too)
+    prior_inflation: float = positive(1.5)
+    prior_min_sigma_xy_m: float = positive(0.03)  # floor of the prior's range and lateral stds, m
+    # my body, a circle this size; B's endpoints on it are hits, m
+    observer_radius_m: float = non_negative(0.25)
+    hit_sigma_m: float = positive(0.08)  # std of an endpoint's distance to my nearest obstacle, m
+    outlier_probability: float = fraction(0.1)  # mixture weight of endpoints my map cannot explain
+    # likelihood of an endpoint in unmapped space (a perfect hit has 1)
+    unmapped_likelihood: float = within(0.25, 0.0, 1.0, lo_open=True)
+    # a scan weighs like this many independent endpoints (beams are correlated; tempers the weights)
+    effective_beams: float = positive(20.0)
+    motion_sigma_xy_per_m: float = non_negative(0.1)  # std of the motion noise per m travelled, m/m
+    motion_sigma_theta_per_rad: float = non_negative(0.1)  # heading noise per rad turned, rad/rad
+    motion_sigma_theta_per_m: float = non_negative(0.05)  # heading noise per m travelled, rad/m
+    roughening_xy_m: float = non_negative(0.01)  # position noise added every step (keeps diversity), m
+    roughening_theta_rad: float = non_negative(0.005)  # heading noise added every step, rad
+    # resample when n_eff falls below this fraction of n_particles; a scan is weighed in
+    # tempered stages that keep n_eff at least this high
+    resample_below_fraction: float = fraction(0.5)
+    max_tempering_stages: int = at_least(16, 1)  # most stages per scan (the last takes what is left)
+    mode_radius_m: float = positive(0.3)  # particles this close to the heaviest one form the mode, m
+    mode_radius_rad: float = positive(0.2)  # ... and this close in heading, rad
+    converged_xy_std_m: float = positive(0.15)  # converged: position std (largest axis) below this, m
+    converged_theta_std_rad: float = positive(math.radians(3.0))  # ... and heading std below this, rad
+    inlier_distance_m: float = positive(0.1)  # a mapped endpoint this close to my obstacles agrees, m
+    min_quality: float = fraction(0.75)  # consistent: agreeing fraction of the mapped endpoints
+    min_mapped_fraction: float = fraction(0.3)  # consistent: at least this fraction of the endpoints
+    min_mapped_points: int = at_least(20, 1)  # ... and this many fall in my mapped space
+    # consistent: estimate within this many prior stds of the sighting (range, bearing; heading if seen)
+    gate_sigmas: float = positive(3.0)
+    min_prior_sigma_xy_m: float = positive(0.05)  # floor of meeting_prior's position std, m
+    min_prior_sigma_theta_rad: float = positive(0.01)  # floor of meeting_prior's heading std, rad
+    matching: MatchParams = nested(MatchParams)  # final refinement
 
 
 def _check_pose(what: str, pose: np.ndarray) -> np.ndarray:

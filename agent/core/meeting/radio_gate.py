@@ -9,24 +9,19 @@ hears everything and draws nothing.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from protocol.messages import LinkEntry, LinkRow
+from protocol.params import Params, non_negative
 
 
 @dataclass(frozen=True)
-class RadioParams:
-    max_row_age_s: float = 1.0  # sim s; a link row older than this (receiver's clock) means no link
+class RadioParams(Params):
+    # sim s; a link row older than this (receiver's clock) means no link
+    max_row_age_s: float = non_negative(1.0)
     passthrough: bool = False  # True on real robots: no link table, every message is heard
-
-    def __post_init__(self):
-        if not (math.isfinite(self.max_row_age_s) and self.max_row_age_s >= 0.0):
-            raise ValueError(
-                f"RadioParams.max_row_age_s must be a finite number >= 0 s, got {self.max_row_age_s}"
-            )
 
 
 @dataclass(frozen=True)

@@ -11,12 +11,12 @@ Sender (``Sender``; ``Outbound`` holds all of a robot's outgoing transfers)
   it resets the backoff, and an unacknowledged chunk sent before (in send order) a chunk the
   ack reports held is presumed lost and sent again at once (the radio is FIFO: zenoh keeps
   a publisher's order, the radio layer only drops; reordering costs only duplicates).
-- With chunks in flight and no ack for the retransmission timeout (``rto``, times ``backoff``
-  per silent round, capped at ``max_rto``), all of them are presumed lost and the window
-  halves per silent round (down to one chunk): a cut link costs one chunk per ``max_rto``.
+- With chunks in flight and no ack for the retransmission timeout (``rto_s``, times ``backoff``
+  per silent round, capped at ``max_rto_s``), all of them are presumed lost and the window
+  halves per silent round (down to one chunk): a cut link costs one chunk per ``max_rto_s``.
 - When contact returns (the shell saw the peer's beacon) a silent sender sends an offer as a
   probe; the receiver answers with what it holds and sending resumes exactly there.
-- ``abandon_after`` s without hearing the receiver: abandoned (a ``TransferAbort`` is sent,
+- ``abandon_after_s`` without hearing the receiver: abandoned (a ``TransferAbort`` is sent,
   best effort). An abort from the receiver abandons too. ``delivered``: the receiver
   acknowledged every chunk. Abandoned means "not known to be delivered": if the receiver's
   final acks were all lost it may still have delivered (no protocol can rule that out).
@@ -26,9 +26,9 @@ Receiver (``Receiver``; ``Inbound`` holds all of a robot's incoming transfers)
   chunks whose crc32 matches, ignores duplicates, acks once per poll when anything arrived.
 - Delivers the payload exactly once, and only whole: every chunk held, the joined length is
   ``total_bytes`` and the sha256 is ``digest``. A mismatch aborts the transfer; nothing of it
-  is delivered. ``abandon_after`` s without a chunk: abandoned, its chunks dropped.
+  is delivered. ``abandon_after_s`` without a chunk: abandoned, its chunks dropped.
 - A finished transfer (delivered or abandoned) is remembered without its data for
-  ``linger`` >= ``abandon_after`` s: duplicates of a delivered one are acknowledged in full,
+  ``linger_s`` >= ``abandon_after_s``: duplicates of a delivered one are acknowledged in full,
   those of an abandoned one answered with an abort, and neither starts the transfer again
   (the sender gives up before the receiver forgets).
 - A transfer is identified by (sender, ``transfer_id``, ``digest``): an offer or chunk with a
@@ -47,6 +47,7 @@ import hashlib
 import zlib
 from dataclasses import dataclass, replace
 
+from protocol.params import Params, at_least, positive, require, within
 from protocol.peer import (
     KIND_RE,
     MAX_CHUNK_BYTES,
@@ -65,57 +66,30 @@ SACK_BITS = 8 * MAX_SACK_BYTES
 
 
 @dataclass(frozen=True)
-class TransferParams:
+class TransferParams(Params):
     """Tuning of both ends. Times in s of sim time, sizes in bytes."""
 
-    chunk_bytes: int = 8192  # payload bytes per chunk (<= protocol.peer.MAX_CHUNK_BYTES)
-    window: int = 16  # unacknowledged chunks in flight at most
-    rto: float = 0.5  # s without an ack before chunks in flight count as lost
-    backoff: float = 2.0  # factor on the timeout per round without an ack
-    max_rto: float = 2.0  # s, the timeout grows no further
-    abandon_after: float = 30.0  # s without hearing the peer before a transfer is dropped
-    linger: float = 60.0  # s a finished transfer is remembered (>= abandon_after + radio delay)
-    max_payload_bytes: int = 16 * 1024 * 1024  # larger incoming transfers are refused
-    max_chunks: int = 4096  # chunks of one incoming transfer, at most (work is O(count) per chunk)
-    max_incoming: int = 32  # incoming transfers in progress at once, at most
+    chunk_bytes: int = within(8192, 1, MAX_CHUNK_BYTES)  # payload bytes per chunk
+    window: int = within(16, 1, SACK_BITS)  # unacknowledged chunks in flight at most
+    rto_s: float = positive(0.5)  # s without an ack before chunks in flight count as lost
+    backoff: float = at_least(2.0, 1.0)  # factor on the timeout per round without an ack
+    max_rto_s: float = positive(2.0)  # s, the timeout grows no further
+    abandon_after_s: float = positive(30.0)  # s without hearing the peer before a transfer is dropped
+    # s a finished transfer is remembered (>= abandon_after_s + radio delay)
+    linger_s: float = positive(60.0)
+    max_payload_bytes: int = at_least(16 * 1024 * 1024, 0)  # larger incoming transfers are refused
+    # chunks of one incoming transfer, at most (work is O(count) per chunk)
+    max_chunks: int = at_least(4096, 1)
+    max_incoming: int = at_least(32, 1)  # incoming transfers in progress at once, at most
 
-    def __post_init__(self):
-        _require(
-            1 <= self.chunk_bytes <= MAX_CHUNK_BYTES,
-            f"TransferParams.chunk_bytes must be in [1, {MAX_CHUNK_BYTES}], got {self.chunk_bytes}",
-        )
-        _require(
-            1 <= self.window <= SACK_BITS,
-            f"TransferParams.window must be in [1, {SACK_BITS}] chunks, got {self.window}",
-        )
-        _require(
-            0.0 < self.rto <= self.max_rto,
-            f"TransferParams: need 0 < rto <= max_rto, got {self.rto} and {self.max_rto} s",
-        )
-        _require(self.backoff >= 1.0, f"TransferParams.backoff must be >= 1, got {self.backoff}")
-        _require(
-            self.abandon_after > self.max_rto,
-            f"TransferParams.abandon_after must exceed max_rto ({self.max_rto} s), got {self.abandon_after}",
-        )
-        _require(
-            self.linger >= self.abandon_after,
-            f"TransferParams.linger must be >= abandon_after ({self.abandon_after} s), got {self.linger}",
-        )
-        _require(
-            self.max_payload_bytes >= 0,
-            f"TransferParams.max_payload_bytes must be >= 0, got {self.max_payload_bytes}",
-        )
-        _require(self.max_chunks >= 1, f"TransferParams.max_chunks must be >= 1, got {self.max_chunks}")
-        _require(self.max_incoming >= 1, f"TransferParams.max_incoming must be >= 1, got {self.max_incoming}")
-
-
-def _require(ok: bool, message: str) -> None:
-    if not ok:
-        raise ValueError(message)
+    def check(self):
+        require(self.rto_s <= self.max_rto_s, "need rto_s <= max_rto_s")
+        require(self.abandon_after_s > self.max_rto_s, "need abandon_after_s > max_rto_s")
+        require(self.linger_s >= self.abandon_after_s, "need linger_s >= abandon_after_s")
 
 
 def _check_robot(robot: str, what: str) -> None:
-    _require(
+    require(
         isinstance(robot, str) and bool(ROBOT_ID_RE.match(robot)),
         f"{what}: robot id must match {ROBOT_ID_RE.pattern}, got {robot!r}",
     )
@@ -162,18 +136,18 @@ def sender_start(
     """A new transfer of ``payload`` (bytes); the first poll sends the offer and a window."""
     _check_robot(me, "sender_start me")
     _check_robot(peer, "sender_start peer")
-    _require(me != peer, f"sender_start: {me!r} cannot send to itself")
-    _require(
+    require(me != peer, f"sender_start: {me!r} cannot send to itself")
+    require(
         isinstance(kind, str) and bool(KIND_RE.match(kind)),
         f"sender_start kind must match {KIND_RE.pattern}, got {kind!r}",
     )
-    _require(isinstance(payload, bytes), f"sender_start payload must be bytes, got {type(payload).__name__}")
-    _require(
+    require(isinstance(payload, bytes), f"sender_start payload must be bytes, got {type(payload).__name__}")
+    require(
         isinstance(transfer_id, int) and transfer_id >= 0,
         f"sender_start transfer_id must be an integer >= 0, got {transfer_id!r}",
     )
     count = max(1, -(-len(payload) // params.chunk_bytes))
-    _require(
+    require(
         count <= MAX_CHUNKS, f"sender_start: {len(payload)} bytes need {count} chunks, more than {MAX_CHUNKS}"
     )
     return Sender(
@@ -189,7 +163,7 @@ def sender_start(
         send_order=(NEVER,) * count,
         lost=0,
         timeouts=0,
-        retransmit_at=t + params.rto,
+        retransmit_at=t + params.rto_s,
         last_heard=t,
         offer_due=True,
         status=SENDING,
@@ -217,7 +191,7 @@ def _abandon(s: Sender, reason: str) -> tuple[Sender, tuple]:
 
 
 def _timeout(timeouts: int, params: TransferParams) -> float:
-    return min(params.rto * params.backoff**timeouts, params.max_rto)
+    return min(params.rto_s * params.backoff**timeouts, params.max_rto_s)
 
 
 def sender_poll(s: Sender, t: float, params: TransferParams) -> tuple[Sender, tuple]:
@@ -227,8 +201,8 @@ def sender_poll(s: Sender, t: float, params: TransferParams) -> tuple[Sender, tu
     send (the offer first)."""
     if s.finished:
         return s, ()
-    if t - s.last_heard > params.abandon_after:
-        return _abandon(s, f"no answer from {s.peer} for {params.abandon_after:g} s")
+    if t - s.last_heard > params.abandon_after_s:
+        return _abandon(s, f"no answer from {s.peer} for {params.abandon_after_s:g} s")
     order, lost, timeouts, retransmit_at = list(s.send_order), s.lost, s.timeouts, s.retransmit_at
     unacked = [i for i in range(s.count) if not (s.acked >> i) & 1]
     in_flight = [i for i in unacked if order[i] != NEVER and not (lost >> i) & 1]
@@ -291,7 +265,7 @@ def sender_on_ack(s: Sender, ack: ChunkAck, t: float, params: TransferParams) ->
         acked=acked,
         lost=lost & ~acked,
         timeouts=0,
-        retransmit_at=t + params.rto,
+        retransmit_at=t + params.rto_s,
         last_heard=t,
         status=DELIVERED if done else SENDING,
     )
@@ -305,9 +279,9 @@ def sender_on_abort(s: Sender, abort: TransferAbort) -> Sender:
 
 
 def sender_on_contact(s: Sender, t: float, params: TransferParams) -> Sender:
-    """The peer is in range again (its beacon was heard): if it has been silent for ``rto``,
+    """The peer is in range again (its beacon was heard): if it has been silent for ``rto_s``,
     the next poll probes it with an offer so that sending resumes where the receiver is."""
-    if s.finished or t - s.last_heard < params.rto:
+    if s.finished or t - s.last_heard < params.rto_s:
         return s
     return replace(s, offer_due=True)
 
@@ -476,14 +450,14 @@ def inbound_receive(inbound: Inbound, msg, t: float, params: TransferParams) -> 
 
 def inbound_poll(inbound: Inbound, t: float, params: TransferParams) -> tuple[Inbound, tuple]:
     """Time passes to ``t``: one ack per transfer that heard something, abandon the silent
-    ones (with a best-effort abort), forget finished ones after ``linger``."""
+    ones (with a best-effort abort), forget finished ones after ``linger_s``."""
     kept, out = [], []
     for r in inbound.transfers:
-        if r.status == RECEIVING and t - r.last_heard > params.abandon_after:
-            reason = f"no chunk from {r.peer} for {params.abandon_after:g} s"
+        if r.status == RECEIVING and t - r.last_heard > params.abandon_after_s:
+            reason = f"no chunk from {r.peer} for {params.abandon_after_s:g} s"
             r = _finish(r, ABANDONED, reason, t)
             out.append(_abort_of(r, reason))
-        elif r.status != RECEIVING and t - r.finished_at > params.linger:
+        elif r.status != RECEIVING and t - r.finished_at > params.linger_s:
             continue
         if r.ack_due:
             if r.status != ABANDONED:

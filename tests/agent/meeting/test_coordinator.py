@@ -35,12 +35,14 @@ from agent.core.meeting.coordinator import (
 )
 from agent.core.meeting.member_maps import MemberMap, fused_layer, map_digest
 from agent.core.meeting.negotiation import edge_to_wire
+from agent.core.meeting.params import MODES, params_for_mode
 from agent.core.meeting.transfer import outbound_start
 from agent.core.robot import beam_angles, beams_off_peers
 from agent.core.slam.step import SlamParams, slam_step
 from protocol import codec
 from protocol.grid import OCC_ABOVE, GridGeometry
 from protocol.messages import LaserScan, PeerSighting
+from protocol.params import overlaid
 from protocol.peer import (
     Beacon,
     Chunk,
@@ -303,8 +305,15 @@ def test_no_exchange_without_a_sighting_when_meetings_need_one(recordings):
     assert {m.kind for _, m in radio_only.sent if isinstance(m, TransferOffer)} == {"probe"}
 
 
-def test_params_validate_and_alpha_drives_the_gate():
-    assert MeetingParams(alpha=3.0).clustered.alpha == 3.0
+def test_params_validate_and_the_mode_decides_how_peers_meet():
+    assert params_for_mode("clustered", 3.0).clustered.alpha == 3.0
+    meets = {mode: MeetingParams(mode=mode).meets_on_sighting for mode in MODES}
+    assert meets == {"single": True, "basic": False, "clustered": True, "global": False}
+    assert MeetingParams(mode="basic", meet_on_sighting=True).meets_on_sighting
+    assert not MeetingParams(meet_on_sighting=False).meets_on_sighting
+    # a params file saying only the mode gives what the mode's command line gives
+    for mode in MODES:
+        assert overlaid(MeetingParams(), {"mode": mode}) == params_for_mode(mode)
     for bad in (
         dict(mode="solo"),
         dict(beacon_period_s=0.0),

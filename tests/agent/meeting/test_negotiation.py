@@ -137,7 +137,7 @@ def schedule_count(span, params=NP):
     """Sends at 0 and after each re-send interval, within ``span`` s."""
     n, t = 1, 0.0
     while True:
-        t += min(params.resend * params.backoff ** (n - 1), params.max_resend)
+        t += min(params.resend_s * params.backoff ** (n - 1), params.max_resend_s)
         if t > span + 1e-9:
             return n
         n += 1
@@ -145,9 +145,9 @@ def schedule_count(span, params=NP):
 
 def check_bounds(f: Fleet):
     proposes = f.sent(MergePropose, "r1")
-    assert len(proposes) <= schedule_count(NP.timeout)
+    assert len(proposes) <= schedule_count(NP.timeout_s)
     verdicts = f.sent(MergeVerdict, "r2")
-    assert len(verdicts) <= len(proposes) + schedule_count(NP.timeout + NP.grace)
+    assert len(verdicts) <= len(proposes) + schedule_count(NP.timeout_s + NP.grace_s)
     assert len(f.sent(MergeCommit, "r1")) <= len(verdicts)
     assert len(f.of("r2", VerifyRequest)) <= 1
     assert all(len(f.of(r, CommitEdge)) <= 1 for r in f.neg)
@@ -158,7 +158,7 @@ def test_lossy_negotiation_commits_the_same_edge_on_both_sides(loss):
     for seed in range(25):
         f = Fleet(loss, seed)
         pid = f.propose("r1", "r2")
-        f.run(NP.timeout + NP.grace + 1.0)
+        f.run(NP.timeout_s + NP.grace_s + 1.0)
         (c1,), (c2,) = f.of("r1", CommitEdge), f.of("r2", CommitEdge)
         assert c1.edge == c2.edge and c1.edge.edge_id == c2.edge.edge_id
         assert f.state["r1"] == f.state["r2"]
@@ -171,14 +171,14 @@ def test_lossy_negotiation_commits_the_same_edge_on_both_sides(loss):
     if loss == 0.0:  # a prompt radio and verifier: one message each
         f = Fleet(0.0, 0, max_delay=0.0, verify_delay=0.1)
         f.propose("r1", "r2")
-        f.run(NP.timeout + NP.grace + 1.0)
+        f.run(NP.timeout_s + NP.grace_s + 1.0)
         assert len(f.sent(MergePropose)) == len(f.sent(MergeVerdict)) == len(f.sent(MergeCommit)) == 1
 
 
 def test_heavy_loss_never_half_merges_after_anti_entropy():
     outcomes = set()
     for seed in range(40):
-        f = Fleet(0.6, seed, max_delay=0.5, params=replace(NP, timeout=4.0, grace=1.0))
+        f = Fleet(0.6, seed, max_delay=0.5, params=replace(NP, timeout_s=4.0, grace_s=1.0))
         f.propose("r1", "r2")
         f.run(8.0)
         has = {r: bool(f.state[r].edges) for r in f.neg}
@@ -218,7 +218,7 @@ def test_cut_between_verdict_and_commit_converges_by_anti_entropy():
     f = Fleet(0.0, 0)
     f.radio.cut = lambda t: f.sent(MergeCommit) != []  # every MergeCommit is lost, for good
     f.propose("r1", "r2")
-    f.run(NP.timeout + NP.grace + 1.0)
+    f.run(NP.timeout_s + NP.grace_s + 1.0)
     assert f.of("r1", CommitEdge) and not f.of("r2", CommitEdge)
     assert f.neg["r2"].verifications[0].status == LAPSED  # stopped waiting; nothing half-applied
     assert not busy_with(f.neg["r2"], "r1")
@@ -237,7 +237,7 @@ def test_cut_between_verdict_and_commit_heals_by_retry_when_contact_returns():
 
     f.radio.cut = cut
     f.propose("r1", "r2")
-    f.run(NP.timeout + NP.grace + 1.0)
+    f.run(NP.timeout_s + NP.grace_s + 1.0)
     (c1,), (c2,) = f.of("r1", CommitEdge), f.of("r2", CommitEdge)
     assert c1.edge == c2.edge and f.state["r1"] == f.state["r2"]
     check_bounds(f)
@@ -247,7 +247,7 @@ def test_cut_before_the_verdict_arrives_leaves_both_as_they_were():
     f = Fleet(0.0, 0)
     f.radio.cut = lambda t: f.sent(MergeVerdict) != []  # the verdict and all after it are lost
     f.propose("r1", "r2")
-    f.run(NP.timeout + NP.grace + 1.0)
+    f.run(NP.timeout_s + NP.grace_s + 1.0)
     assert f.of("r1", CommitEdge) == [] and f.of("r2", CommitEdge) == []
     assert f.of("r1", ProposalEnded)[0].status == EXPIRED
     assert f.neg["r2"].verifications[0].status == LAPSED
@@ -294,7 +294,7 @@ def test_crossing_proposals_commit_one_edge_the_lower_ids():
         f = Fleet(0.3, seed)
         f.propose("r1", "r2")
         f.propose("r2", "r1", T=(-2.0, 1.0, -0.4))
-        f.run(NP.timeout + NP.grace + 1.0)
+        f.run(NP.timeout_s + NP.grace_s + 1.0)
         (c1,), (c2,) = f.of("r1", CommitEdge), f.of("r2", CommitEdge)
         assert c1.edge == c2.edge and c1.edge.evidence == EV_1  # r1's proposal won
         (ended2,) = f.of("r2", ProposalEnded)
@@ -337,7 +337,7 @@ def test_records_are_forgotten_and_misuse_is_refused():
     assert busy_with(f.neg["r1"], "r2") and busy_with(f.neg["r2"], "r1")
     with pytest.raises(ValueError, match="in progress"):
         propose(f.neg["r1"], "r1", "r2", T_12, EV_1, f.t, NP)
-    f.run(NP.timeout + NP.grace + NP.linger + 1.0)
+    f.run(NP.timeout_s + NP.grace_s + NP.linger_s + 1.0)
     assert f.neg["r1"].proposals == () and f.neg["r2"].verifications == ()
     with pytest.raises(ValueError, match="must be an end"):
         propose(f.neg["r1"], "r2", "r3", T_12, EV_1, 0.0, NP)
@@ -345,8 +345,8 @@ def test_records_are_forgotten_and_misuse_is_refused():
         propose(f.neg["r1"], "r1", "r2", (0.0, float("nan"), 0.0), EV_1, 0.0, NP)
     with pytest.raises(ProtocolError, match="addressee"):
         negotiator_receive(f.neg["r1"], f.sent(MergePropose)[0], 0.0, NP)
-    with pytest.raises(ValueError, match="max_resend"):
-        NegotiationParams(resend=5.0, max_resend=1.0)
+    with pytest.raises(ValueError, match="max_resend_s"):
+        NegotiationParams(resend_s=5.0, max_resend_s=1.0)
 
 
 def test_edge_wire_form_round_trips_to_the_same_cluster_edge():

@@ -129,8 +129,8 @@ def chunk_sends(result, lo=-np.inf, hi=np.inf):
 
 def silent_budget(duration):
     """Chunks a sender may send into a dead link for ``duration`` s: the window in flight, the
-    halving windows of the timeout rounds (their sum is below a window), then one per max_rto."""
-    return 2 * P.window + duration / P.max_rto + 1
+    halving windows of the timeout rounds (their sum is below a window), then one per max_rto_s."""
+    return 2 * P.window + duration / P.max_rto_s + 1
 
 
 def payload_of(n, seed=1):
@@ -165,7 +165,7 @@ def test_many_seeds_never_deliver_anything_but_the_payload():
             dup=0.3,
             max_delay=0.5,
             until=40.0,
-            params=replace(P, abandon_after=5.0, linger=10.0),
+            params=replace(P, abandon_after_s=5.0, linger_s=10.0),
         )
         assert all(d.payload == payload for d in r["delivered"]) and len(r["delivered"]) <= 1
         s = r["finished"][0] if r["finished"] else None
@@ -178,7 +178,7 @@ def test_many_seeds_never_deliver_anything_but_the_payload():
 def test_cut_link_resumes_where_it_was():
     payload = payload_of(1_000_000)  # 123 chunks, about a second at this rate
     count = -(-len(payload) // P.chunk_bytes)
-    cut_from, cut_to = 0.3, 20.3  # shorter than abandon_after
+    cut_from, cut_to = 0.3, 20.3  # shorter than abandon_after_s
     seen = {}
 
     def after(t, out, inb):
@@ -218,12 +218,12 @@ def test_cut_for_good_abandons_cleanly_on_both_sides():
     assert r["delivered"] == []
     (s,) = r["finished"]
     assert s.status == ABANDONED and "no answer" in s.reason
-    assert cut_from + P.abandon_after - 1 <= r["t"] <= cut_from + P.abandon_after + P.linger + 1
+    assert cut_from + P.abandon_after_s - 1 <= r["t"] <= cut_from + P.abandon_after_s + P.linger_s + 1
     assert r["out"].transfers == () and r["inb"].transfers == ()  # both forgot
     rx_abandoned = [t for t, xs in states if xs and xs[0].status == ABANDONED]
-    assert rx_abandoned and rx_abandoned[0] <= cut_from + P.abandon_after + 2 * DT
+    assert rx_abandoned and rx_abandoned[0] <= cut_from + P.abandon_after_s + 2 * DT
     assert all(x.chunks == () for t, xs in states if t >= rx_abandoned[0] for x in xs)
-    assert len(chunk_sends(r, cut_from)) <= silent_budget(P.abandon_after)
+    assert len(chunk_sends(r, cut_from)) <= silent_budget(P.abandon_after_s)
     aborts = [m for t, m in r["a_to_b"] + r["b_to_a"] if isinstance(m, TransferAbort)]
     assert {m.by_receiver for m in aborts} == {True, False} and len(aborts) == 2
 
@@ -276,7 +276,7 @@ def test_replayed_chunks_after_delivery_are_acked_not_delivered_again():
     (ack,) = acks
     s = sender_on_ack(s, ack, 0.35, P)
     assert s.status == DELIVERED
-    inb, _ = inbound_poll(inb, 0.3 + P.linger + 1.0, P)
+    inb, _ = inbound_poll(inb, 0.3 + P.linger_s + 1.0, P)
     assert inb.transfers == ()
 
 
@@ -367,8 +367,8 @@ def test_messages_to_another_robot_and_bad_params_are_rejected():
     _, msgs = sender_poll(s, 0.0, P)
     with pytest.raises(ProtocolError, match="addressee"):
         inbound_receive(Inbound("r3"), msgs[1], 0.0, P)
-    with pytest.raises(ValueError, match="linger"):
-        TransferParams(linger=1.0)
+    with pytest.raises(ValueError, match="linger_s"):
+        TransferParams(linger_s=1.0)
     with pytest.raises(ValueError, match="chunk_bytes"):
         TransferParams(chunk_bytes=10**6)
     with pytest.raises(ValueError, match="itself"):
