@@ -151,7 +151,7 @@ def agent_tick(
     radio since the last scan. Returns (robot, meeting, v m/s, w rad/s, outgoing messages,
     merge jobs, merge events)."""
     explore_map = None
-    if robot.slam is not None and meeting.layer is not None:
+    if robot.slam is not None and meeting.sharing.layer is not None:
         meeting, explore_map = fused_map(meeting, robot.slam)
     robot, v, w = robot_step(
         robot,

@@ -16,13 +16,16 @@ of it, the params and a seeded generator (safe to run in another thread or proce
 - ``verify`` (the addressee of a proposal): the strategy's verdict on the proposed
   transform, from my current map and the proposer's map of its bundle, no search.
 
+The coordinator issues jobs with ``new_job`` and keeps them in its ``JobBook`` until their
+results come back (``meeting_job_done``); a result of a job it does not hold is ignored.
+
 Frames: ``a`` is my map frame, ``b`` the peer's; ``T_a_b`` maps the peer's map into mine.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -30,10 +33,11 @@ from agent.core.align.strategies import STRATEGIES, MeetingPrior, MergeDecision
 from agent.core.meeting.cluster import MergeEvidence as EdgeEvidence
 from agent.core.meeting.params import MeetingParams
 from agent.core.meeting.peer_localization import PeerFix, localize_peer, meeting_prior
+from agent.core.meeting.step import Group, Step
 from agent.core.slam.mapping import LogOddsGrid
 from agent.core.slam.matching.scan_matcher import LikelihoodField
 from protocol.grid import GridGeometry
-from protocol.peer import MergePropose
+from protocol.peer import ExchangeBundle, MergePropose
 
 PROPOSE, LOCALIZE, VERIFY = "propose", "localize", "verify"
 
@@ -94,6 +98,44 @@ class JobResult:
     @property
     def localized(self) -> bool:
         return self.fix is None or self.fix.usable
+
+
+@dataclass(frozen=True, eq=False)
+class JobBook(Group):
+    """The jobs I issued whose results I wait for."""
+
+    in_flight: dict = field(default_factory=dict)  # job id -> (kind, peer)
+    next_id: int = 0
+
+
+def new_job(step: Step, kind: str, peer: str, bundle: ExchangeBundle | None, **inputs) -> None:
+    """Issue a job about ``peer`` on my map and ``bundle``'s (a localize job has no map of the
+    peer: one unknown cell stands in); ``inputs`` are the kind's fields of ``MergeJob``."""
+    my_map, my_geometry = step.my_map()
+    if bundle is None:
+        peer_map = np.full((1, 1), -1, np.int8)
+        peer_geometry = GridGeometry(my_geometry.resolution, 0.0, 0.0, 1, 1)
+    else:
+        peer_map = bundle.occupancy
+        peer_geometry = GridGeometry(
+            bundle.resolution, bundle.origin[0], bundle.origin[1], *bundle.occupancy.shape
+        )
+    book = step.jobs
+    job = MergeJob(
+        job_id=book.next_id,
+        kind=kind,
+        me=step.me,
+        peer=peer,
+        strategy=step.params.mode,
+        my_map=my_map,
+        my_geometry=my_geometry,
+        peer_map=peer_map,
+        peer_geometry=peer_geometry,
+        **inputs,
+    )
+    book.in_flight[job.job_id] = (kind, peer)
+    book.next_id += 1
+    step.new_jobs.append(job)
 
 
 def edge_evidence(decision: MergeDecision | None, strategy: str, resolution_m: float) -> EdgeEvidence:

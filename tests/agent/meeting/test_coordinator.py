@@ -227,7 +227,7 @@ def test_after_the_merge_maps_are_shared_and_fused_and_goals_avoided(recordings)
     pair = Pair(recordings)
     pair.run()
     s1, s2 = pair.states["r1"], pair.states["r2"]
-    assert set(s1.member_maps) == {"r2"} and set(s2.member_maps) == {"r1"}
+    assert set(s1.sharing.member_maps) == {"r2"} and set(s2.sharing.member_maps) == {"r1"}
     _, slam1, _ = recordings["r1"][-1]
     kept, (fused, g) = fused_map(s1, slam1)
     assert fused_map(kept, slam1)[1][0] is fused  # reused while nothing changed
@@ -236,7 +236,7 @@ def test_after_the_merge_maps_are_shared_and_fused_and_goals_avoided(recordings)
     assert np.count_nonzero(fused) > np.count_nonzero(own.logodds)  # r2's map adds cells
     # r2's walls are in the fused map where the cluster transform puts them, and that is
     # on the true walls
-    m2 = s1.member_maps["r2"]
+    m2 = s1.sharing.member_maps["r2"]
     occupied = np.argwhere(m2.occupancy >= 65)
     points_b = m2.geometry.center_of(occupied[:, 0], occupied[:, 1])
     T_r1_r2 = np.array(cluster_view(s2, "r2")[2])
@@ -373,7 +373,7 @@ def test_a_big_cluster_shares_maps_and_syncs_proportionally_less_often(recording
             s, t=t, slam=slam, scan=replace(scan, stamp=t), heard=heard, params=PARAMS
         )
         synced += [t for m in out if isinstance(m, ClusterSync) and m.addressee == "r99"]
-        share_due.append(s.next_share_at)
+        share_due.append(s.sharing.next_share_at)
     assert len(synced) >= 2 and min(np.diff(synced)) >= 2 * PARAMS.sync_interval_s - 1e-9
     assert share_due[0] == pytest.approx(1.0 + 2 * PARAMS.map_share_period_s)
 
@@ -427,7 +427,7 @@ def test_malformed_deliveries_and_messages_are_counted_and_dropped(recordings):
     scan, slam, _ = recordings["r2"][20]
     s = meeting_init("r2", PARAMS, 0)
     s = deliver(s, "r1", "exchange", b"\x93not a bundle", slam, scan)
-    assert s.bad_messages == 1 and not s.bundles
+    assert s.bad_messages == 1 and not s.exchanges.bundles
     s = deliver(s, "r1", "weird", codec.encode(Beacon("r1", 1.0, "ab", 1)), slam, scan, t=3.6)
     assert s.bad_messages == 2
     # a bundle claiming another sender, and a shared map from a non-member (ignored, not bad)
@@ -436,10 +436,10 @@ def test_malformed_deliveries_and_messages_are_counted_and_dropped(recordings):
     s1, _, _, _ = meeting_step(s1, t=scan1.stamp, slam=slam1, scan=scan1, params=PARAMS)
     bundle = exchange_bundle(s1, slam1, "r2", scan1.stamp, PARAMS)
     s = deliver(s, "r9", "exchange", codec.encode(bundle), slam, scan, t=3.7)
-    assert s.bad_messages == 3 and not s.bundles
+    assert s.bad_messages == 3 and not s.exchanges.bundles
     shared = SharedMap("r1", "r2", 3.0, 4, 0.05, (0.0, 0.0), np.zeros((3, 3), np.int8))
     s = deliver(s, "r1", "map", codec.encode(shared), slam, scan, t=3.8)
-    assert s.bad_messages == 3 and not s.member_maps
+    assert s.bad_messages == 3 and not s.sharing.member_maps
     # single messages that break the rules: an edge the cluster refuses, a message for
     # someone else, a bundle outside a transfer; and a commit of a proposal never made
     # (not an error: it is ignored, anti-entropy would bring a real edge)
@@ -468,7 +468,7 @@ def test_chunks_of_garbage_never_reach_the_coordinator_as_a_bundle(recordings):
     digest = bytes(32)
     chunk = Chunk("r1", "r2", 1, "exchange", 0, 1, 4, digest, 0, b"abcd")  # crc 0 is wrong
     s, _, _, _ = meeting_step(s, t=3.6, slam=slam, scan=scan, heard=(chunk,), params=PARAMS)
-    assert s.bad_messages == 1 and not s.bundles
+    assert s.bad_messages == 1 and not s.exchanges.bundles
 
 
 def test_a_stale_or_foreign_job_result_changes_nothing(recordings):
@@ -525,7 +525,7 @@ def test_fused_layer_resamples_only_the_members_that_changed():
 
 def test_set_goal_validates():
     s = meeting_init("r1", PARAMS, 0)
-    assert set_goal(s, (1, 2)).my_goal == (1.0, 2.0) and set_goal(s, None).my_goal is None
+    assert set_goal(s, (1, 2)).sharing.my_goal == (1.0, 2.0) and set_goal(s, None).sharing.my_goal is None
     with pytest.raises(ValueError, match="set_goal"):
         set_goal(s, (1.0, math.nan))
     assert avoid_goals(s) == ()

@@ -68,9 +68,9 @@ def test_two_robots_merge_with_the_true_transform_and_agree():
     assert sim.meetings["r1"].cluster == sim.meetings["r2"].cluster
     # both hold the other's latest map, and explore on the fused one
     for me, other in (("r1", "r2"), ("r2", "r1")):
-        held = sim.meetings[me].member_maps[other]
+        held = sim.meetings[me].sharing.member_maps[other]
         assert held.version == sim.robots[other].slam.inserted
-        assert sim.meetings[me].layer is not None
+        assert sim.meetings[me].sharing.layer is not None
     assert all(m.bad_messages == 0 for m in sim.meetings.values())
     assert sim.meetings["r1"].data_exchanges == len(events(sim, "exchange")) >= 1
 

@@ -1,0 +1,135 @@
+"""How the two ends of a meeting agree on an edge (``negotiation``: propose, verify,
+commit), as it changes my state.
+
+- An accepted search result becomes a proposal (``negotiation.propose``, a = me, b = P); a
+  ``VerifyRequest`` becomes a ``verify`` job (``exchange.verify_when_here``); an accepting
+  verdict also needs the new edge to close every cycle it makes in my cluster state.
+- ``CommitEdge`` adds the edge after the same cycle check (a refused edge is reported; it
+  may still come back by anti-entropy, where ``cluster.inconsistent_cycles`` shows it). A
+  commit seeds the new member's map from its bundle and shares mine at once.
+"""
+
+from __future__ import annotations
+
+import math
+
+from agent.core.meeting.cluster import ClusterState, MergeEdge, add_edge, closure_error
+from agent.core.meeting.exchange import verify_when_here
+from agent.core.meeting.jobs import JobResult, MergeJob, edge_evidence
+from agent.core.meeting.negotiation import (
+    COMMITTED,
+    CommitEdge,
+    ProposalEnded,
+    VerifyRequest,
+    busy_with,
+    evidence_from_wire,
+    negotiator_verdict,
+    propose,
+)
+from agent.core.meeting.params import MeetingParams
+from agent.core.meeting.sharing import store_member_map
+from agent.core.meeting.step import Step
+
+
+def cycle_failure(cluster: ClusterState, edge: MergeEdge, params: MeetingParams) -> str | None:
+    """Why committing ``edge`` would break a cycle of ``cluster``, or None if it closes them."""
+    closure = closure_error(cluster, edge)
+    limits = params.consistency
+    if closure is None or (
+        closure.translation_m <= limits.max_translation_m and closure.rotation_rad <= limits.max_rotation_rad
+    ):
+        return None
+    return (
+        f"cycle does not close: {closure.translation_m:.2f} m, {math.degrees(closure.rotation_rad):.1f} deg "
+        f"over {len(closure.cycle)} edges"
+    )
+
+
+def carry_out(step: Step, actions) -> None:
+    """The negotiator's actions: verify, commit, or report a proposal that failed."""
+    for action in actions:
+        if isinstance(action, VerifyRequest):
+            verify_when_here(step, action.propose)
+        elif isinstance(action, CommitEdge):
+            commit(step, action.edge)
+        elif isinstance(action, ProposalEnded) and action.status != COMMITTED:
+            step.event("rejected", action.peer, reason=f"proposal {action.status}: {action.reason}")
+
+
+def commit(step: Step, edge: MergeEdge) -> None:
+    if edge in step.cluster.edges:
+        return
+    peer = edge.b if edge.a == step.me else edge.a
+    failure = cycle_failure(step.cluster, edge, step.params)
+    if failure is not None:
+        step.event("rejected", peer, edge.T_from(step.me), edge.evidence.omega, f"commit refused: {failure}")
+        return
+    step.cluster = add_edge(step.cluster, edge)
+    if any(p.edge is not None and p.edge.edge_id == edge.edge_id for p in step.negotiator.proposals):
+        step.event("committed", peer, edge.T_from(step.me), edge.evidence.omega, f"edge {edge.edge_id}")
+    held = step.exchanges.bundles.get(peer)
+    if held is not None:
+        bundle = held.bundle
+        store_member_map(step, peer, bundle.map_version, bundle.occupancy, bundle.resolution, bundle.origin)
+    step.sharing.next_share_at = step.t  # share my map with the new member at once
+
+
+def propose_found(step: Step, job: MergeJob, result: JobResult) -> None:
+    """The result of my ``propose`` job: report the attempt and, if accepted and nothing
+    stands in the way, propose the edge."""
+    peer, decision = job.peer, result.decision
+    if decision is None:
+        step.event("rejected", peer, reason=result.reason)
+        return
+    evidence = edge_evidence(decision, job.strategy, job.my_geometry.resolution)
+    omega = evidence.omega
+    step.event("attempt", peer, decision.T_a_b, omega, result.reason)
+    if not result.accepted:
+        step.event("rejected", peer, decision.T_a_b, omega, result.reason)
+    elif peer in step.members():
+        step.event("rejected", peer, decision.T_a_b, omega, f"{peer} joined my cluster meanwhile")
+    elif busy_with(step.negotiator, peer):
+        step.event("rejected", peer, decision.T_a_b, omega, f"a negotiation with {peer} is in progress")
+    else:
+        T_a_b = tuple(float(v) for v in decision.T_a_b)
+        step.negotiator, _, out = propose(
+            step.negotiator, step.me, peer, T_a_b, evidence, step.t, step.params.negotiation
+        )
+        step.outgoing.extend(out)
+        step.event("accepted", peer, decision.T_a_b, omega, result.reason)
+
+
+def verdict(step: Step, job: MergeJob, result: JobResult) -> None:
+    """The result of my ``verify`` job: my verdict on the proposal, refused if the edge would
+    break a cycle of my cluster state."""
+    proposal = job.proposal
+    evidence = edge_evidence(result.decision, job.strategy, job.my_geometry.resolution)
+    accept, reason = result.accepted, result.reason
+    if accept:
+        candidate = MergeEdge(
+            proposal.a,
+            proposal.b,
+            proposal.T_a_b,
+            evidence_from_wire(proposal.evidence),
+            step.t,
+            {proposal.a, proposal.b},
+        )
+        failure = cycle_failure(step.cluster, candidate, step.params)
+        if failure is not None:
+            accept, reason = False, failure
+    if not accept and not reason.startswith("rejected"):
+        reason = f"rejected: {reason}"
+    step.negotiator, out, _ = negotiator_verdict(
+        step.negotiator,
+        proposal.sender,
+        proposal.proposal_id,
+        accept,
+        reason[:160],
+        evidence,
+        step.t,
+        step.params.negotiation,
+    )
+    step.outgoing.extend(out)
+    if not out:
+        reason += " (not sent: the proposal is past its deadline)"
+    step.event("verified", job.peer, job.T_a_b, evidence.omega, reason)
