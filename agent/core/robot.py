@@ -11,6 +11,7 @@ fleet of the tests): pure.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import NamedTuple
 
 import numpy as np
 
@@ -99,7 +100,7 @@ def robot_step(
     if not params.drive:
         return replace(state, explorer_status="driven"), 0.0, 0.0
     logodds, geometry = (slam.grid.logodds, slam.grid.geometry) if explore_map is None else explore_map
-    explorer, v, w, status = explore_step(
+    explorer, v_mps, w_radps, status = explore_step(
         state.explorer,
         logodds,
         geometry,
@@ -111,7 +112,7 @@ def robot_step(
         params.explore,
         avoid_goals,
     )
-    return replace(state, explorer=explorer, explorer_status=status), v, w
+    return replace(state, explorer=explorer, explorer_status=status), v_mps, w_radps
 
 
 def robot_finished(state: RobotState, params: RobotParams) -> RobotState:
@@ -134,8 +135,31 @@ def robot_map(state: RobotState) -> tuple[np.ndarray, GridGeometry]:
     """The map as ROS int8 occupancy and its geometry (map frame); 1 unknown cell before any scan."""
     if state.slam is None:
         return np.full((1, 1), -1, np.int8), GridGeometry(0.05, 0.0, 0.0, 1, 1)
-    g = state.slam.grid
-    return occupancy_int8(g.logodds), g.geometry
+    grid = state.slam.grid
+    return occupancy_int8(grid.logodds), grid.geometry
+
+
+class AgentTick(NamedTuple):
+    """What ``agent_tick`` gives: the next robot and meeting states, the velocity command
+    (``v_mps`` m/s, ``w_radps`` rad/s), the peer messages to send, the merge jobs to run and
+    the merge events."""
+
+    robot: RobotState
+    meeting: MeetingState
+    v_mps: float
+    w_radps: float
+    outgoing: tuple
+    jobs: tuple
+    events: tuple
+
+
+class JobResults(NamedTuple):
+    """The meeting state after taking job results, the peer messages to send, and the merge
+    events as (event, job) pairs in order."""
+
+    meeting: MeetingState
+    outgoing: list
+    events: list
 
 
 def agent_tick(
@@ -146,14 +170,13 @@ def agent_tick(
     heard,
     robot_params: RobotParams,
     meeting_params: MeetingParams,
-):
+) -> AgentTick:
     """``detections``: this scan's PeerSightings; ``heard``: peer messages admitted by the
-    radio since the last scan. Returns (robot, meeting, v m/s, w rad/s, outgoing messages,
-    merge jobs, merge events)."""
+    radio since the last scan."""
     explore_map = None
     if robot.slam is not None and meeting.sharing.layer is not None:
         meeting, explore_map = fused_map(meeting, robot.slam)
-    robot, v, w = robot_step(
+    robot, v_mps, w_radps = robot_step(
         robot,
         scan,
         robot_params,
@@ -171,21 +194,20 @@ def agent_tick(
         heard=tuple(heard),
         params=meeting_params,
     )
-    return robot, meeting, v, w, outgoing, jobs, events
+    return AgentTick(robot, meeting, v_mps, w_radps, outgoing, jobs, events)
 
 
-def finish_jobs(meeting: MeetingState, jobs, t: float, params: MeetingParams, run):
-    """Run each job with ``run(job) -> JobResult`` and take its result. Returns (meeting,
-    outgoing messages, [(event, job)] in order)."""
+def finish_jobs(meeting: MeetingState, jobs, t: float, params: MeetingParams, run) -> JobResults:
+    """Run each job with ``run(job) -> JobResult`` and take its result."""
     return take_job_results(meeting, [(job, run(job)) for job in jobs], t, params)
 
 
-def take_job_results(meeting: MeetingState, done, t: float, params: MeetingParams):
+def take_job_results(meeting: MeetingState, done, t: float, params: MeetingParams) -> JobResults:
     """Take the results ``done`` [(job, JobResult)] in order at sim time ``t`` (s), however
-    long after their jobs were issued. Returns (meeting, outgoing messages, [(event, job)])."""
+    long after their jobs were issued."""
     outgoing, events = [], []
     for job, result in done:
-        meeting, out, evs = meeting_job_done(meeting, job, result, t, params)
+        meeting, out, job_events = meeting_job_done(meeting, job, result, t, params)
         outgoing.extend(out)
-        events.extend((e, job) for e in evs)
-    return meeting, outgoing, events
+        events.extend((e, job) for e in job_events)
+    return JobResults(meeting, outgoing, events)

@@ -31,7 +31,16 @@ def test_a_sighted_peer_leaves_no_wall_in_the_map():
     ranges = np.minimum(wall, 10.0).astype(np.float32)
     blocked = np.abs(angles) < math.atan2(0.25, 1.75)
     ranges[blocked] = 1.75
-    scan = LaserScan("r1", 1, 0.1, float(angles[0]), math.pi / 180, 10.0, ranges, (0.0, 0.0, 0.0))
+    scan = LaserScan(
+        robot="r1",
+        seq=1,
+        stamp=0.1,
+        angle_min=float(angles[0]),
+        angle_increment=math.pi / 180,
+        range_max=10.0,
+        ranges=ranges,
+        odom=(0.0, 0.0, 0.0),
+    )
     params = RobotParams()
     with_peer, _, _ = robot_step(robot_init(), scan, params, sightings=[(2.0, 0.0)])
     blind, _, _ = robot_step(robot_init(), scan, params)
@@ -51,14 +60,14 @@ def test_the_trajectory_has_one_row_per_processed_scan_by_tick():
         x = 0.05 * seq
         wall = (4.0 - x) / np.maximum(np.cos(angles), 1e-6)
         scan = LaserScan(
-            "r1",
-            seq,
-            0.1 * seq,
-            float(angles[0]),
-            math.pi / 180,
-            10.0,
-            np.minimum(wall, 10.0).astype(np.float32),
-            (x, 0.0, 0.0),
+            robot="r1",
+            seq=seq,
+            stamp=0.1 * seq,
+            angle_min=float(angles[0]),
+            angle_increment=math.pi / 180,
+            range_max=10.0,
+            ranges=np.minimum(wall, 10.0).astype(np.float32),
+            odom=(x, 0.0, 0.0),
         )
         state, _, _ = robot_step(state, scan, params)
     seqs, stamps, poses = robot_trajectory(state)

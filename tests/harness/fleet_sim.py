@@ -106,36 +106,36 @@ class FleetSim:
 
     def step(self) -> None:
         """One world tick for the whole fleet."""
-        out = self.world.step({r: (0.0, 0.0) if self.hold else c for r, c in self.commands.items()})
-        t = out.stamp
-        inbox = self._inboxes(out.links, t)
-        mp = self.params.meeting
+        world_tick = self.world.step({r: (0.0, 0.0) if self.hold else c for r, c in self.commands.items()})
+        t = world_tick.stamp
+        inbox = self._inboxes(world_tick.links, t)
+        meeting_params = self.params.meeting
         for i, rid in enumerate(self.ids):
-            robot, meeting, v, w, outgoing, jobs, events = agent_tick(
+            tick = agent_tick(
                 self.robots[rid],
                 self.meetings[rid],
-                out.scans[rid],
-                out.peers[rid].sightings,
+                world_tick.scans[rid],
+                world_tick.peers[rid].sightings,
                 inbox[rid],
                 self.params.robot,
-                mp,
+                meeting_params,
             )
-            self._send(rid, outgoing)
-            self.events.extend((rid, e) for e in events)
-            meeting, outgoing, job_events = finish_jobs(
-                meeting,
-                jobs,
+            self._send(rid, tick.outgoing)
+            self.events.extend((rid, e) for e in tick.events)
+            done = finish_jobs(
+                tick.meeting,
+                tick.jobs,
                 t,
-                mp,
+                meeting_params,
                 lambda job, i=i: self.job_runner(
-                    job, mp, np.random.default_rng([self.seed, 2, i, job.job_id])
+                    job, meeting_params, np.random.default_rng([self.seed, 2, i, job.job_id])
                 ),
             )
-            self._send(rid, outgoing)
-            self.events.extend((rid, e) for e, _ in job_events)
-            self.robots[rid], self.meetings[rid] = robot, meeting
-            self.commands[rid] = (v, w)
-        self.truth = out.truth
+            self._send(rid, done.outgoing)
+            self.events.extend((rid, e) for e, _ in done.events)
+            self.robots[rid], self.meetings[rid] = tick.robot, done.meeting
+            self.commands[rid] = (tick.v_mps, tick.w_radps)
+        self.truth = world_tick.truth
 
     def run(self, ticks: int, until=None) -> int:
         """Step at most ``ticks`` times, stopping early once ``until(self)`` is true (checked

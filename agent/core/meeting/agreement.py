@@ -107,12 +107,12 @@ def verdict(step: Step, job: MergeJob, result: JobResult) -> None:
     accept, reason = result.accepted, result.reason
     if accept:
         candidate = MergeEdge(
-            proposal.a,
-            proposal.b,
-            proposal.T_a_b,
-            evidence_from_wire(proposal.evidence),
-            step.t,
-            {proposal.a, proposal.b},
+            a=proposal.a,
+            b=proposal.b,
+            T_a_b=proposal.T_a_b,
+            evidence=evidence_from_wire(proposal.evidence),
+            stamp=step.t,
+            verified_by={proposal.a, proposal.b},
         )
         failure = cycle_failure(step.cluster, candidate, step.params)
         if failure is not None:

@@ -68,7 +68,7 @@ def take_scan(step: Step, scan: LaserScan, sightings) -> None:
     and forget sightings older than ``sighting_history_s``."""
     contacts, params, me = step.contacts, step.params, step.me
     pose = tuple(float(v) for v in step.slam.pose)
-    seen = tuple((s.peer, float(s.bearing)) for s in sightings if s.peer != me)
+    seen = tuple((sighting.peer, float(sighting.bearing)) for sighting in sightings if sighting.peer != me)
     scans = contacts.scans
     if not scans or scan.stamp > scans[-1].stamp:
         kept = KeptScan(
@@ -85,9 +85,9 @@ def take_scan(step: Step, scan: LaserScan, sightings) -> None:
     while first < len(records) and step.t - records[first].stamp > params.sighting_history_s:
         first += 1
     contacts.sightings = records[first:] + tuple(
-        SightingRecord(scan.stamp, s.peer, float(s.range_m), float(s.bearing), pose)
-        for s in sightings
-        if s.peer != me and s.range_m > 0.0
+        SightingRecord(scan.stamp, sighting.peer, float(sighting.range_m), float(sighting.bearing), pose)
+        for sighting in sightings
+        if sighting.peer != me and sighting.range_m > 0.0
     )
 
 

@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 from agent.core.meeting import agreement, contacts, exchange, sharing
 from agent.core.meeting.cluster import ClusterState, cluster_of, digest, merge_states, transforms
@@ -88,6 +89,9 @@ from protocol.schema import ProtocolError
 __all__ = [
     "MeetingParams",
     "MeetingState",
+    "MeetingStepResult",
+    "JobDoneResult",
+    "ClusterView",
     "MergeEvent",
     "MergeJob",
     "JobResult",
@@ -141,6 +145,35 @@ def meeting_init(me: str, params: MeetingParams, next_id: int) -> MeetingState:
         inbound=Inbound(me),
         negotiator=Negotiator(me, next_id),
     )
+
+
+class MeetingStepResult(NamedTuple):
+    """What ``meeting_step`` gives: the next state, the peer messages to send, the MergeJobs
+    to run and the MergeEvents of the step."""
+
+    state: MeetingState
+    outgoing: tuple
+    jobs: tuple
+    events: tuple
+
+
+class JobDoneResult(NamedTuple):
+    """What ``meeting_job_done`` gives: the next state, the peer messages to send and the
+    MergeEvents."""
+
+    state: MeetingState
+    outgoing: tuple
+    events: tuple
+
+
+class ClusterView(NamedTuple):
+    """A robot's cluster as a state knows it: ``members`` in robot order, the ``frame``
+    robot, ``T_frame_me`` (x m, y m, theta rad) and the cluster's ``digest``."""
+
+    members: tuple
+    frame: str
+    T_frame_me: tuple
+    digest: str
 
 
 # ----------------------------------------------------------------------------- receiving
@@ -239,13 +272,12 @@ def meeting_step(
     sightings=(),
     heard=(),
     params: MeetingParams,
-) -> tuple[MeetingState, tuple, tuple, tuple]:
+) -> MeetingStepResult:
     """One processed scan at sim time ``t`` (s): ``slam`` my SLAM state after it, ``scan`` the
     scan, ``sightings`` my detector's PeerSightings at it, ``heard`` the peer messages the
-    radio gate admitted since the last step. Returns (state, outgoing peer messages, MergeJobs
-    to run, MergeEvents)."""
+    radio gate admitted since the last step."""
     if params.mode == "single":
-        return state, (), (), ()
+        return MeetingStepResult(state, (), (), ())
     if not math.isfinite(t):
         raise ValueError(f"meeting_step: t must be finite, got {t!r}")
     step = Step(state, t, slam, params)
@@ -261,17 +293,16 @@ def meeting_step(
         sharing.send_goal(step)
     _poll(step)
     sharing.refresh_layer(step)
-    return step.frozen(), tuple(step.outgoing), tuple(step.new_jobs), tuple(step.events)
+    return MeetingStepResult(step.frozen(), tuple(step.outgoing), tuple(step.new_jobs), tuple(step.events))
 
 
 def meeting_job_done(
     state: MeetingState, job: MergeJob, result: JobResult, t: float, params: MeetingParams
-) -> tuple[MeetingState, tuple, tuple]:
-    """Take the result of ``job`` (run by ``run_merge_job``) at sim time ``t`` (s). Returns
-    (state, outgoing peer messages, MergeEvents). A result for a job this state did not issue
-    (or already took) changes nothing."""
+) -> JobDoneResult:
+    """Take the result of ``job`` (run by ``run_merge_job``) at sim time ``t`` (s). A result
+    for a job this state did not issue (or already took) changes nothing."""
     if state.jobs.in_flight.get(job.job_id) != (job.kind, job.peer) or result.job_id != job.job_id:
-        return state, (), ()
+        return JobDoneResult(state, (), ())
     step = Step(state, t, None, params)
     del step.jobs.in_flight[job.job_id]
     if job.kind == VERIFY:
@@ -283,11 +314,15 @@ def meeting_job_done(
             step.event("rejected", job.peer, reason=result.reason)
     else:
         agreement.propose_found(step, job, result)
-    return step.frozen(), tuple(step.outgoing), tuple(step.events)
+    return JobDoneResult(step.frozen(), tuple(step.outgoing), tuple(step.events))
 
 
-def cluster_view(state: MeetingState, me: str) -> tuple[tuple, str, tuple, str]:
-    """(members in robot order, frame robot, T_frame_me (x m, y m, theta rad), digest) of
-    ``me``'s cluster as ``state`` knows it."""
+def cluster_view(state: MeetingState, me: str) -> ClusterView:
+    """``me``'s cluster as ``state`` knows it."""
     cluster = cluster_of(state.cluster, me)
-    return cluster.members, cluster.frame, transforms(state.cluster, me)[me], digest(state.cluster, cluster)
+    return ClusterView(
+        members=cluster.members,
+        frame=cluster.frame,
+        T_frame_me=transforms(state.cluster, me)[me],
+        digest=digest(state.cluster, cluster),
+    )

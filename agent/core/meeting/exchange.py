@@ -275,28 +275,28 @@ def _localize_and_search(step: Step, kind: str, peer: str, scans_from, bundle) -
 def _localization(step: Step, peer: str, bundle: ExchangeBundle | ScanProbe) -> Localization | None:
     """My latest sighting of ``peer`` at the time of one of its bundle's (or probe's)
     scans, as the localization inputs; None without one."""
-    stamps = np.array([s.stamp for s in bundle.scans])
+    stamps = np.array([scan.stamp for scan in bundle.scans])
     for record in reversed(step.contacts.sightings):
         if record.peer != peer:
             continue
-        k = int(np.argmin(np.abs(stamps - record.stamp)))
-        if abs(stamps[k] - record.stamp) <= step.params.stamp_tolerance_s:
+        nearest = int(np.argmin(np.abs(stamps - record.stamp)))
+        if abs(stamps[nearest] - record.stamp) <= step.params.stamp_tolerance_s:
             scans = tuple(
                 PeerScan(
-                    s.ranges,
-                    s.angle_min + s.angle_increment * np.arange(len(s.ranges)),
-                    s.range_max,
-                    np.asarray(s.pose, float),
+                    scan.ranges,
+                    scan.angle_min + scan.angle_increment * np.arange(len(scan.ranges)),
+                    scan.range_max,
+                    np.asarray(scan.pose, float),
                 )
-                for s in bundle.scans
+                for scan in bundle.scans
             )
-            seen = bundle.scans[k]
+            seen = bundle.scans[nearest]
             return Localization(
                 T_a_A=record.T_a_A,
                 range_m=record.range_m,
                 bearing_rad=record.bearing,
                 observer_bearing_rad=seen.sighted_bearing if seen.sighted else None,
-                sighting_index=k,
+                sighting_index=nearest,
                 peer_scans=scans,
                 T_b_B=tuple(bundle.scans[-1].pose),
             )
@@ -308,8 +308,8 @@ def request_verification(step: Step, proposal: MergePropose) -> bool:
     held = step.exchanges.bundles.get(proposal.sender)
     if held is None:
         return False
-    T = proposal.T_a_b if proposal.a == step.me else tuple(float(v) for v in inverse(proposal.T_a_b))
-    new_job(step, VERIFY, proposal.sender, held.bundle, proposal=proposal, T_a_b=tuple(T))
+    T_me_peer = proposal.T_a_b if proposal.a == step.me else tuple(float(v) for v in inverse(proposal.T_a_b))
+    new_job(step, VERIFY, proposal.sender, held.bundle, proposal=proposal, T_a_b=tuple(T_me_peer))
     return True
 
 

@@ -143,10 +143,14 @@ def edge_evidence(decision: MergeDecision | None, strategy: str, resolution_m: f
     cells and the overlap in cells (zeros without a decision)."""
     if decision is None:
         return EdgeEvidence(0.0, 0.0, 0, strategy)
-    e = decision.evidence
-    omega = min(max(float(e.acceptance_index), 0.0), 1.0) if math.isfinite(e.acceptance_index) else 0.0
-    psi = e.picture_distance_m / resolution_m
-    overlap = e.overlap_m2 / (resolution_m * resolution_m)
+    evidence = decision.evidence
+    omega = (
+        min(max(float(evidence.acceptance_index), 0.0), 1.0)
+        if math.isfinite(evidence.acceptance_index)
+        else 0.0
+    )
+    psi = evidence.picture_distance_m / resolution_m
+    overlap = evidence.overlap_m2 / (resolution_m * resolution_m)
     return EdgeEvidence(
         omega,
         psi if math.isfinite(psi) and psi >= 0.0 else 0.0,
@@ -160,19 +164,31 @@ def _strategy_params(strategy: str, params: MeetingParams):
 
 
 def _localize(job: MergeJob, params: MeetingParams, rng: np.random.Generator) -> PeerFix:
-    loc = job.localization
+    localization = job.localization
     return localize_peer(
         job.grid,
         job.field,
-        loc.T_a_A,
-        loc.range_m,
-        loc.bearing_rad,
-        loc.peer_scans,
+        localization.T_a_A,
+        localization.range_m,
+        localization.bearing_rad,
+        localization.peer_scans,
         params.peerloc,
         rng,
-        observer_bearing_rad=loc.observer_bearing_rad,
-        sighting_index=loc.sighting_index,
+        observer_bearing_rad=localization.observer_bearing_rad,
+        sighting_index=localization.sighting_index,
     )
+
+
+def _result(
+    job: MergeJob, reason: str, fix: PeerFix | None = None, decision: MergeDecision | None = None
+) -> JobResult:
+    """The result of ``job``: accepted as ``decision`` is, a rejection without one."""
+    accepted = decision is not None and decision.accepted
+    return JobResult(job_id=job.job_id, fix=fix, decision=decision, accepted=accepted, reason=reason)
+
+
+def _not_localized(job: MergeJob, fix: PeerFix) -> JobResult:
+    return _result(job, f"peer not localized: {fix.reason}", fix)
 
 
 def _propose(job: MergeJob, params: MeetingParams, rng: np.random.Generator) -> JobResult:
@@ -181,7 +197,7 @@ def _propose(job: MergeJob, params: MeetingParams, rng: np.random.Generator) -> 
     if job.strategy == "clustered" and prior is None:
         fix = _localize(job, params, rng)
         if not fix.usable:
-            return JobResult(job.job_id, fix, None, False, f"peer not localized: {fix.reason}")
+            return _not_localized(job, fix)
         prior = meeting_prior(fix, job.localization.T_b_B, params.peerloc)
     try:
         decision = strategy.propose(
@@ -194,8 +210,8 @@ def _propose(job: MergeJob, params: MeetingParams, rng: np.random.Generator) -> 
             rng,
         )
     except ValueError as err:
-        return JobResult(job.job_id, fix, None, False, f"{job.strategy}: {err}")
-    return JobResult(job.job_id, fix, decision, decision.accepted, decision.reason)
+        return _result(job, f"{job.strategy}: {err}", fix)
+    return _result(job, decision.reason, fix, decision)
 
 
 def _verify(job: MergeJob, params: MeetingParams) -> JobResult:
@@ -207,7 +223,21 @@ def _verify(job: MergeJob, params: MeetingParams) -> JobResult:
         np.asarray(job.T_a_b, float),
         _strategy_params(job.strategy, params),
     )
-    return JobResult(job.job_id, None, decision, decision.accepted, decision.reason)
+    return _result(job, decision.reason, decision=decision)
+
+
+def _localize_only(job: MergeJob, params: MeetingParams, rng: np.random.Generator) -> JobResult:
+    fix = _localize(job, params, rng)
+    if not fix.usable:
+        return _not_localized(job, fix)
+    return JobResult(
+        job_id=job.job_id,
+        fix=fix,
+        decision=None,
+        accepted=True,
+        reason="peer localized",
+        prior=meeting_prior(fix, job.localization.T_b_B, params.peerloc),
+    )
 
 
 def run_merge_job(job: MergeJob, params: MeetingParams, rng: np.random.Generator) -> JobResult:
@@ -217,19 +247,9 @@ def run_merge_job(job: MergeJob, params: MeetingParams, rng: np.random.Generator
         if job.kind == PROPOSE:
             return _propose(job, params, rng)
         if job.kind == LOCALIZE:
-            fix = _localize(job, params, rng)
-            if not fix.usable:
-                return JobResult(job.job_id, fix, None, False, f"peer not localized: {fix.reason}")
-            return JobResult(
-                job.job_id,
-                fix,
-                None,
-                True,
-                "peer localized",
-                meeting_prior(fix, job.localization.T_b_B, params.peerloc),
-            )
+            return _localize_only(job, params, rng)
         if job.kind == VERIFY:
             return _verify(job, params)
     except ValueError as err:
-        return JobResult(job.job_id, None, None, False, f"{job.strategy}: {err}")
+        return _result(job, f"{job.strategy}: {err}")
     raise ValueError(f"run_merge_job: unknown job kind {job.kind!r}")

@@ -144,12 +144,12 @@ class ProposalEnded:
 # ----------------------------------------------------------------------------- conversions
 
 
-def evidence_to_wire(e: MergeEvidence) -> Evidence:
-    return Evidence(e.omega, e.picture_distance, e.overlap_cells, e.strategy)
+def evidence_to_wire(evidence: MergeEvidence) -> Evidence:
+    return Evidence(evidence.omega, evidence.picture_distance, evidence.overlap_cells, evidence.strategy)
 
 
-def evidence_from_wire(e: Evidence) -> MergeEvidence:
-    return MergeEvidence(e.omega, e.picture_distance, e.overlap_cells, e.strategy)
+def evidence_from_wire(evidence: Evidence) -> MergeEvidence:
+    return MergeEvidence(evidence.omega, evidence.picture_distance, evidence.overlap_cells, evidence.strategy)
 
 
 def edge_to_wire(edge: MergeEdge) -> Edge:
@@ -164,17 +164,26 @@ def edge_to_wire(edge: MergeEdge) -> Edge:
 
 
 @functools.lru_cache(maxsize=1024)
-def edge_from_wire(e: Edge) -> MergeEdge:
+def edge_from_wire(edge: Edge) -> MergeEdge:
     """A cluster edge from its wire form; ProtocolError if cluster rules reject it. Cached:
     cluster syncs repeat the same edges, and building one (canonical form, id hash) is not free."""
     try:
-        return MergeEdge(e.a, e.b, e.T_a_b, evidence_from_wire(e.evidence), e.stamp, e.verified_by)
+        return MergeEdge(
+            edge.a, edge.b, edge.T_a_b, evidence_from_wire(edge.evidence), edge.stamp, edge.verified_by
+        )
     except ValueError as err:
         raise ProtocolError("edge", str(err)) from None
 
 
-def _edge_of(p: MergePropose, stamp: float) -> MergeEdge:
-    return MergeEdge(p.a, p.b, p.T_a_b, evidence_from_wire(p.evidence), stamp, {p.a, p.b})
+def _edge_of(propose_msg: MergePropose, stamp: float) -> MergeEdge:
+    return MergeEdge(
+        propose_msg.a,
+        propose_msg.b,
+        propose_msg.T_a_b,
+        evidence_from_wire(propose_msg.evidence),
+        stamp,
+        {propose_msg.a, propose_msg.b},
+    )
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -185,35 +194,40 @@ def _interval(sends: int, params: NegotiationParams) -> float:
 
 
 def _find(records: tuple, sender: str, proposal_id: int) -> int | None:
-    for i, r in enumerate(records):
-        if (r.propose.sender, r.propose.proposal_id) == (sender, proposal_id):
-            return i
+    for index, record in enumerate(records):
+        if (record.propose.sender, record.propose.proposal_id) == (sender, proposal_id):
+            return index
     return None
 
 
-def _put(records: tuple, k: int | None, record) -> tuple:
-    return records + (record,) if k is None else records[:k] + (record,) + records[k + 1 :]
+def _put(records: tuple, index: int | None, record) -> tuple:
+    return records + (record,) if index is None else records[:index] + (record,) + records[index + 1 :]
 
 
-def _ended(p: Proposal, reason: str) -> ProposalEnded:
-    return ProposalEnded(p.propose.proposal_id, p.peer, p.status, reason, p.verdict)
-
-
-def _same_proposal(x: MergePropose, y: MergePropose) -> bool:
-    return (x.a, x.b, tuple(x.T_a_b), x.evidence, x.deadline) == (
-        y.a,
-        y.b,
-        tuple(y.T_a_b),
-        y.evidence,
-        y.deadline,
+def _ended(proposal: Proposal, reason: str) -> ProposalEnded:
+    return ProposalEnded(
+        proposal.propose.proposal_id, proposal.peer, proposal.status, reason, proposal.verdict
     )
 
 
-def busy_with(neg: Negotiator, peer: str) -> bool:
+def _same_proposal(one: MergePropose, other: MergePropose) -> bool:
+    return (one.a, one.b, tuple(one.T_a_b), one.evidence, one.deadline) == (
+        other.a,
+        other.b,
+        tuple(other.T_a_b),
+        other.evidence,
+        other.deadline,
+    )
+
+
+def busy_with(negotiator: Negotiator, peer: str) -> bool:
     """True while a proposal to ``peer`` waits for its verdict, or one from ``peer`` waits for
     our verdict or its commit: do not propose to ``peer`` then."""
-    return any(p.peer == peer and p.status == PROPOSING for p in neg.proposals) or any(
-        v.propose.sender == peer and v.status in (VERIFYING, ACCEPTED) for v in neg.verifications
+    return any(
+        proposal.peer == peer and proposal.status == PROPOSING for proposal in negotiator.proposals
+    ) or any(
+        verification.propose.sender == peer and verification.status in (VERIFYING, ACCEPTED)
+        for verification in negotiator.verifications
     )
 
 
@@ -221,46 +235,74 @@ def busy_with(neg: Negotiator, peer: str) -> bool:
 
 
 def propose(
-    neg: Negotiator, a: str, b: str, T_a_b, evidence: MergeEvidence, t: float, params: NegotiationParams
+    negotiator: Negotiator,
+    a: str,
+    b: str,
+    T_a_b,
+    evidence: MergeEvidence,
+    t: float,
+    params: NegotiationParams,
 ) -> tuple[Negotiator, int, tuple]:
     """Propose the merge ``T_a_b`` (x, y m, theta rad; b's map frame into a's) to the other
     end; this robot must be ``a`` or ``b``. Returns the state, the proposal id and the
     MergePropose to send now. ValueError if ``busy_with`` the peer or the input is bad."""
-    if neg.me not in (a, b):
-        raise ValueError(f"propose: {neg.me!r} must be an end of edge {a!r}-{b!r}")
-    peer = b if a == neg.me else a
-    if not isinstance(peer, str) or not ROBOT_ID_RE.match(peer) or peer == neg.me:
+    if negotiator.me not in (a, b):
+        raise ValueError(f"propose: {negotiator.me!r} must be an end of edge {a!r}-{b!r}")
+    peer = b if a == negotiator.me else a
+    if not isinstance(peer, str) or not ROBOT_ID_RE.match(peer) or peer == negotiator.me:
         raise ValueError(f"propose: the other end must be another robot id, got {peer!r}")
-    if busy_with(neg, peer):
+    if busy_with(negotiator, peer):
         raise ValueError(f"propose: a negotiation with {peer!r} is in progress")
-    T = tuple(float(v) for v in T_a_b)
-    if len(T) != 3 or not all(math.isfinite(v) for v in T):
+    transform = tuple(float(value) for value in T_a_b)
+    if len(transform) != 3 or not all(math.isfinite(value) for value in transform):
         raise ValueError(f"propose: T_a_b must be 3 finite numbers, got {T_a_b!r}")
     msg = MergePropose(
-        neg.me, peer, neg.next_id, a, b, T, evidence_to_wire(evidence), t, t + params.timeout_s
+        sender=negotiator.me,
+        addressee=peer,
+        proposal_id=negotiator.next_id,
+        a=a,
+        b=b,
+        T_a_b=transform,
+        evidence=evidence_to_wire(evidence),
+        stamp=t,
+        deadline=t + params.timeout_s,
     )
     _edge_of(msg, t)  # the cluster's edge rules, checked now
-    p = Proposal(msg, PROPOSING, 1, t + _interval(1, params), None, None)
-    return replace(neg, next_id=neg.next_id + 1, proposals=neg.proposals + (p,)), msg.proposal_id, (msg,)
-
-
-def _on_verdict(neg: Negotiator, v: MergeVerdict, t: float) -> tuple[Negotiator, tuple, tuple]:
-    k = _find(neg.proposals, neg.me, v.proposal_id)
-    if k is None or neg.proposals[k].peer != v.sender:
-        return neg, (), ()
-    p = neg.proposals[k]
-    if p.status == COMMITTED:  # V has not got our commit yet
-        return neg, (MergeCommit(neg.me, p.peer, v.proposal_id, edge_to_wire(p.edge)),), ()
-    if p.status != PROPOSING or t > p.propose.deadline:
-        return neg, (), ()
-    if not v.accept:
-        p = replace(p, status=REJECTED, verdict=v)
-        return replace(neg, proposals=_put(neg.proposals, k, p)), (), (_ended(p, v.reason),)
-    p = replace(p, status=COMMITTED, verdict=v, edge=_edge_of(p.propose, t))
+    proposal = Proposal(
+        propose=msg, status=PROPOSING, sends=1, next_send=t + _interval(1, params), verdict=None, edge=None
+    )
     return (
-        replace(neg, proposals=_put(neg.proposals, k, p)),
-        (MergeCommit(neg.me, p.peer, v.proposal_id, edge_to_wire(p.edge)),),
-        (CommitEdge(p.edge), _ended(p, v.reason)),
+        replace(negotiator, next_id=negotiator.next_id + 1, proposals=negotiator.proposals + (proposal,)),
+        msg.proposal_id,
+        (msg,),
+    )
+
+
+def _on_verdict(negotiator: Negotiator, verdict: MergeVerdict, t: float) -> tuple[Negotiator, tuple, tuple]:
+    index = _find(negotiator.proposals, negotiator.me, verdict.proposal_id)
+    if index is None or negotiator.proposals[index].peer != verdict.sender:
+        return negotiator, (), ()
+    proposal = negotiator.proposals[index]
+    if proposal.status == COMMITTED:  # V has not got our commit yet
+        return (
+            negotiator,
+            (MergeCommit(negotiator.me, proposal.peer, verdict.proposal_id, edge_to_wire(proposal.edge)),),
+            (),
+        )
+    if proposal.status != PROPOSING or t > proposal.propose.deadline:
+        return negotiator, (), ()
+    if not verdict.accept:
+        proposal = replace(proposal, status=REJECTED, verdict=verdict)
+        return (
+            replace(negotiator, proposals=_put(negotiator.proposals, index, proposal)),
+            (),
+            (_ended(proposal, verdict.reason),),
+        )
+    proposal = replace(proposal, status=COMMITTED, verdict=verdict, edge=_edge_of(proposal.propose, t))
+    return (
+        replace(negotiator, proposals=_put(negotiator.proposals, index, proposal)),
+        (MergeCommit(negotiator.me, proposal.peer, verdict.proposal_id, edge_to_wire(proposal.edge)),),
+        (CommitEdge(proposal.edge), _ended(proposal, verdict.reason)),
     )
 
 
@@ -268,64 +310,89 @@ def _on_verdict(neg: Negotiator, v: MergeVerdict, t: float) -> tuple[Negotiator,
 
 
 def _verdict_msg(
-    neg: Negotiator, p: MergePropose, accept: bool, reason: str, evidence: Evidence, t: float
+    negotiator: Negotiator, propose_msg: MergePropose, accept: bool, reason: str, evidence: Evidence, t: float
 ) -> MergeVerdict:
-    return MergeVerdict(neg.me, p.sender, p.proposal_id, accept, reason, evidence, t)
+    return MergeVerdict(
+        sender=negotiator.me,
+        addressee=propose_msg.sender,
+        proposal_id=propose_msg.proposal_id,
+        accept=accept,
+        reason=reason,
+        evidence=evidence,
+        stamp=t,
+    )
 
 
-def _on_propose(neg: Negotiator, m: MergePropose, t: float) -> tuple[Negotiator, tuple, tuple]:
-    k = _find(neg.verifications, m.sender, m.proposal_id)
-    if k is not None:
-        v = neg.verifications[k]
-        if not _same_proposal(v.propose, m):
+def _on_propose(
+    negotiator: Negotiator, propose_msg: MergePropose, t: float
+) -> tuple[Negotiator, tuple, tuple]:
+    index = _find(negotiator.verifications, propose_msg.sender, propose_msg.proposal_id)
+    if index is not None:
+        verification = negotiator.verifications[index]
+        if not _same_proposal(verification.propose, propose_msg):
             return (
-                neg,
+                negotiator,
                 (
                     _verdict_msg(
-                        neg,
-                        m,
+                        negotiator,
+                        propose_msg,
                         False,
-                        f"proposal id {m.proposal_id} reused with other content",
+                        f"proposal id {propose_msg.proposal_id} reused with other content",
                         NO_EVIDENCE,
                         t,
                     ),
                 ),
                 (),
             )
-        if v.verdict is None:
-            return neg, (), ()
+        if verification.verdict is None:
+            return negotiator, (), ()
         return (
-            replace(neg, verifications=_put(neg.verifications, k, replace(v, sends=v.sends + 1))),
-            (v.verdict,),
+            replace(
+                negotiator,
+                verifications=_put(
+                    negotiator.verifications, index, replace(verification, sends=verification.sends + 1)
+                ),
+            ),
+            (verification.verdict,),
             (),
         )
-    if t > m.deadline:
-        return neg, (), ()
+    if t > propose_msg.deadline:
+        return negotiator, (), ()
     try:
-        _edge_of(m, m.stamp)
+        _edge_of(propose_msg, propose_msg.stamp)
     except ValueError as err:
         raise ProtocolError("T_a_b", str(err)) from None
     actions = ()
-    mine = [i for i, p in enumerate(neg.proposals) if p.peer == m.sender and p.status == PROPOSING]
-    if mine and robot_order_key(neg.me) < robot_order_key(m.sender):
-        verdict = _verdict_msg(neg, m, False, f"crossing proposals: {neg.me} proposes", NO_EVIDENCE, t)
-        v = Verification(m, REJECTED, verdict, 1, math.inf, None)
-        return replace(neg, verifications=neg.verifications + (v,)), (verdict,), ()
-    proposals = neg.proposals
+    mine = [
+        i
+        for i, proposal in enumerate(negotiator.proposals)
+        if proposal.peer == propose_msg.sender and proposal.status == PROPOSING
+    ]
+    if mine and robot_order_key(negotiator.me) < robot_order_key(propose_msg.sender):
+        verdict = _verdict_msg(
+            negotiator, propose_msg, False, f"crossing proposals: {negotiator.me} proposes", NO_EVIDENCE, t
+        )
+        verification = Verification(
+            propose=propose_msg, status=REJECTED, verdict=verdict, sends=1, next_send=math.inf, edge=None
+        )
+        return replace(negotiator, verifications=negotiator.verifications + (verification,)), (verdict,), ()
+    proposals = negotiator.proposals
     for i in mine:
-        p = replace(proposals[i], status=SUPERSEDED)
-        proposals = _put(proposals, i, p)
-        actions += (_ended(p, f"crossing proposals: {m.sender} proposes"),)
-    v = Verification(m, VERIFYING, None, 0, math.inf, None)
+        proposal = replace(proposals[i], status=SUPERSEDED)
+        proposals = _put(proposals, i, proposal)
+        actions += (_ended(proposal, f"crossing proposals: {propose_msg.sender} proposes"),)
+    verification = Verification(
+        propose=propose_msg, status=VERIFYING, verdict=None, sends=0, next_send=math.inf, edge=None
+    )
     return (
-        replace(neg, proposals=proposals, verifications=neg.verifications + (v,)),
+        replace(negotiator, proposals=proposals, verifications=negotiator.verifications + (verification,)),
         (),
-        actions + (VerifyRequest(m),),
+        actions + (VerifyRequest(propose_msg),),
     )
 
 
 def negotiator_verdict(
-    neg: Negotiator,
+    negotiator: Negotiator,
     proposer: str,
     proposal_id: int,
     accept: bool,
@@ -337,88 +404,116 @@ def negotiator_verdict(
     """The shell's answer to a VerifyRequest: ``accept`` or not, why, and our own scores of the
     proposed transform. Returns the state and the MergeVerdict to send (nothing if the
     proposal is unknown, already answered, or past its deadline)."""
-    k = _find(neg.verifications, proposer, proposal_id)
-    if k is None or neg.verifications[k].status != VERIFYING:
-        return neg, (), ()
-    v = neg.verifications[k]
-    if t > v.propose.deadline:
-        return replace(neg, verifications=_put(neg.verifications, k, replace(v, status=EXPIRED))), (), ()
-    verdict = _verdict_msg(neg, v.propose, bool(accept), reason, evidence_to_wire(evidence), t)
-    v = replace(
-        v,
+    index = _find(negotiator.verifications, proposer, proposal_id)
+    if index is None or negotiator.verifications[index].status != VERIFYING:
+        return negotiator, (), ()
+    verification = negotiator.verifications[index]
+    if t > verification.propose.deadline:
+        return (
+            replace(
+                negotiator,
+                verifications=_put(negotiator.verifications, index, replace(verification, status=EXPIRED)),
+            ),
+            (),
+            (),
+        )
+    verdict = _verdict_msg(
+        negotiator, verification.propose, bool(accept), reason, evidence_to_wire(evidence), t
+    )
+    verification = replace(
+        verification,
         status=ACCEPTED if accept else REJECTED,
         verdict=verdict,
         sends=1,
         next_send=t + _interval(1, params) if accept else math.inf,
     )
-    return replace(neg, verifications=_put(neg.verifications, k, v)), (verdict,), ()
+    return (
+        replace(negotiator, verifications=_put(negotiator.verifications, index, verification)),
+        (verdict,),
+        (),
+    )
 
 
-def _on_commit(neg: Negotiator, c: MergeCommit) -> tuple[Negotiator, tuple, tuple]:
-    k = _find(neg.verifications, c.sender, c.proposal_id)
-    if k is None:
-        return neg, (), ()  # forgotten: anti-entropy brings the edge
-    v = neg.verifications[k]
-    if v.status == COMMITTED:
-        return neg, (), ()
-    if v.verdict is None or not v.verdict.accept:
-        raise ProtocolError("proposal_id", f"commit of proposal {c.proposal_id} that was not accepted")
-    edge = edge_from_wire(c.edge)
-    if edge.stamp > v.propose.deadline or edge.edge_id != _edge_of(v.propose, edge.stamp).edge_id:
-        raise ProtocolError("edge", f"commit of proposal {c.proposal_id} is not the accepted proposal")
-    v = replace(v, status=COMMITTED, edge=edge, next_send=math.inf)
-    return replace(neg, verifications=_put(neg.verifications, k, v)), (), (CommitEdge(edge),)
+def _on_commit(negotiator: Negotiator, commit: MergeCommit) -> tuple[Negotiator, tuple, tuple]:
+    index = _find(negotiator.verifications, commit.sender, commit.proposal_id)
+    if index is None:
+        return negotiator, (), ()  # forgotten: anti-entropy brings the edge
+    verification = negotiator.verifications[index]
+    if verification.status == COMMITTED:
+        return negotiator, (), ()
+    if verification.verdict is None or not verification.verdict.accept:
+        raise ProtocolError("proposal_id", f"commit of proposal {commit.proposal_id} that was not accepted")
+    edge = edge_from_wire(commit.edge)
+    if (
+        edge.stamp > verification.propose.deadline
+        or edge.edge_id != _edge_of(verification.propose, edge.stamp).edge_id
+    ):
+        raise ProtocolError("edge", f"commit of proposal {commit.proposal_id} is not the accepted proposal")
+    verification = replace(verification, status=COMMITTED, edge=edge, next_send=math.inf)
+    return (
+        replace(negotiator, verifications=_put(negotiator.verifications, index, verification)),
+        (),
+        (CommitEdge(edge),),
+    )
 
 
 # ----------------------------------------------------------------------------- entry points
 
 
 def negotiator_receive(
-    neg: Negotiator, msg, t: float, params: NegotiationParams
+    negotiator: Negotiator, msg, t: float, params: NegotiationParams
 ) -> tuple[Negotiator, tuple, tuple]:
     """Take a MergePropose, MergeVerdict or MergeCommit from a peer. Returns the state, the
     messages to send and the actions for the shell. ProtocolError for a message that is not
     addressed to us or contradicts the negotiation."""
-    if msg.addressee != neg.me:
-        raise ProtocolError("addressee", f"{msg.addressee!r} is not this robot ({neg.me!r})")
+    if msg.addressee != negotiator.me:
+        raise ProtocolError("addressee", f"{msg.addressee!r} is not this robot ({negotiator.me!r})")
     if isinstance(msg, MergePropose):
-        return _on_propose(neg, msg, t)
+        return _on_propose(negotiator, msg, t)
     if isinstance(msg, MergeVerdict):
-        return _on_verdict(neg, msg, t)
+        return _on_verdict(negotiator, msg, t)
     if isinstance(msg, MergeCommit):
-        return _on_commit(neg, msg)
+        return _on_commit(negotiator, msg)
     raise ProtocolError("t", f"{type(msg).__name__} is not a negotiation message")
 
 
-def negotiator_poll(neg: Negotiator, t: float, params: NegotiationParams) -> tuple[Negotiator, tuple, tuple]:
+def negotiator_poll(
+    negotiator: Negotiator, t: float, params: NegotiationParams
+) -> tuple[Negotiator, tuple, tuple]:
     """Time passes to ``t``: re-send due proposals and accepting verdicts, expire what passed
     its deadline, forget records past ``deadline + grace_s + linger_s``."""
     out, actions, proposals, verifications = [], [], [], []
-    for p in neg.proposals:
-        deadline = p.propose.deadline
+    for proposal in negotiator.proposals:
+        deadline = proposal.propose.deadline
         if t > deadline + params.grace_s + params.linger_s:
             continue
-        if p.status == PROPOSING and t > deadline:
-            p = replace(p, status=EXPIRED)
-            actions.append(_ended(p, f"no verdict from {p.peer} by the deadline"))
-        elif p.status == PROPOSING and t >= p.next_send:
-            out.append(p.propose)
-            p = replace(p, sends=p.sends + 1, next_send=t + _interval(p.sends + 1, params))
-        proposals.append(p)
-    for v in neg.verifications:
-        deadline = v.propose.deadline
+        if proposal.status == PROPOSING and t > deadline:
+            proposal = replace(proposal, status=EXPIRED)
+            actions.append(_ended(proposal, f"no verdict from {proposal.peer} by the deadline"))
+        elif proposal.status == PROPOSING and t >= proposal.next_send:
+            out.append(proposal.propose)
+            proposal = replace(
+                proposal, sends=proposal.sends + 1, next_send=t + _interval(proposal.sends + 1, params)
+            )
+        proposals.append(proposal)
+    for verification in negotiator.verifications:
+        deadline = verification.propose.deadline
         if t > deadline + params.grace_s + params.linger_s:
             continue
-        if v.status == VERIFYING and t > deadline:
-            v = replace(v, status=EXPIRED)
-        elif v.status == ACCEPTED and t > deadline + params.grace_s:
-            v = replace(v, status=LAPSED)
-        elif v.status == ACCEPTED and t >= v.next_send:
-            out.append(v.verdict)
-            v = replace(v, sends=v.sends + 1, next_send=t + _interval(v.sends + 1, params))
-        verifications.append(v)
+        if verification.status == VERIFYING and t > deadline:
+            verification = replace(verification, status=EXPIRED)
+        elif verification.status == ACCEPTED and t > deadline + params.grace_s:
+            verification = replace(verification, status=LAPSED)
+        elif verification.status == ACCEPTED and t >= verification.next_send:
+            out.append(verification.verdict)
+            verification = replace(
+                verification,
+                sends=verification.sends + 1,
+                next_send=t + _interval(verification.sends + 1, params),
+            )
+        verifications.append(verification)
     return (
-        replace(neg, proposals=tuple(proposals), verifications=tuple(verifications)),
+        replace(negotiator, proposals=tuple(proposals), verifications=tuple(verifications)),
         tuple(out),
         tuple(actions),
     )

@@ -161,7 +161,7 @@ class _MapLookup:
     squared cell distance to my nearest obstacle (``truncated`` at the field's truncation),
     or ``unmapped`` for a cell unknown and beyond the truncation; ``loglik[k]`` the endpoint
     log-likelihood of each code; ``observer_uv`` my body's centre (column, row coordinates
-    of the window) and ``observer_radius`` (cells)."""
+    of the window) and its radius ``observer_radius_cells``."""
 
     geometry: GridGeometry
     codes: np.ndarray
@@ -169,7 +169,7 @@ class _MapLookup:
     truncated: int
     unmapped: int
     observer_uv: np.ndarray
-    observer_radius: float
+    observer_radius_cells: float
 
 
 def _endpoint_loglik(distance_m, params: PeerLocParams):
@@ -211,7 +211,13 @@ def _map_lookup(
         [(T_a_A[0] - window.origin_x) / g.resolution, (T_a_A[1] - window.origin_y) / g.resolution]
     )
     return _MapLookup(
-        window, codes, loglik, max_cells**2, unmapped, observer_uv, params.observer_radius_m / g.resolution
+        geometry=window,
+        codes=codes,
+        loglik=loglik,
+        truncated=max_cells**2,
+        unmapped=unmapped,
+        observer_uv=observer_uv,
+        observer_radius_cells=params.observer_radius_m / g.resolution,
     )
 
 
@@ -231,7 +237,7 @@ def _placed(lookup: _MapLookup, points: np.ndarray, poses: np.ndarray):
 def _body_distance(lookup: _MapLookup, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Distance (cells) of endpoints at window coordinates to the surface of my body."""
     du, dv = u - lookup.observer_uv[0], v - lookup.observer_uv[1]
-    return np.abs(np.sqrt(du * du + dv * dv) - lookup.observer_radius)
+    return np.abs(np.sqrt(du * du + dv * dv) - lookup.observer_radius_cells)
 
 
 def _codes_at(lookup: _MapLookup, u: np.ndarray, v: np.ndarray, maybe_on_me: np.ndarray) -> np.ndarray:
@@ -303,18 +309,21 @@ def _implied_heading(T_a_A: np.ndarray, xy_B: np.ndarray, observer_bearing: floa
     return wrap(to_me - observer_bearing)
 
 
-def _prior(T_a_A, range_m, bearing, observer_bearing, params, rng) -> np.ndarray:
+def _prior(sighting: _Sighting, params: PeerLocParams, rng: np.random.Generator) -> np.ndarray:
+    """Particles [n, 3] of B's pose at the sighting's scan: its position from my pose plus the
+    range and bearing, its heading uniform (stratified) or, when B saw me, around the heading
+    that bearing implies."""
     n = params.n_particles
-    sigma_range, sigma_bearing = _sighting_sigmas(range_m, params)
-    r = np.maximum(range_m + sigma_range * rng.standard_normal(n), 0.0)
-    phi = T_a_A[2] + bearing + sigma_bearing * rng.standard_normal(n)
+    T_a_A = sighting.T_a_A
+    sigma_range, sigma_bearing = _sighting_sigmas(sighting.range_m, params)
+    r = np.maximum(sighting.range_m + sigma_range * rng.standard_normal(n), 0.0)
+    phi = T_a_A[2] + sighting.bearing_rad + sigma_bearing * rng.standard_normal(n)
     xy = T_a_A[:2] + r[:, None] * np.stack([np.cos(phi), np.sin(phi)], axis=-1)
-    if observer_bearing is None:
+    if sighting.observer_bearing_rad is None:
         theta = -math.pi + 2.0 * math.pi * (np.arange(n) + rng.random(n)) / n
     else:
-        theta = _implied_heading(T_a_A, xy, observer_bearing) + _heading_sigma(params) * rng.standard_normal(
-            n
-        )
+        heading = _implied_heading(T_a_A, xy, sighting.observer_bearing_rad)
+        theta = heading + _heading_sigma(params) * rng.standard_normal(n)
     return np.column_stack([xy, wrap(theta)])
 
 
@@ -398,6 +407,28 @@ def _subsample(points: np.ndarray, count: int) -> np.ndarray:
     return points[np.linspace(0, len(points) - 1, count).round().astype(np.int64)]
 
 
+@dataclass(frozen=True, eq=False)
+class _Sighting:
+    """What ``localize_peer`` was given, checked: my pose ``T_a_A`` [3] at the sighting, its
+    range (m) and bearing (rad, my robot frame), the bearing at which B saw me (rad, B's robot
+    frame) or None, B's ``scans`` (oldest first), the ``index`` of the scan at the sighting
+    (>= 0) and each scan's endpoints [k, 2] (``points``, B's robot frame)."""
+
+    T_a_A: np.ndarray
+    range_m: float
+    bearing_rad: float
+    observer_bearing_rad: float | None
+    scans: tuple
+    index: int
+    points: tuple
+
+    @property
+    def xy(self) -> np.ndarray:
+        """Where the sighting puts B (m, my map frame)."""
+        heading = self.T_a_A[2] + self.bearing_rad
+        return self.T_a_A[:2] + self.range_m * np.array([math.cos(heading), math.sin(heading)])
+
+
 def localize_peer(
     grid: LogOddsGrid,
     field: LikelihoodField,
@@ -419,77 +450,151 @@ def localize_peer(
     ``peer_scans`` B's recent scans, oldest first; ``observer_bearing_rad`` the bearing (rad,
     B's robot frame) at which B's detector saw me at that time, if it did. Returns B's pose
     at its last scan."""
-    g = grid.geometry
-    if field.geometry != g:
+    if field.geometry != grid.geometry:
         raise ValueError("localize_peer: field and grid have different geometries")
-    T_a_A = _check_pose("localize_peer: T_a_A", np.asarray(T_a_A, float))
-    if not (math.isfinite(sighting_range_m) and sighting_range_m > 0.0):
-        raise ValueError(f"localize_peer: sighting_range_m must be finite and > 0, got {sighting_range_m}")
-    if not math.isfinite(sighting_bearing_rad):
-        raise ValueError(f"localize_peer: sighting_bearing_rad must be finite, got {sighting_bearing_rad}")
-    if observer_bearing_rad is not None and not math.isfinite(observer_bearing_rad):
-        raise ValueError(f"localize_peer: observer_bearing_rad must be finite, got {observer_bearing_rad}")
-    scans = list(peer_scans)
-    if not scans or not all(isinstance(s, PeerScan) for s in scans):
-        raise ValueError("localize_peer: peer_scans must be a non-empty sequence of PeerScan")
-    if not -len(scans) <= sighting_index < len(scans):
-        raise ValueError(f"localize_peer: sighting_index {sighting_index} outside {len(scans)} scans")
-    sighting_index %= len(scans)
-
-    points = [scan_points(s.ranges, s.angles, s.range_max, params.min_range_m) for s in scans]
-    particles = _prior(T_a_A, sighting_range_m, sighting_bearing_rad, observer_bearing_rad, params, rng)
-    # B stays within its travel, the prior's spread and some jitter (``body_margin``, m) of
-    # the sighting: its endpoints within its range of that, and only those at about the
-    # sighting's range from B can be on my body.
-    sighting_xy = T_a_A[:2] + sighting_range_m * np.array(
-        [math.cos(T_a_A[2] + sighting_bearing_rad), math.sin(T_a_A[2] + sighting_bearing_rad)]
-    )
-    travel = max(math.hypot(*between(scans[sighting_index].T_o_B, s.T_o_B)[:2]) for s in scans)
-    spread = float(np.max(np.hypot(*(particles[:, :2] - sighting_xy).T)))
-    body_margin = travel + spread + 2.0 * params.motion_sigma_xy_per_m * travel + _JITTER_REACH_M
-    lookup = _map_lookup(
-        grid,
-        field,
+    sighting = _checked_sighting(
         T_a_A,
-        sighting_xy,
-        max(s.range_max for s in scans) + body_margin + _JITTER_REACH_M,
+        sighting_range_m,
+        sighting_bearing_rad,
+        observer_bearing_rad,
+        peer_scans,
+        sighting_index,
         params,
     )
-    particles = compose(particles, between(scans[sighting_index].T_o_B, scans[0].T_o_B))
+    particles = _prior(sighting, params, rng)
+    lookup, body_margin = _lookup_around(grid, field, sighting, particles, params)
+    particles, log_w = _filtered(sighting, particles, lookup, body_margin, params, rng)
+    return _fix(sighting, particles, log_w, lookup, field, params)
+
+
+def _checked_sighting(
+    T_a_A, range_m, bearing_rad, observer_bearing_rad, peer_scans, index, params: PeerLocParams
+) -> _Sighting:
+    """The inputs of ``localize_peer`` as a ``_Sighting``; a one-line ValueError naming the
+    first one that is bad."""
+    T_a_A = _check_pose("localize_peer: T_a_A", np.asarray(T_a_A, float))
+    if not (math.isfinite(range_m) and range_m > 0.0):
+        raise ValueError(f"localize_peer: sighting_range_m must be finite and > 0, got {range_m}")
+    if not math.isfinite(bearing_rad):
+        raise ValueError(f"localize_peer: sighting_bearing_rad must be finite, got {bearing_rad}")
+    if observer_bearing_rad is not None and not math.isfinite(observer_bearing_rad):
+        raise ValueError(f"localize_peer: observer_bearing_rad must be finite, got {observer_bearing_rad}")
+    scans = tuple(peer_scans)
+    if not scans or not all(isinstance(scan, PeerScan) for scan in scans):
+        raise ValueError("localize_peer: peer_scans must be a non-empty sequence of PeerScan")
+    if not -len(scans) <= index < len(scans):
+        raise ValueError(f"localize_peer: sighting_index {index} outside {len(scans)} scans")
+    points = tuple(scan_points(s.ranges, s.angles, s.range_max, params.min_range_m) for s in scans)
+    return _Sighting(
+        T_a_A=T_a_A,
+        range_m=range_m,
+        bearing_rad=bearing_rad,
+        observer_bearing_rad=observer_bearing_rad,
+        scans=scans,
+        index=index % len(scans),
+        points=points,
+    )
+
+
+def _lookup_around(
+    grid: LogOddsGrid,
+    field: LikelihoodField,
+    sighting: _Sighting,
+    particles: np.ndarray,
+    params: PeerLocParams,
+) -> tuple[_MapLookup, float]:
+    """The lookup of my map where B's endpoints can fall, and ``body_margin`` (m): B stays
+    within its travel, the prior's spread and some jitter of the sighting, so its endpoints
+    lie within its range of that, and only those at about the sighting's range from B can be
+    on my body."""
+    scans, sighting_xy = sighting.scans, sighting.xy
+    at_sighting = scans[sighting.index].T_o_B
+    travel = max(math.hypot(*between(at_sighting, s.T_o_B)[:2]) for s in scans)
+    spread = float(np.max(np.hypot(*(particles[:, :2] - sighting_xy).T)))
+    body_margin = travel + spread + 2.0 * params.motion_sigma_xy_per_m * travel + _JITTER_REACH_M
+    half_size_m = max(s.range_max for s in scans) + body_margin + _JITTER_REACH_M
+    return _map_lookup(grid, field, sighting.T_a_A, sighting_xy, half_size_m, params), body_margin
+
+
+def _filtered(
+    sighting: _Sighting,
+    particles: np.ndarray,
+    lookup: _MapLookup,
+    body_margin: float,
+    params: PeerLocParams,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The prior carried back to B's first scan along B's own motion, then moved and weighed
+    scan by scan: (particles at the last scan, their log weights)."""
+    scans = sighting.scans
+    particles = compose(particles, between(scans[sighting.index].T_o_B, scans[0].T_o_B))
     log_w = np.zeros(len(particles))
-    target = params.resample_below_fraction * params.n_particles
     weighed = 0.0  # sum of the likelihood exponents so far
     for k, scan in enumerate(scans):
         if k > 0:
             particles = _moved(particles, between(scans[k - 1].T_o_B, scan.T_o_B), params, rng)
-        if len(points[k]) == 0:
+        if len(sighting.points[k]) == 0:
             continue
-        subsample = _subsample(points[k], params.beams_per_scan)
+        subsample = _subsample(sighting.points[k], params.beams_per_scan)
         maybe_on_me = (
-            np.abs(np.hypot(subsample[:, 0], subsample[:, 1]) - sighting_range_m)
+            np.abs(np.hypot(subsample[:, 0], subsample[:, 1]) - sighting.range_m)
             <= params.observer_radius_m + body_margin
         )
-        remaining = 1.0  # of this scan's likelihood exponent
-        for stage in range(params.max_tempering_stages):
-            if _n_eff(log_w) < target:
-                particles = particles[_low_variance_indices(_normalized(log_w), rng)]
-                log_w = np.zeros(len(particles))
-                if weighed > 0.0:
-                    particles = _roughened(particles, weighed, params, rng)
-            loglik = _scan_loglik(lookup, subsample, maybe_on_me, particles, params)
-            last = stage == params.max_tempering_stages - 1
-            step = remaining if last else _tempering_step(log_w, loglik, remaining, target)
-            log_w = log_w + step * loglik
-            remaining -= step
-            weighed += step
-            if remaining <= 0.0:
-                break
+        particles, log_w, weighed = _weighed(
+            particles, log_w, weighed, lookup, subsample, maybe_on_me, params, rng
+        )
+    return particles, log_w
+
+
+def _weighed(
+    particles: np.ndarray,
+    log_w: np.ndarray,
+    weighed: float,
+    lookup: _MapLookup,
+    subsample: np.ndarray,
+    maybe_on_me: np.ndarray,
+    params: PeerLocParams,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """One scan's endpoints ``subsample`` weighed in tempered stages, resampling (low
+    variance, then roughened) whenever n_eff falls below the target: (particles, log
+    weights, the likelihood exponent taken so far)."""
+    target = params.resample_below_fraction * params.n_particles
+    remaining = 1.0  # of this scan's likelihood exponent
+    for stage in range(params.max_tempering_stages):
+        if _n_eff(log_w) < target:
+            particles = particles[_low_variance_indices(_normalized(log_w), rng)]
+            log_w = np.zeros(len(particles))
+            if weighed > 0.0:
+                particles = _roughened(particles, weighed, params, rng)
+        loglik = _scan_loglik(lookup, subsample, maybe_on_me, particles, params)
+        last = stage == params.max_tempering_stages - 1
+        step = remaining if last else _tempering_step(log_w, loglik, remaining, target)
+        log_w = log_w + step * loglik
+        remaining -= step
+        weighed += step
+        if remaining <= 0.0:
+            break
+    return particles, log_w, weighed
+
+
+def _fix(
+    sighting: _Sighting,
+    particles: np.ndarray,
+    log_w: np.ndarray,
+    lookup: _MapLookup,
+    field: LikelihoodField,
+    params: PeerLocParams,
+) -> PeerFix:
+    """The estimate at B's last scan (the dominant mode, refined by scan matching), its
+    covariance, and the checks that make it usable."""
     weights = _normalized(log_w)
     estimate = _mode(particles, weights, params)
     cov = _covariance(particles, weights, estimate)
-    pose, mapped_count, quality = _refined(lookup, field, points[-1], estimate, cov, params)
-    sighted = compose(pose, between(scans[-1].T_o_B, scans[sighting_index].T_o_B))
-    gate = _gate_sigmas(T_a_A, sighting_range_m, sighting_bearing_rad, observer_bearing_rad, sighted, params)
+    last_points = sighting.points[-1]
+    pose, mapped_count, quality = _refined(lookup, field, last_points, estimate, cov, params)
+    sighted = compose(pose, between(sighting.scans[-1].T_o_B, sighting.scans[sighting.index].T_o_B))
+    gate = _gate_sigmas(sighting, sighted, params)
     std_xy, std_theta = _stds(cov)
     failures = []
     if not (std_xy < params.converged_xy_std_m and std_theta < params.converged_theta_std_rad):
@@ -499,19 +604,25 @@ def localize_peer(
             f"(limit {math.degrees(params.converged_theta_std_rad):.1f} deg)"
         )
     converged = not failures
-    if mapped_count < max(params.min_mapped_points, params.min_mapped_fraction * len(points[-1])):
+    if mapped_count < max(params.min_mapped_points, params.min_mapped_fraction * len(last_points)):
         failures.append(
-            f"only {mapped_count} of {len(points[-1])} endpoints of the last scan fall in my mapped space"
+            f"only {mapped_count} of {len(last_points)} endpoints of the last scan fall in my mapped space"
         )
     if quality < params.min_quality:
         failures.append(f"scan disagrees with my map: quality {quality:.2f} < {params.min_quality}")
     if gate > params.gate_sigmas:
         failures.append(f"outside the sighting gate: {gate:.1f} sigmas > {params.gate_sigmas}")
-    consistent = len(failures) == (0 if converged else 1)
-    reason = "; ".join(failures) or "ok"
     for array in (pose, cov):
         array.setflags(write=False)
-    return PeerFix(pose, cov, converged, consistent, quality, _n_eff(log_w), reason)
+    return PeerFix(
+        T_a_B=pose,
+        cov=cov,
+        converged=converged,
+        consistent=len(failures) == (0 if converged else 1),
+        quality=quality,
+        n_eff=_n_eff(log_w),
+        reason="; ".join(failures) or "ok",
+    )
 
 
 def _stds(cov: np.ndarray) -> tuple[float, float]:
@@ -546,24 +657,18 @@ def _refined(
     return estimate, count, quality
 
 
-def _gate_sigmas(
-    T_a_A: np.ndarray,
-    range_m: float,
-    bearing: float,
-    observer_bearing: float | None,
-    T_a_B: np.ndarray,
-    params: PeerLocParams,
-) -> float:
+def _gate_sigmas(sighting: _Sighting, T_a_B: np.ndarray, params: PeerLocParams) -> float:
     """How many prior stds the pose ``T_a_B`` lies from the sighting: the largest of its
     range, bearing and (if B saw me) heading errors, each over its std."""
-    sigma_range, sigma_bearing = _sighting_sigmas(range_m, params)
+    T_a_A = sighting.T_a_A
+    sigma_range, sigma_bearing = _sighting_sigmas(sighting.range_m, params)
     delta = T_a_B[:2] - T_a_A[:2]
     errors = [
-        abs(math.hypot(delta[0], delta[1]) - range_m) / sigma_range,
-        abs(float(wrap(math.atan2(delta[1], delta[0]) - T_a_A[2] - bearing))) / sigma_bearing,
+        abs(math.hypot(delta[0], delta[1]) - sighting.range_m) / sigma_range,
+        abs(float(wrap(math.atan2(delta[1], delta[0]) - T_a_A[2] - sighting.bearing_rad))) / sigma_bearing,
     ]
-    if observer_bearing is not None:
-        implied = _implied_heading(T_a_A, T_a_B[:2], observer_bearing)
+    if sighting.observer_bearing_rad is not None:
+        implied = _implied_heading(T_a_A, T_a_B[:2], sighting.observer_bearing_rad)
         errors.append(abs(float(wrap(T_a_B[2] - implied))) / _heading_sigma(params))
     return max(errors)
 

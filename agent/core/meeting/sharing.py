@@ -119,13 +119,13 @@ def share_maps(step: Step) -> None:
     step.cluster = note_map_version(step.cluster, step.me, version, map_digest(occupancy))
     for member in due:
         shared = SharedMap(
-            step.me,
-            member,
-            step.t,
-            version,
-            geometry.resolution,
-            (geometry.origin_x, geometry.origin_y),
-            occupancy,
+            sender=step.me,
+            addressee=member,
+            stamp=step.t,
+            version=version,
+            resolution=geometry.resolution,
+            origin=(geometry.origin_x, geometry.origin_y),
+            occupancy=occupancy,
         )
         step.outbound, transfer_id = outbound_start(
             step.outbound, member, MAP_KIND, codec.encode(shared), step.t, step.params.transfer

@@ -84,9 +84,12 @@ class Step(Draft):
         self.events: list[MergeEvent] = []
         self.fresh_beacons: list[str] = []
 
-    def event(self, kind: str, peer: str, T=None, omega: float = 0.0, reason: str = "") -> None:
-        T = None if T is None else tuple(float(v) for v in T)
-        self.events.append(MergeEvent(kind, peer, T, float(omega), reason, self.t))
+    def event(self, kind: str, peer: str, T_a_b=None, omega: float = 0.0, reason: str = "") -> None:
+        """A MergeEvent about ``peer`` now; ``T_a_b`` is T_me_peer."""
+        T_a_b = None if T_a_b is None else tuple(float(v) for v in T_a_b)
+        self.events.append(
+            MergeEvent(kind=kind, peer=peer, T_a_b=T_a_b, omega=float(omega), reason=reason, stamp=self.t)
+        )
 
     def members(self) -> tuple:
         """My cluster's members, in robot order (me alone before any merge)."""

@@ -95,6 +95,19 @@ def _check_robot(robot: str, what: str) -> None:
     )
 
 
+def _abort(
+    me: str, peer: str, transfer_id: int, digest: bytes, by_receiver: bool, reason: str
+) -> TransferAbort:
+    return TransferAbort(
+        sender=me,
+        addressee=peer,
+        transfer_id=transfer_id,
+        digest=digest,
+        by_receiver=by_receiver,
+        reason=reason,
+    )
+
+
 def _bits(mask: int, count: int):
     return (i for i in range(count) if (mask >> i) & 1)
 
@@ -151,14 +164,14 @@ def sender_start(
         count <= MAX_CHUNKS, f"sender_start: {len(payload)} bytes need {count} chunks, more than {MAX_CHUNKS}"
     )
     return Sender(
-        me,
-        peer,
-        transfer_id,
-        kind,
-        payload,
-        hashlib.sha256(payload).digest(),
-        count,
-        params.chunk_bytes,
+        me=me,
+        peer=peer,
+        transfer_id=transfer_id,
+        kind=kind,
+        payload=payload,
+        digest=hashlib.sha256(payload).digest(),
+        count=count,
+        chunk_bytes=params.chunk_bytes,
         acked=0,
         send_order=(NEVER,) * count,
         lost=0,
@@ -172,21 +185,38 @@ def sender_start(
     )
 
 
-def _offer(s: Sender) -> TransferOffer:
-    return TransferOffer(s.me, s.peer, s.transfer_id, s.kind, s.count, len(s.payload), s.digest)
-
-
-def _chunk(s: Sender, index: int) -> Chunk:
-    data = s.payload[index * s.chunk_bytes : (index + 1) * s.chunk_bytes]
-    return Chunk(
-        s.me, s.peer, s.transfer_id, s.kind, index, s.count, len(s.payload), s.digest, zlib.crc32(data), data
+def _offer(sender: Sender) -> TransferOffer:
+    return TransferOffer(
+        sender=sender.me,
+        addressee=sender.peer,
+        transfer_id=sender.transfer_id,
+        kind=sender.kind,
+        count=sender.count,
+        total_bytes=len(sender.payload),
+        digest=sender.digest,
     )
 
 
-def _abandon(s: Sender, reason: str) -> tuple[Sender, tuple]:
+def _chunk(sender: Sender, index: int) -> Chunk:
+    data = sender.payload[index * sender.chunk_bytes : (index + 1) * sender.chunk_bytes]
+    return Chunk(
+        sender=sender.me,
+        addressee=sender.peer,
+        transfer_id=sender.transfer_id,
+        kind=sender.kind,
+        index=index,
+        count=sender.count,
+        total_bytes=len(sender.payload),
+        digest=sender.digest,
+        crc32=zlib.crc32(data),
+        data=data,
+    )
+
+
+def _abandon(sender: Sender, reason: str) -> tuple[Sender, tuple]:
     return (
-        replace(s, status=ABANDONED, reason=reason),
-        (TransferAbort(s.me, s.peer, s.transfer_id, s.digest, False, reason),),
+        replace(sender, status=ABANDONED, reason=reason),
+        (_abort(sender.me, sender.peer, sender.transfer_id, sender.digest, False, reason),),
     )
 
 
@@ -194,17 +224,22 @@ def _timeout(timeouts: int, params: TransferParams) -> float:
     return min(params.rto_s * params.backoff**timeouts, params.max_rto_s)
 
 
-def sender_poll(s: Sender, t: float, params: TransferParams) -> tuple[Sender, tuple]:
+def sender_poll(sender: Sender, t: float, params: TransferParams) -> tuple[Sender, tuple]:
     """Time passes to ``t``: abandon, count a timeout, send what the window allows: chunks
     never sent or presumed lost, the least recently sent first (so a collapsed window
     still cycles through all missing chunks). Returns the new state and the messages to
     send (the offer first)."""
-    if s.finished:
-        return s, ()
-    if t - s.last_heard > params.abandon_after_s:
-        return _abandon(s, f"no answer from {s.peer} for {params.abandon_after_s:g} s")
-    order, lost, timeouts, retransmit_at = list(s.send_order), s.lost, s.timeouts, s.retransmit_at
-    unacked = [i for i in range(s.count) if not (s.acked >> i) & 1]
+    if sender.finished:
+        return sender, ()
+    if t - sender.last_heard > params.abandon_after_s:
+        return _abandon(sender, f"no answer from {sender.peer} for {params.abandon_after_s:g} s")
+    order, lost, timeouts, retransmit_at = (
+        list(sender.send_order),
+        sender.lost,
+        sender.timeouts,
+        sender.retransmit_at,
+    )
+    unacked = [i for i in range(sender.count) if not (sender.acked >> i) & 1]
     in_flight = [i for i in unacked if order[i] != NEVER and not (lost >> i) & 1]
     if in_flight and t >= retransmit_at:
         lost |= sum(1 << i for i in in_flight)
@@ -216,18 +251,18 @@ def sender_poll(s: Sender, t: float, params: TransferParams) -> tuple[Sender, tu
     ]
     if due and not in_flight:
         retransmit_at = t + _timeout(timeouts, params)
-    for serial, i in enumerate(due, s.chunks_sent):
+    for serial, i in enumerate(due, sender.chunks_sent):
         order[i] = serial
         lost &= ~(1 << i)
-    out = ((_offer(s),) if s.offer_due else ()) + tuple(_chunk(s, i) for i in due)
+    out = ((_offer(sender),) if sender.offer_due else ()) + tuple(_chunk(sender, i) for i in due)
     return replace(
-        s,
+        sender,
         send_order=tuple(order),
         lost=lost,
         timeouts=timeouts,
         retransmit_at=retransmit_at,
         offer_due=False,
-        chunks_sent=s.chunks_sent + len(due),
+        chunks_sent=sender.chunks_sent + len(due),
     ), out
 
 
@@ -243,25 +278,25 @@ def _held_mask(ack: ChunkAck, count: int) -> int:
     return mask
 
 
-def _is_mine(s: Sender, msg) -> bool:
-    return (msg.sender, msg.transfer_id, msg.digest) == (s.peer, s.transfer_id, s.digest)
+def _is_mine(sender: Sender, msg) -> bool:
+    return (msg.sender, msg.transfer_id, msg.digest) == (sender.peer, sender.transfer_id, sender.digest)
 
 
-def sender_on_ack(s: Sender, ack: ChunkAck, t: float, params: TransferParams) -> Sender:
+def sender_on_ack(sender: Sender, ack: ChunkAck, t: float, params: TransferParams) -> Sender:
     """The receiver reports what it holds (acks of other transfers are ignored)."""
-    if s.finished or not _is_mine(s, ack):
-        return s
-    held = _held_mask(ack, s.count)
-    acked = s.acked | held
-    newest_held = max((s.send_order[i] for i in _bits(held, s.count)), default=NEVER)
-    lost = s.lost | sum(
+    if sender.finished or not _is_mine(sender, ack):
+        return sender
+    held = _held_mask(ack, sender.count)
+    acked = sender.acked | held
+    newest_held = max((sender.send_order[i] for i in _bits(held, sender.count)), default=NEVER)
+    lost = sender.lost | sum(
         1 << i
-        for i, serial in enumerate(s.send_order)
+        for i, serial in enumerate(sender.send_order)
         if not (acked >> i) & 1 and NEVER < serial < newest_held
     )
-    done = acked == (1 << s.count) - 1
+    done = acked == (1 << sender.count) - 1
     return replace(
-        s,
+        sender,
         acked=acked,
         lost=lost & ~acked,
         timeouts=0,
@@ -271,24 +306,24 @@ def sender_on_ack(s: Sender, ack: ChunkAck, t: float, params: TransferParams) ->
     )
 
 
-def sender_on_abort(s: Sender, abort: TransferAbort) -> Sender:
+def sender_on_abort(sender: Sender, abort: TransferAbort) -> Sender:
     """The receiver dropped the transfer: abandoned, with its reason."""
-    if s.finished or not abort.by_receiver or not _is_mine(s, abort):
-        return s
-    return replace(s, status=ABANDONED, reason=f"{s.peer} aborted: {abort.reason}")
+    if sender.finished or not abort.by_receiver or not _is_mine(sender, abort):
+        return sender
+    return replace(sender, status=ABANDONED, reason=f"{sender.peer} aborted: {abort.reason}")
 
 
-def sender_on_contact(s: Sender, t: float, params: TransferParams) -> Sender:
+def sender_on_contact(sender: Sender, t: float, params: TransferParams) -> Sender:
     """The peer is in range again (its beacon was heard): if it has been silent for ``rto_s``,
     the next poll probes it with an offer so that sending resumes where the receiver is."""
-    if s.finished or t - s.last_heard < params.rto_s:
-        return s
-    return replace(s, offer_due=True)
+    if sender.finished or t - sender.last_heard < params.rto_s:
+        return sender
+    return replace(sender, offer_due=True)
 
 
-def sender_cancel(s: Sender, reason: str) -> tuple[Sender, tuple]:
+def sender_cancel(sender: Sender, reason: str) -> tuple[Sender, tuple]:
     """Give up on purpose (e.g. a newer payload supersedes this one): abandoned plus an abort."""
-    return (s, ()) if s.finished else _abandon(s, reason)
+    return (sender, ()) if sender.finished else _abandon(sender, reason)
 
 
 # ----------------------------------------------------------------------------- receiver
@@ -324,19 +359,24 @@ class Delivery:
     payload: bytes
 
 
-def _describes(r: Receiver, msg) -> bool:
-    return (r.kind, r.count, r.total_bytes, r.digest) == (msg.kind, msg.count, msg.total_bytes, msg.digest)
-
-
-def _new_receiver(me: str, msg, t: float) -> Receiver:
-    return Receiver(
-        me,
-        msg.sender,
-        msg.transfer_id,
+def _describes(receiver: Receiver, msg) -> bool:
+    return (receiver.kind, receiver.count, receiver.total_bytes, receiver.digest) == (
         msg.kind,
         msg.count,
         msg.total_bytes,
         msg.digest,
+    )
+
+
+def _new_receiver(me: str, msg, t: float) -> Receiver:
+    return Receiver(
+        me=me,
+        peer=msg.sender,
+        transfer_id=msg.transfer_id,
+        kind=msg.kind,
+        count=msg.count,
+        total_bytes=msg.total_bytes,
+        digest=msg.digest,
         chunks=(None,) * msg.count,
         held=0,
         last_heard=t,
@@ -347,44 +387,48 @@ def _new_receiver(me: str, msg, t: float) -> Receiver:
     )
 
 
-def _abort_of(r: Receiver, reason: str) -> TransferAbort:
-    return TransferAbort(r.me, r.peer, r.transfer_id, r.digest, True, reason)
+def _abort_of(receiver: Receiver, reason: str) -> TransferAbort:
+    return _abort(receiver.me, receiver.peer, receiver.transfer_id, receiver.digest, True, reason)
 
 
-def _ack(r: Receiver) -> ChunkAck:
-    contiguous = (~r.held & (r.held + 1)).bit_length() - 1  # index of the lowest missing chunk
-    rest = (r.held >> contiguous) & ((1 << SACK_BITS) - 1)
+def _ack(receiver: Receiver) -> ChunkAck:
+    contiguous = (~receiver.held & (receiver.held + 1)).bit_length() - 1  # index of the lowest missing chunk
+    rest = (receiver.held >> contiguous) & ((1 << SACK_BITS) - 1)
     return ChunkAck(
-        r.me,
-        r.peer,
-        r.transfer_id,
-        r.digest,
-        contiguous - 1,
-        rest.to_bytes((rest.bit_length() + 7) // 8, "little"),
+        sender=receiver.me,
+        addressee=receiver.peer,
+        transfer_id=receiver.transfer_id,
+        digest=receiver.digest,
+        highest_contiguous=contiguous - 1,
+        selective=rest.to_bytes((rest.bit_length() + 7) // 8, "little"),
     )
 
 
-def _finish(r: Receiver, status: str, reason: str, t: float) -> Receiver:
-    return replace(r, chunks=(), status=status, reason=reason, finished_at=t)
+def _finish(receiver: Receiver, status: str, reason: str, t: float) -> Receiver:
+    return replace(receiver, chunks=(), status=status, reason=reason, finished_at=t)
 
 
-def _on_chunk(r: Receiver, c: Chunk, t: float) -> tuple[Receiver, tuple, tuple]:
-    if r.status == ABANDONED:
-        return r, (_abort_of(r, r.reason),), ()
-    if r.status == DELIVERED:
-        return replace(r, ack_due=True), (), ()
-    r = replace(r, last_heard=t, ack_due=True)
-    if (r.held >> c.index) & 1 or zlib.crc32(c.data) != c.crc32:
-        return r, (), ()  # a duplicate, or damaged: it will come again
-    chunks = r.chunks[: c.index] + (c.data,) + r.chunks[c.index + 1 :]
-    r = replace(r, chunks=chunks, held=r.held | (1 << c.index))
-    if r.held != (1 << r.count) - 1:
-        return r, (), ()
+def _on_chunk(receiver: Receiver, c: Chunk, t: float) -> tuple[Receiver, tuple, tuple]:
+    if receiver.status == ABANDONED:
+        return receiver, (_abort_of(receiver, receiver.reason),), ()
+    if receiver.status == DELIVERED:
+        return replace(receiver, ack_due=True), (), ()
+    receiver = replace(receiver, last_heard=t, ack_due=True)
+    if (receiver.held >> c.index) & 1 or zlib.crc32(c.data) != c.crc32:
+        return receiver, (), ()  # a duplicate, or damaged: it will come again
+    chunks = receiver.chunks[: c.index] + (c.data,) + receiver.chunks[c.index + 1 :]
+    receiver = replace(receiver, chunks=chunks, held=receiver.held | (1 << c.index))
+    if receiver.held != (1 << receiver.count) - 1:
+        return receiver, (), ()
     payload = b"".join(chunks)
-    if len(payload) != r.total_bytes or hashlib.sha256(payload).digest() != r.digest:
+    if len(payload) != receiver.total_bytes or hashlib.sha256(payload).digest() != receiver.digest:
         reason = "digest mismatch: the assembled payload is not the one announced"
-        return _finish(r, ABANDONED, reason, t), (_abort_of(r, reason),), ()
-    return _finish(r, DELIVERED, "", t), (), (Delivery(r.peer, r.transfer_id, r.kind, payload),)
+        return _finish(receiver, ABANDONED, reason, t), (_abort_of(receiver, reason),), ()
+    return (
+        _finish(receiver, DELIVERED, "", t),
+        (),
+        (Delivery(receiver.peer, receiver.transfer_id, receiver.kind, payload),),
+    )
 
 
 @dataclass(frozen=True)
@@ -414,11 +458,16 @@ def inbound_receive(inbound: Inbound, msg, t: float, params: TransferParams) -> 
     transfers = inbound.transfers
     k = _index_of(transfers, msg.sender, msg.transfer_id)
     if isinstance(msg, TransferAbort):
-        r = transfers[k] if k is not None else None
-        if msg.by_receiver or r is None or r.status != RECEIVING or r.digest != msg.digest:
+        receiver = transfers[k] if k is not None else None
+        if (
+            msg.by_receiver
+            or receiver is None
+            or receiver.status != RECEIVING
+            or receiver.digest != msg.digest
+        ):
             return inbound, (), ()
-        r = _finish(r, ABANDONED, f"{msg.sender} aborted: {msg.reason}", t)
-        return replace(inbound, transfers=transfers[:k] + (r,) + transfers[k + 1 :]), (), ()
+        receiver = _finish(receiver, ABANDONED, f"{msg.sender} aborted: {msg.reason}", t)
+        return replace(inbound, transfers=transfers[:k] + (receiver,) + transfers[k + 1 :]), (), ()
     if not isinstance(msg, (TransferOffer, Chunk)):
         raise ProtocolError("t", f"{type(msg).__name__} is not a transfer message")
     if k is not None and not _describes(transfers[k], msg):
@@ -434,36 +483,40 @@ def inbound_receive(inbound: Inbound, msg, t: float, params: TransferParams) -> 
         if refusal is not None:
             return (
                 replace(inbound, transfers=transfers),
-                (TransferAbort(inbound.me, msg.sender, msg.transfer_id, msg.digest, True, refusal),),
+                (_abort(inbound.me, msg.sender, msg.transfer_id, msg.digest, True, refusal),),
                 (),
             )
         transfers, k = transfers + (_new_receiver(inbound.me, msg, t),), len(transfers)
-    r = transfers[k]
+    receiver = transfers[k]
     if isinstance(msg, Chunk):
-        r, out, delivered = _on_chunk(r, msg, t)
-    elif r.status == ABANDONED:
-        out, delivered = (_abort_of(r, r.reason),), ()
+        receiver, out, delivered = _on_chunk(receiver, msg, t)
+    elif receiver.status == ABANDONED:
+        out, delivered = (_abort_of(receiver, receiver.reason),), ()
     else:
-        r, out, delivered = replace(r, ack_due=True, last_heard=max(r.last_heard, t)), (), ()
-    return replace(inbound, transfers=transfers[:k] + (r,) + transfers[k + 1 :]), out, delivered
+        receiver, out, delivered = (
+            replace(receiver, ack_due=True, last_heard=max(receiver.last_heard, t)),
+            (),
+            (),
+        )
+    return replace(inbound, transfers=transfers[:k] + (receiver,) + transfers[k + 1 :]), out, delivered
 
 
 def inbound_poll(inbound: Inbound, t: float, params: TransferParams) -> tuple[Inbound, tuple]:
     """Time passes to ``t``: one ack per transfer that heard something, abandon the silent
     ones (with a best-effort abort), forget finished ones after ``linger_s``."""
     kept, out = [], []
-    for r in inbound.transfers:
-        if r.status == RECEIVING and t - r.last_heard > params.abandon_after_s:
-            reason = f"no chunk from {r.peer} for {params.abandon_after_s:g} s"
-            r = _finish(r, ABANDONED, reason, t)
-            out.append(_abort_of(r, reason))
-        elif r.status != RECEIVING and t - r.finished_at > params.linger_s:
+    for receiver in inbound.transfers:
+        if receiver.status == RECEIVING and t - receiver.last_heard > params.abandon_after_s:
+            reason = f"no chunk from {receiver.peer} for {params.abandon_after_s:g} s"
+            receiver = _finish(receiver, ABANDONED, reason, t)
+            out.append(_abort_of(receiver, reason))
+        elif receiver.status != RECEIVING and t - receiver.finished_at > params.linger_s:
             continue
-        if r.ack_due:
-            if r.status != ABANDONED:
-                out.append(_ack(r))
-            r = replace(r, ack_due=False)
-        kept.append(r)
+        if receiver.ack_due:
+            if receiver.status != ABANDONED:
+                out.append(_ack(receiver))
+            receiver = replace(receiver, ack_due=False)
+        kept.append(receiver)
     return replace(inbound, transfers=tuple(kept)), tuple(out)
 
 
@@ -485,8 +538,10 @@ def outbound_start(
     outbound: Outbound, peer: str, kind: str, payload: bytes, t: float, params: TransferParams
 ) -> tuple[Outbound, int]:
     """Start sending ``payload`` to ``peer``; returns the state and the new transfer id."""
-    s = sender_start(outbound.me, peer, outbound.next_id, kind, payload, t, params)
-    return replace(outbound, next_id=outbound.next_id + 1, transfers=outbound.transfers + (s,)), s.transfer_id
+    sender = sender_start(outbound.me, peer, outbound.next_id, kind, payload, t, params)
+    return replace(
+        outbound, next_id=outbound.next_id + 1, transfers=outbound.transfers + (sender,)
+    ), sender.transfer_id
 
 
 def outbound_receive(outbound: Outbound, msg, t: float, params: TransferParams) -> Outbound:
@@ -495,31 +550,34 @@ def outbound_receive(outbound: Outbound, msg, t: float, params: TransferParams) 
     k = _index_of(outbound.transfers, msg.sender, msg.transfer_id)
     if k is None:
         return outbound
-    s = outbound.transfers[k]
+    sender = outbound.transfers[k]
     if isinstance(msg, ChunkAck):
-        s = sender_on_ack(s, msg, t, params)
+        sender = sender_on_ack(sender, msg, t, params)
     elif isinstance(msg, TransferAbort):
-        s = sender_on_abort(s, msg)
+        sender = sender_on_abort(sender, msg)
     else:
         raise ProtocolError("t", f"{type(msg).__name__} is not an answer to a transfer")
-    return replace(outbound, transfers=outbound.transfers[:k] + (s,) + outbound.transfers[k + 1 :])
+    return replace(outbound, transfers=outbound.transfers[:k] + (sender,) + outbound.transfers[k + 1 :])
 
 
 def outbound_contact(outbound: Outbound, peer: str, t: float, params: TransferParams) -> Outbound:
     """``peer``'s beacon was heard: probe its silent transfers (see ``sender_on_contact``)."""
     return replace(
         outbound,
-        transfers=tuple(sender_on_contact(s, t, params) if s.peer == peer else s for s in outbound.transfers),
+        transfers=tuple(
+            sender_on_contact(sender, t, params) if sender.peer == peer else sender
+            for sender in outbound.transfers
+        ),
     )
 
 
 def outbound_cancel(outbound: Outbound, transfer_id: int, reason: str) -> tuple[Outbound, tuple]:
     """Abandon transfer ``transfer_id`` on purpose; the abort goes out now."""
     out, transfers = (), []
-    for s in outbound.transfers:
-        if s.transfer_id == transfer_id:
-            s, out = sender_cancel(s, reason)
-        transfers.append(s)
+    for sender in outbound.transfers:
+        if sender.transfer_id == transfer_id:
+            sender, out = sender_cancel(sender, reason)
+        transfers.append(sender)
     return replace(outbound, transfers=tuple(transfers)), out
 
 
@@ -527,8 +585,8 @@ def outbound_poll(outbound: Outbound, t: float, params: TransferParams) -> tuple
     """Poll every transfer. Returns the state (finished transfers removed), the messages to
     send and the finished Senders (status DELIVERED or ABANDONED, with the reason)."""
     kept, out, finished = [], [], []
-    for s in outbound.transfers:
-        s, msgs = sender_poll(s, t, params)
+    for sender in outbound.transfers:
+        sender, msgs = sender_poll(sender, t, params)
         out.extend(msgs)
-        (finished if s.finished else kept).append(s)
+        (finished if sender.finished else kept).append(sender)
     return replace(outbound, transfers=tuple(kept)), tuple(out), tuple(finished)

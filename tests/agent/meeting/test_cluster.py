@@ -63,7 +63,12 @@ def edges_st(draw):
     )
     extra = draw(st.sets(st.sampled_from(ROBOTS), max_size=2))
     return MergeEdge(
-        a, b, draw(transforms_st), evidence, draw(st.floats(0.0, 1e4)), frozenset({a, b}) | extra
+        a=a,
+        b=b,
+        T_a_b=draw(transforms_st),
+        evidence=evidence,
+        stamp=draw(st.floats(0.0, 1e4)),
+        verified_by=frozenset({a, b}) | extra,
     )
 
 
@@ -75,8 +80,11 @@ versions_st = st.dictionaries(
 states_st = st.builds(ClusterState, st.frozensets(edges_st(), max_size=6), versions_st)
 
 
-def edge(a, b, T, stamp=1.0):
-    return MergeEdge(a, b, tuple(T), EVIDENCE, stamp, {a, b})
+def edge(a, b, T, stamp=1.0, verified_by=()):
+    """The merge T_a_b = ``T`` with EVIDENCE, verified by both ends (and ``verified_by``)."""
+    return MergeEdge(
+        a=a, b=b, T_a_b=tuple(T), evidence=EVIDENCE, stamp=stamp, verified_by={a, b, *verified_by}
+    )
 
 
 # ----------------------------------------------------------------------------- merge laws
@@ -130,7 +138,14 @@ def apply(state, event):
 
 def reverse_statement(e: MergeEdge) -> MergeEdge:
     """The same merge as robot b states it: (b, a, T_b_a)."""
-    return MergeEdge(e.b, e.a, tuple(inverse(e.T_a_b)), e.evidence, e.stamp, e.verified_by)
+    return MergeEdge(
+        a=e.b,
+        b=e.a,
+        T_a_b=tuple(inverse(e.T_a_b)),
+        evidence=e.evidence,
+        stamp=e.stamp,
+        verified_by=e.verified_by,
+    )
 
 
 def view(state):
@@ -217,7 +232,7 @@ def test_reverse_statement_is_the_same_edge(T, ends):
     assert again == e and again.edge_id == e.edge_id
     # Stated from the other end with an unsnapped transform: the same merge within the grid
     # (1 um, and a ~0.75 urad heading step times a lever arm of at most 71 m).
-    other = MergeEdge(b, a, tuple(inverse(T)), EVIDENCE, 1.0, {a, b})
+    other = edge(b, a, inverse(T))
     T_a_b = other.T_from(a)
     assert np.allclose(T_a_b[:2], T[:2], atol=1e-6 + 71 * 0.8e-6)
     assert abs(wrap(T_a_b[2] - T[2])) < 2e-6
@@ -231,7 +246,7 @@ def test_same_merge_twice_is_one_edge_and_content_changes_the_id():
         edge("r1", "r2", (1.0, 2.0, 0.31)),
         edge("r1", "r2", (1.0, 2.0, 0.3), stamp=2.0),
         edge("r1", "r3", (1.0, 2.0, 0.3)),
-        MergeEdge("r1", "r2", (1.0, 2.0, 0.3), EVIDENCE, 1.0, {"r1", "r2", "r3"}),
+        edge("r1", "r2", (1.0, 2.0, 0.3), verified_by={"r3"}),
     ]
     assert len({v.edge_id for v in variants} | {e.edge_id}) == len(variants) + 1
 

@@ -99,14 +99,14 @@ def recording(robot: str):
         ranges[hit] += rng.normal(0.0, LASER.range_noise_std, hit.sum())
         odom = tuple(float(v) for v in compose(inverse(ORIGINS[robot]), pose))
         scan = LaserScan(
-            robot,
-            k,
-            round(0.1 * k, 6),
-            LASER.angle_min,
-            LASER.angle_increment,
-            LASER.range_max,
-            np.minimum(ranges, LASER.range_max).astype(np.float32),
-            odom,
+            robot=robot,
+            seq=k,
+            stamp=round(0.1 * k, 6),
+            angle_min=LASER.angle_min,
+            angle_increment=LASER.angle_increment,
+            range_max=LASER.range_max,
+            ranges=np.minimum(ranges, LASER.range_max).astype(np.float32),
+            odom=odom,
         )
         seen = (sighting(robot, other, k),)
         angles = beam_angles(scan)
@@ -334,7 +334,7 @@ EV = MergeEvidence(0.99, 0.5, 1000, "clustered")
 
 
 def edge(a, b, T, stamp=1.0):
-    return MergeEdge(a, b, T, EV, stamp, {a, b})
+    return MergeEdge(a=a, b=b, T_a_b=T, evidence=EV, stamp=stamp, verified_by={a, b})
 
 
 def test_a_differing_beacon_gets_my_state_and_joining_it_converges(recordings):
@@ -395,19 +395,36 @@ def test_the_cycle_check_refuses_a_verdict_that_breaks_a_cycle(recordings):
         wrong = (float(T13[0]) + offset, float(T13[1]), float(T13[2]))
         pid = 7 if consistent else 6
         propose_msg = MergePropose(
-            "r1", "r3", pid, "r1", "r3", wrong, Evidence(0.99, 0.5, 1000, "clustered"), 4.0, 24.0
+            sender="r1",
+            addressee="r3",
+            proposal_id=pid,
+            a="r1",
+            b="r3",
+            T_a_b=wrong,
+            evidence=Evidence(0.99, 0.5, 1000, "clustered"),
+            stamp=4.0,
+            deadline=24.0,
         )
         state, out, jobs, _ = meeting_step(
             s3, t=4.0, slam=slam, scan=scan, heard=(propose_msg,), params=PARAMS
         )
         job = next(j for j in jobs if j.kind == "verify")
         assert job.peer == "r1" and np.allclose(job.T_a_b, inverse(np.array(wrong)))
-        accepting = JobResult(job.job_id, None, None, True, "accepted: stub verification")
+        accepting = JobResult(
+            job_id=job.job_id, fix=None, decision=None, accepted=True, reason="accepted: stub verification"
+        )
         state, out, events = meeting_job_done(state, job, accepting, 4.1, PARAMS)
         verdict = next(m for m in out if type(m).__name__ == "MergeVerdict")
         assert verdict.accept is consistent
         if not consistent:
             assert "cycle does not close" in verdict.reason and events[0].kind == "verified"
+
+
+def shared_map(occupancy, origin=(0.0, 0.0)) -> SharedMap:
+    """r1's map at version 4 for r2."""
+    return SharedMap(
+        sender="r1", addressee="r2", stamp=3.0, version=4, resolution=0.05, origin=origin, occupancy=occupancy
+    )
 
 
 def deliver(state, sender, kind, payload, slam, scan, t=3.5):
@@ -437,13 +454,20 @@ def test_malformed_deliveries_and_messages_are_counted_and_dropped(recordings):
     bundle = exchange_bundle(s1, slam1, "r2", scan1.stamp, PARAMS)
     s = deliver(s, "r9", "exchange", codec.encode(bundle), slam, scan, t=3.7)
     assert s.bad_messages == 3 and not s.exchanges.bundles
-    shared = SharedMap("r1", "r2", 3.0, 4, 0.05, (0.0, 0.0), np.zeros((3, 3), np.int8))
+    shared = shared_map(np.zeros((3, 3), np.int8))
     s = deliver(s, "r1", "map", codec.encode(shared), slam, scan, t=3.8)
     assert s.bad_messages == 3 and not s.sharing.member_maps
     # single messages that break the rules: an edge the cluster refuses, a message for
     # someone else, a bundle outside a transfer; and a commit of a proposal never made
     # (not an error: it is ignored, anti-entropy would bring a real edge)
-    huge = Edge("r1", "r2", (5e6, 0.0, 0.0), Evidence(0.99, 0.5, 10, "clustered"), 1.0, ("r1", "r2"))
+    huge = Edge(
+        a="r1",
+        b="r2",
+        T_a_b=(5e6, 0.0, 0.0),
+        evidence=Evidence(0.99, 0.5, 10, "clustered"),
+        stamp=1.0,
+        verified_by=("r1", "r2"),
+    )
     bad = [
         ClusterSync("r1", "r2", 3.0, (huge,), ()),
         codec.decode(codec.encode(MemberGoal("r1", "r3", 3.0, False, (0.0, 0.0)))),
@@ -462,11 +486,22 @@ def test_chunks_of_garbage_never_reach_the_coordinator_as_a_bundle(recordings):
     a valid envelope of the wrong type is a bad delivery."""
     scan, slam, _ = recordings["r2"][20]
     s = meeting_init("r2", PARAMS, 0)
-    wrong_type = codec.encode(SharedMap("r1", "r2", 3.0, 4, 0.05, (0.0, 0.0), np.zeros((3, 3), np.int8)))
+    wrong_type = codec.encode(shared_map(np.zeros((3, 3), np.int8)))
     s = deliver(s, "r1", "exchange", wrong_type, slam, scan)
     assert s.bad_messages == 1
     digest = bytes(32)
-    chunk = Chunk("r1", "r2", 1, "exchange", 0, 1, 4, digest, 0, b"abcd")  # crc 0 is wrong
+    chunk = Chunk(
+        sender="r1",
+        addressee="r2",
+        transfer_id=1,
+        kind="exchange",
+        index=0,
+        count=1,
+        total_bytes=4,
+        digest=digest,
+        crc32=0,  # wrong
+        data=b"abcd",
+    )
     s, _, _, _ = meeting_step(s, t=3.6, slam=slam, scan=scan, heard=(chunk,), params=PARAMS)
     assert s.bad_messages == 1 and not s.exchanges.bundles
 
@@ -476,7 +511,7 @@ def test_a_stale_or_foreign_job_result_changes_nothing(recordings):
     pair.run(1, 25)
     job = pair.jobs[0]
     state = pair.states[job.me]
-    result = JobResult(job.job_id, None, None, True, "again")
+    result = JobResult(job_id=job.job_id, fix=None, decision=None, accepted=True, reason="again")
     again, out, events = meeting_job_done(state, job, result, 9.0, PARAMS)
     assert again is state and out == () and events == ()
 
@@ -562,7 +597,7 @@ def test_meeting_messages_round_trip_and_reject_bad_content(recordings):
         (edge_to_wire(edge("r1", "r3", (1.0, 2.0, 0.3))),),
         (MapVersionEntry("r1", 4, "abc"),),
     )
-    shared = SharedMap("r1", "r2", 3.0, 4, 0.05, (1.0, -2.0), np.array([[-1, 0], [50, 100]], np.int8))
+    shared = shared_map(np.array([[-1, 0], [50, 100]], np.int8), origin=(1.0, -2.0))
     goal = MemberGoal("r1", "r2", 3.0, True, (1.5, 2.5))
     for msg in (bundle, sync, shared, goal):
         assert _same(codec.decode(codec.encode(msg)), msg)

@@ -26,7 +26,9 @@ def test_a_step_changes_its_drafts_and_never_the_state_it_came_from():
     assert after.contacts.heard_at == {"r2": 1.0, "r3": 2.0}
     assert after.data_exchanges == 1 and after.bad_messages == 1
     assert after.cluster is state.cluster and after.negotiator is state.negotiator
-    assert step.events == [MergeEvent("exchange", "r3", None, 0.0, "data exchange 1", 2.0)]
+    assert step.events == [
+        MergeEvent(kind="exchange", peer="r3", T_a_b=None, omega=0.0, reason="data exchange 1", stamp=2.0)
+    ]
 
 
 def test_an_untouched_step_freezes_to_an_equal_state_and_events_are_checked():
@@ -38,4 +40,4 @@ def test_an_untouched_step_freezes_to_an_equal_state_and_events_are_checked():
         assert vars(getattr(again, name)) == vars(getattr(state, name))
         assert getattr(again, name) is not getattr(state, name)
     with pytest.raises(ValueError, match="MergeEvent.kind"):
-        MergeEvent("hello", "r2", None, 0.0, "", 0.0)
+        MergeEvent(kind="hello", peer="r2", T_a_b=None, omega=0.0, reason="", stamp=0.0)
