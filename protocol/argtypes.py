@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from protocol.schema import ROBOT_ID_RE
+from protocol.schema import robot_id
 
 
 def positive(kind):
@@ -45,12 +45,16 @@ def probability(text):
 def link_cut(text):
     """``A:B:FROM:UNTIL``: robots A and B (ids) lose their radio from FROM to UNTIL sim seconds."""
     parts = text.split(":")
-    if len(parts) != 4 or not all(ROBOT_ID_RE.match(p) for p in parts[:2]):
+    if len(parts) != 4:
         raise argparse.ArgumentTypeError(f"expected A:B:FROM:UNTIL with robot ids A, B, got {text!r}")
+    try:
+        robots = [robot_id(robot, "link cut A:B:FROM:UNTIL") for robot in parts[:2]]
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
     try:
         t0, t1 = float(parts[2]), float(parts[3])
     except ValueError:
         raise argparse.ArgumentTypeError(f"FROM and UNTIL must be seconds, got {text!r}") from None
     if not 0.0 <= t0 < t1:
         raise argparse.ArgumentTypeError(f"need 0 <= FROM < UNTIL, got {text!r}")
-    return (parts[0], parts[1], t0, t1)
+    return (robots[0], robots[1], t0, t1)

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import re
 
-from protocol.schema import ROBOT_ID_RE
+from protocol.schema import robot_id
 
 RUN_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 ROOT = "clusterslam"
@@ -20,14 +20,8 @@ class Keys:
         self.run = run
         self.prefix = f"{ROOT}/{run}"
 
-    @staticmethod
-    def _id(robot: str) -> str:
-        if not isinstance(robot, str) or not ROBOT_ID_RE.match(robot):
-            raise ValueError(f"robot id {robot!r} must match {ROBOT_ID_RE.pattern}")
-        return robot
-
     def _robot(self, robot: str, leaf: str) -> str:
-        return f"{self.prefix}/robot/{self._id(robot)}/{leaf}"
+        return f"{self.prefix}/robot/{robot_id(robot, 'Keys')}/{leaf}"
 
     # world -> one robot's agent
     def scan(self, robot):
@@ -61,13 +55,13 @@ class Keys:
 
     # robot -> robot, over the radio (the receiver's radio gate drops what it could not hear)
     def peer_to(self, sender, addressee):
-        return f"{self.prefix}/peer/{self._id(sender)}/to/{self._id(addressee)}"
+        return f"{self.prefix}/peer/{robot_id(sender, 'Keys')}/to/{robot_id(addressee, 'Keys')}"
 
     def peer_inbox(self, addressee):
-        return f"{self.prefix}/peer/*/to/{self._id(addressee)}"
+        return f"{self.prefix}/peer/*/to/{robot_id(addressee, 'Keys')}"
 
     def beacon(self, sender):
-        return f"{self.prefix}/peer/{self._id(sender)}/beacon"
+        return f"{self.prefix}/peer/{robot_id(sender, 'Keys')}/beacon"
 
     @property
     def all_beacons(self):

@@ -40,8 +40,8 @@ DIGEST_BYTES = 32  # sha256
 MAX_REASON_CHARS = 160
 KIND_RE = re.compile(r"^[A-Za-z0-9_.-]{1,32}$")
 HEX_RE = re.compile(r"^[0-9a-f]{0,64}$")
-STRATEGY_RE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")  # as agent.core.meeting.cluster.MergeEvidence.strategy
-MAX_WIRE_EDGES = 4096  # edges one cluster state may carry (as agent.core.meeting.cluster)
+STRATEGY_RE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")  # a merge strategy's name (Evidence, MergeEvidence)
+MAX_WIRE_EDGES = 4096  # edges one cluster state (ClusterSync, ExchangeBundle) may carry
 MAX_BUNDLE_SCANS = 64  # scans one ExchangeBundle may carry
 
 

@@ -16,7 +16,19 @@ from typing import Any
 
 import numpy as np
 
+from protocol.params import require
+
 ROBOT_ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
+
+
+def robot_id(value, where: str) -> str:
+    """``value`` if it is a robot id (``ROBOT_ID_RE``), else a ValueError (``ParamsError``)
+    that starts with ``where``: the one robot-id check of every process and message."""
+    require(
+        isinstance(value, str) and ROBOT_ID_RE.match(value) is not None,
+        f"{where}: robot id must match {ROBOT_ID_RE.pattern}, got {value!r}",
+    )
+    return value
 
 
 class ProtocolError(ValueError):

@@ -22,13 +22,13 @@ from agent.core.meeting.negotiation import (
     ProposalEnded,
     VerifyRequest,
     busy_with,
-    evidence_from_wire,
     negotiator_verdict,
     propose,
 )
 from agent.core.meeting.params import MeetingParams
 from agent.core.meeting.sharing import store_member_map
 from agent.core.meeting.step import Step
+from agent.core.meeting.wire import proposed_edge
 
 
 def cycle_failure(cluster: ClusterState, edge: MergeEdge, params: MeetingParams) -> str | None:
@@ -106,15 +106,7 @@ def verdict(step: Step, job: MergeJob, result: JobResult) -> None:
     evidence = edge_evidence(result.decision, job.strategy, job.my_geometry.resolution)
     accept, reason = result.accepted, result.reason
     if accept:
-        candidate = MergeEdge(
-            a=proposal.a,
-            b=proposal.b,
-            T_a_b=proposal.T_a_b,
-            evidence=evidence_from_wire(proposal.evidence),
-            stamp=step.t,
-            verified_by={proposal.a, proposal.b},
-        )
-        failure = cycle_failure(step.cluster, candidate, step.params)
+        failure = cycle_failure(step.cluster, proposed_edge(proposal, step.t), step.params)
         if failure is not None:
             accept, reason = False, failure
     if not accept and not reason.startswith("rejected"):

@@ -21,6 +21,8 @@ Canonical edges: an edge is always stored with ``a`` before ``b`` in robot order
 (1 um in x, y; ``2 pi / HEADING_STEPS`` in theta) on which inversion is
 exact to the grid, so the reverse statement of a stored edge is the same edge, bit for bit.
 ``edge_id`` hashes the canonical content: the same merge committed twice is one edge.
+
+Its wire form (the edges and versions that peer messages carry) is ``wire.py``'s.
 """
 
 from __future__ import annotations
@@ -35,18 +37,16 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Iterable, Mapping
 
-from protocol.messages import MAX_ROBOTS
-from protocol.params import Params, non_negative
-from protocol.schema import ROBOT_ID_RE, ProtocolError
+from protocol.params import Params, non_negative, require
+from protocol.peer import STRATEGY_RE
+from protocol.schema import robot_id
 from protocol.se2 import compose, inverse
 
 TRANSLATION_STEPS_PER_M = 10**6  # stored edge translations are multiples of 1 um
 HEADING_STEPS = 1 << 22  # stored edge rotations are multiples of 2 pi / HEADING_STEPS (~1.5 urad)
 MAX_TRANSLATION_M = 1e6  # m; larger |x| or |y| in an edge transform is rejected
-MAX_WIRE_EDGES = 4096  # edges one wire state may carry
 MAX_DIGEST_CHARS = 64  # characters of a member's map digest
 ID_HEX_CHARS = 16  # hex characters of edge ids and digests (64-bit blake2b)
-_STRATEGY_RE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
 _DIGITS = re.compile(r"(\d+)")
 
 
@@ -59,8 +59,10 @@ def robot_order_key(robot: str) -> tuple:
 
 
 def _count(value, where: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 0:
-        raise ValueError(f"{where}: expected an integer >= 0, got {value!r}")
+    require(
+        not isinstance(value, bool) and isinstance(value, numbers.Integral) and value >= 0,
+        f"{where}: expected an integer >= 0, got {value!r}",
+    )
     return int(value)
 
 
@@ -69,18 +71,15 @@ def _hash_hex(content) -> str:
     return hashlib.blake2b(data, digest_size=ID_HEX_CHARS // 2).hexdigest()
 
 
-def _check_robot(value, where: str) -> str:
-    if not isinstance(value, str) or not ROBOT_ID_RE.match(value):
-        raise ValueError(f"{where}: robot id must match {ROBOT_ID_RE.pattern}, got {value!r}")
-    return value
-
-
 def _finite(value, where: str, lo: float = -math.inf, hi: float = math.inf) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise ValueError(f"{where}: expected a number, got {type(value).__name__}")
+    require(
+        not isinstance(value, bool) and isinstance(value, numbers.Real),
+        f"{where}: expected a number, got {type(value).__name__}",
+    )
     value = float(value)
-    if not (math.isfinite(value) and lo <= value <= hi):
-        raise ValueError(f"{where}: {value} is not a finite number in [{lo}, {hi}]")
+    require(
+        math.isfinite(value) and lo <= value <= hi, f"{where}: {value} is not a finite number in [{lo}, {hi}]"
+    )
     return value
 
 
@@ -114,10 +113,10 @@ class MergeEvidence:
             self, "picture_distance", _finite(self.picture_distance, "MergeEvidence.picture_distance", 0.0)
         )
         object.__setattr__(self, "overlap_cells", _count(self.overlap_cells, "MergeEvidence.overlap_cells"))
-        if not isinstance(self.strategy, str) or not _STRATEGY_RE.match(self.strategy):
-            raise ValueError(
-                f"MergeEvidence.strategy: must match {_STRATEGY_RE.pattern}, got {self.strategy!r}"
-            )
+        require(
+            isinstance(self.strategy, str) and STRATEGY_RE.match(self.strategy) is not None,
+            f"MergeEvidence.strategy: must match {STRATEGY_RE.pattern}, got {self.strategy!r}",
+        )
 
 
 @dataclass(frozen=True)
@@ -139,15 +138,13 @@ class MergeEdge:
     edge_id: str = field(init=False, compare=False)
 
     def __post_init__(self):
-        a, b = _check_robot(self.a, "MergeEdge.a"), _check_robot(self.b, "MergeEdge.b")
-        if a == b:
-            raise ValueError(f"MergeEdge: a robot cannot merge with itself ({a!r})")
+        a, b = robot_id(self.a, "MergeEdge.a"), robot_id(self.b, "MergeEdge.b")
+        require(a != b, f"MergeEdge: a robot cannot merge with itself ({a!r})")
         try:
             T = tuple(self.T_a_b)
         except TypeError:
             T = ()
-        if len(T) != 3:
-            raise ValueError(f"MergeEdge.T_a_b: expected (x, y, theta), got {self.T_a_b!r}")
+        require(len(T) == 3, f"MergeEdge.T_a_b: expected (x, y, theta), got {self.T_a_b!r}")
         T = tuple(
             _finite(
                 v,
@@ -157,20 +154,20 @@ class MergeEdge:
             )
             for i, v in enumerate(T)
         )
-        if not isinstance(self.evidence, MergeEvidence):
-            raise ValueError(
-                f"MergeEdge.evidence: expected MergeEvidence, got {type(self.evidence).__name__}"
-            )
+        require(
+            isinstance(self.evidence, MergeEvidence),
+            f"MergeEdge.evidence: expected MergeEvidence, got {type(self.evidence).__name__}",
+        )
         stamp = _finite(self.stamp, "MergeEdge.stamp", 0.0)
-        if isinstance(self.verified_by, str) or not isinstance(self.verified_by, Iterable):
-            raise ValueError(
-                f"MergeEdge.verified_by: expected a collection of robot ids, got {self.verified_by!r}"
-            )
-        verified = frozenset(_check_robot(r, "MergeEdge.verified_by") for r in self.verified_by)
-        if not {a, b} <= verified:
-            raise ValueError(
-                f"MergeEdge.verified_by: a committed edge needs both {a!r} and {b!r}, got {sorted(verified)}"
-            )
+        require(
+            not isinstance(self.verified_by, str) and isinstance(self.verified_by, Iterable),
+            f"MergeEdge.verified_by: expected a collection of robot ids, got {self.verified_by!r}",
+        )
+        verified = frozenset(robot_id(r, "MergeEdge.verified_by") for r in self.verified_by)
+        require(
+            {a, b} <= verified,
+            f"MergeEdge.verified_by: a committed edge needs both {a!r} and {b!r}, got {sorted(verified)}",
+        )
         if robot_order_key(b) < robot_order_key(a):
             a, b = b, a
             T = tuple(float(v) for v in inverse(T))
@@ -204,9 +201,8 @@ class MergeEdge:
         """The transform from the other end's frame into ``robot``'s frame."""
         if robot == self.a:
             return self.T_a_b
-        if robot == self.b:
-            return tuple(float(v) for v in inverse(self.T_a_b))
-        raise ValueError(f"MergeEdge.T_from: {robot!r} is not an end of edge {self.a}-{self.b}")
+        require(robot == self.b, f"MergeEdge.T_from: {robot!r} is not an end of edge {self.a}-{self.b}")
+        return tuple(float(v) for v in inverse(self.T_a_b))
 
 
 @dataclass(frozen=True)
@@ -218,11 +214,11 @@ class MapVersion:
 
     def __post_init__(self):
         object.__setattr__(self, "version", _count(self.version, "MapVersion.version"))
-        if not isinstance(self.digest, str) or len(self.digest) > MAX_DIGEST_CHARS:
-            raise ValueError(
-                f"MapVersion.digest: expected a string of at most {MAX_DIGEST_CHARS} "
-                f"characters, got {self.digest!r}"
-            )
+        require(
+            isinstance(self.digest, str) and len(self.digest) <= MAX_DIGEST_CHARS,
+            f"MapVersion.digest: expected a string of at most {MAX_DIGEST_CHARS} characters, "
+            f"got {self.digest!r}",
+        )
 
     def order_key(self) -> tuple[int, str]:
         """Newer wins; equal versions are ordered by digest so every replica picks the same."""
@@ -242,20 +238,21 @@ class ClusterState:
 
     def __post_init__(self):
         edges = frozenset(self.edges)
-        for e in edges:
-            if not isinstance(e, MergeEdge):
-                raise ValueError(f"ClusterState.edges: expected MergeEdge items, got {type(e).__name__}")
+        for edge in edges:
+            require(
+                isinstance(edge, MergeEdge),
+                f"ClusterState.edges: expected MergeEdge items, got {type(edge).__name__}",
+            )
         pairs = self.versions.items() if isinstance(self.versions, Mapping) else self.versions
         versions = {}
-        for robot, v in pairs:
-            _check_robot(robot, "ClusterState.versions")
-            if not isinstance(v, MapVersion):
-                raise ValueError(
-                    f"ClusterState.versions[{robot!r}]: expected MapVersion, got {type(v).__name__}"
-                )
-            if robot in versions:
-                raise ValueError(f"ClusterState.versions: robot {robot!r} appears twice")
-            versions[robot] = v
+        for robot, version in pairs:
+            robot_id(robot, "ClusterState.versions")
+            require(
+                isinstance(version, MapVersion),
+                f"ClusterState.versions[{robot!r}]: expected MapVersion, got {type(version).__name__}",
+            )
+            require(robot not in versions, f"ClusterState.versions: robot {robot!r} appears twice")
+            versions[robot] = version
         object.__setattr__(self, "edges", edges)
         object.__setattr__(
             self, "versions", tuple(sorted(versions.items(), key=lambda rv: robot_order_key(rv[0])))
@@ -415,7 +412,7 @@ def _cluster(adjacency, robot: str) -> Cluster:
 
 def cluster_of(state: ClusterState, robot: str) -> Cluster:
     """The cluster containing ``robot`` (a robot without edges is a cluster of one)."""
-    return _cluster_of(state.edges, _check_robot(robot, "cluster_of"))
+    return _cluster_of(state.edges, robot_id(robot, "cluster_of"))
 
 
 @functools.lru_cache(maxsize=64)
@@ -437,7 +434,7 @@ def clusters(state: ClusterState) -> tuple:
 def transforms(state: ClusterState, robot: str) -> dict[str, tuple]:
     """T_frame_member (x, y m, theta rad) for each member of ``robot``'s cluster, where frame is
     the cluster frame, composed along the deterministic spanning tree."""
-    return dict(_transforms_of(state.edges, _check_robot(robot, "transforms")))
+    return dict(_transforms_of(state.edges, robot_id(robot, "transforms")))
 
 
 @functools.lru_cache(maxsize=64)
@@ -448,7 +445,7 @@ def _transforms_of(edges: frozenset, robot: str) -> tuple[tuple[str, tuple], ...
 def transforms_from(state: ClusterState, robot: str) -> dict[str, tuple]:
     """T_robot_member (x, y m, theta rad) for each member of ``robot``'s cluster: the members'
     map frames in ``robot``'s own (``transforms`` composed with T_frame_robot^-1)."""
-    return dict(_transforms_from(state.edges, _check_robot(robot, "transforms_from")))
+    return dict(_transforms_from(state.edges, robot_id(robot, "transforms_from")))
 
 
 @functools.lru_cache(maxsize=64)
@@ -529,111 +526,3 @@ def digest(state: ClusterState, cluster: Cluster) -> str:
     return _hash_hex(
         ["cluster-v1", list(cluster.members), cluster.frame, list(cluster.edge_ids), member_versions]
     )
-
-
-# ----------------------------------------------------------------------------- the wire
-
-
-def edge_to_wire(edge: MergeEdge) -> dict:
-    e = edge.evidence
-    return {
-        "id": edge.edge_id,
-        "a": edge.a,
-        "b": edge.b,
-        "T_a_b": list(edge.T_a_b),
-        "stamp": edge.stamp,
-        "evidence": {
-            "omega": e.omega,
-            "picture_distance": e.picture_distance,
-            "overlap_cells": e.overlap_cells,
-            "strategy": e.strategy,
-        },
-        "verified_by": sorted(edge.verified_by, key=robot_order_key),
-    }
-
-
-def to_wire(state: ClusterState) -> dict:
-    """The state as plain types (dicts, lists, str, int, float) for msgpack."""
-    return {
-        "edges": [edge_to_wire(e) for e in sorted(state.edges, key=lambda e: e.edge_id)],
-        "versions": {r: [v.version, v.digest] for r, v in state.versions},
-    }
-
-
-def _fields(raw, path: str, keys: set[str]) -> dict:
-    if not isinstance(raw, dict):
-        raise ProtocolError(path or "<root>", f"expected a map, got {type(raw).__name__}")
-    if set(raw) != keys:
-        extra, missing = sorted(map(str, set(raw) - keys)), sorted(keys - set(raw))
-        raise ProtocolError(path or "<root>", f"unknown keys {extra}, missing keys {missing}")
-    return raw
-
-
-def _list(raw, path: str, max_len: int) -> list:
-    if not isinstance(raw, (list, tuple)):
-        raise ProtocolError(path, f"expected a list, got {type(raw).__name__}")
-    if len(raw) > max_len:
-        raise ProtocolError(path, f"more than {max_len} items")
-    return list(raw)
-
-
-def _wire_value(make, path: str):
-    try:
-        return make()
-    except ProtocolError:
-        raise
-    except (ValueError, TypeError) as err:
-        raise ProtocolError(path, str(err)) from None
-
-
-def edge_from_wire(raw, path: str = "edge") -> MergeEdge:
-    """A MergeEdge from ``edge_to_wire`` output; ProtocolError (a ValueError) names the field."""
-    raw = _fields(raw, path, {"id", "a", "b", "T_a_b", "stamp", "evidence", "verified_by"})
-    ev = _fields(
-        raw["evidence"], f"{path}.evidence", {"omega", "picture_distance", "overlap_cells", "strategy"}
-    )
-    evidence = _wire_value(
-        lambda: MergeEvidence(ev["omega"], ev["picture_distance"], ev["overlap_cells"], ev["strategy"]),
-        f"{path}.evidence",
-    )
-    for k in ("a", "b"):
-        _wire_value(lambda k=k: _check_robot(raw[k], k), f"{path}.{k}")
-    T = _list(raw["T_a_b"], f"{path}.T_a_b", 3)
-    if len(T) != 3:
-        raise ProtocolError(f"{path}.T_a_b", f"expected 3 numbers, got {len(T)}")
-    for i, v in enumerate(T):
-        _wire_value(lambda v=v: _finite(v, "T_a_b"), f"{path}.T_a_b[{i}]")
-    _wire_value(lambda: _finite(raw["stamp"], "stamp", 0.0), f"{path}.stamp")
-    verified = _list(raw["verified_by"], f"{path}.verified_by", MAX_ROBOTS)
-    if len(set(map(str, verified))) != len(verified):
-        raise ProtocolError(f"{path}.verified_by", "duplicate robot ids")
-    edge = _wire_value(
-        lambda: MergeEdge(raw["a"], raw["b"], tuple(T), evidence, raw["stamp"], verified), path
-    )
-    if edge.a != raw["a"]:
-        raise ProtocolError(f"{path}.a", f"{raw['a']!r} must sort before b {raw['b']!r} (canonical form)")
-    if edge.edge_id != raw["id"]:
-        raise ProtocolError(f"{path}.id", f"{raw['id']!r} does not match the edge content ({edge.edge_id})")
-    return edge
-
-
-def from_wire(raw) -> ClusterState:
-    """A ClusterState from ``to_wire`` output; ProtocolError (a ValueError) names the field."""
-    raw = _fields(raw, "", {"edges", "versions"})
-    edges = [
-        edge_from_wire(e, f"edges[{i}]") for i, e in enumerate(_list(raw["edges"], "edges", MAX_WIRE_EDGES))
-    ]
-    versions = raw["versions"]
-    if not isinstance(versions, dict):
-        raise ProtocolError("versions", f"expected a map, got {type(versions).__name__}")
-    if len(versions) > MAX_ROBOTS:
-        raise ProtocolError("versions", f"more than {MAX_ROBOTS} robots")
-    parsed = {}
-    for robot, pair in versions.items():
-        path = f"versions[{robot!r}]"
-        _wire_value(lambda robot=robot: _check_robot(robot, "robot"), path)
-        pair = _list(pair, path, 2)
-        if len(pair) != 2:
-            raise ProtocolError(path, f"expected [version, digest], got {len(pair)} items")
-        parsed[robot] = _wire_value(lambda pair=pair: MapVersion(pair[0], pair[1]), path)
-    return ClusterState(edges, parsed)

@@ -34,14 +34,14 @@ from something unique per process start (e.g. the wall-clock ms).
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass, replace
 
 from agent.core.meeting.cluster import MergeEdge, MergeEvidence, robot_order_key
+from agent.core.meeting.wire import edge_from_wire, edge_to_wire, evidence_to_wire, proposed_edge
 from protocol.params import Params, at_least, non_negative, positive, require
-from protocol.peer import Edge, Evidence, MergeCommit, MergePropose, MergeVerdict
-from protocol.schema import ROBOT_ID_RE, ProtocolError
+from protocol.peer import Evidence, MergeCommit, MergePropose, MergeVerdict
+from protocol.schema import ProtocolError, robot_id
 
 PROPOSING, COMMITTED, REJECTED, EXPIRED, SUPERSEDED = (
     "proposing",
@@ -141,51 +141,6 @@ class ProposalEnded:
     verdict: MergeVerdict | None
 
 
-# ----------------------------------------------------------------------------- conversions
-
-
-def evidence_to_wire(evidence: MergeEvidence) -> Evidence:
-    return Evidence(evidence.omega, evidence.picture_distance, evidence.overlap_cells, evidence.strategy)
-
-
-def evidence_from_wire(evidence: Evidence) -> MergeEvidence:
-    return MergeEvidence(evidence.omega, evidence.picture_distance, evidence.overlap_cells, evidence.strategy)
-
-
-def edge_to_wire(edge: MergeEdge) -> Edge:
-    return Edge(
-        edge.a,
-        edge.b,
-        edge.T_a_b,
-        evidence_to_wire(edge.evidence),
-        edge.stamp,
-        tuple(sorted(edge.verified_by, key=robot_order_key)),
-    )
-
-
-@functools.lru_cache(maxsize=1024)
-def edge_from_wire(edge: Edge) -> MergeEdge:
-    """A cluster edge from its wire form; ProtocolError if cluster rules reject it. Cached:
-    cluster syncs repeat the same edges, and building one (canonical form, id hash) is not free."""
-    try:
-        return MergeEdge(
-            edge.a, edge.b, edge.T_a_b, evidence_from_wire(edge.evidence), edge.stamp, edge.verified_by
-        )
-    except ValueError as err:
-        raise ProtocolError("edge", str(err)) from None
-
-
-def _edge_of(propose_msg: MergePropose, stamp: float) -> MergeEdge:
-    return MergeEdge(
-        propose_msg.a,
-        propose_msg.b,
-        propose_msg.T_a_b,
-        evidence_from_wire(propose_msg.evidence),
-        stamp,
-        {propose_msg.a, propose_msg.b},
-    )
-
-
 # ----------------------------------------------------------------------------- helpers
 
 
@@ -249,8 +204,9 @@ def propose(
     if negotiator.me not in (a, b):
         raise ValueError(f"propose: {negotiator.me!r} must be an end of edge {a!r}-{b!r}")
     peer = b if a == negotiator.me else a
-    if not isinstance(peer, str) or not ROBOT_ID_RE.match(peer) or peer == negotiator.me:
-        raise ValueError(f"propose: the other end must be another robot id, got {peer!r}")
+    robot_id(peer, "propose: the other end")
+    if peer == negotiator.me:
+        raise ValueError(f"propose: the other end must be another robot, got {peer!r}")
     if busy_with(negotiator, peer):
         raise ValueError(f"propose: a negotiation with {peer!r} is in progress")
     transform = tuple(float(value) for value in T_a_b)
@@ -267,7 +223,7 @@ def propose(
         stamp=t,
         deadline=t + params.timeout_s,
     )
-    _edge_of(msg, t)  # the cluster's edge rules, checked now
+    proposed_edge(msg, t)  # the cluster's edge rules, checked now
     proposal = Proposal(
         propose=msg, status=PROPOSING, sends=1, next_send=t + _interval(1, params), verdict=None, edge=None
     )
@@ -298,7 +254,7 @@ def _on_verdict(negotiator: Negotiator, verdict: MergeVerdict, t: float) -> tupl
             (),
             (_ended(proposal, verdict.reason),),
         )
-    proposal = replace(proposal, status=COMMITTED, verdict=verdict, edge=_edge_of(proposal.propose, t))
+    proposal = replace(proposal, status=COMMITTED, verdict=verdict, edge=proposed_edge(proposal.propose, t))
     return (
         replace(negotiator, proposals=_put(negotiator.proposals, index, proposal)),
         (MergeCommit(negotiator.me, proposal.peer, verdict.proposal_id, edge_to_wire(proposal.edge)),),
@@ -359,7 +315,7 @@ def _on_propose(
     if t > propose_msg.deadline:
         return negotiator, (), ()
     try:
-        _edge_of(propose_msg, propose_msg.stamp)
+        proposed_edge(propose_msg, propose_msg.stamp)
     except ValueError as err:
         raise ProtocolError("T_a_b", str(err)) from None
     actions = ()
@@ -446,7 +402,7 @@ def _on_commit(negotiator: Negotiator, commit: MergeCommit) -> tuple[Negotiator,
     edge = edge_from_wire(commit.edge)
     if (
         edge.stamp > verification.propose.deadline
-        or edge.edge_id != _edge_of(verification.propose, edge.stamp).edge_id
+        or edge.edge_id != proposed_edge(verification.propose, edge.stamp).edge_id
     ):
         raise ProtocolError("edge", f"commit of proposal {commit.proposal_id} is not the accepted proposal")
     verification = replace(verification, status=COMMITTED, edge=edge, next_send=math.inf)

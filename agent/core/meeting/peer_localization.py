@@ -44,7 +44,7 @@ from agent.core.align.strategies import MeetingPrior
 from agent.core.slam.mapping import LogOddsGrid
 from agent.core.slam.matching.scan_matcher import LikelihoodField, MatchParams, refine_pose, scan_points
 from protocol.grid import FREE_BELOW, OCC_ABOVE, GridGeometry
-from protocol.params import Params, at_least, fraction, nested, non_negative, positive, within
+from protocol.params import Params, at_least, fraction, nested, non_negative, positive, require, within
 from protocol.se2 import between, compose, inverse, wrap
 
 _JITTER_REACH_M = 0.5  # room left for the roughening's drift beyond the prior and B's travel, m
@@ -96,10 +96,8 @@ class PeerLocParams(Params):
 
 def _check_pose(what: str, pose: np.ndarray) -> np.ndarray:
     """``pose`` if it is 3 finite numbers (x, y, theta), else a one-line ValueError."""
-    if pose.shape != (3,):
-        raise ValueError(f"{what} must be 3 numbers (x, y, theta), got shape {pose.shape}")
-    if not np.isfinite(pose).all():
-        raise ValueError(f"{what} must be finite, got {pose.tolist()}")
+    require(pose.shape == (3,), f"{what} must be 3 numbers (x, y, theta), got shape {pose.shape}")
+    require(bool(np.isfinite(pose).all()), f"{what} must be finite, got {pose.tolist()}")
     return pose
 
 
@@ -117,15 +115,19 @@ class PeerScan:
     def __post_init__(self):
         ranges, angles = np.asarray(self.ranges, float), np.asarray(self.angles, float)
         pose = np.asarray(self.T_o_B, float)
-        if ranges.ndim != 1 or ranges.shape != angles.shape or len(ranges) == 0:
-            raise ValueError(
-                f"PeerScan: ranges and angles must be equal non-empty 1-D arrays, "
-                f"got {ranges.shape} and {angles.shape}"
-            )
-        if not (np.isfinite(angles).all() and not np.isnan(ranges).any()):
-            raise ValueError("PeerScan: angles must be finite and ranges not NaN")
-        if not (math.isfinite(self.range_max) and self.range_max > 0.0):
-            raise ValueError(f"PeerScan: range_max must be finite and > 0, got {self.range_max}")
+        require(
+            ranges.ndim == 1 and ranges.shape == angles.shape and len(ranges) > 0,
+            f"PeerScan: ranges and angles must be equal non-empty 1-D arrays, "
+            f"got {ranges.shape} and {angles.shape}",
+        )
+        require(
+            bool(np.isfinite(angles).all() and not np.isnan(ranges).any()),
+            "PeerScan: angles must be finite and ranges not NaN",
+        )
+        require(
+            math.isfinite(self.range_max) and self.range_max > 0.0,
+            f"PeerScan: range_max must be finite and > 0, got {self.range_max}",
+        )
         _check_pose("PeerScan: T_o_B", pose)
         for name, value in (("ranges", ranges), ("angles", angles), ("T_o_B", pose)):
             value.setflags(write=False)

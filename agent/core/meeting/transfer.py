@@ -58,7 +58,7 @@ from protocol.peer import (
     TransferAbort,
     TransferOffer,
 )
-from protocol.schema import ROBOT_ID_RE, ProtocolError
+from protocol.schema import ProtocolError, robot_id
 
 SENDING, RECEIVING, DELIVERED, ABANDONED = "sending", "receiving", "delivered", "abandoned"
 NEVER = -1  # send_order of a chunk never sent
@@ -86,13 +86,6 @@ class TransferParams(Params):
         require(self.rto_s <= self.max_rto_s, "need rto_s <= max_rto_s")
         require(self.abandon_after_s > self.max_rto_s, "need abandon_after_s > max_rto_s")
         require(self.linger_s >= self.abandon_after_s, "need linger_s >= abandon_after_s")
-
-
-def _check_robot(robot: str, what: str) -> None:
-    require(
-        isinstance(robot, str) and bool(ROBOT_ID_RE.match(robot)),
-        f"{what}: robot id must match {ROBOT_ID_RE.pattern}, got {robot!r}",
-    )
 
 
 def _abort(
@@ -147,8 +140,8 @@ def sender_start(
     me: str, peer: str, transfer_id: int, kind: str, payload: bytes, t: float, params: TransferParams
 ) -> Sender:
     """A new transfer of ``payload`` (bytes); the first poll sends the offer and a window."""
-    _check_robot(me, "sender_start me")
-    _check_robot(peer, "sender_start peer")
+    robot_id(me, "sender_start me")
+    robot_id(peer, "sender_start peer")
     require(me != peer, f"sender_start: {me!r} cannot send to itself")
     require(
         isinstance(kind, str) and bool(KIND_RE.match(kind)),

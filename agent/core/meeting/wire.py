@@ -1,30 +1,94 @@
-"""Cluster state <-> its wire form (``protocol.peer``: the edges and map versions that
-``ClusterSync`` and ``ExchangeBundle`` carry)."""
+"""The one mapping between the cluster state (``cluster``: MergeEdge, MergeEvidence,
+MapVersion, ClusterState) and its wire form (``protocol.peer``: Edge, Evidence,
+MapVersionEntry, as ``ClusterSync``, ``ExchangeBundle``, ``MergePropose`` and ``MergeCommit``
+carry them).
+
+The codec has checked every field of a received message against its spec; what comes in
+here must also pass the cluster's rules (``MergeEdge``: ends, transform range, evidence) and
+be in canonical form (``a`` before ``b`` in robot order, as ``edge_to_wire`` always sends
+it). A violation is a ``ProtocolError`` naming the field. An edge carries no id on the wire:
+the receiver derives it from the content, so an edge changed on the way is another edge.
+"""
 
 from __future__ import annotations
 
-from agent.core.meeting.cluster import ClusterState, MapVersion
-from agent.core.meeting.negotiation import edge_from_wire, edge_to_wire
-from protocol.peer import MapVersionEntry
+import functools
+
+from agent.core.meeting.cluster import ClusterState, MapVersion, MergeEdge, MergeEvidence, robot_order_key
+from protocol.peer import Edge, Evidence, MapVersionEntry, MergePropose
 from protocol.schema import ProtocolError
+
+
+def evidence_to_wire(evidence: MergeEvidence) -> Evidence:
+    return Evidence(evidence.omega, evidence.picture_distance, evidence.overlap_cells, evidence.strategy)
+
+
+def evidence_from_wire(evidence: Evidence) -> MergeEvidence:
+    return MergeEvidence(evidence.omega, evidence.picture_distance, evidence.overlap_cells, evidence.strategy)
+
+
+def edge_to_wire(edge: MergeEdge) -> Edge:
+    return Edge(
+        a=edge.a,
+        b=edge.b,
+        T_a_b=edge.T_a_b,
+        evidence=evidence_to_wire(edge.evidence),
+        stamp=edge.stamp,
+        verified_by=tuple(sorted(edge.verified_by, key=robot_order_key)),
+    )
+
+
+def edge_from_wire(edge: Edge, path: str = "edge") -> MergeEdge:
+    """The cluster edge of a wire ``edge`` found at ``path`` in its message; ProtocolError
+    naming the field if the cluster's rules reject it or it is not in canonical form."""
+    try:
+        merge_edge = _edge_from_wire(edge)
+    except ValueError as err:
+        raise ProtocolError(path, str(err)) from None
+    if merge_edge.a != edge.a:
+        raise ProtocolError(f"{path}.a", f"{edge.a!r} must sort before b {edge.b!r} (canonical form)")
+    return merge_edge
+
+
+@functools.lru_cache(maxsize=1024)
+def _edge_from_wire(edge: Edge) -> MergeEdge:
+    # Cached: cluster syncs repeat the same edges, and building one (canonical form, id hash)
+    # is not free.
+    return MergeEdge(
+        a=edge.a,
+        b=edge.b,
+        T_a_b=edge.T_a_b,
+        evidence=evidence_from_wire(edge.evidence),
+        stamp=edge.stamp,
+        verified_by=edge.verified_by,
+    )
+
+
+def proposed_edge(propose: MergePropose, stamp: float) -> MergeEdge:
+    """The edge ``propose`` would commit at sim time ``stamp`` (s), verified by its two ends;
+    ValueError if the cluster's rules reject it."""
+    return MergeEdge(
+        a=propose.a,
+        b=propose.b,
+        T_a_b=propose.T_a_b,
+        evidence=evidence_from_wire(propose.evidence),
+        stamp=stamp,
+        verified_by={propose.a, propose.b},
+    )
 
 
 def state_to_wire(cluster: ClusterState) -> tuple[tuple, tuple]:
     """(edges by edge id, map versions) of ``cluster`` as message fields."""
-    edges = tuple(edge_to_wire(e) for e in sorted(cluster.edges, key=lambda e: e.edge_id))
-    versions = tuple(MapVersionEntry(r, v.version, v.digest) for r, v in cluster.versions)
+    edges = tuple(edge_to_wire(edge) for edge in sorted(cluster.edges, key=lambda edge: edge.edge_id))
+    versions = tuple(MapVersionEntry(robot, v.version, v.digest) for robot, v in cluster.versions)
     return edges, versions
 
 
 def state_from_wire(edges, versions) -> ClusterState:
-    """The cluster state of a message's ``edges`` and ``versions``; ProtocolError if the
-    cluster rules reject them."""
+    """The cluster state of a message's ``edges`` and ``versions``; ProtocolError naming the
+    field if the cluster's rules reject them."""
+    merge_edges = frozenset(edge_from_wire(edge, f"edges[{i}]") for i, edge in enumerate(edges))
     try:
-        return ClusterState(
-            frozenset(edge_from_wire(e) for e in edges),
-            {v.robot: MapVersion(v.version, v.digest) for v in versions},
-        )
-    except ProtocolError:
-        raise
+        return ClusterState(merge_edges, {v.robot: MapVersion(v.version, v.digest) for v in versions})
     except ValueError as err:
         raise ProtocolError("versions", str(err)) from None

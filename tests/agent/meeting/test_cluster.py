@@ -1,4 +1,4 @@
-"""Cluster-state CRDT: merge laws, replica convergence, transitivity, cycle consistency, wire."""
+"""Cluster-state CRDT: merge laws, replica convergence, transitivity, cycle consistency."""
 
 from __future__ import annotations
 
@@ -28,19 +28,19 @@ from agent.core.meeting.cluster import (
     clusters,
     cycle_errors,
     digest,
-    edge_from_wire,
     edge_ids,
-    edge_to_wire,
-    from_wire,
     inconsistent_cycles,
     merge_states,
     missing_edges,
     note_map_version,
     robot_order_key,
     state_digest,
-    to_wire,
     transforms,
 )
+from agent.core.meeting.wire import edge_from_wire, edge_to_wire, state_to_wire
+from protocol import codec
+from protocol.peer import ClusterSync, Edge
+from protocol.schema import decode_fields, encode_fields
 from protocol.se2 import between, compose, inverse, wrap
 
 ROBOTS = ["r1", "r2", "r3", "r4", "r5", "r10", "r11"]
@@ -148,6 +148,12 @@ def reverse_statement(e: MergeEdge) -> MergeEdge:
     )
 
 
+def over_the_wire(e: MergeEdge) -> MergeEdge:
+    """``e`` as a peer receives it (the protocol carries edges verified by their two ends)."""
+    raw = msgpack.unpackb(msgpack.packb(encode_fields(edge_to_wire(e))), raw=False)
+    return edge_from_wire(decode_fields(Edge, raw, "edge"))
+
+
 def view(state):
     return {
         r: (cluster_of(state, r), transforms(state, r), digest(state, cluster_of(state, r))) for r in ROBOTS
@@ -165,7 +171,7 @@ def test_replicas_with_the_same_events_in_any_order_agree(events, rnd):
     for ev in shuffled:
         if isinstance(ev, MergeEdge):
             ev = rnd.choice(
-                [ev, edge_from_wire(msgpack.unpackb(msgpack.packb(edge_to_wire(ev)))), reverse_statement(ev)]
+                [ev, reverse_statement(ev)] + ([over_the_wire(ev)] if ev.verified_by == {ev.a, ev.b} else [])
             )
         pieces.append(apply(ClusterState(), ev))
     while len(pieces) > 1:
@@ -181,7 +187,10 @@ def test_views_do_not_depend_on_the_process_hash_seed():
     script = (
         "import json, sys\n"
         "from agent.core.meeting.cluster import *\n"
-        "s = from_wire(json.loads(sys.stdin.read()))\n"
+        "from agent.core.meeting.wire import state_from_wire\n"
+        "from protocol import codec\n"
+        "sync = codec.decode(bytes.fromhex(sys.stdin.read()))\n"
+        "s = state_from_wire(sync.edges, sync.versions)\n"
         "out = {r: [list(cluster_of(s, r).members), transforms(s, r), digest(s, cluster_of(s, r))]"
         " for r in ['r1', 'r4', 'r10']}\n"
         "out['errors'] = [[c.edge_id, list(c.cycle), c.translation_m] for c in cycle_errors(s)]\n"
@@ -194,7 +203,7 @@ def test_views_do_not_depend_on_the_process_hash_seed():
         a, b = rng.choice(ROBOTS, 2, replace=False)
         state = add_edge(state, edge(a, b, rng.uniform(-5, 5, 3), stamp=float(rng.uniform(0, 100))))
     state = note_map_version(state, "r4", 7, "d4")
-    wire = json.dumps(to_wire(state))
+    wire = codec.encode(ClusterSync("r1", "r2", 1.0, *state_to_wire(state))).hex()
     outputs = set()
     for seed in ("0", "1", "4242"):
         env = dict(os.environ, PYTHONHASHSEED=seed, PYTHONPATH=str(REPO))
@@ -424,82 +433,3 @@ def test_gossip_between_peers_in_contact_converges():
     assert cluster_of(final, "r10").members == tuple(robots)
     assert len({digest(s, cluster_of(s, r)) for r, s in known.items()}) == 1
     assert missing_edges(final, edge_ids(final)) == ()
-
-
-# ----------------------------------------------------------------------------- wire
-
-
-def sample_state():
-    T_w = true_frames(np.random.default_rng(7), ["r1", "r2", "r10"])
-    return ClusterState(
-        [true_edge(T_w, "r1", "r2"), true_edge(T_w, "r10", "r2", stamp=4.5)],
-        {"r1": MapVersion(3, "abc"), "r10": MapVersion(0, "")},
-    )
-
-
-@given(states_st)
-def test_wire_round_trip(state):
-    assert from_wire(to_wire(state)) == state
-    packed = msgpack.packb(to_wire(state), use_bin_type=True)
-    assert from_wire(msgpack.unpackb(packed, raw=False)) == state
-
-
-def mutate(path, value):
-    def apply_to(wire):
-        target = wire
-        for key in path[:-1]:
-            target = target[key]
-        if value is DELETE:
-            del target[path[-1]]
-        else:
-            target[path[-1]] = value
-        return wire
-
-    return apply_to
-
-
-DELETE = object()
-
-
-@pytest.mark.parametrize(
-    "change, field",
-    [
-        (mutate(["edges"], DELETE), "<root>"),
-        (mutate(["extra"], 1), "<root>"),
-        (mutate(["edges"], {}), "edges"),
-        (mutate(["edges"], [{}] * 4097), "edges"),
-        (mutate(["edges", 0, "a"], 7), r"edges\[0\]\.a"),
-        (mutate(["edges", 0, "b"], "r/2"), r"edges\[0\]\.b"),
-        (mutate(["edges", 0, "T_a_b"], [1.0, 2.0]), r"edges\[0\]\.T_a_b"),
-        (mutate(["edges", 1, "T_a_b", 2], float("inf")), r"edges\[1\]\.T_a_b\[2\]"),
-        (mutate(["edges", 0, "T_a_b", 0], "1.0"), r"edges\[0\]\.T_a_b\[0\]"),
-        (mutate(["edges", 0, "stamp"], -2.0), r"edges\[0\]\.stamp"),
-        (mutate(["edges", 0, "evidence", "omega"], 1.2), r"edges\[0\]\.evidence"),
-        (mutate(["edges", 0, "evidence", "overlap_cells"], 2.5), r"edges\[0\]\.evidence"),
-        (mutate(["edges", 0, "evidence", "bogus"], 1), r"edges\[0\]\.evidence"),
-        (mutate(["edges", 0, "verified_by"], ["r1"]), r"edges\[0\]"),
-        (mutate(["edges", 0, "verified_by"], ["r1", "r2", "r2"]), r"edges\[0\]\.verified_by"),
-        (mutate(["edges", 0, "id"], "0123456789abcdef"), r"edges\[0\]\.id"),
-        (mutate(["edges", 0, "T_a_b", 0], 0.1234567891), r"edges\[0\]\.id"),
-        (mutate(["versions"], [["r1", 3, "abc"]]), "versions"),
-        (mutate(["versions", "r1"], [-1, "abc"]), r"versions\['r1'\]"),
-        (mutate(["versions", "r1"], [3, "x" * 65]), r"versions\['r1'\]"),
-        (mutate(["versions", "r1"], [3]), r"versions\['r1'\]"),
-        (mutate(["versions", "bad id"], [3, "abc"]), "versions"),
-    ],
-)
-def test_malformed_wire_is_rejected_naming_the_field(change, field):
-    wire = change(to_wire(sample_state()))
-    with pytest.raises(ValueError, match=field):
-        from_wire(wire)
-
-
-def test_non_canonical_order_on_the_wire_is_rejected():
-    wire = to_wire(sample_state())
-    e = wire["edges"][0]
-    e["a"], e["b"] = e["b"], e["a"]
-    e["T_a_b"] = [float(v) for v in inverse(e["T_a_b"])]
-    with pytest.raises(ValueError, match=r"edges\[0\]\.a.*canonical"):
-        from_wire(wire)
-    with pytest.raises(ValueError, match="<root>"):
-        from_wire([1, 2])

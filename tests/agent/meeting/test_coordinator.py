@@ -34,9 +34,9 @@ from agent.core.meeting.coordinator import (
     set_goal,
 )
 from agent.core.meeting.member_maps import MemberMap, fused_layer, map_digest
-from agent.core.meeting.negotiation import edge_to_wire
 from agent.core.meeting.params import MODES, params_for_mode
 from agent.core.meeting.transfer import outbound_start
+from agent.core.meeting.wire import edge_to_wire
 from agent.core.robot import beam_angles, beams_off_peers
 from agent.core.slam.step import SlamParams, slam_step
 from protocol import codec

@@ -19,12 +19,12 @@ from agent.core.meeting.negotiation import (
     ProposalEnded,
     VerifyRequest,
     busy_with,
-    edge_to_wire,
     negotiator_poll,
     negotiator_receive,
     negotiator_verdict,
     propose,
 )
+from agent.core.meeting.wire import edge_to_wire
 from protocol.peer import MergeCommit, MergePropose, MergeVerdict
 from protocol.schema import ProtocolError
 

@@ -1,0 +1,181 @@
+"""The one wire mapping of the cluster state (agent.core.meeting.wire): a state crosses a real
+ClusterSync unchanged, edges arrive in canonical form only, an edge changed on the way is
+another edge, and every bad field is named."""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from agent.core.meeting.cluster import ClusterState, MapVersion, MergeEdge, MergeEvidence
+from agent.core.meeting.wire import (
+    edge_from_wire,
+    edge_to_wire,
+    proposed_edge,
+    state_from_wire,
+    state_to_wire,
+)
+from protocol import codec
+from protocol.peer import MAX_WIRE_EDGES, ClusterSync, Evidence, MergePropose
+from protocol.schema import ProtocolError
+from protocol.se2 import inverse
+
+ROBOTS = ["r1", "r2", "r3", "r10", "r11"]
+EVIDENCE = MergeEvidence(omega=0.99, picture_distance=42.5, overlap_cells=900, strategy="clustered")
+
+
+def edge(a, b, T, stamp=1.0):
+    return MergeEdge(a=a, b=b, T_a_b=tuple(T), evidence=EVIDENCE, stamp=stamp, verified_by={a, b})
+
+
+@st.composite
+def wire_edges_st(draw):
+    """Edges as the protocol carries them: verified by their two ends."""
+    a, b = draw(st.lists(st.sampled_from(ROBOTS), min_size=2, max_size=2, unique=True))
+    evidence = MergeEvidence(
+        draw(st.floats(0.0, 1.0)),
+        draw(st.floats(0.0, 1e4)),
+        draw(st.integers(0, 10**6)),
+        draw(st.sampled_from(["basic", "clustered", "global"])),
+    )
+    T = draw(st.tuples(*[st.floats(-50.0, 50.0)] * 2, st.floats(-math.pi, math.pi)))
+    return MergeEdge(
+        a=a, b=b, T_a_b=T, evidence=evidence, stamp=draw(st.floats(0.0, 1e4)), verified_by={a, b}
+    )
+
+
+versions_st = st.dictionaries(
+    st.sampled_from(ROBOTS),
+    st.builds(MapVersion, st.integers(0, 10**6), st.text("0123456789abcdef", max_size=16)),
+    max_size=4,
+)
+states_st = st.builds(ClusterState, st.frozensets(wire_edges_st(), max_size=6), versions_st)
+
+
+def sent(state: ClusterState) -> bytes:
+    edges, versions = state_to_wire(state)
+    return codec.encode(ClusterSync("r1", "r2", 3.0, edges, versions))
+
+
+def received(payload: bytes) -> ClusterState:
+    sync = codec.decode(payload, expect=ClusterSync)
+    return state_from_wire(sync.edges, sync.versions)
+
+
+@given(states_st)
+def test_a_state_crosses_the_wire_unchanged(state):
+    back = received(sent(state))
+    assert back == state
+    assert {e.edge_id for e in back.edges} == {e.edge_id for e in state.edges}
+    edges, _ = state_to_wire(state)
+    assert [edge_from_wire(e).edge_id for e in edges] == sorted(e.edge_id for e in state.edges)  # by id
+
+
+def sample_state() -> ClusterState:
+    return ClusterState(
+        [edge("r1", "r2", (1.0, 2.0, 0.3)), edge("r10", "r2", (-0.5, 4.0, -1.2), stamp=4.5)],
+        {"r1": MapVersion(3, "abc"), "r10": MapVersion(0, "")},
+    )
+
+
+def tampered(change) -> bytes:
+    """``sample_state`` sent, its message table changed by ``change`` on the way."""
+    envelope = msgpack.unpackb(sent(sample_state()), raw=False)
+    change(envelope["d"])
+    return msgpack.packb(envelope, use_bin_type=True)
+
+
+def setting(path, value):
+    def change(table):
+        for key in path[:-1]:
+            table = table[key]
+        table[path[-1]] = value
+
+    return change
+
+
+def deleting(path):
+    def change(table):
+        for key in path[:-1]:
+            table = table[key]
+        del table[path[-1]]
+
+    return change
+
+
+@pytest.mark.parametrize(
+    "change, field",
+    [
+        (deleting(["edges"]), "edges"),
+        (setting(["extra"], 1), "extra"),
+        (setting(["edges"], {}), "edges"),
+        (setting(["edges"], [{}] * (MAX_WIRE_EDGES + 1)), "edges"),
+        (setting(["edges", 0, "a"], 7), "edges[0].a"),
+        (setting(["edges", 0, "b"], "r/2"), "edges[0].b"),
+        (setting(["edges", 0, "T_a_b"], [1.0, 2.0]), "edges[0].T_a_b"),
+        (setting(["edges", 1, "T_a_b", 2], float("inf")), "edges[1].T_a_b[2]"),
+        (setting(["edges", 0, "T_a_b", 0], "1.0"), "edges[0].T_a_b[0]"),
+        (setting(["edges", 0, "T_a_b", 0], 5e6), "edges[0]"),  # beyond the cluster's range
+        (setting(["edges", 0, "stamp"], -2.0), "edges[0].stamp"),
+        (setting(["edges", 0, "evidence", "omega"], 1.2), "edges[0].evidence.omega"),
+        (setting(["edges", 0, "evidence", "overlap_cells"], 2.5), "edges[0].evidence.overlap_cells"),
+        (setting(["edges", 0, "evidence", "bogus"], 1), "edges[0].evidence.bogus"),
+        (setting(["edges", 0, "evidence", "strategy"], "no spaces"), "edges[0].evidence.strategy"),
+        (setting(["edges", 0, "verified_by"], ["r1"]), "verified_by"),
+        (setting(["edges", 0, "verified_by"], ["r1", "r2", "r2"]), "edges[0].verified_by"),
+        (setting(["versions"], {"r1": [3, "abc"]}), "versions"),
+        (setting(["versions", 0, "version"], -1), "versions[0].version"),
+        (setting(["versions", 0, "digest"], "x" * 65), "versions[0].digest"),
+        (setting(["versions", 0, "robot"], "bad id"), "versions[0].robot"),
+        (setting(["versions", 1, "robot"], "r1"), "versions"),  # listed twice
+    ],
+)
+def test_every_bad_field_is_named(change, field):
+    with pytest.raises(ProtocolError) as err:
+        received(tampered(change))
+    assert err.value.field == field
+
+
+def test_only_the_canonical_statement_of_an_edge_is_accepted():
+    def restated(table):  # r2 before r1, the transform inverted: the same merge, not canonical
+        wire_edge = table["edges"][0]
+        wire_edge["a"], wire_edge["b"] = wire_edge["b"], wire_edge["a"]
+        wire_edge["T_a_b"] = [float(v) for v in inverse(np.array(wire_edge["T_a_b"]))]
+
+    with pytest.raises(ProtocolError, match="canonical") as err:
+        received(tampered(restated))
+    assert err.value.field == "edges[0].a"
+
+
+def test_an_edge_changed_on_the_way_is_another_edge():
+    """No id travels: the receiver names an edge by its content, so a changed transform or
+    stamp cannot pass for the edge that was sent."""
+    original = sample_state()
+    for change in (setting(["edges", 0, "T_a_b", 0], 1.0000011), setting(["edges", 0, "stamp"], 1.5)):
+        back = received(tampered(change))
+        assert back != original and len(back.edges) == 2
+        assert len({e.edge_id for e in back.edges} - {e.edge_id for e in original.edges}) == 1
+
+
+def test_a_proposal_commits_the_edge_it_carries():
+    e = edge("r1", "r2", (1.0, 2.0, 0.3), stamp=7.0)
+    propose = MergePropose(
+        sender="r2",
+        addressee="r1",
+        proposal_id=4,
+        a="r2",
+        b="r1",
+        T_a_b=e.T_from("r2"),
+        evidence=Evidence(0.99, 42.5, 900, "clustered"),
+        stamp=6.0,
+        deadline=26.0,
+    )
+    assert proposed_edge(propose, 7.0).edge_id == e.edge_id
+    assert edge_from_wire(edge_to_wire(e)) is edge_from_wire(edge_to_wire(e))  # cached
+    with pytest.raises(ValueError, match="MergeEdge.T_a_b"):
+        proposed_edge(MergePropose(**{**vars(propose), "T_a_b": (5e6, 0.0, 0.0)}), 7.0)
