@@ -42,49 +42,10 @@ from protocol import codec
 from protocol.peer import ClusterSync, Edge
 from protocol.schema import decode_fields, encode_fields
 from protocol.se2 import between, compose, inverse, wrap
+from tests.harness.cluster_states import EVIDENCE, ROBOTS, edge, edges_st, states_st, transforms_st
 
-ROBOTS = ["r1", "r2", "r3", "r4", "r5", "r10", "r11"]
-EVIDENCE = MergeEvidence(omega=0.99, picture_distance=42.5, overlap_cells=900, strategy="clustered")
 REPO = Path(__file__).resolve().parents[3]
-
-finite = st.floats(-50.0, 50.0, allow_nan=False)
-angles = st.floats(-math.pi, math.pi, allow_nan=False)
-transforms_st = st.tuples(finite, finite, angles)
-
-
-@st.composite
-def edges_st(draw):
-    a, b = draw(st.lists(st.sampled_from(ROBOTS), min_size=2, max_size=2, unique=True))
-    evidence = MergeEvidence(
-        draw(st.floats(0.0, 1.0)),
-        draw(st.floats(0.0, 1e4)),
-        draw(st.integers(0, 10**6)),
-        draw(st.sampled_from(["basic", "clustered"])),
-    )
-    extra = draw(st.sets(st.sampled_from(ROBOTS), max_size=2))
-    return MergeEdge(
-        a=a,
-        b=b,
-        T_a_b=draw(transforms_st),
-        evidence=evidence,
-        stamp=draw(st.floats(0.0, 1e4)),
-        verified_by=frozenset({a, b}) | extra,
-    )
-
-
-versions_st = st.dictionaries(
-    st.sampled_from(ROBOTS),
-    st.builds(MapVersion, st.integers(0, 4), st.sampled_from(["aa", "bb", "cc"])),
-    max_size=4,
-)
-states_st = st.builds(ClusterState, st.frozensets(edges_st(), max_size=6), versions_st)
-
-
-def edge(a, b, T, stamp=1.0, verified_by=()):
-    """The merge T_a_b = ``T`` with EVIDENCE, verified by both ends (and ``verified_by``)."""
-    return MergeEdge(
-        a=a, b=b, T_a_b=tuple(T), evidence=EVIDENCE, stamp=stamp, verified_by={a, b, *verified_by}
-    )
+states_st = states_st()
 
 
 # ----------------------------------------------------------------------------- merge laws

@@ -14,7 +14,6 @@ import pytest
 
 from agent.core.meeting.cluster import (
     ClusterState,
-    MergeEdge,
     MergeEvidence,
     add_edge,
     cluster_of,
@@ -58,6 +57,7 @@ from protocol.peer import (
 )
 from protocol.schema import ProtocolError
 from protocol.se2 import between, compose, inverse, transform_points, wrap
+from tests.harness.cluster_states import edge as cluster_edge
 from worldsim.floorplan import distance_to_walls, load_world
 from worldsim.lidar import cast_rays
 from worldsim.sensors import LaserParams
@@ -334,7 +334,7 @@ EV = MergeEvidence(0.99, 0.5, 1000, "clustered")
 
 
 def edge(a, b, T, stamp=1.0):
-    return MergeEdge(a=a, b=b, T_a_b=T, evidence=EV, stamp=stamp, verified_by={a, b})
+    return cluster_edge(a, b, T, stamp, evidence=EV)
 
 
 def test_a_differing_beacon_gets_my_state_and_joining_it_converges(recordings):

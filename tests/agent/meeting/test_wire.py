@@ -4,15 +4,12 @@ another edge, and every bad field is named."""
 
 from __future__ import annotations
 
-import math
-
 import msgpack
 import numpy as np
 import pytest
 from hypothesis import given
-from hypothesis import strategies as st
 
-from agent.core.meeting.cluster import ClusterState, MapVersion, MergeEdge, MergeEvidence
+from agent.core.meeting.cluster import ClusterState, MapVersion
 from agent.core.meeting.wire import (
     edge_from_wire,
     edge_to_wire,
@@ -24,37 +21,7 @@ from protocol import codec
 from protocol.peer import MAX_WIRE_EDGES, ClusterSync, Evidence, MergePropose
 from protocol.schema import ProtocolError
 from protocol.se2 import inverse
-
-ROBOTS = ["r1", "r2", "r3", "r10", "r11"]
-EVIDENCE = MergeEvidence(omega=0.99, picture_distance=42.5, overlap_cells=900, strategy="clustered")
-
-
-def edge(a, b, T, stamp=1.0):
-    return MergeEdge(a=a, b=b, T_a_b=tuple(T), evidence=EVIDENCE, stamp=stamp, verified_by={a, b})
-
-
-@st.composite
-def wire_edges_st(draw):
-    """Edges as the protocol carries them: verified by their two ends."""
-    a, b = draw(st.lists(st.sampled_from(ROBOTS), min_size=2, max_size=2, unique=True))
-    evidence = MergeEvidence(
-        draw(st.floats(0.0, 1.0)),
-        draw(st.floats(0.0, 1e4)),
-        draw(st.integers(0, 10**6)),
-        draw(st.sampled_from(["basic", "clustered", "global"])),
-    )
-    T = draw(st.tuples(*[st.floats(-50.0, 50.0)] * 2, st.floats(-math.pi, math.pi)))
-    return MergeEdge(
-        a=a, b=b, T_a_b=T, evidence=evidence, stamp=draw(st.floats(0.0, 1e4)), verified_by={a, b}
-    )
-
-
-versions_st = st.dictionaries(
-    st.sampled_from(ROBOTS),
-    st.builds(MapVersion, st.integers(0, 10**6), st.text("0123456789abcdef", max_size=16)),
-    max_size=4,
-)
-states_st = st.builds(ClusterState, st.frozensets(wire_edges_st(), max_size=6), versions_st)
+from tests.harness.cluster_states import edge, states_st
 
 
 def sent(state: ClusterState) -> bytes:
@@ -67,7 +34,7 @@ def received(payload: bytes) -> ClusterState:
     return state_from_wire(sync.edges, sync.versions)
 
 
-@given(states_st)
+@given(states_st(extra_verifiers=False))
 def test_a_state_crosses_the_wire_unchanged(state):
     back = received(sent(state))
     assert back == state

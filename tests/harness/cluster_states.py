@@ -1,0 +1,62 @@
+"""Merge edges and cluster states for the tests: a helper that states one merge, and
+hypothesis strategies that draw edges and whole states over a few robot ids."""
+
+from __future__ import annotations
+
+import math
+
+from hypothesis import strategies as st
+
+from agent.core.meeting.cluster import ClusterState, MapVersion, MergeEdge, MergeEvidence
+
+ROBOTS = ["r1", "r2", "r3", "r4", "r5", "r10", "r11"]
+EVIDENCE = MergeEvidence(omega=0.99, picture_distance=42.5, overlap_cells=900, strategy="clustered")
+
+
+def edge(a, b, T, stamp=1.0, verified_by=(), evidence=EVIDENCE) -> MergeEdge:
+    """The merge T_a_b = ``T`` with ``evidence``, verified by both ends (and ``verified_by``)."""
+    return MergeEdge(
+        a=a, b=b, T_a_b=tuple(T), evidence=evidence, stamp=stamp, verified_by={a, b, *verified_by}
+    )
+
+
+transforms_st = st.tuples(
+    st.floats(-50.0, 50.0, allow_nan=False),
+    st.floats(-50.0, 50.0, allow_nan=False),
+    st.floats(-math.pi, math.pi, allow_nan=False),
+)
+
+
+@st.composite
+def edges_st(draw, extra_verifiers: bool = True):
+    """An edge between two of ROBOTS; with ``extra_verifiers``, up to two more robots may
+    have verified it (the wire carries only edges verified by their two ends)."""
+    a, b = draw(st.lists(st.sampled_from(ROBOTS), min_size=2, max_size=2, unique=True))
+    evidence = MergeEvidence(
+        draw(st.floats(0.0, 1.0)),
+        draw(st.floats(0.0, 1e4)),
+        draw(st.integers(0, 10**6)),
+        draw(st.sampled_from(["basic", "clustered", "global"])),
+    )
+    extra = draw(st.sets(st.sampled_from(ROBOTS), max_size=2)) if extra_verifiers else set()
+    return MergeEdge(
+        a=a,
+        b=b,
+        T_a_b=draw(transforms_st),
+        evidence=evidence,
+        stamp=draw(st.floats(0.0, 1e4)),
+        verified_by=frozenset({a, b}) | extra,
+    )
+
+
+# few versions and digests, so that states often hold the same robot's version (ties)
+versions_st = st.dictionaries(
+    st.sampled_from(ROBOTS),
+    st.builds(MapVersion, st.integers(0, 4), st.sampled_from(["aa", "bb", "cc"])),
+    max_size=4,
+)
+
+
+def states_st(extra_verifiers: bool = True):
+    """A cluster state of up to six edges and four map versions."""
+    return st.builds(ClusterState, st.frozensets(edges_st(extra_verifiers), max_size=6), versions_st)
