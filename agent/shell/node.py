@@ -28,7 +28,6 @@ import numpy as np
 import zenoh
 
 from agent.core.meeting.coordinator import cluster_view, meeting_init, run_merge_job
-from agent.core.meeting.params import params_for_mode
 from agent.core.meeting.radio_gate import RadioGate
 from agent.core.robot import (
     agent_tick,
@@ -73,7 +72,7 @@ AGENT_FLAGS = {
         ),
         Flag(
             "--alpha",
-            "agent.meeting.alpha",
+            "agent.meeting.clustered.alpha",
             "clustered mode: the merge gate's std is A grid cells around the meeting point",
             metavar="A",
         ),
@@ -203,7 +202,7 @@ class AgentNode:
         self.link_rows: dict[int, LinkRow] = {}  # by tick, the most recent ticks
         self.seed = robot_seed(run.seed, robot)
         mode = params.meeting.mode
-        self.meeting_params = params_for_mode(mode, params.meeting.alpha)
+        self.meeting_params = params.meeting
         self.meeting = meeting_init(robot, self.meeting_params, next_id=self.seed * 100_000)
         self.job_cpu_ms: dict[int, float] = {}  # by job id, until its result is taken
         single = mode == "single"

@@ -56,7 +56,9 @@ def _world_from_start(area: str, start: int, folder: Path) -> str:
 
 def _one_run(base: FleetParams, world: str, robots: int, mode: str, seed: int, out: Path, alpha=None) -> dict:
     """One lockstep run of ``base`` in ``world`` with ``robots`` robots merging by ``mode``."""
-    meeting = replace(base.agent.meeting, mode=mode, **({} if alpha is None else {"alpha": alpha}))
+    meeting = replace(base.agent.meeting, mode=mode)
+    if alpha is not None:
+        meeting = replace(meeting, clustered=replace(meeting.clustered, alpha=alpha))
     params = replace(
         base,
         run=replace(base.run, world=world, robots=robots, seed=seed, lockstep=True),

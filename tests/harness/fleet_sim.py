@@ -15,7 +15,7 @@ generators derived from it.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -23,6 +23,7 @@ from agent.core.meeting.coordinator import MeetingParams, cluster_view, meeting_
 from agent.core.meeting.radio_gate import RadioGate
 from agent.core.robot import RobotParams, agent_tick, finish_jobs, robot_init
 from protocol import codec
+from protocol.params import Params, fraction, nested
 from protocol.peer import Beacon
 from protocol.se2 import compose, inverse
 from worldsim.floorplan import FloorPlan
@@ -31,18 +32,11 @@ from worldsim.world import World
 
 
 @dataclass(frozen=True)
-class FleetSimParams:
-    """``meeting`` for every robot; ``extra_loss`` a per-packet loss probability applied to
-    every peer message after the radio gate (0..1)."""
-
-    meeting: MeetingParams = field(default_factory=MeetingParams)
-    robot: RobotParams = field(default_factory=RobotParams)
-    world: WorldParams = field(default_factory=WorldParams)
-    extra_loss: float = 0.0
-
-    def __post_init__(self):
-        if not 0.0 <= self.extra_loss <= 1.0:
-            raise ValueError(f"FleetSimParams.extra_loss must be in [0, 1], got {self.extra_loss}")
+class FleetSimParams(Params):
+    meeting: MeetingParams = nested(MeetingParams)  # every robot's meeting coordinator
+    robot: RobotParams = nested(RobotParams)  # every robot's SLAM and exploration
+    world: WorldParams = nested(WorldParams)
+    extra_loss: float = fraction(0.0)  # loss probability per peer message after the radio gate
 
 
 class FleetSim:
@@ -113,36 +107,36 @@ class FleetSim:
 
     def step(self) -> None:
         """One world tick for the whole fleet."""
-        out = self.world.step({r: (0.0, 0.0) if self.hold else c for r, c in self.commands.items()})
-        t = out.stamp
-        inbox = self._inboxes(out.links, t)
-        mp = self.params.meeting
+        world_tick = self.world.step({r: (0.0, 0.0) if self.hold else c for r, c in self.commands.items()})
+        t = world_tick.stamp
+        inbox = self._inboxes(world_tick.links, t)
+        meeting_params = self.params.meeting
         for i, rid in enumerate(self.ids):
-            robot, meeting, v, w, outgoing, jobs, events = agent_tick(
+            tick = agent_tick(
                 self.robots[rid],
                 self.meetings[rid],
-                out.scans[rid],
-                out.peers[rid].sightings,
+                world_tick.scans[rid],
+                world_tick.peers[rid].sightings,
                 inbox[rid],
                 self.params.robot,
-                mp,
+                meeting_params,
             )
-            self._send(rid, outgoing)
-            self.events.extend((rid, e) for e in events)
-            meeting, outgoing, job_events = finish_jobs(
-                meeting,
-                jobs,
+            self._send(rid, tick.outgoing)
+            self.events.extend((rid, e) for e in tick.events)
+            done = finish_jobs(
+                tick.meeting,
+                tick.jobs,
                 t,
-                mp,
+                meeting_params,
                 lambda job, i=i: self.job_runner(
-                    job, mp, np.random.default_rng([self.seed, 2, i, job.job_id])
+                    job, meeting_params, np.random.default_rng([self.seed, 2, i, job.job_id])
                 ),
             )
-            self._send(rid, outgoing)
-            self.events.extend((rid, e) for e, _ in job_events)
-            self.robots[rid], self.meetings[rid] = robot, meeting
-            self.commands[rid] = (v, w)
-        self.truth = out.truth
+            self._send(rid, done.outgoing)
+            self.events.extend((rid, e) for e, _ in done.events)
+            self.robots[rid], self.meetings[rid] = tick.robot, done.meeting
+            self.commands[rid] = (tick.v_mps, tick.w_radps)
+        self.truth = world_tick.truth
 
     def run(self, ticks: int, until=None) -> int:
         """Step at most ``ticks`` times, stopping early once ``until(self)`` is true (checked

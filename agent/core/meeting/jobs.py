@@ -16,13 +16,16 @@ of it, the params and a seeded generator (safe to run in another thread or proce
 - ``verify`` (the addressee of a proposal): the strategy's verdict on the proposed
   transform, from my current map and the proposer's map of its bundle, no search.
 
+The coordinator issues jobs with ``new_job`` and keeps them in its ``JobBook`` until their
+results come back (``meeting_job_done``); a result of a job it does not hold is ignored.
+
 Frames: ``a`` is my map frame, ``b`` the peer's; ``T_a_b`` maps the peer's map into mine.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -30,10 +33,11 @@ from agent.core.align.strategies import STRATEGIES, MeetingPrior, MergeDecision
 from agent.core.meeting.cluster import MergeEvidence as EdgeEvidence
 from agent.core.meeting.params import MeetingParams
 from agent.core.meeting.peer_localization import PeerFix, localize_peer, meeting_prior
+from agent.core.meeting.step import Group, Step
 from agent.core.slam.mapping import LogOddsGrid
 from agent.core.slam.matching.scan_matcher import LikelihoodField
 from protocol.grid import GridGeometry
-from protocol.peer import MergePropose
+from protocol.peer import ExchangeBundle, MergePropose
 
 PROPOSE, LOCALIZE, VERIFY = "propose", "localize", "verify"
 
@@ -96,15 +100,57 @@ class JobResult:
         return self.fix is None or self.fix.usable
 
 
+@dataclass(frozen=True, eq=False)
+class JobBook(Group):
+    """The jobs I issued whose results I wait for."""
+
+    in_flight: dict = field(default_factory=dict)  # job id -> (kind, peer)
+    next_id: int = 0
+
+
+def new_job(step: Step, kind: str, peer: str, bundle: ExchangeBundle | None, **inputs) -> None:
+    """Issue a job about ``peer`` on my map and ``bundle``'s (a localize job has no map of the
+    peer: one unknown cell stands in); ``inputs`` are the kind's fields of ``MergeJob``."""
+    my_map, my_geometry = step.my_map()
+    if bundle is None:
+        peer_map = np.full((1, 1), -1, np.int8)
+        peer_geometry = GridGeometry(my_geometry.resolution, 0.0, 0.0, 1, 1)
+    else:
+        peer_map = bundle.occupancy
+        peer_geometry = GridGeometry(
+            bundle.resolution, bundle.origin[0], bundle.origin[1], *bundle.occupancy.shape
+        )
+    book = step.jobs
+    job = MergeJob(
+        job_id=book.next_id,
+        kind=kind,
+        me=step.me,
+        peer=peer,
+        strategy=step.params.mode,
+        my_map=my_map,
+        my_geometry=my_geometry,
+        peer_map=peer_map,
+        peer_geometry=peer_geometry,
+        **inputs,
+    )
+    book.in_flight[job.job_id] = (kind, peer)
+    book.next_id += 1
+    step.new_jobs.append(job)
+
+
 def edge_evidence(decision: MergeDecision | None, strategy: str, resolution_m: float) -> EdgeEvidence:
     """A strategy's evidence as a cluster edge carries it: omega, the picture distance in
     cells and the overlap in cells (zeros without a decision)."""
     if decision is None:
         return EdgeEvidence(0.0, 0.0, 0, strategy)
-    e = decision.evidence
-    omega = min(max(float(e.acceptance_index), 0.0), 1.0) if math.isfinite(e.acceptance_index) else 0.0
-    psi = e.picture_distance_m / resolution_m
-    overlap = e.overlap_m2 / (resolution_m * resolution_m)
+    evidence = decision.evidence
+    omega = (
+        min(max(float(evidence.acceptance_index), 0.0), 1.0)
+        if math.isfinite(evidence.acceptance_index)
+        else 0.0
+    )
+    psi = evidence.picture_distance_m / resolution_m
+    overlap = evidence.overlap_m2 / (resolution_m * resolution_m)
     return EdgeEvidence(
         omega,
         psi if math.isfinite(psi) and psi >= 0.0 else 0.0,
@@ -118,19 +164,31 @@ def _strategy_params(strategy: str, params: MeetingParams):
 
 
 def _localize(job: MergeJob, params: MeetingParams, rng: np.random.Generator) -> PeerFix:
-    loc = job.localization
+    localization = job.localization
     return localize_peer(
         job.grid,
         job.field,
-        loc.T_a_A,
-        loc.range_m,
-        loc.bearing_rad,
-        loc.peer_scans,
+        localization.T_a_A,
+        localization.range_m,
+        localization.bearing_rad,
+        localization.peer_scans,
         params.peerloc,
         rng,
-        observer_bearing_rad=loc.observer_bearing_rad,
-        sighting_index=loc.sighting_index,
+        observer_bearing_rad=localization.observer_bearing_rad,
+        sighting_index=localization.sighting_index,
     )
+
+
+def _result(
+    job: MergeJob, reason: str, fix: PeerFix | None = None, decision: MergeDecision | None = None
+) -> JobResult:
+    """The result of ``job``: accepted as ``decision`` is, a rejection without one."""
+    accepted = decision is not None and decision.accepted
+    return JobResult(job_id=job.job_id, fix=fix, decision=decision, accepted=accepted, reason=reason)
+
+
+def _not_localized(job: MergeJob, fix: PeerFix) -> JobResult:
+    return _result(job, f"peer not localized: {fix.reason}", fix)
 
 
 def _propose(job: MergeJob, params: MeetingParams, rng: np.random.Generator) -> JobResult:
@@ -139,7 +197,7 @@ def _propose(job: MergeJob, params: MeetingParams, rng: np.random.Generator) -> 
     if job.strategy == "clustered" and prior is None:
         fix = _localize(job, params, rng)
         if not fix.usable:
-            return JobResult(job.job_id, fix, None, False, f"peer not localized: {fix.reason}")
+            return _not_localized(job, fix)
         prior = meeting_prior(fix, job.localization.T_b_B, params.peerloc)
     try:
         decision = strategy.propose(
@@ -152,8 +210,8 @@ def _propose(job: MergeJob, params: MeetingParams, rng: np.random.Generator) -> 
             rng,
         )
     except ValueError as err:
-        return JobResult(job.job_id, fix, None, False, f"{job.strategy}: {err}")
-    return JobResult(job.job_id, fix, decision, decision.accepted, decision.reason)
+        return _result(job, f"{job.strategy}: {err}", fix)
+    return _result(job, decision.reason, fix, decision)
 
 
 def _verify(job: MergeJob, params: MeetingParams) -> JobResult:
@@ -165,7 +223,21 @@ def _verify(job: MergeJob, params: MeetingParams) -> JobResult:
         np.asarray(job.T_a_b, float),
         _strategy_params(job.strategy, params),
     )
-    return JobResult(job.job_id, None, decision, decision.accepted, decision.reason)
+    return _result(job, decision.reason, decision=decision)
+
+
+def _localize_only(job: MergeJob, params: MeetingParams, rng: np.random.Generator) -> JobResult:
+    fix = _localize(job, params, rng)
+    if not fix.usable:
+        return _not_localized(job, fix)
+    return JobResult(
+        job_id=job.job_id,
+        fix=fix,
+        decision=None,
+        accepted=True,
+        reason="peer localized",
+        prior=meeting_prior(fix, job.localization.T_b_B, params.peerloc),
+    )
 
 
 def run_merge_job(job: MergeJob, params: MeetingParams, rng: np.random.Generator) -> JobResult:
@@ -175,19 +247,9 @@ def run_merge_job(job: MergeJob, params: MeetingParams, rng: np.random.Generator
         if job.kind == PROPOSE:
             return _propose(job, params, rng)
         if job.kind == LOCALIZE:
-            fix = _localize(job, params, rng)
-            if not fix.usable:
-                return JobResult(job.job_id, fix, None, False, f"peer not localized: {fix.reason}")
-            return JobResult(
-                job.job_id,
-                fix,
-                None,
-                True,
-                "peer localized",
-                meeting_prior(fix, job.localization.T_b_B, params.peerloc),
-            )
+            return _localize_only(job, params, rng)
         if job.kind == VERIFY:
             return _verify(job, params)
     except ValueError as err:
-        return JobResult(job.job_id, None, None, False, f"{job.strategy}: {err}")
+        return _result(job, f"{job.strategy}: {err}")
     raise ValueError(f"run_merge_job: unknown job kind {job.kind!r}")

@@ -11,12 +11,12 @@ Sender (``Sender``; ``Outbound`` holds all of a robot's outgoing transfers)
   it resets the backoff, and an unacknowledged chunk sent before (in send order) a chunk the
   ack reports held is presumed lost and sent again at once (the radio is FIFO: zenoh keeps
   a publisher's order, the radio layer only drops; reordering costs only duplicates).
-- With chunks in flight and no ack for the retransmission timeout (``rto``, times ``backoff``
-  per silent round, capped at ``max_rto``), all of them are presumed lost and the window
-  halves per silent round (down to one chunk): a cut link costs one chunk per ``max_rto``.
+- With chunks in flight and no ack for the retransmission timeout (``rto_s``, times ``backoff``
+  per silent round, capped at ``max_rto_s``), all of them are presumed lost and the window
+  halves per silent round (down to one chunk): a cut link costs one chunk per ``max_rto_s``.
 - When contact returns (the shell saw the peer's beacon) a silent sender sends an offer as a
   probe; the receiver answers with what it holds and sending resumes exactly there.
-- ``abandon_after`` s without hearing the receiver: abandoned (a ``TransferAbort`` is sent,
+- ``abandon_after_s`` without hearing the receiver: abandoned (a ``TransferAbort`` is sent,
   best effort). An abort from the receiver abandons too. ``delivered``: the receiver
   acknowledged every chunk. Abandoned means "not known to be delivered": if the receiver's
   final acks were all lost it may still have delivered (no protocol can rule that out).
@@ -26,9 +26,9 @@ Receiver (``Receiver``; ``Inbound`` holds all of a robot's incoming transfers)
   chunks whose crc32 matches, ignores duplicates, acks once per poll when anything arrived.
 - Delivers the payload exactly once, and only whole: every chunk held, the joined length is
   ``total_bytes`` and the sha256 is ``digest``. A mismatch aborts the transfer; nothing of it
-  is delivered. ``abandon_after`` s without a chunk: abandoned, its chunks dropped.
+  is delivered. ``abandon_after_s`` without a chunk: abandoned, its chunks dropped.
 - A finished transfer (delivered or abandoned) is remembered without its data for
-  ``linger`` >= ``abandon_after`` s: duplicates of a delivered one are acknowledged in full,
+  ``linger_s`` >= ``abandon_after_s``: duplicates of a delivered one are acknowledged in full,
   those of an abandoned one answered with an abort, and neither starts the transfer again
   (the sender gives up before the receiver forgets).
 - A transfer is identified by (sender, ``transfer_id``, ``digest``): an offer or chunk with a
@@ -47,6 +47,7 @@ import hashlib
 import zlib
 from dataclasses import dataclass, replace
 
+from protocol.params import Params, at_least, positive, require, within
 from protocol.peer import (
     KIND_RE,
     MAX_CHUNK_BYTES,
@@ -57,7 +58,7 @@ from protocol.peer import (
     TransferAbort,
     TransferOffer,
 )
-from protocol.schema import ROBOT_ID_RE, ProtocolError
+from protocol.schema import ProtocolError, robot_id
 
 SENDING, RECEIVING, DELIVERED, ABANDONED = "sending", "receiving", "delivered", "abandoned"
 NEVER = -1  # send_order of a chunk never sent
@@ -65,59 +66,38 @@ SACK_BITS = 8 * MAX_SACK_BYTES
 
 
 @dataclass(frozen=True)
-class TransferParams:
+class TransferParams(Params):
     """Tuning of both ends. Times in s of sim time, sizes in bytes."""
 
-    chunk_bytes: int = 8192  # payload bytes per chunk (<= protocol.peer.MAX_CHUNK_BYTES)
-    window: int = 16  # unacknowledged chunks in flight at most
-    rto: float = 0.5  # s without an ack before chunks in flight count as lost
-    backoff: float = 2.0  # factor on the timeout per round without an ack
-    max_rto: float = 2.0  # s, the timeout grows no further
-    abandon_after: float = 30.0  # s without hearing the peer before a transfer is dropped
-    linger: float = 60.0  # s a finished transfer is remembered (>= abandon_after + radio delay)
-    max_payload_bytes: int = 16 * 1024 * 1024  # larger incoming transfers are refused
-    max_chunks: int = 4096  # chunks of one incoming transfer, at most (work is O(count) per chunk)
-    max_incoming: int = 32  # incoming transfers in progress at once, at most
+    chunk_bytes: int = within(8192, 1, MAX_CHUNK_BYTES)  # payload bytes per chunk
+    window: int = within(16, 1, SACK_BITS)  # unacknowledged chunks in flight at most
+    rto_s: float = positive(0.5)  # s without an ack before chunks in flight count as lost
+    backoff: float = at_least(2.0, 1.0)  # factor on the timeout per round without an ack
+    max_rto_s: float = positive(2.0)  # s, the timeout grows no further
+    abandon_after_s: float = positive(30.0)  # s without hearing the peer before a transfer is dropped
+    # s a finished transfer is remembered (>= abandon_after_s + radio delay)
+    linger_s: float = positive(60.0)
+    max_payload_bytes: int = at_least(16 * 1024 * 1024, 0)  # larger incoming transfers are refused
+    # chunks of one incoming transfer, at most (work is O(count) per chunk)
+    max_chunks: int = at_least(4096, 1)
+    max_incoming: int = at_least(32, 1)  # incoming transfers in progress at once, at most
 
-    def __post_init__(self):
-        _require(
-            1 <= self.chunk_bytes <= MAX_CHUNK_BYTES,
-            f"TransferParams.chunk_bytes must be in [1, {MAX_CHUNK_BYTES}], got {self.chunk_bytes}",
-        )
-        _require(
-            1 <= self.window <= SACK_BITS,
-            f"TransferParams.window must be in [1, {SACK_BITS}] chunks, got {self.window}",
-        )
-        _require(
-            0.0 < self.rto <= self.max_rto,
-            f"TransferParams: need 0 < rto <= max_rto, got {self.rto} and {self.max_rto} s",
-        )
-        _require(self.backoff >= 1.0, f"TransferParams.backoff must be >= 1, got {self.backoff}")
-        _require(
-            self.abandon_after > self.max_rto,
-            f"TransferParams.abandon_after must exceed max_rto ({self.max_rto} s), got {self.abandon_after}",
-        )
-        _require(
-            self.linger >= self.abandon_after,
-            f"TransferParams.linger must be >= abandon_after ({self.abandon_after} s), got {self.linger}",
-        )
-        _require(
-            self.max_payload_bytes >= 0,
-            f"TransferParams.max_payload_bytes must be >= 0, got {self.max_payload_bytes}",
-        )
-        _require(self.max_chunks >= 1, f"TransferParams.max_chunks must be >= 1, got {self.max_chunks}")
-        _require(self.max_incoming >= 1, f"TransferParams.max_incoming must be >= 1, got {self.max_incoming}")
+    def check(self):
+        require(self.rto_s <= self.max_rto_s, "need rto_s <= max_rto_s")
+        require(self.abandon_after_s > self.max_rto_s, "need abandon_after_s > max_rto_s")
+        require(self.linger_s >= self.abandon_after_s, "need linger_s >= abandon_after_s")
 
 
-def _require(ok: bool, message: str) -> None:
-    if not ok:
-        raise ValueError(message)
-
-
-def _check_robot(robot: str, what: str) -> None:
-    _require(
-        isinstance(robot, str) and bool(ROBOT_ID_RE.match(robot)),
-        f"{what}: robot id must match {ROBOT_ID_RE.pattern}, got {robot!r}",
+def _abort(
+    me: str, peer: str, transfer_id: int, digest: bytes, by_receiver: bool, reason: str
+) -> TransferAbort:
+    return TransferAbort(
+        sender=me,
+        addressee=peer,
+        transfer_id=transfer_id,
+        digest=digest,
+        by_receiver=by_receiver,
+        reason=reason,
     )
 
 
@@ -160,36 +140,36 @@ def sender_start(
     me: str, peer: str, transfer_id: int, kind: str, payload: bytes, t: float, params: TransferParams
 ) -> Sender:
     """A new transfer of ``payload`` (bytes); the first poll sends the offer and a window."""
-    _check_robot(me, "sender_start me")
-    _check_robot(peer, "sender_start peer")
-    _require(me != peer, f"sender_start: {me!r} cannot send to itself")
-    _require(
+    robot_id(me, "sender_start me")
+    robot_id(peer, "sender_start peer")
+    require(me != peer, f"sender_start: {me!r} cannot send to itself")
+    require(
         isinstance(kind, str) and bool(KIND_RE.match(kind)),
         f"sender_start kind must match {KIND_RE.pattern}, got {kind!r}",
     )
-    _require(isinstance(payload, bytes), f"sender_start payload must be bytes, got {type(payload).__name__}")
-    _require(
+    require(isinstance(payload, bytes), f"sender_start payload must be bytes, got {type(payload).__name__}")
+    require(
         isinstance(transfer_id, int) and transfer_id >= 0,
         f"sender_start transfer_id must be an integer >= 0, got {transfer_id!r}",
     )
     count = max(1, -(-len(payload) // params.chunk_bytes))
-    _require(
+    require(
         count <= MAX_CHUNKS, f"sender_start: {len(payload)} bytes need {count} chunks, more than {MAX_CHUNKS}"
     )
     return Sender(
-        me,
-        peer,
-        transfer_id,
-        kind,
-        payload,
-        hashlib.sha256(payload).digest(),
-        count,
-        params.chunk_bytes,
+        me=me,
+        peer=peer,
+        transfer_id=transfer_id,
+        kind=kind,
+        payload=payload,
+        digest=hashlib.sha256(payload).digest(),
+        count=count,
+        chunk_bytes=params.chunk_bytes,
         acked=0,
         send_order=(NEVER,) * count,
         lost=0,
         timeouts=0,
-        retransmit_at=t + params.rto,
+        retransmit_at=t + params.rto_s,
         last_heard=t,
         offer_due=True,
         status=SENDING,
@@ -198,39 +178,61 @@ def sender_start(
     )
 
 
-def _offer(s: Sender) -> TransferOffer:
-    return TransferOffer(s.me, s.peer, s.transfer_id, s.kind, s.count, len(s.payload), s.digest)
-
-
-def _chunk(s: Sender, index: int) -> Chunk:
-    data = s.payload[index * s.chunk_bytes : (index + 1) * s.chunk_bytes]
-    return Chunk(
-        s.me, s.peer, s.transfer_id, s.kind, index, s.count, len(s.payload), s.digest, zlib.crc32(data), data
+def _offer(sender: Sender) -> TransferOffer:
+    return TransferOffer(
+        sender=sender.me,
+        addressee=sender.peer,
+        transfer_id=sender.transfer_id,
+        kind=sender.kind,
+        count=sender.count,
+        total_bytes=len(sender.payload),
+        digest=sender.digest,
     )
 
 
-def _abandon(s: Sender, reason: str) -> tuple[Sender, tuple]:
+def _chunk(sender: Sender, index: int) -> Chunk:
+    data = sender.payload[index * sender.chunk_bytes : (index + 1) * sender.chunk_bytes]
+    return Chunk(
+        sender=sender.me,
+        addressee=sender.peer,
+        transfer_id=sender.transfer_id,
+        kind=sender.kind,
+        index=index,
+        count=sender.count,
+        total_bytes=len(sender.payload),
+        digest=sender.digest,
+        crc32=zlib.crc32(data),
+        data=data,
+    )
+
+
+def _abandon(sender: Sender, reason: str) -> tuple[Sender, tuple]:
     return (
-        replace(s, status=ABANDONED, reason=reason),
-        (TransferAbort(s.me, s.peer, s.transfer_id, s.digest, False, reason),),
+        replace(sender, status=ABANDONED, reason=reason),
+        (_abort(sender.me, sender.peer, sender.transfer_id, sender.digest, False, reason),),
     )
 
 
 def _timeout(timeouts: int, params: TransferParams) -> float:
-    return min(params.rto * params.backoff**timeouts, params.max_rto)
+    return min(params.rto_s * params.backoff**timeouts, params.max_rto_s)
 
 
-def sender_poll(s: Sender, t: float, params: TransferParams) -> tuple[Sender, tuple]:
+def sender_poll(sender: Sender, t: float, params: TransferParams) -> tuple[Sender, tuple]:
     """Time passes to ``t``: abandon, count a timeout, send what the window allows: chunks
     never sent or presumed lost, the least recently sent first (so a collapsed window
     still cycles through all missing chunks). Returns the new state and the messages to
     send (the offer first)."""
-    if s.finished:
-        return s, ()
-    if t - s.last_heard > params.abandon_after:
-        return _abandon(s, f"no answer from {s.peer} for {params.abandon_after:g} s")
-    order, lost, timeouts, retransmit_at = list(s.send_order), s.lost, s.timeouts, s.retransmit_at
-    unacked = [i for i in range(s.count) if not (s.acked >> i) & 1]
+    if sender.finished:
+        return sender, ()
+    if t - sender.last_heard > params.abandon_after_s:
+        return _abandon(sender, f"no answer from {sender.peer} for {params.abandon_after_s:g} s")
+    order, lost, timeouts, retransmit_at = (
+        list(sender.send_order),
+        sender.lost,
+        sender.timeouts,
+        sender.retransmit_at,
+    )
+    unacked = [i for i in range(sender.count) if not (sender.acked >> i) & 1]
     in_flight = [i for i in unacked if order[i] != NEVER and not (lost >> i) & 1]
     if in_flight and t >= retransmit_at:
         lost |= sum(1 << i for i in in_flight)
@@ -242,18 +244,18 @@ def sender_poll(s: Sender, t: float, params: TransferParams) -> tuple[Sender, tu
     ]
     if due and not in_flight:
         retransmit_at = t + _timeout(timeouts, params)
-    for serial, i in enumerate(due, s.chunks_sent):
+    for serial, i in enumerate(due, sender.chunks_sent):
         order[i] = serial
         lost &= ~(1 << i)
-    out = ((_offer(s),) if s.offer_due else ()) + tuple(_chunk(s, i) for i in due)
+    out = ((_offer(sender),) if sender.offer_due else ()) + tuple(_chunk(sender, i) for i in due)
     return replace(
-        s,
+        sender,
         send_order=tuple(order),
         lost=lost,
         timeouts=timeouts,
         retransmit_at=retransmit_at,
         offer_due=False,
-        chunks_sent=s.chunks_sent + len(due),
+        chunks_sent=sender.chunks_sent + len(due),
     ), out
 
 
@@ -269,52 +271,52 @@ def _held_mask(ack: ChunkAck, count: int) -> int:
     return mask
 
 
-def _is_mine(s: Sender, msg) -> bool:
-    return (msg.sender, msg.transfer_id, msg.digest) == (s.peer, s.transfer_id, s.digest)
+def _is_mine(sender: Sender, msg) -> bool:
+    return (msg.sender, msg.transfer_id, msg.digest) == (sender.peer, sender.transfer_id, sender.digest)
 
 
-def sender_on_ack(s: Sender, ack: ChunkAck, t: float, params: TransferParams) -> Sender:
+def sender_on_ack(sender: Sender, ack: ChunkAck, t: float, params: TransferParams) -> Sender:
     """The receiver reports what it holds (acks of other transfers are ignored)."""
-    if s.finished or not _is_mine(s, ack):
-        return s
-    held = _held_mask(ack, s.count)
-    acked = s.acked | held
-    newest_held = max((s.send_order[i] for i in _bits(held, s.count)), default=NEVER)
-    lost = s.lost | sum(
+    if sender.finished or not _is_mine(sender, ack):
+        return sender
+    held = _held_mask(ack, sender.count)
+    acked = sender.acked | held
+    newest_held = max((sender.send_order[i] for i in _bits(held, sender.count)), default=NEVER)
+    lost = sender.lost | sum(
         1 << i
-        for i, serial in enumerate(s.send_order)
+        for i, serial in enumerate(sender.send_order)
         if not (acked >> i) & 1 and NEVER < serial < newest_held
     )
-    done = acked == (1 << s.count) - 1
+    done = acked == (1 << sender.count) - 1
     return replace(
-        s,
+        sender,
         acked=acked,
         lost=lost & ~acked,
         timeouts=0,
-        retransmit_at=t + params.rto,
+        retransmit_at=t + params.rto_s,
         last_heard=t,
         status=DELIVERED if done else SENDING,
     )
 
 
-def sender_on_abort(s: Sender, abort: TransferAbort) -> Sender:
+def sender_on_abort(sender: Sender, abort: TransferAbort) -> Sender:
     """The receiver dropped the transfer: abandoned, with its reason."""
-    if s.finished or not abort.by_receiver or not _is_mine(s, abort):
-        return s
-    return replace(s, status=ABANDONED, reason=f"{s.peer} aborted: {abort.reason}")
+    if sender.finished or not abort.by_receiver or not _is_mine(sender, abort):
+        return sender
+    return replace(sender, status=ABANDONED, reason=f"{sender.peer} aborted: {abort.reason}")
 
 
-def sender_on_contact(s: Sender, t: float, params: TransferParams) -> Sender:
-    """The peer is in range again (its beacon was heard): if it has been silent for ``rto``,
+def sender_on_contact(sender: Sender, t: float, params: TransferParams) -> Sender:
+    """The peer is in range again (its beacon was heard): if it has been silent for ``rto_s``,
     the next poll probes it with an offer so that sending resumes where the receiver is."""
-    if s.finished or t - s.last_heard < params.rto:
-        return s
-    return replace(s, offer_due=True)
+    if sender.finished or t - sender.last_heard < params.rto_s:
+        return sender
+    return replace(sender, offer_due=True)
 
 
-def sender_cancel(s: Sender, reason: str) -> tuple[Sender, tuple]:
+def sender_cancel(sender: Sender, reason: str) -> tuple[Sender, tuple]:
     """Give up on purpose (e.g. a newer payload supersedes this one): abandoned plus an abort."""
-    return (s, ()) if s.finished else _abandon(s, reason)
+    return (sender, ()) if sender.finished else _abandon(sender, reason)
 
 
 # ----------------------------------------------------------------------------- receiver
@@ -350,19 +352,24 @@ class Delivery:
     payload: bytes
 
 
-def _describes(r: Receiver, msg) -> bool:
-    return (r.kind, r.count, r.total_bytes, r.digest) == (msg.kind, msg.count, msg.total_bytes, msg.digest)
-
-
-def _new_receiver(me: str, msg, t: float) -> Receiver:
-    return Receiver(
-        me,
-        msg.sender,
-        msg.transfer_id,
+def _describes(receiver: Receiver, msg) -> bool:
+    return (receiver.kind, receiver.count, receiver.total_bytes, receiver.digest) == (
         msg.kind,
         msg.count,
         msg.total_bytes,
         msg.digest,
+    )
+
+
+def _new_receiver(me: str, msg, t: float) -> Receiver:
+    return Receiver(
+        me=me,
+        peer=msg.sender,
+        transfer_id=msg.transfer_id,
+        kind=msg.kind,
+        count=msg.count,
+        total_bytes=msg.total_bytes,
+        digest=msg.digest,
         chunks=(None,) * msg.count,
         held=0,
         last_heard=t,
@@ -373,44 +380,48 @@ def _new_receiver(me: str, msg, t: float) -> Receiver:
     )
 
 
-def _abort_of(r: Receiver, reason: str) -> TransferAbort:
-    return TransferAbort(r.me, r.peer, r.transfer_id, r.digest, True, reason)
+def _abort_of(receiver: Receiver, reason: str) -> TransferAbort:
+    return _abort(receiver.me, receiver.peer, receiver.transfer_id, receiver.digest, True, reason)
 
 
-def _ack(r: Receiver) -> ChunkAck:
-    contiguous = (~r.held & (r.held + 1)).bit_length() - 1  # index of the lowest missing chunk
-    rest = (r.held >> contiguous) & ((1 << SACK_BITS) - 1)
+def _ack(receiver: Receiver) -> ChunkAck:
+    contiguous = (~receiver.held & (receiver.held + 1)).bit_length() - 1  # index of the lowest missing chunk
+    rest = (receiver.held >> contiguous) & ((1 << SACK_BITS) - 1)
     return ChunkAck(
-        r.me,
-        r.peer,
-        r.transfer_id,
-        r.digest,
-        contiguous - 1,
-        rest.to_bytes((rest.bit_length() + 7) // 8, "little"),
+        sender=receiver.me,
+        addressee=receiver.peer,
+        transfer_id=receiver.transfer_id,
+        digest=receiver.digest,
+        highest_contiguous=contiguous - 1,
+        selective=rest.to_bytes((rest.bit_length() + 7) // 8, "little"),
     )
 
 
-def _finish(r: Receiver, status: str, reason: str, t: float) -> Receiver:
-    return replace(r, chunks=(), status=status, reason=reason, finished_at=t)
+def _finish(receiver: Receiver, status: str, reason: str, t: float) -> Receiver:
+    return replace(receiver, chunks=(), status=status, reason=reason, finished_at=t)
 
 
-def _on_chunk(r: Receiver, c: Chunk, t: float) -> tuple[Receiver, tuple, tuple]:
-    if r.status == ABANDONED:
-        return r, (_abort_of(r, r.reason),), ()
-    if r.status == DELIVERED:
-        return replace(r, ack_due=True), (), ()
-    r = replace(r, last_heard=t, ack_due=True)
-    if (r.held >> c.index) & 1 or zlib.crc32(c.data) != c.crc32:
-        return r, (), ()  # a duplicate, or damaged: it will come again
-    chunks = r.chunks[: c.index] + (c.data,) + r.chunks[c.index + 1 :]
-    r = replace(r, chunks=chunks, held=r.held | (1 << c.index))
-    if r.held != (1 << r.count) - 1:
-        return r, (), ()
+def _on_chunk(receiver: Receiver, c: Chunk, t: float) -> tuple[Receiver, tuple, tuple]:
+    if receiver.status == ABANDONED:
+        return receiver, (_abort_of(receiver, receiver.reason),), ()
+    if receiver.status == DELIVERED:
+        return replace(receiver, ack_due=True), (), ()
+    receiver = replace(receiver, last_heard=t, ack_due=True)
+    if (receiver.held >> c.index) & 1 or zlib.crc32(c.data) != c.crc32:
+        return receiver, (), ()  # a duplicate, or damaged: it will come again
+    chunks = receiver.chunks[: c.index] + (c.data,) + receiver.chunks[c.index + 1 :]
+    receiver = replace(receiver, chunks=chunks, held=receiver.held | (1 << c.index))
+    if receiver.held != (1 << receiver.count) - 1:
+        return receiver, (), ()
     payload = b"".join(chunks)
-    if len(payload) != r.total_bytes or hashlib.sha256(payload).digest() != r.digest:
+    if len(payload) != receiver.total_bytes or hashlib.sha256(payload).digest() != receiver.digest:
         reason = "digest mismatch: the assembled payload is not the one announced"
-        return _finish(r, ABANDONED, reason, t), (_abort_of(r, reason),), ()
-    return _finish(r, DELIVERED, "", t), (), (Delivery(r.peer, r.transfer_id, r.kind, payload),)
+        return _finish(receiver, ABANDONED, reason, t), (_abort_of(receiver, reason),), ()
+    return (
+        _finish(receiver, DELIVERED, "", t),
+        (),
+        (Delivery(receiver.peer, receiver.transfer_id, receiver.kind, payload),),
+    )
 
 
 @dataclass(frozen=True)
@@ -440,11 +451,16 @@ def inbound_receive(inbound: Inbound, msg, t: float, params: TransferParams) -> 
     transfers = inbound.transfers
     k = _index_of(transfers, msg.sender, msg.transfer_id)
     if isinstance(msg, TransferAbort):
-        r = transfers[k] if k is not None else None
-        if msg.by_receiver or r is None or r.status != RECEIVING or r.digest != msg.digest:
+        receiver = transfers[k] if k is not None else None
+        if (
+            msg.by_receiver
+            or receiver is None
+            or receiver.status != RECEIVING
+            or receiver.digest != msg.digest
+        ):
             return inbound, (), ()
-        r = _finish(r, ABANDONED, f"{msg.sender} aborted: {msg.reason}", t)
-        return replace(inbound, transfers=transfers[:k] + (r,) + transfers[k + 1 :]), (), ()
+        receiver = _finish(receiver, ABANDONED, f"{msg.sender} aborted: {msg.reason}", t)
+        return replace(inbound, transfers=transfers[:k] + (receiver,) + transfers[k + 1 :]), (), ()
     if not isinstance(msg, (TransferOffer, Chunk)):
         raise ProtocolError("t", f"{type(msg).__name__} is not a transfer message")
     if k is not None and not _describes(transfers[k], msg):
@@ -460,36 +476,40 @@ def inbound_receive(inbound: Inbound, msg, t: float, params: TransferParams) -> 
         if refusal is not None:
             return (
                 replace(inbound, transfers=transfers),
-                (TransferAbort(inbound.me, msg.sender, msg.transfer_id, msg.digest, True, refusal),),
+                (_abort(inbound.me, msg.sender, msg.transfer_id, msg.digest, True, refusal),),
                 (),
             )
         transfers, k = transfers + (_new_receiver(inbound.me, msg, t),), len(transfers)
-    r = transfers[k]
+    receiver = transfers[k]
     if isinstance(msg, Chunk):
-        r, out, delivered = _on_chunk(r, msg, t)
-    elif r.status == ABANDONED:
-        out, delivered = (_abort_of(r, r.reason),), ()
+        receiver, out, delivered = _on_chunk(receiver, msg, t)
+    elif receiver.status == ABANDONED:
+        out, delivered = (_abort_of(receiver, receiver.reason),), ()
     else:
-        r, out, delivered = replace(r, ack_due=True, last_heard=max(r.last_heard, t)), (), ()
-    return replace(inbound, transfers=transfers[:k] + (r,) + transfers[k + 1 :]), out, delivered
+        receiver, out, delivered = (
+            replace(receiver, ack_due=True, last_heard=max(receiver.last_heard, t)),
+            (),
+            (),
+        )
+    return replace(inbound, transfers=transfers[:k] + (receiver,) + transfers[k + 1 :]), out, delivered
 
 
 def inbound_poll(inbound: Inbound, t: float, params: TransferParams) -> tuple[Inbound, tuple]:
     """Time passes to ``t``: one ack per transfer that heard something, abandon the silent
-    ones (with a best-effort abort), forget finished ones after ``linger``."""
+    ones (with a best-effort abort), forget finished ones after ``linger_s``."""
     kept, out = [], []
-    for r in inbound.transfers:
-        if r.status == RECEIVING and t - r.last_heard > params.abandon_after:
-            reason = f"no chunk from {r.peer} for {params.abandon_after:g} s"
-            r = _finish(r, ABANDONED, reason, t)
-            out.append(_abort_of(r, reason))
-        elif r.status != RECEIVING and t - r.finished_at > params.linger:
+    for receiver in inbound.transfers:
+        if receiver.status == RECEIVING and t - receiver.last_heard > params.abandon_after_s:
+            reason = f"no chunk from {receiver.peer} for {params.abandon_after_s:g} s"
+            receiver = _finish(receiver, ABANDONED, reason, t)
+            out.append(_abort_of(receiver, reason))
+        elif receiver.status != RECEIVING and t - receiver.finished_at > params.linger_s:
             continue
-        if r.ack_due:
-            if r.status != ABANDONED:
-                out.append(_ack(r))
-            r = replace(r, ack_due=False)
-        kept.append(r)
+        if receiver.ack_due:
+            if receiver.status != ABANDONED:
+                out.append(_ack(receiver))
+            receiver = replace(receiver, ack_due=False)
+        kept.append(receiver)
     return replace(inbound, transfers=tuple(kept)), tuple(out)
 
 
@@ -511,8 +531,10 @@ def outbound_start(
     outbound: Outbound, peer: str, kind: str, payload: bytes, t: float, params: TransferParams
 ) -> tuple[Outbound, int]:
     """Start sending ``payload`` to ``peer``; returns the state and the new transfer id."""
-    s = sender_start(outbound.me, peer, outbound.next_id, kind, payload, t, params)
-    return replace(outbound, next_id=outbound.next_id + 1, transfers=outbound.transfers + (s,)), s.transfer_id
+    sender = sender_start(outbound.me, peer, outbound.next_id, kind, payload, t, params)
+    return replace(
+        outbound, next_id=outbound.next_id + 1, transfers=outbound.transfers + (sender,)
+    ), sender.transfer_id
 
 
 def outbound_receive(outbound: Outbound, msg, t: float, params: TransferParams) -> Outbound:
@@ -521,31 +543,34 @@ def outbound_receive(outbound: Outbound, msg, t: float, params: TransferParams) 
     k = _index_of(outbound.transfers, msg.sender, msg.transfer_id)
     if k is None:
         return outbound
-    s = outbound.transfers[k]
+    sender = outbound.transfers[k]
     if isinstance(msg, ChunkAck):
-        s = sender_on_ack(s, msg, t, params)
+        sender = sender_on_ack(sender, msg, t, params)
     elif isinstance(msg, TransferAbort):
-        s = sender_on_abort(s, msg)
+        sender = sender_on_abort(sender, msg)
     else:
         raise ProtocolError("t", f"{type(msg).__name__} is not an answer to a transfer")
-    return replace(outbound, transfers=outbound.transfers[:k] + (s,) + outbound.transfers[k + 1 :])
+    return replace(outbound, transfers=outbound.transfers[:k] + (sender,) + outbound.transfers[k + 1 :])
 
 
 def outbound_contact(outbound: Outbound, peer: str, t: float, params: TransferParams) -> Outbound:
     """``peer``'s beacon was heard: probe its silent transfers (see ``sender_on_contact``)."""
     return replace(
         outbound,
-        transfers=tuple(sender_on_contact(s, t, params) if s.peer == peer else s for s in outbound.transfers),
+        transfers=tuple(
+            sender_on_contact(sender, t, params) if sender.peer == peer else sender
+            for sender in outbound.transfers
+        ),
     )
 
 
 def outbound_cancel(outbound: Outbound, transfer_id: int, reason: str) -> tuple[Outbound, tuple]:
     """Abandon transfer ``transfer_id`` on purpose; the abort goes out now."""
     out, transfers = (), []
-    for s in outbound.transfers:
-        if s.transfer_id == transfer_id:
-            s, out = sender_cancel(s, reason)
-        transfers.append(s)
+    for sender in outbound.transfers:
+        if sender.transfer_id == transfer_id:
+            sender, out = sender_cancel(sender, reason)
+        transfers.append(sender)
     return replace(outbound, transfers=tuple(transfers)), out
 
 
@@ -553,8 +578,8 @@ def outbound_poll(outbound: Outbound, t: float, params: TransferParams) -> tuple
     """Poll every transfer. Returns the state (finished transfers removed), the messages to
     send and the finished Senders (status DELIVERED or ABANDONED, with the reason)."""
     kept, out, finished = [], [], []
-    for s in outbound.transfers:
-        s, msgs = sender_poll(s, t, params)
+    for sender in outbound.transfers:
+        sender, msgs = sender_poll(sender, t, params)
         out.extend(msgs)
-        (finished if s.finished else kept).append(s)
+        (finished if sender.finished else kept).append(sender)
     return replace(outbound, transfers=tuple(kept)), tuple(out), tuple(finished)

@@ -1,4 +1,4 @@
-"""Cluster-state CRDT: merge laws, replica convergence, transitivity, cycle consistency, wire."""
+"""Cluster-state CRDT: merge laws, replica convergence, transitivity, cycle consistency."""
 
 from __future__ import annotations
 
@@ -28,55 +28,24 @@ from agent.core.meeting.cluster import (
     clusters,
     cycle_errors,
     digest,
-    edge_from_wire,
     edge_ids,
-    edge_to_wire,
-    from_wire,
     inconsistent_cycles,
     merge_states,
     missing_edges,
     note_map_version,
     robot_order_key,
     state_digest,
-    to_wire,
     transforms,
 )
+from agent.core.meeting.wire import edge_from_wire, edge_to_wire, state_to_wire
+from protocol import codec
+from protocol.peer import ClusterSync, Edge
+from protocol.schema import decode_fields, encode_fields
 from protocol.se2 import between, compose, inverse, wrap
+from tests.harness.cluster_states import EVIDENCE, ROBOTS, edge, edges_st, states_st, transforms_st
 
-ROBOTS = ["r1", "r2", "r3", "r4", "r5", "r10", "r11"]
-EVIDENCE = MergeEvidence(omega=0.99, picture_distance=42.5, overlap_cells=900, strategy="clustered")
 REPO = Path(__file__).resolve().parents[3]
-
-finite = st.floats(-50.0, 50.0, allow_nan=False)
-angles = st.floats(-math.pi, math.pi, allow_nan=False)
-transforms_st = st.tuples(finite, finite, angles)
-
-
-@st.composite
-def edges_st(draw):
-    a, b = draw(st.lists(st.sampled_from(ROBOTS), min_size=2, max_size=2, unique=True))
-    evidence = MergeEvidence(
-        draw(st.floats(0.0, 1.0)),
-        draw(st.floats(0.0, 1e4)),
-        draw(st.integers(0, 10**6)),
-        draw(st.sampled_from(["basic", "clustered"])),
-    )
-    extra = draw(st.sets(st.sampled_from(ROBOTS), max_size=2))
-    return MergeEdge(
-        a, b, draw(transforms_st), evidence, draw(st.floats(0.0, 1e4)), frozenset({a, b}) | extra
-    )
-
-
-versions_st = st.dictionaries(
-    st.sampled_from(ROBOTS),
-    st.builds(MapVersion, st.integers(0, 4), st.sampled_from(["aa", "bb", "cc"])),
-    max_size=4,
-)
-states_st = st.builds(ClusterState, st.frozensets(edges_st(), max_size=6), versions_st)
-
-
-def edge(a, b, T, stamp=1.0):
-    return MergeEdge(a, b, tuple(T), EVIDENCE, stamp, {a, b})
+states_st = states_st()
 
 
 # ----------------------------------------------------------------------------- merge laws
@@ -130,7 +99,20 @@ def apply(state, event):
 
 def reverse_statement(e: MergeEdge) -> MergeEdge:
     """The same merge as robot b states it: (b, a, T_b_a)."""
-    return MergeEdge(e.b, e.a, tuple(inverse(e.T_a_b)), e.evidence, e.stamp, e.verified_by)
+    return MergeEdge(
+        a=e.b,
+        b=e.a,
+        T_a_b=tuple(inverse(e.T_a_b)),
+        evidence=e.evidence,
+        stamp=e.stamp,
+        verified_by=e.verified_by,
+    )
+
+
+def over_the_wire(e: MergeEdge) -> MergeEdge:
+    """``e`` as a peer receives it (the protocol carries edges verified by their two ends)."""
+    raw = msgpack.unpackb(msgpack.packb(encode_fields(edge_to_wire(e))), raw=False)
+    return edge_from_wire(decode_fields(Edge, raw, "edge"))
 
 
 def view(state):
@@ -150,7 +132,7 @@ def test_replicas_with_the_same_events_in_any_order_agree(events, rnd):
     for ev in shuffled:
         if isinstance(ev, MergeEdge):
             ev = rnd.choice(
-                [ev, edge_from_wire(msgpack.unpackb(msgpack.packb(edge_to_wire(ev)))), reverse_statement(ev)]
+                [ev, reverse_statement(ev)] + ([over_the_wire(ev)] if ev.verified_by == {ev.a, ev.b} else [])
             )
         pieces.append(apply(ClusterState(), ev))
     while len(pieces) > 1:
@@ -166,7 +148,10 @@ def test_views_do_not_depend_on_the_process_hash_seed():
     script = (
         "import json, sys\n"
         "from agent.core.meeting.cluster import *\n"
-        "s = from_wire(json.loads(sys.stdin.read()))\n"
+        "from agent.core.meeting.wire import state_from_wire\n"
+        "from protocol import codec\n"
+        "sync = codec.decode(bytes.fromhex(sys.stdin.read()))\n"
+        "s = state_from_wire(sync.edges, sync.versions)\n"
         "out = {r: [list(cluster_of(s, r).members), transforms(s, r), digest(s, cluster_of(s, r))]"
         " for r in ['r1', 'r4', 'r10']}\n"
         "out['errors'] = [[c.edge_id, list(c.cycle), c.translation_m] for c in cycle_errors(s)]\n"
@@ -179,7 +164,7 @@ def test_views_do_not_depend_on_the_process_hash_seed():
         a, b = rng.choice(ROBOTS, 2, replace=False)
         state = add_edge(state, edge(a, b, rng.uniform(-5, 5, 3), stamp=float(rng.uniform(0, 100))))
     state = note_map_version(state, "r4", 7, "d4")
-    wire = json.dumps(to_wire(state))
+    wire = codec.encode(ClusterSync("r1", "r2", 1.0, *state_to_wire(state))).hex()
     outputs = set()
     for seed in ("0", "1", "4242"):
         env = dict(os.environ, PYTHONHASHSEED=seed, PYTHONPATH=str(REPO))
@@ -217,7 +202,7 @@ def test_reverse_statement_is_the_same_edge(T, ends):
     assert again == e and again.edge_id == e.edge_id
     # Stated from the other end with an unsnapped transform: the same merge within the grid
     # (1 um, and a ~0.75 urad heading step times a lever arm of at most 71 m).
-    other = MergeEdge(b, a, tuple(inverse(T)), EVIDENCE, 1.0, {a, b})
+    other = edge(b, a, inverse(T))
     T_a_b = other.T_from(a)
     assert np.allclose(T_a_b[:2], T[:2], atol=1e-6 + 71 * 0.8e-6)
     assert abs(wrap(T_a_b[2] - T[2])) < 2e-6
@@ -231,7 +216,7 @@ def test_same_merge_twice_is_one_edge_and_content_changes_the_id():
         edge("r1", "r2", (1.0, 2.0, 0.31)),
         edge("r1", "r2", (1.0, 2.0, 0.3), stamp=2.0),
         edge("r1", "r3", (1.0, 2.0, 0.3)),
-        MergeEdge("r1", "r2", (1.0, 2.0, 0.3), EVIDENCE, 1.0, {"r1", "r2", "r3"}),
+        edge("r1", "r2", (1.0, 2.0, 0.3), verified_by={"r3"}),
     ]
     assert len({v.edge_id for v in variants} | {e.edge_id}) == len(variants) + 1
 
@@ -409,82 +394,3 @@ def test_gossip_between_peers_in_contact_converges():
     assert cluster_of(final, "r10").members == tuple(robots)
     assert len({digest(s, cluster_of(s, r)) for r, s in known.items()}) == 1
     assert missing_edges(final, edge_ids(final)) == ()
-
-
-# ----------------------------------------------------------------------------- wire
-
-
-def sample_state():
-    T_w = true_frames(np.random.default_rng(7), ["r1", "r2", "r10"])
-    return ClusterState(
-        [true_edge(T_w, "r1", "r2"), true_edge(T_w, "r10", "r2", stamp=4.5)],
-        {"r1": MapVersion(3, "abc"), "r10": MapVersion(0, "")},
-    )
-
-
-@given(states_st)
-def test_wire_round_trip(state):
-    assert from_wire(to_wire(state)) == state
-    packed = msgpack.packb(to_wire(state), use_bin_type=True)
-    assert from_wire(msgpack.unpackb(packed, raw=False)) == state
-
-
-def mutate(path, value):
-    def apply_to(wire):
-        target = wire
-        for key in path[:-1]:
-            target = target[key]
-        if value is DELETE:
-            del target[path[-1]]
-        else:
-            target[path[-1]] = value
-        return wire
-
-    return apply_to
-
-
-DELETE = object()
-
-
-@pytest.mark.parametrize(
-    "change, field",
-    [
-        (mutate(["edges"], DELETE), "<root>"),
-        (mutate(["extra"], 1), "<root>"),
-        (mutate(["edges"], {}), "edges"),
-        (mutate(["edges"], [{}] * 4097), "edges"),
-        (mutate(["edges", 0, "a"], 7), r"edges\[0\]\.a"),
-        (mutate(["edges", 0, "b"], "r/2"), r"edges\[0\]\.b"),
-        (mutate(["edges", 0, "T_a_b"], [1.0, 2.0]), r"edges\[0\]\.T_a_b"),
-        (mutate(["edges", 1, "T_a_b", 2], float("inf")), r"edges\[1\]\.T_a_b\[2\]"),
-        (mutate(["edges", 0, "T_a_b", 0], "1.0"), r"edges\[0\]\.T_a_b\[0\]"),
-        (mutate(["edges", 0, "stamp"], -2.0), r"edges\[0\]\.stamp"),
-        (mutate(["edges", 0, "evidence", "omega"], 1.2), r"edges\[0\]\.evidence"),
-        (mutate(["edges", 0, "evidence", "overlap_cells"], 2.5), r"edges\[0\]\.evidence"),
-        (mutate(["edges", 0, "evidence", "bogus"], 1), r"edges\[0\]\.evidence"),
-        (mutate(["edges", 0, "verified_by"], ["r1"]), r"edges\[0\]"),
-        (mutate(["edges", 0, "verified_by"], ["r1", "r2", "r2"]), r"edges\[0\]\.verified_by"),
-        (mutate(["edges", 0, "id"], "0123456789abcdef"), r"edges\[0\]\.id"),
-        (mutate(["edges", 0, "T_a_b", 0], 0.1234567891), r"edges\[0\]\.id"),
-        (mutate(["versions"], [["r1", 3, "abc"]]), "versions"),
-        (mutate(["versions", "r1"], [-1, "abc"]), r"versions\['r1'\]"),
-        (mutate(["versions", "r1"], [3, "x" * 65]), r"versions\['r1'\]"),
-        (mutate(["versions", "r1"], [3]), r"versions\['r1'\]"),
-        (mutate(["versions", "bad id"], [3, "abc"]), "versions"),
-    ],
-)
-def test_malformed_wire_is_rejected_naming_the_field(change, field):
-    wire = change(to_wire(sample_state()))
-    with pytest.raises(ValueError, match=field):
-        from_wire(wire)
-
-
-def test_non_canonical_order_on_the_wire_is_rejected():
-    wire = to_wire(sample_state())
-    e = wire["edges"][0]
-    e["a"], e["b"] = e["b"], e["a"]
-    e["T_a_b"] = [float(v) for v in inverse(e["T_a_b"])]
-    with pytest.raises(ValueError, match=r"edges\[0\]\.a.*canonical"):
-        from_wire(wire)
-    with pytest.raises(ValueError, match="<root>"):
-        from_wire([1, 2])

@@ -14,7 +14,6 @@ import pytest
 
 from agent.core.meeting.cluster import (
     ClusterState,
-    MergeEdge,
     MergeEvidence,
     add_edge,
     cluster_of,
@@ -34,13 +33,15 @@ from agent.core.meeting.coordinator import (
     set_goal,
 )
 from agent.core.meeting.member_maps import MemberMap, fused_layer, map_digest
-from agent.core.meeting.negotiation import edge_to_wire
+from agent.core.meeting.params import MODES
 from agent.core.meeting.transfer import outbound_start
+from agent.core.meeting.wire import edge_to_wire
 from agent.core.robot import beam_angles, beams_off_peers
 from agent.core.slam.step import SlamParams, slam_step
 from protocol import codec
 from protocol.grid import OCC_ABOVE, GridGeometry
 from protocol.messages import LaserScan, PeerSighting
+from protocol.params import overlaid
 from protocol.peer import (
     Beacon,
     Chunk,
@@ -56,6 +57,7 @@ from protocol.peer import (
 )
 from protocol.schema import ProtocolError
 from protocol.se2 import between, compose, inverse, transform_points, wrap
+from tests.harness.cluster_states import edge as cluster_edge
 from worldsim.floorplan import distance_to_walls, load_world
 from worldsim.lidar import cast_rays
 from worldsim.sensors import LaserParams
@@ -97,14 +99,14 @@ def recording(robot: str):
         ranges[hit] += rng.normal(0.0, LASER.range_noise_std_m, hit.sum())
         odom = tuple(float(v) for v in compose(inverse(ORIGINS[robot]), pose))
         scan = LaserScan(
-            robot,
-            k,
-            round(0.1 * k, 6),
-            LASER.angle_min,
-            LASER.angle_increment,
-            LASER.range_max_m,
-            np.minimum(ranges, LASER.range_max_m).astype(np.float32),
-            odom,
+            robot=robot,
+            seq=k,
+            stamp=round(0.1 * k, 6),
+            angle_min=LASER.angle_min,
+            angle_increment=LASER.angle_increment,
+            range_max=LASER.range_max_m,
+            ranges=np.minimum(ranges, LASER.range_max_m).astype(np.float32),
+            odom=odom,
         )
         seen = (sighting(robot, other, k),)
         angles = beam_angles(scan)
@@ -225,7 +227,7 @@ def test_after_the_merge_maps_are_shared_and_fused_and_goals_avoided(recordings)
     pair = Pair(recordings)
     pair.run()
     s1, s2 = pair.states["r1"], pair.states["r2"]
-    assert set(s1.member_maps) == {"r2"} and set(s2.member_maps) == {"r1"}
+    assert set(s1.sharing.member_maps) == {"r2"} and set(s2.sharing.member_maps) == {"r1"}
     _, slam1, _ = recordings["r1"][-1]
     kept, (fused, g) = fused_map(s1, slam1)
     assert fused_map(kept, slam1)[1][0] is fused  # reused while nothing changed
@@ -234,7 +236,7 @@ def test_after_the_merge_maps_are_shared_and_fused_and_goals_avoided(recordings)
     assert np.count_nonzero(fused) > np.count_nonzero(own.logodds)  # r2's map adds cells
     # r2's walls are in the fused map where the cluster transform puts them, and that is
     # on the true walls
-    m2 = s1.member_maps["r2"]
+    m2 = s1.sharing.member_maps["r2"]
     occupied = np.argwhere(m2.occupancy >= 65)
     points_b = m2.geometry.center_of(occupied[:, 0], occupied[:, 1])
     T_r1_r2 = np.array(cluster_view(s2, "r2")[2])
@@ -303,8 +305,15 @@ def test_no_exchange_without_a_sighting_when_meetings_need_one(recordings):
     assert {m.kind for _, m in radio_only.sent if isinstance(m, TransferOffer)} == {"probe"}
 
 
-def test_params_validate_and_alpha_drives_the_gate():
-    assert MeetingParams(alpha=3.0).clustered.alpha == 3.0
+def test_params_validate_and_the_mode_decides_how_peers_meet():
+    assert overlaid(MeetingParams(), {"clustered": {"alpha": 3.0}}).clustered.alpha == 3.0
+    meets = {mode: MeetingParams(mode=mode).meets_on_sighting for mode in MODES}
+    assert meets == {"single": True, "basic": False, "clustered": True, "global": False}
+    assert MeetingParams(mode="basic", meet_on_sighting=True).meets_on_sighting
+    assert not MeetingParams(meet_on_sighting=False).meets_on_sighting
+    # a params file saying only the mode meets as the mode wants
+    for mode in MODES:
+        assert overlaid(MeetingParams(), {"mode": mode}).meets_on_sighting == meets[mode]
     for bad in (
         dict(mode="solo"),
         dict(beacon_period_s=0.0),
@@ -325,7 +334,7 @@ EV = MergeEvidence(0.99, 0.5, 1000, "clustered")
 
 
 def edge(a, b, T, stamp=1.0):
-    return MergeEdge(a, b, T, EV, stamp, {a, b})
+    return cluster_edge(a, b, T, stamp, evidence=EV)
 
 
 def test_a_differing_beacon_gets_my_state_and_joining_it_converges(recordings):
@@ -364,7 +373,7 @@ def test_a_big_cluster_shares_maps_and_syncs_proportionally_less_often(recording
             s, t=t, slam=slam, scan=replace(scan, stamp=t), heard=heard, params=PARAMS
         )
         synced += [t for m in out if isinstance(m, ClusterSync) and m.addressee == "r99"]
-        share_due.append(s.next_share_at)
+        share_due.append(s.sharing.next_share_at)
     assert len(synced) >= 2 and min(np.diff(synced)) >= 2 * PARAMS.sync_interval_s - 1e-9
     assert share_due[0] == pytest.approx(1.0 + 2 * PARAMS.map_share_period_s)
 
@@ -386,19 +395,36 @@ def test_the_cycle_check_refuses_a_verdict_that_breaks_a_cycle(recordings):
         wrong = (float(T13[0]) + offset, float(T13[1]), float(T13[2]))
         pid = 7 if consistent else 6
         propose_msg = MergePropose(
-            "r1", "r3", pid, "r1", "r3", wrong, Evidence(0.99, 0.5, 1000, "clustered"), 4.0, 24.0
+            sender="r1",
+            addressee="r3",
+            proposal_id=pid,
+            a="r1",
+            b="r3",
+            T_a_b=wrong,
+            evidence=Evidence(0.99, 0.5, 1000, "clustered"),
+            stamp=4.0,
+            deadline=24.0,
         )
         state, out, jobs, _ = meeting_step(
             s3, t=4.0, slam=slam, scan=scan, heard=(propose_msg,), params=PARAMS
         )
         job = next(j for j in jobs if j.kind == "verify")
         assert job.peer == "r1" and np.allclose(job.T_a_b, inverse(np.array(wrong)))
-        accepting = JobResult(job.job_id, None, None, True, "accepted: stub verification")
+        accepting = JobResult(
+            job_id=job.job_id, fix=None, decision=None, accepted=True, reason="accepted: stub verification"
+        )
         state, out, events = meeting_job_done(state, job, accepting, 4.1, PARAMS)
         verdict = next(m for m in out if type(m).__name__ == "MergeVerdict")
         assert verdict.accept is consistent
         if not consistent:
             assert "cycle does not close" in verdict.reason and events[0].kind == "verified"
+
+
+def shared_map(occupancy, origin=(0.0, 0.0)) -> SharedMap:
+    """r1's map at version 4 for r2."""
+    return SharedMap(
+        sender="r1", addressee="r2", stamp=3.0, version=4, resolution=0.05, origin=origin, occupancy=occupancy
+    )
 
 
 def deliver(state, sender, kind, payload, slam, scan, t=3.5):
@@ -418,7 +444,7 @@ def test_malformed_deliveries_and_messages_are_counted_and_dropped(recordings):
     scan, slam, _ = recordings["r2"][20]
     s = meeting_init("r2", PARAMS, 0)
     s = deliver(s, "r1", "exchange", b"\x93not a bundle", slam, scan)
-    assert s.bad_messages == 1 and not s.bundles
+    assert s.bad_messages == 1 and not s.exchanges.bundles
     s = deliver(s, "r1", "weird", codec.encode(Beacon("r1", 1.0, "ab", 1)), slam, scan, t=3.6)
     assert s.bad_messages == 2
     # a bundle claiming another sender, and a shared map from a non-member (ignored, not bad)
@@ -427,14 +453,21 @@ def test_malformed_deliveries_and_messages_are_counted_and_dropped(recordings):
     s1, _, _, _ = meeting_step(s1, t=scan1.stamp, slam=slam1, scan=scan1, params=PARAMS)
     bundle = exchange_bundle(s1, slam1, "r2", scan1.stamp, PARAMS)
     s = deliver(s, "r9", "exchange", codec.encode(bundle), slam, scan, t=3.7)
-    assert s.bad_messages == 3 and not s.bundles
-    shared = SharedMap("r1", "r2", 3.0, 4, 0.05, (0.0, 0.0), np.zeros((3, 3), np.int8))
+    assert s.bad_messages == 3 and not s.exchanges.bundles
+    shared = shared_map(np.zeros((3, 3), np.int8))
     s = deliver(s, "r1", "map", codec.encode(shared), slam, scan, t=3.8)
-    assert s.bad_messages == 3 and not s.member_maps
+    assert s.bad_messages == 3 and not s.sharing.member_maps
     # single messages that break the rules: an edge the cluster refuses, a message for
     # someone else, a bundle outside a transfer; and a commit of a proposal never made
     # (not an error: it is ignored, anti-entropy would bring a real edge)
-    huge = Edge("r1", "r2", (5e6, 0.0, 0.0), Evidence(0.99, 0.5, 10, "clustered"), 1.0, ("r1", "r2"))
+    huge = Edge(
+        a="r1",
+        b="r2",
+        T_a_b=(5e6, 0.0, 0.0),
+        evidence=Evidence(0.99, 0.5, 10, "clustered"),
+        stamp=1.0,
+        verified_by=("r1", "r2"),
+    )
     bad = [
         ClusterSync("r1", "r2", 3.0, (huge,), ()),
         codec.decode(codec.encode(MemberGoal("r1", "r3", 3.0, False, (0.0, 0.0)))),
@@ -453,13 +486,24 @@ def test_chunks_of_garbage_never_reach_the_coordinator_as_a_bundle(recordings):
     a valid envelope of the wrong type is a bad delivery."""
     scan, slam, _ = recordings["r2"][20]
     s = meeting_init("r2", PARAMS, 0)
-    wrong_type = codec.encode(SharedMap("r1", "r2", 3.0, 4, 0.05, (0.0, 0.0), np.zeros((3, 3), np.int8)))
+    wrong_type = codec.encode(shared_map(np.zeros((3, 3), np.int8)))
     s = deliver(s, "r1", "exchange", wrong_type, slam, scan)
     assert s.bad_messages == 1
     digest = bytes(32)
-    chunk = Chunk("r1", "r2", 1, "exchange", 0, 1, 4, digest, 0, b"abcd")  # crc 0 is wrong
+    chunk = Chunk(
+        sender="r1",
+        addressee="r2",
+        transfer_id=1,
+        kind="exchange",
+        index=0,
+        count=1,
+        total_bytes=4,
+        digest=digest,
+        crc32=0,  # wrong
+        data=b"abcd",
+    )
     s, _, _, _ = meeting_step(s, t=3.6, slam=slam, scan=scan, heard=(chunk,), params=PARAMS)
-    assert s.bad_messages == 1 and not s.bundles
+    assert s.bad_messages == 1 and not s.exchanges.bundles
 
 
 def test_a_stale_or_foreign_job_result_changes_nothing(recordings):
@@ -467,7 +511,7 @@ def test_a_stale_or_foreign_job_result_changes_nothing(recordings):
     pair.run(1, 25)
     job = pair.jobs[0]
     state = pair.states[job.me]
-    result = JobResult(job.job_id, None, None, True, "again")
+    result = JobResult(job_id=job.job_id, fix=None, decision=None, accepted=True, reason="again")
     again, out, events = meeting_job_done(state, job, result, 9.0, PARAMS)
     assert again is state and out == () and events == ()
 
@@ -516,7 +560,7 @@ def test_fused_layer_resamples_only_the_members_that_changed():
 
 def test_set_goal_validates():
     s = meeting_init("r1", PARAMS, 0)
-    assert set_goal(s, (1, 2)).my_goal == (1.0, 2.0) and set_goal(s, None).my_goal is None
+    assert set_goal(s, (1, 2)).sharing.my_goal == (1.0, 2.0) and set_goal(s, None).sharing.my_goal is None
     with pytest.raises(ValueError, match="set_goal"):
         set_goal(s, (1.0, math.nan))
     assert avoid_goals(s) == ()
@@ -553,7 +597,7 @@ def test_meeting_messages_round_trip_and_reject_bad_content(recordings):
         (edge_to_wire(edge("r1", "r3", (1.0, 2.0, 0.3))),),
         (MapVersionEntry("r1", 4, "abc"),),
     )
-    shared = SharedMap("r1", "r2", 3.0, 4, 0.05, (1.0, -2.0), np.array([[-1, 0], [50, 100]], np.int8))
+    shared = shared_map(np.array([[-1, 0], [50, 100]], np.int8), origin=(1.0, -2.0))
     goal = MemberGoal("r1", "r2", 3.0, True, (1.5, 2.5))
     for msg in (bundle, sync, shared, goal):
         assert _same(codec.decode(codec.encode(msg)), msg)
