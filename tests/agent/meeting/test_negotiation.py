@@ -1,6 +1,7 @@
 """Merge negotiation over a simulated lossy radio: both robots end with the same edge or
 neither, and anti-entropy of the cluster state closes the one gap a cut can leave."""
 
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -27,6 +28,7 @@ from agent.core.meeting.negotiation import (
 )
 from protocol.peer import MergeCommit, MergePropose, MergeVerdict
 from protocol.schema import ProtocolError
+from tests.harness.lossy_radio import LossyRadio, ticks
 
 NP = NegotiationParams()
 DT = 0.05
@@ -35,30 +37,10 @@ EV_1 = MergeEvidence(0.991, 0.35, 5000, "clustered")
 EV_2 = MergeEvidence(0.987, 0.41, 4900, "clustered")
 
 
-class Radio:
-    """Both directions between two robots: per-message loss and delay up to ``max_delay``
-    (reordering); a message sent while ``cut(t)`` is dropped."""
-
-    def __init__(self, rng, loss, max_delay, cut):
-        self.rng, self.loss, self.max_delay, self.cut = rng, loss, max_delay, cut
-        self.queue, self.serial, self.sent = [], 0, []
-
-    def send(self, msgs, t):
-        for m in msgs:
-            self.sent.append((t, m))
-            if not self.cut(t) and self.rng.random() >= self.loss:
-                self.serial += 1
-                self.queue.append((t + DT + self.rng.uniform(0, self.max_delay), self.serial, m))
-
-    def due(self, t):
-        ready = sorted(q for q in self.queue if q[0] <= t + 1e-9)
-        self.queue = [q for q in self.queue if q[0] > t + 1e-9]
-        return [m for _, _, m in ready]
-
-
 class Fleet:
-    """Two robots' shells: negotiators, cluster states, a verification that takes
-    ``verify_delay`` s and answers ``accept``."""
+    """Two robots' shells on a ``LossyRadio`` (loss ``loss``, a tick plus up to ``max_delay``
+    s of delay): negotiators, cluster states, a verification that takes ``verify_delay`` s
+    and answers ``accept``."""
 
     def __init__(
         self,
@@ -66,22 +48,30 @@ class Fleet:
         seed=0,
         *,
         max_delay=0.2,
-        cut=lambda t: False,
         accept=True,
         verify_delay=0.3,
         params=NP,
     ):
-        self.rng = np.random.default_rng(seed)
-        self.radio = Radio(self.rng, loss, max_delay, cut)
+        self.radio = LossyRadio(("r1", "r2"), seed, loss=loss, jitter=ticks(max_delay, DT))
         self.neg = {"r1": Negotiator("r1", 10), "r2": Negotiator("r2", 50)}
         self.state = {"r1": ClusterState(), "r2": ClusterState()}
         self.accept, self.verify_delay, self.params = accept, verify_delay, params
         self.pending = []  # (due, robot, propose)
         self.actions = {"r1": [], "r2": []}
-        self.t = 0.0
+        self.tick, self.t = 0, 0.0
+        self.cut_trigger = None  # (message type, s): cut both ways for that long from its first send
+
+    def cut_from_first(self, cls, duration=math.inf):
+        """Cut the link both ways for ``duration`` s from the moment the first message of type
+        ``cls`` is sent (that message is lost too)."""
+        self.cut_trigger = (cls, duration)
 
     def handle(self, robot, out, actions):
-        self.radio.send(out, self.t)
+        if self.cut_trigger is not None and any(isinstance(m, self.cut_trigger[0]) for m in out):
+            duration = self.cut_trigger[1]
+            self.radio.cut(start=self.tick, end=self.tick + ticks(duration, DT))
+            self.cut_trigger = None
+        self.radio.send(robot, out, self.tick)
         for a in actions:
             self.actions[robot].append(a)
             if isinstance(a, VerifyRequest):
@@ -98,10 +88,10 @@ class Fleet:
 
     def run(self, until):
         while self.t <= until:
-            for m in self.radio.due(self.t):
-                r = m.addressee
-                self.neg[r], out, actions = negotiator_receive(self.neg[r], m, self.t, self.params)
-                self.handle(r, out, actions)
+            for r in self.neg:
+                for m in self.radio.due(r, self.tick):
+                    self.neg[r], out, actions = negotiator_receive(self.neg[r], m, self.t, self.params)
+                    self.handle(r, out, actions)
             for item in [p for p in self.pending if p[0] <= self.t]:
                 self.pending.remove(item)
                 _, r, p = item
@@ -119,7 +109,8 @@ class Fleet:
             for r in self.neg:
                 self.neg[r], out, actions = negotiator_poll(self.neg[r], self.t, self.params)
                 self.handle(r, out, actions)
-            self.t = round(self.t + DT, 10)
+            self.tick += 1
+            self.t = round(self.tick * DT, 10)
         return self
 
     def anti_entropy(self):
@@ -127,7 +118,7 @@ class Fleet:
         self.state = {"r1": joined, "r2": joined}
 
     def sent(self, cls, sender=None):
-        return [m for _, m in self.radio.sent if isinstance(m, cls) and sender in (None, m.sender)]
+        return self.radio.sent(cls, sender)
 
     def of(self, robot, cls):
         return [a for a in self.actions[robot] if isinstance(a, cls)]
@@ -204,19 +195,9 @@ def test_rejection_commits_nothing_and_duplicates_get_the_same_verdict():
     assert not busy_with(f.neg["r1"], "r2") and not busy_with(f.neg["r2"], "r1")
 
 
-def _cut_after_first(cls):
-    """A cut that starts the moment the first message of type ``cls`` has been sent."""
-    state = {"from": None}
-
-    def cut(t):
-        return state["from"] is not None and t >= state["from"]
-
-    return state, cut
-
-
 def test_cut_between_verdict_and_commit_converges_by_anti_entropy():
     f = Fleet(0.0, 0)
-    f.radio.cut = lambda t: f.sent(MergeCommit) != []  # every MergeCommit is lost, for good
+    f.cut_from_first(MergeCommit)  # every MergeCommit is lost, for good
     f.propose("r1", "r2")
     f.run(NP.timeout + NP.grace + 1.0)
     assert f.of("r1", CommitEdge) and not f.of("r2", CommitEdge)
@@ -228,14 +209,7 @@ def test_cut_between_verdict_and_commit_converges_by_anti_entropy():
 
 def test_cut_between_verdict_and_commit_heals_by_retry_when_contact_returns():
     f = Fleet(0.0, 0)
-    cut_start = []
-
-    def cut(t):
-        if not cut_start and f.sent(MergeCommit):
-            cut_start.append(t)
-        return bool(cut_start) and t < cut_start[0] + 8.0  # back before deadline + grace
-
-    f.radio.cut = cut
+    f.cut_from_first(MergeCommit, 8.0)  # back before deadline + grace
     f.propose("r1", "r2")
     f.run(NP.timeout + NP.grace + 1.0)
     (c1,), (c2,) = f.of("r1", CommitEdge), f.of("r2", CommitEdge)
@@ -245,7 +219,7 @@ def test_cut_between_verdict_and_commit_heals_by_retry_when_contact_returns():
 
 def test_cut_before_the_verdict_arrives_leaves_both_as_they_were():
     f = Fleet(0.0, 0)
-    f.radio.cut = lambda t: f.sent(MergeVerdict) != []  # the verdict and all after it are lost
+    f.cut_from_first(MergeVerdict)  # the verdict and all after it are lost
     f.propose("r1", "r2")
     f.run(NP.timeout + NP.grace + 1.0)
     assert f.of("r1", CommitEdge) == [] and f.of("r2", CommitEdge) == []
@@ -262,7 +236,7 @@ def test_cut_before_the_verdict_arrives_leaves_both_as_they_were():
 
 def test_a_verdict_after_the_deadline_commits_nothing_even_before_the_poll_expires_it():
     f = Fleet(0.0, 0, max_delay=0.0, verify_delay=0.1)
-    f.radio.cut = lambda t: f.sent(MergeVerdict) != []
+    f.cut_from_first(MergeVerdict)
     f.propose("r1", "r2")
     f.run(1.0)
     verdict = f.sent(MergeVerdict)[0]
@@ -304,7 +278,7 @@ def test_crossing_proposals_commit_one_edge_the_lower_ids():
 
 def test_a_commit_that_is_not_the_accepted_proposal_is_a_protocol_error():
     f = Fleet(0.0, 0)
-    f.radio.cut = lambda t: f.sent(MergeCommit) != []
+    f.cut_from_first(MergeCommit)
     f.propose("r1", "r2")
     f.run(2.0)
     (commit,) = f.sent(MergeCommit)

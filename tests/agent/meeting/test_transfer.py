@@ -1,5 +1,6 @@
 """Chunked transfers over a simulated lossy radio: exactly the payload or nothing."""
 
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -23,51 +24,22 @@ from agent.core.meeting.transfer import (
     sender_poll,
     sender_start,
 )
-from protocol.peer import Chunk, ChunkAck, TransferAbort, TransferOffer
+from protocol.peer import Beacon, Chunk, ChunkAck, TransferAbort, TransferOffer
 from protocol.schema import ProtocolError
+from tests.harness.lossy_radio import LossyRadio, ticks
 
 P = TransferParams()
 DT = 0.05  # s per simulated tick
 BEACON_S = 1.0  # s between beacons
 
 
-class Channel:
-    """One direction of the radio: a message sent while ``cut(t)`` is dropped; otherwise it
-    is lost with probability ``loss``, duplicated with ``dup``, delayed by up to
-    ``max_delay`` s (so reordered), and a chunk's data is damaged with ``corrupt``."""
-
-    def __init__(self, rng, loss, dup=0.0, max_delay=0.0, corrupt=0.0, cut=lambda t: False):
-        self.rng, self.loss, self.dup, self.max_delay, self.corrupt, self.cut = (
-            rng,
-            loss,
-            dup,
-            max_delay,
-            corrupt,
-            cut,
-        )
-        self.queue = []  # (deliver_at, serial, message)
-        self.serial = 0
-        self.sent = []  # (t, message) of every message handed to the radio
-
-    def send(self, msgs, t):
-        for m in msgs:
-            self.sent.append((t, m))
-            if self.cut(t):
-                continue
-            for _ in range(1 + (self.rng.random() < self.dup)):
-                if self.rng.random() < self.loss:
-                    continue
-                if isinstance(m, Chunk) and m.data and self.rng.random() < self.corrupt:
-                    bad = bytearray(m.data)
-                    bad[int(self.rng.integers(len(bad)))] ^= 0x5A
-                    m = replace(m, data=bytes(bad))
-                self.serial += 1
-                self.queue.append((t + DT + self.rng.uniform(0, self.max_delay), self.serial, m))
-
-    def due(self, t):
-        ready = sorted(q for q in self.queue if q[0] <= t + 1e-9)
-        self.queue = [q for q in self.queue if q[0] > t + 1e-9]
-        return [m for _, _, m in ready]
+def damage_chunk(message, rng):
+    """A chunk with one data byte flipped (its crc no longer matches); None for anything else."""
+    if not (isinstance(message, Chunk) and message.data):
+        return None
+    bad = bytearray(message.data)
+    bad[int(rng.integers(len(bad)))] ^= 0x5A
+    return replace(message, data=bytes(bad))
 
 
 def run(
@@ -78,39 +50,49 @@ def run(
     dup=0.0,
     max_delay=0.0,
     corrupt=0.0,
-    cut=lambda t: False,
+    cut=None,
     until=120.0,
     params=P,
     after=None,
 ):
-    """r1 sends ``payload`` to r2; both poll every tick; r2's beacon reaches r1 every
-    BEACON_S while the link is up (subject to loss). Runs until ``until`` s, or until r1 is
-    finished and r2 has forgotten the transfer. ``after(t, out, inb)`` may inspect states."""
-    rng = np.random.default_rng(seed)
-    a_to_b = Channel(rng, loss, dup, max_delay, corrupt, cut)
-    b_to_a = Channel(rng, loss, dup, max_delay, 0.0, cut)
+    """r1 sends ``payload`` to r2 over a ``LossyRadio`` (both directions lose ``loss``,
+    duplicate ``dup`` and delay a tick plus up to ``max_delay`` s; r1's chunks are damaged
+    with ``corrupt``; ``cut`` = (from, to) s cuts both directions); both poll every tick; r2
+    beacons every BEACON_S and each beacon heard is contact for r1. Runs until ``until`` s,
+    or until r1 is finished and r2 has forgotten the transfer. ``after(t, out, inb)`` may
+    inspect states."""
+    radio = LossyRadio(
+        ("r1", "r2"), seed, damage=damage_chunk, loss=loss, duplicate=dup, jitter=ticks(max_delay, DT)
+    )
+    radio.set_link("r1", "r2", damage=corrupt)
+    if cut is not None:
+        radio.cut(start=ticks(cut[0], DT), end=ticks(cut[1], DT))
     out, inb = Outbound("r1", next_id=100), Inbound("r2")
     out, tid = outbound_start(out, "r2", "map", payload, 0.0, params)
     delivered, finished = [], []
     for step in range(int(until / DT) + 1):
         t = step * DT
-        for m in a_to_b.due(t):
+        for m in radio.due("r2", step):
             inb, replies, d = inbound_receive(inb, m, t, params)
-            b_to_a.send(replies, t)
+            radio.send("r2", replies, step)
             delivered += d
-        for m in b_to_a.due(t):
-            out = outbound_receive(out, m, t, params)
-        if step % round(BEACON_S / DT) == 0 and not cut(t) and rng.random() >= loss:
-            out = outbound_contact(out, "r2", t, params)
+        for m in radio.due("r1", step):
+            if isinstance(m, Beacon):
+                out = outbound_contact(out, "r2", t, params)
+            else:
+                out = outbound_receive(out, m, t, params)
+        if step % ticks(BEACON_S, DT) == 0:
+            radio.send("r2", [Beacon("r2", t, "0" * 16, 0)], step)
         out, msgs, fin = outbound_poll(out, t, params)
-        a_to_b.send(msgs, t)
+        radio.send("r1", msgs, step)
         finished += fin
         inb, msgs = inbound_poll(inb, t, params)
-        b_to_a.send(msgs, t)
+        radio.send("r2", msgs, step)
         if after is not None:
             after(t, out, inb)
         if finished and not inb.transfers:
             break
+    sent = {r: [(tick * DT, m) for tick, sender, m in radio.log if sender == r] for r in ("r1", "r2")}
     return dict(
         tid=tid,
         delivered=delivered,
@@ -118,8 +100,8 @@ def run(
         out=out,
         inb=inb,
         t=t,
-        a_to_b=a_to_b.sent,
-        b_to_a=b_to_a.sent,
+        a_to_b=sent["r1"],
+        b_to_a=sent["r2"],
     )
 
 
@@ -186,7 +168,7 @@ def test_cut_link_resumes_where_it_was():
             if abs(t - cut_from) < DT / 2 or abs(t - (cut_to - DT)) < DT / 2:
                 seen[round(t, 2)] = (x.status, x.held)
 
-    r = run(payload, 0.0, 0, cut=lambda t: cut_from <= t < cut_to, after=after)
+    r = run(payload, 0.0, 0, cut=(cut_from, cut_to), after=after)
     assert len(r["delivered"]) == 1 and r["delivered"][0].payload == payload
     assert [s.status for s in r["finished"]] == [DELIVERED]
     (s0, held0), (s1, held1) = seen[round(cut_from, 2)], seen[round(cut_to - DT, 2)]
@@ -211,7 +193,7 @@ def test_cut_for_good_abandons_cleanly_on_both_sides():
         payload,
         0.0,
         0,
-        cut=lambda t: t >= cut_from,
+        cut=(cut_from, math.inf),
         until=200.0,
         after=lambda t, out, inb: states.append((t, inb.transfers)),
     )
