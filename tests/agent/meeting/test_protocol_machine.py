@@ -1,0 +1,226 @@
+"""Three meeting coordinators on a lossy radio, driven by hypothesis: whatever the order of
+steps, deliveries, losses, duplicates, reorderings, cuts and finished merge jobs, no step
+raises, honest traffic is never counted as bad, every committed edge is close to the true
+transform, and once the radio heals and every robot keeps stepping, all three hold the same
+cluster state (so no edge is held by one side only).
+
+The robots stand still in the test room (``tests.harness.room_fleet``) in sight of one
+another, so meetings happen; a tick is 0.1 s of sim time, one scan.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+from hypothesis import HealthCheck, event, settings
+from hypothesis import strategies as st
+from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, precondition, rule
+
+from agent.core.meeting.coordinator import (
+    cluster_view,
+    meeting_init,
+    meeting_job_done,
+    meeting_step,
+    run_merge_job,
+)
+from agent.core.meeting.params import MeetingParams
+from protocol import codec
+from protocol.se2 import between
+from tests.harness.lossy_radio import LossyRadio
+from tests.harness.room_fleet import NAMES, standing_robots, true_T
+
+DT = 0.1  # s per tick
+START_TICK = 100  # sim time 10 s, after the scans the SLAM states were built from
+SETTLE_MAX_TICKS = 600  # at most 60 s of healed, fully delivered stepping
+STABLE_TICKS = 40  # settled: the three cluster states stayed equal this long (4 beacon periods)
+MAX_ERROR_M, MAX_ERROR_RAD = 0.15, 0.05  # a committed edge against the truth (3 cells, 3 deg)
+ROBOT = st.sampled_from(NAMES)
+LINK = st.sampled_from([(a, b) for a in NAMES for b in NAMES if a != b])  # one direction
+
+
+def params_for(mode: str) -> MeetingParams:
+    """``mode``'s parameters, meeting on sight ('clustered') or on radio contact ('basic'),
+    with maps of the room's size (20 scan nodes) big enough to merge."""
+    return MeetingParams(mode=mode, meet_on_sighting=(mode == "clustered"), min_inserted_scans=5)
+
+
+class MeetingMachine(RuleBasedStateMachine):
+    """r1, r2, r3 with fixed SLAM states; the rules move time and the radio."""
+
+    MODE = "clustered"
+
+    def __init__(self):
+        super().__init__()
+        self.robots = standing_robots()
+        self.params = params_for(self.MODE)
+        self.states = {r: meeting_init(r, self.params, 1000 * (i + 1)) for i, r in enumerate(NAMES)}
+        self.inbox = {r: [] for r in NAMES}
+        self.jobs = []  # (robot, MergeJob) issued and not yet finished
+        self.tick = START_TICK
+        self.radio = LossyRadio(NAMES, 0)
+
+    @property
+    def t(self) -> float:
+        return round(self.tick * DT, 6)
+
+    @initialize(seed=st.integers(0, 2**16), loss=st.sampled_from([0.0, 0.1, 0.3]), jitter=st.integers(0, 3))
+    def radio_of(self, seed, loss, jitter):
+        """A radio that also loses and reorders on its own (seeded), besides what the rules do."""
+        self.radio = LossyRadio(NAMES, seed, loss=loss, jitter=jitter)
+
+    # ------------------------------------------------------------------ what robots do
+
+    def send(self, robot: str, messages) -> None:
+        """Every message crosses the wire format on its way."""
+        self.radio.send(robot, [codec.decode(codec.encode(m)) for m in messages], self.tick)
+
+    def step_robot(self, robot: str) -> None:
+        standing = self.robots[robot]
+        heard, self.inbox[robot] = tuple(self.inbox[robot]), []
+        state, out, jobs, _ = meeting_step(
+            self.states[robot],
+            t=self.t,
+            slam=standing.slam,
+            scan=replace(standing.scan, stamp=self.t),
+            sightings=standing.sightings,
+            heard=heard,
+            params=self.params,
+        )
+        self.states[robot] = state
+        self.send(robot, out)
+        self.jobs += [(robot, job) for job in jobs]
+
+    def finish(self, k: int) -> None:
+        robot, job = self.jobs.pop(k)
+        rng = np.random.default_rng([NAMES.index(robot), job.job_id])
+        result = run_merge_job(job, self.params, rng)
+        self.states[robot], out, _ = meeting_job_done(self.states[robot], job, result, self.t, self.params)
+        self.send(robot, out)
+
+    def deliver_all(self) -> None:
+        for r in NAMES:
+            self.inbox[r] += self.radio.due(r, self.tick)
+
+    def full_tick(self) -> None:
+        """One tick of a working shell: time moves, everything due arrives, every robot steps
+        and runs its jobs at once."""
+        self.tick += 1
+        self.deliver_all()
+        for r in NAMES:
+            self.step_robot(r)
+        while self.jobs:
+            self.finish(0)
+
+    # ------------------------------------------------------------------ rules
+
+    @rule(who=st.sets(ROBOT, min_size=1))
+    def step(self, who):
+        """Time moves one tick; the robots in ``who`` take their scan with what they heard."""
+        self.tick += 1
+        for r in sorted(who):
+            self.step_robot(r)
+
+    @rule(who=st.sets(ROBOT, min_size=1))
+    def deliver(self, who):
+        """What is due for ``who`` reaches their inboxes."""
+        for r in sorted(who):
+            self.inbox[r] += self.radio.due(r, self.tick)
+
+    @rule(ticks=st.integers(1, 30))
+    def run_a_while(self, ticks):
+        """A stretch of a working shell on the radio as it is (cuts and losses stay)."""
+        for _ in range(ticks):
+            self.full_tick()
+
+    @precondition(lambda self: self.radio.in_flight)
+    @rule(k=st.integers(0, 10**6))
+    def drop(self, k):
+        self.radio.drop(k % len(self.radio.in_flight))
+
+    @precondition(lambda self: self.radio.in_flight)
+    @rule(k=st.integers(0, 10**6), later=st.integers(0, 30))
+    def duplicate(self, k, later):
+        self.radio.duplicate(k % len(self.radio.in_flight), later)
+
+    @precondition(lambda self: self.radio.in_flight)
+    @rule(k=st.integers(0, 10**6), ticks=st.integers(1, 30))
+    def reorder(self, k, ticks):
+        """One message in flight arrives ``ticks`` later than it would (others overtake it)."""
+        self.radio.hold(k % len(self.radio.in_flight), ticks)
+
+    @rule(link=LINK)
+    def cut(self, link):
+        self.radio.cut(*link, start=self.tick)
+
+    @rule(link=LINK)
+    def heal(self, link):
+        self.radio.heal(*link, at=self.tick)
+
+    @precondition(lambda self: self.jobs)
+    @rule(k=st.integers(0, 10**6))
+    def finish_job(self, k):
+        """The shell finishes one pending merge job (any of them, in any order)."""
+        self.finish(k % len(self.jobs))
+
+    # ------------------------------------------------------------------ invariants
+
+    @invariant()
+    def honest_traffic_is_never_bad(self):
+        assert {r: s.bad_messages for r, s in self.states.items()} == {r: 0 for r in NAMES}
+
+    @invariant()
+    def committed_edges_are_close_to_the_truth(self):
+        for r, state in self.states.items():
+            for e in state.cluster.edges:
+                d = between(true_T(e.a, e.b), np.asarray(e.T_a_b, float))
+                assert math.hypot(d[0], d[1]) < MAX_ERROR_M and abs(d[2]) < MAX_ERROR_RAD, (r, e)
+
+    def teardown(self):
+        """Heal the radio, run a working shell until the cluster states have stayed equal for
+        STABLE_TICKS (at most SETTLE_MAX_TICKS), and check they are equal."""
+        edges_before = len(set().union(*(s.cluster.edges for s in self.states.values())))
+        self.radio.heal(at=self.tick)
+        self.radio.set_link(loss=0.0, jitter=0)
+        while self.jobs:
+            self.finish(0)
+        stable = settle_ticks = 0
+        while settle_ticks < SETTLE_MAX_TICKS:
+            self.full_tick()
+            settle_ticks += 1
+            same = len({self.states[r].cluster for r in NAMES}) == 1
+            stable = stable + 1 if same else 0
+            if stable >= STABLE_TICKS:
+                break
+        self.honest_traffic_is_never_bad()
+        self.committed_edges_are_close_to_the_truth()
+        event(f"edges before settling: {edges_before}")
+        event(f"edges after settling: {len(self.states['r1'].cluster.edges)}")
+        event(f"settle ticks: {settle_ticks // 50 * 50}+")
+        clusters = {r: s.cluster for r, s in self.states.items()}
+        for r, c in clusters.items():
+            for e in c.edges:
+                assert e in clusters[e.a].edges and e in clusters[e.b].edges, (r, e)
+        assert len(set(clusters.values())) == 1, clusters
+        views = {r: cluster_view(s, r)[:2] for r, s in self.states.items()}  # (members, frame)
+        assert all(r in views[r][0] and all(views[m] == views[r] for m in views[r][0]) for r in NAMES), views
+
+
+class BasicMeetingMachine(MeetingMachine):
+    """The same in 'basic' mode: meetings on radio contact, a search of the whole space."""
+
+    MODE = "basic"
+
+
+SETTINGS = settings(
+    max_examples=20,
+    stateful_step_count=40,
+    deadline=None,
+    report_multiple_bugs=False,
+    suppress_health_check=[HealthCheck.too_slow],
+)
+TestClusteredMeetings = MeetingMachine.TestCase
+TestClusteredMeetings.settings = SETTINGS
+TestBasicMeetings = BasicMeetingMachine.TestCase
+TestBasicMeetings.settings = SETTINGS
