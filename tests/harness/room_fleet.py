@@ -16,7 +16,7 @@ import numpy as np
 from agent.core.robot import beam_angles, beams_off_peers
 from agent.core.slam.step import SlamParams, SlamState, slam_step
 from protocol.messages import LaserScan, PeerSighting
-from protocol.se2 import compose, inverse, wrap
+from protocol.se2 import between, compose, inverse, wrap
 from tests.harness.room import BEAMS, RANGE_MAX, ROOM
 from worldsim.lidar import cast_rays
 
@@ -50,6 +50,12 @@ def true_pose(robot: str, k: int) -> np.ndarray:
 def true_T(a: str, b: str) -> np.ndarray:
     """The true T_a_b between the map frames of robots ``a`` and ``b``."""
     return compose(inverse(ORIGINS[a]), ORIGINS[b])
+
+
+def error_from_truth(a: str, b: str, T_a_b) -> tuple[float, float]:
+    """How far ``T_a_b`` is from the true T_a_b: (translation m, |rotation| rad)."""
+    d = between(true_T(a, b), np.asarray(T_a_b, float))
+    return math.hypot(d[0], d[1]), abs(float(d[2]))
 
 
 def sighting(robot: str, other: str, k: int) -> PeerSighting:

@@ -10,7 +10,6 @@ another, so meetings happen; a tick is 0.1 s of sim time, one scan.
 
 from __future__ import annotations
 
-import math
 from dataclasses import replace
 
 import numpy as np
@@ -27,9 +26,8 @@ from agent.core.meeting.coordinator import (
 )
 from agent.core.meeting.params import MeetingParams
 from protocol import codec
-from protocol.se2 import between
 from tests.harness.lossy_radio import LossyRadio
-from tests.harness.room_fleet import NAMES, standing_robots, true_T
+from tests.harness.room_fleet import NAMES, error_from_truth, standing_robots
 
 DT = 0.1  # s per tick
 START_TICK = 100  # sim time 10 s, after the scans the SLAM states were built from
@@ -174,8 +172,8 @@ class MeetingMachine(RuleBasedStateMachine):
     def committed_edges_are_close_to_the_truth(self):
         for r, state in self.states.items():
             for e in state.cluster.edges:
-                d = between(true_T(e.a, e.b), np.asarray(e.T_a_b, float))
-                assert math.hypot(d[0], d[1]) < MAX_ERROR_M and abs(d[2]) < MAX_ERROR_RAD, (r, e)
+                error_m, error_rad = error_from_truth(e.a, e.b, e.T_a_b)
+                assert error_m < MAX_ERROR_M and error_rad < MAX_ERROR_RAD, (r, e)
 
     def teardown(self):
         """Heal the radio, run a working shell until the cluster states have stayed equal for
