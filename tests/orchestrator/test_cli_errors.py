@@ -66,3 +66,36 @@ def test_help_lists_every_subcommand():
         assert word in proc.stdout
     for sub in ("run", "world", "agent", "bench"):
         assert _cli(sub, "--help").returncode == 0
+
+
+@pytest.mark.parametrize(
+    "bench, own, foreign",
+    [
+        (
+            "merge-pairs",
+            ["--data", "--strategies", "--seed", "--params", "--out"],
+            ["--scans", "--runs", "--logs"],
+        ),
+        ("slam", ["--scans", "--world-sim-s", "--seed"], ["--data", "--runs", "--logs", "--max-sim-time"]),
+        ("thesis", ["--runs", "--max-sim-time"], ["--scans", "--data", "--logs"]),
+        ("slam-accuracy", ["--data", "--logs", "--seed"], ["--scans", "--runs", "--strategies"]),
+    ],
+)
+def test_each_bench_has_its_own_flags(bench, own, foreign):
+    proc = _cli("bench", bench, "--help")
+    assert proc.returncode == 0, proc.stderr
+    for flag in own:
+        assert flag in proc.stdout, flag
+    for flag in foreign:
+        assert flag not in proc.stdout, flag
+
+
+def test_the_defaults_shown_are_the_params_dataclasses():
+    from protocol.run import RunParams
+    from worldsim.params import WorldParams
+
+    text = _cli("run", "--help").stdout
+    assert f"(default {RunParams().robots})" in text and f"(default {WorldParams().link.base_loss:g})" in text
+    assert "{single,basic,clustered,global}" in text
+    replay = _cli("replay", "--help").stdout
+    assert "number of robots, ids r1..rN (default 1)" in " ".join(replay.split())  # a replay's own default
