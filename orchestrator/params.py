@@ -16,8 +16,13 @@ from worldsim.params import WorldParams
 
 FLEET_SECTIONS = ("run", "world", "agent", "score")
 
-# `clusterslam replay`'s own defaults over the tree's: one robot, no merging, driven by the log
-REPLAY_DEFAULTS = {"run": {"robots": 1}, "agent": {"meeting": {"mode": "single"}, "robot": {"drive": False}}}
+# `clusterslam run`'s own defaults over the tree's: the fleet it starts runs in lockstep
+RUN_DEFAULTS = {"run": {"lockstep": True}}
+# `clusterslam replay`'s: in lockstep too, one robot, no merging, driven by the log
+REPLAY_DEFAULTS = {
+    "run": {"robots": 1, "lockstep": True},
+    "agent": {"meeting": {"mode": "single"}, "robot": {"drive": False}},
+}
 
 
 @dataclass(frozen=True)
@@ -35,7 +40,7 @@ class FleetParams(Params):
 
 def fleet_defaults(replay: bool = False) -> FleetParams:
     """The tree a ``run`` (or, with ``replay``, a ``replay``) starts from."""
-    return overlaid(FleetParams(), REPLAY_DEFAULTS) if replay else FleetParams()
+    return overlaid(FleetParams(), REPLAY_DEFAULTS if replay else RUN_DEFAULTS)
 
 
 def fleet_params(args, flags, replay: bool = False) -> FleetParams:

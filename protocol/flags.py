@@ -46,13 +46,14 @@ class Flag:
         """Add the flag to ``parser`` (or an argument group), its default shown from ``roots``."""
         info = field_info(roots, self.path)
         if self.const is not _VALUE:
+            default = " (the default)" if info.value == self.const and self.show_default else ""
             parser.add_argument(
                 self.name,
                 dest=self.dest,
                 action="store_const",
                 const=self.const,
                 default=argparse.SUPPRESS,
-                help=self.help,
+                help=self.help + default,
             )
             return
         shown = f" (default {_shown(info.value)})" if self.show_default else ""

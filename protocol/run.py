@@ -40,7 +40,9 @@ class RunParams(Params):
     world: str = "area1"  # built-in world (area1, area2), a floor-plan .json or a ROS map .yaml
     robots: int = within(2, 1, MAX_ROBOTS)  # fleet size, ids r1..rN
     seed: int = at_least(1, 0)  # every random draw of the run derives from it
-    lockstep: bool = True  # a tick advances once every agent has acted on it: repeatable
+    # a tick advances once every agent has acted on it: repeatable. A process started alone
+    # runs in real time; `clusterslam run` and `replay` start their fleets in lockstep
+    lockstep: bool = False
     speed: float = positive(1.0)  # times real time, when not in lockstep
     max_sim_time_s: float = positive(1800.0)  # a simulated run stops here (a replay plays its whole log)
     until_coverage: float = within(0.95, 0.0, 1.0, lo_open=True)  # or when the best map covers this much
@@ -90,13 +92,13 @@ def _flags() -> dict[str, Flag]:
             "--lockstep",
             "run.lockstep",
             "advance a tick only when every agent has acted on the previous "
-            "one: the same seed gives the same run, as fast as the slowest agent (the default)",
+            "one: the same seed gives the same run, as fast as the slowest agent",
             const=True,
         ),
         Flag(
             "--speed",
             "run.speed",
-            "run X times real time instead of in lockstep; agents that fall behind drop scans",
+            "run X times real time, not in lockstep; agents that fall behind drop scans",
             metavar="X",
             also=(("run.lockstep", False),),
             show_default=False,
