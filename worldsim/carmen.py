@@ -64,7 +64,7 @@ from pathlib import Path
 import numpy as np
 
 from protocol.messages import MAX_BEAMS
-from protocol.params import Params, at_least, fraction, positive
+from protocol.params import Params, at_least, fraction, positive, require
 from protocol.se2 import between, compose, inverse, wrap
 from worldsim.sensors import OdometryParams, odometry_step
 
@@ -146,11 +146,11 @@ class ReferenceTrajectory:
 
     def __post_init__(self):
         k = len(self.t_s)
-        if self.poses.shape != (k, 3) or self.scan_index.shape != (k,):
-            raise ValueError(
-                f"reference arrays disagree: t {self.t_s.shape}, poses {self.poses.shape}, "
-                f"scan_index {self.scan_index.shape}"
-            )
+        require(
+            self.poses.shape == (k, 3) and self.scan_index.shape == (k,),
+            f"reference arrays disagree: t {self.t_s.shape}, poses {self.poses.shape}, "
+            f"scan_index {self.scan_index.shape}",
+        )
 
 
 @dataclass(frozen=True)
@@ -194,20 +194,20 @@ class CarmenLog:
 
     def __post_init__(self):
         n, m = len(self.t_s), len(self.odom_t_s)
-        if (
-            self.ranges.ndim != 2
-            or len(self.ranges) != n
-            or self.laser_poses.shape != (n, 3)
-            or self.odom_poses.shape != (n, 3)
-            or self.odom_stream.shape != (m, 3)
-            or self.odom_twist.shape != (m, 2)
-            or self.odom_scan_index.shape != (m,)
-        ):
-            raise ValueError(f"{self.source}: CarmenLog arrays disagree in shape")
-        if self.time_source not in TIME_SOURCES:
-            raise ValueError(
-                f"{self.source}: time_source must be one of {TIME_SOURCES}, got {self.time_source!r}"
-            )
+        shapes_agree = (
+            self.ranges.ndim == 2
+            and len(self.ranges) == n
+            and self.laser_poses.shape == (n, 3)
+            and self.odom_poses.shape == (n, 3)
+            and self.odom_stream.shape == (m, 3)
+            and self.odom_twist.shape == (m, 2)
+            and self.odom_scan_index.shape == (m,)
+        )
+        require(shapes_agree, f"{self.source}: CarmenLog arrays disagree in shape")
+        require(
+            self.time_source in TIME_SOURCES,
+            f"{self.source}: time_source must be one of {TIME_SOURCES}, got {self.time_source!r}",
+        )
 
     @property
     def n_scans(self) -> int:

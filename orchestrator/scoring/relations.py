@@ -47,7 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
-from protocol.params import Params, at_least, non_negative, positive
+from protocol.params import Params, at_least, non_negative, positive, require
 from protocol.se2 import between, compose, inverse, wrap
 
 KIND_NEIGHBOUR, KIND_LOOP, KIND_FILE = 0, 1, 2
@@ -73,8 +73,10 @@ class Relations:
 
     def __post_init__(self):
         m = len(self.t1_s)
-        if self.t2_s.shape != (m,) or self.T_1_2.shape != (m, 3) or self.kind.shape != (m,):
-            raise ValueError(f"{self.source}: relation arrays disagree in shape")
+        require(
+            self.t2_s.shape == (m,) and self.T_1_2.shape == (m, 3) and self.kind.shape == (m,),
+            f"{self.source}: relation arrays disagree in shape",
+        )
 
     def __len__(self) -> int:
         return len(self.t1_s)
