@@ -41,6 +41,25 @@ def make_config(
     return c
 
 
+def add_endpoint_arguments(parser) -> None:
+    """A process shell's ``--connect`` and ``--listen`` (zenoh endpoints, checked when the
+    session opens)."""
+    parser.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    parser.add_argument(
+        "--listen",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="zenoh endpoint to listen on (default tcp/127.0.0.1:0, OS-chosen port)",
+    )
+
+
 def open_session(listen=("tcp/127.0.0.1:0",), connect=(), allow_any_host=False):
     return zenoh.open(make_config(listen, connect, allow_any_host))
 

@@ -32,7 +32,7 @@ from protocol.argtypes import link_cut
 from protocol.flags import Flag, add_flags, add_params_argument, with_flags
 from protocol.keys import Keys
 from protocol.messages import Stop, VelocityCommand
-from protocol.net import liveliness_change, locators, open_session
+from protocol.net import add_endpoint_arguments, liveliness_change, locators, open_session
 from protocol.params import load_sections
 from protocol.run import RUN_FLAGS, RunParams
 from worldsim.floorplan import FloorPlanError, load_world
@@ -88,20 +88,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--run", required=True, metavar="RUN_ID", help="run id: the key prefix shared with the agents"
     )
-    p.add_argument(
-        "--connect",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
-    )
-    p.add_argument(
-        "--listen",
-        action="append",
-        default=None,
-        metavar="ENDPOINT",
-        help="zenoh endpoint to listen on (default tcp/127.0.0.1:0, OS-chosen port)",
-    )
+    add_endpoint_arguments(p)
     p.add_argument(
         "--await-observer",
         action="store_true",

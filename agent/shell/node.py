@@ -54,7 +54,7 @@ from protocol.messages import (
     Trajectory,
     VelocityCommand,
 )
-from protocol.net import open_session
+from protocol.net import add_endpoint_arguments, open_session
 from protocol.params import load_sections
 from protocol.run import RUN_FLAGS, RunParams, robot_seed
 from protocol.schema import ProtocolError
@@ -434,20 +434,7 @@ class AgentNode:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--id", required=True, help="robot id (letters, digits, _ or -), e.g. r1")
     p.add_argument("--run", required=True, help="run id: the key prefix shared with the world")
-    p.add_argument(
-        "--connect",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
-    )
-    p.add_argument(
-        "--listen",
-        action="append",
-        default=None,
-        metavar="ENDPOINT",
-        help="zenoh endpoint to listen on (default tcp/127.0.0.1:0, OS-chosen port)",
-    )
+    add_endpoint_arguments(p)
     add_params_argument(p)
     roots = default_sections()
     add_flags(p, AGENT_FLAGS.values(), roots)
