@@ -12,9 +12,11 @@ from pathlib import Path
 
 from agent.shell import node
 from orchestrator.bench import merge_pairs, slam, slam_accuracy, thesis
+from orchestrator.bench.params import BenchParams
+from orchestrator.params import bench_params, fleet_defaults, fleet_params
 from protocol.flags import add_flags, add_params_argument
 from protocol.params import ParamsError
-from protocol.run import RUN_FLAGS
+from protocol.run import PACING_FLAGS, RUN_FLAGS
 from worldsim import process
 
 DESCRIPTION = """\
@@ -31,7 +33,6 @@ robot, talking over Eclipse Zenoh on loopback.
 """
 
 # what `run` and `replay` take: the run's own flags, the world's and the agents'
-PACING = (RUN_FLAGS["--speed"], RUN_FLAGS["--lockstep"])
 RUN_COMMAND_FLAGS = (
     *(RUN_FLAGS[n] for n in ("--world", "--robots", "--seed", "--max-sim-time", "--until-coverage")),
     *process.WORLD_FLAGS.values(),
@@ -56,8 +57,6 @@ class OneLineErrorParser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from orchestrator.params import fleet_defaults
-
     p = OneLineErrorParser(
         prog="clusterslam", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -112,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Benchmarks; `clusterslam bench NAME --help` tells each one's flags.",
     )
     benches = b.add_subparsers(dest="bench", metavar="NAME", parser_class=OneLineErrorParser, required=True)
-    roots = {**fleet_defaults().sections(), "bench": _bench_defaults()}
+    roots = {**fleet_defaults().sections(), "bench": BenchParams()}
     for bench in BENCHES:
         bp = benches.add_parser(bench.name, help=bench.summary, description=bench.description)
         add_params_argument(bp)
@@ -121,16 +120,10 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _bench_defaults():
-    from orchestrator.bench.params import BenchParams
-
-    return BenchParams()
-
-
 def _fleet_arguments(r, flags, roots, default_out: str) -> None:
     add_params_argument(r)
     add_flags(r, flags, roots)
-    add_flags(r.add_mutually_exclusive_group(), PACING, roots)
+    add_flags(r.add_mutually_exclusive_group(), PACING_FLAGS, roots)
     r.add_argument("--out", type=Path, metavar="DIR", help=f"report folder (default {default_out})")
     r.add_argument("--overwrite", action="store_true", help="allow writing into a folder holding a report")
 
@@ -149,8 +142,6 @@ def main(argv=None) -> int:
         return node.run(args)
     bench = next(b for b in BENCHES if b.name == args.bench)
     try:
-        from orchestrator.params import bench_params
-
         fleet, params = bench_params(args, bench.flags)
     except ParamsError as e:
         print(f"clusterslam bench {bench.name}: error: {e}", file=sys.stderr)
@@ -161,7 +152,6 @@ def main(argv=None) -> int:
 def _run(args) -> int:
     from dataclasses import replace
 
-    from orchestrator.params import fleet_params
     from orchestrator.run import run_fleet
     from orchestrator.scoring.relations import RelationsError
     from worldsim.carmen import CarmenError
@@ -172,7 +162,7 @@ def _run(args) -> int:
     stamp = time.strftime("%Y%m%d-%H%M%S")
     flags = REPLAY_COMMAND_FLAGS if replay else RUN_COMMAND_FLAGS
     try:
-        params = fleet_params(args, (*flags, *PACING), replay=replay)
+        params = fleet_params(args, (*flags, *PACING_FLAGS), replay=replay)
         run = params.run
         if replay:
             log = args.log or run.replay.log

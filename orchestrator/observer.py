@@ -12,14 +12,14 @@ import threading
 from protocol import codec
 from protocol.keys import Keys
 from protocol.messages import AgentStatus, MapSnapshot, MergeReport, Trajectory, TruthFrame
-from protocol.net import liveliness_change, locators, open_session
+from protocol.net import DEFAULT_LISTEN, liveliness_change, locators, open_session
 from protocol.schema import ProtocolError
 
 
 class Observer:
     """Opens the run's hub session (it listens; every child connects to it)."""
 
-    def __init__(self, keys: Keys, listen=("tcp/127.0.0.1:0",)):
+    def __init__(self, keys: Keys, listen=DEFAULT_LISTEN):
         self.keys = keys
         self.lock = threading.Lock()
         self.truth: dict[int, TruthFrame] = {}
@@ -87,17 +87,17 @@ class Observer:
             out, self.map_bytes = self.map_bytes, []
         return out
 
-    def query_map(self, robot: str, timeout: float) -> MapSnapshot | None:
+    def query_map(self, robot: str, timeout_s: float) -> MapSnapshot | None:
         """Ask an agent for its current map (its loop answers the query)."""
-        return self._query(self.keys.map(robot), MapSnapshot, robot, timeout)
+        return self._query(self.keys.map(robot), MapSnapshot, robot, timeout_s)
 
-    def query_trajectory(self, robot: str, timeout: float) -> Trajectory | None:
+    def query_trajectory(self, robot: str, timeout_s: float) -> Trajectory | None:
         """Ask an agent for its whole trajectory at its pose graph's final solution (it solves
         the loops still waiting first, which on a long log takes a few seconds)."""
-        return self._query(self.keys.trajectory(robot), Trajectory, robot, timeout)
+        return self._query(self.keys.trajectory(robot), Trajectory, robot, timeout_s)
 
-    def _query(self, key: str, cls, robot: str, timeout: float):
-        for reply in self.session.get(key, timeout=timeout):
+    def _query(self, key: str, cls, robot: str, timeout_s: float):
+        for reply in self.session.get(key, timeout=timeout_s):
             if reply.ok is not None:
                 try:
                     m = codec.decode(reply.ok.payload.to_bytes(), cls)

@@ -4,6 +4,7 @@ replay's), then ``--params FILE``, then the flags given."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from agent.params import AgentParams
@@ -18,9 +19,11 @@ FLEET_SECTIONS = ("run", "world", "agent", "score")
 
 # `clusterslam run`'s own defaults over the tree's: the fleet it starts runs in lockstep
 RUN_DEFAULTS = {"run": {"lockstep": True}}
-# `clusterslam replay`'s: in lockstep too, one robot, no merging, driven by the log
+# `clusterslam replay`'s: in lockstep too, one robot, no merging, driven by the log, the whole
+# log, and sparse map snapshots (a replay has no coverage to sample: at 2 s a sparse log's
+# snapshots cost a fifth of the agent's CPU)
 REPLAY_DEFAULTS = {
-    "run": {"robots": 1, "lockstep": True},
+    "run": {"robots": 1, "lockstep": True, "max_sim_time_s": math.inf, "map_every_s": 30.0},
     "agent": {"meeting": {"mode": "single"}, "robot": {"drive": False}},
 }
 
@@ -60,7 +63,7 @@ def write_fleet_params(path, params: FleetParams) -> None:
 def bench_params(args, flags) -> tuple[FleetParams, BenchParams]:
     """The runs' tree and the bench's own params of a ``bench`` command, built as
     ``fleet_params`` builds a run's (the file's bench section included)."""
-    sections = {**FleetParams().sections(), "bench": BenchParams()}
+    sections = {**fleet_defaults().sections(), "bench": BenchParams()}
     if getattr(args, "params", None) is not None:
         sections = load_sections(args.params, sections)
     sections = with_flags(sections, args, flags)

@@ -14,7 +14,7 @@ import sys
 import time
 import uuid
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from agent.shell.node import agent_argv
@@ -53,7 +53,7 @@ class _Outcome:
     stop_reason: str = ""
     failure: str | None = None
     interrupted: bool = False
-    started_at: float = field(default_factory=time.monotonic)
+    started_at_s: float = field(default_factory=time.monotonic)  # wall clock (monotonic)
 
 
 def run_fleet(params: FleetParams, out: Path, progress=sys.stderr, summary_out=sys.stdout) -> int:
@@ -68,7 +68,7 @@ def run_fleet(params: FleetParams, out: Path, progress=sys.stderr, summary_out=s
                 final_maps, final_trajectories = _collect(fleet)
             finally:
                 stop_children(fleet.children, params.run.grace_s)
-        wall_s = time.monotonic() - outcome.started_at
+        wall_s = time.monotonic() - outcome.started_at_s
         rep, tracks = _score(fleet, outcome, final_maps, final_trajectories, wall_s)
         report_mod.write_run_folder(out, rep, fleet.observer, fleet.scorer, final_maps, tracks, fleet.replay)
     finally:
@@ -84,9 +84,12 @@ def run_fleet(params: FleetParams, out: Path, progress=sys.stderr, summary_out=s
 
 
 def _prepare(params: FleetParams, out: Path) -> _Fleet:
-    """The truth, the run folder with its params file, and the children's command lines."""
+    """The truth, the run folder with its params file, and the children's command lines. In
+    a replay the log drives the robots: their agents never drive (``agent.robot.drive``)."""
     run = params.run
     replaying = bool(run.replay.log)
+    if replaying and params.agent.robot.drive:
+        params = replace(params, agent=replace(params.agent, robot=replace(params.agent.robot, drive=False)))
     plan = None if replaying else load_world(run.world)
     replay = ReplayTruth.load(run, params.world, params.score) if replaying else None
     ids = run.robot_ids
@@ -122,7 +125,7 @@ def _prepare(params: FleetParams, out: Path) -> _Fleet:
         children=children,
         scorer=report_mod.Scorer(plan, params.score.truth_resolution_m) if plan else None,
         replay=replay,
-        curve=report_mod.CoverageCurve(ids, run.snapshot_interval_s),
+        curve=report_mod.CoverageCurve(ids, run.map_every_s),
     )
 
 
@@ -146,7 +149,7 @@ def _watch(fleet: _Fleet, interrupted, progress) -> _Outcome:
         observer, fleet.children, ["world", *fleet.ids], run.ready_timeout_s, interrupted
     )
     if outcome.failure is None and not interrupted.flag:
-        up_s = time.monotonic() - outcome.started_at
+        up_s = time.monotonic() - outcome.started_at_s
         print(f"ready: world and {len(fleet.ids)} agents up after {up_s:.1f} s", file=progress)
     last_print, last_progress, last_sim = 0.0, time.monotonic(), -1.0
     done_at = None  # sim s at which every robot was first seen done
@@ -162,7 +165,7 @@ def _watch(fleet: _Fleet, interrupted, progress) -> _Outcome:
         if now - last_print >= run.progress_period_s:
             last_print = now
             print(
-                _progress_line(now - outcome.started_at, sim_t, coverage_f, observer, fleet.ids),
+                _progress_line(now - outcome.started_at_s, sim_t, coverage_f, observer, fleet.ids),
                 file=progress,
             )
         if fleet.scorer is not None and coverage_f and coverage_f[-1] >= run.until_coverage:
@@ -170,10 +173,10 @@ def _watch(fleet: _Fleet, interrupted, progress) -> _Outcome:
             break
         world = fleet.children[0]
         if world.poll() is not None:
-            if world.exit_code == 0 and fleet.replay:
-                outcome.stop_reason = "end of the log"
-            elif world.exit_code == 0 and sim_t >= run.max_sim_time_s - 0.5:
+            if world.exit_code == 0 and sim_t >= run.max_sim_time_s - 0.5:
                 outcome.stop_reason = f"sim time limit {run.max_sim_time_s:g} s"
+            elif world.exit_code == 0 and fleet.replay:
+                outcome.stop_reason = "end of the log"
             else:
                 outcome.failure = _crash(world)
             break

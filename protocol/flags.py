@@ -1,9 +1,11 @@
 """Command-line flags that set params fields. Each flag is declared once, beside the process
-that owns its field, and every command line that starts that process reuses the declaration
-(the orchestrator's ``run`` takes the world's ``--radio-loss`` and the agent's ``--mode`` as
-they are). A flag reads its type, bounds, choices and default from the field it sets, so the
-help text and the checks are the params dataclass's own; a flag given on the command line
-overlays the params file, which overlays the defaults.
+that owns its field (``protocol.run.RUN_FLAGS``, ``worldsim.process.WORLD_FLAGS``,
+``agent.shell.node.AGENT_FLAGS``), and the orchestrator's commands take them from there (its
+``run`` offers the world's ``--radio-loss`` and the agent's ``--mode`` as they are; the
+children it starts get every value through the run's params file). A flag reads its type,
+bounds, choices and default from the field it sets, so the help text and the checks are the
+params dataclass's own; a flag given on the command line overlays the params file, which
+overlays the defaults.
 """
 
 from __future__ import annotations

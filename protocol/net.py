@@ -13,6 +13,7 @@ import json
 import zenoh
 
 LOOPBACK_PREFIXES = ("tcp/127.0.0.1:", "tcp/localhost:", "tcp/[::1]:", "unixsock-stream/")
+DEFAULT_LISTEN = ("tcp/127.0.0.1:0",)  # loopback, a port the OS chooses
 
 
 def check_endpoint(ep: str, allow_any_host: bool = False) -> str:
@@ -24,7 +25,7 @@ def check_endpoint(ep: str, allow_any_host: bool = False) -> str:
 
 
 def make_config(
-    listen=("tcp/127.0.0.1:0",), connect=(), allow_any_host=False, lease_ms: int = 3000
+    listen=DEFAULT_LISTEN, connect=(), allow_any_host=False, lease_ms: int = 3000
 ) -> "zenoh.Config":
     """A peer-mode config: multicast scouting off, gossip on, explicit endpoints."""
     listen = [check_endpoint(e, allow_any_host) for e in listen]
@@ -56,11 +57,11 @@ def add_endpoint_arguments(parser) -> None:
         action="append",
         default=None,
         metavar="ENDPOINT",
-        help="zenoh endpoint to listen on (default tcp/127.0.0.1:0, OS-chosen port)",
+        help=f"zenoh endpoint to listen on (repeatable; default {DEFAULT_LISTEN[0]}, a port the OS chooses)",
     )
 
 
-def open_session(listen=("tcp/127.0.0.1:0",), connect=(), allow_any_host=False):
+def open_session(listen=DEFAULT_LISTEN, connect=(), allow_any_host=False):
     return zenoh.open(make_config(listen, connect, allow_any_host))
 
 

@@ -189,6 +189,13 @@ def _is_instance(value, tp) -> bool:
     return True
 
 
+def _has_nan(value) -> bool:
+    """Whether ``value`` is NaN or a tuple holding one, at any depth."""
+    if isinstance(value, float):
+        return math.isnan(value)
+    return isinstance(value, tuple) and any(_has_nan(v) for v in value)
+
+
 class Params:
     """Base of every ``*Params`` frozen dataclass: checks each field's type and bound, then
     the subclass's ``check`` (rules between fields)."""
@@ -203,6 +210,8 @@ class Params:
                 raise ParamsError(
                     f"{cls.__name__}.{f.name} must be {_type_name(_optional(tp)[0])}, got {value!r}"
                 )
+            if _has_nan(value):
+                raise ParamsError(f"{cls.__name__}.{f.name} must be a number, not NaN, got {value!r}")
             bound = f.metadata.get("bound")
             problem = None if bound is None or value is None else bound.violation(value)
             if problem is not None:
@@ -244,7 +253,10 @@ def _converted(value, tp, where: str):
             _converted(v, t, f"{where}[{i}]") for i, (v, t) in enumerate(zip(value, item_types, strict=True))
         )
     if inner is float and isinstance(value, numbers.Real) and not isinstance(value, bool):
-        return float(value)
+        try:
+            return float(value)
+        except OverflowError:
+            raise ParamsError(f"{where}: {value} is too large for a number") from None
     if not _is_instance(value, inner):
         raise ParamsError(f"{where}: expected {_type_name(inner)}, got {value!r}")
     return value
@@ -353,6 +365,8 @@ def read_params_file(path) -> dict:
         text = path.read_text()
     except OSError as err:
         raise ParamsError(f"{path}: {err.strerror or err}") from None
+    except UnicodeDecodeError as err:
+        raise ParamsError(f"{path}: not a text file (byte {err.start} is not UTF-8)") from None
     try:
         if path.suffix == ".toml":
             table = tomllib.loads(text)
@@ -373,33 +387,11 @@ def read_params_file(path) -> dict:
     return table
 
 
-def section_of(path, name: str) -> dict:
-    """Section ``name`` of the params file at ``path`` ({} if the file has none)."""
-    table = read_params_file(path).get(name, {})
-    if not isinstance(table, dict):
-        raise ParamsError(f"{path}: {name}: expected a table")
-    return table
-
-
 def write_params_file(path, table: Mapping) -> None:
     """Write ``table`` (sections of ``as_dict`` trees) as TOML."""
     Path(path).write_text(
         "# the effective parameters; `--params` takes this file back\n" + tomli_w.dumps(dict(table))
     )
-
-
-def default_of(cls, name: str):
-    """The default of field ``name`` of params class ``cls`` (for a CLI's help and defaults)."""
-    f = next((f for f in dataclasses.fields(cls) if f.name == name), None)
-    if f is None:
-        raise KeyError(f"{cls.__name__} has no field {name!r}")
-    return f.default if f.default_factory is dataclasses.MISSING else f.default_factory()
-
-
-def choices_of(cls, name: str) -> tuple:
-    """The values field ``name`` of ``cls`` allows (``one_of``)."""
-    f = next(f for f in dataclasses.fields(cls) if f.name == name)
-    return f.metadata["bound"].choices
 
 
 @dataclasses.dataclass(frozen=True)
@@ -415,10 +407,11 @@ class FieldInfo:
 def field_info(tree: Mapping[str, Params] | Params, path: str) -> FieldInfo:
     """The field at dotted ``path`` of ``tree`` (a params object, or sections by name)."""
     parts = path.split(".")
-    node = tree[parts[0]] if isinstance(tree, Mapping) else getattr(tree, parts[0])
-    parts = parts[1:] if isinstance(tree, Mapping) else parts
-    if not parts:
-        raise KeyError(f"{path} names a section, not a field")
+    node = tree
+    if isinstance(tree, Mapping):
+        node, parts = tree[parts[0]], parts[1:]
+        if not parts:
+            raise KeyError(f"{path} names a section, not a field")
     for name in parts[:-1]:
         node = getattr(node, name)
     f = next((f for f in dataclasses.fields(node) if f.name == parts[-1]), None)

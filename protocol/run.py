@@ -44,12 +44,9 @@ class RunParams(Params):
     # runs in real time; `clusterslam run` and `replay` start their fleets in lockstep
     lockstep: bool = False
     speed: float = positive(1.0)  # times real time, when not in lockstep
-    max_sim_time_s: float = positive(1800.0)  # a simulated run stops here (a replay plays its whole log)
+    max_sim_time_s: float = positive(1800.0, finite=False)  # the run stops at this sim time (a replay: inf)
     until_coverage: float = within(0.95, 0.0, 1.0, lo_open=True)  # or when the best map covers this much
     map_every_s: float = positive(2.0)  # sim s between an agent's map snapshots (the coverage curve's step)
-    # ... in a replay, which has no coverage to sample (at 2 s a sparse log's snapshots cost a
-    # fifth of the agent's CPU)
-    replay_map_every_s: float = positive(30.0)
     ready_timeout_s: float = positive(60.0)  # wall s for every process to come up
     stall_timeout_s: float = positive(60.0)  # wall s without sim progress before the run gives up
     grace_s: float = non_negative(5.0)  # wall s from SIGTERM to SIGKILL of a child
@@ -64,11 +61,6 @@ class RunParams(Params):
     @property
     def robot_ids(self) -> list[str]:
         return [f"r{i}" for i in range(1, self.robots + 1)]
-
-    @property
-    def snapshot_interval_s(self) -> float:
-        """Sim s between an agent's map snapshots in this run."""
-        return self.replay_map_every_s if self.replay.log else self.map_every_s
 
 
 def robot_seed(run_seed: int, robot: str) -> int:
@@ -157,3 +149,4 @@ def _flags() -> dict[str, Flag]:
 
 
 RUN_FLAGS = _flags()
+PACING_FLAGS = (RUN_FLAGS["--speed"], RUN_FLAGS["--lockstep"])  # a mutually exclusive pair

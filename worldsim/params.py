@@ -4,13 +4,45 @@ replayed log plays, and the process's own timing."""
 
 from __future__ import annotations
 
+import argparse
+import math
 from dataclasses import dataclass
 
-from protocol.params import Params, at_least, nested, positive
+from protocol.params import Params, at_least, nested, positive, require
+from protocol.schema import robot_id
 from worldsim.carmen import CarmenParams
 from worldsim.physics import PhysicsParams
 from worldsim.radio import LinkParams
 from worldsim.sensors import LaserParams, OdometryParams, PeerParams
+
+
+def cut_problem(cut) -> str | None:
+    """What is wrong with a chaos cut (robot a, robot b, from s, until s), or None."""
+    a, b, from_s, until_s = cut
+    try:
+        robot_id(a, "cut robot A")
+        robot_id(b, "cut robot B")
+    except ValueError as err:
+        return str(err)
+    if not (0.0 <= from_s < until_s and math.isfinite(from_s)):
+        return f"need 0 <= FROM < UNTIL seconds, got {from_s:g} and {until_s:g}"
+    return None
+
+
+def link_cut(text: str) -> tuple[str, str, float, float]:
+    """``A:B:FROM:UNTIL`` (the ``--cut`` flag): robots A and B lose their radio from FROM to
+    UNTIL sim seconds."""
+    parts = text.split(":")
+    if len(parts) != 4:
+        raise argparse.ArgumentTypeError(f"expected A:B:FROM:UNTIL, got {text!r}")
+    try:
+        cut = (parts[0], parts[1], float(parts[2]), float(parts[3]))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"FROM and UNTIL must be seconds, got {text!r}") from None
+    problem = cut_problem(cut)
+    if problem is not None:
+        raise argparse.ArgumentTypeError(f"{problem} ({text!r})")
+    return cut
 
 
 @dataclass(frozen=True)
@@ -45,3 +77,8 @@ class WorldParams(Params):
     cuts: tuple[tuple[str, str, float, float], ...] = ()
     replay: ReplayParams = nested(ReplayParams)
     process: ProcessParams = nested(ProcessParams)
+
+    def check(self):
+        for cut in self.cuts:
+            problem = cut_problem(cut)
+            require(problem is None, f"cuts: {problem}")

@@ -18,7 +18,6 @@ in the loop on the main thread.
 from __future__ import annotations
 
 import argparse
-import math
 import signal
 import sys
 import threading
@@ -28,15 +27,14 @@ import numpy as np
 import zenoh
 
 from protocol import codec
-from protocol.argtypes import link_cut
 from protocol.flags import Flag, add_flags, add_params_argument, with_flags
 from protocol.keys import Keys
 from protocol.messages import Stop, VelocityCommand
-from protocol.net import add_endpoint_arguments, liveliness_change, locators, open_session
+from protocol.net import DEFAULT_LISTEN, add_endpoint_arguments, liveliness_change, locators, open_session
 from protocol.params import load_sections
-from protocol.run import RUN_FLAGS, RunParams
+from protocol.run import PACING_FLAGS, RUN_FLAGS, RunParams
 from worldsim.floorplan import FloorPlanError, load_world
-from worldsim.params import ProcessParams, WorldParams
+from worldsim.params import ProcessParams, WorldParams, link_cut
 from worldsim.replay import LogReplay, load_replay_log
 from worldsim.world import World
 
@@ -81,7 +79,6 @@ RUN_FLAGS_OF_WORLD = tuple(
         "--ready-timeout",
     )
 )
-PACING_FLAGS = (RUN_FLAGS["--speed"], RUN_FLAGS["--lockstep"])
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -283,9 +280,8 @@ def in_flight(commands: list[VelocityCommand], tick: int, robot_ids) -> dict[str
 
 
 def _tick_loop(world: World, inputs: Inputs, outlets: Outlets, run: RunParams, timing: ProcessParams) -> None:
-    """Step the world until stopped: at the end of a log, at ``run.max_sim_time_s`` (a
-    simulation), paced by ``run.lockstep`` or ``run.speed``."""
-    max_sim_time_s = math.inf if run.replay.log else run.max_sim_time_s
+    """Step the world until stopped: at the end of a log or at ``run.max_sim_time_s``, paced
+    by ``run.lockstep`` or ``run.speed``."""
     next_tick = time.monotonic()
     commands: dict = {}
     while not inputs.stop.is_set():
@@ -300,8 +296,8 @@ def _tick_loop(world: World, inputs: Inputs, outlets: Outlets, run: RunParams, t
                 _lockstep_wait(inputs, outlets, payloads, out.seq, timing)
             inputs.request_stop("end of the log")
             break
-        if out.stamp >= max_sim_time_s - 1e-9:
-            inputs.request_stop(f"sim time limit {max_sim_time_s:g} s")
+        if out.stamp >= run.max_sim_time_s - 1e-9:
+            inputs.request_stop(f"sim time limit {run.max_sim_time_s:g} s")
             break
         if run.lockstep:
             _lockstep_wait(inputs, outlets, payloads, out.seq, timing)
@@ -358,7 +354,7 @@ def run(args) -> int:
             plan = load_world(run_params.world)
             world = World(plan, robot_ids, params, rng)
             name = plan.name
-        session = open_session(listen=args.listen or ["tcp/127.0.0.1:0"], connect=args.connect)
+        session = open_session(listen=args.listen or DEFAULT_LISTEN, connect=args.connect)
     except (FloorPlanError, ValueError) as e:  # ParamsError and CarmenError too
         print(f"clusterslam world: error: {e}", file=sys.stderr)
         return 2

@@ -54,7 +54,7 @@ from protocol.messages import (
     Trajectory,
     VelocityCommand,
 )
-from protocol.net import add_endpoint_arguments, open_session
+from protocol.net import DEFAULT_LISTEN, add_endpoint_arguments, open_session
 from protocol.params import load_sections
 from protocol.run import RUN_FLAGS, RunParams, robot_seed
 from protocol.schema import ProtocolError
@@ -90,9 +90,29 @@ AGENT_FLAGS = {
         ),
     )
 }
-# the run's own flags an agent takes (its seed derives from the run's and its id) and its pacing
-RUN_FLAGS_OF_AGENT = tuple(RUN_FLAGS[name] for name in ("--seed", "--map-every"))
-PACING_FLAGS = (RUN_FLAGS["--speed"], RUN_FLAGS["--lockstep"])
+# the run's flags an agent takes, said as they concern an agent
+RUN_FLAGS_OF_AGENT = (
+    Flag("--seed", "run.seed", "the run's seed: robot rN draws from seed * 1000 + N", metavar="S"),
+    RUN_FLAGS["--map-every"],
+)
+PACING_FLAGS = (
+    Flag(
+        "--speed",
+        "run.speed",
+        "the world runs X times real time: wait briefly for a tick's peer detections "
+        "and radio frames (node.peer_wait_s), run merge jobs on a worker thread",
+        metavar="X",
+        also=(("run.lockstep", False),),
+        show_default=False,
+    ),
+    Flag(
+        "--lockstep",
+        "run.lockstep",
+        "the world runs in lockstep: wait for each tick's peer detections and "
+        "radio frames as long as it takes (node.lockstep_wait_s), so a seed gives the same run",
+        const=True,
+    ),
+)
 
 
 class Inbox:
@@ -189,7 +209,7 @@ class AgentNode:
         self.params = params
         self.node_params = params.node
         self.state = robot_init()
-        self.map_every_s = run.snapshot_interval_s
+        self.map_every_s = run.map_every_s
         self.tick_wait_s = params.node.lockstep_wait_s if run.lockstep else params.node.peer_wait_s
         self.inbox = Inbox()
         self.stopping = False
@@ -468,7 +488,7 @@ def run(args) -> int:
         if args.params is not None:
             sections = load_sections(args.params, sections)
         sections = with_flags(sections, args, (*AGENT_FLAGS.values(), *RUN_FLAGS_OF_AGENT, *PACING_FLAGS))
-        session = open_session(listen=args.listen or ["tcp/127.0.0.1:0"], connect=args.connect)
+        session = open_session(listen=args.listen or DEFAULT_LISTEN, connect=args.connect)
     except ValueError as e:  # ParamsError too
         print(f"clusterslam agent: error: {e}", file=sys.stderr)
         return 2

@@ -49,14 +49,13 @@ from scipy.ndimage import distance_transform_edt
 from agent.core.align import STRATEGIES
 from agent.core.align.global_search import PSEUDO_OCCUPANCY_VERDICT, GlobalSearchParams
 from orchestrator.bench import merge_replays
-from orchestrator.bench import slam_accuracy as bench_accuracy
 from orchestrator.bench.command import Bench
+from orchestrator.bench.datasets import LOGS
 from orchestrator.bench.params import BenchParams, MergePairsParams
 from orchestrator.outputs import write_json
 from orchestrator.params import FleetParams, write_bench_params
 from protocol.flags import Flag
 from protocol.grid import GridGeometry
-from protocol.run import RUN_FLAGS
 from protocol.se2 import transform_points, wrap
 
 OCCUPIED_BELOW = 64  # a pixel darker than this is occupied
@@ -477,7 +476,7 @@ def main(args, fleet: FleetParams, params: BenchParams) -> int:
         return 2
     table = markdown(report)
     logs = Path(params.slam_accuracy.data)
-    if all((logs / s.log).is_file() for s in bench_accuracy.LOGS if s.name in merge_replays.REPLAYED):
+    if all((logs / s.log).is_file() for s in LOGS if s.name in merge_replays.REPLAYED):
         out = args.out or Path("runs") / f"bench-merge-pairs-{time.strftime('%Y%m%d-%H%M%S')}"
         names = [n for n in report["strategies"] if report["strategies"][n]["applicable"]]
         report["replays"] = merge_replays.run_merge_replays(fleet, logs, out, names, sys.stderr)
@@ -508,7 +507,13 @@ BENCH = Bench(
             metavar="NAME",
             many=True,
         ),
-        RUN_FLAGS["--seed"],
+        Flag(
+            "--seed",
+            "run.seed",
+            "seed of the replayed pairs' runs and merges (the Halmstad pairs draw from "
+            "bench.merge_pairs.pairs.seed)",
+            metavar="S",
+        ),
     ),
     main=main,
 )

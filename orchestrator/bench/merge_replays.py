@@ -23,7 +23,8 @@ import numpy as np
 from PIL import Image
 
 from agent.core.align import STRATEGIES
-from orchestrator.bench.slam_accuracy import LOGS, LogSpec, replay_params
+from orchestrator.bench.datasets import LOGS, LogSpec
+from orchestrator.bench.slam_accuracy import replay_params
 from orchestrator.params import FleetParams
 from orchestrator.run import run_fleet
 from orchestrator.scoring.merges import is_false_merge

@@ -7,6 +7,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from agent.core.align import STRATEGIES
+from orchestrator.bench.datasets import LOGS
 from orchestrator.scoring.reference_check import ReferenceCheckParams
 from orchestrator.scoring.scan_check import ScanCheckParams
 from protocol.params import Params, at_least, nested, non_negative, positive, require
@@ -40,12 +42,25 @@ class MergePairsParams(Params):
         require(self.outlier_factor > 1.0, "need outlier_factor > 1")
 
 
+def _require_known(field: str, names: tuple, known: tuple, what: str) -> None:
+    require(len(names) > 0, f"{field}: name at least one {what}")
+    unknown = [n for n in names if n not in known]
+    require(
+        not unknown, f"{field}: no {what} named {unknown[0]!r}; known: {', '.join(known)}" if unknown else ""
+    )
+
+
 @dataclass(frozen=True)
 class SlamBenchParams(Params):
     scans: int = at_least(600, 1)  # recorded scans the SLAM step is timed on
     repeats: int = at_least(3, 1)  # timed passes over them (the fastest counts)
     world_sim_s: float = positive(20.0)  # sim seconds the world benchmark runs per fleet size
     fleet_sizes: tuple[int, ...] = (2, 8, 16)  # fleet sizes the world benchmark runs
+
+    def check(self):
+        require(
+            self.fleet_sizes and min(self.fleet_sizes) >= 1, "fleet_sizes: at least one fleet of 1 or more"
+        )
 
 
 @dataclass(frozen=True)
@@ -55,22 +70,28 @@ class ThesisBenchParams(Params):
 
 @dataclass(frozen=True)
 class AlphaBenchParams(Params):
-    runs: int = at_least(3, 1)  # seeds per alpha (3, as the thesis's Table 5.1)
+    runs: int = at_least(5, 1)  # seeds per alpha (the thesis's Table 5.1 ran 3)
 
 
 @dataclass(frozen=True)
 class SlamAccuracyBenchParams(Params):
     data: str = str(DATASETS)  # a folder laid out like ../shared/datasets
-    logs: tuple[str, ...] = ("mit-csail", "intel", "fr-campus")
+    logs: tuple[str, ...] = tuple(spec.name for spec in LOGS)  # which of them
     scan_check: ScanCheckParams = nested(ScanCheckParams)
     reference_check: ReferenceCheckParams = nested(ReferenceCheckParams)
+
+    def check(self):
+        _require_known("logs", self.logs, tuple(spec.name for spec in LOGS), "log")
 
 
 @dataclass(frozen=True)
 class MergePairsBenchParams(Params):
     data: str = str(DATASETS / "map-merging" / "halmstad-robot-maps")  # maps in the Halmstad layout
-    strategies: tuple[str, ...] = ("basic", "clustered", "global")  # the merge strategies tried
+    strategies: tuple[str, ...] = tuple(STRATEGIES)  # the merge strategies tried
     pairs: MergePairsParams = nested(MergePairsParams)
+
+    def check(self):
+        _require_known("strategies", self.strategies, tuple(STRATEGIES), "strategy")
 
 
 @dataclass(frozen=True)

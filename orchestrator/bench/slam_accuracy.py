@@ -34,61 +34,39 @@ import io
 import json
 import sys
 import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from orchestrator.bench.command import Bench
+from orchestrator.bench.datasets import LOGS, LogSpec
 from orchestrator.bench.params import BenchParams, SlamAccuracyBenchParams
 from orchestrator.outputs import read_tum, write_json
-from orchestrator.params import FleetParams, write_bench_params
+from orchestrator.params import REPLAY_DEFAULTS, FleetParams, write_bench_params
 from orchestrator.run import run_fleet
 from orchestrator.scoring.reference_check import reference_corrections, rematched_poses
 from orchestrator.scoring.relations import relation_errors, relations_from_reference
 from orchestrator.scoring.scan_check import SCAN_FIGURES, scan_check
 from protocol.flags import Flag
+from protocol.params import overlaid
 from protocol.run import RUN_FLAGS
 from worldsim.replay import load_replay_log
 
 PUBLISHED_M = {"mit-csail": 0.0319, "intel": 0.0229}  # Cartographer, Hess et al. 2016
 
 
-@dataclass(frozen=True)
-class LogSpec:
-    name: str
-    log: str  # path inside the data folder
-    reference: str | None  # a corrected log of the same run, or None
-    poses_are_reference: bool  # the log is corrected: odometry is synthesized
-    goal_m: float  # the issue's goal for the mean translational error, m
-
-    def reference_path(self, data: Path) -> str | None:
-        """The corrected log's path in the data folder ``data``, or None."""
-        return str(data / self.reference) if self.reference else None
-
-
-LOGS = (
-    LogSpec("mit-csail", "mit-csail/mit-csail.clf", "mit-csail/csail-corrected.log.gz", False, 0.03),
-    LogSpec("intel", "intel/intel-corrected.log.gz", None, True, 0.05),
-    LogSpec("fr-campus", "fr-campus/freiburg-campus-corrected.log.gz", None, True, 0.05),
-)
-
-
 def replay_params(base: FleetParams, spec: LogSpec, data: Path, robots: int) -> FleetParams:
-    """``base`` replaying ``spec``'s log from ``data`` as ``robots`` robots: lockstep, no
-    merging, the robots driven by the log."""
+    """``base`` replaying ``spec``'s log from ``data`` as ``robots`` robots, as ``clusterslam
+    replay`` does (lockstep, the whole log, no merging, the robots driven by the log)."""
+    base = overlaid(base, REPLAY_DEFAULTS)
     source = replace(
         base.run.replay,
         log=str(data / spec.log),
         reference=spec.reference_path(data) or "",
         poses_are_reference=spec.poses_are_reference,
     )
-    agent = replace(
-        base.agent,
-        meeting=replace(base.agent.meeting, mode="single"),
-        robot=replace(base.agent.robot, drive=False),
-    )
-    return replace(base, run=replace(base.run, robots=robots, lockstep=True, replay=source), agent=agent)
+    return replace(base, run=replace(base.run, robots=robots, replay=source))
 
 
 def run_log(base: FleetParams, spec: LogSpec, data: Path, out: Path) -> dict:
@@ -197,14 +175,6 @@ def _fmt(x, digits=3):
 def main(args, fleet: FleetParams, params: BenchParams) -> int:
     bench = params.slam_accuracy
     data = Path(bench.data)
-    names = [s.name for s in LOGS]
-    unknown = [n for n in bench.logs if n not in names]
-    if unknown:
-        print(
-            f"clusterslam bench slam-accuracy: error: no log named {unknown[0]!r}; known: {', '.join(names)}",
-            file=sys.stderr,
-        )
-        return 2
     specs = [s for s in LOGS if s.name in bench.logs]
     missing = [str(data / s.log) for s in specs if not (data / s.log).is_file()]
     if missing:

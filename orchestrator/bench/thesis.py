@@ -25,7 +25,7 @@ from orchestrator.params import FleetParams, write_bench_params
 from orchestrator.run import run_fleet
 from orchestrator.scoring.trajectory import time_to_fraction
 from protocol.flags import Flag
-from protocol.run import RUN_FLAGS
+from protocol.run import RUN_FLAGS, LogSource
 from worldsim.floorplan import load_world
 
 AREAS = ("area1", "area2")
@@ -61,7 +61,7 @@ def _one_run(base: FleetParams, world: str, robots: int, mode: str, seed: int, o
         meeting = replace(meeting, clustered=replace(meeting.clustered, alpha=alpha))
     params = replace(
         base,
-        run=replace(base.run, world=world, robots=robots, seed=seed, lockstep=True),
+        run=replace(base.run, world=world, robots=robots, seed=seed, lockstep=True, replay=LogSource()),
         agent=replace(base.agent, meeting=meeting),
     )
     code = run_fleet(params, out, progress=io.StringIO(), summary_out=io.StringIO())

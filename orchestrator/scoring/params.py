@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from orchestrator.scoring.relations import LookupParams, RelationParams
-from protocol.params import Params, at_least, nested, positive
+from protocol.params import Params, at_least, nested, positive, require
 
 
 @dataclass(frozen=True)
@@ -18,3 +18,9 @@ class ScoringParams(Params):
     min_placement_poses: int = at_least(10, 3)  # reference poses a replayed map's placement is fitted to
     relations: RelationParams = nested(RelationParams)  # relations built from a log's reference
     lookup: LookupParams = nested(LookupParams)  # estimated poses looked up at relation times
+
+    def check(self):
+        require(
+            len(self.coverage_targets) > 0 and all(0.0 < c <= 1.0 for c in self.coverage_targets),
+            "coverage_targets: one or more fractions in (0, 1]",
+        )

@@ -110,3 +110,34 @@ def test_a_bad_params_file_is_one_line_and_exit_2(tmp_path, text, needle, comman
         assert proc.returncode == 2 and len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
         assert needle in lines[0], lines[0]
     assert not out.exists()
+
+
+def test_a_replay_repeats_from_its_folder_and_never_drives(first_run, tmp_path):
+    from tests.harness.simlog import record_log
+
+    log = tmp_path / "sim.log"
+    record_log(log, 120)
+    replay = tmp_path / "replay"
+    proc = _cli("replay", str(log), "--poses-are-reference", "--robots", "2", "--out", str(replay))
+    assert proc.returncode == 0, proc.stderr
+    again = tmp_path / "again"
+    proc = _cli("replay", "--params", str(replay / "params.toml"), "--out", str(again))  # no LOG: the file's
+    assert proc.returncode == 0, proc.stderr
+    for name in ("r1.tum", "r2.tum"):
+        assert (again / "trajectories" / name).read_bytes() == (replay / "trajectories" / name).read_bytes()
+    # a run's params (driving robots) given to a replay: the log still drives
+    driven = tmp_path / "driven"
+    proc = _cli(
+        "replay",
+        str(log),
+        "--params",
+        str(first_run / "params.toml"),
+        "--poses-are-reference",
+        "--out",
+        str(driven),
+    )
+    assert proc.returncode == 0, proc.stderr
+    rep = json.loads((driven / "report.json").read_text())
+    assert rep["params"]["agent"]["robot"]["drive"] is False
+    assert {p["final_state"] for p in rep["per_robot"].values()} == {"driven"}
+    assert rep["stop_reason"] == "end of the log"

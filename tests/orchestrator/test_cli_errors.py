@@ -32,6 +32,8 @@ def _one_line_error(proc, *needles):
         (["run", "--frobnicate"], ["--frobnicate"]),
         (["bench", "nothing"], ["nothing"]),
         (["bench", "slam-accuracy", "--logs", "atlantis"], ["atlantis", "mit-csail"]),
+        (["bench", "merge-pairs", "--strategies", "magic"], ["magic", "global"]),
+        (["run", "--cut", "r1:r2:9:3"], ["--cut", "FROM < UNTIL"]),
         (["fly"], ["fly"]),
     ],
 )
@@ -78,6 +80,7 @@ def test_help_lists_every_subcommand():
         ),
         ("slam", ["--scans", "--world-sim-s", "--seed"], ["--data", "--runs", "--logs", "--max-sim-time"]),
         ("thesis", ["--runs", "--max-sim-time"], ["--scans", "--data", "--logs"]),
+        ("alpha", ["--runs", "--max-sim-time"], ["--scans", "--data", "--logs", "--strategies"]),
         ("slam-accuracy", ["--data", "--logs", "--seed"], ["--scans", "--runs", "--strategies"]),
     ],
 )

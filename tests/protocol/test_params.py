@@ -12,9 +12,9 @@ from protocol.params import (
     ParamsError,
     as_dict,
     at_least,
-    choices_of,
-    default_of,
+    field_info,
     fraction,
+    load_sections,
     nested,
     non_negative,
     one_of,
@@ -22,7 +22,6 @@ from protocol.params import (
     positive,
     read_params_file,
     require,
-    section_of,
     within,
     write_params_file,
 )
@@ -49,6 +48,7 @@ class Outer(Params):
     hi_s: float = positive(2.0)
     enabled: bool = True
     steps: tuple[int, ...] = (4, 2)
+    offsets: tuple[float, ...] = ()  # no bound declared
     name: str | None = None
     inner: Inner = nested(Inner)
     levels: tuple[Level, ...] = field(default_factory=lambda: (Level(), Level(0.2, 8)))
@@ -92,8 +92,7 @@ def test_a_table_overlays_nested_fields_and_writes_back_to_the_same_tree(tmp_pat
             write_params_file(path, {"agent": as_dict(tree)})
         else:
             path.write_text(json.dumps({"agent": as_dict(tree)}))
-        assert overlaid(Outer(), section_of(path, "agent")) == tree
-        assert section_of(path, "world") == {}
+        assert load_sections(path, {"agent": Outer(), "world": Inner()}) == {"agent": tree, "world": Inner()}
     assert as_dict(Outer())["inner"] == {"rate_hz": 10.0, "reach_m": math.inf}
     assert "name" not in as_dict(Outer())  # None is left out, and reads back as the default
 
@@ -127,8 +126,35 @@ def test_file_errors_are_one_line_naming_the_dotted_path(tmp_path):
         read_params_file(yaml)
 
 
-def test_defaults_and_choices_are_read_from_the_dataclass():
-    assert default_of(Outer, "count") == 3 and default_of(Outer, "inner") == Inner()
-    assert choices_of(Outer, "mode") == ("fast", "slow")
+def test_field_info_tells_a_field_s_type_bound_and_value():
+    info = field_info({"agent": Outer()}, "agent.mode")
+    assert info.type is str and info.bound.choices == ("fast", "slow") and info.value == "fast"
+    assert field_info(Outer(), "inner.rate_hz").value == 10.0
+    assert field_info({"agent": Outer()}, "agent.name").type is str  # inside X | None
     with pytest.raises(KeyError):
-        default_of(Outer, "nope")
+        field_info(Outer(), "nope")
+
+
+def test_nan_never_passes_not_even_where_no_bound_is_declared(tmp_path):
+    with pytest.raises(ParamsError, match="Outer.share must be a number, not NaN"):
+        Outer(share=math.nan)
+    with pytest.raises(ParamsError, match="Outer.offsets must be a number, not NaN"):
+        Outer(offsets=(1.0, math.nan))
+    assert Outer(offsets=(1.0, math.inf)).offsets[1] == math.inf  # no bound: infinity is allowed
+    with pytest.raises(ParamsError, match="Inner.reach_m must be a number, not NaN"):
+        Inner(reach_m=math.nan)
+    path = tmp_path / "nan.json"
+    path.write_text('{"agent": {"hi_s": NaN}}')
+    with pytest.raises(ParamsError, match="hi_s must be a number, not NaN"):
+        load_sections(path, {"agent": Outer()})
+
+
+def test_a_file_that_is_not_text_or_a_number_too_large_is_one_line(tmp_path):
+    binary = tmp_path / "p.toml"
+    binary.write_bytes(b"\xff\xfe[agent]\n")
+    with pytest.raises(ParamsError, match="p.toml: not a text file"):
+        read_params_file(binary)
+    huge = tmp_path / "p.json"
+    huge.write_text('{"agent": {"hi_s": ' + "9" * 400 + "}}")
+    with pytest.raises(ParamsError, match="agent.hi_s: 9+ is too large for a number"):
+        load_sections(huge, {"agent": Outer()})

@@ -15,7 +15,7 @@ from agent.core.slam.pose_graph import GraphParams
 from agent.core.slam.render import painted
 from agent.core.slam.step import SlamParams, finished, slam_step
 from agent.core.slam.submaps import SubmapParams, submap_correction
-from protocol.params import ParamsError, as_dict, overlaid, section_of, write_params_file
+from protocol.params import ParamsError, as_dict, load_sections, overlaid, write_params_file
 from protocol.se2 import between, compose, wrap
 from worldsim.lidar import cast_rays
 
@@ -424,7 +424,7 @@ def test_bad_input_is_named(ranges, angles, range_max, odom, needle):
 def test_the_slam_params_tree_goes_through_a_params_file_and_names_a_bad_nested_field(tmp_path):
     path = tmp_path / "params.toml"
     write_params_file(path, {"agent": as_dict(SlamParams())})
-    assert overlaid(SlamParams(), section_of(path, "agent")) == SlamParams()
+    assert load_sections(path, {"agent": SlamParams()})["agent"] == SlamParams()
     tuned = overlaid(SlamParams(), {"loop": {"search": {"levels": 5}}, "max_pending_draws": 2})
     assert tuned.loop.search.levels == 5 and tuned.max_pending_draws == 2
     assert tuned.loop.search.window_xy_m == SlamParams().loop.search.window_xy_m  # the rest stays

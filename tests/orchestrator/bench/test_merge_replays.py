@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
+from orchestrator.bench.datasets import LogSpec
 from orchestrator.bench.merge_replays import error_at, read_ros_map, replay_pair
-from orchestrator.bench.slam_accuracy import LogSpec
 from orchestrator.outputs import write_ros_map
 from orchestrator.params import FleetParams
 from protocol.grid import GridGeometry

@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from orchestrator.bench.datasets import LogSpec
 from orchestrator.bench.params import BenchParams
-from orchestrator.bench.slam_accuracy import LogSpec, reference_figures
+from orchestrator.bench.slam_accuracy import reference_figures
 from orchestrator.params import FleetParams
 from orchestrator.scoring.reference_check import ReferenceCheckParams, reference_corrections, rematched_poses
 from orchestrator.scoring.relations import relation_errors, relations_from_reference
