@@ -31,7 +31,7 @@ from agent.core.meeting.cluster import ClusterState, robot_order_key
 from agent.core.meeting.contacts import in_contact, seen_recently
 from agent.core.meeting.jobs import LOCALIZE, PROPOSE, VERIFY, Localization, new_job
 from agent.core.meeting.params import MeetingParams
-from agent.core.meeting.peer_localization import PeerScan
+from agent.core.meeting.peer_localization import PeerScan, Sighting
 from agent.core.meeting.step import Group, Step
 from agent.core.meeting.transfer import outbound_start
 from agent.core.meeting.wire import state_to_wire
@@ -291,15 +291,14 @@ def _localization(step: Step, peer: str, bundle: ExchangeBundle | ScanProbe) -> 
                 for scan in bundle.scans
             )
             seen = bundle.scans[nearest]
-            return Localization(
+            sighting = Sighting(
                 T_a_A=record.T_a_A,
                 range_m=record.range_m,
                 bearing_rad=record.bearing,
                 observer_bearing_rad=seen.sighted_bearing if seen.sighted else None,
-                sighting_index=nearest,
-                peer_scans=scans,
-                T_b_B=tuple(bundle.scans[-1].pose),
+                index=nearest,
             )
+            return Localization(sighting=sighting, peer_scans=scans, T_b_B=tuple(bundle.scans[-1].pose))
     return None
 
 

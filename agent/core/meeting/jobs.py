@@ -32,7 +32,7 @@ import numpy as np
 from agent.core.align.strategies import STRATEGIES, MeetingPrior, MergeDecision
 from agent.core.meeting.cluster import MergeEvidence as EdgeEvidence
 from agent.core.meeting.params import MeetingParams
-from agent.core.meeting.peer_localization import PeerFix, localize_peer, meeting_prior
+from agent.core.meeting.peer_localization import PeerFix, Sighting, localize_peer, meeting_prior
 from agent.core.meeting.step import Group, Step
 from agent.core.slam.mapping import LogOddsGrid
 from agent.core.slam.matching.scan_matcher import LikelihoodField
@@ -44,16 +44,10 @@ PROPOSE, LOCALIZE, VERIFY = "propose", "localize", "verify"
 
 @dataclass(frozen=True)
 class Localization:
-    """My sighting of the peer at the time of ``peer_scans[sighting_index]``: my pose
-    ``T_a_A`` then (my map frame), range (m) and bearing (rad, my robot frame); the bearing
-    at which the peer saw me then (rad, its robot frame) or None; the peer's scans (oldest
-    first, poses in its map frame) and its pose ``T_b_B`` at the last of them."""
+    """What localizing a peer takes: my ``sighting`` of it, its scans (oldest first, poses in
+    its map frame) and its pose ``T_b_B`` at the last of them."""
 
-    T_a_A: tuple
-    range_m: float
-    bearing_rad: float
-    observer_bearing_rad: float | None
-    sighting_index: int
+    sighting: Sighting
     peer_scans: tuple  # agent.core.meeting.peer_localization.PeerScan
     T_b_B: tuple
 
@@ -166,16 +160,7 @@ def _strategy_params(strategy: str, params: MeetingParams):
 def _localize(job: MergeJob, params: MeetingParams, rng: np.random.Generator) -> PeerFix:
     localization = job.localization
     return localize_peer(
-        job.grid,
-        job.field,
-        localization.T_a_A,
-        localization.range_m,
-        localization.bearing_rad,
-        localization.peer_scans,
-        params.peerloc,
-        rng,
-        observer_bearing_rad=localization.observer_bearing_rad,
-        sighting_index=localization.sighting_index,
+        job.grid, job.field, localization.sighting, localization.peer_scans, params.peerloc, rng
     )
 
 

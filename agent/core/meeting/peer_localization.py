@@ -311,7 +311,7 @@ def _implied_heading(T_a_A: np.ndarray, xy_B: np.ndarray, observer_bearing: floa
     return wrap(to_me - observer_bearing)
 
 
-def _prior(sighting: _Sighting, params: PeerLocParams, rng: np.random.Generator) -> np.ndarray:
+def _prior(sighting: _Checked, params: PeerLocParams, rng: np.random.Generator) -> np.ndarray:
     """Particles [n, 3] of B's pose at the sighting's scan: its position from my pose plus the
     range and bearing, its heading uniform (stratified) or, when B saw me, around the heading
     that bearing implies."""
@@ -410,7 +410,21 @@ def _subsample(points: np.ndarray, count: int) -> np.ndarray:
 
 
 @dataclass(frozen=True, eq=False)
-class _Sighting:
+class Sighting:
+    """My detector saw the peer B: my pose ``T_a_A`` (x m, y m, theta rad; my map frame)
+    then, B's range (m) and bearing (rad, my robot frame), the bearing at which B's detector
+    saw me then (rad, B's robot frame) or None, and ``index``: the scan of B's it belongs
+    to (into B's scans, oldest first; -1 the last)."""
+
+    T_a_A: tuple
+    range_m: float
+    bearing_rad: float
+    observer_bearing_rad: float | None = None
+    index: int = -1
+
+
+@dataclass(frozen=True, eq=False)
+class _Checked:
     """What ``localize_peer`` was given, checked: my pose ``T_a_A`` [3] at the sighting, its
     range (m) and bearing (rad, my robot frame), the bearing at which B saw me (rad, B's robot
     frame) or None, B's ``scans`` (oldest first), the ``index`` of the scan at the sighting
@@ -434,60 +448,46 @@ class _Sighting:
 def localize_peer(
     grid: LogOddsGrid,
     field: LikelihoodField,
-    T_a_A,
-    sighting_range_m: float,
-    sighting_bearing_rad: float,
+    sighting: Sighting,
     peer_scans: Sequence[PeerScan],
     params: PeerLocParams,
     rng: np.random.Generator,
-    *,
-    observer_bearing_rad: float | None = None,
-    sighting_index: int = -1,
 ) -> PeerFix:
-    """Localize the peer B in my map (frame a) from my sighting and B's scans.
-
-    ``grid`` and ``field`` (same geometry) are my map and its likelihood field; ``T_a_A`` my
-    pose at the sighting; ``sighting_range_m`` / ``sighting_bearing_rad`` where my detector
-    saw B (m, rad in my robot frame) at the time of ``peer_scans[sighting_index]``;
-    ``peer_scans`` B's recent scans, oldest first; ``observer_bearing_rad`` the bearing (rad,
-    B's robot frame) at which B's detector saw me at that time, if it did. Returns B's pose
-    at its last scan."""
+    """Localize the peer B in my map (frame a) from my ``sighting`` of it and B's recent
+    scans ``peer_scans`` (oldest first). ``grid`` and ``field`` (same geometry) are my map and
+    its likelihood field. Returns B's pose at its last scan."""
     if field.geometry != grid.geometry:
         raise ValueError("localize_peer: field and grid have different geometries")
-    sighting = _checked_sighting(
-        T_a_A,
-        sighting_range_m,
-        sighting_bearing_rad,
-        observer_bearing_rad,
-        peer_scans,
-        sighting_index,
-        params,
-    )
+    sighting = _checked(sighting, peer_scans, params)
     particles = _prior(sighting, params, rng)
     lookup, body_margin = _lookup_around(grid, field, sighting, particles, params)
     particles, log_w = _filtered(sighting, particles, lookup, body_margin, params, rng)
     return _fix(sighting, particles, log_w, lookup, field, params)
 
 
-def _checked_sighting(
-    T_a_A, range_m, bearing_rad, observer_bearing_rad, peer_scans, index, params: PeerLocParams
-) -> _Sighting:
-    """The inputs of ``localize_peer`` as a ``_Sighting``; a one-line ValueError naming the
-    first one that is bad."""
-    T_a_A = _check_pose("localize_peer: T_a_A", np.asarray(T_a_A, float))
+def _checked(sighting: Sighting, peer_scans, params: PeerLocParams) -> _Checked:
+    """The inputs of ``localize_peer``, checked; a one-line ValueError naming the first one
+    that is bad."""
+    range_m, bearing_rad, observer_bearing_rad = (
+        sighting.range_m,
+        sighting.bearing_rad,
+        sighting.observer_bearing_rad,
+    )
+    index = sighting.index
+    T_a_A = _check_pose("localize_peer: T_a_A", np.asarray(sighting.T_a_A, float))
     if not (math.isfinite(range_m) and range_m > 0.0):
-        raise ValueError(f"localize_peer: sighting_range_m must be finite and > 0, got {range_m}")
+        raise ValueError(f"localize_peer: the sighting's range_m must be finite and > 0, got {range_m}")
     if not math.isfinite(bearing_rad):
-        raise ValueError(f"localize_peer: sighting_bearing_rad must be finite, got {bearing_rad}")
+        raise ValueError(f"localize_peer: the sighting's bearing_rad must be finite, got {bearing_rad}")
     if observer_bearing_rad is not None and not math.isfinite(observer_bearing_rad):
         raise ValueError(f"localize_peer: observer_bearing_rad must be finite, got {observer_bearing_rad}")
     scans = tuple(peer_scans)
     if not scans or not all(isinstance(scan, PeerScan) for scan in scans):
         raise ValueError("localize_peer: peer_scans must be a non-empty sequence of PeerScan")
     if not -len(scans) <= index < len(scans):
-        raise ValueError(f"localize_peer: sighting_index {index} outside {len(scans)} scans")
+        raise ValueError(f"localize_peer: the sighting's index {index} is outside {len(scans)} scans")
     points = tuple(scan_points(s.ranges, s.angles, s.range_max, params.min_range_m) for s in scans)
-    return _Sighting(
+    return _Checked(
         T_a_A=T_a_A,
         range_m=range_m,
         bearing_rad=bearing_rad,
@@ -501,7 +501,7 @@ def _checked_sighting(
 def _lookup_around(
     grid: LogOddsGrid,
     field: LikelihoodField,
-    sighting: _Sighting,
+    sighting: _Checked,
     particles: np.ndarray,
     params: PeerLocParams,
 ) -> tuple[_MapLookup, float]:
@@ -519,7 +519,7 @@ def _lookup_around(
 
 
 def _filtered(
-    sighting: _Sighting,
+    sighting: _Checked,
     particles: np.ndarray,
     lookup: _MapLookup,
     body_margin: float,
@@ -581,7 +581,7 @@ def _weighed(
 
 
 def _fix(
-    sighting: _Sighting,
+    sighting: _Checked,
     particles: np.ndarray,
     log_w: np.ndarray,
     lookup: _MapLookup,
@@ -659,7 +659,7 @@ def _refined(
     return estimate, count, quality
 
 
-def _gate_sigmas(sighting: _Sighting, T_a_B: np.ndarray, params: PeerLocParams) -> float:
+def _gate_sigmas(sighting: _Checked, T_a_B: np.ndarray, params: PeerLocParams) -> float:
     """How many prior stds the pose ``T_a_B`` lies from the sighting: the largest of its
     range, bearing and (if B saw me) heading errors, each over its std."""
     T_a_A = sighting.T_a_A

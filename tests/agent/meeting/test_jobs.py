@@ -23,7 +23,7 @@ from agent.core.meeting.jobs import (
     run_merge_job,
 )
 from agent.core.meeting.params import MeetingParams
-from agent.core.meeting.peer_localization import PeerScan
+from agent.core.meeting.peer_localization import PeerScan, Sighting
 from protocol.grid import GridGeometry, occupancy_int8
 from tests.harness.room_fleet import error_from_truth, standing_robots, true_T
 
@@ -47,14 +47,15 @@ def localization(me="r1", peer="r2", extra_range_m=0.0) -> Localization:
     scan = theirs.scan
     angles = scan.angle_min + scan.angle_increment * np.arange(len(scan.ranges))
     peer_scan = PeerScan(scan.ranges, angles, scan.range_max, np.asarray(theirs.slam.pose, float))
-    return Localization(
+    sighting = Sighting(
         T_a_A=tuple(float(v) for v in mine.slam.pose),
         range_m=seen.range_m + extra_range_m,
         bearing_rad=seen.bearing,
         observer_bearing_rad=saw_me.bearing,
-        sighting_index=2,
-        peer_scans=(peer_scan,) * 3,
-        T_b_B=tuple(float(v) for v in theirs.slam.pose),
+        index=2,
+    )
+    return Localization(
+        sighting=sighting, peer_scans=(peer_scan,) * 3, T_b_B=tuple(float(v) for v in theirs.slam.pose)
     )
 
 

@@ -13,6 +13,7 @@ from agent.core.meeting.peer_localization import (
     MeetingPrior,
     PeerLocParams,
     PeerScan,
+    Sighting,
     localize_peer,
     meeting_prior,
 )
@@ -124,7 +125,9 @@ CASES = [
 def test_localizes_a_peer_converged_and_consistent(area1_map, A_world, B_world):
     grid, field = area1_map
     T_a_A, range_m, bearing, scans, _, T_a_B_true = meeting(AREA1, A_world, B_world, seed=3)
-    fix = localize_peer(grid, field, T_a_A, range_m, bearing, scans, PARAMS, np.random.default_rng(1))
+    fix = localize_peer(
+        grid, field, Sighting(T_a_A, range_m, bearing), scans, PARAMS, np.random.default_rng(1)
+    )
     error_m, error_deg = pose_error(T_a_B_true, fix.T_a_B)
     assert error_m < 0.1 and error_deg < 2.0, (error_m, error_deg)
     assert fix.converged and fix.consistent and fix.usable and fix.reason == "ok"
@@ -147,7 +150,9 @@ def test_localizes_a_peer_that_sees_me_close_up(area1_map):
         > 1e-9
     )
     assert on_me.mean() > 0.15
-    fix = localize_peer(grid, field, T_a_A, range_m, bearing, scans, PARAMS, np.random.default_rng(2))
+    fix = localize_peer(
+        grid, field, Sighting(T_a_A, range_m, bearing), scans, PARAMS, np.random.default_rng(2)
+    )
     error_m, error_deg = pose_error(T_a_B_true, fix.T_a_B)
     assert fix.usable and error_m < 0.03 and error_deg < 1.0, (fix.reason, error_m, error_deg)
     assert fix.quality > 0.95
@@ -159,17 +164,10 @@ def test_sighting_at_an_earlier_scan(area1_map):
     A_world, B_world = (12.0, 9.0, 0.5), (14.0, 10.0, 2.0)
     T_a_A, _, _, scans, _, T_a_B_true = meeting(AREA1, A_world, B_world, seed=4, v=0.5, w=0.3)
     delta = drive_to(B_world, len(scans), 0.5, 0.3)[0][:2] - np.array(A_world[:2])
-    fix = localize_peer(
-        grid,
-        field,
-        T_a_A,
-        math.hypot(*delta),
-        float(wrap(math.atan2(delta[1], delta[0]) - A_world[2])),
-        scans,
-        PARAMS,
-        np.random.default_rng(3),
-        sighting_index=0,
+    sighting = Sighting(
+        T_a_A, math.hypot(*delta), float(wrap(math.atan2(delta[1], delta[0]) - A_world[2])), index=0
     )
+    fix = localize_peer(grid, field, sighting, scans, PARAMS, np.random.default_rng(3))
     error_m, error_deg = pose_error(T_a_B_true, fix.T_a_B)
     assert fix.usable and error_m < 0.1 and error_deg < 2.0, (fix.reason, error_m, error_deg)
 
@@ -182,7 +180,9 @@ def test_scans_from_elsewhere_are_not_consistent(area1_map, really_at):
     T_a_A, range_m, bearing, scans, _, _ = meeting(
         AREA1, (12.0, 9.0, 0.5), (14.0, 10.0, 2.0), seed=6, scans_from=really_at
     )
-    fix = localize_peer(grid, field, T_a_A, range_m, bearing, scans, PARAMS, np.random.default_rng(4))
+    fix = localize_peer(
+        grid, field, Sighting(T_a_A, range_m, bearing), scans, PARAMS, np.random.default_rng(4)
+    )
     assert not fix.consistent and not fix.usable and fix.reason != "ok"
 
 
@@ -196,7 +196,9 @@ def test_peer_in_an_unmapped_part_of_my_map_is_not_consistent(area1_map):
     field = field_from_grid(cut, MatchParams())
     for B_world in [(16.5, 8.0, -0.5), (17.0, 12.0, 1.0)]:
         T_a_A, range_m, bearing, scans, _, _ = meeting(AREA1, (13.0, 9.0, 0.0), B_world, seed=7)
-        fix = localize_peer(cut, field, T_a_A, range_m, bearing, scans, PARAMS, np.random.default_rng(5))
+        fix = localize_peer(
+            cut, field, Sighting(T_a_A, range_m, bearing), scans, PARAMS, np.random.default_rng(5)
+        )
         assert not fix.consistent and "mapped space" in fix.reason
 
 
@@ -219,19 +221,18 @@ def test_symmetric_corridor_heading_is_ambiguous_unless_the_peer_saw_me(corridor
     T_a_A, range_m, bearing, scans, seen_by_B, T_a_B_true = meeting(
         walls, A_world, B_world, seed=8, w=0.0, T_world_map=np.zeros(3)
     )
-    fix = localize_peer(grid, field, T_a_A, range_m, bearing, scans, PARAMS, np.random.default_rng(6))
+    fix = localize_peer(
+        grid, field, Sighting(T_a_A, range_m, bearing), scans, PARAMS, np.random.default_rng(6)
+    )
     assert not fix.converged and not fix.usable and "heading std" in fix.reason
     assert math.sqrt(fix.cov[2, 2]) > math.radians(30.0)
     told = localize_peer(
         grid,
         field,
-        T_a_A,
-        range_m,
-        bearing,
+        Sighting(T_a_A, range_m, bearing, observer_bearing_rad=seen_by_B),
         scans,
         PARAMS,
         np.random.default_rng(6),
-        observer_bearing_rad=seen_by_B,
     )
     error_m, error_deg = pose_error(T_a_B_true, told.T_a_B)
     assert told.usable and error_deg < 2.0 and error_m < 0.25, (told.reason, error_m, error_deg)
@@ -241,7 +242,7 @@ def test_deterministic_for_a_seed(area1_map):
     grid, field = area1_map
     T_a_A, range_m, bearing, scans, _, _ = meeting(AREA1, *CASES[0], seed=9)
     runs = [
-        localize_peer(grid, field, T_a_A, range_m, bearing, scans, PARAMS, np.random.default_rng(s))
+        localize_peer(grid, field, Sighting(T_a_A, range_m, bearing), scans, PARAMS, np.random.default_rng(s))
         for s in (11, 11, 12)
     ]
     np.testing.assert_array_equal(runs[0].T_a_B, runs[1].T_a_B)
@@ -259,7 +260,9 @@ def test_meeting_prior_maps_peer_map_into_mine(area1_map):
     grid, field = area1_map
     A_world, B_world = CASES[1]
     T_a_A, range_m, bearing, scans, _, T_a_B_true = meeting(AREA1, A_world, B_world, seed=10)
-    fix = localize_peer(grid, field, T_a_A, range_m, bearing, scans, PARAMS, np.random.default_rng(7))
+    fix = localize_peer(
+        grid, field, Sighting(T_a_A, range_m, bearing), scans, PARAMS, np.random.default_rng(7)
+    )
     T_world_b = np.array([-4.0, 7.0, -2.1])  # B's map frame in the world
     T_b_B = compose(inverse(T_world_b), np.array(B_world))
     prior = meeting_prior(fix, T_b_B, PARAMS)
@@ -278,7 +281,9 @@ def test_meeting_prior_refuses_an_unusable_fix(corridor):
     T_a_A, range_m, bearing, scans, _, _ = meeting(
         walls, (0.0, 0.0, 0.0), (3.0, 0.0, 0.0), seed=8, w=0.0, T_world_map=np.zeros(3)
     )
-    fix = localize_peer(grid, field, T_a_A, range_m, bearing, scans, PARAMS, np.random.default_rng(6))
+    fix = localize_peer(
+        grid, field, Sighting(T_a_A, range_m, bearing), scans, PARAMS, np.random.default_rng(6)
+    )
     with pytest.raises(ValueError, match="not usable"):
         meeting_prior(fix, np.zeros(3), PARAMS)
 
@@ -289,33 +294,26 @@ def test_bad_input_raises_one_line_value_errors(area1_map):
     rng = np.random.default_rng(0)
     other_field = field_from_grid(empty_grid(0.05, (0.0, 0.0), 1.0), MatchParams())
 
-    def call(**changes):
-        args = dict(
-            grid=grid,
-            field=field,
-            T_a_A=T_a_A,
-            sighting_range_m=range_m,
-            sighting_bearing_rad=bearing,
-            peer_scans=scans,
-            params=PARAMS,
-            rng=rng,
-        )
+    def call(sighting=None, **changes):
+        args = dict(grid=grid, field=field, peer_scans=scans, params=PARAMS, rng=rng)
         args.update(changes)
-        return localize_peer(**args)
+        seen = dict(T_a_A=T_a_A, range_m=range_m, bearing_rad=bearing)
+        seen.update(sighting or {})
+        return localize_peer(sighting=Sighting(**seen), **args)
 
-    usable = localize_peer(grid, field, T_a_A, range_m, bearing, scans, PARAMS, rng)
+    usable = localize_peer(grid, field, Sighting(T_a_A, range_m, bearing), scans, PARAMS, rng)
     assert usable.usable
     bad = [
-        lambda: call(T_a_A=[0.0, np.nan, 0.0]),
-        lambda: call(T_a_A=np.zeros((3, 3))),
-        lambda: call(sighting_range_m=-1.0),
-        lambda: call(sighting_range_m=math.inf),
-        lambda: call(sighting_bearing_rad=math.nan),
+        lambda: call({"T_a_A": [0.0, np.nan, 0.0]}),
+        lambda: call({"T_a_A": np.zeros((3, 3))}),
+        lambda: call({"range_m": -1.0}),
+        lambda: call({"range_m": math.inf}),
+        lambda: call({"bearing_rad": math.nan}),
         lambda: call(peer_scans=[]),
         lambda: call(peer_scans=[(1.0, 2.0)]),
         lambda: call(field=other_field),
-        lambda: call(sighting_index=2),
-        lambda: call(observer_bearing_rad=math.nan),
+        lambda: call({"index": 2}),
+        lambda: call({"observer_bearing_rad": math.nan}),
         lambda: PeerScan(np.ones(3), np.ones(4), 10.0, np.zeros(3)),
         lambda: PeerScan(np.ones(3), np.ones(3), 0.0, np.zeros(3)),
         lambda: PeerScan(np.ones(3), np.ones(3), 10.0, np.zeros(2)),
