@@ -28,8 +28,8 @@ from protocol.flags import Flag
 from protocol.run import RUN_FLAGS, LogSource
 from worldsim.floorplan import load_world
 
-AREAS = ("area1", "area2")
-MODES = ("single", "basic", "clustered")
+THESIS_AREAS = ("area1", "area2")  # the thesis's two buildings
+THESIS_MODES = ("single", "basic", "clustered")  # the merging modes the thesis compares
 THESIS = {  # thesis Figures 5.9 and 5.10
     "area1": {"single": (16.05, None), "basic": (13.56, 0.61), "clustered": (11.45, 0.84)},
     "area2": {"single": (34.31, None), "basic": (23.90, 0.71), "clustered": (21.36, 0.86)},
@@ -92,9 +92,9 @@ def _fmt(x, digits=2):
 
 
 def run_thesis(base: FleetParams, runs: int, out: Path, log=sys.stderr) -> dict:
-    results: dict = {a: {m: [] for m in MODES} for a in AREAS}
-    for area in AREAS:
-        for mode in MODES:
+    results: dict = {a: {m: [] for m in THESIS_MODES} for a in THESIS_AREAS}
+    for area in THESIS_AREAS:
+        for mode in THESIS_MODES:
             for k in range(runs):
                 seed = k + 1
                 if mode == "single":
@@ -156,7 +156,7 @@ def _median(xs):
 def markdown(results: dict, summary: dict) -> str:
     lines = []
     n = {"area1": ("5.2", "5.3", "5.4"), "area2": ("5.5", "5.6", "5.7")}
-    for area in AREAS:
+    for area in THESIS_AREAS:
         t_single, t_basic, t_clustered = n[area]
         lines += [
             f"### {area}: single robot mapping time (as thesis Table {t_single})",
@@ -192,8 +192,8 @@ def markdown(results: dict, summary: dict) -> str:
         "| area | mode | mapping time (min) | thesis | effectiveness | thesis | false merges |",
         "|---|---|---|---|---|---|---|",
     ]
-    for area in AREAS:
-        for mode in MODES:
+    for area in THESIS_AREAS:
+        for mode in THESIS_MODES:
             s = summary[area][mode]
             lines.append(
                 f"| {area} | {mode} | {_fmt(s['mapping_time_min'])} | {_fmt(s['thesis_mapping_time_min'])} | "
@@ -242,10 +242,10 @@ def main_thesis(args, fleet: FleetParams, bench: BenchParams) -> int:
         "collective mapping time (min): ours, then the thesis",
         {
             f"{a}": {
-                **{m: summary[a][m]["mapping_time_min"] for m in MODES},
-                **{f"th {m}": summary[a][m]["thesis_mapping_time_min"] for m in MODES},
+                **{m: summary[a][m]["mapping_time_min"] for m in THESIS_MODES},
+                **{f"th {m}": summary[a][m]["thesis_mapping_time_min"] for m in THESIS_MODES},
             }
-            for a in AREAS
+            for a in THESIS_AREAS
         },
     )
     bar_chart(
@@ -259,7 +259,7 @@ def main_thesis(args, fleet: FleetParams, bench: BenchParams) -> int:
                     for m in ("basic", "clustered")
                 },
             }
-            for a in AREAS
+            for a in THESIS_AREAS
         },
     )
     write_json(out / "report.json", {"bench": "thesis", "runs": runs, "summary": summary, "results": results})
