@@ -517,12 +517,8 @@ def closure_error(state: ClusterState, edge: MergeEdge) -> CycleError | None:
 
 
 def digest(state: ClusterState, cluster: Cluster) -> str:
-    """A short stable hash of a cluster's view: members, frame, the ids of its edges (which fix
-    its transforms exactly, with no float rounding) and its members' map versions."""
-    versions = dict(state.versions)
-    member_versions = [
-        [m, versions[m].version, versions[m].digest] if m in versions else [m] for m in cluster.members
-    ]
-    return _hash_hex(
-        ["cluster-v1", list(cluster.members), cluster.frame, list(cluster.edge_ids), member_versions]
-    )
+    """A short stable hash of a cluster's view: its members, frame and the ids of its edges
+    (which fix its transforms exactly, with no float rounding). Robots that hold the same
+    digest agree on the cluster; the members' map versions, which move at every map share,
+    are not part of the agreement."""
+    return _hash_hex(["cluster-v2", list(cluster.members), cluster.frame, list(cluster.edge_ids)])

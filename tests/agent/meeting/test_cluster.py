@@ -349,16 +349,17 @@ def test_closure_error_is_none_across_clusters():
     assert closure_error(state, true_edge(T_w, "r2", "r3")) is None
 
 
-def test_digest_covers_its_cluster_only():
+def test_digest_is_the_cluster_s_edges_and_members_only():
     T_w = true_frames(np.random.default_rng(5), ["r1", "r2", "r3", "r4", "r5"])
     base = ClusterState([true_edge(T_w, "r1", "r2")], {"r1": MapVersion(1, "a")})
     d = digest(base, cluster_of(base, "r1"))
     elsewhere = add_edge(note_map_version(base, "r4", 9, "x"), true_edge(T_w, "r3", "r4"))
     assert digest(elsewhere, cluster_of(elsewhere, "r2")) == d
     assert state_digest(elsewhere) != state_digest(base)
+    # members' map versions move at every map share: the agreement does not follow them
+    for shared in (note_map_version(base, "r2", 1, "b"), note_map_version(base, "r1", 2, "a")):
+        assert digest(shared, cluster_of(shared, "r1")) == d and state_digest(shared) != state_digest(base)
     for changed in (
-        note_map_version(base, "r2", 1, "b"),
-        note_map_version(base, "r1", 2, "a"),
         add_edge(base, true_edge(T_w, "r2", "r5")),
         add_edge(base, true_edge(T_w, "r1", "r2", stamp=3.0)),
     ):
