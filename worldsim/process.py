@@ -29,6 +29,7 @@ import zenoh
 from protocol import codec
 from protocol.flags import Flag, add_flags, add_params_argument, with_flags
 from protocol.keys import Keys
+from protocol.lifetime import ParentWatch
 from protocol.messages import Stop, VelocityCommand
 from protocol.net import DEFAULT_LISTEN, add_endpoint_arguments, liveliness_change, locators, open_session
 from protocol.params import load_sections
@@ -91,6 +92,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="also wait for the observer's liveliness token before the first tick",
     )
+    p.add_argument(
+        "--exit-with-parent",
+        action="store_true",
+        help="stop when the process that started this one dies (the orchestrator asks for it)",
+    )
     add_params_argument(p)
     roots = default_sections()
     add_flags(p, RUN_FLAGS_OF_WORLD, roots)
@@ -104,7 +110,8 @@ def default_sections() -> dict:
 
 
 def world_argv(run_id: str, connect: list[str], params_file, await_observer: bool = False) -> list[str]:
-    """The command line of the world of run ``run_id`` whose params are in ``params_file``."""
+    """The command line of the world of run ``run_id`` whose params are in ``params_file``;
+    it stops when the process that starts it dies."""
     return [
         "--run",
         run_id,
@@ -112,6 +119,7 @@ def world_argv(run_id: str, connect: list[str], params_file, await_observer: boo
         "--params",
         str(params_file),
         *(["--await-observer"] if await_observer else []),
+        "--exit-with-parent",
     ]
 
 
@@ -123,8 +131,9 @@ class Inputs:
     """What zenoh callbacks hand to the loop: latest command and highest answered tick per
     robot, the alive set, the stop flag. ``wake`` is set on every change."""
 
-    def __init__(self, robot_ids, logged_bad_messages: int):
+    def __init__(self, robot_ids, logged_bad_messages: int, parent: ParentWatch | None = None):
         self.robot_ids = set(robot_ids)
+        self.parent = parent  # stop when the process that started this one is gone
         self.logged_bad_messages = logged_bad_messages
         self.lock = threading.Lock()
         self.wake = threading.Event()
@@ -176,6 +185,11 @@ class Inputs:
                 self.alive.discard(name)
                 self.commands.pop(name, None)  # an agent that is gone stops its robot
         self.wake.set()
+
+    def check_parent(self) -> None:
+        """Stop if the process that started this world has died."""
+        if self.parent is not None and self.parent.gone():
+            self.request_stop("the process that started this world is gone")
 
     def request_stop(self, reason: str) -> None:
         if not self.stop.is_set():
@@ -235,6 +249,7 @@ class Outlets:
 def _wait_ready(inputs: Inputs, names, timeout_s: float, poll_s: float) -> bool:
     deadline = time.monotonic() + timeout_s
     while not inputs.stop.is_set():
+        inputs.check_parent()
         if not inputs.missing(names):
             return True
         left = deadline - time.monotonic()
@@ -250,6 +265,7 @@ def _lockstep_wait(inputs: Inputs, outlets: Outlets, payloads, seq: int, timing:
     last_publish = last_report = t0 = time.monotonic()
     while not inputs.stop.is_set():
         inputs.wake.clear()
+        inputs.check_parent()
         _, answered = inputs.snapshot()
         if answered and all(s >= seq for s in answered.values()):
             return
@@ -285,6 +301,7 @@ def _tick_loop(world: World, inputs: Inputs, outlets: Outlets, run: RunParams, t
     next_tick = time.monotonic()
     commands: dict = {}
     while not inputs.stop.is_set():
+        inputs.check_parent()
         with inputs.lock:
             sent = list(inputs.sent.values())
         before = world.sim_time
@@ -358,7 +375,8 @@ def run(args) -> int:
     except (FloorPlanError, ValueError) as e:  # ParamsError and CarmenError too
         print(f"clusterslam world: error: {e}", file=sys.stderr)
         return 2
-    inputs = Inputs(robot_ids, params.process.logged_bad_messages)
+    parent = ParentWatch().start() if args.exit_with_parent else None
+    inputs = Inputs(robot_ids, params.process.logged_bad_messages, parent)
     old_handlers = _install_signals(inputs)
     declared = []
     outlets = None

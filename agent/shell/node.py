@@ -42,6 +42,7 @@ from agent.shell.peer_radio import PeerRadio
 from protocol import codec
 from protocol.flags import Flag, add_flags, add_params_argument, with_flags
 from protocol.keys import Keys
+from protocol.lifetime import ParentWatch
 from protocol.messages import (
     MAX_TRAJECTORY,
     AgentStatus,
@@ -204,8 +205,18 @@ class AgentNode:
     """Robot ``robot``'s shell in run ``run`` (its params: seed, pacing, snapshot interval),
     with the agent params ``params``."""
 
-    def __init__(self, robot: str, keys: Keys, session, params: AgentParams, run: RunParams, log=sys.stderr):
+    def __init__(
+        self,
+        robot: str,
+        keys: Keys,
+        session,
+        params: AgentParams,
+        run: RunParams,
+        log=sys.stderr,
+        parent: ParentWatch | None = None,
+    ):
         self.robot, self.keys, self.session, self.log = robot, keys, session, log
+        self.parent = parent  # stop when the process that started this one is gone
         self.params = params
         self.node_params = params.node
         self.state = robot_init()
@@ -273,6 +284,9 @@ class AgentNode:
     def run(self, max_wall_s: float = math.inf) -> None:
         deadline = time.monotonic() + max_wall_s
         while not self.stopping and time.monotonic() < deadline:
+            if self.parent is not None and self.parent.gone():
+                print(f"agent {self.robot}: the process that started it is gone; stopping", file=self.log)
+                break
             got, queued = self.inbox.wait(0.05)
             self._answer_queries()
             self._file(queued)
@@ -455,6 +469,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--id", required=True, help="robot id (letters, digits, _ or -), e.g. r1")
     p.add_argument("--run", required=True, help="run id: the key prefix shared with the world")
     add_endpoint_arguments(p)
+    p.add_argument(
+        "--exit-with-parent",
+        action="store_true",
+        help="stop when the process that started this one dies (the orchestrator asks for it)",
+    )
     add_params_argument(p)
     roots = default_sections()
     add_flags(p, AGENT_FLAGS.values(), roots)
@@ -468,7 +487,8 @@ def default_sections() -> dict:
 
 
 def agent_argv(robot: str, run_id: str, connect: list[str], params_file) -> list[str]:
-    """The command line of agent ``robot`` in run ``run_id`` whose params are in ``params_file``."""
+    """The command line of agent ``robot`` in run ``run_id`` whose params are in ``params_file``;
+    it stops when the process that starts it dies."""
     return [
         "--id",
         robot,
@@ -477,6 +497,7 @@ def agent_argv(robot: str, run_id: str, connect: list[str], params_file) -> list
         *(a for ep in connect for a in ("--connect", ep)),
         "--params",
         str(params_file),
+        "--exit-with-parent",
     ]
 
 
@@ -494,7 +515,8 @@ def run(args) -> int:
         return 2
     node = None
     try:
-        node = AgentNode(args.id, keys, session, sections["agent"], sections["run"])
+        parent = ParentWatch().start() if args.exit_with_parent else None
+        node = AgentNode(args.id, keys, session, sections["agent"], sections["run"], parent=parent)
 
         def on_signal(signum, frame):
             node.stopping = True

@@ -1,4 +1,5 @@
-"""`clusterslam run` when things go wrong: Ctrl-C, a crashed agent; and lockstep determinism."""
+"""`clusterslam run` when things go wrong: Ctrl-C, a crashed agent, a killed orchestrator; and
+lockstep determinism."""
 
 import json
 import os
@@ -89,6 +90,41 @@ def test_a_killed_agent_is_named_and_everything_stops(tmp_path, procs):
     assert rep["exit_codes"]["r2"] == -9
     assert rep["exit_codes"]["world"] == 0 and rep["exit_codes"]["r1"] == 0
     assert len(rep["pids"]) == 3 and all(not pid_alive(pid) for pid in rep["pids"].values())
+
+
+def _children_of(pid: int) -> list[int]:
+    """The pids whose parent is ``pid``, read from /proc."""
+    kids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().split(")")[-1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            kids.append(int(stat.parent.name))
+    return kids
+
+
+def test_no_child_outlives_a_killed_orchestrator(tmp_path, procs):
+    out = tmp_path / "run"
+    p = procs.start(
+        *_run_cmd(out, "--speed", "1", "--max-sim-time", "600")[1:],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    assert _wait_for(lambda: _ready_agents(out) == 2, 60), "agents never became ready"
+    children = _children_of(p.pid)
+    assert len(children) == 3, children  # the world and two agents
+    try:
+        p.kill()  # kill -9: the orchestrator gets no chance to stop its children
+        p.wait(timeout=10)
+        assert _wait_for(lambda: not any(pid_alive(c) for c in children), 10), [
+            c for c in children if pid_alive(c)
+        ]
+    finally:
+        for c in children:  # processes this test's run started
+            if pid_alive(c):
+                os.kill(c, signal.SIGKILL)
 
 
 def test_lockstep_same_seed_same_run_merges_included(tmp_path):
