@@ -26,6 +26,9 @@ class NodeParams(Params):
     # a map this large is published every snapshot interval; a larger one proportionally less
     # often (a snapshot costs ~25 ns per cell)
     snapshot_cells: int = at_least(4_000_000, 1)
+    # stop once the world has been gone this long while no orchestrator is present (a run's
+    # orchestrator decides itself; inf: wait for a world forever)
+    world_lost_exit_s: float = positive(4.0)
 
 
 @dataclass(frozen=True)

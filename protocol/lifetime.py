@@ -1,10 +1,11 @@
-"""A child process's lifetime bound to its parent's, so that no child outlives the run that
-started it, however that run ends (``kill -9`` included).
+"""A process's lifetime bound to those it depends on, so that no child outlives the run
+that started it, however that run ends (``kill -9`` included).
 
 ``ParentWatch.start()`` asks the kernel to send SIGTERM when the parent dies (Linux
 ``PR_SET_PDEATHSIG``, through libc's ``prctl``) and remembers the parent's pid; ``gone()``
 says whether the parent has died since (the parent may die before the request, and other
-kernels have no such request: the shells poll it in their loops).
+kernels have no such request: the shells poll it in their loops). ``Lifeline`` follows a
+process on another host, by its liveliness token.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import ctypes.util
 import os
 import signal
 import sys
+import threading
 
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
@@ -32,3 +34,30 @@ class ParentWatch:
     def gone(self) -> bool:
         """Whether the parent this process started under has died (its parent is now another)."""
         return os.getppid() != self.parent_pid
+
+
+class Lifeline:
+    """A process this one depends on, seen through its liveliness token (``on_change`` from
+    the token's subscriber): ``lost`` once it has been gone ``limit_s`` after having been seen.
+    One never seen is not lost (it may not have started yet). Thread-safe; times in s of a
+    monotonic clock passed in."""
+
+    def __init__(self, name: str, limit_s: float):
+        self.name, self.limit_s = name, limit_s
+        self._lock = threading.Lock()
+        self._present = False
+        self._gone_since_s: float | None = None
+
+    def on_change(self, present: bool, now_s: float) -> None:
+        with self._lock:
+            self._present = present
+            self._gone_since_s = None if present else now_s
+
+    @property
+    def present(self) -> bool:
+        with self._lock:
+            return self._present
+
+    def lost(self, now_s: float) -> bool:
+        with self._lock:
+            return self._gone_since_s is not None and now_s - self._gone_since_s >= self.limit_s

@@ -62,6 +62,8 @@ class ProcessParams(Params):
     poll_s: float = positive(0.05)  # longest sleep between checks of the stop flag
     lag_report_s: float = positive(10.0)  # lockstep: log the agents waited for this often
     logged_bad_messages: int = at_least(5, 0)  # bad messages logged in full, then every 100th
+    # --await-observer: stop once the observer (the orchestrator) has been gone this long
+    observer_lost_exit_s: float = positive(4.0)
 
 
 @dataclass(frozen=True)

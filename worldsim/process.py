@@ -29,7 +29,7 @@ import zenoh
 from protocol import codec
 from protocol.flags import Flag, add_flags, add_params_argument, with_flags
 from protocol.keys import Keys
-from protocol.lifetime import ParentWatch
+from protocol.lifetime import Lifeline, ParentWatch
 from protocol.messages import Stop, VelocityCommand
 from protocol.net import DEFAULT_LISTEN, add_endpoint_arguments, liveliness_change, locators, open_session
 from protocol.params import load_sections
@@ -131,9 +131,16 @@ class Inputs:
     """What zenoh callbacks hand to the loop: latest command and highest answered tick per
     robot, the alive set, the stop flag. ``wake`` is set on every change."""
 
-    def __init__(self, robot_ids, logged_bad_messages: int, parent: ParentWatch | None = None):
+    def __init__(
+        self,
+        robot_ids,
+        logged_bad_messages: int,
+        parent: ParentWatch | None = None,
+        observer: Lifeline | None = None,
+    ):
         self.robot_ids = set(robot_ids)
         self.parent = parent  # stop when the process that started this one is gone
+        self.observer = observer  # or when the observer (the orchestrator) is
         self.logged_bad_messages = logged_bad_messages
         self.lock = threading.Lock()
         self.wake = threading.Event()
@@ -178,6 +185,8 @@ class Inputs:
 
     def on_alive(self, sample) -> None:
         name, present = liveliness_change(sample)
+        if self.observer is not None and name == "observer":
+            self.observer.on_change(present, time.monotonic())
         with self.lock:
             if present:
                 self.alive.add(name)
@@ -186,10 +195,12 @@ class Inputs:
                 self.commands.pop(name, None)  # an agent that is gone stops its robot
         self.wake.set()
 
-    def check_parent(self) -> None:
-        """Stop if the process that started this world has died."""
+    def check_lifelines(self) -> None:
+        """Stop if the process that started this world has died, or the observer is lost."""
         if self.parent is not None and self.parent.gone():
             self.request_stop("the process that started this world is gone")
+        if self.observer is not None and self.observer.lost(time.monotonic()):
+            self.request_stop(f"the observer has been gone {self.observer.limit_s:g} s")
 
     def request_stop(self, reason: str) -> None:
         if not self.stop.is_set():
@@ -249,7 +260,7 @@ class Outlets:
 def _wait_ready(inputs: Inputs, names, timeout_s: float, poll_s: float) -> bool:
     deadline = time.monotonic() + timeout_s
     while not inputs.stop.is_set():
-        inputs.check_parent()
+        inputs.check_lifelines()
         if not inputs.missing(names):
             return True
         left = deadline - time.monotonic()
@@ -265,7 +276,7 @@ def _lockstep_wait(inputs: Inputs, outlets: Outlets, payloads, seq: int, timing:
     last_publish = last_report = t0 = time.monotonic()
     while not inputs.stop.is_set():
         inputs.wake.clear()
-        inputs.check_parent()
+        inputs.check_lifelines()
         _, answered = inputs.snapshot()
         if answered and all(s >= seq for s in answered.values()):
             return
@@ -301,7 +312,7 @@ def _tick_loop(world: World, inputs: Inputs, outlets: Outlets, run: RunParams, t
     next_tick = time.monotonic()
     commands: dict = {}
     while not inputs.stop.is_set():
-        inputs.check_parent()
+        inputs.check_lifelines()
         with inputs.lock:
             sent = list(inputs.sent.values())
         before = world.sim_time
@@ -376,7 +387,8 @@ def run(args) -> int:
         print(f"clusterslam world: error: {e}", file=sys.stderr)
         return 2
     parent = ParentWatch().start() if args.exit_with_parent else None
-    inputs = Inputs(robot_ids, params.process.logged_bad_messages, parent)
+    observer = Lifeline("observer", params.process.observer_lost_exit_s) if args.await_observer else None
+    inputs = Inputs(robot_ids, params.process.logged_bad_messages, parent, observer)
     old_handlers = _install_signals(inputs)
     declared = []
     outlets = None

@@ -42,7 +42,7 @@ from agent.shell.peer_radio import PeerRadio
 from protocol import codec
 from protocol.flags import Flag, add_flags, add_params_argument, with_flags
 from protocol.keys import Keys
-from protocol.lifetime import ParentWatch
+from protocol.lifetime import Lifeline, ParentWatch
 from protocol.messages import (
     MAX_TRAJECTORY,
     AgentStatus,
@@ -55,7 +55,7 @@ from protocol.messages import (
     Trajectory,
     VelocityCommand,
 )
-from protocol.net import DEFAULT_LISTEN, add_endpoint_arguments, open_session
+from protocol.net import DEFAULT_LISTEN, add_endpoint_arguments, liveliness_change, open_session
 from protocol.params import load_sections
 from protocol.run import RUN_FLAGS, RunParams, robot_seed
 from protocol.schema import ProtocolError
@@ -269,6 +269,11 @@ class AgentNode:
                 log=log,
             )
         )
+        self.lifelines = {n: Lifeline(n, params.node.world_lost_exit_s) for n in ("world", "observer")}
+        for name in self.lifelines:
+            self._subs.append(
+                s.liveliness().declare_subscriber(keys.alive(name), self._on_alive, history=True)
+            )
         # Declared last: whoever sees this token can rely on the subscriptions above.
         self._token = s.liveliness().declare_token(keys.alive(robot))
 
@@ -281,11 +286,26 @@ class AgentNode:
                 print(f"agent {self.robot}: dropped bad {cls.__name__} #{self.bad}: {e}", file=self.log)
             return None
 
+    def _on_alive(self, sample) -> None:
+        name, present = liveliness_change(sample)
+        if name in self.lifelines:
+            self.lifelines[name].on_change(present, time.monotonic())
+
+    def _abandoned(self) -> str | None:
+        """Why this agent has nobody left to run for, or None: the process that started it
+        died, or the world is lost while no orchestrator is there to decide."""
+        if self.parent is not None and self.parent.gone():
+            return "the process that started it is gone"
+        world = self.lifelines["world"]
+        if world.lost(time.monotonic()) and not self.lifelines["observer"].present:
+            return f"the world has been gone {world.limit_s:g} s"
+        return None
+
     def run(self, max_wall_s: float = math.inf) -> None:
         deadline = time.monotonic() + max_wall_s
         while not self.stopping and time.monotonic() < deadline:
-            if self.parent is not None and self.parent.gone():
-                print(f"agent {self.robot}: the process that started it is gone; stopping", file=self.log)
+            if (why := self._abandoned()) is not None:
+                print(f"agent {self.robot}: {why}; stopping", file=self.log)
                 break
             got, queued = self.inbox.wait(0.05)
             self._answer_queries()

@@ -2,6 +2,7 @@
 
 import math
 import signal
+import subprocess
 import time
 import uuid
 
@@ -87,3 +88,62 @@ def test_agent_answers_survives_garbage_and_stops(procs):
         assert agent.wait(timeout=10) == 0
         for sub in subs:
             sub.undeclare()
+
+
+def test_an_agent_stops_once_its_world_is_gone_and_no_orchestrator_is_there(procs):
+    keys = Keys(uuid.uuid4().hex[:12])
+    with open_session(listen=["tcp/127.0.0.1:0"]) as s:
+        ep = locators(s)[0]
+        alive = []
+        sub = s.liveliness().declare_subscriber(keys.alive("r1"), lambda m: alive.append(m), history=True)
+        world = s.liveliness().declare_token(keys.alive("world"))
+        agent = procs.start(
+            "-m",
+            "agent.shell.node",
+            "--id",
+            "r1",
+            "--run",
+            keys.run,
+            "--connect",
+            ep,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        assert _wait(lambda: alive, 30), "agent never declared its liveliness token"
+        time.sleep(1.0)
+        assert agent.poll() is None  # a world is there: it waits for scans
+        world.undeclare()
+        gone_at = time.monotonic()
+        _, err = agent.communicate(timeout=30)
+        assert agent.returncode == 0, err[-2000:]
+        assert 3.5 <= time.monotonic() - gone_at, "stopped before the world had been gone 4 s"
+        assert "the world has been gone 4 s; stopping" in err
+        sub.undeclare()
+
+
+def test_a_world_awaiting_an_observer_stops_once_the_observer_is_gone(procs):
+    keys = Keys(uuid.uuid4().hex[:12])
+    with open_session(listen=["tcp/127.0.0.1:0"]) as s:
+        ep = locators(s)[0]
+        alive = []
+        sub = s.liveliness().declare_subscriber(keys.alive("world"), lambda m: alive.append(m), history=True)
+        observer = s.liveliness().declare_token(keys.alive("observer"))
+        world = procs.start(
+            "-m",
+            "worldsim.process",
+            "--run",
+            keys.run,
+            "--robots",
+            "1",
+            "--connect",
+            ep,
+            "--await-observer",
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        assert _wait(lambda: alive, 30), "world never declared its liveliness token"
+        observer.undeclare()
+        _, err = world.communicate(timeout=30)
+        assert world.returncode == 0, err[-2000:]
+        assert "the observer has been gone 4 s" in err
+        sub.undeclare()
