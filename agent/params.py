@@ -22,6 +22,10 @@ class NodeParams(Params):
     # seed gives the same run; bounded, and said when it expires
     lockstep_wait_s: float = positive(60.0)
     kept_ticks: int = at_least(32, 1)  # peer detections and link rows kept, for the most recent ticks
+    # a world's tick is taken only this many ticks after the last one at most (a new world,
+    # with a new epoch, starts again): 2.8 h at 10 Hz
+    seq_window_ticks: int = at_least(100_000, 1)
+    foreign_frames_kept: int = at_least(4096, 0)  # radio frames kept of a world not heard yet
     job_close_wait_s: float = positive(2.0)  # at exit, how long a merge job still running is waited for
     # a map this large is published every snapshot interval; a larger one proportionally less
     # often (a snapshot costs ~25 ns per cell)

@@ -61,3 +61,11 @@ class Lifeline:
     def lost(self, now_s: float) -> bool:
         with self._lock:
             return self._gone_since_s is not None and now_s - self._gone_since_s >= self.limit_s
+
+
+def fresh_id() -> int:
+    """A process start's id (a world epoch, an agent incarnation): 62 random bits from the
+    OS, never 0 and never derived from the run's seed, so restarts never repeat one."""
+    while (n := int.from_bytes(os.urandom(8), "big") >> 2) == 0:
+        pass
+    return n

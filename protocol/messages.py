@@ -5,7 +5,9 @@ Units: metres, radians, seconds of sim time. Poses are (x, y, theta). Frames:
 - ``odom``: a robot's wheel-odometry frame (its start pose is the origin).
 - ``map``: a robot's SLAM frame (coincides with ``odom`` at the first scan).
 ``seq`` is the world tick a message belongs to; a ``VelocityCommand`` carries the tick it
-answers, which is how ``--lockstep`` knows every agent has acted.
+answers, which is how ``--lockstep`` knows every agent has acted. ``epoch`` names the world
+process the tick belongs to (a fresh id at every world start; 0 when unnamed): a restarted
+world counts its ticks from 1 again, in a new epoch.
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ class LaserScan:
     range_max: float = spec(Float(lo=0.0, hi=1000.0))
     ranges: np.ndarray = spec(Array("float32", (None,), max_dim=MAX_BEAMS))
     odom: tuple = spec(Vec(3))
+    epoch: int = spec(Int(), default=0)  # the world process of the tick
 
 
 @dataclass(frozen=True)
@@ -60,6 +63,7 @@ class Odometry:
     stamp: float = spec(Float(lo=0.0))
     pose: tuple = spec(Vec(3))
     twist: tuple = spec(Vec(2))
+    epoch: int = spec(Int(), default=0)  # the world process of the tick
 
 
 @dataclass(frozen=True)
@@ -82,6 +86,7 @@ class VelocityCommand:
     w: float = spec(Float(lo=-20.0, hi=20.0))
     sent: tuple = spec(Nested(SentCount, MAX_ROBOTS), default=())
     broadcasts: int = spec(Int(0, 1_000_000), default=0)
+    epoch: int = spec(Int(), default=0)  # the world process of the tick
 
 
 @dataclass(frozen=True)
@@ -99,6 +104,7 @@ class PeerDetections:
     seq: int = spec(Int())
     stamp: float = spec(Float(lo=0.0))
     sightings: tuple = spec(Nested(PeerSighting, MAX_ROBOTS))
+    epoch: int = spec(Int(), default=0)  # the world process of the tick
 
 
 @dataclass(frozen=True)
@@ -131,6 +137,7 @@ class LinkRow:
     stamp: float = spec(Float(lo=0.0))
     links: tuple = spec(Nested(LinkEntry, MAX_ROBOTS))
     in_flight: tuple = spec(Nested(InFlight, MAX_ROBOTS), default=())
+    epoch: int = spec(Int(), default=0)  # the world process of the tick
 
 
 @dataclass(frozen=True)
@@ -143,6 +150,7 @@ class RadioFrame:
     tick: int = spec(Int())
     index: int = spec(Int(0, 1_000_000))
     payload: bytes = spec(Blob(256 * 1024, 1))
+    epoch: int = spec(Int(), default=0)  # the world process of the tick
 
 
 @dataclass(frozen=True)
@@ -245,6 +253,7 @@ class TruthFrame:
     poses: np.ndarray = spec(Array("float64", (None, 3), max_dim=MAX_ROBOTS))
     odom_origins: np.ndarray = spec(Array("float64", (None, 3), max_dim=MAX_ROBOTS))
     source_stamps: np.ndarray = spec(Array("float64", (None,), max_dim=MAX_ROBOTS))
+    epoch: int = spec(Int(), default=0)  # the world process of the tick
 
 
 @dataclass(frozen=True)

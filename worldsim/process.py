@@ -22,6 +22,7 @@ import signal
 import sys
 import threading
 import time
+from dataclasses import replace
 
 import numpy as np
 import zenoh
@@ -29,7 +30,7 @@ import zenoh
 from protocol import codec
 from protocol.flags import Flag, add_flags, add_params_argument, with_flags
 from protocol.keys import Keys
-from protocol.lifetime import Lifeline, ParentWatch
+from protocol.lifetime import Lifeline, ParentWatch, fresh_id
 from protocol.messages import Stop, VelocityCommand
 from protocol.net import DEFAULT_LISTEN, add_endpoint_arguments, liveliness_change, locators, open_session
 from protocol.params import load_sections
@@ -135,10 +136,12 @@ class Inputs:
         self,
         robot_ids,
         logged_bad_messages: int,
+        epoch: int = 0,
         parent: ParentWatch | None = None,
         observer: Lifeline | None = None,
     ):
         self.robot_ids = set(robot_ids)
+        self.epoch = epoch  # commands answering another world's ticks are not for us
         self.parent = parent  # stop when the process that started this one is gone
         self.observer = observer  # or when the observer (the orchestrator) is
         self.logged_bad_messages = logged_bad_messages
@@ -151,6 +154,7 @@ class Inputs:
         self.sent: dict[str, VelocityCommand] = {}  # latest command per robot, for its radio counts
         self.alive: set[str] = set()
         self.bad_messages = 0
+        self.stale_commands = 0
 
     def _bad(self, what: str) -> None:
         with self.lock:
@@ -168,6 +172,10 @@ class Inputs:
             return
         if msg.robot not in self.robot_ids or Keys.robot_of(key) != msg.robot:
             self._bad(f"{key}: command for robot {msg.robot!r}")
+            return
+        if msg.epoch != self.epoch:  # an answer to the world before this one
+            with self.lock:
+                self.stale_commands += 1
             return
         with self.lock:
             self.commands[msg.robot] = (msg.v, msg.w)
@@ -225,7 +233,8 @@ class Inputs:
 class Outlets:
     """The world's publishers; ``publish`` sends one tick's encoded messages."""
 
-    def __init__(self, session, keys: Keys, robot_ids):
+    def __init__(self, session, keys: Keys, robot_ids, epoch: int):
+        self.epoch = epoch  # stamped on every message: this world process's id
         self.pubs = {}
         for rid in robot_ids:
             for kind in ("scan", "odom", "peers", "links"):
@@ -234,8 +243,7 @@ class Outlets:
             keys.truth, congestion_control=zenoh.CongestionControl.BLOCK
         )
 
-    @staticmethod
-    def encode(out) -> list[tuple[tuple, bytes]]:
+    def encode(self, out) -> list[tuple[tuple, bytes]]:
         payloads = []
         # The scan goes last: an agent acting on a tick's scan has that tick's other messages.
         for kind, msgs in (
@@ -244,8 +252,8 @@ class Outlets:
             ("odom", out.odometry),
             ("scan", out.scans),
         ):
-            payloads += [((kind, rid), codec.encode(m)) for rid, m in msgs.items()]
-        payloads.append((("truth", None), codec.encode(out.truth)))
+            payloads += [((kind, rid), codec.encode(replace(m, epoch=self.epoch))) for rid, m in msgs.items()]
+        payloads.append((("truth", None), codec.encode(replace(out.truth, epoch=self.epoch))))
         return payloads
 
     def publish(self, payloads) -> None:
@@ -388,12 +396,13 @@ def run(args) -> int:
         return 2
     parent = ParentWatch().start() if args.exit_with_parent else None
     observer = Lifeline("observer", params.process.observer_lost_exit_s) if args.await_observer else None
-    inputs = Inputs(robot_ids, params.process.logged_bad_messages, parent, observer)
+    epoch = fresh_id()
+    inputs = Inputs(robot_ids, params.process.logged_bad_messages, epoch, parent, observer)
     old_handlers = _install_signals(inputs)
     declared = []
     outlets = None
     try:
-        outlets = Outlets(session, keys, robot_ids)
+        outlets = Outlets(session, keys, robot_ids, epoch)
         declared += [
             session.declare_subscriber(keys.all_cmds, inputs.on_cmd),
             session.declare_subscriber(keys.stop, inputs.on_stop),
@@ -401,7 +410,7 @@ def run(args) -> int:
         ]
         declared.append(session.liveliness().declare_token(keys.alive("world")))
         _log(
-            f"{name}, robots {robot_ids[0]}..{robot_ids[-1]}, seed {run_params.seed}, "
+            f"{name}, robots {robot_ids[0]}..{robot_ids[-1]}, seed {run_params.seed}, epoch {epoch:x}, "
             f"{'lockstep' if run_params.lockstep else f'speed x{run_params.speed:g}'}, "
             f"listening on {', '.join(locators(session))}"
         )
@@ -418,7 +427,7 @@ def run(args) -> int:
             _tick_loop(world, inputs, outlets, run_params, params.process)
         _log(
             f"stopped at tick {world.seq} (sim time {world.sim_time:.1f} s): {inputs.stop_reason}; "
-            f"{inputs.bad_messages} bad messages"
+            f"{inputs.bad_messages} bad messages, {inputs.stale_commands} commands of an earlier world"
         )
         return 0
     finally:

@@ -23,6 +23,7 @@ import sys
 import threading
 import time
 from collections import deque
+from dataclasses import replace
 
 import numpy as np
 import zenoh
@@ -39,6 +40,7 @@ from agent.core.robot import (
 )
 from agent.params import AgentParams
 from agent.shell.peer_radio import PeerRadio
+from agent.shell.world_link import WorldLink, follow_tick
 from protocol import codec
 from protocol.flags import Flag, add_flags, add_params_argument, with_flags
 from protocol.keys import Keys
@@ -229,8 +231,9 @@ class AgentNode:
         self.last_map_stamp: float | None = None
         self.dropped = 0
         self.bad = 0
-        self.detections: dict[int, PeerDetections] = {}  # by tick, the most recent ticks
-        self.link_rows: dict[int, LinkRow] = {}  # by tick, the most recent ticks
+        self.world_link = WorldLink()  # the world's epoch and the last tick taken
+        self.detections: dict[tuple, PeerDetections] = {}  # by (epoch, tick), the most recent
+        self.link_rows: dict[tuple, LinkRow] = {}  # by (epoch, tick), the most recent
         self.seed = robot_seed(run.seed, robot)
         mode = params.meeting.mode
         self.meeting_params = params.meeting
@@ -266,6 +269,7 @@ class AgentNode:
                 self.inbox,
                 RadioGate(params.radio),
                 np.random.default_rng([self.seed, 1]),
+                params.node,
                 log=log,
             )
         )
@@ -281,10 +285,13 @@ class AgentNode:
         try:
             return codec.decode(payload, cls)
         except ProtocolError as e:
-            self.bad += 1
-            if self.bad <= 5 or self.bad % 100 == 0:
-                print(f"agent {self.robot}: dropped bad {cls.__name__} #{self.bad}: {e}", file=self.log)
+            self._count_bad(f"{cls.__name__}: {e}")
             return None
+
+    def _count_bad(self, what: str) -> None:
+        self.bad += 1
+        if self.bad <= 5 or self.bad % 100 == 0:
+            print(f"agent {self.robot}: dropped bad message #{self.bad}: {what}", file=self.log)
 
     def _on_alive(self, sample) -> None:
         name, present = liveliness_change(sample)
@@ -326,26 +333,27 @@ class AgentNode:
         ):
             for _, payload in queued.get(kind, ()):
                 m = self._decode(payload, cls)
-                if m is not None and m.robot == self.robot:
-                    store[m.seq] = m
-            for seq in sorted(store)[: -self.node_params.kept_ticks]:
-                del store[seq]
+                if m is not None and m.robot == self.robot and m.epoch not in self.world_link.retired:
+                    store[(m.epoch, m.seq)] = m
+            while len(store) > self.node_params.kept_ticks:  # the oldest filed go first
+                del store[next(iter(store))]
         if self.radio is not None and "radio" in queued:
             self.radio.file(queued["radio"])
 
-    def _tick_ready(self, seq: int) -> bool:
-        if self.node_params.peer_detector and seq not in self.detections:
+    def _tick_ready(self, epoch: int, seq: int) -> bool:
+        key = (epoch, seq)
+        if self.node_params.peer_detector and key not in self.detections:
             return False
         if self.radio is not None:
-            return seq in self.link_rows and self.radio.missing(self.link_rows[seq]) == 0
+            return key in self.link_rows and self.radio.missing(self.link_rows[key]) == 0
         return True
 
-    def _await_tick(self, seq: int) -> None:
+    def _await_tick(self, epoch: int, seq: int) -> None:
         """Wait (at most ``tick_wait_s``) for the rest of tick ``seq``: its peer detections,
         its link row and the radio frames that row says were sent to us; the world sends them
         before the scan, but callback threads may still be delivering them."""
         deadline = time.monotonic() + self.tick_wait_s
-        while not self._tick_ready(seq) and not self.stopping:
+        while not self._tick_ready(epoch, seq) and not self.stopping:
             left = deadline - time.monotonic()
             if left <= 0:
                 if self.tick_wait_s > self.node_params.peer_wait_s:
@@ -358,20 +366,36 @@ class AgentNode:
             self._file(self.inbox.wait_queued(left))
 
     def _on_scan(self, scan: LaserScan) -> None:
-        if self.last_seq is not None and scan.seq <= self.last_seq:
-            if scan.seq == self.last_seq and self.last_cmd is not None:
-                self._cmd_pub.put(self.last_cmd)  # a lockstep re-publish: answer again
+        tick = follow_tick(
+            self.world_link, scan.epoch, scan.seq, scan.stamp, scan.odom, self.node_params.seq_window_ticks
+        )
+        if tick.kind == "repeat" and self.last_cmd is not None:
+            self._cmd_pub.put(self.last_cmd)  # a lockstep re-publish: answer again
+        if tick.kind == "beyond":
+            window = self.node_params.seq_window_ticks
+            self._count_bad(f"scan of tick {scan.seq}, more than {window} ticks after {self.last_seq}")
+        if tick.kind != "take":
             return
-        if self.last_seq is not None:
-            self.dropped += scan.seq - self.last_seq - 1
+        if tick.new_world:
+            print(
+                f"agent {self.robot}: a new world (epoch {scan.epoch:x}) from tick {scan.seq}; "
+                "carrying odometry and clock over",
+                file=self.log,
+            )
+            self.last_cmd = None
+        self.dropped += tick.skipped
+        self.world_link = tick.link
         self.last_seq = scan.seq
-        self._await_tick(scan.seq)
-        seen = self.detections.get(scan.seq)
+        if tick.odom != scan.odom or tick.stamp_s != scan.stamp:
+            scan = replace(scan, odom=tick.odom, stamp=tick.stamp_s)
+        epoch = self.world_link.epoch
+        self._await_tick(epoch, scan.seq)
+        seen = self.detections.get((epoch, scan.seq))
         detections = seen.sightings if seen is not None else ()
         heard = []
         if self.radio is not None:
-            self.radio.begin_tick(scan.seq)
-            heard = self.radio.take(self.link_rows.get(scan.seq), scan.stamp)
+            self.radio.begin_tick(epoch, scan.seq, self.world_link.retired)
+            heard = self.radio.take(self.link_rows.get((epoch, scan.seq)), scan.stamp)
         self.state, self.meeting, v, w, outgoing, jobs, events = agent_tick(
             self.state, self.meeting, scan, detections, heard, self.params.robot, self.meeting_params
         )
@@ -387,7 +411,7 @@ class AgentNode:
         for e, job in [(e, None) for e in events] + job_events:
             self._report(e, cpu_ms[job.job_id] if job is not None else 0.0)
         sent, broadcasts = self.radio.sent_counts() if self.radio is not None else ((), 0)
-        self.last_cmd = codec.encode(VelocityCommand(self.robot, scan.seq, v, w, sent, broadcasts))
+        self.last_cmd = codec.encode(VelocityCommand(self.robot, scan.seq, v, w, sent, broadcasts, epoch))
         self._cmd_pub.put(self.last_cmd)
         self._status_pub.put(codec.encode(self._status(scan)))
         if self._snapshot_due(scan.stamp):

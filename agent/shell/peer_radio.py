@@ -18,6 +18,7 @@ import numpy as np
 import zenoh
 
 from agent.core.meeting.radio_gate import RadioGate
+from agent.params import NodeParams
 from protocol import codec
 from protocol.keys import Keys
 from protocol.messages import LinkRow, RadioFrame, SentCount
@@ -36,8 +37,11 @@ class PeerRadio:
         inbox,
         gate: RadioGate,
         rng: np.random.Generator,
+        node: NodeParams,
         log=sys.stderr,
     ):
+        self.window_ticks = node.seq_window_ticks  # a frame's tick this far after ours at most
+        self.max_foreign_frames = node.foreign_frames_kept  # kept of a world we do not hear yet
         self.robot, self.keys, self.session, self.gate, self.rng, self.log = (
             robot,
             keys,
@@ -54,22 +58,30 @@ class PeerRadio:
         self._beacon_pub = self._publisher(keys.beacon(robot))
         self._pubs: dict[str, object] = {}
         self.pending: list[RadioFrame] = []
-        self.tick = 0
+        self.epoch, self.tick = 0, 0
+        self.retired: tuple = ()  # epochs of earlier worlds: their frames are stale
         self.sent_to: Counter = Counter()
         self.broadcasts = 0
         self.bytes_sent = 0
         self.bytes_received = 0
         self.frames_lost = 0  # dropped by the radio gate
+        self.frames_stale = 0  # sent in an earlier world
         self.bad_frames = 0
 
     # -- sending
-    def begin_tick(self, tick: int) -> None:
-        self.tick, self.sent_to, self.broadcasts = tick, Counter(), 0
+    def begin_tick(self, epoch: int, tick: int, retired: tuple = ()) -> None:
+        """Act on tick ``tick`` of world ``epoch``; frames of the ``retired`` worlds are dropped."""
+        if epoch != self.epoch:
+            self.retired = retired
+            kept = [f for f in self.pending if f.epoch not in retired]
+            self.frames_stale += len(self.pending) - len(kept)
+            self.pending = kept
+        self.epoch, self.tick, self.sent_to, self.broadcasts = epoch, tick, Counter(), 0
 
     def send(self, msg) -> None:
         """Send one peer message now, as a frame of the current tick."""
         index = sum(self.sent_to.values()) + self.broadcasts
-        payload = codec.encode(RadioFrame(self.robot, self.tick, index, codec.encode(msg)))
+        payload = codec.encode(RadioFrame(self.robot, self.tick, index, codec.encode(msg), self.epoch))
         if isinstance(msg, Beacon):
             self._beacon_pub.put(payload)
             self.broadcasts += 1
@@ -106,6 +118,14 @@ class PeerRadio:
             except (ProtocolError, ValueError) as e:
                 self._bad(f"frame on {key}: {e}")
                 continue
+            if frame.epoch in self.retired:
+                self.frames_stale += 1
+                continue
+            if frame.epoch == self.epoch and frame.tick > self.tick + self.window_ticks:
+                self._bad(
+                    f"frame on {key} of tick {frame.tick}, more than {self.window_ticks} after {self.tick}"
+                )
+                continue
             self.pending.append(frame)
             if frame.sender not in self._pubs:
                 # Declared as soon as the peer is heard of: a put on a publisher declared the
@@ -117,17 +137,27 @@ class PeerRadio:
         arrived yet."""
         if link_row is None:
             return 0
-        have = Counter(f.sender for f in self.pending if f.tick == link_row.seq - 1)
+        have = Counter(
+            f.sender for f in self.pending if f.epoch == link_row.epoch and f.tick == link_row.seq - 1
+        )
         return sum(max(0, f.frames - have[f.peer]) for f in link_row.in_flight)
 
     def take(self, link_row: LinkRow | None, now: float) -> list:
-        """The peer messages heard from frames sent before the current tick, in a deterministic
-        order, after the radio gate. Frames a faster peer already sent on the current tick
-        wait for the next one."""
+        """The peer messages heard from frames sent before the current tick of this world, in a
+        deterministic order, after the radio gate. Frames a faster peer already sent on the
+        current tick wait for the next one; those of another world (one not retired: the next)
+        wait for it, the oldest dropped beyond ``max_foreign_frames``."""
+        now_due = [f.epoch == self.epoch and f.tick < self.tick for f in self.pending]
         frames = sorted(
-            (f for f in self.pending if f.tick < self.tick), key=lambda f: (f.tick, f.sender, f.index)
+            (f for f, due in zip(self.pending, now_due, strict=True) if due),
+            key=lambda f: (f.tick, f.sender, f.index),
         )
-        self.pending = [f for f in self.pending if f.tick >= self.tick]
+        self.pending = [f for f, due in zip(self.pending, now_due, strict=True) if not due]
+        foreign = [i for i, f in enumerate(self.pending) if f.epoch != self.epoch]
+        if len(foreign) > self.max_foreign_frames:
+            drop = set(foreign[: len(foreign) - self.max_foreign_frames])
+            self._bad(f"{len(drop)} frames of an unknown world beyond {self.max_foreign_frames} kept")
+            self.pending = [f for i, f in enumerate(self.pending) if i not in drop]
         heard = []
         for f in frames:
             if not self.gate.admits(link_row, f.sender, now, self.rng):

@@ -5,6 +5,7 @@ import signal
 import subprocess
 import time
 import uuid
+from dataclasses import replace
 
 import msgpack
 import numpy as np
@@ -39,20 +40,43 @@ def _wait(pred, timeout_s):
     return False
 
 
+def _listen_to_r1(s, keys):
+    """(commands, statuses, liveliness samples, subscribers) of agent r1, as they come."""
+    cmds, statuses, alive = [], [], []
+    subs = [
+        s.declare_subscriber(
+            keys.cmd("r1"), lambda m: cmds.append(codec.decode(m.payload.to_bytes(), VelocityCommand))
+        ),
+        s.declare_subscriber(
+            keys.status("r1"), lambda m: statuses.append(codec.decode(m.payload.to_bytes(), AgentStatus))
+        ),
+        s.liveliness().declare_subscriber(keys.alive("r1"), lambda m: alive.append(m), history=True),
+    ]
+    return cmds, statuses, alive, subs
+
+
+def _start_r1(procs, keys, ep, *extra):
+    """Agent r1 of run ``keys``, connected to ``ep``, its stderr piped (read it)."""
+    return procs.start(
+        "-m",
+        "agent.shell.node",
+        "--id",
+        "r1",
+        "--run",
+        keys.run,
+        "--connect",
+        ep,
+        *extra,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
 def test_agent_answers_survives_garbage_and_stops(procs):
     keys = Keys(uuid.uuid4().hex[:12])
     with open_session(listen=["tcp/127.0.0.1:0"]) as s:
         ep = locators(s)[0]
-        cmds, statuses, alive = [], [], []
-        subs = [
-            s.declare_subscriber(
-                keys.cmd("r1"), lambda m: cmds.append(codec.decode(m.payload.to_bytes(), VelocityCommand))
-            ),
-            s.declare_subscriber(
-                keys.status("r1"), lambda m: statuses.append(codec.decode(m.payload.to_bytes(), AgentStatus))
-            ),
-            s.liveliness().declare_subscriber(keys.alive("r1"), lambda m: alive.append(m), history=True),
-        ]
+        cmds, statuses, alive, subs = _listen_to_r1(s, keys)
         agent = procs.start("-m", "agent.shell.node", "--id", "r1", "--run", keys.run, "--connect", ep)
         assert _wait(lambda: alive, 30), "agent never declared its liveliness token"
         pub = s.declare_publisher(keys.scan("r1"))
@@ -97,18 +121,7 @@ def test_an_agent_stops_once_its_world_is_gone_and_no_orchestrator_is_there(proc
         alive = []
         sub = s.liveliness().declare_subscriber(keys.alive("r1"), lambda m: alive.append(m), history=True)
         world = s.liveliness().declare_token(keys.alive("world"))
-        agent = procs.start(
-            "-m",
-            "agent.shell.node",
-            "--id",
-            "r1",
-            "--run",
-            keys.run,
-            "--connect",
-            ep,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
+        agent = _start_r1(procs, keys, ep)
         assert _wait(lambda: alive, 30), "agent never declared its liveliness token"
         time.sleep(1.0)
         assert agent.poll() is None  # a world is there: it waits for scans
@@ -147,3 +160,41 @@ def test_a_world_awaiting_an_observer_stops_once_the_observer_is_gone(procs):
         assert world.returncode == 0, err[-2000:]
         assert "the observer has been gone 4 s" in err
         sub.undeclare()
+
+
+def test_an_agent_follows_a_restarted_world_and_refuses_its_old_ticks(procs):
+    keys = Keys(uuid.uuid4().hex[:12])
+    with open_session(listen=["tcp/127.0.0.1:0"]) as s:
+        ep = locators(s)[0]
+        cmds, statuses, alive, subs = _listen_to_r1(s, keys)
+        agent = _start_r1(procs, keys, ep, "--mode", "single", "--no-peer-detector", "--no-explore")
+        assert _wait(lambda: alive, 30), "agent never declared its liveliness token"
+        pub = s.declare_publisher(keys.scan("r1"))
+        old, new = 0x1234, 0x5678
+
+        def tick(epoch, seq, stamp, odom):
+            pub.put(codec.encode(replace(_scan(seq), stamp=stamp, odom=odom, epoch=epoch)))
+            assert _wait(lambda: any((c.epoch, c.seq) == (epoch, seq) for c in cmds), 10), (epoch, seq)
+
+        for seq in (1, 2, 3):
+            tick(old, seq, 0.1 * seq, (0.1 * seq, 0.0, 0.0))
+        # the world restarts: ticks from 1 again, its odometry from its origin
+        tick(new, 1, 0.1, (0.0, 0.0, 0.0))
+        tick(new, 2, 0.2, (0.1, 0.0, 0.0))
+        pub.put(codec.encode(replace(_scan(4), epoch=old)))  # a late tick of the old world
+        time.sleep(0.2)  # the agent keeps only the latest scan payload
+        pub.put(codec.encode(replace(_scan(3 + 200_000), epoch=new)))  # far past the window
+        time.sleep(0.2)
+        tick(new, 3, 0.3, (0.2, 0.0, 0.0))
+        assert not any(c.epoch == old and c.seq == 4 for c in cmds)
+        assert _wait(lambda: any(st.seq == 3 and st.stamp > 0.5 for st in statuses), 10)
+        last = [st for st in statuses if st.seq == 3 and st.stamp > 0.5][-1]
+        np.testing.assert_allclose(last.odom_pose, (0.5, 0.0, 0.0), atol=1e-9)  # carried on from 0.3
+        assert last.stamp == pytest.approx(0.6)
+        assert last.bad_messages == 1 and last.scans_dropped == 0
+        agent.send_signal(signal.SIGTERM)
+        _, err = agent.communicate(timeout=30)
+        assert agent.returncode == 0, err[-2000:]
+        assert f"a new world (epoch {new:x}) from tick 1" in err
+        for sub in subs:
+            sub.undeclare()

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from agent.core.meeting.radio_gate import RadioGate, RadioParams
+from agent.params import NodeParams
 from agent.shell.node import Inbox
 from agent.shell.peer_radio import PeerRadio
 from protocol import codec
@@ -23,7 +24,7 @@ def _row(seq, loss, in_flight=()):
 
 
 def _receive(radio, inbox, row, timeout_s=10.0):
-    radio.begin_tick(row.seq)
+    radio.begin_tick(0, row.seq)
     deadline = time.monotonic() + timeout_s
     while radio.missing(row) and time.monotonic() < deadline:
         radio.file(inbox.wait_queued(0.1).get("radio", ()))
@@ -38,7 +39,7 @@ def pair():
     inboxes = (Inbox(), Inbox())
     gate = RadioGate(RadioParams(max_row_age_s=1.0))
     radios = [
-        PeerRadio(rid, keys, s, ib, gate, np.random.default_rng(7))
+        PeerRadio(rid, keys, s, ib, gate, np.random.default_rng(7), NodeParams())
         for rid, s, ib in (("r1", a, inboxes[0]), ("r2", b, inboxes[1]))
     ]
     time.sleep(0.5)  # let the declarations reach the other session
@@ -50,7 +51,7 @@ def pair():
 
 
 def _send_tick(radio, tick, n):
-    radio.begin_tick(tick)
+    radio.begin_tick(0, tick)
     for i in range(n):
         radio.send(
             Beacon("r1", 0.1 * tick, "ab", i)
@@ -90,7 +91,7 @@ def test_a_spoofed_or_broken_frame_is_counted_and_dropped(pair):
     while (r2.bad_frames < 2 or not r2.pending) and time.monotonic() < deadline:
         r2.file(inbox2.wait_queued(0.1).get("radio", ()))
     assert r2.bad_frames == 2  # the spoofed key and the non-frame
-    r2.begin_tick(2)
+    r2.begin_tick(0, 2)
     assert r2.take(_row(2, 0.0), 0.2) == []
     assert r2.bad_frames == 3  # the frame whose payload is garbage
     spoof.undeclare()
@@ -104,8 +105,35 @@ def test_frames_a_faster_peer_sent_on_the_current_tick_wait(pair):
     deadline = time.monotonic() + 10
     while len(r2.pending) < early + ahead and time.monotonic() < deadline:
         r2.file(inbox2.wait_queued(0.1).get("radio", ()))
-    r2.begin_tick(6)
+    r2.begin_tick(0, 6)
     assert len(r2.take(_row(6, 0.0), 0.6)) == early
     assert sorted(f.tick for f in r2.pending) == [6, 6]
-    r2.begin_tick(7)
+    r2.begin_tick(0, 7)
     assert len(r2.take(_row(7, 0.0), 0.7)) == ahead and r2.pending == []
+
+
+def test_frames_of_a_restarted_world_wait_for_it_and_those_of_the_old_one_are_dropped(pair):
+    keys, sessions, (r1, r2), (_, inbox2) = pair
+    old, new = 11, 22
+    r2.begin_tick(old, 40)
+    r1.begin_tick(old, 41)  # r1 still in the old world, one tick ahead
+    r1.send(TransferAbort("r1", "r2", 1, b"\x00" * 32, False, "old"))
+    r1.begin_tick(new, 1)  # r1 already in the new world
+    r1.send(TransferAbort("r1", "r2", 2, b"\x00" * 32, False, "new"))
+    deadline = time.monotonic() + 10
+    while len(r2.pending) < 2 and time.monotonic() < deadline:
+        r2.file(inbox2.wait_queued(0.1).get("radio", ()))
+    r2.begin_tick(old, 41)
+    assert r2.take(None, 4.1) == [] and len(r2.pending) == 2  # neither is due in the old world
+    r2.begin_tick(new, 2, retired=(old,))
+    heard = r2.take(LinkRow("r2", 2, 0.2, (LinkEntry("r1", 3.0, 0, 0.0),), (), new), 0.2)
+    assert [m.reason for m in heard] == ["new"] and r2.frames_stale == 1 and r2.pending == []
+    # a frame of the retired world that arrives late is stale too, and one far ahead is bad
+    late = sessions[0].declare_publisher(keys.peer_to("r1", "r2"))
+    late.put(codec.encode(RadioFrame("r1", 42, 0, codec.encode(Beacon("r1", 4.2, "ab", 1)), old)))
+    late.put(codec.encode(RadioFrame("r1", 2 + 10**6, 1, codec.encode(Beacon("r1", 0.2, "ab", 1)), new)))
+    deadline = time.monotonic() + 10
+    while r2.frames_stale + r2.bad_frames < 3 and time.monotonic() < deadline:
+        r2.file(inbox2.wait_queued(0.1).get("radio", ()))
+    assert r2.frames_stale == 2 and r2.bad_frames == 1 and r2.pending == []
+    late.undeclare()

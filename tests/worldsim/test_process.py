@@ -99,7 +99,7 @@ def test_lockstep_world_waits_for_every_agent_and_stops_on_sigterm():
         }
         proc = _start_world(locators(session)[0], keys.run, "--lockstep")
         tokens = [session.liveliness().declare_token(keys.alive(r)) for r in robots]
-        answered, latest, violations = 0, {r: 0 for r in robots}, []
+        answered, latest, violations, epochs = 0, {r: 0 for r in robots}, [], set()
         deadline = time.monotonic() + 60.0
         while answered < 20 and time.monotonic() < deadline and proc.poll() is None:
             for r in robots:
@@ -107,24 +107,34 @@ def test_lockstep_world_waits_for_every_agent_and_stops_on_sigterm():
                     if scan.seq > answered + 1:
                         violations.append((r, scan.seq, answered))
                     latest[r] = max(latest[r], scan.seq)
+                    epochs.add(scan.epoch)
             if all(latest[r] >= answered + 1 for r in robots):
                 answered += 1
+                if answered == 3:  # an answer from an agent of an earlier world: not one
+                    stale = VelocityCommand(
+                        robot="r1", seq=answered, v=0.4, w=0.3, epoch=next(iter(epochs)) ^ 1
+                    )
+                    cmd_pubs["r1"].put(codec.encode(stale))
+                    time.sleep(0.3)
                 for r in robots:
-                    cmd_pubs[r].put(codec.encode(VelocityCommand(robot=r, seq=answered, v=0.4, w=0.3)))
+                    cmd = VelocityCommand(robot=r, seq=answered, v=0.4, w=0.3, epoch=next(iter(epochs)))
+                    cmd_pubs[r].put(codec.encode(cmd))
             else:
                 time.sleep(0.005)
         assert answered == 20, f"only {answered} ticks answered; world exit code {proc.poll()}"
         assert not violations
+        assert len(epochs) == 1 and 0 not in epochs  # one world, named
         time.sleep(0.3)
         truths = _drain(truth_sub, TruthFrame)
         seqs = [t.seq for t in truths]
-        assert seqs[:21] == list(range(1, 22)) and max(seqs) == 21  # never ahead of our answers
+        assert seqs[:21] == list(range(1, 22)) and max(seqs) == 21, str(seqs)  # never ahead of our answers
         moved = np.linalg.norm(truths[-1].poses[:, :2] - truths[0].poses[:, :2], axis=1)
         assert (moved > 0.3).all()
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=15)
         assert proc.returncode == 0, err
         assert "stopped at tick 21" in err and "SIGTERM" in err
+        assert "1 commands of an earlier world" in err
         for t in tokens:
             t.undeclare()
     finally:
