@@ -34,14 +34,17 @@ robot, talking over Eclipse Zenoh on loopback.
 
 # what `run` and `replay` take: the run's own flags, the world's and the agents'
 RUN_COMMAND_FLAGS = (
-    *(RUN_FLAGS[n] for n in ("--world", "--robots", "--seed", "--max-sim-time", "--until-coverage")),
+    *(
+        RUN_FLAGS[n]
+        for n in ("--world", "--robots", "--seed", "--max-sim-time", "--until-coverage", "--on-crash")
+    ),
     *process.WORLD_FLAGS.values(),
     node.AGENT_FLAGS["--mode"],
     node.AGENT_FLAGS["--alpha"],
 )
 REPLAY_COMMAND_FLAGS = (
     *(RUN_FLAGS[n] for n in ("--reference", "--poses-are-reference", "--relations", "--on-error")),
-    *(RUN_FLAGS[n] for n in ("--robots", "--seed")),
+    *(RUN_FLAGS[n] for n in ("--robots", "--seed", "--on-crash")),
     *process.WORLD_FLAGS.values(),
     node.AGENT_FLAGS["--mode"],
     node.AGENT_FLAGS["--alpha"],

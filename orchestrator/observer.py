@@ -1,7 +1,12 @@
 """The orchestrator's zenoh side: it listens to truth, statuses, maps and liveliness.
 
 Callbacks only decode small messages and store them under a lock; map snapshots are kept
-as raw bytes (latest per robot) and decoded by the caller's loop.
+as raw bytes (latest per robot) and decoded by the caller's loop. What happens to the
+processes goes into ``events`` at the sim time of the latest truth frame: a liveliness
+token that goes (``lost``) and comes back (``back``), an agent the lockstep world goes on
+without (``silent``) and one answering again (``answering``); the run adds deaths and
+restarts. A lockstep world that holds at snapshot intervals sends a Hold; ``wake`` is set on
+it (and on every status while one is pending) and ``release`` lets the world go on.
 """
 
 from __future__ import annotations
@@ -11,7 +16,7 @@ import threading
 
 from protocol import codec
 from protocol.keys import Keys
-from protocol.messages import AgentStatus, MapSnapshot, MergeReport, Trajectory, TruthFrame
+from protocol.messages import AgentStatus, Hold, MapSnapshot, MergeReport, Release, Trajectory, TruthFrame
 from protocol.net import DEFAULT_LISTEN, liveliness_change, locators, open_session
 from protocol.schema import ProtocolError
 
@@ -28,6 +33,14 @@ class Observer:
         self.map_bytes: list[tuple[str, bytes]] = []  # (robot, payload) in arrival order
         self.merges: list[MergeReport] = []
         self.alive: set[str] = set()
+        self.seen: set[str] = set()  # every name whose token has appeared
+        self.events: list[dict] = []
+        self.recording = True  # off once the run stops its processes
+        self.sim_s = 0.0  # the latest truth frame's stamp
+        self.unanswered: tuple = ()
+        self.hold: Hold | None = None  # the world's latest Hold not yet released
+        self.hold_epoch, self.released = 0, -1  # the holding world's epoch, its highest released tick
+        self.wake = threading.Event()
         self.bad_messages = 0
         self.session = open_session(listen=listen)
         self.endpoint = locators(self.session)[0]
@@ -37,8 +50,10 @@ class Observer:
             s.declare_subscriber(keys.all_status, self._on_status),
             s.declare_subscriber(keys.all_maps, self._on_map),
             s.declare_subscriber(keys.all_merges, self._on_merge),
+            s.declare_subscriber(keys.hold, self._on_hold),
             s.liveliness().declare_subscriber(keys.all_alive, self._on_alive, history=True),
         ]
+        self._release_pub = s.declare_publisher(keys.release)
         self._token = s.liveliness().declare_token(keys.alive("observer"))
 
     def _decode(self, sample, cls):
@@ -53,9 +68,16 @@ class Observer:
 
     def _on_truth(self, sample):
         m = self._decode(sample, TruthFrame)
-        if m is not None:
-            with self.lock:
-                self.truth[m.seq] = m
+        if m is None:
+            return
+        with self.lock:
+            self.truth[m.seq] = m
+            self.sim_s = max(self.sim_s, m.stamp)
+            before, self.unanswered = set(self.unanswered), m.unanswered
+        for robot in sorted(set(m.unanswered) - before):
+            self.record("silent", robot, "the lockstep world goes on without it")
+        for robot in sorted(before - set(m.unanswered)):
+            self.record("answering", robot, "the lockstep world waits for it again")
 
     def _on_status(self, sample):
         m = self._decode(sample, AgentStatus)
@@ -63,6 +85,31 @@ class Observer:
             with self.lock:
                 self.status.setdefault(m.robot, {})[m.seq] = m
                 self.latest_status[m.robot] = m
+                if self.hold is not None:
+                    self.wake.set()
+
+    def _on_hold(self, sample):
+        m = self._decode(sample, Hold)
+        if m is not None:
+            with self.lock:
+                if m.epoch != self.hold_epoch:  # a world that (re)started: its ticks count again
+                    self.hold_epoch, self.released, self.hold = m.epoch, -1, None
+                if m.seq > self.released and (self.hold is None or m.seq >= self.hold.seq):
+                    self.hold = m
+            self.wake.set()
+
+    def pending_hold(self) -> Hold | None:
+        with self.lock:
+            return self.hold
+
+    def release(self, hold: Hold) -> None:
+        """Let the world go on past ``hold``."""
+        with self.lock:
+            if hold.epoch == self.hold_epoch:
+                self.released = max(self.released, hold.seq)
+            if self.hold is not None and self.hold.seq <= self.released:
+                self.hold = None
+        self._release_pub.put(codec.encode(Release(hold.seq, hold.epoch)))
 
     def _on_merge(self, sample):
         m = self._decode(sample, MergeReport)
@@ -77,10 +124,22 @@ class Observer:
     def _on_alive(self, sample):
         name, present = liveliness_change(sample)
         with self.lock:
+            again = name in self.seen
             if present:
                 self.alive.add(name)
+                self.seen.add(name)
             else:
                 self.alive.discard(name)
+        if not present:
+            self.record("lost", name, "its liveliness token is gone")
+        elif again:
+            self.record("back", name, "its liveliness token is back")
+
+    def record(self, kind: str, who: str, detail: str) -> None:
+        """An event at the sim time of the latest truth frame (while recording)."""
+        with self.lock:
+            if self.recording:
+                self.events.append({"t_s": round(self.sim_s, 3), "kind": kind, "who": who, "detail": detail})
 
     def take_maps(self) -> list[tuple[str, bytes]]:
         with self.lock:
@@ -110,6 +169,7 @@ class Observer:
 
     def close(self) -> None:
         self._token.undeclare()
+        self._release_pub.undeclare()
         for s in self._subs:
             s.undeclare()
         self.session.close()

@@ -56,6 +56,12 @@ class CoverageCurve:
         self.latest: dict[str, tuple] = {}
         self.t_s: list[float] = []
         self.fraction: list[float] = []
+        self.retired: set[str] = set()  # robots that died: their maps count only in a live cluster
+
+    def retire(self, robot: str) -> None:
+        """``robot`` reports no more: slots no longer wait for it, and its map counts only
+        where a live robot's cluster holds it."""
+        self.retired.add(robot)
 
     def add(self, robot: str, stamp: float, covered: np.ndarray, members) -> None:
         slot = int(round(stamp / self.map_every_s))
@@ -63,7 +69,12 @@ class CoverageCurve:
 
     def score(self, final: bool = False) -> None:
         """Score every slot that is complete (every pending slot when ``final``)."""
-        reached = {r: max((s for s, e in self.pending.items() if r in e), default=-1) for r in self.robots}
+        reached = {
+            r: math.inf
+            if r in self.retired
+            else max((s for s, e in self.pending.items() if r in e), default=-1)
+            for r in self.robots
+        }
         for slot in sorted(self.pending):
             if not final and any(reached[r] < slot for r in self.robots):
                 break
@@ -71,6 +82,8 @@ class CoverageCurve:
             stamp = max(e[0] for e in self.latest.values())
             best = 0.0
             for rid, (_, _, members) in self.latest.items():
+                if rid in self.retired:
+                    continue
                 union = np.zeros_like(self.latest[rid][1])
                 for m in members:
                     if m in self.latest:
@@ -189,6 +202,7 @@ def build_report(
     exit_codes,
     pids,
     stop_reason,
+    mission_completed=False,
     replay=None,
 ) -> dict:
     """The report of a run; ``scorer`` (a floor plan's truth) is None for a log replay, whose
@@ -257,6 +271,8 @@ def build_report(
         "sim_time_s": sim_time,
         "wall_time_s": wall_time_s,
         "stop_reason": stop_reason,
+        "mission_completed": mission_completed,
+        "events": list(observer.events),
         "coverage": {"t_s": t_s, "fraction": frac},
         "time_to_coverage_s": {
             f"{k:g}": scoring.time_to_fraction(t_s, frac, k) for k in params.score.coverage_targets
@@ -318,11 +334,18 @@ def write_run_folder(
     outputs.write_json(out / "report.json", rep)
 
 
+SUMMARY_EVENTS = ("died", "silent", "answering")  # the rest stays in report.json
+
+
 def summary(rep: dict, out: Path) -> str:
+    mission = "mission completed" if rep["mission_completed"] else "mission not completed"
     lines = [
-        f"run finished ({rep['stop_reason']}): sim {rep['sim_time_s']:.1f} s = "
+        f"run finished ({rep['stop_reason']}; {mission}): sim {rep['sim_time_s']:.1f} s = "
         f"{rep['sim_time_s'] / 60:.2f} min, wall {rep['wall_time_s']:.1f} s"
     ]
+    for e in rep["events"]:
+        if e["kind"] in SUMMARY_EVENTS:
+            lines.append(f"  at {e['t_s']:.1f} s: {e['who']} {e['kind']}: {e['detail']}")
     frac = rep["coverage"]["fraction"]
     ttc = rep["time_to_coverage_s"]
     if "replay" not in rep:

@@ -5,6 +5,12 @@ collect, score and write the run folder.
 their command lines), ``_watch`` (start them, wait until they are up, follow the run until a
 stop condition), ``_collect`` (stop the world, ask each agent for its final trajectory and
 map), ``_score``, then the run folder (``report.write_run_folder``).
+
+An agent that dies is reported (an event: who, when, why) and, by ``run.on_crash``, the run
+goes on without it or stops. The exit code says how the mission went: 0 it completed (the
+coverage target; a replay: the end of its log), 3 the run ended without completing it (the
+sim time limit, or every robot done below the target), 1 a process failed (the world, every
+agent, or an agent with ``--on-crash stop``) or the run stalled, 130 interrupted.
 """
 
 from __future__ import annotations
@@ -30,6 +36,11 @@ from protocol.schema import ProtocolError
 from worldsim.floorplan import load_world
 from worldsim.process import world_argv
 
+EXIT_COMPLETED = 0
+EXIT_FAILED = 1
+EXIT_NOT_COMPLETED = 3
+EXIT_INTERRUPTED = 130
+
 
 @dataclass
 class _Fleet:
@@ -44,14 +55,19 @@ class _Fleet:
     scorer: report_mod.Scorer | None
     replay: ReplayTruth | None
     curve: report_mod.CoverageCurve
+    holds: bool = False  # the lockstep world holds at snapshot intervals for the run's decisions
+    dead: set[str] = field(default_factory=set)  # the agents that have died
+    map_seqs: dict[str, int] = field(default_factory=dict)  # each robot's latest map snapshot taken
 
 
 @dataclass
 class _Outcome:
-    """How the watch ended: ``stop_reason`` (a normal stop) or ``failure`` (a process failed)."""
+    """How the watch ended: ``stop_reason`` (a normal stop) or ``failure`` (a process failed);
+    ``completed``: the mission was (the coverage target, or a replay's end of the log)."""
 
     stop_reason: str = ""
     failure: str | None = None
+    completed: bool = False
     interrupted: bool = False
     started_at_s: float = field(default_factory=time.monotonic)  # wall clock (monotonic)
 
@@ -76,8 +92,10 @@ def run_fleet(params: FleetParams, out: Path, progress=sys.stderr, summary_out=s
     print(report_mod.summary(rep, out), file=summary_out)
     if outcome.failure:
         print(f"clusterslam run: error: {outcome.failure}", file=sys.stderr)
-        return 1
-    return 130 if outcome.interrupted else 0
+        return EXIT_FAILED
+    if outcome.interrupted:
+        return EXIT_INTERRUPTED
+    return EXIT_COMPLETED if outcome.completed else EXIT_NOT_COMPLETED
 
 
 # ----------------------------------------------------------------------------- the steps
@@ -97,13 +115,15 @@ def _prepare(params: FleetParams, out: Path) -> _Fleet:
     params_file = out / "params.toml"
     write_fleet_params(params_file, params)
     keys = Keys(uuid.uuid4().hex[:12])
+    holds = run.lockstep and plan is not None  # the coverage target decided at a fixed tick
     observer = Observer(keys)
     connect = [observer.endpoint]
     children = [
         Child(
             "world",
             python_module(
-                "worldsim.process", *world_argv(keys.run, connect, params_file, await_observer=True)
+                "worldsim.process",
+                *world_argv(keys.run, connect, params_file, await_observer=True, hold=holds),
             ),
             out / "logs" / "world.log",
         )
@@ -126,13 +146,14 @@ def _prepare(params: FleetParams, out: Path) -> _Fleet:
         scorer=report_mod.Scorer(plan, params.score.truth_resolution_m) if plan else None,
         replay=replay,
         curve=report_mod.CoverageCurve(ids, run.map_every_s),
+        holds=holds,
     )
 
 
 def _watch(fleet: _Fleet, interrupted, progress) -> _Outcome:
     """Start the children, wait until they are up, then follow the run until it stops: the
-    coverage target, the world's end (sim time limit, end of the log), every robot done and
-    settled, a failed process, no sim progress, or an interruption."""
+    coverage target, the world's end (sim time limit, end of the log), every live robot done
+    and settled, a failed process, no sim progress, or an interruption."""
     run, observer, outcome = fleet.params.run, fleet.observer, _Outcome()
     for c in fleet.children:
         c.start()
@@ -152,12 +173,11 @@ def _watch(fleet: _Fleet, interrupted, progress) -> _Outcome:
         up_s = time.monotonic() - outcome.started_at_s
         print(f"ready: world and {len(fleet.ids)} agents up after {up_s:.1f} s", file=progress)
     last_print, last_progress, last_sim = 0.0, time.monotonic(), -1.0
-    done_at = None  # sim s at which every robot was first seen done
+    done_at = None  # sim s at which every live robot was first seen done
     while outcome.failure is None and not interrupted.flag:
-        time.sleep(run.watch_period_s)
+        observer.wake.wait(run.watch_period_s)
+        observer.wake.clear()
         _take_maps(fleet)
-        fleet.curve.score()
-        coverage_f = fleet.curve.fraction
         sim_t = _sim_time(observer)
         now = time.monotonic()
         if sim_t > last_sim:
@@ -165,33 +185,30 @@ def _watch(fleet: _Fleet, interrupted, progress) -> _Outcome:
         if now - last_print >= run.progress_period_s:
             last_print = now
             print(
-                _progress_line(now - outcome.started_at_s, sim_t, coverage_f, observer, fleet.ids),
+                _progress_line(now - outcome.started_at_s, sim_t, fleet.curve.fraction, observer, fleet.ids),
                 file=progress,
             )
-        if fleet.scorer is not None and coverage_f and coverage_f[-1] >= run.until_coverage:
-            outcome.stop_reason = f"coverage {coverage_f[-1]:.3f} >= {run.until_coverage}"
-            break
+        hold = observer.pending_hold() if fleet.holds else None
+        look = _look_at_hold(fleet, hold) if fleet.holds else _look_now(fleet, sim_t)
+        if look is not None:
+            decision, done_at = _mission_check(fleet, *look, done_at)
+            if decision is not None:
+                outcome.stop_reason, outcome.completed = decision
+                break
         world = fleet.children[0]
         if world.poll() is not None:
             if world.exit_code == 0 and sim_t >= run.max_sim_time_s - 0.5:
                 outcome.stop_reason = f"sim time limit {run.max_sim_time_s:g} s"
             elif world.exit_code == 0 and fleet.replay:
-                outcome.stop_reason = "end of the log"
+                outcome.stop_reason, outcome.completed = "end of the log", True
             else:
                 outcome.failure = _crash(world)
             break
-        crashed = [c for c in fleet.children[1:] if c.poll() is not None]
-        if crashed:
-            outcome.failure = _crash(crashed[0])
+        outcome.failure = _follow_agents(fleet, progress)
+        if outcome.failure is not None:
             break
-        states = {s.state for s in observer.latest_status.values()}
-        if len(observer.latest_status) == len(fleet.ids) and states == {"done"}:
-            done_at = sim_t if done_at is None else done_at
-            if sim_t >= done_at + run.settle_s:
-                outcome.stop_reason = "every robot finished exploring"
-                break
-        else:
-            done_at = None
+        if look is not None and hold is not None:
+            observer.release(hold)
         if now - last_progress > run.stall_timeout_s:
             outcome.failure = f"no sim progress for {run.stall_timeout_s:g} s (wall)"
             break
@@ -200,10 +217,85 @@ def _watch(fleet: _Fleet, interrupted, progress) -> _Outcome:
     return outcome
 
 
+def _look_now(fleet: _Fleet, sim_t: float) -> tuple[float, set[str], bool]:
+    """What the run looks like now (real time, or a lockstep run without holds): the sim time,
+    the live robots' latest states, whether every live robot has reported."""
+    fleet.curve.score()
+    live = _live_ids(fleet)
+    with fleet.observer.lock:
+        latest = fleet.observer.latest_status
+        states = {latest[r].state for r in live if r in latest}
+        return sim_t, states, all(r in latest for r in live)
+
+
+def _look_at_hold(fleet: _Fleet, hold) -> tuple[float, set[str], bool] | None:
+    """What the run looked like at the tick the world holds at, once it is all here: every
+    live robot the world waited for has reported that tick, and the map snapshot its status
+    names has been taken. None until then (or without a hold)."""
+    if hold is None:
+        return None
+    observer = fleet.observer
+    with observer.lock:
+        truth = observer.truth.get(hold.seq)
+        if truth is None:
+            return None
+        states = set()
+        for rid in _live_ids(fleet):
+            if rid in truth.unanswered:
+                continue  # the world went on without it
+            status = observer.status.get(rid, {}).get(hold.seq)
+            if status is None or fleet.map_seqs.get(rid, -1) < status.map_seq:
+                return None
+            states.add(status.state)
+    fleet.curve.score(final=True)
+    return hold.stamp, states, True
+
+
+def _mission_check(
+    fleet: _Fleet, at_s: float, states: set[str], reported: bool, done_at: float | None
+) -> tuple[tuple[str, bool] | None, float | None]:
+    """(the stop reason and whether the mission completed, or None to go on; the sim time at
+    which every live robot was first seen done): the coverage target, or every live robot
+    done for ``settle_s``."""
+    run, coverage_f = fleet.params.run, fleet.curve.fraction
+    if fleet.scorer is not None and coverage_f and coverage_f[-1] >= run.until_coverage:
+        return (f"coverage {coverage_f[-1]:.3f} >= {run.until_coverage}", True), done_at
+    if not (reported and states == {"done"}):
+        return None, None
+    done_at = at_s if done_at is None else done_at
+    if at_s >= done_at + run.settle_s:
+        return ("every robot finished exploring", False), done_at
+    return None, done_at
+
+
+def _follow_agents(fleet: _Fleet, progress) -> str | None:
+    """Report the agents that died since the last look (an event each); the failure that
+    stops the run, if one does (``--on-crash stop``, or no agent left)."""
+    run = fleet.params.run
+    for rid, c in zip(fleet.ids, fleet.children[1:], strict=True):
+        if rid in fleet.dead or c.poll() is None:
+            continue
+        fleet.dead.add(rid)
+        fleet.curve.retire(rid)
+        how = _crash(c)
+        fleet.observer.record("died", rid, how)
+        if run.on_crash == "stop":
+            return how
+        print(f"{how}; the run goes on without it (--on-crash {run.on_crash})", file=progress)
+    if not _live_ids(fleet):
+        return "every agent has died"
+    return None
+
+
+def _live_ids(fleet: _Fleet) -> list[str]:
+    return [rid for rid in fleet.ids if rid not in fleet.dead]
+
+
 def _collect(fleet: _Fleet) -> tuple[dict, dict]:
     """(final maps, final trajectories) of the agents still up. The world stops first so the
     maps are final; each agent is asked for its trajectory (it solves its waiting loops) and
     then its map (drawn at that solution)."""
+    fleet.observer.recording = False  # what follows is the run's own stop
     stop_children(fleet.children[:1], fleet.params.run.grace_s)
     final_maps, final_trajectories = {}, {}
     for rid, c in zip(fleet.ids, fleet.children[1:], strict=True):
@@ -241,6 +333,7 @@ def _score(
         exit_codes={c.name: c.exit_code for c in fleet.children},
         pids={c.name: c.pid for c in fleet.children},
         stop_reason=outcome.failure or outcome.stop_reason,
+        mission_completed=outcome.completed,
     )
     return rep, tracks
 
@@ -273,6 +366,7 @@ def _take_maps(fleet: _Fleet) -> None:
         snap = _decode_map(payload)
         if snap is not None and snap.robot == rid:
             _score_map(fleet, rid, snap)
+            fleet.map_seqs[rid] = max(fleet.map_seqs.get(rid, -1), snap.seq)
 
 
 def _score_map(fleet: _Fleet, rid: str, snap: MapSnapshot) -> None:
@@ -299,11 +393,20 @@ def _wait_ready(observer, children, names, timeout_s, interrupted) -> str | None
 
 
 def _crash(c: Child) -> str:
+    """Who died and how: the signal, or the exit code with the log's last line (a Python
+    error's message); a killed process's log says nothing about its death."""
     kind = "world" if c.name == "world" else f"agent {c.name}"
     code = c.exit_code
-    how = f"killed by signal {-code}" if code is not None and code < 0 else f"exited with code {code}"
-    tail = c.last_lines()
-    return f"{kind} (pid {c.pid}) {how}" + (f": {tail}" if tail else "")
+    if code is not None and code < 0:
+        return (
+            f"{kind} (pid {c.pid}) killed by signal {-code} ({signal.Signals(-code).name}); log {c.log_path}"
+        )
+    tail = c.last_lines(1)
+    return (
+        f"{kind} (pid {c.pid}) exited with code {code}"
+        + (f": {tail}" if tail else "")
+        + f"; log {c.log_path}"
+    )
 
 
 def _decode_map(payload: bytes) -> MapSnapshot | None:

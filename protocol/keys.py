@@ -94,6 +94,15 @@ class Keys:
     def truth(self):
         return f"{self.prefix}/truth"
 
+    # a lockstep world at a snapshot boundary -> orchestrator, and its answer
+    @property
+    def hold(self):
+        return f"{self.prefix}/control/hold"
+
+    @property
+    def release(self):
+        return f"{self.prefix}/control/release"
+
     # orchestrator -> everyone
     @property
     def stop(self):

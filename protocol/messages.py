@@ -181,6 +181,7 @@ class AgentStatus:
     radio_bytes_sent: int = spec(Int(), default=0)
     radio_bytes_received: int = spec(Int(), default=0)
     radio_frames_lost: int = spec(Int(), default=0)  # dropped by the radio gate
+    map_seq: int = spec(Int(lo=-1), default=-1)  # the seq of its latest map snapshot (-1: none yet)
 
 
 @dataclass(frozen=True)
@@ -254,6 +255,28 @@ class TruthFrame:
     odom_origins: np.ndarray = spec(Array("float64", (None, 3), max_dim=MAX_ROBOTS))
     source_stamps: np.ndarray = spec(Array("float64", (None,), max_dim=MAX_ROBOTS))
     epoch: int = spec(Int(), default=0)  # the world process of the tick
+    # the agents a lockstep world goes on without: alive, but silent for a whole tick limit
+    unanswered: tuple = spec(StrList(RobotId(), MAX_ROBOTS), default=())
+
+
+@dataclass(frozen=True)
+class Hold:
+    """World -> orchestrator only: a lockstep world started with ``--hold-at-snapshots`` has
+    published tick ``seq`` (at ``stamp``), every agent has answered it, and the next tick
+    starts a new interval of map snapshots; the world waits for a Release of ``seq``."""
+
+    seq: int = spec(Int())
+    stamp: float = spec(Float(lo=0.0))
+    epoch: int = spec(Int())
+
+
+@dataclass(frozen=True)
+class Release:
+    """Orchestrator -> world: go on past tick ``seq`` of world ``epoch`` (the run goes on;
+    to end it the orchestrator stops the world instead)."""
+
+    seq: int = spec(Int())
+    epoch: int = spec(Int())
 
 
 @dataclass(frozen=True)
@@ -278,6 +301,8 @@ MESSAGE_TYPES: dict[str, type] = {
         MapSnapshot,
         Trajectory,
         TruthFrame,
+        Hold,
+        Release,
         Stop,
     )
 }

@@ -56,6 +56,8 @@ class RunParams(Params):
     map_query_timeout_s: float = positive(5.0)  # wall s an agent has to answer for its final map
     # wall s an agent has to answer for its final trajectory (it solves its waiting loops first)
     trajectory_query_timeout_s: float = positive(30.0)
+    # an agent that dies: the run goes on without it, or stops
+    on_crash: str = one_of("continue", ("continue", "stop"))
     replay: LogSource = nested(LogSource)
 
     @property
@@ -108,6 +110,12 @@ def _flags() -> dict[str, Flag]:
             "run.ready_timeout_s",
             "give up if a process is not up after this many wall seconds",
             metavar="SEC",
+        ),
+        Flag(
+            "--on-crash",
+            "run.on_crash",
+            "an agent that dies is reported and the run goes on without it (continue), or the run "
+            "stops (stop)",
         ),
         Flag(
             "--log",

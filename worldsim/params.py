@@ -61,6 +61,9 @@ class ProcessParams(Params):
     republish_period_s: float = positive(1.0)  # lockstep: re-publish the waiting tick this often
     poll_s: float = positive(0.05)  # longest sleep between checks of the stop flag
     lag_report_s: float = positive(10.0)  # lockstep: log the agents waited for this often
+    # lockstep: go on without an alive agent that has not answered one tick for this long
+    # (its robot stops); it is waited for again once it answers
+    lockstep_tick_limit_s: float = positive(20.0)
     logged_bad_messages: int = at_least(5, 0)  # bad messages logged in full, then every 100th
     # --await-observer: stop once the observer (the orchestrator) has been gone this long
     observer_lost_exit_s: float = positive(4.0)

@@ -9,7 +9,14 @@ observer with ``--await-observer``), and declares its own token ``keys.alive("wo
 Pacing: ``--speed X`` runs one tick per tick/X wall seconds and never catches up when behind;
 ``--lockstep`` advances from tick k only once every alive agent has answered tick k (a
 command with seq >= k), re-publishing tick k every second while it waits. An agent whose
-token goes away is gone: its robot stops. With no agent alive a lockstep world waits.
+token goes away is gone: its robot stops. With no agent alive a lockstep world waits. An
+agent that is alive but has not answered one tick for ``lockstep_tick_limit_s`` is gone on
+without (``worldsim.lockstep``; its robot stops, the truth frames name it) until it answers.
+With ``--hold-at-snapshots`` a lockstep world also holds before each tick that starts a new
+interval of ``run.map_every_s`` (when the agents take their map snapshots): it publishes a
+Hold for the last tick and goes on at the observer's Release of it. The orchestrator scores
+the snapshots there and ends the run by stopping the world at a hold, so a seed's run ends
+at the same tick every time.
 
 Zenoh callbacks only store the latest command per robot and wake the loop; all work happens
 in the loop on the main thread.
@@ -18,6 +25,7 @@ in the loop on the main thread.
 from __future__ import annotations
 
 import argparse
+import math
 import signal
 import sys
 import threading
@@ -31,11 +39,12 @@ from protocol import codec
 from protocol.flags import Flag, add_flags, add_params_argument, with_flags
 from protocol.keys import Keys
 from protocol.lifetime import Lifeline, ParentWatch, fresh_id
-from protocol.messages import Stop, VelocityCommand
+from protocol.messages import Hold, Release, Stop, VelocityCommand
 from protocol.net import DEFAULT_LISTEN, add_endpoint_arguments, liveliness_change, locators, open_session
 from protocol.params import load_sections
 from protocol.run import PACING_FLAGS, RUN_FLAGS, RunParams
 from worldsim.floorplan import FloorPlanError, load_world
+from worldsim.lockstep import LockstepSet, lockstep_decision
 from worldsim.params import ProcessParams, WorldParams, link_cut
 from worldsim.replay import LogReplay, load_replay_log
 from worldsim.world import World
@@ -94,6 +103,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="also wait for the observer's liveliness token before the first tick",
     )
     p.add_argument(
+        "--hold-at-snapshots",
+        action="store_true",
+        help="lockstep: before each tick that starts an interval of map snapshots, wait for the "
+        "observer's Release (the orchestrator decides there whether the run is over)",
+    )
+    p.add_argument(
         "--exit-with-parent",
         action="store_true",
         help="stop when the process that started this one dies (the orchestrator asks for it)",
@@ -110,7 +125,9 @@ def default_sections() -> dict:
     return {"run": RunParams(), "world": WorldParams()}
 
 
-def world_argv(run_id: str, connect: list[str], params_file, await_observer: bool = False) -> list[str]:
+def world_argv(
+    run_id: str, connect: list[str], params_file, await_observer: bool = False, hold: bool = False
+) -> list[str]:
     """The command line of the world of run ``run_id`` whose params are in ``params_file``;
     it stops when the process that starts it dies."""
     return [
@@ -120,6 +137,7 @@ def world_argv(run_id: str, connect: list[str], params_file, await_observer: boo
         "--params",
         str(params_file),
         *(["--await-observer"] if await_observer else []),
+        *(["--hold-at-snapshots"] if hold else []),
         "--exit-with-parent",
     ]
 
@@ -153,6 +171,8 @@ class Inputs:
         self.answered: dict[str, int] = {}
         self.sent: dict[str, VelocityCommand] = {}  # latest command per robot, for its radio counts
         self.alive: set[str] = set()
+        self.lockstep = LockstepSet()  # the loop's: agents it goes on without
+        self.released = -1  # the highest tick the observer has released (--hold-at-snapshots)
         self.bad_messages = 0
         self.stale_commands = 0
 
@@ -182,6 +202,17 @@ class Inputs:
             self.answered[msg.robot] = max(self.answered.get(msg.robot, -1), msg.seq)
             self.sent[msg.robot] = msg
         self.wake.set()
+
+    def on_release(self, sample) -> None:
+        try:
+            msg = codec.decode(sample.payload.to_bytes(), Release)
+        except Exception as e:  # as above
+            self._bad(f"release: {e}")
+            return
+        if msg.epoch == self.epoch:
+            with self.lock:
+                self.released = max(self.released, msg.seq)
+            self.wake.set()
 
     def on_stop(self, sample) -> None:
         try:
@@ -217,12 +248,14 @@ class Inputs:
         self.wake.set()
 
     def snapshot(self):
-        """(commands of alive robots, {alive robot: highest answered tick})."""
+        """(commands of alive robots not excused from lockstep, {alive robot: highest answered
+        tick}, the alive robots)."""
         with self.lock:
             alive = self.alive & self.robot_ids
             return (
-                {r: c for r, c in self.commands.items() if r in alive},
+                {r: c for r, c in self.commands.items() if r in alive and r not in self.lockstep.excused},
                 {r: self.answered.get(r, -1) for r in alive},
+                alive,
             )
 
     def missing(self, names) -> list[str]:
@@ -242,8 +275,11 @@ class Outlets:
         self.pubs[("truth", None)] = session.declare_publisher(
             keys.truth, congestion_control=zenoh.CongestionControl.BLOCK
         )
+        self.pubs[("hold", None)] = session.declare_publisher(keys.hold)
 
-    def encode(self, out) -> list[tuple[tuple, bytes]]:
+    def encode(self, out, excused=()) -> list[tuple[tuple, bytes]]:
+        """One tick's messages, stamped with the epoch; the truth frame also names the agents
+        ``excused`` from lockstep."""
         payloads = []
         # The scan goes last: an agent acting on a tick's scan has that tick's other messages.
         for kind, msgs in (
@@ -253,7 +289,8 @@ class Outlets:
             ("scan", out.scans),
         ):
             payloads += [((kind, rid), codec.encode(replace(m, epoch=self.epoch))) for rid, m in msgs.items()]
-        payloads.append((("truth", None), codec.encode(replace(out.truth, epoch=self.epoch))))
+        truth = replace(out.truth, epoch=self.epoch, unanswered=tuple(sorted(excused)))
+        payloads.append((("truth", None), codec.encode(truth)))
         return payloads
 
     def publish(self, payloads) -> None:
@@ -280,23 +317,60 @@ def _wait_ready(inputs: Inputs, names, timeout_s: float, poll_s: float) -> bool:
 
 
 def _lockstep_wait(inputs: Inputs, outlets: Outlets, payloads, seq: int, timing: ProcessParams) -> None:
-    """Block until every alive agent answered ``seq`` (or stop), re-publishing meanwhile."""
+    """Block until every alive agent answered ``seq`` or is excused (or stop), re-publishing
+    meanwhile."""
     last_publish = last_report = t0 = time.monotonic()
     while not inputs.stop.is_set():
         inputs.wake.clear()
         inputs.check_lifelines()
-        _, answered = inputs.snapshot()
-        if answered and all(s >= seq for s in answered.values()):
-            return
+        _, answered, alive = inputs.snapshot()
+        inputs.lockstep, back = inputs.lockstep.readmit(answered, alive)
+        for robot in back:
+            _log(f"tick {seq}: {robot} answers again (tick {answered[robot]}); waiting for it again")
         now = time.monotonic()
+        done, inputs.lockstep, excused = lockstep_decision(
+            inputs.lockstep, answered, seq, now - t0, timing.lockstep_tick_limit_s
+        )
+        for robot in excused:
+            _log(
+                f"tick {seq}: {robot} has not answered for {timing.lockstep_tick_limit_s:g} s; "
+                "going on without it (its robot stops) until it answers"
+            )
+        if done:
+            return
         if now - last_publish >= timing.republish_period_s:
             outlets.publish(payloads)
             last_publish = now
         if now - last_report >= timing.lag_report_s:
-            waiting = sorted(r for r, s in answered.items() if s < seq) or ["any agent (none alive)"]
+            waiting = inputs.lockstep.waiting(answered, seq) or ["any agent (none alive)"]
             _log(f"tick {seq}: waiting {now - t0:.0f} s for {', '.join(waiting)}")
             last_report = now
         inputs.wake.wait(timing.poll_s)
+
+
+def _hold(inputs: Inputs, outlets: Outlets, seq: int, stamp: float, timing: ProcessParams) -> bool:
+    """Publish a Hold of tick ``seq`` (again every re-publish period) and wait for its Release;
+    False if the world is stopped meanwhile."""
+    payload = codec.encode(Hold(seq, stamp, outlets.epoch))
+    last_publish = -math.inf
+    while not inputs.stop.is_set():
+        inputs.wake.clear()
+        inputs.check_lifelines()
+        with inputs.lock:
+            if inputs.released >= seq:
+                return True
+        now = time.monotonic()
+        if now - last_publish >= timing.republish_period_s:
+            outlets.pubs[("hold", None)].put(payload)
+            last_publish = now
+        inputs.wake.wait(timing.poll_s)
+    return False
+
+
+def starts_interval(before_s: float, stamp_s: float, interval_s: float) -> bool:
+    """Whether a tick at ``stamp_s`` after one at ``before_s`` is the first of an interval of
+    ``interval_s`` (the agents' test for a map snapshot, in the same arithmetic)."""
+    return stamp_s // interval_s > before_s // interval_s
 
 
 def in_flight(commands: list[VelocityCommand], tick: int, robot_ids) -> dict[str, dict[str, int]]:
@@ -314,18 +388,26 @@ def in_flight(commands: list[VelocityCommand], tick: int, robot_ids) -> dict[str
     return out
 
 
-def _tick_loop(world: World, inputs: Inputs, outlets: Outlets, run: RunParams, timing: ProcessParams) -> None:
+def _tick_loop(
+    world: World, inputs: Inputs, outlets: Outlets, run: RunParams, timing: ProcessParams, holds: bool
+) -> tuple[int, float]:
     """Step the world until stopped: at the end of a log or at ``run.max_sim_time_s``, paced
-    by ``run.lockstep`` or ``run.speed``."""
+    by ``run.lockstep`` or ``run.speed``, held at snapshot intervals with ``holds``. The last
+    published tick and its stamp."""
     next_tick = time.monotonic()
     commands: dict = {}
+    last: tuple[int, float] = (0, 0.0)
     while not inputs.stop.is_set():
         inputs.check_lifelines()
         with inputs.lock:
             sent = list(inputs.sent.values())
         before = world.sim_time
         out = world.step(commands, in_flight(sent, world.seq, world.robot_ids))
-        payloads = outlets.encode(out)
+        if holds and last[0] and starts_interval(before, out.stamp, run.map_every_s):
+            if not _hold(inputs, outlets, *last, timing):
+                break  # stopped at the hold: this tick is never published
+        last = (out.seq, out.stamp)
+        payloads = outlets.encode(out, inputs.lockstep.excused)
         outlets.publish(payloads)
         if out.last:
             if run.lockstep:  # the agents act on the last scan before the replay stops
@@ -345,7 +427,8 @@ def _tick_loop(world: World, inputs: Inputs, outlets: Outlets, run: RunParams, t
                     break
                 inputs.stop.wait(min(left, timing.poll_s))
             next_tick = max(next_tick, time.monotonic())  # behind: go on, no catch-up burst
-        commands, _ = inputs.snapshot()
+        commands, _, _ = inputs.snapshot()
+    return last
 
 
 def _install_signals(inputs: Inputs):
@@ -390,6 +473,8 @@ def run(args) -> int:
             plan = load_world(run_params.world)
             world = World(plan, robot_ids, params, rng)
             name = plan.name
+        if args.hold_at_snapshots and not run_params.lockstep:
+            raise ValueError("--hold-at-snapshots needs --lockstep")
         session = open_session(listen=args.listen or DEFAULT_LISTEN, connect=args.connect)
     except (FloorPlanError, ValueError) as e:  # ParamsError and CarmenError too
         print(f"clusterslam world: error: {e}", file=sys.stderr)
@@ -406,6 +491,7 @@ def run(args) -> int:
         declared += [
             session.declare_subscriber(keys.all_cmds, inputs.on_cmd),
             session.declare_subscriber(keys.stop, inputs.on_stop),
+            session.declare_subscriber(keys.release, inputs.on_release),
             session.liveliness().declare_subscriber(keys.all_alive, inputs.on_alive, history=True),
         ]
         declared.append(session.liveliness().declare_token(keys.alive("world")))
@@ -422,11 +508,17 @@ def run(args) -> int:
                 file=sys.stderr,
             )
             return 1
+        seq, stamp = 0, 0.0
         if not inputs.stop.is_set():
-            _log("all agents up, starting")
-            _tick_loop(world, inputs, outlets, run_params, params.process)
+            _log(
+                "all agents up, starting"
+                + (", holding at snapshot intervals" if args.hold_at_snapshots else "")
+            )
+            seq, stamp = _tick_loop(
+                world, inputs, outlets, run_params, params.process, args.hold_at_snapshots
+            )
         _log(
-            f"stopped at tick {world.seq} (sim time {world.sim_time:.1f} s): {inputs.stop_reason}; "
+            f"stopped at tick {seq} (sim time {stamp:.1f} s): {inputs.stop_reason}; "
             f"{inputs.bad_messages} bad messages, {inputs.stale_commands} commands of an earlier world"
         )
         return 0

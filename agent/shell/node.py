@@ -229,6 +229,7 @@ class AgentNode:
         self.last_seq: int | None = None
         self.last_cmd: bytes | None = None
         self.last_map_stamp: float | None = None
+        self.last_map_seq = -1  # the tick of the latest map snapshot
         self.dropped = 0
         self.bad = 0
         self.world_link = WorldLink()  # the world's epoch and the last tick taken
@@ -412,11 +413,13 @@ class AgentNode:
             self._report(e, cpu_ms[job.job_id] if job is not None else 0.0)
         sent, broadcasts = self.radio.sent_counts() if self.radio is not None else ((), 0)
         self.last_cmd = codec.encode(VelocityCommand(self.robot, scan.seq, v, w, sent, broadcasts, epoch))
-        self._cmd_pub.put(self.last_cmd)
-        self._status_pub.put(codec.encode(self._status(scan)))
+        # the map and the status go before the answer: an orchestrator holding the world at
+        # this tick has them (the status names the map) once the world has every answer
         if self._snapshot_due(scan.stamp):
-            self.last_map_stamp = scan.stamp
+            self.last_map_stamp, self.last_map_seq = scan.stamp, scan.seq
             self._map_pub.put(codec.encode(self._snapshot(scan.seq, scan.stamp)))
+        self._status_pub.put(codec.encode(self._status(scan)))
+        self._cmd_pub.put(self.last_cmd)
 
     def _run_job(self, job):
         """One merge job, its CPU time (of the thread running it) kept for its report."""
@@ -471,6 +474,7 @@ class AgentNode:
             radio_bytes_sent=r.bytes_sent if r else 0,
             radio_bytes_received=r.bytes_received if r else 0,
             radio_frames_lost=r.frames_lost if r else 0,
+            map_seq=self.last_map_seq,
         )
 
     def _snapshot(self, seq: int, stamp: float) -> MapSnapshot:

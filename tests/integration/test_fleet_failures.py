@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from orchestrator.run import EXIT_NOT_COMPLETED
 from tests.integration.conftest import pid_alive
 
 pytestmark = pytest.mark.integration
@@ -69,23 +70,57 @@ def test_ctrl_c_stops_every_process_and_writes_the_report(tmp_path, procs):
     assert len(rep["pids"]) == 3 and all(not pid_alive(pid) for pid in rep["pids"].values())
 
 
-def test_a_killed_agent_is_named_and_everything_stops(tmp_path, procs):
-    out = tmp_path / "run"
-    p = procs.start(
-        *_run_cmd(out, "--speed", "1", "--max-sim-time", "600")[1:],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+def _kill_r2_when_ready(out: Path) -> int:
     assert _wait_for(
         lambda: (out / "logs" / "r2.log").exists() and "ready" in (out / "logs" / "r2.log").read_text(), 60
     )
     victim = int(re.search(r"pid (\d+)", (out / "logs" / "r2.log").read_text()).group(1))
     time.sleep(1.0)
     os.kill(victim, signal.SIGKILL)  # a process this test's run started
-    stdout, stderr = p.communicate(timeout=60)
+    return victim
+
+
+def _run_killing_r2(procs, out: Path, *flags, timeout_s: float):
+    """A run with ``flags`` whose agent r2 this test kills with -9 once it is up:
+    (the run's process, r2's pid, the run's stderr)."""
+    p = procs.start(
+        *_run_cmd(out, *flags)[1:],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    victim = _kill_r2_when_ready(out)
+    _, stderr = p.communicate(timeout=timeout_s)
+    return p, victim, stderr
+
+
+def test_a_killed_agent_is_reported_and_the_run_goes_on(tmp_path, procs):
+    out = tmp_path / "run"
+    p, victim, stderr = _run_killing_r2(procs, out, "--lockstep", "--max-sim-time", "40", timeout_s=240)
+    assert p.returncode == EXIT_NOT_COMPLETED, stderr[-2000:]  # the sim time limit came before full coverage
+    assert re.search(
+        rf"agent r2 \(pid {victim}\) killed by signal 9 \(SIGKILL\); log \S+r2.log; the run goes on", stderr
+    )
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["stop_reason"] == "sim time limit 40 s" and rep["mission_completed"] is False
+    assert rep["exit_codes"] == {"world": 0, "r1": 0, "r2": -9}
+    died = [e for e in rep["events"] if e["kind"] == "died"]
+    assert len(died) == 1 and died[0]["who"] == "r2" and "signal 9" in died[0]["detail"]
+    assert 0.0 <= died[0]["t_s"] < 40.0
+    assert any(e["kind"] == "lost" and e["who"] == "r2" for e in rep["events"])
+    assert rep["per_robot"]["r1"]["scans_processed"] >= 390  # r1 went on to the end
+    assert len(rep["pids"]) == 3 and all(not pid_alive(pid) for pid in rep["pids"].values())
+
+
+def test_with_on_crash_stop_a_killed_agent_is_named_and_everything_stops(tmp_path, procs):
+    out = tmp_path / "run"
+    p, victim, stderr = _run_killing_r2(
+        procs, out, "--speed", "1", "--max-sim-time", "600", "--on-crash", "stop", timeout_s=60
+    )
     assert p.returncode == 1
-    assert re.search(rf"agent r2 \(pid {victim}\) killed by signal 9", stderr), stderr[-2000:]
+    assert re.search(
+        rf"error: agent r2 \(pid {victim}\) killed by signal 9 \(SIGKILL\); log \S+r2.log$", stderr.strip()
+    ), stderr[-2000:]
     rep = json.loads((out / "report.json").read_text())
     assert rep["exit_codes"]["r2"] == -9
     assert rep["exit_codes"]["world"] == 0 and rep["exit_codes"]["r1"] == 0
@@ -127,24 +162,29 @@ def test_no_child_outlives_a_killed_orchestrator(tmp_path, procs):
                 os.kill(c, signal.SIGKILL)
 
 
-def test_lockstep_same_seed_same_run_merges_included(tmp_path):
+def test_lockstep_same_seed_same_run_merges_and_stop_included(tmp_path):
+    """Two lockstep runs of a seed that end at the coverage target: the same stop tick, the
+    same merges, and the same final trajectories and maps, byte for byte."""
     runs = []
     for k in range(2):
         out = tmp_path / f"run{k}"
-        cmd = _run_cmd(out, "--lockstep", "--max-sim-time", "80", "--mode", "clustered")
+        cmd = _run_cmd(
+            out, "--lockstep", "--max-sim-time", "150", "--until-coverage", "0.95", "--mode", "clustered"
+        )
         cmd[cmd.index("--seed") + 1] = "1"
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-        assert proc.returncode == 0, proc.stderr[-2000:]
+        assert proc.returncode == 0, proc.stderr[-2000:]  # the coverage target: the mission completed
         runs.append(out)
     reps = [json.loads((r / "report.json").read_text()) for r in runs]
     assert reps[0]["merges"]["successful_transformations"] >= 1  # radio traffic was part of the run
+    assert reps[0]["stop_reason"].startswith("coverage") and reps[0]["sim_time_s"] < 149.0
     for rep in reps:
         rep["merges"].pop("merge_time_ms")  # CPU time: the one figure that is measured, not simulated
-    for key in ("merges", "clusters", "coverage"):
+    for key in ("merges", "clusters", "coverage", "sim_time_s", "stop_reason"):
         assert reps[0][key] == reps[1][key], key
     for rid in ("r1", "r2"):
         a, b = ((r / "trajectories" / f"{rid}.tum").read_text() for r in runs)
-        assert len(a.splitlines()) >= 700 and a == b
+        assert len(a.splitlines()) >= 500 and a == b
         assert (runs[0] / "maps" / f"{rid}.pgm").read_bytes() == (
             runs[1] / "maps" / f"{rid}.pgm"
         ).read_bytes()

@@ -7,6 +7,8 @@ import sys
 
 import pytest
 
+from orchestrator.run import EXIT_NOT_COMPLETED
+
 pytestmark = pytest.mark.integration
 
 
@@ -39,7 +41,7 @@ def _run(tmp_path, robots, seed, sim_s, *extra, pacing=("--lockstep",)):
         text=True,
         timeout=900,
     )
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.returncode == EXIT_NOT_COMPLETED, proc.stderr[-3000:]  # ended by the sim time limit
     return json.loads((out / "report.json").read_text()), out
 
 
@@ -103,7 +105,7 @@ def test_single_mode_sends_nothing(tmp_path):
         text=True,
         timeout=300,
     )
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.returncode == EXIT_NOT_COMPLETED, proc.stderr[-2000:]
     rep = json.loads((out / "report.json").read_text())
     assert rep["merges"]["data_exchanges"] == 0
     assert rep["merges"]["radio_bytes"] == {"r1": 0, "r2": 0}

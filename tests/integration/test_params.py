@@ -9,6 +9,8 @@ import tomllib
 
 import pytest
 
+from orchestrator.run import EXIT_NOT_COMPLETED
+
 pytestmark = pytest.mark.integration
 
 
@@ -36,7 +38,7 @@ def first_run(tmp_path_factory):
         "--out",
         str(out),
     )
-    assert proc.returncode == 0, proc.stderr
+    assert proc.returncode == EXIT_NOT_COMPLETED, proc.stderr
     return out
 
 
@@ -53,7 +55,7 @@ def test_the_run_folder_records_the_effective_params(first_run):
 def test_params_from_a_run_folder_repeat_the_run(first_run, tmp_path):
     again = tmp_path / "again"
     proc = _cli("run", "--params", str(first_run / "params.toml"), "--out", str(again))
-    assert proc.returncode == 0, proc.stderr
+    assert proc.returncode == EXIT_NOT_COMPLETED, proc.stderr
     for name in ("r1.tum", "r2.tum", "r1.online.tum", "r2.online.tum"):
         assert (again / "trajectories" / name).read_bytes() == (
             first_run / "trajectories" / name
@@ -75,7 +77,7 @@ def test_a_flag_overlays_the_file(first_run, tmp_path):
         "--out",
         str(out),
     )
-    assert proc.returncode == 0, proc.stderr
+    assert proc.returncode == EXIT_NOT_COMPLETED, proc.stderr
     run = json.loads((out / "report.json").read_text())["params"]["run"]
     assert run["robots"] == 1 and run["max_sim_time_s"] == 5.0 and run["seed"] == 4  # the rest from the file
 

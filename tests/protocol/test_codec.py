@@ -10,6 +10,7 @@ from protocol import codec
 from protocol.messages import (
     MESSAGE_TYPES,
     AgentStatus,
+    Hold,
     InFlight,
     LaserScan,
     LinkEntry,
@@ -20,6 +21,7 @@ from protocol.messages import (
     PeerDetections,
     PeerSighting,
     RadioFrame,
+    Release,
     SentCount,
     Stop,
     Trajectory,
@@ -79,6 +81,8 @@ EXAMPLES = {
     "TruthFrame": TruthFrame(
         3, 0.3, ("r1", "r2"), rng.normal(size=(2, 3)), rng.normal(size=(2, 3)), np.array([0.3, 0.3])
     ),
+    "Hold": Hold(seq=19, stamp=1.9, epoch=0x5EED),
+    "Release": Release(seq=19, epoch=0x5EED),
     "Stop": Stop("coverage reached", True),
 }
 
