@@ -11,9 +11,11 @@ robot b's map frame into robot a's (x, y in m, theta in rad).
 
 from __future__ import annotations
 
+import hashlib
 import re
 from dataclasses import dataclass
 
+import msgpack
 import numpy as np
 
 from protocol.messages import MAX_BEAMS, MAX_MAP_DIM, MAX_ROBOTS
@@ -30,6 +32,7 @@ from protocol.schema import (
     Str,
     StrList,
     Vec,
+    encode_fields,
     spec,
 )
 
@@ -38,6 +41,7 @@ MAX_CHUNKS = 1 << 16  # chunks one transfer may have
 MAX_SACK_BYTES = 32  # selective-ack bitmap: 256 chunks beyond the contiguous prefix
 DIGEST_BYTES = 32  # sha256
 MAX_REASON_CHARS = 160
+DIGEST_CHARS = 16  # hex characters of a proposal's digest (64-bit blake2b)
 KIND_RE = re.compile(r"^[A-Za-z0-9_.-]{1,32}$")
 HEX_RE = re.compile(r"^[0-9a-f]{0,64}$")
 STRATEGY_RE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")  # a merge strategy's name (Evidence, MergeEvidence)
@@ -239,7 +243,8 @@ class MergePropose:
 class MergeVerdict:
     """The addressee of proposal (``addressee``, ``proposal_id``) answers: ``accept`` or not,
     why, and its own scores of the proposed transform. The same verdict is re-sent for every
-    duplicate proposal."""
+    duplicate proposal. ``proposal_digest`` binds it to the content it judged (``proposal_digest``
+    of the MergePropose): a verdict counts only for a proposal with that content."""
 
     sender: str = spec(RobotId())
     addressee: str = spec(RobotId())
@@ -248,9 +253,17 @@ class MergeVerdict:
     reason: str = spec(Str(max_len=MAX_REASON_CHARS))
     evidence: Evidence = spec(Record(Evidence))
     stamp: float = spec(Float(lo=0.0))
+    proposal_digest: str = spec(Str(max_len=DIGEST_CHARS))
 
     def __post_init__(self):
         _addressed(self)
+
+
+def proposal_digest(propose: MergePropose) -> str:
+    """A hash of everything a proposal says (ends, transform, evidence, stamps, deadline, id):
+    what a verdict is bound to. The same on both ends: the fields' encoding is exact."""
+    data = msgpack.packb(encode_fields(propose))
+    return hashlib.blake2b(data, digest_size=DIGEST_CHARS // 2).hexdigest()
 
 
 @dataclass(frozen=True)

@@ -44,7 +44,7 @@ EXAMPLES = {
     "ChunkAck": ChunkAck("r2", "r1", 5, DIGEST, 0, b"\x02"),
     "TransferAbort": TransferAbort("r2", "r1", 5, DIGEST, True, "digest mismatch"),
     "MergePropose": MergePropose("r1", "r2", 9, "r1", "r2", (1.5, -0.25, 0.3), EV, 10.0, 30.0),
-    "MergeVerdict": MergeVerdict("r2", "r1", 9, True, "omega 0.99 >= 0.98", EV, 11.0),
+    "MergeVerdict": MergeVerdict("r2", "r1", 9, True, "omega 0.99 >= 0.98", EV, 11.0, "0123456789abcdef"),
     "MergeCommit": MergeCommit("r1", "r2", 9, EDGE),
     "ClusterSync": ClusterSync("r1", "r2", 4.0, (EDGE,), (MapVersionEntry("r1", 3, "ab12"),)),
     "ExchangeBundle": ExchangeBundle(

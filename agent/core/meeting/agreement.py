@@ -4,16 +4,16 @@ commit), as it changes my state.
 - An accepted search result becomes a proposal (``negotiation.propose``, a = me, b = P); a
   ``VerifyRequest`` becomes a ``verify`` job (``exchange.verify_when_here``); an accepting
   verdict also needs the new edge to close every cycle it makes in my cluster state.
-- ``CommitEdge`` adds the edge after the same cycle check (a refused edge is reported; it
-  may still come back by anti-entropy, where ``cluster.inconsistent_cycles`` shows it). A
-  commit seeds the new member's map from its bundle and shares mine at once.
+- ``CommitEdge`` adds the edge to my state as the other end did: what the views use of it
+  is the veto rule's (``cluster``), the same on every replica; an edge the rule vetoes at
+  once is reported. A commit seeds the new member's map from its bundle and shares mine.
 """
 
 from __future__ import annotations
 
 import math
 
-from agent.core.meeting.cluster import ClusterState, MergeEdge, add_edge, closure_error
+from agent.core.meeting.cluster import ClusterState, MergeEdge, add_edge, closure_error, vetoed_edges
 from agent.core.meeting.exchange import verify_when_here
 from agent.core.meeting.jobs import JobResult, MergeJob, edge_evidence
 from agent.core.meeting.negotiation import (
@@ -60,11 +60,18 @@ def commit(step: Step, edge: MergeEdge) -> None:
     if edge in step.cluster.edges:
         return
     peer = edge.b if edge.a == step.me else edge.a
-    failure = cycle_failure(step.cluster, edge, step.params)
-    if failure is not None:
-        step.event("rejected", peer, edge.T_from(step.me), edge.evidence.omega, f"commit refused: {failure}")
-        return
     step.cluster = add_edge(step.cluster, edge)
+    veto = next((ce for ce in vetoed_edges(step.cluster) if ce.edge_id == edge.edge_id), None)
+    if veto is not None:
+        step.event(
+            "rejected",
+            peer,
+            edge.T_from(step.me),
+            edge.evidence.omega,
+            f"commit vetoed: {veto.translation_m:.2f} m, {math.degrees(veto.rotation_rad):.1f} deg "
+            f"over {len(veto.cycle)} edges",
+        )
+        return
     if any(p.edge is not None and p.edge.edge_id == edge.edge_id for p in step.negotiator.proposals):
         step.event("committed", peer, edge.T_from(step.me), edge.evidence.omega, f"edge {edge.edge_id}")
     held = step.exchanges.bundles.get(peer)

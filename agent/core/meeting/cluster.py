@@ -9,12 +9,18 @@ versions, in any order and with duplicates, hold equal states and derive equal v
 
 Derived views are pure functions of a state and never depend on set iteration order:
 
-- a cluster is a connected component of the edge graph; its frame is the map frame of its
-  lowest robot id in ``robot_order_key`` order (natural sort: ``r2 < r10``);
-- ``transforms`` composes ``T_frame_member`` along a deterministic spanning tree: BFS from
-  the frame robot, neighbours in robot order, the lowest ``edge_id`` among parallel edges;
+- the edges are taken strongest evidence first (``evidence_order``: omega, then overlap,
+  then picture distance, then ``edge_id``), Kruskal's way: an edge between two trees joins
+  them (a tree edge); an edge inside one tree closes a cycle whose other edges are all
+  stronger, and if that cycle does not close within ``CYCLE_BOUND_M`` / ``CYCLE_BOUND_RAD``
+  the edge is vetoed: no view uses it. So every replica that holds the same edges holds the
+  same vetoes and views, whatever order the edges came in, and the spanning tree is the one
+  of the strongest evidence;
+- a cluster is a connected component of the edges not vetoed; its frame is the map frame of
+  its lowest robot id in ``robot_order_key`` order (natural sort: ``r2 < r10``);
+- ``transforms`` composes ``T_frame_member`` along the spanning tree from the frame robot;
 - every edge outside the tree closes one cycle; its residual (identity when the cycle
-  closes) measures inconsistency.
+  closes) measures inconsistency (``cycle_errors``; the vetoed ones are ``vetoed_edges``).
 
 Canonical edges: an edge is always stored with ``a`` before ``b`` in robot order (a given
 ``(b, a, T_b_a)`` is stored as ``(a, b, T_b_a^-1)``), and its transform is snapped to a grid
@@ -48,6 +54,12 @@ MAX_TRANSLATION_M = 1e6  # m; larger |x| or |y| in an edge transform is rejected
 MAX_DIGEST_CHARS = 64  # characters of a member's map digest
 ID_HEX_CHARS = 16  # hex characters of edge ids and digests (64-bit blake2b)
 _DIGITS = re.compile(r"(\d+)")
+# The veto rule's bound on a cycle's residual. Every replica must apply the same, so it is a
+# protocol constant, not a robot's parameter. It is the false-merge bound (a transform this far
+# from the truth is wrong): committed merges err by 0.003-0.03 m and 0.04-0.05 deg in our runs,
+# so a cycle of right edges closes far inside it, and one that does not holds a wrong edge.
+CYCLE_BOUND_M = 0.25
+CYCLE_BOUND_RAD = math.radians(3.0)
 
 
 @functools.lru_cache(maxsize=4096)
@@ -294,9 +306,11 @@ class CycleError:
 
 @dataclass(frozen=True)
 class ConsistencyParams(Params):
-    max_translation_m: float = non_negative(0.25)  # m; a cycle residual beyond this is inconsistent
-    # rad; a cycle residual beyond this is inconsistent
-    max_rotation_rad: float = non_negative(math.radians(3))
+    """A robot's own check before it accepts a proposal: the cycle the edge would close must
+    close within these (the veto rule that every replica applies uses CYCLE_BOUND_*)."""
+
+    max_translation_m: float = non_negative(CYCLE_BOUND_M)  # m
+    max_rotation_rad: float = non_negative(CYCLE_BOUND_RAD)  # rad
 
 
 # ----------------------------------------------------------------------------- the CRDT
@@ -342,15 +356,26 @@ def state_digest(state: ClusterState) -> str:
 # ----------------------------------------------------------------------------- derived views
 
 
-def _adjacency(state: ClusterState) -> dict[str, tuple[tuple[str, MergeEdge], ...]]:
+def evidence_order(edge: MergeEdge) -> tuple:
+    """Strongest first: higher omega, more overlap, lower picture distance, then edge id."""
+    e = edge.evidence
+    return -e.omega, -e.overlap_cells, e.picture_distance, edge.edge_id
+
+
+@dataclass(frozen=True)
+class _Selection:
+    """What the views use of a set of edges: ``tree`` (the strongest spanning forest, as an
+    adjacency), ``used`` (the tree and every edge whose cycle closes, as an adjacency) and
+    ``vetoed`` (a CycleError per edge whose cycle does not close, by edge id)."""
+
+    tree: dict
+    used: dict
+    vetoed: tuple
+
+
+def _adjacency_of_edges(edges) -> dict[str, tuple[tuple[str, MergeEdge], ...]]:
     """robot -> ((neighbour, edge), ...), neighbours in robot order and parallel edges by
-    edge_id. Read-only: it is shared by every state with the same edges."""
-    return _adjacency_of(state.edges)
-
-
-@functools.lru_cache(maxsize=16)
-def _adjacency_of(edges: frozenset) -> dict[str, tuple[tuple[str, MergeEdge], ...]]:
-    # A robot's every step derives its cluster views, and edges change only at a merge.
+    edge_id."""
     adjacency: dict[str, list[tuple[str, MergeEdge]]] = {}
     for e in edges:
         adjacency.setdefault(e.a, []).append((e.b, e))
@@ -359,6 +384,62 @@ def _adjacency_of(edges: frozenset) -> dict[str, tuple[tuple[str, MergeEdge], ..
         robot: tuple(sorted(links, key=lambda ne: (robot_order_key(ne[0]), ne[1].edge_id)))
         for robot, links in adjacency.items()
     }
+
+
+@functools.lru_cache(maxsize=16)
+def _selection_of(edges: frozenset) -> _Selection:
+    # A robot's every step derives its cluster views, and edges change only at a merge.
+    root: dict[str, str] = {}  # robot -> the root of its tree
+    members: dict[str, list[str]] = {}  # root -> its tree's robots
+    T_root: dict[str, tuple] = {}  # robot -> T_root_robot along the tree
+    tree, used, vetoed = [], [], []
+    for e in sorted(edges, key=evidence_order):
+        for r in (e.a, e.b):
+            if r not in root:
+                root[r], members[r], T_root[r] = r, [r], (0.0, 0.0, 0.0)
+        ra, rb = root[e.a], root[e.b]
+        if ra == rb:
+            t, r = _residual(T_root[e.a], e.T_a_b, T_root[e.b])
+            if t > CYCLE_BOUND_M or r > CYCLE_BOUND_RAD:
+                vetoed.append((e, t, r))
+            else:
+                used.append(e)
+            continue
+        if len(members[ra]) < len(members[rb]):  # the smaller tree hangs under the larger
+            ra, rb = rb, ra
+        near, far = (e.a, e.b) if root[e.a] == ra else (e.b, e.a)
+        # T_ra_n = T_ra_near * T_near_far * T_rb_far^-1 * T_rb_n for every n of the far tree
+        T_ra_rb = compose(compose(T_root[near], e.T_from(near)), inverse(T_root[far]))
+        for n in members[rb]:
+            root[n] = ra
+            T_root[n] = tuple(float(v) for v in compose(T_ra_rb, T_root[n]))
+        members[ra] += members.pop(rb)
+        tree.append(e)
+        used.append(e)
+    tree_adjacency = _adjacency_of_edges(tree)
+    found = []
+    for e, t, r in vetoed:  # the cycle each vetoed edge breaks, along the final tree
+        spanning = _spanning_tree(tree_adjacency, tree_adjacency, e.a)
+        found.append(CycleError(e.edge_id, tuple(_tree_path(spanning, e.a, e.b)) + (e.edge_id,), t, r))
+    return _Selection(
+        tree_adjacency, _adjacency_of_edges(used), tuple(sorted(found, key=lambda ce: ce.edge_id))
+    )
+
+
+def _adjacency(state: ClusterState) -> dict[str, tuple[tuple[str, MergeEdge], ...]]:
+    """The used edges' adjacency (vetoed edges left out). Read-only: it is shared by every
+    state with the same edges."""
+    return _selection_of(state.edges).used
+
+
+def _adjacency_of(edges: frozenset) -> dict[str, tuple[tuple[str, MergeEdge], ...]]:
+    return _selection_of(edges).used
+
+
+def vetoed_edges(state: ClusterState) -> tuple:
+    """A CycleError for every edge the views leave out (its cycle does not close within the
+    bound; every other edge of that cycle has stronger evidence), ordered by edge_id."""
+    return _selection_of(state.edges).vetoed
 
 
 @dataclass(frozen=True)
@@ -379,21 +460,26 @@ def _component(adjacency, robot: str) -> set[str]:
     return seen
 
 
-def _spanning_tree(adjacency, robot: str) -> _Tree:
-    members = tuple(sorted(_component(adjacency, robot), key=robot_order_key))
+def _spanning_tree(tree_adjacency, used_adjacency, robot: str) -> _Tree:
+    members = tuple(sorted(_component(tree_adjacency, robot), key=robot_order_key))
     root = members[0]
     parent, order, queue = {}, [root], deque([root])
     visited = {root}
     while queue:
         node = queue.popleft()
-        for neighbour, e in adjacency.get(node, ()):
-            if neighbour not in visited:  # first (lowest-id) edge to an unvisited neighbour
+        for neighbour, e in tree_adjacency.get(node, ()):
+            if neighbour not in visited:
                 visited.add(neighbour)
                 parent[neighbour] = (node, e)
                 order.append(neighbour)
                 queue.append(neighbour)
-    edges = {e.edge_id: e for m in members for _, e in adjacency.get(m, ())}
+    edges = {e.edge_id: e for m in members for _, e in used_adjacency.get(m, ())}
     return _Tree(members, parent, tuple(order), tuple(edges[k] for k in sorted(edges)))
+
+
+def _tree_of(edges: frozenset, robot: str) -> _Tree:
+    selection = _selection_of(edges)
+    return _spanning_tree(selection.tree, selection.used, robot)
 
 
 def _tree_transforms(tree: _Tree) -> dict[str, tuple]:
@@ -439,7 +525,7 @@ def transforms(state: ClusterState, robot: str) -> dict[str, tuple]:
 
 @functools.lru_cache(maxsize=64)
 def _transforms_of(edges: frozenset, robot: str) -> tuple[tuple[str, tuple], ...]:
-    return tuple(_tree_transforms(_spanning_tree(_adjacency_of(edges), robot)).items())
+    return tuple(_tree_transforms(_tree_of(edges, robot)).items())
 
 
 def transforms_from(state: ClusterState, robot: str) -> dict[str, tuple]:
@@ -483,7 +569,7 @@ def cycle_errors(state: ClusterState) -> tuple:
     for robot in sorted(adjacency, key=robot_order_key):
         if robot in done:
             continue
-        tree = _spanning_tree(adjacency, robot)
+        tree = _tree_of(state.edges, robot)
         done.update(tree.members)
         T_frame = _tree_transforms(tree)
         tree_ids = {e.edge_id for _, e in tree.parent.values()}
@@ -494,31 +580,30 @@ def cycle_errors(state: ClusterState) -> tuple:
     return tuple(sorted(found, key=lambda ce: ce.edge_id))
 
 
-def inconsistent_cycles(state: ClusterState, params: ConsistencyParams = ConsistencyParams()) -> tuple:
-    """The cycle errors beyond ``params``' thresholds: each names the edges of a cycle that does
-    not close (one of them, at least, is wrong)."""
-    return tuple(
-        ce
-        for ce in cycle_errors(state)
-        if ce.translation_m > params.max_translation_m or ce.rotation_rad > params.max_rotation_rad
-    )
-
-
 def closure_error(state: ClusterState, edge: MergeEdge) -> CycleError | None:
     """The cycle residual ``edge`` would close if committed, or None when its ends are in
     different clusters (the edge joins them and closes no cycle). Check before committing."""
     adjacency = _adjacency(state)
     if edge.b not in _component(adjacency, edge.a):
         return None
-    tree = _spanning_tree(adjacency, edge.a)
+    tree = _tree_of(state.edges, edge.a)
     T_frame = _tree_transforms(tree)
     t, r = _residual(T_frame[edge.a], edge.T_a_b, T_frame[edge.b])
     return CycleError(edge.edge_id, tuple(_tree_path(tree, edge.a, edge.b)) + (edge.edge_id,), t, r)
 
 
 def digest(state: ClusterState, cluster: Cluster) -> str:
-    """A short stable hash of a cluster's view: its members, frame and the ids of its edges
-    (which fix its transforms exactly, with no float rounding). Robots that hold the same
-    digest agree on the cluster; the members' map versions, which move at every map share,
-    are not part of the agreement."""
-    return _hash_hex(["cluster-v2", list(cluster.members), cluster.frame, list(cluster.edge_ids)])
+    """A short stable hash of a cluster's view: its members, frame, the ids of the edges it
+    uses (which fix its transforms exactly, with no float rounding) and of the edges between
+    its members that it vetoes. Robots that hold the same digest agree on the cluster; the
+    members' map versions, which move at every map share, are not part of the agreement."""
+    members = set(cluster.members)
+    vetoed = sorted(
+        ce.edge_id for ce, e in _vetoed_with_edges(state.edges) if e.a in members and e.b in members
+    )
+    return _hash_hex(["cluster-v3", list(cluster.members), cluster.frame, list(cluster.edge_ids), vetoed])
+
+
+def _vetoed_with_edges(edges: frozenset):
+    by_id = {e.edge_id: e for e in edges}
+    return [(ce, by_id[ce.edge_id]) for ce in _selection_of(edges).vetoed]

@@ -14,7 +14,9 @@ Protocol, for proposal (proposer P, ``proposal_id``) with ``deadline`` = start +
    same verdict again for every duplicate proposal. An accepting V also re-sends its verdict
    on the resend schedule until MergeCommit arrives or ``deadline + grace_s`` passes.
 3. P commits when an accepting verdict arrives by the deadline: CommitEdge, then MergeCommit
-   to V, and MergeCommit again for every further verdict. A rejecting verdict ends it.
+   to V, and MergeCommit again for every further verdict. A rejecting verdict ends it. A
+   verdict counts only if it echoes the digest of P's proposal (``proposal_digest``): a
+   verdict on other content under the same id (an earlier process's) is refused.
 4. V commits the edge carried by MergeCommit for a proposal it accepted, once, after checking
    it is the proposed transform (same ends, transform and proposer evidence).
 
@@ -28,8 +30,8 @@ from the same content (``agent.core.meeting.cluster.MergeEdge``: canonical, hash
 Crossing proposals (each robot proposes to the other): the robot lower in
 ``robot_order_key`` keeps its own and rejects the other's; the higher one drops its own
 (``superseded``) and verifies. Records are kept until ``deadline + grace_s + linger_s`` to answer
-late duplicates, then forgotten. Proposal ids must be unique per proposer: start ``next_id``
-from something unique per process start (e.g. the wall-clock ms).
+late duplicates, then forgotten. Proposal ids must be unique per proposer: ``next_id``
+starts from the process's incarnation (unique per start), never from the seed.
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ from dataclasses import dataclass, replace
 from agent.core.meeting.cluster import MergeEdge, MergeEvidence, robot_order_key
 from agent.core.meeting.wire import edge_from_wire, edge_to_wire, evidence_to_wire, proposed_edge
 from protocol.params import Params, at_least, non_negative, positive, require
-from protocol.peer import Evidence, MergeCommit, MergePropose, MergeVerdict
+from protocol.peer import Evidence, MergeCommit, MergePropose, MergeVerdict, proposal_digest
 from protocol.schema import ProtocolError, robot_id
 
 PROPOSING, COMMITTED, REJECTED, EXPIRED, SUPERSEDED = (
@@ -239,6 +241,10 @@ def _on_verdict(negotiator: Negotiator, verdict: MergeVerdict, t: float) -> tupl
     if index is None or negotiator.proposals[index].peer != verdict.sender:
         return negotiator, (), ()
     proposal = negotiator.proposals[index]
+    if verdict.proposal_digest != proposal_digest(proposal.propose):
+        raise ProtocolError(
+            "proposal_digest", f"verdict on proposal {verdict.proposal_id} judged other content"
+        )
     if proposal.status == COMMITTED:  # V has not got our commit yet
         return (
             negotiator,
@@ -276,6 +282,7 @@ def _verdict_msg(
         reason=reason,
         evidence=evidence,
         stamp=t,
+        proposal_digest=proposal_digest(propose_msg),
     )
 
 

@@ -18,7 +18,6 @@ from hypothesis import strategies as st
 
 from agent.core.meeting.cluster import (
     ClusterState,
-    ConsistencyParams,
     MapVersion,
     MergeEdge,
     MergeEvidence,
@@ -29,13 +28,14 @@ from agent.core.meeting.cluster import (
     cycle_errors,
     digest,
     edge_ids,
-    inconsistent_cycles,
+    evidence_order,
     merge_states,
     missing_edges,
     note_map_version,
     robot_order_key,
     state_digest,
     transforms,
+    vetoed_edges,
 )
 from agent.core.meeting.wire import edge_from_wire, edge_to_wire, state_to_wire
 from protocol import codec
@@ -116,9 +116,10 @@ def over_the_wire(e: MergeEdge) -> MergeEdge:
 
 
 def view(state):
-    return {
+    views = {
         r: (cluster_of(state, r), transforms(state, r), digest(state, cluster_of(state, r))) for r in ROBOTS
     }
+    return views, vetoed_edges(state)
 
 
 @given(events_st, st.randoms(use_true_random=False))
@@ -155,6 +156,7 @@ def test_views_do_not_depend_on_the_process_hash_seed():
         "out = {r: [list(cluster_of(s, r).members), transforms(s, r), digest(s, cluster_of(s, r))]"
         " for r in ['r1', 'r4', 'r10']}\n"
         "out['errors'] = [[c.edge_id, list(c.cycle), c.translation_m] for c in cycle_errors(s)]\n"
+        "out['vetoed'] = [[c.edge_id, list(c.cycle), c.translation_m] for c in vetoed_edges(s)]\n"
         "out['state'] = state_digest(s)\n"
         "print(json.dumps(out))\n"
     )
@@ -179,7 +181,7 @@ def test_views_do_not_depend_on_the_process_hash_seed():
         )
         outputs.add(run.stdout)
     assert len(outputs) == 1
-    assert len(json.loads(outputs.pop())["errors"]) > 0
+    assert len(json.loads(outputs.pop())["vetoed"]) > 0
 
 
 # ----------------------------------------------------------------------------- edges
@@ -320,27 +322,61 @@ def test_transforms_match_truth_and_consistent_cycles_close(seed, n, extra):
     errors = cycle_errors(state)
     assert len(errors) == len(state.edges) - (n - 1)  # one per non-tree edge
     assert all(ce.translation_m < 1e-4 and ce.rotation_rad < 1e-4 for ce in errors)
-    assert inconsistent_cycles(state) == ()
+    assert vetoed_edges(state) == ()
+
+
+WEAKER = MergeEvidence(omega=0.95, picture_distance=80.0, overlap_cells=400, strategy="clustered")
 
 
 @pytest.mark.parametrize("corrupt", [("r1", "r2"), ("r2", "r3"), ("r1", "r3")])
 @pytest.mark.parametrize("error", [(0.5, 0.0, 0.0), (0.0, 0.0, math.radians(5))])
-def test_a_corrupted_edge_in_a_triangle_is_detected(corrupt, error):
+def test_the_weakest_edge_of_a_cycle_that_does_not_close_is_vetoed(corrupt, error):
     T_w = true_frames(np.random.default_rng(3), ["r1", "r2", "r3"])
     edges = {}
     for a, b in [("r1", "r2"), ("r2", "r3"), ("r1", "r3")]:
         T = between(T_w[a], T_w[b])
-        edges[a, b] = edge(a, b, compose(T, error) if (a, b) == corrupt else T)
+        wrong = (a, b) == corrupt
+        edges[a, b] = edge(a, b, compose(T, error) if wrong else T, evidence=WEAKER if wrong else EVIDENCE)
     state = ClusterState(edges.values())
-    (bad,) = inconsistent_cycles(state, ConsistencyParams(0.25, math.radians(3)))
-    assert edges[corrupt].edge_id in bad.cycle
-    assert set(bad.cycle) == edge_ids(state)
-    assert bad.translation_m > 0.25 or bad.rotation_rad > math.radians(3)
+    (veto,) = vetoed_edges(state)
+    assert veto.edge_id == edges[corrupt].edge_id and set(veto.cycle) == edge_ids(state)
+    assert veto.translation_m > 0.25 or veto.rotation_rad > math.radians(3)
+    # no view uses it: the cluster stands on the two right edges
+    assert cluster_of(state, "r3").members == ("r1", "r2", "r3")
+    assert edges[corrupt].edge_id not in cluster_of(state, "r3").edge_ids
+    for r, T in transforms(state, "r2").items():
+        assert_close(T, between(T_w["r1"], T_w[r]))
+    assert cycle_errors(state) == ()
     # The same candidate, checked before committing it, shows the same disagreement.
     without = ClusterState([e for k, e in edges.items() if k != corrupt])
     closing = closure_error(without, edges[corrupt])
     assert closing.translation_m > 0.25 or closing.rotation_rad > math.radians(3)
     assert closure_error(without, true_edge(T_w, *corrupt, stamp=5.0)).translation_m < 1e-4
+
+
+def test_the_tree_takes_the_strongest_of_parallel_edges():
+    """Two statements of T_r1_r2 10 cm apart (both within the bound): the views follow the
+    stronger, whichever edge id is lower."""
+    T_w = true_frames(np.random.default_rng(8), ["r1", "r2"])
+    T = between(T_w["r1"], T_w["r2"])
+    off = compose(T, (0.1, 0.0, 0.0))
+    for strong, weak in ((T, off), (off, T)):
+        state = ClusterState([edge("r1", "r2", strong), edge("r1", "r2", weak, evidence=WEAKER)])
+        assert vetoed_edges(state) == ()
+        assert_close(transforms(state, "r1")["r2"], strong)
+        assert min(state.edges, key=evidence_order).evidence == EVIDENCE
+
+
+def test_a_vetoed_edge_changes_the_digest():
+    T_w = true_frames(np.random.default_rng(9), ["r1", "r2", "r3"])
+    right = ClusterState([true_edge(T_w, "r1", "r2"), true_edge(T_w, "r2", "r3")])
+    wrong = edge("r1", "r3", compose(between(T_w["r1"], T_w["r3"]), (1.0, 0.0, 0.0)), evidence=WEAKER)
+    with_veto = add_edge(right, wrong)
+    assert [ce.edge_id for ce in vetoed_edges(with_veto)] == [wrong.edge_id]
+    assert transforms(with_veto, "r1") == transforms(right, "r1")  # the same view ...
+    assert digest(with_veto, cluster_of(with_veto, "r1")) != digest(
+        right, cluster_of(right, "r1")
+    )  # ... vetoes told
 
 
 def test_closure_error_is_none_across_clusters():

@@ -294,6 +294,22 @@ def test_a_commit_that_is_not_the_accepted_proposal_is_a_protocol_error():
         negotiator_receive(g.neg["r2"], replace(commit, proposal_id=10), g.t, NP)
 
 
+def test_a_verdict_counts_only_for_the_content_it_judged():
+    """A restarted proposer reuses proposal id k for other content; the peer's re-sent verdict
+    on the old proposal k must not commit the new one."""
+    f = Fleet(0.0, 0)
+    f.cut_from_first(MergeVerdict)
+    f.propose("r1", "r2")
+    f.run(1.0)
+    (verdict,) = f.sent(MergeVerdict)
+    other = Negotiator("r1", f.neg["r1"].proposals[0].propose.proposal_id)  # the restart's own k
+    other, _, _ = propose(other, "r1", "r2", (0.5, -1.0, 0.2), EV_1, f.t, NP)
+    with pytest.raises(ProtocolError, match="judged other content"):
+        negotiator_receive(other, verdict, f.t, NP)
+    _, _, actions = negotiator_receive(f.neg["r1"], verdict, f.t, NP)
+    assert [type(a) for a in actions] == [CommitEdge, ProposalEnded]  # the judged one commits
+
+
 def test_reused_proposal_id_with_other_content_is_rejected():
     f = Fleet(0.0, 0)
     f.propose("r1", "r2")

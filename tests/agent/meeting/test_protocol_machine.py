@@ -2,7 +2,9 @@
 steps, deliveries, losses, duplicates, reorderings, cuts and finished merge jobs, no step
 raises, honest traffic is never counted as bad, every committed edge is close to the true
 transform, and once the radio heals and every robot keeps stepping, all three hold the same
-cluster state (so no edge is held by one side only).
+cluster state (so no edge is held by one side only). A third machine plants a wrong edge (1 m
+and 6 deg off, weaker evidence) into one robot's state, as a concurrent merge would: it
+spreads to all three, every replica vetoes it, and no view ever uses it.
 
 The robots stand still in the test room (``tests.harness.room_fleet``) in sight of one
 another, so meetings happen; a tick is 0.1 s of sim time, one scan.
@@ -17,6 +19,14 @@ from hypothesis import HealthCheck, event, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, precondition, rule
 
+from agent.core.meeting.cluster import (
+    MergeEdge,
+    MergeEvidence,
+    add_edge,
+    cluster_of,
+    transforms,
+    vetoed_edges,
+)
 from agent.core.meeting.coordinator import (
     cluster_view,
     meeting_init,
@@ -26,8 +36,9 @@ from agent.core.meeting.coordinator import (
 )
 from agent.core.meeting.params import MeetingParams
 from protocol import codec
+from protocol.se2 import compose
 from tests.harness.lossy_radio import LossyRadio
-from tests.harness.room_fleet import NAMES, error_from_truth, standing_robots
+from tests.harness.room_fleet import NAMES, error_from_truth, standing_robots, true_T
 
 DT = 0.1  # s per tick
 START_TICK = 100  # sim time 10 s, after the scans the SLAM states were built from
@@ -175,10 +186,9 @@ class MeetingMachine(RuleBasedStateMachine):
                 error_m, error_rad = error_from_truth(e.a, e.b, e.T_a_b)
                 assert error_m < MAX_ERROR_M and error_rad < MAX_ERROR_RAD, (r, e)
 
-    def teardown(self):
-        """Heal the radio, run a working shell until the cluster states have stayed equal for
-        STABLE_TICKS (at most SETTLE_MAX_TICKS), and check they are equal."""
-        edges_before = len(set().union(*(s.cluster.edges for s in self.states.values())))
+    def settle(self) -> int:
+        """Heal the radio and run a working shell until the cluster states have stayed equal
+        for STABLE_TICKS (at most SETTLE_MAX_TICKS); the ticks it took."""
         self.radio.heal(at=self.tick)
         self.radio.set_link(loss=0.0, jitter=0)
         while self.jobs:
@@ -191,6 +201,12 @@ class MeetingMachine(RuleBasedStateMachine):
             stable = stable + 1 if same else 0
             if stable >= STABLE_TICKS:
                 break
+        return settle_ticks
+
+    def teardown(self):
+        """Settle, and check the cluster states are equal."""
+        edges_before = len(set().union(*(s.cluster.edges for s in self.states.values())))
+        settle_ticks = self.settle()
         self.honest_traffic_is_never_bad()
         self.committed_edges_are_close_to_the_truth()
         event(f"edges before settling: {edges_before}")
@@ -203,6 +219,67 @@ class MeetingMachine(RuleBasedStateMachine):
         assert len(set(clusters.values())) == 1, clusters
         views = {r: cluster_view(s, r)[:2] for r, s in self.states.items()}  # (members, frame)
         assert all(r in views[r][0] and all(views[m] == views[r] for m in views[r][0]) for r in NAMES), views
+
+
+WRONG_BY = (1.0, 0.0, 0.1)  # m, m, rad: how far the planted edge is from the truth
+PLANTED_EVIDENCE = MergeEvidence(omega=0.6, picture_distance=900.0, overlap_cells=50, strategy="clustered")
+
+
+class WrongEdgeMachine(MeetingMachine):
+    """The same, and one robot's state gets a wrong edge between two robots its cluster already
+    joins (a cycle, so the veto rule can see it): it spreads by anti-entropy, every replica
+    vetoes it, and no robot's view ever uses it."""
+
+    def __init__(self):
+        super().__init__()
+        self.planted: MergeEdge | None = None
+
+    def plant(self, robot: str, a: str, b: str) -> bool:
+        """Plant the wrong T_a_b in ``robot``'s state if ``robot``'s cluster joins a and b."""
+        state = self.states[robot]
+        if b not in cluster_of(state.cluster, a).members:
+            return False
+        T = tuple(float(v) for v in compose(true_T(a, b), WRONG_BY))
+        self.planted = MergeEdge(a, b, T, PLANTED_EVIDENCE, self.t, {a, b})
+        self.states[robot] = replace(state, cluster=add_edge(state.cluster, self.planted))
+        return True
+
+    @precondition(lambda self: self.planted is None)
+    @rule(robot=ROBOT, ends=LINK)
+    def plant_wrong_edge(self, robot, ends):
+        event(f"planted during the run: {self.plant(robot, *ends)}")
+
+    @invariant()
+    def committed_edges_are_close_to_the_truth(self):
+        planted = self.planted.edge_id if self.planted else None
+        for r, state in self.states.items():
+            for e in state.cluster.edges:
+                if e.edge_id != planted:
+                    error_m, error_rad = error_from_truth(e.a, e.b, e.T_a_b)
+                    assert error_m < MAX_ERROR_M and error_rad < MAX_ERROR_RAD, (r, e)
+
+    @invariant()
+    def no_view_uses_the_wrong_edge(self):
+        for r, state in self.states.items():
+            cluster = cluster_of(state.cluster, r)
+            assert self.planted is None or self.planted.edge_id not in cluster.edge_ids, r
+            for member, T in transforms(state.cluster, r).items():
+                error_m, error_rad = error_from_truth(cluster.frame, member, T)
+                assert error_m < 2 * MAX_ERROR_M and error_rad < 2 * MAX_ERROR_RAD, (r, member)
+
+    def teardown(self):
+        super().teardown()
+        if self.planted is None:  # plant it now, in any robot's cluster that joins two robots
+            joined = [(r, m) for r in NAMES for m in cluster_of(self.states[r].cluster, r).members if m != r]
+            if not joined or not self.plant(joined[0][0], joined[0][1], joined[0][0]):
+                event("no cluster formed: nothing planted")
+                return
+            event("planted at the end")
+            self.settle()
+        self.no_view_uses_the_wrong_edge()
+        for r, state in self.states.items():  # it spread, and every replica vetoes it
+            assert self.planted in state.cluster.edges, r
+            assert self.planted.edge_id in {ce.edge_id for ce in vetoed_edges(state.cluster)}, r
 
 
 class BasicMeetingMachine(MeetingMachine):
@@ -222,3 +299,5 @@ TestClusteredMeetings = MeetingMachine.TestCase
 TestClusteredMeetings.settings = SETTINGS
 TestBasicMeetings = BasicMeetingMachine.TestCase
 TestBasicMeetings.settings = SETTINGS
+TestWrongEdge = WrongEdgeMachine.TestCase
+TestWrongEdge.settings = SETTINGS
