@@ -36,7 +36,15 @@ robot, talking over Eclipse Zenoh on loopback.
 RUN_COMMAND_FLAGS = (
     *(
         RUN_FLAGS[n]
-        for n in ("--world", "--robots", "--seed", "--max-sim-time", "--until-coverage", "--on-crash")
+        for n in (
+            "--world",
+            "--robots",
+            "--seed",
+            "--max-sim-time",
+            "--until-coverage",
+            "--on-crash",
+            "--chaos",
+        )
     ),
     *process.WORLD_FLAGS.values(),
     node.AGENT_FLAGS["--mode"],
@@ -44,7 +52,7 @@ RUN_COMMAND_FLAGS = (
 )
 REPLAY_COMMAND_FLAGS = (
     *(RUN_FLAGS[n] for n in ("--reference", "--poses-are-reference", "--relations", "--on-error")),
-    *(RUN_FLAGS[n] for n in ("--robots", "--seed", "--on-crash")),
+    *(RUN_FLAGS[n] for n in ("--robots", "--seed", "--on-crash", "--chaos")),
     *process.WORLD_FLAGS.values(),
     node.AGENT_FLAGS["--mode"],
     node.AGENT_FLAGS["--alpha"],
@@ -157,6 +165,7 @@ def _run(args) -> int:
 
     from orchestrator.run import run_fleet
     from orchestrator.scoring.relations import RelationsError
+    from protocol.chaos import load_chaos
     from worldsim.carmen import CarmenError
     from worldsim.floorplan import FloorPlanError, load_world
 
@@ -182,6 +191,9 @@ def _run(args) -> int:
             if run.replay.log:
                 raise ParamsError(f"run.replay.log is {run.replay.log!r}: a replay is `clusterslam replay`")
             default_out = Path("runs") / f"{load_world(run.world).name}-{run.robots}r-seed{run.seed}-{stamp}"
+        if run.chaos:  # checked before anything starts; every process reads it by its full path
+            load_chaos(run.chaos, run.robot_ids)
+            params = replace(params, run=replace(run, chaos=str(Path(run.chaos).resolve())))
     except (FloorPlanError, FileNotFoundError, ParamsError) as e:  # one line, exit 2
         print(f"clusterslam {command}: error: {e}", file=sys.stderr)
         return 2

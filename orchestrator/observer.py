@@ -38,6 +38,8 @@ class Observer:
         self.recording = True  # off once the run stops its processes
         self.sim_s = 0.0  # the latest truth frame's stamp
         self.unanswered: tuple = ()
+        # robot -> its process starts seen in statuses: (pid, seq, stamp, pose) of the first status
+        self.starts: dict[str, list[tuple[int, int, float, tuple]]] = {}
         self.hold: Hold | None = None  # the world's latest Hold not yet released
         self.hold_epoch, self.released = 0, -1  # the holding world's epoch, its highest released tick
         self.wake = threading.Event()
@@ -85,6 +87,9 @@ class Observer:
             with self.lock:
                 self.status.setdefault(m.robot, {})[m.seq] = m
                 self.latest_status[m.robot] = m
+                starts = self.starts.setdefault(m.robot, [])
+                if not starts or starts[-1][0] != m.pid:
+                    starts.append((m.pid, m.seq, m.stamp, m.pose))
                 if self.hold is not None:
                     self.wake.set()
 

@@ -33,7 +33,7 @@ class Scorer:
 
     def covered(self, snap: MapSnapshot, observer) -> np.ndarray:
         """Which truth free cells ``snap`` marks free (bool [n]), aligned through the truth."""
-        T_world_map = odom_origin(observer, snap.robot)
+        T_world_map = map_origin(observer, snap.robot, snap.stamp)
         if T_world_map is None:
             return np.zeros(len(self.free_xy), bool)
         return scoring.covered_cells(self.free_xy, snap.occupancy, snapshot_geometry(snap), T_world_map)
@@ -121,12 +121,29 @@ def cluster_maps(final_maps: dict[str, MapSnapshot], observer) -> dict[str, tupl
 
 
 def odom_origin(observer, robot: str):
-    """T_world_map of ``robot`` (its map frame is its odometry frame, from the truth)."""
+    """T_world_odom of ``robot``: its odometry frame, from the truth (the map frame of its
+    first start, which is its odometry frame at its first scan)."""
     with observer.lock:
         frame = next(iter(observer.truth.values()), None)
     if frame is None or robot not in frame.robots:
         return None
     return frame.odom_origins[frame.robots.index(robot)]
+
+
+def map_origin(observer, robot: str, stamp: float = math.inf):
+    """T_world_map of the start of ``robot``'s agent that was running at sim time ``stamp``
+    (by default the latest): the first start's is its odometry frame; a later start's map
+    frame is where it put its first scan, T_world_robot (true, at that tick) * T_map_robot^-1."""
+    with observer.lock:
+        every = observer.starts.get(robot, [])
+        starts = [s for s in every if s[2] <= stamp] or every[:1]
+        start = starts[-1] if len(starts) > 1 else None
+        frame = observer.truth.get(start[1]) if start is not None else None
+    if start is None:
+        return odom_origin(observer, robot)
+    if frame is None or robot not in frame.robots:
+        return None
+    return se2.compose(frame.poses[frame.robots.index(robot)], se2.inverse(np.asarray(start[3], float)))
 
 
 def trajectories(observer, robot: str, final=None):
@@ -214,7 +231,7 @@ def build_report(
     per_robot = {}
     for rid in ids:
         s = observer.latest_status.get(rid)
-        T_world_odom = T_world_map = odom_origin(observer, rid)
+        T_world_odom, T_world_map = odom_origin(observer, rid), map_origin(observer, rid)
         (t, est, odo, tru), (t_on, est_on, _, tru_on) = tracks[rid].scored, tracks[rid].online
         placed = "odometry frame at the first scan"
         if replay is not None and T_world_odom is not None:
@@ -259,6 +276,13 @@ def build_report(
     origins = {
         rid: np.asarray(p["T_world_map"]) for rid, p in per_robot.items() if p["T_world_map"] is not None
     }
+    with observer.lock:
+        restarted = {rid for rid, starts in observer.starts.items() if len(starts) > 1}
+
+    def origin_at(robot: str, stamp: float):
+        """The map frame a merge at ``stamp`` joined: a restarted robot's of that start."""
+        return map_origin(observer, robot, stamp) if robot in restarted else origins.get(robot)
+
     sent = {
         rid: (observer.latest_status[rid].radio_bytes_sent if rid in observer.latest_status else 0)
         for rid in ids
@@ -280,7 +304,7 @@ def build_report(
         "per_robot": per_robot,
         "mode": params.agent.meeting.mode,
         "params": json_params(as_dict(params)),
-        "merges": merges_mod.score_merges(reports, origins, sent, params.score),
+        "merges": merges_mod.score_merges(reports, origin_at, sent, params.score),
         "clusters": merges_mod.score_clusters(history, ids),
         "exit_codes": exit_codes,
         "pids": pids,
@@ -334,7 +358,16 @@ def write_run_folder(
     outputs.write_json(out / "report.json", rep)
 
 
-SUMMARY_EVENTS = ("died", "silent", "answering")  # the rest stays in report.json
+SUMMARY_EVENTS = (
+    "killed",
+    "frozen",
+    "thawed",
+    "died",
+    "restarted",
+    "silent",
+    "answering",
+    "chaos",
+)  # the rest stays in report.json
 
 
 def summary(rep: dict, out: Path) -> str:

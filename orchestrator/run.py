@@ -15,6 +15,7 @@ agent, or an agent with ``--on-crash stop``) or the run stalled, 130 interrupted
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import time
@@ -23,6 +24,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import numpy as np
+
 from agent.shell.node import agent_argv
 from orchestrator import report as report_mod
 from orchestrator.observer import Observer
@@ -30,12 +33,15 @@ from orchestrator.params import FleetParams, write_fleet_params
 from orchestrator.processes import Child, python_module, stop_children
 from orchestrator.replay_truth import ReplayTruth
 from protocol import codec
+from protocol.chaos import load_chaos
 from protocol.keys import Keys
+from protocol.lifetime import INCARNATION_LOW_BITS, new_incarnation
 from protocol.messages import MapSnapshot
 from protocol.schema import ProtocolError
 from worldsim.floorplan import load_world
 from worldsim.process import world_argv
 
+INCARNATION_STREAM = 0x1AC  # the run seed's generator stream of agent incarnations
 EXIT_COMPLETED = 0
 EXIT_FAILED = 1
 EXIT_NOT_COMPLETED = 3
@@ -56,6 +62,11 @@ class _Fleet:
     replay: ReplayTruth | None
     curve: report_mod.CoverageCurve
     holds: bool = False  # the lockstep world holds at snapshot intervals for the run's decisions
+    starts: _AgentStarts | None = None
+    chaos: list = field(default_factory=list)  # the chaos scenario's process actions still to come
+    thaws: list = field(default_factory=list)  # (sim s, robot, pid) of the frozen agents
+    force_restart: set[str] = field(default_factory=set)  # killed to be started again
+    restarting: dict[str, int] = field(default_factory=dict)  # robot -> its new start's pid
     dead: set[str] = field(default_factory=set)  # the agents that have died
     map_seqs: dict[str, int] = field(default_factory=dict)  # each robot's latest map snapshot taken
 
@@ -128,14 +139,8 @@ def _prepare(params: FleetParams, out: Path) -> _Fleet:
             out / "logs" / "world.log",
         )
     ]
-    children += [
-        Child(
-            rid,
-            python_module("agent.shell.node", *agent_argv(rid, keys.run, connect, params_file)),
-            out / "logs" / f"{rid}.log",
-        )
-        for rid in ids
-    ]
+    starts = _AgentStarts(keys.run, connect, params_file, out / "logs", run.seed)
+    children += [starts.next(rid) for rid in ids]
     return _Fleet(
         params=params,
         out=out,
@@ -147,7 +152,30 @@ def _prepare(params: FleetParams, out: Path) -> _Fleet:
         replay=replay,
         curve=report_mod.CoverageCurve(ids, run.map_every_s),
         holds=holds,
+        starts=starts,
+        chaos=list(load_chaos(run.chaos, ids).process_actions()) if run.chaos else [],
     )
+
+
+class _AgentStarts:
+    """The agents' command lines, one per start: every start gets an incarnation (its
+    generation counts the robot's starts, the low bits come from the run seed's own
+    generator, so a lockstep run repeats with the same ones) and a log (``rX.log``, then
+    ``rX.2.log``, ...)."""
+
+    def __init__(self, run_id: str, connect, params_file: Path, logs: Path, seed: int):
+        self.run_id, self.connect, self.params_file, self.logs = run_id, connect, params_file, logs
+        self.rng = np.random.default_rng([seed, INCARNATION_STREAM])
+        self.count: dict[str, int] = {}
+        self.incarnation: dict[str, int] = {}
+
+    def next(self, rid: str) -> Child:
+        n = self.count[rid] = self.count.get(rid, 0) + 1
+        self.incarnation[rid] = new_incarnation(n, int(self.rng.integers(2**INCARNATION_LOW_BITS)))
+        argv = agent_argv(rid, self.run_id, self.connect, self.params_file, self.incarnation[rid])
+        return Child(
+            rid, python_module("agent.shell.node", *argv), self.logs / f"{rid}{'' if n == 1 else f'.{n}'}.log"
+        )
 
 
 def _watch(fleet: _Fleet, interrupted, progress) -> _Outcome:
@@ -195,6 +223,7 @@ def _watch(fleet: _Fleet, interrupted, progress) -> _Outcome:
             if decision is not None:
                 outcome.stop_reason, outcome.completed = decision
                 break
+            _apply_chaos(fleet, look[0])
         world = fleet.children[0]
         if world.poll() is not None:
             if world.exit_code == 0 and sim_t >= run.max_sim_time_s - 0.5:
@@ -230,19 +259,16 @@ def _look_now(fleet: _Fleet, sim_t: float) -> tuple[float, set[str], bool]:
 
 def _look_at_hold(fleet: _Fleet, hold) -> tuple[float, set[str], bool] | None:
     """What the run looked like at the tick the world holds at, once it is all here: every
-    live robot the world waited for has reported that tick, and the map snapshot its status
-    names has been taken. None until then (or without a hold)."""
+    live robot that answered that tick (the Hold names them) has reported it, and the map
+    snapshot its status names has been taken. None until then (or without a hold)."""
     if hold is None:
         return None
-    observer = fleet.observer
+    observer, live = fleet.observer, _live_ids(fleet)
     with observer.lock:
-        truth = observer.truth.get(hold.seq)
-        if truth is None:
-            return None
         states = set()
-        for rid in _live_ids(fleet):
-            if rid in truth.unanswered:
-                continue  # the world went on without it
+        for rid in live:
+            if rid not in hold.answered:
+                continue  # gone, or silent: the world went on without it
             status = observer.status.get(rid, {}).get(hold.seq)
             if status is None or fleet.map_seqs.get(rid, -1) < status.map_seq:
                 return None
@@ -275,26 +301,86 @@ def _follow_agents(fleet: _Fleet, progress) -> str | None:
     for rid, c in zip(fleet.ids, fleet.children[1:], strict=True):
         if rid in fleet.dead or c.poll() is None:
             continue
-        fleet.dead.add(rid)
-        fleet.curve.retire(rid)
         how = _crash(c)
         fleet.observer.record("died", rid, how)
         if run.on_crash == "stop":
+            fleet.dead.add(rid)
             return how
+        if run.on_crash == "restart" or rid in fleet.force_restart:
+            fleet.force_restart.discard(rid)
+            _restart(fleet, rid)
+            print(f"{how}; started it again", file=progress)
+            continue
+        fleet.dead.add(rid)
+        fleet.curve.retire(rid)
         print(f"{how}; the run goes on without it (--on-crash {run.on_crash})", file=progress)
     if not _live_ids(fleet):
         return "every agent has died"
     return None
 
 
+def _apply_chaos(fleet: _Fleet, at_s: float) -> None:
+    """The chaos scenario's actions due by sim time ``at_s`` (and the thaws): a kill or a
+    restart is SIGKILL (``_follow_agents`` then reports it), a freeze SIGSTOP until its thaw
+    (SIGCONT). Each is an event."""
+    observer = fleet.observer
+    while fleet.chaos and fleet.chaos[0].at_s <= at_s:
+        action = fleet.chaos.pop(0)
+        child = fleet.children[fleet.ids.index(action.robot) + 1]
+        if child.poll() is not None:
+            observer.record("chaos", action.robot, f"{action.do} at {action.at_s:g} s: not running")
+            continue
+        if action.do == "freeze":
+            os.kill(child.pid, signal.SIGSTOP)  # a process this run started
+            fleet.thaws.append((action.at_s + action.for_s, action.robot, child.pid))
+            observer.record("frozen", action.robot, f"SIGSTOP (pid {child.pid}) for {action.for_s:g} s")
+            continue
+        if action.do == "restart":
+            fleet.force_restart.add(action.robot)
+        os.kill(child.pid, signal.SIGKILL)  # a process this run started
+        observer.record("killed", action.robot, f"{action.do}: SIGKILL (pid {child.pid})")
+    for thaw in [t for t in fleet.thaws if t[0] <= at_s]:
+        _thaw(fleet, thaw)
+
+
+def _thaw(fleet: _Fleet, thaw) -> None:
+    _, rid, pid = thaw
+    fleet.thaws.remove(thaw)
+    if (
+        fleet.children[fleet.ids.index(rid) + 1].pid == pid
+        and fleet.children[fleet.ids.index(rid) + 1].poll() is None
+    ):
+        os.kill(pid, signal.SIGCONT)  # a process this run started
+        fleet.observer.record("thawed", rid, f"SIGCONT (pid {pid})")
+
+
+def _restart(fleet: _Fleet, rid: str) -> None:
+    """A new start of ``rid``'s agent, a new incarnation; it is not live (the run does not wait
+    for it) until its first status comes in."""
+    index = fleet.ids.index(rid) + 1
+    fleet.children[index].close_log()
+    child = fleet.starts.next(rid)
+    child.start()
+    fleet.children[index] = child
+    fleet.restarting[rid] = child.pid
+    fleet.observer.record("restarted", rid, f"pid {child.pid}, incarnation {fleet.starts.incarnation[rid]:x}")
+
+
 def _live_ids(fleet: _Fleet) -> list[str]:
-    return [rid for rid in fleet.ids if rid not in fleet.dead]
+    with fleet.observer.lock:
+        latest = fleet.observer.latest_status
+        for rid, pid in list(fleet.restarting.items()):
+            if rid in latest and latest[rid].pid == pid:
+                del fleet.restarting[rid]  # the new start reports: it is live again
+    return [rid for rid in fleet.ids if rid not in fleet.dead and rid not in fleet.restarting]
 
 
 def _collect(fleet: _Fleet) -> tuple[dict, dict]:
     """(final maps, final trajectories) of the agents still up. The world stops first so the
     maps are final; each agent is asked for its trajectory (it solves its waiting loops) and
     then its map (drawn at that solution)."""
+    for thaw in list(fleet.thaws):  # a frozen agent answers the final queries, and stops
+        _thaw(fleet, thaw)
     fleet.observer.recording = False  # what follows is the run's own stop
     stop_children(fleet.children[:1], fleet.params.run.grace_s)
     final_maps, final_trajectories = {}, {}

@@ -16,6 +16,7 @@ import os
 import signal
 import sys
 import threading
+import time
 
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
@@ -61,6 +62,26 @@ class Lifeline:
     def lost(self, now_s: float) -> bool:
         with self._lock:
             return self._gone_since_s is not None and now_s - self._gone_since_s >= self.limit_s
+
+
+INCARNATION_LOW_BITS = 24  # the bits unique to one start, below its generation
+
+
+def new_incarnation(generation: int, unique: int) -> int:
+    """An agent process start's incarnation: its ``generation`` (a later start has a larger
+    one: the orchestrator counts starts; a start by hand takes the wall-clock second) above
+    ``unique``, 24 bits drawn for the start. So incarnations order starts, and two starts of
+    one robot never share one."""
+    if not (isinstance(generation, int) and 0 <= generation < 2 ** (62 - INCARNATION_LOW_BITS)):
+        raise ValueError(f"incarnation generation must be an integer in [0, 2^38), got {generation!r}")
+    if not (isinstance(unique, int) and 0 <= unique < 2**INCARNATION_LOW_BITS):
+        raise ValueError(f"incarnation bits must be an integer in [0, 2^24), got {unique!r}")
+    return (generation << INCARNATION_LOW_BITS) | unique
+
+
+def incarnation_by_hand() -> int:
+    """The incarnation of a start nobody numbered: the wall-clock second, random bits."""
+    return new_incarnation(int(time.time()), int.from_bytes(os.urandom(3), "big"))
 
 
 def fresh_id() -> int:

@@ -262,12 +262,14 @@ class TruthFrame:
 @dataclass(frozen=True)
 class Hold:
     """World -> orchestrator only: a lockstep world started with ``--hold-at-snapshots`` has
-    published tick ``seq`` (at ``stamp``), every agent has answered it, and the next tick
-    starts a new interval of map snapshots; the world waits for a Release of ``seq``."""
+    published tick ``seq`` (at ``stamp``), the agents ``answered`` have answered it (the
+    others are gone or silent), and the next tick starts a new interval of map snapshots; the
+    world waits for a Release of ``seq``."""
 
     seq: int = spec(Int())
     stamp: float = spec(Float(lo=0.0))
     epoch: int = spec(Int())
+    answered: tuple = spec(StrList(RobotId(), MAX_ROBOTS), default=())
 
 
 @dataclass(frozen=True)

@@ -357,9 +357,9 @@ def _plain(value):
     return value
 
 
-def read_params_file(path) -> dict:
-    """The table of a TOML (``.toml``) or JSON (``.json``) params file; ParamsError (one line,
-    naming the file) if it cannot be read or parsed, or names a section not in ``SECTIONS``."""
+def read_table_file(path, kind: str = "a params file") -> dict:
+    """The table of a TOML (``.toml``) or JSON (``.json``) file; ParamsError (one line,
+    naming the file) if it cannot be read or parsed or is not a table."""
     path = Path(path)
     try:
         text = path.read_text()
@@ -373,11 +373,18 @@ def read_params_file(path) -> dict:
         elif path.suffix == ".json":
             table = json.loads(text)
         else:
-            raise ParamsError(f"{path}: a params file is .toml or .json")
+            raise ParamsError(f"{path}: {kind} is .toml or .json")
     except (tomllib.TOMLDecodeError, json.JSONDecodeError) as err:
         raise ParamsError(f"{path}: {err}") from None
     if not isinstance(table, dict):
         raise ParamsError(f"{path}: expected a table at the top")
+    return table
+
+
+def read_params_file(path) -> dict:
+    """The table of a TOML (``.toml``) or JSON (``.json``) params file; ParamsError (one line,
+    naming the file) if it cannot be read or parsed, or names a section not in ``SECTIONS``."""
+    table = read_table_file(path)
     for key in table:
         if key not in SECTIONS:
             raise ParamsError(

@@ -199,6 +199,8 @@ class Edge:
     evidence: Evidence = spec(Record(Evidence))
     stamp: float = spec(Float(lo=0.0))
     verified_by: tuple = spec(StrList(RobotId(), max_len=2))
+    a_incarnation: int = spec(Int(), default=0)  # the ends' incarnations whose maps it joins
+    b_incarnation: int = spec(Int(), default=0)
 
     def __post_init__(self):
         _check(self.a != self.b, "b", f"a robot cannot merge with itself ({self.a!r})")
@@ -232,6 +234,8 @@ class MergePropose:
     evidence: Evidence = spec(Record(Evidence))
     stamp: float = spec(Float(lo=0.0))
     deadline: float = spec(Float(lo=0.0))
+    a_incarnation: int = spec(Int(), default=0)  # the ends' incarnations, as the proposer knows them
+    b_incarnation: int = spec(Int(), default=0)
 
     def __post_init__(self):
         _addressed(self)
@@ -292,6 +296,7 @@ class MapVersionEntry:
     robot: str = spec(RobotId())
     version: int = spec(Int())
     digest: str = spec(Str(max_len=64))
+    incarnation: int = spec(Int(), default=0)
 
 
 def _check_state(msg) -> None:
@@ -424,6 +429,7 @@ class SharedMap:
     resolution: float = spec(Float(lo=1e-3, hi=10.0))
     origin: tuple = spec(Vec(2))
     occupancy: np.ndarray = spec(_occupancy_spec())
+    incarnation: int = spec(Int(), default=0)  # the sender's, whose map this is
 
     def __post_init__(self):
         _addressed(self)

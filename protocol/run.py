@@ -57,7 +57,8 @@ class RunParams(Params):
     # wall s an agent has to answer for its final trajectory (it solves its waiting loops first)
     trajectory_query_timeout_s: float = positive(30.0)
     # an agent that dies: the run goes on without it, or stops
-    on_crash: str = one_of("continue", ("continue", "stop"))
+    on_crash: str = one_of("continue", ("continue", "restart", "stop"))
+    chaos: str = ""  # a chaos scenario file (protocol.chaos): faults at sim times
     replay: LogSource = nested(LogSource)
 
     @property
@@ -114,8 +115,14 @@ def _flags() -> dict[str, Flag]:
         Flag(
             "--on-crash",
             "run.on_crash",
-            "an agent that dies is reported and the run goes on without it (continue), or the run "
-            "stops (stop)",
+            "an agent that dies is reported and the run goes on without it (continue), with a new "
+            "start of it (restart: a new incarnation, its robot where it stands), or the run stops (stop)",
+        ),
+        Flag(
+            "--chaos",
+            "run.chaos",
+            "a chaos scenario (TOML or JSON): kills, restarts, freezes and radio cuts at sim times",
+            metavar="FILE",
         ),
         Flag(
             "--log",

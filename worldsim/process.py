@@ -36,6 +36,7 @@ import numpy as np
 import zenoh
 
 from protocol import codec
+from protocol.chaos import load_chaos
 from protocol.flags import Flag, add_flags, add_params_argument, with_flags
 from protocol.keys import Keys
 from protocol.lifetime import Lifeline, ParentWatch, fresh_id
@@ -351,7 +352,9 @@ def _lockstep_wait(inputs: Inputs, outlets: Outlets, payloads, seq: int, timing:
 def _hold(inputs: Inputs, outlets: Outlets, seq: int, stamp: float, timing: ProcessParams) -> bool:
     """Publish a Hold of tick ``seq`` (again every re-publish period) and wait for its Release;
     False if the world is stopped meanwhile."""
-    payload = codec.encode(Hold(seq, stamp, outlets.epoch))
+    _, answered, _ = inputs.snapshot()
+    waited = tuple(sorted(r for r, tick in answered.items() if tick >= seq))
+    payload = codec.encode(Hold(seq, stamp, outlets.epoch, waited))
     last_publish = -math.inf
     while not inputs.stop.is_set():
         inputs.wake.clear()
@@ -451,6 +454,8 @@ def run(args) -> int:
         sections = with_flags(sections, args, (*RUN_FLAGS_OF_WORLD, *PACING_FLAGS, *WORLD_FLAGS.values()))
         run_params, params = sections["run"], sections["world"]
         robot_ids = run_params.robot_ids
+        if run_params.chaos:  # its radio cuts are the world's
+            params = replace(params, cuts=params.cuts + load_chaos(run_params.chaos, robot_ids).cuts())
         source = run_params.replay
         rng = np.random.default_rng(run_params.seed)
         if source.log:

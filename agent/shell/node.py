@@ -44,7 +44,7 @@ from agent.shell.world_link import WorldLink, follow_tick
 from protocol import codec
 from protocol.flags import Flag, add_flags, add_params_argument, with_flags
 from protocol.keys import Keys
-from protocol.lifetime import Lifeline, ParentWatch
+from protocol.lifetime import Lifeline, ParentWatch, incarnation_by_hand
 from protocol.messages import (
     MAX_TRAJECTORY,
     AgentStatus,
@@ -216,6 +216,7 @@ class AgentNode:
         run: RunParams,
         log=sys.stderr,
         parent: ParentWatch | None = None,
+        incarnation: int | None = None,
     ):
         self.robot, self.keys, self.session, self.log = robot, keys, session, log
         self.parent = parent  # stop when the process that started this one is gone
@@ -238,7 +239,8 @@ class AgentNode:
         self.seed = robot_seed(run.seed, robot)
         mode = params.meeting.mode
         self.meeting_params = params.meeting
-        self.meeting = meeting_init(robot, self.meeting_params, next_id=self.seed * 100_000)
+        self.incarnation = incarnation_by_hand() if incarnation is None else incarnation
+        self.meeting = meeting_init(robot, self.meeting_params, self.incarnation)
         self.job_cpu_ms: dict[int, float] = {}  # by job id, until its result is taken
         single = mode == "single"
         self.jobs = None if run.lockstep or single else JobWorker(self._run_job, params.node.job_close_wait_s)
@@ -341,20 +343,22 @@ class AgentNode:
         if self.radio is not None and "radio" in queued:
             self.radio.file(queued["radio"])
 
-    def _tick_ready(self, epoch: int, seq: int) -> bool:
+    def _tick_ready(self, epoch: int, seq: int, first: bool) -> bool:
+        """Whether tick ``seq`` is all here. On the ``first`` tick this process takes, the
+        radio frames the link row counts were sent before it listened: none is awaited."""
         key = (epoch, seq)
         if self.node_params.peer_detector and key not in self.detections:
             return False
         if self.radio is not None:
-            return key in self.link_rows and self.radio.missing(self.link_rows[key]) == 0
+            return key in self.link_rows and (first or self.radio.missing(self.link_rows[key]) == 0)
         return True
 
-    def _await_tick(self, epoch: int, seq: int) -> None:
+    def _await_tick(self, epoch: int, seq: int, first: bool) -> None:
         """Wait (at most ``tick_wait_s``) for the rest of tick ``seq``: its peer detections,
         its link row and the radio frames that row says were sent to us; the world sends them
         before the scan, but callback threads may still be delivering them."""
         deadline = time.monotonic() + self.tick_wait_s
-        while not self._tick_ready(epoch, seq) and not self.stopping:
+        while not self._tick_ready(epoch, seq, first) and not self.stopping:
             left = deadline - time.monotonic()
             if left <= 0:
                 if self.tick_wait_s > self.node_params.peer_wait_s:
@@ -386,11 +390,12 @@ class AgentNode:
             self.last_cmd = None
         self.dropped += tick.skipped
         self.world_link = tick.link
+        first = self.last_seq is None
         self.last_seq = scan.seq
         if tick.odom != scan.odom or tick.stamp_s != scan.stamp:
             scan = replace(scan, odom=tick.odom, stamp=tick.stamp_s)
         epoch = self.world_link.epoch
-        self._await_tick(epoch, scan.seq)
+        self._await_tick(epoch, scan.seq, first)
         seen = self.detections.get((epoch, scan.seq))
         detections = seen.sightings if seen is not None else ()
         heard = []
@@ -522,6 +527,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="stop when the process that started this one dies (the orchestrator asks for it)",
     )
+    p.add_argument(
+        "--incarnation",
+        type=_incarnation,
+        metavar="N",
+        help="this start's incarnation (later starts larger; default: the wall-clock second and "
+        "random bits); the orchestrator numbers its starts",
+    )
     add_params_argument(p)
     roots = default_sections()
     add_flags(p, AGENT_FLAGS.values(), roots)
@@ -534,9 +546,19 @@ def default_sections() -> dict:
     return {"run": RunParams(), "agent": AgentParams()}
 
 
-def agent_argv(robot: str, run_id: str, connect: list[str], params_file) -> list[str]:
-    """The command line of agent ``robot`` in run ``run_id`` whose params are in ``params_file``;
-    it stops when the process that starts it dies."""
+def _incarnation(text: str) -> int:
+    try:
+        value = int(text, 0)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if not 0 <= value < 2**62:
+        raise argparse.ArgumentTypeError(f"must be in [0, 2^62), got {value}")
+    return value
+
+
+def agent_argv(robot: str, run_id: str, connect: list[str], params_file, incarnation: int) -> list[str]:
+    """The command line of agent ``robot`` in run ``run_id`` whose params are in ``params_file``,
+    started as ``incarnation``; it stops when the process that starts it dies."""
     return [
         "--id",
         robot,
@@ -545,6 +567,8 @@ def agent_argv(robot: str, run_id: str, connect: list[str], params_file) -> list
         *(a for ep in connect for a in ("--connect", ep)),
         "--params",
         str(params_file),
+        "--incarnation",
+        str(incarnation),
         "--exit-with-parent",
     ]
 
@@ -564,14 +588,24 @@ def run(args) -> int:
     node = None
     try:
         parent = ParentWatch().start() if args.exit_with_parent else None
-        node = AgentNode(args.id, keys, session, sections["agent"], sections["run"], parent=parent)
+        node = AgentNode(
+            args.id,
+            keys,
+            session,
+            sections["agent"],
+            sections["run"],
+            parent=parent,
+            incarnation=args.incarnation,
+        )
 
         def on_signal(signum, frame):
             node.stopping = True
 
         signal.signal(signal.SIGTERM, on_signal)
         signal.signal(signal.SIGINT, on_signal)
-        print(f"agent {args.id}: ready (pid {os.getpid()})", file=sys.stderr)
+        print(
+            f"agent {args.id}: ready (pid {os.getpid()}, incarnation {node.incarnation:x})", file=sys.stderr
+        )
         node.run()
         print(f"agent {args.id}: stopped after {node.state.scans_processed} scans", file=sys.stderr)
         return 0

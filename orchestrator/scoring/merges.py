@@ -52,8 +52,9 @@ def is_false_merge(error_m: float, error_rad: float, params: ScoringParams) -> b
     return error_m > params.false_merge_m or error_rad > math.radians(params.false_merge_deg)
 
 
-def score_merges(reports, origins: dict, bytes_sent: dict, params: ScoringParams) -> dict:
-    """``reports`` MergeReport list; ``origins`` {robot: T_world_map}; ``bytes_sent`` {robot: bytes}.
+def score_merges(reports, origin_at, bytes_sent: dict, params: ScoringParams) -> dict:
+    """``reports`` MergeReport list; ``origin_at(robot, stamp)`` the T_world_map of the robot's
+    map frame at sim time ``stamp`` (None if unknown); ``bytes_sent`` {robot: bytes}.
     A data exchange is counted by the pair's proposer ('exchange'); a successful
     transformation is a committed merge; the decision time is per search ('attempt')."""
     exchanges = [r for r in reports if r.kind == "exchange"]
@@ -62,8 +63,9 @@ def score_merges(reports, origins: dict, bytes_sent: dict, params: ScoringParams
     errors = []
     false = []
     for a, b, T, stamp in edges:
-        if a in origins and b in origins:
-            e_m, e_rad = transform_error(T, true_relative(origins[a], origins[b]))
+        T_world_a, T_world_b = origin_at(a, stamp), origin_at(b, stamp)
+        if T_world_a is not None and T_world_b is not None:
+            e_m, e_rad = transform_error(T, true_relative(T_world_a, T_world_b))
             errors.append((e_m, e_rad))
             if is_false_merge(e_m, e_rad, params):
                 false.append(

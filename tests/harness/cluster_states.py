@@ -20,6 +20,7 @@ def edge(a, b, T, stamp=1.0, verified_by=(), evidence=EVIDENCE) -> MergeEdge:
     )
 
 
+INCARNATIONS = st.sampled_from([0, 0, 1, 2])
 transforms_st = st.tuples(
     st.floats(-50.0, 50.0, allow_nan=False),
     st.floats(-50.0, 50.0, allow_nan=False),
@@ -46,13 +47,15 @@ def edges_st(draw, extra_verifiers: bool = True):
         evidence=evidence,
         stamp=draw(st.floats(0.0, 1e4)),
         verified_by=frozenset({a, b}) | extra,
+        incarnations=draw(st.tuples(INCARNATIONS, INCARNATIONS)),
     )
 
 
-# few versions and digests, so that states often hold the same robot's version (ties)
+# few versions, digests and incarnations, so that states often hold the same robot's version
+# (ties) and edges of an earlier incarnation of a robot (retired)
 versions_st = st.dictionaries(
     st.sampled_from(ROBOTS),
-    st.builds(MapVersion, st.integers(0, 4), st.sampled_from(["aa", "bb", "cc"])),
+    st.builds(MapVersion, st.integers(0, 4), st.sampled_from(["aa", "bb", "cc"]), INCARNATIONS),
     max_size=4,
 )
 

@@ -112,6 +112,61 @@ def test_a_killed_agent_is_reported_and_the_run_goes_on(tmp_path, procs):
     assert len(rep["pids"]) == 3 and all(not pid_alive(pid) for pid in rep["pids"].values())
 
 
+def test_with_on_crash_restart_a_killed_agent_comes_back_as_a_new_incarnation(tmp_path, procs):
+    out = tmp_path / "run"
+    p, victim, stderr = _run_killing_r2(
+        procs, out, "--lockstep", "--max-sim-time", "40", "--on-crash", "restart", timeout_s=240
+    )
+    assert p.returncode == EXIT_NOT_COMPLETED, stderr[-2000:]
+    assert re.search(rf"agent r2 \(pid {victim}\) killed by signal 9 .*; started it again", stderr)
+    rep = json.loads((out / "report.json").read_text())
+    died = [e for e in rep["events"] if e["kind"] == "died"]
+    restarted = [e for e in rep["events"] if e["kind"] == "restarted"]
+    assert [e["who"] for e in died] == ["r2"] and [e["who"] for e in restarted] == ["r2"]
+    new_pid = rep["pids"]["r2"]
+    assert new_pid != victim and f"pid {new_pid}" in restarted[0]["detail"]
+    first, second = ((out / "logs" / name).read_text() for name in ("r2.log", "r2.2.log"))
+    incarnations = [int(re.search(r"incarnation ([0-9a-f]+)", log).group(1), 16) for log in (first, second)]
+    assert [i >> 24 for i in incarnations] == [1, 2]  # the orchestrator counts the starts
+    assert rep["exit_codes"]["r2"] == 0 and rep["per_robot"]["r2"]["scans_processed"] > 50
+    stamps = [float(line.split()[0]) for line in (out / "trajectories" / "r2.tum").read_text().splitlines()]
+    assert stamps and stamps[0] >= died[0]["t_s"] - 1.0  # the new start's own trajectory
+    assert not pid_alive(victim) and all(not pid_alive(pid) for pid in rep["pids"].values())
+
+
+def test_a_chaos_scenario_in_lockstep_gives_the_same_run_twice(tmp_path):
+    """A kill at 10 s and a cut: the orchestrator takes the kill at the world's hold after
+    10 s, so both runs lose r2 at the same tick and r1's trajectory is the same bytes."""
+    scenario = tmp_path / "chaos.toml"
+    scenario.write_text(
+        '[[action]]\nat_s = 10.0\ndo = "kill"\nrobot = "r2"\n\n'
+        '[[action]]\nat_s = 2.0\ndo = "cut"\nrobot = "r1"\npeer = "r2"\nfor_s = 5.0\n'
+    )
+    runs = []
+    for k in range(2):
+        out = tmp_path / f"run{k}"
+        cmd = _run_cmd(out, "--lockstep", "--max-sim-time", "30", "--chaos", str(scenario))
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        assert proc.returncode == EXIT_NOT_COMPLETED, proc.stderr[-2000:]
+        runs.append(json.loads((out / "report.json").read_text()))
+    for rep in runs:
+        kinds = [(e["kind"], e["who"]) for e in rep["events"]]
+        assert ("killed", "r2") in kinds and ("died", "r2") in kinds
+        assert rep["params"]["run"]["chaos"] == str(scenario.resolve())
+    killed = [[e["t_s"] for e in rep["events"] if e["kind"] == "killed"] for rep in runs]
+    assert killed[0] == killed[1] and 10.0 <= killed[0][0] < 12.0  # the hold after 10 s
+    a, b = ((tmp_path / f"run{k}" / "trajectories" / "r1.tum").read_bytes() for k in range(2))
+    assert a == b and len(a.splitlines()) >= 290
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[[action]]\nat_s = 1\ndo = "kill"\nrobot = "r7"\n')
+    proc = subprocess.run(
+        _run_cmd(tmp_path / "no", "--chaos", str(bad)), capture_output=True, text=True, timeout=60
+    )
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1 and "action[0].robot: 'r7'" in lines[0], proc.stderr
+    assert not (tmp_path / "no").exists()
+
+
 def test_with_on_crash_stop_a_killed_agent_is_named_and_everything_stops(tmp_path, procs):
     out = tmp_path / "run"
     p, victim, stderr = _run_killing_r2(

@@ -81,7 +81,7 @@ EXAMPLES = {
     "TruthFrame": TruthFrame(
         3, 0.3, ("r1", "r2"), rng.normal(size=(2, 3)), rng.normal(size=(2, 3)), np.array([0.3, 0.3])
     ),
-    "Hold": Hold(seq=19, stamp=1.9, epoch=0x5EED),
+    "Hold": Hold(seq=19, stamp=1.9, epoch=0x5EED, answered=("r1", "r2")),
     "Release": Release(seq=19, epoch=0x5EED),
     "Stop": Stop("coverage reached", True),
 }

@@ -244,7 +244,7 @@ def test_a_holding_world_waits_at_each_snapshot_interval_for_its_release(tmp_pat
     with _world_with_fake_agents("--lockstep", "--hold-at-snapshots", "--params", str(params)) as w:
         release_pub = w.session.declare_publisher(w.keys.release)
         hold_sub = w.session.declare_subscriber(w.keys.hold, zenoh.handlers.FifoChannel(64))
-        latest, answered, holds, epoch = 0, 0, [], None
+        latest, answered, holds, epoch, seen_answered = 0, 0, [], None, set()
         released_at = {}  # the held tick -> the highest tick seen before its release
         deadline = time.monotonic() + 60.0
         while answered < 25 and time.monotonic() < deadline and w.proc.poll() is None:
@@ -252,6 +252,7 @@ def test_a_holding_world_waits_at_each_snapshot_interval_for_its_release(tmp_pat
                 for scan in _drain(w.scans[r], LaserScan):
                     latest, epoch = max(latest, scan.seq), scan.epoch
             holds += [h for h in _drain(hold_sub, Hold) if h.seq not in released_at]
+            seen_answered |= {h.answered for h in holds}
             if holds:
                 h = holds.pop(0)
                 release_pub.put(codec.encode(Release(h.seq, h.epoch ^ 1)))  # another world's: ignored
@@ -267,6 +268,7 @@ def test_a_holding_world_waits_at_each_snapshot_interval_for_its_release(tmp_pat
             time.sleep(0.005)
         assert answered >= 25, f"only {answered} ticks; world exit code {w.proc.poll()}"
         assert sorted(released_at)[:2] == [9, 19], released_at  # the last ticks of 0-1 s and 1-2 s
+        assert seen_answered == {ROBOTS}  # every Hold names the agents that answered its tick
         assert all(seen == held for held, seen in released_at.items())  # nothing past a hold
         assert "holding at snapshot intervals" in w.sigterm()
 

@@ -77,7 +77,15 @@ def commit(step: Step, edge: MergeEdge) -> None:
     held = step.exchanges.bundles.get(peer)
     if held is not None:
         bundle = held.bundle
-        store_member_map(step, peer, bundle.map_version, bundle.occupancy, bundle.resolution, bundle.origin)
+        store_member_map(
+            step,
+            peer,
+            edge.incarnation_of(peer),
+            bundle.map_version,
+            bundle.occupancy,
+            bundle.resolution,
+            bundle.origin,
+        )
     step.sharing.next_share_at = step.t  # share my map with the new member at once
 
 
@@ -100,7 +108,14 @@ def propose_found(step: Step, job: MergeJob, result: JobResult) -> None:
     else:
         T_a_b = tuple(float(v) for v in decision.T_a_b)
         step.negotiator, _, out = propose(
-            step.negotiator, step.me, peer, T_a_b, evidence, step.t, step.params.negotiation
+            step.negotiator,
+            step.me,
+            peer,
+            T_a_b,
+            evidence,
+            step.t,
+            step.params.negotiation,
+            step.cluster.incarnation_of(peer) or 0,
         )
         step.outgoing.extend(out)
         step.event("accepted", peer, decision.T_a_b, omega, result.reason)

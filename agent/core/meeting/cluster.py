@@ -137,8 +137,10 @@ class MergeEdge:
 
     Construction canonicalizes: ``a`` sorts before ``b`` (else the ends swap and the transform
     inverts), the transform is snapped to the edge grid, ``verified_by`` becomes a frozenset
-    and must contain both ends. ``stamp`` is the commit time in sim seconds. ``edge_id`` is a
-    16-hex-digit hash of all canonical content.
+    and must contain both ends. ``stamp`` is the commit time in sim seconds. ``incarnations``
+    are the two ends' incarnations (a's, b's) whose maps it joins: a later incarnation of an
+    end starts a new map, and the edge retires. ``edge_id`` is a 16-hex-digit hash of all
+    canonical content.
     """
 
     a: str
@@ -147,6 +149,7 @@ class MergeEdge:
     evidence: MergeEvidence
     stamp: float
     verified_by: frozenset
+    incarnations: tuple = (0, 0)
     edge_id: str = field(init=False, compare=False)
 
     def __post_init__(self):
@@ -180,16 +183,26 @@ class MergeEdge:
             {a, b} <= verified,
             f"MergeEdge.verified_by: a committed edge needs both {a!r} and {b!r}, got {sorted(verified)}",
         )
+        try:
+            incarnations = tuple(self.incarnations)
+        except TypeError:
+            incarnations = ()
+        require(
+            len(incarnations) == 2, f"MergeEdge.incarnations: expected (a's, b's), got {self.incarnations!r}"
+        )
+        incarnations = tuple(_count(v, "MergeEdge.incarnations") for v in incarnations)
         if robot_order_key(b) < robot_order_key(a):
             a, b = b, a
             T = tuple(float(v) for v in inverse(T))
+            incarnations = incarnations[::-1]
         grid, T = _snap(T)
         e = self.evidence
         edge_id = _hash_hex(
             [
-                "edge-v1",
+                "edge-v2",
                 a,
                 b,
+                list(incarnations),
                 list(grid),
                 stamp,
                 e.omega,
@@ -205,9 +218,13 @@ class MergeEdge:
             ("T_a_b", T),
             ("stamp", stamp),
             ("verified_by", verified),
+            ("incarnations", incarnations),
             ("edge_id", edge_id),
         ):
             object.__setattr__(self, name, value)
+
+    def incarnation_of(self, robot: str) -> int:
+        return self.incarnations[0] if robot == self.a else self.incarnations[1]
 
     def T_from(self, robot: str) -> tuple:
         """The transform from the other end's frame into ``robot``'s frame."""
@@ -219,22 +236,26 @@ class MergeEdge:
 
 @dataclass(frozen=True)
 class MapVersion:
-    """The newest map of a robot heard of: a version counter and the map's digest."""
+    """The newest map of a robot heard of: the robot's incarnation (its process start), a
+    version counter within it and the map's digest."""
 
     version: int  # increases with every map the robot publishes
     digest: str  # hash of that map's content (at most MAX_DIGEST_CHARS characters)
+    incarnation: int = 0  # the process start that made it; a later start is larger
 
     def __post_init__(self):
         object.__setattr__(self, "version", _count(self.version, "MapVersion.version"))
+        object.__setattr__(self, "incarnation", _count(self.incarnation, "MapVersion.incarnation"))
         require(
             isinstance(self.digest, str) and len(self.digest) <= MAX_DIGEST_CHARS,
             f"MapVersion.digest: expected a string of at most {MAX_DIGEST_CHARS} characters, "
             f"got {self.digest!r}",
         )
 
-    def order_key(self) -> tuple[int, str]:
-        """Newer wins; equal versions are ordered by digest so every replica picks the same."""
-        return self.version, self.digest
+    def order_key(self) -> tuple[int, int, str]:
+        """A later incarnation wins, then a newer version; equal versions are ordered by digest
+        so every replica picks the same."""
+        return self.incarnation, self.version, self.digest
 
 
 @dataclass(frozen=True)
@@ -275,6 +296,11 @@ class ClusterState:
             if r == robot:
                 return v
         return None
+
+    def incarnation_of(self, robot: str) -> int | None:
+        """``robot``'s latest incarnation heard of (None: none heard)."""
+        v = self.version_of(robot)
+        return None if v is None else v.incarnation
 
 
 @dataclass(frozen=True)
@@ -331,9 +357,12 @@ def add_edge(state: ClusterState, edge: MergeEdge) -> ClusterState:
     return ClusterState(state.edges | {edge}, state.versions)
 
 
-def note_map_version(state: ClusterState, robot: str, version: int, map_digest: str) -> ClusterState:
-    """The state after hearing that ``robot``'s map is at ``version`` with ``map_digest``."""
-    return merge_states(state, ClusterState(versions={robot: MapVersion(version, map_digest)}))
+def note_map_version(
+    state: ClusterState, robot: str, version: int, map_digest: str, incarnation: int = 0
+) -> ClusterState:
+    """The state after hearing that ``robot``'s map is at ``version`` with ``map_digest`` in
+    its ``incarnation``."""
+    return merge_states(state, ClusterState(versions={robot: MapVersion(version, map_digest, incarnation)}))
 
 
 def edge_ids(state: ClusterState) -> frozenset:
@@ -426,10 +455,29 @@ def _selection_of(edges: frozenset) -> _Selection:
     )
 
 
+def live_edges(state: ClusterState) -> frozenset:
+    """The edges the views take: those whose ends are still the incarnations they joined. A
+    robot's later incarnation retires its earlier ones' edges (they stay in the state, so the
+    join stays a CRDT, but no view uses them)."""
+    return _live_of(state.edges, state.versions)
+
+
+@functools.lru_cache(maxsize=16)
+def _live_of(edges: frozenset, versions: tuple) -> frozenset:
+    latest = {r: v.incarnation for r, v in versions}
+    live = frozenset(e for e in edges if all(e.incarnation_of(r) >= latest.get(r, 0) for r in (e.a, e.b)))
+    return edges if len(live) == len(edges) else live
+
+
+def retired_edges(state: ClusterState) -> frozenset:
+    """The edges of an earlier incarnation of one of their ends."""
+    return state.edges - live_edges(state)
+
+
 def _adjacency(state: ClusterState) -> dict[str, tuple[tuple[str, MergeEdge], ...]]:
     """The used edges' adjacency (vetoed edges left out). Read-only: it is shared by every
     state with the same edges."""
-    return _selection_of(state.edges).used
+    return _selection_of(live_edges(state)).used
 
 
 def _adjacency_of(edges: frozenset) -> dict[str, tuple[tuple[str, MergeEdge], ...]]:
@@ -439,7 +487,7 @@ def _adjacency_of(edges: frozenset) -> dict[str, tuple[tuple[str, MergeEdge], ..
 def vetoed_edges(state: ClusterState) -> tuple:
     """A CycleError for every edge the views leave out (its cycle does not close within the
     bound; every other edge of that cycle has stronger evidence), ordered by edge_id."""
-    return _selection_of(state.edges).vetoed
+    return _selection_of(live_edges(state)).vetoed
 
 
 @dataclass(frozen=True)
@@ -498,7 +546,7 @@ def _cluster(adjacency, robot: str) -> Cluster:
 
 def cluster_of(state: ClusterState, robot: str) -> Cluster:
     """The cluster containing ``robot`` (a robot without edges is a cluster of one)."""
-    return _cluster_of(state.edges, robot_id(robot, "cluster_of"))
+    return _cluster_of(live_edges(state), robot_id(robot, "cluster_of"))
 
 
 @functools.lru_cache(maxsize=64)
@@ -520,7 +568,7 @@ def clusters(state: ClusterState) -> tuple:
 def transforms(state: ClusterState, robot: str) -> dict[str, tuple]:
     """T_frame_member (x, y m, theta rad) for each member of ``robot``'s cluster, where frame is
     the cluster frame, composed along the deterministic spanning tree."""
-    return dict(_transforms_of(state.edges, robot_id(robot, "transforms")))
+    return dict(_transforms_of(live_edges(state), robot_id(robot, "transforms")))
 
 
 @functools.lru_cache(maxsize=64)
@@ -531,7 +579,7 @@ def _transforms_of(edges: frozenset, robot: str) -> tuple[tuple[str, tuple], ...
 def transforms_from(state: ClusterState, robot: str) -> dict[str, tuple]:
     """T_robot_member (x, y m, theta rad) for each member of ``robot``'s cluster: the members'
     map frames in ``robot``'s own (``transforms`` composed with T_frame_robot^-1)."""
-    return dict(_transforms_from(state.edges, robot_id(robot, "transforms_from")))
+    return dict(_transforms_from(live_edges(state), robot_id(robot, "transforms_from")))
 
 
 @functools.lru_cache(maxsize=64)
@@ -569,7 +617,7 @@ def cycle_errors(state: ClusterState) -> tuple:
     for robot in sorted(adjacency, key=robot_order_key):
         if robot in done:
             continue
-        tree = _tree_of(state.edges, robot)
+        tree = _tree_of(live_edges(state), robot)
         done.update(tree.members)
         T_frame = _tree_transforms(tree)
         tree_ids = {e.edge_id for _, e in tree.parent.values()}
@@ -586,7 +634,7 @@ def closure_error(state: ClusterState, edge: MergeEdge) -> CycleError | None:
     adjacency = _adjacency(state)
     if edge.b not in _component(adjacency, edge.a):
         return None
-    tree = _tree_of(state.edges, edge.a)
+    tree = _tree_of(live_edges(state), edge.a)
     T_frame = _tree_transforms(tree)
     t, r = _residual(T_frame[edge.a], edge.T_a_b, T_frame[edge.b])
     return CycleError(edge.edge_id, tuple(_tree_path(tree, edge.a, edge.b)) + (edge.edge_id,), t, r)
@@ -599,7 +647,7 @@ def digest(state: ClusterState, cluster: Cluster) -> str:
     members' map versions, which move at every map share, are not part of the agreement."""
     members = set(cluster.members)
     vetoed = sorted(
-        ce.edge_id for ce, e in _vetoed_with_edges(state.edges) if e.a in members and e.b in members
+        ce.edge_id for ce, e in _vetoed_with_edges(live_edges(state)) if e.a in members and e.b in members
     )
     return _hash_hex(["cluster-v3", list(cluster.members), cluster.frame, list(cluster.edge_ids), vetoed])
 

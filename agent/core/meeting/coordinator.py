@@ -43,12 +43,20 @@ Events (``MergeEvent``) for the observer; ``T_a_b`` is always T_me_peer:
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
 from agent.core.meeting import agreement, contacts, exchange, sharing
-from agent.core.meeting.cluster import ClusterState, cluster_of, digest, merge_states, transforms
+from agent.core.meeting.cluster import (
+    ClusterState,
+    cluster_of,
+    digest,
+    merge_states,
+    note_map_version,
+    transforms,
+)
 from agent.core.meeting.contacts import Contacts
 from agent.core.meeting.exchange import EXCHANGE_KIND, PROBE_KIND, Exchanges, exchange_bundle
 from agent.core.meeting.jobs import LOCALIZE, VERIFY, JobBook, JobResult, MergeJob, run_merge_job
@@ -124,6 +132,7 @@ class MeetingState:
     sharing: Sharing = field(default_factory=Sharing)
     jobs: JobBook = field(default_factory=JobBook)
     bad_messages: int = 0  # peer messages and deliveries dropped as malformed
+    incarnation: int = 0  # this process start of robot ``me`` (a later start is larger)
 
     @property
     def data_exchanges(self) -> int:
@@ -131,20 +140,30 @@ class MeetingState:
         return self.exchanges.data_exchanges
 
 
-def meeting_init(me: str, params: MeetingParams, next_id: int) -> MeetingState:
-    """A robot that knows nobody. ``next_id`` starts the transfer and proposal ids (make it
-    unique per process start, e.g. the wall-clock ms, so a restarted robot reuses none)."""
+def meeting_init(me: str, params: MeetingParams, incarnation: int) -> MeetingState:
+    """A robot that knows nobody, in its ``incarnation`` (unique per process start, later
+    starts larger; ``protocol.lifetime.new_incarnation``): its cluster state says so from the
+    start, and its transfer and proposal ids start from it, so a restarted robot reuses none."""
     if not isinstance(params, MeetingParams):
         raise ValueError(f"meeting_init: params must be MeetingParams, got {type(params).__name__}")
-    if not (isinstance(next_id, int) and next_id >= 0):
-        raise ValueError(f"meeting_init: next_id must be an integer >= 0, got {next_id!r}")
+    if not (isinstance(incarnation, int) and 0 <= incarnation < 2**62):
+        raise ValueError(f"meeting_init: incarnation must be an integer in [0, 2^62), got {incarnation!r}")
+    next_id = ids_of(incarnation)
     return MeetingState(
         me=me,
-        cluster=ClusterState(),
+        cluster=note_map_version(ClusterState(), me, 0, "", incarnation),
         outbound=Outbound(me, next_id),
         inbound=Inbound(me),
-        negotiator=Negotiator(me, next_id),
+        negotiator=Negotiator(me, next_id, incarnation),
+        incarnation=incarnation,
     )
+
+
+def ids_of(incarnation: int) -> int:
+    """The first transfer and proposal id of an incarnation: 38 bits of its hash times 2^24,
+    so the id ranges of two starts overlap with odds of about 2^-38."""
+    digest = hashlib.blake2b(incarnation.to_bytes(8, "big"), digest_size=8).digest()
+    return (int.from_bytes(digest, "big") >> 26) << 24
 
 
 class MeetingStepResult(NamedTuple):

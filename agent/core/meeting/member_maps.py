@@ -30,6 +30,7 @@ class MemberMap:
     occupancy: np.ndarray
     geometry: GridGeometry
     digest: str
+    incarnation: int = 0  # the member's process start that made it
 
 
 @dataclass(frozen=True, eq=False)

@@ -109,10 +109,12 @@ class Verification:
 
 @dataclass(frozen=True)
 class Negotiator:
-    """Robot ``me``'s proposals and verifications; ``next_id`` is its next proposal id."""
+    """Robot ``me``'s proposals and verifications; ``next_id`` is its next proposal id,
+    ``incarnation`` its process start's."""
 
     me: str
     next_id: int = 0
+    incarnation: int = 0
     proposals: tuple = ()  # Proposal
     verifications: tuple = ()  # Verification
 
@@ -199,10 +201,12 @@ def propose(
     evidence: MergeEvidence,
     t: float,
     params: NegotiationParams,
+    peer_incarnation: int = 0,
 ) -> tuple[Negotiator, int, tuple]:
     """Propose the merge ``T_a_b`` (x, y m, theta rad; b's map frame into a's) to the other
-    end; this robot must be ``a`` or ``b``. Returns the state, the proposal id and the
-    MergePropose to send now. ValueError if ``busy_with`` the peer or the input is bad."""
+    end, of the peer's map in its ``peer_incarnation``; this robot must be ``a`` or ``b``.
+    Returns the state, the proposal id and the MergePropose to send now. ValueError if
+    ``busy_with`` the peer or the input is bad."""
     if negotiator.me not in (a, b):
         raise ValueError(f"propose: {negotiator.me!r} must be an end of edge {a!r}-{b!r}")
     peer = b if a == negotiator.me else a
@@ -224,6 +228,8 @@ def propose(
         evidence=evidence_to_wire(evidence),
         stamp=t,
         deadline=t + params.timeout_s,
+        a_incarnation=negotiator.incarnation if a == negotiator.me else peer_incarnation,
+        b_incarnation=negotiator.incarnation if b == negotiator.me else peer_incarnation,
     )
     proposed_edge(msg, t)  # the cluster's edge rules, checked now
     proposal = Proposal(
@@ -325,6 +331,20 @@ def _on_propose(
         proposed_edge(propose_msg, propose_msg.stamp)
     except ValueError as err:
         raise ProtocolError("T_a_b", str(err)) from None
+    mine_then = propose_msg.a_incarnation if propose_msg.a == negotiator.me else propose_msg.b_incarnation
+    if mine_then != negotiator.incarnation:  # it merges the map of a process before this one
+        verdict = _verdict_msg(
+            negotiator,
+            propose_msg,
+            False,
+            f"proposal for incarnation {mine_then:x} of {negotiator.me}",
+            NO_EVIDENCE,
+            t,
+        )
+        verification = Verification(
+            propose=propose_msg, status=REJECTED, verdict=verdict, sends=1, next_send=math.inf, edge=None
+        )
+        return replace(negotiator, verifications=negotiator.verifications + (verification,)), (verdict,), ()
     actions = ()
     mine = [
         i

@@ -39,12 +39,20 @@ MAP_KIND = "map"  # the transfer kind of a SharedMap
 
 @dataclass(frozen=True)
 class Share:
-    """My map shares to one member: the transfer in flight (id, map version) if any, and the
-    newest version it acknowledged in full."""
+    """My map shares to one member in its ``incarnation``: the transfer in flight (id, map
+    version) if any, and the newest version it acknowledged in full."""
 
     in_flight_id: int | None = None
     in_flight_version: int = -1
     delivered_version: int = -1
+    incarnation: int = 0
+
+
+def _share(step: Step, member: str) -> Share:
+    """My share to ``member`` as it is now: a later incarnation of it has none of my map."""
+    share = step.sharing.shares.get(member, Share())
+    now = step.cluster.incarnation_of(member) or 0
+    return share if share.incarnation == now else Share(incarnation=now)
 
 
 @dataclass(frozen=True, eq=False)
@@ -62,22 +70,32 @@ class Sharing(Group):
     fused: tuple | None = None
 
 
-def store_member_map(step: Step, member: str, version: int, occupancy, resolution, origin) -> None:
-    """Hold ``member``'s map at ``version`` (unless I hold a newer one) and note the version
-    in my cluster state."""
+def store_member_map(
+    step: Step, member: str, incarnation: int, version: int, occupancy, resolution, origin
+) -> None:
+    """Hold ``member``'s map at ``version`` of its ``incarnation`` (unless I hold a newer one)
+    and note the version in my cluster state."""
     held = step.sharing.member_maps.get(member)
-    if held is not None and held.version >= version:
+    if held is not None and (held.incarnation, held.version) >= (incarnation, version):
         return
     geometry = GridGeometry(resolution, origin[0], origin[1], *occupancy.shape)
-    member_map = MemberMap(version, occupancy, geometry, map_digest(occupancy))
+    member_map = MemberMap(version, occupancy, geometry, map_digest(occupancy), incarnation)
     step.sharing.member_maps[member] = member_map
-    step.cluster = note_map_version(step.cluster, member, version, member_map.digest)
+    step.cluster = note_map_version(step.cluster, member, version, member_map.digest, incarnation)
 
 
 def on_shared_map(step: Step, sender: str, shared: SharedMap) -> None:
     """A member's map update arrived (from a non-member: ignored)."""
     if sender in step.members():
-        store_member_map(step, sender, shared.version, shared.occupancy, shared.resolution, shared.origin)
+        store_member_map(
+            step,
+            sender,
+            shared.incarnation,
+            shared.version,
+            shared.occupancy,
+            shared.resolution,
+            shared.origin,
+        )
 
 
 def on_goal(step: Step, goal: MemberGoal) -> None:
@@ -110,13 +128,13 @@ def share_maps(step: Step) -> None:
         for m in members
         if m != step.me
         and in_contact(step, m)
-        and sharing.shares.get(m, Share()).in_flight_id is None
-        and sharing.shares.get(m, Share()).delivered_version < version
+        and _share(step, m).in_flight_id is None
+        and _share(step, m).delivered_version < version
     ]
     if not due:
         return
     occupancy, geometry = step.my_map()
-    step.cluster = note_map_version(step.cluster, step.me, version, map_digest(occupancy))
+    step.cluster = note_map_version(step.cluster, step.me, version, map_digest(occupancy), step.incarnation)
     for member in due:
         shared = SharedMap(
             sender=step.me,
@@ -126,12 +144,13 @@ def share_maps(step: Step) -> None:
             resolution=geometry.resolution,
             origin=(geometry.origin_x, geometry.origin_y),
             occupancy=occupancy,
+            incarnation=step.incarnation,
         )
         step.outbound, transfer_id = outbound_start(
             step.outbound, member, MAP_KIND, codec.encode(shared), step.t, step.params.transfer
         )
         sharing.shares[member] = replace(
-            sharing.shares.get(member, Share()), in_flight_id=transfer_id, in_flight_version=version
+            _share(step, member), in_flight_id=transfer_id, in_flight_version=version
         )
 
 
@@ -141,7 +160,7 @@ def on_finished_transfers(step: Step, finished) -> None:
         share = step.sharing.shares.get(sender.peer)
         if sender.kind == MAP_KIND and share is not None and share.in_flight_id == sender.transfer_id:
             delivered = share.in_flight_version if sender.status == "delivered" else share.delivered_version
-            step.sharing.shares[sender.peer] = Share(None, -1, delivered)
+            step.sharing.shares[sender.peer] = Share(None, -1, delivered, share.incarnation)
 
 
 def forget_old_goals(step: Step) -> None:

@@ -35,6 +35,8 @@ def edge_to_wire(edge: MergeEdge) -> Edge:
         evidence=evidence_to_wire(edge.evidence),
         stamp=edge.stamp,
         verified_by=tuple(sorted(edge.verified_by, key=robot_order_key)),
+        a_incarnation=edge.incarnations[0],
+        b_incarnation=edge.incarnations[1],
     )
 
 
@@ -61,6 +63,7 @@ def _edge_from_wire(edge: Edge) -> MergeEdge:
         evidence=evidence_from_wire(edge.evidence),
         stamp=edge.stamp,
         verified_by=edge.verified_by,
+        incarnations=(edge.a_incarnation, edge.b_incarnation),
     )
 
 
@@ -74,13 +77,16 @@ def proposed_edge(propose: MergePropose, stamp: float) -> MergeEdge:
         evidence=evidence_from_wire(propose.evidence),
         stamp=stamp,
         verified_by={propose.a, propose.b},
+        incarnations=(propose.a_incarnation, propose.b_incarnation),
     )
 
 
 def state_to_wire(cluster: ClusterState) -> tuple[tuple, tuple]:
     """(edges by edge id, map versions) of ``cluster`` as message fields."""
     edges = tuple(edge_to_wire(edge) for edge in sorted(cluster.edges, key=lambda edge: edge.edge_id))
-    versions = tuple(MapVersionEntry(robot, v.version, v.digest) for robot, v in cluster.versions)
+    versions = tuple(
+        MapVersionEntry(robot, v.version, v.digest, v.incarnation) for robot, v in cluster.versions
+    )
     return edges, versions
 
 
@@ -89,6 +95,8 @@ def state_from_wire(edges, versions) -> ClusterState:
     field if the cluster's rules reject them."""
     merge_edges = frozenset(edge_from_wire(edge, f"edges[{i}]") for i, edge in enumerate(edges))
     try:
-        return ClusterState(merge_edges, {v.robot: MapVersion(v.version, v.digest) for v in versions})
+        return ClusterState(
+            merge_edges, {v.robot: MapVersion(v.version, v.digest, v.incarnation) for v in versions}
+        )
     except ValueError as err:
         raise ProtocolError("versions", str(err)) from None

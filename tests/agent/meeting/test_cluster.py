@@ -7,6 +7,7 @@ import math
 import os
 import subprocess
 import sys
+from dataclasses import replace
 from functools import reduce
 from pathlib import Path
 
@@ -32,6 +33,7 @@ from agent.core.meeting.cluster import (
     merge_states,
     missing_edges,
     note_map_version,
+    retired_edges,
     robot_order_key,
     state_digest,
     transforms,
@@ -106,6 +108,7 @@ def reverse_statement(e: MergeEdge) -> MergeEdge:
         evidence=e.evidence,
         stamp=e.stamp,
         verified_by=e.verified_by,
+        incarnations=e.incarnations[::-1],
     )
 
 
@@ -365,6 +368,27 @@ def test_the_tree_takes_the_strongest_of_parallel_edges():
         assert vetoed_edges(state) == ()
         assert_close(transforms(state, "r1")["r2"], strong)
         assert min(state.edges, key=evidence_order).evidence == EVIDENCE
+
+
+def test_a_later_incarnation_retires_the_edges_of_the_earlier():
+    """r2 restarts (incarnation 1 -> 2): its old edge stays in every state but no view uses
+    it, until the new r2 merges again; a restarted robot's first map outranks its old ones."""
+    T_w = true_frames(np.random.default_rng(10), ["r1", "r2", "r3"])
+    old = replace(true_edge(T_w, "r1", "r2"), incarnations=(1, 1))
+    state = ClusterState([old, replace(true_edge(T_w, "r1", "r3"), incarnations=(1, 1))])
+    state = note_map_version(state, "r2", 40, "big", incarnation=1)
+    assert cluster_of(state, "r1").members == ("r1", "r2", "r3") and retired_edges(state) == frozenset()
+    restarted = note_map_version(state, "r2", 0, "", incarnation=2)
+    assert restarted.version_of("r2") == MapVersion(0, "", 2)  # version 0 of the new start wins
+    assert retired_edges(restarted) == {old} and old in restarted.edges
+    assert cluster_of(restarted, "r1").members == ("r1", "r3") and cluster_of(restarted, "r2").members == (
+        "r2",
+    )
+    again = add_edge(restarted, replace(true_edge(T_w, "r1", "r2", stamp=9.0), incarnations=(1, 2)))
+    assert cluster_of(again, "r2").members == ("r1", "r2", "r3")
+    # the join is still a CRDT: in either order, the retirement is the same
+    assert merge_states(state, restarted) == merge_states(restarted, state)
+    assert retired_edges(merge_states(state, restarted)) == {old}
 
 
 def test_a_vetoed_edge_changes_the_digest():

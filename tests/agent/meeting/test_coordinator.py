@@ -17,6 +17,7 @@ from agent.core.meeting.cluster import (
     MergeEvidence,
     add_edge,
     cluster_of,
+    merge_states,
     state_digest,
 )
 from agent.core.meeting.coordinator import (
@@ -286,7 +287,7 @@ def test_beacons_carry_the_state_digest_once_a_period(recordings):
         )
         beacons += [m for m in out if isinstance(m, Beacon)]
     assert [round(b.stamp, 3) for b in beacons] == [0.1, 1.1, 2.1]
-    assert all(b.cluster_digest == state_digest(ClusterState()) for b in beacons)
+    assert all(b.cluster_digest == state_digest(meeting_init("r1", PARAMS, 0).cluster) for b in beacons)
     assert beacons[-1].map_version == recordings["r1"][20][1].inserted
 
 
@@ -324,7 +325,7 @@ def test_params_validate_and_the_mode_decides_how_peers_meet():
     ):
         with pytest.raises(ValueError, match="MeetingParams"):
             MeetingParams(**bad)
-    with pytest.raises(ValueError, match="next_id"):
+    with pytest.raises(ValueError, match="incarnation"):
         meeting_init("r1", PARAMS, -1)
 
 
@@ -352,7 +353,8 @@ def test_a_differing_beacon_gets_my_state_and_joining_it_converges(recordings):
     s2, _, _, _ = meeting_step(
         s2, t=1.1, slam=slam2, scan=scan2, heard=(codec.decode(codec.encode(syncs[0])),), params=PARAMS
     )
-    assert s2.cluster == s1.cluster and state_digest(s2.cluster) == state_digest(s1.cluster)
+    joined = merge_states(s1.cluster, meeting_init("r2", PARAMS, 0).cluster)  # r1's state and r2's own
+    assert s2.cluster == joined and state_digest(s2.cluster) == state_digest(joined)
     assert cluster_of(s2.cluster, "r3").members == ("r1", "r3")
 
 
@@ -478,7 +480,7 @@ def test_malformed_deliveries_and_messages_are_counted_and_dropped(recordings):
         s, t=3.9, slam=slam, scan=scan, heard=tuple(bad) + (commit,), params=PARAMS
     )
     assert s.bad_messages == 3 + len(bad) and not jobs and not events
-    assert s.cluster == ClusterState()
+    assert s.cluster == meeting_init("r2", PARAMS, 0).cluster  # as it started: no edge came in
 
 
 def test_chunks_of_garbage_never_reach_the_coordinator_as_a_bundle(recordings):

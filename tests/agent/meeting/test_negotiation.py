@@ -310,6 +310,30 @@ def test_a_verdict_counts_only_for_the_content_it_judged():
     assert [type(a) for a in actions] == [CommitEdge, ProposalEnded]  # the judged one commits
 
 
+def test_a_proposal_to_an_earlier_incarnation_of_the_verifier_is_rejected():
+    """r1 proposes to r2 as it knew r2 before r2 restarted: the new r2 refuses, and the edge
+    names both ends' incarnations otherwise."""
+    r1, r2 = Negotiator("r1", 100, incarnation=7), Negotiator("r2", 200, incarnation=9)
+    r1, _, (stale,) = propose(r1, "r1", "r2", T_12, EV_1, 1.0, NP, peer_incarnation=8)
+    _, (verdict,), actions = negotiator_receive(r2, stale, 1.1, NP)
+    assert not verdict.accept and "incarnation 8 of r2" in verdict.reason and actions == ()
+    r1 = Negotiator("r1", 300, incarnation=7)
+    r1, _, (fresh,) = propose(r1, "r1", "r2", T_12, EV_1, 2.0, NP, peer_incarnation=9)
+    assert (fresh.a_incarnation, fresh.b_incarnation) == (7, 9)
+    _, _, (request,) = negotiator_receive(r2, fresh, 2.1, NP)
+    assert isinstance(request, VerifyRequest)
+
+
+def test_ids_of_two_starts_do_not_overlap():
+    from agent.core.meeting.coordinator import ids_of
+    from protocol.lifetime import new_incarnation
+
+    starts = [ids_of(new_incarnation(g, u)) for g in (1, 2, 3) for u in (0, 1, 2**24 - 1)]
+    assert len(set(starts)) == len(starts)
+    assert all(0 <= a < 2**62 - 2**24 for a in starts)
+    assert min(abs(a - b) for a in starts for b in starts if a != b) >= 2**24  # 16 M ids each
+
+
 def test_reused_proposal_id_with_other_content_is_rejected():
     f = Fleet(0.0, 0)
     f.propose("r1", "r2")

@@ -240,7 +240,8 @@ class WrongEdgeMachine(MeetingMachine):
         if b not in cluster_of(state.cluster, a).members:
             return False
         T = tuple(float(v) for v in compose(true_T(a, b), WRONG_BY))
-        self.planted = MergeEdge(a, b, T, PLANTED_EVIDENCE, self.t, {a, b})
+        incarnations = (state.cluster.incarnation_of(a) or 0, state.cluster.incarnation_of(b) or 0)
+        self.planted = MergeEdge(a, b, T, PLANTED_EVIDENCE, self.t, {a, b}, incarnations)
         self.states[robot] = replace(state, cluster=add_edge(state.cluster, self.planted))
         return True
 

@@ -26,7 +26,7 @@ def test_a_true_merge_reported_by_both_sides_counts_once():
         _report("r2", "r1", "committed", se2.inverse(T12), stamp=10.2),
     ]
     assert len(committed_edges(reps)) == 1
-    s = score_merges(reps, ORIGINS, {"r1": 100, "r2": 50}, ScoringParams())
+    s = score_merges(reps, lambda robot, stamp: ORIGINS.get(robot), {"r1": 100, "r2": 50}, ScoringParams())
     assert s["data_exchanges"] == 1 and s["successful_transformations"] == 1
     assert s["transformation_effectiveness"] == 1.0
     assert s["false_merges"] == 0 and s["merge_error_m"] == pytest.approx(0.0, abs=1e-9)
@@ -42,7 +42,7 @@ def test_a_wrong_merge_is_a_false_merge():
         _report("r1", "r2", "attempt", off),
         _report("r1", "r2", "committed", off),
     ]
-    s = score_merges(reps, ORIGINS, {}, ScoringParams())
+    s = score_merges(reps, lambda robot, stamp: ORIGINS.get(robot), {}, ScoringParams())
     assert s["false_merges"] == 1 and s["transformation_effectiveness"] == 0.5
     assert s["merge_error_deg"] == pytest.approx(5.0)
 
