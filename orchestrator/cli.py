@@ -11,7 +11,8 @@ import time
 from pathlib import Path
 
 from agent.shell import node
-from orchestrator.bench import merge_pairs, slam, slam_accuracy, thesis
+from orchestrator import ctl
+from orchestrator.bench import chaos, merge_pairs, slam, slam_accuracy, thesis
 from orchestrator.bench.params import BenchParams
 from orchestrator.params import bench_params, fleet_defaults, fleet_params
 from protocol.flags import add_flags, add_params_argument
@@ -57,7 +58,14 @@ REPLAY_COMMAND_FLAGS = (
     node.AGENT_FLAGS["--mode"],
     node.AGENT_FLAGS["--alpha"],
 )
-BENCHES = (slam.BENCH, thesis.THESIS_BENCH, thesis.ALPHA_BENCH, slam_accuracy.BENCH, merge_pairs.BENCH)
+BENCHES = (
+    slam.BENCH,
+    thesis.THESIS_BENCH,
+    thesis.ALPHA_BENCH,
+    slam_accuracy.BENCH,
+    merge_pairs.BENCH,
+    chaos.BENCH,
+)
 
 
 class OneLineErrorParser(argparse.ArgumentParser):
@@ -116,6 +124,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     node.add_arguments(a)
 
+    c = sub.add_parser(
+        "ctl",
+        help="act on a running fleet: kill, restart, start or freeze a robot's agent",
+        description=ctl.__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    ctl.add_arguments(c)
+
     b = sub.add_parser(
         "bench",
         help="benchmarks that print figures",
@@ -151,6 +167,8 @@ def main(argv=None) -> int:
         return process.run(args)
     if args.command == "agent":
         return node.run(args)
+    if args.command == "ctl":
+        return ctl.main(args)
     bench = next(b for b in BENCHES if b.name == args.bench)
     try:
         fleet, params = bench_params(args, bench.flags)

@@ -14,9 +14,21 @@ from __future__ import annotations
 import sys
 import threading
 
+import zenoh
+
 from protocol import codec
 from protocol.keys import Keys
-from protocol.messages import AgentStatus, Hold, MapSnapshot, MergeReport, Release, Trajectory, TruthFrame
+from protocol.messages import (
+    AgentStatus,
+    Control,
+    ControlReply,
+    Hold,
+    MapSnapshot,
+    MergeReport,
+    Release,
+    Trajectory,
+    TruthFrame,
+)
 from protocol.net import DEFAULT_LISTEN, liveliness_change, locators, open_session
 from protocol.schema import ProtocolError
 
@@ -56,6 +68,7 @@ class Observer:
             s.liveliness().declare_subscriber(keys.all_alive, self._on_alive, history=True),
         ]
         self._release_pub = s.declare_publisher(keys.release)
+        self._control = s.declare_queryable(keys.control, zenoh.handlers.FifoChannel(16))
         self._token = s.liveliness().declare_token(keys.alive("observer"))
 
     def _decode(self, sample, cls):
@@ -146,6 +159,18 @@ class Observer:
             if self.recording:
                 self.events.append({"t_s": round(self.sim_s, 3), "kind": kind, "who": who, "detail": detail})
 
+    def answer_controls(self, act) -> None:
+        """Answer every waiting ``clusterslam ctl`` query: ``act(Control)`` gives (ok, text);
+        a query that is not a Control gets the codec's error."""
+        while (q := self._control.try_recv()) is not None:
+            with q:
+                try:
+                    payload = q.payload.to_bytes() if q.payload is not None else b""
+                    ok, text = act(codec.decode(payload, Control))
+                except ProtocolError as e:
+                    ok, text = False, f"bad control message: {e}"
+                q.reply(self.keys.control, codec.encode(ControlReply(ok, text[:256])))
+
     def take_maps(self) -> list[tuple[str, bytes]]:
         with self.lock:
             out, self.map_bytes = self.map_bytes, []
@@ -175,6 +200,7 @@ class Observer:
     def close(self) -> None:
         self._token.undeclare()
         self._release_pub.undeclare()
+        self._control.undeclare()
         for s in self._subs:
             s.undeclare()
         self.session.close()

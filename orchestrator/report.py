@@ -254,6 +254,7 @@ def build_report(
             if s
             else None,
             "bad_messages": s.bad_messages if s else 0,
+            "vetoed_edges": s.vetoed_edges if s else 0,
             "cpu_s": s.cpu_s if s else None,
             "max_rss_mb": s.max_rss_mb if s else None,
             "pid": pids.get(rid),
@@ -305,7 +306,11 @@ def build_report(
         "mode": params.agent.meeting.mode,
         "params": json_params(as_dict(params)),
         "merges": merges_mod.score_merges(reports, origin_at, sent, params.score),
-        "clusters": merges_mod.score_clusters(history, ids),
+        "clusters": {
+            **merges_mod.score_clusters(history, ids),
+            "false_views": merges_mod.score_views(history, origin_at, params.score),
+            "agreed_since_s": merges_mod.agreed_since(history),
+        },
         "exit_codes": exit_codes,
         "pids": pids,
         "observer_bad_messages": observer.bad_messages,

@@ -15,6 +15,7 @@ agent, or an agent with ``--on-crash stop``) or the run stalled, 130 interrupted
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import sys
@@ -33,7 +34,7 @@ from orchestrator.params import FleetParams, write_fleet_params
 from orchestrator.processes import Child, python_module, stop_children
 from orchestrator.replay_truth import ReplayTruth
 from protocol import codec
-from protocol.chaos import load_chaos
+from protocol.chaos import CONTROL_ACTIONS, CONTROL_FILE, ChaosAction, load_chaos
 from protocol.keys import Keys
 from protocol.lifetime import INCARNATION_LOW_BITS, new_incarnation
 from protocol.messages import MapSnapshot
@@ -88,6 +89,8 @@ def run_fleet(params: FleetParams, out: Path, progress=sys.stderr, summary_out=s
     process failed, 130 when interrupted. A bad floor plan or log raises (FloorPlanError,
     CarmenError) before anything starts."""
     fleet = _prepare(params, out)
+    control_file = out / CONTROL_FILE  # where `clusterslam ctl` finds this run while it runs
+    control_file.write_text(json.dumps({"run": fleet.observer.keys.run, "endpoint": fleet.observer.endpoint}))
     try:
         with _interruptible() as interrupted:
             try:
@@ -99,6 +102,7 @@ def run_fleet(params: FleetParams, out: Path, progress=sys.stderr, summary_out=s
         rep, tracks = _score(fleet, outcome, final_maps, final_trajectories, wall_s)
         report_mod.write_run_folder(out, rep, fleet.observer, fleet.scorer, final_maps, tracks, fleet.replay)
     finally:
+        control_file.unlink(missing_ok=True)
         fleet.observer.close()
     print(report_mod.summary(rep, out), file=summary_out)
     if outcome.failure:
@@ -205,6 +209,7 @@ def _watch(fleet: _Fleet, interrupted, progress) -> _Outcome:
     while outcome.failure is None and not interrupted.flag:
         observer.wake.wait(run.watch_period_s)
         observer.wake.clear()
+        observer.answer_controls(lambda control: _queue_control(fleet, control))
         _take_maps(fleet)
         sim_t = _sim_time(observer)
         now = time.monotonic()
@@ -319,6 +324,21 @@ def _follow_agents(fleet: _Fleet, progress) -> str | None:
     return None
 
 
+def _queue_control(fleet: _Fleet, control) -> tuple[bool, str]:
+    """A ``clusterslam ctl`` action, due at once: it is taken with the chaos scenario's (in
+    lockstep at the world's next hold)."""
+    try:
+        action = ChaosAction(0.0, control.action, control.robot, control.for_s)
+    except ValueError as e:
+        return False, str(e)
+    if action.do not in CONTROL_ACTIONS:
+        return False, f"{action.do}: ctl takes {', '.join(CONTROL_ACTIONS)}"
+    if action.robot not in fleet.ids:
+        return False, f"{action.robot}: not a robot of this run ({', '.join(fleet.ids)})"
+    fleet.chaos.insert(0, action)
+    return True, f"{action.do} {action.robot}: taken at the next look at the run"
+
+
 def _apply_chaos(fleet: _Fleet, at_s: float) -> None:
     """The chaos scenario's actions due by sim time ``at_s`` (and the thaws): a kill or a
     restart is SIGKILL (``_follow_agents`` then reports it), a freeze SIGSTOP until its thaw
@@ -327,7 +347,12 @@ def _apply_chaos(fleet: _Fleet, at_s: float) -> None:
     while fleet.chaos and fleet.chaos[0].at_s <= at_s:
         action = fleet.chaos.pop(0)
         child = fleet.children[fleet.ids.index(action.robot) + 1]
-        if child.poll() is not None:
+        if action.do == "start" and action.robot in fleet.dead:
+            fleet.dead.discard(action.robot)
+            fleet.curve.retired.discard(action.robot)  # its maps count again
+            _restart(fleet, action.robot)
+            continue
+        if child.poll() is not None or action.do == "start":
             observer.record("chaos", action.robot, f"{action.do} at {action.at_s:g} s: not running")
             continue
         if action.do == "freeze":

@@ -4,7 +4,7 @@ A scenario file is TOML or JSON, a list of actions::
 
     [[action]]
     at_s = 20.0          # sim time of the action
-    do = "kill"          # kill | restart | freeze | cut
+    do = "kill"          # kill | restart | start | freeze | cut
     robot = "r2"
 
     [[action]]
@@ -21,9 +21,10 @@ A scenario file is TOML or JSON, a list of actions::
     for_s = 60.0
 
 ``kill`` is SIGKILL (then ``--on-crash`` decides), ``restart`` is SIGKILL and a new start
-whatever ``--on-crash`` says. The orchestrator takes the process actions when the sim time
-reaches them (in lockstep at the world's holds, so a seed gives the same run); cuts go to
-the world as ``world.cuts``. A malformed file is one line naming the field.
+whatever ``--on-crash`` says, ``start`` starts a dead robot's agent again. The orchestrator
+takes the process actions when the sim time reaches them (in lockstep at the world's holds,
+so a seed gives the same run); cuts go to the world as ``world.cuts``. A malformed file is
+one line naming the field.
 """
 
 from __future__ import annotations
@@ -32,7 +33,9 @@ from dataclasses import dataclass
 
 from protocol.params import Params, ParamsError, non_negative, one_of, overlaid, read_table_file, require
 
-ACTIONS = ("kill", "restart", "freeze", "cut")
+ACTIONS = ("kill", "restart", "start", "freeze", "cut")
+CONTROL_ACTIONS = ("kill", "restart", "start", "freeze")  # what `clusterslam ctl` takes
+CONTROL_FILE = "control.json"  # in a running run's folder: its run id and the hub's endpoint
 
 
 @dataclass(frozen=True)

@@ -103,6 +103,11 @@ class Keys:
     def release(self):
         return f"{self.prefix}/control/release"
 
+    # clusterslam ctl -> orchestrator (a queryable)
+    @property
+    def control(self):
+        return f"{self.prefix}/control/ctl"
+
     # orchestrator -> everyone
     @property
     def stop(self):

@@ -182,6 +182,7 @@ class AgentStatus:
     radio_bytes_received: int = spec(Int(), default=0)
     radio_frames_lost: int = spec(Int(), default=0)  # dropped by the radio gate
     map_seq: int = spec(Int(lo=-1), default=-1)  # the seq of its latest map snapshot (-1: none yet)
+    vetoed_edges: int = spec(Int(), default=0)  # edges its cluster state holds and its views veto
 
 
 @dataclass(frozen=True)
@@ -282,6 +283,24 @@ class Release:
 
 
 @dataclass(frozen=True)
+class Control:
+    """``clusterslam ctl`` -> orchestrator (a query on ``keys.control``): act on a running
+    fleet now, as a chaos action would (``protocol.chaos``: kill, restart, start, freeze)."""
+
+    action: str = spec(Str(max_len=16))
+    robot: str = spec(RobotId())
+    for_s: float = spec(Float(lo=0.0, hi=1e6), default=0.0)
+
+
+@dataclass(frozen=True)
+class ControlReply:
+    """Orchestrator -> ``clusterslam ctl``: the action is taken (``ok``) or why not."""
+
+    ok: bool = spec(Bool())
+    text: str = spec(Str(max_len=256))
+
+
+@dataclass(frozen=True)
 class Stop:
     """Orchestrator -> everyone: finish cleanly (``reason`` is logged)."""
 
@@ -305,6 +324,8 @@ MESSAGE_TYPES: dict[str, type] = {
         TruthFrame,
         Hold,
         Release,
+        Control,
+        ControlReply,
         Stop,
     )
 }

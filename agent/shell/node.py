@@ -28,6 +28,7 @@ from dataclasses import replace
 import numpy as np
 import zenoh
 
+from agent.core.meeting.cluster import vetoed_edges
 from agent.core.meeting.coordinator import cluster_view, meeting_init, run_merge_job
 from agent.core.meeting.radio_gate import RadioGate
 from agent.core.robot import (
@@ -480,6 +481,7 @@ class AgentNode:
             radio_bytes_received=r.bytes_received if r else 0,
             radio_frames_lost=r.frames_lost if r else 0,
             map_seq=self.last_map_seq,
+            vetoed_edges=len(vetoed_edges(self.meeting.cluster)),
         )
 
     def _snapshot(self, seq: int, stamp: float) -> MapSnapshot:

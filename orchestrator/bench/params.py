@@ -94,6 +94,27 @@ class MergePairsBenchParams(Params):
         _require_known("strategies", self.strategies, tuple(STRATEGIES), "strategy")
 
 
+CHAOS_SCENARIOS = (
+    "kill",
+    "kill-restart-20s",
+    "restart-after-merge",
+    "freeze-lockstep",
+    "freeze-realtime",
+    "orchestrator-kill",
+    "partition",
+    "churn-10",
+)
+
+
+@dataclass(frozen=True)
+class ChaosBenchParams(Params):
+    runs: int = at_least(3, 1)  # seeds per scenario
+    scenarios: tuple[str, ...] = CHAOS_SCENARIOS  # which of them
+
+    def check(self):
+        _require_known("scenarios", self.scenarios, CHAOS_SCENARIOS, "scenario")
+
+
 @dataclass(frozen=True)
 class BenchParams(Params):
     slam: SlamBenchParams = nested(SlamBenchParams)
@@ -101,3 +122,4 @@ class BenchParams(Params):
     alpha: AlphaBenchParams = nested(AlphaBenchParams)
     slam_accuracy: SlamAccuracyBenchParams = nested(SlamAccuracyBenchParams)
     merge_pairs: MergePairsBenchParams = nested(MergePairsBenchParams)
+    chaos: ChaosBenchParams = nested(ChaosBenchParams)

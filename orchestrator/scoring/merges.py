@@ -98,6 +98,40 @@ def score_merges(reports, origin_at, bytes_sent: dict, params: ScoringParams) ->
     }
 
 
+def score_views(status_by_robot: dict, origin_at, params: ScoringParams) -> list[dict]:
+    """The robots whose last view puts their own map frame more than the false-merge bound
+    from where the truth has it in their cluster's frame (``T_frame_robot`` of the last status
+    against ``origin_at``, as in ``score_merges``)."""
+    false = []
+    for rid, history in sorted(status_by_robot.items()):
+        if not history:
+            continue
+        last = history[max(history)]
+        frame = last.cluster_frame or rid
+        T_world_frame, T_world_robot = origin_at(frame, last.stamp), origin_at(rid, last.stamp)
+        if frame == rid or T_world_frame is None or T_world_robot is None:
+            continue
+        e_m, e_rad = transform_error(last.T_frame_robot, true_relative(T_world_frame, T_world_robot))
+        if is_false_merge(e_m, e_rad, params):
+            false.append({"robot": rid, "frame": frame, "error_m": e_m, "error_deg": math.degrees(e_rad)})
+    return false
+
+
+def agreed_since(status_by_robot: dict) -> float | None:
+    """The sim time from which every robot reporting a tick reported one cluster digest at it,
+    to the end (None if they disagree at the last tick)."""
+    by_seq: dict[int, tuple[float, set]] = {}
+    for history in status_by_robot.values():
+        for seq, status in history.items():
+            stamp, digests = by_seq.setdefault(seq, (status.stamp, set()))
+            digests.add(status.cluster_digest)
+    since = None
+    for seq in sorted(by_seq):
+        stamp, digests = by_seq[seq]
+        since = (stamp if since is None else since) if len(digests) == 1 else None
+    return since
+
+
 def score_clusters(status_by_robot: dict, robots: list[str]) -> dict:
     """Final clusters (from each robot's last status; members that disagree on the cluster's
     digest show as separate entries) and the first sim time at which every robot reported one

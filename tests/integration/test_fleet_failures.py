@@ -42,6 +42,11 @@ def _ready_agents(out: Path) -> int:
     return sum("ready" in log.read_text(errors="replace") for log in (out / "logs").glob("r*.log"))
 
 
+def _start_run(procs, out: Path, *flags):
+    """``clusterslam run`` with ``flags`` as a process of this test, its output piped."""
+    return procs.start(*_run_cmd(out, *flags)[1:], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
 def _wait_for(pred, timeout_s):
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -53,12 +58,7 @@ def _wait_for(pred, timeout_s):
 
 def test_ctrl_c_stops_every_process_and_writes_the_report(tmp_path, procs):
     out = tmp_path / "run"
-    p = procs.start(
-        *_run_cmd(out, "--lockstep", "--max-sim-time", "600")[1:],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    p = _start_run(procs, out, "--lockstep", "--max-sim-time", "600")
     assert _wait_for(lambda: _ready_agents(out) == 2, 60), "agents never became ready"
     time.sleep(2.0)
     p.send_signal(signal.SIGINT)
@@ -83,12 +83,7 @@ def _kill_r2_when_ready(out: Path) -> int:
 def _run_killing_r2(procs, out: Path, *flags, timeout_s: float):
     """A run with ``flags`` whose agent r2 this test kills with -9 once it is up:
     (the run's process, r2's pid, the run's stderr)."""
-    p = procs.start(
-        *_run_cmd(out, *flags)[1:],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    p = _start_run(procs, out, *flags)
     victim = _kill_r2_when_ready(out)
     _, stderr = p.communicate(timeout=timeout_s)
     return p, victim, stderr
@@ -165,6 +160,28 @@ def test_a_chaos_scenario_in_lockstep_gives_the_same_run_twice(tmp_path):
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and len(lines) == 1 and "action[0].robot: 'r7'" in lines[0], proc.stderr
     assert not (tmp_path / "no").exists()
+
+
+def test_ctl_kills_a_robot_of_a_running_fleet_and_refuses_a_stranger(tmp_path, procs):
+    out = tmp_path / "run"
+    p = _start_run(procs, out, "--lockstep", "--max-sim-time", "40", "--on-crash", "restart")
+    assert _wait_for(lambda: (out / "control.json").exists() and _ready_agents(out) == 2, 60)
+
+    def ctl(*args):
+        cmd = [sys.executable, "-m", "orchestrator.cli", "ctl", str(out), *args]
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+
+    refused = ctl("kill", "r9")
+    assert refused.returncode == 1 and "r9: not a robot of this run" in refused.stdout, refused
+    taken = ctl("kill", "r2")
+    assert taken.returncode == 0 and "kill r2" in taken.stdout, taken
+    _, stderr = p.communicate(timeout=240)
+    assert p.returncode == EXIT_NOT_COMPLETED, stderr[-2000:]
+    rep = json.loads((out / "report.json").read_text())
+    kinds = [(e["kind"], e["who"]) for e in rep["events"]]
+    assert ("killed", "r2") in kinds and ("died", "r2") in kinds and ("restarted", "r2") in kinds
+    assert not (out / "control.json").exists()  # only while it runs
+    assert ctl("kill", "r1").returncode == 2
 
 
 def test_with_on_crash_stop_a_killed_agent_is_named_and_everything_stops(tmp_path, procs):

@@ -82,6 +82,7 @@ def test_help_lists_every_subcommand():
         ("thesis", ["--runs", "--max-sim-time"], ["--scans", "--data", "--logs"]),
         ("alpha", ["--runs", "--max-sim-time"], ["--scans", "--data", "--logs", "--strategies"]),
         ("slam-accuracy", ["--data", "--logs", "--seed"], ["--scans", "--runs", "--strategies"]),
+        ("chaos", ["--runs", "--scenarios", "--out"], ["--scans", "--data", "--logs", "--strategies"]),
     ],
 )
 def test_each_bench_has_its_own_flags(bench, own, foreign):

@@ -5,9 +5,10 @@ a bundle carries and what localizes a peer), and anti-entropy of the cluster sta
   grid's insertion count). Every message from a peer puts it in radio contact for
   ``contact_timeout_s``.
 - Anti-entropy: a beacon whose digest differs from mine is answered with my whole cluster
-  state (``ClusterSync``, at most once per ``sync_interval_s`` per peer), joined with
-  ``merge_states``; exchange bundles carry it too. Robots that were away catch up from any
-  member they meet.
+  state (at most once per ``sync_interval_s`` per peer), in ``ClusterSync`` messages of at
+  most ``sync_edges_per_message`` edges each (every one a part of my state that the peer
+  joins on its own, so a state of any size gets through, frame by frame); exchange bundles
+  carry it too. Robots that were away catch up from any member they meet.
 """
 
 from __future__ import annotations
@@ -127,7 +128,9 @@ def answer_beacons(step: Step) -> None:
             and step.t - contacts.synced_at.get(peer, -math.inf) >= interval
         ):
             edges, versions = state_to_wire(step.cluster)
-            step.outgoing.append(ClusterSync(step.me, peer, step.t, edges, versions))
+            size = step.params.sync_edges_per_message
+            for k in range(0, max(1, len(edges)), size):
+                step.outgoing.append(ClusterSync(step.me, peer, step.t, edges[k : k + size], versions))
             contacts.synced_at[peer] = step.t
 
 

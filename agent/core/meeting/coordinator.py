@@ -230,11 +230,20 @@ def _dispatch(step: Step, msg) -> None:
         step.outgoing.extend(out)
         agreement.carry_out(step, actions)
     elif isinstance(msg, ClusterSync):
-        step.cluster = merge_states(step.cluster, state_from_wire(msg.edges, msg.versions))
+        _join(step, msg.edges, msg.versions)
     elif isinstance(msg, MemberGoal):
         sharing.on_goal(step, msg)
     else:
         raise ProtocolError("t", f"{type(msg).__name__} does not travel as a single message")
+
+
+def _join(step: Step, edges, versions) -> None:
+    """Join a peer's cluster state, edge by edge: its valid edges are taken even when one is
+    bad, which is then a ProtocolError (counted by _receive)."""
+    state, error = state_from_wire(edges, versions)
+    step.cluster = merge_states(step.cluster, state)
+    if error is not None:
+        raise error
 
 
 def _deliver(step: Step, delivery: Delivery) -> None:
@@ -242,7 +251,7 @@ def _deliver(step: Step, delivery: Delivery) -> None:
     sender = delivery.sender
     if delivery.kind == EXCHANGE_KIND:
         bundle = _payload(step, delivery, ExchangeBundle)
-        step.cluster = merge_states(step.cluster, state_from_wire(bundle.edges, bundle.versions))
+        _join(step, bundle.edges, bundle.versions)
         exchange.on_bundle(step, sender, bundle)
     elif delivery.kind == PROBE_KIND:
         exchange.on_probe(step, sender, _payload(step, delivery, ScanProbe))

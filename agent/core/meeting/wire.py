@@ -90,13 +90,18 @@ def state_to_wire(cluster: ClusterState) -> tuple[tuple, tuple]:
     return edges, versions
 
 
-def state_from_wire(edges, versions) -> ClusterState:
-    """The cluster state of a message's ``edges`` and ``versions``; ProtocolError naming the
-    field if the cluster's rules reject them."""
-    merge_edges = frozenset(edge_from_wire(edge, f"edges[{i}]") for i, edge in enumerate(edges))
+def state_from_wire(edges, versions) -> tuple[ClusterState, ProtocolError | None]:
+    """The cluster state of a message's valid ``edges`` (one by one: a bad edge leaves the
+    others) and its ``versions``, and the first edge's error if any (ProtocolError naming the
+    field). Bad versions are a ProtocolError: nothing of the message is taken."""
     try:
-        return ClusterState(
-            merge_edges, {v.robot: MapVersion(v.version, v.digest, v.incarnation) for v in versions}
-        )
+        state = ClusterState((), {v.robot: MapVersion(v.version, v.digest, v.incarnation) for v in versions})
     except ValueError as err:
         raise ProtocolError("versions", str(err)) from None
+    good, first_error = [], None
+    for i, edge in enumerate(edges):
+        try:
+            good.append(edge_from_wire(edge, f"edges[{i}]"))
+        except ProtocolError as err:
+            first_error = first_error or err
+    return ClusterState(frozenset(good), state.versions), first_error

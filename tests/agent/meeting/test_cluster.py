@@ -155,7 +155,7 @@ def test_views_do_not_depend_on_the_process_hash_seed():
         "from agent.core.meeting.wire import state_from_wire\n"
         "from protocol import codec\n"
         "sync = codec.decode(bytes.fromhex(sys.stdin.read()))\n"
-        "s = state_from_wire(sync.edges, sync.versions)\n"
+        "s, _ = state_from_wire(sync.edges, sync.versions)\n"
         "out = {r: [list(cluster_of(s, r).members), transforms(s, r), digest(s, cluster_of(s, r))]"
         " for r in ['r1', 'r4', 'r10']}\n"
         "out['errors'] = [[c.edge_id, list(c.cycle), c.translation_m] for c in cycle_errors(s)]\n"

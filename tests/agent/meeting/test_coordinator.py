@@ -358,6 +358,29 @@ def test_a_differing_beacon_gets_my_state_and_joining_it_converges(recordings):
     assert cluster_of(s2.cluster, "r3").members == ("r1", "r3")
 
 
+def test_a_big_state_goes_in_parts_and_the_peer_joins_them_all(recordings):
+    """250 edges, 100 per ClusterSync: three messages, each a part; the peer holds the whole
+    state once it has joined them, and an edge that breaks the rules costs only itself."""
+    scan, slam, _ = recordings["r1"][10]
+    params = replace(PARAMS, sync_edges_per_message=100)
+    s1 = meeting_init("r1", params, 0)
+    edges = [edge(f"r{k}", f"r{k + 1}", (float(k), 1.0, 0.1)) for k in range(3, 253)]
+    s1 = replace(s1, cluster=ClusterState(frozenset(edges), s1.cluster.versions))
+    s2 = meeting_init("r2", params, 0)
+    beacon = Beacon("r2", 1.0, state_digest(s2.cluster), 3)
+    _, out, _, _ = meeting_step(s1, t=1.0, slam=slam, scan=scan, heard=(beacon,), params=params)
+    syncs = [codec.decode(codec.encode(m)) for m in out if isinstance(m, ClusterSync)]
+    assert [len(m.edges) for m in syncs] == [100, 100, 50]
+    broken = replace(
+        syncs[1], edges=(replace(syncs[1].edges[0], T_a_b=(5e6, 0.0, 0.0)),) + syncs[1].edges[1:]
+    )
+    scan2, slam2, _ = recordings["r2"][10]
+    s2, _, _, _ = meeting_step(
+        s2, t=1.1, slam=slam2, scan=scan2, heard=(syncs[0], broken, syncs[2]), params=params
+    )
+    assert len(s2.cluster.edges) == 249 and s2.bad_messages == 1
+
+
 def test_a_big_cluster_shares_maps_and_syncs_proportionally_less_often(recordings):
     scan, slam, _ = recordings["r1"][10]
     others = [f"r{k}" for k in range(2, 2 + 2 * PARAMS.full_rate_members)]  # twice the full rate

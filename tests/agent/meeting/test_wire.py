@@ -30,8 +30,12 @@ def sent(state: ClusterState) -> bytes:
 
 
 def received(payload: bytes) -> ClusterState:
+    """The state a ClusterSync carries; its first bad edge raised."""
     sync = codec.decode(payload, expect=ClusterSync)
-    return state_from_wire(sync.edges, sync.versions)
+    state, error = state_from_wire(sync.edges, sync.versions)
+    if error is not None:
+        raise error
+    return state
 
 
 @given(states_st(extra_verifiers=False))
@@ -106,6 +110,14 @@ def test_every_bad_field_is_named(change, field):
     with pytest.raises(ProtocolError) as err:
         received(tampered(change))
     assert err.value.field == field
+
+
+def test_one_bad_edge_leaves_the_others():
+    table = msgpack.unpackb(tampered(setting(["edges", 0, "T_a_b", 0], 5e6)), raw=False)
+    raw = codec.decode(msgpack.packb(table, use_bin_type=True), expect=ClusterSync)
+    state, error = state_from_wire(raw.edges, raw.versions)
+    assert error.field == "edges[0]" and len(state.edges) == 1 and state.versions == sample_state().versions
+    assert state.edges <= sample_state().edges
 
 
 def test_only_the_canonical_statement_of_an_edge_is_accepted():

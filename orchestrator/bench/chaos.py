@@ -1,0 +1,344 @@
+"""``clusterslam bench chaos``: the fleet under churn and faults, scenario by scenario.
+
+Each scenario is a real run (``clusterslam run`` in a child process, its own seed) with a chaos
+scenario file (``protocol.chaos``) or a fault the bench injects itself (the orchestrator's
+``kill -9``). From each run's report.json and a scan of the processes it leaves:
+
+- ``converged``: every final cluster's live members report its one digest (edges and vetoes);
+- ``time_to_converge_after_heal_s``: after a partition heals, the sim time until every robot
+  reports one digest (``clusters.agreed_since_s``);
+- ``false_merges_in_views``: robots whose final view puts their map frame beyond the
+  false-merge bound (0.25 m, 3 deg) in their cluster's frame, plus committed false merges;
+- ``vetoed_edges``: the most any robot's state vetoes;
+- ``orphans``: processes of the run still alive 10 s after its orchestrator ended;
+- ``max_rss_mb``: the largest agent;
+- ``lost_committed_edges``: committed merges of two robots that were both still the same
+  incarnation and alive at the end, whose ends end in different clusters;
+- ``mission_completed``: the coverage target was reached.
+
+The scenarios not here yet (kernel loss in a network namespace, a late joiner, a planted
+wrong merge between processes) are listed in ``MISSING``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from orchestrator.bench.command import Bench
+from orchestrator.bench.params import CHAOS_SCENARIOS
+from orchestrator.outputs import write_json
+from orchestrator.params import write_bench_params
+from protocol.flags import Flag
+
+ORPHAN_WAIT_S = 10.0  # wall s the bench waits for a run's processes to end before counting orphans
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str
+    robots: int
+    actions: tuple = ()  # chaos actions (dicts, as a scenario file has them)
+    pacing: tuple = ("--lockstep",)
+    max_sim_s: float = 240.0
+    on_crash: str = "continue"
+    heal_s: float | None = None  # when a partition ends
+    kill_orchestrator_after_s: float | None = None  # wall s after every agent is up
+
+
+def _cut_all(side_a, side_b, at_s, for_s):
+    return tuple(
+        {"at_s": at_s, "do": "cut", "robot": a, "peer": b, "for_s": for_s} for a in side_a for b in side_b
+    )
+
+
+SCENARIOS = (
+    Scenario(
+        "kill",
+        "3 robots; r3 killed at 20 s, the run goes on",
+        3,
+        ({"at_s": 20.0, "do": "kill", "robot": "r3"},),
+    ),
+    Scenario(
+        "kill-restart-20s",
+        "3 robots; r2 killed at 15 s and started again at 30 s",
+        3,
+        ({"at_s": 15.0, "do": "kill", "robot": "r2"}, {"at_s": 30.0, "do": "start", "robot": "r2"}),
+    ),
+    Scenario(
+        "restart-after-merge",
+        "3 robots; r2 restarted under the same id at 45 s, after its first merges",
+        3,
+        ({"at_s": 45.0, "do": "restart", "robot": "r2"},),
+    ),
+    Scenario(
+        "freeze-lockstep",
+        "3 robots, lockstep; r2 frozen (SIGSTOP) at 20 s for 30 s",
+        3,
+        ({"at_s": 20.0, "do": "freeze", "robot": "r2", "for_s": 30.0},),
+    ),
+    Scenario(
+        "freeze-realtime",
+        "3 robots at twice real time; r2 frozen at 20 s for 30 s",
+        3,
+        ({"at_s": 20.0, "do": "freeze", "robot": "r2", "for_s": 30.0},),
+        pacing=("--speed", "2"),
+        max_sim_s=150.0,
+    ),
+    Scenario(
+        "orchestrator-kill",
+        "3 robots; the orchestrator killed with -9 5 s after its fleet is up",
+        3,
+        kill_orchestrator_after_s=5.0,
+    ),
+    Scenario(
+        "partition",
+        "4 robots; no radio between {r1, r2} and {r3, r4} from 20 to 80 s, then healed",
+        4,
+        _cut_all(("r1", "r2"), ("r3", "r4"), 20.0, 60.0),
+        heal_s=80.0,
+    ),
+    Scenario(
+        "churn-10",
+        "10 robots; r2, r4, r6, r8 killed at 30, 60, 90, 120 s, each started again 10 s later",
+        10,
+        tuple(
+            a
+            for k, rid in enumerate(("r2", "r4", "r6", "r8"))
+            for a in (
+                {"at_s": 30.0 * (k + 1), "do": "kill", "robot": rid},
+                {"at_s": 30.0 * (k + 1) + 10.0, "do": "start", "robot": rid},
+            )
+        ),
+        max_sim_s=180.0,
+    ),
+)
+MISSING = {
+    "kernel-loss": "30 % real loss in a private network namespace (--netns is not built yet)",
+    "late-joiner": "a robot spawned into a running world (spawn is not built yet)",
+    "wrong-merge": "two concurrent merges between processes, one planted wrong (tested in-process: "
+    "tests/agent/meeting/test_protocol_machine.py)",
+}
+
+
+def _scenario_file(s: Scenario, folder: Path) -> Path | None:
+    if not s.actions:
+        return None
+    path = folder / f"{s.name}.json"
+    path.write_text(json.dumps({"action": list(s.actions)}, indent=1))
+    return path
+
+
+def _processes_of(out: Path) -> list[int]:
+    """Pids of live processes whose command line names ``out`` (every child of the run gets
+    its params file there)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if str(out) in cmdline:
+            found.append(int(entry.name))
+    return found
+
+
+def _wait_gone(out: Path, timeout_s: float) -> list[int]:
+    deadline = time.monotonic() + timeout_s
+    while (left := _processes_of(out)) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    return left
+
+
+def _run(s: Scenario, seed: int, out: Path, folder: Path, log) -> dict:
+    scenario_file = _scenario_file(s, folder)
+    cmd = [
+        sys.executable,
+        "-m",
+        "orchestrator.cli",
+        "run",
+        "--robots",
+        str(s.robots),
+        "--seed",
+        str(seed),
+        "--max-sim-time",
+        f"{s.max_sim_s:g}",
+        "--on-crash",
+        s.on_crash,
+        *s.pacing,
+        *(["--chaos", str(scenario_file)] if scenario_file else []),
+        "--out",
+        str(out),
+    ]
+    t0 = time.monotonic()
+    proc = subprocess.Popen(
+        cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+    )
+    if s.kill_orchestrator_after_s is not None:
+        ready = _wait_ready(out, s.robots, 120.0)
+        time.sleep(s.kill_orchestrator_after_s if ready else 0.0)
+        proc.send_signal(signal.SIGKILL)  # the process this bench started
+    try:
+        _, stderr = proc.communicate(timeout=1800)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        _, stderr = proc.communicate()
+    wall_s = time.monotonic() - t0
+    orphans = _wait_gone(out, ORPHAN_WAIT_S)
+    for pid in orphans:  # counted; then ended, so the bench leaves nothing behind
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    row = {"seed": seed, "exit": proc.returncode, "wall_s": wall_s, "orphans": len(orphans)}
+    report = out / "report.json"
+    if not report.is_file():
+        print(
+            f"  {s.name} seed {seed}: no report (exit {proc.returncode}); {stderr.strip()[-200:]}", file=log
+        )
+        return row
+    return {**row, **figures(json.loads(report.read_text()), s)}
+
+
+def _wait_ready(out: Path, robots: int, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        logs = [out / "logs" / f"r{k}.log" for k in range(1, robots + 1)]
+        if all(p.is_file() and "ready" in p.read_text(errors="replace") for p in logs):
+            return True
+        time.sleep(0.2)
+    return False
+
+
+def figures(rep: dict, s: Scenario) -> dict:
+    """A scenario run's figures from its report (see the module docstring)."""
+    live = {rid for rid, code in rep["exit_codes"].items() if rid != "world" and code == 0}
+    final = rep["clusters"]["final"]
+    converged = True
+    for c in final:
+        members_live = set(c["members"]) & live
+        if members_live and not members_live <= set(c["reported_by"]):
+            converged = False
+    agreed = rep["clusters"].get("agreed_since_s")
+    heal_wait = None
+    if s.heal_s is not None and agreed is not None:
+        heal_wait = max(0.0, agreed - s.heal_s)
+    changed = {}  # robot -> sim s of its last death or restart
+    for e in rep["events"]:
+        if e["kind"] in ("died", "restarted", "killed"):
+            changed[e["who"]] = e["t_s"]
+    cluster_of = {r: tuple(c["members"]) for c in final for r in c["reported_by"]}
+    lost = 0
+    for e in rep["merges"]["events"]:
+        if e["kind"] != "committed":
+            continue
+        a, b = e["robot"], e["peer"]
+        if a in live and b in live and max(changed.get(a, -1.0), changed.get(b, -1.0)) < e["stamp"]:
+            lost += b not in cluster_of.get(a, (a,)) or a not in cluster_of.get(b, (b,))
+    rss = [p["max_rss_mb"] for p in rep["per_robot"].values() if p.get("max_rss_mb")]
+    return {
+        "converged": converged,
+        "time_to_converge_after_heal_s": heal_wait,
+        "false_merges_in_views": len(rep["clusters"].get("false_views", [])) + rep["merges"]["false_merges"],
+        "vetoed_edges": max((p.get("vetoed_edges", 0) for p in rep["per_robot"].values()), default=0),
+        "max_rss_mb": max(rss, default=None),
+        "lost_committed_edges": lost,
+        "mission_completed": rep["mission_completed"],
+        "sim_time_s": rep["sim_time_s"],
+        "events": len(rep["events"]),
+    }
+
+
+def run_chaos(runs: int, out: Path, only: tuple[str, ...] = CHAOS_SCENARIOS, log=sys.stderr) -> dict:
+    folder = out / "scenarios"
+    folder.mkdir(parents=True, exist_ok=True)
+    results = {}
+    for s in SCENARIOS:
+        if s.name not in only:
+            continue
+        rows = []
+        for k in range(runs):
+            print(f"bench chaos: {s.name}, seed {k + 1}", file=log)
+            rows.append(_run(s, k + 1, out / "runs" / f"{s.name}-s{k + 1}", folder, log))
+        results[s.name] = {"description": s.description, "runs": rows}
+    return results
+
+
+def _cell(rows, key, fmt="{:g}"):
+    values = [r.get(key) for r in rows]
+    if all(v is None for v in values):
+        return "-"
+    return " / ".join(
+        "-" if v is None else (str(v).lower() if isinstance(v, bool) else fmt.format(v)) for v in values
+    )
+
+
+def markdown(results: dict) -> str:
+    cols = [
+        ("converged", "converged", "{}"),
+        ("time_to_converge_after_heal_s", "after heal (s)", "{:.1f}"),
+        ("false_merges_in_views", "false in views", "{}"),
+        ("vetoed_edges", "vetoed", "{}"),
+        ("orphans", "orphans", "{}"),
+        ("max_rss_mb", "max rss (MB)", "{:.0f}"),
+        ("lost_committed_edges", "lost edges", "{}"),
+        ("mission_completed", "mission", "{}"),
+        ("exit", "exit", "{}"),
+    ]
+    lines = [
+        "| scenario | " + " | ".join(title for _, title, _ in cols) + " |",
+        "|---|" + "---|" * len(cols),
+    ]
+    for name, r in results.items():
+        lines.append(f"| {name} | " + " | ".join(_cell(r["runs"], key, fmt) for key, _, fmt in cols) + " |")
+    lines.append("")
+    lines.append(
+        "One value per seed. Not yet a scenario: " + "; ".join(f"{k} ({v})" for k, v in MISSING.items())
+    )
+    return "\n".join(lines) + "\n"
+
+
+def main_chaos(args, fleet, bench) -> int:
+    out = args.out or Path("runs") / f"bench-chaos-{time.strftime('%Y%m%d-%H%M%S')}"
+    out.mkdir(parents=True, exist_ok=True)
+    write_bench_params(out / "params.toml", fleet, bench)
+    results = run_chaos(bench.chaos.runs, out, bench.chaos.scenarios)
+    md = markdown(results)
+    (out / "tables.md").write_text(md)
+    scenarios = {
+        name: {key: [row.get(key) for row in r["runs"]] for key in r["runs"][0]}
+        for name, r in results.items()
+    }
+    write_json(out / "report.json", {"bench": "chaos", "runs": bench.chaos.runs, "scenarios": scenarios})
+    print(md)
+    print(f"tables.md and report.json in {out}", file=sys.stderr)
+    return 0
+
+
+BENCH = Bench(
+    name="chaos",
+    summary="the fleet under churn and faults, scenario by scenario",
+    description="Each scenario a real seeded run with faults at sim times (kills, restarts, freezes, "
+    "partitions, the orchestrator's kill -9): convergence, false merges in views, vetoes, "
+    "orphans, memory, lost edges and whether the mission completed (DIR/tables.md, report.json).",
+    flags=(
+        Flag("--runs", "bench.chaos.runs", "seeds per scenario", metavar="K"),
+        Flag(
+            "--scenarios",
+            "bench.chaos.scenarios",
+            "which scenarios (default: all)",
+            metavar="NAME",
+            many=True,
+        ),
+    ),
+    main=main_chaos,
+)

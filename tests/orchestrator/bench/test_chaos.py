@@ -1,0 +1,92 @@
+"""bench chaos: its scenarios are valid chaos files, and its figures follow from a report."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from orchestrator.bench.chaos import SCENARIOS, Scenario, figures
+from orchestrator.bench.params import CHAOS_SCENARIOS
+from protocol.chaos import load_chaos
+
+
+def test_every_scenario_is_named_and_is_a_valid_chaos_file(tmp_path):
+    assert tuple(s.name for s in SCENARIOS) == CHAOS_SCENARIOS
+    for s in SCENARIOS:
+        if s.actions:
+            path = tmp_path / f"{s.name}.json"
+            path.write_text(json.dumps({"action": list(s.actions)}))
+            assert load_chaos(path, [f"r{k}" for k in range(1, s.robots + 1)]).action
+
+
+def _report(final, merges=(), events=(), exit_codes=None, agreed=None):
+    return {
+        "exit_codes": exit_codes or {"world": 0, "r1": 0, "r2": 0, "r3": -9},
+        "clusters": {"final": final, "false_views": [], "agreed_since_s": agreed},
+        "merges": {
+            "events": [{"kind": "committed", "robot": a, "peer": b, "stamp": t} for a, b, t in merges],
+            "false_merges": 0,
+        },
+        "events": [{"kind": k, "who": w, "t_s": t} for k, w, t in events],
+        "per_robot": {
+            r: {"max_rss_mb": 100.0 + i, "vetoed_edges": i} for i, r in enumerate(("r1", "r2", "r3"))
+        },
+        "mission_completed": True,
+        "sim_time_s": 90.0,
+    }
+
+
+def test_figures_of_a_run_where_a_dead_robot_left_and_the_rest_agree():
+    final = [
+        {"members": ["r1", "r2", "r3"], "reported_by": ["r1", "r2"]},  # r3 is dead: its last view differs
+        {"members": ["r3"], "reported_by": ["r3"]},
+    ]
+    rep = _report(final, merges=[("r1", "r2", 10.0), ("r2", "r3", 12.0)], events=[("died", "r3", 20.0)])
+    f = figures(rep, Scenario("x", "", 3, heal_s=30.0))
+    assert f["converged"] and f["lost_committed_edges"] == 0 and f["vetoed_edges"] == 2
+    assert f["max_rss_mb"] == 102.0 and f["time_to_converge_after_heal_s"] is None
+
+
+def test_figures_count_disagreement_and_a_lost_edge():
+    final = [{"members": ["r1", "r2"], "reported_by": ["r1"]}, {"members": ["r2"], "reported_by": ["r2"]}]
+    rep = _report(final, merges=[("r1", "r2", 10.0)], exit_codes={"world": 0, "r1": 0, "r2": 0}, agreed=95.0)
+    f = figures(rep, Scenario("x", "", 2, heal_s=80.0))
+    assert (
+        not f["converged"] and f["lost_committed_edges"] == 1 and f["time_to_converge_after_heal_s"] == 15.0
+    )
+    # an edge of an incarnation that restarted after it is not lost
+    restarted = _report(
+        final,
+        merges=[("r1", "r2", 10.0)],
+        events=[("restarted", "r2", 40.0)],
+        exit_codes={"world": 0, "r1": 0, "r2": 0},
+    )
+    assert figures(restarted, Scenario("x", "", 2))["lost_committed_edges"] == 0
+
+
+@pytest.mark.integration
+def test_bench_chaos_runs_a_scenario_and_writes_its_table(tmp_path):
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "orchestrator.cli",
+            "bench",
+            "chaos",
+            "--runs",
+            "1",
+            "--scenarios",
+            "kill",
+            "--out",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    rep = json.loads((tmp_path / "report.json").read_text())
+    kill = rep["scenarios"]["kill"]
+    assert kill["orphans"] == [0] and kill["converged"] == [True] and kill["false_merges_in_views"] == [0]
+    assert "| kill | true |" in (tmp_path / "tables.md").read_text()
