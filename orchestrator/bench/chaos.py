@@ -14,7 +14,8 @@ scenario file (``protocol.chaos``) or a fault the bench injects itself (the orch
 - ``max_rss_mb``: the largest agent;
 - ``lost_committed_edges``: committed merges of two robots that were both still the same
   incarnation and alive at the end, whose ends end in different clusters;
-- ``mission_completed``: the coverage target was reached.
+- ``mission_completed``: the best map reached 95 % coverage (the runs go on to their sim
+  time limit, so that every fault happens and the fleet settles).
 
 The scenarios not here yet (kernel loss in a network namespace, a late joiner, a planted
 wrong merge between processes) are listed in ``MISSING``.
@@ -42,20 +43,38 @@ ORPHAN_WAIT_S = 10.0  # wall s the bench waits for a run's processes to end befo
 
 @dataclass(frozen=True)
 class Scenario:
+    """A run of ``robots`` on ``world`` to ``max_sim_s`` (no coverage stop, so every fault
+    happens and the fleet has SETTLE_S after the last one), with chaos ``actions``."""
+
     name: str
     description: str
     robots: int
     actions: tuple = ()  # chaos actions (dicts, as a scenario file has them)
+    max_sim_s: float = 120.0
     pacing: tuple = ("--lockstep",)
-    max_sim_s: float = 240.0
+    world: str = "area2"
     on_crash: str = "continue"
     heal_s: float | None = None  # when a partition ends
     kill_orchestrator_after_s: float | None = None  # wall s after every agent is up
 
 
+SETTLE_S = 60.0  # sim s every scenario runs on after its last fault
+
+
 def _cut_all(side_a, side_b, at_s, for_s):
     return tuple(
         {"at_s": at_s, "do": "cut", "robot": a, "peer": b, "for_s": for_s} for a in side_a for b in side_b
+    )
+
+
+def _churn(robots, every_s, down_s):
+    return tuple(
+        a
+        for k, rid in enumerate(robots)
+        for a in (
+            {"at_s": every_s * (k + 1), "do": "kill", "robot": rid},
+            {"at_s": every_s * (k + 1) + down_s, "do": "start", "robot": rid},
+        )
     )
 
 
@@ -65,32 +84,36 @@ SCENARIOS = (
         "3 robots; r3 killed at 20 s, the run goes on",
         3,
         ({"at_s": 20.0, "do": "kill", "robot": "r3"},),
+        max_sim_s=20.0 + SETTLE_S,
     ),
     Scenario(
         "kill-restart-20s",
         "3 robots; r2 killed at 15 s and started again at 30 s",
         3,
         ({"at_s": 15.0, "do": "kill", "robot": "r2"}, {"at_s": 30.0, "do": "start", "robot": "r2"}),
+        max_sim_s=30.0 + SETTLE_S,
     ),
     Scenario(
         "restart-after-merge",
-        "3 robots; r2 restarted under the same id at 45 s, after its first merges",
+        "3 robots; r2 restarted under the same id at 60 s, after its first merges",
         3,
-        ({"at_s": 45.0, "do": "restart", "robot": "r2"},),
+        ({"at_s": 60.0, "do": "restart", "robot": "r2"},),
+        max_sim_s=60.0 + SETTLE_S,
     ),
     Scenario(
         "freeze-lockstep",
         "3 robots, lockstep; r2 frozen (SIGSTOP) at 20 s for 30 s",
         3,
         ({"at_s": 20.0, "do": "freeze", "robot": "r2", "for_s": 30.0},),
+        max_sim_s=50.0 + SETTLE_S,
     ),
     Scenario(
         "freeze-realtime",
         "3 robots at twice real time; r2 frozen at 20 s for 30 s",
         3,
         ({"at_s": 20.0, "do": "freeze", "robot": "r2", "for_s": 30.0},),
+        max_sim_s=50.0 + SETTLE_S,
         pacing=("--speed", "2"),
-        max_sim_s=150.0,
     ),
     Scenario(
         "orchestrator-kill",
@@ -103,21 +126,15 @@ SCENARIOS = (
         "4 robots; no radio between {r1, r2} and {r3, r4} from 20 to 80 s, then healed",
         4,
         _cut_all(("r1", "r2"), ("r3", "r4"), 20.0, 60.0),
+        max_sim_s=80.0 + SETTLE_S,
         heal_s=80.0,
     ),
     Scenario(
         "churn-10",
-        "10 robots; r2, r4, r6, r8 killed at 30, 60, 90, 120 s, each started again 10 s later",
+        "10 robots; r2, r4, r6, r8 killed at 20, 40, 60, 80 s, each started again 10 s later",
         10,
-        tuple(
-            a
-            for k, rid in enumerate(("r2", "r4", "r6", "r8"))
-            for a in (
-                {"at_s": 30.0 * (k + 1), "do": "kill", "robot": rid},
-                {"at_s": 30.0 * (k + 1) + 10.0, "do": "start", "robot": rid},
-            )
-        ),
-        max_sim_s=180.0,
+        _churn(("r2", "r4", "r6", "r8"), 20.0, 10.0),
+        max_sim_s=90.0 + SETTLE_S,
     ),
 )
 MISSING = {
@@ -170,8 +187,12 @@ def _run(s: Scenario, seed: int, out: Path, folder: Path, log) -> dict:
         str(s.robots),
         "--seed",
         str(seed),
+        "--world",
+        s.world,
         "--max-sim-time",
         f"{s.max_sim_s:g}",
+        "--until-coverage",
+        "1",
         "--on-crash",
         s.on_crash,
         *s.pacing,
@@ -223,11 +244,9 @@ def figures(rep: dict, s: Scenario) -> dict:
     """A scenario run's figures from its report (see the module docstring)."""
     live = {rid for rid, code in rep["exit_codes"].items() if rid != "world" and code == 0}
     final = rep["clusters"]["final"]
-    converged = True
-    for c in final:
-        members_live = set(c["members"]) & live
-        if members_live and not members_live <= set(c["reported_by"]):
-            converged = False
+    converged = all(  # a view only dead robots hold does not count
+        (set(c["members"]) & live) <= set(c["reported_by"]) for c in final if set(c["reported_by"]) & live
+    )
     agreed = rep["clusters"].get("agreed_since_s")
     heal_wait = None
     if s.heal_s is not None and agreed is not None:
@@ -252,7 +271,7 @@ def figures(rep: dict, s: Scenario) -> dict:
         "vetoed_edges": max((p.get("vetoed_edges", 0) for p in rep["per_robot"].values()), default=0),
         "max_rss_mb": max(rss, default=None),
         "lost_committed_edges": lost,
-        "mission_completed": rep["mission_completed"],
+        "mission_completed": rep["time_to_coverage_s"].get("0.95") is not None,
         "sim_time_s": rep["sim_time_s"],
         "events": len(rep["events"]),
     }

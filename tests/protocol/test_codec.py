@@ -10,6 +10,8 @@ from protocol import codec
 from protocol.messages import (
     MESSAGE_TYPES,
     AgentStatus,
+    Control,
+    ControlReply,
     Hold,
     InFlight,
     LaserScan,
@@ -83,6 +85,8 @@ EXAMPLES = {
     ),
     "Hold": Hold(seq=19, stamp=1.9, epoch=0x5EED, answered=("r1", "r2")),
     "Release": Release(seq=19, epoch=0x5EED),
+    "Control": Control("freeze", "r2", 30.0),
+    "ControlReply": ControlReply(True, "freeze r2: taken at the next look at the run"),
     "Stop": Stop("coverage reached", True),
 }
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
-from hypothesis import example, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from agent.core.meeting.cluster import (
@@ -53,16 +53,23 @@ states_st = states_st()
 # ----------------------------------------------------------------------------- merge laws
 
 
+# drawing a state builds its edges (canonical form, id hash): slow on a loaded machine
+DRAWS_STATES = settings(suppress_health_check=[HealthCheck.too_slow])
+
+
+@DRAWS_STATES
 @given(states_st, states_st)
 def test_merge_is_commutative(s1, s2):
     assert merge_states(s1, s2) == merge_states(s2, s1)
 
 
+@DRAWS_STATES
 @given(states_st, states_st, states_st)
 def test_merge_is_associative(s1, s2, s3):
     assert merge_states(merge_states(s1, s2), s3) == merge_states(s1, merge_states(s2, s3))
 
 
+@DRAWS_STATES
 @given(states_st, states_st)
 def test_merge_is_idempotent_and_absorbs_what_it_knows(s1, s2):
     assert merge_states(s1, s1) == s1

@@ -32,7 +32,7 @@ def _report(final, merges=(), events=(), exit_codes=None, agreed=None):
         "per_robot": {
             r: {"max_rss_mb": 100.0 + i, "vetoed_edges": i} for i, r in enumerate(("r1", "r2", "r3"))
         },
-        "mission_completed": True,
+        "time_to_coverage_s": {"0.9": 50.0, "0.95": 70.0},
         "sim_time_s": 90.0,
     }
 
