@@ -23,6 +23,7 @@ from protocol.messages import (
     Control,
     ControlReply,
     Hold,
+    LinkRow,
     MapSnapshot,
     MergeReport,
     Release,
@@ -36,8 +37,10 @@ from protocol.schema import ProtocolError
 class Observer:
     """Opens the run's hub session (it listens; every child connects to it)."""
 
-    def __init__(self, keys: Keys, listen=DEFAULT_LISTEN):
+    def __init__(self, keys: Keys, listen=DEFAULT_LISTEN, contact_max_loss: float = 0.5):
         self.keys = keys
+        self.contact_max_loss = contact_max_loss
+        self.contact: dict[tuple[str, str], float] = {}  # robot pair -> last sim s in radio contact
         self.lock = threading.Lock()
         self.truth: dict[int, TruthFrame] = {}
         self.status: dict[str, dict[int, AgentStatus]] = {}
@@ -65,6 +68,7 @@ class Observer:
             s.declare_subscriber(keys.all_maps, self._on_map),
             s.declare_subscriber(keys.all_merges, self._on_merge),
             s.declare_subscriber(keys.hold, self._on_hold),
+            s.declare_subscriber(keys.all_links, self._on_links),
             s.liveliness().declare_subscriber(keys.all_alive, self._on_alive, history=True),
         ]
         self._release_pub = s.declare_publisher(keys.release)
@@ -128,6 +132,16 @@ class Observer:
             if self.hold is not None and self.hold.seq <= self.released:
                 self.hold = None
         self._release_pub.put(codec.encode(Release(hold.seq, hold.epoch)))
+
+    def _on_links(self, sample):
+        m = self._decode(sample, LinkRow)
+        if m is None:
+            return
+        with self.lock:
+            for link in m.links:
+                if link.loss <= self.contact_max_loss:
+                    pair = tuple(sorted((m.robot, link.peer)))
+                    self.contact[pair] = max(self.contact.get(pair, 0.0), m.stamp)
 
     def _on_merge(self, sample):
         m = self._decode(sample, MergeReport)

@@ -273,6 +273,7 @@ def build_report(
     with observer.lock:
         sim_time = max((m.stamp for m in observer.truth.values()), default=0.0)
         reports = list(observer.merges)
+        contact = dict(observer.contact)
         history = {rid: dict(observer.status.get(rid, {})) for rid in ids}
     origins = {
         rid: np.asarray(p["T_world_map"]) for rid, p in per_robot.items() if p["T_world_map"] is not None
@@ -310,6 +311,13 @@ def build_report(
             **merges_mod.score_clusters(history, ids),
             "false_views": merges_mod.score_views(history, origin_at, params.score),
             "agreed_since_s": merges_mod.agreed_since(history),
+            "disagreeing_in_contact": merges_mod.disagreeing_in_contact(
+                history,
+                {rid for rid in ids if exit_codes.get(rid) in (None, 0)},
+                contact,
+                sim_time,
+                params.score.contact_window_s,
+            ),
         },
         "exit_codes": exit_codes,
         "pids": pids,

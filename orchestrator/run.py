@@ -131,7 +131,7 @@ def _prepare(params: FleetParams, out: Path) -> _Fleet:
     write_fleet_params(params_file, params)
     keys = Keys(uuid.uuid4().hex[:12])
     holds = run.lockstep and plan is not None  # the coverage target decided at a fixed tick
-    observer = Observer(keys)
+    observer = Observer(keys, contact_max_loss=params.score.contact_max_loss)
     connect = [observer.endpoint]
     children = [
         Child(

@@ -86,6 +86,10 @@ class Keys:
         return f"{self.prefix}/robot/*/map"
 
     @property
+    def all_links(self):
+        return f"{self.prefix}/robot/*/links"
+
+    @property
     def all_merges(self):
         return f"{self.prefix}/robot/*/merges"
 

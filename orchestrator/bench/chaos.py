@@ -4,7 +4,10 @@ Each scenario is a real run (``clusterslam run`` in a child process, its own see
 scenario file (``protocol.chaos``) or a fault the bench injects itself (the orchestrator's
 ``kill -9``). From each run's report.json and a scan of the processes it leaves:
 
-- ``converged``: every final cluster's live members report its one digest (edges and vetoes);
+- ``converged``: no two live robots that were in radio contact in the last 10 s of the run
+  (the world's link table, loss at most 0.5) end with different cluster digests (edges and
+  vetoes); ``all_agree``: every final cluster's live members report its one digest, whether
+  in contact or not;
 - ``time_to_converge_after_heal_s``: after a partition heals, the sim time until every robot
   reports one digest (``clusters.agreed_since_s``);
 - ``false_merges_in_views``: robots whose final view puts their map frame beyond the
@@ -244,7 +247,7 @@ def figures(rep: dict, s: Scenario) -> dict:
     """A scenario run's figures from its report (see the module docstring)."""
     live = {rid for rid, code in rep["exit_codes"].items() if rid != "world" and code == 0}
     final = rep["clusters"]["final"]
-    converged = all(  # a view only dead robots hold does not count
+    all_agree = all(  # a view only dead robots hold does not count
         (set(c["members"]) & live) <= set(c["reported_by"]) for c in final if set(c["reported_by"]) & live
     )
     agreed = rep["clusters"].get("agreed_since_s")
@@ -265,7 +268,8 @@ def figures(rep: dict, s: Scenario) -> dict:
             lost += b not in cluster_of.get(a, (a,)) or a not in cluster_of.get(b, (b,))
     rss = [p["max_rss_mb"] for p in rep["per_robot"].values() if p.get("max_rss_mb")]
     return {
-        "converged": converged,
+        "converged": not rep["clusters"]["disagreeing_in_contact"],
+        "all_agree": all_agree,
         "time_to_converge_after_heal_s": heal_wait,
         "false_merges_in_views": len(rep["clusters"].get("false_views", [])) + rep["merges"]["false_merges"],
         "vetoed_edges": max((p.get("vetoed_edges", 0) for p in rep["per_robot"].values()), default=0),
@@ -304,6 +308,7 @@ def _cell(rows, key, fmt="{:g}"):
 def markdown(results: dict) -> str:
     cols = [
         ("converged", "converged", "{}"),
+        ("all_agree", "all agree", "{}"),
         ("time_to_converge_after_heal_s", "after heal (s)", "{:.1f}"),
         ("false_merges_in_views", "false in views", "{}"),
         ("vetoed_edges", "vetoed", "{}"),

@@ -117,6 +117,22 @@ def score_views(status_by_robot: dict, origin_at, params: ScoringParams) -> list
     return false
 
 
+def disagreeing_in_contact(status_by_robot: dict, live, contact: dict, end_s: float, window_s: float) -> list:
+    """Pairs of ``live`` robots whose last statuses hold different cluster digests although
+    they were in radio contact (``contact``: pair -> last sim s) within ``window_s`` of the end:
+    anti-entropy had the chance and they still disagree."""
+    last = {
+        rid: history[max(history)].cluster_digest
+        for rid, history in status_by_robot.items()
+        if history and rid in live
+    }
+    return [
+        [a, b]
+        for (a, b), t in sorted(contact.items())
+        if a in last and b in last and last[a] != last[b] and t >= end_s - window_s
+    ]
+
+
 def agreed_since(status_by_robot: dict) -> float | None:
     """The sim time from which every robot reporting a tick reported one cluster digest at it,
     to the end (None if they disagree at the last tick)."""

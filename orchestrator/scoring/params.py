@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from orchestrator.scoring.relations import LookupParams, RelationParams
-from protocol.params import Params, at_least, nested, positive, require
+from protocol.params import Params, at_least, nested, positive, require, within
 
 
 @dataclass(frozen=True)
@@ -14,6 +14,10 @@ class ScoringParams(Params):
     coverage_targets: tuple[float, ...] = (0.9, 0.95)  # the report gives the sim time to each of these
     false_merge_m: float = positive(0.25)  # a committed transform farther than this from the truth is false
     false_merge_deg: float = positive(3.0)  # ... or turned more than this
+    # two robots are in radio contact while the world's link table gives them at most this loss
+    contact_max_loss: float = within(0.5, 0.0, 1.0)
+    # robots that disagree at the end count against convergence if in contact this recently (sim s)
+    contact_window_s: float = positive(10.0)
     time_match_s: float = positive(1e-4)  # a log time and a reference time this close are the same scan
     min_placement_poses: int = at_least(10, 3)  # reference poses a replayed map's placement is fitted to
     relations: RelationParams = nested(RelationParams)  # relations built from a log's reference

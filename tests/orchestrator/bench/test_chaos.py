@@ -20,10 +20,15 @@ def test_every_scenario_is_named_and_is_a_valid_chaos_file(tmp_path):
             assert load_chaos(path, [f"r{k}" for k in range(1, s.robots + 1)]).action
 
 
-def _report(final, merges=(), events=(), exit_codes=None, agreed=None):
+def _report(final, merges=(), events=(), exit_codes=None, agreed=None, disagreeing=()):
     return {
         "exit_codes": exit_codes or {"world": 0, "r1": 0, "r2": 0, "r3": -9},
-        "clusters": {"final": final, "false_views": [], "agreed_since_s": agreed},
+        "clusters": {
+            "final": final,
+            "false_views": [],
+            "agreed_since_s": agreed,
+            "disagreeing_in_contact": list(disagreeing),
+        },
         "merges": {
             "events": [{"kind": "committed", "robot": a, "peer": b, "stamp": t} for a, b, t in merges],
             "false_merges": 0,
@@ -44,7 +49,7 @@ def test_figures_of_a_run_where_a_dead_robot_left_and_the_rest_agree():
     ]
     rep = _report(final, merges=[("r1", "r2", 10.0), ("r2", "r3", 12.0)], events=[("died", "r3", 20.0)])
     f = figures(rep, Scenario("x", "", 3, heal_s=30.0))
-    assert f["converged"] and f["lost_committed_edges"] == 0 and f["vetoed_edges"] == 2
+    assert f["converged"] and f["all_agree"] and f["lost_committed_edges"] == 0 and f["vetoed_edges"] == 2
     assert f["max_rss_mb"] == 102.0 and f["time_to_converge_after_heal_s"] is None
 
 
@@ -52,9 +57,10 @@ def test_figures_count_disagreement_and_a_lost_edge():
     final = [{"members": ["r1", "r2"], "reported_by": ["r1"]}, {"members": ["r2"], "reported_by": ["r2"]}]
     rep = _report(final, merges=[("r1", "r2", 10.0)], exit_codes={"world": 0, "r1": 0, "r2": 0}, agreed=95.0)
     f = figures(rep, Scenario("x", "", 2, heal_s=80.0))
-    assert (
-        not f["converged"] and f["lost_committed_edges"] == 1 and f["time_to_converge_after_heal_s"] == 15.0
-    )
+    assert f["converged"] and not f["all_agree"]  # they disagree, but were out of contact
+    assert f["lost_committed_edges"] == 1 and f["time_to_converge_after_heal_s"] == 15.0
+    in_contact = _report(final, exit_codes={"world": 0, "r1": 0, "r2": 0}, disagreeing=[["r1", "r2"]])
+    assert not figures(in_contact, Scenario("x", "", 2))["converged"]
     # an edge of an incarnation that restarted after it is not lost
     restarted = _report(
         final,

@@ -5,7 +5,13 @@ import math
 import numpy as np
 import pytest
 
-from orchestrator.scoring.merges import committed_edges, score_clusters, score_merges, true_relative
+from orchestrator.scoring.merges import (
+    committed_edges,
+    disagreeing_in_contact,
+    score_clusters,
+    score_merges,
+    true_relative,
+)
 from orchestrator.scoring.params import ScoringParams
 from protocol import se2
 from protocol.messages import AgentStatus, MergeReport
@@ -80,3 +86,15 @@ def test_time_to_single_cluster():
     c = score_clusters(hist, ["r1", "r2"])
     assert c["time_to_single_cluster_s"] == pytest.approx(0.3)
     assert c["final"] == [{"frame": "r1", "members": ["r1", "r2"], "digest": "", "reported_by": ["r1", "r2"]}]
+
+
+def test_only_robots_in_contact_at_the_end_count_against_convergence():
+    from types import SimpleNamespace
+
+    def history(digest):
+        return {5: SimpleNamespace(cluster_digest="old"), 9: SimpleNamespace(cluster_digest=digest)}
+
+    status = {"r1": history("a"), "r2": history("b"), "r3": history("b"), "r4": history("c")}
+    contact = {("r1", "r2"): 95.0, ("r2", "r3"): 99.0, ("r1", "r3"): 50.0, ("r1", "r4"): 99.0}
+    live = {"r1", "r2", "r3"}  # r4 is dead
+    assert disagreeing_in_contact(status, live, contact, end_s=100.0, window_s=10.0) == [["r1", "r2"]]
