@@ -5,9 +5,9 @@ scenario file (``protocol.chaos``) or a fault the bench injects itself (the orch
 ``kill -9``). From each run's report.json and a scan of the processes it leaves:
 
 - ``converged``: no two live robots that were in radio contact in the last 10 s of the run
-  (the world's link table, loss at most 0.5) end with different cluster digests (edges and
-  vetoes); ``all_agree``: every final cluster's live members report its one digest, whether
-  in contact or not;
+  (the world's link table, loss at most 0.5) end holding different edges (``edges_digest``:
+  their vetoes follow from the edges); ``all_agree``: every final cluster's live members
+  report its one digest, whether in contact or not;
 - ``time_to_converge_after_heal_s``: after a partition heals, the sim time until every robot
   reports one digest (``clusters.agreed_since_s``);
 - ``false_merges_in_views``: robots whose final view puts their map frame beyond the

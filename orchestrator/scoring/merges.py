@@ -118,11 +118,11 @@ def score_views(status_by_robot: dict, origin_at, params: ScoringParams) -> list
 
 
 def disagreeing_in_contact(status_by_robot: dict, live, contact: dict, end_s: float, window_s: float) -> list:
-    """Pairs of ``live`` robots whose last statuses hold different cluster digests although
-    they were in radio contact (``contact``: pair -> last sim s) within ``window_s`` of the end:
-    anti-entropy had the chance and they still disagree."""
+    """Pairs of ``live`` robots whose last statuses hold different edge sets (``edges_digest``)
+    although they were in radio contact (``contact``: pair -> last sim s) within ``window_s``
+    of the end: anti-entropy had the chance and they still disagree."""
     last = {
-        rid: history[max(history)].cluster_digest
+        rid: history[max(history)].edges_digest
         for rid, history in status_by_robot.items()
         if history and rid in live
     }

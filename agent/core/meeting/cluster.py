@@ -375,6 +375,12 @@ def missing_edges(mine: ClusterState, their_edge_ids: Iterable[str]) -> tuple:
     return tuple(sorted((e for e in mine.edges if e.edge_id not in theirs), key=lambda e: e.edge_id))
 
 
+def edges_digest(state: ClusterState) -> str:
+    """A short hash of the state's edges (its vetoes follow from them): what replicas in
+    contact must end up agreeing on, whatever clusters they are in."""
+    return _hash_hex(["edges-v1", sorted(edge_ids(state))])
+
+
 def state_digest(state: ClusterState) -> str:
     """A short hash of the whole state: equal for equal states, so peers compare in one message."""
     return _hash_hex(

@@ -92,7 +92,7 @@ def test_only_robots_in_contact_at_the_end_count_against_convergence():
     from types import SimpleNamespace
 
     def history(digest):
-        return {5: SimpleNamespace(cluster_digest="old"), 9: SimpleNamespace(cluster_digest=digest)}
+        return {5: SimpleNamespace(edges_digest="old"), 9: SimpleNamespace(edges_digest=digest)}
 
     status = {"r1": history("a"), "r2": history("b"), "r3": history("b"), "r4": history("c")}
     contact = {("r1", "r2"): 95.0, ("r2", "r3"): 99.0, ("r1", "r3"): 50.0, ("r1", "r4"): 99.0}
