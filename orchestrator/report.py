@@ -255,6 +255,7 @@ def build_report(
             else None,
             "bad_messages": s.bad_messages if s else 0,
             "vetoed_edges": s.vetoed_edges if s else 0,
+            "rechecks": s.rechecks if s else 0,
             "cpu_s": s.cpu_s if s else None,
             "max_rss_mb": s.max_rss_mb if s else None,
             "pid": pids.get(rid),
@@ -424,7 +425,13 @@ def summary(rep: dict, out: Path) -> str:
         t1 = rep["clusters"]["time_to_single_cluster_s"]
         lines.append(
             f"merges: {m['successful_transformations']} of {m['data_exchanges']} exchanges, "
-            f"{m['false_merges']} false; clusters {clusters}"
+            f"{m['false_merges']} false"
+            + (
+                f", {m['undone']} undone after the commit ({m['undone_right_merges']} of them right)"
+                if m.get("undone")
+                else ""
+            )
+            + f"; clusters {clusters}"
             + (f" (one cluster at {t1 / 60:.2f} min)" if t1 else "")
         )
     truth = (

@@ -184,6 +184,7 @@ class AgentStatus:
     map_seq: int = spec(Int(lo=-1), default=-1)  # the seq of its latest map snapshot (-1: none yet)
     vetoed_edges: int = spec(Int(), default=0)  # edges its cluster state holds and its views veto
     edges_digest: str = spec(Str(max_len=64), default="")  # of every edge its cluster state holds
+    rechecks: int = spec(Int(), default=0)  # rechecks of its committed edges done (after the commit)
 
 
 @dataclass(frozen=True)

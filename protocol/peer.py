@@ -46,6 +46,8 @@ KIND_RE = re.compile(r"^[A-Za-z0-9_.-]{1,32}$")
 HEX_RE = re.compile(r"^[0-9a-f]{0,64}$")
 STRATEGY_RE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")  # a merge strategy's name (Evidence, MergeEvidence)
 MAX_WIRE_EDGES = 4096  # edges one cluster state (ClusterSync, ExchangeBundle) may carry
+SYNC_BUCKETS = 64  # anti-entropy buckets (SyncSummary): an edge's is its id's first byte mod this
+EDGE_ID_RE = re.compile(r"^[0-9a-f]{16}$")  # a cluster edge's id (64-bit blake2b, lowercase hex)
 MAX_BUNDLE_SCANS = 64  # scans one ExchangeBundle may carry
 
 
@@ -299,6 +301,19 @@ class MapVersionEntry:
     incarnation: int = spec(Int(), default=0)
 
 
+@dataclass(frozen=True)
+class Veto:
+    """An end's undo of a committed edge as it travels (mirrors
+    ``agent.core.meeting.cluster.EdgeVeto``): robot ``by`` in its ``incarnation`` rechecked edge
+    ``edge_id`` at sim time ``stamp`` and scored the disagreement ``evidence``."""
+
+    edge_id: str = spec(Str(max_len=16, pattern=EDGE_ID_RE))
+    by: str = spec(RobotId())
+    incarnation: int = spec(Int())
+    evidence: Evidence = spec(Record(Evidence))
+    stamp: float = spec(Float(lo=0.0))
+
+
 def _check_state(msg) -> None:
     robots = [v.robot for v in msg.versions]
     _check(len(set(robots)) == len(robots), "versions", "a robot is listed twice")
@@ -306,19 +321,51 @@ def _check_state(msg) -> None:
 
 @dataclass(frozen=True)
 class ClusterSync:
-    """Anti-entropy: the sender's whole cluster state (committed ``edges`` and the newest
-    map version per robot), sent to a peer whose beacon carried another state digest. The
-    addressee joins it into its own (``agent.core.meeting.cluster.merge_states``)."""
+    """Anti-entropy: part of the sender's cluster state (committed ``edges``, ``vetoes`` and
+    the newest map version per robot), sent to a peer whose ``SyncSummary`` differed from the
+    sender's state in the buckets these edges and vetoes fall in. The addressee joins it into
+    its own (``agent.core.meeting.cluster.merge_states``)."""
 
     sender: str = spec(RobotId())
     addressee: str = spec(RobotId())
     stamp: float = spec(Float(lo=0.0))
     edges: tuple = spec(Nested(Edge, MAX_WIRE_EDGES))
     versions: tuple = spec(Nested(MapVersionEntry, MAX_ROBOTS))
+    vetoes: tuple = spec(Nested(Veto, MAX_WIRE_EDGES), default=())
 
     def __post_init__(self):
         _addressed(self)
         _check_state(self)
+
+
+@dataclass(frozen=True)
+class BucketDigest:
+    """The digest of one anti-entropy bucket's edge and veto ids (``bucket`` in
+    [0, SYNC_BUCKETS))."""
+
+    bucket: int = spec(Int(hi=SYNC_BUCKETS - 1))
+    digest: str = spec(Str(max_len=16, pattern=HEX_RE))
+
+
+@dataclass(frozen=True)
+class SyncSummary:
+    """Anti-entropy's first step, sent to a peer whose beacon carried another state digest:
+    the digest of each non-empty bucket of the sender's edges and vetoes (increasing buckets;
+    an edge and its vetoes share a bucket) and of its map versions. The addressee answers with
+    a ``ClusterSync`` of its edges and vetoes in the buckets that differ, and its versions."""
+
+    sender: str = spec(RobotId())
+    addressee: str = spec(RobotId())
+    stamp: float = spec(Float(lo=0.0))
+    buckets: tuple = spec(Nested(BucketDigest, SYNC_BUCKETS))
+    versions_digest: str = spec(Str(max_len=16, pattern=HEX_RE))
+
+    def __post_init__(self):
+        _addressed(self)
+        indices = [b.bucket for b in self.buckets]
+        _check(
+            all(a < b for a, b in zip(indices, indices[1:], strict=False)), "buckets", "buckets must increase"
+        )
 
 
 # ----------------------------------------------------------------------------- meeting data
@@ -396,7 +443,7 @@ class ExchangeBundle:
     ``resolution`` m per cell and ``origin`` (x, y) m of cell (0, 0)'s lower-left corner, in
     the sender's map frame) at version ``map_version``, its recent ``scans`` (oldest first,
     stamps increasing; the last one's pose is the sender's pose T_b_B at the bundle), and its
-    cluster state (``edges``, ``versions``, as in ``ClusterSync``)."""
+    cluster state (``edges``, ``versions``, ``vetoes``, as in ``ClusterSync``)."""
 
     sender: str = spec(RobotId())
     addressee: str = spec(RobotId())
@@ -408,6 +455,7 @@ class ExchangeBundle:
     scans: tuple = spec(Nested(BundleScan, MAX_BUNDLE_SCANS))
     edges: tuple = spec(Nested(Edge, MAX_WIRE_EDGES))
     versions: tuple = spec(Nested(MapVersionEntry, MAX_ROBOTS))
+    vetoes: tuple = spec(Nested(Veto, MAX_WIRE_EDGES), default=())
 
     def __post_init__(self):
         _addressed(self)
@@ -465,6 +513,7 @@ PEER_MESSAGE_TYPES: dict[str, type] = {
         MergeVerdict,
         MergeCommit,
         ClusterSync,
+        SyncSummary,
         ScanProbe,
         ExchangeBundle,
         SharedMap,

@@ -28,7 +28,7 @@ from dataclasses import replace
 import numpy as np
 import zenoh
 
-from agent.core.meeting.cluster import edges_digest, vetoed_edges
+from agent.core.meeting.cluster import edges_digest, undoing_vetoes, vetoed_edges
 from agent.core.meeting.coordinator import cluster_view, meeting_init, run_merge_job
 from agent.core.meeting.radio_gate import RadioGate
 from agent.core.robot import (
@@ -481,8 +481,9 @@ class AgentNode:
             radio_bytes_received=r.bytes_received if r else 0,
             radio_frames_lost=r.frames_lost if r else 0,
             map_seq=self.last_map_seq,
-            vetoed_edges=len(vetoed_edges(self.meeting.cluster)),
+            vetoed_edges=len(vetoed_edges(self.meeting.cluster)) + len(undoing_vetoes(self.meeting.cluster)),
             edges_digest=edges_digest(self.meeting.cluster),
+            rechecks=self.meeting.rechecks.done,
         )
 
     def _snapshot(self, seq: int, stamp: float) -> MapSnapshot:

@@ -71,6 +71,21 @@ def score_merges(reports, origin_at, bytes_sent: dict, params: ScoringParams) ->
                 false.append(
                     {"a": a, "b": b, "stamp": stamp, "error_m": e_m, "error_deg": math.degrees(e_rad)}
                 )
+    undone = []
+    for r in sorted((r for r in reports if r.kind == "undone"), key=lambda r: (r.stamp, r.robot)):
+        T_world_me, T_world_peer = origin_at(r.robot, r.stamp), origin_at(r.peer, r.stamp)
+        if T_world_me is not None and T_world_peer is not None:
+            e_m, e_rad = transform_error(r.T_robot_peer, true_relative(T_world_me, T_world_peer))
+            undone.append(
+                {
+                    "robot": r.robot,
+                    "peer": r.peer,
+                    "stamp": r.stamp,
+                    "error_m": e_m,
+                    "error_deg": math.degrees(e_rad),
+                    "was_false": is_false_merge(e_m, e_rad, params),
+                }
+            )
     n_ex = len(exchanges)
     return {
         "data_exchanges": n_ex,
@@ -83,6 +98,12 @@ def score_merges(reports, origin_at, bytes_sent: dict, params: ScoringParams) ->
         "merge_time_ms": statistics.median(r.cpu_ms for r in attempts) if attempts else None,
         "merge_attempts": len(attempts),
         "rejected": sum(r.kind == "rejected" for r in reports),
+        # verification after the commit: rechecks that disagreed, and the edges undone (each
+        # against the truth: undoing a false merge is right, undoing a right one is a loss)
+        "rechecks_disagreeing": sum(r.kind == "rechecked" for r in reports),
+        "undone": len(undone),
+        "undone_right_merges": sum(not u["was_false"] for u in undone),
+        "undone_details": undone,
         "radio_bytes": dict(bytes_sent),
         "events": [
             {

@@ -7,7 +7,7 @@ import math
 
 from hypothesis import strategies as st
 
-from agent.core.meeting.cluster import ClusterState, MapVersion, MergeEdge, MergeEvidence
+from agent.core.meeting.cluster import ClusterState, EdgeVeto, MapVersion, MergeEdge, MergeEvidence
 
 ROBOTS = ["r1", "r2", "r3", "r4", "r5", "r10", "r11"]
 EVIDENCE = MergeEvidence(omega=0.99, picture_distance=42.5, overlap_cells=900, strategy="clustered")
@@ -60,6 +60,23 @@ versions_st = st.dictionaries(
 )
 
 
-def states_st(extra_verifiers: bool = True):
-    """A cluster state of up to six edges and four map versions."""
-    return st.builds(ClusterState, st.frozensets(edges_st(extra_verifiers), max_size=6), versions_st)
+@st.composite
+def states_st(draw, extra_verifiers: bool = True):
+    """A cluster state of up to six edges, four map versions and vetoes: of its edges by an
+    end (in the edge's incarnation of it or another) or by a robot that is no end, and of
+    edges it does not hold."""
+    edges = draw(st.frozensets(edges_st(extra_verifiers), max_size=6))
+    vetoes = set()
+    for e in sorted(edges, key=lambda e: e.edge_id):
+        if draw(st.booleans()):
+            by = draw(st.sampled_from([e.a, e.b, "r99"]))
+            incarnation = e.incarnation_of(by) if by != "r99" else 0
+            vetoes.add(veto(e.edge_id, by, incarnation + draw(st.sampled_from([0, 0, 1]))))
+    if draw(st.booleans()):
+        vetoes.add(veto(draw(st.sampled_from(["0123456789abcdef", "fedcba9876543210"])), "r1", 0))
+    return ClusterState(edges, draw(versions_st), frozenset(vetoes))
+
+
+def veto(edge_id: str, by: str, incarnation: int = 0, stamp: float = 5.0) -> EdgeVeto:
+    """``by``'s undo of edge ``edge_id``, with a disagreeing recheck's evidence."""
+    return EdgeVeto(edge_id, by, incarnation, MergeEvidence(0.2, 300.0, 800, "clustered"), stamp)

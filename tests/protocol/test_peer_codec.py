@@ -13,6 +13,7 @@ from protocol.peer import (
     MAX_SACK_BYTES,
     PEER_MESSAGE_TYPES,
     Beacon,
+    BucketDigest,
     BundleScan,
     Chunk,
     ChunkAck,
@@ -27,8 +28,10 @@ from protocol.peer import (
     MergeVerdict,
     ScanProbe,
     SharedMap,
+    SyncSummary,
     TransferAbort,
     TransferOffer,
+    Veto,
 )
 from protocol.schema import ProtocolError, decode_fields, encode_fields
 from tests.protocol.test_codec import _equal
@@ -46,7 +49,21 @@ EXAMPLES = {
     "MergePropose": MergePropose("r1", "r2", 9, "r1", "r2", (1.5, -0.25, 0.3), EV, 10.0, 30.0),
     "MergeVerdict": MergeVerdict("r2", "r1", 9, True, "omega 0.99 >= 0.98", EV, 11.0, "0123456789abcdef"),
     "MergeCommit": MergeCommit("r1", "r2", 9, EDGE),
-    "ClusterSync": ClusterSync("r1", "r2", 4.0, (EDGE,), (MapVersionEntry("r1", 3, "ab12"),)),
+    "ClusterSync": ClusterSync(
+        "r1",
+        "r2",
+        4.0,
+        (EDGE,),
+        (MapVersionEntry("r1", 3, "ab12"),),
+        (Veto("0123456789abcdef", "r1", 7, EV, 9.0),),
+    ),
+    "SyncSummary": SyncSummary(
+        "r1",
+        "r2",
+        4.0,
+        (BucketDigest(3, "00ff00ff00ff00ff"), BucketDigest(40, "0123456789abcdef")),
+        "abcdef0123456789",
+    ),
     "ExchangeBundle": ExchangeBundle(
         "r1",
         "r2",
@@ -172,6 +189,14 @@ def test_rejects_a_message_to_itself(name):
         ("MergePropose", "T_a_b", [0.0, float("inf"), 0.0], r"T_a_b\[1\]"),
         ("MergePropose", "deadline", 5.0, "'deadline'"),
         ("MergeVerdict", "accept", 1, "'accept'"),
+        ("SyncSummary", "buckets", [{"bucket": 64, "digest": "00"}], r"buckets\[0\]\.bucket"),
+        ("SyncSummary", "buckets", [{"bucket": 5, "digest": "0"}, {"bucket": 5, "digest": "1"}], "increase"),
+        (
+            "ClusterSync",
+            "vetoes",
+            [{"edge_id": "xyz", "by": "r1", "incarnation": 0, "evidence": {}}],
+            "vetoes",
+        ),
     ],
 )
 def test_rejects_bad_values(name, field, value, match):

@@ -44,7 +44,7 @@ from dataclasses import dataclass, field
 from typing import Iterable, Mapping
 
 from protocol.params import Params, non_negative, require
-from protocol.peer import STRATEGY_RE
+from protocol.peer import EDGE_ID_RE, STRATEGY_RE, SYNC_BUCKETS
 from protocol.schema import robot_id
 from protocol.se2 import compose, inverse
 
@@ -259,15 +259,62 @@ class MapVersion:
 
 
 @dataclass(frozen=True)
-class ClusterState:
-    """What one robot knows: committed edges and the newest map version heard per robot.
+class EdgeVeto:
+    """An end's undo of a committed edge (the thesis's undo, after the commit): robot ``by``,
+    an end of edge ``edge_id`` in its ``incarnation`` that the edge joins, rechecked the edge on
+    its own map and the other end's later map and found them disagree along it; ``evidence``
+    is what that recheck scored, ``stamp`` its sim time (s). Vetoes only grow: an undone edge
+    stays in the state and no view uses it. ``veto_id`` hashes the content."""
 
-    ``edges`` normalizes to a frozenset; ``versions`` (a mapping robot -> MapVersion, or
-    pairs) normalizes to a tuple of (robot, MapVersion) pairs in robot order.
+    edge_id: str
+    by: str
+    incarnation: int
+    evidence: MergeEvidence
+    stamp: float
+    veto_id: str = field(init=False, compare=False)
+
+    def __post_init__(self):
+        require(
+            isinstance(self.edge_id, str) and EDGE_ID_RE.match(self.edge_id) is not None,
+            f"EdgeVeto.edge_id: expected {ID_HEX_CHARS} lowercase hex digits, got {self.edge_id!r}",
+        )
+        robot_id(self.by, "EdgeVeto.by")
+        incarnation = _count(self.incarnation, "EdgeVeto.incarnation")
+        require(
+            isinstance(self.evidence, MergeEvidence),
+            f"EdgeVeto.evidence: expected MergeEvidence, got {type(self.evidence).__name__}",
+        )
+        stamp = _finite(self.stamp, "EdgeVeto.stamp", 0.0)
+        e = self.evidence
+        veto_id = _hash_hex(
+            ["veto-v1", self.edge_id, self.by, incarnation, stamp]
+            + [e.omega, e.picture_distance, e.overlap_cells, e.strategy]
+        )
+        for name, value in (("incarnation", incarnation), ("stamp", stamp), ("veto_id", veto_id)):
+            object.__setattr__(self, name, value)
+
+    def undoes(self, edge: MergeEdge) -> bool:
+        """Whether this veto takes ``edge`` out of the views: it names the edge and comes from
+        one of its ends, in the incarnation the edge joins (no other robot can undo it)."""
+        return (
+            self.edge_id == edge.edge_id
+            and self.by in (edge.a, edge.b)
+            and self.incarnation == edge.incarnation_of(self.by)
+        )
+
+
+@dataclass(frozen=True)
+class ClusterState:
+    """What one robot knows: committed edges, the newest map version heard per robot and the
+    ends' vetoes of edges (``EdgeVeto``).
+
+    ``edges`` and ``vetoes`` normalize to frozensets; ``versions`` (a mapping robot ->
+    MapVersion, or pairs) normalizes to a tuple of (robot, MapVersion) pairs in robot order.
     """
 
     edges: frozenset = frozenset()
     versions: tuple = ()
+    vetoes: frozenset = frozenset()
 
     def __post_init__(self):
         edges = frozenset(self.edges)
@@ -286,7 +333,14 @@ class ClusterState:
             )
             require(robot not in versions, f"ClusterState.versions: robot {robot!r} appears twice")
             versions[robot] = version
+        vetoes = frozenset(self.vetoes)
+        for veto in vetoes:
+            require(
+                isinstance(veto, EdgeVeto),
+                f"ClusterState.vetoes: expected EdgeVeto items, got {type(veto).__name__}",
+            )
         object.__setattr__(self, "edges", edges)
+        object.__setattr__(self, "vetoes", vetoes)
         object.__setattr__(
             self, "versions", tuple(sorted(versions.items(), key=lambda rv: robot_order_key(rv[0])))
         )
@@ -343,18 +397,24 @@ class ConsistencyParams(Params):
 
 
 def merge_states(s1: ClusterState, s2: ClusterState) -> ClusterState:
-    """Join of two states: union of edges, per robot the newest map version (ties by digest)."""
+    """Join of two states: union of edges and of vetoes, per robot the newest map version
+    (ties by digest)."""
     versions = dict(s1.versions)
     for robot, v in s2.versions:
         mine = versions.get(robot)
         if mine is None or v.order_key() > mine.order_key():
             versions[robot] = v
-    return ClusterState(s1.edges | s2.edges, versions)
+    return ClusterState(s1.edges | s2.edges, versions, s1.vetoes | s2.vetoes)
 
 
 def add_edge(state: ClusterState, edge: MergeEdge) -> ClusterState:
     """The state with ``edge`` committed (no change if it is already known)."""
-    return ClusterState(state.edges | {edge}, state.versions)
+    return ClusterState(state.edges | {edge}, state.versions, state.vetoes)
+
+
+def add_veto(state: ClusterState, veto: EdgeVeto) -> ClusterState:
+    """The state with ``veto`` (no change if it is already known)."""
+    return ClusterState(state.edges, state.versions, state.vetoes | {veto})
 
 
 def note_map_version(
@@ -375,16 +435,71 @@ def missing_edges(mine: ClusterState, their_edge_ids: Iterable[str]) -> tuple:
     return tuple(sorted((e for e in mine.edges if e.edge_id not in theirs), key=lambda e: e.edge_id))
 
 
+def veto_ids(state: ClusterState) -> frozenset:
+    return frozenset(v.veto_id for v in state.vetoes)
+
+
 def edges_digest(state: ClusterState) -> str:
-    """A short hash of the state's edges (its vetoes follow from them): what replicas in
-    contact must end up agreeing on, whatever clusters they are in."""
-    return _hash_hex(["edges-v1", sorted(edge_ids(state))])
+    """A short hash of the state's edges and the ends' vetoes (the cycle rule's vetoes follow
+    from the edges): what replicas in contact must end up agreeing on, whatever clusters they
+    are in."""
+    return _hash_hex(["edges-v2", sorted(edge_ids(state)), sorted(veto_ids(state))])
 
 
 def state_digest(state: ClusterState) -> str:
     """A short hash of the whole state: equal for equal states, so peers compare in one message."""
     return _hash_hex(
-        ["state-v1", sorted(edge_ids(state)), [[r, v.version, v.digest] for r, v in state.versions]]
+        [
+            "state-v2",
+            sorted(edge_ids(state)),
+            [[r, v.version, v.digest] for r, v in state.versions],
+            sorted(veto_ids(state)),
+        ]
+    )
+
+
+def sync_bucket(edge_id: str) -> int:
+    """The anti-entropy bucket of an edge (and of its vetoes): its id's first byte mod
+    SYNC_BUCKETS."""
+    return int(edge_id[:2], 16) % SYNC_BUCKETS
+
+
+def bucket_digests(state: ClusterState) -> tuple[tuple[int, str], ...]:
+    """(bucket, digest of its edge and veto ids) for every non-empty bucket, increasing: two
+    states differ in exactly the buckets whose digests differ (up to hash collisions)."""
+    return _bucket_digests(state.edges, state.vetoes)
+
+
+@functools.lru_cache(maxsize=16)
+def _bucket_digests(edges: frozenset, vetoes: frozenset) -> tuple[tuple[int, str], ...]:
+    ids: dict[int, tuple[list, list]] = {}
+    for e in edges:
+        ids.setdefault(sync_bucket(e.edge_id), ([], []))[0].append(e.edge_id)
+    for v in vetoes:
+        ids.setdefault(sync_bucket(v.edge_id), ([], []))[1].append(v.veto_id)
+    return tuple(
+        (b, _hash_hex(["bucket-v1", sorted(edge_list), sorted(veto_list)]))
+        for b, (edge_list, veto_list) in sorted(ids.items())
+    )
+
+
+def versions_digest(state: ClusterState) -> str:
+    return _hash_hex(["versions-v1", [[r, v.incarnation, v.version, v.digest] for r, v in state.versions]])
+
+
+def differing_buckets(mine: ClusterState, their_buckets: Mapping[int, str]) -> frozenset:
+    """The buckets where my edges and vetoes differ from a peer's ``their_buckets``."""
+    own = dict(bucket_digests(mine))
+    return frozenset(b for b in set(own) | set(their_buckets) if own.get(b) != their_buckets.get(b))
+
+
+def state_in_buckets(state: ClusterState, buckets: frozenset) -> ClusterState:
+    """The part of ``state`` a peer that differs in ``buckets`` may lack: the edges and vetoes
+    in those buckets, and every map version."""
+    return ClusterState(
+        frozenset(e for e in state.edges if sync_bucket(e.edge_id) in buckets),
+        state.versions,
+        frozenset(v for v in state.vetoes if sync_bucket(v.edge_id) in buckets),
     )
 
 
@@ -462,22 +577,49 @@ def _selection_of(edges: frozenset) -> _Selection:
 
 
 def live_edges(state: ClusterState) -> frozenset:
-    """The edges the views take: those whose ends are still the incarnations they joined. A
-    robot's later incarnation retires its earlier ones' edges (they stay in the state, so the
-    join stays a CRDT, but no view uses them)."""
-    return _live_of(state.edges, state.versions)
+    """The edges the views take: those whose ends are still the incarnations they joined and
+    that no end has undone (``EdgeVeto``). A robot's later incarnation retires its earlier
+    ones' edges; retired and undone edges stay in the state, so the join stays a CRDT, but no
+    view uses them."""
+    return _live_of(state.edges, state.versions, state.vetoes)
 
 
 @functools.lru_cache(maxsize=16)
-def _live_of(edges: frozenset, versions: tuple) -> frozenset:
+def _live_of(edges: frozenset, versions: tuple, vetoes: frozenset) -> frozenset:
     latest = {r: v.incarnation for r, v in versions}
-    live = frozenset(e for e in edges if all(e.incarnation_of(r) >= latest.get(r, 0) for r in (e.a, e.b)))
+    undone = _undone_ids(edges, vetoes)
+    live = frozenset(
+        e
+        for e in edges
+        if e.edge_id not in undone and all(e.incarnation_of(r) >= latest.get(r, 0) for r in (e.a, e.b))
+    )
     return edges if len(live) == len(edges) else live
+
+
+def _undone_ids(edges: frozenset, vetoes: frozenset) -> frozenset:
+    if not vetoes:
+        return frozenset()
+    by_id = {e.edge_id: e for e in edges}
+    return frozenset(v.edge_id for v in vetoes if v.edge_id in by_id and v.undoes(by_id[v.edge_id]))
 
 
 def retired_edges(state: ClusterState) -> frozenset:
     """The edges of an earlier incarnation of one of their ends."""
-    return state.edges - live_edges(state)
+    latest = {r: v.incarnation for r, v in state.versions}
+    return frozenset(
+        e for e in state.edges if any(e.incarnation_of(r) < latest.get(r, 0) for r in (e.a, e.b))
+    )
+
+
+def undoing_vetoes(state: ClusterState) -> tuple:
+    """The vetoes that undo an edge of the state (one per undone edge: its earliest by stamp,
+    then veto id), ordered by edge id."""
+    by_id = {e.edge_id: e for e in state.edges}
+    first: dict[str, EdgeVeto] = {}
+    for v in sorted(state.vetoes, key=lambda v: (v.stamp, v.veto_id)):
+        if v.edge_id in by_id and v.undoes(by_id[v.edge_id]):
+            first.setdefault(v.edge_id, v)
+    return tuple(first[k] for k in sorted(first))
 
 
 def _adjacency(state: ClusterState) -> dict[str, tuple[tuple[str, MergeEdge], ...]]:
@@ -652,8 +794,13 @@ def digest(state: ClusterState, cluster: Cluster) -> str:
     its members that it vetoes. Robots that hold the same digest agree on the cluster; the
     members' map versions, which move at every map share, are not part of the agreement."""
     members = set(cluster.members)
-    vetoed = sorted(
+    vetoed = [
         ce.edge_id for ce, e in _vetoed_with_edges(live_edges(state)) if e.a in members and e.b in members
+    ]
+    by_id = {e.edge_id: e for e in state.edges}
+    vetoed = sorted(
+        vetoed
+        + [v.edge_id for v in undoing_vetoes(state) if {by_id[v.edge_id].a, by_id[v.edge_id].b} <= members]
     )
     return _hash_hex(["cluster-v3", list(cluster.members), cluster.frame, list(cluster.edge_ids), vetoed])
 

@@ -4,11 +4,15 @@ a bundle carries and what localizes a peer), and anti-entropy of the cluster sta
 - Beacons every ``beacon_period_s``: my cluster state digest and map version (my SLAM
   grid's insertion count). Every message from a peer puts it in radio contact for
   ``contact_timeout_s``.
-- Anti-entropy: a beacon whose digest differs from mine is answered with my whole cluster
-  state (at most once per ``sync_interval_s`` per peer), in ``ClusterSync`` messages of at
-  most ``sync_edges_per_message`` edges each (every one a part of my state that the peer
-  joins on its own, so a state of any size gets through, frame by frame); exchange bundles
-  carry it too. Robots that were away catch up from any member they meet.
+- Anti-entropy by bucketed digests: a beacon whose state digest differs from mine is
+  answered with my ``SyncSummary`` (a digest per non-empty bucket of my edges and vetoes,
+  and one of my map versions; at most once per ``sync_interval_s`` per peer). A summary is
+  answered with the edges and vetoes of mine in the buckets that differ, and my versions, in
+  ``ClusterSync`` messages of at most ``sync_edges_per_message`` edges and vetoes each (every
+  one a part of my state that the peer joins on its own, so a state of any size gets
+  through, frame by frame), at most once per half ``sync_interval_s`` per peer. A new edge
+  costs its bucket, not the whole state. Exchange bundles carry the whole state. Robots that
+  were away catch up from any member they meet.
 """
 
 from __future__ import annotations
@@ -18,12 +22,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agent.core.meeting.cluster import state_digest
+from agent.core.meeting.cluster import (
+    bucket_digests,
+    differing_buckets,
+    state_digest,
+    state_in_buckets,
+    versions_digest,
+)
 from agent.core.meeting.step import Group, Step
 from agent.core.meeting.transfer import outbound_contact
 from agent.core.meeting.wire import state_to_wire
 from protocol.messages import LaserScan
-from protocol.peer import Beacon, ClusterSync
+from protocol.peer import Beacon, BucketDigest, ClusterSync, SyncSummary
 
 
 @dataclass(frozen=True, eq=False)
@@ -58,7 +68,8 @@ class Contacts(Group):
 
     heard_at: dict = field(default_factory=dict)  # peer -> s it was last heard
     beacons: dict = field(default_factory=dict)  # peer -> its latest Beacon
-    synced_at: dict = field(default_factory=dict)  # peer -> s my cluster state was last sent to it
+    synced_at: dict = field(default_factory=dict)  # peer -> s my sync summary was last sent to it
+    answered_at: dict = field(default_factory=dict)  # peer -> s its summary was last answered
     scans: tuple = ()  # KeptScan, oldest first
     sightings: tuple = ()  # SightingRecord, oldest first
     next_beacon_at: float = -math.inf  # s
@@ -117,8 +128,8 @@ def on_beacon(step: Step, beacon: Beacon) -> None:
 
 
 def answer_beacons(step: Step) -> None:
-    """Anti-entropy: my cluster state to each peer whose beacon of this step carried another
-    digest, at most once per (stretched) ``sync_interval_s``."""
+    """Anti-entropy: my sync summary to each peer whose beacon of this step carried another
+    state digest, at most once per (stretched) ``sync_interval_s``."""
     contacts = step.contacts
     mine = state_digest(step.cluster)
     interval = step.params.sync_interval_s * step.stretch()
@@ -127,11 +138,28 @@ def answer_beacons(step: Step) -> None:
             contacts.beacons[peer].cluster_digest != mine
             and step.t - contacts.synced_at.get(peer, -math.inf) >= interval
         ):
-            edges, versions = state_to_wire(step.cluster)
-            size = step.params.sync_edges_per_message
-            for k in range(0, max(1, len(edges)), size):
-                step.outgoing.append(ClusterSync(step.me, peer, step.t, edges[k : k + size], versions))
+            buckets = tuple(BucketDigest(b, d) for b, d in bucket_digests(step.cluster))
+            step.outgoing.append(SyncSummary(step.me, peer, step.t, buckets, versions_digest(step.cluster)))
             contacts.synced_at[peer] = step.t
+
+
+def on_summary(step: Step, summary: SyncSummary) -> None:
+    """A peer's sync summary: my edges and vetoes in the buckets where we differ, and my map
+    versions if they differ, in ClusterSync parts (at most once per half sync interval)."""
+    contacts, peer = step.contacts, summary.sender
+    if step.t - contacts.answered_at.get(peer, -math.inf) < 0.5 * step.params.sync_interval_s:
+        return
+    differing = differing_buckets(step.cluster, {b.bucket: b.digest for b in summary.buckets})
+    part = state_in_buckets(step.cluster, differing)
+    if not part.edges and not part.vetoes and summary.versions_digest == versions_digest(step.cluster):
+        return
+    contacts.answered_at[peer] = step.t
+    edges, versions, vetoes = state_to_wire(part)
+    size = step.params.sync_edges_per_message
+    for k in range(0, max(1, len(edges), len(vetoes)), size):
+        step.outgoing.append(
+            ClusterSync(step.me, peer, step.t, edges[k : k + size], versions, vetoes[k : k + size])
+        )
 
 
 def send_beacon(step: Step) -> bool:

@@ -18,7 +18,8 @@ of its own, with its share of the state (``MeetingState``) and of the protocol's
 ``contacts`` (beacons, radio contact, my recent scans and sightings, anti-entropy),
 ``exchange`` (meeting a peer, probes and data exchanges, merge attempts), ``agreement``
 (proposals, verdicts and commits with the cycle check), ``sharing`` (member maps and goals,
-the fused map) and ``jobs`` (the jobs in flight). Frames: mine ``a``, a peer P's ``b``;
+the fused map), ``recheck`` (verification after the commit, the undo) and ``jobs`` (the jobs
+in flight). Frames: mine ``a``, a peer P's ``b``;
 transforms T_a_b map b into a.
 
 - Nothing a peer sends can crash the step: a message or delivery that breaks the protocol
@@ -39,6 +40,10 @@ Events (``MergeEvent``) for the observer; ``T_a_b`` is always T_me_peer:
   'rejected'; it says so when the verdict came too late to be sent).
 - 'committed': the edge of my proposal entered my cluster state (the proposer only, so one
   event per successful transformation; the verifier adds the same edge silently).
+- 'rechecked': a recheck of a committed edge with ``peer`` after its commit disagreed, not
+  yet often enough to undo it (``agent.core.meeting.recheck``); ``reason`` names the edge.
+- 'undone': I vetoed my committed edge with ``peer``: its rechecks disagreed
+  ``recheck.failures_to_veto`` times in a row; the clusters it joined split back.
 """
 
 from __future__ import annotations
@@ -48,7 +53,7 @@ import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
-from agent.core.meeting import agreement, contacts, exchange, sharing
+from agent.core.meeting import agreement, contacts, exchange, recheck, sharing
 from agent.core.meeting.cluster import (
     ClusterState,
     cluster_of,
@@ -59,9 +64,10 @@ from agent.core.meeting.cluster import (
 )
 from agent.core.meeting.contacts import Contacts
 from agent.core.meeting.exchange import EXCHANGE_KIND, PROBE_KIND, Exchanges, exchange_bundle
-from agent.core.meeting.jobs import LOCALIZE, VERIFY, JobBook, JobResult, MergeJob, run_merge_job
+from agent.core.meeting.jobs import LOCALIZE, RECHECK, VERIFY, JobBook, JobResult, MergeJob, run_merge_job
 from agent.core.meeting.negotiation import Negotiator, negotiator_poll, negotiator_receive
 from agent.core.meeting.params import MeetingParams
+from agent.core.meeting.recheck import Rechecks
 from agent.core.meeting.sharing import MAP_KIND, Sharing, avoid_goals, fused_map, set_goal
 from agent.core.meeting.step import MergeEvent, Step
 from agent.core.meeting.transfer import (
@@ -89,6 +95,7 @@ from protocol.peer import (
     MergeVerdict,
     ScanProbe,
     SharedMap,
+    SyncSummary,
     TransferAbort,
     TransferOffer,
 )
@@ -131,6 +138,7 @@ class MeetingState:
     exchanges: Exchanges = field(default_factory=Exchanges)
     sharing: Sharing = field(default_factory=Sharing)
     jobs: JobBook = field(default_factory=JobBook)
+    rechecks: Rechecks = field(default_factory=Rechecks)
     bad_messages: int = 0  # peer messages and deliveries dropped as malformed
     incarnation: int = 0  # this process start of robot ``me`` (a later start is larger)
 
@@ -230,17 +238,19 @@ def _dispatch(step: Step, msg) -> None:
         step.outgoing.extend(out)
         agreement.carry_out(step, actions)
     elif isinstance(msg, ClusterSync):
-        _join(step, msg.edges, msg.versions)
+        _join(step, msg.edges, msg.versions, msg.vetoes)
+    elif isinstance(msg, SyncSummary):
+        contacts.on_summary(step, msg)
     elif isinstance(msg, MemberGoal):
         sharing.on_goal(step, msg)
     else:
         raise ProtocolError("t", f"{type(msg).__name__} does not travel as a single message")
 
 
-def _join(step: Step, edges, versions) -> None:
-    """Join a peer's cluster state, edge by edge: its valid edges are taken even when one is
-    bad, which is then a ProtocolError (counted by _receive)."""
-    state, error = state_from_wire(edges, versions)
+def _join(step: Step, edges, versions, vetoes) -> None:
+    """Join a peer's cluster state, edge by edge and veto by veto: its valid ones are taken
+    even when one is bad, which is then a ProtocolError (counted by _receive)."""
+    state, error = state_from_wire(edges, versions, vetoes)
     step.cluster = merge_states(step.cluster, state)
     if error is not None:
         raise error
@@ -251,7 +261,7 @@ def _deliver(step: Step, delivery: Delivery) -> None:
     sender = delivery.sender
     if delivery.kind == EXCHANGE_KIND:
         bundle = _payload(step, delivery, ExchangeBundle)
-        _join(step, bundle.edges, bundle.versions)
+        _join(step, bundle.edges, bundle.versions, bundle.vetoes)
         exchange.on_bundle(step, sender, bundle)
     elif delivery.kind == PROBE_KIND:
         exchange.on_probe(step, sender, _payload(step, delivery, ScanProbe))
@@ -321,6 +331,7 @@ def meeting_step(
         sharing.send_goal(step)
     _poll(step)
     sharing.refresh_layer(step)
+    recheck.issue_recheck(step)
     return MeetingStepResult(step.frozen(), tuple(step.outgoing), tuple(step.new_jobs), tuple(step.events))
 
 
@@ -335,6 +346,8 @@ def meeting_job_done(
     del step.jobs.in_flight[job.job_id]
     if job.kind == VERIFY:
         agreement.verdict(step, job, result)
+    elif job.kind == RECHECK:
+        recheck.recheck_done(step, job, result)
     elif job.kind == LOCALIZE:
         if result.accepted:
             exchange.on_localized(step, job.peer, result.prior)

@@ -29,7 +29,7 @@ import numpy as np
 from agent.core.align.strategies import MeetingPrior
 from agent.core.meeting.cluster import ClusterState, robot_order_key
 from agent.core.meeting.contacts import in_contact, seen_recently
-from agent.core.meeting.jobs import LOCALIZE, PROPOSE, VERIFY, Localization, new_job
+from agent.core.meeting.jobs import LOCALIZE, PROPOSE, VERIFY, Localization, bundle_map, new_job
 from agent.core.meeting.params import MeetingParams
 from agent.core.meeting.peer_localization import PeerScan, Sighting
 from agent.core.meeting.step import Group, Step
@@ -145,7 +145,7 @@ def _bundle(
     params: MeetingParams,
 ) -> ExchangeBundle:
     geometry = slam.grid.geometry
-    edges, versions = state_to_wire(cluster)
+    edges, versions, vetoes = state_to_wire(cluster)
     return ExchangeBundle(
         sender=me,
         addressee=peer,
@@ -157,6 +157,7 @@ def _bundle(
         scans=bundle_scans(kept_scans, peer, params),
         edges=edges,
         versions=versions,
+        vetoes=vetoes,
     )
 
 
@@ -253,11 +254,11 @@ def attempt(step: Step, peer: str) -> None:
     exchanges.bundles[peer] = replace(held, used=True)
     exchanges.by_peer[peer] = replace(exchanges.by_peer[peer], attempted=True)
     if step.params.mode != "clustered":  # a search from no prior
-        new_job(step, PROPOSE, peer, held.bundle)
+        new_job(step, PROPOSE, peer, bundle_map(held.bundle))
         return
     prior = exchanges.by_peer[peer].prior
     if prior is not None:  # localized on its probe: search around that
-        new_job(step, PROPOSE, peer, held.bundle, prior=prior)
+        new_job(step, PROPOSE, peer, bundle_map(held.bundle), prior=prior)
         return
     _localize_and_search(step, PROPOSE, peer, held.bundle, held.bundle)
 
@@ -269,7 +270,15 @@ def _localize_and_search(step: Step, kind: str, peer: str, scans_from, bundle) -
     if localization is None:
         step.event("rejected", peer, reason=f"not localized: no sighting of {peer} during its scans")
         return
-    new_job(step, kind, peer, bundle, grid=step.slam.grid, field=step.slam.field, localization=localization)
+    new_job(
+        step,
+        kind,
+        peer,
+        bundle_map(bundle),
+        grid=step.slam.grid,
+        field=step.slam.field,
+        localization=localization,
+    )
 
 
 def _localization(step: Step, peer: str, bundle: ExchangeBundle | ScanProbe) -> Localization | None:
@@ -308,7 +317,7 @@ def request_verification(step: Step, proposal: MergePropose) -> bool:
     if held is None:
         return False
     T_me_peer = proposal.T_a_b if proposal.a == step.me else tuple(float(v) for v in inverse(proposal.T_a_b))
-    new_job(step, VERIFY, proposal.sender, held.bundle, proposal=proposal, T_a_b=tuple(T_me_peer))
+    new_job(step, VERIFY, proposal.sender, bundle_map(held.bundle), proposal=proposal, T_a_b=tuple(T_me_peer))
     return True
 
 

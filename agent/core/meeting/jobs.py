@@ -15,6 +15,8 @@ of it, the params and a seeded generator (safe to run in another thread or proce
   cannot localize its peer ignores the meeting).
 - ``verify`` (the addressee of a proposal): the strategy's verdict on the proposed
   transform, from my current map and the proposer's map of its bundle, no search.
+- ``recheck`` (an end of a committed edge, ``agent.core.meeting.recheck``): the same verdict
+  on the edge's transform, from my current map and the other end's latest shared map.
 
 The coordinator issues jobs with ``new_job`` and keeps them in its ``JobBook`` until their
 results come back (``meeting_job_done``); a result of a job it does not hold is ignored.
@@ -39,7 +41,7 @@ from agent.core.slam.matching.scan_matcher import LikelihoodField
 from protocol.grid import GridGeometry
 from protocol.peer import ExchangeBundle, MergePropose
 
-PROPOSE, LOCALIZE, VERIFY = "propose", "localize", "verify"
+PROPOSE, LOCALIZE, VERIFY, RECHECK = "propose", "localize", "verify", "recheck"
 
 
 @dataclass(frozen=True)
@@ -57,10 +59,11 @@ class MergeJob:
     """One decision for robot ``me`` about ``peer``. ``my_map`` / ``peer_map``: ROS int8
     occupancy with their geometries (each in its own map frame). ``propose`` jobs in
     'clustered' mode carry my ``grid`` and its likelihood ``field`` and the ``localization``
-    inputs; ``verify`` jobs carry the ``proposal`` and ``T_a_b`` it proposes (as T_me_peer)."""
+    inputs; ``verify`` jobs carry the ``proposal`` and ``T_a_b`` it proposes (as T_me_peer),
+    ``recheck`` jobs the edge's ``T_a_b`` (as T_me_peer)."""
 
     job_id: int
-    kind: str  # PROPOSE, LOCALIZE or VERIFY
+    kind: str  # PROPOSE, LOCALIZE, VERIFY or RECHECK
     me: str
     peer: str
     strategy: str  # 'basic' or 'clustered'
@@ -102,18 +105,22 @@ class JobBook(Group):
     next_id: int = 0
 
 
-def new_job(step: Step, kind: str, peer: str, bundle: ExchangeBundle | None, **inputs) -> None:
-    """Issue a job about ``peer`` on my map and ``bundle``'s (a localize job has no map of the
-    peer: one unknown cell stands in); ``inputs`` are the kind's fields of ``MergeJob``."""
-    my_map, my_geometry = step.my_map()
+def bundle_map(bundle: ExchangeBundle | None) -> tuple[np.ndarray, GridGeometry] | None:
+    """The map of a peer's bundle (int8 occupancy, its geometry), None without a bundle."""
     if bundle is None:
-        peer_map = np.full((1, 1), -1, np.int8)
-        peer_geometry = GridGeometry(my_geometry.resolution, 0.0, 0.0, 1, 1)
-    else:
-        peer_map = bundle.occupancy
-        peer_geometry = GridGeometry(
-            bundle.resolution, bundle.origin[0], bundle.origin[1], *bundle.occupancy.shape
-        )
+        return None
+    geometry = GridGeometry(bundle.resolution, bundle.origin[0], bundle.origin[1], *bundle.occupancy.shape)
+    return bundle.occupancy, geometry
+
+
+def new_job(step: Step, kind: str, peer: str, peer_map: tuple | None, **inputs) -> int:
+    """Issue a job about ``peer`` on my map and ``peer_map`` (int8 occupancy, its geometry; a
+    localize job has none: one unknown cell stands in); ``inputs`` are the kind's fields of
+    ``MergeJob``. Its job id."""
+    my_map, my_geometry = step.my_map()
+    if peer_map is None:
+        peer_map = (np.full((1, 1), -1, np.int8), GridGeometry(my_geometry.resolution, 0.0, 0.0, 1, 1))
+    peer_map, peer_geometry = peer_map
     book = step.jobs
     job = MergeJob(
         job_id=book.next_id,
@@ -130,6 +137,7 @@ def new_job(step: Step, kind: str, peer: str, bundle: ExchangeBundle | None, **i
     book.in_flight[job.job_id] = (kind, peer)
     book.next_id += 1
     step.new_jobs.append(job)
+    return job.job_id
 
 
 def edge_evidence(decision: MergeDecision | None, strategy: str, resolution_m: float) -> EdgeEvidence:
@@ -153,7 +161,7 @@ def edge_evidence(decision: MergeDecision | None, strategy: str, resolution_m: f
     )
 
 
-def _strategy_params(strategy: str, params: MeetingParams):
+def strategy_params(strategy: str, params: MeetingParams):
     return {"basic": params.basic, "clustered": params.clustered, "global": params.global_search}[strategy]
 
 
@@ -191,7 +199,7 @@ def _propose(job: MergeJob, params: MeetingParams, rng: np.random.Generator) -> 
             job.peer_map,
             job.peer_geometry,
             prior,
-            _strategy_params(job.strategy, params),
+            strategy_params(job.strategy, params),
             rng,
         )
     except ValueError as err:
@@ -206,7 +214,7 @@ def _verify(job: MergeJob, params: MeetingParams) -> JobResult:
         job.peer_map,
         job.peer_geometry,
         np.asarray(job.T_a_b, float),
-        _strategy_params(job.strategy, params),
+        strategy_params(job.strategy, params),
     )
     return _result(job, decision.reason, decision=decision)
 
@@ -233,7 +241,7 @@ def run_merge_job(job: MergeJob, params: MeetingParams, rng: np.random.Generator
             return _propose(job, params, rng)
         if job.kind == LOCALIZE:
             return _localize_only(job, params, rng)
-        if job.kind == VERIFY:
+        if job.kind in (VERIFY, RECHECK):
             return _verify(job, params)
     except ValueError as err:
         return _result(job, f"{job.strategy}: {err}")

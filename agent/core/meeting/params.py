@@ -15,6 +15,20 @@ from agent.core.meeting.peer_localization import PeerLocParams
 from agent.core.meeting.transfer import TransferParams
 from protocol.params import Params, at_least, nested, non_negative, one_of, positive, require
 
+
+@dataclass(frozen=True)
+class RecheckParams(Params):
+    """When an end of a committed edge rechecks it (see ``agent.core.meeting.recheck``)."""
+
+    enabled: bool = True  # False: edges are never rechecked after their commit
+    period_s: float = positive(10.0)  # s of sim time at least between two rechecks of one edge
+    # the other end's map must have grown by this many scan nodes since the last recheck (one
+    # node per 0.2 m or 0.2 rad of travel)
+    min_new_scans: int = at_least(20, 1)
+    failures_to_veto: int = at_least(2, 1)  # disagreeing rechecks in a row that undo the edge
+    poll_period_s: float = positive(1.0)  # s between two looks for a due recheck
+
+
 MODES = ("single", "basic", "clustered", "global")
 RADIO_MEETING_MODES = ("basic", "global")  # modes that meet on radio contact alone, by default
 LASER_PERIOD_S = 0.1  # s between two scans
@@ -62,6 +76,7 @@ class MeetingParams(Params):
     clustered: ClusteredParams = nested(ClusteredParams)  # 'clustered' strategy, its gate's alpha
     global_search: GlobalSearchParams = nested(GlobalSearchParams)  # 'global' strategy
     consistency: ConsistencyParams = nested(ConsistencyParams)  # cycle-closure limits
+    recheck: RecheckParams = nested(RecheckParams)  # verification after the commit (the undo)
 
     def check(self):
         require(self.scan_stride <= self.scans_kept, "need scan_stride <= scans_kept")

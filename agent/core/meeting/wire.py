@@ -14,8 +14,15 @@ from __future__ import annotations
 
 import functools
 
-from agent.core.meeting.cluster import ClusterState, MapVersion, MergeEdge, MergeEvidence, robot_order_key
-from protocol.peer import Edge, Evidence, MapVersionEntry, MergePropose
+from agent.core.meeting.cluster import (
+    ClusterState,
+    EdgeVeto,
+    MapVersion,
+    MergeEdge,
+    MergeEvidence,
+    robot_order_key,
+)
+from protocol.peer import Edge, Evidence, MapVersionEntry, MergePropose, Veto
 from protocol.schema import ProtocolError
 
 
@@ -81,19 +88,28 @@ def proposed_edge(propose: MergePropose, stamp: float) -> MergeEdge:
     )
 
 
-def state_to_wire(cluster: ClusterState) -> tuple[tuple, tuple]:
-    """(edges by edge id, map versions) of ``cluster`` as message fields."""
+def veto_to_wire(veto: EdgeVeto) -> Veto:
+    return Veto(veto.edge_id, veto.by, veto.incarnation, evidence_to_wire(veto.evidence), veto.stamp)
+
+
+def veto_from_wire(veto: Veto) -> EdgeVeto:
+    return EdgeVeto(veto.edge_id, veto.by, veto.incarnation, evidence_from_wire(veto.evidence), veto.stamp)
+
+
+def state_to_wire(cluster: ClusterState) -> tuple[tuple, tuple, tuple]:
+    """(edges by edge id, map versions, vetoes by veto id) of ``cluster`` as message fields."""
     edges = tuple(edge_to_wire(edge) for edge in sorted(cluster.edges, key=lambda edge: edge.edge_id))
     versions = tuple(
         MapVersionEntry(robot, v.version, v.digest, v.incarnation) for robot, v in cluster.versions
     )
-    return edges, versions
+    vetoes = tuple(veto_to_wire(v) for v in sorted(cluster.vetoes, key=lambda v: v.veto_id))
+    return edges, versions, vetoes
 
 
-def state_from_wire(edges, versions) -> tuple[ClusterState, ProtocolError | None]:
-    """The cluster state of a message's valid ``edges`` (one by one: a bad edge leaves the
-    others) and its ``versions``, and the first edge's error if any (ProtocolError naming the
-    field). Bad versions are a ProtocolError: nothing of the message is taken."""
+def state_from_wire(edges, versions, vetoes=()) -> tuple[ClusterState, ProtocolError | None]:
+    """The cluster state of a message's valid ``edges`` and ``vetoes`` (one by one: a bad one
+    leaves the others) and its ``versions``, and the first error if any (ProtocolError naming
+    the field). Bad versions are a ProtocolError: nothing of the message is taken."""
     try:
         state = ClusterState((), {v.robot: MapVersion(v.version, v.digest, v.incarnation) for v in versions})
     except ValueError as err:
@@ -104,4 +120,10 @@ def state_from_wire(edges, versions) -> tuple[ClusterState, ProtocolError | None
             good.append(edge_from_wire(edge, f"edges[{i}]"))
         except ProtocolError as err:
             first_error = first_error or err
-    return ClusterState(frozenset(good), state.versions), first_error
+    good_vetoes = []
+    for i, veto in enumerate(vetoes):
+        try:
+            good_vetoes.append(veto_from_wire(veto))
+        except ValueError as err:
+            first_error = first_error or ProtocolError(f"vetoes[{i}]", str(err))
+    return ClusterState(frozenset(good), state.versions, frozenset(good_vetoes)), first_error

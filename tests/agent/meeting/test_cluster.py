@@ -19,16 +19,21 @@ from hypothesis import strategies as st
 
 from agent.core.meeting.cluster import (
     ClusterState,
+    EdgeVeto,
     MapVersion,
     MergeEdge,
     MergeEvidence,
     add_edge,
+    add_veto,
+    bucket_digests,
     closure_error,
     cluster_of,
     clusters,
     cycle_errors,
+    differing_buckets,
     digest,
     edge_ids,
+    edges_digest,
     evidence_order,
     merge_states,
     missing_edges,
@@ -36,7 +41,10 @@ from agent.core.meeting.cluster import (
     retired_edges,
     robot_order_key,
     state_digest,
+    state_in_buckets,
+    sync_bucket,
     transforms,
+    undoing_vetoes,
     vetoed_edges,
 )
 from agent.core.meeting.wire import edge_from_wire, edge_to_wire, state_to_wire
@@ -44,7 +52,7 @@ from protocol import codec
 from protocol.peer import ClusterSync, Edge
 from protocol.schema import decode_fields, encode_fields
 from protocol.se2 import between, compose, inverse, wrap
-from tests.harness.cluster_states import EVIDENCE, ROBOTS, edge, edges_st, states_st, transforms_st
+from tests.harness.cluster_states import EVIDENCE, ROBOTS, edge, edges_st, states_st, transforms_st, veto
 
 REPO = Path(__file__).resolve().parents[3]
 states_st = states_st()
@@ -91,18 +99,32 @@ def test_newest_version_wins_ties_by_digest():
 
 # ----------------------------------------------------------------------------- replicas converge
 
-events_st = st.lists(
-    st.one_of(
-        edges_st(), st.tuples(st.sampled_from(ROBOTS), st.integers(0, 4), st.sampled_from(["aa", "bb"]))
-    ),
-    min_size=1,
-    max_size=12,
-)
+
+@st.composite
+def events_st(draw):
+    """Edges and map versions, and vetoes of some of the edges by one of their ends."""
+    events = draw(
+        st.lists(
+            st.one_of(
+                edges_st(),
+                st.tuples(st.sampled_from(ROBOTS), st.integers(0, 4), st.sampled_from(["aa", "bb"])),
+            ),
+            min_size=1,
+            max_size=12,
+        )
+    )
+    for e in [ev for ev in events if isinstance(ev, MergeEdge)]:
+        if draw(st.booleans()):
+            by = draw(st.sampled_from([e.a, e.b]))
+            events.append(veto(e.edge_id, by, e.incarnation_of(by), stamp=draw(st.floats(0.0, 100.0))))
+    return events
 
 
 def apply(state, event):
     if isinstance(event, MergeEdge):
         return add_edge(state, event)
+    if isinstance(event, EdgeVeto):
+        return add_veto(state, event)
     return note_map_version(state, *event)
 
 
@@ -129,10 +151,10 @@ def view(state):
     views = {
         r: (cluster_of(state, r), transforms(state, r), digest(state, cluster_of(state, r))) for r in ROBOTS
     }
-    return views, vetoed_edges(state)
+    return views, vetoed_edges(state), undoing_vetoes(state), edges_digest(state)
 
 
-@given(events_st, st.randoms(use_true_random=False))
+@given(events_st(), st.randoms(use_true_random=False))
 def test_replicas_with_the_same_events_in_any_order_agree(events, rnd):
     one_by_one = reduce(apply, events, ClusterState())
     # Another replica: events shuffled, some repeated (retries), edges arriving over the wire
@@ -162,7 +184,7 @@ def test_views_do_not_depend_on_the_process_hash_seed():
         "from agent.core.meeting.wire import state_from_wire\n"
         "from protocol import codec\n"
         "sync = codec.decode(bytes.fromhex(sys.stdin.read()))\n"
-        "s, _ = state_from_wire(sync.edges, sync.versions)\n"
+        "s, _ = state_from_wire(sync.edges, sync.versions, sync.vetoes)\n"
         "out = {r: [list(cluster_of(s, r).members), transforms(s, r), digest(s, cluster_of(s, r))]"
         " for r in ['r1', 'r4', 'r10']}\n"
         "out['errors'] = [[c.edge_id, list(c.cycle), c.translation_m] for c in cycle_errors(s)]\n"
@@ -462,3 +484,62 @@ def test_gossip_between_peers_in_contact_converges():
     assert cluster_of(final, "r10").members == tuple(robots)
     assert len({digest(s, cluster_of(s, r)) for r, s in known.items()}) == 1
     assert missing_edges(final, edge_ids(final)) == ()
+
+
+# ----------------------------------------------------------------------------- undo and delta sync
+
+
+def test_only_an_end_in_the_edge_s_incarnation_undoes_it():
+    T_w = true_frames(np.random.default_rng(12), ["r1", "r2", "r3"])
+    e12 = replace(true_edge(T_w, "r1", "r2"), incarnations=(4, 7))
+    state = ClusterState([e12, true_edge(T_w, "r2", "r3")])
+    for stranger in (veto(e12.edge_id, "r3", 0), veto(e12.edge_id, "r2", 6), veto(e12.edge_id, "r1", 5)):
+        kept = add_veto(state, stranger)
+        assert cluster_of(kept, "r1").members == ("r1", "r2", "r3") and undoing_vetoes(kept) == ()
+        assert edges_digest(kept) != edges_digest(state)  # held and told, not used
+    undone = add_veto(state, veto(e12.edge_id, "r2", 7))
+    assert cluster_of(undone, "r1").members == ("r1",) and cluster_of(undone, "r2").members == ("r2", "r3")
+    assert e12 in undone.edges and [v.edge_id for v in undoing_vetoes(undone)] == [e12.edge_id]
+    assert digest(undone, cluster_of(undone, "r2")) != digest(state, cluster_of(state, "r2"))
+
+
+def test_a_veto_that_comes_before_its_edge_undoes_it_when_the_edge_arrives():
+    T_w = true_frames(np.random.default_rng(13), ["r1", "r2"])
+    e12 = true_edge(T_w, "r1", "r2")
+    early = add_veto(ClusterState(), veto(e12.edge_id, "r1", 0))
+    assert undoing_vetoes(early) == ()
+    for joined in (merge_states(early, ClusterState([e12])), merge_states(ClusterState([e12]), early)):
+        assert cluster_of(joined, "r1").members == ("r1",)
+
+
+def test_bad_vetoes_are_rejected():
+    with pytest.raises(ValueError, match="EdgeVeto.edge_id"):
+        veto("not-an-id", "r1")
+    with pytest.raises(ValueError, match="EdgeVeto.by"):
+        veto("0123456789abcdef", "no such id!")
+    with pytest.raises(ValueError, match="EdgeVeto.stamp"):
+        veto("0123456789abcdef", "r1", stamp=float("nan"))
+
+
+@DRAWS_STATES
+@given(states_st, states_st)
+def test_the_buckets_that_differ_carry_all_a_peer_lacks(s1, s2):
+    """Delta anti-entropy: what s1 sends for the buckets where s2's summary differs brings s2
+    every edge and veto of s1; equal states differ in no bucket."""
+    part = state_in_buckets(s1, differing_buckets(s1, dict(bucket_digests(s2))))
+    joined = merge_states(s2, part)
+    assert joined.edges == s1.edges | s2.edges and joined.vetoes == s1.vetoes | s2.vetoes
+    assert differing_buckets(s1, dict(bucket_digests(s1))) == frozenset()
+    assert len(part.edges) <= len(s1.edges)
+
+
+def test_a_new_edge_differs_in_its_bucket_alone():
+    rng = np.random.default_rng(14)
+    robots = [f"r{k}" for k in range(1, 401)]
+    T_w = true_frames(rng, robots)
+    base = ClusterState([true_edge(T_w, a, b) for a, b in zip(robots, robots[1:])])
+    new = true_edge(T_w, "r1", "r400", stamp=3.0)
+    grown = add_edge(base, new)
+    assert differing_buckets(grown, dict(bucket_digests(base))) == {sync_bucket(new.edge_id)}
+    part = state_in_buckets(grown, {sync_bucket(new.edge_id)})
+    assert new in part.edges and len(part.edges) < len(grown.edges) // 20

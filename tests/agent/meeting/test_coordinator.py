@@ -19,6 +19,7 @@ from agent.core.meeting.cluster import (
     cluster_of,
     merge_states,
     state_digest,
+    sync_bucket,
 )
 from agent.core.meeting.coordinator import (
     JobResult,
@@ -54,6 +55,7 @@ from protocol.peer import (
     MergeCommit,
     MergePropose,
     SharedMap,
+    SyncSummary,
     TransferOffer,
 )
 from protocol.schema import ProtocolError
@@ -338,43 +340,72 @@ def edge(a, b, T, stamp=1.0):
     return cluster_edge(a, b, T, stamp, evidence=EV)
 
 
-def test_a_differing_beacon_gets_my_state_and_joining_it_converges(recordings):
+def _sync_round(s1, s2, slam1, scan1, slam2, scan2, t, params=PARAMS):
+    """r2 hears r1's beacon and sends its summary; r1 answers with the parts r2 may lack.
+    (s1, s2, r2's summaries, r1's ClusterSyncs decoded)."""
+    beacon = Beacon(s1.me, t, state_digest(s1.cluster), 3)
+    s2, out, _, _ = meeting_step(s2, t=t, slam=slam2, scan=scan2, heard=(beacon,), params=params)
+    summaries = [codec.decode(codec.encode(m)) for m in out if isinstance(m, SyncSummary)]
+    s1, out, _, _ = meeting_step(
+        s1, t=t + 0.05, slam=slam1, scan=scan1, heard=tuple(summaries), params=params
+    )
+    syncs = [codec.decode(codec.encode(m)) for m in out if isinstance(m, ClusterSync)]
+    return s1, s2, summaries, syncs
+
+
+def test_a_differing_beacon_gets_a_summary_and_the_answer_converges(recordings):
     scan, slam, _ = recordings["r1"][10]
+    scan2, slam2, _ = recordings["r2"][10]
     s1 = meeting_init("r1", PARAMS, 0)
     s1 = replace(s1, cluster=add_edge(s1.cluster, edge("r1", "r3", (1.0, 2.0, 0.3))))
     s2 = meeting_init("r2", PARAMS, 0)
-    beacon = Beacon("r2", 1.0, state_digest(s2.cluster), 3)
-    s1, out, _, _ = meeting_step(s1, t=1.0, slam=slam, scan=scan, heard=(beacon,), params=PARAMS)
-    syncs = [m for m in out if isinstance(m, ClusterSync)]
-    assert len(syncs) == 1 and syncs[0].addressee == "r2"
-    _, out, _, _ = meeting_step(s1, t=1.05, slam=slam, scan=scan, heard=(beacon,), params=PARAMS)
-    assert not any(isinstance(m, ClusterSync) for m in out)  # once per sync_interval_s
-    scan2, slam2, _ = recordings["r2"][10]
-    s2, _, _, _ = meeting_step(
-        s2, t=1.1, slam=slam2, scan=scan2, heard=(codec.decode(codec.encode(syncs[0])),), params=PARAMS
-    )
+    s1, s2, summaries, syncs = _sync_round(s1, s2, slam, scan, slam2, scan2, 1.0)
+    assert len(summaries) == 1 and summaries[0].addressee == "r1" and summaries[0].buckets == ()
+    assert len(syncs) == 1 and syncs[0].addressee == "r2" and len(syncs[0].edges) == 1
+    # r1 answers one summary per half sync interval
+    _, out, _, _ = meeting_step(s1, t=1.1, slam=slam, scan=scan, heard=tuple(summaries), params=PARAMS)
+    assert not any(isinstance(m, ClusterSync) for m in out)
+    s2, _, _, _ = meeting_step(s2, t=1.1, slam=slam2, scan=scan2, heard=tuple(syncs), params=PARAMS)
     joined = merge_states(s1.cluster, meeting_init("r2", PARAMS, 0).cluster)  # r1's state and r2's own
     assert s2.cluster == joined and state_digest(s2.cluster) == state_digest(joined)
     assert cluster_of(s2.cluster, "r3").members == ("r1", "r3")
+
+
+def test_a_new_edge_costs_its_bucket_not_the_whole_state(recordings):
+    """Two robots agree on 400 edges; r1 commits one more: r1's answer to r2's summary holds
+    the edges of that edge's bucket only, and r2 then holds r1's state."""
+    scan, slam, _ = recordings["r1"][10]
+    scan2, slam2, _ = recordings["r2"][10]
+    common = ClusterState(frozenset(edge(f"r{k}", f"r{k + 1}", (float(k), 1.0, 0.1)) for k in range(3, 403)))
+    s1 = meeting_init("r1", PARAMS, 0)
+    s1 = replace(s1, cluster=merge_states(s1.cluster, common))
+    s2 = replace(
+        meeting_init("r2", PARAMS, 0), cluster=merge_states(s1.cluster, meeting_init("r2", PARAMS, 0).cluster)
+    )
+    new = edge("r1", "r500", (3.0, 1.0, 0.2))
+    s1 = replace(s1, cluster=add_edge(s1.cluster, new))
+    s1, s2, _, syncs = _sync_round(s1, s2, slam, scan, slam2, scan2, 1.0)
+    in_bucket = [e for e in s1.cluster.edges if sync_bucket(e.edge_id) == sync_bucket(new.edge_id)]
+    assert len(syncs) == 1 and len(syncs[0].edges) == len(in_bucket) < 401 // 8
+    s2, _, _, _ = meeting_step(s2, t=1.1, slam=slam2, scan=scan2, heard=tuple(syncs), params=PARAMS)
+    assert s2.cluster.edges == s1.cluster.edges
 
 
 def test_a_big_state_goes_in_parts_and_the_peer_joins_them_all(recordings):
     """250 edges, 100 per ClusterSync: three messages, each a part; the peer holds the whole
     state once it has joined them, and an edge that breaks the rules costs only itself."""
     scan, slam, _ = recordings["r1"][10]
+    scan2, slam2, _ = recordings["r2"][10]
     params = replace(PARAMS, sync_edges_per_message=100)
     s1 = meeting_init("r1", params, 0)
     edges = [edge(f"r{k}", f"r{k + 1}", (float(k), 1.0, 0.1)) for k in range(3, 253)]
     s1 = replace(s1, cluster=ClusterState(frozenset(edges), s1.cluster.versions))
     s2 = meeting_init("r2", params, 0)
-    beacon = Beacon("r2", 1.0, state_digest(s2.cluster), 3)
-    _, out, _, _ = meeting_step(s1, t=1.0, slam=slam, scan=scan, heard=(beacon,), params=params)
-    syncs = [codec.decode(codec.encode(m)) for m in out if isinstance(m, ClusterSync)]
+    s1, s2, _, syncs = _sync_round(s1, s2, slam, scan, slam2, scan2, 1.0, params)
     assert [len(m.edges) for m in syncs] == [100, 100, 50]
     broken = replace(
         syncs[1], edges=(replace(syncs[1].edges[0], T_a_b=(5e6, 0.0, 0.0)),) + syncs[1].edges[1:]
     )
-    scan2, slam2, _ = recordings["r2"][10]
     s2, _, _, _ = meeting_step(
         s2, t=1.1, slam=slam2, scan=scan2, heard=(syncs[0], broken, syncs[2]), params=params
     )
@@ -397,7 +428,7 @@ def test_a_big_cluster_shares_maps_and_syncs_proportionally_less_often(recording
         s, out, _, _ = meeting_step(
             s, t=t, slam=slam, scan=replace(scan, stamp=t), heard=heard, params=PARAMS
         )
-        synced += [t for m in out if isinstance(m, ClusterSync) and m.addressee == "r99"]
+        synced += [t for m in out if isinstance(m, SyncSummary) and m.addressee == "r99"]
         share_due.append(s.sharing.next_share_at)
     assert len(synced) >= 2 and min(np.diff(synced)) >= 2 * PARAMS.sync_interval_s - 1e-9
     assert share_due[0] == pytest.approx(1.0 + 2 * PARAMS.map_share_period_s)

@@ -25,14 +25,14 @@ from tests.harness.cluster_states import edge, states_st
 
 
 def sent(state: ClusterState) -> bytes:
-    edges, versions = state_to_wire(state)
-    return codec.encode(ClusterSync("r1", "r2", 3.0, edges, versions))
+    edges, versions, vetoes = state_to_wire(state)
+    return codec.encode(ClusterSync("r1", "r2", 3.0, edges, versions, vetoes))
 
 
 def received(payload: bytes) -> ClusterState:
     """The state a ClusterSync carries; its first bad edge raised."""
     sync = codec.decode(payload, expect=ClusterSync)
-    state, error = state_from_wire(sync.edges, sync.versions)
+    state, error = state_from_wire(sync.edges, sync.versions, sync.vetoes)
     if error is not None:
         raise error
     return state
@@ -43,7 +43,7 @@ def test_a_state_crosses_the_wire_unchanged(state):
     back = received(sent(state))
     assert back == state
     assert {e.edge_id for e in back.edges} == {e.edge_id for e in state.edges}
-    edges, _ = state_to_wire(state)
+    edges, _, _ = state_to_wire(state)
     assert [edge_from_wire(e).edge_id for e in edges] == sorted(e.edge_id for e in state.edges)  # by id
 
 

@@ -1,0 +1,129 @@
+"""Verification after the commit (the thesis's undo): each end of a committed edge keeps
+checking it as the other end's map grows.
+
+A wrong merge between two maps that close no cycle cannot be caught by the cycle rule
+(``cluster``), so each end ``me`` of a live edge rechecks it: when the other end's shared map
+(``sharing``) has grown by ``min_new_scans`` scan nodes and ``period_s`` has passed since
+the last recheck, a ``recheck`` job judges the edge's transform on my current map and that
+map, with the same verdict the verifier used before the commit (``jobs``). A recheck
+*disagrees* when, on at least the verdict's least overlap, the acceptance index falls below
+the verdict's bound or the wall contradictions rise above it: the two maps, grown, no longer
+agree along the edge. After ``failures_to_veto`` disagreeing rechecks in a row (each on a
+later map of the other end), I undo the edge: an ``EdgeVeto`` with the recheck's evidence
+enters my cluster state, spreads with it (anti-entropy, bundles), and every view that holds
+it leaves the edge out, so the clusters it joined split back. A recheck that agrees resets
+the count. The sufficiency tests of the verdict (shared wall, constraint) say whether a
+merge may be made, not whether one made disagrees, so they do not undo.
+
+Only an end can undo an edge, in the incarnation the edge joins (``EdgeVeto.undoes``): it
+holds the map the edge was verified on.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from agent.core.align.strategies import MergeDecision, VerdictParams
+from agent.core.meeting.cluster import EdgeVeto, add_veto, live_edges, vetoed_edges
+from agent.core.meeting.jobs import RECHECK, JobResult, MergeJob, edge_evidence, new_job, strategy_params
+from agent.core.meeting.step import Group, Step
+
+
+@dataclass(frozen=True)
+class EdgeCheck:
+    """The last recheck of one edge: the other end's map ``version`` it used, its sim time
+    ``t`` (s) and the disagreeing rechecks in a row up to it."""
+
+    version: int
+    t: float
+    failures: int
+
+
+@dataclass(frozen=True, eq=False)
+class Rechecks(Group):
+    """My rechecks: the last per edge id, the one in flight (job id -> (edge id, version))."""
+
+    last: dict = field(default_factory=dict)  # edge id -> EdgeCheck
+    in_flight: dict = field(default_factory=dict)  # job id -> (edge id, the other end's version)
+    next_look_at: float = -math.inf  # s
+    done: int = 0  # rechecks whose result came back
+
+
+def _due(step: Step):
+    """(edge, the other end, its MemberMap) of the live edge most overdue for a recheck, or None."""
+    params, me = step.params.recheck, step.me
+    cluster = step.cluster
+    vetoed = {ce.edge_id for ce in vetoed_edges(cluster)}
+    best = None
+    for e in sorted(live_edges(cluster), key=lambda e: e.edge_id):
+        if me not in (e.a, e.b) or e.edge_id in vetoed or e.incarnation_of(me) != step.incarnation:
+            continue
+        other = e.b if me == e.a else e.a
+        member_map = step.sharing.member_maps.get(other)
+        if member_map is None or member_map.incarnation != e.incarnation_of(other):
+            continue
+        last = step.rechecks.last.get(e.edge_id)
+        since = e.stamp if last is None else last.t
+        if step.t - since < params.period_s:
+            continue
+        if last is not None and member_map.version < last.version + params.min_new_scans:
+            continue
+        if best is None or since < best[0]:
+            best = (since, e, other, member_map)
+    return None if best is None else best[1:]
+
+
+def issue_recheck(step: Step) -> None:
+    """A recheck job for the most overdue edge, if one is due and none is in flight (one at a
+    time: a recheck costs one verification)."""
+    rechecks, params = step.rechecks, step.params.recheck
+    if not params.enabled or rechecks.in_flight or step.t < rechecks.next_look_at:
+        return
+    rechecks.next_look_at = step.t + params.poll_period_s
+    due = _due(step)
+    if due is None:
+        return
+    e, other, member_map = due
+    job_id = new_job(
+        step, RECHECK, other, (member_map.occupancy, member_map.geometry), T_a_b=e.T_from(step.me)
+    )
+    rechecks.in_flight = {job_id: (e.edge_id, member_map.version)}
+
+
+def disagrees(decision: MergeDecision, verdict: VerdictParams) -> bool:
+    """Whether the maps, judged on the verdict's least overlap, disagree along the transform:
+    acceptance index below the verdict's bound or wall contradictions above it."""
+    e = decision.evidence
+    if not e.overlap_m2 >= verdict.min_overlap_m2:
+        return False  # too little in common to judge
+    return e.acceptance_index < verdict.min_acceptance_index or (
+        e.wall_contradiction_rate > verdict.max_wall_contradiction_rate
+    )
+
+
+def recheck_done(step: Step, job: MergeJob, result: JobResult) -> None:
+    """Take a recheck's result (without a decision the maps could not be judged: nothing
+    counts)."""
+    decision = result.decision
+    verdict = strategy_params(job.strategy, step.params).verdict
+    evidence = edge_evidence(decision, job.strategy, job.my_geometry.resolution)
+    edge_id, version = step.rechecks.in_flight.pop(job.job_id, (None, None))
+    step.rechecks.done += 1
+    edge = next((e for e in live_edges(step.cluster) if e.edge_id == edge_id), None)
+    if edge is None:
+        return  # undone, retired or never mine meanwhile
+    last = step.rechecks.last.get(edge_id)
+    failures = last.failures if last is not None else 0
+    if decision is not None:
+        failures = failures + 1 if disagrees(decision, verdict) else 0
+    step.rechecks.last[edge_id] = EdgeCheck(version, step.t, failures)
+    if decision is None or failures == 0:
+        return
+    reason = f"edge {edge_id} recheck {failures}/{step.params.recheck.failures_to_veto}: {decision.reason}"
+    if failures < step.params.recheck.failures_to_veto:
+        step.event("rechecked", job.peer, job.T_a_b, evidence.omega, reason)
+        return
+    veto = EdgeVeto(edge_id, step.me, step.incarnation, evidence, step.t)
+    step.cluster = add_veto(step.cluster, veto)
+    step.event("undone", job.peer, job.T_a_b, evidence.omega, reason)

@@ -1,0 +1,118 @@
+"""Verification after the commit (agent.core.meeting.recheck): an end keeps rechecking its
+committed edge on the grown maps; a right edge stays, a wrong one without a cycle is undone
+by a veto that every replica honours, and its clusters split back."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from agent.core.meeting.cluster import (
+    ClusterState,
+    MergeEdge,
+    cluster_of,
+    edges_digest,
+    live_edges,
+    merge_states,
+    undoing_vetoes,
+)
+from agent.core.meeting.coordinator import meeting_job_done, meeting_step, run_merge_job
+from agent.core.meeting.params import RecheckParams
+from protocol.se2 import compose
+from tests.agent.meeting.test_coordinator import N_SCANS, PARAMS, Pair, recording, true_T
+
+FAST = replace(PARAMS, recheck=RecheckParams(period_s=0.5, min_new_scans=1, poll_period_s=0.1))
+
+
+@pytest.fixture(scope="module")
+def merged():
+    """Two robots that met and merged (rightly) with rechecks on: the pair after the run."""
+    pair = Pair({r: recording(r) for r in ("r1", "r2")}, params=FAST)
+    pair.run()
+    return pair
+
+
+def _rounds(state, robot, pair, t0, n):
+    """``n`` recheck rounds of ``robot`` standing at its last scan: each step at a later sim
+    time, with the other end's held map one version newer, its recheck job run and taken."""
+    scan, slam, _ = pair.rec[robot][N_SCANS - 1]
+    events, jobs = [], []
+    for j in range(n):
+        t = t0 + j
+        other = next(m for m in state.sharing.member_maps)
+        held = state.sharing.member_maps[other]
+        maps = {**state.sharing.member_maps, other: replace(held, version=held.version + 1)}
+        state = replace(state, sharing=replace(state.sharing, member_maps=maps))
+        state, _, new_jobs, _ = meeting_step(state, t=t, slam=slam, scan=replace(scan, stamp=t), params=FAST)
+        for job in (jb for jb in new_jobs if jb.kind == "recheck"):
+            jobs.append(job)
+            result = run_merge_job(job, FAST, np.random.default_rng(job.job_id))
+            state, _, more = meeting_job_done(state, job, result, t, FAST)
+            events += more
+    return state, events, jobs
+
+
+def test_a_right_edge_is_rechecked_and_stays(merged):
+    s1 = merged.states["r1"]
+    (edge,) = s1.cluster.edges
+    s1, events, jobs = _rounds(s1, "r1", merged, N_SCANS * 0.1 + 1.0, 4)
+    assert len(jobs) == 4 and all(j.T_a_b == edge.T_from("r1") for j in jobs)
+    assert not [e for e in events if e.kind in ("rechecked", "undone")]
+    assert live_edges(s1.cluster) == {edge} and cluster_of(s1.cluster, "r1").members == ("r1", "r2")
+
+
+def _wrong(state, offset_m: float) -> tuple:
+    """``state`` holding, instead of its right edge, the same merge ``offset_m`` off in x."""
+    (right,) = state.cluster.edges
+    T = compose(true_T("r1", "r2"), np.array([offset_m, 0.0, 0.0]))
+    wrong = MergeEdge(
+        "r1", "r2", tuple(T), right.evidence, right.stamp, right.verified_by, right.incarnations
+    )
+    return replace(state, cluster=ClusterState({wrong}, state.cluster.versions)), wrong
+
+
+def test_a_wrong_edge_without_a_cycle_is_undone_and_every_replica_splits(merged):
+    s1, wrong = _wrong(merged.states["r1"], 1.5)
+    s1, events, jobs = _rounds(s1, "r1", merged, N_SCANS * 0.1 + 1.0, 3)
+    kinds = [e.kind for e in events]
+    assert kinds == ["rechecked", "undone"], [(e.kind, e.reason) for e in events]
+    assert len(jobs) == 2  # nothing left to recheck once undone
+    (veto,) = undoing_vetoes(s1.cluster)
+    assert veto.edge_id == wrong.edge_id and veto.by == "r1" and veto.evidence.omega == events[-1].omega
+    assert "contradictions" in events[-1].reason or "acceptance index" in events[-1].reason
+    assert cluster_of(s1.cluster, "r1").members == ("r1",) and live_edges(s1.cluster) == frozenset()
+    # r2 and any third robot that holds the edge take the veto by the join and split too
+    s2, _ = _wrong(merged.states["r2"], 1.5)
+    assert cluster_of(s2.cluster, "r2").members == ("r1", "r2")
+    joined = merge_states(s2.cluster, s1.cluster)
+    assert cluster_of(joined, "r2").members == ("r2",) and edges_digest(joined) == edges_digest(s1.cluster)
+
+
+def test_one_disagreeing_recheck_in_a_row_is_not_enough(merged):
+    """A disagreement followed by an agreement resets the count: no undo."""
+    s1, wrong = _wrong(merged.states["r1"], 1.5)
+    s1, events, _ = _rounds(s1, "r1", merged, N_SCANS * 0.1 + 1.0, 1)
+    assert [e.kind for e in events] == ["rechecked"]
+    (edge,) = merged.states["r1"].cluster.edges  # the right edge comes back under the same id
+    right = replace(s1, cluster=ClusterState({edge}, s1.cluster.versions))
+    right = replace(
+        right, rechecks=replace(right.rechecks, last={edge.edge_id: s1.rechecks.last[wrong.edge_id]})
+    )
+    right, events, _ = _rounds(right, "r1", merged, N_SCANS * 0.1 + 2.0, 2)
+    assert not events and right.rechecks.last[edge.edge_id].failures == 0
+
+
+def test_rechecks_can_be_switched_off(merged):
+    off = replace(FAST, recheck=replace(FAST.recheck, enabled=False))
+    s1, wrong = _wrong(merged.states["r1"], 1.5)
+    scan, slam, _ = merged.rec["r1"][N_SCANS - 1]
+    _, _, jobs, _ = meeting_step(s1, t=wrong.stamp + 5.0, slam=slam, scan=scan, params=off)
+    assert not [j for j in jobs if j.kind == "recheck"]
+
+
+def test_the_merge_of_the_run_was_rechecked_without_a_disagreement(merged):
+    kinds = [j.kind for j in merged.jobs]
+    assert "recheck" in kinds
+    assert not [e for _, e in merged.events if e.kind in ("rechecked", "undone")]
