@@ -537,7 +537,7 @@ def test_a_new_edge_differs_in_its_bucket_alone():
     rng = np.random.default_rng(14)
     robots = [f"r{k}" for k in range(1, 401)]
     T_w = true_frames(rng, robots)
-    base = ClusterState([true_edge(T_w, a, b) for a, b in zip(robots, robots[1:])])
+    base = ClusterState([true_edge(T_w, a, b) for a, b in zip(robots, robots[1:], strict=False)])
     new = true_edge(T_w, "r1", "r400", stamp=3.0)
     grown = add_edge(base, new)
     assert differing_buckets(grown, dict(bucket_digests(base))) == {sync_bucket(new.edge_id)}
