@@ -145,3 +145,23 @@ def test_a_cut_after_the_commit_heals_when_contact_returns(tmp_path, timeline):
     )
     assert [e["robot"] for e in _events(rep, "committed")] == ["r1"]
     _one_cluster(rep, ["r1", "r2"])
+
+
+def test_a_wrong_merge_planted_between_processes_is_undone_by_its_ends_rechecks(tmp_path):
+    """r1 and r2 commit a merge planted 1 m off (agent.meeting.plant: the verifier accepts it
+    whatever its maps say). No cycle can catch it; the ends' rechecks after the commit do:
+    two disagreeing rechecks 10 s apart undo it, every view drops it, and no final view is
+    false."""
+    plant = tmp_path / "plant.toml"
+    plant.write_text('[agent.meeting.plant]\npair = "r1:r2"\noffset_x_m = 1.0\n')
+    rep, _ = _run(tmp_path, 2, 1, 80, "--params", str(plant))
+    m = rep["merges"]
+    committed = _events(rep, "committed")
+    assert committed and m["false_merges"] >= 1, m  # the planted merge was committed ...
+    assert m["undone"] >= 1 and m["undone_right_merges"] == 0, m["undone_details"]  # ... and undone
+    undone = m["undone_details"][0]
+    assert undone["was_false"] and 0.9 < undone["error_m"] < 1.1
+    recheck = rep["params"]["agent"]["meeting"]["recheck"]
+    assert undone["stamp"] - committed[0]["stamp"] <= 2 * recheck["period_s"] + 2 * recheck["poll_period_s"]
+    assert rep["clusters"]["false_views"] == []
+    assert all(p["rechecks"] >= 1 for p in rep["per_robot"].values())  # both ends rechecked

@@ -29,6 +29,7 @@ from agent.core.meeting.params import MeetingParams
 from agent.core.meeting.sharing import store_member_map
 from agent.core.meeting.step import Step
 from agent.core.meeting.wire import proposed_edge
+from protocol.se2 import compose
 
 
 def cycle_failure(cluster: ClusterState, edge: MergeEdge, params: MeetingParams) -> str | None:
@@ -107,6 +108,10 @@ def propose_found(step: Step, job: MergeJob, result: JobResult) -> None:
         step.event("rejected", peer, decision.T_a_b, omega, f"a negotiation with {peer} is in progress")
     else:
         T_a_b = tuple(float(v) for v in decision.T_a_b)
+        plant = step.params.plant
+        if plant.planted(step.me, peer, step.cluster):
+            offset = (plant.offset_x_m, plant.offset_y_m, plant.offset_theta_rad)
+            T_a_b = tuple(float(v) for v in compose(T_a_b, offset))
         step.negotiator, _, out = propose(
             step.negotiator,
             step.me,
@@ -118,7 +123,7 @@ def propose_found(step: Step, job: MergeJob, result: JobResult) -> None:
             step.cluster.incarnation_of(peer) or 0,
         )
         step.outgoing.extend(out)
-        step.event("accepted", peer, decision.T_a_b, omega, result.reason)
+        step.event("accepted", peer, T_a_b, omega, result.reason)
 
 
 def verdict(step: Step, job: MergeJob, result: JobResult) -> None:
@@ -127,6 +132,8 @@ def verdict(step: Step, job: MergeJob, result: JobResult) -> None:
     proposal = job.proposal
     evidence = edge_evidence(result.decision, job.strategy, job.my_geometry.resolution)
     accept, reason = result.accepted, result.reason
+    if step.params.plant.planted(step.me, proposal.sender, step.cluster):
+        accept, reason = True, f"accepted: planted wrong on purpose (agent.meeting.plant), maps said {reason}"
     if accept:
         failure = cycle_failure(step.cluster, proposed_edge(proposal, step.t), step.params)
         if failure is not None:

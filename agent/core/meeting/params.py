@@ -29,6 +29,34 @@ class RecheckParams(Params):
     poll_period_s: float = positive(1.0)  # s between two looks for a due recheck
 
 
+@dataclass(frozen=True)
+class PlantParams(Params):
+    """Chaos testing only: the first merge of ``pair`` ("r1:r3") is made wrong on purpose. Its
+    proposer composes ``offset`` onto the transform its search found (keeping the search's
+    evidence), and its verifier accepts it whatever its maps say; the cycle rule and the
+    rechecks after the commit are left as they are, so the run shows whether they catch it.
+    Once the pair holds an edge (even an undone one), its merges are real again."""
+
+    pair: str = ""  # "A:B", the two robots; "" (the default): nothing is planted
+    offset_x_m: float = 1.0  # m
+    offset_y_m: float = 0.0  # m
+    offset_theta_rad: float = 0.0  # rad
+
+    def check(self):
+        ends = self.pair.split(":") if self.pair else []
+        require(
+            not self.pair or (len(ends) == 2 and all(ends) and ends[0] != ends[1]),
+            f"PlantParams.pair: expected 'A:B' (two robot ids), got {self.pair!r}",
+        )
+
+    def planted(self, me: str, peer: str, cluster) -> bool:
+        """Whether my merge with ``peer`` is to be planted wrong: ours is the pair and
+        ``cluster`` (my ClusterState) holds no edge between us yet."""
+        if not self.pair or {me, peer} != set(self.pair.split(":")):
+            return False
+        return not any({e.a, e.b} == {me, peer} for e in cluster.edges)
+
+
 MODES = ("single", "basic", "clustered", "global")
 RADIO_MEETING_MODES = ("basic", "global")  # modes that meet on radio contact alone, by default
 LASER_PERIOD_S = 0.1  # s between two scans
@@ -77,6 +105,7 @@ class MeetingParams(Params):
     global_search: GlobalSearchParams = nested(GlobalSearchParams)  # 'global' strategy
     consistency: ConsistencyParams = nested(ConsistencyParams)  # cycle-closure limits
     recheck: RecheckParams = nested(RecheckParams)  # verification after the commit (the undo)
+    plant: PlantParams = nested(PlantParams)  # chaos testing: a wrong merge planted on purpose
 
     def check(self):
         require(self.scan_stride <= self.scans_kept, "need scan_stride <= scans_kept")

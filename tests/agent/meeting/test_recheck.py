@@ -19,7 +19,7 @@ from agent.core.meeting.cluster import (
     undoing_vetoes,
 )
 from agent.core.meeting.coordinator import meeting_job_done, meeting_step, run_merge_job
-from agent.core.meeting.params import RecheckParams
+from agent.core.meeting.params import PlantParams, RecheckParams
 from protocol.se2 import compose
 from tests.agent.meeting.test_coordinator import N_SCANS, PARAMS, Pair, recording, true_T
 
@@ -116,3 +116,12 @@ def test_the_merge_of_the_run_was_rechecked_without_a_disagreement(merged):
     kinds = [j.kind for j in merged.jobs]
     assert "recheck" in kinds
     assert not [e for _, e in merged.events if e.kind in ("rechecked", "undone")]
+
+
+def test_a_plant_names_two_robots_and_stops_once_the_pair_holds_an_edge(merged):
+    with pytest.raises(ValueError, match="PlantParams.pair"):
+        PlantParams(pair="r1")
+    plant = PlantParams(pair="r2:r1")
+    assert plant.planted("r1", "r2", ClusterState()) and not plant.planted("r1", "r3", ClusterState())
+    assert not plant.planted("r1", "r2", merged.states["r1"].cluster)  # merged already: real again
+    assert not PlantParams().planted("r1", "r2", ClusterState())
