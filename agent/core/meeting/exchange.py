@@ -38,7 +38,7 @@ from agent.core.meeting.wire import state_to_wire
 from agent.core.slam.step import SlamState
 from protocol import codec
 from protocol.grid import occupancy_int8
-from protocol.peer import BundleScan, ExchangeBundle, MergePropose, ScanProbe
+from protocol.peer import MAX_WIRE_EDGES, BundleScan, ExchangeBundle, MergePropose, ScanProbe
 from protocol.se2 import inverse
 
 EXCHANGE_KIND, PROBE_KIND = "exchange", "probe"  # the transfer kinds of an ExchangeBundle, a ScanProbe
@@ -135,6 +135,16 @@ def bundle_scans(kept_scans: tuple, peer: str, params: MeetingParams) -> tuple:
     )
 
 
+def newest_part(cluster: ClusterState, most: int) -> ClusterState:
+    """``cluster`` with at most ``most`` edges and vetoes, the newest by stamp (what a bundle
+    carries: the rest comes by anti-entropy)."""
+    if len(cluster.edges) <= most and len(cluster.vetoes) <= most:
+        return cluster
+    edges = sorted(cluster.edges, key=lambda e: (-e.stamp, e.edge_id))[:most]
+    vetoes = sorted(cluster.vetoes, key=lambda v: (-v.stamp, v.veto_id))[:most]
+    return ClusterState(frozenset(edges), cluster.versions, frozenset(vetoes))
+
+
 def _bundle(
     me: str,
     cluster: ClusterState,
@@ -145,7 +155,7 @@ def _bundle(
     params: MeetingParams,
 ) -> ExchangeBundle:
     geometry = slam.grid.geometry
-    edges, versions, vetoes = state_to_wire(cluster)
+    edges, versions, vetoes = state_to_wire(newest_part(cluster, MAX_WIRE_EDGES))
     return ExchangeBundle(
         sender=me,
         addressee=peer,

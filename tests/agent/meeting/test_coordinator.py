@@ -45,6 +45,7 @@ from protocol.grid import OCC_ABOVE, GridGeometry
 from protocol.messages import LaserScan, PeerSighting
 from protocol.params import overlaid
 from protocol.peer import (
+    MAX_WIRE_EDGES,
     Beacon,
     Chunk,
     ClusterSync,
@@ -667,3 +668,19 @@ def test_meeting_messages_round_trip_and_reject_bad_content(recordings):
         replace(bundle.scans[0], sighted=False, sighted_bearing=0.5)
     with pytest.raises(ProtocolError, match="goal"):
         replace(goal, has_goal=False)
+
+
+def test_a_bundle_carries_the_newest_edges_when_the_state_is_bigger_than_a_message(recordings):
+    """More edges than one message may carry: the bundle holds the newest MAX_WIRE_EDGES and
+    still decodes (the rest comes by anti-entropy)."""
+    scan, slam, _ = recordings["r1"][10]
+    s = meeting_init("r1", PARAMS, 0)
+    for scan_k, slam_k, seen in recordings["r1"][:11]:
+        s, _, _, _ = meeting_step(s, t=scan_k.stamp, slam=slam_k, scan=scan_k, sightings=seen, params=PARAMS)
+    edges = [
+        edge(f"r{k}", f"r{k + 1}", (float(k % 7), 1.0, 0.1), stamp=float(k))
+        for k in range(3, 3 + MAX_WIRE_EDGES + 10)
+    ]
+    s = replace(s, cluster=ClusterState(frozenset(edges), s.cluster.versions))
+    bundle = codec.decode(codec.encode(exchange_bundle(s, slam, "r2", scan.stamp, PARAMS)))
+    assert len(bundle.edges) == MAX_WIRE_EDGES and min(e.stamp for e in bundle.edges) == 13.0
