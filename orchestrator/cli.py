@@ -181,9 +181,9 @@ def main(argv=None) -> int:
 def _run(args) -> int:
     from dataclasses import replace
 
+    from orchestrator.faults import load_fleet_chaos
     from orchestrator.run import run_fleet
     from orchestrator.scoring.relations import RelationsError
-    from protocol.chaos import load_chaos
     from worldsim.carmen import CarmenError
     from worldsim.floorplan import FloorPlanError, load_world
 
@@ -210,7 +210,7 @@ def _run(args) -> int:
                 raise ParamsError(f"run.replay.log is {run.replay.log!r}: a replay is `clusterslam replay`")
             default_out = Path("runs") / f"{load_world(run.world).name}-{run.robots}r-seed{run.seed}-{stamp}"
         if run.chaos:  # checked before anything starts; every process reads it by its full path
-            load_chaos(run.chaos, run.robot_ids)
+            load_fleet_chaos(run.chaos, run.robot_ids, None if replay else load_world(run.world))
             params = replace(params, run=replace(run, chaos=str(Path(run.chaos).resolve())))
     except (FloorPlanError, FileNotFoundError, ParamsError) as e:  # one line, exit 2
         print(f"clusterslam {command}: error: {e}", file=sys.stderr)

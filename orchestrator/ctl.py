@@ -1,10 +1,16 @@
-"""``clusterslam ctl RUN_DIR ACTION ROBOT``: act on a running fleet by hand.
+"""``clusterslam ctl RUN_DIR ACTION TARGET ...``: act on a running fleet by hand.
 
 The run's orchestrator writes ``RUN_DIR/control.json`` (its run id and its hub's loopback
 endpoint) while it runs; ctl connects there and asks the orchestrator's control queryable
-(``keys.control``) to ``kill``, ``restart``, ``start`` or ``freeze --for S`` a robot's agent,
-which it takes as a chaos action at its next look at the run. Prints the orchestrator's
-answer; exit 0 when taken, 1 when refused or unanswered, 2 on bad input.
+(``keys.control``) for a chaos action (``protocol.chaos``), which it takes at its next look
+at the run::
+
+    kill | restart | start ROBOT        freeze ROBOT --for S
+    cut A:B --for S                     loss A:B P [--for S]   (P in [0, 1]; no --for: open)
+    partition A,B/C,D --for S           spawn ROBOT --at X,Y,THETA   (a new robot, world frame)
+
+Prints the orchestrator's answer; exit 0 when taken, 2 on bad input (malformed, or refused:
+a robot not of the fleet, a spawn of one that is or into a wall), 1 when unanswered.
 """
 
 from __future__ import annotations
@@ -15,11 +21,12 @@ import time
 from pathlib import Path
 
 from protocol import codec
-from protocol.chaos import CONTROL_ACTIONS, CONTROL_FILE
+from protocol.chaos import ACTIONS, CONTROL_FILE, control_action
 from protocol.keys import Keys
 from protocol.messages import Control, ControlReply
 from protocol.net import open_session
-from protocol.schema import ProtocolError, robot_id
+from protocol.params import require
+from protocol.schema import ProtocolError
 
 MATCH_WAIT_S = 5.0  # wall s to find the orchestrator's queryable
 
@@ -28,31 +35,57 @@ def add_arguments(p) -> None:
     p.add_argument(
         "run_dir", metavar="RUN_DIR", type=Path, help="the --out folder of a running `clusterslam run`"
     )
-    p.add_argument("action", choices=CONTROL_ACTIONS, help="what to do to the robot's agent")
-    p.add_argument("robot", metavar="ROBOT", help="the robot, e.g. r3")
+    p.add_argument("action", choices=ACTIONS, help="what to do")
+    p.add_argument("target", metavar="TARGET", help="a robot (r3), a pair (r1:r2) or sides (r1,r2/r3,r4)")
+    p.add_argument("value", metavar="P", nargs="?", help="a loss's fraction of packets lost, in [0, 1]")
     p.add_argument(
-        "--for", dest="for_s", type=float, default=0.0, metavar="SEC", help="sim seconds a freeze lasts"
+        "--for", dest="for_s", type=float, default=0.0, metavar="SEC", help="sim seconds the action lasts"
+    )
+    p.add_argument(
+        "--at", metavar="X,Y,THETA", help="a spawn's pose (m, m, rad; world frame); --at=-1,2,0 when X < 0"
     )
     p.add_argument(
         "--timeout", type=float, default=10.0, metavar="SEC", help="wall seconds to wait for the answer"
     )
 
 
+def _numbers(text: str | None, n: int, where: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in (text or "").split(","))
+    except ValueError:
+        values = ()
+    require(len(values) == n, f"{where}: expected {n} comma-separated numbers, got {text!r}")
+    return values
+
+
+def control_of(args) -> Control:
+    """The Control message the command line asks for; ParamsError (one line naming the
+    field) if it is malformed."""
+    require(
+        (args.value is not None) == (args.action == "loss"),
+        "P: a loss takes its fraction P" if args.action == "loss" else f"P: a {args.action} takes no P",
+    )
+    require(args.at is None or args.action == "spawn", "--at: only a spawn takes a pose")
+    loss = _numbers(args.value, 1, "P")[0] if args.action == "loss" else 0.0
+    pose = _numbers(args.at, 3, "--at") if args.action == "spawn" else (0.0, 0.0, 0.0)
+    control_action(args.action, args.target, args.for_s, loss, pose)  # checked here first
+    return Control(args.action, args.target, args.for_s, loss, pose)
+
+
+def _error(text: str) -> int:
+    print(f"clusterslam ctl: error: {text}", file=sys.stderr)
+    return 2
+
+
 def main(args) -> int:
     try:
-        robot_id(args.robot, "ROBOT")
+        request = codec.encode(control_of(args))
         info = json.loads((args.run_dir / CONTROL_FILE).read_text())
         keys, endpoint = Keys(info["run"]), str(info["endpoint"])
-        request = codec.encode(Control(args.action, args.robot, args.for_s))
     except FileNotFoundError:
-        print(
-            f"clusterslam ctl: error: {args.run_dir}: no fleet runs there (no {CONTROL_FILE})",
-            file=sys.stderr,
-        )
-        return 2
-    except (OSError, ValueError, KeyError, TypeError) as e:  # ProtocolError too
-        print(f"clusterslam ctl: error: {e}", file=sys.stderr)
-        return 2
+        return _error(f"{args.run_dir}: no fleet runs there (no {CONTROL_FILE})")
+    except (OSError, ValueError, KeyError, TypeError) as e:  # ParamsError and ProtocolError too
+        return _error(str(e))
     session = open_session(connect=[endpoint])
     try:
         querier = session.declare_querier(keys.control, timeout=args.timeout)
@@ -67,8 +100,10 @@ def main(args) -> int:
             except ProtocolError as e:
                 print(f"clusterslam ctl: error: a bad answer: {e}", file=sys.stderr)
                 return 1
-            print(f"clusterslam ctl: {'' if answer.ok else 'refused: '}{answer.text}")
-            return 0 if answer.ok else 1
+            if not answer.ok:
+                return _error(f"refused: {answer.text}")
+            print(f"clusterslam ctl: {answer.text}")
+            return 0
         print(f"clusterslam ctl: error: the fleet of {args.run_dir} did not answer", file=sys.stderr)
         return 1
     finally:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import sys
 import threading
+from dataclasses import replace
 
 import zenoh
 
@@ -23,10 +24,12 @@ from protocol.messages import (
     Control,
     ControlReply,
     Hold,
+    LinkFault,
     LinkRow,
     MapSnapshot,
     MergeReport,
     Release,
+    Spawn,
     Trajectory,
     TruthFrame,
 )
@@ -72,6 +75,11 @@ class Observer:
             s.liveliness().declare_subscriber(keys.all_alive, self._on_alive, history=True),
         ]
         self._release_pub = s.declare_publisher(keys.release)
+        self._command_pubs = {
+            LinkFault: s.declare_publisher(keys.link_faults),
+            Spawn: s.declare_publisher(keys.spawns),
+        }
+        self.commands_sent = 0  # world commands (LinkFault, Spawn), numbered from 1
         self._control = s.declare_queryable(keys.control, zenoh.handlers.FifoChannel(16))
         self._token = s.liveliness().declare_token(keys.alive("observer"))
 
@@ -131,7 +139,15 @@ class Observer:
                 self.released = max(self.released, hold.seq)
             if self.hold is not None and self.hold.seq <= self.released:
                 self.hold = None
-        self._release_pub.put(codec.encode(Release(hold.seq, hold.epoch)))
+        self._release_pub.put(codec.encode(Release(hold.seq, hold.epoch, self.commands_sent)))
+
+    def send_world_command(self, command: LinkFault | Spawn) -> LinkFault | Spawn:
+        """Send the world ``command`` with the next number (the next Release counts it, so a
+        holding world takes it before it goes on); returns it as sent."""
+        self.commands_sent += 1
+        command = replace(command, number=self.commands_sent)
+        self._command_pubs[type(command)].put(codec.encode(command))
+        return command
 
     def _on_links(self, sample):
         m = self._decode(sample, LinkRow)
@@ -167,11 +183,12 @@ class Observer:
         elif again:
             self.record("back", name, "its liveliness token is back")
 
-    def record(self, kind: str, who: str, detail: str) -> None:
-        """An event at the sim time of the latest truth frame (while recording)."""
+    def record(self, kind: str, who: str, detail: str, t_s: float | None = None) -> None:
+        """An event at sim time ``t_s``, by default the latest truth frame's (while recording)."""
         with self.lock:
             if self.recording:
-                self.events.append({"t_s": round(self.sim_s, 3), "kind": kind, "who": who, "detail": detail})
+                at_s = self.sim_s if t_s is None else t_s
+                self.events.append({"t_s": round(at_s, 3), "kind": kind, "who": who, "detail": detail})
 
     def answer_controls(self, act) -> None:
         """Answer every waiting ``clusterslam ctl`` query: ``act(Control)`` gives (ok, text);
@@ -214,6 +231,8 @@ class Observer:
     def close(self) -> None:
         self._token.undeclare()
         self._release_pub.undeclare()
+        for pub in self._command_pubs.values():
+            pub.undeclare()
         self._control.undeclare()
         for s in self._subs:
             s.undeclare()

@@ -123,9 +123,9 @@ def cluster_maps(final_maps: dict[str, MapSnapshot], observer) -> dict[str, tupl
 def odom_origin(observer, robot: str):
     """T_world_odom of ``robot``: its odometry frame, from the truth (the map frame of its
     first start, which is its odometry frame at its first scan)."""
-    with observer.lock:
-        frame = next(iter(observer.truth.values()), None)
-    if frame is None or robot not in frame.robots:
+    with observer.lock:  # a robot spawned into the running world is in the frames from then on
+        frame = next((f for _, f in sorted(observer.truth.items()) if robot in f.robots), None)
+    if frame is None:
         return None
     return frame.odom_origins[frame.robots.index(robot)]
 

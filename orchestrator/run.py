@@ -16,6 +16,7 @@ agent, or an agent with ``--on-crash stop``) or the run stalled, 130 interrupted
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import sys
@@ -29,17 +30,19 @@ import numpy as np
 
 from agent.shell.node import agent_argv
 from orchestrator import report as report_mod
+from orchestrator.faults import apply_link_fault, link_fault, load_fleet_chaos, record_heal, spawn_problem
 from orchestrator.observer import Observer
 from orchestrator.params import FleetParams, write_fleet_params
 from orchestrator.processes import Child, python_module, stop_children
 from orchestrator.replay_truth import ReplayTruth
 from protocol import codec
-from protocol.chaos import CONTROL_ACTIONS, CONTROL_FILE, ChaosAction, load_chaos
+from protocol.chaos import CONTROL_FILE, LINK_ACTIONS, control_action, unknown_robots_problem
 from protocol.keys import Keys
 from protocol.lifetime import INCARNATION_LOW_BITS, new_incarnation
-from protocol.messages import MapSnapshot
+from protocol.messages import MapSnapshot, Spawn
+from protocol.params import ParamsError
 from protocol.schema import ProtocolError
-from worldsim.floorplan import load_world
+from worldsim.floorplan import FloorPlan, load_world
 from worldsim.process import world_argv
 
 INCARNATION_STREAM = 0x1AC  # the run seed's generator stream of agent incarnations
@@ -57,6 +60,7 @@ class _Fleet:
     out: Path
     ids: list[str]
     source_name: str
+    plan: FloorPlan | None  # None: a log replay
     observer: Observer
     children: list[Child]
     scorer: report_mod.Scorer | None
@@ -64,7 +68,8 @@ class _Fleet:
     curve: report_mod.CoverageCurve
     holds: bool = False  # the lockstep world holds at snapshot intervals for the run's decisions
     starts: _AgentStarts | None = None
-    chaos: list = field(default_factory=list)  # the chaos scenario's process actions still to come
+    chaos: list = field(default_factory=list)  # the chaos scenario's actions still to come, by time
+    heals: list = field(default_factory=list)  # the link faults sent whose end is still to come
     thaws: list = field(default_factory=list)  # (sim s, robot, pid) of the frozen agents
     force_restart: set[str] = field(default_factory=set)  # killed to be started again
     restarting: dict[str, int] = field(default_factory=dict)  # robot -> its new start's pid
@@ -150,6 +155,7 @@ def _prepare(params: FleetParams, out: Path) -> _Fleet:
         out=out,
         ids=ids,
         source_name=plan.name if plan else Path(run.replay.log).name,
+        plan=plan,
         observer=observer,
         children=children,
         scorer=report_mod.Scorer(plan, params.score.truth_resolution_m) if plan else None,
@@ -157,7 +163,7 @@ def _prepare(params: FleetParams, out: Path) -> _Fleet:
         curve=report_mod.CoverageCurve(ids, run.map_every_s),
         holds=holds,
         starts=starts,
-        chaos=list(load_chaos(run.chaos, ids).process_actions()) if run.chaos else [],
+        chaos=list(load_fleet_chaos(run.chaos, ids, plan).by_time()) if run.chaos else [],
     )
 
 
@@ -326,26 +332,42 @@ def _follow_agents(fleet: _Fleet, progress) -> str | None:
 
 def _queue_control(fleet: _Fleet, control) -> tuple[bool, str]:
     """A ``clusterslam ctl`` action, due at once: it is taken with the chaos scenario's (in
-    lockstep at the world's next hold)."""
+    lockstep at the world's next hold). Refused (one line naming the field) if malformed, if
+    it names a robot not of the fleet, or spawns one that is or cannot stand there."""
     try:
-        action = ChaosAction(0.0, control.action, control.robot, control.for_s)
-    except ValueError as e:
+        action = control_action(control.action, control.target, control.for_s, control.loss, control.pose)
+    except ParamsError as e:
         return False, str(e)
-    if action.do not in CONTROL_ACTIONS:
-        return False, f"{action.do}: ctl takes {', '.join(CONTROL_ACTIONS)}"
-    if action.robot not in fleet.ids:
-        return False, f"{action.robot}: not a robot of this run ({', '.join(fleet.ids)})"
+    spawning = [a.robot for a in fleet.chaos if a.do == "spawn"]
+    problem = unknown_robots_problem(action, fleet.ids + spawning if action.do == "spawn" else fleet.ids)
+    if problem is None and action.do == "spawn":
+        problem = spawn_problem(action, fleet.plan)
+    if problem is not None:
+        return False, f"{action.do}: {problem}"
     fleet.chaos.insert(0, action)
-    return True, f"{action.do} {action.robot}: taken at the next look at the run"
+    target = action.sides or ":".join(action.named_robots())
+    return True, f"{action.do} {target}: taken at the next look at the run"
 
 
 def _apply_chaos(fleet: _Fleet, at_s: float) -> None:
-    """The chaos scenario's actions due by sim time ``at_s`` (and the thaws): a kill or a
-    restart is SIGKILL (``_follow_agents`` then reports it), a freeze SIGSTOP until its thaw
-    (SIGCONT). Each is an event."""
+    """The heals due by sim time ``at_s``, the chaos scenario's actions and the thaws: a
+    link fault goes to ``apply_link_fault``, a spawn adds a robot and starts its agent, a
+    kill or a restart is SIGKILL (``_follow_agents`` then reports it), a freeze SIGSTOP until
+    its thaw (SIGCONT). Each is an event."""
     observer = fleet.observer
+    for fault in [f for f in fleet.heals if f.until_s <= at_s]:
+        fleet.heals.remove(fault)
+        record_heal(observer, fault)
     while fleet.chaos and fleet.chaos[0].at_s <= at_s:
         action = fleet.chaos.pop(0)
+        if action.do in LINK_ACTIONS:
+            sent = apply_link_fault(observer, link_fault(action, at_s))
+            if math.isfinite(sent.until_s):
+                fleet.heals.append(sent)
+            continue
+        if action.do == "spawn":
+            _spawn(fleet, action.robot, action.pose)
+            continue
         child = fleet.children[fleet.ids.index(action.robot) + 1]
         if action.do == "start" and action.robot in fleet.dead:
             fleet.dead.discard(action.robot)
@@ -366,6 +388,21 @@ def _apply_chaos(fleet: _Fleet, at_s: float) -> None:
         observer.record("killed", action.robot, f"{action.do}: SIGKILL (pid {child.pid})")
     for thaw in [t for t in fleet.thaws if t[0] <= at_s]:
         _thaw(fleet, thaw)
+
+
+def _spawn(fleet: _Fleet, rid: str, pose) -> None:
+    """Robot ``rid`` joins the running world at ``pose`` and its agent starts (its first
+    incarnation); like a restart it is not live until its first status comes in."""
+    fleet.observer.send_world_command(Spawn(0, rid, tuple(float(v) for v in pose)))
+    fleet.ids.append(rid)
+    fleet.curve.robots.append(rid)
+    child = fleet.starts.next(rid)
+    child.start()
+    fleet.children.append(child)
+    fleet.restarting[rid] = child.pid
+    where = ", ".join(f"{v:g}" for v in pose)
+    incarnation = fleet.starts.incarnation[rid]
+    fleet.observer.record("spawned", rid, f"at ({where}), pid {child.pid}, incarnation {incarnation:x}")
 
 
 def _thaw(fleet: _Fleet, thaw) -> None:

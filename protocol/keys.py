@@ -107,6 +107,15 @@ class Keys:
     def release(self):
         return f"{self.prefix}/control/release"
 
+    # orchestrator -> world: link faults and late robots, taken from the next tick on
+    @property
+    def link_faults(self):
+        return f"{self.prefix}/control/link-fault"
+
+    @property
+    def spawns(self):
+        return f"{self.prefix}/control/spawn"
+
     # clusterslam ctl -> orchestrator (a queryable)
     @property
     def control(self):

@@ -277,20 +277,59 @@ class Hold:
 @dataclass(frozen=True)
 class Release:
     """Orchestrator -> world: go on past tick ``seq`` of world ``epoch`` (the run goes on;
-    to end it the orchestrator stops the world instead)."""
+    to end it the orchestrator stops the world instead) once it has the first ``commands``
+    world commands (``LinkFault``, ``Spawn``), so a command sent at a hold is taken at the
+    same tick in every run of a seed."""
 
     seq: int = spec(Int())
     epoch: int = spec(Int())
+    commands: int = spec(Int(), default=0)
+
+
+@dataclass(frozen=True)
+class LinkFault:
+    """Orchestrator -> world: from sim time ``from_s`` until ``until_s`` (inf: to the end, or
+    until a later fault on the pair) every radio link between a robot of ``side_a`` and one
+    of ``side_b``, both ways, loses a fraction ``loss`` of its packets on top of the model
+    (1: cut); on a pair the active fault numbered highest wins. ``kind`` (cut, loss,
+    partition) is what the fault was asked as. ``number`` counts the orchestrator's world
+    commands from 1 (``Release.commands``); 0 is a cut of the world's own params."""
+
+    number: int = spec(Int())
+    kind: str = spec(Str(max_len=16))
+    side_a: tuple = spec(StrList(RobotId(), MAX_ROBOTS))
+    side_b: tuple = spec(StrList(RobotId(), MAX_ROBOTS))
+    loss: float = spec(Float(lo=0.0, hi=1.0))
+    from_s: float = spec(Float(lo=0.0))
+    until_s: float = spec(Float(lo=0.0, finite=False))
+
+    def pairs(self) -> tuple[tuple[str, str], ...]:
+        """Every pair across the sides (a robot on both sides is no pair with itself)."""
+        return tuple((a, b) for a in self.side_a for b in self.side_b if a != b)
+
+
+@dataclass(frozen=True)
+class Spawn:
+    """Orchestrator -> world: add robot ``robot`` at ``pose`` (x m, y m, theta rad, world
+    frame) from the next tick on; its odometry starts there. ``number`` as ``LinkFault``'s."""
+
+    number: int = spec(Int(lo=1))
+    robot: str = spec(RobotId())
+    pose: tuple = spec(Vec(3))
 
 
 @dataclass(frozen=True)
 class Control:
     """``clusterslam ctl`` -> orchestrator (a query on ``keys.control``): act on a running
-    fleet now, as a chaos action would (``protocol.chaos``: kill, restart, start, freeze)."""
+    fleet now, as a chaos action would (``protocol.chaos.control_action``): ``target`` is a
+    robot, a pair ``A:B`` (cut, loss) or sides ``A,B/C,D`` (partition); ``loss`` a loss's
+    fraction, ``pose`` a spawn's (x m, y m, theta rad)."""
 
     action: str = spec(Str(max_len=16))
-    robot: str = spec(RobotId())
+    target: str = spec(Str(max_len=1024))
     for_s: float = spec(Float(lo=0.0, hi=1e6), default=0.0)
+    loss: float = spec(Float(lo=0.0, hi=1.0), default=0.0)
+    pose: tuple = spec(Vec(3), default=(0.0, 0.0, 0.0))
 
 
 @dataclass(frozen=True)
@@ -325,6 +364,8 @@ MESSAGE_TYPES: dict[str, type] = {
         TruthFrame,
         Hold,
         Release,
+        LinkFault,
+        Spawn,
         Control,
         ControlReply,
         Stop,

@@ -20,6 +20,7 @@ file and the field, e.g. ``area9.json: walls[3]: expected 4 numbers``).
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -252,6 +253,30 @@ def robot_reachable_mask(plan: FloorPlan, resolution: float = START_RASTER_RESOL
     rows, cols = raster.geometry.cell_of(np.array([s[:2] for s in plan.starts]))
     ids = np.unique(labels[rows, cols])
     return raster, clearance, np.isin(labels, ids[ids > 0])
+
+
+@functools.lru_cache(maxsize=4)
+def _reachable(plan: FloorPlan):
+    return robot_reachable_mask(plan)
+
+
+def standing_problem(plan: FloorPlan, pose) -> str | None:
+    """What keeps a robot from standing at ``pose`` (x m, y m, theta rad): not three finite
+    numbers, within ``ROBOT_PASSAGE_CLEARANCE`` of a wall, or outside the space robots reach
+    from the plan's starts; None if it can stand there."""
+    values = np.asarray(pose, float).ravel()
+    if values.shape != (3,) or not np.all(np.isfinite(values)):
+        return f"a pose is three finite numbers X,Y,THETA, got {list(pose)}"
+    xy = values[:2]
+    where = f"({xy[0]:g}, {xy[1]:g})"
+    wall_m = float(distance_to_walls(xy[None], plan.walls)[0])
+    if wall_m < ROBOT_PASSAGE_CLEARANCE:
+        return f"{where} is in a wall ({wall_m:.2f} m from one; a robot needs {ROBOT_PASSAGE_CLEARANCE:g} m)"
+    raster, _, reachable = _reachable(plan)
+    row, col = raster.geometry.cell_of(xy)
+    if not (raster.geometry.inside(row, col) and reachable[row, col]):
+        return f"{where} is outside {plan.name} (not reachable from its starts)"
+    return None
 
 
 def starts_for(plan: FloorPlan, n: int, rng: np.random.Generator) -> list[tuple]:

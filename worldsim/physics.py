@@ -48,29 +48,34 @@ class Physics:
             seg.friction = params.friction
             seg.filter = wall_filter
             self.space.add(seg)
-        poses = np.asarray(poses, float).reshape(-1, 3)
-        self._commands = np.zeros((len(poses), 2))
+        self._commands = np.zeros((0, 2))
         self.bodies: list[pymunk.Body] = []
-        moment = pymunk.moment_for_circle(params.robot_mass_kg, 0.0, params.robot_radius_m)
-        for i, (x, y, theta) in enumerate(poses):
-            body = pymunk.Body(params.robot_mass_kg, moment)
-            body.position = (float(x), float(y))
-            body.angle = float(theta)
-            body.velocity_func = self._drive(i)
-            shape = pymunk.Circle(body, params.robot_radius_m)
-            shape.friction = params.friction
-            shape.filter = pymunk.ShapeFilter(group=i + 1, categories=ROBOT_CATEGORY)
-            self.space.add(body, shape)
-            self.bodies.append(body)
+        for pose in np.asarray(poses, float).reshape(-1, 3):
+            self.add_robot(pose)
+
+    def add_robot(self, pose) -> None:
+        """One more robot at ``pose`` (x m, y m, theta rad), standing still; it is the last."""
+        p, i = self.params, len(self.bodies)
+        x, y, theta = (float(v) for v in pose)
+        self._commands = np.vstack([self._commands, np.zeros((1, 2))])
+        body = pymunk.Body(p.robot_mass_kg, pymunk.moment_for_circle(p.robot_mass_kg, 0.0, p.robot_radius_m))
+        body.position = (x, y)
+        body.angle = theta
+        body.velocity_func = self._drive(i)
+        shape = pymunk.Circle(body, p.robot_radius_m)
+        shape.friction = p.friction
+        shape.filter = pymunk.ShapeFilter(group=i + 1, categories=ROBOT_CATEGORY)
+        self.space.add(body, shape)
+        self.bodies.append(body)
 
     def _drive(self, i: int):
-        p, commands = self.params, self._commands
+        p = self.params
 
         def velocity_func(body, gravity, damping, dt):
             c, s = math.cos(body.angle), math.sin(body.angle)
             vx, vy = body.velocity
             v_now, w_now = vx * c + vy * s, body.angular_velocity
-            v_cmd, w_cmd = commands[i]
+            v_cmd, w_cmd = self._commands[i]
             dv, dw = p.max_accel_mps2 * dt, p.max_turn_accel_radps2 * dt
             v = v_now + min(max(v_cmd - v_now, -dv), dv)
             w = w_now + min(max(w_cmd - w_now, -dw), dw)

@@ -36,11 +36,10 @@ import numpy as np
 import zenoh
 
 from protocol import codec
-from protocol.chaos import load_chaos
 from protocol.flags import Flag, add_flags, add_params_argument, with_flags
 from protocol.keys import Keys
 from protocol.lifetime import Lifeline, ParentWatch, fresh_id
-from protocol.messages import Hold, Release, Stop, VelocityCommand
+from protocol.messages import Hold, LinkFault, Release, Spawn, Stop, VelocityCommand
 from protocol.net import DEFAULT_LISTEN, add_endpoint_arguments, liveliness_change, locators, open_session
 from protocol.params import load_sections
 from protocol.run import PACING_FLAGS, RUN_FLAGS, RunParams
@@ -174,10 +173,13 @@ class Inputs:
         self.alive: set[str] = set()
         self.lockstep = LockstepSet()  # the loop's: agents it goes on without
         self.released = -1  # the highest tick the observer has released (--hold-at-snapshots)
+        self.commands_due = 0  # the world commands the observer had sent before that release
+        self.world_commands: dict[int, LinkFault | Spawn] = {}  # by number, not yet taken
+        self.commands_received: set[int] = set()
         self.bad_messages = 0
         self.stale_commands = 0
 
-    def _bad(self, what: str) -> None:
+    def bad(self, what: str) -> None:
         with self.lock:
             self.bad_messages += 1
             n = self.bad_messages
@@ -189,10 +191,10 @@ class Inputs:
         try:
             msg = codec.decode(sample.payload.to_bytes(), VelocityCommand)
         except Exception as e:  # a peer's garbage must never kill the callback thread
-            self._bad(f"{key}: {e}")
+            self.bad(f"{key}: {e}")
             return
         if msg.robot not in self.robot_ids or Keys.robot_of(key) != msg.robot:
-            self._bad(f"{key}: command for robot {msg.robot!r}")
+            self.bad(f"{key}: command for robot {msg.robot!r}")
             return
         if msg.epoch != self.epoch:  # an answer to the world before this one
             with self.lock:
@@ -208,18 +210,52 @@ class Inputs:
         try:
             msg = codec.decode(sample.payload.to_bytes(), Release)
         except Exception as e:  # as above
-            self._bad(f"release: {e}")
+            self.bad(f"release: {e}")
             return
         if msg.epoch == self.epoch:
             with self.lock:
                 self.released = max(self.released, msg.seq)
+                self.commands_due = max(self.commands_due, msg.commands)
             self.wake.set()
+
+    def on_world_command(self, cls):
+        """The callback of a world command's key (``LinkFault`` or ``Spawn``): kept by its
+        number (a repeat is dropped) until the loop takes it."""
+
+        def callback(sample) -> None:
+            try:
+                msg = codec.decode(sample.payload.to_bytes(), cls)
+            except Exception as e:  # as above
+                self.bad(f"{cls.__name__}: {e}")
+                return
+            with self.lock:
+                if msg.number not in self.commands_received:
+                    self.commands_received.add(msg.number)
+                    self.world_commands[msg.number] = msg
+            self.wake.set()
+
+        return callback
+
+    def released_past(self, seq: int) -> bool:
+        """Whether the observer has released tick ``seq`` and every world command it had sent
+        before is here."""
+        with self.lock:
+            return self.released >= seq and all(
+                n in self.commands_received for n in range(1, self.commands_due + 1)
+            )
+
+    def take_world_commands(self) -> list:
+        """The world commands received and not yet taken, by number."""
+        with self.lock:
+            out = [self.world_commands[n] for n in sorted(self.world_commands)]
+            self.world_commands.clear()
+        return out
 
     def on_stop(self, sample) -> None:
         try:
             msg = codec.decode(sample.payload.to_bytes(), Stop)
         except Exception as e:  # as above
-            self._bad(f"stop: {e}")
+            self.bad(f"stop: {e}")
             return
         self.request_stop(f"Stop message: {msg.reason}")
 
@@ -268,15 +304,19 @@ class Outlets:
     """The world's publishers; ``publish`` sends one tick's encoded messages."""
 
     def __init__(self, session, keys: Keys, robot_ids, epoch: int):
+        self.session, self.keys = session, keys
         self.epoch = epoch  # stamped on every message: this world process's id
         self.pubs = {}
         for rid in robot_ids:
-            for kind in ("scan", "odom", "peers", "links"):
-                self.pubs[(kind, rid)] = session.declare_publisher(getattr(keys, kind)(rid))
+            self.add_robot(rid)
         self.pubs[("truth", None)] = session.declare_publisher(
             keys.truth, congestion_control=zenoh.CongestionControl.BLOCK
         )
         self.pubs[("hold", None)] = session.declare_publisher(keys.hold)
+
+    def add_robot(self, rid: str) -> None:
+        for kind in ("scan", "odom", "peers", "links"):
+            self.pubs[(kind, rid)] = self.session.declare_publisher(getattr(self.keys, kind)(rid))
 
     def encode(self, out, excused=()) -> list[tuple[tuple, bytes]]:
         """One tick's messages, stamped with the epoch; the truth frame also names the agents
@@ -359,9 +399,8 @@ def _hold(inputs: Inputs, outlets: Outlets, seq: int, stamp: float, timing: Proc
     while not inputs.stop.is_set():
         inputs.wake.clear()
         inputs.check_lifelines()
-        with inputs.lock:
-            if inputs.released >= seq:
-                return True
+        if inputs.released_past(seq):
+            return True
         now = time.monotonic()
         if now - last_publish >= timing.republish_period_s:
             outlets.pubs[("hold", None)].put(payload)
@@ -391,6 +430,24 @@ def in_flight(commands: list[VelocityCommand], tick: int, robot_ids) -> dict[str
     return out
 
 
+def _take_world_commands(world, inputs: Inputs, outlets: Outlets) -> None:
+    """The orchestrator's link faults and spawns received since the last tick, from this one
+    on; a spawn the world cannot take is logged and counted as a bad message."""
+    for command in inputs.take_world_commands():
+        if isinstance(command, LinkFault):
+            world.link_faults.append(command)
+            continue
+        try:
+            world.add_robot(command.robot, command.pose)
+        except ValueError as e:
+            inputs.bad(f"spawn: {e}")
+            continue
+        outlets.add_robot(command.robot)
+        with inputs.lock:
+            inputs.robot_ids.add(command.robot)
+        _log(f"tick {world.seq}: {command.robot} joins at {tuple(round(v, 3) for v in command.pose)}")
+
+
 def _tick_loop(
     world: World, inputs: Inputs, outlets: Outlets, run: RunParams, timing: ProcessParams, holds: bool
 ) -> tuple[int, float]:
@@ -402,6 +459,7 @@ def _tick_loop(
     last: tuple[int, float] = (0, 0.0)
     while not inputs.stop.is_set():
         inputs.check_lifelines()
+        _take_world_commands(world, inputs, outlets)
         with inputs.lock:
             sent = list(inputs.sent.values())
         before = world.sim_time
@@ -454,8 +512,6 @@ def run(args) -> int:
         sections = with_flags(sections, args, (*RUN_FLAGS_OF_WORLD, *PACING_FLAGS, *WORLD_FLAGS.values()))
         run_params, params = sections["run"], sections["world"]
         robot_ids = run_params.robot_ids
-        if run_params.chaos:  # its radio cuts are the world's
-            params = replace(params, cuts=params.cuts + load_chaos(run_params.chaos, robot_ids).cuts())
         source = run_params.replay
         rng = np.random.default_rng(run_params.seed)
         if source.log:
@@ -497,6 +553,8 @@ def run(args) -> int:
             session.declare_subscriber(keys.all_cmds, inputs.on_cmd),
             session.declare_subscriber(keys.stop, inputs.on_stop),
             session.declare_subscriber(keys.release, inputs.on_release),
+            session.declare_subscriber(keys.link_faults, inputs.on_world_command(LinkFault)),
+            session.declare_subscriber(keys.spawns, inputs.on_world_command(Spawn)),
             session.liveliness().declare_subscriber(keys.all_alive, inputs.on_alive, history=True),
         ]
         declared.append(session.liveliness().declare_token(keys.alive("world")))

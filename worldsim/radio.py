@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from protocol.messages import LinkFault
 from protocol.params import Params, fraction, positive
 
 _CHUNK_ELEMENTS = 1 << 20  # bound on (pairs x walls) temporaries in walls_crossed
@@ -89,30 +90,53 @@ def link_loss(distance: np.ndarray, walls: np.ndarray, params: LinkParams) -> np
     return np.clip(1.0 - passing, 0.0, 1.0)
 
 
+def cut_faults(cuts) -> list[LinkFault]:
+    """``world.cuts`` (robot a, robot b, from s, until s) as link faults numbered 0 (any
+    fault the orchestrator sends wins over them)."""
+    return [LinkFault(0, "cut", (a, b), (b, a), 1.0, t0, t1) for a, b, t0, t1 in cuts]
+
+
+def fault_loss(faults, robot_ids, stamp_s: float) -> np.ndarray | None:
+    """The chaos loss of every pair at sim time ``stamp_s`` from ``faults`` (``LinkFault``s
+    active on ``[from_s, until_s)``; on a pair the one numbered highest wins, both ways):
+    float [n, n] over ``robot_ids``, NaN where no fault is active, or None when none is.
+    Robots a fault names that are not in ``robot_ids`` are left out."""
+    active = sorted((f for f in faults if f.from_s <= stamp_s < f.until_s), key=lambda f: f.number)
+    if not active:
+        return None
+    index = {rid: i for i, rid in enumerate(robot_ids)}
+    extra = np.full((len(robot_ids),) * 2, np.nan)
+    for fault in active:
+        for a, b in fault.pairs():
+            if a in index and b in index:
+                extra[index[a], index[b]] = extra[index[b], index[a]] = fault.loss
+    return extra
+
+
 def link_table(
-    positions: np.ndarray, walls: np.ndarray, params: LinkParams, forced_loss: np.ndarray | None = None
+    positions: np.ndarray, walls: np.ndarray, params: LinkParams, extra_loss: np.ndarray | None = None
 ):
     """The radio between every pair of robots.
 
     ``positions`` float [n, 2] (m), ``walls`` float [m, 4]. ``loss[i, j]`` is the probability
     that robot i misses a packet sent by robot j (row i is robot i's ``LinkRow``); the model
-    is symmetric. ``forced_loss`` optional float [n, n] chaos override: finite entries
-    replace the modelled loss of that ordered pair, NaN keeps the model. Returns ``(distance
-    [n, n] m, walls_crossed [n, n] int64, loss [n, n])``; the diagonal is distance 0, 0 walls,
-    loss 0.
+    is symmetric. ``extra_loss`` optional float [n, n] chaos loss (``fault_loss``): a finite
+    entry is lost on top of the model, independently (``pass = (1 - loss) * (1 - extra)``,
+    so 1 cuts the pair), NaN keeps the model. Returns ``(distance [n, n] m, walls_crossed
+    [n, n] int64, loss [n, n])``; the diagonal is distance 0, 0 walls, loss 0.
     """
     positions = np.asarray(positions, float).reshape(-1, 2)
     n = len(positions)
     distance = np.linalg.norm(positions[:, None, :] - positions[None, :, :], axis=-1)
     crossed = pairwise_walls_crossed(positions, walls)
     loss = link_loss(distance, crossed, params)
-    if forced_loss is not None:
-        forced = np.asarray(forced_loss, float)
-        if forced.shape != (n, n):
-            raise ValueError(f"forced_loss has shape {forced.shape}, expected {(n, n)}")
-        override = np.isfinite(forced)
-        if np.any((forced[override] < 0.0) | (forced[override] > 1.0)):
-            raise ValueError("forced_loss entries must be probabilities in [0, 1] or NaN")
-        loss = np.where(override, forced, loss)
+    if extra_loss is not None:
+        extra = np.asarray(extra_loss, float)
+        if extra.shape != (n, n):
+            raise ValueError(f"extra_loss has shape {extra.shape}, expected {(n, n)}")
+        faulty = np.isfinite(extra)
+        if np.any((extra[faulty] < 0.0) | (extra[faulty] > 1.0)):
+            raise ValueError("extra_loss entries must be probabilities in [0, 1] or NaN")
+        loss = np.where(faulty, 1.0 - (1.0 - loss) * (1.0 - np.where(faulty, extra, 0.0)), loss)
     np.fill_diagonal(loss, 0.0)
     return distance, crossed, loss

@@ -40,9 +40,9 @@ from worldsim.carmen import (
     split_log,
 )
 from worldsim.params import WorldParams
-from worldsim.radio import link_table
+from worldsim.radio import cut_faults, fault_loss, link_table
 from worldsim.sensors import detections
-from worldsim.world import TickOutput, forced_loss, link_rows
+from worldsim.world import TickOutput, link_rows
 
 
 @dataclass(frozen=True)
@@ -112,6 +112,10 @@ class LogReplay:
         self._angles = log.beam_angles()
         self.seq = 0
         self.sim_time = 0.0
+        self.link_faults = cut_faults(params.cuts)  # the chaos of the radio (``fault_loss``)
+
+    def add_robot(self, rid: str, pose) -> None:
+        raise ValueError("a log replay plays the log's robots only: no spawn")
 
     def step(self, commands: dict, in_flight: dict | None = None) -> TickOutput:
         """Play the next scan of every robot (``commands`` are ignored: the log drives)."""
@@ -150,7 +154,7 @@ class LogReplay:
             ids,
             seq,
             stamp,
-            link_table(true[:, :2], np.zeros((0, 4)), p.link, forced_loss(p.cuts, ids, stamp)),
+            link_table(true[:, :2], np.zeros((0, 4)), p.link, fault_loss(self.link_faults, ids, stamp)),
             in_flight or {},
         )
         truth = TruthFrame(

@@ -26,10 +26,10 @@ from protocol.messages import (
     PeerSighting,
     TruthFrame,
 )
-from worldsim.floorplan import FloorPlan, starts_for
+from worldsim.floorplan import FloorPlan, standing_problem, starts_for
 from worldsim.params import WorldParams
 from worldsim.physics import Physics
-from worldsim.radio import link_table
+from worldsim.radio import cut_faults, fault_loss, link_table
 from worldsim.sensors import detect_peers, laser_ranges, odometry_step
 
 
@@ -45,20 +45,6 @@ class TickOutput:
     links: dict
     truth: TruthFrame
     last: bool = False  # a log replay's last tick: the source stops after publishing it
-
-
-def forced_loss(cuts, robot_ids, stamp: float) -> np.ndarray | None:
-    """Loss 1 both ways for every pair whose cut (a, b, from s, until s) is active at ``stamp``
-    (float [n, n], NaN elsewhere), or None when no cut is."""
-    active = [(a, b) for a, b, t0, t1 in cuts if t0 <= stamp < t1]
-    if not active:
-        return None
-    index = {rid: i for i, rid in enumerate(robot_ids)}
-    forced = np.full((len(robot_ids),) * 2, np.nan)
-    for a, b in active:
-        if a in index and b in index:
-            forced[index[a], index[b]] = forced[index[b], index[a]] = 1.0
-    return forced
 
 
 def link_rows(ids, seq: int, stamp: float, table, in_flight: dict) -> dict:
@@ -101,6 +87,24 @@ class World:
         self._odom_origins = self._true.copy()  # T_world_odom of each robot: its pose at tick 0
         self._odom = np.zeros((len(self.robot_ids), 3))
         self._walls = np.asarray(plan.walls, float)
+        self.link_faults = cut_faults(params.cuts)  # the chaos of the radio (``fault_loss``)
+
+    def add_robot(self, rid: str, pose) -> None:
+        """A robot ``rid`` joins at ``pose`` (x m, y m, theta rad, world frame) from the next
+        tick on, standing still; its odometry frame is that pose. ValueError if ``rid`` is
+        taken or ``pose`` is no place to stand (``standing_problem``)."""
+        if rid in self._index:
+            raise ValueError(f"robot {rid!r} is in the world already")
+        problem = standing_problem(self.plan, pose)
+        if problem is not None:
+            raise ValueError(f"robot {rid!r}: {problem}")
+        pose = np.asarray(pose, float).reshape(1, 3)
+        self.physics.add_robot(pose[0])
+        self._index[rid] = len(self.robot_ids)
+        self.robot_ids += (rid,)
+        self._true = self.physics.poses()
+        self._odom_origins = np.vstack([self._odom_origins, self._true[-1:]])
+        self._odom = np.vstack([self._odom, np.zeros((1, 3))])
 
     def true_poses(self) -> np.ndarray:
         """Current true poses float [n, 3], world frame (for tests and evaluation)."""
@@ -153,7 +157,7 @@ class World:
             ids,
             seq,
             stamp,
-            link_table(xy, self._walls, p.link, forced_loss(self.params.cuts, self.robot_ids, stamp)),
+            link_table(xy, self._walls, p.link, fault_loss(self.link_faults, ids, stamp)),
             in_flight,
         )
         truth = TruthFrame(

@@ -130,12 +130,15 @@ def test_with_on_crash_restart_a_killed_agent_comes_back_as_a_new_incarnation(tm
 
 
 def test_a_chaos_scenario_in_lockstep_gives_the_same_run_twice(tmp_path):
-    """A kill at 10 s and a cut: the orchestrator takes the kill at the world's hold after
-    10 s, so both runs lose r2 at the same tick and r1's trajectory is the same bytes."""
+    """A kill at 10 s and link faults (a loss from the start, a cut, a partition): the
+    orchestrator takes each at the world's hold after its time, so both runs lose r2 at the
+    same tick, the link faults hold the same ticks and r1's trajectory is the same bytes."""
     scenario = tmp_path / "chaos.toml"
     scenario.write_text(
         '[[action]]\nat_s = 10.0\ndo = "kill"\nrobot = "r2"\n\n'
-        '[[action]]\nat_s = 2.0\ndo = "cut"\nrobot = "r1"\npeer = "r2"\nfor_s = 5.0\n'
+        '[[action]]\nat_s = 2.0\ndo = "cut"\nrobot = "r1"\npeer = "r2"\nfor_s = 3.0\n\n'
+        '[[action]]\nat_s = 0.0\ndo = "loss"\nrobot = "r1"\npeer = "r2"\nloss = 0.2\n\n'
+        '[[action]]\nat_s = 6.0\ndo = "partition"\nsides = "r1/r2"\nfor_s = 2.0\n'
     )
     runs = []
     for k in range(2):
@@ -150,6 +153,25 @@ def test_a_chaos_scenario_in_lockstep_gives_the_same_run_twice(tmp_path):
         assert rep["params"]["run"]["chaos"] == str(scenario.resolve())
     killed = [[e["t_s"] for e in rep["events"] if e["kind"] == "killed"] for rep in runs]
     assert killed[0] == killed[1] and 10.0 <= killed[0][0] < 12.0  # the hold after 10 s
+    faults = [
+        [
+            (e["kind"], e["who"], e["t_s"])
+            for e in rep["events"]
+            if e["kind"] in ("loss", "cut", "partition", "healed")
+        ]
+        for rep in runs
+    ]
+    assert faults[0] == faults[1], faults
+    kinds = [(kind, who) for kind, who, _ in faults[0]]
+    assert kinds == [
+        ("loss", "r1/r2"),
+        ("cut", "r1/r2"),
+        ("healed", "r1/r2"),
+        ("partition", "r1/r2"),
+        ("healed", "r1/r2"),
+    ]
+    cut_at, cut_healed = faults[0][1][2], faults[0][2][2]
+    assert 2.0 <= cut_at < 4.0 and cut_healed == pytest.approx(cut_at + 3.0)
     a, b = ((tmp_path / f"run{k}" / "trajectories" / "r1.tum").read_bytes() for k in range(2))
     assert a == b and len(a.splitlines()) >= 290
     bad = tmp_path / "bad.toml"
@@ -172,7 +194,10 @@ def test_ctl_kills_a_robot_of_a_running_fleet_and_refuses_a_stranger(tmp_path, p
         return subprocess.run(cmd, capture_output=True, text=True, timeout=60)
 
     refused = ctl("kill", "r9")
-    assert refused.returncode == 1 and "r9: not a robot of this run" in refused.stdout, refused
+    assert (
+        refused.returncode == 2 and "refused: kill: robot: 'r9' is not a robot of this run" in refused.stderr
+    )
+    assert len(refused.stderr.strip().splitlines()) == 1, refused
     taken = ctl("kill", "r2")
     assert taken.returncode == 0 and "kill r2" in taken.stdout, taken
     _, stderr = p.communicate(timeout=240)

@@ -5,7 +5,16 @@ import math
 import numpy as np
 import pytest
 
-from worldsim.radio import LinkParams, link_loss, link_table, pairwise_walls_crossed, walls_crossed
+from protocol.messages import LinkFault
+from worldsim.radio import (
+    LinkParams,
+    cut_faults,
+    fault_loss,
+    link_loss,
+    link_table,
+    pairwise_walls_crossed,
+    walls_crossed,
+)
 
 # A vertical wall at x = 5 from y = 0 to 10, and a second one at x = 7.
 ONE_WALL = np.array([[5.0, 0.0, 5.0, 10.0]])
@@ -81,18 +90,61 @@ def test_fade_is_linear_between_fade_start_and_range():
     assert loss == pytest.approx([0.0, 0.0, 0.5, 0.75, 1.0, 1.0])
 
 
-def test_forced_loss_overrides_only_the_given_ordered_pairs():
+def test_extra_loss_adds_to_the_model_on_the_given_ordered_pairs_only():
     pos = np.array([[0.0, 20.0], [3.0, 20.0], [6.0, 20.0]])
-    forced = np.full((3, 3), np.nan)
-    forced[0, 1] = 1.0  # robot 0 cannot hear robot 1; robot 1 still hears robot 0
+    extra = np.full((3, 3), np.nan)
+    extra[0, 1] = 1.0  # robot 0 cannot hear robot 1; robot 1 still hears robot 0
+    extra[0, 2] = 0.5
     _, _, base = link_table(pos, ONE_WALL, LinkParams())
-    _, _, loss = link_table(pos, ONE_WALL, LinkParams(), forced_loss=forced)
+    _, _, loss = link_table(pos, ONE_WALL, LinkParams(), extra_loss=extra)
     assert loss[0, 1] == 1.0 and loss[1, 0] == base[1, 0]
-    assert loss[0, 2] == base[0, 2] and loss[2, 1] == base[2, 1]
+    assert loss[0, 2] == pytest.approx(1.0 - (1.0 - base[0, 2]) * 0.5)  # independent of the model's
+    assert loss[2, 1] == base[2, 1]
     with pytest.raises(ValueError, match="shape"):
-        link_table(pos, ONE_WALL, LinkParams(), forced_loss=np.zeros((2, 2)))
+        link_table(pos, ONE_WALL, LinkParams(), extra_loss=np.zeros((2, 2)))
     with pytest.raises(ValueError, match="probabilities"):
-        link_table(pos, ONE_WALL, LinkParams(), forced_loss=np.full((3, 3), 2.0))
+        link_table(pos, ONE_WALL, LinkParams(), extra_loss=np.full((3, 3), 2.0))
+
+
+IDS = ("r1", "r2", "r3", "r4")
+
+
+def _pairs_at(faults, t_s):
+    """{(a, b): loss} of the pairs a fault holds at ``t_s``, from ``fault_loss``."""
+    extra = fault_loss(faults, IDS, t_s)
+    if extra is None:
+        return {}
+    return {
+        (IDS[i], IDS[j]): float(extra[i, j]) for i in range(4) for j in range(4) if np.isfinite(extra[i, j])
+    }
+
+
+def test_a_partition_cuts_every_pair_across_its_sides_both_ways_and_heals_at_its_end():
+    partition = LinkFault(1, "partition", ("r1", "r2"), ("r3", "r4"), 1.0, 20.0, 80.0)
+    assert _pairs_at([partition], 19.9) == {}
+    across = {(a, b) for a in ("r1", "r2") for b in ("r3", "r4")}
+    held = _pairs_at([partition], 20.0)
+    assert set(held) == across | {(b, a) for a, b in across} and set(held.values()) == {1.0}
+    assert _pairs_at([partition], 79.9) == held and _pairs_at([partition], 80.0) == {}
+
+
+def test_on_a_pair_the_latest_active_fault_wins_and_the_earlier_one_returns_after_it():
+    lossy = LinkFault(1, "loss", ("r1",), ("r2",), 0.3, 0.0, math.inf)
+    cut = LinkFault(2, "cut", ("r2",), ("r1",), 1.0, 10.0, 20.0)
+    healed = LinkFault(3, "loss", ("r1",), ("r2",), 0.0, 30.0, math.inf)
+    faults = [cut, healed, lossy]  # the order they arrive in does not matter: their numbers do
+    assert _pairs_at(faults, 5.0) == {("r1", "r2"): 0.3, ("r2", "r1"): 0.3}
+    assert _pairs_at(faults, 15.0) == {("r1", "r2"): 1.0, ("r2", "r1"): 1.0}
+    assert _pairs_at(faults, 25.0)[("r1", "r2")] == 0.3
+    assert _pairs_at(faults, 35.0) == {("r1", "r2"): 0.0, ("r2", "r1"): 0.0}
+
+
+def test_a_fault_naming_a_robot_not_in_the_world_leaves_it_out_and_world_cuts_are_faults():
+    spawned_later = LinkFault(1, "cut", ("r1",), ("r9",), 1.0, 0.0, 10.0)
+    assert _pairs_at([spawned_later], 1.0) == {}
+    (cut,) = cut_faults([("r1", "r3", 5.0, 65.0)])
+    assert (cut.number, cut.loss, cut.from_s, cut.until_s) == (0, 1.0, 5.0, 65.0)
+    assert _pairs_at([cut], 5.0) == {("r1", "r3"): 1.0, ("r3", "r1"): 1.0}
 
 
 @pytest.mark.parametrize(

@@ -126,3 +126,33 @@ def test_a_cut_silences_the_pair_only_while_it_lasts():
         losses.append((round(out.stamp, 2), row["r1"]))
     assert [loss for t, loss in losses if 0.15 <= t < 0.35] == [1.0, 1.0]
     assert all(loss < 1.0 for t, loss in losses if not 0.15 <= t < 0.35)
+
+
+def test_a_robot_spawned_into_a_running_world_is_sensed_linked_and_in_the_truth_from_then_on():
+    plan = load_world("area1")
+    world, _ = _run(4, ticks=5)
+    pose = (plan.starts[0][0] + 1.5, plan.starts[0][1], 0.5)
+    world.add_robot("r4", pose)
+    out = world.step({**_commands(5), "r4": (0.3, 0.0)})
+    assert set(out.scans) == set(out.odometry) == set(out.links) == {*IDS, "r4"}
+    assert out.truth.robots == (*IDS, "r4")
+    assert np.allclose(out.truth.odom_origins[3], pose)  # its odometry frame is where it joined
+    assert out.odometry["r4"].pose[0] > 0.0  # it drove from its own origin
+    assert {e.peer for e in out.links["r1"].links} == {"r2", "r3", "r4"}
+    with pytest.raises(ValueError, match="in the world already"):
+        world.add_robot("r4", pose)
+    with pytest.raises(ValueError, match="in a wall"):
+        world.add_robot("r5", (*plan.walls[0][:2], 0.0))
+    with pytest.raises(ValueError, match="outside"):
+        world.add_robot("r5", (-50.0, -50.0, 0.0))
+    assert world.robot_ids == (*IDS, "r4")
+
+
+def test_spawning_keeps_the_run_of_the_others_the_same_until_it():
+    """The robots already there move the same whatever joins later: a spawn draws nothing
+    from the world's generator until it is sensed."""
+    a, outs_a = _run(9, ticks=8)
+    b, outs_b = _run(9, ticks=8)
+    assert [_encoded(o) for o in outs_a] == [_encoded(o) for o in outs_b]
+    b.add_robot("r4", (load_world("area1").starts[0][0] + 1.5, load_world("area1").starts[0][1], 0.0))
+    assert np.array_equal(a.true_poses(), b.true_poses()[:3])
