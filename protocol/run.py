@@ -121,7 +121,8 @@ def _flags() -> dict[str, Flag]:
         Flag(
             "--chaos",
             "run.chaos",
-            "a chaos scenario (TOML or JSON): kills, restarts, freezes and radio cuts at sim times",
+            "a chaos scenario (TOML or JSON) at sim times: kills, restarts, freezes, radio cuts, "
+            "losses, partitions, spawns",
             metavar="FILE",
         ),
         Flag(

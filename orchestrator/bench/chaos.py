@@ -8,8 +8,11 @@ scenario file (``protocol.chaos``) or a fault the bench injects itself (the orch
   (the world's link table, loss at most 0.5) end holding different edges (``edges_digest``:
   their vetoes follow from the edges); ``all_agree``: every final cluster's live members
   report its one digest, whether in contact or not;
-- ``time_to_converge_after_heal_s``: after a partition heals, the sim time until every robot
-  reports one digest (``clusters.agreed_since_s``);
+- ``time_to_converge_after_heal_s``: after the last link fault heals (its ``healed`` event),
+  the sim time until every robot reports one digest (``clusters.agreed_since_s``);
+- a late joiner's ``joined`` (its final view holds every live robot, and every live robot
+  reports it), ``time_to_join_s`` (from its spawn to its first committed merge) and
+  ``time_to_converge_after_join_s`` (from its spawn until every robot reports one digest);
 - ``false_merges_in_views``: robots whose final view puts their map frame beyond the
   false-merge bound (0.25 m, 3 deg) in their cluster's frame, plus committed false merges;
 - ``vetoed_edges``: the most any robot's state vetoes;
@@ -20,8 +23,8 @@ scenario file (``protocol.chaos``) or a fault the bench injects itself (the orch
 - ``mission_completed``: the best map reached 95 % coverage (the runs go on to their sim
   time limit, so that every fault happens and the fleet settles).
 
-The scenarios not here yet (kernel loss in a network namespace, a late joiner, a planted
-wrong merge between processes) are listed in ``MISSING``.
+The scenarios not here yet (kernel loss in a network namespace, a planted wrong merge
+between processes) are listed in ``MISSING``.
 """
 
 from __future__ import annotations
@@ -57,17 +60,11 @@ class Scenario:
     pacing: tuple = ("--lockstep",)
     world: str = "area2"
     on_crash: str = "continue"
-    heal_s: float | None = None  # when a partition ends
+    joiner: str = ""  # the robot a spawn adds
     kill_orchestrator_after_s: float | None = None  # wall s after every agent is up
 
 
 SETTLE_S = 60.0  # sim s every scenario runs on after its last fault
-
-
-def _cut_all(side_a, side_b, at_s, for_s):
-    return tuple(
-        {"at_s": at_s, "do": "cut", "robot": a, "peer": b, "for_s": for_s} for a in side_a for b in side_b
-    )
 
 
 def _churn(robots, every_s, down_s):
@@ -126,11 +123,18 @@ SCENARIOS = (
     ),
     Scenario(
         "partition",
-        "4 robots; no radio between {r1, r2} and {r3, r4} from 20 to 80 s, then healed",
+        "4 robots, one cluster from 14 s; a runtime partition r1,r2/r3,r4 at 20 s for 60 s, then healed",
         4,
-        _cut_all(("r1", "r2"), ("r3", "r4"), 20.0, 60.0),
+        ({"at_s": 20.0, "do": "partition", "sides": "r1,r2/r3,r4", "for_s": 60.0},),
         max_sim_s=80.0 + SETTLE_S,
-        heal_s=80.0,
+    ),
+    Scenario(
+        "late-joiner",
+        "3 robots; r4 spawned at 40 s at r1's start (12, 9.5)",
+        3,
+        ({"at_s": 40.0, "do": "spawn", "robot": "r4", "pose": [12.0, 9.5, 0.0]},),
+        max_sim_s=40.0 + SETTLE_S,
+        joiner="r4",
     ),
     Scenario(
         "churn-10",
@@ -142,7 +146,6 @@ SCENARIOS = (
 )
 MISSING = {
     "kernel-loss": "30 % real loss in a private network namespace (--netns is not built yet)",
-    "late-joiner": "a robot spawned into a running world (spawn is not built yet)",
     "wrong-merge": "two concurrent merges between processes, one planted wrong (tested in-process: "
     "tests/agent/meeting/test_protocol_machine.py)",
 }
@@ -251,9 +254,7 @@ def figures(rep: dict, s: Scenario) -> dict:
         (set(c["members"]) & live) <= set(c["reported_by"]) for c in final if set(c["reported_by"]) & live
     )
     agreed = rep["clusters"].get("agreed_since_s")
-    heal_wait = None
-    if s.heal_s is not None and agreed is not None:
-        heal_wait = max(0.0, agreed - s.heal_s)
+    heals = [e["t_s"] for e in rep["events"] if e["kind"] == "healed"]
     changed = {}  # robot -> sim s of its last death or restart
     for e in rep["events"]:
         if e["kind"] in ("died", "restarted", "killed"):
@@ -270,7 +271,8 @@ def figures(rep: dict, s: Scenario) -> dict:
     return {
         "converged": not rep["clusters"]["disagreeing_in_contact"],
         "all_agree": all_agree,
-        "time_to_converge_after_heal_s": heal_wait,
+        "time_to_converge_after_heal_s": _wait(agreed, max(heals, default=None)),
+        **(_joiner_figures(rep, s.joiner, live, agreed) if s.joiner else {}),
         "false_merges_in_views": len(rep["clusters"].get("false_views", [])) + rep["merges"]["false_merges"],
         "vetoed_edges": max((p.get("vetoed_edges", 0) for p in rep["per_robot"].values()), default=0),
         "max_rss_mb": max(rss, default=None),
@@ -278,6 +280,26 @@ def figures(rep: dict, s: Scenario) -> dict:
         "mission_completed": rep["time_to_coverage_s"].get("0.95") is not None,
         "sim_time_s": rep["sim_time_s"],
         "events": len(rep["events"]),
+    }
+
+
+def _wait(agreed_s: float | None, since_s: float | None) -> float | None:
+    """Sim s from ``since_s`` until every robot reported one digest (0 if they already did)."""
+    return None if agreed_s is None or since_s is None else max(0.0, agreed_s - since_s)
+
+
+def _joiner_figures(rep: dict, joiner: str, live: set, agreed: float | None) -> dict:
+    spawned = next((e["t_s"] for e in rep["events"] if e["kind"] == "spawned" and e["who"] == joiner), None)
+    commits = [
+        e["stamp"]
+        for e in rep["merges"]["events"]
+        if e["kind"] == "committed" and joiner in (e["robot"], e["peer"])
+    ]
+    view = next((c for c in rep["clusters"]["final"] if joiner in c["reported_by"]), None)
+    return {
+        "joined": view is not None and live <= set(view["members"]) and live <= set(view["reported_by"]),
+        "time_to_join_s": _wait(min(commits), spawned) if commits else None,
+        "time_to_converge_after_join_s": _wait(agreed, spawned),
     }
 
 
@@ -310,6 +332,9 @@ def markdown(results: dict) -> str:
         ("converged", "converged", "{}"),
         ("all_agree", "all agree", "{}"),
         ("time_to_converge_after_heal_s", "after heal (s)", "{:.1f}"),
+        ("joined", "joiner in", "{}"),
+        ("time_to_join_s", "join (s)", "{:.1f}"),
+        ("time_to_converge_after_join_s", "after join (s)", "{:.1f}"),
         ("false_merges_in_views", "false in views", "{}"),
         ("vetoed_edges", "vetoed", "{}"),
         ("orphans", "orphans", "{}"),

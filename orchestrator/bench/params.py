@@ -102,6 +102,7 @@ CHAOS_SCENARIOS = (
     "freeze-realtime",
     "orchestrator-kill",
     "partition",
+    "late-joiner",
     "churn-10",
 )
 

@@ -48,15 +48,21 @@ def test_figures_of_a_run_where_a_dead_robot_left_and_the_rest_agree():
         {"members": ["r3"], "reported_by": ["r3"]},
     ]
     rep = _report(final, merges=[("r1", "r2", 10.0), ("r2", "r3", 12.0)], events=[("died", "r3", 20.0)])
-    f = figures(rep, Scenario("x", "", 3, heal_s=30.0))
+    f = figures(rep, Scenario("x", "", 3))
     assert f["converged"] and f["all_agree"] and f["lost_committed_edges"] == 0 and f["vetoed_edges"] == 2
     assert f["max_rss_mb"] == 102.0 and f["time_to_converge_after_heal_s"] is None
 
 
 def test_figures_count_disagreement_and_a_lost_edge():
     final = [{"members": ["r1", "r2"], "reported_by": ["r1"]}, {"members": ["r2"], "reported_by": ["r2"]}]
-    rep = _report(final, merges=[("r1", "r2", 10.0)], exit_codes={"world": 0, "r1": 0, "r2": 0}, agreed=95.0)
-    f = figures(rep, Scenario("x", "", 2, heal_s=80.0))
+    rep = _report(
+        final,
+        merges=[("r1", "r2", 10.0)],
+        events=[("healed", "r1/r2", 50.0), ("healed", "r1/r2", 80.0)],
+        exit_codes={"world": 0, "r1": 0, "r2": 0},
+        agreed=95.0,
+    )
+    f = figures(rep, Scenario("x", "", 2))
     assert f["converged"] and not f["all_agree"]  # they disagree, but were out of contact
     assert f["lost_committed_edges"] == 1 and f["time_to_converge_after_heal_s"] == 15.0
     in_contact = _report(final, exit_codes={"world": 0, "r1": 0, "r2": 0}, disagreeing=[["r1", "r2"]])
@@ -69,6 +75,21 @@ def test_figures_count_disagreement_and_a_lost_edge():
         exit_codes={"world": 0, "r1": 0, "r2": 0},
     )
     assert figures(restarted, Scenario("x", "", 2))["lost_committed_edges"] == 0
+
+
+def test_a_late_joiner_is_in_when_every_live_robot_reports_its_view_and_the_view_holds_them_all():
+    final = [{"members": ["r1", "r2", "r3"], "reported_by": ["r1", "r2", "r3"]}]
+    merges = [("r1", "r2", 10.0), ("r3", "r1", 52.0), ("r2", "r3", 55.0)]
+    events = [("spawned", "r3", 40.0)]
+    codes = {"world": 0, "r1": 0, "r2": 0, "r3": 0}
+    f = figures(_report(final, merges, events, codes, agreed=58.0), Scenario("x", "", 2, joiner="r3"))
+    assert f["joined"] and f["time_to_join_s"] == 12.0 and f["time_to_converge_after_join_s"] == 18.0
+    apart = [
+        {"members": ["r1", "r2"], "reported_by": ["r1", "r2"]},
+        {"members": ["r3"], "reported_by": ["r3"]},
+    ]
+    f = figures(_report(apart, merges[:1], events, codes), Scenario("x", "", 2, joiner="r3"))
+    assert not f["joined"] and f["time_to_join_s"] is None and f["time_to_converge_after_join_s"] is None
 
 
 @pytest.mark.integration
