@@ -43,8 +43,9 @@ A scenario file is TOML or JSON, a list of actions::
 whatever ``--on-crash`` says, ``start`` starts a dead robot's agent again, ``spawn`` adds a
 robot (a new id; later actions may name it) with its agent. The orchestrator takes every
 action when the sim time reaches it (in lockstep at the world's holds, so a seed gives the
-same run; a new process, a restart or a spawn, comes up in wall time); the link faults go to
-the world as ``LinkFault`` messages from there. A malformed file is one line naming the
+same run, spawns included: the world waits for the new agent; a restart's process comes up
+in wall time); the link faults and spawns go to the world as ``LinkFault`` and ``Spawn``
+messages from there. A malformed file is one line naming the
 field. ``clusterslam ctl`` takes the same actions (``control_action``).
 """
 

@@ -8,7 +8,9 @@ observer with ``--await-observer``), and declares its own token ``keys.alive("wo
 
 Pacing: ``--speed X`` runs one tick per tick/X wall seconds and never catches up when behind;
 ``--lockstep`` advances from tick k only once every alive agent has answered tick k (a
-command with seq >= k), re-publishing tick k every second while it waits. An agent whose
+command with seq >= k), re-publishing tick k every second while it waits. The orchestrator's
+link faults and spawns (``LinkFault``, ``Spawn``) are taken before the next tick; in lockstep
+the world then waits (at most ``--ready-timeout``) for a spawned robot's agent to be up. An agent whose
 token goes away is gone: its robot stops. With no agent alive a lockstep world waits. An
 agent that is alive but has not answered one tick for ``lockstep_tick_limit_s`` is gone on
 without (``worldsim.lockstep``; its robot stops, the truth frames name it) until it answers.
@@ -430,9 +432,11 @@ def in_flight(commands: list[VelocityCommand], tick: int, robot_ids) -> dict[str
     return out
 
 
-def _take_world_commands(world, inputs: Inputs, outlets: Outlets) -> None:
+def _take_world_commands(world, inputs: Inputs, outlets: Outlets) -> list[str]:
     """The orchestrator's link faults and spawns received since the last tick, from this one
-    on; a spawn the world cannot take is logged and counted as a bad message."""
+    on; a spawn the world cannot take is logged and counted as a bad message. The robots
+    spawned."""
+    spawned = []
     for command in inputs.take_world_commands():
         if isinstance(command, LinkFault):
             world.link_faults.append(command)
@@ -445,7 +449,9 @@ def _take_world_commands(world, inputs: Inputs, outlets: Outlets) -> None:
         outlets.add_robot(command.robot)
         with inputs.lock:
             inputs.robot_ids.add(command.robot)
+        spawned.append(command.robot)
         _log(f"tick {world.seq}: {command.robot} joins at {tuple(round(v, 3) for v in command.pose)}")
+    return spawned
 
 
 def _tick_loop(
@@ -459,7 +465,9 @@ def _tick_loop(
     last: tuple[int, float] = (0, 0.0)
     while not inputs.stop.is_set():
         inputs.check_lifelines()
-        _take_world_commands(world, inputs, outlets)
+        spawned = _take_world_commands(world, inputs, outlets)
+        if run.lockstep and spawned and not _wait_ready(inputs, spawned, run.ready_timeout_s, timing.poll_s):
+            _log(f"tick {world.seq}: no token of {', '.join(inputs.missing(spawned))}; going on without")
         with inputs.lock:
             sent = list(inputs.sent.values())
         before = world.sim_time

@@ -130,15 +130,17 @@ def test_with_on_crash_restart_a_killed_agent_comes_back_as_a_new_incarnation(tm
 
 
 def test_a_chaos_scenario_in_lockstep_gives_the_same_run_twice(tmp_path):
-    """A kill at 10 s and link faults (a loss from the start, a cut, a partition): the
-    orchestrator takes each at the world's hold after its time, so both runs lose r2 at the
-    same tick, the link faults hold the same ticks and r1's trajectory is the same bytes."""
+    """A kill at 10 s, link faults (a loss from the start, a cut, a partition) and a spawn:
+    the orchestrator takes each at the world's hold after its time (the world waits for the
+    spawned agent), so both runs lose r2 at the same tick, the link faults hold the same
+    ticks, r3 joins at the same tick and r1's and r3's trajectories are the same bytes."""
     scenario = tmp_path / "chaos.toml"
     scenario.write_text(
         '[[action]]\nat_s = 10.0\ndo = "kill"\nrobot = "r2"\n\n'
         '[[action]]\nat_s = 2.0\ndo = "cut"\nrobot = "r1"\npeer = "r2"\nfor_s = 3.0\n\n'
         '[[action]]\nat_s = 0.0\ndo = "loss"\nrobot = "r1"\npeer = "r2"\nloss = 0.2\n\n'
-        '[[action]]\nat_s = 6.0\ndo = "partition"\nsides = "r1/r2"\nfor_s = 2.0\n'
+        '[[action]]\nat_s = 6.0\ndo = "partition"\nsides = "r1/r2,r3"\nfor_s = 2.0\n\n'
+        '[[action]]\nat_s = 4.0\ndo = "spawn"\nrobot = "r3"\npose = [13.5, 9.0, 0.0]\n'
     )
     runs = []
     for k in range(2):
@@ -167,21 +169,28 @@ def test_a_chaos_scenario_in_lockstep_gives_the_same_run_twice(tmp_path):
         ("loss", "r1/r2"),
         ("cut", "r1/r2"),
         ("healed", "r1/r2"),
-        ("partition", "r1/r2"),
-        ("healed", "r1/r2"),
+        ("partition", "r1/r2,r3"),
+        ("healed", "r1/r2,r3"),
     ]
     cut_at, cut_healed = faults[0][1][2], faults[0][2][2]
     assert 2.0 <= cut_at < 4.0 and cut_healed == pytest.approx(cut_at + 3.0)
-    a, b = ((tmp_path / f"run{k}" / "trajectories" / "r1.tum").read_bytes() for k in range(2))
-    assert a == b and len(a.splitlines()) >= 290
+    spawned = [[e["t_s"] for e in rep["events"] if e["kind"] == "spawned"] for rep in runs]
+    assert spawned[0] == spawned[1] and 4.0 <= spawned[0][0] < 6.0
+    for rid, scans in (("r1", 290), ("r3", 230)):
+        a, b = ((tmp_path / f"run{k}" / "trajectories" / f"{rid}.tum").read_bytes() for k in range(2))
+        assert a == b and len(a.splitlines()) >= scans, rid
     bad = tmp_path / "bad.toml"
-    bad.write_text('[[action]]\nat_s = 1\ndo = "kill"\nrobot = "r7"\n')
-    proc = subprocess.run(
-        _run_cmd(tmp_path / "no", "--chaos", str(bad)), capture_output=True, text=True, timeout=60
-    )
-    lines = proc.stderr.strip().splitlines()
-    assert proc.returncode == 2 and len(lines) == 1 and "action[0].robot: 'r7'" in lines[0], proc.stderr
-    assert not (tmp_path / "no").exists()
+    for text, needle in (
+        ('[[action]]\nat_s = 1\ndo = "kill"\nrobot = "r7"\n', "action[0].robot: 'r7'"),
+        ('[[action]]\ndo = "spawn"\nrobot = "r3"\npose = [0, 0, 0]\n', "action[0].pose: (0, 0) is in a wall"),
+    ):
+        bad.write_text(text)
+        proc = subprocess.run(
+            _run_cmd(tmp_path / "no", "--chaos", str(bad)), capture_output=True, text=True, timeout=60
+        )
+        lines = proc.stderr.strip().splitlines()
+        assert proc.returncode == 2 and len(lines) == 1 and needle in lines[0], proc.stderr
+        assert not (tmp_path / "no").exists()
 
 
 def test_ctl_kills_a_robot_of_a_running_fleet_and_refuses_a_stranger(tmp_path, procs):
