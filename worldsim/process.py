@@ -10,8 +10,8 @@ Pacing: ``--speed X`` runs one tick per tick/X wall seconds and never catches up
 ``--lockstep`` advances from tick k only once every alive agent has answered tick k (a
 command with seq >= k), re-publishing tick k every second while it waits. The orchestrator's
 link faults and spawns (``LinkFault``, ``Spawn``) are taken before the next tick; in lockstep
-the world then waits (at most ``--ready-timeout``) for a spawned robot's agent to be up. An agent whose
-token goes away is gone: its robot stops. With no agent alive a lockstep world waits. An
+the world then waits (at most ``--ready-timeout``) for a spawned robot's agent to be up. An
+agent whose token goes away is gone: its robot stops. With no agent alive a lockstep world waits. An
 agent that is alive but has not answered one tick for ``lockstep_tick_limit_s`` is gone on
 without (``worldsim.lockstep``; its robot stops, the truth frames name it) until it answers.
 With ``--hold-at-snapshots`` a lockstep world also holds before each tick that starts a new

@@ -123,7 +123,7 @@ SCENARIOS = (
     ),
     Scenario(
         "partition",
-        "4 robots, one cluster from 14 s; a runtime partition r1,r2/r3,r4 at 20 s for 60 s, then healed",
+        "4 robots; a runtime partition r1,r2/r3,r4 at 20 s for 60 s, then healed",
         4,
         ({"at_s": 20.0, "do": "partition", "sides": "r1,r2/r3,r4", "for_s": 60.0},),
         max_sim_s=80.0 + SETTLE_S,
