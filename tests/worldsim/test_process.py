@@ -299,3 +299,28 @@ def test_in_flight_counts_frames_sent_on_the_tick():
     ]  # answers an older tick
     got = in_flight(cmds, 7, ["r1", "r2", "r3"])
     assert got == {"r1": {"r2": 1}, "r2": {"r1": 5}, "r3": {"r1": 2, "r2": 1}}
+
+
+class _Sample:
+    """What the world's callbacks read of a zenoh sample: its payload's bytes."""
+
+    def __init__(self, data: bytes):
+        self.payload = type("Payload", (), {"to_bytes": lambda _self: data})()
+
+
+def test_a_holding_world_goes_on_only_with_every_world_command_its_release_counts():
+    from protocol.messages import LinkFault, Spawn
+
+    inputs = process.Inputs(ROBOTS, logged_bad_messages=0, epoch=7)
+    on_fault, on_spawn = inputs.on_world_command(LinkFault), inputs.on_world_command(Spawn)
+    fault = LinkFault(1, "cut", ("r1",), ("r2",), 1.0, 2.0, 5.0)
+    on_fault(_Sample(codec.encode(fault)))
+    on_fault(_Sample(codec.encode(fault)))  # a repeat is dropped
+    on_fault(_Sample(b"\x93garbage"))  # counted, never raised
+    inputs.on_release(_Sample(codec.encode(Release(9, 7, commands=2))))
+    assert not inputs.released_past(9)  # command 2 is not here yet
+    spawn = Spawn(2, "r3", (1.0, 2.0, 0.0))
+    on_spawn(_Sample(codec.encode(spawn)))
+    assert inputs.released_past(9) and not inputs.released_past(10)
+    assert inputs.take_world_commands() == [fault, spawn] and inputs.take_world_commands() == []
+    assert inputs.bad_messages == 1
