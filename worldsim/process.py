@@ -238,13 +238,17 @@ class Inputs:
 
         return callback
 
+    def missing_commands(self) -> list[int]:
+        """The numbers of the world commands the latest Release counts that are not here."""
+        with self.lock:
+            return [n for n in range(1, self.commands_due + 1) if n not in self.commands_received]
+
     def released_past(self, seq: int) -> bool:
         """Whether the observer has released tick ``seq`` and every world command it had sent
         before is here."""
         with self.lock:
-            return self.released >= seq and all(
-                n in self.commands_received for n in range(1, self.commands_due + 1)
-            )
+            released = self.released >= seq
+        return released and not self.missing_commands()
 
     def take_world_commands(self) -> list:
         """The world commands received and not yet taken, by number."""
@@ -397,7 +401,8 @@ def _hold(inputs: Inputs, outlets: Outlets, seq: int, stamp: float, timing: Proc
     _, answered, _ = inputs.snapshot()
     waited = tuple(sorted(r for r, tick in answered.items() if tick >= seq))
     payload = codec.encode(Hold(seq, stamp, outlets.epoch, waited))
-    last_publish = -math.inf
+    last_publish, t0 = -math.inf, time.monotonic()
+    last_report = t0
     while not inputs.stop.is_set():
         inputs.wake.clear()
         inputs.check_lifelines()
@@ -407,6 +412,10 @@ def _hold(inputs: Inputs, outlets: Outlets, seq: int, stamp: float, timing: Proc
         if now - last_publish >= timing.republish_period_s:
             outlets.pubs[("hold", None)].put(payload)
             last_publish = now
+        missing = inputs.missing_commands()
+        if missing and now - last_report >= timing.lag_report_s:
+            _log(f"tick {seq}: held {now - t0:.0f} s; world commands {missing} not here yet")
+            last_report = now
         inputs.wake.wait(timing.poll_s)
     return False
 
