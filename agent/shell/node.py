@@ -346,7 +346,8 @@ class AgentNode:
 
     def _tick_ready(self, epoch: int, seq: int, first: bool) -> bool:
         """Whether tick ``seq`` is all here. On the ``first`` tick this process takes, the
-        radio frames the link row counts were sent before it listened: none is awaited."""
+        radio frames the link row counts were sent before it listened: none is awaited (nor
+        taken: ``PeerRadio.drop_sent_before``)."""
         key = (epoch, seq)
         if self.node_params.peer_detector and key not in self.detections:
             return False
@@ -402,6 +403,8 @@ class AgentNode:
         heard = []
         if self.radio is not None:
             self.radio.begin_tick(epoch, scan.seq, self.world_link.retired)
+            if first:
+                self.radio.drop_sent_before(scan.seq)
             heard = self.radio.take(self.link_rows.get((epoch, scan.seq)), scan.stamp)
         self.state, self.meeting, v, w, outgoing, jobs, events = agent_tick(
             self.state, self.meeting, scan, detections, heard, self.params.robot, self.meeting_params

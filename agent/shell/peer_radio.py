@@ -68,6 +68,14 @@ class PeerRadio:
         self.frames_stale = 0  # sent in an earlier world
         self.bad_frames = 0
 
+    def drop_sent_before(self, tick: int) -> None:
+        """On a process's first tick: the frames sent before it listened arrive or not by how
+        fast it came up, so none of them is taken (a spawned agent in lockstep hears the same
+        in every run)."""
+        kept = [f for f in self.pending if f.epoch != self.epoch or f.tick >= tick]
+        self.frames_stale += len(self.pending) - len(kept)
+        self.pending = kept
+
     # -- sending
     def begin_tick(self, epoch: int, tick: int, retired: tuple = ()) -> None:
         """Act on tick ``tick`` of world ``epoch``; frames of the ``retired`` worlds are dropped."""

@@ -112,6 +112,20 @@ def test_frames_a_faster_peer_sent_on_the_current_tick_wait(pair):
     assert len(r2.take(_row(7, 0.0), 0.7)) == ahead and r2.pending == []
 
 
+def test_a_new_process_takes_none_of_the_frames_sent_before_its_first_tick(pair):
+    keys, sessions, (r1, r2), (_, inbox2) = pair
+    before = _send_tick(r1, 5, 3)  # sent while r2 was coming up: it may or may not have them
+    now = _send_tick(r1, 6, 2)
+    deadline = time.monotonic() + 10
+    while len(r2.pending) < before + now and time.monotonic() < deadline:
+        r2.file(inbox2.wait_queued(0.1).get("radio", ()))
+    r2.begin_tick(0, 6)
+    r2.drop_sent_before(6)
+    assert r2.take(_row(6, 0.0), 0.6) == [] and r2.frames_stale == before
+    r2.begin_tick(0, 7)
+    assert len(r2.take(_row(7, 0.0), 0.7)) == now
+
+
 def test_frames_of_a_restarted_world_wait_for_it_and_those_of_the_old_one_are_dropped(pair):
     keys, sessions, (r1, r2), (_, inbox2) = pair
     old, new = 11, 22
