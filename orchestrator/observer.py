@@ -29,6 +29,7 @@ from protocol.messages import (
     MapSnapshot,
     MergeReport,
     Release,
+    Restart,
     Spawn,
     Trajectory,
     TruthFrame,
@@ -78,6 +79,7 @@ class Observer:
         self._command_pubs = {
             LinkFault: s.declare_publisher(keys.link_faults),
             Spawn: s.declare_publisher(keys.spawns),
+            Restart: s.declare_publisher(keys.restarts),
         }
         self.commands_sent = 0  # world commands (LinkFault, Spawn), numbered from 1
         self._control = s.declare_queryable(keys.control, zenoh.handlers.FifoChannel(16))
@@ -141,7 +143,7 @@ class Observer:
                 self.hold = None
         self._release_pub.put(codec.encode(Release(hold.seq, hold.epoch, self.commands_sent)))
 
-    def send_world_command(self, command: LinkFault | Spawn) -> LinkFault | Spawn:
+    def send_world_command(self, command: LinkFault | Spawn | Restart) -> LinkFault | Spawn | Restart:
         """Send the world ``command`` with the next number (the next Release counts it, so a
         holding world takes it before it goes on); returns it as sent."""
         self.commands_sent += 1

@@ -121,10 +121,14 @@ def cluster_maps(final_maps: dict[str, MapSnapshot], observer) -> dict[str, tupl
 
 
 def odom_origin(observer, robot: str):
-    """T_world_odom of ``robot``: its odometry frame, from the truth (the map frame of its
-    first start, which is its odometry frame at its first scan)."""
+    """T_world_odom of ``robot``'s latest start: its odometry frame, from the truth (the map
+    frame of its first start, which is its odometry frame at its first scan; a restart's
+    odometry starts again, so a later start's is the truth's at that start's first status)."""
     with observer.lock:  # a robot spawned into the running world is in the frames from then on
-        frame = next((f for _, f in sorted(observer.truth.items()) if robot in f.robots), None)
+        starts = observer.starts.get(robot, [])
+        frame = observer.truth.get(starts[-1][1]) if len(starts) > 1 else None
+        if frame is None or robot not in frame.robots:
+            frame = next((f for _, f in sorted(observer.truth.items()) if robot in f.robots), None)
     if frame is None:
         return None
     return frame.odom_origins[frame.robots.index(robot)]
@@ -261,6 +265,7 @@ def build_report(
             "pid": pids.get(rid),
             "final_state": s.state if s else None,
             "T_world_map": None if T_world_map is None else [float(v) for v in T_world_map],
+            "T_world_odom": None if T_world_odom is None else [float(v) for v in T_world_odom],
             "T_world_map_from": placed,
             "coverage": (
                 finite_or_none(scorer.coverage(final_maps[rid], observer))

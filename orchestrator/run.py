@@ -39,7 +39,7 @@ from protocol import codec
 from protocol.chaos import CONTROL_FILE, LINK_ACTIONS, control_action, unknown_robots_problem
 from protocol.keys import Keys
 from protocol.lifetime import INCARNATION_LOW_BITS, new_incarnation
-from protocol.messages import MapSnapshot, Spawn
+from protocol.messages import MapSnapshot, Restart, Spawn
 from protocol.params import ParamsError
 from protocol.schema import ProtocolError
 from worldsim.floorplan import FloorPlan, load_world
@@ -421,6 +421,7 @@ def _restart(fleet: _Fleet, rid: str) -> None:
     for it) until its first status comes in."""
     index = fleet.ids.index(rid) + 1
     fleet.children[index].close_log()
+    fleet.observer.send_world_command(Restart(0, rid))  # a new start, fresh odometry
     child = fleet.starts.next(rid)
     child.start()
     fleet.children[index] = child

@@ -116,6 +116,10 @@ class Keys:
     def spawns(self):
         return f"{self.prefix}/control/spawn"
 
+    @property
+    def restarts(self):
+        return f"{self.prefix}/control/restart"
+
     # clusterslam ctl -> orchestrator (a queryable)
     @property
     def control(self):

@@ -320,6 +320,16 @@ class Spawn:
 
 
 @dataclass(frozen=True)
+class Restart:
+    """Orchestrator -> world: robot ``robot``'s agent starts again (a new incarnation), so its
+    base reboots: from the next tick its odometry starts again at (0, 0, 0) at its true pose,
+    its new odometry frame. ``number`` as ``LinkFault``'s."""
+
+    number: int = spec(Int(lo=1))
+    robot: str = spec(RobotId())
+
+
+@dataclass(frozen=True)
 class Control:
     """``clusterslam ctl`` -> orchestrator (a query on ``keys.control``): act on a running
     fleet now, as a chaos action would (``protocol.chaos.control_action``): ``target`` is a
@@ -367,6 +377,7 @@ MESSAGE_TYPES: dict[str, type] = {
         Release,
         LinkFault,
         Spawn,
+        Restart,
         Control,
         ControlReply,
         Stop,

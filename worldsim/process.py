@@ -9,7 +9,8 @@ observer with ``--await-observer``), and declares its own token ``keys.alive("wo
 Pacing: ``--speed X`` runs one tick per tick/X wall seconds and never catches up when behind;
 ``--lockstep`` advances from tick k only once every alive agent has answered tick k (a
 command with seq >= k), re-publishing tick k every second while it waits. The orchestrator's
-link faults and spawns (``LinkFault``, ``Spawn``) are taken before the next tick; in lockstep
+link faults, spawns and restarts (``LinkFault``, ``Spawn``, ``Restart``: a restarted robot's
+odometry starts again at its pose) are taken before the next tick; in lockstep
 the world then waits (at most ``--ready-timeout``) for a spawned robot's agent to be up. An
 agent whose token goes away is gone: its robot stops. With no agent alive a lockstep world waits. An
 agent that is alive but has not answered one tick for ``lockstep_tick_limit_s`` is gone on
@@ -41,7 +42,7 @@ from protocol import codec
 from protocol.flags import Flag, add_flags, add_params_argument, with_flags
 from protocol.keys import Keys
 from protocol.lifetime import Lifeline, ParentWatch, fresh_id
-from protocol.messages import Hold, LinkFault, Release, Spawn, Stop, VelocityCommand
+from protocol.messages import Hold, LinkFault, Release, Restart, Spawn, Stop, VelocityCommand
 from protocol.net import DEFAULT_LISTEN, add_endpoint_arguments, liveliness_change, locators, open_session
 from protocol.params import load_sections
 from protocol.run import PACING_FLAGS, RUN_FLAGS, RunParams
@@ -176,7 +177,7 @@ class Inputs:
         self.lockstep = LockstepSet()  # the loop's: agents it goes on without
         self.released = -1  # the highest tick the observer has released (--hold-at-snapshots)
         self.commands_due = 0  # the world commands the observer had sent before that release
-        self.world_commands: dict[int, LinkFault | Spawn] = {}  # by number, not yet taken
+        self.world_commands: dict[int, LinkFault | Spawn | Restart] = {}  # by number, not yet taken
         self.commands_received: set[int] = set()
         self.bad_messages = 0
         self.stale_commands = 0
@@ -442,13 +443,21 @@ def in_flight(commands: list[VelocityCommand], tick: int, robot_ids) -> dict[str
 
 
 def _take_world_commands(world, inputs: Inputs, outlets: Outlets) -> list[str]:
-    """The orchestrator's link faults and spawns received since the last tick, from this one
-    on; a spawn the world cannot take is logged and counted as a bad message. The robots
-    spawned."""
+    """The orchestrator's link faults, spawns and restarts received since the last tick, from
+    this one on; a spawn or restart the world cannot take is logged and counted as a bad
+    message. The robots spawned."""
     spawned = []
     for command in inputs.take_world_commands():
         if isinstance(command, LinkFault):
             world.link_faults.append(command)
+            continue
+        if isinstance(command, Restart):
+            try:
+                world.reset_odometry(command.robot)
+            except ValueError as e:
+                inputs.bad(f"restart: {e}")
+            else:
+                _log(f"tick {world.seq}: {command.robot}'s odometry starts again (its agent restarts)")
             continue
         try:
             world.add_robot(command.robot, command.pose)
@@ -572,6 +581,7 @@ def run(args) -> int:
             session.declare_subscriber(keys.release, inputs.on_release),
             session.declare_subscriber(keys.link_faults, inputs.on_world_command(LinkFault)),
             session.declare_subscriber(keys.spawns, inputs.on_world_command(Spawn)),
+            session.declare_subscriber(keys.restarts, inputs.on_world_command(Restart)),
             session.liveliness().declare_subscriber(keys.all_alive, inputs.on_alive, history=True),
         ]
         declared.append(session.liveliness().declare_token(keys.alive("world")))

@@ -106,6 +106,15 @@ class World:
         self._odom_origins = np.vstack([self._odom_origins, self._true[-1:]])
         self._odom = np.vstack([self._odom, np.zeros((1, 3))])
 
+    def reset_odometry(self, rid: str) -> None:
+        """Robot ``rid``'s base reboots: its odometry starts again at (0, 0, 0), its odometry
+        frame its true pose now (the truth's T_world_odom follows). ValueError if unknown."""
+        if rid not in self._index:
+            raise ValueError(f"robot {rid!r} is not in the world")
+        i = self._index[rid]
+        self._odom_origins[i] = self._true[i]
+        self._odom[i] = 0.0
+
     def true_poses(self) -> np.ndarray:
         """Current true poses float [n, 3], world frame (for tests and evaluation)."""
         return self._true.copy()

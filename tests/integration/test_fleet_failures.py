@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from orchestrator.run import EXIT_NOT_COMPLETED
@@ -126,6 +127,12 @@ def test_with_on_crash_restart_a_killed_agent_comes_back_as_a_new_incarnation(tm
     assert rep["exit_codes"]["r2"] == 0 and rep["per_robot"]["r2"]["scans_processed"] > 50
     stamps = [float(line.split()[0]) for line in (out / "trajectories" / "r2.tum").read_text().splitlines()]
     assert stamps and stamps[0] >= died[0]["t_s"] - 1.0  # the new start's own trajectory
+    # fresh odometry: the new start's odometry frame is where the robot stood at the restart
+    # (it stands still without an agent), so its map frame is that frame
+    T_world_odom, T_world_map = (np.array(rep["per_robot"]["r2"][k]) for k in ("T_world_odom", "T_world_map"))
+    assert np.hypot(*(T_world_odom - T_world_map)[:2]) < 0.1, (T_world_odom, T_world_map)
+    assert "odometry starts again" in (out / "logs" / "world.log").read_text()
+    assert rep["per_robot"]["r2"]["odometry_ate_rmse_m"] < 0.5
     assert not pid_alive(victim) and all(not pid_alive(pid) for pid in rep["pids"].values())
 
 

@@ -156,3 +156,17 @@ def test_spawning_keeps_the_run_of_the_others_the_same_until_it():
     assert [_encoded(o) for o in outs_a] == [_encoded(o) for o in outs_b]
     b.add_robot("r4", (load_world("area1").starts[0][0] + 1.5, load_world("area1").starts[0][1], 0.0))
     assert np.array_equal(a.true_poses(), b.true_poses()[:3])
+
+
+def test_a_restarted_robot_s_odometry_starts_again_where_it_stands():
+    world, outs = _run(6, ticks=20)
+    before = outs[-1].odometry["r2"].pose
+    assert math.hypot(*before[:2]) > 0.5  # r2 drove away from its first origin
+    world.reset_odometry("r2")
+    out = world.step({**_commands(20), "r2": (0.0, 0.0)})
+    i = out.truth.robots.index("r2")
+    assert np.allclose(out.truth.odom_origins[i], outs[-1].truth.poses[i])  # the frame where it stood
+    assert math.hypot(*out.odometry["r2"].pose[:2]) < 0.1 and out.scans["r2"].odom == out.odometry["r2"].pose
+    assert np.allclose(out.truth.odom_origins[0], outs[-1].truth.odom_origins[0])  # the others' stay
+    with pytest.raises(ValueError, match="not in the world"):
+        world.reset_odometry("r9")
