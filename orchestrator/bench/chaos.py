@@ -15,7 +15,10 @@ scenario file (``protocol.chaos``) or a fault the bench injects itself (the orch
   ``time_to_converge_after_join_s`` (from its spawn until every robot reports one digest);
 - ``false_merges_in_views``: robots whose final view puts their map frame beyond the
   false-merge bound (0.25 m, 3 deg) in their cluster's frame, plus committed false merges;
-- ``vetoed_edges``: the most any robot's state vetoes;
+- ``false_merges_in_views`` counts a committed false merge only if it was not undone;
+- ``vetoed_edges``: the most any robot's state vetoes (the cycle rule's and the undone);
+- ``undone_edges``, ``undone_right_merges``: edges undone by their ends' rechecks after the
+  commit, and how many of them were right merges (a loss);
 - ``orphans``: processes of the run still alive 10 s after its orchestrator ended;
 - ``max_rss_mb``: the largest agent;
 - ``lost_committed_edges``: committed merges of two robots that were both still the same
@@ -23,8 +26,8 @@ scenario file (``protocol.chaos``) or a fault the bench injects itself (the orch
 - ``mission_completed``: the best map reached 95 % coverage (the runs go on to their sim
   time limit, so that every fault happens and the fleet settles).
 
-The scenarios not here yet (kernel loss in a network namespace, a planted wrong merge
-between processes) are listed in ``MISSING``.
+The scenarios not here yet are listed in ``MISSING``. ``wrong-merge`` plants a wrong merge
+(``agent.meeting.plant``, a params file the bench writes) to show the rechecks undo it.
 """
 
 from __future__ import annotations
@@ -61,6 +64,7 @@ class Scenario:
     world: str = "area2"
     on_crash: str = "continue"
     joiner: str = ""  # the robot a spawn adds
+    params: tuple = ()  # (section path, table) pairs of a params file for the run, e.g. a plant
     kill_orchestrator_after_s: float | None = None  # wall s after every agent is up
 
 
@@ -143,12 +147,31 @@ SCENARIOS = (
         _churn(("r2", "r4", "r6", "r8"), 20.0, 10.0),
         max_sim_s=90.0 + SETTLE_S,
     ),
+    Scenario(
+        "wrong-merge",
+        "3 robots; r1-r2's first merge planted 1 m wrong (agent.meeting.plant) among the others' merges",
+        3,
+        max_sim_s=120.0,
+        params=(("agent.meeting.plant", {"pair": "r1:r2", "offset_x_m": 1.0}),),
+    ),
 )
 MISSING = {
     "kernel-loss": "30 % real loss in a private network namespace (--netns is not built yet)",
-    "wrong-merge": "two concurrent merges between processes, one planted wrong (tested in-process: "
-    "tests/agent/meeting/test_protocol_machine.py)",
 }
+
+
+def _params_file(s: Scenario, folder: Path) -> Path | None:
+    if not s.params:
+        return None
+    table: dict = {}
+    for path, values in s.params:
+        node = table
+        for key in path.split("."):
+            node = node.setdefault(key, {})
+        node.update(values)
+    path = folder / f"{s.name}.params.json"
+    path.write_text(json.dumps(table, indent=1))
+    return path
 
 
 def _scenario_file(s: Scenario, folder: Path) -> Path | None:
@@ -183,7 +206,7 @@ def _wait_gone(out: Path, timeout_s: float) -> list[int]:
 
 
 def _run(s: Scenario, seed: int, out: Path, folder: Path, log) -> dict:
-    scenario_file = _scenario_file(s, folder)
+    scenario_file, params_file = _scenario_file(s, folder), _params_file(s, folder)
     cmd = [
         sys.executable,
         "-m",
@@ -203,6 +226,7 @@ def _run(s: Scenario, seed: int, out: Path, folder: Path, log) -> dict:
         s.on_crash,
         *s.pacing,
         *(["--chaos", str(scenario_file)] if scenario_file else []),
+        *(["--params", str(params_file)] if params_file else []),
         "--out",
         str(out),
     ]
@@ -268,12 +292,17 @@ def figures(rep: dict, s: Scenario) -> dict:
         if a in live and b in live and max(changed.get(a, -1.0), changed.get(b, -1.0)) < e["stamp"]:
             lost += b not in cluster_of.get(a, (a,)) or a not in cluster_of.get(b, (b,))
     rss = [p["max_rss_mb"] for p in rep["per_robot"].values() if p.get("max_rss_mb")]
+    undone = rep["merges"].get("undone_details", [])
     return {
         "converged": not rep["clusters"]["disagreeing_in_contact"],
         "all_agree": all_agree,
         "time_to_converge_after_heal_s": _wait(agreed, max(heals, default=None)),
         **(_joiner_figures(rep, s.joiner, live, agreed) if s.joiner else {}),
-        "false_merges_in_views": len(rep["clusters"].get("false_views", [])) + rep["merges"]["false_merges"],
+        # committed false merges that were not undone, and final views beyond the bound
+        "false_merges_in_views": len(rep["clusters"].get("false_views", []))
+        + max(0, rep["merges"]["false_merges"] - sum(u["was_false"] for u in undone)),
+        "undone_edges": len(undone),
+        "undone_right_merges": rep["merges"].get("undone_right_merges", 0),
         "vetoed_edges": max((p.get("vetoed_edges", 0) for p in rep["per_robot"].values()), default=0),
         "max_rss_mb": max(rss, default=None),
         "lost_committed_edges": lost,
@@ -337,6 +366,8 @@ def markdown(results: dict) -> str:
         ("time_to_converge_after_join_s", "after join (s)", "{:.1f}"),
         ("false_merges_in_views", "false in views", "{}"),
         ("vetoed_edges", "vetoed", "{}"),
+        ("undone_edges", "undone", "{}"),
+        ("undone_right_merges", "right undone", "{}"),
         ("orphans", "orphans", "{}"),
         ("max_rss_mb", "max rss (MB)", "{:.0f}"),
         ("lost_committed_edges", "lost edges", "{}"),

@@ -104,6 +104,7 @@ CHAOS_SCENARIOS = (
     "partition",
     "late-joiner",
     "churn-10",
+    "wrong-merge",
 )
 
 

@@ -117,3 +117,24 @@ def test_bench_chaos_runs_a_scenario_and_writes_its_table(tmp_path):
     kill = rep["scenarios"]["kill"]
     assert kill["orphans"] == [0] and kill["converged"] == [True] and kill["false_merges_in_views"] == [0]
     assert "| kill | true |" in (tmp_path / "tables.md").read_text()
+
+
+def test_a_false_merge_undone_is_not_in_the_views_and_an_undone_right_one_is_counted():
+    final = [{"members": ["r1", "r2"], "reported_by": ["r1", "r2"]}]
+    rep = _report(final, merges=[("r1", "r2", 10.0)], exit_codes={"world": 0, "r1": 0, "r2": 0})
+    rep["merges"]["false_merges"] = 2
+    rep["merges"]["undone_details"] = [{"was_false": True}, {"was_false": False}]
+    rep["merges"]["undone_right_merges"] = 1
+    f = figures(rep, Scenario("x", "", 2))
+    assert f["false_merges_in_views"] == 1 and f["undone_edges"] == 2 and f["undone_right_merges"] == 1
+
+
+def test_the_wrong_merge_scenario_writes_its_plant_as_a_params_file(tmp_path):
+    from agent.core.meeting.params import MeetingParams
+    from orchestrator.bench.chaos import _params_file
+    from protocol.params import overlaid, read_params_file
+
+    (s,) = [s for s in SCENARIOS if s.name == "wrong-merge"]
+    table = read_params_file(_params_file(s, tmp_path))
+    plant = overlaid(MeetingParams(), table["agent"]["meeting"]).plant
+    assert plant.pair == "r1:r2" and plant.offset_x_m == 1.0
