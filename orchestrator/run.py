@@ -19,6 +19,7 @@ import json
 import math
 import os
 import signal
+import subprocess
 import sys
 import time
 import uuid
@@ -46,6 +47,7 @@ from worldsim.floorplan import FloorPlan, load_world
 from worldsim.process import world_argv
 
 INCARNATION_STREAM = 0x1AC  # the run seed's generator stream of agent incarnations
+KILL_WAIT_S = 5.0  # wall s a chaos kill waits for the process to end (SIGKILL: at once)
 EXIT_COMPLETED = 0
 EXIT_FAILED = 1
 EXIT_NOT_COMPLETED = 3
@@ -352,8 +354,9 @@ def _queue_control(fleet: _Fleet, control) -> tuple[bool, str]:
 def _apply_chaos(fleet: _Fleet, at_s: float) -> None:
     """The heals due by sim time ``at_s``, the chaos scenario's actions and the thaws: a
     link fault goes to ``apply_link_fault``, a spawn adds a robot and starts its agent, a
-    kill or a restart is SIGKILL (``_follow_agents`` then reports it), a freeze SIGSTOP until
-    its thaw (SIGCONT). Each is an event."""
+    kill or a restart is SIGKILL (waited for, so that ``_follow_agents`` reports it, and a
+    restart starts again, before the hold is released), a freeze SIGSTOP until its thaw
+    (SIGCONT). Each is an event."""
     observer = fleet.observer
     for fault in [f for f in fleet.heals if f.until_s <= at_s]:
         fleet.heals.remove(fault)
@@ -386,6 +389,10 @@ def _apply_chaos(fleet: _Fleet, at_s: float) -> None:
             fleet.force_restart.add(action.robot)
         os.kill(child.pid, signal.SIGKILL)  # a process this run started
         observer.record("killed", action.robot, f"{action.do}: SIGKILL (pid {child.pid})")
+        try:  # gone before the hold is released, so _follow_agents takes it at this hold
+            child.proc.wait(timeout=KILL_WAIT_S)
+        except subprocess.TimeoutExpired:
+            pass
     for thaw in [t for t in fleet.thaws if t[0] <= at_s]:
         _thaw(fleet, thaw)
 

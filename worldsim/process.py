@@ -11,7 +11,8 @@ Pacing: ``--speed X`` runs one tick per tick/X wall seconds and never catches up
 command with seq >= k), re-publishing tick k every second while it waits. The orchestrator's
 link faults, spawns and restarts (``LinkFault``, ``Spawn``, ``Restart``: a restarted robot's
 odometry starts again at its pose) are taken before the next tick; in lockstep
-the world then waits (at most ``--ready-timeout``) for a spawned robot's agent to be up. An
+the world then waits (at most ``--ready-timeout``) for a spawned or restarted robot's new
+agent to be up, so a chaos run with spawns and restarts repeats for a seed. An
 agent whose token goes away is gone: its robot stops. With no agent alive a lockstep world waits. An
 agent that is alive but has not answered one tick for ``lockstep_tick_limit_s`` is gone on
 without (``worldsim.lockstep``; its robot stops, the truth frames name it) until it answers.
@@ -174,6 +175,7 @@ class Inputs:
         self.answered: dict[str, int] = {}
         self.sent: dict[str, VelocityCommand] = {}  # latest command per robot, for its radio counts
         self.alive: set[str] = set()
+        self.appearances: dict[str, int] = {}  # tokens seen appear per name (a restart brings one more)
         self.lockstep = LockstepSet()  # the loop's: agents it goes on without
         self.released = -1  # the highest tick the observer has released (--hold-at-snapshots)
         self.commands_due = 0  # the world commands the observer had sent before that release
@@ -273,6 +275,7 @@ class Inputs:
         with self.lock:
             if present:
                 self.alive.add(name)
+                self.appearances[name] = self.appearances.get(name, 0) + 1
             else:
                 self.alive.discard(name)
                 self.commands.pop(name, None)  # an agent that is gone stops its robot
@@ -303,8 +306,17 @@ class Inputs:
             )
 
     def missing(self, names) -> list[str]:
+        """Of ``names`` (agents, or {agent: appearances} to wait for a new token of each), the
+        ones not here yet."""
         with self.lock:
+            if isinstance(names, dict):
+                return [n for n, k in names.items() if self.appearances.get(n, 0) < k]
             return [n for n in names if n not in self.alive]
+
+    def next_appearance(self, name: str) -> int:
+        """The count of ``name``'s tokens once its next one appears (a restarted agent's)."""
+        with self.lock:
+            return self.appearances.get(name, 0) + 1
 
 
 class Outlets:
@@ -442,11 +454,12 @@ def in_flight(commands: list[VelocityCommand], tick: int, robot_ids) -> dict[str
     return out
 
 
-def _take_world_commands(world, inputs: Inputs, outlets: Outlets) -> list[str]:
+def _take_world_commands(world, inputs: Inputs, outlets: Outlets) -> tuple[list[str], dict]:
     """The orchestrator's link faults, spawns and restarts received since the last tick, from
     this one on; a spawn or restart the world cannot take is logged and counted as a bad
-    message. The robots spawned."""
-    spawned = []
+    message. The robots spawned, and the restarted ones with the token count their new agent
+    brings."""
+    spawned, restarted = [], {}
     for command in inputs.take_world_commands():
         if isinstance(command, LinkFault):
             world.link_faults.append(command)
@@ -458,6 +471,7 @@ def _take_world_commands(world, inputs: Inputs, outlets: Outlets) -> list[str]:
                 inputs.bad(f"restart: {e}")
             else:
                 _log(f"tick {world.seq}: {command.robot}'s odometry starts again (its agent restarts)")
+                restarted[command.robot] = inputs.next_appearance(command.robot)
             continue
         try:
             world.add_robot(command.robot, command.pose)
@@ -469,7 +483,7 @@ def _take_world_commands(world, inputs: Inputs, outlets: Outlets) -> list[str]:
             inputs.robot_ids.add(command.robot)
         spawned.append(command.robot)
         _log(f"tick {world.seq}: {command.robot} joins at {tuple(round(v, 3) for v in command.pose)}")
-    return spawned
+    return spawned, restarted
 
 
 def _tick_loop(
@@ -483,9 +497,10 @@ def _tick_loop(
     last: tuple[int, float] = (0, 0.0)
     while not inputs.stop.is_set():
         inputs.check_lifelines()
-        spawned = _take_world_commands(world, inputs, outlets)
-        if run.lockstep and spawned and not _wait_ready(inputs, spawned, run.ready_timeout_s, timing.poll_s):
-            _log(f"tick {world.seq}: no token of {', '.join(inputs.missing(spawned))}; going on without")
+        spawned, restarted = _take_world_commands(world, inputs, outlets)
+        for awaited in (spawned, restarted) if run.lockstep else ():
+            if awaited and not _wait_ready(inputs, awaited, run.ready_timeout_s, timing.poll_s):
+                _log(f"tick {world.seq}: no token of {', '.join(inputs.missing(awaited))}; going on without")
         with inputs.lock:
             sent = list(inputs.sent.values())
         before = world.sim_time

@@ -137,17 +137,19 @@ def test_with_on_crash_restart_a_killed_agent_comes_back_as_a_new_incarnation(tm
 
 
 def test_a_chaos_scenario_in_lockstep_gives_the_same_run_twice(tmp_path):
-    """A kill at 10 s, link faults (a loss from the start, a cut, a partition) and a spawn:
-    the orchestrator takes each at the world's hold after its time (the world waits for the
-    spawned agent), so both runs lose r2 at the same tick, the link faults hold the same
-    ticks, r3 joins at the same tick and r1's and r3's trajectories are the same bytes."""
+    """A kill at 10 s, link faults (a loss from the start, a cut, a partition), a spawn and a
+    restart of the spawned robot: the orchestrator takes each at the world's hold after its
+    time (the world waits for the spawned and the restarted agent), so both runs lose r2 at
+    the same tick, the link faults hold the same ticks, r3 joins and restarts at the same
+    ticks and r1's and r3's (new start's) trajectories are the same bytes."""
     scenario = tmp_path / "chaos.toml"
     scenario.write_text(
         '[[action]]\nat_s = 10.0\ndo = "kill"\nrobot = "r2"\n\n'
         '[[action]]\nat_s = 2.0\ndo = "cut"\nrobot = "r1"\npeer = "r2"\nfor_s = 3.0\n\n'
         '[[action]]\nat_s = 0.0\ndo = "loss"\nrobot = "r1"\npeer = "r2"\nloss = 0.2\n\n'
         '[[action]]\nat_s = 6.0\ndo = "partition"\nsides = "r1/r2,r3"\nfor_s = 2.0\n\n'
-        '[[action]]\nat_s = 4.0\ndo = "spawn"\nrobot = "r3"\npose = [13.5, 9.0, 0.0]\n'
+        '[[action]]\nat_s = 4.0\ndo = "spawn"\nrobot = "r3"\npose = [13.5, 9.0, 0.0]\n\n'
+        '[[action]]\nat_s = 16.0\ndo = "restart"\nrobot = "r3"\n'
     )
     runs = []
     for k in range(2):
@@ -183,7 +185,9 @@ def test_a_chaos_scenario_in_lockstep_gives_the_same_run_twice(tmp_path):
     assert 2.0 <= cut_at < 4.0 and cut_healed == pytest.approx(cut_at + 3.0)
     spawned = [[e["t_s"] for e in rep["events"] if e["kind"] == "spawned"] for rep in runs]
     assert spawned[0] == spawned[1] and 4.0 <= spawned[0][0] < 6.0
-    for rid, scans in (("r1", 290), ("r3", 230)):
+    restarted = [[e["t_s"] for e in rep["events"] if e["kind"] == "restarted"] for rep in runs]
+    assert restarted[0] == restarted[1] and 16.0 <= restarted[0][0] < 18.0
+    for rid, scans in (("r1", 290), ("r3", 110)):
         a, b = ((tmp_path / f"run{k}" / "trajectories" / f"{rid}.tum").read_bytes() for k in range(2))
         assert a == b and len(a.splitlines()) >= scans, rid
     bad = tmp_path / "bad.toml"
