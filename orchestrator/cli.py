@@ -45,6 +45,10 @@ RUN_COMMAND_FLAGS = (
             "--until-coverage",
             "--on-crash",
             "--chaos",
+            "--netns",
+            "--radio",
+            "--kernel-loss",
+            "--robot-link",
         )
     ),
     *process.WORLD_FLAGS.values(),
@@ -181,6 +185,7 @@ def main(argv=None) -> int:
 def _run(args) -> int:
     from dataclasses import replace
 
+    from orchestrator.netns import NamespaceError
     from orchestrator.run import run_fleet
     from orchestrator.scoring.relations import RelationsError
     from protocol.chaos import load_chaos
@@ -224,7 +229,7 @@ def _run(args) -> int:
         return 2
     try:
         return run_fleet(params, out)
-    except (CarmenError, RelationsError) as e:
+    except (CarmenError, RelationsError, NamespaceError) as e:
         print(f"clusterslam {command}: error: {e}", file=sys.stderr)
         return 2
 

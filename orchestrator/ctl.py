@@ -1,7 +1,8 @@
 """``clusterslam ctl RUN_DIR ACTION ROBOT``: act on a running fleet by hand.
 
 The run's orchestrator writes ``RUN_DIR/control.json`` (its run id and its hub's loopback
-endpoint) while it runs; ctl connects there and asks the orchestrator's control queryable
+endpoint; a ``--netns`` run also its pid, whose network namespace ctl enters with
+``nsenter -t PID -n``) while it runs; ctl connects there and asks the orchestrator's control queryable
 (``keys.control``) to ``kill``, ``restart``, ``start`` or ``freeze --for S`` a robot's agent,
 which it takes as a chaos action at its next look at the run. Prints the orchestrator's
 answer; exit 0 when taken, 1 when refused or unanswered, 2 on bad input.
@@ -10,10 +11,12 @@ answer; exit 0 when taken, 1 when refused or unanswered, 2 on bad input.
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from pathlib import Path
 
+from orchestrator.netns import namespace_of
 from protocol import codec
 from protocol.chaos import CONTROL_ACTIONS, CONTROL_FILE
 from protocol.keys import Keys
@@ -44,7 +47,12 @@ def main(args) -> int:
         info = json.loads((args.run_dir / CONTROL_FILE).read_text())
         keys, endpoint = Keys(info["run"]), str(info["endpoint"])
         request = codec.encode(Control(args.action, args.robot, args.for_s))
-    except FileNotFoundError:
+        netns_pid = info.get("netns_pid")  # a --netns run: ctl must be in its namespace
+        outside = netns_pid is not None and namespace_of() != namespace_of(int(netns_pid))
+    except FileNotFoundError as e:
+        if e.filename is not None and "/proc/" in str(e.filename):
+            print(f"clusterslam ctl: error: {args.run_dir}: its run is gone ({e.filename})", file=sys.stderr)
+            return 2
         print(
             f"clusterslam ctl: error: {args.run_dir}: no fleet runs there (no {CONTROL_FILE})",
             file=sys.stderr,
@@ -53,6 +61,8 @@ def main(args) -> int:
     except (OSError, ValueError, KeyError, TypeError) as e:  # ProtocolError too
         print(f"clusterslam ctl: error: {e}", file=sys.stderr)
         return 2
+    if outside:
+        _enter_run_namespace(args, int(netns_pid))  # does not return
     session = open_session(connect=[endpoint])
     try:
         querier = session.declare_querier(keys.control, timeout=args.timeout)
@@ -73,3 +83,10 @@ def main(args) -> int:
         return 1
     finally:
         session.close()
+
+
+def _enter_run_namespace(args, pid: int) -> None:
+    """Run this ctl again inside the network namespace of the run's orchestrator ``pid``."""
+    argv = [sys.executable, "-m", "orchestrator.cli", "ctl", str(args.run_dir), args.action, args.robot]
+    argv += ["--for", str(args.for_s), "--timeout", str(args.timeout)]
+    os.execvp("nsenter", ["nsenter", "-t", str(pid), "-n", "--", *argv])

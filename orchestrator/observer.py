@@ -31,13 +31,20 @@ from protocol.messages import (
     TruthFrame,
 )
 from protocol.net import DEFAULT_LISTEN, liveliness_change, locators, open_session
+from protocol.run import SessionParams
 from protocol.schema import ProtocolError
 
 
 class Observer:
     """Opens the run's hub session (it listens; every child connects to it)."""
 
-    def __init__(self, keys: Keys, listen=DEFAULT_LISTEN, contact_max_loss: float = 0.5):
+    def __init__(
+        self,
+        keys: Keys,
+        listen=DEFAULT_LISTEN,
+        contact_max_loss: float = 0.5,
+        session_params: SessionParams = SessionParams(),
+    ):
         self.keys = keys
         self.contact_max_loss = contact_max_loss
         self.contact: dict[tuple[str, str], float] = {}  # robot pair -> last sim s in radio contact
@@ -59,7 +66,7 @@ class Observer:
         self.hold_epoch, self.released = 0, -1  # the holding world's epoch, its highest released tick
         self.wake = threading.Event()
         self.bad_messages = 0
-        self.session = open_session(listen=listen)
+        self.session = open_session(listen=listen, params=session_params)
         self.endpoint = locators(self.session)[0]
         s = self.session
         self._subs = [

@@ -28,7 +28,9 @@ from pathlib import Path
 import numpy as np
 
 from agent.shell.node import agent_argv
+from orchestrator import netns
 from orchestrator import report as report_mod
+from orchestrator.kernel_links import KernelLinks, missing_robot_links, socket_links
 from orchestrator.observer import Observer
 from orchestrator.params import FleetParams, write_fleet_params
 from orchestrator.processes import Child, python_module, stop_children
@@ -38,6 +40,7 @@ from protocol.chaos import CONTROL_ACTIONS, CONTROL_FILE, ChaosAction, load_chao
 from protocol.keys import Keys
 from protocol.lifetime import INCARNATION_LOW_BITS, new_incarnation
 from protocol.messages import MapSnapshot
+from protocol.net import DEFAULT_LISTEN
 from protocol.schema import ProtocolError
 from worldsim.floorplan import load_world
 from worldsim.process import world_argv
@@ -70,6 +73,9 @@ class _Fleet:
     restarting: dict[str, int] = field(default_factory=dict)  # robot -> its new start's pid
     dead: set[str] = field(default_factory=set)  # the agents that have died
     map_seqs: dict[str, int] = field(default_factory=dict)  # each robot's latest map snapshot taken
+    kernel: KernelLinks | None = None  # a --netns run's robot links in the kernel
+    kernel_faults: list = field(default_factory=list)  # (sim s, "cut" | "heal", a, b) still to come
+    kernel_links: list = field(default_factory=list)  # the namespace's sockets once the links are up
 
 
 @dataclass
@@ -88,9 +94,14 @@ def run_fleet(params: FleetParams, out: Path, progress=sys.stderr, summary_out=s
     """Run ``params`` as processes and write the run folder ``out``. Returns 0, 1 when a
     process failed, 130 when interrupted. A bad floor plan or log raises (FloorPlanError,
     CarmenError) before anything starts."""
+    if params.run.netns:
+        netns.enter_private_namespace()  # before any socket: the fleet starts inside
     fleet = _prepare(params, out)
     control_file = out / CONTROL_FILE  # where `clusterslam ctl` finds this run while it runs
-    control_file.write_text(json.dumps({"run": fleet.observer.keys.run, "endpoint": fleet.observer.endpoint}))
+    control = {"run": fleet.observer.keys.run, "endpoint": fleet.observer.endpoint}
+    if params.run.netns:  # ctl enters the namespace through this process
+        control["netns_pid"] = os.getpid()
+    control_file.write_text(json.dumps(control))
     try:
         with _interruptible() as interrupted:
             try:
@@ -100,6 +111,8 @@ def run_fleet(params: FleetParams, out: Path, progress=sys.stderr, summary_out=s
                 stop_children(fleet.children, params.run.grace_s)
         wall_s = time.monotonic() - outcome.started_at_s
         rep, tracks = _score(fleet, outcome, final_maps, final_trajectories, wall_s)
+        if fleet.kernel is not None:
+            rep["kernel"] = _kernel_report(fleet)
         report_mod.write_run_folder(out, rep, fleet.observer, fleet.scorer, final_maps, tracks, fleet.replay)
     finally:
         control_file.unlink(missing_ok=True)
@@ -131,20 +144,31 @@ def _prepare(params: FleetParams, out: Path) -> _Fleet:
     write_fleet_params(params_file, params)
     keys = Keys(uuid.uuid4().hex[:12])
     holds = run.lockstep and plan is not None  # the coverage target decided at a fixed tick
-    observer = Observer(keys, contact_max_loss=params.score.contact_max_loss)
-    connect = [observer.endpoint]
+    kernel = run.kernel if run.netns else None
+    observer = Observer(
+        keys,
+        listen=netns.hub_listen(kernel) if kernel else DEFAULT_LISTEN,
+        contact_max_loss=params.score.contact_max_loss,
+        session_params=run.session(),
+    )
+    world_listen, world_connect = netns.world_endpoints(kernel) if kernel else ((), [observer.endpoint])
     children = [
         Child(
             "world",
             python_module(
                 "worldsim.process",
-                *world_argv(keys.run, connect, params_file, await_observer=True, hold=holds),
+                *world_argv(
+                    keys.run, world_connect, params_file, await_observer=True, hold=holds, listen=world_listen
+                ),
             ),
             out / "logs" / "world.log",
         )
     ]
-    starts = _AgentStarts(keys.run, connect, params_file, out / "logs", run.seed)
+    starts = _AgentStarts(keys.run, [observer.endpoint], params_file, out / "logs", run.seed, ids, kernel)
     children += [starts.next(rid) for rid in ids]
+    scenario = load_chaos(run.chaos, ids) if run.chaos else None
+    kernel_radio = run.radio == "kernel"
+    cuts = (*params.world.cuts, *(scenario.cuts() if scenario else ())) if kernel_radio else ()
     return _Fleet(
         params=params,
         out=out,
@@ -157,7 +181,9 @@ def _prepare(params: FleetParams, out: Path) -> _Fleet:
         curve=report_mod.CoverageCurve(ids, run.map_every_s),
         holds=holds,
         starts=starts,
-        chaos=list(load_chaos(run.chaos, ids).process_actions()) if run.chaos else [],
+        chaos=list(scenario.process_actions()) if scenario else [],
+        kernel=KernelLinks(netns.robot_addresses(ids), run.kernel.link_loss_percent) if kernel else None,
+        kernel_faults=sorted((t, do, a, b) for a, b, t0, t1 in cuts for t, do in ((t0, "cut"), (t1, "heal"))),
     )
 
 
@@ -167,8 +193,9 @@ class _AgentStarts:
     generator, so a lockstep run repeats with the same ones) and a log (``rX.log``, then
     ``rX.2.log``, ...)."""
 
-    def __init__(self, run_id: str, connect, params_file: Path, logs: Path, seed: int):
+    def __init__(self, run_id: str, connect, params_file: Path, logs: Path, seed: int, ids, kernel=None):
         self.run_id, self.connect, self.params_file, self.logs = run_id, connect, params_file, logs
+        self.ids, self.kernel = ids, kernel  # a --netns run's: every robot's own endpoints
         self.rng = np.random.default_rng([seed, INCARNATION_STREAM])
         self.count: dict[str, int] = {}
         self.incarnation: dict[str, int] = {}
@@ -176,7 +203,10 @@ class _AgentStarts:
     def next(self, rid: str) -> Child:
         n = self.count[rid] = self.count.get(rid, 0) + 1
         self.incarnation[rid] = new_incarnation(n, int(self.rng.integers(2**INCARNATION_LOW_BITS)))
-        argv = agent_argv(rid, self.run_id, self.connect, self.params_file, self.incarnation[rid])
+        listen, connect = (
+            netns.agent_endpoints(self.kernel, self.ids, rid) if self.kernel else ((), self.connect)
+        )
+        argv = agent_argv(rid, self.run_id, connect, self.params_file, self.incarnation[rid], listen)
         return Child(
             rid, python_module("agent.shell.node", *argv), self.logs / f"{rid}{'' if n == 1 else f'.{n}'}.log"
         )
@@ -187,6 +217,8 @@ def _watch(fleet: _Fleet, interrupted, progress) -> _Outcome:
     coverage target, the world's end (sim time limit, end of the log), every live robot done
     and settled, a failed process, no sim progress, or an interruption."""
     run, observer, outcome = fleet.params.run, fleet.observer, _Outcome()
+    if fleet.kernel is not None:
+        fleet.kernel.create()  # no loss yet: its counters count from the first packet
     for c in fleet.children:
         c.start()
     if fleet.replay:
@@ -204,6 +236,8 @@ def _watch(fleet: _Fleet, interrupted, progress) -> _Outcome:
     if outcome.failure is None and not interrupted.flag:
         up_s = time.monotonic() - outcome.started_at_s
         print(f"ready: world and {len(fleet.ids)} agents up after {up_s:.1f} s", file=progress)
+        if fleet.kernel is not None:
+            _start_kernel_faults(fleet, interrupted, progress)
     last_print, last_progress, last_sim = 0.0, time.monotonic(), -1.0
     done_at = None  # sim s at which every live robot was first seen done
     while outcome.failure is None and not interrupted.flag:
@@ -366,6 +400,39 @@ def _apply_chaos(fleet: _Fleet, at_s: float) -> None:
         observer.record("killed", action.robot, f"{action.do}: SIGKILL (pid {child.pid})")
     for thaw in [t for t in fleet.thaws if t[0] <= at_s]:
         _thaw(fleet, thaw)
+    while fleet.kernel_faults and fleet.kernel_faults[0][0] <= at_s:
+        t_s, do, a, b = fleet.kernel_faults.pop(0)
+        (fleet.kernel.cut if do == "cut" else fleet.kernel.heal)(a, b)
+        observer.record(
+            "kernel", f"{a}-{b}", f"{do} at {t_s:g} s: nft loss {fleet.kernel.loss_percent[(a, b)]} %"
+        )
+
+
+def _start_kernel_faults(fleet: _Fleet, interrupted, progress) -> None:
+    """Once every robot link is up (the namespace's sockets show each one, bound; at most
+    ``run.ready_timeout_s``), the kernel's loss starts: a zenoh declaration lost over a UDP
+    link is never sent again, so the links' first declarations go before any loss."""
+    run = fleet.params.run
+    addresses = netns.robot_addresses(fleet.ids)
+    deadline = time.monotonic() + run.ready_timeout_s
+    while True:
+        links = socket_links()
+        missing = missing_robot_links(links, addresses, run.kernel.robot_link, run.kernel.port)
+        if not missing or time.monotonic() > deadline or interrupted.flag:
+            break
+        time.sleep(run.watch_period_s)
+    fleet.kernel_links = links
+    if missing:
+        fleet.observer.record(
+            "kernel", "links", f"not up after {run.ready_timeout_s:g} s: {', '.join(missing)}"
+        )
+    time.sleep(run.kernel.declare_settle_s)
+    fleet.kernel.set_loss_everywhere(run.kernel.link_loss_percent)
+    print(
+        f"kernel: {len(fleet.ids) * (len(fleet.ids) - 1) // 2 - len(missing)} robot links up "
+        f"({run.kernel.robot_link}), nft loss {run.kernel.link_loss_percent} % on every robot pair",
+        file=progress,
+    )
 
 
 def _thaw(fleet: _Fleet, thaw) -> None:
@@ -447,6 +514,24 @@ def _score(
         mission_completed=outcome.completed,
     )
     return rep, tracks
+
+
+def _kernel_report(fleet: _Fleet) -> dict:
+    """What the kernel did to the robot links: the links it saw (protocol, local, peer), and
+    per ordered robot pair the packets it saw and dropped since the loss started, with the
+    totals."""
+    counters = fleet.kernel.counters()
+    seen = sum(c["seen_packets"] for c in counters.values())
+    dropped = sum(c["dropped_packets"] for c in counters.values())
+    return {
+        "robot_link": fleet.params.run.kernel.robot_link,
+        "loss_percent": fleet.params.run.kernel.link_loss_percent,
+        "links": [list(link) for link in fleet.kernel_links],
+        "pairs": {f"{a}>{b}": c for (a, b), c in counters.items()},
+        "seen_packets": seen,
+        "dropped_packets": dropped,
+        "dropped_fraction": dropped / seen if seen else None,
+    }
 
 
 # ----------------------------------------------------------------------------- helpers

@@ -36,6 +36,33 @@ class LogSource(Params):
 
 
 @dataclass(frozen=True)
+class SessionParams(Params):
+    """How a session talks, beyond its endpoints (``RunParams.session`` picks them)."""
+
+    gossip: bool = True  # peers learn of each other through the ones they connect to
+    lease_ms: int = positive(3000)  # a peer silent this long is gone (zenoh's transport/link/tx/lease)
+    shared_memory: bool = True  # large payloads between processes of one host skip the socket
+
+
+@dataclass(frozen=True)
+class KernelParams(Params):
+    """A fleet in its own network namespace (``run.netns``, docs/running.md): every process on
+    its own loopback address, robot-to-robot links that the kernel's nftables rules drop."""
+
+    # robot-to-robot zenoh links: udp (a dropped packet is a lost message) or tcp (it is
+    # retransmitted: a delay); the hub and the world are always reached over tcp
+    robot_link: str = one_of("udp", ("udp", "tcp"))
+    port: int = within(7447, 1, 65535)  # every process listens on its own address at this port
+    link_loss_percent: int = within(0, 0, 100)  # kernel loss on every robot pair, each direction
+    # the sessions' lease in the namespace (ms): at 30 % loss a UDP link with the usual 3 s
+    # lease died within 20 s in 2 of 3 tries, one with 10 s lived
+    lease_ms: int = positive(10_000)
+    # wall s from the last robot link seen up to the start of the loss: the links' first
+    # declarations go meanwhile (a declaration lost over UDP is never sent again)
+    declare_settle_s: float = non_negative(1.0)
+
+
+@dataclass(frozen=True)
 class RunParams(Params):
     world: str = "area1"  # built-in world (area1, area2), a floor-plan .json or a ROS map .yaml
     robots: int = within(2, 1, MAX_ROBOTS)  # fleet size, ids r1..rN
@@ -60,6 +87,25 @@ class RunParams(Params):
     on_crash: str = one_of("continue", ("continue", "restart", "stop"))
     chaos: str = ""  # a chaos scenario file (protocol.chaos): faults at sim times
     replay: LogSource = nested(LogSource)
+    netns: bool = False  # the fleet runs in a private network namespace the run creates
+    # who drops robot-to-robot frames: the agents' radio gate, from the world's link table
+    # (gate), or only the kernel (kernel: needs netns)
+    radio: str = one_of("gate", ("gate", "kernel"))
+    kernel: KernelParams = nested(KernelParams)
+
+    def check(self):
+        require(not (self.radio == "kernel" and not self.netns), "radio kernel needs netns (--netns)")
+        require(
+            self.netns or self.kernel.link_loss_percent == 0, "kernel.link_loss_percent needs netns (--netns)"
+        )
+
+    def session(self) -> SessionParams:
+        """How the run's sessions talk: in a namespace every link is configured (no gossip: a
+        discovered link is not bound to its process's address) and every byte goes through the
+        kernel (no shared memory), with the namespace's lease."""
+        if not self.netns:
+            return SessionParams()
+        return SessionParams(gossip=False, lease_ms=self.kernel.lease_ms, shared_memory=False)
 
     @property
     def robot_ids(self) -> list[str]:
@@ -123,6 +169,32 @@ def _flags() -> dict[str, Flag]:
             "run.chaos",
             "a chaos scenario (TOML or JSON): kills, restarts, freezes and radio cuts at sim times",
             metavar="FILE",
+        ),
+        Flag(
+            "--netns",
+            "run.netns",
+            "run the fleet in a private network namespace (unshare -n), each process on its own "
+            "127.0.0.X address, robot links bound to their robots' addresses (docs/running.md)",
+            const=True,
+        ),
+        Flag(
+            "--radio",
+            "run.radio",
+            "who drops robot-to-robot frames: the agents' radio gate from the world's link table "
+            "(gate), or only the kernel's nftables rules (kernel, with --netns)",
+        ),
+        Flag(
+            "--kernel-loss",
+            "run.kernel.link_loss_percent",
+            "with --netns: the kernel drops this percent of the packets of every robot pair, "
+            "each direction (nftables, input hook)",
+            metavar="P",
+        ),
+        Flag(
+            "--robot-link",
+            "run.kernel.robot_link",
+            "with --netns: robot-to-robot zenoh links over udp (a lost packet is a lost message) "
+            "or tcp (it is retransmitted)",
         ),
         Flag(
             "--log",

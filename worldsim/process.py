@@ -41,7 +41,14 @@ from protocol.flags import Flag, add_flags, add_params_argument, with_flags
 from protocol.keys import Keys
 from protocol.lifetime import Lifeline, ParentWatch, fresh_id
 from protocol.messages import Hold, Release, Stop, VelocityCommand
-from protocol.net import DEFAULT_LISTEN, add_endpoint_arguments, liveliness_change, locators, open_session
+from protocol.net import (
+    DEFAULT_LISTEN,
+    add_endpoint_arguments,
+    endpoint_argv,
+    liveliness_change,
+    locators,
+    open_session,
+)
 from protocol.params import load_sections
 from protocol.run import PACING_FLAGS, RUN_FLAGS, RunParams
 from worldsim.floorplan import FloorPlanError, load_world
@@ -127,14 +134,20 @@ def default_sections() -> dict:
 
 
 def world_argv(
-    run_id: str, connect: list[str], params_file, await_observer: bool = False, hold: bool = False
+    run_id: str,
+    connect: list[str],
+    params_file,
+    await_observer: bool = False,
+    hold: bool = False,
+    listen: list[str] = (),
 ) -> list[str]:
-    """The command line of the world of run ``run_id`` whose params are in ``params_file``;
-    it stops when the process that starts it dies."""
+    """The command line of the world of run ``run_id`` whose params are in ``params_file``
+    (listening on ``listen``, else where the OS chooses); it stops when the process that
+    starts it dies."""
     return [
         "--run",
         run_id,
-        *(a for ep in connect for a in ("--connect", ep)),
+        *endpoint_argv(listen, connect),
         "--params",
         str(params_file),
         *(["--await-observer"] if await_observer else []),
@@ -480,7 +493,9 @@ def run(args) -> int:
             name = plan.name
         if args.hold_at_snapshots and not run_params.lockstep:
             raise ValueError("--hold-at-snapshots needs --lockstep")
-        session = open_session(listen=args.listen or DEFAULT_LISTEN, connect=args.connect)
+        session = open_session(
+            listen=args.listen or DEFAULT_LISTEN, connect=args.connect, params=run_params.session()
+        )
     except (FloorPlanError, ValueError) as e:  # ParamsError and CarmenError too
         print(f"clusterslam world: error: {e}", file=sys.stderr)
         return 2

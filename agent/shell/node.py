@@ -58,7 +58,13 @@ from protocol.messages import (
     Trajectory,
     VelocityCommand,
 )
-from protocol.net import DEFAULT_LISTEN, add_endpoint_arguments, liveliness_change, open_session
+from protocol.net import (
+    DEFAULT_LISTEN,
+    add_endpoint_arguments,
+    endpoint_argv,
+    liveliness_change,
+    open_session,
+)
 from protocol.params import load_sections
 from protocol.run import RUN_FLAGS, RunParams, robot_seed
 from protocol.schema import ProtocolError
@@ -226,6 +232,9 @@ class AgentNode:
         self.state = robot_init()
         self.map_every_s = run.map_every_s
         self.tick_wait_s = params.node.lockstep_wait_s if run.lockstep else params.node.peer_wait_s
+        # only the kernel drops radio frames: every frame that arrives is heard, and a frame the
+        # world counted may never come
+        self.kernel_radio = run.radio == "kernel"
         self.inbox = Inbox()
         self.stopping = False
         self.last_seq: int | None = None
@@ -271,7 +280,7 @@ class AgentNode:
                 keys,
                 s,
                 self.inbox,
-                RadioGate(params.radio),
+                RadioGate(replace(params.radio, passthrough=True) if self.kernel_radio else params.radio),
                 np.random.default_rng([self.seed, 1]),
                 params.node,
                 log=log,
@@ -351,7 +360,9 @@ class AgentNode:
         if self.node_params.peer_detector and key not in self.detections:
             return False
         if self.radio is not None:
-            return key in self.link_rows and (first or self.radio.missing(self.link_rows[key]) == 0)
+            if key not in self.link_rows:
+                return False
+            return first or self.kernel_radio or self.radio.missing(self.link_rows[key]) == 0
         return True
 
     def _await_tick(self, epoch: int, seq: int, first: bool) -> None:
@@ -559,15 +570,18 @@ def _incarnation(text: str) -> int:
     return value
 
 
-def agent_argv(robot: str, run_id: str, connect: list[str], params_file, incarnation: int) -> list[str]:
+def agent_argv(
+    robot: str, run_id: str, connect: list[str], params_file, incarnation: int, listen: list[str] = ()
+) -> list[str]:
     """The command line of agent ``robot`` in run ``run_id`` whose params are in ``params_file``,
-    started as ``incarnation``; it stops when the process that starts it dies."""
+    started as ``incarnation`` (listening on ``listen``, else where the OS chooses); it stops
+    when the process that starts it dies."""
     return [
         "--id",
         robot,
         "--run",
         run_id,
-        *(a for ep in connect for a in ("--connect", ep)),
+        *endpoint_argv(listen, connect),
         "--params",
         str(params_file),
         "--incarnation",
@@ -584,7 +598,9 @@ def run(args) -> int:
         if args.params is not None:
             sections = load_sections(args.params, sections)
         sections = with_flags(sections, args, (*AGENT_FLAGS.values(), *RUN_FLAGS_OF_AGENT, *PACING_FLAGS))
-        session = open_session(listen=args.listen or DEFAULT_LISTEN, connect=args.connect)
+        session = open_session(
+            listen=args.listen or DEFAULT_LISTEN, connect=args.connect, params=sections["run"].session()
+        )
     except ValueError as e:  # ParamsError too
         print(f"clusterslam agent: error: {e}", file=sys.stderr)
         return 2
