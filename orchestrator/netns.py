@@ -3,7 +3,7 @@ every process's zenoh endpoints, and entering the namespace.
 
 The plan, fixed (the namespace is the run's own, so fixed ports are safe): the orchestrator's
 hub listens on ``tcp/127.0.0.1:PORT``, the world on ``tcp/127.0.0.2:PORT``, robot rN on
-``127.0.0.10 + N`` (r1 127.0.0.11, r2 127.0.0.12, ..., r245 127.0.1.0), over the run's robot
+``127.0.0.10 + N`` (r1 127.0.0.11, r2 127.0.0.12, ..., r246 127.0.1.0), over the run's robot
 link protocol. Gossip is off, so every link is configured here and bound (``#bind=``) to its
 process's own address: the world connects to the hub, each robot to the hub, the world and
 every robot after it (r1 to r2..rN, r2 to r3..rN, ...). Peers do not relay for each other, so

@@ -76,6 +76,7 @@ class _Fleet:
     kernel: KernelLinks | None = None  # a --netns run's robot links in the kernel
     kernel_faults: list = field(default_factory=list)  # (sim s, "cut" | "heal", a, b) still to come
     kernel_links: list = field(default_factory=list)  # the namespace's sockets once the links are up
+    kernel_log: list = field(default_factory=list)  # each kernel fault as taken, the pair's counters before
 
 
 @dataclass
@@ -402,9 +403,21 @@ def _apply_chaos(fleet: _Fleet, at_s: float) -> None:
         _thaw(fleet, thaw)
     while fleet.kernel_faults and fleet.kernel_faults[0][0] <= at_s:
         t_s, do, a, b = fleet.kernel_faults.pop(0)
+        counters = fleet.kernel.counters()  # up to the fault
         (fleet.kernel.cut if do == "cut" else fleet.kernel.heal)(a, b)
-        observer.record(
-            "kernel", f"{a}-{b}", f"{do} at {t_s:g} s: nft loss {fleet.kernel.loss_percent[(a, b)]} %"
+        loss = fleet.kernel.loss_percent[(a, b)]
+        observer.record("kernel", f"{a}-{b}", f"{do} at {t_s:g} s: nft loss {loss} %")
+        with observer.lock:
+            scans = {rid: s.scans_processed for rid, s in observer.latest_status.items()}
+        fleet.kernel_log.append(
+            {
+                "t_s": at_s,
+                "do": do,
+                "pair": [a, b],
+                "loss_percent": loss,
+                "counters": {f"{s}>{d}": counters[(s, d)] for s, d in ((a, b), (b, a))},
+                "scans_processed": scans,  # the world's traffic meanwhile
+            }
         )
 
 
@@ -517,9 +530,9 @@ def _score(
 
 
 def _kernel_report(fleet: _Fleet) -> dict:
-    """What the kernel did to the robot links: the links it saw (protocol, local, peer), and
-    per ordered robot pair the packets it saw and dropped since the loss started, with the
-    totals."""
+    """What the kernel did to the robot links: the links it saw (protocol, local, peer), per
+    ordered robot pair the packets it saw and dropped since the loss started, with the totals,
+    and each fault (cut, heal) with the pair's counters up to it and every robot's scans then."""
     counters = fleet.kernel.counters()
     seen = sum(c["seen_packets"] for c in counters.values())
     dropped = sum(c["dropped_packets"] for c in counters.values())
@@ -528,6 +541,7 @@ def _kernel_report(fleet: _Fleet) -> dict:
         "loss_percent": fleet.params.run.kernel.link_loss_percent,
         "links": [list(link) for link in fleet.kernel_links],
         "pairs": {f"{a}>{b}": c for (a, b), c in counters.items()},
+        "faults": fleet.kernel_log,
         "seen_packets": seen,
         "dropped_packets": dropped,
         "dropped_fraction": dropped / seen if seen else None,

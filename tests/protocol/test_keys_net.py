@@ -6,6 +6,7 @@ import pytest
 
 from protocol.keys import Keys
 from protocol.net import check_endpoint, make_config
+from protocol.run import SessionParams
 
 
 def test_keys_are_scoped_by_run_and_robot():
@@ -40,3 +41,44 @@ def test_config_disables_multicast_and_keeps_endpoints():
     assert json.loads(c.get_json("scouting/multicast/enabled")) is False
     assert json.loads(c.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
     assert json.loads(c.get_json("connect/endpoints")) == ["unixsock-stream//tmp/x.sock"]
+
+
+@pytest.mark.parametrize(
+    "ep",
+    [
+        "tcp/127.0.0.2:7447",
+        "udp/127.0.0.12:7447#bind=127.0.0.11:0",
+        "tcp/127.255.255.254:1",
+        "tcp/[::1]:0",
+        "tcp/localhost:7447",
+        "tcp/127.0.0.1:7447?rel=1#bind=127.0.0.3:0",
+        "unixsock-stream//tmp/x.sock",
+    ],
+)
+def test_every_loopback_address_is_accepted(ep):
+    assert check_endpoint(ep) == ep
+
+
+@pytest.mark.parametrize(
+    "ep,reason",
+    [
+        ("tcp/128.0.0.1:7447", "not loopback"),
+        ("udp/10.0.0.1:7447", "not loopback"),
+        ("tcp/127.0.0.2:7447#bind=10.0.0.1:0", "bind address"),
+        (f"udp/127.0.0.2:7447#bind={ANY_V4}:0", "bind address"),
+        ("tcp/127.0.0.1:99999", "HOST:PORT"),
+        ("quic/127.0.0.1:7447", "expected tcp/udp"),
+        ("tcp/127.1:7447", "not loopback"),
+    ],
+)
+def test_a_non_loopback_host_or_bind_address_is_refused_saying_why(ep, reason):
+    with pytest.raises(ValueError, match=reason):
+        check_endpoint(ep)
+
+
+def test_session_params_set_gossip_lease_and_shared_memory():
+    c = make_config(listen=["udp/127.0.0.11:7447"], params=SessionParams(False, 10_000, False))
+    assert json.loads(c.get_json("scouting/gossip/enabled")) is False
+    assert json.loads(c.get_json("transport/link/tx/lease")) == 10_000
+    assert json.loads(c.get_json("transport/shared_memory/enabled")) is False
+    assert json.loads(c.get_json("scouting/multicast/enabled")) is False

@@ -1,0 +1,155 @@
+"""A fleet in its own network namespace (``clusterslam run --netns``): real processes on their
+own loopback addresses, real zenoh links between them, real nftables faults. Skipped with a
+one-line reason where namespaces or nft are not available."""
+
+import json
+import math
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from orchestrator.netns import robot_addresses
+
+pytestmark = pytest.mark.integration
+
+RUN_TIMEOUT_S = 120  # wall s one short run may take at most
+IDS = ["r1", "r2", "r3"]
+PORT = 7447  # the plan's (KernelParams.port)
+
+
+def _namespaces_unavailable() -> str | None:
+    if shutil.which("nft") is None:
+        return "nft is not installed (apt-get install nftables)"
+    try:
+        done = subprocess.run(["unshare", "-n", "true"], capture_output=True, timeout=10)
+    except (OSError, subprocess.TimeoutExpired) as e:
+        return f"unshare -n is not available: {e}"
+    return f"unshare -n is not allowed here: {done.stderr.decode().strip()}" if done.returncode else None
+
+
+SKIP_REASON = _namespaces_unavailable()
+needs_netns = pytest.mark.skipif(SKIP_REASON is not None, reason=SKIP_REASON or "")
+
+
+def _run_args(out: Path, *extra: str) -> list[str]:
+    return [
+        sys.executable,
+        "-m",
+        "orchestrator.cli",
+        "run",
+        "--netns",
+        "--radio",
+        "kernel",
+        "--world",
+        "area1",
+        "--robots",
+        str(len(IDS)),
+        "--max-sim-time",
+        "35",
+        "--until-coverage",
+        "1",
+        "--out",
+        str(out),
+        *extra,
+    ]
+
+
+def _processes_naming(path: Path) -> list[int]:
+    """Live processes whose command line names ``path`` (every child of a run names its folder)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                if str(path).encode() in (entry / "cmdline").read_bytes():
+                    found.append(int(entry.name))
+            except OSError:
+                continue
+    return found
+
+
+def _finished(proc: subprocess.Popen, out: Path) -> dict:
+    try:
+        proc.wait(timeout=RUN_TIMEOUT_S)
+    finally:
+        if proc.poll() is None:
+            proc.kill()  # the process this test started
+            proc.wait(timeout=10)
+    assert proc.returncode in (0, 3), (out / "logs" / "world.log").read_text(errors="replace")[-2000:]
+    assert _processes_naming(out) == []  # nothing of the run is left
+    return json.loads((out / "report.json").read_text())
+
+
+@needs_netns
+def test_robot_links_are_bound_lose_30_percent_in_the_kernel_and_ctl_reaches_the_run(tmp_path):
+    out = tmp_path / "loss"
+    proc = subprocess.Popen(
+        _run_args(out, "--kernel-loss", "30"), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL
+    )
+    deadline = time.monotonic() + RUN_TIMEOUT_S
+    while not (out / "control.json").exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.1)
+    ctl = subprocess.run(
+        [sys.executable, "-m", "orchestrator.cli", "ctl", str(out), "kill", "r9"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert ctl.returncode == 1 and "r9: not a robot of this run" in ctl.stdout, ctl.stdout + ctl.stderr
+    kernel = _finished(proc, out)["kernel"]
+
+    addresses = robot_addresses(IDS)
+    links = [(p, local.rpartition(":")[0], peer) for p, local, peer in kernel["links"]]
+    for i, a in enumerate(IDS):  # each robot reaches the hub, the world and the later robots from its address
+        own = addresses[a]
+        assert ("tcp", own, f"127.0.0.1:{PORT}") in links
+        assert ("tcp", own, f"127.0.0.2:{PORT}") in links
+        for b in IDS[i + 1 :]:
+            assert ("udp", own, f"{addresses[b]}:{PORT}") in links
+    robot_ports = {f"{addr}:{PORT}" for addr in addresses.values()}
+    assert not [link for link in links if link[2] in robot_ports and link[1] not in addresses.values()]
+
+    seen, dropped = kernel["seen_packets"], kernel["dropped_packets"]
+    assert seen >= 300, kernel["pairs"]
+    bound = 4.0 * math.sqrt(0.3 * 0.7 / seen)  # 4 sigma of a binomial fraction
+    assert abs(dropped / seen - 0.30) <= bound, (dropped, seen)
+    assert all(c["dropped_packets"] > 0 for c in kernel["pairs"].values()), kernel["pairs"]
+
+
+@needs_netns
+def test_a_kernel_partition_stops_the_pair_while_world_traffic_flows(tmp_path):
+    out = tmp_path / "cut"
+    scenario = tmp_path / "cut.json"
+    cut = {"at_s": 8.0, "do": "cut", "robot": "r1", "peer": "r2", "for_s": 15.0}
+    scenario.write_text(json.dumps({"action": [cut]}))
+    proc = subprocess.Popen(
+        _run_args(out, "--chaos", str(scenario)), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL
+    )
+    rep = _finished(proc, out)
+    kernel = rep["kernel"]
+    cut_at, heal_at = kernel["faults"]
+    assert (cut_at["do"], cut_at["loss_percent"], heal_at["do"], heal_at["loss_percent"]) == (
+        "cut",
+        100,
+        "heal",
+        0,
+    )
+    for direction in ("r1>r2", "r2>r1"):
+        seen = heal_at["counters"][direction]["seen_packets"] - cut_at["counters"][direction]["seen_packets"]
+        dropped = (
+            heal_at["counters"][direction]["dropped_packets"]
+            - cut_at["counters"][direction]["dropped_packets"]
+        )
+        assert seen > 0 and dropped == seen, (direction, seen, dropped)  # tried, and nothing passed
+        final = kernel["pairs"][direction]
+        passed_before_heal = heal_at["counters"][direction]["seen_packets"] - dropped
+        assert (
+            final["seen_packets"] - final["dropped_packets"] > passed_before_heal
+        )  # healed: it passes again
+    assert kernel["pairs"]["r1>r3"]["dropped_packets"] == 0 and kernel["pairs"]["r1>r3"]["seen_packets"] > 0
+    ticks = (heal_at["t_s"] - cut_at["t_s"]) / 0.1
+    for rid in IDS:  # the world's scans reached every robot all through the cut
+        assert heal_at["scans_processed"][rid] - cut_at["scans_processed"][rid] >= 0.9 * ticks

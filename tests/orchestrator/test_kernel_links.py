@@ -1,0 +1,110 @@
+"""The --netns address plan and endpoints, and the nftables rule text (pure: no nft runs)."""
+
+import pytest
+
+from orchestrator.kernel_links import (
+    counter_packets,
+    established_links,
+    fault_script,
+    missing_robot_links,
+    pair_tag,
+    table_script,
+)
+from orchestrator.netns import agent_endpoints, hub_listen, robot_addresses, world_endpoints
+from protocol.net import check_endpoint
+from protocol.run import KernelParams, RunParams, SessionParams
+
+IDS = ["r1", "r2", "r3"]
+
+
+def test_the_address_plan_gives_each_robot_its_own_loopback_address():
+    assert robot_addresses(IDS) == {"r1": "127.0.0.11", "r2": "127.0.0.12", "r3": "127.0.0.13"}
+    many = robot_addresses([f"r{i}" for i in range(1, 257)])
+    assert many["r245"] == "127.0.0.255" and many["r246"] == "127.0.1.0" and many["r256"] == "127.0.1.10"
+    assert len(set(many.values())) == 256
+
+
+def test_every_link_is_configured_bound_to_its_process_and_loopback():
+    kernel = KernelParams()
+    assert hub_listen(kernel) == ["tcp/127.0.0.1:7447"]
+    assert world_endpoints(kernel) == (["tcp/127.0.0.2:7447"], ["tcp/127.0.0.1:7447#bind=127.0.0.2:0"])
+    listen, connect = agent_endpoints(kernel, IDS, "r2")
+    assert listen == ["udp/127.0.0.12:7447"]
+    assert connect == [
+        "tcp/127.0.0.1:7447#bind=127.0.0.12:0",
+        "tcp/127.0.0.2:7447#bind=127.0.0.12:0",
+        "udp/127.0.0.13:7447#bind=127.0.0.12:0",  # only the robots after it: one link a pair
+    ]
+    assert agent_endpoints(kernel, IDS, "r3")[1][2:] == []
+    tcp_links = agent_endpoints(KernelParams(robot_link="tcp"), IDS, "r1")
+    assert tcp_links[0] == ["tcp/127.0.0.11:7447"] and tcp_links[1][2].startswith("tcp/127.0.0.12")
+    for ep in [*listen, *connect]:
+        check_endpoint(ep)
+
+
+def test_a_netns_run_turns_gossip_and_shared_memory_off():
+    assert RunParams().session() == SessionParams()
+    assert RunParams(netns=True).session() == SessionParams(
+        gossip=False, lease_ms=10_000, shared_memory=False
+    )
+    with pytest.raises(ValueError, match="radio kernel needs netns"):
+        RunParams(radio="kernel")
+
+
+def test_the_table_jumps_every_ordered_pair_to_its_own_counted_chain():
+    script = table_script([("127.0.0.11", "127.0.0.12"), ("127.0.0.12", "127.0.0.11")])
+    tag = pair_tag("127.0.0.11", "127.0.0.12")
+    assert tag == "127_0_0_11_to_127_0_0_12"
+    assert f"counter seen_{tag} {{ }}" in script and f"counter dropped_{tag} {{ }}" in script
+    assert "type filter hook input priority 0; policy accept;" in script
+    assert f"ip saddr 127.0.0.11 ip daddr 127.0.0.12 jump pair_{tag}" in script
+    assert "ip saddr 127.0.0.12 ip daddr 127.0.0.11 jump pair_127_0_0_12_to_127_0_0_11" in script
+    assert script.startswith("table inet clusterslam\ndelete table inet clusterslam\n")  # made anew
+
+
+def test_a_fault_is_the_pair_chain_rewritten():
+    chain = "inet clusterslam pair_127_0_0_11_to_127_0_0_12"
+    seen = f'add rule {chain} counter name "seen_127_0_0_11_to_127_0_0_12"'
+    dropped = 'counter name "dropped_127_0_0_11_to_127_0_0_12" drop'
+    assert fault_script("127.0.0.11", "127.0.0.12", 0) == f"flush chain {chain}\n{seen}\n"
+    assert fault_script("127.0.0.11", "127.0.0.12", 30).splitlines() == [
+        f"flush chain {chain}",
+        seen,
+        f"add rule {chain} numgen random mod 100 < 30 {dropped}",
+    ]
+    assert fault_script("127.0.0.11", "127.0.0.12", 100).splitlines()[2] == f"add rule {chain} {dropped}"
+    for bad in (-1, 101, 2.5):
+        with pytest.raises(ValueError, match="integer percent"):
+            fault_script("127.0.0.11", "127.0.0.12", bad)
+
+
+def test_counters_and_sockets_are_read_from_nft_and_ss_output():
+    listing = {
+        "nftables": [
+            {"metainfo": {"json_schema_version": 1}},
+            {
+                "counter": {
+                    "family": "inet",
+                    "name": "seen_x",
+                    "table": "clusterslam",
+                    "packets": 7,
+                    "bytes": 9,
+                }
+            },
+            {"counter": {"family": "inet", "name": "seen_x", "table": "other", "packets": 1, "bytes": 1}},
+        ]
+    }
+    assert counter_packets(listing) == {"seen_x": 7}
+    ss = (
+        "udp   ESTAB 0      0         127.0.0.11:38949   127.0.0.12:7447\n"
+        "tcp   ESTAB 0      0         127.0.0.12:47877   127.0.0.1:7447\n"
+        "udp   UNCONN 0     0         127.0.0.12:7447    0.0.0.0:*\n"
+    )
+    links = established_links(ss)
+    assert links == [
+        ("udp", "127.0.0.11:38949", "127.0.0.12:7447"),
+        ("tcp", "127.0.0.12:47877", "127.0.0.1:7447"),
+    ]
+    addresses = robot_addresses(IDS)
+    assert missing_robot_links(links, addresses, "udp", 7447) == ["r1-r3", "r2-r3"]
+    assert missing_robot_links(links, addresses, "tcp", 7447) == ["r1-r2", "r1-r3", "r2-r3"]
