@@ -48,6 +48,7 @@ RUN_COMMAND_FLAGS = (
             "--netns",
             "--radio",
             "--kernel-loss",
+            "--kernel-loss-from",
             "--robot-link",
         )
     ),

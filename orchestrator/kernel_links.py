@@ -93,6 +93,24 @@ def missing_robot_links(links, addresses: dict[str, str], proto: str, port: int)
     ]
 
 
+def world_loss_changes(
+    link_loss: dict, base_percent: int, current: dict, step_percent: int
+) -> dict[tuple[str, str], int]:
+    """{(a, b): percent} for the robot pairs of ``current`` ({(a, b): percent now}, a before b)
+    whose rule should follow the world: the world's loss of the pair (the larger of its two
+    rows' in ``link_loss``, {(receiver, sender): loss}) on top of ``base_percent``, when it is
+    ``step_percent`` or more away from the rule's, or reaches 0 or 100."""
+    changes = {}
+    for (a, b), now in current.items():
+        losses = [link_loss[k] for k in ((a, b), (b, a)) if k in link_loss]
+        if not losses:
+            continue  # no row yet: the pair stays where it is
+        target = round(100.0 * (1.0 - (1.0 - max(losses)) * (1.0 - base_percent / 100.0)))
+        if target != now and (abs(target - now) >= step_percent or target in (0, 100)):
+            changes[(a, b)] = target
+    return changes
+
+
 class KernelLinks:
     """The table of a run whose robots have ``addresses`` ({robot: address}); every pair
     starts at ``base_loss_percent`` and ``heal`` returns it there."""
@@ -117,8 +135,24 @@ class KernelLinks:
 
     def set_loss(self, a: str, b: str, percent: int) -> None:
         """The kernel drops ``percent`` % of the packets between robots a and b, each way."""
-        _nft("".join(fault_script(*self._addresses(s, d), percent) for s, d in ((a, b), (b, a))))
-        self.loss_percent[(a, b)] = self.loss_percent[(b, a)] = percent
+        self.set_losses({(a, b): percent})
+
+    def set_losses(self, losses: dict[tuple[str, str], int]) -> None:
+        """``set_loss`` of every pair of ``losses`` ({(a, b): percent}), in one transaction."""
+        _nft(
+            "".join(
+                fault_script(*self._addresses(s, d), percent)
+                for (a, b), percent in losses.items()
+                for s, d in ((a, b), (b, a))
+            )
+        )
+        for (a, b), percent in losses.items():
+            self.loss_percent[(a, b)] = self.loss_percent[(b, a)] = percent
+
+    def pair_losses(self) -> dict[tuple[str, str], int]:
+        """{(a, b): percent} of every robot pair, a before b."""
+        robots = list(self.addresses)
+        return {(a, b): self.loss_percent[(a, b)] for i, a in enumerate(robots) for b in robots[i + 1 :]}
 
     def cut(self, a: str, b: str) -> None:
         """No packet between robots a and b (a partition of the pair)."""

@@ -48,6 +48,7 @@ class Observer:
         self.keys = keys
         self.contact_max_loss = contact_max_loss
         self.contact: dict[tuple[str, str], float] = {}  # robot pair -> last sim s in radio contact
+        self.link_loss: dict[tuple[str, str], float] = {}  # (receiver, sender) -> the latest row's loss
         self.lock = threading.Lock()
         self.truth: dict[int, TruthFrame] = {}
         self.status: dict[str, dict[int, AgentStatus]] = {}
@@ -146,6 +147,7 @@ class Observer:
             return
         with self.lock:
             for link in m.links:
+                self.link_loss[(m.robot, link.peer)] = link.loss
                 if link.loss <= self.contact_max_loss:
                     pair = tuple(sorted((m.robot, link.peer)))
                     self.contact[pair] = max(self.contact.get(pair, 0.0), m.stamp)

@@ -30,7 +30,7 @@ import numpy as np
 from agent.shell.node import agent_argv
 from orchestrator import netns
 from orchestrator import report as report_mod
-from orchestrator.kernel_links import KernelLinks, missing_robot_links, socket_links
+from orchestrator.kernel_links import KernelLinks, missing_robot_links, socket_links, world_loss_changes
 from orchestrator.observer import Observer
 from orchestrator.params import FleetParams, write_fleet_params
 from orchestrator.processes import Child, python_module, stop_children
@@ -77,6 +77,9 @@ class _Fleet:
     kernel_faults: list = field(default_factory=list)  # (sim s, "cut" | "heal", a, b) still to come
     kernel_links: list = field(default_factory=list)  # the namespace's sockets once the links are up
     kernel_log: list = field(default_factory=list)  # each kernel fault as taken, the pair's counters before
+    kernel_follows_world: bool = False  # the world's link table drives the kernel's loss
+    kernel_started: bool = False  # the kernel's loss has started (every robot link was up)
+    kernel_updates: int = 0  # nft transactions that followed the world
 
 
 @dataclass
@@ -168,8 +171,9 @@ def _prepare(params: FleetParams, out: Path) -> _Fleet:
     starts = _AgentStarts(keys.run, [observer.endpoint], params_file, out / "logs", run.seed, ids, kernel)
     children += [starts.next(rid) for rid in ids]
     scenario = load_chaos(run.chaos, ids) if run.chaos else None
-    kernel_radio = run.radio == "kernel"
-    cuts = (*params.world.cuts, *(scenario.cuts() if scenario else ())) if kernel_radio else ()
+    follows_world = run.radio == "kernel" and run.kernel.loss_from == "world"  # cuts come with the world
+    fixed = run.radio == "kernel" and run.kernel.loss_from == "fixed"
+    cuts = (*params.world.cuts, *(scenario.cuts() if scenario else ())) if fixed else ()
     return _Fleet(
         params=params,
         out=out,
@@ -184,6 +188,7 @@ def _prepare(params: FleetParams, out: Path) -> _Fleet:
         starts=starts,
         chaos=list(scenario.process_actions()) if scenario else [],
         kernel=KernelLinks(netns.robot_addresses(ids), run.kernel.link_loss_percent) if kernel else None,
+        kernel_follows_world=follows_world,
         kernel_faults=sorted((t, do, a, b) for a, b, t0, t1 in cuts for t, do in ((t0, "cut"), (t1, "heal"))),
     )
 
@@ -245,6 +250,8 @@ def _watch(fleet: _Fleet, interrupted, progress) -> _Outcome:
         observer.wake.wait(run.watch_period_s)
         observer.wake.clear()
         observer.answer_controls(lambda control: _queue_control(fleet, control))
+        if fleet.kernel_follows_world and fleet.kernel_started:
+            _follow_world_links(fleet)
         _take_maps(fleet)
         sim_t = _sim_time(observer)
         now = time.monotonic()
@@ -441,11 +448,26 @@ def _start_kernel_faults(fleet: _Fleet, interrupted, progress) -> None:
         )
     time.sleep(run.kernel.declare_settle_s)
     fleet.kernel.set_loss_everywhere(run.kernel.link_loss_percent)
+    fleet.kernel_started = True
     print(
         f"kernel: {len(fleet.ids) * (len(fleet.ids) - 1) // 2 - len(missing)} robot links up "
-        f"({run.kernel.robot_link}), nft loss {run.kernel.link_loss_percent} % on every robot pair",
+        f"({run.kernel.robot_link}), nft loss {run.kernel.link_loss_percent} % on every robot pair"
+        + (", and the world's link table on top" if fleet.kernel_follows_world else ""),
         file=progress,
     )
+
+
+def _follow_world_links(fleet: _Fleet) -> None:
+    """The kernel's rules after the world's latest link rows (range, walls, cuts)."""
+    with fleet.observer.lock:
+        link_loss = dict(fleet.observer.link_loss)
+    kernel = fleet.params.run.kernel
+    changes = world_loss_changes(
+        link_loss, kernel.link_loss_percent, fleet.kernel.pair_losses(), kernel.world_step_percent
+    )
+    if changes:
+        fleet.kernel.set_losses(changes)
+        fleet.kernel_updates += 1
 
 
 def _thaw(fleet: _Fleet, thaw) -> None:
@@ -539,6 +561,9 @@ def _kernel_report(fleet: _Fleet) -> dict:
     return {
         "robot_link": fleet.params.run.kernel.robot_link,
         "loss_percent": fleet.params.run.kernel.link_loss_percent,
+        "loss_from": "world" if fleet.kernel_follows_world else "fixed",
+        "world_updates": fleet.kernel_updates,  # nft transactions that followed the world
+        "final_loss_percent": {f"{a}-{b}": p for (a, b), p in fleet.kernel.pair_losses().items()},
         "links": [list(link) for link in fleet.kernel_links],
         "pairs": {f"{a}>{b}": c for (a, b), c in counters.items()},
         "faults": fleet.kernel_log,

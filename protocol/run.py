@@ -54,6 +54,11 @@ class KernelParams(Params):
     robot_link: str = one_of("udp", ("udp", "tcp"))
     port: int = within(7447, 1, 65535)  # every process listens on its own address at this port
     link_loss_percent: int = within(0, 0, 100)  # kernel loss on every robot pair, each direction
+    # with radio kernel, what else the kernel drops: the world's link table (world: range,
+    # walls and cuts, followed as the robots move, on top of link_loss_percent) or nothing
+    # (fixed: link_loss_percent everywhere, cuts as partitions)
+    loss_from: str = one_of("world", ("world", "fixed"))
+    world_step_percent: int = within(5, 1, 100)  # a pair's rule follows the world in steps this large
     # the sessions' lease in the namespace (ms): at 30 % loss a UDP link with the usual 3 s
     # lease died within 20 s in 2 of 3 tries, one with 10 s lived
     lease_ms: int = positive(10_000)
@@ -189,6 +194,12 @@ def _flags() -> dict[str, Flag]:
             "with --netns: the kernel drops this percent of the packets of every robot pair, "
             "each direction (nftables, input hook)",
             metavar="P",
+        ),
+        Flag(
+            "--kernel-loss-from",
+            "run.kernel.loss_from",
+            "with --radio kernel: the kernel also drops what the world's link table says (world: "
+            "range, walls, cuts, as the robots move) or only --kernel-loss and cuts (fixed)",
         ),
         Flag(
             "--robot-link",

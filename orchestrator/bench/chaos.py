@@ -18,10 +18,12 @@ scenario file (``protocol.chaos``) or a fault the bench injects itself (the orch
 - ``lost_committed_edges``: committed merges of two robots that were both still the same
   incarnation and alive at the end, whose ends end in different clusters;
 - ``mission_completed``: the best map reached 95 % coverage (the runs go on to their sim
-  time limit, so that every fault happens and the fleet settles).
+  time limit, so that every fault happens and the fleet settles);
+- ``kernel_dropped_fraction``: in a ``--netns`` run, the fraction of the robot pairs' packets
+  the kernel dropped (report.json ``kernel``).
 
-The scenarios not here yet (kernel loss in a network namespace, a late joiner, a planted
-wrong merge between processes) are listed in ``MISSING``.
+The scenarios not here yet (a late joiner, a planted wrong merge between processes) are
+listed in ``MISSING``.
 """
 
 from __future__ import annotations
@@ -59,6 +61,7 @@ class Scenario:
     on_crash: str = "continue"
     heal_s: float | None = None  # when a partition ends
     kill_orchestrator_after_s: float | None = None  # wall s after every agent is up
+    run_flags: tuple = ()  # more flags of the run (e.g. a private network namespace)
 
 
 SETTLE_S = 60.0  # sim s every scenario runs on after its last fault
@@ -139,9 +142,16 @@ SCENARIOS = (
         _churn(("r2", "r4", "r6", "r8"), 20.0, 10.0),
         max_sim_s=90.0 + SETTLE_S,
     ),
+    Scenario(
+        "kernel-loss-30",
+        "4 robots in a private network namespace; the kernel drops 30 % of the packets of every "
+        "robot pair (nftables), the only radio loss (--radio kernel); not byte-identical run to run",
+        4,
+        max_sim_s=SETTLE_S + 60.0,
+        run_flags=("--netns", "--radio", "kernel", "--kernel-loss", "30", "--kernel-loss-from", "fixed"),
+    ),
 )
 MISSING = {
-    "kernel-loss": "30 % real loss in a private network namespace (--netns is not built yet)",
     "late-joiner": "a robot spawned into a running world (spawn is not built yet)",
     "wrong-merge": "two concurrent merges between processes, one planted wrong (tested in-process: "
     "tests/agent/meeting/test_protocol_machine.py)",
@@ -200,6 +210,7 @@ def _run(s: Scenario, seed: int, out: Path, folder: Path, log) -> dict:
         s.on_crash,
         *s.pacing,
         *(["--chaos", str(scenario_file)] if scenario_file else []),
+        *s.run_flags,
         "--out",
         str(out),
     ]
@@ -278,6 +289,7 @@ def figures(rep: dict, s: Scenario) -> dict:
         "mission_completed": rep["time_to_coverage_s"].get("0.95") is not None,
         "sim_time_s": rep["sim_time_s"],
         "events": len(rep["events"]),
+        "kernel_dropped_fraction": rep["kernel"]["dropped_fraction"] if "kernel" in rep else None,
     }
 
 
@@ -316,6 +328,7 @@ def markdown(results: dict) -> str:
         ("max_rss_mb", "max rss (MB)", "{:.0f}"),
         ("lost_committed_edges", "lost edges", "{}"),
         ("mission_completed", "mission", "{}"),
+        ("kernel_dropped_fraction", "kernel drops", "{:.3f}"),
         ("exit", "exit", "{}"),
     ]
     lines = [

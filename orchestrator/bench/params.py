@@ -103,6 +103,7 @@ CHAOS_SCENARIOS = (
     "orchestrator-kill",
     "partition",
     "churn-10",
+    "kernel-loss-30",
 )
 
 

@@ -87,7 +87,9 @@ def _finished(proc: subprocess.Popen, out: Path) -> dict:
 def test_robot_links_are_bound_lose_30_percent_in_the_kernel_and_ctl_reaches_the_run(tmp_path):
     out = tmp_path / "loss"
     proc = subprocess.Popen(
-        _run_args(out, "--kernel-loss", "30"), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL
+        _run_args(out, "--kernel-loss", "30", "--kernel-loss-from", "fixed"),
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
     )
     deadline = time.monotonic() + RUN_TIMEOUT_S
     while not (out / "control.json").exists() and proc.poll() is None and time.monotonic() < deadline:
@@ -126,7 +128,9 @@ def test_a_kernel_partition_stops_the_pair_while_world_traffic_flows(tmp_path):
     cut = {"at_s": 8.0, "do": "cut", "robot": "r1", "peer": "r2", "for_s": 15.0}
     scenario.write_text(json.dumps({"action": [cut]}))
     proc = subprocess.Popen(
-        _run_args(out, "--chaos", str(scenario)), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL
+        _run_args(out, "--chaos", str(scenario), "--kernel-loss-from", "fixed"),
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
     )
     rep = _finished(proc, out)
     kernel = rep["kernel"]
@@ -153,3 +157,19 @@ def test_a_kernel_partition_stops_the_pair_while_world_traffic_flows(tmp_path):
     ticks = (heal_at["t_s"] - cut_at["t_s"]) / 0.1
     for rid in IDS:  # the world's scans reached every robot all through the cut
         assert heal_at["scans_processed"][rid] - cut_at["scans_processed"][rid] >= 0.9 * ticks
+
+
+@needs_netns
+def test_the_world_link_table_drives_the_kernel(tmp_path):
+    out = tmp_path / "world"
+    proc = subprocess.Popen(  # a radio range shorter than any two robots are apart: nobody hears anybody
+        _run_args(out, "--radio-range", "0.4", "--max-sim-time", "15"),
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+    )
+    rep = _finished(proc, out)
+    kernel = rep["kernel"]
+    assert kernel["loss_from"] == "world" and kernel["world_updates"] >= 1
+    assert set(kernel["final_loss_percent"].values()) == {100}, kernel["final_loss_percent"]
+    assert kernel["dropped_packets"] >= 0.9 * kernel["seen_packets"] > 0, kernel["pairs"]
+    assert rep["merges"]["data_exchanges"] == 0

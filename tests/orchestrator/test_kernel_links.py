@@ -9,6 +9,7 @@ from orchestrator.kernel_links import (
     missing_robot_links,
     pair_tag,
     table_script,
+    world_loss_changes,
 )
 from orchestrator.netns import agent_endpoints, hub_listen, robot_addresses, world_endpoints
 from protocol.net import check_endpoint
@@ -108,3 +109,15 @@ def test_counters_and_sockets_are_read_from_nft_and_ss_output():
     addresses = robot_addresses(IDS)
     assert missing_robot_links(links, addresses, "udp", 7447) == ["r1-r3", "r2-r3"]
     assert missing_robot_links(links, addresses, "tcp", 7447) == ["r1-r2", "r1-r3", "r2-r3"]
+
+
+def test_the_kernel_follows_the_world_in_steps_and_always_to_0_and_100():
+    now = {("r1", "r2"): 0, ("r1", "r3"): 30, ("r2", "r3"): 50}
+    rows = {("r2", "r1"): 0.02, ("r1", "r2"): 0.02, ("r3", "r1"): 1.0, ("r2", "r3"): 0.53}
+    # r1-r2 at 2 %: below a 5 % step; r1-r3 out of range: 100 at once; r2-r3 53 %: below the step
+    assert world_loss_changes(rows, 0, now, 5) == {("r1", "r3"): 100}
+    assert world_loss_changes(rows, 0, now, 1) == {("r1", "r2"): 2, ("r1", "r3"): 100, ("r2", "r3"): 53}
+    # on top of a base loss of 30 %: 1 - 0.98 * 0.7 = 31.4 %
+    assert world_loss_changes(rows, 30, {("r1", "r2"): 0}, 5) == {("r1", "r2"): 31}
+    assert world_loss_changes({("r1", "r2"): 0.0}, 0, {("r1", "r2"): 3}, 5) == {("r1", "r2"): 0}
+    assert world_loss_changes({}, 0, now, 5) == {}  # no row yet: nothing moves
