@@ -23,8 +23,10 @@ A scenario file is TOML or JSON, a list of actions::
 ``kill`` is SIGKILL (then ``--on-crash`` decides), ``restart`` is SIGKILL and a new start
 whatever ``--on-crash`` says, ``start`` starts a dead robot's agent again. The orchestrator
 takes the process actions when the sim time reaches them (in lockstep at the world's holds,
-so a seed gives the same run); cuts go to the world as ``world.cuts``. A malformed file is
-one line naming the field.
+so a seed gives the same run); cuts go to the world as ``world.cuts`` (and, in a ``--netns
+--radio kernel --kernel-loss-from fixed`` run, the orchestrator also makes each one a
+partition in the kernel, ``orchestrator.kernel_links``). A malformed file is one line naming
+the field.
 """
 
 from __future__ import annotations
