@@ -44,6 +44,7 @@ class Observer:
         listen=DEFAULT_LISTEN,
         contact_max_loss: float = 0.5,
         session_params: SessionParams = SessionParams(),
+        announce: bool = True,
     ):
         self.keys = keys
         self.contact_max_loss = contact_max_loss
@@ -81,7 +82,15 @@ class Observer:
         ]
         self._release_pub = s.declare_publisher(keys.release)
         self._control = s.declare_queryable(keys.control, zenoh.handlers.FifoChannel(16))
-        self._token = s.liveliness().declare_token(keys.alive("observer"))
+        self._token = None
+        if announce:
+            self.announce()
+
+    def announce(self) -> None:
+        """Declare the observer's liveliness token: a world started with ``--await-observer``
+        begins once it sees it (a ``--netns`` run announces once its robot links are up)."""
+        if self._token is None:
+            self._token = self.session.liveliness().declare_token(self.keys.alive("observer"))
 
     def _decode(self, sample, cls):
         try:
@@ -221,7 +230,8 @@ class Observer:
         return None
 
     def close(self) -> None:
-        self._token.undeclare()
+        if self._token is not None:
+            self._token.undeclare()
         self._release_pub.undeclare()
         self._control.undeclare()
         for s in self._subs:

@@ -154,6 +154,7 @@ def _prepare(params: FleetParams, out: Path) -> _Fleet:
         listen=netns.hub_listen(kernel) if kernel else DEFAULT_LISTEN,
         contact_max_loss=params.score.contact_max_loss,
         session_params=run.session(),
+        announce=kernel is None,  # a --netns world begins once the robot links are up
     )
     world_listen, world_connect = netns.world_endpoints(kernel) if kernel else ((), [observer.endpoint])
     children = [
@@ -243,7 +244,7 @@ def _watch(fleet: _Fleet, interrupted, progress) -> _Outcome:
         up_s = time.monotonic() - outcome.started_at_s
         print(f"ready: world and {len(fleet.ids)} agents up after {up_s:.1f} s", file=progress)
         if fleet.kernel is not None:
-            _start_kernel_faults(fleet, interrupted, progress)
+            _bring_up_kernel_links(fleet, interrupted, progress)
     last_print, last_progress, last_sim = 0.0, time.monotonic(), -1.0
     done_at = None  # sim s at which every live robot was first seen done
     while outcome.failure is None and not interrupted.flag:
@@ -428,10 +429,12 @@ def _apply_chaos(fleet: _Fleet, at_s: float) -> None:
         )
 
 
-def _start_kernel_faults(fleet: _Fleet, interrupted, progress) -> None:
+def _bring_up_kernel_links(fleet: _Fleet, interrupted, progress) -> None:
     """Once every robot link is up (the namespace's sockets show each one, bound; at most
-    ``run.ready_timeout_s``), the kernel's loss starts: a zenoh declaration lost over a UDP
-    link is never sent again, so the links' first declarations go before any loss."""
+    ``run.ready_timeout_s``), the observer announces itself, so the world begins (a frame sent
+    before its link is up would be counted and never come), and after ``declare_settle_s`` the
+    kernel's loss starts: a zenoh declaration lost over a UDP link is never sent again, so the
+    links' first declarations go before any loss."""
     run = fleet.params.run
     addresses = netns.robot_addresses(fleet.ids)
     deadline = time.monotonic() + run.ready_timeout_s
@@ -446,6 +449,7 @@ def _start_kernel_faults(fleet: _Fleet, interrupted, progress) -> None:
         fleet.observer.record(
             "kernel", "links", f"not up after {run.ready_timeout_s:g} s: {', '.join(missing)}"
         )
+    fleet.observer.announce()
     time.sleep(run.kernel.declare_settle_s)
     fleet.kernel.set_loss_everywhere(run.kernel.link_loss_percent)
     fleet.kernel_started = True
