@@ -101,7 +101,9 @@ class RunParams(Params):
     def check(self):
         require(not (self.radio == "kernel" and not self.netns), "radio kernel needs netns (--netns)")
         require(
-            self.netns or self.kernel.link_loss_percent == 0, "kernel.link_loss_percent needs netns (--netns)"
+            self.radio == "kernel" or self.kernel.link_loss_percent == 0,
+            "kernel.link_loss_percent needs radio kernel (--netns --radio kernel): the gate's agents "
+            "wait for every frame the world counted",
         )
 
     def session(self) -> SessionParams:
@@ -191,8 +193,8 @@ def _flags() -> dict[str, Flag]:
         Flag(
             "--kernel-loss",
             "run.kernel.link_loss_percent",
-            "with --netns: the kernel drops this percent of the packets of every robot pair, "
-            "each direction (nftables, input hook)",
+            "with --netns --radio kernel: the kernel drops this percent of the packets of every "
+            "robot pair, each direction (nftables, input hook)",
             metavar="P",
         ),
         Flag(

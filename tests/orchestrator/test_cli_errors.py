@@ -36,8 +36,8 @@ def _one_line_error(proc, *needles):
         (["run", "--cut", "r1:r2:9:3"], ["--cut", "FROM < UNTIL"]),
         (["fly"], ["fly"]),
         (["run", "--radio", "kernel"], ["radio kernel needs netns"]),
-        (["run", "--kernel-loss", "30"], ["link_loss_percent needs netns"]),
-        (["run", "--netns", "--kernel-loss", "101"], ["--kernel-loss", "<= 100"]),
+        (["run", "--netns", "--kernel-loss", "30"], ["link_loss_percent needs radio kernel"]),
+        (["run", "--netns", "--radio", "kernel", "--kernel-loss", "101"], ["--kernel-loss", "<= 100"]),
         (["run", "--radio", "ether"], ["--radio", "ether"]),
     ],
 )
