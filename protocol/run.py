@@ -60,7 +60,7 @@ class KernelParams(Params):
     loss_from: str = one_of("world", ("world", "fixed"))
     world_step_percent: int = within(5, 1, 100)  # a pair's rule follows the world in steps this large
     # the sessions' lease in the namespace (ms): at 30 % loss a UDP link with the usual 3 s
-    # lease died within 20 s in 2 of 3 tries, one with 10 s lived
+    # lease died within 20 s in 3 of 5 tries, with 10 s in 1 of 6 (docs/running.md)
     lease_ms: int = positive(10_000)
     # wall s from the last robot link seen up to the start of the loss: the links' first
     # declarations go meanwhile (a declaration lost over UDP is never sent again)

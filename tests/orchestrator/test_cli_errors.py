@@ -1,15 +1,21 @@
 """Bad input on the command line: one line on stderr, exit code 2, no traceback."""
 
 import json
+import os
 import subprocess
 import sys
 
 import pytest
 
 
-def _cli(*args, cwd=None):
+def _cli(*args, cwd=None, env=None):
     return subprocess.run(
-        [sys.executable, "-m", "orchestrator.cli", *args], capture_output=True, text=True, timeout=60, cwd=cwd
+        [sys.executable, "-m", "orchestrator.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=cwd,
+        env=env,
     )
 
 
@@ -107,3 +113,9 @@ def test_the_defaults_shown_are_the_params_dataclasses():
     assert "{single,basic,clustered,global}" in text
     replay = _cli("replay", "--help").stdout
     assert "number of robots, ids r1..rN (default 1)" in " ".join(replay.split())  # a replay's own default
+
+
+def test_netns_without_its_tools_is_one_line(tmp_path):
+    env = {**os.environ, "PATH": str(tmp_path / "no-tools-here")}
+    proc = _cli("run", "--netns", "--robots", "1", "--out", str(tmp_path / "run"), env=env)
+    _one_line_error(proc, "--netns needs ip, nft, ss")
