@@ -427,6 +427,14 @@ def summary(rep: dict, out: Path) -> str:
             f"{m['false_merges']} false; clusters {clusters}"
             + (f" (one cluster at {t1 / 60:.2f} min)" if t1 else "")
         )
+    kernel = rep.get("kernel")
+    if kernel is not None:
+        frac = kernel["dropped_fraction"]
+        lines.append(
+            f"kernel: dropped {kernel['dropped_packets']} of {kernel['seen_packets']} robot-pair packets"
+            + (f" ({frac:.3f})" if frac is not None else "")
+            + f", {kernel['robot_link']} links, loss from {kernel['loss_from']}"
+        )
     truth = (
         f"  truth: {out / 'truth.png'}" if "replay" not in rep else f"  trajectories: {out / 'trajectories'}"
     )

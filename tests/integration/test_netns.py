@@ -71,16 +71,17 @@ def _processes_naming(path: Path) -> list[int]:
     return found
 
 
-def _finished(proc: subprocess.Popen, out: Path) -> dict:
+def _finished(proc: subprocess.Popen, out: Path) -> tuple[dict, str]:
+    """(the run's report, its stdout: the summary) once it has ended."""
     try:
-        proc.wait(timeout=RUN_TIMEOUT_S)
+        stdout, _ = proc.communicate(timeout=RUN_TIMEOUT_S)
     finally:
         if proc.poll() is None:
             proc.kill()  # the process this test started
             proc.wait(timeout=10)
     assert proc.returncode in (0, 3), (out / "logs" / "world.log").read_text(errors="replace")[-2000:]
     assert _processes_naming(out) == []  # nothing of the run is left
-    return json.loads((out / "report.json").read_text())
+    return json.loads((out / "report.json").read_text()), stdout or ""
 
 
 @needs_netns
@@ -101,7 +102,7 @@ def test_robot_links_are_bound_lose_30_percent_in_the_kernel_and_ctl_reaches_the
         timeout=60,
     )
     assert ctl.returncode == 1 and "r9: not a robot of this run" in ctl.stdout, ctl.stdout + ctl.stderr
-    kernel = _finished(proc, out)["kernel"]
+    kernel = _finished(proc, out)[0]["kernel"]
 
     addresses = robot_addresses(IDS)
     links = [(p, local.rpartition(":")[0], peer) for p, local, peer in kernel["links"]]
@@ -132,8 +133,7 @@ def test_a_kernel_partition_stops_the_pair_while_world_traffic_flows(tmp_path):
         stdin=subprocess.DEVNULL,
         stdout=subprocess.DEVNULL,
     )
-    rep = _finished(proc, out)
-    kernel = rep["kernel"]
+    kernel = _finished(proc, out)[0]["kernel"]
     cut_at, heal_at = kernel["faults"]
     assert (cut_at["do"], cut_at["loss_percent"], heal_at["do"], heal_at["loss_percent"]) == (
         "cut",
@@ -167,9 +167,29 @@ def test_the_world_link_table_drives_the_kernel(tmp_path):
         stdin=subprocess.DEVNULL,
         stdout=subprocess.DEVNULL,
     )
-    rep = _finished(proc, out)
+    rep, _ = _finished(proc, out)
     kernel = rep["kernel"]
     assert kernel["loss_from"] == "world" and kernel["world_updates"] >= 1
     assert set(kernel["final_loss_percent"].values()) == {100}, kernel["final_loss_percent"]
     assert kernel["dropped_packets"] >= 0.9 * kernel["seen_packets"] > 0, kernel["pairs"]
     assert rep["merges"]["data_exchanges"] == 0
+
+
+@needs_netns
+def test_tcp_robot_links_are_bound_too(tmp_path):
+    out = tmp_path / "tcp"
+    proc = subprocess.Popen(
+        _run_args(out, "--robot-link", "tcp", "--kernel-loss-from", "fixed", "--max-sim-time", "10"),
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    rep, summary = _finished(proc, out)
+    kernel = rep["kernel"]
+    addresses = robot_addresses(IDS)
+    links = {(p, local.rpartition(":")[0], peer) for p, local, peer in kernel["links"]}
+    for i, a in enumerate(IDS):
+        for b in IDS[i + 1 :]:  # the connecting side's socket, from its own address
+            assert ("tcp", addresses[a], f"{addresses[b]}:{PORT}") in links
+    assert kernel["dropped_packets"] == 0 < kernel["seen_packets"]
+    assert f"kernel: dropped 0 of {kernel['seen_packets']} robot-pair packets" in summary
