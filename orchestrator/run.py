@@ -563,6 +563,7 @@ def _kernel_report(fleet: _Fleet) -> dict:
     seen = sum(c["seen_packets"] for c in counters.values())
     dropped = sum(c["dropped_packets"] for c in counters.values())
     return {
+        "radio": fleet.params.run.radio,
         "robot_link": fleet.params.run.kernel.robot_link,
         "loss_percent": fleet.params.run.kernel.link_loss_percent,
         "loss_from": "world" if fleet.kernel_follows_world else "fixed",
