@@ -45,6 +45,11 @@ RUN_COMMAND_FLAGS = (
             "--until-coverage",
             "--on-crash",
             "--chaos",
+            "--netns",
+            "--radio",
+            "--kernel-loss",
+            "--kernel-loss-from",
+            "--robot-link",
         )
     ),
     *process.WORLD_FLAGS.values(),
@@ -182,6 +187,7 @@ def _run(args) -> int:
     from dataclasses import replace
 
     from orchestrator.faults import load_fleet_chaos
+    from orchestrator.netns import NamespaceError
     from orchestrator.run import run_fleet
     from orchestrator.scoring.relations import RelationsError
     from worldsim.carmen import CarmenError
@@ -210,7 +216,7 @@ def _run(args) -> int:
                 raise ParamsError(f"run.replay.log is {run.replay.log!r}: a replay is `clusterslam replay`")
             default_out = Path("runs") / f"{load_world(run.world).name}-{run.robots}r-seed{run.seed}-{stamp}"
         if run.chaos:  # checked before anything starts; every process reads it by its full path
-            load_fleet_chaos(run.chaos, run.robot_ids, None if replay else load_world(run.world))
+            load_fleet_chaos(run.chaos, run.robot_ids, None if replay else load_world(run.world), run.netns)
             params = replace(params, run=replace(run, chaos=str(Path(run.chaos).resolve())))
     except (FloorPlanError, FileNotFoundError, ParamsError) as e:  # one line, exit 2
         print(f"clusterslam {command}: error: {e}", file=sys.stderr)
@@ -224,7 +230,7 @@ def _run(args) -> int:
         return 2
     try:
         return run_fleet(params, out)
-    except (CarmenError, RelationsError) as e:
+    except (CarmenError, RelationsError, NamespaceError) as e:
         print(f"clusterslam {command}: error: {e}", file=sys.stderr)
         return 2
 

@@ -1,7 +1,8 @@
 """``clusterslam ctl RUN_DIR ACTION TARGET ...``: act on a running fleet by hand.
 
 The run's orchestrator writes ``RUN_DIR/control.json`` (its run id and its hub's loopback
-endpoint) while it runs; ctl connects there and asks the orchestrator's control queryable
+endpoint; a ``--netns`` run also its pid, whose network namespace ctl enters with ``nsenter
+-t PID -n``) while it runs; ctl connects there and asks the orchestrator's control queryable
 (``keys.control``) for a chaos action (``protocol.chaos``), which it takes at its next look
 at the run::
 
@@ -16,10 +17,12 @@ a robot not of the fleet, a spawn of one that is or into a wall), 1 when unanswe
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from pathlib import Path
 
+from orchestrator.netns import namespace_of
 from protocol import codec
 from protocol.chaos import ACTIONS, CONTROL_FILE, control_action
 from protocol.keys import Keys
@@ -82,10 +85,16 @@ def main(args) -> int:
         request = codec.encode(control_of(args))
         info = json.loads((args.run_dir / CONTROL_FILE).read_text())
         keys, endpoint = Keys(info["run"]), str(info["endpoint"])
-    except FileNotFoundError:
+        netns_pid = info.get("netns_pid")  # a --netns run: ctl must be in its namespace
+        outside = netns_pid is not None and namespace_of() != namespace_of(int(netns_pid))
+    except FileNotFoundError as e:
+        if e.filename is not None and "/proc/" in str(e.filename):
+            return _error(f"{args.run_dir}: its run is gone ({e.filename})")
         return _error(f"{args.run_dir}: no fleet runs there (no {CONTROL_FILE})")
     except (OSError, ValueError, KeyError, TypeError) as e:  # ParamsError and ProtocolError too
         return _error(str(e))
+    if outside:
+        _enter_run_namespace(args, int(netns_pid))  # does not return
     session = open_session(connect=[endpoint])
     try:
         querier = session.declare_querier(keys.control, timeout=args.timeout)
@@ -108,3 +117,12 @@ def main(args) -> int:
         return 1
     finally:
         session.close()
+
+
+def _enter_run_namespace(args, pid: int) -> None:
+    """Run this ctl again inside the network namespace of the run's orchestrator ``pid``."""
+    argv = [sys.executable, "-m", "orchestrator.cli", "ctl", str(args.run_dir), args.action, args.target]
+    argv += [args.value] if args.value is not None else []
+    argv += ["--for", str(args.for_s), "--timeout", str(args.timeout)]
+    argv += [f"--at={args.at}"] if args.at is not None else []
+    os.execvp("nsenter", ["nsenter", "-t", str(pid), "-n", "--", *argv])

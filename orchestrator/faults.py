@@ -2,9 +2,11 @@
 
 Every link fault, from a chaos file or ``clusterslam ctl``, is a ``LinkFault`` (a frozen
 dataclass: two sides, a loss, a sim-time window) and reaches the fleet through one function,
-``apply_link_fault``: today the simulated radio (the world applies it to its link table, so
-the agents' radio gates and the link rows see it); a kernel backend (nftables in a network
-namespace) would apply the same fault there. Each fault and each heal is an event.
+``apply_link_fault``: the simulated radio (the world applies it to its link table, so the
+agents' radio gates and the link rows see it), and in a ``--netns --radio kernel`` run with
+fixed kernel loss also the kernel (``orchestrator.kernel_links``: each pair's nft rule; with
+``--kernel-loss-from world`` the kernel follows the world's link rows, faults included).
+Each fault and each heal is an event.
 """
 
 from __future__ import annotations
@@ -33,34 +35,51 @@ def describe(fault: LinkFault) -> tuple[str, str]:
     return who, f"loss {fault.loss:g} from {fault.from_s:g} s{until}"
 
 
-def apply_link_fault(observer, fault: LinkFault) -> LinkFault:
+def apply_link_fault(observer, fault: LinkFault, kernel=None) -> LinkFault:
     """The one way a link fault reaches the fleet: the world's radio model from its next tick
-    (at a hold: the tick after it, in every run of a seed). An event names it; the sent
-    fault (numbered) is returned, so the caller can record its heal."""
+    (at a hold: the tick after it, in every run of a seed), and ``kernel`` (a KernelLinks
+    with fixed loss) now: a cut or partition drops every packet of its pairs, a loss adds
+    its percentage to the pairs' base loss. An event names it; the sent fault (numbered) is
+    returned, so the caller can record its heal."""
     sent = observer.send_world_command(fault)
+    if kernel is not None:
+        percent = 100 if fault.loss >= 1.0 else min(100, kernel.base_loss_percent + round(100 * fault.loss))
+        kernel.set_losses({pair: percent for pair in _kernel_pairs(fault, kernel)})
     observer.record(fault.kind, *describe(fault))
     return sent
 
 
-def record_heal(observer, fault: LinkFault) -> None:
+def record_heal(observer, fault: LinkFault, kernel=None) -> None:
+    """The end of ``fault``: an event, and ``kernel``'s pairs back at their base loss."""
+    if kernel is not None:
+        for a, b in _kernel_pairs(fault, kernel):
+            kernel.heal(a, b)
     who, _ = describe(fault)
     observer.record("healed", who, f"{fault.kind} since {fault.from_s:g} s", t_s=fault.until_s)
 
 
-def spawn_problem(action: ChaosAction, plan: FloorPlan | None) -> str | None:
-    """What keeps a spawn from happening in the world ``plan`` (None: a log replay)."""
+def _kernel_pairs(fault: LinkFault, kernel) -> list[tuple[str, str]]:
+    """The fault's robot pairs that have kernel links (the robots of the run's start)."""
+    return [(a, b) for a, b in fault.pairs() if a in kernel.addresses and b in kernel.addresses]
+
+
+def spawn_problem(action: ChaosAction, plan: FloorPlan | None, netns: bool = False) -> str | None:
+    """What keeps a spawn from happening in the world ``plan`` (None: a log replay), or in a
+    ``netns`` run (its robots' addresses and links are set at the start)."""
     if plan is None:
         return "do: a log replay plays the log's robots only, no spawn"
+    if netns:
+        return "do: a --netns run has the robots of its start only (their links are set then), no spawn"
     problem = standing_problem(plan, action.pose)
     return None if problem is None else f"pose: {problem}"
 
 
-def load_fleet_chaos(path, robots, plan: FloorPlan | None) -> ChaosScenario:
-    """``load_chaos`` and every spawn's pose a place to stand in ``plan``; ParamsError naming
-    the file and the field."""
+def load_fleet_chaos(path, robots, plan: FloorPlan | None, netns: bool = False) -> ChaosScenario:
+    """``load_chaos`` and every spawn's pose a place to stand in ``plan`` (and no spawn in a
+    ``netns`` run); ParamsError naming the file and the field."""
     scenario = load_chaos(path, robots)
     for i, action in enumerate(scenario.action):
-        problem = spawn_problem(action, plan) if action.do == "spawn" else None
+        problem = spawn_problem(action, plan, netns) if action.do == "spawn" else None
         if problem is not None:
             raise ParamsError(f"{path}: action[{i}].{problem}")
     return scenario

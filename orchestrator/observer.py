@@ -35,16 +35,25 @@ from protocol.messages import (
     TruthFrame,
 )
 from protocol.net import DEFAULT_LISTEN, liveliness_change, locators, open_session
+from protocol.run import SessionParams
 from protocol.schema import ProtocolError
 
 
 class Observer:
     """Opens the run's hub session (it listens; every child connects to it)."""
 
-    def __init__(self, keys: Keys, listen=DEFAULT_LISTEN, contact_max_loss: float = 0.5):
+    def __init__(
+        self,
+        keys: Keys,
+        listen=DEFAULT_LISTEN,
+        contact_max_loss: float = 0.5,
+        session_params: SessionParams = SessionParams(),
+        announce: bool = True,
+    ):
         self.keys = keys
         self.contact_max_loss = contact_max_loss
         self.contact: dict[tuple[str, str], float] = {}  # robot pair -> last sim s in radio contact
+        self.link_loss: dict[tuple[str, str], float] = {}  # (receiver, sender) -> the latest row's loss
         self.lock = threading.Lock()
         self.truth: dict[int, TruthFrame] = {}
         self.status: dict[str, dict[int, AgentStatus]] = {}
@@ -63,7 +72,7 @@ class Observer:
         self.hold_epoch, self.released = 0, -1  # the holding world's epoch, its highest released tick
         self.wake = threading.Event()
         self.bad_messages = 0
-        self.session = open_session(listen=listen)
+        self.session = open_session(listen=listen, params=session_params)
         self.endpoint = locators(self.session)[0]
         s = self.session
         self._subs = [
@@ -83,7 +92,15 @@ class Observer:
         }
         self.commands_sent = 0  # world commands (LinkFault, Spawn), numbered from 1
         self._control = s.declare_queryable(keys.control, zenoh.handlers.FifoChannel(16))
-        self._token = s.liveliness().declare_token(keys.alive("observer"))
+        self._token = None
+        if announce:
+            self.announce()
+
+    def announce(self) -> None:
+        """Declare the observer's liveliness token: a world started with ``--await-observer``
+        begins once it sees it (a ``--netns`` run announces once its robot links are up)."""
+        if self._token is None:
+            self._token = self.session.liveliness().declare_token(self.keys.alive("observer"))
 
     def _decode(self, sample, cls):
         try:
@@ -157,6 +174,7 @@ class Observer:
             return
         with self.lock:
             for link in m.links:
+                self.link_loss[(m.robot, link.peer)] = link.loss
                 if link.loss <= self.contact_max_loss:
                     pair = tuple(sorted((m.robot, link.peer)))
                     self.contact[pair] = max(self.contact.get(pair, 0.0), m.stamp)
@@ -231,7 +249,8 @@ class Observer:
         return None
 
     def close(self) -> None:
-        self._token.undeclare()
+        if self._token is not None:
+            self._token.undeclare()
         self._release_pub.undeclare()
         for pub in self._command_pubs.values():
             pub.undeclare()

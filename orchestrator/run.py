@@ -30,8 +30,10 @@ from pathlib import Path
 import numpy as np
 
 from agent.shell.node import agent_argv
+from orchestrator import netns
 from orchestrator import report as report_mod
 from orchestrator.faults import apply_link_fault, link_fault, load_fleet_chaos, record_heal, spawn_problem
+from orchestrator.kernel_links import KernelLinks, missing_robot_links, socket_links, world_loss_changes
 from orchestrator.observer import Observer
 from orchestrator.params import FleetParams, write_fleet_params
 from orchestrator.processes import Child, python_module, stop_children
@@ -41,6 +43,7 @@ from protocol.chaos import CONTROL_FILE, LINK_ACTIONS, control_action, unknown_r
 from protocol.keys import Keys
 from protocol.lifetime import INCARNATION_LOW_BITS, new_incarnation
 from protocol.messages import MapSnapshot, Restart, Spawn
+from protocol.net import DEFAULT_LISTEN
 from protocol.params import ParamsError
 from protocol.schema import ProtocolError
 from worldsim.floorplan import FloorPlan, load_world
@@ -77,6 +80,13 @@ class _Fleet:
     restarting: dict[str, int] = field(default_factory=dict)  # robot -> its new start's pid
     dead: set[str] = field(default_factory=set)  # the agents that have died
     map_seqs: dict[str, int] = field(default_factory=dict)  # each robot's latest map snapshot taken
+    kernel: KernelLinks | None = None  # a --netns run's robot links in the kernel
+    kernel_faults: list = field(default_factory=list)  # (sim s, "cut" | "heal", a, b) still to come
+    kernel_links: list = field(default_factory=list)  # the namespace's sockets once the links are up
+    kernel_log: list = field(default_factory=list)  # each kernel fault as taken, the pair's counters before
+    kernel_follows_world: bool = False  # the world's link table drives the kernel's loss
+    kernel_started: bool = False  # the kernel's loss has started (every robot link was up)
+    kernel_updates: int = 0  # nft transactions that followed the world
 
 
 @dataclass
@@ -95,9 +105,14 @@ def run_fleet(params: FleetParams, out: Path, progress=sys.stderr, summary_out=s
     """Run ``params`` as processes and write the run folder ``out``. Returns 0, 1 when a
     process failed, 130 when interrupted. A bad floor plan or log raises (FloorPlanError,
     CarmenError) before anything starts."""
+    if params.run.netns:
+        netns.enter_private_namespace()  # before any socket: the fleet starts inside
     fleet = _prepare(params, out)
     control_file = out / CONTROL_FILE  # where `clusterslam ctl` finds this run while it runs
-    control_file.write_text(json.dumps({"run": fleet.observer.keys.run, "endpoint": fleet.observer.endpoint}))
+    control = {"run": fleet.observer.keys.run, "endpoint": fleet.observer.endpoint}
+    if params.run.netns:  # ctl enters the namespace through this process
+        control["netns_pid"] = os.getpid()
+    control_file.write_text(json.dumps(control))
     try:
         with _interruptible() as interrupted:
             try:
@@ -107,6 +122,8 @@ def run_fleet(params: FleetParams, out: Path, progress=sys.stderr, summary_out=s
                 stop_children(fleet.children, params.run.grace_s)
         wall_s = time.monotonic() - outcome.started_at_s
         rep, tracks = _score(fleet, outcome, final_maps, final_trajectories, wall_s)
+        if fleet.kernel is not None:
+            rep["kernel"] = _kernel_report(fleet)
         report_mod.write_run_folder(out, rep, fleet.observer, fleet.scorer, final_maps, tracks, fleet.replay)
     finally:
         control_file.unlink(missing_ok=True)
@@ -138,20 +155,32 @@ def _prepare(params: FleetParams, out: Path) -> _Fleet:
     write_fleet_params(params_file, params)
     keys = Keys(uuid.uuid4().hex[:12])
     holds = run.lockstep and plan is not None  # the coverage target decided at a fixed tick
-    observer = Observer(keys, contact_max_loss=params.score.contact_max_loss)
-    connect = [observer.endpoint]
+    kernel = run.kernel if run.netns else None
+    observer = Observer(
+        keys,
+        listen=netns.hub_listen(kernel) if kernel else DEFAULT_LISTEN,
+        contact_max_loss=params.score.contact_max_loss,
+        session_params=run.session(),
+        announce=kernel is None,  # a --netns world begins once the robot links are up
+    )
+    world_listen, world_connect = netns.world_endpoints(kernel) if kernel else ((), [observer.endpoint])
     children = [
         Child(
             "world",
             python_module(
                 "worldsim.process",
-                *world_argv(keys.run, connect, params_file, await_observer=True, hold=holds),
+                *world_argv(
+                    keys.run, world_connect, params_file, await_observer=True, hold=holds, listen=world_listen
+                ),
             ),
             out / "logs" / "world.log",
         )
     ]
-    starts = _AgentStarts(keys.run, connect, params_file, out / "logs", run.seed)
+    starts = _AgentStarts(keys.run, [observer.endpoint], params_file, out / "logs", run.seed, ids, kernel)
     children += [starts.next(rid) for rid in ids]
+    follows_world = run.radio == "kernel" and run.kernel.loss_from == "world"  # cuts come with the world
+    fixed = run.radio == "kernel" and run.kernel.loss_from == "fixed"
+    cuts = params.world.cuts if fixed else ()  # the chaos file's link faults: apply_link_fault
     return _Fleet(
         params=params,
         out=out,
@@ -165,7 +194,10 @@ def _prepare(params: FleetParams, out: Path) -> _Fleet:
         curve=report_mod.CoverageCurve(ids, run.map_every_s),
         holds=holds,
         starts=starts,
-        chaos=list(load_fleet_chaos(run.chaos, ids, plan).by_time()) if run.chaos else [],
+        chaos=list(load_fleet_chaos(run.chaos, ids, plan, run.netns).by_time()) if run.chaos else [],
+        kernel=KernelLinks(netns.robot_addresses(ids), run.kernel.link_loss_percent) if kernel else None,
+        kernel_follows_world=follows_world,
+        kernel_faults=sorted((t, do, a, b) for a, b, t0, t1 in cuts for t, do in ((t0, "cut"), (t1, "heal"))),
     )
 
 
@@ -175,8 +207,9 @@ class _AgentStarts:
     generator, so a lockstep run repeats with the same ones) and a log (``rX.log``, then
     ``rX.2.log``, ...)."""
 
-    def __init__(self, run_id: str, connect, params_file: Path, logs: Path, seed: int):
+    def __init__(self, run_id: str, connect, params_file: Path, logs: Path, seed: int, ids, kernel=None):
         self.run_id, self.connect, self.params_file, self.logs = run_id, connect, params_file, logs
+        self.ids, self.kernel = ids, kernel  # a --netns run's: every robot's own endpoints
         self.rng = np.random.default_rng([seed, INCARNATION_STREAM])
         self.count: dict[str, int] = {}
         self.incarnation: dict[str, int] = {}
@@ -184,7 +217,10 @@ class _AgentStarts:
     def next(self, rid: str) -> Child:
         n = self.count[rid] = self.count.get(rid, 0) + 1
         self.incarnation[rid] = new_incarnation(n, int(self.rng.integers(2**INCARNATION_LOW_BITS)))
-        argv = agent_argv(rid, self.run_id, self.connect, self.params_file, self.incarnation[rid])
+        listen, connect = (
+            netns.agent_endpoints(self.kernel, self.ids, rid) if self.kernel else ((), self.connect)
+        )
+        argv = agent_argv(rid, self.run_id, connect, self.params_file, self.incarnation[rid], listen)
         return Child(
             rid, python_module("agent.shell.node", *argv), self.logs / f"{rid}{'' if n == 1 else f'.{n}'}.log"
         )
@@ -195,6 +231,8 @@ def _watch(fleet: _Fleet, interrupted, progress) -> _Outcome:
     coverage target, the world's end (sim time limit, end of the log), every live robot done
     and settled, a failed process, no sim progress, or an interruption."""
     run, observer, outcome = fleet.params.run, fleet.observer, _Outcome()
+    if fleet.kernel is not None:
+        fleet.kernel.create()  # no loss yet: its counters count from the first packet
     for c in fleet.children:
         c.start()
     if fleet.replay:
@@ -212,12 +250,16 @@ def _watch(fleet: _Fleet, interrupted, progress) -> _Outcome:
     if outcome.failure is None and not interrupted.flag:
         up_s = time.monotonic() - outcome.started_at_s
         print(f"ready: world and {len(fleet.ids)} agents up after {up_s:.1f} s", file=progress)
+        if fleet.kernel is not None:
+            _bring_up_kernel_links(fleet, interrupted, progress)
     last_print, last_progress, last_sim = 0.0, time.monotonic(), -1.0
     done_at = None  # sim s at which every live robot was first seen done
     while outcome.failure is None and not interrupted.flag:
         observer.wake.wait(run.watch_period_s)
         observer.wake.clear()
         observer.answer_controls(lambda control: _queue_control(fleet, control))
+        if fleet.kernel_follows_world and fleet.kernel_started:
+            _follow_world_links(fleet)
         _take_maps(fleet)
         sim_t = _sim_time(observer)
         now = time.monotonic()
@@ -343,7 +385,7 @@ def _queue_control(fleet: _Fleet, control) -> tuple[bool, str]:
     spawning = [a.robot for a in fleet.chaos if a.do == "spawn"]
     problem = unknown_robots_problem(action, fleet.ids + spawning if action.do == "spawn" else fleet.ids)
     if problem is None and action.do == "spawn":
-        problem = spawn_problem(action, fleet.plan)
+        problem = spawn_problem(action, fleet.plan, netns=fleet.kernel is not None)
     if problem is not None:
         return False, f"{action.do}: {problem}"
     fleet.chaos.insert(0, action)
@@ -360,11 +402,11 @@ def _apply_chaos(fleet: _Fleet, at_s: float) -> None:
     observer = fleet.observer
     for fault in [f for f in fleet.heals if f.until_s <= at_s]:
         fleet.heals.remove(fault)
-        record_heal(observer, fault)
+        record_heal(observer, fault, _fixed_kernel(fleet))
     while fleet.chaos and fleet.chaos[0].at_s <= at_s:
         action = fleet.chaos.pop(0)
         if action.do in LINK_ACTIONS:
-            sent = apply_link_fault(observer, link_fault(action, at_s))
+            sent = apply_link_fault(observer, link_fault(action, at_s), _fixed_kernel(fleet))
             if math.isfinite(sent.until_s):
                 fleet.heals.append(sent)
             continue
@@ -395,6 +437,75 @@ def _apply_chaos(fleet: _Fleet, at_s: float) -> None:
             pass
     for thaw in [t for t in fleet.thaws if t[0] <= at_s]:
         _thaw(fleet, thaw)
+    while fleet.kernel_faults and fleet.kernel_faults[0][0] <= at_s:
+        t_s, do, a, b = fleet.kernel_faults.pop(0)
+        counters = fleet.kernel.counters()  # up to the fault
+        (fleet.kernel.cut if do == "cut" else fleet.kernel.heal)(a, b)
+        loss = fleet.kernel.loss_percent[(a, b)]
+        observer.record("kernel", f"{a}-{b}", f"{do} at {t_s:g} s: nft loss {loss} %")
+        with observer.lock:
+            scans = {rid: s.scans_processed for rid, s in observer.latest_status.items()}
+        fleet.kernel_log.append(
+            {
+                "t_s": at_s,
+                "do": do,
+                "pair": [a, b],
+                "loss_percent": loss,
+                "counters": {f"{s}>{d}": counters[(s, d)] for s, d in ((a, b), (b, a))},
+                "scans_processed": scans,  # the world's traffic meanwhile
+            }
+        )
+
+
+def _bring_up_kernel_links(fleet: _Fleet, interrupted, progress) -> None:
+    """Once every robot link is up (the namespace's sockets show each one, bound; at most
+    ``run.ready_timeout_s``), the observer announces itself, so the world begins (a frame sent
+    before its link is up would be counted and never come), and after ``declare_settle_s`` the
+    kernel's loss starts: a zenoh declaration lost over a UDP link is never sent again, so the
+    links' first declarations go before any loss."""
+    run = fleet.params.run
+    addresses = netns.robot_addresses(fleet.ids)
+    deadline = time.monotonic() + run.ready_timeout_s
+    while True:
+        links = socket_links()
+        missing = missing_robot_links(links, addresses, run.kernel.robot_link, run.kernel.port)
+        if not missing or time.monotonic() > deadline or interrupted.flag:
+            break
+        time.sleep(run.watch_period_s)
+    fleet.kernel_links = links
+    if missing:
+        fleet.observer.record(
+            "kernel", "links", f"not up after {run.ready_timeout_s:g} s: {', '.join(missing)}"
+        )
+    fleet.observer.announce()
+    time.sleep(run.kernel.declare_settle_s)
+    fleet.kernel.set_loss_everywhere(run.kernel.link_loss_percent)
+    fleet.kernel_started = True
+    print(
+        f"kernel: {len(fleet.ids) * (len(fleet.ids) - 1) // 2 - len(missing)} robot links up "
+        f"({run.kernel.robot_link}), nft loss {run.kernel.link_loss_percent} % on every robot pair"
+        + (", and the world's link table on top" if fleet.kernel_follows_world else ""),
+        file=progress,
+    )
+
+
+def _follow_world_links(fleet: _Fleet) -> None:
+    """The kernel's rules after the world's latest link rows (range, walls, cuts)."""
+    with fleet.observer.lock:
+        link_loss = dict(fleet.observer.link_loss)
+    kernel = fleet.params.run.kernel
+    changes = world_loss_changes(
+        link_loss, kernel.link_loss_percent, fleet.kernel.pair_losses(), kernel.world_step_percent
+    )
+    if changes:
+        fleet.kernel.set_losses(changes)
+        fleet.kernel_updates += 1
+
+
+def _fixed_kernel(fleet: _Fleet) -> KernelLinks | None:
+    """The kernel links that take link faults themselves (fixed loss; a kernel that follows
+    the world gets them through the world's link rows)."""
+    return fleet.kernel if fleet.kernel is not None and not fleet.kernel_follows_world else None
 
 
 def _spawn(fleet: _Fleet, rid: str, pose) -> None:
@@ -492,6 +603,29 @@ def _score(
         mission_completed=outcome.completed,
     )
     return rep, tracks
+
+
+def _kernel_report(fleet: _Fleet) -> dict:
+    """What the kernel did to the robot links: the links it saw (protocol, local, peer), per
+    ordered robot pair the packets it saw and dropped since the loss started, with the totals,
+    and each fault (cut, heal) with the pair's counters up to it and every robot's scans then."""
+    counters = fleet.kernel.counters()
+    seen = sum(c["seen_packets"] for c in counters.values())
+    dropped = sum(c["dropped_packets"] for c in counters.values())
+    return {
+        "radio": fleet.params.run.radio,
+        "robot_link": fleet.params.run.kernel.robot_link,
+        "loss_percent": fleet.params.run.kernel.link_loss_percent,
+        "loss_from": "world" if fleet.kernel_follows_world else "fixed",
+        "world_updates": fleet.kernel_updates,  # nft transactions that followed the world
+        "final_loss_percent": {f"{a}-{b}": p for (a, b), p in fleet.kernel.pair_losses().items()},
+        "links": [list(link) for link in fleet.kernel_links],
+        "pairs": {f"{a}>{b}": c for (a, b), c in counters.items()},
+        "faults": fleet.kernel_log,
+        "seen_packets": seen,
+        "dropped_packets": dropped,
+        "dropped_fraction": dropped / seen if seen else None,
+    }
 
 
 # ----------------------------------------------------------------------------- helpers

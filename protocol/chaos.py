@@ -43,10 +43,12 @@ A scenario file is TOML or JSON, a list of actions::
 whatever ``--on-crash`` says, ``start`` starts a dead robot's agent again, ``spawn`` adds a
 robot (a new id; later actions may name it) with its agent. The orchestrator takes every
 action when the sim time reaches it (in lockstep at the world's holds, so a seed gives the
-same run, spawns included: the world waits for the new agent; a restart's process comes up
-in wall time); the link faults and spawns go to the world as ``LinkFault`` and ``Spawn``
-messages from there. A malformed file is one line naming the
-field. ``clusterslam ctl`` takes the same actions (``control_action``).
+same run, spawns and restarts included: the world waits for the new agent; a freeze ends
+in wall time, by the tick limit); the link faults and spawns go to the world as
+``LinkFault`` and ``Spawn`` messages from there (in a ``--netns --radio kernel`` run the link
+faults also become nft rules per robot pair, ``orchestrator.kernel_links``; with
+``--kernel-loss-from world`` the kernel follows the world's link rows, faults included). A
+malformed file is one line naming the field. ``clusterslam ctl`` takes the same actions (``control_action``).
 """
 
 from __future__ import annotations

@@ -24,10 +24,13 @@ scenario file (``protocol.chaos``) or a fault the bench injects itself (the orch
 - ``lost_committed_edges``: committed merges of two robots that were both still the same
   incarnation and alive at the end, whose ends end in different clusters;
 - ``mission_completed``: the best map reached 95 % coverage (the runs go on to their sim
-  time limit, so that every fault happens and the fleet settles).
+  time limit, so that every fault happens and the fleet settles);
+- ``kernel_dropped_fraction``: in a ``--netns`` run, the fraction of the robot pairs' packets
+  the kernel dropped (report.json ``kernel``).
 
-The scenarios not here yet are listed in ``MISSING``. ``wrong-merge`` plants a wrong merge
-(``agent.meeting.plant``, a params file the bench writes) to show the rechecks undo it.
+``wrong-merge`` plants a wrong merge (``agent.meeting.plant``, a params file the bench writes)
+to show that the rechecks after the commit undo it; ``kernel-loss-30`` runs in a ``--netns``
+namespace where the kernel's nftables rules are the only radio loss.
 """
 
 from __future__ import annotations
@@ -66,6 +69,7 @@ class Scenario:
     joiner: str = ""  # the robot a spawn adds
     params: tuple = ()  # (section path, table) pairs of a params file for the run, e.g. a plant
     kill_orchestrator_after_s: float | None = None  # wall s after every agent is up
+    run_flags: tuple = ()  # more flags of the run (e.g. a private network namespace)
 
 
 SETTLE_S = 60.0  # sim s every scenario runs on after its last fault
@@ -154,10 +158,15 @@ SCENARIOS = (
         max_sim_s=120.0,
         params=(("agent.meeting.plant", {"pair": "r1:r2", "offset_x_m": 1.0}),),
     ),
+    Scenario(
+        "kernel-loss-30",
+        "4 robots in a private network namespace; the kernel drops 30 % of the packets of every "
+        "robot pair (nftables), the only radio loss (--radio kernel); not byte-identical run to run",
+        4,
+        max_sim_s=SETTLE_S + 60.0,
+        run_flags=("--netns", "--radio", "kernel", "--kernel-loss", "30", "--kernel-loss-from", "fixed"),
+    ),
 )
-MISSING = {
-    "kernel-loss": "30 % real loss in a private network namespace (--netns is not built yet)",
-}
 
 
 def _params_file(s: Scenario, folder: Path) -> Path | None:
@@ -227,6 +236,7 @@ def _run(s: Scenario, seed: int, out: Path, folder: Path, log) -> dict:
         *s.pacing,
         *(["--chaos", str(scenario_file)] if scenario_file else []),
         *(["--params", str(params_file)] if params_file else []),
+        *s.run_flags,
         "--out",
         str(out),
     ]
@@ -309,6 +319,7 @@ def figures(rep: dict, s: Scenario) -> dict:
         "mission_completed": rep["time_to_coverage_s"].get("0.95") is not None,
         "sim_time_s": rep["sim_time_s"],
         "events": len(rep["events"]),
+        "kernel_dropped_fraction": rep["kernel"]["dropped_fraction"] if "kernel" in rep else None,
     }
 
 
@@ -372,6 +383,7 @@ def markdown(results: dict) -> str:
         ("max_rss_mb", "max rss (MB)", "{:.0f}"),
         ("lost_committed_edges", "lost edges", "{}"),
         ("mission_completed", "mission", "{}"),
+        ("kernel_dropped_fraction", "kernel drops", "{:.3f}"),
         ("exit", "exit", "{}"),
     ]
     lines = [
@@ -381,9 +393,7 @@ def markdown(results: dict) -> str:
     for name, r in results.items():
         lines.append(f"| {name} | " + " | ".join(_cell(r["runs"], key, fmt) for key, _, fmt in cols) + " |")
     lines.append("")
-    lines.append(
-        "One value per seed. Not yet a scenario: " + "; ".join(f"{k} ({v})" for k, v in MISSING.items())
-    )
+    lines.append("One value per seed.")
     return "\n".join(lines) + "\n"
 
 

@@ -105,6 +105,7 @@ CHAOS_SCENARIOS = (
     "late-joiner",
     "churn-10",
     "wrong-merge",
+    "kernel-loss-30",
 )
 
 
