@@ -424,7 +424,7 @@ def _apply_chaos(fleet: _Fleet, at_s: float) -> None:
             continue
         if action.do == "freeze":
             os.kill(child.pid, signal.SIGSTOP)  # a process this run started
-            fleet.thaws.append((action.at_s + action.for_s, action.robot, child.pid))
+            fleet.thaws.append((at_s + action.for_s, action.robot, child.pid))  # for_s from when taken
             observer.record("frozen", action.robot, f"SIGSTOP (pid {child.pid}) for {action.for_s:g} s")
             continue
         if action.do == "restart":
