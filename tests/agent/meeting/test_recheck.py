@@ -90,6 +90,25 @@ def test_a_wrong_edge_without_a_cycle_is_undone_and_every_replica_splits(merged)
     assert cluster_of(joined, "r2").members == ("r2",) and edges_digest(joined) == edges_digest(s1.cluster)
 
 
+@pytest.mark.parametrize(
+    "offset, undone",
+    [((0.2, 0.0, 0.0), True), ((0.0, 0.5, 0.0), True), ((0.0, 0.0, 0.0524), True), ((0.1, 0.0, 0.0), False)],
+)
+def test_a_merge_as_far_off_as_the_false_merge_bound_is_undone_and_a_closer_one_kept(merged, offset, undone):
+    """The bound of a false merge is 0.25 m or 3 deg: a transform 0.2 m or 3 deg off the truth
+    is undone on these maps, 0.1 m off is kept."""
+    s1 = merged.states["r1"]
+    (right,) = s1.cluster.edges
+    T = compose(true_T("r1", "r2"), np.array(offset))
+    off = MergeEdge("r1", "r2", tuple(T), right.evidence, right.stamp, right.verified_by, right.incarnations)
+    s1 = replace(s1, cluster=ClusterState({off}, s1.cluster.versions))
+    s1, events, _ = _rounds(s1, "r1", merged, N_SCANS * 0.1 + 1.0, 3)
+    assert ([e.kind for e in events] == ["rechecked", "undone"]) is undone, [
+        (e.kind, e.reason) for e in events
+    ]
+    assert (live_edges(s1.cluster) == frozenset()) is undone
+
+
 def test_one_disagreeing_recheck_in_a_row_is_not_enough(merged):
     """A disagreement followed by an agreement resets the count: no undo."""
     s1, wrong = _wrong(merged.states["r1"], 1.5)
