@@ -35,32 +35,26 @@ def describe(fault: LinkFault) -> tuple[str, str]:
     return who, f"loss {fault.loss:g} from {fault.from_s:g} s{until}"
 
 
-def apply_link_fault(observer, fault: LinkFault, kernel=None) -> LinkFault:
+def apply_link_fault(observer, fault: LinkFault, kernel_take=None) -> LinkFault:
     """The one way a link fault reaches the fleet: the world's radio model from its next tick
-    (at a hold: the tick after it, in every run of a seed), and ``kernel`` (a KernelLinks
-    with fixed loss) now: a cut or partition drops every packet of its pairs, a loss adds
-    its percentage to the pairs' base loss. An event names it; the sent fault (numbered) is
-    returned, so the caller can record its heal."""
+    (at a hold: the tick after it, in every run of a seed), and, given ``kernel_take`` (a
+    --netns run with fixed kernel loss), the kernel now: ``kernel_take(fault, percent)``
+    with 100 for a cut or partition, else the loss's percentage on top of the base loss. An
+    event names it; the sent fault (numbered) is returned, so the caller can record its heal."""
     sent = observer.send_world_command(fault)
-    if kernel is not None:
-        percent = 100 if fault.loss >= 1.0 else min(100, kernel.base_loss_percent + round(100 * fault.loss))
-        kernel.set_losses({pair: percent for pair in _kernel_pairs(fault, kernel)})
+    if kernel_take is not None:
+        kernel_take(fault, 100 if fault.loss >= 1.0 else round(100 * fault.loss))
     observer.record(fault.kind, *describe(fault))
     return sent
 
 
-def record_heal(observer, fault: LinkFault, kernel=None) -> None:
-    """The end of ``fault``: an event, and ``kernel``'s pairs back at their base loss."""
-    if kernel is not None:
-        for a, b in _kernel_pairs(fault, kernel):
-            kernel.heal(a, b)
+def record_heal(observer, fault: LinkFault, kernel_take=None) -> None:
+    """The end of ``fault``: an event, and ``kernel_take(fault, None)`` (its pairs back at their
+    base loss) in a --netns run with fixed kernel loss."""
+    if kernel_take is not None:
+        kernel_take(fault, None)
     who, _ = describe(fault)
     observer.record("healed", who, f"{fault.kind} since {fault.from_s:g} s", t_s=fault.until_s)
-
-
-def _kernel_pairs(fault: LinkFault, kernel) -> list[tuple[str, str]]:
-    """The fault's robot pairs that have kernel links (the robots of the run's start)."""
-    return [(a, b) for a, b in fault.pairs() if a in kernel.addresses and b in kernel.addresses]
 
 
 def spawn_problem(action: ChaosAction, plan: FloorPlan | None, netns: bool = False) -> str | None:

@@ -402,11 +402,11 @@ def _apply_chaos(fleet: _Fleet, at_s: float) -> None:
     observer = fleet.observer
     for fault in [f for f in fleet.heals if f.until_s <= at_s]:
         fleet.heals.remove(fault)
-        record_heal(observer, fault, _fixed_kernel(fleet))
+        record_heal(observer, fault, _kernel_take(fleet, fault.until_s))
     while fleet.chaos and fleet.chaos[0].at_s <= at_s:
         action = fleet.chaos.pop(0)
         if action.do in LINK_ACTIONS:
-            sent = apply_link_fault(observer, link_fault(action, at_s), _fixed_kernel(fleet))
+            sent = apply_link_fault(observer, link_fault(action, at_s), _kernel_take(fleet, at_s))
             if math.isfinite(sent.until_s):
                 fleet.heals.append(sent)
             continue
@@ -439,12 +439,23 @@ def _apply_chaos(fleet: _Fleet, at_s: float) -> None:
         _thaw(fleet, thaw)
     while fleet.kernel_faults and fleet.kernel_faults[0][0] <= at_s:
         t_s, do, a, b = fleet.kernel_faults.pop(0)
-        counters = fleet.kernel.counters()  # up to the fault
-        (fleet.kernel.cut if do == "cut" else fleet.kernel.heal)(a, b)
-        loss = fleet.kernel.loss_percent[(a, b)]
-        observer.record("kernel", f"{a}-{b}", f"{do} at {t_s:g} s: nft loss {loss} %")
-        with observer.lock:
-            scans = {rid: s.scans_processed for rid, s in observer.latest_status.items()}
+        _kernel_fault(fleet, at_s, do, [(a, b)], 100 if do == "cut" else None)
+
+
+def _kernel_fault(fleet: _Fleet, at_s: float, do: str, pairs, percent: int | None) -> None:
+    """Robot ``pairs`` at the run's base loss plus ``percent`` % (None: back at the base) at sim
+    time ``at_s``: an event and a ``kernel.faults`` entry per pair, with its counters up to it
+    and every robot's scans then (the world's traffic meanwhile)."""
+    kernel, observer = fleet.kernel, fleet.observer
+    pairs = [(a, b) for a, b in pairs if a in kernel.addresses and b in kernel.addresses]
+    counters = kernel.counters()  # up to the fault
+    base = kernel.base_loss_percent
+    kernel.set_losses({pair: base if percent is None else min(100, base + percent) for pair in pairs})
+    with observer.lock:
+        scans = {rid: s.scans_processed for rid, s in observer.latest_status.items()}
+    for a, b in pairs:
+        loss = kernel.loss_percent[(a, b)]
+        observer.record("kernel", f"{a}-{b}", f"{do} at {at_s:g} s: nft loss {loss} %")
         fleet.kernel_log.append(
             {
                 "t_s": at_s,
@@ -452,7 +463,7 @@ def _apply_chaos(fleet: _Fleet, at_s: float) -> None:
                 "pair": [a, b],
                 "loss_percent": loss,
                 "counters": {f"{s}>{d}": counters[(s, d)] for s, d in ((a, b), (b, a))},
-                "scans_processed": scans,  # the world's traffic meanwhile
+                "scans_processed": scans,
             }
         )
 
@@ -502,10 +513,15 @@ def _follow_world_links(fleet: _Fleet) -> None:
         fleet.kernel_updates += 1
 
 
-def _fixed_kernel(fleet: _Fleet) -> KernelLinks | None:
-    """The kernel links that take link faults themselves (fixed loss; a kernel that follows
-    the world gets them through the world's link rows)."""
-    return fleet.kernel if fleet.kernel is not None and not fleet.kernel_follows_world else None
+def _kernel_take(fleet: _Fleet, at_s: float):
+    """How a link fault reaches the kernel links of a --netns run with fixed kernel loss
+    (``apply_link_fault``'s ``kernel_take``: fault, percent or None to heal); None without
+    (a kernel that follows the world gets faults through the world's link rows)."""
+    if fleet.kernel is None or fleet.kernel_follows_world:
+        return None
+    return lambda fault, percent: _kernel_fault(
+        fleet, at_s, "heal" if percent is None else fault.kind, fault.pairs(), percent
+    )
 
 
 def _spawn(fleet: _Fleet, rid: str, pose) -> None:

@@ -101,7 +101,7 @@ def test_robot_links_are_bound_lose_30_percent_in_the_kernel_and_ctl_reaches_the
         text=True,
         timeout=60,
     )
-    assert ctl.returncode == 1 and "r9: not a robot of this run" in ctl.stdout, ctl.stdout + ctl.stderr
+    assert ctl.returncode == 2 and "'r9' is not a robot of this run" in ctl.stderr, ctl.stdout + ctl.stderr
     kernel = _finished(proc, out)[0]["kernel"]
 
     addresses = robot_addresses(IDS)
