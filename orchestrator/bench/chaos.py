@@ -21,8 +21,8 @@ scenario file (``protocol.chaos``) or a fault the bench injects itself (the orch
   commit, and how many of them were right merges (a loss);
 - ``orphans``: processes of the run still alive 10 s after its orchestrator ended;
 - ``max_rss_mb``: the largest agent;
-- ``lost_committed_edges``: committed merges of two robots that were both still the same
-  incarnation and alive at the end, whose ends end in different clusters;
+- ``lost_committed_edges``: committed merges (not undone) of two robots that were both still
+  the same incarnation and alive at the end, whose ends end in different clusters;
 - ``mission_completed``: the best map reached 95 % coverage (the runs go on to their sim
   time limit, so that every fault happens and the fleet settles);
 - ``kernel_dropped_fraction``: in a ``--netns`` run, the fraction of the robot pairs' packets
@@ -294,9 +294,10 @@ def figures(rep: dict, s: Scenario) -> dict:
         if e["kind"] in ("died", "restarted", "killed"):
             changed[e["who"]] = e["t_s"]
     cluster_of = {r: tuple(c["members"]) for c in final for r in c["reported_by"]}
+    undone_ids = {_edge_id(e) for e in rep["merges"]["events"] if e["kind"] == "undone"}
     lost = 0
     for e in rep["merges"]["events"]:
-        if e["kind"] != "committed":
+        if e["kind"] != "committed" or _edge_id(e) in undone_ids:  # an undone edge is meant to split
             continue
         a, b = e["robot"], e["peer"]
         if a in live and b in live and max(changed.get(a, -1.0), changed.get(b, -1.0)) < e["stamp"]:
@@ -321,6 +322,12 @@ def figures(rep: dict, s: Scenario) -> dict:
         "events": len(rep["events"]),
         "kernel_dropped_fraction": rep["kernel"]["dropped_fraction"] if "kernel" in rep else None,
     }
+
+
+def _edge_id(merge_event: dict) -> str:
+    """The edge a 'committed' or 'undone' merge event names (its reason: "edge ID ...")."""
+    words = merge_event.get("reason", "").split()
+    return words[1] if len(words) > 1 and words[0] == "edge" else ""
 
 
 def _wait(agreed_s: float | None, since_s: float | None) -> float | None:

@@ -138,3 +138,20 @@ def test_the_wrong_merge_scenario_writes_its_plant_as_a_params_file(tmp_path):
     table = read_params_file(_params_file(s, tmp_path))
     plant = overlaid(MeetingParams(), table["agent"]["meeting"]).plant
     assert plant.pair == "r1:r2" and plant.offset_x_m == 1.0
+
+
+def test_an_undone_edge_whose_ends_split_is_not_lost():
+    final = [{"members": ["r1"], "reported_by": ["r1"]}, {"members": ["r2"], "reported_by": ["r2"]}]
+    rep = _report(final, merges=[("r1", "r2", 10.0)], exit_codes={"world": 0, "r1": 0, "r2": 0})
+    rep["merges"]["events"][0]["reason"] = "edge 0123456789abcdef"
+    assert figures(rep, Scenario("x", "", 2))["lost_committed_edges"] == 1
+    rep["merges"]["events"].append(
+        {
+            "kind": "undone",
+            "robot": "r2",
+            "peer": "r1",
+            "stamp": 30.0,
+            "reason": "edge 0123456789abcdef recheck 2/2: wall contradictions 0.5 > 0.2",
+        }
+    )
+    assert figures(rep, Scenario("x", "", 2))["lost_committed_edges"] == 0
