@@ -11,8 +11,8 @@ a bundle carries and what localizes a peer), and anti-entropy of the cluster sta
   ``ClusterSync`` messages of at most ``sync_edges_per_message`` edges and vetoes each (every
   one a part of my state that the peer joins on its own, so a state of any size gets
   through, frame by frame), at most once per half ``sync_interval_s`` per peer. A new edge
-  costs its bucket, not the whole state. Exchange bundles carry the whole state. Robots that
-  were away catch up from any member they meet.
+  costs its bucket, not the whole state. Exchange bundles carry the newest edges (at most
+  ``MAX_WIRE_EDGES``). Robots that were away catch up from any member they meet.
 """
 
 from __future__ import annotations
