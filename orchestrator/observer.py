@@ -53,6 +53,7 @@ class Observer:
         self.keys = keys
         self.contact_max_loss = contact_max_loss
         self.contact: dict[tuple[str, str], float] = {}  # robot pair -> last sim s in radio contact
+        self.contact_seqs: dict[tuple[str, str], set[int]] = {}  # robot pair -> the ticks in contact
         self.link_loss: dict[tuple[str, str], float] = {}  # (receiver, sender) -> the latest row's loss
         self.lock = threading.Lock()
         self.truth: dict[int, TruthFrame] = {}
@@ -178,6 +179,7 @@ class Observer:
                 if link.loss <= self.contact_max_loss:
                     pair = tuple(sorted((m.robot, link.peer)))
                     self.contact[pair] = max(self.contact.get(pair, 0.0), m.stamp)
+                    self.contact_seqs.setdefault(pair, set()).add(m.seq)
 
     def _on_merge(self, sample):
         m = self._decode(sample, MergeReport)

@@ -280,6 +280,7 @@ def build_report(
         sim_time = max((m.stamp for m in observer.truth.values()), default=0.0)
         reports = list(observer.merges)
         contact = dict(observer.contact)
+        contact_seqs = {pair: set(seqs) for pair, seqs in observer.contact_seqs.items()}
         history = {rid: dict(observer.status.get(rid, {})) for rid in ids}
     origins = {
         rid: np.asarray(p["T_world_map"]) for rid, p in per_robot.items() if p["T_world_map"] is not None
@@ -324,6 +325,7 @@ def build_report(
                 sim_time,
                 params.score.contact_window_s,
             ),
+            "contact_disagreements": merges_mod.contact_disagreements(history, contact_seqs),
         },
         "exit_codes": exit_codes,
         "pids": pids,

@@ -10,6 +10,9 @@ scenario file (``protocol.chaos``) or a fault the bench injects itself (the orch
   report its one digest, whether in contact or not;
 - ``time_to_converge_after_heal_s``: after the last link fault heals (its ``healed`` event),
   the sim time until every robot reports one digest (``clusters.agreed_since_s``);
+- ``longest_disagreement_in_contact_s`` (and ``..._after_heal_s``, of the episodes that
+  last past the heal): the longest time two robots in radio contact held different edges
+  (``clusters.contact_disagreements``): how long anti-entropy takes once they can talk;
 - a late joiner's ``joined`` (its final view holds every live robot, and every live robot
   reports it), ``time_to_join_s`` (from its spawn to its first committed merge) and
   ``time_to_converge_after_join_s`` (from its spawn until every robot reports one digest);
@@ -308,6 +311,7 @@ def figures(rep: dict, s: Scenario) -> dict:
         "converged": not rep["clusters"]["disagreeing_in_contact"],
         "all_agree": all_agree,
         "time_to_converge_after_heal_s": _wait(agreed, max(heals, default=None)),
+        **_in_contact_figures(rep["clusters"].get("contact_disagreements", []), max(heals, default=None)),
         **(_joiner_figures(rep, s.joiner, live, agreed) if s.joiner else {}),
         # committed false merges that were not undone, and final views beyond the bound
         "false_merges_in_views": len(rep["clusters"].get("false_views", []))
@@ -321,6 +325,21 @@ def figures(rep: dict, s: Scenario) -> dict:
         "sim_time_s": rep["sim_time_s"],
         "events": len(rep["events"]),
         "kernel_dropped_fraction": rep["kernel"]["dropped_fraction"] if "kernel" in rep else None,
+    }
+
+
+def _in_contact_figures(episodes: list, healed_s: float | None) -> dict:
+    """The longest time two robots in radio contact held different edges, over the run and
+    from the last heal on (how long anti-entropy takes once robots can talk)."""
+
+    def longest(chosen):
+        return max((e["until_s"] - e["from_s"] for e in chosen), default=0.0)
+
+    return {
+        "longest_disagreement_in_contact_s": longest(episodes),
+        "longest_disagreement_in_contact_after_heal_s": None
+        if healed_s is None
+        else longest([e for e in episodes if e["until_s"] >= healed_s]),
     }
 
 
@@ -379,6 +398,8 @@ def markdown(results: dict) -> str:
         ("converged", "converged", "{}"),
         ("all_agree", "all agree", "{}"),
         ("time_to_converge_after_heal_s", "after heal (s)", "{:.1f}"),
+        ("longest_disagreement_in_contact_s", "in contact, apart (s)", "{:.1f}"),
+        ("longest_disagreement_in_contact_after_heal_s", "... after heal (s)", "{:.1f}"),
         ("joined", "joiner in", "{}"),
         ("time_to_join_s", "join (s)", "{:.1f}"),
         ("time_to_converge_after_join_s", "after join (s)", "{:.1f}"),

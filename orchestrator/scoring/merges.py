@@ -154,6 +154,40 @@ def disagreeing_in_contact(status_by_robot: dict, live, contact: dict, end_s: fl
     ]
 
 
+def contact_disagreements(status_by_robot: dict, contact_seqs: dict) -> list[dict]:
+    """Each time two robots in radio contact held different edges (``edges_digest``): per
+    pair, from the first tick of contact with different edges to the first tick in contact
+    with the same (``resolved``), to the tick contact was lost (``interrupted``) or to the
+    end (neither). ``contact_seqs``: pair -> the ticks the world had it in contact. Only
+    ticks at which both reported a status count."""
+    episodes = []
+    for (a, b), in_contact in sorted(contact_seqs.items()):
+        ha, hb = status_by_robot.get(a, {}), status_by_robot.get(b, {})
+        start = last = None
+        for seq in sorted(set(ha) & set(hb)):
+            stamp, differ = ha[seq].stamp, ha[seq].edges_digest != hb[seq].edges_digest
+            if seq in in_contact and differ:
+                start = stamp if start is None else start
+            elif start is not None:
+                resolved = seq in in_contact
+                episodes.append(_episode(a, b, start, stamp, resolved, not resolved))
+                start = None
+            last = stamp
+        if start is not None:
+            episodes.append(_episode(a, b, start, last, False, False))
+    return sorted(episodes, key=lambda e: (e["from_s"], e["pair"]))
+
+
+def _episode(a, b, from_s, until_s, resolved, interrupted) -> dict:
+    return {
+        "pair": [a, b],
+        "from_s": from_s,
+        "until_s": until_s,
+        "resolved": resolved,
+        "interrupted": interrupted,
+    }
+
+
 def agreed_since(status_by_robot: dict) -> float | None:
     """The sim time from which every robot reporting a tick reported one cluster digest at it,
     to the end (None if they disagree at the last tick)."""

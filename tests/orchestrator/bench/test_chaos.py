@@ -155,3 +155,15 @@ def test_an_undone_edge_whose_ends_split_is_not_lost():
         }
     )
     assert figures(rep, Scenario("x", "", 2))["lost_committed_edges"] == 0
+
+
+def test_the_longest_disagreement_in_contact_is_counted_over_the_run_and_after_the_heal():
+    final = [{"members": ["r1", "r2"], "reported_by": ["r1", "r2"]}]
+    rep = _report(final, exit_codes={"world": 0, "r1": 0, "r2": 0}, events=[("healed", "r1/r2", 50.0)])
+    rep["clusters"]["contact_disagreements"] = [
+        {"pair": ["r1", "r2"], "from_s": 10.0, "until_s": 14.0, "resolved": True, "interrupted": False},
+        {"pair": ["r1", "r2"], "from_s": 49.0, "until_s": 51.5, "resolved": True, "interrupted": False},
+    ]
+    f = figures(rep, Scenario("x", "", 2))
+    assert f["longest_disagreement_in_contact_s"] == 4.0
+    assert f["longest_disagreement_in_contact_after_heal_s"] == 2.5

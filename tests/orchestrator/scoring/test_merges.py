@@ -98,3 +98,29 @@ def test_only_robots_in_contact_at_the_end_count_against_convergence():
     contact = {("r1", "r2"): 95.0, ("r2", "r3"): 99.0, ("r1", "r3"): 50.0, ("r1", "r4"): 99.0}
     live = {"r1", "r2", "r3"}  # r4 is dead
     assert disagreeing_in_contact(status, live, contact, end_s=100.0, window_s=10.0) == [["r1", "r2"]]
+
+
+def test_a_disagreement_in_contact_lasts_until_the_pair_agrees_loses_contact_or_the_run_ends():
+    from types import SimpleNamespace
+
+    from orchestrator.scoring.merges import contact_disagreements
+
+    def history(digests):
+        return {seq: SimpleNamespace(stamp=0.1 * seq, edges_digest=d) for seq, d in enumerate(digests, 1)}
+
+    #        ticks:   1    2    3    4    5    6    7    8
+    status = {
+        "r1": history(["a", "b", "b", "b", "c", "c", "d", "d"]),
+        "r2": history(["a", "a", "a", "b", "b", "b", "c", "c"]),
+    }
+    in_contact = {1, 2, 3, 4, 5, 7, 8}  # out of contact at tick 6
+    episodes = contact_disagreements(status, {("r1", "r2"): in_contact})
+    spans = [
+        (round(e["from_s"], 1), round(e["until_s"], 1), e["resolved"], e["interrupted"]) for e in episodes
+    ]
+    assert spans == [
+        (0.2, 0.4, True, False),  # r1's new edge reaches r2 at tick 4
+        (0.5, 0.6, False, True),  # contact lost at tick 6 before they agree
+        (0.7, 0.8, False, False),  # still different at the end
+    ]
+    assert contact_disagreements(status, {}) == []  # never in contact: nothing to agree on
