@@ -120,12 +120,13 @@ def cluster_maps(final_maps: dict[str, MapSnapshot], observer) -> dict[str, tupl
     return out
 
 
-def odom_origin(observer, robot: str):
-    """T_world_odom of ``robot``'s latest start: its odometry frame, from the truth (the map
-    frame of its first start, which is its odometry frame at its first scan; a restart's
-    odometry starts again, so a later start's is the truth's at that start's first status)."""
+def odom_origin(observer, robot: str, stamp: float = math.inf):
+    """T_world_odom of the start of ``robot``'s agent that was running at sim time ``stamp``
+    (by default the latest): its odometry frame, from the truth (the map frame of its first
+    start, which is its odometry frame at its first scan; a restart's odometry starts again,
+    so a later start's is the truth's at that start's first status)."""
     with observer.lock:  # a robot spawned into the running world is in the frames from then on
-        starts = observer.starts.get(robot, [])
+        starts = [s for s in observer.starts.get(robot, []) if s[2] <= stamp]
         frame = observer.truth.get(starts[-1][1]) if len(starts) > 1 else None
         if frame is None or robot not in frame.robots:
             frame = next((f for _, f in sorted(observer.truth.items()) if robot in f.robots), None)
@@ -144,7 +145,7 @@ def map_origin(observer, robot: str, stamp: float = math.inf):
         start = starts[-1] if len(starts) > 1 else None
         frame = observer.truth.get(start[1]) if start is not None else None
     if start is None:
-        return odom_origin(observer, robot)
+        return odom_origin(observer, robot, stamp)
     if frame is None or robot not in frame.robots:
         return None
     return se2.compose(frame.poses[frame.robots.index(robot)], se2.inverse(np.asarray(start[3], float)))
