@@ -6,7 +6,8 @@ a bundle carries and what localizes a peer), and anti-entropy of the cluster sta
   ``contact_timeout_s``.
 - Anti-entropy by bucketed digests: a beacon whose state digest differs from mine is
   answered with my ``SyncSummary`` (a digest per non-empty bucket of my edges and vetoes,
-  and one of my map versions; at most once per ``sync_interval_s`` per peer). A summary is
+  and one of my map versions; at most once per ``sync_interval_s`` per peer), from my first
+  step on (a cluster state needs no map: a robot that joins or restarts catches up at once). A summary is
   answered with the edges and vetoes of mine in the buckets that differ, and my versions, in
   ``ClusterSync`` messages of at most ``sync_edges_per_message`` edges and vetoes each (every
   one a part of my state that the peer joins on its own, so a state of any size gets

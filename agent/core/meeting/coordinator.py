@@ -323,9 +323,9 @@ def meeting_step(
     for msg in heard:
         _receive(step, msg)
     exchange.open_localized(step)
-    if slam.inserted >= params.min_inserted_scans:  # before that, too little map to meet or sync
+    if slam.inserted >= params.min_inserted_scans:  # before that, too little map to meet
         exchange.meet(step)
-        contacts.answer_beacons(step)
+    contacts.answer_beacons(step)  # anti-entropy from the first step: a state needs no map
     sharing.share_maps(step)
     if contacts.send_beacon(step):
         sharing.send_goal(step)
