@@ -99,7 +99,7 @@ def test_counters_and_sockets_are_read_from_nft_and_ss_output():
     ss = (
         "udp   ESTAB 0      0         127.0.0.11:38949   127.0.0.12:7447\n"
         "tcp   ESTAB 0      0         127.0.0.12:47877   127.0.0.1:7447\n"
-        "udp   UNCONN 0     0         127.0.0.12:7447    0.0.0.0:*\n"
+        "udp   UNCONN 0     0         127.0.0.12:7447    *:*\n"
     )
     links = established_links(ss)
     assert links == [
