@@ -126,7 +126,7 @@ def odom_origin(observer, robot: str, stamp: float = math.inf):
     start, which is its odometry frame at its first scan; a restart's odometry starts again,
     so a later start's is the truth's at that start's first status)."""
     with observer.lock:  # a robot spawned into the running world is in the frames from then on
-        starts = [s for s in observer.starts.get(robot, []) if s[2] <= stamp]
+        starts = _starts_by(observer, robot, stamp)
         frame = observer.truth.get(starts[-1][1]) if len(starts) > 1 else None
         if frame is None or robot not in frame.robots:
             frame = next((f for _, f in sorted(observer.truth.items()) if robot in f.robots), None)
@@ -135,13 +135,18 @@ def odom_origin(observer, robot: str, stamp: float = math.inf):
     return frame.odom_origins[frame.robots.index(robot)]
 
 
+def _starts_by(observer, robot: str, stamp: float) -> list:
+    """``robot``'s process starts up to sim time ``stamp`` (at least its first); hold the lock."""
+    every = observer.starts.get(robot, [])
+    return [s for s in every if s[2] <= stamp] or every[:1]
+
+
 def map_origin(observer, robot: str, stamp: float = math.inf):
     """T_world_map of the start of ``robot``'s agent that was running at sim time ``stamp``
     (by default the latest): the first start's is its odometry frame; a later start's map
     frame is where it put its first scan, T_world_robot (true, at that tick) * T_map_robot^-1."""
     with observer.lock:
-        every = observer.starts.get(robot, [])
-        starts = [s for s in every if s[2] <= stamp] or every[:1]
+        starts = _starts_by(observer, robot, stamp)
         start = starts[-1] if len(starts) > 1 else None
         frame = observer.truth.get(start[1]) if start is not None else None
     if start is None:

@@ -588,12 +588,14 @@ def live_edges(state: ClusterState) -> frozenset:
 def _live_of(edges: frozenset, versions: tuple, vetoes: frozenset) -> frozenset:
     latest = {r: v.incarnation for r, v in versions}
     undone = _undone_ids(edges, vetoes)
-    live = frozenset(
-        e
-        for e in edges
-        if e.edge_id not in undone and all(e.incarnation_of(r) >= latest.get(r, 0) for r in (e.a, e.b))
-    )
+    live = frozenset(e for e in edges if e.edge_id not in undone and not _retired(e, latest))
     return edges if len(live) == len(edges) else live
+
+
+def _retired(edge: MergeEdge, latest: dict) -> bool:
+    """Whether an end of ``edge`` has a later incarnation than the one it joins (``latest``:
+    robot -> its latest incarnation heard of)."""
+    return any(edge.incarnation_of(r) < latest.get(r, 0) for r in (edge.a, edge.b))
 
 
 def _undone_ids(edges: frozenset, vetoes: frozenset) -> frozenset:
@@ -606,9 +608,7 @@ def _undone_ids(edges: frozenset, vetoes: frozenset) -> frozenset:
 def retired_edges(state: ClusterState) -> frozenset:
     """The edges of an earlier incarnation of one of their ends."""
     latest = {r: v.incarnation for r, v in state.versions}
-    return frozenset(
-        e for e in state.edges if any(e.incarnation_of(r) < latest.get(r, 0) for r in (e.a, e.b))
-    )
+    return frozenset(e for e in state.edges if _retired(e, latest))
 
 
 def undoing_vetoes(state: ClusterState) -> tuple:

@@ -11,7 +11,7 @@ a bundle carries and what localizes a peer), and anti-entropy of the cluster sta
   answered with the edges and vetoes of mine in the buckets that differ, and my versions, in
   ``ClusterSync`` messages of at most ``sync_edges_per_message`` edges and vetoes each (every
   one a part of my state that the peer joins on its own, so a state of any size gets
-  through, frame by frame), at most once per half ``sync_interval_s`` per peer. A new edge
+  through, frame by frame), at most once per ``sync_answer_interval_s`` per peer. A new edge
   costs its bucket, not the whole state. Exchange bundles carry the newest edges (at most
   ``MAX_WIRE_EDGES``). Robots that were away catch up from any member they meet.
 """
@@ -146,9 +146,9 @@ def answer_beacons(step: Step) -> None:
 
 def on_summary(step: Step, summary: SyncSummary) -> None:
     """A peer's sync summary: my edges and vetoes in the buckets where we differ, and my map
-    versions if they differ, in ClusterSync parts (at most once per half sync interval)."""
+    versions if they differ, in ClusterSync parts (at most once per sync_answer_interval_s)."""
     contacts, peer = step.contacts, summary.sender
-    if step.t - contacts.answered_at.get(peer, -math.inf) < 0.5 * step.params.sync_interval_s:
+    if step.t - contacts.answered_at.get(peer, -math.inf) < step.params.sync_answer_interval_s:
         return
     differing = differing_buckets(step.cluster, {b.bucket: b.digest for b in summary.buckets})
     part = state_in_buckets(step.cluster, differing)

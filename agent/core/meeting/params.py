@@ -88,7 +88,10 @@ class MeetingParams(Params):
     sighting_history_s: float = positive(12.0)  # s of my sightings (with my pose) kept to localize peers
     # s; a sighting and a peer's scan this close in time are the same tick (the laser period is 0.1 s)
     stamp_tolerance_s: float = positive(0.04)
-    sync_interval_s: float = non_negative(1.0)  # s; least time between two cluster states sent to a peer
+    sync_interval_s: float = non_negative(1.0)  # s; least time between two sync summaries sent to a peer
+    sync_answer_interval_s: float = non_negative(
+        0.5
+    )  # s; least time between two answers to a peer's summaries
     # edges per ClusterSync: a bigger state goes as several, each a part the peer joins on its own
     sync_edges_per_message: int = at_least(256, 1)
     map_share_period_s: float = positive(5.0)  # s between map updates sent to each member in contact

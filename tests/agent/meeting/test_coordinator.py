@@ -363,7 +363,7 @@ def test_a_differing_beacon_gets_a_summary_and_the_answer_converges(recordings):
     s1, s2, summaries, syncs = _sync_round(s1, s2, slam, scan, slam2, scan2, 1.0)
     assert len(summaries) == 1 and summaries[0].addressee == "r1" and summaries[0].buckets == ()
     assert len(syncs) == 1 and syncs[0].addressee == "r2" and len(syncs[0].edges) == 1
-    # r1 answers one summary per half sync interval
+    # r1 answers one summary per sync_answer_interval_s
     _, out, _, _ = meeting_step(s1, t=1.1, slam=slam, scan=scan, heard=tuple(summaries), params=PARAMS)
     assert not any(isinstance(m, ClusterSync) for m in out)
     s2, _, _, _ = meeting_step(s2, t=1.1, slam=slam2, scan=scan2, heard=tuple(syncs), params=PARAMS)
