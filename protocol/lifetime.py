@@ -4,7 +4,9 @@ that started it, however that run ends (``kill -9`` included).
 ``ParentWatch.start()`` asks the kernel to send SIGTERM when the parent dies (Linux
 ``PR_SET_PDEATHSIG``, through libc's ``prctl``) and remembers the parent's pid; ``gone()``
 says whether the parent has died since (the parent may die before the request, and other
-kernels have no such request: the shells poll it in their loops). ``Lifeline`` follows a
+kernels have no such request: the shells poll it in their loops). A backstop thread ends
+the process outright ``exit_after_s`` after the parent's death, should its orderly stop hang
+(e.g. in closing a zenoh session whose peers are gone). ``Lifeline`` follows a
 process on another host, by its liveliness token.
 """
 
@@ -22,15 +24,24 @@ PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
 class ParentWatch:
-    def __init__(self):
+    def __init__(self, exit_after_s: float = 3.0, poll_s: float = 0.5):
         self.parent_pid = os.getppid()
+        self.exit_after_s, self.poll_s = exit_after_s, poll_s  # s of wall time
 
     def start(self) -> ParentWatch:
-        """Ask for SIGTERM at the parent's death (where the kernel can); returns self."""
+        """Ask for SIGTERM at the parent's death (where the kernel can) and start the backstop
+        thread; returns self."""
         if sys.platform.startswith("linux"):
             libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
             libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+        threading.Thread(target=self._backstop, name="parent-watch", daemon=True).start()
         return self
+
+    def _backstop(self) -> None:
+        while not self.gone():
+            time.sleep(self.poll_s)
+        time.sleep(self.exit_after_s)  # the orderly stop's time
+        os._exit(1)
 
     def gone(self) -> bool:
         """Whether the parent this process started under has died (its parent is now another)."""
