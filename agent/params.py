@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from agent.core.meeting.params import MeetingParams
 from agent.core.meeting.radio_gate import RadioParams
 from agent.core.robot import RobotParams
+from agent.shell.death_plant import DeathPlantParams
 from protocol.params import Params, at_least, nested, positive
 
 
@@ -33,6 +34,7 @@ class NodeParams(Params):
     # stop once the world has been gone this long while no orchestrator is present (a run's
     # orchestrator decides itself; inf: wait for a world forever)
     world_lost_exit_s: float = positive(4.0)
+    death_plant: DeathPlantParams = nested(DeathPlantParams)  # chaos testing: a planted self-kill
 
 
 @dataclass(frozen=True)

@@ -288,9 +288,10 @@ def _watch(fleet: _Fleet, interrupted, progress) -> _Outcome:
             else:
                 outcome.failure = _crash(world)
             break
-        outcome.failure = _follow_agents(fleet, progress)
-        if outcome.failure is not None:
-            break
+        if look is not None or not fleet.holds:  # deaths taken at a hold: restarts repeat for a seed
+            outcome.failure = _follow_agents(fleet, progress)
+            if outcome.failure is not None:
+                break
         if look is not None and hold is not None:
             observer.release(hold)
         if now - last_progress > run.stall_timeout_s:

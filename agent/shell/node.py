@@ -40,6 +40,7 @@ from agent.core.robot import (
     take_job_results,
 )
 from agent.params import AgentParams
+from agent.shell.death_plant import plant_for, plant_says, plant_sent
 from agent.shell.peer_radio import PeerRadio
 from agent.shell.world_link import WorldLink, follow_tick
 from protocol import codec
@@ -251,6 +252,7 @@ class AgentNode:
         self.meeting_params = params.meeting
         self.incarnation = incarnation_by_hand() if incarnation is None else incarnation
         self.meeting = meeting_init(robot, self.meeting_params, self.incarnation)
+        self.death_plant = plant_for(params.node.death_plant, robot, self.incarnation)
         self.job_cpu_ms: dict[int, float] = {}  # by job id, until its result is taken
         single = mode == "single"
         self.jobs = None if run.lockstep or single else JobWorker(self._run_job, params.node.job_close_wait_s)
@@ -394,6 +396,10 @@ class AgentNode:
             self._count_bad(f"scan of tick {scan.seq}, more than {window} ticks after {self.last_seq}")
         if tick.kind != "take":
             return
+        if self.death_plant.armed:
+            print(f"agent {self.robot}: {plant_says(self.death_plant)}", file=self.log)
+            self.log.flush()
+            os.kill(os.getpid(), signal.SIGKILL)  # agent.node.death_plant: chaos testing only
         if tick.new_world:
             print(
                 f"agent {self.robot}: a new world (epoch {scan.epoch:x}) from tick {scan.seq}; "
@@ -428,7 +434,10 @@ class AgentNode:
         self.meeting, more, job_events = take_job_results(self.meeting, done, scan.stamp, self.meeting_params)
         cpu_ms = {job.job_id: self.job_cpu_ms.pop(job.job_id, 0.0) for job, _ in done}
         for msg in (*outgoing, *more):
+            if self.death_plant.armed:
+                break  # agent.node.death_plant: what is left never leaves a process that dies
             self.radio.send(msg)
+            self.death_plant = plant_sent(self.death_plant, msg)
         for e, job in [(e, None) for e in events] + job_events:
             self._report(e, cpu_ms[job.job_id] if job is not None else 0.0)
         sent, broadcasts = self.radio.sent_counts() if self.radio is not None else ((), 0)

@@ -31,9 +31,12 @@ scenario file (``protocol.chaos``) or a fault the bench injects itself (the orch
 - ``kernel_dropped_fraction``: in a ``--netns`` run, the fraction of the robot pairs' packets
   the kernel dropped (report.json ``kernel``).
 
-``wrong-merge`` plants a wrong merge (``agent.meeting.plant``, a params file the bench writes)
-to show that the rechecks after the commit undo it; ``kernel-loss-30`` runs in a ``--netns``
-namespace where the kernel's nftables rules are the only radio loss.
+``kill-mid-transfer`` and ``kill-mid-negotiation`` plant a death (``agent.node.death_plant``):
+the agent SIGKILLs itself in the middle of its first map bundle's transfer, or right after its
+first merge verdict, moments an outside kill cannot pick. ``wrong-merge`` plants a wrong merge
+(``agent.meeting.plant``, a params file the bench writes) to show that the rechecks after the
+commit undo it; ``kernel-loss-30`` runs in a ``--netns`` namespace where the kernel's nftables
+rules are the only radio loss.
 """
 
 from __future__ import annotations
@@ -96,6 +99,23 @@ SCENARIOS = (
         3,
         ({"at_s": 20.0, "do": "kill", "robot": "r3"},),
         max_sim_s=20.0 + SETTLE_S,
+    ),
+    Scenario(
+        "kill-mid-transfer",
+        "3 robots; r2 SIGKILLs itself after sending 2 chunks of its first map bundle "
+        "(agent.node.death_plant), the run goes on",
+        3,
+        max_sim_s=120.0,
+        params=(("agent.node.death_plant", {"robot": "r2", "at": "transfer", "after_chunks": 2}),),
+    ),
+    Scenario(
+        "kill-mid-negotiation",
+        "3 robots; r2 SIGKILLs itself right after its first merge verdict (agent.node.death_plant) "
+        "and is started again at the next hold (--on-crash restart)",
+        3,
+        max_sim_s=120.0,
+        on_crash="restart",
+        params=(("agent.node.death_plant", {"robot": "r2", "at": "negotiation"}),),
     ),
     Scenario(
         "kill-restart-20s",

@@ -96,6 +96,8 @@ class MergePairsBenchParams(Params):
 
 CHAOS_SCENARIOS = (
     "kill",
+    "kill-mid-transfer",
+    "kill-mid-negotiation",
     "kill-restart-20s",
     "restart-after-merge",
     "freeze-lockstep",

@@ -305,3 +305,51 @@ def test_lockstep_same_seed_same_run_merges_and_stop_included(tmp_path):
         assert (runs[0] / "maps" / f"{rid}.pgm").read_bytes() == (
             runs[1] / "maps" / f"{rid}.pgm"
         ).read_bytes()
+
+
+def _planted_death_run(out: Path, at: str, sim_s: int) -> dict:
+    """2 robots in lockstep, r2 planted to SIGKILL itself at ``at`` (agent.node.death_plant) in
+    its first start and started again at the next hold (--on-crash restart)."""
+    params = out.parent / f"{out.name}.plant.toml"
+    params.write_text(f'[agent.node.death_plant]\nrobot = "r2"\nat = "{at}"\n')
+    cmd = _run_cmd(
+        out, "--lockstep", "--max-sim-time", str(sim_s), "--on-crash", "restart", "--params", str(params)
+    )
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == EXIT_NOT_COMPLETED, proc.stderr[-2000:]
+    rep = json.loads((out / "report.json").read_text())
+    assert f"planted death ({at}" in (out / "logs" / "r2.log").read_text()
+    assert "planted death" not in (out / "logs" / "r2.2.log").read_text()  # the new start lives
+    kinds = [(e["kind"], e["who"]) for e in rep["events"]]
+    assert ("died", "r2") in kinds and ("restarted", "r2") in kinds
+    assert rep["exit_codes"] == {"world": 0, "r1": 0, "r2": 0}
+    assert rep["merges"]["false_merges"] == 0 and rep["clusters"]["false_views"] == []
+    return rep
+
+
+def test_a_death_mid_negotiation_repeats_for_a_seed_and_the_pair_merges_again(tmp_path):
+    """r2 dies right after its first verdict, so r1 commits to a start that is gone; the new
+    start is a new frame: r1 retires the edge, and the two merge again by a new meeting. Both
+    runs lose and restart r2 at the same tick and end with the same trajectories."""
+    reps = [_planted_death_run(tmp_path / f"run{k}", "negotiation", 80) for k in range(2)]
+    for rep in reps:
+        commits = [e for e in rep["merges"]["events"] if e["kind"] == "committed"]
+        died = next(e["t_s"] for e in rep["events"] if e["kind"] == "died")
+        # committed to the dead start (at the hold that finds it dead), then to the new one
+        assert commits[0]["stamp"] < died + 1.0 < commits[-1]["stamp"]
+        assert [c["members"] for c in rep["clusters"]["final"]] == [["r1", "r2"]]
+    r2_events = [[(e["kind"], e["t_s"]) for e in rep["events"] if e["who"] == "r2"] for rep in reps]
+    assert r2_events[0] == r2_events[1]
+    for rid in ("r1", "r2"):
+        a, b = ((tmp_path / f"run{k}" / "trajectories" / f"{rid}.tum").read_bytes() for k in range(2))
+        assert a == b and len(a.splitlines()) >= 400, rid
+
+
+def test_a_death_mid_transfer_leaves_the_peer_a_part_and_the_new_start_merges(tmp_path):
+    """r2 dies after 2 chunks of its first map bundle to r1: r1 holds part of a transfer whose
+    sender is gone, goes on, and merges with r2's new start."""
+    rep = _planted_death_run(tmp_path / "run", "transfer", 60)
+    died = next(e["t_s"] for e in rep["events"] if e["kind"] == "died")
+    commits = [e for e in rep["merges"]["events"] if e["kind"] == "committed"]
+    assert commits and all(c["stamp"] > died for c in commits)  # only with the new start
+    assert [c["members"] for c in rep["clusters"]["final"]] == [["r1", "r2"]]
