@@ -9,6 +9,7 @@ at the run::
     kill | restart | start ROBOT        freeze ROBOT --for S
     cut A:B --for S                     loss A:B P [--for S]   (P in [0, 1]; no --for: open)
     partition A,B/C,D --for S           spawn ROBOT --at X,Y,THETA   (a new robot, world frame)
+    restart world                       (the world process killed and started again: it resumes)
 
 Prints the orchestrator's answer; exit 0 when taken, 2 on bad input (malformed, or refused:
 a robot not of the fleet, a spawn of one that is or into a wall), 1 when unanswered.
@@ -39,7 +40,11 @@ def add_arguments(p) -> None:
         "run_dir", metavar="RUN_DIR", type=Path, help="the --out folder of a running `clusterslam run`"
     )
     p.add_argument("action", choices=ACTIONS, help="what to do")
-    p.add_argument("target", metavar="TARGET", help="a robot (r3), a pair (r1:r2) or sides (r1,r2/r3,r4)")
+    p.add_argument(
+        "target",
+        metavar="TARGET",
+        help="a robot (r3), a pair (r1:r2), sides (r1,r2/r3,r4) or world (restart world)",
+    )
     p.add_argument("value", metavar="P", nargs="?", help="a loss's fraction of packets lost, in [0, 1]")
     p.add_argument(
         "--for", dest="for_s", type=float, default=0.0, metavar="SEC", help="sim seconds the action lasts"

@@ -66,6 +66,7 @@ class Observer:
         self.events: list[dict] = []
         self.recording = True  # off once the run stops its processes
         self.sim_s = 0.0  # the latest truth frame's stamp
+        self.world_epoch = 0  # the epoch of the world heard last (its truth or its hold)
         self.unanswered: tuple = ()
         # robot -> its process starts seen in statuses: (pid, seq, stamp, pose) of the first status
         self.starts: dict[str, list[tuple[int, int, float, tuple]]] = {}
@@ -118,8 +119,9 @@ class Observer:
         if m is None:
             return
         with self.lock:
-            self.truth[m.seq] = m
+            self.truth[m.seq] = m  # a restarted world's ticks go on after the last one
             self.sim_s = max(self.sim_s, m.stamp)
+            self.world_epoch = m.epoch
             before, self.unanswered = set(self.unanswered), m.unanswered
         for robot in sorted(set(m.unanswered) - before):
             self.record("silent", robot, "the lockstep world goes on without it")
@@ -142,6 +144,7 @@ class Observer:
         m = self._decode(sample, Hold)
         if m is not None:
             with self.lock:
+                self.world_epoch = m.epoch
                 if m.epoch != self.hold_epoch:  # a world that (re)started: its ticks count again
                     self.hold_epoch, self.released, self.hold = m.epoch, -1, None
                 if m.seq > self.released and (self.hold is None or m.seq >= self.hold.seq):
@@ -168,6 +171,10 @@ class Observer:
         command = replace(command, number=self.commands_sent)
         self._command_pubs[type(command)].put(codec.encode(command))
         return command
+
+    def world_listens(self) -> bool:
+        """Whether a world's subscriber of every world command has been declared here."""
+        return all(pub.matching_status.matching for pub in self._command_pubs.values())
 
     def _on_links(self, sample):
         m = self._decode(sample, LinkRow)

@@ -32,9 +32,10 @@ import numpy as np
 from agent.shell.node import agent_argv
 from orchestrator import netns
 from orchestrator import report as report_mod
-from orchestrator.faults import apply_link_fault, link_fault, load_fleet_chaos, record_heal, spawn_problem
+from orchestrator.faults import action_problem, apply_link_fault, link_fault, load_fleet_chaos, record_heal
 from orchestrator.kernel_links import KernelLinks, missing_robot_links, socket_links, world_loss_changes
 from orchestrator.observer import Observer
+from orchestrator.outputs import write_json
 from orchestrator.params import FleetParams, write_fleet_params
 from orchestrator.processes import Child, python_module, stop_children
 from orchestrator.replay_truth import ReplayTruth
@@ -48,6 +49,7 @@ from protocol.params import ParamsError
 from protocol.schema import ProtocolError
 from worldsim.floorplan import FloorPlan, load_world
 from worldsim.process import world_argv
+from worldsim.resume import resume_table, world_resume
 
 INCARNATION_STREAM = 0x1AC  # the run seed's generator stream of agent incarnations
 KILL_WAIT_S = 5.0  # wall s a chaos kill waits for the process to end (SIGKILL: at once)
@@ -75,6 +77,9 @@ class _Fleet:
     starts: _AgentStarts | None = None
     chaos: list = field(default_factory=list)  # the chaos scenario's actions still to come, by time
     heals: list = field(default_factory=list)  # the link faults sent whose end is still to come
+    link_faults: list = field(default_factory=list)  # every link fault sent (a resumed world's)
+    spawn_poses: dict[str, tuple] = field(default_factory=dict)  # robot -> where it was spawned
+    world_restarts: int = 0
     thaws: list = field(default_factory=list)  # (sim s, robot, pid) of the frozen agents
     force_restart: set[str] = field(default_factory=set)  # killed to be started again
     restarting: dict[str, int] = field(default_factory=dict)  # robot -> its new start's pid
@@ -164,18 +169,7 @@ def _prepare(params: FleetParams, out: Path) -> _Fleet:
         announce=kernel is None,  # a --netns world begins once the robot links are up
     )
     world_listen, world_connect = netns.world_endpoints(kernel) if kernel else ((), [observer.endpoint])
-    children = [
-        Child(
-            "world",
-            python_module(
-                "worldsim.process",
-                *world_argv(
-                    keys.run, world_connect, params_file, await_observer=True, hold=holds, listen=world_listen
-                ),
-            ),
-            out / "logs" / "world.log",
-        )
-    ]
+    children = [_world_child(keys.run, world_connect, params_file, out / "logs", holds, world_listen)]
     starts = _AgentStarts(keys.run, [observer.endpoint], params_file, out / "logs", run.seed, ids, kernel)
     children += [starts.next(rid) for rid in ids]
     follows_world = run.radio == "kernel" and run.kernel.loss_from == "world"  # cuts come with the world
@@ -199,6 +193,18 @@ def _prepare(params: FleetParams, out: Path) -> _Fleet:
         kernel_follows_world=follows_world,
         kernel_faults=sorted((t, do, a, b) for a, b, t0, t1 in cuts for t, do in ((t0, "cut"), (t1, "heal"))),
     )
+
+
+def _world_child(
+    run_id: str, connect, params_file: Path, logs: Path, holds: bool, listen=(), resume_file=None, start=1
+) -> Child:
+    """The world process of the run (its ``start``-th, resuming from ``resume_file`` after
+    the first), with its log (``world.log``, then ``world.2.log``, ...)."""
+    argv = world_argv(
+        run_id, connect, params_file, await_observer=True, hold=holds, listen=listen, resume_file=resume_file
+    )
+    name = "world.log" if start == 1 else f"world.{start}.log"
+    return Child("world", python_module("worldsim.process", *argv), logs / name)
 
 
 class _AgentStarts:
@@ -291,8 +297,8 @@ def _watch(fleet: _Fleet, interrupted, progress) -> _Outcome:
         outcome.failure = _follow_agents(fleet, progress)
         if outcome.failure is not None:
             break
-        if look is not None and hold is not None:
-            observer.release(hold)
+        if look is not None and hold is not None:  # a world restarted there holds at it again
+            observer.release(observer.pending_hold() or hold)
         if now - last_progress > run.stall_timeout_s:
             outcome.failure = f"no sim progress for {run.stall_timeout_s:g} s (wall)"
             break
@@ -384,8 +390,8 @@ def _queue_control(fleet: _Fleet, control) -> tuple[bool, str]:
         return False, str(e)
     spawning = [a.robot for a in fleet.chaos if a.do == "spawn"]
     problem = unknown_robots_problem(action, fleet.ids + spawning if action.do == "spawn" else fleet.ids)
-    if problem is None and action.do == "spawn":
-        problem = spawn_problem(action, fleet.plan, netns=fleet.kernel is not None)
+    if problem is None:
+        problem = action_problem(action, fleet.plan, netns=fleet.kernel is not None)
     if problem is not None:
         return False, f"{action.do}: {problem}"
     fleet.chaos.insert(0, action)
@@ -397,8 +403,9 @@ def _apply_chaos(fleet: _Fleet, at_s: float) -> None:
     """The heals due by sim time ``at_s``, the chaos scenario's actions and the thaws: a
     link fault goes to ``apply_link_fault``, a spawn adds a robot and starts its agent, a
     kill or a restart is SIGKILL (waited for, so that ``_follow_agents`` reports it, and a
-    restart starts again, before the hold is released), a freeze SIGSTOP until its thaw
-    (SIGCONT). Each is an event."""
+    restart starts again, before the hold is released), a restart of the world a new world
+    that resumes (``_restart_world``), a freeze SIGSTOP until its thaw (SIGCONT). Each is an
+    event."""
     observer = fleet.observer
     for fault in [f for f in fleet.heals if f.until_s <= at_s]:
         fleet.heals.remove(fault)
@@ -407,11 +414,15 @@ def _apply_chaos(fleet: _Fleet, at_s: float) -> None:
         action = fleet.chaos.pop(0)
         if action.do in LINK_ACTIONS:
             sent = apply_link_fault(observer, link_fault(action, at_s), _kernel_take(fleet, at_s))
+            fleet.link_faults.append(sent)
             if math.isfinite(sent.until_s):
                 fleet.heals.append(sent)
             continue
         if action.do == "spawn":
             _spawn(fleet, action.robot, action.pose)
+            continue
+        if action.restarts_world:
+            _restart_world(fleet)
             continue
         child = fleet.children[fleet.ids.index(action.robot) + 1]
         if action.do == "start" and action.robot in fleet.dead:
@@ -529,6 +540,7 @@ def _spawn(fleet: _Fleet, rid: str, pose) -> None:
     incarnation); like a restart it is not live until its first status comes in."""
     fleet.observer.send_world_command(Spawn(0, rid, tuple(float(v) for v in pose)))
     fleet.ids.append(rid)
+    fleet.spawn_poses[rid] = tuple(float(v) for v in pose)
     fleet.curve.robots.append(rid)
     child = fleet.starts.next(rid)
     child.start()
@@ -537,6 +549,64 @@ def _spawn(fleet: _Fleet, rid: str, pose) -> None:
     where = ", ".join(f"{v:g}" for v in pose)
     incarnation = fleet.starts.incarnation[rid]
     fleet.observer.record("spawned", rid, f"at ({where}), pid {child.pid}, incarnation {incarnation:x}")
+
+
+def _restart_world(fleet: _Fleet) -> None:
+    """SIGKILL the world (waited for) and start a new one that resumes after the last tick
+    it published: every robot at its true pose then (a robot spawned since, at its spawn
+    pose), the link faults in force, the world commands sent counted as taken; the resume
+    file is in the run folder. Returns once the new world is heard (in lockstep its hold at
+    that tick again; at most ``run.ready_timeout_s``), so the world commands that follow
+    reach it. An event."""
+    observer, run, old = fleet.observer, fleet.params.run, fleet.children[0]
+    with observer.lock:
+        ticked, old_epoch = bool(observer.truth), observer.world_epoch
+    if not ticked:
+        observer.record("chaos", "world", "restart: no tick yet to resume from")
+        return
+    os.kill(old.pid, signal.SIGKILL)  # the world this run started
+    try:
+        old.proc.wait(timeout=KILL_WAIT_S)
+    except subprocess.TimeoutExpired:
+        pass
+    old.close_log()
+    with observer.lock:  # the killed world's last tick
+        last = observer.truth[max(observer.truth)]
+    fleet.world_restarts += 1
+    poses = {
+        rid: last.poses[last.robots.index(rid)] if rid in last.robots else fleet.spawn_poses[rid]
+        for rid in fleet.ids
+    }
+    agents = [rid for rid, c in zip(fleet.ids, fleet.children[1:], strict=True) if c.poll() is None]
+    resume = world_resume(
+        fleet.world_restarts, last.seq, last.stamp, poses, agents, fleet.link_faults, observer.commands_sent
+    )
+    resume_file = fleet.out / f"world-resume.{fleet.world_restarts}.json"
+    write_json(resume_file, resume_table(resume))
+    child = _world_child(
+        observer.keys.run,
+        [observer.endpoint],
+        fleet.out / "params.toml",
+        fleet.out / "logs",
+        fleet.holds,
+        resume_file=resume_file,
+        start=fleet.world_restarts + 1,
+    )
+    child.start()
+    fleet.children[0] = child
+    observer.record(
+        "world-restarted",
+        "world",
+        f"SIGKILL (pid {old.pid}); pid {child.pid} resumes after tick {last.seq}, {len(agents)} agents",
+        t_s=last.stamp,
+    )
+    deadline = time.monotonic() + run.ready_timeout_s
+    while child.poll() is None and time.monotonic() < deadline:
+        with observer.lock:
+            heard = observer.world_epoch != old_epoch
+        if heard and observer.world_listens():
+            return
+        time.sleep(run.watch_period_s)
 
 
 def _thaw(fleet: _Fleet, thaw) -> None:

@@ -39,9 +39,17 @@ A scenario file is TOML or JSON, a list of actions::
     robot = "r5"
     pose = [3.0, 2.5, 1.57]   # x m, y m, theta rad
 
+    [[action]]
+    at_s = 60.0
+    do = "restart"       # the world process killed and started again: it resumes
+    robot = "world"      # (only a restart takes the world)
+
 ``kill`` is SIGKILL (then ``--on-crash`` decides), ``restart`` is SIGKILL and a new start
 whatever ``--on-crash`` says, ``start`` starts a dead robot's agent again, ``spawn`` adds a
-robot (a new id; later actions may name it) with its agent. The orchestrator takes every
+robot (a new id; later actions may name it) with its agent; a restart of ``world`` kills the
+world process and starts a new one that resumes every robot at its true pose, the ticks and
+the clock after the last tick and the link faults in force (the agents take the new world,
+carrying their odometry and clock over). The orchestrator takes every
 action when the sim time reaches it (in lockstep at the world's holds, so a seed gives the
 same run, spawns and restarts included: the world waits for the new agent; a freeze ends
 in wall time, by the tick limit); the link faults and spawns go to the world as
@@ -70,6 +78,7 @@ from protocol.schema import robot_id
 ACTIONS = ("kill", "restart", "start", "freeze", "cut", "loss", "partition", "spawn")
 LINK_ACTIONS = ("cut", "loss", "partition")  # faults of the radio, the world's
 CONTROL_FILE = "control.json"  # in a running run's folder: its run id and the hub's endpoint
+WORLD = "world"  # the robot name of a restart of the world process (its liveliness name too)
 
 
 def robot_pair(text: str, where: str) -> tuple[str, str]:
@@ -107,6 +116,8 @@ class ChaosAction(Params):
         else:
             require(bool(self.robot), "robot: name the robot")
             robot_id(self.robot, "robot")
+        if self.robot == WORLD:
+            require(self.do == "restart", f"robot: only a restart takes the {WORLD}, not a {self.do}")
         if self.do in ("freeze", "cut", "partition"):
             require(self.for_s > 0.0, f"for_s: a {self.do} needs for_s > 0")
         if self.do in ("cut", "loss"):
@@ -116,6 +127,10 @@ class ChaosAction(Params):
             require(self.loss is not None, "loss: a loss needs its fraction in [0, 1]")
         if self.do == "spawn":
             require(len(self.pose) == 3, f"pose: a spawn needs [x, y, theta], got {list(self.pose)}")
+
+    @property
+    def restarts_world(self) -> bool:
+        return self.do == "restart" and self.robot == WORLD
 
     def named_robots(self) -> tuple[str, ...]:
         """Every robot the action names."""
@@ -154,7 +169,9 @@ def control_action(action: str, target: str, for_s: float, loss: float, pose) ->
 
 def unknown_robots_problem(action: ChaosAction, robots) -> str | None:
     """What is wrong with the robots ``action`` names in a fleet of ``robots``: a robot not
-    of the fleet, or a spawn of one that is; None if nothing."""
+    of the fleet, or a spawn of one that is; None if nothing (a restart of the world too)."""
+    if action.restarts_world:
+        return None
     if action.do == "spawn":
         return f"robot: {action.robot!r} is a robot of this run already" if action.robot in robots else None
     named = (

@@ -22,6 +22,12 @@ Hold for the last tick and goes on at the observer's Release of it. The orchestr
 the snapshots there and ends the run by stopping the world at a hold, so a seed's run ends
 at the same tick every time.
 
+A restarted world (``--resume FILE``, ``worldsim.resume``; the orchestrator killed the one
+before) goes on from the last tick the one before published: its robots at their true poses
+then, its ticks numbered on and its clock from that stamp, the link faults in force; a new
+epoch and odometry starting again, which the agents carry over (``agent.shell.world_link``).
+It waits for the agents the file names; restarted at a hold, it holds there again first.
+
 Zenoh callbacks only store the latest command per robot and wake the loop; all work happens
 in the loop on the main thread.
 """
@@ -35,6 +41,7 @@ import sys
 import threading
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import zenoh
@@ -58,6 +65,7 @@ from worldsim.floorplan import FloorPlanError, load_world
 from worldsim.lockstep import LockstepSet, lockstep_decision
 from worldsim.params import ProcessParams, WorldParams, link_cut
 from worldsim.replay import LogReplay, load_replay_log
+from worldsim.resume import load_resume
 from worldsim.world import World
 
 WORLD_FLAGS = {
@@ -120,6 +128,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "observer's Release (the orchestrator decides there whether the run is over)",
     )
     p.add_argument(
+        "--resume",
+        type=Path,
+        metavar="FILE",
+        help="a restarted world: go on from the tick, poses and link faults in FILE "
+        "(worldsim.resume; JSON or TOML)",
+    )
+    p.add_argument(
         "--exit-with-parent",
         action="store_true",
         help="stop when the process that started this one dies (the orchestrator asks for it)",
@@ -143,10 +158,11 @@ def world_argv(
     await_observer: bool = False,
     hold: bool = False,
     listen: list[str] = (),
+    resume_file=None,
 ) -> list[str]:
     """The command line of the world of run ``run_id`` whose params are in ``params_file``
-    (listening on ``listen``, else where the OS chooses); it stops when the process that
-    starts it dies."""
+    (listening on ``listen``, else where the OS chooses; a restarted world resumes from
+    ``resume_file``); it stops when the process that starts it dies."""
     return [
         "--run",
         run_id,
@@ -155,6 +171,7 @@ def world_argv(
         str(params_file),
         *(["--await-observer"] if await_observer else []),
         *(["--hold-at-snapshots"] if hold else []),
+        *(["--resume", str(resume_file)] if resume_file is not None else []),
         "--exit-with-parent",
     ]
 
@@ -500,14 +517,21 @@ def _take_world_commands(world, inputs: Inputs, outlets: Outlets) -> tuple[list[
 
 
 def _tick_loop(
-    world: World, inputs: Inputs, outlets: Outlets, run: RunParams, timing: ProcessParams, holds: bool
+    world: World,
+    inputs: Inputs,
+    outlets: Outlets,
+    run: RunParams,
+    timing: ProcessParams,
+    holds: bool,
+    start: tuple[int, float] = (0, 0.0),
 ) -> tuple[int, float]:
     """Step the world until stopped: at the end of a log or at ``run.max_sim_time_s``, paced
     by ``run.lockstep`` or ``run.speed``, held at snapshot intervals with ``holds``. The last
-    published tick and its stamp."""
+    published tick and its stamp. A resumed world ``start``s after the world before's last
+    tick; restarted at a hold, it holds there again before its first tick."""
     next_tick = time.monotonic()
     commands: dict = {}
-    last: tuple[int, float] = (0, 0.0)
+    last = start
     while not inputs.stop.is_set():
         inputs.check_lifelines()
         spawned, restarted = _take_world_commands(world, inputs, outlets)
@@ -567,7 +591,11 @@ def run(args) -> int:
         run_params, params = sections["run"], sections["world"]
         robot_ids = run_params.robot_ids
         source = run_params.replay
-        rng = np.random.default_rng(run_params.seed)
+        resume = load_resume(args.resume) if args.resume is not None else None
+        if resume is not None and source.log:
+            raise ValueError("--resume: a log replay plays its log from the start, it does not resume")
+        # a restarted world draws anew, seeded from the run seed and its restarts
+        rng = np.random.default_rng(run_params.seed if resume is None else [run_params.seed, resume.restarts])
         if source.log:
             log, note = load_replay_log(
                 source.log,
@@ -586,7 +614,8 @@ def run(args) -> int:
             )
         else:
             plan = load_world(run_params.world)
-            world = World(plan, robot_ids, params, rng)
+            world = World(plan, robot_ids, params, rng, resume)
+            robot_ids = list(world.robot_ids)
             name = plan.name
         if args.hold_at_snapshots and not run_params.lockstep:
             raise ValueError("--hold-at-snapshots needs --lockstep")
@@ -600,6 +629,8 @@ def run(args) -> int:
     observer = Lifeline("observer", params.process.observer_lost_exit_s) if args.await_observer else None
     epoch = fresh_id()
     inputs = Inputs(robot_ids, params.process.logged_bad_messages, epoch, parent, observer)
+    if resume is not None:  # the commands sent to the world before: their effects are in the resume
+        inputs.commands_received.update(range(1, resume.commands_taken + 1))
     old_handlers = _install_signals(inputs)
     declared = []
     outlets = None
@@ -620,7 +651,12 @@ def run(args) -> int:
             f"{'lockstep' if run_params.lockstep else f'speed x{run_params.speed:g}'}, "
             f"listening on {', '.join(locators(session))}"
         )
-        needed = robot_ids + (["observer"] if args.await_observer else [])
+        if resume is not None:
+            _log(
+                f"restart {resume.restarts}: resuming after tick {resume.seq} (sim time {resume.stamp_s:g} s)"
+            )
+        agents = robot_ids if resume is None else resume.awaited
+        needed = agents + (["observer"] if args.await_observer else [])
         if not _wait_ready(inputs, needed, run_params.ready_timeout_s, params.process.poll_s):
             print(
                 f"clusterslam world: error: after {run_params.ready_timeout_s:g} s still no liveliness "
@@ -628,14 +664,15 @@ def run(args) -> int:
                 file=sys.stderr,
             )
             return 1
-        seq, stamp = 0, 0.0
+        start = (0, 0.0) if resume is None else (resume.seq, resume.stamp_s)
+        seq, stamp = start
         if not inputs.stop.is_set():
             _log(
                 "all agents up, starting"
                 + (", holding at snapshot intervals" if args.hold_at_snapshots else "")
             )
             seq, stamp = _tick_loop(
-                world, inputs, outlets, run_params, params.process, args.hold_at_snapshots
+                world, inputs, outlets, run_params, params.process, args.hold_at_snapshots, start
             )
         _log(
             f"stopped at tick {seq} (sim time {stamp:.1f} s): {inputs.stop_reason}; "

@@ -30,6 +30,7 @@ from worldsim.floorplan import FloorPlan, standing_problem, starts_for
 from worldsim.params import WorldParams
 from worldsim.physics import Physics
 from worldsim.radio import cut_faults, fault_loss, link_table
+from worldsim.resume import STAMP_TOLERANCE_S, WorldResume
 from worldsim.sensors import detect_peers, laser_ranges, odometry_step
 
 
@@ -69,25 +70,46 @@ def link_rows(ids, seq: int, stamp: float, table, in_flight: dict) -> dict:
 
 
 class World:
-    """``robot_ids`` start at ``starts_for(plan, n, rng)``; ``rng`` drives all sensor noise."""
+    """``robot_ids`` start at ``starts_for(plan, n, rng)``; ``rng`` drives all sensor noise.
+    A ``resume`` (a restarted world) names the robots instead: they stand at its poses, the
+    ticks go on after its tick, its link faults are in force; odometry starts again there."""
 
-    def __init__(self, plan: FloorPlan, robot_ids, params: WorldParams, rng: np.random.Generator):
+    def __init__(
+        self,
+        plan: FloorPlan,
+        robot_ids,
+        params: WorldParams,
+        rng: np.random.Generator,
+        resume: WorldResume | None = None,
+    ):
         self.plan = plan
-        self.robot_ids = tuple(robot_ids)
+        self.robot_ids = tuple(robot_ids if resume is None else resume.robot_ids)
         if len(set(self.robot_ids)) != len(self.robot_ids) or not self.robot_ids:
             raise ValueError(f"robot ids must be distinct and non-empty, got {self.robot_ids}")
         self.params = params
         self.rng = rng
         self._index = {rid: i for i, rid in enumerate(self.robot_ids)}
-        starts = np.array(starts_for(plan, len(self.robot_ids), rng), float)
+        if resume is None:
+            starts = np.array(starts_for(plan, len(self.robot_ids), rng), float)
+        else:
+            starts = np.array([r.pose for r in resume.robot], float)
         self.physics = Physics(plan.walls, starts, params.physics)
-        self.seq = 0
-        self.sim_time = 0.0
+        self.seq = 0 if resume is None else resume.seq
+        self.sim_time = self.seq * params.tick_s
+        if resume is not None and abs(self.sim_time - resume.stamp_s) > STAMP_TOLERANCE_S:
+            raise ValueError(
+                f"resume: stamp_s {resume.stamp_s:g} is not tick {resume.seq}'s ({self.sim_time:g} s "
+                f"at tick_s {params.tick_s:g})"
+            )
         self._true = self.physics.poses()
-        self._odom_origins = self._true.copy()  # T_world_odom of each robot: its pose at tick 0
+        self._odom_origins = (
+            self._true.copy()
+        )  # T_world_odom of each robot: its pose at tick 0 (or the resume)
         self._odom = np.zeros((len(self.robot_ids), 3))
         self._walls = np.asarray(plan.walls, float)
         self.link_faults = cut_faults(params.cuts)  # the chaos of the radio (``fault_loss``)
+        if resume is not None:
+            self.link_faults += resume.link_faults()
 
     def add_robot(self, rid: str, pose) -> None:
         """A robot ``rid`` joins at ``pose`` (x m, y m, theta rad, world frame) from the next

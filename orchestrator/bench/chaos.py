@@ -29,11 +29,14 @@ scenario file (``protocol.chaos``) or a fault the bench injects itself (the orch
 - ``mission_completed``: the best map reached 95 % coverage (the runs go on to their sim
   time limit, so that every fault happens and the fleet settles);
 - ``kernel_dropped_fraction``: in a ``--netns`` run, the fraction of the robot pairs' packets
-  the kernel dropped (report.json ``kernel``).
+  the kernel dropped (report.json ``kernel``);
+- ``world_restarts``: the world processes killed and started again (``world-restarted`` events).
 
-``wrong-merge`` plants a wrong merge (``agent.meeting.plant``, a params file the bench writes)
-to show that the rechecks after the commit undo it; ``kernel-loss-30`` runs in a ``--netns``
-namespace where the kernel's nftables rules are the only radio loss.
+``world-restart`` kills the world process and starts a new one that resumes (its exit code
+in report.json ``exit_codes.world`` is the new world's; the world is no robot, so the figures
+count robots only). ``wrong-merge`` plants a wrong merge (``agent.meeting.plant``, a params
+file the bench writes) to show that the rechecks after the commit undo it; ``kernel-loss-30``
+runs in a ``--netns`` namespace where the kernel's nftables rules are the only radio loss.
 """
 
 from __future__ import annotations
@@ -168,6 +171,13 @@ SCENARIOS = (
         4,
         max_sim_s=SETTLE_S + 60.0,
         run_flags=("--netns", "--radio", "kernel", "--kernel-loss", "30", "--kernel-loss-from", "fixed"),
+    ),
+    Scenario(
+        "world-restart",
+        "3 robots; the world process killed at 40 s and started again, resuming where it was",
+        3,
+        ({"at_s": 40.0, "do": "restart", "robot": "world"},),
+        max_sim_s=40.0 + SETTLE_S,
     ),
 )
 
@@ -323,6 +333,7 @@ def figures(rep: dict, s: Scenario) -> dict:
         "lost_committed_edges": lost,
         "mission_completed": rep["time_to_coverage_s"].get("0.95") is not None,
         "sim_time_s": rep["sim_time_s"],
+        "world_restarts": sum(e["kind"] == "world-restarted" for e in rep["events"]),
         "events": len(rep["events"]),
         "kernel_dropped_fraction": rep["kernel"]["dropped_fraction"] if "kernel" in rep else None,
     }
@@ -412,6 +423,7 @@ def markdown(results: dict) -> str:
         ("lost_committed_edges", "lost edges", "{}"),
         ("mission_completed", "mission", "{}"),
         ("kernel_dropped_fraction", "kernel drops", "{:.3f}"),
+        ("world_restarts", "world restarts", "{}"),
         ("exit", "exit", "{}"),
     ]
     lines = [

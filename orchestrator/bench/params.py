@@ -106,6 +106,7 @@ CHAOS_SCENARIOS = (
     "churn-10",
     "wrong-merge",
     "kernel-loss-30",
+    "world-restart",
 )
 
 

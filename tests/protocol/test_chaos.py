@@ -155,3 +155,47 @@ def test_control_commands_are_the_chaos_actions_they_name():
         control_action("spawn", "r1", 0, 0, (0, 0, 0)), ROBOTS
     )
     assert "'r9' is not" in unknown_robots_problem(control_action("cut", "r1:r9", 5.0, 0.0, ()), ROBOTS)
+
+
+def test_a_restart_of_the_world_is_a_restart_naming_the_world(tmp_path):
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps({"action": [{"at_s": 40, "do": "restart", "robot": "world"}]}))
+    (action,) = load_chaos(path, ROBOTS).action
+    assert action.restarts_world and (action.at_s, action.do, action.robot) == (40.0, "restart", "world")
+    assert not ChaosAction(1.0, "restart", "r2").restarts_world
+    taken = control_action("restart", "world", 0.0, 0.0, ())
+    assert taken.restarts_world and unknown_robots_problem(taken, ROBOTS) is None
+
+
+@pytest.mark.parametrize(
+    "action, needle",
+    [
+        (
+            {"do": "kill", "robot": "world"},
+            "action[0]: ChaosAction: robot: only a restart takes the world, not a kill",
+        ),
+        ({"do": "start", "robot": "world"}, "robot: only a restart takes the world, not a start"),
+        ({"do": "freeze", "robot": "world", "for_s": 5}, "robot: only a restart takes the world"),
+        ({"do": "restart", "robot": "wor ld"}, "robot: robot id must match"),
+        ({"do": "restart"}, "robot: name the robot"),
+        (
+            {"do": "spawn", "robot": "world", "pose": [1, 2, 0]},
+            "robot: only a restart takes the world, not a spawn",
+        ),
+        ({"do": "cut", "robot": "r1", "peer": "world", "for_s": 5}, "action[0].peer: 'world' is not a robot"),
+        ({"do": "restart", "robot": "world", "at_s": -1}, "at_s"),
+    ],
+)
+def test_a_bad_world_restart_is_one_line_naming_the_field(tmp_path, action, needle):
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps({"action": [action]}))
+    with pytest.raises(ParamsError) as err:
+        load_chaos(path, ROBOTS)
+    message = str(err.value)
+    assert needle in message and "\n" not in message and str(path) in message, message
+
+
+def test_ctl_restarts_the_world_by_its_name_and_nothing_else_of_it():
+    with pytest.raises(ParamsError) as err:
+        control_action("kill", "world", 0.0, 0.0, ())
+    assert str(err.value) == "robot: only a restart takes the world, not a kill"

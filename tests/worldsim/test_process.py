@@ -1,6 +1,7 @@
 """The world process over real zenoh on loopback, with the test acting as the agents."""
 
 import argparse
+import json
 import os
 import signal
 import subprocess
@@ -63,6 +64,38 @@ def test_without_agents_the_ready_timeout_names_the_missing(capsys):
     )
     assert code == 1
     assert "no liveliness token from: r1, r2, observer" in capsys.readouterr().err
+
+
+def _resume_file(tmp_path, table=None):
+    path = tmp_path / "resume.json"
+    robots = [
+        {"robot": "r1", "pose": [12.0, 9.0, 0.0]},
+        {"robot": "r3", "pose": [5.0, 9.0, 0.0], "agent": False},
+    ]
+    path.write_text(json.dumps(table or {"restarts": 1, "seq": 50, "stamp_s": 5.0, "robot": robots}))
+    return path
+
+
+def test_a_bad_resume_file_is_one_line_on_stderr_and_exit_2(tmp_path, capsys):
+    bad = _resume_file(tmp_path, {"seq": "late"})
+    assert process.run(_args(world="area1", run="t1", resume=bad)) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{bad}: seq: expected an integer, got 'late'" in err, err
+    good = _resume_file(tmp_path)
+    assert process.run(_args(log="some.log", run="t1", resume=good)) == 2
+    assert "--resume: a log replay plays its log from the start" in capsys.readouterr().err
+
+
+def test_a_resumed_world_waits_for_the_agents_its_resume_names(tmp_path, capsys):
+    resume = _resume_file(tmp_path)
+    run = f"t{uuid.uuid4().hex[:8]}"
+    code = process.run(
+        _args(world="area1", robots=2, run=run, ready_timeout=0.5, await_observer=True, resume=resume)
+    )
+    assert code == 1
+    err = capsys.readouterr().err
+    assert "restart 1: resuming after tick 50 (sim time 5 s)" in err
+    assert "no liveliness token from: r1, observer" in err  # not r2 (not in the world), nor r3
 
 
 def _start_world(endpoint, run, *extra):

@@ -1,15 +1,19 @@
 """World.step: message contents, frames, determinism."""
 
+import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from protocol import codec
-from protocol.messages import LaserScan, LinkRow, Odometry, PeerDetections, TruthFrame
+from protocol.messages import LaserScan, LinkFault, LinkRow, Odometry, PeerDetections, TruthFrame
+from protocol.params import ParamsError
 from protocol.se2 import compose
 from worldsim.floorplan import load_world
 from worldsim.params import WorldParams
+from worldsim.resume import load_resume, resume_table, world_resume
 from worldsim.sensors import OdometryParams
 from worldsim.world import World
 
@@ -170,3 +174,62 @@ def test_a_restarted_robot_s_odometry_starts_again_where_it_stands():
     assert np.allclose(out.truth.odom_origins[0], outs[-1].truth.odom_origins[0])  # the others' stay
     with pytest.raises(ValueError, match="not in the world"):
         world.reset_odometry("r9")
+
+
+def _resumed(world, restarts=1, faults=(), agents=IDS):
+    truth = world.step({}).truth
+    poses = {rid: truth.poses[i] for i, rid in enumerate(truth.robots)}
+    return world_resume(restarts, truth.seq, truth.stamp, poses, agents, faults, commands_taken=len(faults))
+
+
+def test_a_resumed_world_goes_on_from_the_poses_ticks_and_faults_of_the_one_before(tmp_path):
+    world, _ = _run(3, ticks=20)
+    open_loss = LinkFault(1, "loss", ("r1",), ("r2",), 0.4, 0.5, math.inf)
+    cut = LinkFault(2, "cut", ("r2",), ("r3",), 1.0, 1.0, 60.0)
+    healed = LinkFault(3, "cut", ("r1",), ("r3",), 1.0, 0.5, 1.5)
+    resume = _resumed(world, faults=(open_loss, cut, healed), agents=("r1", "r3"))
+    path = tmp_path / "resume.json"
+    path.write_text(json.dumps(resume_table(resume)))
+    loaded = load_resume(path)
+    assert loaded == resume and loaded.awaited == ["r1", "r3"] and loaded.link_faults() == [open_loss, cut]
+    again = World(load_world("area1"), ("ignored",), WorldParams(), np.random.default_rng([3, 1]), loaded)
+    assert again.robot_ids == IDS and again.seq == 21 and again.sim_time == pytest.approx(2.1)
+    np.testing.assert_array_equal(again.true_poses(), world.true_poses())
+    out = again.step({})  # standing still: where the world before left them
+    assert (out.seq, out.stamp) == (22, pytest.approx(2.2))
+    np.testing.assert_allclose(out.truth.poses, world.true_poses(), atol=1e-9)
+    np.testing.assert_array_equal(out.truth.odom_origins, world.true_poses())  # odometry starts again
+    assert out.odometry["r1"].pose == pytest.approx((0.0, 0.0, 0.0), abs=1e-9)
+    loss = {(row.robot, e.peer): e.loss for row in out.links.values() for e in row.links}
+    assert loss[("r2", "r3")] == 1.0 and loss[("r1", "r2")] >= 0.4
+
+
+@pytest.mark.parametrize(
+    "change, needle",
+    [
+        ({"seq": -1}, "seq must be >= 0"),
+        ({"robot": []}, "robot: name at least one robot"),
+        (
+            {"robot": [{"robot": "r1", "pose": [1, 2]}]},
+            "robot[0]: ResumedRobot: pose: expected [x, y, theta]",
+        ),
+        ({"robot": [{"robot": "r1", "pose": [1, 2, 0]}] * 2}, "robot: a robot named twice"),
+        ({"link_fault": [{"number": 1, "side_a": ["r1"]}]}, "link_fault[0]: ResumedFault: side_a, side_b"),
+        ({"link_fault": [{"number": 1, "kind": "jam"}]}, "kind must be one of cut, loss, partition"),
+        ({"stamps": 1.0}, "stamps: no such field in WorldResume"),
+    ],
+)
+def test_a_bad_resume_file_is_one_line_naming_the_field(tmp_path, change, needle):
+    world, _ = _run(3, ticks=2)
+    path = tmp_path / "resume.json"
+    path.write_text(json.dumps({**resume_table(_resumed(world)), **change}))
+    with pytest.raises(ParamsError) as err:
+        load_resume(path)
+    assert needle in str(err.value) and str(path) in str(err.value) and "\n" not in str(err.value), err.value
+
+
+def test_a_resume_stamp_must_be_its_tick_s():
+    world, _ = _run(3, ticks=2)
+    resume = replace(_resumed(world), stamp_s=7.0)
+    with pytest.raises(ValueError, match=r"resume: stamp_s 7 is not tick 3's \(0.3 s"):
+        World(load_world("area1"), IDS, WorldParams(), np.random.default_rng(1), resume)
