@@ -323,6 +323,7 @@ def build_report(
         "clusters": {
             **merges_mod.score_clusters(history, ids),
             "false_views": merges_mod.score_views(history, origin_at, params.score),
+            "false_view_episodes": merges_mod.false_view_episodes(history, origin_at, params.score),
             "agreed_since_s": merges_mod.agreed_since(history),
             "disagreeing_in_contact": merges_mod.disagreeing_in_contact(
                 history,

@@ -19,6 +19,8 @@ scenario file (``protocol.chaos``) or a fault the bench injects itself (the orch
 - ``false_merges_in_views``: robots whose final view puts their map frame beyond the
   false-merge bound (0.25 m, 3 deg) in their cluster's frame, plus committed false merges;
 - ``false_merges_in_views`` counts a committed false merge only if it was not undone;
+- ``longest_false_view_s``: the longest time a robot's view was false at any status of the run
+  (``clusters.false_view_episodes``), e.g. a wrong edge until it is undone;
 - ``vetoed_edges``: the most any robot's state vetoes (the cycle rule's and the undone);
 - ``undone_edges``, ``undone_right_merges``: edges undone by their ends' rechecks after the
   commit, and how many of them were right merges (a loss);
@@ -346,6 +348,9 @@ def figures(rep: dict, s: Scenario) -> dict:
         # committed false merges that were not undone, and final views beyond the bound
         "false_merges_in_views": len(rep["clusters"].get("false_views", []))
         + max(0, rep["merges"]["false_merges"] - sum(u["was_false"] for u in undone)),
+        "longest_false_view_s": max(
+            (e["until_s"] - e["from_s"] for e in rep["clusters"].get("false_view_episodes", [])), default=0.0
+        ),
         "undone_edges": len(undone),
         "undone_right_merges": rep["merges"].get("undone_right_merges", 0),
         "vetoed_edges": max((p.get("vetoed_edges", 0) for p in rep["per_robot"].values()), default=0),
@@ -435,6 +440,7 @@ def markdown(results: dict) -> str:
         ("time_to_join_s", "join (s)", "{:.1f}"),
         ("time_to_converge_after_join_s", "after join (s)", "{:.1f}"),
         ("false_merges_in_views", "false in views", "{}"),
+        ("longest_false_view_s", "false view, longest (s)", "{:.1f}"),
         ("vetoed_edges", "vetoed", "{}"),
         ("undone_edges", "undone", "{}"),
         ("undone_right_merges", "right undone", "{}"),

@@ -119,23 +119,57 @@ def score_merges(reports, origin_at, bytes_sent: dict, params: ScoringParams) ->
     }
 
 
+def _view_error(rid: str, status, origin_at) -> tuple[str, float, float] | None:
+    """(the cluster frame, m, rad): how far ``status``'s view puts ``rid``'s map frame from
+    where the truth has it in that frame; None if ``rid`` is its own frame or the truth lacks
+    a start."""
+    frame = status.cluster_frame or rid
+    T_world_frame, T_world_robot = origin_at(frame, status.stamp), origin_at(rid, status.stamp)
+    if frame == rid or T_world_frame is None or T_world_robot is None:
+        return None
+    e_m, e_rad = transform_error(status.T_frame_robot, true_relative(T_world_frame, T_world_robot))
+    return frame, e_m, e_rad
+
+
 def score_views(status_by_robot: dict, origin_at, params: ScoringParams) -> list[dict]:
     """The robots whose last view puts their own map frame more than the false-merge bound
     from where the truth has it in their cluster's frame (``T_frame_robot`` of the last status
     against ``origin_at``, as in ``score_merges``)."""
     false = []
     for rid, history in sorted(status_by_robot.items()):
-        if not history:
-            continue
-        last = history[max(history)]
-        frame = last.cluster_frame or rid
-        T_world_frame, T_world_robot = origin_at(frame, last.stamp), origin_at(rid, last.stamp)
-        if frame == rid or T_world_frame is None or T_world_robot is None:
-            continue
-        e_m, e_rad = transform_error(last.T_frame_robot, true_relative(T_world_frame, T_world_robot))
-        if is_false_merge(e_m, e_rad, params):
+        seen = _view_error(rid, history[max(history)], origin_at) if history else None
+        if seen is not None and is_false_merge(seen[1], seen[2], params):
+            frame, e_m, e_rad = seen
             false.append({"robot": rid, "frame": frame, "error_m": e_m, "error_deg": math.degrees(e_rad)})
     return false
+
+
+def false_view_episodes(status_by_robot: dict, origin_at, params: ScoringParams) -> list[dict]:
+    """Each time a robot's view was false (its map frame beyond the false-merge bound in its
+    cluster's frame, as in ``score_views``), at any status of the run: from the first such
+    status to the last one in a row (``until_s``), the largest error, and whether it lasted to
+    the robot's last status (``at_end``). A wrong edge that is undone shows as an episode that
+    ends; one that no check catches, as one that lasts."""
+    episodes = []
+    for rid, history in sorted(status_by_robot.items()):
+        episode = None
+        for seq in sorted(history):
+            status = history[seq]
+            seen = _view_error(rid, status, origin_at)
+            if seen is None or not is_false_merge(seen[1], seen[2], params):
+                episode = None
+                continue
+            frame, e_m, e_rad = seen
+            if episode is None or episode["frame"] != frame:
+                episode = {"robot": rid, "frame": frame, "from_s": status.stamp, "at_end": False}
+                episode.update(max_error_m=0.0, max_error_deg=0.0)
+                episodes.append(episode)
+            episode["until_s"] = status.stamp
+            episode["max_error_m"] = max(episode["max_error_m"], e_m)
+            episode["max_error_deg"] = max(episode["max_error_deg"], math.degrees(e_rad))
+        if episode is not None:
+            episode["at_end"] = True
+    return episodes
 
 
 def disagreeing_in_contact(status_by_robot: dict, live, contact: dict, end_s: float, window_s: float) -> list:

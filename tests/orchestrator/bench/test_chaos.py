@@ -51,6 +51,12 @@ def test_figures_of_a_run_where_a_dead_robot_left_and_the_rest_agree():
     f = figures(rep, Scenario("x", "", 3))
     assert f["converged"] and f["all_agree"] and f["lost_committed_edges"] == 0 and f["vetoed_edges"] == 2
     assert f["max_rss_mb"] == 102.0 and f["time_to_converge_after_heal_s"] is None
+    assert f["longest_false_view_s"] == 0.0
+    rep["clusters"]["false_view_episodes"] = [
+        {"robot": "r2", "from_s": 14.0, "until_s": 34.5},  # a wrong edge until it was undone
+        {"robot": "r3", "from_s": 40.0, "until_s": 41.0},
+    ]
+    assert figures(rep, Scenario("x", "", 3))["longest_false_view_s"] == 20.5
 
 
 def test_figures_count_disagreement_and_a_lost_edge():

@@ -124,3 +124,32 @@ def test_a_disagreement_in_contact_lasts_until_the_pair_agrees_loses_contact_or_
         (0.7, 0.8, False, False),  # still different at the end
     ]
     assert contact_disagreements(status, {}) == []  # never in contact: nothing to agree on
+
+
+def test_a_false_view_is_an_episode_from_its_first_status_to_its_last_in_a_row():
+    from dataclasses import replace
+
+    from orchestrator.scoring.merges import false_view_episodes, score_views
+
+    T12 = true_relative(ORIGINS["r1"], ORIGINS["r2"])
+    off = se2.compose(T12, [0.6, 0.0, 0.0])  # a view 0.6 m off
+    views = [T12, off, off, T12, off, off]  # r2's view of its frame in r1's, tick by tick
+    r2 = {
+        seq: replace(_status("r2", seq, ["r1", "r2"]), T_frame_robot=tuple(T))
+        for seq, T in enumerate(views, 1)
+    }
+    r1 = {seq: _status("r1", seq, ["r1", "r2"]) for seq in r2}  # its own frame: no view to judge
+    status = {"r1": r1, "r2": r2}
+    origin_at = lambda robot, stamp: ORIGINS.get(robot)  # noqa: E731
+    episodes = false_view_episodes(status, origin_at, ScoringParams())
+    spans = [
+        (e["robot"], e["frame"], round(e["from_s"], 1), round(e["until_s"], 1), e["at_end"]) for e in episodes
+    ]
+    assert spans == [("r2", "r1", 0.2, 0.3, False), ("r2", "r1", 0.5, 0.6, True)]
+    assert all(e["max_error_m"] == pytest.approx(0.6) for e in episodes)
+    assert [v["robot"] for v in score_views(status, origin_at, ScoringParams())] == [
+        "r2"
+    ]  # the last is false
+    r2[7] = replace(r2[6], seq=7, stamp=0.7, T_frame_robot=tuple(T12))  # put right at the end
+    assert false_view_episodes(status, origin_at, ScoringParams())[-1]["at_end"] is False
+    assert score_views(status, origin_at, ScoringParams()) == []
