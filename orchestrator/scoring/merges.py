@@ -193,13 +193,18 @@ def contact_disagreements(status_by_robot: dict, contact_seqs: dict) -> list[dic
     pair, from the first tick of contact with different edges to the first tick in contact
     with the same (``resolved``), to the tick contact was lost (``interrupted``) or to the
     end (neither). ``contact_seqs``: pair -> the ticks the world had it in contact. Only
-    ticks at which both reported a status count."""
+    ticks at which both reported a status count; a new start of either (its pid changes)
+    interrupts an episode at its last status before, so a dead robot's time is not counted."""
     episodes = []
     for (a, b), in_contact in sorted(contact_seqs.items()):
         ha, hb = status_by_robot.get(a, {}), status_by_robot.get(b, {})
-        start = last = None
+        start = last = pids = None
         for seq in sorted(set(ha) & set(hb)):
             stamp, differ = ha[seq].stamp, ha[seq].edges_digest != hb[seq].edges_digest
+            started_again, pids = pids not in (None, (ha[seq].pid, hb[seq].pid)), (ha[seq].pid, hb[seq].pid)
+            if started_again and start is not None:
+                episodes.append(_episode(a, b, start, last, False, True))
+                start = None
             if seq in in_contact and differ:
                 start = stamp if start is None else start
             elif start is not None:

@@ -105,8 +105,13 @@ def test_a_disagreement_in_contact_lasts_until_the_pair_agrees_loses_contact_or_
 
     from orchestrator.scoring.merges import contact_disagreements
 
-    def history(digests):
-        return {seq: SimpleNamespace(stamp=0.1 * seq, edges_digest=d) for seq, d in enumerate(digests, 1)}
+    def history(digests, pids=None):
+        pids = pids or [1] * len(digests)
+        return {
+            seq: SimpleNamespace(stamp=0.1 * seq, edges_digest=d, pid=pid)
+            for seq, (d, pid) in enumerate(zip(digests, pids, strict=True), 1)
+            if d is not None
+        }
 
     #        ticks:   1    2    3    4    5    6    7    8
     status = {
@@ -124,6 +129,17 @@ def test_a_disagreement_in_contact_lasts_until_the_pair_agrees_loses_contact_or_
         (0.7, 0.8, False, False),  # still different at the end
     ]
     assert contact_disagreements(status, {}) == []  # never in contact: nothing to agree on
+    # r2 dies after tick 2 and starts again (a new pid) at tick 6: the time it was dead is no
+    # disagreement; its new start's is, until it holds r1's edges
+    status = {
+        "r1": history(["b", "b", "b", "b", "b", "b", "b", "b"]),
+        "r2": history(["a", "a", None, None, None, "c", "c", "b"], pids=[1, 1, 0, 0, 0, 2, 2, 2]),
+    }
+    episodes = contact_disagreements(status, {("r1", "r2"): set(range(1, 9))})
+    spans = [
+        (round(e["from_s"], 1), round(e["until_s"], 1), e["resolved"], e["interrupted"]) for e in episodes
+    ]
+    assert spans == [(0.1, 0.2, False, True), (0.6, 0.8, True, False)]
 
 
 def test_a_false_view_is_an_episode_from_its_first_status_to_its_last_in_a_row():
