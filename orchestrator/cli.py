@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 from agent.shell import node
-from orchestrator import ctl
+from orchestrator import ctl, fleet_keys
 from orchestrator.bench import chaos, merge_pairs, slam, slam_accuracy, thesis
 from orchestrator.bench.params import BenchParams
 from orchestrator.params import bench_params, fleet_defaults, fleet_params
@@ -30,6 +30,8 @@ robot, talking over Eclipse Zenoh on loopback.
   clusterslam replay mit-csail.clf --reference csail-corrected.log.gz
   clusterslam world --robots 2 --listen tcp/127.0.0.1:7447 --run demo
   clusterslam agent --id r1 --run demo --connect tcp/127.0.0.1:7447
+  clusterslam keys init --fleet fleets/f1 --robots r1 r2 r3
+  clusterslam run --secure --fleet fleets/f1 --robots 3   # mTLS and access control
   clusterslam bench slam --out runs/bench
 """
 
@@ -50,6 +52,8 @@ RUN_COMMAND_FLAGS = (
             "--kernel-loss",
             "--kernel-loss-from",
             "--robot-link",
+            "--secure",
+            "--fleet",
         )
     ),
     *process.WORLD_FLAGS.values(),
@@ -58,7 +62,7 @@ RUN_COMMAND_FLAGS = (
 )
 REPLAY_COMMAND_FLAGS = (
     *(RUN_FLAGS[n] for n in ("--reference", "--poses-are-reference", "--relations", "--on-error")),
-    *(RUN_FLAGS[n] for n in ("--robots", "--seed", "--on-crash", "--chaos")),
+    *(RUN_FLAGS[n] for n in ("--robots", "--seed", "--on-crash", "--chaos", "--secure", "--fleet")),
     *process.WORLD_FLAGS.values(),
     node.AGENT_FLAGS["--mode"],
     node.AGENT_FLAGS["--alpha"],
@@ -137,6 +141,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ctl.add_arguments(c)
 
+    k = sub.add_parser(
+        "keys",
+        help="make a fleet's certificates, roster and access-control policy",
+        description=fleet_keys.__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    fleet_keys.add_arguments(k)
+
     b = sub.add_parser(
         "bench",
         help="benchmarks that print figures",
@@ -174,6 +186,8 @@ def main(argv=None) -> int:
         return node.run(args)
     if args.command == "ctl":
         return ctl.main(args)
+    if args.command == "keys":
+        return fleet_keys.main(args)
     bench = next(b for b in BENCHES if b.name == args.bench)
     try:
         fleet, params = bench_params(args, bench.flags)
@@ -190,6 +204,7 @@ def _run(args) -> int:
     from orchestrator.netns import NamespaceError
     from orchestrator.run import run_fleet
     from orchestrator.scoring.relations import RelationsError
+    from protocol.fleet import FleetError
     from worldsim.carmen import CarmenError
     from worldsim.floorplan import FloorPlanError, load_world
 
@@ -218,6 +233,8 @@ def _run(args) -> int:
         if run.chaos:  # checked before anything starts; every process reads it by its full path
             load_fleet_chaos(run.chaos, run.robot_ids, None if replay else load_world(run.world), run.netns)
             params = replace(params, run=replace(run, chaos=str(Path(run.chaos).resolve())))
+        if params.run.fleet:  # every process reads it by its full path
+            params = replace(params, run=replace(params.run, fleet=str(Path(params.run.fleet).resolve())))
     except (FloorPlanError, FileNotFoundError, ParamsError) as e:  # one line, exit 2
         print(f"clusterslam {command}: error: {e}", file=sys.stderr)
         return 2
@@ -230,7 +247,7 @@ def _run(args) -> int:
         return 2
     try:
         return run_fleet(params, out)
-    except (CarmenError, RelationsError, NamespaceError) as e:
+    except (CarmenError, RelationsError, NamespaceError, FleetError) as e:
         print(f"clusterslam {command}: error: {e}", file=sys.stderr)
         return 2
 

@@ -1,7 +1,8 @@
 """``clusterslam ctl RUN_DIR ACTION TARGET ...``: act on a running fleet by hand.
 
 The run's orchestrator writes ``RUN_DIR/control.json`` (its run id and its hub's loopback
-endpoint; a ``--netns`` run also its pid, whose network namespace ctl enters with ``nsenter
+endpoint; a ``--secure`` run also its fleet directory, whose orchestrator certificate ctl
+links with; a ``--netns`` run also its pid, whose network namespace ctl enters with ``nsenter
 -t PID -n``) while it runs; ctl connects there and asks the orchestrator's control queryable
 (``keys.control``) for a chaos action (``protocol.chaos``), which it takes at its next look
 at the run::
@@ -16,6 +17,7 @@ a robot not of the fleet, a spawn of one that is or into a wall), 1 when unanswe
 
 from __future__ import annotations
 
+import datetime
 import json
 import os
 import sys
@@ -25,9 +27,10 @@ from pathlib import Path
 from orchestrator.netns import namespace_of
 from protocol import codec
 from protocol.chaos import ACTIONS, CONTROL_FILE, control_action
+from protocol.fleet import ORCHESTRATOR, Identity, check_member_files
 from protocol.keys import Keys
 from protocol.messages import Control, ControlReply
-from protocol.net import open_session
+from protocol.net import default_listen, open_session
 from protocol.params import require
 from protocol.schema import ProtocolError
 
@@ -85,6 +88,7 @@ def main(args) -> int:
         request = codec.encode(control_of(args))
         info = json.loads((args.run_dir / CONTROL_FILE).read_text())
         keys, endpoint = Keys(info["run"]), str(info["endpoint"])
+        identity = _orchestrator_identity(info.get("fleet"))
         netns_pid = info.get("netns_pid")  # a --netns run: ctl must be in its namespace
         outside = netns_pid is not None and namespace_of() != namespace_of(int(netns_pid))
     except FileNotFoundError as e:
@@ -95,7 +99,7 @@ def main(args) -> int:
         return _error(str(e))
     if outside:
         _enter_run_namespace(args, int(netns_pid))  # does not return
-    session = open_session(connect=[endpoint])
+    session = open_session(listen=default_listen(identity), connect=[endpoint], identity=identity)
     try:
         querier = session.declare_querier(keys.control, timeout=args.timeout)
         deadline = time.monotonic() + MATCH_WAIT_S
@@ -117,6 +121,13 @@ def main(args) -> int:
         return 1
     finally:
         session.close()
+
+
+def _orchestrator_identity(fleet: str | None) -> Identity | None:
+    """A secure run's orchestrator certificate, which ctl links with; None in a plain run."""
+    if fleet is None:
+        return None
+    return check_member_files(Path(fleet), ORCHESTRATOR, datetime.datetime.now(datetime.timezone.utc))
 
 
 def _enter_run_namespace(args, pid: int) -> None:

@@ -18,6 +18,7 @@ from dataclasses import replace
 import zenoh
 
 from protocol import codec
+from protocol.fleet import Identity
 from protocol.keys import Keys
 from protocol.messages import (
     AgentStatus,
@@ -40,7 +41,8 @@ from protocol.schema import ProtocolError
 
 
 class Observer:
-    """Opens the run's hub session (it listens; every child connects to it)."""
+    """Opens the run's hub session (it listens; every child connects to it; with an
+    ``identity``, the orchestrator's, over mTLS with the fleet's access control)."""
 
     def __init__(
         self,
@@ -49,6 +51,7 @@ class Observer:
         contact_max_loss: float = 0.5,
         session_params: SessionParams = SessionParams(),
         announce: bool = True,
+        identity: Identity | None = None,
     ):
         self.keys = keys
         self.contact_max_loss = contact_max_loss
@@ -73,7 +76,7 @@ class Observer:
         self.hold_epoch, self.released = 0, -1  # the holding world's epoch, its highest released tick
         self.wake = threading.Event()
         self.bad_messages = 0
-        self.session = open_session(listen=listen, params=session_params)
+        self.session = open_session(listen=listen, params=session_params, identity=identity)
         self.endpoint = locators(self.session)[0]
         s = self.session
         self._subs = [

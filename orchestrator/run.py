@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -33,6 +34,7 @@ from agent.shell.node import agent_argv
 from orchestrator import netns
 from orchestrator import report as report_mod
 from orchestrator.faults import apply_link_fault, link_fault, load_fleet_chaos, record_heal, spawn_problem
+from orchestrator.fleet_keys import init_fleet
 from orchestrator.kernel_links import KernelLinks, missing_robot_links, socket_links, world_loss_changes
 from orchestrator.observer import Observer
 from orchestrator.params import FleetParams, write_fleet_params
@@ -40,10 +42,11 @@ from orchestrator.processes import Child, python_module, stop_children
 from orchestrator.replay_truth import ReplayTruth
 from protocol import codec
 from protocol.chaos import CONTROL_FILE, LINK_ACTIONS, control_action, unknown_robots_problem
+from protocol.fleet import ORCHESTRATOR, FleetError, Identity, identity_of, load_roster
 from protocol.keys import Keys
 from protocol.lifetime import INCARNATION_LOW_BITS, new_incarnation
 from protocol.messages import MapSnapshot, Restart, Spawn
-from protocol.net import DEFAULT_LISTEN
+from protocol.net import default_listen
 from protocol.params import ParamsError
 from protocol.schema import ProtocolError
 from worldsim.floorplan import FloorPlan, load_world
@@ -55,6 +58,7 @@ EXIT_COMPLETED = 0
 EXIT_FAILED = 1
 EXIT_NOT_COMPLETED = 3
 EXIT_INTERRUPTED = 130
+THROWAWAY_FLEET = "fleet"  # a secure run without run.fleet makes its fleet in this subfolder
 
 
 @dataclass
@@ -110,6 +114,8 @@ def run_fleet(params: FleetParams, out: Path, progress=sys.stderr, summary_out=s
     fleet = _prepare(params, out)
     control_file = out / CONTROL_FILE  # where `clusterslam ctl` finds this run while it runs
     control = {"run": fleet.observer.keys.run, "endpoint": fleet.observer.endpoint}
+    if fleet.params.run.secure:  # ctl links with the orchestrator's certificate
+        control["fleet"] = fleet.params.run.fleet
     if params.run.netns:  # ctl enters the namespace through this process
         control["netns_pid"] = os.getpid()
     control_file.write_text(json.dumps(control))
@@ -150,6 +156,9 @@ def _prepare(params: FleetParams, out: Path) -> _Fleet:
     plan = None if replaying else load_world(run.world)
     replay = ReplayTruth.load(run, params.world, params.score) if replaying else None
     ids = run.robot_ids
+    chaos = list(load_fleet_chaos(run.chaos, ids, plan, run.netns).by_time()) if run.chaos else []
+    params, identity = _fleet_identity(params, out, [*ids, *(a.robot for a in chaos if a.do == "spawn")])
+    run = params.run
     out.mkdir(parents=True, exist_ok=True)
     params_file = out / "params.toml"
     write_fleet_params(params_file, params)
@@ -158,10 +167,11 @@ def _prepare(params: FleetParams, out: Path) -> _Fleet:
     kernel = run.kernel if run.netns else None
     observer = Observer(
         keys,
-        listen=netns.hub_listen(kernel) if kernel else DEFAULT_LISTEN,
+        listen=netns.hub_listen(kernel) if kernel else default_listen(identity),
         contact_max_loss=params.score.contact_max_loss,
         session_params=run.session(),
         announce=kernel is None,  # a --netns world begins once the robot links are up
+        identity=identity,
     )
     world_listen, world_connect = netns.world_endpoints(kernel) if kernel else ((), [observer.endpoint])
     children = [
@@ -194,11 +204,31 @@ def _prepare(params: FleetParams, out: Path) -> _Fleet:
         curve=report_mod.CoverageCurve(ids, run.map_every_s),
         holds=holds,
         starts=starts,
-        chaos=list(load_fleet_chaos(run.chaos, ids, plan, run.netns).by_time()) if run.chaos else [],
+        chaos=chaos,
         kernel=KernelLinks(netns.robot_addresses(ids), run.kernel.link_loss_percent) if kernel else None,
         kernel_follows_world=follows_world,
         kernel_faults=sorted((t, do, a, b) for a, b, t0, t1 in cuts for t, do in ((t0, "cut"), (t1, "heal"))),
     )
+
+
+def _fleet_identity(params: FleetParams, out: Path, robots: list[str]) -> tuple[FleetParams, Identity | None]:
+    """(the params, the orchestrator's identity) of a secure run, whose fleet must hold
+    ``robots`` (without ``run.fleet``, a throwaway fleet of them made in ``out``); a plain
+    run's params as they are and None. FleetError if the fleet is unusable."""
+    run = params.run
+    if not run.secure:
+        return params, None
+    if not run.fleet:
+        throwaway = out / THROWAWAY_FLEET
+        shutil.rmtree(throwaway, ignore_errors=True)  # an overwritten run's
+        init_fleet(throwaway, list(dict.fromkeys(robots)))
+        params = replace(params, run=replace(run, fleet=str(throwaway.resolve())))
+    fleet_dir = Path(params.run.fleet)
+    members = load_roster(fleet_dir).members
+    missing = [r for r in robots if members.get(r) != "robot"]
+    if missing:
+        raise FleetError(f"{fleet_dir}: robots {', '.join(missing)} are not robot members of the fleet")
+    return params, identity_of(params.run, ORCHESTRATOR)
 
 
 class _AgentStarts:

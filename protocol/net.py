@@ -1,10 +1,12 @@
 """Loopback-safe zenoh sessions, the one place that builds a zenoh config.
 
-Multicast scouting is always off and endpoints must be ``tcp/HOST:PORT`` or ``udp/HOST:PORT``
-with HOST in 127.0.0.0/8, ``[::1]`` or ``localhost`` (port 0 lets the OS choose), or
-``unixsock-stream/PATH``; a ``#bind=HOST:PORT`` option (a link's own source address) must be
-loopback too. Anything else is refused with a ValueError (``allow_any_host=True`` is for
-deliberate multi-host setups). Only process shells import this module.
+Multicast scouting is always off and endpoints must be ``tcp/HOST:PORT``, ``udp/HOST:PORT``
+or ``tls/HOST:PORT`` with HOST in 127.0.0.0/8, ``[::1]`` or ``localhost`` (port 0 lets the OS
+choose), or ``unixsock-stream/PATH``; a ``#bind=HOST:PORT`` option (a link's own source
+address) must be loopback too. Anything else is refused with a ValueError (``allow_any_host=True``
+is for deliberate multi-host setups). A session of a fleet member (``protocol.fleet.Identity``)
+links over mTLS only, and enforces the fleet's access-control policy. Only process shells
+import this module.
 """
 
 from __future__ import annotations
@@ -14,10 +16,13 @@ import json
 
 import zenoh
 
+from protocol.fleet import Identity, tls_settings
 from protocol.run import SessionParams
 
 DEFAULT_LISTEN = ("tcp/127.0.0.1:0",)  # loopback, a port the OS chooses
-IP_PROTOCOLS = ("tcp", "udp")
+SECURE_LISTEN = ("tls/127.0.0.1:0",)  # the same, over mTLS
+IP_PROTOCOLS = ("tcp", "udp", "tls")
+SECURE_PROTOCOL = "tls"
 LOCAL_SOCKET_PREFIX = "unixsock-stream/"
 
 
@@ -69,13 +74,27 @@ def check_endpoint(ep: str, allow_any_host: bool = False) -> str:
     return ep
 
 
+def default_listen(identity: Identity | None) -> tuple[str, ...]:
+    return DEFAULT_LISTEN if identity is None else SECURE_LISTEN
+
+
 def make_config(
-    listen=DEFAULT_LISTEN, connect=(), allow_any_host=False, params: SessionParams = SessionParams()
+    listen=DEFAULT_LISTEN,
+    connect=(),
+    allow_any_host=False,
+    params: SessionParams = SessionParams(),
+    identity: Identity | None = None,
 ) -> "zenoh.Config":
     """A peer-mode config: multicast scouting off, explicit endpoints, ``params``' gossip,
-    lease and shared memory."""
+    lease and shared memory; with an ``identity``, mTLS links only and the fleet's policy."""
     listen = [check_endpoint(e, allow_any_host) for e in listen]
     connect = [check_endpoint(e, allow_any_host) for e in connect]
+    if identity is not None:
+        for ep in (*listen, *connect):
+            if not ep.startswith(f"{SECURE_PROTOCOL}/"):
+                raise ValueError(
+                    f"endpoint {ep!r} refused: a fleet session links over {SECURE_PROTOCOL}/ only"
+                )
     c = zenoh.Config()
     c.insert_json5("mode", '"peer"')
     c.insert_json5("scouting/multicast/enabled", "false")
@@ -85,6 +104,8 @@ def make_config(
     c.insert_json5("adminspace/enabled", "true")  # to read back the port the OS picked
     c.insert_json5("transport/link/tx/lease", str(int(params.lease_ms)))
     c.insert_json5("transport/shared_memory/enabled", json.dumps(params.shared_memory))
+    for path, value in (tls_settings(identity) if identity is not None else {}).items():
+        c.insert_json5(path, json.dumps(value))
     if json.loads(c.get_json("scouting/multicast/enabled")) is not False:
         raise RuntimeError("zenoh config kept multicast scouting on")
     return c
@@ -118,9 +139,13 @@ def endpoint_argv(listen, connect) -> list[str]:
 
 
 def open_session(
-    listen=DEFAULT_LISTEN, connect=(), allow_any_host=False, params: SessionParams = SessionParams()
+    listen=DEFAULT_LISTEN,
+    connect=(),
+    allow_any_host=False,
+    params: SessionParams = SessionParams(),
+    identity: Identity | None = None,
 ):
-    return zenoh.open(make_config(listen, connect, allow_any_host, params))
+    return zenoh.open(make_config(listen, connect, allow_any_host, params, identity))
 
 
 def locators(session, timeout: float = 2.0) -> list[str]:

@@ -97,8 +97,16 @@ class RunParams(Params):
     # (gate), or only the kernel (kernel: needs netns)
     radio: str = one_of("gate", ("gate", "kernel"))
     kernel: KernelParams = nested(KernelParams)
+    # every session links over mTLS with its fleet certificate and enforces the fleet's
+    # access-control policy (protocol.fleet, docs/running.md)
+    secure: bool = False
+    # with secure: the fleet directory (`clusterslam keys init`); empty: `clusterslam run`
+    # makes a throwaway fleet in the run folder
+    fleet: str = ""
 
     def check(self):
+        require(not (self.secure and self.netns), "secure runs over tls links; the --netns plan has none yet")
+        require(not self.fleet or self.secure, "run.fleet needs run.secure (--secure)")
         require(not (self.radio == "kernel" and not self.netns), "radio kernel needs netns (--netns)")
         require(
             self.radio == "kernel" or self.kernel.link_loss_percent == 0,
@@ -184,6 +192,20 @@ def _flags() -> dict[str, Flag]:
             "run the fleet in a private network namespace (unshare -n), each process on its own "
             "127.0.0.X address, robot links bound to their robots' addresses (docs/running.md)",
             const=True,
+        ),
+        Flag(
+            "--secure",
+            "run.secure",
+            "every process links over mTLS with its fleet certificate and enforces the fleet's "
+            "access control (docs/running.md); without --fleet, a throwaway fleet in the run folder",
+            const=True,
+        ),
+        Flag(
+            "--fleet",
+            "run.fleet",
+            "the fleet directory of `clusterslam keys init` (implies --secure)",
+            metavar="DIR",
+            also=(("run.secure", True),),
         ),
         Flag(
             "--radio",

@@ -41,12 +41,13 @@ import zenoh
 
 from protocol import codec
 from protocol.flags import Flag, add_flags, add_params_argument, with_flags
+from protocol.fleet import WORLD, identity_of
 from protocol.keys import Keys
 from protocol.lifetime import Lifeline, ParentWatch, fresh_id
 from protocol.messages import Hold, LinkFault, Release, Restart, Spawn, Stop, VelocityCommand
 from protocol.net import (
-    DEFAULT_LISTEN,
     add_endpoint_arguments,
+    default_listen,
     endpoint_argv,
     liveliness_change,
     locators,
@@ -99,6 +100,7 @@ RUN_FLAGS_OF_WORLD = tuple(
         "--seed",
         "--max-sim-time",
         "--ready-timeout",
+        "--fleet",
     )
 )
 
@@ -590,8 +592,12 @@ def run(args) -> int:
             name = plan.name
         if args.hold_at_snapshots and not run_params.lockstep:
             raise ValueError("--hold-at-snapshots needs --lockstep")
+        identity = identity_of(run_params, WORLD)
         session = open_session(
-            listen=args.listen or DEFAULT_LISTEN, connect=args.connect, params=run_params.session()
+            listen=args.listen or default_listen(identity),
+            connect=args.connect,
+            params=run_params.session(),
+            identity=identity,
         )
     except (FloorPlanError, ValueError) as e:  # ParamsError and CarmenError too
         print(f"clusterslam world: error: {e}", file=sys.stderr)

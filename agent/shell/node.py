@@ -45,6 +45,7 @@ from agent.shell.peer_radio import PeerRadio
 from agent.shell.world_link import WorldLink, follow_tick
 from protocol import codec
 from protocol.flags import Flag, add_flags, add_params_argument, with_flags
+from protocol.fleet import identity_of
 from protocol.keys import Keys
 from protocol.lifetime import Lifeline, ParentWatch, incarnation_by_hand
 from protocol.messages import (
@@ -60,8 +61,8 @@ from protocol.messages import (
     VelocityCommand,
 )
 from protocol.net import (
-    DEFAULT_LISTEN,
     add_endpoint_arguments,
+    default_listen,
     endpoint_argv,
     liveliness_change,
     open_session,
@@ -105,6 +106,14 @@ AGENT_FLAGS = {
 RUN_FLAGS_OF_AGENT = (
     Flag("--seed", "run.seed", "the run's seed: robot rN draws from seed * 1000 + N", metavar="S"),
     RUN_FLAGS["--map-every"],
+    Flag(
+        "--fleet",
+        "run.fleet",
+        "the fleet directory (`clusterslam keys init`): link over mTLS with the certificate of "
+        "this robot's --id and enforce the fleet's access control",
+        metavar="DIR",
+        also=(("run.secure", True),),
+    ),
 )
 PACING_FLAGS = (
     Flag(
@@ -611,8 +620,12 @@ def run(args) -> int:
         if args.params is not None:
             sections = load_sections(args.params, sections)
         sections = with_flags(sections, args, (*AGENT_FLAGS.values(), *RUN_FLAGS_OF_AGENT, *PACING_FLAGS))
+        identity = identity_of(sections["run"], args.id)
         session = open_session(
-            listen=args.listen or DEFAULT_LISTEN, connect=args.connect, params=sections["run"].session()
+            listen=args.listen or default_listen(identity),
+            connect=args.connect,
+            params=sections["run"].session(),
+            identity=identity,
         )
     except ValueError as e:  # ParamsError too
         print(f"clusterslam agent: error: {e}", file=sys.stderr)
