@@ -15,6 +15,7 @@ agent, or an agent with ``--on-crash stop``) or the run stalled, 130 interrupted
 
 from __future__ import annotations
 
+import datetime
 import json
 import math
 import os
@@ -42,7 +43,7 @@ from orchestrator.processes import Child, python_module, stop_children
 from orchestrator.replay_truth import ReplayTruth
 from protocol import codec
 from protocol.chaos import CONTROL_FILE, LINK_ACTIONS, control_action, unknown_robots_problem
-from protocol.fleet import ORCHESTRATOR, FleetError, Identity, identity_of, load_roster
+from protocol.fleet import ORCHESTRATOR, WORLD, FleetError, Identity, check_member_files, load_roster
 from protocol.keys import Keys
 from protocol.lifetime import INCARNATION_LOW_BITS, new_incarnation
 from protocol.messages import MapSnapshot, Restart, Spawn
@@ -228,7 +229,10 @@ def _fleet_identity(params: FleetParams, out: Path, robots: list[str]) -> tuple[
     missing = [r for r in robots if members.get(r) != "robot"]
     if missing:
         raise FleetError(f"{fleet_dir}: robots {', '.join(missing)} are not robot members of the fleet")
-    return params, identity_of(params.run, ORCHESTRATOR)
+    now = datetime.datetime.now(datetime.timezone.utc)
+    for name in (WORLD, *robots):  # a child's bad file stops the run before anything starts
+        check_member_files(fleet_dir, name, now)
+    return params, check_member_files(fleet_dir, ORCHESTRATOR, now)
 
 
 class _AgentStarts:

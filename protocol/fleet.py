@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from cryptography import x509
+from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 
@@ -281,10 +282,8 @@ def check_member_files(fleet_dir: Path, name: str, now: datetime.datetime) -> Id
     ca, cert = _certificate(ca_path), _certificate(cert_path)
     try:
         cert.verify_directly_issued_by(ca)
-    except (ValueError, TypeError, x509.InvalidSignature) as e:
-        raise FleetError(
-            f"{cert_path}: not issued by the fleet CA {ca_path}: {e or 'bad signature'}"
-        ) from None
+    except (ValueError, TypeError, InvalidSignature):
+        raise FleetError(f"{cert_path}: not issued by the fleet CA {ca_path}") from None
     names = [a.value for a in cert.subject.get_attributes_for_oid(x509.NameOID.COMMON_NAME)]
     if names != [name]:
         raise FleetError(f"{cert_path}: its common name is {names}, expected [{name!r}]")

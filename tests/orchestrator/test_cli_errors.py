@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -119,3 +120,52 @@ def test_netns_without_its_tools_is_one_line(tmp_path):
     env = {**os.environ, "PATH": str(tmp_path / "no-tools-here")}
     proc = _cli("run", "--netns", "--robots", "1", "--out", str(tmp_path / "run"), env=env)
     _one_line_error(proc, "--netns needs ip, nft, ss")
+
+
+@pytest.fixture(scope="module")
+def fleet_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("keys") / "fleet"
+    done = _cli("keys", "init", "--fleet", str(d), "--robots", "r1", "r2")
+    assert done.returncode == 0, done.stderr
+    assert "r1, r2, world, orchestrator, router" in done.stdout
+    return d
+
+
+@pytest.mark.parametrize(
+    "spoil,file,needle",
+    [
+        (lambda d: (d / "fleet.toml").write_text("[members]\nr1 = 3\n"), "fleet.toml", "role 3"),
+        (lambda d: (d / "fleet.toml").write_text("members = ["), "fleet.toml", "not a TOML roster"),
+        (lambda d: (d / "r1.pem").write_bytes(b"\x00garbage"), "r1.pem", "not a PEM certificate"),
+        (lambda d: (d / "world.key").write_text("garbage"), "world.key", "not an unencrypted PEM"),
+        (lambda d: (d / "orchestrator.key").write_text("garbage"), "orchestrator.key", "not an unencrypted"),
+        (lambda d: shutil.copy(d / "r2.pem", d / "r1.pem"), "r1.pem", "common name"),
+        (lambda d: (d / "ca.pem").unlink(), "ca.pem", "no such certificate"),
+        (lambda d: shutil.copy(d / "r1.key", d / "r2.key"), "r2.key", "not the private key of"),
+    ],
+)
+def test_a_malformed_fleet_is_one_line_naming_the_file(fleet_dir, tmp_path, spoil, file, needle):
+    d = tmp_path / "fleet"
+    shutil.copytree(fleet_dir, d)
+    spoil(d)
+    member = {"r1.pem": "agent", "world.key": "world"}.get(file)
+    if member == "agent":
+        proc = _cli("agent", "--id", "r1", "--run", "x", "--fleet", str(d))
+    elif member == "world":
+        proc = _cli("world", "--run", "x", "--fleet", str(d))
+    else:
+        proc = _cli("run", "--fleet", str(d), "--out", str(tmp_path / "run"))
+    _one_line_error(proc, str(d / file), needle)
+
+
+def test_a_missing_fleet_or_one_without_the_run_s_robots_is_one_line(fleet_dir, tmp_path):
+    _one_line_error(_cli("run", "--fleet", str(tmp_path / "none")), "no such fleet directory")
+    proc = _cli("run", "--fleet", str(fleet_dir), "--robots", "3", "--out", str(tmp_path / "run"))
+    _one_line_error(proc, str(fleet_dir), "robots r3 are not robot members")
+    _one_line_error(
+        _cli("keys", "init", "--fleet", str(fleet_dir), "--robots", "r1"), "not an empty directory"
+    )
+    _one_line_error(_cli("run", "--secure", "--netns"), "netns plan")
+    _one_line_error(
+        _cli("agent", "--id", "r9", "--run", "x", "--fleet", str(fleet_dir)), "'r9' is not a member"
+    )

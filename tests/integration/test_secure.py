@@ -1,0 +1,185 @@
+"""A secure fleet on loopback (``--secure``): a short run over mTLS with access control makes
+its merge; a stranger (no certificate, or one of another CA) hears nothing and stops nothing;
+a member's puts outside its own keys never arrive."""
+
+import datetime
+import json
+import subprocess
+import sys
+import time
+import uuid
+
+import pytest
+import zenoh
+
+from orchestrator.fleet_keys import init_fleet
+from protocol import codec
+from protocol.fleet import check_member_files
+from protocol.keys import Keys
+from protocol.messages import Stop
+from protocol.net import locators, make_config, open_session
+
+pytestmark = pytest.mark.integration
+
+RUN_TIMEOUT_S = 180  # wall s the short run may take at most
+WAIT_S = 10.0  # wall s any one awaited thing may take
+NOW = datetime.datetime.now(datetime.timezone.utc)
+REMOTE = zenoh.Locality.REMOTE
+STOP = codec.encode(Stop("forged", now=True))  # a well-formed stop: it would stop the world
+
+
+@pytest.fixture(scope="module")
+def fleets(tmp_path_factory):
+    """(the fleet of r1 and r2, another fleet of the same names with its own CA)."""
+    root = tmp_path_factory.mktemp("fleets")
+    init_fleet(root / "ours", ["r1", "r2"])
+    init_fleet(root / "theirs", ["r1", "r2"])
+    return root / "ours", root / "theirs"
+
+
+def _member(fleet, name, connect=(), listen=("tls/127.0.0.1:0",)):
+    return open_session(listen=listen, connect=connect, identity=check_member_files(fleet, name, NOW))
+
+
+def _stranger(fleet, endpoint):
+    """A session that trusts the fleet's CA but presents no certificate of its own."""
+    c = make_config(listen=[], connect=[endpoint])
+    c.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(fleet / "ca.pem")))
+    return zenoh.open(c)
+
+
+def _until(condition, timeout_s=WAIT_S) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not condition() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return condition()
+
+
+def test_a_secure_run_completes_with_a_merge(tmp_path):
+    out = tmp_path / "run"
+    args = [
+        "run",
+        "--secure",
+        "--lockstep",
+        "--max-sim-time",
+        "60",
+        "--until-coverage",
+        "1",
+        "--out",
+        str(out),
+    ]
+    done = subprocess.run(
+        [sys.executable, "-m", "orchestrator.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=RUN_TIMEOUT_S,
+    )
+    assert done.returncode == 3, done.stderr  # the sim time limit: the mission's target is 100 %
+    report = json.loads((out / "report.json").read_text())
+    assert report["params"]["run"]["secure"] is True
+    merges = report["merges"]
+    assert merges["successful_transformations"] >= 1 and merges["false_merges"] == 0, merges
+    assert report["clusters"]["final"][0]["members"] == ["r1", "r2"]
+    assert all(report["per_robot"][r]["bad_messages"] == 0 for r in ("r1", "r2"))
+    assert all(report["per_robot"][r]["scans_processed"] >= 500 for r in ("r1", "r2"))
+    assert (out / "fleet" / "fleet.toml").is_file()
+    assert "listening on tls/127.0.0.1:" in (out / "logs" / "world.log").read_text()
+
+
+def test_a_stranger_hears_nothing_and_cannot_stop_the_world(fleets, procs):
+    ours, theirs = fleets
+    keys = Keys(f"t{uuid.uuid4().hex[:8]}")
+    with _member(ours, "orchestrator") as hub, _member(ours, "r1", [locators(hub)[0]]) as r1:
+        scans = []
+        r1_scans = r1.declare_subscriber(keys.scan("r1"), lambda s: scans.append(1))
+        r1_token = r1.liveliness().declare_token(keys.alive("r1"))
+        r2 = _member(ours, "r2", [locators(hub)[0]])
+        r2_token = r2.liveliness().declare_token(keys.alive("r2"))
+        world = procs.start(
+            "-m", "worldsim.process", "--run", keys.run, "--robots", "2", "--speed", "1",
+            "--fleet", str(ours), "--connect", locators(hub)[0],
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        assert _until(lambda: len(scans) >= 5), "the world's scans never reached r1"
+        endpoints = [locators(hub)[0], locators(r1)[0]]
+        heard = []
+        outsiders = [_stranger(ours, ep) for ep in endpoints] + [
+            _member(theirs, "orchestrator", [endpoints[0]])
+        ]
+        subs = [
+            s.declare_subscriber(
+                f"{keys.prefix}/**",
+                lambda s: heard.append(str(s.key_expr)),
+                allowed_origin=zenoh.Locality.REMOTE,
+            )
+            for s in outsiders
+        ]  # their own puts aside
+        for s in outsiders:
+            for _ in range(5):
+                s.put(keys.stop, STOP)
+        for _ in range(5):
+            r2.put(keys.stop, STOP)  # a member, but not the orchestrator
+        seen = len(scans)
+        assert _until(lambda: len(scans) >= seen + 20), "the world stopped publishing"
+        assert world.poll() is None, "a stop from a stranger or a robot reached the world"
+        assert heard == []
+        assert all(len(list(s.info.peers_zid())) == 0 for s in outsiders)
+        for s in subs:
+            s.undeclare()
+        for s in outsiders:
+            s.close()
+        stopper = hub.declare_publisher(keys.stop)
+        assert _until(lambda: stopper.matching_status.matching)
+        stopper.put(codec.encode(Stop("the test's", now=True)))
+        world.wait(timeout=WAIT_S)
+        assert "Stop message: the test's" in world.stderr.read()
+        r1_scans.undeclare()
+        r1_token.undeclare()
+        r2_token.undeclare()
+        r2.close()
+
+
+def test_a_member_s_puts_and_queries_outside_its_own_keys_never_arrive(fleets):
+    ours, _ = fleets
+    keys = Keys(f"t{uuid.uuid4().hex[:8]}")
+    with _member(ours, "world") as world:
+        endpoint = locators(world)[0]
+        with _member(ours, "r2", [endpoint]) as r2, _member(ours, "orchestrator", [endpoint]) as orchestrator:
+            got = []
+            subs = [
+                world.declare_subscriber(k, lambda s: got.append(str(s.key_expr)))
+                for k in (keys.all_cmds, keys.stop)
+            ]
+            own = r2.declare_publisher(keys.cmd("r2"))
+            stop = orchestrator.declare_publisher(keys.stop)
+            assert _until(lambda: own.matching_status.matching and stop.matching_status.matching)
+            for _ in range(5):
+                r2.put(keys.cmd("r1"), b"forged")
+                r2.put(keys.stop, b"forged")
+                own.put(b"own")
+                stop.put(b"stop")
+            assert _until(lambda: len(got) >= 10)
+            time.sleep(0.5)  # what the policy let through has long arrived
+            assert sorted(set(got)) == sorted({keys.cmd("r2"), keys.stop}) and len(got) == 10
+            with _member(ours, "r1", [endpoint]) as r1:
+                answer = r1.declare_queryable(keys.map("r1"), lambda q: q.reply(keys.map("r1"), b"r1's"))
+                forged = r2.declare_queryable(keys.map("r1"), lambda q: q.reply(keys.map("r1"), b"r2's"))
+
+                def answers(session):  # from other sessions only
+                    replies = session.get(
+                        keys.map("r1"),
+                        consolidation=zenoh.ConsolidationMode.NONE,
+                        allowed_destination=REMOTE,
+                        timeout=2.0,
+                    )
+                    return [r.ok.payload.to_bytes() for r in replies if r.ok is not None]
+
+                assert _until(lambda: answers(orchestrator) != [])
+                assert answers(orchestrator) == [b"r1's"]  # never r2's forged answer
+                assert answers(r2) == []  # r1 answers the orchestrator only
+                answer.undeclare()
+                forged.undeclare()
+            own.undeclare()
+            stop.undeclare()
+            for s in subs:
+                s.undeclare()
