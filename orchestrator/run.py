@@ -108,8 +108,8 @@ class _Outcome:
 
 def run_fleet(params: FleetParams, out: Path, progress=sys.stderr, summary_out=sys.stdout) -> int:
     """Run ``params`` as processes and write the run folder ``out``. Returns 0, 1 when a
-    process failed, 130 when interrupted. A bad floor plan or log raises (FloorPlanError,
-    CarmenError) before anything starts."""
+    process failed, 130 when interrupted. A bad floor plan, log or fleet raises (FloorPlanError,
+    CarmenError, FleetError) before anything starts."""
     if params.run.netns:
         netns.enter_private_namespace()  # before any socket: the fleet starts inside
     fleet = _prepare(params, out)
