@@ -15,9 +15,11 @@ agent, or an agent with ``--on-crash stop``) or the run stalled, 130 interrupted
 
 from __future__ import annotations
 
+import datetime
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -33,6 +35,7 @@ from agent.shell.node import agent_argv
 from orchestrator import netns
 from orchestrator import report as report_mod
 from orchestrator.faults import action_problem, apply_link_fault, link_fault, load_fleet_chaos, record_heal
+from orchestrator.fleet_keys import init_fleet
 from orchestrator.kernel_links import KernelLinks, missing_robot_links, socket_links, world_loss_changes
 from orchestrator.observer import Observer
 from orchestrator.outputs import write_json
@@ -41,10 +44,11 @@ from orchestrator.processes import Child, python_module, stop_children
 from orchestrator.replay_truth import ReplayTruth
 from protocol import codec
 from protocol.chaos import CONTROL_FILE, LINK_ACTIONS, control_action, unknown_robots_problem
+from protocol.fleet import ORCHESTRATOR, WORLD, FleetError, Identity, check_member_files, load_roster
 from protocol.keys import Keys
 from protocol.lifetime import INCARNATION_LOW_BITS, new_incarnation
 from protocol.messages import MapSnapshot, Restart, Spawn
-from protocol.net import DEFAULT_LISTEN
+from protocol.net import default_listen
 from protocol.params import ParamsError
 from protocol.schema import ProtocolError
 from worldsim.floorplan import FloorPlan, load_world
@@ -57,6 +61,7 @@ EXIT_COMPLETED = 0
 EXIT_FAILED = 1
 EXIT_NOT_COMPLETED = 3
 EXIT_INTERRUPTED = 130
+THROWAWAY_FLEET = "fleet"  # a secure run without run.fleet makes its fleet in this subfolder
 
 
 @dataclass
@@ -108,13 +113,15 @@ class _Outcome:
 
 def run_fleet(params: FleetParams, out: Path, progress=sys.stderr, summary_out=sys.stdout) -> int:
     """Run ``params`` as processes and write the run folder ``out``. Returns 0, 1 when a
-    process failed, 130 when interrupted. A bad floor plan or log raises (FloorPlanError,
-    CarmenError) before anything starts."""
+    process failed, 130 when interrupted. A bad floor plan, log or fleet raises (FloorPlanError,
+    CarmenError, FleetError) before anything starts."""
     if params.run.netns:
         netns.enter_private_namespace()  # before any socket: the fleet starts inside
     fleet = _prepare(params, out)
     control_file = out / CONTROL_FILE  # where `clusterslam ctl` finds this run while it runs
     control = {"run": fleet.observer.keys.run, "endpoint": fleet.observer.endpoint}
+    if fleet.params.run.secure:  # ctl links with the orchestrator's certificate
+        control["fleet"] = fleet.params.run.fleet
     if params.run.netns:  # ctl enters the namespace through this process
         control["netns_pid"] = os.getpid()
     control_file.write_text(json.dumps(control))
@@ -155,6 +162,9 @@ def _prepare(params: FleetParams, out: Path) -> _Fleet:
     plan = None if replaying else load_world(run.world)
     replay = ReplayTruth.load(run, params.world, params.score) if replaying else None
     ids = run.robot_ids
+    chaos = list(load_fleet_chaos(run.chaos, ids, plan, run.netns).by_time()) if run.chaos else []
+    params, identity = _fleet_identity(params, out, [*ids, *(a.robot for a in chaos if a.do == "spawn")])
+    run = params.run
     out.mkdir(parents=True, exist_ok=True)
     params_file = out / "params.toml"
     write_fleet_params(params_file, params)
@@ -163,10 +173,11 @@ def _prepare(params: FleetParams, out: Path) -> _Fleet:
     kernel = run.kernel if run.netns else None
     observer = Observer(
         keys,
-        listen=netns.hub_listen(kernel) if kernel else DEFAULT_LISTEN,
+        listen=netns.hub_listen(kernel) if kernel else default_listen(identity),
         contact_max_loss=params.score.contact_max_loss,
         session_params=run.session(),
         announce=kernel is None,  # a --netns world begins once the robot links are up
+        identity=identity,
     )
     world_listen, world_connect = netns.world_endpoints(kernel) if kernel else ((), [observer.endpoint])
     children = [_world_child(keys.run, world_connect, params_file, out / "logs", holds, world_listen)]
@@ -188,7 +199,7 @@ def _prepare(params: FleetParams, out: Path) -> _Fleet:
         curve=report_mod.CoverageCurve(ids, run.map_every_s),
         holds=holds,
         starts=starts,
-        chaos=list(load_fleet_chaos(run.chaos, ids, plan, run.netns).by_time()) if run.chaos else [],
+        chaos=chaos,
         kernel=KernelLinks(netns.robot_addresses(ids), run.kernel.link_loss_percent) if kernel else None,
         kernel_follows_world=follows_world,
         kernel_faults=sorted((t, do, a, b) for a, b, t0, t1 in cuts for t, do in ((t0, "cut"), (t1, "heal"))),
@@ -205,6 +216,29 @@ def _world_child(
     )
     name = "world.log" if start == 1 else f"world.{start}.log"
     return Child("world", python_module("worldsim.process", *argv), logs / name)
+
+
+def _fleet_identity(params: FleetParams, out: Path, robots: list[str]) -> tuple[FleetParams, Identity | None]:
+    """(the params, the orchestrator's identity) of a secure run, whose fleet must hold
+    ``robots`` (without ``run.fleet``, a throwaway fleet of them made in ``out``); a plain
+    run's params as they are and None. FleetError if the fleet is unusable."""
+    run = params.run
+    if not run.secure:
+        return params, None
+    if not run.fleet:
+        throwaway = out / THROWAWAY_FLEET
+        shutil.rmtree(throwaway, ignore_errors=True)  # an overwritten run's
+        init_fleet(throwaway, list(dict.fromkeys(robots)))
+        params = replace(params, run=replace(run, fleet=str(throwaway.resolve())))
+    fleet_dir = Path(params.run.fleet)
+    members = load_roster(fleet_dir).members
+    missing = [r for r in robots if members.get(r) != "robot"]
+    if missing:
+        raise FleetError(f"{fleet_dir}: robots {', '.join(missing)} are not robot members of the fleet")
+    now = datetime.datetime.now(datetime.timezone.utc)
+    for name in (WORLD, *robots):  # a child's bad file stops the run before anything starts
+        check_member_files(fleet_dir, name, now)
+    return params, check_member_files(fleet_dir, ORCHESTRATOR, now)
 
 
 class _AgentStarts:
