@@ -58,6 +58,7 @@ RUN_COMMAND_FLAGS = (
 )
 REPLAY_COMMAND_FLAGS = (
     *(RUN_FLAGS[n] for n in ("--reference", "--poses-are-reference", "--relations", "--on-error")),
+    *(RUN_FLAGS[n] for n in ("--scan-topic", "--odom-topic", "--odom-frame", "--base-frame")),
     *(RUN_FLAGS[n] for n in ("--robots", "--seed", "--on-crash", "--chaos")),
     *process.WORLD_FLAGS.values(),
     node.AGENT_FLAGS["--mode"],
@@ -190,6 +191,7 @@ def _run(args) -> int:
     from orchestrator.netns import NamespaceError
     from orchestrator.run import run_fleet
     from orchestrator.scoring.relations import RelationsError
+    from worldsim.bag import is_bag
     from worldsim.carmen import CarmenError
     from worldsim.floorplan import FloorPlanError, load_world
 
@@ -204,8 +206,8 @@ def _run(args) -> int:
             log = args.log or run.replay.log
             if not log:
                 raise FileNotFoundError("give the LOG to replay (or --params with run.replay.log)")
-            if not Path(log).is_file():
-                raise FileNotFoundError(f"{log}: no such log file")
+            if not (Path(log).is_file() or is_bag(log)):
+                raise FileNotFoundError(f"{log}: no such log file or bag")
             run = replace(run, replay=replace(run.replay, log=log))
             params = replace(params, run=run)
             default_out = (

@@ -43,6 +43,7 @@ class ReplayTruth:
             source.log,
             reference=source.reference or None,
             on_error=source.on_error,
+            topics=source.bag,
             poses_are_reference=source.poses_are_reference,
             params=world,
             rng=np.random.default_rng(run.seed),

@@ -17,10 +17,30 @@ _NUMBERED = re.compile(r"^r(\d+)$")
 
 
 @dataclass(frozen=True)
+class BagTopics(Params):
+    """Where a ROS bag's scans and odometry are (``worldsim.bag``); empty: found by type."""
+
+    scan_topic: str = ""  # sensor_msgs/msg/LaserScan; empty: the bag's only one
+    # nav_msgs/msg/Odometry; empty: the bag's only one, else /tf from odom_frame to base_frame
+    odom_topic: str = ""
+    odom_frame: str = ""  # odometry from /tf: this frame to base_frame (empty: REP 105's "odom")
+    base_frame: str = ""  # the robot's frame on /tf (empty: REP 105's "base_link")
+
+    def check(self):
+        require(
+            not (self.odom_topic and (self.odom_frame or self.base_frame)),
+            "give an odometry topic or the odometry and base frames on /tf, not both",
+        )
+
+
+@dataclass(frozen=True)
 class LogSource(Params):
     """A recorded log replayed instead of a simulated world (``log`` empty: simulate)."""
 
-    log: str = ""  # CARMEN log (FLASER, ROBOTLASER1, ODOM; plain or gzip)
+    # CARMEN log (FLASER, ROBOTLASER1, ODOM; plain or gzip), or a ROS bag: a ROS 1 .bag, a
+    # ROS 2 bag directory or an .mcap file
+    log: str = ""
+    bag: BagTopics = nested(BagTopics)
     reference: str = ""  # a SLAM-corrected log of the same run: its poses are the reference
     poses_are_reference: bool = False  # the log is corrected itself; its odometry is synthesized
     on_error: str = one_of("fail", ("fail", "skip"))  # a malformed line stops the replay, or is skipped
@@ -213,8 +233,33 @@ def _flags() -> dict[str, Flag]:
         Flag(
             "--log",
             "run.replay.log",
-            "replay this CARMEN log (plain or gzip) instead of simulating a world",
+            "replay this CARMEN log (plain or gzip) or ROS bag instead of simulating a world",
             metavar="FILE",
+        ),
+        Flag(
+            "--scan-topic",
+            "run.replay.bag.scan_topic",
+            "a bag's sensor_msgs/LaserScan topic (default: the bag's only one)",
+            metavar="TOPIC",
+        ),
+        Flag(
+            "--odom-topic",
+            "run.replay.bag.odom_topic",
+            "a bag's nav_msgs/Odometry topic (default: the bag's only one, else /tf between "
+            "--odom-frame and --base-frame)",
+            metavar="TOPIC",
+        ),
+        Flag(
+            "--odom-frame",
+            "run.replay.bag.odom_frame",
+            "a bag's odometry from /tf: this parent frame (default odom)",
+            metavar="FRAME",
+        ),
+        Flag(
+            "--base-frame",
+            "run.replay.bag.base_frame",
+            "a bag's odometry from /tf: this child frame, the robot's (default base_link)",
+            metavar="FRAME",
         ),
         Flag(
             "--reference",

@@ -19,8 +19,9 @@ Message formats, as CARMEN's own writer (``logger/writelog.c``) prints them and 
   (``SKIPPED_MESSAGES``). An unknown message type is a malformed line.
 
 If a log holds both ROBOTLASER1 and FLASER lines, the scans are the ROBOTLASER1 ones (they
-carry their geometry) and ``scan_message`` says so. All scans of a log must share one beam
-geometry.
+carry their geometry) and ``scan_message`` says so. All scans of a CARMEN log must share one
+beam geometry (``CarmenLog`` itself keeps a geometry per scan, as a ROS bag gives it:
+``worldsim.bag``).
 
 Range convention: ``ranges`` are the values as logged. A reading at or above ``range_max``
 means no return (SICK scanners log 81.83 or 81.91 then). ``range_max`` is the ROBOTLASER1
@@ -103,7 +104,7 @@ SKIPPED_MESSAGES = frozenset(
         "BASEVELOCITY",
     }
 )
-TIME_SOURCES = ("ipc_timestamp", "message_order")
+TIME_SOURCES = ("ipc_timestamp", "message_order", "header_stamp")  # the last: a bag's (worldsim.bag)
 SAME_POSE_TOLERANCE = 1e-6  # m and rad: laser and robot poses this close count as one pose
 
 
@@ -155,12 +156,14 @@ class ReferenceTrajectory:
 
 @dataclass(frozen=True)
 class CarmenLog:
-    """The laser scans of one CARMEN log (or a segment of one), as numpy arrays.
+    """The laser scans of one CARMEN log or ROS bag (or a segment of one), as numpy arrays.
 
     Per scan (n): ``t_s`` float64 [n] s, strictly increasing (see ``time_source``);
-    ``ranges`` float32 [n, beams] m as logged; ``laser_poses`` / ``odom_poses`` float64
-    [n, 3]. Beam geometry: beam b points at ``angle_min + b * angle_increment`` rad in the
-    laser frame (x forward, counter-clockwise); readings >= ``range_max`` m mean no return.
+    ``ranges`` float32 [n, width] m as logged, scan i's first ``beam_count[i]`` columns (NaN
+    past them; ``scan_ranges``); ``laser_poses`` / ``odom_poses`` float64 [n, 3]. Beam
+    geometry, per scan (float64 [n]): beam b of scan i points at ``angle_min[i] + b *
+    angle_increment[i]`` rad in the laser frame (x forward, counter-clockwise); readings >=
+    ``range_max[i]`` m mean no return. A CARMEN log has one geometry for all its scans.
     ODOM stream (m): ``odom_t_s`` [m] s (ipc timestamps as logged, unless the time is
     synthetic), ``odom_stream`` [m, 3] poses, ``odom_twist`` [m, 2] (tv m/s, rv rad/s),
     ``odom_scan_index`` int [m]: the number of scans logged before each ODOM line.
@@ -176,9 +179,10 @@ class CarmenLog:
     time_source: str
     retimed_scans: int
     ranges: np.ndarray
-    angle_min: float
-    angle_increment: float
-    range_max: float
+    beam_count: np.ndarray
+    angle_min: np.ndarray
+    angle_increment: np.ndarray
+    range_max: np.ndarray
     laser_poses: np.ndarray
     odom_poses: np.ndarray
     odom_t_s: np.ndarray
@@ -197,6 +201,8 @@ class CarmenLog:
         shapes_agree = (
             self.ranges.ndim == 2
             and len(self.ranges) == n
+            and all(a.shape == (n,) for a in (self.beam_count, self.angle_min, self.angle_increment))
+            and self.range_max.shape == (n,)
             and self.laser_poses.shape == (n, 3)
             and self.odom_poses.shape == (n, 3)
             and self.odom_stream.shape == (m, 3)
@@ -216,11 +222,23 @@ class CarmenLog:
     @property
     def synthetic_time(self) -> bool:
         """True when ``t_s`` is derived from message order, not logged timestamps."""
-        return self.time_source != "ipc_timestamp"
+        return self.time_source == "message_order"
 
-    def beam_angles(self) -> np.ndarray:
-        """Beam directions (rad, laser frame) float64 [beams]."""
-        return self.angle_min + self.angle_increment * np.arange(self.ranges.shape[1])
+    def beam_angles(self, i: int) -> np.ndarray:
+        """Beam directions (rad, laser frame) float64 [beam_count[i]] of scan ``i``."""
+        return self.angle_min[i] + self.angle_increment[i] * np.arange(self.beam_count[i])
+
+    def scan_ranges(self, i: int) -> np.ndarray:
+        """Ranges (m, as logged) float32 [beam_count[i]] of scan ``i``."""
+        return self.ranges[i, : self.beam_count[i]]
+
+    def fixed_geometry(self) -> tuple[np.ndarray, float]:
+        """(beam angles rad [beams], range_max m) shared by every scan; raises ``CarmenError``
+        if the geometry changes between scans (a bag's may)."""
+        geometry = (self.beam_count, self.angle_min, self.angle_increment, self.range_max)
+        if not all(np.all(a == a[0]) for a in geometry):
+            raise CarmenError(f"{self.source}: the scans' beam geometry changes between scans")
+        return self.beam_angles(0), float(self.range_max[0])
 
     def param(self, name: str) -> str | None:
         """The last value of PARAM ``name`` in the log, or None."""
@@ -452,9 +470,10 @@ class _Parser:
             time_source=time_source,
             retimed_scans=retimed,
             ranges=np.array(scans.ranges, np.float32).reshape(len(scans.t), n),
-            angle_min=float(angle_min),
-            angle_increment=float(angle_increment),
-            range_max=float(range_max),
+            beam_count=np.full(len(scans.t), n, np.int64),
+            angle_min=np.full(len(scans.t), float(angle_min)),
+            angle_increment=np.full(len(scans.t), float(angle_increment)),
+            range_max=np.full(len(scans.t), float(range_max)),
             laser_poses=np.array(scans.laser, np.float64),
             odom_poses=np.array(scans.odom, np.float64),
             odom_t_s=odom_t,
@@ -634,6 +653,10 @@ def split_log(log: CarmenLog, k: int) -> list[CarmenLog]:
                 log,
                 t_s=log.t_s[a:b],
                 ranges=log.ranges[a:b],
+                beam_count=log.beam_count[a:b],
+                angle_min=log.angle_min[a:b],
+                angle_increment=log.angle_increment[a:b],
+                range_max=log.range_max[a:b],
                 laser_poses=compose(T_segment_odom, log.laser_poses[a:b]),
                 odom_poses=compose(T_segment_odom, log.odom_poses[a:b]),
                 odom_t_s=log.odom_t_s[odom_keep],

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 from protocol.params import Params, at_least, nested, positive, require
 from protocol.schema import robot_id
+from worldsim.bag import BagParams
 from worldsim.carmen import CarmenParams
 from worldsim.physics import PhysicsParams
 from worldsim.radio import LinkParams
@@ -51,7 +52,8 @@ class ReplayParams(Params):
     is the simulator's (``WorldParams.odometry``)."""
 
     robot_radius_m: float = positive(0.25)  # a beam reaching this close to a peer counts as reaching it
-    carmen: CarmenParams = nested(CarmenParams)  # how the log is read
+    carmen: CarmenParams = nested(CarmenParams)  # how a CARMEN log is read
+    bag: BagParams = nested(BagParams)  # how a ROS bag is read
 
 
 @dataclass(frozen=True)

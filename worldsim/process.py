@@ -103,6 +103,10 @@ RUN_FLAGS_OF_WORLD = tuple(
         "--reference",
         "--poses-are-reference",
         "--on-error",
+        "--scan-topic",
+        "--odom-topic",
+        "--odom-frame",
+        "--base-frame",
         "--robots",
         "--seed",
         "--max-sim-time",
@@ -601,6 +605,7 @@ def run(args) -> int:
                 source.log,
                 reference=source.reference or None,
                 on_error=source.on_error,
+                topics=source.bag,
                 poses_are_reference=source.poses_are_reference,
                 params=params,
                 rng=rng,
@@ -608,7 +613,7 @@ def run(args) -> int:
             world = LogReplay(log, robot_ids, params, rng)
             name = f"replay of {source.log} ({world.ticks} ticks; {note}"
             name += (
-                f"; {log.skipped_lines} bad lines skipped: {'; '.join(log.errors)})"
+                f"; {log.skipped_lines} bad lines or messages skipped: {'; '.join(log.errors)})"
                 if log.skipped_lines
                 else ")"
             )

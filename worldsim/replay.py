@@ -1,4 +1,4 @@
-"""A CARMEN log played as robots: the same tick outputs as ``worldsim.world.World``.
+"""A CARMEN log or ROS bag played as robots: the same tick outputs as ``worldsim.world.World``.
 
 ``LogReplay(log, robot_ids, params, rng)`` cuts the log into one contiguous segment per robot
 (``worldsim.carmen.split_log``: each in its own odometry frame, none knowing where the others
@@ -29,6 +29,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from protocol.messages import LaserScan, Odometry, PeerDetections, PeerSighting, TruthFrame
+from protocol.run import BagTopics
+from worldsim.bag import is_bag, read_bag
 from worldsim.carmen import (
     CarmenError,
     CarmenLog,
@@ -69,19 +71,25 @@ def reference_at(log: CarmenLog, t_s: np.ndarray) -> np.ndarray:
 
 
 def scan_line_of_sight(
-    poses: np.ndarray, ranges: np.ndarray, angles: np.ndarray, robot_radius: float
+    poses: np.ndarray,
+    ranges: np.ndarray,
+    angle_min: np.ndarray,
+    angle_increment: np.ndarray,
+    beam_count: np.ndarray,
+    robot_radius: float,
 ) -> np.ndarray:
     """bool [n, n]: whether robot i's beam nearest the bearing to robot j (within the scan's
-    field of view) reaches j. ``poses`` [n, 3] world frame, ``ranges`` [n, beams] m."""
+    field of view) reaches j. ``poses`` [n, 3] world frame, ``ranges`` [n, width] m, robot
+    i's scan the first ``beam_count[i]`` of its row, beam b at ``angle_min[i] + b *
+    angle_increment[i]`` rad."""
     n = len(poses)
     delta = poses[None, :, :2] - poses[:, None, :2]
     distance = np.hypot(delta[..., 0], delta[..., 1])
     bearing = np.arctan2(delta[..., 1], delta[..., 0]) - poses[:, None, 2]
     bearing = np.arctan2(np.sin(bearing), np.cos(bearing))
-    step = angles[1] - angles[0]
-    beam = np.rint((bearing - angles[0]) / step).astype(np.int64)
-    in_view = (beam >= 0) & (beam < len(angles))
-    reach = np.take_along_axis(ranges, np.clip(beam, 0, len(angles) - 1), axis=1)
+    beam = np.rint((bearing - angle_min[:, None]) / angle_increment[:, None]).astype(np.int64)
+    in_view = (beam >= 0) & (beam < beam_count[:, None])
+    reach = np.take_along_axis(ranges, np.clip(beam, 0, ranges.shape[1] - 1), axis=1)
     return in_view & (reach >= distance - robot_radius) & ~np.eye(n, dtype=bool)
 
 
@@ -109,7 +117,6 @@ class LogReplay:
         self._stamps = first[: self.ticks] - first[0] + self.params.tick_s
         self._truth = [reference_at(s, s.t_s[: self.ticks]) for s in self.segments]
         self._origins = np.array([T_world_odom(s) for s in self.segments])
-        self._angles = log.beam_angles()
         self.seq = 0
         self.sim_time = 0.0
         self.link_faults = cut_faults(params.cuts)  # the chaos of the radio (``fault_loss``)
@@ -130,19 +137,27 @@ class LogReplay:
         scans, odometry, peers = {}, {}, {}
         for rid, s in zip(ids, self.segments, strict=True):
             odom = tuple(float(v) for v in s.odom_poses[k])
+            range_max = float(s.range_max[k])
             scans[rid] = LaserScan(
                 robot=rid,
                 seq=seq,
                 stamp=stamp,
-                angle_min=s.angle_min,
-                angle_increment=s.angle_increment,
-                range_max=s.range_max,
-                ranges=np.minimum(s.ranges[k], s.range_max).astype(np.float32),
+                angle_min=float(s.angle_min[k]),
+                angle_increment=float(s.angle_increment[k]),
+                range_max=range_max,
+                ranges=np.minimum(s.scan_ranges(k), range_max).astype(np.float32),
                 odom=odom,
             )
             odometry[rid] = Odometry(robot=rid, seq=seq, stamp=stamp, pose=odom, twist=self._twist(s, k))
         p = self.world_params
-        sight = scan_line_of_sight(true, ranges, self._angles, p.replay.robot_radius_m)
+        sight = scan_line_of_sight(
+            true,
+            ranges,
+            np.array([s.angle_min[k] for s in self.segments]),
+            np.array([s.angle_increment[k] for s in self.segments]),
+            np.array([s.beam_count[k] for s in self.segments]),
+            p.replay.robot_radius_m,
+        )
         for i, seen in enumerate(detections(true, sight, p.peers, self.rng)):
             peers[ids[i]] = PeerDetections(
                 robot=ids[i],
@@ -193,10 +208,12 @@ def load_replay_log(
     reference: str | None = None,
     poses_are_reference: bool = False,
     on_error: str = "fail",
+    topics: BagTopics = BagTopics(),
     params: WorldParams = WorldParams(),
     rng: np.random.Generator | None = None,
 ) -> tuple[CarmenLog, str]:
-    """The log at ``path`` ready to replay, and a one-line note of where its odometry and
+    """The log at ``path`` (a CARMEN log, or a ROS bag: ``worldsim.bag.is_bag``, read from
+    ``topics``) ready to replay, and a one-line note of where its scans, odometry and
     reference come from.
 
     - ``reference``: a SLAM-corrected log of the same run (e.g. csail-corrected.log.gz for
@@ -206,14 +223,18 @@ def load_replay_log(
       (``rng``, the simulator's odometry model, ``params.odometry``).
     - neither: the log's odometry stands in as the reference (scores then compare against
       raw odometry and mean little).
-    Raises ``CarmenError`` naming the file and line of a malformed log."""
-    log = read_carmen(path, on_error=on_error, params=params.replay.carmen)
+    Raises ``CarmenError`` naming the file and line (a bag: topic and message) of a malformed log."""
+    if is_bag(path):
+        log, source_note = read_bag(path, topics, on_error=on_error, params=params.replay.bag)
+    else:
+        log, source_note = read_carmen(path, on_error=on_error, params=params.replay.carmen), ""
+    source_note = f"{source_note}; " if source_note else ""
     if poses_are_reference:
         if reference is not None:
             raise ValueError("give --reference or --poses-are-reference, not both")
         if rng is None:
             raise ValueError("synthetic odometry needs a seeded generator")
-        return from_corrected(log, params.odometry, rng), (
+        return from_corrected(log, params.odometry, rng), source_note + (
             "odometry SYNTHESIZED from the log's corrected poses plus seeded noise; "
             f"reference = {log.source}'s poses"
         )
@@ -221,7 +242,7 @@ def load_replay_log(
         log = attach_reference(log, read_carmen(reference, on_error=on_error, params=params.replay.carmen))
         if len(log.reference.t_s) == 0:
             raise CarmenError(f"{reference}: no scan matches a scan of {path}")
-        return log, (
+        return log, source_note + (
             f"raw odometry; reference = {log.reference.source}, {len(log.reference.t_s)} poses "
             f"({log.reference.unmatched} corrected scans unmatched)"
         )
@@ -232,6 +253,6 @@ def load_replay_log(
         unmatched=0,
         source=f"{log.source} odometry (no reference given)",
     )
-    return dataclasses.replace(
-        log, reference=own
-    ), "raw odometry; NO reference: scores compare against odometry"
+    return dataclasses.replace(log, reference=own), (
+        f"{source_note}raw odometry; NO reference: scores compare against odometry"
+    )

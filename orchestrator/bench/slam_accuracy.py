@@ -121,9 +121,10 @@ def reference_figures(
         rng=np.random.default_rng(base.run.seed),
     )
     ref = log.reference
-    ranges = np.minimum(log.ranges[ref.scan_index], log.range_max)
+    angles, range_max = log.fixed_geometry()
+    ranges = np.minimum(log.ranges[ref.scan_index], range_max)
     rematched = rematched_poses(
-        ranges, log.beam_angles(), ref.poses, bench.reference_check, base.agent.robot.slam.matching
+        ranges, angles, ref.poses, bench.reference_check, base.agent.robot.slam.matching
     )
     step = reference_corrections(ref.poses, rematched)
     figures = {
@@ -155,7 +156,7 @@ def reference_figures(
     if len(ref.poses) >= 3 and estimate is not None:
         checked = scan_check(
             ranges,
-            log.beam_angles(),
+            angles,
             ref.t_s,
             ref.poses,
             log.odom_poses[ref.scan_index],

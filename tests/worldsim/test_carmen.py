@@ -66,9 +66,10 @@ def test_raw_flaser_log_as_written():
     assert log.time_source == "ipc_timestamp" and not log.synthetic_time and log.retimed_scans == 0
     np.testing.assert_array_equal(log.t_s, [e[3] for e in expected])
     # 361 readings: 0.5 degree apart from -90 to +90 degrees (CARMEN readlog.c)
-    angles = log.beam_angles()
+    angles, range_max = log.fixed_geometry()
     assert angles[0] == pytest.approx(-math.pi / 2) and angles[-1] == pytest.approx(math.pi / 2)
-    assert log.range_max == CarmenParams().flaser_range_max_m  # no PARAM in this file
+    assert range_max == CarmenParams().flaser_range_max_m  # no PARAM in this file
+    np.testing.assert_array_equal(log.beam_count, 361)
     assert len(log.odom_t_s) == 0 and log.skipped_lines == 0 and log.errors == ()
 
 
@@ -78,7 +79,7 @@ def test_corrected_logs_params_odom_stream_and_dropped_last_beam():
     odom_lines = [line.split() for line in lines if line.startswith("ODOM")]
     assert intel.ranges.shape == (2, 180)
     # 180 readings are 1 degree apart from -90 degrees: the 181st beam was dropped
-    assert intel.angle_increment == pytest.approx(math.radians(1.0))
+    np.testing.assert_allclose(intel.angle_increment, math.radians(1.0))
     assert intel.param("robot_frontlaser_offset") == "0.0" and intel.param("no_such_param") is None
     np.testing.assert_array_equal(intel.odom_stream, [[float(v) for v in w[1:4]] for w in odom_lines])
     # the number of scans logged before each ODOM line, in file order
@@ -86,9 +87,9 @@ def test_corrected_logs_params_odom_stream_and_dropped_last_beam():
     expected_index = [order[:i].count("FLASER") for i, kind in enumerate(order) if kind == "ODOM"]
     np.testing.assert_array_equal(intel.odom_scan_index, expected_index)
     csail = read_carmen(DATA / "csail_corrected_excerpt.log.gz")
-    assert csail.range_max == 50.0  # PARAM robot_front_laser_max
-    assert read_carmen(DATA / "fr_campus_corrected_excerpt.log.gz").angle_increment == pytest.approx(
-        math.pi / 360
+    np.testing.assert_array_equal(csail.range_max, 50.0)  # PARAM robot_front_laser_max
+    np.testing.assert_allclose(
+        read_carmen(DATA / "fr_campus_corrected_excerpt.log.gz").angle_increment, math.pi / 360
     )
 
 
@@ -143,8 +144,8 @@ def test_gzip_is_detected_by_magic_bytes_not_by_name(tmp_path):
 def test_robotlaser1_geometry_poses_and_preference_over_flaser():
     log = read_carmen(DATA / "robotlaser1_handmade.log")
     assert log.scan_message == "ROBOTLASER1" and log.n_scans == 3
-    assert log.angle_min == pytest.approx(-0.4) and log.angle_increment == pytest.approx(0.2)
-    assert log.range_max == 8.0  # the line's own, not the PARAM's 50
+    np.testing.assert_allclose([log.angle_min, log.angle_increment], [[-0.4] * 3, [0.2] * 3])
+    np.testing.assert_array_equal(log.range_max, 8.0)  # the line's own, not the PARAM's 50
     np.testing.assert_allclose(log.ranges[1], [1.10, 1.11, 1.12, 1.13, 1.14], rtol=1e-6)
     np.testing.assert_allclose(log.laser_poses[:, 0] - log.odom_poses[:, 0], 0.1)  # laser 0.1 m ahead
     np.testing.assert_allclose(log.t_s, [100.0, 100.5, 101.0])

@@ -70,15 +70,28 @@ def test_two_robots_play_segments_in_their_own_frames(recorded):
 
 
 def test_sight_needs_the_observers_beam_to_reach_the_peer():
-    angles = np.linspace(-math.pi / 2, math.pi / 2, 181)
+    geometry = (np.full(3, -math.pi / 2), np.full(3, math.pi / 180), np.full(3, 181))
     poses = np.array([[0.0, 0.0, 0.0], [4.0, 0.0, math.pi], [0.0, 3.0, math.pi / 2]])
     open_ranges = np.full((3, 181), 10.0)
-    seen = scan_line_of_sight(poses, open_ranges, angles, 0.25)
+    seen = scan_line_of_sight(poses, open_ranges, *geometry, 0.25)
     assert seen[0, 1] and seen[0, 2] and seen[1, 0] and not seen[0, 0]
     assert not seen[2, 0]  # robot 0 is behind robot 2 (outside its 180 deg)
     blocked = open_ranges.copy()
     blocked[0, 90] = 2.0  # a wall 2 m ahead of robot 0
-    assert not scan_line_of_sight(poses, blocked, angles, 0.25)[0, 1]
+    assert not scan_line_of_sight(poses, blocked, *geometry, 0.25)[0, 1]
+
+
+def test_sight_takes_each_robots_own_scan_geometry():
+    # robot 0 scans only its left half (beams 0..90 from 0 rad): robot 1 straight ahead is at
+    # its beam 0, robot 2 on its right is out of its view; robot 1's scan is 91 beams wide
+    poses = np.array([[0.0, 0.0, 0.0], [4.0, 0.0, math.pi], [0.0, -3.0, math.pi / 2]])
+    ranges = np.full((3, 181), np.nan)
+    ranges[0, :91], ranges[1, :91], ranges[2] = 10.0, 10.0, 10.0
+    angle_min = np.array([0.0, -math.pi / 4, -math.pi / 2])
+    seen = scan_line_of_sight(
+        poses, ranges, angle_min, np.full(3, math.pi / 180), np.array([91, 91, 181]), 0.25
+    )
+    assert seen[0, 1] and not seen[0, 2] and seen[1, 0] and seen[2, 0]
 
 
 def test_reference_is_interpolated_between_sparse_poses(recorded):
