@@ -35,6 +35,7 @@ and E5's corridors about 2 m wide (35 and 80 px), so the strategies' metric para
 from __future__ import annotations
 
 import math
+import pickle
 import statistics
 import sys
 import time
@@ -187,10 +188,15 @@ def load_keypoints(path: Path) -> np.ndarray:
     return points
 
 
-def load_association(path: Path, count_a: int, count_b: int) -> np.ndarray:
-    """Index pairs int64 [m, 2] (row i of a's key points <-> row j of b's), checked against
-    the key-point counts."""
+def load_association(path: Path, count_a: int, count_b: int) -> tuple[np.ndarray, int]:
+    """(index pairs int64 [m, 2] (row i of a's key points <-> row j of b's), checked against
+    the key-point counts; the rows dropped because a key point has no partner (``None`` in
+    the source's object arrays))."""
     pairs = _load_npy(path)
+    dropped = 0
+    if pairs.dtype == object and pairs.ndim == 2:
+        unpaired = np.array([any(v is None for v in row) for row in pairs], bool)
+        pairs, dropped = pairs[~unpaired], int(unpaired.sum())
     try:
         pairs = np.asarray(pairs.tolist() if pairs.dtype == object else pairs, dtype=np.int64)
     except (TypeError, ValueError):
@@ -199,18 +205,53 @@ def load_association(path: Path, count_a: int, count_b: int) -> np.ndarray:
         raise ValueError(f"{path}: associations must be an [m, 2] array, got shape {pairs.shape}")
     if pairs.size and (pairs.min() < 0 or pairs[:, 0].max() >= count_a or pairs[:, 1].max() >= count_b):
         raise ValueError(f"{path}: an index is outside the key points ({count_a} and {count_b} of them)")
-    return pairs
+    return pairs, dropped
+
+
+# What numpy's own pickles of integer arrays and scalars name, and nothing else: the array
+# and scalar rebuilders (under numpy 1's ``numpy.core`` and numpy 2's ``numpy._core``), the
+# array and dtype types.
+_REBUILD_ARRAY, _REBUILD_SCALAR = np.zeros(1).__reduce__()[0], np.int64(0).__reduce__()[0]
+NUMPY_PICKLE_NAMES = {
+    **{(m, "_reconstruct"): _REBUILD_ARRAY for m in ("numpy.core.multiarray", "numpy._core.multiarray")},
+    **{(m, "scalar"): _REBUILD_SCALAR for m in ("numpy.core.multiarray", "numpy._core.multiarray")},
+    ("numpy", "ndarray"): np.ndarray,
+    ("numpy", "dtype"): np.dtype,
+}
+
+
+class _NumpyOnlyUnpickler(pickle.Unpickler):
+    """Unpickles numpy arrays and scalars only: any other global is refused."""
+
+    def find_class(self, module: str, name: str):
+        if (module, name) not in NUMPY_PICKLE_NAMES:
+            raise pickle.UnpicklingError(f"refused to unpickle {module}.{name}: only numpy arrays are read")
+        return NUMPY_PICKLE_NAMES[module, name]
 
 
 def _load_npy(path: Path) -> np.ndarray:
-    """A .npy array; the pickled (Python 2) object arrays of the data set are read too."""
+    """A .npy array; an object array (62 association files of the source, pickled by Python
+    2) is unpickled admitting numpy arrays and scalars only (``_NumpyOnlyUnpickler``)."""
     try:
-        return np.load(path)
-    except ValueError:
-        # 62 association files of the source are object arrays pickled by Python 2
-        return np.load(path, allow_pickle=True, encoding="latin1")
+        with open(path, "rb") as f:
+            version = np.lib.format.read_magic(f)
+            if version == (1, 0):
+                shape, _, dtype = np.lib.format.read_array_header_1_0(f)
+            elif version == (2, 0):
+                shape, _, dtype = np.lib.format.read_array_header_2_0(f)
+            else:
+                raise ValueError(f".npy format version {version} is not read")
+            if not dtype.hasobject:
+                f.seek(0)
+                return np.load(f)
+            array = _NumpyOnlyUnpickler(f, encoding="latin1").load()
     except OSError as error:
         raise ValueError(f"{path}: cannot read ({error})") from None
+    except (ValueError, EOFError, pickle.UnpicklingError, TypeError, AttributeError) as error:
+        raise ValueError(f"{path}: not a readable .npy array ({' '.join(str(error).split())})") from None
+    if not isinstance(array, np.ndarray) or array.shape != shape:
+        raise ValueError(f"{path}: the pickled array does not match its header's shape {shape}")
+    return array
 
 
 @dataclass(frozen=True)
@@ -224,6 +265,7 @@ class MapPair:
     path_b: Path
     keypoints_a: np.ndarray
     keypoints_b: np.ndarray
+    unpaired_dropped: int = 0  # association rows dropped: a key point without a partner (None)
 
 
 def find_pairs(data_dir: Path, resolution_m: float) -> list[MapPair]:
@@ -249,9 +291,10 @@ def find_pairs(data_dir: Path, resolution_m: float) -> list[MapPair]:
                     load_keypoints(notes / f"keypoints_{b}.npy"),
                 )
                 if forward.exists():
-                    index = load_association(forward, len(kp_a), len(kp_b))
+                    index, unpaired = load_association(forward, len(kp_a), len(kp_b))
                 else:
-                    index = load_association(backward, len(kp_b), len(kp_a))[:, ::-1]
+                    index, unpaired = load_association(backward, len(kp_b), len(kp_a))
+                    index = index[:, ::-1]
                 pairs.append(
                     MapPair(
                         a,
@@ -260,6 +303,7 @@ def find_pairs(data_dir: Path, resolution_m: float) -> list[MapPair]:
                         path_b,
                         (kp_a[index[:, 0]] + 0.5) * resolution_m,
                         (kp_b[index[:, 1]] + 0.5) * resolution_m,
+                        unpaired,
                     )
                 )
     return pairs
@@ -353,6 +397,7 @@ def run_merge_pairs(
             "b": pair.name_b,
             "keypoint_pairs": truth.inliers + truth.dropped,
             "keypoints_dropped": truth.dropped,
+            "unpaired_dropped": pair.unpaired_dropped,
             "truth": {
                 "x_px": truth.T_a_b[0] / res,
                 "y_px": truth.T_a_b[1] / res,
@@ -424,6 +469,8 @@ def run_merge_pairs(
         "tolerance": {"px": params.tolerance_px, "deg": params.tolerance_deg},
         "near": {"px": params.near_px, "deg": params.near_deg},
         "wall_agreement_px": params.wall_agreement_px,
+        "unpaired_dropped": sum(p.unpaired_dropped for p in pairs),
+        "pairs_with_unpaired": sum(p.unpaired_dropped > 0 for p in pairs),
         "strategies": {n: summaries[n] for n in names},
         "pairs": report_pairs,
     }
@@ -434,7 +481,9 @@ def markdown(report: dict) -> str:
     lines = [
         f"{len(report['pairs'])} pairs of {report['data']}, {report['resolution_m']} m per px; right within "
         f"{report['tolerance']['px']:g} px and {report['tolerance']['deg']:g} deg, near within "
-        f"{report['near']['px']:g} px and {report['near']['deg']:g} deg",
+        f"{report['near']['px']:g} px and {report['near']['deg']:g} deg; "
+        f"{report['unpaired_dropped']} association rows without a partner (None) dropped, in "
+        f"{report['pairs_with_unpaired']} pairs",
         "",
         "| strategy | success | accepted wrong (near / gross) | proposed right | right or near "
         "| median s (CPU) | max s (CPU) |",

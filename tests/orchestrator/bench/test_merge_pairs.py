@@ -259,3 +259,48 @@ def test_main_writes_the_report_the_issue_names(data_dir, tmp_path, capsys):
     for key in ("success_rate", "wrong_accepted", "median_time_s"):
         assert key in report["strategies"]["global"] and key in report["strategies"]["clustered"]
     assert (tmp_path / "out" / "table.md").read_text() == capsys.readouterr().out
+
+
+def _copy_layout(root, target, names=("ENV_01", "ENV_02")):
+    """A data folder of ``names``' maps and key points from ``root``, without associations."""
+    (target / "maps" / "ENV" / "pseudo_occupancy").mkdir(parents=True)
+    (target / "annotations").mkdir()
+    for name in names:
+        for part in (f"maps/ENV/pseudo_occupancy/{name}.png", f"annotations/keypoints_{name}.npy"):
+            (target / part).write_bytes((root / part).read_bytes())
+    return target
+
+
+def test_unpaired_key_points_are_dropped_and_counted(data_dir, tmp_path):
+    root, frames = data_dir
+    target = _copy_layout(root, tmp_path / "unpaired")
+    n = len(_corners_world())
+    rows = [[np.int64(i), np.int64(i)] for i in range(n)] + [[np.int64(0), None], [None, np.int64(2)]]
+    association = np.empty((len(rows), 2), object)
+    association[:] = rows
+    np.save(target / "annotations" / "association_ENV_01_ENV_02.npy", association, allow_pickle=True)
+    (pair,) = find_pairs(target, RES)
+    assert pair.unpaired_dropped == 2 and len(pair.keypoints_a) == n
+    fit = robust_rigid_fit(pair.keypoints_b, pair.keypoints_a, MergePairsParams())
+    np.testing.assert_allclose(compose(inverse(_true_T(frames, "ENV_01", "ENV_02")), fit.T_a_b), 0, atol=1e-9)
+    report = run_merge_pairs(target, ["global"], io.StringIO())
+    assert report["unpaired_dropped"] == 2 and report["pairs"][0]["unpaired_dropped"] == 2
+    assert "2 association rows without a partner (None) dropped, in 1 pairs" in markdown(report)
+
+
+def test_a_pickle_naming_anything_but_numpy_is_refused(data_dir, tmp_path, capsys):
+    root, _ = data_dir
+    target = _copy_layout(root, tmp_path / "hostile")
+    planted = tmp_path / "planted"
+    path = target / "annotations" / "association_ENV_01_ENV_02.npy"
+    with open(path, "wb") as f:
+        np.lib.format.write_array_header_1_0(f, {"descr": "|O", "fortran_order": False, "shape": (1, 2)})
+        f.write(f"cos\nsystem\n(S'touch {planted}'\ntR.".encode())
+    with pytest.raises(ValueError, match=r"association_ENV_01_ENV_02\.npy: .*refused to unpickle os\.system"):
+        find_pairs(target, RES)
+    bench = BenchParams()
+    pairs = replace(bench.merge_pairs, data=str(target), strategies=("global",))
+    assert main(argparse.Namespace(out=None), FleetParams(), replace(bench, merge_pairs=pairs)) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "association_ENV_01_ENV_02.npy" in err and "os.system" in err
+    assert not planted.exists()
