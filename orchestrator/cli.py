@@ -28,6 +28,7 @@ robot, talking over Eclipse Zenoh on loopback.
   clusterslam run --world area2 --robots 4 --speed 2 --out runs/a2
   clusterslam run --params runs/a2/params.toml --out runs/a2-again   # repeat a run
   clusterslam replay mit-csail.clf --reference csail-corrected.log.gz
+  clusterslam replay mit-csail.orig.bag --relations mit-csail.relations
   clusterslam world --robots 2 --listen tcp/127.0.0.1:7447 --run demo
   clusterslam agent --id r1 --run demo --connect tcp/127.0.0.1:7447
   clusterslam bench slam --out runs/bench
@@ -98,14 +99,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     rp = sub.add_parser(
         "replay",
-        help="play a CARMEN laser log as K robots, then write a report",
-        description="Play a CARMEN log (FLASER, ROBOTLASER1, ODOM; plain or gzip) over the world's "
+        help="play a CARMEN laser log or a ROS bag as K robots, then write a report",
+        description="Play a CARMEN log (FLASER, ROBOTLASER1, ODOM; plain or gzip) or a ROS bag (ROS 1 .bag, "
+        "ROS 2 bag directory, .mcap: LaserScan and Odometry or /tf) over the world's "
         "protocol to unchanged agents: K robots play K contiguous segments at once, each in its own unknown "
         "frame. The report scores each trajectory by the relation-based error (Kuemmerle et al. 2009) "
         "against the reference, and trajectories/ holds TUM files with the log's timestamps.",
     )
     rp.add_argument(
-        "log", metavar="LOG", nargs="?", help="the CARMEN log file (or run.replay.log of --params)"
+        "log", metavar="LOG", nargs="?", help="the CARMEN log file or ROS bag (or run.replay.log of --params)"
     )
     _fleet_arguments(
         rp,
@@ -191,7 +193,6 @@ def _run(args) -> int:
     from orchestrator.netns import NamespaceError
     from orchestrator.run import run_fleet
     from orchestrator.scoring.relations import RelationsError
-    from worldsim.bag import is_bag
     from worldsim.carmen import CarmenError
     from worldsim.floorplan import FloorPlanError, load_world
 
@@ -206,7 +207,7 @@ def _run(args) -> int:
             log = args.log or run.replay.log
             if not log:
                 raise FileNotFoundError("give the LOG to replay (or --params with run.replay.log)")
-            if not (Path(log).is_file() or is_bag(log)):
+            if not Path(log).exists():
                 raise FileNotFoundError(f"{log}: no such log file or bag")
             run = replace(run, replay=replace(run.replay, log=log))
             params = replace(params, run=run)

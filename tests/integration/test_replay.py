@@ -114,3 +114,43 @@ def test_a_relations_file_is_what_the_replay_is_scored_on(tmp_path):
     )
     assert proc.returncode == 2 and "bad.relations:1:" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
+def test_a_ros_bag_replays_to_real_agents_with_its_stamps_and_geometry(tmp_path):
+    from protocol.se2 import compose
+    from tests.harness.simbag import T_BASE_LASER, record_bag, scan_times
+
+    bag = tmp_path / "sim.bag"
+    truth = record_bag(bag, 100)
+    out = tmp_path / "run"
+    proc = _replay(str(bag), "--lockstep", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["stop_reason"] == "end of the log"
+    assert "scans /scan (100)" in rep["replay"]["source"] and "base_link -> laser" in rep["replay"]["source"]
+    p = rep["per_robot"]["r1"]
+    assert p["scans_processed"] == 100 and p["final_state"] == "driven"
+    # the odometry is exact here: scored against it, the SLAM on four interleaved geometries
+    assert p["relations"]["trans_error_mean_m"] < 0.05, p["relations"]
+    est = np.loadtxt(out / "trajectories" / "r1.tum")
+    np.testing.assert_allclose(est[:, 0], scan_times(100), atol=1e-5)  # the scans' header stamps
+    ref = np.loadtxt(out / "trajectories" / "r1.reference.tum")
+    np.testing.assert_allclose(ref[:, 1:3], compose(truth, T_BASE_LASER)[:, :2], atol=1e-4)
+
+
+def test_a_malformed_bag_is_one_line_naming_topic_and_message(tmp_path):
+    from tests.harness.simbag import record_bag
+
+    def nan_pose(fields):
+        fields["pose"].pose.position.y = float("nan")
+        return fields
+
+    bag = tmp_path / "bad.bag"
+    record_bag(bag, 10, tamper={("/odom", 3): nan_pose})
+    proc = _replay(str(bag), "--out", str(tmp_path / "run"), timeout=60)
+    assert proc.returncode == 2
+    err = proc.stderr.strip().splitlines()
+    assert len(err) == 1 and "bad.bag: /odom message 3: pose not finite" in err[0], proc.stderr
+    proc = _replay(str(bag), "--on-error", "skip", "--out", str(tmp_path / "run2"), timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "1 bad lines or messages skipped" in (tmp_path / "run2" / "logs" / "world.log").read_text()
