@@ -28,6 +28,7 @@ robot, talking over Eclipse Zenoh on loopback.
   clusterslam run --world area2 --robots 4 --speed 2 --out runs/a2
   clusterslam run --params runs/a2/params.toml --out runs/a2-again   # repeat a run
   clusterslam replay mit-csail.clf --reference csail-corrected.log.gz
+  clusterslam replay mit-csail.orig.bag --relations mit-csail.relations
   clusterslam world --robots 2 --listen tcp/127.0.0.1:7447 --run demo
   clusterslam agent --id r1 --run demo --connect tcp/127.0.0.1:7447
   clusterslam keys init --fleet fleets/f1 --robots r1 r2 r3
@@ -62,6 +63,7 @@ RUN_COMMAND_FLAGS = (
 )
 REPLAY_COMMAND_FLAGS = (
     *(RUN_FLAGS[n] for n in ("--reference", "--poses-are-reference", "--relations", "--on-error")),
+    *(RUN_FLAGS[n] for n in ("--scan-topic", "--odom-topic", "--odom-frame", "--base-frame")),
     *(RUN_FLAGS[n] for n in ("--robots", "--seed", "--on-crash", "--chaos", "--secure", "--fleet")),
     *process.WORLD_FLAGS.values(),
     node.AGENT_FLAGS["--mode"],
@@ -101,14 +103,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     rp = sub.add_parser(
         "replay",
-        help="play a CARMEN laser log as K robots, then write a report",
-        description="Play a CARMEN log (FLASER, ROBOTLASER1, ODOM; plain or gzip) over the world's "
+        help="play a CARMEN laser log or a ROS bag as K robots, then write a report",
+        description="Play a CARMEN log (FLASER, ROBOTLASER1, ODOM; plain or gzip) or a ROS bag (ROS 1 .bag, "
+        "ROS 2 bag directory, .mcap: LaserScan and Odometry or /tf) over the world's "
         "protocol to unchanged agents: K robots play K contiguous segments at once, each in its own unknown "
         "frame. The report scores each trajectory by the relation-based error (Kuemmerle et al. 2009) "
         "against the reference, and trajectories/ holds TUM files with the log's timestamps.",
     )
     rp.add_argument(
-        "log", metavar="LOG", nargs="?", help="the CARMEN log file (or run.replay.log of --params)"
+        "log", metavar="LOG", nargs="?", help="the CARMEN log file or ROS bag (or run.replay.log of --params)"
     )
     _fleet_arguments(
         rp,
@@ -219,8 +222,8 @@ def _run(args) -> int:
             log = args.log or run.replay.log
             if not log:
                 raise FileNotFoundError("give the LOG to replay (or --params with run.replay.log)")
-            if not Path(log).is_file():
-                raise FileNotFoundError(f"{log}: no such log file")
+            if not Path(log).exists():
+                raise FileNotFoundError(f"{log}: no such log file or bag")
             run = replace(run, replay=replace(run.replay, log=log))
             params = replace(params, run=run)
             default_out = (
