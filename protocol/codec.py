@@ -12,11 +12,28 @@ import msgpack
 
 from protocol.messages import MESSAGE_TYPES
 from protocol.peer import PEER_MESSAGE_TYPES
-from protocol.schema import ProtocolError, decode_fields, encode_fields
+from protocol.schema import ProtocolError, decode_fields, encode_fields, wire_bounds
 
 VERSION = 1
 MAX_PAYLOAD_BYTES = 16 * 1024 * 1024
 TYPES: dict[str, type] = {**MESSAGE_TYPES, **PEER_MESSAGE_TYPES}
+ENVELOPE_KEYS = ("v", "t", "d")
+# What msgpack may build of a payload before the specs look: no more than a valid message holds
+BOUNDS = wire_bounds(TYPES.values(), MAX_PAYLOAD_BYTES, len(ENVELOPE_KEYS))
+
+
+class _ContainerBudget:
+    """Counts the arrays and maps msgpack builds; past ``BOUNDS.max_containers`` the decode
+    stops (a payload of nested empty arrays would otherwise cost ~70 bytes per byte)."""
+
+    def __init__(self):
+        self.left = BOUNDS.max_containers
+
+    def __call__(self, container):
+        self.left -= 1
+        if self.left < 0:
+            raise ValueError(f"more than {BOUNDS.max_containers} arrays and maps")
+        return container
 
 
 def encode(msg) -> bytes:
@@ -34,10 +51,23 @@ def decode(payload: bytes, expect: type | None = None):
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise ProtocolError("payload", f"{len(payload)} bytes, more than {MAX_PAYLOAD_BYTES}")
     try:
-        env = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True)
+        budget = _ContainerBudget()
+        env = msgpack.unpackb(
+            payload,
+            raw=False,
+            strict_map_key=True,
+            use_list=True,
+            list_hook=budget,
+            object_hook=budget,
+            max_str_len=BOUNDS.max_str_len,
+            max_bin_len=BOUNDS.max_bin_len,
+            max_array_len=BOUNDS.max_array_len,
+            max_map_len=BOUNDS.max_map_len,
+            max_ext_len=0,
+        )
     except Exception as e:  # msgpack raises several unrelated types on garbage
         raise ProtocolError("payload", f"not valid msgpack ({type(e).__name__}: {e})") from None
-    if not isinstance(env, dict) or set(env) != {"v", "t", "d"}:
+    if not isinstance(env, dict) or set(env) != set(ENVELOPE_KEYS):
         raise ProtocolError("envelope", "expected a map with keys v, t, d")
     if env["v"] != VERSION:
         raise ProtocolError("v", f"unknown protocol version {env['v']!r} (this is {VERSION})")

@@ -290,3 +290,62 @@ def decode_fields(cls, raw, path: str):
             raise ProtocolError(p, "missing")
         values[name] = s.decode(raw[name], p)
     return cls(**values)
+
+
+@dataclass(frozen=True)
+class WireBounds:
+    """The most any valid message of some classes holds, per msgpack type: what the codec
+    lets ``msgpack.unpackb`` build before the specs look (``wire_bounds``)."""
+
+    max_str_len: int  # bytes of one string (UTF-8: 4 per character at most)
+    max_bin_len: int  # bytes of one bin
+    max_array_len: int  # entries of one array
+    max_map_len: int  # entries of one map, one more than a valid one (so the specs name an unknown field)
+    max_containers: int  # arrays and maps in one message, nested ones included
+
+
+def _bounds_of(s: Spec) -> tuple[int, int, int, int, int]:
+    """(str, bin, array, map, containers) bounds of one field's value."""
+    if isinstance(s, Str):
+        return 4 * s.max_len, 0, 0, 0, 0
+    if isinstance(s, Blob):
+        return 0, s.max_len, 0, 0, 0
+    if isinstance(s, Vec):
+        return 0, 0, s.n, 0, 1
+    if isinstance(s, StrList):
+        return 4 * s.item.max_len, 0, s.max_len, 0, 1
+    if isinstance(s, Array):  # {shape: [dims], data: bin}; compressed data is checked by length after
+        cells = math.prod(s.max_dim if want is None else want for want in s.shape)
+        return len("shape"), cells * np.dtype(s.dtype).itemsize, len(s.shape), 2, 2
+    if isinstance(s, Record):
+        return _class_bounds(s.cls)
+    if isinstance(s, Nested):  # a list of maps
+        str_len, bin_len, array_len, map_len, containers = _class_bounds(s.cls)
+        return str_len, bin_len, max(array_len, s.max_len), map_len, 1 + s.max_len * containers
+    return 0, 0, 0, 0, 0  # Int, Bool, Float: scalars
+
+
+@functools.cache
+def _class_bounds(cls) -> tuple[int, int, int, int, int]:
+    per_field = [_bounds_of(s) for _, s in specs_of(cls)]
+    names = max(len(name) for name, _ in specs_of(cls))
+    return (
+        max([names, *(b[0] for b in per_field)]),
+        max(b[1] for b in per_field),
+        max(b[2] for b in per_field),
+        max(len(per_field), *(b[3] for b in per_field)),
+        1 + sum(b[4] for b in per_field),
+    )
+
+
+def wire_bounds(classes, max_payload_bytes: int, envelope_keys: int) -> WireBounds:
+    """The bounds of any message of ``classes`` in an envelope map of ``envelope_keys`` keys
+    (its type name a string), in a payload of at most ``max_payload_bytes``."""
+    per_class = [_class_bounds(cls) for cls in classes]
+    return WireBounds(
+        max_str_len=max([len(cls.__name__) for cls in classes] + [b[0] for b in per_class]),
+        max_bin_len=min(max_payload_bytes, max(b[1] for b in per_class)),
+        max_array_len=max(b[2] for b in per_class),
+        max_map_len=1 + max(envelope_keys, *(b[3] for b in per_class)),
+        max_containers=1 + max(b[4] for b in per_class),
+    )

@@ -11,6 +11,7 @@ from protocol import codec
 from protocol.peer import (
     MAX_CHUNK_BYTES,
     MAX_SACK_BYTES,
+    MAX_WIRE_EDGES,
     PEER_MESSAGE_TYPES,
     Beacon,
     BucketDigest,
@@ -257,3 +258,44 @@ def test_the_codec_carries_peer_messages():
 
     b = Beacon("r1", 12.5, "ab" * 8, 3)
     assert codec.decode(codec.encode(b), Beacon) == b
+
+
+# ----------------------------------------------------------------------------- msgpack bounds
+
+
+def _envelope_with(d_bytes: bytes) -> bytes:
+    """An envelope whose "d" is the msgpack value ``d_bytes`` (built by hand: packb would
+    refuse nothing)."""
+    return msgpack.packb({"v": 1, "t": "ClusterSync", "d": None})[:-1] + d_bytes
+
+
+def test_a_payload_of_empty_arrays_is_refused_before_msgpack_builds_it():
+    n = 8 * 1024 * 1024
+    payload = _envelope_with(b"\xdd" + n.to_bytes(4, "big") + b"\x90" * n)
+    with pytest.raises(ProtocolError, match="max_array_len"):
+        codec.decode(payload)
+
+
+def test_nested_arrays_within_the_length_bound_are_refused_past_the_container_budget():
+    side = 1000  # 1000 arrays of 1000 empty arrays: each array is short, their number is not
+    inner = b"\xdc" + side.to_bytes(2, "big") + b"\x90" * side
+    payload = _envelope_with(b"\xdc" + side.to_bytes(2, "big") + inner * side)
+    with pytest.raises(ProtocolError, match="arrays and maps"):
+        codec.decode(payload)
+
+
+def test_long_strings_and_extension_types_are_refused_by_msgpack():
+    with pytest.raises(ProtocolError, match="max_str_len"):
+        codec.decode(_envelope_with(msgpack.packb("x" * (codec.BOUNDS.max_str_len + 1))))
+    with pytest.raises(ProtocolError, match="max_ext_len"):
+        codec.decode(_envelope_with(msgpack.packb(msgpack.ExtType(1, b"abc"))))
+
+
+def test_the_largest_cluster_sync_still_decodes_within_the_bounds():
+    versions = tuple(MapVersionEntry(f"r{i}", i, "ab") for i in range(256))
+    edges = tuple(
+        Edge("r1", "r2", (float(i), 0.0, 0.0), EV, 12.5, ("r1", "r2")) for i in range(MAX_WIRE_EDGES)
+    )
+    vetoes = tuple(Veto(f"{i:016x}", "r1", 0, EV, 1.0) for i in range(MAX_WIRE_EDGES))
+    msg = ClusterSync("r1", "r2", 3.0, edges, versions, vetoes)
+    assert codec.decode(codec.encode(msg)) == msg
