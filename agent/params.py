@@ -27,6 +27,12 @@ class NodeParams(Params):
     # with a new epoch, starts again): 2.8 h at 10 Hz
     seq_window_ticks: int = at_least(100_000, 1)
     foreign_frames_kept: int = at_least(4096, 0)  # radio frames kept of a world not heard yet
+    # peer detections, link rows and radio frames are kept for a tick at most this many after
+    # the last one taken (60 s at 10 Hz: as far as a world or a peer runs ahead of a slow agent)
+    future_ticks: int = at_least(600, 1)
+    # bytes of peer detections, link rows and radio frames waiting for the loop, at most:
+    # four payloads of the largest size the codec decodes, ~500 ticks of a busy radio
+    inbox_bytes: int = at_least(64 * 1024 * 1024, 1)
     job_close_wait_s: float = positive(2.0)  # at exit, how long a merge job still running is waited for
     # a map this large is published every snapshot interval; a larger one proportionally less
     # often (a snapshot costs ~25 ns per cell)

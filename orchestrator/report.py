@@ -113,7 +113,7 @@ def cluster_maps(final_maps: dict[str, MapSnapshot], observer) -> dict[str, tupl
         if len(members) < 2:
             continue
         res = members[0][1].geometry.resolution
-        layer = fused_layer(GridGeometry(res, 0.0, 0.0, 1, 1), [(m, T) for _, m, T in members], (frame,))
+        layer, _ = fused_layer(GridGeometry(res, 0.0, 0.0, 1, 1), [(m, T) for _, m, T in members], (frame,))
         if layer is not None:
             logodds = np.clip(layer.logodds, -CLAMP_LOGODDS, CLAMP_LOGODDS)
             out[frame] = (occupancy_int8(logodds), layer.geometry, [r for r, _, _ in members])

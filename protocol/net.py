@@ -73,7 +73,7 @@ def make_config(
     listen=DEFAULT_LISTEN, connect=(), allow_any_host=False, params: SessionParams = SessionParams()
 ) -> "zenoh.Config":
     """A peer-mode config: multicast scouting off, explicit endpoints, ``params``' gossip,
-    lease and shared memory."""
+    lease, shared memory and largest message."""
     listen = [check_endpoint(e, allow_any_host) for e in listen]
     connect = [check_endpoint(e, allow_any_host) for e in connect]
     c = zenoh.Config()
@@ -85,6 +85,7 @@ def make_config(
     c.insert_json5("adminspace/enabled", "true")  # to read back the port the OS picked
     c.insert_json5("transport/link/tx/lease", str(int(params.lease_ms)))
     c.insert_json5("transport/shared_memory/enabled", json.dumps(params.shared_memory))
+    c.insert_json5("transport/link/rx/max_message_size", str(int(params.max_message_bytes)))
     if json.loads(c.get_json("scouting/multicast/enabled")) is not False:
         raise RuntimeError("zenoh config kept multicast scouting on")
     return c

@@ -9,6 +9,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+from protocol.codec import MAX_PAYLOAD_BYTES
 from protocol.flags import Flag
 from protocol.messages import MAX_ROBOTS
 from protocol.params import Params, at_least, nested, non_negative, one_of, positive, require, within
@@ -42,6 +43,9 @@ class SessionParams(Params):
     gossip: bool = True  # peers learn of each other through the ones they connect to
     lease_ms: int = positive(3000)  # a peer silent this long is gone (zenoh's transport/link/tx/lease)
     shared_memory: bool = True  # large payloads between processes of one host skip the socket
+    # bytes of one zenoh message a session takes at most (transport/link/rx/max_message_size,
+    # zenoh's default 1 GiB): the largest payload the codec decodes, and room for its key
+    max_message_bytes: int = at_least(MAX_PAYLOAD_BYTES + 64 * 1024, 1024)
 
 
 @dataclass(frozen=True)

@@ -299,8 +299,10 @@ class WireBounds:
 
     max_str_len: int  # bytes of one string (UTF-8: 4 per character at most)
     max_bin_len: int  # bytes of one bin
-    max_array_len: int  # entries of one array
-    max_map_len: int  # entries of one map, one more than a valid one (so the specs name an unknown field)
+    # entries of one array and of one map: one more than a valid one holds, so that the
+    # specs, not msgpack, name the field with one too many
+    max_array_len: int
+    max_map_len: int
     max_containers: int  # arrays and maps in one message, nested ones included
 
 
@@ -345,7 +347,7 @@ def wire_bounds(classes, max_payload_bytes: int, envelope_keys: int) -> WireBoun
     return WireBounds(
         max_str_len=max([len(cls.__name__) for cls in classes] + [b[0] for b in per_class]),
         max_bin_len=min(max_payload_bytes, max(b[1] for b in per_class)),
-        max_array_len=max(b[2] for b in per_class),
+        max_array_len=1 + max(b[2] for b in per_class),
         max_map_len=1 + max(envelope_keys, *(b[3] for b in per_class)),
         max_containers=1 + max(b[4] for b in per_class),
     )

@@ -22,7 +22,7 @@ import signal
 import sys
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from dataclasses import replace
 
 import numpy as np
@@ -129,26 +129,43 @@ PACING_FLAGS = (
 class Inbox:
     """Filled by zenoh callbacks (they only copy bytes), drained by the loop: the latest
     payload per kind, except the queued kinds, kept as (key, payload) in arrival order (the
-    loop files them by tick)."""
+    loop files them by tick), at most ``max_bytes`` of them. A payload larger than the codec
+    decodes, or one the queue has no room for, is dropped and counted (``take_drops``)."""
 
     QUEUED = ("peers", "links", "radio")
 
-    def __init__(self):
+    def __init__(self, max_bytes: int):
         self._cond = threading.Condition()
         self._latest: dict[str, bytes] = {}
-        self._queued: dict[str, deque] = {k: deque(maxlen=4096) for k in self.QUEUED}
+        self._queued: dict[str, list] = {k: [] for k in self.QUEUED}
+        self._max_bytes = max_bytes
+        self._queued_bytes = 0
+        self._drops: Counter = Counter()  # why -> payloads dropped
 
     def callback(self, kind: str):
         def on_sample(sample):
             payload = sample.payload.to_bytes()
             with self._cond:
-                if kind in self._queued:
-                    self._queued[kind].append((str(sample.key_expr), payload))
-                else:
+                if len(payload) > codec.MAX_PAYLOAD_BYTES:
+                    self._drops[
+                        f"{kind} payload of {len(payload)} bytes, more than {codec.MAX_PAYLOAD_BYTES}"
+                    ] += 1
+                elif kind not in self._queued:
                     self._latest[kind] = payload
+                elif self._queued_bytes + len(payload) > self._max_bytes:
+                    self._drops[f"{kind} payload: the inbox holds {self._max_bytes} bytes already"] += 1
+                else:
+                    self._queued[kind].append((str(sample.key_expr), payload))
+                    self._queued_bytes += len(payload)
                 self._cond.notify_all()
 
         return on_sample
+
+    def take_drops(self) -> Counter:
+        """The payloads dropped since the last call, by why."""
+        with self._cond:
+            drops, self._drops = self._drops, Counter()
+            return drops
 
     def wait(self, timeout: float) -> tuple[dict[str, bytes], dict[str, list]]:
         """(latest payload per kind, queued (key, payload) per kind) once anything is there."""
@@ -166,9 +183,9 @@ class Inbox:
             return self._take_queued()
 
     def _take_queued(self) -> dict[str, list]:
-        out = {k: list(q) for k, q in self._queued.items() if q}
-        for q in self._queued.values():
-            q.clear()
+        out = {k: q for k, q in self._queued.items() if q}
+        self._queued = {k: [] for k in self.QUEUED}
+        self._queued_bytes = 0
         return out
 
 
@@ -236,7 +253,7 @@ class AgentNode:
         # only the kernel drops radio frames: every frame that arrives is heard, and a frame the
         # world counted may never come
         self.kernel_radio = run.radio == "kernel"
-        self.inbox = Inbox()
+        self.inbox = Inbox(params.node.inbox_bytes)
         self.stopping = False
         self.last_seq: int | None = None
         self.last_cmd: bytes | None = None
@@ -254,6 +271,7 @@ class AgentNode:
         self.meeting = meeting_init(robot, self.meeting_params, self.incarnation)
         self.death_plant = plant_for(params.node.death_plant, robot, self.incarnation)
         self.job_cpu_ms: dict[int, float] = {}  # by job id, until its result is taken
+        self._solved_for = None  # (state, that state with its waiting loops solved), see _solved
         single = mode == "single"
         self.jobs = None if run.lockstep or single else JobWorker(self._run_job, params.node.job_close_wait_s)
         s = session
@@ -303,9 +321,9 @@ class AgentNode:
             self._count_bad(f"{cls.__name__}: {e}")
             return None
 
-    def _count_bad(self, what: str) -> None:
-        self.bad += 1
-        if self.bad <= 5 or self.bad % 100 == 0:
+    def _count_bad(self, what: str, n: int = 1) -> None:
+        before, self.bad = self.bad, self.bad + n
+        if before < 5 or before // 100 < self.bad // 100:
             print(f"agent {self.robot}: dropped bad message #{self.bad}: {what}", file=self.log)
 
     def _on_alive(self, sample) -> None:
@@ -348,12 +366,27 @@ class AgentNode:
         ):
             for _, payload in queued.get(kind, ()):
                 m = self._decode(payload, cls)
-                if m is not None and m.robot == self.robot and m.epoch not in self.world_link.retired:
-                    store[(m.epoch, m.seq)] = m
+                if m is None or m.robot != self.robot or m.epoch in self.world_link.retired:
+                    continue
+                if self._far_ahead(m.epoch, m.seq):
+                    ahead = self.node_params.future_ticks
+                    self._count_bad(
+                        f"{cls.__name__} of tick {m.seq}, more than {ahead} after {self.last_seq}"
+                    )
+                    continue
+                store[(m.epoch, m.seq)] = m
             while len(store) > self.node_params.kept_ticks:  # the oldest filed go first
                 del store[next(iter(store))]
         if self.radio is not None and "radio" in queued:
             self.radio.file(queued["radio"])
+        for why, n in self.inbox.take_drops().items():
+            self._count_bad(f"{n} x {why}", n)
+
+    def _far_ahead(self, epoch: int, seq: int) -> bool:
+        """Whether tick ``seq`` of world ``epoch`` is beyond the ticks kept for
+        (``future_ticks`` after the last one taken; a new world's ticks are not)."""
+        link = self.world_link
+        return epoch == link.epoch and seq > link.last_seq + self.node_params.future_ticks
 
     def _tick_ready(self, epoch: int, seq: int, first: bool) -> bool:
         """Whether tick ``seq`` is all here. On the ``first`` tick this process takes, the
@@ -423,6 +456,7 @@ class AgentNode:
             if first:
                 self.radio.drop_sent_before(scan.seq)
             heard = self.radio.take(self.link_rows.get((epoch, scan.seq)), scan.stamp)
+        rejected = self.meeting.bad_messages
         self.state, self.meeting, v, w, outgoing, jobs, events = agent_tick(
             self.state, self.meeting, scan, detections, heard, self.params.robot, self.meeting_params
         )
@@ -432,6 +466,8 @@ class AgentNode:
             self.jobs.submit(jobs)
             done = self.jobs.take()
         self.meeting, more, job_events = take_job_results(self.meeting, done, scan.stamp, self.meeting_params)
+        if self.meeting.bad_messages > rejected:
+            self._count_bad(f"meeting: {self.meeting.last_bad}", self.meeting.bad_messages - rejected)
         cpu_ms = {job.job_id: self.job_cpu_ms.pop(job.job_id, 0.0) for job, _ in done}
         for msg in (*outgoing, *more):
             if self.death_plant.armed:
@@ -492,7 +528,7 @@ class AgentNode:
             map_cols=cols,
             scans_processed=st.scans_processed,
             scans_dropped=self.dropped,
-            bad_messages=self.bad,
+            bad_messages=self.bad + (r.bad_frames if r else 0),
             cpu_s=time.process_time(),
             max_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
             pid=os.getpid(),
@@ -509,23 +545,34 @@ class AgentNode:
             rechecks=self.meeting.rechecks.done,
         )
 
-    def _snapshot(self, seq: int, stamp: float) -> MapSnapshot:
-        occupancy, g = robot_map(self.state)
+    def _snapshot(self, seq: int, stamp: float, state=None) -> MapSnapshot:
+        """My map at tick ``seq`` (of ``state``, by default my current one)."""
+        occupancy, g = robot_map(self.state if state is None else state)
         members = cluster_view(self.meeting, self.robot)[0]
         return MapSnapshot(
             self.robot, seq, stamp, g.resolution, (g.origin_x, g.origin_y), occupancy, tuple(members)
         )
 
+    def _solved(self):
+        """My state with the loops still waiting solved, on a copy: a query never changes the
+        state. The copy is kept while the state is the same, so a map query after the
+        trajectory query (the end of a run asks in this order) is drawn at the same solution."""
+        if self._solved_for is None or self._solved_for[0] is not self.state:
+            self._solved_for = (self.state, robot_finished(self.state, self.params.robot))
+        return self._solved_for[1]
+
+    def _queried_map(self) -> MapSnapshot:
+        """My map, at the solution of the last trajectory query if my state is still the same."""
+        solved = self._solved_for[1] if self._solved_for and self._solved_for[0] is self.state else None
+        return self._snapshot(self.last_seq or 0, self.state.last_stamp, solved)
+
     def _trajectory(self) -> Trajectory:
-        """Solves the loops still waiting first (the end of a run asks for this before the
-        final map, so the map is drawn at the same solution)."""
-        self.state = robot_finished(self.state, self.params.robot)
-        seqs, stamps, poses = (a[-MAX_TRAJECTORY:] for a in robot_trajectory(self.state))
+        seqs, stamps, poses = (a[-MAX_TRAJECTORY:] for a in robot_trajectory(self._solved()))
         return Trajectory(self.robot, seqs, stamps, poses)
 
     def _answer_queries(self) -> None:
         answers = (
-            (self.keys.map(self.robot), lambda: self._snapshot(self.last_seq or 0, self.state.last_stamp)),
+            (self.keys.map(self.robot), self._queried_map),
             (self.keys.trajectory(self.robot), self._trajectory),
         )
         for queries, (key, answer) in zip(self._queries, answers, strict=True):

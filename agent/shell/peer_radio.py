@@ -40,7 +40,7 @@ class PeerRadio:
         node: NodeParams,
         log=sys.stderr,
     ):
-        self.window_ticks = node.seq_window_ticks  # a frame's tick this far after ours at most
+        self.future_ticks = node.future_ticks  # a frame's tick this far after ours at most
         self.max_foreign_frames = node.foreign_frames_kept  # kept of a world we do not hear yet
         self.robot, self.keys, self.session, self.gate, self.rng, self.log = (
             robot,
@@ -129,16 +129,12 @@ class PeerRadio:
             if frame.epoch in self.retired:
                 self.frames_stale += 1
                 continue
-            if frame.epoch == self.epoch and frame.tick > self.tick + self.window_ticks:
+            if frame.epoch == self.epoch and frame.tick > self.tick + self.future_ticks:
                 self._bad(
-                    f"frame on {key} of tick {frame.tick}, more than {self.window_ticks} after {self.tick}"
+                    f"frame on {key} of tick {frame.tick}, more than {self.future_ticks} after {self.tick}"
                 )
                 continue
             self.pending.append(frame)
-            if frame.sender not in self._pubs:
-                # Declared as soon as the peer is heard of: a put on a publisher declared the
-                # same instant can be lost before zenoh has matched it.
-                self._pubs[frame.sender] = self._publisher(self.keys.peer_to(self.robot, frame.sender))
 
     def missing(self, link_row: LinkRow | None) -> int:
         """Frames the link row says were sent to this robot on the previous tick and have not
@@ -180,6 +176,11 @@ class PeerRadio:
             except ProtocolError as e:
                 self._bad(f"from {f.sender}: {e}")
                 continue
+            if f.sender not in self._pubs:
+                # Declared once the gate admits the peer's first message, before the step
+                # that answers it runs (a put on a publisher declared the same instant can be
+                # lost before zenoh has matched it); a sender the gate never admits gets none.
+                self._pubs[f.sender] = self._publisher(self.keys.peer_to(self.robot, f.sender))
             heard.append(msg)
         return heard
 

@@ -10,17 +10,23 @@ from dataclasses import replace
 import msgpack
 import numpy as np
 import pytest
+import zenoh
 
 from protocol import codec
 from protocol.keys import Keys
 from protocol.messages import (
     AgentStatus,
+    InFlight,
     LaserScan,
+    LinkEntry,
+    LinkRow,
     MapSnapshot,
     PeerDetections,
     PeerSighting,
+    RadioFrame,
     VelocityCommand,
 )
+from protocol.peer import Evidence, MergePropose
 from protocol.net import locators, open_session
 
 pytestmark = pytest.mark.integration
@@ -196,5 +202,82 @@ def test_an_agent_follows_a_restarted_world_and_refuses_its_old_ticks(procs):
         _, err = agent.communicate(timeout=30)
         assert agent.returncode == 0, err[-2000:]
         assert f"a new world (epoch {new:x}) from tick 1" in err
+        for sub in subs:
+            sub.undeclare()
+
+
+def _proposal_from_r2(pid: int) -> MergePropose:
+    """r2 proposes a merge to r1 with a deadline that never comes."""
+    return MergePropose(
+        sender="r2",
+        addressee="r1",
+        proposal_id=pid,
+        a="r1",
+        b="r2",
+        T_a_b=(1.0, 0.0, 0.0),
+        evidence=Evidence(0.99, 0.3, 5000, "clustered"),
+        stamp=0.1,
+        deadline=1e300,
+        a_incarnation=5,  # r1's (its --incarnation)
+    )
+
+
+def test_hostile_messages_are_counted_and_the_agent_keeps_processing_scans(procs):
+    """Each once froze, crashed or bloated an agent: a scan of tick 2^62, a payload of nested
+    empty arrays, a payload beyond zenoh's message limit, peer detections for a far tick, and
+    a flood of proposals with a deadline that never comes."""
+    keys = Keys(uuid.uuid4().hex[:12])
+    with open_session(listen=["tcp/127.0.0.1:0"]) as s:
+        ep = locators(s)[0]
+        cmds, statuses, alive, subs = _listen_to_r1(s, keys)
+        agent = _start_r1(procs, keys, ep, "--no-peer-detector", "--incarnation", "5")
+        assert _wait(lambda: alive, 30), "agent never declared its liveliness token"
+        scans = s.declare_publisher(keys.scan("r1"), congestion_control=zenoh.CongestionControl.BLOCK)
+        peers = s.declare_publisher(keys.peers("r1"))
+        links = s.declare_publisher(keys.links("r1"))
+        radio = s.declare_publisher(keys.peer_to("r2", "r1"))
+
+        def tick(seq, frames=()):
+            """Tick ``seq``: ``frames`` r2 sent on the tick before, its link row, then the scan."""
+            for index, msg in enumerate(frames):
+                radio.put(codec.encode(RadioFrame("r2", seq - 1, index, codec.encode(msg))))
+            row = LinkRow(
+                "r1", seq, 0.1 * seq, (LinkEntry("r2", 2.0, 0, 0.0),), (InFlight("r2", len(frames)),)
+            )
+            links.put(codec.encode(row))
+            scans.put(codec.encode(_scan(seq)))
+            assert _wait(lambda: any(c.seq == seq for c in cmds), 10), f"no command for scan {seq}"
+
+        for seq in (1, 2):
+            tick(seq)
+        side = 4000  # 4000 arrays of 4000 empty arrays: 15 MB that msgpack once built into 1.1 GB
+        inner = b"\xdc" + side.to_bytes(2, "big") + b"\x90" * side
+        hostile = [
+            codec.encode(replace(_scan(3), seq=2**62)),
+            msgpack.packb({"v": 1, "t": "LaserScan", "d": None})[:-1]
+            + b"\xdc"
+            + side.to_bytes(2, "big")
+            + inner * side,
+            b"\x00" * (20 * 1024 * 1024),  # beyond zenoh's max_message_size: never delivered
+        ]
+        for payload in hostile:
+            scans.put(payload)
+            time.sleep(0.3)  # the agent keeps only the latest scan payload
+        peers.put(codec.encode(PeerDetections("r1", 10**9, 1.0, ())))
+        tick(3)
+        flood = [_proposal_from_r2(pid) for pid in range(1, 51)]
+        tick(4, flood)
+        tick(5)
+        assert _wait(lambda: any(st.seq == 5 for st in statuses), 10)
+        last = [st for st in statuses if st.seq == 5][0]
+        assert last.scans_processed == 5 and agent.poll() is None
+        agent.send_signal(signal.SIGTERM)
+        assert agent.wait(timeout=10) == 0
+        stderr = agent.stderr.read()
+        # the scan of tick 2^62, the nested arrays, the far detections; 49 proposals while the
+        # first is open
+        assert last.bad_messages == 3 + 49, stderr
+        assert "more than 100000 ticks after" in stderr and "arrays and maps" in stderr
+        assert "still open: one at a time" in stderr
         for sub in subs:
             sub.undeclare()

@@ -36,7 +36,7 @@ def pair():
     keys = Keys(uuid.uuid4().hex[:12])
     a = open_session(listen=["tcp/127.0.0.1:0"])
     b = open_session(listen=[], connect=[locators(a)[0]])
-    inboxes = (Inbox(), Inbox())
+    inboxes = (Inbox(NodeParams().inbox_bytes), Inbox(NodeParams().inbox_bytes))
     gate = RadioGate(RadioParams(max_row_age_s=1.0))
     radios = [
         PeerRadio(rid, keys, s, ib, gate, np.random.default_rng(7), NodeParams())

@@ -65,6 +65,7 @@ from agent.core.meeting.cluster import (
 from agent.core.meeting.contacts import Contacts
 from agent.core.meeting.exchange import EXCHANGE_KIND, PROBE_KIND, Exchanges, exchange_bundle
 from agent.core.meeting.jobs import LOCALIZE, RECHECK, VERIFY, JobBook, JobResult, MergeJob, run_merge_job
+from agent.core.meeting.member_maps import check_peer_map
 from agent.core.meeting.negotiation import Negotiator, negotiator_poll, negotiator_receive
 from agent.core.meeting.params import MeetingParams
 from agent.core.meeting.recheck import Rechecks
@@ -82,6 +83,7 @@ from agent.core.meeting.transfer import (
 from agent.core.meeting.wire import state_from_wire
 from agent.core.slam.step import SlamState
 from protocol import codec
+from protocol.grid import GridGeometry
 from protocol.messages import LaserScan
 from protocol.peer import (
     Beacon,
@@ -139,7 +141,8 @@ class MeetingState:
     sharing: Sharing = field(default_factory=Sharing)
     jobs: JobBook = field(default_factory=JobBook)
     rechecks: Rechecks = field(default_factory=Rechecks)
-    bad_messages: int = 0  # peer messages and deliveries dropped as malformed
+    bad_messages: int = 0  # peer messages, deliveries and member maps dropped as breaking the protocol
+    last_bad: str = ""  # why the latest of them was dropped
     incarnation: int = 0  # this process start of robot ``me`` (a later start is larger)
 
     @property
@@ -216,8 +219,8 @@ def _receive(step: Step, msg) -> None:
         if getattr(msg, "addressee", step.me) != step.me:
             raise ProtocolError("addressee", f"{msg.addressee!r} is not this robot ({step.me!r})")
         _dispatch(step, msg)
-    except ValueError:  # ProtocolError and the cluster rules' ValueErrors: the peer's fault
-        step.bad_messages += 1
+    except ValueError as err:  # ProtocolError and the cluster rules' ValueErrors: the peer's fault
+        step.reject(f"{type(msg).__name__} from {sender}: {err}")
         return
     contacts.heard(step, sender)
 
@@ -261,14 +264,23 @@ def _deliver(step: Step, delivery: Delivery) -> None:
     sender = delivery.sender
     if delivery.kind == EXCHANGE_KIND:
         bundle = _payload(step, delivery, ExchangeBundle)
+        _check_map(step, bundle.resolution, bundle.origin, bundle.occupancy)
         _join(step, bundle.edges, bundle.versions, bundle.vetoes)
         exchange.on_bundle(step, sender, bundle)
     elif delivery.kind == PROBE_KIND:
         exchange.on_probe(step, sender, _payload(step, delivery, ScanProbe))
     elif delivery.kind == MAP_KIND:
-        sharing.on_shared_map(step, sender, _payload(step, delivery, SharedMap))
+        shared = _payload(step, delivery, SharedMap)
+        _check_map(step, shared.resolution, shared.origin, shared.occupancy)
+        sharing.on_shared_map(step, sender, shared)
     else:
         raise ProtocolError("kind", f"unknown transfer kind {delivery.kind!r}")
+
+
+def _check_map(step: Step, resolution: float, origin, occupancy) -> None:
+    """A peer's map must be on the fleet's cells (mine), within the site and the cell budget."""
+    geometry = GridGeometry(resolution, origin[0], origin[1], *occupancy.shape)
+    check_peer_map(geometry, step.slam.grid.geometry.resolution, step.params.maps)
 
 
 def _payload(step: Step, delivery: Delivery, kind: type):
@@ -344,6 +356,8 @@ def meeting_job_done(
         return JobDoneResult(state, (), ())
     step = Step(state, t, None, params)
     del step.jobs.in_flight[job.job_id]
+    if result.out_of_memory:
+        step.reject(f"{job.kind} job with {job.peer}'s map: {result.reason}")
     if job.kind == VERIFY:
         agreement.verdict(step, job, result)
     elif job.kind == RECHECK:

@@ -30,6 +30,7 @@ from agent.core.align.strategies import MeetingPrior
 from agent.core.meeting.cluster import ClusterState, robot_order_key
 from agent.core.meeting.contacts import in_contact, seen_recently
 from agent.core.meeting.jobs import LOCALIZE, PROPOSE, VERIFY, Localization, bundle_map, new_job
+from agent.core.meeting.negotiation import awaits_verdict
 from agent.core.meeting.params import MeetingParams
 from agent.core.meeting.peer_localization import PeerScan, Sighting
 from agent.core.meeting.step import Group, Step
@@ -338,10 +339,13 @@ def verify_when_here(step: Step, proposal: MergePropose) -> None:
 
 
 def retry_verifications(step: Step) -> None:
-    """Verify the awaited proposals whose bundle arrived; drop those past their deadline."""
+    """Verify the awaited proposals whose bundle arrived; drop those no longer awaiting a
+    verdict (past their deadline as I cut it)."""
     waiting, step.exchanges.awaiting = step.exchanges.awaiting, ()
     for proposal in waiting:
-        if step.t <= proposal.deadline and not request_verification(step, proposal):
+        if awaits_verdict(
+            step.negotiator, proposal.sender, proposal.proposal_id
+        ) and not request_verification(step, proposal):
             step.exchanges.awaiting += (proposal,)
 
 

@@ -27,7 +27,7 @@ Frames: ``a`` is my map frame, ``b`` the peer's; ``T_a_b`` maps the peer's map i
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -91,6 +91,7 @@ class JobResult:
     accepted: bool
     reason: str
     prior: MeetingPrior | None = None
+    out_of_memory: bool = False  # the job could not run: the maps it was given cost too much
 
     @property
     def localized(self) -> bool:
@@ -235,7 +236,8 @@ def _localize_only(job: MergeJob, params: MeetingParams, rng: np.random.Generato
 
 def run_merge_job(job: MergeJob, params: MeetingParams, rng: np.random.Generator) -> JobResult:
     """Run ``job`` (see the module docstring). Never raises on what the maps hold: a map the
-    strategy cannot use (e.g. no walls yet) gives a rejection with the strategy's reason."""
+    strategy cannot use (e.g. no walls yet) gives a rejection with the strategy's reason, one
+    too large to work on a rejection that says it ran ``out_of_memory``."""
     try:
         if job.kind == PROPOSE:
             return _propose(job, params, rng)
@@ -245,4 +247,6 @@ def run_merge_job(job: MergeJob, params: MeetingParams, rng: np.random.Generator
             return _verify(job, params)
     except ValueError as err:
         return _result(job, f"{job.strategy}: {err}")
+    except MemoryError as err:
+        return replace(_result(job, f"{job.strategy}: out of memory ({err})"), out_of_memory=True)
     raise ValueError(f"run_merge_job: unknown job kind {job.kind!r}")

@@ -18,7 +18,46 @@ import numpy as np
 
 from agent.core.slam.mapping import LogOddsGrid
 from protocol.grid import CLAMP_LOGODDS, GridGeometry, logodds_from_int8
+from protocol.params import Params, at_least, positive
+from protocol.schema import ProtocolError
 from protocol.se2 import transform_points
+
+ROTATED_BOX_AREA = 2  # a box turned by any angle fits in a box this many times its area
+
+
+@dataclass(frozen=True)
+class MapBounds(Params):
+    """What a peer's map (a member's SharedMap, a bundle's map) may be, and what members'
+    maps blended into mine may cost."""
+
+    # m; every map lies within this of its map frame's origin in x and y, and so does a
+    # member's map in mine (a campus is ~400 m; room for a log whose odometry starts far off)
+    site_extent_m: float = positive(10_000.0)
+    # cells of one peer map: 4096^2, a 205 m square at 5 cm (16 MB int8; its layer on my
+    # grid costs ~40 bytes a cell while it is built)
+    max_map_cells: int = at_least(4096 * 4096, 1)
+    # cells of the members' layer on my grid (float32: 4 bytes a cell): four such maps side by side
+    max_fused_cells: int = at_least(4 * 4096 * 4096, 1)
+
+
+def check_peer_map(geometry: GridGeometry, resolution_m: float, bounds: MapBounds) -> None:
+    """ProtocolError naming the field unless a peer's map of ``geometry`` has my grid's
+    ``resolution_m`` (the fleet's cell size), at most ``max_map_cells`` cells, and lies
+    within ``site_extent_m`` of its frame's origin."""
+    if not math.isclose(geometry.resolution, resolution_m, rel_tol=1e-9):
+        raise ProtocolError(
+            "resolution", f"{geometry.resolution:g} m cells, the fleet's are {resolution_m:g} m"
+        )
+    cells = geometry.rows * geometry.cols
+    if cells > bounds.max_map_cells:
+        raise ProtocolError("occupancy", f"{cells} cells, more than {bounds.max_map_cells}")
+    x1 = geometry.origin_x + geometry.cols * geometry.resolution
+    y1 = geometry.origin_y + geometry.rows * geometry.resolution
+    extent = max(abs(geometry.origin_x), abs(geometry.origin_y), abs(x1), abs(y1))
+    if extent > bounds.site_extent_m:
+        raise ProtocolError(
+            "origin", f"the map reaches {extent:.0f} m out, the site is {bounds.site_extent_m:g} m"
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -87,10 +126,14 @@ def _on_lattice(lattice: GridGeometry, g: GridGeometry) -> bool:
     return all(abs(o - round(o)) < 1e-6 for o in offsets)
 
 
-def member_layer(lattice: GridGeometry, m: MemberMap, T_me_member, key: tuple) -> MemberLayer | None:
+def member_layer(
+    lattice: GridGeometry, m: MemberMap, T_me_member, key: tuple, bounds: MapBounds = MapBounds()
+) -> MemberLayer | None:
     """Member map ``m`` on the cell lattice of ``lattice`` (my map frame): each cell takes the
-    log-odds of the member cell under its centre (nearest cell; 0 off the member's map);
-    None if ``m`` has no known cell."""
+    log-odds of the member cell under its centre (nearest cell; 0 off the member's map),
+    within the site (``bounds.site_extent_m`` of my frame's origin); None if ``m`` has no
+    known cell there. ValueError if its window would hold more than ``ROTATED_BOX_AREA``
+    times ``bounds.max_map_cells`` cells (a member map of another cell size)."""
     box = _known_box(m)
     if box is None:
         return None
@@ -101,6 +144,20 @@ def member_layer(lattice: GridGeometry, m: MemberMap, T_me_member, key: tuple) -
     c = (corners[:, 0] - lattice.origin_x) / res
     r = (corners[:, 1] - lattice.origin_y) / res
     r0, r1, c0, c1 = math.floor(r.min()), math.ceil(r.max()), math.floor(c.min()), math.ceil(c.max())
+    site = bounds.site_extent_m  # the window, clipped to the site's cells
+    r0, c0 = (
+        max(r0, math.floor((-site - lattice.origin_y) / res)),
+        max(c0, math.floor((-site - lattice.origin_x) / res)),
+    )
+    r1, c1 = (
+        min(r1, math.ceil((site - lattice.origin_y) / res)),
+        min(c1, math.ceil((site - lattice.origin_x) / res)),
+    )
+    if r1 <= r0 or c1 <= c0:
+        return None
+    cells, budget = (r1 - r0) * (c1 - c0), ROTATED_BOX_AREA * bounds.max_map_cells
+    if cells > budget:
+        raise ValueError(f"its window on my grid has {cells} cells, more than {budget}")
     geometry = GridGeometry(res, lattice.origin_x + c0 * res, lattice.origin_y + r0 * res, r1 - r0, c1 - c0)
     # My cell (i, j) has its centre p = a + (j, i) res (a: the window's first centre); the
     # member cell under it is floor((T^-1 p - member origin) / member res), affine in (i, j).
@@ -127,40 +184,55 @@ def fused_layer(
     members: list[tuple[MemberMap, tuple]],
     key: tuple,
     previous: FusedLayer | None = None,
-) -> FusedLayer | None:
-    """The layer of ``members`` ((MemberMap, T_me_member) pairs) on the cell lattice of
-    ``lattice`` (my grid's geometry; my map frame); None if no member map has a known cell.
+    bounds: MapBounds = MapBounds(),
+) -> tuple[FusedLayer | None, tuple]:
+    """(layer, refused): the layer of ``members`` ((MemberMap, T_me_member) pairs) on the
+    cell lattice of ``lattice`` (my grid's geometry; my map frame), None if no member map has
+    a known cell, and (index in ``members``, why) of the member maps left out.
     Parts of ``previous`` made from the same member map version and transform, on the same
-    lattice, are reused instead of resampled."""
+    lattice, are reused instead of resampled. A member map whose part cannot be made (too
+    large, out of memory) or would grow the layer beyond ``bounds.max_fused_cells`` is left
+    out."""
     kept = {
         p.key: p for p in (previous.parts if previous is not None else ()) if _on_lattice(lattice, p.geometry)
     }
-    parts = []
-    for m, T in members:
-        part_key = (m.digest, m.version, m.geometry, tuple(float(v) for v in T))
-        part = kept.get(part_key) or member_layer(lattice, m, T, part_key)
-        if part is not None:
-            parts.append(part)
-    if not parts:
-        return None
     res = lattice.resolution
-    offsets = [
-        (
-            round((p.geometry.origin_y - lattice.origin_y) / res),
-            round((p.geometry.origin_x - lattice.origin_x) / res),
-        )
-        for p in parts
-    ]
-    r0 = min(r for r, _ in offsets)
-    c0 = min(c for _, c in offsets)
-    r1 = max(r + p.geometry.rows for (r, _), p in zip(offsets, parts, strict=True))
-    c1 = max(c + p.geometry.cols for (_, c), p in zip(offsets, parts, strict=True))
+    parts, offsets, refused, box = [], [], [], None
+    for index, (m, T) in enumerate(members):
+        part_key = (m.digest, m.version, m.geometry, tuple(float(v) for v in T))
+        try:
+            part = kept.get(part_key) or member_layer(lattice, m, T, part_key, bounds)
+        except (ValueError, MemoryError) as err:
+            refused.append((index, f"{type(err).__name__}: {err}"))
+            continue
+        if part is None:
+            continue
+        r = round((part.geometry.origin_y - lattice.origin_y) / res)
+        c = round((part.geometry.origin_x - lattice.origin_x) / res)
+        grown = (r, c, r + part.geometry.rows, c + part.geometry.cols)
+        if box is not None:
+            grown = (
+                min(box[0], grown[0]),
+                min(box[1], grown[1]),
+                max(box[2], grown[2]),
+                max(box[3], grown[3]),
+            )
+        cells = (grown[2] - grown[0]) * (grown[3] - grown[1])
+        if cells > bounds.max_fused_cells:
+            refused.append((index, f"the layer would have {cells} cells, more than {bounds.max_fused_cells}"))
+            continue
+        parts.append(part)
+        offsets.append((r, c))
+        box = grown
+    if not parts:
+        return None, tuple(refused)
+    r0, c0, r1, c1 = box
     geometry = GridGeometry(res, lattice.origin_x + c0 * res, lattice.origin_y + r0 * res, r1 - r0, c1 - c0)
     layer = np.zeros(geometry.shape, np.float32)
     for (r, c), p in zip(offsets, parts, strict=True):
         layer[r - r0 : r - r0 + p.geometry.rows, c - c0 : c - c0 + p.geometry.cols] += p.logodds
     layer.setflags(write=False)
-    return FusedLayer(key, geometry, layer, tuple(parts))
+    return FusedLayer(key, geometry, layer, tuple(parts)), tuple(refused)
 
 
 def fused_logodds(grid: LogOddsGrid, layer: FusedLayer | None) -> tuple[np.ndarray, GridGeometry]:

@@ -69,9 +69,13 @@ class NegotiationParams(Params):
     grace_s: float = non_negative(2.0)
     # s after deadline + grace_s a finished record still answers duplicates
     linger_s: float = non_negative(30.0)
+    # s; a peer's proposal is verified until at most this after it reached me (my clock),
+    # whatever deadline it names: twice timeout_s, room for two clocks apart
+    max_deadline_ahead_s: float = positive(40.0)
 
     def check(self):
         require(self.max_resend_s >= self.resend_s, "need max_resend_s >= resend_s")
+        require(self.max_deadline_ahead_s >= self.timeout_s, "need max_deadline_ahead_s >= timeout_s")
 
 
 # ----------------------------------------------------------------------------- records, actions
@@ -105,6 +109,7 @@ class Verification:
     sends: int  # MergeVerdict messages sent
     next_send: float  # sim s of the next re-send (accepted, not committed)
     edge: MergeEdge | None  # the committed edge
+    deadline: float  # sim s: the proposal's deadline, cut to max_deadline_ahead_s after it reached me
 
 
 @dataclass(frozen=True)
@@ -188,6 +193,13 @@ def busy_with(negotiator: Negotiator, peer: str) -> bool:
         verification.propose.sender == peer and verification.status in (VERIFYING, ACCEPTED)
         for verification in negotiator.verifications
     )
+
+
+def awaits_verdict(negotiator: Negotiator, proposer: str, proposal_id: int) -> bool:
+    """Whether proposal (``proposer``, ``proposal_id``) is one I still have to verify (not
+    answered, not past its deadline as I cut it)."""
+    index = _find(negotiator.verifications, proposer, proposal_id)
+    return index is not None and negotiator.verifications[index].status == VERIFYING
 
 
 # ----------------------------------------------------------------------------- proposer
@@ -292,8 +304,39 @@ def _verdict_msg(
     )
 
 
+def _verification(
+    propose_msg: MergePropose, status: str, verdict: MergeVerdict | None, t: float, params: NegotiationParams
+) -> Verification:
+    """The record of a proposal that reached me at ``t``, with ``verdict`` sent once if any."""
+    return Verification(
+        propose=propose_msg,
+        status=status,
+        verdict=verdict,
+        sends=0 if verdict is None else 1,
+        next_send=math.inf,
+        edge=None,
+        deadline=min(propose_msg.deadline, t + params.max_deadline_ahead_s),
+    )
+
+
+def _open_with(negotiator: Negotiator, peer: str, t: float, params: NegotiationParams) -> Verification | None:
+    """The proposal of ``peer`` I still verify or wait to see committed at ``t``, if any."""
+    return next(
+        (
+            v
+            for v in negotiator.verifications
+            if v.propose.sender == peer
+            and (
+                (v.status == VERIFYING and t <= v.deadline)
+                or (v.status == ACCEPTED and t <= v.deadline + params.grace_s)
+            )
+        ),
+        None,
+    )
+
+
 def _on_propose(
-    negotiator: Negotiator, propose_msg: MergePropose, t: float
+    negotiator: Negotiator, propose_msg: MergePropose, t: float, params: NegotiationParams
 ) -> tuple[Negotiator, tuple, tuple]:
     index = _find(negotiator.verifications, propose_msg.sender, propose_msg.proposal_id)
     if index is not None:
@@ -327,6 +370,12 @@ def _on_propose(
         )
     if t > propose_msg.deadline:
         return negotiator, (), ()
+    still_open = _open_with(negotiator, propose_msg.sender, t, params)
+    if still_open is not None:
+        raise ProtocolError(
+            "proposal_id",
+            f"{propose_msg.sender}'s proposal {still_open.propose.proposal_id} is still open: one at a time",
+        )
     try:
         proposed_edge(propose_msg, propose_msg.stamp)
     except ValueError as err:
@@ -341,9 +390,7 @@ def _on_propose(
             NO_EVIDENCE,
             t,
         )
-        verification = Verification(
-            propose=propose_msg, status=REJECTED, verdict=verdict, sends=1, next_send=math.inf, edge=None
-        )
+        verification = _verification(propose_msg, REJECTED, verdict, t, params)
         return replace(negotiator, verifications=negotiator.verifications + (verification,)), (verdict,), ()
     actions = ()
     mine = [
@@ -355,18 +402,14 @@ def _on_propose(
         verdict = _verdict_msg(
             negotiator, propose_msg, False, f"crossing proposals: {negotiator.me} proposes", NO_EVIDENCE, t
         )
-        verification = Verification(
-            propose=propose_msg, status=REJECTED, verdict=verdict, sends=1, next_send=math.inf, edge=None
-        )
+        verification = _verification(propose_msg, REJECTED, verdict, t, params)
         return replace(negotiator, verifications=negotiator.verifications + (verification,)), (verdict,), ()
     proposals = negotiator.proposals
     for i in mine:
         proposal = replace(proposals[i], status=SUPERSEDED)
         proposals = _put(proposals, i, proposal)
         actions += (_ended(proposal, f"crossing proposals: {propose_msg.sender} proposes"),)
-    verification = Verification(
-        propose=propose_msg, status=VERIFYING, verdict=None, sends=0, next_send=math.inf, edge=None
-    )
+    verification = _verification(propose_msg, VERIFYING, None, t, params)
     return (
         replace(negotiator, proposals=proposals, verifications=negotiator.verifications + (verification,)),
         (),
@@ -391,7 +434,7 @@ def negotiator_verdict(
     if index is None or negotiator.verifications[index].status != VERIFYING:
         return negotiator, (), ()
     verification = negotiator.verifications[index]
-    if t > verification.propose.deadline:
+    if t > verification.deadline:
         return (
             replace(
                 negotiator,
@@ -428,7 +471,7 @@ def _on_commit(negotiator: Negotiator, commit: MergeCommit) -> tuple[Negotiator,
         raise ProtocolError("proposal_id", f"commit of proposal {commit.proposal_id} that was not accepted")
     edge = edge_from_wire(commit.edge)
     if (
-        edge.stamp > verification.propose.deadline
+        edge.stamp > verification.deadline
         or edge.edge_id != proposed_edge(verification.propose, edge.stamp).edge_id
     ):
         raise ProtocolError("edge", f"commit of proposal {commit.proposal_id} is not the accepted proposal")
@@ -452,7 +495,7 @@ def negotiator_receive(
     if msg.addressee != negotiator.me:
         raise ProtocolError("addressee", f"{msg.addressee!r} is not this robot ({negotiator.me!r})")
     if isinstance(msg, MergePropose):
-        return _on_propose(negotiator, msg, t)
+        return _on_propose(negotiator, msg, t, params)
     if isinstance(msg, MergeVerdict):
         return _on_verdict(negotiator, msg, t)
     if isinstance(msg, MergeCommit):
@@ -480,7 +523,7 @@ def negotiator_poll(
             )
         proposals.append(proposal)
     for verification in negotiator.verifications:
-        deadline = verification.propose.deadline
+        deadline = verification.deadline
         if t > deadline + params.grace_s + params.linger_s:
             continue
         if verification.status == VERIFYING and t > deadline:

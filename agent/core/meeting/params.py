@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from agent.core.align.global_search import GlobalSearchParams
 from agent.core.align.strategies import BasicParams, ClusteredParams
 from agent.core.meeting.cluster import ConsistencyParams
+from agent.core.meeting.member_maps import MapBounds
 from agent.core.meeting.negotiation import NegotiationParams
 from agent.core.meeting.peer_localization import PeerLocParams
 from agent.core.meeting.transfer import TransferParams
@@ -101,6 +102,7 @@ class MeetingParams(Params):
     full_rate_members: int = at_least(4, 1)
     goal_max_age_s: float = positive(5.0)  # s; a member's goal older than this is forgotten
     transfer: TransferParams = nested(TransferParams)  # chunked transfers
+    maps: MapBounds = nested(MapBounds)  # what a peer's map may be, what members' maps may cost
     negotiation: NegotiationParams = nested(NegotiationParams)  # propose/verify/commit
     peerloc: PeerLocParams = nested(PeerLocParams)  # partial localization
     basic: BasicParams = nested(BasicParams)  # 'basic' strategy

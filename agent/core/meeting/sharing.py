@@ -177,18 +177,25 @@ def refresh_layer(step: Step) -> None:
         sharing.layer = None
         return
     T_me = transforms_from(step.cluster, step.me)
-    pairs, key = [], []
+    pairs, key, names = [], [], []
     for m in members:
         if m != step.me and m in sharing.member_maps:
             T = T_me[m]
             pairs.append((sharing.member_maps[m], T))
             key.append((m, sharing.member_maps[m].version, T))
+            names.append(m)
     key = tuple(key)
     if sharing.layer is not None and sharing.layer.key == key:
         return
-    sharing.layer = (
-        fused_layer(step.slam.grid.geometry, pairs, key, previous=sharing.layer) if pairs else None
+    if not pairs:
+        sharing.layer = None
+        return
+    sharing.layer, refused = fused_layer(
+        step.slam.grid.geometry, pairs, key, previous=sharing.layer, bounds=step.params.maps
     )
+    for index, why in refused:  # forgotten, so not tried again at every step
+        del sharing.member_maps[names[index]]
+        step.reject(f"map of member {names[index]} left out of my fused map: {why}")
 
 
 # ----------------------------------------------------------------------------- views

@@ -91,6 +91,11 @@ class Step(Draft):
             MergeEvent(kind=kind, peer=peer, T_a_b=T_a_b, omega=float(omega), reason=reason, stamp=self.t)
         )
 
+    def reject(self, reason: str) -> None:
+        """Count a peer's message, delivery or map that broke the protocol, and say why."""
+        self.bad_messages += 1
+        self.last_bad = reason
+
     def members(self) -> tuple:
         """My cluster's members, in robot order (me alone before any merge)."""
         return cluster_of(self.cluster, self.me).members

@@ -81,6 +81,9 @@ class TransferParams(Params):
     # chunks of one incoming transfer, at most (work is O(count) per chunk)
     max_chunks: int = at_least(4096, 1)
     max_incoming: int = at_least(32, 1)  # incoming transfers in progress at once, at most
+    # of them from one peer: an honest one has one per kind (probe, exchange, map) and a few
+    # it gave up on whose abort was lost, so one peer cannot take every slot
+    max_incoming_per_peer: int = at_least(8, 1)
 
     def check(self):
         require(self.rto_s <= self.max_rto_s, "need rto_s <= max_rto_s")
@@ -473,6 +476,11 @@ def inbound_receive(inbound: Inbound, msg, t: float, params: TransferParams) -> 
             refusal = f"{msg.count} chunks, more than {params.max_chunks} accepted"
         elif sum(x.status == RECEIVING for x in transfers) >= params.max_incoming:
             refusal = f"busy: {params.max_incoming} transfers in progress"
+        elif (
+            sum(x.status == RECEIVING and x.peer == msg.sender for x in transfers)
+            >= params.max_incoming_per_peer
+        ):
+            refusal = f"busy: {params.max_incoming_per_peer} transfers from {msg.sender} in progress"
         if refusal is not None:
             return (
                 replace(inbound, transfers=transfers),

@@ -7,11 +7,15 @@ the cycle check, stale jobs and everything a misbehaving peer can send."""
 from __future__ import annotations
 
 import math
+import zlib
 from dataclasses import replace
+from types import SimpleNamespace
 
+import msgpack
 import numpy as np
 import pytest
 
+from agent.core.meeting import jobs as jobs_module
 from agent.core.meeting.cluster import (
     ClusterState,
     MergeEvidence,
@@ -34,9 +38,10 @@ from agent.core.meeting.coordinator import (
     run_merge_job,
     set_goal,
 )
-from agent.core.meeting.member_maps import MemberMap, fused_layer, map_digest
+from agent.core.meeting.jobs import PROPOSE, MergeJob
+from agent.core.meeting.member_maps import MapBounds, MemberMap, fused_layer, map_digest
 from agent.core.meeting.params import MODES
-from agent.core.meeting.transfer import outbound_start
+from agent.core.meeting.transfer import Outbound, outbound_poll, outbound_start
 from agent.core.meeting.wire import edge_to_wire
 from agent.core.robot import beam_angles, beams_off_peers
 from agent.core.slam.step import SlamParams, slam_step
@@ -538,6 +543,65 @@ def test_malformed_deliveries_and_messages_are_counted_and_dropped(recordings):
     assert s.cluster == meeting_init("r2", PARAMS, 0).cluster  # as it started: no edge came in
 
 
+def tightly_packed(shared: SharedMap) -> bytes:
+    """``shared`` encoded with its map compressed as tightly as zlib can (an 8192^2 map of
+    zeros: 65 KB, 8 chunks)."""
+    envelope = msgpack.unpackb(codec.encode(shared))
+    envelope["d"]["occupancy"]["data"] = zlib.compress(shared.occupancy.tobytes(), 9)
+    return msgpack.packb(envelope, use_bin_type=True)
+
+
+def test_a_members_map_of_absurd_geometry_is_counted_and_never_fatal(recordings):
+    """The 8192 x 8192 map at 10 m a cell once made the fused map ask for 19.5 TiB."""
+    scan, slam, _ = recordings["r2"][20]
+    member = add_edge(ClusterState(), edge("r1", "r2", (1.0, 0.0, 0.0)))
+    s = replace(meeting_init("r2", PARAMS, 0), cluster=member)
+    bombs = (
+        (replace(shared_map(np.zeros((8192, 8192), np.int8)), resolution=10.0), "'resolution'"),
+        (shared_map(np.zeros((4097, 4096), np.int8)), "'occupancy'"),
+        (shared_map(np.zeros((3, 3), np.int8), origin=(1e7, 0.0)), "'origin'"),
+    )
+    for i, (bomb, field) in enumerate(bombs):
+        s = deliver(s, "r1", "map", tightly_packed(bomb), slam, scan, t=3.5 + 0.1 * i)
+        assert s.bad_messages == i + 1 and field in s.last_bad and not s.sharing.member_maps
+    s = deliver(s, "r1", "map", codec.encode(shared_map(np.zeros((3, 3), np.int8))), slam, scan, t=3.9)
+    assert s.bad_messages == len(bombs) and "r1" in s.sharing.member_maps
+
+
+def test_a_member_map_beyond_the_fused_budget_is_counted_and_forgotten(recordings):
+    scan, slam, _ = recordings["r2"][20]
+    member = add_edge(ClusterState(), edge("r1", "r2", (1.0, 0.0, 0.0)))
+    s = replace(meeting_init("r2", PARAMS, 0), cluster=member)
+    tight = replace(PARAMS, maps=MapBounds(max_fused_cells=10))
+    ob, _ = outbound_start(
+        Outbound("r1", 50),
+        "r2",
+        "map",
+        codec.encode(shared_map(np.zeros((30, 30), np.int8))),
+        3.5,
+        PARAMS.transfer,
+    )
+    _, msgs, _ = outbound_poll(ob, 3.5, PARAMS.transfer)
+    s, _, _, _ = meeting_step(s, t=3.5, slam=slam, scan=scan, heard=msgs, params=tight)
+    assert s.bad_messages == 1 and "left out of my fused map" in s.last_bad
+    assert not s.sharing.member_maps and s.sharing.layer is None
+
+
+def test_a_job_that_runs_out_of_memory_is_a_counted_rejection(monkeypatch):
+    def no_memory(*args):
+        raise MemoryError("Unable to allocate 2.3 GiB")
+
+    monkeypatch.setitem(jobs_module.STRATEGIES, "basic", SimpleNamespace(propose=no_memory))
+    s = meeting_init("r2", PARAMS, 0)
+    s = replace(s, jobs=replace(s.jobs, in_flight={0: (PROPOSE, "r1")}, next_id=1))
+    occupancy, geometry = np.zeros((3, 3), np.int8), GridGeometry(0.05, 0.0, 0.0, 3, 3)
+    job = MergeJob(0, PROPOSE, "r2", "r1", "basic", occupancy, geometry, occupancy, geometry)
+    result = run_merge_job(job, PARAMS, np.random.default_rng(0))
+    assert result.out_of_memory and not result.accepted
+    s, out, events = meeting_job_done(s, job, result, 4.0, PARAMS)
+    assert s.bad_messages == 1 and "out of memory" in s.last_bad and events[0].kind == "rejected"
+
+
 def test_chunks_of_garbage_never_reach_the_coordinator_as_a_bundle(recordings):
     """A chunk whose crc does not match is dropped by the transfer layer; a whole transfer of
     a valid envelope of the wrong type is a bad delivery."""
@@ -583,7 +647,8 @@ def test_fused_layer_puts_a_member_cell_where_the_transform_says():
     occupancy[10, 12] = 100  # member frame: cell centre (0.625, 0.525)
     member = MemberMap(3, occupancy, GridGeometry(0.05, 0.0, 0.0, 20, 20), map_digest(occupancy))
     T = (1.0, 0.5, math.pi / 2)
-    layer = fused_layer(lattice, [(member, T)], key=("x",))
+    layer, refused = fused_layer(lattice, [(member, T)], key=("x",))
+    assert refused == ()
     want = transform_points(np.array(T), np.array([[0.625, 0.525]]))[0]
     r, c = layer.geometry.cell_of(want[None])
     assert layer.logodds[r[0], c[0]] > 4.0
@@ -592,7 +657,10 @@ def test_fused_layer_puts_a_member_cell_where_the_transform_says():
     # on the lattice: the origin is a whole number of cells from the lattice's
     for o, lo in ((layer.geometry.origin_x, lattice.origin_x), (layer.geometry.origin_y, lattice.origin_y)):
         assert abs((o - lo) / 0.05 - round((o - lo) / 0.05)) < 1e-9
-    assert fused_layer(lattice, [(replace(member, occupancy=np.full((20, 20), -1, np.int8)), T)], ()) is None
+    assert fused_layer(lattice, [(replace(member, occupancy=np.full((20, 20), -1, np.int8)), T)], ()) == (
+        None,
+        (),
+    )
 
 
 def test_fused_layer_resamples_only_the_members_that_changed():
@@ -604,14 +672,14 @@ def test_fused_layer_resamples_only_the_members_that_changed():
         return MemberMap(version, occupancy, GridGeometry(0.05, 0.2, -0.3, 30, 25), map_digest(occupancy))
 
     T2, T3 = (0.4, -0.2, 0.7), tuple(float(v) for v in rng.uniform(-1, 1, 3))
-    first = fused_layer(lattice, [(member(1, 1), T2), (member(1, 2), T3)], ("a",))
+    first, _ = fused_layer(lattice, [(member(1, 1), T2), (member(1, 2), T3)], ("a",))
     grown = GridGeometry(0.05, -1.5, -1.1, 60, 50)  # my grid grew by whole cells
-    again = fused_layer(grown, [(member(1, 1), T2), (member(2, 5), T3)], ("b",), previous=first)
-    fresh = fused_layer(grown, [(member(1, 1), T2), (member(2, 5), T3)], ("b",))
+    again, _ = fused_layer(grown, [(member(1, 1), T2), (member(2, 5), T3)], ("b",), previous=first)
+    fresh, _ = fused_layer(grown, [(member(1, 1), T2), (member(2, 5), T3)], ("b",))
     assert again.parts[0] is first.parts[0] and again.parts[1] is not first.parts[1]
     assert again.geometry == fresh.geometry and np.array_equal(again.logodds, fresh.logodds)
     shifted = GridGeometry(0.05, -1.01, -1.0, 40, 40)  # another lattice: nothing is reused
-    other = fused_layer(shifted, [(member(1, 1), T2)], ("c",), previous=first)
+    other, _ = fused_layer(shifted, [(member(1, 1), T2)], ("c",), previous=first)
     assert other.parts[0] is not first.parts[0]
 
 

@@ -12,8 +12,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from agent.core.meeting import member_maps
 from agent.core.meeting.member_maps import (
+    MapBounds,
     MemberMap,
+    check_peer_map,
     fused_layer,
     fused_logodds,
     map_digest,
@@ -21,6 +24,7 @@ from agent.core.meeting.member_maps import (
 )
 from agent.core.slam.mapping import LogOddsGrid
 from protocol.grid import CLAMP_LOGODDS, GridGeometry, logodds_from_int8
+from protocol.schema import ProtocolError
 from protocol.se2 import inverse, transform_points
 
 RES = 0.05
@@ -123,7 +127,7 @@ def test_an_axis_aligned_whole_cell_shift_copies_the_member_cells():
 def test_a_map_without_a_known_cell_makes_no_layer():
     m = MemberMap(1, np.full((5, 5), -1, np.int8), GridGeometry(RES, 0.0, 0.0, 5, 5), "x")
     assert member_layer(LATTICE, m, (0.0, 0.0, 0.0), key=()) is None
-    assert fused_layer(LATTICE, [(m, (0.0, 0.0, 0.0))], key=()) is None
+    assert fused_layer(LATTICE, [(m, (0.0, 0.0, 0.0))], key=()) == (None, ())
 
 
 # ----------------------------------------------------------------------------- fused_layer
@@ -132,7 +136,7 @@ def test_a_map_without_a_known_cell_makes_no_layer():
 def test_the_fused_layer_sums_its_parts_where_each_lies():
     rng = np.random.default_rng(11)
     members = [(random_member(rng), (0.3, -0.2, 0.4)), (random_member(rng, 20, 18), (1.1, 0.9, -2.0))]
-    layer = fused_layer(LATTICE, members, key=("k",))
+    layer, _ = fused_layer(LATTICE, members, key=("k",))
     assert on_lattice(layer.geometry, LATTICE) and layer.key == ("k",) and len(layer.parts) == 2
     want = np.zeros(layer.geometry.shape, np.float32)
     for part, (m, T) in zip(layer.parts, members, strict=True):
@@ -155,20 +159,20 @@ def test_reused_parts_are_identical_to_fresh_ones():
     rng = np.random.default_rng(5)
     a, b = random_member(rng), random_member(rng, version=3)
     T_a, T_b = (0.4, -0.2, 0.7), (-0.5, 0.8, 2.5)
-    first = fused_layer(LATTICE, [(a, T_a), (b, T_b)], ("first",))
+    first, _ = fused_layer(LATTICE, [(a, T_a), (b, T_b)], ("first",))
     grown = GridGeometry(RES, LATTICE.origin_x - 7 * RES, LATTICE.origin_y - 2 * RES, 80, 90)
     b4 = MemberMap(4, b.occupancy.copy(), b.geometry, b.digest)
-    again = fused_layer(grown, [(a, T_a), (b4, T_b)], ("again",), previous=first)
-    fresh = fused_layer(grown, [(a, T_a), (b4, T_b)], ("again",))
+    again, _ = fused_layer(grown, [(a, T_a), (b4, T_b)], ("again",), previous=first)
+    fresh, _ = fused_layer(grown, [(a, T_a), (b4, T_b)], ("again",))
     assert again.parts[0] is first.parts[0] and again.parts[1] is not first.parts[1]
     for reused, new in zip(again.parts, fresh.parts, strict=True):
         assert reused.key == new.key and reused.geometry == new.geometry
         assert np.array_equal(reused.logodds, new.logodds)
     assert again.geometry == fresh.geometry and np.array_equal(again.logodds, fresh.logodds)
-    moved = fused_layer(grown, [(a, (0.4, -0.2, 0.71))], ("moved",), previous=first)
+    moved, _ = fused_layer(grown, [(a, (0.4, -0.2, 0.71))], ("moved",), previous=first)
     assert moved.parts[0] is not first.parts[0]
     shifted = GridGeometry(RES, LATTICE.origin_x + 0.3 * RES, LATTICE.origin_y, 50, 60)
-    other = fused_layer(shifted, [(a, T_a)], ("shifted",), previous=first)
+    other, _ = fused_layer(shifted, [(a, T_a)], ("shifted",), previous=first)
     assert other.parts[0] is not first.parts[0] and on_lattice(other.geometry, shifted)
 
 
@@ -188,7 +192,7 @@ def test_fused_logodds_covers_the_union_adds_and_clamps():
     m = MemberMap(1, occupancy, GridGeometry(RES, 0.0, 0.0, 30, 40), map_digest(occupancy))
     # half on my grid, half beyond its top right corner
     T = (LATTICE.origin_x + 45 * RES, LATTICE.origin_y + 40 * RES, 0.0)
-    layer = fused_layer(LATTICE, [(m, T)], ("k",))
+    layer, _ = fused_layer(LATTICE, [(m, T)], ("k",))
     out, g = fused_logodds(grid, layer)
     assert out.dtype == np.float32 and out.shape == g.shape and on_lattice(g, LATTICE)
     assert (g.origin_x, g.origin_y) == (LATTICE.origin_x, LATTICE.origin_y)
@@ -205,7 +209,7 @@ def test_fused_logodds_without_a_layer_is_my_grid_and_off_lattice_layers_are_ref
     out, g = fused_logodds(grid, None)
     assert out is grid.logodds and g == grid.geometry
     m = random_member(np.random.default_rng(1))
-    off = fused_layer(GridGeometry(RES, LATTICE.origin_x + 0.5 * RES, 0.0, 10, 10), [(m, (0, 0, 0))], ())
+    off, _ = fused_layer(GridGeometry(RES, LATTICE.origin_x + 0.5 * RES, 0.0, 10, 10), [(m, (0, 0, 0))], ())
     with pytest.raises(ValueError, match="lattice"):
         fused_logodds(grid, off)
 
@@ -225,3 +229,58 @@ def test_map_digest_follows_the_content_and_the_shape():
     assert map_digest(changed) != d
     assert map_digest(occupancy.reshape(10, 12)) != d  # the same bytes in another shape
     assert len({map_digest(rng.choice(np.array([-1, 0, 100], np.int8), (12, 10))) for _ in range(20)}) == 20
+
+
+# ----------------------------------------------------------------------------- bounds
+
+
+def test_a_peer_map_off_the_fleets_cells_outside_the_site_or_too_large_is_named():
+    bounds = MapBounds()
+    check_peer_map(GridGeometry(RES, -20.0, -30.0, 800, 900), RES, bounds)
+    for geometry, field in (
+        (GridGeometry(10.0, 0.0, 0.0, 8192, 8192), "resolution"),
+        (GridGeometry(RES, 0.0, 0.0, 4097, 4096), "occupancy"),
+        (GridGeometry(RES, 1e7, 0.0, 10, 10), "origin"),
+        (GridGeometry(RES, bounds.site_extent_m - 0.1, 0.0, 10, 10), "origin"),  # its far edge is out
+    ):
+        with pytest.raises(ProtocolError) as err:
+            check_peer_map(geometry, RES, bounds)
+        assert err.value.field == field
+
+
+def test_a_member_map_too_large_for_the_budgets_is_left_out_and_named():
+    rng = np.random.default_rng(5)
+    small, other = random_member(rng), random_member(rng)
+    coarse = random_member(rng, 40, 40, resolution=1.0)  # a window of 20x20 my cells per cell
+    bounds = MapBounds(max_map_cells=2000, max_fused_cells=3000)
+    far = (60.0, 0.0, 0.0)  # beside the first: together wider than the layer may be
+    layer, refused = fused_layer(
+        LATTICE, [(small, (0, 0, 0)), (coarse, (0, 0, 0)), (other, far)], (), bounds=bounds
+    )
+    assert len(layer.parts) == 1
+    assert [i for i, _ in refused] == [1, 2]
+    assert "window" in refused[0][1] and "layer would have" in refused[1][1]
+
+
+def test_a_member_map_that_runs_out_of_memory_is_left_out(monkeypatch):
+    def no_memory(occupancy):
+        raise MemoryError("Unable to allocate 19.5 TiB")
+
+    monkeypatch.setattr(member_maps, "logodds_from_int8", no_memory)
+    m = random_member(np.random.default_rng(6))
+    assert fused_layer(LATTICE, [(m, (0, 0, 0))], ()) == (
+        None,
+        ((0, "MemoryError: Unable to allocate 19.5 TiB"),),
+    )
+
+
+def test_a_member_map_beyond_the_site_is_clipped_to_it():
+    rng = np.random.default_rng(8)
+    m = random_member(rng)
+    bounds = MapBounds(site_extent_m=3.0)
+    whole = member_layer(LATTICE, m, (2.0, 0.0, 0.0), ())
+    layer = member_layer(LATTICE, m, (2.0, 0.0, 0.0), (), bounds)
+    g = layer.geometry
+    assert whole.geometry.origin_x + whole.geometry.cols * RES > 3.0 + RES  # it reaches beyond the site
+    assert g.origin_x == whole.geometry.origin_x and 3.0 <= g.origin_x + g.cols * RES <= 3.0 + RES
+    assert member_layer(LATTICE, m, (50.0, 0.0, 0.0), (), bounds) is None

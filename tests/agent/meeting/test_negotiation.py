@@ -26,7 +26,7 @@ from agent.core.meeting.negotiation import (
     propose,
 )
 from agent.core.meeting.wire import edge_to_wire
-from protocol.peer import MergeCommit, MergePropose, MergeVerdict
+from protocol.peer import Evidence, MergeCommit, MergePropose, MergeVerdict
 from protocol.schema import ProtocolError
 from tests.harness.lossy_radio import LossyRadio, ticks
 
@@ -371,3 +371,50 @@ def test_edge_wire_form_round_trips_to_the_same_cluster_edge():
     assert (c.edge.a, c.edge.b) == ("r1", "r2")
     assert f.sent(MergeCommit)[0].edge == edge_to_wire(c.edge)
     assert f.state["r1"] == f.state["r2"]
+
+
+# ----------------------------------------------------------------------------- hostile proposers
+
+
+def _proposal(pid, deadline, stamp=1.0):
+    return MergePropose(
+        sender="r1",
+        addressee="r2",
+        proposal_id=pid,
+        a="r1",
+        b="r2",
+        T_a_b=T_12,
+        evidence=Evidence(0.99, 0.3, 5000, "clustered"),
+        stamp=stamp,
+        deadline=deadline,
+    )
+
+
+def test_a_far_deadline_is_cut_to_my_clock_and_the_record_is_forgotten():
+    neg, _, actions = negotiator_receive(Negotiator("r2", 50), _proposal(1, 1e300), 2.0, NP)
+    assert isinstance(actions[0], VerifyRequest)
+    assert neg.verifications[0].deadline == 2.0 + NP.max_deadline_ahead_s
+    after = 2.0 + NP.max_deadline_ahead_s + NP.grace_s + NP.linger_s + 0.1
+    neg, _, _ = negotiator_poll(neg, after, NP)
+    assert neg.verifications == ()
+    # a verdict past the cut deadline is not sent
+    neg, _, _ = negotiator_receive(Negotiator("r2", 50), _proposal(2, 1e300), 2.0, NP)
+    _, out, _ = negotiator_verdict(neg, "r1", 2, True, "ok", EV_2, 2.0 + NP.max_deadline_ahead_s + 0.1, NP)
+    assert out == ()
+
+
+def test_an_honest_deadline_is_kept_as_it_is():
+    neg, _, _ = negotiator_receive(Negotiator("r2", 50), _proposal(1, 21.0), 1.0, NP)
+    assert neg.verifications[0].deadline == 21.0
+
+
+def test_one_open_verification_per_peer_a_flood_is_refused_and_not_kept():
+    neg, _, _ = negotiator_receive(Negotiator("r2", 50), _proposal(1, 21.0), 1.0, NP)
+    for pid in range(2, 200):
+        with pytest.raises(ProtocolError, match="still open"):
+            negotiator_receive(neg, _proposal(pid, 1e300), 1.5, NP)
+    assert len(neg.verifications) == 1
+    # once answered (a rejection closes it) the peer may propose again
+    neg, _, _ = negotiator_verdict(neg, "r1", 1, False, "rejected: no", EV_2, 2.0, NP)
+    neg, _, actions = negotiator_receive(neg, _proposal(2, 22.0, stamp=2.0), 2.0, NP)
+    assert isinstance(actions[0], VerifyRequest) and len(neg.verifications) == 2

@@ -357,3 +357,33 @@ def test_messages_to_another_robot_and_bad_params_are_rejected():
         sender_start("r1", "r1", 1, "map", b"", 0.0, P)
     with pytest.raises(ValueError, match="payload must be bytes"):
         sender_start("r1", "r2", 1, "map", "text", 0.0, P)
+
+
+def test_one_peer_cannot_take_every_incoming_slot():
+    params = TransferParams()
+    inbound = Inbound("r2")
+    out = ()
+    for transfer_id in range(params.max_incoming_per_peer + 1):
+        offer = TransferOffer("r1", "r2", transfer_id, "map", 2, 10_000, bytes([transfer_id]) * 32)
+        inbound, out, _ = inbound_receive(inbound, offer, 0.0, params)
+    assert len(inbound.transfers) == params.max_incoming_per_peer
+    assert isinstance(out[0], TransferAbort) and "from r1" in out[0].reason
+    offer = TransferOffer("r3", "r2", 0, "map", 2, 10_000, bytes(32))
+    inbound, out, _ = inbound_receive(inbound, offer, 0.0, params)
+    assert out == () and len(inbound.transfers) == params.max_incoming_per_peer + 1
+
+
+def test_an_abort_from_anyone_but_the_transfers_peer_changes_nothing():
+    params = TransferParams()
+    outbound, transfer_id = outbound_start(Outbound("r1"), "r2", "map", b"x" * 20_000, 0.0, params)
+    outbound, msgs, _ = outbound_poll(outbound, 0.0, params)
+    digest = msgs[0].digest
+    spoofed = TransferAbort("r3", "r1", transfer_id, digest, True, "spoofed")
+    assert outbound_receive(outbound, spoofed, 0.1, params) == outbound
+    inbound = Inbound("r2")
+    for m in msgs[:2]:
+        inbound, _, _ = inbound_receive(inbound, m, 0.0, params)
+    spoofed = TransferAbort("r3", "r2", transfer_id, digest, False, "spoofed")
+    assert inbound_receive(inbound, spoofed, 0.1, params)[0] == inbound
+    honest = TransferAbort("r2", "r1", transfer_id, digest, True, "gave up")
+    assert outbound_receive(outbound, honest, 0.1, params).transfers[0].status == "abandoned"
