@@ -26,8 +26,8 @@ from protocol.messages import (
     RadioFrame,
     VelocityCommand,
 )
-from protocol.peer import Evidence, MergePropose
 from protocol.net import locators, open_session
+from protocol.peer import Evidence, MergePropose
 
 pytestmark = pytest.mark.integration
 
