@@ -86,7 +86,8 @@ def make_config(
     identity: Identity | None = None,
 ) -> "zenoh.Config":
     """A peer-mode config: multicast scouting off, explicit endpoints, ``params``' gossip,
-    lease and shared memory; with an ``identity``, mTLS links only and the fleet's policy."""
+    lease, shared memory and largest message; with an ``identity``, mTLS links only and the
+    fleet's policy."""
     listen = [check_endpoint(e, allow_any_host) for e in listen]
     connect = [check_endpoint(e, allow_any_host) for e in connect]
     if identity is not None:
@@ -104,6 +105,7 @@ def make_config(
     c.insert_json5("adminspace/enabled", "true")  # to read back the port the OS picked
     c.insert_json5("transport/link/tx/lease", str(int(params.lease_ms)))
     c.insert_json5("transport/shared_memory/enabled", json.dumps(params.shared_memory))
+    c.insert_json5("transport/link/rx/max_message_size", str(int(params.max_message_bytes)))
     for path, value in (tls_settings(identity) if identity is not None else {}).items():
         c.insert_json5(path, json.dumps(value))
     if json.loads(c.get_json("scouting/multicast/enabled")) is not False:
