@@ -141,10 +141,11 @@ class RunParams(Params):
     def session(self) -> SessionParams:
         """How the run's sessions talk: in a namespace every link is configured (no gossip: a
         discovered link is not bound to its process's address) and every byte goes through the
-        kernel (no shared memory), with the namespace's lease."""
-        if not self.netns:
-            return SessionParams()
-        return SessionParams(gossip=False, lease_ms=self.kernel.lease_ms, shared_memory=False)
+        kernel (no shared memory), with the namespace's lease; a secure run's bytes go only
+        through its mTLS links (no shared memory, which any process of the host could read)."""
+        if self.netns:
+            return SessionParams(gossip=False, lease_ms=self.kernel.lease_ms, shared_memory=False)
+        return SessionParams(shared_memory=not self.secure)
 
     @property
     def robot_ids(self) -> list[str]:

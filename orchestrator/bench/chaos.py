@@ -67,7 +67,8 @@ ORPHAN_WAIT_S = 10.0  # wall s the bench waits for a run's processes to end befo
 @dataclass(frozen=True)
 class Scenario:
     """A run of ``robots`` on ``world`` to ``max_sim_s`` (no coverage stop, so every fault
-    happens and the fleet has SETTLE_S after the last one), with chaos ``actions``."""
+    happens and the fleet has SETTLE_S after the last one), with chaos ``actions``; at least
+    MISSION_SIM_S, so that the mission can complete."""
 
     name: str
     description: str
@@ -82,8 +83,15 @@ class Scenario:
     kill_orchestrator_after_s: float | None = None  # wall s after every agent is up
     run_flags: tuple = ()  # more flags of the run (e.g. a private network namespace)
 
+    @property
+    def sim_s(self) -> float:
+        """How long the run goes: to ``max_sim_s``, and at least MISSION_SIM_S."""
+        return max(self.max_sim_s, MISSION_SIM_S)
+
 
 SETTLE_S = 60.0  # sim s every scenario runs on after its last fault
+# sim s every scenario runs at least: 3 robots without faults cover 95 % of area2 in 100-130 s
+MISSION_SIM_S = 180.0
 
 
 def _churn(robots, every_s, down_s):
@@ -263,7 +271,7 @@ def _run(s: Scenario, seed: int, out: Path, folder: Path, log) -> dict:
         "--world",
         s.world,
         "--max-sim-time",
-        f"{s.max_sim_s:g}",
+        f"{s.sim_s:g}",
         "--until-coverage",
         "1",
         "--on-crash",
