@@ -5,7 +5,8 @@ its access-control policy (``protocol.fleet``), made with the ``cryptography`` p
 Keys are ECDSA P-256, certificates X.509 v3 signed with SHA-256, each member's common name
 its name and its subject alternative names those of ``KeysParams.hosts``: a session connects
 to a locator such as ``tls/127.0.0.1:PORT`` and checks the peer's certificate names that host.
-The private keys are written unencrypted, readable by their owner only.
+Each robot also gets an Ed25519 key that signs its merges (``NAME.ed25519``), its public half
+in the roster. The private keys are written unencrypted, readable by their owner only.
 """
 
 from __future__ import annotations
@@ -15,13 +16,13 @@ import ipaddress
 import json
 import os
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import tomli_w
 from cryptography import x509
 from cryptography.hazmat.primitives import hashes, serialization
-from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.hazmat.primitives.asymmetric import ec, ed25519
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from protocol.fleet import (
@@ -37,6 +38,7 @@ from protocol.fleet import (
     member_files,
     roster_of,
     roster_table,
+    signing_key_file,
 )
 from protocol.params import Params, positive
 
@@ -131,6 +133,13 @@ def init_fleet(fleet_dir: Path, robots: list[str], params: KeysParams = KeysPara
         cert_path, key_path = member_files(fleet_dir, name)
         _write(key_path, _pem_key(key), private=True)
         _write(cert_path, _pem_cert(cert))
+    signing_keys = {}
+    for robot in roster.robots:
+        key = ed25519.Ed25519PrivateKey.generate()
+        _write(signing_key_file(fleet_dir, robot), _pem_key(key), private=True)
+        raw = serialization.Encoding.Raw, serialization.PublicFormat.Raw
+        signing_keys[robot] = key.public_key().public_bytes(*raw)
+    roster = replace(roster, signing_keys=signing_keys)
     _write(fleet_dir / ROSTER_FILE, tomli_w.dumps(roster_table(roster)).encode())
     _write(fleet_dir / POLICY_FILE, json.dumps(access_policy(roster), indent=1).encode())
     return roster

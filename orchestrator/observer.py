@@ -111,11 +111,25 @@ class Observer:
         try:
             return codec.decode(sample.payload.to_bytes(), cls)
         except ProtocolError as e:
-            with self.lock:
-                self.bad_messages += 1
-                if self.bad_messages <= 5:
-                    print(f"observer: bad {cls.__name__} on {sample.key_expr}: {e}", file=sys.stderr)
+            self._count_bad(cls, str(sample.key_expr), str(e))
             return None
+
+    def _decode_named(self, sample, cls):
+        """A status or merge report, decoded, if it names the robot of its key (in a secure
+        run, the key is the publisher's: zenoh's access control lets robot X put only on
+        ``robot/X/...``); else counted as a bad message."""
+        m = self._decode(sample, cls)
+        key = str(sample.key_expr)
+        if m is not None and m.robot != Keys.robot_of(key):
+            self._count_bad(cls, key, f"it names robot {m.robot!r}")
+            return None
+        return m
+
+    def _count_bad(self, cls, key: str, reason: str) -> None:
+        with self.lock:
+            self.bad_messages += 1
+            if self.bad_messages <= 5:
+                print(f"observer: bad {cls.__name__} on {key}: {reason}", file=sys.stderr)
 
     def _on_truth(self, sample):
         m = self._decode(sample, TruthFrame)
@@ -132,7 +146,7 @@ class Observer:
             self.record("answering", robot, "the lockstep world waits for it again")
 
     def _on_status(self, sample):
-        m = self._decode(sample, AgentStatus)
+        m = self._decode_named(sample, AgentStatus)
         if m is not None:
             with self.lock:
                 self.status.setdefault(m.robot, {})[m.seq] = m
@@ -192,7 +206,7 @@ class Observer:
                     self.contact_seqs.setdefault(pair, set()).add(m.seq)
 
     def _on_merge(self, sample):
-        m = self._decode(sample, MergeReport)
+        m = self._decode_named(sample, MergeReport)
         if m is not None:
             with self.lock:
                 self.merges.append(m)

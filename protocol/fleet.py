@@ -4,24 +4,27 @@ files, and the zenoh access-control policy built from the roster.
 A fleet directory (``clusterslam keys init``) holds ``fleet.toml`` (the roster: each member's
 name and role), the fleet CA's certificate ``ca.pem`` (and its key ``ca.key``, which no
 process reads), and per member ``NAME.pem`` / ``NAME.key``, the certificate's common name
-being the member's name. Every session opens mTLS links only (``tls/`` endpoints, a fleet
-certificate both ways) and enforces ``access_policy(roster)`` on what it receives: default
-deny, subjects by certificate common name. ``access_policy`` and ``tls_settings`` are pure;
-``load_roster`` and ``check_member_files`` read files and raise FleetError, one line naming
-the file.
+being the member's name; per robot also ``NAME.ed25519``, the Ed25519 key that signs its
+merges (``agent.core.meeting.signing``), whose public half the roster lists under
+``[signing_keys]`` so that every robot verifies every other's. Every session opens mTLS
+links only (``tls/`` endpoints, a fleet certificate both ways) and enforces
+``access_policy(roster)`` on what it receives: default deny, subjects by certificate common
+name. ``access_policy`` and ``tls_settings`` are pure; ``load_roster`` and
+``check_member_files`` read files and raise FleetError, one line naming the file.
 """
 
 from __future__ import annotations
 
 import datetime
+import re
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from cryptography import x509
 from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import serialization
-from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.hazmat.primitives.asymmetric import ec, ed25519
 
 from protocol.keys import ROOT, RUN_RE
 from protocol.run import RunParams
@@ -35,6 +38,7 @@ ROLES = ("robot", "world", "orchestrator", "router")
 WORLD, ORCHESTRATOR = "world", "orchestrator"  # the one member of each of these roles
 OBSERVER_TOKEN = "observer"  # the orchestrator's liveliness token is alive/observer
 RUNS = f"{ROOT}/*"  # every run's key prefix: the policy holds for any run id
+SIGNING_KEY_RE = re.compile(r"^[0-9a-f]{64}$")  # a raw Ed25519 public key in the roster, hex
 
 
 class FleetError(ValueError):
@@ -43,9 +47,11 @@ class FleetError(ValueError):
 
 @dataclass(frozen=True)
 class Roster:
-    """The fleet's members: name -> role (``ROLES``)."""
+    """The fleet's members: name -> role (``ROLES``), and each robot's public signing key
+    (raw Ed25519, 32 bytes), once made."""
 
     members: dict[str, str]
+    signing_keys: dict[str, bytes] = field(default_factory=dict)
 
     def of_role(self, role: str) -> list[str]:
         return [name for name, r in self.members.items() if r == role]
@@ -77,11 +83,22 @@ def roster_of(table: dict, where: str) -> Roster:
         named = [n for n, r in members.items() if r == role]
         if named != [role]:
             raise FleetError(f"{where}: expected exactly one {role} member named {role!r}, got {named}")
-    return Roster(dict(members))
+    signing_keys = table.get("signing_keys", {})
+    if not isinstance(signing_keys, dict):
+        raise FleetError(f"{where}: expected a [signing_keys] table of robot = hex key")
+    for name, key in signing_keys.items():
+        if members.get(name) != "robot":
+            raise FleetError(f"{where}: signing key of {name!r}, which is not a robot member")
+        if not isinstance(key, str) or not SIGNING_KEY_RE.match(key):
+            raise FleetError(f"{where}: signing key of {name!r} must be 64 lowercase hex digits")
+    return Roster(dict(members), {name: bytes.fromhex(key) for name, key in signing_keys.items()})
 
 
 def roster_table(roster: Roster) -> dict:
-    return {"members": dict(roster.members)}
+    table: dict = {"members": dict(roster.members)}
+    if roster.signing_keys:
+        table["signing_keys"] = {name: key.hex() for name, key in roster.signing_keys.items()}
+    return table
 
 
 def _rule(rule_id: str, messages, keys, flows=("ingress",)) -> dict:
@@ -223,11 +240,18 @@ class Identity:
     cert: Path
     key: Path
     policy: dict  # access_policy of the fleet's roster
+    signing_keys: dict[str, bytes] = field(default_factory=dict)  # every robot's public key, raw
+    signing_key: bytes = field(default=b"", repr=False)  # a robot's own Ed25519 private key, raw
 
 
 def member_files(fleet_dir: Path, name: str) -> tuple[Path, Path]:
     """(certificate, private key) of member ``name``."""
     return fleet_dir / f"{name}.pem", fleet_dir / f"{name}.key"
+
+
+def signing_key_file(fleet_dir: Path, name: str) -> Path:
+    """Robot ``name``'s Ed25519 private key (PEM, PKCS8), that signs its merges."""
+    return fleet_dir / f"{name}.ed25519"
 
 
 def tls_settings(identity: Identity) -> dict[str, object]:
@@ -290,15 +314,41 @@ def check_member_files(fleet_dir: Path, name: str, now: datetime.datetime) -> Id
     if not cert.not_valid_before_utc <= now <= cert.not_valid_after_utc:
         start, end = cert.not_valid_before_utc, cert.not_valid_after_utc
         raise FleetError(f"{cert_path}: valid from {start:%Y-%m-%d %H:%M} to {end:%Y-%m-%d %H:%M} (UTC) only")
-    try:
-        key = serialization.load_pem_private_key(key_path.read_bytes(), password=None)
-    except FileNotFoundError:
-        raise FleetError(f"{key_path}: no such private key") from None
-    except (OSError, ValueError, TypeError) as e:
-        raise FleetError(f"{key_path}: not an unencrypted PEM private key: {e}") from None
+    key = _private_key(key_path, "private key")
     if not isinstance(key, ec.EllipticCurvePrivateKey) or key.public_key() != cert.public_key():
         raise FleetError(f"{key_path}: not the private key of {cert_path}")
-    return Identity(name, ca_path, cert_path, key_path, access_policy(roster))
+    identity = Identity(name, ca_path, cert_path, key_path, access_policy(roster), roster.signing_keys)
+    if roster.members[name] != "robot":
+        return identity
+    unsigned = [r for r in roster.robots if r not in roster.signing_keys]
+    if unsigned:
+        raise FleetError(
+            f"{fleet_dir / ROSTER_FILE}: no signing key of {', '.join(unsigned)} (remake the fleet with "
+            "`clusterslam keys init`)"
+        )
+    return replace(
+        identity, signing_key=_signing_key(signing_key_file(fleet_dir, name), roster.signing_keys[name])
+    )
+
+
+def _private_key(path: Path, what: str):
+    try:
+        return serialization.load_pem_private_key(path.read_bytes(), password=None)
+    except FileNotFoundError:
+        raise FleetError(f"{path}: no such {what}") from None
+    except (OSError, ValueError, TypeError) as e:
+        raise FleetError(f"{path}: not an unencrypted PEM private key: {e}") from None
+
+
+def _signing_key(path: Path, public_key: bytes) -> bytes:
+    """The raw Ed25519 private key in ``path``, whose public half must be ``public_key``."""
+    key = _private_key(path, "signing key")
+    raw = serialization.Encoding.Raw
+    if not isinstance(key, ed25519.Ed25519PrivateKey):
+        raise FleetError(f"{path}: not an Ed25519 private key")
+    if key.public_key().public_bytes(raw, serialization.PublicFormat.Raw) != public_key:
+        raise FleetError(f"{path}: not the private key of the roster's signing key")
+    return key.private_bytes(raw, serialization.PrivateFormat.Raw, serialization.NoEncryption())
 
 
 def identity_of(run: RunParams, name: str) -> Identity | None:

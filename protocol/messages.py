@@ -185,6 +185,7 @@ class AgentStatus:
     vetoed_edges: int = spec(Int(), default=0)  # edges its cluster state holds and its views veto
     edges_digest: str = spec(Str(max_len=64), default="")  # of every edge its cluster state holds
     rechecks: int = spec(Int(), default=0)  # rechecks of its committed edges done (after the commit)
+    signature_rejections: int = spec(Int(), default=0)  # received edges and vetoes badly signed, dropped
 
 
 @dataclass(frozen=True)

@@ -49,6 +49,7 @@ MAX_WIRE_EDGES = 4096  # edges one cluster state (ClusterSync, ExchangeBundle) m
 SYNC_BUCKETS = 64  # anti-entropy buckets (SyncSummary): an edge's is its id's first byte mod this
 EDGE_ID_RE = re.compile(r"^[0-9a-f]{16}$")  # a cluster edge's id (64-bit blake2b, lowercase hex)
 MAX_BUNDLE_SCANS = 64  # scans one ExchangeBundle may carry
+SIGNATURE_BYTES = 64  # an Ed25519 signature (agent.core.meeting.signing); empty: unsigned
 
 
 def _check(ok: bool, field_path: str, reason: str) -> None:
@@ -62,6 +63,18 @@ def _addressed(msg) -> None:
 
 def _digest_spec() -> Blob:
     return Blob(DIGEST_BYTES, DIGEST_BYTES)
+
+
+def _signature_spec():
+    return spec(Blob(SIGNATURE_BYTES), default=b"")
+
+
+def _signature_or_none(signature: bytes, field_path: str) -> None:
+    _check(
+        len(signature) in (0, SIGNATURE_BYTES),
+        field_path,
+        f"{len(signature)} bytes, expected {SIGNATURE_BYTES} (signed) or 0 (unsigned)",
+    )
 
 
 # ----------------------------------------------------------------------------- discovery
@@ -193,7 +206,8 @@ class Evidence:
 @dataclass(frozen=True)
 class Edge:
     """A committed merge edge as it travels (mirrors ``agent.core.meeting.cluster.MergeEdge``):
-    ``T_a_b`` with the proposer's ``evidence``, committed at sim time ``stamp``."""
+    ``T_a_b`` with the proposer's ``evidence``, committed at sim time ``stamp``; in a fleet
+    (``--secure``) each end's Ed25519 signature of its content (empty: unsigned)."""
 
     a: str = spec(RobotId())
     b: str = spec(RobotId())
@@ -203,9 +217,13 @@ class Edge:
     verified_by: tuple = spec(StrList(RobotId(), max_len=2))
     a_incarnation: int = spec(Int(), default=0)  # the ends' incarnations whose maps it joins
     b_incarnation: int = spec(Int(), default=0)
+    a_signature: bytes = _signature_spec()
+    b_signature: bytes = _signature_spec()
 
     def __post_init__(self):
         _check(self.a != self.b, "b", f"a robot cannot merge with itself ({self.a!r})")
+        _signature_or_none(self.a_signature, "a_signature")
+        _signature_or_none(self.b_signature, "b_signature")
         _check(
             set(self.verified_by) == {self.a, self.b} and len(self.verified_by) == 2,
             "verified_by",
@@ -250,7 +268,9 @@ class MergeVerdict:
     """The addressee of proposal (``addressee``, ``proposal_id``) answers: ``accept`` or not,
     why, and its own scores of the proposed transform. The same verdict is re-sent for every
     duplicate proposal. ``proposal_digest`` binds it to the content it judged (``proposal_digest``
-    of the MergePropose): a verdict counts only for a proposal with that content."""
+    of the MergePropose): a verdict counts only for a proposal with that content. In a fleet,
+    an accepting verdict carries ``edge_signature``, the sender's signature of the edge it
+    accepts (the proposal's, stamped with the verdict's ``stamp``), empty otherwise."""
 
     sender: str = spec(RobotId())
     addressee: str = spec(RobotId())
@@ -260,9 +280,12 @@ class MergeVerdict:
     evidence: Evidence = spec(Record(Evidence))
     stamp: float = spec(Float(lo=0.0))
     proposal_digest: str = spec(Str(max_len=DIGEST_CHARS))
+    edge_signature: bytes = _signature_spec()
 
     def __post_init__(self):
         _addressed(self)
+        _signature_or_none(self.edge_signature, "edge_signature")
+        _check(self.accept or not self.edge_signature, "edge_signature", "a rejection signs no edge")
 
 
 def proposal_digest(propose: MergePropose) -> str:
@@ -305,13 +328,18 @@ class MapVersionEntry:
 class Veto:
     """An end's undo of a committed edge as it travels (mirrors
     ``agent.core.meeting.cluster.EdgeVeto``): robot ``by`` in its ``incarnation`` rechecked edge
-    ``edge_id`` at sim time ``stamp`` and scored the disagreement ``evidence``."""
+    ``edge_id`` at sim time ``stamp`` and scored the disagreement ``evidence``; in a fleet,
+    ``signature`` is ``by``'s Ed25519 signature of it (empty: unsigned)."""
 
     edge_id: str = spec(Str(max_len=16, pattern=EDGE_ID_RE))
     by: str = spec(RobotId())
     incarnation: int = spec(Int())
     evidence: Evidence = spec(Record(Evidence))
     stamp: float = spec(Float(lo=0.0))
+    signature: bytes = _signature_spec()
+
+    def __post_init__(self):
+        _signature_or_none(self.signature, "signature")
 
 
 def _check_state(msg) -> None:

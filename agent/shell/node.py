@@ -31,6 +31,7 @@ import zenoh
 from agent.core.meeting.cluster import edges_digest, undoing_vetoes, vetoed_edges
 from agent.core.meeting.coordinator import cluster_view, meeting_init, run_merge_job
 from agent.core.meeting.radio_gate import RadioGate
+from agent.core.meeting.signing import FleetKeys
 from agent.core.robot import (
     agent_tick,
     robot_finished,
@@ -234,6 +235,7 @@ class AgentNode:
         log=sys.stderr,
         parent: ParentWatch | None = None,
         incarnation: int | None = None,
+        fleet_keys: FleetKeys | None = None,
     ):
         self.robot, self.keys, self.session, self.log = robot, keys, session, log
         self.parent = parent  # stop when the process that started this one is gone
@@ -260,7 +262,8 @@ class AgentNode:
         mode = params.meeting.mode
         self.meeting_params = params.meeting
         self.incarnation = incarnation_by_hand() if incarnation is None else incarnation
-        self.meeting = meeting_init(robot, self.meeting_params, self.incarnation)
+        self.meeting = meeting_init(robot, self.meeting_params, self.incarnation, fleet_keys)
+        self.signature_rejections_logged = 0
         self.death_plant = plant_for(params.node.death_plant, robot, self.incarnation)
         self.job_cpu_ms: dict[int, float] = {}  # by job id, until its result is taken
         single = mode == "single"
@@ -316,6 +319,18 @@ class AgentNode:
         self.bad += 1
         if self.bad <= 5 or self.bad % 100 == 0:
             print(f"agent {self.robot}: dropped bad message #{self.bad}: {what}", file=self.log)
+
+    def _log_signature_rejections(self) -> None:
+        rejected = self.meeting.signature_rejections
+        if rejected > self.signature_rejections_logged and (
+            rejected <= 5 or rejected // 100 > self.signature_rejections_logged // 100
+        ):
+            print(
+                f"agent {self.robot}: dropped {rejected} badly signed edges and vetoes so far, the latest "
+                f"{self.meeting.last_signature_rejection}",
+                file=self.log,
+            )
+        self.signature_rejections_logged = rejected
 
     def _on_alive(self, sample) -> None:
         name, present = liveliness_change(sample)
@@ -441,6 +456,7 @@ class AgentNode:
             self.jobs.submit(jobs)
             done = self.jobs.take()
         self.meeting, more, job_events = take_job_results(self.meeting, done, scan.stamp, self.meeting_params)
+        self._log_signature_rejections()
         cpu_ms = {job.job_id: self.job_cpu_ms.pop(job.job_id, 0.0) for job, _ in done}
         for msg in (*outgoing, *more):
             if self.death_plant.armed:
@@ -516,6 +532,7 @@ class AgentNode:
             vetoed_edges=len(vetoed_edges(self.meeting.cluster)) + len(undoing_vetoes(self.meeting.cluster)),
             edges_digest=edges_digest(self.meeting.cluster),
             rechecks=self.meeting.rechecks.done,
+            signature_rejections=self.meeting.signature_rejections,
         )
 
     def _snapshot(self, seq: int, stamp: float) -> MapSnapshot:
@@ -621,6 +638,9 @@ def run(args) -> int:
             sections = load_sections(args.params, sections)
         sections = with_flags(sections, args, (*AGENT_FLAGS.values(), *RUN_FLAGS_OF_AGENT, *PACING_FLAGS))
         identity = identity_of(sections["run"], args.id)
+        fleet_keys = (
+            None if identity is None else FleetKeys(args.id, identity.signing_key, identity.signing_keys)
+        )
         session = open_session(
             listen=args.listen or default_listen(identity),
             connect=args.connect,
@@ -641,6 +661,7 @@ def run(args) -> int:
             sections["run"],
             parent=parent,
             incarnation=args.incarnation,
+            fleet_keys=fleet_keys,
         )
 
         def on_signal(signum, frame):

@@ -149,6 +149,7 @@ def verdict(step: Step, job: MergeJob, result: JobResult) -> None:
         evidence,
         step.t,
         step.params.negotiation,
+        step.fleet_keys,
     )
     step.outgoing.extend(out)
     if not out:

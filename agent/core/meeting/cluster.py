@@ -44,7 +44,7 @@ from dataclasses import dataclass, field
 from typing import Iterable, Mapping
 
 from protocol.params import Params, non_negative, require
-from protocol.peer import EDGE_ID_RE, STRATEGY_RE, SYNC_BUCKETS
+from protocol.peer import EDGE_ID_RE, SIGNATURE_BYTES, STRATEGY_RE, SYNC_BUCKETS
 from protocol.schema import robot_id
 from protocol.se2 import compose, inverse
 
@@ -95,6 +95,19 @@ def _finite(value, where: str, lo: float = -math.inf, hi: float = math.inf) -> f
     return value
 
 
+def _signatures(value, where: str, count: int) -> tuple:
+    """``count`` signatures, each SIGNATURE_BYTES long or empty (unsigned)."""
+    try:
+        signatures = tuple(bytes(v) for v in value)
+    except TypeError:
+        signatures = ()
+    require(
+        len(signatures) == count and all(len(v) in (0, SIGNATURE_BYTES) for v in signatures),
+        f"{where}: expected {count} signatures of {SIGNATURE_BYTES} bytes or empty",
+    )
+    return signatures
+
+
 def _snap(T) -> tuple[tuple[int, int, int], tuple[float, float, float]]:
     """Grid indices and values of a transform (x, y m; theta rad) snapped to the edge grid."""
     kx = round(T[0] * TRANSLATION_STEPS_PER_M)
@@ -140,7 +153,9 @@ class MergeEdge:
     and must contain both ends. ``stamp`` is the commit time in sim seconds. ``incarnations``
     are the two ends' incarnations (a's, b's) whose maps it joins: a later incarnation of an
     end starts a new map, and the edge retires. ``edge_id`` is a 16-hex-digit hash of all
-    canonical content.
+    canonical content. ``signatures`` are the ends' (a's, b's) Ed25519 signatures of that
+    content (``signing``), each empty when unsigned; they swap with the ends and are no part
+    of the edge's identity (an edge is its content).
     """
 
     a: str
@@ -150,6 +165,7 @@ class MergeEdge:
     stamp: float
     verified_by: frozenset
     incarnations: tuple = (0, 0)
+    signatures: tuple = field(default=(b"", b""), compare=False, repr=False)
     edge_id: str = field(init=False, compare=False)
 
     def __post_init__(self):
@@ -191,10 +207,12 @@ class MergeEdge:
             len(incarnations) == 2, f"MergeEdge.incarnations: expected (a's, b's), got {self.incarnations!r}"
         )
         incarnations = tuple(_count(v, "MergeEdge.incarnations") for v in incarnations)
+        signatures = _signatures(self.signatures, "MergeEdge.signatures", 2)
         if robot_order_key(b) < robot_order_key(a):
             a, b = b, a
             T = tuple(float(v) for v in inverse(T))
             incarnations = incarnations[::-1]
+            signatures = signatures[::-1]
         grid, T = _snap(T)
         e = self.evidence
         edge_id = _hash_hex(
@@ -219,6 +237,7 @@ class MergeEdge:
             ("stamp", stamp),
             ("verified_by", verified),
             ("incarnations", incarnations),
+            ("signatures", signatures),
             ("edge_id", edge_id),
         ):
             object.__setattr__(self, name, value)
@@ -264,13 +283,15 @@ class EdgeVeto:
     an end of edge ``edge_id`` in its ``incarnation`` that the edge joins, rechecked the edge on
     its own map and the other end's later map and found them disagree along it; ``evidence``
     is what that recheck scored, ``stamp`` its sim time (s). Vetoes only grow: an undone edge
-    stays in the state and no view uses it. ``veto_id`` hashes the content."""
+    stays in the state and no view uses it. ``veto_id`` hashes the content; ``signature`` is
+    ``by``'s Ed25519 signature of it (``signing``; empty: unsigned), no part of its identity."""
 
     edge_id: str
     by: str
     incarnation: int
     evidence: MergeEvidence
     stamp: float
+    signature: bytes = field(default=b"", compare=False, repr=False)
     veto_id: str = field(init=False, compare=False)
 
     def __post_init__(self):
@@ -290,7 +311,13 @@ class EdgeVeto:
             ["veto-v1", self.edge_id, self.by, incarnation, stamp]
             + [e.omega, e.picture_distance, e.overlap_cells, e.strategy]
         )
-        for name, value in (("incarnation", incarnation), ("stamp", stamp), ("veto_id", veto_id)):
+        (signature,) = _signatures((self.signature,), "EdgeVeto.signature", 1)
+        for name, value in (
+            ("incarnation", incarnation),
+            ("stamp", stamp),
+            ("signature", signature),
+            ("veto_id", veto_id),
+        ):
             object.__setattr__(self, name, value)
 
     def undoes(self, edge: MergeEdge) -> bool:
@@ -443,7 +470,12 @@ def edges_digest(state: ClusterState) -> str:
     """A short hash of the state's edges and the ends' vetoes (the cycle rule's vetoes follow
     from the edges): what replicas in contact must end up agreeing on, whatever clusters they
     are in."""
-    return _hash_hex(["edges-v2", sorted(edge_ids(state)), sorted(veto_ids(state))])
+    return ids_digest(edge_ids(state), veto_ids(state))
+
+
+def ids_digest(edge_id_list: Iterable[str], veto_id_list: Iterable[str]) -> str:
+    """``edges_digest`` of a state holding exactly the edges and vetoes of these ids."""
+    return _hash_hex(["edges-v2", sorted(edge_id_list), sorted(veto_id_list)])
 
 
 def state_digest(state: ClusterState) -> str:

@@ -24,6 +24,9 @@ transforms T_a_b map b into a.
 
 - Nothing a peer sends can crash the step: a message or delivery that breaks the protocol
   is counted in ``bad_messages`` and dropped.
+- Signed merges (with ``FleetKeys``: a fleet's robot; ``signing``): edges and vetoes are
+  signed, and a received edge or veto without its makers' valid signatures is dropped, one by
+  one (the rest of its message is taken), and counted in ``signature_rejections``.
 - Mode 'single': nothing is ever sent or merged.
 
 Events (``MergeEvent``) for the observer; ``T_a_b`` is always T_me_peer:
@@ -69,6 +72,7 @@ from agent.core.meeting.negotiation import Negotiator, negotiator_poll, negotiat
 from agent.core.meeting.params import MeetingParams
 from agent.core.meeting.recheck import Rechecks
 from agent.core.meeting.sharing import MAP_KIND, Sharing, avoid_goals, fused_map, set_goal
+from agent.core.meeting.signing import FleetKeys, signed_part
 from agent.core.meeting.step import MergeEvent, Step
 from agent.core.meeting.transfer import (
     Delivery,
@@ -141,6 +145,9 @@ class MeetingState:
     rechecks: Rechecks = field(default_factory=Rechecks)
     bad_messages: int = 0  # peer messages and deliveries dropped as malformed
     incarnation: int = 0  # this process start of robot ``me`` (a later start is larger)
+    fleet_keys: FleetKeys | None = None  # my signing key and the fleet's public keys; None: unsigned
+    signature_rejections: int = 0  # received edges and vetoes dropped for their signatures
+    last_signature_rejection: str = ""  # why the latest was dropped
 
     @property
     def data_exchanges(self) -> int:
@@ -148,12 +155,17 @@ class MeetingState:
         return self.exchanges.data_exchanges
 
 
-def meeting_init(me: str, params: MeetingParams, incarnation: int) -> MeetingState:
+def meeting_init(
+    me: str, params: MeetingParams, incarnation: int, fleet_keys: FleetKeys | None = None
+) -> MeetingState:
     """A robot that knows nobody, in its ``incarnation`` (unique per process start, later
     starts larger; ``protocol.lifetime.new_incarnation``): its cluster state says so from the
-    start, and its transfer and proposal ids start from it, so a restarted robot reuses none."""
+    start, and its transfer and proposal ids start from it, so a restarted robot reuses none.
+    With ``fleet_keys`` (``me``'s), it signs its merges and takes only signed ones."""
     if not isinstance(params, MeetingParams):
         raise ValueError(f"meeting_init: params must be MeetingParams, got {type(params).__name__}")
+    if fleet_keys is not None and fleet_keys.me != me:
+        raise ValueError(f"meeting_init: the fleet keys are {fleet_keys.me}'s, not {me}'s")
     if not (isinstance(incarnation, int) and 0 <= incarnation < 2**62):
         raise ValueError(f"meeting_init: incarnation must be an integer in [0, 2^62), got {incarnation!r}")
     next_id = ids_of(incarnation)
@@ -164,6 +176,7 @@ def meeting_init(me: str, params: MeetingParams, incarnation: int) -> MeetingSta
         inbound=Inbound(me),
         negotiator=Negotiator(me, next_id, incarnation),
         incarnation=incarnation,
+        fleet_keys=fleet_keys,
     )
 
 
@@ -234,11 +247,13 @@ def _dispatch(step: Step, msg) -> None:
     elif isinstance(msg, (ChunkAck, TransferAbort)):
         step.outbound = outbound_receive(step.outbound, msg, t, params.transfer)
     elif isinstance(msg, (MergePropose, MergeVerdict, MergeCommit)):
-        step.negotiator, out, actions = negotiator_receive(step.negotiator, msg, t, params.negotiation)
+        step.negotiator, out, actions = negotiator_receive(
+            step.negotiator, msg, t, params.negotiation, step.fleet_keys
+        )
         step.outgoing.extend(out)
         agreement.carry_out(step, actions)
     elif isinstance(msg, ClusterSync):
-        _join(step, msg.edges, msg.versions, msg.vetoes)
+        _join(step, msg.sender, msg.edges, msg.versions, msg.vetoes)
     elif isinstance(msg, SyncSummary):
         contacts.on_summary(step, msg)
     elif isinstance(msg, MemberGoal):
@@ -247,10 +262,16 @@ def _dispatch(step: Step, msg) -> None:
         raise ProtocolError("t", f"{type(msg).__name__} does not travel as a single message")
 
 
-def _join(step: Step, edges, versions, vetoes) -> None:
+def _join(step: Step, sender: str, edges, versions, vetoes) -> None:
     """Join a peer's cluster state, edge by edge and veto by veto: its valid ones are taken
-    even when one is bad, which is then a ProtocolError (counted by _receive)."""
+    even when one is bad, which is then a ProtocolError (counted by _receive); with fleet
+    keys, only the validly signed ones, the others counted in ``signature_rejections``."""
     state, error = state_from_wire(edges, versions, vetoes)
+    if step.fleet_keys is not None:
+        state, faults = signed_part(state, step.cluster, step.fleet_keys)
+        if faults:
+            step.signature_rejections += len(faults)
+            step.last_signature_rejection = f"from {sender}: {faults[-1]}"
     step.cluster = merge_states(step.cluster, state)
     if error is not None:
         raise error
@@ -261,7 +282,7 @@ def _deliver(step: Step, delivery: Delivery) -> None:
     sender = delivery.sender
     if delivery.kind == EXCHANGE_KIND:
         bundle = _payload(step, delivery, ExchangeBundle)
-        _join(step, bundle.edges, bundle.versions, bundle.vetoes)
+        _join(step, sender, bundle.edges, bundle.versions, bundle.vetoes)
         exchange.on_bundle(step, sender, bundle)
     elif delivery.kind == PROBE_KIND:
         exchange.on_probe(step, sender, _payload(step, delivery, ScanProbe))

@@ -20,6 +20,12 @@ Protocol, for proposal (proposer P, ``proposal_id``) with ``deadline`` = start +
 4. V commits the edge carried by MergeCommit for a proposal it accepted, once, after checking
    it is the proposed transform (same ends, transform and proposer evidence).
 
+Signed (with ``FleetKeys``, in a fleet): V's accepting verdict carries its signature of the
+edge it accepts, the proposal's stamped with the verdict's stamp; P commits that edge (its
+stamp the verdict's, not P's commit time), once V's signature checks, with its own signature
+added; V commits it only with both ends' valid signatures. Without keys, edges are unsigned
+and stamped with P's commit time.
+
 When each side adds the edge: P on the accepting verdict, V on MergeCommit. So V has the
 edge only if P has it. A link cut before P hears the verdict leaves both as they were (P
 expires, V stops re-sending); a cut after leaves P committed and V not yet: V gets the edge
@@ -40,6 +46,7 @@ import math
 from dataclasses import dataclass, replace
 
 from agent.core.meeting.cluster import MergeEdge, MergeEvidence, robot_order_key
+from agent.core.meeting.signing import FleetKeys, edge_fault, end_fault, end_signature, with_signature
 from agent.core.meeting.wire import edge_from_wire, edge_to_wire, evidence_to_wire, proposed_edge
 from protocol.params import Params, at_least, non_negative, positive, require
 from protocol.peer import Evidence, MergeCommit, MergePropose, MergeVerdict, proposal_digest
@@ -242,7 +249,27 @@ def propose(
     )
 
 
-def _on_verdict(negotiator: Negotiator, verdict: MergeVerdict, t: float) -> tuple[Negotiator, tuple, tuple]:
+def _committed_edge(
+    propose_msg: MergePropose, verdict: MergeVerdict, t: float, keys: FleetKeys | None
+) -> MergeEdge:
+    """The edge that the accepting ``verdict`` on ``propose_msg`` commits at sim time ``t``:
+    unsigned without keys; with keys, the edge the verifier signed (stamped with the verdict's
+    stamp), signed by both ends. ProtocolError if the verifier's signature does not check."""
+    if keys is None:
+        return proposed_edge(propose_msg, t)
+    if not propose_msg.stamp <= verdict.stamp <= propose_msg.deadline:
+        raise ProtocolError("stamp", f"verdict at {verdict.stamp} s, outside its proposal's time")
+    edge = proposed_edge(propose_msg, verdict.stamp)
+    fault = end_fault(edge, verdict.sender, verdict.edge_signature, keys)
+    if fault is not None:
+        raise ProtocolError("edge_signature", f"verdict on proposal {verdict.proposal_id}: {fault}")
+    edge = with_signature(edge, verdict.sender, verdict.edge_signature)
+    return with_signature(edge, keys.me, end_signature(keys, edge))
+
+
+def _on_verdict(
+    negotiator: Negotiator, verdict: MergeVerdict, t: float, keys: FleetKeys | None
+) -> tuple[Negotiator, tuple, tuple]:
     index = _find(negotiator.proposals, negotiator.me, verdict.proposal_id)
     if index is None or negotiator.proposals[index].peer != verdict.sender:
         return negotiator, (), ()
@@ -266,7 +293,8 @@ def _on_verdict(negotiator: Negotiator, verdict: MergeVerdict, t: float) -> tupl
             (),
             (_ended(proposal, verdict.reason),),
         )
-    proposal = replace(proposal, status=COMMITTED, verdict=verdict, edge=proposed_edge(proposal.propose, t))
+    edge = _committed_edge(proposal.propose, verdict, t, keys)
+    proposal = replace(proposal, status=COMMITTED, verdict=verdict, edge=edge)
     return (
         replace(negotiator, proposals=_put(negotiator.proposals, index, proposal)),
         (MergeCommit(negotiator.me, proposal.peer, verdict.proposal_id, edge_to_wire(proposal.edge)),),
@@ -278,7 +306,13 @@ def _on_verdict(negotiator: Negotiator, verdict: MergeVerdict, t: float) -> tupl
 
 
 def _verdict_msg(
-    negotiator: Negotiator, propose_msg: MergePropose, accept: bool, reason: str, evidence: Evidence, t: float
+    negotiator: Negotiator,
+    propose_msg: MergePropose,
+    accept: bool,
+    reason: str,
+    evidence: Evidence,
+    t: float,
+    edge_signature: bytes = b"",
 ) -> MergeVerdict:
     return MergeVerdict(
         sender=negotiator.me,
@@ -289,6 +323,7 @@ def _verdict_msg(
         evidence=evidence,
         stamp=t,
         proposal_digest=proposal_digest(propose_msg),
+        edge_signature=edge_signature,
     )
 
 
@@ -383,10 +418,12 @@ def negotiator_verdict(
     evidence: MergeEvidence,
     t: float,
     params: NegotiationParams,
+    keys: FleetKeys | None = None,
 ) -> tuple[Negotiator, tuple, tuple]:
     """The shell's answer to a VerifyRequest: ``accept`` or not, why, and our own scores of the
     proposed transform. Returns the state and the MergeVerdict to send (nothing if the
-    proposal is unknown, already answered, or past its deadline)."""
+    proposal is unknown, already answered, or past its deadline); with ``keys``, an accepting
+    verdict signs the edge it accepts."""
     index = _find(negotiator.verifications, proposer, proposal_id)
     if index is None or negotiator.verifications[index].status != VERIFYING:
         return negotiator, (), ()
@@ -400,8 +437,9 @@ def negotiator_verdict(
             (),
             (),
         )
+    signature = end_signature(keys, proposed_edge(verification.propose, t)) if accept and keys else b""
     verdict = _verdict_msg(
-        negotiator, verification.propose, bool(accept), reason, evidence_to_wire(evidence), t
+        negotiator, verification.propose, bool(accept), reason, evidence_to_wire(evidence), t, signature
     )
     verification = replace(
         verification,
@@ -417,7 +455,9 @@ def negotiator_verdict(
     )
 
 
-def _on_commit(negotiator: Negotiator, commit: MergeCommit) -> tuple[Negotiator, tuple, tuple]:
+def _on_commit(
+    negotiator: Negotiator, commit: MergeCommit, keys: FleetKeys | None
+) -> tuple[Negotiator, tuple, tuple]:
     index = _find(negotiator.verifications, commit.sender, commit.proposal_id)
     if index is None:
         return negotiator, (), ()  # forgotten: anti-entropy brings the edge
@@ -432,6 +472,9 @@ def _on_commit(negotiator: Negotiator, commit: MergeCommit) -> tuple[Negotiator,
         or edge.edge_id != proposed_edge(verification.propose, edge.stamp).edge_id
     ):
         raise ProtocolError("edge", f"commit of proposal {commit.proposal_id} is not the accepted proposal")
+    fault = None if keys is None else edge_fault(edge, keys)
+    if fault is not None:
+        raise ProtocolError("edge", f"commit of proposal {commit.proposal_id}: {fault}")
     verification = replace(verification, status=COMMITTED, edge=edge, next_send=math.inf)
     return (
         replace(negotiator, verifications=_put(negotiator.verifications, index, verification)),
@@ -444,19 +487,19 @@ def _on_commit(negotiator: Negotiator, commit: MergeCommit) -> tuple[Negotiator,
 
 
 def negotiator_receive(
-    negotiator: Negotiator, msg, t: float, params: NegotiationParams
+    negotiator: Negotiator, msg, t: float, params: NegotiationParams, keys: FleetKeys | None = None
 ) -> tuple[Negotiator, tuple, tuple]:
     """Take a MergePropose, MergeVerdict or MergeCommit from a peer. Returns the state, the
     messages to send and the actions for the shell. ProtocolError for a message that is not
-    addressed to us or contradicts the negotiation."""
+    addressed to us or contradicts the negotiation (with ``keys``: or is badly signed)."""
     if msg.addressee != negotiator.me:
         raise ProtocolError("addressee", f"{msg.addressee!r} is not this robot ({negotiator.me!r})")
     if isinstance(msg, MergePropose):
         return _on_propose(negotiator, msg, t)
     if isinstance(msg, MergeVerdict):
-        return _on_verdict(negotiator, msg, t)
+        return _on_verdict(negotiator, msg, t, keys)
     if isinstance(msg, MergeCommit):
-        return _on_commit(negotiator, msg)
+        return _on_commit(negotiator, msg, keys)
     raise ProtocolError("t", f"{type(msg).__name__} is not a negotiation message")
 
 

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from agent.core.align.strategies import MergeDecision, VerdictParams
 from agent.core.meeting.cluster import EdgeVeto, add_veto, live_edges, vetoed_edges
 from agent.core.meeting.jobs import RECHECK, JobResult, MergeJob, edge_evidence, new_job, strategy_params
+from agent.core.meeting.signing import signed_veto
 from agent.core.meeting.step import Group, Step
 
 
@@ -125,5 +126,7 @@ def recheck_done(step: Step, job: MergeJob, result: JobResult) -> None:
         step.event("rechecked", job.peer, job.T_a_b, evidence.omega, reason)
         return
     veto = EdgeVeto(edge_id, step.me, step.incarnation, evidence, step.t)
+    if step.fleet_keys is not None:
+        veto = signed_veto(step.fleet_keys, veto)
     step.cluster = add_veto(step.cluster, veto)
     step.event("undone", job.peer, job.T_a_b, evidence.omega, reason)

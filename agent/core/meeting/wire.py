@@ -44,6 +44,8 @@ def edge_to_wire(edge: MergeEdge) -> Edge:
         verified_by=tuple(sorted(edge.verified_by, key=robot_order_key)),
         a_incarnation=edge.incarnations[0],
         b_incarnation=edge.incarnations[1],
+        a_signature=edge.signatures[0],
+        b_signature=edge.signatures[1],
     )
 
 
@@ -71,12 +73,13 @@ def _edge_from_wire(edge: Edge) -> MergeEdge:
         stamp=edge.stamp,
         verified_by=edge.verified_by,
         incarnations=(edge.a_incarnation, edge.b_incarnation),
+        signatures=(edge.a_signature, edge.b_signature),
     )
 
 
 def proposed_edge(propose: MergePropose, stamp: float) -> MergeEdge:
-    """The edge ``propose`` would commit at sim time ``stamp`` (s), verified by its two ends;
-    ValueError if the cluster's rules reject it."""
+    """The edge ``propose`` would commit at sim time ``stamp`` (s), verified by its two ends
+    (unsigned); ValueError if the cluster's rules reject it."""
     return MergeEdge(
         a=propose.a,
         b=propose.b,
@@ -89,11 +92,15 @@ def proposed_edge(propose: MergePropose, stamp: float) -> MergeEdge:
 
 
 def veto_to_wire(veto: EdgeVeto) -> Veto:
-    return Veto(veto.edge_id, veto.by, veto.incarnation, evidence_to_wire(veto.evidence), veto.stamp)
+    return Veto(
+        veto.edge_id, veto.by, veto.incarnation, evidence_to_wire(veto.evidence), veto.stamp, veto.signature
+    )
 
 
 def veto_from_wire(veto: Veto) -> EdgeVeto:
-    return EdgeVeto(veto.edge_id, veto.by, veto.incarnation, evidence_from_wire(veto.evidence), veto.stamp)
+    return EdgeVeto(
+        veto.edge_id, veto.by, veto.incarnation, evidence_from_wire(veto.evidence), veto.stamp, veto.signature
+    )
 
 
 def state_to_wire(cluster: ClusterState) -> tuple[tuple, tuple, tuple]:
