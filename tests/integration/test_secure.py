@@ -1,6 +1,6 @@
 """A secure fleet on loopback (``--secure``): a short run over mTLS with access control makes
 its merge; a stranger (no certificate, or one of another CA) hears nothing and stops nothing;
-a member's puts outside its own keys never arrive."""
+a member's puts outside its own keys never arrive; a member's forged edges are never joined."""
 
 import datetime
 import json
@@ -8,16 +8,21 @@ import subprocess
 import sys
 import time
 import uuid
+from dataclasses import replace
 
 import pytest
 import zenoh
 
+from agent.core.meeting.cluster import MergeEdge, MergeEvidence, ids_digest
+from agent.core.meeting.signing import FleetKeys, edge_content, sign
+from agent.core.meeting.wire import edge_to_wire
 from orchestrator.fleet_keys import init_fleet
 from protocol import codec
 from protocol.fleet import check_member_files
 from protocol.keys import Keys
-from protocol.messages import Stop
+from protocol.messages import RadioFrame, Stop
 from protocol.net import locators, make_config, open_session
+from protocol.peer import ClusterSync
 
 pytestmark = pytest.mark.integration
 
@@ -183,3 +188,63 @@ def test_a_member_s_puts_and_queries_outside_its_own_keys_never_arrive(fleets):
             stop.undeclare()
             for s in subs:
                 s.undeclare()
+
+
+def _forged_edges(r3: FleetKeys) -> list[MergeEdge]:
+    """Two edges r1-r2, 500 m off, that r1 and r2 never made: one signed by r3's key for both
+    ends, one unsigned."""
+    evidence = MergeEvidence(1.0, 0.0, 10**6, "clustered")
+    claimed, unsigned = (
+        MergeEdge("r1", "r2", (500.0, 0.0, 0.0), evidence, t, {"r1", "r2"}) for t in (1.0, 2.0)
+    )
+    by_r3 = sign(r3, edge_content(claimed))
+    return [replace(claimed, signatures=(by_r3, by_r3)), unsigned]
+
+
+def test_a_member_s_forged_edges_are_counted_and_never_joined(tmp_path, procs):
+    """A secure run of r1 and r2 whose fleet also holds r3; a session with r3's certificate
+    sends r1 ClusterSyncs of edges r1-r2 it made up (r1's radio hears every frame: no link
+    table, as on real robots). No robot's state holds them; r1 counts them; r2 never hears
+    of them; the run still makes its merge."""
+    fleet, out = tmp_path / "fleet", tmp_path / "run"
+    init_fleet(fleet, ["r1", "r2", "r3"])
+    params = tmp_path / "params.toml"
+    params.write_text("[agent.radio]\npassthrough = true\n")
+    run = procs.start(
+        "-m", "orchestrator.cli", "run", "--secure", "--fleet", str(fleet), "--robots", "2", "--lockstep",
+        "--max-sim-time", "60", "--until-coverage", "1", "--params", str(params), "--out", str(out),
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    assert _until(lambda: (out / "control.json").is_file(), 60.0), "the run never came up"
+    control = json.loads((out / "control.json").read_text())
+    keys = Keys(control["run"])
+    identity = check_member_files(fleet, "r3", NOW)
+    r3_keys = FleetKeys("r3", identity.signing_key, identity.signing_keys)
+    forged = _forged_edges(r3_keys)
+    sync = codec.encode(ClusterSync("r3", "r1", 1.0, tuple(edge_to_wire(e) for e in forged), ()))
+    with open_session(listen=("tls/127.0.0.1:0",), connect=[control["endpoint"]], identity=identity) as r3:
+        ticks = []  # (epoch, tick) of r1's beacons: a frame of r3's must look current
+
+        def on_beacon(sample):
+            frame = codec.decode(sample.payload.to_bytes(), RadioFrame)
+            ticks.append((frame.epoch, frame.tick))
+
+        beacons = r3.declare_subscriber(keys.beacon("r1"), on_beacon)
+        to_r1 = r3.declare_publisher(keys.peer_to("r3", "r1"))
+        assert _until(lambda: len(ticks) >= 3, 60.0), "r1's beacons never reached r3"
+        for index in range(20):
+            epoch, tick = ticks[-1]
+            to_r1.put(codec.encode(RadioFrame("r3", tick, index, sync, epoch)))
+            time.sleep(0.1)
+        to_r1.undeclare()
+        beacons.undeclare()
+    assert run.wait(timeout=RUN_TIMEOUT_S) == 3, run.stderr.read()
+    report = json.loads((out / "report.json").read_text())
+    committed = {e["reason"].split()[-1] for e in report["merges"]["events"] if e["kind"] == "committed"}
+    assert committed and report["merges"]["false_merges"] == 0
+    per_robot = report["per_robot"]
+    assert {per_robot[r]["edges_digest"] for r in ("r1", "r2")} == {ids_digest(committed, ())}
+    assert per_robot["r1"]["signature_rejections"] >= 2 and per_robot["r2"]["signature_rejections"] == 0
+    assert all(e.edge_id not in committed for e in forged)
+    log = (out / "logs" / "r1.log").read_text()
+    assert "badly signed edges and vetoes so far, the latest from r3: edge" in log

@@ -11,6 +11,7 @@ import pytest
 from cryptography import x509
 from cryptography.hazmat.primitives import serialization
 
+from agent.core.meeting.signing import FleetKeys
 from orchestrator.fleet_keys import init_fleet
 from protocol.fleet import FleetError, access_policy, check_member_files, load_roster
 
@@ -41,6 +42,19 @@ def test_each_certificate_is_issued_by_the_fleet_ca_and_named_after_its_member(f
         assert check_member_files(fleet, name, NOW).cert == fleet / f"{name}.pem"
 
 
+def test_each_robot_signs_with_its_own_key_and_every_robot_knows_every_public_key(fleet):
+    roster = load_roster(fleet)
+    assert sorted(roster.signing_keys) == roster.robots
+    for robot in roster.robots:
+        identity = check_member_files(fleet, robot, NOW)
+        assert identity.signing_keys == roster.signing_keys
+        keys = FleetKeys(robot, identity.signing_key, identity.signing_keys)  # checks the pair
+        assert len(set(dict(keys.public_keys).values())) == 3
+        assert stat.S_IMODE((fleet / f"{robot}.ed25519").stat().st_mode) == 0o600
+    world = check_member_files(fleet, "world", NOW)
+    assert world.signing_key == b"" and world.signing_keys == roster.signing_keys
+
+
 def test_the_roster_and_the_policy_file_are_the_fleet_s(fleet):
     roster = load_roster(fleet)
     assert roster.robots == ["r1", "r2", "r3"]
@@ -66,6 +80,18 @@ def test_files_that_do_not_make_the_member_s_identity_are_refused_naming_the_fil
         (lambda d: (d / "r1.key").write_text("garbage"), "r1.key: not an unencrypted PEM private key"),
         (lambda d: (d / "r1.pem").write_text("garbage"), "r1.pem: not a PEM certificate"),
         (lambda d: (d / "ca.pem").unlink(), "ca.pem: no such certificate"),
+        (lambda d: (d / "r1.ed25519").unlink(), "r1.ed25519: no such signing key"),
+        (
+            lambda d: shutil.copy(d / "r2.ed25519", d / "r1.ed25519"),
+            "r1.ed25519: not the private key of the roster",
+        ),
+        (lambda d: shutil.copy(d / "r1.key", d / "r1.ed25519"), "r1.ed25519: not an Ed25519 private key"),
+        (
+            lambda d: (d / "fleet.toml").write_text(
+                (d / "fleet.toml").read_text().split("[signing_keys]")[0]
+            ),
+            "fleet.toml: no signing key of r1, r2, r3",
+        ),
         (lambda d: (d / "fleet.toml").write_text("members = ["), "fleet.toml: not a TOML roster"),
         (
             lambda d: (d / "fleet.toml").write_text(

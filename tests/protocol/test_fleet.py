@@ -138,6 +138,24 @@ def test_a_session_sends_its_declarations_to_every_member_and_nothing_to_a_stran
             {"members": {"r1": "robot", "w2": "world", "world": "world", "orchestrator": "orchestrator"}},
             "one world",
         ),
+        (
+            {
+                "members": {"world": "world", "orchestrator": "orchestrator"},
+                "signing_keys": {"world": "00" * 32},
+            },
+            "'world', which is not a robot member",
+        ),
+        (
+            {
+                "members": {"r1": "robot", "world": "world", "orchestrator": "orchestrator"},
+                "signing_keys": {"r1": "ab"},
+            },
+            "64 lowercase hex digits",
+        ),
+        (
+            {"members": {"world": "world", "orchestrator": "orchestrator"}, "signing_keys": 3},
+            "[signing_keys]",
+        ),
     ],
 )
 def test_a_malformed_roster_is_refused_naming_the_file_and_the_entry(table, needle):

@@ -36,6 +36,7 @@ from agent.core.meeting.coordinator import (
 )
 from agent.core.meeting.member_maps import MemberMap, fused_layer, map_digest
 from agent.core.meeting.params import MODES
+from agent.core.meeting.signing import edge_fault, end_signature, with_signature
 from agent.core.meeting.transfer import outbound_start
 from agent.core.meeting.wire import edge_to_wire
 from agent.core.robot import beam_angles, beams_off_peers
@@ -62,6 +63,7 @@ from protocol.peer import (
 from protocol.schema import ProtocolError
 from protocol.se2 import between, compose, inverse, transform_points, wrap
 from tests.harness.cluster_states import edge as cluster_edge
+from tests.harness.signing_keys import fleet_keys
 from worldsim.floorplan import distance_to_walls, load_world
 from worldsim.lidar import cast_rays
 from worldsim.sensors import LaserParams
@@ -126,11 +128,15 @@ def recordings():
 
 
 class Pair:
-    """Two meeting states on a perfect radio: what one sends at step k arrives at step k + 1."""
+    """Two meeting states on a perfect radio: what one sends at step k arrives at step k + 1;
+    with ``keys`` (robot -> FleetKeys), signed merges."""
 
-    def __init__(self, recordings, params=PARAMS, drop=lambda sender, msg: False):
+    def __init__(self, recordings, params=PARAMS, drop=lambda sender, msg: False, keys=None):
         self.rec, self.params, self.drop = recordings, params, drop
-        self.states = {r: meeting_init(r, params, 100 * (i + 1)) for i, r in enumerate(sorted(recordings))}
+        self.states = {
+            r: meeting_init(r, params, 100 * (i + 1), (keys or {}).get(r))
+            for i, r in enumerate(sorted(recordings))
+        }
         self.inbox = {r: [] for r in self.states}
         self.events, self.sent, self.jobs = [], [], []
 
@@ -213,6 +219,29 @@ def test_two_robots_meet_localize_merge_and_agree(recordings):
     np.testing.assert_allclose(propose.prior.T_a_b_guess, probed.prior.T_a_b_guess)
     error_m, error_deg = pose_error(true_T("r1", "r2"), propose.prior.T_a_b_guess)
     assert error_m < 0.5 and error_deg < 5.0, (error_m, error_deg)
+
+
+def test_signed_robots_merge_and_take_only_the_well_signed_edges_of_a_sync(recordings):
+    keys = fleet_keys()
+    pair = Pair(recordings, keys=keys)
+    pair.run()
+    (merged,) = pair.states["r1"].cluster.edges
+    assert pair.states["r2"].cluster.edges == {merged} and edge_fault(merged, keys["r3"]) is None
+    assert "committed" in pair.kinds("r1") and all(s.bad_messages == 0 for s in pair.states.values())
+    r2_r3 = cluster_edge("r2", "r3", (0.5, 1.0, 0.1))
+    r2_r3 = with_signature(
+        with_signature(r2_r3, "r2", end_signature(keys["r2"], r2_r3)), "r3", end_signature(keys["r3"], r2_r3)
+    )
+    forged = cluster_edge("r1", "r3", (4.0, 0.0, 0.0))
+    forged = with_signature(forged, "r3", end_signature(keys["r3"], forged))  # r1 never signed it
+    sync = ClusterSync("r3", "r1", 9.0, tuple(edge_to_wire(e) for e in (merged, r2_r3, forged)), ())
+    scan, slam, _ = recordings["r1"][-1]
+    s, _, _, _ = meeting_step(
+        pair.states["r1"], t=scan.stamp, slam=slam, scan=scan, heard=(sync,), params=PARAMS
+    )
+    assert s.cluster.edges == {merged, r2_r3} and s.bad_messages == 0
+    assert s.signature_rejections == 1 and "from r3: edge" in s.last_signature_rejection
+    assert "unsigned by r1" in s.last_signature_rejection
 
 
 def test_no_map_travels_when_the_proposer_cannot_localize_its_peer(recordings):

@@ -25,10 +25,12 @@ from agent.core.meeting.negotiation import (
     negotiator_verdict,
     propose,
 )
+from agent.core.meeting.signing import edge_fault
 from agent.core.meeting.wire import edge_to_wire
 from protocol.peer import MergeCommit, MergePropose, MergeVerdict
 from protocol.schema import ProtocolError
 from tests.harness.lossy_radio import LossyRadio, ticks
+from tests.harness.signing_keys import fleet_keys
 
 NP = NegotiationParams()
 DT = 0.05
@@ -40,7 +42,7 @@ EV_2 = MergeEvidence(0.987, 0.41, 4900, "clustered")
 class Fleet:
     """Two robots' shells on a ``LossyRadio`` (loss ``loss``, a tick plus up to ``max_delay``
     s of delay): negotiators, cluster states, a verification that takes ``verify_delay`` s
-    and answers ``accept``."""
+    and answers ``accept``; with ``keys`` (robot -> FleetKeys), signed merges."""
 
     def __init__(
         self,
@@ -51,7 +53,9 @@ class Fleet:
         accept=True,
         verify_delay=0.3,
         params=NP,
+        keys=None,
     ):
+        self.keys = keys or {}
         self.radio = LossyRadio(("r1", "r2"), seed, loss=loss, jitter=ticks(max_delay, DT))
         self.neg = {"r1": Negotiator("r1", 10), "r2": Negotiator("r2", 50)}
         self.state = {"r1": ClusterState(), "r2": ClusterState()}
@@ -90,7 +94,9 @@ class Fleet:
         while self.t <= until:
             for r in self.neg:
                 for m in self.radio.due(r, self.tick):
-                    self.neg[r], out, actions = negotiator_receive(self.neg[r], m, self.t, self.params)
+                    self.neg[r], out, actions = negotiator_receive(
+                        self.neg[r], m, self.t, self.params, self.keys.get(r)
+                    )
                     self.handle(r, out, actions)
             for item in [p for p in self.pending if p[0] <= self.t]:
                 self.pending.remove(item)
@@ -104,6 +110,7 @@ class Fleet:
                     EV_2 if r == "r2" else EV_1,
                     self.t,
                     self.params,
+                    self.keys.get(r),
                 )
                 self.handle(r, out, actions)
             for r in self.neg:
@@ -164,6 +171,38 @@ def test_lossy_negotiation_commits_the_same_edge_on_both_sides(loss):
         f.propose("r1", "r2")
         f.run(NP.timeout_s + NP.grace_s + 1.0)
         assert len(f.sent(MergePropose)) == len(f.sent(MergeVerdict)) == len(f.sent(MergeCommit)) == 1
+
+
+def test_a_signed_negotiation_commits_the_edge_both_ends_signed():
+    keys = fleet_keys(("r1", "r2"))
+    for seed in range(5):
+        f = Fleet(0.3, seed, keys=keys)
+        f.propose("r1", "r2")
+        f.run(NP.timeout_s + NP.grace_s + 1.0)
+        (c1,), (c2,) = f.of("r1", CommitEdge), f.of("r2", CommitEdge)
+        assert c1.edge.signatures == c2.edge.signatures and edge_fault(c1.edge, keys["r2"]) is None
+        verdict = f.sent(MergeVerdict, "r2")[0]
+        assert c1.edge.stamp == verdict.stamp  # the edge the verifier signed, not the commit time
+    f = Fleet(0.0, 0, keys=keys)
+    f.cut_from_first(MergeCommit)
+    f.propose("r1", "r2")
+    f.run(2.0)
+    verdict, commit = f.sent(MergeVerdict)[0], f.sent(MergeCommit)[0]
+    unsigned = Fleet(0.0, 0, keys=keys)
+    unsigned.cut_from_first(MergeVerdict)
+    unsigned.propose("r1", "r2")
+    unsigned.run(2.0)
+    with pytest.raises(ProtocolError, match="unsigned by r2"):
+        negotiator_receive(unsigned.neg["r1"], replace(verdict, edge_signature=b""), f.t, NP, keys["r1"])
+    with pytest.raises(ProtocolError, match="bad signature of r2"):
+        negotiator_receive(
+            unsigned.neg["r1"], replace(verdict, stamp=verdict.stamp + 0.05), f.t, NP, keys["r1"]
+        )
+    half_signed = replace(commit, edge=replace(commit.edge, a_signature=b""))
+    with pytest.raises(ProtocolError, match="unsigned by r1"):
+        negotiator_receive(f.neg["r2"], half_signed, f.t, NP, keys["r2"])
+    _, _, actions = negotiator_receive(f.neg["r2"], commit, f.t, NP, keys["r2"])
+    assert [type(a) for a in actions] == [CommitEdge]
 
 
 def test_heavy_loss_never_half_merges_after_anti_entropy():
