@@ -46,6 +46,10 @@ KIND_RE = re.compile(r"^[A-Za-z0-9_.-]{1,32}$")
 HEX_RE = re.compile(r"^[0-9a-f]{0,64}$")
 STRATEGY_RE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")  # a merge strategy's name (Evidence, MergeEvidence)
 MAX_WIRE_EDGES = 4096  # edges one cluster state (ClusterSync, ExchangeBundle) may carry
+# edges, and as many vetoes, that one ClusterSync may be sent with: signed and at their largest
+# (32-character ids, 522 B an edge, 292 B a veto), with MAX_ROBOTS map versions, it still fits
+# one RadioFrame (256 KiB); a bigger state goes in several
+MAX_SYNC_ITEMS = 256
 SYNC_BUCKETS = 64  # anti-entropy buckets (SyncSummary): an edge's is its id's first byte mod this
 EDGE_ID_RE = re.compile(r"^[0-9a-f]{16}$")  # a cluster edge's id (64-bit blake2b, lowercase hex)
 MAX_BUNDLE_SCANS = 64  # scans one ExchangeBundle may carry

@@ -13,7 +13,8 @@ from agent.core.meeting.cluster import ConsistencyParams
 from agent.core.meeting.negotiation import NegotiationParams
 from agent.core.meeting.peer_localization import PeerLocParams
 from agent.core.meeting.transfer import TransferParams
-from protocol.params import Params, at_least, nested, non_negative, one_of, positive, require
+from protocol.params import Params, at_least, nested, non_negative, one_of, positive, require, within
+from protocol.peer import MAX_SYNC_ITEMS
 
 
 @dataclass(frozen=True)
@@ -93,7 +94,7 @@ class MeetingParams(Params):
         0.5
     )  # s; least time between two answers to a peer's summaries
     # edges per ClusterSync: a bigger state goes as several, each a part the peer joins on its own
-    sync_edges_per_message: int = at_least(256, 1)
+    sync_edges_per_message: int = within(MAX_SYNC_ITEMS, 1, MAX_SYNC_ITEMS)
     map_share_period_s: float = positive(5.0)  # s between map updates sent to each member in contact
     # in a cluster with more members than this besides me, map shares and cluster syncs come
     # proportionally less often: what each robot takes in (and fuses) per second stays

@@ -18,7 +18,17 @@ from agent.core.meeting.wire import (
     state_to_wire,
 )
 from protocol import codec
-from protocol.peer import MAX_WIRE_EDGES, ClusterSync, Evidence, MergePropose
+from protocol.messages import MAX_ROBOTS, RadioFrame
+from protocol.peer import (
+    MAX_SYNC_ITEMS,
+    MAX_WIRE_EDGES,
+    ClusterSync,
+    Edge,
+    Evidence,
+    MapVersionEntry,
+    MergePropose,
+    Veto,
+)
 from protocol.schema import ProtocolError
 from protocol.se2 import inverse
 from tests.harness.cluster_states import edge, states_st
@@ -158,3 +168,16 @@ def test_a_proposal_commits_the_edge_it_carries():
     assert edge_from_wire(edge_to_wire(e)) is edge_from_wire(edge_to_wire(e))  # cached
     with pytest.raises(ValueError, match="MergeEdge.T_a_b"):
         proposed_edge(MergePropose(**{**vars(propose), "T_a_b": (5e6, 0.0, 0.0)}), 7.0)
+
+
+def test_the_largest_signed_sync_fits_one_radio_frame():
+    """MAX_SYNC_ITEMS edges and as many vetoes, signed and at their largest, with MAX_ROBOTS
+    map versions: one ClusterSync still goes in one RadioFrame."""
+    a, b = "a" * 32, "b" * 32
+    evidence = Evidence(0.123456789, 12345.6789, 2**62, "s" * 32)
+    edge = Edge(a, b, (1.1e5, -1.2e5, 3.01), evidence, 1e9 + 0.1, (a, b), 2**62, 2**62, b"x" * 64, b"y" * 64)
+    veto = Veto("0123456789abcdef", a, 2**62, evidence, 1e9 + 0.1, b"z" * 64)
+    versions = tuple(MapVersionEntry(f"{i:032d}", 2**62, "f" * 64, 2**62) for i in range(MAX_ROBOTS))
+    sync = ClusterSync(a, b, 1e9, (edge,) * MAX_SYNC_ITEMS, versions, (veto,) * MAX_SYNC_ITEMS)
+    frame = codec.decode(codec.encode(RadioFrame(a, 2**62, 10**6, codec.encode(sync), 2**62)), RadioFrame)
+    assert codec.decode(frame.payload, ClusterSync).edges[-1] == edge
