@@ -65,7 +65,14 @@ from agent.core.slam.pose_graph import (
 from agent.core.slam.render import Canvas, Part, painted, repainted
 from agent.core.slam.submaps import Submap, SubmapParams, active, new_submap, submap_correction
 from agent.core.slam.submaps import with_node as submaps_with_node
-from agent.core.slam.tracking import Prediction, TrackingParams, predict, track, voxel_filtered
+from agent.core.slam.tracking import (
+    Prediction,
+    TrackingParams,
+    odometry_agrees,
+    predict,
+    track,
+    voxel_filtered,
+)
 from protocol.grid import GridGeometry
 from protocol.params import Params, nested, non_negative, positive
 from protocol.se2 import between, compose, inverse
@@ -107,7 +114,9 @@ class SlamState:
     the nodes' scans are, or will be, drawn; ``map_canvas`` the unclamped sum of the submaps
     as last rendered (None before the first render); ``local_pose`` T_local_robot;
     ``T_map_local``; ``odom_anchor`` the odometry and local poses [2, 3] at the last scan
-    whose odometry moved; ``submaps`` every submap (the last one or two are active);
+    whose odometry moved and agreed with its match (``tracking.odometry_agrees``), or the
+    second of two in a row that did not; ``anchor_held`` the last scan that moved did not
+    agree and so did not anchor; ``submaps`` every submap (the last one or two are active);
     ``tracking_field`` the likelihood field of the submap tracking matches against;
     ``graph`` the pose graph; ``trajectory_log`` per scan (node, T_node_scan); ``params``
     the settings it was made with; ``match_quality`` of this step's match (nan on the first
@@ -130,6 +139,7 @@ class SlamState:
     local_pose: np.ndarray
     T_map_local: np.ndarray
     odom_anchor: np.ndarray
+    anchor_held: bool
     submaps: tuple[Submap, ...]
     tracking_field: LikelihoodField
     graph: SlamGraph
@@ -238,6 +248,7 @@ def _first_state(ranges, angles, range_max, odom, points, params: SlamParams) ->
         local_pose=pose,
         T_map_local=frozen(np.zeros(3)),
         odom_anchor=frozen([odom, odom]),
+        anchor_held=False,
         submaps=submaps,
         tracking_field=field_from_grid(submaps[0].grid, params.matching),
         graph=graph,
@@ -486,7 +497,12 @@ def slam_step(
         base, pending, canvas, drawn = _map_now(state)
         T_map_local, inserted = state.T_map_local, state.inserted
         log = state.trajectory_log.appended([graph.nodes - 1, *between(graph.node_local[-1], local)])
-    anchor = frozen([odom, local]) if prediction.live else state.odom_anchor
+    # A scan odometry disagrees with does not anchor; two in a row: odometry changed for good.
+    held = (
+        prediction.live and not state.anchor_held and not odometry_agrees(prediction, local, params.tracking)
+    )
+    anchored = prediction.live and not held
+    anchor = frozen([odom, local]) if anchored else state.odom_anchor
     return SlamState(
         pose=frozen(compose(T_map_local, local)),
         odom_pose=frozen(odom),
@@ -497,6 +513,7 @@ def slam_step(
         local_pose=local,
         T_map_local=T_map_local,
         odom_anchor=anchor,
+        anchor_held=held if prediction.live else state.anchor_held,
         submaps=submaps,
         tracking_field=tracking_field,
         graph=graph,

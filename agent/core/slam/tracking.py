@@ -79,6 +79,10 @@ class TrackingParams(Params):
     lost_window_theta_per_m: float = non_negative(0.2)  # its heading half-width grows by this, rad/m ...
     lost_window_theta_max_rad: float = non_negative(0.7)  # ... up to this, rad
     search_voxel_m: float = positive(0.1)  # endpoints the wide search scores: one per voxel, m
+    # a scan whose match lies more than this many of the prediction's std. devs. from it (in
+    # position or heading) does not anchor the next prediction, unless the scan before was
+    # held back too; 0: every scan whose odometry moved anchors it
+    anchor_gate_sigmas: float = non_negative(10.0)
     matching: MatchParams = nested(MatchParams)
 
 
@@ -117,6 +121,22 @@ def predict(
         + params.odom_heading_error_per_m * driven,
     )
     return Prediction(compose(anchor_local, increment), sigma, driven, True)
+
+
+def odometry_agrees(prediction: Prediction, T_local_robot, params: TrackingParams) -> bool:
+    """The scan's pose ``T_local_robot`` lies within ``anchor_gate_sigmas`` of the
+    prediction's std. devs. of it, in position and in heading (always, when the gate is 0).
+    A scan that does not is a glitch of odometry or of the scan (real logs re-send stale
+    messages under new stamps: intel replays a scan from 9 scans earlier mid-turn), and
+    anchoring on it carries that glitch into the next prediction."""
+    gate = params.anchor_gate_sigmas
+    if gate == 0.0:
+        return True
+    innovation = between(prediction.pose, T_local_robot)
+    return bool(
+        math.hypot(innovation[0], innovation[1]) <= gate * prediction.sigma[0]
+        and abs(float(innovation[2])) <= gate * prediction.sigma[1]
+    )
 
 
 def voxel_filtered(points: np.ndarray, voxel_m: float) -> np.ndarray:

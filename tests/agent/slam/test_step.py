@@ -15,6 +15,7 @@ from agent.core.slam.pose_graph import GraphParams
 from agent.core.slam.render import painted
 from agent.core.slam.step import SlamParams, finished, slam_step
 from agent.core.slam.submaps import SubmapParams, submap_correction
+from agent.core.slam.tracking import TrackingParams
 from protocol.params import ParamsError, as_dict, load_sections, overlaid, write_params_file
 from protocol.se2 import between, compose, wrap
 from worldsim.lidar import cast_rays
@@ -113,13 +114,15 @@ def noisy_odometry(true_poses, rng, scale_sigma=0.03, heading_bias=0.03):
     return np.array(odom)
 
 
-def run(true_poses, odom_poses, walls, rng, params=SlamParams(), read_map=False):
+def run(true_poses, odom_poses, walls, rng, params=SlamParams(), read_map=False, scan_poses=None):
     """SLAM over the run; returns SLAM poses expressed in the world frame and the final state.
-    ``read_map``: read the map after every scan, as an exploring robot does."""
+    ``read_map``: read the map after every scan, as an exploring robot does; ``scan_poses``
+    where each scan is taken from (default: the true poses)."""
     T_world_map = true_poses[0]  # the map frame is the odom frame at the first scan
+    scan_poses = true_poses if scan_poses is None else scan_poses
     state, estimated = None, []
-    for truth, odom in zip(true_poses, odom_poses, strict=True):
-        ranges = cast_rays(truth, BEAMS, RANGE_MAX, walls)
+    for seen_from, odom in zip(scan_poses, odom_poses, strict=True):
+        ranges = cast_rays(seen_from, BEAMS, RANGE_MAX, walls)
         hit = ranges < RANGE_MAX
         ranges[hit] += rng.normal(0.0, 0.02, hit.sum())
         state = slam_step(
@@ -379,6 +382,40 @@ def test_odometry_that_stalls_while_the_robot_turns_is_not_counted_twice():
     assert np.max(position_errors(estimated, truth)[after]) < 0.05
     assert np.max(np.abs(wrap(estimated[after, 2] - truth[after, 2]))) < math.radians(1.5)
     assert state.rejected == 0
+
+
+def test_a_stale_scan_replayed_mid_turn_does_not_anchor_the_next_prediction():
+    # As intel's log does: mid-turn, an earlier scan arrives again under a new stamp, with
+    # the current odometry. Matched where it was taken (0.3 rad back), it must not anchor the
+    # next prediction (which would start 0.3 rad off); without the gate it does.
+    rng = np.random.default_rng(10)
+    truth = drive(WAYPOINTS[:2], (2.0, 2.0, 0.3), spin_ticks=40)
+    odom = noisy_odometry(truth, rng)
+    walls, stale_at = rooms_walls(), 25
+    scan_poses = truth.copy()
+    scan_poses[stale_at] = truth[stale_at - 2]
+    estimated, state = run(truth, odom, walls, np.random.default_rng(10), scan_poses=scan_poses)
+    np.testing.assert_allclose(  # the stale scan was matched where it was taken
+        wrap(estimated[stale_at, 2] - truth[stale_at - 2, 2]), 0.0, atol=math.radians(1.5)
+    )
+    after = slice(stale_at + 1, None)
+    assert np.max(np.abs(wrap(estimated[after, 2] - truth[after, 2]))) < math.radians(1.5)
+    assert state.rejected == 0
+
+    def anchor_after_stale(gate_sigmas):
+        params = replace(SlamParams(), tracking=replace(TrackingParams(), anchor_gate_sigmas=gate_sigmas))
+        state = None
+        for k in range(stale_at + 1):
+            ranges = cast_rays(scan_poses[k], BEAMS, RANGE_MAX, walls).astype(np.float32)
+            previous, state = state, slam_step(state, ranges, BEAMS, RANGE_MAX, odom[k], params)
+        return previous, state
+
+    previous, held = anchor_after_stale(TrackingParams().anchor_gate_sigmas)
+    assert held.anchor_held
+    np.testing.assert_array_equal(held.odom_anchor, previous.odom_anchor)
+    _, ungated = anchor_after_stale(0.0)
+    assert not ungated.anchor_held
+    np.testing.assert_array_equal(ungated.odom_anchor[0], odom[stale_at])
 
 
 def test_previous_state_is_not_changed_by_a_step():

@@ -13,6 +13,7 @@ from agent.core.slam.matching.scan_matcher import MatchParams, field_from_grid, 
 from agent.core.slam.tracking import (
     Prediction,
     TrackingParams,
+    odometry_agrees,
     overlap_quality,
     predict,
     track,
@@ -78,6 +79,17 @@ def test_endpoints_in_unknown_space_do_not_count_against_a_pose():
         grid, likelihood, np.vstack([on_wall, in_front]), [0.0, 0.0, 0.0], MatchParams()
     )
     assert mapped == 11 and q == pytest.approx(9 / 11)
+
+
+def test_a_match_agrees_with_odometry_within_the_gate_in_position_and_heading():
+    prediction = Prediction(np.array([1.0, 2.0, 0.5]), (0.02, 0.01), 0.1, True)
+    gate = PARAMS.anchor_gate_sigmas
+    assert odometry_agrees(prediction, compose(prediction.pose, [0.9 * gate * 0.02, 0.0, 0.0]), PARAMS)
+    assert odometry_agrees(prediction, compose(prediction.pose, [0.0, 0.0, -0.9 * gate * 0.01]), PARAMS)
+    assert not odometry_agrees(prediction, compose(prediction.pose, [0.0, 1.1 * gate * 0.02, 0.0]), PARAMS)
+    assert not odometry_agrees(prediction, compose(prediction.pose, [0.0, 0.0, 1.1 * gate * 0.01]), PARAMS)
+    off = TrackingParams(anchor_gate_sigmas=0.0)
+    assert odometry_agrees(prediction, compose(prediction.pose, [3.0, 0.0, 2.0]), off)
 
 
 def test_the_voxel_filter_keeps_the_first_point_per_voxel_in_order():
