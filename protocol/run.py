@@ -6,6 +6,7 @@ here once (``RUN_FLAGS``), for the world, the agents and the orchestrator alike.
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass
 
@@ -100,6 +101,9 @@ class RunParams(Params):
     # runs in real time; `clusterslam run` and `replay` start their fleets in lockstep
     lockstep: bool = False
     speed: float = positive(1.0)  # times real time, when not in lockstep
+    # in lockstep, at most this many times real time (inf: as fast as the agents answer), e.g.
+    # to watch a run, or to keep a short run alive while it is acted on by hand
+    lockstep_max_speed: float = positive(math.inf, finite=False)
     max_sim_time_s: float = positive(1800.0, finite=False)  # the run stops at this sim time (a replay: inf)
     until_coverage: float = within(0.95, 0.0, 1.0, lo_open=True)  # or when the best map covers this much
     map_every_s: float = positive(2.0)  # sim s between an agent's map snapshots (the coverage curve's step)
@@ -131,6 +135,10 @@ class RunParams(Params):
     def check(self):
         require(not (self.secure and self.netns), "secure runs over tls links; the --netns plan has none yet")
         require(not self.fleet or self.secure, "run.fleet needs run.secure (--secure)")
+        require(
+            self.lockstep or math.isinf(self.lockstep_max_speed),
+            "lockstep_max_speed needs lockstep (--lockstep); without it --speed paces the run",
+        )
         require(not (self.radio == "kernel" and not self.netns), "radio kernel needs netns (--netns)")
         require(
             self.radio == "kernel" or self.kernel.link_loss_percent == 0,
@@ -182,6 +190,13 @@ def _flags() -> dict[str, Flag]:
             "run X times real time, not in lockstep; agents that fall behind drop scans",
             metavar="X",
             also=(("run.lockstep", False),),
+            show_default=False,
+        ),
+        Flag(
+            "--lockstep-max-speed",
+            "run.lockstep_max_speed",
+            "in lockstep, run at most X times real time (default: as fast as the agents answer)",
+            metavar="X",
             show_default=False,
         ),
         Flag("--max-sim-time", "run.max_sim_time_s", "stop after this much sim time", metavar="SEC"),

@@ -564,8 +564,9 @@ def _tick_loop(
             break
         if run.lockstep:
             _lockstep_wait(inputs, outlets, payloads, out.seq, timing)
-        else:
-            next_tick += (out.stamp - before) / run.speed
+        speed = run.lockstep_max_speed if run.lockstep else run.speed
+        if math.isfinite(speed):
+            next_tick += (out.stamp - before) / speed
             while not inputs.stop.is_set():
                 left = next_tick - time.monotonic()
                 if left <= 0:

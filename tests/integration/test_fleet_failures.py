@@ -206,7 +206,9 @@ def test_a_chaos_scenario_in_lockstep_gives_the_same_run_twice(tmp_path):
 
 def test_ctl_kills_a_robot_of_a_running_fleet_and_refuses_a_stranger(tmp_path, procs):
     out = tmp_path / "run"
-    p = _start_run(procs, out, "--lockstep", "--max-sim-time", "40", "--on-crash", "restart")
+    p = _start_run(
+        procs, out, "--lockstep", "--lockstep-max-speed", "3", "--max-sim-time", "40", "--on-crash", "restart"
+    )
     assert _wait_for(lambda: (out / "control.json").exists() and _ready_agents(out) == 2, 60)
 
     def ctl(*args):

@@ -28,7 +28,9 @@ def test_a_ctl_partition_keeps_the_sides_from_exchanging_maps_until_it_heals(tmp
     """Without faults r1 and r2 of this seed first exchange maps at 46.5 s; a 45 s partition
     taken before that holds it off until its heal, and they exchange after it."""
     out = tmp_path / "run"
-    p = _start_run(procs, out, "--seed", "1", "--lockstep", "--max-sim-time", "100")
+    p = _start_run(
+        procs, out, "--seed", "1", "--lockstep", "--lockstep-max-speed", "3", "--max-sim-time", "100"
+    )
     assert _wait_for(lambda: (out / "control.json").exists() and _ready_agents(out) == 2, 60)
     taken = _ctl(out, "partition", "r1/r2", "--for", "45")
     assert taken.returncode == 0 and "partition r1/r2: taken" in taken.stdout, taken
@@ -57,7 +59,9 @@ def test_a_ctl_partition_keeps_the_sides_from_exchanging_maps_until_it_heals(tmp
 def test_a_ctl_spawn_adds_a_robot_whose_agent_maps_and_is_scored(tmp_path, procs):
     out = tmp_path / "run"
     assert _refused(_ctl(out, "spawn", "r3", "--at", "13.5,9,0"), "no fleet runs there")  # not yet
-    p = _start_run(procs, out, "--seed", "1", "--lockstep", "--max-sim-time", "60")
+    p = _start_run(
+        procs, out, "--seed", "1", "--lockstep", "--lockstep-max-speed", "3", "--max-sim-time", "60"
+    )
     assert _wait_for(lambda: (out / "control.json").exists() and _ready_agents(out) == 2, 60)
     taken = _ctl(out, "spawn", "r3", "--at", "13.5,9,0")
     assert taken.returncode == 0 and "spawn r3: taken" in taken.stdout, taken

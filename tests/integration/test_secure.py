@@ -28,7 +28,14 @@ pytestmark = pytest.mark.integration
 
 RUN_TIMEOUT_S = 180  # wall s the short run may take at most
 WAIT_S = 10.0  # wall s any one awaited thing may take
-NOW = datetime.datetime.now(datetime.timezone.utc)
+
+
+def _now():
+    """The time of the check (not of the module's import: a suite runs for minutes, and a
+    certificate made after the import is not valid before it is made)."""
+    return datetime.datetime.now(datetime.timezone.utc)
+
+
 REMOTE = zenoh.Locality.REMOTE
 STOP = codec.encode(Stop("forged", now=True))  # a well-formed stop: it would stop the world
 
@@ -43,7 +50,7 @@ def fleets(tmp_path_factory):
 
 
 def _member(fleet, name, connect=(), listen=("tls/127.0.0.1:0",)):
-    return open_session(listen=listen, connect=connect, identity=check_member_files(fleet, name, NOW))
+    return open_session(listen=listen, connect=connect, identity=check_member_files(fleet, name, _now()))
 
 
 def _stranger(fleet, endpoint):
@@ -218,7 +225,7 @@ def test_a_member_s_forged_edges_are_counted_and_never_joined(tmp_path, procs):
     assert _until(lambda: (out / "control.json").is_file(), 60.0), "the run never came up"
     control = json.loads((out / "control.json").read_text())
     keys = Keys(control["run"])
-    identity = check_member_files(fleet, "r3", NOW)
+    identity = check_member_files(fleet, "r3", _now())
     r3_keys = FleetKeys("r3", identity.signing_key, identity.signing_keys)
     forged = _forged_edges(r3_keys)
     sync = codec.encode(ClusterSync("r3", "r1", 1.0, tuple(edge_to_wire(e) for e in forged), ()))

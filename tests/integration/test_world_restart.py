@@ -83,7 +83,7 @@ def test_a_world_restarted_mid_run_resumes_and_the_run_repeats_for_a_seed(tmp_pa
 
 def test_ctl_restarts_the_world_of_a_running_fleet(tmp_path, procs):
     out = tmp_path / "run"
-    p = _start_run(procs, out, "--lockstep", "--max-sim-time", "60")
+    p = _start_run(procs, out, "--lockstep", "--lockstep-max-speed", "3", "--max-sim-time", "60")
     assert _wait_for(lambda: (out / "control.json").exists() and _ready_agents(out) == 2, 60)
     assert _refused(_ctl(out, "kill", "world"), "robot: only a restart takes the world, not a kill")
     taken = _ctl(out, "restart", "world")

@@ -36,6 +36,7 @@ def _one_line_error(proc, *needles):
         (["run", "--robots", "0"], ["--robots", ">= 1", "got 0"]),
         (["run", "--until-coverage", "1.5"], ["--until-coverage"]),
         (["run", "--speed", "2", "--lockstep"], ["not allowed"]),
+        (["run", "--speed", "2", "--lockstep-max-speed", "3"], ["lockstep_max_speed needs lockstep"]),
         (["run", "--frobnicate"], ["--frobnicate"]),
         (["bench", "nothing"], ["nothing"]),
         (["bench", "slam-accuracy", "--logs", "atlantis"], ["atlantis", "mit-csail"]),

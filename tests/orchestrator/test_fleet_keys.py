@@ -15,7 +15,13 @@ from agent.core.meeting.signing import FleetKeys
 from orchestrator.fleet_keys import init_fleet
 from protocol.fleet import FleetError, access_policy, check_member_files, load_roster
 
-NOW = datetime.datetime.now(datetime.timezone.utc)
+
+def _now():
+    """The time of the check (not of the module's import: a suite runs for minutes, and a
+    certificate made after the import is not valid before it is made)."""
+    return datetime.datetime.now(datetime.timezone.utc)
+
+
 MEMBERS = ["r1", "r2", "r3", "world", "orchestrator", "router"]
 
 
@@ -39,19 +45,19 @@ def test_each_certificate_is_issued_by_the_fleet_ca_and_named_after_its_member(f
         key = serialization.load_pem_private_key((fleet / f"{name}.key").read_bytes(), password=None)
         assert key.public_key() == cert.public_key()
         assert stat.S_IMODE((fleet / f"{name}.key").stat().st_mode) == 0o600
-        assert check_member_files(fleet, name, NOW).cert == fleet / f"{name}.pem"
+        assert check_member_files(fleet, name, _now()).cert == fleet / f"{name}.pem"
 
 
 def test_each_robot_signs_with_its_own_key_and_every_robot_knows_every_public_key(fleet):
     roster = load_roster(fleet)
     assert sorted(roster.signing_keys) == roster.robots
     for robot in roster.robots:
-        identity = check_member_files(fleet, robot, NOW)
+        identity = check_member_files(fleet, robot, _now())
         assert identity.signing_keys == roster.signing_keys
         keys = FleetKeys(robot, identity.signing_key, identity.signing_keys)  # checks the pair
         assert len(set(dict(keys.public_keys).values())) == 3
         assert stat.S_IMODE((fleet / f"{robot}.ed25519").stat().st_mode) == 0o600
-    world = check_member_files(fleet, "world", NOW)
+    world = check_member_files(fleet, "world", _now())
     assert world.signing_key == b"" and world.signing_keys == roster.signing_keys
 
 
@@ -105,15 +111,15 @@ def test_files_that_do_not_make_the_member_s_identity_are_refused_naming_the_fil
         shutil.copytree(fleet, d)
         spoil(d)
         with pytest.raises(FleetError, match="^" + str(d)) as e:
-            check_member_files(d, "r1", NOW)
+            check_member_files(d, "r1", _now())
         assert needle in str(e.value)
         shutil.rmtree(d)
     shutil.copytree(fleet, tmp_path / "renamed")
     for suffix in ("pem", "key"):  # r2's files as r1's: the name is wrong
         shutil.copy(tmp_path / "renamed" / f"r2.{suffix}", tmp_path / "renamed" / f"r1.{suffix}")
     with pytest.raises(FleetError, match="common name is"):
-        check_member_files(tmp_path / "renamed", "r1", NOW)
+        check_member_files(tmp_path / "renamed", "r1", _now())
     with pytest.raises(FleetError, match="valid from"):
-        check_member_files(fleet, "r1", NOW + datetime.timedelta(days=400))
+        check_member_files(fleet, "r1", _now() + datetime.timedelta(days=400))
     with pytest.raises(FleetError, match="no such fleet directory"):
-        check_member_files(tmp_path / "nowhere", "r1", NOW)
+        check_member_files(tmp_path / "nowhere", "r1", _now())
