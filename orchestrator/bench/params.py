@@ -11,7 +11,7 @@ from agent.core.align import STRATEGIES
 from orchestrator.bench.datasets import LOGS
 from orchestrator.scoring.reference_check import ReferenceCheckParams
 from orchestrator.scoring.scan_check import ScanCheckParams
-from protocol.params import Params, at_least, nested, non_negative, positive, require
+from protocol.params import Params, at_least, nested, non_negative, one_of, positive, require
 
 DATASETS = (
     Path(__file__).resolve().parents[3] / "shared" / "datasets"
@@ -77,6 +77,12 @@ class AlphaBenchParams(Params):
 class SlamAccuracyBenchParams(Params):
     data: str = str(DATASETS)  # a folder laid out like ../shared/datasets
     logs: tuple[str, ...] = tuple(spec.name for spec in LOGS)  # which of them
+    # raw logs as ROS bags (NAME.bag or NAME.orig.bag) beside the authors' NAME.relations
+    benchmark: str = str(DATASETS / "slam-benchmark")
+    benchmark_only: bool = False  # replay only the benchmark's bags, none of ``logs``
+    # a bad bag message stops the replay, or is skipped and counted (intel's last scan lies
+    # 8 ms past its last odometry)
+    benchmark_on_error: str = one_of("skip", ("fail", "skip"))
     scan_check: ScanCheckParams = nested(ScanCheckParams)
     reference_check: ReferenceCheckParams = nested(ReferenceCheckParams)
 

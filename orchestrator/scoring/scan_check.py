@@ -114,21 +114,26 @@ def scan_relations(
     seeds: list[np.ndarray],
     params: ScanCheckParams = ScanCheckParams(),
 ) -> tuple[np.ndarray, np.ndarray]:
-    """For consecutive scans (``ranges`` [n, k] m, ``angles`` [k] rad, laser at the robot
-    origin): T_i_(i+1) [n - 1, 3] by ICP from each seed (each [n - 1, 3] relative poses), the
-    lower residual kept; and whether each was measured (bool [n - 1]: both scans have
-    ``min_points`` endpoints and the kept fit's residual is at most ``max_residual_m``)."""
+    """For consecutive scans (``ranges`` [n, k] m, ``angles`` [k] rad or each scan's own
+    [n, k], laser at the robot origin): T_i_(i+1) [n - 1, 3] by ICP from each seed (each
+    [n - 1, 3] relative poses), the lower residual kept; and whether each was measured (bool
+    [n - 1]: both scans have ``min_points`` endpoints and the kept fit's residual is at most
+    ``max_residual_m``)."""
     ranges = np.asarray(ranges, float)
-    if ranges.ndim != 2 or ranges.shape[1] != len(angles) or not seeds:
+    angles = np.asarray(angles, float)
+    if ranges.ndim != 2 or angles.shape[-1] != ranges.shape[1] or not seeds:
         raise ValueError(
-            f"scan_relations: need ranges [n, k] with k = {len(angles)} and a seed, got {ranges.shape}"
+            f"scan_relations: need ranges [n, k] with k = {angles.shape[-1]} and a seed, got {ranges.shape}"
         )
+    angles = np.broadcast_to(angles, ranges.shape)
     for seed in seeds:
         if np.shape(seed) != (len(ranges) - 1, 3):
             raise ValueError(
                 f"scan_relations: each seed must be [{len(ranges) - 1}, 3], got {np.shape(seed)}"
             )
-    points = [scan_points(r, angles, params.range_max_m, params.min_range_m) for r in ranges]
+    points = [
+        scan_points(r, a, params.range_max_m, params.min_range_m) for r, a in zip(ranges, angles, strict=True)
+    ]
     out = np.zeros((max(len(ranges) - 1, 0), 3))
     measured = np.zeros(len(out), bool)
     for i in range(len(out)):
@@ -177,17 +182,20 @@ def scan_check(
     params: ScanCheckParams = ScanCheckParams(),
 ) -> dict:
     """The reference's and the estimate's relation errors against the scan relations of the
-    reference scans (``ranges`` [n, k] m of the n reference scans, ``angles`` [k] rad,
-    ``ref_t_s`` [n] s and ``ref_poses`` [n, 3] of the reference, ``odom_poses`` [n, 3] the
-    odometry at those scans; the estimate ``est_t_s`` [m] s, ``est_poses`` [m, 3] in any
-    frame): ``{"relations", "estimate": {...}, "reference": {...}}`` (see ``_figures``)."""
+    reference scans (``ranges`` [n, k] m of the n reference scans, ``angles`` [k] rad or each
+    scan's [n, k], ``ref_t_s`` [n] s and ``ref_poses`` [n, 3] of the reference, ``odom_poses``
+    [n, 3] the odometry at those scans (a log without a reference passes its odometry as both:
+    one seed); the estimate ``est_t_s`` [m] s, ``est_poses`` [m, 3] in any frame):
+    ``{"relations", "estimate": {...}, "reference": {...}}`` (see ``_figures``)."""
     ref_poses, odom_poses = np.asarray(ref_poses, float), np.asarray(odom_poses, float)
     if len(ref_poses) < 3 or np.shape(odom_poses) != ref_poses.shape:
         raise ValueError(
             f"scan_check: need 3 or more reference poses and odometry of the same shape, got "
             f"{ref_poses.shape} and {np.shape(odom_poses)}"
         )
-    seeds = [between(ref_poses[:-1], ref_poses[1:]), between(odom_poses[:-1], odom_poses[1:])]
+    seeds = [between(ref_poses[:-1], ref_poses[1:])]
+    if not np.array_equal(ref_poses, odom_poses):
+        seeds.append(between(odom_poses[:-1], odom_poses[1:]))
     T, measured = scan_relations(ranges, angles, seeds, params)
     ref_t_s = np.asarray(ref_t_s, float)
     relations = Relations(
