@@ -9,10 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from orchestrator.bench.params import DATASETS
 from orchestrator.bench.slam_accuracy import benchmark_logs
 from protocol.se2 import between, compose
 
-SHARED_BENCHMARK = Path(__file__).resolve().parents[3].parent / "shared" / "datasets" / "slam-benchmark"
+SHARED_BENCHMARK = DATASETS / "slam-benchmark"
 FIGURES = {
     "trans_error_mean_m",
     "trans_error_std_m",
@@ -132,7 +133,10 @@ def _excerpt(name: str, seconds: float, folder: Path) -> int:
 def test_the_bench_scores_an_excerpt_of_each_shared_bag(tmp_path):
     folder = tmp_path / "benchmark"
     folder.mkdir()
-    counts = {name: _excerpt(name, 60.0, folder) for name in ("intel", "mit-csail")}
+    # intel's relations begin 40 s into its log
+    counts = {
+        name: _excerpt(name, seconds, folder) for name, seconds in (("intel", 120.0), ("mit-csail", 60.0))
+    }
     out = tmp_path / "out"
     proc = _bench("--benchmark", str(folder), "--benchmark-only", "--out", str(out))
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -141,7 +145,7 @@ def test_the_bench_scores_an_excerpt_of_each_shared_bag(tmp_path):
     for name, count in counts.items():
         r = rep["benchmark"][name]
         assert count > 20 and r["relations"] == count and r["relations_missing"] == 0, r
-        # a minute of indoor log: centimetres, as the whole logs score
+        # a minute or two of indoor log: centimetres, as the whole logs score
         assert r["trans_error_mean_m"] < 0.1 and r["rot_error_mean_deg"] < 2.0, r
         assert r["scan_relations"] > 0 and r["scan_check_trans_error_mean_m"] is not None
         assert f"| {name} | {count} | {r['trans_error_mean_m']:.4f} +- " in table
