@@ -149,3 +149,29 @@ def test_the_bench_scores_an_excerpt_of_each_shared_bag(tmp_path):
         assert r["trans_error_mean_m"] < 0.1 and r["rot_error_mean_deg"] < 2.0, r
         assert r["scan_relations"] > 0 and r["scan_check_trans_error_mean_m"] is not None
         assert f"| {name} | {count} | {r['trans_error_mean_m']:.4f} +- " in table
+
+
+@pytest.mark.integration
+def test_without_benchmark_bags_the_bench_goes_on_with_the_logs(tmp_path):
+    excerpts = Path(__file__).resolve().parents[2] / "data" / "carmen"
+    (tmp_path / "mit-csail").mkdir()
+    (tmp_path / "mit-csail" / "mit-csail.clf").symlink_to(excerpts / "mit_csail_raw_excerpt.clf")
+    (tmp_path / "mit-csail" / "csail-corrected.log.gz").symlink_to(
+        excerpts / "csail_corrected_excerpt.log.gz"
+    )
+    out = tmp_path / "out"
+    proc = _bench(
+        "--data",
+        str(tmp_path),
+        "--logs",
+        "mit-csail",
+        "--benchmark",
+        str(tmp_path / "nowhere"),
+        "--out",
+        str(out),
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert f"no benchmark bags: {tmp_path / 'nowhere'} holds no" in proc.stderr.splitlines()[0]
+    rep = json.loads((out / "report.json").read_text())
+    assert set(rep["logs"]) == {"mit-csail"} and rep["benchmark"] == {}
+    assert "benchmark log" not in (out / "table.md").read_text()
