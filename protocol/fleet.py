@@ -20,15 +20,17 @@ import re
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-
-from cryptography import x509
-from cryptography.exceptions import InvalidSignature
-from cryptography.hazmat.primitives import serialization
-from cryptography.hazmat.primitives.asymmetric import ec, ed25519
+from typing import TYPE_CHECKING
 
 from protocol.keys import ROOT, RUN_RE
 from protocol.run import RunParams
 from protocol.schema import robot_id
+
+if TYPE_CHECKING:
+    from cryptography import x509
+
+# cryptography is imported by the functions that read a fleet's files, not with this module:
+# every process imports it, and the library costs some 8 MB per process a plain run never needs
 
 ROSTER_FILE = "fleet.toml"
 CA_CERT_FILE = "ca.pem"
@@ -286,6 +288,8 @@ def load_roster(fleet_dir: Path) -> Roster:
 
 
 def _certificate(path: Path) -> x509.Certificate:
+    from cryptography import x509
+
     try:
         return x509.load_pem_x509_certificate(path.read_bytes())
     except FileNotFoundError:
@@ -298,6 +302,10 @@ def check_member_files(fleet_dir: Path, name: str, now: datetime.datetime) -> Id
     """Member ``name``'s identity in ``fleet_dir``, its files checked: a roster naming it,
     the CA's certificate, its certificate (signed by that CA, named ``name``, valid at
     ``now``) and its private key (the certificate's). FleetError naming the file otherwise."""
+    from cryptography import x509
+    from cryptography.exceptions import InvalidSignature
+    from cryptography.hazmat.primitives.asymmetric import ec
+
     roster = load_roster(fleet_dir)
     if name not in roster.members:
         raise FleetError(f"{fleet_dir / ROSTER_FILE}: {name!r} is not a member of the fleet")
@@ -332,6 +340,8 @@ def check_member_files(fleet_dir: Path, name: str, now: datetime.datetime) -> Id
 
 
 def _private_key(path: Path, what: str):
+    from cryptography.hazmat.primitives import serialization
+
     try:
         return serialization.load_pem_private_key(path.read_bytes(), password=None)
     except FileNotFoundError:
@@ -342,6 +352,9 @@ def _private_key(path: Path, what: str):
 
 def _signing_key(path: Path, public_key: bytes) -> bytes:
     """The raw Ed25519 private key in ``path``, whose public half must be ``public_key``."""
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric import ed25519
+
     key = _private_key(path, "signing key")
     raw = serialization.Encoding.Raw
     if not isinstance(key, ed25519.Ed25519PrivateKey):

@@ -24,9 +24,6 @@ from dataclasses import dataclass, field, replace
 from typing import Mapping
 
 import msgpack
-from cryptography.exceptions import InvalidSignature
-from cryptography.hazmat.primitives import serialization
-from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
 from agent.core.meeting.cluster import ClusterState, EdgeVeto, MergeEdge, robot_order_key
 from protocol.params import require
@@ -37,18 +34,28 @@ EDGE_TAG = "clusterslam-edge-v1"
 VETO_TAG = "clusterslam-veto-v1"
 
 
+# cryptography is imported where keys are used, not with this module: every agent imports
+# it, and the library costs some 8 MB of memory per process that a plain run never needs
+
+
 @functools.lru_cache(maxsize=64)
-def _private(private_key: bytes) -> Ed25519PrivateKey:
+def _private(private_key: bytes):
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
     return Ed25519PrivateKey.from_private_bytes(private_key)
 
 
 @functools.lru_cache(maxsize=1024)
-def _public(public_key: bytes) -> Ed25519PublicKey:
+def _public(public_key: bytes):
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+
     return Ed25519PublicKey.from_public_bytes(public_key)
 
 
 def public_key_of(private_key: bytes) -> bytes:
     """The raw public key of a raw Ed25519 private key."""
+    from cryptography.hazmat.primitives import serialization
+
     return (
         _private(private_key)
         .public_key()
@@ -94,6 +101,8 @@ def sign(keys: FleetKeys, content: bytes) -> bytes:
 
 
 def signature_valid(public_key: bytes, content: bytes, signature: bytes) -> bool:
+    from cryptography.exceptions import InvalidSignature
+
     try:
         _public(public_key).verify(signature, content)
     except InvalidSignature:
