@@ -122,8 +122,9 @@ class RunParams(Params):
     replay: LogSource = nested(LogSource)
     netns: bool = False  # the fleet runs in a private network namespace the run creates
     # who drops robot-to-robot frames: the agents' radio gate, from the world's link table
-    # (gate), or only the kernel (kernel: needs netns)
-    radio: str = one_of("gate", ("gate", "kernel"))
+    # (gate), only the kernel (kernel: needs netns), or nothing but the network itself
+    # (passthrough: real robots, with no world's link table to wait for)
+    radio: str = one_of("gate", ("gate", "kernel", "passthrough"))
     kernel: KernelParams = nested(KernelParams)
     # every session links over mTLS with its fleet certificate and enforces the fleet's
     # access-control policy (protocol.fleet, docs/running.md)
@@ -251,7 +252,8 @@ def _flags() -> dict[str, Flag]:
             "--radio",
             "run.radio",
             "who drops robot-to-robot frames: the agents' radio gate from the world's link table "
-            "(gate), or only the kernel's nftables rules (kernel, with --netns)",
+            "(gate), only the kernel's nftables rules (kernel, with --netns), or only the network "
+            "(passthrough: real robots; agents wait for no link table)",
         ),
         Flag(
             "--kernel-loss",

@@ -261,9 +261,11 @@ class AgentNode:
         self.state = robot_init()
         self.map_every_s = run.map_every_s
         self.tick_wait_s = params.node.lockstep_wait_s if run.lockstep else params.node.peer_wait_s
-        # only the kernel drops radio frames: every frame that arrives is heard, and a frame the
-        # world counted may never come
-        self.kernel_radio = run.radio == "kernel"
+        # only the kernel (or the network) drops radio frames: every frame that arrives is heard,
+        # and a frame the world counted may never come; without a world's link table (real
+        # robots: passthrough) a tick waits for no link row either
+        self.hears_every_frame = run.radio in ("kernel", "passthrough") or params.radio.passthrough
+        self.awaits_link_rows = run.radio != "passthrough" and not params.radio.passthrough
         self.inbox = Inbox(params.node.inbox_bytes)
         self.stopping = False
         self.last_seq: int | None = None
@@ -312,7 +314,9 @@ class AgentNode:
                 keys,
                 s,
                 self.inbox,
-                RadioGate(replace(params.radio, passthrough=True) if self.kernel_radio else params.radio),
+                RadioGate(
+                    replace(params.radio, passthrough=True) if self.hears_every_frame else params.radio
+                ),
                 np.random.default_rng([self.seed, 1]),
                 params.node,
                 log=log,
@@ -419,10 +423,10 @@ class AgentNode:
         key = (epoch, seq)
         if self.node_params.peer_detector and key not in self.detections:
             return False
-        if self.radio is not None:
+        if self.radio is not None and self.awaits_link_rows:
             if key not in self.link_rows:
                 return False
-            return first or self.kernel_radio or self.radio.missing(self.link_rows[key]) == 0
+            return first or self.hears_every_frame or self.radio.missing(self.link_rows[key]) == 0
         return True
 
     def _await_tick(self, epoch: int, seq: int, first: bool) -> None:

@@ -165,3 +165,16 @@ def test_a_wrong_merge_planted_between_processes_is_undone_by_its_ends_rechecks(
     assert undone["stamp"] - committed[0]["stamp"] <= 2 * recheck["period_s"] + 2 * recheck["poll_period_s"]
     assert rep["clusters"]["false_views"] == []
     assert all(p["rechecks"] >= 1 for p in rep["per_robot"].values())  # both ends rechecked
+
+
+def test_a_passthrough_radio_hears_what_the_worlds_link_table_would_drop(tmp_path):
+    """--radio passthrough (real robots: no world's link table): with a 0.5 m radio range the
+    gate drops every frame of the pair, so no exchange; passthrough hears them, and the pair
+    merges. Real-time pacing is not needed: the agents just wait for no link row."""
+    rep, _ = _run(tmp_path / "gate", 2, 1, 80, "--radio-range", "0.5")
+    assert rep["merges"]["data_exchanges"] == 0, rep["merges"]
+    rep, out = _run(tmp_path / "pass", 2, 1, 80, "--radio-range", "0.5", "--radio", "passthrough")
+    m = rep["merges"]
+    assert m["successful_transformations"] >= 1 and m["false_merges"] == 0, m
+    _one_cluster(rep, ["r1", "r2"])
+    assert all(p["bad_messages"] == 0 for p in rep["per_robot"].values())
