@@ -199,6 +199,20 @@ def robot_tracks(observer, ids, final_trajectories) -> dict[str, Tracks]:
     return out
 
 
+def _content_placement(T_world_map, placed: str, est, tru, replay, score) -> tuple:
+    """(T_world_content, how it was found): where ``est``'s map content lies in the world,
+    which its merges and views are scored on. A replay's T_world_map is that already; a fleet
+    robot's is its true start pose, and its content the best rigid fit of its trajectory
+    (``scoring.content_placement``) where that is well posed."""
+    if replay is not None or T_world_map is None:
+        return T_world_map, placed
+    T = scoring.content_placement(est, tru, score.min_placement_poses, score.min_placement_spread_m)
+    if T is None:
+        return T_world_map, f"{placed} (too short a trajectory to fit)"
+    rmse = scoring.ate_rmse(se2.transform_points(T, np.asarray(est)[:, :2]), np.asarray(tru)[:, :2])
+    return T, f"best rigid fit of the trajectory to the truth at {len(est)} scans (rmse {rmse:.3f} m)"
+
+
 def json_params(table):
     """A params table for JSON, which has no infinity: an infinite value is written "inf" or
     "-inf" (the run folder's params.toml keeps it as a number)."""
@@ -246,6 +260,9 @@ def build_report(
         placed = "odometry frame at the first scan"
         if replay is not None and T_world_odom is not None:
             T_world_map, placed = replay.map_placement(rid, t, est, T_world_odom)
+        T_world_content, content_from = _content_placement(
+            T_world_map, placed, est, tru, replay, params.score
+        )
         ate = odo_ate = ate_aligned = ate_online = None
         if T_world_map is not None and len(t):
             e = scoring.trajectory_errors(T_world_map, est, tru)
@@ -275,6 +292,8 @@ def build_report(
             "T_world_map": None if T_world_map is None else [float(v) for v in T_world_map],
             "T_world_odom": None if T_world_odom is None else [float(v) for v in T_world_odom],
             "T_world_map_from": placed,
+            "T_world_content": None if T_world_content is None else [float(v) for v in T_world_content],
+            "T_world_content_from": content_from,
             "coverage": (
                 finite_or_none(scorer.coverage(final_maps[rid], observer))
                 if rid in final_maps and scorer is not None
@@ -290,8 +309,10 @@ def build_report(
         contact = dict(observer.contact)
         contact_seqs = {pair: set(seqs) for pair, seqs in observer.contact_seqs.items()}
         history = {rid: dict(observer.status.get(rid, {})) for rid in ids}
-    origins = {
-        rid: np.asarray(p["T_world_map"]) for rid, p in per_robot.items() if p["T_world_map"] is not None
+    origins = {  # merges and views are scored where the maps' content lies
+        rid: np.asarray(p["T_world_content"])
+        for rid, p in per_robot.items()
+        if p["T_world_content"] is not None
     }
     with observer.lock:
         restarted = {rid for rid, starts in observer.starts.items() if len(starts) > 1}

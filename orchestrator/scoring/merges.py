@@ -61,16 +61,14 @@ def score_merges(reports, origin_at, bytes_sent: dict, params: ScoringParams) ->
     attempts = [r for r in reports if r.kind == "attempt"]
     edges = committed_edges(reports)
     errors = []
-    false = []
+    scored = []  # every committed edge the truth can place, with its error
     for a, b, T, stamp in edges:
         T_world_a, T_world_b = origin_at(a, stamp), origin_at(b, stamp)
         if T_world_a is not None and T_world_b is not None:
             e_m, e_rad = transform_error(T, true_relative(T_world_a, T_world_b))
             errors.append((e_m, e_rad))
-            if is_false_merge(e_m, e_rad, params):
-                false.append(
-                    {"a": a, "b": b, "stamp": stamp, "error_m": e_m, "error_deg": math.degrees(e_rad)}
-                )
+            scored.append({"a": a, "b": b, "stamp": stamp, "error_m": e_m, "error_deg": math.degrees(e_rad)})
+    false = [e for e in scored if is_false_merge(e["error_m"], math.radians(e["error_deg"]), params)]
     undone = []
     for r in sorted((r for r in reports if r.kind == "undone"), key=lambda r: (r.stamp, r.robot)):
         T_world_me, T_world_peer = origin_at(r.robot, r.stamp), origin_at(r.peer, r.stamp)
@@ -93,6 +91,7 @@ def score_merges(reports, origin_at, bytes_sent: dict, params: ScoringParams) ->
         "transformation_effectiveness": (len(edges) / n_ex) if n_ex else None,
         "false_merges": len(false),
         "false_merge_details": false,
+        "edges": scored,
         "merge_error_m": statistics.fmean(e for e, _ in errors) if errors else None,
         "merge_error_deg": statistics.fmean(math.degrees(r) for _, r in errors) if errors else None,
         "merge_time_ms": statistics.median(r.cpu_ms for r in attempts) if attempts else None,

@@ -19,7 +19,9 @@ class ScoringParams(Params):
     # robots that disagree at the end count against convergence if in contact this recently (sim s)
     contact_window_s: float = positive(10.0)
     time_match_s: float = positive(1e-4)  # a log time and a reference time this close are the same scan
-    min_placement_poses: int = at_least(10, 3)  # reference poses a replayed map's placement is fitted to
+    min_placement_poses: int = at_least(10, 3)  # poses a map's placement is fitted to (at least)
+    # a fleet map's placement is fitted only to a trajectory spread this far (RMS about its centre)
+    min_placement_spread_m: float = positive(1.0)
     relations: RelationParams = nested(RelationParams)  # relations built from a log's reference
     lookup: LookupParams = nested(LookupParams)  # estimated poses looked up at relation times
 

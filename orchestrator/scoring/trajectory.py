@@ -6,6 +6,8 @@ first scan, so ``T_world_map`` is the robot's true pose at that tick.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from protocol import se2
@@ -51,6 +53,22 @@ def align_se2(est_xy: np.ndarray, truth_xy: np.ndarray) -> np.ndarray:
     c, s = np.cos(theta), np.sin(theta)
     t = cb - np.array([[c, -s], [s, c]]) @ ca
     return np.array([t[0], t[1], theta])
+
+
+def content_placement(poses_map: np.ndarray, truth_world: np.ndarray, min_poses: int, min_spread_m: float):
+    """T_world_map where a map's content lies: the best rigid fit (``align_se2``) of the
+    trajectory it was built from (``poses_map`` [n, 3], map frame) to the true positions. The
+    map frame is the robot's start pose, but the SLAM's heading drift before its first loop
+    closure turns the whole map about it, so a merge that aligns two maps' content is off
+    their start poses' relation by both turns. None with fewer than ``min_poses`` poses or
+    positions spread (RMS about their centre) less than ``min_spread_m``: too little to fix
+    the rotation."""
+    est_xy = np.asarray(poses_map, float).reshape(-1, 3)[:, :2]
+    if len(est_xy) < min_poses:
+        return None
+    if math.sqrt(float(np.mean(np.sum((est_xy - est_xy.mean(axis=0)) ** 2, axis=1)))) < min_spread_m:
+        return None
+    return align_se2(est_xy, np.asarray(truth_world, float).reshape(-1, 3)[:, :2])
 
 
 def trajectory_errors(T_world_map, poses_map: np.ndarray, truth_world: np.ndarray) -> dict:

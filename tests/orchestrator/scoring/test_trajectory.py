@@ -96,3 +96,22 @@ def test_coverage_curve_is_independent_of_arrival_order():
     assert t == [2.0, 4.0, 6.0]
     assert f[0] == max(masks[("r1", 1)].mean(), masks[("r2", 1)].mean())  # alone: the best map
     assert f[1] == (masks[("r1", 2)] | masks[("r2", 2)]).mean()  # merged: both maps
+
+
+def test_a_map_turned_by_early_heading_drift_is_placed_where_its_content_lies():
+    # the robot starts at T_world_start, but its SLAM turned the map 0.5 deg about the start
+    # before it settled: the content lies at T_world_start * turn, not at the start pose
+    T_world_start, turn = np.array([3.0, -2.0, 0.4]), np.array([0.0, 0.0, math.radians(0.5)])
+    s = np.linspace(0.0, 1.0, 200)
+    truth = np.stack([3.0 + 8.0 * s, -2.0 + 3.0 * np.sin(4.0 * s), 0.1 * s], axis=1)
+    est = se2.compose(se2.inverse(se2.compose(T_world_start, turn))[None, :], truth)
+    T = scoring.content_placement(est, truth, min_poses=10, min_spread_m=1.0)
+    assert np.allclose(T, se2.compose(T_world_start, turn), atol=1e-9)
+    assert not np.allclose(T, T_world_start, atol=1e-3)
+
+
+@pytest.mark.parametrize("n, length_m", [(5, 8.0), (200, 0.5)])
+def test_too_short_a_trajectory_fixes_no_placement(n, length_m):
+    s = np.linspace(0.0, 1.0, n)
+    truth = np.stack([length_m * s, np.zeros(n), np.zeros(n)], axis=1)
+    assert scoring.content_placement(truth, truth, min_poses=10, min_spread_m=1.0) is None
