@@ -57,13 +57,10 @@ def record_heal(observer, fault: LinkFault, kernel_take=None) -> None:
     observer.record("healed", who, f"{fault.kind} since {fault.from_s:g} s", t_s=fault.until_s)
 
 
-def spawn_problem(action: ChaosAction, plan: FloorPlan | None, netns: bool = False) -> str | None:
-    """What keeps a spawn from happening in the world ``plan`` (None: a log replay), or in a
-    ``netns`` run (its robots' addresses and links are set at the start)."""
+def spawn_problem(action: ChaosAction, plan: FloorPlan | None) -> str | None:
+    """What keeps a spawn from happening in the world ``plan`` (None: a log replay)."""
     if plan is None:
         return "do: a log replay plays the log's robots only, no spawn"
-    if netns:
-        return "do: a --netns run has the robots of its start only (their links are set then), no spawn"
     problem = standing_problem(plan, action.pose)
     return None if problem is None else f"pose: {problem}"
 
@@ -81,13 +78,14 @@ def world_restart_problem(plan: FloorPlan | None, netns: bool = False) -> str | 
 def action_problem(action: ChaosAction, plan: FloorPlan | None, netns: bool = False) -> str | None:
     """What keeps a spawn or a world restart from happening in this run, or None."""
     if action.do == "spawn":
-        return spawn_problem(action, plan, netns)
+        return spawn_problem(action, plan)
     return world_restart_problem(plan, netns) if action.restarts_world else None
 
 
 def load_fleet_chaos(path, robots, plan: FloorPlan | None, netns: bool = False) -> ChaosScenario:
-    """``load_chaos`` and every spawn's pose a place to stand in ``plan`` (and no spawn nor
-    world restart in a ``netns`` run or a log replay); ParamsError naming the file and the field."""
+    """``load_chaos`` and every spawn's pose a place to stand in ``plan`` (and no spawn in a
+    log replay, no world restart in one or in a ``netns`` run); ParamsError naming the file
+    and the field."""
     scenario = load_chaos(path, robots)
     for i, action in enumerate(scenario.action):
         problem = action_problem(action, plan, netns)

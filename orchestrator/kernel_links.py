@@ -25,21 +25,32 @@ def pair_tag(src: str, dst: str) -> str:
 
 
 def table_script(pairs) -> str:
-    """An nft script that (re)creates the table: for every (src, dst) in ``pairs`` its
-    counters, its empty chain and the input hook's jump to it."""
-    lines = [f"table {FAMILY} {TABLE}", f"delete table {FAMILY} {TABLE}", f"table {FAMILY} {TABLE} {{"]
+    """An nft script that (re)creates the table: its input hook, and for every (src, dst) in
+    ``pairs`` what ``added_pairs_script`` adds."""
+    lines = [
+        f"table {FAMILY} {TABLE}",
+        f"delete table {FAMILY} {TABLE}",
+        f"table {FAMILY} {TABLE} {{",
+        "  chain input {",
+        "    type filter hook input priority 0; policy accept;",
+        "  }",
+        "}",
+    ]
+    return "\n".join(lines) + "\n" + added_pairs_script(pairs)
+
+
+def added_pairs_script(pairs) -> str:
+    """An nft script that adds pairs (src, dst) to the table: each one's counters, its empty
+    chain and the input hook's jump to it (at the start, and for a robot spawned since)."""
+    lines = []
     for src, dst in pairs:
         tag = pair_tag(src, dst)
         lines += [
-            f"  counter seen_{tag} {{ }}",
-            f"  counter dropped_{tag} {{ }}",
-            f"  chain pair_{tag} {{ }}",
+            f"add counter {FAMILY} {TABLE} seen_{tag}",
+            f"add counter {FAMILY} {TABLE} dropped_{tag}",
+            f"add chain {FAMILY} {TABLE} pair_{tag}",
+            f"add rule {FAMILY} {TABLE} input ip saddr {src} ip daddr {dst} jump pair_{tag}",
         ]
-    lines.append("  chain input {")
-    lines.append("    type filter hook input priority 0; policy accept;")
-    for src, dst in pairs:
-        lines.append(f"    ip saddr {src} ip daddr {dst} jump pair_{pair_tag(src, dst)}")
-    lines += ["  }", "}"]
     return "\n".join(lines) + "\n"
 
 
@@ -126,6 +137,15 @@ class KernelLinks:
         script = table_script([self._addresses(a, b) for a, b in self.pairs])
         _nft(script + "".join(fault_script(*self._addresses(a, b), 0) for a, b in self.pairs))
         self.loss_percent = dict.fromkeys(self.pairs, 0)
+
+    def add_robot(self, robot: str, address: str, percent: int) -> None:
+        """Robot ``robot`` (spawned) at ``address``: its pairs with every robot, at ``percent`` %."""
+        self.addresses[robot] = address
+        added = [(a, b) for o in self.addresses if o != robot for a, b in ((robot, o), (o, robot))]
+        script = added_pairs_script([self._addresses(a, b) for a, b in added])
+        _nft(script + "".join(fault_script(*self._addresses(a, b), percent) for a, b in added))
+        self.pairs += added
+        self.loss_percent.update(dict.fromkeys(added, percent))
 
     def set_loss_everywhere(self, percent: int) -> None:
         """Every pair at ``percent`` %, its counters from zero again."""

@@ -6,9 +6,10 @@ hub listens on ``tcp/127.0.0.1:PORT``, the world on ``tcp/127.0.0.2:PORT``, robo
 ``127.0.0.10 + N`` (r1 127.0.0.11, r2 127.0.0.12, ..., r246 127.0.1.0), over the run's robot
 link protocol. Gossip is off, so every link is configured here and bound (``#bind=``) to its
 process's own address: the world connects to the hub, each robot to the hub, the world and
-every robot after it (r1 to r2..rN, r2 to r3..rN, ...). Peers do not relay for each other, so
-robot-to-robot traffic goes only over the pair's own link, which the kernel's rules see in
-both directions (``orchestrator.kernel_links``).
+every robot after it (r1 to r2..rN, r2 to r3..rN, ...). A robot spawned into the running
+world takes the next address and connects to every robot before it (they listen already).
+Peers do not relay for each other, so robot-to-robot traffic goes only over the pair's own
+link, which the kernel's rules see in both directions (``orchestrator.kernel_links``).
 """
 
 from __future__ import annotations
@@ -52,15 +53,28 @@ def world_endpoints(kernel: KernelParams) -> tuple[list[str], list[str]]:
     ]
 
 
-def agent_endpoints(kernel: KernelParams, robot_ids: list[str], robot: str) -> tuple[list[str], list[str]]:
-    """(listen, connect) of robot ``robot``'s agent: it listens for the robots before it and
-    connects to the hub, the world and the robots after it, every link from its own address."""
+def robot_peers_to_connect(robot_ids: list[str], robot: str, started: int) -> list[str]:
+    """The robots ``robot`` connects to: of the run's ``started`` first robots (those of its
+    start), the ones after it; a robot spawned later (at or past ``started``), every one
+    before it."""
+    i = robot_ids.index(robot)
+    return robot_ids[i + 1 : started] if i < started else robot_ids[:i]
+
+
+def agent_endpoints(
+    kernel: KernelParams, robot_ids: list[str], robot: str, started: int
+) -> tuple[list[str], list[str]]:
+    """(listen, connect) of robot ``robot``'s agent (``robot_peers_to_connect``): it listens
+    for the robots that connect to it and connects to the hub, the world and the others,
+    every link from its own address."""
     own = robot_address(robot_ids, robot)
-    later = robot_ids[robot_ids.index(robot) + 1 :]
     connect = [
         _endpoint("tcp", HUB_ADDRESS, kernel.port, own),
         _endpoint("tcp", WORLD_ADDRESS, kernel.port, own),
-        *(_endpoint(kernel.robot_link, robot_address(robot_ids, r), kernel.port, own) for r in later),
+        *(
+            _endpoint(kernel.robot_link, robot_address(robot_ids, r), kernel.port, own)
+            for r in robot_peers_to_connect(robot_ids, robot, started)
+        ),
     ]
     return [_endpoint(kernel.robot_link, own, kernel.port)], connect
 

@@ -250,6 +250,7 @@ class _AgentStarts:
     def __init__(self, run_id: str, connect, params_file: Path, logs: Path, seed: int, ids, kernel=None):
         self.run_id, self.connect, self.params_file, self.logs = run_id, connect, params_file, logs
         self.ids, self.kernel = ids, kernel  # a --netns run's: every robot's own endpoints
+        self.started = len(ids)  # the robots of the run's start; later ones were spawned
         self.rng = np.random.default_rng([seed, INCARNATION_STREAM])
         self.count: dict[str, int] = {}
         self.incarnation: dict[str, int] = {}
@@ -258,7 +259,9 @@ class _AgentStarts:
         n = self.count[rid] = self.count.get(rid, 0) + 1
         self.incarnation[rid] = new_incarnation(n, int(self.rng.integers(2**INCARNATION_LOW_BITS)))
         listen, connect = (
-            netns.agent_endpoints(self.kernel, self.ids, rid) if self.kernel else ((), self.connect)
+            netns.agent_endpoints(self.kernel, self.ids, rid, self.started)
+            if self.kernel
+            else ((), self.connect)
         )
         argv = agent_argv(rid, self.run_id, connect, self.params_file, self.incarnation[rid], listen)
         return Child(
@@ -575,6 +578,9 @@ def _spawn(fleet: _Fleet, rid: str, pose) -> None:
     incarnation); like a restart it is not live until its first status comes in."""
     fleet.observer.send_world_command(Spawn(0, rid, tuple(float(v) for v in pose)))
     fleet.ids.append(rid)
+    if fleet.kernel is not None:  # its pairs at the run's loss (before the loss starts: none)
+        loss = fleet.params.run.kernel.link_loss_percent if fleet.kernel_started else 0
+        fleet.kernel.add_robot(rid, netns.robot_address(fleet.ids, rid), loss)
     fleet.spawn_poses[rid] = tuple(float(v) for v in pose)
     fleet.curve.robots.append(rid)
     child = fleet.starts.next(rid)

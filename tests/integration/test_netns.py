@@ -193,3 +193,22 @@ def test_tcp_robot_links_are_bound_too(tmp_path):
             assert ("tcp", addresses[a], f"{addresses[b]}:{PORT}") in links
     assert kernel["dropped_packets"] == 0 < kernel["seen_packets"]
     assert f"kernel: dropped 0 of {kernel['seen_packets']} robot-pair packets" in summary
+
+
+@needs_netns
+def test_a_robot_spawned_into_a_netns_run_links_from_its_own_address_and_merges(tmp_path):
+    out = tmp_path / "spawn"
+    scenario = tmp_path / "spawn.json"  # r3 joins at r1's start (area1's first), after r1 has left it
+    scenario.write_text(
+        json.dumps({"action": [{"at_s": 6.0, "do": "spawn", "robot": "r3", "pose": [12.0, 9.0, 0.0]}]})
+    )
+    args = _run_args(out, "--chaos", str(scenario), "--kernel-loss-from", "fixed", "--max-sim-time", "45")
+    args[args.index("--robots") + 1] = "2"
+    proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+    rep, _ = _finished(proc, out)
+    kernel = rep["kernel"]
+    for direction in ("r1>r3", "r3>r1", "r2>r3", "r3>r2"):  # its own pair links, counted by the kernel
+        assert kernel["pairs"][direction]["seen_packets"] > 0, kernel["pairs"]
+    assert [e["who"] for e in rep["events"] if e["kind"] == "spawned"] == ["r3"]
+    final = {member for c in rep["clusters"]["final"] for member in c["members"] if "r3" in c["members"]}
+    assert final >= {"r3"} and final & {"r1", "r2"}, rep["clusters"]["final"]

@@ -3,6 +3,7 @@
 import pytest
 
 from orchestrator.kernel_links import (
+    added_pairs_script,
     counter_packets,
     established_links,
     fault_script,
@@ -29,18 +30,50 @@ def test_every_link_is_configured_bound_to_its_process_and_loopback():
     kernel = KernelParams()
     assert hub_listen(kernel) == ["tcp/127.0.0.1:7447"]
     assert world_endpoints(kernel) == (["tcp/127.0.0.2:7447"], ["tcp/127.0.0.1:7447#bind=127.0.0.2:0"])
-    listen, connect = agent_endpoints(kernel, IDS, "r2")
+    listen, connect = agent_endpoints(kernel, IDS, "r2", 3)
     assert listen == ["udp/127.0.0.12:7447"]
     assert connect == [
         "tcp/127.0.0.1:7447#bind=127.0.0.12:0",
         "tcp/127.0.0.2:7447#bind=127.0.0.12:0",
         "udp/127.0.0.13:7447#bind=127.0.0.12:0",  # only the robots after it: one link a pair
     ]
-    assert agent_endpoints(kernel, IDS, "r3")[1][2:] == []
-    tcp_links = agent_endpoints(KernelParams(robot_link="tcp"), IDS, "r1")
+    assert agent_endpoints(kernel, IDS, "r3", 3)[1][2:] == []
+    tcp_links = agent_endpoints(KernelParams(robot_link="tcp"), IDS, "r1", 3)
     assert tcp_links[0] == ["tcp/127.0.0.11:7447"] and tcp_links[1][2].startswith("tcp/127.0.0.12")
     for ep in [*listen, *connect]:
         check_endpoint(ep)
+
+
+def test_a_spawned_robot_connects_to_every_robot_before_it_and_none_to_it():
+    kernel, ids = KernelParams(), ["r1", "r2", "r3", "r4", "r5"]  # r4 and r5 spawned: 3 at the start
+    assert agent_endpoints(kernel, ids, "r1", 3)[1][2:] == [
+        "udp/127.0.0.12:7447#bind=127.0.0.11:0",
+        "udp/127.0.0.13:7447#bind=127.0.0.11:0",  # not to r4, r5: not there when r1 starts
+    ]
+    listen, connect = agent_endpoints(kernel, ids, "r5", 3)
+    assert listen == ["udp/127.0.0.15:7447"]
+    assert connect[2:] == [f"udp/127.0.0.1{i}:7447#bind=127.0.0.15:0" for i in range(1, 5)]
+    pairs = {(a, b) for a in ids for b in ids if a < b}
+    links = {  # every pair has exactly one link, opened by one of its two ends
+        tuple(sorted((a, b)))
+        for a in ids
+        for b in ids
+        if f"udp/{robot_addresses(ids)[b]}:7447#bind={robot_addresses(ids)[a]}:0"
+        in agent_endpoints(kernel, ids, a, 3)[1]
+    }
+    assert links == pairs and sum(len(agent_endpoints(kernel, ids, a, 3)[1]) - 2 for a in ids) == len(pairs)
+
+
+def test_a_spawned_robots_pairs_are_added_to_the_table_in_place():
+    script = added_pairs_script([("127.0.0.14", "127.0.0.11")])
+    tag = pair_tag("127.0.0.14", "127.0.0.11")
+    assert script.splitlines() == [
+        f"add counter inet clusterslam seen_{tag}",
+        f"add counter inet clusterslam dropped_{tag}",
+        f"add chain inet clusterslam pair_{tag}",
+        f"add rule inet clusterslam input ip saddr 127.0.0.14 ip daddr 127.0.0.11 jump pair_{tag}",
+    ]
+    assert "delete" not in script  # the others' counters go on
 
 
 def test_a_netns_run_turns_gossip_and_shared_memory_off():
@@ -56,7 +89,8 @@ def test_the_table_jumps_every_ordered_pair_to_its_own_counted_chain():
     script = table_script([("127.0.0.11", "127.0.0.12"), ("127.0.0.12", "127.0.0.11")])
     tag = pair_tag("127.0.0.11", "127.0.0.12")
     assert tag == "127_0_0_11_to_127_0_0_12"
-    assert f"counter seen_{tag} {{ }}" in script and f"counter dropped_{tag} {{ }}" in script
+    assert f"add counter inet clusterslam seen_{tag}" in script
+    assert f"add counter inet clusterslam dropped_{tag}" in script
     assert "type filter hook input priority 0; policy accept;" in script
     assert f"ip saddr 127.0.0.11 ip daddr 127.0.0.12 jump pair_{tag}" in script
     assert "ip saddr 127.0.0.12 ip daddr 127.0.0.11 jump pair_127_0_0_12_to_127_0_0_11" in script
