@@ -236,7 +236,7 @@ def _run(args) -> int:
                 raise ParamsError(f"run.replay.log is {run.replay.log!r}: a replay is `clusterslam replay`")
             default_out = Path("runs") / f"{load_world(run.world).name}-{run.robots}r-seed{run.seed}-{stamp}"
         if run.chaos:  # checked before anything starts; every process reads it by its full path
-            load_fleet_chaos(run.chaos, run.robot_ids, None if replay else load_world(run.world), run.netns)
+            load_fleet_chaos(run.chaos, run.robot_ids, None if replay else load_world(run.world))
             params = replace(params, run=replace(run, chaos=str(Path(run.chaos).resolve())))
         if params.run.fleet:  # every process reads it by its full path
             params = replace(params, run=replace(params.run, fleet=str(Path(params.run.fleet).resolve())))

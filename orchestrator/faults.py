@@ -65,30 +65,26 @@ def spawn_problem(action: ChaosAction, plan: FloorPlan | None) -> str | None:
     return None if problem is None else f"pose: {problem}"
 
 
-def world_restart_problem(plan: FloorPlan | None, netns: bool = False) -> str | None:
-    """What keeps the world from restarting in the world ``plan`` (None: a log replay), or in
-    a ``netns`` run (the world's endpoints in the namespace are set at the start)."""
+def world_restart_problem(plan: FloorPlan | None) -> str | None:
+    """What keeps the world from restarting: a log replay (None ``plan``) plays its log once."""
     if plan is None:
         return "robot: a log replay plays its log from the start, no world restart"
-    if netns:
-        return "robot: a --netns run sets its world's endpoints at the start, no world restart"
     return None
 
 
-def action_problem(action: ChaosAction, plan: FloorPlan | None, netns: bool = False) -> str | None:
+def action_problem(action: ChaosAction, plan: FloorPlan | None) -> str | None:
     """What keeps a spawn or a world restart from happening in this run, or None."""
     if action.do == "spawn":
         return spawn_problem(action, plan)
-    return world_restart_problem(plan, netns) if action.restarts_world else None
+    return world_restart_problem(plan) if action.restarts_world else None
 
 
-def load_fleet_chaos(path, robots, plan: FloorPlan | None, netns: bool = False) -> ChaosScenario:
-    """``load_chaos`` and every spawn's pose a place to stand in ``plan`` (and no spawn in a
-    log replay, no world restart in one or in a ``netns`` run); ParamsError naming the file
-    and the field."""
+def load_fleet_chaos(path, robots, plan: FloorPlan | None) -> ChaosScenario:
+    """``load_chaos`` and every spawn's pose a place to stand in ``plan`` (and no spawn nor
+    world restart in a log replay); ParamsError naming the file and the field."""
     scenario = load_chaos(path, robots)
     for i, action in enumerate(scenario.action):
-        problem = action_problem(action, plan, netns)
+        problem = action_problem(action, plan)
         if problem is not None:
             raise ParamsError(f"{path}: action[{i}].{problem}")
     return scenario

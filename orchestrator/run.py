@@ -85,6 +85,7 @@ class _Fleet:
     link_faults: list = field(default_factory=list)  # every link fault sent (a resumed world's)
     spawn_poses: dict[str, tuple] = field(default_factory=dict)  # robot -> where it was spawned
     world_restarts: int = 0
+    world_links: tuple = ((), ())  # the world's (listen, connect) beyond the hub's: a --netns run's
     thaws: list = field(default_factory=list)  # (sim s, robot, pid) of the frozen agents
     force_restart: set[str] = field(default_factory=set)  # killed to be started again
     restarting: dict[str, int] = field(default_factory=dict)  # robot -> its new start's pid
@@ -162,7 +163,7 @@ def _prepare(params: FleetParams, out: Path) -> _Fleet:
     plan = None if replaying else load_world(run.world)
     replay = ReplayTruth.load(run, params.world, params.score) if replaying else None
     ids = run.robot_ids
-    chaos = list(load_fleet_chaos(run.chaos, ids, plan, run.netns).by_time()) if run.chaos else []
+    chaos = list(load_fleet_chaos(run.chaos, ids, plan).by_time()) if run.chaos else []
     params, identity = _fleet_identity(params, out, [*ids, *(a.robot for a in chaos if a.do == "spawn")])
     run = params.run
     out.mkdir(parents=True, exist_ok=True)
@@ -200,6 +201,7 @@ def _prepare(params: FleetParams, out: Path) -> _Fleet:
         holds=holds,
         starts=starts,
         chaos=chaos,
+        world_links=(world_listen, world_connect) if kernel else ((), ()),
         kernel=KernelLinks(netns.robot_addresses(ids), run.kernel.link_loss_percent) if kernel else None,
         kernel_follows_world=follows_world,
         kernel_faults=sorted((t, do, a, b) for a, b, t0, t1 in cuts for t, do in ((t0, "cut"), (t1, "heal"))),
@@ -429,7 +431,7 @@ def _queue_control(fleet: _Fleet, control) -> tuple[bool, str]:
     spawning = [a.robot for a in fleet.chaos if a.do == "spawn"]
     problem = unknown_robots_problem(action, fleet.ids + spawning if action.do == "spawn" else fleet.ids)
     if problem is None:
-        problem = action_problem(action, fleet.plan, netns=fleet.kernel is not None)
+        problem = action_problem(action, fleet.plan)
     if problem is not None:
         return False, f"{action.do}: {problem}"
     fleet.chaos.insert(0, action)
@@ -624,12 +626,14 @@ def _restart_world(fleet: _Fleet) -> None:
     )
     resume_file = fleet.out / f"world-resume.{fleet.world_restarts}.json"
     write_json(resume_file, resume_table(resume))
+    listen, connect = fleet.world_links if fleet.kernel is not None else ((), [observer.endpoint])
     child = _world_child(
         observer.keys.run,
-        [observer.endpoint],
+        connect,
         fleet.out / "params.toml",
         fleet.out / "logs",
         fleet.holds,
+        listen=listen,
         resume_file=resume_file,
         start=fleet.world_restarts + 1,
     )

@@ -212,3 +212,20 @@ def test_a_robot_spawned_into_a_netns_run_links_from_its_own_address_and_merges(
     assert [e["who"] for e in rep["events"] if e["kind"] == "spawned"] == ["r3"]
     final = {member for c in rep["clusters"]["final"] for member in c["members"] if "r3" in c["members"]}
     assert final >= {"r3"} and final & {"r1", "r2"}, rep["clusters"]["final"]
+
+
+@needs_netns
+def test_a_world_restarted_in_a_netns_run_listens_where_it_did_and_the_robots_go_on(tmp_path):
+    out = tmp_path / "world-restart"
+    scenario = tmp_path / "restart.json"
+    scenario.write_text(json.dumps({"action": [{"at_s": 8.0, "do": "restart", "robot": "world"}]}))
+    args = _run_args(out, "--chaos", str(scenario), "--kernel-loss-from", "fixed", "--max-sim-time", "25")
+    proc = subprocess.Popen([*args, "--lockstep"], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+    rep, _ = _finished(proc, out)
+    (restarted,) = [e for e in rep["events"] if e["kind"] == "world-restarted"]
+    assert rep["sim_time_s"] == pytest.approx(25.0)  # the new world's ticks went on to the end
+    assert "restart 1: resuming after tick" in (out / "logs" / "world.2.log").read_text()
+    for rid in IDS:  # each robot took the new world and its scans after it
+        assert "a new world (epoch" in (out / "logs" / f"{rid}.log").read_text()
+        assert rep["per_robot"][rid]["scans_processed"] >= 0.9 * 25.0 / 0.1, rep["per_robot"][rid]
+    assert rep["exit_codes"]["world"] == 0 and restarted["t_s"] >= 8.0

@@ -46,17 +46,11 @@ def test_a_spawn_where_no_robot_can_stand_is_one_line_naming_its_pose(tmp_path, 
     assert load_fleet_chaos(path, ["r1", "r2"], load_world("area1")).action[0].robot == "r3"
 
 
-@pytest.mark.parametrize(
-    "plan, netns, needle",
-    [
-        (None, False, "action[0].robot: a log replay plays its log from the start, no world restart"),
-        ("area1", True, "action[0].robot: a --netns run sets its world's endpoints at the start"),
-    ],
-)
-def test_a_world_restart_is_refused_where_no_world_can_resume(tmp_path, plan, netns, needle):
+def test_a_world_restart_is_refused_in_a_log_replay(tmp_path):
     path = tmp_path / "s.json"
     path.write_text('{"action": [{"at_s": 5, "do": "restart", "robot": "world"}]}')
     with pytest.raises(ParamsError) as err:
-        load_fleet_chaos(path, ["r1", "r2"], load_world(plan) if plan else None, netns)
+        load_fleet_chaos(path, ["r1", "r2"], None)
+    needle = "action[0].robot: a log replay plays its log from the start, no world restart"
     assert needle in str(err.value) and "\n" not in str(err.value)
     assert load_fleet_chaos(path, ["r1", "r2"], load_world("area1")).action[0].restarts_world
