@@ -104,6 +104,7 @@ def make_config(
     c.insert_json5("connect/endpoints", json.dumps(connect))
     c.insert_json5("adminspace/enabled", "true")  # to read back the port the OS picked
     c.insert_json5("transport/link/tx/lease", str(int(params.lease_ms)))
+    c.insert_json5("transport/unicast/open_timeout", str(int(params.open_timeout_ms)))
     c.insert_json5("transport/shared_memory/enabled", json.dumps(params.shared_memory))
     c.insert_json5("transport/link/rx/max_message_size", str(int(params.max_message_bytes)))
     for path, value in (tls_settings(identity) if identity is not None else {}).items():

@@ -67,6 +67,9 @@ class SessionParams(Params):
     # bytes of one zenoh message a session takes at most (transport/link/rx/max_message_size,
     # zenoh's default 1 GiB): the largest payload the codec decodes, and room for its key
     max_message_bytes: int = at_least(MAX_PAYLOAD_BYTES + 64 * 1024, 1024)
+    # how long opening a link may take (transport/unicast/open_timeout, zenoh's 10 s) before
+    # the connector tries again
+    open_timeout_ms: int = positive(10_000)
 
 
 @dataclass(frozen=True)
@@ -90,6 +93,9 @@ class KernelParams(Params):
     # wall s from the last robot link seen up to the start of the loss: the links' first
     # declarations go meanwhile (a declaration lost over UDP is never sent again)
     declare_settle_s: float = non_negative(1.0)
+    # a link opened over a lossy UDP pair needs its 4-message handshake to cross (0.7^4, 24 %
+    # of tries at 30 % loss): a try that lost one gives up after this, and the next one starts
+    open_timeout_ms: int = positive(1_000)
 
 
 @dataclass(frozen=True)
@@ -153,7 +159,12 @@ class RunParams(Params):
         kernel (no shared memory), with the namespace's lease; a secure run's bytes go only
         through its mTLS links (no shared memory, which any process of the host could read)."""
         if self.netns:
-            return SessionParams(gossip=False, lease_ms=self.kernel.lease_ms, shared_memory=False)
+            return SessionParams(
+                gossip=False,
+                lease_ms=self.kernel.lease_ms,
+                shared_memory=False,
+                open_timeout_ms=self.kernel.open_timeout_ms,
+            )
         return SessionParams(shared_memory=not self.secure)
 
     @property

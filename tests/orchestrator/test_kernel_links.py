@@ -79,7 +79,7 @@ def test_a_spawned_robots_pairs_are_added_to_the_table_in_place():
 def test_a_netns_run_turns_gossip_and_shared_memory_off():
     assert RunParams().session() == SessionParams()
     assert RunParams(netns=True).session() == SessionParams(
-        gossip=False, lease_ms=10_000, shared_memory=False
+        gossip=False, lease_ms=10_000, shared_memory=False, open_timeout_ms=1_000
     )
     with pytest.raises(ValueError, match="radio kernel needs netns"):
         RunParams(radio="kernel")

@@ -77,8 +77,10 @@ def test_a_non_loopback_host_or_bind_address_is_refused_saying_why(ep, reason):
 
 
 def test_session_params_set_gossip_lease_and_shared_memory():
-    c = make_config(listen=["udp/127.0.0.11:7447"], params=SessionParams(False, 10_000, False))
+    params = SessionParams(gossip=False, lease_ms=10_000, shared_memory=False, open_timeout_ms=1_000)
+    c = make_config(listen=["udp/127.0.0.11:7447"], params=params)
     assert json.loads(c.get_json("scouting/gossip/enabled")) is False
     assert json.loads(c.get_json("transport/link/tx/lease")) == 10_000
+    assert json.loads(c.get_json("transport/unicast/open_timeout")) == 1_000
     assert json.loads(c.get_json("transport/shared_memory/enabled")) is False
     assert json.loads(c.get_json("scouting/multicast/enabled")) is False
