@@ -314,12 +314,19 @@ def build_report(
         for rid, p in per_robot.items()
         if p["T_world_content"] is not None
     }
-    with observer.lock:
-        restarted = {rid for rid, starts in observer.starts.items() if len(starts) > 1}
+    with observer.lock:  # a restarted robot's latest start: since when its final trajectory is
+        latest_start_s = {rid: starts[-1][2] for rid, starts in observer.starts.items() if len(starts) > 1}
+    fitted_latest = {rid for rid in latest_start_s if tracks[rid].estimate == "final"}
 
     def origin_at(robot: str, stamp: float):
-        """The map frame a merge at ``stamp`` joined: a restarted robot's of that start."""
-        return map_origin(observer, robot, stamp) if robot in restarted else origins.get(robot)
+        """The map frame a merge at ``stamp`` joined, where its content lies: a restarted
+        robot's of the start then (an earlier start's at its start pose: no trajectory of it
+        is kept)."""
+        if robot not in latest_start_s:
+            return origins.get(robot)
+        if robot in fitted_latest and stamp >= latest_start_s[robot] and robot in origins:
+            return origins[robot]
+        return map_origin(observer, robot, stamp)
 
     sent = {
         rid: (observer.latest_status[rid].radio_bytes_sent if rid in observer.latest_status else 0)
