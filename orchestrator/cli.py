@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 from agent.shell import node
-from orchestrator import ctl, fleet_keys
+from orchestrator import ctl, fleet_keys, router
 from orchestrator.bench import chaos, merge_pairs, slam, slam_accuracy, thesis
 from orchestrator.bench.params import BenchParams
 from orchestrator.params import bench_params, fleet_defaults, fleet_params
@@ -31,6 +31,7 @@ robot, talking over Eclipse Zenoh on loopback.
   clusterslam replay mit-csail.orig.bag --relations mit-csail.relations
   clusterslam world --robots 2 --listen tcp/127.0.0.1:7447 --run demo
   clusterslam agent --id r1 --run demo --connect tcp/127.0.0.1:7447
+  clusterslam router --listen tls/127.0.0.1:7447 --fleet fleets/f1   # a site's router
   clusterslam keys init --fleet fleets/f1 --robots r1 r2 r3
   clusterslam run --secure --fleet fleets/f1 --robots 3   # mTLS and access control
   clusterslam bench slam --out runs/bench
@@ -138,21 +139,24 @@ def build_parser() -> argparse.ArgumentParser:
     )
     node.add_arguments(a)
 
-    c = sub.add_parser(
-        "ctl",
-        help="act on a running fleet: kill, restart, start or freeze a robot's agent",
-        description=ctl.__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+    commands = (
+        (
+            "router",
+            router,
+            "run a zenoh router for a site (robots, world and orchestrator link to it as clients)",
+        ),
+        ("ctl", ctl, "act on a running fleet: kill, restart, start or freeze a robot's agent"),
+        ("keys", fleet_keys, "make a fleet's certificates, roster and access-control policy"),
     )
-    ctl.add_arguments(c)
-
-    k = sub.add_parser(
-        "keys",
-        help="make a fleet's certificates, roster and access-control policy",
-        description=fleet_keys.__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    fleet_keys.add_arguments(k)
+    for name, module, summary in commands:  # each described by its module's docstring
+        module.add_arguments(
+            sub.add_parser(
+                name,
+                help=summary,
+                description=module.__doc__,
+                formatter_class=argparse.RawDescriptionHelpFormatter,
+            )
+        )
 
     b = sub.add_parser(
         "bench",
@@ -189,6 +193,8 @@ def main(argv=None) -> int:
         return process.run(args)
     if args.command == "agent":
         return node.run(args)
+    if args.command == "router":
+        return router.main(args)
     if args.command == "ctl":
         return ctl.main(args)
     if args.command == "keys":

@@ -127,7 +127,8 @@ def access_policy(roster: Roster) -> dict:
     puts only its own ``robot/X/{cmd,status,map,merges}`` and ``peer/X/**``, and answers the
     orchestrator's queries on its map and trajectory; the orchestrator puts ``control/*``
     and asks the queries (``clusterslam ctl`` holds its certificate too). Each member
-    subscribes only to what it reads and declares only its own liveliness token."""
+    subscribes only to what it reads and declares only its own liveliness token. A router
+    forwards what its members send, having judged it by this same policy."""
     rules, subjects, policies = [], [], []
     everything = (
         "put",
@@ -222,8 +223,11 @@ def access_policy(roster: Roster) -> dict:
                     _rule(f"{name}-liveliness", alive, ["alive/*"]),
                 ],
             )
-        # a router gets no rule yet: zenoh's ACL sees only the hop, so what a router forwards
-        # would be judged as the router's own
+        elif role == "router":
+            # zenoh's ACL sees only the hop: what a router forwards comes under its name. The
+            # router enforces this policy on what each member sends it (orchestrator.router),
+            # so its members take what it forwards
+            member(name, [_rule(f"{name}-forwards", everything, ["**"])])
     return {
         "enabled": True,
         "default_permission": "deny",

@@ -67,6 +67,9 @@ class SessionParams(Params):
     # bytes of one zenoh message a session takes at most (transport/link/rx/max_message_size,
     # zenoh's default 1 GiB): the largest payload the codec decodes, and room for its key
     max_message_bytes: int = at_least(MAX_PAYLOAD_BYTES + 64 * 1024, 1024)
+    # peer: links to whom it is told and listens; client: one router's (``clusterslam
+    # router``), listens on nothing; router: routes for its clients (the router command's)
+    mode: str = one_of("peer", ("peer", "client", "router"))
 
 
 @dataclass(frozen=True)

@@ -54,8 +54,8 @@ from protocol.lifetime import Lifeline, ParentWatch, fresh_id
 from protocol.messages import Hold, LinkFault, Release, Restart, Spawn, Stop, VelocityCommand
 from protocol.net import (
     add_endpoint_arguments,
-    default_listen,
     endpoint_argv,
+    links_of,
     liveliness_change,
     locators,
     open_session,
@@ -628,12 +628,7 @@ def run(args) -> int:
         if args.hold_at_snapshots and not run_params.lockstep:
             raise ValueError("--hold-at-snapshots needs --lockstep")
         identity = identity_of(run_params, WORLD)
-        session = open_session(
-            listen=args.listen or default_listen(identity),
-            connect=args.connect,
-            params=run_params.session(),
-            identity=identity,
-        )
+        session = open_session(params=run_params.session(), identity=identity, links=links_of(args))
     except (FloorPlanError, ValueError) as e:  # ParamsError and CarmenError too
         print(f"clusterslam world: error: {e}", file=sys.stderr)
         return 2
@@ -661,7 +656,7 @@ def run(args) -> int:
         _log(
             f"{name}, robots {robot_ids[0]}..{robot_ids[-1]}, seed {run_params.seed}, epoch {epoch:x}, "
             f"{'lockstep' if run_params.lockstep else f'speed x{run_params.speed:g}'}, "
-            f"listening on {', '.join(locators(session))}"
+            f"listening on {', '.join(locators(session)) or 'nothing (a client of its router)'}"
         )
         if resume is not None:
             _log(

@@ -63,8 +63,8 @@ from protocol.messages import (
 )
 from protocol.net import (
     add_endpoint_arguments,
-    default_listen,
     endpoint_argv,
+    links_of,
     liveliness_change,
     open_session,
 )
@@ -692,12 +692,7 @@ def run(args) -> int:
         fleet_keys = (
             None if identity is None else FleetKeys(args.id, identity.signing_key, identity.signing_keys)
         )
-        session = open_session(
-            listen=args.listen or default_listen(identity),
-            connect=args.connect,
-            params=sections["run"].session(),
-            identity=identity,
-        )
+        session = open_session(params=sections["run"].session(), identity=identity, links=links_of(args))
     except ValueError as e:  # ParamsError too
         print(f"clusterslam agent: error: {e}", file=sys.stderr)
         return 2

@@ -170,3 +170,34 @@ def test_a_missing_fleet_or_one_without_the_run_s_robots_is_one_line(fleet_dir, 
     _one_line_error(
         _cli("agent", "--id", "r9", "--run", "x", "--fleet", str(fleet_dir)), "'r9' is not a member"
     )
+
+
+OFF_LOOPBACK = "192.0.2.1"  # TEST-NET-1 (RFC 5737): refused before any session opens, never reached
+
+
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["agent", "--id", "r1", "--run", "x", "--connect"],
+        ["world", "--run", "x", "--listen"],
+        ["router", "--listen"],
+    ],
+)
+def test_a_plain_off_loopback_endpoint_is_refused_before_the_session_opens(command):
+    proc = _cli(*command, f"tcp/{OFF_LOOPBACK}:7447")
+    _one_line_error(proc, f"'tcp/{OFF_LOOPBACK}:7447' refused", "not loopback", "--insecure")
+
+
+@pytest.mark.parametrize(
+    "text,needle",
+    [
+        ("{ listen: ", "not a zenoh config"),
+        ("{ scouting: { multicast: { enabled: true } } }", "--multicast-interface NAME"),
+        (f'{{ connect: {{ endpoints: ["udp/{OFF_LOOPBACK}:7447"] }} }}', "not loopback"),
+    ],
+)
+def test_a_bad_zenoh_config_file_is_one_line_naming_it(tmp_path, text, needle):
+    path = tmp_path / "site.json5"
+    path.write_text(text)
+    for command in (["agent", "--id", "r1", "--run", "x"], ["world", "--run", "x"], ["router"]):
+        _one_line_error(_cli(*command, "--zenoh-config", str(path)), f"{path}: ", needle)

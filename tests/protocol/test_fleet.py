@@ -56,9 +56,17 @@ POLICY = access_policy(ROSTER)
 def test_the_policy_is_on_denies_by_default_and_names_each_member_by_its_certificate():
     assert POLICY["enabled"] is True and POLICY["default_permission"] == "deny"
     assert {s["id"]: s["cert_common_names"] for s in POLICY["subjects"]} == {
-        name: [name] for name in ("r1", "r2", "world", "orchestrator")
+        name: [name] for name in ("r1", "r2", "world", "orchestrator", "router")
     }
-    assert not any(allowed(POLICY, "router", m, KEYS.stop) for m in ("put", "declare_subscriber", "query"))
+    assert not any(allowed(POLICY, "stranger", m, KEYS.stop) for m in ("put", "declare_subscriber", "query"))
+
+
+def test_a_router_s_forwards_are_taken_it_judged_them_by_the_same_policy():
+    """What a router forwards comes under its name (zenoh's ACL sees one hop): every member
+    takes it, inside the fleet's key space only."""
+    everything = ("put", "declare_subscriber", "query", "reply", "liveliness_token")
+    assert all(allowed(POLICY, "router", m, key) for m in everything for key in (KEYS.stop, KEYS.cmd("r1")))
+    assert not allowed(POLICY, "router", "put", "elsewhere/stop")
 
 
 @pytest.mark.parametrize(
@@ -175,10 +183,13 @@ def test_a_member_session_links_over_mtls_only_and_enforces_the_policy():
     assert json.loads(c.get_json("access_control/default_permission")) == "deny"
     assert json.loads(c.get_json("scouting/multicast/enabled")) is False
     for plain in (["tcp/127.0.0.1:0"], ["udp/127.0.0.1:0"]):
-        with pytest.raises(ValueError, match="over tls/ only"):
+        with pytest.raises(ValueError, match="over tls/ or quic/ only"):
             make_config(listen=plain, identity=identity)
+    # off loopback, mTLS links are the rule's own: the config is built (never opened here)
+    c = make_config(connect=["tls/192.0.2.1:7447"], identity=identity)
+    assert json.loads(c.get_json("connect/endpoints")) == ["tls/192.0.2.1:7447"]
     with pytest.raises(ValueError, match="not loopback"):
-        make_config(connect=["tls/10.0.0.1:7447"], identity=identity)
+        make_config(connect=["tcp/192.0.2.1:7447"], identity=identity)
 
 
 def test_secure_needs_tls_links_and_a_fleet_needs_secure():
