@@ -14,7 +14,7 @@ from protocol.messages import MESSAGE_TYPES
 from protocol.peer import PEER_MESSAGE_TYPES
 from protocol.schema import ProtocolError, decode_fields, encode_fields, wire_bounds
 
-VERSION = 1
+VERSION = 2  # 2: MergePropose carries ttl_s, not a deadline on the sender's clock
 MAX_PAYLOAD_BYTES = 16 * 1024 * 1024
 TYPES: dict[str, type] = {**MESSAGE_TYPES, **PEER_MESSAGE_TYPES}
 ENVELOPE_KEYS = ("v", "t", "d")
@@ -70,7 +70,7 @@ def decode(payload: bytes, expect: type | None = None):
     if not isinstance(env, dict) or set(env) != set(ENVELOPE_KEYS):
         raise ProtocolError("envelope", "expected a map with keys v, t, d")
     if env["v"] != VERSION:
-        raise ProtocolError("v", f"unknown protocol version {env['v']!r} (this is {VERSION})")
+        raise ProtocolError("v", f"a peer of protocol version {env['v']!r}, this is version {VERSION}")
     cls = TYPES.get(env["t"]) if isinstance(env["t"], str) else None
     if cls is None:
         raise ProtocolError("t", f"unknown message type {env['t']!r}")

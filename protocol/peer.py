@@ -247,7 +247,8 @@ def _pair_is_ends(msg, a: str, b: str) -> None:
 @dataclass(frozen=True)
 class MergePropose:
     """The sender proposes the merge ``T_a_b`` ({a, b} = {sender, addressee}) with its own
-    scores. Re-sent until answered; no verdict counts after sim time ``deadline``."""
+    scores. Re-sent until answered; the addressee verifies for ``ttl_s`` after it reached it, on
+    its own clock (the proposer's deadline is ``stamp + ttl_s`` on the proposer's)."""
 
     sender: str = spec(RobotId())
     addressee: str = spec(RobotId())
@@ -257,14 +258,13 @@ class MergePropose:
     T_a_b: tuple = spec(Vec(3))
     evidence: Evidence = spec(Record(Evidence))
     stamp: float = spec(Float(lo=0.0))
-    deadline: float = spec(Float(lo=0.0))
+    ttl_s: float = spec(Float(lo=0.0))  # s a verdict is waited for, from when it is received
     a_incarnation: int = spec(Int(), default=0)  # the ends' incarnations, as the proposer knows them
     b_incarnation: int = spec(Int(), default=0)
 
     def __post_init__(self):
         _addressed(self)
         _pair_is_ends(self, self.a, self.b)
-        _check(self.deadline >= self.stamp, "deadline", f"{self.deadline} s is before stamp {self.stamp} s")
 
 
 @dataclass(frozen=True)
@@ -293,7 +293,7 @@ class MergeVerdict:
 
 
 def proposal_digest(propose: MergePropose) -> str:
-    """A hash of everything a proposal says (ends, transform, evidence, stamps, deadline, id):
+    """A hash of everything a proposal says (ends, transform, evidence, stamps, ttl, id):
     what a verdict is bound to. The same on both ends: the fields' encoding is exact."""
     data = msgpack.packb(encode_fields(propose))
     return hashlib.blake2b(data, digest_size=DIGEST_CHARS // 2).hexdigest()

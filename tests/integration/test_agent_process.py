@@ -90,7 +90,7 @@ def test_agent_answers_survives_garbage_and_stops(procs):
         nan_scan["d"]["ranges"]["data"] = np.full(181, np.nan, np.float32).tobytes()
         garbage = [
             b"\x00\xffgarbage",
-            msgpack.packb({"v": 1, "t": "LaserScan", "d": {"robot": 3}}),
+            msgpack.packb({"v": codec.VERSION, "t": "LaserScan", "d": {"robot": 3}}),
             msgpack.packb(nan_scan),
             codec.encode(VelocityCommand("r1", 1, 0.0, 0.0)),
         ]
@@ -217,7 +217,7 @@ def _proposal_from_r2(pid: int) -> MergePropose:
         T_a_b=(1.0, 0.0, 0.0),
         evidence=Evidence(0.99, 0.3, 5000, "clustered"),
         stamp=0.1,
-        deadline=1e300,
+        ttl_s=1e300,
         a_incarnation=5,  # r1's (its --incarnation)
     )
 
@@ -264,6 +264,8 @@ def test_hostile_messages_are_counted_and_the_agent_keeps_processing_scans(procs
             scans.put(payload)
             time.sleep(0.3)  # the agent keeps only the latest scan payload
         peers.put(codec.encode(PeerDetections("r1", 10**9, 1.0, ())))
+        older = msgpack.unpackb(codec.encode(RadioFrame("r2", 2, 0, codec.encode(_proposal_from_r2(99)))))
+        radio.put(msgpack.packb({**older, "v": codec.VERSION - 1}))  # a peer of the version before
         tick(3)
         flood = [_proposal_from_r2(pid) for pid in range(1, 51)]
         tick(4, flood)
@@ -274,10 +276,11 @@ def test_hostile_messages_are_counted_and_the_agent_keeps_processing_scans(procs
         agent.send_signal(signal.SIGTERM)
         assert agent.wait(timeout=10) == 0
         stderr = agent.stderr.read()
-        # the scan of tick 2^62, the nested arrays, the far detections; 49 proposals while the
-        # first is open
-        assert last.bad_messages == 3 + 49, stderr
+        # the scan of tick 2^62, the nested arrays, the far detections, the older peer's frame;
+        # 49 proposals while the first is open
+        assert last.bad_messages == 4 + 49, stderr
         assert "more than 100000 ticks after" in stderr and "arrays and maps" in stderr
+        assert f"a peer of protocol version {codec.VERSION - 1}, this is version {codec.VERSION}" in stderr
         assert "still open: one at a time" in stderr
         for sub in subs:
             sub.undeclare()

@@ -7,7 +7,10 @@ carries out the actions: ``VerifyRequest`` (verify the transform with your own m
 ``negotiator_verdict``), ``CommitEdge`` (add the edge to the cluster state,
 ``agent.core.meeting.cluster.add_edge``) and ``ProposalEnded`` (the outcome of a proposal of ours).
 
-Protocol, for proposal (proposer P, ``proposal_id``) with ``deadline`` = start + ``timeout_s``:
+Protocol, for proposal (proposer P, ``proposal_id``) with ``deadline`` = start + ``timeout_s`` on
+P's clock; the proposal carries the duration (``ttl_s`` = ``timeout_s``), not the deadline, and
+the verifier's own deadline is its clock at receipt plus ``ttl_s`` (at most
+``max_deadline_ahead_s``): no two clocks are ever compared, so robots need no clock sync.
 1. P sends MergePropose, again after ``resend_s`` (times ``backoff`` per send, at most
    ``max_resend_s``) until a verdict arrives or the deadline passes (then: expired).
 2. The verifier V asks its shell to verify, once; it answers with MergeVerdict and sends the
@@ -77,7 +80,7 @@ class NegotiationParams(Params):
     # s after deadline + grace_s a finished record still answers duplicates
     linger_s: float = non_negative(30.0)
     # s; a peer's proposal is verified until at most this after it reached me (my clock),
-    # whatever deadline it names: twice timeout_s, room for two clocks apart
+    # whatever ttl_s it names: twice timeout_s, room for a peer's longer timeout
     max_deadline_ahead_s: float = positive(40.0)
 
     def check(self):
@@ -103,6 +106,11 @@ class Proposal:
     def peer(self) -> str:
         return self.propose.addressee
 
+    @property
+    def deadline(self) -> float:
+        """s on my clock: no verdict counts after it."""
+        return self.propose.stamp + self.propose.ttl_s
+
 
 @dataclass(frozen=True)
 class Verification:
@@ -116,7 +124,7 @@ class Verification:
     sends: int  # MergeVerdict messages sent
     next_send: float  # sim s of the next re-send (accepted, not committed)
     edge: MergeEdge | None  # the committed edge
-    deadline: float  # sim s: the proposal's deadline, cut to max_deadline_ahead_s after it reached me
+    deadline: float  # s on my clock: when it reached me plus its ttl_s, at most max_deadline_ahead_s
 
 
 @dataclass(frozen=True)
@@ -182,12 +190,12 @@ def _ended(proposal: Proposal, reason: str) -> ProposalEnded:
 
 
 def _same_proposal(one: MergePropose, other: MergePropose) -> bool:
-    return (one.a, one.b, tuple(one.T_a_b), one.evidence, one.deadline) == (
+    return (one.a, one.b, tuple(one.T_a_b), one.evidence, one.ttl_s) == (
         other.a,
         other.b,
         tuple(other.T_a_b),
         other.evidence,
-        other.deadline,
+        other.ttl_s,
     )
 
 
@@ -246,7 +254,7 @@ def propose(
         T_a_b=transform,
         evidence=evidence_to_wire(evidence),
         stamp=t,
-        deadline=t + params.timeout_s,
+        ttl_s=params.timeout_s,
         a_incarnation=negotiator.incarnation if a == negotiator.me else peer_incarnation,
         b_incarnation=negotiator.incarnation if b == negotiator.me else peer_incarnation,
     )
@@ -269,8 +277,6 @@ def _committed_edge(
     stamp), signed by both ends. ProtocolError if the verifier's signature does not check."""
     if keys is None:
         return proposed_edge(propose_msg, t)
-    if not propose_msg.stamp <= verdict.stamp <= propose_msg.deadline:
-        raise ProtocolError("stamp", f"verdict at {verdict.stamp} s, outside its proposal's time")
     edge = proposed_edge(propose_msg, verdict.stamp)
     fault = end_fault(edge, verdict.sender, verdict.edge_signature, keys)
     if fault is not None:
@@ -296,7 +302,7 @@ def _on_verdict(
             (MergeCommit(negotiator.me, proposal.peer, verdict.proposal_id, edge_to_wire(proposal.edge)),),
             (),
         )
-    if proposal.status != PROPOSING or t > proposal.propose.deadline:
+    if proposal.status != PROPOSING or t > proposal.deadline:
         return negotiator, (), ()
     if not verdict.accept:
         proposal = replace(proposal, status=REJECTED, verdict=verdict)
@@ -350,7 +356,7 @@ def _verification(
         sends=0 if verdict is None else 1,
         next_send=math.inf,
         edge=None,
-        deadline=min(propose_msg.deadline, t + params.max_deadline_ahead_s),
+        deadline=t + min(propose_msg.ttl_s, params.max_deadline_ahead_s),
     )
 
 
@@ -403,8 +409,6 @@ def _on_propose(
             (verification.verdict,),
             (),
         )
-    if t > propose_msg.deadline:
-        return negotiator, (), ()
     still_open = _open_with(negotiator, propose_msg.sender, t, params)
     if still_open is not None:
         raise ProtocolError(
@@ -553,7 +557,7 @@ def negotiator_poll(
     its deadline, forget records past ``deadline + grace_s + linger_s``."""
     out, actions, proposals, verifications = [], [], [], []
     for proposal in negotiator.proposals:
-        deadline = proposal.propose.deadline
+        deadline = proposal.deadline
         if t > deadline + params.grace_s + params.linger_s:
             continue
         if proposal.status == PROPOSING and t > deadline:

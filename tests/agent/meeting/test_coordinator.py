@@ -494,7 +494,7 @@ def test_the_cycle_check_refuses_a_verdict_that_breaks_a_cycle(recordings):
             T_a_b=wrong,
             evidence=Evidence(0.99, 0.5, 1000, "clustered"),
             stamp=4.0,
-            deadline=24.0,
+            ttl_s=20.0,
         )
         state, out, jobs, _ = meeting_step(
             s3, t=4.0, slam=slam, scan=scan, heard=(propose_msg,), params=PARAMS

@@ -279,7 +279,7 @@ def test_a_verdict_after_the_deadline_commits_nothing_even_before_the_poll_expir
     f.propose("r1", "r2")
     f.run(1.0)
     verdict = f.sent(MergeVerdict)[0]
-    deadline = f.neg["r1"].proposals[0].propose.deadline
+    deadline = f.neg["r1"].proposals[0].deadline
     neg, out, actions = negotiator_receive(f.neg["r1"], verdict, deadline + DT, NP)
     assert out == () and actions == () and neg.proposals[0].status != COMMITTED
     neg, out, actions = negotiator_receive(f.neg["r1"], verdict, deadline, NP)
@@ -415,7 +415,7 @@ def test_edge_wire_form_round_trips_to_the_same_cluster_edge():
 # ----------------------------------------------------------------------------- hostile proposers
 
 
-def _proposal(pid, deadline, stamp=1.0):
+def _proposal(pid, ttl_s, stamp=1.0):
     return MergePropose(
         sender="r1",
         addressee="r2",
@@ -425,11 +425,11 @@ def _proposal(pid, deadline, stamp=1.0):
         T_a_b=T_12,
         evidence=Evidence(0.99, 0.3, 5000, "clustered"),
         stamp=stamp,
-        deadline=deadline,
+        ttl_s=ttl_s,
     )
 
 
-def test_a_far_deadline_is_cut_to_my_clock_and_the_record_is_forgotten():
+def test_a_far_ttl_is_cut_on_my_clock_and_the_record_is_forgotten():
     neg, _, actions = negotiator_receive(Negotiator("r2", 50), _proposal(1, 1e300), 2.0, NP)
     assert isinstance(actions[0], VerifyRequest)
     assert neg.verifications[0].deadline == 2.0 + NP.max_deadline_ahead_s
@@ -442,9 +442,14 @@ def test_a_far_deadline_is_cut_to_my_clock_and_the_record_is_forgotten():
     assert out == ()
 
 
-def test_an_honest_deadline_is_kept_as_it_is():
-    neg, _, _ = negotiator_receive(Negotiator("r2", 50), _proposal(1, 21.0), 1.0, NP)
-    assert neg.verifications[0].deadline == 21.0
+@pytest.mark.parametrize("proposer_stamp", [1.0, 1e9, 0.0])
+def test_the_verifier_s_deadline_is_its_own_clock_at_receipt_plus_the_ttl(proposer_stamp):
+    """The proposer's clock (its stamp) is far ahead, behind or alike: it changes nothing."""
+    neg, _, actions = negotiator_receive(Negotiator("r2", 50), _proposal(1, 20.0, proposer_stamp), 5.0, NP)
+    assert isinstance(actions[0], VerifyRequest)
+    assert neg.verifications[0].deadline == 25.0
+    _, out, _ = negotiator_verdict(neg, "r1", 1, True, "ok", EV_2, 24.9, NP)
+    assert len(out) == 1 and out[0].accept
 
 
 def test_one_open_verification_per_peer_a_flood_is_refused_and_not_kept():

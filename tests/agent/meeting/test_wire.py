@@ -162,7 +162,7 @@ def test_a_proposal_commits_the_edge_it_carries():
         T_a_b=e.T_from("r2"),
         evidence=Evidence(0.99, 42.5, 900, "clustered"),
         stamp=6.0,
-        deadline=26.0,
+        ttl_s=20.0,
     )
     assert proposed_edge(propose, 7.0).edge_id == e.edge_id
     assert edge_from_wire(edge_to_wire(e)) is edge_from_wire(edge_to_wire(e))  # cached
