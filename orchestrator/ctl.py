@@ -31,7 +31,7 @@ from protocol.chaos import ACTIONS, CONTROL_FILE, control_action
 from protocol.fleet import ORCHESTRATOR, Identity, check_member_files
 from protocol.keys import Keys
 from protocol.messages import Control, ControlReply
-from protocol.net import default_listen, open_session
+from protocol.net import Links, open_session
 from protocol.params import require
 from protocol.schema import ProtocolError
 
@@ -104,7 +104,9 @@ def main(args) -> int:
         return _error(str(e))
     if outside:
         _enter_run_namespace(args, int(netns_pid))  # does not return
-    session = open_session(listen=default_listen(identity), connect=[endpoint], identity=identity)
+    # a client of the run's router where the run's processes are (a --secure --netns run)
+    links = Links(client=bool(info.get("client")))
+    session = open_session(connect=[endpoint], identity=identity, links=links)
     try:
         querier = session.declare_querier(keys.control, timeout=args.timeout)
         deadline = time.monotonic() + MATCH_WAIT_S

@@ -25,12 +25,14 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec, ed25519
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
+from orchestrator.netns import ROUTER_ADDRESS
 from protocol.fleet import (
     CA_CERT_FILE,
     CA_KEY_FILE,
     ORCHESTRATOR,
     POLICY_FILE,
     ROSTER_FILE,
+    ROUTER,
     WORLD,
     FleetError,
     Roster,
@@ -53,7 +55,10 @@ class KeysParams(Params):
     # the names every member's certificate answers to: zenoh checks the host of the locator it
     # connects to (a listener on 127.0.0.1 advertises tls/127.0.0.1:PORT)
     hosts: tuple[str, ...] = ("localhost", "127.0.0.1", "::1")
-    router: str = "router"  # the name of the site router's member
+    router: str = ROUTER  # the name of the site router's member
+    # the router's certificate also names these: its address in a --secure --netns run's plan,
+    # and a site router's hosts (keys init --router-host)
+    router_hosts: tuple[str, ...] = (ROUTER_ADDRESS,)
 
 
 def fleet_roster(robots: list[str], params: KeysParams = KeysParams()) -> Roster:
@@ -61,7 +66,9 @@ def fleet_roster(robots: list[str], params: KeysParams = KeysParams()) -> Roster
     members = {r: "robot" for r in robots}
     clash = sorted(set(members) & {WORLD, ORCHESTRATOR, params.router})
     if clash or len(members) != len(robots):
-        raise FleetError(f"--robots: robot names must be distinct and not {WORLD}, {ORCHESTRATOR} or router")
+        raise FleetError(
+            f"--robots: robot names must be distinct and not {WORLD}, {ORCHESTRATOR} or {params.router}"
+        )
     members |= {WORLD: "world", ORCHESTRATOR: "orchestrator", params.router: "router"}
     return roster_of(roster_table(Roster(members)), "--robots")
 
@@ -74,6 +81,16 @@ def _subject_names(hosts) -> list[x509.GeneralName]:
         except ValueError:
             names.append(x509.DNSName(host))
     return names
+
+
+def certificate_hosts(path: Path) -> list[str]:
+    """The DNS names and IP addresses (as text) that the certificate in ``path`` names."""
+    cert = x509.load_pem_x509_certificate(path.read_bytes())
+    try:
+        names = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    except x509.ExtensionNotFound:
+        return []
+    return [*names.get_values_for_type(x509.DNSName), *map(str, names.get_values_for_type(x509.IPAddress))]
 
 
 def _certificate(subject: str, public_key, issuer: str, ca_key, start, days: int, hosts=None, ca=False):
@@ -129,7 +146,8 @@ def init_fleet(fleet_dir: Path, robots: list[str], params: KeysParams = KeysPara
     _write(fleet_dir / CA_CERT_FILE, _pem_cert(ca))
     for name in roster.members:
         key = ec.generate_private_key(ec.SECP256R1())
-        cert = _certificate(name, key.public_key(), CA_NAME, ca_key, now, params.valid_days, params.hosts)
+        hosts = (*params.hosts, *params.router_hosts) if name == params.router else params.hosts
+        cert = _certificate(name, key.public_key(), CA_NAME, ca_key, now, params.valid_days, hosts)
         cert_path, key_path = member_files(fleet_dir, name)
         _write(key_path, _pem_key(key), private=True)
         _write(cert_path, _pem_cert(cert))
@@ -149,11 +167,21 @@ def add_arguments(p) -> None:
     p.add_argument("action", choices=["init"], help="init: make a new fleet")
     p.add_argument("--fleet", required=True, type=Path, metavar="DIR", help="the fleet directory to make")
     p.add_argument("--robots", required=True, nargs="+", metavar="NAME", help="the robots' names, e.g. r1 r2")
+    p.add_argument(
+        "--router-host",
+        action="append",
+        default=[],
+        metavar="HOST",
+        help="a name or address the router's certificate also answers to, e.g. a site router's "
+        f"(repeatable; it always names {', '.join(KeysParams.router_hosts)}, a --secure --netns run's)",
+    )
 
 
 def main(args) -> int:
+    params = KeysParams()
     try:
-        roster = init_fleet(args.fleet, args.robots)
+        params = replace(params, router_hosts=(*params.router_hosts, *args.router_host))
+        roster = init_fleet(args.fleet, args.robots, params)
     except (FleetError, OSError) as e:
         print(f"clusterslam keys: error: {e}", file=sys.stderr)
         return 2

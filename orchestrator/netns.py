@@ -9,6 +9,13 @@ process's own address: the world connects to the hub, each robot to the hub, the
 every robot after it (r1 to r2..rN, r2 to r3..rN, ...). Peers do not relay for each other, so
 robot-to-robot traffic goes only over the pair's own link, which the kernel's rules see in
 both directions (``orchestrator.kernel_links``).
+
+A secure run's plan (``--secure --netns``) is routed instead: a router (``orchestrator.router``)
+listens on ``tls/127.0.0.3:PORT``, and the hub, the world and every robot link to it as mTLS
+clients, each from its own address; nothing else listens, so every message crosses the router,
+which enforces the fleet's policy. Its certificate names 127.0.0.3 (``fleet_keys``): zenoh checks
+that the certificate of the listener it connects to names the locator's host (the clients'
+certificates are checked against the CA only).
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ from protocol.run import KernelParams
 
 HUB_ADDRESS = "127.0.0.1"  # the orchestrator's hub (its observer session)
 WORLD_ADDRESS = "127.0.0.2"
+ROUTER_ADDRESS = "127.0.0.3"  # a secure run's router
 ROBOT_ADDRESS_BASE = ipaddress.ip_address("127.0.0.10")  # robot rN at this + N
 CLONE_NEWNET = 0x40000000  # linux/sched.h
 
@@ -41,21 +49,29 @@ def _endpoint(proto: str, address: str, port: int, bind: str | None = None) -> s
     return f"{proto}/{address}:{port}" + (f"#bind={bind}:0" if bind else "")
 
 
-def hub_listen(kernel: KernelParams) -> list[str]:
-    return [_endpoint("tcp", HUB_ADDRESS, kernel.port)]
+def hub_endpoints(kernel: KernelParams, routed: bool = False) -> tuple[list[str], list[str]]:
+    """(listen, connect) of the orchestrator's hub (``routed``: a secure run's plan)."""
+    return via_router(kernel, HUB_ADDRESS) if routed else ([_endpoint("tcp", HUB_ADDRESS, kernel.port)], [])
 
 
-def world_endpoints(kernel: KernelParams) -> tuple[list[str], list[str]]:
+def world_endpoints(kernel: KernelParams, routed: bool = False) -> tuple[list[str], list[str]]:
     """(listen, connect) of the world."""
+    if routed:
+        return via_router(kernel, WORLD_ADDRESS)
     return [_endpoint("tcp", WORLD_ADDRESS, kernel.port)], [
         _endpoint("tcp", HUB_ADDRESS, kernel.port, WORLD_ADDRESS)
     ]
 
 
-def agent_endpoints(kernel: KernelParams, robot_ids: list[str], robot: str) -> tuple[list[str], list[str]]:
+def agent_endpoints(
+    kernel: KernelParams, robot_ids: list[str], robot: str, routed: bool = False
+) -> tuple[list[str], list[str]]:
     """(listen, connect) of robot ``robot``'s agent: it listens for the robots before it and
-    connects to the hub, the world and the robots after it, every link from its own address."""
+    connects to the hub, the world and the robots after it, every link from its own address
+    (``routed``: only to the router)."""
     own = robot_address(robot_ids, robot)
+    if routed:
+        return via_router(kernel, own)
     later = robot_ids[robot_ids.index(robot) + 1 :]
     connect = [
         _endpoint("tcp", HUB_ADDRESS, kernel.port, own),
@@ -63,6 +79,29 @@ def agent_endpoints(kernel: KernelParams, robot_ids: list[str], robot: str) -> t
         *(_endpoint(kernel.robot_link, robot_address(robot_ids, r), kernel.port, own) for r in later),
     ]
     return [_endpoint(kernel.robot_link, own, kernel.port)], connect
+
+
+def router_listen(kernel: KernelParams) -> list[str]:
+    """Where a secure run's router listens."""
+    return [_endpoint("tls", ROUTER_ADDRESS, kernel.port)]
+
+
+def via_router(kernel: KernelParams, own: str) -> tuple[list[str], list[str]]:
+    """(listen, connect) of a client of a secure run's router, linking from address ``own``."""
+    return [], [_endpoint("tls", ROUTER_ADDRESS, kernel.port, own)]
+
+
+def listening(ss_output: str, address: str, port: int) -> bool:
+    """Whether ``ss -tlnH`` output shows a TCP listener on ``address:port``."""
+    return any(
+        len(parts) >= 4 and parts[3] == f"{address}:{port}"
+        for parts in (line.split() for line in ss_output.splitlines())
+    )
+
+
+def listeners() -> str:
+    """``ss -tlnH``: the TCP listeners of this network namespace."""
+    return subprocess.run(["ss", "-tlnH"], check=True, capture_output=True, text=True, timeout=10).stdout
 
 
 class NamespaceError(RuntimeError):

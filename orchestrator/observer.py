@@ -42,12 +42,14 @@ from protocol.schema import ProtocolError
 
 class Observer:
     """Opens the run's hub session (it listens; every child connects to it; with an
-    ``identity``, the orchestrator's, over mTLS with the fleet's access control)."""
+    ``identity``, the orchestrator's, over mTLS with the fleet's access control; a client of
+    a router, ``session_params.mode``, listens on nothing and links to its ``connect``)."""
 
     def __init__(
         self,
         keys: Keys,
         listen=DEFAULT_LISTEN,
+        connect=(),
         contact_max_loss: float = 0.5,
         session_params: SessionParams = SessionParams(),
         announce: bool = True,
@@ -77,8 +79,8 @@ class Observer:
         self.hold_epoch, self.released = 0, -1  # the holding world's epoch, its highest released tick
         self.wake = threading.Event()
         self.bad_messages = 0
-        self.session = open_session(listen=listen, params=session_params, identity=identity)
-        self.endpoint = locators(self.session)[0]
+        self.session = open_session(listen=listen, connect=connect, params=session_params, identity=identity)
+        self.endpoint = (locators(self.session) or list(connect))[0]  # where the run links
         s = self.session
         self._subs = [
             s.declare_subscriber(keys.truth, self._on_truth),

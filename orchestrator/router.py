@@ -19,7 +19,7 @@ import threading
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from protocol.fleet import check_member_files
+from protocol.fleet import ROUTER, check_member_files
 from protocol.lifetime import ParentWatch
 from protocol.net import add_endpoint_arguments, endpoint_argv, links_of, locators, open_session
 from protocol.params import Params, positive
@@ -30,7 +30,7 @@ from protocol.run import SessionParams
 class RouterParams(Params):
     """A site router's own settings (its links are the command line's)."""
 
-    name: str = "router"  # its member name in the fleet (fleet_keys.KeysParams.router)
+    name: str = ROUTER  # its member name in the fleet (fleet_keys.KeysParams.router)
     poll_s: float = positive(0.5)  # wall s between its looks at its parent (--exit-with-parent)
 
 

@@ -35,16 +35,26 @@ from agent.shell.node import agent_argv
 from orchestrator import netns
 from orchestrator import report as report_mod
 from orchestrator.faults import action_problem, apply_link_fault, link_fault, load_fleet_chaos, record_heal
-from orchestrator.fleet_keys import init_fleet
+from orchestrator.fleet_keys import certificate_hosts, init_fleet
 from orchestrator.kernel_links import KernelLinks, missing_robot_links, socket_links, world_loss_changes
 from orchestrator.observer import Observer
 from orchestrator.outputs import write_json
 from orchestrator.params import FleetParams, write_fleet_params
 from orchestrator.processes import Child, python_module, stop_children
 from orchestrator.replay_truth import ReplayTruth
+from orchestrator.router import router_argv
 from protocol import codec
 from protocol.chaos import CONTROL_FILE, LINK_ACTIONS, control_action, unknown_robots_problem
-from protocol.fleet import ORCHESTRATOR, WORLD, FleetError, Identity, check_member_files, load_roster
+from protocol.fleet import (
+    ORCHESTRATOR,
+    ROUTER,
+    WORLD,
+    FleetError,
+    Identity,
+    check_member_files,
+    load_roster,
+    member_files,
+)
 from protocol.keys import Keys
 from protocol.lifetime import INCARNATION_LOW_BITS, new_incarnation
 from protocol.messages import MapSnapshot, Restart, Spawn
@@ -91,12 +101,17 @@ class _Fleet:
     dead: set[str] = field(default_factory=set)  # the agents that have died
     map_seqs: dict[str, int] = field(default_factory=dict)  # each robot's latest map snapshot taken
     kernel: KernelLinks | None = None  # a --netns run's robot links in the kernel
+    router: Child | None = None  # a --secure --netns run's router, every link through it
     kernel_faults: list = field(default_factory=list)  # (sim s, "cut" | "heal", a, b) still to come
     kernel_links: list = field(default_factory=list)  # the namespace's sockets once the links are up
     kernel_log: list = field(default_factory=list)  # each kernel fault as taken, the pair's counters before
     kernel_follows_world: bool = False  # the world's link table drives the kernel's loss
     kernel_started: bool = False  # the kernel's loss has started (every robot link was up)
     kernel_updates: int = 0  # nft transactions that followed the world
+
+    @property
+    def routers(self) -> list[Child]:
+        return [] if self.router is None else [self.router]
 
 
 @dataclass
@@ -120,6 +135,8 @@ def run_fleet(params: FleetParams, out: Path, progress=sys.stderr, summary_out=s
     fleet = _prepare(params, out)
     control_file = out / CONTROL_FILE  # where `clusterslam ctl` finds this run while it runs
     control = {"run": fleet.observer.keys.run, "endpoint": fleet.observer.endpoint}
+    if fleet.router is not None:  # ctl links to the router as a client, like the run's processes
+        control["client"] = True
     if fleet.params.run.secure:  # ctl links with the orchestrator's certificate
         control["fleet"] = fleet.params.run.fleet
     if params.run.netns:  # ctl enters the namespace through this process
@@ -132,6 +149,7 @@ def run_fleet(params: FleetParams, out: Path, progress=sys.stderr, summary_out=s
                 final_maps, final_trajectories = _collect(fleet)
             finally:
                 stop_children(fleet.children, params.run.grace_s)
+                stop_children(fleet.routers, params.run.grace_s)  # the children's last words cross it
         wall_s = time.monotonic() - outcome.started_at_s
         rep, tracks = _score(fleet, outcome, final_maps, final_trajectories, wall_s)
         if fleet.kernel is not None:
@@ -171,17 +189,31 @@ def _prepare(params: FleetParams, out: Path) -> _Fleet:
     keys = Keys(uuid.uuid4().hex[:12])
     holds = run.lockstep and plan is not None  # the coverage target decided at a fixed tick
     kernel = run.kernel if run.netns else None
-    observer = Observer(
-        keys,
-        listen=netns.hub_listen(kernel) if kernel else default_listen(identity),
-        contact_max_loss=params.score.contact_max_loss,
-        session_params=run.session(),
-        announce=kernel is None,  # a --netns world begins once the robot links are up
-        identity=identity,
+    routed = kernel is not None and run.secure  # every link through the run's router
+    router = _start_router(run, out / "logs") if routed else None
+    try:
+        hub_listen, hub_connect = (
+            netns.hub_endpoints(kernel, routed) if kernel else (default_listen(identity), ())
+        )
+        observer = Observer(
+            keys,
+            listen=hub_listen,
+            connect=hub_connect,
+            contact_max_loss=params.score.contact_max_loss,
+            session_params=run.session(),
+            announce=kernel is None or routed,  # a --netns world begins once the robot links are up
+            identity=identity,
+        )
+    except BaseException:
+        stop_children([router] if router else [], run.grace_s)
+        raise
+    world_listen, world_connect = (
+        netns.world_endpoints(kernel, routed) if kernel else ((), [observer.endpoint])
     )
-    world_listen, world_connect = netns.world_endpoints(kernel) if kernel else ((), [observer.endpoint])
     children = [_world_child(keys.run, world_connect, params_file, out / "logs", holds, world_listen)]
-    starts = _AgentStarts(keys.run, [observer.endpoint], params_file, out / "logs", run.seed, ids, kernel)
+    starts = _AgentStarts(
+        keys.run, [observer.endpoint], params_file, out / "logs", run.seed, ids, kernel, routed
+    )
     children += [starts.next(rid) for rid in ids]
     follows_world = run.radio == "kernel" and run.kernel.loss_from == "world"  # cuts come with the world
     fixed = run.radio == "kernel" and run.kernel.loss_from == "fixed"
@@ -200,10 +232,33 @@ def _prepare(params: FleetParams, out: Path) -> _Fleet:
         holds=holds,
         starts=starts,
         chaos=chaos,
-        kernel=KernelLinks(netns.robot_addresses(ids), run.kernel.link_loss_percent) if kernel else None,
+        kernel=KernelLinks(netns.robot_addresses(ids), run.kernel.link_loss_percent)
+        if kernel and not routed
+        else None,
+        router=router,
         kernel_follows_world=follows_world,
         kernel_faults=sorted((t, do, a, b) for a, b, t0, t1 in cuts for t, do in ((t0, "cut"), (t1, "heal"))),
     )
+
+
+def _start_router(run, logs: Path) -> Child:
+    """A secure --netns run's router (``orchestrator.router``), started and listening (at most
+    ``run.ready_timeout_s``) before anything links to it; NamespaceError if it does not come up."""
+    kernel = run.kernel
+    argv = router_argv(netns.router_listen(kernel), run.fleet)
+    child = Child("router", python_module("orchestrator.router", *argv), logs / "router.log")
+    child.start()
+    deadline = time.monotonic() + run.ready_timeout_s
+    while not netns.listening(netns.listeners(), netns.ROUTER_ADDRESS, kernel.port):
+        if child.poll() is not None:
+            raise netns.NamespaceError(f"the run's router did not come up: {_crash(child)}")
+        if time.monotonic() > deadline:
+            stop_children([child], run.grace_s)
+            raise netns.NamespaceError(
+                f"the run's router was not listening after {run.ready_timeout_s:g} s; log {child.log_path}"
+            )
+        time.sleep(run.watch_period_s)
+    return child
 
 
 def _world_child(
@@ -236,8 +291,15 @@ def _fleet_identity(params: FleetParams, out: Path, robots: list[str]) -> tuple[
     if missing:
         raise FleetError(f"{fleet_dir}: robots {', '.join(missing)} are not robot members of the fleet")
     now = datetime.datetime.now(datetime.timezone.utc)
-    for name in (WORLD, *robots):  # a child's bad file stops the run before anything starts
+    routed = [ROUTER] if run.netns else []  # its router's certificate must name its address
+    for name in (WORLD, *routed, *robots):  # a child's bad file stops the run before anything starts
         check_member_files(fleet_dir, name, now)
+    router_cert = member_files(fleet_dir, ROUTER)[0]
+    if routed and netns.ROUTER_ADDRESS not in certificate_hosts(router_cert):
+        raise FleetError(
+            f"{router_cert}: does not name {netns.ROUTER_ADDRESS}, the router's address in a --netns "
+            "run (make the fleet again with `clusterslam keys init`)"
+        )
     return params, check_member_files(fleet_dir, ORCHESTRATOR, now)
 
 
@@ -247,9 +309,15 @@ class _AgentStarts:
     generator, so a lockstep run repeats with the same ones) and a log (``rX.log``, then
     ``rX.2.log``, ...)."""
 
-    def __init__(self, run_id: str, connect, params_file: Path, logs: Path, seed: int, ids, kernel=None):
+    def __init__(
+        self, run_id: str, connect, params_file: Path, logs: Path, seed: int, ids, kernel=None, routed=False
+    ):
         self.run_id, self.connect, self.params_file, self.logs = run_id, connect, params_file, logs
-        self.ids, self.kernel = ids, kernel  # a --netns run's: every robot's own endpoints
+        self.ids, self.kernel, self.routed = (
+            ids,
+            kernel,
+            routed,
+        )  # a --netns run's: every robot's own endpoints
         self.rng = np.random.default_rng([seed, INCARNATION_STREAM])
         self.count: dict[str, int] = {}
         self.incarnation: dict[str, int] = {}
@@ -258,7 +326,9 @@ class _AgentStarts:
         n = self.count[rid] = self.count.get(rid, 0) + 1
         self.incarnation[rid] = new_incarnation(n, int(self.rng.integers(2**INCARNATION_LOW_BITS)))
         listen, connect = (
-            netns.agent_endpoints(self.kernel, self.ids, rid) if self.kernel else ((), self.connect)
+            netns.agent_endpoints(self.kernel, self.ids, rid, self.routed)
+            if self.kernel
+            else ((), self.connect)
         )
         argv = agent_argv(rid, self.run_id, connect, self.params_file, self.incarnation[rid], listen)
         return Child(
@@ -319,6 +389,9 @@ def _watch(fleet: _Fleet, interrupted, progress) -> _Outcome:
                 outcome.stop_reason, outcome.completed = decision
                 break
             _apply_chaos(fleet, look[0])
+        if fleet.router is not None and fleet.router.poll() is not None:
+            outcome.failure = _crash(fleet.router)
+            break
         world = fleet.children[0]
         if world.poll() is not None:
             if world.exit_code == 0 and sim_t >= run.max_sim_time_s - 0.5:
@@ -426,7 +499,7 @@ def _queue_control(fleet: _Fleet, control) -> tuple[bool, str]:
     spawning = [a.robot for a in fleet.chaos if a.do == "spawn"]
     problem = unknown_robots_problem(action, fleet.ids + spawning if action.do == "spawn" else fleet.ids)
     if problem is None:
-        problem = action_problem(action, fleet.plan, netns=fleet.kernel is not None)
+        problem = action_problem(action, fleet.plan, netns=fleet.params.run.netns)
     if problem is not None:
         return False, f"{action.do}: {problem}"
     fleet.chaos.insert(0, action)
@@ -718,8 +791,8 @@ def _score(
         tracks=tracks,
         coverage=(fleet.curve.t_s, fleet.curve.fraction),
         wall_time_s=wall_s,
-        exit_codes={c.name: c.exit_code for c in fleet.children},
-        pids={c.name: c.pid for c in fleet.children},
+        exit_codes={c.name: c.exit_code for c in [*fleet.children, *fleet.routers]},
+        pids={c.name: c.pid for c in [*fleet.children, *fleet.routers]},
         stop_reason=outcome.failure or outcome.stop_reason,
         mission_completed=outcome.completed,
     )
@@ -806,7 +879,7 @@ def _wait_ready(observer, children, names, timeout_s, interrupted) -> str | None
 def _crash(c: Child) -> str:
     """Who died and how: the signal, or the exit code with the log's last line (a Python
     error's message); a killed process's log says nothing about its death."""
-    kind = "world" if c.name == "world" else f"agent {c.name}"
+    kind = c.name if c.name in ("world", "router") else f"agent {c.name}"
     code = c.exit_code
     if code is not None and code < 0:
         return (

@@ -38,6 +38,7 @@ CA_KEY_FILE = "ca.key"
 POLICY_FILE = "access_control.json"  # the policy of the roster, for a zenohd router or a reader
 ROLES = ("robot", "world", "orchestrator", "router")
 WORLD, ORCHESTRATOR = "world", "orchestrator"  # the one member of each of these roles
+ROUTER = "router"  # the router member a fleet is made with, and a router's name by default
 OBSERVER_TOKEN = "observer"  # the orchestrator's liveliness token is alive/observer
 RUNS = f"{ROOT}/*"  # every run's key prefix: the policy holds for any run id
 SIGNING_KEY_RE = re.compile(r"^[0-9a-f]{64}$")  # a raw Ed25519 public key in the roster, hex

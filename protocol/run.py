@@ -137,7 +137,10 @@ class RunParams(Params):
     fleet: str = ""
 
     def check(self):
-        require(not (self.secure and self.netns), "secure runs over tls links; the --netns plan has none yet")
+        require(
+            not (self.secure and self.netns and self.radio == "kernel"),
+            "radio kernel needs direct robot links; a secure --netns run links only through its router",
+        )
         require(not self.fleet or self.secure, "run.fleet needs run.secure (--secure)")
         require(
             self.lockstep or math.isinf(self.lockstep_max_speed),
@@ -154,9 +157,11 @@ class RunParams(Params):
         """How the run's sessions talk: in a namespace every link is configured (no gossip: a
         discovered link is not bound to its process's address) and every byte goes through the
         kernel (no shared memory), with the namespace's lease; a secure run's bytes go only
-        through its mTLS links (no shared memory, which any process of the host could read)."""
+        through its mTLS links (no shared memory, which any process of the host could read);
+        a secure run in a namespace links only through its router, as its clients."""
         if self.netns:
-            return SessionParams(gossip=False, lease_ms=self.kernel.lease_ms, shared_memory=False)
+            mode = "client" if self.secure else "peer"
+            return SessionParams(gossip=False, lease_ms=self.kernel.lease_ms, shared_memory=False, mode=mode)
         return SessionParams(shared_memory=not self.secure)
 
     @property

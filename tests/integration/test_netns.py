@@ -8,10 +8,12 @@ import shutil
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
+from orchestrator.fleet_keys import KeysParams, init_fleet
 from orchestrator.netns import robot_addresses
 
 pytestmark = pytest.mark.integration
@@ -193,3 +195,102 @@ def test_tcp_robot_links_are_bound_too(tmp_path):
             assert ("tcp", addresses[a], f"{addresses[b]}:{PORT}") in links
     assert kernel["dropped_packets"] == 0 < kernel["seen_packets"]
     assert f"kernel: dropped 0 of {kernel['seen_packets']} robot-pair packets" in summary
+
+
+ROUTER = f"127.0.0.3:{PORT}"  # a secure run's router (orchestrator.netns.ROUTER_ADDRESS)
+OWN = {"orchestrator": "127.0.0.1", "world": "127.0.0.2", **robot_addresses(IDS[:2])}
+
+
+def _probe(pid: int, fleet: Path, other: Path, run_id: str) -> dict:
+    """What netns_probe finds inside the namespace of the run's orchestrator ``pid``."""
+    done = subprocess.run(
+        ["nsenter", "-t", str(pid), "-n", "--", sys.executable, "-m", "tests.integration.netns_probe",
+         "--fleet", str(fleet), "--other-fleet", str(other), "--run", run_id, "--endpoint", f"tls/{ROUTER}"],
+        capture_output=True, text=True, timeout=60, cwd=Path(__file__).parents[2],
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    return json.loads(done.stdout)
+
+
+@needs_netns
+def test_a_secure_fleet_in_a_namespace_links_only_by_mtls_through_its_router(tmp_path):
+    """The world, the router, the hub and each agent on its own 127.0.0.x, linked only by mTLS
+    to the router: the run makes its merge; a process without a fleet certificate, or with
+    another fleet's, is refused by every listener there and gets nothing; one of the fleet's
+    own members (r3, not in the run) hears the run, so the probe can tell."""
+    fleet, other, out = tmp_path / "fleet", tmp_path / "other", tmp_path / "secure"
+    init_fleet(fleet, ["r1", "r2", "r3"])
+    init_fleet(other, ["r1", "r2"])
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "orchestrator.cli", "run", "--secure", "--netns", "--fleet", str(fleet),
+         "--robots", "2", "--max-sim-time", "60", "--until-coverage", "1", "--lockstep-max-speed", "2",
+         "--out", str(out)],
+        stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+    )  # fmt: skip
+    deadline = time.monotonic() + RUN_TIMEOUT_S
+    status = out / "logs" / "world.log"
+    while proc.poll() is None and time.monotonic() < deadline and "starting" not in _text(status):
+        time.sleep(0.2)
+    control = json.loads((out / "control.json").read_text())
+    found = _probe(control["netns_pid"], fleet, other, control["run"])
+    ctl = subprocess.run(  # ctl links to the router as a client, with the orchestrator's certificate
+        [sys.executable, "-m", "orchestrator.cli", "ctl", str(out), "kill", "r9"],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert ctl.returncode == 2 and "'r9' is not a robot of this run" in ctl.stderr, ctl.stdout + ctl.stderr
+    rep, _ = _finished(proc, out)
+
+    assert found["listeners"] == [ROUTER]  # nothing else listens: every link is to the router
+    to_router = {local.rpartition(":")[0] for local, peer in found["links"] if peer == ROUTER}
+    assert to_router >= set(OWN.values()), found["links"]  # each process from its own address
+    assert all(ROUTER in (local, peer) for local, peer in found["links"]), found["links"]
+    for who in ("stranger_client", "other_fleet"):
+        assert found[who]["refused"] and found[who]["heard"] == 0, found
+    assert found["stranger_peer"]["heard"] == 0 and found["stranger_peer"]["linked_to"] == 0, found
+    assert found["insider"]["refused"] is None and found["insider"]["heard"] >= 1, found
+
+    merges = rep["merges"]
+    assert merges["successful_transformations"] >= 1 and merges["false_merges"] == 0, merges
+    assert rep["clusters"]["final"][0]["members"] == ["r1", "r2"]
+    assert all(rep["per_robot"][r]["bad_messages"] == 0 for r in ("r1", "r2"))
+    assert rep["exit_codes"]["router"] == 0 and "kernel" not in rep
+    assert f"listening on tls/{ROUTER}" in (out / "logs" / "router.log").read_text()
+
+
+@needs_netns
+def test_a_fleet_whose_router_certificate_does_not_name_its_netns_address_is_one_line(tmp_path):
+    fleet = tmp_path / "fleet"
+    init_fleet(fleet, ["r1", "r2"], replace(KeysParams(), router_hosts=()))
+    done = subprocess.run(
+        [sys.executable, "-m", "orchestrator.cli", "run", "--secure", "--netns", "--fleet", str(fleet),
+         "--out", str(tmp_path / "run")],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 2 and len(lines) == 1, done.stderr
+    assert f"{fleet / 'router.pem'}: does not name 127.0.0.3" in lines[0]
+
+
+def _text(path: Path) -> str:
+    try:
+        return path.read_text(errors="replace")
+    except FileNotFoundError:
+        return ""
+
+
+def test_a_plain_off_loopback_endpoint_is_refused_before_any_session_opens(tmp_path):
+    """A validation only: 192.0.2.1 (TEST-NET-1) is refused before zenoh.open, never reached."""
+    fleet = tmp_path / "fleet"
+    init_fleet(fleet, ["r1"])
+    for extra, needle in (
+        ([], "off-loopback links must be tls/ or quic/ with mTLS"),
+        (["--fleet", str(fleet)], "off-loopback links must be tls/ or quic/ with mTLS"),
+        (["--fleet", str(fleet), "--insecure"], "a fleet session links over tls/ or quic/ only"),
+    ):
+        done = subprocess.run(
+            [sys.executable, "-m", "orchestrator.cli", "agent", "--id", "r1", "--run", "x", "--client",
+             "--connect", "tcp/192.0.2.1:7447", *extra],
+            capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+        lines = done.stderr.strip().splitlines()
+        assert done.returncode == 2 and len(lines) == 1 and needle in lines[0], done.stderr

@@ -166,7 +166,7 @@ def test_a_missing_fleet_or_one_without_the_run_s_robots_is_one_line(fleet_dir, 
     _one_line_error(
         _cli("keys", "init", "--fleet", str(fleet_dir), "--robots", "r1"), "not an empty directory"
     )
-    _one_line_error(_cli("run", "--secure", "--netns"), "netns plan")
+    _one_line_error(_cli("run", "--secure", "--netns", "--radio", "kernel"), "links only through its router")
     _one_line_error(
         _cli("agent", "--id", "r9", "--run", "x", "--fleet", str(fleet_dir)), "'r9' is not a member"
     )

@@ -6,13 +6,14 @@ import ipaddress
 import json
 import shutil
 import stat
+from dataclasses import replace
 
 import pytest
 from cryptography import x509
 from cryptography.hazmat.primitives import serialization
 
 from agent.core.meeting.signing import FleetKeys
-from orchestrator.fleet_keys import init_fleet
+from orchestrator.fleet_keys import KeysParams, certificate_hosts, init_fleet
 from protocol.fleet import FleetError, access_policy, check_member_files, load_roster
 
 
@@ -46,6 +47,17 @@ def test_each_certificate_is_issued_by_the_fleet_ca_and_named_after_its_member(f
         assert key.public_key() == cert.public_key()
         assert stat.S_IMODE((fleet / f"{name}.key").stat().st_mode) == 0o600
         assert check_member_files(fleet, name, _now()).cert == fleet / f"{name}.pem"
+
+
+def test_the_router_s_certificate_also_names_its_netns_address_and_a_site_s_hosts(fleet, tmp_path):
+    """A client checks that the listener's certificate names the host it connects to."""
+    assert "127.0.0.3" in certificate_hosts(fleet / "router.pem")
+    assert "127.0.0.3" not in certificate_hosts(fleet / "r1.pem")
+    site = tmp_path / "site"
+    init_fleet(site, ["r1"], replace(KeysParams(), router_hosts=("127.0.0.3", "router.site", "192.0.2.7")))
+    assert {"127.0.0.3", "router.site", "192.0.2.7", "localhost"} <= set(
+        certificate_hosts(site / "router.pem")
+    )
 
 
 def test_each_robot_signs_with_its_own_key_and_every_robot_knows_every_public_key(fleet):

@@ -11,8 +11,16 @@ from orchestrator.kernel_links import (
     table_script,
     world_loss_changes,
 )
-from orchestrator.netns import agent_endpoints, hub_listen, robot_addresses, world_endpoints
+from orchestrator.netns import (
+    agent_endpoints,
+    hub_endpoints,
+    listening,
+    robot_addresses,
+    router_listen,
+    world_endpoints,
+)
 from protocol.net import check_endpoint
+from protocol.params import ParamsError
 from protocol.run import KernelParams, RunParams, SessionParams
 
 IDS = ["r1", "r2", "r3"]
@@ -27,7 +35,7 @@ def test_the_address_plan_gives_each_robot_its_own_loopback_address():
 
 def test_every_link_is_configured_bound_to_its_process_and_loopback():
     kernel = KernelParams()
-    assert hub_listen(kernel) == ["tcp/127.0.0.1:7447"]
+    assert hub_endpoints(kernel) == (["tcp/127.0.0.1:7447"], [])
     assert world_endpoints(kernel) == (["tcp/127.0.0.2:7447"], ["tcp/127.0.0.1:7447#bind=127.0.0.2:0"])
     listen, connect = agent_endpoints(kernel, IDS, "r2")
     assert listen == ["udp/127.0.0.12:7447"]
@@ -41,6 +49,25 @@ def test_every_link_is_configured_bound_to_its_process_and_loopback():
     assert tcp_links[0] == ["tcp/127.0.0.11:7447"] and tcp_links[1][2].startswith("tcp/127.0.0.12")
     for ep in [*listen, *connect]:
         check_endpoint(ep)
+
+
+def test_a_secure_plan_links_every_process_only_to_its_router_from_its_own_address():
+    kernel = KernelParams()
+    router = "tls/127.0.0.3:7447"
+    assert router_listen(kernel) == [router]
+    assert hub_endpoints(kernel, routed=True) == ([], [f"{router}#bind=127.0.0.1:0"])
+    assert world_endpoints(kernel, routed=True) == ([], [f"{router}#bind=127.0.0.2:0"])
+    assert agent_endpoints(kernel, IDS, "r2", routed=True) == ([], [f"{router}#bind=127.0.0.12:0"])
+    run = RunParams(netns=True, secure=True)
+    assert run.session() == SessionParams(gossip=False, lease_ms=10_000, shared_memory=False, mode="client")
+    with pytest.raises(ParamsError, match="links only through its router"):
+        RunParams(netns=True, secure=True, radio="kernel")
+
+
+def test_a_listener_is_found_in_ss_output():
+    out = "LISTEN 0      1024   127.0.0.3:7447 0.0.0.0:*\nLISTEN 0 1024 127.0.0.1:7447 0.0.0.0:*\n"
+    assert listening(out, "127.0.0.3", 7447) and not listening(out, "127.0.0.3", 7448)
+    assert not listening(out, "127.0.0.2", 7447)
 
 
 def test_a_netns_run_turns_gossip_and_shared_memory_off():

@@ -193,7 +193,8 @@ def test_a_member_session_links_over_mtls_only_and_enforces_the_policy():
 
 
 def test_secure_needs_tls_links_and_a_fleet_needs_secure():
-    with pytest.raises(ParamsError, match="netns plan"):
-        RunParams(secure=True, netns=True)
+    with pytest.raises(ParamsError, match="links only through its router"):
+        RunParams(secure=True, netns=True, radio="kernel")
+    assert RunParams(secure=True, netns=True).session().mode == "client"
     with pytest.raises(ParamsError, match="needs run.secure"):
         RunParams(fleet="/f")
