@@ -255,3 +255,25 @@ def test_a_member_s_forged_edges_are_counted_and_never_joined(tmp_path, procs):
     assert all(e.edge_id not in committed for e in forged)
     log = (out / "logs" / "r1.log").read_text()
     assert "badly signed edges and vetoes so far, the latest from r3: edge" in log
+
+
+def test_members_link_over_quic_with_mtls_and_a_stranger_gets_no_link(fleets):
+    """quic/ links take the fleet's mTLS files as tls/ links do (zenoh's transport/link/tls)."""
+    ours, _ = fleets
+    keys = Keys(f"t{uuid.uuid4().hex[:8]}")
+    with _member(ours, "world", listen=("quic/127.0.0.1:0",)) as world:
+        endpoint = locators(world)[0]
+        assert endpoint.startswith("quic/127.0.0.1:")
+        with _member(ours, "r1", [endpoint], listen=()) as r1:
+            got = []
+            sub = world.declare_subscriber(keys.cmd("r1"), lambda s: got.append(s.payload.to_bytes()))
+            pub = r1.declare_publisher(keys.cmd("r1"))
+            assert _until(lambda: pub.matching_status.matching)
+            pub.put(b"over quic")
+            assert _until(lambda: got == [b"over quic"])
+            stranger = _stranger(ours, endpoint)
+            time.sleep(1.0)  # a link, if one were made, is made by now
+            assert len(list(stranger.info.peers_zid())) == 0
+            stranger.close()
+            pub.undeclare()
+            sub.undeclare()
