@@ -229,7 +229,7 @@ def add_endpoint_arguments(parser, client: bool = True) -> None:
     )
     parser.add_argument(
         "--zenoh-config",
-        default="",
+        default=Links.zenoh_config,
         metavar="FILE",
         help="a zenoh config file (JSON5) under the project's rules: --listen and --connect replace its "
         "endpoints; multicast stays off; off-loopback endpoints must be tls/ or quic/ with mTLS",
@@ -242,7 +242,7 @@ def add_endpoint_arguments(parser, client: bool = True) -> None:
     )
     parser.add_argument(
         "--multicast-interface",
-        default="",
+        default=Links.multicast_interface,
         metavar="NAME",
         help="turn zenoh's multicast scouting on, on this network interface only (default: off)",
     )

@@ -1,6 +1,7 @@
 """Run inside a secure --netns run's namespace (``nsenter -t PID -n``) by test_netns.py: what
 listens and links there, and what a stranger, a member of another fleet and a member of the
-run's own fleet get from its router. Prints one JSON object. Every wait is bounded."""
+run's own fleet get from its router (the member also puts stops, which only the orchestrator
+may). Prints one JSON object. Every wait is bounded."""
 
 import argparse
 import datetime
@@ -12,12 +13,15 @@ from pathlib import Path
 
 import zenoh
 
+from protocol import codec
 from protocol.fleet import check_member_files
 from protocol.keys import Keys
+from protocol.messages import Stop
 from protocol.net import Links, make_config
 
 LISTEN_S = 3.0  # wall s a session that opened listens for deliveries
 INSIDER_WAIT_S = 15.0  # wall s the run's own member has to hear a beacon
+FORGED_PUTS = 5  # stops the run's own member r3 puts: only the orchestrator may
 
 
 def _ss(*flags: str) -> list[list[str]]:
@@ -25,9 +29,10 @@ def _ss(*flags: str) -> list[list[str]]:
     return [line.split() for line in out.splitlines() if line.strip()]
 
 
-def _try(config: "zenoh.Config", key: str, wait_s: float) -> dict:
+def _try(config: "zenoh.Config", key: str, wait_s: float, forge=None) -> dict:
     """Open a session with ``config``, subscribe to ``key`` and count what arrives in ``wait_s``
-    (at most; the first delivery ends the wait); ``refused`` if the session cannot open."""
+    (at most; the first delivery ends the wait), then put ``forge`` (key, payload) a few
+    times if given; ``refused`` if the session cannot open."""
     try:
         session = zenoh.open(config)
     except zenoh.ZError as e:
@@ -38,6 +43,9 @@ def _try(config: "zenoh.Config", key: str, wait_s: float) -> dict:
     while not heard and time.monotonic() < deadline:
         time.sleep(0.05)
     peers = len(list(session.info.peers_zid())) + len(list(session.info.routers_zid()))
+    for _ in range(FORGED_PUTS if forge else 0):
+        session.put(*forge)
+        time.sleep(0.05)
     sub.undeclare()
     session.close()
     return {"refused": None, "heard": len(heard), "linked_to": peers}
@@ -71,7 +79,8 @@ def main() -> None:
     ):
         identity = check_member_files(fleet, member, now)
         config = make_config(connect=[args.endpoint], identity=identity, links=Links(client=True))
-        result[name] = _try(config, beacons, INSIDER_WAIT_S if name == "insider" else LISTEN_S)
+        stop = (keys.stop, codec.encode(Stop("forged by r3", now=True)))
+        result[name] = _try(config, beacons, INSIDER_WAIT_S if name == "insider" else LISTEN_S, stop)
     json.dump(result, sys.stdout)
 
 

@@ -217,7 +217,8 @@ def test_a_secure_fleet_in_a_namespace_links_only_by_mtls_through_its_router(tmp
     """The world, the router, the hub and each agent on its own 127.0.0.x, linked only by mTLS
     to the router: the run makes its merge; a process without a fleet certificate, or with
     another fleet's, is refused by every listener there and gets nothing; one of the fleet's
-    own members (r3, not in the run) hears the run, so the probe can tell."""
+    own members (r3, not in the run) hears the run, so the probe can tell, and its stops are
+    dropped by the router (only the orchestrator may stop)."""
     fleet, other, out = tmp_path / "fleet", tmp_path / "other", tmp_path / "secure"
     init_fleet(fleet, ["r1", "r2", "r3"])
     init_fleet(other, ["r1", "r2"])
@@ -249,6 +250,7 @@ def test_a_secure_fleet_in_a_namespace_links_only_by_mtls_through_its_router(tmp
     assert found["stranger_peer"]["heard"] == 0 and found["stranger_peer"]["linked_to"] == 0, found
     assert found["insider"]["refused"] is None and found["insider"]["heard"] >= 1, found
 
+    assert rep["stop_reason"] == "sim time limit 60 s", rep["stop_reason"]  # r3's stops never arrived
     merges = rep["merges"]
     assert merges["successful_transformations"] >= 1 and merges["false_merges"] == 0, merges
     assert rep["clusters"]["final"][0]["members"] == ["r1", "r2"]
