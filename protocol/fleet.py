@@ -38,6 +38,7 @@ CA_KEY_FILE = "ca.key"
 POLICY_FILE = "access_control.json"  # the policy of the roster, for a zenohd router or a reader
 ROLES = ("robot", "world", "orchestrator", "router")
 WORLD, ORCHESTRATOR = "world", "orchestrator"  # the one member of each of these roles
+ROUTER = "router"  # the router member a fleet is made with, and a router's name by default
 OBSERVER_TOKEN = "observer"  # the orchestrator's liveliness token is alive/observer
 RUNS = f"{ROOT}/*"  # every run's key prefix: the policy holds for any run id
 SIGNING_KEY_RE = re.compile(r"^[0-9a-f]{64}$")  # a raw Ed25519 public key in the roster, hex
@@ -127,7 +128,8 @@ def access_policy(roster: Roster) -> dict:
     puts only its own ``robot/X/{cmd,status,map,merges}`` and ``peer/X/**``, and answers the
     orchestrator's queries on its map and trajectory; the orchestrator puts ``control/*``
     and asks the queries (``clusterslam ctl`` holds its certificate too). Each member
-    subscribes only to what it reads and declares only its own liveliness token."""
+    subscribes only to what it reads and declares only its own liveliness token. A router
+    forwards what its members send, having judged it by this same policy."""
     rules, subjects, policies = [], [], []
     everything = (
         "put",
@@ -222,8 +224,11 @@ def access_policy(roster: Roster) -> dict:
                     _rule(f"{name}-liveliness", alive, ["alive/*"]),
                 ],
             )
-        # a router gets no rule yet: zenoh's ACL sees only the hop, so what a router forwards
-        # would be judged as the router's own
+        elif role == "router":
+            # zenoh's ACL sees only the hop: what a router forwards comes under its name. The
+            # router enforces this policy on what each member sends it (orchestrator.router),
+            # so its members take what it forwards
+            member(name, [_rule(f"{name}-forwards", everything, ["**"])])
     return {
         "enabled": True,
         "default_permission": "deny",
