@@ -239,15 +239,24 @@ def build_report(
     run = params.run
     t_s, frac = coverage
     per_robot = {}
+    odom_origins = {rid: odom_origin(observer, rid) for rid in ids}
+    placements = {}
+    if replay is not None:
+        placements = replay.map_placements(
+            {rid: tracks[rid].scored[:2] for rid in ids if odom_origins[rid] is not None},
+            odom_origins,
+        )
     for rid in ids:
         s = observer.latest_status.get(rid)
-        T_world_odom, T_world_map = odom_origin(observer, rid), map_origin(observer, rid)
+        T_world_odom, T_world_map = odom_origins[rid], map_origin(observer, rid)
         (t, est, odo, tru), (t_on, est_on, _, tru_on) = tracks[rid].scored, tracks[rid].online
         placed = "odometry frame at the first scan"
-        if replay is not None and T_world_odom is not None:
-            T_world_map, placed = replay.map_placement(rid, t, est, T_world_odom)
+        if rid in placements:
+            T_world_map, placed = placements[rid]
         ate = odo_ate = ate_aligned = ate_online = None
-        if T_world_map is not None and len(t):
+        # a reference solved from relations is not the world's truth frame (the odometry's)
+        world_truth = replay is None or replay.relation_reference is None
+        if T_world_map is not None and len(t) and world_truth:
             e = scoring.trajectory_errors(T_world_map, est, tru)
             ate, ate_aligned = e["known_start"], e["aligned"]
             odo_ate = scoring.trajectory_errors(T_world_odom, odo, tru)["known_start"]

@@ -516,7 +516,8 @@ def markdown(report: dict) -> str:
 
 def main(args, fleet: FleetParams, params: BenchParams) -> int:
     """CLI entry: the Halmstad pairs in ``bench.merge_pairs.data``, then (when the logs are
-    there) two replayed halves of mit-csail and intel; ``args.out`` (Path or None)."""
+    there) two replayed halves of mit-csail and intel, and (when the bags are there) the
+    benchmark's bags as K robots merging in global mode; ``args.out`` (Path or None)."""
     bench = params.merge_pairs
     try:
         report = run_merge_pairs(Path(bench.data), list(bench.strategies), sys.stderr, bench.pairs)
@@ -525,13 +526,18 @@ def main(args, fleet: FleetParams, params: BenchParams) -> int:
         return 2
     table = markdown(report)
     logs = Path(params.slam_accuracy.data)
+    out = args.out or Path("runs") / f"bench-merge-pairs-{time.strftime('%Y%m%d-%H%M%S')}"
     if all((logs / s.log).is_file() for s in LOGS if s.name in merge_replays.REPLAYED):
-        out = args.out or Path("runs") / f"bench-merge-pairs-{time.strftime('%Y%m%d-%H%M%S')}"
         names = [n for n in report["strategies"] if report["strategies"][n]["applicable"]]
         report["replays"] = merge_replays.run_merge_replays(fleet, logs, out, names, sys.stderr)
         table += "\n" + merge_replays.markdown(report["replays"])
     else:
         print(f"(no replayed pairs: the logs are not in {logs})", file=sys.stderr)
+    if merge_replays.benchmark_logs(Path(bench.benchmark.folder)):
+        report["benchmark"] = merge_replays.run_benchmark_merges(fleet, bench.benchmark, out, sys.stderr)
+        table += "\n" + merge_replays.benchmark_markdown(report["benchmark"])
+    else:
+        print(f"(no benchmark bags in {bench.benchmark.folder})", file=sys.stderr)
     print(table, end="")
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
@@ -546,7 +552,9 @@ BENCH = Bench(
     name="merge-pairs",
     summary="merge strategies on real map pairs, no prior",
     description="Every merge strategy on the Halmstad map pairs from no prior, scored against the annotated "
-    "key points; then mit-csail and intel replayed as two robots each and their final maps merged.",
+    "key points; then mit-csail and intel replayed as two robots each and their final maps merged; then the "
+    "SLAM benchmark's raw bags replayed as 2, 3 and 4 robots merging in global mode, scored on the authors' "
+    "relations.",
     flags=(
         Flag("--data", "bench.merge_pairs.data", "a folder of maps in the Halmstad layout", metavar="DIR"),
         Flag(
@@ -554,6 +562,20 @@ BENCH = Bench(
             "bench.merge_pairs.strategies",
             "only these merge strategies",
             metavar="NAME",
+            many=True,
+        ),
+        Flag(
+            "--benchmark",
+            "bench.merge_pairs.benchmark.folder",
+            "the SLAM benchmark's folder (NAME.bag or NAME.orig.bag beside NAME.relations), "
+            "replayed as K robots",
+            metavar="DIR",
+        ),
+        Flag(
+            "--benchmark-robots",
+            "bench.merge_pairs.benchmark.robots",
+            "replay each benchmark bag as this many robots (each count a run)",
+            metavar="K",
             many=True,
         ),
         Flag(

@@ -1,6 +1,7 @@
 """Merge accuracy on maps the agents built from real logs: a log replayed as two robots (two
 contiguous halves, each in its own frame, ``clusterslam replay --robots 2 --mode single``),
-then every strategy on the two final maps from no prior.
+then every strategy on the two final maps from no prior; and the SLAM benchmark's raw bags
+replayed as K robots merging as they go (``run_benchmark_merges``).
 
 Truth: T_r1_r2 from the reference trajectory: each half's map frame placed in the
 reference frame by the best rigid fit of its final trajectory to its reference poses
@@ -9,6 +10,15 @@ its map's content has; the start pose alone carries the odometry's and the early
 heading drift (11.5 deg on mit-csail's first half). Right: within the fleet's false-merge bound (0.25 m and
 3 degrees, ``orchestrator.scoring.merges``) of the truth; the error is measured at the centre of
 map b's known cells, where an alignment matters.
+
+The benchmark's bags (``run_benchmark_merges``): each bag replayed as K = 2, 3, 4 robots
+(``clusterslam replay BAG --relations FILE --robots K --mode global``, lockstep, the radio
+reaching every robot: the segments were logged at different times), scored by the fleet's
+own merge scoring (``orchestrator.scoring.merges``: every committed transform against the
+truth at b's map origin) on the placements ``ReplayTruth.map_placements`` takes from the
+authors' relations between the segments; the goal (issue 18): one cluster, 0 false merges,
+every committed merge within ``goal_error_m`` and ``goal_error_deg``, every search and
+verification under ``goal_decision_cpu_s`` of CPU.
 """
 
 from __future__ import annotations
@@ -17,6 +27,7 @@ import io
 import json
 import math
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -24,10 +35,14 @@ from PIL import Image
 
 from agent.core.align import STRATEGIES
 from orchestrator.bench.datasets import LOGS, LogSpec
-from orchestrator.bench.slam_accuracy import replay_params
+from orchestrator.bench.params import BenchmarkMergeParams
+from orchestrator.bench.slam_accuracy import benchmark_logs, replay_params, replaying
+from orchestrator.outputs import read_tum
 from orchestrator.params import FleetParams
+from orchestrator.replay_truth import cross_poses, merge_error, pair_truth
 from orchestrator.run import run_fleet
 from orchestrator.scoring.merges import is_false_merge
+from orchestrator.scoring.relations import LookupParams, Relations, read_relations
 from protocol.grid import GridGeometry
 from protocol.se2 import compose, inverse, transform_points, wrap
 from worldsim.rosmap import classify_pixels, parse_map_yaml
@@ -116,6 +131,159 @@ def run_merge_replays(base: FleetParams, data: Path, out: Path, strategies, log)
         results[spec.name] = entry
     right_within = {"m": base.score.false_merge_m, "deg": base.score.false_merge_deg}
     return {"right_within": right_within, "logs": results}
+
+
+def benchmark_merge_params(
+    base: FleetParams, bag: Path, relations: Path, robots: int, params: BenchmarkMergeParams
+) -> FleetParams:
+    """``base`` replaying ``bag`` as ``robots`` robots merging in ``--mode global``."""
+    fleet = replaying(
+        base, robots, log=str(bag), relations=str(relations), reference="", poses_are_reference=False
+    )
+    fleet = replace(fleet, run=replace(fleet.run, replay=replace(fleet.run.replay, on_error=params.on_error)))
+    meeting = replace(fleet.agent.meeting, mode="global")
+    link = replace(fleet.world.link, radio_range_m=params.radio_range_m)
+    return replace(
+        fleet,
+        agent=replace(fleet.agent, meeting=meeting),
+        world=replace(fleet.world, link=link),
+    )
+
+
+def map_frame_estimates(rep: dict, run: Path) -> dict:
+    """{robot: (log times [n] s, final poses [n, 3] in its map frame)} from a run folder."""
+    found = {}
+    for rid, p in rep["per_robot"].items():
+        tum = run / "trajectories" / f"{rid}.tum"
+        if p["T_world_map"] is not None and tum.is_file():
+            t, poses_world = read_tum(tum)
+            found[rid] = (t, compose(inverse(np.asarray(p["T_world_map"]))[None, :], poses_world))
+    return found
+
+
+def benchmark_merge_figures(rep: dict, run: Path, relations: Relations, params: BenchmarkMergeParams) -> dict:
+    """The goal's figures of one K-robot run's report and folder: per committed merge its
+    error at b's origin (the fleet's scoring, on ``ReplayTruth.map_placements``) and where
+    the two maps meet, against the fit to the relations between the two segments
+    (``replay_truth.pair_truth``, ``merge_error``), which the goal is judged on."""
+    merges, clusters = rep["merges"], rep["clusters"]
+    estimates = map_frame_estimates(rep, run)
+    truths = {
+        pair: pair_truth(P_a, P_b)
+        for pair, (P_a, P_b) in cross_poses(relations, estimates, LookupParams()).items()
+    }
+    committed = []
+    for c in merges["committed_details"]:
+        truth = truths.get((c["a"], c["b"]))
+        at_overlap = None
+        if truth is not None:
+            e_m, e_rad = merge_error(truth, c["T_a_b"])
+            at_overlap = {"error_m": e_m, "error_deg": math.degrees(e_rad), "relations": truth.relations}
+            at_overlap["truth_rmse_m"] = truth.rmse_m
+        committed.append({**c, "at_overlap": at_overlap})
+    worst_m, worst_deg = _worst([c["at_overlap"] for c in committed])
+    standing_m, standing_deg = _worst([c["at_overlap"] for c in committed if c["standing"]])
+    worst_origin_m = max((c["error_m"] for c in committed), default=None)
+    worst_origin_deg = max((c["error_deg"] for c in committed), default=None)
+    worst_cpu_s = None if merges["merge_time_max_ms"] is None else merges["merge_time_max_ms"] / 1e3
+    one_cluster = len(clusters["final"]) == 1 and set(clusters["final"][0]["members"]) == set(rep["robots"])
+    met = (
+        one_cluster
+        and merges["false_merges"] == 0
+        and not clusters["false_views"]
+        and worst_m is not None
+        and worst_m <= params.goal_error_m
+        and worst_deg <= params.goal_error_deg
+        and worst_cpu_s is not None
+        and worst_cpu_s < params.goal_decision_cpu_s
+    )
+    return {
+        "clusters": len(clusters["final"]),
+        "one_cluster": one_cluster,
+        "time_to_single_cluster_s": clusters["time_to_single_cluster_s"],
+        "committed": len(committed),
+        "false_merges": merges["false_merges"],
+        "false_views": len(clusters["false_views"]),
+        "undone": sum(not c["standing"] for c in committed),
+        "merge_error_max_m": worst_m,
+        "merge_error_max_deg": worst_deg,
+        "standing_error_max_m": standing_m,
+        "standing_error_max_deg": standing_deg,
+        "origin_error_max_m": worst_origin_m,
+        "origin_error_max_deg": worst_origin_deg,
+        "merge_errors": committed,
+        "decision_cpu_max_s": worst_cpu_s,
+        "attempts": merges["merge_attempts"],
+        "placements": {rid: p["T_world_map_from"] for rid, p in rep["per_robot"].items()},
+        "goal_met": met,
+    }
+
+
+def _worst(errors: list) -> tuple[float | None, float | None]:
+    """The largest error (m) and heading error (deg) of merges' ``at_overlap`` errors; None
+    when there is none, or one has no truth."""
+    if not errors or None in errors:
+        return None, None
+    return max(e["error_m"] for e in errors), max(e["error_deg"] for e in errors)
+
+
+def run_benchmark_merges(base: FleetParams, params: BenchmarkMergeParams, out: Path, log) -> dict:
+    """Per benchmark bag and K in ``params.robots``: the K-robot global-mode replay's figures."""
+    results = {}
+    for name, (bag, relations) in benchmark_logs(Path(params.folder)).items():
+        for robots in params.robots:
+            run = out / "runs" / f"{name}-{robots}r"
+            code = run_fleet(
+                benchmark_merge_params(base, bag, relations, robots, params),
+                run,
+                progress=io.StringIO(),
+                summary_out=io.StringIO(),
+            )
+            rep = json.loads((run / "report.json").read_text())
+            figures = {
+                "exit": code,
+                "run": str(run),
+                **benchmark_merge_figures(rep, run, read_relations(relations), params),
+            }
+            results[f"{name}-{robots}r"] = {"log": name, "robots": robots, **figures}
+            worst = f"{_fmt(figures['merge_error_max_m'], 3)} m {_fmt(figures['merge_error_max_deg'], 2)} deg"
+            print(
+                f"{name} as {robots} robots: {figures['clusters']} cluster(s), {figures['committed']} "
+                f"merges, {figures['false_merges']} false, worst {worst}, slowest "
+                f"{_fmt(figures['decision_cpu_max_s'], 2)} s",
+                file=log,
+            )
+    goal = {"m": params.goal_error_m, "deg": params.goal_error_deg, "cpu_s": params.goal_decision_cpu_s}
+    return {"goal": goal, "radio_range_m": params.radio_range_m, "runs": results}
+
+
+def _fmt(x, digits):
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
+def benchmark_markdown(report: dict) -> str:
+    goal = report["goal"]
+    lines = [
+        "The SLAM benchmark's raw bags replayed as K robots, merging as they go "
+        "(`clusterslam replay BAG --relations FILE --robots K --mode global`, lockstep, radio range "
+        f"{report['radio_range_m']:g} m; goal: one cluster, 0 false merges, every merge within "
+        f"{goal['m']} m and {goal['deg']} deg of the truth from the relations, every decision under "
+        f"{goal['cpu_s']} s CPU):",
+        "",
+        "| log | K | clusters | merges (undone) | false | worst merge error where the maps meet (m, deg) "
+        "| ... of the merges standing at the end | worst error at b's origin (m, deg) "
+        "| slowest decision (CPU s) | goal |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in report["runs"].values():
+        lines.append(
+            f"| {r['log']} | {r['robots']} | {r['clusters']} | {r['committed']} ({r['undone']}) | "
+            f"{r['false_merges']} | {_fmt(r['merge_error_max_m'], 3)}, {_fmt(r['merge_error_max_deg'], 2)} | "
+            f"{_fmt(r['standing_error_max_m'], 3)}, {_fmt(r['standing_error_max_deg'], 2)} | "
+            f"{_fmt(r['origin_error_max_m'], 3)}, {_fmt(r['origin_error_max_deg'], 2)} | "
+            f"{_fmt(r['decision_cpu_max_s'], 2)} | {'met' if r['goal_met'] else 'not met'} |"
+        )
+    return "\n".join(lines) + "\n"
 
 
 def markdown(report: dict) -> str:

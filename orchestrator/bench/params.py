@@ -91,10 +91,29 @@ class SlamAccuracyBenchParams(Params):
 
 
 @dataclass(frozen=True)
+class BenchmarkMergeParams(Params):
+    """The benchmark's raw bags replayed as K robots in ``--mode global`` (``merge_replays``)."""
+
+    folder: str = str(DATASETS / "slam-benchmark")  # NAME.bag or NAME.orig.bag beside NAME.relations
+    robots: tuple[int, ...] = (2, 3, 4)  # K: contiguous segments, one robot each
+    # the segments were logged at different times, so where they are at one tick says nothing
+    # about their radio: it reaches across the building and every robot hears every other
+    radio_range_m: float = positive(1000.0)
+    on_error: str = one_of("skip", ("fail", "skip"))  # a bad bag message (see slam_accuracy)
+    goal_error_m: float = positive(0.05)  # every committed merge within this of the truth
+    goal_error_deg: float = positive(0.5)  # ... and this
+    goal_decision_cpu_s: float = positive(1.0)  # every search and verification under this CPU time
+
+    def check(self):
+        require(len(self.robots) > 0 and all(k >= 2 for k in self.robots), "robots: counts of 2 or more")
+
+
+@dataclass(frozen=True)
 class MergePairsBenchParams(Params):
     data: str = str(DATASETS / "map-merging" / "halmstad-robot-maps")  # maps in the Halmstad layout
     strategies: tuple[str, ...] = tuple(STRATEGIES)  # the merge strategies tried
     pairs: MergePairsParams = nested(MergePairsParams)
+    benchmark: BenchmarkMergeParams = nested(BenchmarkMergeParams)
 
     def check(self):
         _require_known("strategies", self.strategies, tuple(STRATEGIES), "strategy")

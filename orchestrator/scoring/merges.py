@@ -46,6 +46,12 @@ def committed_edges(reports) -> list[tuple[str, str, np.ndarray, float]]:
     return list(edges.values())
 
 
+def _edge_id(reason: str) -> str | None:
+    """The edge a committed or undone report names ("edge <id>" ...), None if none."""
+    words = reason.split()
+    return words[1] if len(words) > 1 and words[0] == "edge" else None
+
+
 def is_false_merge(error_m: float, error_rad: float, params: ScoringParams) -> bool:
     """Whether a committed transform ``error_m`` (m) and ``error_rad`` (rad) off the truth is a
     false merge (``false_merge_m``, ``false_merge_deg``)."""
@@ -59,14 +65,31 @@ def score_merges(reports, origin_at, bytes_sent: dict, params: ScoringParams) ->
     transformation is a committed merge; the decision time is per search ('attempt')."""
     exchanges = [r for r in reports if r.kind == "exchange"]
     attempts = [r for r in reports if r.kind == "attempt"]
+    decisions = [r for r in reports if r.kind in ("attempt", "verified")]
     edges = committed_edges(reports)
+    edge_ids = {
+        (r.stamp, *sorted((r.robot, r.peer))): _edge_id(r.reason) for r in reports if r.kind == "committed"
+    }
+    undone_ids = {_edge_id(r.reason) for r in reports if r.kind == "undone"} - {None}
     errors = []
     false = []
+    committed = []
     for a, b, T, stamp in edges:
         T_world_a, T_world_b = origin_at(a, stamp), origin_at(b, stamp)
         if T_world_a is not None and T_world_b is not None:
             e_m, e_rad = transform_error(T, true_relative(T_world_a, T_world_b))
             errors.append((e_m, e_rad))
+            committed.append(
+                {
+                    "a": a,
+                    "b": b,
+                    "stamp": stamp,
+                    "standing": edge_ids.get((stamp, a, b)) not in undone_ids,  # not undone by the end
+                    "T_a_b": [float(v) for v in T],
+                    "error_m": e_m,
+                    "error_deg": math.degrees(e_rad),
+                }
+            )
             if is_false_merge(e_m, e_rad, params):
                 false.append(
                     {"a": a, "b": b, "stamp": stamp, "error_m": e_m, "error_deg": math.degrees(e_rad)}
@@ -96,6 +119,9 @@ def score_merges(reports, origin_at, bytes_sent: dict, params: ScoringParams) ->
         "merge_error_m": statistics.fmean(e for e, _ in errors) if errors else None,
         "merge_error_deg": statistics.fmean(math.degrees(r) for _, r in errors) if errors else None,
         "merge_time_ms": statistics.median(r.cpu_ms for r in attempts) if attempts else None,
+        # the slowest decision: a proposer's search or a verifier's check
+        "merge_time_max_ms": max((r.cpu_ms for r in decisions), default=None),
+        "committed_details": committed,
         "merge_attempts": len(attempts),
         "rejected": sum(r.kind == "rejected" for r in reports),
         # verification after the commit: rechecks that disagreed, and the edges undone (each

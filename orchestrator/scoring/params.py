@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from orchestrator.scoring.relation_graph import RelationGraphParams
 from orchestrator.scoring.relations import LookupParams, RelationParams
 from protocol.params import Params, at_least, nested, positive, require, within
 
@@ -22,6 +23,7 @@ class ScoringParams(Params):
     min_placement_poses: int = at_least(10, 3)  # reference poses a replayed map's placement is fitted to
     relations: RelationParams = nested(RelationParams)  # relations built from a log's reference
     lookup: LookupParams = nested(LookupParams)  # estimated poses looked up at relation times
+    relation_graph: RelationGraphParams = nested(RelationGraphParams)  # a reference from relations alone
 
     def check(self):
         require(

@@ -253,12 +253,20 @@ def test_main_writes_the_report_the_issue_names(data_dir, tmp_path, capsys):
     root, _ = data_dir
     args = argparse.Namespace(out=tmp_path / "out")
     bench = BenchParams()
-    pairs = replace(bench.merge_pairs, data=str(root), strategies=("global", "clustered"))
+    pairs = replace(
+        bench.merge_pairs,
+        data=str(root),
+        strategies=("global", "clustered"),
+        benchmark=replace(bench.merge_pairs.benchmark, folder=str(tmp_path / "no-bags")),
+    )
     assert main(args, FleetParams(), replace(bench, merge_pairs=pairs)) == 0
+    captured = capsys.readouterr()
+    assert f"(no benchmark bags in {tmp_path / 'no-bags'})" in captured.err
     report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert "benchmark" not in report
     for key in ("success_rate", "wrong_accepted", "median_time_s"):
         assert key in report["strategies"]["global"] and key in report["strategies"]["clustered"]
-    assert (tmp_path / "out" / "table.md").read_text() == capsys.readouterr().out
+    assert (tmp_path / "out" / "table.md").read_text() == captured.out
 
 
 def _copy_layout(root, target, names=("ENV_01", "ENV_02")):

@@ -9,11 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from orchestrator.bench.params import DATASETS
 from orchestrator.bench.slam_accuracy import benchmark_logs
 from protocol.se2 import between, compose
+from tests.harness.benchmark_excerpt import SHARED_BENCHMARK, bag_excerpt
 
-SHARED_BENCHMARK = DATASETS / "slam-benchmark"
 FIGURES = {
     "trans_error_mean_m",
     "trans_error_std_m",
@@ -100,32 +99,6 @@ def test_a_missing_benchmark_with_nothing_else_to_run_is_one_line(tmp_path):
     ]
 
 
-def _excerpt(name: str, seconds: float, folder: Path) -> int:
-    """The shared bag's first ``seconds`` of messages and the relations inside them, into
-    ``folder``; returns the relation count."""
-    from rosbags.rosbag1 import Reader, Writer
-
-    with (
-        Reader(SHARED_BENCHMARK / f"{name}.orig.bag") as reader,
-        Writer(folder / f"{name}.orig.bag") as writer,
-    ):
-        end_ns = reader.start_time + int(seconds * 1e9)
-        connections = {
-            c.id: writer.add_connection(c.topic, c.msgtype, msgdef=c.msgdef.data, md5sum=c.digest)
-            for c in reader.connections
-        }
-        scan_stamps = []
-        for connection, t_ns, raw in reader.messages(stop=end_ns):
-            writer.write(connections[connection.id], t_ns, raw)
-            if connection.topic == "/scan":
-                scan_stamps.append(t_ns / 1e9)
-    relations = np.loadtxt(SHARED_BENCHMARK / f"{name}.relations", ndmin=2)
-    # receipt and header stamps differ a little: keep relations well inside the copied scans
-    inside = relations[:, :2].max(axis=1) < max(scan_stamps) - 1.0
-    np.savetxt(folder / f"{name}.relations", relations[inside], fmt="%.6f")
-    return int(inside.sum())
-
-
 @pytest.mark.integration
 @pytest.mark.skipif(
     not SHARED_BENCHMARK.is_dir(), reason=f"the shared benchmark bags are absent ({SHARED_BENCHMARK})"
@@ -135,7 +108,7 @@ def test_the_bench_scores_an_excerpt_of_each_shared_bag(tmp_path):
     folder.mkdir()
     # intel's relations begin 40 s into its log
     counts = {
-        name: _excerpt(name, seconds, folder) for name, seconds in (("intel", 120.0), ("mit-csail", 60.0))
+        name: bag_excerpt(name, seconds, folder) for name, seconds in (("intel", 120.0), ("mit-csail", 60.0))
     }
     out = tmp_path / "out"
     proc = _bench("--benchmark", str(folder), "--benchmark-only", "--out", str(out))
