@@ -7,9 +7,12 @@ import sys
 import numpy as np
 import pytest
 
+from tests.harness.benchmark_excerpt import SHARED_BENCHMARK, bag_excerpt
 from tests.harness.simlog import T0, record_log
 
 pytestmark = pytest.mark.integration
+# the excerpt of a shared benchmark bag replayed as two robots: its segments overlap
+EXCERPT_LOG, EXCERPT_START_S, EXCERPT_S = "intel", 40.0, 600.0
 
 
 def _replay(*args, timeout=600):
@@ -154,3 +157,65 @@ def test_a_malformed_bag_is_one_line_naming_topic_and_message(tmp_path):
     proc = _replay(str(bag), "--on-error", "skip", "--out", str(tmp_path / "run2"), timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "1 bad lines or messages skipped" in (tmp_path / "run2" / "logs" / "world.log").read_text()
+
+
+@pytest.fixture(scope="module")
+def benchmark_excerpt_run(tmp_path_factory):
+    """The excerpt of a shared benchmark bag replayed as two robots merging in global mode:
+    its report, the bench's figures of it and the goal."""
+    if not SHARED_BENCHMARK.is_dir():
+        pytest.skip(f"the shared benchmark bags are absent ({SHARED_BENCHMARK})")
+    from orchestrator.bench.merge_replays import benchmark_merge_figures
+    from orchestrator.bench.params import BenchmarkMergeParams
+    from orchestrator.scoring.relations import read_relations
+
+    folder = tmp_path_factory.mktemp("benchmark-excerpt")
+    count = bag_excerpt(EXCERPT_LOG, EXCERPT_S, folder, start_s=EXCERPT_START_S)
+    goal = BenchmarkMergeParams()
+    out = folder / "run"
+    proc = _replay(
+        str(folder / f"{EXCERPT_LOG}.orig.bag"),
+        "--relations",
+        str(folder / f"{EXCERPT_LOG}.relations"),
+        "--robots",
+        "2",
+        "--mode",
+        "global",
+        "--lockstep",
+        "--radio-range",
+        str(goal.radio_range_m),
+        "--on-error",
+        "skip",
+        "--out",
+        str(out),
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rep = json.loads((out / "report.json").read_text())
+    relations = read_relations(folder / f"{EXCERPT_LOG}.relations")
+    return count, rep, benchmark_merge_figures(rep, out, relations, goal), goal
+
+
+def test_an_excerpt_of_a_benchmark_bag_merges_and_its_wrong_merges_are_undone(benchmark_excerpt_run):
+    count, rep, figures, goal = benchmark_excerpt_run
+    assert count > 100 and "relations solved as a pose graph" in rep["replay"]["source"]
+    # r2 is placed in r1's frame by the relations between their segments
+    assert "relations between them" in rep["per_robot"]["r2"]["T_world_map_from"]
+    assert figures["committed"] >= 1 and figures["decision_cpu_max_s"] < goal.goal_decision_cpu_s, figures
+    # a merge the truth calls false did not stand: its ends' rechecks undid it, and no view
+    # is false at the end
+    assert figures["false_views"] == 0, figures
+    assert all(c["standing"] is False for c in figures["merge_errors"] if c["error_m"] > 0.25), figures
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="issue 18 item 4 not met: merges committed on maps their SLAM corrects later are off "
+    "against the final maps (0.2-0.4 m where the maps meet), undone by the rechecks, and the pair "
+    "ends apart (docs/benchmarks.md, 2026-12-24)",
+)
+def test_an_excerpt_of_a_benchmark_bag_ends_in_one_cluster_within_the_goal(benchmark_excerpt_run):
+    _, _, figures, goal = benchmark_excerpt_run
+    assert figures["one_cluster"] and figures["false_merges"] == 0, figures
+    assert figures["merge_error_max_m"] <= goal.goal_error_m, figures["merge_errors"]
+    assert figures["merge_error_max_deg"] <= goal.goal_error_deg, figures["merge_errors"]
