@@ -11,11 +11,20 @@ from agent.params import AgentParams
 from orchestrator.bench.params import BenchParams
 from orchestrator.scoring.params import ScoringParams
 from protocol.flags import with_flags
-from protocol.params import Params, as_dict, load_sections, nested, overlaid, write_params_file
+from protocol.params import (
+    Params,
+    as_dict,
+    at_least,
+    load_sections,
+    nested,
+    overlaid,
+    positive,
+    write_params_file,
+)
 from protocol.run import RunParams
 from worldsim.params import WorldParams
 
-FLEET_SECTIONS = ("run", "world", "agent", "score")
+FLEET_SECTIONS = ("run", "world", "agent", "score", "report")
 
 # `clusterslam run`'s own defaults over the tree's: the fleet it starts runs in lockstep
 RUN_DEFAULTS = {"run": {"lockstep": True}}
@@ -29,6 +38,15 @@ REPLAY_DEFAULTS = {
 
 
 @dataclass(frozen=True)
+class ReportParams(Params):
+    """How the charts of a run's and a bench's report.html are drawn (matplotlib, Agg)."""
+
+    chart_width_in: float = positive(8.0)  # a chart's width (inches)
+    chart_height_in: float = positive(3.4)  # a chart's height (inches), per panel
+    chart_dpi: int = at_least(110, 30)  # pixels per inch of the PNGs
+
+
+@dataclass(frozen=True)
 class FleetParams(Params):
     """Everything one run is made of, one field per section of its params file."""
 
@@ -36,6 +54,7 @@ class FleetParams(Params):
     world: WorldParams = nested(WorldParams)
     agent: AgentParams = nested(AgentParams)
     score: ScoringParams = nested(ScoringParams)
+    report: ReportParams = nested(ReportParams)
 
     def sections(self) -> dict[str, Params]:
         return {name: getattr(self, name) for name in FLEET_SECTIONS}

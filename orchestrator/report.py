@@ -9,7 +9,9 @@ from typing import NamedTuple
 import numpy as np
 
 from agent.core.meeting.member_maps import MemberMap, fused_layer
-from orchestrator import outputs
+from orchestrator import outputs, plots
+from orchestrator.params import ReportParams
+from orchestrator.run_page import run_page
 from orchestrator.scoring import merges as merges_mod
 from orchestrator.scoring import trajectory as scoring
 from protocol import se2
@@ -376,7 +378,14 @@ def build_report(
 
 
 def write_run_folder(
-    out: Path, rep: dict, observer, scorer: Scorer | None, final_maps, tracks, replay=None
+    out: Path,
+    rep: dict,
+    observer,
+    scorer: Scorer | None,
+    final_maps,
+    tracks,
+    page_params: ReportParams,
+    replay=None,
 ) -> None:
     (out / "maps").mkdir(parents=True, exist_ok=True)
     (out / "trajectories").mkdir(parents=True, exist_ok=True)
@@ -384,7 +393,7 @@ def write_run_folder(
         outputs.write_ros_map(out / "maps" / rid, snap.occupancy, snapshot_geometry(snap))
     for frame, (occ, geometry, _members) in cluster_maps(final_maps, observer).items():
         outputs.write_ros_map(out / "maps" / f"cluster-{frame}", occ, geometry)
-    drawn = {}
+    drawn, errors = {}, {}  # errors: {robot: (t_s, position error m)}
     for rid in rep["robots"]:
         T_world_map = rep["per_robot"][rid]["T_world_map"]
         (t, est, _, tru), (t_on, est_on, _, _) = tracks[rid].scored, tracks[rid].online
@@ -400,6 +409,8 @@ def write_run_folder(
         if replay is None:
             outputs.write_tum(out / "trajectories" / f"{rid}.truth.tum", t, tru)
         drawn[rid] = (tru[:, :2], est_world[:, :2])
+        if replay is None:
+            errors[rid] = (t, np.linalg.norm(est_world[:, :2] - tru[:, :2], axis=1))
     if replay is not None:
         for rid, ref in replay.references.items():
             outputs.write_tum(out / "trajectories" / f"{rid}.reference.tum", ref.t_s, ref.poses)
@@ -407,6 +418,27 @@ def write_run_folder(
         r = scorer.raster
         outputs.write_truth_png(out / "truth.png", r.occupied, r.reachable_free, r.geometry, drawn)
     outputs.write_json(out / "report.json", rep)
+    write_report_page(out, rep, errors, page_params)
+
+
+def write_report_page(out: Path, rep: dict, errors: dict, params: ReportParams) -> None:
+    """``out``/report.html: the charts drawn from ``rep`` and ``errors`` ({robot: (t_s,
+    position error m)}), the maps and truth.png the folder already holds."""
+    commits_s = [e["stamp"] for e in rep["merges"]["events"] if e["kind"] == "committed"]
+    figures = {
+        "timeline": plots.merge_timeline_chart(rep["robots"], rep["merges"]["events"], rep["events"], params)
+    }
+    if "replay" not in rep:
+        cov = rep["coverage"]
+        targets = [float(k) for k in rep["time_to_coverage_s"]]
+        figures["coverage"] = plots.coverage_chart(cov["t_s"], cov["fraction"], targets, commits_s, params)
+    if errors:
+        figures["position_error"] = plots.position_error_chart(errors, params)
+    if (out / "truth.png").is_file():
+        figures["truth"] = (out / "truth.png").read_bytes()
+    for png in sorted((out / "maps").glob("*.png")):
+        figures[f"maps/{png.stem}"] = png.read_bytes()
+    (out / "report.html").write_text(run_page(rep, figures))
 
 
 SUMMARY_EVENTS = (

@@ -136,7 +136,16 @@ def run_fleet(params: FleetParams, out: Path, progress=sys.stderr, summary_out=s
         rep, tracks = _score(fleet, outcome, final_maps, final_trajectories, wall_s)
         if fleet.kernel is not None:
             rep["kernel"] = _kernel_report(fleet)
-        report_mod.write_run_folder(out, rep, fleet.observer, fleet.scorer, final_maps, tracks, fleet.replay)
+        report_mod.write_run_folder(
+            out,
+            rep,
+            fleet.observer,
+            fleet.scorer,
+            final_maps,
+            tracks,
+            fleet.params.report,
+            fleet.replay,
+        )
     finally:
         control_file.unlink(missing_ok=True)
         fleet.observer.close()

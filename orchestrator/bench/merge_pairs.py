@@ -49,12 +49,14 @@ from scipy.ndimage import distance_transform_edt
 
 from agent.core.align import STRATEGIES
 from agent.core.align.global_search import PSEUDO_OCCUPANCY_VERDICT, GlobalSearchParams
+from orchestrator import plots
 from orchestrator.bench import merge_replays
 from orchestrator.bench.command import Bench
 from orchestrator.bench.datasets import LOGS
+from orchestrator.bench.pages import merge_pairs_page
 from orchestrator.bench.params import BenchParams, MergePairsParams
 from orchestrator.outputs import write_json
-from orchestrator.params import FleetParams, write_bench_params
+from orchestrator.params import FleetParams, ReportParams, write_bench_params
 from protocol.flags import Flag
 from protocol.grid import GridGeometry
 from protocol.se2 import transform_points, wrap
@@ -514,6 +516,14 @@ def markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def write_page(out: Path, report: dict, params: ReportParams) -> None:
+    """``out``/report.html, with the chart of every applicable strategy's error per pair."""
+    names = [n for n, s in report["strategies"].items() if s["applicable"]]
+    tolerance, near = report["tolerance"]["px"], report["near"]["px"]
+    chart = plots.pair_errors_chart(report["pairs"], names, tolerance, near, params)
+    (out / "report.html").write_text(merge_pairs_page(report, {"pair_errors": chart}))
+
+
 def main(args, fleet: FleetParams, params: BenchParams) -> int:
     """CLI entry: the Halmstad pairs in ``bench.merge_pairs.data``, then (when the logs are
     there) two replayed halves of mit-csail and intel; ``args.out`` (Path or None)."""
@@ -538,6 +548,7 @@ def main(args, fleet: FleetParams, params: BenchParams) -> int:
         write_json(args.out / "report.json", report)
         write_bench_params(args.out / "params.toml", fleet, params)
         (args.out / "table.md").write_text(table)
+        write_page(args.out, report, fleet.report)
         print(f"figures written to {args.out / 'report.json'}", file=sys.stderr)
     return 0
 

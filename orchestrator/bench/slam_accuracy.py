@@ -43,14 +43,21 @@ from pathlib import Path
 
 import numpy as np
 
+from orchestrator import plots
 from orchestrator.bench.command import Bench
 from orchestrator.bench.datasets import LOGS, LogSpec
+from orchestrator.bench.pages import slam_accuracy_page
 from orchestrator.bench.params import BenchParams, SlamAccuracyBenchParams
 from orchestrator.outputs import read_tum, write_json
 from orchestrator.params import REPLAY_DEFAULTS, FleetParams, write_bench_params
 from orchestrator.run import run_fleet
 from orchestrator.scoring.reference_check import reference_corrections, rematched_poses
-from orchestrator.scoring.relations import relation_errors, relations_from_reference
+from orchestrator.scoring.relations import (
+    read_relations,
+    relation_errors,
+    relation_residuals,
+    relations_from_reference,
+)
 from orchestrator.scoring.scan_check import SCAN_FIGURES, scan_check
 from protocol.flags import Flag
 from protocol.params import overlaid
@@ -255,6 +262,34 @@ def reference_figures(
     return figures
 
 
+def error_series(run: Path, relations_file: Path | None, score) -> tuple | None:
+    """(relation times s, translation errors m, rotation errors deg) of the final trajectory
+    ``run``/trajectories/r1.tum against ``relations_file``, or else against the relations
+    built from the run's reference trajectory (r1.reference.tum); None without them."""
+    tum, reference = run / "trajectories" / "r1.tum", run / "trajectories" / "r1.reference.tum"
+    if not tum.is_file() or not (relations_file is not None or reference.is_file()):
+        return None
+    if relations_file is not None:
+        relations = read_relations(relations_file)
+    else:
+        relations = relations_from_reference(*read_tum(reference), score.relations)
+    trans_m, rot_deg, covered = relation_residuals(relations, *read_tum(tum), score.lookup)
+    return relations.t1_s[covered], trans_m, rot_deg
+
+
+def write_page(out: Path, report: dict, benchmark: dict, fleet: FleetParams) -> None:
+    """``out``/report.html with each log's and bag's relation error over time."""
+    figures = {}
+    for kind, runs in (("log", report["logs"]), ("benchmark", report["benchmark"])):
+        for name, r in runs.items():
+            relations_file = benchmark[name][1] if kind == "benchmark" else None
+            series = error_series(Path(r["run"]), relations_file, fleet.score)
+            if series is not None:
+                title = f"{kind} {name}: relation error of the final trajectory"
+                figures[f"errors/{kind} {name}"] = plots.relation_error_chart(title, *series, fleet.report)
+    (out / "report.html").write_text(slam_accuracy_page(report, figures, str(out)))
+
+
 def _fmt(x, digits=3):
     return "-" if x is None else f"{x:.{digits}f}"
 
@@ -356,16 +391,15 @@ def main(args, fleet: FleetParams, params: BenchParams) -> int:
     table = "\n".join(lines) + "\n"
     print(table, end="")
     (out / "table.md").write_text(table)
-    write_json(
-        out / "report.json",
-        {
-            "bench": "slam-accuracy",
-            "seed": fleet.run.seed,
-            "logs": logs,
-            "benchmark": scored,
-            "published_cartographer": CARTOGRAPHER_TABLE_II,
-        },
-    )
+    report = {
+        "bench": "slam-accuracy",
+        "seed": fleet.run.seed,
+        "logs": logs,
+        "benchmark": scored,
+        "published_cartographer": CARTOGRAPHER_TABLE_II,
+    }
+    write_json(out / "report.json", report)
+    write_page(out, report, benchmark, fleet)
     print(f"figures written to {out / 'report.json'}", file=sys.stderr)
     return 0 if all(r["exit"] == 0 for r in (*logs.values(), *scored.values())) else 1
 

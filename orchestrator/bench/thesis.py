@@ -16,12 +16,12 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from PIL import Image, ImageDraw
-
+from orchestrator import plots
 from orchestrator.bench.command import Bench
+from orchestrator.bench.pages import thesis_page
 from orchestrator.bench.params import BenchParams
 from orchestrator.outputs import write_json
-from orchestrator.params import FleetParams, write_bench_params
+from orchestrator.params import FleetParams, ReportParams, write_bench_params
 from orchestrator.run import run_fleet
 from orchestrator.scoring.trajectory import time_to_fraction
 from protocol.flags import Flag
@@ -204,28 +204,40 @@ def markdown(results: dict, summary: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def bar_chart(path: Path, title: str, groups: dict[str, dict[str, float | None]]) -> None:
-    """A small grouped bar chart (Pillow): groups {area: {label: value}}."""
-    w, h, pad = 640, 360, 50
-    img = Image.new("RGB", (w, h), "white")
-    d = ImageDraw.Draw(img)
-    d.text((pad, 10), title, fill="black")
-    values = [v for g in groups.values() for v in g.values() if v is not None]
-    top = max(values, default=1.0) * 1.15 or 1.0
-    colours = [(120, 120, 120), (230, 140, 0), (30, 110, 230), (20, 160, 60), (150, 60, 200)]
-    group_w = (w - 2 * pad) / max(1, len(groups))
-    for gi, (name, bars) in enumerate(groups.items()):
-        bw = group_w * 0.8 / max(1, len(bars))
-        for bi, (label, v) in enumerate(bars.items()):
-            x0 = pad + gi * group_w + group_w * 0.1 + bi * bw
-            if v is not None:
-                y0 = h - pad - (h - 2 * pad) * v / top
-                d.rectangle([x0, y0, x0 + bw - 2, h - pad], fill=colours[bi % len(colours)])
-                d.text((x0, y0 - 12), f"{v:.2f}", fill="black")
-            d.text((x0, h - pad + 4), label[:10], fill="black")
-        d.text((pad + gi * group_w + group_w * 0.4, h - pad + 20), name, fill="black")
-    d.line([pad, h - pad, w - pad, h - pad], fill="black")
-    img.save(path)
+def thesis_charts(summary: dict, params: ReportParams) -> dict[str, bytes]:
+    """The charts of Figures 5.9 and 5.10, ours beside the thesis's (``pages.THESIS_FIGURES``)."""
+
+    def bars(key: str, modes) -> dict:
+        return {
+            f"{a}\n{m}": (summary[a][m][key], summary[a][m][f"thesis_{key}"])
+            for a in THESIS_AREAS
+            for m in modes
+        }
+
+    return {
+        "mapping_time": plots.ours_and_thesis_bars(
+            "collective mapping time (thesis Figure 5.9)",
+            "sim time to the coverage target (min)",
+            bars("mapping_time_min", THESIS_MODES),
+            "not reached",
+            params,
+        ),
+        "effectiveness": plots.ours_and_thesis_bars(
+            "transformation effectiveness (thesis Figure 5.10)",
+            "committed merges / data exchanges",
+            bars("transformation_effectiveness", ("basic", "clustered")),
+            "no exchange",
+            params,
+        ),
+    }
+
+
+def write_page(out: Path, report: dict, params: ReportParams) -> None:
+    """``out``/mapping_time.png, effectiveness.png and report.html of a thesis bench."""
+    charts = thesis_charts(report["summary"], params)
+    for name, png in charts.items():
+        (out / f"{name}.png").write_bytes(png)
+    (out / "report.html").write_text(thesis_page(report, charts, str(out)))
 
 
 def main_thesis(args, fleet: FleetParams, bench: BenchParams) -> int:
@@ -237,34 +249,11 @@ def main_thesis(args, fleet: FleetParams, bench: BenchParams) -> int:
     summary = summarize(results)
     md = markdown(results, summary)
     (out / "tables.md").write_text(md)
-    bar_chart(
-        out / "mapping_time.png",
-        "collective mapping time (min): ours, then the thesis",
-        {
-            f"{a}": {
-                **{m: summary[a][m]["mapping_time_min"] for m in THESIS_MODES},
-                **{f"th {m}": summary[a][m]["thesis_mapping_time_min"] for m in THESIS_MODES},
-            }
-            for a in THESIS_AREAS
-        },
-    )
-    bar_chart(
-        out / "effectiveness.png",
-        "transformation effectiveness: ours, then the thesis",
-        {
-            f"{a}": {
-                **{m: summary[a][m]["transformation_effectiveness"] for m in ("basic", "clustered")},
-                **{
-                    f"th {m}": summary[a][m]["thesis_transformation_effectiveness"]
-                    for m in ("basic", "clustered")
-                },
-            }
-            for a in THESIS_AREAS
-        },
-    )
-    write_json(out / "report.json", {"bench": "thesis", "runs": runs, "summary": summary, "results": results})
+    report = {"bench": "thesis", "runs": runs, "summary": summary, "results": results}
+    write_json(out / "report.json", report)
+    write_page(out, report, fleet.report)
     print(md)
-    print(f"tables, plots and report.json in {out}", file=sys.stderr)
+    print(f"tables, charts, report.json and report.html in {out}", file=sys.stderr)
     return 0
 
 

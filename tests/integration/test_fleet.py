@@ -7,6 +7,8 @@ import sys
 import pytest
 
 from orchestrator.run import EXIT_NOT_COMPLETED
+from orchestrator.run_page import SECTIONS
+from tests.harness.browser import open_offline
 from tests.integration.conftest import pid_alive
 
 pytestmark = pytest.mark.integration
@@ -77,3 +79,18 @@ def test_maps_grow_and_ate_stays_bounded(lockstep_run):
         assert p["scans_dropped"] == 0  # lockstep drops nothing
         assert p["bad_messages"] == 0
         assert p["ate_rmse_m"] is not None and p["ate_rmse_m"] < 0.15, (rid, p)
+
+
+def test_the_report_page_opens_offline_with_every_figure(lockstep_run, tmp_path):
+    proc, out = lockstep_run
+    shot = tmp_path / "report.png"
+    opened = open_offline(out / "report.html", screenshot=shot)
+    assert opened.sections == list(SECTIONS)
+    figures = [i["figure"] for i in opened.images]
+    maps = sorted(f"maps/{p.stem}" for p in (out / "maps").glob("*.png"))
+    assert figures == ["coverage", "timeline", "position_error", *maps, "truth"]
+    assert "maps/cluster-r1" in maps  # the merged map is on the page
+    assert all(i["complete"] and i["width"] > 0 and i["height"] > 0 for i in opened.images), opened.images
+    assert opened.data["robots"] == ["r1", "r2"]  # the inline data parse in the browser
+    assert opened.requests == [] and opened.left_behind == set()
+    assert shot.stat().st_size > 0
