@@ -66,9 +66,10 @@ def coverage_chart(t_s, fraction, targets, commits_s, params: ReportParams) -> b
     return _png(fig)
 
 
-def merge_timeline_chart(robots, merge_events, run_events, params: ReportParams) -> bytes:
+def merge_timeline_chart(robots, merge_events, run_events, end_s: float, params: ReportParams) -> bytes:
     """Each robot's merge steps (report.json ``merges.events``: robot, stamp s, kind) and run
-    events (``events``: who, t_s, kind) over sim time (s), one row per robot."""
+    events (``events``: who, t_s, kind) over the run's sim time, 0 to ``end_s`` (s), one row
+    per robot."""
     rows = {rid: i for i, rid in enumerate(robots)}
     points: dict[str, list[tuple[float, int]]] = {}
     for e in merge_events:
@@ -82,6 +83,7 @@ def merge_timeline_chart(robots, merge_events, run_events, params: ReportParams)
         marker, colour = TIMELINE_STYLE.get(kind, (".", "tab:brown"))
         x, y = zip(*xy, strict=True)
         ax.scatter(x, y, marker=marker, color=colour, s=45, label=f"{kind} ({len(xy)})", zorder=3)
+    ax.set_xlim(0.0, max(end_s, 1.0))
     ax.set_yticks(range(len(rows)), list(rows))
     ax.set_ylim(-0.6, len(rows) - 0.4)
     ax.invert_yaxis()
@@ -134,7 +136,7 @@ def ours_and_thesis_bars(
     ax.set_title(title)
     ax.margins(y=0.15)
     ax.grid(axis="y", alpha=0.3)
-    ax.legend()
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small")
     return _png(fig)
 
 

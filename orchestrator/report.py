@@ -425,9 +425,10 @@ def write_report_page(out: Path, rep: dict, errors: dict, params: ReportParams) 
     """``out``/report.html: the charts drawn from ``rep`` and ``errors`` ({robot: (t_s,
     position error m)}), the maps and truth.png the folder already holds."""
     commits_s = [e["stamp"] for e in rep["merges"]["events"] if e["kind"] == "committed"]
-    figures = {
-        "timeline": plots.merge_timeline_chart(rep["robots"], rep["merges"]["events"], rep["events"], params)
-    }
+    timeline = plots.merge_timeline_chart(
+        rep["robots"], rep["merges"]["events"], rep["events"], rep["sim_time_s"], params
+    )
+    figures = {"timeline": timeline}
     if "replay" not in rep:
         cov = rep["coverage"]
         targets = [float(k) for k in rep["time_to_coverage_s"]]

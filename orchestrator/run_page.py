@@ -157,7 +157,13 @@ def _robots(rep: dict, figures: dict) -> str:
             ),
         ]
     if "position_error" in figures:
-        parts.append(image("position_error", figures["position_error"], "position error over sim time"))
+        parts.append(
+            image(
+                "position_error",
+                figures["position_error"],
+                "position error of the final trajectory over sim time",
+            )
+        )
     return section("robots", "Per robot: trajectory errors and load", *parts)
 
 

@@ -43,9 +43,10 @@ def test_every_chart_is_a_png_of_the_configured_width():
             ["r1", "r2"],
             [{"robot": "r1", "stamp": 46.9, "kind": "committed"}, {"robot": "r9", "stamp": 1.0, "kind": "x"}],
             [{"who": "r2", "t_s": 30.0, "kind": "died"}],
+            60.0,
             PARAMS,
         ),
-        plots.merge_timeline_chart(["r1"], [], [], PARAMS),
+        plots.merge_timeline_chart(["r1"], [], [], 0.0, PARAMS),
         plots.position_error_chart({"r1": (t, np.abs(np.sin(t)))}, PARAMS),
         plots.ours_and_thesis_bars(
             "t", "min", {"area1\nsingle": (1.9, 16.05), "area1\nbasic": (None, 13.56)}, "n/a", PARAMS
