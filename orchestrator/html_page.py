@@ -40,6 +40,7 @@ def text(value, digits: int = 3) -> str:
 def table(headers, rows, digits: int = 3) -> str:
     head = "".join(f"<th>{escape(str(h))}</th>" for h in headers)
     body = "".join("<tr>" + "".join(f"<td>{text(v, digits)}</td>" for v in row) + "</tr>" for row in rows)
+    body = body or f'<tr><td colspan="{len(headers)}">none</td></tr>'
     return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
 
 

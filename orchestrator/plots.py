@@ -142,7 +142,7 @@ def ours_and_thesis_bars(
 
 def relation_error_chart(title: str, t_s, trans_m, rot_deg, params: ReportParams) -> bytes:
     """A log's relation errors over its time: translation (m) and rotation (deg), one point
-    per relation at its first pose's time (s)."""
+    per relation at its first pose's time (s since the log's first scan)."""
     fig, (top, bottom) = _figure(params, panels=2, height_scale=0.75)
     t_s = np.asarray(t_s, float)
     for ax, values, label in (
@@ -152,12 +152,14 @@ def relation_error_chart(title: str, t_s, trans_m, rot_deg, params: ReportParams
         ax.scatter(t_s, values, s=4, color=OURS, alpha=0.6)
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
-    bottom.set_xlabel("log time (s)")
+    bottom.set_xlabel("time since the log's first scan (s)")
     top.set_title(title)
     return _png(fig)
 
 
-def pair_errors_chart(pairs: list[dict], strategies, tolerance_px: float, near_px: float, params) -> bytes:
+def pair_errors_chart(
+    pairs: list[dict], strategies, tolerance_px: float, near_px: float, params: ReportParams
+) -> bytes:
     """merge-pairs: each strategy's error (px, log scale) on each pair, filled where the
     proposal was accepted and hollow where rejected, with the right and near bounds."""
     fig, (ax,) = _figure(params)

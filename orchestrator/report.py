@@ -515,5 +515,6 @@ def summary(rep: dict, out: Path) -> str:
     truth = (
         f"  truth: {out / 'truth.png'}" if "replay" not in rep else f"  trajectories: {out / 'trajectories'}"
     )
+    lines.append(f"page: {out / 'report.html'}")
     lines.append(f"report: {out / 'report.json'}  maps: {out / 'maps'}{truth}")
     return "\n".join(lines)

@@ -8,7 +8,7 @@ from orchestrator.html_page import fields, flat_params, folded, image, page, par
 SECTIONS = ("result", "merges", "robots", "maps", "truth", "params")  # the page's sections, in order
 
 
-def _minutes(seconds) -> str:
+def _duration(seconds) -> str:
     return "-" if seconds is None else f"{seconds:.1f} s ({seconds / 60:.2f} min)"
 
 
@@ -25,15 +25,15 @@ def _result(rep: dict, figures: dict) -> str:
         ("merging", rep["mode"]),
         ("timing", rep["timing"]),
         ("seed", rep["seed"]),
-        ("sim time", _minutes(rep["sim_time_s"])),
+        ("sim time", _duration(rep["sim_time_s"])),
         ("wall time", f"{rep['wall_time_s']:.1f} s"),
     ]
     if "replay" in rep:
         rows.append(("log", rep["replay"]["log"]))
     else:
         rows.append(("final coverage", f"{100 * frac[-1]:.1f} %" if frac else "no map received"))
-        rows += [(f"time to {float(k):.0%}", _minutes(v)) for k, v in rep["time_to_coverage_s"].items()]
-    rows.append(("one cluster at", _minutes(rep["clusters"].get("time_to_single_cluster_s"))))
+        rows += [(f"time to {float(k):.0%}", _duration(v)) for k, v in rep["time_to_coverage_s"].items()]
+    rows.append(("one cluster at", _duration(rep["clusters"].get("time_to_single_cluster_s"))))
     parts = [verdict, fields(rows)]
     if "coverage" in figures:
         parts.append(image("coverage", figures["coverage"], "coverage of the best map over sim time"))
@@ -184,7 +184,8 @@ def run_page(rep: dict, figures: dict[str, bytes]) -> str:
     """report.html of a run: ``rep`` is report.json's dict; ``figures`` {name: PNG bytes}:
     'timeline', and where there are any 'coverage', 'position_error', 'truth' and
     'maps/<name>' per map file."""
-    title = f"clusterslam run: {rep['world']}, {len(rep['robots'])} robots, seed {rep['seed']}"
+    count = len(rep["robots"])
+    title = f"clusterslam run: {rep['world']}, {count} robot{'s' if count != 1 else ''}, seed {rep['seed']}"
     params = section(
         "params",
         "Parameters",

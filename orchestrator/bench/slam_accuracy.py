@@ -263,9 +263,10 @@ def reference_figures(
 
 
 def error_series(run: Path, relations_file: Path | None, score) -> tuple | None:
-    """(relation times s, translation errors m, rotation errors deg) of the final trajectory
-    ``run``/trajectories/r1.tum against ``relations_file``, or else against the relations
-    built from the run's reference trajectory (r1.reference.tum); None without them."""
+    """(relation times, s since the trajectory's first pose; translation errors m; rotation
+    errors deg) of the final trajectory ``run``/trajectories/r1.tum against
+    ``relations_file``, or else against the relations built from the run's reference
+    trajectory (r1.reference.tum); None without them."""
     tum, reference = run / "trajectories" / "r1.tum", run / "trajectories" / "r1.reference.tum"
     if not tum.is_file() or not (relations_file is not None or reference.is_file()):
         return None
@@ -273,8 +274,9 @@ def error_series(run: Path, relations_file: Path | None, score) -> tuple | None:
         relations = read_relations(relations_file)
     else:
         relations = relations_from_reference(*read_tum(reference), score.relations)
-    trans_m, rot_deg, covered = relation_residuals(relations, *read_tum(tum), score.lookup)
-    return relations.t1_s[covered], trans_m, rot_deg
+    t_s, poses = read_tum(tum)
+    trans_m, rot_deg, covered = relation_residuals(relations, t_s, poses, score.lookup)
+    return relations.t1_s[covered] - t_s[0], trans_m, rot_deg
 
 
 def write_page(out: Path, report: dict, benchmark: dict, fleet: FleetParams) -> None:
