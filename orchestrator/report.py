@@ -439,7 +439,7 @@ def write_report_page(out: Path, rep: dict, errors: dict, params: ReportParams) 
         figures["truth"] = (out / "truth.png").read_bytes()
     for png in sorted((out / "maps").glob("*.png")):
         figures[f"maps/{png.stem}"] = png.read_bytes()
-    (out / "report.html").write_text(run_page(rep, figures))
+    (out / "report.html").write_text(run_page(rep, figures), encoding="utf-8")
 
 
 SUMMARY_EVENTS = (

@@ -521,7 +521,7 @@ def write_page(out: Path, report: dict, params: ReportParams) -> None:
     names = [n for n, s in report["strategies"].items() if s["applicable"]]
     tolerance, near = report["tolerance"]["px"], report["near"]["px"]
     chart = plots.pair_errors_chart(report["pairs"], names, tolerance, near, params)
-    (out / "report.html").write_text(merge_pairs_page(report, {"pair_errors": chart}))
+    (out / "report.html").write_text(merge_pairs_page(report, {"pair_errors": chart}), encoding="utf-8")
 
 
 def main(args, fleet: FleetParams, params: BenchParams) -> int:

@@ -289,7 +289,7 @@ def write_page(out: Path, report: dict, benchmark: dict, fleet: FleetParams) -> 
             if series is not None:
                 title = f"{kind} {name}: relation error of the final trajectory"
                 figures[f"errors/{kind} {name}"] = plots.relation_error_chart(title, *series, fleet.report)
-    (out / "report.html").write_text(slam_accuracy_page(report, figures, str(out)))
+    (out / "report.html").write_text(slam_accuracy_page(report, figures, str(out)), encoding="utf-8")
 
 
 def _fmt(x, digits=3):

@@ -237,7 +237,7 @@ def write_page(out: Path, report: dict, params: ReportParams) -> None:
     charts = thesis_charts(report["summary"], params)
     for name, png in charts.items():
         (out / f"{name}.png").write_bytes(png)
-    (out / "report.html").write_text(thesis_page(report, charts, str(out)))
+    (out / "report.html").write_text(thesis_page(report, charts, str(out)), encoding="utf-8")
 
 
 def main_thesis(args, fleet: FleetParams, bench: BenchParams) -> int:
