@@ -52,8 +52,12 @@ class Observer:
         session_params: SessionParams = SessionParams(),
         announce: bool = True,
         identity: Identity | None = None,
+        robots=None,
     ):
         self.keys = keys
+        # the robots of the run (None: any): a status or merge report of another is a bad
+        # message, whoever put it (a fleet's roster may hold robots that are no part of the run)
+        self.robots = None if robots is None else set(robots)
         self.contact_max_loss = contact_max_loss
         self.contact: dict[tuple[str, str], float] = {}  # robot pair -> last sim s in radio contact
         self.contact_seqs: dict[tuple[str, str], set[int]] = {}  # robot pair -> the ticks in contact
@@ -114,14 +118,25 @@ class Observer:
             self._count_bad(cls, str(sample.key_expr), str(e))
             return None
 
+    def admit(self, robot: str) -> None:
+        """Take the statuses and merge reports of ``robot`` too (a robot spawned into the run)."""
+        with self.lock:
+            if self.robots is not None:
+                self.robots.add(robot)
+
     def _decode_named(self, sample, cls):
         """A status or merge report, decoded, if it names the robot of its key (in a secure
         run, the key is the publisher's: zenoh's access control lets robot X put only on
-        ``robot/X/...``); else counted as a bad message."""
+        ``robot/X/...``) and that robot is one of the run's; else counted as a bad message."""
         m = self._decode(sample, cls)
         key = str(sample.key_expr)
         if m is not None and m.robot != Keys.robot_of(key):
             self._count_bad(cls, key, f"it names robot {m.robot!r}")
+            return None
+        with self.lock:
+            stranger = self.robots is not None and m is not None and m.robot not in self.robots
+        if stranger:
+            self._count_bad(cls, key, f"robot {m.robot!r} is no robot of the run")
             return None
         return m
 

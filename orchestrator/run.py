@@ -178,6 +178,7 @@ def _prepare(params: FleetParams, out: Path) -> _Fleet:
         session_params=run.session(),
         announce=kernel is None,  # a --netns world begins once the robot links are up
         identity=identity,
+        robots=ids,
     )
     world_listen, world_connect = netns.world_endpoints(kernel) if kernel else ((), [observer.endpoint])
     children = [_world_child(keys.run, world_connect, params_file, out / "logs", holds, world_listen)]
@@ -575,6 +576,7 @@ def _spawn(fleet: _Fleet, rid: str, pose) -> None:
     incarnation); like a restart it is not live until its first status comes in."""
     fleet.observer.send_world_command(Spawn(0, rid, tuple(float(v) for v in pose)))
     fleet.ids.append(rid)
+    fleet.observer.admit(rid)
     fleet.spawn_poses[rid] = tuple(float(v) for v in pose)
     fleet.curve.robots.append(rid)
     child = fleet.starts.next(rid)

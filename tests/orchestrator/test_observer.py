@@ -24,28 +24,61 @@ def report(robot: str) -> MergeReport:
     return MergeReport(robot, 0.7, "committed", "r3", (0.0, 0.0, 0.0), 0.9, "edge 0123456789abcdef", 1.0)
 
 
+def _until(condition, why: str, deadline: float) -> None:
+    while not condition():
+        assert time.monotonic() < deadline, why
+        time.sleep(0.05)
+
+
+def _publishers(session, keys: Keys, robot: str, deadline: float):
+    """``robot``'s status and merge-report publishers, once the observer has subscribed."""
+    pubs = session.declare_publisher(keys.status(robot)), session.declare_publisher(keys.merges(robot))
+    _until(lambda: all(p.matching_status.matching for p in pubs), "the observer never subscribed", deadline)
+    return pubs
+
+
 def test_a_status_or_merge_report_naming_another_robot_is_a_bad_message():
     keys = Keys(f"t{uuid.uuid4().hex[:8]}")
     observer = Observer(keys, announce=False)
     try:
         with open_session(connect=[locators(observer.session)[0]]) as r2:
-            status_pub, merges_pub = (
-                r2.declare_publisher(keys.status("r2")),
-                r2.declare_publisher(keys.merges("r2")),
-            )
             deadline = time.monotonic() + WAIT_S
-            while not (status_pub.matching_status.matching and merges_pub.matching_status.matching):
-                assert time.monotonic() < deadline, "the observer never subscribed"
-                time.sleep(0.05)
+            status_pub, merges_pub = _publishers(r2, keys, "r2", deadline)
             for robot in ("r1", "r2"):  # a forged one, then r2's own
                 status_pub.put(codec.encode(status(robot)))
                 merges_pub.put(codec.encode(report(robot)))
-            while len(observer.merges) < 1 or "r2" not in observer.latest_status:
-                assert time.monotonic() < deadline, "r2's own status and report never arrived"
-                time.sleep(0.05)
+            _until(
+                lambda: observer.merges != [] and "r2" in observer.latest_status,
+                "r2's own status and report never arrived",
+                deadline,
+            )
             status_pub.undeclare()
             merges_pub.undeclare()
         assert list(observer.latest_status) == ["r2"] and [m.robot for m in observer.merges] == ["r2"]
         assert observer.bad_messages == 2
+    finally:
+        observer.close()
+
+
+def test_a_robot_of_the_roster_that_is_no_robot_of_the_run_reports_nothing():
+    """bench hostile's finding: the fleet's extra member r3 put "committed" merge reports and
+    statuses on its own keys, and they counted as the run's merges (successful transformations
+    went from 2 to 5). An observer of r1 and r2 counts them as bad until r3 is admitted (a spawn)."""
+    keys = Keys(f"t{uuid.uuid4().hex[:8]}")
+    observer = Observer(keys, announce=False, robots=["r1", "r2"])
+    try:
+        with open_session(connect=[locators(observer.session)[0]]) as r3:
+            deadline = time.monotonic() + WAIT_S
+            status_pub, merges_pub = _publishers(r3, keys, "r3", deadline)
+            status_pub.put(codec.encode(status("r3")))
+            merges_pub.put(codec.encode(report("r3")))
+            _until(lambda: observer.bad_messages >= 2, "r3's status and report never arrived", deadline)
+            assert observer.latest_status == {} and observer.merges == []
+            observer.admit("r3")
+            merges_pub.put(codec.encode(report("r3")))
+            _until(lambda: observer.merges != [], "r3's report never arrived once admitted", deadline)
+            status_pub.undeclare()
+            merges_pub.undeclare()
+        assert [m.robot for m in observer.merges] == ["r3"] and observer.bad_messages == 2
     finally:
         observer.close()
