@@ -46,6 +46,21 @@ def encode(msg) -> bytes:
 
 def decode(payload: bytes, expect: type | None = None):
     """Parse and validate ``payload``; ``expect`` restricts the accepted message type."""
+    cls, fields = _unpacked(payload, expect)
+    return decode_fields(cls, fields, "")
+
+
+def raw_fields(payload: bytes, expect: type) -> dict:
+    """The fields of a ``payload`` of type ``expect`` as msgpack gives them, within the
+    codec's bounds but before any spec looks (so before an array is decompressed): for a
+    check that must come before the cost of a full ``decode``. ProtocolError on a bad
+    envelope; the fields themselves are unchecked (a map, else ``decode`` says what is wrong)."""
+    fields = _unpacked(payload, expect)[1]
+    return fields if isinstance(fields, dict) else {}
+
+
+def _unpacked(payload: bytes, expect: type | None) -> tuple[type, object]:
+    """(the message type, its unpacked fields) of ``payload``."""
     if not isinstance(payload, (bytes, bytearray, memoryview)):
         raise ProtocolError("payload", f"expected bytes, got {type(payload).__name__}")
     if len(payload) > MAX_PAYLOAD_BYTES:
@@ -76,4 +91,4 @@ def decode(payload: bytes, expect: type | None = None):
         raise ProtocolError("t", f"unknown message type {env['t']!r}")
     if expect is not None and cls is not expect:
         raise ProtocolError("t", f"got {cls.__name__}, expected {expect.__name__}")
-    return decode_fields(cls, env["d"], "")
+    return cls, env["d"]

@@ -285,27 +285,38 @@ def _deliver(step: Step, delivery: Delivery) -> None:
     sender = delivery.sender
     if delivery.kind == EXCHANGE_KIND:
         bundle = _payload(step, delivery, ExchangeBundle)
-        _check_map(step, bundle.resolution, bundle.origin, bundle.occupancy)
         _join(step, sender, bundle.edges, bundle.versions, bundle.vetoes)
         exchange.on_bundle(step, sender, bundle)
     elif delivery.kind == PROBE_KIND:
         exchange.on_probe(step, sender, _payload(step, delivery, ScanProbe))
     elif delivery.kind == MAP_KIND:
-        shared = _payload(step, delivery, SharedMap)
-        _check_map(step, shared.resolution, shared.origin, shared.occupancy)
-        sharing.on_shared_map(step, sender, shared)
+        sharing.on_shared_map(step, sender, _payload(step, delivery, SharedMap))
     else:
         raise ProtocolError("kind", f"unknown transfer kind {delivery.kind!r}")
 
 
-def _check_map(step: Step, resolution: float, origin, occupancy) -> None:
-    """A peer's map must be on the fleet's cells (mine), within the site and the cell budget."""
-    geometry = GridGeometry(resolution, origin[0], origin[1], *occupancy.shape)
+MAP_MESSAGES = (ExchangeBundle, SharedMap)  # the payloads that carry a map
+
+
+def _check_map(step: Step, fields: dict) -> None:
+    """A peer's map must be on the fleet's cells (mine), within the site and the cell budget:
+    checked on the map's declared geometry (its payload's ``raw_fields``), before its cells are
+    decompressed (8192 x 8192 of them, 64 MB, are a 65 KB payload). Malformed fields pass
+    here: the full decode names them."""
+    try:
+        rows, cols = fields["occupancy"]["shape"]
+        x, y = fields["origin"]
+        geometry = GridGeometry(float(fields["resolution"]), float(x), float(y), int(rows), int(cols))
+    except (KeyError, TypeError, ValueError, OverflowError):
+        return
     check_peer_map(geometry, step.slam.grid.geometry.resolution, step.params.maps)
 
 
 def _payload(step: Step, delivery: Delivery, kind: type):
-    """The message of type ``kind`` a delivery carries, sent by its sender to me."""
+    """The message of type ``kind`` a delivery carries, sent by its sender to me (a map in it
+    checked first: ``_check_map``)."""
+    if kind in MAP_MESSAGES:
+        _check_map(step, codec.raw_fields(delivery.payload, kind))
     msg = codec.decode(delivery.payload, expect=kind)
     if msg.sender != delivery.sender or msg.addressee != step.me:
         raise ProtocolError(

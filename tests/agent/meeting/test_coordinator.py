@@ -7,6 +7,7 @@ the cycle check, stale jobs and everything a misbehaving peer can send."""
 from __future__ import annotations
 
 import math
+import tracemalloc
 import zlib
 from dataclasses import replace
 from types import SimpleNamespace
@@ -595,6 +596,35 @@ def test_a_members_map_of_absurd_geometry_is_counted_and_never_fatal(recordings)
         assert s.bad_messages == i + 1 and field in s.last_bad and not s.sharing.member_maps
     s = deliver(s, "r1", "map", codec.encode(shared_map(np.zeros((3, 3), np.int8))), slam, scan, t=3.9)
     assert s.bad_messages == len(bombs) and "r1" in s.sharing.member_maps
+
+
+@pytest.mark.parametrize("kind", ["map", "exchange"])
+def test_a_geometry_bomb_is_refused_before_its_cells_are_decompressed(recordings, kind):
+    """bench hostile's finding: an 8192 x 8192 map at 10 m a cell (65 KB on the wire) was
+    decompressed (64 MB) and checked cell by cell before its geometry was refused; under a
+    campaign of them the agents peaked at 330 MB (129 MB without) and ran at half speed."""
+    scan, slam, _ = recordings["r2"][20]
+    member = add_edge(ClusterState(), edge("r1", "r2", (1.0, 0.0, 0.0)))
+    s = replace(meeting_init("r2", PARAMS, 0), cluster=member)
+    bomb = tightly_packed(replace(shared_map(np.zeros((8192, 8192), np.int8)), resolution=10.0))
+    if kind == "exchange":  # the same map as a bundle's
+        envelope = msgpack.unpackb(bomb)
+        scan1, slam1, _ = recordings["r1"][20]
+        s1, _, _, _ = meeting_step(
+            meeting_init("r1", PARAMS, 0), t=scan1.stamp, slam=slam1, scan=scan1, params=PARAMS
+        )
+        bundle = msgpack.unpackb(codec.encode(exchange_bundle(s1, slam1, "r2", scan1.stamp, PARAMS)))
+        for name in ("resolution", "occupancy"):
+            bundle["d"][name] = envelope["d"][name]
+        bomb = msgpack.packb(bundle, use_bin_type=True)
+    tracemalloc.start()
+    try:
+        s = deliver(s, "r1", kind, bomb, slam, scan)
+        peak_bytes = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert s.bad_messages == 1 and "'resolution'" in s.last_bad, s.last_bad
+    assert peak_bytes < 16 * 2**20, f"{peak_bytes / 2**20:.0f} MB allocated for a refused map"
 
 
 def test_a_member_map_beyond_the_fused_budget_is_counted_and_forgotten(recordings):
