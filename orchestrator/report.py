@@ -267,6 +267,7 @@ def build_report(
             "vetoed_edges": s.vetoed_edges if s else 0,
             "rechecks": s.rechecks if s else 0,
             "signature_rejections": s.signature_rejections if s else 0,
+            "unsigned_edges": s.unsigned_edges if s else 0,
             "edges_digest": s.edges_digest if s else "",
             "cpu_s": s.cpu_s if s else None,
             "max_rss_mb": s.max_rss_mb if s else None,

@@ -186,6 +186,8 @@ class AgentStatus:
     edges_digest: str = spec(Str(max_len=64), default="")  # of every edge its cluster state holds
     rechecks: int = spec(Int(), default=0)  # rechecks of its committed edges done (after the commit)
     signature_rejections: int = spec(Int(), default=0)  # received edges and vetoes badly signed, dropped
+    # edges its cluster state holds without both ends' valid signatures (a fleet's: 0; a plain run: 0)
+    unsigned_edges: int = spec(Int(), default=0)
 
 
 @dataclass(frozen=True)

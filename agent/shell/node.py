@@ -31,7 +31,7 @@ import zenoh
 from agent.core.meeting.cluster import edges_digest, undoing_vetoes, vetoed_edges
 from agent.core.meeting.coordinator import cluster_view, meeting_init, run_merge_job
 from agent.core.meeting.radio_gate import RadioGate
-from agent.core.meeting.signing import FleetKeys
+from agent.core.meeting.signing import FleetKeys, unsigned_edges
 from agent.core.robot import (
     agent_tick,
     robot_finished,
@@ -283,6 +283,7 @@ class AgentNode:
         self.incarnation = incarnation_by_hand() if incarnation is None else incarnation
         self.meeting = meeting_init(robot, self.meeting_params, self.incarnation, fleet_keys)
         self.signature_rejections_logged = 0
+        self._audited = (None, 0)  # (the edges last audited, how many of them are unsigned)
         self.death_plant = plant_for(params.node.death_plant, robot, self.incarnation)
         self.job_cpu_ms: dict[int, float] = {}  # by job id, until its result is taken
         self._solved_for = None  # (state, that state with its waiting loops solved), see _solved
@@ -573,7 +574,18 @@ class AgentNode:
             edges_digest=edges_digest(self.meeting.cluster),
             rechecks=self.meeting.rechecks.done,
             signature_rejections=self.meeting.signature_rejections,
+            unsigned_edges=self._unsigned_edges(),
         )
+
+    def _unsigned_edges(self) -> int:
+        """The edges of my state lacking their ends' valid signatures (in a fleet), counted
+        again only when the edges change."""
+        keys, edges = self.meeting.fleet_keys, self.meeting.cluster.edges
+        if keys is None:
+            return 0
+        if self._audited[0] is not edges:
+            self._audited = (edges, unsigned_edges(edges, keys))
+        return self._audited[1]
 
     def _snapshot(self, seq: int, stamp: float, state=None) -> MapSnapshot:
         """My map at tick ``seq`` (of ``state``, by default my current one)."""

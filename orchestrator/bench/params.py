@@ -11,7 +11,7 @@ from agent.core.align import STRATEGIES
 from orchestrator.bench.datasets import LOGS
 from orchestrator.scoring.reference_check import ReferenceCheckParams
 from orchestrator.scoring.scan_check import ScanCheckParams
-from protocol.params import Params, at_least, nested, non_negative, one_of, positive, require
+from protocol.params import Params, at_least, nested, non_negative, one_of, positive, require, within
 
 DATASETS = (
     Path(__file__).resolve().parents[3] / "shared" / "datasets"
@@ -128,6 +128,28 @@ class ChaosBenchParams(Params):
 
 
 @dataclass(frozen=True)
+class HostileBenchParams(Params):
+    """A clustered secure fleet with and without a hostile member (``bench hostile``)."""
+
+    messages: int = at_least(100_000, 1)  # puts of the hostile member's campaign
+    seed: int = at_least(1, 0)  # of the fleet's runs and of the campaign
+    robots: int = at_least(3, 2)  # the fleet's robots, r1..rN (the attacker is one more)
+    world: str = "area2"
+    # sim s of each run (no coverage stop): 100,000 messages over 240 s are 42 a tick
+    sim_s: float = positive(300.0)
+    # 0: both runs in lockstep (repeatable; the scan rate is the fleet's wall speed, which the
+    # attacker's own CPU shares on this machine); else real time at this speed (the scan rate
+    # then says whether the agents keep up with their lidars)
+    speed: float = non_negative(0.0)
+    # the campaign spreads over this share of the run's ticks, from the first one the attacker
+    # hears: the attack lasts most of the run, however fast the machine runs it
+    attack_share: float = within(0.8, 0.0, 1.0, lo_open=True)
+    grace_s: float = positive(5.0)  # wall s from SIGTERM to SIGKILL of the attacker
+    run_timeout_s: float = positive(1800.0)  # wall s a run may take before it is a hang
+    ready_timeout_s: float = positive(120.0)  # wall s for the run's hub to come up
+
+
+@dataclass(frozen=True)
 class BenchParams(Params):
     slam: SlamBenchParams = nested(SlamBenchParams)
     thesis: ThesisBenchParams = nested(ThesisBenchParams)
@@ -135,3 +157,4 @@ class BenchParams(Params):
     slam_accuracy: SlamAccuracyBenchParams = nested(SlamAccuracyBenchParams)
     merge_pairs: MergePairsBenchParams = nested(MergePairsBenchParams)
     chaos: ChaosBenchParams = nested(ChaosBenchParams)
+    hostile: HostileBenchParams = nested(HostileBenchParams)

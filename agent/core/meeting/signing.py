@@ -169,6 +169,12 @@ def edge_fault(edge: MergeEdge, keys: FleetKeys) -> str | None:
     return None
 
 
+def unsigned_edges(edges, keys: FleetKeys) -> int:
+    """How many of ``edges`` lack a valid signature of each end (an audit of a state: a
+    fleet's state never holds one)."""
+    return sum(edge_fault(edge, keys) is not None for edge in edges)
+
+
 # ----------------------------------------------------------------------------- vetoes
 
 

@@ -16,6 +16,7 @@ from agent.core.meeting.signing import (
     sign,
     signed_part,
     signed_veto,
+    unsigned_edges,
     veto_content,
     veto_fault,
     with_signature,
@@ -55,6 +56,14 @@ def test_both_ends_signatures_verify_after_the_wire():
     (back,) = crossed(ClusterState({e})).edges
     assert back.signatures == e.signatures and edge_fault(back, KEYS["r1"]) is None
     assert end_signature(KEYS["r1"], e) == e.signatures[0]  # deterministic: one signature per edge
+
+
+def test_the_audit_of_a_state_counts_every_edge_not_signed_by_both_ends():
+    """What an agent's status reports (``AgentStatus.unsigned_edges``): 0 in a fleet's state."""
+    other = edge("r1", "r3", (1.0, 0.0, 0.0))
+    edges = {signed(R1_R2), other, signed(edge("r2", "r3", (2.0, 0.0, 0.0)), by=("r2",))}
+    assert unsigned_edges(edges, KEYS["r1"]) == 2
+    assert unsigned_edges({signed(R1_R2), signed(other, by=("r1", "r3"))}, KEYS["r2"]) == 0
 
 
 @given(edges_st(extra_verifiers=False))
