@@ -79,6 +79,9 @@ class NegotiationParams(Params):
     # s; a peer's proposal is verified until at most this after it reached me (my clock),
     # whatever deadline it names: twice timeout_s, room for two clocks apart
     max_deadline_ahead_s: float = positive(40.0)
+    # verification records kept of one peer (each lingers up to max_deadline_ahead_s + grace_s
+    # + linger_s); an honest peer proposes one at a time, a few a minute
+    max_records_per_peer: int = at_least(64, 1)
 
     def check(self):
         require(self.max_resend_s >= self.resend_s, "need max_resend_s >= resend_s")
@@ -405,6 +408,12 @@ def _on_propose(
         )
     if t > propose_msg.deadline:
         return negotiator, (), ()
+    kept = sum(v.propose.sender == propose_msg.sender for v in negotiator.verifications)
+    if kept >= params.max_records_per_peer:
+        raise ProtocolError(
+            "proposal_id",
+            f"{propose_msg.sender} has {kept} proposals on record, at most {params.max_records_per_peer}",
+        )
     still_open = _open_with(negotiator, propose_msg.sender, t, params)
     if still_open is not None:
         raise ProtocolError(

@@ -457,3 +457,24 @@ def test_one_open_verification_per_peer_a_flood_is_refused_and_not_kept():
     neg, _, _ = negotiator_verdict(neg, "r1", 1, False, "rejected: no", EV_2, 2.0, NP)
     neg, _, actions = negotiator_receive(neg, _proposal(2, 22.0, stamp=2.0), 2.0, NP)
     assert isinstance(actions[0], VerifyRequest) and len(neg.verifications) == 2
+
+
+def test_a_flood_of_proposals_answered_at_once_keeps_a_bounded_record_per_peer():
+    """bench hostile's finding: every proposal rejected at once (here: to an earlier
+    incarnation of the verifier) stayed on record for up to 72 s to answer duplicates; a
+    flood of them grew the records without bound, and every proposal's lookup scanned them
+    all (an agent spent 300 us a message in the scan, 1.4 x its CPU a scan)."""
+    neg = Negotiator("r2", 50, incarnation=9)
+    refused = 0
+    for pid in range(1, 1001):
+        try:
+            neg, (verdict,), _ = negotiator_receive(neg, _proposal(pid, 21.0), 1.0, NP)
+            assert not verdict.accept and "incarnation 0 of r2" in verdict.reason
+        except ProtocolError as e:
+            assert f"r1 has {NP.max_records_per_peer} proposals on record" in str(e)
+            refused += 1
+    assert len(neg.verifications) == NP.max_records_per_peer and refused == 1000 - NP.max_records_per_peer
+    # the records lapse, and the peer is heard again
+    neg, _, _ = negotiator_poll(neg, 21.0 + NP.grace_s + NP.linger_s + 0.1, NP)
+    neg, (verdict,), _ = negotiator_receive(neg, _proposal(2000, 80.0, stamp=60.0), 60.0, NP)
+    assert len(neg.verifications) == 1 and "incarnation 0 of r2" in verdict.reason
