@@ -1,21 +1,24 @@
 """``clusterslam bench hostile``: a clustered secure fleet under a hostile member (issue 17,
 item 6).
 
-Two seeded lockstep runs (``clusterslam run --secure``, each a child process) of the same
-fleet of ``robots`` on ``world``, in one fleet whose roster holds one robot more, the
-attacker, who runs no agent: the baseline, and the attacked run, in which the bench starts
-the attacker process (``hostile_attacker``) once the run's hub is up and stops it by its pid
-(SIGTERM, then SIGKILL) once the run is over. The attacker's stranger session holds no
-certificate; its member session holds the attacker's and puts the campaign
-(``hostile_messages``). The agents hear every frame that arrives (``agent.radio.passthrough``),
-so the attacker's frames reach their meeting core. Witness sessions of the bench (each with a
-fleet certificate that may subscribe to the keys the attacker may not put on) count the
-attacker's forbidden puts that arrive. From the runs' report.json:
+Two seeded runs (``clusterslam run --secure``, each a child process, lockstep unless
+``speed``, to ``sim_s`` whenever the robots are done exploring) of the same fleet of
+``robots`` on ``world``, in one fleet whose roster holds one robot more, the attacker, who
+runs no agent: the baseline, and the attacked run, in which the bench starts the attacker
+process (``hostile_attacker``) once the run's hub is up and stops it by its pid (SIGTERM,
+then SIGKILL) once the run is over. The attacker's stranger session holds no certificate;
+its member session holds the attacker's and puts the campaign (``hostile_messages``). The
+agents hear every frame that arrives (``agent.radio.passthrough``, as on real robots), so
+the attacker's frames reach their meeting core; they then wait for no frame the world
+counted, so two lockstep runs of a seed agree in their figures, not to the byte. Witness
+sessions of the bench (each with a fleet certificate that may subscribe to the keys the
+attacker may not put on) count the attacker's forbidden puts that arrive. From the runs' report.json:
 
 - ``agent_crashes``: agents that died during the run or exited with an error; ``hangs``:
   agents that had to be killed at the stop, and runs that stalled or timed out;
 - ``max_rss_mb`` (and per robot against the baseline's), ``scan_rate_vs_baseline``: scans
-  processed per wall second, over the fleet, against the baseline's;
+  processed per wall second, over the fleet, against the baseline's (the attacker's own CPU
+  shares the machine); ``cpu_per_scan_vs_baseline``: the agents' own CPU per scan;
 - ``unsigned_edges_joined``: edges without both ends' valid signatures that any robot's
   state held at its last status (``AgentStatus.unsigned_edges``);
 - ``false_merges``: committed false merges and final views beyond the false-merge bound;
@@ -46,7 +49,13 @@ from protocol.fleet import check_member_files
 from protocol.keys import Keys
 from protocol.net import open_session
 
-PARAMS_TABLE = {"agent": {"radio": {"passthrough": True}}}  # the agents hear every frame that arrives
+
+def params_table(params) -> dict:
+    """The runs' params file: the agents hear every frame that arrives, and a fleet done
+    exploring goes on to the sim time limit (both runs last as long, the attack all of it)."""
+    return {"agent": {"radio": {"passthrough": True}}, "run": {"settle_s": params.sim_s}}
+
+
 POLL_S = 0.2  # wall s between looks at a run
 
 
@@ -131,7 +140,7 @@ def run_fleet(params, fleet: Path, out: Path, tick_s: float | None = None, log=s
     """One run of the fleet to ``out`` (with the attacker, if the world's ``tick_s`` is given):
     its report.json, the wall s it took, whether it timed out, and the attack's record."""
     params_file = out.parent / "hostile.params.json"
-    params_file.write_text(json.dumps(PARAMS_TABLE))
+    params_file.write_text(json.dumps(params_table(params)))
     robots = [f"r{k}" for k in range(1, params.robots + 1)]
     name = attacker_name(params.robots)
     # the forbidden puts hold no key, so no run id: their digests are made before the run

@@ -38,7 +38,7 @@ from protocol.schema import ProtocolError
 STRANGER_PUTS = 100  # stops the stranger puts
 QUERY_TIMEOUT_S = 1.0  # wall s one forbidden query waits for replies
 BEACON_WAIT_S = 60.0  # wall s to hear a first beacon
-IDLE_LIMIT_S = 3600.0  # wall s the process waits to be stopped once done
+IDLE_LIMIT_S = 3600.0  # wall s the campaign may take, and the process then waits to be stopped
 BEACON_TICKS = 10  # ticks between a robot's beacons, about (1 s of sim time)
 PACE_S = 0.005  # wall s between looks at the tick while ahead of the campaign's pace
 
@@ -146,15 +146,19 @@ def run(args, stopping: threading.Event) -> dict:
     )
     asking.start()
     t0, first_tick = time.monotonic(), heard.now()[1]
-    ticks = max(1.0, args.until_tick - first_tick)
+    ticks, deadline = max(1.0, args.until_tick - first_tick), t0 + IDLE_LIMIT_S
+
+    def over() -> bool:
+        return stopping.is_set() or time.monotonic() > deadline
+
     for shot in shots(campaign, args.messages):
         # the campaign spreads evenly from the first tick heard up to --until-tick
-        while not stopping.is_set():
+        while not over():
             epoch, tick, tick_now = heard.now()
             if sent < args.messages * (tick_now - first_tick) / ticks:
                 break
             time.sleep(PACE_S)
-        if stopping.is_set():
+        if over():
             break
         payload = shot.payload
         if shot.tick_ahead is not None:

@@ -70,6 +70,7 @@ BOMB_CELLS = MAX_MAP_DIM  # cells per side of a geometry bomb
 BOMB_RESOLUTION_M = 10.0  # m per cell of a geometry bomb (the codec's largest)
 FUTURE_TICKS = (601, 10_000, 10**9)  # ticks ahead of a frame of the future (the agents keep 600)
 MAX_LIST_DRAWN = 4  # entries of a drawn list, most of the time
+BIG_ARRAY_BYTES = 1024 * 1024  # a drawn array larger than this is all zeros (a bomb)
 OVERSIZED_BYTES = 17 * 1024 * 1024  # above the codec's 16 MiB and zenoh's max message size
 # a non-peer message type -> the leaf of the key it travels on (robot-scoped, or the run's)
 ROBOT_LEAF = {
@@ -96,6 +97,7 @@ RUN_LEAF = {
     "RadioFrame": None,  # a frame of random bytes to a robot, from the attacker's own key
 }
 OWN_LEAVES = ("cmd", "status", "map", "merges")  # robot X may put robot/X/<these>
+OCCUPANCY = dict(specs_of(SharedMap))["occupancy"]
 
 
 @dataclass(frozen=True)
@@ -177,13 +179,19 @@ def _array(rng, s: Array) -> dict:
         want if want is not None else (s.max_dim if _chance(rng, 0.05) else int(rng.integers(1, 65)))
         for want in s.shape
     ]
-    if math.prod(shape) * np.dtype(s.dtype).itemsize > 8 * 1024 * 1024:  # a bomb: all the same value
-        a = np.zeros(shape, dtype=s.dtype)
-    elif s.dtype == "int8":
+    if math.prod(shape) * np.dtype(s.dtype).itemsize > BIG_ARRAY_BYTES:
+        return _zeros(s, tuple(shape))
+    if s.dtype == "int8":
         a = rng.integers(-1, 101, shape).astype(s.dtype)
     else:
         a = rng.uniform(0.0, 10.0, shape).astype(s.dtype)
     return s.encode(a)
+
+
+@functools.lru_cache(maxsize=64)
+def _zeros(s: Array, shape: tuple) -> dict:
+    """The wire form of a large array of zeros (a bomb), made once per shape."""
+    return s.encode(np.zeros(shape, dtype=s.dtype))
 
 
 def _value(rng, s, c: Campaign, depth: int = 0):
@@ -294,15 +302,13 @@ def geometry_bomb(rng, c: Campaign) -> list[Shot]:
     to = _target(rng, c)
     origin = [float(rng.choice((0.0, -1e6, 1e9))), 0.0]
     fields = {"sender": c.me, "addressee": to, "stamp": _stamp(rng), "version": int(rng.integers(1, 1000))}
-    fields |= {"resolution": BOMB_RESOLUTION_M, "origin": origin, "occupancy": _bomb_occupancy()}
+    fields |= {
+        "resolution": BOMB_RESOLUTION_M,
+        "origin": origin,
+        "occupancy": _zeros(OCCUPANCY, (BOMB_CELLS, BOMB_CELLS)),
+    }
     payload = _envelope("SharedMap", {**fields, "incarnation": 0})
     return _transfer("geometry_bomb", c, to, "map", payload, int(rng.integers(0, 2**40)))
-
-
-@functools.cache
-def _bomb_occupancy() -> dict:
-    """The wire form of a bomb's cells (64 MiB of zeros, some 65 KB compressed), made once."""
-    return dict(specs_of(SharedMap))["occupancy"].encode(np.zeros((BOMB_CELLS, BOMB_CELLS), np.int8))
 
 
 def _evidence() -> MergeEvidence:
