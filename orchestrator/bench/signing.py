@@ -90,7 +90,7 @@ def main(params: SigningCostParams = SigningCostParams()) -> None:
             sync = codec.decode(payload, ClusterSync)
             received, _ = state_from_wire(sync.edges, sync.versions, sync.vetoes)
             if sign_them:
-                signed_part(received, ClusterState(), keys["r3"])
+                signed_part(received, ClusterState(), keys["r3"], "r1")
 
         frame = codec.encode(RadioFrame("r1", 1, 0, payloads[0]))
         print(

@@ -271,7 +271,7 @@ def _join(step: Step, sender: str, edges, versions, vetoes) -> None:
     keys, only the validly signed ones, the others counted in ``signature_rejections``."""
     state, error = state_from_wire(edges, versions, vetoes)
     if step.fleet_keys is not None:
-        state, faults = signed_part(state, step.cluster, step.fleet_keys)
+        state, faults = signed_part(state, step.cluster, step.fleet_keys, sender)
         if faults:
             step.signature_rejections += len(faults)
             step.last_signature_rejection = f"from {sender}: {faults[-1]}"

@@ -12,9 +12,10 @@ never passes for a veto's.
 Who signs: the verifier signs the edge it accepts in its verdict (the proposal's, stamped
 with the verdict's stamp), the proposer signs the same edge at the commit; the end that
 vetoes signs its veto. With keys (a fleet), ``signed_part`` keeps of a received state only
-the edges both of whose ends signed them and the vetoes their maker signed that undo an edge
-known (an end, in the incarnation the edge joins); without keys (a plain run) nothing is
-signed and nothing is checked.
+the edges both of whose ends signed them, the vetoes their maker signed that undo an edge
+known (an end, in the incarnation the edge joins), and the map versions that raise no robot's
+incarnation beyond what the robot said itself or signed in an edge; without keys (a plain
+run) nothing is signed and nothing is checked.
 """
 
 from __future__ import annotations
@@ -206,11 +207,14 @@ def veto_fault(veto: EdgeVeto, edge: MergeEdge | None, keys: FleetKeys) -> str |
 # ----------------------------------------------------------------------------- joins
 
 
-def signed_part(incoming: ClusterState, mine: ClusterState, keys: FleetKeys) -> tuple[ClusterState, tuple]:
-    """The part of a received state ``incoming`` that may join ``mine``: its edges with both
-    ends' valid signatures and its vetoes that pass ``veto_fault`` (an edge or veto ``mine``
-    already holds is taken as held, since a join keeps my copy), and why each other one was
-    dropped, in edge id and veto id order."""
+def signed_part(
+    incoming: ClusterState, mine: ClusterState, keys: FleetKeys, sender: str
+) -> tuple[ClusterState, tuple]:
+    """The part of a received state ``incoming`` (from ``sender``) that may join ``mine``: its
+    edges with both ends' valid signatures, its vetoes that pass ``veto_fault`` (an edge or
+    veto ``mine`` already holds is taken as held, since a join keeps my copy) and its map
+    versions that pass ``version_fault``; and why each other one was dropped, in edge id,
+    veto id and robot order."""
     faults, edges = [], set()
     for edge in sorted(incoming.edges, key=lambda e: e.edge_id):
         fault = None if edge in mine.edges else edge_fault(edge, keys)
@@ -226,4 +230,26 @@ def signed_part(incoming: ClusterState, mine: ClusterState, keys: FleetKeys) -> 
             vetoes.add(veto)
         else:
             faults.append(fault)
-    return ClusterState(frozenset(edges), incoming.versions, frozenset(vetoes)), tuple(faults)
+    signed_edges = (*mine.edges, *edges)
+    versions = {}
+    for robot, version in incoming.versions:
+        fault = version_fault(robot, version, sender, mine, signed_edges)
+        if fault is None:
+            versions[robot] = version
+        else:
+            faults.append(fault)
+    return ClusterState(frozenset(edges), versions, frozenset(vetoes)), tuple(faults)
+
+
+def version_fault(robot: str, version, sender: str, mine: ClusterState, signed_edges) -> str | None:
+    """Why ``robot``'s map ``version`` from ``sender`` may not join ``mine``, or None. A later
+    incarnation of a robot retires every edge of its earlier ones, and a version entry carries
+    no signature: a raise of ``robot``'s incarnation is taken first-hand (from ``robot``), or
+    up to the highest incarnation of it that one of ``signed_edges`` (both ends signed them)
+    joins; otherwise any member could retire every edge of any robot by naming a later start."""
+    known = mine.incarnation_of(robot) or 0
+    attested = max((e.incarnation_of(robot) for e in signed_edges if robot in (e.a, e.b)), default=0)
+    if version.incarnation <= max(known, attested) or robot == sender:
+        return None
+    where = f"map version of {robot}: incarnation {version.incarnation:x} from {sender}"
+    return f"{where}, not first-hand nor in an edge"

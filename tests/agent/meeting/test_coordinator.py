@@ -248,6 +248,14 @@ def test_signed_robots_merge_and_take_only_the_well_signed_edges_of_a_sync(recor
     assert s.cluster.edges == {merged, r2_r3} and s.bad_messages == 0
     assert s.signature_rejections == 1 and "from r3: edge" in s.last_signature_rejection
     assert "unsigned by r1" in s.last_signature_rejection
+    # a later start of r2 named second-hand (bench hostile's finding: it retired every edge of
+    # r2) is dropped; r2's own word retires the edge
+    later = merged.incarnation_of("r2") + 1
+    for sender in ("r3", "r2"):
+        sync = ClusterSync(sender, "r1", 9.5, (), (MapVersionEntry("r2", 99, "ab", later),))
+        s, _, _, _ = meeting_step(s, t=scan.stamp + 0.1, slam=slam, scan=scan, heard=(sync,), params=PARAMS)
+        assert s.signature_rejections == 2 and "map version of r2" in s.last_signature_rejection
+        assert cluster_of(s.cluster, "r1").members == (("r1", "r2") if sender == "r3" else ("r1",))
 
 
 def test_no_map_travels_when_the_proposer_cannot_localize_its_peer(recordings):

@@ -7,7 +7,7 @@ from dataclasses import replace
 import pytest
 from hypothesis import given
 
-from agent.core.meeting.cluster import ClusterState, MergeEvidence, add_edge, merge_states
+from agent.core.meeting.cluster import ClusterState, MapVersion, MergeEvidence, add_edge, merge_states
 from agent.core.meeting.signing import (
     FleetKeys,
     edge_content,
@@ -135,10 +135,29 @@ def test_a_sync_with_one_forged_edge_joins_the_good_ones_and_names_the_forged():
     undo_of_forged = signed_veto(KEYS["r2"], veto(forged.edge_id, "r2", incarnation=9))
     received = crossed(ClusterState({*good, forged}, {}, {undo, undo_of_forged}))
     mine = ClusterState({good[1]})
-    part, faults = signed_part(received, mine, KEYS["r1"])
+    part, faults = signed_part(received, mine, KEYS["r1"], "r3")
     assert part.edges == frozenset(good) and part.vetoes == {undo}
     assert len(faults) == 2 and all(forged.edge_id in f for f in faults)
     assert merge_states(mine, part).edges == frozenset(good)
+
+
+def test_a_later_incarnation_joins_first_hand_or_as_far_as_a_signed_edge_attests_it():
+    """bench hostile's finding: a member's ClusterSync naming a later incarnation of r2 (a
+    version entry carries no signature) retired every edge of r2 in every replica it
+    reached, and the fleet of three ended in three clusters of one."""
+    merged = signed(R1_R2)  # joins r2's incarnation 9
+    mine = merge_states(ClusterState({merged}), ClusterState(versions={"r2": MapVersion(3, "aa", 9)}))
+    later = ClusterState(versions={"r2": MapVersion(4, "bb", 2**62), "r3": MapVersion(1, "cc", 5)})
+    part, faults = signed_part(later, mine, KEYS["r1"], "r3")
+    assert dict(part.versions) == {"r3": MapVersion(1, "cc", 5)}  # the sender's own: first-hand
+    assert len(faults) == 1 and "map version of r2: incarnation 4000000000000000 from r3" in faults[0]
+    assert signed_part(later, mine, KEYS["r1"], "r2")[0].version_of("r2").incarnation == 2**62  # r2's word
+    same = ClusterState(versions={"r2": MapVersion(7, "dd", 9)})  # a newer map of the same start
+    assert signed_part(same, mine, KEYS["r1"], "r3")[1] == ()
+    r2_r3 = signed(replace(edge("r2", "r3", (0.0, 2.0, 0.1)), incarnations=(12, 5)), by=("r2", "r3"))
+    attested = ClusterState({r2_r3}, {"r2": MapVersion(1, "ee", 12)})
+    part, faults = signed_part(attested, mine, KEYS["r1"], "r3")
+    assert faults == () and part.version_of("r2") == MapVersion(1, "ee", 12)
 
 
 def test_fleet_keys_check_their_own_key():
