@@ -283,6 +283,9 @@ def markdown(rep: dict) -> str:
         f"{stranger['query_replies']} | - | 0 / 0 / 0 | "
         f"{_yes(stranger['received'] == 0 and stranger['peers'] == 0 and stranger['query_replies'] == 0)} |"
     )
+    clusters = [" ".join(c) for c in rep["attacked"].get("final_clusters", [])]
+    base_clusters = [" ".join(c) for c in base.get("final_clusters", [])]
+    lines.append(f"| final clusters | {' / '.join(clusters)} | {' / '.join(base_clusters)} | | |")
     keys = ("cpu_per_scan_vs_baseline", "messages_sent", "forbidden_sent", "forbidden_query_replies")
     for key in (*keys, "bad_messages_counted"):
         lines.append(f"| {key} | {_fmt(rep[key])} | {_fmt(base.get(key, '-'))} | | |")

@@ -30,6 +30,8 @@ def test_a_hostile_member_and_a_stranger_break_no_robot(tmp_path):
     assert figures["agent_crashes"] == 0 and figures["hangs"] == 0, figures
     assert figures["unsigned_edges_joined"] == 0 and figures["false_merges"] == 0, figures
     assert figures["successful_transformations"] >= 1, "the fleet made no merge under attack"
+    # its merges hold: a forged later start of a robot once retired every edge of it
+    assert len(figures["final_clusters"]) < len(ROBOTS), figures["final_clusters"]
     assert attack["messages_sent"] == PARAMS.messages, attack
     assert figures["bad_messages_counted"] >= 1000, "the campaign was hardly heard"
     assert figures["signature_rejections"] >= 1, "no forged edge reached a robot's join"
