@@ -213,6 +213,7 @@ def _prepare(params: FleetParams, out: Path) -> _Fleet:
             session_params=run.session(),
             announce=kernel is None or routed,  # a --netns world begins once the robot links are up
             identity=identity,
+            robots=ids,
         )
     except BaseException:
         stop_children([router] if router else [], run.grace_s)
@@ -656,6 +657,7 @@ def _spawn(fleet: _Fleet, rid: str, pose) -> None:
     incarnation); like a restart it is not live until its first status comes in."""
     fleet.observer.send_world_command(Spawn(0, rid, tuple(float(v) for v in pose)))
     fleet.ids.append(rid)
+    fleet.observer.admit(rid)
     if fleet.kernel is not None:  # its pairs at the run's loss (before the loss starts: none)
         loss = fleet.params.run.kernel.link_loss_percent if fleet.kernel_started else 0
         fleet.kernel.add_robot(rid, netns.robot_address(fleet.ids, rid), loss)

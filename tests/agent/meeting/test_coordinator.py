@@ -7,6 +7,7 @@ the cycle check, stale jobs and everything a misbehaving peer can send."""
 from __future__ import annotations
 
 import math
+import tracemalloc
 import zlib
 from dataclasses import replace
 from types import SimpleNamespace
@@ -247,6 +248,14 @@ def test_signed_robots_merge_and_take_only_the_well_signed_edges_of_a_sync(recor
     assert s.cluster.edges == {merged, r2_r3} and s.bad_messages == 0
     assert s.signature_rejections == 1 and "from r3: edge" in s.last_signature_rejection
     assert "unsigned by r1" in s.last_signature_rejection
+    # a later start of r2 named second-hand (bench hostile's finding: it retired every edge of
+    # r2) is dropped; r2's own word retires the edge
+    later = merged.incarnation_of("r2") + 1
+    for sender in ("r3", "r2"):
+        sync = ClusterSync(sender, "r1", 9.5, (), (MapVersionEntry("r2", 99, "ab", later),))
+        s, _, _, _ = meeting_step(s, t=scan.stamp + 0.1, slam=slam, scan=scan, heard=(sync,), params=PARAMS)
+        assert s.signature_rejections == 2 and "map version of r2" in s.last_signature_rejection
+        assert cluster_of(s.cluster, "r1").members == (("r1", "r2") if sender == "r3" else ("r1",))
 
 
 def test_no_map_travels_when_the_proposer_cannot_localize_its_peer(recordings):
@@ -595,6 +604,35 @@ def test_a_members_map_of_absurd_geometry_is_counted_and_never_fatal(recordings)
         assert s.bad_messages == i + 1 and field in s.last_bad and not s.sharing.member_maps
     s = deliver(s, "r1", "map", codec.encode(shared_map(np.zeros((3, 3), np.int8))), slam, scan, t=3.9)
     assert s.bad_messages == len(bombs) and "r1" in s.sharing.member_maps
+
+
+@pytest.mark.parametrize("kind", ["map", "exchange"])
+def test_a_geometry_bomb_is_refused_before_its_cells_are_decompressed(recordings, kind):
+    """bench hostile's finding: an 8192 x 8192 map at 10 m a cell (65 KB on the wire) was
+    decompressed (64 MB) and checked cell by cell before its geometry was refused; under a
+    campaign of them the agents peaked at 330 MB (129 MB without) and ran at half speed."""
+    scan, slam, _ = recordings["r2"][20]
+    member = add_edge(ClusterState(), edge("r1", "r2", (1.0, 0.0, 0.0)))
+    s = replace(meeting_init("r2", PARAMS, 0), cluster=member)
+    bomb = tightly_packed(replace(shared_map(np.zeros((8192, 8192), np.int8)), resolution=10.0))
+    if kind == "exchange":  # the same map as a bundle's
+        envelope = msgpack.unpackb(bomb)
+        scan1, slam1, _ = recordings["r1"][20]
+        s1, _, _, _ = meeting_step(
+            meeting_init("r1", PARAMS, 0), t=scan1.stamp, slam=slam1, scan=scan1, params=PARAMS
+        )
+        bundle = msgpack.unpackb(codec.encode(exchange_bundle(s1, slam1, "r2", scan1.stamp, PARAMS)))
+        for name in ("resolution", "occupancy"):
+            bundle["d"][name] = envelope["d"][name]
+        bomb = msgpack.packb(bundle, use_bin_type=True)
+    tracemalloc.start()
+    try:
+        s = deliver(s, "r1", kind, bomb, slam, scan)
+        peak_bytes = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert s.bad_messages == 1 and "'resolution'" in s.last_bad, s.last_bad
+    assert peak_bytes < 16 * 2**20, f"{peak_bytes / 2**20:.0f} MB allocated for a refused map"
 
 
 def test_a_member_map_beyond_the_fused_budget_is_counted_and_forgotten(recordings):
