@@ -175,6 +175,13 @@ def _fleet_arguments(r, flags, roots, default_out: str) -> None:
     add_flags(r.add_mutually_exclusive_group(), PACING_FLAGS, roots)
     r.add_argument("--out", type=Path, metavar="DIR", help=f"report folder (default {default_out})")
     r.add_argument("--overwrite", action="store_true", help="allow writing into a folder holding a report")
+    r.add_argument(
+        "--record",
+        type=Path,
+        metavar="FILE.mcap",
+        help="also record the run as MCAP with ROS 2 messages (scans, odometry, poses, /tf, maps; "
+        "docs/running.md); an existing file needs --overwrite",
+    )
 
 
 def main(argv=None) -> int:
@@ -251,10 +258,30 @@ def _run(args) -> int:
         )
         return 2
     try:
-        return run_fleet(params, out)
+        record = _open_record(args.record, args.overwrite) if args.record is not None else None
+    except OSError as e:
+        print(f"clusterslam {command}: error: {e}", file=sys.stderr)
+        return 2
+    try:
+        return run_fleet(params, out, record=record)
     except (CarmenError, RelationsError, NamespaceError, FleetError) as e:
         print(f"clusterslam {command}: error: {e}", file=sys.stderr)
         return 2
+
+
+def _open_record(path: Path, overwrite: bool):
+    """``--record``'s file, open for writing before anything starts; OSError (one line naming
+    the path) if it cannot be."""
+    if path.suffix != ".mcap":
+        raise OSError(f"--record {path}: the file name must end in .mcap")
+    try:
+        return open(path, "wb" if overwrite else "xb")
+    except FileExistsError:
+        if path.is_dir():
+            raise OSError(f"--record {path}: cannot write it: a directory is there") from None
+        raise OSError(f"--record {path}: the file exists (pass --overwrite to replace it)") from None
+    except OSError as e:
+        raise OSError(f"--record {path}: cannot write it: {e.strerror or e}") from None
 
 
 if __name__ == "__main__":

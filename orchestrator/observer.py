@@ -7,6 +7,10 @@ token that goes (``lost``) and comes back (``back``), an agent the lockstep worl
 without (``silent``) and one answering again (``answering``); the run adds deaths and
 restarts. A lockstep world that holds at snapshot intervals sends a Hold; ``wake`` is set on
 it (and on every status while one is pending) and ``release`` lets the world go on.
+
+A ``tap`` (``--record``'s recorder) is handed every truth frame and status as decoded, and
+every map snapshot, scan and odometry message as its raw bytes (the observer subscribes to
+the world's sensor keys only for a tap); it must return at once.
 """
 
 from __future__ import annotations
@@ -52,8 +56,10 @@ class Observer:
         session_params: SessionParams = SessionParams(),
         announce: bool = True,
         identity: Identity | None = None,
+        tap=None,
     ):
         self.keys = keys
+        self.tap = tap  # tap(kind, message or payload bytes), on the zenoh callback threads
         self.contact_max_loss = contact_max_loss
         self.contact: dict[tuple[str, str], float] = {}  # robot pair -> last sim s in radio contact
         self.contact_seqs: dict[tuple[str, str], set[int]] = {}  # robot pair -> the ticks in contact
@@ -89,6 +95,11 @@ class Observer:
             s.declare_subscriber(keys.all_links, self._on_links),
             s.liveliness().declare_subscriber(keys.all_alive, self._on_alive, history=True),
         ]
+        if tap is not None:
+            self._subs += [
+                s.declare_subscriber(keys.all_scans, lambda sample: tap("scan", sample.payload.to_bytes())),
+                s.declare_subscriber(keys.all_odoms, lambda sample: tap("odom", sample.payload.to_bytes())),
+            ]
         self._release_pub = s.declare_publisher(keys.release)
         self._command_pubs = {
             LinkFault: s.declare_publisher(keys.link_faults),
@@ -140,6 +151,8 @@ class Observer:
             self.sim_s = max(self.sim_s, m.stamp)
             self.world_epoch = m.epoch
             before, self.unanswered = set(self.unanswered), m.unanswered
+        if self.tap is not None:
+            self.tap("truth", m)
         for robot in sorted(set(m.unanswered) - before):
             self.record("silent", robot, "the lockstep world goes on without it")
         for robot in sorted(before - set(m.unanswered)):
@@ -156,6 +169,8 @@ class Observer:
                     starts.append((m.pid, m.seq, m.stamp, m.pose))
                 if self.hold is not None:
                     self.wake.set()
+            if self.tap is not None:
+                self.tap("status", m)
 
     def _on_hold(self, sample):
         m = self._decode(sample, Hold)
@@ -212,8 +227,11 @@ class Observer:
                 self.merges.append(m)
 
     def _on_map(self, sample):
+        payload = sample.payload.to_bytes()
         with self.lock:
-            self.map_bytes.append((Keys.robot_of(str(sample.key_expr)), sample.payload.to_bytes()))
+            self.map_bytes.append((Keys.robot_of(str(sample.key_expr)), payload))
+        if self.tap is not None:
+            self.tap("map", payload)
 
     def _on_alive(self, sample):
         name, present = liveliness_change(sample)

@@ -11,11 +11,20 @@ from agent.params import AgentParams
 from orchestrator.bench.params import BenchParams
 from orchestrator.scoring.params import ScoringParams
 from protocol.flags import with_flags
-from protocol.params import Params, as_dict, load_sections, nested, overlaid, write_params_file
+from protocol.params import (
+    Params,
+    as_dict,
+    at_least,
+    load_sections,
+    nested,
+    one_of,
+    overlaid,
+    write_params_file,
+)
 from protocol.run import RunParams
 from worldsim.params import WorldParams
 
-FLEET_SECTIONS = ("run", "world", "agent", "score")
+FLEET_SECTIONS = ("run", "world", "agent", "score", "record")
 
 # `clusterslam run`'s own defaults over the tree's: the fleet it starts runs in lockstep
 RUN_DEFAULTS = {"run": {"lockstep": True}}
@@ -29,6 +38,16 @@ REPLAY_DEFAULTS = {
 
 
 @dataclass(frozen=True)
+class RecordParams(Params):
+    """How ``--record FILE.mcap`` writes the run (``orchestrator/recorder.py``)."""
+
+    # messages the zenoh callbacks hand the writer thread ahead of it; beyond, dropped and counted
+    queue_messages: int = at_least(10_000, 1)
+    compression: str = one_of("zstd", ("zstd", "lz4", "none"))  # of the MCAP chunks
+    chunk_bytes: int = at_least(1024 * 1024, 1024)  # MCAP chunk size (the unit a reader seeks to)
+
+
+@dataclass(frozen=True)
 class FleetParams(Params):
     """Everything one run is made of, one field per section of its params file."""
 
@@ -36,6 +55,7 @@ class FleetParams(Params):
     world: WorldParams = nested(WorldParams)
     agent: AgentParams = nested(AgentParams)
     score: ScoringParams = nested(ScoringParams)
+    record: RecordParams = nested(RecordParams)
 
     def sections(self) -> dict[str, Params]:
         return {name: getattr(self, name) for name in FLEET_SECTIONS}

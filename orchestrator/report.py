@@ -97,12 +97,18 @@ class CoverageCurve:
 
 
 def cluster_maps(final_maps: dict[str, MapSnapshot], observer) -> dict[str, tuple]:
-    """{frame robot: (occupancy int8, GridGeometry, members)}: each cluster's members' final
-    maps fused in the cluster frame through the transforms the robots reported."""
+    """``fuse_clusters`` of the final maps, with the robots' latest statuses."""
     with observer.lock:
         status = dict(observer.latest_status)
+    return fuse_clusters(final_maps, status)
+
+
+def fuse_clusters(maps: dict[str, MapSnapshot], status: dict) -> dict[str, tuple]:
+    """{frame robot: (occupancy int8, GridGeometry, members)}: each cluster's members' maps
+    fused in the cluster frame through the transforms the robots reported in ``status``
+    (robot -> its AgentStatus); a cluster of fewer than two maps is left out."""
     clusters: dict[str, list] = {}
-    for rid, snap in sorted(final_maps.items()):
+    for rid, snap in sorted(maps.items()):
         s = status.get(rid)
         frame = s.cluster_frame if s is not None and s.cluster_frame else rid
         T = s.T_frame_robot if s is not None else (0.0, 0.0, 0.0)
@@ -478,6 +484,13 @@ def summary(rep: dict, out: Path) -> str:
             f"kernel: dropped {kernel['dropped_packets']} of {kernel['seen_packets']} robot-pair packets"
             + (f" ({frac:.3f})" if frac is not None else "")
             + f", {kernel['robot_link']} links, loss from {kernel['loss_from']}"
+        )
+    recording = rep.get("recording")
+    if recording is not None:
+        lines.append(
+            f"recording: {recording['file']}: {recording['messages']} messages on {len(recording['topics'])} "
+            f"topics, {recording['dropped_messages']} dropped"
+            + (f"; failed: {recording['error']}" if recording["error"] else "")
         )
     truth = (
         f"  truth: {out / 'truth.png'}" if "replay" not in rep else f"  trajectories: {out / 'trajectories'}"

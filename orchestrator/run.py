@@ -28,6 +28,7 @@ import uuid
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
@@ -111,13 +112,28 @@ class _Outcome:
     started_at_s: float = field(default_factory=time.monotonic)  # wall clock (monotonic)
 
 
-def run_fleet(params: FleetParams, out: Path, progress=sys.stderr, summary_out=sys.stdout) -> int:
-    """Run ``params`` as processes and write the run folder ``out``. Returns 0, 1 when a
-    process failed, 130 when interrupted. A bad floor plan, log or fleet raises (FloorPlanError,
-    CarmenError, FleetError) before anything starts."""
+def run_fleet(
+    params: FleetParams,
+    out: Path,
+    progress=sys.stderr,
+    summary_out=sys.stdout,
+    record: BinaryIO | None = None,
+) -> int:
+    """Run ``params`` as processes and write the run folder ``out`` (and with ``record``, a
+    file open for writing, the run's MCAP recording, closed before the run's scoring).
+    Returns 0, 1 when a process failed, 130 when interrupted. A bad floor plan, log or fleet
+    raises (FloorPlanError, CarmenError, FleetError) before anything starts."""
     if params.run.netns:
         netns.enter_private_namespace()  # before any socket: the fleet starts inside
-    fleet = _prepare(params, out)
+    recorder = _recorder(params, record) if record is not None else None
+    try:
+        fleet = _prepare(params, out, tap=recorder.offer if recorder is not None else None)
+    except BaseException:
+        if recorder is not None:
+            recorder.close({})
+        raise
+    if recorder is not None:
+        recorder.start(fleet.observer)
     control_file = out / CONTROL_FILE  # where `clusterslam ctl` finds this run while it runs
     control = {"run": fleet.observer.keys.run, "endpoint": fleet.observer.endpoint}
     if fleet.params.run.secure:  # ctl links with the orchestrator's certificate
@@ -127,13 +143,17 @@ def run_fleet(params: FleetParams, out: Path, progress=sys.stderr, summary_out=s
     control_file.write_text(json.dumps(control))
     try:
         with _interruptible() as interrupted:
+            final_maps, final_trajectories = {}, {}
             try:
                 outcome = _watch(fleet, interrupted, progress)
                 final_maps, final_trajectories = _collect(fleet)
             finally:
                 stop_children(fleet.children, params.run.grace_s)
+                recording = recorder.close(final_maps) if recorder is not None else None
         wall_s = time.monotonic() - outcome.started_at_s
         rep, tracks = _score(fleet, outcome, final_maps, final_trajectories, wall_s)
+        if recording is not None:
+            rep["recording"] = recording
         if fleet.kernel is not None:
             rep["kernel"] = _kernel_report(fleet)
         report_mod.write_run_folder(out, rep, fleet.observer, fleet.scorer, final_maps, tracks, fleet.replay)
@@ -152,9 +172,19 @@ def run_fleet(params: FleetParams, out: Path, progress=sys.stderr, summary_out=s
 # ----------------------------------------------------------------------------- the steps
 
 
-def _prepare(params: FleetParams, out: Path) -> _Fleet:
+def _recorder(params: FleetParams, file: BinaryIO):
+    """The run's recorder, imported here: a run that does not record does not load it."""
+    from orchestrator.recorder import Recorder
+
+    replaying = bool(params.run.replay.log)
+    scan_time_s = 0.0 if replaying else params.world.tick_s  # a log's laser period is its own
+    return Recorder(file, params.record, scan_time_s, params.run.map_every_s, replaying)
+
+
+def _prepare(params: FleetParams, out: Path, tap=None) -> _Fleet:
     """The truth, the run folder with its params file, and the children's command lines. In
-    a replay the log drives the robots: their agents never drive (``agent.robot.drive``)."""
+    a replay the log drives the robots: their agents never drive (``agent.robot.drive``).
+    ``tap``: the observer's (``--record``)."""
     run = params.run
     replaying = bool(run.replay.log)
     if replaying and params.agent.robot.drive:
@@ -178,6 +208,7 @@ def _prepare(params: FleetParams, out: Path) -> _Fleet:
         session_params=run.session(),
         announce=kernel is None,  # a --netns world begins once the robot links are up
         identity=identity,
+        tap=tap,
     )
     world_listen, world_connect = netns.world_endpoints(kernel) if kernel else ((), [observer.endpoint])
     children = [_world_child(keys.run, world_connect, params_file, out / "logs", holds, world_listen)]

@@ -181,6 +181,7 @@ def access_policy(roster: Roster) -> dict:
                             "truth",
                             "control/hold",
                             *(f"robot/*/{leaf}" for leaf in ("status", "map", "merges", "links")),
+                            *(f"robot/*/{leaf}" for leaf in ("scan", "odom")),  # read by --record
                         ],
                     ),
                     _rule(

@@ -78,6 +78,14 @@ class Keys:
         return f"{self.prefix}/robot/*/cmd"
 
     @property
+    def all_scans(self):
+        return f"{self.prefix}/robot/*/scan"
+
+    @property
+    def all_odoms(self):
+        return f"{self.prefix}/robot/*/odom"
+
+    @property
     def all_status(self):
         return f"{self.prefix}/robot/*/status"
 

@@ -39,7 +39,7 @@ from pathlib import Path
 
 import tomli_w
 
-SECTIONS = ("run", "world", "agent", "score", "bench")  # the top-level tables of a params file
+SECTIONS = ("run", "world", "agent", "score", "record", "bench")  # the top-level tables of a params file
 
 
 class ParamsError(ValueError):

@@ -170,3 +170,24 @@ def test_a_missing_fleet_or_one_without_the_run_s_robots_is_one_line(fleet_dir, 
     _one_line_error(
         _cli("agent", "--id", "r9", "--run", "x", "--fleet", str(fleet_dir)), "'r9' is not a member"
     )
+
+
+@pytest.mark.parametrize(
+    "record,needle",
+    [
+        ("no-such-dir/run.mcap", "No such file or directory"),
+        ("a-file/run.mcap", "Not a directory"),
+        ("folder.mcap", "a directory is there"),
+        ("run.bag", "must end in .mcap"),
+        ("taken.mcap", "--overwrite"),
+    ],
+)
+def test_an_unwritable_record_path_is_one_line_before_anything_starts(tmp_path, record, needle):
+    (tmp_path / "a-file").write_text("")
+    (tmp_path / "folder.mcap").mkdir()
+    (tmp_path / "taken.mcap").write_bytes(b"kept")
+    out = tmp_path / "out"
+    proc = _cli("run", "--record", str(tmp_path / record), "--out", str(out))
+    _one_line_error(proc, f"--record {tmp_path / record}", needle)
+    assert not out.exists()  # no run folder: nothing started
+    assert (tmp_path / "taken.mcap").read_bytes() == b"kept"
