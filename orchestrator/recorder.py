@@ -21,7 +21,7 @@ from mcap.writer import CompressionType, Writer
 
 from orchestrator import ros_messages as ros
 from orchestrator.params import RecordParams
-from orchestrator.recording import Recording
+from orchestrator.recording import Recording, floor_plan_record
 from orchestrator.report import map_origin
 from protocol import codec
 from protocol.messages import LaserScan, MapSnapshot, Odometry
@@ -62,7 +62,10 @@ class Recorder:
             with self.lock:
                 self.dropped[kind] += 1
 
-    def start(self, observer) -> None:
+    def start(self, observer, raster=None) -> None:
+        """Start writing; a simulated run's truth ``raster`` (``TruthRaster``) goes first."""
+        if raster is not None:
+            self._write([floor_plan_record(raster.occupied, raster.reachable_free, raster.geometry)])
         self.recording = Recording(
             lambda robot, sim_s: map_origin(observer, robot, sim_s),
             self.scan_time_s,

@@ -4,10 +4,10 @@ handed the orchestrator's messages in arrival order and returns the ROS 2 messag
 ``TruthFrame.source_stamps``).
 
 A message of tick k waits for that tick's truth frame (the world sends it after the tick's
-sensor messages), which stamps it and places the robot's map frame in the world; each
-cluster's merged map is fused once every interval of map snapshots, when the next one
-starts, from its members' latest snapshots (``report.fuse_clusters``, the report's
-``cluster-*`` maps at the end).
+sensor messages), which stamps it and places the robot's map frame in the world; a tick a
+lockstep world sends again is taken once. Each cluster's merged map is fused once every
+interval of map snapshots, when the next one starts, from its members' latest snapshots
+(``report.fuse_clusters``, the report's ``cluster-*`` maps at the end).
 """
 
 from __future__ import annotations
@@ -15,9 +15,14 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
+
 from orchestrator import ros_messages as ros
 from orchestrator.report import fuse_clusters
 from protocol import messages as ours
+from protocol.grid import GridGeometry
+
+REPUBLISHED = ("truth", "scan", "odom")  # what a world sends again: one of each per tick and robot
 
 
 @dataclass(frozen=True)
@@ -30,6 +35,16 @@ class Record:
     t_s: float
     message: object
     latched: bool = False
+
+
+def floor_plan_record(occupied: np.ndarray, reachable_free: np.ndarray, g: GridGeometry) -> Record:
+    """The true floor plan on ``/truth/map`` in ``world`` at 0 s: walls 100, the free space a
+    robot can reach 0, the rest unknown."""
+    cells = np.full(occupied.shape, -1, np.int8)
+    cells[reachable_free] = 0
+    cells[occupied] = 100
+    grid = ros.occupancy_grid(cells, g.resolution, (g.origin_x, g.origin_y), 0.0, ros.WORLD_FRAME)
+    return Record(ros.TRUTH_MAP_TOPIC, ros.OCCUPANCY_GRID, 0.0, grid, latched=True)
 
 
 class Recording:
@@ -47,6 +62,7 @@ class Recording:
         self.T_world_map, self.scan_time_s = T_world_map, scan_time_s
         self.map_every_s, self.replay = map_every_s, replay
         self.truth: dict[int, ours.TruthFrame] = {}
+        self.newest: dict[tuple[str, str], int] = {}  # (kind, robot) -> the newest tick taken
         self.last_truth_seq = -1
         self.waiting: list[tuple[str, object]] = []  # messages of ticks whose truth is still to come
         self.status: dict[str, ours.AgentStatus] = {}  # each robot's latest
@@ -57,6 +73,11 @@ class Recording:
     def take(self, kind: str, message) -> list[Record]:
         """The records of ``message`` (kind ``truth``, ``scan``, ``odom``, ``status`` or
         ``map``), and of those it releases."""
+        if kind in REPUBLISHED:
+            key = (kind, getattr(message, "robot", ""))
+            if message.seq <= self.newest.get(key, -1):
+                return []  # a lockstep world publishes a tick again while it waits for an agent
+            self.newest[key] = message.seq
         if kind == "truth":
             self.truth[message.seq] = message
             self.last_truth_seq = max(self.last_truth_seq, message.seq)

@@ -29,6 +29,7 @@ POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 TF_MESSAGE = "tf2_msgs/msg/TFMessage"
 WORLD_FRAME = "world"
 TF_TOPIC = "/tf"
+TRUTH_MAP_TOPIC = "/truth/map"
 _NEVER = QosTime(2147483647, 4294967295)  # rmw's "infinite" duration
 
 

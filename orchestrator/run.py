@@ -133,7 +133,7 @@ def run_fleet(
             recorder.close({})
         raise
     if recorder is not None:
-        recorder.start(fleet.observer)
+        recorder.start(fleet.observer, fleet.scorer.raster if fleet.scorer is not None else None)
     control_file = out / CONTROL_FILE  # where `clusterslam ctl` finds this run while it runs
     control = {"run": fleet.observer.keys.run, "endpoint": fleet.observer.endpoint}
     if fleet.params.run.secure:  # ctl links with the orchestrator's certificate

@@ -73,6 +73,7 @@ def test_the_file_reads_back_as_written(recorded):
     }
     expected = {f"/{r}/{leaf}": t for r in ("r1", "r2") for leaf, t in per_robot.items()}
     expected |= {"/tf": "tf2_msgs/msg/TFMessage", "/clusters/r1/map": "nav_msgs/msg/OccupancyGrid"}
+    expected |= {"/truth/map": "nav_msgs/msg/OccupancyGrid"}
     assert {t: schema for t, (schema, _) in topics.items()} == expected  # the robots merged into r1's frame
     for r in ("r1", "r2"):
         scans = rep["per_robot"][r]["scans_processed"]
@@ -87,6 +88,16 @@ def test_the_file_reads_back_as_written(recorded):
     last_scan = topics["/r1/scan"][1][-1][1]
     assert _stamp_ns(last_scan.header) == round(rep["sim_time_s"] * 1e9)
     assert last_scan.header.frame_id == "r1/base_link" and len(last_scan.ranges) > 100
+
+
+def test_the_floor_plan_is_the_truth_the_run_is_scored_on(recorded):
+    _, _, rep, (topics, _) = recorded
+    ((log_time, plan),) = topics["/truth/map"][1]
+    assert (log_time, plan.header.frame_id) == (0, "world")
+    assert plan.info.resolution == pytest.approx(rep["params"]["score"]["truth_resolution_m"])
+    cells = np.asarray(plan.data, np.int8)
+    assert set(np.unique(cells).tolist()) == {-1, 0, 100}
+    assert (cells == 0).sum() > (cells == 100).sum() > 0  # area1: more reachable floor than wall
 
 
 def test_the_tf_tree_places_each_robot_in_the_world(recorded):
@@ -173,3 +184,27 @@ def test_a_run_ended_by_a_signal_leaves_a_finished_file(tmp_path, procs, sig):
         t: v["messages"] for t, v in rep["recording"]["topics"].items()
     }
     assert len(topics["/r1/scan"][1]) >= 20
+
+
+def test_a_secure_fleet_lets_the_orchestrator_record_the_sensor_keys(tmp_path):
+    mcap = tmp_path / "run.mcap"
+    proc = _cli(
+        "run",
+        "--secure",
+        "--lockstep",
+        "--max-sim-time",
+        "5",
+        "--out",
+        str(tmp_path / "run"),
+        "--record",
+        str(mcap),
+    )
+    assert proc.returncode == EXIT_NOT_COMPLETED, proc.stderr[-3000:]
+    topics, _ = _read(mcap)
+    for r in ("r1", "r2"):  # the access policy lets it subscribe to the world's scans and odometry
+        assert (
+            len(topics[f"/{r}/scan"][1])
+            == len(topics[f"/{r}/odom"][1])
+            == len(topics[f"/{r}/truth/pose"][1])
+            >= 40
+        )

@@ -5,12 +5,15 @@ import math
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 from mcap_ros2._dynamic import generate_dynamic
 
 from orchestrator import ros_messages as ros
-from orchestrator.recording import Recording
+from orchestrator.params import RecordParams
+from orchestrator.recorder import Recorder
+from orchestrator.recording import Recording, floor_plan_record
 from protocol import se2
-from protocol.grid import free_mask, occupied_mask
+from protocol.grid import GridGeometry, free_mask, occupied_mask
 from protocol.messages import AgentStatus, LaserScan, MapSnapshot, Odometry, TruthFrame
 
 
@@ -130,6 +133,8 @@ def test_a_tick_waits_for_its_truth_and_a_replay_takes_the_log_stamps():
     ]
     (late,) = rec.take("scan", _scan("r1", 1))  # its truth is in: written at once
     assert (late.topic, late.t_s, late.message.header.stamp.sec) == ("/r1/scan", 1000.5, 1000)
+    assert rec.take("truth", _truth(1, ("r1", "r2"), [1000.5, 2000.25])) == []  # sent again: taken once
+    assert rec.take("scan", _scan("r1", 1)) == []
     sim = Recording(lambda robot, sim_s: None, 0.1, 2.0, replay=False)
     sim.take("truth", _truth(1, ("r1",), [1000.5]))
     assert [r.t_s for r in sim.take("scan", _scan("r1", 1))] == [0.1]
@@ -159,3 +164,25 @@ def test_a_cluster_map_is_fused_when_the_next_interval_of_snapshots_starts():
     assert free_mask(cells[:, :5]).all() and occupied_mask(cells[:, 5:]).all()  # both members' cells
     assert [r.topic for r in rec.finish({})] == ["/clusters/r1/map"]  # r1's newer map
     assert rec.finish({}) == []
+
+
+def test_a_full_queue_drops_and_counts_and_the_file_is_still_finished(tmp_path):
+    path = tmp_path / "run.mcap"
+    recorder = Recorder(open(path, "wb"), RecordParams(queue_messages=2), 0.1, 2.0, replay=False)
+    for kind in ("scan", "odom", "scan", "map"):  # no writer thread yet: the third and fourth find it full
+        recorder.offer(kind, b"")
+    summary = recorder.close({})
+    assert summary["dropped"] == {"scan": 1, "map": 1} and summary["dropped_messages"] == 2
+    with open(path, "rb") as f:
+        assert make_reader(f).get_summary() is not None
+
+
+def test_the_floor_plan_marks_walls_reachable_floor_and_the_rest_unknown():
+    occupied = np.array([[True, True, True], [True, False, False]])
+    reachable = np.array([[False, False, False], [False, True, False]])
+    record = floor_plan_record(occupied, reachable, GridGeometry(0.1, -1.0, -2.0, 2, 3))
+    assert (record.topic, record.t_s, record.latched) == ("/truth/map", 0.0, True)
+    back = _decoded(record.message, ros.OCCUPANCY_GRID)
+    assert back.header.frame_id == "world" and (back.info.width, back.info.height) == (3, 2)
+    assert (back.info.origin.position.x, back.info.origin.position.y) == (-1.0, -2.0)
+    assert list(back.data) == [100, 100, 100, 100, 0, -1]
