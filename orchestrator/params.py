@@ -19,6 +19,7 @@ from protocol.params import (
     nested,
     one_of,
     overlaid,
+    positive,
     write_params_file,
 )
 from protocol.run import RunParams
@@ -45,6 +46,9 @@ class RecordParams(Params):
     queue_messages: int = at_least(10_000, 1)
     compression: str = one_of("zstd", ("zstd", "lz4", "none"))  # of the MCAP chunks
     chunk_bytes: int = at_least(1024 * 1024, 1024)  # MCAP chunk size (the unit a reader seeks to)
+    # sim s between a cluster's merged maps (/clusters/rK/map): fusing 4 members' 720 x 540
+    # grids costs ~0.1 s of the orchestrator's CPU
+    cluster_map_every_s: float = positive(10.0)
 
 
 @dataclass(frozen=True)

@@ -36,11 +36,9 @@ class Recorder:
     """Writes ``file`` (open for binary writing; the recorder closes it). ``start`` once the
     observer is up; ``offer`` may be called before."""
 
-    def __init__(
-        self, file: BinaryIO, params: RecordParams, scan_time_s: float, map_every_s: float, replay: bool
-    ):
+    def __init__(self, file: BinaryIO, params: RecordParams, scan_time_s: float, replay: bool):
         self.file, self.params = file, params
-        self.scan_time_s, self.map_every_s, self.replay = scan_time_s, map_every_s, replay
+        self.scan_time_s, self.replay = scan_time_s, replay
         self.queue: queue.Queue = queue.Queue(maxsize=params.queue_messages)
         self.lock = threading.Lock()
         self.dropped: Counter = Counter()  # kind -> messages the full queue dropped
@@ -69,7 +67,7 @@ class Recorder:
         self.recording = Recording(
             lambda robot, sim_s: map_origin(observer, robot, sim_s),
             self.scan_time_s,
-            self.map_every_s,
+            self.params.cluster_map_every_s,
             self.replay,
         )
         self.thread.start()
@@ -81,7 +79,10 @@ class Recorder:
             self.queue.put(_CLOSE)
             self.thread.join()
         if self.recording is not None:
-            self._write(self.recording.finish(final_maps))
+            try:
+                self._write(self.recording.finish(final_maps))
+            except Exception as e:  # as in the writer thread: the run's end goes on
+                self._failed(e)
         try:
             self.writer.finish()
         except (OSError, ValueError) as e:
@@ -105,7 +106,7 @@ class Recorder:
     # ------------------------------------------------------------------------ the writer thread
 
     def _write_all(self) -> None:
-        while (item := self.queue.get()) != _CLOSE:
+        while (item := self.queue.get()) is not _CLOSE:
             kind, message = item
             if kind in RAW_KINDS:
                 try:

@@ -6,8 +6,9 @@ handed the orchestrator's messages in arrival order and returns the ROS 2 messag
 A message of tick k waits for that tick's truth frame (the world sends it after the tick's
 sensor messages), which stamps it and places the robot's map frame in the world; a tick a
 lockstep world sends again is taken once. Each cluster's merged map is fused once every
-interval of map snapshots, when the next one starts, from its members' latest snapshots
-(``report.fuse_clusters``, the report's ``cluster-*`` maps at the end).
+``cluster_map_every_s``, when the first snapshot of the next interval comes, from its
+members' latest snapshots (``report.fuse_clusters``, the report's ``cluster-*`` maps at the
+end).
 """
 
 from __future__ import annotations
@@ -49,25 +50,26 @@ def floor_plan_record(occupied: np.ndarray, reachable_free: np.ndarray, g: GridG
 
 class Recording:
     """``T_world_map(robot, sim_s)``: the robot's map frame in the world at sim time sim_s
-    (None: not known yet); ``scan_time_s``: the laser's period; ``replay``: stamp with the
-    log's times."""
+    (None: not known yet); ``scan_time_s``: the laser's period; ``cluster_map_every_s``: the
+    sim s between a cluster's merged maps; ``replay``: stamp with the log's times."""
 
     def __init__(
         self,
         T_world_map: Callable[[str, float], object],
         scan_time_s: float,
-        map_every_s: float,
+        cluster_map_every_s: float,
         replay: bool,
     ):
         self.T_world_map, self.scan_time_s = T_world_map, scan_time_s
-        self.map_every_s, self.replay = map_every_s, replay
+        self.cluster_map_every_s, self.replay = cluster_map_every_s, replay
         self.truth: dict[int, ours.TruthFrame] = {}
         self.newest: dict[tuple[str, str], int] = {}  # (kind, robot) -> the newest tick taken
+        self.placements: dict[tuple, object] = {}  # (robot, pid) -> T_world_map of that start
         self.last_truth_seq = -1
         self.waiting: list[tuple[str, object]] = []  # messages of ticks whose truth is still to come
         self.status: dict[str, ours.AgentStatus] = {}  # each robot's latest
         self.maps: dict[str, ours.MapSnapshot] = {}  # each robot's latest snapshot
-        self.map_slot: int | None = None  # the interval of map snapshots being gathered
+        self.cluster_slot: int | None = None  # the interval of the clusters' maps being gathered
         self.maps_changed = False
 
     def take(self, kind: str, message) -> list[Record]:
@@ -142,22 +144,33 @@ class Recording:
                 Record(ros.TF_TOPIC, ros.TF_MESSAGE, t, ros.tf_message(self._transforms(m, t))),
             ]
         out = []  # a map snapshot: the clusters' maps of the interval before its own first
-        slot = round(m.stamp / self.map_every_s)
-        if self.map_slot is not None and slot > self.map_slot:
+        slot = int(m.stamp // self.cluster_map_every_s)
+        if self.cluster_slot is not None and slot > self.cluster_slot:
             out += self._cluster_records()
-        self.map_slot = slot if self.map_slot is None else max(self.map_slot, slot)
+        self.cluster_slot = slot if self.cluster_slot is None else max(self.cluster_slot, slot)
         self.maps[m.robot] = m
         self.maps_changed = True
         return [*out, self._map_record(m)]
 
     def _transforms(self, status: ours.AgentStatus, t_s: float) -> list:
-        out = ros.robot_transforms(status, t_s, self.T_world_map(status.robot, status.stamp))
+        out = ros.robot_transforms(status, t_s, self._placement(status.robot, status.stamp))
         frame_robot = status.cluster_frame
         if frame_robot and len(status.cluster_members) > 1:
-            T_world_frame = self.T_world_map(frame_robot, status.stamp)
+            T_world_frame = self._placement(frame_robot, status.stamp)
             if T_world_frame is not None:
                 out.append(ros.cluster_placement(frame_robot, t_s, T_world_frame))
         return out
+
+    def _placement(self, robot: str, sim_s: float):
+        """T_world_map of ``robot``'s start that sent its latest status, once known (a start's
+        map frame stays where it is)."""
+        key = (robot, self.status[robot].pid if robot in self.status else None)
+        if key not in self.placements:
+            T_world_map = self.T_world_map(robot, sim_s)
+            if T_world_map is None:
+                return None
+            self.placements[key] = T_world_map
+        return self.placements[key]
 
     def _map_record(self, snap: ours.MapSnapshot) -> Record:
         t = self._t_s(snap.robot, snap.seq, snap.stamp)

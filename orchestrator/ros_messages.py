@@ -10,6 +10,7 @@ reference frame), ``rN/map`` (the robot's SLAM frame), ``rN/odom`` (its odometry
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -65,6 +66,7 @@ def serialize(message, msgtype: str) -> bytes:
     return bytes(TYPESTORE.serialize_cdr(message, msgtype))
 
 
+@functools.cache
 def offered_qos(latched: bool) -> str:
     """The ``offered_qos_profiles`` of a channel (MCAP's ros2 profile): reliable, keep last
     10; transient local when ``latched`` (as a map server offers its map), else volatile."""

@@ -178,7 +178,7 @@ def _recorder(params: FleetParams, file: BinaryIO):
 
     replaying = bool(params.run.replay.log)
     scan_time_s = 0.0 if replaying else params.world.tick_s  # a log's laser period is its own
-    return Recorder(file, params.record, scan_time_s, params.run.map_every_s, replaying)
+    return Recorder(file, params.record, scan_time_s, replaying)
 
 
 def _prepare(params: FleetParams, out: Path, tap=None) -> _Fleet:

@@ -80,9 +80,9 @@ def test_odometry_pose_in_odom_twist_in_base():
     )
 
 
-def _status(robot, seq, pose, odom_pose, frame="", members=(), T=(0.0, 0.0, 0.0)):
+def _status(robot, seq, pose, odom_pose, frame="", members=(), T=(0.0, 0.0, 0.0), pid=1):
     return AgentStatus(
-        robot, seq, seq / 10, "exploring", pose, odom_pose, 1, 1, seq, 0, 0, 0.0, 0.0, 1,
+        robot, seq, seq / 10, "exploring", pose, odom_pose, 1, 1, seq, 0, 0, 0.0, 0.0, pid,
         cluster_frame=frame, cluster_members=members, T_frame_robot=T,
     )  # fmt: skip
 
@@ -168,7 +168,7 @@ def test_a_cluster_map_is_fused_when_the_next_interval_of_snapshots_starts():
 
 def test_a_full_queue_drops_and_counts_and_the_file_is_still_finished(tmp_path):
     path = tmp_path / "run.mcap"
-    recorder = Recorder(open(path, "wb"), RecordParams(queue_messages=2), 0.1, 2.0, replay=False)
+    recorder = Recorder(open(path, "wb"), RecordParams(queue_messages=2), 0.1, replay=False)
     for kind in ("scan", "odom", "scan", "map"):  # no writer thread yet: the third and fourth find it full
         recorder.offer(kind, b"")
     summary = recorder.close({})
@@ -186,3 +186,16 @@ def test_the_floor_plan_marks_walls_reachable_floor_and_the_rest_unknown():
     assert back.header.frame_id == "world" and (back.info.width, back.info.height) == (3, 2)
     assert (back.info.origin.position.x, back.info.origin.position.y) == (-1.0, -2.0)
     assert list(back.data) == [100, 100, 100, 100, 0, -1]
+
+
+def test_a_start_s_map_frame_is_placed_once():
+    asked = []
+    rec = Recording(lambda robot, sim_s: asked.append(robot) or np.zeros(3), 0.1, 2.0, replay=False)
+    rec.take("truth", _truth(9, ("r1",), [0.9]))
+    for seq in range(1, 5):
+        (_, tf) = rec.take("status", _status("r1", seq, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)))
+        assert ("world", "r1/map") in {(t.header.frame_id, t.child_frame_id) for t in tf.message.transforms}
+    rec.take(
+        "status", _status("r1", 5, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), pid=2)
+    )  # a restart: a new map frame
+    assert asked == ["r1", "r1"]
