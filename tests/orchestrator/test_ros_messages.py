@@ -2,6 +2,8 @@
 when (orchestrator/recording.py): pure, no process, no file."""
 
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -199,3 +201,14 @@ def test_a_start_s_map_frame_is_placed_once():
         "status", _status("r1", 5, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), pid=2)
     )  # a restart: a new map frame
     assert asked == ["r1", "r1"]
+
+
+def test_a_run_that_does_not_record_does_not_load_the_recorder():
+    code = (
+        "import sys, orchestrator.cli, orchestrator.run, agent.shell.node, worldsim.process\n"
+        "loaded = ('mcap', 'orchestrator.recorder', 'orchestrator.ros_messages')\n"
+        "print(sorted(m for m in loaded if m in sys.modules))"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "[]"
