@@ -8,9 +8,10 @@ without (``silent``) and one answering again (``answering``); the run adds death
 restarts. A lockstep world that holds at snapshot intervals sends a Hold; ``wake`` is set on
 it (and on every status while one is pending) and ``release`` lets the world go on.
 
-A ``tap`` (``--record``'s recorder) is handed every truth frame and status as decoded, and
-every map snapshot, scan and odometry message as its raw bytes (the observer subscribes to
-the world's sensor keys only for a tap); it must return at once.
+A ``tap`` (``--record``'s recorder) is handed every truth frame and status as decoded, every
+scan and odometry message as its raw bytes (the observer subscribes to the world's sensor
+keys only for a tap) and every map snapshot as (its key's robot, its bytes); it must return
+at once.
 """
 
 from __future__ import annotations
@@ -227,11 +228,11 @@ class Observer:
                 self.merges.append(m)
 
     def _on_map(self, sample):
-        payload = sample.payload.to_bytes()
+        robot, payload = Keys.robot_of(str(sample.key_expr)), sample.payload.to_bytes()
         with self.lock:
-            self.map_bytes.append((Keys.robot_of(str(sample.key_expr)), payload))
+            self.map_bytes.append((robot, payload))
         if self.tap is not None:
-            self.tap("map", payload)
+            self.tap("map", (robot, payload))
 
     def _on_alive(self, sample):
         name, present = liveliness_change(sample)

@@ -29,6 +29,7 @@ from protocol.schema import ProtocolError
 
 COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 RAW_KINDS = {"scan": LaserScan, "odom": Odometry, "map": MapSnapshot}  # handed over as payload bytes
+# (a map snapshot with its key's robot: a snapshot that names another is dropped, as the run does)
 _CLOSE = ("close", None)
 
 
@@ -108,10 +109,14 @@ class Recorder:
     def _write_all(self) -> None:
         while (item := self.queue.get()) is not _CLOSE:
             kind, message = item
+            key_robot, message = message if kind == "map" else (None, message)
             if kind in RAW_KINDS:
                 try:
                     message = codec.decode(message, RAW_KINDS[kind])
                 except ProtocolError:
+                    self.bad[kind] += 1
+                    continue
+                if key_robot not in (None, message.robot):
                     self.bad[kind] += 1
                     continue
             try:

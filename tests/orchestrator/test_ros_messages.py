@@ -14,7 +14,7 @@ from orchestrator import ros_messages as ros
 from orchestrator.params import RecordParams
 from orchestrator.recorder import Recorder
 from orchestrator.recording import Recording, floor_plan_record
-from protocol import se2
+from protocol import codec, se2
 from protocol.grid import GridGeometry, free_mask, occupied_mask
 from protocol.messages import AgentStatus, LaserScan, MapSnapshot, Odometry, TruthFrame
 
@@ -212,3 +212,15 @@ def test_a_run_that_does_not_record_does_not_load_the_recorder():
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == "[]"
+
+
+def test_a_map_snapshot_naming_another_robot_than_its_key_is_not_recorded(tmp_path):
+    path = tmp_path / "run.mcap"
+    recorder = Recorder(open(path, "wb"), RecordParams(), 0.1, replay=False)
+    recorder.start(observer=None)  # maps only: no map frame to place
+    snap = codec.encode(_snapshot("r1", 20, np.zeros((4, 4), np.int8), ("r1",)))
+    recorder.offer("map", ("r2", snap))  # on r2's key, naming r1
+    recorder.offer("map", ("r1", snap))
+    summary = recorder.close({})
+    assert summary["bad_payloads"] == {"map": 1}
+    assert summary["topics"] == {"/r1/map": {"type": "nav_msgs/msg/OccupancyGrid", "messages": 1}}
