@@ -17,6 +17,7 @@ from protocol.params import (
     at_least,
     load_sections,
     nested,
+    one_of,
     overlaid,
     positive,
     write_params_file,
@@ -24,7 +25,7 @@ from protocol.params import (
 from protocol.run import RunParams
 from worldsim.params import WorldParams
 
-FLEET_SECTIONS = ("run", "world", "agent", "score", "report")
+FLEET_SECTIONS = ("run", "world", "agent", "score", "report", "record")
 
 # `clusterslam run`'s own defaults over the tree's: the fleet it starts runs in lockstep
 RUN_DEFAULTS = {"run": {"lockstep": True}}
@@ -47,6 +48,19 @@ class ReportParams(Params):
 
 
 @dataclass(frozen=True)
+class RecordParams(Params):
+    """How ``--record FILE.mcap`` writes the run (``orchestrator/recorder.py``)."""
+
+    # messages the zenoh callbacks hand the writer thread ahead of it; beyond, dropped and counted
+    queue_messages: int = at_least(10_000, 1)
+    compression: str = one_of("zstd", ("zstd", "lz4", "none"))  # of the MCAP chunks
+    chunk_bytes: int = at_least(1024 * 1024, 1024)  # MCAP chunk size (the unit a reader seeks to)
+    # sim s between a cluster's merged maps (/clusters/rK/map): fusing 4 members' 720 x 540
+    # grids costs ~0.1 s of the orchestrator's CPU
+    cluster_map_every_s: float = positive(10.0)
+
+
+@dataclass(frozen=True)
 class FleetParams(Params):
     """Everything one run is made of, one field per section of its params file."""
 
@@ -55,6 +69,7 @@ class FleetParams(Params):
     agent: AgentParams = nested(AgentParams)
     score: ScoringParams = nested(ScoringParams)
     report: ReportParams = nested(ReportParams)
+    record: RecordParams = nested(RecordParams)
 
     def sections(self) -> dict[str, Params]:
         return {name: getattr(self, name) for name in FLEET_SECTIONS}

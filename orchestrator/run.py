@@ -28,6 +28,7 @@ import uuid
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
@@ -127,13 +128,28 @@ class _Outcome:
     started_at_s: float = field(default_factory=time.monotonic)  # wall clock (monotonic)
 
 
-def run_fleet(params: FleetParams, out: Path, progress=sys.stderr, summary_out=sys.stdout) -> int:
-    """Run ``params`` as processes and write the run folder ``out``. Returns 0, 1 when a
-    process failed, 130 when interrupted. A bad floor plan, log or fleet raises (FloorPlanError,
-    CarmenError, FleetError) before anything starts."""
+def run_fleet(
+    params: FleetParams,
+    out: Path,
+    progress=sys.stderr,
+    summary_out=sys.stdout,
+    record: BinaryIO | None = None,
+) -> int:
+    """Run ``params`` as processes and write the run folder ``out`` (and with ``record``, a
+    file open for writing, the run's MCAP recording, closed before the run's scoring).
+    Returns 0, 1 when a process failed, 130 when interrupted. A bad floor plan, log or fleet
+    raises (FloorPlanError, CarmenError, FleetError) before anything starts."""
     if params.run.netns:
         netns.enter_private_namespace()  # before any socket: the fleet starts inside
-    fleet = _prepare(params, out)
+    recorder = _recorder(params, record) if record is not None else None
+    try:
+        fleet = _prepare(params, out, tap=recorder.offer if recorder is not None else None)
+    except BaseException:
+        if recorder is not None:
+            recorder.close({})
+        raise
+    if recorder is not None:
+        recorder.start(fleet.observer, fleet.scorer.raster if fleet.scorer is not None else None)
     control_file = out / CONTROL_FILE  # where `clusterslam ctl` finds this run while it runs
     control = {"run": fleet.observer.keys.run, "endpoint": fleet.observer.endpoint}
     if fleet.router is not None:  # ctl links to the router as a client, like the run's processes
@@ -145,14 +161,18 @@ def run_fleet(params: FleetParams, out: Path, progress=sys.stderr, summary_out=s
     control_file.write_text(json.dumps(control))
     try:
         with _interruptible() as interrupted:
+            final_maps, final_trajectories = {}, {}
             try:
                 outcome = _watch(fleet, interrupted, progress)
                 final_maps, final_trajectories = _collect(fleet)
             finally:
                 stop_children(fleet.children, params.run.grace_s)
                 stop_children(fleet.routers, params.run.grace_s)  # the children's last words cross it
+                recording = recorder.close(final_maps) if recorder is not None else None
         wall_s = time.monotonic() - outcome.started_at_s
         rep, tracks = _score(fleet, outcome, final_maps, final_trajectories, wall_s)
+        if recording is not None:
+            rep["recording"] = recording
         if fleet.kernel is not None:
             rep["kernel"] = _kernel_report(fleet)
         report_mod.write_run_folder(
@@ -180,9 +200,19 @@ def run_fleet(params: FleetParams, out: Path, progress=sys.stderr, summary_out=s
 # ----------------------------------------------------------------------------- the steps
 
 
-def _prepare(params: FleetParams, out: Path) -> _Fleet:
+def _recorder(params: FleetParams, file: BinaryIO):
+    """The run's recorder, imported here: a run that does not record does not load it."""
+    from orchestrator.recorder import Recorder
+
+    replaying = bool(params.run.replay.log)
+    scan_time_s = 0.0 if replaying else params.world.tick_s  # a log's laser period is its own
+    return Recorder(file, params.record, scan_time_s, replaying)
+
+
+def _prepare(params: FleetParams, out: Path, tap=None) -> _Fleet:
     """The truth, the run folder with its params file, and the children's command lines. In
-    a replay the log drives the robots: their agents never drive (``agent.robot.drive``)."""
+    a replay the log drives the robots: their agents never drive (``agent.robot.drive``).
+    ``tap``: the observer's (``--record``)."""
     run = params.run
     replaying = bool(run.replay.log)
     if replaying and params.agent.robot.drive:
@@ -214,6 +244,7 @@ def _prepare(params: FleetParams, out: Path) -> _Fleet:
             announce=kernel is None or routed,  # a --netns world begins once the robot links are up
             identity=identity,
             robots=ids,
+            tap=tap,
         )
     except BaseException:
         stop_children([router] if router else [], run.grace_s)

@@ -39,7 +39,15 @@ from pathlib import Path
 
 import tomli_w
 
-SECTIONS = ("run", "world", "agent", "score", "report", "bench")  # the top-level tables of a params file
+SECTIONS = (
+    "run",
+    "world",
+    "agent",
+    "score",
+    "report",
+    "record",
+    "bench",
+)  # the top-level tables of a params file
 
 
 class ParamsError(ValueError):
