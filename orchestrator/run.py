@@ -907,9 +907,12 @@ def _score_map(fleet: _Fleet, rid: str, snap: MapSnapshot) -> None:
 def _wait_ready(observer, children, names, timeout_s, interrupted) -> str | None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and not interrupted.flag:
-        crashed = [c for c in children if c.poll() is not None]
+        ended = [c for c in children if c.poll() is not None]
+        crashed = [c for c in ended if c.exit_code != 0]
         if crashed:
             return _crash(crashed[0])
+        if ended:  # done before all were heard (a short log's world): the watch takes its end
+            return None
         with observer.lock:
             missing = [n for n in names if n not in observer.alive]
         if not missing:

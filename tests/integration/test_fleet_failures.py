@@ -298,7 +298,8 @@ def test_lockstep_same_seed_same_run_merges_and_stop_included(tmp_path):
     assert reps[0]["merges"]["successful_transformations"] >= 1  # radio traffic was part of the run
     assert reps[0]["stop_reason"].startswith("coverage") and reps[0]["sim_time_s"] < 149.0
     for rep in reps:
-        rep["merges"].pop("merge_time_ms")  # CPU time: the one figure that is measured, not simulated
+        for measured in ("merge_time_ms", "merge_time_max_ms"):  # CPU times: measured, not simulated
+            rep["merges"].pop(measured)
     for key in ("merges", "clusters", "coverage", "sim_time_s", "stop_reason"):
         assert reps[0][key] == reps[1][key], key
     for rid in ("r1", "r2"):
