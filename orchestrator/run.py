@@ -42,6 +42,7 @@ from orchestrator.observer import Observer
 from orchestrator.outputs import write_json
 from orchestrator.params import FleetParams, write_fleet_params
 from orchestrator.processes import Child, python_module, stop_children
+from orchestrator.progress import Console, Story
 from orchestrator.replay_truth import ReplayTruth
 from orchestrator.router import router_argv
 from protocol import codec
@@ -163,7 +164,11 @@ def run_fleet(
         with _interruptible() as interrupted:
             final_maps, final_trajectories = {}, {}
             try:
-                outcome = _watch(fleet, interrupted, progress)
+                console = Console(progress)
+                try:
+                    outcome = _watch(fleet, interrupted, console)
+                finally:
+                    console.close()
                 final_maps, final_trajectories = _collect(fleet)
             finally:
                 stop_children(fleet.children, params.run.grace_s)
@@ -403,6 +408,7 @@ def _watch(fleet: _Fleet, interrupted, progress) -> _Outcome:
         if fleet.kernel is not None:
             _bring_up_kernel_links(fleet, interrupted, progress)
     last_print, last_progress, last_sim = 0.0, time.monotonic(), -1.0
+    story = Story(fleet.ids, _truth_known(fleet))
     done_at = None  # sim s at which every live robot was first seen done
     while outcome.failure is None and not interrupted.flag:
         observer.wake.wait(run.watch_period_s)
@@ -417,10 +423,10 @@ def _watch(fleet: _Fleet, interrupted, progress) -> _Outcome:
             last_sim, last_progress = sim_t, now
         if now - last_print >= run.progress_period_s:
             last_print = now
-            print(
-                _progress_line(now - outcome.started_at_s, sim_t, fleet.curve.fraction, observer, fleet.ids),
-                file=progress,
+            progress.status(
+                _progress_line(now - outcome.started_at_s, sim_t, fleet.curve.fraction, observer, fleet.ids)
             )
+        _tell(fleet, story, sim_t, progress)
         hold = observer.pending_hold() if fleet.holds else None
         look = _look_at_hold(fleet, hold) if fleet.holds else _look_now(fleet, sim_t)
         if look is not None:
@@ -453,6 +459,27 @@ def _watch(fleet: _Fleet, interrupted, progress) -> _Outcome:
     if interrupted.flag:
         outcome.interrupted, outcome.stop_reason = True, "interrupted"
     return outcome
+
+
+def _truth_known(fleet: _Fleet) -> bool:
+    """Whether the truth frames hold the truth: a simulated world's, or a replay's with its
+    own reference (given, or the log's corrected poses); else they hold the odometry."""
+    replay = fleet.params.run.replay
+    return fleet.replay is None or bool(replay.reference or replay.poses_are_reference)
+
+
+def _tell(fleet: _Fleet, story: Story, sim_t: float, progress) -> None:
+    """Print the story's new lines: merges committed or undone, cluster changes, events."""
+    observer, live = fleet.observer, _live_ids(fleet)
+    with observer.lock:
+        reports, events = list(observer.merges), list(observer.events)
+        statuses = {rid: observer.latest_status[rid] for rid in live if rid in observer.latest_status}
+
+    def origin_at(robot: str, stamp: float):
+        return report_mod.map_origin(observer, robot, stamp)
+
+    for line in story.update(reports, events, statuses, sim_t, origin_at):
+        print(line, file=progress)
 
 
 def _look_now(fleet: _Fleet, sim_t: float) -> tuple[float, set[str], bool]:

@@ -1,0 +1,176 @@
+"""The run's console story: the lines that tell what happens as it happens, and the console
+that prints them.
+
+``Story`` turns observed state into text (pure: no terminal, no clock): one line per
+committed (and per undone) merge, with its error against the truth where the truth is
+known, a line when the partition of the robots into clusters changes, and a line per event
+of the observer (deaths, restarts, faults, silences). Live, only the robots' start poses are
+known (the truth's odometry origins, ``report.map_origin``): the error is measured against
+them and says so; the report scores against where the maps' content lies.
+
+``Console`` is the shell: on a terminal the periodic progress line redraws in place (a
+carriage return and an erase to the end of the line, cut to the terminal's width so that it
+never wraps) and the story lines stay above it as permanent lines; piped or in CI every line
+is a plain line, as before. Plain ``\\r`` and ``isatty()`` do all of it: one line that
+redraws needs no layout library.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+
+from orchestrator.scoring.merges import transform_error, true_relative
+from protocol import se2
+
+ERASE_LINE = "\x1b[K"  # erase from the cursor to the end of the line (VT100, every terminal)
+UNTOLD_EVENTS = ("died",)  # the run prints an agent's crash itself, with its log
+
+
+def merge_key(report) -> tuple:
+    """The committed edge a merge report names, the same from both of its robots: the pair
+    (sorted) and its edge id ("edge <id>" in the reason), else its transform rounded."""
+    a, b = sorted((report.robot, report.peer))
+    words = report.reason.split()
+    if len(words) > 1 and words[0] == "edge":
+        return a, b, words[1]
+    T = [float(v) for v in report.T_robot_peer]
+    return a, b, report.robot, round(T[0], 2), round(T[1], 2), round(T[2], 2)
+
+
+def merge_line(report, origin_at, truth_known: bool) -> str:
+    """The line of a committed or undone merge ``report``: who with whom, the sim time, and
+    the transform's error against the truth's start poses (``origin_at(robot, stamp)``: the
+    robot's T_world_map, None if unknown) where ``truth_known``."""
+    a, b = sorted((report.robot, report.peer))
+    verb = "committed" if report.kind == "committed" else "undone"
+    head = f"merge {verb}: {a} + {b} at sim {report.stamp:.1f} s (reported by {report.robot})"
+    if not truth_known:
+        return head + "; no truth to score against"
+    T_world_a, T_world_b = origin_at(a, report.stamp), origin_at(b, report.stamp)
+    if T_world_a is None or T_world_b is None:
+        return head + "; error unknown (no start pose)"
+    T_a_b = np.asarray(report.T_robot_peer, float)
+    if report.robot != a:  # T_a_b, as the report scores it: the same from either robot's report
+        T_a_b = se2.inverse(T_a_b)
+    e_m, e_rad = transform_error(T_a_b, true_relative(T_world_a, T_world_b))
+    return head + f"; error {e_m:.3f} m, {math.degrees(e_rad):.2f} deg vs start poses"
+
+
+def partition(statuses: dict, ids) -> tuple[tuple[str, ...], ...]:
+    """The clusters the robots of ``statuses`` (robot -> its latest status) report: each
+    robot's cluster members (itself alone without any), distinct, in the order of ``ids``
+    (the run's robots; others after them). Robots that disagree on a cluster show as the
+    clusters each one reports."""
+    order = {rid: i for i, rid in enumerate(ids)}
+    rank = lambda rid: (order.get(rid, len(order)), rid)  # noqa: E731
+    seen = []
+    for rid in sorted(statuses, key=rank):
+        s = statuses[rid]
+        members = tuple(sorted(set(s.cluster_members) | {rid}, key=rank))
+        if members not in seen:
+            seen.append(members)
+    return tuple(sorted(seen, key=lambda c: rank(c[0])))
+
+
+def cluster_line(clusters: tuple[tuple[str, ...], ...], sim_s: float) -> str:
+    return f"clusters at sim {sim_s:.1f} s: " + ", ".join("+".join(c) for c in clusters)
+
+
+def event_line(event: dict) -> str:
+    """An observer event (``Observer.record``) as the summary prints it."""
+    return f"at sim {event['t_s']:.1f} s: {event['who']} {event['kind']}: {event['detail']}"
+
+
+class Story:
+    """What has been told so far, and the lines of what is new since (``update``)."""
+
+    def __init__(self, ids, truth_known: bool):
+        self.ids, self.truth_known = ids, truth_known
+        self.merges_read = 0  # the merge reports read so far (the observer appends)
+        self.events_read = 0
+        self.told: set[tuple] = set()  # the merge keys told, with their kind
+        self.clusters: tuple | None = None  # the partition told last
+
+    def update(self, reports, events, statuses, sim_s: float, origin_at) -> list[str]:
+        """The new lines: ``reports`` and ``events`` the observer's whole lists so far (only
+        those past the ones read are new), ``statuses`` robot -> its latest status."""
+        lines = []
+        for r in reports[self.merges_read :]:
+            if r.kind not in ("committed", "undone"):
+                continue
+            key = (r.kind, *merge_key(r))
+            if key not in self.told:
+                self.told.add(key)
+                lines.append(merge_line(r, origin_at, self.truth_known))
+        self.merges_read = len(reports)
+        for e in events[self.events_read :]:
+            if e["kind"] not in UNTOLD_EVENTS:
+                lines.append(event_line(e))
+        self.events_read = len(events)
+        clusters = partition(statuses, self.ids)
+        if clusters and clusters != self.clusters:
+            if self.clusters is not None or any(len(c) > 1 for c in clusters):
+                lines.append(cluster_line(clusters, sim_s))  # not the start's robots alone
+            self.clusters = clusters
+        return lines
+
+
+class Console:
+    """The run's progress stream: ``status(line)`` the periodic progress line, ``print(...,
+    file=console)`` a permanent line. On a terminal (``stream.isatty()``) the status line is
+    redrawn in place below the permanent lines; otherwise each is a plain line."""
+
+    def __init__(self, stream, tty: bool | None = None):
+        self.stream = stream
+        self.tty = _isatty(stream) if tty is None else tty
+        self.shown = ""  # the status line on screen (a terminal's)
+        self._pending = ""
+
+    def _width(self) -> int:
+        try:
+            return os.get_terminal_size(self.stream.fileno()).columns
+        except (AttributeError, OSError, ValueError):
+            return 0
+
+    def status(self, line: str) -> None:
+        if not self.tty:
+            self.stream.write(line + "\n")
+        else:
+            width = self._width()
+            self.shown = line[: width - 1] if width > 1 else line
+            self.stream.write("\r" + self.shown + ERASE_LINE)
+        self.stream.flush()
+
+    def write(self, text: str) -> int:
+        """Permanent lines (``print`` writes here); a terminal's status line is drawn again
+        below them."""
+        self._pending += text
+        if "\n" in self._pending:
+            done, self._pending = self._pending.rsplit("\n", 1)
+            if self.tty and self.shown:
+                self.stream.write("\r" + ERASE_LINE + done + "\n" + self.shown + ERASE_LINE)
+            else:
+                self.stream.write(done + "\n")
+        return len(text)
+
+    def flush(self) -> None:
+        self.stream.flush()
+
+    def close(self) -> None:
+        """Leave the status line as the last line (what follows starts below it)."""
+        if self._pending:
+            self.write("\n")
+        if self.tty and self.shown:
+            self.stream.write("\n")
+            self.shown = ""
+        self.stream.flush()
+
+
+def _isatty(stream) -> bool:
+    try:
+        return stream.isatty()
+    except (AttributeError, ValueError):
+        return False
