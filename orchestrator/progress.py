@@ -29,6 +29,15 @@ ERASE_LINE = "\x1b[K"  # erase from the cursor to the end of the line (VT100, ev
 UNTOLD_EVENTS = ("died",)  # the run prints an agent's crash itself, with its log
 
 
+def is_told(event: dict) -> bool:
+    """Whether an observer event gets a line as it happens: not an agent's death (the run
+    prints the crash itself, with its log), nor the world's liveliness (it goes at every
+    world's end; a world that fails stops the run, and a restart is its own event)."""
+    if event["kind"] in UNTOLD_EVENTS:
+        return False
+    return not (event["who"] == "world" and event["kind"] in ("lost", "back"))
+
+
 def merge_key(report) -> tuple:
     """The committed edge a merge report names, the same from both of its robots: the pair
     (sorted) and its edge id ("edge <id>" in the reason), else its transform rounded."""
@@ -59,24 +68,28 @@ def merge_line(report, origin_at, truth_known: bool) -> str:
     return head + f"; error {e_m:.3f} m, {math.degrees(e_rad):.2f} deg vs start poses"
 
 
-def partition(statuses: dict, ids) -> tuple[tuple[str, ...], ...]:
-    """The clusters the robots of ``statuses`` (robot -> its latest status) report: each
-    robot's cluster members (itself alone without any), distinct, in the order of ``ids``
-    (the run's robots; others after them). Robots that disagree on a cluster show as the
-    clusters each one reports."""
+def partition(statuses: dict, ids) -> tuple[tuple[tuple[str, ...], tuple[str, ...]], ...]:
+    """The clusters the robots of ``statuses`` (robot -> its latest status) report: (the
+    members, the robots that report it) for each distinct cluster (a robot without members is
+    a cluster of itself), robots in the order of ``ids`` (the run's; others after them). While
+    a merge spreads, robots of one cluster disagree: each view shows with who reports it."""
     order = {rid: i for i, rid in enumerate(ids)}
     rank = lambda rid: (order.get(rid, len(order)), rid)  # noqa: E731
-    seen = []
+    views: dict[tuple[str, ...], list[str]] = {}
     for rid in sorted(statuses, key=rank):
-        s = statuses[rid]
-        members = tuple(sorted(set(s.cluster_members) | {rid}, key=rank))
-        if members not in seen:
-            seen.append(members)
-    return tuple(sorted(seen, key=lambda c: rank(c[0])))
+        members = tuple(sorted(set(statuses[rid].cluster_members) | {rid}, key=rank))
+        views.setdefault(members, []).append(rid)
+    return tuple(sorted(((m, tuple(by)) for m, by in views.items()), key=lambda c: rank(c[0][0])))
 
 
-def cluster_line(clusters: tuple[tuple[str, ...], ...], sim_s: float) -> str:
-    return f"clusters at sim {sim_s:.1f} s: " + ", ".join("+".join(c) for c in clusters)
+def cluster_line(clusters, sim_s: float) -> str:
+    """ "clusters at sim T s: r1+r2+r3, r4"; a view that not every member reports names its
+    reporters ("r1+r3 (by r1), r1+r2+r3 (by r2, r3)")."""
+    shown = []
+    for members, by in clusters:
+        agreed = set(by) == set(members)
+        shown.append("+".join(members) + ("" if agreed else f" (by {', '.join(by)})"))
+    return f"clusters at sim {sim_s:.1f} s: " + ", ".join(shown)
 
 
 def event_line(event: dict) -> str:
@@ -107,12 +120,12 @@ class Story:
                 lines.append(merge_line(r, origin_at, self.truth_known))
         self.merges_read = len(reports)
         for e in events[self.events_read :]:
-            if e["kind"] not in UNTOLD_EVENTS:
+            if is_told(e):
                 lines.append(event_line(e))
         self.events_read = len(events)
         clusters = partition(statuses, self.ids)
         if clusters and clusters != self.clusters:
-            if self.clusters is not None or any(len(c) > 1 for c in clusters):
+            if self.clusters is not None or any(len(m) > 1 for m, _ in clusters):
                 lines.append(cluster_line(clusters, sim_s))  # not the start's robots alone
             self.clusters = clusters
         return lines

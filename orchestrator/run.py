@@ -470,10 +470,11 @@ def _truth_known(fleet: _Fleet) -> bool:
 
 def _tell(fleet: _Fleet, story: Story, sim_t: float, progress) -> None:
     """Print the story's new lines: merges committed or undone, cluster changes, events."""
-    observer, live = fleet.observer, _live_ids(fleet)
-    with observer.lock:
+    observer = fleet.observer
+    with observer.lock:  # a restarting robot's last status stands until its new start reports
         reports, events = list(observer.merges), list(observer.events)
-        statuses = {rid: observer.latest_status[rid] for rid in live if rid in observer.latest_status}
+        latest = observer.latest_status
+        statuses = {rid: latest[rid] for rid in fleet.ids if rid not in fleet.dead and rid in latest}
 
     def origin_at(robot: str, stamp: float):
         return report_mod.map_origin(observer, robot, stamp)

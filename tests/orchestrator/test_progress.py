@@ -76,16 +76,18 @@ def test_cluster_lines_only_when_the_partition_changes():
     }
     assert story.update([], [], joined, 30.0, _origin_at) == ["clusters at sim 30.0 s: r1+r2+r3, r4"]
     assert story.update([], [], joined, 32.0, _origin_at) == []  # the same partition: no line
-    split = {**joined, "r3": _status()}
-    assert story.update([], [], split, 40.0, _origin_at) == ["clusters at sim 40.0 s: r1+r2+r3, r3, r4"]
+    split = {**joined, "r3": _status()}  # r3 started again alone; r1 and r2 have not heard yet
+    assert story.update([], [], split, 40.0, _origin_at) == [
+        "clusters at sim 40.0 s: r1+r2+r3 (by r1, r2), r3, r4"
+    ]
 
 
 def test_partition_orders_robots_as_the_run_names_them():
     statuses = {"r10": _status("r2", "r10"), "r2": _status("r10", "r2"), "r3": _status()}
-    assert partition(statuses, ["r2", "r3", "r10"]) == (("r2", "r10"), ("r3",))
+    assert partition(statuses, ["r2", "r3", "r10"]) == ((("r2", "r10"), ("r2", "r10")), (("r3",), ("r3",)))
 
 
-def test_events_are_told_as_they_come_but_not_a_death_the_run_prints_itself():
+def test_events_are_told_as_they_come_but_not_a_death_the_run_prints_itself_nor_the_worlds_end():
     story = Story(["r1", "r2"], truth_known=True)
     events = [
         {"t_s": 20.0, "kind": "killed", "who": "r2", "detail": "chaos: SIGKILL"},
@@ -93,6 +95,7 @@ def test_events_are_told_as_they_come_but_not_a_death_the_run_prints_itself():
     ]
     assert story.update([], events, {}, 20.1, _origin_at) == ["at sim 20.0 s: r2 killed: chaos: SIGKILL"]
     events.append({"t_s": 21.0, "kind": "restarted", "who": "r2", "detail": "pid 42"})
+    events.append({"t_s": 21.0, "kind": "lost", "who": "world", "detail": "its liveliness token is gone"})
     assert story.update([], events, {}, 21.0, _origin_at) == ["at sim 21.0 s: r2 restarted: pid 42"]
 
 
