@@ -123,3 +123,18 @@ def test_terminal_console_redraws_the_status_in_place_below_the_story():
         f"\r[wall 1.0 s] sim 1.0 s{e}\r[wall 3.0 s] sim 9.0 s{e}"
         f"\r{e}merge committed: r1 + r2\n[wall 3.0 s] sim 9.0 s{e}\n"
     )
+
+
+def test_the_truth_is_known_in_a_simulated_world_and_in_a_replay_with_a_reference_only():
+    from orchestrator.run import _truth_known
+    from protocol.run import LogSource
+
+    def fleet(replay, **source):
+        return SimpleNamespace(
+            replay=replay, params=SimpleNamespace(run=SimpleNamespace(replay=LogSource(**source)))
+        )
+
+    assert _truth_known(fleet(None))  # a simulated world
+    assert not _truth_known(fleet(object(), log="a.log"))  # its odometry stands in for the truth
+    assert _truth_known(fleet(object(), log="a.log", reference="a.corrected.log"))
+    assert _truth_known(fleet(object(), log="a.log", poses_are_reference=True))
