@@ -456,6 +456,7 @@ def _watch(fleet: _Fleet, interrupted, progress) -> _Outcome:
         if now - last_progress > run.stall_timeout_s:
             outcome.failure = f"no sim progress for {run.stall_timeout_s:g} s (wall)"
             break
+    _tell(fleet, story, _sim_time(observer), progress)  # what came in since the last look
     if interrupted.flag:
         outcome.interrupted, outcome.stop_reason = True, "interrupted"
     return outcome
