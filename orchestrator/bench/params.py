@@ -156,10 +156,10 @@ class HostileBenchParams(Params):
     world: str = "area2"
     # sim s of each run (no coverage stop): 100,000 messages over 240 s are 42 a tick
     sim_s: float = positive(300.0)
-    # 0: both runs in lockstep (repeatable; the scan rate is the fleet's wall speed, which the
-    # attacker's own CPU shares on this machine); else real time at this speed (the scan rate
-    # then says whether the agents keep up with their lidars)
-    speed: float = non_negative(0.0)
+    # real time at this speed: the scan rate says whether the agents keep up with their lidars,
+    # the robot's question; 0: both runs in lockstep (repeatable, but the scan rate is then the
+    # fleet's wall speed, which the attacker's own CPU shares on a small machine)
+    speed: float = non_negative(1.0)
     # the campaign spreads over this share of the run's ticks, from the first one the attacker
     # hears: the attack lasts most of the run, however fast the machine runs it
     attack_share: float = within(0.8, 0.0, 1.0, lo_open=True)

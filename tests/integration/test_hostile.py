@@ -15,7 +15,9 @@ from worldsim.params import WorldParams
 
 pytestmark = pytest.mark.integration
 
-PARAMS = HostileBenchParams(messages=10_000, sim_s=40.0, run_timeout_s=240.0)
+PARAMS = HostileBenchParams(
+    messages=10_000, sim_s=40.0, run_timeout_s=240.0, speed=0.0
+)  # lockstep: as fast as it goes
 TICK_S = WorldParams().tick_s
 ROBOTS = [f"r{k}" for k in range(1, PARAMS.robots + 1)]
 
