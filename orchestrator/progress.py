@@ -20,10 +20,7 @@ from __future__ import annotations
 import math
 import os
 
-import numpy as np
-
-from orchestrator.scoring.merges import transform_error, true_relative
-from protocol import se2
+from orchestrator.scoring.merges import canonical, edge_id_of, transform_error, true_relative
 
 ERASE_LINE = "\x1b[K"  # erase from the cursor to the end of the line (VT100, every terminal)
 UNTOLD_EVENTS = ("died",)  # the run prints an agent's crash itself, with its log
@@ -42,9 +39,9 @@ def merge_key(report) -> tuple:
     """The committed edge a merge report names, the same from both of its robots: the pair
     (sorted) and its edge id ("edge <id>" in the reason), else its transform rounded."""
     a, b = sorted((report.robot, report.peer))
-    words = report.reason.split()
-    if len(words) > 1 and words[0] == "edge":
-        return a, b, words[1]
+    edge_id = edge_id_of(report.reason)
+    if edge_id is not None:
+        return a, b, edge_id
     T = [float(v) for v in report.T_robot_peer]
     return a, b, report.robot, round(T[0], 2), round(T[1], 2), round(T[2], 2)
 
@@ -53,7 +50,7 @@ def merge_line(report, origin_at, truth_known: bool) -> str:
     """The line of a committed or undone merge ``report``: who with whom, the sim time, and
     the transform's error against the truth's start poses (``origin_at(robot, stamp)``: the
     robot's T_world_map, None if unknown) where ``truth_known``."""
-    a, b = sorted((report.robot, report.peer))
+    a, b, T_a_b = canonical(report.robot, report.peer, report.T_robot_peer)
     verb = "committed" if report.kind == "committed" else "undone"
     head = f"merge {verb}: {a} + {b} at sim {report.stamp:.1f} s (reported by {report.robot})"
     if not truth_known:
@@ -61,9 +58,6 @@ def merge_line(report, origin_at, truth_known: bool) -> str:
     T_world_a, T_world_b = origin_at(a, report.stamp), origin_at(b, report.stamp)
     if T_world_a is None or T_world_b is None:
         return head + "; error unknown (no start pose)"
-    T_a_b = np.asarray(report.T_robot_peer, float)
-    if report.robot != a:  # T_a_b, as the report scores it: the same from either robot's report
-        T_a_b = se2.inverse(T_a_b)
     e_m, e_rad = transform_error(T_a_b, true_relative(T_world_a, T_world_b))
     return head + f"; error {e_m:.3f} m, {math.degrees(e_rad):.2f} deg vs start poses"
 

@@ -59,6 +59,7 @@ from orchestrator.bench.command import Bench
 from orchestrator.bench.params import CHAOS_SCENARIOS
 from orchestrator.outputs import write_json
 from orchestrator.params import write_bench_params
+from orchestrator.scoring.merges import edge_id_of
 from protocol.flags import Flag
 
 ORPHAN_WAIT_S = 10.0  # wall s the bench waits for a run's processes to end before counting orphans
@@ -388,9 +389,8 @@ def _in_contact_figures(episodes: list, healed_s: float | None) -> dict:
 
 
 def _edge_id(merge_event: dict) -> str:
-    """The edge a 'committed' or 'undone' merge event names (its reason: "edge ID ...")."""
-    words = merge_event.get("reason", "").split()
-    return words[1] if len(words) > 1 and words[0] == "edge" else ""
+    """The edge a 'committed' or 'undone' merge event names ("" if none)."""
+    return edge_id_of(merge_event.get("reason", "")) or ""
 
 
 def _wait(agreed_s: float | None, since_s: float | None) -> float | None:

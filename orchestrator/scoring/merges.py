@@ -27,7 +27,8 @@ def transform_error(T_est, T_true) -> tuple[float, float]:
     return float(math.hypot(d[0], d[1])), float(abs(d[2]))
 
 
-def _canonical(robot: str, peer: str, T_robot_peer) -> tuple[str, str, np.ndarray]:
+def canonical(robot: str, peer: str, T_robot_peer) -> tuple[str, str, np.ndarray]:
+    """(a, b, T_a_b) of a robot's T_robot_peer, a before b: the same from either end."""
     if robot <= peer:
         return robot, peer, np.asarray(T_robot_peer, float)
     return peer, robot, se2.inverse(T_robot_peer)
@@ -40,13 +41,13 @@ def committed_edges(reports) -> list[tuple[str, str, np.ndarray, float]]:
     for r in sorted(reports, key=lambda r: r.stamp):
         if r.kind != "committed":
             continue
-        a, b, T = _canonical(r.robot, r.peer, r.T_robot_peer)
+        a, b, T = canonical(r.robot, r.peer, r.T_robot_peer)
         key = (a, b, round(float(T[0]), 2), round(float(T[1]), 2), round(float(T[2]), 2))
         edges.setdefault(key, (a, b, T, r.stamp))
     return list(edges.values())
 
 
-def _edge_id(reason: str) -> str | None:
+def edge_id_of(reason: str) -> str | None:
     """The edge a committed or undone report names ("edge <id>" ...), None if none."""
     words = reason.split()
     return words[1] if len(words) > 1 and words[0] == "edge" else None
@@ -68,9 +69,9 @@ def score_merges(reports, origin_at, bytes_sent: dict, params: ScoringParams) ->
     decisions = [r for r in reports if r.kind in ("attempt", "verified")]
     edges = committed_edges(reports)
     edge_ids = {
-        (r.stamp, *sorted((r.robot, r.peer))): _edge_id(r.reason) for r in reports if r.kind == "committed"
+        (r.stamp, *sorted((r.robot, r.peer))): edge_id_of(r.reason) for r in reports if r.kind == "committed"
     }
-    undone_ids = {_edge_id(r.reason) for r in reports if r.kind == "undone"} - {None}
+    undone_ids = {edge_id_of(r.reason) for r in reports if r.kind == "undone"} - {None}
     errors = []
     scored = []  # every committed edge the truth can place, with its error
     for a, b, T, stamp in edges:

@@ -100,7 +100,7 @@ def test_a_secure_plan_links_every_process_only_to_its_router_from_its_own_addre
 
 
 def test_a_listener_is_found_in_ss_output():
-    out = "LISTEN 0      1024   127.0.0.3:7447 0.0.0.0:*\nLISTEN 0 1024 127.0.0.1:7447 0.0.0.0:*\n"
+    out = "LISTEN 0      1024   127.0.0.3:7447 *:*\nLISTEN 0 1024 127.0.0.1:7447 *:*\n"
     assert listening(out, "127.0.0.3", 7447) and not listening(out, "127.0.0.3", 7448)
     assert not listening(out, "127.0.0.2", 7447)
 
