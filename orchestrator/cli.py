@@ -62,6 +62,7 @@ RUN_COMMAND_FLAGS = (
     *process.WORLD_FLAGS.values(),
     node.AGENT_FLAGS["--mode"],
     node.AGENT_FLAGS["--alpha"],
+    node.AGENT_FLAGS["--when-done"],
 )
 REPLAY_COMMAND_FLAGS = (
     *(RUN_FLAGS[n] for n in ("--reference", "--poses-are-reference", "--relations", "--on-error")),

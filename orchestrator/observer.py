@@ -4,9 +4,11 @@ Callbacks only decode small messages and store them under a lock; map snapshots 
 as raw bytes (latest per robot) and decoded by the caller's loop. What happens to the
 processes goes into ``events`` at the sim time of the latest truth frame: a liveliness
 token that goes (``lost``) and comes back (``back``), an agent the lockstep world goes on
-without (``silent``) and one answering again (``answering``); the run adds deaths and
-restarts. A lockstep world that holds at snapshot intervals sends a Hold; ``wake`` is set on
-it (and on every status while one is pending) and ``release`` lets the world go on.
+without (``silent``) and one answering again (``answering``), and each change of a robot's
+explorer state or its reason (``explorer``, at the status's sim time: ``done: no frontier
+left; back at the start``); the run adds deaths and restarts. A lockstep world that holds
+at snapshot intervals sends a Hold; ``wake`` is set on it (and on every status while one is
+pending) and ``release`` lets the world go on.
 
 A ``tap`` (``--record``'s recorder) is handed every truth frame and status as decoded, every
 scan and odometry message as its raw bytes (the observer subscribes to the world's sensor
@@ -181,12 +183,15 @@ class Observer:
         if m is not None:
             with self.lock:
                 self.status.setdefault(m.robot, {})[m.seq] = m
+                before = self.latest_status.get(m.robot)
                 self.latest_status[m.robot] = m
                 starts = self.starts.setdefault(m.robot, [])
                 if not starts or starts[-1][0] != m.pid:
                     starts.append((m.pid, m.seq, m.stamp, m.pose))
                 if self.hold is not None:
                     self.wake.set()
+            if before is None or (before.state, before.state_reason) != (m.state, m.state_reason):
+                self.record("explorer", m.robot, f"{m.state}: {m.state_reason}", t_s=m.stamp)
             if self.tap is not None:
                 self.tap("status", m)
 

@@ -32,6 +32,7 @@ from typing import BinaryIO
 
 import numpy as np
 
+from agent.core.explore.explorer import FINISHED
 from agent.shell.node import agent_argv
 from orchestrator import netns
 from orchestrator import report as report_mod
@@ -524,7 +525,7 @@ def _mission_check(
     run, coverage_f = fleet.params.run, fleet.curve.fraction
     if fleet.scorer is not None and coverage_f and coverage_f[-1] >= run.until_coverage:
         return (f"coverage {coverage_f[-1]:.3f} >= {run.until_coverage}", True), done_at
-    if not (reported and states == {"done"}):
+    if not (reported and states and states <= set(FINISHED)):
         return None, None
     done_at = at_s if done_at is None else done_at
     if at_s >= done_at + run.settle_s:

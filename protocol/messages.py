@@ -35,6 +35,7 @@ MAX_BEAMS = 4096
 MAX_ROBOTS = 256
 MAX_MAP_DIM = 8192  # cells per side: 409.6 m at 5 cm
 MAX_TRAJECTORY = 300_000  # scans in a trajectory reply (12 MB): 2 h at 40 Hz
+MAX_STATE_REASON_CHARS = 96  # an AgentStatus's state_reason
 
 
 @dataclass(frozen=True)
@@ -188,6 +189,7 @@ class AgentStatus:
     signature_rejections: int = spec(Int(), default=0)  # received edges and vetoes badly signed, dropped
     # edges its cluster state holds without both ends' valid signatures (a fleet's: 0; a plain run: 0)
     unsigned_edges: int = spec(Int(), default=0)
+    state_reason: str = spec(Str(max_len=MAX_STATE_REASON_CHARS), default="")  # why it is in its state
 
 
 @dataclass(frozen=True)

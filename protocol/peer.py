@@ -518,15 +518,17 @@ class SharedMap:
 
 @dataclass(frozen=True)
 class MemberGoal:
-    """A cluster member's exploration goal, sent to the members in range about once a
-    beacon period: ``goal`` (x, y) m in the sender's map frame, or none (``has_goal``
-    False, ``goal`` (0, 0))."""
+    """A cluster member's exploration goal and where it is, sent to the members in range
+    about once a beacon period: ``goal`` (x, y) m in the sender's map frame, or none
+    (``has_goal`` False, ``goal`` (0, 0)); ``pose`` its T_map_robot at ``stamp`` (x m, y m,
+    theta rad; what the members rank the frontiers by)."""
 
     sender: str = spec(RobotId())
     addressee: str = spec(RobotId())
     stamp: float = spec(Float(lo=0.0))
     has_goal: bool = spec(Bool())
     goal: tuple = spec(Vec(2))
+    pose: tuple = spec(Vec(3))
 
     def __post_init__(self):
         _addressed(self)

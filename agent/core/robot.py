@@ -15,14 +15,14 @@ from typing import NamedTuple
 
 import numpy as np
 
-from agent.core.explore.explorer import ExploreParams, ExplorerState, explore_step
+from agent.core.explore.explorer import ExploreParams, ExplorerState, Peer, explore_step
 from agent.core.meeting.coordinator import (
     MeetingParams,
     MeetingState,
-    avoid_goals,
     fused_map,
     meeting_job_done,
     meeting_step,
+    member_claims,
     set_goal,
 )
 from agent.core.slam.appendlog import AppendLog
@@ -46,7 +46,8 @@ class RobotParams(Params):
 @dataclass(frozen=True)
 class RobotState:
     """``slam`` is None until the first scan; ``explorer_status`` is 'starting' until then,
-    later 'exploring', 'recovering' or 'done' ('driven' when it does not drive itself);
+    later the explorer's mode ('exploring', 'recovering', 'looking', 'done', 'returning',
+    'patrolling'; 'driven' when it does not drive itself), ``explorer.reason`` says why;
     ``last_stamp`` sim time (s) of the last scan."""
 
     slam: SlamState | None = None
@@ -81,12 +82,19 @@ def beams_off_peers(ranges, angles, sightings, radius_m: float) -> np.ndarray:
 
 
 def robot_step(
-    state: RobotState, scan: LaserScan, params: RobotParams, sightings=(), avoid_goals=(), explore_map=None
+    state: RobotState,
+    scan: LaserScan,
+    params: RobotParams,
+    sightings=(),
+    avoid_goals=(),
+    explore_map=None,
+    peers: tuple[Peer, ...] = (),
 ) -> tuple[RobotState, float, float]:
     """One scan: SLAM on the beams that did not hit a sighted peer (``sightings``: (range m,
     bearing rad) of robots seen at this scan), then exploration on the whole scan, on the
     SLAM grid or, if given, on ``explore_map`` = (float32 log-odds, GridGeometry) in the same
-    map frame (e.g. the cluster's fused map)."""
+    map frame (e.g. the cluster's fused map), with the cluster's other members ``peers``
+    and the goals to steer clear of ``avoid_goals`` (map frame)."""
     angles = beam_angles(scan)
     keep = beams_off_peers(scan.ranges, angles, sightings, params.peer_mask_radius_m)
     slam = slam_step(state.slam, scan.ranges[keep], angles[keep], scan.range_max, scan.odom, params.slam)
@@ -111,6 +119,7 @@ def robot_step(
         scan.stamp,
         params.explore,
         avoid_goals,
+        peers,
     )
     return replace(state, explorer=explorer, explorer_status=status), v_mps, w_radps
 
@@ -181,8 +190,8 @@ def agent_tick(
         scan,
         robot_params,
         tuple((s.range_m, s.bearing) for s in detections),
-        avoid_goals(meeting),
         explore_map=explore_map,
+        peers=tuple(Peer(*claim) for claim in member_claims(meeting)),
     )
     meeting = set_goal(meeting, robot.explorer.goal)
     meeting, outgoing, jobs, events = meeting_step(

@@ -50,6 +50,7 @@ from protocol.fleet import identity_of
 from protocol.keys import Keys
 from protocol.lifetime import Lifeline, ParentWatch, incarnation_by_hand
 from protocol.messages import (
+    MAX_STATE_REASON_CHARS,
     MAX_TRAJECTORY,
     AgentStatus,
     LaserScan,
@@ -88,6 +89,12 @@ AGENT_FLAGS = {
             "agent.meeting.clustered.alpha",
             "clustered mode: the merge gate's std is A grid cells around the meeting point",
             metavar="A",
+        ),
+        Flag(
+            "--when-done",
+            "agent.robot.explore.when_done",
+            "what a robot does once no frontier is left that it can reach: return (to its start, then "
+            "done), patrol (between its start and the farthest place it can reach) or stay",
         ),
         Flag(
             "--no-explore",
@@ -552,6 +559,7 @@ class AgentNode:
             seq=scan.seq,
             stamp=scan.stamp,
             state=st.explorer_status,
+            state_reason=st.explorer.reason[:MAX_STATE_REASON_CHARS],
             pose=pose,
             odom_pose=tuple(scan.odom),
             map_rows=rows,

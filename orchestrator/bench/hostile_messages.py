@@ -361,7 +361,14 @@ def future_ticks(rng, c: Campaign) -> list[Shot]:
     to = _target(rng, c)
     goal = _envelope(
         "MemberGoal",
-        {"sender": c.me, "addressee": to, "stamp": 1.0, "has_goal": True, "goal": [1.0, 2.0]},
+        {
+            "sender": c.me,
+            "addressee": to,
+            "stamp": 1.0,
+            "has_goal": True,
+            "goal": [1.0, 2.0],
+            "pose": [0.0, 0.0, 0.0],
+        },
     )
     return [_frame("future_ticks", c, to, goal, tick_ahead=int(rng.choice(FUTURE_TICKS)))]
 

@@ -5,9 +5,18 @@ scan and the sim time, and returns the next ``ExplorerState`` and a velocity com
 
 - Goal choice (at a replan): one Dijkstra on the planning grid (``agent.core.explore.planner``) gives
   the path cost to every block; frontier clusters (``agent.core.explore.frontiers``) get the cheapest
-  goal near them, with cells near blacklisted points excluded, cells near other robots' goals
-  (``avoid_goals``) penalized and cells near the current goal favoured (hysteresis); the
-  cluster of least ``goal cost - frontier_size_gain * min(length, frontier_size_cap_m)`` wins.
+  goal near them, with cells near blacklisted points excluded, cells near ``avoid_goals``
+  (goals to steer clear of) penalized and cells near the current goal favoured
+  (hysteresis); a cluster's utility is ``goal cost - frontier_size_gain * min(length,
+  frontier_size_cap_m)``.
+- Coordination with the cluster's other members (``peers``: their positions and goals in my
+  map frame), by ``strategy``: ``minpos`` (Bautin et al. 2012): one more Dijkstra call gives
+  every member's path cost to each cluster's goal (all from the same map, so every member
+  computes the same costs); my rank for a cluster is the number of members closer to it (a
+  tie goes to the one that ``wins_ties``), and I take the cluster of least rank, then least
+  utility; so each member goes to a frontier it is the closest to when there is one, and to
+  the nearest one left to it otherwise. ``avoid`` (the older way): the members' goals are
+  penalized like ``avoid_goals`` and the least utility wins.
 - Replans happen every ``replan_period_s``, and sooner (at most once per
   ``min_replan_interval_s``) when there is no goal, the goal's frontier vanished, or a scan
   point lies on the path ahead; a reached goal is blacklisted (a frontier still there is one
@@ -18,10 +27,19 @@ scan and the sim time, and returns the next ``ExplorerState`` and a velocity com
   cap the speed (stop, turn away; no backing into a wall a forward-only laser cannot see).
 - Stuck: no progress (``stuck_distance_m`` of motion or of remaining path) for ``stuck_time_s``
   while following a path -> ``recovering``: back up (if the rear is clear), rotate towards the
-  freer side, blacklist the goal, replan.
-- ``done``: no reachable, non-blacklisted frontier while the robot stands in mapped space;
-  the robot stops and looks again every ``replan_period_s`` (a map that gains frontiers, e.g.
-  after a merge, resumes exploration). A robot with no map around it turns on the spot.
+  freer side, blacklist the goal, replan; a recovery whose laser then sees little (mean range
+  below ``look_around_mean_range_m``) looks around.
+- ``looking``: a turn in place of ``look_around_rad`` (the 180-degree laser then has seen all
+  round): at the start when the laser sees little, after such a recovery, and before a robot
+  may be done.
+- Never idle while there is work: with no reachable frontier, the robot first looks around,
+  then drives to the reachable place nearest to the frontiers it cannot reach (at least
+  ``approach_min_gain_m`` nearer than it is: a better pose to see them from), and only then is
+  finished. Finished, it does ``when_done``: ``return`` (``returning`` to its start, then
+  ``done``), ``patrol`` (``patrolling`` between its start and the farthest reachable place) or
+  ``stay`` (``done`` where it is). A finished robot looks again every ``replan_period_s``: a
+  map that gains frontiers (a merge, a member's map) sends it exploring again.
+- ``reason`` says why the robot is in its mode (a short fixed phrase per cause).
 
 Pure and deterministic: no clock (``t`` is passed in; a ``t`` before the last replan restarts
 the explorer), no randomness. Nothing indexed by cells is kept between steps: the state holds
@@ -35,6 +53,7 @@ from dataclasses import dataclass, replace
 from typing import NamedTuple
 
 import numpy as np
+from scipy import ndimage
 
 from agent.core.explore.frontiers import FrontierParams, find_frontiers, frontier_mask
 from agent.core.explore.planner import (
@@ -43,13 +62,29 @@ from agent.core.explore.planner import (
     block_layout,
     build_planning_grid,
     cost_field,
+    cost_fields,
+    opened_at,
     plan_path,
 )
 from protocol.grid import OCC_ABOVE, GridGeometry
-from protocol.params import Params, nested, non_negative, positive, require, within
+from protocol.params import Params, nested, non_negative, one_of, positive, require, within
 from protocol.se2 import inverse, transform_points, wrap
 
-EXPLORING, RECOVERING, DONE = "exploring", "recovering", "done"
+EXPLORING, RECOVERING, LOOKING, DONE = "exploring", "recovering", "looking", "done"
+RETURNING, PATROLLING = "returning", "patrolling"
+FINISHED = (DONE, RETURNING, PATROLLING)  # the modes of a robot that found no work left
+STRATEGIES = ("minpos", "avoid")
+WHEN_DONE = ("return", "patrol", "stay")
+
+
+@dataclass(frozen=True)
+class Peer:
+    """Another member of my cluster: its position and its goal (or None), my map frame, m;
+    ``wins_ties``: it takes a frontier we are equally close to."""
+
+    xy: tuple[float, float]
+    goal: tuple[float, float] | None
+    wins_ties: bool
 
 
 @dataclass(frozen=True)
@@ -57,6 +92,12 @@ class ExploreParams(Params):
     """Everything the explorer can be tuned by. Times are sim time."""
 
     planner: PlannerParams = nested(PlannerParams)  # planning grid, inflation, costs
+    # how members share the frontiers: minpos (a frontier goes to the member that ranks best
+    # for it, Bautin et al. 2012) or avoid (steer clear of the members' goals)
+    strategy: str = one_of("minpos", STRATEGIES)
+    # what a robot does once it finds no frontier it can reach: return to its start, patrol
+    # (between its start and the farthest place it can reach) or stay
+    when_done: str = one_of("return", WHEN_DONE)
     frontier: FrontierParams = nested(FrontierParams)  # clusters, goal reach (planning cells)
 
     # goal choice
@@ -70,6 +111,17 @@ class ExploreParams(Params):
     keep_goal_radius_m: float = non_negative(1.0)
     # m of path cost taken off near the current goal (hysteresis)
     keep_goal_bonus_m: float = non_negative(1.0)
+    # my scan hits this close to a member's position are its body: not in its cost field
+    peer_body_radius_m: float = non_negative(0.5)
+
+    # looking around and the done rule
+    look_around_rad: float = positive(math.pi)  # a look around turns this far (180-degree laser: all round)
+    look_around_turn_rate_radps: float = positive(1.0)  # turn rate of a look around
+    # the laser sees little (look around at a start or after a recovery): mean range, no
+    # return counting as the laser's range, below this
+    look_around_mean_range_m: float = non_negative(1.5)
+    # a place to see unreachable frontiers from must be this much nearer to them than the robot
+    approach_min_gain_m: float = non_negative(1.0)
 
     # replanning
     replan_period_s: float = positive(1.5)  # time between periodic replans
@@ -120,13 +172,18 @@ class ExploreParams(Params):
             "need min_turn_rate_radps and recovery_turn_rate_radps <= max_turn_rate_radps",
         )
         require(self.backup_speed_mps <= self.max_speed_mps, "need backup_speed_mps <= max_speed_mps")
+        require(
+            self.look_around_turn_rate_radps <= self.max_turn_rate_radps,
+            "need look_around_turn_rate_radps <= max_turn_rate_radps",
+        )
 
 
 @dataclass(frozen=True)
 class ExplorerState:
     """What the explorer remembers between ticks; metric points in the map frame only."""
 
-    mode: str = EXPLORING  # 'exploring', 'recovering' or 'done'
+    mode: str = EXPLORING  # EXPLORING, RECOVERING, LOOKING, DONE, RETURNING or PATROLLING
+    reason: str = "starting"  # why (a short fixed phrase)
     goal: tuple[float, float] | None = None  # m, current goal (a planning-block centre)
     path: tuple[tuple[float, float], ...] = ()  # m, waypoints from the robot (at plan time) to the goal
     last_plan_time_s: float = -math.inf  # sim time of the last replan
@@ -136,6 +193,10 @@ class ExplorerState:
     recovery_start_time_s: float = 0.0  # sim time the current recovery began
     recovery_turn: float = 1.0  # +1 turn left (ccw), -1 right, in recovery
     blacklist: tuple[tuple[float, float, float], ...] = ()  # (x m, y m, until s): no goals near these
+    start_xy: tuple[float, float] | None = None  # m, where the robot was at its first step
+    look_start_time_s: float = 0.0  # sim time the current look around began
+    looked: bool = False  # it looked around since it last had a goal
+    patrol_out: bool = True  # patrolling: on the way out (to the farthest place), else back to the start
 
 
 class ExploreStep(NamedTuple):
@@ -144,7 +205,7 @@ class ExploreStep(NamedTuple):
     state: ExplorerState
     speed_mps: float  # forward speed v, |v| <= max_speed_mps (negative: backing up)
     turn_rate_radps: float  # turn rate w (counter-clockwise), |w| <= max_turn_rate_radps
-    status: str  # 'exploring', 'recovering' or 'done'
+    status: str  # the mode: 'exploring', 'recovering', 'looking', 'done', 'returning' or 'patrolling'
 
 
 def explore_step(
@@ -158,17 +219,22 @@ def explore_step(
     t: float,
     params: ExploreParams,
     avoid_goals=(),
+    peers: tuple[Peer, ...] = (),
 ) -> ExploreStep:
     """One control tick. ``logodds`` float [rows, cols] laid out by ``geometry`` (map frame);
     ``pose`` T_map_robot (x m, y m, theta rad); ``scan_ranges`` [k] m and ``scan_angles`` [k]
     rad (robot frame), readings >= ``range_max`` are no-returns; ``t`` sim time (s);
-    ``avoid_goals`` [n, 2] m (map frame): goals of other robots, penalized.
+    ``avoid_goals`` [n, 2] m (map frame): goals to steer clear of, penalized; ``peers``: the
+    other members of my cluster (``Peer``, map frame), coordinated by ``params.strategy``.
 
     Returns the next state, the command and the status (``ExploreStep``).
     """
     pose, hits_robot, avoid = _checked_inputs(
         logodds, geometry, pose, scan_ranges, scan_angles, range_max, t, avoid_goals
     )
+    for peer in peers:
+        if not all(math.isfinite(v) for v in (*peer.xy, *(peer.goal or ()))):
+            raise ValueError(f"explore_step: a peer's position and goal must be finite, got {peer}")
     if t < state.last_plan_time_s:  # the clock went back (a new run): start afresh
         state = ExplorerState()
     xy = pose[:2]
@@ -177,6 +243,11 @@ def explore_step(
     # laser, too).
     obstacles_robot = np.vstack([hits_robot, _map_obstacles(logodds, geometry, pose, params)])
     state = replace(state, blacklist=tuple(b for b in state.blacklist if b[2] > t))
+    sees_little = _mean_range(scan_ranges, range_max) < params.look_around_mean_range_m
+    if state.start_xy is None:
+        state = replace(state, start_xy=(float(xy[0]), float(xy[1])))
+        if sees_little:
+            state = _look_around(state, t, "at the start: the laser sees little")
 
     if state.mode == RECOVERING:
         elapsed = t - state.recovery_start_time_s
@@ -185,16 +256,50 @@ def explore_step(
         state = replace(
             state, mode=EXPLORING, goal=None, path=(), last_plan_time_s=-math.inf, progress_xy=None
         )
-    if state.mode != DONE and state.goal is not None and math.dist(xy, state.goal) <= params.goal_tolerance_m:
-        state = replace(_goal_blacklisted(state, t, params), goal=None, path=())
+        if sees_little:
+            state = _look_around(state, t, "after a recovery: the laser sees little")
+    if state.mode == LOOKING:
+        if t - state.look_start_time_s < params.look_around_rad / params.look_around_turn_rate_radps:
+            return ExploreStep(state, 0.0, params.look_around_turn_rate_radps, LOOKING)
+        state = replace(state, mode=EXPLORING, looked=True, last_plan_time_s=-math.inf)
+    if state.goal is not None and math.dist(xy, state.goal) <= params.goal_tolerance_m:
+        state = _goal_reached(state, t, params)
     if _replan_due(state, logodds, geometry, xy, hits_map, t, params):
-        state = _replan(state, logodds, geometry, xy, hits_map, avoid, t, params)
+        state = _replan(state, logodds, geometry, xy, hits_map, avoid, peers, t, params)
 
+    if state.mode == LOOKING:
+        return ExploreStep(state, 0.0, params.look_around_turn_rate_radps, LOOKING)
     if state.mode == DONE:
         return ExploreStep(replace(state, progress_xy=None), 0.0, 0.0, DONE)
     if not state.path:  # no map around the robot yet, or waiting to replan: look around
-        return ExploreStep(replace(state, progress_xy=None), 0.0, params.min_turn_rate_radps, EXPLORING)
+        return ExploreStep(replace(state, progress_xy=None), 0.0, params.min_turn_rate_radps, state.mode)
     return _follow(state, pose, hits_robot, obstacles_robot, t, params)
+
+
+def _mean_range(scan_ranges, range_max: float) -> float:
+    """Mean of the scan's ranges, a no-return (or a bad reading) counting as ``range_max``."""
+    ranges = np.asarray(scan_ranges, float)
+    if not len(ranges):
+        return 0.0
+    good = np.isfinite(ranges) & (ranges > 0.0)
+    return float(np.where(good, np.minimum(ranges, range_max), range_max).mean())
+
+
+def _look_around(state: ExplorerState, t: float, why: str) -> ExplorerState:
+    return replace(
+        state, mode=LOOKING, reason=f"looking around {why}", look_start_time_s=t, goal=None, path=()
+    )
+
+
+def _goal_reached(state: ExplorerState, t: float, params: ExploreParams) -> ExplorerState:
+    """The state once the robot stands at its goal: an exploration goal is blacklisted (a
+    frontier still there is one the laser cannot clear from there); home is done; a patrol
+    turns round."""
+    if state.mode == RETURNING:  # the replan that follows finds it at the start
+        return replace(state, goal=None, path=(), last_plan_time_s=-math.inf)
+    if state.mode == PATROLLING:
+        return replace(state, patrol_out=not state.patrol_out, goal=None, path=(), last_plan_time_s=-math.inf)
+    return replace(_goal_blacklisted(state, t, params), goal=None, path=())
 
 
 def _goal_blacklisted(state: ExplorerState, t: float, params: ExploreParams) -> ExplorerState:
@@ -206,7 +311,7 @@ def _replan_due(state: ExplorerState, logodds, geometry, xy, hits_map, t: float,
     """Every ``replan_period_s``; when exploring, also after ``min_replan_interval_s`` if there
     is no goal, its frontier vanished or a scan hit lies on the path ahead."""
     since = t - state.last_plan_time_s
-    if state.mode == DONE:
+    if state.mode in FINISHED:
         return since >= params.replan_period_s
     return since >= params.replan_period_s or (
         since >= params.min_replan_interval_s
@@ -224,10 +329,11 @@ def _follow(state: ExplorerState, pose, hits_robot, obstacles_robot, t: float, p
     v, w, remaining = _pursue(np.array(state.path), pose, params)
     state = _track_progress(state, pose[:2], remaining, t, params)
     if t - state.progress_time_s < params.stuck_time_s:
-        return ExploreStep(state, *_guarded(v, w, obstacles_robot, params), EXPLORING)
+        return ExploreStep(state, *_guarded(v, w, obstacles_robot, params), state.mode)
     state = replace(
         _goal_blacklisted(state, t, params),
         mode=RECOVERING,
+        reason="stuck on the way to its goal",
         recovery_start_time_s=t,
         recovery_turn=_freer_side(hits_robot),
         goal=None,
@@ -278,8 +384,9 @@ def _map_obstacles(logodds, geometry: GridGeometry, pose: np.ndarray, params) ->
     return transform_points(inverse(pose), geometry.center_of(rows + r0, cols + c0).reshape(-1, 2))
 
 
-def _replan(state, logodds, geometry, xy, hits_map, avoid, t, params) -> ExplorerState:
-    """Pick the best frontier goal and plan a path to it (or become 'done')."""
+def _replan(state, logodds, geometry, xy, hits_map, avoid, peers, t, params) -> ExplorerState:
+    """Pick the best frontier goal and plan a path to it; without one, look around, approach
+    the frontiers out of reach, or finish (``when_done``)."""
     near_hits = hits_map[np.hypot(*(hits_map - xy).T) <= params.scan_obstacle_range_m]
     grid = build_planning_grid(logodds, geometry, xy, params.planner, near_hits)
     costs = cost_field(grid)
@@ -287,33 +394,120 @@ def _replan(state, logodds, geometry, xy, hits_map, avoid, t, params) -> Explore
     for x, y, _ in state.blacklist:
         window, dist = _disc(grid.geometry, (x, y), params.blacklist_radius_m)
         score[window][dist <= params.blacklist_radius_m] = np.inf
+    if params.strategy == "avoid":
+        avoid = np.vstack([avoid, [p.goal for p in peers if p.goal is not None] or np.empty((0, 2))])
     for x, y in avoid:
         window, dist = _disc(grid.geometry, (x, y), params.avoid_radius_m)
         score[window] += params.avoid_penalty_m * np.clip(
             1.0 - dist / max(params.avoid_radius_m, 1e-9), 0.0, 1.0
         )
-    if state.goal is not None:
+    if state.goal is not None and state.mode == EXPLORING:
         window, dist = _disc(grid.geometry, state.goal, params.keep_goal_radius_m)
         score[window] -= params.keep_goal_bonus_m * (dist <= params.keep_goal_radius_m)
 
     frontiers = find_frontiers(grid.free, grid.unknown, ~grid.occupied, score, params.frontier)
     lengths = np.minimum(frontiers.sizes * grid.geometry.resolution, params.frontier_size_cap_m)
     utility = frontiers.goal_scores - params.frontier_size_gain * lengths
-    if not np.isfinite(utility).any():
-        mapped = bool(grid.free[grid.start])  # a robot in unknown space has nothing to be done with
-        return replace(state, mode=DONE if mapped else EXPLORING, goal=None, path=(), last_plan_time_s=t)
-    best = int(np.argmin(utility))
-    goal_cell = (int(frontiers.goal_rows[best]), int(frontiers.goal_cols[best]))
+    if np.isfinite(utility).any():
+        order = utility
+        if params.strategy == "minpos" and peers:
+            order = _minpos_order(grid, logodds, geometry, xy, near_hits, peers, frontiers, utility, params)
+        best = min(np.flatnonzero(np.isfinite(utility)), key=lambda k: (order[k], utility[k]))
+        goal_cell = (int(frontiers.goal_rows[best]), int(frontiers.goal_cols[best]))
+        return _planned(state, grid, costs, goal_cell, xy, t, params, EXPLORING, "a frontier")
+    state = replace(state, last_plan_time_s=t)
+    if not grid.free[grid.start]:  # a robot in unknown space: nothing to be done with yet
+        return replace(state, mode=EXPLORING, reason="no map around it yet", goal=None, path=())
+    if not state.looked:
+        return _look_around(state, t, "before it may be done: no frontier it can reach")
+    approach = _approach_cell(grid, costs, score, frontiers, xy, params)
+    if approach is not None:
+        return _planned(
+            state, grid, costs, approach, xy, t, params, EXPLORING, "approaching frontiers out of reach"
+        )
+    what = "no frontier left" if frontiers.count == 0 else "no frontier it can reach"
+    return _finished(state, grid, costs, xy, t, params, what)
+
+
+def _planned(state, grid, costs, goal_cell, xy, t, params, mode: str, reason: str) -> ExplorerState:
+    """``state`` heading for block ``goal_cell`` (reachable) in ``mode``."""
     path = plan_path(grid, costs, goal_cell, xy, params.planner)
     goal = tuple(float(v) for v in grid.geometry.center_of(*goal_cell))
     return replace(
         state,
-        mode=EXPLORING,
+        mode=mode,
+        reason=reason,
         goal=goal,
         path=tuple(map(tuple, path.tolist())),
         last_plan_time_s=t,
         best_remaining_m=_length(path),
+        looked=state.looked if mode != EXPLORING else False,
     )
+
+
+def _minpos_order(grid, logodds, geometry, xy, near_hits, peers, frontiers, utility, params) -> np.ndarray:
+    """float [n]: my MinPos rank for each frontier cluster (inf where it has no goal): the
+    number of peers whose path cost to the cluster's goal is less than mine (equal, for a
+    peer that wins ties). Every robot's cost comes from one planning grid (``grid``, or one
+    without my scan hits on the peers' bodies), opened at every robot's start as mine is."""
+    peer_xy = np.array([p.xy for p in peers], float)
+    on_peers = (
+        np.hypot(*(near_hits[:, None, :] - peer_xy[None, :, :]).transpose(2, 0, 1)).min(axis=1)
+        <= params.peer_body_radius_m
+    )
+    if on_peers.any():
+        grid = build_planning_grid(logodds, geometry, xy, params.planner, near_hits[~on_peers])
+    everyone = np.vstack([np.asarray(xy, float)[None, :2], peer_xy])
+    fields = cost_fields(opened_at(grid, peer_xy, params.planner), everyone)
+    has_goal = np.isfinite(utility)
+    rows, cols = frontiers.goal_rows[has_goal], frontiers.goal_cols[has_goal]
+    at_goals = fields[:, rows, cols]  # [robots, clusters with a goal]
+    mine, theirs = at_goals[0], at_goals[1:]
+    wins = np.array([p.wins_ties for p in peers], bool)[:, None]
+    closer = (theirs < mine) | ((theirs == mine) & wins & np.isfinite(mine))
+    order = np.full(len(utility), np.inf)
+    order[has_goal] = closer.sum(axis=0)
+    return order
+
+
+def _approach_cell(grid, costs, score, frontiers, xy, params) -> tuple[int, int] | None:
+    """The reachable block (finite ``score``) nearest to a frontier cluster without a
+    reachable goal, if it is at least ``approach_min_gain_m`` nearer to one than the robot:
+    a better pose to see them from."""
+    out_of_reach = np.flatnonzero(frontiers.goal_rows < 0) + 1
+    if not len(out_of_reach):
+        return None
+    targets = np.isin(frontiers.labels, out_of_reach)
+    distance = ndimage.distance_transform_edt(~targets, sampling=grid.geometry.resolution)
+    candidates = np.isfinite(score)
+    if not candidates.any():
+        return None
+    gap = np.where(candidates, distance, np.inf)
+    flat = int(np.lexsort((costs.cost.ravel(), gap.ravel()))[0])
+    cell = np.unravel_index(flat, gap.shape)
+    if gap[cell] > distance[grid.start] - params.approach_min_gain_m:
+        return None
+    return int(cell[0]), int(cell[1])
+
+
+def _finished(state, grid, costs, xy, t, params, what: str) -> ExplorerState:
+    """No work left for the robot: ``when_done`` (return to the start, patrol, stay)."""
+    done = replace(state, mode=DONE, reason=what, goal=None, path=())
+    if params.when_done == "stay":
+        return done
+    start_cell = tuple(int(v) for v in grid.geometry.cell_of(np.asarray(state.start_xy)))
+    at_start = math.dist(xy, state.start_xy) <= params.goal_tolerance_m
+    if params.when_done == "return" or (not state.patrol_out and not at_start):
+        if at_start:
+            return replace(done, reason=f"{what}; back at the start")
+        if not (grid.geometry.inside(*start_cell) and np.isfinite(costs.cost[start_cell])):
+            return replace(done, reason=f"{what}; its start is out of reach")
+        mode = RETURNING if params.when_done == "return" else PATROLLING
+        return _planned(state, grid, costs, start_cell, xy, t, params, mode, f"{what}: {mode} to the start")
+    reachable = np.where(np.isfinite(costs.cost), costs.cost, -np.inf)
+    far_cell = tuple(int(v) for v in np.unravel_index(int(np.argmax(reachable)), reachable.shape))
+    patrol = replace(state, patrol_out=True)
+    return _planned(patrol, grid, costs, far_cell, xy, t, params, PATROLLING, f"{what}: patrolling out")
 
 
 def _disc(geometry: GridGeometry, centre, radius: float):

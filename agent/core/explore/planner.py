@@ -25,6 +25,7 @@ of its two ends, and the cell cost rises from 1 to ``1 + wall_cost_gain`` toward
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from dataclasses import dataclass
@@ -176,18 +177,7 @@ def build_planning_grid(
     start_row, start_col = (int(v) for v in coarse.cell_of(np.asarray(robot_xy, float)[:2]))
     if not coarse.inside(start_row, start_col):
         raise ValueError(f"robot position ({robot_xy[0]:.2f}, {robot_xy[1]:.2f}) m lies outside the map grid")
-    reach = int(math.ceil(params.start_free_radius_m / coarse.resolution))
-    r0, r1 = max(start_row - reach, 0), min(start_row + reach + 1, coarse.rows)
-    c0, c1 = max(start_col - reach, 0), min(start_col + reach + 1, coarse.cols)
-    centre_x = coarse.origin_x + (np.arange(c0, c1)[None, :] + 0.5) * coarse.resolution
-    centre_y = coarse.origin_y + (np.arange(r0, r1)[:, None] + 0.5) * coarse.resolution
-    near = np.hypot(centre_x - robot_xy[0], centre_y - robot_xy[1]) <= params.start_free_radius_m
-    window = np.s_[r0:r1, c0:c1]
-    traversable[window] |= near & ~occupied[window] & (clearance[window] >= params.robot_radius_m)
-    traversable[start_row, start_col] = True
-
-    closeness = np.clip(1.0 - (clearance - params.inflation_radius_m) / params.wall_cost_distance_m, 0.0, 1.0)
-    cell_cost = np.where(traversable, 1.0 + params.wall_cost_gain * closeness, np.inf)
+    _open_start(traversable, occupied, clearance, coarse, robot_xy, params)
     return PlanningGrid(
         geometry=coarse,
         factor=factor,
@@ -196,8 +186,41 @@ def build_planning_grid(
         unknown=unknown,
         clearance=clearance,
         traversable=traversable,
-        cell_cost=cell_cost,
+        cell_cost=_cell_cost(traversable, clearance, params),
         start=(start_row, start_col),
+    )
+
+
+def _cell_cost(traversable: np.ndarray, clearance: np.ndarray, params: PlannerParams) -> np.ndarray:
+    """>= 1 where traversable (rising towards walls), inf elsewhere."""
+    closeness = np.clip(1.0 - (clearance - params.inflation_radius_m) / params.wall_cost_distance_m, 0.0, 1.0)
+    return np.where(traversable, 1.0 + params.wall_cost_gain * closeness, np.inf)
+
+
+def _open_start(traversable, occupied, clearance, coarse: GridGeometry, xy, params: PlannerParams) -> None:
+    """Make the blocks within ``start_free_radius_m`` of ``xy`` that are not occupied and
+    clear of the robot's own radius traversable (in place), and ``xy``'s own block."""
+    start_row, start_col = (int(v) for v in coarse.cell_of(np.asarray(xy, float)[:2]))
+    reach = int(math.ceil(params.start_free_radius_m / coarse.resolution))
+    r0, r1 = max(start_row - reach, 0), min(start_row + reach + 1, coarse.rows)
+    c0, c1 = max(start_col - reach, 0), min(start_col + reach + 1, coarse.cols)
+    centre_x = coarse.origin_x + (np.arange(c0, c1)[None, :] + 0.5) * coarse.resolution
+    centre_y = coarse.origin_y + (np.arange(r0, r1)[:, None] + 0.5) * coarse.resolution
+    near = np.hypot(centre_x - xy[0], centre_y - xy[1]) <= params.start_free_radius_m
+    window = np.s_[r0:r1, c0:c1]
+    traversable[window] |= near & ~occupied[window] & (clearance[window] >= params.robot_radius_m)
+    if coarse.inside(start_row, start_col):
+        traversable[start_row, start_col] = True
+
+
+def opened_at(grid: PlanningGrid, xys, params: PlannerParams) -> PlanningGrid:
+    """``grid`` with the start rule of ``build_planning_grid`` applied around each of
+    ``xys`` [n, 2] (map frame, m) too: other robots' starts, for their cost fields."""
+    traversable = grid.traversable.copy()
+    for xy in np.asarray(xys, float).reshape(-1, 2):
+        _open_start(traversable, grid.occupied, grid.clearance, grid.geometry, xy, params)
+    return dataclasses.replace(
+        grid, traversable=traversable, cell_cost=_cell_cost(traversable, grid.clearance, params)
     )
 
 
@@ -218,8 +241,9 @@ def _neighbour_indices(rows: int, cols: int) -> np.ndarray:
     return out
 
 
-def cost_field(grid: PlanningGrid) -> CostField:
-    """Cheapest path cost from the robot's block to every block (one Dijkstra)."""
+def _graph(grid: PlanningGrid) -> csr_matrix:
+    """The 8-connected block graph of ``grid``: an edge costs its length times the mean cell
+    cost of its ends (inf into or out of a block that is not traversable)."""
     rows, cols = grid.geometry.shape
     padded = np.full((rows + 2, cols + 2), np.inf)
     padded[1:-1, 1:-1] = grid.cell_cost
@@ -228,13 +252,34 @@ def cost_field(grid: PlanningGrid) -> CostField:
         np.add(padded[1 + dr : rows + 1 + dr, 1 + dc : cols + 1 + dc], grid.cell_cost, out=weights[:, :, k])
     weights *= 0.5 * grid.geometry.resolution * _STEP_LENGTHS
     n = rows * cols
-    graph = csr_matrix(
+    return csr_matrix(
         (weights.reshape(-1), _neighbour_indices(rows, cols), np.arange(0, 8 * n + 1, 8, dtype=np.int32)),
         shape=(n, n),
     )
+
+
+def cost_field(grid: PlanningGrid) -> CostField:
+    """Cheapest path cost from the robot's block to every block (one Dijkstra)."""
+    rows, cols = grid.geometry.shape
     start = grid.start[0] * cols + grid.start[1]
-    cost, predecessors = dijkstra(graph, directed=True, indices=start, return_predecessors=True)
+    cost, predecessors = dijkstra(_graph(grid), directed=True, indices=start, return_predecessors=True)
     return CostField(cost.reshape(rows, cols), predecessors)
+
+
+def cost_fields(grid: PlanningGrid, xys) -> np.ndarray:
+    """float64 [n, rows, cols]: the cheapest path cost from each of ``xys`` [n, 2] (map frame,
+    m) to every block (inf where unreachable, and everywhere for a point outside the grid or
+    on a block that is not traversable); one Dijkstra call for all."""
+    rows, cols = grid.geometry.shape
+    xys = np.asarray(xys, float).reshape(-1, 2)
+    out = np.full((len(xys), rows, cols), np.inf)
+    r, c = grid.geometry.cell_of(xys)
+    usable = np.flatnonzero(grid.geometry.inside(r, c))
+    usable = usable[grid.traversable[r[usable], c[usable]]]
+    if len(usable):
+        starts = r[usable] * cols + c[usable]
+        out[usable] = dijkstra(_graph(grid), directed=True, indices=starts).reshape(len(usable), rows, cols)
+    return out
 
 
 def path_cells(field: CostField, goal: tuple[int, int]) -> np.ndarray:

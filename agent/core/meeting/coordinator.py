@@ -10,7 +10,7 @@ The shell calls, once per processed scan (10 Hz in the simulator)::
 sends ``outgoing`` (peer messages, ``protocol.peer``; a Beacon to everyone, the rest to their
 addressee), runs each job (``run_merge_job``, the heavy part, timed by the shell) and feeds
 its result back with ``meeting_job_done``. ``heard`` are the peer messages that passed the
-radio gate since the last step. Exploration runs on ``fused_map``, avoiding ``avoid_goals``;
+radio gate since the last step. Exploration runs on ``fused_map``, coordinated by ``member_claims``;
 the explorer's goal goes in by ``set_goal``.
 
 This module receives and dispatches, and runs a step's parts in order; each part is a module
@@ -72,7 +72,7 @@ from agent.core.meeting.member_maps import check_peer_map
 from agent.core.meeting.negotiation import Negotiator, negotiator_poll, negotiator_receive
 from agent.core.meeting.params import MeetingParams
 from agent.core.meeting.recheck import Rechecks
-from agent.core.meeting.sharing import MAP_KIND, Sharing, avoid_goals, fused_map, set_goal
+from agent.core.meeting.sharing import MAP_KIND, Sharing, fused_map, member_claims, set_goal
 from agent.core.meeting.signing import FleetKeys, signed_part
 from agent.core.meeting.step import MergeEvent, Step
 from agent.core.meeting.transfer import (
@@ -123,7 +123,7 @@ __all__ = [
     "meeting_job_done",
     "fused_map",
     "cluster_view",
-    "avoid_goals",
+    "member_claims",
     "set_goal",
 ]
 

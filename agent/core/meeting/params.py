@@ -101,7 +101,7 @@ class MeetingParams(Params):
     # proportionally less often: what each robot takes in (and fuses) per second stays
     # bounded as the cluster grows
     full_rate_members: int = at_least(4, 1)
-    goal_max_age_s: float = positive(5.0)  # s; a member's goal older than this is forgotten
+    goal_max_age_s: float = positive(5.0)  # s; a member silent this long loses its claim (goal, pose)
     transfer: TransferParams = nested(TransferParams)  # chunked transfers
     maps: MapBounds = nested(MapBounds)  # what a peer's map may be, what members' maps may cost
     negotiation: NegotiationParams = nested(NegotiationParams)  # propose/verify/commit

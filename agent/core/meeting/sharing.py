@@ -1,14 +1,15 @@
 """What cluster members share once merged: their maps (blended into mine for exploration)
-and their exploration goals.
+and their exploration goals and poses.
 
 - Members in contact get my map every ``map_share_period_s`` when it changed (a transfer of
   kind "map", ``SharedMap``); I note the version I share in my cluster state, and a
   received member map's version likewise. A committed merge seeds the peer's map from its
   bundle and shares mine at once (``agent.core.meeting.agreement``).
-- Members in contact also get my goal (``MemberGoal``, every beacon period); a member's goal
-  is forgotten after ``goal_max_age_s``.
+- Members in contact also get my goal and my pose (``MemberGoal``, every beacon period); a
+  member silent for longer than ``goal_max_age_s`` (sim time) is forgotten, its claim with it.
 - Exploration runs on ``fused_map`` (my map with the members' maps blended in, by the
-  cluster transforms), avoiding ``avoid_goals``; the explorer's goal goes in by ``set_goal``.
+  cluster transforms), coordinated with ``member_claims`` (the members' positions and goals
+  in my frame); the explorer's goal goes in by ``set_goal``.
   Maps are never modified by a merge: the fused map is derived from the cluster state.
 """
 
@@ -61,7 +62,8 @@ class Sharing(Group):
 
     member_maps: dict = field(default_factory=dict)  # member -> MemberMap
     shares: dict = field(default_factory=dict)  # member -> Share
-    goals: dict = field(default_factory=dict)  # member -> ((x, y) in its map frame, s heard)
+    # member -> ((x, y) goal or None, (x, y, theta) pose, both in its map frame; s heard)
+    goals: dict = field(default_factory=dict)
     my_goal: tuple | None = None  # (x, y) m, my map frame
     next_share_at: float = -math.inf  # s
     layer: FusedLayer | None = None  # members' maps in my frame
@@ -99,17 +101,18 @@ def on_shared_map(step: Step, sender: str, shared: SharedMap) -> None:
 
 
 def on_goal(step: Step, goal: MemberGoal) -> None:
-    step.sharing.goals[goal.sender] = (tuple(goal.goal) if goal.has_goal else None, step.t)
+    step.sharing.goals[goal.sender] = (tuple(goal.goal) if goal.has_goal else None, tuple(goal.pose), step.t)
 
 
 def send_goal(step: Step) -> None:
-    """My goal to every member in contact."""
+    """My goal and pose to every member in contact."""
     goal = step.sharing.my_goal
+    pose = tuple(float(v) for v in step.slam.pose)
     for member in step.members():
         if member != step.me and in_contact(step, member):
             step.outgoing.append(
                 MemberGoal(
-                    step.me, member, step.t, goal is not None, goal if goal is not None else (0.0, 0.0)
+                    step.me, member, step.t, goal is not None, goal if goal is not None else (0.0, 0.0), pose
                 )
             )
 
@@ -165,7 +168,7 @@ def on_finished_transfers(step: Step, finished) -> None:
 
 def forget_old_goals(step: Step) -> None:
     step.sharing.goals = {
-        k: v for k, v in step.sharing.goals.items() if step.t - v[1] <= step.params.goal_max_age_s
+        k: v for k, v in step.sharing.goals.items() if step.t - v[2] <= step.params.goal_max_age_s
     }
 
 
@@ -215,19 +218,25 @@ def fused_map(state: MeetingState, slam: SlamState) -> tuple[MeetingState, tuple
     return replace(state, sharing=replace(sharing, fused=(slam.grid, sharing.layer, fused))), fused
 
 
-def avoid_goals(state: MeetingState) -> tuple:
-    """The other members' current goals ((x, y) m) in MY map frame."""
+def member_claims(state: MeetingState) -> tuple:
+    """The other members heard within ``goal_max_age_s``, as (position (x, y), goal (x, y) or
+    None, whether it goes before me in robot order) in MY map frame, in robot order."""
     members = cluster_of(state.cluster, state.me).members
     if len(members) < 2:
         return ()
     T_me = transforms_from(state.cluster, state.me)
     goals = state.sharing.goals
+    mine = robot_order_key(state.me)
     out = []
     for member in sorted(goals, key=robot_order_key):
-        goal, _ = goals[member]
-        if goal is not None and member in T_me:
-            xy = transform_points(np.array(T_me[member]), np.array([goal], float))[0]
-            out.append((float(xy[0]), float(xy[1])))
+        goal, pose, _ = goals[member]
+        if member not in T_me or member == state.me:
+            continue
+        T = np.array(T_me[member])
+        points = transform_points(T, np.array([pose[:2], goal if goal is not None else pose[:2]], float))
+        xy = (float(points[0, 0]), float(points[0, 1]))
+        goal_me = None if goal is None else (float(points[1, 0]), float(points[1, 1]))
+        out.append((xy, goal_me, robot_order_key(member) < mine))
     return tuple(out)
 
 

@@ -29,13 +29,13 @@ from agent.core.meeting.cluster import (
 from agent.core.meeting.coordinator import (
     JobResult,
     MeetingParams,
-    avoid_goals,
     cluster_view,
     exchange_bundle,
     fused_map,
     meeting_init,
     meeting_job_done,
     meeting_step,
+    member_claims,
     run_merge_job,
     set_goal,
 )
@@ -270,7 +270,7 @@ def test_no_map_travels_when_the_proposer_cannot_localize_its_peer(recordings):
     assert cluster_view(pair.states["r1"], "r1")[0] == ("r1",)
 
 
-def test_after_the_merge_maps_are_shared_and_fused_and_goals_avoided(recordings):
+def test_after_the_merge_maps_are_shared_and_fused_and_claims_known_until_silence(recordings):
     pair = Pair(recordings)
     pair.run()
     s1, s2 = pair.states["r1"], pair.states["r2"]
@@ -292,16 +292,34 @@ def test_after_the_merge_maps_are_shared_and_fused_and_goals_avoided(recordings)
     assert np.mean(fused[rows, cols] > OCC_ABOVE) > 0.9
     in_world = transform_points(ORIGINS["r1"], transform_points(T_r1_r2, points_b))
     assert np.median(distance_to_walls(in_world, WALLS)) < 0.05
-    # goals: r2's goal in its frame comes out in mine
+    # claims: r2's goal and position in its frame come out in mine
     goal_b = (1.0, -2.0)
     s2 = set_goal(s2, goal_b)
     pair.states["r2"] = s2
     for j in range(1, 15):  # both stand still 1.4 s: beacons with goals go out
         pair.step(N_SCANS, stamp=N_SCANS * 0.1 + 0.1 * j)
-    goals = avoid_goals(pair.states["r1"])
-    assert len(goals) == 1
-    want = transform_points(true_T("r1", "r2"), np.array([goal_b]))[0]
-    assert math.dist(goals[0], want) < 0.3
+    claims = member_claims(pair.states["r1"])
+    assert len(claims) == 1
+    (xy, goal, wins_ties), T = claims[0], true_T("r1", "r2")
+    assert math.dist(goal, transform_points(T, np.array([goal_b]))[0]) < 0.3
+    pose_b = recordings["r2"][N_SCANS - 1][1].pose
+    assert math.dist(xy, transform_points(T, np.array([pose_b[:2]]))[0]) < 0.3
+    assert wins_ties is False  # r2 comes after r1
+    # r2 falls silent: its claim goes once goal_max_age_s has passed without a word from it
+    silent_from = max(v[2] for v in pair.states["r1"].sharing.goals.values())
+    r1_alone = pair.states["r1"]
+    for j in range(1, int(PARAMS.goal_max_age_s / 0.1) + 3):
+        stamp = silent_from + 0.1 * j
+        r1_alone, *_ = meeting_step(
+            r1_alone,
+            t=stamp,
+            slam=slam1,
+            scan=replace(recordings["r1"][N_SCANS - 1][0], stamp=stamp),
+            params=PARAMS,
+        )
+        if stamp - silent_from <= PARAMS.goal_max_age_s - 0.1:
+            assert len(member_claims(r1_alone)) == 1
+    assert member_claims(r1_alone) == ()
 
 
 # ----------------------------------------------------------------------------- modes, beacons
@@ -570,7 +588,7 @@ def test_malformed_deliveries_and_messages_are_counted_and_dropped(recordings):
     )
     bad = [
         ClusterSync("r1", "r2", 3.0, (huge,), ()),
-        codec.decode(codec.encode(MemberGoal("r1", "r3", 3.0, False, (0.0, 0.0)))),
+        codec.decode(codec.encode(MemberGoal("r1", "r3", 3.0, False, (0.0, 0.0), (0.0, 0.0, 0.0)))),
         bundle,
     ]
     commit = MergeCommit("r1", "r2", 99, edge_to_wire(edge("r1", "r2", (1.0, 0.0, 0.0))))
@@ -755,7 +773,7 @@ def test_set_goal_validates():
     assert set_goal(s, (1, 2)).sharing.my_goal == (1.0, 2.0) and set_goal(s, None).sharing.my_goal is None
     with pytest.raises(ValueError, match="set_goal"):
         set_goal(s, (1.0, math.nan))
-    assert avoid_goals(s) == ()
+    assert member_claims(s) == ()
 
 
 # ----------------------------------------------------------------------------- new wire messages
@@ -790,7 +808,7 @@ def test_meeting_messages_round_trip_and_reject_bad_content(recordings):
         (MapVersionEntry("r1", 4, "abc"),),
     )
     shared = shared_map(np.array([[-1, 0], [50, 100]], np.int8), origin=(1.0, -2.0))
-    goal = MemberGoal("r1", "r2", 3.0, True, (1.5, 2.5))
+    goal = MemberGoal("r1", "r2", 3.0, True, (1.5, 2.5), (0.5, -1.0, 0.2))
     for msg in (bundle, sync, shared, goal):
         assert _same(codec.decode(codec.encode(msg)), msg)
     with pytest.raises(ProtocolError, match="occupancy"):
