@@ -287,7 +287,13 @@ def _mean_range(scan_ranges, range_max: float) -> float:
 
 def _look_around(state: ExplorerState, t: float, why: str) -> ExplorerState:
     return replace(
-        state, mode=LOOKING, reason=f"looking around {why}", look_start_time_s=t, goal=None, path=()
+        state,
+        mode=LOOKING,
+        reason=f"looking around {why}",
+        look_start_time_s=t,
+        goal=None,
+        path=(),
+        progress_xy=None,
     )
 
 
