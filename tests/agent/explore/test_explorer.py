@@ -8,7 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from agent.core.explore.explorer import ExploreParams, ExplorerState, explore_step
+from agent.core.explore.explorer import ExploreParams, ExplorerState, Peer, explore_step
 from agent.core.explore.planner import PlannerParams
 from protocol.grid import FREE_BELOW, OCC_ABOVE, GridGeometry
 from protocol.params import ParamsError, as_dict, overlaid
@@ -50,10 +50,15 @@ def distance_to_walls(points, walls):
     return np.hypot(d[..., 0] - u * e[:, 0], d[..., 1] - u * e[:, 1]).min(axis=1)
 
 
-def step(state, world, pose, t, walls, params=PARAMS, circles=None, avoid_goals=()):
+def step(state, world, pose, t, walls, params=PARAMS, circles=None, avoid_goals=(), peers=()):
     geometry, logodds = world
     ranges = cast_rays(pose, ANGLES, RANGE_MAX, np.asarray(walls, float), circles)
-    return explore_step(state, logodds, geometry, pose, ranges, ANGLES, RANGE_MAX, t, params, avoid_goals)
+    return explore_step(
+        state, logodds, geometry, pose, ranges, ANGLES, RANGE_MAX, t, params, avoid_goals, peers
+    )
+
+
+LOOK_S = PARAMS.look_around_rad / PARAMS.look_around_turn_rate_radps  # a look around lasts this long
 
 
 HALL = box(0, 0, 8, 6)  # an 8 x 6 m hall, mapped up to x = 3
@@ -76,15 +81,82 @@ def test_heads_towards_the_frontier():
     assert pose[0] > 2.5 and status == "exploring"
 
 
-def test_stops_when_done_and_resumes_when_the_map_opens():
+def test_looks_around_before_it_is_done_and_resumes_when_the_map_opens():
     closed = raster(HALL, 8, 6)
     state, v, w, status = step(ExplorerState(), closed, (2.0, 3.0, 0.0), 0.0, HALL)
-    assert (status, v, w) == ("done", 0.0, 0.0)
-    state, v, w, status = step(state, closed, (2.0, 3.0, 0.0), 0.5, HALL)
+    assert (status, v) == ("looking", 0.0) and w == PARAMS.look_around_turn_rate_radps
+    assert "before it may be done" in state.reason
+    state, v, w, status = step(state, closed, (2.0, 3.0, 0.0), LOOK_S - 0.1, HALL)
+    assert status == "looking"
+    state, v, w, status = step(state, closed, (2.0, 3.0, 0.0), LOOK_S + 0.1, HALL)
+    assert (status, v, w) == ("done", 0.0, 0.0) and state.reason == "no frontier left; back at the start"
+    state, v, w, status = step(state, closed, (2.0, 3.0, 0.0), LOOK_S + 0.5, HALL)
     assert (status, v, w) == ("done", 0.0, 0.0)
     opened = raster(HALL, 8, 6, known_x=5.0)
-    state, v, w, status = step(state, opened, (2.0, 3.0, 0.0), 0.5 + PARAMS.replan_period_s, HALL)
+    state, v, w, status = step(state, opened, (2.0, 3.0, 0.0), LOOK_S + 0.5 + PARAMS.replan_period_s, HALL)
     assert status == "exploring" and state.goal[0] > 4.5
+
+
+def test_a_robot_in_a_corner_turns_and_finds_the_frontier_behind_it():
+    """Its 180-degree laser faces the corner: it sees two walls close by and nothing else, so
+    it turns round first, and then heads into the hall it had behind it."""
+    from agent.core.slam.mapping import MappingParams, empty_grid, insert_scan
+
+    pose, dt = np.array([0.7, 0.7, -0.75 * math.pi]), 0.1
+    grid = empty_grid(RES, pose[:2], 2.0)
+    state, statuses = ExplorerState(), []
+    for tick in range(100):
+        ranges = cast_rays(pose, ANGLES, RANGE_MAX, np.asarray(HALL, float))
+        grid, _ = insert_scan(grid, pose, ranges, ANGLES, RANGE_MAX, MappingParams())
+        state, v, w, status = explore_step(
+            state, grid.logodds, grid.geometry, pose, ranges, ANGLES, RANGE_MAX, tick * dt, PARAMS
+        )
+        statuses.append(status)
+        assert status != "done"
+        if status == "exploring" and state.goal is not None:
+            break
+        pose = pose + np.array([v * dt * math.cos(pose[2]), v * dt * math.sin(pose[2]), w * dt])
+    assert statuses[0] == "looking" and statuses[-1] == "exploring"
+    assert state.goal is not None and state.goal[0] + state.goal[1] > 2.0  # out into the hall
+
+
+def test_no_frontier_in_reach_sends_it_to_a_better_pose_before_it_is_done():
+    """Its side of a wall is all mapped; the other side, seen through a gap too narrow to
+    pass, has a frontier: it drives up to the gap before it may be done."""
+    walls = HALL + [[4, 0, 4, 2.75], [4, 3.25, 4, 6]]  # a 0.5 m gap at y = 3
+    geometry, logodds = raster(walls, 8, 6, known_x=5.0)
+    pose = (1.0, 3.0, 0.0)
+    state = ExplorerState(start_xy=(1.0, 3.0), looked=True)  # it has looked around already
+    state, v, w, status = step(state, (geometry, logodds), pose, 0.0, walls)
+    assert status == "exploring" and state.reason == "approaching frontiers out of reach"
+    assert 3.0 < state.goal[0] < 4.0 and abs(state.goal[1] - 3.0) < 0.5
+    # once there (the goal reached and blacklisted, looked again), nothing better is left
+    there = (state.goal[0], state.goal[1], 0.0)
+    state, *_ = step(replace(state, looked=True), (geometry, logodds), there, 0.2, walls)
+    state, v, w, status = step(replace(state, looked=True), (geometry, logodds), there, 2.0, walls)
+    assert status == "returning" and state.reason == "no frontier it can reach: returning to the start"
+
+
+@pytest.mark.parametrize(
+    "when_done, status, reason",
+    [
+        ("return", "returning", "no frontier left: returning to the start"),
+        ("patrol", "patrolling", "no frontier left: patrolling out"),
+        ("stay", "done", "no frontier left"),
+    ],
+)
+def test_a_finished_robot_returns_patrols_or_stays(when_done, status, reason):
+    closed = raster(HALL, 8, 6)
+    params = replace(PARAMS, when_done=when_done)
+    state = ExplorerState(start_xy=(1.0, 3.0), looked=True)
+    state, v, w, got = step(state, closed, (6.0, 3.0, math.pi), 0.0, HALL, params)
+    assert (got, state.reason) == (status, reason)
+    if when_done == "return":
+        assert math.dist(state.goal, (1.0, 3.0)) < 0.2 and v > 0.0
+    if when_done == "patrol":  # out to the farthest place it can reach: a far corner
+        assert math.dist(state.goal, (6.0, 3.0)) > 4.0
+    if when_done == "stay":
+        assert (v, w) == (0.0, 0.0)
 
 
 def test_a_robot_without_a_map_turns_to_look():
@@ -159,6 +231,50 @@ def test_avoid_goals_send_the_robot_to_another_frontier():
     assert np.sign(avoided.goal[0] - 6.0) == -side
 
 
+def corridor_with_two_frontiers():
+    """A 12 x 2 m corridor mapped between x = 4 and 8: a frontier at each end."""
+    corridor = box(0, 0, 12, 2)
+    geometry, logodds = raster(corridor, 12, 2)
+    rows, cols = np.mgrid[0 : geometry.rows, 0 : geometry.cols]
+    x = geometry.center_of(rows.ravel(), cols.ravel())[:, 0].reshape(geometry.shape)
+    logodds[((x < 4) | (x > 8)) & (logodds < 0)] = 0.0
+    return corridor, (geometry, logodds)
+
+
+def test_minpos_gives_two_robots_different_goals_and_is_deterministic():
+    corridor, world = corridor_with_two_frontiers()
+    a, b = (7.0, 1.0, math.pi / 2), (6.4, 1.0, math.pi / 2)
+    alone_a, *_ = step(ExplorerState(), world, a, 0.0, corridor)
+    alone_b, *_ = step(ExplorerState(), world, b, 0.0, corridor)
+    assert alone_a.goal[0] > 7.5 and alone_b.goal[0] > 7.5  # alone, both take the right end
+    # each computes from the other's position (robot order: a before b)
+    with_b = (Peer(xy=b[:2], goal=None, wins_ties=False),)
+    with_a = (Peer(xy=a[:2], goal=None, wins_ties=True),)
+    got_a = step(ExplorerState(), world, a, 0.0, corridor, peers=with_b)
+    got_b = step(ExplorerState(), world, b, 0.0, corridor, peers=with_a)
+    assert got_a[0].goal[0] > 7.5 and got_b[0].goal[0] < 4.5  # b takes the end a is not closer to
+    assert step(ExplorerState(), world, b, 0.0, corridor, peers=with_a) == got_b
+    assert step(ExplorerState(), world, a, 0.0, corridor, peers=with_b) == got_a
+    # the old strategy steers clear of the peer's goal instead
+    avoid = replace(PARAMS, strategy="avoid")
+    by_goal = (Peer(xy=a[:2], goal=got_a[0].goal, wins_ties=True),)
+    assert step(ExplorerState(), world, b, 0.0, corridor, avoid, peers=by_goal)[0].goal[0] < 4.5
+
+
+def test_a_robot_with_cluster_frontiers_in_reach_is_not_done():
+    """The one frontier left is nearer to a member: I still go there (the cluster's
+    remaining work), not done."""
+    corridor, (geometry, logodds) = corridor_with_two_frontiers()
+    rows, cols = np.mgrid[0 : geometry.rows, 0 : geometry.cols]
+    x = geometry.center_of(rows.ravel(), cols.ravel())[:, 0].reshape(geometry.shape)
+    logodds[(x < 4) & (x > 0.1) & (logodds == 0.0)] = FREE  # the left end mapped: one frontier left
+    nearer = (Peer(xy=(7.5, 1.0), goal=(8.0, 1.0), wins_ties=True),)
+    state, v, w, status = step(
+        ExplorerState(), (geometry, logodds), (5.0, 1.0, 0.0), 0.0, corridor, peers=nearer
+    )
+    assert status == "exploring" and state.goal[0] > 7.5
+
+
 def assert_same_state(a: ExplorerState, b: ExplorerState):
     """Equal up to float rounding of the metric fields."""
     assert (a.mode, a.progress_xy is None, len(a.path), len(a.blacklist)) == (
@@ -226,6 +342,19 @@ def test_bad_input_is_rejected():
         explore_step(ExplorerState(), logodds, geometry, (30, 1, 0), ranges, ANGLES, 8.0, 0.0, PARAMS)
     with pytest.raises(ValueError, match="slow_distance_m"):
         ExploreParams(slow_distance_m=0.1)
+    with pytest.raises(ValueError, match="peer's position"):
+        explore_step(
+            ExplorerState(),
+            logodds,
+            geometry,
+            (1, 1, 0),
+            ranges,
+            ANGLES,
+            8.0,
+            0.0,
+            PARAMS,
+            peers=(Peer((math.inf, 1.0), None, True),),
+        )
 
 
 def test_params_check_bounds_and_rules_and_take_a_file_table():
@@ -235,6 +364,10 @@ def test_params_check_bounds_and_rules_and_take_a_file_table():
         ExploreParams(backup_speed_mps=1.0)
     with pytest.raises(ParamsError, match="ExploreParams.min_speed_fraction must be > 0"):
         ExploreParams(min_speed_fraction=0.0)
+    with pytest.raises(ParamsError, match="ExploreParams.strategy must be one of minpos, avoid"):
+        ExploreParams(strategy="nearest")
+    with pytest.raises(ParamsError, match="ExploreParams.when_done must be one of return, patrol, stay"):
+        ExploreParams(when_done="sleep")
     with pytest.raises(ParamsError, match="PlannerParams: need inflation_radius_m >= robot_radius_m"):
         ExploreParams(planner=PlannerParams(robot_radius_m=0.4))
     tree = overlaid(PARAMS, {"replan_period_s": 2, "planner": {"robot_radius_m": 0.3}})
