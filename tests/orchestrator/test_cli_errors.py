@@ -47,6 +47,8 @@ def _one_line_error(proc, *needles):
         (["run", "--netns", "--kernel-loss", "30"], ["link_loss_percent needs radio kernel"]),
         (["run", "--netns", "--radio", "kernel", "--kernel-loss", "101"], ["--kernel-loss", "<= 100"]),
         (["run", "--radio", "ether"], ["--radio", "ether"]),
+        (["run", "--when-done", "sleep"], ["--when-done", "sleep", "return", "patrol", "stay"]),
+        (["agent", "--id", "r1", "--run", "x", "--when-done", "sleep"], ["--when-done", "sleep"]),
     ],
 )
 def test_bad_flags(args, needles):

@@ -4,6 +4,7 @@ publisher's, by zenoh's access control)."""
 
 import time
 import uuid
+from dataclasses import replace
 
 from orchestrator.observer import Observer
 from protocol import codec
@@ -80,5 +81,38 @@ def test_a_robot_of_the_roster_that_is_no_robot_of_the_run_reports_nothing():
             status_pub.undeclare()
             merges_pub.undeclare()
         assert [m.robot for m in observer.merges] == ["r3"] and observer.bad_messages == 2
+    finally:
+        observer.close()
+
+
+def test_each_change_of_a_robot_s_explorer_state_or_its_reason_is_an_event():
+    keys = Keys(f"t{uuid.uuid4().hex[:8]}")
+    observer = Observer(keys, announce=False)
+    steps = [
+        (0.1, "looking", "looking around at the start: the laser sees little"),
+        (0.2, "looking", "looking around at the start: the laser sees little"),
+        (3.3, "exploring", "a frontier"),
+        (9.0, "exploring", "approaching frontiers out of reach"),
+        (12.5, "done", "no frontier left; back at the start"),
+    ]
+    try:
+        with open_session(connect=[locators(observer.session)[0]]) as r2:
+            deadline = time.monotonic() + WAIT_S
+            status_pub, merges_pub = _publishers(r2, keys, "r2", deadline)
+            for seq, (stamp, state, reason) in enumerate(steps):
+                msg = status("r2")
+                status_pub.put(
+                    codec.encode(replace(msg, seq=seq, stamp=stamp, state=state, state_reason=reason))
+                )
+            _until(
+                lambda: len(observer.status.get("r2", {})) == len(steps),
+                "the statuses never arrived",
+                deadline,
+            )
+            status_pub.undeclare()
+            merges_pub.undeclare()
+        assert [(e["t_s"], e["kind"], e["who"], e["detail"]) for e in observer.events] == [
+            (stamp, "explorer", "r2", f"{state}: {reason}") for stamp, state, reason in steps if stamp != 0.2
+        ]
     finally:
         observer.close()
