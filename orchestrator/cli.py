@@ -15,6 +15,7 @@ from orchestrator import ctl, fleet_keys, router
 from orchestrator.bench import chaos, hostile, merge_pairs, slam, slam_accuracy, thesis
 from orchestrator.bench.params import BenchParams
 from orchestrator.params import bench_params, fleet_defaults, fleet_params
+from orchestrator.view import VIEW_FLAGS, attach
 from protocol.flags import add_flags, add_params_argument
 from protocol.params import ParamsError
 from protocol.run import PACING_FLAGS, RUN_FLAGS
@@ -62,6 +63,7 @@ RUN_COMMAND_FLAGS = (
     *process.WORLD_FLAGS.values(),
     node.AGENT_FLAGS["--mode"],
     node.AGENT_FLAGS["--alpha"],
+    *VIEW_FLAGS,
 )
 REPLAY_COMMAND_FLAGS = (
     *(RUN_FLAGS[n] for n in ("--reference", "--poses-are-reference", "--relations", "--on-error")),
@@ -71,6 +73,7 @@ REPLAY_COMMAND_FLAGS = (
     *process.WORLD_FLAGS.values(),
     node.AGENT_FLAGS["--mode"],
     node.AGENT_FLAGS["--alpha"],
+    *VIEW_FLAGS,
 )
 BENCHES = (
     slam.BENCH,
@@ -147,6 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
             "run a zenoh router for a site (robots, world and orchestrator link to it as clients)",
         ),
         ("ctl", ctl, "act on a running fleet: kill, restart, start or freeze a robot's agent"),
+        ("view", attach, "the live page of a fleet that is already running"),
         ("keys", fleet_keys, "make a fleet's certificates, roster and access-control policy"),
     )
     for name, module, summary in commands:  # each described by its module's docstring
@@ -187,6 +191,11 @@ def _fleet_arguments(r, flags, roots, default_out: str) -> None:
         help="also record the run as MCAP with ROS 2 messages (scans, odometry, poses, /tf, maps; "
         "docs/running.md); an existing file needs --overwrite",
     )
+    r.add_argument(
+        "--view",
+        action="store_true",
+        help="serve the live page of the run (http://127.0.0.1:PORT/, printed at the start; docs/running.md)",
+    )
 
 
 def main(argv=None) -> int:
@@ -205,6 +214,8 @@ def main(argv=None) -> int:
         return router.main(args)
     if args.command == "ctl":
         return ctl.main(args)
+    if args.command == "view":
+        return attach.main(args)
     if args.command == "keys":
         return fleet_keys.main(args)
     bench = next(b for b in BENCHES if b.name == args.bench)
@@ -223,6 +234,7 @@ def _run(args) -> int:
     from orchestrator.netns import NamespaceError
     from orchestrator.run import run_fleet
     from orchestrator.scoring.relations import RelationsError
+    from orchestrator.view.server import ViewError
     from protocol.fleet import FleetError
     from worldsim.carmen import CarmenError
     from worldsim.floorplan import FloorPlanError, load_world
@@ -265,15 +277,37 @@ def _run(args) -> int:
         )
         return 2
     try:
-        record = _open_record(args.record, args.overwrite) if args.record is not None else None
-    except OSError as e:
+        view = _bind_view(args, params)
+    except ViewError as e:
         print(f"clusterslam {command}: error: {e}", file=sys.stderr)
         return 2
     try:
-        return run_fleet(params, out, record=record)
+        record = _open_record(args.record, args.overwrite) if args.record is not None else None
+    except OSError as e:
+        if view is not None:
+            view.close()
+        print(f"clusterslam {command}: error: {e}", file=sys.stderr)
+        return 2
+    try:
+        return run_fleet(params, out, record=record, view=view)
     except (CarmenError, RelationsError, NamespaceError, FleetError) as e:
         print(f"clusterslam {command}: error: {e}", file=sys.stderr)
         return 2
+
+
+def _bind_view(args, params):
+    """``--view``'s server, bound before anything starts (ViewError, one line, if it cannot
+    be), its address printed; None without ``--view`` (whose flags then are a mistake)."""
+    from orchestrator.view.server import ViewError, ViewServer
+
+    if not args.view:
+        given = [f.name for f in VIEW_FLAGS if f.dest in vars(args)]
+        if given:
+            raise ViewError(f"{given[0]}: only with --view")
+        return None
+    server = ViewServer(params.view.host, params.view.port)
+    print(f"view: {server.url} (the live page of the run)", file=sys.stderr, flush=True)
+    return server
 
 
 def _open_record(path: Path, overwrite: bool):

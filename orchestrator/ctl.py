@@ -93,7 +93,7 @@ def main(args) -> int:
         request = codec.encode(control_of(args))
         info = json.loads((args.run_dir / CONTROL_FILE).read_text())
         keys, endpoint = Keys(info["run"]), str(info["endpoint"])
-        identity = _orchestrator_identity(info.get("fleet"))
+        identity = orchestrator_identity(info.get("fleet"))
         netns_pid = info.get("netns_pid")  # a --netns run: ctl must be in its namespace
         outside = netns_pid is not None and namespace_of() != namespace_of(int(netns_pid))
     except FileNotFoundError as e:
@@ -130,7 +130,7 @@ def main(args) -> int:
         session.close()
 
 
-def _orchestrator_identity(fleet: str | None) -> Identity | None:
+def orchestrator_identity(fleet: str | None) -> Identity | None:
     """A secure run's orchestrator certificate, which ctl links with; None in a plain run."""
     if fleet is None:
         return None

@@ -48,7 +48,9 @@ from protocol.schema import ProtocolError
 class Observer:
     """Opens the run's hub session (it listens; every child connects to it; with an
     ``identity``, the orchestrator's, over mTLS with the fleet's access control; a client of
-    a router, ``session_params.mode``, listens on nothing and links to its ``connect``)."""
+    a router, ``session_params.mode``, listens on nothing and links to its ``connect``).
+    Without ``commands`` it only listens (``clusterslam view`` beside a running fleet): no
+    releases, no world commands, no answers to ``clusterslam ctl``."""
 
     def __init__(
         self,
@@ -61,6 +63,7 @@ class Observer:
         identity: Identity | None = None,
         robots=None,
         tap=None,
+        commands: bool = True,
     ):
         self.keys = keys
         # the robots of the run (None: any): a status or merge report of another is a bad
@@ -71,6 +74,7 @@ class Observer:
         self.contact: dict[tuple[str, str], float] = {}  # robot pair -> last sim s in radio contact
         self.contact_seqs: dict[tuple[str, str], set[int]] = {}  # robot pair -> the ticks in contact
         self.link_loss: dict[tuple[str, str], float] = {}  # (receiver, sender) -> the latest row's loss
+        self.links: dict[str, LinkRow] = {}  # robot -> its latest link row
         self.lock = threading.Lock()
         self.truth: dict[int, TruthFrame] = {}
         self.status: dict[str, dict[int, AgentStatus]] = {}
@@ -107,14 +111,16 @@ class Observer:
                 s.declare_subscriber(keys.all_scans, lambda sample: tap("scan", sample.payload.to_bytes())),
                 s.declare_subscriber(keys.all_odoms, lambda sample: tap("odom", sample.payload.to_bytes())),
             ]
-        self._release_pub = s.declare_publisher(keys.release)
-        self._command_pubs = {
-            LinkFault: s.declare_publisher(keys.link_faults),
-            Spawn: s.declare_publisher(keys.spawns),
-            Restart: s.declare_publisher(keys.restarts),
-        }
         self.commands_sent = 0  # world commands (LinkFault, Spawn), numbered from 1
-        self._control = s.declare_queryable(keys.control, zenoh.handlers.FifoChannel(16))
+        self._release_pub, self._command_pubs, self._control = None, {}, None
+        if commands:  # the run's own observer: it releases holds, commands the world, answers ctl
+            self._release_pub = s.declare_publisher(keys.release)
+            self._command_pubs = {
+                LinkFault: s.declare_publisher(keys.link_faults),
+                Spawn: s.declare_publisher(keys.spawns),
+                Restart: s.declare_publisher(keys.restarts),
+            }
+            self._control = s.declare_queryable(keys.control, zenoh.handlers.FifoChannel(16))
         self._token = None
         if announce:
             self.announce()
@@ -231,6 +237,7 @@ class Observer:
         if m is None:
             return
         with self.lock:
+            self.links[m.robot] = m
             for link in m.links:
                 self.link_loss[(m.robot, link.peer)] = link.loss
                 if link.loss <= self.contact_max_loss:
@@ -313,10 +320,9 @@ class Observer:
     def close(self) -> None:
         if self._token is not None:
             self._token.undeclare()
-        self._release_pub.undeclare()
-        for pub in self._command_pubs.values():
-            pub.undeclare()
-        self._control.undeclare()
+        for pub in [self._release_pub, *self._command_pubs.values(), self._control]:
+            if pub is not None:
+                pub.undeclare()
         for s in self._subs:
             s.undeclare()
         self.session.close()

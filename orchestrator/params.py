@@ -20,12 +20,14 @@ from protocol.params import (
     one_of,
     overlaid,
     positive,
+    require,
+    within,
     write_params_file,
 )
 from protocol.run import RunParams
 from worldsim.params import WorldParams
 
-FLEET_SECTIONS = ("run", "world", "agent", "score", "report", "record")
+FLEET_SECTIONS = ("run", "world", "agent", "score", "report", "record", "view")
 
 # `clusterslam run`'s own defaults over the tree's: the fleet it starts runs in lockstep
 RUN_DEFAULTS = {"run": {"lockstep": True}}
@@ -61,6 +63,30 @@ class RecordParams(Params):
 
 
 @dataclass(frozen=True)
+class ViewParams(Params):
+    """The live page of ``run --view``, ``replay --view`` and ``clusterslam view``
+    (``orchestrator/view``), served by the orchestrator's own process."""
+
+    # where it listens: loopback unless asked; port 0 lets the OS choose a free one (printed at
+    # the start): several runs and tests share this machine, and a fixed port would refuse the
+    # second of them
+    host: str = "127.0.0.1"
+    port: int = within(0, 0, 65535)
+    poll_hz: float = within(4.0, 0.5, 30.0)  # the page asks for the run's state this often (wall)
+    trail_s: float = positive(60.0)  # sim s of each robot's trail
+    trail_points: int = at_least(150, 2)  # points of a trail at most (evenly thinned)
+    timeline_entries: int = at_least(400, 1)  # timeline entries a page gets per answer at most
+    # wall s `clusterslam view` waits to hear a process of the fleet before it gives up
+    attach_timeout_s: float = positive(5.0)
+
+    def check(self):
+        require(
+            self.host.strip() == self.host and self.host != "",
+            f"host: expected an address, got {self.host!r}",
+        )
+
+
+@dataclass(frozen=True)
 class FleetParams(Params):
     """Everything one run is made of, one field per section of its params file."""
 
@@ -70,6 +96,7 @@ class FleetParams(Params):
     score: ScoringParams = nested(ScoringParams)
     report: ReportParams = nested(ReportParams)
     record: RecordParams = nested(RecordParams)
+    view: ViewParams = nested(ViewParams)
 
     def sections(self) -> dict[str, Params]:
         return {name: getattr(self, name) for name in FLEET_SECTIONS}

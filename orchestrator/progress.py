@@ -46,20 +46,31 @@ def merge_key(report) -> tuple:
     return a, b, report.robot, round(T[0], 2), round(T[1], 2), round(T[2], 2)
 
 
+def start_pose_error(report, origin_at) -> tuple[float, float] | None:
+    """(m, deg): the error of ``report``'s transform against the truth's start poses
+    (``origin_at(robot, stamp)``: the robot's T_world_map, None if unknown); None if either
+    start pose is unknown."""
+    a, b, T_a_b = canonical(report.robot, report.peer, report.T_robot_peer)
+    T_world_a, T_world_b = origin_at(a, report.stamp), origin_at(b, report.stamp)
+    if T_world_a is None or T_world_b is None:
+        return None
+    e_m, e_rad = transform_error(T_a_b, true_relative(T_world_a, T_world_b))
+    return e_m, math.degrees(e_rad)
+
+
 def merge_line(report, origin_at, truth_known: bool) -> str:
     """The line of a committed or undone merge ``report``: who with whom, the sim time, and
-    the transform's error against the truth's start poses (``origin_at(robot, stamp)``: the
-    robot's T_world_map, None if unknown) where ``truth_known``."""
-    a, b, T_a_b = canonical(report.robot, report.peer, report.T_robot_peer)
+    the transform's error against the truth's start poses (``start_pose_error``) where
+    ``truth_known``."""
+    a, b, _ = canonical(report.robot, report.peer, report.T_robot_peer)
     verb = "committed" if report.kind == "committed" else "undone"
     head = f"merge {verb}: {a} + {b} at sim {report.stamp:.1f} s (reported by {report.robot})"
     if not truth_known:
         return head + "; no truth to score against"
-    T_world_a, T_world_b = origin_at(a, report.stamp), origin_at(b, report.stamp)
-    if T_world_a is None or T_world_b is None:
+    error = start_pose_error(report, origin_at)
+    if error is None:
         return head + "; error unknown (no start pose)"
-    e_m, e_rad = transform_error(T_a_b, true_relative(T_world_a, T_world_b))
-    return head + f"; error {e_m:.3f} m, {math.degrees(e_rad):.2f} deg vs start poses"
+    return head + f"; error {error[0]:.3f} m, {error[1]:.2f} deg vs start poses"
 
 
 def partition(statuses: dict, ids) -> tuple[tuple[tuple[str, ...], tuple[str, ...]], ...]:

@@ -19,6 +19,7 @@ import datetime
 import json
 import math
 import os
+import resource
 import shutil
 import signal
 import subprocess
@@ -45,6 +46,7 @@ from orchestrator.processes import Child, python_module, stop_children
 from orchestrator.progress import Console, Story
 from orchestrator.replay_truth import ReplayTruth
 from orchestrator.router import router_argv
+from orchestrator.view.feed import Feed
 from protocol import codec
 from protocol.chaos import CONTROL_FILE, LINK_ACTIONS, control_action, unknown_robots_problem
 from protocol.fleet import (
@@ -111,6 +113,7 @@ class _Fleet:
     kernel_follows_world: bool = False  # the world's link table drives the kernel's loss
     kernel_started: bool = False  # the kernel's loss has started (every robot link was up)
     kernel_updates: int = 0  # nft transactions that followed the world
+    view: Feed | None = None  # what the live page reads (--view)
 
     @property
     def routers(self) -> list[Child]:
@@ -135,11 +138,14 @@ def run_fleet(
     progress=sys.stderr,
     summary_out=sys.stdout,
     record: BinaryIO | None = None,
+    view=None,
 ) -> int:
     """Run ``params`` as processes and write the run folder ``out`` (and with ``record``, a
-    file open for writing, the run's MCAP recording, closed before the run's scoring).
-    Returns 0, 1 when a process failed, 130 when interrupted. A bad floor plan, log or fleet
-    raises (FloorPlanError, CarmenError, FleetError) before anything starts."""
+    file open for writing, the run's MCAP recording, closed before the run's scoring; with
+    ``view``, a bound ``view.server.ViewServer``, the live page, served until the run's
+    processes are stopped). Returns 0, 1 when a process failed, 130 when interrupted. A bad
+    floor plan, log or fleet raises (FloorPlanError, CarmenError, FleetError) before anything
+    starts."""
     if params.run.netns:
         netns.enter_private_namespace()  # before any socket: the fleet starts inside
     recorder = _recorder(params, record) if record is not None else None
@@ -148,7 +154,12 @@ def run_fleet(
     except BaseException:
         if recorder is not None:
             recorder.close({})
+        if view is not None:
+            view.close()
         raise
+    if view is not None:
+        fleet.view = _view_feed(fleet)
+        view.serve(fleet.view)
     if recorder is not None:
         recorder.start(fleet.observer, fleet.scorer.raster if fleet.scorer is not None else None)
     control_file = out / CONTROL_FILE  # where `clusterslam ctl` finds this run while it runs
@@ -174,8 +185,12 @@ def run_fleet(
                 stop_children(fleet.children, params.run.grace_s)
                 stop_children(fleet.routers, params.run.grace_s)  # the children's last words cross it
                 recording = recorder.close(final_maps) if recorder is not None else None
+                if view is not None:
+                    view.close()
         wall_s = time.monotonic() - outcome.started_at_s
+        own = _own_usage()  # the run's, before its scoring
         rep, tracks = _score(fleet, outcome, final_maps, final_trajectories, wall_s)
+        rep["orchestrator"] = own
         if recording is not None:
             rep["recording"] = recording
         if fleet.kernel is not None:
@@ -460,6 +475,31 @@ def _watch(fleet: _Fleet, interrupted, progress) -> _Outcome:
     if interrupted.flag:
         outcome.interrupted, outcome.stop_reason = True, "interrupted"
     return outcome
+
+
+def _view_feed(fleet: _Fleet) -> Feed:
+    """What the live page reads of this run: the observer, the run's robots and dead, the
+    coverage curve, and the map snapshots the run takes."""
+    curve = fleet.curve
+    return Feed(
+        fleet.observer,
+        fleet.params.view,
+        fleet.plan,
+        _truth_known(fleet),
+        fleet.params.world.peers.max_range_m,
+        robots=lambda: list(fleet.ids),
+        dead=lambda: set(fleet.dead),
+        coverage=lambda: (list(curve.t_s), list(curve.fraction)),
+    )
+
+
+def _own_usage() -> dict:
+    """The orchestrator process's own CPU (user and system, every thread) and peak memory."""
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return {
+        "cpu_s": round(usage.ru_utime + usage.ru_stime, 3),
+        "max_rss_mb": round(usage.ru_maxrss / 1024, 1),
+    }
 
 
 def _truth_known(fleet: _Fleet) -> bool:
@@ -925,6 +965,8 @@ def _take_maps(fleet: _Fleet) -> None:
         snap = _decode_map(payload)
         if snap is not None and snap.robot == rid:
             _score_map(fleet, rid, snap)
+            if fleet.view is not None:
+                fleet.view.offer_map(rid, snap)
             fleet.map_seqs[rid] = max(fleet.map_seqs.get(rid, -1), snap.seq)
 
 

@@ -46,6 +46,7 @@ SECTIONS = (
     "score",
     "report",
     "record",
+    "view",
     "bench",
 )  # the top-level tables of a params file
 

@@ -1,5 +1,6 @@
-"""A page opened from disk in a real headless browser with the network off: Debian's
-chromium driven by Playwright (``executable_path``, no browser download).
+"""A page in a real headless browser with the network off but for what a test allows (a
+page opened from disk, or a live page on loopback): Debian's chromium driven by Playwright
+(``executable_path``, no browser download).
 
 Where chromium or Playwright is missing the test skips with a one-line reason, except under
 CI=true, where it fails: .ci/run installs both, so a skip there would hide a broken install.
@@ -11,14 +12,16 @@ import os
 import shutil
 import signal
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
 CHROMIUM_NAMES = ("chromium", "chromium-browser")
-# no name resolves and any request that still goes out goes to a closed loopback port
-NO_NETWORK_ARGS = ("--host-resolver-rules=MAP * ~NOTFOUND", "--proxy-server=127.0.0.1:9")
+# no name resolves (but 127.0.0.1, a live page's address) and any request that still goes out
+# goes to a closed loopback port (chromium never proxies loopback)
+NO_NETWORK_ARGS = ("--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1", "--proxy-server=127.0.0.1:9")
 GRACE_S = 3.0
 
 
@@ -79,46 +82,65 @@ class Opened:
     left_behind: set[int]  # processes the browser left (stopped by pid)
 
 
-def open_offline(page_file: Path, screenshot: Path | None = None) -> Opened:
-    """Load ``page_file`` (file://) in headless chromium, offline, and read what it shows."""
+@dataclass
+class Browsing:
+    page: object  # playwright's Page
+    requests: list[str]  # every request that was refused (aborted)
+    left_behind: set[int]  # processes the browser left (stopped by pid), once it is closed
+
+
+@contextmanager
+def browsing(allowed, offline: bool = True, viewport=(1200, 900)):
+    """A page of headless chromium in which only the requests whose URL ``allowed(url)``
+    go out; every other is recorded and refused. ``offline``: no network at all (a file)."""
     executable = chromium_path()
     try:
         from playwright.sync_api import sync_playwright
     except ImportError:
         _unavailable("playwright is not installed (pip install -e '.[test]')")
     before = _children_of(os.getpid())
-    page_url = page_file.resolve().as_uri()
-    requests: list[str] = []
+    out = Browsing(None, [], set())
 
     def refuse_network(route):
-        """Only the page's own file loads; anything else is recorded and refused."""
-        if route.request.url == page_url:
+        if allowed(route.request.url):
             route.continue_()
         else:
-            requests.append(route.request.url)
+            out.requests.append(route.request.url)
             route.abort()
 
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=executable, args=list(NO_NETWORK_ARGS))
-        try:
-            context = browser.new_context(offline=True, viewport={"width": 1200, "height": 900})
-            context.route("**/*", refuse_network)
-            page = context.new_page()
-            page.goto(page_url, wait_until="load")
-            opened = Opened(
-                sections=page.evaluate("[...document.querySelectorAll('section')].map(s => s.id)"),
-                images=page.evaluate(
-                    "[...document.images].map(i => ({figure: i.closest('figure')?.dataset.figure,"
-                    " complete: i.complete, width: i.naturalWidth, height: i.naturalHeight}))"
-                ),
-                data=page.evaluate("JSON.parse(document.getElementById('data').textContent)"),
-                requests=requests,
-                left_behind=set(),
-            )
-            if screenshot is not None:
-                page.screenshot(path=str(screenshot))
-        finally:
-            browser.close()
-    opened.left_behind = _children_of(os.getpid()) - before
-    _stop(opened.left_behind)
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=executable, args=list(NO_NETWORK_ARGS))
+            try:
+                size = {"width": viewport[0], "height": viewport[1]}
+                context = browser.new_context(offline=offline, viewport=size)
+                context.route("**/*", refuse_network)
+                out.page = context.new_page()
+                yield out
+            finally:
+                browser.close()
+    finally:
+        out.left_behind = _children_of(os.getpid()) - before
+        _stop(out.left_behind)
+
+
+def open_offline(page_file: Path, screenshot: Path | None = None) -> Opened:
+    """Load ``page_file`` (file://) in headless chromium, offline, and read what it shows."""
+    page_url = page_file.resolve().as_uri()
+    with browsing(lambda url: url == page_url) as b:  # only the page's own file loads
+        page = b.page
+        page.goto(page_url, wait_until="load")
+        opened = Opened(
+            sections=page.evaluate("[...document.querySelectorAll('section')].map(s => s.id)"),
+            images=page.evaluate(
+                "[...document.images].map(i => ({figure: i.closest('figure')?.dataset.figure,"
+                " complete: i.complete, width: i.naturalWidth, height: i.naturalHeight}))"
+            ),
+            data=page.evaluate("JSON.parse(document.getElementById('data').textContent)"),
+            requests=b.requests,
+            left_behind=set(),
+        )
+        if screenshot is not None:
+            page.screenshot(path=str(screenshot))
+    opened.left_behind = b.left_behind
     return opened

@@ -49,7 +49,7 @@ def test_the_run_folder_records_the_effective_params(first_run):
         assert table["run"]["seed"] == 4 and table["run"]["max_sim_time_s"] == 20.0
         assert table["agent"]["meeting"]["mode"] == "basic" and table["world"]["link"]["base_loss"] == 0.1
         assert table["agent"]["robot"]["slam"]["submaps"]["resolution_m"] == 0.05  # defaults too
-    assert set(file) == {"run", "world", "agent", "score", "report", "record"}
+    assert set(file) == {"run", "world", "agent", "score", "report", "record", "view"}
 
 
 def test_params_from_a_run_folder_repeat_the_run(first_run, tmp_path):
