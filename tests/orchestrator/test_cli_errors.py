@@ -222,3 +222,47 @@ def test_an_unwritable_record_path_is_one_line_before_anything_starts(tmp_path, 
     _one_line_error(proc, f"--record {tmp_path / record}", needle)
     assert not out.exists()  # no run folder: nothing started
     assert (tmp_path / "taken.mcap").read_bytes() == b"kept"
+
+
+def test_a_view_port_in_use_is_one_line_before_anything_starts(tmp_path):
+    import socket
+
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", 0))
+        holder.listen()
+        port = holder.getsockname()[1]
+        proc = _cli("run", "--view", "--view-port", str(port), "--out", str(tmp_path / "run"))
+    _one_line_error(proc, f"--view-port {port}", "in use")
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize(
+    "args,needles",
+    [
+        (["run", "--view", "--view-port", "70000"], ["--view-port", "<= 65535"]),
+        (["run", "--view-port", "0"], ["--view-port: only with --view"]),
+        (["replay", "x.clf", "--view"], ["x.clf: no such log"]),  # replay takes --view too
+        (["view", "--run", "nosuch"], ["nosuch: no running run there"]),
+        (["view"], ["--run"]),
+    ],
+)
+def test_bad_view_flags(args, needles):
+    _one_line_error(_cli(*args), *needles)
+
+
+def test_view_of_a_run_id_where_no_fleet_answers_is_one_line(tmp_path):
+    """Nothing listens at the endpoint: no fleet is heard within view.attach_timeout_s."""
+    import socket
+
+    with socket.socket() as s:  # a loopback port that was free a moment ago
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    params = tmp_path / "p.toml"
+    params.write_text("[view]\nattach_timeout_s = 1.0\n")
+    proc = _cli("view", "--run", "nosuch", "--connect", f"tcp/127.0.0.1:{port}", "--params", str(params))
+    _one_line_error(proc, "no fleet of run nosuch answered", f"tcp/127.0.0.1:{port}", "within 1 s")
+
+
+def test_view_of_a_folder_whose_control_file_is_malformed_is_one_line(tmp_path):
+    (tmp_path / "control.json").write_text("{not json")
+    _one_line_error(_cli("view", "--run", str(tmp_path)), "control.json: unreadable")

@@ -339,6 +339,9 @@ function drawStrip() {
   const canvas = document.getElementById("strip");
   const ctx = canvas.getContext("2d");
   if (!view.state) return;
+  const rows = view.state.robots.length + new Set(view.timeline.map((e) => e.who)).size;
+  const height = Math.min(260, 28 + 16 * Math.max(1, rows));
+  if (canvas.height < height) canvas.height = height; // a row per robot (and other names), grown only
   const { ids, x, row } = stripLayout(canvas);
   ctx.clearRect(0, 0, canvas.width, canvas.height);
   ctx.font = "11px sans-serif";

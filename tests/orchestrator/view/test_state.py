@@ -75,8 +75,9 @@ def test_links_pair_both_directions_and_see_only_without_walls_within_range():
         "r3": LinkRow("r3", 5, 0.5, (LinkEntry("r2", 6.0, 2, 0.6),)),
     }
     links = {(p["a"], p["b"]): p for p in vs.link_rows(rows, sight_range_m=10.0)}
-    assert links[("r1", "r2")] | {} == {
-        "a": "r1", "b": "r2", "loss_ab": 0.05, "loss_ba": 0.07, "distance_m": 4.0, "walls": 0, "in_sight": True,
+    assert links[("r1", "r2")] == {
+        "a": "r1", "b": "r2", "loss_ab": 0.05, "loss_ba": 0.07,
+        "distance_m": 4.0, "walls": 0, "in_sight": True,
     }  # fmt: skip
     assert links[("r1", "r3")]["loss_ab"] == 0.3 and links[("r1", "r3")]["loss_ba"] is None
     assert not links[("r1", "r3")]["in_sight"]  # beyond the sight range
