@@ -169,6 +169,24 @@ class HostileBenchParams(Params):
 
 
 @dataclass(frozen=True)
+class ViewBenchParams(Params):
+    """The same real-time run without and with ``--view`` and a page's requests (``bench view``)."""
+
+    world: str = "area2"
+    robots: int = at_least(8, 1)
+    speed: float = positive(1.0)  # real time: an agent that cannot keep up drops scans
+    sim_s: float = positive(60.0)  # sim s of each run
+    seed: int = at_least(1, 0)
+    rounds: int = at_least(2, 1)  # pairs of runs, interleaved (plain, view; then view, plain; ...)
+    # what the bench's page asks for besides the state: nothing (world), the first robot's map
+    # (robot), or the largest cluster's merged map (cluster; the first robot's until one forms),
+    # each once per new version, as the page does
+    frame: str = one_of("cluster", ("world", "robot", "cluster"))
+    run_timeout_s: float = positive(900.0)  # wall s a run may take before it is a hang
+    ready_timeout_s: float = positive(120.0)  # wall s for the run to print its page's address
+
+
+@dataclass(frozen=True)
 class BenchParams(Params):
     slam: SlamBenchParams = nested(SlamBenchParams)
     thesis: ThesisBenchParams = nested(ThesisBenchParams)
@@ -177,3 +195,4 @@ class BenchParams(Params):
     merge_pairs: MergePairsBenchParams = nested(MergePairsBenchParams)
     chaos: ChaosBenchParams = nested(ChaosBenchParams)
     hostile: HostileBenchParams = nested(HostileBenchParams)
+    view: ViewBenchParams = nested(ViewBenchParams)
