@@ -1,8 +1,11 @@
 """The live view of a run: a page served by the process that observes the run (``run
 --view``, ``replay --view``, ``clusterslam view``), drawn from what that process already
 receives. ``state`` builds what the page shows (pure), ``feed`` reads it from the observer,
-``server`` serves it over HTTP (the standard library's), ``attach`` is ``clusterslam view``;
-the page itself is ``static/`` (plain JS and a canvas, nothing from the network)."""
+``server`` serves it over HTTP (the standard library's); the page itself is ``static/``
+(plain JS and canvases, nothing from the network).
+
+Entry: ``server.ViewServer(host, port).serve(feed.Feed(...))`` (the run's), and
+``attach.main`` (``clusterslam view --run RUN``)."""
 
 from protocol.flags import Flag
 
