@@ -76,6 +76,9 @@ class ViewParams(Params):
     trail_s: float = positive(60.0)  # sim s of each robot's trail
     trail_points: int = at_least(150, 2)  # points of a trail at most (evenly thinned)
     timeline_entries: int = at_least(400, 1)  # timeline entries a page gets per answer at most
+    # wall s between two encodings of one map or cluster image at least (a page asking sooner
+    # gets the last one): 8 robots' snapshots change a cluster's merged map every quarter second
+    image_every_s: float = positive(1.0)
     # wall s `clusterslam view` waits to hear a process of the fleet before it gives up
     attach_timeout_s: float = positive(5.0)
 

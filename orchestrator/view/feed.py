@@ -4,13 +4,15 @@ the owner of the observer the robots, the dead, the coverage curve and each robo
 map snapshot (``offer_map``: the run decodes its snapshots anyway, for the coverage).
 
 Nothing is built while no page asks: the state at each request of ``/state.json``, a map's
-PNG at the first request after a new snapshot (cached by its version; one encoding at a
-time), a cluster's merged map likewise (``report.fuse_clusters``, the report's own fusion).
+PNG at the first request after a new snapshot (cached by its version, encoded at most
+once per ``view.image_every_s``; one encoding at a time), a cluster's merged map likewise
+(``report.fuse_clusters``, the report's own fusion).
 """
 
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Callable
 
 from orchestrator.outputs import ROBOT_COLOURS
@@ -122,16 +124,17 @@ class Feed:
         return view_state.world(self.plan, ROBOT_COLOURS, self.params.poll_hz, self.truth_known)
 
     def _cached(self, key: tuple[str, str], version: str, encode: Callable[[], tuple | None]):
-        """(PNG, headers) of ``key`` at ``version``, encoded at most once (``encode``: None if
-        there is nothing to draw)."""
+        """(PNG, headers) of ``key`` at ``version``, encoded at most once, and at most once per
+        ``image_every_s`` (sooner, the last one; ``encode``: None if there is nothing to draw)."""
         with self.encoding:
             hit = self.pngs.get(key)
-            if hit is None or hit[0] != version:
+            fresh = hit is not None and time.monotonic() - hit[3] < self.params.image_every_s
+            if hit is None or (hit[0] != version and not fresh):
                 encoded = encode()
                 if encoded is None:
                     return None
                 png, headers = encoded
-                hit = self.pngs[key] = (version, png, headers | {"X-Version": version})
+                hit = self.pngs[key] = (version, png, headers | {"X-Version": version}, time.monotonic())
         return hit[1], hit[2]
 
     def map_image(self, robot: str) -> tuple[bytes, dict] | None:

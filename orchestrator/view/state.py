@@ -13,6 +13,8 @@ from __future__ import annotations
 import zlib
 from dataclasses import dataclass
 
+import numpy as np
+
 from orchestrator.progress import event_line, merge_line, partition, start_pose_error
 
 DIGITS = 3  # decimals of the metres and radians the page gets
@@ -39,8 +41,9 @@ class Look:
     coverage: tuple
 
 
-def _r(values) -> list[float]:
-    return [round(float(v), DIGITS) for v in values]
+def _r(values) -> list:
+    """Numbers (a vector, or rows of them) rounded to ``DIGITS``, as lists for JSON."""
+    return np.round(np.asarray(values, float), DIGITS).tolist()
 
 
 def thinned(items: list, n: int) -> list:
@@ -53,8 +56,8 @@ def thinned(items: list, n: int) -> list:
 
 def truth_trail(frames, robot: str, n: int) -> list[list[float]]:
     """``robot``'s true (x, y) in ``frames`` (TruthFrames, oldest first), at most ``n``."""
-    points = [f.poses[f.robots.index(robot)][:2] for f in frames if robot in f.robots]
-    return [_r(p) for p in thinned(points, n)]
+    frames = thinned([f for f in frames if robot in f.robots], n)
+    return _r([f.poses[f.robots.index(robot)][:2] for f in frames]) if frames else []
 
 
 def robot_row(look: Look, robot: str, trail_points: int) -> dict:
@@ -75,7 +78,7 @@ def robot_row(look: Look, robot: str, trail_points: int) -> dict:
         return row | {"estimate": None, "estimate_trail": [], "state": "-", "cluster_frame": robot}
     return row | {
         "estimate": _r(s.pose),
-        "estimate_trail": [_r(st.pose[:2]) for st in thinned(list(statuses), trail_points)],
+        "estimate_trail": _r([st.pose[:2] for st in thinned(list(statuses), trail_points)]),
         "state": s.state,
         "scans": s.scans_processed,
         "dropped": s.scans_dropped,
@@ -216,7 +219,7 @@ def world(plan, colours, poll_hz: float, truth_known: bool) -> dict:
     the robots' colours and how often to ask for the state."""
     return {
         "name": None if plan is None else plan.name,
-        "walls": None if plan is None else [_r(w) for w in plan.walls],
+        "walls": None if plan is None else _r(plan.walls),
         "bounds": None if plan is None else _r(plan.bounds),
         "colours": [f"rgb({r},{g},{b})" for r, g, b in colours],
         "poll_hz": poll_hz,

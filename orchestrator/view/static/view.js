@@ -7,7 +7,10 @@ const KIND_COLOURS = {
   committed: "#2ca02c", rejected: "#ff7f0e", rechecked: "#9467bd", undone: "#d62728",
   veto: "#8c564b", killed: "#000", died: "#000", restarted: "#bcbd22",
 };
-const view = { world: null, state: null, since: 0, timeline: [], images: {}, loading: {}, chosen: null, box: null, boxFrame: null };
+const view = {
+  world: null, state: null, since: 0, timeline: [], images: {}, loading: {}, requested: {}, chosen: null,
+  box: null, boxFrame: null,
+};
 window.viewUpdates = []; // performance.now() of every state applied (the tests read the rate)
 window.viewDrawn = { frame: null, map: null, mapWidth: 0, mapHeight: 0 }; // what the map canvas shows
 
@@ -81,9 +84,13 @@ function neededImage(frame) {
 async function loadImage(need) {
   if (view.loading[need.key]) return;
   view.loading[need.key] = true;
+  view.requested[need.key] = need.version; // the server may answer with a slightly older one
   try {
     const r = await fetch(`/${need.key}.png?v=${need.version}`, { cache: "no-store" });
-    if (!r.ok) return;
+    if (!r.ok) {
+      delete view.requested[need.key]; // asked again at the next draw
+      return;
+    }
     const h = (name) => parseFloat(r.headers.get(name));
     const bitmap = await createImageBitmap(await r.blob());
     view.images[need.key] = {
@@ -91,6 +98,8 @@ async function loadImage(need) {
       res: h("X-Resolution"), rows: h("X-Rows"), cols: h("X-Cols"),
     };
     draw();
+  } catch (e) {
+    delete view.requested[need.key];
   } finally {
     view.loading[need.key] = false;
   }
@@ -105,7 +114,7 @@ function draw() {
   const frame = frameOf(choice);
   const T_fw = frameFromWorld(frame);
   const need = neededImage(frame);
-  if (need && (!view.images[need.key] || view.images[need.key].version !== need.version)) loadImage(need);
+  if (need && view.requested[need.key] !== need.version) loadImage(need); // once per version
   const image = need ? view.images[need.key] : null;
 
   // what is drawn, in the frame: walls, image, poses and trails

@@ -117,3 +117,20 @@ def test_a_port_in_use_or_out_of_range_and_an_address_not_here_are_one_line_erro
         ViewServer("127.0.0.1", 70000)
     with pytest.raises(ViewError, match="--view-host 192.0.2.1 --view-port 0: cannot listen there"):
         ViewServer("192.0.2.1", 0)  # an address of no interface here (TEST-NET-1): nothing is sent
+
+
+@pytest.mark.parametrize("every_s,served", [(1e6, "1"), (1e-9, "2")])
+def test_a_newer_map_is_encoded_at_most_once_per_image_every_s(every_s, served):
+    observer = Observer(Keys(uuid.uuid4().hex[:12]), announce=False, commands=False)
+    server = ViewServer("127.0.0.1", 0)
+    feed = Feed(observer, ViewParams(image_every_s=every_s), None, True, 10.0, robots=lambda: ["r1"])
+    server.serve(feed)
+    try:
+        occupancy = np.zeros((4, 4), np.int8)
+        feed.offer_map("r1", MapSnapshot("r1", 1, 0.1, 0.05, (0.0, 0.0), occupancy))
+        assert _get(server, "/map/r1.png")[1]["X-Version"] == "1"
+        feed.offer_map("r1", MapSnapshot("r1", 2, 0.2, 0.05, (0.0, 0.0), occupancy + 100))
+        assert _get(server, "/map/r1.png")[1]["X-Version"] == served  # sooner: the last one
+    finally:
+        server.close()
+        observer.close()
