@@ -12,7 +12,7 @@ from pathlib import Path
 
 from agent.shell import node
 from orchestrator import ctl, fleet_keys, router
-from orchestrator.bench import chaos, hostile, merge_pairs, slam, slam_accuracy, thesis
+from orchestrator.bench import chaos, explore, hostile, merge_pairs, slam, slam_accuracy, thesis
 from orchestrator.bench.params import BenchParams
 from orchestrator.params import bench_params, fleet_defaults, fleet_params
 from protocol.flags import add_flags, add_params_argument
@@ -80,6 +80,7 @@ BENCHES = (
     merge_pairs.BENCH,
     chaos.BENCH,
     hostile.BENCH,
+    explore.BENCH,
 )
 
 

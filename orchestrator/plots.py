@@ -188,3 +188,20 @@ def pair_errors_chart(
     ax.grid(alpha=0.3)
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small")
     return _png(fig)
+
+
+def speedup_chart(series: dict[str, list[tuple[int, float | None]]], params: ReportParams) -> bytes:
+    """Speedup over one robot against fleet size: ``series`` {label: [(N, speedup or None)]}
+    (a None is left out of its line), and the ideal speedup N dashed."""
+    fig, (ax,) = _figure(params)
+    sizes = sorted({n for points in series.values() for n, _ in points})
+    ax.plot(sizes, sizes, color="tab:gray", ls="--", lw=0.8, label="ideal (N)")
+    for label, points in series.items():
+        known = [(n, s) for n, s in points if s is not None]
+        ax.plot([n for n, _ in known], [s for _, s in known], marker="o", label=label)
+    ax.set_xticks(sizes)
+    ax.set(xlabel="robots", ylabel="speedup over one robot (95 % coverage)")
+    ax.set_title("speedup against fleet size")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left", fontsize="small")
+    return _png(fig)

@@ -103,7 +103,7 @@ class KernelParams(Params):
 
 @dataclass(frozen=True)
 class RunParams(Params):
-    world: str = "area1"  # built-in world (area1, area2), a floor-plan .json or a ROS map .yaml
+    world: str = "area1"  # built-in world (area1, area2, office), a floor-plan .json or a ROS map .yaml
     robots: int = within(2, 1, MAX_ROBOTS)  # fleet size, ids r1..rN
     seed: int = at_least(1, 0)  # every random draw of the run derives from it
     # a tick advances once every agent has acted on it: repeatable. A process started alone

@@ -221,3 +221,75 @@ def slam_accuracy_page(report: dict, figures: dict[str, bytes], folder: str) -> 
         ],
         report,
     )
+
+
+def explore_page(report: dict, speedup_png: bytes, folder: str) -> str:
+    """``bench explore``: each strategy's figures per world and fleet size, the speedup chart,
+    and every run with a link to its own page."""
+    rows = [
+        (
+            strategy,
+            world,
+            int(n),
+            f["runs"],
+            f["time_to_90_s"],
+            f["time_to_95_s"],
+            f["speedup"],
+            f["idle_robot_s"],
+            f["idle_robots"],
+            f["distance_m_mean"],
+            f["wall_s_mean"],
+        )
+        for strategy, s in report["strategies"].items()
+        for world, sizes in s["worlds"].items()
+        for n, f in sizes.items()
+    ]
+    runs = [
+        (
+            r["world"],
+            r["strategy"],
+            r["robots"],
+            r["seed"],
+            r.get("time_to_90_s"),
+            r.get("time_to_95_s"),
+            r.get("idle_robot_s"),
+            r.get("distance_m_mean"),
+            r["wall_s"],
+            r["exit"],
+            _run_link(r["out"], folder) if "error" not in r else r["error"],
+        )
+        for r in report["results"]
+    ]
+    return page(
+        "clusterslam bench explore",
+        [
+            section(
+                "summary",
+                "Exploration against fleet size",
+                paragraph(
+                    f"{report['runs']} seed(s) each, lockstep; default strategy "
+                    f"{report['default_strategy']}; "
+                    "times are means over the seeds where every seed reached the coverage (else -), the "
+                    "speedup is 1 robot's 95 % time over N robots'"
+                ),
+                table(
+                    ("strategy", "world", "robots", "runs", "90 % (sim s)", "95 % (sim s)", "speedup")
+                    + ("idle (robot-s)", "idle robots", "distance per robot (m)", "wall per run (s)"),
+                    rows,
+                    digits=1,
+                ),
+                image("speedup", speedup_png, "speedup over one robot against fleet size"),
+            ),
+            section(
+                "runs",
+                "Every run",
+                table(
+                    ("world", "strategy", "robots", "seed", "90 % (sim s)", "95 % (sim s)", "idle (robot-s)")
+                    + ("distance per robot (m)", "wall (s)", "exit", "run"),
+                    runs,
+                    digits=1,
+                ),
+            ),
+        ],
+        report,
+    )

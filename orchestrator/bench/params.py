@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from agent.core.align import STRATEGIES
+from agent.core.explore.explorer import EXPLORE_STRATEGIES
 from orchestrator.bench.datasets import LOGS
 from orchestrator.scoring.reference_check import ReferenceCheckParams
 from orchestrator.scoring.scan_check import ScanCheckParams
@@ -169,6 +170,36 @@ class HostileBenchParams(Params):
 
 
 @dataclass(frozen=True)
+class ExploreBenchParams(Params):
+    """``bench explore``: lockstep runs of each fleet size in each world, per exploration
+    strategy (``agent.robot.explore.strategy``), seeds 1..runs."""
+
+    worlds: tuple[str, ...] = ("area2", "office")  # built-in names or floor-plan files
+    robots: tuple[int, ...] = (1, 2, 4, 8, 16)  # fleet sizes; the speedup is over 1 robot (needs 1)
+    runs: int = at_least(5, 1)  # seeds per world, fleet size and strategy
+    strategies: tuple[str, ...] = EXPLORE_STRATEGIES  # the first is the default one
+    parallel_runs: int = at_least(1, 1)  # runs at once (each is the world and N agents)
+    # sim s a run may last (run.max_sim_time_s of its runs): one robot maps 95 % of office in
+    # about 2000 s
+    max_sim_time_s: float = positive(3600.0)
+    run_timeout_s: float = positive(14400.0)  # wall s a run may take before it is stopped
+    stop_grace_s: float = positive(60.0)  # wall s a stopped run has to stop its fleet and report
+    # idle: a robot that neither moves idle_still_m nor turns idle_still_rad for longer than
+    # idle_window_s before the coverage target (the run's until_coverage)
+    idle_window_s: float = positive(5.0)
+    idle_still_m: float = positive(0.02)
+    idle_still_rad: float = positive(0.02)
+
+    def check(self):
+        require(len(self.worlds) > 0, "worlds: name at least one world")
+        require(len(set(self.worlds)) == len(self.worlds), "worlds: each world once")
+        require(len(self.robots) > 0 and min(self.robots) >= 1, "robots: fleet sizes of 1 or more")
+        require(list(self.robots) == sorted(set(self.robots)), "robots: increasing fleet sizes, each once")
+        _require_known("strategies", self.strategies, EXPLORE_STRATEGIES, "strategy")
+        require(len(set(self.strategies)) == len(self.strategies), "strategies: each strategy once")
+
+
+@dataclass(frozen=True)
 class BenchParams(Params):
     slam: SlamBenchParams = nested(SlamBenchParams)
     thesis: ThesisBenchParams = nested(ThesisBenchParams)
@@ -177,3 +208,4 @@ class BenchParams(Params):
     merge_pairs: MergePairsBenchParams = nested(MergePairsBenchParams)
     chaos: ChaosBenchParams = nested(ChaosBenchParams)
     hostile: HostileBenchParams = nested(HostileBenchParams)
+    explore: ExploreBenchParams = nested(ExploreBenchParams)

@@ -41,6 +41,11 @@ def _one_line_error(proc, *needles):
         (["bench", "nothing"], ["nothing"]),
         (["bench", "slam-accuracy", "--logs", "atlantis"], ["atlantis", "mit-csail"]),
         (["bench", "merge-pairs", "--strategies", "magic"], ["magic", "global"]),
+        (["bench", "explore", "--robots", "1,two"], ["--robots", "1,two"]),
+        (["bench", "explore", "--robots", "1,0"], ["--robots", "1 or more"]),
+        (["bench", "explore", "--robots", "4,2"], ["robots: increasing fleet sizes"]),
+        (["bench", "explore", "--world", "area7"], ["unknown world 'area7'", "office"]),
+        (["bench", "explore", "--strategies", "greedy"], ["greedy", "minpos"]),
         (["run", "--cut", "r1:r2:9:3"], ["--cut", "FROM < UNTIL"]),
         (["fly"], ["fly"]),
         (["run", "--radio", "kernel"], ["radio kernel needs netns"]),
@@ -51,6 +56,13 @@ def _one_line_error(proc, *needles):
 )
 def test_bad_flags(args, needles):
     _one_line_error(_cli(*args), *needles)
+
+
+def test_bench_explore_names_a_malformed_world(tmp_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"name": "bad", "walls": [[0, 0, 1]], "starts": [[0.5, 0.5, 0]]}')
+    _one_line_error(_cli("bench", "explore", "--world", str(bad), "--out", str(tmp_path / "out")), "walls[0]")
+    assert not (tmp_path / "out").exists()  # nothing ran
 
 
 def test_slam_accuracy_names_a_missing_log(tmp_path):
@@ -95,6 +107,11 @@ def test_help_lists_every_subcommand():
         ("alpha", ["--runs", "--max-sim-time"], ["--scans", "--data", "--logs", "--strategies"]),
         ("slam-accuracy", ["--data", "--logs", "--seed"], ["--scans", "--runs", "--strategies"]),
         ("chaos", ["--runs", "--scenarios", "--out"], ["--scans", "--data", "--logs", "--strategies"]),
+        (
+            "explore",
+            ["--robots", "--world", "--runs", "--strategies", "--parallel", "--max-sim-time", "--out"],
+            ["--scans", "--data", "--logs", "--scenarios", "--seed"],
+        ),
     ],
 )
 def test_each_bench_has_its_own_flags(bench, own, foreign):

@@ -13,6 +13,7 @@ from worldsim.floorplan import (
     load_world,
     plan_from_json,
     robot_reachable_mask,
+    standing_problem,
     starts_for,
     truth_raster,
 )
@@ -79,23 +80,39 @@ def test_unknown_names_and_missing_files_are_clear():
         load_world("/nowhere/x.json")
 
 
-@pytest.fixture(scope="module", params=["area1", "area2"])
+BUILTIN_STARTS = {"area1": 2, "area2": 2, "office": 64}
+
+
+@pytest.fixture(scope="module", params=sorted(BUILTIN_STARTS))
 def builtin(request):
     return load_world(request.param)
 
 
-def test_builtins_have_the_thesis_dimensions():
-    assert set(builtin_names()) >= {"area1", "area2"}
-    assert load_world("area1").bounds == (0.0, 0.0, 24.0, 18.0)
+def test_builtins_have_their_dimensions():
+    assert set(builtin_names()) == set(BUILTIN_STARTS)
+    assert load_world("area1").bounds == (0.0, 0.0, 24.0, 18.0)  # the thesis's
     assert load_world("area2").bounds == (0.0, 0.0, 36.0, 27.0)
+    assert load_world("office").bounds == (0.0, 0.0, 100.0, 60.0)
 
 
-def test_builtin_starts_are_reachable_and_in_open_space(builtin):
+def test_builtin_starts_are_reachable_distinct_and_in_open_space(builtin):
     raster = truth_raster(builtin, 0.05)
-    rows, cols = raster.geometry.cell_of(np.array([s[:2] for s in builtin.starts]))
+    xy = np.array([s[:2] for s in builtin.starts])
+    rows, cols = raster.geometry.cell_of(xy)
     assert raster.reachable_free[rows, cols].all()
-    assert len(builtin.starts) == 2
-    assert distance_to_walls(np.array([s[:2] for s in builtin.starts]), builtin.walls).min() >= 1.0
+    assert all(standing_problem(builtin, s) is None for s in builtin.starts)  # a robot's centre reaches it
+    assert len(builtin.starts) == BUILTIN_STARTS[builtin.name]
+    assert len({(x, y) for x, y in xy.tolist()}) == len(xy)
+    assert distance_to_walls(xy, builtin.walls).min() >= 1.0
+
+
+def test_the_office_fleet_spreads_round_robin_over_its_four_entry_points():
+    office = load_world("office")
+    first = np.array([s[:2] for s in starts_for(office, 4, np.random.default_rng(1))])
+    apart = np.hypot(*(first[:, None] - first[None]).transpose(2, 0, 1))
+    assert apart[np.triu_indices(4, 1)].min() > 20.0  # robots r1..r4 each at another entry point
+    groups = np.array([s[:2] for s in office.starts]).reshape(16, 4, 2)  # rK at entry point (K - 1) mod 4
+    assert (np.hypot(*(groups - groups.mean(axis=0)).transpose(2, 0, 1)) < 4.5).all()
 
 
 def test_builtin_free_space_is_one_region_joined_by_passages_of_at_least_1_1_m(builtin):
@@ -132,16 +149,18 @@ def test_truth_raster_marks_walls_and_keeps_the_outside_unreachable(builtin):
 
 
 def test_starts_for_puts_plan_starts_first_then_spread_out_reachable_ones(builtin):
-    starts = starts_for(builtin, 16, np.random.default_rng(5))
-    assert starts[:2] == list(builtin.starts)
+    k = len(builtin.starts)
+    n = k + 14
+    starts = starts_for(builtin, n, np.random.default_rng(5))
+    assert starts[:k] == list(builtin.starts)
     xy = np.array([s[:2] for s in starts])
-    gaps = np.hypot(*(xy[:, None] - xy[None]).transpose(2, 0, 1)) + np.eye(16) * 99
+    gaps = np.hypot(*(xy[:, None] - xy[None]).transpose(2, 0, 1)) + np.eye(n) * 99
     assert gaps.min() >= 1.0
-    assert distance_to_walls(xy, builtin.walls)[2:].min() >= 0.5
+    assert distance_to_walls(xy, builtin.walls)[k:].min() >= 0.5
     raster, _, reachable = robot_reachable_mask(builtin)
     assert reachable[raster.geometry.cell_of(xy)].all()
-    assert starts == starts_for(builtin, 16, np.random.default_rng(5))
-    assert starts != starts_for(builtin, 16, np.random.default_rng(6))
+    assert starts == starts_for(builtin, n, np.random.default_rng(5))
+    assert starts != starts_for(builtin, n, np.random.default_rng(6))
     assert starts_for(builtin, 1, np.random.default_rng(5)) == [builtin.starts[0]]
 
 

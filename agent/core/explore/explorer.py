@@ -46,10 +46,11 @@ from agent.core.explore.planner import (
     plan_path,
 )
 from protocol.grid import OCC_ABOVE, GridGeometry
-from protocol.params import Params, nested, non_negative, positive, require, within
+from protocol.params import Params, nested, non_negative, one_of, positive, require, within
 from protocol.se2 import inverse, transform_points, wrap
 
 EXPLORING, RECOVERING, DONE = "exploring", "recovering", "done"
+EXPLORE_STRATEGIES = ("minpos", "avoid")  # agent.robot.explore.strategy
 
 
 @dataclass(frozen=True)
@@ -60,6 +61,10 @@ class ExploreParams(Params):
     frontier: FrontierParams = nested(FrontierParams)  # clusters, goal reach (planning cells)
 
     # goal choice
+    # how cluster members share the frontiers: 'minpos' (coordinated assignment, issue 20) or
+    # 'avoid' (each steers clear of the others' goals, avoid_radius_m and avoid_penalty_m); on
+    # this branch both behave as 'avoid'
+    strategy: str = one_of("minpos", EXPLORE_STRATEGIES)
     # m of path cost a goal may cost more per m of frontier length
     frontier_size_gain: float = non_negative(0.5)
     frontier_size_cap_m: float = non_negative(4.0)  # frontier length beyond which a cluster counts no bigger
