@@ -192,7 +192,7 @@ def _flags() -> dict[str, Flag]:
         Flag(
             "--world",
             "run.world",
-            "built-in world (area1, area2), a floor-plan .json or a ROS map .yaml",
+            "built-in world (area1, area2, office), a floor-plan .json or a ROS map .yaml",
             metavar="NAME|FILE",
         ),
         Flag("--robots", "run.robots", "number of robots, ids r1..rN", metavar="N"),

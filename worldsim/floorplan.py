@@ -2,7 +2,8 @@
 
 A world is a ``FloorPlan``: walls as segments (m, world frame), start poses (x, y, theta)
 and the bounding box of the walls. Built-in worlds are JSON files in ``worldsim/worlds/``
-(``area1``, ``area2``, after the thesis's section 5.1.3); ``load_world`` also reads your
+(``area1``, ``area2``, after the thesis's section 5.1.3; ``office``, a 100 x 60 m floor for
+exploration and scale runs with 64 starts); ``load_world`` also reads your
 own JSON files and ROS map_server maps (``.yaml``, see ``worldsim.rosmap``).
 
 JSON format (metres, radians)::

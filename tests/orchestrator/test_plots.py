@@ -53,6 +53,7 @@ def test_every_chart_is_a_png_of_the_configured_width():
         ),
         plots.relation_error_chart("mit-csail", t, np.abs(np.cos(t)) / 10, np.abs(np.sin(t)), PARAMS),
         plots.pair_errors_chart(pairs, ["global", "basic"], 10.0, 40.0, PARAMS),
+        plots.speedup_chart({"minpos area2": [(1, 1.0), (2, 1.9), (4, None)], "avoid area2": []}, PARAMS),
     ]
     for png in charts:
         width, height = _size(png)
@@ -64,6 +65,12 @@ def test_the_thesis_bars_mark_a_missing_value():
     with_value = plots.ours_and_thesis_bars("t", "min", {"a": (10.0, 16.05)}, "n/a", PARAMS)
     without = plots.ours_and_thesis_bars("t", "min", {"a": (None, 16.05)}, "n/a", PARAMS)
     assert with_value != without
+
+
+def test_the_speedup_chart_leaves_out_a_missing_speedup():
+    full = plots.speedup_chart({"s": [(1, 1.0), (2, 1.9), (4, 3.5)]}, PARAMS)
+    missing = plots.speedup_chart({"s": [(1, 1.0), (2, 1.9), (4, None)]}, PARAMS)
+    assert full != missing and _size(full) == _size(missing)
 
 
 def test_matplotlib_is_not_imported_until_a_chart_is_drawn():
