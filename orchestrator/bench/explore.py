@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import statistics
 import sys
 import time
@@ -37,6 +38,7 @@ from orchestrator.bench.params import BenchParams, ExploreBenchParams
 from orchestrator.outputs import read_tum, write_json
 from orchestrator.params import FleetParams, write_bench_params, write_fleet_params
 from orchestrator.processes import Child, python_module, stop_children
+from orchestrator.run import EXIT_COMPLETED, EXIT_NOT_COMPLETED
 from orchestrator.scoring.motion import idle_windows, path_length_m
 from orchestrator.scoring.trajectory import time_to_fraction
 from protocol.flags import Flag
@@ -178,8 +180,8 @@ def run_all(specs: list[RunSpec], fleet: FleetParams, bench: ExploreBenchParams,
                 del running[spec]
                 rows[spec] = _row(
                     spec, child, time.monotonic() - started, out, bench, fleet.run.until_coverage
-                )
-                print(_progress(rows[spec], late), file=log)
+                ) | {"timed_out": late}
+                print(_progress(rows[spec]), file=log)
     finally:
         stop_children([child for child, _ in running.values()], bench.stop_grace_s)
     return [rows[s] for s in specs]
@@ -201,14 +203,15 @@ def _row(spec: RunSpec, child: Child, wall_s: float, out: Path, bench, target: f
     return {**row, **_read_run(run_out, bench, target)}
 
 
-def _progress(row: dict, late: bool) -> str:
+def _progress(row: dict) -> str:
     what = f"{row['world']} {row['strategy']} {row['robots']} robots seed {row['seed']}"
+    ended = f"exit {row['exit']}" + (", timed out" if row["timed_out"] else "")
     if "error" in row:
-        return f"{what}: no report (exit {row['exit']}{', timed out' if late else ''}): {row['error']}"
+        return f"{what}: no report ({ended}): {row['error']}"
     return (
         f"{what}: 90 % {_fmt(row['time_to_90_s'])} s, 95 % {_fmt(row['time_to_95_s'])} s, idle "
-        f"{row['idle_robot_s']:.1f} robot-s ({row['idle_robots']} robots), {row['wall_s']:.0f} s wall"
-        + (", timed out" if late else "")
+        f"{row['idle_robot_s']:.1f} robot-s ({row['idle_robots']} robots), {row['wall_s']:.0f} s wall, "
+        + ended
     )
 
 
@@ -218,26 +221,42 @@ def _mean_if_all(values):
     return None if not values or any(v is None for v in values) else statistics.fmean(values)
 
 
+def failed(row: dict) -> bool:
+    """A run that left no report, whose processes failed (exit 1) or that was stopped: its
+    figures count for nothing."""
+    return "error" in row or row["exit"] not in (EXIT_COMPLETED, EXIT_NOT_COMPLETED) or row["timed_out"]
+
+
+def _figures_of(runs: list[dict]) -> dict:
+    """The figures of one world, strategy and fleet size from its seeds' rows."""
+
+    def each(key):  # a failed run's figure is None
+        return [None if failed(r) else r[key] for r in runs]
+
+    return {
+        "runs": len(runs),
+        "failed_runs": sum(failed(r) for r in runs),
+        **{key: _mean_if_all(each(key)) for key in (*TARGETS, "idle_robot_s")},
+        **{REACHING[key]: sum(v is not None for v in each(key)) for key in TARGETS},
+        f"{SPEEDUP_KEY}_per_seed": each(SPEEDUP_KEY),
+        "idle_robots": sum(r["idle_robots"] for r in runs if not failed(r)),
+        "distance_m_mean": _mean_if_all(each("distance_m_mean")),
+        "wall_s_mean": statistics.fmean(r["wall_s"] for r in runs) if runs else None,
+    }
+
+
 def summarize(rows: list[dict], bench: ExploreBenchParams) -> dict:
     """``strategies.<name>.worlds.<world>.<N>`` figures (the module docstring) from the runs' rows."""
     summary: dict = {}
     for strategy in bench.strategies:
         worlds = summary.setdefault(strategy, {"worlds": {}})["worlds"]
         for world in dict.fromkeys(r["world"] for r in rows):
-            sizes = {}
-            for n in bench.robots:
-                runs = [r for r in rows if (r["world"], r["strategy"], r["robots"]) == (world, strategy, n)]
-                done = [r for r in runs if "error" not in r]
-                sizes[str(n)] = {
-                    "runs": len(runs),
-                    "failed_runs": len(runs) - len(done),
-                    **{key: _mean_if_all(r.get(key) for r in runs) for key in (*TARGETS, "idle_robot_s")},
-                    **{REACHING[key]: sum(r.get(key) is not None for r in runs) for key in TARGETS},
-                    f"{SPEEDUP_KEY}_per_seed": [r.get(SPEEDUP_KEY) for r in runs],
-                    "idle_robots": sum(r.get("idle_robots", 0) for r in done),
-                    "distance_m_mean": _mean_if_all(r.get("distance_m_mean") for r in runs),
-                    "wall_s_mean": statistics.fmean(r["wall_s"] for r in runs) if runs else None,
-                }
+            sizes = {
+                str(n): _figures_of(
+                    [r for r in rows if (r["world"], r["strategy"], r["robots"]) == (world, strategy, n)]
+                )
+                for n in bench.robots
+            }
             one = sizes.get("1", {}).get(SPEEDUP_KEY)
             for figures in sizes.values():
                 t = figures[SPEEDUP_KEY]
@@ -305,7 +324,13 @@ def main_explore(args, fleet: FleetParams, bench: BenchParams) -> int:
     out = args.out or Path("runs") / f"bench-explore-{time.strftime('%Y%m%d-%H%M%S')}"
     out.mkdir(parents=True, exist_ok=True)
     write_bench_params(out / "params.toml", fleet, bench)
-    rows = run_all(run_specs(names, params), fleet, params, out)
+    # SIGTERM ends the bench as Ctrl-C does: run_all stops the runs it started (each in its
+    # own session) before the bench exits
+    old_handler = signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
+    try:
+        rows = run_all(run_specs(names, params), fleet, params, out)
+    finally:
+        signal.signal(signal.SIGTERM, old_handler)
     summary = summarize(rows, params)
     md = markdown(summary)
     (out / "table.md").write_text(md)
@@ -322,7 +347,7 @@ def main_explore(args, fleet: FleetParams, bench: BenchParams) -> int:
     (out / "report.html").write_text(explore_page(report, chart, str(out)), encoding="utf-8")
     print(md)
     print(f"table.md, speedup.png, report.json and report.html in {out}", file=sys.stderr)
-    return 0 if all("error" not in r for r in rows) else 1
+    return 1 if any(failed(r) for r in rows) else 0
 
 
 def _fleet_sizes(text: str) -> tuple[int, ...]:

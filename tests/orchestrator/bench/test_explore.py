@@ -17,7 +17,8 @@ def _row(strategy, robots, seed, t90, t95, idle_s=0.0, idle_robots=0, distance=1
         "strategy": strategy,
         "robots": robots,
         "seed": seed,
-        "exit": 0,
+        "exit": 0 if t95 is not None else 3,
+        "timed_out": False,
         "wall_s": 30.0,
         "time_to_90_s": t90,
         "time_to_95_s": t95,
@@ -41,7 +42,7 @@ def _rows():
         _row("avoid", 2, 1, 130.0, 150.0),
         _row("avoid", 2, 2, 130.0, 150.0),
         {**_row("avoid", 4, 1, None, None), "error": "no report"},
-        _row("avoid", 4, 2, 80.0, 90.0),
+        {**_row("avoid", 4, 2, 80.0, 90.0), "exit": 1},  # a process failed: its figures count for nothing
     ]
 
 
@@ -62,10 +63,11 @@ def test_a_seed_that_never_reached_the_target_makes_the_mean_null_never_a_partia
     assert four["runs_reaching_95"] == 1 and four["time_to_95_s_per_seed"] == [75.0, None]
     avoid = s["avoid"]["worlds"]["area2"]
     assert avoid["1"]["time_to_95_s"] is None and avoid["2"]["speedup"] is None  # no 1-robot mean
-    assert avoid["4"]["failed_runs"] == 1 and avoid["4"]["time_to_95_s"] is None
+    assert avoid["4"]["failed_runs"] == 2 and avoid["4"]["time_to_90_s"] is None
+    assert avoid["4"]["time_to_95_s_per_seed"] == [None, None]
     table = markdown(s)
     assert "| minpos | 4 | 2 | 71.0 | not reached (1 of 2 runs did) | - |" in table
-    assert "| avoid | 4 | 2 (1 failed) |" in table
+    assert "| avoid | 4 | 2 (2 failed) | not reached (0 of 2 runs did) |" in table
 
 
 def test_run_figures_count_idle_before_the_target_and_the_distance_driven():
