@@ -363,7 +363,7 @@ def _fleet_sizes(text: str) -> tuple[int, ...]:
 
 BENCH = Bench(
     name="explore",
-    summary="exploration against fleet size: time to 90 / 95 % coverage, speedup, idle robots",
+    summary="exploration against fleet size: time to 90 and 95 percent coverage, speedup, idle robots",
     description="Lockstep runs of each fleet size in each world, per exploration strategy, K seeds: sim "
     "time to 90 and 95 % coverage, the speedup over one robot, idle robot-seconds before the coverage "
     "target, distance driven per robot (DIR/table.md, speedup.png, report.json, report.html).",
