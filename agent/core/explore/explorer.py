@@ -73,7 +73,7 @@ from protocol.se2 import inverse, transform_points, wrap
 EXPLORING, RECOVERING, LOOKING, DONE = "exploring", "recovering", "looking", "done"
 RETURNING, PATROLLING = "returning", "patrolling"
 FINISHED = (DONE, RETURNING, PATROLLING)  # the modes of a robot that found no work left
-STRATEGIES = ("minpos", "avoid")
+EXPLORE_STRATEGIES = ("minpos", "avoid")  # agent.robot.explore.strategy
 WHEN_DONE = ("return", "patrol", "stay")
 
 
@@ -94,7 +94,7 @@ class ExploreParams(Params):
     planner: PlannerParams = nested(PlannerParams)  # planning grid, inflation, costs
     # how members share the frontiers: minpos (a frontier goes to the member that ranks best
     # for it, Bautin et al. 2012) or avoid (steer clear of the members' goals)
-    strategy: str = one_of("minpos", STRATEGIES)
+    strategy: str = one_of("minpos", EXPLORE_STRATEGIES)
     # what a robot does once it finds no frontier it can reach: return to its start, patrol
     # (between its start and the farthest place it can reach) or stay
     when_done: str = one_of("return", WHEN_DONE)
