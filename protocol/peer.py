@@ -517,11 +517,15 @@ class SharedMap:
 
 
 @dataclass(frozen=True)
-class MemberGoal:
-    """A cluster member's exploration goal and where it is, sent to the members in range
-    about once a beacon period: ``goal`` (x, y) m in the sender's map frame, or none
-    (``has_goal`` False, ``goal`` (0, 0)); ``pose`` its T_map_robot at ``stamp`` (x m, y m,
-    theta rad; what the members rank the frontiers by)."""
+class GoalClaim:
+    """A robot's exploration goal and where it is, sent about once a beacon period to the
+    members of its cluster in range and to the other robots in range it saw lately: ``goal``
+    (x, y) m in the sender's map frame, or none (``has_goal`` False, ``goal`` (0, 0));
+    ``pose`` its T_map_robot at ``stamp`` (x m, y m, theta rad; what the frontiers are ranked
+    by). To a robot of another cluster it adds its latest sighting of the addressee (else
+    ``has_sighting`` False and zeros): at ``sighting_stamp``, range (m) and bearing (rad, the
+    sender's robot frame) of the addressee, and the sender's T_map_robot then; with the
+    addressee's own sighting of the sender at that tick, that relates the two map frames."""
 
     sender: str = spec(RobotId())
     addressee: str = spec(RobotId())
@@ -529,10 +533,26 @@ class MemberGoal:
     has_goal: bool = spec(Bool())
     goal: tuple = spec(Vec(2))
     pose: tuple = spec(Vec(3))
+    has_sighting: bool = spec(Bool(), default=False)
+    sighting_stamp: float = spec(Float(lo=0.0), default=0.0)
+    sighting_range_m: float = spec(Float(lo=0.0), default=0.0)
+    sighting_bearing_rad: float = spec(Float(lo=-7.0, hi=7.0), default=0.0)
+    sighting_pose: tuple = spec(Vec(3), default=(0.0, 0.0, 0.0))
 
     def __post_init__(self):
         _addressed(self)
         _check(self.has_goal or tuple(self.goal) == (0.0, 0.0), "goal", "must be (0, 0) without a goal")
+        sighting = (
+            self.sighting_stamp,
+            self.sighting_range_m,
+            self.sighting_bearing_rad,
+            *self.sighting_pose,
+        )
+        _check(
+            self.has_sighting or not any(sighting),
+            "has_sighting",
+            "the sighting fields must be zeros without a sighting",
+        )
 
 
 PEER_MESSAGE_TYPES: dict[str, type] = {
@@ -551,6 +571,6 @@ PEER_MESSAGE_TYPES: dict[str, type] = {
         ScanProbe,
         ExchangeBundle,
         SharedMap,
-        MemberGoal,
+        GoalClaim,
     )
 }

@@ -23,6 +23,7 @@ from agent.core.meeting.coordinator import (
     meeting_job_done,
     meeting_step,
     member_claims,
+    neighbour_claims,
     set_goal,
 )
 from agent.core.slam.appendlog import AppendLog
@@ -93,8 +94,8 @@ def robot_step(
     """One scan: SLAM on the beams that did not hit a sighted peer (``sightings``: (range m,
     bearing rad) of robots seen at this scan), then exploration on the whole scan, on the
     SLAM grid or, if given, on ``explore_map`` = (float32 log-odds, GridGeometry) in the same
-    map frame (e.g. the cluster's fused map), with the cluster's other members ``peers``
-    and the goals to steer clear of ``avoid_goals`` (map frame)."""
+    map frame (e.g. the cluster's fused map), with the other robots ``peers`` (the cluster's
+    members and neighbours) and the goals to steer clear of ``avoid_goals`` (map frame)."""
     angles = beam_angles(scan)
     keep = beams_off_peers(scan.ranges, angles, sightings, params.peer_mask_radius_m)
     slam = slam_step(state.slam, scan.ranges[keep], angles[keep], scan.range_max, scan.odom, params.slam)
@@ -191,7 +192,8 @@ def agent_tick(
         robot_params,
         tuple((s.range_m, s.bearing) for s in detections),
         explore_map=explore_map,
-        peers=tuple(Peer(*claim) for claim in member_claims(meeting)),
+        peers=tuple(Peer(*claim) for claim in member_claims(meeting))
+        + tuple(Peer(*claim, in_cluster=False) for claim in neighbour_claims(meeting)),
     )
     meeting = set_goal(meeting, robot.explorer.goal)
     meeting, outgoing, jobs, events = meeting_step(

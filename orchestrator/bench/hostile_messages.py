@@ -360,7 +360,7 @@ def seq_bomb(rng, c: Campaign) -> list[Shot]:
 def future_ticks(rng, c: Campaign) -> list[Shot]:
     to = _target(rng, c)
     goal = _envelope(
-        "MemberGoal",
+        "GoalClaim",
         {
             "sender": c.me,
             "addressee": to,
@@ -368,6 +368,11 @@ def future_ticks(rng, c: Campaign) -> list[Shot]:
             "has_goal": True,
             "goal": [1.0, 2.0],
             "pose": [0.0, 0.0, 0.0],
+            "has_sighting": False,
+            "sighting_stamp": 0.0,
+            "sighting_range_m": 0.0,
+            "sighting_bearing_rad": 0.0,
+            "sighting_pose": [0.0, 0.0, 0.0],
         },
     )
     return [_frame("future_ticks", c, to, goal, tick_ahead=int(rng.choice(FUTURE_TICKS)))]

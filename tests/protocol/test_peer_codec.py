@@ -22,8 +22,8 @@ from protocol.peer import (
     Edge,
     Evidence,
     ExchangeBundle,
+    GoalClaim,
     MapVersionEntry,
-    MemberGoal,
     MergeCommit,
     MergePropose,
     MergeVerdict,
@@ -88,7 +88,9 @@ EXAMPLES = {
         (BundleScan(20.0, -1.57, 0.0175, 10.0, np.full(181, 2.0, np.float32), (0.2, 0.2, 0.3), True, 0.1),),
     ),
     "SharedMap": SharedMap("r1", "r2", 25.0, 13, 0.05, (-2.0, -3.0), np.array([[-1, 0], [100, 0]], np.int8)),
-    "MemberGoal": MemberGoal("r1", "r2", 26.0, True, (4.0, -1.5), (1.0, 2.0, 0.5)),
+    "GoalClaim": GoalClaim(
+        "r1", "r2", 26.0, True, (4.0, -1.5), (1.0, 2.0, 0.5), True, 25.9, 3.2, -0.4, (0.9, 2.0, 0.5)
+    ),
 }
 
 
@@ -190,9 +192,12 @@ def test_rejects_a_message_to_itself(name):
         ("MergePropose", "T_a_b", [0.0, float("inf"), 0.0], r"T_a_b\[1\]"),
         ("MergePropose", "deadline", 5.0, "'deadline'"),
         ("MergeVerdict", "accept", 1, "'accept'"),
-        ("MemberGoal", "pose", [0.0, float("nan"), 0.0], r"pose\[1\]"),
-        ("MemberGoal", "pose", [1.0, 2.0], "'pose'"),
-        ("MemberGoal", "has_goal", False, "must be .0, 0. without a goal"),
+        ("GoalClaim", "pose", [0.0, float("nan"), 0.0], r"pose\[1\]"),
+        ("GoalClaim", "pose", [1.0, 2.0], "'pose'"),
+        ("GoalClaim", "has_goal", False, "must be .0, 0. without a goal"),
+        ("GoalClaim", "has_sighting", False, "zeros without a sighting"),
+        ("GoalClaim", "sighting_range_m", -1.0, "sighting_range_m"),
+        ("GoalClaim", "sighting_bearing_rad", 9.0, "sighting_bearing_rad"),
         ("SyncSummary", "buckets", [{"bucket": 64, "digest": "00"}], r"buckets\[0\]\.bucket"),
         ("SyncSummary", "buckets", [{"bucket": 5, "digest": "0"}, {"bucket": 5, "digest": "1"}], "increase"),
         (

@@ -9,14 +9,16 @@ scan and the sim time, and returns the next ``ExplorerState`` and a velocity com
   (goals to steer clear of) penalized and cells near the current goal favoured
   (hysteresis); a cluster's utility is ``goal cost - frontier_size_gain * min(length,
   frontier_size_cap_m)``.
-- Coordination with the cluster's other members (``peers``: their positions and goals in my
-  map frame), by ``strategy``: ``minpos`` (Bautin et al. 2012): one more Dijkstra call gives
-  every member's path cost to each cluster's goal (all from the same map, so every member
-  computes the same costs); my rank for a cluster is the number of members closer to it (a
+- Coordination with the other robots I know of (``peers``: their positions and goals in my
+  map frame; the cluster's members, and neighbours of other clusters), by ``strategy``:
+  ``minpos`` (Bautin et al. 2012): one more Dijkstra call gives every peer's path cost to
+  each cluster's goal (the members' from the same map, so every member computes the same
+  costs); my rank for a cluster is the number of peers closer to it (a
   tie goes to the one that ``wins_ties``), and I take the cluster of least rank, then least
   utility; so each member goes to a frontier it is the closest to when there is one, and to
-  the nearest one left to it otherwise. ``avoid`` (the older way): the members' goals are
-  penalized like ``avoid_goals`` and the least utility wins.
+  the nearest one left to it otherwise. ``avoid`` (the older way): the peers' goals are
+  penalized like ``avoid_goals`` and the least utility wins. A neighbour's goal is penalized
+  under ``minpos`` too: its rank comes from my map, not from a map we share.
 - Replans happen every ``replan_period_s``, and sooner (at most once per
   ``min_replan_interval_s``) when there is no goal, the goal's frontier vanished, or a scan
   point lies on the path ahead; a reached goal is blacklisted (a frontier still there is one
@@ -79,12 +81,14 @@ WHEN_DONE = ("return", "patrol", "stay")
 
 @dataclass(frozen=True)
 class Peer:
-    """Another member of my cluster: its position and its goal (or None), my map frame, m;
-    ``wins_ties``: it takes a frontier we are equally close to."""
+    """Another robot: its position and its goal (or None), my map frame, m; ``wins_ties``: it
+    takes a frontier we are equally close to; ``in_cluster``: a member of my cluster (we plan
+    on one fused map), else a neighbour of another cluster."""
 
     xy: tuple[float, float]
     goal: tuple[float, float] | None
     wins_ties: bool
+    in_cluster: bool = True
 
 
 @dataclass(frozen=True)
@@ -225,7 +229,7 @@ def explore_step(
     ``pose`` T_map_robot (x m, y m, theta rad); ``scan_ranges`` [k] m and ``scan_angles`` [k]
     rad (robot frame), readings >= ``range_max`` are no-returns; ``t`` sim time (s);
     ``avoid_goals`` [n, 2] m (map frame): goals to steer clear of, penalized; ``peers``: the
-    other members of my cluster (``Peer``, map frame), coordinated by ``params.strategy``.
+    other robots I know of (``Peer``, map frame), coordinated by ``params.strategy``.
 
     Returns the next state, the command and the status (``ExploreStep``).
     """
@@ -400,8 +404,10 @@ def _replan(state, logodds, geometry, xy, hits_map, avoid, peers, t, params) -> 
     for x, y, _ in state.blacklist:
         window, dist = _disc(grid.geometry, (x, y), params.blacklist_radius_m)
         score[window][dist <= params.blacklist_radius_m] = np.inf
-    if params.strategy == "avoid":
-        avoid = np.vstack([avoid, [p.goal for p in peers if p.goal is not None] or np.empty((0, 2))])
+    avoided = [
+        p.goal for p in peers if p.goal is not None and (params.strategy == "avoid" or not p.in_cluster)
+    ]
+    avoid = np.vstack([avoid, avoided or np.empty((0, 2))])
     for x, y in avoid:
         window, dist = _disc(grid.geometry, (x, y), params.avoid_radius_m)
         score[window] += params.avoid_penalty_m * np.clip(

@@ -10,8 +10,8 @@ The shell calls, once per processed scan (10 Hz in the simulator)::
 sends ``outgoing`` (peer messages, ``protocol.peer``; a Beacon to everyone, the rest to their
 addressee), runs each job (``run_merge_job``, the heavy part, timed by the shell) and feeds
 its result back with ``meeting_job_done``. ``heard`` are the peer messages that passed the
-radio gate since the last step. Exploration runs on ``fused_map``, coordinated by ``member_claims``;
-the explorer's goal goes in by ``set_goal``.
+radio gate since the last step. Exploration runs on ``fused_map``, coordinated by ``member_claims``
+and ``neighbour_claims``; the explorer's goal goes in by ``set_goal``.
 
 This module receives and dispatches, and runs a step's parts in order; each part is a module
 of its own, with its share of the state (``MeetingState``) and of the protocol's rules:
@@ -72,7 +72,7 @@ from agent.core.meeting.member_maps import check_peer_map
 from agent.core.meeting.negotiation import Negotiator, negotiator_poll, negotiator_receive
 from agent.core.meeting.params import MeetingParams
 from agent.core.meeting.recheck import Rechecks
-from agent.core.meeting.sharing import MAP_KIND, Sharing, fused_map, member_claims, set_goal
+from agent.core.meeting.sharing import MAP_KIND, Sharing, fused_map, member_claims, neighbour_claims, set_goal
 from agent.core.meeting.signing import FleetKeys, signed_part
 from agent.core.meeting.step import MergeEvent, Step
 from agent.core.meeting.transfer import (
@@ -95,7 +95,7 @@ from protocol.peer import (
     ChunkAck,
     ClusterSync,
     ExchangeBundle,
-    MemberGoal,
+    GoalClaim,
     MergeCommit,
     MergePropose,
     MergeVerdict,
@@ -124,6 +124,7 @@ __all__ = [
     "fused_map",
     "cluster_view",
     "member_claims",
+    "neighbour_claims",
     "set_goal",
 ]
 
@@ -259,7 +260,7 @@ def _dispatch(step: Step, msg) -> None:
         _join(step, msg.sender, msg.edges, msg.versions, msg.vetoes)
     elif isinstance(msg, SyncSummary):
         contacts.on_summary(step, msg)
-    elif isinstance(msg, MemberGoal):
+    elif isinstance(msg, GoalClaim):
         sharing.on_goal(step, msg)
     else:
         raise ProtocolError("t", f"{type(msg).__name__} does not travel as a single message")

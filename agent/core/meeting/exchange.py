@@ -9,7 +9,9 @@
   open (so both sides always send).
 - 'clustered' probes first: at a meeting the pair's other robot sends a ``ScanProbe`` (its
   scans, no map); the proposer localizes P on it (a localize job) and only a usable fix opens
-  the data exchange (``open_localized``), its prior gating the later search.
+  the data exchange (``open_localized``), its prior gating the later search. A probe that
+  opened no data exchange is tried again after ``probe_retry_s`` (both sides' meeting is
+  open that long only), while a localize job on the last one is not in flight.
 - The pair's proposer is its lower robot id (``robot_order_key``); it alone counts the data
   exchange (``data_exchanges``, event 'exchange') and, holding P's bundle from this
   exchange, issues a ``propose`` job: 'clustered' searches around the probe's prior or, without
@@ -90,9 +92,14 @@ def probes_first(step: Step) -> bool:
 
 
 def exchange_open(step: Step, peer: str) -> bool:
-    """Whether my side of a meeting with ``peer`` opened within ``exchange_cooldown_s``."""
+    """Whether my side of a meeting with ``peer`` opened within ``exchange_cooldown_s`` (a
+    data exchange) or ``probe_retry_s`` (a mere probe, no map sent yet)."""
     exchange = step.exchanges.by_peer.get(peer)
-    return exchange is not None and step.t - exchange.started_at < step.params.exchange_cooldown_s
+    if exchange is None:
+        return False
+    params = step.params
+    cooldown = params.exchange_cooldown_s if exchange.bundle_sent else params.probe_retry_s
+    return step.t - exchange.started_at < cooldown
 
 
 def meet(step: Step) -> None:
@@ -236,6 +243,7 @@ def on_probe(step: Step, peer: str, probe: ScanProbe) -> None:
         or not is_proposer(step.me, peer)
         or not probes_first(step)
         or exchange_open(step, peer)
+        or (LOCALIZE, peer) in step.jobs.in_flight.values()
     ):
         return
     step.exchanges.by_peer[peer] = Exchange(step.t)

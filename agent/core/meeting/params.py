@@ -81,6 +81,10 @@ class MeetingParams(Params):
     sighting_max_age_s: float = positive(1.0)  # s; a sighting this recent makes a heard peer "met"
     contact_timeout_s: float = positive(3.0)  # s; a peer heard within this is in radio contact
     exchange_cooldown_s: float = non_negative(30.0)  # s after a data exchange with a peer before the next one
+    # s after a probe that opened no data exchange (the peer was not localized on it) before
+    # the next probe: a probe is a few scans, no map, and a meeting often starts at the edge
+    # of the maps, so it is tried again soon, while the robots still see each other
+    probe_retry_s: float = non_negative(3.0)
     # no exchange before my map and the peer's (its beacon tells) hold this many scan nodes
     # (one per 0.2 m or 0.2 rad, so about 6 m of travel): too little to merge yet
     min_inserted_scans: int = at_least(30, 0)
@@ -102,6 +106,8 @@ class MeetingParams(Params):
     # bounded as the cluster grows
     full_rate_members: int = at_least(4, 1)
     goal_max_age_s: float = positive(5.0)  # s; a member silent this long loses its claim (goal, pose)
+    # m; a neighbour's range of me may differ from mine of it (the same tick) this much, no more
+    claim_range_tolerance_m: float = positive(0.5)
     transfer: TransferParams = nested(TransferParams)  # chunked transfers
     maps: MapBounds = nested(MapBounds)  # what a peer's map may be, what members' maps may cost
     negotiation: NegotiationParams = nested(NegotiationParams)  # propose/verify/commit

@@ -5,11 +5,18 @@ and their exploration goals and poses.
   kind "map", ``SharedMap``); I note the version I share in my cluster state, and a
   received member map's version likewise. A committed merge seeds the peer's map from its
   bundle and shares mine at once (``agent.core.meeting.agreement``).
-- Members in contact also get my goal and my pose (``MemberGoal``, every beacon period); a
+- Members in contact also get my goal and my pose (``GoalClaim``, every beacon period); a
   member silent for longer than ``goal_max_age_s`` (sim time) is forgotten, its claim with it.
+- Neighbours (robots in contact, not in my cluster) I saw within ``sighting_history_s`` get
+  my claim too, with my latest sighting of them. The two sightings of one tick (each robot's
+  detector sees the other: range and bearing both ways) and the two robots' poses then relate
+  our map frames (``sighting_relation``); a neighbour's claim counts while its relation is no
+  older than ``sighting_history_s``. A claim whose range disagrees with mine by more than
+  ``claim_range_tolerance_m`` is a protocol fault (counted, dropped).
 - Exploration runs on ``fused_map`` (my map with the members' maps blended in, by the
   cluster transforms), coordinated with ``member_claims`` (the members' positions and goals
-  in my frame); the explorer's goal goes in by ``set_goal``.
+  in my frame) and ``neighbour_claims`` (the neighbours', by their relations); the
+  explorer's goal goes in by ``set_goal``.
   Maps are never modified by a merge: the fused map is derived from the cluster state.
 """
 
@@ -22,15 +29,16 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from agent.core.meeting.cluster import cluster_of, note_map_version, robot_order_key, transforms_from
-from agent.core.meeting.contacts import in_contact
+from agent.core.meeting.contacts import SightingRecord, in_contact
 from agent.core.meeting.member_maps import FusedLayer, MemberMap, fused_layer, fused_logodds, map_digest
 from agent.core.meeting.step import Group, Step
 from agent.core.meeting.transfer import outbound_start
 from agent.core.slam.step import SlamState
 from protocol import codec
 from protocol.grid import GridGeometry
-from protocol.peer import MemberGoal, SharedMap
-from protocol.se2 import transform_points
+from protocol.peer import GoalClaim, SharedMap
+from protocol.schema import ProtocolError
+from protocol.se2 import compose, inverse, transform_points, wrap
 
 if TYPE_CHECKING:
     from agent.core.meeting.coordinator import MeetingState
@@ -62,8 +70,10 @@ class Sharing(Group):
 
     member_maps: dict = field(default_factory=dict)  # member -> MemberMap
     shares: dict = field(default_factory=dict)  # member -> Share
-    # member -> ((x, y) goal or None, (x, y, theta) pose, both in its map frame; s heard)
+    # member or neighbour -> ((x, y) goal or None, (x, y, theta) pose, both in its map frame; s heard)
     goals: dict = field(default_factory=dict)
+    # neighbour -> (T_me_neighbour (x, y, theta), s of the sightings that gave it)
+    relations: dict = field(default_factory=dict)
     my_goal: tuple | None = None  # (x, y) m, my map frame
     next_share_at: float = -math.inf  # s
     layer: FusedLayer | None = None  # members' maps in my frame
@@ -100,21 +110,76 @@ def on_shared_map(step: Step, sender: str, shared: SharedMap) -> None:
         )
 
 
-def on_goal(step: Step, goal: MemberGoal) -> None:
-    step.sharing.goals[goal.sender] = (tuple(goal.goal) if goal.has_goal else None, tuple(goal.pose), step.t)
+def on_goal(step: Step, claim: GoalClaim) -> None:
+    """A member's or a neighbour's claim; a neighbour's sighting of me relates our frames."""
+    if claim.has_sighting and claim.sender not in step.members():
+        mine = _my_sighting_at(step.contacts.sightings, claim.sender, claim.sighting_stamp, step.params)
+        if mine is not None:  # else my scan of that tick is not here (dropped): a later claim may do
+            if abs(mine.range_m - claim.sighting_range_m) > step.params.claim_range_tolerance_m:
+                raise ProtocolError(
+                    "sighting_range_m",
+                    f"{claim.sighting_range_m:.2f} m of me, but I saw {claim.sender} at {mine.range_m:.2f} m",
+                )
+            T_me_sender = sighting_relation(
+                mine, claim.sighting_range_m, claim.sighting_bearing_rad, claim.sighting_pose
+            )
+            step.sharing.relations[claim.sender] = (tuple(float(v) for v in T_me_sender), mine.stamp)
+    step.sharing.goals[claim.sender] = (
+        tuple(claim.goal) if claim.has_goal else None,
+        tuple(claim.pose),
+        step.t,
+    )
+
+
+def _my_sighting_at(sightings: tuple, peer: str, stamp: float, params) -> SightingRecord | None:
+    """My sighting of ``peer`` at the tick of ``stamp`` (within ``stamp_tolerance_s``), if kept."""
+    for record in reversed(sightings):
+        if record.peer == peer and abs(record.stamp - stamp) <= params.stamp_tolerance_s:
+            return record
+    return None
+
+
+def sighting_relation(
+    mine: SightingRecord, their_range_m: float, their_bearing_rad: float, T_b_B
+) -> np.ndarray:
+    """T_a_b (x m, y m, theta rad): robot B's map frame in mine, from one tick's two sightings:
+    mine of B (``mine``: range, bearing in my robot frame, my pose T_a_A) and B's of me
+    (``their_range_m``, ``their_bearing_rad`` in B's robot frame, B's pose ``T_b_B``). B lies
+    at my bearing; its heading is such that I lie at its bearing: the direction B -> A is
+    my bearing + pi in my frame and B's bearing in B's."""
+    range_m = 0.5 * (mine.range_m + their_range_m)
+    T_A_B = (
+        range_m * math.cos(mine.bearing),
+        range_m * math.sin(mine.bearing),
+        float(wrap(mine.bearing + math.pi - their_bearing_rad)),
+    )
+    return compose(compose(mine.T_a_A, T_A_B), inverse(T_b_B))
 
 
 def send_goal(step: Step) -> None:
-    """My goal and pose to every member in contact."""
+    """My goal and pose to every member in contact, and to every neighbour in contact I saw
+    within ``sighting_history_s`` (with my latest sighting of it)."""
     goal = step.sharing.my_goal
     pose = tuple(float(v) for v in step.slam.pose)
-    for member in step.members():
-        if member != step.me and in_contact(step, member):
-            step.outgoing.append(
-                MemberGoal(
-                    step.me, member, step.t, goal is not None, goal if goal is not None else (0.0, 0.0), pose
-                )
+    members = step.members()
+    latest = {record.peer: record for record in step.contacts.sightings}  # oldest first: the last wins
+    for peer in sorted(step.contacts.heard_at, key=robot_order_key):
+        if peer == step.me or not in_contact(step, peer) or (peer not in members and peer not in latest):
+            continue
+        claim = GoalClaim(
+            step.me, peer, step.t, goal is not None, goal if goal is not None else (0.0, 0.0), pose
+        )
+        if peer not in members:
+            seen = latest[peer]
+            claim = replace(
+                claim,
+                has_sighting=True,
+                sighting_stamp=seen.stamp,
+                sighting_range_m=seen.range_m,
+                sighting_bearing_rad=seen.bearing,
+                sighting_pose=seen.T_a_A,
             )
+        step.outgoing.append(claim)
 
 
 def share_maps(step: Step) -> None:
@@ -167,8 +232,11 @@ def on_finished_transfers(step: Step, finished) -> None:
 
 
 def forget_old_goals(step: Step) -> None:
-    step.sharing.goals = {
-        k: v for k, v in step.sharing.goals.items() if step.t - v[2] <= step.params.goal_max_age_s
+    """Claims older than ``goal_max_age_s``, relations older than ``sighting_history_s``."""
+    sharing, params = step.sharing, step.params
+    sharing.goals = {k: v for k, v in sharing.goals.items() if step.t - v[2] <= params.goal_max_age_s}
+    sharing.relations = {
+        k: v for k, v in sharing.relations.items() if step.t - v[1] <= params.sighting_history_s
     }
 
 
@@ -225,18 +293,30 @@ def member_claims(state: MeetingState) -> tuple:
     if len(members) < 2:
         return ()
     T_me = transforms_from(state.cluster, state.me)
+    return _claims_in_my_frame(state, {m: T_me[m] for m in members if m != state.me})
+
+
+def neighbour_claims(state: MeetingState) -> tuple:
+    """The neighbours (not in my cluster) heard within ``goal_max_age_s`` whose relation to my
+    frame is no older than ``sighting_history_s``, as ``member_claims`` gives them."""
+    members = cluster_of(state.cluster, state.me).members
+    relations = state.sharing.relations
+    return _claims_in_my_frame(state, {n: relations[n][0] for n in relations if n not in members})
+
+
+def _claims_in_my_frame(state: MeetingState, T_me: dict) -> tuple:
+    """The claims of the robots in ``T_me`` (robot -> T_me_robot) I hold, in my frame."""
     goals = state.sharing.goals
     mine = robot_order_key(state.me)
     out = []
-    for member in sorted(goals, key=robot_order_key):
-        goal, pose, _ = goals[member]
-        if member not in T_me or member == state.me:
-            continue
-        T = np.array(T_me[member])
-        points = transform_points(T, np.array([pose[:2], goal if goal is not None else pose[:2]], float))
+    for robot in sorted(set(goals) & set(T_me), key=robot_order_key):
+        goal, pose, _ = goals[robot]
+        points = transform_points(
+            np.array(T_me[robot]), np.array([pose[:2], goal if goal is not None else pose[:2]], float)
+        )
         xy = (float(points[0, 0]), float(points[0, 1]))
         goal_me = None if goal is None else (float(points[1, 0]), float(points[1, 1]))
-        out.append((xy, goal_me, robot_order_key(member) < mine))
+        out.append((xy, goal_me, robot_order_key(robot) < mine))
     return tuple(out)
 
 

@@ -434,3 +434,17 @@ def test_closed_loop_explores_the_rooms_without_touching_a_wall():
     known_free = np.zeros(len(points), bool)
     known_free[inside] = grid.logodds[rows[inside], cols[inside]] < FREE_BELOW
     assert known_free.mean() >= 0.95
+
+
+def test_a_neighbours_claimed_goal_is_left_to_it_a_members_is_ranked():
+    """A robot of another cluster (ranked on my map, not a shared one) that claims the
+    right end sends me to the left; a member's claim alone does not (MinPos ranks members
+    by position). Both peers stand where no path reaches, so neither is closer to an end."""
+    corridor, world = corridor_with_two_frontiers()
+    a = (7.0, 1.0, math.pi / 2)
+    alone, *_ = step(ExplorerState(), world, a, 0.0, corridor)
+    assert alone.goal[0] > 7.5
+    for in_cluster, left in ((False, True), (True, False)):
+        claim = (Peer(xy=(50.0, 50.0), goal=alone.goal, wins_ties=True, in_cluster=in_cluster),)
+        got, *_ = step(ExplorerState(), world, a, 0.0, corridor, peers=claim)
+        assert (got.goal[0] < 4.5) == left

@@ -36,6 +36,7 @@ from agent.core.meeting.coordinator import (
     meeting_job_done,
     meeting_step,
     member_claims,
+    neighbour_claims,
     run_merge_job,
     set_goal,
 )
@@ -58,8 +59,8 @@ from protocol.peer import (
     ClusterSync,
     Edge,
     Evidence,
+    GoalClaim,
     MapVersionEntry,
-    MemberGoal,
     MergeCommit,
     MergePropose,
     SharedMap,
@@ -320,6 +321,86 @@ def test_after_the_merge_maps_are_shared_and_fused_and_claims_known_until_silenc
         if stamp - silent_from <= PARAMS.goal_max_age_s - 0.1:
             assert len(member_claims(r1_alone)) == 1
     assert member_claims(r1_alone) == ()
+
+
+def test_a_probe_that_localized_nothing_is_tried_again_after_the_retry_period(recordings):
+    """r1 never sees r2, so it cannot localize r2 on its probes: r2 probes again every
+    ``probe_retry_s`` while it still sees r1 (not once per ``exchange_cooldown_s``)."""
+    blind = {"r1": [(scan, slam, ()) for scan, slam, _ in recordings["r1"]], "r2": recordings["r2"]}
+    pair = Pair(blind, params=replace(PARAMS, probe_retry_s=1.0))
+    stamps = []  # sim times of r2's probes
+    for k in range(1, N_SCANS + 1):
+        before = len(pair.sent)
+        pair.step(k)
+        new = pair.sent[before:]
+        stamps += [
+            0.1 * k for r, m in new if r == "r2" and isinstance(m, TransferOffer) and m.kind == "probe"
+        ]
+    assert len(stamps) >= 2
+    assert (np.diff(stamps) >= 1.0 - 1e-9).all()
+    assert cluster_view(pair.states["r1"], "r1")[0] == ("r1",)
+
+
+def test_sighting_relation_puts_a_neighbours_frame_where_the_truth_has_it():
+    from agent.core.meeting.contacts import SightingRecord
+    from agent.core.meeting.sharing import sighting_relation
+
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        T_w_a, T_w_b = rng.uniform([-5, -5, -np.pi], [5, 5, np.pi], (2, 3))  # the map frames
+        T_a_A, T_b_B = rng.uniform([-5, -5, -np.pi], [5, 5, np.pi], (2, 3))  # the robots in them
+        T_A_B = between(compose(T_w_a, T_a_A), compose(T_w_b, T_b_B))
+        T_B_A = inverse(T_A_B)
+        mine = SightingRecord(1.0, "r2", math.hypot(*T_A_B[:2]), math.atan2(T_A_B[1], T_A_B[0]), tuple(T_a_A))
+        T_a_b = sighting_relation(mine, math.hypot(*T_B_A[:2]), math.atan2(T_B_A[1], T_B_A[0]), T_b_B)
+        distance_m, angle_deg = pose_error(between(T_w_a, T_w_b), T_a_b)
+        assert distance_m < 1e-9 and angle_deg < 1e-7
+
+
+def test_a_neighbour_s_claim_comes_out_in_my_frame_and_a_false_range_is_counted(recordings):
+    """Two robots that see each other but never meet (too little map to): each one's goal
+    and position reach the other in its own frame, through their two sightings of a tick."""
+    apart = replace(PARAMS, min_inserted_scans=10**6)
+    pair = Pair(recordings, params=apart)
+    goal_b = (1.0, -2.0)
+    for k in range(1, N_SCANS + 1):
+        pair.states["r2"] = set_goal(pair.states["r2"], goal_b)
+        pair.step(k)
+    s1 = pair.states["r1"]
+    assert cluster_view(s1, "r1")[0] == ("r1",) and member_claims(s1) == ()
+    claims = neighbour_claims(s1)
+    assert len(claims) == 1
+    (xy, goal, wins_ties), T = claims[0], true_T("r1", "r2")
+    assert math.dist(goal, transform_points(T, np.array([goal_b]))[0]) < 0.3
+    pose_b = recordings["r2"][N_SCANS - 1][1].pose
+    assert math.dist(xy, transform_points(T, np.array([pose_b[:2]]))[0]) < 0.3
+    assert wins_ties is False
+    # a claim whose range of me is not mine of it: a counted fault, nothing taken
+    scan, slam, seen = recordings["r1"][N_SCANS - 1]
+    mine = s1.contacts.sightings[-1]
+    false = GoalClaim(
+        "r2",
+        "r1",
+        scan.stamp,
+        True,
+        (40.0, 40.0),
+        (0.0, 0.0, 0.0),
+        True,
+        mine.stamp,
+        mine.range_m + 2.0,
+        0.0,
+        (0.0, 0.0, 0.0),
+    )
+    bad_before, relations = s1.bad_messages, dict(s1.sharing.relations)
+    s1, *_ = meeting_step(s1, t=scan.stamp, slam=slam, scan=scan, heard=(false,), params=apart)
+    assert s1.bad_messages == bad_before + 1 and "sighting_range_m" in s1.last_bad
+    assert s1.sharing.relations == relations and s1.sharing.goals["r2"][0] == goal_b
+    # a neighbour that falls silent: its claim goes with goal_max_age_s
+    t = scan.stamp
+    for j in range(1, int(apart.goal_max_age_s / 0.1) + 3):
+        t = scan.stamp + 0.1 * j
+        s1, *_ = meeting_step(s1, t=t, slam=slam, scan=replace(scan, stamp=t), params=apart)
+    assert neighbour_claims(s1) == ()
 
 
 # ----------------------------------------------------------------------------- modes, beacons
@@ -588,7 +669,7 @@ def test_malformed_deliveries_and_messages_are_counted_and_dropped(recordings):
     )
     bad = [
         ClusterSync("r1", "r2", 3.0, (huge,), ()),
-        codec.decode(codec.encode(MemberGoal("r1", "r3", 3.0, False, (0.0, 0.0), (0.0, 0.0, 0.0)))),
+        codec.decode(codec.encode(GoalClaim("r1", "r3", 3.0, False, (0.0, 0.0), (0.0, 0.0, 0.0)))),
         bundle,
     ]
     commit = MergeCommit("r1", "r2", 99, edge_to_wire(edge("r1", "r2", (1.0, 0.0, 0.0))))
@@ -808,7 +889,7 @@ def test_meeting_messages_round_trip_and_reject_bad_content(recordings):
         (MapVersionEntry("r1", 4, "abc"),),
     )
     shared = shared_map(np.array([[-1, 0], [50, 100]], np.int8), origin=(1.0, -2.0))
-    goal = MemberGoal("r1", "r2", 3.0, True, (1.5, 2.5), (0.5, -1.0, 0.2))
+    goal = GoalClaim("r1", "r2", 3.0, True, (1.5, 2.5), (0.5, -1.0, 0.2))
     for msg in (bundle, sync, shared, goal):
         assert _same(codec.decode(codec.encode(msg)), msg)
     with pytest.raises(ProtocolError, match="occupancy"):
