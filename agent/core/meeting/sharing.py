@@ -111,7 +111,16 @@ def on_shared_map(step: Step, sender: str, shared: SharedMap) -> None:
 
 
 def on_goal(step: Step, claim: GoalClaim) -> None:
-    """A member's or a neighbour's claim; a neighbour's sighting of me relates our frames."""
+    """A member's or a neighbour's claim; a neighbour's sighting of me relates our frames.
+    Its points lie within ``maps.site_extent_m`` of its frame's origin (as its map does)."""
+    extent = step.params.maps.site_extent_m
+    for name, point in (
+        ("goal", claim.goal),
+        ("pose", claim.pose[:2]),
+        ("sighting_pose", claim.sighting_pose[:2]),
+    ):
+        if max(abs(v) for v in point) > extent:
+            raise ProtocolError(name, f"{tuple(point)} lies beyond the site ({extent:g} m)")
     if claim.has_sighting and claim.sender not in step.members():
         mine = _my_sighting_at(step.contacts.sightings, claim.sender, claim.sighting_stamp, step.params)
         if mine is not None:  # else my scan of that tick is not here (dropped): a later claim may do

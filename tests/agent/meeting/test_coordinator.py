@@ -395,6 +395,11 @@ def test_a_neighbour_s_claim_comes_out_in_my_frame_and_a_false_range_is_counted(
     s1, *_ = meeting_step(s1, t=scan.stamp, slam=slam, scan=scan, heard=(false,), params=apart)
     assert s1.bad_messages == bad_before + 1 and "sighting_range_m" in s1.last_bad
     assert s1.sharing.relations == relations and s1.sharing.goals["r2"][0] == goal_b
+    # nor one beyond the site: it would put the neighbour anywhere
+    far = replace(false, sighting_range_m=mine.range_m, sighting_pose=(1e300, 0.0, 0.0))
+    s1, *_ = meeting_step(s1, t=scan.stamp, slam=slam, scan=scan, heard=(far,), params=apart)
+    assert s1.bad_messages == bad_before + 2 and "sighting_pose" in s1.last_bad
+    assert s1.sharing.relations == relations and s1.sharing.goals["r2"][0] == goal_b
     # a neighbour that falls silent: its claim goes with goal_max_age_s
     t = scan.stamp
     for j in range(1, int(apart.goal_max_age_s / 0.1) + 3):
