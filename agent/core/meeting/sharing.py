@@ -12,7 +12,8 @@ and their exploration goals and poses.
   detector sees the other: range and bearing both ways) and the two robots' poses then relate
   our map frames (``sighting_relation``); a neighbour's claim counts while its relation is no
   older than ``sighting_history_s``. A claim whose range disagrees with mine by more than
-  ``claim_range_tolerance_m`` is a protocol fault (counted, dropped).
+  ``claim_range_tolerance_m``, or whose points lie beyond the site, is a protocol fault
+  (counted, dropped).
 - Exploration runs on ``fused_map`` (my map with the members' maps blended in, by the
   cluster transforms), coordinated with ``member_claims`` (the members' positions and goals
   in my frame) and ``neighbour_claims`` (the neighbours', by their relations); the
