@@ -204,6 +204,7 @@ def _open_start(traversable, occupied, clearance, coarse: GridGeometry, xy, para
     reach = int(math.ceil(params.start_free_radius_m / coarse.resolution))
     r0, r1 = max(start_row - reach, 0), min(start_row + reach + 1, coarse.rows)
     c0, c1 = max(start_col - reach, 0), min(start_col + reach + 1, coarse.cols)
+    r1, c1 = max(r1, r0), max(c1, c0)  # a point off the grid (another robot's) opens nothing
     centre_x = coarse.origin_x + (np.arange(c0, c1)[None, :] + 0.5) * coarse.resolution
     centre_y = coarse.origin_y + (np.arange(r0, r1)[:, None] + 0.5) * coarse.resolution
     near = np.hypot(centre_x - xy[0], centre_y - xy[1]) <= params.start_free_radius_m

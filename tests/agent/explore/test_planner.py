@@ -12,6 +12,8 @@ from agent.core.explore.planner import (
     block_layout,
     build_planning_grid,
     cost_field,
+    cost_fields,
+    opened_at,
     path_cells,
     plan_path,
 )
@@ -228,6 +230,19 @@ def test_obstacle_points_close_a_corridor():
     assert plan(geometry, logodds, start, goal) is not None
     robot = np.column_stack([np.full(9, 3.0), np.linspace(0.6, 1.0, 9)])  # another robot, seen by the laser
     assert plan(geometry, logodds, start, goal, obstacle_xy=robot) is None
+
+
+@pytest.mark.parametrize("far", [(-5.0, 10.0), (10.0, -5.0), (-5.0, -5.0), (40.0, 10.0), (-1e9, 1e9)])
+def test_other_robots_off_the_grid_open_nothing_and_cost_nothing(far):
+    """A robot elsewhere (a neighbour not on my map): its start opens no block of mine, its
+    cost field is all unreachable, and mine is as without it."""
+    geometry, logodds = room(20.0, 20.0)
+    grid = build_planning_grid(logodds, geometry, (10.0, 10.0), PARAMS)
+    opened = opened_at(grid, [far], PARAMS)
+    assert np.array_equal(opened.traversable, grid.traversable)
+    fields = cost_fields(opened, [(10.0, 10.0), far])
+    assert np.isinf(fields[1]).all()
+    assert np.array_equal(fields[0], cost_field(grid).cost)
 
 
 def test_a_grown_map_gives_the_same_plan():
