@@ -106,6 +106,9 @@ class MeetingParams(Params):
     # bounded as the cluster grows
     full_rate_members: int = at_least(4, 1)
     goal_max_age_s: float = positive(5.0)  # s; a member silent this long loses its claim (goal, pose)
+    # True: my goal claims go to robots of other clusters in range I saw lately too (with my
+    # sighting of them), and theirs rank with my members' (sharing.neighbour_claims)
+    claims_across_clusters: bool = True
     # m; a neighbour's range of me may differ from mine of it (the same tick) this much, no more
     claim_range_tolerance_m: float = positive(0.5)
     transfer: TransferParams = nested(TransferParams)  # chunked transfers

@@ -167,12 +167,16 @@ def sighting_relation(
 
 
 def send_goal(step: Step) -> None:
-    """My goal and pose to every member in contact, and to every neighbour in contact I saw
-    within ``sighting_history_s`` (with my latest sighting of it)."""
+    """My goal and pose to every member in contact, and (``claims_across_clusters``) to every
+    neighbour in contact I saw within ``sighting_history_s``, with my latest sighting of it."""
     goal = step.sharing.my_goal
     pose = tuple(float(v) for v in step.slam.pose)
     members = step.members()
-    latest = {record.peer: record for record in step.contacts.sightings}  # oldest first: the last wins
+    latest = (  # my latest sighting of each neighbour I tell (sightings oldest first: the last wins)
+        {record.peer: record for record in step.contacts.sightings}
+        if step.params.claims_across_clusters
+        else {}
+    )
     for peer in sorted(step.contacts.heard_at, key=robot_order_key):
         if peer == step.me or not in_contact(step, peer) or (peer not in members and peer not in latest):
             continue

@@ -360,12 +360,14 @@ def test_sighting_relation_puts_a_neighbours_frame_where_the_truth_has_it():
 def test_a_neighbour_s_claim_comes_out_in_my_frame_and_a_false_range_is_counted(recordings):
     """Two robots that see each other but never meet (too little map to): each one's goal
     and position reach the other in its own frame, through their two sightings of a tick."""
-    apart = replace(PARAMS, min_inserted_scans=10**6)
-    pair = Pair(recordings, params=apart)
     goal_b = (1.0, -2.0)
-    for k in range(1, N_SCANS + 1):
-        pair.states["r2"] = set_goal(pair.states["r2"], goal_b)
-        pair.step(k)
+    for across in (False, True):  # claims_across_clusters off: no claim goes to a non-member
+        apart = replace(PARAMS, min_inserted_scans=10**6, claims_across_clusters=across)
+        pair = Pair(recordings, params=apart)
+        for k in range(1, N_SCANS + 1):
+            pair.states["r2"] = set_goal(pair.states["r2"], goal_b)
+            pair.step(k)
+        assert any(isinstance(m, GoalClaim) for _, m in pair.sent) == across
     s1 = pair.states["r1"]
     assert cluster_view(s1, "r1")[0] == ("r1",) and member_claims(s1) == ()
     claims = neighbour_claims(s1)
