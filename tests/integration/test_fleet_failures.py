@@ -351,7 +351,9 @@ def test_a_death_mid_negotiation_repeats_for_a_seed_and_the_pair_merges_again(tm
 def test_a_death_mid_transfer_leaves_the_peer_a_part_and_the_new_start_merges(tmp_path):
     """r2 dies after 2 chunks of its first map bundle to r1: r1 holds part of a transfer whose
     sender is gone, goes on, and merges with r2's new start."""
-    rep = _planted_death_run(tmp_path / "run", "transfer", 60)
+    # 110 s: robots of two clusters steer clear of each other's claimed goals, so after the
+    # refused first meeting this pair (seed 5) meets again only at 94 s (at 49 s without)
+    rep = _planted_death_run(tmp_path / "run", "transfer", 110)
     died = next(e["t_s"] for e in rep["events"] if e["kind"] == "died")
     commits = [e for e in rep["merges"]["events"] if e["kind"] == "committed"]
     assert commits and all(c["stamp"] > died for c in commits)  # only with the new start
