@@ -76,9 +76,12 @@ def test_terminal_run_redraws_the_progress_line_in_place(tmp_path, procs):
     text = data.decode(errors="replace")
     assert p.returncode in (0, 3), text[-3000:]
     lines = text.split("\n")
-    # the progress line is drawn again on the same line: one line holds several of its frames
-    redrawn = [line for line in lines if line.count("\r[wall") >= 2]
+    # the progress line is drawn over in place: a frame is followed on its own line by a carriage
+    # return (the next frame, or a story line written over it), never by a line feed
+    redrawn = [line for line in lines if re.search(r"\[wall[^\r]*\r", line)]
     assert redrawn, text[-3000:]
+    line_fed = [line for line in lines if re.search(r"\[wall[^\r]*$", line)]
+    assert len(line_fed) <= 1, text[-3000:]  # the last frame only, the summary below it
     frames = [f.replace(ERASE_LINE, "") for line in lines for f in line.split("\r") if f.startswith("[wall")]
     assert frames and all(len(f) < COLUMNS for f in frames)  # cut to the terminal: it never wraps
     # the story lines stay as lines of their own, the summary below the last frame
