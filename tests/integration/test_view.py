@@ -13,6 +13,7 @@ import pytest
 
 from orchestrator.run import EXIT_NOT_COMPLETED
 from tests.harness.browser import browsing
+from tests.harness.simlog import record_log
 from tests.integration.conftest import Procs
 
 pytestmark = pytest.mark.integration
@@ -128,3 +129,39 @@ def test_the_run_ends_as_without_the_view_and_takes_its_server_along(live):
         _get(live["url"] + "state.json", timeout=2)
     assert attached.wait(timeout=60) == 0
     assert "the fleet of run" in live["view_log"].read_text()
+
+
+def test_replay_view_shows_the_log_s_robots_and_their_maps_without_a_floor_plan(tmp_path):
+    """`clusterslam replay LOG --view`: the page of a replayed log, with no world behind it."""
+    log, out, procs = tmp_path / "sim.log", tmp_path / "run", Procs()
+    record_log(log, 300)
+    replay_log = tmp_path / "replay.log"
+    try:
+        with open(replay_log, "w") as f:
+            replay = procs.start(
+                "-m", "orchestrator.cli", "replay", str(log), "--poses-are-reference", "--robots", "2",
+                "--lockstep", "--lockstep-max-speed", "2", "--view", "--out", str(out), stderr=f, stdout=f,
+            )  # fmt: skip
+            url = _url_of(replay_log, replay, time.monotonic() + START_S)
+        assert json.loads(_get(url + "world.json")[1])["walls"] is None  # a log has no floor plan
+        with browsing(lambda u: u.startswith(url), offline=False) as b:
+            page, errors = b.page, []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(url)
+            page.wait_for_function(
+                "[...document.querySelectorAll('#frame option')].some(o => o.value === 'robot:r2')",
+                timeout=MERGE_S * 1000,
+            )
+            page.select_option("#frame", "robot:r2")
+            page.wait_for_function(
+                "window.viewDrawn.frame === 'robot:r2' && window.viewDrawn.map !== null"
+                " && window.viewDrawn.mapWidth > 10",
+                timeout=MERGE_S * 1000,
+            )
+            rows = page.eval_on_selector_all("#robots tbody tr", "rows => rows.map(r => r.dataset.robot)")
+            assert rows == ["r1", "r2"]
+        assert errors == [] and b.requests == [] and b.left_behind == set()
+        assert replay.wait(timeout=300) == 0, replay_log.read_text()[-2000:]
+        assert json.loads((out / "report.json").read_text())["stop_reason"] == "end of the log"
+    finally:
+        procs.stop_all()
