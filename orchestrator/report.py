@@ -346,6 +346,12 @@ def build_report(
             return origins[robot]
         return map_origin(observer, robot, stamp)
 
+    def met_at(robot: str, stamp: float):
+        """Where the robot's map lay in the world while it met a peer at ``stamp`` (its final
+        trajectory just before; a simulated run's truth only)."""
+        t, est, _, tru = tracks[robot].scored
+        return merges_mod.local_placement(t, est, tru, stamp, params.score.meeting_window_s)
+
     sent = {
         rid: (observer.latest_status[rid].radio_bytes_sent if rid in observer.latest_status else 0)
         for rid in ids
@@ -367,7 +373,9 @@ def build_report(
         "per_robot": per_robot,
         "mode": params.agent.meeting.mode,
         "params": json_params(as_dict(params)),
-        "merges": merges_mod.score_merges(reports, origin_at, sent, params.score),
+        "merges": merges_mod.score_merges(
+            reports, origin_at, sent, params.score, met_at=met_at if scorer is not None else None
+        ),
         "clusters": {
             **merges_mod.score_clusters(history, ids),
             "false_views": merges_mod.score_views(history, origin_at, params.score),

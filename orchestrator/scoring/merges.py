@@ -3,6 +3,12 @@
 The agents report each step of a merge (``MergeReport``); this module counts them the way
 thesis 5.2.1 does and checks every committed transform against the true relative transform
 T_a_b = inverse(T_world_a) * T_world_b of the two map frames.
+
+Where a transform is checked matters: no rigid T_a_b is right everywhere for two maps that
+the SLAM bent (heading drift in an open hall), and a small turn moves a map's origin far
+from where the maps overlap. So, where the trajectories give it, a merge is checked where
+its robots met (``met_at``: each map frame placed by the part of its trajectory built in the
+window before the commit, and the two robots' positions then), and elsewhere at b's origin.
 """
 
 from __future__ import annotations
@@ -25,6 +31,34 @@ def transform_error(T_est, T_true) -> tuple[float, float]:
     """(translation m, |rotation| rad) of T_est against T_true."""
     d = se2.between(T_true, T_est)
     return float(math.hypot(d[0], d[1])), float(abs(d[2]))
+
+
+def local_placement(t_s, poses_map, truth_world, stamp: float, window_s: float):
+    """(T_world_map, position) where the part of a map built in ``[stamp - window_s, stamp]``
+    lies: the mean over that window's poses of truth * estimate^-1 (headings by their
+    circular mean), and the robot's last estimated position (map frame) in it; None without
+    a pose there. ``t_s`` [n], ``poses_map`` [n, 3] (map frame) and ``truth_world`` [n, 3]
+    pose for pose."""
+    t = np.asarray(t_s, float)
+    inside = (t >= stamp - window_s) & (t <= stamp)
+    if not inside.any():
+        return None
+    est = np.asarray(poses_map, float).reshape(-1, 3)[inside]
+    T = se2.compose(np.asarray(truth_world, float).reshape(-1, 3)[inside], se2.inverse(est))
+    heading = math.atan2(float(np.sin(T[:, 2]).mean()), float(np.cos(T[:, 2]).mean()))
+    return np.array([T[:, 0].mean(), T[:, 1].mean(), heading]), est[-1, :2]
+
+
+def meeting_error(T_a_b, met_a, met_b) -> tuple[float, float]:
+    """(m, rad) of ``T_a_b`` where its robots met: ``met_a``, ``met_b`` their
+    ``local_placement``; the larger displacement of the two robots' positions under T_a_b
+    against the placements' relation, and the heading error."""
+    (T_world_a, q_a), (T_world_b, q_b) = met_a, met_b
+    T_true = true_relative(T_world_a, T_world_b)
+    at_b = np.vstack([q_b, se2.transform_points(se2.inverse(T_true), np.asarray(q_a)[None, :])])
+    shift = se2.transform_points(np.asarray(T_a_b, float), at_b) - se2.transform_points(T_true, at_b)
+    d = se2.between(T_true, np.asarray(T_a_b, float))
+    return float(np.max(np.hypot(shift[:, 0], shift[:, 1]))), float(abs(d[2]))
 
 
 def canonical(robot: str, peer: str, T_robot_peer) -> tuple[str, str, np.ndarray]:
@@ -59,11 +93,26 @@ def is_false_merge(error_m: float, error_rad: float, params: ScoringParams) -> b
     return error_m > params.false_merge_m or error_rad > math.radians(params.false_merge_deg)
 
 
-def score_merges(reports, origin_at, bytes_sent: dict, params: ScoringParams) -> dict:
+def score_merges(reports, origin_at, bytes_sent: dict, params: ScoringParams, met_at=None) -> dict:
     """``reports`` MergeReport list; ``origin_at(robot, stamp)`` the T_world_map of the robot's
-    map frame at sim time ``stamp`` (None if unknown); ``bytes_sent`` {robot: bytes}.
-    A data exchange is counted by the pair's proposer ('exchange'); a successful
-    transformation is a committed merge; the decision time is per search ('attempt')."""
+    map frame at sim time ``stamp`` (None if unknown); ``met_at(robot, stamp)`` its
+    ``local_placement`` (None if unknown; ``met_at`` None: none is); ``bytes_sent`` {robot:
+    bytes}. A merge's error is where its robots met where both placements are known, else at
+    b's origin (``ruler``; ``origin_error_*`` always). A data exchange is counted by the pair's
+    proposer ('exchange'); a successful transformation is a committed merge; the decision
+    time is per search ('attempt')."""
+
+    def error_of(a, b, T_a_b, stamp):
+        """(error m, rad, ruler, origin error m, rad) of a transform, None if the truth lacks."""
+        T_world_a, T_world_b = origin_at(a, stamp), origin_at(b, stamp)
+        if T_world_a is None or T_world_b is None:
+            return None
+        o_m, o_rad = transform_error(T_a_b, true_relative(T_world_a, T_world_b))
+        met_a, met_b = (None, None) if met_at is None else (met_at(a, stamp), met_at(b, stamp))
+        if met_a is None or met_b is None:
+            return o_m, o_rad, "origin", o_m, o_rad
+        return *meeting_error(T_a_b, met_a, met_b), "met", o_m, o_rad
+
     exchanges = [r for r in reports if r.kind == "exchange"]
     attempts = [r for r in reports if r.kind == "attempt"]
     decisions = [r for r in reports if r.kind in ("attempt", "verified")]
@@ -72,12 +121,15 @@ def score_merges(reports, origin_at, bytes_sent: dict, params: ScoringParams) ->
         (r.stamp, *sorted((r.robot, r.peer))): edge_id_of(r.reason) for r in reports if r.kind == "committed"
     }
     undone_ids = {edge_id_of(r.reason) for r in reports if r.kind == "undone"} - {None}
+    committed_at = {}  # edge id: the stamp of its first commit
+    for (stamp, _, _), edge in sorted(edge_ids.items()):
+        committed_at.setdefault(edge, stamp)
     errors = []
     scored = []  # every committed edge the truth can place, with its error
     for a, b, T, stamp in edges:
-        T_world_a, T_world_b = origin_at(a, stamp), origin_at(b, stamp)
-        if T_world_a is not None and T_world_b is not None:
-            e_m, e_rad = transform_error(T, true_relative(T_world_a, T_world_b))
+        error = error_of(a, b, T, stamp)
+        if error is not None:
+            e_m, e_rad, ruler, o_m, o_rad = error
             errors.append((e_m, e_rad))
             scored.append(
                 {
@@ -88,6 +140,9 @@ def score_merges(reports, origin_at, bytes_sent: dict, params: ScoringParams) ->
                     "T_a_b": [float(v) for v in T],
                     "error_m": e_m,
                     "error_deg": math.degrees(e_rad),
+                    "ruler": ruler,
+                    "origin_error_m": o_m,
+                    "origin_error_deg": math.degrees(o_rad),
                 }
             )
     false = [
@@ -97,9 +152,10 @@ def score_merges(reports, origin_at, bytes_sent: dict, params: ScoringParams) ->
     ]
     undone = []
     for r in sorted((r for r in reports if r.kind == "undone"), key=lambda r: (r.stamp, r.robot)):
-        T_world_me, T_world_peer = origin_at(r.robot, r.stamp), origin_at(r.peer, r.stamp)
-        if T_world_me is not None and T_world_peer is not None:
-            e_m, e_rad = transform_error(r.T_robot_peer, true_relative(T_world_me, T_world_peer))
+        # judged as committed: where the robots met then (the stamp of its commit)
+        error = error_of(r.robot, r.peer, r.T_robot_peer, committed_at.get(edge_id_of(r.reason), r.stamp))
+        if error is not None:
+            e_m, e_rad = error[:2]
             undone.append(
                 {
                     "robot": r.robot,

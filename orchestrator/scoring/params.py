@@ -15,6 +15,9 @@ class ScoringParams(Params):
     coverage_targets: tuple[float, ...] = (0.9, 0.95)  # the report gives the sim time to each of these
     false_merge_m: float = positive(0.25)  # a committed transform farther than this from the truth is false
     false_merge_deg: float = positive(3.0)  # ... or turned more than this
+    # a merge is checked where its robots met: each map placed by its last this many sim s of
+    # trajectory before the commit (long enough to average a pose's noise, short against drift)
+    meeting_window_s: float = positive(15.0)
     # two robots are in radio contact while the world's link table gives them at most this loss
     contact_max_loss: float = within(0.5, 0.0, 1.0)
     # robots that disagree at the end count against convergence if in contact this recently (sim s)

@@ -8,6 +8,8 @@ import pytest
 from orchestrator.scoring.merges import (
     committed_edges,
     disagreeing_in_contact,
+    local_placement,
+    meeting_error,
     score_clusters,
     score_merges,
     true_relative,
@@ -51,6 +53,66 @@ def test_a_wrong_merge_is_a_false_merge():
     s = score_merges(reps, lambda robot, stamp: ORIGINS.get(robot), {}, ScoringParams())
     assert s["false_merges"] == 1 and s["transformation_effectiveness"] == 0.5
     assert s["merge_error_deg"] == pytest.approx(5.0)
+
+
+def _bent_track(T_world_map, turn_rad, n=400):
+    """A robot driving 80 m along its map's x axis at 0.1 s a pose whose map is bent: the
+    first half is placed by ``T_world_map``, the second turned by ``turn_rad`` more about
+    the bend (heading drift a loop closure never fixed). (t, poses_map, truth_world)."""
+    t = 0.1 * np.arange(1, n + 1)
+    poses_map = np.column_stack([0.2 * np.arange(n), np.zeros(n), np.zeros(n)])
+    bend = se2.compose(T_world_map, [0.2 * (n // 2), 0.0, 0.0])
+    truth = np.array(
+        [
+            se2.compose(T_world_map, p)
+            if i < n // 2
+            else se2.compose(
+                se2.compose(bend, [0.0, 0.0, turn_rad]), se2.compose(se2.inverse([0.2 * (n // 2), 0, 0]), p)
+            )
+            for i, p in enumerate(poses_map)
+        ]
+    )
+    return t, poses_map, truth
+
+
+def test_a_placement_is_where_the_window_s_part_of_the_map_lies():
+    T_world_map = np.array([5.0, -2.0, 0.4])
+    t, est, truth = _bent_track(T_world_map, math.radians(4))
+    early = local_placement(t, est, truth, 8.0, 5.0)
+    np.testing.assert_allclose(early[0], T_world_map, atol=1e-9)  # before the bend: the map's frame
+    np.testing.assert_allclose(early[1], [0.2 * 79, 0.0])  # the robot's position at 8.0 s
+    late = local_placement(t, est, truth, 35.0, 5.0)
+    assert abs(late[0][2] - (0.4 + math.radians(4))) < 1e-9  # after it: turned with that part
+    assert local_placement(t, est, truth, -1.0, 5.0) is None  # no pose in the window
+
+
+def test_a_merge_right_where_the_robots_met_is_no_false_merge_though_its_origin_is_off():
+    """b's map bent by 4 deg half way: a merge aligned where the robots met (its end) is right
+    there and 2.8 m off at b's origin 40 m back; turned 5 deg more it is false by both."""
+    T_world_a, T_world_b = np.array([0.0, 0.0, 0.0]), np.array([-30.0, 10.0, 0.3])
+    t, est_b, truth_b = _bent_track(T_world_b, math.radians(4))
+    t_a = t
+    est_a = np.column_stack([np.full(len(t), 2.0), 0.05 * np.arange(len(t)), np.zeros(len(t))])
+    truth_a = se2.compose(T_world_a[None, :], est_a)
+    stamp = float(t[-1])
+    met = {
+        "r1": local_placement(t_a, est_a, truth_a, stamp, 15.0),
+        "r2": local_placement(t, est_b, truth_b, stamp, 15.0),
+    }
+    T_right_there = true_relative(met["r1"][0], met["r2"][0])
+    assert meeting_error(T_right_there, met["r1"], met["r2"]) == pytest.approx((0.0, 0.0), abs=1e-9)
+    origins = {"r1": T_world_a, "r2": T_world_b}
+    for T, false in ((T_right_there, 0), (se2.compose(T_right_there, [0.0, 0.0, math.radians(5)]), 1)):
+        reps = [_report("r1", "r2", "committed", T, stamp=stamp)]
+        by_origin = score_merges(reps, lambda r, s: origins[r], {}, ScoringParams())
+        assert by_origin["false_merges"] == 1 and by_origin["edges"][0]["ruler"] == "origin"
+        s = score_merges(reps, lambda r, s: origins[r], {}, ScoringParams(), met_at=lambda r, s: met[r])
+        edge = s["edges"][0]
+        assert s["false_merges"] == false and edge["ruler"] == "met"
+        assert (
+            edge["origin_error_m"] == pytest.approx(by_origin["edges"][0]["error_m"])
+            and edge["origin_error_m"] > 2.5
+        )
 
 
 def _status(robot, seq, members):
