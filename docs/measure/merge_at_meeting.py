@@ -1,0 +1,59 @@
+"""A run folder's committed merges scored at b's origin and where their robots met.
+
+Re-scores a report.json written before merges were scored where their robots met, from its
+trajectories (``orchestrator.scoring.merges.local_placement`` and ``meeting_error``, as the
+report does now). Usage: ``python3 docs/measure/merge_at_meeting.py RUN_DIR [WINDOW_S]``."""
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from orchestrator.scoring.merges import local_placement, meeting_error
+from protocol import se2
+
+
+def tum_poses(path: Path):
+    """(t [n], poses [n, 3]) of a TUM file (x y z qx qy qz qw: a turn about z)."""
+    a = np.loadtxt(path, ndmin=2)
+    return a[:, 0], np.column_stack([a[:, 1], a[:, 2], 2 * np.arctan2(a[:, 6], a[:, 7])])
+
+
+def track(run: Path, robot: str, T_world_map):
+    """(t, poses in the map frame, truth in the world) pose for pose: the final trajectory is
+    written in the world through T_world_map."""
+    t, est_world = tum_poses(run / "trajectories" / f"{robot}.tum")
+    t_true, truth = tum_poses(run / "trajectories" / f"{robot}.truth.tum")
+    truth_at = np.column_stack(
+        [
+            np.interp(t, t_true, truth[:, 0]),
+            np.interp(t, t_true, truth[:, 1]),
+            np.interp(t, t_true, np.unwrap(truth[:, 2])),
+        ]
+    )
+    return t, se2.compose(se2.inverse(np.asarray(T_world_map, float))[None, :], est_world), truth_at
+
+
+def main(run: Path, window_s: float) -> None:
+    rep = json.loads((run / "report.json").read_text())
+    tracks = {}
+    for e in rep["merges"]["edges"]:
+        a, b, stamp = e["a"], e["b"], e["stamp"]
+        for r in (a, b):
+            tracks.setdefault(r, track(run, r, rep["per_robot"][r]["T_world_map"]))
+        met_a, met_b = (local_placement(*tracks[r], stamp, window_s) for r in (a, b))
+        at_origin = f"{e.get('origin_error_m', e['error_m']):.3f} m {e.get('origin_error_deg', e['error_deg']):.2f} deg"
+        if met_a is None or met_b is None:
+            print(f"{a}-{b} at {stamp:.1f} s: at b's origin {at_origin}; no trajectory where they met")
+            continue
+        m, rad = meeting_error(e["T_a_b"], met_a, met_b)
+        standing = "standing" if e["standing"] else "undone"
+        print(
+            f"{a}-{b} at {stamp:.1f} s ({standing}): at b's origin {at_origin}; where they met {m:.3f} m {math.degrees(rad):.2f} deg"
+        )
+
+
+if __name__ == "__main__":
+    main(Path(sys.argv[1]), float(sys.argv[2]) if len(sys.argv) > 2 else 15.0)
