@@ -44,14 +44,16 @@ def main(run: Path, window_s: float) -> None:
         for r in (a, b):
             tracks.setdefault(r, track(run, r, rep["per_robot"][r]["T_world_map"]))
         met_a, met_b = (local_placement(*tracks[r], stamp, window_s) for r in (a, b))
-        at_origin = f"{e.get('origin_error_m', e['error_m']):.3f} m {e.get('origin_error_deg', e['error_deg']):.2f} deg"
+        o_m, o_deg = e.get("origin_error_m", e["error_m"]), e.get("origin_error_deg", e["error_deg"])
+        at_origin = f"{o_m:.3f} m {o_deg:.2f} deg"
         if met_a is None or met_b is None:
             print(f"{a}-{b} at {stamp:.1f} s: at b's origin {at_origin}; no trajectory where they met")
             continue
         m, rad = meeting_error(e["T_a_b"], met_a, met_b)
         standing = "standing" if e["standing"] else "undone"
         print(
-            f"{a}-{b} at {stamp:.1f} s ({standing}): at b's origin {at_origin}; where they met {m:.3f} m {math.degrees(rad):.2f} deg"
+            f"{a}-{b} at {stamp:.1f} s ({standing}): at b's origin {at_origin}; "
+            f"where they met {m:.3f} m {math.degrees(rad):.2f} deg"
         )
 
 
