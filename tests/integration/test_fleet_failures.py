@@ -4,6 +4,7 @@ lockstep determinism."""
 import json
 import os
 import re
+import select
 import signal
 import subprocess
 import sys
@@ -81,13 +82,27 @@ def _kill_r2_when_ready(out: Path) -> int:
     return victim
 
 
+def _read_until(p, marker: bytes, timeout_s: float) -> bytes:
+    """The run's stderr up to and including ``marker`` (at most ``timeout_s``), read from its
+    pipe as it comes; the rest stays in the pipe for ``communicate``."""
+    fd, seen, deadline = p.stderr.fileno(), b"", time.monotonic() + timeout_s
+    while marker not in seen and time.monotonic() < deadline and p.poll() is None:
+        ready, _, _ = select.select([fd], [], [], 0.5)
+        if ready:
+            seen += os.read(fd, 1 << 16)
+    return seen
+
+
 def _run_killing_r2(procs, out: Path, *flags, timeout_s: float):
-    """A run with ``flags`` whose agent r2 this test kills with -9 once it is up:
-    (the run's process, r2's pid, the run's stderr)."""
+    """A run with ``flags`` whose agent r2 this test kills with -9 once the run has started
+    (its "ready:" line: a death before it is the run's failure to start, on a loaded machine
+    too): (the run's process, r2's pid, the run's stderr)."""
     p = _start_run(procs, out, *flags)
+    started = _read_until(p, b"\nready: world", 60)
+    assert b"\nready: world" in started, started.decode(errors="replace")[-2000:]
     victim = _kill_r2_when_ready(out)
     _, stderr = p.communicate(timeout=timeout_s)
-    return p, victim, stderr
+    return p, victim, started.decode(errors="replace") + stderr
 
 
 def test_a_killed_agent_is_reported_and_the_run_goes_on(tmp_path, procs):
@@ -212,7 +227,8 @@ def test_ctl_kills_a_robot_of_a_running_fleet_and_refuses_a_stranger(tmp_path, p
     assert _wait_for(lambda: (out / "control.json").exists() and _ready_agents(out) == 2, 60)
 
     def ctl(*args):
-        cmd = [sys.executable, "-m", "orchestrator.cli", "ctl", str(out), *args]
+        # the answer may take a loaded machine's while: the test asks what is done, not how fast
+        cmd = [sys.executable, "-m", "orchestrator.cli", "ctl", str(out), *args, "--timeout", "50"]
         return subprocess.run(cmd, capture_output=True, text=True, timeout=60)
 
     refused = ctl("kill", "r9")
