@@ -38,8 +38,9 @@ def chromium_path() -> str:
     return found
 
 
-def _children_of(pid: int) -> set[int]:
-    """Every live descendant of ``pid`` (from /proc)."""
+def _children_of(pid: int, skip: frozenset = frozenset()) -> set[int]:
+    """Every live descendant of ``pid`` (from /proc), not looking below the processes in
+    ``skip`` (the test's own others, e.g. a run whose agents start while the browser does)."""
     parents = {}
     for entry in Path("/proc").iterdir():
         if entry.name.isdigit():
@@ -52,7 +53,7 @@ def _children_of(pid: int) -> set[int]:
                 parents[int(entry.name)] = int(fields[1])
     out, frontier = set(), {pid}
     while frontier:
-        frontier = {child for child, parent in parents.items() if parent in frontier} - out
+        frontier = {child for child, parent in parents.items() if parent in frontier - skip} - out
         out |= frontier
     return out
 
@@ -120,7 +121,7 @@ def browsing(allowed, offline: bool = True, viewport=(1200, 900)):
             finally:
                 browser.close()
     finally:
-        out.left_behind = _children_of(os.getpid()) - before
+        out.left_behind = _children_of(os.getpid(), skip=frozenset(before)) - before
         _stop(out.left_behind)
 
 
