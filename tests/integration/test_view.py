@@ -36,6 +36,21 @@ def _url_of(log, proc, deadline) -> str:
     raise AssertionError(f"no page address printed: {log.read_text()[-2000:]}")
 
 
+def _show_frame(page, frame: str, min_px: int, timeout_s: float) -> None:
+    """Choose ``frame`` once the page offers it and wait until its map is drawn, more than
+    ``min_px`` wide and tall."""
+    page.wait_for_function(
+        f"[...document.querySelectorAll('#frame option')].some(o => o.value === '{frame}')",
+        timeout=timeout_s * 1000,
+    )
+    page.select_option("#frame", frame)
+    page.wait_for_function(
+        f"window.viewDrawn.frame === '{frame}' && window.viewDrawn.map !== null"
+        f" && window.viewDrawn.mapWidth > {min_px} && window.viewDrawn.mapHeight > {min_px}",
+        timeout=timeout_s * 1000,
+    )
+
+
 def _get(url, timeout=10):
     with urllib.request.urlopen(url, timeout=timeout) as r:
         return r.status, r.read()
@@ -74,16 +89,7 @@ def test_the_page_shows_the_merge_with_its_evidence_and_draws_the_merged_map(liv
             "document.querySelectorAll('#timeline li[data-kind=committed]').length > 0",
             timeout=MERGE_S * 1000,
         )
-        page.wait_for_function(
-            "[...document.querySelectorAll('#frame option')].some(o => o.value === 'cluster:r1')",
-            timeout=30_000,
-        )
-        page.select_option("#frame", "cluster:r1")
-        page.wait_for_function(
-            "window.viewDrawn.frame === 'cluster:r1' && window.viewDrawn.map !== null"
-            " && window.viewDrawn.mapWidth > 100 && window.viewDrawn.mapHeight > 100",
-            timeout=30_000,
-        )
+        _show_frame(page, "cluster:r1", min_px=100, timeout_s=30)
         page.click("#timeline li[data-kind=committed]")
         details = page.inner_text("#details")
         assert "merge committed: r1 + r2" in details and "error_m" in details and "edge " in details
@@ -148,16 +154,7 @@ def test_replay_view_shows_the_log_s_robots_and_their_maps_without_a_floor_plan(
             page, errors = b.page, []
             page.on("pageerror", lambda e: errors.append(str(e)))
             page.goto(url)
-            page.wait_for_function(
-                "[...document.querySelectorAll('#frame option')].some(o => o.value === 'robot:r2')",
-                timeout=MERGE_S * 1000,
-            )
-            page.select_option("#frame", "robot:r2")
-            page.wait_for_function(
-                "window.viewDrawn.frame === 'robot:r2' && window.viewDrawn.map !== null"
-                " && window.viewDrawn.mapWidth > 10",
-                timeout=MERGE_S * 1000,
-            )
+            _show_frame(page, "robot:r2", min_px=10, timeout_s=MERGE_S)
             rows = page.eval_on_selector_all("#robots tbody tr", "rows => rows.map(r => r.dataset.robot)")
             assert rows == ["r1", "r2"]
         assert errors == [] and b.requests == [] and b.left_behind == set()
