@@ -24,6 +24,7 @@ TIMELINE_STYLE = {
     "rejected": ("X", "tab:orange"),
     "rechecked": ("d", "tab:purple"),
     "undone": ("P", "tab:red"),
+    "refined": ("*", "tab:olive"),
     "killed": ("s", "black"),
     "died": ("s", "black"),
     "restarted": ("D", "tab:olive"),

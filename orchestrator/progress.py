@@ -58,12 +58,15 @@ def start_pose_error(report, origin_at) -> tuple[float, float] | None:
     return e_m, math.degrees(e_rad)
 
 
+MERGE_LINE_KINDS = ("committed", "refined", "undone")  # the merge reports that get a line of their own
+
+
 def merge_line(report, origin_at, truth_known: bool) -> str:
-    """The line of a committed or undone merge ``report``: who with whom, the sim time, and
+    """The line of a committed, re-aligned or undone merge ``report``: who with whom, the sim time, and
     the transform's error against the truth's start poses (``start_pose_error``) where
     ``truth_known``."""
     a, b, _ = canonical(report.robot, report.peer, report.T_robot_peer)
-    verb = "committed" if report.kind == "committed" else "undone"
+    verb = {"committed": "committed", "refined": "re-aligned"}.get(report.kind, "undone")
     head = f"merge {verb}: {a} + {b} at sim {report.stamp:.1f} s (reported by {report.robot})"
     if not truth_known:
         return head + "; no truth to score against"
@@ -117,7 +120,7 @@ class Story:
         those past the ones read are new), ``statuses`` robot -> its latest status."""
         lines = []
         for r in reports[self.merges_read :]:
-            if r.kind not in ("committed", "undone"):
+            if r.kind not in MERGE_LINE_KINDS:
                 continue
             key = (r.kind, *merge_key(r))
             if key not in self.told:

@@ -175,13 +175,16 @@ def benchmark_merge_figures(rep: dict, run: Path, relations: Relations, params: 
     committed = []
     for c in merges["edges"]:
         truth = truths.get((c["a"], c["b"]))
-        at_overlap = None
+        at_overlap = as_committed = None
         if truth is not None:
             e_m, e_rad = merge_error(truth, c["T_a_b"])
             at_overlap = {"error_m": e_m, "error_deg": math.degrees(e_rad), "relations": truth.relations}
             at_overlap["truth_rmse_m"] = truth.rmse_m
-        committed.append({**c, "at_overlap": at_overlap})
+            e_m, e_rad = merge_error(truth, c["T_a_b_committed"])
+            as_committed = {"error_m": e_m, "error_deg": math.degrees(e_rad)}
+        committed.append({**c, "at_overlap": at_overlap, "as_committed_at_overlap": as_committed})
     worst_m, worst_deg = _worst([c["at_overlap"] for c in committed])
+    first_m, first_deg = _worst([c["as_committed_at_overlap"] for c in committed])
     standing_m, standing_deg = _worst([c["at_overlap"] for c in committed if c["standing"]])
     worst_origin_m = max((c["error_m"] for c in committed), default=None)
     worst_origin_deg = max((c["error_deg"] for c in committed), default=None)
@@ -207,6 +210,9 @@ def benchmark_merge_figures(rep: dict, run: Path, relations: Relations, params: 
         "undone": sum(not c["standing"] for c in committed),
         "merge_error_max_m": worst_m,
         "merge_error_max_deg": worst_deg,
+        "as_committed_error_max_m": first_m,
+        "as_committed_error_max_deg": first_deg,
+        "realignments": merges["realignments"],
         "standing_error_max_m": standing_m,
         "standing_error_max_deg": standing_deg,
         "origin_error_max_m": worst_origin_m,
@@ -270,16 +276,19 @@ def benchmark_markdown(report: dict) -> str:
         f"{goal['m']} m and {goal['deg']} deg of the truth from the relations, every decision under "
         f"{goal['cpu_s']} s CPU):",
         "",
-        "| log | K | clusters | merges (undone) | false | worst merge error where the maps meet (m, deg) "
-        "| ... of the merges standing at the end | worst error at b's origin (m, deg) "
-        "| slowest decision (CPU s) | goal |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| log | K | clusters | merges (undone) | re-alignments | false "
+        "| worst merge error where the maps meet (m, deg) | ... of the merges standing at the end "
+        "| ... as first committed, before re-alignment "
+        "| worst error at b's origin (m, deg) | slowest decision (CPU s) | goal |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in report["runs"].values():
         lines.append(
             f"| {r['log']} | {r['robots']} | {r['clusters']} | {r['committed']} ({r['undone']}) | "
-            f"{r['false_merges']} | {_fmt(r['merge_error_max_m'], 3)}, {_fmt(r['merge_error_max_deg'], 2)} | "
+            f"{r['realignments']} | {r['false_merges']} | "
+            f"{_fmt(r['merge_error_max_m'], 3)}, {_fmt(r['merge_error_max_deg'], 2)} | "
             f"{_fmt(r['standing_error_max_m'], 3)}, {_fmt(r['standing_error_max_deg'], 2)} | "
+            f"{_fmt(r['as_committed_error_max_m'], 3)}, {_fmt(r['as_committed_error_max_deg'], 2)} | "
             f"{_fmt(r['origin_error_max_m'], 3)}, {_fmt(r['origin_error_max_deg'], 2)} | "
             f"{_fmt(r['decision_cpu_max_s'], 2)} | {'met' if r['goal_met'] else 'not met'} |"
         )

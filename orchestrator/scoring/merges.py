@@ -48,9 +48,38 @@ def committed_edges(reports) -> list[tuple[str, str, np.ndarray, float]]:
 
 
 def edge_id_of(reason: str) -> str | None:
-    """The edge a committed or undone report names ("edge <id>" ...), None if none."""
+    """The edge a committed, refined or undone report names ("edge <id>" ...), None if none."""
     words = reason.split()
     return words[1] if len(words) > 1 and words[0] == "edge" else None
+
+
+def realignments(reports) -> dict[str, tuple[str, str, str, np.ndarray, float]]:
+    """{superseded edge id: (its successor's id, a, b, T_a_b, stamp)} from the 'refined'
+    reports ("edge <new> supersedes <old> ..."): a committed edge re-aligned on its grown maps."""
+    found = {}
+    for r in sorted((r for r in reports if r.kind == "refined"), key=lambda r: r.stamp):
+        words = r.reason.split()
+        new = edge_id_of(r.reason)
+        a, b, T = canonical(r.robot, r.peer, r.T_robot_peer)
+        if new is None or len(words) < 4 or words[2] != "supersedes":
+            continue
+        for old in words[3:]:
+            found.setdefault(old, (new, a, b, T, r.stamp))
+    return found
+
+
+def lineage(edge_id: str | None, successors: dict) -> list[tuple[str, str, str, np.ndarray, float]]:
+    """The re-alignments that followed edge ``edge_id``, in order (each superseding the one
+    before; a cycle of ids, which no honest fleet makes, ends the chain)."""
+    chain, seen = [], {edge_id}
+    while edge_id in successors:
+        step = successors[edge_id]
+        edge_id = step[0]
+        if edge_id in seen:
+            break
+        seen.add(edge_id)
+        chain.append(step)
+    return chain
 
 
 def is_false_merge(error_m: float, error_rad: float, params: ScoringParams) -> bool:
@@ -66,28 +95,40 @@ def score_merges(reports, origin_at, bytes_sent: dict, params: ScoringParams) ->
     transformation is a committed merge; the decision time is per search ('attempt')."""
     exchanges = [r for r in reports if r.kind == "exchange"]
     attempts = [r for r in reports if r.kind == "attempt"]
-    decisions = [r for r in reports if r.kind in ("attempt", "verified")]
+    decisions = [r for r in reports if r.kind in ("attempt", "verified", "realign")]
     edges = committed_edges(reports)
     edge_ids = {
         (r.stamp, *sorted((r.robot, r.peer))): edge_id_of(r.reason) for r in reports if r.kind == "committed"
     }
     undone_ids = {edge_id_of(r.reason) for r in reports if r.kind == "undone"} - {None}
+    successors = realignments(reports)
     errors = []
     scored = []  # every committed edge the truth can place, with its error
     for a, b, T, stamp in edges:
-        T_world_a, T_world_b = origin_at(a, stamp), origin_at(b, stamp)
-        if T_world_a is not None and T_world_b is not None:
-            e_m, e_rad = transform_error(T, true_relative(T_world_a, T_world_b))
+        # a merge is scored as the fleet holds it last: its latest re-alignment, if any
+        edge_id = edge_ids.get((stamp, a, b))
+        chain = lineage(edge_id, successors)
+        last_id, _, _, T_last, stamp_last = chain[-1] if chain else (edge_id, a, b, T, stamp)
+        T_world_a, T_world_b = origin_at(a, stamp_last), origin_at(b, stamp_last)
+        T_world_a0, T_world_b0 = origin_at(a, stamp), origin_at(b, stamp)
+        if all(T_world is not None for T_world in (T_world_a, T_world_b, T_world_a0, T_world_b0)):
+            e_m, e_rad = transform_error(T_last, true_relative(T_world_a, T_world_b))
+            e0_m, e0_rad = transform_error(T, true_relative(T_world_a0, T_world_b0))
             errors.append((e_m, e_rad))
             scored.append(
                 {
                     "a": a,
                     "b": b,
                     "stamp": stamp,
-                    "standing": edge_ids.get((stamp, a, b)) not in undone_ids,  # not undone by the end
-                    "T_a_b": [float(v) for v in T],
+                    "standing": last_id not in undone_ids,  # not undone by the end
+                    "T_a_b": [float(v) for v in T_last],
                     "error_m": e_m,
                     "error_deg": math.degrees(e_rad),
+                    # the transform as first committed, before its re-alignments
+                    "realignments": len(chain),
+                    "T_a_b_committed": [float(v) for v in T],
+                    "committed_error_m": e0_m,
+                    "committed_error_deg": math.degrees(e0_rad),
                 }
             )
     false = [
@@ -121,7 +162,7 @@ def score_merges(reports, origin_at, bytes_sent: dict, params: ScoringParams) ->
         "merge_error_m": statistics.fmean(e for e, _ in errors) if errors else None,
         "merge_error_deg": statistics.fmean(math.degrees(r) for _, r in errors) if errors else None,
         "merge_time_ms": statistics.median(r.cpu_ms for r in attempts) if attempts else None,
-        # the slowest decision: a proposer's search or a verifier's check
+        # the slowest decision: a proposer's search, a verifier's check or a re-alignment
         "merge_time_max_ms": max((r.cpu_ms for r in decisions), default=None),
         "merge_attempts": len(attempts),
         "rejected": sum(r.kind == "rejected" for r in reports),
@@ -131,6 +172,8 @@ def score_merges(reports, origin_at, bytes_sent: dict, params: ScoringParams) ->
         "undone": len(undone),
         "undone_right_merges": sum(not u["was_false"] for u in undone),
         "undone_details": undone,
+        # committed edges re-aligned on their grown maps ('refined': the same merge, following them)
+        "realignments": sum(r.kind == "refined" for r in reports),
         "radio_bytes": dict(bytes_sent),
         "events": [
             {

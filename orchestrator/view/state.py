@@ -15,10 +15,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from orchestrator.progress import event_line, merge_line, partition, start_pose_error
+from orchestrator.progress import MERGE_LINE_KINDS, event_line, merge_line, partition, start_pose_error
 
 DIGITS = 3  # decimals of the metres and radians the page gets
-TRANSFORM_KINDS = ("attempt", "accepted", "verified", "committed", "rechecked", "undone")
+TRANSFORM_KINDS = (
+    "attempt",
+    "accepted",
+    "verified",
+    "committed",
+    "rechecked",
+    "undone",
+    "realign",
+    "refined",
+)
 
 
 @dataclass(frozen=True)
@@ -143,7 +152,7 @@ def merge_entry(report, origin_at, truth_known: bool) -> dict:
         error = start_pose_error(report, origin_at)
         if error is not None:
             evidence |= {"error_m": round(error[0], DIGITS), "error_deg": round(error[1], 2)}
-    if report.kind in ("committed", "undone"):
+    if report.kind in MERGE_LINE_KINDS:
         text = merge_line(report, origin_at, truth_known)
     else:
         text = f"{report.kind}: {report.robot} with {report.peer}" + (

@@ -31,12 +31,12 @@ import numpy as np
 from agent.core.align.distance_maps import LevelSpec, MapLevel
 from agent.core.align.hypotheses import HypothesisParams, hypotheses
 from agent.core.align.search import (
-    GaussianGate,
     SearchParams,
     ambiguity_margin,
+    gate_around,
     search,
-    state_of,
     wall_radius,
+    walls_moved_m,
 )
 from agent.core.align.similarity import picture_distance
 from agent.core.align.strategies import (
@@ -45,12 +45,12 @@ from agent.core.align.strategies import (
     VerdictParams,
     checked_levels,
     decided,
+    fine_levels,
     verified,
     walls_missing,
 )
 from protocol.grid import GridGeometry
 from protocol.params import Params, at_least, nested, positive, require
-from protocol.se2 import wrap
 
 # Verdicts. On robot SLAM maps (5 cm; synthetic pairs of area1 and area2) right merges show
 # omega >= 0.98 and wall contradictions <= 0.05, and an unrelated pair that slipped past the
@@ -71,17 +71,6 @@ ROBOT_MAP_VERDICT = VerdictParams(
 PSEUDO_OCCUPANCY_VERDICT = replace(ROBOT_MAP_VERDICT, max_wall_contradiction_rate=0.7)
 
 
-def _levels_default() -> tuple[LevelSpec, ...]:
-    return (
-        LevelSpec(
-            cell_m=0.1, cap_cells=10, max_occupied_points=1000, max_free_points=600, unknown_cap_cells=2
-        ),
-        LevelSpec(
-            cell_m=0.05, cap_cells=10, max_occupied_points=2000, max_free_points=1000, unknown_cap_cells=2
-        ),
-    )
-
-
 @dataclass(frozen=True)
 class GlobalSearchParams(Params):
     """``global``: the coarse hypotheses, the levels (coarsest first; the last, where the
@@ -89,7 +78,7 @@ class GlobalSearchParams(Params):
     around each hypothesis and the verdict."""
 
     hypotheses: HypothesisParams = nested(HypothesisParams)  # headings x translations
-    levels: tuple[LevelSpec, ...] = field(default_factory=_levels_default)  # 0.1, 0.05 m cells
+    levels: tuple[LevelSpec, ...] = field(default_factory=fine_levels)  # 0.1, 0.05 m cells
     refined: int = at_least(8, 1)  # hypotheses refined (best pre-screened first)
     refine: SearchParams = field(
         default_factory=lambda: SearchParams(  # one per hypothesis, in its gate
@@ -136,14 +125,8 @@ def refine_hypotheses(
     pivot = levels_b[-1].occupied_points.mean(axis=0)
     refined, costs, evaluated = [], [], len(coarse_T_a_b)
     for T in keep:
-        state = state_of(T, pivot)
-        gate = GaussianGate(
-            pivot_b=pivot,
-            center_a=state[:2],
-            theta_rad=float(state[2]),
-            sigma_xy_m=params.refine_sigma_xy_m,
-            sigma_theta_rad=params.refine_sigma_theta_rad,
-            radius_sigmas=params.refine_radius_sigmas,
+        gate = gate_around(
+            T, pivot, params.refine_sigma_xy_m, params.refine_sigma_theta_rad, params.refine_radius_sigmas
         )
         found = search(levels_a, levels_b, gate, params.refine, rng)
         refined.append(found.T_a_b)
@@ -160,11 +143,8 @@ def runner_up(
 ) -> int | None:
     """Index of the best refined transform distinct from the first (b's walls, of RMS
     radius ``radius_m`` m about ``pivot_b``, move more than ``distinct_m`` m), None if none."""
-    best = state_of(refined.T_a_b[0], pivot_b)
     for i in range(1, len(refined.T_a_b)):
-        other = state_of(refined.T_a_b[i], pivot_b)
-        moved = math.hypot(*(other[:2] - best[:2])) + radius_m * abs(float(wrap(other[2] - best[2])))
-        if moved > distinct_m:
+        if walls_moved_m(refined.T_a_b[0], refined.T_a_b[i], pivot_b, radius_m) > distinct_m:
             return i
     return None
 
@@ -185,15 +165,16 @@ class GlobalSearchStrategy:
         prior: MeetingPrior | None,
         params: GlobalSearchParams,
         rng: np.random.Generator,
+        path_a: np.ndarray | None = None,
     ) -> MergeDecision:
         """The best T_a_b over the whole transform space (``prior`` is not used) and its verdict."""
         levels_a, levels_b = checked_levels(map_a, geom_a, map_b, geom_b, params.levels)
         missing = walls_missing(levels_a, levels_b)
         if missing is not None:
-            return decided(levels_a, levels_b, np.zeros(3), params.verdict, missing)
+            return decided(levels_a, levels_b, np.zeros(3), params.verdict, missing, path_a)
         coarse_T, _ = hypotheses(map_a, geom_a, map_b, geom_b, params.hypotheses)
         if len(coarse_T) == 0:
-            return decided(levels_a, levels_b, np.zeros(3), params.verdict, "no hypothesis found")
+            return decided(levels_a, levels_b, np.zeros(3), params.verdict, "no hypothesis found", path_a)
         refined = refine_hypotheses(levels_a, levels_b, coarse_T, params, rng)
         pivot = levels_b[-1].occupied_points.mean(axis=0)
         second = runner_up(refined, pivot, wall_radius(levels_b[-1], pivot), params.distinct_m)
@@ -204,13 +185,21 @@ class GlobalSearchStrategy:
             levels_b,
             refined.T_a_b[0],
             params.verdict,
+            path_a=path_a,
             runner_up_picture_distance_m=math.nan if runner_up_m is None else runner_up_m,
             ambiguity_margin=ambiguity_margin(best_m, runner_up_m),
             candidates_evaluated=refined.evaluated,
         )
 
     def verify(
-        self, map_a, geom_a: GridGeometry, map_b, geom_b: GridGeometry, T_a_b, params: GlobalSearchParams
+        self,
+        map_a,
+        geom_a: GridGeometry,
+        map_b,
+        geom_b: GridGeometry,
+        T_a_b,
+        params: GlobalSearchParams,
+        path_a=None,
     ) -> MergeDecision:
         """The verdict on a given T_a_b from these maps alone (no search, so no margin test)."""
-        return verified(map_a, geom_a, map_b, geom_b, T_a_b, params.levels, params.verdict)
+        return verified(map_a, geom_a, map_b, geom_b, T_a_b, params.levels, params.verdict, path_a)

@@ -230,6 +230,28 @@ def _separation(s1: np.ndarray, s2: np.ndarray, radius_m: float) -> float:
     return math.hypot(s1[0] - s2[0], s1[1] - s2[1]) + radius_m * abs(float(wrap(s1[2] - s2[2])))
 
 
+def walls_moved_m(T1_a_b, T2_a_b, pivot_b: np.ndarray, radius_m: float) -> float:
+    """How far b's walls (of RMS radius ``radius_m`` m about ``pivot_b``, frame b) move
+    between two transforms, m: the pivot's displacement plus radius times the turn."""
+    return _separation(state_of(T1_a_b, pivot_b), state_of(T2_a_b, pivot_b), radius_m)
+
+
+def gate_around(
+    T_a_b, pivot_b: np.ndarray, sigma_xy_m: float, sigma_theta_rad: float, radius_sigmas: float
+) -> GaussianGate:
+    """The Gaussian gate centred on a given T_a_b: ``pivot_b`` (m, frame b) lands near where
+    T_a_b puts it, at T_a_b's heading."""
+    state = state_of(T_a_b, pivot_b)
+    return GaussianGate(
+        pivot_b=pivot_b,
+        center_a=state[:2],
+        theta_rad=float(state[2]),
+        sigma_xy_m=sigma_xy_m,
+        sigma_theta_rad=sigma_theta_rad,
+        radius_sigmas=radius_sigmas,
+    )
+
+
 class _Scorer:
     """Picture distance of states at one level pair, counting evaluations; outside the
     space scores +inf without evaluation."""

@@ -28,6 +28,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import ndimage
 
 from agent.core.align.distance_maps import MapLevel
 from protocol.se2 import compose, inverse, transform_points
@@ -210,7 +211,9 @@ class MergeEvidence:
       the two ways; cells x cell size).
     - wall_contradiction_rate: of one map's walls on the other's known cells, the fraction
       on its free space farther than the tolerance from any of its walls; the larger of the
-      two ways, 0..1 (1 when no wall lies on known cells).
+      two ways, 0..1 (1 when no wall lies on known cells). With map a's robot's path: one
+      way, b's walls on the known cells of a near that path (``observed_near``), where
+      enough of them land.
     - least_constraint_m: ``least_constraint_m``, m.
     - picture_distance_m: eq. 2 on every cell at the evidence level (the maps' own cells), m.
     - runner_up_picture_distance_m: the search's eq. 2 (on its point subsets, m) of the best
@@ -242,6 +245,37 @@ def acceptance_index(agreement: int, disagreement: int) -> float:
     return 0.0 if agreement == 0 else agreement / (agreement + disagreement)
 
 
+def observed_near(level: MapLevel, path_xy: np.ndarray, within_m: float) -> np.ndarray:
+    """bool [rows, cols]: the level's cells within ``within_m`` (m) of a position of
+    ``path_xy`` [n, 2] (m, the level's frame), where the map's robot has been: seen from
+    close by and from many viewpoints, where a free cell is free (no long ray through a gap,
+    past a corner or through glass), unless the place itself changed."""
+    g = level.geometry
+    xy = np.asarray(path_xy, float).reshape(-1, 2)
+    col = np.floor((xy[:, 0] - g.origin_x) / g.resolution).astype(np.int64)
+    row = np.floor((xy[:, 1] - g.origin_y) / g.resolution).astype(np.int64)
+    inside = (col >= 0) & (col < g.cols) & (row >= 0) & (row < g.rows)
+    if not inside.any():
+        return np.zeros((g.rows, g.cols), bool)
+    away = np.ones((g.rows, g.cols), bool)
+    away[row[inside], col[inside]] = False
+    return ndimage.distance_transform_edt(away) * g.resolution <= within_m
+
+
+def observed_contradictions(
+    level_to: MapLevel, walls_from: np.ndarray, T_to_from, tolerance_cells: int, observed: np.ndarray
+) -> tuple[int, int]:
+    """(contradictions, walls): of the walls ``walls_from`` [n, 2] (m, frame "from"), how
+    many land on known cells of ``level_to`` marked ``observed`` (``observed_near``), and how
+    many of those on its free space farther than the tolerance from any of its walls."""
+    flat = landing_cells(level_to, walls_from, T_to_from)[0]
+    near = observed.reshape(-1)[flat]
+    to_occ = level_to.distance[OCCUPIED].reshape(-1)[flat]
+    on_free = level_to.distance[FREE].reshape(-1)[flat] == 0
+    known = near & (on_free | (to_occ == 0))
+    return int((known & on_free & (to_occ > tolerance_cells)).sum()), int(known.sum())
+
+
 def merge_evidence(
     level_a: MapLevel,
     level_b: MapLevel,
@@ -249,11 +283,17 @@ def merge_evidence(
     tolerance_cells: int,
     probe_shift_m: float,
     probe_turn_rad: float,
+    observed_a: np.ndarray | None = None,
+    observed_min_walls: int = 1,
 ) -> MergeEvidence:
     """The evidence (no search numbers) of T_a_b [3] from every cell of the two levels,
     which must have the same cell size (normally the maps' own). ``tolerance_cells``: a wall
     this close (Manhattan, cells) to a wall of the other map matches it; ``probe_shift_m``
-    (m) / ``probe_turn_rad`` (rad): the motions of ``least_constraint_m``."""
+    (m) / ``probe_turn_rad`` (rad): the motions of ``least_constraint_m``. ``observed_a``
+    (bool [rows, cols] of level a, ``observed_near`` its robot's path): the wall
+    contradictions are taken one way, b's walls on a's free space where a's robot has been
+    (the other end judges the other way on its own path), not both ways on every cell; but
+    both ways on every cell when fewer than ``observed_min_walls`` of b's walls land there."""
     T_a_b = np.asarray(T_a_b, np.float64)
     if T_a_b.shape != (3,) or not np.all(np.isfinite(T_a_b)):
         raise ValueError(f"T_a_b must be 3 finite numbers (x m, y m, theta rad), got {T_a_b!r}")
@@ -269,6 +309,11 @@ def merge_evidence(
     disagreement = sum(w.occupied_on_free + w.free_on_occupied for w in (ba, ab))
     walls_on_known = ba.occupied_on_known + ab.occupied_on_known
     rates = [w.wall_contradictions / w.occupied_on_known for w in (ba, ab) if w.occupied_on_known]
+    contradiction_rate = max(rates) if rates else 1.0
+    if observed_a is not None:
+        near, walls = observed_contradictions(level_a, cells_b[OCCUPIED], T_a_b, tolerance_cells, observed_a)
+        if walls >= max(1, observed_min_walls):
+            contradiction_rate = near / walls
     psi = sum(
         total / count
         for w in (ba, ab)
@@ -284,7 +329,7 @@ def merge_evidence(
         * res
         * res,
         shared_wall_m=0.5 * walls_on_known * res,
-        wall_contradiction_rate=max(rates) if rates else 1.0,
+        wall_contradiction_rate=contradiction_rate,
         least_constraint_m=least_constraint_m(
             level_a,
             level_b,

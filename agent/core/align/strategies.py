@@ -34,8 +34,17 @@ from typing import Protocol
 import numpy as np
 
 from agent.core.align.distance_maps import LevelSpec, MapLevel, map_levels
-from agent.core.align.search import GaussianGate, SearchParams, SearchResult, UniformBox, search, wall_radius
-from agent.core.align.similarity import MergeEvidence, merge_evidence
+from agent.core.align.search import (
+    GaussianGate,
+    SearchParams,
+    SearchResult,
+    UniformBox,
+    gate_around,
+    search,
+    wall_radius,
+    walls_moved_m,
+)
+from agent.core.align.similarity import MergeEvidence, merge_evidence, observed_near
 from protocol.grid import GridGeometry
 from protocol.params import Params, fraction, nested, non_negative, positive, require
 from protocol.se2 import inverse, transform_points
@@ -105,6 +114,11 @@ class VerdictParams(Params):
     wall_tolerance_cells: int = non_negative(2)
     probe_shift_m: float = positive(0.25)  # least_constraint's probe shift
     probe_turn_rad: float = positive(0.0524)  # ... and turn (3 degrees)
+    # m; given the judging robot's path (``path_a``), a wall of the other map contradicts
+    # only on my free space this near where I have been (0: both ways, on every cell)
+    observed_within_m: float = non_negative(1.5)
+    # m of the other map's wall that must land there for that; less: both ways, every cell
+    observed_min_wall_m: float = non_negative(2.0)
 
 
 def judge(evidence: MergeEvidence, verdict: VerdictParams) -> tuple[bool, str]:
@@ -157,6 +171,18 @@ def _global_levels() -> tuple[LevelSpec, ...]:
         ),
         LevelSpec(
             cell_m=0.05, cap_cells=10, max_occupied_points=1500, max_free_points=500, unknown_cap_cells=2
+        ),
+    )
+
+
+def fine_levels() -> tuple[LevelSpec, ...]:
+    """0.1 and 0.05 m cells: a search near a known transform (``global``'s refinement)."""
+    return (
+        LevelSpec(
+            cell_m=0.1, cap_cells=10, max_occupied_points=1000, max_free_points=600, unknown_cap_cells=2
+        ),
+        LevelSpec(
+            cell_m=0.05, cap_cells=10, max_occupied_points=2000, max_free_points=1000, unknown_cap_cells=2
         ),
     )
 
@@ -235,11 +261,16 @@ def decided(
     T_a_b,
     verdict: VerdictParams,
     rejected: str | None = None,
+    path_a: np.ndarray | None = None,
     **search_numbers,
 ) -> MergeDecision:
     """The evidence of T_a_b on the last levels, with the ``MergeEvidence`` fields a search
     fills in (``search_numbers``), and its verdict; ``rejected``: a reason to reject it
-    whatever the evidence."""
+    whatever the evidence; ``path_a``: where map a's robot has been ([n, 2] m, frame a; see
+    ``VerdictParams.observed_within_m``)."""
+    observed = None
+    if path_a is not None and verdict.observed_within_m > 0.0:
+        observed = observed_near(levels_a[-1], path_a, verdict.observed_within_m)
     evidence = merge_evidence(
         levels_a[-1],
         levels_b[-1],
@@ -247,19 +278,22 @@ def decided(
         verdict.wall_tolerance_cells,
         verdict.probe_shift_m,
         verdict.probe_turn_rad,
+        observed,
+        int(math.ceil(verdict.observed_min_wall_m / levels_a[-1].geometry.resolution)),
     )
     evidence = replace(evidence, **search_numbers)
     accepted, reason = (False, rejected) if rejected is not None else judge(evidence, verdict)
     return MergeDecision(T_a_b, evidence, accepted, reason)
 
 
-def _searched(levels_a, levels_b, found: SearchResult, verdict: VerdictParams) -> MergeDecision:
+def _searched(levels_a, levels_b, found: SearchResult, verdict: VerdictParams, path_a=None) -> MergeDecision:
     """The decision on the random walk's best transform, with its numbers."""
     return decided(
         levels_a,
         levels_b,
         found.T_a_b,
         verdict,
+        path_a=path_a,
         runner_up_picture_distance_m=found.runner_up_picture_distance_m,
         ambiguity_margin=found.ambiguity_margin,
         prior_sigmas=found.prior_sigmas,
@@ -267,17 +301,97 @@ def _searched(levels_a, levels_b, found: SearchResult, verdict: VerdictParams) -
     )
 
 
-def verified(map_a, geom_a, map_b, geom_b, T_a_b, specs, verdict: VerdictParams) -> MergeDecision:
+def verified(
+    map_a, geom_a, map_b, geom_b, T_a_b, specs, verdict: VerdictParams, path_a=None
+) -> MergeDecision:
     """The verdict on a given T_a_b from these maps alone, on the last of the levels
     ``specs`` (no search: no ambiguity or gate test)."""
     levels_a, levels_b = checked_levels(map_a, geom_a, map_b, geom_b, specs[-1:])
-    return decided(levels_a, levels_b, T_a_b, verdict, walls_missing(levels_a, levels_b))
+    return decided(levels_a, levels_b, T_a_b, verdict, walls_missing(levels_a, levels_b), path_a)
+
+
+@dataclass(frozen=True)
+class RefineParams(Params):
+    """How a committed transform is re-aligned on grown maps (``refined``): the search
+    levels (coarsest first; the last is the maps' cell size), the walks inside a Gaussian
+    gate centred on the transform (b's walls' centre lands within ``radius_sigmas`` of where
+    the transform puts it), and how far b's walls must move for the re-alignment to count:
+    more than noise, less than the distance of a distinct solution."""
+
+    levels: tuple[LevelSpec, ...] = field(default_factory=fine_levels)  # 0.1, 0.05 m
+    search: SearchParams = field(
+        default_factory=lambda: SearchParams(initial_samples=48, walkers=6, iterations=(15,), survivors=(1,))
+    )
+    sigma_xy_m: float = positive(0.2)  # m; the gate's position std
+    sigma_theta_rad: float = positive(0.035)  # rad; its heading std (2 degrees)
+    radius_sigmas: float = positive(3.0)  # sigmas; the gate's radius (0.6 m, 6 degrees)
+    # m; b's walls must move more than this (|dq| + wall radius |dtheta|) between the
+    # transform and its re-alignment, and the picture distance fall, for the re-alignment to count
+    min_shift_m: float = positive(0.03)
+    # m; ... and at most this: a move as far as the global search's distinct solutions apart
+    # (``distinct_m``) is another merge, not this one re-aligned
+    max_shift_m: float = positive(0.6)
+
+    def check(self):
+        require(
+            len(self.levels) == len(self.search.iterations) + 1,
+            f"need {len(self.search.iterations) + 1} levels for the search, got {len(self.levels)}",
+        )
+
+
+@dataclass(frozen=True)
+class Refinement:
+    """A transform re-aligned on grown maps: the ``decision`` at the best transform near it
+    (``MergeDecision``, judged without margin or gate test: the transform passed those when
+    it was merged) and how far b's walls moved to get there (``shift_m``, m)."""
+
+    decision: MergeDecision
+    shift_m: float
+
+    def better_than(self, at_stored: MergeDecision, params: RefineParams) -> bool:
+        """Whether the re-alignment supersedes the stored transform: accepted, b's walls
+        moved more than ``min_shift_m`` and at most ``max_shift_m``, and the picture distance
+        fell."""
+        return (
+            self.decision.accepted
+            and params.min_shift_m < self.shift_m <= params.max_shift_m
+            and self.decision.evidence.picture_distance_m < at_stored.evidence.picture_distance_m
+        )
+
+
+def refined(
+    map_a,
+    geom_a: GridGeometry,
+    map_b,
+    geom_b: GridGeometry,
+    T_a_b,
+    params: RefineParams,
+    verdict: VerdictParams,
+    rng: np.random.Generator,
+    path_a: np.ndarray | None = None,
+) -> Refinement:
+    """The best T_a_b inside a Gaussian gate centred on a given one (a committed merge, its
+    maps grown since) and its verdict (``path_a``: as ``decided``'s)."""
+    T_a_b = np.asarray(T_a_b, float)
+    levels_a, levels_b = checked_levels(map_a, geom_a, map_b, geom_b, params.levels)
+    missing = walls_missing(levels_a, levels_b)
+    if missing is not None:
+        return Refinement(decided(levels_a, levels_b, T_a_b, verdict, missing, path_a), 0.0)
+    pivot = levels_b[-1].occupied_points.mean(axis=0)
+    gate = gate_around(T_a_b, pivot, params.sigma_xy_m, params.sigma_theta_rad, params.radius_sigmas)
+    found = search(levels_a, levels_b, gate, params.search, rng)
+    decision = decided(
+        levels_a, levels_b, found.T_a_b, verdict, path_a=path_a, candidates_evaluated=found.evaluated
+    )
+    shift = walls_moved_m(T_a_b, found.T_a_b, pivot, wall_radius(levels_b[-1], pivot))
+    return Refinement(decision, shift)
 
 
 class MergeStrategy(Protocol):
     """A way to merge two maps: ``propose`` searches for T_a_b (frame b into frame a) and
     judges it; ``verify`` judges a given T_a_b on the caller's own maps (the peer's check
-    before commit). ``params_type()`` gives the strategy's default params."""
+    before commit). ``path_a``: where map a's robot has been, if known (``decided``).
+    ``params_type()`` gives the strategy's default params."""
 
     name: str
     params_type: type
@@ -291,10 +405,18 @@ class MergeStrategy(Protocol):
         prior: MeetingPrior | None,
         params,
         rng: np.random.Generator,
+        path_a: np.ndarray | None = None,
     ) -> MergeDecision: ...
 
     def verify(
-        self, map_a: np.ndarray, geom_a: GridGeometry, map_b: np.ndarray, geom_b: GridGeometry, T_a_b, params
+        self,
+        map_a: np.ndarray,
+        geom_a: GridGeometry,
+        map_b: np.ndarray,
+        geom_b: GridGeometry,
+        T_a_b,
+        params,
+        path_a: np.ndarray | None = None,
     ) -> MergeDecision: ...
 
 
@@ -313,24 +435,32 @@ class BasicStrategy:
         prior: MeetingPrior | None,
         params: BasicParams,
         rng: np.random.Generator,
+        path_a: np.ndarray | None = None,
     ) -> MergeDecision:
         """The best T_a_b over the whole space (``prior`` is not used) and its verdict."""
         levels_a, levels_b = checked_levels(map_a, geom_a, map_b, geom_b, params.levels)
         missing = walls_missing(levels_a, levels_b)
         if missing is not None:
-            return decided(levels_a, levels_b, np.zeros(3), params.verdict, missing)
+            return decided(levels_a, levels_b, np.zeros(3), params.verdict, missing, path_a)
         walls_a, walls_b = levels_a[-1].occupied_points, levels_b[-1].occupied_points
         pivot = walls_b.mean(axis=0)
         margin = params.box_margin_radii * wall_radius(levels_b[-1], pivot) + geom_a.resolution
         space = UniformBox(pivot, walls_a.min(axis=0) - margin, walls_a.max(axis=0) + margin)
         found = search(levels_a, levels_b, space, params.search, rng)
-        return _searched(levels_a, levels_b, found, params.verdict)
+        return _searched(levels_a, levels_b, found, params.verdict, path_a)
 
     def verify(
-        self, map_a, geom_a: GridGeometry, map_b, geom_b: GridGeometry, T_a_b, params: BasicParams
+        self,
+        map_a,
+        geom_a: GridGeometry,
+        map_b,
+        geom_b: GridGeometry,
+        T_a_b,
+        params: BasicParams,
+        path_a=None,
     ) -> MergeDecision:
         """The verdict on a given T_a_b, from these maps alone (no search)."""
-        return verified(map_a, geom_a, map_b, geom_b, T_a_b, params.levels, params.verdict)
+        return verified(map_a, geom_a, map_b, geom_b, T_a_b, params.levels, params.verdict, path_a)
 
 
 def gate_of(prior: MeetingPrior, resolution_m: float, params: ClusteredParams) -> GaussianGate:
@@ -364,6 +494,7 @@ class ClusteredStrategy:
         prior: MeetingPrior | None,
         params: ClusteredParams,
         rng: np.random.Generator,
+        path_a: np.ndarray | None = None,
     ) -> MergeDecision:
         """The best T_a_b inside the gate of ``prior`` and its verdict."""
         if prior is None:
@@ -371,16 +502,23 @@ class ClusteredStrategy:
         levels_a, levels_b = checked_levels(map_a, geom_a, map_b, geom_b, params.levels)
         missing = walls_missing(levels_a, levels_b)
         if missing is not None:
-            return decided(levels_a, levels_b, prior.T_a_b_guess, params.verdict, missing)
+            return decided(levels_a, levels_b, prior.T_a_b_guess, params.verdict, missing, path_a)
         found = search(levels_a, levels_b, gate_of(prior, geom_a.resolution, params), params.search, rng)
-        return _searched(levels_a, levels_b, found, params.verdict)
+        return _searched(levels_a, levels_b, found, params.verdict, path_a)
 
     def verify(
-        self, map_a, geom_a: GridGeometry, map_b, geom_b: GridGeometry, T_a_b, params: ClusteredParams
+        self,
+        map_a,
+        geom_a: GridGeometry,
+        map_b,
+        geom_b: GridGeometry,
+        T_a_b,
+        params: ClusteredParams,
+        path_a=None,
     ) -> MergeDecision:
         """The verdict on a given T_a_b, from these maps alone (no search, so no ambiguity
         or gate test)."""
-        return verified(map_a, geom_a, map_b, geom_b, T_a_b, params.levels, params.verdict)
+        return verified(map_a, geom_a, map_b, geom_b, T_a_b, params.levels, params.verdict, path_a)
 
 
 # ``global`` builds on the definitions above (verdict, decision), so it is imported after them.

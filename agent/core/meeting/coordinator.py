@@ -47,6 +47,11 @@ Events (``MergeEvent``) for the observer; ``T_a_b`` is always T_me_peer:
   yet often enough to undo it (``agent.core.meeting.recheck``); ``reason`` names the edge.
 - 'undone': I vetoed my committed edge with ``peer``: its rechecks disagreed
   ``recheck.failures_to_veto`` times in a row; the clusters it joined split back.
+- 'realign': a recheck of my edge with ``peer`` found a better transform near it on the
+  grown maps (``T_a_b``), and I proposed it (``reason`` names the edge).
+- 'refined': the re-alignment I proposed was committed; the edge it names second ("edge
+  NEW supersedes OLD") is vetoed by me in the same step (not a new successful
+  transformation: the same merge, following its maps).
 """
 
 from __future__ import annotations

@@ -19,7 +19,8 @@
   attempt) to localize P and search the gate; 'basic' and 'global' search the whole space.
   The other side only verifies (``request_verification``: a ``verify`` job on my map and the
   proposer's bundle map, held until that bundle arrives; the negotiation's deadline bounds
-  the wait).
+  the wait). A member's proposal (``recheck``'s re-alignment of our edge) is verified on its
+  latest shared map.
 """
 
 from __future__ import annotations
@@ -330,13 +331,25 @@ def _localization(step: Step, peer: str, bundle: ExchangeBundle | ScanProbe) -> 
     return None
 
 
+def _proposer_map(step: Step, proposal: MergePropose) -> tuple | None:
+    """The proposer's map to verify on: a member's (a re-alignment of our edge) its latest
+    shared map of the incarnation proposed, else its bundle's; None while neither is here."""
+    proposer = proposal.sender
+    incarnation = proposal.a_incarnation if proposal.a == proposer else proposal.b_incarnation
+    member_map = step.sharing.member_maps.get(proposer)
+    if proposer in step.members() and member_map is not None and member_map.incarnation == incarnation:
+        return member_map.occupancy, member_map.geometry
+    held = step.exchanges.bundles.get(proposer)
+    return None if held is None else bundle_map(held.bundle)
+
+
 def request_verification(step: Step, proposal: MergePropose) -> bool:
-    """Issue the verification job if the proposer's bundle is here (True), else False."""
-    held = step.exchanges.bundles.get(proposal.sender)
-    if held is None:
+    """Issue the verification job if the proposer's map is here (True), else False."""
+    proposer_map = _proposer_map(step, proposal)
+    if proposer_map is None:
         return False
     T_me_peer = proposal.T_a_b if proposal.a == step.me else tuple(float(v) for v in inverse(proposal.T_a_b))
-    new_job(step, VERIFY, proposal.sender, bundle_map(held.bundle), proposal=proposal, T_a_b=tuple(T_me_peer))
+    new_job(step, VERIFY, proposal.sender, proposer_map, proposal=proposal, T_a_b=tuple(T_me_peer))
     return True
 
 

@@ -16,7 +16,8 @@ of it, the params and a seeded generator (safe to run in another thread or proce
 - ``verify`` (the addressee of a proposal): the strategy's verdict on the proposed
   transform, from my current map and the proposer's map of its bundle, no search.
 - ``recheck`` (an end of a committed edge, ``agent.core.meeting.recheck``): the same verdict
-  on the edge's transform, from my current map and the other end's latest shared map.
+  on the edge's transform, from my current map and the other end's latest shared map, and
+  (``recheck.realign``) the best transform near it on those maps with its verdict.
 
 The coordinator issues jobs with ``new_job`` and keeps them in its ``JobBook`` until their
 results come back (``meeting_job_done``); a result of a job it does not hold is ignored.
@@ -31,7 +32,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from agent.core.align.strategies import STRATEGIES, MeetingPrior, MergeDecision
+from agent.core.align.strategies import STRATEGIES, MeetingPrior, MergeDecision, Refinement, refined
 from agent.core.meeting.cluster import MergeEvidence as EdgeEvidence
 from agent.core.meeting.params import MeetingParams
 from agent.core.meeting.peer_localization import PeerFix, Sighting, localize_peer, meeting_prior
@@ -60,7 +61,8 @@ class MergeJob:
     occupancy with their geometries (each in its own map frame). ``propose`` jobs in
     'clustered' mode carry my ``grid`` and its likelihood ``field`` and the ``localization``
     inputs; ``verify`` jobs carry the ``proposal`` and ``T_a_b`` it proposes (as T_me_peer),
-    ``recheck`` jobs the edge's ``T_a_b`` (as T_me_peer)."""
+    ``recheck`` jobs the edge's ``T_a_b`` (as T_me_peer). ``my_path``: where I have been,
+    for the verdict's wall contradictions (``align.strategies.VerdictParams.observed_within_m``)."""
 
     job_id: int
     kind: str  # PROPOSE, LOCALIZE, VERIFY or RECHECK
@@ -77,6 +79,7 @@ class MergeJob:
     proposal: MergePropose | None = None
     T_a_b: tuple | None = None
     prior: MeetingPrior | None = None  # clustered proposals: the probe's localization
+    my_path: np.ndarray | None = None  # [n, 2] m, my map frame: my SLAM nodes' positions (the verdict's)
 
 
 @dataclass(frozen=True, eq=False)
@@ -92,6 +95,7 @@ class JobResult:
     reason: str
     prior: MeetingPrior | None = None
     out_of_memory: bool = False  # the job could not run: the maps it was given cost too much
+    refinement: Refinement | None = None  # a recheck's re-alignment of the edge (``recheck.realign``)
 
     @property
     def localized(self) -> bool:
@@ -133,6 +137,7 @@ def new_job(step: Step, kind: str, peer: str, peer_map: tuple | None, **inputs) 
         my_geometry=my_geometry,
         peer_map=peer_map,
         peer_geometry=peer_geometry,
+        my_path=np.asarray(step.slam.map_drawn[:, :2], float),
         **inputs,
     )
     book.in_flight[job.job_id] = (kind, peer)
@@ -202,6 +207,7 @@ def _propose(job: MergeJob, params: MeetingParams, rng: np.random.Generator) -> 
             prior,
             strategy_params(job.strategy, params),
             rng,
+            job.my_path,
         )
     except ValueError as err:
         return _result(job, f"{job.strategy}: {err}", fix)
@@ -216,8 +222,27 @@ def _verify(job: MergeJob, params: MeetingParams) -> JobResult:
         job.peer_geometry,
         np.asarray(job.T_a_b, float),
         strategy_params(job.strategy, params),
+        job.my_path,
     )
     return _result(job, decision.reason, decision=decision)
+
+
+def _recheck(job: MergeJob, params: MeetingParams, rng: np.random.Generator) -> JobResult:
+    result = _verify(job, params)
+    if not params.recheck.realign:
+        return result
+    refinement = refined(
+        job.my_map,
+        job.my_geometry,
+        job.peer_map,
+        job.peer_geometry,
+        job.T_a_b,
+        params.recheck.refine,
+        strategy_params(job.strategy, params).verdict,
+        rng,
+        job.my_path,
+    )
+    return replace(result, refinement=refinement)
 
 
 def _localize_only(job: MergeJob, params: MeetingParams, rng: np.random.Generator) -> JobResult:
@@ -243,8 +268,10 @@ def run_merge_job(job: MergeJob, params: MeetingParams, rng: np.random.Generator
             return _propose(job, params, rng)
         if job.kind == LOCALIZE:
             return _localize_only(job, params, rng)
-        if job.kind in (VERIFY, RECHECK):
+        if job.kind == VERIFY:
             return _verify(job, params)
+        if job.kind == RECHECK:
+            return _recheck(job, params, rng)
     except ValueError as err:
         return _result(job, f"{job.strategy}: {err}")
     except MemoryError as err:

@@ -8,7 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from agent.core.align.global_search import GlobalSearchParams
-from agent.core.align.strategies import BasicParams, ClusteredParams
+from agent.core.align.strategies import BasicParams, ClusteredParams, RefineParams
 from agent.core.meeting.cluster import ConsistencyParams
 from agent.core.meeting.member_maps import MapBounds
 from agent.core.meeting.negotiation import NegotiationParams
@@ -29,6 +29,11 @@ class RecheckParams(Params):
     min_new_scans: int = at_least(20, 1)
     failures_to_veto: int = at_least(2, 1)  # disagreeing rechecks in a row that undo the edge
     poll_period_s: float = positive(1.0)  # s between two looks for a due recheck
+    # True: a recheck also re-aligns the edge near its transform on the grown maps, and a
+    # better re-alignment that the other end verifies supersedes the edge (the edge follows
+    # its two maps as their SLAM corrects them); False: an edge is only kept or undone
+    realign: bool = True
+    refine: RefineParams = nested(RefineParams)  # the re-alignment's search and when it counts
 
 
 @dataclass(frozen=True)

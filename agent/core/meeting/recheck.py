@@ -17,6 +17,20 @@ merge may be made, not whether one made disagrees, so they do not undo.
 
 Only an end can undo an edge, in the incarnation the edge joins (``EdgeVeto.undoes``): it
 holds the map the edge was verified on.
+
+An edge follows its maps (``realign``). A map is drawn at its SLAM's latest solution, so a
+loop closed after the commit moves the overlap under a transform fixed at the commit. So a
+recheck also searches the best transform near the edge's (``align.strategies.refined``, a
+gate of 0.6 m and 6 degrees) on the same two maps; when that re-alignment is accepted by the
+verdict, moves the other map's walls more than ``refine.min_shift_m`` (3 cm) and at most
+``refine.max_shift_m`` (0.6 m) and fits better than the stored transform, I propose it to
+the other end (the merge negotiation, as a merge), which verifies it on its own maps; each
+end, as it commits the new edge, vetoes the edge it runs parallel to in the same step
+(``agreement.superseded``; the proposer reports 'refined'), so no view of an end holds both. A
+recheck whose re-alignment the verdict accepts never counts as disagreeing: the maps still
+agree, only nearby. A re-alignment moves b's walls at most as far as the global search's
+distinct solutions lie apart, so none walks a wrong merge to a distinct right one: a wrong
+merge is still undone.
 """
 
 from __future__ import annotations
@@ -25,9 +39,10 @@ import math
 from dataclasses import dataclass, field
 
 from agent.core.align.strategies import MergeDecision, VerdictParams
-from agent.core.meeting.cluster import EdgeVeto, add_veto, live_edges, vetoed_edges
+from agent.core.meeting.agreement import send_proposal, veto
+from agent.core.meeting.cluster import MergeEdge, live_edges, vetoed_edges
 from agent.core.meeting.jobs import RECHECK, JobResult, MergeJob, edge_evidence, new_job, strategy_params
-from agent.core.meeting.signing import signed_veto
+from agent.core.meeting.negotiation import busy_with
 from agent.core.meeting.step import Group, Step
 
 
@@ -116,17 +131,35 @@ def recheck_done(step: Step, job: MergeJob, result: JobResult) -> None:
         return  # undone, retired or never mine meanwhile
     last = step.rechecks.last.get(edge_id)
     failures = last.failures if last is not None else 0
+    refinement = result.refinement
+    holds_nearby = refinement is not None and refinement.decision.accepted
     if decision is not None:
-        failures = failures + 1 if disagrees(decision, verdict) else 0
+        failures = failures + 1 if disagrees(decision, verdict) and not holds_nearby else 0
     step.rechecks.last[edge_id] = EdgeCheck(version, step.t, failures)
+    if decision is not None and holds_nearby and refinement.better_than(decision, step.params.recheck.refine):
+        _propose_realignment(step, edge, job, refinement)
     if decision is None or failures == 0:
         return
     reason = f"edge {edge_id} recheck {failures}/{step.params.recheck.failures_to_veto}: {decision.reason}"
     if failures < step.params.recheck.failures_to_veto:
         step.event("rechecked", job.peer, job.T_a_b, evidence.omega, reason)
         return
-    veto = EdgeVeto(edge_id, step.me, step.incarnation, evidence, step.t)
-    if step.fleet_keys is not None:
-        veto = signed_veto(step.fleet_keys, veto)
-    step.cluster = add_veto(step.cluster, veto)
+    veto(step, edge_id, evidence)
     step.event("undone", job.peer, job.T_a_b, evidence.omega, reason)
+
+
+def _propose_realignment(step: Step, edge: MergeEdge, job: MergeJob, refinement) -> None:
+    """Propose the re-alignment of ``edge`` to its other end (not while we negotiate)."""
+    peer = job.peer
+    if busy_with(step.negotiator, peer):
+        return
+    evidence = edge_evidence(refinement.decision, job.strategy, job.my_geometry.resolution)
+    T_a_b = tuple(float(v) for v in refinement.decision.T_a_b)
+    send_proposal(step, peer, T_a_b, evidence, edge.incarnation_of(peer))
+    step.event(
+        "realign",
+        peer,
+        T_a_b,
+        evidence.omega,
+        f"edge {edge.edge_id} re-aligned, b's walls moved {refinement.shift_m:.3f} m",
+    )

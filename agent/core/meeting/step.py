@@ -17,7 +17,18 @@ from agent.core.meeting.cluster import cluster_of
 from protocol.grid import GridGeometry, occupancy_int8
 from protocol.params import require
 
-EVENT_KINDS = ("exchange", "attempt", "accepted", "rejected", "committed", "verified", "rechecked", "undone")
+EVENT_KINDS = (
+    "exchange",
+    "attempt",
+    "accepted",
+    "rejected",
+    "committed",
+    "verified",
+    "rechecked",
+    "undone",
+    "realign",
+    "refined",
+)
 
 
 @dataclasses.dataclass(frozen=True)

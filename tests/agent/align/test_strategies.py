@@ -9,8 +9,8 @@ import pytest
 
 from agent.core.align import STRATEGIES, BasicParams, ClusteredParams, MeetingPrior, MergeDecision
 from agent.core.align.global_search import GlobalSearchParams
-from agent.core.align.strategies import VerdictParams, judge
-from protocol.grid import GridGeometry
+from agent.core.align.strategies import RefineParams, VerdictParams, judge, refined
+from protocol.grid import GridGeometry, free_mask
 from protocol.params import ParamsError, as_dict, overlaid
 from protocol.se2 import compose, inverse, transform_points
 from tests.harness.synthmaps import relative, robot_map, transform_error
@@ -198,3 +198,108 @@ def test_strategy_params_check_their_bounds_and_write_back_to_the_same_tree():
                 ]
             },
         )
+
+
+@pytest.mark.parametrize(
+    "offset", [(0.25, 0.0, 0.0), (0.0, -0.3, 0.0), (0.0, 0.0, math.radians(3)), (0.15, 0.1, math.radians(-2))]
+)
+def test_a_transform_its_maps_moved_under_is_re_aligned_near_the_truth(pair, offset):
+    """A committed transform off by what a loop closure moves a map (0.15-0.3 m, 2-3 deg) is
+    re-aligned on the maps: the search near it finds the truth, and it supersedes."""
+    (map_a, geom_a, *_), (map_b, geom_b, *_), T_true = pair
+    verdict = GlobalSearchParams().verdict
+    stored = compose(T_true, np.array(offset))
+    at_stored = STRATEGIES["global"].verify(map_a, geom_a, map_b, geom_b, stored, GlobalSearchParams())
+    params = RefineParams()
+    found = refined(map_a, geom_a, map_b, geom_b, stored, params, verdict, np.random.default_rng(0))
+    assert found.decision.accepted, found.decision.reason
+    metres, degrees = transform_error(found.decision.T_a_b, T_true)
+    assert metres < 0.05 and degrees < 0.5, (metres, degrees)
+    assert found.shift_m > params.min_shift_m and found.better_than(at_stored, params)
+
+
+def test_a_transform_that_fits_is_not_re_aligned(pair):
+    (map_a, geom_a, *_), (map_b, geom_b, *_), T_true = pair
+    params = GlobalSearchParams()
+    at_stored = STRATEGIES["global"].verify(map_a, geom_a, map_b, geom_b, T_true, params)
+    found = refined(
+        map_a, geom_a, map_b, geom_b, T_true, RefineParams(), params.verdict, np.random.default_rng(0)
+    )
+    assert found.decision.accepted and found.shift_m <= RefineParams().min_shift_m, found.shift_m
+    assert not found.better_than(at_stored, RefineParams())
+
+
+def test_a_wrong_transform_is_not_walked_to_the_truth(pair):
+    """1.5 m off (the recheck's wrong edge): the truth lies outside the gate, so nothing
+    that supersedes is found (the edge is left to be undone)."""
+    (map_a, geom_a, *_), (map_b, geom_b, *_), T_true = pair
+    params = GlobalSearchParams()
+    stored = compose(T_true, np.array([1.5, 0.0, 0.0]))
+    at_stored = STRATEGIES["global"].verify(map_a, geom_a, map_b, geom_b, stored, params)
+    for seed in range(3):
+        found = refined(
+            map_a, geom_a, map_b, geom_b, stored, RefineParams(), params.verdict, np.random.default_rng(seed)
+        )
+        assert not found.better_than(at_stored, RefineParams()), (found.shift_m, found.decision.reason)
+        assert transform_error(found.decision.T_a_b, T_true)[0] > 0.5
+
+
+def test_refine_params_need_a_level_per_walk_and_a_shift_window():
+    with pytest.raises(ParamsError):
+        RefineParams(min_shift_m=-1.0)
+    with pytest.raises(ValueError, match="levels"):
+        RefineParams(levels=RefineParams().levels[:1])
+
+
+def _path(robot_map_) -> np.ndarray:
+    """Where a synthetic map's robot stood: its views, in its map frame."""
+    _, _, T_map_world, views = robot_map_
+    return transform_points(T_map_world, np.asarray(views)[:, :2])
+
+
+def _see_through(pair, within_m: float):
+    """Map b with a wall it saw where a saw free space farther than ``within_m`` from every
+    view of a (a pane a's long rays crossed, an object moved): b's cells there made walls."""
+    (map_a, geom_a, *_), (map_b, geom_b, *_), T_true = pair
+    rows, cols = np.nonzero(free_mask(map_a))
+    free_a = geom_a.center_of(rows, cols)
+    far = np.min(np.linalg.norm(free_a[:, None] - _path(pair[0])[None], axis=2), axis=1) > within_m + 0.5
+    in_b = transform_points(inverse(T_true), free_a[far])
+    col = np.floor((in_b[:, 0] - geom_b.origin_x) / geom_b.resolution).astype(int)
+    row = np.floor((in_b[:, 1] - geom_b.origin_y) / geom_b.resolution).astype(int)
+    keep = (col >= 0) & (col < geom_b.cols) & (row >= 0) & (row < geom_b.rows)
+    row, col = row[keep], col[keep]
+    pick = (row % 12 == 0) & free_mask(map_b[row, col])  # thin lines across b's free space
+    changed = map_b.copy()
+    changed[row[pick], col[pick]] = 100
+    return changed
+
+
+def test_walls_in_free_space_seen_only_from_afar_do_not_refuse_a_right_merge(pair):
+    """The wall contradictions with the judging robot's path count only where it has been
+    (within 1.5 m): walls of the other map across free space a saw only from afar (see-through
+    or changed places) refuse the right merge when every cell counts, not with the path; a
+    wrong transform is still refused, with the path as without."""
+    (map_a, geom_a, *_), (_, geom_b, *_), T_true = pair
+    map_b = _see_through(pair, VerdictParams(min_acceptance_index=0.0).observed_within_m)
+    params, path = GlobalSearchParams(), _path(pair[0])
+    strategy = STRATEGIES["global"]
+    everywhere = strategy.verify(map_a, geom_a, map_b, geom_b, T_true, params)
+    near_path = strategy.verify(map_a, geom_a, map_b, geom_b, T_true, params, path)
+    assert not everywhere.accepted and "contradictions" in everywhere.reason, everywhere.reason
+    assert near_path.accepted, near_path.reason
+    assert near_path.evidence.wall_contradiction_rate < 0.05 < everywhere.evidence.wall_contradiction_rate
+    for miss in ([0.5, 0.0, 0.0], [0.0, -0.5, 0.0], [0.0, 0.0, math.radians(10)]):
+        wrong = strategy.verify(map_a, geom_a, map_b, geom_b, compose(T_true, np.array(miss)), params, path)
+        assert not wrong.accepted, (miss, wrong.reason)
+
+
+def test_without_enough_wall_near_the_path_every_cell_counts(pair):
+    """A path that sees too little of b's walls near it (a single point far from them)
+    leaves the evidence as without a path."""
+    (map_a, geom_a, *_), (map_b, geom_b, *_), T_true = pair
+    params = GlobalSearchParams()
+    strategy = STRATEGIES["global"]
+    plain = strategy.verify(map_a, geom_a, map_b, geom_b, T_true, params)
+    far = strategy.verify(map_a, geom_a, map_b, geom_b, T_true, params, np.array([[1e3, 1e3]]))
+    assert far.evidence == plain.evidence

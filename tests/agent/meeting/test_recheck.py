@@ -20,10 +20,12 @@ from agent.core.meeting.cluster import (
 )
 from agent.core.meeting.coordinator import meeting_job_done, meeting_step, run_merge_job
 from agent.core.meeting.params import PlantParams, RecheckParams
+from protocol.peer import MergePropose
 from protocol.se2 import compose
-from tests.agent.meeting.test_coordinator import N_SCANS, PARAMS, Pair, recording, true_T
+from tests.agent.meeting.test_coordinator import N_SCANS, PARAMS, Pair, pose_error, recording, true_T
 
 FAST = replace(PARAMS, recheck=RecheckParams(period_s=0.5, min_new_scans=1, poll_period_s=0.1))
+UNDO_ONLY = replace(FAST, recheck=replace(FAST.recheck, realign=False))  # kept or undone, never re-aligned
 
 
 @pytest.fixture(scope="module")
@@ -34,23 +36,28 @@ def merged():
     return pair
 
 
-def _rounds(state, robot, pair, t0, n):
+def _rounds(state, robot, pair, t0, n, params=FAST, sent=None):
     """``n`` recheck rounds of ``robot`` standing at its last scan: each step at a later sim
-    time, with the other end's held map one version newer, its recheck job run and taken."""
+    time, with the other end's held map one version newer, its recheck job run and taken
+    (what the results send goes to ``sent``, a list)."""
     scan, slam, _ = pair.rec[robot][N_SCANS - 1]
     events, jobs = [], []
+    sent = [] if sent is None else sent
     for j in range(n):
         t = t0 + j
         other = next(m for m in state.sharing.member_maps)
         held = state.sharing.member_maps[other]
         maps = {**state.sharing.member_maps, other: replace(held, version=held.version + 1)}
         state = replace(state, sharing=replace(state.sharing, member_maps=maps))
-        state, _, new_jobs, _ = meeting_step(state, t=t, slam=slam, scan=replace(scan, stamp=t), params=FAST)
+        state, _, new_jobs, _ = meeting_step(
+            state, t=t, slam=slam, scan=replace(scan, stamp=t), params=params
+        )
         for job in (jb for jb in new_jobs if jb.kind == "recheck"):
             jobs.append(job)
-            result = run_merge_job(job, FAST, np.random.default_rng(job.job_id))
-            state, _, more = meeting_job_done(state, job, result, t, FAST)
+            result = run_merge_job(job, params, np.random.default_rng(job.job_id))
+            state, out, more = meeting_job_done(state, job, result, t, params)
             events += more
+            sent += out
     return state, events, jobs
 
 
@@ -96,13 +103,13 @@ def test_a_wrong_edge_without_a_cycle_is_undone_and_every_replica_splits(merged)
 )
 def test_a_merge_as_far_off_as_the_false_merge_bound_is_undone_and_a_closer_one_kept(merged, offset, undone):
     """The bound of a false merge is 0.25 m or 3 deg: a transform 0.2 m or 3 deg off the truth
-    is undone on these maps, 0.1 m off is kept."""
+    is undone on these maps, 0.1 m off is kept (rechecks that only keep or undo)."""
     s1 = merged.states["r1"]
     (right,) = s1.cluster.edges
     T = compose(true_T("r1", "r2"), np.array(offset))
     off = MergeEdge("r1", "r2", tuple(T), right.evidence, right.stamp, right.verified_by, right.incarnations)
     s1 = replace(s1, cluster=ClusterState({off}, s1.cluster.versions))
-    s1, events, _ = _rounds(s1, "r1", merged, N_SCANS * 0.1 + 1.0, 3)
+    s1, events, _ = _rounds(s1, "r1", merged, N_SCANS * 0.1 + 1.0, 3, UNDO_ONLY)
     assert ([e.kind for e in events] == ["rechecked", "undone"]) is undone, [
         (e.kind, e.reason) for e in events
     ]
@@ -144,3 +151,54 @@ def test_a_plant_names_two_robots_and_stops_once_the_pair_holds_an_edge(merged):
     assert plant.planted("r1", "r2", ClusterState()) and not plant.planted("r1", "r3", ClusterState())
     assert not plant.planted("r1", "r2", merged.states["r1"].cluster)  # merged already: real again
     assert not PlantParams().planted("r1", "r2", ClusterState())
+
+
+def _off(state, offset) -> tuple:
+    """``state`` holding, instead of its right edge, the same merge ``offset`` (x m, y m,
+    theta rad) off: as if its maps had moved under it since the commit."""
+    (right,) = state.cluster.edges
+    T = compose(true_T("r1", "r2"), np.array(offset))
+    off = MergeEdge("r1", "r2", tuple(T), right.evidence, right.stamp, right.verified_by, right.incarnations)
+    return replace(state, cluster=ClusterState({off}, state.cluster.versions)), off
+
+
+@pytest.mark.parametrize("offset", [(0.2, 0.0, 0.0), (0.0, 0.0, 0.0524)])
+def test_an_edge_its_maps_moved_under_is_re_aligned_not_undone(merged, offset):
+    """Where the undo alone undoes (0.2 m or 3 deg off), a recheck that re-aligns proposes the
+    transform near the edge that fits its maps, to the other end, and counts no disagreement."""
+    s1, off = _off(merged.states["r1"], offset)
+    sent = []
+    s1, events, _ = _rounds(s1, "r1", merged, N_SCANS * 0.1 + 1.0, 1, sent=sent)
+    assert [e.kind for e in events] == ["realign"], [(e.kind, e.reason) for e in events]
+    assert off.edge_id in events[0].reason and s1.rechecks.last[off.edge_id].failures == 0
+    (proposal,) = [m for m in sent if isinstance(m, MergePropose)]
+    assert proposal.addressee == "r2" and tuple(proposal.T_a_b) == events[0].T_a_b
+    (right,) = merged.states["r1"].cluster.edges  # where these maps put r2's (0.02 m, 0.5 deg off the truth)
+    metres, degrees = pose_error(right.T_a_b, proposal.T_a_b)
+    assert metres < 0.05 and degrees < 0.5, (metres, degrees)
+    assert live_edges(s1.cluster) == {off}  # nothing changes before the other end agrees
+
+
+def test_a_re_alignment_is_verified_by_the_other_end_and_supersedes_the_edge_everywhere(merged):
+    """The whole protocol: both ends hold an edge 0.2 m off their maps; a recheck re-aligns
+    it, the other end verifies on the proposer's shared map, both commit the new edge and veto
+    the old in the same step, and their states agree (one live edge, where the maps put it)."""
+    pair = Pair(merged.rec, params=FAST)
+    pair.states = {r: _off(merged.states[r], (0.2, 0.0, 0.0))[0] for r in pair.states}
+    (off,) = pair.states["r1"].cluster.edges
+    t0 = N_SCANS * 0.1 + 1.0
+    for j in range(60):
+        pair.step(N_SCANS, stamp=round(t0 + 0.1 * j, 6))
+    assert "refined" in pair.kinds("r1") + pair.kinds("r2"), pair.events
+    assert "undone" not in pair.kinds("r1") + pair.kinds("r2")
+    s1, s2 = pair.states["r1"].cluster, pair.states["r2"].cluster
+    assert edges_digest(s1) == edges_digest(s2)
+    (new,) = live_edges(s1)
+    assert new.edge_id != off.edge_id and live_edges(s2) == {new}
+    assert {v.by for v in s1.vetoes if v.edge_id == off.edge_id} == {"r1", "r2"}
+    (right,) = merged.states["r1"].cluster.edges
+    metres, degrees = pose_error(right.T_a_b, new.T_a_b)
+    assert metres < 0.05 and degrees < 0.5, (metres, degrees)
+    assert cluster_of(s1, "r1").members == ("r1", "r2") == cluster_of(s2, "r2").members
+    (refined,) = [e for _, e in pair.events if e.kind == "refined"]
+    assert refined.reason == f"edge {new.edge_id} supersedes {off.edge_id}"

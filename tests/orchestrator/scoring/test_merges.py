@@ -53,6 +53,33 @@ def test_a_wrong_merge_is_a_false_merge():
     assert s["merge_error_deg"] == pytest.approx(5.0)
 
 
+def test_a_merge_is_scored_as_its_last_re_alignment_and_undone_only_if_that_is():
+    """A merge committed off the maps the SLAM later moved (0.4 m), re-aligned twice: it is one
+    successful transformation, scored at its last transform (right), its first transform kept
+    beside it; undoing the last re-alignment undoes the merge."""
+    T12 = true_relative(ORIGINS["r1"], ORIGINS["r2"])
+    first, second = se2.compose(T12, [0.4, 0.0, 0.0]), se2.compose(T12, [0.1, 0.0, 0.0])
+
+    reps = [
+        _report("r1", "r2", "exchange", first),
+        MergeReport("r1", 10.0, "committed", "r2", tuple(first), 0.97, "edge aaaa", 20.0),
+        MergeReport("r1", 20.0, "realign", "r2", tuple(second), 0.97, "edge aaaa re-aligned", 40.0),
+        MergeReport("r1", 21.0, "refined", "r2", tuple(second), 0.97, "edge bbbb supersedes aaaa", 0.0),
+        MergeReport("r1", 31.0, "refined", "r2", tuple(T12), 0.97, "edge cccc supersedes bbbb", 0.0),
+    ]
+    s = score_merges(reps, lambda robot, stamp: ORIGINS.get(robot), {}, ScoringParams())
+    (edge,) = s["edges"]
+    assert s["successful_transformations"] == 1 and s["realignments"] == 2 and s["false_merges"] == 0
+    assert edge["realignments"] == 2 and edge["standing"] and edge["error_m"] == pytest.approx(0.0, abs=1e-9)
+    assert edge["committed_error_m"] == pytest.approx(0.4) and edge["T_a_b_committed"] == pytest.approx(first)
+    assert s["merge_time_max_ms"] == 40.0  # a re-alignment is a decision
+    undone = reps + [
+        MergeReport("r2", 40.0, "undone", "r1", tuple(se2.inverse(T12)), 0.5, "edge cccc recheck 2/2", 5.0)
+    ]
+    (edge,) = score_merges(undone, lambda robot, stamp: ORIGINS.get(robot), {}, ScoringParams())["edges"]
+    assert not edge["standing"]
+
+
 def _status(robot, seq, members):
     return AgentStatus(
         robot,
