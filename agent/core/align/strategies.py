@@ -316,21 +316,22 @@ class RefineParams(Params):
     levels (coarsest first; the last is the maps' cell size), the walks inside a Gaussian
     gate centred on the transform (b's walls' centre lands within ``radius_sigmas`` of where
     the transform puts it), and how far b's walls must move for the re-alignment to count:
-    more than noise, less than the distance of a distinct solution."""
+    more than noise, at most the false-merge bound."""
 
     levels: tuple[LevelSpec, ...] = field(default_factory=fine_levels)  # 0.1, 0.05 m
     search: SearchParams = field(
         default_factory=lambda: SearchParams(initial_samples=48, walkers=6, iterations=(15,), survivors=(1,))
     )
-    sigma_xy_m: float = positive(0.2)  # m; the gate's position std
-    sigma_theta_rad: float = positive(0.035)  # rad; its heading std (2 degrees)
-    radius_sigmas: float = positive(3.0)  # sigmas; the gate's radius (0.6 m, 6 degrees)
+    sigma_xy_m: float = positive(0.1)  # m; the gate's position std
+    sigma_theta_rad: float = positive(0.0175)  # rad; its heading std (1 degree)
+    radius_sigmas: float = positive(3.0)  # sigmas; the gate's radius (0.3 m, 3 degrees)
     # m; b's walls must move more than this (|dq| + wall radius |dtheta|) between the
     # transform and its re-alignment, and the picture distance fall, for the re-alignment to count
     min_shift_m: float = positive(0.03)
-    # m; ... and at most this: a move as far as the global search's distinct solutions apart
-    # (``distinct_m``) is another merge, not this one re-aligned
-    max_shift_m: float = positive(0.6)
+    # m; ... and at most this, the false-merge bound: a transform farther from the edge's is
+    # another merge (it must pass a whole search, its margin over distinct solutions too),
+    # not this one re-aligned
+    max_shift_m: float = positive(0.25)
 
     def check(self):
         require(
@@ -348,13 +349,17 @@ class Refinement:
     decision: MergeDecision
     shift_m: float
 
+    def holds(self, params: RefineParams) -> bool:
+        """Whether the maps agree near the stored transform: the re-alignment is accepted and
+        b's walls moved at most ``max_shift_m`` to get there."""
+        return self.decision.accepted and self.shift_m <= params.max_shift_m
+
     def better_than(self, at_stored: MergeDecision, params: RefineParams) -> bool:
-        """Whether the re-alignment supersedes the stored transform: accepted, b's walls
-        moved more than ``min_shift_m`` and at most ``max_shift_m``, and the picture distance
-        fell."""
+        """Whether the re-alignment supersedes the stored transform: it ``holds``, b's walls
+        moved more than ``min_shift_m``, and the picture distance fell."""
         return (
-            self.decision.accepted
-            and params.min_shift_m < self.shift_m <= params.max_shift_m
+            self.holds(params)
+            and self.shift_m > params.min_shift_m
             and self.decision.evidence.picture_distance_m < at_stored.evidence.picture_distance_m
         )
 

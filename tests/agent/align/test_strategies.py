@@ -201,11 +201,13 @@ def test_strategy_params_check_their_bounds_and_write_back_to_the_same_tree():
 
 
 @pytest.mark.parametrize(
-    "offset", [(0.25, 0.0, 0.0), (0.0, -0.3, 0.0), (0.0, 0.0, math.radians(3)), (0.15, 0.1, math.radians(-2))]
+    "offset",
+    [(0.15, 0.0, 0.0), (0.0, -0.2, 0.0), (0.0, 0.0, math.radians(1.0)), (0.1, 0.08, math.radians(-1))],
 )
 def test_a_transform_its_maps_moved_under_is_re_aligned_near_the_truth(pair, offset):
-    """A committed transform off by what a loop closure moves a map (0.15-0.3 m, 2-3 deg) is
-    re-aligned on the maps: the search near it finds the truth, and it supersedes."""
+    """A committed transform off by what a loop closure moves a map between two rechecks
+    (0.1-0.2 m, 1-1.5 deg) is re-aligned on the maps: the search near it finds the truth,
+    and it supersedes."""
     (map_a, geom_a, *_), (map_b, geom_b, *_), T_true = pair
     verdict = GlobalSearchParams().verdict
     stored = compose(T_true, np.array(offset))

@@ -9,6 +9,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from agent.core.meeting.agreement import cycle_failure
 from agent.core.meeting.cluster import (
     ClusterState,
     MergeEdge,
@@ -22,7 +23,7 @@ from agent.core.meeting.coordinator import meeting_job_done, meeting_step, run_m
 from agent.core.meeting.params import PlantParams, RecheckParams
 from protocol.peer import MergePropose
 from protocol.se2 import compose
-from tests.agent.meeting.test_coordinator import N_SCANS, PARAMS, Pair, pose_error, recording, true_T
+from tests.agent.meeting.test_coordinator import N_SCANS, PARAMS, Pair, edge, pose_error, recording, true_T
 
 FAST = replace(PARAMS, recheck=RecheckParams(period_s=0.5, min_new_scans=1, poll_period_s=0.1))
 UNDO_ONLY = replace(FAST, recheck=replace(FAST.recheck, realign=False))  # kept or undone, never re-aligned
@@ -162,10 +163,11 @@ def _off(state, offset) -> tuple:
     return replace(state, cluster=ClusterState({off}, state.cluster.versions)), off
 
 
-@pytest.mark.parametrize("offset", [(0.2, 0.0, 0.0), (0.0, 0.0, 0.0524)])
+@pytest.mark.parametrize("offset", [(0.15, 0.0, 0.0), (0.1, -0.1, 0.0), (0.0, 0.0, 0.02)])
 def test_an_edge_its_maps_moved_under_is_re_aligned_not_undone(merged, offset):
-    """Where the undo alone undoes (0.2 m or 3 deg off), a recheck that re-aligns proposes the
-    transform near the edge that fits its maps, to the other end, and counts no disagreement."""
+    """An edge 0.14-0.15 m or 1 deg off its maps (the undo alone undoes 0.2 m): a recheck
+    that re-aligns proposes the transform near the edge that fits its maps, to the other end,
+    and counts no disagreement."""
     s1, off = _off(merged.states["r1"], offset)
     sent = []
     s1, events, _ = _rounds(s1, "r1", merged, N_SCANS * 0.1 + 1.0, 1, sent=sent)
@@ -180,11 +182,11 @@ def test_an_edge_its_maps_moved_under_is_re_aligned_not_undone(merged, offset):
 
 
 def test_a_re_alignment_is_verified_by_the_other_end_and_supersedes_the_edge_everywhere(merged):
-    """The whole protocol: both ends hold an edge 0.2 m off their maps; a recheck re-aligns
+    """The whole protocol: both ends hold an edge 0.15 m off their maps; a recheck re-aligns
     it, the other end verifies on the proposer's shared map, both commit the new edge and veto
     the old in the same step, and their states agree (one live edge, where the maps put it)."""
     pair = Pair(merged.rec, params=FAST)
-    pair.states = {r: _off(merged.states[r], (0.2, 0.0, 0.0))[0] for r in pair.states}
+    pair.states = {r: _off(merged.states[r], (0.15, 0.0, 0.0))[0] for r in pair.states}
     (off,) = pair.states["r1"].cluster.edges
     t0 = N_SCANS * 0.1 + 1.0
     for j in range(60):
@@ -200,5 +202,25 @@ def test_a_re_alignment_is_verified_by_the_other_end_and_supersedes_the_edge_eve
     metres, degrees = pose_error(right.T_a_b, new.T_a_b)
     assert metres < 0.05 and degrees < 0.5, (metres, degrees)
     assert cluster_of(s1, "r1").members == ("r1", "r2") == cluster_of(s2, "r2").members
-    (refined,) = [e for _, e in pair.events if e.kind == "refined"]
-    assert refined.reason == f"edge {new.edge_id} supersedes {off.edge_id}"
+    refined = [e.reason.split() for _, e in pair.events if e.kind == "refined"]  # a chain from off to new
+    assert refined[0][3] == off.edge_id and refined[-1][1] == new.edge_id
+    assert all(later[3] == earlier[1] for earlier, later in zip(refined, refined[1:], strict=False))
+
+
+def test_an_edge_farther_off_than_the_false_merge_bound_is_undone_not_re_aligned(merged):
+    """0.4 m off: a transform near it that fits would move the other map's walls beyond the
+    false-merge bound, another merge, not this one re-aligned; the edge is undone."""
+    s1, off = _off(merged.states["r1"], (0.4, 0.0, 0.0))
+    s1, events, _ = _rounds(s1, "r1", merged, N_SCANS * 0.1 + 1.0, 3)
+    assert [e.kind for e in events] == ["rechecked", "undone"], [(e.kind, e.reason) for e in events]
+
+
+def test_the_verifier_s_cycle_check_leaves_out_the_edges_a_new_one_runs_parallel_to():
+    """A re-alignment 0.4 m from the edge it replaces closes no cycle with it; a cycle
+    through a third robot is still checked."""
+    old = edge("r1", "r2", (1.0, 0.0, 0.0))
+    parallel = edge("r1", "r2", (1.4, 0.0, 0.0), stamp=2.0)
+    cluster = merge_states(ClusterState({old}), ClusterState())
+    assert cycle_failure(cluster, parallel, PARAMS) is None
+    via_r3 = ClusterState({old, edge("r2", "r3", (1.0, 0.0, 0.0)), edge("r1", "r3", (2.0, 0.0, 0.0))})
+    assert "cycle does not close" in cycle_failure(via_r3, parallel, PARAMS)
