@@ -316,22 +316,24 @@ class RefineParams(Params):
     levels (coarsest first; the last is the maps' cell size), the walks inside a Gaussian
     gate centred on the transform (b's walls' centre lands within ``radius_sigmas`` of where
     the transform puts it), and how far b's walls must move for the re-alignment to count:
-    more than noise, at most the false-merge bound."""
+    more than noise, less than a distinct solution."""
 
     levels: tuple[LevelSpec, ...] = field(default_factory=fine_levels)  # 0.1, 0.05 m
     search: SearchParams = field(
         default_factory=lambda: SearchParams(initial_samples=48, walkers=6, iterations=(15,), survivors=(1,))
     )
-    sigma_xy_m: float = positive(0.1)  # m; the gate's position std
-    sigma_theta_rad: float = positive(0.0175)  # rad; its heading std (1 degree)
-    radius_sigmas: float = positive(3.0)  # sigmas; the gate's radius (0.3 m, 3 degrees)
+    sigma_xy_m: float = positive(0.2)  # m; the gate's position std
+    sigma_theta_rad: float = positive(0.035)  # rad; its heading std (2 degrees)
+    radius_sigmas: float = positive(3.0)  # sigmas; the gate's radius (0.6 m, 6 degrees)
     # m; b's walls must move more than this (|dq| + wall radius |dtheta|) between the
     # transform and its re-alignment, and the picture distance fall, for the re-alignment to count
     min_shift_m: float = positive(0.03)
-    # m; ... and at most this, the false-merge bound: a transform farther from the edge's is
-    # another merge (it must pass a whole search, its margin over distinct solutions too),
-    # not this one re-aligned
-    max_shift_m: float = positive(0.25)
+    # m; ... and at most this, the global search's distinct-solution distance (``distinct_m``):
+    # a transform farther from the edge's is another merge (it must pass a whole search, its
+    # margin over distinct solutions too), not this one re-aligned. A loop closed between two
+    # rechecks moves a map that far at once (intel's halves: 0.595 m; at 0.25 m that edge was
+    # undone and merged again, its first transform 0.52 m off the final maps)
+    max_shift_m: float = positive(0.6)
 
     def check(self):
         require(

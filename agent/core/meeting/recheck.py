@@ -21,16 +21,17 @@ holds the map the edge was verified on.
 An edge follows its maps (``realign``). A map is drawn at its SLAM's latest solution, so a
 loop closed after the commit moves the overlap under a transform fixed at the commit. So a
 recheck also searches the best transform near the edge's (``align.strategies.refined``, a
-gate of 0.3 m and 3 degrees) on the same two maps; when that re-alignment is accepted by the
+gate of 0.6 m and 6 degrees) on the same two maps; when that re-alignment is accepted by the
 verdict, moves the other map's walls more than ``refine.min_shift_m`` (3 cm) and at most
-``refine.max_shift_m`` (0.25 m) and fits better than the stored transform, I propose it to
+``refine.max_shift_m`` (0.6 m) and fits better than the stored transform, I propose it to
 the other end (the merge negotiation, as a merge), which verifies it on its own maps; each
 end, as it commits the new edge, vetoes the edge it runs parallel to in the same step
 (``agreement.superseded``; the proposer reports 'refined'), so no view of an end holds both. A
 recheck whose re-alignment the verdict accepts within that bound never counts as
-disagreeing: the maps still agree, only nearby. A re-alignment moves b's walls at most as far
-as the false-merge bound, so none walks a wrong merge to a right one (farther is another
-merge, which must pass a whole search and its margin): a wrong merge is still undone.
+disagreeing: the maps still agree, only nearby. A re-alignment moves b's walls less far than
+the global search's distinct solutions lie apart (farther is another merge, which must pass
+a whole search and its margin), and the other end must verify it: a wrong merge is still
+undone by the end whose maps refuse it.
 """
 
 from __future__ import annotations

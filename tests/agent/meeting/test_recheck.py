@@ -207,11 +207,13 @@ def test_a_re_alignment_is_verified_by_the_other_end_and_supersedes_the_edge_eve
     assert all(later[3] == earlier[1] for earlier, later in zip(refined, refined[1:], strict=False))
 
 
-def test_an_edge_farther_off_than_the_false_merge_bound_is_undone_not_re_aligned(merged):
-    """0.4 m off: a transform near it that fits would move the other map's walls beyond the
-    false-merge bound, another merge, not this one re-aligned; the edge is undone."""
+def test_an_edge_farther_off_than_a_re_alignment_reaches_is_undone_not_re_aligned(merged):
+    """0.4 m off, with re-alignments of at most 0.25 m: a transform near it that fits would
+    move the other map's walls farther, another merge, not this one re-aligned; the edge is
+    undone (no re-alignment beyond the bound keeps a disagreeing recheck from counting)."""
+    near = replace(FAST, recheck=replace(FAST.recheck, refine=replace(FAST.recheck.refine, max_shift_m=0.25)))
     s1, off = _off(merged.states["r1"], (0.4, 0.0, 0.0))
-    s1, events, _ = _rounds(s1, "r1", merged, N_SCANS * 0.1 + 1.0, 3)
+    s1, events, _ = _rounds(s1, "r1", merged, N_SCANS * 0.1 + 1.0, 3, near)
     assert [e.kind for e in events] == ["rechecked", "undone"], [(e.kind, e.reason) for e in events]
 
 
