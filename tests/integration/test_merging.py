@@ -125,7 +125,9 @@ def _events(rep, kind):
 def timeline(tmp_path_factory):
     rep, _ = _run(tmp_path_factory.mktemp("uncut"), 2, 1, 60)
     verified, committed = _events(rep, "verified"), _events(rep, "committed")
-    assert [e["robot"] for e in verified] == ["r2"] and [e["robot"] for e in committed] == ["r1"]
+    # the merge's verdict and commit (later verdicts are on re-alignments of its edge)
+    assert verified[0]["robot"] == "r2" and [e["robot"] for e in committed] == ["r1"]
+    assert verified[0]["stamp"] < committed[0]["stamp"] < verified[0]["stamp"] + 1.0
     return verified[0]["stamp"], committed[0]["stamp"]
 
 

@@ -115,8 +115,10 @@ class VerdictParams(Params):
     probe_shift_m: float = positive(0.25)  # least_constraint's probe shift
     probe_turn_rad: float = positive(0.0524)  # ... and turn (3 degrees)
     # m; given the judging robot's path (``path_a``), a wall of the other map contradicts
-    # only on my free space this near where I have been (0: both ways, on every cell)
-    observed_within_m: float = non_negative(1.5)
+    # only on my free space this near where I have been (0, the default: both ways, on every
+    # cell). 1.5 keeps mit-csail's right merges, but on an intel excerpt merges 0.55 m off
+    # were kept to the end (docs/benchmarks.md, 2026-12-24): off until that is understood
+    observed_within_m: float = non_negative(0.0)
     # m of the other map's wall that must land there for that; less: both ways, every cell
     observed_min_wall_m: float = non_negative(2.0)
 

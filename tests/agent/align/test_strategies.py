@@ -253,6 +253,19 @@ def test_refine_params_need_a_level_per_walk_and_a_shift_window():
         RefineParams(levels=RefineParams().levels[:1])
 
 
+# global's params with the wall contradictions judged near the path (off by default)
+NEAR_PATH = replace(
+    GlobalSearchParams(), verdict=replace(GlobalSearchParams().verdict, observed_within_m=1.5)
+)
+
+
+def test_the_contradictions_near_the_path_are_off_by_default(pair):
+    (map_a, geom_a, *_), (map_b, geom_b, *_), T_true = pair
+    strategy, params = STRATEGIES["global"], GlobalSearchParams()
+    with_path = strategy.verify(map_a, geom_a, map_b, geom_b, T_true, params, _path(pair[0]))
+    assert with_path.evidence == strategy.verify(map_a, geom_a, map_b, geom_b, T_true, params).evidence
+
+
 def _path(robot_map_) -> np.ndarray:
     """Where a synthetic map's robot stood: its views, in its map frame."""
     _, _, T_map_world, views = robot_map_
@@ -283,8 +296,8 @@ def test_walls_in_free_space_seen_only_from_afar_do_not_refuse_a_right_merge(pai
     or changed places) refuse the right merge when every cell counts, not with the path; a
     wrong transform is still refused, with the path as without."""
     (map_a, geom_a, *_), (_, geom_b, *_), T_true = pair
-    map_b = _see_through(pair, VerdictParams(min_acceptance_index=0.0).observed_within_m)
-    params, path = GlobalSearchParams(), _path(pair[0])
+    map_b = _see_through(pair, NEAR_PATH.verdict.observed_within_m)
+    params, path = NEAR_PATH, _path(pair[0])
     strategy = STRATEGIES["global"]
     everywhere = strategy.verify(map_a, geom_a, map_b, geom_b, T_true, params)
     near_path = strategy.verify(map_a, geom_a, map_b, geom_b, T_true, params, path)
@@ -300,7 +313,7 @@ def test_without_enough_wall_near_the_path_every_cell_counts(pair):
     """A path that sees too little of b's walls near it (a single point far from them)
     leaves the evidence as without a path."""
     (map_a, geom_a, *_), (map_b, geom_b, *_), T_true = pair
-    params = GlobalSearchParams()
+    params = NEAR_PATH
     strategy = STRATEGIES["global"]
     plain = strategy.verify(map_a, geom_a, map_b, geom_b, T_true, params)
     far = strategy.verify(map_a, geom_a, map_b, geom_b, T_true, params, np.array([[1e3, 1e3]]))
