@@ -126,14 +126,17 @@ def veto(step: Step, edge_id: str, evidence: MergeEvidence) -> None:
 
 def superseded(step: Step, edge: MergeEdge) -> tuple:
     """The ids of my live edges that a newly committed ``edge`` runs parallel to (the same two
-    ends, mine in my incarnation): a merge between robots already merged is a re-alignment,
-    verified by both ends, and supersedes them."""
+    ends, mine in my incarnation) and that the views use (not the cycle rule's vetoed): a
+    merge between robots already merged is a re-alignment, verified by both ends, and
+    supersedes them."""
+    cycle_vetoed = {ce.edge_id for ce in vetoed_edges(step.cluster)}
     return tuple(
         sorted(
             e.edge_id
             for e in live_edges(step.cluster)
             if {e.a, e.b} == {edge.a, edge.b}
             and e.edge_id != edge.edge_id
+            and e.edge_id not in cycle_vetoed
             and e.incarnation_of(step.me) == step.incarnation
         )
     )
