@@ -150,9 +150,9 @@ def score_merges(reports, origin_at, bytes_sent: dict, params: ScoringParams, me
         (r.stamp, *sorted((r.robot, r.peer))): edge_id_of(r.reason) for r in reports if r.kind == "committed"
     }
     undone_ids = {edge_id_of(r.reason) for r in reports if r.kind == "undone"} - {None}
-    committed_at = {}  # edge id: the stamp of its first commit
-    for (stamp, _, _), edge in sorted(edge_ids.items()):
-        committed_at.setdefault(edge, stamp)
+    committed_at = {}  # edge id: the stamp of its first commit, or of the re-alignment it is
+    for r in sorted((r for r in reports if r.kind in ("committed", "refined")), key=lambda r: r.stamp):
+        committed_at.setdefault(edge_id_of(r.reason), r.stamp)
     successors = realignments(reports)
     errors = []
     scored = []  # every committed edge the truth can place, with its error

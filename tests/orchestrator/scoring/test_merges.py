@@ -142,6 +142,28 @@ def test_a_merge_is_scored_as_its_last_re_alignment_and_undone_only_if_that_is()
     assert not edge["standing"]
 
 
+def test_an_undone_re_alignment_is_judged_where_the_robots_were_when_it_was_committed():
+    """The last re-alignment (31 s) is right there; undone at 40 s, when the maps' placements
+    near the robots (elsewhere by then) put it 1 m off: the undo is of a right merge."""
+    T12 = true_relative(ORIGINS["r1"], ORIGINS["r2"])
+    moved = {"r1": ORIGINS["r1"], "r2": se2.compose(ORIGINS["r2"], [1.0, 0.0, 0.0])}
+
+    def met_at(robot, stamp):
+        return ((ORIGINS if stamp <= 31.0 else moved)[robot], np.array([5.0, 5.0]))
+
+    reps = [
+        MergeReport(
+            "r1", 10.0, "committed", "r2", tuple(se2.compose(T12, [0.1, 0, 0])), 0.97, "edge aaaa", 20.0
+        ),
+        MergeReport("r1", 31.0, "refined", "r2", tuple(T12), 0.97, "edge cccc supersedes aaaa", 0.0),
+        MergeReport("r2", 40.0, "undone", "r1", tuple(se2.inverse(T12)), 0.5, "edge cccc recheck 2/2", 5.0),
+    ]
+    s = score_merges(reps, lambda robot, stamp: ORIGINS.get(robot), {}, ScoringParams(), met_at=met_at)
+    (undone,) = s["undone_details"]
+    assert undone["error_m"] == pytest.approx(0.0, abs=1e-9) and not undone["was_false"]
+    assert s["undone_right_merges"] == 1
+
+
 def _status(robot, seq, members):
     return AgentStatus(
         robot,
