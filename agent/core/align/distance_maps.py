@@ -122,6 +122,17 @@ def known_window(occupancy: np.ndarray) -> tuple[slice, slice] | None:
     return slice(int(rows[0]), int(rows[-1]) + 1), slice(int(cols[0]), int(cols[-1]) + 1)
 
 
+def within_disc(occupancy: np.ndarray, geometry: GridGeometry, centre_xy, radius_m: float) -> np.ndarray:
+    """A copy of ROS int8 map ``occupancy`` (laid out by ``geometry``) with every cell whose
+    centre lies farther than ``radius_m`` (m) from ``centre_xy`` (m, the map's frame) unknown."""
+    cx, cy = (float(v) for v in centre_xy)
+    xs = geometry.origin_x + (np.arange(geometry.cols) + 0.5) * geometry.resolution - cx
+    ys = geometry.origin_y + (np.arange(geometry.rows) + 0.5) * geometry.resolution - cy
+    out = np.array(occupancy, np.int8)
+    out[ys[:, None] ** 2 + xs[None, :] ** 2 > radius_m * radius_m] = -1
+    return out
+
+
 def _block_any(mask: np.ndarray, factor: int) -> np.ndarray:
     """[ceil(rows / factor), ceil(cols / factor)]: whether any cell of each block is True."""
     if factor == 1:

@@ -219,7 +219,10 @@ class MergeEvidence:
       no distinct solution was found; nan without search.
     - prior_sigmas: Mahalanobis distance of the transform from the centre of the search's
       gate, sigmas; nan without search or without gate.
-    - candidates_evaluated: transforms the search scored (0 without search)."""
+    - candidates_evaluated: transforms the search scored (0 without search).
+    - meeting_contradiction_rate: ``wall_contradiction_rate`` of the two maps cut to the
+      disc around the point where the robots met (``strategies.meeting_contradictions``);
+      nan without a meeting point, or with too little wall in the disc to judge."""
 
     acceptance_index: float
     agreement_cells: int
@@ -233,6 +236,7 @@ class MergeEvidence:
     ambiguity_margin: float = math.nan
     prior_sigmas: float = math.nan
     candidates_evaluated: int = 0
+    meeting_contradiction_rate: float = math.nan
 
 
 def acceptance_index(agreement: int, disagreement: int) -> float:

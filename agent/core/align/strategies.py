@@ -33,7 +33,7 @@ from typing import Protocol
 
 import numpy as np
 
-from agent.core.align.distance_maps import LevelSpec, MapLevel, map_levels
+from agent.core.align.distance_maps import LevelSpec, MapLevel, map_levels, within_disc
 from agent.core.align.search import GaussianGate, SearchParams, SearchResult, UniformBox, search, wall_radius
 from agent.core.align.similarity import MergeEvidence, merge_evidence
 from protocol.grid import GridGeometry
@@ -109,7 +109,8 @@ class VerdictParams(Params):
 
 def judge(evidence: MergeEvidence, verdict: VerdictParams) -> tuple[bool, str]:
     """(accepted, reason): the evidence against each threshold, in a fixed order; an
-    ambiguity margin of nan (no search) is not tested."""
+    ambiguity margin, prior distance or meeting contradiction rate of nan (not measured) is
+    not tested."""
     e, v = evidence, verdict
     tests = (
         (e.overlap_m2 >= v.min_overlap_m2, f"overlap {e.overlap_m2:.1f} m2 < {v.min_overlap_m2:g}"),
@@ -120,6 +121,12 @@ def judge(evidence: MergeEvidence, verdict: VerdictParams) -> tuple[bool, str]:
         (
             e.wall_contradiction_rate <= v.max_wall_contradiction_rate,
             f"wall contradictions {e.wall_contradiction_rate:.3f} > {v.max_wall_contradiction_rate:g}",
+        ),
+        (
+            math.isnan(e.meeting_contradiction_rate)
+            or e.meeting_contradiction_rate <= v.max_wall_contradiction_rate,
+            f"contradicts the maps where the robots met: wall contradictions "
+            f"{e.meeting_contradiction_rate:.3f} > {v.max_wall_contradiction_rate:g}",
         ),
         (
             e.least_constraint_m >= v.min_constraint_m,
@@ -181,7 +188,8 @@ class BasicParams(Params):
 @dataclass(frozen=True)
 class ClusteredParams(Params):
     """``clustered``: levels and search as ``BasicParams`` (over the gate only), the gate
-    (thesis 4.4 and Table 5.1) and the verdict on the full evidence."""
+    (thesis 4.4 and Table 5.1) and the verdict on the full evidence, over the whole overlap
+    and over the disc of ``meeting_radius_m`` around the meeting point."""
 
     levels: tuple[LevelSpec, ...] = field(default_factory=_gated_levels)  # 0.2, 0.05 m cells
     search: SearchParams = field(
@@ -192,6 +200,9 @@ class ClusteredParams(Params):
     alpha: float = positive(7.0)  # gate std k = alpha * map a's cell size (Table 5.1)
     min_sigma_theta_rad: float = positive(0.05)  # gate heading std at least this
     gate_radius_sigmas: float = positive(3.0)  # the gate encloses this Mahalanobis radius, sigmas
+    # m; the transform must also fit the maps within this of the meeting point, where the peer
+    # was localized (bent maps: the best fit over a large old overlap can be off there)
+    meeting_radius_m: float = positive(8.0)
     verdict: VerdictParams = field(
         default_factory=lambda: VerdictParams(  # calibrated: see the note
             min_acceptance_index=0.85,
@@ -253,8 +264,11 @@ def decided(
     return MergeDecision(T_a_b, evidence, accepted, reason)
 
 
-def _searched(levels_a, levels_b, found: SearchResult, verdict: VerdictParams) -> MergeDecision:
-    """The decision on the random walk's best transform, with its numbers."""
+def _searched(
+    levels_a, levels_b, found: SearchResult, verdict: VerdictParams, **more_numbers
+) -> MergeDecision:
+    """The decision on the random walk's best transform, with its numbers (and
+    ``more_numbers``, ``MergeEvidence`` fields)."""
     return decided(
         levels_a,
         levels_b,
@@ -264,6 +278,7 @@ def _searched(levels_a, levels_b, found: SearchResult, verdict: VerdictParams) -
         ambiguity_margin=found.ambiguity_margin,
         prior_sigmas=found.prior_sigmas,
         candidates_evaluated=found.evaluated,
+        **more_numbers,
     )
 
 
@@ -349,6 +364,27 @@ def gate_of(prior: MeetingPrior, resolution_m: float, params: ClusteredParams) -
     )
 
 
+def meeting_contradictions(
+    map_a, geom_a: GridGeometry, map_b, geom_b: GridGeometry, T_a_b, meeting_xy_a, params: ClusteredParams
+) -> float:
+    """The wall contradiction rate of T_a_b on the two maps cut to the disc of
+    ``params.meeting_radius_m`` around the meeting point ``meeting_xy_a`` (m, frame a; in
+    frame b its preimage under T_a_b): whether the transform fits where the robots met, not
+    only on the whole overlap. nan when the disc holds less shared wall than the verdict's
+    least (too little to judge)."""
+    radius, verdict = params.meeting_radius_m, params.verdict
+    meeting_xy_b = transform_points(inverse(T_a_b), np.asarray(meeting_xy_a, float)[None])[0]
+    disc_a = within_disc(map_a, geom_a, meeting_xy_a, radius)
+    disc_b = within_disc(map_b, geom_b, meeting_xy_b, radius)
+    if not ((disc_a >= 0).any() and (disc_b >= 0).any()):
+        return math.nan
+    levels_a, levels_b = checked_levels(disc_a, geom_a, disc_b, geom_b, params.levels[-1:])
+    evidence = decided(levels_a, levels_b, T_a_b, verdict).evidence
+    if evidence.shared_wall_m < max(verdict.min_shared_wall_m, geom_a.resolution):
+        return math.nan
+    return evidence.wall_contradiction_rate
+
+
 class ClusteredStrategy:
     """The thesis: search only the gate around the meeting point, accept on the evidence."""
 
@@ -373,7 +409,10 @@ class ClusteredStrategy:
         if missing is not None:
             return decided(levels_a, levels_b, prior.T_a_b_guess, params.verdict, missing)
         found = search(levels_a, levels_b, gate_of(prior, geom_a.resolution, params), params.search, rng)
-        return _searched(levels_a, levels_b, found, params.verdict)
+        at_meeting = meeting_contradictions(
+            map_a, geom_a, map_b, geom_b, found.T_a_b, prior.meeting_xy_a, params
+        )
+        return _searched(levels_a, levels_b, found, params.verdict, meeting_contradiction_rate=at_meeting)
 
     def verify(
         self, map_a, geom_a: GridGeometry, map_b, geom_b: GridGeometry, T_a_b, params: ClusteredParams

@@ -7,7 +7,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy import ndimage
 
-from agent.core.align.distance_maps import LevelSpec, manhattan_distance_map, map_levels
+from agent.core.align.distance_maps import LevelSpec, manhattan_distance_map, map_levels, within_disc
 from protocol.grid import GridGeometry
 
 
@@ -122,3 +122,14 @@ def test_bad_maps_are_clear_errors():
         map_levels(np.zeros((2, 2), np.float32), geom, (_spec(0.05),))
     with pytest.raises(ValueError, match="unknown_cap_cells"):
         _spec(0.05, cap=4, unknown_cap=5)
+
+
+def test_within_disc_keeps_the_cells_whose_centres_lie_in_the_disc():
+    geometry = GridGeometry(0.5, -1.0, 2.0, 4, 6)  # cell centres x -0.75..1.75, y 2.25..3.75
+    occupancy = np.full(geometry.shape, 100, np.int8)
+    cut = within_disc(occupancy, geometry, (0.25, 2.25), 0.6)
+    kept = np.argwhere(cut >= 0)
+    # the centre's cell (row 0, col 2), its neighbours at 0.5 m (cols 1 and 3, row 1); not the
+    # diagonal ones at 0.71 m
+    np.testing.assert_array_equal(kept, [[0, 1], [0, 2], [0, 3], [1, 2]])
+    assert (cut[cut >= 0] == 100).all() and (occupancy == 100).all()  # a copy

@@ -3,13 +3,14 @@
 import math
 import re
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from agent.core.align import STRATEGIES, BasicParams, ClusteredParams, MeetingPrior, MergeDecision
 from agent.core.align.global_search import GlobalSearchParams
-from agent.core.align.strategies import VerdictParams, judge
+from agent.core.align.strategies import VerdictParams, judge, meeting_contradictions
 from protocol.grid import GridGeometry
 from protocol.params import ParamsError, as_dict, overlaid
 from protocol.se2 import compose, inverse, transform_points
@@ -198,3 +199,61 @@ def test_strategy_params_check_their_bounds_and_write_back_to_the_same_tree():
                 ]
             },
         )
+
+
+def test_meeting_contradictions_judge_the_transform_where_the_robots_met(pair):
+    (map_a, geom_a, T_a_world, _), (map_b, geom_b, _, views_b), T_true = pair
+    meeting_a = transform_points(T_a_world, views_b[-1][None, :2])[0]
+    params = ClusteredParams()
+    right = meeting_contradictions(map_a, geom_a, map_b, geom_b, T_true, meeting_a, params)
+    off = compose(np.array([0.6, 0.0, 0.0]), T_true)  # b's walls 0.6 m off in frame a
+    wrong = meeting_contradictions(map_a, geom_a, map_b, geom_b, off, meeting_a, params)
+    assert right <= params.verdict.max_wall_contradiction_rate < wrong
+    far = meeting_a + 100.0  # no map within the disc: nothing to judge
+    assert math.isnan(meeting_contradictions(map_a, geom_a, map_b, geom_b, T_true, far, params))
+    evidence = replace(
+        STRATEGIES["clustered"].verify(map_a, geom_a, map_b, geom_b, T_true, params).evidence,
+        meeting_contradiction_rate=wrong,
+    )
+    assert judge(evidence, params.verdict) == (
+        False,
+        f"contradicts the maps where the robots met: wall contradictions {wrong:.3f} > 0.2",
+    )
+
+
+def _office_r1_r4():
+    """Robot r1's and r4's maps when r1 proposed their merge in the office (8 robots,
+    lockstep, seed 1, at 3c9cbb9: 214.7 sim s), r1's prior from localizing r4, and the
+    transform r1's search found and the two committed (0.67 m and 2.8 deg off where the
+    robots met: r4's map is bent there, 2 deg from its older part, which most of the 672 m2
+    overlap holds)."""
+    data = np.load(Path(__file__).parents[2] / "data" / "merges" / "office-r1-r4-214s.npz")
+    res = float(data["resolution"])
+    maps = []
+    for which in ("a", "b"):
+        occupancy = data[f"map_{which}"]
+        maps += [occupancy, GridGeometry(res, *data[f"origin_{which}"], *occupancy.shape)]
+    sigma_xy, sigma_theta = data["sigmas"]
+    prior = MeetingPrior(data["T_a_b_guess"], sigma_xy, sigma_theta, data["meeting_xy_a"])
+    return maps, prior, data["T_a_b_committed"], [int(v) for v in data["rng_seed"]]
+
+
+def test_clustered_rejects_a_fit_of_the_whole_overlap_that_is_wrong_where_the_robots_met():
+    (map_a, geom_a, map_b, geom_b), prior, committed, seed = _office_r1_r4()
+    params = ClusteredParams()
+    decision = STRATEGIES["clustered"].propose(
+        map_a, geom_a, map_b, geom_b, prior, params, np.random.default_rng(seed)
+    )
+    np.testing.assert_allclose(decision.T_a_b, committed, atol=1e-6)  # the search is as it was
+    assert not decision.accepted
+    assert decision.reason.startswith("contradicts the maps where the robots met")
+    # every other test passes: on the whole overlap this transform is the best fit
+    whole = replace(decision.evidence, meeting_contradiction_rate=math.nan)
+    assert judge(whole, params.verdict)[0]
+    # where the robots met, the localization's transform fits
+    at_guess = meeting_contradictions(
+        map_a, geom_a, map_b, geom_b, prior.T_a_b_guess, prior.meeting_xy_a, params
+    )
+    assert (
+        at_guess <= params.verdict.max_wall_contradiction_rate < decision.evidence.meeting_contradiction_rate
+    )
