@@ -121,6 +121,7 @@ def robot_step(
         params.explore,
         avoid_goals,
         peers,
+        robot_beams=~keep,
     )
     return replace(state, explorer=explorer, explorer_status=status), v_mps, w_radps
 

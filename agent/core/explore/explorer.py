@@ -22,8 +22,11 @@ scan and the sim time, and returns the next ``ExplorerState`` and a velocity com
 - Replans happen every ``replan_period_s``, and sooner (at most once per
   ``min_replan_interval_s``) when there is no goal, the goal's frontier vanished, or a scan
   point lies on the path ahead; a reached goal is blacklisted (a frontier still there is one
-  the sensor cannot clear from there). Latest scan hits near the robot are planning obstacles,
-  so other robots are planned around.
+  the sensor cannot clear from there). Latest scan hits near the robot are planning obstacles;
+  hits on another robot (``robot_beams``: its detector saw one there) are a cost instead
+  (``planner.robot_cost_gain``): a robot is planned around where there is room and followed
+  where there is none (it moves on; the safety checks keep the distance), so a robot in a
+  corridor never puts the frontiers behind it out of reach.
 - Path following: pure pursuit on the waypoints, slower on turns and near the goal, rotating
   in place for large heading errors; the latest scan and the map's occupied cells close by
   cap the speed (stop, turn away; no backing into a wall a forward-only laser cannot see).
@@ -67,6 +70,7 @@ from agent.core.explore.planner import (
     cost_fields,
     opened_at,
     plan_path,
+    with_robots,
 )
 from protocol.grid import OCC_ABOVE, GridGeometry
 from protocol.params import Params, nested, non_negative, one_of, positive, require, within
@@ -224,17 +228,20 @@ def explore_step(
     params: ExploreParams,
     avoid_goals=(),
     peers: tuple[Peer, ...] = (),
+    robot_beams=None,
 ) -> ExploreStep:
     """One control tick. ``logodds`` float [rows, cols] laid out by ``geometry`` (map frame);
     ``pose`` T_map_robot (x m, y m, theta rad); ``scan_ranges`` [k] m and ``scan_angles`` [k]
     rad (robot frame), readings >= ``range_max`` are no-returns; ``t`` sim time (s);
     ``avoid_goals`` [n, 2] m (map frame): goals to steer clear of, penalized; ``peers``: the
-    other robots I know of (``Peer``, map frame), coordinated by ``params.strategy``.
+    other robots I know of (``Peer``, map frame), coordinated by ``params.strategy``;
+    ``robot_beams`` bool [k] (or None: none): the beams that end on another robot (its
+    detector saw it there), a cost to plan round, not an obstacle, and no blocked path.
 
     Returns the next state, the command and the status (``ExploreStep``).
     """
-    pose, hits_robot, avoid = _checked_inputs(
-        logodds, geometry, pose, scan_ranges, scan_angles, range_max, t, avoid_goals
+    pose, hits_robot, on_robot, avoid = _checked_inputs(
+        logodds, geometry, pose, scan_ranges, scan_angles, range_max, t, avoid_goals, robot_beams
     )
     for peer in peers:
         if not all(math.isfinite(v) for v in (*peer.xy, *(peer.goal or ()))):
@@ -268,8 +275,8 @@ def explore_step(
         state = replace(state, mode=EXPLORING, looked=True, last_plan_time_s=-math.inf)
     if state.goal is not None and math.dist(xy, state.goal) <= params.goal_tolerance_m:
         state = _goal_reached(state, t, params)
-    if _replan_due(state, logodds, geometry, xy, hits_map, t, params):
-        state = _replan(state, logodds, geometry, xy, hits_map, avoid, peers, t, params)
+    if _replan_due(state, logodds, geometry, xy, hits_map[~on_robot], t, params):
+        state = _replan(state, logodds, geometry, xy, hits_map, on_robot, avoid, peers, t, params)
 
     if state.mode == LOOKING:
         return ExploreStep(state, 0.0, params.look_around_turn_rate_radps, LOOKING)
@@ -352,8 +359,11 @@ def _follow(state: ExplorerState, pose, hits_robot, obstacles_robot, t: float, p
     return ExploreStep(state, *_recovery_command(state, 0.0, obstacles_robot, params), RECOVERING)
 
 
-def _checked_inputs(logodds, geometry, pose, scan_ranges, scan_angles, range_max, t, avoid_goals):
-    """Validated (pose [3], scan hits [k, 2] in the robot frame, avoid goals [n, 2])."""
+def _checked_inputs(
+    logodds, geometry, pose, scan_ranges, scan_angles, range_max, t, avoid_goals, robot_beams
+):
+    """Validated (pose [3], scan hits [k, 2] in the robot frame, bool [k] which of them lie on
+    another robot, avoid goals [n, 2])."""
     if not isinstance(logodds, np.ndarray) or logodds.ndim != 2:
         raise ValueError("explore_step: logodds must be a 2-D numpy array")
     if logodds.shape != geometry.shape:
@@ -375,9 +385,12 @@ def _checked_inputs(logodds, geometry, pose, scan_ranges, scan_angles, range_max
     avoid = np.asarray(avoid_goals, float).reshape(-1, 2) if len(avoid_goals) else np.empty((0, 2))
     if not np.isfinite(avoid).all():
         raise ValueError("explore_step: avoid_goals must be finite (x, y) points")
+    on_robot = np.zeros(ranges.shape, bool) if robot_beams is None else np.asarray(robot_beams, bool)
+    if on_robot.shape != ranges.shape:
+        raise ValueError(f"explore_step: robot_beams {on_robot.shape} must match the ranges {ranges.shape}")
     hit = np.isfinite(ranges) & (ranges > 0.0) & (ranges < range_max) & np.isfinite(angles)
     hits_robot = np.stack([ranges[hit] * np.cos(angles[hit]), ranges[hit] * np.sin(angles[hit])], axis=1)
-    return pose, hits_robot, avoid
+    return pose, hits_robot, on_robot[hit], avoid
 
 
 def _map_obstacles(logodds, geometry: GridGeometry, pose: np.ndarray, params) -> np.ndarray:
@@ -394,11 +407,14 @@ def _map_obstacles(logodds, geometry: GridGeometry, pose: np.ndarray, params) ->
     return transform_points(inverse(pose), geometry.center_of(rows + r0, cols + c0).reshape(-1, 2))
 
 
-def _replan(state, logodds, geometry, xy, hits_map, avoid, peers, t, params) -> ExplorerState:
+def _replan(state, logodds, geometry, xy, hits_map, on_robot, avoid, peers, t, params) -> ExplorerState:
     """Pick the best frontier goal and plan a path to it; without one, look around, approach
-    the frontiers out of reach, or finish (``when_done``)."""
-    near_hits = hits_map[np.hypot(*(hits_map - xy).T) <= params.scan_obstacle_range_m]
-    grid = build_planning_grid(logodds, geometry, xy, params.planner, near_hits)
+    the frontiers out of reach, or finish (``when_done``). Scan hits near by are obstacles,
+    those on other robots (``on_robot``) a cost."""
+    near = np.hypot(*(hits_map - xy).T) <= params.scan_obstacle_range_m
+    near_hits = hits_map[near & ~on_robot]
+    walls_only = build_planning_grid(logodds, geometry, xy, params.planner, near_hits)
+    grid = with_robots(walls_only, hits_map[near & on_robot], params.planner)
     costs = cost_field(grid)
     score = costs.cost.copy()
     for x, y, _ in state.blacklist:
@@ -423,7 +439,9 @@ def _replan(state, logodds, geometry, xy, hits_map, avoid, peers, t, params) -> 
     if np.isfinite(utility).any():
         order = utility
         if params.strategy == "minpos" and peers:
-            order = _minpos_order(grid, logodds, geometry, xy, near_hits, peers, frontiers, utility, params)
+            order = _minpos_order(
+                walls_only, logodds, geometry, xy, near_hits, peers, frontiers, utility, params
+            )
         best = min(np.flatnonzero(np.isfinite(utility)), key=lambda k: (order[k], utility[k]))
         goal_cell = (int(frontiers.goal_rows[best]), int(frontiers.goal_cols[best]))
         return _planned(state, grid, costs, goal_cell, xy, t, params, EXPLORING, "a frontier")

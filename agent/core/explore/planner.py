@@ -55,6 +55,10 @@ class PlannerParams(Params):
     start_free_radius_m: float = non_negative(0.5)
     # clearance above inflation_radius_m a shortcut segment keeps at every point
     shortcut_margin_m: float = non_negative(0.05)
+    # extra cell cost within inflation_radius_m of a scan hit on another robot (1 in the
+    # open): a robot is no wall, paths go round it where there is room and on behind it
+    # (it moves, the safety checks keep the distance) where there is none
+    robot_cost_gain: float = non_negative(20.0)
 
     def check(self):
         require(self.inflation_radius_m >= self.robot_radius_m, "need inflation_radius_m >= robot_radius_m")
@@ -222,6 +226,27 @@ def opened_at(grid: PlanningGrid, xys, params: PlannerParams) -> PlanningGrid:
         _open_start(traversable, grid.occupied, grid.clearance, grid.geometry, xy, params)
     return dataclasses.replace(
         grid, traversable=traversable, cell_cost=_cell_cost(traversable, grid.clearance, params)
+    )
+
+
+def with_robots(grid: PlanningGrid, robot_hits_xy, params: PlannerParams) -> PlanningGrid:
+    """``grid`` with ``robot_cost_gain`` added to the cell cost of the traversable blocks
+    whose centres lie within ``inflation_radius_m`` of ``robot_hits_xy`` [n, 2] (map frame,
+    m): scan hits on other robots, a cost, not an obstacle; their distance bounds the
+    clearance too, so a shortcut keeps off them as off walls."""
+    hits = np.asarray(robot_hits_xy, float).reshape(-1, 2)
+    if not len(hits) or params.robot_cost_gain == 0.0:
+        return grid
+    near = np.zeros(grid.geometry.shape, bool)
+    rows, cols = grid.geometry.cell_of(hits)
+    inside = grid.geometry.inside(rows, cols)
+    near[rows[inside], cols[inside]] = True
+    if not near.any():
+        return grid
+    distance = ndimage.distance_transform_edt(~near, sampling=grid.geometry.resolution)
+    extra = np.where(distance <= params.inflation_radius_m, params.robot_cost_gain, 0.0)
+    return dataclasses.replace(
+        grid, clearance=np.minimum(grid.clearance, distance), cell_cost=grid.cell_cost + extra
     )
 
 

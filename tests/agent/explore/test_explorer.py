@@ -50,11 +50,22 @@ def distance_to_walls(points, walls):
     return np.hypot(d[..., 0] - u * e[:, 0], d[..., 1] - u * e[:, 1]).min(axis=1)
 
 
-def step(state, world, pose, t, walls, params=PARAMS, circles=None, avoid_goals=(), peers=()):
+def step(
+    state, world, pose, t, walls, params=PARAMS, circles=None, avoid_goals=(), peers=(), robots_seen=False
+):
+    """One explorer step with the laser cast on ``walls`` and the robot bodies ``circles``;
+    ``robots_seen``: the beams ending on those bodies are marked (as the detector does)."""
     geometry, logodds = world
     ranges = cast_rays(pose, ANGLES, RANGE_MAX, np.asarray(walls, float), circles)
+    robot_beams = None
+    if robots_seen:
+        ends = np.asarray(pose[:2]) + ranges[:, None] * np.column_stack(
+            [np.cos(pose[2] + ANGLES), np.sin(pose[2] + ANGLES)]
+        )
+        gaps = np.hypot(*(ends[:, None, :] - np.asarray(circles, float)[None, :, :]).transpose(2, 0, 1))
+        robot_beams = gaps.min(axis=1) < 0.45
     return explore_step(
-        state, logodds, geometry, pose, ranges, ANGLES, RANGE_MAX, t, params, avoid_goals, peers
+        state, logodds, geometry, pose, ranges, ANGLES, RANGE_MAX, t, params, avoid_goals, peers, robot_beams
     )
 
 
@@ -210,8 +221,11 @@ def test_stops_for_something_close_in_front():
     assert v_free > 0.9 * PARAMS.max_speed_mps
     for params in (PARAMS, no_planning_obstacles):
         other = np.array([[1.55, 3.0]])  # another robot, its body 0.05 m from ours
-        _, v, w, status = step(ExplorerState(), world, pose, 0.0, HALL, params, circles=other)
-        assert status == "exploring" and v == 0.0 and w != 0.0
+        for seen in (False, True):  # a robot seen as one is no obstacle to plans, but to the body
+            _, v, w, status = step(
+                ExplorerState(), world, pose, 0.0, HALL, params, circles=other, robots_seen=seen
+            )
+            assert status == "exploring" and v == 0.0 and w != 0.0
         other = np.array([[2.2, 3.0]])  # 0.7 m of free travel: slow down
         _, v, w, _ = step(ExplorerState(), world, pose, 0.0, HALL, no_planning_obstacles, circles=other)
         assert 0.0 < v < PARAMS.max_speed_mps
@@ -273,6 +287,21 @@ def test_a_robot_with_cluster_frontiers_in_reach_is_not_done():
         ExplorerState(), (geometry, logodds), (5.0, 1.0, 0.0), 0.0, corridor, peers=nearer
     )
     assert status == "exploring" and state.goal[0] > 7.5
+
+
+def test_a_robot_seen_in_the_corridor_does_not_hide_the_frontier_behind_it():
+    """The one frontier left lies beyond another robot in a 2 m corridor: as an obstacle the
+    robot closes the corridor (nothing in reach: look around); seen as a robot (its beams
+    marked) it is a cost, and the path goes on behind it."""
+    corridor, (geometry, logodds) = corridor_with_two_frontiers()
+    rows, cols = np.mgrid[0 : geometry.rows, 0 : geometry.cols]
+    x = geometry.center_of(rows.ravel(), cols.ravel())[:, 0].reshape(geometry.shape)
+    logodds[(x < 4) & (x > 0.1) & (logodds == 0.0)] = FREE  # the left end mapped: one frontier left
+    world, pose, other = (geometry, logodds), (5.0, 1.0, 0.0), np.array([[6.5, 1.0]])
+    blocked, *_, status = step(ExplorerState(), world, pose, 0.0, corridor, circles=other)
+    assert status == "looking"
+    seen, v, _, status = step(ExplorerState(), world, pose, 0.0, corridor, circles=other, robots_seen=True)
+    assert status == "exploring" and seen.goal[0] > 7.5 and v > 0.0
 
 
 def assert_same_state(a: ExplorerState, b: ExplorerState):
@@ -342,19 +371,14 @@ def test_bad_input_is_rejected():
         explore_step(ExplorerState(), logodds, geometry, (30, 1, 0), ranges, ANGLES, 8.0, 0.0, PARAMS)
     with pytest.raises(ValueError, match="slow_distance_m"):
         ExploreParams(slow_distance_m=0.1)
-    with pytest.raises(ValueError, match="peer's position"):
-        explore_step(
-            ExplorerState(),
-            logodds,
-            geometry,
-            (1, 1, 0),
-            ranges,
-            ANGLES,
-            8.0,
-            0.0,
-            PARAMS,
-            peers=(Peer((math.inf, 1.0), None, True),),
-        )
+    for what, extra in (
+        ("peer's position", {"peers": (Peer((math.inf, 1.0), None, True),)}),
+        ("robot_beams", {"robot_beams": [True]}),
+    ):
+        with pytest.raises(ValueError, match=what):
+            explore_step(
+                ExplorerState(), logodds, geometry, (1, 1, 0), ranges, ANGLES, 8.0, 0.0, PARAMS, **extra
+            )
 
 
 def test_params_check_bounds_and_rules_and_take_a_file_table():

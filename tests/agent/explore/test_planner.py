@@ -2,6 +2,7 @@
 
 import heapq
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -16,6 +17,7 @@ from agent.core.explore.planner import (
     opened_at,
     path_cells,
     plan_path,
+    with_robots,
 )
 from protocol.grid import GridGeometry
 
@@ -61,9 +63,10 @@ def densify(path, step=0.02):
     return np.vstack(out)
 
 
-def plan(geometry, logodds, start, goal, params=PARAMS, obstacle_xy=None):
-    """Waypoints from start to the block of goal, or None when unreachable."""
-    grid = build_planning_grid(logodds, geometry, start, params, obstacle_xy)
+def plan(geometry, logodds, start, goal, params=PARAMS, obstacle_xy=None, robot_xy=()):
+    """Waypoints from start to the block of goal, or None when unreachable; ``robot_xy``:
+    scan hits on other robots."""
+    grid = with_robots(build_planning_grid(logodds, geometry, start, params, obstacle_xy), robot_xy, params)
     field = cost_field(grid)
     goal_cell = tuple(int(v) for v in grid.geometry.cell_of(np.asarray(goal, float)))
     if not np.isfinite(field.cost[goal_cell]):
@@ -230,6 +233,20 @@ def test_obstacle_points_close_a_corridor():
     assert plan(geometry, logodds, start, goal) is not None
     robot = np.column_stack([np.full(9, 3.0), np.linspace(0.6, 1.0, 9)])  # another robot, seen by the laser
     assert plan(geometry, logodds, start, goal, obstacle_xy=robot) is None
+
+
+def test_hits_on_a_robot_are_a_cost_round_it_where_there_is_room_through_where_not():
+    robot = np.column_stack([np.full(9, 3.0), np.linspace(0.6, 1.0, 9)])  # seen by the laser
+    geometry, logodds = room(6.0, 1.6)  # a corridor: on behind it
+    path = plan(geometry, logodds, (1.0, 0.8), (5.0, 0.8), robot_xy=robot)
+    assert path is not None and np.isclose(crossing_y(path, 3.0), 0.8, atol=0.2)
+    geometry, logodds = room(6.0, 4.0)  # a hall: round it, clear of the robot's inflation
+    robot[:, 1] += 1.2
+    path = plan(geometry, logodds, (1.0, 2.0), (5.0, 2.0), robot_xy=robot)
+    assert clearance_of(densify(path), robot).min() > PARAMS.inflation_radius_m
+    free = replace(PARAMS, robot_cost_gain=0.0)  # no cost: straight through
+    path = plan(geometry, logodds, (1.0, 2.0), (5.0, 2.0), free, robot_xy=robot)
+    assert clearance_of(densify(path), robot).min() < 0.1
 
 
 @pytest.mark.parametrize("far", [(-5.0, 10.0), (10.0, -5.0), (-5.0, -5.0), (40.0, 10.0), (-1e9, 1e9)])
