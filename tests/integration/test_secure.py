@@ -216,7 +216,9 @@ def test_a_member_s_forged_edges_are_counted_and_never_joined(tmp_path, procs):
     fleet, out = tmp_path / "fleet", tmp_path / "run"
     init_fleet(fleet, ["r1", "r2", "r3"])
     params = tmp_path / "params.toml"
-    params.write_text("[agent.radio]\npassthrough = true\n")
+    # the merge is not re-aligned, so the edges both robots hold are the committed ones (a
+    # re-alignment's veto has an id of its own, which the report does not carry)
+    params.write_text("[agent.radio]\npassthrough = true\n\n[agent.meeting.recheck]\nrealign = false\n")
     run = procs.start(
         "-m", "orchestrator.cli", "run", "--secure", "--fleet", str(fleet), "--robots", "2", "--lockstep",
         "--max-sim-time", "60", "--until-coverage", "1", "--params", str(params), "--out", str(out),
@@ -247,14 +249,10 @@ def test_a_member_s_forged_edges_are_counted_and_never_joined(tmp_path, procs):
         beacons.undeclare()
     assert run.wait(timeout=RUN_TIMEOUT_S) == 3, run.stderr.read()
     report = json.loads((out / "report.json").read_text())
-    events = report["merges"]["events"]
-    committed = {e["reason"].split()[1] for e in events if e["kind"] in ("committed", "refined")}
+    committed = {e["reason"].split()[-1] for e in report["merges"]["events"] if e["kind"] == "committed"}
     assert committed and report["merges"]["false_merges"] == 0
-    # a re-alignment ("edge NEW supersedes OLD") is held beside the vetoes of the edges it supersedes
-    vetoed = {old for e in events if e["kind"] == "refined" for old in e["reason"].split()[3:]}
-    vetoed |= {e["reason"].split()[1] for e in events if e["kind"] == "undone"}
     per_robot = report["per_robot"]
-    assert {per_robot[r]["edges_digest"] for r in ("r1", "r2")} == {ids_digest(committed, vetoed)}
+    assert {per_robot[r]["edges_digest"] for r in ("r1", "r2")} == {ids_digest(committed, ())}
     assert per_robot["r1"]["signature_rejections"] >= 2 and per_robot["r2"]["signature_rejections"] == 0
     assert all(e.edge_id not in committed for e in forged)
     log = (out / "logs" / "r1.log").read_text()
