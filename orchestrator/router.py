@@ -20,7 +20,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from protocol.fleet import ROUTER, check_member_files
-from protocol.lifetime import ParentWatch
+from protocol.lifetime import add_exit_with_parent_argument, exit_with_parent_argv, parent_watch_of
 from protocol.net import add_endpoint_arguments, endpoint_argv, links_of, locators, open_session
 from protocol.params import Params, positive
 from protocol.run import SessionParams
@@ -45,16 +45,12 @@ def add_arguments(p) -> None:
     )
     p.add_argument("--secure", action="store_true", help="link over mTLS (needs --fleet)")
     p.add_argument("--name", default=RouterParams.name, help="the router's member name in the fleet")
-    p.add_argument(
-        "--exit-with-parent",
-        action="store_true",
-        help="stop when the process that started this one dies (the orchestrator asks for it)",
-    )
+    add_exit_with_parent_argument(p)
 
 
 def router_argv(listen, fleet: str | None) -> list[str]:
     """The command line of a run's router, listening on ``listen``, with ``fleet``'s identity."""
-    return [*endpoint_argv(listen, ()), *(["--fleet", fleet] if fleet else []), "--exit-with-parent"]
+    return [*endpoint_argv(listen, ()), *(["--fleet", fleet] if fleet else []), *exit_with_parent_argv()]
 
 
 def main(args) -> int:
@@ -72,7 +68,7 @@ def main(args) -> int:
         return 2
     stop = threading.Event()
     old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM, signal.SIGINT)}
-    parent = ParentWatch().start() if args.exit_with_parent else None
+    parent = parent_watch_of(args)
     try:
         secure = f", fleet {args.fleet}" if identity is not None else ""
         print(f"router: listening on {', '.join(locators(session))}{secure}", file=sys.stderr, flush=True)

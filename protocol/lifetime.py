@@ -2,9 +2,11 @@
 that started it, however that run ends (``kill -9`` included).
 
 ``ParentWatch.start()`` asks the kernel to send SIGTERM when the parent dies (Linux
-``PR_SET_PDEATHSIG``, through libc's ``prctl``) and remembers the parent's pid; ``gone()``
-says whether the parent has died since (the parent may die before the request, and other
-kernels have no such request: the shells poll it in their loops). A backstop thread ends
+``PR_SET_PDEATHSIG``, through libc's ``prctl``); ``gone()`` says whether the parent has died
+(the parent may die before the request, and other kernels have no such request: the shells
+poll it in their loops). The parent passes its own pid on the child's command line
+(``--exit-with-parent=PID``, ``exit_with_parent_argv``), so a child whose parent died while
+it was starting sees it gone at once instead of taking init for its parent. A backstop thread ends
 the process outright ``exit_after_s`` after the parent's death, should its orderly stop hang
 (e.g. in closing a zenoh session whose peers are gone). ``Lifeline`` follows a
 process on another host, by its liveliness token.
@@ -12,6 +14,7 @@ process on another host, by its liveliness token.
 
 from __future__ import annotations
 
+import argparse
 import ctypes
 import ctypes.util
 import os
@@ -23,9 +26,35 @@ import time
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
+def add_exit_with_parent_argument(p: argparse.ArgumentParser) -> None:
+    """``--exit-with-parent[=PID]``: the pid of the process that started this one (without a
+    value, this process's parent as it starts)."""
+    p.add_argument(
+        "--exit-with-parent",
+        nargs="?",
+        type=int,
+        const=0,
+        metavar="PID",
+        help="stop when the process that started this one (PID, default the parent) dies "
+        "(the orchestrator asks for it)",
+    )
+
+
+def exit_with_parent_argv() -> list[str]:
+    """The flag by which a child started by this process stops when this process dies."""
+    return [f"--exit-with-parent={os.getpid()}"]
+
+
+def parent_watch_of(args) -> ParentWatch | None:
+    """The started watch that ``--exit-with-parent`` asks for, else None."""
+    if args.exit_with_parent is None:
+        return None
+    return ParentWatch(args.exit_with_parent or os.getppid()).start()
+
+
 class ParentWatch:
-    def __init__(self, exit_after_s: float = 3.0, poll_s: float = 0.5):
-        self.parent_pid = os.getppid()
+    def __init__(self, parent_pid: int, exit_after_s: float = 3.0, poll_s: float = 0.5):
+        self.parent_pid = parent_pid
         self.exit_after_s, self.poll_s = exit_after_s, poll_s  # s of wall time
 
     def start(self) -> ParentWatch:
@@ -44,7 +73,7 @@ class ParentWatch:
         os._exit(1)
 
     def gone(self) -> bool:
-        """Whether the parent this process started under has died (its parent is now another)."""
+        """Whether the parent this process was started by has died (its parent is another)."""
         return os.getppid() != self.parent_pid
 
 

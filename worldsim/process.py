@@ -50,7 +50,14 @@ from protocol import codec
 from protocol.flags import Flag, add_flags, add_params_argument, with_flags
 from protocol.fleet import WORLD, identity_of
 from protocol.keys import Keys
-from protocol.lifetime import Lifeline, ParentWatch, fresh_id
+from protocol.lifetime import (
+    Lifeline,
+    ParentWatch,
+    add_exit_with_parent_argument,
+    exit_with_parent_argv,
+    fresh_id,
+    parent_watch_of,
+)
 from protocol.messages import Hold, LinkFault, Release, Restart, Spawn, Stop, VelocityCommand
 from protocol.net import (
     add_endpoint_arguments,
@@ -140,11 +147,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="a restarted world: go on from the tick, poses and link faults in FILE "
         "(worldsim.resume; JSON or TOML)",
     )
-    p.add_argument(
-        "--exit-with-parent",
-        action="store_true",
-        help="stop when the process that started this one dies (the orchestrator asks for it)",
-    )
+    add_exit_with_parent_argument(p)
     add_params_argument(p)
     roots = default_sections()
     add_flags(p, RUN_FLAGS_OF_WORLD, roots)
@@ -178,7 +181,7 @@ def world_argv(
         *(["--await-observer"] if await_observer else []),
         *(["--hold-at-snapshots"] if hold else []),
         *(["--resume", str(resume_file)] if resume_file is not None else []),
-        "--exit-with-parent",
+        *exit_with_parent_argv(),
     ]
 
 
@@ -632,7 +635,7 @@ def run(args) -> int:
     except (FloorPlanError, ValueError) as e:  # ParamsError and CarmenError too
         print(f"clusterslam world: error: {e}", file=sys.stderr)
         return 2
-    parent = ParentWatch().start() if args.exit_with_parent else None
+    parent = parent_watch_of(args)
     observer = Lifeline("observer", params.process.observer_lost_exit_s) if args.await_observer else None
     epoch = fresh_id()
     inputs = Inputs(robot_ids, params.process.logged_bad_messages, epoch, parent, observer)

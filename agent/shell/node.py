@@ -48,7 +48,14 @@ from protocol import codec
 from protocol.flags import Flag, add_flags, add_params_argument, with_flags
 from protocol.fleet import identity_of
 from protocol.keys import Keys
-from protocol.lifetime import Lifeline, ParentWatch, incarnation_by_hand
+from protocol.lifetime import (
+    Lifeline,
+    ParentWatch,
+    add_exit_with_parent_argument,
+    exit_with_parent_argv,
+    incarnation_by_hand,
+    parent_watch_of,
+)
 from protocol.messages import (
     MAX_STATE_REASON_CHARS,
     MAX_TRAJECTORY,
@@ -646,11 +653,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--id", required=True, help="robot id (letters, digits, _ or -), e.g. r1")
     p.add_argument("--run", required=True, help="run id: the key prefix shared with the world")
     add_endpoint_arguments(p)
-    p.add_argument(
-        "--exit-with-parent",
-        action="store_true",
-        help="stop when the process that started this one dies (the orchestrator asks for it)",
-    )
+    add_exit_with_parent_argument(p)
     p.add_argument(
         "--incarnation",
         type=_incarnation,
@@ -696,7 +699,7 @@ def agent_argv(
         str(params_file),
         "--incarnation",
         str(incarnation),
-        "--exit-with-parent",
+        *exit_with_parent_argv(),
     ]
 
 
@@ -718,7 +721,7 @@ def run(args) -> int:
         return 2
     node = None
     try:
-        parent = ParentWatch().start() if args.exit_with_parent else None
+        parent = parent_watch_of(args)
         node = AgentNode(
             args.id,
             keys,
