@@ -48,9 +48,12 @@ class CoverageCurve:
     """Coverage of the best map over sim time, one point per snapshot slot (``map_every_s``).
 
     A cluster's map is its members' maps together: a truth cell counts if any member marks it
-    free, with the membership each robot reported in its snapshot. A slot is scored once every
-    robot has reported at or after it (a robot that skipped it counts with its previous map),
-    so a lockstep run gives the same curve whatever the order snapshots arrive in."""
+    free, with the membership each robot reported in its snapshot. ``fleet_fraction`` is the
+    coverage of every robot's map together, as if the whole fleet were one cluster: what the
+    fleet has explored, against which the best map shows what its merges made of it. A slot is
+    scored once every robot has reported at or after it (a robot that skipped it counts with
+    its previous map), so a lockstep run gives the same curve whatever the order snapshots
+    arrive in."""
 
     def __init__(self, robots, map_every_s: float):
         self.robots, self.map_every_s = list(robots), map_every_s
@@ -58,6 +61,7 @@ class CoverageCurve:
         self.latest: dict[str, tuple] = {}
         self.t_s: list[float] = []
         self.fraction: list[float] = []
+        self.fleet_fraction: list[float] = []
         self.retired: set[str] = set()  # robots that died: their maps count only in a live cluster
 
     def retire(self, robot: str) -> None:
@@ -91,11 +95,15 @@ class CoverageCurve:
                     if m in self.latest:
                         union |= self.latest[m][1]
                 best = max(best, float(union.mean()) if len(union) else 0.0)
+            explored = np.logical_or.reduce([e[1] for e in self.latest.values()])
+            fleet = float(explored.mean()) if explored.size else 0.0
             if self.t_s and stamp <= self.t_s[-1]:
                 self.fraction[-1] = max(self.fraction[-1], best)
+                self.fleet_fraction[-1] = max(self.fleet_fraction[-1], fleet)
             else:
                 self.t_s.append(float(stamp))
                 self.fraction.append(best)
+                self.fleet_fraction.append(fleet)
 
 
 def cluster_maps(final_maps: dict[str, MapSnapshot], observer) -> dict[str, tuple]:
@@ -259,7 +267,7 @@ def build_report(
     robot's trajectory figures score ``tracks[rid].scored`` (its final trajectory, the pose
     graph's last solution, when it answered), the ``*_online`` ones its belief at each scan."""
     run = params.run
-    t_s, frac = coverage
+    t_s, frac, fleet_frac = coverage
     per_robot = {}
     odom_origins = {rid: odom_origin(observer, rid) for rid in ids}
     placements = {}
@@ -366,9 +374,12 @@ def build_report(
         "stop_reason": stop_reason,
         "mission_completed": mission_completed,
         "events": list(observer.events),
-        "coverage": {"t_s": t_s, "fraction": frac},
+        "coverage": {"t_s": t_s, "fraction": frac, "fleet_fraction": fleet_frac},
         "time_to_coverage_s": {
             f"{k:g}": scoring.time_to_fraction(t_s, frac, k) for k in params.score.coverage_targets
+        },
+        "time_to_fleet_coverage_s": {
+            f"{k:g}": scoring.time_to_fraction(t_s, fleet_frac, k) for k in params.score.coverage_targets
         },
         "per_robot": per_robot,
         "mode": params.agent.meeting.mode,
@@ -498,9 +509,13 @@ def summary(rep: dict, out: Path) -> str:
     ttc = rep["time_to_coverage_s"]
     if "replay" not in rep:
         lines.append(f"coverage {100 * frac[-1]:.1f}%" if frac else "coverage: no map received")
-        lines[-1] += "; time to " + ", ".join(
-            f"{float(k):.0%}: {'-' if v is None else f'{v / 60:.2f} min'}" for k, v in ttc.items()
-        )
+        fleet = rep["coverage"]["fleet_fraction"]
+        together = f"every robot's map together {100 * fleet[-1]:.1f}%, " if fleet else None
+        for what, times in (("", ttc), (together, rep["time_to_fleet_coverage_s"])):
+            if what is not None:
+                lines[-1] += f"; {what}time to " + ", ".join(
+                    f"{float(k):.0%}: {'-' if v is None else f'{v / 60:.2f} min'}" for k, v in times.items()
+                )
     for rid, p in rep["per_robot"].items():
         ate = "-" if p["ate_rmse_m"] is None else f"{p['ate_rmse_m']:.3f} m"
         odo = "-" if p["odometry_ate_rmse_m"] is None else f"{p['odometry_ate_rmse_m']:.3f} m"

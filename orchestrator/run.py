@@ -905,7 +905,7 @@ def _score(
         replay=fleet.replay,
         final_maps=final_maps,
         tracks=tracks,
-        coverage=(fleet.curve.t_s, fleet.curve.fraction),
+        coverage=(fleet.curve.t_s, fleet.curve.fraction, fleet.curve.fleet_fraction),
         wall_time_s=wall_s,
         exit_codes={c.name: c.exit_code for c in [*fleet.children, *fleet.routers]},
         pids={c.name: c.pid for c in [*fleet.children, *fleet.routers]},

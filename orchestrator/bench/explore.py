@@ -7,6 +7,9 @@ in a child process, at most ``bench.explore.parallel_runs`` at once) and from it
 - ``time_to_90_s``, ``time_to_95_s``: sim time until the best map covers 90 % and 95 % of the
   truth's reachable free space (its coverage series); the mean over the seeds only when every
   seed reached it, else null (and the table says how many did): never a mean of the lucky ones;
+- ``fleet_time_to_95_s``: the same for every robot's map together (the coverage series'
+  ``fleet_fraction``), as if the fleet were one cluster: what exploration alone achieved,
+  against which ``time_to_95_s`` shows what waiting for the merges cost;
 - ``speedup``: ``time_to_95_s`` of 1 robot over that of N robots, both means over the seeds
   (null where either is);
 - ``idle_robot_s``: robot-seconds in windows longer than ``idle_window_s`` in which a robot
@@ -46,6 +49,7 @@ from protocol.run import RUN_FLAGS, LogSource
 from worldsim.floorplan import FloorPlanError, builtin_names, load_world, starts_for
 
 TARGETS = {"time_to_90_s": 0.9, "time_to_95_s": 0.95}  # the figures' coverage fractions
+FLEET_KEY = "fleet_time_to_95_s"  # TARGETS' 95 % of every robot's map together
 REACHING = {"time_to_90_s": "runs_reaching_90", "time_to_95_s": "runs_reaching_95"}  # how many seeds did
 SPEEDUP_KEY = "time_to_95_s"  # the speedup compares these
 POLL_S = 0.5  # wall s between looks at the running runs
@@ -129,6 +133,7 @@ def run_figures(report: dict, truth: dict, bench: ExploreBenchParams, target: fl
         distance[rid] = path_length_m(poses)
     return {
         **{key: time_to_fraction(t_s, fraction, f) for key, f in TARGETS.items()},
+        FLEET_KEY: time_to_fraction(t_s, report["coverage"]["fleet_fraction"], TARGETS["time_to_95_s"]),
         "target_s": reached_s,
         "idle_robot_s": sum(b - a for ws in idle.values() for a, b in ws),
         "idle_robots": len(idle),
@@ -236,7 +241,7 @@ def _figures_of(runs: list[dict]) -> dict:
     return {
         "runs": len(runs),
         "failed_runs": sum(failed(r) for r in runs),
-        **{key: _mean_if_all(each(key)) for key in (*TARGETS, "idle_robot_s")},
+        **{key: _mean_if_all(each(key)) for key in (*TARGETS, FLEET_KEY, "idle_robot_s")},
         **{REACHING[key]: sum(v is not None for v in each(key)) for key in TARGETS},
         f"{SPEEDUP_KEY}_per_seed": each(SPEEDUP_KEY),
         "idle_robots": sum(r["idle_robots"] for r in runs if not failed(r)),
@@ -282,9 +287,9 @@ def markdown(summary: dict) -> str:
         lines += [
             f"### {world}",
             "",
-            "| strategy | robots | runs | 90 % (sim s) | 95 % (sim s) | speedup | idle (robot-s) "
-            "| idle robots | distance per robot (m) | wall per run (s) |",
-            "|---|---|---|---|---|---|---|---|---|---|",
+            "| strategy | robots | runs | 90 % (sim s) | 95 % (sim s) | 95 %, all maps (sim s) | speedup "
+            "| idle (robot-s) | idle robots | distance per robot (m) | wall per run (s) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for strategy, s in summary.items():
             for n, f in s["worlds"][world].items():
@@ -292,12 +297,14 @@ def markdown(summary: dict) -> str:
                 lines.append(
                     f"| {strategy} | {n} | {f['runs']}{failed} "
                     f"| {_time_cell(f, 'time_to_90_s')} | {_time_cell(f, 'time_to_95_s')} "
-                    f"| {_fmt(f['speedup'], 2)} | {_fmt(f['idle_robot_s'])} | {f['idle_robots']} "
+                    f"| {_fmt(f[FLEET_KEY])} | {_fmt(f['speedup'], 2)} | {_fmt(f['idle_robot_s'])} "
+                    f"| {f['idle_robots']} "
                     f"| {_fmt(f['distance_m_mean'])} | {_fmt(f['wall_s_mean'], 0)} |"
                 )
         lines.append("")
     lines += [
-        "Times: means over the seeds, only where every seed reached the coverage; speedup: 95 % time "
+        "Times: means over the seeds, only where every seed reached the coverage ('all maps': every "
+        "robot's map together, as if the fleet were one cluster); speedup: 95 % time "
         "of 1 robot over that of N (means over the seeds; '-' where either was not reached); idle: "
         "robot-seconds standing still (summed over the robots, mean over the seeds) before the run's "
         "coverage target; idle robots: over all the seeds' runs.",

@@ -22,6 +22,7 @@ def _row(strategy, robots, seed, t90, t95, idle_s=0.0, idle_robots=0, distance=1
         "wall_s": 30.0,
         "time_to_90_s": t90,
         "time_to_95_s": t95,
+        "fleet_time_to_95_s": t95,  # every robot's map together: no sooner than the best
         "idle_robot_s": idle_s,
         "idle_robots": idle_robots,
         "distance_m_mean": distance,
@@ -34,7 +35,7 @@ def _rows():
         _row("minpos", 1, 1, 250.0, 280.0, distance=120.0),
         _row("minpos", 1, 2, 270.0, 300.0, distance=130.0),
         _row("minpos", 2, 1, 130.0, 150.0),
-        _row("minpos", 2, 2, 140.0, 160.0, idle_s=12.0, idle_robots=1),
+        {**_row("minpos", 2, 2, 140.0, 160.0, idle_s=12.0, idle_robots=1), "fleet_time_to_95_s": 120.0},
         _row("minpos", 4, 1, 70.0, 75.0),
         _row("minpos", 4, 2, 72.0, None),  # never reached 95 %
         _row("avoid", 1, 1, 250.0, 290.0),
@@ -53,6 +54,7 @@ def test_times_are_means_over_the_seeds_and_the_speedup_is_of_those_means():
     assert one["time_to_95_s"] == 290.0 and one["speedup"] == 1.0 and one["distance_m_mean"] == 125.0
     assert two["time_to_95_s"] == 155.0 and two["speedup"] == pytest.approx(290.0 / 155.0)
     assert two["idle_robot_s"] == 6.0 and two["idle_robots"] == 1
+    assert two["fleet_time_to_95_s"] == 135.0  # the explored area reached 95 % sooner
 
 
 def test_a_seed_that_never_reached_the_target_makes_the_mean_null_never_a_partial_mean():
@@ -66,7 +68,8 @@ def test_a_seed_that_never_reached_the_target_makes_the_mean_null_never_a_partia
     assert avoid["4"]["failed_runs"] == 2 and avoid["4"]["time_to_90_s"] is None
     assert avoid["4"]["time_to_95_s_per_seed"] == [None, None]
     table = markdown(s)
-    assert "| minpos | 4 | 2 | 71.0 | not reached (1 of 2 runs did) | - |" in table
+    assert "| minpos | 4 | 2 | 71.0 | not reached (1 of 2 runs did) | - | - |" in table
+    assert "| minpos | 2 | 2 | 135.0 | 155.0 | 135.0 | 1.87 |" in table
     assert "| avoid | 4 | 2 (2 failed) | not reached (0 of 2 runs did) |" in table
 
 
@@ -75,12 +78,17 @@ def test_run_figures_count_idle_before_the_target_and_the_distance_driven():
     driving = np.column_stack([0.5 * t, np.zeros_like(t), np.zeros_like(t)])
     parked = np.column_stack([np.minimum(0.5 * t, 2.0), np.zeros_like(t), np.zeros_like(t)])  # still from 4 s
     report = {
-        "coverage": {"t_s": [0.0, 20.0, 40.0, 60.0], "fraction": [0.1, 0.5, 0.92, 0.96]},
+        "coverage": {
+            "t_s": [0.0, 20.0, 40.0, 60.0],
+            "fraction": [0.1, 0.5, 0.92, 0.96],
+            "fleet_fraction": [0.2, 0.6, 0.95, 0.97],
+        },
         "sim_time_s": 60.0,
         "stop_reason": "coverage",
     }
     figures = run_figures(report, {"r1": (t, driving), "r2": (t, parked)}, BENCH, target=0.95)
     assert figures["time_to_90_s"] == 40.0 and figures["time_to_95_s"] == 60.0 and figures["target_s"] == 60.0
+    assert figures["fleet_time_to_95_s"] == 40.0
     assert figures["idle_robots"] == 1 and figures["idle_robot_s"] == pytest.approx(56.0)
     assert figures["distance_m"] == {"r1": pytest.approx(30.0), "r2": pytest.approx(2.0)}
     early = run_figures(report, {"r2": (t, parked)}, BENCH, target=0.5)  # reached at 20 s

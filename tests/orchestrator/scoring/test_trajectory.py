@@ -90,12 +90,15 @@ def test_coverage_curve_is_independent_of_arrival_order():
             c.add(r, 2.0 * s, masks[(r, s)], members[s])
             c.score()
         c.score(final=True)
-        curves.append((c.t_s, c.fraction))
+        curves.append((c.t_s, c.fraction, c.fleet_fraction))
     assert curves[0] == curves[1] == curves[2]
-    t, f = curves[0]
+    t, f, fleet = curves[0]
     assert t == [2.0, 4.0, 6.0]
     assert f[0] == max(masks[("r1", 1)].mean(), masks[("r2", 1)].mean())  # alone: the best map
     assert f[1] == (masks[("r1", 2)] | masks[("r2", 2)]).mean()  # merged: both maps
+    # every robot's map together, merged or not
+    assert fleet == [(masks[("r1", s)] | masks[("r2", s)]).mean() for s in (1, 2, 3)]
+    assert fleet[0] > f[0]
 
 
 def test_a_map_turned_by_early_heading_drift_is_placed_where_its_content_lies():
