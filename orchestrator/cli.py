@@ -17,6 +17,7 @@ from orchestrator.bench.params import BenchParams
 from orchestrator.params import bench_params, fleet_defaults, fleet_params
 from orchestrator.view import VIEW_FLAGS, attach
 from protocol.flags import add_flags, add_params_argument
+from protocol.lifetime import add_exit_with_parent_argument, parent_watch_of
 from protocol.params import ParamsError
 from protocol.run import PACING_FLAGS, RUN_FLAGS
 from worldsim import process
@@ -187,6 +188,7 @@ def _fleet_arguments(r, flags, roots, default_out: str) -> None:
     add_flags(r.add_mutually_exclusive_group(), PACING_FLAGS, roots)
     r.add_argument("--out", type=Path, metavar="DIR", help=f"report folder (default {default_out})")
     r.add_argument("--overwrite", action="store_true", help="allow writing into a folder holding a report")
+    add_exit_with_parent_argument(r)  # a bench's runs stop with the bench
     r.add_argument(
         "--record",
         type=Path,
@@ -291,6 +293,7 @@ def _run(args) -> int:
             view.close()
         print(f"clusterslam {command}: error: {e}", file=sys.stderr)
         return 2
+    parent_watch_of(args, exit_after_s=params.run.orphan_stop_s)  # SIGTERM: the orderly stop
     try:
         return run_fleet(params, out, record=record, view=view)
     except (CarmenError, RelationsError, NamespaceError, FleetError) as e:

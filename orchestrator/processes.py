@@ -11,6 +11,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from protocol.lifetime import exit_with_parent_argv
+
 
 @dataclass
 class Child:
@@ -59,6 +61,12 @@ class Child:
 
 def python_module(module: str, *args: str) -> list[str]:
     return [sys.executable, "-m", module, *args]
+
+
+def run_command(*args: str) -> list[str]:
+    """The command line of a ``clusterslam run`` that this process (a bench) starts with
+    ``args``: it stops, and stops its fleet, when this process dies, however it dies."""
+    return python_module("orchestrator.cli", "run", *args, *exit_with_parent_argv())
 
 
 def stop_children(children: list[Child], grace_s: float) -> None:

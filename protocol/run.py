@@ -119,6 +119,9 @@ class RunParams(Params):
     ready_timeout_s: float = positive(60.0)  # wall s for every process to come up
     stall_timeout_s: float = positive(60.0)  # wall s without sim progress before the run gives up
     grace_s: float = non_negative(5.0)  # wall s from SIGTERM to SIGKILL of a child
+    # wall s an orchestrator whose starter died (a bench's run, --exit-with-parent) has for
+    # its orderly stop before it ends outright (its children then end with it)
+    orphan_stop_s: float = positive(60.0)
     # sim s the world runs on once every robot has finished exploring (done, returning, patrolling)
     settle_s: float = non_negative(10.0)
     watch_period_s: float = positive(0.1)  # wall s between the orchestrator's looks at the run

@@ -59,6 +59,7 @@ from orchestrator.bench.command import Bench
 from orchestrator.bench.params import CHAOS_SCENARIOS
 from orchestrator.outputs import write_json
 from orchestrator.params import write_bench_params
+from orchestrator.processes import run_command
 from orchestrator.scoring.merges import edge_id_of
 from protocol.flags import Flag
 
@@ -260,11 +261,7 @@ def _wait_gone(out: Path, timeout_s: float) -> list[int]:
 
 def _run(s: Scenario, seed: int, out: Path, folder: Path, log) -> dict:
     scenario_file, params_file = _scenario_file(s, folder), _params_file(s, folder)
-    cmd = [
-        sys.executable,
-        "-m",
-        "orchestrator.cli",
-        "run",
+    cmd = run_command(
         "--robots",
         str(s.robots),
         "--seed",
@@ -283,7 +280,7 @@ def _run(s: Scenario, seed: int, out: Path, folder: Path, log) -> dict:
         *s.run_flags,
         "--out",
         str(out),
-    ]
+    )
     t0 = time.monotonic()
     proc = subprocess.Popen(
         cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True

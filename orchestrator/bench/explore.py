@@ -40,7 +40,7 @@ from orchestrator.bench.pages import explore_page
 from orchestrator.bench.params import BenchParams, ExploreBenchParams
 from orchestrator.outputs import read_tum, write_json
 from orchestrator.params import FleetParams, write_bench_params, write_fleet_params
-from orchestrator.processes import Child, python_module, stop_children
+from orchestrator.processes import Child, run_command, stop_children
 from orchestrator.run import EXIT_COMPLETED, EXIT_NOT_COMPLETED
 from orchestrator.scoring.motion import idle_windows, path_length_m
 from orchestrator.scoring.trajectory import time_to_fraction
@@ -169,9 +169,7 @@ def run_all(specs: list[RunSpec], fleet: FleetParams, bench: ExploreBenchParams,
                 run_out = out / "runs" / spec.name
                 child = Child(
                     spec.name,
-                    python_module(
-                        "orchestrator.cli", "run", "--params", str(params_file), "--out", str(run_out)
-                    ),
+                    run_command("--params", str(params_file), "--out", str(run_out)),
                     out / "logs" / f"{spec.name}.log",
                 )
                 child.start()

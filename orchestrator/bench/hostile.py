@@ -42,7 +42,7 @@ from orchestrator.bench.hostile_messages import Campaign, payload_digest, shots
 from orchestrator.fleet_keys import init_fleet
 from orchestrator.outputs import write_json
 from orchestrator.params import write_bench_params
-from orchestrator.processes import Child, python_module, stop_children
+from orchestrator.processes import Child, python_module, run_command, stop_children
 from protocol.chaos import CONTROL_FILE
 from protocol.flags import Flag
 from protocol.fleet import check_member_files
@@ -110,8 +110,8 @@ class Witnesses:
 
 
 def _run_argv(params, fleet: Path, params_file: Path, out: Path) -> list[str]:
-    return python_module(
-        "orchestrator.cli", "run", "--secure", "--fleet", str(fleet), "--robots", str(params.robots),
+    return run_command(
+        "--secure", "--fleet", str(fleet), "--robots", str(params.robots),
         "--world", params.world, "--seed", str(params.seed),
         *(["--speed", f"{params.speed:g}"] if params.speed else ["--lockstep"]), "--max-sim-time",
         f"{params.sim_s:g}", "--until-coverage", "1", "--params", str(params_file), "--out", str(out),

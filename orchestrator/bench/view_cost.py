@@ -27,7 +27,7 @@ from pathlib import Path
 from orchestrator.bench.command import Bench
 from orchestrator.outputs import write_json
 from orchestrator.params import write_bench_params
-from orchestrator.processes import python_module
+from orchestrator.processes import run_command
 from protocol.flags import Flag
 
 URL_RE = re.compile(r"^view: (http://\S+/)")
@@ -98,8 +98,8 @@ class Poller:
 
 
 def _run_argv(params, viewed: bool, out: Path) -> list[str]:
-    return python_module(
-        "orchestrator.cli", "run", "--world", params.world, "--robots", str(params.robots),
+    return run_command(
+        "--world", params.world, "--robots", str(params.robots),
         "--speed", f"{params.speed:g}", "--seed", str(params.seed), "--max-sim-time", f"{params.sim_s:g}",
         "--until-coverage", "1", "--out", str(out), "--overwrite", *(["--view"] if viewed else []),
     )  # fmt: skip

@@ -297,6 +297,34 @@ def test_no_child_outlives_a_killed_orchestrator(tmp_path, procs):
                 os.kill(c, signal.SIGKILL)
 
 
+def test_a_bench_s_run_and_its_fleet_stop_when_the_bench_is_killed(tmp_path, procs):
+    """A bench (here a small stand-in) starts its run with ``run_command`` and is killed with
+    SIGKILL: the run gets SIGTERM from the kernel, stops its fleet in order and ends."""
+    out = tmp_path / "run"
+    bench = (
+        "import subprocess, sys, time\n"
+        "from orchestrator.processes import run_command\n"
+        f"argv = run_command(*{_run_cmd(out, '--speed', '1', '--max-sim-time', '600')[4:]!r})\n"
+        "run = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)\n"
+        "print(run.pid, flush=True)\n"
+        "time.sleep(600)\n"
+    )
+    p = procs.start("-c", bench, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    run_pid = int(p.stdout.readline())
+    fleet = []
+    try:
+        assert _wait_for(lambda: _ready_agents(out) == 2, 60), "agents never became ready"
+        fleet = [run_pid, *_children_of(run_pid)]
+        assert len(fleet) == 4, fleet  # the run, its world and two agents
+        p.kill()  # the bench dies without a word to its run
+        p.wait(timeout=10)
+        assert _wait_for(lambda: not any(pid_alive(c) for c in fleet), 60), [c for c in fleet if pid_alive(c)]
+    finally:
+        for c in fleet:  # processes this test's bench started
+            if pid_alive(c):
+                os.kill(c, signal.SIGKILL)
+
+
 def test_lockstep_same_seed_same_run_merges_and_stop_included(tmp_path):
     """Two lockstep runs of a seed that end at the coverage target: the same stop tick, the
     same merges, and the same final trajectories and maps, byte for byte."""
