@@ -8,7 +8,11 @@ scan and the sim time, and returns the next ``ExplorerState`` and a velocity com
   goal near them, with cells near blacklisted points excluded, cells near ``avoid_goals``
   (goals to steer clear of) penalized and cells near the current goal favoured
   (hysteresis); a cluster's utility is ``goal cost - frontier_size_gain * min(length,
-  frontier_size_cap_m)``.
+  frontier_size_cap_m) - frontier_work_gain * min(work, frontier_work_cap_m2)``, where the
+  work is the unknown area behind the cluster (``frontiers.frontier_work``: within
+  ``frontier_work_reach_m`` through unknown cells, bounded by the map's walls), the
+  information to be gained there: a doorway into an unmapped room outweighs a longer scrap
+  of frontier along a mapped wall.
 - Coordination with the other robots I know of (``peers``: their positions and goals in my
   map frame; the cluster's members, and neighbours of other clusters), by ``strategy``:
   ``minpos`` (Bautin et al. 2012): one more Dijkstra call gives every peer's path cost to
@@ -60,7 +64,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy import ndimage
 
-from agent.core.explore.frontiers import FrontierParams, find_frontiers, frontier_mask
+from agent.core.explore.frontiers import FrontierParams, find_frontiers, frontier_mask, frontier_work
 from agent.core.explore.planner import (
     PlannerParams,
     block_classes,
@@ -112,6 +116,10 @@ class ExploreParams(Params):
     # m of path cost a goal may cost more per m of frontier length
     frontier_size_gain: float = non_negative(0.5)
     frontier_size_cap_m: float = non_negative(4.0)  # frontier length beyond which a cluster counts no bigger
+    # m of path cost a goal may cost more per m^2 of unknown area behind its frontier
+    frontier_work_gain: float = non_negative(0.2)
+    frontier_work_cap_m2: float = non_negative(25.0)  # unknown area beyond which a cluster counts no bigger
+    frontier_work_reach_m: float = positive(5.0)  # how far behind a frontier unknown area counts
     avoid_radius_m: float = non_negative(2.0)  # goals closer than this to another robot's goal are penalized
     # m of path cost added at another robot's goal, falling linearly to 0 at avoid_radius_m
     avoid_penalty_m: float = non_negative(6.0)
@@ -436,6 +444,11 @@ def _replan(state, logodds, geometry, xy, hits_map, on_robot, avoid, peers, t, p
     frontiers = find_frontiers(grid.free, grid.unknown, ~grid.occupied, score, params.frontier)
     lengths = np.minimum(frontiers.sizes * grid.geometry.resolution, params.frontier_size_cap_m)
     utility = frontiers.goal_scores - params.frontier_size_gain * lengths
+    if params.frontier_work_gain > 0.0:
+        work = frontier_work(
+            frontiers.labels, grid.unknown, grid.geometry.resolution, params.frontier_work_reach_m
+        )
+        utility = utility - params.frontier_work_gain * np.minimum(work, params.frontier_work_cap_m2)
     if np.isfinite(utility).any():
         order = utility
         if params.strategy == "minpos" and peers:

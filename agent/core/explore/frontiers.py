@@ -8,6 +8,12 @@ dropped as noise. A cluster's goal is a cell with a finite ``goal_score`` (e.g. 
 few 4-connected steps from the cluster (through passable cells, at most
 ``goal_reach_cells``) as possible, the least scored of those: a frontier cell itself when one
 is reachable, else one a little back (frontier cells often hug walls, inside the inflation).
+
+The work behind a cluster (``frontier_work``): the unknown area within ``reach_m`` of its
+frontier cells along 4-connected paths through unknown cells (the map's walls bound it;
+beyond the grid is unknown), each unknown cell counted to the cluster nearest to it: a
+doorway into an unmapped room gets the room, a corridor's end the corridor ahead, a gap in
+a mapped wall little.
 """
 
 from __future__ import annotations
@@ -114,3 +120,24 @@ def find_frontiers(
     return Frontiers(
         labels=labels, sizes=sizes, goal_rows=goal_rows, goal_cols=goal_cols, goal_scores=goal_scores
     )
+
+
+def frontier_work(labels: np.ndarray, unknown: np.ndarray, resolution: float, reach_m: float) -> np.ndarray:
+    """float [n] m^2: per cluster of ``labels`` (int [rows, cols], 0: none, k: cluster k) the
+    unknown area (``unknown`` bool [rows, cols], cells ``resolution`` m wide) within
+    ``reach_m`` of the cluster's cells along 4-connected paths through unknown cells, beyond
+    the grid counting as unknown; a cell within reach of several clusters counts to the
+    nearest (the larger label on a tie)."""
+    if labels.shape != unknown.shape:
+        raise ValueError(f"frontier_work: labels {labels.shape} and unknown {unknown.shape} differ in shape")
+    count = int(labels.max(initial=0))
+    if count == 0:
+        return np.zeros(count)
+    steps = int(reach_m / resolution)
+    rows, cols = np.nonzero(labels)
+    # the cells within reach: the clusters' bounding box grown by ``steps`` (padded beyond the grid)
+    window = np.s_[rows.min() : rows.max() + 2 * steps + 1, cols.min() : cols.max() + 2 * steps + 1]
+    near_labels = np.pad(labels, steps)[window]
+    near_unknown = np.pad(unknown, steps, constant_values=True)[window] & (near_labels == 0)
+    grown, _ = _grow_labels(near_labels, near_unknown, steps)
+    return np.bincount(grown[near_unknown], minlength=count + 1)[1:] * resolution**2

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from agent.core.explore.frontiers import FrontierParams, find_frontiers, frontier_mask
+from agent.core.explore.frontiers import FrontierParams, find_frontiers, frontier_mask, frontier_work
 
 
 def masks(picture: str):
@@ -115,11 +115,48 @@ def test_each_cluster_gets_its_own_goal_and_ties_go_to_the_lowest_index():
     assert (found.goal_rows[right - 1], found.goal_cols[right - 1]) == (2, 7)
 
 
+def test_the_work_behind_a_frontier_is_the_unknown_space_the_walls_close_off():
+    free, unknown, _ = masks("""
+        ##########
+        #...#????#
+        #...#????#
+        #...?????#
+        #...##?###
+        #....?#??#
+        ##########
+    """)
+    labels = np.zeros(free.shape, np.int32)
+    labels[3, 3] = 1  # before the door into a room of 3 x 4 cells
+    labels[5, 4] = 2  # before a pocket of one cell (the room beyond its corner is no way on)
+    # the door, the room and the cell below it; the pocket; (5, 7) and (5, 8) reach no frontier
+    assert frontier_work(labels, unknown, 1.0, 20.0).tolist() == [14.0, 1.0]
+    assert frontier_work(labels, unknown, 0.5, 1.0).tolist() == [0.5, 0.25]  # 2 steps of 0.5 m
+    assert frontier_work(np.zeros((2, 2), np.int32), unknown[:2, :2], 1.0, 5.0).tolist() == []
+
+
+def test_beyond_the_grid_is_unknown_work_and_a_cell_counts_to_the_nearer_cluster():
+    free, unknown, _ = masks("""
+        ?....
+        ?....
+        ?....
+    """)
+    labels = np.zeros(free.shape, np.int32)
+    labels[:, 1] = 1  # before the unknown column on the left, and beyond the grid
+    labels[:, 4] = 2  # the right edge: beyond the grid only
+    work = frontier_work(labels, unknown, 1.0, 1.0)
+    # one step: cluster 1 the unknown column (3) and the row above and below its own (1 + 1);
+    # cluster 2 the column right of it (3) and above and below (1 + 1)
+    assert work.tolist() == [5.0, 5.0]
+    assert frontier_work(labels, unknown, 1.0, 3.0)[1] > work[1]
+
+
 def test_bad_shapes_are_rejected():
     free, unknown, occupied = masks("...\n?..")
     with pytest.raises(ValueError, match="shape"):
         frontier_mask(free, unknown[:, :2])
     with pytest.raises(ValueError, match="one shape"):
         find_frontiers(free, unknown, ~occupied, np.zeros((1, 1)), FrontierParams())
+    with pytest.raises(ValueError, match="differ in shape"):
+        frontier_work(np.zeros((1, 1), np.int32), unknown, 1.0, 1.0)
     with pytest.raises(ValueError, match="min_cluster_cells"):
         FrontierParams(min_cluster_cells=0)
