@@ -245,6 +245,26 @@ def test_avoid_goals_send_the_robot_to_another_frontier():
     assert np.sign(avoided.goal[0] - 6.0) == -side
 
 
+def test_a_doorway_into_an_unmapped_room_outweighs_a_longer_scrap_along_a_mapped_wall():
+    """A hall mapped but for a strip along its south wall (a 4 m frontier, 2.6 m of path
+    away), and a room beyond a 1.2 m door in its north wall, mapped 0.6 m deep (5.5 m of
+    path away): the work behind the doorway, the unknown room, outweighs the nearer scrap;
+    without the work term the nearer frontier wins."""
+    north = [[0, 6, 3.4, 6], [4.6, 6, 8, 6], [0, 10, 8, 10], [0, 6, 0, 10], [8, 6, 8, 10]]
+    walls = [*HALL[:2], HALL[3], *north]  # the hall open to the room through its door
+    geometry, logodds = raster(walls, 8, 10)
+    rows, cols = np.mgrid[0 : geometry.rows, 0 : geometry.cols]
+    x, y = (v.reshape(geometry.shape) for v in geometry.center_of(rows.ravel(), cols.ravel()).T)
+    logodds[(y > 6.6) & (y < 9.9) & (x > 0.1) & (x < 7.9)] = 0.0  # the room, unmapped
+    logodds[(y > 0.06) & (y < 0.7) & (x > 2.0) & (x < 6.0)] = 0.0  # the scrap
+    pose = (4.0, 3.0, math.pi / 2)
+    state, *_ = step(ExplorerState(), (geometry, logodds), pose, 0.0, walls)
+    assert state.goal[1] > 5.0  # the doorway
+    no_work = replace(PARAMS, frontier_work_gain=0.0)
+    state, *_ = step(ExplorerState(), (geometry, logodds), pose, 0.0, walls, params=no_work)
+    assert state.goal[1] < 1.0  # the scrap
+
+
 def corridor_with_two_frontiers():
     """A 12 x 2 m corridor mapped between x = 4 and 8: a frontier at each end."""
     corridor = box(0, 0, 12, 2)
