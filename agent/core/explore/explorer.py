@@ -117,7 +117,7 @@ class ExploreParams(Params):
     frontier_size_gain: float = non_negative(0.5)
     frontier_size_cap_m: float = non_negative(4.0)  # frontier length beyond which a cluster counts no bigger
     # m of path cost a goal may cost more per m^2 of unknown area behind its frontier
-    frontier_work_gain: float = non_negative(0.2)
+    frontier_work_gain: float = non_negative(1.0)
     frontier_work_cap_m2: float = non_negative(25.0)  # unknown area beyond which a cluster counts no bigger
     frontier_work_reach_m: float = positive(5.0)  # how far behind a frontier unknown area counts
     avoid_radius_m: float = non_negative(2.0)  # goals closer than this to another robot's goal are penalized
