@@ -11,8 +11,8 @@ scan and the sim time, and returns the next ``ExplorerState`` and a velocity com
   frontier_size_cap_m) - frontier_work_gain * min(work, frontier_work_cap_m2)``, where the
   work is the unknown area behind the cluster (``frontiers.frontier_work``: within
   ``frontier_work_reach_m`` through unknown cells, bounded by the map's walls), the
-  information to be gained there: a doorway into an unmapped room outweighs a longer scrap
-  of frontier along a mapped wall.
+  information to be gained there (Burgard et al. 2005): with a gain, a doorway into an
+  unmapped room outweighs a nearer scrap of frontier along a mapped wall.
 - Coordination with the other robots I know of (``peers``: their positions and goals in my
   map frame; the cluster's members, and neighbours of other clusters), by ``strategy``:
   ``minpos`` (Bautin et al. 2012): one more Dijkstra call gives every peer's path cost to
@@ -116,8 +116,10 @@ class ExploreParams(Params):
     # m of path cost a goal may cost more per m of frontier length
     frontier_size_gain: float = non_negative(0.5)
     frontier_size_cap_m: float = non_negative(4.0)  # frontier length beyond which a cluster counts no bigger
-    # m of path cost a goal may cost more per m^2 of unknown area behind its frontier
-    frontier_work_gain: float = non_negative(1.0)
+    # m of path cost a goal may cost more per m^2 of unknown area behind its frontier (off by
+    # default: 1.0 maps area2 sooner with 1, 4 and 8 robots, but two robots that no longer
+    # meet early merge later in area1 and office; docs/benchmarks.md)
+    frontier_work_gain: float = non_negative(0.0)
     frontier_work_cap_m2: float = non_negative(25.0)  # unknown area beyond which a cluster counts no bigger
     frontier_work_reach_m: float = positive(5.0)  # how far behind a frontier unknown area counts
     avoid_radius_m: float = non_negative(2.0)  # goals closer than this to another robot's goal are penalized

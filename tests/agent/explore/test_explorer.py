@@ -258,7 +258,8 @@ def test_a_doorway_into_an_unmapped_room_outweighs_a_longer_scrap_along_a_mapped
     logodds[(y > 6.6) & (y < 9.9) & (x > 0.1) & (x < 7.9)] = 0.0  # the room, unmapped
     logodds[(y > 0.06) & (y < 0.7) & (x > 2.0) & (x < 6.0)] = 0.0  # the scrap
     pose = (4.0, 3.0, math.pi / 2)
-    state, *_ = step(ExplorerState(), (geometry, logodds), pose, 0.0, walls)
+    work = replace(PARAMS, frontier_work_gain=1.0)
+    state, *_ = step(ExplorerState(), (geometry, logodds), pose, 0.0, walls, params=work)
     assert state.goal[1] > 5.0  # the doorway
     no_work = replace(PARAMS, frontier_work_gain=0.0)
     state, *_ = step(ExplorerState(), (geometry, logodds), pose, 0.0, walls, params=no_work)
