@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import msgpack
 import numpy as np
 
-from protocol.messages import MAX_BEAMS, MAX_MAP_DIM, MAX_ROBOTS
+from protocol.messages import MAX_BEAMS, MAX_MAP_DIM, MAX_ROBOTS, MAX_TRAJECTORY
 from protocol.schema import (
     Array,
     Blob,
@@ -500,7 +500,9 @@ class ExchangeBundle:
 class SharedMap:
     """A cluster member's map update (sent as a chunked transfer of kind "map"): ROS int8
     ``occupancy`` laid out by ``resolution`` and ``origin`` in the sender's map frame, at
-    the sender's map ``version``."""
+    the sender's map ``version``, and ``node_poses`` [N, 3] the poses T_map_node (x m, y m,
+    theta rad) of the sender's SLAM nodes at which that map is drawn, node k in row k (what
+    the anchors of the sender's edges read, ``agent.core.meeting.anchors``)."""
 
     sender: str = spec(RobotId())
     addressee: str = spec(RobotId())
@@ -510,6 +512,10 @@ class SharedMap:
     origin: tuple = spec(Vec(2))
     occupancy: np.ndarray = spec(_occupancy_spec())
     incarnation: int = spec(Int(), default=0)  # the sender's, whose map this is
+    node_poses: np.ndarray = spec(
+        Array("float64", (None, 3), max_dim=MAX_TRAJECTORY, compress=True),
+        default_factory=lambda: np.zeros((0, 3)),
+    )
 
     def __post_init__(self):
         _addressed(self)

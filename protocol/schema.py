@@ -43,9 +43,12 @@ class ProtocolError(ValueError):
 _REQUIRED = object()
 
 
-def spec(s: "Spec", default=_REQUIRED):
-    """Attach a spec to a dataclass field: ``x: float = spec(Float())``. A ``default`` only
-    serves Python callers; on the wire every field is still required."""
+def spec(s: "Spec", default=_REQUIRED, default_factory=_REQUIRED):
+    """Attach a spec to a dataclass field: ``x: float = spec(Float())``. A ``default`` (or a
+    ``default_factory``, for an array) only serves Python callers; on the wire every field is
+    still required."""
+    if default_factory is not _REQUIRED:
+        return field(default_factory=default_factory, metadata={"spec": s})
     if default is _REQUIRED:
         return field(metadata={"spec": s})
     return field(default=default, metadata={"spec": s})

@@ -2,6 +2,7 @@
 envelope as protocol.codec with a registry of the peer types."""
 
 import hashlib
+import zlib
 
 import msgpack
 import numpy as np
@@ -87,7 +88,16 @@ EXAMPLES = {
         12,
         (BundleScan(20.0, -1.57, 0.0175, 10.0, np.full(181, 2.0, np.float32), (0.2, 0.2, 0.3), True, 0.1),),
     ),
-    "SharedMap": SharedMap("r1", "r2", 25.0, 13, 0.05, (-2.0, -3.0), np.array([[-1, 0], [100, 0]], np.int8)),
+    "SharedMap": SharedMap(
+        "r1",
+        "r2",
+        25.0,
+        13,
+        0.05,
+        (-2.0, -3.0),
+        np.array([[-1, 0], [100, 0]], np.int8),
+        node_poses=np.array([[0.0, 0.0, 0.0], [0.2, -0.1, 0.05]]),
+    ),
     "GoalClaim": GoalClaim(
         "r1", "r2", 26.0, True, (4.0, -1.5), (1.0, 2.0, 0.5), True, 25.9, 3.2, -0.4, (0.9, 2.0, 0.5)
     ),
@@ -192,6 +202,18 @@ def test_rejects_a_message_to_itself(name):
         ("MergePropose", "T_a_b", [0.0, float("inf"), 0.0], r"T_a_b\[1\]"),
         ("MergePropose", "deadline", 5.0, "'deadline'"),
         ("MergeVerdict", "accept", 1, "'accept'"),
+        (
+            "SharedMap",
+            "node_poses",
+            {"shape": [1, 3], "data": zlib.compress(np.array([[0.0, float("nan"), 0.0]]).tobytes())},
+            "'node_poses': contains NaN",
+        ),
+        (
+            "SharedMap",
+            "node_poses",
+            {"shape": [1, 2], "data": zlib.compress(np.zeros(2).tobytes())},
+            "'node_poses'",
+        ),
         ("GoalClaim", "pose", [0.0, float("nan"), 0.0], r"pose\[1\]"),
         ("GoalClaim", "pose", [1.0, 2.0], "'pose'"),
         ("GoalClaim", "has_goal", False, "must be .0, 0. without a goal"),

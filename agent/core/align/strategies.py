@@ -363,15 +363,18 @@ class RefineParams(Params):
 class Refinement:
     """A transform re-aligned on grown maps: the ``decision`` at the best transform near it
     (``MergeDecision``, judged without margin or gate test: the transform passed those when
-    it was merged) and how far b's walls moved to get there (``shift_m``, m)."""
+    it was merged), how far b's walls moved from the stored transform to get there
+    (``shift_m``, m) and from the search's centre (``reach_m``, m; the stored transform, or
+    where the edge's anchors carried it, ``agent.core.meeting.anchors``)."""
 
     decision: MergeDecision
     shift_m: float
+    reach_m: float
 
     def holds(self, params: RefineParams) -> bool:
-        """Whether the maps agree near the stored transform: the re-alignment is accepted and
-        b's walls moved at most ``max_shift_m`` to get there."""
-        return self.decision.accepted and self.shift_m <= params.max_shift_m
+        """Whether the maps agree near the search's centre: the re-alignment is accepted and
+        b's walls moved at most ``max_shift_m`` from the centre to get there."""
+        return self.decision.accepted and self.reach_m <= params.max_shift_m
 
     def better_than(self, at_stored: MergeDecision, params: RefineParams) -> bool:
         """Whether the re-alignment supersedes the stored transform: it ``holds``, b's walls
@@ -393,22 +396,29 @@ def refined(
     verdict: VerdictParams,
     rng: np.random.Generator,
     path_a: np.ndarray | None = None,
+    centre_a_b=None,
 ) -> Refinement:
-    """The best T_a_b inside a Gaussian gate centred on a given one (a committed merge, its
-    maps grown since) and its verdict (``path_a``: as ``decided``'s)."""
+    """The best T_a_b inside a Gaussian gate centred on ``centre_a_b`` (default: the given
+    T_a_b, a committed merge whose maps grew since) and its verdict (``path_a``: as
+    ``decided``'s)."""
     T_a_b = np.asarray(T_a_b, float)
+    centre = T_a_b if centre_a_b is None else np.asarray(centre_a_b, float)
     levels_a, levels_b = checked_levels(map_a, geom_a, map_b, geom_b, params.levels)
     missing = walls_missing(levels_a, levels_b)
     if missing is not None:
-        return Refinement(decided(levels_a, levels_b, T_a_b, verdict, missing, path_a), 0.0)
+        return Refinement(decided(levels_a, levels_b, T_a_b, verdict, missing, path_a), 0.0, 0.0)
     pivot = levels_b[-1].occupied_points.mean(axis=0)
-    gate = gate_around(T_a_b, pivot, params.sigma_xy_m, params.sigma_theta_rad, params.radius_sigmas)
+    gate = gate_around(centre, pivot, params.sigma_xy_m, params.sigma_theta_rad, params.radius_sigmas)
     found = search(levels_a, levels_b, gate, params.search, rng)
     decision = decided(
         levels_a, levels_b, found.T_a_b, verdict, path_a=path_a, candidates_evaluated=found.evaluated
     )
-    shift = walls_moved_m(T_a_b, found.T_a_b, pivot, wall_radius(levels_b[-1], pivot))
-    return Refinement(decision, shift)
+    radius = wall_radius(levels_b[-1], pivot)
+    return Refinement(
+        decision,
+        walls_moved_m(T_a_b, found.T_a_b, pivot, radius),
+        walls_moved_m(centre, found.T_a_b, pivot, radius),
+    )
 
 
 class MergeStrategy(Protocol):

@@ -79,6 +79,9 @@ class MergeJob:
     proposal: MergePropose | None = None
     T_a_b: tuple | None = None
     prior: MeetingPrior | None = None  # clustered proposals: the probe's localization
+    # rechecks: where the re-alignment's search is centred (the edge carried by its anchors,
+    # ``anchors.anchored``; None: at T_a_b)
+    T_centre_a_b: tuple | None = None
     my_path: np.ndarray | None = None  # [n, 2] m, my map frame: my SLAM nodes' positions (the verdict's)
 
 
@@ -241,6 +244,7 @@ def _recheck(job: MergeJob, params: MeetingParams, rng: np.random.Generator) -> 
         strategy_params(job.strategy, params).verdict,
         rng,
         job.my_path,
+        job.T_centre_a_b,
     )
     return replace(result, refinement=refinement)
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -63,13 +63,15 @@ def check_peer_map(geometry: GridGeometry, resolution_m: float, bounds: MapBound
 @dataclass(frozen=True, eq=False)
 class MemberMap:
     """A member's map as last received: ``version``, int8 ``occupancy`` laid out by
-    ``geometry`` (the member's map frame) and its ``digest`` (``map_digest``)."""
+    ``geometry`` (the member's map frame), its ``digest`` (``map_digest``) and the member's
+    ``node_poses`` [N, 3] T_map_node it is drawn at (none from an exchange bundle)."""
 
     version: int
     occupancy: np.ndarray
     geometry: GridGeometry
     digest: str
     incarnation: int = 0  # the member's process start that made it
+    node_poses: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
 
 @dataclass(frozen=True, eq=False)

@@ -33,6 +33,14 @@ class RecheckParams(Params):
     # better re-alignment that the other end verifies supersedes the edge (the edge follows
     # its two maps as their SLAM corrects them); False: an edge is only kept or undone
     realign: bool = True
+    # True: a recheck re-aligns the edge near where its anchors carried it (each end's nodes in
+    # the overlap and how its SLAM moved them since, ``agent.core.meeting.anchors``), so a
+    # re-alignment follows a loop closure that moved a map farther than its reach at once;
+    # False: near the edge's own transform
+    anchored: bool = True
+    # m; an end's anchor nodes: its nodes at most this much farther from the other end's
+    # trajectory (under the edge) than its node nearest to it
+    anchor_radius_m: float = positive(3.0)
     refine: RefineParams = nested(RefineParams)  # the re-alignment's search and when it counts
 
 

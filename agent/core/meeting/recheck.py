@@ -32,6 +32,14 @@ disagreeing: the maps still agree, only nearby. A re-alignment moves b's walls l
 the global search's distinct solutions lie apart (farther is another merge, which must pass
 a whole search and its margin), and the other end must verify it: a wrong merge is still
 undone by the end whose maps refuse it.
+
+An edge is anchored to its maps' nodes (``anchored``, ``agent.core.meeting.anchors``): as
+soon as I hold the other end's map with its node poses after the commit, I note both ends'
+nodes in the overlap and their poses then; a recheck centres the re-alignment's search where
+those nodes' moves since carry the edge (its reach is counted from there), so a loop closure
+that moved a map farther than the reach at once is followed, not undone. A wrong edge gains
+nothing: the anchors move it only as far as the maps' own SLAM moved, and the verdicts judge
+the re-alignment as before.
 """
 
 from __future__ import annotations
@@ -41,6 +49,7 @@ from dataclasses import dataclass, field
 
 from agent.core.align.strategies import MergeDecision, VerdictParams
 from agent.core.meeting.agreement import send_proposal, veto
+from agent.core.meeting.anchors import anchor_edge, anchored
 from agent.core.meeting.cluster import MergeEdge, live_edges, vetoed_edges
 from agent.core.meeting.jobs import RECHECK, JobResult, MergeJob, edge_evidence, new_job, strategy_params
 from agent.core.meeting.negotiation import busy_with
@@ -63,23 +72,48 @@ class Rechecks(Group):
 
     last: dict = field(default_factory=dict)  # edge id -> EdgeCheck
     in_flight: dict = field(default_factory=dict)  # job id -> (edge id, the other end's version)
+    anchors: dict = field(default_factory=dict)  # edge id -> EdgeAnchor (``anchors``)
     next_look_at: float = -math.inf  # s
     done: int = 0  # rechecks whose result came back
 
 
-def _due(step: Step):
-    """(edge, the other end, its MemberMap) of the live edge most overdue for a recheck, or None."""
-    params, me = step.params.recheck, step.me
-    cluster = step.cluster
+def _my_edges(step: Step):
+    """(edge, the other end, its MemberMap) of each live edge of mine, not vetoed, of my
+    incarnation, whose other end's map I hold in the edge's incarnation (edge id order)."""
+    me, cluster = step.me, step.cluster
     vetoed = {ce.edge_id for ce in vetoed_edges(cluster)}
-    best = None
     for e in sorted(live_edges(cluster), key=lambda e: e.edge_id):
         if me not in (e.a, e.b) or e.edge_id in vetoed or e.incarnation_of(me) != step.incarnation:
             continue
         other = e.b if me == e.a else e.a
         member_map = step.sharing.member_maps.get(other)
-        if member_map is None or member_map.incarnation != e.incarnation_of(other):
-            continue
+        if member_map is not None and member_map.incarnation == e.incarnation_of(other):
+            yield e, other, member_map
+
+
+def anchor_edges(step: Step) -> None:
+    """Anchor each edge of mine not anchored yet once I hold its other end's map with node
+    poses (the first share after the commit; a bundle's map has none); forget the anchors of
+    edges no longer mine to recheck."""
+    if not (step.params.recheck.enabled and step.params.recheck.anchored):
+        return
+    rechecks, mine = step.rechecks, {}
+    for e, _, member_map in _my_edges(step):
+        anchor = rechecks.anchors.get(e.edge_id)
+        if anchor is None and len(member_map.node_poses) > 0:
+            anchor = anchor_edge(
+                e.T_from(step.me), step.slam.drawn, member_map.node_poses, step.params.recheck.anchor_radius_m
+            )
+        if anchor is not None:
+            mine[e.edge_id] = anchor
+    rechecks.anchors = mine
+
+
+def _due(step: Step):
+    """(edge, the other end, its MemberMap) of the live edge most overdue for a recheck, or None."""
+    params = step.params.recheck
+    best = None
+    for e, other, member_map in _my_edges(step):
         last = step.rechecks.last.get(e.edge_id)
         since = e.stamp if last is None else last.t
         if step.t - since < params.period_s:
@@ -93,17 +127,27 @@ def _due(step: Step):
 
 def issue_recheck(step: Step) -> None:
     """A recheck job for the most overdue edge, if one is due and none is in flight (one at a
-    time: a recheck costs one verification)."""
+    time: a recheck costs one verification); new edges anchored first (``anchor_edges``)."""
     rechecks, params = step.rechecks, step.params.recheck
     if not params.enabled or rechecks.in_flight or step.t < rechecks.next_look_at:
         return
     rechecks.next_look_at = step.t + params.poll_period_s
+    anchor_edges(step)
     due = _due(step)
     if due is None:
         return
     e, other, member_map = due
+    T_me_other = e.T_from(step.me)
+    anchor = rechecks.anchors.get(e.edge_id)
     job_id = new_job(
-        step, RECHECK, other, (member_map.occupancy, member_map.geometry), T_a_b=e.T_from(step.me)
+        step,
+        RECHECK,
+        other,
+        (member_map.occupancy, member_map.geometry),
+        T_a_b=T_me_other,
+        T_centre_a_b=None
+        if anchor is None
+        else anchored(T_me_other, anchor, step.slam.drawn, member_map.node_poses),
     )
     rechecks.in_flight = {job_id: (e.edge_id, member_map.version)}
 
@@ -166,5 +210,6 @@ def _propose_realignment(step: Step, edge: MergeEdge, job: MergeJob, refinement)
         peer,
         T_a_b,
         evidence.omega,
-        f"edge {edge.edge_id} re-aligned, b's walls moved {refinement.shift_m:.3f} m",
+        f"edge {edge.edge_id} re-aligned, b's walls moved {refinement.shift_m:.3f} m "
+        f"({refinement.reach_m:.3f} m from its anchored transform)",
     )

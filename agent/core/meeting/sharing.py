@@ -84,15 +84,23 @@ class Sharing(Group):
 
 
 def store_member_map(
-    step: Step, member: str, incarnation: int, version: int, occupancy, resolution, origin
+    step: Step,
+    member: str,
+    incarnation: int,
+    version: int,
+    occupancy,
+    resolution,
+    origin,
+    node_poses=None,
 ) -> None:
-    """Hold ``member``'s map at ``version`` of its ``incarnation`` (unless I hold a newer one)
-    and note the version in my cluster state."""
+    """Hold ``member``'s map at ``version`` of its ``incarnation`` (unless I hold a newer one),
+    with the ``node_poses`` it is drawn at, and note the version in my cluster state."""
     held = step.sharing.member_maps.get(member)
     if held is not None and (held.incarnation, held.version) >= (incarnation, version):
         return
     geometry = GridGeometry(resolution, origin[0], origin[1], *occupancy.shape)
-    member_map = MemberMap(version, occupancy, geometry, map_digest(occupancy), incarnation)
+    poses = np.zeros((0, 3)) if node_poses is None else np.asarray(node_poses, float)
+    member_map = MemberMap(version, occupancy, geometry, map_digest(occupancy), incarnation, poses)
     step.sharing.member_maps[member] = member_map
     step.cluster = note_map_version(step.cluster, member, version, member_map.digest, incarnation)
 
@@ -108,6 +116,7 @@ def on_shared_map(step: Step, sender: str, shared: SharedMap) -> None:
             shared.occupancy,
             shared.resolution,
             shared.origin,
+            shared.node_poses,
         )
 
 
@@ -227,6 +236,7 @@ def share_maps(step: Step) -> None:
             origin=(geometry.origin_x, geometry.origin_y),
             occupancy=occupancy,
             incarnation=step.incarnation,
+            node_poses=step.slam.drawn,
         )
         step.outbound, transfer_id = outbound_start(
             step.outbound, member, MAP_KIND, codec.encode(shared), step.t, step.params.transfer

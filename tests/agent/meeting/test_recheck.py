@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from agent.core.meeting.agreement import cycle_failure
+from agent.core.meeting.anchors import EdgeAnchor
 from agent.core.meeting.cluster import (
     ClusterState,
     MergeEdge,
@@ -22,7 +23,7 @@ from agent.core.meeting.cluster import (
 from agent.core.meeting.coordinator import meeting_job_done, meeting_step, run_merge_job
 from agent.core.meeting.params import PlantParams, RecheckParams
 from protocol.peer import MergePropose
-from protocol.se2 import compose
+from protocol.se2 import compose, inverse
 from tests.agent.meeting.test_coordinator import N_SCANS, PARAMS, Pair, edge, pose_error, recording, true_T
 
 FAST = replace(PARAMS, recheck=RecheckParams(period_s=0.5, min_new_scans=1, poll_period_s=0.1))
@@ -226,3 +227,43 @@ def test_the_verifier_s_cycle_check_leaves_out_the_edges_a_new_one_runs_parallel
     assert cycle_failure(cluster, parallel, PARAMS) is None
     via_r3 = ClusterState({old, edge("r2", "r3", (1.0, 0.0, 0.0)), edge("r1", "r3", (2.0, 0.0, 0.0))})
     assert "cycle does not close" in cycle_failure(via_r3, parallel, PARAMS)
+
+
+def test_an_edge_its_other_map_jumped_under_follows_the_jump_by_its_anchors(merged):
+    """The other end's SLAM moved its nodes in the overlap 0.4 m at once since the edge was
+    anchored (a loop closed): with re-alignments of at most 0.25 m the edge would be undone
+    (the test above); its anchors carry it to where the maps are now, and the recheck
+    re-aligns it there instead, near the right transform, counting no disagreement."""
+    near = replace(FAST, recheck=replace(FAST.recheck, refine=replace(FAST.recheck.refine, max_shift_m=0.25)))
+    offset = np.array([0.4, 0.0, 0.0])
+    s1, off = _off(merged.states["r1"], tuple(offset))
+    held = s1.sharing.member_maps["r2"]
+    _, slam, _ = merged.rec["r1"][N_SCANS - 1]
+    mine = np.arange(len(slam.drawn))
+    theirs = np.arange(len(held.node_poses))
+    then = np.array([compose(inverse(offset), p) for p in held.node_poses])  # D_r2 = offset
+    anchor = EdgeAnchor(mine, np.asarray(slam.drawn, float), theirs, then)
+    s1 = replace(s1, rechecks=replace(s1.rechecks, anchors={off.edge_id: anchor}))
+    sent = []
+    s1, events, jobs = _rounds(s1, "r1", merged, N_SCANS * 0.1 + 1.0, 1, near, sent=sent)
+    assert [e.kind for e in events] == ["realign"], [(e.kind, e.reason) for e in events]
+    assert s1.rechecks.last[off.edge_id].failures == 0
+    metres, degrees = pose_error(compose(off.T_from("r1"), inverse(offset)), jobs[0].T_centre_a_b)
+    assert metres < 1e-9 and degrees < 1e-9  # the anchors undo the jump exactly
+    (proposal,) = [m for m in sent if isinstance(m, MergePropose)]
+    (right,) = merged.states["r1"].cluster.edges
+    metres, degrees = pose_error(right.T_a_b, proposal.T_a_b)
+    assert metres < 0.05 and degrees < 0.5, (metres, degrees)
+
+
+def test_new_edges_are_anchored_on_the_nodes_in_the_overlap_and_unmoved_anchors_change_nothing(merged):
+    """Once the other end's shared map (with its node poses) is held, a recheck's look anchors
+    the edge; while neither SLAM moved its nodes the search is centred on the edge itself."""
+    s1 = merged.states["r1"]
+    (edge_,) = s1.cluster.edges
+    assert len(s1.sharing.member_maps["r2"].node_poses) > 0
+    s1, _, jobs = _rounds(s1, "r1", merged, N_SCANS * 0.1 + 1.0, 1)
+    anchor = s1.rechecks.anchors[edge_.edge_id]
+    assert len(anchor.my_nodes) > 0 and len(anchor.other_nodes) > 0
+    metres, degrees = pose_error(edge_.T_from("r1"), jobs[0].T_centre_a_b)
+    assert metres < 1e-9 and degrees < 1e-9
