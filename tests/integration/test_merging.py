@@ -65,12 +65,19 @@ def test_two_robots_merge_under_30_percent_loss(tmp_path):
 
 
 def test_two_robots_merge_in_real_time(tmp_path):
-    """Not lockstep: the merge jobs run beside the scan loop and their results land ticks later."""
+    """Not lockstep: the merge jobs run beside the scan loop and their results land ticks
+    later. Both robots end in one membership; in real time a re-alignment one end commits
+    in the run's last moment may not have reached the other end when the run stops (no
+    barrier ends a real-time run), so the edge digests may differ there, the members not."""
     rep, _ = _run(tmp_path, 2, 1, 150, pacing=("--speed", "3"))
     m = rep["merges"]
     assert m["successful_transformations"] >= 1 and m["false_merges"] == 0, m
     assert m["merge_error_m"] < 0.25
-    _one_cluster(rep, ["r1", "r2"])
+    final = rep["clusters"]["final"]
+    assert {tuple(c["members"]) for c in final} == {("r1", "r2")}, final
+    assert sorted(r for c in final for r in c["reported_by"]) == ["r1", "r2"]
+    if len(final) > 1:  # two digests of one membership: a re-alignment in flight at the end
+        assert m["realignments"] >= 1, m
 
 
 def test_three_robots_end_in_one_cluster(tmp_path):
