@@ -293,7 +293,10 @@ def _run(args) -> int:
             view.close()
         print(f"clusterslam {command}: error: {e}", file=sys.stderr)
         return 2
-    parent_watch_of(args, exit_after_s=params.run.orphan_stop_s)  # SIGTERM: the orderly stop
+    parent = parent_watch_of(args, exit_after_s=params.run.orphan_stop_s)  # SIGTERM: the orderly stop
+    if parent is not None and parent.gone():  # it died before the kernel could be asked
+        print(f"clusterslam {command}: error: the process that started it is gone", file=sys.stderr)
+        return 1
     try:
         return run_fleet(params, out, record=record, view=view)
     except (CarmenError, RelationsError, NamespaceError, FleetError) as e:

@@ -325,6 +325,22 @@ def test_a_bench_s_run_and_its_fleet_stop_when_the_bench_is_killed(tmp_path, pro
                 os.kill(c, signal.SIGKILL)
 
 
+def test_a_run_whose_starter_is_already_gone_starts_nothing(tmp_path):
+    """``--exit-with-parent=PID`` naming a process that is not the run's parent (its starter
+    died before the run could ask the kernel to follow it): one line, exit 1, no fleet."""
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait(timeout=30)  # a pid that has ended
+    out = tmp_path / "run"
+    proc = subprocess.run(
+        [*_run_cmd(out, "--lockstep", "--max-sim-time", "5"), f"--exit-with-parent={gone.pid}"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 1 and "the process that started it is gone" in proc.stderr, proc.stderr
+    assert not (out / "logs").exists()
+
+
 def test_lockstep_same_seed_same_run_merges_and_stop_included(tmp_path):
     """Two lockstep runs of a seed that end at the coverage target: the same stop tick, the
     same merges, and the same final trajectories and maps, byte for byte."""
