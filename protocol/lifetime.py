@@ -6,10 +6,10 @@ that started it, however that run ends (``kill -9`` included).
 (the parent may die before the request, and other kernels have no such request: the shells
 poll it in their loops). The parent passes its own pid on the child's command line
 (``--exit-with-parent=PID``, ``exit_with_parent_argv``), so a child whose parent died while
-it was starting sees it gone at once instead of taking init for its parent. A backstop thread ends
-the process outright ``exit_after_s`` after the parent's death, should its orderly stop hang
-(e.g. in closing a zenoh session whose peers are gone). ``Lifeline`` follows a
-process on another host, by its liveliness token.
+it was starting sees it gone at once instead of taking init for its parent. A backstop
+thread ends the process outright ``exit_after_s`` after the parent's death, should its
+orderly stop hang (e.g. in closing a zenoh session whose peers are gone). ``Lifeline``
+follows a process on another host, by its liveliness token.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ def add_exit_with_parent_argument(p: argparse.ArgumentParser) -> None:
         const=0,
         metavar="PID",
         help="stop when the process that started this one (PID, default the parent) dies "
-        "(the orchestrator asks for it)",
+        "(an orchestrator asks it of its fleet, a bench of its runs)",
     )
 
 
