@@ -234,6 +234,7 @@ def explore_page(report: dict, speedup_png: bytes, folder: str) -> str:
             f["runs"],
             f["time_to_90_s"],
             f["time_to_95_s"],
+            f["fleet_time_to_95_s"],
             f["speedup"],
             f["idle_robot_s"],
             f["idle_robots"],
@@ -252,6 +253,7 @@ def explore_page(report: dict, speedup_png: bytes, folder: str) -> str:
             r["seed"],
             r.get("time_to_90_s"),
             r.get("time_to_95_s"),
+            r.get("fleet_time_to_95_s"),
             r.get("idle_robot_s"),
             r.get("distance_m_mean"),
             r["wall_s"],
@@ -273,8 +275,9 @@ def explore_page(report: dict, speedup_png: bytes, folder: str) -> str:
                     "speedup is 1 robot's 95 % time over N robots'"
                 ),
                 table(
-                    ("strategy", "world", "robots", "runs", "90 % (sim s)", "95 % (sim s)", "speedup")
-                    + ("idle (robot-s)", "idle robots", "distance per robot (m)", "wall per run (s)"),
+                    ("strategy", "world", "robots", "runs", "90 % (sim s)", "95 % (sim s)")
+                    + ("95 %, all maps (sim s)", "speedup", "idle (robot-s)", "idle robots")
+                    + ("distance per robot (m)", "wall per run (s)"),
                     rows,
                     digits=1,
                 ),
@@ -284,8 +287,9 @@ def explore_page(report: dict, speedup_png: bytes, folder: str) -> str:
                 "runs",
                 "Every run",
                 table(
-                    ("world", "strategy", "robots", "seed", "90 % (sim s)", "95 % (sim s)", "idle (robot-s)")
-                    + ("distance per robot (m)", "wall (s)", "exit", "run"),
+                    ("world", "strategy", "robots", "seed", "90 % (sim s)", "95 % (sim s)")
+                    + ("95 %, all maps (sim s)", "idle (robot-s)", "distance per robot (m)", "wall (s)")
+                    + ("exit", "run"),
                     runs,
                     digits=1,
                 ),
