@@ -510,12 +510,15 @@ def summary(rep: dict, out: Path) -> str:
     if "replay" not in rep:
         lines.append(f"coverage {100 * frac[-1]:.1f}%" if frac else "coverage: no map received")
         fleet = rep["coverage"]["fleet_fraction"]
-        together = f"every robot's map together {100 * fleet[-1]:.1f}%, " if fleet else None
-        for what, times in (("", ttc), (together, rep["time_to_fleet_coverage_s"])):
-            if what is not None:
-                lines[-1] += f"; {what}time to " + ", ".join(
-                    f"{float(k):.0%}: {'-' if v is None else f'{v / 60:.2f} min'}" for k, v in times.items()
-                )
+        parts = [("", ttc)]
+        if fleet:
+            parts.append(
+                (f"every robot's map together {100 * fleet[-1]:.1f}%, ", rep["time_to_fleet_coverage_s"])
+            )
+        for what, times in parts:
+            lines[-1] += f"; {what}time to " + ", ".join(
+                f"{float(k):.0%}: {'-' if v is None else f'{v / 60:.2f} min'}" for k, v in times.items()
+            )
     for rid, p in rep["per_robot"].items():
         ate = "-" if p["ate_rmse_m"] is None else f"{p['ate_rmse_m']:.3f} m"
         odo = "-" if p["odometry_ate_rmse_m"] is None else f"{p['odometry_ate_rmse_m']:.3f} m"

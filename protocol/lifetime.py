@@ -45,12 +45,12 @@ def exit_with_parent_argv() -> list[str]:
     return [f"--exit-with-parent={os.getpid()}"]
 
 
-def parent_watch_of(args, exit_after_s: float = 3.0) -> ParentWatch | None:
-    """The started watch that ``--exit-with-parent`` asks for (ending the process outright
-    ``exit_after_s`` after the parent's death), else None."""
+def parent_watch_of(args, **watch) -> ParentWatch | None:
+    """The started watch that ``--exit-with-parent`` asks for (``watch``: ``ParentWatch``'s
+    timing), else None."""
     if args.exit_with_parent is None:
         return None
-    return ParentWatch(args.exit_with_parent or os.getppid(), exit_after_s).start()
+    return ParentWatch(args.exit_with_parent or os.getppid(), **watch).start()
 
 
 class ParentWatch:

@@ -43,10 +43,10 @@ from agent.core.align.strategies import (
     MeetingPrior,
     MergeDecision,
     VerdictParams,
+    VerifiesOnItsLevels,
     checked_levels,
     decided,
     fine_levels,
-    verified,
     walls_missing,
 )
 from protocol.grid import GridGeometry
@@ -149,7 +149,7 @@ def runner_up(
     return None
 
 
-class GlobalSearchStrategy:
+class GlobalSearchStrategy(VerifiesOnItsLevels):
     """Hypotheses from edge headings and FFT correlation, refined, judged on the margin
     over a distinct second solution and the full evidence."""
 
@@ -190,16 +190,3 @@ class GlobalSearchStrategy:
             ambiguity_margin=ambiguity_margin(best_m, runner_up_m),
             candidates_evaluated=refined.evaluated,
         )
-
-    def verify(
-        self,
-        map_a,
-        geom_a: GridGeometry,
-        map_b,
-        geom_b: GridGeometry,
-        T_a_b,
-        params: GlobalSearchParams,
-        path_a=None,
-    ) -> MergeDecision:
-        """The verdict on a given T_a_b from these maps alone (no search, so no margin test)."""
-        return verified(map_a, geom_a, map_b, geom_b, T_a_b, params.levels, params.verdict, path_a)

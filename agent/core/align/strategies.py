@@ -454,7 +454,16 @@ class MergeStrategy(Protocol):
     ) -> MergeDecision: ...
 
 
-class BasicStrategy:
+class VerifiesOnItsLevels:
+    """``MergeStrategy.verify`` for a strategy whose params hold its search ``levels`` and its
+    ``verdict``: the verdict on a given T_a_b from these maps alone, on the finest level (no
+    search, so no margin, ambiguity or gate test)."""
+
+    def verify(self, map_a, geom_a: GridGeometry, map_b, geom_b: GridGeometry, T_a_b, params, path_a=None):
+        return verified(map_a, geom_a, map_b, geom_b, T_a_b, params.levels, params.verdict, path_a)
+
+
+class BasicStrategy(VerifiesOnItsLevels):
     """Birk and Carpin: search the whole transform space, accept on omega."""
 
     name = "basic"
@@ -482,19 +491,6 @@ class BasicStrategy:
         space = UniformBox(pivot, walls_a.min(axis=0) - margin, walls_a.max(axis=0) + margin)
         found = search(levels_a, levels_b, space, params.search, rng)
         return _searched(levels_a, levels_b, found, params.verdict, path_a)
-
-    def verify(
-        self,
-        map_a,
-        geom_a: GridGeometry,
-        map_b,
-        geom_b: GridGeometry,
-        T_a_b,
-        params: BasicParams,
-        path_a=None,
-    ) -> MergeDecision:
-        """The verdict on a given T_a_b, from these maps alone (no search)."""
-        return verified(map_a, geom_a, map_b, geom_b, T_a_b, params.levels, params.verdict, path_a)
 
 
 def gate_of(prior: MeetingPrior, resolution_m: float, params: ClusteredParams) -> GaussianGate:
@@ -534,7 +530,7 @@ def meeting_contradictions(
     return evidence.wall_contradiction_rate
 
 
-class ClusteredStrategy:
+class ClusteredStrategy(VerifiesOnItsLevels):
     """The thesis: search only the gate around the meeting point, accept on the evidence."""
 
     name = "clustered"
@@ -565,20 +561,6 @@ class ClusteredStrategy:
         return _searched(
             levels_a, levels_b, found, params.verdict, path_a, meeting_contradiction_rate=at_meeting
         )
-
-    def verify(
-        self,
-        map_a,
-        geom_a: GridGeometry,
-        map_b,
-        geom_b: GridGeometry,
-        T_a_b,
-        params: ClusteredParams,
-        path_a=None,
-    ) -> MergeDecision:
-        """The verdict on a given T_a_b, from these maps alone (no search, so no ambiguity
-        or gate test)."""
-        return verified(map_a, geom_a, map_b, geom_b, T_a_b, params.levels, params.verdict, path_a)
 
 
 # ``global`` builds on the definitions above (verdict, decision), so it is imported after them.
