@@ -401,7 +401,9 @@ def test_a_death_mid_negotiation_repeats_for_a_seed_and_the_pair_merges_again(tm
         # committed to the dead start (at the hold that finds it dead), then to the new one
         assert commits[0]["stamp"] < died + 1.0 < commits[-1]["stamp"]
         assert [c["members"] for c in rep["clusters"]["final"]] == [["r1", "r2"]]
-    r2_events = [[(e["kind"], e["t_s"]) for e in rep["events"] if e["who"] == "r2"] for rep in reps]
+    # the same events at the same ticks; two seen at one tick (the process's exit and its
+    # liveliness token's loss) come in the order the orchestrator happens to notice them
+    r2_events = [sorted((e["t_s"], e["kind"]) for e in rep["events"] if e["who"] == "r2") for rep in reps]
     assert r2_events[0] == r2_events[1]
     for rid in ("r1", "r2"):
         a, b = ((tmp_path / f"run{k}" / "trajectories" / f"{rid}.tum").read_bytes() for k in range(2))
