@@ -40,11 +40,12 @@ def apply_link_fault(observer, fault: LinkFault, kernel_take=None) -> LinkFault:
     (at a hold: the tick after it, in every run of a seed), and, given ``kernel_take`` (a
     --netns run with fixed kernel loss), the kernel now: ``kernel_take(fault, percent)``
     with 100 for a cut or partition, else the loss's percentage on top of the base loss. An
-    event names it; the sent fault (numbered) is returned, so the caller can record its heal."""
+    event at its start names it; the sent fault (numbered) is returned, so the caller can
+    record its heal."""
     sent = observer.send_world_command(fault)
     if kernel_take is not None:
         kernel_take(fault, 100 if fault.loss >= 1.0 else round(100 * fault.loss))
-    observer.record(fault.kind, *describe(fault))
+    observer.record(fault.kind, *describe(fault), t_s=fault.from_s)
     return sent
 
 

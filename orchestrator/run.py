@@ -464,7 +464,7 @@ def _watch(fleet: _Fleet, interrupted, progress) -> _Outcome:
                 outcome.failure = _crash(world)
             break
         if look is not None or not fleet.holds:  # deaths taken at a hold: restarts repeat for a seed
-            outcome.failure = _follow_agents(fleet, progress)
+            outcome.failure = _follow_agents(fleet, progress, sim_t if look is None else look[0])
             if outcome.failure is not None:
                 break
         if look is not None and hold is not None:  # a world restarted there holds at it again
@@ -573,21 +573,21 @@ def _mission_check(
     return None, done_at
 
 
-def _follow_agents(fleet: _Fleet, progress) -> str | None:
-    """Report the agents that died since the last look (an event each); the failure that
-    stops the run, if one does (``--on-crash stop``, or no agent left)."""
+def _follow_agents(fleet: _Fleet, progress, at_s: float) -> str | None:
+    """Report the agents that died since the last look, at sim time ``at_s`` (an event each);
+    the failure that stops the run, if one does (``--on-crash stop``, or no agent left)."""
     run = fleet.params.run
     for rid, c in zip(fleet.ids, fleet.children[1:], strict=True):
         if rid in fleet.dead or c.poll() is None:
             continue
         how = _crash(c)
-        fleet.observer.record("died", rid, how)
+        fleet.observer.record("died", rid, how, t_s=at_s)
         if run.on_crash == "stop":
             fleet.dead.add(rid)
             return how
         if run.on_crash == "restart" or rid in fleet.force_restart:
             fleet.force_restart.discard(rid)
-            _restart(fleet, rid)
+            _restart(fleet, rid, at_s)
             print(f"{how}; started it again", file=progress)
             continue
         fleet.dead.add(rid)
@@ -623,7 +623,7 @@ def _apply_chaos(fleet: _Fleet, at_s: float) -> None:
     kill or a restart is SIGKILL (waited for, so that ``_follow_agents`` reports it, and a
     restart starts again, before the hold is released), a restart of the world a new world
     that resumes (``_restart_world``), a freeze SIGSTOP until its thaw (SIGCONT). Each is an
-    event."""
+    event at ``at_s``: in lockstep the hold's tick, whenever the observer hears of it."""
     observer = fleet.observer
     for fault in [f for f in fleet.heals if f.until_s <= at_s]:
         fleet.heals.remove(fault)
@@ -637,35 +637,37 @@ def _apply_chaos(fleet: _Fleet, at_s: float) -> None:
                 fleet.heals.append(sent)
             continue
         if action.do == "spawn":
-            _spawn(fleet, action.robot, action.pose)
+            _spawn(fleet, action.robot, action.pose, at_s)
             continue
         if action.restarts_world:
-            _restart_world(fleet)
+            _restart_world(fleet, at_s)
             continue
         child = fleet.children[fleet.ids.index(action.robot) + 1]
         if action.do == "start" and action.robot in fleet.dead:
             fleet.dead.discard(action.robot)
             fleet.curve.retired.discard(action.robot)  # its maps count again
-            _restart(fleet, action.robot)
+            _restart(fleet, action.robot, at_s)
             continue
         if child.poll() is not None or action.do == "start":
-            observer.record("chaos", action.robot, f"{action.do} at {action.at_s:g} s: not running")
+            observer.record("chaos", action.robot, f"{action.do} at {action.at_s:g} s: not running", t_s=at_s)
             continue
         if action.do == "freeze":
             os.kill(child.pid, signal.SIGSTOP)  # a process this run started
             fleet.thaws.append((at_s + action.for_s, action.robot, child.pid))  # for_s from when taken
-            observer.record("frozen", action.robot, f"SIGSTOP (pid {child.pid}) for {action.for_s:g} s")
+            observer.record(
+                "frozen", action.robot, f"SIGSTOP (pid {child.pid}) for {action.for_s:g} s", t_s=at_s
+            )
             continue
         if action.do == "restart":
             fleet.force_restart.add(action.robot)
         os.kill(child.pid, signal.SIGKILL)  # a process this run started
-        observer.record("killed", action.robot, f"{action.do}: SIGKILL (pid {child.pid})")
+        observer.record("killed", action.robot, f"{action.do}: SIGKILL (pid {child.pid})", t_s=at_s)
         try:  # gone before the hold is released, so _follow_agents takes it at this hold
             child.proc.wait(timeout=KILL_WAIT_S)
         except subprocess.TimeoutExpired:
             pass
     for thaw in [t for t in fleet.thaws if t[0] <= at_s]:
-        _thaw(fleet, thaw)
+        _thaw(fleet, thaw, at_s)
     while fleet.kernel_faults and fleet.kernel_faults[0][0] <= at_s:
         t_s, do, a, b = fleet.kernel_faults.pop(0)
         _kernel_fault(fleet, at_s, do, [(a, b)], 100 if do == "cut" else None)
@@ -684,7 +686,7 @@ def _kernel_fault(fleet: _Fleet, at_s: float, do: str, pairs, percent: int | Non
         scans = {rid: s.scans_processed for rid, s in observer.latest_status.items()}
     for a, b in pairs:
         loss = kernel.loss_percent[(a, b)]
-        observer.record("kernel", f"{a}-{b}", f"{do} at {at_s:g} s: nft loss {loss} %")
+        observer.record("kernel", f"{a}-{b}", f"{do} at {at_s:g} s: nft loss {loss} %", t_s=at_s)
         fleet.kernel_log.append(
             {
                 "t_s": at_s,
@@ -753,7 +755,7 @@ def _kernel_take(fleet: _Fleet, at_s: float):
     )
 
 
-def _spawn(fleet: _Fleet, rid: str, pose) -> None:
+def _spawn(fleet: _Fleet, rid: str, pose, at_s: float) -> None:
     """Robot ``rid`` joins the running world at ``pose`` and its agent starts (its first
     incarnation); like a restart it is not live until its first status comes in."""
     fleet.observer.send_world_command(Spawn(0, rid, tuple(float(v) for v in pose)))
@@ -770,10 +772,12 @@ def _spawn(fleet: _Fleet, rid: str, pose) -> None:
     fleet.restarting[rid] = child.pid
     where = ", ".join(f"{v:g}" for v in pose)
     incarnation = fleet.starts.incarnation[rid]
-    fleet.observer.record("spawned", rid, f"at ({where}), pid {child.pid}, incarnation {incarnation:x}")
+    fleet.observer.record(
+        "spawned", rid, f"at ({where}), pid {child.pid}, incarnation {incarnation:x}", t_s=at_s
+    )
 
 
-def _restart_world(fleet: _Fleet) -> None:
+def _restart_world(fleet: _Fleet, at_s: float) -> None:
     """SIGKILL the world (waited for) and start a new one that resumes after the last tick
     it published: every robot at its true pose then (a robot spawned since, at its spawn
     pose), the link faults in force, the world commands sent counted as taken; the resume
@@ -784,7 +788,7 @@ def _restart_world(fleet: _Fleet) -> None:
     with observer.lock:
         ticked, old_epoch = bool(observer.truth), observer.world_epoch
     if not ticked:
-        observer.record("chaos", "world", "restart: no tick yet to resume from")
+        observer.record("chaos", "world", "restart: no tick yet to resume from", t_s=at_s)
         return
     os.kill(old.pid, signal.SIGKILL)  # the world this run started
     try:
@@ -833,7 +837,7 @@ def _restart_world(fleet: _Fleet) -> None:
         time.sleep(run.watch_period_s)
 
 
-def _thaw(fleet: _Fleet, thaw) -> None:
+def _thaw(fleet: _Fleet, thaw, at_s: float) -> None:
     _, rid, pid = thaw
     fleet.thaws.remove(thaw)
     if (
@@ -841,10 +845,10 @@ def _thaw(fleet: _Fleet, thaw) -> None:
         and fleet.children[fleet.ids.index(rid) + 1].poll() is None
     ):
         os.kill(pid, signal.SIGCONT)  # a process this run started
-        fleet.observer.record("thawed", rid, f"SIGCONT (pid {pid})")
+        fleet.observer.record("thawed", rid, f"SIGCONT (pid {pid})", t_s=at_s)
 
 
-def _restart(fleet: _Fleet, rid: str) -> None:
+def _restart(fleet: _Fleet, rid: str, at_s: float) -> None:
     """A new start of ``rid``'s agent, a new incarnation; it is not live (the run does not wait
     for it) until its first status comes in."""
     index = fleet.ids.index(rid) + 1
@@ -854,7 +858,9 @@ def _restart(fleet: _Fleet, rid: str) -> None:
     child.start()
     fleet.children[index] = child
     fleet.restarting[rid] = child.pid
-    fleet.observer.record("restarted", rid, f"pid {child.pid}, incarnation {fleet.starts.incarnation[rid]:x}")
+    fleet.observer.record(
+        "restarted", rid, f"pid {child.pid}, incarnation {fleet.starts.incarnation[rid]:x}", t_s=at_s
+    )
 
 
 def _live_ids(fleet: _Fleet) -> list[str]:
@@ -871,7 +877,7 @@ def _collect(fleet: _Fleet) -> tuple[dict, dict]:
     maps are final; each agent is asked for its trajectory (it solves its waiting loops) and
     then its map (drawn at that solution)."""
     for thaw in list(fleet.thaws):  # a frozen agent answers the final queries, and stops
-        _thaw(fleet, thaw)
+        _thaw(fleet, thaw, _sim_time(fleet.observer))
     fleet.observer.recording = False  # what follows is the run's own stop
     stop_children(fleet.children[:1], fleet.params.run.grace_s)
     final_maps, final_trajectories = {}, {}
