@@ -8,11 +8,14 @@ scan and the sim time, and returns the next ``ExplorerState`` and a velocity com
   goal near them, with cells near blacklisted points excluded, cells near ``avoid_goals``
   (goals to steer clear of) penalized and cells near the current goal favoured
   (hysteresis); a cluster's utility is ``goal cost - frontier_size_gain * min(length,
-  frontier_size_cap_m) - frontier_work_gain * min(work, frontier_work_cap_m2)``, where the
+  frontier_size_cap_m) - work_gain * min(work, frontier_work_cap_m2)``, where the
   work is the unknown area behind the cluster (``frontiers.frontier_work``: within
   ``frontier_work_reach_m`` through unknown cells, bounded by the map's walls), the
   information to be gained there (Burgard et al. 2005): with a gain, a doorway into an
-  unmapped room outweighs a nearer scrap of frontier along a mapped wall.
+  unmapped room outweighs a nearer scrap of frontier along a mapped wall. The gain is
+  ``frontier_work_gain`` while the robot hears a member of its cluster and
+  ``frontier_work_gain_alone`` (none by default) while it hears none: a robot on its own
+  goes nearest first, the way robots of a fleet meet and merge early.
 - Coordination with the other robots I know of (``peers``: their positions and goals in my
   map frame; the cluster's members, and neighbours of other clusters), by ``strategy``:
   ``minpos`` (Bautin et al. 2012): one more Dijkstra call gives every peer's path cost to
@@ -116,10 +119,13 @@ class ExploreParams(Params):
     # m of path cost a goal may cost more per m of frontier length
     frontier_size_gain: float = non_negative(0.5)
     frontier_size_cap_m: float = non_negative(4.0)  # frontier length beyond which a cluster counts no bigger
-    # m of path cost a goal may cost more per m^2 of unknown area behind its frontier (off by
-    # default: 1.0 maps area2 sooner with 1, 4 and 8 robots, but two robots that no longer
-    # meet early merge later in area1 and office; docs/benchmarks.md)
-    frontier_work_gain: float = non_negative(0.0)
+    # m of path cost a goal may cost more per m^2 of unknown area behind its frontier, for a
+    # robot that hears a member of its cluster (members split the building by what is left)
+    frontier_work_gain: float = non_negative(1.0)
+    # the same for a robot that hears no member (merged with no one yet, or out of their
+    # range): nearest first, so robots meet early (with 1.0 here two robots of area1 met
+    # later and merged later; docs/benchmarks.md)
+    frontier_work_gain_alone: float = non_negative(0.0)
     frontier_work_cap_m2: float = non_negative(25.0)  # unknown area beyond which a cluster counts no bigger
     frontier_work_reach_m: float = positive(5.0)  # how far behind a frontier unknown area counts
     avoid_radius_m: float = non_negative(2.0)  # goals closer than this to another robot's goal are penalized
@@ -446,11 +452,14 @@ def _replan(state, logodds, geometry, xy, hits_map, on_robot, avoid, peers, t, p
     frontiers = find_frontiers(grid.free, grid.unknown, ~grid.occupied, score, params.frontier)
     lengths = np.minimum(frontiers.sizes * grid.geometry.resolution, params.frontier_size_cap_m)
     utility = frontiers.goal_scores - params.frontier_size_gain * lengths
-    if params.frontier_work_gain > 0.0:
+    work_gain = (
+        params.frontier_work_gain if any(p.in_cluster for p in peers) else params.frontier_work_gain_alone
+    )
+    if work_gain > 0.0:
         work = frontier_work(
             frontiers.labels, grid.unknown, grid.geometry.resolution, params.frontier_work_reach_m
         )
-        utility = utility - params.frontier_work_gain * np.minimum(work, params.frontier_work_cap_m2)
+        utility = utility - work_gain * np.minimum(work, params.frontier_work_cap_m2)
     if np.isfinite(utility).any():
         order = utility
         if params.strategy == "minpos" and peers:

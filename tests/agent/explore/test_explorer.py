@@ -245,11 +245,10 @@ def test_avoid_goals_send_the_robot_to_another_frontier():
     assert np.sign(avoided.goal[0] - 6.0) == -side
 
 
-def test_a_doorway_into_an_unmapped_room_outweighs_a_longer_scrap_along_a_mapped_wall():
+def hall_with_a_doorway_and_a_scrap():
     """A hall mapped but for a strip along its south wall (a 4 m frontier, 2.6 m of path
     away), and a room beyond a 1.2 m door in its north wall, mapped 0.6 m deep (5.5 m of
-    path away): the work behind the doorway, the unknown room, outweighs the nearer scrap;
-    without the work term the nearer frontier wins."""
+    path away); the robot in the hall's middle, facing north."""
     north = [[0, 6, 3.4, 6], [4.6, 6, 8, 6], [0, 10, 8, 10], [0, 6, 0, 10], [8, 6, 8, 10]]
     walls = [*HALL[:2], HALL[3], *north]  # the hall open to the room through its door
     geometry, logodds = raster(walls, 8, 10)
@@ -257,13 +256,34 @@ def test_a_doorway_into_an_unmapped_room_outweighs_a_longer_scrap_along_a_mapped
     x, y = (v.reshape(geometry.shape) for v in geometry.center_of(rows.ravel(), cols.ravel()).T)
     logodds[(y > 6.6) & (y < 9.9) & (x > 0.1) & (x < 7.9)] = 0.0  # the room, unmapped
     logodds[(y > 0.06) & (y < 0.7) & (x > 2.0) & (x < 6.0)] = 0.0  # the scrap
-    pose = (4.0, 3.0, math.pi / 2)
-    work = replace(PARAMS, frontier_work_gain=1.0)
-    state, *_ = step(ExplorerState(), (geometry, logodds), pose, 0.0, walls, params=work)
+    return walls, (geometry, logodds), (4.0, 3.0, math.pi / 2)
+
+
+def test_a_doorway_into_an_unmapped_room_outweighs_a_longer_scrap_along_a_mapped_wall():
+    """The work behind the doorway, the unknown room, outweighs the nearer scrap; without the
+    work term the nearer frontier wins."""
+    walls, world, pose = hall_with_a_doorway_and_a_scrap()
+    work = replace(PARAMS, frontier_work_gain_alone=1.0)
+    state, *_ = step(ExplorerState(), world, pose, 0.0, walls, params=work)
     assert state.goal[1] > 5.0  # the doorway
-    no_work = replace(PARAMS, frontier_work_gain=0.0)
-    state, *_ = step(ExplorerState(), (geometry, logodds), pose, 0.0, walls, params=no_work)
+    no_work = replace(PARAMS, frontier_work_gain=0.0, frontier_work_gain_alone=0.0)
+    state, *_ = step(ExplorerState(), world, pose, 0.0, walls, params=no_work)
     assert state.goal[1] < 1.0  # the scrap
+
+
+def test_the_work_behind_a_frontier_counts_while_a_member_is_heard_and_not_alone():
+    """The defaults: a robot that hears a member of its cluster (here one outside the hall, at
+    equal rank for both frontiers) takes the doorway; alone, or hearing only a neighbour of
+    another cluster, it takes the nearer scrap."""
+    walls, world, pose = hall_with_a_doorway_and_a_scrap()
+    alone, *_ = step(ExplorerState(), world, pose, 0.0, walls)
+    assert alone.goal[1] < 1.0  # the scrap
+    member = (Peer(xy=(40.0, 40.0), goal=None, wins_ties=False),)
+    heard, *_ = step(ExplorerState(), world, pose, 0.0, walls, peers=member)
+    assert heard.goal[1] > 5.0  # the doorway
+    neighbour = (Peer(xy=(40.0, 40.0), goal=None, wins_ties=False, in_cluster=False),)
+    other_cluster, *_ = step(ExplorerState(), world, pose, 0.0, walls, peers=neighbour)
+    assert other_cluster.goal[1] < 1.0
 
 
 def corridor_with_two_frontiers():
