@@ -47,7 +47,7 @@ def test_identity_gives_zero_error():
 
 
 @given(x=st.floats(-100, 100), y=st.floats(-100, 100), theta=st.floats(-math.pi, math.pi))
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=25)
 def test_a_rigid_offset_of_the_whole_estimate_gives_zero_error(x, y, theta):
     t, ref = _square_loop()
     relations = relations_from_reference(t, ref)
