@@ -27,7 +27,6 @@ from __future__ import annotations
 from dataclasses import MISSING, dataclass, field
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from protocol.grid import GridGeometry, free_mask, occupied_mask
 from protocol.params import Params, at_least, non_negative, positive, require, within
@@ -123,32 +122,15 @@ def known_window(occupancy: np.ndarray) -> tuple[slice, slice] | None:
     return slice(int(rows[0]), int(rows[-1]) + 1), slice(int(cols[0]), int(cols[-1]) + 1)
 
 
-def within_discs(occupancy: np.ndarray, geometry: GridGeometry, centres_xy, radius_m: float) -> np.ndarray:
-    """A copy of ROS int8 map ``occupancy`` (laid out by ``geometry``) with every cell whose
-    centre lies farther than ``radius_m`` (m) from each of the points ``centres_xy`` ([n, 2]
-    m, the map's frame) unknown: the union of the discs around them."""
-    centres = np.asarray(centres_xy, float).reshape(-1, 2)
-    out = np.full(np.shape(occupancy), -1, np.int8)
-    if len(centres) == 0:
-        return out
-    xs = geometry.origin_x + (np.arange(geometry.cols) + 0.5) * geometry.resolution
-    ys = geometry.origin_y + (np.arange(geometry.rows) + 0.5) * geometry.resolution
-    lo, hi = centres.min(axis=0) - radius_m, centres.max(axis=0) + radius_m
-    c0, c1 = int(np.searchsorted(xs, lo[0])), int(np.searchsorted(xs, hi[0], side="right"))
-    r0, r1 = int(np.searchsorted(ys, lo[1])), int(np.searchsorted(ys, hi[1], side="right"))
-    if c1 <= c0 or r1 <= r0:
-        return out
-    cells = np.stack(np.meshgrid(xs[c0:c1], ys[r0:r1]), axis=-1).reshape(-1, 2)
-    distances, _ = cKDTree(centres).query(cells, distance_upper_bound=radius_m * (1.0 + 1e-9) + 1e-12)
-    inside = (distances <= radius_m).reshape(r1 - r0, c1 - c0)
-    window = np.asarray(occupancy, np.int8)[r0:r1, c0:c1]
-    out[r0:r1, c0:c1] = np.where(inside, window, np.int8(-1))
-    return out
-
-
 def within_disc(occupancy: np.ndarray, geometry: GridGeometry, centre_xy, radius_m: float) -> np.ndarray:
-    """``within_discs`` of one centre ``centre_xy`` (m)."""
-    return within_discs(occupancy, geometry, np.asarray(centre_xy, float)[None], radius_m)
+    """A copy of ROS int8 map ``occupancy`` (laid out by ``geometry``) with every cell whose
+    centre lies farther than ``radius_m`` (m) from ``centre_xy`` (m, the map's frame) unknown."""
+    cx, cy = (float(v) for v in centre_xy)
+    xs = geometry.origin_x + (np.arange(geometry.cols) + 0.5) * geometry.resolution - cx
+    ys = geometry.origin_y + (np.arange(geometry.rows) + 0.5) * geometry.resolution - cy
+    out = np.array(occupancy, np.int8)
+    out[ys[:, None] ** 2 + xs[None, :] ** 2 > radius_m * radius_m] = -1
+    return out
 
 
 def _block_any(mask: np.ndarray, factor: int) -> np.ndarray:

@@ -33,7 +33,7 @@ from typing import Protocol
 
 import numpy as np
 
-from agent.core.align.distance_maps import LevelSpec, MapLevel, map_levels, within_discs
+from agent.core.align.distance_maps import LevelSpec, MapLevel, map_levels, within_disc
 from agent.core.align.search import (
     GaussianGate,
     SearchParams,
@@ -509,44 +509,25 @@ def gate_of(prior: MeetingPrior, resolution_m: float, params: ClusteredParams) -
     )
 
 
-def cut_near(
-    map_a,
-    geom_a: GridGeometry,
-    map_b,
-    geom_b: GridGeometry,
-    T_a_b,
-    near_xy_a,
-    radius_m: float,
-    level: LevelSpec,
-    verdict: VerdictParams,
-) -> tuple | None:
-    """The two maps cut to within ``radius_m`` of the points ``near_xy_a`` ([n, 2] m, frame
-    a; in frame b their preimages under T_a_b) and the evidence of T_a_b there on ``level``:
-    (cut a, cut b, evidence), or None when the cut holds less shared wall than the verdict's
-    least (too little to judge)."""
-    near_a = np.asarray(near_xy_a, float).reshape(-1, 2)
-    cut_a = within_discs(map_a, geom_a, near_a, radius_m)
-    cut_b = within_discs(map_b, geom_b, transform_points(inverse(T_a_b), near_a), radius_m)
-    if not ((cut_a >= 0).any() and (cut_b >= 0).any()):
-        return None
-    levels_a, levels_b = checked_levels(cut_a, geom_a, cut_b, geom_b, (level,))
-    evidence = decided(levels_a, levels_b, T_a_b, verdict).evidence
-    if evidence.shared_wall_m < max(verdict.min_shared_wall_m, geom_a.resolution):
-        return None
-    return cut_a, cut_b, evidence
-
-
 def meeting_contradictions(
     map_a, geom_a: GridGeometry, map_b, geom_b: GridGeometry, T_a_b, meeting_xy_a, params: ClusteredParams
 ) -> float:
     """The wall contradiction rate of T_a_b on the two maps cut to the disc of
     ``params.meeting_radius_m`` around the meeting point ``meeting_xy_a`` (m, frame a; in
-    frame b its preimage under T_a_b, ``cut_near``): whether the transform fits where the
-    robots met, not only on the whole overlap. nan when the disc holds less shared wall than
-    the verdict's least (too little to judge)."""
-    radius, level = params.meeting_radius_m, params.levels[-1]
-    cut = cut_near(map_a, geom_a, map_b, geom_b, T_a_b, meeting_xy_a, radius, level, params.verdict)
-    return math.nan if cut is None else cut[2].wall_contradiction_rate
+    frame b its preimage under T_a_b): whether the transform fits where the robots met, not
+    only on the whole overlap. nan when the disc holds less shared wall than the verdict's
+    least (too little to judge)."""
+    radius, verdict = params.meeting_radius_m, params.verdict
+    meeting_xy_b = transform_points(inverse(T_a_b), np.asarray(meeting_xy_a, float)[None])[0]
+    disc_a = within_disc(map_a, geom_a, meeting_xy_a, radius)
+    disc_b = within_disc(map_b, geom_b, meeting_xy_b, radius)
+    if not ((disc_a >= 0).any() and (disc_b >= 0).any()):
+        return math.nan
+    levels_a, levels_b = checked_levels(disc_a, geom_a, disc_b, geom_b, params.levels[-1:])
+    evidence = decided(levels_a, levels_b, T_a_b, verdict).evidence
+    if evidence.shared_wall_m < max(verdict.min_shared_wall_m, geom_a.resolution):
+        return math.nan
+    return evidence.wall_contradiction_rate
 
 
 class ClusteredStrategy(VerifiesOnItsLevels):

@@ -85,18 +85,3 @@ def anchored(T_me_other, anchor: EdgeAnchor, my_poses_now, other_poses_now) -> t
     D_other = _moved(anchor.other_nodes, anchor.other_then, other_poses_now)
     T = compose(compose(np.asarray(D_me, float), np.asarray(T_me_other, float)), inverse(np.asarray(D_other)))
     return tuple(float(v) for v in T)
-
-
-def met_at(T_me_other, anchor: EdgeAnchor, my_poses_now, other_poses_now) -> np.ndarray:
-    """Where the edge's robots met, now: the positions of both ends' anchor nodes at their
-    poses now, in my map frame ([n, 2] m; the other end's carried by T_me_other). An end
-    whose map lost nodes adds none."""
-    found = []
-    for nodes, poses, T in (
-        (anchor.my_nodes, my_poses_now, IDENTITY),
-        (anchor.other_nodes, other_poses_now, T_me_other),
-    ):
-        poses = np.asarray(poses, float).reshape(-1, 3)
-        if len(nodes) > 0 and nodes.max() < len(poses):
-            found.append(transform_points(np.asarray(T, float), poses[nodes, :2]))
-    return np.concatenate(found) if found else np.zeros((0, 2))

@@ -30,8 +30,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from agent.core.align.strategies import MeetingPrior
-from agent.core.meeting.anchors import met_at
-from agent.core.meeting.cluster import ClusterState, live_edges, robot_order_key, vetoed_edges
+from agent.core.meeting.cluster import ClusterState, robot_order_key
 from agent.core.meeting.contacts import in_contact, seen_recently
 from agent.core.meeting.jobs import LOCALIZE, PROPOSE, VERIFY, Localization, bundle_map, new_job
 from agent.core.meeting.negotiation import awaits_verdict
@@ -350,25 +349,8 @@ def request_verification(step: Step, proposal: MergePropose) -> bool:
     if proposer_map is None:
         return False
     T_me_peer = proposal.T_a_b if proposal.a == step.me else tuple(float(v) for v in inverse(proposal.T_a_b))
-    met = _met_at(step, proposal.sender, T_me_peer)
-    new_job(
-        step, VERIFY, proposal.sender, proposer_map, proposal=proposal, T_a_b=tuple(T_me_peer), met_xy_a=met
-    )
+    new_job(step, VERIFY, proposal.sender, proposer_map, proposal=proposal, T_a_b=tuple(T_me_peer))
     return True
-
-
-def _met_at(step: Step, peer: str, T_me_peer) -> np.ndarray | None:
-    """Where my anchored live edge with member ``peer`` (a proposal from it re-aligns it) met,
-    now, under ``T_me_peer`` (``anchors.met_at``); None without one (a merge, judged whole)."""
-    member_map = step.sharing.member_maps.get(peer)
-    if peer not in step.members() or member_map is None:
-        return None
-    vetoed = {ce.edge_id for ce in vetoed_edges(step.cluster)}
-    for e in sorted(live_edges(step.cluster), key=lambda e: e.edge_id):
-        anchor = step.rechecks.anchors.get(e.edge_id)
-        if anchor is not None and {e.a, e.b} == {step.me, peer} and e.edge_id not in vetoed:
-            return met_at(T_me_peer, anchor, step.slam.drawn, member_map.node_poses)
-    return None
 
 
 def verify_when_here(step: Step, proposal: MergePropose) -> None:

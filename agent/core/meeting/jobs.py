@@ -32,7 +32,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from agent.core.align.strategies import STRATEGIES, MeetingPrior, MergeDecision, Refinement, cut_near, refined
+from agent.core.align.strategies import STRATEGIES, MeetingPrior, MergeDecision, Refinement, refined
 from agent.core.meeting.cluster import MergeEvidence as EdgeEvidence
 from agent.core.meeting.params import MeetingParams
 from agent.core.meeting.peer_localization import PeerFix, Sighting, localize_peer, meeting_prior
@@ -83,9 +83,6 @@ class MergeJob:
     # ``anchors.anchored``; None: at T_a_b)
     T_centre_a_b: tuple | None = None
     my_path: np.ndarray | None = None  # [n, 2] m, my map frame: my SLAM nodes' positions (the verdict's)
-    # rechecks and verifications of a re-alignment: where the edge's robots met ([n, 2] m, my
-    # map frame: its anchor nodes now, ``anchors.met_at``); judged near there (``judged_maps``)
-    met_xy_a: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -220,34 +217,11 @@ def _propose(job: MergeJob, params: MeetingParams, rng: np.random.Generator) -> 
     return _result(job, decision.reason, fix, decision)
 
 
-def judged_maps(job: MergeJob, params: MeetingParams) -> tuple[np.ndarray, np.ndarray]:
-    """(my map, the peer's) as a recheck or a re-alignment's verification judges them: cut to
-    ``recheck.judged_within_m`` of where the edge's robots met (``job.met_xy_a``) when that
-    holds the verdict's least shared wall under ``job.T_a_b``, else whole."""
-    radius_m = params.recheck.judged_within_m
-    if job.met_xy_a is None or len(job.met_xy_a) == 0 or radius_m <= 0.0:
-        return job.my_map, job.peer_map
-    strategy = strategy_params(job.strategy, params)
-    cut = cut_near(
+def _verify(job: MergeJob, params: MeetingParams) -> JobResult:
+    decision = STRATEGIES[job.strategy].verify(
         job.my_map,
         job.my_geometry,
         job.peer_map,
-        job.peer_geometry,
-        np.asarray(job.T_a_b, float),
-        job.met_xy_a,
-        radius_m,
-        strategy.levels[-1],
-        strategy.verdict,
-    )
-    return (job.my_map, job.peer_map) if cut is None else cut[:2]
-
-
-def _verify(job: MergeJob, params: MeetingParams, my_map, peer_map) -> JobResult:
-    """The strategy's verdict on ``job.T_a_b`` from these maps (``judged_maps``)."""
-    decision = STRATEGIES[job.strategy].verify(
-        my_map,
-        job.my_geometry,
-        peer_map,
         job.peer_geometry,
         np.asarray(job.T_a_b, float),
         strategy_params(job.strategy, params),
@@ -257,14 +231,13 @@ def _verify(job: MergeJob, params: MeetingParams, my_map, peer_map) -> JobResult
 
 
 def _recheck(job: MergeJob, params: MeetingParams, rng: np.random.Generator) -> JobResult:
-    my_map, peer_map = judged_maps(job, params)
-    result = _verify(job, params, my_map, peer_map)
+    result = _verify(job, params)
     if not params.recheck.realign:
         return result
     refinement = refined(
-        my_map,
+        job.my_map,
         job.my_geometry,
-        peer_map,
+        job.peer_map,
         job.peer_geometry,
         job.T_a_b,
         params.recheck.refine,
@@ -300,7 +273,7 @@ def run_merge_job(job: MergeJob, params: MeetingParams, rng: np.random.Generator
         if job.kind == LOCALIZE:
             return _localize_only(job, params, rng)
         if job.kind == VERIFY:
-            return _verify(job, params, *judged_maps(job, params))
+            return _verify(job, params)
         if job.kind == RECHECK:
             return _recheck(job, params, rng)
     except ValueError as err:

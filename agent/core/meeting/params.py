@@ -41,12 +41,6 @@ class RecheckParams(Params):
     # m; an end's anchor nodes: its nodes at most this much farther from the other end's
     # trajectory (under the edge) than its node nearest to it
     anchor_radius_m: float = positive(3.0)
-    # m; a recheck (and the other end's verification of a re-alignment) judges the edge on the
-    # two maps cut to this distance from where its robots met (its anchor nodes now), where
-    # that holds the verdict's least shared wall (else on the whole overlap): each map's own
-    # SLAM bending far from there is not the edge's error. The meeting-point test's radius
-    # (``ClusteredParams.meeting_radius_m``); 0: the whole overlap
-    judged_within_m: float = non_negative(8.0)
     refine: RefineParams = nested(RefineParams)  # the re-alignment's search and when it counts
 
 

@@ -49,7 +49,7 @@ from dataclasses import dataclass, field
 
 from agent.core.align.strategies import MergeDecision, VerdictParams
 from agent.core.meeting.agreement import send_proposal, veto
-from agent.core.meeting.anchors import anchor_edge, anchored, met_at
+from agent.core.meeting.anchors import anchor_edge, anchored
 from agent.core.meeting.cluster import MergeEdge, live_edges, vetoed_edges
 from agent.core.meeting.jobs import RECHECK, JobResult, MergeJob, edge_evidence, new_job, strategy_params
 from agent.core.meeting.negotiation import busy_with
@@ -139,17 +139,15 @@ def issue_recheck(step: Step) -> None:
     e, other, member_map = due
     T_me_other = e.T_from(step.me)
     anchor = rechecks.anchors.get(e.edge_id)
-    T_centre = (
-        None if anchor is None else anchored(T_me_other, anchor, step.slam.drawn, member_map.node_poses)
-    )
     job_id = new_job(
         step,
         RECHECK,
         other,
         (member_map.occupancy, member_map.geometry),
         T_a_b=T_me_other,
-        T_centre_a_b=T_centre,
-        met_xy_a=None if anchor is None else met_at(T_centre, anchor, step.slam.drawn, member_map.node_poses),
+        T_centre_a_b=None
+        if anchor is None
+        else anchored(T_me_other, anchor, step.slam.drawn, member_map.node_poses),
     )
     rechecks.in_flight = {job_id: (e.edge_id, member_map.version)}
 

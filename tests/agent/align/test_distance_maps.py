@@ -7,13 +7,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy import ndimage
 
-from agent.core.align.distance_maps import (
-    LevelSpec,
-    manhattan_distance_map,
-    map_levels,
-    within_disc,
-    within_discs,
-)
+from agent.core.align.distance_maps import LevelSpec, manhattan_distance_map, map_levels, within_disc
 from protocol.grid import GridGeometry
 
 
@@ -139,17 +133,3 @@ def test_within_disc_keeps_the_cells_whose_centres_lie_in_the_disc():
     # diagonal ones at 0.71 m
     np.testing.assert_array_equal(kept, [[0, 1], [0, 2], [0, 3], [1, 2]])
     assert (cut[cut >= 0] == 100).all() and (occupancy == 100).all()  # a copy
-
-
-def test_within_discs_keeps_the_union_of_the_discs_and_nothing_without_centres():
-    geometry = GridGeometry(0.5, -1.0, 2.0, 4, 6)
-    rng = np.random.default_rng(4)
-    occupancy = rng.integers(-1, 101, geometry.shape).astype(np.int8)
-    centres = np.array([[0.25, 2.25], [1.75, 3.75], [40.0, 40.0]])  # the last far off the map
-    union = within_discs(occupancy, geometry, centres, 0.6)
-    one, other = (
-        within_disc(occupancy, geometry, centres[0], 0.6),
-        within_disc(occupancy, geometry, centres[1], 0.6),
-    )
-    np.testing.assert_array_equal(union, np.where(one >= 0, one, other))
-    assert (within_discs(occupancy, geometry, np.zeros((0, 2)), 0.6) == -1).all()

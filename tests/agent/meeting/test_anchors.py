@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from agent.core.meeting.anchors import EdgeAnchor, anchor_edge, anchored, correction, met_at, nodes_near
+from agent.core.meeting.anchors import EdgeAnchor, anchor_edge, anchored, correction, nodes_near
 from protocol.se2 import compose, inverse
 
 
@@ -70,15 +70,3 @@ def test_an_anchored_edge_follows_both_maps_corrections():
     np.testing.assert_allclose(anchored(T_a_b, anchor, world_a, b_in_b), T_a_b, atol=1e-12)
     gone = EdgeAnchor(anchor.my_nodes, anchor.my_then, np.array([10_000]), anchor.other_then[:1])
     np.testing.assert_allclose(anchored(T_a_b, gone, world_a, b_in_b), T_a_b, atol=1e-12)
-
-
-def test_where_the_robots_met_is_both_ends_anchor_nodes_now_in_my_frame():
-    T_me_other = np.array([2.0, 1.0, 0.5])
-    anchor = EdgeAnchor(np.array([0, 2]), np.zeros((2, 3)), np.array([1]), np.zeros((1, 3)))
-    mine = np.array([[0.0, 0.0, 0.0], [5.0, 5.0, 0.0], [1.0, 2.0, 0.3]])
-    theirs = np.array([[9.0, 9.0, 0.0], [1.0, 0.0, 0.0]])
-    met = met_at(T_me_other, anchor, mine, theirs)
-    np.testing.assert_allclose(met[:2], mine[[0, 2], :2])
-    np.testing.assert_allclose(met[2], compose(T_me_other, theirs[1])[:2], atol=1e-12)
-    # an end whose map lost the anchor's nodes (another map) adds none
-    np.testing.assert_allclose(met_at(T_me_other, anchor, mine, theirs[:1]), mine[[0, 2], :2])

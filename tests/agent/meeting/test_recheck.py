@@ -267,5 +267,3 @@ def test_new_edges_are_anchored_on_the_nodes_in_the_overlap_and_unmoved_anchors_
     assert len(anchor.my_nodes) > 0 and len(anchor.other_nodes) > 0
     metres, degrees = pose_error(edge_.T_from("r1"), jobs[0].T_centre_a_b)
     assert metres < 1e-9 and degrees < 1e-9
-    # the recheck is judged where the robots met: both ends' anchor nodes, in r1's frame
-    assert jobs[0].met_xy_a.shape == (len(anchor.my_nodes) + len(anchor.other_nodes), 2)
