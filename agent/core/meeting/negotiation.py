@@ -15,7 +15,9 @@ the verifier's own deadline is its clock at receipt plus ``ttl_s`` (at most
    ``max_resend_s``) until a verdict arrives or the deadline passes (then: expired).
 2. The verifier V asks its shell to verify, once; it answers with MergeVerdict and sends the
    same verdict again for every duplicate proposal. An accepting V also re-sends its verdict
-   on the resend schedule until MergeCommit arrives or ``deadline + grace_s`` passes.
+   on the resend schedule until MergeCommit arrives, ``deadline + grace_s`` passes or P
+   proposes anew (P proposes one at a time: its last proposal is over on its side). A new
+   proposal while V still verifies P's last is a protocol fault.
 3. P commits when an accepting verdict arrives by the deadline: CommitEdge, then MergeCommit
    to V, and MergeCommit again for every further verdict. A rejecting verdict ends it. A
    verdict counts only if it echoes the digest of P's proposal (``proposal_digest``): a
@@ -363,19 +365,27 @@ def _verification(
     )
 
 
-def _open_with(negotiator: Negotiator, peer: str, t: float, params: NegotiationParams) -> Verification | None:
-    """The proposal of ``peer`` I still verify or wait to see committed at ``t``, if any."""
+def _open_with(negotiator: Negotiator, peer: str, t: float) -> Verification | None:
+    """The proposal of ``peer`` I still verify at ``t``, if any."""
     return next(
         (
             v
             for v in negotiator.verifications
-            if v.propose.sender == peer
-            and (
-                (v.status == VERIFYING and t <= v.deadline)
-                or (v.status == ACCEPTED and t <= v.deadline + params.grace_s)
-            )
+            if v.propose.sender == peer and v.status == VERIFYING and t <= v.deadline
         ),
         None,
+    )
+
+
+def _lapsed_by_a_new_proposal(verifications: tuple, peer: str) -> tuple:
+    """``peer`` proposes anew, so its proposal I accepted is over on its side (it committed
+    on my verdict, or its deadline passed first, on its clock, before mine): I stop waiting
+    for its commit. A late MergeCommit of it still commits; anti-entropy brings the edge."""
+    return tuple(
+        replace(v, status=LAPSED, next_send=math.inf)
+        if v.propose.sender == peer and v.status == ACCEPTED
+        else v
+        for v in verifications
     )
 
 
@@ -418,7 +428,7 @@ def _on_propose(
             "proposal_id",
             f"{propose_msg.sender} has {kept} proposals on record, at most {params.max_records_per_peer}",
         )
-    still_open = _open_with(negotiator, propose_msg.sender, t, params)
+    still_open = _open_with(negotiator, propose_msg.sender, t)
     if still_open is not None:
         raise ProtocolError(
             "proposal_id",
@@ -428,6 +438,9 @@ def _on_propose(
         proposed_edge(propose_msg, propose_msg.stamp)
     except ValueError as err:
         raise ProtocolError("T_a_b", str(err)) from None
+    negotiator = replace(
+        negotiator, verifications=_lapsed_by_a_new_proposal(negotiator.verifications, propose_msg.sender)
+    )
     mine_then = propose_msg.a_incarnation if propose_msg.a == negotiator.me else propose_msg.b_incarnation
     if mine_then != negotiator.incarnation:  # it merges the map of a process before this one
         verdict = _verdict_msg(

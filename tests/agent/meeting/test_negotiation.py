@@ -26,7 +26,7 @@ from agent.core.meeting.negotiation import (
     propose,
 )
 from agent.core.meeting.signing import edge_fault
-from agent.core.meeting.wire import edge_to_wire
+from agent.core.meeting.wire import edge_to_wire, proposed_edge
 from protocol.peer import Evidence, MergeCommit, MergePropose, MergeVerdict
 from protocol.schema import ProtocolError
 from tests.harness.lossy_radio import LossyRadio, ticks
@@ -483,3 +483,23 @@ def test_a_flood_of_proposals_answered_at_once_keeps_a_bounded_record_per_peer()
     neg, _, _ = negotiator_poll(neg, 1.0 + 21.0 + NP.grace_s + NP.linger_s + 0.1, NP)  # received at 1 s
     neg, (verdict,), _ = negotiator_receive(neg, _proposal(2000, 80.0, stamp=60.0), 60.0, NP)
     assert len(neg.verifications) == 1 and "incarnation 0 of r2" in verdict.reason
+
+
+def test_a_new_proposal_ends_the_wait_for_the_commit_of_an_accepted_one():
+    """The protocol machine's finding: r2 accepted r1's proposal 1 (stamp 10.4, ttl 20 s), the
+    commit was lost, and r1, committed, proposed again at 21.1 s, inside r2's deadline plus
+    grace. That is honest (one proposal at a time on r1's side), not a protocol fault: r2
+    verifies the new one and stops re-sending its verdict on the old; a late commit of the
+    old still commits."""
+    neg, _, _ = negotiator_receive(Negotiator("r2", 50), _proposal(1, 20.0, stamp=10.4), 10.5, NP)
+    neg, out, _ = negotiator_verdict(neg, "r1", 1, True, "ok", EV_2, 10.6, NP)
+    assert out[0].accept
+    neg, _, actions = negotiator_receive(neg, _proposal(2, 20.0, stamp=21.1), 21.2, NP)
+    assert [type(a) for a in actions] == [VerifyRequest]
+    old = next(v for v in neg.verifications if v.propose.proposal_id == 1)
+    assert old.status == LAPSED
+    _, resent, _ = negotiator_poll(neg, 25.0, NP)
+    assert all(m.proposal_id != 1 for m in resent)  # no more re-sends of the old verdict
+    edge = proposed_edge(_proposal(1, 20.0, stamp=10.4), 10.6)
+    _, _, actions = negotiator_receive(neg, MergeCommit("r1", "r2", 1, edge_to_wire(edge)), 26.0, NP)
+    assert [type(a) for a in actions] == [CommitEdge]
