@@ -1,12 +1,15 @@
 """`clusterslam replay`: a CARMEN log played to real agent processes over zenoh on loopback."""
 
 import json
+import math
 import subprocess
 import sys
 
 import numpy as np
 import pytest
 
+from orchestrator.scoring.merges import is_false_merge
+from orchestrator.scoring.params import ScoringParams
 from tests.harness.benchmark_excerpt import SHARED_BENCHMARK, bag_excerpt
 from tests.harness.simlog import T0, record_log
 
@@ -196,23 +199,31 @@ def benchmark_excerpt_run(tmp_path_factory):
     return count, rep, benchmark_merge_figures(rep, out, relations, goal), goal
 
 
-def test_an_excerpt_of_a_benchmark_bag_merges_and_its_wrong_merges_are_undone(benchmark_excerpt_run):
+def test_an_excerpt_of_a_benchmark_bag_merges_and_no_wrong_merge_stands(benchmark_excerpt_run):
     count, rep, figures, goal = benchmark_excerpt_run
     assert count > 100 and "relations solved as a pose graph" in rep["replay"]["source"]
     # r2 is placed in r1's frame by the relations between their segments
     assert "relations between them" in rep["per_robot"]["r2"]["T_world_map_from"]
     assert figures["committed"] >= 1 and figures["decision_cpu_max_s"] < goal.goal_decision_cpu_s, figures
-    # a merge the truth calls false did not stand: its ends' rechecks undid it, and no view
-    # is false at the end
-    assert figures["false_views"] == 0, figures
-    assert all(c["standing"] is False for c in figures["merge_errors"] if c["error_m"] > 0.25), figures
+    # A merge is judged where the two maps meet, on the relations between the segments (the
+    # goal's ruler; at b's origin the lever arm also counts the bend of r1's own map, fit to
+    # the reference at 0.56 m rmse here). A merge committed beyond the false-merge bound there
+    # does not stand as committed: its ends' rechecks undo it or re-align it to within the
+    # bound. No standing merge (for two robots: r2's view of its place in r1's frame) is beyond it.
+    bound = ScoringParams()
+    standing = [c for c in figures["merge_errors"] if c["standing"]]
+    assert all(c["at_overlap"] is not None for c in standing), figures
+    assert not any(
+        is_false_merge(c["at_overlap"]["error_m"], math.radians(c["at_overlap"]["error_deg"]), bound)
+        for c in standing
+    ), figures
 
 
 @pytest.mark.xfail(
     strict=True,
-    reason="issue 18 item 4 not met: merges committed on maps their SLAM corrects later are off "
-    "against the final maps (0.2-0.4 m where the maps meet), undone by the rechecks, and the pair "
-    "ends apart (docs/benchmarks.md, 2026-12-24)",
+    reason="issue 18 item 4 not met: the merge, committed on maps their SLAM corrects later, "
+    "0.43 m / 2.9 deg off where the maps meet, is re-aligned by the rechecks to 0.23 m / 1.3 deg "
+    "there, not to the goal's 0.05 m / 0.5 deg (docs/benchmarks.md, 2026-12-25)",
 )
 def test_an_excerpt_of_a_benchmark_bag_ends_in_one_cluster_within_the_goal(benchmark_excerpt_run):
     _, _, figures, goal = benchmark_excerpt_run
