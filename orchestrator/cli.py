@@ -17,7 +17,7 @@ from orchestrator.bench.params import BenchParams
 from orchestrator.params import bench_params, fleet_defaults, fleet_params
 from orchestrator.view import VIEW_FLAGS, attach
 from protocol.flags import add_flags, add_params_argument
-from protocol.lifetime import add_exit_with_parent_argument, parent_watch_of
+from protocol.lifetime import add_exit_with_parent_argument, dump_stacks_on_request, parent_watch_of
 from protocol.params import ParamsError
 from protocol.run import PACING_FLAGS, RUN_FLAGS
 from worldsim import process
@@ -204,6 +204,7 @@ def _fleet_arguments(r, flags, roots, default_out: str) -> None:
 
 
 def main(argv=None) -> int:
+    dump_stacks_on_request()  # a run or bench that outlives its grace says where it hung
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:

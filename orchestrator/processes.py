@@ -11,7 +11,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from protocol.lifetime import exit_with_parent_argv
+from protocol.lifetime import STACKS_SIGNAL, exit_with_parent_argv
+
+STACKS_WAIT_S = 0.5  # wall s a child has to write its stacks before its SIGKILL
 
 
 @dataclass
@@ -81,10 +83,24 @@ def stop_children(children: list[Child], grace_s: float) -> None:
         try:
             c.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
-            _signal(c, signal.SIGKILL)
-            c.proc.wait(timeout=5.0)
+            _kill_with_stacks(c, grace_s)
         c.poll()
         c.close_log()
+
+
+def _kill_with_stacks(c: Child, grace_s: float) -> None:
+    """SIGKILL a child still running ``grace_s`` after its SIGTERM, its threads' stacks first
+    asked into its log (``STACKS_SIGNAL``; our processes answer it, ``dump_stacks_on_request``)."""
+    if c._log is not None:
+        c._log.write(f"[still running {grace_s:g} s after SIGTERM: its stacks, then SIGKILL]\n".encode())
+        c._log.flush()
+    _signal(c, STACKS_SIGNAL)
+    try:
+        c.proc.wait(timeout=STACKS_WAIT_S)
+    except subprocess.TimeoutExpired:
+        pass
+    _signal(c, signal.SIGKILL)
+    c.proc.wait(timeout=5.0)
 
 
 def _signal(c: Child, sig: int) -> None:

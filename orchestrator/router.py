@@ -13,14 +13,19 @@ parent's death).
 from __future__ import annotations
 
 import datetime
-import signal
 import sys
-import threading
+import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 from protocol.fleet import ROUTER, check_member_files
-from protocol.lifetime import add_exit_with_parent_argument, exit_with_parent_argv, parent_watch_of
+from protocol.lifetime import (
+    StopSignal,
+    add_exit_with_parent_argument,
+    dump_stacks_on_request,
+    exit_with_parent_argv,
+    parent_watch_of,
+)
 from protocol.net import add_endpoint_arguments, endpoint_argv, links_of, locators, open_session
 from protocol.params import Params, positive
 from protocol.run import SessionParams
@@ -66,21 +71,19 @@ def main(args) -> int:
     except ValueError as e:  # FleetError too
         print(f"clusterslam router: error: {e}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM, signal.SIGINT)}
+    dump_stacks_on_request()
+    stop = StopSignal().install()
     parent = parent_watch_of(args)
     try:
         secure = f", fleet {args.fleet}" if identity is not None else ""
         print(f"router: listening on {', '.join(locators(session))}{secure}", file=sys.stderr, flush=True)
-        while not stop.wait(params.poll_s):
-            if parent is not None and parent.gone():
-                break
+        while stop.name is None and not (parent is not None and parent.gone()):
+            time.sleep(params.poll_s)
         print("router: stopped", file=sys.stderr, flush=True)
         return 0
     finally:
         session.close()
-        for s, handler in old.items():
-            signal.signal(s, handler)
+        stop.restore()
 
 
 if __name__ == "__main__":

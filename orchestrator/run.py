@@ -61,7 +61,7 @@ from protocol.fleet import (
     member_files,
 )
 from protocol.keys import Keys
-from protocol.lifetime import INCARNATION_LOW_BITS, new_incarnation
+from protocol.lifetime import INCARNATION_LOW_BITS, StopSignal, new_incarnation
 from protocol.messages import MapSnapshot, Restart, Spawn
 from protocol.net import default_listen
 from protocol.params import ParamsError
@@ -418,7 +418,7 @@ def _watch(fleet: _Fleet, interrupted, progress) -> _Outcome:
     outcome.failure = _wait_ready(
         observer, fleet.children, ["world", *fleet.ids], run.ready_timeout_s, interrupted
     )
-    if outcome.failure is None and not interrupted.flag:
+    if outcome.failure is None and interrupted.name is None:
         up_s = time.monotonic() - outcome.started_at_s
         print(f"ready: world and {len(fleet.ids)} agents up after {up_s:.1f} s", file=progress)
         if fleet.kernel is not None:
@@ -426,7 +426,7 @@ def _watch(fleet: _Fleet, interrupted, progress) -> _Outcome:
     last_print, last_progress, last_sim = 0.0, time.monotonic(), -1.0
     story = Story(fleet.ids, _truth_known(fleet))
     done_at = None  # sim s at which every live robot was first seen done
-    while outcome.failure is None and not interrupted.flag:
+    while outcome.failure is None and interrupted.name is None:
         observer.wake.wait(run.watch_period_s)
         observer.wake.clear()
         observer.answer_controls(lambda control: _queue_control(fleet, control))
@@ -473,7 +473,7 @@ def _watch(fleet: _Fleet, interrupted, progress) -> _Outcome:
             outcome.failure = f"no sim progress for {run.stall_timeout_s:g} s (wall)"
             break
     _tell(fleet, story, _sim_time(observer), progress)  # what came in since the last look
-    if interrupted.flag:
+    if interrupted.name is not None:
         outcome.interrupted, outcome.stop_reason = True, "interrupted"
     return outcome
 
@@ -711,7 +711,7 @@ def _bring_up_kernel_links(fleet: _Fleet, interrupted, progress) -> None:
     while True:
         links = socket_links()
         missing = missing_robot_links(links, addresses, run.kernel.robot_link, run.kernel.port)
-        if not missing or time.monotonic() > deadline or interrupted.flag:
+        if not missing or time.monotonic() > deadline or interrupted.name is not None:
             break
         time.sleep(run.watch_period_s)
     fleet.kernel_links = links
@@ -947,24 +947,15 @@ def _kernel_report(fleet: _Fleet) -> dict:
 # ----------------------------------------------------------------------------- helpers
 
 
-class _Interrupted:
-    def __init__(self):
-        self.flag = False
-
-    def __call__(self, signum, frame):
-        self.flag = True
-
-
 @contextmanager
 def _interruptible():
-    """SIGINT and SIGTERM set a flag the watch looks at, instead of ending the process."""
-    interrupted = _Interrupted()
-    old = {s: signal.signal(s, interrupted) for s in (signal.SIGINT, signal.SIGTERM)}
+    """SIGINT and SIGTERM are recorded (``StopSignal.name``) for the watch to look at, instead
+    of ending the process."""
+    interrupted = StopSignal().install()
     try:
         yield interrupted
     finally:
-        for s, handler in old.items():
-            signal.signal(s, handler)
+        interrupted.restore()
 
 
 def _take_maps(fleet: _Fleet) -> None:
@@ -984,7 +975,7 @@ def _score_map(fleet: _Fleet, rid: str, snap: MapSnapshot) -> None:
 
 def _wait_ready(observer, children, names, timeout_s, interrupted) -> str | None:
     deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and not interrupted.flag:
+    while time.monotonic() < deadline and interrupted.name is None:
         ended = [c for c in children if c.poll() is not None]
         crashed = [c for c in ended if c.exit_code != 0]
         if crashed:
@@ -996,7 +987,7 @@ def _wait_ready(observer, children, names, timeout_s, interrupted) -> str | None
         if not missing:
             return None
         time.sleep(0.05)
-    if interrupted.flag:
+    if interrupted.name is not None:
         return None
     with observer.lock:
         missing = [n for n in names if n not in observer.alive]

@@ -10,6 +10,11 @@ it was starting sees it gone at once instead of taking init for its parent. A ba
 thread ends the process outright ``exit_after_s`` after the parent's death, should its
 orderly stop hang (e.g. in closing a zenoh session whose peers are gone). ``Lifeline``
 follows a process on another host, by its liveliness token.
+
+A process stopped by a signal takes it as ``StopSignal`` does, and a child that has not
+stopped within its grace is asked for its threads' stacks (``STACKS_SIGNAL``, answered by
+``faulthandler`` once ``dump_stacks_on_request`` ran) before its SIGKILL: its log says where
+it hung.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ from __future__ import annotations
 import argparse
 import ctypes
 import ctypes.util
+import faulthandler
 import os
 import signal
 import sys
@@ -24,6 +30,38 @@ import threading
 import time
 
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
+STACKS_SIGNAL = signal.SIGUSR1  # asks a process for every thread's stack (on its stderr)
+
+
+def dump_stacks_on_request() -> None:
+    """Write every thread's stack to stderr (a child's log) on ``STACKS_SIGNAL``. faulthandler
+    answers from C, so even a process whose main thread is stuck does."""
+    faulthandler.register(STACKS_SIGNAL, all_threads=True)
+
+
+class StopSignal:
+    """A SIGTERM / SIGINT handler that only records the signal's name (``name``, None until
+    one came): a Python handler runs in the main thread between two bytecodes, so one that
+    takes a lock (``threading.Event.set``) deadlocks when it interrupts the main thread
+    holding that lock (inside the same event's ``wait`` or ``clear``). The loops poll it."""
+
+    def __init__(self):
+        self.name: str | None = None
+        self._before: dict = {}  # the handlers it replaced
+
+    def __call__(self, signum, frame) -> None:
+        self.name = signal.Signals(signum).name
+
+    def install(self, signals=(signal.SIGTERM, signal.SIGINT)) -> StopSignal:
+        """Take ``signals`` (only the main thread can: ValueError elsewhere); returns self."""
+        self._before = {s: signal.signal(s, self) for s in signals}
+        return self
+
+    def restore(self) -> None:
+        """Give the signals back to the handlers it replaced."""
+        for s, handler in self._before.items():
+            signal.signal(s, handler)
+        self._before = {}
 
 
 def add_exit_with_parent_argument(p: argparse.ArgumentParser) -> None:

@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import signal
 import sys
 import threading
 import time
@@ -53,7 +52,9 @@ from protocol.keys import Keys
 from protocol.lifetime import (
     Lifeline,
     ParentWatch,
+    StopSignal,
     add_exit_with_parent_argument,
+    dump_stacks_on_request,
     exit_with_parent_argv,
     fresh_id,
     parent_watch_of,
@@ -210,6 +211,7 @@ class Inputs:
         self.wake = threading.Event()
         self.stop = threading.Event()
         self.stop_reason = ""
+        self.signalled = StopSignal()  # the loops take it into ``stop`` (check_lifelines)
         self.commands: dict[str, tuple[float, float]] = {}
         self.answered: dict[str, int] = {}
         self.sent: dict[str, VelocityCommand] = {}  # latest command per robot, for its radio counts
@@ -321,7 +323,10 @@ class Inputs:
         self.wake.set()
 
     def check_lifelines(self) -> None:
-        """Stop if the process that started this world has died, or the observer is lost."""
+        """Stop on SIGTERM / SIGINT, if the process that started this world has died, or the
+        observer is lost."""
+        if self.signalled.name is not None:
+            self.request_stop(self.signalled.name)
         if self.parent is not None and self.parent.gone():
             self.request_stop("the process that started this world is gone")
         if self.observer is not None and self.observer.lost(time.monotonic()):
@@ -580,18 +585,16 @@ def _tick_loop(
     return last
 
 
-def _install_signals(inputs: Inputs):
-    def on_signal(signum, frame):
-        inputs.request_stop(signal.Signals(signum).name)
-
+def _install_signals(inputs: Inputs) -> None:
     try:
-        return {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+        inputs.signalled.install()
     except ValueError:  # not the main thread: the caller handles signals
-        return {}
+        pass
 
 
 def run(args) -> int:
     """Run the world until stopped; 0 on a clean stop, 1 if agents never came up, 2 on bad input."""
+    dump_stacks_on_request()
     try:
         keys = Keys(args.run)
         sections = default_sections()
@@ -641,7 +644,7 @@ def run(args) -> int:
     inputs = Inputs(robot_ids, params.process.logged_bad_messages, epoch, parent, observer)
     if resume is not None:  # the commands sent to the world before: their effects are in the resume
         inputs.commands_received.update(range(1, resume.commands_taken + 1))
-    old_handlers = _install_signals(inputs)
+    _install_signals(inputs)
     declared = []
     outlets = None
     try:
@@ -695,8 +698,7 @@ def run(args) -> int:
         if outlets is not None:
             outlets.close()
         session.close()
-        for s, h in old_handlers.items():
-            signal.signal(s, h)
+        inputs.signalled.restore()
 
 
 def main(argv=None) -> int:

@@ -52,6 +52,7 @@ from protocol.lifetime import (
     Lifeline,
     ParentWatch,
     add_exit_with_parent_argument,
+    dump_stacks_on_request,
     exit_with_parent_argv,
     incarnation_by_hand,
     parent_watch_of,
@@ -704,6 +705,7 @@ def agent_argv(
 
 
 def run(args) -> int:
+    dump_stacks_on_request()
     try:
         keys = Keys(args.run)
         keys.scan(args.id)  # validates the robot id

@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import signal
 import sys
 import threading
 import time
@@ -30,6 +29,7 @@ from orchestrator.bench.hostile_messages import SEQ_BOMB, Campaign, shots
 from protocol import codec
 from protocol.fleet import CA_CERT_FILE, check_member_files
 from protocol.keys import Keys
+from protocol.lifetime import StopSignal, dump_stacks_on_request
 from protocol.messages import RadioFrame, Stop
 from protocol.net import make_config, open_session
 from protocol.run import SessionParams
@@ -41,6 +41,7 @@ BEACON_WAIT_S = 60.0  # wall s to hear a first beacon
 IDLE_LIMIT_S = 3600.0  # wall s the campaign may take, and the process then waits to be stopped
 BEACON_TICKS = 10  # ticks between a robot's beacons, about (1 s of sim time)
 PACE_S = 0.005  # wall s between looks at the tick while ahead of the campaign's pace
+LOOK_S = 0.05  # wall s between looks at the beacons heard, or at the stop signal while idle
 
 
 class Heard:
@@ -114,7 +115,7 @@ def _forbidden_queries(session, keys: Keys, robots) -> int:
     return replies
 
 
-def run(args, stopping: threading.Event) -> dict:
+def run(args, stopping: StopSignal) -> dict:
     keys, robots = Keys(args.run), tuple(args.robots.split(","))
     now = datetime.datetime.now(datetime.timezone.utc)
     identity = check_member_files(args.fleet, args.name, now)
@@ -135,8 +136,8 @@ def run(args, stopping: threading.Event) -> dict:
     sent, forbidden, per_attack, started = 0, 0, Counter(), time.monotonic()
     index = {}  # tick -> frames sent in it
     deadline = time.monotonic() + BEACON_WAIT_S
-    while heard.beacons == 0 and time.monotonic() < deadline and not stopping.is_set():
-        time.sleep(0.05)
+    while heard.beacons == 0 and time.monotonic() < deadline and stopping.name is None:
+        time.sleep(LOOK_S)
     report = {"beacons_heard_first": heard.beacons > 0}
     replies = {}  # the stranger's and the member's queries, asked beside the campaign
     asking = threading.Thread(
@@ -149,7 +150,7 @@ def run(args, stopping: threading.Event) -> dict:
     ticks, deadline = max(1.0, args.until_tick - first_tick), t0 + IDLE_LIMIT_S
 
     def over() -> bool:
-        return stopping.is_set() or time.monotonic() > deadline
+        return stopping.name is not None or time.monotonic() > deadline
 
     for shot in shots(campaign, args.messages):
         # the campaign spreads evenly from the first tick heard up to --until-tick
@@ -184,7 +185,9 @@ def run(args, stopping: threading.Event) -> dict:
         wall_s=time.monotonic() - started,
     )
     args.out.write_text(json.dumps(report, indent=1))
-    stopping.wait(IDLE_LIMIT_S)  # the stranger keeps listening until the bench stops this process
+    idle_until = time.monotonic() + IDLE_LIMIT_S  # the stranger listens until the bench stops this process
+    while stopping.name is None and time.monotonic() < idle_until:
+        time.sleep(LOOK_S)
     report.update(stranger_received=stranger.received, stranger_peers=stranger.peers())
     args.out.write_text(json.dumps(report, indent=1))
     for sub in beacons:
@@ -206,10 +209,8 @@ def main(argv=None) -> int:
     p.add_argument("--until-tick", type=float, required=True, help="the tick the campaign ends by")
     p.add_argument("--out", type=Path, required=True, help="where the JSON of what it did goes")
     args = p.parse_args(argv)
-    stopping = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda signum, frame: stopping.set())
-    run(args, stopping)
+    dump_stacks_on_request()
+    run(args, StopSignal().install())
     return 0
 
 

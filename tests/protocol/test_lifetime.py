@@ -10,7 +10,7 @@ import sys
 import time
 from pathlib import Path
 
-from protocol.lifetime import Lifeline, ParentWatch, add_exit_with_parent_argument
+from protocol.lifetime import Lifeline, ParentWatch, StopSignal, add_exit_with_parent_argument
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -129,3 +129,26 @@ def _alive(pid: int) -> bool:
             return f.read().split()[2] != "Z"
     except OSError:
         return False
+
+
+def test_a_stop_signal_records_the_signal_and_gives_it_back(tmp_path):
+    """The handler only records the signal's name (it takes no lock), and ``restore`` gives
+    the signal back to the handler it replaced."""
+    seen = []
+    before = signal.signal(signal.SIGUSR2, lambda *_: seen.append("before"))
+    try:
+        stop = StopSignal().install((signal.SIGUSR2,))
+        assert stop.name is None
+        os.kill(os.getpid(), signal.SIGUSR2)
+        deadline = time.monotonic() + 5
+        while stop.name is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert stop.name == "SIGUSR2" and not seen
+        stop.restore()
+        os.kill(os.getpid(), signal.SIGUSR2)
+        deadline = time.monotonic() + 5
+        while not seen and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert seen == ["before"]
+    finally:
+        signal.signal(signal.SIGUSR2, before)
