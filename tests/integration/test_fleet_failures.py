@@ -68,7 +68,11 @@ def test_ctrl_c_stops_every_process_and_writes_the_report(tmp_path, procs):
     assert p.returncode == 130, stderr[-2000:]
     rep = json.loads((out / "report.json").read_text())
     assert rep["stop_reason"] == "interrupted"
-    assert rep["exit_codes"] == {"world": 0, "r1": 0, "r2": 0}
+    # a child SIGKILLed after its grace has its threads' stacks at the end of its log
+    logs = {
+        name: (out / "logs" / f"{name}.log").read_text(errors="replace")[-4000:] for name in rep["exit_codes"]
+    }
+    assert rep["exit_codes"] == {"world": 0, "r1": 0, "r2": 0}, logs
     assert len(rep["pids"]) == 3 and all(not pid_alive(pid) for pid in rep["pids"].values())
 
 
