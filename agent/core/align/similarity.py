@@ -285,6 +285,7 @@ def merge_evidence(
     level_b: MapLevel,
     T_a_b,
     tolerance_cells: int,
+    contradiction_depth_cells: int,
     probe_shift_m: float,
     probe_turn_rad: float,
     observed_a: np.ndarray | None = None,
@@ -292,7 +293,9 @@ def merge_evidence(
 ) -> MergeEvidence:
     """The evidence (no search numbers) of T_a_b [3] from every cell of the two levels,
     which must have the same cell size (normally the maps' own). ``tolerance_cells``: a wall
-    this close (Manhattan, cells) to a wall of the other map matches it; ``probe_shift_m``
+    this close (Manhattan, cells) to a wall of the other map matches it;
+    ``contradiction_depth_cells``: a wall on the other map's free space contradicts it only
+    farther than this (Manhattan, cells) from every wall of the other map; ``probe_shift_m``
     (m) / ``probe_turn_rad`` (rad): the motions of ``least_constraint_m``. ``observed_a``
     (bool [rows, cols] of level a, ``observed_near`` its robot's path): the wall
     contradictions are taken one way, b's walls on a's free space where a's robot has been
@@ -304,18 +307,25 @@ def merge_evidence(
     res = level_a.geometry.resolution
     if not math.isclose(res, level_b.geometry.resolution, rel_tol=1e-9):
         raise ValueError(f"merge_evidence: cell sizes differ ({res} m vs {level_b.geometry.resolution} m)")
-    if not 0 <= tolerance_cells < min(level_a.cap_cells, level_b.cap_cells):
-        raise ValueError(f"merge_evidence: tolerance_cells must be 0..cap-1, got {tolerance_cells}")
+    cap = min(level_a.cap_cells, level_b.cap_cells)
+    for name, cells in (
+        ("tolerance_cells", tolerance_cells),
+        ("contradiction_depth_cells", contradiction_depth_cells),
+    ):
+        if not 0 <= cells < cap:
+            raise ValueError(f"merge_evidence: {name} must be 0..cap-1 ({cap - 1}), got {cells}")
     cells_a, cells_b = class_cells(level_a), class_cells(level_b)
-    ba = overlap_counts(level_a, cells_b, T_a_b, tolerance_cells)
-    ab = overlap_counts(level_b, cells_a, inverse(T_a_b), tolerance_cells)
+    ba = overlap_counts(level_a, cells_b, T_a_b, contradiction_depth_cells)
+    ab = overlap_counts(level_b, cells_a, inverse(T_a_b), contradiction_depth_cells)
     agreement = sum(w.occupied_on_occupied + w.free_on_free for w in (ba, ab))
     disagreement = sum(w.occupied_on_free + w.free_on_occupied for w in (ba, ab))
     walls_on_known = ba.occupied_on_known + ab.occupied_on_known
     rates = [w.wall_contradictions / w.occupied_on_known for w in (ba, ab) if w.occupied_on_known]
     contradiction_rate = max(rates) if rates else 1.0
     if observed_a is not None:
-        near, walls = observed_contradictions(level_a, cells_b[OCCUPIED], T_a_b, tolerance_cells, observed_a)
+        near, walls = observed_contradictions(
+            level_a, cells_b[OCCUPIED], T_a_b, contradiction_depth_cells, observed_a
+        )
         if walls >= max(1, observed_min_walls):
             contradiction_rate = near / walls
     psi = sum(

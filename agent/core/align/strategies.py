@@ -110,8 +110,15 @@ class VerdictParams(Params):
     # cut off), sigmas
     max_prior_sigmas: float = positive(math.inf, finite=False)
     min_ambiguity_margin: float = fraction(0.0)  # search margin over a distinct solution at least this
-    # a wall this close (Manhattan) to the other map's wall matches it (no contradiction)
+    # a wall this close (Manhattan) to the other map's wall matches it (least_constraint_m)
     wall_tolerance_cells: int = non_negative(2)
+    # m; a wall on the other map's free space contradicts it only farther than this (Manhattan, in the
+    # judged level's cells) from every wall of the other map. A merge is right within the
+    # false-merge bound (0.25 m), and walls up to 0.2 m apart are what right merges of real
+    # maps show: at 0.1 m the benchmark bags' right merges read 0.25-0.32 (mit-csail's final
+    # maps at the relations' transform: 0.32 at 0.1 m, 0.16 at 0.2 m; transforms 0.4-1.2 m off
+    # 0.55-0.88 at 0.2 m; docs/benchmarks.md, 2026-12-25)
+    wall_contradiction_depth_m: float = non_negative(0.2)
     probe_shift_m: float = positive(0.25)  # least_constraint's probe shift
     probe_turn_rad: float = positive(0.0524)  # ... and turn (3 degrees)
     # m; given the judging robot's path (``path_a``), a wall of the other map contradicts
@@ -289,6 +296,7 @@ def decided(
         levels_b[-1],
         T_a_b,
         verdict.wall_tolerance_cells,
+        int(round(verdict.wall_contradiction_depth_m / levels_a[-1].geometry.resolution)),
         verdict.probe_shift_m,
         verdict.probe_turn_rad,
         observed,

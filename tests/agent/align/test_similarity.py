@@ -25,8 +25,9 @@ def _level(occ, origin=(0.0, 0.0), cap=10, unknown_cap=None):
     return map_levels(np.asarray(occ, np.int8), geom, (spec,))[0]
 
 
-def _evidence(a, b, T, tolerance=2):
-    return merge_evidence(a, b, np.asarray(T, float), tolerance, 0.25, math.radians(3))
+def _evidence(a, b, T, tolerance=2, depth=None):
+    depth = tolerance if depth is None else depth
+    return merge_evidence(a, b, np.asarray(T, float), tolerance, depth, 0.25, math.radians(3))
 
 
 def test_picture_distance_of_one_cell_shift_computed_by_hand():
@@ -109,6 +110,20 @@ def test_wall_in_free_space_is_a_contradiction_beyond_the_tolerance():
     assert moved.wall_contradiction_rate > 0.8
 
 
+def test_a_wall_contradicts_only_deeper_in_free_space_than_the_depth_and_matches_by_the_tolerance():
+    """The depth of a contradiction and the tolerance of a match are two numbers: walls 3
+    cells apart (0.15 m) contradict at a depth of 2 cells, not at 4, and match at neither
+    tolerance 2 nor 1 (the constraint does not change with the depth)."""
+    room = np.zeros((40, 40))
+    room[0, :] = room[:, 0] = 100
+    level = _level(room)
+    T = (0.15, 0.15, 0.0)
+    shallow, deep = _evidence(level, level, T, depth=2), _evidence(level, level, T, depth=4)
+    assert shallow.wall_contradiction_rate > 0.8 and deep.wall_contradiction_rate == 0.0
+    assert shallow.least_constraint_m == deep.least_constraint_m
+    assert shallow.acceptance_index == deep.acceptance_index
+
+
 def test_straight_wall_is_weakly_constrained_a_corner_is_not():
     straight = np.zeros((30, 160))
     straight[15, :] = 100  # an 8 m wall in free space
@@ -137,4 +152,6 @@ def test_evidence_rejects_bad_input():
     with pytest.raises(ValueError, match="cell sizes differ"):
         _evidence(level, coarse, (0, 0, 0))
     with pytest.raises(ValueError, match="tolerance"):
-        merge_evidence(level, level, np.zeros(3), 10, 0.25, 0.05)
+        merge_evidence(level, level, np.zeros(3), 10, 2, 0.25, 0.05)
+    with pytest.raises(ValueError, match="contradiction_depth_cells"):
+        merge_evidence(level, level, np.zeros(3), 2, 10, 0.25, 0.05)
