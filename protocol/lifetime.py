@@ -34,9 +34,10 @@ STACKS_SIGNAL = signal.SIGUSR1  # asks a process for every thread's stack (on it
 
 
 def dump_stacks_on_request() -> None:
-    """Write every thread's stack to stderr (a child's log) on ``STACKS_SIGNAL``. faulthandler
-    answers from C, so even a process whose main thread is stuck does."""
-    faulthandler.register(STACKS_SIGNAL, all_threads=True)
+    """Write every thread's stack to the process's own stderr (a child's log; not a
+    replaced ``sys.stderr``, which may have no file descriptor) on ``STACKS_SIGNAL``.
+    faulthandler answers from C, so even a process whose main thread is stuck does."""
+    faulthandler.register(STACKS_SIGNAL, file=sys.__stderr__, all_threads=True)
 
 
 class StopSignal:
