@@ -60,6 +60,13 @@ from protocol.params import Params, at_least, nested, positive, require
 # free space (up to 30 % even 0.5 m deep inside it), so there the margin, overlap and
 # constraint must tell right from wrong and contradictions are only a sanity bound. A margin
 # of 0.1 lies above that of every wrong best transform seen (at most 0.06 on the 97 pairs).
+# A wall contradicts only 0.2 m deep in the other's free space: a merge within the
+# false-merge bound (0.25 m) is right, and right merges of real maps have walls 0.1-0.2 m
+# apart (at 0.1 m the benchmark bags' right merges read 0.25-0.32: mit-csail's final maps at
+# the relations' transform 0.32 at 0.1 m, 0.16 at 0.2 m; transforms 0.4-1.2 m off 0.55-0.88
+# at 0.2 m). The sim's strategies keep 0.1 m: the simulated laser's maps are sharp, and in
+# office (4 robots, seed 2) clustered at 0.2 m committed merges just past the bound, 0.27 and
+# 0.30 m off, besides a gross one that 0.1 m commits too (docs/benchmarks.md, 2026-12-25).
 ROBOT_MAP_VERDICT = VerdictParams(
     min_acceptance_index=0.85,
     min_overlap_m2=4.0,
@@ -67,6 +74,7 @@ ROBOT_MAP_VERDICT = VerdictParams(
     max_wall_contradiction_rate=0.2,
     min_constraint_m=0.5,
     min_ambiguity_margin=0.1,
+    wall_contradiction_depth_m=0.2,
 )
 PSEUDO_OCCUPANCY_VERDICT = replace(ROBOT_MAP_VERDICT, max_wall_contradiction_rate=0.7)
 

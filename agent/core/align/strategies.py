@@ -112,13 +112,10 @@ class VerdictParams(Params):
     min_ambiguity_margin: float = fraction(0.0)  # search margin over a distinct solution at least this
     # a wall this close (Manhattan) to the other map's wall matches it (least_constraint_m)
     wall_tolerance_cells: int = non_negative(2)
-    # m; a wall on the other map's free space contradicts it only farther than this (Manhattan, in the
-    # judged level's cells) from every wall of the other map. A merge is right within the
-    # false-merge bound (0.25 m), and walls up to 0.2 m apart are what right merges of real
-    # maps show: at 0.1 m the benchmark bags' right merges read 0.25-0.32 (mit-csail's final
-    # maps at the relations' transform: 0.32 at 0.1 m, 0.16 at 0.2 m; transforms 0.4-1.2 m off
-    # 0.55-0.88 at 0.2 m; docs/benchmarks.md, 2026-12-25)
-    wall_contradiction_depth_m: float = non_negative(0.2)
+    # m; a wall on the other map's free space contradicts it only farther than this (Manhattan,
+    # in the judged level's cells) from every wall of the other map. 0.1 m suits the simulated
+    # laser's maps (basic, clustered); real maps need 0.2 m (global's, ROBOT_MAP_VERDICT)
+    wall_contradiction_depth_m: float = non_negative(0.1)
     probe_shift_m: float = positive(0.25)  # least_constraint's probe shift
     probe_turn_rad: float = positive(0.0524)  # ... and turn (3 degrees)
     # m; given the judging robot's path (``path_a``), a wall of the other map contradicts
