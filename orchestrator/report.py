@@ -355,8 +355,13 @@ def build_report(
         return map_origin(observer, robot, stamp)
 
     def met_at(robot: str, stamp: float):
-        """Where the robot's map lay in the world while it met a peer at ``stamp`` (its final
-        trajectory just before; a simulated run's truth only)."""
+        """Where the robot's map lay in the world while it met a peer at ``stamp``, as its map
+        was then (its beliefs just before; a simulated run's truth only)."""
+        t, est, _, tru = tracks[robot].online
+        return merges_mod.local_placement(t, est, tru, stamp, params.score.meeting_window_s)
+
+    def met_final_at(robot: str, stamp: float):
+        """The same part of the robot's map where its final map holds it."""
         t, est, _, tru = tracks[robot].scored
         return merges_mod.local_placement(t, est, tru, stamp, params.score.meeting_window_s)
 
@@ -385,7 +390,12 @@ def build_report(
         "mode": params.agent.meeting.mode,
         "params": json_params(as_dict(params)),
         "merges": merges_mod.score_merges(
-            reports, origin_at, sent, params.score, met_at=met_at if scorer is not None else None
+            reports,
+            origin_at,
+            sent,
+            params.score,
+            met_at=met_at if scorer is not None else None,
+            met_final_at=met_final_at if scorer is not None else None,
         ),
         "clusters": {
             **merges_mod.score_clusters(history, ids),
@@ -545,6 +555,11 @@ def summary(rep: dict, out: Path) -> str:
         lines.append(
             f"merges: {m['successful_transformations']} of {m['data_exchanges']} exchanges, "
             f"{m['false_merges']} false"
+            + (
+                f", {m['stale_edges']} right when made but off on the final maps (stale)"
+                if m.get("stale_edges")
+                else ""
+            )
             + (
                 f", {m['undone']} undone after the commit ({m['undone_right_merges']} of them right)"
                 if m.get("undone")

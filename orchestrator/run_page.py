@@ -49,6 +49,7 @@ def _merges(rep: dict, figures: dict) -> str:
             "committed",
             "refused",
             "false merges",
+            "stale edges",
             "undone",
             "merge error (m)",
             "merge error (deg)",
@@ -61,6 +62,7 @@ def _merges(rep: dict, figures: dict) -> str:
                 m["successful_transformations"],
                 m["rejected"],
                 m["false_merges"],
+                m["stale_edges"],
                 m["undone"],
                 m["merge_error_m"],
                 m["merge_error_deg"],
@@ -69,8 +71,19 @@ def _merges(rep: dict, figures: dict) -> str:
         ],
     )
     edges = table(
-        ("sim time (s)", "robot", "peer", "error (m)", "error (deg)"),
-        [(e["stamp"], e["a"], e["b"], e["error_m"], e["error_deg"]) for e in m["edges"]],
+        ("sim time (s)", "robot", "peer", "error (m)", "error (deg)", "on the final maps (m)", "(deg)"),
+        [
+            (
+                e["stamp"],
+                e["a"],
+                e["b"],
+                e["error_m"],
+                e["error_deg"],
+                e["final_error_m"],
+                e["final_error_deg"],
+            )
+            for e in m["edges"]
+        ],
     )
     steps = sorted(
         [(e["stamp"], e["robot"], e["kind"], e["peer"], e["reason"]) for e in m["events"]]

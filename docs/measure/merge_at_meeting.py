@@ -1,8 +1,10 @@
 """A run folder's committed merges scored at b's origin and where their robots met.
 
-Re-scores a report.json written before merges were scored where their robots met, from its
-trajectories (``orchestrator.scoring.merges.local_placement`` and ``meeting_error``, as the
-report does now). Usage: ``python3 docs/measure/merge_at_meeting.py RUN_DIR [WINDOW_S]``."""
+Re-scores a report.json from its trajectories (``orchestrator.scoring.merges.local_placement``
+and ``meeting_error``, as the report does now): each merge as first committed, where its
+robots met on the maps as they were then (the robots' online beliefs, ``R.online.tum``) and
+on the final maps (``R.tum``). Usage: ``python3 docs/measure/merge_at_meeting.py RUN_DIR
+[WINDOW_S]``."""
 
 import json
 import math
@@ -21,10 +23,10 @@ def tum_poses(path: Path):
     return a[:, 0], np.column_stack([a[:, 1], a[:, 2], 2 * np.arctan2(a[:, 6], a[:, 7])])
 
 
-def track(run: Path, robot: str, T_world_map):
-    """(t, poses in the map frame, truth in the world) pose for pose: the final trajectory is
-    written in the world through T_world_map."""
-    t, est_world = tum_poses(run / "trajectories" / f"{robot}.tum")
+def track(run: Path, robot: str, T_world_map, name: str):
+    """(t, poses in the map frame, truth in the world) pose for pose of the trajectory file
+    ``name`` ('tum' final, 'online.tum'), written in the world through T_world_map."""
+    t, est_world = tum_poses(run / "trajectories" / f"{robot}.{name}")
     t_true, truth = tum_poses(run / "trajectories" / f"{robot}.truth.tum")
     truth_at = np.column_stack(
         [
@@ -41,20 +43,19 @@ def main(run: Path, window_s: float) -> None:
     tracks = {}
     for e in rep["merges"]["edges"]:
         a, b, stamp = e["a"], e["b"], e["stamp"]
-        for r in (a, b):
-            tracks.setdefault(r, track(run, r, rep["per_robot"][r]["T_world_map"]))
-        met_a, met_b = (local_placement(*tracks[r], stamp, window_s) for r in (a, b))
         o_m, o_deg = e.get("origin_error_m", e["error_m"]), e.get("origin_error_deg", e["error_deg"])
-        at_origin = f"{o_m:.3f} m {o_deg:.2f} deg"
-        if met_a is None or met_b is None:
-            print(f"{a}-{b} at {stamp:.1f} s: at b's origin {at_origin}; no trajectory where they met")
-            continue
-        m, rad = meeting_error(e["T_a_b"], met_a, met_b)
         standing = "standing" if e["standing"] else "undone"
-        print(
-            f"{a}-{b} at {stamp:.1f} s ({standing}): at b's origin {at_origin}; "
-            f"where they met {m:.3f} m {math.degrees(rad):.2f} deg"
-        )
+        line = f"{a}-{b} at {stamp:.1f} s ({standing}): at b's origin {o_m:.3f} m {o_deg:.2f} deg"
+        for name, label in (("online.tum", "on the maps then"), ("tum", "on the final maps")):
+            for r in (a, b):
+                tracks.setdefault((r, name), track(run, r, rep["per_robot"][r]["T_world_map"], name))
+            met_a, met_b = (local_placement(*tracks[(r, name)], stamp, window_s) for r in (a, b))
+            if met_a is None or met_b is None:
+                line += f"; {label}: no trajectory where they met"
+                continue
+            m, rad = meeting_error(e.get("T_a_b_committed", e["T_a_b"]), met_a, met_b)
+            line += f"; where they met {label} {m:.3f} m {math.degrees(rad):.2f} deg"
+        print(line)
 
 
 if __name__ == "__main__":

@@ -9,6 +9,12 @@ the SLAM bent (heading drift in an open hall), and a small turn moves a map's or
 from where the maps overlap. So, where the trajectories give it, a merge is checked where
 its robots met (``met_at``: each map frame placed by the part of its trajectory built in the
 window before the commit, and the two robots' positions then), and elsewhere at b's origin.
+
+When matters too: a merge joins the maps as they are at its commit, and each map's SLAM may
+move that part later (a loop closed after the commit). A merge is judged on the maps it
+joined (``met_at`` from the robots' beliefs then); a standing edge is judged again on the
+final maps (``met_final_at``), and one that was right when made but is off there is stale,
+not false: its maps moved under it and nothing re-aligned it.
 """
 
 from __future__ import annotations
@@ -122,22 +128,26 @@ def is_false_merge(error_m: float, error_rad: float, params: ScoringParams) -> b
     return error_m > params.false_merge_m or error_rad > math.radians(params.false_merge_deg)
 
 
-def score_merges(reports, origin_at, bytes_sent: dict, params: ScoringParams, met_at=None) -> dict:
+def score_merges(
+    reports, origin_at, bytes_sent: dict, params: ScoringParams, met_at=None, met_final_at=None
+) -> dict:
     """``reports`` MergeReport list; ``origin_at(robot, stamp)`` the T_world_map of the robot's
     map frame at sim time ``stamp`` (None if unknown); ``met_at(robot, stamp)`` its
-    ``local_placement`` (None if unknown; ``met_at`` None: none is); ``bytes_sent`` {robot:
-    bytes}. A merge's error is where its robots met where both placements are known, else at
-    b's origin (``ruler``; ``origin_error_*`` always). A data exchange is counted by the pair's
-    proposer ('exchange'); a successful transformation is a committed merge; the decision
-    time is per search ('attempt')."""
+    ``local_placement`` on its map as it was then, ``met_final_at`` on its final map (each
+    None if unknown; the function None: none is); ``bytes_sent`` {robot: bytes}. A merge's
+    error is where its robots met where both placements are known, else at b's origin
+    (``ruler``; ``origin_error_*`` always); a standing edge's ``final_error_*`` is where its
+    robots met on the final maps. A data exchange is counted by the pair's proposer
+    ('exchange'); a successful transformation is a committed merge; the decision time is per
+    search ('attempt')."""
 
-    def error_of(a, b, T_a_b, stamp):
+    def error_of(a, b, T_a_b, stamp, placed_at=met_at):
         """(error m, rad, ruler, origin error m, rad) of a transform, None if the truth lacks."""
         T_world_a, T_world_b = origin_at(a, stamp), origin_at(b, stamp)
         if T_world_a is None or T_world_b is None:
             return None
         o_m, o_rad = transform_error(T_a_b, true_relative(T_world_a, T_world_b))
-        met_a, met_b = (None, None) if met_at is None else (met_at(a, stamp), met_at(b, stamp))
+        met_a, met_b = (None, None) if placed_at is None else (placed_at(a, stamp), placed_at(b, stamp))
         if met_a is None or met_b is None:
             return o_m, o_rad, "origin", o_m, o_rad
         return *meeting_error(T_a_b, met_a, met_b), "met", o_m, o_rad
@@ -165,6 +175,7 @@ def score_merges(reports, origin_at, bytes_sent: dict, params: ScoringParams, me
         if error is not None and first_error is not None:
             e_m, e_rad, ruler, o_m, o_rad = error
             e0_m, e0_rad = first_error[:2]
+            final = error_of(a, b, T_last, stamp_last, met_final_at) if met_final_at is not None else None
             errors.append((e_m, e_rad))
             scored.append(
                 {
@@ -172,6 +183,9 @@ def score_merges(reports, origin_at, bytes_sent: dict, params: ScoringParams, me
                     "b": b,
                     "stamp": stamp,
                     "standing": last_id not in undone_ids,  # not undone by the end
+                    # the same transform where its robots met, on the final maps
+                    "final_error_m": None if final is None else final[0],
+                    "final_error_deg": None if final is None else math.degrees(final[1]),
                     "T_a_b": [float(v) for v in T_last],
                     "error_m": e_m,
                     "error_deg": math.degrees(e_rad),
@@ -189,6 +203,14 @@ def score_merges(reports, origin_at, bytes_sent: dict, params: ScoringParams, me
         {k: e[k] for k in ("a", "b", "stamp", "error_m", "error_deg")}
         for e in scored
         if is_false_merge(e["error_m"], math.radians(e["error_deg"]), params)
+    ]
+    stale = [
+        {k: e[k] for k in ("a", "b", "stamp", "error_m", "error_deg", "final_error_m", "final_error_deg")}
+        for e in scored
+        if e["standing"]
+        and e["final_error_m"] is not None
+        and not is_false_merge(e["error_m"], math.radians(e["error_deg"]), params)
+        and is_false_merge(e["final_error_m"], math.radians(e["final_error_deg"]), params)
     ]
     undone = []
     for r in sorted((r for r in reports if r.kind == "undone"), key=lambda r: (r.stamp, r.robot)):
@@ -213,6 +235,9 @@ def score_merges(reports, origin_at, bytes_sent: dict, params: ScoringParams, me
         "transformation_effectiveness": (len(edges) / n_ex) if n_ex else None,
         "false_merges": len(false),
         "false_merge_details": false,
+        # right when made, beyond the bound on the final maps: the maps moved under the edge
+        "stale_edges": len(stale),
+        "stale_edge_details": stale,
         "edges": scored,
         "merge_error_m": statistics.fmean(e for e, _ in errors) if errors else None,
         "merge_error_deg": statistics.fmean(math.degrees(r) for _, r in errors) if errors else None,

@@ -47,11 +47,22 @@ def report(robots=("r1", "r2"), reason="accepted: omega 0.99", completed=True, r
             "successful_transformations": 1,
             "rejected": 1,
             "false_merges": 0,
+            "stale_edges": 0,
             "undone": 0,
             "merge_error_m": 0.02,
             "merge_error_deg": 0.2,
             "merge_time_ms": 34.0,
-            "edges": [{"a": robots[0], "b": robots[1], "stamp": 46.9, "error_m": 0.02, "error_deg": 0.2}],
+            "edges": [
+                {
+                    "a": robots[0],
+                    "b": robots[1],
+                    "stamp": 46.9,
+                    "error_m": 0.02,
+                    "error_deg": 0.2,
+                    "final_error_m": 0.03,
+                    "final_error_deg": 0.1,
+                }
+            ],
             "events": [
                 {"robot": robots[0], "stamp": 46.5, "kind": "exchange", "peer": robots[1], "reason": "x"},
                 {"robot": robots[0], "stamp": 46.7, "kind": "rejected", "peer": robots[1], "reason": reason},

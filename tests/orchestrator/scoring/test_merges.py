@@ -164,6 +164,36 @@ def test_an_undone_re_alignment_is_judged_where_the_robots_were_when_it_was_comm
     assert s["undone_right_merges"] == 1
 
 
+def test_a_merge_right_on_the_maps_it_joined_is_not_false_but_stale_once_they_moved():
+    """r2's map right where the robots met when the merge was made; a loop closed later moves
+    that part of r2's map 0.5 m (its final trajectory): the merge is judged on the maps it
+    joined (not false) and again on the final maps (stale); a merge 0.5 m off on the maps it
+    joined is false, and not stale though the maps moved onto it."""
+    T12 = true_relative(ORIGINS["r1"], ORIGINS["r2"])
+    moved = {"r1": ORIGINS["r1"], "r2": se2.compose(ORIGINS["r2"], [0.5, 0.0, 0.0])}
+
+    def placed(origins):
+        return lambda robot, stamp: (origins[robot], np.array([5.0, 5.0]))
+
+    for T, false, stale in ((T12, 0, 1), (se2.compose(T12, [0.5, 0.0, 0.0]), 1, 0)):
+        reps = [_report("r1", "r2", "committed", T)]
+        s = score_merges(
+            reps,
+            lambda robot, stamp: ORIGINS.get(robot),
+            {},
+            ScoringParams(),
+            met_at=placed(ORIGINS),
+            met_final_at=placed(moved),
+        )
+        (edge,) = s["edges"]
+        assert (s["false_merges"], s["stale_edges"]) == (false, stale)
+        assert edge["final_error_m"] == pytest.approx(0.5 if false == 0 else 0.0, abs=1e-9)
+    unknown = score_merges(
+        [_report("r1", "r2", "committed", T12)], lambda r, s: ORIGINS.get(r), {}, ScoringParams()
+    )
+    assert unknown["edges"][0]["final_error_m"] is None and unknown["stale_edges"] == 0
+
+
 def _status(robot, seq, members):
     return AgentStatus(
         robot,
