@@ -263,6 +263,8 @@ def score_merges(
                 "peer": r.peer,
                 "omega": r.omega,
                 "reason": r.reason,
+                # the step's transform (robot's map frame from the peer's): a refused proposal's too
+                "T_robot_peer": [float(v) for v in r.T_robot_peer],
             }
             for r in sorted(reports, key=lambda r: (r.stamp, r.robot))
         ],

@@ -187,6 +187,7 @@ def test_a_merge_right_on_the_maps_it_joined_is_not_false_but_stale_once_they_mo
         )
         (edge,) = s["edges"]
         assert (s["false_merges"], s["stale_edges"]) == (false, stale)
+        assert s["events"][0]["T_robot_peer"] == pytest.approx(list(T))  # the step's transform
         assert edge["final_error_m"] == pytest.approx(0.5 if false == 0 else 0.0, abs=1e-9)
     unknown = score_merges(
         [_report("r1", "r2", "committed", T12)], lambda r, s: ORIGINS.get(r), {}, ScoringParams()
