@@ -135,12 +135,9 @@ class ReplayTruth:
         placed = {
             rid: self.map_placement(rid, t, poses, T_world_odom[rid]) for rid, (t, poses) in estimates.items()
         }
-        if self.relations is None or len(estimates) < 2:
+        truths = self.pair_truths(estimates)
+        if not truths:
             return placed
-        truths = {
-            pair: pair_truth(P_a, P_b)
-            for pair, (P_a, P_b) in cross_poses(self.relations, estimates, self.score.lookup).items()
-        }
         ids = list(estimates)
         joined = {ids[0]}
         while True:
@@ -159,6 +156,17 @@ class ReplayTruth:
                 f"(rmse {truth.rmse_m:.3f} m)",
             )
             joined.add(b)
+
+    def pair_truths(self, estimates: dict) -> dict:
+        """{(a, b): PairTruth or None} for every ordered pair of ``estimates`` ({robot: (log
+        times [n] s, poses [n, 3] in its map frame)}) from the relations between their
+        segments; {} without a relations file or with fewer than two robots."""
+        if self.relations is None or len(estimates) < 2:
+            return {}
+        return {
+            pair: pair_truth(P_a, P_b)
+            for pair, (P_a, P_b) in cross_poses(self.relations, estimates, self.score.lookup).items()
+        }
 
     def relations_of(self, robot: str) -> Relations:
         """The relations ``robot`` is scored on: the file's within its segment, else built

@@ -270,12 +270,11 @@ def build_report(
     t_s, frac, fleet_frac = coverage
     per_robot = {}
     odom_origins = {rid: odom_origin(observer, rid) for rid in ids}
-    placements = {}
+    placements, pair_truths = {}, {}
     if replay is not None:
-        placements = replay.map_placements(
-            {rid: tracks[rid].scored[:2] for rid in ids if odom_origins[rid] is not None},
-            odom_origins,
-        )
+        estimates = {rid: tracks[rid].scored[:2] for rid in ids if odom_origins[rid] is not None}
+        placements = replay.map_placements(estimates, odom_origins)
+        pair_truths = replay.pair_truths(estimates)
     for rid in ids:
         s = observer.latest_status.get(rid)
         T_world_odom, T_world_map = odom_origins[rid], map_origin(observer, rid)
@@ -365,6 +364,14 @@ def build_report(
         t, est, _, tru = tracks[robot].scored
         return merges_mod.local_placement(t, est, tru, stamp, params.score.meeting_window_s)
 
+    def view_point(frame: str, robot: str):
+        """Where a replay's merge of, or view of, ``robot``'s map in ``frame``'s is judged:
+        where the two maps meet, the middle of the robot's poses related to the frame robot's
+        (``PairTruth.centroid_b``); None (at the robot's origin) without such relations or in
+        a simulated run."""
+        truth = pair_truths.get((frame, robot))
+        return None if truth is None else truth.centroid_b
+
     sent = {
         rid: (observer.latest_status[rid].radio_bytes_sent if rid in observer.latest_status else 0)
         for rid in ids
@@ -396,11 +403,14 @@ def build_report(
             params.score,
             met_at=met_at if scorer is not None else None,
             met_final_at=met_final_at if scorer is not None else None,
+            overlap_at=view_point,
         ),
         "clusters": {
             **merges_mod.score_clusters(history, ids),
-            "false_views": merges_mod.score_views(history, origin_at, params.score),
-            "false_view_episodes": merges_mod.false_view_episodes(history, origin_at, params.score),
+            "false_views": merges_mod.score_views(history, origin_at, params.score, view_point),
+            "false_view_episodes": merges_mod.false_view_episodes(
+                history, origin_at, params.score, view_point
+            ),
             "agreed_since_s": merges_mod.agreed_since(history),
             "disagreeing_in_contact": merges_mod.disagreeing_in_contact(
                 history,

@@ -163,9 +163,10 @@ def map_frame_estimates(rep: dict, run: Path) -> dict:
 
 def benchmark_merge_figures(rep: dict, run: Path, relations: Relations, params: BenchmarkMergeParams) -> dict:
     """The goal's figures of one K-robot run's report and folder: per committed merge its
-    error at b's origin (the fleet's scoring, on ``ReplayTruth.map_placements``) and where
-    the two maps meet, against the fit to the relations between the two segments
-    (``replay_truth.pair_truth``, ``merge_error``), which the goal is judged on."""
+    error at b's origin (the report's ``origin_error_*``, on ``ReplayTruth.map_placements``)
+    and where the two maps meet, against the fit to the relations between the two segments
+    (``replay_truth.pair_truth``, ``merge_error``), which the goal is judged on (and the
+    report's false merges and views, since it judges them there too)."""
     merges, clusters = rep["merges"], rep["clusters"]
     estimates = map_frame_estimates(rep, run)
     truths = {
@@ -186,8 +187,8 @@ def benchmark_merge_figures(rep: dict, run: Path, relations: Relations, params: 
     worst_m, worst_deg = _worst([c["at_overlap"] for c in committed])
     first_m, first_deg = _worst([c["as_committed_at_overlap"] for c in committed])
     standing_m, standing_deg = _worst([c["at_overlap"] for c in committed if c["standing"]])
-    worst_origin_m = max((c["error_m"] for c in committed), default=None)
-    worst_origin_deg = max((c["error_deg"] for c in committed), default=None)
+    worst_origin_m = max((c["origin_error_m"] for c in committed), default=None)
+    worst_origin_deg = max((c["origin_error_deg"] for c in committed), default=None)
     worst_cpu_s = None if merges["merge_time_max_ms"] is None else merges["merge_time_max_ms"] / 1e3
     one_cluster = len(clusters["final"]) == 1 and set(clusters["final"][0]["members"]) == set(rep["robots"])
     met = (

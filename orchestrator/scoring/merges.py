@@ -128,29 +128,47 @@ def is_false_merge(error_m: float, error_rad: float, params: ScoringParams) -> b
     return error_m > params.false_merge_m or error_rad > math.radians(params.false_merge_deg)
 
 
+def error_at_point(T_est, T_true, point_b) -> float:
+    """m: how far apart ``T_est`` and ``T_true`` put the point ``point_b`` (m, frame b)."""
+    at = np.asarray(point_b, float)[None]
+    shift = se2.transform_points(np.asarray(T_est, float), at) - se2.transform_points(T_true, at)
+    return float(np.hypot(*shift[0]))
+
+
 def score_merges(
-    reports, origin_at, bytes_sent: dict, params: ScoringParams, met_at=None, met_final_at=None
+    reports,
+    origin_at,
+    bytes_sent: dict,
+    params: ScoringParams,
+    met_at=None,
+    met_final_at=None,
+    overlap_at=None,
 ) -> dict:
     """``reports`` MergeReport list; ``origin_at(robot, stamp)`` the T_world_map of the robot's
     map frame at sim time ``stamp`` (None if unknown); ``met_at(robot, stamp)`` its
     ``local_placement`` on its map as it was then, ``met_final_at`` on its final map (each
-    None if unknown; the function None: none is); ``bytes_sent`` {robot: bytes}. A merge's
-    error is where its robots met where both placements are known, else at b's origin
-    (``ruler``; ``origin_error_*`` always); a standing edge's ``final_error_*`` is where its
-    robots met on the final maps. A data exchange is counted by the pair's proposer
-    ('exchange'); a successful transformation is a committed merge; the decision time is per
-    search ('attempt')."""
+    None if unknown; the function None: none is); ``overlap_at(a, b)`` where a replay's maps
+    of a and b meet (m, frame b; None if unknown); ``bytes_sent`` {robot: bytes}. A merge's
+    error is where its robots met where both placements are known, else where the maps meet
+    where that is known, else at b's origin (``ruler``; ``origin_error_*`` always); a
+    standing edge's ``final_error_*`` is where its robots met on the final maps. A data
+    exchange is counted by the pair's proposer ('exchange'); a successful transformation is
+    a committed merge; the decision time is per search ('attempt')."""
 
     def error_of(a, b, T_a_b, stamp, placed_at=met_at):
         """(error m, rad, ruler, origin error m, rad) of a transform, None if the truth lacks."""
         T_world_a, T_world_b = origin_at(a, stamp), origin_at(b, stamp)
         if T_world_a is None or T_world_b is None:
             return None
-        o_m, o_rad = transform_error(T_a_b, true_relative(T_world_a, T_world_b))
+        T_true = true_relative(T_world_a, T_world_b)
+        o_m, o_rad = transform_error(T_a_b, T_true)
         met_a, met_b = (None, None) if placed_at is None else (placed_at(a, stamp), placed_at(b, stamp))
-        if met_a is None or met_b is None:
-            return o_m, o_rad, "origin", o_m, o_rad
-        return *meeting_error(T_a_b, met_a, met_b), "met", o_m, o_rad
+        if met_a is not None and met_b is not None:
+            return *meeting_error(T_a_b, met_a, met_b), "met", o_m, o_rad
+        point = None if overlap_at is None else overlap_at(a, b)
+        if point is not None:
+            return error_at_point(T_a_b, T_true, point), o_rad, "overlap", o_m, o_rad
+        return o_m, o_rad, "origin", o_m, o_rad
 
     exchanges = [r for r in reports if r.kind == "exchange"]
     attempts = [r for r in reports if r.kind == "attempt"]
@@ -271,32 +289,40 @@ def score_merges(
     }
 
 
-def _view_error(rid: str, status, origin_at) -> tuple[str, float, float] | None:
+def _view_error(rid: str, status, origin_at, view_point=None) -> tuple[str, float, float] | None:
     """(the cluster frame, m, rad): how far ``status``'s view puts ``rid``'s map frame from
-    where the truth has it in that frame; None if ``rid`` is its own frame or the truth lacks
-    a start."""
+    where the truth has it in that frame, at ``rid``'s origin or, where ``view_point(frame,
+    rid)`` gives one (m, ``rid``'s frame; None: none), there; None if ``rid`` is its own frame
+    or the truth lacks a start."""
     frame = status.cluster_frame or rid
     T_world_frame, T_world_robot = origin_at(frame, status.stamp), origin_at(rid, status.stamp)
     if frame == rid or T_world_frame is None or T_world_robot is None:
         return None
-    e_m, e_rad = transform_error(status.T_frame_robot, true_relative(T_world_frame, T_world_robot))
+    T_true = true_relative(T_world_frame, T_world_robot)
+    e_m, e_rad = transform_error(status.T_frame_robot, T_true)
+    point = None if view_point is None else view_point(frame, rid)
+    if point is not None:
+        e_m = error_at_point(status.T_frame_robot, T_true, point)
     return frame, e_m, e_rad
 
 
-def score_views(status_by_robot: dict, origin_at, params: ScoringParams) -> list[dict]:
+def score_views(status_by_robot: dict, origin_at, params: ScoringParams, view_point=None) -> list[dict]:
     """The robots whose last view puts their own map frame more than the false-merge bound
     from where the truth has it in their cluster's frame (``T_frame_robot`` of the last status
-    against ``origin_at``, as in ``score_merges``)."""
+    against ``origin_at``, as in ``score_merges``; at ``view_point`` where it gives one, see
+    ``_view_error``)."""
     false = []
     for rid, history in sorted(status_by_robot.items()):
-        seen = _view_error(rid, history[max(history)], origin_at) if history else None
+        seen = _view_error(rid, history[max(history)], origin_at, view_point) if history else None
         if seen is not None and is_false_merge(seen[1], seen[2], params):
             frame, e_m, e_rad = seen
             false.append({"robot": rid, "frame": frame, "error_m": e_m, "error_deg": math.degrees(e_rad)})
     return false
 
 
-def false_view_episodes(status_by_robot: dict, origin_at, params: ScoringParams) -> list[dict]:
+def false_view_episodes(
+    status_by_robot: dict, origin_at, params: ScoringParams, view_point=None
+) -> list[dict]:
     """Each time a robot's view was false (its map frame beyond the false-merge bound in its
     cluster's frame, as in ``score_views``), at any status of the run: from the first such
     status to the last one in a row (``until_s``), the largest error, and whether it lasted to
@@ -307,7 +333,7 @@ def false_view_episodes(status_by_robot: dict, origin_at, params: ScoringParams)
         episode = None
         for seq in sorted(history):
             status = history[seq]
-            seen = _view_error(rid, status, origin_at)
+            seen = _view_error(rid, status, origin_at, view_point)
             if seen is None or not is_false_merge(seen[1], seen[2], params):
                 episode = None
                 continue

@@ -217,6 +217,9 @@ def test_an_excerpt_of_a_benchmark_bag_merges_and_no_wrong_merge_stands(benchmar
         is_false_merge(c["at_overlap"]["error_m"], math.radians(c["at_overlap"]["error_deg"]), bound)
         for c in standing
     ), figures
+    # the report judges its merges and views there too
+    assert {e["ruler"] for e in rep["merges"]["edges"]} == {"overlap"}, rep["merges"]["edges"]
+    assert rep["clusters"]["false_views"] == [], rep["clusters"]["false_views"]
 
 
 @pytest.mark.xfail(

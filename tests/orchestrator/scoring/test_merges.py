@@ -311,3 +311,37 @@ def test_a_false_view_is_an_episode_from_its_first_status_to_its_last_in_a_row()
     r2[7] = replace(r2[6], seq=7, stamp=0.7, T_frame_robot=tuple(T12))  # put right at the end
     assert false_view_episodes(status, origin_at, ScoringParams())[-1]["at_end"] is False
     assert score_views(status, origin_at, ScoringParams()) == []
+
+
+def test_a_view_and_a_merge_are_judged_where_the_maps_meet_when_a_point_is_given():
+    """r2's view turned 1.5 deg about a point 30 m from r2's origin: right there, 0.8 m off at
+    the origin; false on the origin ruler, not at the point (a replay's relations centroid)."""
+    from dataclasses import replace
+
+    from orchestrator.scoring.merges import false_view_episodes, score_views
+
+    T12 = true_relative(ORIGINS["r1"], ORIGINS["r2"])
+    meet_b = np.array([30.0, 0.0])  # m, r2's frame
+    meet_a = se2.transform_points(T12, meet_b[None])[0]
+    turn = math.radians(1.5)
+    c, s = math.cos(turn), math.sin(turn)
+    about = [meet_a[0] - (c * meet_a[0] - s * meet_a[1]), meet_a[1] - (s * meet_a[0] + c * meet_a[1]), turn]
+    view = se2.compose(about, T12)
+    r2 = {1: replace(_status("r2", 1, ["r1", "r2"]), T_frame_robot=tuple(view))}
+    status = {"r1": {1: _status("r1", 1, ["r1", "r2"])}, "r2": r2}
+    origin_at = lambda robot, stamp: ORIGINS.get(robot)  # noqa: E731
+    (false,) = score_views(status, origin_at, ScoringParams())
+    assert false["error_m"] == pytest.approx(30.0 * 2 * math.sin(turn / 2), rel=1e-6)
+    at_point = lambda frame, robot: meet_b if (frame, robot) == ("r1", "r2") else None  # noqa: E731
+    assert score_views(status, origin_at, ScoringParams(), at_point) == []
+    assert false_view_episodes(status, origin_at, ScoringParams(), at_point) == []
+    no_point = lambda frame, robot: None  # noqa: E731
+    assert len(score_views(status, origin_at, ScoringParams(), no_point)) == 1
+    # a merge committed with that transform: judged where the maps meet, as the view is
+    reps = [_report("r1", "r2", "committed", view)]
+    origins = lambda robot, stamp: ORIGINS.get(robot)  # noqa: E731
+    by_origin = score_merges(reps, origins, {}, ScoringParams())
+    at_overlap = score_merges(reps, origins, {}, ScoringParams(), overlap_at=at_point)
+    assert by_origin["false_merges"] == 1 and by_origin["edges"][0]["ruler"] == "origin"
+    assert at_overlap["false_merges"] == 0 and at_overlap["edges"][0]["ruler"] == "overlap"
+    assert at_overlap["edges"][0]["error_m"] == pytest.approx(0.0, abs=1e-9)
