@@ -364,7 +364,7 @@ def build_report(
         t, est, _, tru = tracks[robot].scored
         return merges_mod.local_placement(t, est, tru, stamp, params.score.meeting_window_s)
 
-    def view_point(frame: str, robot: str):
+    def where_maps_meet(frame: str, robot: str):
         """Where a replay's merge of, or view of, ``robot``'s map in ``frame``'s is judged:
         where the two maps meet, the middle of the robot's poses related to the frame robot's
         (``PairTruth.centroid_b``); None (at the robot's origin) without such relations or in
@@ -403,13 +403,13 @@ def build_report(
             params.score,
             met_at=met_at if scorer is not None else None,
             met_final_at=met_final_at if scorer is not None else None,
-            overlap_at=view_point,
+            overlap_at=where_maps_meet,
         ),
         "clusters": {
             **merges_mod.score_clusters(history, ids),
-            "false_views": merges_mod.score_views(history, origin_at, params.score, view_point),
+            "false_views": merges_mod.score_views(history, origin_at, params.score, where_maps_meet),
             "false_view_episodes": merges_mod.false_view_episodes(
-                history, origin_at, params.score, view_point
+                history, origin_at, params.score, where_maps_meet
             ),
             "agreed_since_s": merges_mod.agreed_since(history),
             "disagreeing_in_contact": merges_mod.disagreeing_in_contact(
