@@ -194,6 +194,7 @@ def score_merges(
             e_m, e_rad, ruler, o_m, o_rad = error
             e0_m, e0_rad = first_error[:2]
             final = error_of(a, b, T_last, stamp_last, met_final_at) if met_final_at is not None else None
+            final = final if final is not None and final[2] == "met" else None  # where they met only
             errors.append((e_m, e_rad))
             scored.append(
                 {

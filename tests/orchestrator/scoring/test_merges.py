@@ -193,6 +193,16 @@ def test_a_merge_right_on_the_maps_it_joined_is_not_false_but_stale_once_they_mo
         [_report("r1", "r2", "committed", T12)], lambda r, s: ORIGINS.get(r), {}, ScoringParams()
     )
     assert unknown["edges"][0]["final_error_m"] is None and unknown["stale_edges"] == 0
+    # no final trajectory where they met: not judged at b's origin instead
+    unplaced = score_merges(
+        [_report("r1", "r2", "committed", T12)],
+        lambda robot, stamp: moved.get(robot),
+        {},
+        ScoringParams(),
+        met_at=placed(ORIGINS),
+        met_final_at=lambda robot, stamp: None,
+    )
+    assert unplaced["edges"][0]["final_error_m"] is None and unplaced["stale_edges"] == 0
 
 
 def _status(robot, seq, members):
