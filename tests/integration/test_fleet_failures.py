@@ -406,9 +406,18 @@ def test_a_death_mid_negotiation_repeats_for_a_seed_and_the_pair_merges_again(tm
         assert commits[0]["stamp"] < died + 1.0 < commits[-1]["stamp"]
         assert [c["members"] for c in rep["clusters"]["final"]] == [["r1", "r2"]]
     # the same events at the same ticks; two seen at one tick (the process's exit and its
-    # liveliness token's loss) come in the order the orchestrator happens to notice them
+    # liveliness token's loss) come in the order the orchestrator happens to notice them. A
+    # liveliness change ('lost', 'back') is zenoh's news, stamped with the latest tick the
+    # observer has when it arrives: the same change, within a tick (CI: 'back' at 18.0 in
+    # one run, 18.1 in the other); every other event at the same tick
+    tick_s = 0.1
+    liveliness = ("lost", "back")
     r2_events = [sorted((e["t_s"], e["kind"]) for e in rep["events"] if e["who"] == "r2") for rep in reps]
-    assert r2_events[0] == r2_events[1]
+    steps = [[e for e in events if e[1] not in liveliness] for events in r2_events]
+    assert steps[0] == steps[1]
+    seen = [[e for e in events if e[1] in liveliness] for events in r2_events]
+    assert [k for _, k in seen[0]] == [k for _, k in seen[1]], seen
+    assert all(abs(a - b) <= tick_s + 1e-6 for (a, _), (b, _) in zip(*seen, strict=True)), seen
     for rid in ("r1", "r2"):
         a, b = ((tmp_path / f"run{k}" / "trajectories" / f"{rid}.tum").read_bytes() for k in range(2))
         assert a == b and len(a.splitlines()) >= 400, rid
