@@ -560,7 +560,12 @@ def summary(rep: dict, out: Path) -> str:
                 )
     m = rep["merges"]
     if m["data_exchanges"] or m["successful_transformations"]:
-        clusters = ", ".join("+".join(c["members"]) for c in rep["clusters"]["final"])
+        # a view that not every member reports names its reporters, as the progress lines do
+        clusters = ", ".join(
+            "+".join(c["members"])
+            + ("" if set(c["reported_by"]) == set(c["members"]) else f" (by {', '.join(c['reported_by'])})")
+            for c in rep["clusters"]["final"]
+        )
         t1 = rep["clusters"]["time_to_single_cluster_s"]
         lines.append(
             f"merges: {m['successful_transformations']} of {m['data_exchanges']} exchanges, "
