@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from orchestrator.scoring.merges import error_at_point
 from orchestrator.scoring.params import ScoringParams
 from orchestrator.scoring.relation_graph import RelationReference, reference_from_relations
 from orchestrator.scoring.relations import (
@@ -253,5 +254,4 @@ def merge_error(truth: PairTruth, T_a_b) -> tuple[float, float]:
     """(m, rad): how far apart ``T_a_b`` and the truth put b's ``centroid_b`` (where the maps
     meet: no heading error magnified by a lever arm to b's origin), and the heading difference."""
     T = np.asarray(T_a_b, float)
-    d = transform_points(T, truth.centroid_b[None]) - transform_points(truth.T_a_b, truth.centroid_b[None])
-    return float(np.hypot(*d[0])), abs(float(wrap(T[2] - truth.T_a_b[2])))
+    return error_at_point(T, truth.T_a_b, truth.centroid_b), abs(float(wrap(T[2] - truth.T_a_b[2])))
