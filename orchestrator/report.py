@@ -376,6 +376,11 @@ def build_report(
         rid: (observer.latest_status[rid].radio_bytes_sent if rid in observer.latest_status else 0)
         for rid in ids
     }
+    final_corrections = {  # each end's last word on how its SLAM moved its edges' anchors
+        (c.edge_id, rid): c.T_now_then
+        for rid, s in observer.latest_status.items()
+        for c in s.anchor_corrections
+    }
     rep = {
         "world": plan_name,
         "robots": ids,
@@ -404,6 +409,7 @@ def build_report(
             met_at=met_at if scorer is not None else None,
             met_final_at=met_final_at if scorer is not None else None,
             overlap_at=where_maps_meet,
+            corrections=final_corrections,
         ),
         "clusters": {
             **merges_mod.score_clusters(history, ids),

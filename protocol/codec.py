@@ -14,8 +14,8 @@ from protocol.messages import MESSAGE_TYPES
 from protocol.peer import PEER_MESSAGE_TYPES
 from protocol.schema import ProtocolError, decode_fields, encode_fields, wire_bounds
 
-VERSION = 4  # 2: MergePropose carries ttl_s, not a deadline on the sender's clock; 3: GoalClaim a pose;
-# 4: SharedMap its node poses
+VERSION = 5  # 2: MergePropose carries ttl_s, not a deadline on the sender's clock; 3: GoalClaim a pose;
+# 4: SharedMap its node poses; 5: SharedMap its anchor corrections
 MAX_PAYLOAD_BYTES = 16 * 1024 * 1024
 TYPES: dict[str, type] = {**MESSAGE_TYPES, **PEER_MESSAGE_TYPES}
 ENVELOPE_KEYS = ("v", "t", "d")

@@ -12,6 +12,7 @@ world counts its ticks from 1 again, in a new epoch.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,6 +35,8 @@ from protocol.schema import (
 MAX_BEAMS = 4096
 MAX_ROBOTS = 256
 MAX_MAP_DIM = 8192  # cells per side: 409.6 m at 5 cm
+EDGE_ID_RE = re.compile(r"^[0-9a-f]{16}$")  # a cluster edge's id (64-bit blake2b, lowercase hex)
+MAX_EDGE_CORRECTIONS = 4096  # corrections one map share or status may carry (one per edge)
 MAX_TRAJECTORY = 300_000  # scans in a trajectory reply (12 MB): 2 h at 40 Hz
 MAX_STATE_REASON_CHARS = 96  # an AgentStatus's state_reason
 
@@ -155,6 +158,16 @@ class RadioFrame:
 
 
 @dataclass(frozen=True)
+class AnchorCorrection:
+    """How far the sender's SLAM moved its part of a committed edge since it anchored it:
+    ``T_now_then`` (x m, y m, theta rad) carries the sender's anchor nodes of edge
+    ``edge_id`` from their poses then to now (``agent.core.meeting.anchors``)."""
+
+    edge_id: str = spec(Str(max_len=16, pattern=EDGE_ID_RE))
+    T_now_then: tuple = spec(Vec(3))
+
+
+@dataclass(frozen=True)
 class AgentStatus:
     """Agent -> observers, once per processed scan. ``pose`` in the map frame, ``odom_pose`` in
     the odom frame; ``cpu_s`` and ``max_rss_mb`` describe the agent's own process."""
@@ -190,6 +203,8 @@ class AgentStatus:
     # edges its cluster state holds without both ends' valid signatures (a fleet's: 0; a plain run: 0)
     unsigned_edges: int = spec(Int(), default=0)
     state_reason: str = spec(Str(max_len=MAX_STATE_REASON_CHARS), default="")  # why it is in its state
+    # its end's correction of each edge it anchored, at its map now (what its shares carry)
+    anchor_corrections: tuple = spec(Nested(AnchorCorrection, MAX_EDGE_CORRECTIONS), default=())
 
 
 @dataclass(frozen=True)

@@ -18,7 +18,15 @@ from dataclasses import dataclass
 import msgpack
 import numpy as np
 
-from protocol.messages import MAX_BEAMS, MAX_MAP_DIM, MAX_ROBOTS, MAX_TRAJECTORY
+from protocol.messages import (
+    EDGE_ID_RE,
+    MAX_BEAMS,
+    MAX_EDGE_CORRECTIONS,
+    MAX_MAP_DIM,
+    MAX_ROBOTS,
+    MAX_TRAJECTORY,
+    AnchorCorrection,
+)
 from protocol.schema import (
     Array,
     Blob,
@@ -51,7 +59,6 @@ MAX_WIRE_EDGES = 4096  # edges one cluster state (ClusterSync, ExchangeBundle) m
 # one RadioFrame (256 KiB); a bigger state goes in several
 MAX_SYNC_ITEMS = 256
 SYNC_BUCKETS = 64  # anti-entropy buckets (SyncSummary): an edge's is its id's first byte mod this
-EDGE_ID_RE = re.compile(r"^[0-9a-f]{16}$")  # a cluster edge's id (64-bit blake2b, lowercase hex)
 MAX_BUNDLE_SCANS = 64  # scans one ExchangeBundle may carry
 SIGNATURE_BYTES = 64  # an Ed25519 signature (agent.core.meeting.signing); empty: unsigned
 
@@ -502,7 +509,8 @@ class SharedMap:
     ``occupancy`` laid out by ``resolution`` and ``origin`` in the sender's map frame, at
     the sender's map ``version``, and ``node_poses`` [N, 3] the poses T_map_node (x m, y m,
     theta rad) of the sender's SLAM nodes at which that map is drawn, node k in row k (what
-    the anchors of the sender's edges read, ``agent.core.meeting.anchors``)."""
+    the anchors of the sender's edges read, ``agent.core.meeting.anchors``), and the
+    sender's ``corrections`` of its anchored edges at that map (one per edge)."""
 
     sender: str = spec(RobotId())
     addressee: str = spec(RobotId())
@@ -516,10 +524,13 @@ class SharedMap:
         Array("float64", (None, 3), max_dim=MAX_TRAJECTORY, compress=True),
         default_factory=lambda: np.zeros((0, 3)),
     )
+    corrections: tuple = spec(Nested(AnchorCorrection, MAX_EDGE_CORRECTIONS), default=())
 
     def __post_init__(self):
         _addressed(self)
         _check_occupancy(self.occupancy)
+        ids = [c.edge_id for c in self.corrections]
+        _check(len(set(ids)) == len(ids), "corrections", "an edge is listed twice")
 
 
 @dataclass(frozen=True)

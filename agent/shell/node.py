@@ -61,6 +61,7 @@ from protocol.messages import (
     MAX_STATE_REASON_CHARS,
     MAX_TRAJECTORY,
     AgentStatus,
+    AnchorCorrection,
     LaserScan,
     LinkRow,
     MapSnapshot,
@@ -591,6 +592,9 @@ class AgentNode:
             rechecks=self.meeting.rechecks.done,
             signature_rejections=self.meeting.signature_rejections,
             unsigned_edges=self._unsigned_edges(),
+            anchor_corrections=tuple(
+                AnchorCorrection(edge_id, D) for edge_id, D in self.meeting.rechecks.corrections.items()
+            ),
         )
 
     def _unsigned_edges(self) -> int:

@@ -13,8 +13,9 @@ window before the commit, and the two robots' positions then), and elsewhere at 
 When matters too: a merge joins the maps as they are at its commit, and each map's SLAM may
 move that part later (a loop closed after the commit). A merge is judged on the maps it
 joined (``met_at`` from the robots' beliefs then); a standing edge is judged again on the
-final maps (``met_final_at``), and one that was right when made but is off there is stale,
-not false: its maps moved under it and nothing re-aligned it.
+final maps (``met_final_at``), carried there by its ends' anchor corrections as the fleet
+carries it, and one that was right when made but is off there is stale, not false: its maps
+moved under it and neither a re-alignment nor its anchors followed.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import statistics
 
 import numpy as np
 
+from agent.core.meeting.anchors import carried
 from orchestrator.scoring.params import ScoringParams
 from protocol import se2
 
@@ -135,6 +137,14 @@ def error_at_point(T_est, T_true, point_b) -> float:
     return float(np.hypot(*shift[0]))
 
 
+def carried_edge(T_a_b, edge_id, a: str, b: str, corrections: dict) -> tuple:
+    """T_a_b carried by its ends' anchor corrections ``corrections`` {(edge id, robot): D}
+    (a robot's latest status's; missing ones the identity): where the fleet places the edge's
+    maps at the end."""
+    identity = (0.0, 0.0, 0.0)
+    return carried(T_a_b, corrections.get((edge_id, a), identity), corrections.get((edge_id, b), identity))
+
+
 def score_merges(
     reports,
     origin_at,
@@ -143,6 +153,7 @@ def score_merges(
     met_at=None,
     met_final_at=None,
     overlap_at=None,
+    corrections=None,
 ) -> dict:
     """``reports`` MergeReport list; ``origin_at(robot, stamp)`` the T_world_map of the robot's
     map frame at sim time ``stamp`` (None if unknown); ``met_at(robot, stamp)`` its
@@ -151,7 +162,8 @@ def score_merges(
     of a and b meet (m, frame b; None if unknown); ``bytes_sent`` {robot: bytes}. A merge's
     error is where its robots met where both placements are known, else where the maps meet
     where that is known, else at b's origin (``ruler``; ``origin_error_*`` always); a
-    standing edge's ``final_error_*`` is where its robots met on the final maps. A data
+    standing edge's ``final_error_*`` is where its robots met on the final maps, the edge
+    carried by its ends' ``corrections`` {(edge id, robot): D} (``carried_edge``). A data
     exchange is counted by the pair's proposer ('exchange'); a successful transformation is
     a committed merge; the decision time is per search ('attempt')."""
 
@@ -193,8 +205,16 @@ def score_merges(
         if error is not None and first_error is not None:
             e_m, e_rad, ruler, o_m, o_rad = error
             e0_m, e0_rad = first_error[:2]
-            final = error_of(a, b, T_last, stamp_last, met_final_at) if met_final_at is not None else None
+            T_carried = carried_edge(T_last, last_id, a, b, corrections or {})
+            final, final_committed = (
+                (None, None)
+                if met_final_at is None
+                else (error_of(a, b, T, stamp_last, met_final_at) for T in (T_carried, T_last))
+            )
             final = final if final is not None and final[2] == "met" else None  # where they met only
+            final_committed = (
+                final_committed if final_committed is not None and final_committed[2] == "met" else None
+            )
             errors.append((e_m, e_rad))
             scored.append(
                 {
@@ -202,9 +222,16 @@ def score_merges(
                     "b": b,
                     "stamp": stamp,
                     "standing": last_id not in undone_ids,  # not undone by the end
-                    # the same transform where its robots met, on the final maps
+                    # where its robots met on the final maps, as the fleet places them there:
+                    # carried by its ends' final anchor corrections ('T_a_b_final'); and as
+                    # committed, not carried
                     "final_error_m": None if final is None else final[0],
                     "final_error_deg": None if final is None else math.degrees(final[1]),
+                    "T_a_b_final": [float(v) for v in T_carried],
+                    "final_committed_error_m": None if final_committed is None else final_committed[0],
+                    "final_committed_error_deg": None
+                    if final_committed is None
+                    else math.degrees(final_committed[1]),
                     "T_a_b": [float(v) for v in T_last],
                     "error_m": e_m,
                     "error_deg": math.degrees(e_rad),

@@ -14,6 +14,7 @@ from protocol.peer import (
     MAX_SACK_BYTES,
     MAX_WIRE_EDGES,
     PEER_MESSAGE_TYPES,
+    AnchorCorrection,
     Beacon,
     BucketDigest,
     BundleScan,
@@ -97,6 +98,7 @@ EXAMPLES = {
         (-2.0, -3.0),
         np.array([[-1, 0], [100, 0]], np.int8),
         node_poses=np.array([[0.0, 0.0, 0.0], [0.2, -0.1, 0.05]]),
+        corrections=(AnchorCorrection("0123456789abcdef", (0.1, -0.05, 0.01)),),
     ),
     "GoalClaim": GoalClaim(
         "r1", "r2", 26.0, True, (4.0, -1.5), (1.0, 2.0, 0.5), True, 25.9, 3.2, -0.4, (0.9, 2.0, 0.5)
@@ -213,6 +215,24 @@ def test_rejects_a_message_to_itself(name):
             "node_poses",
             {"shape": [1, 2], "data": zlib.compress(np.zeros(2).tobytes())},
             "'node_poses'",
+        ),
+        (
+            "SharedMap",
+            "corrections",
+            [{"edge_id": "0123456789ABCDEF", "T_now_then": [0.0, 0.0, 0.0]}],
+            r"corrections\[0\]\.edge_id",
+        ),
+        (
+            "SharedMap",
+            "corrections",
+            [{"edge_id": "0123456789abcdef", "T_now_then": [0.0, float("nan"), 0.0]}],
+            r"corrections\[0\]\.T_now_then\[1\]",
+        ),
+        (
+            "SharedMap",
+            "corrections",
+            [{"edge_id": "0123456789abcdef", "T_now_then": [0.0, 0.0, 0.0]}] * 2,
+            "an edge is listed twice",
         ),
         ("GoalClaim", "pose", [0.0, float("nan"), 0.0], r"pose\[1\]"),
         ("GoalClaim", "pose", [1.0, 2.0], "'pose'"),

@@ -78,10 +78,22 @@ def _moved(nodes: np.ndarray, then: np.ndarray, poses_now: np.ndarray) -> tuple:
     return correction(then, np.asarray(poses_now, float)[nodes])
 
 
+def carried(T_a_b, D_a, D_b) -> tuple:
+    """T_a_b(now) = D_a T_a_b D_b^-1: an edge carried by its ends' corrections."""
+    T = compose(compose(np.asarray(D_a, float), np.asarray(T_a_b, float)), inverse(np.asarray(D_b, float)))
+    return tuple(float(v) for v in T)
+
+
 def anchored(T_me_other, anchor: EdgeAnchor, my_poses_now, other_poses_now) -> tuple:
-    """T_me_other(now) = D_me T_me_other D_other^-1: the edge carried by each end's anchor
-    correction to where its maps are now."""
+    """T_me_other(now): the edge carried by each end's anchor correction to where its maps
+    are now."""
     D_me = _moved(anchor.my_nodes, anchor.my_then, my_poses_now)
     D_other = _moved(anchor.other_nodes, anchor.other_then, other_poses_now)
-    T = compose(compose(np.asarray(D_me, float), np.asarray(T_me_other, float)), inverse(np.asarray(D_other)))
-    return tuple(float(v) for v in T)
+    return carried(T_me_other, D_me, D_other)
+
+
+def my_corrections(anchors: dict, my_poses_now) -> dict:
+    """{edge id: D} my end's correction of each anchored edge (``anchors``: edge id ->
+    EdgeAnchor) at my nodes' poses now: what my map's shares carry, so that every member
+    holding the map can carry my edges to where it lies (``cluster.anchored_transforms_from``)."""
+    return {edge: _moved(a.my_nodes, a.my_then, my_poses_now) for edge, a in sorted(anchors.items())}

@@ -43,6 +43,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Iterable, Mapping
 
+from agent.core.meeting.anchors import carried
 from protocol.params import Params, non_negative, require
 from protocol.peer import EDGE_ID_RE, SIGNATURE_BYTES, STRATEGY_RE, SYNC_BUCKETS
 from protocol.schema import robot_id
@@ -765,6 +766,34 @@ def transforms_from(state: ClusterState, robot: str) -> dict[str, tuple]:
 @functools.lru_cache(maxsize=64)
 def _transforms_from(edges: frozenset, robot: str) -> tuple[tuple[str, tuple], ...]:
     T_frame = dict(_transforms_of(edges, robot))
+    T_robot_frame = inverse(T_frame[robot])
+    return tuple((m, tuple(float(v) for v in compose(T_robot_frame, T))) for m, T in T_frame.items())
+
+
+def anchored_transforms_from(state: ClusterState, robot: str, corrections: Mapping) -> dict[str, tuple]:
+    """``transforms_from`` along the same spanning tree, each tree edge carried to where its
+    maps are now: T_a_b(now) = D_a T_a_b D_b^-1, with ``corrections`` {(edge id, end): D} the
+    ends' anchor corrections T_now_then (``agent.core.meeting.anchors``; a missing one is the
+    identity). Only a robot's own view of its members' maps: the edges, their membership,
+    vetoes and cycles stay on the committed transforms, so every replica derives the same
+    clusters."""
+    robot = robot_id(robot, "anchored_transforms_from")
+    key = tuple(sorted((k, tuple(float(v) for v in D)) for k, D in corrections.items()))
+    return dict(_anchored_transforms_from(live_edges(state), robot, key))
+
+
+@functools.lru_cache(maxsize=64)
+def _anchored_transforms_from(edges: frozenset, robot: str, corrections: tuple) -> tuple:
+    tree, D = _tree_of(edges, robot), dict(corrections)
+    identity = (0.0, 0.0, 0.0)
+    T_frame = {tree.order[0]: identity}
+    for node in tree.order[1:]:
+        up, e = tree.parent[node]
+        D_up, D_node = D.get((e.edge_id, up)), D.get((e.edge_id, node))
+        T_up_node = e.T_from(up)
+        if D_up is not None or D_node is not None:
+            T_up_node = carried(T_up_node, D_up or identity, D_node or identity)
+        T_frame[node] = tuple(float(v) for v in compose(T_frame[up], T_up_node))
     T_robot_frame = inverse(T_frame[robot])
     return tuple((m, tuple(float(v) for v in compose(T_robot_frame, T))) for m, T in T_frame.items())
 

@@ -68,7 +68,6 @@ from agent.core.meeting.cluster import (
     digest,
     merge_states,
     note_map_version,
-    transforms,
 )
 from agent.core.meeting.contacts import Contacts
 from agent.core.meeting.exchange import EXCHANGE_KIND, PROBE_KIND, Exchanges, exchange_bundle
@@ -77,7 +76,15 @@ from agent.core.meeting.member_maps import check_peer_map
 from agent.core.meeting.negotiation import Negotiator, negotiator_poll, negotiator_receive
 from agent.core.meeting.params import MeetingParams
 from agent.core.meeting.recheck import Rechecks
-from agent.core.meeting.sharing import MAP_KIND, Sharing, fused_map, member_claims, neighbour_claims, set_goal
+from agent.core.meeting.sharing import (
+    MAP_KIND,
+    Sharing,
+    fused_map,
+    member_claims,
+    my_transforms,
+    neighbour_claims,
+    set_goal,
+)
 from agent.core.meeting.signing import FleetKeys, signed_part
 from agent.core.meeting.step import MergeEvent, Step
 from agent.core.meeting.transfer import (
@@ -111,6 +118,7 @@ from protocol.peer import (
     TransferOffer,
 )
 from protocol.schema import ProtocolError
+from protocol.se2 import inverse
 
 __all__ = [
     "MeetingParams",
@@ -416,6 +424,6 @@ def cluster_view(state: MeetingState, me: str) -> ClusterView:
     return ClusterView(
         members=cluster.members,
         frame=cluster.frame,
-        T_frame_me=transforms(state.cluster, me)[me],
+        T_frame_me=tuple(float(v) for v in inverse(my_transforms(state)[cluster.frame])),
         digest=digest(state.cluster, cluster),
     )

@@ -64,7 +64,9 @@ def check_peer_map(geometry: GridGeometry, resolution_m: float, bounds: MapBound
 class MemberMap:
     """A member's map as last received: ``version``, int8 ``occupancy`` laid out by
     ``geometry`` (the member's map frame), its ``digest`` (``map_digest``) and the member's
-    ``node_poses`` [N, 3] T_map_node it is drawn at (none from an exchange bundle)."""
+    ``node_poses`` [N, 3] T_map_node it is drawn at (none from an exchange bundle) and its
+    ``corrections`` {edge id: D} of the member's anchored edges at this map (none from a
+    bundle)."""
 
     version: int
     occupancy: np.ndarray
@@ -72,6 +74,7 @@ class MemberMap:
     digest: str
     incarnation: int = 0  # the member's process start that made it
     node_poses: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    corrections: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True, eq=False)

@@ -41,6 +41,15 @@ class RecheckParams(Params):
     # m; an end's anchor nodes: its nodes at most this much farther from the other end's
     # trajectory (under the edge) than its node nearest to it
     anchor_radius_m: float = positive(3.0)
+    # True: members' maps are blended into mine at their edges carried by both ends' anchor
+    # corrections (each end's shares carry its own), so a loop that one end's SLAM closes after
+    # the commit moves the other maps with it where the edge joins them, also out of contact;
+    # False: at the committed transforms
+    follow_anchors: bool = True
+    # a member's correction beyond either bound is refused (counted): its map moved so far under
+    # the edge that the edge needs a recheck, not a carry (m at its nodes' mean, deg)
+    correction_max_m: float = positive(2.0)
+    correction_max_deg: float = positive(10.0)
     refine: RefineParams = nested(RefineParams)  # the re-alignment's search and when it counts
 
 

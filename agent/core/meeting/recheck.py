@@ -49,7 +49,7 @@ from dataclasses import dataclass, field
 
 from agent.core.align.strategies import MergeDecision, VerdictParams
 from agent.core.meeting.agreement import send_proposal, veto
-from agent.core.meeting.anchors import anchor_edge, anchored
+from agent.core.meeting.anchors import anchor_edge, anchored, my_corrections
 from agent.core.meeting.cluster import MergeEdge, live_edges, vetoed_edges
 from agent.core.meeting.jobs import RECHECK, JobResult, MergeJob, edge_evidence, new_job, strategy_params
 from agent.core.meeting.negotiation import busy_with
@@ -73,6 +73,8 @@ class Rechecks(Group):
     last: dict = field(default_factory=dict)  # edge id -> EdgeCheck
     in_flight: dict = field(default_factory=dict)  # job id -> (edge id, the other end's version)
     anchors: dict = field(default_factory=dict)  # edge id -> EdgeAnchor (``anchors``)
+    # edge id -> my end's correction D of it at my map now (``anchors.my_corrections``)
+    corrections: dict = field(default_factory=dict)
     next_look_at: float = -math.inf  # s
     done: int = 0  # rechecks whose result came back
 
@@ -94,7 +96,7 @@ def _my_edges(step: Step):
 def anchor_edges(step: Step) -> None:
     """Anchor each edge of mine not anchored yet once I hold its other end's map with node
     poses (the first share after the commit; a bundle's map has none); forget the anchors of
-    edges no longer mine to recheck."""
+    edges no longer mine to recheck; note my end's correction of each at my map now."""
     if not (step.params.recheck.enabled and step.params.recheck.anchored):
         return
     rechecks, mine = step.rechecks, {}
@@ -107,6 +109,7 @@ def anchor_edges(step: Step) -> None:
         if anchor is not None:
             mine[e.edge_id] = anchor
     rechecks.anchors = mine
+    rechecks.corrections = my_corrections(mine, step.slam.drawn) if mine else {}
 
 
 def _due(step: Step):

@@ -29,7 +29,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from agent.core.meeting.cluster import cluster_of, note_map_version, robot_order_key, transforms_from
+from agent.core.meeting.cluster import (
+    anchored_transforms_from,
+    cluster_of,
+    note_map_version,
+    robot_order_key,
+    transforms_from,
+)
 from agent.core.meeting.contacts import SightingRecord, in_contact
 from agent.core.meeting.member_maps import FusedLayer, MemberMap, fused_layer, fused_logodds, map_digest
 from agent.core.meeting.step import Group, Step
@@ -37,7 +43,7 @@ from agent.core.meeting.transfer import outbound_start
 from agent.core.slam.step import SlamState
 from protocol import codec
 from protocol.grid import GridGeometry
-from protocol.peer import GoalClaim, SharedMap
+from protocol.peer import AnchorCorrection, GoalClaim, SharedMap
 from protocol.schema import ProtocolError
 from protocol.se2 import compose, inverse, transform_points, wrap
 
@@ -78,6 +84,7 @@ class Sharing(Group):
     my_goal: tuple | None = None  # (x, y) m, my map frame
     next_share_at: float = -math.inf  # s
     layer: FusedLayer | None = None  # members' maps in my frame
+    T_me: dict = field(default_factory=dict)  # member -> T_me_member the layer was built with
     # (grid, layer, fused map) of the last fused_map, reused while the grid and the layer are
     # the same objects
     fused: tuple | None = None
@@ -92,21 +99,26 @@ def store_member_map(
     resolution,
     origin,
     node_poses=None,
+    corrections=None,
 ) -> None:
     """Hold ``member``'s map at ``version`` of its ``incarnation`` (unless I hold a newer one),
-    with the ``node_poses`` it is drawn at, and note the version in my cluster state."""
+    with the ``node_poses`` it is drawn at and its ``corrections`` ({edge id: D}), and note the
+    version in my cluster state."""
     held = step.sharing.member_maps.get(member)
     if held is not None and (held.incarnation, held.version) >= (incarnation, version):
         return
     geometry = GridGeometry(resolution, origin[0], origin[1], *occupancy.shape)
     poses = np.zeros((0, 3)) if node_poses is None else np.asarray(node_poses, float)
-    member_map = MemberMap(version, occupancy, geometry, map_digest(occupancy), incarnation, poses)
+    member_map = MemberMap(
+        version, occupancy, geometry, map_digest(occupancy), incarnation, poses, dict(corrections or {})
+    )
     step.sharing.member_maps[member] = member_map
     step.cluster = note_map_version(step.cluster, member, version, member_map.digest, incarnation)
 
 
 def on_shared_map(step: Step, sender: str, shared: SharedMap) -> None:
-    """A member's map update arrived (from a non-member: ignored)."""
+    """A member's map update arrived (from a non-member: ignored). A correction beyond the
+    bounds (``recheck.correction_max_*``) is left out, counted."""
     if sender in step.members():
         store_member_map(
             step,
@@ -117,7 +129,30 @@ def on_shared_map(step: Step, sender: str, shared: SharedMap) -> None:
             shared.resolution,
             shared.origin,
             shared.node_poses,
+            _bounded_corrections(step, sender, shared),
         )
+
+
+def _bounded_corrections(step: Step, sender: str, shared: SharedMap) -> dict:
+    """{edge id: D} of a shared map's corrections within the bounds, measured at the mean of
+    its node poses (else at its origin); each one beyond them rejected."""
+    params = step.params.recheck
+    poses = np.asarray(shared.node_poses, float)
+    centre = poses[:, :2].mean(axis=0) if len(poses) else np.zeros(2)
+    kept = {}
+    for c in shared.corrections:
+        D = np.asarray(c.T_now_then, float)
+        shift_m = float(np.hypot(*(transform_points(D, centre[None, :])[0] - centre)))
+        turn_deg = math.degrees(abs(wrap(D[2])))
+        if shift_m > params.correction_max_m or turn_deg > params.correction_max_deg:
+            step.reject(
+                f"{sender}'s correction of edge {c.edge_id} moves its map {shift_m:.2f} m and "
+                f"{turn_deg:.1f} deg, beyond {params.correction_max_m:g} m or "
+                f"{params.correction_max_deg:g} deg"
+            )
+            continue
+        kept[c.edge_id] = tuple(float(v) for v in D)
+    return kept
 
 
 def on_goal(step: Step, claim: GoalClaim) -> None:
@@ -237,6 +272,7 @@ def share_maps(step: Step) -> None:
             occupancy=occupancy,
             incarnation=step.incarnation,
             node_poses=step.slam.drawn,
+            corrections=tuple(AnchorCorrection(k, D) for k, D in step.rechecks.corrections.items()),
         )
         step.outbound, transfer_id = outbound_start(
             step.outbound, member, MAP_KIND, codec.encode(shared), step.t, step.params.transfer
@@ -264,14 +300,28 @@ def forget_old_goals(step: Step) -> None:
     }
 
 
+def member_transforms(step: Step) -> dict:
+    """T_me_member of each member: along the cluster's spanning tree, each edge carried by
+    its ends' anchor corrections (mine at my map now, a member's at the map of it I hold)
+    with ``recheck.follow_anchors``, else as committed."""
+    if not step.params.recheck.follow_anchors:
+        return transforms_from(step.cluster, step.me)
+    corrections = {(edge_id, step.me): D for edge_id, D in step.rechecks.corrections.items()}
+    for member, member_map in step.sharing.member_maps.items():
+        corrections.update({(edge_id, member): D for edge_id, D in member_map.corrections.items()})
+    return anchored_transforms_from(step.cluster, step.me, corrections)
+
+
 def refresh_layer(step: Step) -> None:
-    """The members' maps in my frame, rebuilt only when a member map or transform changed."""
+    """The members' maps in my frame, rebuilt only when a member map or transform changed;
+    the transforms kept for the members' claims and my view."""
     members = step.members()
     sharing = step.sharing
     if len(members) < 2:
-        sharing.layer = None
+        sharing.layer, sharing.T_me = None, {}
         return
-    T_me = transforms_from(step.cluster, step.me)
+    T_me = member_transforms(step)
+    sharing.T_me = T_me
     pairs, key, names = [], [], []
     for m in members:
         if m != step.me and m in sharing.member_maps:
@@ -316,8 +366,18 @@ def member_claims(state: MeetingState) -> tuple:
     members = cluster_of(state.cluster, state.me).members
     if len(members) < 2:
         return ()
-    T_me = transforms_from(state.cluster, state.me)
+    T_me = my_transforms(state)
     return _claims_in_my_frame(state, {m: T_me[m] for m in members if m != state.me})
+
+
+def my_transforms(state: MeetingState) -> dict:
+    """T_me_member of each member of my cluster as my fused map places it (``member_transforms``
+    at the last refresh; as committed when the cluster changed since)."""
+    kept = state.sharing.T_me
+    members = cluster_of(state.cluster, state.me).members
+    if set(kept) == set(members):
+        return kept
+    return transforms_from(state.cluster, state.me)
 
 
 def neighbour_claims(state: MeetingState) -> tuple:

@@ -25,6 +25,7 @@ from agent.core.meeting.cluster import (
     MergeEvidence,
     add_edge,
     add_veto,
+    anchored_transforms_from,
     bucket_digests,
     closure_error,
     cluster_of,
@@ -44,6 +45,7 @@ from agent.core.meeting.cluster import (
     state_in_buckets,
     sync_bucket,
     transforms,
+    transforms_from,
     undoing_vetoes,
     vetoed_edges,
 )
@@ -328,6 +330,30 @@ def test_transitive_merges_make_one_cluster_in_the_lowest_frame():
     assert clusters(state) == (c,)
     assert cluster_of(state, "r5").members == ("r5",)
     assert transforms(state, "r5") == {"r5": (0.0, 0.0, 0.0)}
+
+
+def test_anchored_transforms_carry_each_tree_edge_by_its_ends_corrections():
+    """r1 - r2 - r3, r2's map bent after both commits: its part where it met r1 moved by D21,
+    where it met r3 by D23, and r3's by D3. Each member's map lands where its own part of
+    each edge now lies: T_1_2 D21^-1, then T_1_2 D21^-1 D23 T_2_3 D3^-1; without corrections
+    the committed transforms; from either end the same placements."""
+    T_w = true_frames(np.random.default_rng(3), ["r1", "r2", "r3"])
+    e12, e23 = true_edge(T_w, "r1", "r2"), true_edge(T_w, "r2", "r3")
+    state = ClusterState([e12, e23])
+    D21, D23, D3 = (0.3, -0.1, 0.02), (-0.4, 0.2, -0.03), (0.1, 0.1, 0.01)
+    corrections = {(e12.edge_id, "r2"): D21, (e23.edge_id, "r2"): D23, (e23.edge_id, "r3"): D3}
+    T = anchored_transforms_from(state, "r1", corrections)
+    T12_now = compose(e12.T_a_b, inverse(D21))
+    assert_close(T["r1"], (0.0, 0.0, 0.0))
+    assert_close(T["r2"], T12_now)
+    assert_close(T["r3"], compose(compose(T12_now, D23), compose(e23.T_a_b, inverse(D3))))
+    from_r3 = anchored_transforms_from(state, "r3", corrections)
+    for m in ("r1", "r2"):
+        assert_close(from_r3[m], compose(inverse(T["r3"]), T[m]))
+    assert anchored_transforms_from(state, "r1", {}) == transforms_from(state, "r1")
+    # a correction of an edge by a robot that is not its end changes nothing
+    assert anchored_transforms_from(state, "r1", {(e12.edge_id, "r3"): D3}) == transforms_from(state, "r1")
+    assert anchored_transforms_from(state, "r5", corrections) == {"r5": (0.0, 0.0, 0.0)}
 
 
 def test_frame_is_the_naturally_lowest_id():

@@ -20,9 +20,11 @@ from agent.core.meeting.cluster import (
     merge_states,
     undoing_vetoes,
 )
-from agent.core.meeting.coordinator import meeting_job_done, meeting_step, run_merge_job
+from agent.core.meeting.coordinator import cluster_view, meeting_job_done, meeting_step, run_merge_job
 from agent.core.meeting.params import PlantParams, RecheckParams
-from protocol.peer import MergePropose
+from agent.core.meeting.sharing import on_shared_map
+from agent.core.meeting.step import Step
+from protocol.peer import AnchorCorrection, MergePropose, SharedMap
 from protocol.se2 import compose, inverse
 from tests.agent.meeting.test_coordinator import N_SCANS, PARAMS, Pair, edge, pose_error, recording, true_T
 
@@ -267,3 +269,80 @@ def test_new_edges_are_anchored_on_the_nodes_in_the_overlap_and_unmoved_anchors_
     assert len(anchor.my_nodes) > 0 and len(anchor.other_nodes) > 0
     metres, degrees = pose_error(edge_.T_from("r1"), jobs[0].T_centre_a_b)
     assert metres < 1e-9 and degrees < 1e-9
+
+
+def _with_member_corrections(state, member: str, corrections: dict):
+    """``state`` holding the next version of ``member``'s map, shared with ``corrections``."""
+    held = state.sharing.member_maps[member]
+    newer = replace(held, version=held.version + 1, corrections=corrections)
+    return replace(state, sharing=replace(state.sharing, member_maps={member: newer}))
+
+
+def test_my_end_notes_its_correction_and_a_members_correction_carries_its_map_in_my_view(merged):
+    """My SLAM moved my anchor nodes by D1 since the edge was anchored: the next recheck look
+    notes D1 as my correction (what my shares and status carry). r2's map, shared with its own
+    correction D2, is placed in my view at D1 T_1_2 D2^-1, not at the committed edge; with
+    ``follow_anchors`` off, at the committed edge."""
+    s1 = merged.states["r1"]
+    (e,) = s1.cluster.edges
+    _, slam, _ = merged.rec["r1"][N_SCANS - 1]
+    D1, D2 = np.array([0.3, -0.2, 0.01]), (-0.15, 0.1, -0.02)
+    anchor = s1.rechecks.anchors[e.edge_id]
+    then = np.array([compose(inverse(D1), p) for p in np.asarray(slam.drawn)[anchor.my_nodes]])
+    moved = replace(anchor, my_then=then)
+    s1 = replace(s1, rechecks=replace(s1.rechecks, anchors={e.edge_id: moved}))
+    s1, _, _ = _rounds(s1, "r1", merged, N_SCANS * 0.1 + 1.0, 1)
+    metres, degrees = pose_error(D1, s1.rechecks.corrections[e.edge_id])
+    assert metres < 1e-9 and degrees < 1e-9
+    s1 = _with_member_corrections(s1, "r2", {e.edge_id: D2})
+    scan, _, _ = merged.rec["r1"][N_SCANS - 1]
+    for params, expected in (
+        (FAST, compose(compose(D1, e.T_from("r1")), inverse(D2))),
+        (replace(FAST, recheck=replace(FAST.recheck, follow_anchors=False)), e.T_from("r1")),
+    ):
+        state, _, _, _ = meeting_step(s1, t=N_SCANS * 0.1 + 2.0, slam=slam, scan=scan, params=params)
+        metres, degrees = pose_error(expected, state.sharing.T_me["r2"])
+        assert metres < 1e-9 and degrees < 1e-9
+        assert state.sharing.layer.key[0][2] == state.sharing.T_me["r2"]  # the fused map's placement
+    # r2's view of itself in the cluster frame (r1's) likewise: its status's T_frame_robot
+    s2 = _with_member_corrections(merged.states["r2"], "r1", {e.edge_id: D1})
+    scan2, slam2, _ = merged.rec["r2"][N_SCANS - 1]
+    s2, _, _, _ = meeting_step(s2, t=N_SCANS * 0.1 + 2.0, slam=slam2, scan=scan2, params=FAST)
+    D_r2 = s2.rechecks.corrections.get(e.edge_id, (0.0, 0.0, 0.0))
+    metres, degrees = pose_error(
+        compose(compose(D1, e.T_a_b), inverse(D_r2)), cluster_view(s2, "r2").T_frame_me
+    )
+    assert metres < 1e-9 and degrees < 1e-9
+
+
+def test_a_members_correction_beyond_the_bounds_is_refused_and_counted(merged):
+    """A shared map whose correction would move its map 3 m (bound 2 m) or turn it 15 deg
+    (bound 10): that correction is left out, the rejection names the edge; the map and its
+    other corrections are kept."""
+    s1 = merged.states["r1"]
+    (e,) = s1.cluster.edges
+    held = s1.sharing.member_maps["r2"]
+    ok_id, far_id, turned_id = e.edge_id, "00000000000000aa", "00000000000000bb"
+    shared = SharedMap(
+        sender="r2",
+        addressee="r1",
+        stamp=N_SCANS * 0.1 + 1.0,
+        version=held.version + 1,
+        resolution=held.geometry.resolution,
+        origin=(held.geometry.origin_x, held.geometry.origin_y),
+        occupancy=held.occupancy,
+        incarnation=held.incarnation,
+        node_poses=held.node_poses,
+        corrections=(
+            AnchorCorrection(ok_id, (0.1, 0.0, 0.0)),
+            AnchorCorrection(far_id, (3.0, 0.0, 0.0)),
+            AnchorCorrection(turned_id, (0.0, 0.0, np.radians(15.0))),
+        ),
+    )
+    step = Step(s1, N_SCANS * 0.1 + 1.0, None, FAST)
+    on_shared_map(step, "r2", shared)
+    state = step.frozen()
+    assert state.sharing.member_maps["r2"].version == held.version + 1
+    assert state.sharing.member_maps["r2"].corrections == {ok_id: (0.1, 0.0, 0.0)}
+    assert state.bad_messages == s1.bad_messages + 2
+    assert turned_id in state.last_bad and "15.0 deg" in state.last_bad

@@ -189,6 +189,23 @@ def test_a_merge_right_on_the_maps_it_joined_is_not_false_but_stale_once_they_mo
         assert (s["false_merges"], s["stale_edges"]) == (false, stale)
         assert s["events"][0]["T_robot_peer"] == pytest.approx(list(T))  # the step's transform
         assert edge["final_error_m"] == pytest.approx(0.5 if false == 0 else 0.0, abs=1e-9)
+    # r2's end reported how its SLAM moved its anchor nodes (0.5 m back in its frame): the fleet
+    # carries the edge there, so on the final maps it is right again and not stale
+    committed = MergeReport("r1", 10.0, "committed", "r2", tuple(T12), 0.97, "edge aaaa", 20.0)
+    for corrections, stale, final_m in (({("aaaa", "r2"): (-0.5, 0.0, 0.0)}, 0, 0.0), ({}, 1, 0.5)):
+        s = score_merges(
+            [committed],
+            lambda robot, stamp: ORIGINS.get(robot),
+            {},
+            ScoringParams(),
+            met_at=placed(ORIGINS),
+            met_final_at=placed(moved),
+            corrections=corrections,
+        )
+        (edge,) = s["edges"]
+        assert s["stale_edges"] == stale
+        assert edge["final_error_m"] == pytest.approx(final_m, abs=1e-9)
+        assert edge["final_committed_error_m"] == pytest.approx(0.5, abs=1e-9)
     unknown = score_merges(
         [_report("r1", "r2", "committed", T12)], lambda r, s: ORIGINS.get(r), {}, ScoringParams()
     )
