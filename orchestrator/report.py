@@ -309,6 +309,8 @@ def build_report(
             "rechecks": s.rechecks if s else 0,
             "signature_rejections": s.signature_rejections if s else 0,
             "unsigned_edges": s.unsigned_edges if s else 0,
+            # its end's last correction of each edge it anchored (edge id: T_now_then)
+            "anchor_corrections": {c.edge_id: list(c.T_now_then) for c in s.anchor_corrections} if s else {},
             "edges_digest": s.edges_digest if s else "",
             "cpu_s": s.cpu_s if s else None,
             "max_rss_mb": s.max_rss_mb if s else None,
@@ -409,7 +411,7 @@ def build_report(
             met_at=met_at if scorer is not None else None,
             met_final_at=met_final_at if scorer is not None else None,
             overlap_at=where_maps_meet,
-            corrections=final_corrections,
+            corrections=final_corrections if params.agent.meeting.recheck.follow_anchors else {},
         ),
         "clusters": {
             **merges_mod.score_clusters(history, ids),

@@ -221,6 +221,7 @@ def score_merges(
                     "a": a,
                     "b": b,
                     "stamp": stamp,
+                    "edge_id": last_id,  # as the fleet holds it last (its latest re-alignment)
                     "standing": last_id not in undone_ids,  # not undone by the end
                     # where its robots met on the final maps, as the fleet places them there:
                     # carried by its ends' final anchor corrections ('T_a_b_final'); and as

@@ -86,6 +86,14 @@ def test_three_robots_end_in_one_cluster(tmp_path):
     assert m["false_merges"] == 0, m
     assert m["successful_transformations"] >= 2  # a spanning tree of 3 robots needs 2 merges
     _one_cluster(rep, ["r1", "r2", "r3"])
+    # each end of each standing edge reported how its SLAM moved the edge's anchor nodes, and
+    # the edges carried so lie within the false-merge bound on the final maps
+    standing = [e for e in m["edges"] if e["standing"]]
+    assert len(standing) >= 2 and m["stale_edges"] == 0, m
+    for e in standing:
+        for end in (e["a"], e["b"]):
+            assert e["edge_id"] in rep["per_robot"][end]["anchor_corrections"], (end, e)
+        assert e["final_error_m"] is not None and e["final_error_m"] < 0.25, e
 
 
 def test_single_mode_sends_nothing(tmp_path):
