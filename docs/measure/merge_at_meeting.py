@@ -3,7 +3,8 @@
 Re-scores a report.json from its trajectories (``orchestrator.scoring.merges.local_placement``
 and ``meeting_error``, as the report does now): each merge as first committed, where its
 robots met on the maps as they were then (the robots' online beliefs, ``R.online.tum``) and
-on the final maps (``R.tum``). Usage: ``python3 docs/measure/merge_at_meeting.py RUN_DIR
+on the final maps (``R.tum``), and on the final maps as the fleet carries the edge last
+(``T_a_b_final``, where the report has it). Usage: ``python3 docs/measure/merge_at_meeting.py RUN_DIR
 [WINDOW_S]``."""
 
 import json
@@ -46,14 +47,18 @@ def main(run: Path, window_s: float) -> None:
         o_m, o_deg = e.get("origin_error_m", e["error_m"]), e.get("origin_error_deg", e["error_deg"])
         standing = "standing" if e["standing"] else "undone"
         line = f"{a}-{b} at {stamp:.1f} s ({standing}): at b's origin {o_m:.3f} m {o_deg:.2f} deg"
-        for name, label in (("online.tum", "on the maps then"), ("tum", "on the final maps")):
+        committed = e.get("T_a_b_committed", e["T_a_b"])
+        rulers = [("online.tum", "on the maps then", committed), ("tum", "on the final maps", committed)]
+        if "T_a_b_final" in e:  # the edge as the fleet carries it at the end (reports since 4a958bb)
+            rulers.append(("tum", "on the final maps as carried", e["T_a_b_final"]))
+        for name, label, T_a_b in rulers:
             for r in (a, b):
                 tracks.setdefault((r, name), track(run, r, rep["per_robot"][r]["T_world_map"], name))
             met_a, met_b = (local_placement(*tracks[(r, name)], stamp, window_s) for r in (a, b))
             if met_a is None or met_b is None:
                 line += f"; {label}: no trajectory where they met"
                 continue
-            m, rad = meeting_error(e.get("T_a_b_committed", e["T_a_b"]), met_a, met_b)
+            m, rad = meeting_error(T_a_b, met_a, met_b)
             line += f"; where they met {label} {m:.3f} m {math.degrees(rad):.2f} deg"
         print(line)
 
