@@ -379,9 +379,9 @@ def build_report(
         for rid in ids
     }
     final_corrections = {  # each end's last word on how its SLAM moved its edges' anchors
-        (c.edge_id, rid): c.T_now_then
-        for rid, s in observer.latest_status.items()
-        for c in s.anchor_corrections
+        (edge_id, rid): tuple(D)
+        for rid, p in per_robot.items()
+        for edge_id, D in p["anchor_corrections"].items()
     }
     rep = {
         "world": plan_name,

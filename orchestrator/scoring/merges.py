@@ -182,6 +182,11 @@ def score_merges(
             return error_at_point(T_a_b, T_true, point), o_rad, "overlap", o_m, o_rad
         return o_m, o_rad, "origin", o_m, o_rad
 
+    def met_final(a, b, T_a_b, stamp):
+        """The error of a transform where its robots met on the final maps (None elsewhere)."""
+        found = None if met_final_at is None else error_of(a, b, T_a_b, stamp, met_final_at)
+        return found if found is not None and found[2] == "met" else None
+
     exchanges = [r for r in reports if r.kind == "exchange"]
     attempts = [r for r in reports if r.kind == "attempt"]
     decisions = [r for r in reports if r.kind in ("attempt", "verified", "realign")]
@@ -206,15 +211,7 @@ def score_merges(
             e_m, e_rad, ruler, o_m, o_rad = error
             e0_m, e0_rad = first_error[:2]
             T_carried = carried_edge(T_last, last_id, a, b, corrections or {})
-            final, final_committed = (
-                (None, None)
-                if met_final_at is None
-                else (error_of(a, b, T, stamp_last, met_final_at) for T in (T_carried, T_last))
-            )
-            final = final if final is not None and final[2] == "met" else None  # where they met only
-            final_committed = (
-                final_committed if final_committed is not None and final_committed[2] == "met" else None
-            )
+            final, final_committed = (met_final(a, b, T, stamp_last) for T in (T_carried, T_last))
             errors.append((e_m, e_rad))
             scored.append(
                 {

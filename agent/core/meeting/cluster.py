@@ -711,12 +711,27 @@ def _tree_of(edges: frozenset, robot: str) -> _Tree:
     return _spanning_tree(selection.tree, selection.used, robot)
 
 
-def _tree_transforms(tree: _Tree) -> dict[str, tuple]:
-    T_frame = {tree.order[0]: (0.0, 0.0, 0.0)}
+def _tree_transforms(tree: _Tree, corrections: Mapping | None = None) -> dict[str, tuple]:
+    """T_frame_member along the tree; with ``corrections`` {(edge id, end): D}, each tree edge
+    carried by its ends' (``anchored_transforms_from``)."""
+    identity = (0.0, 0.0, 0.0)
+    T_frame = {tree.order[0]: identity}
     for node in tree.order[1:]:
         up, e = tree.parent[node]
-        T_frame[node] = tuple(float(v) for v in compose(T_frame[up], e.T_from(up)))
+        T_up_node = e.T_from(up)
+        D_up, D_node = (
+            (None, None) if not corrections else (corrections.get((e.edge_id, r)) for r in (up, node))
+        )
+        if D_up is not None or D_node is not None:
+            T_up_node = carried(T_up_node, D_up or identity, D_node or identity)
+        T_frame[node] = tuple(float(v) for v in compose(T_frame[up], T_up_node))
     return T_frame
+
+
+def _seen_from(T_frame: dict, robot: str) -> tuple[tuple[str, tuple], ...]:
+    """T_robot_member from T_frame_member."""
+    T_robot_frame = inverse(T_frame[robot])
+    return tuple((m, tuple(float(v) for v in compose(T_robot_frame, T))) for m, T in T_frame.items())
 
 
 def _cluster(adjacency, robot: str) -> Cluster:
@@ -765,9 +780,7 @@ def transforms_from(state: ClusterState, robot: str) -> dict[str, tuple]:
 
 @functools.lru_cache(maxsize=64)
 def _transforms_from(edges: frozenset, robot: str) -> tuple[tuple[str, tuple], ...]:
-    T_frame = dict(_transforms_of(edges, robot))
-    T_robot_frame = inverse(T_frame[robot])
-    return tuple((m, tuple(float(v) for v in compose(T_robot_frame, T))) for m, T in T_frame.items())
+    return _seen_from(dict(_transforms_of(edges, robot)), robot)
 
 
 def anchored_transforms_from(state: ClusterState, robot: str, corrections: Mapping) -> dict[str, tuple]:
@@ -784,18 +797,7 @@ def anchored_transforms_from(state: ClusterState, robot: str, corrections: Mappi
 
 @functools.lru_cache(maxsize=64)
 def _anchored_transforms_from(edges: frozenset, robot: str, corrections: tuple) -> tuple:
-    tree, D = _tree_of(edges, robot), dict(corrections)
-    identity = (0.0, 0.0, 0.0)
-    T_frame = {tree.order[0]: identity}
-    for node in tree.order[1:]:
-        up, e = tree.parent[node]
-        D_up, D_node = D.get((e.edge_id, up)), D.get((e.edge_id, node))
-        T_up_node = e.T_from(up)
-        if D_up is not None or D_node is not None:
-            T_up_node = carried(T_up_node, D_up or identity, D_node or identity)
-        T_frame[node] = tuple(float(v) for v in compose(T_frame[up], T_up_node))
-    T_robot_frame = inverse(T_frame[robot])
-    return tuple((m, tuple(float(v) for v in compose(T_robot_frame, T))) for m, T in T_frame.items())
+    return _seen_from(_tree_transforms(_tree_of(edges, robot), dict(corrections)), robot)
 
 
 def _residual(T_frame_a, T_a_b, T_frame_b) -> tuple[float, float]:
